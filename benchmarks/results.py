@@ -1,0 +1,28 @@
+"""Each benchmark owns one section of benchmarks/RESULTS.md and rewrites only that section."""
+from __future__ import annotations
+
+import platform
+import re
+import shlex
+import sys
+import time
+from pathlib import Path
+
+RESULTS = Path(__file__).with_name("RESULTS.md")
+
+
+def machine() -> str:
+    import os
+
+    return f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}"
+
+
+def write_section(name: str, body: str) -> None:
+    """Replace the section headed ``## name`` (or append it), stamped with the command that made it."""
+    command = "python " + " ".join(shlex.quote(a) for a in sys.argv)
+    stamp = f"Made by `{command}` on {time.strftime('%Y-%m-%d')} ({machine()}).\n\n"
+    section = f"## {name}\n{stamp}{body.strip()}\n"
+    text = RESULTS.read_text() if RESULTS.exists() else "# Benchmark results\n\nMedians over repeats; the machine is shared, so compare ratios.\n"
+    pattern = re.compile(rf"^## {re.escape(name)}\n.*?(?=^## |\Z)", re.S | re.M)
+    text = pattern.sub(lambda _: section + "\n", text) if pattern.search(text) else text.rstrip() + "\n\n" + section
+    RESULTS.write_text(text.rstrip() + "\n")

@@ -1,0 +1,16 @@
+"""factorgraph-cal: calibration of cable-driven parallel robots as a GTSAM factor graph."""
+from .io import InputError, load_measurements, load_robot, save_measurements, save_robot
+from .kinematics import FKResult, forward_kinematics, forward_kinematics_nr
+from .measurements import Measurements
+from .robot import (
+    NotWrenchFeasible, Robot, Tensions, Uncertainty, cable_lengths, jacobian_classical, jacobian_pose3,
+    jacobian_rotation_vector, tension_distribution, wrench_matrix,
+)
+from .simulate import Dataset, simulate
+
+__all__ = [
+    "Dataset", "FKResult", "InputError", "Measurements", "NotWrenchFeasible", "Robot", "Tensions", "Uncertainty",
+    "cable_lengths", "forward_kinematics", "forward_kinematics_nr", "jacobian_classical", "jacobian_pose3",
+    "jacobian_rotation_vector", "load_measurements", "load_robot", "save_measurements", "save_robot",
+    "simulate", "tension_distribution", "wrench_matrix",
+]

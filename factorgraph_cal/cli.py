@@ -1,0 +1,92 @@
+"""The factorgraph-cal command: parse, call the library, print. Bad input: one line, exit code 2."""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+EXIT_BAD_INPUT = 2
+
+
+class UsageError(Exception):
+    """A bad option value, reported like bad input."""
+
+
+def _cmd_fk(args) -> int:
+    from .io import load_measurements, load_robot, save_poses
+    from .kinematics import forward_kinematics
+
+    robot = load_robot(args.robot)
+    meas = load_measurements(args.measurements, robot.m)
+    fk = forward_kinematics(robot, meas.rho, jacobian=args.jacobian)
+    out = args.out or Path(args.measurements).with_name("poses.csv")
+    save_poses(out, meas.ids, fk.positions, fk.rotations, fk.residual_rms)
+    r = fk.residual_rms * 1e3
+    print(f"FK_LS ({args.jacobian} Jacobian) on {len(meas)} configurations of {robot.name} ({robot.m} cables)")
+    print(f"  converged        {int(fk.converged.sum())}/{len(meas)}")
+    print(f"  iterations       median {np.median(fk.iterations):.0f}, max {fk.iterations.max()}")
+    print(f"  residual RMS     median {np.median(r):.3f} mm, max {r.max():.3f} mm  (quality index, §2.1.3)")
+    print(f"  wrote {out}")
+    return 0 if fk.converged.all() else 4
+
+
+def _cmd_simulate(args) -> int:
+    from .io import load_robot
+    from .simulate import simulate
+
+    robot = load_robot(args.robot)
+    try:
+        data = simulate(
+            robot, configs=args.configs, validation=args.validation, outliers=args.outliers, seed=args.seed,
+            workspace=tuple(args.workspace), rotation_deg=args.rotation_deg, tracker=not args.no_tracker,
+        )
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    data.write(args.out)
+    print(f"simulated {args.configs} configurations of {robot.name} ({args.validation} validation, "
+          f"{len(data.outliers)} outliers, seed {args.seed}) in {args.out}/: robot.toml measurements.csv truth.toml")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from .kinematics import JACOBIANS
+
+    parser = argparse.ArgumentParser(prog="factorgraph-cal", description="Calibration of cable-driven parallel robots.")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("fk", help="forward kinematics (FK_LS) of every configuration")
+    p.add_argument("robot")
+    p.add_argument("measurements")
+    p.add_argument("--out", help="poses CSV to write (default: poses.csv beside the measurements)")
+    p.add_argument("--jacobian", choices=JACOBIANS, default="exact")
+    p.set_defaults(func=_cmd_fk)
+
+    p = sub.add_parser("simulate", help="a dataset with ground truth, measured on ROBOT (taken as the truth)")
+    p.add_argument("robot")
+    p.add_argument("--out", required=True)
+    p.add_argument("--configs", type=int, default=44)
+    p.add_argument("--validation", type=int, default=10)
+    p.add_argument("--outliers", type=int, default=4)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--workspace", type=float, nargs=3, default=[0.3, 0.3, 0.3], metavar=("DX", "DY", "DZ"))
+    p.add_argument("--rotation-deg", type=float, default=5.0)
+    p.add_argument("--no-tracker", action="store_true")
+    p.set_defaults(func=_cmd_simulate)
+    return parser
+
+
+def main(argv=None) -> int:
+    from .io import InputError
+
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (InputError, UsageError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+
+
+if __name__ == "__main__":
+    sys.exit(main())

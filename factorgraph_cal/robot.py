@@ -1,0 +1,243 @@
+"""The cable robot of §2.1: geometry, inverse kinematics (eq 1), Jacobians (eqs 5, 6), statics (eq 2).
+
+Poses are batched: positions ``P`` of shape (N, 3) and rotation matrices ``R`` of shape (N, 3, 3),
+both in the base frame. Every function accepts a single pose too (shapes (3,) and (3, 3)).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+from scipy.optimize import linprog
+
+GRAVITY = 9.80665  # m/s²
+
+
+@dataclass(frozen=True)
+class Uncertainty:
+    """One standard deviation of each nominal parameter and sensor (SI units)."""
+
+    anchor: float
+    """σ of each anchor coordinate a_i around its nominal value (m)."""
+    attachment: float
+    """σ of each attachment coordinate b_i around its nominal value (m)."""
+    offset: float
+    """σ of each cable length offset Δl_i around its nominal value (m)."""
+    cable_length: float
+    """Noise of the unwound cable length ρ_i read from the winch encoder (m)."""
+    tracker_position: float
+    """Noise of each position coordinate of a tracker pose (m)."""
+    tracker_rotation: float
+    """Noise of each rotation component of a tracker pose, in the pose's own frame (rad)."""
+
+    FIELDS = ("anchor", "attachment", "offset", "cable_length", "tracker_position", "tracker_rotation")
+
+
+@dataclass(frozen=True)
+class Robot:
+    """A cable-driven parallel robot with m ≥ 6 cables (§2.1)."""
+
+    name: str
+    """Free text naming the robot."""
+    anchors: np.ndarray
+    """a_i, the cable exit points on the frame, base frame, shape (m, 3), m."""
+    attachments: np.ndarray
+    """b_i, the cable attachment points on the platform, platform frame, shape (m, 3), m."""
+    offsets: np.ndarray
+    """Δl_i, shape (m,), m: the cable length is L_i = ρ_i + Δl_i."""
+    uncertainty: Uncertainty
+    """Priors of the nominal values and sensor noise."""
+    platform_mass: float | None = None
+    """Platform mass (kg); its weight is the default external load. None: no load given."""
+    tension_min: float = 10.0
+    """Lowest admissible cable tension (N)."""
+    tension_max: float = 1000.0
+    """Highest admissible cable tension (N)."""
+    extra: dict = field(default_factory=dict, compare=False)
+    """Unknown TOML keys, kept so that a saved robot round-trips."""
+
+    @property
+    def m(self) -> int:
+        """Number of cables."""
+        return len(self.offsets)
+
+    def with_parameters(self, anchors=None, attachments=None, offsets=None) -> "Robot":
+        """A copy with some geometric parameters replaced."""
+        return replace(
+            self,
+            anchors=self.anchors if anchors is None else np.asarray(anchors, float),
+            attachments=self.attachments if attachments is None else np.asarray(attachments, float),
+            offsets=self.offsets if offsets is None else np.asarray(offsets, float),
+        )
+
+    def home_position(self) -> np.ndarray:
+        """Centre of the anchors' bounding box: a natural middle of the workspace (m)."""
+        return 0.5 * (self.anchors.min(axis=0) + self.anchors.max(axis=0))
+
+
+def _batch(P, R):
+    P = np.asarray(P, float)
+    R = np.asarray(R, float)
+    single = P.ndim == 1
+    return np.atleast_2d(P), R.reshape(-1, 3, 3), single
+
+
+def skew(v: np.ndarray) -> np.ndarray:
+    """[v]×, batched over leading axes."""
+    v = np.asarray(v, float)
+    S = np.zeros(v.shape[:-1] + (3, 3))
+    S[..., 0, 1], S[..., 0, 2] = -v[..., 2], v[..., 1]
+    S[..., 1, 0], S[..., 1, 2] = v[..., 2], -v[..., 0]
+    S[..., 2, 0], S[..., 2, 1] = -v[..., 1], v[..., 0]
+    return S
+
+
+def cable_vectors(robot: Robot, P, R, anchors=None, attachments=None) -> np.ndarray:
+    """A_iB_i = P + R b_i − a_i for every pose and cable, shape (N, m, 3) (eq 1)."""
+    P, R, _ = _batch(P, R)
+    a = robot.anchors if anchors is None else anchors
+    b = robot.attachments if attachments is None else attachments
+    return P[:, None, :] + np.einsum("nij,mj->nmi", R, b) - a[None, :, :]
+
+
+def cable_lengths(robot: Robot, P, R) -> np.ndarray:
+    """Inverse kinematics L_i = ||P + R b_i − a_i|| (eq 1), shape (N, m), or (m,) for one pose."""
+    P_, R_, single = _batch(P, R)
+    L = np.linalg.norm(cable_vectors(robot, P_, R_), axis=-1)
+    return L[0] if single else L
+
+
+def unwound_lengths(robot: Robot, P, R) -> np.ndarray:
+    """The encoder readings ρ_i = L_i − Δl_i that put the platform at (P, R)."""
+    return cable_lengths(robot, P, R) - robot.offsets
+
+
+def _unit_and_lever(robot: Robot, P, R):
+    P, R, single = _batch(P, R)
+    v = cable_vectors(robot, P, R)
+    n = v / np.linalg.norm(v, axis=-1, keepdims=True)  # unit vector from A_i to B_i
+    Rb = np.einsum("nij,mj->nmi", R, robot.attachments)  # C→B_i in base frame, = −B_iC
+    return n, Rb, R, single
+
+
+def jacobian_classical(robot: Robot, P, R) -> np.ndarray:
+    """Inverse kinematic Jacobian J_inv = [n_i, n_i × B_iC] (§2.1.4), shape (N, m, 6).
+
+    Maps the platform twist [v, Ω] (velocity of C and angular velocity, both in the base frame)
+    to the cable length rates: L̇ = J_inv [v; Ω].
+    """
+    n, Rb, _, single = _unit_and_lever(robot, P, R)
+    J = np.concatenate([n, np.cross(n, -Rb)], axis=-1)
+    return J[0] if single else J
+
+
+def left_jacobian_so3(delta: np.ndarray) -> np.ndarray:
+    """J_l(δ) with Ω = J_l(δ) δ̇ for a rotation vector δ = α v (eq 3 written as a matrix)."""
+    delta = np.atleast_2d(delta)
+    alpha = np.linalg.norm(delta, axis=-1)[:, None, None]
+    K = skew(delta)
+    small = alpha < 1e-6
+    a = np.where(small, 1.0, alpha)
+    c1 = np.where(small, 0.5 - alpha**2 / 24, (1 - np.cos(a)) / a**2)
+    c2 = np.where(small, 1 / 6 - alpha**2 / 120, (a - np.sin(a)) / a**3)
+    return np.eye(3) + c1 * K + c2 * (K @ K)
+
+
+ROTATION_VECTOR_JACOBIANS = ("first-order", "second-order", "exact")
+
+
+def jacobian_rotation_vector(robot: Robot, P, delta, order: str = "exact") -> np.ndarray:
+    """∂L/∂X for the paper's coordinates X = [x, y, z, α v] (§2.1.4), shape (N, m, 6).
+
+    ``first-order``: Ω ≈ δ̇ (eq 4), the classical J_inv. ``second-order``: Ω ≈ (I + M) δ̇ with
+    M = [α v / 2]×, i.e. eq 5 / eq 6: J_inv2 = J_inv (I + M). ``exact``: Ω = J_l(δ) δ̇ (eq 3).
+    """
+    from scipy.spatial.transform import Rotation
+
+    P_ = np.atleast_2d(P)
+    delta_ = np.atleast_2d(delta)
+    R = Rotation.from_rotvec(delta_).as_matrix()
+    J = jacobian_classical(robot, P_, R).reshape(-1, robot.m, 6)
+    if order == "first-order":
+        T = np.broadcast_to(np.eye(3), (len(P_), 3, 3))
+    elif order == "second-order":
+        T = np.eye(3) + skew(delta_ / 2)
+    elif order == "exact":
+        T = left_jacobian_so3(delta_)
+    else:
+        raise ValueError(f"unknown Jacobian order {order!r}; choose one of {ROTATION_VECTOR_JACOBIANS}")
+    out = np.concatenate([J[..., :3], np.einsum("nmj,njk->nmk", J[..., 3:], T)], axis=-1)
+    return out[0] if np.ndim(P) == 1 else out
+
+
+def jacobian_pose3(robot: Robot, P, R) -> np.ndarray:
+    """Exact ∂L_i/∂ξ in GTSAM's Pose3 tangent space ξ = [ω, v] (right perturbation).
+
+    With u the unit cable vector: ∂L/∂ξ = [−(uᵀR)[b]×, uᵀR], shape (N, m, 6).
+    """
+    n, _, R_, single = _unit_and_lever(robot, P, R)
+    uR = np.einsum("nmi,nij->nmj", n, R_)  # (uᵀR) per cable
+    rot = -np.einsum("nmj,mjk->nmk", uR, skew(robot.attachments))
+    J = np.concatenate([rot, uR], axis=-1)
+    return J[0] if single else J
+
+
+def wrench_matrix(robot: Robot, P, R) -> np.ndarray:
+    """W = −J_inv^T (eq 2), shape (N, 6, m): W τ is the wrench of the cable tensions on the platform.
+
+    Force rows first, then moments about the platform origin C, in the base frame.
+    """
+    J = jacobian_classical(robot, P, R)
+    return -np.swapaxes(J, -1, -2)
+
+
+class NotWrenchFeasible(ValueError):
+    """No cable tensions within the bounds balance the wrench at this pose."""
+
+
+@dataclass(frozen=True)
+class Tensions:
+    """A tension distribution for one pose."""
+
+    tensions: np.ndarray
+    """τ_i, shape (m,), N."""
+    margin: float
+    """Smallest distance of any τ_i to its bounds (N); the distribution maximises it."""
+
+
+def weight_wrench(robot: Robot) -> np.ndarray:
+    """The platform weight as a wrench about C (N, N·m): zero without a platform mass."""
+    mass = robot.platform_mass or 0.0
+    return np.array([0.0, 0.0, -mass * GRAVITY, 0.0, 0.0, 0.0])
+
+
+def tension_distribution(robot: Robot, P, R, external_wrench=None, bounds=None) -> Tensions:
+    """Tensions τ with W τ + F_ext = 0 (eq 2) and τ_min ≤ τ ≤ τ_max, as far from the bounds as possible.
+
+    ``external_wrench`` defaults to the platform weight. Raises NotWrenchFeasible when no such τ exists.
+    """
+    W = wrench_matrix(robot, np.asarray(P, float).reshape(3), np.asarray(R, float).reshape(3, 3))
+    F = weight_wrench(robot) if external_wrench is None else np.asarray(external_wrench, float)
+    lo, hi = (robot.tension_min, robot.tension_max) if bounds is None else bounds
+    m = robot.m
+    # variables [τ, s]: maximise s subject to W τ = −F, lo + s ≤ τ ≤ hi − s
+    c = np.zeros(m + 1)
+    c[-1] = -1.0
+    A_eq = np.hstack([W, np.zeros((6, 1))])
+    A_ub = np.vstack([np.hstack([-np.eye(m), np.ones((m, 1))]), np.hstack([np.eye(m), np.ones((m, 1))])])
+    b_ub = np.concatenate([-lo * np.ones(m), hi * np.ones(m)])
+    res = linprog(c, A_ub=A_ub, b_ub=b_ub, A_eq=A_eq, b_eq=-F, bounds=[(None, None)] * m + [(None, (hi - lo) / 2)])
+    if res.status != 0 or res.x[-1] < 0:
+        raise NotWrenchFeasible(
+            f"not wrench-feasible at this pose: no tensions in [{lo:g}, {hi:g}] N balance the wrench {np.round(F, 3).tolist()}"
+        )
+    return Tensions(tensions=res.x[:m], margin=float(res.x[-1]))
+
+
+def is_wrench_feasible(robot: Robot, P, R, external_wrench=None) -> bool:
+    """True when tension_distribution finds tensions for this pose."""
+    try:
+        tension_distribution(robot, P, R, external_wrench)
+        return True
+    except NotWrenchFeasible:
+        return False

@@ -1,0 +1,124 @@
+"""Simulated datasets with ground truth: wrench-feasible poses, noisy sensors, gross outliers."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from .io import save_measurements, save_robot, save_truth
+from .measurements import IDENTIFICATION, VALIDATION, Measurements
+from .robot import Robot, is_wrench_feasible, left_jacobian_so3, tension_distribution, unwound_lengths
+
+OUTLIER_RANGE = (0.015, 0.060)  # m: a slipped encoder on one cable
+TENSION_NOISE = 1.0  # N
+
+
+@dataclass(frozen=True)
+class Dataset:
+    """A simulated calibration dataset and the truth behind it."""
+
+    true_robot: Robot
+    """The robot the measurements were made on."""
+    nominal_robot: Robot
+    """What the user believes: true parameters perturbed by the file's uncertainties."""
+    measurements: Measurements
+    """Noisy readings, with outliers."""
+    true_positions: np.ndarray
+    """True platform positions, shape (N, 3)."""
+    true_rotations: np.ndarray
+    """True platform rotations, shape (N, 3, 3)."""
+    outliers: list
+    """One dict per gross error made: config, cable (1-based), error (m)."""
+
+    def write(self, directory) -> Path:
+        """robot.toml (nominal), measurements.csv and truth.toml in ``directory``."""
+        d = Path(directory)
+        save_robot(self.nominal_robot, d / "robot.toml")
+        save_measurements(self.measurements, d / "measurements.csv")
+        save_truth(d / "truth.toml", self.true_robot, self.measurements.ids, self.true_positions, self.true_rotations, self.outliers)
+        return d
+
+
+def perturb(robot: Robot, rng: np.random.Generator) -> Robot:
+    """The robot with every parameter moved by one draw of its stated uncertainty."""
+    u = robot.uncertainty
+    return robot.with_parameters(
+        anchors=robot.anchors + rng.normal(0, u.anchor, robot.anchors.shape),
+        attachments=robot.attachments + rng.normal(0, u.attachment, robot.attachments.shape),
+        offsets=robot.offsets + rng.normal(0, u.offset, robot.m),
+    )
+
+
+def random_poses(robot: Robot, n: int, rng, workspace=(0.3, 0.3, 0.3), rotation_deg=5.0, max_tries=10_000):
+    """n wrench-feasible poses, uniform in a box ±workspace around the home position, rotations up to rotation_deg."""
+    home = robot.home_position()
+    P, R = [], []
+    for _ in range(max_tries):
+        if len(P) == n:
+            break
+        p = home + rng.uniform(-1, 1, 3) * np.asarray(workspace)
+        axis = rng.normal(size=3)
+        rot = Rotation.from_rotvec(axis / np.linalg.norm(axis) * np.deg2rad(rotation_deg) * rng.uniform() ** (1 / 3)).as_matrix()
+        if robot.platform_mass is None or is_wrench_feasible(robot, p, rot):
+            P.append(p)
+            R.append(rot)
+    if len(P) < n:
+        raise ValueError(f"only {len(P)} of {n} sampled poses were wrench-feasible: shrink the workspace or check the robot")
+    return np.array(P), np.array(R)
+
+
+def tracker_readings(P, R, uncertainty, rng):
+    """Tracker poses T ∘ Exp([δω, δv]) with the tracker's σ: the noise model of a Pose3 prior."""
+    n = len(P)
+    dw = rng.normal(0, uncertainty.tracker_rotation, (n, 3))
+    dv = rng.normal(0, uncertainty.tracker_position, (n, 3))
+    Rm = R @ Rotation.from_rotvec(dw).as_matrix()
+    # the translation of Pose3.Expmap([dw, dv]) is J_l(dw) dv
+    Pm = P + np.einsum("nij,nj->ni", R, np.einsum("nij,nj->ni", left_jacobian_so3(dw), dv))
+    return Pm, Rm
+
+
+def simulate(
+    robot: Robot,
+    configs: int = 44,
+    validation: int = 10,
+    outliers: int = 4,
+    seed: int = 0,
+    workspace=(0.3, 0.3, 0.3),
+    rotation_deg: float = 5.0,
+    tracker: bool = True,
+) -> Dataset:
+    """A dataset measured on ``robot`` (the truth). ``validation`` of the ``configs`` are held out;
+    ``outliers`` identification configurations get one gross cable-length error each."""
+    if not 0 <= validation <= configs:
+        raise ValueError(f"--validation {validation} must be between 0 and --configs {configs}")
+    if not 0 <= outliers <= configs - validation:
+        raise ValueError(f"--outliers {outliers} must be between 0 and the {configs - validation} identification configurations")
+    rng = np.random.default_rng(seed)
+    u = robot.uncertainty
+    nominal = perturb(robot, rng)
+    P, R = random_poses(robot, configs, rng, workspace, rotation_deg)
+    rho = unwound_lengths(robot, P, R) + rng.normal(0, u.cable_length, (configs, robot.m))
+    sets = np.array([IDENTIFICATION] * (configs - validation) + [VALIDATION] * validation)
+    order = rng.permutation(configs)
+    sets = sets[order]
+    ids = tuple(f"c{k + 1:03d}" for k in range(configs))
+    made = []
+    for k in rng.choice(np.flatnonzero(sets == IDENTIFICATION), outliers, replace=False):
+        cable = int(rng.integers(robot.m))
+        error = float(rng.choice([-1, 1]) * rng.uniform(*OUTLIER_RANGE))
+        rho[k, cable] += error
+        made.append({"config": ids[k], "cable": cable + 1, "error": error})
+    made.sort(key=lambda o: o["config"])
+    if tracker:
+        Pm, Rm = tracker_readings(P, R, u, rng)
+    else:
+        Pm, Rm = np.full((configs, 3), np.nan), np.full((configs, 3, 3), np.nan)
+    tensions = None
+    if robot.platform_mass is not None:
+        tensions = np.array([tension_distribution(robot, p, r).tensions for p, r in zip(P, R)])
+        tensions = np.maximum(tensions + rng.normal(0, TENSION_NOISE, tensions.shape), 0.0)
+    meas = Measurements(ids, rho, Pm, Rm, tensions, sets)
+    return Dataset(robot, nominal, meas, P, R, made)
