@@ -1,0 +1,92 @@
+"""Cable-length factors for eq 1: e = ||t + R b − a|| − (ρ + Δl).
+
+The offset variable stores β = −Δl as a double, so that GTSAM's built-in
+RangeFactorWithTransformBias3D, which computes ||(T ∘ T_b).t − a|| + β − ρ in C++, is exactly eq 1.
+"""
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+
+
+def offset_value(dl: float) -> float:
+    """The stored value of the offset variable for an offset Δl (m)."""
+    return -float(dl)
+
+
+def offset_from_value(beta: float) -> float:
+    """Δl from the stored offset variable."""
+    return -float(beta)
+
+
+def cable_length_factor(pose_key, anchor_key, offset_key, rho: float, attachment, noise) -> gtsam.NonlinearFactor:
+    """Eq 1 between a configuration's Pose3, an anchor a_i (Point3) and an offset β_i, attachment b_i fixed."""
+    return gtsam.RangeFactorWithTransformBias3D(
+        pose_key, anchor_key, offset_key, float(rho), noise, gtsam.Pose3(gtsam.Rot3(), np.asarray(attachment, float))
+    )
+
+
+def _unit(v):
+    n = np.linalg.norm(v)
+    return v / n, n
+
+
+def cable_length_attachment_factor(pose_key, anchor_key, offset_key, attachment_key, rho: float, noise) -> gtsam.CustomFactor:
+    """Eq 1 with the attachment b_i a variable too. Jacobians (GTSAM's Pose3 tangent [ω, v]):
+    ∂e/∂T = [−(uᵀR)[b]×, uᵀR], ∂e/∂a = −uᵀ, ∂e/∂β = 1, ∂e/∂b = uᵀR."""
+    rho = float(rho)
+
+    def error(this: gtsam.CustomFactor, values: gtsam.Values, H):
+        T = values.atPose3(pose_key)
+        a = values.atPoint3(anchor_key)
+        b = values.atPoint3(attachment_key)
+        R = T.rotation().matrix()
+        u, length = _unit(T.translation() + R @ b - a)
+        if H is not None:
+            uR = (u @ R)[None, :]
+            bx = np.array([[0, -b[2], b[1]], [b[2], 0, -b[0]], [-b[1], b[0], 0]])
+            H[0] = np.hstack([-uR @ bx, uR])
+            H[1] = -u[None, :]
+            H[2] = np.ones((1, 1))
+            H[3] = uR
+        return np.array([length + values.atDouble(offset_key) - rho])
+
+    return gtsam.CustomFactor(noise, gtsam.KeyVector([pose_key, anchor_key, offset_key, attachment_key]), error)
+
+
+def fixed_pose_configuration_factor(anchor_keys, offset_keys, attachment_keys, position, rotation, rho, attachments, noise) -> gtsam.CustomFactor:
+    """All m cables of one configuration whose pose is held at a measured value (WLS, §3.1.1).
+
+    One m-dimensional residual, so that ``noise`` can carry the full Σ_F = σ_ρ² I + J_M Σ_M J_Mᵀ.
+    ``attachment_keys`` None: the attachments are the constants ``attachments``.
+    """
+    m = len(anchor_keys)
+    P = np.asarray(position, float)
+    R = np.asarray(rotation, float)
+    rho = np.asarray(rho, float)
+    fixed_b = np.asarray(attachments, float)
+    keys = list(anchor_keys) + list(offset_keys) + (list(attachment_keys) if attachment_keys is not None else [])
+
+    def error(this: gtsam.CustomFactor, values: gtsam.Values, H):
+        a = np.array([values.atPoint3(k) for k in anchor_keys])
+        beta = np.array([values.atDouble(k) for k in offset_keys])
+        b = fixed_b if attachment_keys is None else np.array([values.atPoint3(k) for k in attachment_keys])
+        v = P + b @ R.T - a
+        length = np.linalg.norm(v, axis=1)
+        u = v / length[:, None]
+        if H is not None:
+            uR = u @ R
+            for i in range(m):
+                Ha = np.zeros((m, 3))
+                Ha[i] = -u[i]
+                H[i] = Ha
+                Hl = np.zeros((m, 1))
+                Hl[i, 0] = 1.0
+                H[m + i] = Hl
+                if attachment_keys is not None:
+                    Hb = np.zeros((m, 3))
+                    Hb[i] = uR[i]
+                    H[2 * m + i] = Hb
+        return length + beta - rho
+
+    return gtsam.CustomFactor(noise, gtsam.KeyVector(keys), error)
