@@ -40,13 +40,43 @@ def _cmd_simulate(args) -> int:
     try:
         data = simulate(
             robot, configs=args.configs, validation=args.validation, outliers=args.outliers, seed=args.seed,
-            workspace=tuple(args.workspace), rotation_deg=args.rotation_deg, tracker=not args.no_tracker,
+            workspace=tuple(args.workspace), rotation_deg=args.rotation_deg, tracker=not args.no_tracker, sampling=args.sampling,
         )
     except ValueError as exc:
         raise UsageError(str(exc)) from None
     data.write(args.out)
     print(f"simulated {args.configs} configurations of {robot.name} ({args.validation} validation, "
           f"{len(data.outliers)} outliers, seed {args.seed}) in {args.out}/: robot.toml measurements.csv truth.toml")
+    return 0
+
+
+EXIT_NOT_IDENTIFIABLE = 3
+EXIT_NOT_CONVERGED = 4
+
+
+def _cmd_calibrate(args) -> int:
+    from .identifiability import NotIdentifiable
+    from .io import load_measurements, load_robot
+    from .results import summary, write_results
+    from .solve import ProblemError, calibrate
+
+    robot = load_robot(args.robot)
+    meas = load_measurements(args.measurements, robot.m)
+    estimate = tuple(e.strip() for e in args.estimate.split(",") if e.strip())
+    try:
+        result = calibrate(robot, meas, method=args.method, self_calibration=args.self, robust=args.robust,
+                           estimate=estimate, scheme=args.scheme, max_iterations=args.max_iterations)
+    except ProblemError as exc:
+        raise UsageError(str(exc)) from None
+    except NotIdentifiable as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_NOT_IDENTIFIABLE
+    write_results(result, args.out)
+    print(summary(result))
+    print(f"\nwrote {args.out}/results.json, robot.toml, poses.csv")
+    if not result.converged:
+        print("error: the final optimisation did not converge (results written, flagged converged = false)", file=sys.stderr)
+        return EXIT_NOT_CONVERGED
     return 0
 
 
@@ -73,7 +103,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workspace", type=float, nargs=3, default=[0.3, 0.3, 0.3], metavar=("DX", "DY", "DZ"))
     p.add_argument("--rotation-deg", type=float, default=5.0)
     p.add_argument("--no-tracker", action="store_true")
+    p.add_argument("--sampling", choices=("uniform", "border"), default="uniform",
+                   help="poses anywhere in the workspace, or near its borders as in §4.3.1")
     p.set_defaults(func=_cmd_simulate)
+
+    p = sub.add_parser("calibrate", help="identify anchors and offsets (and attachments) with their covariance")
+    p.add_argument("robot")
+    p.add_argument("measurements")
+    p.add_argument("--method", choices=("wls", "odr", "chi2"), default="odr")
+    p.add_argument("--self", action="store_true", help="self-calibration from cable lengths alone (§3.2.2)")
+    p.add_argument("--robust", default="welsch", help="welsch (the paper's scaled Gaussian), huber, cauchy, tukey, gemanmcclure or none")
+    p.add_argument("--estimate", default="anchors,offsets", help="anchors,offsets or anchors,offsets,attachments")
+    p.add_argument("--scheme", choices=("complete", "alternating"), default="complete")
+    p.add_argument("--max-iterations", type=int, default=100)
+    p.add_argument("--out", required=True)
+    p.set_defaults(func=_cmd_calibrate)
     return parser
 
 

@@ -107,6 +107,11 @@ def cable_lengths(robot: Robot, P, R) -> np.ndarray:
     return L[0] if single else L
 
 
+def calibration_residuals(robot: Robot, P, R, rho) -> np.ndarray:
+    """f_{k,i} = ||P_k + R_k b_i − a_i|| − (ρ_{k,i} + Δl_i) (eq 1 as a residual, §3.2), shape (N, m)."""
+    return np.reshape(cable_lengths(robot, P, R), np.shape(rho)) - (np.asarray(rho, float) + robot.offsets)
+
+
 def unwound_lengths(robot: Robot, P, R) -> np.ndarray:
     """The encoder readings ρ_i = L_i − Δl_i that put the platform at (P, R)."""
     return cable_lengths(robot, P, R) - robot.offsets

@@ -51,16 +51,28 @@ def perturb(robot: Robot, rng: np.random.Generator) -> Robot:
     )
 
 
-def random_poses(robot: Robot, n: int, rng, workspace=(0.3, 0.3, 0.3), rotation_deg=5.0, max_tries=10_000):
-    """n wrench-feasible poses, uniform in a box ±workspace around the home position, rotations up to rotation_deg."""
+SAMPLINGS = ("uniform", "border")
+BORDER = 0.8  # border sampling: every coordinate and the rotation angle beyond this fraction of its range
+
+
+def random_poses(robot: Robot, n: int, rng, workspace=(0.3, 0.3, 0.3), rotation_deg=5.0, sampling="uniform", max_tries=10_000):
+    """n wrench-feasible poses in a box ±workspace around the home position, rotations up to rotation_deg.
+
+    ``uniform``: anywhere in the box and the rotation ball. ``border``: near the box's corners and the
+    largest rotations, as the paper measured (§4.3.1), which separates the parameters best.
+    """
+    if sampling not in SAMPLINGS:
+        raise ValueError(f"unknown sampling {sampling!r}; choose one of {', '.join(SAMPLINGS)}")
     home = robot.home_position()
+    low = BORDER if sampling == "border" else 0.0
     P, R = [], []
     for _ in range(max_tries):
         if len(P) == n:
             break
-        p = home + rng.uniform(-1, 1, 3) * np.asarray(workspace)
+        p = home + rng.choice([-1, 1], 3) * rng.uniform(low, 1, 3) * np.asarray(workspace)
         axis = rng.normal(size=3)
-        rot = Rotation.from_rotvec(axis / np.linalg.norm(axis) * np.deg2rad(rotation_deg) * rng.uniform() ** (1 / 3)).as_matrix()
+        angle = rng.uniform(low, 1) if sampling == "border" else rng.uniform() ** (1 / 3)
+        rot = Rotation.from_rotvec(axis / np.linalg.norm(axis) * np.deg2rad(rotation_deg) * angle).as_matrix()
         if robot.platform_mass is None or is_wrench_feasible(robot, p, rot):
             P.append(p)
             R.append(rot)
@@ -89,6 +101,7 @@ def simulate(
     workspace=(0.3, 0.3, 0.3),
     rotation_deg: float = 5.0,
     tracker: bool = True,
+    sampling: str = "uniform",
 ) -> Dataset:
     """A dataset measured on ``robot`` (the truth). ``validation`` of the ``configs`` are held out;
     ``outliers`` identification configurations get one gross cable-length error each."""
@@ -99,7 +112,7 @@ def simulate(
     rng = np.random.default_rng(seed)
     u = robot.uncertainty
     nominal = perturb(robot, rng)
-    P, R = random_poses(robot, configs, rng, workspace, rotation_deg)
+    P, R = random_poses(robot, configs, rng, workspace, rotation_deg, sampling)
     rho = unwound_lengths(robot, P, R) + rng.normal(0, u.cable_length, (configs, robot.m))
     sets = np.array([IDENTIFICATION] * (configs - validation) + [VALIDATION] * validation)
     order = rng.permutation(configs)

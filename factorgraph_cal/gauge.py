@@ -1,0 +1,85 @@
+"""The 6-DOF gauge of self-calibration (§4.4.1): which anchor components to hold, and frame alignment.
+
+Without an external measurement the base frame is free: a rigid motion of all anchors and poses
+leaves every cable length unchanged. Holding six anchor components fixes it, provided the six
+constraints are independent for the robot at hand.
+"""
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import least_squares
+from scipy.spatial.transform import Rotation
+
+AXES = "xyz"
+PAPER_CHOICE = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))  # a1x a1y a1z a2y a2z a3z (0-based)
+ACCEPT_RATIO = 0.5  # keep the paper's pattern when it is at least this well conditioned
+
+
+@dataclass(frozen=True)
+class Gauge:
+    """Components of a point set held at their nominal values."""
+
+    held: tuple[tuple[int, int], ...]
+    """(point index, axis index), 0-based."""
+    conditioning: float
+    """Smallest singular value of the 6×6 constraint matrix (m), relative to the frame size."""
+    paper_choice_ratio: float
+    """Conditioning of the paper's a1x a1y a1z a2y a2z a3z relative to the best choice (1: it is the best)."""
+
+    def names(self, prefix: str = "a") -> list[str]:
+        """Held components as parameter names, e.g. ['a1.x', 'a1.y', ...]."""
+        return [f"{prefix}{i + 1}.{AXES[c]}" for i, c in self.held]
+
+    def mask(self, m: int) -> np.ndarray:
+        """Boolean (m, 3): True where a component is held."""
+        mask = np.zeros((m, 3), bool)
+        for i, c in self.held:
+            mask[i, c] = True
+        return mask
+
+
+def _scores(points, candidates: np.ndarray) -> np.ndarray:
+    """Smallest singular value of each candidate's constraint matrix; candidates (K, 6, 2) of (point, axis).
+
+    A held component changes under an infinitesimal rigid motion [v, ω] by δx_c = v_c + ωᵀ(x × e_c).
+    """
+    centre = points.mean(axis=0)
+    e = np.eye(3)[candidates[..., 1]]
+    rows = np.concatenate([e, np.cross(points[candidates[..., 0]] - centre, e)], axis=-1)
+    return np.linalg.svd(rows, compute_uv=False)[..., -1]
+
+
+def choose_gauge(points: np.ndarray) -> Gauge:
+    """The paper's gauge if it is well conditioned here, else the best-conditioned one of the same
+    pattern: all of one point, two components of a second, one of a third."""
+    points = np.asarray(points, float)
+    m = len(points)
+    candidates = np.array([
+        ((p, 0), (p, 1), (p, 2), (q, c1), (q, c2), (r, c))
+        for p, q, r in itertools.permutations(range(m), 3)
+        for c1, c2 in itertools.combinations(range(3), 2)
+        for c in range(3)
+    ])
+    scores = _scores(points, candidates)
+    best = int(np.argmax(scores))
+    paper = float(_scores(points, np.array([PAPER_CHOICE]))[0])
+    ratio = paper / scores[best]
+    if ratio >= ACCEPT_RATIO:
+        return Gauge(PAPER_CHOICE, paper, 1.0)
+    return Gauge(tuple(map(tuple, candidates[best].tolist())), float(scores[best]), float(ratio))
+
+
+def align_to_gauge(points: np.ndarray, gauge: Gauge, targets: np.ndarray):
+    """The rigid motion (R, t) that brings ``points`` onto the gauge: its held components equal
+    those of ``targets``. Returns (R, t) with x' = R x + t."""
+    held = gauge.held
+
+    def residual(z):
+        moved = points @ Rotation.from_rotvec(z[:3]).as_matrix().T + z[3:]
+        return np.array([moved[i, c] - targets[i, c] for i, c in held])
+
+    z = least_squares(residual, np.zeros(6), xtol=1e-15, ftol=1e-15, gtol=1e-15).x
+    return Rotation.from_rotvec(z[:3]).as_matrix(), z[3:]

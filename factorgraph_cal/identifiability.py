@@ -1,0 +1,174 @@
+"""Identifiability of the parameters (§3.1.4, §4.4.1): rank, condition number, base parameters.
+
+The poses are eliminated first (a Schur complement, computed by GTSAM's partial elimination), so
+the analysis is on the parameters' information matrix H = J̃ᵀJ̃ of the whitened Jacobian, whatever
+the number of configurations. Held gauge components are constants and are left out.
+"""
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, replace
+
+import gtsam
+import numpy as np
+import scipy.linalg
+
+from .graph import CalibrationGraph, Problem, pose_key
+
+RANK_RTOL = 1e-5  # a direction 1e5 times less determined than the best one counts as unobserved
+COMBINATION_SHARE = 0.2  # a parameter takes part in a combination above this fraction of its largest coefficient
+SHOWN_COMBINATIONS = 5
+SHOWN_TERMS = 6
+
+
+class NotIdentifiable(Exception):
+    """The data cannot determine some parameters; the message names them and what would help."""
+
+    def __init__(self, report: "Identifiability | None", message: str):
+        self.report = report
+        super().__init__(message)
+
+
+@dataclass(frozen=True)
+class Identifiability:
+    """The identifiability of a calibration problem at a linearisation point."""
+
+    names: list[str]
+    """The free (analysed) parameters."""
+    held: list[str]
+    """Parameters held by the gauge, left out."""
+    singular_values: np.ndarray
+    """Of the whitened Jacobian restricted to the free parameters, largest first."""
+    rank: int
+    """Numerical rank."""
+    condition_number: float
+    """Largest over smallest singular value (inf when rank-deficient)."""
+    base_parameters: list[str]
+    """Parameters of an independent set found by pivoted QR, best determined first (figaroh's base parameters)."""
+    combinations: list[list[tuple[str, float]]]
+    """Per null direction: (parameter, coefficient) pairs the data cannot separate."""
+    weakest: list[tuple[str, float]]
+    """The least determined direction, as (parameter, coefficient) pairs."""
+    free_frame: int = 0
+    """How many rigid motions of the base frame (of 6) the data leave free."""
+
+    @property
+    def identifiable(self) -> bool:
+        return self.rank == len(self.names)
+
+    def explain(self) -> str:
+        """Unidentifiable combinations in words, with what would help."""
+        if self.identifiable:
+            return f"all {len(self.names)} parameters are identifiable (condition number {self.condition_number:.3g})"
+        missing = len(self.names) - self.rank
+        lines = [f"not identifiable: the whitened Jacobian has rank {self.rank} for {len(self.names)} parameters "
+                 f"({missing} combination{'s' * (missing > 1)} unobserved)"]
+        for combo in self.combinations[:SHOWN_COMBINATIONS]:
+            names = [n for n, _ in combo[:SHOWN_TERMS]] + ([f"{len(combo) - SHOWN_TERMS} more"] if len(combo) > SHOWN_TERMS else [])
+            joined = ", ".join(names[:-1]) + f" and {names[-1]}" if len(names) > 1 else f"{names[0]} alone"
+            terms = " ".join(f"{c:+.2f}·{n}" for n, c in combo[:SHOWN_TERMS])
+            lines.append(f"  {joined} cannot be separated by these configurations (unobserved: {terms})")
+        if self.free_frame:
+            lines.append(f"  {self.free_frame} of them move the whole base frame rigidly: nothing fixes the frame "
+                         "(give tracker poses, or self-calibrate with --self, whose wls holds six anchor components)")
+        if len(self.combinations) > SHOWN_COMBINATIONS:
+            lines.append(f"  … and {len(self.combinations) - SHOWN_COMBINATIONS} more unobserved combinations")
+        lines.append("  what would help: " + "; ".join(_suggestions(self.combinations)))
+        return "\n".join(lines)
+
+
+def _suggestions(combinations) -> list[str]:
+    kinds = {re.match(r"[a-z]+", n).group() for combo in combinations for n, _ in combo}
+    out = []
+    if "b" in kinds:
+        out.append("larger platform rotations, or fixed attachments (--estimate anchors,offsets)")
+    if kinds & {"a", "dl"}:
+        out.append("more configurations spread over a larger workspace")
+    out.append("priors on the nominal parameters (--method chi2)")
+    return out
+
+
+def _parameter_hessian(problem: Problem, cg: CalibrationGraph, values: gtsam.Values) -> np.ndarray:
+    """H over the parameters, in parameter_names order and the user's sign of Δl."""
+    lin = cg.graph.linearize(values)
+    keys = problem.parameter_keys()
+    order = gtsam.Ordering()
+    for k in keys:
+        order.push_back(k)
+    if problem.poses_fixed:
+        H, _ = lin.hessian(order)
+    else:
+        poses = gtsam.Ordering()
+        for k in range(len(problem.measurements)):
+            poses.push_back(pose_key(k))
+        try:
+            _, reduced = lin.eliminatePartialSequential(poses)
+        except RuntimeError as exc:
+            found = re.search(r"variable (x)(\d+)", str(exc))
+            which = problem.measurements.ids[int(found.group(2))] if found else "some configuration"
+            raise NotIdentifiable(None, f"not identifiable: the pose of configuration {which} is not determined by its measurements") from None
+        H, _ = reduced.hessian(order)
+    s = problem.parameter_signs()
+    return H * np.outer(s, s)
+
+
+def analyse(problem: Problem, cg: CalibrationGraph, values: gtsam.Values | None = None) -> Identifiability:
+    """Rank, condition number, base parameters and unidentifiable combinations at ``values``
+    (default: the graph's initial values)."""
+    values = cg.initial if values is None else values
+    names = problem.parameter_names()
+    held = set(problem.held_names())
+    free = [j for j, n in enumerate(names) if n not in held]
+    H = _parameter_hessian(problem, cg, values)[np.ix_(free, free)]
+    free_names = [names[j] for j in free]
+    lam, V = np.linalg.eigh(H)
+    lam, V = lam[::-1], V[:, ::-1]
+    s = np.sqrt(np.clip(lam, 0, None))
+    tol = RANK_RTOL * s[0]
+    rank = int((s > tol).sum())
+    cond = float(s[0] / s[-1]) if s[-1] > tol else float("inf")
+    # a square root of H plays the whitened Jacobian for pivoted QR
+    root = (V * s).T
+    _, R, piv = scipy.linalg.qr(root, pivoting=True)
+    base = [free_names[j] for j in piv[:rank]]
+    combos = [_combination(free_names, v) for v in _sparse_null_basis(V[:, rank:]).T]
+    weakest = _combination(free_names, V[:, -1])
+    frame = _rigid_motions_in(V[:, rank:], free_names, problem.robot.anchors)
+    return Identifiability(free_names, sorted(held, key=names.index), s, rank, cond, base, combos, weakest, frame)
+
+
+def _rigid_motions_in(null: np.ndarray, names: list[str], anchors: np.ndarray) -> int:
+    """Dimension of the rigid motions of the anchors (δa = v + ω × a) inside the null space."""
+    if null.shape[1] == 0:
+        return 0
+    motions = np.zeros((len(names), 6))
+    for j, n in enumerate(names):
+        found = re.fullmatch(r"a(\d+)\.([xyz])", n)
+        if found:
+            a, c = anchors[int(found.group(1)) - 1], "xyz".index(found.group(2))
+            e = np.eye(3)[c]
+            motions[j] = np.concatenate([e, np.cross(a, e)])
+    if not motions.any():
+        return 0
+    cosines = np.linalg.svd(null.T @ scipy.linalg.orth(motions), compute_uv=False)  # principal angles
+    return int((cosines > 0.999).sum())
+
+
+def _sparse_null_basis(N: np.ndarray) -> np.ndarray:
+    """The null space re-expressed in reduced echelon form: each vector is 1 on its own pivot
+    parameter and 0 on the others' (the eigenvectors of a repeated zero eigenvalue mix freely)."""
+    if N.shape[1] == 0:
+        return N
+    _, _, piv = scipy.linalg.qr(N.T, pivoting=True)
+    return N @ np.linalg.inv(N[piv[: N.shape[1]], :])
+
+
+def _combination(names, v) -> list[tuple[str, float]]:
+    v = v / np.abs(v).max()
+    return [(names[j], float(v[j])) for j in np.argsort(-np.abs(v)) if abs(v[j]) >= COMBINATION_SHARE]
+
+
+def weakest_as_unobserved(report: Identifiability) -> Identifiability:
+    """The report with its least determined direction counted as unobserved (GTSAM found it singular)."""
+    return replace(report, rank=min(report.rank, len(report.names) - 1), condition_number=float("inf"),
+                   combinations=report.combinations or [report.weakest])

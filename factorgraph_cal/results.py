@@ -1,0 +1,138 @@
+"""results.json, robot.toml and poses.csv of a calibration (the documented output of `calibrate`)."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from .io import atomic_write, save_poses, save_robot
+from .solve import Result
+
+
+def _stats(values: np.ndarray | None, std=True) -> dict | None:
+    if values is None:
+        return None
+    out = {"mean": float(np.mean(values))}
+    if std:
+        out["std"] = float(np.std(values))
+    return out
+
+
+def _pct(initial, final) -> dict | None:
+    if initial is None or final is None:
+        return None
+    return {"initial_mean": float(initial.mean()), "initial_max": float(initial.max()),
+            "final_mean": float(final.mean()), "final_max": float(final.max())}
+
+
+def cables_table(result: Result) -> list[dict]:
+    """Per cable: identified anchor, offset, attachment and their σ (0 where not estimated or held)."""
+    sig = dict(zip(result.names, result.sigmas))
+    out = []
+    for i in range(result.robot.m):
+        n = i + 1
+        out.append({
+            "anchor": result.robot.anchors[i].tolist(),
+            "anchor_sigma": [float(sig.get(f"a{n}.{c}", 0.0)) for c in "xyz"],
+            "offset": float(result.robot.offsets[i]),
+            "offset_sigma": float(sig.get(f"dl{n}", 0.0)),
+            "attachment": result.robot.attachments[i].tolist(),
+            "attachment_sigma": [float(sig.get(f"b{n}.{c}", 0.0)) for c in "xyz"],
+        })
+    return out
+
+
+def to_json(result: Result) -> dict:
+    """The results.json document (README)."""
+    idf = result.identifiability
+    val = result
+    return {
+        "method": result.method,
+        "self_calibration": result.self_calibration,
+        "scheme": result.scheme,
+        "robust": result.robust,
+        "converged": result.converged,
+        "iterations": result.iterations,
+        "stages": [s.__dict__ for s in result.stages],
+        "gauge": result.gauge,
+        "gauge_note": result.gauge_note,
+        "cables": cables_table(result),
+        "covariance": {"names": result.names, "matrix": result.covariance.tolist()},
+        "condition_number": idf.condition_number,
+        "rank": idf.rank,
+        "base_parameters": idf.base_parameters,
+        "correlated_pairs": [list(p) for p in result.correlated_pairs()],
+        "outliers": [o.config for o in result.outliers],
+        "outlier_details": [o.__dict__ for o in result.outliers],
+        "residuals": {
+            "identification": {
+                "configurations": len(result.identification_ids),
+                "initial_mean": float(result.initial_residuals.mean()), "initial_std": float(result.initial_residuals.std()),
+                "final_mean": float(result.final_residuals.mean()), "final_std": float(result.final_residuals.std()),
+            },
+            "validation": None if val.validation_initial is None else {
+                "configurations": len(result.validation_ids),
+                "initial_mean": float(val.validation_initial.mean()), "final_mean": float(val.validation_final.mean()),
+            },
+        },
+        "validation": None if result.displacement_final is None else {
+            "pairs": len(result.displacement_final.pairs),
+            "positioning_error_pct": _pct(result.displacement_initial.positioning, result.displacement_final.positioning),
+            "orienting_error_pct": _pct(result.displacement_initial.orienting, result.displacement_final.orienting),
+            "registration": result.registration,
+        },
+        "configurations": [
+            {"config": c, "initial_cost": float(a), "final_cost": float(b)}
+            for c, a, b in zip(result.identification_ids, result.initial_costs, result.final_costs)
+        ],
+        "warnings": result.warnings,
+    }
+
+
+def write_results(result: Result, directory) -> Path:
+    """DIR/robot.toml (the identified robot), DIR/poses.csv and DIR/results.json, each written atomically."""
+    d = Path(directory)
+    save_robot(result.robot, d / "robot.toml")
+    save_poses(d / "poses.csv", result.pose_ids, result.positions, result.rotations, result.pose_residual_rms)
+    atomic_write(d / "results.json", json.dumps(to_json(result), indent=1, allow_nan=False, default=_finite))
+    return d
+
+
+def _finite(x):
+    raise TypeError(f"not serialisable: {x!r}")
+
+
+def summary(result: Result) -> str:
+    """A short table for the terminal."""
+    mm = 1e3
+    kind = "self-calibration" if result.self_calibration else "calibration"
+    lines = [
+        f"{result.method.upper()} {kind} of {result.robot.name} ({result.robot.m} cables, {result.scheme} identification): "
+        f"{'converged' if result.converged else 'DID NOT CONVERGE'} in {result.iterations} iterations",
+        f"  identification: {len(result.identification_ids)} configurations, outliers removed: "
+        f"{', '.join(o.config for o in result.outliers) or 'none'}",
+    ]
+    if result.gauge:
+        lines.append(f"  gauge held at nominal: {' '.join(result.gauge)}")
+    idf = result.identifiability
+    lines.append(f"  identifiability: rank {idf.rank}/{len(idf.names)}, condition number {idf.condition_number:.3g}")
+    lines.append("")
+    lines.append(f"  {'':34s}{'initial':>12s}{'final':>12s}")
+    lines.append(f"  {'identification residual mean (std)':34s}{result.initial_residuals.mean() * mm:7.3f} mm  "
+                 f"{result.final_residuals.mean() * mm:7.3f} mm   (std {result.initial_residuals.std() * mm:.3f} → {result.final_residuals.std() * mm:.3f})")
+    if result.validation_initial is not None:
+        lines.append(f"  {'validation residual mean':34s}{result.validation_initial.mean() * mm:7.3f} mm  {result.validation_final.mean() * mm:7.3f} mm")
+    if result.displacement_final is not None:
+        di, df = result.displacement_initial, result.displacement_final
+        lines.append(f"  {'positioning error mean (max)':34s}{di.positioning.mean():8.2f} %  {df.positioning.mean():8.2f} %   (max {di.positioning.max():.2f} → {df.positioning.max():.2f})")
+        lines.append(f"  {'orienting error mean (max)':34s}{di.orienting.mean():8.2f} %  {df.orienting.mean():8.2f} %   (max {di.orienting.max():.2f} → {df.orienting.max():.2f})")
+    lines.append("")
+    lines.append(f"  {'cable':6s}{'anchor (m)':>30s}{'σ (mm)':>22s}{'offset (m)':>12s}{'σ (mm)':>9s}")
+    for i, c in enumerate(cables_table(result)):
+        a, s = c["anchor"], c["anchor_sigma"]
+        lines.append(f"  {i + 1:<6d}{a[0]:10.4f}{a[1]:10.4f}{a[2]:10.4f}   {s[0] * mm:6.2f}{s[1] * mm:6.2f}{s[2] * mm:6.2f}"
+                     f"{c['offset']:12.4f}{c['offset_sigma'] * mm:9.2f}")
+    for w in result.warnings:
+        lines.append(f"  warning: {w}")
+    return "\n".join(lines)
