@@ -115,7 +115,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--robust", default="welsch", help="welsch (the paper's scaled Gaussian), huber, cauchy, tukey, gemanmcclure or none")
     p.add_argument("--estimate", default="anchors,offsets", help="anchors,offsets or anchors,offsets,attachments")
     p.add_argument("--scheme", choices=("complete", "alternating"), default="complete")
-    p.add_argument("--max-iterations", type=int, default=100)
+    p.add_argument("--max-iterations", type=int, default=200)
     p.add_argument("--out", required=True)
     p.set_defaults(func=_cmd_calibrate)
     return parser

@@ -22,7 +22,7 @@ SCHEMES = ("complete", "alternating")
 ESTIMATES = ("anchors", "offsets", "attachments")
 RELATIVE_TOLERANCE = 1e-10
 CORRELATED_PAIRS = 10
-LM_LAMBDA_MAX = 1e12  # GTSAM's 1e5 is below the curvature 1/σ_ρ² of one cable: LM could not damp enough
+LM_LAMBDA_MAX = 1e12
 REDESCENDING = ("welsch", "tukey", "gemanmcclure")
 
 
@@ -155,6 +155,8 @@ def _lm(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, max_iterations:
     params.setRelativeErrorTol(RELATIVE_TOLERANCE)
     params.setAbsoluteErrorTol(1e-12)
     params.setMaxIterations(max_iterations)
+    params.setDiagonalDamping(True)  # Marquardt's scaling: the whitened curvature spans many decades
+    params.setUseFixedLambdaFactor(False)  # Nielsen's adaptive λ: fewest iterations in weakly observed problems
     params.setlambdaUpperBound(LM_LAMBDA_MAX)
     opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
     before = graph.error(values)
@@ -345,7 +347,7 @@ def calibrate(
     robust: str = "welsch",
     estimate=("anchors", "offsets"),
     scheme: str = "complete",
-    max_iterations: int = 100,
+    max_iterations: int = 200,
 ) -> Result:
     """Identify the parameters of ``robot`` (nominal) from ``measurements``.
 

@@ -1,0 +1,86 @@
+"""The paper's Tables 1 and 2 (§4.4) and ours beside them."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .solve import Result
+
+MM = 1e-3
+
+
+@dataclass(frozen=True)
+class TableColumn:
+    """One column of Table 1 or 2: a method's errors (m and %)."""
+
+    identification_initial: tuple[float, float]
+    """Mean (std) of |f| with the nominal parameters."""
+    identification_final: tuple[float, float]
+    """And with the identified ones."""
+    validation_initial: float
+    """Mean |f| on the validation configurations, nominal."""
+    validation_final: float
+    """And identified."""
+    positioning: tuple[float, float]
+    """Positioning error %, initial and final."""
+    orienting: tuple[float, float]
+    """Orienting error %, initial and final."""
+
+
+PAPER = {
+    ("wls", False): TableColumn((20 * MM, 20 * MM), (3 * MM, 6 * MM), 40 * MM, 6 * MM, (37, 9), (40.2, 25)),
+    ("odr", False): TableColumn((20 * MM, 20 * MM), (1 * MM, 4 * MM), 40 * MM, 9 * MM, (37, 10), (40.2, 21)),
+    ("wls", True): TableColumn((20 * MM, 30 * MM), (0.5 * MM, 0.5 * MM), 40 * MM, 1 * MM, (37, 1.2), (40.2, 12)),
+    ("chi2", True): TableColumn((20 * MM, 30 * MM), (2 * MM, 4 * MM), 40 * MM, 0.7 * MM, (37, 0.3), (40.2, 1.9)),
+}
+TABLES = {"Table 1: calibration": [("wls", False), ("odr", False)], "Table 2: self-calibration": [("wls", True), ("chi2", True)]}
+
+
+def column_of(result: Result) -> TableColumn:
+    """Our result in the paper's terms (displacement errors as means over validation pairs)."""
+    di, df = result.displacement_initial, result.displacement_final
+    return TableColumn(
+        (float(result.initial_residuals.mean()), float(result.initial_residuals.std())),
+        (float(result.final_residuals.mean()), float(result.final_residuals.std())),
+        float(result.validation_initial.mean()), float(result.validation_final.mean()),
+        (float(di.positioning.mean()), float(df.positioning.mean())),
+        (float(di.orienting.mean()), float(df.orienting.mean())),
+    )
+
+
+def worse_than_paper(ours: TableColumn, paper: TableColumn) -> list[str]:
+    """The final-error rows in which ours exceeds the paper's."""
+    rows = {
+        "identification final mean": (ours.identification_final[0], paper.identification_final[0]),
+        "identification final std": (ours.identification_final[1], paper.identification_final[1]),
+        "validation final": (ours.validation_final, paper.validation_final),
+        "positioning final": (ours.positioning[1], paper.positioning[1]),
+        "orienting final": (ours.orienting[1], paper.orienting[1]),
+    }
+    return [name for name, (a, b) in rows.items() if a > b]
+
+
+def markdown_tables(results: dict) -> str:
+    """Tables 1 and 2 with the paper's value beside ours; ``results`` maps (method, self) to a Result."""
+    def mm(x):
+        return f"{x / MM:.3g} mm"
+
+    out = []
+    for title, keys in TABLES.items():
+        head = " | ".join(f"{m.upper() if m != 'chi2' else 'χ²'} paper | ours" for m, _ in keys)
+        out.append(f"### {title}\n\n| | {head} |\n|---|" + "---|---|" * len(keys))
+        cols = [(PAPER[k], column_of(results[k])) for k in keys]
+        n_id = len(results[keys[0]].identification_ids)
+        n_val = len(results[keys[0]].validation_ids)
+
+        def row(label, fmt):
+            out.append(f"| {label} | " + " | ".join(f"{fmt(p)} | {fmt(o)}" for p, o in cols) + " |")
+
+        row(f"identification ({n_id} configurations), initial mean (std)", lambda c: f"{mm(c.identification_initial[0])} ({mm(c.identification_initial[1])})")
+        row("identification, final mean (std)", lambda c: f"{mm(c.identification_final[0])} ({mm(c.identification_final[1])})")
+        row(f"validation ({n_val} configurations), calibration equation initial → final", lambda c: f"{mm(c.validation_initial)} → {mm(c.validation_final)}")
+        row("positioning error, initial → final", lambda c: f"{c.positioning[0]:.3g} % → {c.positioning[1]:.2g} %")
+        row("orienting error, initial → final", lambda c: f"{c.orienting[0]:.3g} % → {c.orienting[1]:.2g} %")
+        out.append("")
+    return "\n".join(out)
