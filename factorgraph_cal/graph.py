@@ -14,7 +14,7 @@ import numpy as np
 from scipy.stats import chi2
 
 from factors import (
-    cable_length_attachment_factor, cable_length_factor, fixed_pose_configuration_factor, gauge_factor,
+    attachment_transform, cable_length_attachment_factor, cable_length_factor, fixed_pose_configuration_factor, gauge_factor,
     offset_from_value, offset_prior, offset_value, point_prior, tracker_pose_prior,
 )
 
@@ -186,10 +186,11 @@ def build_graph(problem: Problem, initial: gtsam.Values, kernel: str | None = No
             add(fixed_pose_configuration_factor(a_keys, l_keys, b_keys, P[k], R[k], meas.rho[k], robot.attachments, noise), k)
     else:
         noise = robust_noise(gtsam.noiseModel.Isotropic.Sigma(1, u.cable_length), kernel, 1)
+        body_T_b = [attachment_transform(b) for b in robot.attachments]
         for k in range(len(meas)):
             for i in range(m):
                 if b_keys is None:
-                    f = cable_length_factor(pose_key(k), a_keys[i], l_keys[i], meas.rho[k, i], robot.attachments[i], noise)
+                    f = cable_length_factor(pose_key(k), a_keys[i], l_keys[i], meas.rho[k, i], body_T_b[i], noise)
                 else:
                     f = cable_length_attachment_factor(pose_key(k), a_keys[i], l_keys[i], b_keys[i], meas.rho[k, i], noise)
                 add(f, k, i)

@@ -23,6 +23,7 @@ ESTIMATES = ("anchors", "offsets", "attachments")
 RELATIVE_TOLERANCE = 1e-10
 CORRELATED_PAIRS = 10
 LM_LAMBDA_MAX = 1e12
+LM_LAMBDA_INITIAL = 1e-9
 REDESCENDING = ("welsch", "tukey", "gemanmcclure")
 
 
@@ -158,6 +159,7 @@ def _lm(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, max_iterations:
     params.setDiagonalDamping(True)  # Marquardt's scaling: the whitened curvature spans many decades
     params.setUseFixedLambdaFactor(False)  # Nielsen's adaptive λ: fewest iterations in weakly observed problems
     params.setlambdaUpperBound(LM_LAMBDA_MAX)
+    params.setlambdaInitial(LM_LAMBDA_INITIAL)  # relative to the diagonal: a Gauss–Newton first step
     opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
     before = graph.error(values)
     out = opt.optimize()
@@ -182,14 +184,16 @@ def _with_poses(problem: Problem, params: gtsam.Values, P, R) -> gtsam.Values:
     return out
 
 
-def _optimise(problem: Problem, values: gtsam.Values, kernel, scheme: str, max_iterations: int, name: str):
-    """One solve of ``problem`` from ``values``: complete identification, or Algorithm 1."""
+def _optimise(problem: Problem, values: gtsam.Values, kernel, scheme: str, max_iterations: int, name: str, graph=None):
+    """One solve of ``problem`` from ``values``: complete identification, or Algorithm 1.
+    Returns the values, the Stage and the complete graph (``graph`` if given: it is reused)."""
+    cg = graph or build_graph(problem, values, kernel)
     if scheme == "complete":
-        return _lm(build_graph(problem, values, kernel).graph, values, max_iterations, name)
+        return (*_lm(cg.graph, values, max_iterations, name), cg)
     n = len(problem.measurements)
     P, R = poses_from_values(values, n)
     params = _parameter_values(problem, values)
-    before = build_graph(problem, values, kernel).graph.error(values)
+    before = cg.graph.error(values)
     previous = np.inf
     for rounds in range(1, max_iterations + 1):
         fk = forward_kinematics(robot_from_values(problem, params), problem.measurements.rho, initial=(P, R))
@@ -199,8 +203,7 @@ def _optimise(problem: Problem, values: gtsam.Values, kernel, scheme: str, max_i
             break
         previous = stage.final_error
     out = _with_poses(problem, params, P, R)
-    after = build_graph(problem, out, kernel).graph.error(out)
-    return out, Stage(name, rounds, float(before), float(after), rounds < max_iterations)
+    return out, Stage(name, rounds, float(before), float(cg.graph.error(out)), rounds < max_iterations), cg
 
 
 def _flag_outliers(problem: Problem, cg: CalibrationGraph, values: gtsam.Values) -> list[Outlier]:
@@ -226,7 +229,7 @@ def _screen(problem: Problem, values, robust: str, scheme: str, max_iterations: 
     screen = replace(problem, method="chi2") if problem.self_calibration and problem.method == "wls" else problem
     label = " with χ² priors" if screen is not problem else ""
     for kernel in (["huber"] if robust in REDESCENDING else []) + [robust]:
-        values, stage = _optimise(screen, values, kernel, scheme, max_iterations, f"robust ({kernel}){label}")
+        values, stage, _ = _optimise(screen, values, kernel, scheme, max_iterations, f"robust ({kernel}){label}")
         stages.append(stage)
     return values, _flag_outliers(screen, build_graph(screen, values), values)
 
@@ -260,9 +263,10 @@ def _subset_poses(full: Measurements, part: Measurements, P, R):
     return P[rows], R[rows]
 
 
-def _solve_without(problem: Problem, P0, R0, flagged: list[Outlier], scheme, max_iterations, stages):
+def _solve_without(problem: Problem, P0, R0, flagged: list[Outlier], scheme, max_iterations, stages, graph=None):
     """Least squares afresh from the nominal values without the flagged configurations; a flagged
-    configuration consistent with that solution is put back and the solve repeated once."""
+    configuration consistent with that solution is put back and the solve repeated once.
+    ``graph``: the complete graph of ``problem`` from its nominal values, reused when nothing is flagged."""
     ident = problem.measurements
     outliers = list(flagged)
     for attempt in range(2):
@@ -273,7 +277,7 @@ def _solve_without(problem: Problem, P0, R0, flagged: list[Outlier], scheme, max
         # the final solve starts from the nominal values: its result is that of the inliers alone
         values = initial_values(current, _subset_poses(ident, kept, P0, R0))
         name = "least squares" + (" without outliers" if outliers else "")
-        values, stage = _optimise(current, values, None, scheme, max_iterations, name)
+        values, stage, cg = _optimise(current, values, None, scheme, max_iterations, name, None if outliers else graph)
         stages.append(stage)
         if not outliers or attempt == 1:
             break
@@ -283,7 +287,7 @@ def _solve_without(problem: Problem, P0, R0, flagged: list[Outlier], scheme, max
         if not back:
             break
         outliers = [o for o in outliers if o.config not in back]
-    return current, values, outliers
+    return current, values, outliers, cg
 
 
 def _check(robot: Robot, meas: Measurements, method, self_calibration, robust, estimate, scheme):
@@ -314,14 +318,14 @@ def _check(robot: Robot, meas: Measurements, method, self_calibration, robust, e
 
 
 def _initial_poses(robot: Robot, ident: Measurements, self_calibration: bool, warnings: list):
-    fk = forward_kinematics(robot, ident.rho)
-    P, R = fk.positions.copy(), fk.rotations.copy()
-    if not self_calibration:
-        has = ident.has_tracker
-        P[has], R[has] = ident.tracker_positions[has], ident.tracker_rotations[has]
-        bad = ~fk.converged & ~has
-    else:
-        bad = ~fk.converged
+    """Tracker poses where there are (calibration), FK_LS with the nominal parameters elsewhere."""
+    use_tracker = ident.has_tracker if not self_calibration else np.zeros(len(ident), bool)
+    P, R = ident.tracker_positions.copy(), ident.tracker_rotations.copy()
+    bad = np.zeros(len(ident), bool)
+    if (~use_tracker).any():
+        fk = forward_kinematics(robot, ident.rho[~use_tracker])
+        P[~use_tracker], R[~use_tracker] = fk.positions, fk.rotations
+        bad[~use_tracker] = ~fk.converged
     if bad.any():
         warnings.append(f"FK_LS with the nominal parameters did not converge for {', '.join(np.array(ident.ids)[bad])}: "
                         "the nominal parameters may be too rough to start from (§4.4.3)")
@@ -361,21 +365,15 @@ def calibrate(
     problem = Problem(robot, ident, method, self_calibration, attachments, gauge, b_gauge)
     P0, R0 = _initial_poses(robot, ident, self_calibration, warnings)
     values0 = initial_values(problem, (P0, R0))
-    ident_report = analyse(problem, build_graph(problem, values0))
+    graph0 = build_graph(problem, values0)
+    ident_report = analyse(problem, graph0)
     if not ident_report.identifiable:
         raise NotIdentifiable(ident_report, ident_report.explain())
 
     stages: list[Stage] = []
-    outliers: list[Outlier] = []
-    if robust != "none":
-        _, flagged = _screen(problem, values0, robust, scheme, max_iterations, stages)
-        problem, values, outliers = _solve_without(problem, P0, R0, flagged, scheme, max_iterations, stages)
-    else:
-        values, stage = _optimise(problem, values0, None, scheme, max_iterations, "least squares")
-        stages.append(stage)
+    flagged = _screen(problem, values0, robust, scheme, max_iterations, stages)[1] if robust != "none" else []
+    problem, values, outliers, final = _solve_without(problem, P0, R0, flagged, scheme, max_iterations, stages, graph0)
     P0, R0 = _subset_poses(ident, problem.measurements, P0, R0)
-
-    final = build_graph(problem, values)
     report = analyse(problem, final, values)
     if not report.identifiable:
         raise NotIdentifiable(report, report.explain())
@@ -435,10 +433,13 @@ def _covariance(problem: Problem, graph, values, report: Identifiability) -> np.
 
 def _all_poses(identified: Robot, measurements: Measurements, ident: Measurements, Pf, Rf):
     """Every input configuration's pose: estimated where identified, FK_LS with the identified robot elsewhere."""
-    fk = forward_kinematics(identified, measurements.rho)
-    P, R = fk.positions.copy(), fk.rotations.copy()
+    P, R = np.empty((len(measurements), 3)), np.empty((len(measurements), 3, 3))
     index = {c: k for k, c in enumerate(measurements.ids)}
-    for j, c in enumerate(ident.ids):
-        P[index[c]], R[index[c]] = Pf[j], Rf[j]
+    rows = [index[c] for c in ident.ids]
+    P[rows], R[rows] = Pf, Rf
+    other = np.setdiff1d(np.arange(len(measurements)), rows)
+    if len(other):
+        fk = forward_kinematics(identified, measurements.rho[other])
+        P[other], R[other] = fk.positions, fk.rotations
     rms = np.sqrt(np.mean(calibration_residuals(identified, P, R, measurements.rho) ** 2, axis=1))
     return list(measurements.ids), P, R, rms

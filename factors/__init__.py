@@ -1,10 +1,10 @@
 """GTSAM factors for cable robot calibration: eq 1 in three forms, and the priors."""
 from .cable import (
-    cable_length_attachment_factor, cable_length_factor, fixed_pose_configuration_factor, offset_from_value, offset_value,
+    attachment_transform, cable_length_attachment_factor, cable_length_factor, fixed_pose_configuration_factor, offset_from_value, offset_value,
 )
 from .priors import gauge_factor, offset_prior, point_prior, tracker_pose_prior
 
 __all__ = [
-    "cable_length_attachment_factor", "cable_length_factor", "fixed_pose_configuration_factor", "gauge_factor",
+    "attachment_transform", "cable_length_attachment_factor", "cable_length_factor", "fixed_pose_configuration_factor", "gauge_factor",
     "offset_from_value", "offset_prior", "offset_value", "point_prior", "tracker_pose_prior",
 ]

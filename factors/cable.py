@@ -19,11 +19,16 @@ def offset_from_value(beta: float) -> float:
     return -float(beta)
 
 
+def attachment_transform(attachment) -> gtsam.Pose3:
+    """The body-to-attachment transform of the built-in factor: a translation by b_i."""
+    return gtsam.Pose3(gtsam.Rot3(), np.asarray(attachment, float))
+
+
 def cable_length_factor(pose_key, anchor_key, offset_key, rho: float, attachment, noise) -> gtsam.NonlinearFactor:
-    """Eq 1 between a configuration's Pose3, an anchor a_i (Point3) and an offset β_i, attachment b_i fixed."""
-    return gtsam.RangeFactorWithTransformBias3D(
-        pose_key, anchor_key, offset_key, float(rho), noise, gtsam.Pose3(gtsam.Rot3(), np.asarray(attachment, float))
-    )
+    """Eq 1 between a configuration's Pose3, an anchor a_i (Point3) and an offset β_i, attachment b_i fixed
+    (a 3-vector, or its attachment_transform to share one across configurations)."""
+    body_T_b = attachment if isinstance(attachment, gtsam.Pose3) else attachment_transform(attachment)
+    return gtsam.RangeFactorWithTransformBias3D(pose_key, anchor_key, offset_key, float(rho), noise, body_T_b)
 
 
 def _unit(v):
