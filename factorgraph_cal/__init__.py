@@ -6,11 +6,15 @@ from .robot import (
     NotWrenchFeasible, Robot, Tensions, Uncertainty, cable_lengths, jacobian_classical, jacobian_pose3,
     jacobian_rotation_vector, tension_distribution, wrench_matrix,
 )
+from .identifiability import Identifiability, NotIdentifiable
+from .results import summary, to_json, write_results
 from .simulate import Dataset, simulate
+from .solve import ProblemError, Result, calibrate
 
 __all__ = [
     "Dataset", "FKResult", "InputError", "Measurements", "NotWrenchFeasible", "Robot", "Tensions", "Uncertainty",
     "cable_lengths", "forward_kinematics", "forward_kinematics_nr", "jacobian_classical", "jacobian_pose3",
     "jacobian_rotation_vector", "load_measurements", "load_robot", "save_measurements", "save_robot",
     "simulate", "tension_distribution", "wrench_matrix",
+    "Identifiability", "NotIdentifiable", "ProblemError", "Result", "calibrate", "summary", "to_json", "write_results",
 ]
