@@ -71,12 +71,39 @@ def _cmd_calibrate(args) -> int:
     except NotIdentifiable as exc:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_NOT_IDENTIFIABLE
-    write_results(result, args.out)
+    write_results(result, args.out, meas)
     print(summary(result))
     print(f"\nwrote {args.out}/results.json, robot.toml, poses.csv")
+    if not args.no_report:
+        from .report import write_report
+
+        html, _ = write_report(args.out)
+        print(f"wrote the report: {html}")
     if not result.converged:
         print("error: the final optimisation did not converge (results written, flagged converged = false)", file=sys.stderr)
         return EXIT_NOT_CONVERGED
+    return 0
+
+
+def _cmd_report(args) -> int:
+    from .report import write_report
+
+    if not (Path(args.results) / "results.json").exists():
+        raise UsageError(f"{args.results}: no results.json (run `factorgraph-cal calibrate ... --out {args.results}` first)")
+    html, md = write_report(args.results)
+    print(f"wrote {html} and {md}")
+    return 0
+
+
+def _cmd_reproduce(args) -> int:
+    from .io import load_measurements, load_robot
+    from .paper import reproduce
+
+    data = Path(args.data)
+    robot = load_robot(data / "robot.toml")
+    text = reproduce(robot, load_measurements(data / "measurements.csv", robot.m), args.out)
+    print(text)
+    print(f"wrote {args.out}/tables.md, figure4.png, figure5.png and a report per method")
     return 0
 
 
@@ -116,8 +143,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--estimate", default="anchors,offsets", help="anchors,offsets or anchors,offsets,attachments")
     p.add_argument("--scheme", choices=("complete", "alternating"), default="complete")
     p.add_argument("--max-iterations", type=int, default=200)
+    p.add_argument("--no-report", action="store_true", help="skip report.html and report.md")
     p.add_argument("--out", required=True)
     p.set_defaults(func=_cmd_calibrate)
+
+    p = sub.add_parser("reproduce-paper", help="Tables 1 and 2 and Figures 4 and 5 of the paper on the bundled data")
+    p.add_argument("--out", default="reports/paper")
+    p.add_argument("--data", default=str(Path(__file__).resolve().parents[1] / "data" / "reelax8"), help=argparse.SUPPRESS)
+    p.set_defaults(func=_cmd_reproduce)
+
+    p = sub.add_parser("report", help="report.html and report.md of a results folder")
+    p.add_argument("results")
+    p.set_defaults(func=_cmd_report)
     return parser
 
 

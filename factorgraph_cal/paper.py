@@ -84,3 +84,66 @@ def markdown_tables(results: dict) -> str:
         row("orienting error, initial → final", lambda c: f"{c.orienting[0]:.3g} % → {c.orienting[1]:.2g} %")
         out.append("")
     return "\n".join(out)
+
+
+LABELS = {("wls", False): "WLS calibration", ("odr", False): "ODR calibration",
+          ("wls", True): "WLS self-calibration", ("chi2", True): "χ² self-calibration"}
+FOLDERS = {("wls", False): "wls", ("odr", False): "odr", ("wls", True): "wls-self", ("chi2", True): "chi2-self"}
+
+
+def figure_pairs(results: dict, key: str, ylabel: str, title: str):
+    """Figure 4 (positioning) or 5 (orienting): the error of every validation pair, nominal and per method."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(11, 4.5))
+    first = next(iter(results.values()))
+    k = np.arange(len(first.displacement_initial.pairs))
+    ax.plot(k, getattr(first.displacement_initial, key), "k.-", lw=1, label="nominal parameters")
+    for method, result in results.items():
+        ax.plot(k, getattr(result.displacement_final, key), ".-", lw=1, label=LABELS[method])
+    ax.set_yscale("log")
+    ax.set_xlabel("pair of validation configurations")
+    ax.set_ylabel(ylabel)
+    ax.set_title(title, fontsize=10)
+    ax.legend(fontsize=8, ncol=5, loc="upper center", bbox_to_anchor=(0.5, -0.14), frameon=False)
+    return fig
+
+
+def reproduce(robot, measurements, out) -> str:
+    """The paper's experiment (§4.4): the four methods of Tables 1 and 2, each with its results and
+    report in ``out``/<method>/, the tables (tables.md) and Figures 4 and 5. Returns the tables."""
+    from pathlib import Path
+
+    from .io import atomic_write
+    from .report import write_report
+    from .results import write_results
+    from .solve import calibrate
+
+    out = Path(out)
+    results = {}
+    for key in PAPER:
+        results[key] = calibrate(robot, measurements, method=key[0], self_calibration=key[1])
+        write_results(results[key], out / FOLDERS[key], measurements)
+        write_report(out / FOLDERS[key])
+    tables = markdown_tables(results)
+    gaps = {LABELS[k]: worse_than_paper(column_of(r), PAPER[k]) for k, r in results.items()}
+    lines = [f"- {label}: final errors above the paper's in {', '.join(rows)}" for label, rows in gaps.items() if rows]
+    text = ("# The paper's experiment on the bundled data\n\nMade by `factorgraph-cal reproduce-paper`. Displacement errors are means "
+            "over the pairs of validation configurations; per-method reports in the folders beside this file.\n\n"
+            + tables + "\n" + ("\n".join(lines) if lines else "Every final error is at or below the paper's.") + "\n")
+    atomic_write(out / "tables.md", text)
+    for name, key, ylabel, title in (("figure4", "positioning", "positioning error (%)", "Figure 4: error on positioning, per validation pair"),
+                                     ("figure5", "orienting", "orienting error (%)", "Figure 5: error on orienting, per validation pair")):
+        from io import BytesIO
+
+        import matplotlib.pyplot as plt
+
+        fig = figure_pairs(results, key, ylabel, title)
+        buf = BytesIO()
+        fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
+        plt.close(fig)
+        atomic_write(out / f"{name}.png", buf.getvalue())
+    return text

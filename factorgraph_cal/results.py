@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .io import atomic_write, save_poses, save_robot
+from .io import atomic_write, save_measurements, save_poses, save_robot
 from .solve import Result
 
 
@@ -87,12 +87,46 @@ def to_json(result: Result) -> dict:
             for c, a, b in zip(result.identification_ids, result.initial_costs, result.final_costs)
         ],
         "warnings": result.warnings,
+        "robot_name": result.robot.name,
+        "estimate": ["anchors", "offsets"] + (["attachments"] if any(n.startswith("b") for n in result.names) else []),
+        "nominal": _parameters(result.nominal),
+        "uncertainty": {k: getattr(result.nominal.uncertainty, k) for k in result.nominal.uncertainty.FIELDS},
+        "identifiability": {
+            "rank": idf.rank, "size": len(idf.names), "condition_number": idf.condition_number,
+            "singular_values": idf.singular_values.tolist(), "base_parameters": idf.base_parameters, "held": idf.held,
+        },
+        "residual_details": {
+            "identification": {"ids": result.identification_ids, "initial": result.initial_residuals.tolist(),
+                               "final": result.final_residuals.tolist()},
+            "validation": None if result.validation_initial is None else {
+                "ids": result.validation_ids, "initial": result.validation_initial.tolist(), "final": result.validation_final.tolist()},
+        },
+        "pair_errors": None if result.displacement_final is None else [
+            {"pair": list(p), "positioning_initial": float(a), "positioning_final": float(b),
+             "orienting_initial": float(c), "orienting_final": float(d)}
+            for p, a, b, c, d in zip(result.displacement_final.pairs, result.displacement_initial.positioning,
+                                     result.displacement_final.positioning, result.displacement_initial.orienting,
+                                     result.displacement_final.orienting)
+        ],
     }
 
 
-def write_results(result: Result, directory) -> Path:
-    """DIR/robot.toml (the identified robot), DIR/poses.csv and DIR/results.json, each written atomically."""
+def _parameters(robot) -> dict:
+    return {"anchors": robot.anchors.tolist(), "offsets": robot.offsets.tolist(), "attachments": robot.attachments.tolist()}
+
+
+NOMINAL = "nominal.toml"
+MEASUREMENTS = "measurements.csv"
+
+
+def write_results(result: Result, directory, measurements=None) -> Path:
+    """DIR/robot.toml (the identified robot), DIR/poses.csv and DIR/results.json, each written atomically;
+    with ``measurements``, copies of the inputs (DIR/nominal.toml, DIR/measurements.csv) so that the
+    folder alone serves `report` and `certify`."""
     d = Path(directory)
+    if measurements is not None:
+        save_robot(result.nominal, d / NOMINAL)
+        save_measurements(measurements, d / MEASUREMENTS)
     save_robot(result.robot, d / "robot.toml")
     save_poses(d / "poses.csv", result.pose_ids, result.positions, result.rotations, result.pose_residual_rms)
     atomic_write(d / "results.json", json.dumps(to_json(result), indent=1, allow_nan=False, default=_finite))

@@ -1,0 +1,308 @@
+"""The calibration report: one self-contained report.html and a report.md with PNG figures beside it.
+
+Everything is read back from a results folder (results.json, written by `calibrate`), so the report
+of a calibration made on another machine, or by the service, is the same.
+"""
+from __future__ import annotations
+
+import base64
+import html
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from .io import atomic_write  # noqa: E402
+
+MM = 1e3
+POOR = 0.5  # σ above this fraction of its prior: the data hardly determine the parameter
+STRONG = 0.9  # |correlation| above this is spelled out
+FIGURE_DIR = "report_files"
+ELLIPSOID_SIGMAS = 3.0
+
+
+@dataclass
+class Figure:
+    """A figure of the report."""
+
+    name: str
+    """File stem (PNG)."""
+    title: str
+    """Caption."""
+    png: bytes
+    """The image."""
+
+
+def _png(fig) -> bytes:
+    from io import BytesIO
+
+    buf = BytesIO()
+    fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    return buf.getvalue()
+
+
+def _sigmas(doc):
+    C = np.array(doc["covariance"]["matrix"])
+    return dict(zip(doc["covariance"]["names"], np.sqrt(np.clip(np.diag(C), 0, None)))), C
+
+
+# ---------------------------------------------------------------- figures
+
+def figure_robot(doc) -> Figure:
+    """The frame in 3D: nominal and identified anchors, their 3σ ellipsoids magnified, cables to the home pose."""
+    names = doc["covariance"]["names"]
+    C = np.array(doc["covariance"]["matrix"])
+    nominal = np.array(doc["nominal"]["anchors"])
+    anchors = np.array([c["anchor"] for c in doc["cables"]])
+    b = np.array([c["attachment"] for c in doc["cables"]])
+    extent = np.ptp(anchors, axis=0).max()
+    blocks = []
+    for i in range(len(anchors)):
+        idx = [names.index(f"a{i + 1}.{c}") for c in "xyz"]
+        blocks.append(C[np.ix_(idx, idx)])
+    largest = max(np.sqrt(max(np.linalg.eigvalsh(B).max(), 0)) for B in blocks) * ELLIPSOID_SIGMAS
+    scale = 0.08 * extent / largest if largest > 0 else 1.0
+    fig = plt.figure(figsize=(8, 6.5))
+    ax = fig.add_subplot(projection="3d")
+    home = 0.5 * (anchors.min(axis=0) + anchors.max(axis=0))
+    u, v = np.mgrid[0 : 2 * np.pi : 24j, 0 : np.pi : 12j]
+    sphere = np.stack([np.cos(u) * np.sin(v), np.sin(u) * np.sin(v), np.cos(v)], axis=-1)
+    for i, (a, B) in enumerate(zip(anchors, blocks)):
+        w, V = np.linalg.eigh(B)
+        radii = ELLIPSOID_SIGMAS * np.sqrt(np.clip(w, 0, None)) * scale
+        pts = sphere @ (V * radii).T + a
+        ax.plot_surface(pts[..., 0], pts[..., 1], pts[..., 2], color="tab:orange", alpha=0.35, linewidth=0)
+        ax.plot(*zip(a, home + b[i]), color="0.6", lw=0.8)
+        ax.text(*a, f" {i + 1}", fontsize=8)
+    ax.scatter(*nominal.T, marker="x", color="tab:blue", label="nominal anchor")
+    ax.scatter(*anchors.T, marker="o", s=12, color="tab:red", label="identified anchor")
+    corners = home + b
+    ax.scatter(*corners.T, s=6, color="k", label="platform at the home pose")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_zlabel("z (m)")
+    ax.set_box_aspect(np.ptp(np.vstack([anchors, corners]), axis=0))
+    ax.legend(loc="upper left", fontsize=8)
+    title = f"Anchors with their {ELLIPSOID_SIGMAS:g}σ ellipsoids, magnified ×{scale:.3g}"
+    ax.set_title(title, fontsize=10)
+    return Figure("robot", title + " (a σ of 1 mm is drawn as %.3g mm)" % scale, _png(fig))
+
+
+def figure_correlation(doc) -> Figure:
+    """The correlation matrix of the estimated parameters as a heat map."""
+    names = doc["covariance"]["names"]
+    C = np.array(doc["covariance"]["matrix"])
+    s = np.sqrt(np.clip(np.diag(C), 0, None))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        R = np.nan_to_num(C / np.outer(s, s))
+    n = len(names)
+    fig, ax = plt.subplots(figsize=(0.19 * n + 2.5, 0.19 * n + 1.5))
+    im = ax.imshow(R, cmap="RdBu_r", vmin=-1, vmax=1)
+    ax.set_xticks(range(n), names, rotation=90, fontsize=6)
+    ax.set_yticks(range(n), names, fontsize=6)
+    fig.colorbar(im, ax=ax, shrink=0.8, label="correlation (1)")
+    ax.set_title("Correlation of the estimated parameters (held gauge components are 0)", fontsize=10)
+    return Figure("correlation", "Correlation matrix of the estimated parameters", _png(fig))
+
+
+def figure_residuals(doc) -> Figure:
+    """Cable-length residuals per cable and per configuration, before and after."""
+    det = doc["residual_details"]["identification"]
+    ini, fin = np.array(det["initial"]) * MM, np.array(det["final"]) * MM
+    m = ini.shape[1]
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(12, 4.2))
+    x = np.arange(1, m + 1)
+    a1.bar(x - 0.2, ini.mean(axis=0), 0.4, label="nominal parameters")
+    a1.bar(x + 0.2, fin.mean(axis=0), 0.4, label="identified parameters")
+    a1.set_yscale("log")
+    a1.set_xticks(x)
+    a1.set_xlabel("cable")
+    a1.set_ylabel("mean |residual| (mm)")
+    a1.set_title("Per cable (identification set)", fontsize=10)
+    a1.legend(fontsize=8)
+    k = np.arange(len(det["ids"]))
+    a2.semilogy(k, np.sqrt((ini**2).mean(axis=1)), "o-", ms=3, label="nominal parameters")
+    a2.semilogy(k, np.sqrt((fin**2).mean(axis=1)), "o-", ms=3, label="identified parameters")
+    val = doc["residual_details"].get("validation")
+    if val:
+        kv = len(k) + np.arange(len(val["ids"]))
+        a2.semilogy(kv, np.sqrt((np.array(val["initial"]) ** 2 * MM**2).mean(axis=1)), "s", ms=4, color="tab:blue", mfc="none", label="validation, nominal")
+        a2.semilogy(kv, np.sqrt((np.array(val["final"]) ** 2 * MM**2).mean(axis=1)), "s", ms=4, color="tab:orange", mfc="none", label="validation, identified")
+        a2.axvline(len(k) - 0.5, color="0.7", lw=0.8)
+    a2.set_xlabel("configuration (identification, then validation)")
+    a2.set_ylabel("RMS residual over cables (mm)")
+    a2.set_title("Per configuration", fontsize=10)
+    a2.legend(fontsize=8)
+    return Figure("residuals", "Cable-length residuals |f| before and after calibration", _png(fig))
+
+
+def figure_displacements(doc) -> Figure | None:
+    """Figures 4 and 5 of the paper: positioning and orienting errors per validation pair."""
+    pairs = doc.get("pair_errors")
+    if not pairs:
+        return None
+    fig, (a1, a2) = plt.subplots(2, 1, figsize=(12, 6.5), sharex=True)
+    k = np.arange(len(pairs))
+    for ax, key, label in ((a1, "positioning", "positioning error (%)"), (a2, "orienting", "orienting error (%)")):
+        ax.plot(k, [p[f"{key}_initial"] for p in pairs], "o-", ms=3, label="nominal parameters")
+        ax.plot(k, [p[f"{key}_final"] for p in pairs], "o-", ms=3, label="identified parameters")
+        ax.set_ylabel(label)
+        ax.set_yscale("log")
+        ax.legend(fontsize=8)
+    a1.set_title("Displacement errors between validation configurations (§4.4.4, as Figures 4 and 5)", fontsize=10)
+    a2.set_xlabel("validation pair")
+    return Figure("displacements", "Positioning and orienting errors of every validation pair, nominal against identified", _png(fig))
+
+
+# ---------------------------------------------------------------- tables
+
+def _table(header: list[str], rows: list[list[str]]) -> tuple[str, str]:
+    """The same table as Markdown and as HTML."""
+    md = "| " + " | ".join(header) + " |\n|" + "---|" * len(header) + "\n"
+    md += "".join("| " + " | ".join(r) + " |\n" for r in rows)
+    h = "<table><thead><tr>" + "".join(f"<th>{html.escape(c)}</th>" for c in header) + "</tr></thead><tbody>"
+    h += "".join("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in r) + "</tr>" for r in rows) + "</tbody></table>"
+    return md, h
+
+
+def summary_rows(doc) -> list[list[str]]:
+    res = doc["residuals"]
+    kind = "self-calibration (cable lengths only)" if doc["self_calibration"] else "calibration with tracker poses"
+    rows = [
+        ["robot", f"{doc['robot_name']} ({len(doc['cables'])} cables)"],
+        ["method", f"{doc['method'].upper()} {kind}, {doc['scheme']} identification, robust kernel {doc['robust']}"],
+        ["estimated", ", ".join(doc["estimate"])],
+        ["data used", f"{res['identification']['configurations']} identification configurations"
+         + (f", {res['validation']['configurations']} validation configurations" if res["validation"] else "")],
+        ["converged", f"{'yes' if doc['converged'] else 'NO'} ({doc['iterations']} iterations of the final solve)"],
+        ["outliers removed", ", ".join(f"{o['config']} (cable {', '.join(map(str, o['cables'])) or '–'}, {o['residual']:.0f}σ)" for o in doc["outlier_details"]) or "none"],
+        ["gauge", " ".join(doc["gauge"]) if doc["gauge"] else "none needed"],
+    ]
+    return rows
+
+
+def verdicts(doc) -> list[list[str]]:
+    res, idf = doc["residuals"], doc["identifiability"]
+    out = [["converged", "pass" if doc["converged"] else "FAIL", f"{doc['iterations']} iterations"],
+           ["identifiable", "pass" if idf["rank"] == idf["size"] else "FAIL",
+            f"rank {idf['rank']}/{idf['size']}, condition number {idf['condition_number']:.3g}"],
+           ["residuals reduced", "pass" if res["identification"]["final_mean"] < res["identification"]["initial_mean"] else "FAIL",
+            f"{res['identification']['initial_mean'] * MM:.3f} → {res['identification']['final_mean'] * MM:.3f} mm"]]
+    if res["validation"]:
+        v = res["validation"]
+        out.append(["validation improved", "pass" if v["final_mean"] <= v["initial_mean"] else "FAIL",
+                    f"{v['initial_mean'] * MM:.3f} → {v['final_mean'] * MM:.3f} mm on held-out configurations"])
+    return out
+
+
+def parameter_rows(doc) -> list[list[str]]:
+    sig, _ = _sigmas(doc)
+    unc = doc["uncertainty"]
+    held = set(doc["gauge"] or [])
+    rows = []
+    for i, c in enumerate(doc["cables"]):
+        n = i + 1
+        groups = [("a", "anchor", np.array(doc["nominal"]["anchors"][i]), c["anchor"], unc["anchor"])]
+        if "attachments" in doc["estimate"]:
+            groups.append(("b", "attachment", np.array(doc["nominal"]["attachments"][i]), c["attachment"], unc["attachment"]))
+        for prefix, _, nom, ide, prior in groups:
+            for j, axis in enumerate("xyz"):
+                name = f"{prefix}{n}.{axis}"
+                rows.append(_param_row(name, nom[j], ide[j], sig.get(name, 0.0), prior, name in held))
+        rows.append(_param_row(f"dl{n}", doc["nominal"]["offsets"][i], c["offset"], sig.get(f"dl{n}", 0.0), unc["offset"], False))
+    return rows
+
+
+def _param_row(name, nominal, identified, sigma, prior, held) -> list[str]:
+    if held:
+        note = "held (gauge)"
+    elif sigma > POOR * prior:
+        note = f"POORLY IDENTIFIED (σ is {sigma / prior:.0%} of its prior)"
+    else:
+        note = ""
+    return [name, f"{nominal:.5f}", f"{identified:.5f}", f"{(identified - nominal) * MM:+.2f}", f"{sigma * MM:.3f}", note]
+
+
+def correlation_sentences(doc) -> list[str]:
+    out = []
+    for a, b, r in doc["correlated_pairs"]:
+        if abs(r) < STRONG:
+            continue
+        what = "sum" if r < 0 else "difference"
+        out.append(f"{a} and {b} are correlated at {r:+.3f}: the data determine mainly their {what}, "
+                   f"much less each one.")
+    return out or [f"No pair is correlated beyond ±{STRONG}."]
+
+
+# ---------------------------------------------------------------- assembly
+
+def build_figures(doc) -> list[Figure]:
+    figs = [figure_robot(doc), figure_correlation(doc), figure_residuals(doc), figure_displacements(doc)]
+    return [f for f in figs if f is not None]
+
+
+def write_report(directory, extra_figures: list[Figure] | None = None) -> tuple[Path, Path]:
+    """DIR/report.html (self-contained) and DIR/report.md with DIR/report_files/*.png, from DIR/results.json."""
+    d = Path(directory)
+    doc = json.loads((d / "results.json").read_text())
+    figures = build_figures(doc) + list(extra_figures or [])
+    kind = "self-calibration" if doc["self_calibration"] else "calibration"
+    title = f"{doc['robot_name']}: {doc['method'].upper()} {kind} report"
+    sections = []  # (heading, markdown, html)
+
+    def add(heading, md, h):
+        sections.append((heading, md, h))
+
+    md, h = _table(["", ""], summary_rows(doc))
+    add("Summary", md, h)
+    md, h = _table(["check", "verdict", "figure"], verdicts(doc))
+    add("Verdicts", md, h)
+    res = doc["residuals"]
+    rows = [["identification, mean (std)", f"{res['identification']['initial_mean'] * MM:.3f} ({res['identification']['initial_std'] * MM:.3f}) mm",
+             f"{res['identification']['final_mean'] * MM:.3f} ({res['identification']['final_std'] * MM:.3f}) mm"]]
+    if res["validation"]:
+        rows.append(["validation, calibration equation", f"{res['validation']['initial_mean'] * MM:.3f} mm", f"{res['validation']['final_mean'] * MM:.3f} mm"])
+    if doc["validation"]:
+        for key, label in (("positioning_error_pct", "positioning error"), ("orienting_error_pct", "orienting error")):
+            v = doc["validation"][key]
+            rows.append([f"{label}, mean (max)", f"{v['initial_mean']:.3g} % ({v['initial_max']:.3g} %)", f"{v['final_mean']:.3g} % ({v['final_max']:.3g} %)"])
+    md, h = _table(["", "nominal parameters", "identified parameters"], rows)
+    note = f"\n\n{doc['validation']['registration']}.\n" if doc["validation"] and doc["validation"].get("registration") else ""
+    add("Errors", md + note, h + (f"<p>{html.escape(note.strip())}.</p>" if note else ""))
+    md, h = _table(["parameter", "nominal (m)", "identified (m)", "change (mm)", "σ (mm)", "note"], parameter_rows(doc))
+    poor = "Marked POORLY IDENTIFIED: σ above half its prior σ, the data add little to the nominal value."
+    add("Parameters", md + "\n" + poor + "\n", h + f"<p>{poor}</p>")
+    idf = doc["identifiability"]
+    text = [f"Rank of the whitened Jacobian (parameters, poses eliminated): {idf['rank']} of {idf['size']}.",
+            f"Condition number: {idf['condition_number']:.3g}."]
+    if doc["gauge"]:
+        text.append(f"Held at nominal to fix the base frame: {' '.join(doc['gauge'])}." + (f" {doc['gauge_note']}." if doc["gauge_note"] else ""))
+    text += correlation_sentences(doc)
+    add("Identifiability", "\n".join(f"- {t}" for t in text) + "\n",
+        "<ul>" + "".join(f"<li>{html.escape(t)}</li>" for t in text) + "</ul>")
+    if doc["warnings"]:
+        add("Warnings", "\n".join(f"- {w}" for w in doc["warnings"]) + "\n", "<ul>" + "".join(f"<li>{html.escape(w)}</li>" for w in doc["warnings"]) + "</ul>")
+
+    fig_dir = d / FIGURE_DIR
+    md_figs, html_figs = [], []
+    for f in figures:
+        atomic_write(fig_dir / f"{f.name}.png", f.png)
+        md_figs.append(f"![{f.title}]({FIGURE_DIR}/{f.name}.png)\n\n*{f.title}*\n")
+        data = base64.b64encode(f.png).decode()
+        html_figs.append(f'<figure><img alt="{html.escape(f.title)}" src="data:image/png;base64,{data}"><figcaption>{html.escape(f.title)}</figcaption></figure>')
+    add("Figures", "\n".join(md_figs), "".join(html_figs))
+
+    markdown = f"# {title}\n\n" + "\n".join(f"## {hd}\n\n{md}\n" for hd, md, _ in sections)
+    page = (f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title><style>"
+            "body{font-family:sans-serif;max-width:1100px;margin:2em auto;color:#222}"
+            "table{border-collapse:collapse;margin:1em 0}td,th{border:1px solid #ccc;padding:3px 8px;font-size:13px;text-align:left}"
+            "th{background:#eee}figure{margin:1.5em 0}img{max-width:100%}figcaption{font-style:italic;font-size:13px}"
+            "</style></head><body>" + f"<h1>{html.escape(title)}</h1>"
+            + "".join(f"<h2>{html.escape(hd)}</h2>{h}" for hd, _, h in sections) + "</body></html>")
+    return atomic_write(d / "report.html", page), atomic_write(d / "report.md", markdown)

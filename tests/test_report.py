@@ -1,0 +1,112 @@
+"""The report renders, holds its tables and figures, and the committed paper reproduction is current."""
+import base64
+import re
+from html.parser import HTMLParser
+from io import BytesIO
+
+import matplotlib.image
+import pytest
+
+from conftest import ROOT, run_cli
+from factorgraph_cal.io import load_measurements, load_robot
+from factorgraph_cal.paper import reproduce
+from factorgraph_cal.report import write_report
+from factorgraph_cal.results import write_results
+from factorgraph_cal.solve import calibrate
+
+DATA = ROOT / "data" / "reelax8"
+SECTIONS = ["Summary", "Verdicts", "Errors", "Parameters", "Identifiability", "Figures"]
+
+
+class Page(HTMLParser):
+    def __init__(self):
+        super().__init__()
+        self.images, self.headings, self.rows, self._tag = [], [], 0, None
+
+    def handle_starttag(self, tag, attrs):
+        self._tag = tag
+        if tag == "img":
+            self.images.append(dict(attrs)["src"])
+        if tag == "tr":
+            self.rows += 1
+
+    def handle_data(self, data):
+        if self._tag == "h2" and data.strip():
+            self.headings.append(data.strip())
+        self._tag = None
+
+
+def decoded_png(data: bytes):
+    assert data[:8] == b"\x89PNG\r\n\x1a\n"
+    image = matplotlib.image.imread(BytesIO(data), format="png")
+    assert image.shape[0] > 200 and image.shape[1] > 300
+    return image
+
+
+@pytest.fixture(scope="module")
+def results_dir(tmp_path_factory):
+    robot = load_robot(DATA / "robot.toml")
+    meas = load_measurements(DATA / "measurements.csv", robot.m)
+    out = tmp_path_factory.mktemp("wls-self")
+    write_results(calibrate(robot, meas, method="wls", self_calibration=True), out, meas)
+    write_report(out)
+    return out
+
+
+def test_html_is_self_contained_with_every_figure(results_dir):
+    page = Page()
+    page.feed((results_dir / "report.html").read_text())
+    assert page.headings == SECTIONS
+    assert len(page.images) == 4
+    for src in page.images:
+        assert src.startswith("data:image/png;base64,")
+        decoded_png(base64.b64decode(src.split(",", 1)[1]))
+    assert page.rows >= 8 * 4 + 1  # the parameter table: 3 anchor coordinates and an offset per cable
+
+
+def test_markdown_has_the_same_tables_and_png_figures(results_dir):
+    md = (results_dir / "report.md").read_text()
+    for section in SECTIONS:
+        assert f"## {section}" in md
+    links = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", md)
+    assert len(links) == 4
+    for link in links:
+        decoded_png((results_dir / link).read_bytes())
+    assert "| a1.x | " in md and "held (gauge)" in md
+    assert "POORLY IDENTIFIED" in md  # self-calibration leaves some anchor coordinates near their prior σ
+    assert "correlated at" in md
+
+
+def test_calibrate_writes_the_report_unless_told_not_to(tmp_path):
+    run = run_cli("calibrate", DATA / "robot.toml", DATA / "measurements.csv", "--out", tmp_path / "a")
+    assert run.returncode == 0 and (tmp_path / "a" / "report.html").exists() and "report.html" in run.stdout
+    run = run_cli("calibrate", DATA / "robot.toml", DATA / "measurements.csv", "--no-report", "--out", tmp_path / "b")
+    assert run.returncode == 0 and not (tmp_path / "b" / "report.html").exists()
+    run = run_cli("report", tmp_path / "b")
+    assert run.returncode == 0 and (tmp_path / "b" / "report.md").exists()
+
+
+def test_report_without_validation_has_three_figures(tmp_path):
+    robot = load_robot(DATA / "robot.toml")
+    meas = load_measurements(DATA / "measurements.csv", robot.m).of_set("identification")
+    write_results(calibrate(robot, meas, method="odr"), tmp_path, meas)
+    write_report(tmp_path)
+    page = Page()
+    page.feed((tmp_path / "report.html").read_text())
+    assert len(page.images) == 3
+
+
+def test_report_of_a_folder_without_results(tmp_path):
+    run = run_cli("report", tmp_path)
+    assert run.returncode == 2 and "no results.json" in run.stderr
+
+
+def test_committed_paper_reproduction_is_current(tmp_path):
+    robot = load_robot(DATA / "robot.toml")
+    text = reproduce(robot, load_measurements(DATA / "measurements.csv", robot.m), tmp_path)
+    assert "### Table 1: calibration" in text and "### Table 2: self-calibration" in text
+    assert text == (ROOT / "reports" / "paper" / "tables.md").read_text()
+    for name in ("figure4.png", "figure5.png"):
+        decoded_png((tmp_path / name).read_bytes())
+    for method in ("wls", "odr", "wls-self", "chi2-self"):
+        assert (tmp_path / method / "report.html").exists()
