@@ -207,7 +207,7 @@ class Tensions:
     tensions: np.ndarray
     """τ_i, shape (m,), N."""
     margin: float
-    """Smallest distance of any τ_i to its bounds (N); the distribution maximises it."""
+    """Smallest distance of any τ_i to its bounds (N)."""
 
 
 def weight_wrench(robot: Robot) -> np.ndarray:
@@ -217,26 +217,20 @@ def weight_wrench(robot: Robot) -> np.ndarray:
 
 
 def tension_distribution(robot: Robot, P, R, external_wrench=None, bounds=None) -> Tensions:
-    """Tensions τ with W τ + F_ext = 0 (eq 2) and τ_min ≤ τ ≤ τ_max, as far from the bounds as possible.
+    """Tensions τ with W τ + F_ext = 0 (eq 2) and τ_min ≤ τ ≤ τ_max, of least total tension.
 
     ``external_wrench`` defaults to the platform weight. Raises NotWrenchFeasible when no such τ exists.
     """
     W = wrench_matrix(robot, np.asarray(P, float).reshape(3), np.asarray(R, float).reshape(3, 3))
     F = weight_wrench(robot) if external_wrench is None else np.asarray(external_wrench, float)
     lo, hi = (robot.tension_min, robot.tension_max) if bounds is None else bounds
-    m = robot.m
-    # variables [τ, s]: maximise s subject to W τ = −F, lo + s ≤ τ ≤ hi − s
-    c = np.zeros(m + 1)
-    c[-1] = -1.0
-    A_eq = np.hstack([W, np.zeros((6, 1))])
-    A_ub = np.vstack([np.hstack([-np.eye(m), np.ones((m, 1))]), np.hstack([np.eye(m), np.ones((m, 1))])])
-    b_ub = np.concatenate([-lo * np.ones(m), hi * np.ones(m)])
-    res = linprog(c, A_ub=A_ub, b_ub=b_ub, A_eq=A_eq, b_eq=-F, bounds=[(None, None)] * m + [(None, (hi - lo) / 2)])
-    if res.status != 0 or res.x[-1] < 0:
+    res = linprog(np.ones(robot.m), A_eq=W, b_eq=-F, bounds=[(lo, hi)] * robot.m)
+    if res.status != 0:
         raise NotWrenchFeasible(
             f"not wrench-feasible at this pose: no tensions in [{lo:g}, {hi:g}] N balance the wrench {np.round(F, 3).tolist()}"
         )
-    return Tensions(tensions=res.x[:m], margin=float(res.x[-1]))
+    tau = np.clip(res.x, lo, hi)
+    return Tensions(tensions=tau, margin=float(min((tau - lo).min(), (hi - tau).min())))
 
 
 def is_wrench_feasible(robot: Robot, P, R, external_wrench=None) -> bool:

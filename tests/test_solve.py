@@ -214,7 +214,8 @@ def test_wls_calibration_needs_every_tracker_pose(tmp_path):
 def test_cli_calibrate_and_not_converged_exit(tmp_path):
     run = run_cli("calibrate", DATA / "robot.toml", DATA / "measurements.csv", "--method", "chi2", "--out", tmp_path / "a")
     assert run.returncode == 0, run.stderr
-    assert "outliers removed: c016, c022, c036, c043" in run.stdout and "validation residual" in run.stdout
+    planted = ", ".join(sorted(o["config"] for o in load_truth(DATA / "truth.toml")[2]))
+    assert f"outliers removed: {planted}" in run.stdout and "validation residual" in run.stdout
     run = run_cli("calibrate", DATA / "robot.toml", DATA / "measurements.csv", "--self", "--method", "wls", "--robust", "none",
                   "--max-iterations", "2", "--out", tmp_path / "b")
     assert run.returncode == 4 and "did not converge" in run.stderr
