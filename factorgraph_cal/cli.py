@@ -107,6 +107,57 @@ def _cmd_reproduce(args) -> int:
     return 0
 
 
+def _cmd_check_cables(args) -> int:
+    import json
+
+    from .cables import CableProperties, check_cables, figure_cables
+    from .io import atomic_write, load_measurements, load_robot
+    from .kinematics import forward_kinematics
+
+    robot = load_robot(args.robot)
+    meas = load_measurements(args.measurements, robot.m)
+    for name in ("diameter", "youngs_modulus", "linear_mass"):
+        if not getattr(args, name) > 0:
+            raise UsageError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+    cable = CableProperties(args.diameter, args.youngs_modulus, args.linear_mass)
+    if meas.has_tracker.all():
+        P, R, where = meas.tracker_positions, meas.tracker_rotations, "tracker poses"
+    else:
+        fk = forward_kinematics(robot, meas.rho)
+        P, R, where = fk.positions, fk.rotations, "FK_LS poses"
+    try:
+        check = check_cables(robot, meas, P, R, cable)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    print(f"cable model check of {robot.name}: {len(meas)} configurations at their {where}, tensions {check.tension_source}")
+    print(f"  cable: d = {cable.diameter * 1e3:g} mm, E = {cable.youngs_modulus / 1e9:g} GPa, EA = {cable.axial_stiffness / 1e3:.1f} kN, "
+          f"{cable.linear_mass * 1e3:g} g/m")
+    print(f"  {'cable':6s}{'tension (N)':>16s}{'stretch max (mm)':>18s}{'sag max (mm)':>15s}")
+    for i in range(robot.m):
+        print(f"  {i + 1:<6d}{check.tensions[:, i].min():7.1f}–{check.tensions[:, i].max():<7.1f}"
+              f"{check.stretch[:, i].max() * 1e3:14.3f}{check.sag[:, i].max() * 1e3:15.4f}")
+    print(f"  verdict: {check.verdict()}")
+    if args.out:
+        from io import BytesIO
+
+        import matplotlib.pyplot as plt
+
+        out = Path(args.out)
+        fig = figure_cables(check)
+        buf = BytesIO()
+        fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
+        plt.close(fig)
+        atomic_write(out / "cables.png", buf.getvalue())
+        atomic_write(out / "cables.json", json.dumps({
+            "holds": check.holds, "verdict": check.verdict(), "tension_source": check.tension_source,
+            "sigma_cable_length": check.sigma, "stretch_max": float(check.stretch.max()), "sag_max": float(check.sag.max()),
+            "cable": {"diameter": cable.diameter, "youngs_modulus": cable.youngs_modulus, "linear_mass": cable.linear_mass},
+            "configurations": check.ids, "stretch": check.stretch.tolist(), "sag": check.sag.tolist(), "tensions": check.tensions.tolist(),
+        }, indent=1))
+        print(f"  wrote {out / 'cables.json'} and {out / 'cables.png'} (the report of a results folder shows it)")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from .kinematics import JACOBIANS
 
@@ -151,6 +202,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="reports/paper")
     p.add_argument("--data", default=str(Path(__file__).resolve().parents[1] / "data" / "reelax8"), help=argparse.SUPPRESS)
     p.set_defaults(func=_cmd_reproduce)
+
+    from .cables import DEFAULT_DIAMETER, DEFAULT_LINEAR_MASS, DEFAULT_YOUNGS_MODULUS
+
+    p = sub.add_parser("check-cables", help="is the massless, inextensible cable model good enough (stretch, sag)?")
+    p.add_argument("robot")
+    p.add_argument("measurements")
+    p.add_argument("--diameter", type=float, default=DEFAULT_DIAMETER, help="m (default: the paper's 1.2 mm 1×19 steel strand)")
+    p.add_argument("--youngs-modulus", type=float, default=DEFAULT_YOUNGS_MODULUS, help="Pa, on the nominal section")
+    p.add_argument("--linear-mass", type=float, default=DEFAULT_LINEAR_MASS, help="kg/m")
+    p.add_argument("--out", help="folder for cables.json and cables.png (a results folder: its report shows them)")
+    p.set_defaults(func=_cmd_check_cables)
 
     p = sub.add_parser("report", help="report.html and report.md of a results folder")
     p.add_argument("results")

@@ -242,8 +242,12 @@ def correlation_sentences(doc) -> list[str]:
 
 # ---------------------------------------------------------------- assembly
 
-def build_figures(doc) -> list[Figure]:
+def build_figures(doc, directory: Path) -> list[Figure]:
     figs = [figure_robot(doc), figure_correlation(doc), figure_residuals(doc), figure_displacements(doc)]
+    cables = directory / "cables.png"
+    if cables.exists():  # written by check-cables --out into this folder
+        verdict = json.loads((directory / "cables.json").read_text())["verdict"]
+        figs.append(Figure("cables_check", f"Cable model check: {verdict}", cables.read_bytes()))
     return [f for f in figs if f is not None]
 
 
@@ -251,7 +255,7 @@ def write_report(directory, extra_figures: list[Figure] | None = None) -> tuple[
     """DIR/report.html (self-contained) and DIR/report.md with DIR/report_files/*.png, from DIR/results.json."""
     d = Path(directory)
     doc = json.loads((d / "results.json").read_text())
-    figures = build_figures(doc) + list(extra_figures or [])
+    figures = build_figures(doc, d) + list(extra_figures or [])
     kind = "self-calibration" if doc["self_calibration"] else "calibration"
     title = f"{doc['robot_name']}: {doc['method'].upper()} {kind} report"
     sections = []  # (heading, markdown, html)

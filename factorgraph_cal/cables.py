@@ -1,0 +1,194 @@
+"""The cable-model check (§2.2, §4.2.1): is the massless, inextensible cable of eq 1 good enough?
+
+Per cable and configuration: the elastic stretch τL/(EA), and the difference between the arc length
+of Irvine's elastic catenary (the cable sagging under its own weight) and the chord ||A_iB_i||.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from .measurements import Measurements
+from .robot import GRAVITY, Robot, cable_vectors, tension_distribution
+
+DEFAULT_DIAMETER = 0.0012  # m: the paper's 1.2 mm 1×19 galvanised steel strand (§4.1.1)
+DEFAULT_YOUNGS_MODULUS = 1.0e11  # Pa on the nominal section: ≈130 GPa on the metallic area of a 1×19 strand
+DEFAULT_LINEAR_MASS = 0.0070  # kg/m for a 1.2 mm 1×19 galvanised strand
+
+
+@dataclass(frozen=True)
+class CableProperties:
+    """Mechanical properties of the cable."""
+
+    diameter: float = DEFAULT_DIAMETER
+    """Nominal diameter (m)."""
+    youngs_modulus: float = DEFAULT_YOUNGS_MODULUS
+    """Young's modulus on the nominal section π d²/4 (Pa)."""
+    linear_mass: float = DEFAULT_LINEAR_MASS
+    """Mass per unit of unstretched length (kg/m)."""
+
+    @property
+    def axial_stiffness(self) -> float:
+        """EA (N)."""
+        return self.youngs_modulus * np.pi * self.diameter**2 / 4
+
+    @property
+    def weight_per_length(self) -> float:
+        """w = μ g (N/m)."""
+        return self.linear_mass * GRAVITY
+
+
+@dataclass(frozen=True)
+class Catenary:
+    """Irvine's elastic catenary between an anchor and an attachment."""
+
+    chord: float
+    """||B − A|| (m)."""
+    unstretched_length: float
+    """L0: the cable that spans A to B under this tension (m)."""
+    arc_length: float
+    """Stretched length along the sagging cable (m)."""
+    horizontal_force: float
+    """Horizontal tension component H, constant along the cable (N)."""
+    vertical_force: float
+    """Vertical tension component at B (N)."""
+
+
+GAUSS_POINTS = 24
+
+
+def _asinhc(q):
+    """asinh(q)/q, smooth at 0."""
+    q = np.asarray(q, float)
+    small = np.abs(q) < 1e-4
+    safe = np.where(small, 1.0, q)
+    return np.where(small, 1 - q**2 / 6, np.arcsinh(safe) / safe)
+
+
+def _irvine(fx, fz, L0, w, EA):
+    """End position (horizontal, vertical) of B relative to A, and the arc length (Irvine 1981).
+
+    Irvine's closed forms x = fx L0/EA + (fx/w)[asinh(u2/fx) − asinh(u1/fx)] and
+    z = (fz L0 − w L0²/2)/EA + [√(fx²+u2²) − √(fx²+u1²)]/w with u2 = fz, u1 = fz − w L0, written
+    without the cancellation of their differences divided by w (u2 − u1 = w L0 exactly).
+    """
+    u2, u1 = fz, fz - w * L0
+    h2, h1 = np.hypot(fx, u2), np.hypot(fx, u1)
+    a, b = u2 / fx, u1 / fx
+    if a * b > 0:  # asinh(a) − asinh(b) = asinh(q), q = (a² − b²)/(a√(1+b²) + b√(1+a²)), a − b = w L0/fx
+        d = a * h1 / fx + b * h2 / fx
+        x = fx * L0 / EA + L0 * (a + b) / d * _asinhc((a - b) * (a + b) / d)
+    else:  # opposite signs: the difference does not cancel, and w L0 ≥ fx |a| is not small
+        x = fx * L0 / EA + fx / w * (np.arcsinh(a) - np.arcsinh(b))
+    z = (fz * L0 - w * L0**2 / 2) / EA + L0 * (u2 + u1) / (h2 + h1)
+    s, weights = np.polynomial.legendre.leggauss(GAUSS_POINTS)  # ∫|T| ds over the unstretched length
+    tension = np.hypot(fx, fz - w * L0 * (1 - s) / 2)
+    arc = L0 + L0 / 2 * (weights @ tension) / EA
+    return x, z, arc
+
+
+def elastic_catenary(anchor, attachment, tension: float, cable: CableProperties) -> Catenary:
+    """The elastic catenary from the anchor A to the attachment B with tension ``tension`` at B."""
+    d = np.asarray(attachment, float) - np.asarray(anchor, float)
+    span, rise = float(np.hypot(d[0], d[1])), float(d[2])
+    chord = float(np.linalg.norm(d))
+    w, EA = cable.weight_per_length, cable.axial_stiffness
+    if span < 1e-9 * chord:  # vertical: no sag, the weight of the cable below stretches it too
+        L0 = chord / (1 + (tension - w * chord / 2) / EA) if rise > 0 else chord / (1 + (tension + w * chord / 2) / EA)
+        return Catenary(chord, L0, chord, 0.0, tension)
+    start = np.array([tension * span / chord, tension * rise / chord, chord * (1 - tension / EA)])
+
+    def residual(z):
+        fx, fz, L0 = z
+        x, y, _ = _irvine(fx, fz, L0, w, EA)
+        return [(x - span) / chord, (y - rise) / chord, np.hypot(fx, fz) / tension - 1]
+
+    sol = least_squares(residual, start, xtol=1e-15, ftol=1e-15, gtol=1e-15,
+                        bounds=([1e-12 * tension, -np.inf, 0.5 * chord], [np.inf, np.inf, 2 * chord]))
+    fx, fz, L0 = sol.x
+    return Catenary(chord, float(L0), float(_irvine(fx, fz, L0, w, EA)[2]), float(fx), float(fz))
+
+
+@dataclass(frozen=True)
+class CableCheck:
+    """The cable-model check over a dataset."""
+
+    ids: list[str]
+    """Configurations."""
+    tensions: np.ndarray
+    """τ per configuration and cable (N)."""
+    tension_source: str
+    """'measured (tau_i columns)' or 'tension distribution for the platform mass'."""
+    stretch: np.ndarray
+    """τ L / (EA) per configuration and cable (m)."""
+    sag: np.ndarray
+    """Elastic catenary arc length minus chord per configuration and cable (m)."""
+    sigma: float
+    """σ of the cable length measurement (m)."""
+    cable: CableProperties
+    """The properties used."""
+
+    @property
+    def holds(self) -> bool:
+        """The massless, inextensible model is good to the measurement noise: both effects below σ."""
+        return bool(self.stretch.max() < self.sigma and self.sag.max() < self.sigma)
+
+    def verdict(self) -> str:
+        st, sg = self.stretch.max(), self.sag.max()
+        spread = (self.stretch.max(axis=0) - self.stretch.min(axis=0)).max()
+        if self.holds:
+            return (f"the massless, inextensible cable model holds: stretch ≤ {st * 1e3:.3f} mm and sag ≤ {sg * 1e3:.4f} mm, "
+                    f"both below σ_cable_length = {self.sigma * 1e3:.3f} mm")
+        worse = [f"stretch up to {st * 1e3:.3f} mm" if st >= self.sigma else "", f"sag up to {sg * 1e3:.4f} mm" if sg >= self.sigma else ""]
+        return (f"the massless, inextensible cable model does not hold at σ_cable_length = {self.sigma * 1e3:.3f} mm: "
+                f"{' and '.join(w for w in worse if w)} (the stretch varies by up to {spread * 1e3:.3f} mm per cable across "
+                "configurations: only its constant part is absorbed by the offsets Δl)")
+
+
+def check_cables(robot: Robot, meas: Measurements, positions, rotations, cable: CableProperties = CableProperties()) -> CableCheck:
+    """Stretch and sag at the given poses, with measured tensions where the file has them, else the
+    least-total-tension distribution for the platform mass."""
+    if meas.tensions is not None:
+        tau, source = meas.tensions, "measured (tau_i columns)"
+    elif robot.platform_mass is not None:
+        tau = np.array([tension_distribution(robot, p, r).tensions for p, r in zip(positions, rotations)])
+        source = f"tension distribution for the platform mass ({robot.platform_mass:g} kg)"
+    else:
+        raise ValueError("check-cables needs tensions: tau_i columns in the measurements or platform_mass in the robot file")
+    v = cable_vectors(robot, positions, rotations)
+    attachments = v + robot.anchors[None]
+    L = np.linalg.norm(v, axis=-1)
+    stretch = tau * L / cable.axial_stiffness
+    sag = np.empty_like(L)
+    for k in range(len(L)):
+        for i in range(robot.m):
+            c = elastic_catenary(robot.anchors[i], attachments[k, i], max(tau[k, i], 1e-6), cable)
+            sag[k, i] = c.arc_length - c.chord
+    return CableCheck(list(meas.ids), tau, source, stretch, sag, robot.uncertainty.cable_length, cable)
+
+
+def figure_cables(check: CableCheck):
+    """Stretch and sag per cable: the range over configurations against σ_cable_length."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    m = check.stretch.shape[1]
+    x = np.arange(1, m + 1)
+    fig, ax = plt.subplots(figsize=(9, 4))
+    for data, label, dx, color in ((check.stretch, "elastic stretch τL/(EA)", -0.15, "tab:blue"),
+                                   (check.sag, "catenary length − chord (sag)", 0.15, "tab:green")):
+        mm = data * 1e3
+        ax.errorbar(x + dx, np.median(mm, axis=0), yerr=[np.median(mm, axis=0) - mm.min(axis=0), mm.max(axis=0) - np.median(mm, axis=0)],
+                    fmt="o", capsize=3, color=color, label=label + " (median, min–max)")
+    ax.axhline(check.sigma * 1e3, color="tab:red", ls="--", label="σ of the cable length")
+    ax.set_yscale("log")
+    ax.set_xticks(x)
+    ax.set_xlabel("cable")
+    ax.set_ylabel("length effect (mm)")
+    ax.set_title("Cable model check: stretch and sag per cable over the configurations", fontsize=10)
+    ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.15), ncol=3, frameon=False)
+    return fig
