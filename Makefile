@@ -19,7 +19,10 @@ install: $(STAMP)
 
 demo: install
 	$(BIN)/factorgraph-cal fk data/reelax8/robot.toml data/reelax8/measurements.csv --out reports/demo/poses-nominal.csv
-	$(BIN)/factorgraph-cal calibrate data/reelax8/robot.toml data/reelax8/measurements.csv --method odr --out reports/demo
+	$(BIN)/factorgraph-cal calibrate data/reelax8/robot.toml data/reelax8/measurements.csv --method odr --no-report --out reports/demo
+	$(BIN)/factorgraph-cal check-cables data/reelax8/robot.toml data/reelax8/measurements.csv --out reports/demo
+	$(BIN)/factorgraph-cal report reports/demo
+	@echo "The calibration report: reports/demo/report.html (and report.md)"
 
 test: install
 	$(BIN)/python -m pytest

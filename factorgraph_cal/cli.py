@@ -158,6 +158,24 @@ def _cmd_check_cables(args) -> int:
     return 0
 
 
+def _cmd_certify(args) -> int:
+    from .certify import EXIT_NOT_CERTIFIED, certify, write_certificate
+
+    if not (Path(args.results) / "results.json").exists():
+        raise UsageError(f"{args.results}: no results.json (run `factorgraph-cal calibrate ... --out {args.results}` first)")
+    if args.trials < 10 or args.jobs < 1:
+        raise UsageError("--trials must be at least 10 and --jobs at least 1")
+    if args.notebook:
+        from .notebook import run_certification_notebook
+
+        path = run_certification_notebook(args.results, trials=args.trials, jobs=args.jobs)
+        print(f"wrote the executed notebook {path}")
+    cert = certify(args.results, trials=args.trials, jobs=args.jobs, progress=not args.quiet)
+    print(cert.table())
+    print(f"wrote {write_certificate(cert, args.results)}")
+    return 0 if cert.certified else EXIT_NOT_CERTIFIED
+
+
 def build_parser() -> argparse.ArgumentParser:
     from .kinematics import JACOBIANS
 
@@ -213,6 +231,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--linear-mass", type=float, default=DEFAULT_LINEAR_MASS, help="kg/m")
     p.add_argument("--out", help="folder for cables.json and cables.png (a results folder: its report shows them)")
     p.set_defaults(func=_cmd_check_cables)
+
+    p = sub.add_parser("certify", help="certify a calibration: checks and Monte Carlo covariance consistency")
+    p.add_argument("results")
+    p.add_argument("--trials", type=int, default=100)
+    p.add_argument("--jobs", type=int, default=1)
+    p.add_argument("--notebook", action="store_true", help="also write the executed certification notebook beside the results")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_certify)
 
     p = sub.add_parser("report", help="report.html and report.md of a results folder")
     p.add_argument("results")

@@ -61,6 +61,7 @@ def to_json(result: Result) -> dict:
         "covariance": {"names": result.names, "matrix": result.covariance.tolist()},
         "condition_number": idf.condition_number,
         "rank": idf.rank,
+        "chi2": {"value": result.chi2, "dof": result.dof},
         "base_parameters": idf.base_parameters,
         "correlated_pairs": [list(p) for p in result.correlated_pairs()],
         "outliers": [o.config for o in result.outliers],

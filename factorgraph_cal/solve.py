@@ -115,6 +115,10 @@ class Result:
     """And with the identified parameters."""
     registration: str | None
     """How a self-calibrated frame was registered to the tracker's for the displacement errors."""
+    chi2: float
+    """Σ‖whitened residual‖² of the final solution (gauge factors left out)."""
+    dof: int
+    """Its degrees of freedom: measurement rows (cables, tracker, priors) minus free unknowns."""
     pose_ids: list[str]
     """Every configuration of the input, in order."""
     positions: np.ndarray
@@ -378,6 +382,7 @@ def calibrate(
     if not report.identifiable:
         raise NotIdentifiable(report, report.explain())
     covariance = _covariance(problem, final.graph, values, report)
+    chi2_value, dof = _chi2(problem, final, values)
     identified = robot_from_values(problem, values)
     ident = problem.measurements
     Pf, Rf = (ident.tracker_positions, ident.tracker_rotations) if problem.poses_fixed else poses_from_values(values, len(ident))
@@ -408,9 +413,23 @@ def calibrate(
         validation_ids=list(val.ids), validation_initial=v_init, validation_final=v_final,
         displacement_initial=displacement_errors(robot, val, frames[0]) if len(val) else None,
         displacement_final=displacement_errors(identified, val, frames[1]) if len(val) else None,
-        registration=registration,
+        registration=registration, chi2=chi2_value, dof=dof,
         pose_ids=pose_ids, positions=positions, rotations=rotations, pose_residual_rms=rms, warnings=warnings,
     )
+
+
+def _chi2(problem: Problem, cg: CalibrationGraph, values: gtsam.Values) -> tuple[float, int]:
+    """χ² of the whitened residuals at the solution and its degrees of freedom."""
+    gauge = set(cg.gauge_factors)
+    value = 2 * sum(cg.graph.at(i).error(values) for i in range(cg.graph.size()) if i not in gauge)
+    meas, m = problem.measurements, problem.robot.m
+    rows = len(meas) * m
+    if not problem.poses_fixed and not problem.self_calibration:
+        rows += 6 * int(meas.has_tracker.sum())
+    if problem.method == "chi2":
+        rows += 4 * m + (3 * m if problem.estimate_attachments else 0)
+    unknowns = len(problem.parameter_names()) - len(problem.held_names()) + (0 if problem.poses_fixed else 6 * len(meas))
+    return float(value), rows - unknowns
 
 
 def _covariance(problem: Problem, graph, values, report: Identifiability) -> np.ndarray:

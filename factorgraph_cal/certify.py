@@ -1,0 +1,202 @@
+"""Certification of a calibration: checks with numbers and thresholds, and Monte Carlo consistency.
+
+A result is certified when all checks pass: it converged; it is full rank with a condition number
+below a bound; its whitened residuals are consistent with the stated noise (χ² test); validation is
+no worse than nominal; and its covariance is honest: recalibrating data simulated afresh from the
+identified robot, at the same poses and with the same sensor noise, puts the truth inside the 95 %
+ellipsoid of each parameter group in 95 % of trials, within the binomial tolerance (NEES).
+"""
+from __future__ import annotations
+
+import json
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+import numpy as np
+from scipy.stats import chi2
+
+from .gauge import Gauge, align_to_gauge
+from .io import atomic_write, load_measurements, load_robot
+from .measurements import IDENTIFICATION
+from .results import MEASUREMENTS, NOMINAL
+from .simulate import perturb, tracker_readings
+from .solve import calibrate
+
+CONDITION_BOUND = 1e5
+CHI2_TAIL = 0.005  # two-sided: the χ² statistic must not fall in either 0.5 % tail
+COVERAGE = 0.95
+BINOMIAL_Z = 2.576  # 99 % two-sided tolerance of a binomial proportion
+EXIT_NOT_CERTIFIED = 5
+
+
+@dataclass(frozen=True)
+class Check:
+    """One certification check."""
+
+    name: str
+    """What is checked."""
+    value: str
+    """The measured number."""
+    threshold: str
+    """What it is held against."""
+    passed: bool
+    """Whether it passes."""
+
+    def __post_init__(self):
+        object.__setattr__(self, "passed", bool(self.passed))  # numpy booleans are not JSON
+
+
+@dataclass(frozen=True)
+class Certificate:
+    """All checks and the verdict."""
+
+    results_dir: str
+    """The results folder certified."""
+    checks: list[Check]
+    """Every check, in order."""
+    trials: int
+    """Monte Carlo trials run."""
+    nees: dict
+    """Per parameter group: the NEES of every trial and its dimension."""
+
+    @property
+    def certified(self) -> bool:
+        return all(c.passed for c in self.checks)
+
+    def table(self) -> str:
+        w = max(len(c.name) for c in self.checks)
+        lines = [f"  {'check':{w}s}  {'value':>24s}  {'threshold':>26s}  verdict"]
+        for c in self.checks:
+            lines.append(f"  {c.name:{w}s}  {c.value:>24s}  {c.threshold:>26s}  {'pass' if c.passed else 'FAIL'}")
+        failed = [c.name for c in self.checks if not c.passed]
+        lines.append("CERTIFIED" if not failed else f"NOT CERTIFIED: failed {', '.join(failed)}")
+        return "\n".join(lines)
+
+    def to_json(self) -> dict:
+        return {"results_dir": self.results_dir, "certified": self.certified, "checks": [asdict(c) for c in self.checks],
+                "trials": self.trials, "nees": self.nees}
+
+
+@dataclass(frozen=True)
+class _Setup:
+    """What a Monte Carlo trial needs (picklable)."""
+
+    truth: object
+    nominal: object
+    positions: np.ndarray
+    rotations: np.ndarray
+    has_tracker: np.ndarray
+    ids: tuple
+    method: str
+    self_calibration: bool
+    estimate: tuple
+
+
+def _groups(names: list[str]) -> dict[str, list[int]]:
+    groups = {"anchors": [], "offsets": [], "attachments": []}
+    for j, n in enumerate(names):
+        groups["anchors" if n[0] == "a" else "offsets" if n.startswith("dl") else "attachments"].append(j)
+    return {k: v for k, v in groups.items() if v}
+
+
+def _trial(setup: _Setup, seed: int) -> dict[str, tuple[float, int]]:
+    """One trial: measurements simulated from the truth, recalibrated; NEES per parameter group."""
+    from .measurements import Measurements
+    from .robot import unwound_lengths
+
+    rng = np.random.default_rng(seed)
+    truth, u = setup.truth, setup.truth.uncertainty
+    n = len(setup.ids)
+    nominal = perturb(truth, rng)
+    rho = unwound_lengths(truth, setup.positions, setup.rotations) + rng.normal(0, u.cable_length, (n, truth.m))
+    Pm, Rm = tracker_readings(setup.positions, setup.rotations, u, rng)
+    Pm[~setup.has_tracker], Rm[~setup.has_tracker] = np.nan, np.nan
+    meas = Measurements(setup.ids, rho, Pm, Rm, None, np.array([IDENTIFICATION] * n))
+    result = calibrate(nominal, meas, method=setup.method, self_calibration=setup.self_calibration, robust="none",
+                       estimate=setup.estimate)
+    anchors = truth.anchors
+    if result.gauge:
+        held = tuple((int(g[1:].split(".")[0]) - 1, "xyz".index(g[-1])) for g in result.gauge if g[0] == "a")
+        Rg, tg = align_to_gauge(truth.anchors, Gauge(held, 1.0, 1.0), nominal.anchors)
+        anchors = truth.anchors @ Rg.T + tg
+    true = np.concatenate([anchors.ravel(), truth.offsets] + ([truth.attachments.ravel()] if "attachments" in setup.estimate else []))
+    est = np.concatenate([result.robot.anchors.ravel(), result.robot.offsets]
+                         + ([result.robot.attachments.ravel()] if "attachments" in setup.estimate else []))
+    out = {}
+    for name, idx in _groups(result.names).items():
+        idx = [j for j in idx if result.covariance[j, j] > 0]
+        e = (est - true)[idx]
+        out[name] = (float(e @ np.linalg.solve(result.covariance[np.ix_(idx, idx)], e)), len(idx))
+    return out
+
+
+def _setup(directory: Path, doc: dict) -> _Setup:
+    truth = load_robot(directory / "robot.toml")
+    nominal = load_robot(directory / NOMINAL)
+    meas = load_measurements(directory / MEASUREMENTS, truth.m)
+    import pandas as pd
+
+    poses = pd.read_csv(directory / "poses.csv", dtype={"config": str}).set_index("config")
+    ids = doc["residual_details"]["identification"]["ids"]
+    ident = meas.subset(np.isin(meas.ids, ids))
+    from scipy.spatial.transform import Rotation
+
+    P = poses.loc[list(ident.ids), ["x", "y", "z"]].to_numpy()
+    R = Rotation.from_quat(poses.loc[list(ident.ids), ["qw", "qx", "qy", "qz"]].to_numpy(), scalar_first=True).as_matrix()
+    truth = replace(truth, uncertainty=nominal.uncertainty)
+    has = ident.has_tracker if not doc["self_calibration"] else np.zeros(len(ident), bool)
+    return _Setup(truth, nominal, P, R, has, tuple(ident.ids), doc["method"], doc["self_calibration"], tuple(doc["estimate"]))
+
+
+def certify(directory, trials: int = 100, jobs: int = 1, progress: bool = True, seed: int = 0,
+            condition_bound: float = CONDITION_BOUND) -> Certificate:
+    """Run every check on the results folder ``directory`` (written by `calibrate`)."""
+    d = Path(directory)
+    doc = json.loads((d / "results.json").read_text())
+    checks = [Check("converged", f"{doc['iterations']} iterations", "stopped on tolerance", bool(doc["converged"]))]
+    idf = doc["identifiability"]
+    checks.append(Check("full rank", f"{idf['rank']}/{idf['size']}", f"{idf['size']}/{idf['size']}", idf["rank"] == idf["size"]))
+    checks.append(Check("condition number", f"{idf['condition_number']:.3g}", f"< {condition_bound:.3g}", idf["condition_number"] < condition_bound))
+    c2, dof = doc["chi2"]["value"], doc["chi2"]["dof"]
+    lo, hi = chi2.ppf(CHI2_TAIL, dof), chi2.ppf(1 - CHI2_TAIL, dof)
+    checks.append(Check("χ² of whitened residuals", f"{c2:.1f} (dof {dof})", f"in [{lo:.1f}, {hi:.1f}]", bool(lo <= c2 <= hi)))
+    val = doc["residuals"]["validation"]
+    if val:
+        checks.append(Check("validation residual", f"{val['final_mean'] * 1e3:.4f} mm", f"≤ nominal {val['initial_mean'] * 1e3:.4f} mm",
+                            val["final_mean"] <= val["initial_mean"]))
+    if doc["validation"]:
+        p = doc["validation"]["positioning_error_pct"]
+        checks.append(Check("validation positioning", f"{p['final_mean']:.3g} %", f"≤ nominal {p['initial_mean']:.3g} %", p["final_mean"] <= p["initial_mean"]))
+    setup = _setup(d, doc)
+    seeds = [seed * 1_000_003 + k for k in range(trials)]
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=trials, desc="Monte Carlo", unit="trial")
+    outcomes = []
+    if jobs > 1:
+        with ProcessPoolExecutor(jobs) as pool:
+            for out in pool.map(_trial, [setup] * trials, seeds, chunksize=max(1, trials // (4 * jobs))):
+                outcomes.append(out)
+                bar and bar.update()
+    else:
+        for s in seeds:
+            outcomes.append(_trial(setup, s))
+            bar and bar.update()
+    bar and bar.close()
+    tolerance = BINOMIAL_Z * np.sqrt(COVERAGE * (1 - COVERAGE) / trials)
+    nees = {}
+    for group in outcomes[0]:
+        values = np.array([o[group][0] for o in outcomes])
+        dim = outcomes[0][group][1]
+        rate = float(np.mean(values <= chi2.ppf(COVERAGE, dim)))
+        nees[group] = {"dim": dim, "values": values.tolist(), "coverage": rate}
+        checks.append(Check(f"95 % ellipsoid covers truth: {group}", f"{100 * rate:.1f} % of {trials}",
+                            f"{100 * COVERAGE:.0f} ± {100 * tolerance:.1f} %", abs(rate - COVERAGE) <= tolerance))
+    return Certificate(str(d), checks, trials, nees)
+
+
+def write_certificate(cert: Certificate, directory) -> Path:
+    return atomic_write(Path(directory) / "certificate.json", json.dumps(cert.to_json(), indent=1))

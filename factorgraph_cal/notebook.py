@@ -1,0 +1,35 @@
+"""Run the certification notebook (reports/certification.ipynb) for a results folder, papermill-style."""
+from __future__ import annotations
+
+from pathlib import Path
+
+TEMPLATE = Path(__file__).resolve().parents[1] / "reports" / "certification.ipynb"
+
+
+def inject_parameters(nb, **parameters):
+    """A copy of ``nb`` with a cell setting ``parameters`` after the cell tagged 'parameters'."""
+    import copy
+
+    import nbformat
+
+    nb = copy.deepcopy(nb)
+    index = next((i for i, c in enumerate(nb.cells) if "parameters" in c.get("metadata", {}).get("tags", [])), -1)
+    cell = nbformat.v4.new_code_cell("\n".join(f"{k} = {v!r}" for k, v in parameters.items()))
+    cell.metadata["tags"] = ["injected-parameters"]
+    nb.cells.insert(index + 1, cell)
+    return nb
+
+
+def run_certification_notebook(results_dir, trials: int = 100, jobs: int = 1, template: Path = TEMPLATE) -> Path:
+    """Execute the notebook for ``results_dir`` and write it there as certification.ipynb."""
+    try:
+        import nbformat
+        from nbclient import NotebookClient
+    except ImportError:
+        raise RuntimeError("the notebook needs nbclient, nbformat and ipykernel: pip install 'factorgraph-cal[notebook]'") from None
+    from .io import atomic_write
+
+    results_dir = Path(results_dir).resolve()
+    nb = inject_parameters(nbformat.read(template, as_version=4), results_dir=str(results_dir), trials=trials, jobs=jobs)
+    NotebookClient(nb, timeout=1800, kernel_name="python3", resources={"metadata": {"path": str(results_dir)}}).execute()
+    return atomic_write(results_dir / "certification.ipynb", nbformat.writes(nb))
