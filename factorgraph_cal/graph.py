@@ -93,6 +93,15 @@ class Problem:
         """+1 per name, −1 for offsets: the graph stores β = −Δl."""
         return np.array([-1.0 if n.startswith("dl") else 1.0 for n in self.parameter_names()])
 
+    @property
+    def attachment_transforms(self) -> list:
+        """The built-in cable factor's body-to-attachment transforms, one Pose3 per cable, shared."""
+        cached = self.__dict__.get("_attachment_transforms")
+        if cached is None:
+            cached = [attachment_transform(b) for b in self.robot.attachments]
+            object.__setattr__(self, "_attachment_transforms", cached)
+        return cached
+
     def held_names(self) -> list[str]:
         """Parameter names held by the gauge."""
         names = self.gauge.names("a") if self.gauge else []
@@ -162,54 +171,70 @@ def initial_values(problem: Problem, poses) -> gtsam.Values:
     return v
 
 
-def build_graph(problem: Problem, initial: gtsam.Values, kernel: str | None = None, fixed_poses=None) -> CalibrationGraph:
-    """The factor graph of ``problem``. ``fixed_poses`` (P, R): hold these poses (Algorithm 1's
-    identification step) with cable noise only; otherwise WLS holds the tracker poses."""
+def configuration_factors(problem: Problem, k: int, pose_index: int, kernel: str | None = None, fixed_pose=None) -> list:
+    """The factors of configuration k of problem.measurements, its pose keyed pose_key(pose_index):
+    [(factor, cable index or None for a whole-configuration factor, or 'tracker')].
+
+    ``fixed_pose`` (P, R): hold the pose there with cable noise only (Algorithm 1's identification
+    step); WLS with tracker poses holds the tracker pose with Σ_F (§3.1.1)."""
     robot, meas = problem.robot, problem.measurements
-    u = robot.uncertainty
-    m = robot.m
-    g = CalibrationGraph(gtsam.NonlinearFactorGraph(), initial)
+    u, m = robot.uncertainty, robot.m
     a_keys = [anchor_key(i) for i in range(m)]
     l_keys = [offset_key(i) for i in range(m)]
     b_keys = [attachment_key(i) for i in range(m)] if problem.estimate_attachments else None
+    if problem.poses_fixed or fixed_pose is not None:
+        P, R = (meas.tracker_positions[k], meas.tracker_rotations[k]) if fixed_pose is None else fixed_pose
+        cov = wls_covariance(robot, P, R) if fixed_pose is None else u.cable_length**2 * np.eye(m)
+        noise = robust_noise(gtsam.noiseModel.Gaussian.Covariance(cov), kernel, m)
+        return [(fixed_pose_configuration_factor(a_keys, l_keys, b_keys, P, R, meas.rho[k], robot.attachments, noise), None)]
+    noise = robust_noise(gtsam.noiseModel.Isotropic.Sigma(1, u.cable_length), kernel, 1)
+    x = pose_key(pose_index)
+    out = []
+    for i in range(m):
+        if b_keys is None:
+            f = cable_length_factor(x, a_keys[i], l_keys[i], meas.rho[k, i], problem.attachment_transforms[i], noise)
+        else:
+            f = cable_length_attachment_factor(x, a_keys[i], l_keys[i], b_keys[i], meas.rho[k, i], noise)
+        out.append((f, i))
+    if not problem.self_calibration and meas.has_tracker[k]:
+        out.append((tracker_pose_prior(x, meas.tracker_positions[k], meas.tracker_rotations[k], u.tracker_position, u.tracker_rotation), "tracker"))
+    return out
 
-    def add(factor, config=None, cable=None):
-        if config is not None:
-            g.cable_factors.append((g.graph.size(), config, cable))
-        g.graph.add(factor)
 
-    if problem.poses_fixed or fixed_poses is not None:
-        P, R = (meas.tracker_positions, meas.tracker_rotations) if fixed_poses is None else fixed_poses
-        for k in range(len(meas)):
-            cov = wls_covariance(robot, P[k], R[k]) if fixed_poses is None else u.cable_length**2 * np.eye(m)
-            noise = robust_noise(gtsam.noiseModel.Gaussian.Covariance(cov), kernel, m)
-            add(fixed_pose_configuration_factor(a_keys, l_keys, b_keys, P[k], R[k], meas.rho[k], robot.attachments, noise), k)
-    else:
-        noise = robust_noise(gtsam.noiseModel.Isotropic.Sigma(1, u.cable_length), kernel, 1)
-        body_T_b = [attachment_transform(b) for b in robot.attachments]
-        for k in range(len(meas)):
-            for i in range(m):
-                if b_keys is None:
-                    f = cable_length_factor(pose_key(k), a_keys[i], l_keys[i], meas.rho[k, i], body_T_b[i], noise)
-                else:
-                    f = cable_length_attachment_factor(pose_key(k), a_keys[i], l_keys[i], b_keys[i], meas.rho[k, i], noise)
-                add(f, k, i)
-        if not problem.self_calibration:
-            for k in np.flatnonzero(meas.has_tracker):
-                add(tracker_pose_prior(pose_key(k), meas.tracker_positions[k], meas.tracker_rotations[k], u.tracker_position, u.tracker_rotation))
-
+def parameter_factors(problem: Problem) -> tuple[list, list]:
+    """(χ² priors, gauge factors) of the shared parameters."""
+    robot, m = problem.robot, problem.robot.m
+    u = robot.uncertainty
+    priors, gauges = [], []
     if problem.method == "chi2":
         for i in range(m):
-            add(point_prior(a_keys[i], robot.anchors[i], u.anchor))
-            add(offset_prior(l_keys[i], robot.offsets[i], u.offset))
-            if b_keys is not None:
-                add(point_prior(b_keys[i], robot.attachments[i], u.attachment))
-    for gauge, keys, points in ((problem.gauge, a_keys, robot.anchors), (problem.attachment_gauge, b_keys, robot.attachments)):
+            priors.append(point_prior(anchor_key(i), robot.anchors[i], u.anchor))
+            priors.append(offset_prior(offset_key(i), robot.offsets[i], u.offset))
+            if problem.estimate_attachments:
+                priors.append(point_prior(attachment_key(i), robot.attachments[i], u.attachment))
+    for gauge, key, points in ((problem.gauge, anchor_key, robot.anchors), (problem.attachment_gauge, attachment_key, robot.attachments)):
         if gauge is not None:
             mask = gauge.mask(m)
-            for i in np.flatnonzero(mask.any(axis=1)):
-                g.gauge_factors.append(g.graph.size())
-                g.graph.add(gauge_factor(keys[i], points[i], mask[i]))
+            gauges += [gauge_factor(key(i), points[i], mask[i]) for i in np.flatnonzero(mask.any(axis=1))]
+    return priors, gauges
+
+
+def build_graph(problem: Problem, initial: gtsam.Values, kernel: str | None = None, fixed_poses=None) -> CalibrationGraph:
+    """The factor graph of ``problem``: every configuration's factors, then the parameter factors.
+    ``fixed_poses`` (P, R): hold these poses (Algorithm 1's identification step)."""
+    g = CalibrationGraph(gtsam.NonlinearFactorGraph(), initial)
+    for k in range(len(problem.measurements)):
+        fixed = None if fixed_poses is None else (fixed_poses[0][k], fixed_poses[1][k])
+        for factor, cable in configuration_factors(problem, k, k, kernel, fixed):
+            if cable != "tracker":
+                g.cable_factors.append((g.graph.size(), k, cable))
+            g.graph.add(factor)
+    priors, gauges = parameter_factors(problem)
+    for f in priors:
+        g.graph.add(f)
+    for f in gauges:
+        g.gauge_factors.append(g.graph.size())
+        g.graph.add(f)
     return g
 
 

@@ -294,7 +294,8 @@ def _solve_without(problem: Problem, P0, R0, flagged: list[Outlier], scheme, max
     return current, values, outliers, cg
 
 
-def _check(robot: Robot, meas: Measurements, method, self_calibration, robust, estimate, scheme):
+def check_options(robot: Robot, method, self_calibration, robust, estimate, scheme="complete"):
+    """Raise ProblemError for an option combination that cannot be served."""
     if method not in METHODS:
         raise ProblemError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
     if robust not in KERNELS:
@@ -312,6 +313,10 @@ def _check(robot: Robot, meas: Measurements, method, self_calibration, robust, e
         raise ProblemError("odr weighs the tracker poses, which self-calibration does not use: choose wls or chi2")
     if scheme == "alternating" and not self_calibration:
         raise ProblemError("the alternating scheme is Algorithm 1 of self-calibration (§3.2.2): use it with --self")
+
+
+def _check(robot: Robot, meas: Measurements, method, self_calibration, robust, estimate, scheme):
+    check_options(robot, method, self_calibration, robust, estimate, scheme)
     ident = meas.of_set(IDENTIFICATION)
     if len(ident) == 0:
         raise ProblemError("no identification configurations (every row is set = validation)")
@@ -422,6 +427,11 @@ def _chi2(problem: Problem, cg: CalibrationGraph, values: gtsam.Values) -> tuple
     """χ² of the whitened residuals at the solution and its degrees of freedom."""
     gauge = set(cg.gauge_factors)
     value = 2 * sum(cg.graph.at(i).error(values) for i in range(cg.graph.size()) if i not in gauge)
+    return float(value), degrees_of_freedom(problem)
+
+
+def degrees_of_freedom(problem: Problem) -> int:
+    """Measurement rows (cables, tracker, priors) minus free unknowns (parameters not held, poses)."""
     meas, m = problem.measurements, problem.robot.m
     rows = len(meas) * m
     if not problem.poses_fixed and not problem.self_calibration:
@@ -429,7 +439,7 @@ def _chi2(problem: Problem, cg: CalibrationGraph, values: gtsam.Values) -> tuple
     if problem.method == "chi2":
         rows += 4 * m + (3 * m if problem.estimate_attachments else 0)
     unknowns = len(problem.parameter_names()) - len(problem.held_names()) + (0 if problem.poses_fixed else 6 * len(meas))
-    return float(value), rows - unknowns
+    return rows - unknowns
 
 
 def _covariance(problem: Problem, graph, values, report: Identifiability) -> np.ndarray:

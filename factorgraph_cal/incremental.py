@@ -1,0 +1,317 @@
+"""Incremental calibration with gtsam.ISAM2: configurations arrive one by one (or in batches).
+
+The same problem, graph builder, methods and outlier logic as batch (solve.py):
+- identification configurations are buffered until the buffer is identifiable; then the buffer is
+  solved like batch (robust screening, least squares on the inliers) and iSAM2 starts from that graph;
+- a new configuration's pose starts at its tracker pose, or at FK_LS with the current parameters;
+  it joins the graph if it is consistent with the current estimate (the batch re-test), else it is
+  kept as an outlier and tested again after every update;
+- validation configurations are stored, never used for identification.
+At the end of a stream the graph holds the same inlier factors as batch, so the estimate agrees.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import gtsam
+import numpy as np
+
+from .graph import (
+    Problem, configuration_factors, initial_values, kernel_threshold, parameter_factors, pose_key, poses_from_values,
+    robot_from_values,
+)
+from .identifiability import analyse
+from .kinematics import forward_kinematics
+from .measurements import IDENTIFICATION, Measurements
+from .robot import Robot
+from .solve import (
+    ProblemError, _gauges, _initial_poses, _screen, _solve_without, check_options, degrees_of_freedom,
+)
+
+RELINEARIZE_THRESHOLD = 1e-7
+REFINE_TOLERANCE = 1e-10  # m: refine() updates until no parameter moves more than this
+REFINE_ROUNDS = 20
+
+
+def _stack(parts: list[Measurements]) -> Measurements:
+    return Measurements(
+        ids=tuple(i for p in parts for i in p.ids),
+        rho=np.vstack([p.rho for p in parts]),
+        tracker_positions=np.vstack([p.tracker_positions for p in parts]),
+        tracker_rotations=np.vstack([p.tracker_rotations for p in parts]),
+        tensions=None if any(p.tensions is None for p in parts) else np.vstack([p.tensions for p in parts]),
+        sets=np.concatenate([p.sets for p in parts]),
+    )
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """The session's state after an update."""
+
+    configurations: int
+    """Configurations received (identification and validation)."""
+    identifiable: bool
+    """The identification configurations so far determine every parameter."""
+    free: list[str]
+    """Parameters the data do not determine yet (empty once identifiable)."""
+    robot: Robot | None
+    """The current estimate (None before identifiable)."""
+    names: list[str]
+    """Estimated parameter names."""
+    sigmas: np.ndarray | None
+    """Their marginal σ (0 for held components)."""
+    outliers: list[str]
+    """Identification configurations kept out of the graph."""
+
+
+class IncrementalCalibration:
+    """An iSAM2 calibration session."""
+
+    def __init__(self, robot: Robot, method: str = "odr", self_calibration: bool = False, robust: str = "welsch",
+                 estimate=("anchors", "offsets")):
+        check_options(robot, method, self_calibration, robust, estimate)
+        self.robot, self.method, self.self_calibration, self.robust = robot, method, self_calibration, robust
+        attachments = "attachments" in estimate
+        gauge, b_gauge, self.gauge_note = _gauges(robot, method, self_calibration, attachments)
+        self._template = Problem(robot, None, method, self_calibration, attachments, gauge, b_gauge)
+        self._parts: list[Measurements] = []
+        self._ids: set[str] = set()
+        self.ident: Measurements | None = None
+        self.isam: gtsam.ISAM2 | None = None
+        self._factors: dict[int, list[int]] = {}  # identification index → iSAM2 factor indices
+        self._outliers: list[int] = []
+        self.history: list[tuple[int, np.ndarray]] = []
+        self._free: list[str] = list(self._template.parameter_names())
+
+    # ------------------------------------------------------------ data
+    @property
+    def names(self) -> list[str]:
+        return self._template.parameter_names()
+
+    @property
+    def measurements(self) -> Measurements | None:
+        """Every configuration received, in order."""
+        return _stack(self._parts) if self._parts else None
+
+    def __len__(self) -> int:
+        return sum(len(p) for p in self._parts)
+
+    def add(self, meas: Measurements) -> None:
+        """Take one or more configurations (validated rows with unique new ids)."""
+        dup = [c for c in meas.ids if c in self._ids]
+        if dup or len(set(meas.ids)) != len(meas.ids):
+            raise ProblemError(f"duplicate configuration id {(dup or [c for c in meas.ids if meas.ids.count(c) > 1])[0]!r}")
+        for k in range(len(meas)):
+            row = meas.subset([k])
+            self._parts.append(row)
+            self._ids.add(row.ids[0])
+            if row.sets[0] == IDENTIFICATION:
+                self.ident = row if self.ident is None else _stack([self.ident, row])
+                self._identification_added()
+
+    # ------------------------------------------------------------ engine
+    def _problem(self, meas: Measurements) -> Problem:
+        return replace(self._template, measurements=meas)
+
+    def _identification_added(self):
+        if self.isam is None:
+            self._try_start()
+        else:
+            self._add_if_consistent(len(self.ident) - 1)
+            for k in list(self._outliers):
+                self._add_if_consistent(k)
+            self._record()
+
+    def _identifiable(self, problem, graph) -> bool:
+        report = analyse(problem, graph)
+        if not report.identifiable:
+            self._free = sorted({n for combo in report.combinations for n, _ in combo}, key=self.names.index)
+        return report.identifiable
+
+    def _try_start(self):
+        """Start iSAM2 once the buffer is identifiable with enough redundancy to screen outliers:
+        at least as many redundant equations as parameters."""
+        problem = self._problem(self.ident)
+        warnings: list = []
+        P0, R0 = _initial_poses(self.robot, self.ident, self.self_calibration, warnings)
+        values0 = initial_values(problem, (P0, R0))
+        from .graph import build_graph
+
+        graph0 = build_graph(problem, values0)
+        redundancy = degrees_of_freedom(replace(problem, method="odr" if problem.method == "chi2" else problem.method))
+        if not self._identifiable(problem, graph0) or redundancy < len(self.names):
+            return
+        stages: list = []
+        flagged = _screen(problem, values0, self.robust, "complete", 200, stages)[1] if self.robust != "none" else []
+        solved, values, outliers, final = _solve_without(problem, P0, R0, flagged, "complete", 200, stages, graph0)
+        if not self._identifiable(solved, final):
+            return
+        out_ids = {o.config for o in outliers}
+        self._free = []
+        params = gtsam.ISAM2Params()
+        params.setRelinearizeThreshold(RELINEARIZE_THRESHOLD)
+        params.relinearizeSkip = 1
+        self.isam = gtsam.ISAM2(params)
+        graph, theta = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        for key in problem.parameter_keys():
+            theta.insert(key, values.atPoint3(key) if gtsam.Symbol(key).chr() != ord("l") else values.atDouble(key))
+        priors, gauges = parameter_factors(problem)
+        for f in priors + gauges:
+            graph.add(f)
+        kept_poses = None if problem.poses_fixed else poses_from_values(values, len(solved.measurements))
+        kept = {c: j for j, c in enumerate(solved.measurements.ids)}
+        pending = []
+        for k, c in enumerate(self.ident.ids):
+            if c in out_ids:
+                self._outliers.append(k)
+                continue
+            start = None if kept_poses is None else (kept_poses[0][kept[c]], kept_poses[1][kept[c]])
+            pending.append(k)
+            self._append_configuration(graph, theta, k, start)
+        result = self.isam.update(graph, theta)
+        indices = list(result.getNewFactorsIndices())[len(priors) + len(gauges):]
+        self._assign_indices(pending, indices)
+        self._record()
+
+    def _append_configuration(self, graph, theta, k, start=None):
+        problem = self._problem(self.ident)
+        for factor, _ in configuration_factors(problem, k, k):
+            graph.add(factor)
+        if not problem.poses_fixed:
+            P, R = start if start is not None else self._initial_pose(k)
+            theta.insert(pose_key(k), gtsam.Pose3(gtsam.Rot3(R), P))
+
+    def _factor_count(self, k) -> int:
+        problem = self._problem(self.ident)
+        return len(configuration_factors(problem, k, k))
+
+    def _assign_indices(self, ks, indices):
+        at = 0
+        for k in ks:
+            n = self._factor_count(k)
+            self._factors[k] = indices[at : at + n]
+            at += n
+
+    def _initial_pose(self, k):
+        if not self.self_calibration and self.ident.has_tracker[k]:
+            return self.ident.tracker_positions[k], self.ident.tracker_rotations[k]
+        fk = forward_kinematics(self.current_robot(), self.ident.rho[k : k + 1])
+        return fk.positions[0], fk.rotations[0]
+
+    def innovation_ratio(self, k: int) -> float:
+        """χ² innovation test of identification configuration k against the current estimate, as a
+        ratio to its threshold (≤ 1: consistent). Its pose is eliminated; the residual covariance
+        carries the parameters' uncertainty: S = I + J_θ Σ_θ J_θᵀ in whitened units."""
+        problem = self._problem(self.ident)
+        estimate = self.isam.calculateEstimate()
+        keys = problem.parameter_keys()
+        values = gtsam.Values()
+        for key in keys:
+            values.insert(key, estimate.atDouble(key) if gtsam.Symbol(key).chr() == ord("l") else estimate.atPoint3(key))
+        ordering = gtsam.Ordering()
+        npose = 0 if problem.poses_fixed else 6
+        if npose:
+            P, R = self._initial_pose(k)
+            values.insert(pose_key(k), gtsam.Pose3(gtsam.Rot3(R), P))
+            ordering.push_back(pose_key(k))
+        for key in keys:
+            ordering.push_back(key)
+        graph = gtsam.NonlinearFactorGraph()
+        for factor, _ in configuration_factors(problem, k, k):
+            graph.add(factor)
+        A, b = graph.linearize(values).jacobian(ordering)
+        joint = self.isam.jointMarginalCovariance(gtsam.KeyVector(keys))
+        sigma = np.block([[np.atleast_2d(joint.at(p, q)) for q in keys] for p in keys])
+        At, Ax = A[:, npose:], A[:, :npose]
+        W = np.linalg.inv(np.eye(len(b)) + At @ sigma @ At.T)
+        if npose:
+            WAx = W @ Ax
+            W = W - WAx @ np.linalg.solve(Ax.T @ WAx, WAx.T)
+        d2 = float(b @ W @ b)
+        return np.sqrt(max(d2, 0.0)) / kernel_threshold(len(b) - npose)
+
+    def _add_if_consistent(self, k):
+        ratio = self.innovation_ratio(k)
+        if ratio > 1.0:
+            if k not in self._outliers:
+                self._outliers.append(k)
+            return
+        if k in self._outliers:
+            self._outliers.remove(k)
+        graph, theta = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        self._append_configuration(graph, theta, k)
+        result = self.isam.update(graph, theta)
+        self._factors[k] = list(result.getNewFactorsIndices())
+
+    # ------------------------------------------------------------ results
+    def current_robot(self) -> Robot:
+        return robot_from_values(self._template, self.isam.calculateEstimate())
+
+    def _marginal_sigmas(self) -> np.ndarray:
+        held = set(self._template.held_names())
+        out = []
+        for key in self._template.parameter_keys():
+            out.extend(np.sqrt(np.clip(np.diag(np.atleast_2d(self.isam.marginalCovariance(key))), 0, None)))
+        s = np.array(out)
+        s[[i for i, n in enumerate(self.names) if n in held]] = 0.0
+        return s
+
+    def _record(self):
+        self.history.append((len(self.ident) - len(self._outliers), self._marginal_sigmas()))
+
+    def audit(self) -> list[str]:
+        """Take out of the graph the configurations whose whitened cable residual at the current estimate
+        exceeds the outlier threshold (the batch flag), then re-test every outlier; returns those taken out."""
+        problem = self._problem(self.ident)
+        estimate = self.isam.calculateEstimate()
+        graph = self.isam.getFactorsUnsafe()
+        out = []
+        for k, indices in list(self._factors.items()):
+            for j, (factor, cable) in zip(indices, configuration_factors(problem, k, k)):
+                if cable == "tracker":
+                    continue
+                r = graph.at(j).whitenedError(estimate)
+                if np.linalg.norm(r) > kernel_threshold(len(r)):
+                    out.append(k)
+                    break
+        if out:
+            self.isam.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), [j for k in out for j in self._factors.pop(k)])
+            self._outliers.extend(out)
+        for k in list(self._outliers):
+            if k not in out:
+                self._add_if_consistent(k)
+        return [self.ident.ids[k] for k in out]
+
+    def refine(self) -> int:
+        """Audit the graph, then extra iSAM2 updates until the parameters settle (the last
+        relinearisations); returns the number of updates."""
+        if self.isam is None:
+            return 0
+        self.audit()
+        before = np.concatenate([self.current_robot().anchors.ravel(), self.current_robot().offsets])
+        for n in range(1, REFINE_ROUNDS + 1):
+            self.isam.update()
+            now = np.concatenate([self.current_robot().anchors.ravel(), self.current_robot().offsets])
+            if np.abs(now - before).max() < REFINE_TOLERANCE:
+                return n
+            before = now
+        return REFINE_ROUNDS
+
+    def covariance(self) -> np.ndarray:
+        """Joint covariance of the parameters (user signs, held components zero)."""
+        keys = self._template.parameter_keys()
+        joint = self.isam.jointMarginalCovariance(gtsam.KeyVector(keys))
+        C = np.block([[np.atleast_2d(joint.at(a, b)) for b in keys] for a in keys])
+        s = self._template.parameter_signs()
+        C = C * np.outer(s, s)
+        held = [self.names.index(n) for n in self._template.held_names()]
+        C[held, :] = 0.0
+        C[:, held] = 0.0
+        return C
+
+    def estimate(self) -> Estimate:
+        """The current state (parameters and σ once identifiable)."""
+        if self.isam is None:
+            return Estimate(len(self), False, self._free, None, self.names, None, [])
+        return Estimate(len(self), True, [], self.current_robot(), self.names, self._marginal_sigmas(),
+                        [self.ident.ids[k] for k in sorted(self._outliers)])
