@@ -176,6 +176,62 @@ def _cmd_certify(args) -> int:
     return 0 if cert.certified else EXIT_NOT_CERTIFIED
 
 
+def _cmd_serve(args) -> int:
+    from .service import serve
+
+    print(f"factorgraph-cal service on http://{args.host}:{args.port} (store {args.db})", flush=True)
+    serve(args.host, args.port, args.db)
+    return 0
+
+
+def _cmd_stream(args) -> int:
+    import json
+
+    import pandas as pd
+
+    from .incremental import IncrementalCalibration
+    from .io import InputError, load_robot, measurements_from_frame
+    from .solve import ProblemError
+
+    robot = load_robot(args.robot)
+    estimate = tuple(e.strip() for e in args.estimate.split(",") if e.strip())
+    try:
+        session = IncrementalCalibration(robot, method=args.method, self_calibration=args.self, robust=args.robust, estimate=estimate)
+    except ProblemError as exc:
+        raise UsageError(str(exc)) from None
+    header, errors = None, 0
+    for n, line in enumerate(sys.stdin, 1):
+        line = line.strip()
+        if not line:
+            continue
+        try:
+            if line.startswith("{"):
+                try:
+                    row = json.loads(line)
+                except json.JSONDecodeError as exc:
+                    raise InputError("stdin", f"line {n}", f"malformed JSON: {exc.msg}") from None
+                frame = pd.DataFrame([{k: "" if v is None else str(v) for k, v in row.items()}], dtype=str)
+            elif header is None:
+                header = [c.strip() for c in line.split(",")]
+                continue
+            else:
+                cells = [c.strip() for c in line.split(",")]
+                if len(cells) != len(header):
+                    raise InputError("stdin", f"line {n}", f"{len(cells)} cells for {len(header)} columns")
+                frame = pd.DataFrame([cells], columns=header, dtype=str)
+            meas = measurements_from_frame(frame, robot.m, f"stdin line {n}", lines=False)
+            session.add(meas)
+        except (InputError, ProblemError) as exc:
+            errors += 1
+            print(f"error: {exc}", file=sys.stderr)
+            print(json.dumps({"error": str(exc)}), flush=True)
+            continue
+        print(json.dumps(session.to_json()), flush=True)
+    session.refine()
+    print(json.dumps({**session.to_json(covariance=True), "final": True}), flush=True)
+    return EXIT_BAD_INPUT if errors else 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from .kinematics import JACOBIANS
 
@@ -239,6 +295,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--notebook", action="store_true", help="also write the executed certification notebook beside the results")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_certify)
+
+    p = sub.add_parser("serve", help="the HTTP JSON service (incremental sessions, SQLite store)")
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=int, default=8750)
+    p.add_argument("--db", default="factorgraph-cal.sqlite")
+    p.set_defaults(func=_cmd_serve)
+
+    p = sub.add_parser("stream", help="incremental calibration of measurement rows read on stdin (CSV or JSON lines)")
+    p.add_argument("robot")
+    p.add_argument("--method", choices=("wls", "odr", "chi2"), default="odr")
+    p.add_argument("--self", action="store_true")
+    p.add_argument("--robust", default="welsch")
+    p.add_argument("--estimate", default="anchors,offsets")
+    p.set_defaults(func=_cmd_stream)
 
     p = sub.add_parser("report", help="report.html and report.md of a results folder")
     p.add_argument("results")

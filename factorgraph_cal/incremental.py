@@ -283,11 +283,16 @@ class IncrementalCalibration:
         return [self.ident.ids[k] for k in out]
 
     def refine(self) -> int:
-        """Audit the graph, then extra iSAM2 updates until the parameters settle (the last
-        relinearisations); returns the number of updates."""
+        """At the end of a stream: audit the graph, then settle."""
         if self.isam is None:
             return 0
         self.audit()
+        return self.settle()
+
+    def settle(self) -> int:
+        """Extra iSAM2 updates until the parameters settle (the last relinearisations); returns the count."""
+        if self.isam is None:
+            return 0
         before = np.concatenate([self.current_robot().anchors.ravel(), self.current_robot().offsets])
         for n in range(1, REFINE_ROUNDS + 1):
             self.isam.update()
@@ -308,6 +313,23 @@ class IncrementalCalibration:
         C[held, :] = 0.0
         C[:, held] = 0.0
         return C
+
+    def to_json(self, covariance: bool = False) -> dict:
+        """The estimate as JSON: configurations, identifiable, free, cables (as in results.json), outliers,
+        and with ``covariance`` the joint covariance {names, matrix}."""
+        from .results import cables_table
+
+        est = self.estimate()
+        doc = {"configurations": est.configurations, "identifiable": est.identifiable, "free": est.free,
+               "cables": cables_table(est.robot, est.names, est.sigmas) if est.identifiable else None,
+               "outliers": est.outliers}
+        if covariance:
+            doc["covariance"] = {"names": est.names, "matrix": self.covariance().tolist()} if est.identifiable else None
+        return doc
+
+    def history_json(self) -> dict:
+        """σ of every parameter after each identification configuration that joined the graph."""
+        return {"names": self.names, "history": [{"configurations": n, "sigma": s.tolist()} for n, s in self.history]}
 
     def estimate(self) -> Estimate:
         """The current state (parameters and σ once identifiable)."""

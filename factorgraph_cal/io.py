@@ -188,26 +188,26 @@ def save_robot(robot: Robot, path, extra: dict | None = None) -> Path:
 
 # ---------------------------------------------------------------- measurements CSV
 
-def _cell_error(path, row: int, column: str, reason: str) -> InputError:
-    return InputError(path, f"row {row} (line {row + 1}), column {column}", reason)
+def _cell_error(path, row: int, column: str, reason: str, lines: bool = True) -> InputError:
+    return InputError(path, f"row {row} (line {row + 1}), column {column}" if lines else f"row {row}, column {column}", reason)
 
 
-def _numeric_column(frame: pd.DataFrame, column: str, path, *, nonnegative=False, allow_empty=False) -> np.ndarray:
+def _numeric_column(frame: pd.DataFrame, column: str, path, *, nonnegative=False, allow_empty=False, lines=True) -> np.ndarray:
     out = np.full(len(frame), np.nan)
     for i, text in enumerate(frame[column]):
         text = text.strip()
         if text == "":
             if allow_empty:
                 continue
-            raise _cell_error(path, i + 1, column, "empty value")
+            raise _cell_error(path, i + 1, column, "empty value", lines)
         try:
             value = float(text)
         except ValueError:
-            raise _cell_error(path, i + 1, column, f"{text!r} is not a number") from None
+            raise _cell_error(path, i + 1, column, f"{text!r} is not a number", lines) from None
         if not math.isfinite(value):
-            raise _cell_error(path, i + 1, column, f"{text!r} is not finite")
+            raise _cell_error(path, i + 1, column, f"{text!r} is not finite", lines)
         if nonnegative and value < 0:
-            raise _cell_error(path, i + 1, column, f"negative value {value:g}")
+            raise _cell_error(path, i + 1, column, f"negative value {value:g}", lines)
         out[i] = value
     return out
 
@@ -227,8 +227,9 @@ def _cable_columns(frame, prefix, m, path, what):
     return [f"{prefix}{i}" for i in range(1, m + 1)]
 
 
-def measurements_from_frame(frame: pd.DataFrame, m: int, path="measurements.csv") -> Measurements:
-    """Validate a table of text cells (README format) against a robot with m cables."""
+def measurements_from_frame(frame: pd.DataFrame, m: int, path="measurements.csv", lines: bool = True) -> Measurements:
+    """Validate a table of text cells (README format) against a robot with m cables.
+    ``lines``: name the file line of a row too (a CSV file, whose header is line 1)."""
     frame = frame.rename(columns=lambda c: str(c).strip())
     if "config" not in frame.columns:
         raise InputError(path, "column config", "missing: every row needs a configuration id")
@@ -238,13 +239,13 @@ def measurements_from_frame(frame: pd.DataFrame, m: int, path="measurements.csv"
     for i, text in enumerate(frame["config"], 1):
         text = text.strip()
         if not text:
-            raise _cell_error(path, i, "config", "empty configuration id")
+            raise _cell_error(path, i, "config", "empty configuration id", lines)
         if text in first_row:
-            raise _cell_error(path, i, "config", f"duplicate configuration id {text!r} (first at row {first_row[text]})")
+            raise _cell_error(path, i, "config", f"duplicate configuration id {text!r} (first at row {first_row[text]})", lines)
         first_row[text] = i
         ids.append(text)
 
-    rho = np.column_stack([_numeric_column(frame, c, path, nonnegative=True) for c in _cable_columns(frame, "rho_", m, path, "cable length")])
+    rho = np.column_stack([_numeric_column(frame, c, path, nonnegative=True, lines=lines) for c in _cable_columns(frame, "rho_", m, path, "cable length")])
 
     n = len(frame)
     positions, rotations = np.full((n, 3), np.nan), np.full((n, 3, 3), np.nan)
@@ -253,31 +254,31 @@ def measurements_from_frame(frame: pd.DataFrame, m: int, path="measurements.csv"
         for c in POSE_COLUMNS:
             if c not in frame.columns:
                 raise InputError(path, f"column {c}", f"missing: a tracker pose needs all of {','.join(POSE_COLUMNS)}")
-        pose = np.column_stack([_numeric_column(frame, c, path, allow_empty=True) for c in POSE_COLUMNS])
+        pose = np.column_stack([_numeric_column(frame, c, path, allow_empty=True, lines=lines) for c in POSE_COLUMNS])
         for i in range(n):
             empty = np.isnan(pose[i])
             if empty.all():
                 continue
             if empty.any():
                 col = POSE_COLUMNS[int(np.flatnonzero(empty)[0])]
-                raise _cell_error(path, i + 1, col, "incomplete tracker pose: give all 7 values or none")
+                raise _cell_error(path, i + 1, col, "incomplete tracker pose: give all 7 values or none", lines)
             q = pose[i, 3:]
             norm = np.linalg.norm(q)
             if abs(norm - 1) > QUATERNION_TOLERANCE:
-                raise _cell_error(path, i + 1, "qw", f"quaternion norm {norm:.6f} is not 1 (tolerance {QUATERNION_TOLERANCE:g})")
+                raise _cell_error(path, i + 1, "qw", f"quaternion norm {norm:.6f} is not 1 (tolerance {QUATERNION_TOLERANCE:g})", lines)
             positions[i] = pose[i, :3]
             rotations[i] = Rotation.from_quat(q / norm, scalar_first=True).as_matrix()
 
     tensions = None
     if _indexed_columns(frame, "tau_"):
-        tensions = np.column_stack([_numeric_column(frame, c, path, nonnegative=True) for c in _cable_columns(frame, "tau_", m, path, "tension")])
+        tensions = np.column_stack([_numeric_column(frame, c, path, nonnegative=True, lines=lines) for c in _cable_columns(frame, "tau_", m, path, "tension")])
 
     sets = np.full(n, IDENTIFICATION, dtype=object)
     if "set" in frame.columns:
         for i, text in enumerate(frame["set"], 1):
             text = text.strip()
             if text and text not in SETS:
-                raise _cell_error(path, i, "set", f"{text!r} is not one of {', '.join(SETS)}")
+                raise _cell_error(path, i, "set", f"{text!r} is not one of {', '.join(SETS)}", lines)
             sets[i - 1] = text or IDENTIFICATION
     return Measurements(tuple(ids), rho, positions, rotations, tensions, sets.astype(str))
 

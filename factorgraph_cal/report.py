@@ -160,6 +160,27 @@ def figure_displacements(doc) -> Figure | None:
     return Figure("displacements", "Positioning and orienting errors of every validation pair, nominal against identified", _png(fig))
 
 
+def figure_sigma_history(history: dict) -> Figure:
+    """σ of every parameter against the number of configurations in the graph (an incremental session)."""
+    names = history["names"]
+    n = [h["configurations"] for h in history["history"]]
+    sig = np.array([h["sigma"] for h in history["history"]]) * MM
+    fig, ax = plt.subplots(figsize=(10, 4.5))
+    for j, name in enumerate(names):
+        if not sig[:, j].any():
+            continue
+        kind = name[0] if not name.startswith("dl") else "dl"
+        ax.semilogy(n, sig[:, j], color={"a": "tab:blue", "dl": "tab:orange", "b": "tab:green"}[kind], lw=0.8, alpha=0.7)
+    for kind, color, label in (("a", "tab:blue", "anchor coordinates"), ("dl", "tab:orange", "offsets"), ("b", "tab:green", "attachment coordinates")):
+        if any((nm.startswith("dl") if kind == "dl" else nm[0] == kind and not nm.startswith("dl")) for nm in names):
+            ax.plot([], [], color=color, label=label)
+    ax.set_xlabel("identification configurations in the graph")
+    ax.set_ylabel("σ (mm)")
+    ax.set_title("Certainty of every parameter as configurations arrive", fontsize=10)
+    ax.legend(fontsize=8)
+    return Figure("sigma_history", "σ of every parameter against the number of configurations", _png(fig))
+
+
 # ---------------------------------------------------------------- tables
 
 def _table(header: list[str], rows: list[list[str]]) -> tuple[str, str]:

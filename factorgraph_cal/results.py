@@ -26,18 +26,18 @@ def _pct(initial, final) -> dict | None:
             "final_mean": float(final.mean()), "final_max": float(final.max())}
 
 
-def cables_table(result: Result) -> list[dict]:
-    """Per cable: identified anchor, offset, attachment and their σ (0 where not estimated or held)."""
-    sig = dict(zip(result.names, result.sigmas))
+def cables_table(robot, names: list[str], sigmas) -> list[dict]:
+    """Per cable: anchor, offset, attachment and their σ (0 where not estimated or held)."""
+    sig = dict(zip(names, sigmas))
     out = []
-    for i in range(result.robot.m):
+    for i in range(robot.m):
         n = i + 1
         out.append({
-            "anchor": result.robot.anchors[i].tolist(),
+            "anchor": robot.anchors[i].tolist(),
             "anchor_sigma": [float(sig.get(f"a{n}.{c}", 0.0)) for c in "xyz"],
-            "offset": float(result.robot.offsets[i]),
+            "offset": float(robot.offsets[i]),
             "offset_sigma": float(sig.get(f"dl{n}", 0.0)),
-            "attachment": result.robot.attachments[i].tolist(),
+            "attachment": robot.attachments[i].tolist(),
             "attachment_sigma": [float(sig.get(f"b{n}.{c}", 0.0)) for c in "xyz"],
         })
     return out
@@ -57,7 +57,7 @@ def to_json(result: Result) -> dict:
         "stages": [s.__dict__ for s in result.stages],
         "gauge": result.gauge,
         "gauge_note": result.gauge_note,
-        "cables": cables_table(result),
+        "cables": cables_table(result.robot, result.names, result.sigmas),
         "covariance": {"names": result.names, "matrix": result.covariance.tolist()},
         "condition_number": idf.condition_number,
         "rank": idf.rank,
@@ -164,7 +164,7 @@ def summary(result: Result) -> str:
         lines.append(f"  {'orienting error mean (max)':34s}{di.orienting.mean():8.2f} %  {df.orienting.mean():8.2f} %   (max {di.orienting.max():.2f} → {df.orienting.max():.2f})")
     lines.append("")
     lines.append(f"  {'cable':6s}{'anchor (m)':>30s}{'σ (mm)':>22s}{'offset (m)':>12s}{'σ (mm)':>9s}")
-    for i, c in enumerate(cables_table(result)):
+    for i, c in enumerate(cables_table(result.robot, result.names, result.sigmas)):
         a, s = c["anchor"], c["anchor_sigma"]
         lines.append(f"  {i + 1:<6d}{a[0]:10.4f}{a[1]:10.4f}{a[2]:10.4f}   {s[0] * mm:6.2f}{s[1] * mm:6.2f}{s[2] * mm:6.2f}"
                      f"{c['offset']:12.4f}{c['offset_sigma'] * mm:9.2f}")

@@ -1,0 +1,44 @@
+"""factorgraph-cal stream: rows on stdin, an estimate per row on stdout."""
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pandas as pd
+
+from conftest import ROOT
+from factorgraph_cal.io import load_measurements, load_robot
+from factorgraph_cal.solve import calibrate
+
+DATA = ROOT / "data" / "reelax8"
+
+
+def stream(text, *args):
+    return subprocess.run([sys.executable, "-m", "factorgraph_cal.cli", "stream", str(DATA / "robot.toml"), *args],
+                          input=text, capture_output=True, text=True)
+
+
+def test_csv_stream_ends_at_the_batch_estimate():
+    run = stream((DATA / "measurements.csv").read_text())
+    assert run.returncode == 0, run.stderr
+    lines = [json.loads(x) for x in run.stdout.splitlines()]
+    assert len(lines) == 45 and lines[0]["identifiable"] is False and lines[0]["free"]
+    final = lines[-1]
+    assert final["final"] and final["configurations"] == 44
+    robot = load_robot(DATA / "robot.toml")
+    batch = calibrate(robot, load_measurements(DATA / "measurements.csv", robot.m))
+    anchors = np.array([c["anchor"] for c in final["cables"]])
+    assert np.abs(anchors - batch.robot.anchors).max() < 1e-6
+    assert sorted(final["outliers"]) == sorted(o.config for o in batch.outliers)
+
+
+def test_json_lines_and_a_bad_row():
+    rows = pd.read_csv(DATA / "measurements.csv", dtype=str, keep_default_na=False).to_dict(orient="records")[:12]
+    rows[5]["rho_2"] = "abc"
+    text = "\n".join(json.dumps(r) for r in rows) + "\n{broken\n"
+    run = stream(text, "--method", "chi2")
+    assert run.returncode == 2
+    out = [json.loads(x) for x in run.stdout.splitlines()]
+    errors = [o["error"] for o in out if "error" in o]
+    assert errors == ["stdin line 6: row 1, column rho_2: 'abc' is not a number", "stdin: line 13: malformed JSON: Expecting property name enclosed in double quotes"]
+    assert out[-1]["configurations"] == 11 and "Traceback" not in run.stderr
