@@ -28,8 +28,9 @@ from .solve import (
     ProblemError, _gauges, _initial_poses, _screen, _solve_without, check_options, degrees_of_freedom,
 )
 
-RELINEARIZE_THRESHOLD = 1e-7
-REFINE_TOLERANCE = 1e-10  # m: refine() updates until no parameter moves more than this
+RELINEARIZE_THRESHOLD = 1e-3  # streaming: fast updates; polish() relinearises everything when asked
+REFINE_TOLERANCE = 1e-10  # m: settle() updates until no parameter moves more than this
+POLISH_THRESHOLD = 0.0  # polish(): relinearise every variable at every update
 REFINE_ROUNDS = 20
 
 
@@ -80,6 +81,7 @@ class IncrementalCalibration:
         self.isam: gtsam.ISAM2 | None = None
         self._factors: dict[int, list[int]] = {}  # identification index → iSAM2 factor indices
         self._outliers: list[int] = []
+        self._parameter_factors: list[int] = []
         self.history: list[tuple[int, np.ndarray]] = []
         self._free: list[str] = list(self._template.parameter_names())
 
@@ -148,10 +150,7 @@ class IncrementalCalibration:
             return
         out_ids = {o.config for o in outliers}
         self._free = []
-        params = gtsam.ISAM2Params()
-        params.setRelinearizeThreshold(RELINEARIZE_THRESHOLD)
-        params.relinearizeSkip = 1
-        self.isam = gtsam.ISAM2(params)
+        self.isam = self._new_isam(RELINEARIZE_THRESHOLD)
         graph, theta = gtsam.NonlinearFactorGraph(), gtsam.Values()
         for key in problem.parameter_keys():
             theta.insert(key, values.atPoint3(key) if gtsam.Symbol(key).chr() != ord("l") else values.atDouble(key))
@@ -169,9 +168,40 @@ class IncrementalCalibration:
             pending.append(k)
             self._append_configuration(graph, theta, k, start)
         result = self.isam.update(graph, theta)
-        indices = list(result.getNewFactorsIndices())[len(priors) + len(gauges):]
-        self._assign_indices(pending, indices)
+        indices = list(result.getNewFactorsIndices())
+        self._parameter_factors = indices[: len(priors) + len(gauges)]
+        self._assign_indices(pending, indices[len(priors) + len(gauges):])
         self._record()
+
+    @staticmethod
+    def _new_isam(threshold: float) -> gtsam.ISAM2:
+        params = gtsam.ISAM2Params()
+        params.setRelinearizeThreshold(threshold)
+        params.relinearizeSkip = 1
+        return gtsam.ISAM2(params)
+
+    def polish(self) -> int:
+        """The exact estimate of the current graph: an iSAM2 over the same factors that relinearises
+        every variable, updated until the parameters settle; then a streaming iSAM2 starts from it.
+        Returns the updates it took."""
+        if self.isam is None:
+            return 0
+        graph, estimate = self.isam.getFactorsUnsafe(), self.isam.calculateEstimate()
+        order = [("p", j) for j in self._parameter_factors] + [(k, j) for k, ids in sorted(self._factors.items()) for j in ids]
+        factors = gtsam.NonlinearFactorGraph()
+        for _, j in order:
+            factors.add(graph.at(j))
+        self.isam = self._new_isam(POLISH_THRESHOLD)
+        self.isam.update(factors, estimate)
+        rounds = self.settle()
+        polished = self.isam.calculateEstimate()
+        self.isam = self._new_isam(RELINEARIZE_THRESHOLD)
+        new = list(self.isam.update(factors, polished).getNewFactorsIndices())
+        self._parameter_factors = new[: len(self._parameter_factors)]
+        self._factors = {}
+        for (k, _), j in zip(order[len(self._parameter_factors):], new[len(self._parameter_factors):]):
+            self._factors.setdefault(k, []).append(j)
+        return rounds
 
     def _append_configuration(self, graph, theta, k, start=None):
         problem = self._problem(self.ident)
@@ -283,11 +313,11 @@ class IncrementalCalibration:
         return [self.ident.ids[k] for k in out]
 
     def refine(self) -> int:
-        """At the end of a stream: audit the graph, then settle."""
+        """The best estimate of the data so far (end of a stream, or when asked): audit, then polish."""
         if self.isam is None:
             return 0
         self.audit()
-        return self.settle()
+        return self.polish()
 
     def settle(self) -> int:
         """Extra iSAM2 updates until the parameters settle (the last relinearisations); returns the count."""

@@ -207,7 +207,7 @@ def create_app(db_path, max_body: int = MAX_BODY) -> FastAPI:
     def estimate(sid: str):
         s = session(sid)
         with lock:
-            s.engine.settle()
+            s.engine.refine()
             return s.engine.to_json(covariance=True)
 
     @app.get("/sessions/{sid}/history", summary="σ of every parameter after each configuration")

@@ -1,0 +1,90 @@
+"""Incremental calibration: iSAM2 update latency, and a stream against batch after every configuration.
+
+    python benchmarks/bench_incremental.py [--sizes 100 1000 5000] [--compare 500]
+
+Latency: the wall time of `IncrementalCalibration.add` for one configuration (innovation test,
+iSAM2 update, marginal σ of every parameter), median and p95 over the 50 updates that end at each
+size. Stream against batch: the whole stream of N configurations against re-running batch
+`calibrate` after every configuration on the same data; batch is timed at every 10th size and the
+sum over all sizes is interpolated (trapezoid), as stated in the table.
+"""
+from __future__ import annotations
+
+import argparse
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from factorgraph_cal.incremental import IncrementalCalibration
+from factorgraph_cal.io import load_robot
+from factorgraph_cal.simulate import simulate
+from factorgraph_cal.solve import calibrate
+
+from results import write_section
+
+ROBOT = Path(__file__).resolve().parents[1] / "data" / "reelax8.toml"
+WINDOW = 50
+
+
+def dataset(n, seed=3):
+    robot = replace(load_robot(ROBOT), platform_mass=None)
+    data = simulate(robot, configs=n, validation=0, outliers=0, seed=seed)
+    return data.nominal_robot, data.measurements
+
+
+def stream_times(robot, meas):
+    session = IncrementalCalibration(robot, method="odr")
+    times = []
+    for k in range(len(meas)):
+        t0 = time.perf_counter()
+        session.add(meas.subset([k]))
+        times.append(time.perf_counter() - t0)
+    return np.array(times), session
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--sizes", type=int, nargs="+", default=[100, 1000, 5000])
+    ap.add_argument("--compare", type=int, default=500)
+    args = ap.parse_args()
+    robot, meas = dataset(max(args.sizes))
+    times, session = stream_times(robot, meas)
+    rows = []
+    for n in args.sizes:
+        w = times[n - WINDOW : n] * 1e3
+        rows.append(f"| {n} | {np.median(w):.1f} ms | {np.percentile(w, 95):.1f} ms |")
+        print(rows[-1], flush=True)
+    robot_c, meas_c = dataset(args.compare, seed=4)
+    t0 = time.perf_counter()
+    stream_c, _ = stream_times(robot_c, meas_c)
+    stream_total = time.perf_counter() - t0
+    sizes = list(range(10, args.compare + 1, 10))
+    batch = []
+    for n in sizes:
+        t0 = time.perf_counter()
+        calibrate(robot_c, meas_c.subset(np.arange(n)), method="odr")
+        batch.append(time.perf_counter() - t0)
+    every = np.arange(1, args.compare + 1)
+    batch_total = float(np.interp(every, sizes, batch, left=batch[0]).sum())
+    body = f"""
+ODR sessions on simulated ReelAx8 data (no outliers), one configuration per update, default robust
+screening; streaming iSAM2 with relinearisation threshold 1e-3 and skip 1 (the exact estimate, equal
+to batch to 1e-6 m, comes from `refine()` at the end of a stream or on GET /estimate).
+
+| configurations | update latency, median | p95 |
+|---|---|---|
+{chr(10).join(rows)}
+
+Stream of {args.compare} configurations: {stream_total:.2f} s. Batch `calibrate` after every configuration on
+the same data: {batch_total:.1f} s (timed at every 10th size, {len(sizes)} solves, summed over all {args.compare}
+sizes by linear interpolation). Ratio: {batch_total / stream_total:.0f}× (target: at least 20×; p95 at 1000
+configurations under 50 ms).
+"""
+    write_section("Incremental: iSAM2 update latency and stream against batch", body)
+    print(body)
+
+
+if __name__ == "__main__":
+    main()
