@@ -28,8 +28,7 @@ test: install
 	$(BIN)/python -m pytest
 
 bench: install
-	$(BIN)/python benchmarks/bench_fk.py
-	$(BIN)/python benchmarks/bench_calibrate.py
+	cd benchmarks && ../$(BIN)/python bench_fk.py && ../$(BIN)/python bench_calibrate.py && ../$(BIN)/python bench_incremental.py
 
 # regenerate the bundled dataset (seeded: the same files every time)
 data: install
