@@ -6,7 +6,10 @@ from .robot import (
     NotWrenchFeasible, Robot, Tensions, Uncertainty, cable_lengths, jacobian_classical, jacobian_pose3,
     jacobian_rotation_vector, tension_distribution, wrench_matrix,
 )
+from .cables import CableProperties, check_cables, elastic_catenary
+from .certify import Certificate, certify
 from .identifiability import Identifiability, NotIdentifiable
+from .incremental import IncrementalCalibration
 from .results import summary, to_json, write_results
 from .simulate import Dataset, simulate
 from .solve import ProblemError, Result, calibrate
@@ -17,4 +20,5 @@ __all__ = [
     "jacobian_rotation_vector", "load_measurements", "load_robot", "save_measurements", "save_robot",
     "simulate", "tension_distribution", "wrench_matrix",
     "Identifiability", "NotIdentifiable", "ProblemError", "Result", "calibrate", "summary", "to_json", "write_results",
+    "CableProperties", "Certificate", "IncrementalCalibration", "certify", "check_cables", "elastic_catenary",
 ]

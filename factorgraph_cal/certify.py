@@ -14,12 +14,15 @@ from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
+from scipy.spatial.transform import Rotation
 from scipy.stats import chi2
 
 from .gauge import Gauge, align_to_gauge
 from .io import atomic_write, load_measurements, load_robot
-from .measurements import IDENTIFICATION
+from .measurements import IDENTIFICATION, Measurements
 from .results import MEASUREMENTS, NOMINAL
+from .robot import unwound_lengths
 from .simulate import perturb, tracker_readings
 from .solve import calibrate
 
@@ -102,9 +105,6 @@ def _groups(names: list[str]) -> dict[str, list[int]]:
 
 def _trial(setup: _Setup, seed: int) -> dict[str, tuple[float, int]]:
     """One trial: measurements simulated from the truth, recalibrated; NEES per parameter group."""
-    from .measurements import Measurements
-    from .robot import unwound_lengths
-
     rng = np.random.default_rng(seed)
     truth, u = setup.truth, setup.truth.uncertainty
     n = len(setup.ids)
@@ -135,13 +135,9 @@ def _setup(directory: Path, doc: dict) -> _Setup:
     truth = load_robot(directory / "robot.toml")
     nominal = load_robot(directory / NOMINAL)
     meas = load_measurements(directory / MEASUREMENTS, truth.m)
-    import pandas as pd
-
     poses = pd.read_csv(directory / "poses.csv", dtype={"config": str}).set_index("config")
     ids = doc["residual_details"]["identification"]["ids"]
     ident = meas.subset(np.isin(meas.ids, ids))
-    from scipy.spatial.transform import Rotation
-
     P = poses.loc[list(ident.ids), ["x", "y", "z"]].to_numpy()
     R = Rotation.from_quat(poses.loc[list(ident.ids), ["qw", "qx", "qy", "qz"]].to_numpy(), scalar_first=True).as_matrix()
     truth = replace(truth, uncertainty=nominal.uncertainty)

@@ -185,6 +185,7 @@ def _cmd_serve(args) -> int:
 
 
 def _cmd_stream(args) -> int:
+    import csv
     import json
 
     import pandas as pd
@@ -212,10 +213,10 @@ def _cmd_stream(args) -> int:
                     raise InputError("stdin", f"line {n}", f"malformed JSON: {exc.msg}") from None
                 frame = pd.DataFrame([{k: "" if v is None else str(v) for k, v in row.items()}], dtype=str)
             elif header is None:
-                header = [c.strip() for c in line.split(",")]
+                header = [c.strip() for c in next(csv.reader([line]))]
                 continue
             else:
-                cells = [c.strip() for c in line.split(",")]
+                cells = [c.strip() for c in next(csv.reader([line]))]
                 if len(cells) != len(header):
                     raise InputError("stdin", f"line {n}", f"{len(cells)} cells for {len(header)} columns")
                 frame = pd.DataFrame([cells], columns=header, dtype=str)

@@ -17,7 +17,7 @@ import gtsam
 import numpy as np
 
 from .graph import (
-    Problem, configuration_factors, initial_values, kernel_threshold, parameter_factors, pose_key, poses_from_values,
+    Problem, build_graph, configuration_factors, initial_values, kernel_threshold, parameter_factors, pose_key, poses_from_values,
     robot_from_values,
 )
 from .identifiability import analyse
@@ -137,8 +137,6 @@ class IncrementalCalibration:
         warnings: list = []
         P0, R0 = _initial_poses(self.robot, self.ident, self.self_calibration, warnings)
         values0 = initial_values(problem, (P0, R0))
-        from .graph import build_graph
-
         graph0 = build_graph(problem, values0)
         redundancy = degrees_of_freedom(replace(problem, method="odr" if problem.method == "chi2" else problem.method))
         if not self._identifiable(problem, graph0) or redundancy < len(self.names):
@@ -159,18 +157,20 @@ class IncrementalCalibration:
             graph.add(f)
         kept_poses = None if problem.poses_fixed else poses_from_values(values, len(solved.measurements))
         kept = {c: j for j, c in enumerate(solved.measurements.ids)}
-        pending = []
+        pending = []  # (configuration, its number of factors), in the order added
         for k, c in enumerate(self.ident.ids):
             if c in out_ids:
                 self._outliers.append(k)
                 continue
             start = None if kept_poses is None else (kept_poses[0][kept[c]], kept_poses[1][kept[c]])
-            pending.append(k)
-            self._append_configuration(graph, theta, k, start)
+            pending.append((k, self._append_configuration(graph, theta, k, start)))
         result = self.isam.update(graph, theta)
         indices = list(result.getNewFactorsIndices())
         self._parameter_factors = indices[: len(priors) + len(gauges)]
-        self._assign_indices(pending, indices[len(priors) + len(gauges):])
+        at = len(self._parameter_factors)
+        for k, n in pending:
+            self._factors[k] = indices[at : at + n]
+            at += n
         self._record()
 
     @staticmethod
@@ -203,24 +203,16 @@ class IncrementalCalibration:
             self._factors.setdefault(k, []).append(j)
         return rounds
 
-    def _append_configuration(self, graph, theta, k, start=None):
+    def _append_configuration(self, graph, theta, k, start=None) -> int:
+        """Add configuration k's factors (and its pose) to ``graph`` and ``theta``; returns the factor count."""
         problem = self._problem(self.ident)
-        for factor, _ in configuration_factors(problem, k, k):
+        factors = configuration_factors(problem, k, k)
+        for factor, _ in factors:
             graph.add(factor)
         if not problem.poses_fixed:
             P, R = start if start is not None else self._initial_pose(k)
             theta.insert(pose_key(k), gtsam.Pose3(gtsam.Rot3(R), P))
-
-    def _factor_count(self, k) -> int:
-        problem = self._problem(self.ident)
-        return len(configuration_factors(problem, k, k))
-
-    def _assign_indices(self, ks, indices):
-        at = 0
-        for k in ks:
-            n = self._factor_count(k)
-            self._factors[k] = indices[at : at + n]
-            at += n
+        return len(factors)
 
     def _initial_pose(self, k):
         if not self.self_calibration and self.ident.has_tracker[k]:

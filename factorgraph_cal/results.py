@@ -46,7 +46,6 @@ def cables_table(robot, names: list[str], sigmas) -> list[dict]:
 def to_json(result: Result) -> dict:
     """The results.json document (README)."""
     idf = result.identifiability
-    val = result
     return {
         "method": result.method,
         "self_calibration": result.self_calibration,
@@ -72,9 +71,9 @@ def to_json(result: Result) -> dict:
                 "initial_mean": float(result.initial_residuals.mean()), "initial_std": float(result.initial_residuals.std()),
                 "final_mean": float(result.final_residuals.mean()), "final_std": float(result.final_residuals.std()),
             },
-            "validation": None if val.validation_initial is None else {
+            "validation": None if result.validation_initial is None else {
                 "configurations": len(result.validation_ids),
-                "initial_mean": float(val.validation_initial.mean()), "final_mean": float(val.validation_final.mean()),
+                "initial_mean": float(result.validation_initial.mean()), "final_mean": float(result.validation_final.mean()),
             },
         },
         "validation": None if result.displacement_final is None else {

@@ -3,9 +3,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from conftest import REELAX8, ring_robot, run_cli
+from conftest import REELAX8, run_cli
 from factorgraph_cal.io import (
-    InputError, load_measurements, load_robot, robot_from_toml, save_robot, save_measurements,
+    InputError, load_measurements, load_robot, save_robot, save_measurements,
 )
 from factorgraph_cal.simulate import simulate
 

@@ -1,6 +1,5 @@
 """The service as a real server process on localhost, with a real HTTP client."""
 import json
-import os
 import signal
 import socket
 import subprocess
