@@ -19,7 +19,7 @@ def machine() -> str:
 
 def write_section(name: str, body: str) -> None:
     """Replace the section headed ``## name`` (or append it), stamped with the command that made it."""
-    command = "python " + " ".join(shlex.quote(a) for a in sys.argv)
+    command = " ".join(["python", f"benchmarks/{Path(sys.argv[0]).name}"] + [shlex.quote(a) for a in sys.argv[1:]])
     stamp = f"Made by `{command}` on {time.strftime('%Y-%m-%d')} ({machine()}).\n\n"
     section = f"## {name}\n{stamp}{body.strip()}\n"
     text = RESULTS.read_text() if RESULTS.exists() else "# Benchmark results\n\nMedians over repeats; the machine is shared, so compare ratios.\n"
