@@ -284,9 +284,9 @@ def write_report(directory, extra_figures: list[Figure] | None = None) -> tuple[
     def add(heading, md, h):
         sections.append((heading, md, h))
 
-    md, h = _table(["", ""], summary_rows(doc))
+    md, h = _table(["item", "value"], summary_rows(doc))
     add("Summary", md, h)
-    md, h = _table(["check", "verdict", "figure"], verdicts(doc))
+    md, h = _table(["check", "verdict", "evidence"], verdicts(doc))
     add("Verdicts", md, h)
     res = doc["residuals"]
     rows = [["identification, mean (std)", f"{res['identification']['initial_mean'] * MM:.3f} ({res['identification']['initial_std'] * MM:.3f}) mm",
