@@ -238,6 +238,39 @@ def build_graph(problem: Problem, initial: gtsam.Values, kernel: str | None = No
     return g
 
 
+def innovation_ratio(problem: Problem, k: int, parameters: gtsam.Values, covariance: np.ndarray, pose=None) -> float:
+    """χ² innovation test of configuration k of ``problem`` against parameter estimates and their
+    joint covariance (GTSAM's variables, in parameter_keys order): the ratio of ‖r‖_S to its
+    threshold (≤ 1: consistent). Its pose, started at ``pose`` = (P, R), is eliminated; in whitened
+    units S = I + J_θ Σ_θ J_θᵀ."""
+    keys = problem.parameter_keys()
+    values = gtsam.Values()
+    for key in keys:
+        values.insert(key, parameters.atDouble(key) if gtsam.Symbol(key).chr() == ord("l") else parameters.atPoint3(key))
+    ordering = gtsam.Ordering()
+    npose = 0 if problem.poses_fixed else 6
+    if npose:
+        values.insert(pose_key(k), gtsam.Pose3(gtsam.Rot3(pose[1]), pose[0]))
+        ordering.push_back(pose_key(k))
+    for key in keys:
+        ordering.push_back(key)
+    graph = gtsam.NonlinearFactorGraph()
+    for factor, _ in configuration_factors(problem, k, k):
+        graph.add(factor)
+    A, b = graph.linearize(values).jacobian(ordering)
+    At, Ax = A[:, npose:], A[:, :npose]
+    W = np.linalg.inv(np.eye(len(b)) + At @ covariance @ At.T)
+    if npose:
+        WAx = W @ Ax
+        W = W - WAx @ np.linalg.solve(Ax.T @ WAx, WAx.T)
+    return float(np.sqrt(max(float(b @ W @ b), 0.0)) / kernel_threshold(len(b) - npose))
+
+
+def joint_parameter_covariance(joint, keys) -> np.ndarray:
+    """The dense joint covariance of ``keys`` from a gtsam JointMarginal (GTSAM's variables, signs as stored)."""
+    return np.block([[np.atleast_2d(joint.at(a, b)) for b in keys] for a in keys])
+
+
 def robot_from_values(problem: Problem, values: gtsam.Values) -> Robot:
     """The nominal robot with the estimated parameters of ``values``."""
     m = problem.robot.m

@@ -17,8 +17,8 @@ import gtsam
 import numpy as np
 
 from .graph import (
-    Problem, build_graph, configuration_factors, initial_values, kernel_threshold, parameter_factors, pose_key, poses_from_values,
-    robot_from_values,
+    Problem, build_graph, configuration_factors, initial_values, innovation_ratio, joint_parameter_covariance,
+    kernel_threshold, parameter_factors, pose_key, poses_from_values, robot_from_values,
 )
 from .identifiability import analyse
 from .kinematics import forward_kinematics
@@ -221,36 +221,12 @@ class IncrementalCalibration:
         return fk.positions[0], fk.rotations[0]
 
     def innovation_ratio(self, k: int) -> float:
-        """χ² innovation test of identification configuration k against the current estimate, as a
-        ratio to its threshold (≤ 1: consistent). Its pose is eliminated; the residual covariance
-        carries the parameters' uncertainty: S = I + J_θ Σ_θ J_θᵀ in whitened units."""
+        """The batch innovation test of identification configuration k against the current estimate."""
         problem = self._problem(self.ident)
-        estimate = self.isam.calculateEstimate()
         keys = problem.parameter_keys()
-        values = gtsam.Values()
-        for key in keys:
-            values.insert(key, estimate.atDouble(key) if gtsam.Symbol(key).chr() == ord("l") else estimate.atPoint3(key))
-        ordering = gtsam.Ordering()
-        npose = 0 if problem.poses_fixed else 6
-        if npose:
-            P, R = self._initial_pose(k)
-            values.insert(pose_key(k), gtsam.Pose3(gtsam.Rot3(R), P))
-            ordering.push_back(pose_key(k))
-        for key in keys:
-            ordering.push_back(key)
-        graph = gtsam.NonlinearFactorGraph()
-        for factor, _ in configuration_factors(problem, k, k):
-            graph.add(factor)
-        A, b = graph.linearize(values).jacobian(ordering)
-        joint = self.isam.jointMarginalCovariance(gtsam.KeyVector(keys))
-        sigma = np.block([[np.atleast_2d(joint.at(p, q)) for q in keys] for p in keys])
-        At, Ax = A[:, npose:], A[:, :npose]
-        W = np.linalg.inv(np.eye(len(b)) + At @ sigma @ At.T)
-        if npose:
-            WAx = W @ Ax
-            W = W - WAx @ np.linalg.solve(Ax.T @ WAx, WAx.T)
-        d2 = float(b @ W @ b)
-        return np.sqrt(max(d2, 0.0)) / kernel_threshold(len(b) - npose)
+        covariance = joint_parameter_covariance(self.isam.jointMarginalCovariance(gtsam.KeyVector(keys)), keys)
+        pose = None if problem.poses_fixed else self._initial_pose(k)
+        return innovation_ratio(problem, k, self.isam.calculateEstimate(), covariance, pose)
 
     def _add_if_consistent(self, k):
         ratio = self.innovation_ratio(k)
@@ -327,8 +303,7 @@ class IncrementalCalibration:
     def covariance(self) -> np.ndarray:
         """Joint covariance of the parameters (user signs, held components zero)."""
         keys = self._template.parameter_keys()
-        joint = self.isam.jointMarginalCovariance(gtsam.KeyVector(keys))
-        C = np.block([[np.atleast_2d(joint.at(a, b)) for b in keys] for a in keys])
+        C = joint_parameter_covariance(self.isam.jointMarginalCovariance(gtsam.KeyVector(keys)), keys)
         s = self._template.parameter_signs()
         C = C * np.outer(s, s)
         held = [self.names.index(n) for n in self._template.held_names()]

@@ -10,7 +10,8 @@ import numpy as np
 from .gauge import PAPER_CHOICE, choose_gauge
 from .graph import (
     KERNELS, METHODS, CalibrationGraph, Problem, anchor_key, attachment_key, build_graph, initial_values,
-    kernel_threshold, offset_key, pose_key, poses_from_values, robot_from_values, wls_covariance,
+    innovation_ratio, joint_parameter_covariance, kernel_threshold, offset_key, pose_key, poses_from_values,
+    robot_from_values,
 )
 from .identifiability import Identifiability, NotIdentifiable, analyse, weakest_as_unobserved
 from .kinematics import forward_kinematics
@@ -238,27 +239,28 @@ def _screen(problem: Problem, values, robust: str, scheme: str, max_iterations: 
     return values, _flag_outliers(screen, build_graph(screen, values), values)
 
 
-def configuration_consistency(robot: Robot, meas: Measurements, self_calibration: bool) -> np.ndarray:
-    """Per configuration: ‖whitened residual‖ over the threshold of its degrees of freedom (≤ 1: consistent).
-
-    With a tracker pose, the Mahalanobis norm of its m residuals under Σ_F (χ²(m)); without one
-    (self-calibration), the norm of its FK_LS residuals over σ_ρ (χ²(m − 6)).
-    """
-    m = robot.m
-    ratio = np.empty(len(meas))
-    use_tracker = meas.has_tracker & (not self_calibration)
-    if use_tracker.any():
-        idx = np.flatnonzero(use_tracker)
-        r = calibration_residuals(robot, meas.tracker_positions[idx], meas.tracker_rotations[idx], meas.rho[idx])
-        for j, k in enumerate(idx):
-            d2 = r[j] @ np.linalg.solve(wls_covariance(robot, meas.tracker_positions[k], meas.tracker_rotations[k]), r[j])
-            ratio[k] = np.sqrt(d2) / kernel_threshold(m)
-    if (~use_tracker).any():
-        idx = np.flatnonzero(~use_tracker)
-        fk = forward_kinematics(robot, meas.rho[idx])
-        r = calibration_residuals(robot, fk.positions, fk.rotations, meas.rho[idx]) / robot.uncertainty.cable_length
-        ratio[idx] = np.linalg.norm(r, axis=1) / kernel_threshold(m - 6)
-    return ratio
+def _consistent_suspects(problem: Problem, solved: Problem, values: gtsam.Values, cg: CalibrationGraph, suspects) -> set:
+    """The flagged configurations that pass the innovation test against the solution without them."""
+    keys = solved.parameter_keys()
+    try:
+        covariance = joint_parameter_covariance(gtsam.Marginals(cg.graph, values).jointMarginalCovariance(gtsam.KeyVector(keys)), keys)
+    except RuntimeError:  # the solution without them is not determined: keep them out, identifiability will say why
+        return set()
+    robot = robot_from_values(solved, values)
+    ident = problem.measurements
+    back = set()
+    for c in suspects:
+        k = ident.ids.index(c)
+        pose = None
+        if not problem.poses_fixed:
+            if not problem.self_calibration and ident.has_tracker[k]:
+                pose = (ident.tracker_positions[k], ident.tracker_rotations[k])
+            else:
+                fk = forward_kinematics(robot, ident.rho[k : k + 1])
+                pose = (fk.positions[0], fk.rotations[0])
+        if innovation_ratio(problem, k, values, covariance, pose) <= 1.0:
+            back.add(c)
+    return back
 
 
 def _subset_poses(full: Measurements, part: Measurements, P, R):
@@ -285,9 +287,7 @@ def _solve_without(problem: Problem, P0, R0, flagged: list[Outlier], scheme, max
         stages.append(stage)
         if not outliers or attempt == 1:
             break
-        suspects = ident.subset(np.isin(ident.ids, [o.config for o in outliers]))
-        ratio = configuration_consistency(robot_from_values(current, values), suspects, problem.self_calibration)
-        back = {c for c, q in zip(suspects.ids, ratio) if q <= 1.0}
+        back = _consistent_suspects(problem, current, values, cg, [o.config for o in outliers])
         if not back:
             break
         outliers = [o for o in outliers if o.config not in back]
@@ -446,12 +446,10 @@ def _covariance(problem: Problem, graph, values, report: Identifiability) -> np.
     """Joint marginal covariance of the parameters, user signs, held components exactly zero."""
     keys = problem.parameter_keys()
     try:
-        joint = gtsam.Marginals(graph, values).jointMarginalCovariance(gtsam.KeyVector(keys))
+        C = joint_parameter_covariance(gtsam.Marginals(graph, values).jointMarginalCovariance(gtsam.KeyVector(keys)), keys)
     except RuntimeError:
         report = weakest_as_unobserved(report)
         raise NotIdentifiable(report, report.explain()) from None
-    blocks = [[np.atleast_2d(joint.at(ki, kj)) for kj in keys] for ki in keys]
-    C = np.block(blocks)
     s = problem.parameter_signs()
     C = C * np.outer(s, s)
     held = [problem.parameter_names().index(n) for n in problem.held_names()]

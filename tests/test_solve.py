@@ -220,3 +220,13 @@ def test_cli_calibrate_and_not_converged_exit(tmp_path):
                   "--max-iterations", "2", "--out", tmp_path / "b")
     assert run.returncode == 4 and "did not converge" in run.stderr
     assert json.loads((tmp_path / "b" / "results.json").read_text())["converged"] is False
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+@pytest.mark.parametrize("method", ["wls", "chi2"])
+def test_self_calibration_flags_only_the_planted_outliers_on_other_seeds(seed, method):
+    """The re-test of flagged configurations includes the parameters' uncertainty (the innovation
+    test): weakly observed self-calibration does not throw inliers away."""
+    data = simulate(load_robot(ROOT / "data" / "reelax8.toml"), seed=seed)
+    result = calibrate(data.nominal_robot, data.measurements, method=method, self_calibration=True)
+    assert sorted(o.config for o in result.outliers) == sorted(o["config"] for o in data.outliers)
