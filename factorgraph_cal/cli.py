@@ -138,16 +138,10 @@ def _cmd_check_cables(args) -> int:
               f"{check.stretch[:, i].max() * 1e3:14.3f}{check.sag[:, i].max() * 1e3:15.4f}")
     print(f"  verdict: {check.verdict()}")
     if args.out:
-        from io import BytesIO
-
-        import matplotlib.pyplot as plt
+        from .report import png_bytes
 
         out = Path(args.out)
-        fig = figure_cables(check)
-        buf = BytesIO()
-        fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
-        plt.close(fig)
-        atomic_write(out / "cables.png", buf.getvalue())
+        atomic_write(out / "cables.png", png_bytes(figure_cables(check)))
         atomic_write(out / "cables.json", json.dumps({
             "holds": check.holds, "verdict": check.verdict(), "tension_source": check.tension_source,
             "sigma_cable_length": check.sigma, "stretch_max": float(check.stretch.max()), "sag_max": float(check.sag.max()),

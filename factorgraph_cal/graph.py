@@ -8,6 +8,7 @@ A method is a choice of factor sets:
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import gtsam
 import numpy as np
@@ -93,14 +94,10 @@ class Problem:
         """+1 per name, −1 for offsets: the graph stores β = −Δl."""
         return np.array([-1.0 if n.startswith("dl") else 1.0 for n in self.parameter_names()])
 
-    @property
+    @cached_property
     def attachment_transforms(self) -> list:
         """The built-in cable factor's body-to-attachment transforms, one Pose3 per cable, shared."""
-        cached = self.__dict__.get("_attachment_transforms")
-        if cached is None:
-            cached = [attachment_transform(b) for b in self.robot.attachments]
-            object.__setattr__(self, "_attachment_transforms", cached)
-        return cached
+        return [attachment_transform(b) for b in self.robot.attachments]
 
     def held_names(self) -> list[str]:
         """Parameter names held by the gauge."""

@@ -220,16 +220,19 @@ class IncrementalCalibration:
         fk = forward_kinematics(self.current_robot(), self.ident.rho[k : k + 1])
         return fk.positions[0], fk.rotations[0]
 
-    def innovation_ratio(self, k: int) -> float:
-        """The batch innovation test of identification configuration k against the current estimate."""
+    def innovation_ratio(self, k: int, pose=None) -> float:
+        """The batch innovation test of identification configuration k against the current estimate
+        (``pose``: its starting pose, computed when not given)."""
         problem = self._problem(self.ident)
         keys = problem.parameter_keys()
         covariance = joint_parameter_covariance(self.isam.jointMarginalCovariance(gtsam.KeyVector(keys)), keys)
-        pose = None if problem.poses_fixed else self._initial_pose(k)
+        if pose is None and not problem.poses_fixed:
+            pose = self._initial_pose(k)
         return innovation_ratio(problem, k, self.isam.calculateEstimate(), covariance, pose)
 
     def _add_if_consistent(self, k):
-        ratio = self.innovation_ratio(k)
+        pose = None if self._problem(self.ident).poses_fixed else self._initial_pose(k)
+        ratio = self.innovation_ratio(k, pose)
         if ratio > 1.0:
             if k not in self._outliers:
                 self._outliers.append(k)
@@ -237,7 +240,7 @@ class IncrementalCalibration:
         if k in self._outliers:
             self._outliers.remove(k)
         graph, theta = gtsam.NonlinearFactorGraph(), gtsam.Values()
-        self._append_configuration(graph, theta, k)
+        self._append_configuration(graph, theta, k, pose)
         result = self.isam.update(graph, theta)
         self._factors[k] = list(result.getNewFactorsIndices())
 

@@ -118,7 +118,7 @@ def reproduce(robot, measurements, out) -> str:
     from pathlib import Path
 
     from .io import atomic_write
-    from .report import write_report
+    from .report import png_bytes, write_report
     from .results import write_results
     from .solve import calibrate
 
@@ -137,13 +137,5 @@ def reproduce(robot, measurements, out) -> str:
     atomic_write(out / "tables.md", text)
     for name, key, ylabel, title in (("figure4", "positioning", "positioning error (%)", "Figure 4: error on positioning, per validation pair"),
                                      ("figure5", "orienting", "orienting error (%)", "Figure 5: error on orienting, per validation pair")):
-        from io import BytesIO
-
-        import matplotlib.pyplot as plt
-
-        fig = figure_pairs(results, key, ylabel, title)
-        buf = BytesIO()
-        fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
-        plt.close(fig)
-        atomic_write(out / f"{name}.png", buf.getvalue())
+        atomic_write(out / f"{name}.png", png_bytes(figure_pairs(results, key, ylabel, title)))
     return text

@@ -38,7 +38,8 @@ class Figure:
     """The image."""
 
 
-def _png(fig) -> bytes:
+def png_bytes(fig) -> bytes:
+    """A matplotlib figure as PNG bytes (the figure is closed)."""
     from io import BytesIO
 
     buf = BytesIO()
@@ -91,7 +92,7 @@ def figure_robot(doc) -> Figure:
     ax.legend(loc="upper left", fontsize=8)
     title = f"Anchors with their {ELLIPSOID_SIGMAS:g}σ ellipsoids, magnified ×{scale:.3g}"
     ax.set_title(title, fontsize=10)
-    return Figure("robot", title + " (a σ of 1 mm is drawn as %.3g mm)" % scale, _png(fig))
+    return Figure("robot", title + " (a σ of 1 mm is drawn as %.3g mm)" % scale, png_bytes(fig))
 
 
 def figure_correlation(doc) -> Figure:
@@ -108,7 +109,7 @@ def figure_correlation(doc) -> Figure:
     ax.set_yticks(range(n), names, fontsize=6)
     fig.colorbar(im, ax=ax, shrink=0.8, label="correlation (1)")
     ax.set_title("Correlation of the estimated parameters (held gauge components are 0)", fontsize=10)
-    return Figure("correlation", "Correlation matrix of the estimated parameters", _png(fig))
+    return Figure("correlation", "Correlation matrix of the estimated parameters", png_bytes(fig))
 
 
 def figure_residuals(doc) -> Figure:
@@ -139,7 +140,7 @@ def figure_residuals(doc) -> Figure:
     a2.set_ylabel("RMS residual over cables (mm)")
     a2.set_title("Per configuration", fontsize=10)
     a2.legend(fontsize=8)
-    return Figure("residuals", "Cable-length residuals |f| before and after calibration", _png(fig))
+    return Figure("residuals", "Cable-length residuals |f| before and after calibration", png_bytes(fig))
 
 
 def figure_displacements(doc) -> Figure | None:
@@ -157,7 +158,7 @@ def figure_displacements(doc) -> Figure | None:
         ax.legend(fontsize=8)
     a1.set_title("Displacement errors between validation configurations (§4.4.4, as Figures 4 and 5)", fontsize=10)
     a2.set_xlabel("validation pair")
-    return Figure("displacements", "Positioning and orienting errors of every validation pair, nominal against identified", _png(fig))
+    return Figure("displacements", "Positioning and orienting errors of every validation pair, nominal against identified", png_bytes(fig))
 
 
 def figure_sigma_history(history: dict) -> Figure:
@@ -178,7 +179,7 @@ def figure_sigma_history(history: dict) -> Figure:
     ax.set_ylabel("σ (mm)")
     ax.set_title("Certainty of every parameter as configurations arrive", fontsize=10)
     ax.legend(fontsize=8)
-    return Figure("sigma_history", "σ of every parameter against the number of configurations", _png(fig))
+    return Figure("sigma_history", "σ of every parameter against the number of configurations", png_bytes(fig))
 
 
 # ---------------------------------------------------------------- tables
