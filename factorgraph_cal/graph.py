@@ -264,8 +264,9 @@ def innovation_ratio(problem: Problem, k: int, parameters: gtsam.Values, covaria
 
 
 def joint_parameter_covariance(joint, keys) -> np.ndarray:
-    """The dense joint covariance of ``keys`` from a gtsam JointMarginal (GTSAM's variables, signs as stored)."""
-    return np.block([[np.atleast_2d(joint.at(a, b)) for b in keys] for a in keys])
+    """The dense joint covariance from a gtsam JointMarginal of ``keys`` (in that order; GTSAM's
+    variables, signs as stored)."""
+    return np.array(joint.fullMatrix())
 
 
 def robot_from_values(problem: Problem, values: gtsam.Values) -> Robot:

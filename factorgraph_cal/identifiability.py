@@ -115,11 +115,16 @@ def _parameter_hessian(problem: Problem, cg: CalibrationGraph, values: gtsam.Val
 def analyse(problem: Problem, cg: CalibrationGraph, values: gtsam.Values | None = None) -> Identifiability:
     """Rank, condition number, base parameters and unidentifiable combinations at ``values``
     (default: the graph's initial values)."""
-    values = cg.initial if values is None else values
+    return analyse_information(problem, _parameter_hessian(problem, cg, cg.initial if values is None else values))
+
+
+def analyse_information(problem: Problem, information: np.ndarray) -> Identifiability:
+    """The same from the parameters' information matrix (parameter_names order, Δl's sign), e.g. the
+    inverse of their joint covariance; held gauge components are left out."""
     names = problem.parameter_names()
     held = set(problem.held_names())
     free = [j for j, n in enumerate(names) if n not in held]
-    H = _parameter_hessian(problem, cg, values)[np.ix_(free, free)]
+    H = information[np.ix_(free, free)]
     free_names = [names[j] for j in free]
     lam, V = np.linalg.eigh(H)
     lam, V = lam[::-1], V[:, ::-1]

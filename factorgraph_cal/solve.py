@@ -13,7 +13,7 @@ from .graph import (
     innovation_ratio, joint_parameter_covariance, kernel_threshold, offset_key, pose_key, poses_from_values,
     robot_from_values,
 )
-from .identifiability import Identifiability, NotIdentifiable, analyse, weakest_as_unobserved
+from .identifiability import Identifiability, NotIdentifiable, analyse, analyse_information, weakest_as_unobserved
 from .kinematics import forward_kinematics
 from .measurements import IDENTIFICATION, VALIDATION, Measurements
 from .robot import Robot, calibration_residuals
@@ -281,9 +281,10 @@ def _solve_without(problem: Problem, P0, R0, flagged: list[Outlier], scheme, max
             raise ProblemError("every identification configuration was flagged as an outlier")
         current = replace(problem, measurements=kept)
         # the final solve starts from the nominal values: its result is that of the inliers alone
-        values = initial_values(current, _subset_poses(ident, kept, P0, R0))
+        reuse = graph is not None and not outliers
+        values = graph.initial if reuse else initial_values(current, _subset_poses(ident, kept, P0, R0))
         name = "least squares" + (" without outliers" if outliers else "")
-        values, stage, cg = _optimise(current, values, None, scheme, max_iterations, name, None if outliers else graph)
+        values, stage, cg = _optimise(current, values, None, scheme, max_iterations, name, graph if reuse else None)
         stages.append(stage)
         if not outliers or attempt == 1:
             break
@@ -383,10 +384,7 @@ def calibrate(
     flagged = _screen(problem, values0, robust, scheme, max_iterations, stages)[1] if robust != "none" else []
     problem, values, outliers, final = _solve_without(problem, P0, R0, flagged, scheme, max_iterations, stages, graph0)
     P0, R0 = _subset_poses(ident, problem.measurements, P0, R0)
-    report = analyse(problem, final, values)
-    if not report.identifiable:
-        raise NotIdentifiable(report, report.explain())
-    covariance = _covariance(problem, final.graph, values, report)
+    covariance, report = _covariance(problem, final, values)
     chi2_value, dof = _chi2(problem, final, values)
     identified = robot_from_values(problem, values)
     ident = problem.measurements
@@ -425,8 +423,7 @@ def calibrate(
 
 def _chi2(problem: Problem, cg: CalibrationGraph, values: gtsam.Values) -> tuple[float, int]:
     """χ² of the whitened residuals at the solution and its degrees of freedom."""
-    gauge = set(cg.gauge_factors)
-    value = 2 * sum(cg.graph.at(i).error(values) for i in range(cg.graph.size()) if i not in gauge)
+    value = 2 * (cg.graph.error(values) - sum(cg.graph.at(i).error(values) for i in cg.gauge_factors))
     return float(value), degrees_of_freedom(problem)
 
 
@@ -442,20 +439,28 @@ def degrees_of_freedom(problem: Problem) -> int:
     return rows - unknowns
 
 
-def _covariance(problem: Problem, graph, values, report: Identifiability) -> np.ndarray:
-    """Joint marginal covariance of the parameters, user signs, held components exactly zero."""
+def _covariance(problem: Problem, cg: CalibrationGraph, values) -> tuple[np.ndarray, Identifiability]:
+    """Joint marginal covariance of the parameters from gtsam.Marginals (user signs, held components
+    exactly zero) and the identifiability at the solution, from its inverse on the free parameters."""
     keys = problem.parameter_keys()
     try:
-        C = joint_parameter_covariance(gtsam.Marginals(graph, values).jointMarginalCovariance(gtsam.KeyVector(keys)), keys)
+        C = joint_parameter_covariance(gtsam.Marginals(cg.graph, values).jointMarginalCovariance(gtsam.KeyVector(keys)), keys)
     except RuntimeError:
-        report = weakest_as_unobserved(report)
+        report = weakest_as_unobserved(analyse(problem, cg, values))
         raise NotIdentifiable(report, report.explain()) from None
     s = problem.parameter_signs()
     C = C * np.outer(s, s)
-    held = [problem.parameter_names().index(n) for n in problem.held_names()]
+    names = problem.parameter_names()
+    held = [names.index(n) for n in problem.held_names()]
+    free = np.setdiff1d(np.arange(len(names)), held)
+    information = np.zeros_like(C)
+    information[np.ix_(free, free)] = np.linalg.inv(C[np.ix_(free, free)])
+    report = analyse_information(problem, information)
+    if not report.identifiable:
+        raise NotIdentifiable(report, report.explain())
     C[held, :] = 0.0
     C[:, held] = 0.0
-    return C
+    return C, report
 
 
 def _all_poses(identified: Robot, measurements: Measurements, ident: Measurements, Pf, Rf):
