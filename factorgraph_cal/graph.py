@@ -263,9 +263,39 @@ def innovation_ratio(problem: Problem, k: int, parameters: gtsam.Values, covaria
     return float(np.sqrt(max(float(b @ W @ b), 0.0)) / kernel_threshold(len(b) - npose))
 
 
-def joint_parameter_covariance(joint, keys) -> np.ndarray:
-    """The dense joint covariance from a gtsam JointMarginal of ``keys`` (in that order; GTSAM's
-    variables, signs as stored)."""
+def elimination_ordering(values: gtsam.Values) -> gtsam.Ordering:
+    """Poses first, shared parameters last: eliminating a pose touches only its configuration's
+    factors, and what is left is the parameters' reduced system (the Schur complement). No COLAMD."""
+    keys = list(values.keys())
+    ordering = gtsam.Ordering()
+    for key in sorted(keys, key=lambda k: gtsam.Symbol(k).chr() != ord("x")):
+        ordering.push_back(key)
+    return ordering
+
+
+def parameter_information(problem: Problem, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> gtsam.GaussianFactorGraph:
+    """The graph linearised at ``values`` with every pose eliminated: the information on the shared
+    parameters alone. Raises RuntimeError when a pose is not determined."""
+    lin = graph.linearize(values)
+    if problem.poses_fixed:
+        return lin
+    poses = gtsam.Ordering()
+    for k in range(len(problem.measurements)):
+        poses.push_back(pose_key(k))
+    return lin.eliminatePartialSequential(poses)[1]
+
+
+def parameter_covariance(problem: Problem, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> np.ndarray:
+    """Joint marginal covariance of the parameters (parameter_keys order, GTSAM's variables), from
+    gtsam.Marginals on their information with the poses eliminated: the same matrix as Marginals on
+    the whole graph, at a fraction of the cost. Raises RuntimeError when it is singular."""
+    keys = gtsam.KeyVector(problem.parameter_keys())
+    reduced = parameter_information(problem, graph, values)
+    return joint_parameter_covariance(gtsam.Marginals(reduced, values).jointMarginalCovariance(keys))
+
+
+def joint_parameter_covariance(joint) -> np.ndarray:
+    """The dense covariance of a gtsam JointMarginal, in the order of the keys it was asked for."""
     return np.array(joint.fullMatrix())
 
 

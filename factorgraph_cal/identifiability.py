@@ -13,7 +13,7 @@ import gtsam
 import numpy as np
 import scipy.linalg
 
-from .graph import CalibrationGraph, Problem, pose_key
+from .graph import CalibrationGraph, Problem, parameter_information
 
 RANK_RTOL = 1e-5  # a direction 1e5 times less determined than the best one counts as unobserved
 COMBINATION_SHARE = 0.2  # a parameter takes part in a combination above this fraction of its largest coefficient
@@ -90,24 +90,15 @@ def _suggestions(combinations) -> list[str]:
 
 def _parameter_hessian(problem: Problem, cg: CalibrationGraph, values: gtsam.Values) -> np.ndarray:
     """H over the parameters, in parameter_names order and the user's sign of Δl."""
-    lin = cg.graph.linearize(values)
-    keys = problem.parameter_keys()
     order = gtsam.Ordering()
-    for k in keys:
+    for k in problem.parameter_keys():
         order.push_back(k)
-    if problem.poses_fixed:
-        H, _ = lin.hessian(order)
-    else:
-        poses = gtsam.Ordering()
-        for k in range(len(problem.measurements)):
-            poses.push_back(pose_key(k))
-        try:
-            _, reduced = lin.eliminatePartialSequential(poses)
-        except RuntimeError as exc:
-            found = re.search(r"variable (x)(\d+)", str(exc))
-            which = problem.measurements.ids[int(found.group(2))] if found else "some configuration"
-            raise NotIdentifiable(None, f"not identifiable: the pose of configuration {which} is not determined by its measurements") from None
-        H, _ = reduced.hessian(order)
+    try:
+        H, _ = parameter_information(problem, cg.graph, values).hessian(order)
+    except RuntimeError as exc:
+        found = re.search(r"variable (x)(\d+)", str(exc))
+        which = problem.measurements.ids[int(found.group(2))] if found else "some configuration"
+        raise NotIdentifiable(None, f"not identifiable: the pose of configuration {which} is not determined by its measurements") from None
     s = problem.parameter_signs()
     return H * np.outer(s, s)
 

@@ -225,7 +225,7 @@ class IncrementalCalibration:
         (``pose``: its starting pose, computed when not given)."""
         problem = self._problem(self.ident)
         keys = problem.parameter_keys()
-        covariance = joint_parameter_covariance(self.isam.jointMarginalCovariance(gtsam.KeyVector(keys)), keys)
+        covariance = joint_parameter_covariance(self.isam.jointMarginalCovariance(gtsam.KeyVector(keys)))
         if pose is None and not problem.poses_fixed:
             pose = self._initial_pose(k)
         return innovation_ratio(problem, k, self.isam.calculateEstimate(), covariance, pose)
@@ -306,7 +306,7 @@ class IncrementalCalibration:
     def covariance(self) -> np.ndarray:
         """Joint covariance of the parameters (user signs, held components zero)."""
         keys = self._template.parameter_keys()
-        C = joint_parameter_covariance(self.isam.jointMarginalCovariance(gtsam.KeyVector(keys)), keys)
+        C = joint_parameter_covariance(self.isam.jointMarginalCovariance(gtsam.KeyVector(keys)))
         s = self._template.parameter_signs()
         C = C * np.outer(s, s)
         held = [self.names.index(n) for n in self._template.held_names()]

@@ -6,11 +6,12 @@ from dataclasses import dataclass, replace
 
 import gtsam
 import numpy as np
+from scipy.stats import chi2 as chi2_distribution
 
 from .gauge import PAPER_CHOICE, choose_gauge
 from .graph import (
     KERNELS, METHODS, CalibrationGraph, Problem, anchor_key, attachment_key, build_graph, initial_values,
-    innovation_ratio, joint_parameter_covariance, kernel_threshold, offset_key, pose_key, poses_from_values,
+    elimination_ordering, innovation_ratio, kernel_threshold, parameter_covariance, offset_key, pose_key, poses_from_values,
     robot_from_values,
 )
 from .identifiability import Identifiability, NotIdentifiable, analyse, analyse_information, weakest_as_unobserved
@@ -25,6 +26,8 @@ RELATIVE_TOLERANCE = 1e-10
 CORRELATED_PAIRS = 10
 LM_LAMBDA_MAX = 1e12
 LM_LAMBDA_INITIAL = 1e-9
+MAX_OUTLIER_FRACTION = 1 / 3  # more flagged configurations than this: the screening broke down
+CHI2_WARNING_TAIL = 1e-3  # a χ² this far in the upper tail is reported
 REDESCENDING = ("welsch", "tukey", "gemanmcclure")
 
 
@@ -165,6 +168,7 @@ def _lm(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, max_iterations:
     params.setUseFixedLambdaFactor(False)  # Nielsen's adaptive λ: fewest iterations in weakly observed problems
     params.setlambdaUpperBound(LM_LAMBDA_MAX)
     params.setlambdaInitial(LM_LAMBDA_INITIAL)  # relative to the diagonal: a Gauss–Newton first step
+    params.setOrdering(elimination_ordering(values))
     opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
     before = graph.error(values)
     out = opt.optimize()
@@ -241,9 +245,8 @@ def _screen(problem: Problem, values, robust: str, scheme: str, max_iterations: 
 
 def _consistent_suspects(problem: Problem, solved: Problem, values: gtsam.Values, cg: CalibrationGraph, suspects) -> set:
     """The flagged configurations that pass the innovation test against the solution without them."""
-    keys = solved.parameter_keys()
     try:
-        covariance = joint_parameter_covariance(gtsam.Marginals(cg.graph, values).jointMarginalCovariance(gtsam.KeyVector(keys)), keys)
+        covariance = parameter_covariance(solved, cg.graph, values)
     except RuntimeError:  # the solution without them is not determined: keep them out, identifiability will say why
         return set()
     robot = robot_from_values(solved, values)
@@ -382,10 +385,16 @@ def calibrate(
 
     stages: list[Stage] = []
     flagged = _screen(problem, values0, robust, scheme, max_iterations, stages)[1] if robust != "none" else []
+    if len(flagged) > MAX_OUTLIER_FRACTION * len(ident):
+        warnings.append(f"the robust screening ({robust}) flagged {len(flagged)} of the {len(ident)} identification configurations: "
+                        "more than a third cannot all be outliers, so it broke down (the nominal parameters are probably too rough "
+                        "for these outliers). None was removed; check the worst configurations by hand")
+        flagged = []
     problem, values, outliers, final = _solve_without(problem, P0, R0, flagged, scheme, max_iterations, stages, graph0)
     P0, R0 = _subset_poses(ident, problem.measurements, P0, R0)
     covariance, report = _covariance(problem, final, values)
     chi2_value, dof = _chi2(problem, final, values)
+    warnings += _chi2_warning(chi2_value, dof)
     identified = robot_from_values(problem, values)
     ident = problem.measurements
     Pf, Rf = (ident.tracker_positions, ident.tracker_rotations) if problem.poses_fixed else poses_from_values(values, len(ident))
@@ -427,6 +436,15 @@ def _chi2(problem: Problem, cg: CalibrationGraph, values: gtsam.Values) -> tuple
     return float(value), degrees_of_freedom(problem)
 
 
+def _chi2_warning(value: float, dof: int) -> list[str]:
+    """A solution whose χ² is far above its degrees of freedom is not to be trusted as it stands."""
+    if dof <= 0 or chi2_distribution.sf(value, dof) >= CHI2_WARNING_TAIL:
+        return []
+    return [f"χ² = {value:.1f} for {dof} degrees of freedom (p = {chi2_distribution.sf(value, dof):.1g}): the solution does not fit the data "
+            "to its stated σ. The σ in the robot file may be too small, some outliers may remain (--robust), or the solve "
+            "stopped in a local minimum because the nominal parameters are too rough to start from (§4.4.3)"]
+
+
 def degrees_of_freedom(problem: Problem) -> int:
     """Measurement rows (cables, tracker, priors) minus free unknowns (parameters not held, poses)."""
     meas, m = problem.measurements, problem.robot.m
@@ -442,9 +460,8 @@ def degrees_of_freedom(problem: Problem) -> int:
 def _covariance(problem: Problem, cg: CalibrationGraph, values) -> tuple[np.ndarray, Identifiability]:
     """Joint marginal covariance of the parameters from gtsam.Marginals (user signs, held components
     exactly zero) and the identifiability at the solution, from its inverse on the free parameters."""
-    keys = problem.parameter_keys()
     try:
-        C = joint_parameter_covariance(gtsam.Marginals(cg.graph, values).jointMarginalCovariance(gtsam.KeyVector(keys)), keys)
+        C = parameter_covariance(problem, cg.graph, values)
     except RuntimeError:
         report = weakest_as_unobserved(analyse(problem, cg, values))
         raise NotIdentifiable(report, report.explain()) from None

@@ -1,8 +1,10 @@
 """Calibration against simulated ground truth and the paper's Tables 1 and 2."""
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
+from scipy.stats import chi2
 
 from conftest import ROOT, ring_robot, run_cli
 from factorgraph_cal.gauge import PAPER_CHOICE, align_to_gauge, choose_gauge
@@ -140,13 +142,35 @@ def test_alternating_scheme_is_slower_than_complete_identification():
     assert not alternating.converged
 
 
+def _seven_cable_reelax():
+    robot = load_robot(ROOT / "data" / "reelax8.toml")
+    keep = slice(0, 7)  # without cable 8: still fully constrained, one redundant cable per configuration
+    return replace(robot, anchors=robot.anchors[keep], attachments=robot.attachments[keep], offsets=robot.offsets[keep])
+
+
 @pytest.mark.parametrize("m", [7, 12])
 def test_other_cable_counts_self_calibrate(m):
-    robot = ring_robot(m)
-    data = simulate(robot, configs=40, validation=0, outliers=0, seed=m, rotation_deg=15, workspace=(0.4, 0.4, 0.4))
+    """χ² self-calibration reaches the global minimum (χ² consistent with its degrees of freedom)
+    and brings anchors and offsets closer to the truth than the nominal values."""
+    robot, rotation, workspace = (_seven_cable_reelax(), 10, 0.3) if m == 7 else (ring_robot(m), 15, 0.4)
+    data = simulate(robot, configs=40, validation=0, outliers=0, seed=7, rotation_deg=rotation, workspace=(workspace,) * 3)
     result = calibrate(data.nominal_robot, data.measurements, method="chi2", self_calibration=True, robust="none")
-    assert result.converged
-    assert np.abs(result.robot.offsets - robot.offsets).max() < np.abs(data.nominal_robot.offsets - robot.offsets).max()
+    assert result.robot.m == m and result.converged
+    assert chi2.sf(result.chi2, result.dof) > 1e-3 and not any("χ²" in w for w in result.warnings)
+    for estimate, nominal, truth in ((result.robot.anchors, data.nominal_robot.anchors, robot.anchors),
+                                     (result.robot.offsets, data.nominal_robot.offsets, robot.offsets)):
+        assert np.abs(estimate - truth).max() < np.abs(nominal - truth).max()
+
+
+def test_local_minimum_is_reported():
+    """A 7-cable ring robot whose nominal values are too rough: FK_LS fails for some configurations and
+    the solve stops in a local minimum. The χ² test says so instead of presenting it as a calibration."""
+    robot = ring_robot(7)
+    data = simulate(robot, configs=40, validation=0, outliers=0, seed=7, rotation_deg=15, workspace=(0.4, 0.4, 0.4))
+    result = calibrate(data.nominal_robot, data.measurements, method="chi2", self_calibration=True, robust="none")
+    assert chi2.sf(result.chi2, result.dof) < 1e-3
+    assert any(w.startswith("χ² = ") and "local minimum" in w for w in result.warnings)
+    assert any("FK_LS with the nominal parameters did not converge" in w for w in result.warnings)
 
 
 def test_attachments_estimated_with_large_rotations():
@@ -230,3 +254,16 @@ def test_self_calibration_flags_only_the_planted_outliers_on_other_seeds(seed, m
     data = simulate(load_robot(ROOT / "data" / "reelax8.toml"), seed=seed)
     result = calibrate(data.nominal_robot, data.measurements, method=method, self_calibration=True)
     assert sorted(o.config for o in result.outliers) == sorted(o["config"] for o in data.outliers)
+
+
+def test_screening_breakdown_is_reported_not_disguised():
+    """Self-calibration from nominal anchors 5 mm off and offsets 100 mm off, with four gross outliers:
+    the robust screening flags most configurations. That is a breakdown, not 30 outliers: nothing is
+    removed, the result says so and is not presented as converged, and no false 'not identifiable'."""
+    robot = load_robot(ROOT / "data" / "reelax8.toml")
+    robot = replace(robot, uncertainty=replace(robot.uncertainty, anchor=0.005))
+    data = simulate(robot, seed=11)
+    result = calibrate(data.nominal_robot, data.measurements, method="wls", self_calibration=True)
+    assert result.outliers == []
+    assert any("broke down" in w and "flagged 3" in w for w in result.warnings)
+    assert not result.converged or any(w.startswith("χ² = ") for w in result.warnings)
