@@ -96,14 +96,15 @@ def _cmd_report(args) -> int:
 
 
 def _cmd_reproduce(args) -> int:
-    from .io import load_measurements, load_robot
+    from .io import load_measurements, load_robot, load_truth
     from .paper import reproduce
 
     data = Path(args.data)
     robot = load_robot(data / "robot.toml")
-    text = reproduce(robot, load_measurements(data / "measurements.csv", robot.m), args.out)
+    truth = load_truth(data / "truth.toml")[0] if args.seeds else None
+    text = reproduce(robot, load_measurements(data / "measurements.csv", robot.m), args.out, truth, range(1, args.seeds + 1))
     print(text)
-    print(f"wrote {args.out}/tables.md, figure4.png, figure5.png and a report per method")
+    print(f"wrote {args.out}/tables.md, figure4.png, figure5.png{', orienting.md' if args.seeds else ''} and a report per method")
     return 0
 
 
@@ -269,6 +270,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("reproduce-paper", help="Tables 1 and 2 and Figures 4 and 5 of the paper on the bundled data")
     p.add_argument("--out", default="reports/paper")
+    p.add_argument("--seeds", type=int, default=20, help="also repeat the experiment on this many simulated datasets (orienting.md); 0: skip")
     p.add_argument("--data", default=str(Path(__file__).resolve().parents[1] / "data" / "reelax8"), help=argparse.SUPPRESS)
     p.set_defaults(func=_cmd_reproduce)
 

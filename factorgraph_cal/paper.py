@@ -5,6 +5,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .measurements import VALIDATION
 from .solve import Result
 
 MM = 1e-3
@@ -112,9 +113,72 @@ def figure_pairs(results: dict, key: str, ylabel: str, title: str):
     return fig
 
 
-def reproduce(robot, measurements, out) -> str:
+def predicted_orienting(result: Result, truth, validation, draws: int = 40, seed: int = 0) -> np.ndarray:
+    """Mean orienting error % on ``validation`` of FK with parameters drawn around the truth by the
+    result's covariance: what an estimate as uncertain as the covariance says scores on these data."""
+    from .gauge import align_to_gauge, choose_gauge
+    from .validation import displacement_errors
+
+    m = truth.m
+    anchors = truth.anchors
+    if result.gauge:  # self-calibration with held components: the truth in the estimate's frame
+        Rg, tg = align_to_gauge(anchors, choose_gauge(result.nominal.anchors), result.nominal.anchors)
+        anchors = anchors @ Rg.T + tg
+    lam, V = np.linalg.eigh(result.covariance[: 4 * m, : 4 * m])
+    root = V * np.sqrt(np.clip(lam, 0, None))
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(draws):
+        z = root @ rng.normal(size=4 * m)
+        drawn = truth.with_parameters(anchors=anchors + z[: 3 * m].reshape(m, 3), offsets=truth.offsets + z[3 * m :])
+        out.append(displacement_errors(drawn, validation).orienting.mean())
+    return np.array(out)
+
+
+def seed_study(truth, seeds, like=None) -> str:
+    """The four methods on datasets simulated like the bundled one (``like``: simulate's options)
+    with other seeds, and the orienting error each reaches: is the bundled dataset typical?"""
+    from .simulate import simulate
+    from .solve import calibrate
+
+    like = like or {}
+    rows, final = [], {k: [] for k in PAPER}
+    for seed in seeds:
+        data = simulate(truth, seed=seed, **like)
+        cells = []
+        for key in PAPER:
+            column = column_of(calibrate(data.nominal_robot, data.measurements, method=key[0], self_calibration=key[1]))
+            final[key].append(column.orienting[1])
+            cells.append(f"{column.orienting[1]:.2g} %" + (" ✗" if column.orienting[1] > PAPER[key].orienting[1] else ""))
+        rows.append(f"| {seed} | " + " | ".join(cells) + " |")
+    head = " | ".join(f"{LABELS[k]} (paper {PAPER[k].orienting[1]:.2g} %)" for k in PAPER)
+    summary = " | ".join(f"{np.median(v):.2g} % ({sum(x > PAPER[k].orienting[1] for x in v)}/{len(v)} ✗)" for k, v in final.items())
+    return (f"| seed | {head} |\n|---|" + "---|" * len(PAPER) + "\n" + "\n".join(rows)
+            + f"\n| median (seeds above the paper) | {summary} |\n")
+
+
+def orienting_study(results: dict, truth, validation, seeds) -> str:
+    """Is the orienting row information-limited? The covariance's prediction for the bundled data, and
+    the same experiment on datasets simulated like it with other seeds."""
+    lines = ["# Orienting error: what the data allow\n",
+             "Made by `factorgraph-cal reproduce-paper`. Mean orienting error over the validation pairs (§4.4.4).\n",
+             "## Predicted by the covariance, bundled data\n",
+             "FK with parameters drawn around the true ones by each result's covariance (40 draws): what an",
+             "estimate as uncertain as the covariance says scores on these validation configurations.\n",
+             "| method | ours | predicted median (10–90 %) | paper |", "|---|---|---|---|"]
+    for key, result in results.items():
+        p = predicted_orienting(result, truth, validation)
+        lines.append(f"| {LABELS[key]} | {result.displacement_final.orienting.mean():.2g} % | {np.median(p):.2g} % "
+                     f"({np.percentile(p, 10):.2g}–{np.percentile(p, 90):.2g} %) | {PAPER[key].orienting[1]:.2g} % |")
+    lines += ["", f"## Other datasets like the bundled one (seeds {seeds[0]}–{seeds[-1]})\n",
+              "Simulated as `make data` does, with other seeds; ✗: above the paper's value.\n", seed_study(truth, seeds)]
+    return "\n".join(lines)
+
+
+def reproduce(robot, measurements, out, truth=None, seeds=()) -> str:
     """The paper's experiment (§4.4): the four methods of Tables 1 and 2, each with its results and
-    report in ``out``/<method>/, the tables (tables.md) and Figures 4 and 5. Returns the tables."""
+    report in ``out``/<method>/, the tables (tables.md) and Figures 4 and 5. Returns the tables.
+    With the ``truth`` robot and ``seeds``: also orienting.md (orienting_study)."""
     from pathlib import Path
 
     from .io import atomic_write
@@ -138,4 +202,7 @@ def reproduce(robot, measurements, out) -> str:
     for name, key, ylabel, title in (("figure4", "positioning", "positioning error (%)", "Figure 4: error on positioning, per validation pair"),
                                      ("figure5", "orienting", "orienting error (%)", "Figure 5: error on orienting, per validation pair")):
         atomic_write(out / f"{name}.png", png_bytes(figure_pairs(results, key, ylabel, title)))
+    if truth is not None and seeds:
+        validation = measurements.of_set(VALIDATION)
+        atomic_write(out / "orienting.md", orienting_study(results, truth, validation, list(seeds)))
     return text

@@ -10,7 +10,7 @@ from conftest import ROOT, ring_robot, run_cli
 from factorgraph_cal.gauge import PAPER_CHOICE, align_to_gauge, choose_gauge
 from factorgraph_cal.identifiability import NotIdentifiable
 from factorgraph_cal.io import load_measurements, load_robot, load_truth
-from factorgraph_cal.paper import PAPER, column_of, worse_than_paper
+from factorgraph_cal.paper import PAPER, column_of, predicted_orienting, worse_than_paper
 from factorgraph_cal.results import write_results
 from factorgraph_cal.simulate import simulate
 from factorgraph_cal.solve import ProblemError, calibrate
@@ -54,6 +54,19 @@ PAPER_GAPS = {("chi2", True): ["orienting final"]}
 def test_final_errors_no_worse_than_the_papers(bundled_results, key):
     worse = worse_than_paper(column_of(bundled_results[key]), PAPER[key])
     assert worse == PAPER_GAPS.get(key, []), worse
+
+
+@pytest.mark.parametrize("key", list(PAPER), ids=lambda k: f"{k[0]}{'-self' if k[1] else ''}")
+def test_orienting_error_is_what_the_covariance_predicts(bundled, bundled_results, key):
+    """The orienting row is information-limited: each result's orienting error lies inside what its
+    covariance predicts for an estimate that uncertain (reports/paper/orienting.md)."""
+    robot, meas, (truth, _, _) = bundled
+    result = bundled_results[key]
+    predicted = predicted_orienting(result, truth, meas.of_set("validation"))
+    low, high = np.percentile(predicted, [2.5, 97.5])
+    assert low <= result.displacement_final.orienting.mean() <= high
+    if key == ("chi2", True):  # the paper's 1.9 % is below what nine in ten such estimates reach on these data
+        assert np.percentile(predicted, 10) > PAPER[key].orienting[1]
 
 
 @pytest.mark.parametrize("key", METHODS, ids=lambda k: f"{k[0]}{'-self' if k[1] else ''}")
