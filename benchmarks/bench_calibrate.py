@@ -29,7 +29,8 @@ from scipy.spatial.transform import Rotation
 from factorgraph_cal.io import load_robot
 from factorgraph_cal.robot import left_jacobian_so3, skew
 from factorgraph_cal.simulate import simulate
-from factorgraph_cal.solve import calibrate
+from factorgraph_cal.graph import Problem, build_graph, initial_values
+from factorgraph_cal.solve import _lm, calibrate
 
 from results import write_section
 
@@ -104,6 +105,16 @@ def ours(robot, meas):
     return r.robot.anchors, r.robot.offsets, r.covariance, r.iterations
 
 
+def lm_alone(robot, meas):
+    """GTSAM's Levenberg–Marquardt on our ODR graph, nothing else: the floor of any GTSAM-based solve."""
+    problem = Problem(robot, meas.of_set("identification"), "odr", False, False, None, None)
+    values = initial_values(problem, (problem.measurements.tracker_positions, problem.measurements.tracker_rotations))
+    graph = build_graph(problem, values).graph
+    t0 = time.perf_counter()
+    _lm(graph, values, 200, "least squares")
+    return time.perf_counter() - t0
+
+
 def timed(fn, *args, repeats=3):
     times, out = [], None
     for _ in range(repeats):
@@ -138,13 +149,14 @@ def main():
         t_ours, (a1, dl1, c1, it1) = timed(ours, robot, meas, repeats=args.repeats)
         t_sp, (a2, dl2, c2, nfev) = timed(scipy_odr, robot, meas, repeats=args.repeats)
         t_eq, (a3, dl3, _, _) = timed(scipy_odr, robot, meas, True, repeats=args.repeats)
+        t_lm = statistics.median(lm_alone(robot, meas) for _ in range(args.repeats))
         agree_eq = max(np.abs(a1 - a3).max(), np.abs(dl1 - dl3).max())
         agree = max(np.abs(a1 - a2).max(), np.abs(dl1 - dl2).max())
         sig1 = np.sqrt(np.diag(c1))
         sig2 = np.sqrt(np.concatenate([np.diag(c2)[: 3 * robot.m], np.diag(c2)[3 * robot.m :]]))
         sig_agree = np.abs(sig1 / sig2 - 1).max()
         rows.append(f"| {n} | {t_ours:.3f} s | {t_sp:.3f} s | {t_sp / t_ours:.1f}× | {agree:.1e} m | {t_eq:.3f} s | {t_eq / t_ours:.1f}× | "
-                    f"{agree_eq:.1e} m | {it1} / {nfev} | {100 * sig_agree:.2f} % |")
+                    f"{agree_eq:.1e} m | {it1} / {nfev} | {100 * sig_agree:.2f} % | {t_lm:.3f} s ({t_sp / t_lm:.1f}×) |")
         print(rows[-1], flush=True)
     big = large_child(args.large) if args.large else None
     body = f"""
@@ -155,10 +167,12 @@ analytic sparse Jacobian, tolerances 1e-10) plus the parameter covariance from a
 once as a user would call it (its inexact LSMR steps stop it about 2e-7 above the optimum in relative
 cost), once with LSMR solved accurately so that it reaches the same optimum as ours. Median of
 {args.repeats} runs each, in the same process run. "agree": largest parameter difference from our solution;
-"σ agree": largest relative difference of the parameter σ.
+"σ agree": largest relative difference of the parameter σ. "GTSAM LM alone": `gtsam.LevenbergMarquardtOptimizer`
+on the built graph and nothing else (no graph building, identifiability, covariance or validation), with scipy's
+default time over it: the most any GTSAM-based solve could gain.
 
-| configurations | ours | scipy (default) | speed-up | agree | scipy (same optimum) | speed-up | agree | our LM iterations / scipy evaluations | σ agree |
-|---|---|---|---|---|---|---|---|---|---|
+| configurations | ours | scipy (default) | speed-up | agree | scipy (same optimum) | speed-up | agree | our LM iterations / scipy evaluations | σ agree | GTSAM LM alone (scipy default / it) |
+|---|---|---|---|---|---|---|---|---|---|---|
 {chr(10).join(rows)}
 """
     if big:
