@@ -18,7 +18,7 @@ import pandas as pd
 from scipy.spatial.transform import Rotation
 from scipy.stats import chi2
 
-from .gauge import Gauge, align_to_gauge
+from .gauge import in_gauge_frame
 from .io import atomic_write, load_measurements, load_robot
 from .measurements import IDENTIFICATION, Measurements
 from .results import MEASUREMENTS, NOMINAL
@@ -115,11 +115,7 @@ def _trial(setup: _Setup, seed: int) -> dict[str, tuple[float, int]]:
     meas = Measurements(setup.ids, rho, Pm, Rm, None, np.array([IDENTIFICATION] * n))
     result = calibrate(nominal, meas, method=setup.method, self_calibration=setup.self_calibration, robust="none",
                        estimate=setup.estimate)
-    anchors = truth.anchors
-    if result.gauge:
-        held = tuple((int(g[1:].split(".")[0]) - 1, "xyz".index(g[-1])) for g in result.gauge if g[0] == "a")
-        Rg, tg = align_to_gauge(truth.anchors, Gauge(held, 1.0, 1.0), nominal.anchors)
-        anchors = truth.anchors @ Rg.T + tg
+    anchors = in_gauge_frame(truth.anchors, result.gauge, nominal.anchors)
     true = np.concatenate([anchors.ravel(), truth.offsets] + ([truth.attachments.ravel()] if "attachments" in setup.estimate else []))
     est = np.concatenate([result.robot.anchors.ravel(), result.robot.offsets]
                          + ([result.robot.attachments.ravel()] if "attachments" in setup.estimate else []))

@@ -72,10 +72,9 @@ def choose_gauge(points: np.ndarray) -> Gauge:
     return Gauge(tuple(map(tuple, candidates[best].tolist())), float(scores[best]), float(ratio))
 
 
-def align_to_gauge(points: np.ndarray, gauge: Gauge, targets: np.ndarray):
-    """The rigid motion (R, t) that brings ``points`` onto the gauge: its held components equal
-    those of ``targets``. Returns (R, t) with x' = R x + t."""
-    held = gauge.held
+def align_to_gauge(points: np.ndarray, held, targets: np.ndarray):
+    """The rigid motion (R, t) that brings ``points`` onto a gauge: its ``held`` components ((point,
+    axis) pairs, as Gauge.held) equal those of ``targets``. Returns (R, t) with x' = R x + t."""
 
     def residual(z):
         moved = points @ Rotation.from_rotvec(z[:3]).as_matrix().T + z[3:]
@@ -83,3 +82,14 @@ def align_to_gauge(points: np.ndarray, gauge: Gauge, targets: np.ndarray):
 
     z = least_squares(residual, np.zeros(6), xtol=1e-15, ftol=1e-15, gtol=1e-15).x
     return Rotation.from_rotvec(z[:3]).as_matrix(), z[3:]
+
+
+def in_gauge_frame(points: np.ndarray, held_names, targets: np.ndarray) -> np.ndarray:
+    """``points`` (anchors, e.g. the truth) moved rigidly onto the gauge a self-calibration held:
+    ``held_names`` as in a result's gauge (['a1.x', …]; attachment components are ignored), at the
+    values of ``targets`` (the nominal anchors). Unchanged without a gauge."""
+    held = tuple((int(n[1:n.index(".")]) - 1, AXES.index(n[-1])) for n in held_names or () if n[0] == "a")
+    if not held:
+        return points
+    R, t = align_to_gauge(points, held, targets)
+    return points @ R.T + t

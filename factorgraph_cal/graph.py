@@ -150,6 +150,14 @@ class CalibrationGraph:
     """(factor index, configuration index, cable index or None for a whole-configuration factor)."""
     gauge_factors: list[int] = field(default_factory=list)
     """Indices of the gauge factors."""
+    _covariance: tuple | None = field(default=None, repr=False)
+    """(values, covariance) of the last parameter_covariance call."""
+
+    def parameter_covariance(self, problem: Problem, values: gtsam.Values) -> np.ndarray:
+        """parameter_covariance of this graph at ``values``, computed once per solution."""
+        if self._covariance is None or self._covariance[0] is not values:
+            self._covariance = (values, parameter_covariance(problem, self.graph, values))
+        return self._covariance[1]
 
 
 def initial_values(problem: Problem, poses) -> gtsam.Values:

@@ -116,14 +116,11 @@ def figure_pairs(results: dict, key: str, ylabel: str, title: str):
 def predicted_orienting(result: Result, truth, validation, draws: int = 40, seed: int = 0) -> np.ndarray:
     """Mean orienting error % on ``validation`` of FK with parameters drawn around the truth by the
     result's covariance: what an estimate as uncertain as the covariance says scores on these data."""
-    from .gauge import align_to_gauge, choose_gauge
+    from .gauge import in_gauge_frame
     from .validation import displacement_errors
 
     m = truth.m
-    anchors = truth.anchors
-    if result.gauge:  # self-calibration with held components: the truth in the estimate's frame
-        Rg, tg = align_to_gauge(anchors, choose_gauge(result.nominal.anchors), result.nominal.anchors)
-        anchors = anchors @ Rg.T + tg
+    anchors = in_gauge_frame(truth.anchors, result.gauge, result.nominal.anchors)
     lam, V = np.linalg.eigh(result.covariance[: 4 * m, : 4 * m])
     root = V * np.sqrt(np.clip(lam, 0, None))
     rng = np.random.default_rng(seed)
@@ -135,16 +132,15 @@ def predicted_orienting(result: Result, truth, validation, draws: int = 40, seed
     return np.array(out)
 
 
-def seed_study(truth, seeds, like=None) -> str:
-    """The four methods on datasets simulated like the bundled one (``like``: simulate's options)
+def seed_study(truth, seeds) -> str:
+    """The four methods on datasets simulated like the bundled one (simulate's defaults, as `make data`)
     with other seeds, and the orienting error each reaches: is the bundled dataset typical?"""
     from .simulate import simulate
     from .solve import calibrate
 
-    like = like or {}
     rows, final = [], {k: [] for k in PAPER}
     for seed in seeds:
-        data = simulate(truth, seed=seed, **like)
+        data = simulate(truth, seed=seed)
         cells = []
         for key in PAPER:
             column = column_of(calibrate(data.nominal_robot, data.measurements, method=key[0], self_calibration=key[1]))

@@ -11,7 +11,7 @@ from scipy.stats import chi2 as chi2_distribution
 from .gauge import PAPER_CHOICE, choose_gauge
 from .graph import (
     KERNELS, METHODS, CalibrationGraph, Problem, anchor_key, attachment_key, build_graph, initial_values,
-    elimination_ordering, innovation_ratio, kernel_threshold, parameter_covariance, offset_key, pose_key, poses_from_values,
+    elimination_ordering, innovation_ratio, kernel_threshold, offset_key, pose_key, poses_from_values,
     robot_from_values,
 )
 from .identifiability import Identifiability, NotIdentifiable, analyse, analyse_information, weakest_as_unobserved
@@ -246,7 +246,7 @@ def _screen(problem: Problem, values, robust: str, scheme: str, max_iterations: 
 def _consistent_suspects(problem: Problem, solved: Problem, values: gtsam.Values, cg: CalibrationGraph, suspects) -> set:
     """The flagged configurations that pass the innovation test against the solution without them."""
     try:
-        covariance = parameter_covariance(solved, cg.graph, values)
+        covariance = cg.parameter_covariance(solved, values)
     except RuntimeError:  # the solution without them is not determined: keep them out, identifiability will say why
         return set()
     robot = robot_from_values(solved, values)
@@ -461,7 +461,7 @@ def _covariance(problem: Problem, cg: CalibrationGraph, values) -> tuple[np.ndar
     """Joint marginal covariance of the parameters from gtsam.Marginals (user signs, held components
     exactly zero) and the identifiability at the solution, from its inverse on the free parameters."""
     try:
-        C = parameter_covariance(problem, cg.graph, values)
+        C = cg.parameter_covariance(problem, values)
     except RuntimeError:
         report = weakest_as_unobserved(analyse(problem, cg, values))
         raise NotIdentifiable(report, report.explain()) from None

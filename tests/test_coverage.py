@@ -3,17 +3,13 @@ import numpy as np
 import pytest
 
 from conftest import REELAX8
-from factorgraph_cal.gauge import Gauge, align_to_gauge
+from factorgraph_cal.gauge import in_gauge_frame
 from factorgraph_cal.io import load_robot
 from factorgraph_cal.simulate import simulate
 from factorgraph_cal.solve import calibrate
 
 DATASETS = 20
 Z95 = 1.959964
-
-
-def gauge_from_names(names):
-    return Gauge(tuple((int(n[1:].split(".")[0]) - 1, "xyz".index(n[-1])) for n in names), 1.0, 1.0)
 
 
 def coverage(method, self_calibration, datasets=DATASETS):
@@ -23,10 +19,7 @@ def coverage(method, self_calibration, datasets=DATASETS):
         data = simulate(truth, configs=30, validation=0, outliers=0, seed=1000 + seed)
         result = calibrate(data.nominal_robot, data.measurements, method=method, self_calibration=self_calibration, robust="none")
         assert result.converged
-        anchors = truth.anchors
-        if result.gauge:
-            Rg, tg = align_to_gauge(truth.anchors, gauge_from_names(result.gauge), data.nominal_robot.anchors)
-            anchors = truth.anchors @ Rg.T + tg
+        anchors = in_gauge_frame(truth.anchors, result.gauge, data.nominal_robot.anchors)
         error = np.concatenate([result.robot.anchors.ravel(), result.robot.offsets]) - np.concatenate([anchors.ravel(), truth.offsets])
         sigma = result.sigmas
         free = sigma > 0

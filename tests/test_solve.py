@@ -7,7 +7,7 @@ import pytest
 from scipy.stats import chi2
 
 from conftest import ROOT, ring_robot, run_cli
-from factorgraph_cal.gauge import PAPER_CHOICE, align_to_gauge, choose_gauge
+from factorgraph_cal.gauge import PAPER_CHOICE, choose_gauge, in_gauge_frame
 from factorgraph_cal.identifiability import NotIdentifiable
 from factorgraph_cal.io import load_measurements, load_robot, load_truth
 from factorgraph_cal.paper import PAPER, column_of, predicted_orienting, worse_than_paper
@@ -73,11 +73,7 @@ def test_orienting_error_is_what_the_covariance_predicts(bundled, bundled_result
 def test_estimates_match_the_truth_within_their_sigma(bundled, bundled_results, key):
     robot, _, (truth, _, _) = bundled
     result = bundled_results[key]
-    true_anchors = truth.anchors
-    if result.gauge:  # self-calibration: the truth in the estimate's frame
-        gauge = choose_gauge(robot.anchors)
-        Rg, tg = align_to_gauge(truth.anchors, gauge, robot.anchors)
-        true_anchors = truth.anchors @ Rg.T + tg
+    true_anchors = in_gauge_frame(truth.anchors, result.gauge, robot.anchors)  # self-calibration: in the estimate's frame
     truth_vector = np.concatenate([true_anchors.ravel(), truth.offsets])
     estimate = np.concatenate([result.robot.anchors.ravel(), result.robot.offsets])
     sigma = result.sigmas
