@@ -1,0 +1,226 @@
+"""Optimal experiment design: the information each candidate pose adds to the parameters, and the
+poses chosen to make it largest (D-, A- or E-optimal), greedily with exchange passes.
+
+The information of one configuration on the shared parameters θ (anchors and offsets) is the
+identifiability analysis' Schur complement with its pose x eliminated (§3.1.4):
+
+    H_k = J_θᵀ (W − W J_x (J_xᵀ W J_x + Λ)⁻¹ J_xᵀ W) J_θ
+
+with J_θ, J_x the cable-length Jacobians of eq 1 (∂e/∂a_i = −u_iᵀ, ∂e/∂Δl_i = −1, ∂e/∂ξ from
+jacobian_pose3), W = I/σ_ρ² and Λ the tracker pose information of ODR and χ² calibration (0 in
+self-calibration). WLS with tracker poses holds the pose with Σ_F = σ_ρ² I + J_x Σ_M J_xᵀ (§3.1.1):
+by Woodbury Σ_F⁻¹ is the same matrix with Λ = Σ_M⁻¹, so one formula serves every method. χ² adds
+the priors of the nominal parameters once; WLS self-calibration leaves its gauge components out.
+H_k = G_kᵀ G_k is kept as its factor G_k (r × p, r = m with a tracker, m − 6 without), computed for
+thousands of candidates at once.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from tqdm import tqdm
+
+from .graph import Problem
+from .identifiability import RANK_RTOL
+from .robot import Robot, cable_vectors, jacobian_pose3
+from .solve import _gauges, check_options
+
+CRITERIA = ("d", "a", "e")
+REGULARISATION = 1e-6  # of the nominal parameters' prior information: ranks the first poses before the data determine θ
+EXCHANGE_PASSES = 3
+E_SHORTLIST = 64  # E-optimal: exact λ_min for this many candidates of largest first-order gain
+IMPROVEMENT = 1e-9  # relative gain an exchange must bring
+
+
+class DesignError(ValueError):
+    """A design request that cannot be served (no feasible pose, too few candidates, bad option)."""
+
+
+def design_problem(robot: Robot, method: str = "odr", self_calibration: bool = False) -> Problem:
+    """The calibration problem (without data) a design is for: names, gauge, signs as calibrate has them."""
+    check_options(robot, method, self_calibration, "none", ("anchors", "offsets"))
+    gauge = _gauges(robot, method, self_calibration, False)[0]
+    return Problem(robot, None, method, self_calibration, False, gauge, None)
+
+
+def prior_information(problem: Problem) -> np.ndarray:
+    """Diagonal information of the nominal parameters' stated uncertainty (parameter_names order)."""
+    u, m = problem.robot.uncertainty, problem.robot.m
+    return np.diag(np.r_[np.full(3 * m, u.anchor ** -2), np.full(m, u.offset ** -2)])
+
+
+def parameter_jacobians(robot: Robot, P, R):
+    """(J_θ, J_x) of the m cable residuals of each pose: shapes (K, m, 4m) in parameter_names order
+    with the user's sign of Δl, and (K, m, 6) in Pose3's tangent [ω, v]."""
+    P, R = np.atleast_2d(P), np.reshape(R, (-1, 3, 3))
+    m = robot.m
+    v = cable_vectors(robot, P, R)
+    u = v / np.linalg.norm(v, axis=-1, keepdims=True)
+    Jt = np.zeros((len(P), m, 4 * m))
+    i = np.arange(m)
+    for c in range(3):
+        Jt[:, i, 3 * i + c] = -u[:, :, c]
+    Jt[:, i, 3 * m + i] = -1.0
+    return Jt, jacobian_pose3(robot, P, R).reshape(len(P), m, 6)
+
+
+def information_factors(problem: Problem, P, R) -> np.ndarray:
+    """G_k with H_k = G_kᵀ G_k the information pose k adds to the parameters once its pose is
+    eliminated (module docstring), shape (K, r, p), all p = 4m parameters (held ones included)."""
+    robot = problem.robot
+    u = robot.uncertainty
+    Jt, Jx = parameter_jacobians(robot, P, R)
+    Jt, Jx = Jt / u.cable_length, Jx / u.cable_length  # whitened: W = I
+    m = robot.m
+    if problem.self_calibration:
+        Lam = np.zeros((6, 6))
+    else:
+        Lam = np.diag([u.tracker_rotation ** -2] * 3 + [u.tracker_position ** -2] * 3)
+    A = np.einsum("kmi,kmj->kij", Jx, Jx) + Lam
+    Wr = np.eye(m) - Jx @ np.linalg.solve(A, np.swapaxes(Jx, 1, 2))
+    lam, V = np.linalg.eigh(0.5 * (Wr + np.swapaxes(Wr, 1, 2)))
+    r = m - 6 if problem.self_calibration else m
+    L = V[:, :, -r:] * np.sqrt(np.clip(lam[:, None, -r:], 0, None))  # W̃ = L Lᵀ
+    return np.swapaxes(L, 1, 2) @ Jt
+
+
+@dataclass
+class Selection:
+    """Poses chosen among candidates, and the information they give."""
+
+    chosen: list[int]
+    """Candidate indices, in the greedy order (each prefix is the design for its size)."""
+    information: np.ndarray
+    """Final information on the free parameters (start information included, no regularisation)."""
+    exchanges: int
+    """Swaps made by the exchange passes."""
+
+
+class Designer:
+    """Selection on the free parameters of ``problem`` from candidate factors G (K, r, p)."""
+
+    def __init__(self, problem: Problem, G: np.ndarray, start: np.ndarray | None = None, criterion: str = "d"):
+        if criterion not in CRITERIA:
+            raise DesignError(f"unknown criterion {criterion!r}; choose one of {', '.join(CRITERIA)}")
+        self.problem, self.criterion = problem, criterion
+        names = problem.parameter_names()
+        held = set(problem.held_names())
+        self.free = np.array([j for j, n in enumerate(names) if n not in held])
+        self.G = np.ascontiguousarray(G[:, :, self.free])
+        prior = prior_information(problem)[np.ix_(self.free, self.free)]
+        base = np.zeros_like(prior) if start is None else np.asarray(start, float)
+        if problem.method == "chi2" and start is None:
+            base = base + prior
+        self.start = base
+        self.regular = base + REGULARISATION * prior
+
+    def contribution(self, k) -> np.ndarray:
+        return self.G[k].T @ self.G[k]
+
+    def scores(self, M: np.ndarray, available: np.ndarray, include: int | None = None) -> np.ndarray:
+        """Criterion of M + H_k for every available candidate, up to a constant (−inf elsewhere;
+        E-optimal: outside its shortlist too, ``include`` always evaluated)."""
+        out = np.full(len(self.G), -np.inf)
+        idx = np.flatnonzero(available)
+        if not len(idx):
+            return out
+        G = self.G[idx]
+        K, r, p = G.shape
+        if self.criterion == "e":
+            lam, V = np.linalg.eigh(M)
+            first = np.einsum("krp,p->kr", G, V[:, 0]) ** 2
+            short = idx[np.argsort(-first.sum(axis=1))[:E_SHORTLIST]]
+            if include is not None:
+                short = np.union1d(short, [include])
+            Hs = np.einsum("krp,krq->kpq", self.G[short], self.G[short])
+            out[short] = np.linalg.eigvalsh(M + Hs)[:, 0]
+            return out
+        C = np.linalg.inv(M)
+        H = (G.reshape(K * r, p) @ C).reshape(K, r, p)  # G_k C
+        S = np.eye(r) + H @ np.swapaxes(G, 1, 2)  # I + G_k C G_kᵀ
+        if self.criterion == "d":
+            out[idx] = np.linalg.slogdet(S)[1]  # log det(M + H_k) − log det M
+        else:
+            T = H @ np.swapaxes(H, 1, 2)  # G_k C² G_kᵀ
+            out[idx] = np.einsum("kii->k", np.linalg.solve(S, T))  # trace(C) − trace((M + H_k)⁻¹)
+        return out
+
+    def select(self, n: int, available: np.ndarray, progress: bool = False, exchange: bool = True) -> Selection:
+        """n poses of the available candidates: greedy, then exchange passes (each chosen pose
+        swapped for the best candidate while the criterion improves), then the chosen set put in
+        greedy order again so that each prefix is a good design of its own size."""
+        available = np.array(available, bool)
+        if available.sum() < n:
+            raise DesignError(f"only {int(available.sum())} feasible candidate poses for {n} configurations")
+        M = self.regular.copy()
+        chosen: list[int] = []
+        bar = tqdm(total=n * (1 + EXCHANGE_PASSES * exchange), desc="plan", unit="step", disable=not progress, leave=False)
+        for _ in range(n):
+            k = int(np.argmax(self.scores(M, available)))
+            chosen.append(k)
+            available[k] = False
+            M += self.contribution(k)
+            bar.update()
+        swaps = 0
+        for _ in range(EXCHANGE_PASSES if exchange else 0):
+            improved = False
+            for pos in range(n):
+                j = chosen[pos]
+                M_minus = M - self.contribution(j)
+                available[j] = True
+                s = self.scores(M_minus, available, include=j)
+                k = int(np.argmax(s))
+                if k != j and s[k] > s[j] + IMPROVEMENT * max(abs(s[j]), 1.0):
+                    chosen[pos] = k
+                    swaps += 1
+                    improved = True
+                else:
+                    k = j
+                available[k] = False
+                M = M_minus + self.contribution(k)
+                bar.update()
+            if not improved:
+                break
+        bar.close()
+        order = self._greedy_order(chosen)
+        return Selection(order, self.start + sum(self.contribution(k) for k in order), swaps)
+
+    def _greedy_order(self, chosen: list[int]) -> list[int]:
+        mask = np.zeros(len(self.G), bool)
+        mask[chosen] = True
+        M, order = self.regular.copy(), []
+        for _ in chosen:
+            k = int(np.argmax(self.scores(M, mask)))
+            order.append(k)
+            mask[k] = False
+            M += self.contribution(k)
+        return order
+
+    def covariances(self, sequence) -> np.ndarray:
+        """Covariance of all p parameters (held rows zero) after each prefix of ``sequence``, shape
+        (n, p, p); a prefix that leaves some direction undetermined (identifiability's rank rule)
+        gives inf on the diagonal."""
+        p = len(self.problem.parameter_names())
+        out = np.zeros((len(sequence), p, p))
+        M = self.start.copy()
+        for n, k in enumerate(sequence):
+            M = M + self.contribution(k)
+            out[n] = self.embed(M)
+        return out
+
+    def embed(self, M: np.ndarray) -> np.ndarray:
+        """The covariance of information M on the free parameters, as a p × p matrix."""
+        p = len(self.problem.parameter_names())
+        C = np.zeros((p, p))
+        lam = np.linalg.eigvalsh(M)
+        if lam[0] <= (RANK_RTOL ** 2) * lam[-1]:
+            C[self.free, self.free] = np.inf
+            return C
+        C[np.ix_(self.free, self.free)] = np.linalg.inv(M)
+        return C
+
+
+def sigmas_of(covariances: np.ndarray) -> np.ndarray:
+    """σ of every parameter from stacked covariances (..., p, p)."""
+    return np.sqrt(np.clip(np.einsum("...ii->...i", covariances), 0, None))
