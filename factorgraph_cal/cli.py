@@ -228,6 +228,27 @@ def _cmd_stream(args) -> int:
     return EXIT_BAD_INPUT if errors else 0
 
 
+def _cmd_plan(args) -> int:
+    from .design import DesignError
+    from .io import load_measurements, load_robot
+    from .plan import make_plan, summary_rows, write_plan
+
+    robot = load_robot(args.robot)
+    existing = load_measurements(args.existing, robot.m) if args.existing else None
+    try:
+        plan = make_plan(robot, args.configs, method=args.method, self_calibration=args.self, criterion=args.criterion,
+                         centre=args.center, workspace=tuple(args.workspace), rotation_deg=args.rotation_deg,
+                         candidates=args.candidates, clearance=args.clearance, existing=existing, seed=args.seed,
+                         progress=not args.quiet)
+    except DesignError as exc:
+        raise UsageError(str(exc)) from None
+    written = write_plan(plan, args.out)
+    for item, value in summary_rows(plan):
+        print(f"  {item:24s}{value}")
+    print(f"planned in {plan.seconds:.1f} s; wrote " + ", ".join(str(p) for p in written))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from .kinematics import JACOBIANS
 
@@ -306,6 +327,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--robust", default="welsch")
     p.add_argument("--estimate", default="anchors,offsets")
     p.set_defaults(func=_cmd_stream)
+
+    p = sub.add_parser("plan", help="where to measure: the feasible poses that determine the parameters best (experiment design)")
+    p.add_argument("robot")
+    p.add_argument("--configs", type=int, required=True, help="poses to plan")
+    p.add_argument("--out", required=True, help="folder for plan.csv, plan.json, plan.md and plan.html")
+    p.add_argument("--method", choices=("wls", "odr", "chi2"), default="odr", help="the calibration the plan is for (default: odr)")
+    p.add_argument("--self", action="store_true", help="plan for self-calibration from cable lengths alone (default: with tracker poses)")
+    p.add_argument("--center", type=float, nargs=3, metavar=("X", "Y", "Z"), help="workspace centre, m (default: the robot's home)")
+    p.add_argument("--workspace", type=float, nargs=3, default=[0.3, 0.3, 0.3], metavar=("DX", "DY", "DZ"), help="half-widths of the box, m (default: 0.3 0.3 0.3)")
+    p.add_argument("--rotation-deg", type=float, default=5.0, help="largest platform rotation, degrees (default: 5)")
+    p.add_argument("--candidates", type=int, default=5000, help="candidate poses sampled (default: 5000)")
+    p.add_argument("--criterion", choices=("d", "a", "e"), default="d", help="D-, A- or E-optimal (default: d)")
+    p.add_argument("--existing", help="measurements CSV already taken: their information is the start, their poses are not proposed (default: none)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the candidate sampling (default: 0)")
+    p.add_argument("--clearance", type=float, default=0.005, help="smallest distance between two cables, m (default: 0.005)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar (default: shown)")
+    p.set_defaults(func=_cmd_plan)
 
     p = sub.add_parser("report", help="report.html and report.md of a results folder")
     p.add_argument("results")

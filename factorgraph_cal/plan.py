@@ -222,3 +222,198 @@ def _condition(problem, designer: Designer, M_free: np.ndarray) -> float:
     H = np.zeros((p, p))
     H[np.ix_(designer.free, designer.free)] = M_free
     return float(analyse_information(problem, H).condition_number)
+
+
+# ---------------------------------------------------------------- output
+
+CRITERION_NAMES = {"d": "D-optimal (largest log det of the information)", "a": "A-optimal (smallest sum of variances)",
+                   "e": "E-optimal (largest smallest eigenvalue of the information)"}
+FIGURE_DIR = "plan_files"
+
+
+def _finite(x):
+    """JSON value: inf and nan as null."""
+    a = np.asarray(x, float)
+    if a.ndim == 0:
+        return float(a) if np.isfinite(a) else None
+    return [_finite(v) for v in a]
+
+
+def config_ids(plan: Plan) -> list[str]:
+    """Ids of the plan's configurations, in visiting order."""
+    return [f"p{k + 1:03d}" for k in range(len(plan.positions))]
+
+
+def plan_frame(plan: Plan):
+    """plan.csv as a DataFrame: config, pose (scalar-first quaternion) and cable lengths, visiting order."""
+    import pandas as pd
+
+    q = Rotation.from_matrix(plan.rotations).as_quat(scalar_first=True)
+    frame = pd.DataFrame({"config": config_ids(plan)})
+    for j, c in enumerate("xyz"):
+        frame[c] = plan.positions[:, j]
+    for j, c in enumerate(("qw", "qx", "qy", "qz")):
+        frame[c] = q[:, j]
+    for i in range(plan.robot.m):
+        frame[f"rho_{i + 1}"] = plan.rho[:, i]
+    return frame
+
+
+def plan_json(plan: Plan) -> dict:
+    """plan.json: criterion, predicted σ after each added pose (designed and random), condition numbers."""
+    ids = config_ids(plan)
+    anchors = [j for j, n in enumerate(plan.names) if n.startswith("a")]
+    return {
+        "robot": plan.robot.name, "method": plan.method, "self_calibration": plan.self_calibration,
+        "criterion": plan.criterion, "criterion_description": CRITERION_NAMES[plan.criterion],
+        "configs": len(ids), "existing_configurations": plan.existing, "candidates": plan.candidates,
+        "feasible_candidates": plan.feasible, "rejected_candidates": plan.rejected, **plan.settings,
+        "names": plan.names, "held": plan.held,
+        "designed": [{"poses": n + 1, "added": ids[plan.selection_order[n]], "sigma": _finite(plan.sigma[n]),
+                      "max_anchor_sigma": _finite(plan.sigma[n, anchors].max())} for n in range(len(ids))],
+        "random": {"draws": RANDOM_DRAWS, "statistic": "median over draws of random feasible candidates",
+                   "sigma": [{"poses": n + 1, "sigma": _finite(plan.sigma_random[n]), "max_anchor_sigma": _finite(plan.sigma_random[n, anchors].max())}
+                             for n in range(len(ids))]},
+        "condition_number": {"designed": _finite(plan.condition_number), "random_median": _finite(plan.condition_random)},
+        "covariance": {"names": plan.names, "matrix": _finite(plan.covariance)},
+        "seconds": plan.seconds,
+    }
+
+
+def figure_sigma(plan: Plan):
+    """Predicted largest anchor and offset σ against the number of poses, designed and random."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    n = np.arange(1, len(plan.sigma) + 1) + plan.existing
+    for prefix, label, colour in (("a", "largest anchor σ", "C0"), ("dl", "largest offset σ", "C1")):
+        with np.errstate(invalid="ignore"):
+            ax.plot(n, plan.max_sigma(prefix) * 1e3, "-", color=colour, lw=2, label=f"{label}, designed")
+            ax.plot(n, plan.max_sigma(prefix, random=True) * 1e3, "--", color=colour, lw=1.5, label=f"{label}, random (median of {RANDOM_DRAWS})")
+    ax.set_yscale("log")
+    ax.set_xlabel("identification configurations" + (f" (the first {plan.existing} already measured)" if plan.existing else ""))
+    ax.set_ylabel("predicted σ (mm)")
+    kind = "self-calibration" if plan.self_calibration else "calibration"
+    ax.set_title(f"{plan.robot.name}: {plan.method.upper()} {kind}, {plan.criterion.upper()}-optimal poses against random ones", fontsize=10)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+    return fig
+
+
+def _box_edges(ax, lo, hi, **style):
+    """The 12 edges of the axis-aligned box [lo, hi] on a 3-D axis."""
+    for i in range(3):
+        o = [k for k in range(3) if k != i]
+        for j in range(4):
+            p = np.array(lo, float)
+            p[o[0]] = (lo, hi)[j & 1][o[0]]
+            p[o[1]] = (lo, hi)[j >> 1][o[1]]
+            q = p.copy()
+            q[i] = hi[i]
+            ax.plot(*np.array([p, q]).T, **style)
+
+
+def figure_poses(plan: Plan):
+    """The plan's poses in 3-D: inside the frame (left) and in the workspace box, numbered in
+    visiting order with the path and each platform's x axis (right)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    robot = plan.robot
+    a, P = robot.anchors, plan.positions
+    fig = plt.figure(figsize=(12, 5.5))
+    ax = fig.add_subplot(1, 2, 1, projection="3d")
+    ax.scatter(*a.T, c="k", marker="^", s=30, label="anchors")
+    _box_edges(ax, a.min(axis=0), a.max(axis=0), color="0.35", lw=0.8, ls="--")
+    ax.scatter(*P.T, c=np.arange(len(P)), cmap="viridis", s=12, label="poses to measure")
+    B = P[0][:, None] + plan.rotations[0] @ robot.attachments.T
+    for i in range(robot.m):
+        ax.plot(*np.array([a[i], B.T[i]]).T, color="C3", lw=0.6, alpha=0.7)
+    ax.set_box_aspect(np.ptp(a, axis=0))
+    ax.set_title("inside the frame (anchors' box dashed, cables at pose 1)", fontsize=9)
+    ax.legend(fontsize=7, loc="upper left")
+    ax = fig.add_subplot(1, 2, 2, projection="3d")
+    c, w = np.array(plan.settings["centre"]), np.array(plan.settings["workspace"])
+    _box_edges(ax, c - w, c + w, color="0.35", lw=0.8, ls="--")
+    ax.plot(*P.T, "-", color="C0", lw=0.8, alpha=0.7, label="path (visiting order)")
+    ax.scatter(*P.T, c=np.arange(len(P)), cmap="viridis", s=18)
+    arrow = 0.25 * max(w.max(), 1e-3)
+    X = plan.rotations[:, :, 0] * arrow
+    ax.quiver(*P.T, *X.T, color="C1", lw=0.6, label="platform x axis")
+    for k, p in enumerate(P):
+        ax.text(*p, str(k + 1), fontsize=6)
+    ax.set_box_aspect(np.maximum(w, 1e-3))
+    ax.set_title(f"{len(P)} poses in the workspace box, ±{plan.settings['rotation_deg']:g}°", fontsize=9)
+    ax.legend(fontsize=7, loc="upper left")
+    for ax in fig.axes:
+        ax.set_xlabel("x (m)")
+        ax.set_ylabel("y (m)")
+        ax.set_zlabel("z (m)")
+    return fig
+
+
+def summary_rows(plan: Plan) -> list[tuple[str, str]]:
+    """The plan's headline numbers as (item, value)."""
+    last = len(plan.sigma) - 1
+    kind = "self-calibration" if plan.self_calibration else "calibration with tracker poses"
+
+    def mm(x):
+        return f"{x * 1e3:.3g} mm" if np.isfinite(x) else "undetermined"
+
+    rows = [("robot", f"{plan.robot.name} ({plan.robot.m} cables)"), ("method", f"{plan.method.upper()} {kind}"),
+            ("criterion", CRITERION_NAMES[plan.criterion]),
+            ("candidates", f"{plan.candidates} sampled, {plan.feasible} feasible and new (failing: "
+                           + ", ".join(f"{k} {v}" for k, v in plan.rejected.items()) + ")"),
+            ("workspace", f"±{plan.settings['workspace']} m, ±{plan.settings['rotation_deg']:g}° around {np.round(plan.settings['centre'], 3).tolist()}, "
+                          f"cable clearance {plan.settings['clearance'] * 1e3:g} mm")]
+    if plan.existing:
+        rows.append(("already measured", f"{plan.existing} identification configurations (their information is the start)"))
+    rows += [("configurations planned", str(len(plan.sigma))),
+             ("largest anchor σ", f"{mm(plan.max_sigma()[last])} designed, {mm(plan.max_sigma(random=True)[last])} random (median)"),
+             ("largest offset σ", f"{mm(plan.max_sigma('dl')[last])} designed, {mm(plan.max_sigma('dl', random=True)[last])} random (median)"),
+             ("condition number", f"{plan.condition_number:.3g} designed, {plan.condition_random:.3g} random (median)")]
+    if plan.held:
+        rows.append(("gauge (held at nominal)", " ".join(plan.held)))
+    return rows
+
+
+def write_plan(plan: Plan, out) -> list[Path]:
+    """DIR/plan.csv, plan.json, plan.md (figures in plan_files/) and a self-contained plan.html,
+    each written under a temporary name and renamed."""
+    import base64
+    import html
+
+    from .io import atomic_write
+    from .report import png_bytes
+
+    out = Path(out)
+    frame = plan_frame(plan)
+    figures = [("sigma", "Predicted σ against the number of poses: designed and random", png_bytes(figure_sigma(plan))),
+               ("poses", "The poses to measure inside the frame, in visiting order", png_bytes(figure_poses(plan)))]
+    title = f"{plan.robot.name}: calibration plan of {len(plan.positions)} poses"
+    rows = summary_rows(plan)
+    md = [f"# {title}\n", "Made by `factorgraph-cal plan`. Measure the poses of plan.csv in its order: each row gives the pose to reach "
+          "and the cable lengths ρ to command with the nominal parameters.\n", "| item | value |", "|---|---|"]
+    md += [f"| {k} | {v} |" for k, v in rows]
+    md += [""] + [f"![{t}]({FIGURE_DIR}/{n}.png)\n\n*{t}*\n" for n, t, _ in figures]
+    md += ["## Poses\n", "| " + " | ".join(frame.columns) + " |", "|" + "---|" * len(frame.columns)]
+    md += ["| " + " | ".join(f"{v:.4f}" if isinstance(v, float) else str(v) for v in row) + " |" for row in frame.itertuples(index=False)]
+    page = (f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title><style>"
+            "body{font-family:sans-serif;max-width:1100px;margin:2em auto;color:#222}"
+            "table{border-collapse:collapse;margin:1em 0}td,th{border:1px solid #ccc;padding:3px 8px;font-size:13px;text-align:left}"
+            "th{background:#eee}img{max-width:100%}figcaption{font-style:italic;font-size:13px}</style></head><body>"
+            f"<h1>{html.escape(title)}</h1><p>{html.escape(md[1].strip())}</p><table>"
+            + "".join(f"<tr><th>{html.escape(k)}</th><td>{html.escape(v)}</td></tr>" for k, v in rows) + "</table>"
+            + "".join(f'<figure><img alt="{html.escape(t)}" src="data:image/png;base64,{base64.b64encode(png).decode()}">'
+                      f"<figcaption>{html.escape(t)}</figcaption></figure>" for _, t, png in figures)
+            + "<h2>Poses</h2>" + frame.to_html(index=False, float_format=lambda v: f"{v:.4f}", border=0) + "</body></html>")
+    # everything is made before the first file is written: an error leaves no partial plan
+    written = [atomic_write(out / "plan.csv", frame.to_csv(index=False, float_format="%.9g")),
+               atomic_write(out / "plan.json", json.dumps(plan_json(plan), indent=1))]
+    written += [atomic_write(out / FIGURE_DIR / f"{name}.png", png) for name, _, png in figures]
+    return written + [atomic_write(out / "plan.md", "\n".join(md) + "\n"), atomic_write(out / "plan.html", page)]
