@@ -224,3 +224,11 @@ class Designer:
 def sigmas_of(covariances: np.ndarray) -> np.ndarray:
     """σ of every parameter from stacked covariances (..., p, p)."""
     return np.sqrt(np.clip(np.einsum("...ii->...i", covariances), 0, None))
+
+
+def predicted_covariance(problem: Problem, P, R) -> np.ndarray:
+    """The parameter covariance calibrate would report from configurations at the poses (P, R),
+    linearised at problem.robot and these poses (parameter_names order, user signs, held rows 0;
+    inf on the diagonal when undetermined)."""
+    d = Designer(problem, information_factors(problem, P, R))
+    return d.embed(d.start + np.einsum("krp,krq->pq", d.G, d.G))

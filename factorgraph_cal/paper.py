@@ -201,4 +201,5 @@ def reproduce(robot, measurements, out, truth=None, seeds=()) -> str:
     if truth is not None and seeds:
         validation = measurements.of_set(VALIDATION)
         atomic_write(out / "orienting.md", orienting_study(results, truth, validation, list(seeds)))
+        from .design_study import write_design_study; write_design_study(truth, list(seeds), out)  # noqa: E702  design.md, design.png
     return text

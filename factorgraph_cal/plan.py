@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -87,6 +87,21 @@ def existing_poses(robot: Robot, meas: Measurements):
         fk = forward_kinematics(robot, meas.rho[missing])
         P[missing], R[missing] = fk.positions, fk.rotations
     return P, R
+
+
+def measured_candidates(robot: Robot, cand, meas: Measurements) -> np.ndarray:
+    """Per candidate: within MEASURED_DISTANCE of a configuration of ``meas`` (a pose already measured)."""
+    Pe, Re = existing_poses(robot, meas)
+    return (pose_distances(cand.positions, cand.rotations, Pe, Re, platform_radius(robot)) < MEASURED_DISTANCE).any(axis=1)
+
+
+def measured_information(problem, robot: Robot, meas: Measurements, criterion: str = "d"):
+    """(information on the free parameters, count) of the identification configurations of ``meas``
+    at their poses (existing_poses), the χ² priors included."""
+    ident = meas.of_set(IDENTIFICATION)
+    P, R = existing_poses(robot, ident)
+    d = Designer(problem, information_factors(problem, P, R), None, criterion)
+    return d.start + np.einsum("krp,krq->pq", d.G, d.G), len(ident)
 
 
 @dataclass
@@ -175,15 +190,10 @@ def make_plan(robot: Robot, configs: int, method: str = "odr", self_calibration:
     G = information_factors(problem, cand.positions, cand.rotations)
     start, n_existing = None, 0
     if existing is not None and len(existing):
-        Pe, Re = existing_poses(robot, existing)
-        near = (pose_distances(cand.positions, cand.rotations, Pe, Re, platform_radius(robot)) < MEASURED_DISTANCE).any(axis=1)
+        near = measured_candidates(robot, cand, existing)
         rejected["measured"] = int((near & available).sum())
         available &= ~near
-        ident = existing.sets == IDENTIFICATION
-        n_existing = int(ident.sum())
-        Ge = information_factors(problem, Pe[ident], Re[ident])
-        free_designer = Designer(problem, Ge, None, criterion)
-        start = free_designer.start + np.einsum("krp,krq->pq", free_designer.G, free_designer.G)
+        start, n_existing = measured_information(problem, robot, existing, criterion)
     if not available.any():
         raise DesignError(f"no feasible pose among {len(cand)} candidates in ±{list(np.round(workspace, 4))} m, ±{rotation_deg:g}° "
                           f"around {np.round(centre, 3).tolist()} (failing: {rejected}): move the centre or shrink the workspace")
@@ -206,9 +216,10 @@ def make_plan(robot: Robot, configs: int, method: str = "odr", self_calibration:
         names=problem.parameter_names(), held=problem.held_names(),
         positions=P[order], rotations=R[order], rho=unwound_lengths(robot, P[order], R[order]).reshape(len(order), robot.m),
         selection_order=[rank[j] for j in range(len(chosen))],
-        sigma=sigmas_of(covariances), sigma_random=np.median(np.array(random_sigma), axis=0),
+        sigma=sigmas_of(covariances),
+        sigma_random=np.median(np.array(random_sigma), axis=0) if draws else np.full((len(chosen), len(problem.parameter_names())), np.nan),
         covariance=covariances[-1], condition_number=_condition(problem, designer, selection.information),
-        condition_random=float(np.median(random_cond)), candidates=len(cand), feasible=int(available.sum()),
+        condition_random=float(np.median(random_cond)) if draws else float("nan"), candidates=len(cand), feasible=int(available.sum()),
         rejected=rejected, existing=n_existing,
         settings={"centre": np.asarray(centre).tolist(), "workspace": list(map(float, workspace)), "rotation_deg": float(rotation_deg),
                   "clearance": float(clearance), "seed": int(seed)},
@@ -417,3 +428,86 @@ def write_plan(plan: Plan, out) -> list[Path]:
                atomic_write(out / "plan.json", json.dumps(plan_json(plan), indent=1))]
     written += [atomic_write(out / FIGURE_DIR / f"{name}.png", png) for name, _, png in figures]
     return written + [atomic_write(out / "plan.md", "\n".join(md) + "\n"), atomic_write(out / "plan.html", page)]
+
+
+# ---------------------------------------------------------------- during a session
+
+@dataclass
+class NextBest:
+    """The poses that most reduce a session's current uncertainty, best first."""
+
+    names: list[str]
+    """Parameters (parameter_names order)."""
+    positions: np.ndarray
+    """Poses to measure next, best first, (k, 3), m."""
+    rotations: np.ndarray
+    """Their rotations, (k, 3, 3)."""
+    rho: np.ndarray
+    """Cable lengths to command with the current estimate, (k, m), m."""
+    sigma: np.ndarray
+    """Predicted σ of every parameter after each of them is added in order, (k, p); inf: undetermined."""
+    current_sigma: np.ndarray
+    """σ of every parameter now, (p,); inf where the data do not determine it yet."""
+    target_sigma: float | None
+    """The largest σ (m) any free parameter may keep, or None."""
+    done: bool
+    """Every free parameter's σ is at or below target_sigma now (False without a target)."""
+    reached_after: int | None
+    """How many of the proposed poses are predicted to reach the target (None: not within k, or no target)."""
+
+    def to_json(self) -> dict:
+        """Poses (scalar-first quaternions), cable lengths and predicted σ, as the service returns them."""
+        q = Rotation.from_matrix(self.rotations).as_quat(scalar_first=True) if len(self.rotations) else np.zeros((0, 4))
+        return {"names": self.names, "done": self.done, "target_sigma": self.target_sigma, "reached_after": self.reached_after,
+                "current_sigma": _finite(self.current_sigma),
+                "poses": [{"position": p.tolist(), "quaternion": qq.tolist(), "rho": r.tolist(), "sigma": _finite(s),
+                           "max_sigma": _finite(s.max())} for p, qq, r, s in zip(self.positions, q, self.rho, self.sigma)]}
+
+
+def next_best(session, k: int = 1, target_sigma: float | None = None, criterion: str = "d", centre=None,
+              workspace=DEFAULT_WORKSPACE, rotation_deg: float = DEFAULT_ROTATION_DEG, candidates: int = DEFAULT_CANDIDATES,
+              clearance: float = DEFAULT_CLEARANCE, seed: int = 0) -> NextBest:
+    """The k feasible poses that most reduce the uncertainty of an IncrementalCalibration ``session``,
+    best first, with the cable lengths to command and the σ predicted after each.
+
+    The starting information is the inverse of the session's current covariance once it is
+    identifiable (priors and outlier removal included), else that of the identification
+    configurations received, at their tracker or FK_LS poses. Candidates are checked with the current
+    estimate of the robot; poses already received are never proposed. ``target_sigma`` (m): ``done``
+    once every free parameter's σ is at or below it."""
+    if k < 1:
+        raise DesignError(f"count must be at least 1, got {k}")
+    if target_sigma is not None and not target_sigma > 0:
+        raise DesignError(f"target_sigma must be positive, got {target_sigma}")
+    problem = design_problem(session.robot, session.method, session.self_calibration)
+    identifiable = session.isam is not None
+    robot = session.current_robot() if identifiable else session.robot
+    problem = replace(problem, robot=robot)  # the session's gauge (chosen on the nominal robot), the current parameters
+    cand = candidate_poses(robot, candidates, plan_centre(session.robot) if centre is None else centre, workspace, rotation_deg, clearance, seed)
+    available = cand.feasible.copy()
+    received = session.measurements
+    if received is not None:
+        available &= ~measured_candidates(robot, cand, received)
+    if not available.any():
+        raise DesignError(f"no feasible pose that has not been measured among {len(cand)} candidates: widen the workspace")
+    G = information_factors(problem, cand.positions, cand.rotations)
+    if identifiable:
+        free = Designer(problem, G[:1], None, criterion).free
+        start = np.linalg.inv(session.covariance()[np.ix_(free, free)])
+    elif session.ident is not None:
+        start = measured_information(problem, robot, session.ident, criterion)[0]
+    else:
+        start = None
+    designer = Designer(problem, G, start, criterion)
+    start = designer.start
+    chosen = designer.select(min(k, int(available.sum())), available).chosen
+    sigma = sigmas_of(designer.covariances(chosen))
+    now = sigmas_of(designer.embed(start))
+    free_max = sigma[:, designer.free].max(axis=1)
+    done = target_sigma is not None and bool(now[designer.free].max() <= target_sigma)
+    reached = None
+    if target_sigma is not None and not done and (free_max <= target_sigma).any():
+        reached = int(np.argmax(free_max <= target_sigma)) + 1
+    P, R = cand.positions[chosen], cand.rotations[chosen]
+    return NextBest(problem.parameter_names(), P, R, unwound_lengths(robot, P, R).reshape(len(P), robot.m), sigma, now,
+                    target_sigma, done, reached)

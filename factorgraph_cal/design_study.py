@@ -1,0 +1,160 @@
+"""The paper's experiment with a designed experiment: the four methods of Tables 1 and 2 calibrated
+from 30 designed poses and from 30 random ones, on the same validation set, over many seeds, in the
+paper's workspace and in a wider one. Run by `factorgraph-cal reproduce-paper`; writes design.md and
+design.png."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from .measurements import IDENTIFICATION, VALIDATION, Measurements
+from .paper import LABELS, PAPER, column_of
+from .plan import candidate_poses, make_plan
+from .robot import Robot, unwound_lengths
+
+WORKSPACES = (((0.30, 0.30, 0.30), 5.0), ((0.45, 0.45, 0.45), 10.0))
+POSES = 30
+VALIDATION_POSES = 10
+
+
+def measure(truth: Robot, P, R, rng, ids) -> Measurements:
+    """Identification readings at the poses (P, R) of the true robot: cable lengths and tracker poses
+    with the sensors' noise, as simulate makes them."""
+    from .simulate import tracker_readings
+
+    u = truth.uncertainty
+    rho = unwound_lengths(truth, P, R).reshape(len(P), truth.m) + rng.normal(0, u.cable_length, (len(P), truth.m))
+    Pm, Rm = tracker_readings(P, R, u, rng)
+    return Measurements(tuple(ids), rho, Pm, Rm, None, np.array([IDENTIFICATION] * len(P)))
+
+
+def with_validation(ident: Measurements, validation: Measurements) -> Measurements:
+    """Identification configurations followed by the validation set (tensions dropped: calibrate does not use them)."""
+    return Measurements(ident.ids + validation.ids, np.vstack([ident.rho, validation.rho]),
+                        np.vstack([ident.tracker_positions, validation.tracker_positions]),
+                        np.vstack([ident.tracker_rotations, validation.tracker_rotations]), None,
+                        np.concatenate([ident.sets, validation.sets]))
+
+
+def max_anchor_sigma(result) -> float:
+    """Largest σ of an anchor coordinate that calibrate reports (m)."""
+    return float(max(result.sigma(n) for n in result.names if n.startswith("a")))
+
+
+def run_seed(truth: Robot, seed: int, workspace, rotation_deg: float, candidates: int = 5000) -> dict:
+    """One dataset: simulate's nominal robot, random identification poses and validation set (as
+    seed_study's datasets, without outliers), and a designed plan per method measured on the truth.
+    Returns {method key: {"random": (σ, orienting, positioning), "designed": (…), "predicted": σ}}."""
+    from .simulate import simulate
+    from .solve import calibrate
+
+    data = simulate(truth, configs=POSES + VALIDATION_POSES, validation=VALIDATION_POSES, outliers=0, seed=seed,
+                    workspace=workspace, rotation_deg=rotation_deg)
+    nominal = data.nominal_robot
+    validation = data.measurements.of_set(VALIDATION)
+    rng = np.random.default_rng(10_000 + seed)
+    checked = candidate_poses(nominal, candidates, None, workspace, rotation_deg, seed=seed)
+    out = {}
+    for key in PAPER:
+        method, self_calibration = key
+        plan = make_plan(nominal, POSES, method, self_calibration, workspace=workspace, rotation_deg=rotation_deg,
+                         checked=checked, seed=seed, draws=0)
+        designed = with_validation(measure(truth, plan.positions, plan.rotations, rng, [f"d{k + 1:03d}" for k in range(POSES)]), validation)
+        row = {"predicted": float(plan.max_sigma()[-1])}
+        for arm, meas in (("random", data.measurements), ("designed", designed)):
+            result = calibrate(nominal, meas, method=method, self_calibration=self_calibration)
+            column = column_of(result)
+            row[arm] = (max_anchor_sigma(result), column.orienting[1], column.positioning[1])
+        out[key] = row
+    return out
+
+
+def figure_design(truth: Robot, seed: int = 1):
+    """Predicted largest anchor σ against the number of poses, designed and random (median of 20),
+    per method and workspace, for the nominal robot of one dataset."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from .simulate import perturb
+
+    nominal = perturb(truth, np.random.default_rng(seed))
+    fig, axes = plt.subplots(1, len(WORKSPACES), figsize=(12, 4.5), sharey=True)
+    for ax, (workspace, deg) in zip(axes, WORKSPACES):
+        checked = candidate_poses(nominal, 5000, None, workspace, deg, seed=seed)
+        n = np.arange(1, POSES + 1)
+        for c, key in enumerate(PAPER):
+            plan = make_plan(nominal, POSES, *key, workspace=workspace, rotation_deg=deg, checked=checked, seed=seed)
+            with np.errstate(invalid="ignore"):
+                ax.plot(n, plan.max_sigma() * 1e3, "-", color=f"C{c}", lw=2, label=f"{LABELS[key]}, designed")
+                ax.plot(n, plan.max_sigma(random=True) * 1e3, "--", color=f"C{c}", lw=1.2, label=f"{LABELS[key]}, random")
+        ax.set_yscale("log")
+        ax.set_xlabel("identification configurations")
+        ax.set_title(f"±{workspace[0]:g} m, ±{deg:g}°", fontsize=10)
+        ax.grid(True, which="both", alpha=0.3)
+    axes[0].set_ylabel("predicted largest anchor σ (mm)")
+    axes[-1].legend(fontsize=7, ncol=2)
+    fig.suptitle("Predicted largest anchor σ: designed (D-optimal) poses against random ones (median of 20 draws)", fontsize=10)
+    return fig
+
+
+def design_study(truth: Robot, seeds) -> str:
+    """design.md's text: per workspace and method, medians over the seeds of the largest anchor σ
+    calibrate reports and of the validation errors, for 30 designed and 30 random poses."""
+    from tqdm import tqdm
+
+    seeds = list(seeds)
+    lines = ["# The paper's experiment with designed poses\n",
+             "Made by `factorgraph-cal reproduce-paper` (factorgraph_cal/design_study.py). For each seed, `simulate` makes a dataset "
+             f"like seed_study's ({POSES} uniform random wrench-feasible identification poses, {VALIDATION_POSES} validation poses, "
+             "no outliers) in the workspace of the table; `plan` designs "
+             f"{POSES} D-optimal poses for each method from 5,000 candidates with that dataset's *nominal* robot; they are measured on the "
+             "true robot with the same sensor noise. Both arms are calibrated by `calibrate` (default robust screening) and validated "
+             "on the same validation set. σ: the largest anchor σ `calibrate` reports; orienting and positioning: mean errors over the "
+             f"validation pairs (§4.4.4). Medians over {len(seeds)} seeds ({seeds[0]}–{seeds[-1]}); ratio: median over seeds of "
+             "designed / random.\n"]
+    summary = {}
+    for workspace, deg in WORKSPACES:
+        rows = {key: [] for key in PAPER}
+        for seed in tqdm(seeds, desc=f"design study ±{workspace[0]:g} m", leave=False):
+            for key, row in run_seed(truth, seed, workspace, deg).items():
+                rows[key].append(row)
+        lines += [f"## Workspace ±{workspace[0]:g} m, ±{deg:g}°\n",
+                  "| method | σ max anchor, random | designed | ratio | predicted (designed) | orienting, random | designed | paper | "
+                  "positioning, random | designed | designed orienting below the paper |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|"]
+        for key, rs in rows.items():
+            r = np.array([x["random"] for x in rs])
+            d = np.array([x["designed"] for x in rs])
+            ratio = float(np.median(d[:, 0] / r[:, 0]))
+            below = int((d[:, 1] < PAPER[key].orienting[1]).sum())
+            summary[(workspace[0], key)] = {"ratio": ratio, "orienting": float(np.median(d[:, 1]))}
+            lines.append(f"| {LABELS[key]} | {np.median(r[:, 0]) * 1e3:.3g} mm | {np.median(d[:, 0]) * 1e3:.3g} mm | {ratio:.2f} | "
+                         f"{np.median([x['predicted'] for x in rs]) * 1e3:.3g} mm | {np.median(r[:, 1]):.2g} % | {np.median(d[:, 1]):.2g} % | "
+                         f"{PAPER[key].orienting[1]:.2g} % | {np.median(r[:, 2]):.2g} % | {np.median(d[:, 2]):.2g} % | {below}/{len(rs)} |")
+        lines.append("")
+    chi2 = summary[(0.45, ("chi2", True))]["orienting"]
+    odr = summary[(0.30, ("odr", False))]["ratio"]
+    wls = summary[(0.30, ("wls", True))]["ratio"]
+    lines += ["## Targets of issue 9\n",
+              f"- χ² self-calibration, 30 designed poses in ±0.45 m / ±10°: median orienting error {chi2:.2g} % "
+              f"({'below' if chi2 < PAPER[('chi2', True)].orienting[1] else 'NOT below'} the paper's 1.9 %).",
+              f"- Largest anchor σ, designed / random, ±0.30 m / ±5°: ODR {odr:.2f} (target ≤ 0.6: {'met' if odr <= 0.6 else 'NOT met'}), "
+              f"WLS self-calibration {wls:.2f} (target ≤ 0.5: {'met' if wls <= 0.5 else 'NOT met'}).",
+              f"- The same in ±0.45 m / ±10°: ODR {summary[(0.45, ('odr', False))]['ratio']:.2f}, "
+              f"WLS self-calibration {summary[(0.45, ('wls', True))]['ratio']:.2f}.",
+              "", "![Predicted largest anchor σ against the number of poses](design.png)", ""]
+    return "\n".join(lines)
+
+
+def write_design_study(truth: Robot, seeds, out) -> Path:
+    """design.md and design.png in ``out``."""
+    from .io import atomic_write
+    from .report import png_bytes
+
+    text = design_study(truth, seeds)
+    png = png_bytes(figure_design(truth))
+    atomic_write(Path(out) / "design.png", png)
+    return atomic_write(Path(out) / "design.md", text)

@@ -1,0 +1,277 @@
+"""Experiment design: feasibility checks, the per-pose information against the graph's, plans
+against random poses and against calibrate's covariance, --existing, next_best, the plan command."""
+import json
+from dataclasses import replace
+
+import gtsam
+import numpy as np
+import pytest
+
+from conftest import REELAX8, ring_robot, run_cli
+from factorgraph_cal.cli import main
+from factorgraph_cal.design import DesignError, design_problem, information_factors, predicted_covariance, prior_information
+from factorgraph_cal.design_study import measure, with_validation
+from factorgraph_cal.feasibility import cable_clearances, check_poses, inside_frame, sample_poses, segment_distances, wrench_feasible
+from factorgraph_cal.graph import build_graph, initial_values, parameter_information
+from factorgraph_cal.incremental import IncrementalCalibration
+from factorgraph_cal.io import load_measurements, save_measurements
+from factorgraph_cal.measurements import IDENTIFICATION, Measurements
+from factorgraph_cal.plan import (
+    MEASURED_DISTANCE, make_plan, next_best, platform_radius, pose_distances, visiting_order,
+)
+from factorgraph_cal.robot import Robot, Uncertainty, is_wrench_feasible, unwound_lengths
+from factorgraph_cal.simulate import perturb, simulate
+from factorgraph_cal.solve import calibrate
+
+
+def gantry8() -> Robot:
+    """A second geometry: a long 6 m × 2.4 m gantry, posts 3.2 m, a 0.6 m × 0.3 m platform, upper
+    cables to the upper platform corners and lower cables to the lower ones on their side (not crossed)."""
+    unc = Uncertainty(anchor=0.01, attachment=1e-4, offset=0.05, cable_length=2e-4, tracker_position=1e-4, tracker_rotation=3e-4)
+    anchors, attachments = [], []
+    for sx, sy in ((-1, -1), (1, -1), (1, 1), (-1, 1)):
+        anchors += [[3.0 * sx, 1.2 * sy, 3.2], [2.9 * sx, 1.25 * sy, 0.2]]
+        attachments += [[0.3 * sx, -0.15 * sy, 0.1], [0.3 * sx, 0.15 * sy, -0.1]]
+    return Robot("gantry8", np.array(anchors), np.array(attachments), np.full(8, 0.5), unc, platform_mass=20.0,
+                 tension_min=20.0, tension_max=1500.0)
+
+
+def identification(robot, P, R) -> Measurements:
+    """Exact readings at (P, R) with tracker poses, all identification."""
+    n = len(P)
+    return Measurements(tuple(f"c{k:03d}" for k in range(n)), unwound_lengths(robot, P, R).reshape(n, robot.m), P, R, None,
+                        np.array([IDENTIFICATION] * n))
+
+
+# ---------------------------------------------------------------- feasibility
+
+@pytest.mark.parametrize("m", [6, 7, 8, 9])
+def test_vectorised_wrench_feasibility_agrees_with_linprog(reelax8, m):
+    robot = reelax8 if m == 8 else ring_robot(m, mass=20.0)
+    rng = np.random.default_rng(m)
+    P, R = sample_poses(robot.home_position(), (0.8, 0.8, 0.9), 25, 250, rng)
+    fast = wrench_feasible(robot, P, R)
+    slow = np.array([is_wrench_feasible(robot, p, r) for p, r in zip(P, R)])
+    assert 0.05 < slow.mean() < 0.95  # both kinds of pose present, so the comparison can fail
+    np.testing.assert_array_equal(fast, slow)
+
+
+def test_segment_distance_against_dense_sampling():
+    rng = np.random.default_rng(0)
+    p1, q1, p2, q2 = rng.normal(size=(4, 40, 3))
+    d1 = q1[:10] - p1[:10]
+    normal = np.cross(d1, rng.normal(size=(10, 3)))
+    normal *= 0.3 / np.linalg.norm(normal, axis=1, keepdims=True)
+    p2[:10], q2[:10] = p1[:10] + normal + 0.5 * d1, q1[:10] + normal + 0.5 * d1  # parallel, overlapping, 0.3 apart
+    s = np.linspace(0, 1, 201)
+    A = p1[:, None] + s[None, :, None] * (q1 - p1)[:, None]
+    B = p2[:, None] + s[None, :, None] * (q2 - p2)[:, None]
+    dense = np.linalg.norm(A[:, :, None] - B[:, None, :], axis=-1).min(axis=(1, 2))
+    d = segment_distances(p1, q1, p2, q2)
+    assert np.all(d <= dense + 1e-12) and np.all(dense - d < 2e-2)
+    np.testing.assert_allclose(d[:10], 0.3, rtol=1e-9)
+
+
+def test_reelax8_crossed_cables_pass_9_mm_apart_at_home(reelax8):
+    """The crossed pairs on each post nearly touch: the clearance check is what removes most candidates."""
+    c = cable_clearances(reelax8, reelax8.home_position(), np.eye(3))
+    assert 0.008 < c[0] < 0.010
+    assert inside_frame(reelax8, reelax8.home_position(), np.eye(3))[0]
+    assert not inside_frame(reelax8, reelax8.home_position() + [1.9, 0, 0], np.eye(3))[0]
+
+
+# ---------------------------------------------------------------- information
+
+@pytest.mark.parametrize("method,self_calibration", [("wls", False), ("odr", False), ("chi2", False), ("wls", True), ("chi2", True)])
+def test_pose_information_equals_the_graphs_schur_complement(reelax8, method, self_calibration):
+    rng = np.random.default_rng(1)
+    P, R = sample_poses(reelax8.home_position(), (0.3, 0.3, 0.3), 5, 15, rng)
+    problem = replace(design_problem(reelax8, method, self_calibration), measurements=identification(reelax8, P, R))
+    G = information_factors(problem, P, R)
+    H = np.einsum("krp,krq->pq", G, G) + (prior_information(problem) if method == "chi2" else 0)
+    cg = build_graph(problem, initial_values(problem, (P, R)))
+    order = gtsam.Ordering()
+    for key in problem.parameter_keys():
+        order.push_back(key)
+    Hg = parameter_information(problem, cg.graph, cg.initial).hessian(order)[0]
+    s = problem.parameter_signs()
+    free = [j for j, n in enumerate(problem.parameter_names()) if n not in problem.held_names()]
+    np.testing.assert_allclose(H[np.ix_(free, free)], (Hg * np.outer(s, s))[np.ix_(free, free)], rtol=1e-9, atol=1e-9 * np.abs(Hg).max())
+
+
+# ---------------------------------------------------------------- plans
+
+@pytest.fixture(scope="module")
+def reelax8_plans(reelax8):
+    return {key: make_plan(reelax8, 20, *key, candidates=1500, seed=2) for key in (("odr", False), ("wls", True))}
+
+
+def test_designed_plans_are_feasible(reelax8, reelax8_plans):
+    for plan in reelax8_plans.values():
+        checks = check_poses(reelax8, plan.positions, plan.rotations)
+        assert checks.feasible.all()
+        assert all(is_wrench_feasible(reelax8, p, r) for p, r in zip(plan.positions, plan.rotations))  # linprog agrees
+        assert (cable_clearances(reelax8, plan.positions, plan.rotations) >= 0.005).all()
+        np.testing.assert_allclose(plan.rho, unwound_lengths(reelax8, plan.positions, plan.rotations))
+        assert np.all(np.abs(plan.positions - reelax8.home_position()) <= 0.3 + 1e-12)
+
+
+@pytest.mark.parametrize("geometry", ["reelax8", "gantry8"])
+def test_a_designed_plan_predicts_a_smaller_max_anchor_sigma_than_random(reelax8, reelax8_plans, geometry):
+    for key in (("odr", False), ("wls", True)):
+        plan = reelax8_plans[key] if geometry == "reelax8" else make_plan(gantry8(), 20, *key, candidates=1500, seed=2)
+        designed, random = plan.max_sigma()[-1], plan.max_sigma(random=True)[-1]
+        assert designed < 0.8 * random, (geometry, key, designed, random)
+        assert plan.condition_number < plan.condition_random
+
+
+@pytest.mark.parametrize("method,self_calibration,rtol", [("odr", False, 0.01), ("wls", False, 0.01), ("wls", True, 0.03), ("chi2", True, 0.03)])
+def test_predicted_covariance_is_the_one_calibrate_reports(reelax8, method, self_calibration, rtol):
+    """The plan is made for the robot the data are then simulated on; calibrate starts from nominal
+    offsets 5 cm off (anchors at the truth, so that calibrate's gauge, chosen on its nominal anchors,
+    is the plan's: choose_gauge's choice on ReelAx8 changes with 2 cm anchor errors).
+
+    With a tracker the estimate lands within a fraction of a millimetre of the truth and the
+    prediction holds to 1 %. Self-calibration's estimate is 1–5 cm (its σ) from the truth, so
+    calibrate linearises elsewhere: 1.0–2.3 % apart here; at calibrate's own solution the same
+    formula gives its σ to 1e-4."""
+    truth = reelax8
+    plan = make_plan(truth, 24, method, self_calibration, candidates=1000, seed=4, draws=0)
+    rng = np.random.default_rng(5)
+    nominal = truth.with_parameters(offsets=truth.offsets + rng.choice([-0.05, 0.05], truth.m))
+    meas = measure(truth, plan.positions, plan.rotations, rng, [f"d{k}" for k in range(24)])
+    result = calibrate(nominal, meas, method=method, self_calibration=self_calibration, robust="none")
+    reported, predicted = result.sigmas, plan.sigma[-1]
+    held = predicted == 0
+    assert held.sum() == (6 if (method, self_calibration) == ("wls", True) else 0)
+    assert np.all(reported[held] == 0)
+    np.testing.assert_allclose(reported[~held], predicted[~held], rtol=rtol)
+    poses = (meas.tracker_positions, meas.tracker_rotations) if method == "wls" and not self_calibration else (result.positions, result.rotations)
+    at_solution = predicted_covariance(replace(design_problem(nominal, method, self_calibration), robot=result.robot), *poses)
+    # to 1e-4: at the solution a tracker prior's Jacobian is no longer exactly the identity
+    np.testing.assert_allclose(result.sigmas, np.sqrt(np.diag(at_solution)), rtol=1e-4)
+
+
+def test_criteria_each_improve_their_own_measure(reelax8):
+    plans = {c: make_plan(reelax8, 15, "odr", criterion=c, candidates=800, seed=3, draws=0) for c in "dae"}
+    info = {c: np.linalg.inv(p.covariance) for c, p in plans.items()}
+    assert np.linalg.slogdet(info["d"])[1] >= max(np.linalg.slogdet(info[c])[1] for c in "ae") - 0.05
+    assert np.trace(plans["a"].covariance) <= 1.02 * min(np.trace(plans[c].covariance) for c in "de")
+    with pytest.raises(DesignError, match="criterion"):
+        make_plan(reelax8, 5, "odr", criterion="x", candidates=100)
+
+
+def test_visiting_order_is_shorter_than_the_selection_order(reelax8_plans, reelax8):
+    plan = reelax8_plans[("odr", False)]
+    r = platform_radius(reelax8)
+    D = pose_distances(plan.positions, plan.rotations, plan.positions, plan.rotations, r)
+    visiting = sum(D[k, k + 1] for k in range(len(D) - 1))
+    sel = plan.selection_order
+    selection = sum(D[sel[k], sel[k + 1]] for k in range(len(sel) - 1))
+    assert visiting < 0.8 * selection
+    assert sorted(visiting_order(plan.positions, plan.rotations, r, plan.positions[0])) == list(range(len(D)))
+
+
+# ---------------------------------------------------------------- the command
+
+def test_plan_command_writes_every_file(tmp_path, capsys):
+    assert main(["plan", str(REELAX8), "--configs", "8", "--candidates", "600", "--out", str(tmp_path), "--quiet"]) == 0
+    assert "largest anchor σ" in capsys.readouterr().out
+    names = sorted(p.name for p in tmp_path.iterdir())
+    assert names == ["plan.csv", "plan.html", "plan.json", "plan.md", "plan_files"]  # no temporary files left
+    import pandas as pd
+
+    frame = pd.read_csv(tmp_path / "plan.csv")
+    assert list(frame.columns) == ["config", "x", "y", "z", "qw", "qx", "qy", "qz"] + [f"rho_{i}" for i in range(1, 9)]
+    doc = json.loads((tmp_path / "plan.json").read_text())
+    assert len(doc["designed"]) == 8 and len(doc["random"]["sigma"]) == 8 and doc["criterion"] == "d"
+    assert doc["condition_number"]["designed"] > 0
+    assert doc["designed"][-1]["max_anchor_sigma"] < doc["random"]["sigma"][-1]["max_anchor_sigma"]
+    assert "data:image/png;base64" in (tmp_path / "plan.html").read_text()
+    assert (tmp_path / "plan_files" / "sigma.png").stat().st_size > 1000
+
+
+def test_existing_measurements_are_never_proposed_again(tmp_path, reelax8):
+    first = tmp_path / "first"
+    args = ["plan", str(REELAX8), "--configs", "10", "--candidates", "800", "--seed", "7", "--quiet"]
+    assert main(args + ["--out", str(first)]) == 0
+    import pandas as pd
+
+    a = pd.read_csv(first / "plan.csv")
+    P = a[["x", "y", "z"]].to_numpy()
+    from scipy.spatial.transform import Rotation
+
+    R = Rotation.from_quat(a[["qw", "qx", "qy", "qz"]].to_numpy(), scalar_first=True).as_matrix()
+    meas = identification(reelax8, P, R)
+    meas = replace(meas, tracker_positions=np.full_like(P, np.nan), tracker_rotations=np.full_like(R, np.nan))  # poses from FK_LS
+    save_measurements(meas, tmp_path / "measured.csv")
+    assert main(args + ["--out", str(tmp_path / "again")]) == 0
+    again = pd.read_csv(tmp_path / "again" / "plan.csv")
+    assert np.allclose(again[["x", "y", "z"]].to_numpy(), P)  # the same seed proposes the same poses without --existing
+    assert main(args + ["--out", str(tmp_path / "next"), "--existing", str(tmp_path / "measured.csv")]) == 0
+    b = pd.read_csv(tmp_path / "next" / "plan.csv")
+    Rb = Rotation.from_quat(b[["qw", "qx", "qy", "qz"]].to_numpy(), scalar_first=True).as_matrix()
+    assert pose_distances(b[["x", "y", "z"]].to_numpy(), Rb, P, R, platform_radius(reelax8)).min() >= MEASURED_DISTANCE
+    doc = json.loads((tmp_path / "next" / "plan.json").read_text())
+    assert doc["existing_configurations"] == 10 and doc["rejected_candidates"]["measured"] >= 10
+    # the existing information is the start: one more pose already gives a determined, smaller σ
+    first_doc = json.loads((first / "plan.json").read_text())
+    assert doc["designed"][0]["max_anchor_sigma"] < first_doc["designed"][-1]["max_anchor_sigma"]
+
+
+@pytest.mark.parametrize("extra,message", [
+    (["--configs", "0"], "--configs must be at least 1"),
+    (["--configs", "5", "--center", "10", "10", "10"], "no feasible pose"),
+    (["--configs", "5", "--self", "--method", "odr"], "odr weighs the tracker poses"),
+    (["--configs", "5", "--candidates", "0"], "--candidates must be at least 1"),
+    (["--configs", "5", "--existing", "nowhere.csv"], "nowhere.csv"),
+    (["--configs", "500", "--candidates", "100"], "feasible candidate poses for 500"),
+])
+def test_plan_bad_input_is_one_line_and_exit_2(tmp_path, capsys, extra, message):
+    assert main(["plan", str(REELAX8), "--out", str(tmp_path / "out"), "--quiet", *extra]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and message in err and "Traceback" not in err
+    assert not (tmp_path / "out").exists()
+
+
+def test_plan_command_bad_input_in_a_real_process(tmp_path):
+    proc = run_cli("plan", REELAX8, "--configs", "-3", "--out", tmp_path)
+    assert proc.returncode == 2 and proc.stderr.strip().count("\n") == 0 and "--configs" in proc.stderr
+
+
+# ---------------------------------------------------------------- next best during a session
+
+@pytest.fixture(scope="module")
+def session_data(reelax8):
+    return simulate(reelax8, configs=16, validation=0, outliers=0, seed=3)
+
+
+def test_next_best_reduces_the_sessions_uncertainty(session_data):
+    s = IncrementalCalibration(session_data.nominal_robot, method="odr")
+    s.add(session_data.measurements)
+    assert s.isam is not None
+    nb = next_best(s, 4, candidates=800)
+    now = nb.current_sigma.max()
+    assert len(nb.positions) == 4 and np.all(np.diff(nb.sigma.max(axis=1)) < 0) and nb.sigma[0].max() < now
+    robot = s.current_robot()
+    assert check_poses(robot, nb.positions, nb.rotations).feasible.all()
+    np.testing.assert_allclose(nb.rho, unwound_lengths(robot, nb.positions, nb.rotations))
+    received = s.measurements
+    assert pose_distances(nb.positions, nb.rotations, received.tracker_positions, received.tracker_rotations,
+                          platform_radius(robot)).min() >= MEASURED_DISTANCE
+    assert not nb.done and nb.reached_after is None
+    assert next_best(s, 4, target_sigma=1.01 * nb.sigma[1].max(), candidates=800).reached_after == 2
+    assert next_best(s, 1, target_sigma=10 * now, candidates=800).done
+    doc = nb.to_json()
+    assert len(doc["poses"]) == 4 and len(doc["poses"][0]["quaternion"]) == 4 and doc["done"] is False
+
+
+def test_next_best_before_the_session_is_identifiable(session_data):
+    s = IncrementalCalibration(session_data.nominal_robot, method="wls", self_calibration=True)
+    s.add(session_data.measurements.subset(np.arange(6)))
+    assert s.isam is None
+    nb = next_best(s, 8, candidates=800, target_sigma=0.05)
+    assert np.isinf(nb.current_sigma).any() and not nb.done
+    assert np.isfinite(nb.sigma[-1]).all()  # eight designed poses make it identifiable
+    with pytest.raises(DesignError, match="count"):
+        next_best(s, 0)
