@@ -104,7 +104,7 @@ def _cmd_reproduce(args) -> int:
     truth = load_truth(data / "truth.toml")[0] if args.seeds else None
     text = reproduce(robot, load_measurements(data / "measurements.csv", robot.m), args.out, truth, range(1, args.seeds + 1))
     print(text)
-    print(f"wrote {args.out}/tables.md, figure4.png, figure5.png{', orienting.md' if args.seeds else ''} and a report per method")
+    print(f"wrote {args.out}/tables.md, figure4.png, figure5.png{', orienting.md, design.md' if args.seeds else ''} and a report per method")
     return 0
 
 

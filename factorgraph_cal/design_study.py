@@ -87,9 +87,10 @@ def figure_design(truth: Robot, seed: int = 1):
         n = np.arange(1, POSES + 1)
         for c, key in enumerate(PAPER):
             plan = make_plan(nominal, POSES, *key, workspace=workspace, rotation_deg=deg, checked=checked, seed=seed)
+            marker = dict(marker="o", markevery=5, ms=4) if key == ("wls", False) else {}  # WLS lies on ODR: same information
             with np.errstate(invalid="ignore"):
-                ax.plot(n, plan.max_sigma() * 1e3, "-", color=f"C{c}", lw=2, label=f"{LABELS[key]}, designed")
-                ax.plot(n, plan.max_sigma(random=True) * 1e3, "--", color=f"C{c}", lw=1.2, label=f"{LABELS[key]}, random")
+                ax.plot(n, plan.max_sigma() * 1e3, "-", color=f"C{c}", lw=2, label=f"{LABELS[key]}, designed", **marker)
+                ax.plot(n, plan.max_sigma(random=True) * 1e3, "--", color=f"C{c}", lw=1.2, label=f"{LABELS[key]}, random", **marker)
         ax.set_yscale("log")
         ax.set_xlabel("identification configurations")
         ax.set_title(f"±{workspace[0]:g} m, ±{deg:g}°", fontsize=10)
@@ -114,7 +115,11 @@ def design_study(truth: Robot, seeds) -> str:
              "true robot with the same sensor noise. Both arms are calibrated by `calibrate` (default robust screening) and validated "
              "on the same validation set. σ: the largest anchor σ `calibrate` reports; orienting and positioning: mean errors over the "
              f"validation pairs (§4.4.4). Medians over {len(seeds)} seeds ({seeds[0]}–{seeds[-1]}); ratio: median over seeds of "
-             "designed / random.\n"]
+             "designed / random; predicted: the plan's σ at the nominal robot, before any measurement.\n",
+             "The random poses are simulate's (wrench-feasible only); the designed ones also keep every pair of cables 5 mm apart "
+             "and the platform inside the frame, which removes about 70 % of ReelAx8's candidates (its crossed cable pairs pass "
+             "9 mm apart at home). WLS and ODR calibration get the same information from a pose (Σ_F of §3.1.1 is the tracker "
+             "pose eliminated, by Woodbury), so they have the same plan and σ.\n"]
     summary = {}
     for workspace, deg in WORKSPACES:
         rows = {key: [] for key in PAPER}
@@ -145,7 +150,10 @@ def design_study(truth: Robot, seeds) -> str:
               f"WLS self-calibration {wls:.2f} (target ≤ 0.5: {'met' if wls <= 0.5 else 'NOT met'}).",
               f"- The same in ±0.45 m / ±10°: ODR {summary[(0.45, ('odr', False))]['ratio']:.2f}, "
               f"WLS self-calibration {summary[(0.45, ('wls', True))]['ratio']:.2f}.",
-              "", "![Predicted largest anchor σ against the number of poses](design.png)", ""]
+              "", "![Predicted largest anchor σ against the number of poses](design.png)", "",
+              "*Predicted largest anchor σ against the number of poses for one dataset's nominal robot (seed 1): designed "
+              "(each prefix of the greedy order) and random (median of 20 draws of feasible candidates). WLS calibration (dots) "
+              "lies on ODR.*", ""]
     return "\n".join(lines)
 
 

@@ -99,6 +99,8 @@ def measured_information(problem, robot: Robot, meas: Measurements, criterion: s
     """(information on the free parameters, count) of the identification configurations of ``meas``
     at their poses (existing_poses), the χ² priors included."""
     ident = meas.of_set(IDENTIFICATION)
+    if not len(ident):
+        return None, 0
     P, R = existing_poses(robot, ident)
     d = Designer(problem, information_factors(problem, P, R), None, criterion)
     return d.start + np.einsum("krp,krq->pq", d.G, d.G), len(ident)
@@ -380,7 +382,7 @@ def summary_rows(plan: Plan) -> list[tuple[str, str]]:
             ("criterion", CRITERION_NAMES[plan.criterion]),
             ("candidates", f"{plan.candidates} sampled, {plan.feasible} feasible and new (failing: "
                            + ", ".join(f"{k} {v}" for k, v in plan.rejected.items()) + ")"),
-            ("workspace", f"±{plan.settings['workspace']} m, ±{plan.settings['rotation_deg']:g}° around {np.round(plan.settings['centre'], 3).tolist()}, "
+            ("workspace", f"±{plan.settings['workspace']} m, ±{plan.settings['rotation_deg']:g}° around {(np.round(plan.settings["centre"], 3) + 0.0).tolist()}, "
                           f"cable clearance {plan.settings['clearance'] * 1e3:g} mm")]
     if plan.existing:
         rows.append(("already measured", f"{plan.existing} identification configurations (their information is the start)"))
