@@ -382,7 +382,7 @@ def summary_rows(plan: Plan) -> list[tuple[str, str]]:
             ("criterion", CRITERION_NAMES[plan.criterion]),
             ("candidates", f"{plan.candidates} sampled, {plan.feasible} feasible and new (failing: "
                            + ", ".join(f"{k} {v}" for k, v in plan.rejected.items()) + ")"),
-            ("workspace", f"±{plan.settings['workspace']} m, ±{plan.settings['rotation_deg']:g}° around {(np.round(plan.settings["centre"], 3) + 0.0).tolist()}, "
+            ("workspace", f"±{plan.settings['workspace']} m, ±{plan.settings['rotation_deg']:g}° around {(np.round(plan.settings['centre'], 3) + 0.0).tolist()}, "
                           f"cable clearance {plan.settings['clearance'] * 1e3:g} mm")]
     if plan.existing:
         rows.append(("already measured", f"{plan.existing} identification configurations (their information is the start)"))
