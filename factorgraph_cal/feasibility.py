@@ -52,6 +52,10 @@ class Candidates:
     def __len__(self) -> int:
         return len(self.positions)
 
+    def subset(self, mask) -> "Candidates":
+        """The candidates selected by a boolean mask or index array, in order."""
+        return Candidates(self.positions[mask], self.rotations[mask], self.wrench[mask], self.clearance[mask], self.inside[mask])
+
 
 def sample_poses(centre, workspace, rotation_deg: float, count: int, rng: np.random.Generator):
     """``count`` poses uniform in the box centre ± workspace, rotations uniform in the ball of

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 from scipy.spatial.transform import Rotation
+from threadpoolctl import threadpool_limits
 
 from .design import DesignError, Designer, design_problem, information_factors, sigmas_of
 from .feasibility import DEFAULT_CLEARANCE, check_poses, sample_poses
@@ -22,6 +23,9 @@ DEFAULT_ROTATION_DEG = 5.0
 RANDOM_DRAWS = 20
 MEASURED_DISTANCE = 0.01  # m (position + platform radius × angle): a candidate this close to a measured pose counts as measured
 TWO_OPT_ROUNDS = 20
+# Thousands of small (8 × 32, 32 × 32) products and decompositions: OpenBLAS threads only add overhead
+# on a loaded machine (notes/gtsam.md; 5,000 candidates and 60 poses: 6.4 s threaded, 2.5 s with one thread)
+SMALL_MATRICES = threadpool_limits.wrap(limits=1, user_api="blas")
 
 
 def plan_centre(robot: Robot) -> np.ndarray:
@@ -167,6 +171,7 @@ def candidate_poses(robot: Robot, count: int, centre=None, workspace=DEFAULT_WOR
     return check_poses(robot, P, R, clearance)
 
 
+@SMALL_MATRICES
 def make_plan(robot: Robot, configs: int, method: str = "odr", self_calibration: bool = False, criterion: str = "d",
               centre=None, workspace=DEFAULT_WORKSPACE, rotation_deg: float = DEFAULT_ROTATION_DEG,
               candidates: int = DEFAULT_CANDIDATES, clearance: float = DEFAULT_CLEARANCE, existing: Measurements | None = None,
@@ -186,18 +191,19 @@ def make_plan(robot: Robot, configs: int, method: str = "odr", self_calibration:
     except ValueError as exc:
         raise DesignError(str(exc)) from None
     centre = plan_centre(robot) if centre is None else np.asarray(centre, float)
-    cand = checked if checked is not None else candidate_poses(robot, candidates, centre, workspace, rotation_deg, clearance, seed)
-    available = cand.feasible.copy()
-    rejected = {"wrench": int((~cand.wrench).sum()), "clearance": int((~cand.clearance).sum()), "frame": int((~cand.inside).sum())}
-    G = information_factors(problem, cand.positions, cand.rotations)
+    checked = checked if checked is not None else candidate_poses(robot, candidates, centre, workspace, rotation_deg, clearance, seed)
+    rejected = {"wrench": int((~checked.wrench).sum()), "clearance": int((~checked.clearance).sum()), "frame": int((~checked.inside).sum())}
+    cand = checked.subset(checked.feasible)
+    available = np.ones(len(cand), bool)
     start, n_existing = None, 0
     if existing is not None and len(existing):
         near = measured_candidates(robot, cand, existing)
-        rejected["measured"] = int((near & available).sum())
+        rejected["measured"] = int(near.sum())
         available &= ~near
         start, n_existing = measured_information(problem, robot, existing, criterion)
+    G = information_factors(problem, cand.positions, cand.rotations)
     if not available.any():
-        raise DesignError(f"no feasible pose among {len(cand)} candidates in ±{list(np.round(workspace, 4))} m, ±{rotation_deg:g}° "
+        raise DesignError(f"no feasible pose among {len(checked)} candidates in ±{list(np.round(workspace, 4))} m, ±{rotation_deg:g}° "
                           f"around {np.round(centre, 3).tolist()} (failing: {rejected}): move the centre or shrink the workspace")
     designer = Designer(problem, G, start, criterion)
     selection = designer.select(configs, available, progress)
@@ -221,7 +227,7 @@ def make_plan(robot: Robot, configs: int, method: str = "odr", self_calibration:
         sigma=sigmas_of(covariances),
         sigma_random=np.median(np.array(random_sigma), axis=0) if draws else np.full((len(chosen), len(problem.parameter_names())), np.nan),
         covariance=covariances[-1], condition_number=_condition(problem, designer, selection.information),
-        condition_random=float(np.median(random_cond)) if draws else float("nan"), candidates=len(cand), feasible=int(available.sum()),
+        condition_random=float(np.median(random_cond)) if draws else float("nan"), candidates=len(checked), feasible=int(available.sum()),
         rejected=rejected, existing=n_existing,
         settings={"centre": np.asarray(centre).tolist(), "workspace": list(map(float, workspace)), "rotation_deg": float(rotation_deg),
                   "clearance": float(clearance), "seed": int(seed)},
@@ -466,6 +472,7 @@ class NextBest:
                            "max_sigma": _finite(s.max())} for p, qq, r, s in zip(self.positions, q, self.rho, self.sigma)]}
 
 
+@SMALL_MATRICES
 def next_best(session, k: int = 1, target_sigma: float | None = None, criterion: str = "d", centre=None,
               workspace=DEFAULT_WORKSPACE, rotation_deg: float = DEFAULT_ROTATION_DEG, candidates: int = DEFAULT_CANDIDATES,
               clearance: float = DEFAULT_CLEARANCE, seed: int = 0) -> NextBest:
@@ -486,12 +493,13 @@ def next_best(session, k: int = 1, target_sigma: float | None = None, criterion:
     robot = session.current_robot() if identifiable else session.robot
     problem = replace(problem, robot=robot)  # the session's gauge (chosen on the nominal robot), the current parameters
     cand = candidate_poses(robot, candidates, plan_centre(session.robot) if centre is None else centre, workspace, rotation_deg, clearance, seed)
-    available = cand.feasible.copy()
+    sampled, cand = len(cand), cand.subset(cand.feasible)
+    available = np.ones(len(cand), bool)
     received = session.measurements
     if received is not None:
         available &= ~measured_candidates(robot, cand, received)
     if not available.any():
-        raise DesignError(f"no feasible pose that has not been measured among {len(cand)} candidates: widen the workspace")
+        raise DesignError(f"no feasible pose that has not been measured among {sampled} candidates: widen the workspace")
     G = information_factors(problem, cand.positions, cand.rotations)
     if identifiable:
         free = Designer(problem, G[:1], None, criterion).free
