@@ -98,7 +98,12 @@ class Selection:
 
 
 class Designer:
-    """Selection on the free parameters of ``problem`` from candidate factors G (K, r, p)."""
+    """Selection on the free parameters of ``problem`` from candidate factors G (K, r, p).
+
+    Attributes: ``free`` (indices of the parameters not held by the gauge), ``G`` (the candidates'
+    factors on them), ``start`` (the information before any candidate: ``start`` if given, else the
+    χ² priors or nothing) and ``regular`` (start plus REGULARISATION × the priors, which the
+    selection ranks with; reported σ never include it)."""
 
     def __init__(self, problem: Problem, G: np.ndarray, start: np.ndarray | None = None, criterion: str = "d"):
         if criterion not in CRITERIA:

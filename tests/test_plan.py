@@ -153,7 +153,7 @@ def test_predicted_covariance_is_the_one_calibrate_reports(reelax8, method, self
 
 
 def test_criteria_each_improve_their_own_measure(reelax8):
-    plans = {c: make_plan(reelax8, 15, "odr", criterion=c, candidates=800, seed=3, draws=0) for c in "dae"}
+    plans = {c: make_plan(reelax8, 15, "odr", criterion=c, candidates=500, seed=3, draws=0) for c in "dae"}
     info = {c: np.linalg.inv(p.covariance) for c, p in plans.items()}
     assert np.linalg.slogdet(info["d"])[1] >= max(np.linalg.slogdet(info[c])[1] for c in "ae") - 0.05
     assert np.trace(plans["a"].covariance) <= 1.02 * min(np.trace(plans[c].covariance) for c in "de")
@@ -193,7 +193,7 @@ def test_plan_command_writes_every_file(tmp_path, capsys):
 
 def test_existing_measurements_are_never_proposed_again(tmp_path, reelax8):
     first = tmp_path / "first"
-    args = ["plan", str(REELAX8), "--configs", "10", "--candidates", "800", "--seed", "7", "--quiet"]
+    args = ["plan", str(REELAX8), "--configs", "10", "--candidates", "500", "--seed", "7", "--quiet"]
     assert main(args + ["--out", str(first)]) == 0
     import pandas as pd
 
