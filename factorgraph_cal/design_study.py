@@ -61,11 +61,14 @@ def run_seed(truth: Robot, seed: int, workspace, rotation_deg: float, candidates
         plan = make_plan(nominal, POSES, method, self_calibration, workspace=workspace, rotation_deg=rotation_deg,
                          checked=checked, seed=seed, draws=0)
         designed = with_validation(measure(truth, plan.positions, plan.rotations, rng, [f"d{k + 1:03d}" for k in range(POSES)]), validation)
-        row = {"predicted": float(plan.max_sigma()[-1])}
+        curve = plan.max_sigma()
+        row = {"predicted": float(curve[-1])}
         for arm, meas in (("random", data.measurements), ("designed", designed)):
             result = calibrate(nominal, meas, method=method, self_calibration=self_calibration)
             column = column_of(result)
             row[arm] = (max_anchor_sigma(result), column.orienting[1], column.positioning[1])
+        # designed poses the plan predicts for the σ the random poses gave (POSES + 1: not within the plan)
+        row["equivalent"] = int(np.argmax(curve <= row["random"][0])) + 1 if (curve <= row["random"][0]).any() else POSES + 1
         out[key] = row
     return out
 
@@ -115,7 +118,9 @@ def design_study(truth: Robot, seeds) -> str:
              "true robot with the same sensor noise. Both arms are calibrated by `calibrate` (default robust screening) and validated "
              "on the same validation set. σ: the largest anchor σ `calibrate` reports; orienting and positioning: mean errors over the "
              f"validation pairs (§4.4.4). Medians over {len(seeds)} seeds ({seeds[0]}–{seeds[-1]}); ratio: median over seeds of "
-             "designed / random; predicted: the plan's σ at the nominal robot, before any measurement.\n",
+             "designed / random; predicted: the plan's σ at the nominal robot, before any measurement; designed poses for random's σ: "
+             f"{POSES} random poses against the number of designed ones (the first of the greedy order) whose predicted σ is as small, "
+             f"median ({POSES + 1}: not within the plan).\n",
              "The random poses are simulate's (wrench-feasible only); the designed ones also keep every pair of cables 5 mm apart "
              "and the platform inside the frame, which removes about 70 % of ReelAx8's candidates (its crossed cable pairs pass "
              "9 mm apart at home). WLS and ODR calibration get the same information from a pose (Σ_F of §3.1.1 is the tracker "
@@ -127,9 +132,9 @@ def design_study(truth: Robot, seeds) -> str:
             for key, row in run_seed(truth, seed, workspace, deg).items():
                 rows[key].append(row)
         lines += [f"## Workspace ±{workspace[0]:g} m, ±{deg:g}°\n",
-                  "| method | σ max anchor, random | designed | ratio | predicted (designed) | orienting, random | designed | paper | "
-                  "positioning, random | designed | designed orienting below the paper |",
-                  "|---|---|---|---|---|---|---|---|---|---|---|"]
+                  f"| method | σ max anchor, random | designed | ratio | predicted (designed) | designed poses for random's σ | "
+                  "orienting, random | designed | paper | positioning, random | designed | designed orienting below the paper |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for key, rs in rows.items():
             r = np.array([x["random"] for x in rs])
             d = np.array([x["designed"] for x in rs])
@@ -137,7 +142,8 @@ def design_study(truth: Robot, seeds) -> str:
             below = int((d[:, 1] < PAPER[key].orienting[1]).sum())
             summary[(workspace[0], key)] = {"ratio": ratio, "orienting": float(np.median(d[:, 1]))}
             lines.append(f"| {LABELS[key]} | {np.median(r[:, 0]) * 1e3:.3g} mm | {np.median(d[:, 0]) * 1e3:.3g} mm | {ratio:.2f} | "
-                         f"{np.median([x['predicted'] for x in rs]) * 1e3:.3g} mm | {np.median(r[:, 1]):.2g} % | {np.median(d[:, 1]):.2g} % | "
+                         f"{np.median([x['predicted'] for x in rs]) * 1e3:.3g} mm | {POSES} : {np.median([x['equivalent'] for x in rs]):.0f} | "
+                         f"{np.median(r[:, 1]):.2g} % | {np.median(d[:, 1]):.2g} % | "
                          f"{PAPER[key].orienting[1]:.2g} % | {np.median(r[:, 2]):.2g} % | {np.median(d[:, 2]):.2g} % | {below}/{len(rs)} |")
         lines.append("")
     chi2 = summary[(0.45, ("chi2", True))]["orienting"]
