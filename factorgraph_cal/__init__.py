@@ -1,24 +1,63 @@
-"""factorgraph-cal: calibration of cable-driven parallel robots as a GTSAM factor graph."""
-from .io import InputError, load_measurements, load_robot, save_measurements, save_robot
-from .kinematics import FKResult, forward_kinematics, forward_kinematics_nr
-from .measurements import Measurements
-from .robot import (
-    NotWrenchFeasible, Robot, Tensions, Uncertainty, cable_lengths, jacobian_classical, jacobian_pose3,
-    jacobian_rotation_vector, tension_distribution, wrench_matrix,
-)
-from .cables import CableProperties, check_cables, elastic_catenary
-from .certify import Certificate, certify
-from .identifiability import Identifiability, NotIdentifiable
-from .incremental import IncrementalCalibration
-from .results import summary, to_json, write_results
-from .simulate import Dataset, simulate
-from .solve import ProblemError, Result, calibrate
+"""factorgraph-cal: calibration of cable-driven parallel robots as a GTSAM factor graph.
 
-__all__ = [
-    "Dataset", "FKResult", "InputError", "Measurements", "NotWrenchFeasible", "Robot", "Tensions", "Uncertainty",
-    "cable_lengths", "forward_kinematics", "forward_kinematics_nr", "jacobian_classical", "jacobian_pose3",
-    "jacobian_rotation_vector", "load_measurements", "load_robot", "save_measurements", "save_robot",
-    "simulate", "tension_distribution", "wrench_matrix",
-    "Identifiability", "NotIdentifiable", "ProblemError", "Result", "calibrate", "summary", "to_json", "write_results",
-    "CableProperties", "Certificate", "IncrementalCalibration", "certify", "check_cables", "elastic_catenary",
-]
+The public API below is imported on first use (PEP 562 module ``__getattr__``): ``import
+factorgraph_cal`` costs nothing, so that the command line starts fast; ``fc.calibrate`` loads the
+solver when it is first touched.
+"""
+from __future__ import annotations
+
+import importlib
+import sys
+import types
+
+_EXPORTS = {
+    "io": ("InputError", "load_measurements", "load_robot", "save_measurements", "save_robot"),
+    "kinematics": ("FKResult", "forward_kinematics", "forward_kinematics_nr"),
+    "measurements": ("Measurements",),
+    "robot": ("NotWrenchFeasible", "Robot", "Tensions", "Uncertainty", "cable_lengths", "jacobian_classical",
+              "jacobian_pose3", "jacobian_rotation_vector", "tension_distribution", "wrench_matrix"),
+    "cables": ("CableProperties", "check_cables", "elastic_catenary"),
+    "certify": ("Certificate", "certify"),
+    "identifiability": ("Identifiability", "NotIdentifiable"),
+    "incremental": ("IncrementalCalibration",),
+    "results": ("summary", "to_json", "write_results"),
+    "simulate": ("Dataset", "simulate"),
+    "solve": ("ProblemError", "Result", "calibrate"),
+}
+"""Module (in this package) → the public names it provides."""
+
+_MODULE_OF = {name: module for module, names in _EXPORTS.items() for name in names}
+
+__all__ = sorted(_MODULE_OF)
+
+
+def __getattr__(name: str):
+    module = _MODULE_OF.get(name)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f".{module}", __name__), name)
+    globals()[name] = value  # later look-ups skip this function
+    return value
+
+
+def __dir__():
+    return sorted(set(globals()) | set(__all__))
+
+
+class _Package(types.ModuleType):
+    """This package, keeping the functions ``certify`` and ``simulate`` public under their names.
+
+    Importing the submodule ``factorgraph_cal.certify`` makes the import system set the package
+    attribute ``certify`` to that submodule, which would hide the function once the command line (or
+    anyone) has imported the submodule. Eager imports used to overwrite it with the function; here
+    the attribute takes the function of the same name whenever it is set to its submodule.
+    ``from factorgraph_cal.certify import ...`` is unaffected (it reads sys.modules).
+    """
+
+    def __setattr__(self, name, value):
+        if isinstance(value, types.ModuleType) and _MODULE_OF.get(name) == name:
+            value = getattr(value, name)
+        super().__setattr__(name, value)
+
+
+sys.modules[__name__].__class__ = _Package

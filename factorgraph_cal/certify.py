@@ -30,7 +30,6 @@ CONDITION_BOUND = 1e5
 CHI2_TAIL = 0.005  # two-sided: the χ² statistic must not fall in either 0.5 % tail
 COVERAGE = 0.95
 BINOMIAL_Z = 2.576  # 99 % two-sided tolerance of a binomial proportion
-EXIT_NOT_CERTIFIED = 5
 
 
 @dataclass(frozen=True)

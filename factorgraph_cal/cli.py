@@ -5,9 +5,19 @@ import argparse
 import sys
 from pathlib import Path
 
-import numpy as np
-
+EXIT_DONE = 0
 EXIT_BAD_INPUT = 2
+EXIT_NOT_IDENTIFIABLE = 3
+EXIT_NOT_CONVERGED = 4
+EXIT_NOT_CERTIFIED = 5
+EXIT_CODES = {
+    EXIT_DONE: "done",
+    EXIT_BAD_INPUT: "bad input or a request that cannot be served",
+    EXIT_NOT_IDENTIFIABLE: "not identifiable (the message names the parameters)",
+    EXIT_NOT_CONVERGED: "did not converge (results still written)",
+    EXIT_NOT_CERTIFIED: "not certified",
+}
+"""Every exit code of the command, and what it means (README, 'Commands')."""
 
 
 class UsageError(Exception):
@@ -15,6 +25,8 @@ class UsageError(Exception):
 
 
 def _cmd_fk(args) -> int:
+    import numpy as np
+
     from .io import load_measurements, load_robot, save_poses
     from .kinematics import forward_kinematics
 
@@ -29,7 +41,7 @@ def _cmd_fk(args) -> int:
     print(f"  iterations       median {np.median(fk.iterations):.0f}, max {fk.iterations.max()}")
     print(f"  residual RMS     median {np.median(r):.3f} mm, max {r.max():.3f} mm  (quality index, §2.1.3)")
     print(f"  wrote {out}")
-    return 0 if fk.converged.all() else 4
+    return EXIT_DONE if fk.converged.all() else EXIT_NOT_CONVERGED
 
 
 def _cmd_simulate(args) -> int:
@@ -47,11 +59,7 @@ def _cmd_simulate(args) -> int:
     data.write(args.out)
     print(f"simulated {args.configs} configurations of {robot.name} ({args.validation} validation, "
           f"{len(data.outliers)} outliers, seed {args.seed}) in {args.out}/: robot.toml measurements.csv truth.toml")
-    return 0
-
-
-EXIT_NOT_IDENTIFIABLE = 3
-EXIT_NOT_CONVERGED = 4
+    return EXIT_DONE
 
 
 def _cmd_calibrate(args) -> int:
@@ -82,7 +90,7 @@ def _cmd_calibrate(args) -> int:
     if not result.converged:
         print("error: the final optimisation did not converge (results written, flagged converged = false)", file=sys.stderr)
         return EXIT_NOT_CONVERGED
-    return 0
+    return EXIT_DONE
 
 
 def _cmd_report(args) -> int:
@@ -92,7 +100,7 @@ def _cmd_report(args) -> int:
         raise UsageError(f"{args.results}: no results.json (run `factorgraph-cal calibrate ... --out {args.results}` first)")
     html, md = write_report(args.results)
     print(f"wrote {html} and {md}")
-    return 0
+    return EXIT_DONE
 
 
 def _cmd_reproduce(args) -> int:
@@ -105,7 +113,7 @@ def _cmd_reproduce(args) -> int:
     text = reproduce(robot, load_measurements(data / "measurements.csv", robot.m), args.out, truth, range(1, args.seeds + 1))
     print(text)
     print(f"wrote {args.out}/tables.md, figure4.png, figure5.png{', orienting.md' if args.seeds else ''} and a report per method")
-    return 0
+    return EXIT_DONE
 
 
 def _cmd_check_cables(args) -> int:
@@ -150,11 +158,11 @@ def _cmd_check_cables(args) -> int:
             "configurations": check.ids, "stretch": check.stretch.tolist(), "sag": check.sag.tolist(), "tensions": check.tensions.tolist(),
         }, indent=1))
         print(f"  wrote {out / 'cables.json'} and {out / 'cables.png'} (the report of a results folder shows it)")
-    return 0
+    return EXIT_DONE
 
 
 def _cmd_certify(args) -> int:
-    from .certify import EXIT_NOT_CERTIFIED, certify, write_certificate
+    from .certify import certify, write_certificate
 
     if not (Path(args.results) / "results.json").exists():
         raise UsageError(f"{args.results}: no results.json (run `factorgraph-cal calibrate ... --out {args.results}` first)")
@@ -168,7 +176,7 @@ def _cmd_certify(args) -> int:
     cert = certify(args.results, trials=args.trials, jobs=args.jobs, progress=not args.quiet)
     print(cert.table())
     print(f"wrote {write_certificate(cert, args.results)}")
-    return 0 if cert.certified else EXIT_NOT_CERTIFIED
+    return EXIT_DONE if cert.certified else EXIT_NOT_CERTIFIED
 
 
 def _cmd_serve(args) -> int:
@@ -228,95 +236,168 @@ def _cmd_stream(args) -> int:
     return EXIT_BAD_INPUT if errors else 0
 
 
-def build_parser() -> argparse.ArgumentParser:
+# ---------------------------------------------------------------- the parser
+# Each command adds its own arguments, and only the command being run is built: its choices come from
+# the library's constants (graph.METHODS, graph.KERNELS, ...), and importing them loads GTSAM and
+# scipy, which `factorgraph-cal --help` must not wait for.
+
+ROBOT_HELP = "robot file (TOML: nominal anchors, attachments, offsets and their uncertainty; README, 'Robot file')"
+MEASUREMENTS_HELP = "measurements file (CSV: one row per configuration, cable lengths rho_1..rho_m, optional tracker pose; README)"
+RESULTS_HELP = "results folder written by `factorgraph-cal calibrate --out` (holds results.json)"
+
+
+def _calibration_options(p, method_help: str) -> None:
+    """--method, --self, --robust and --estimate: shared by calibrate and stream."""
+    from .graph import KERNELS, METHODS
+
+    p.add_argument("--method", choices=METHODS, default="odr", help=method_help)
+    p.add_argument("--self", action="store_true",
+                   help="self-calibration from cable lengths alone, tracker poses unused (§3.2.2; needs ≥ 7 cables; wls or chi2)")
+    p.add_argument("--robust", choices=KERNELS, default="welsch", metavar="KERNEL",
+                   help=f"M-estimator that flags outliers before the final least-squares solve: {', '.join(KERNELS)} "
+                        "(welsch: the paper's scaled Gaussian, §4.2.2; none: no screening)")
+    p.add_argument("--estimate", default="anchors,offsets", metavar="GROUPS",
+                   help="parameter groups to identify: anchors,offsets or anchors,offsets,attachments")
+
+
+METHOD_HELP = ("wls: poses held at the tracker; odr: poses estimated with tracker priors; chi2: odr with priors on the "
+               "parameters (§3.1)")
+
+
+def _args_fk(p):
     from .kinematics import JACOBIANS
 
-    parser = argparse.ArgumentParser(prog="factorgraph-cal", description="Calibration of cable-driven parallel robots.")
-    sub = parser.add_subparsers(dest="command", required=True)
+    p.add_argument("robot", help=ROBOT_HELP)
+    p.add_argument("measurements", help=MEASUREMENTS_HELP)
+    p.add_argument("--out", metavar="CSV", help="poses file to write (default: poses.csv beside the measurements)")
+    p.add_argument("--jacobian", choices=JACOBIANS, default="exact",
+                   help="Jacobian of the rotation in FK_LS's Levenberg–Marquardt (§2.1.4)")
 
-    p = sub.add_parser("fk", help="forward kinematics (FK_LS) of every configuration")
-    p.add_argument("robot")
-    p.add_argument("measurements")
-    p.add_argument("--out", help="poses CSV to write (default: poses.csv beside the measurements)")
-    p.add_argument("--jacobian", choices=JACOBIANS, default="exact")
-    p.set_defaults(func=_cmd_fk)
 
-    p = sub.add_parser("simulate", help="a dataset with ground truth, measured on ROBOT (taken as the truth)")
-    p.add_argument("robot")
-    p.add_argument("--out", required=True)
-    p.add_argument("--configs", type=int, default=44)
-    p.add_argument("--validation", type=int, default=10)
-    p.add_argument("--outliers", type=int, default=4)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--workspace", type=float, nargs=3, default=[0.3, 0.3, 0.3], metavar=("DX", "DY", "DZ"))
-    p.add_argument("--rotation-deg", type=float, default=5.0)
-    p.add_argument("--no-tracker", action="store_true")
-    p.add_argument("--sampling", choices=("uniform", "border"), default="uniform",
-                   help="poses anywhere in the workspace, or near its borders as in §4.3.1")
-    p.set_defaults(func=_cmd_simulate)
+def _args_simulate(p):
+    from .simulate import SAMPLINGS
 
-    p = sub.add_parser("calibrate", help="identify anchors and offsets (and attachments) with their covariance")
-    p.add_argument("robot")
-    p.add_argument("measurements")
-    p.add_argument("--method", choices=("wls", "odr", "chi2"), default="odr")
-    p.add_argument("--self", action="store_true", help="self-calibration from cable lengths alone (§3.2.2)")
-    p.add_argument("--robust", default="welsch", help="welsch (the paper's scaled Gaussian), huber, cauchy, tukey, gemanmcclure or none")
-    p.add_argument("--estimate", default="anchors,offsets", help="anchors,offsets or anchors,offsets,attachments")
-    p.add_argument("--scheme", choices=("complete", "alternating"), default="complete")
-    p.add_argument("--max-iterations", type=int, default=200)
-    p.add_argument("--no-report", action="store_true", help="skip report.html and report.md")
-    p.add_argument("--out", required=True)
-    p.set_defaults(func=_cmd_calibrate)
+    p.add_argument("robot", help="robot file (TOML) taken as the truth; the written robot.toml is it perturbed by its uncertainties")
+    p.add_argument("--out", required=True, metavar="DIR", help="folder for robot.toml, measurements.csv and truth.toml (required)")
+    p.add_argument("--configs", type=int, default=44, metavar="N", help="configurations in all, validation ones included")
+    p.add_argument("--validation", type=int, default=10, metavar="K", help="of these, held out for validation (set = validation)")
+    p.add_argument("--outliers", type=int, default=4, metavar="J", help="identification configurations given one gross cable-length error")
+    p.add_argument("--seed", type=int, default=0, help="random seed: the same seed writes the same files")
+    p.add_argument("--workspace", type=float, nargs=3, default=[0.3, 0.3, 0.3], metavar=("DX", "DY", "DZ"),
+                   help="half-widths of the box of platform positions around the home position, m")
+    p.add_argument("--rotation-deg", type=float, default=5.0, metavar="D", help="largest platform rotation, degrees")
+    p.add_argument("--no-tracker", action="store_true", help="no tracker poses in measurements.csv (cable lengths only)")
+    p.add_argument("--sampling", choices=SAMPLINGS, default="uniform",
+                   help="uniform: poses anywhere in the workspace; border: near its borders, as the paper measured (§4.3.1)")
 
-    p = sub.add_parser("reproduce-paper", help="Tables 1 and 2 and Figures 4 and 5 of the paper on the bundled data")
-    p.add_argument("--out", default="reports/paper")
-    p.add_argument("--seeds", type=int, default=20, help="also repeat the experiment on this many simulated datasets (orienting.md); 0: skip")
+
+def _args_calibrate(p):
+    from .solve import SCHEMES
+
+    p.add_argument("robot", help=ROBOT_HELP + "; its values are the nominal ones calibration starts from")
+    p.add_argument("measurements", help=MEASUREMENTS_HELP)
+    p.add_argument("--out", required=True, metavar="DIR",
+                   help="folder for results.json, robot.toml, poses.csv, copies of the inputs and the report (required)")
+    _calibration_options(p, METHOD_HELP)
+    p.add_argument("--scheme", choices=SCHEMES, default="complete",
+                   help="complete: one solve over poses and parameters (Algorithm 2); alternating: Algorithm 1, with --self")
+    p.add_argument("--max-iterations", type=int, default=200, metavar="N", help="Levenberg–Marquardt iterations per solve")
+    p.add_argument("--no-report", action="store_true", help="do not write report.html and report.md (`factorgraph-cal report DIR` does it later)")
+
+
+def _args_reproduce(p):
+    p.add_argument("--out", default="reports/paper", metavar="DIR", help="folder for tables.md, figures, orienting.md and a folder per method")
+    p.add_argument("--seeds", type=int, default=20, metavar="N",
+                   help="also repeat the experiment on this many simulated datasets (orienting.md); 0 skips it")
     p.add_argument("--data", default=str(Path(__file__).resolve().parents[1] / "data" / "reelax8"), help=argparse.SUPPRESS)
-    p.set_defaults(func=_cmd_reproduce)
 
+
+def _args_check_cables(p):
     from .cables import DEFAULT_DIAMETER, DEFAULT_LINEAR_MASS, DEFAULT_YOUNGS_MODULUS
 
-    p = sub.add_parser("check-cables", help="is the massless, inextensible cable model good enough (stretch, sag)?")
-    p.add_argument("robot")
-    p.add_argument("measurements")
-    p.add_argument("--diameter", type=float, default=DEFAULT_DIAMETER, help="m (default: the paper's 1.2 mm 1×19 steel strand)")
-    p.add_argument("--youngs-modulus", type=float, default=DEFAULT_YOUNGS_MODULUS, help="Pa, on the nominal section")
-    p.add_argument("--linear-mass", type=float, default=DEFAULT_LINEAR_MASS, help="kg/m")
-    p.add_argument("--out", help="folder for cables.json and cables.png (a results folder: its report shows them)")
-    p.set_defaults(func=_cmd_check_cables)
+    p.add_argument("robot", help=ROBOT_HELP + "; platform_mass gives the tensions when the measurements have none")
+    p.add_argument("measurements", help=MEASUREMENTS_HELP + "; tau_1..tau_m tensions used when present")
+    p.add_argument("--diameter", type=float, default=DEFAULT_DIAMETER, metavar="D", help="cable diameter, m (the paper's 1.2 mm 1×19 steel strand)")
+    p.add_argument("--youngs-modulus", type=float, default=DEFAULT_YOUNGS_MODULUS, metavar="E", help="Young's modulus on the nominal section, Pa")
+    p.add_argument("--linear-mass", type=float, default=DEFAULT_LINEAR_MASS, metavar="MU", help="cable mass per length, kg/m")
+    p.add_argument("--out", metavar="DIR", help="folder for cables.json and cables.png; a results folder's report then shows them (default: write nothing)")
 
-    p = sub.add_parser("certify", help="certify a calibration: checks and Monte Carlo covariance consistency")
-    p.add_argument("results")
-    p.add_argument("--trials", type=int, default=100)
-    p.add_argument("--jobs", type=int, default=1)
-    p.add_argument("--notebook", action="store_true", help="also write the executed certification notebook beside the results")
+
+def _args_certify(p):
+    p.add_argument("results", help=RESULTS_HELP)
+    p.add_argument("--trials", type=int, default=100, metavar="R", help="Monte Carlo recalibrations (at least 10)")
+    p.add_argument("--jobs", type=int, default=1, metavar="J", help="processes for the Monte Carlo trials")
+    p.add_argument("--notebook", action="store_true", help="also write the executed certification notebook (certification.ipynb) beside the results")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.set_defaults(func=_cmd_certify)
 
-    p = sub.add_parser("serve", help="the HTTP JSON service (incremental sessions, SQLite store)")
-    p.add_argument("--host", default="127.0.0.1")
-    p.add_argument("--port", type=int, default=8750)
-    p.add_argument("--db", default="factorgraph-cal.sqlite")
-    p.set_defaults(func=_cmd_serve)
 
-    p = sub.add_parser("stream", help="incremental calibration of measurement rows read on stdin (CSV or JSON lines)")
-    p.add_argument("robot")
-    p.add_argument("--method", choices=("wls", "odr", "chi2"), default="odr")
-    p.add_argument("--self", action="store_true")
-    p.add_argument("--robust", default="welsch")
-    p.add_argument("--estimate", default="anchors,offsets")
-    p.set_defaults(func=_cmd_stream)
+def _args_serve(p):
+    p.add_argument("--host", default="127.0.0.1", help="address to listen on (loopback: this machine only)")
+    p.add_argument("--port", type=int, default=8750, help="TCP port")
+    p.add_argument("--db", default="factorgraph-cal.sqlite", metavar="PATH", help="SQLite store of the sessions (created if missing)")
 
-    p = sub.add_parser("report", help="report.html and report.md of a results folder")
-    p.add_argument("results")
-    p.set_defaults(func=_cmd_report)
+
+def _args_stream(p):
+    p.add_argument("robot", help=ROBOT_HELP)
+    _calibration_options(p, METHOD_HELP)
+
+
+def _args_report(p):
+    p.add_argument("results", help=RESULTS_HELP)
+
+
+COMMANDS = {
+    "fk": ("forward kinematics (FK_LS) of every configuration: a summary, and the poses written to a CSV", _args_fk, _cmd_fk),
+    "simulate": ("a dataset with ground truth, measured on ROBOT (taken as the truth)", _args_simulate, _cmd_simulate),
+    "calibrate": ("identify anchors and offsets (and attachments) with their covariance; writes results and a report", _args_calibrate, _cmd_calibrate),
+    "reproduce-paper": ("Tables 1 and 2 and Figures 4 and 5 of the paper on the bundled data", _args_reproduce, _cmd_reproduce),
+    "check-cables": ("is the massless, inextensible cable model good enough (stretch, sag)?", _args_check_cables, _cmd_check_cables),
+    "certify": ("certify a calibration: checks and Monte Carlo covariance consistency", _args_certify, _cmd_certify),
+    "serve": ("the HTTP JSON service (incremental sessions, SQLite store)", _args_serve, _cmd_serve),
+    "stream": ("incremental calibration of measurement rows read on stdin (CSV or JSON lines)", _args_stream, _cmd_stream),
+    "report": ("report.html and report.md of a results folder", _args_report, _cmd_report),
+}
+"""Command → (one-line help, function adding its arguments, function running it)."""
+
+
+class _HelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """Every option's help ends with its default (unless the text already says it, or there is none)."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        default = action.default
+        if (not action.option_strings or action.nargs == 0 or default in (None, argparse.SUPPRESS)
+                or "default" in text or "required" in text):
+            return text
+        shown = " ".join(map(str, default)) if isinstance(default, list) else f"{default:g}" if isinstance(default, float) else str(default)
+        return f"{text} (default: {shown.replace('%', '%%')})"
+
+
+EPILOG = ("`factorgraph-cal COMMAND --help` describes a command's arguments.\n\nexit codes:\n"
+          + "".join(f"  {code}  {meaning}\n" for code, meaning in EXIT_CODES.items()))
+
+
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The whole command line, or only the arguments of ``command`` ("": of none): the other commands
+    keep their one-line help and are not built, so that nothing they need is imported."""
+    parser = argparse.ArgumentParser(prog="factorgraph-cal", description="Calibration of cable-driven parallel robots (GTSAM factor graph).",
+                                     epilog=EPILOG, formatter_class=_HelpFormatter)
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for name, (text, add_arguments, run) in COMMANDS.items():
+        p = sub.add_parser(name, help=text, description=text[0].upper() + text[1:] + ".", formatter_class=_HelpFormatter)
+        if command in (None, name):
+            add_arguments(p)
+        p.set_defaults(func=run)
     return parser
 
 
 def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    # the top-level parser takes no option with a value: the first word that is no option is the command
+    command = next((a for a in argv if not a.startswith("-")), None)
+    args = build_parser(command if command in COMMANDS else "").parse_args(argv)
     from .io import InputError
 
-    args = build_parser().parse_args(argv)
     try:
         return args.func(args)
     except (InputError, UsageError) as exc:
