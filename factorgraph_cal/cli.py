@@ -401,7 +401,8 @@ def main(argv=None) -> int:
     try:
         return args.func(args)
     except (InputError, UsageError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
+        for line in str(exc).splitlines():  # an InputError: one line per problem in the file
+            print(f"error: {line}", file=sys.stderr)
         return EXIT_BAD_INPUT
 
 

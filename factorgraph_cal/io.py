@@ -1,10 +1,16 @@
 """File formats: robot TOML, measurements CSV, poses CSV, truth TOML. The only reader of user files.
 
-Every problem in a file raises InputError naming the file, the place (row and column, or TOML
-table and key with its line) and the reason; the CLI prints it as one line and exits with code 2.
+Every problem in a file is reported, up to MAX_PROBLEMS of them: InputError names the file, the
+place of each (row and column, or TOML table and key with its line) and the reason; the CLI prints
+one line per problem and exits with code 2.
+
+Tables are read and written with the standard library's csv module (every cell is validated as text
+here anyway), so that the commands do not wait for pandas to import.
 """
 from __future__ import annotations
 
+import csv
+import io
 import math
 import os
 import re
@@ -13,24 +19,61 @@ import tomllib
 from pathlib import Path
 
 import numpy as np
-import pandas as pd
-import tomli_w
-from scipy.spatial.transform import Rotation
 
 from .measurements import IDENTIFICATION, SETS, Measurements
-from .robot import Robot, Uncertainty
 
 QUATERNION_TOLERANCE = 1e-3
 POSE_COLUMNS = ("x", "y", "z", "qw", "qx", "qy", "qz")
-ROBOT_KEYS = {"name", "platform_mass", "tension_min", "tension_max", "cables", "uncertainty"}
+MAX_PROBLEMS = 20  # problems of one file reported before stopping
+ROBOT_KEYS = {
+    "": ("name", "platform_mass", "tension_min", "tension_max", "cables", "uncertainty"),
+    "cables": ("anchor", "attachment", "offset"),
+}
+"""Every key a robot file may hold, per table ("": the top level; "cables": each [[cables]] table;
+[uncertainty] takes Uncertainty.FIELDS): any other key is an error naming it, since a misspelt or
+unsupported one would otherwise be ignored and the robot calibrated as if it were not there. A new
+robot field is declared here and read in robot_from_toml."""
+TRUTH_KEYS = ("outliers", "poses")
+"""Top-level tables a simulator truth file adds to a robot file (save_truth)."""
 
 
 class InputError(ValueError):
-    """A bad input file: where and why."""
+    """A bad input file: where and why, for each problem found (at most MAX_PROBLEMS).
 
-    def __init__(self, path, where: str, reason: str):
+    ``where`` and ``reason`` are those of the first problem; ``problems`` lists every (where, reason);
+    ``str()`` is one line per problem, each naming the file."""
+
+    def __init__(self, path, where: str, reason: str, more: list[tuple[str, str]] = ()):
         self.path, self.where, self.reason = str(path), where, reason
-        super().__init__(f"{self.path}: {where}: {reason}" if where else f"{self.path}: {reason}")
+        self.problems = [(where, reason), *more]
+        super().__init__("\n".join(f"{self.path}: {w}: {r}" if w else f"{self.path}: {r}" for w, r in self.problems))
+
+
+class Problems:
+    """The problems found in one file, collected so that all of them are reported together."""
+
+    def __init__(self, path, limit: int = MAX_PROBLEMS):
+        self.path, self.limit, self.found = path, limit, []
+
+    def add(self, where: str, reason: str) -> None:
+        """Record a problem; past ``limit`` of them, stop reading the file."""
+        self.found.append((where, reason))
+        if len(self.found) >= self.limit:
+            raise self.error(stopped=True)
+
+    def error(self, stopped: bool = False) -> InputError:
+        found = list(self.found)
+        if stopped:
+            found.append(("", f"stopped after {self.limit} problems; fix these and run again"))
+        return InputError(self.path, *found[0], found[1:])
+
+    def check(self) -> None:
+        """Raise InputError with every problem recorded, if any."""
+        if self.found:
+            raise self.error()
+
+    def __bool__(self) -> bool:
+        return bool(self.found)
 
 
 def atomic_write(path, data: str | bytes) -> Path:
@@ -51,119 +94,154 @@ def atomic_write(path, data: str | bytes) -> Path:
     return path
 
 
+def _rotation_matrices(q: np.ndarray) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_quat(q, scalar_first=True).as_matrix()
+
+
+def _quaternions(R) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_matrix(np.reshape(R, (-1, 3, 3))).as_quat(scalar_first=True)
+
+
 # ---------------------------------------------------------------- robot TOML
 
-def _toml_line(text: str, cable: int | None, key: str) -> int | None:
-    """Line (1-based) of ``key`` inside the cable-th [[cables]] table, or inside [key] / at top level."""
-    lines = text.splitlines()
-    if cable is None:
-        for n, line in enumerate(lines, 1):
-            if re.match(rf"\s*(\[{re.escape(key)}\]|{re.escape(key)}\s*=)", line):
+def _toml_line(text: str, table: str, index: int | None, key: str) -> int | None:
+    """Line (1-based) of ``key`` in the top level (table ""), in [table], or in the index-th (1-based)
+    [[table]]; for a table's own name as key at the top level, the line of its header."""
+    current, seen = "", 0
+    for n, line in enumerate(text.splitlines(), 1):
+        header = re.match(r"\s*\[(\[?)\s*([^\]]+?)\s*\]", line)
+        if header:
+            current = header.group(2)
+            seen += current == table and bool(header.group(1))
+            if table == "" and current == key:
                 return n
-        return None
-    seen = 0
-    for n, line in enumerate(lines, 1):
-        if re.match(r"\s*\[\[cables\]\]", line):
-            seen += 1
-        elif seen == cable and re.match(rf"\s*{re.escape(key)}\s*=", line):
+            continue
+        if current == table and (index is None or seen == index) and re.match(rf"\s*{re.escape(key)}\s*=", line):
             return n
-        elif seen > cable:
-            break
     return None
 
 
-def _number(value, path, where, *, positive=False, nonnegative=False) -> float:
+def _number(value, problems, where, *, positive=False, nonnegative=False) -> float | None:
+    """The value as a float, or None after recording why it is not an acceptable number."""
     if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise InputError(path, where, f"{value!r} is not a number")
+        return problems.add(where, f"{value!r} is not a number")
     if not math.isfinite(value):
-        raise InputError(path, where, f"{value!r} is not finite")
+        return problems.add(where, f"{value!r} is not finite")
     if positive and value <= 0:
-        raise InputError(path, where, f"{value!r} must be positive")
+        return problems.add(where, f"{value!r} must be positive")
     if nonnegative and value < 0:
-        raise InputError(path, where, f"{value!r} must not be negative")
+        return problems.add(where, f"{value!r} must not be negative")
     return float(value)
 
 
-def _vector3(value, path, where) -> np.ndarray:
+def _vector3(value, problems, where) -> np.ndarray | None:
     if not isinstance(value, list) or len(value) != 3:
-        raise InputError(path, where, f"{value!r} is not a list of 3 numbers")
-    return np.array([_number(v, path, where) for v in value])
+        return problems.add(where, f"{value!r} is not a list of 3 numbers")
+    numbers = [_number(v, problems, where) for v in value]
+    return None if None in numbers else np.array(numbers)
 
 
-def robot_from_toml(text: str, path="robot.toml") -> Robot:
-    """Parse and validate a robot file's text (format in the README)."""
+def _unknown_keys(table: dict, known, problems, where, what: str) -> None:
+    import difflib
+
+    for key in table:
+        if key not in known:
+            close = difflib.get_close_matches(key, known, n=1)
+            hint = f"did you mean '{close[0]}'? " if close else ""
+            problems.add(where(key), f"unknown key '{key}': {hint}{what} takes {', '.join(known)}")
+
+
+def robot_from_toml(text: str, path="robot.toml", extra_keys=()) -> Robot:
+    """Parse and validate a robot file's text (format in the README). ``extra_keys``: top-level keys
+    accepted besides ROBOT_KEYS and kept in Robot.extra (a truth file's TRUTH_KEYS)."""
+    from .robot import Robot, Uncertainty
+
     try:
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise InputError(path, "", f"not valid TOML: {exc}") from None
+    problems = Problems(path)
 
-    def where(cable, key):
-        line = _toml_line(text, cable, key)
-        place = f"cable {cable}, {key}" if cable else key
+    def where(table, index, key):
+        line = _toml_line(text, table, index, key)
+        place = f"cable {index}, {key}" if table == "cables" else f"{table}.{key}" if table else key
         return f"line {line}, {place}" if line else place
 
+    top = ROBOT_KEYS[""] + tuple(extra_keys)
+    _unknown_keys(doc, top, problems, lambda k: where("", None, k), "a robot file")
     cables = doc.get("cables")
     if not isinstance(cables, list) or not all(isinstance(c, dict) for c in cables):
-        raise InputError(path, "cables", "no [[cables]] tables")
-    if len(cables) < 6:
-        raise InputError(path, "cables", f"fewer than 6 cables ({len(cables)}): a 6-DOF platform needs at least 6")
+        problems.add("cables", "no [[cables]] tables")
+        cables = []
+    elif len(cables) < 6:
+        problems.add("cables", f"fewer than 6 cables ({len(cables)}): a 6-DOF platform needs at least 6")
     anchors, attachments, offsets = [], [], []
     for k, cable in enumerate(cables, 1):
-        for key in ("anchor", "attachment", "offset"):
+        _unknown_keys(cable, ROBOT_KEYS["cables"], problems, lambda key: where("cables", k, key), "a [[cables]] table")
+        for key in ROBOT_KEYS["cables"]:
             if key not in cable:
-                raise InputError(path, where(k, key), f"cable {k} has no '{key}'")
-        anchors.append(_vector3(cable["anchor"], path, where(k, "anchor")))
-        attachments.append(_vector3(cable["attachment"], path, where(k, "attachment")))
-        offsets.append(_number(cable["offset"], path, where(k, "offset")))
-    anchors = np.array(anchors)
+                problems.add(where("cables", k, key), f"cable {k} has no '{key}'")
+        anchors.append(_vector3(cable["anchor"], problems, where("cables", k, "anchor")) if "anchor" in cable else None)
+        attachments.append(_vector3(cable["attachment"], problems, where("cables", k, "attachment")) if "attachment" in cable else None)
+        offsets.append(_number(cable["offset"], problems, where("cables", k, "offset")) if "offset" in cable else None)
     for i in range(len(anchors)):
         for j in range(i + 1, len(anchors)):
-            if np.linalg.norm(anchors[i] - anchors[j]) < 1e-6:
-                raise InputError(path, where(j + 1, "anchor"), f"cables {i + 1} and {j + 1} have the same anchor")
+            if anchors[i] is not None and anchors[j] is not None and np.linalg.norm(anchors[i] - anchors[j]) < 1e-6:
+                problems.add(where("cables", j + 1, "anchor"), f"cables {i + 1} and {j + 1} have the same anchor")
 
     unc = doc.get("uncertainty")
-    if not isinstance(unc, dict):
-        raise InputError(path, "uncertainty", "missing [uncertainty] table")
     values = {}
-    for key in Uncertainty.FIELDS:
-        if key not in unc:
-            raise InputError(path, where(None, "uncertainty"), f"[uncertainty] has no '{key}'")
-        values[key] = _number(unc[key], path, f"uncertainty.{key}", positive=True)
+    if not isinstance(unc, dict):
+        problems.add("uncertainty", "missing [uncertainty] table")
+    else:
+        _unknown_keys(unc, Uncertainty.FIELDS, problems, lambda k: where("uncertainty", None, k), "[uncertainty]")
+        for key in Uncertainty.FIELDS:
+            if key not in unc:
+                problems.add(where("", None, "uncertainty"), f"[uncertainty] has no '{key}'")
+            else:
+                values[key] = _number(unc[key], problems, where("uncertainty", None, key), positive=True)
 
     name = doc.get("name", Path(str(path)).stem)
     if not isinstance(name, str):
-        raise InputError(path, where(None, "name"), f"{name!r} is not text")
+        problems.add(where("", None, "name"), f"{name!r} is not text")
     mass = doc.get("platform_mass")
     if mass is not None:
-        mass = _number(mass, path, where(None, "platform_mass"), nonnegative=True)
-    t_min = _number(doc.get("tension_min", 10.0), path, where(None, "tension_min"), nonnegative=True)
-    t_max = _number(doc.get("tension_max", 1000.0), path, where(None, "tension_max"), positive=True)
-    if t_max <= t_min:
-        raise InputError(path, where(None, "tension_max"), f"tension_max {t_max:g} must exceed tension_min {t_min:g}")
+        mass = _number(mass, problems, where("", None, "platform_mass"), nonnegative=True)
+    t_min = _number(doc.get("tension_min", 10.0), problems, where("", None, "tension_min"), nonnegative=True)
+    t_max = _number(doc.get("tension_max", 1000.0), problems, where("", None, "tension_max"), positive=True)
+    if t_min is not None and t_max is not None and t_max <= t_min:
+        problems.add(where("", None, "tension_max"), f"tension_max {t_max:g} must exceed tension_min {t_min:g}")
+    problems.check()
     return Robot(
         name=name,
-        anchors=anchors,
+        anchors=np.array(anchors),
         attachments=np.array(attachments),
         offsets=np.array(offsets),
         uncertainty=Uncertainty(**values),
         platform_mass=mass,
         tension_min=t_min,
         tension_max=t_max,
-        extra={k: v for k, v in doc.items() if k not in ROBOT_KEYS},
+        extra={k: v for k, v in doc.items() if k in extra_keys},
     )
 
 
-def load_robot(path) -> Robot:
-    """Read and validate a robot TOML file."""
+def load_robot(path, extra_keys=()) -> Robot:
+    """Read and validate a robot TOML file (``extra_keys``: as robot_from_toml)."""
     try:
         text = Path(path).read_text()
     except OSError as exc:
         raise InputError(path, "", f"cannot read: {exc.strerror}") from None
-    return robot_from_toml(text, path)
+    return robot_from_toml(text, path, extra_keys)
 
 
 def robot_to_dict(robot: Robot) -> dict:
     """The robot file's structure (README format) as plain Python values."""
+    from .robot import Uncertainty
+
     doc = {"name": robot.name}
     if robot.platform_mass is not None:
         doc["platform_mass"] = float(robot.platform_mass)
@@ -179,6 +257,8 @@ def robot_to_dict(robot: Robot) -> dict:
 
 def save_robot(robot: Robot, path, extra: dict | None = None) -> Path:
     """Write a robot file that load_robot reads back; ``extra`` adds top-level tables or keys."""
+    import tomli_w
+
     doc = robot_to_dict(robot)
     if extra:
         doc = {**{k: v for k, v in doc.items() if k not in ("cables", "uncertainty")}, **extra,
@@ -188,121 +268,179 @@ def save_robot(robot: Robot, path, extra: dict | None = None) -> Path:
 
 # ---------------------------------------------------------------- measurements CSV
 
-def _cell_error(path, row: int, column: str, reason: str, lines: bool = True) -> InputError:
-    return InputError(path, f"row {row} (line {row + 1}), column {column}" if lines else f"row {row}, column {column}", reason)
+class Table:
+    """Text cells by column, in row order: a measurements file as read, before validation."""
+
+    def __init__(self, columns: dict[str, list[str]]):
+        self.columns = {str(c).strip(): [str(v) for v in cells] for c, cells in columns.items()}
+        self.rows = len(next(iter(self.columns.values()), []))
+
+    @classmethod
+    def of(cls, frame) -> "Table":
+        """A Table of a pandas DataFrame of text, a mapping column → cells, or a Table."""
+        if isinstance(frame, Table):
+            return frame
+        if hasattr(frame, "to_dict"):  # a DataFrame
+            return cls({c: list(frame[c]) for c in frame.columns})
+        return cls(dict(frame))
+
+    def __contains__(self, column: str) -> bool:
+        return column in self.columns
+
+    def __getitem__(self, column: str) -> list[str]:
+        return self.columns[column]
 
 
-def _numeric_column(frame: pd.DataFrame, column: str, path, *, nonnegative=False, allow_empty=False, lines=True) -> np.ndarray:
-    out = np.full(len(frame), np.nan)
-    for i, text in enumerate(frame[column]):
+def _place(row: int, column: str, lines: bool) -> str:
+    return f"row {row} (line {row + 1}), column {column}" if lines else f"row {row}, column {column}"
+
+
+def _numeric_column(table: Table, column: str, problems: Problems, *, nonnegative=False, allow_empty=False, lines=True) -> np.ndarray:
+    """The column's values (NaN where empty or bad; each bad cell recorded)."""
+    out = np.full(table.rows, np.nan)
+    for i, text in enumerate(table[column]):
         text = text.strip()
         if text == "":
-            if allow_empty:
-                continue
-            raise _cell_error(path, i + 1, column, "empty value", lines)
+            if not allow_empty:
+                problems.add(_place(i + 1, column, lines), "empty value")
+            continue
         try:
             value = float(text)
         except ValueError:
-            raise _cell_error(path, i + 1, column, f"{text!r} is not a number", lines) from None
+            problems.add(_place(i + 1, column, lines), f"{text!r} is not a number")
+            continue
         if not math.isfinite(value):
-            raise _cell_error(path, i + 1, column, f"{text!r} is not finite", lines)
-        if nonnegative and value < 0:
-            raise _cell_error(path, i + 1, column, f"negative value {value:g}", lines)
-        out[i] = value
+            problems.add(_place(i + 1, column, lines), f"{text!r} is not finite")
+        elif nonnegative and value < 0:
+            problems.add(_place(i + 1, column, lines), f"negative value {value:g}")
+        else:
+            out[i] = value
     return out
 
 
-def _indexed_columns(frame: pd.DataFrame, prefix: str) -> list[int]:
-    return sorted(int(c[len(prefix):]) for c in frame.columns if re.fullmatch(rf"{prefix}\d+", c))
+def _indexed_columns(table: Table, prefix: str) -> list[int]:
+    return sorted(int(c[len(prefix):]) for c in table.columns if re.fullmatch(rf"{prefix}\d+", c))
 
 
-def _cable_columns(frame, prefix, m, path, what):
-    found = _indexed_columns(frame, prefix)
+def _cable_columns(table: Table, prefix, m, problems: Problems, what) -> list[str]:
+    """The m columns prefix1..prefixm present (each missing or extra one recorded)."""
+    found = _indexed_columns(table, prefix)
     for i in range(1, m + 1):
         if i not in found:
-            raise InputError(path, f"column {prefix}{i}", f"missing {what} column: the robot has {m} cables")
-    extra = [i for i in found if i > m or i < 1]
-    if extra:
-        raise InputError(path, f"column {prefix}{extra[0]}", f"extra cable column: the robot has {m} cables")
-    return [f"{prefix}{i}" for i in range(1, m + 1)]
+            problems.add(f"column {prefix}{i}", f"missing {what} column: the robot has {m} cables")
+    for i in found:
+        if i > m or i < 1:
+            problems.add(f"column {prefix}{i}", f"extra cable column: the robot has {m} cables")
+    return [f"{prefix}{i}" for i in range(1, m + 1) if i in found]
 
 
-def measurements_from_frame(frame: pd.DataFrame, m: int, path="measurements.csv", lines: bool = True) -> Measurements:
-    """Validate a table of text cells (README format) against a robot with m cables.
+def measurements_from_frame(frame, m: int, path="measurements.csv", lines: bool = True) -> Measurements:
+    """Validate a table of text cells (README format) against a robot with m cables: a Table, a pandas
+    DataFrame or a mapping column → cells. Every problem is reported (up to MAX_PROBLEMS).
     ``lines``: name the file line of a row too (a CSV file, whose header is line 1)."""
-    frame = frame.rename(columns=lambda c: str(c).strip())
-    if "config" not in frame.columns:
+    table = Table.of(frame)
+    problems = Problems(path)
+    if "config" not in table:
         raise InputError(path, "column config", "missing: every row needs a configuration id")
-    if len(frame) == 0:
+    if table.rows == 0:
         raise InputError(path, "", "no configurations")
+    n = table.rows
     ids, first_row = [], {}
-    for i, text in enumerate(frame["config"], 1):
+    for i, text in enumerate(table["config"], 1):
         text = text.strip()
         if not text:
-            raise _cell_error(path, i, "config", "empty configuration id", lines)
-        if text in first_row:
-            raise _cell_error(path, i, "config", f"duplicate configuration id {text!r} (first at row {first_row[text]})", lines)
-        first_row[text] = i
+            problems.add(_place(i, "config", lines), "empty configuration id")
+        elif text in first_row:
+            problems.add(_place(i, "config", lines), f"duplicate configuration id {text!r} (first at row {first_row[text]})")
+        else:
+            first_row[text] = i
         ids.append(text)
 
-    rho = np.column_stack([_numeric_column(frame, c, path, nonnegative=True, lines=lines) for c in _cable_columns(frame, "rho_", m, path, "cable length")])
+    rho_columns = _cable_columns(table, "rho_", m, problems, "cable length")
+    rho = np.column_stack([_numeric_column(table, c, problems, nonnegative=True, lines=lines) for c in rho_columns]) if rho_columns else None
 
-    n = len(frame)
     positions, rotations = np.full((n, 3), np.nan), np.full((n, 3, 3), np.nan)
-    present = [c for c in POSE_COLUMNS if c in frame.columns]
+    present = [c for c in POSE_COLUMNS if c in table]
     if present:
-        for c in POSE_COLUMNS:
-            if c not in frame.columns:
-                raise InputError(path, f"column {c}", f"missing: a tracker pose needs all of {','.join(POSE_COLUMNS)}")
-        pose = np.column_stack([_numeric_column(frame, c, path, allow_empty=True, lines=lines) for c in POSE_COLUMNS])
-        for i in range(n):
-            empty = np.isnan(pose[i])
-            if empty.all():
-                continue
-            if empty.any():
-                col = POSE_COLUMNS[int(np.flatnonzero(empty)[0])]
-                raise _cell_error(path, i + 1, col, "incomplete tracker pose: give all 7 values or none", lines)
-            q = pose[i, 3:]
-            norm = np.linalg.norm(q)
-            if abs(norm - 1) > QUATERNION_TOLERANCE:
-                raise _cell_error(path, i + 1, "qw", f"quaternion norm {norm:.6f} is not 1 (tolerance {QUATERNION_TOLERANCE:g})", lines)
-            positions[i] = pose[i, :3]
-            rotations[i] = Rotation.from_quat(q / norm, scalar_first=True).as_matrix()
+        missing = [c for c in POSE_COLUMNS if c not in table]
+        for c in missing:
+            problems.add(f"column {c}", f"missing: a tracker pose needs all of {','.join(POSE_COLUMNS)}")
+        if not missing:
+            cells = np.array([[text.strip() == "" for text in table[c]] for c in POSE_COLUMNS]).T
+            pose = np.column_stack([_numeric_column(table, c, problems, allow_empty=True, lines=lines) for c in POSE_COLUMNS])
+            good = np.zeros(n, bool)
+            for i in range(n):
+                if cells[i].all():
+                    continue
+                if cells[i].any():
+                    col = POSE_COLUMNS[int(np.flatnonzero(cells[i])[0])]
+                    problems.add(_place(i + 1, col, lines), "incomplete tracker pose: give all 7 values or none")
+                    continue
+                if np.isnan(pose[i]).any():
+                    continue  # a bad cell, already reported
+                norm = np.linalg.norm(pose[i, 3:])
+                if abs(norm - 1) > QUATERNION_TOLERANCE:
+                    problems.add(_place(i + 1, "qw", lines), f"quaternion norm {norm:.6f} is not 1 (tolerance {QUATERNION_TOLERANCE:g})")
+                    continue
+                good[i] = True
+            if good.any():
+                positions[good] = pose[good, :3]
+                q = pose[good, 3:]
+                rotations[good] = _rotation_matrices(q / np.linalg.norm(q, axis=1, keepdims=True))
 
     tensions = None
-    if _indexed_columns(frame, "tau_"):
-        tensions = np.column_stack([_numeric_column(frame, c, path, nonnegative=True, lines=lines) for c in _cable_columns(frame, "tau_", m, path, "tension")])
+    if _indexed_columns(table, "tau_"):
+        tau_columns = _cable_columns(table, "tau_", m, problems, "tension")
+        tensions = np.column_stack([_numeric_column(table, c, problems, nonnegative=True, lines=lines) for c in tau_columns]) if tau_columns else None
 
     sets = np.full(n, IDENTIFICATION, dtype=object)
-    if "set" in frame.columns:
-        for i, text in enumerate(frame["set"], 1):
+    if "set" in table:
+        for i, text in enumerate(table["set"], 1):
             text = text.strip()
             if text and text not in SETS:
-                raise _cell_error(path, i, "set", f"{text!r} is not one of {', '.join(SETS)}", lines)
+                problems.add(_place(i, "set", lines), f"{text!r} is not one of {', '.join(SETS)}")
             sets[i - 1] = text or IDENTIFICATION
+    problems.check()
     return Measurements(tuple(ids), rho, positions, rotations, tensions, sets.astype(str))
+
+
+def read_table(path) -> Table:
+    """A CSV file's cells as text (header on line 1; spaces after a comma ignored)."""
+    try:
+        with open(path, newline="", encoding="utf-8") as f:
+            rows = list(csv.reader(f, skipinitialspace=True))
+    except FileNotFoundError:
+        raise InputError(path, "", "no such file") from None
+    except (OSError, UnicodeDecodeError, csv.Error) as exc:
+        raise InputError(path, "", f"not a readable CSV table: {exc}") from None
+    rows = [r for r in rows if r]  # blank lines
+    if not rows:
+        raise InputError(path, "", "not a readable CSV table: the file is empty")
+    header, body = [c.strip() for c in rows[0]], rows[1:]
+    problems = Problems(path)
+    for c in {c for c in header if header.count(c) > 1}:
+        problems.add(f"column {c}", "appears twice in the header")
+    for k, r in enumerate(body, 1):
+        if len(r) != len(header):
+            problems.add(f"row {k} (line {k + 1})", f"{len(r)} cells for the header's {len(header)} columns")
+    problems.check()
+    return Table({c: [r[j] for r in body] for j, c in enumerate(header)})
 
 
 def load_measurements(path, m: int) -> Measurements:
     """Read and validate a measurements CSV for a robot with m cables."""
-    try:
-        frame = pd.read_csv(path, dtype=str, keep_default_na=False, skipinitialspace=True)
-    except FileNotFoundError:
-        raise InputError(path, "", "no such file") from None
-    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
-        raise InputError(path, "", f"not a readable CSV table: {str(exc).strip().splitlines()[0]}") from None
-    return measurements_from_frame(frame, m, path)
+    return measurements_from_frame(read_table(path), m, path)
 
 
-def measurements_to_frame(meas: Measurements) -> pd.DataFrame:
-    """The README's CSV layout for a Measurements."""
+def measurements_columns(meas: Measurements) -> dict[str, list]:
+    """The README's CSV layout for a Measurements: column → values (NaN where empty)."""
     m = meas.rho.shape[1]
     cols = {"config": list(meas.ids)}
     cols.update({f"rho_{i + 1}": meas.rho[:, i] for i in range(m)})
     if meas.has_tracker.any():
         q = np.full((len(meas), 4), np.nan)
         has = meas.has_tracker
-        q[has] = Rotation.from_matrix(meas.tracker_rotations[has]).as_quat(scalar_first=True)
+        q[has] = _quaternions(meas.tracker_rotations[has])
         for j, c in enumerate(POSE_COLUMNS[:3]):
             cols[c] = meas.tracker_positions[:, j]
         for j, c in enumerate(POSE_COLUMNS[3:]):
@@ -310,31 +448,52 @@ def measurements_to_frame(meas: Measurements) -> pd.DataFrame:
     if meas.tensions is not None:
         cols.update({f"tau_{i + 1}": meas.tensions[:, i] for i in range(m)})
     cols["set"] = list(meas.sets)
-    return pd.DataFrame(cols)
+    return cols
+
+
+def measurements_to_frame(meas: Measurements):
+    """The README's CSV layout for a Measurements, as a pandas DataFrame."""
+    import pandas as pd
+
+    return pd.DataFrame(measurements_columns(meas))
+
+
+def csv_text(columns: dict[str, list], float_format: str) -> str:
+    """A CSV table of ``columns`` (numbers with ``float_format``, NaN as an empty cell)."""
+    def cell(v):
+        if isinstance(v, (float, np.floating)):
+            return "" if math.isnan(v) else float_format % v
+        return v
+
+    out = io.StringIO()
+    writer = csv.writer(out, lineterminator="\n")
+    writer.writerow(columns)
+    writer.writerows(zip(*([cell(v) for v in values] for values in columns.values())))
+    return out.getvalue()
 
 
 def save_measurements(meas: Measurements, path) -> Path:
     """Write a measurements CSV that load_measurements reads back."""
-    return atomic_write(path, measurements_to_frame(meas).to_csv(index=False, float_format="%.15g", na_rep=""))
+    return atomic_write(path, csv_text(measurements_columns(meas), "%.15g"))
 
 
 def save_poses(path, ids, positions, rotations, residual_rms) -> Path:
     """The FK output format: config,x,y,z,qw,qx,qy,qz,residual_rms (m)."""
-    q = Rotation.from_matrix(np.reshape(rotations, (-1, 3, 3))).as_quat(scalar_first=True)
-    frame = pd.DataFrame({"config": list(ids)})
+    q = _quaternions(rotations)
+    cols = {"config": list(ids)}
     for j, c in enumerate(POSE_COLUMNS[:3]):
-        frame[c] = np.asarray(positions)[:, j]
+        cols[c] = np.asarray(positions)[:, j]
     for j, c in enumerate(POSE_COLUMNS[3:]):
-        frame[c] = q[:, j]
-    frame["residual_rms"] = residual_rms
-    return atomic_write(path, frame.to_csv(index=False, float_format="%.12g"))
+        cols[c] = q[:, j]
+    cols["residual_rms"] = np.asarray(residual_rms)
+    return atomic_write(path, csv_text(cols, "%.12g"))
 
 
 # ---------------------------------------------------------------- truth TOML (simulator output)
 
 def save_truth(path, robot: Robot, ids, positions, rotations, outliers: list[dict]) -> Path:
     """The simulator's truth: the true robot (a valid robot file), true poses and the outliers made."""
-    q = Rotation.from_matrix(np.reshape(rotations, (-1, 3, 3))).as_quat(scalar_first=True)
+    q = _quaternions(rotations)
     poses = [
         {"config": c, "position": [float(v) for v in p], "quaternion": [float(v) for v in qq]}
         for c, p, qq in zip(ids, positions, q)
@@ -344,9 +503,9 @@ def save_truth(path, robot: Robot, ids, positions, rotations, outliers: list[dic
 
 def load_truth(path):
     """(robot, {config: (P, R)}, outliers) from a truth file written by save_truth."""
-    robot = load_robot(path)
+    robot = load_robot(path, TRUTH_KEYS)
     poses = {
-        p["config"]: (np.array(p["position"]), Rotation.from_quat(p["quaternion"], scalar_first=True).as_matrix())
+        p["config"]: (np.array(p["position"]), _rotation_matrices(p["quaternion"]))
         for p in robot.extra.get("poses", [])
     }
     return robot, poses, list(robot.extra.get("outliers", []))

@@ -121,3 +121,64 @@ def test_optional_columns_and_unknown_columns(good_csv):
 def test_missing_file_is_one_line(tmp_path):
     run = run_cli("fk", REELAX8, tmp_path / "nope.csv")
     assert run.returncode == 2 and "no such file" in run.stderr and "Traceback" not in run.stderr
+
+
+UNKNOWN_KEYS = {
+    "misspelt cable key": (_cables(6).replace("offset = 0.5", "ofset = 0.5", 1) + UNC,
+                           ["line 4, cable 1, ofset: unknown key 'ofset': did you mean 'offset'?", "cable 1 has no 'offset'"]),
+    "unsupported cable key": (_cables(6).replace("offset = 0.5\n", "offset = 0.5\npulley_radius = 0.03\n", 1) + UNC,
+                              ["line 5, cable 1, pulley_radius: unknown key 'pulley_radius'"]),
+    "unknown top-level key": ("platfrom_mass = 10.0\n" + _cables(6) + UNC, ["line 1, platfrom_mass: unknown key 'platfrom_mass': did you mean 'platform_mass'?"]),
+    "unknown uncertainty key": (_cables(6) + UNC + "encoder = 0.001\n", ["uncertainty.encoder: unknown key 'encoder'"]),
+}
+
+
+@pytest.mark.parametrize("case", UNKNOWN_KEYS)
+def test_a_key_the_tool_does_not_know_is_an_error_naming_it(tmp_path, case):
+    text, messages = UNKNOWN_KEYS[case]
+    path = tmp_path / "robot.toml"
+    path.write_text(text)
+    run = run_cli("fk", path, tmp_path / "m.csv")
+    assert run.returncode == 2 and "Traceback" not in run.stderr
+    lines = run.stderr.strip().splitlines()
+    assert len(lines) == len(messages)
+    for line, message in zip(lines, messages):
+        assert line.startswith(f"error: {path}: ") and message in line
+
+
+def test_known_robot_keys_cover_what_the_tool_writes(tmp_path, reelax8):
+    """Every key save_robot writes is a known one (and [uncertainty] is Uncertainty.FIELDS)."""
+    from factorgraph_cal.io import ROBOT_KEYS, robot_to_dict
+    from factorgraph_cal.robot import Uncertainty
+
+    doc = robot_to_dict(reelax8)
+    assert set(doc) <= set(ROBOT_KEYS[""]) and set(doc["cables"][0]) == set(ROBOT_KEYS["cables"])
+    assert tuple(doc["uncertainty"]) == Uncertainty.FIELDS
+
+
+def test_every_problem_in_a_file_is_reported(good_csv):
+    """Two bad cells: both lines, each naming file, row (line) and column, in file order."""
+    _edit(good_csv, lambda f: _set(4, "rho_5", "-0.2")(_set(1, "rho_2", "abc")(f)))
+    with pytest.raises(InputError) as err:
+        load_measurements(good_csv, 8)
+    assert len(err.value.problems) == 2
+    run = run_cli("fk", REELAX8, good_csv)
+    assert run.returncode == 2
+    assert run.stderr.strip().splitlines() == [f"error: {good_csv}: row 2 (line 3), column rho_2: 'abc' is not a number",
+                                               f"error: {good_csv}: row 5 (line 6), column rho_5: negative value -0.2"]
+
+
+def test_problems_are_reported_up_to_a_limit(good_csv):
+    from factorgraph_cal.io import MAX_PROBLEMS
+
+    _edit(good_csv, lambda f: f.assign(**{f"rho_{i}": "x" for i in range(1, 9)}))  # 8 rows × 8 cables bad
+    run = run_cli("fk", REELAX8, good_csv)
+    lines = run.stderr.strip().splitlines()
+    assert run.returncode == 2 and len(lines) == MAX_PROBLEMS + 1
+    assert all("is not a number" in ln for ln in lines[:-1]) and f"stopped after {MAX_PROBLEMS} problems" in lines[-1]
+
+
+def test_a_row_with_the_wrong_number_of_cells(good_csv):
+    good_csv.write_text(good_csv.read_text().replace("\n", ",1.0\n", 2).replace(",1.0\n", "\n", 1))
+    run = run_cli("fk", REELAX8, good_csv)
+    assert run.returncode == 2 and f"{good_csv}: row 1 (line 2): " in run.stderr and "cells for the header's" in run.stderr

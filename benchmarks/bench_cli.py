@@ -1,0 +1,103 @@
+"""Commands as a user waits for them: the whole process, a fresh interpreter each time, against the floor
+`python -c "import gtsam, numpy"` measured in the same run (ratios; the machine is shared).
+
+    python benchmarks/bench_cli.py [--repeats 7] [--baseline-tree DIR]
+
+``--baseline-tree DIR``: also time the commands of another checkout of the project (for example the
+commit before a change, unpacked with `git archive COMMIT | tar -x -C DIR`), run on the same interpreter
+with DIR first on sys.path, interleaved with ours.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from results import write_section
+
+ROOT = Path(__file__).resolve().parents[1]
+DATA = ROOT / "data" / "reelax8"
+ENTRY = "import sys; from factorgraph_cal.cli import main; sys.exit(main())"  # what the console script runs
+FLOOR = ["-c", "import gtsam, numpy"]
+TARGETS = {"--help": 1.0, "fk": 3.0, "calibrate --no-report": 3.0, "calibrate": 6.0}
+
+
+def commands(out: Path) -> list[tuple[str, list[str]]]:
+    robot, meas = str(DATA / "robot.toml"), str(DATA / "measurements.csv")
+    return [
+        ("--help", ["--help"]),
+        ("fk", ["fk", robot, meas, "--out", str(out / "poses.csv")]),
+        ("calibrate --no-report", ["calibrate", robot, meas, "--no-report", "--out", str(out / "no-report")]),
+        ("calibrate", ["calibrate", robot, meas, "--out", str(out / "report")]),
+    ]
+
+
+def wall(argv: list[str], tree: Path | None) -> float:
+    env = dict(os.environ)
+    if tree is not None:
+        env["PYTHONPATH"] = str(tree) + os.pathsep + env.get("PYTHONPATH", "")
+    start = time.perf_counter()
+    run = subprocess.run([sys.executable, *argv], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    elapsed = time.perf_counter() - start
+    if run.returncode != 0:
+        raise SystemExit(f"{' '.join(argv)} failed ({run.returncode}): {run.stderr[-500:]}")
+    return elapsed
+
+
+def as_console_script(argv: list[str]) -> str:
+    """Python code that runs `factorgraph-cal ARGV...` as the installed console script does."""
+    return f"import sys; sys.argv = ['factorgraph-cal', *{argv!r}]; {ENTRY}"
+
+
+def modules_imported(argv: list[str]) -> int:
+    """Modules a fresh interpreter has loaded when the command ends."""
+    code = "import sys, atexit; atexit.register(lambda: print(len(sys.modules), file=sys.stderr)); " + as_console_script(argv)
+    run = subprocess.run([sys.executable, "-c", code], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    return int(run.stderr.strip().splitlines()[-1])
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--repeats", type=int, default=7)
+    ap.add_argument("--baseline-tree", type=Path, help="another checkout to time beside ours (e.g. the previous commit)")
+    args = ap.parse_args()
+    trees = {"ours": ROOT} | ({"baseline": args.baseline_tree.resolve()} if args.baseline_tree else {})
+    with tempfile.TemporaryDirectory(prefix="bench-cli-") as tmp:
+        out = Path(tmp)
+        cmds = commands(out)
+        times: dict[tuple[str, str], list[float]] = {}
+        for _ in range(args.repeats):  # round robin: each repeat sees the same load on every command
+            times.setdefault(("floor", ""), []).append(wall(FLOOR, None))
+            for tree_name, tree in trees.items():
+                for name, argv in cmds:
+                    times.setdefault((tree_name, name), []).append(wall(["-c", as_console_script(argv)], tree))
+        counts = {name: modules_imported(argv) for name, argv in cmds}
+    floor = statistics.median(times[("floor", "")])
+    head = "| command | ours: median | ratio to the floor | target | met |" + (" before: median | ratio |" if "baseline" in trees else "") + " modules loaded |"
+    rows = [head, "|" + "---|" * (head.count("|") - 1)]
+    for name, argv in cmds:
+        ours = statistics.median(times[("ours", name)])
+        row = f"| `factorgraph-cal {name}` | {ours:.2f} s | {ours / floor:.1f}× | ≤ {TARGETS[name]:g}× | {'yes' if ours / floor <= TARGETS[name] else 'NO'} |"
+        if "baseline" in trees:
+            before = statistics.median(times[("baseline", name)])
+            row += f" {before:.2f} s | {before / floor:.1f}× |"
+        rows.append(row + f" {counts[name]} |")
+    body = f"""
+Each command run {args.repeats} times in a fresh interpreter (`python -c "from factorgraph_cal.cli import main; ..."`,
+what the console script runs), round robin with the floor `python -c "import gtsam, numpy"`, whose median
+here is {floor:.2f} s; medians and their ratio to the floor. fk and calibrate on the bundled `data/reelax8`
+(54 configurations, 8 cables; calibrate: ODR with the default robust screening).{" Before: the same commands of the checkout in `--baseline-tree`, interleaved." if "baseline" in trees else ""}
+"Modules loaded": `len(sys.modules)` when the command ends (ours).
+
+""" + "\n".join(rows)
+    write_section("Commands: whole process against the import floor", body)
+    print(body)
+
+
+if __name__ == "__main__":
+    main()
