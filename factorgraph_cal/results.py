@@ -3,19 +3,48 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from .io import atomic_write, save_measurements, save_poses, save_robot
-from .solve import Result
+
+if TYPE_CHECKING:  # solve imports this module (fit_warnings): no import of solve at run time
+    from .solve import Result
+
+MM_PER_M = 1e3
+"""Millimetres per metre: a length in m times MM_PER_M is in mm (printed and reported σ and residuals)."""
+PRIORS = {"a": "anchor", "dl": "offset", "b": "attachment"}
+"""Parameter name prefix → the [uncertainty] entry that is its prior σ."""
 
 
-def _stats(values: np.ndarray | None, std=True) -> dict | None:
-    if values is None:
-        return None
-    out = {"mean": float(np.mean(values))}
-    if std:
-        out["std"] = float(np.std(values))
+def prior_sigma(name: str, uncertainty) -> float:
+    """The prior σ of a parameter ('a3.z', 'dl3', 'b1.x') from the robot file's [uncertainty]."""
+    prefix = "dl" if name.startswith("dl") else name[0]
+    return float(getattr(uncertainty, PRIORS[prefix]))
+
+
+def fit_warnings(result: Result) -> list[str]:
+    """Warnings with their evidence for a solution that the other checks let pass: parameters the data
+    determine worse than their prior (σ above the prior σ: the nominal value is more certain than the
+    estimate), and validation displacement errors above those of the nominal parameters (§4.4.4)."""
+    out = []
+    u = result.nominal.uncertainty
+    above = [(n, s, prior_sigma(n, u)) for n, s in zip(result.names, result.sigmas) if s > prior_sigma(n, u)]
+    if above:
+        worst = sorted(above, key=lambda x: -x[1] / x[2])
+        listed = ", ".join(f"{n} σ {s * MM_PER_M:.1f} mm (prior {p * MM_PER_M:.1f} mm)" for n, s, p in worst[:6])
+        out.append(f"{len(above)} parameter{'s' if len(above) > 1 else ''} determined worse by the data than by the prior "
+                   f"in the robot file: {listed}{' and more' if len(above) > 6 else ''}. There the identified values are less "
+                   "certain than the nominal ones: measure poses that separate the parameters better (larger rotations, "
+                   "nearer the workspace's borders, §4.3.1), or use chi2, which weighs the priors")
+    di, df = result.displacement_initial, result.displacement_final
+    if di is not None and df is not None:
+        for label, a, b in (("positioning", di.positioning, df.positioning), ("orienting", di.orienting, df.orienting)):
+            if b.mean() > a.mean():
+                out.append(f"the validation {label} error is {b.mean():.3g} % with the identified parameters against "
+                           f"{a.mean():.3g} % with the nominal ones (mean over {len(b)} pairs, §4.4.4): the calibration "
+                           f"makes {label} worse on held-out configurations")
     return out
 
 
@@ -139,7 +168,7 @@ def _finite(x):
 
 def summary(result: Result) -> str:
     """A short table for the terminal."""
-    mm = 1e3
+    mm = MM_PER_M
     kind = "self-calibration" if result.self_calibration else "calibration"
     lines = [
         f"{result.method.upper()} {kind} of {result.robot.name} ({result.robot.m} cables, {result.scheme} identification): "
@@ -153,20 +182,22 @@ def summary(result: Result) -> str:
     lines.append(f"  identifiability: rank {idf.rank}/{len(idf.names)}, condition number {idf.condition_number:.3g}")
     lines.append("")
     lines.append(f"  {'':34s}{'initial':>12s}{'final':>12s}")
-    lines.append(f"  {'identification residual mean (std)':34s}{result.initial_residuals.mean() * mm:7.3f} mm  "
-                 f"{result.final_residuals.mean() * mm:7.3f} mm   (std {result.initial_residuals.std() * mm:.3f} → {result.final_residuals.std() * mm:.3f})")
+    lines.append(f"  {'identification residual mean (std)':34s}{result.initial_residuals.mean() * mm:9.3f} mm "
+                 f"{result.final_residuals.mean() * mm:9.3f} mm   (std {result.initial_residuals.std() * mm:.3f} → {result.final_residuals.std() * mm:.3f})")
     if result.validation_initial is not None:
-        lines.append(f"  {'validation residual mean':34s}{result.validation_initial.mean() * mm:7.3f} mm  {result.validation_final.mean() * mm:7.3f} mm")
+        lines.append(f"  {'validation residual mean':34s}{result.validation_initial.mean() * mm:9.3f} mm {result.validation_final.mean() * mm:9.3f} mm")
     if result.displacement_final is not None:
         di, df = result.displacement_initial, result.displacement_final
-        lines.append(f"  {'positioning error mean (max)':34s}{di.positioning.mean():8.2f} %  {df.positioning.mean():8.2f} %   (max {di.positioning.max():.2f} → {df.positioning.max():.2f})")
-        lines.append(f"  {'orienting error mean (max)':34s}{di.orienting.mean():8.2f} %  {df.orienting.mean():8.2f} %   (max {di.orienting.max():.2f} → {df.orienting.max():.2f})")
+        lines.append(f"  {'positioning error mean (max)':34s}{di.positioning.mean():10.2f} % {df.positioning.mean():10.2f} %   (max {di.positioning.max():.2f} → {df.positioning.max():.2f})")
+        lines.append(f"  {'orienting error mean (max)':34s}{di.orienting.mean():10.2f} % {df.orienting.mean():10.2f} %   (max {di.orienting.max():.2f} → {df.orienting.max():.2f})")
     lines.append("")
-    lines.append(f"  {'cable':6s}{'anchor (m)':>30s}{'σ (mm)':>22s}{'offset (m)':>12s}{'σ (mm)':>9s}")
+    # fixed widths: coordinates to ±9999.9999 m, σ to 99999.99 mm, each value right-aligned under its header
+    lines.append(f"  {'':6s}{'anchor (m)':^30s}  {'anchor σ (mm)':^27s}  {'offset':>10s}{'σ':>9s}")
+    lines.append(f"  {'cable':<6s}{'x':>10s}{'y':>10s}{'z':>10s}  {'x':>9s}{'y':>9s}{'z':>9s}  {'(m)':>10s}{'(mm)':>9s}")
     for i, c in enumerate(cables_table(result.robot, result.names, result.sigmas)):
         a, s = c["anchor"], c["anchor_sigma"]
-        lines.append(f"  {i + 1:<6d}{a[0]:10.4f}{a[1]:10.4f}{a[2]:10.4f}   {s[0] * mm:6.2f}{s[1] * mm:6.2f}{s[2] * mm:6.2f}"
-                     f"{c['offset']:12.4f}{c['offset_sigma'] * mm:9.2f}")
+        lines.append(f"  {i + 1:<6d}{a[0]:10.4f}{a[1]:10.4f}{a[2]:10.4f}  {s[0] * mm:9.2f}{s[1] * mm:9.2f}{s[2] * mm:9.2f}"
+                     f"  {c['offset']:10.4f}{c['offset_sigma'] * mm:9.2f}")
     for w in result.warnings:
         lines.append(f"  warning: {w}")
     return "\n".join(lines)

@@ -17,6 +17,7 @@ from .graph import (
 from .identifiability import Identifiability, NotIdentifiable, analyse, analyse_information, weakest_as_unobserved
 from .kinematics import forward_kinematics
 from .measurements import IDENTIFICATION, VALIDATION, Measurements
+from .results import fit_warnings
 from .robot import Robot, calibration_residuals
 from .validation import DisplacementErrors, displacement_errors, equation_residuals, register_frame
 
@@ -414,7 +415,7 @@ def calibrate(
         frames = (register_frame(P0[has], ident.tracker_positions[has]), register_frame(Pf[has], ident.tracker_positions[has]))
         registration = (f"the self-calibrated base frame was rotated onto the tracker's by a rigid fit of the "
                         f"{int(has.sum())} identification poses to their tracker positions (no validation data used)")
-    return Result(
+    result = Result(
         method=method, self_calibration=self_calibration, scheme=scheme, robust=robust,
         converged=stages[-1].converged, iterations=stages[-1].iterations, stages=stages,
         nominal=robot, robot=identified, gauge=gauge.names() + (b_gauge.names("b") if b_gauge else []) if gauge else None,
@@ -428,6 +429,8 @@ def calibrate(
         registration=registration, chi2=chi2_value, dof=dof,
         pose_ids=pose_ids, positions=positions, rotations=rotations, pose_residual_rms=rms, warnings=warnings,
     )
+    result.warnings.extend(fit_warnings(result))  # parameters worse than their prior, validation worse than nominal
+    return result
 
 
 def _chi2(problem: Problem, cg: CalibrationGraph, values: gtsam.Values) -> tuple[float, int]:
