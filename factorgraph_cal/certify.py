@@ -21,7 +21,7 @@ from scipy.stats import chi2
 from .gauge import in_gauge_frame
 from .io import atomic_write, load_measurements, load_robot
 from .measurements import IDENTIFICATION, Measurements
-from .results import MEASUREMENTS, NOMINAL
+from .results import MEASUREMENTS, MM_PER_M, NOMINAL
 from .robot import unwound_lengths
 from .simulate import perturb, tracker_readings
 from .solve import calibrate
@@ -85,7 +85,6 @@ class _Setup:
     """What a Monte Carlo trial needs (picklable)."""
 
     truth: object
-    nominal: object
     positions: np.ndarray
     rotations: np.ndarray
     has_tracker: np.ndarray
@@ -137,7 +136,7 @@ def _setup(directory: Path, doc: dict) -> _Setup:
     R = Rotation.from_quat(poses.loc[list(ident.ids), ["qw", "qx", "qy", "qz"]].to_numpy(), scalar_first=True).as_matrix()
     truth = replace(truth, uncertainty=nominal.uncertainty)
     has = ident.has_tracker if not doc["self_calibration"] else np.zeros(len(ident), bool)
-    return _Setup(truth, nominal, P, R, has, tuple(ident.ids), doc["method"], doc["self_calibration"], tuple(doc["estimate"]))
+    return _Setup(truth, P, R, has, tuple(ident.ids), doc["method"], doc["self_calibration"], tuple(doc["estimate"]))
 
 
 def certify(directory, trials: int = 100, jobs: int = 1, progress: bool = True, seed: int = 0,
@@ -154,7 +153,7 @@ def certify(directory, trials: int = 100, jobs: int = 1, progress: bool = True, 
     checks.append(Check("χ² of whitened residuals", f"{c2:.1f} (dof {dof})", f"in [{lo:.1f}, {hi:.1f}]", bool(lo <= c2 <= hi)))
     val = doc["residuals"]["validation"]
     if val:
-        checks.append(Check("validation residual", f"{val['final_mean'] * 1e3:.4f} mm", f"≤ nominal {val['initial_mean'] * 1e3:.4f} mm",
+        checks.append(Check("validation residual", f"{val['final_mean'] * MM_PER_M:.4f} mm", f"≤ nominal {val['initial_mean'] * MM_PER_M:.4f} mm",
                             val["final_mean"] <= val["initial_mean"]))
     if doc["validation"]:
         p = doc["validation"]["positioning_error_pct"]
@@ -189,5 +188,15 @@ def certify(directory, trials: int = 100, jobs: int = 1, progress: bool = True, 
     return Certificate(str(d), checks, trials, nees)
 
 
+CERTIFICATE = "certificate.json"
+
+
 def write_certificate(cert: Certificate, directory) -> Path:
-    return atomic_write(Path(directory) / "certificate.json", json.dumps(cert.to_json(), indent=1))
+    """DIR/certificate.json (Certificate.to_json), written atomically."""
+    return atomic_write(Path(directory) / CERTIFICATE, json.dumps(cert.to_json(), indent=1))
+
+
+def read_certificate(directory) -> Certificate:
+    """The Certificate in DIR/certificate.json (written by write_certificate)."""
+    doc = json.loads((Path(directory) / CERTIFICATE).read_text())
+    return Certificate(doc["results_dir"], [Check(**c) for c in doc["checks"]], doc["trials"], doc["nees"])

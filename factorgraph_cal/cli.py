@@ -168,14 +168,14 @@ def _cmd_certify(args) -> int:
         raise UsageError(f"{args.results}: no results.json (run `factorgraph-cal calibrate ... --out {args.results}` first)")
     if args.trials < 10 or args.jobs < 1:
         raise UsageError("--trials must be at least 10 and --jobs at least 1")
-    if args.notebook:
-        from .notebook import run_certification_notebook
-
-        path = run_certification_notebook(args.results, trials=args.trials, jobs=args.jobs)
-        print(f"wrote the executed notebook {path}")
     cert = certify(args.results, trials=args.trials, jobs=args.jobs, progress=not args.quiet)
     print(cert.table())
     print(f"wrote {write_certificate(cert, args.results)}")
+    if args.notebook:  # the notebook shows this certificate: the Monte Carlo runs once
+        from .notebook import run_certification_notebook
+
+        path = run_certification_notebook(args.results, trials=args.trials, jobs=args.jobs, reuse_certificate=True)
+        print(f"wrote the executed notebook {path}")
     return EXIT_DONE if cert.certified else EXIT_NOT_CERTIFIED
 
 

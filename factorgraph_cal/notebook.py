@@ -20,16 +20,31 @@ def inject_parameters(nb, **parameters):
     return nb
 
 
-def run_certification_notebook(results_dir, trials: int = 100, jobs: int = 1, template: Path = TEMPLATE) -> Path:
-    """Execute the notebook for ``results_dir`` and write it there as certification.ipynb."""
+def run_certification_notebook(results_dir, trials: int = 100, jobs: int = 1, template: Path = TEMPLATE,
+                               reuse_certificate: bool = False) -> Path:
+    """Execute the notebook for ``results_dir`` and write it there as certification.ipynb.
+    ``reuse_certificate``: the notebook shows the certificate.json already in the folder (written by
+    `certify` with the same trials) instead of running the Monte Carlo again."""
     try:
         import nbformat
+        from jupyter_client import KernelManager
         from nbclient import NotebookClient
     except ImportError:
         raise RuntimeError("the notebook needs nbclient, nbformat and ipykernel: pip install 'factorgraph-cal[notebook]'") from None
+    import tempfile
+
     from .io import atomic_write
 
     results_dir = Path(results_dir).resolve()
-    nb = inject_parameters(nbformat.read(template, as_version=4), results_dir=str(results_dir), trials=trials, jobs=jobs)
-    NotebookClient(nb, timeout=1800, kernel_name="python3", resources={"metadata": {"path": str(results_dir)}}).execute()
+    nb = inject_parameters(nbformat.read(template, as_version=4), results_dir=str(results_dir), trials=trials, jobs=jobs,
+                           reuse_certificate=reuse_certificate)
+    # the kernel talks to us over Unix sockets in a private folder: local only, and without the kernel's
+    # warning about unencrypted TCP
+    with tempfile.TemporaryDirectory(prefix="factorgraph-cal-kernel-") as sockets:
+        km = KernelManager(kernel_name="python3", transport="ipc", ip=str(Path(sockets) / "kernel"))
+        try:
+            NotebookClient(nb, km=km, timeout=1800, resources={"metadata": {"path": str(results_dir)}}).execute()
+        finally:  # a kernel manager we pass in is ours to shut down
+            if km.has_kernel:
+                km.shutdown_kernel()
     return atomic_write(results_dir / "certification.ipynb", nbformat.writes(nb))

@@ -52,11 +52,29 @@ def test_the_notebook_runs(odr_dir):
     assert any("parameters" in c.metadata.get("tags", []) for c in template.cells)
     run = run_cli("certify", odr_dir, "--trials", 10, "--notebook", "--quiet")
     assert run.returncode == 0, run.stderr
+    assert run.stderr == ""  # no kernel warning (unencrypted TCP, parent exited)
     nb = nbformat.read(odr_dir / "certification.ipynb", as_version=4)
     outputs = [o for c in nb.cells if c.cell_type == "code" for o in c.outputs]
     assert not [o for o in outputs if o.output_type == "error"]
     assert sum("image/png" in o.get("data", {}) for o in outputs) == 2
     assert any("CERTIFIED" in o.get("text", "") for o in outputs)
+    injected = next(c for c in nb.cells if "injected-parameters" in c.metadata.get("tags", []))
+    assert "reuse_certificate = True" in injected.source  # the notebook shows the certificate certify wrote
+
+
+def test_the_notebook_option_runs_the_monte_carlo_once(odr_dir, monkeypatch, capsys):
+    import importlib
+
+    from factorgraph_cal import cli
+
+    certify_module = importlib.import_module("factorgraph_cal.certify")  # the attribute is the function certify
+
+    calls = []
+    original = certify_module.certify
+    monkeypatch.setattr(certify_module, "certify", lambda *a, **k: calls.append(k["trials"]) or original(*a, **k))
+    assert cli.main(["certify", str(odr_dir), "--trials", "10", "--notebook", "--quiet"]) == 0
+    assert calls == [10]
+    assert "wrote the executed notebook" in capsys.readouterr().out
 
 
 def test_certify_needs_a_results_folder(tmp_path):
