@@ -110,7 +110,8 @@ def _cmd_reproduce(args) -> int:
     data = Path(args.data)
     robot = load_robot(data / "robot.toml")
     truth = load_truth(data / "truth.toml")[0] if args.seeds else None
-    text = reproduce(robot, load_measurements(data / "measurements.csv", robot.m), args.out, truth, range(1, args.seeds + 1))
+    text = reproduce(robot, load_measurements(data / "measurements.csv", robot.m), args.out, truth, range(1, args.seeds + 1),
+                     progress=True)
     print(text)
     print(f"wrote {args.out}/tables.md, figure4.png, figure5.png{', orienting.md' if args.seeds else ''} and a report per method")
     return EXIT_DONE

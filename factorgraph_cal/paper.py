@@ -8,7 +8,8 @@ import numpy as np
 from .measurements import VALIDATION
 from .solve import Result
 
-MM = 1e-3
+MILLIMETRE = 1e-3
+"""One millimetre in metres: the paper's values are written as 20 * MILLIMETRE (stored in m, SI)."""
 
 
 @dataclass(frozen=True)
@@ -30,10 +31,10 @@ class TableColumn:
 
 
 PAPER = {
-    ("wls", False): TableColumn((20 * MM, 20 * MM), (3 * MM, 6 * MM), 40 * MM, 6 * MM, (37, 9), (40.2, 25)),
-    ("odr", False): TableColumn((20 * MM, 20 * MM), (1 * MM, 4 * MM), 40 * MM, 9 * MM, (37, 10), (40.2, 21)),
-    ("wls", True): TableColumn((20 * MM, 30 * MM), (0.5 * MM, 0.5 * MM), 40 * MM, 1 * MM, (37, 1.2), (40.2, 12)),
-    ("chi2", True): TableColumn((20 * MM, 30 * MM), (2 * MM, 4 * MM), 40 * MM, 0.7 * MM, (37, 0.3), (40.2, 1.9)),
+    ("wls", False): TableColumn((20 * MILLIMETRE, 20 * MILLIMETRE), (3 * MILLIMETRE, 6 * MILLIMETRE), 40 * MILLIMETRE, 6 * MILLIMETRE, (37, 9), (40.2, 25)),
+    ("odr", False): TableColumn((20 * MILLIMETRE, 20 * MILLIMETRE), (1 * MILLIMETRE, 4 * MILLIMETRE), 40 * MILLIMETRE, 9 * MILLIMETRE, (37, 10), (40.2, 21)),
+    ("wls", True): TableColumn((20 * MILLIMETRE, 30 * MILLIMETRE), (0.5 * MILLIMETRE, 0.5 * MILLIMETRE), 40 * MILLIMETRE, 1 * MILLIMETRE, (37, 1.2), (40.2, 12)),
+    ("chi2", True): TableColumn((20 * MILLIMETRE, 30 * MILLIMETRE), (2 * MILLIMETRE, 4 * MILLIMETRE), 40 * MILLIMETRE, 0.7 * MILLIMETRE, (37, 0.3), (40.2, 1.9)),
 }
 TABLES = {"Table 1: calibration": [("wls", False), ("odr", False)], "Table 2: self-calibration": [("wls", True), ("chi2", True)]}
 
@@ -65,7 +66,7 @@ def worse_than_paper(ours: TableColumn, paper: TableColumn) -> list[str]:
 def markdown_tables(results: dict) -> str:
     """Tables 1 and 2 with the paper's value beside ours; ``results`` maps (method, self) to a Result."""
     def mm(x):
-        return f"{x / MM:.3g} mm"
+        return f"{x / MILLIMETRE:.3g} mm"
 
     out = []
     for title, keys in TABLES.items():
@@ -132,9 +133,10 @@ def predicted_orienting(result: Result, truth, validation, draws: int = 40, seed
     return np.array(out)
 
 
-def seed_study(truth, seeds) -> str:
+def seed_study(truth, seeds, step=lambda what: None) -> str:
     """The four methods on datasets simulated like the bundled one (simulate's defaults, as `make data`)
-    with other seeds, and the orienting error each reaches: is the bundled dataset typical?"""
+    with other seeds, and the orienting error each reaches: is the bundled dataset typical?
+    ``step(what)`` is called after each calibration (a progress bar)."""
     from .simulate import simulate
     from .solve import calibrate
 
@@ -144,6 +146,7 @@ def seed_study(truth, seeds) -> str:
         cells = []
         for key in PAPER:
             column = column_of(calibrate(data.nominal_robot, data.measurements, method=key[0], self_calibration=key[1]))
+            step(f"seed {seed}, {LABELS[key]}")
             final[key].append(column.orienting[1])
             cells.append(f"{column.orienting[1]:.2g} %" + (" ✗" if column.orienting[1] > PAPER[key].orienting[1] else ""))
         rows.append(f"| {seed} | " + " | ".join(cells) + " |")
@@ -153,9 +156,9 @@ def seed_study(truth, seeds) -> str:
             + f"\n| median (seeds above the paper) | {summary} |\n")
 
 
-def orienting_study(results: dict, truth, validation, seeds) -> str:
+def orienting_study(results: dict, truth, validation, seeds, step=lambda what: None) -> str:
     """Is the orienting row information-limited? The covariance's prediction for the bundled data, and
-    the same experiment on datasets simulated like it with other seeds."""
+    the same experiment on datasets simulated like it with other seeds. ``step``: as seed_study's."""
     lines = ["# Orienting error: what the data allow\n",
              "Made by `factorgraph-cal reproduce-paper`. Mean orienting error over the validation pairs (§4.4.4).\n",
              "## Predicted by the covariance, bundled data\n",
@@ -164,17 +167,19 @@ def orienting_study(results: dict, truth, validation, seeds) -> str:
              "| method | ours | predicted median (10–90 %) | paper |", "|---|---|---|---|"]
     for key, result in results.items():
         p = predicted_orienting(result, truth, validation)
+        step(f"prediction, {LABELS[key]}")
         lines.append(f"| {LABELS[key]} | {result.displacement_final.orienting.mean():.2g} % | {np.median(p):.2g} % "
                      f"({np.percentile(p, 10):.2g}–{np.percentile(p, 90):.2g} %) | {PAPER[key].orienting[1]:.2g} % |")
     lines += ["", f"## Other datasets like the bundled one (seeds {seeds[0]}–{seeds[-1]})\n",
-              "Simulated as `make data` does, with other seeds; ✗: above the paper's value.\n", seed_study(truth, seeds)]
+              "Simulated as `make data` does, with other seeds; ✗: above the paper's value.\n", seed_study(truth, seeds, step)]
     return "\n".join(lines)
 
 
-def reproduce(robot, measurements, out, truth=None, seeds=()) -> str:
+def reproduce(robot, measurements, out, truth=None, seeds=(), progress: bool = False) -> str:
     """The paper's experiment (§4.4): the four methods of Tables 1 and 2, each with its results and
     report in ``out``/<method>/, the tables (tables.md) and Figures 4 and 5. Returns the tables.
-    With the ``truth`` robot and ``seeds``: also orienting.md (orienting_study)."""
+    With the ``truth`` robot and ``seeds``: also orienting.md (orienting_study).
+    ``progress``: a progress bar on stderr, one step per calibration, report and prediction."""
     from pathlib import Path
 
     from .io import atomic_write
@@ -182,12 +187,24 @@ def reproduce(robot, measurements, out, truth=None, seeds=()) -> str:
     from .results import write_results
     from .solve import calibrate
 
+    from tqdm import tqdm
+
     out = Path(out)
+    seeds = list(seeds) if truth is not None else []
+    bar = tqdm(total=2 * len(PAPER) + (len(PAPER) * (len(seeds) + 1) if seeds else 0), desc="reproduce-paper",
+               unit="step", disable=not progress, bar_format="{desc}: {percentage:3.0f}%|{bar}| {n}/{total} [{elapsed}<{remaining}]{postfix}")
+
+    def step(what: str) -> None:
+        bar.set_postfix_str(what, refresh=False)
+        bar.update()
+
     results = {}
     for key in PAPER:
         results[key] = calibrate(robot, measurements, method=key[0], self_calibration=key[1])
+        step(LABELS[key])
         write_results(results[key], out / FOLDERS[key], measurements)
         write_report(out / FOLDERS[key])
+        step(f"report of {LABELS[key]}")
     tables = markdown_tables(results)
     gaps = {LABELS[k]: worse_than_paper(column_of(r), PAPER[k]) for k, r in results.items()}
     lines = [f"- {label}: final errors above the paper's in {', '.join(rows)}" for label, rows in gaps.items() if rows]
@@ -198,7 +215,8 @@ def reproduce(robot, measurements, out, truth=None, seeds=()) -> str:
     for name, key, ylabel, title in (("figure4", "positioning", "positioning error (%)", "Figure 4: error on positioning, per validation pair"),
                                      ("figure5", "orienting", "orienting error (%)", "Figure 5: error on orienting, per validation pair")):
         atomic_write(out / f"{name}.png", png_bytes(figure_pairs(results, key, ylabel, title)))
-    if truth is not None and seeds:
+    if seeds:
         validation = measurements.of_set(VALIDATION)
-        atomic_write(out / "orienting.md", orienting_study(results, truth, validation, list(seeds)))
+        atomic_write(out / "orienting.md", orienting_study(results, truth, validation, seeds, step))
+    bar.close()
     return text

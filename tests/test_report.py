@@ -101,9 +101,11 @@ def test_report_of_a_folder_without_results(tmp_path):
     assert run.returncode == 2 and "no results.json" in run.stderr
 
 
-def test_committed_paper_reproduction_is_current(tmp_path):
+def test_committed_paper_reproduction_is_current(tmp_path, capsys):
     robot = load_robot(DATA / "robot.toml")
-    text = reproduce(robot, load_measurements(DATA / "measurements.csv", robot.m), tmp_path)
+    text = reproduce(robot, load_measurements(DATA / "measurements.csv", robot.m), tmp_path, progress=True)
+    bar = capsys.readouterr().err
+    assert "reproduce-paper: 100%" in bar and "8/8" in bar  # a step per calibration and per report
     assert "### Table 1: calibration" in text and "### Table 2: self-calibration" in text
     assert text == (ROOT / "reports" / "paper" / "tables.md").read_text()
     for name in ("figure4.png", "figure5.png"):
