@@ -93,6 +93,9 @@ LABELS = {("wls", False): "WLS calibration", ("odr", False): "ODR calibration",
 FOLDERS = {("wls", False): "wls", ("odr", False): "odr", ("wls", True): "wls-self", ("chi2", True): "chi2-self"}
 
 
+COINCIDE = 0.02  # two methods' curves within this relative difference at every pair are drawn so that both show
+
+
 def figure_pairs(results: dict, key: str, ylabel: str, title: str):
     """Figure 4 (positioning) or 5 (orienting): the error of every validation pair, nominal and per method."""
     import matplotlib
@@ -104,12 +107,19 @@ def figure_pairs(results: dict, key: str, ylabel: str, title: str):
     first = next(iter(results.values()))
     k = np.arange(len(first.displacement_initial.pairs))
     ax.plot(k, getattr(first.displacement_initial, key), "k.-", lw=1, label="nominal parameters")
-    for method, result in results.items():
-        ax.plot(k, getattr(result.displacement_final, key), ".-", lw=1, label=LABELS[method])
+    curves = {method: getattr(result.displacement_final, key) for method, result in results.items()}
+    methods = list(curves)
+    # a curve that coincides with one drawn after it would be hidden: it gets large open circles around the other's dots
+    hidden = {a: b for i, a in enumerate(methods) for b in methods[i + 1:]
+              if np.allclose(curves[a], curves[b], rtol=COINCIDE, atol=0)}
+    for method in methods:
+        style = dict(marker="o", ms=7, mfc="none", mew=1.2) if method in hidden else dict(marker=".")
+        ax.plot(k, curves[method], "-", lw=1, label=LABELS[method] + (" (open circles)" if method in hidden else ""), **style)
     ax.set_yscale("log")
     ax.set_xlabel("pair of validation configurations")
     ax.set_ylabel(ylabel)
-    ax.set_title(title, fontsize=10)
+    notes = [f"{LABELS[a]} coincides with {LABELS[b]} (within {COINCIDE:.0%}): drawn as open circles" for a, b in hidden.items()]
+    ax.set_title("\n".join([title] + notes), fontsize=10)
     ax.legend(fontsize=8, ncol=5, loc="upper center", bbox_to_anchor=(0.5, -0.14), frameon=False)
     return fig
 

@@ -18,8 +18,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from .io import atomic_write  # noqa: E402
+from .results import MM_PER_M  # noqa: E402
 
-MM = 1e3
 POOR = 0.5  # σ above this fraction of its prior: the data hardly determine the parameter
 STRONG = 0.9  # |correlation| above this is spelled out
 FIGURE_DIR = "report_files"
@@ -89,7 +89,12 @@ def figure_robot(doc) -> Figure:
     ax.set_ylabel("y (m)")
     ax.set_zlabel("z (m)")
     ax.set_box_aspect(np.ptp(np.vstack([anchors, corners]), axis=0))
-    ax.legend(loc="upper left", fontsize=8)
+    from matplotlib.patches import Patch
+
+    handles, _ = ax.get_legend_handles_labels()
+    handles.append(Patch(color="tab:orange", alpha=0.35, label=f"{ELLIPSOID_SIGMAS:g}σ ellipsoid of the identified anchor (×{scale:.3g})"))
+    handles.append(plt.Line2D([], [], color="0.6", lw=0.8, label="cable to the platform at the home pose"))
+    fig.legend(handles=handles, loc="lower center", ncol=2, fontsize=8, frameon=False)
     title = f"Anchors with their {ELLIPSOID_SIGMAS:g}σ ellipsoids, magnified ×{scale:.3g}"
     ax.set_title(title, fontsize=10)
     return Figure("robot", title + " (a σ of 1 mm is drawn as %.3g mm)" % scale, png_bytes(fig))
@@ -108,16 +113,19 @@ def figure_correlation(doc) -> Figure:
     ax.set_xticks(range(n), names, rotation=90, fontsize=6)
     ax.set_yticks(range(n), names, fontsize=6)
     fig.colorbar(im, ax=ax, shrink=0.8, label="correlation (1)")
-    ax.set_title("Correlation of the estimated parameters (held gauge components are 0)", fontsize=10)
-    return Figure("correlation", "Correlation matrix of the estimated parameters", png_bytes(fig))
+    held = f" ({', '.join(doc['gauge'])} held by the gauge: 0)" if doc["gauge"] else ""
+    ax.set_title(f"Correlation of the estimated parameters{held}", fontsize=10)
+    return Figure("correlation", f"Correlation matrix of the estimated parameters{held}", png_bytes(fig))
 
 
 def figure_residuals(doc) -> Figure:
     """Cable-length residuals per cable and per configuration, before and after."""
     det = doc["residual_details"]["identification"]
-    ini, fin = np.array(det["initial"]) * MM, np.array(det["final"]) * MM
+    ini, fin = np.array(det["initial"]) * MM_PER_M, np.array(det["final"]) * MM_PER_M
     m = ini.shape[1]
-    fig, (a1, a2) = plt.subplots(1, 2, figsize=(12, 4.2))
+    val = doc["residual_details"].get("validation")
+    ids = list(det["ids"]) + (list(val["ids"]) if val else [])
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(13, 4.6), gridspec_kw={"width_ratios": [1, max(1.4, len(ids) / 30)]})
     x = np.arange(1, m + 1)
     a1.bar(x - 0.2, ini.mean(axis=0), 0.4, label="nominal parameters")
     a1.bar(x + 0.2, fin.mean(axis=0), 0.4, label="identified parameters")
@@ -126,20 +134,23 @@ def figure_residuals(doc) -> Figure:
     a1.set_xlabel("cable")
     a1.set_ylabel("mean |residual| (mm)")
     a1.set_title("Per cable (identification set)", fontsize=10)
-    a1.legend(fontsize=8)
+    a1.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=2, frameon=False)  # below: hides no bar
     k = np.arange(len(det["ids"]))
     a2.semilogy(k, np.sqrt((ini**2).mean(axis=1)), "o-", ms=3, label="nominal parameters")
     a2.semilogy(k, np.sqrt((fin**2).mean(axis=1)), "o-", ms=3, label="identified parameters")
-    val = doc["residual_details"].get("validation")
     if val:
         kv = len(k) + np.arange(len(val["ids"]))
-        a2.semilogy(kv, np.sqrt((np.array(val["initial"]) ** 2 * MM**2).mean(axis=1)), "s", ms=4, color="tab:blue", mfc="none", label="validation, nominal")
-        a2.semilogy(kv, np.sqrt((np.array(val["final"]) ** 2 * MM**2).mean(axis=1)), "s", ms=4, color="tab:orange", mfc="none", label="validation, identified")
+        a2.semilogy(kv, np.sqrt((np.array(val["initial"]) ** 2 * MM_PER_M**2).mean(axis=1)), "s", ms=4, color="tab:blue", mfc="none", label="validation, nominal")
+        a2.semilogy(kv, np.sqrt((np.array(val["final"]) ** 2 * MM_PER_M**2).mean(axis=1)), "s", ms=4, color="tab:orange", mfc="none", label="validation, identified")
         a2.axvline(len(k) - 0.5, color="0.7", lw=0.8)
+    a2.set_xticks(np.arange(len(ids)), ids, rotation=90, fontsize=6 if len(ids) <= 80 else 4)
+    if len(ids) > 160:  # too many to read: every n-th
+        a2.set_xticks(np.arange(len(ids))[:: len(ids) // 80], ids[:: len(ids) // 80], rotation=90, fontsize=4)
     a2.set_xlabel("configuration (identification, then validation)")
     a2.set_ylabel("RMS residual over cables (mm)")
     a2.set_title("Per configuration", fontsize=10)
-    a2.legend(fontsize=8)
+    a2.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.2), ncol=4, frameon=False)
+    fig.tight_layout()
     return Figure("residuals", "Cable-length residuals |f| before and after calibration", png_bytes(fig))
 
 
@@ -155,9 +166,10 @@ def figure_displacements(doc) -> Figure | None:
         ax.plot(k, [p[f"{key}_final"] for p in pairs], "o-", ms=3, label="identified parameters")
         ax.set_ylabel(label)
         ax.set_yscale("log")
-        ax.legend(fontsize=8)
+    a2.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.45), ncol=2, frameon=False)  # below: hides no point
     a1.set_title("Displacement errors between validation configurations (§4.4.4, as Figures 4 and 5)", fontsize=10)
-    a2.set_xlabel("validation pair")
+    a2.set_xticks(k, [f"{p['pair'][0]}–{p['pair'][1]}" for p in pairs], rotation=90, fontsize=6 if len(pairs) <= 80 else 4)
+    a2.set_xlabel("validation pair (configurations)")
     return Figure("displacements", "Positioning and orienting errors of every validation pair, nominal against identified", png_bytes(fig))
 
 
@@ -165,7 +177,7 @@ def figure_sigma_history(history: dict) -> Figure:
     """σ of every parameter against the number of configurations in the graph (an incremental session)."""
     names = history["names"]
     n = [h["configurations"] for h in history["history"]]
-    sig = np.array([h["sigma"] for h in history["history"]]) * MM
+    sig = np.array([h["sigma"] for h in history["history"]]) * MM_PER_M
     fig, ax = plt.subplots(figsize=(10, 4.5))
     for j, name in enumerate(names):
         if not sig[:, j].any():
@@ -215,11 +227,11 @@ def verdicts(doc) -> list[list[str]]:
            ["identifiable", "pass" if idf["rank"] == idf["size"] else "FAIL",
             f"rank {idf['rank']}/{idf['size']}, condition number {idf['condition_number']:.3g}"],
            ["residuals reduced", "pass" if res["identification"]["final_mean"] < res["identification"]["initial_mean"] else "FAIL",
-            f"{res['identification']['initial_mean'] * MM:.3f} → {res['identification']['final_mean'] * MM:.3f} mm"]]
+            f"{res['identification']['initial_mean'] * MM_PER_M:.3f} → {res['identification']['final_mean'] * MM_PER_M:.3f} mm"]]
     if res["validation"]:
         v = res["validation"]
         out.append(["validation improved", "pass" if v["final_mean"] <= v["initial_mean"] else "FAIL",
-                    f"{v['initial_mean'] * MM:.3f} → {v['final_mean'] * MM:.3f} mm on held-out configurations"])
+                    f"{v['initial_mean'] * MM_PER_M:.3f} → {v['final_mean'] * MM_PER_M:.3f} mm on held-out configurations"])
     return out
 
 
@@ -248,7 +260,7 @@ def _param_row(name, nominal, identified, sigma, prior, held) -> list[str]:
         note = f"POORLY IDENTIFIED (σ is {sigma / prior:.0%} of its prior)"
     else:
         note = ""
-    return [name, f"{nominal:.5f}", f"{identified:.5f}", f"{(identified - nominal) * MM:+.2f}", f"{sigma * MM:.3f}", note]
+    return [name, f"{nominal:.5f}", f"{identified:.5f}", f"{(identified - nominal) * MM_PER_M:+.2f}", f"{sigma * MM_PER_M:.3f}", note]
 
 
 def correlation_sentences(doc) -> list[str]:
@@ -260,6 +272,46 @@ def correlation_sentences(doc) -> list[str]:
         out.append(f"{a} and {b} are correlated at {r:+.3f}: the data determine mainly their {what}, "
                    f"much less each one.")
     return out or [f"No pair is correlated beyond ±{STRONG}."]
+
+
+HOW_TO_READ = "How to read this report"
+
+
+def how_to_read(doc) -> list[tuple[str, str]]:
+    """What good looks like, per verdict and section: (item, explanation)."""
+    items = [
+        ("converged", "pass when the final Levenberg–Marquardt solve stopped on its tolerance. A FAIL means the numbers are "
+                      "those of an unfinished solve: raise --max-iterations, or start from better nominal values."),
+        ("identifiable", f"pass when the rank equals the number of estimated parameters ({doc['identifiability']['size']} here) "
+                         "and the condition number is moderate (below about 1e5: `certify` holds it to that). A high condition "
+                         "number means some combination of parameters is barely seen by the data; the Identifiability "
+                         "section names the strongest correlations."),
+        ("residuals reduced", "pass when the identified parameters fit the identification data better than the nominal ones. "
+                              "Good: a final mean residual near the encoder noise σ_ρ of the robot file "
+                              f"({doc['uncertainty']['cable_length'] * MM_PER_M:g} mm here), not far above it."),
+    ]
+    if doc["residuals"]["validation"]:
+        items.append(("validation improved", "pass when held-out configurations (set = validation, never used to identify) "
+                                            "fit better with the identified parameters: the real test of a calibration. Good: "
+                                            "a validation residual close to the identification one; far above it means the "
+                                            "model or the data have a problem that the fit hid."))
+    if doc["validation"]:
+        items.append(("positioning and orienting errors", "errors of the displacement between every pair of validation "
+                                                           "configurations, forward kinematics against the tracker (§4.4.4). Good: "
+                                                           "far below the nominal column; the identified column should never be above it."))
+    items += [
+        ("σ and POORLY IDENTIFIED", "σ is the standard deviation of each estimate. A σ above half its prior σ (the "
+                                    "[uncertainty] of the robot file) means the data add little to the nominal value; above "
+                                    "the prior, the estimate is less certain than the nominal value (a warning says so)."),
+        ("correlations", "near ±1: the data determine the sum or difference of the two parameters, much less each one; "
+                         "poses with larger rotations or nearer the workspace's borders separate them."),
+        ("warnings", "things the verdicts let pass, each with its evidence (χ², validation, σ against the prior). A good "
+                     "calibration has none."),
+    ]
+    if doc["gauge"]:
+        items.append(("gauge", "self-calibration cannot see where the frame is: the components listed are held at their "
+                               "nominal values, their σ is 0, and every other value is relative to them."))
+    return items
 
 
 # ---------------------------------------------------------------- assembly
@@ -289,11 +341,13 @@ def write_report(directory, extra_figures: list[Figure] | None = None) -> tuple[
     add("Summary", md, h)
     md, h = _table(["check", "verdict", "evidence"], verdicts(doc))
     add("Verdicts", md, h)
+    if doc["warnings"]:  # right after the verdicts: what they let pass
+        add("Warnings", "\n".join(f"- {w}" for w in doc["warnings"]) + "\n", "<ul>" + "".join(f"<li>{html.escape(w)}</li>" for w in doc["warnings"]) + "</ul>")
     res = doc["residuals"]
-    rows = [["identification, mean (std)", f"{res['identification']['initial_mean'] * MM:.3f} ({res['identification']['initial_std'] * MM:.3f}) mm",
-             f"{res['identification']['final_mean'] * MM:.3f} ({res['identification']['final_std'] * MM:.3f}) mm"]]
+    rows = [["identification, mean (std)", f"{res['identification']['initial_mean'] * MM_PER_M:.3f} ({res['identification']['initial_std'] * MM_PER_M:.3f}) mm",
+             f"{res['identification']['final_mean'] * MM_PER_M:.3f} ({res['identification']['final_std'] * MM_PER_M:.3f}) mm"]]
     if res["validation"]:
-        rows.append(["validation, calibration equation", f"{res['validation']['initial_mean'] * MM:.3f} mm", f"{res['validation']['final_mean'] * MM:.3f} mm"])
+        rows.append(["validation, calibration equation", f"{res['validation']['initial_mean'] * MM_PER_M:.3f} mm", f"{res['validation']['final_mean'] * MM_PER_M:.3f} mm"])
     if doc["validation"]:
         for key, label in (("positioning_error_pct", "positioning error"), ("orienting_error_pct", "orienting error")):
             v = doc["validation"][key]
@@ -301,9 +355,12 @@ def write_report(directory, extra_figures: list[Figure] | None = None) -> tuple[
     md, h = _table(["", "nominal parameters", "identified parameters"], rows)
     note = f"\n\n{doc['validation']['registration']}.\n" if doc["validation"] and doc["validation"].get("registration") else ""
     add("Errors", md + note, h + (f"<p>{html.escape(note.strip())}.</p>" if note else ""))
-    md, h = _table(["parameter", "nominal (m)", "identified (m)", "change (mm)", "σ (mm)", "note"], parameter_rows(doc))
-    poor = "Marked POORLY IDENTIFIED: σ above half its prior σ, the data add little to the nominal value."
-    add("Parameters", md + "\n" + poor + "\n", h + f"<p>{poor}</p>")
+    rows = parameter_rows(doc)
+    md, h = _table(["parameter", "nominal (m)", "identified (m)", "change (mm)", "σ (mm)", "note"], rows)
+    if any(r[-1].startswith("POORLY IDENTIFIED") for r in rows):
+        poor = "Marked POORLY IDENTIFIED: σ above half its prior σ, the data add little to the nominal value."
+        md, h = md + "\n" + poor + "\n", h + f"<p>{html.escape(poor)}</p>"
+    add("Parameters", md, h)
     idf = doc["identifiability"]
     text = [f"Rank of the whitened Jacobian (parameters, poses eliminated): {idf['rank']} of {idf['size']}.",
             f"Condition number: {idf['condition_number']:.3g}."]
@@ -312,8 +369,6 @@ def write_report(directory, extra_figures: list[Figure] | None = None) -> tuple[
     text += correlation_sentences(doc)
     add("Identifiability", "\n".join(f"- {t}" for t in text) + "\n",
         "<ul>" + "".join(f"<li>{html.escape(t)}</li>" for t in text) + "</ul>")
-    if doc["warnings"]:
-        add("Warnings", "\n".join(f"- {w}" for w in doc["warnings"]) + "\n", "<ul>" + "".join(f"<li>{html.escape(w)}</li>" for w in doc["warnings"]) + "</ul>")
 
     fig_dir = d / FIGURE_DIR
     md_figs, html_figs = [], []
@@ -323,6 +378,9 @@ def write_report(directory, extra_figures: list[Figure] | None = None) -> tuple[
         data = base64.b64encode(f.png).decode()
         html_figs.append(f'<figure><img alt="{html.escape(f.title)}" src="data:image/png;base64,{data}"><figcaption>{html.escape(f.title)}</figcaption></figure>')
     add("Figures", "\n".join(md_figs), "".join(html_figs))
+    items = how_to_read(doc)
+    add(HOW_TO_READ, "\n".join(f"- **{k}**: {v}" for k, v in items) + "\n",
+        "<ul>" + "".join(f"<li><b>{html.escape(k)}</b>: {html.escape(v)}</li>" for k, v in items) + "</ul>")
 
     markdown = f"# {title}\n\n" + "\n".join(f"## {hd}\n\n{md}\n" for hd, md, _ in sections)
     page = (f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title><style>"

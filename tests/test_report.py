@@ -15,7 +15,7 @@ from factorgraph_cal.results import write_results
 from factorgraph_cal.solve import calibrate
 
 DATA = ROOT / "data" / "reelax8"
-SECTIONS = ["Summary", "Verdicts", "Errors", "Parameters", "Identifiability", "Figures"]
+SECTIONS = ["Summary", "Verdicts", "Warnings", "Errors", "Parameters", "Identifiability", "Figures", "How to read this report"]
 
 
 class Page(HTMLParser):
@@ -73,8 +73,42 @@ def test_markdown_has_the_same_tables_and_png_figures(results_dir):
     for link in links:
         decoded_png((results_dir / link).read_bytes())
     assert "| a1.x | " in md and "held (gauge)" in md
-    assert "POORLY IDENTIFIED" in md  # self-calibration leaves some anchor coordinates near their prior σ
+    assert "POORLY IDENTIFIED" in md and "Marked POORLY IDENTIFIED" in md  # self-calibration leaves anchors near their prior σ
     assert "correlated at" in md
+    assert "held by the gauge: 0)*" in md  # the correlation caption names the gauge
+    assert "worse by the data than by the prior" in md.split("## Warnings")[1].split("## Errors")[0]
+    assert "**gauge**" in md.split("## How to read this report")[1]
+
+
+def test_a_calibration_without_gauge_or_poor_parameters_says_neither(tmp_path):
+    robot = load_robot(DATA / "robot.toml")
+    meas = load_measurements(DATA / "measurements.csv", robot.m)
+    write_results(calibrate(robot, meas, method="odr"), tmp_path, meas)
+    write_report(tmp_path)
+    md = (tmp_path / "report.md").read_text()
+    assert "POORLY IDENTIFIED" not in md.split("## Identifiability")[0]  # no parameter marked: no footnote
+    assert "gauge" not in md.split("## Figures")[1].split("## How to read")[0]
+    assert "## Warnings" not in md and "**validation improved**" in md
+
+
+def test_figures_4_and_5_show_a_curve_that_coincides_with_another():
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from factorgraph_cal.paper import figure_pairs
+
+    errors = lambda v: SimpleNamespace(positioning=np.array(v), pairs=[("c1", "c2"), ("c1", "c3"), ("c2", "c3")])
+    same, other = [0.1, 0.2, 0.05], [0.3, 0.1, 0.2]
+    results = {("wls", False): SimpleNamespace(displacement_initial=errors([3, 4, 5]), displacement_final=errors(same)),
+               ("odr", False): SimpleNamespace(displacement_initial=errors([3, 4, 5]), displacement_final=errors([x * 1.001 for x in same])),
+               ("wls", True): SimpleNamespace(displacement_initial=errors([3, 4, 5]), displacement_final=errors(other))}
+    fig = figure_pairs(results, "positioning", "positioning error (%)", "Figure 4")
+    ax = fig.axes[0]
+    assert "WLS calibration coincides with ODR calibration" in ax.get_title()
+    lines = {ln.get_label(): ln for ln in ax.get_lines()}
+    assert lines["WLS calibration (open circles)"].get_markerfacecolor() == "none"
+    assert "ODR calibration" in lines and "WLS self-calibration" in lines
 
 
 def test_calibrate_writes_the_report_unless_told_not_to(tmp_path):
