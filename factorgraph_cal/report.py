@@ -150,7 +150,7 @@ def figure_residuals(doc) -> Figure:
     a2.set_ylabel("RMS residual over cables (mm)")
     a2.set_title("Per configuration", fontsize=10)
     a2.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.2), ncol=4, frameon=False)
-    fig.tight_layout()
+    fig.subplots_adjust(wspace=0.22)
     return Figure("residuals", "Cable-length residuals |f| before and after calibration", png_bytes(fig))
 
 
