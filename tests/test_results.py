@@ -63,3 +63,20 @@ def test_summary_columns_hold_four_digit_millimetres(odr):
     header = next(ln for ln in text.splitlines() if ln.strip().startswith("cable"))
     row = next(ln for ln in text.splitlines() if ln.strip().startswith("2 "))
     assert row.index("1234.56") + len("1234.56") == header.rindex(" y") + 2  # right-aligned under the σ column's y
+
+
+def test_every_results_json_key_is_documented_in_the_readme(self_wls):
+    import re
+
+    from factorgraph_cal.results import to_json
+
+    readme = (ROOT / "README.md").read_text()
+    block = readme.split("### Output", 1)[1].split("```", 2)[1]
+    words = set(re.findall(r"[a-z_0-9]+", block))
+    doc = to_json(self_wls)
+    missing = [k for k in doc if k not in words]
+    for key in ("residuals", "validation", "identifiability", "chi2", "uncertainty", "nominal"):
+        if isinstance(doc[key], dict):
+            missing += [f"{key}.{k}" for k in doc[key] if k not in words]
+    missing += [f"pair_errors.{k}" for k in doc["pair_errors"][0] if k not in words]
+    assert not missing
