@@ -247,11 +247,13 @@ MEASUREMENTS_HELP = "measurements file (CSV: one row per configuration, cable le
 RESULTS_HELP = "results folder written by `factorgraph-cal calibrate --out` (holds results.json)"
 
 
-def _calibration_options(p, method_help: str) -> None:
+def _calibration_options(p) -> None:
     """--method, --self, --robust and --estimate: shared by calibrate and stream."""
     from .graph import KERNELS, METHODS
 
-    p.add_argument("--method", choices=METHODS, default="odr", help=method_help)
+    p.add_argument("--method", choices=METHODS, default="odr",
+                   help="wls: poses held at the tracker; odr: poses estimated with tracker priors; chi2: odr with priors on "
+                        "the parameters (§3.1)")
     p.add_argument("--self", action="store_true",
                    help="self-calibration from cable lengths alone, tracker poses unused (§3.2.2; needs ≥ 7 cables; wls or chi2)")
     p.add_argument("--robust", choices=KERNELS, default="welsch", metavar="KERNEL",
@@ -259,10 +261,6 @@ def _calibration_options(p, method_help: str) -> None:
                         "(welsch: the paper's scaled Gaussian, §4.2.2; none: no screening)")
     p.add_argument("--estimate", default="anchors,offsets", metavar="GROUPS",
                    help="parameter groups to identify: anchors,offsets or anchors,offsets,attachments")
-
-
-METHOD_HELP = ("wls: poses held at the tracker; odr: poses estimated with tracker priors; chi2: odr with priors on the "
-               "parameters (§3.1)")
 
 
 def _args_fk(p):
@@ -299,7 +297,7 @@ def _args_calibrate(p):
     p.add_argument("measurements", help=MEASUREMENTS_HELP)
     p.add_argument("--out", required=True, metavar="DIR",
                    help="folder for results.json, robot.toml, poses.csv, copies of the inputs and the report (required)")
-    _calibration_options(p, METHOD_HELP)
+    _calibration_options(p)
     p.add_argument("--scheme", choices=SCHEMES, default="complete",
                    help="complete: one solve over poses and parameters (Algorithm 2); alternating: Algorithm 1, with --self")
     p.add_argument("--max-iterations", type=int, default=200, metavar="N", help="Levenberg–Marquardt iterations per solve")
@@ -340,7 +338,7 @@ def _args_serve(p):
 
 def _args_stream(p):
     p.add_argument("robot", help=ROBOT_HELP)
-    _calibration_options(p, METHOD_HELP)
+    _calibration_options(p)
 
 
 def _args_report(p):

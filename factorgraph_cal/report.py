@@ -146,6 +146,8 @@ def figure_residuals(doc) -> Figure:
     a2.set_xticks(np.arange(len(ids)), ids, rotation=90, fontsize=6 if len(ids) <= 80 else 4)
     if len(ids) > 160:  # too many to read: every n-th
         a2.set_xticks(np.arange(len(ids))[:: len(ids) // 80], ids[:: len(ids) // 80], rotation=90, fontsize=4)
+    for ax in (a1, a2):  # decades only: minor ticks of log axes are most of the drawing time, and add little here
+        ax.minorticks_off()
     a2.set_xlabel("configuration (identification, then validation)")
     a2.set_ylabel("RMS residual over cables (mm)")
     a2.set_title("Per configuration", fontsize=10)
@@ -166,10 +168,10 @@ def figure_displacements(doc) -> Figure | None:
         ax.plot(k, [p[f"{key}_final"] for p in pairs], "o-", ms=3, label="identified parameters")
         ax.set_ylabel(label)
         ax.set_yscale("log")
-    a2.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.45), ncol=2, frameon=False)  # below: hides no point
+        ax.minorticks_off()  # decades only (drawing time)
+    a2.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.2), ncol=2, frameon=False)  # below: hides no point
     a1.set_title("Displacement errors between validation configurations (§4.4.4, as Figures 4 and 5)", fontsize=10)
-    a2.set_xticks(k, [f"{p['pair'][0]}–{p['pair'][1]}" for p in pairs], rotation=90, fontsize=6 if len(pairs) <= 80 else 4)
-    a2.set_xlabel("validation pair (configurations)")
+    a2.set_xlabel("validation pair (results.json pair_errors names its configurations)")
     return Figure("displacements", "Positioning and orienting errors of every validation pair, nominal against identified", png_bytes(fig))
 
 
