@@ -407,7 +407,7 @@ def measurements_from_frame(frame, m: int, path="measurements.csv", lines: bool 
 def read_table(path) -> Table:
     """A CSV file's cells as text (header on line 1; spaces after a comma ignored)."""
     try:
-        with open(path, newline="", encoding="utf-8") as f:
+        with open(path, newline="", encoding="utf-8-sig") as f:  # -sig: a byte-order mark (spreadsheet exports) is not part of the header
             rows = list(csv.reader(f, skipinitialspace=True))
     except FileNotFoundError:
         raise InputError(path, "", "no such file") from None

@@ -182,3 +182,8 @@ def test_a_row_with_the_wrong_number_of_cells(good_csv):
     good_csv.write_text(good_csv.read_text().replace("\n", ",1.0\n", 2).replace(",1.0\n", "\n", 1))
     run = run_cli("fk", REELAX8, good_csv)
     assert run.returncode == 2 and f"{good_csv}: row 1 (line 2): " in run.stderr and "cells for the header's" in run.stderr
+
+
+def test_a_spreadsheet_export_with_a_byte_order_mark_reads(good_csv):
+    good_csv.write_bytes(b"\xef\xbb\xbf" + good_csv.read_bytes())
+    assert len(load_measurements(good_csv, 8)) == 6  # the fixture's 6 configurations
