@@ -113,7 +113,7 @@ def _toml_line(text: str, table: str, index: int | None, key: str) -> int | None
     [[table]]; for a table's own name as key at the top level, the line of its header."""
     current, seen = "", 0
     for n, line in enumerate(text.splitlines(), 1):
-        header = re.match(r"\s*\[(\[?)\s*([^\]]+?)\s*\]", line)
+        header = re.match(r"\s*\[(\[?)\s*([A-Za-z0-9_.-]+)\s*\]\]?\s*(#.*)?$", line)  # [table] or [[table]], not a value
         if header:
             current = header.group(2)
             seen += current == table and bool(header.group(1))
