@@ -1,7 +1,7 @@
 """Commands as a user waits for them: the whole process, a fresh interpreter each time, against the floor
 `python -c "import gtsam, numpy"` measured in the same run (ratios; the machine is shared).
 
-    python benchmarks/bench_cli.py [--repeats 7] [--baseline-tree DIR]
+    python benchmarks/bench_cli.py [--repeats 7] [--baseline-tree DIR [--baseline-label TEXT]]
 
 ``--baseline-tree DIR``: also time the commands of another checkout of the project (for example the
 commit before a change, unpacked with `git archive COMMIT | tar -x -C DIR`), run on the same interpreter
@@ -25,6 +25,11 @@ DATA = ROOT / "data" / "reelax8"
 ENTRY = "import sys; from factorgraph_cal.cli import main; sys.exit(main())"  # what the console script runs
 FLOOR = ["-c", "import gtsam, numpy"]
 TARGETS = {"--help": 1.0, "fk": 3.0, "calibrate --no-report": 3.0, "calibrate": 6.0}
+IMPORTS = {  # cumulative: what the commands still import beyond the floor, and who imports it
+    "scipy.optimize, scipy.spatial.transform, scipy.linalg": "robot.py (linprog), kinematics.py, validation.py, gauge.py, identifiability.py",
+    "scipy.optimize, scipy.spatial.transform, scipy.linalg, scipy.stats": "+ scipy.stats: solve.py, graph.py (chi2), certify.py",
+    "scipy.optimize, scipy.spatial.transform, scipy.linalg, scipy.stats, matplotlib.pyplot": "+ matplotlib: report.py (calibrate with its report)",
+}
 
 
 def commands(out: Path) -> list[tuple[str, list[str]]]:
@@ -65,6 +70,7 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--baseline-tree", type=Path, help="another checkout to time beside ours (e.g. the previous commit)")
+    ap.add_argument("--baseline-label", default="the checkout in `--baseline-tree`", help="what that checkout is, for RESULTS.md")
     args = ap.parse_args()
     trees = {"ours": ROOT} | ({"baseline": args.baseline_tree.resolve()} if args.baseline_tree else {})
     with tempfile.TemporaryDirectory(prefix="bench-cli-") as tmp:
@@ -73,6 +79,8 @@ def main():
         times: dict[tuple[str, str], list[float]] = {}
         for _ in range(args.repeats):  # round robin: each repeat sees the same load on every command
             times.setdefault(("floor", ""), []).append(wall(FLOOR, None))
+            for modules in IMPORTS:
+                times.setdefault(("import", modules), []).append(wall(["-c", f"import gtsam, numpy, {modules}"], None))
             for tree_name, tree in trees.items():
                 for name, argv in cmds:
                     times.setdefault((tree_name, name), []).append(wall(["-c", as_console_script(argv)], tree))
@@ -87,14 +95,26 @@ def main():
             before = statistics.median(times[("baseline", name)])
             row += f" {before:.2f} s | {before / floor:.1f}× |"
         rows.append(row + f" {counts[name]} |")
+    imports = ["| `python -c \"import gtsam, numpy, …\"` | median | ratio to the floor | beyond the row above | imported by |",
+               "|---|---|---|---|---|"]
+    above = floor
+    for modules, who in IMPORTS.items():
+        t = statistics.median(times[("import", modules)])
+        imports.append(f"| {modules} | {t:.2f} s | {t / floor:.1f}× | +{(t - above) / floor:.1f}× | {who} |")
+        above = t
     body = f"""
 Each command run {args.repeats} times in a fresh interpreter (`python -c "from factorgraph_cal.cli import main; ..."`,
 what the console script runs), round robin with the floor `python -c "import gtsam, numpy"`, whose median
 here is {floor:.2f} s; medians and their ratio to the floor. fk and calibrate on the bundled `data/reelax8`
-(54 configurations, 8 cables; calibrate: ODR with the default robust screening).{" Before: the same commands of the checkout in `--baseline-tree`, interleaved." if "baseline" in trees else ""}
+(54 configurations, 8 cables; calibrate: ODR with the default robust screening).{f" Before: the same commands of {args.baseline_label}, interleaved." if "baseline" in trees else ""}
 "Modules loaded": `len(sys.modules)` when the command ends (ours).
 
-""" + "\n".join(rows)
+""" + "\n".join(rows) + """
+
+What the commands still wait for: the modules they import beyond gtsam and numpy, added row by row
+(same run, round robin), and what each row adds in units of the floor.
+
+""" + "\n".join(imports)
     write_section("Commands: whole process against the import floor", body)
     print(body)
 

@@ -141,8 +141,12 @@ def _number(value, problems, where, *, positive=False, nonnegative=False) -> flo
 def _vector3(value, problems, where) -> np.ndarray | None:
     if not isinstance(value, list) or len(value) != 3:
         return problems.add(where, f"{value!r} is not a list of 3 numbers")
-    numbers = [_number(v, problems, where) for v in value]
-    return None if None in numbers else np.array(numbers)
+    numbers = []
+    for v in value:
+        numbers.append(_number(v, problems, where))
+        if numbers[-1] is None:
+            return None  # one problem per vector
+    return np.array(numbers)
 
 
 def _unknown_keys(table: dict, known, problems, where, what: str) -> None:
