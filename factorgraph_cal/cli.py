@@ -228,6 +228,23 @@ def _cmd_stream(args) -> int:
     return EXIT_BAD_INPUT if errors else 0
 
 
+def _cmd_import_caspr(args) -> int:
+    from .caspr import import_caspr
+
+    out = import_caspr(args.cables, args.out, args.bodies, args.cable_set)
+    print(f"wrote {out}: check the lines marked 'set this' (offsets and the [uncertainty] table)")
+    return 0
+
+
+def _cmd_export_caspr(args) -> int:
+    from .caspr import export_caspr
+    from .io import load_robot
+
+    cables, bodies = export_caspr(load_robot(args.robot), args.out)
+    print(f"wrote {cables} (cable set 'calibrated') and {bodies}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from .kinematics import JACOBIANS
 
@@ -306,6 +323,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--robust", default="welsch")
     p.add_argument("--estimate", default="anchors,offsets")
     p.set_defaults(func=_cmd_stream)
+
+    p = sub.add_parser("import-caspr", help="a robot file from a CASPR model (cables and bodies XML)")
+    p.add_argument("cables", help="CASPR cables file (XML)")
+    p.add_argument("--bodies", help="CASPR bodies file: platform mass, home (q_initial), workspace (q_min, q_max), "
+                                    "centre of mass for attachment_reference='com' (default: none)")
+    p.add_argument("--cable-set", help="the cable_set id to read (default: the file's default_cable_set)")
+    p.add_argument("--out", required=True, help="robot file (TOML) to write")
+    p.set_defaults(func=_cmd_import_caspr)
+
+    p = sub.add_parser("export-caspr", help="a robot file (e.g. an identified robot.toml) as CASPR cables and bodies XML")
+    p.add_argument("robot", help="robot file (TOML)")
+    p.add_argument("--out", required=True, help="folder for NAME_cables.xml (cable set 'calibrated') and NAME_bodies.xml")
+    p.set_defaults(func=_cmd_export_caspr)
 
     p = sub.add_parser("report", help="report.html and report.md of a results folder")
     p.add_argument("results")
