@@ -9,7 +9,6 @@ ellipsoid of each parameter group in 95 % of trials, within the binomial toleran
 from __future__ import annotations
 
 import json
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
@@ -25,6 +24,7 @@ from .results import MEASUREMENTS, NOMINAL
 from .robot import unwound_lengths
 from .simulate import perturb, tracker_readings
 from .solve import calibrate
+from .trials import run_trials
 
 CONDITION_BOUND = 1e5
 CHI2_TAIL = 0.005  # two-sided: the χ² statistic must not fall in either 0.5 % tail
@@ -142,8 +142,10 @@ def _setup(directory: Path, doc: dict) -> _Setup:
 
 
 def certify(directory, trials: int = 100, jobs: int = 1, progress: bool = True, seed: int = 0,
-            condition_bound: float = CONDITION_BOUND) -> Certificate:
-    """Run every check on the results folder ``directory`` (written by `calibrate`)."""
+            condition_bound: float = CONDITION_BOUND, scheduler: str | None = None) -> Certificate:
+    """Run every check on the results folder ``directory`` (written by `calibrate`). The Monte Carlo
+    trials run in this process, on a local Dask cluster of ``jobs`` workers, or on the Dask cluster
+    at ``scheduler``; each trial has its own seed, so the certificate does not depend on which."""
     d = Path(directory)
     doc = json.loads((d / "results.json").read_text())
     checks = [Check("converged", f"{doc['iterations']} iterations", "stopped on tolerance", bool(doc["converged"]))]
@@ -162,22 +164,7 @@ def certify(directory, trials: int = 100, jobs: int = 1, progress: bool = True, 
         checks.append(Check("validation positioning", f"{p['final_mean']:.3g} %", f"≤ nominal {p['initial_mean']:.3g} %", p["final_mean"] <= p["initial_mean"]))
     setup = _setup(d, doc)
     seeds = [seed * 1_000_003 + k for k in range(trials)]
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=trials, desc="Monte Carlo", unit="trial")
-    outcomes = []
-    if jobs > 1:
-        with ProcessPoolExecutor(jobs) as pool:
-            for out in pool.map(_trial, [setup] * trials, seeds, chunksize=max(1, trials // (4 * jobs))):
-                outcomes.append(out)
-                bar and bar.update()
-    else:
-        for s in seeds:
-            outcomes.append(_trial(setup, s))
-            bar and bar.update()
-    bar and bar.close()
+    outcomes = run_trials(_trial, seeds, shared=setup, jobs=jobs, scheduler=scheduler, progress=progress, desc="Monte Carlo")
     tolerance = BINOMIAL_Z * np.sqrt(COVERAGE * (1 - COVERAGE) / trials)
     nees = {}
     for group in outcomes[0]:

@@ -165,7 +165,12 @@ def _cmd_certify(args) -> int:
 
         path = run_certification_notebook(args.results, trials=args.trials, jobs=args.jobs)
         print(f"wrote the executed notebook {path}")
-    cert = certify(args.results, trials=args.trials, jobs=args.jobs, progress=not args.quiet)
+    from .trials import ClusterUnavailable
+
+    try:
+        cert = certify(args.results, trials=args.trials, jobs=args.jobs, progress=not args.quiet, scheduler=args.scheduler)
+    except ClusterUnavailable as exc:
+        raise UsageError(str(exc)) from None
     print(cert.table())
     print(f"wrote {write_certificate(cert, args.results)}")
     return 0 if cert.certified else EXIT_NOT_CERTIFIED
@@ -306,6 +311,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("results")
     p.add_argument("--trials", type=int, default=100)
     p.add_argument("--jobs", type=int, default=1)
+    p.add_argument("--scheduler", help="run the trials on the Dask cluster at tcp://HOST:PORT (default: --jobs local workers)")
     p.add_argument("--notebook", action="store_true", help="also write the executed certification notebook beside the results")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_certify)
