@@ -358,7 +358,7 @@ def cables_xml(robot) -> str:
                 f'    <cable_ideal name={quoteattr(f"cable {i + 1}")} attachment_reference="joint">',
                 "      <properties>", f"        <force_min>{float(robot.tension_min)!r}</force_min>",
                 f"        <force_max>{float(robot.tension_max)!r}</force_max>", "      </properties>", "      <attachments>"]
-        if radii is not None and not np.isnan(radii[i]):
+        if radii is not None and radii[i] > 0:
             out += ["        <base_rotating_pulley>", f"          <fixed_location>{_xml_numbers(robot.anchors[i])}</fixed_location>",
                     f"          <pulley_radius>{float(radii[i])!r}</pulley_radius>",
                     f"          <cable_entry_vector>{_xml_numbers(axes[i])}</cable_entry_vector>", "        </base_rotating_pulley>"]
