@@ -169,7 +169,12 @@ def _cmd_certify(args) -> int:
         raise UsageError(f"{args.results}: no results.json (run `factorgraph-cal calibrate ... --out {args.results}` first)")
     if args.trials < 10 or args.jobs < 1:
         raise UsageError("--trials must be at least 10 and --jobs at least 1")
-    cert = certify(args.results, trials=args.trials, jobs=args.jobs, progress=not args.quiet)
+    from .trials import ClusterUnavailable
+
+    try:
+        cert = certify(args.results, trials=args.trials, jobs=args.jobs, progress=not args.quiet, scheduler=args.scheduler)
+    except ClusterUnavailable as exc:
+        raise UsageError(str(exc)) from None
     print(cert.table())
     print(f"wrote {write_certificate(cert, args.results)}")
     if args.notebook:  # the notebook shows this certificate: the Monte Carlo runs once
@@ -255,7 +260,24 @@ def _cmd_plan(args) -> int:
     for item, value in summary_rows(plan):
         print(f"  {item:24s}{value}")
     print(f"planned in {plan.seconds:.1f} s; wrote " + ", ".join(str(p) for p in written))
-    return 0
+    return EXIT_DONE
+
+
+def _cmd_import_caspr(args) -> int:
+    from .caspr import import_caspr
+
+    out = import_caspr(args.cables, args.out, args.bodies, args.cable_set)
+    print(f"wrote {out}: check the lines marked 'set this' (offsets and the [uncertainty] table)")
+    return EXIT_DONE
+
+
+def _cmd_export_caspr(args) -> int:
+    from .caspr import export_caspr
+    from .io import load_robot
+
+    cables, bodies = export_caspr(load_robot(args.robot), args.out)
+    print(f"wrote {cables} (cable set 'calibrated') and {bodies}")
+    return EXIT_DONE
 
 
 # ---------------------------------------------------------------- the parser
@@ -348,6 +370,7 @@ def _args_certify(p):
     p.add_argument("--trials", type=int, default=100, metavar="R", help="Monte Carlo recalibrations (at least 10)")
     p.add_argument("--jobs", type=int, default=1, metavar="J", help="processes for the Monte Carlo trials")
     p.add_argument("--notebook", action="store_true", help="also write the executed certification notebook (certification.ipynb) beside the results")
+    p.add_argument("--scheduler", metavar="ADDRESS", help="run the trials on the Dask cluster at tcp://HOST:PORT (default: --jobs local workers)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -376,6 +399,20 @@ def _args_plan(p):
     p.add_argument("--clearance", type=float, default=0.005, help="smallest distance between two cables, m")
     p.add_argument("--quiet", action="store_true", help="no progress bar (default: shown)")
 
+
+def _args_import_caspr(p):
+    p.add_argument("cables", help="CASPR cables file (XML)")
+    p.add_argument("--bodies", metavar="XML", help="CASPR bodies file: platform mass, home (q_initial), workspace (q_min, q_max), "
+                                                   "centre of mass for attachment_reference='com' (default: none)")
+    p.add_argument("--cable-set", metavar="ID", help="the cable_set id to read (default: the file's default_cable_set)")
+    p.add_argument("--out", required=True, metavar="TOML", help="robot file to write")
+
+
+def _args_export_caspr(p):
+    p.add_argument("robot", help=ROBOT_HELP + " (e.g. an identified robot.toml)")
+    p.add_argument("--out", required=True, metavar="DIR", help="folder for NAME_cables.xml (cable set 'calibrated') and NAME_bodies.xml")
+
+
 def _args_stream(p):
     p.add_argument("robot", help=ROBOT_HELP)
     _calibration_options(p)
@@ -395,6 +432,8 @@ COMMANDS = {
     "serve": ("the HTTP JSON service (incremental sessions, SQLite store)", _args_serve, _cmd_serve),
     "stream": ("incremental calibration of measurement rows read on stdin (CSV or JSON lines)", _args_stream, _cmd_stream),
     "plan": ("where to measure: the feasible poses that determine the parameters best (experiment design)", _args_plan, _cmd_plan),
+    "import-caspr": ("a robot file from a CASPR model (cables and bodies XML)", _args_import_caspr, _cmd_import_caspr),
+    "export-caspr": ("a robot file as CASPR cables and bodies XML (cable set 'calibrated')", _args_export_caspr, _cmd_export_caspr),
     "report": ("report.html and report.md of a results folder", _args_report, _cmd_report),
 }
 """Command → (one-line help, function adding its arguments, function running it)."""
