@@ -8,10 +8,16 @@ The same problem, graph builder, methods and outlier logic as batch (solve.py):
   kept as an outlier and tested again after every update;
 - validation configurations are stored, never used for identification.
 At the end of a stream the graph holds the same inlier factors as batch, so the estimate agrees.
+
+A numerical failure of GTSAM (an indeterminate linear system, a solve that flags every
+configuration) never escapes: every configuration given is kept, the session's ``state`` and
+``warnings`` say what happened, and the engine re-bootstraps with one batch solve of every
+configuration accepted so far, at once or when more data arrive.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+import re
+from dataclasses import dataclass, field, replace
 
 import gtsam
 import numpy as np
@@ -20,7 +26,7 @@ from .graph import (
     Problem, build_graph, configuration_factors, initial_values, innovation_ratio, joint_parameter_covariance,
     kernel_threshold, parameter_factors, pose_key, poses_from_values, robot_from_values,
 )
-from .identifiability import analyse
+from .identifiability import NotIdentifiable, analyse
 from .kinematics import forward_kinematics
 from .measurements import IDENTIFICATION, Measurements
 from .robot import Robot
@@ -32,6 +38,18 @@ RELINEARIZE_THRESHOLD = 1e-3  # streaming: fast updates; polish() relinearises e
 REFINE_TOLERANCE = 1e-10  # m: settle() updates until no parameter moves more than this
 POLISH_THRESHOLD = 0.0  # polish(): relinearise every variable at every update
 REFINE_ROUNDS = 20
+RETRY_GROWTH = 0.1  # after a failed bootstrap, try again once the buffer grew by this fraction (at least one row)
+
+STEPS = {"_identification_added": "update", "_audit_and_polish": "refine", "covariance": "covariance",
+         "_parameters_and_sigmas": "marginals", "_try_start": "bootstrap"}
+MAX_WARNINGS = 20  # the most recent are kept
+
+COLLECTING, TRACKING, DEGRADED = "collecting", "tracking", "degraded"
+STATES = (COLLECTING, TRACKING, DEGRADED)
+"""collecting: not identifiable yet (buffering); tracking: iSAM2 runs; degraded: a numerical failure
+left no estimate, the engine retries from the accepted data when more arrive."""
+NUMERICAL_FAILURES = (RuntimeError, ArithmeticError, ValueError, np.linalg.LinAlgError, NotIdentifiable)
+"""What GTSAM and the batch solver raise on data they cannot take (ProblemError is a ValueError)."""
 
 
 def _stack(parts: list[Measurements]) -> Measurements:
@@ -63,6 +81,10 @@ class Estimate:
     """Their marginal σ (0 for held components)."""
     outliers: list[str]
     """Identification configurations kept out of the graph."""
+    state: str = COLLECTING
+    """collecting, tracking or degraded (STATES)."""
+    warnings: list[str] = field(default_factory=list)
+    """Numerical failures met and how the session recovered, oldest first."""
 
 
 class IncrementalCalibration:
@@ -84,6 +106,9 @@ class IncrementalCalibration:
         self._parameter_factors: list[int] = []
         self.history: list[tuple[int, np.ndarray]] = []
         self._free: list[str] = list(self._template.parameter_names())
+        self.state = COLLECTING
+        self.warnings: list[str] = []
+        self._retry_at = 0  # identification rows needed before the next bootstrap attempt
 
     # ------------------------------------------------------------ data
     @property
@@ -99,17 +124,75 @@ class IncrementalCalibration:
         return sum(len(p) for p in self._parts)
 
     def add(self, meas: Measurements) -> None:
-        """Take one or more configurations (validated rows with unique new ids)."""
+        """Take one or more configurations (validated rows with unique new ids), one update each.
+        Raises ProblemError only for a duplicate id; a numerical failure becomes the session's state."""
+        self._check_new(meas)
+        for k in range(len(meas)):
+            row = meas.subset([k])
+            self._append(row)
+            if row.sets[0] == IDENTIFICATION:
+                self._guarded(self._identification_added)
+
+    def load(self, meas: Measurements) -> None:
+        """Take stored configurations at once (a restart): one batch solve of them all, not one
+        update per configuration. The σ history then starts at this solve."""
+        if self._parts:
+            raise ProblemError("load() rebuilds a new session; use add() for further configurations")
+        self._check_new(meas)
+        for k in range(len(meas)):
+            self._append(meas.subset([k]))
+        if self.ident is not None:
+            self._guarded(self._identification_added)
+
+    def _check_new(self, meas: Measurements):
         dup = [c for c in meas.ids if c in self._ids]
         if dup or len(set(meas.ids)) != len(meas.ids):
             raise ProblemError(f"duplicate configuration id {(dup or [c for c in meas.ids if meas.ids.count(c) > 1])[0]!r}")
-        for k in range(len(meas)):
-            row = meas.subset([k])
-            self._parts.append(row)
-            self._ids.add(row.ids[0])
-            if row.sets[0] == IDENTIFICATION:
-                self.ident = row if self.ident is None else _stack([self.ident, row])
-                self._identification_added()
+
+    def _append(self, row: Measurements):
+        self._parts.append(row)
+        self._ids.add(row.ids[0])
+        if row.sets[0] == IDENTIFICATION:
+            self.ident = row if self.ident is None else _stack([self.ident, row])
+
+    # ------------------------------------------------------------ failures
+    def _guarded(self, step, *args):
+        """Run an engine step; a numerical failure resets the engine and re-bootstraps it from every
+        accepted identification configuration (one batch solve). Returns the step's value or None."""
+        try:
+            return step(*args)
+        except NUMERICAL_FAILURES as exc:
+            what = "bootstrap" if self.isam is None else STEPS.get(step.__name__, step.__name__)
+            self._recover(f"{what}: {_short(exc)}")
+            return None
+
+    def _reset(self):
+        self.isam = None
+        self._factors, self._outliers, self._parameter_factors = {}, [], []
+
+    def _recover(self, reason: str):
+        was_tracking = self.isam is not None
+        self._reset()
+        if was_tracking:
+            self.warnings.append(f"{reason}; rebuilt from the {len(self.ident)} identification configurations accepted")
+            try:
+                self._try_start()
+            except NUMERICAL_FAILURES as exc:
+                self.warnings.append(f"rebuild: {_short(exc)}")
+            if self.isam is None:
+                self.state = DEGRADED
+        else:
+            self.warnings.append(f"{reason} (at {len(self.ident)} identification configurations; retried when more arrive)")
+        if self.isam is None:
+            n = len(self.ident)
+            self._retry_at = n + max(1, int(RETRY_GROWTH * n))
+        del self.warnings[:-MAX_WARNINGS]
+
+    def _failed_start(self, exc):
+        """The names a failed bootstrap points at (GTSAM names the variable), else every parameter."""
+        symbol = re.search(r"Symbol: ([a-z]\d+)", str(exc))
+        near = [n for n in self.names if symbol and n.split(".")[0] == symbol.group(1)]
+        self._free = near or list(self.names)
 
     # ------------------------------------------------------------ engine
     def _problem(self, meas: Measurements) -> Problem:
@@ -117,7 +200,8 @@ class IncrementalCalibration:
 
     def _identification_added(self):
         if self.isam is None:
-            self._try_start()
+            if len(self.ident) >= self._retry_at:
+                self._try_start()
         else:
             self._add_if_consistent(len(self.ident) - 1)
             for k in list(self._outliers):
@@ -130,9 +214,18 @@ class IncrementalCalibration:
             self._free = sorted({n for combo in report.combinations for n, _ in combo}, key=self.names.index)
         return report.identifiable
 
-    def _try_start(self):
+    def _try_start(self, force: bool = False):
         """Start iSAM2 once the buffer is identifiable with enough redundancy to screen outliers:
-        at least as many redundant equations as parameters."""
+        at least as many redundant equations as parameters. A numerical failure on the way leaves
+        the engine collecting (or degraded when it was tracking) and is raised to _guarded."""
+        try:
+            self._start()
+        except NUMERICAL_FAILURES as exc:
+            self._reset()
+            self._failed_start(exc)
+            raise
+
+    def _start(self):
         problem = self._problem(self.ident)
         warnings: list = []
         P0, R0 = _initial_poses(self.robot, self.ident, self.self_calibration, warnings)
@@ -172,6 +265,7 @@ class IncrementalCalibration:
             self._factors[k] = indices[at : at + n]
             at += n
         self._record()
+        self.state, self._retry_at = TRACKING, 0
 
     @staticmethod
     def _new_isam(threshold: float) -> gtsam.ISAM2:
@@ -257,6 +351,9 @@ class IncrementalCalibration:
         s[[i for i, n in enumerate(self.names) if n in held]] = 0.0
         return s
 
+    def _parameters_and_sigmas(self):
+        return self.current_robot(), self._marginal_sigmas()
+
     def _record(self):
         self.history.append((len(self.ident) - len(self._outliers), self._marginal_sigmas()))
 
@@ -284,9 +381,16 @@ class IncrementalCalibration:
         return [self.ident.ids[k] for k in out]
 
     def refine(self) -> int:
-        """The best estimate of the data so far (end of a stream, or when asked): audit, then polish."""
+        """The best estimate of the data so far (end of a stream, or when asked): audit, then polish.
+        A degraded or collecting session tries its bootstrap again first."""
         if self.isam is None:
-            return 0
+            if self.ident is not None and self.state == DEGRADED:
+                self._guarded(self._try_start)
+            if self.isam is None:
+                return 0
+        return self._guarded(self._audit_and_polish) or 0
+
+    def _audit_and_polish(self) -> int:
         self.audit()
         return self.polish()
 
@@ -320,11 +424,16 @@ class IncrementalCalibration:
         from .results import cables_table
 
         est = self.estimate()
+        C = self._guarded(self.covariance) if covariance and est.identifiable else None
+        if covariance and est.identifiable and C is None:
+            est = self.estimate()  # the covariance failed: the engine recovered, report its new state
+            C = self._guarded(self.covariance) if est.identifiable else None
+            est = est if C is not None else self.estimate()
         doc = {"configurations": est.configurations, "identifiable": est.identifiable, "free": est.free,
                "cables": cables_table(est.robot, est.names, est.sigmas) if est.identifiable else None,
-               "outliers": est.outliers}
+               "outliers": est.outliers, "state": est.state, "warnings": est.warnings}
         if covariance:
-            doc["covariance"] = {"names": est.names, "matrix": self.covariance().tolist()} if est.identifiable else None
+            doc["covariance"] = {"names": est.names, "matrix": C.tolist()} if C is not None else None
         return doc
 
     def history_json(self) -> dict:
@@ -332,8 +441,21 @@ class IncrementalCalibration:
         return {"names": self.names, "history": [{"configurations": n, "sigma": s.tolist()} for n, s in self.history]}
 
     def estimate(self) -> Estimate:
-        """The current state (parameters and σ once identifiable)."""
-        if self.isam is None:
-            return Estimate(len(self), False, self._free, None, self.names, None, [])
-        return Estimate(len(self), True, [], self.current_robot(), self.names, self._marginal_sigmas(),
-                        [self.ident.ids[k] for k in sorted(self._outliers)])
+        """The current state (parameters and σ once identifiable); never raises on numerical trouble."""
+        for _ in range(2):  # a failure here re-bootstraps once; the fresh solve is then read
+            if self.isam is None:
+                break
+            now = self._guarded(self._parameters_and_sigmas)
+            if now is not None:
+                return Estimate(len(self), True, [], now[0], self.names, now[1],
+                                [self.ident.ids[k] for k in sorted(self._outliers)], self.state, list(self.warnings))
+        return Estimate(len(self), False, self._free, None, self.names, None, [], self.state, list(self.warnings))
+
+
+def _short(exc: BaseException) -> str:
+    """One line for an exception (GTSAM's messages run over many lines)."""
+    text = " ".join(str(exc).split("Thrown when")[0].split())
+    if "Indeterminate linear system" in text:
+        symbol = re.search(r"Symbol: ([a-z]\d+)", text)
+        return f"singular system (GTSAM: indeterminate linear system near {symbol.group(1) if symbol else 'a variable'})"
+    return text or type(exc).__name__
