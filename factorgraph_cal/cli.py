@@ -180,13 +180,11 @@ def _cmd_serve(args) -> int:
 
 
 def _cmd_stream(args) -> int:
-    import csv
     import json
 
-    import pandas as pd
-
     from .incremental import IncrementalCalibration
-    from .io import InputError, load_robot, measurements_from_frame
+    from .io import InputError, load_robot
+    from .rows import LineReader
     from .solve import ProblemError
 
     robot = load_robot(args.robot)
@@ -195,27 +193,12 @@ def _cmd_stream(args) -> int:
         session = IncrementalCalibration(robot, method=args.method, self_calibration=args.self, robust=args.robust, estimate=estimate)
     except ProblemError as exc:
         raise UsageError(str(exc)) from None
-    header, errors = None, 0
+    reader, errors = LineReader(robot, "stdin"), 0
     for n, line in enumerate(sys.stdin, 1):
-        line = line.strip()
-        if not line:
-            continue
         try:
-            if line.startswith("{"):
-                try:
-                    row = json.loads(line)
-                except json.JSONDecodeError as exc:
-                    raise InputError("stdin", f"line {n}", f"malformed JSON: {exc.msg}") from None
-                frame = pd.DataFrame([{k: "" if v is None else str(v) for k, v in row.items()}], dtype=str)
-            elif header is None:
-                header = [c.strip() for c in next(csv.reader([line]))]
+            meas = reader.parse(n, line)
+            if meas is None:
                 continue
-            else:
-                cells = [c.strip() for c in next(csv.reader([line]))]
-                if len(cells) != len(header):
-                    raise InputError("stdin", f"line {n}", f"{len(cells)} cells for {len(header)} columns")
-                frame = pd.DataFrame([cells], columns=header, dtype=str)
-            meas = measurements_from_frame(frame, robot.m, f"stdin line {n}", lines=False)
             session.add(meas)
         except (InputError, ProblemError) as exc:
             errors += 1

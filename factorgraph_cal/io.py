@@ -217,6 +217,9 @@ def _indexed_columns(frame: pd.DataFrame, prefix: str) -> list[int]:
 
 
 def _cable_columns(frame, prefix, m, path, what):
+    padded = [c for c in frame.columns if re.fullmatch(rf"{prefix}0\d*", str(c))]
+    if padded:
+        raise InputError(path, f"column {padded[0]}", f"cable columns are numbered from 1 without leading zeros ({prefix}1 … {prefix}{m})")
     found = _indexed_columns(frame, prefix)
     for i in range(1, m + 1):
         if i not in found:
@@ -281,6 +284,28 @@ def measurements_from_frame(frame: pd.DataFrame, m: int, path="measurements.csv"
                 raise _cell_error(path, i, "set", f"{text!r} is not one of {', '.join(SETS)}", lines)
             sets[i - 1] = text or IDENTIFICATION
     return Measurements(tuple(ids), rho, positions, rotations, tensions, sets.astype(str))
+
+
+PHYSICAL_SCALE = 10.0
+"""A cable length or a tracker position beyond this many frame diagonals (of the anchors' bounding box) is impossible."""
+
+
+def check_physical(meas: Measurements, robot: Robot, path="measurements.csv", lines: bool = True) -> None:
+    """Refuse physically impossible values (InputError naming row and column): a cable length not
+    positive or longer than PHYSICAL_SCALE frame diagonals, a tracker position farther than that from
+    the frame (the anchors' bounding box). Negative tensions are refused by measurements_from_frame."""
+    low, high = robot.anchors.min(axis=0), robot.anchors.max(axis=0)
+    bound = PHYSICAL_SCALE * float(np.linalg.norm(high - low))
+    for i, j in zip(*np.nonzero((meas.rho <= 0) | (meas.rho > bound))):
+        rho = meas.rho[i, j]
+        reason = (f"cable length {rho:g} m must be positive" if rho <= 0 else
+                  f"cable length {rho:g} m is longer than {PHYSICAL_SCALE:g}× the frame's diagonal ({bound:.3g} m)")
+        raise _cell_error(path, int(i) + 1, f"rho_{j + 1}", reason, lines)
+    outside = np.linalg.norm(np.clip(meas.tracker_positions, low, high) - meas.tracker_positions, axis=1)
+    for i in np.flatnonzero(np.nan_to_num(outside) > bound):
+        column = POSE_COLUMNS[int(np.argmax(np.abs(np.clip(meas.tracker_positions[i], low, high) - meas.tracker_positions[i])))]
+        raise _cell_error(path, int(i) + 1, column, f"tracker position {outside[i]:.3g} m from the frame, more than "
+                          f"{PHYSICAL_SCALE:g}× its diagonal ({bound:.3g} m)", lines)
 
 
 def load_measurements(path, m: int) -> Measurements:
