@@ -171,11 +171,30 @@ def _cmd_certify(args) -> int:
     return 0 if cert.certified else EXIT_NOT_CERTIFIED
 
 
-def _cmd_serve(args) -> int:
-    from .service import serve
+TOKEN_ENV = "FACTORGRAPH_CAL_TOKEN"
+MIN_TOKEN = 16  # characters
 
-    print(f"factorgraph-cal service on http://{args.host}:{args.port} (store {args.db})", flush=True)
-    serve(args.host, args.port, args.db)
+
+def _cmd_serve(args) -> int:
+    import os
+
+    from .service import is_loopback, serve
+    from .store import default_path
+
+    token = os.environ.get(TOKEN_ENV) or None
+    if args.token_file:
+        try:
+            token = Path(args.token_file).read_text().strip()
+        except OSError as exc:
+            raise UsageError(f"{args.token_file}: cannot read the token file: {exc.strerror}") from None
+    if token is not None and len(token) < MIN_TOKEN:
+        raise UsageError(f"the token has {len(token)} characters: use at least {MIN_TOKEN} (e.g. `openssl rand -hex 32`)")
+    if token is None and not is_loopback(args.host):
+        raise UsageError(f"serving on {args.host} (not loopback) needs a token: set {TOKEN_ENV} or pass --token-file PATH; "
+                         "clients then send 'Authorization: Bearer <token>'")
+    db = Path(args.db) if args.db else default_path()
+    print(f"factorgraph-cal service on http://{args.host}:{args.port} (store {db}{', token required' if token else ''})", flush=True)
+    serve(args.host, args.port, str(db), token, args.allowed_host)
     return 0
 
 
@@ -277,9 +296,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_certify)
 
     p = sub.add_parser("serve", help="the HTTP JSON service (incremental sessions, SQLite store)")
-    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--host", default="127.0.0.1", help="bind address (loopback by default; any other needs a token)")
     p.add_argument("--port", type=int, default=8750)
-    p.add_argument("--db", default="factorgraph-cal.sqlite")
+    p.add_argument("--db", help="SQLite store (default: service.sqlite in the per-user data directory)")
+    p.add_argument("--token-file", help=f"file holding the bearer token every request must send (or set {TOKEN_ENV})")
+    p.add_argument("--allowed-host", action="append", default=[], metavar="NAME",
+                   help="a further name clients may use in the Host header (repeatable)")
     p.set_defaults(func=_cmd_serve)
 
     p = sub.add_parser("stream", help="incremental calibration of measurement rows read on stdin (CSV or JSON lines)")

@@ -1,32 +1,56 @@
 """The calibration service: an HTTP JSON API (FastAPI) over incremental sessions, stored in SQLite.
 
-Every accepted configuration is committed to the store before the reply; a restarted service
-rebuilds each session by replaying its configurations in their original order. Requests are
-validated in full before anything is stored, so a bad request leaves the store unchanged.
+Integrity: a configuration is validated in full at the door (rows.measurements_from_rows: format,
+printable id, physical bounds), then committed to the store, then given to the engine, which never
+fails on it (a numerical failure is the session's ``state`` and ``warnings``). So every stored
+configuration is accepted and every accepted one is stored; a refused one is a 4xx saying why.
+
+Restart: the service listens at once; each session is rebuilt from its stored configurations with
+one batch solve (IncrementalCalibration.load), by a background thread or by the first request that
+needs it, whichever comes first. A request that waits longer than LOCK_WAIT for its session gets 503
+with Retry-After. A session whose replay meets a problem (its robot or a row unreadable) is served
+degraded and says so.
+
+Concurrency: one lock per session (work on one never blocks another); the store's lock is held
+only for the SQL. Security: loopback by default; a bearer token (compared in constant time) and a
+Host check in front of every request (Guard).
 """
 from __future__ import annotations
 
+import hmac
 import json
-import sqlite3
+import logging
 import tempfile
 import threading
 import time
+import tomllib
 import uuid
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-import pandas as pd
 from fastapi import FastAPI
 from fastapi.exceptions import RequestValidationError
+from fastapi.openapi.utils import get_openapi
 from fastapi.responses import HTMLResponse, JSONResponse
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, ConfigDict, Field
 from starlette.exceptions import HTTPException
 
-from .incremental import IncrementalCalibration
-from .io import InputError, measurements_from_frame, robot_from_toml
+from .incremental import DEGRADED, IncrementalCalibration
+from .io import InputError, robot_from_toml
+from .rows import MAX_CONFIG_ID, measurements_from_rows
 from .solve import ProblemError
+from .store import Store, StoreError
 
 MAX_BODY = 4 * 1024 * 1024  # bytes
+MAX_SESSIONS = 1_000  # per database
+MAX_CABLES = 64  # per robot
+MAX_CONFIGURATIONS = 100_000  # per session
+LOCK_WAIT = 30.0  # s a request waits for its session (rebuilding, or busy) before 503
+RETRY_AFTER = 2  # s, the Retry-After of a 503
+REBUILDING = "rebuilding"
+
+log = logging.getLogger("factorgraph_cal.service")
 
 
 class NewSession(BaseModel):
@@ -38,72 +62,145 @@ class NewSession(BaseModel):
 
 
 class Configurations(BaseModel):
-    configurations: list[dict[str, Any]] = Field(description="rows with the measurements CSV's columns as keys")
+    configurations: list[dict[str, Any]] = Field(
+        description=f"rows with the measurements CSV's columns as keys (config: a printable id of at most {MAX_CONFIG_ID} characters)")
 
 
-class Store:
-    """SQLite: sessions and their configurations, in arrival order."""
+class Error(BaseModel):
+    error: str = Field(description="what was wrong, naming the row and column of a refused configuration")
 
-    def __init__(self, path):
-        self.db = sqlite3.connect(str(path), check_same_thread=False, isolation_level=None)
-        self.db.execute("PRAGMA journal_mode=WAL")
-        self.db.execute("PRAGMA synchronous=FULL")
-        self.db.executescript("""
-            CREATE TABLE IF NOT EXISTS sessions (id TEXT PRIMARY KEY, created REAL, robot TEXT, options TEXT);
-            CREATE TABLE IF NOT EXISTS configurations (
-                session TEXT REFERENCES sessions(id), seq INTEGER, config TEXT, row TEXT,
-                PRIMARY KEY (session, seq), UNIQUE (session, config));
-        """)
 
-    def add_session(self, sid: str, robot: str, options: dict):
-        self.db.execute("INSERT INTO sessions VALUES (?, ?, ?, ?)", (sid, time.time(), robot, json.dumps(options)))
+class Created(BaseModel):
+    id: str = Field(description="the new session's id")
 
-    def add_configurations(self, sid: str, start: int, rows: list[dict]):
-        """All rows in one transaction, committed before returning."""
-        with self.db:
-            self.db.execute("BEGIN IMMEDIATE")
-            self.db.executemany("INSERT INTO configurations VALUES (?, ?, ?, ?)",
-                                [(sid, start + j, str(r["config"]), json.dumps(r)) for j, r in enumerate(rows)])
 
-    def sessions(self):
-        return self.db.execute("SELECT id, robot, options FROM sessions ORDER BY created").fetchall()
+class SessionInfo(BaseModel):
+    id: str
+    robot: str | None = Field(description="the robot's name (None when its stored file cannot be read)")
+    method: str | None
+    self_calibration: bool | None
+    configurations: int = Field(description="configurations stored")
+    state: str = Field(description="rebuilding, collecting, tracking or degraded")
 
-    def rows(self, sid: str) -> list[dict]:
-        return [json.loads(r) for (r,) in self.db.execute("SELECT row FROM configurations WHERE session = ? ORDER BY seq", (sid,))]
 
-    def count(self, sid: str) -> int:
-        return self.db.execute("SELECT COUNT(*) FROM configurations WHERE session = ?", (sid,)).fetchone()[0]
+class Accepted(BaseModel):
+    accepted: int = Field(description="configurations of this request, stored and given to the engine")
+    total: int = Field(description="configurations of the session")
+    state: str = Field(description="collecting (not identifiable yet), tracking or degraded")
+
+
+class EstimateDoc(BaseModel):
+    model_config = ConfigDict(extra="allow")
+    configurations: int
+    identifiable: bool
+    free: list[str] = Field(description="parameters the data do not determine yet")
+    cables: list[dict[str, Any]] | None = Field(description="per cable: anchor, offset, attachment and their σ (as in results.json)")
+    outliers: list[str]
+    state: str = Field(description="collecting, tracking or degraded")
+    warnings: list[str] = Field(description="numerical failures met, and problems of a replay")
+    covariance: dict[str, Any] | None = Field(description="{names, matrix}: the joint covariance of the parameters")
+
+
+class History(BaseModel):
+    names: list[str]
+    history: list[dict[str, Any]]
+
+
+def _error(status: int, message: str, headers: dict | None = None) -> JSONResponse:
+    # A message may quote user text: lone surrogates are escaped so that the reply is always UTF-8.
+    text = message.encode("utf-8", "backslashreplace").decode("utf-8")
+    return JSONResponse({"error": text}, status_code=status, headers=headers)
+
+
+def _unavailable(message: str) -> HTTPException:
+    return HTTPException(503, message, headers={"Retry-After": str(RETRY_AFTER)})
 
 
 class Session:
-    """A live session: its options, the engine and the rows it was given."""
+    """A session: its options, and once built, its robot and engine. ``lock`` guards the engine."""
 
-    def __init__(self, sid: str, robot_text: str, options: dict):
-        self.id, self.robot_text, self.options = sid, robot_text, options
-        self.robot = robot_from_toml(robot_text, "robot")
-        self.engine = IncrementalCalibration(self.robot, method=options["method"], self_calibration=options["self_calibration"],
-                                             robust=options["robust"], estimate=tuple(options["estimate"]))
-        self.rows: list[dict] = []
+    def __init__(self, sid: str, robot_text: str, options: dict, stored: int):
+        self.id, self.robot_text, self.options, self.stored = sid, robot_text, options, stored
+        self.lock = threading.Lock()
+        self.built = False
+        self.robot = None
+        self.engine: IncrementalCalibration | None = None
+        self.problems: list[str] = []  # why the session is degraded (replay)
+        self.version = 0  # data changes; the cached estimate is of _cached[0]
+        self._cached: tuple[int, dict] | None = None
+        try:
+            self.name = str(tomllib.loads(robot_text).get("name", "robot"))
+        except (tomllib.TOMLDecodeError, TypeError):
+            self.name = None
 
-    def parse(self, rows: list[dict], where: str = "request"):
-        """Validated Measurements for ``rows`` (InputError naming row and column otherwise)."""
+    def new_engine(self):
+        self.robot = robot_from_toml(self.robot_text, "robot")
+        if self.robot.m > MAX_CABLES:
+            raise InputError("robot", "cables", f"{self.robot.m} cables (at most {MAX_CABLES})")
+        o = self.options
+        self.engine = IncrementalCalibration(self.robot, method=o["method"], self_calibration=o["self_calibration"],
+                                             robust=o["robust"], estimate=tuple(o["estimate"]))
+
+    def build(self, store: Store):
+        """Rebuild from the store with one batch solve; any problem leaves the session degraded, saying so."""
+        self.built, self.problems = True, []
+        try:
+            self.new_engine()
+        except Exception as exc:  # a stored robot this version cannot read: serve the session degraded
+            self.engine = None
+            self.problems.append(f"stored robot cannot be used: {exc}")
+            return
+        rows = [(c, text) for c, text in store.rows(self.id)]
+        self.stored = len(rows)
         if not rows:
-            raise InputError(where, "configurations", "no configurations given")
-        columns = list(dict.fromkeys(k for r in rows for k in r))
-        cells = [{c: _cell(r.get(c)) for c in columns} for r in rows]
-        return measurements_from_frame(pd.DataFrame(cells, columns=columns, dtype=str), self.robot.m, where, lines=False)
+            return
+        where = f"stored session {self.id}"
+        try:
+            parsed = [json.loads(text) for _, text in rows]
+            meas = measurements_from_rows(parsed, self.robot, where)
+        except (InputError, ValueError):
+            meas = None
+        if meas is None:  # find the rows this version refuses, keep the others
+            good = []
+            for c, text in rows:
+                try:
+                    row = json.loads(text)
+                    measurements_from_rows([row], self.robot, where)
+                    good.append(row)
+                except (InputError, ValueError) as exc:
+                    self.problems.append(f"stored configuration {c!r} left out: {exc}")
+            meas = measurements_from_rows(good, self.robot, where) if good else None
+        try:
+            if meas is not None:
+                self.engine.load(meas)
+        except Exception as exc:  # never take the process down: the session says what happened
+            log.exception("replay of session %s", self.id)
+            self.problems.append(f"replay failed: {type(exc).__name__}: {exc}")
+            self.new_engine()
 
-    def add(self, rows: list[dict], meas):
-        self.engine.add(meas)
-        self.rows.extend(rows)
+    @property
+    def state(self) -> str:
+        if not self.built:
+            return REBUILDING
+        if self.engine is None:
+            return DEGRADED
+        return self.engine.state
 
-
-def _cell(value) -> str:
-    return "" if value is None else str(value)
-
-
-def _error(status: int, message: str) -> JSONResponse:
-    return JSONResponse({"error": message}, status_code=status)
+    def estimate(self) -> dict:
+        """The refined estimate, computed once per data change."""
+        if self._cached is not None and self._cached[0] == self.version:
+            return self._cached[1]
+        if self.engine is None:
+            doc = {"configurations": self.stored, "identifiable": False, "free": [], "cables": None, "outliers": [],
+                   "state": DEGRADED, "warnings": list(self.problems), "covariance": None}
+        else:
+            self.engine.refine()
+            doc = self.engine.to_json(covariance=True)
+            doc["warnings"] = self.problems + doc["warnings"]
+            if self.problems and doc["state"] != DEGRADED:
+                doc["state"] = DEGRADED
+        self._cached = (self.version, doc)
+        return doc
 
 
 class BodyLimit:
@@ -116,7 +213,7 @@ class BodyLimit:
         if scope["type"] != "http":
             return await self.app(scope, receive, send)
         declared = dict(scope.get("headers") or []).get(b"content-length")
-        if declared is not None and int(declared) > self.limit:
+        if declared is not None and (not declared.isdigit() or int(declared) > self.limit):
             return await _error(413, f"request body larger than {self.limit} bytes")(scope, receive, send)
         seen = 0
 
@@ -131,19 +228,104 @@ class BodyLimit:
         return await self.app(scope, counted, send)
 
 
-def create_app(db_path, max_body: int = MAX_BODY) -> FastAPI:
-    """The service over the SQLite file ``db_path``; sessions found there are rebuilt by replay."""
-    app = FastAPI(title="factorgraph-cal", version="0.1.0",
-                  description="Incremental calibration of cable-driven parallel robots (iSAM2), one session per robot.")
+class Guard:
+    """In front of every request: the Host header must name this service (against DNS rebinding),
+    400 otherwise; with a token, ``Authorization: Bearer <token>`` is required (constant-time
+    comparison), 401 otherwise."""
+
+    def __init__(self, app, allowed_hosts, token: str | None = None):
+        self.app, self.allowed = app, {h.lower() for h in allowed_hosts}
+        self.expected = f"Bearer {token}".encode() if token else None
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        headers = dict(scope.get("headers") or [])
+        host = _host_name(headers.get(b"host", b"").decode("latin-1"))
+        if host not in self.allowed:
+            return await _error(400, f"Host header {host!r} is not a name of this service (serve --allowed-host NAME adds one)")(
+                scope, receive, send)
+        if self.expected is not None and not hmac.compare_digest(headers.get(b"authorization", b""), self.expected):
+            return await _error(401, "missing or wrong token: send 'Authorization: Bearer <token>'",
+                                {"WWW-Authenticate": "Bearer"})(scope, receive, send)
+        return await self.app(scope, receive, send)
+
+
+def _host_name(host: str) -> str:
+    """The name of a Host header without its port ('[::1]:80' → '::1')."""
+    host = host.strip().lower()
+    if host.startswith("["):
+        return host[1 : host.find("]")] if "]" in host else host
+    return host.rsplit(":", 1)[0] if host.count(":") == 1 else host
+
+
+LOOPBACK_NAMES = ("127.0.0.1", "localhost", "::1")
+
+
+def is_loopback(host: str) -> bool:
+    import ipaddress
+
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def allowed_hosts(host: str, extra=()) -> set[str]:
+    """Host header names the service answers to when bound to ``host``: the address itself, the
+    loopback names when it is a loopback or wildcard address (and this machine's names for a
+    wildcard), and ``extra`` (--allowed-host)."""
+    import socket
+
+    names = {host.lower(), *(e.lower() for e in extra)}
+    if is_loopback(host) or host in ("0.0.0.0", "::", ""):
+        names.update(LOOPBACK_NAMES)
+    if host in ("0.0.0.0", "::", ""):
+        names.update({socket.gethostname().lower(), socket.getfqdn().lower()})
+    return names
+
+
+ERRORS = {
+    400: "bad request: the reason names the row and column of a refused configuration (nothing of the request is stored), "
+         "or the Host header is not a name of this service",
+    401: "a token is required (the service runs with one): send 'Authorization: Bearer <token>'",
+    404: "unknown session",
+    409: "a configuration id already stored (a client retrying after a lost reply may treat it as success), "
+         "a limit reached, a session that cannot take data, or a report of a session not yet identifiable",
+    413: f"request body larger than {MAX_BODY} bytes",
+    503: "the session is being rebuilt after a restart (or busy): retry after the Retry-After seconds",
+}
+
+
+def create_app(db_path, max_body: int = MAX_BODY, token: str | None = None, rebuild: bool = True) -> FastAPI:
+    """The service over the SQLite file ``db_path``; stored sessions are rebuilt in the background
+    (``rebuild``) or on first use, each with one batch solve."""
+    app = FastAPI(title="factorgraph-cal", version="0.2.0",
+                  description="Incremental calibration of cable-driven parallel robots (iSAM2), one session per robot. "
+                              "Limits: " f"{MAX_SESSIONS} sessions per database, {MAX_CONFIGURATIONS} configurations per "
+                              f"session, {MAX_CABLES} cables per robot, config ids of at most {MAX_CONFIG_ID} printable "
+                              f"characters, bodies of at most {max_body} bytes.")
     store = Store(db_path)
-    lock = threading.Lock()
+    registry_lock = threading.Lock()
     sessions: dict[str, Session] = {}
-    for sid, robot, options in store.sessions():
-        s = Session(sid, robot, json.loads(options))
-        rows = store.rows(sid)
-        if rows:
-            s.add(rows, s.parse(rows, f"stored session {sid}"))
-        sessions[sid] = s
+    for sid, robot, options, n in store.sessions():
+        try:
+            opts = json.loads(options)
+        except ValueError:
+            opts = {}
+        sessions[sid] = Session(sid, robot, opts, n)
+    app.state.store, app.state.sessions = store, sessions
+
+    def rebuild_all():
+        for s in list(sessions.values()):
+            with s.lock:
+                if not s.built:
+                    s.build(store)
+
+    if rebuild and sessions:
+        threading.Thread(target=rebuild_all, name="rebuild", daemon=True).start()
 
     @app.exception_handler(RequestValidationError)
     async def bad_request(_, exc: RequestValidationError):
@@ -157,89 +339,156 @@ def create_app(db_path, max_body: int = MAX_BODY) -> FastAPI:
 
     @app.exception_handler(HTTPException)
     async def http_error(_, exc: HTTPException):
-        return _error(exc.status_code, str(exc.detail))
+        return _error(exc.status_code, str(exc.detail), getattr(exc, "headers", None))
 
-    def session(sid: str) -> Session:
-        if sid not in sessions:
+    def find(sid: str) -> Session:
+        with registry_lock:
+            s = sessions.get(sid)
+        if s is None:
             raise HTTPException(404, f"unknown session {sid!r}")
-        return sessions[sid]
+        return s
 
-    @app.post("/sessions", status_code=201, summary="Create a calibration session")
+    @contextmanager
+    def use(sid: str):
+        """The session, locked and built (rebuilt here on first use after a restart)."""
+        s = find(sid)
+        if not s.lock.acquire(timeout=LOCK_WAIT):
+            raise _unavailable(f"session {sid} is {'being rebuilt' if not s.built else 'busy'}: retry later")
+        try:
+            if not s.built:
+                s.build(store)
+            yield s
+        finally:
+            s.lock.release()
+
+    responses = {k: {"model": Error, "description": v} for k, v in ERRORS.items()}
+
+    def declared(*codes):
+        return {k: responses[k] for k in (400, 401, *codes)}
+
+    @app.post("/sessions", status_code=201, response_model=Created, responses=declared(409, 413),
+              summary="Create a calibration session")
     def create(body: NewSession):
         options = body.model_dump(exclude={"robot"})
         sid = uuid.uuid4().hex[:12]
+        s = Session(sid, body.robot, options, 0)
         try:
-            s = Session(sid, body.robot, options)
+            body.robot.encode("utf-8")
+            s.new_engine()
+        except UnicodeEncodeError:
+            raise HTTPException(400, "robot: not valid Unicode text (a lone surrogate)") from None
         except (InputError, ProblemError) as exc:
             raise HTTPException(400, str(exc)) from None
-        with lock:
-            store.add_session(sid, body.robot, options)
+        s.built = True
+        try:
+            store.add_session(sid, body.robot, options, MAX_SESSIONS)
+        except StoreError as exc:
+            raise HTTPException(exc.status, str(exc)) from None
+        with registry_lock:
             sessions[sid] = s
         return {"id": sid}
 
-    @app.get("/sessions", summary="List the sessions")
+    @app.get("/sessions", response_model=list[SessionInfo], responses=declared(), summary="List the sessions")
     def list_sessions():
-        return [{"id": s.id, "robot": s.robot.name, "method": s.options["method"], "self_calibration": s.options["self_calibration"],
-                 "configurations": len(s.rows)} for s in sessions.values()]
+        with registry_lock:
+            listed = list(sessions.values())
+        return [{"id": s.id, "robot": s.name, "method": s.options.get("method"), "self_calibration": s.options.get("self_calibration"),
+                 "configurations": s.stored, "state": s.state} for s in listed]
 
-    @app.post("/sessions/{sid}/configurations", summary="Add configurations (stored before the reply)")
+    @app.post("/sessions/{sid}/configurations", response_model=Accepted, responses=declared(404, 409, 413, 503),
+              summary="Add configurations (validated in full, stored before the reply)")
     def add(sid: str, body: Configurations):
-        s = session(sid)
-        with lock:
+        with use(sid) as s:
+            if s.engine is None:
+                raise HTTPException(409, f"session {sid} cannot take configurations: " + "; ".join(s.problems))
             try:
-                meas = s.parse(body.configurations)
+                meas = measurements_from_rows(body.configurations, s.robot)
             except InputError as exc:
                 raise HTTPException(400, str(exc)) from None
-            known = {r["config"] for r in s.rows}
-            dup = [str(c) for c in meas.ids if c in known]
-            if dup:
-                raise HTTPException(409, f"duplicate configuration id {dup[0]!r}: already in session {sid}")
             rows = [{**r, "config": c} for r, c in zip(body.configurations, meas.ids)]
-            store.add_configurations(sid, len(s.rows), rows)
-            s.add(rows, meas)
-            return {"accepted": len(rows), "total": len(s.rows)}
+            try:
+                s.stored = store.add_configurations(sid, rows, MAX_CONFIGURATIONS)
+            except StoreError as exc:
+                raise HTTPException(exc.status, str(exc)) from None
+            s.version += 1
+            try:
+                s.engine.add(meas)
+            except Exception as exc:  # stored, so accepted: the session is rebuilt from the store on next use
+                log.exception("session %s: engine failed on stored configurations", sid)
+                s.built = False
+                return {"accepted": len(rows), "total": s.stored, "state": REBUILDING}
+            return {"accepted": len(rows), "total": s.stored, "state": s.state}
 
-    @app.get("/sessions/{sid}/estimate", summary="Parameters, certainty and outliers now")
+    @app.get("/sessions/{sid}/estimate", response_model=EstimateDoc, responses=declared(404, 503),
+             summary="Parameters, certainty, outliers and state now (cached until new data arrive)")
     def estimate(sid: str):
-        s = session(sid)
-        with lock:
-            s.engine.refine()
-            return s.engine.to_json(covariance=True)
+        with use(sid) as s:
+            return s.estimate()
 
-    @app.get("/sessions/{sid}/history", summary="σ of every parameter after each configuration")
+    @app.get("/sessions/{sid}/history", response_model=History, responses=declared(404, 503),
+             summary="σ of every parameter after each configuration (since the last rebuild)")
     def history(sid: str):
-        s = session(sid)
-        with lock:
+        with use(sid) as s:
+            if s.engine is None:
+                return {"names": [], "history": []}
             return s.engine.history_json()
 
-    @app.get("/sessions/{sid}/report", response_class=HTMLResponse, summary="The batch report of the session's data")
+    @app.get("/sessions/{sid}/report", response_class=HTMLResponse, responses=declared(404, 409, 503),
+             summary="The batch report of the session's data")
     def report(sid: str):
-        s = session(sid)
-        with lock:
-            if not s.engine.estimate().identifiable:
-                raise HTTPException(409, "not identifiable yet: free " + ", ".join(s.engine.estimate().free))
-            return HTMLResponse(session_report(s))
+        with use(sid) as s:
+            if s.engine is None or not s.engine.estimate().identifiable:
+                free = s.engine.estimate().free if s.engine is not None else []
+                raise HTTPException(409, "not identifiable yet: free " + ", ".join(free) if free else
+                                    f"no estimate yet (state {s.state})")
+            meas, hist, robot, options = s.engine.measurements, s.engine.history_json(), s.robot, dict(s.options)
+        try:
+            return HTMLResponse(session_report(robot, options, meas, hist))
+        except Exception as exc:  # the batch solve of these data failed: say so, the session is unaffected
+            log.exception("report of session %s", sid)
+            raise HTTPException(409, f"the batch solve of the session's data failed: {exc}") from None
 
+    def openapi():
+        if app.openapi_schema is None:
+            doc = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
+            for path in doc["paths"].values():
+                for operation in path.values():
+                    operation["responses"].pop("422", None)
+            for name in ("HTTPValidationError", "ValidationError"):
+                doc.get("components", {}).get("schemas", {}).pop(name, None)
+            if token:
+                doc.setdefault("components", {})["securitySchemes"] = {"bearer": {"type": "http", "scheme": "bearer"}}
+                doc["security"] = [{"bearer": []}]
+            app.openapi_schema = doc
+        return app.openapi_schema
+
+    app.openapi = openapi
     return app
 
 
-def session_report(s: Session) -> str:
+def session_report(robot, options: dict, meas, history: dict) -> str:
     """The batch report (calibrate on the session's data) with the σ-history figure."""
     from .report import figure_sigma_history, write_report
     from .results import write_results
     from .solve import calibrate
 
-    meas = s.engine.measurements
-    result = calibrate(s.robot, meas, method=s.options["method"], self_calibration=s.options["self_calibration"],
-                       robust=s.options["robust"], estimate=tuple(s.options["estimate"]))
+    result = calibrate(robot, meas, method=options["method"], self_calibration=options["self_calibration"],
+                       robust=options["robust"], estimate=tuple(options["estimate"]))
     with tempfile.TemporaryDirectory() as d:
         write_results(result, d, meas)
-        html, _ = write_report(d, extra_figures=[figure_sigma_history(s.engine.history_json())])
+        html, _ = write_report(d, extra_figures=[figure_sigma_history(history)])
         return Path(html).read_text()
 
 
-def serve(host: str, port: int, db: str):
+def application(db, host: str = "127.0.0.1", token: str | None = None, extra_hosts=(), max_body: int = MAX_BODY):
+    """The ASGI application as served: Guard (Host, token) → BodyLimit → the FastAPI app."""
+    return Guard(BodyLimit(create_app(db, max_body, token), max_body), allowed_hosts(host, extra_hosts), token)
+
+
+def serve(host: str, port: int, db: str, token: str | None = None, extra_hosts=()):
     import uvicorn
 
-    app = BodyLimit(create_app(db), MAX_BODY)
+    started = time.perf_counter()
+    app = application(db, host, token, extra_hosts)
+    log.info("ready in %.3f s", time.perf_counter() - started)
     uvicorn.run(app, host=host, port=port, log_level="warning")

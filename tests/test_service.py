@@ -1,11 +1,13 @@
 """The service as a real server process on localhost, with a real HTTP client."""
 import json
+import os
 import signal
 import socket
 import subprocess
 import sys
 import threading
 import time
+from pathlib import Path
 
 import httpx
 import numpy as np
@@ -28,21 +30,29 @@ def free_port() -> int:
 
 
 class Server:
-    def __init__(self, db):
-        self.db, self.port = db, free_port()
-        self.url = f"http://127.0.0.1:{self.port}"
+    """``serve`` in a process of its own on 127.0.0.1; its output goes to a log file beside the store
+    (a pipe nobody reads would block the server once full)."""
 
-    def start(self):
-        self.proc = subprocess.Popen([sys.executable, "-m", "factorgraph_cal.cli", "serve", "--port", str(self.port), "--db", str(self.db)],
-                                     stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    def __init__(self, db, *args, env=None):
+        self.db, self.port, self.args, self.env = db, free_port(), list(args), env
+        self.url = f"http://127.0.0.1:{self.port}"
+        self.log = Path(db).with_suffix(".log")
+
+    def start(self, headers=None):
+        with open(self.log, "ab") as log:
+            self.proc = subprocess.Popen([sys.executable, "-m", "factorgraph_cal.cli", "serve", "--port", str(self.port),
+                                          "--db", str(self.db), *self.args], stdout=log, stderr=subprocess.STDOUT,
+                                         env=None if self.env is None else {**os.environ, **self.env})
         deadline = time.time() + 60
         while time.time() < deadline:
             try:
-                if httpx.get(self.url + "/openapi.json", timeout=1).status_code == 200:
+                if httpx.get(self.url + "/openapi.json", headers=headers, timeout=1).status_code == 200:
                     return self
             except httpx.HTTPError:
-                time.sleep(0.1)
-        raise RuntimeError("the service did not start")
+                time.sleep(0.05)
+            if self.proc.poll() is not None:
+                break
+        raise RuntimeError(f"the service did not start: {self.log.read_text()}")
 
     def kill(self):
         self.proc.send_signal(signal.SIGKILL)
@@ -91,8 +101,8 @@ def test_full_stream_matches_batch_and_report(server):
         for row in ROWS[:3]:
             assert post(c, sid, [row]).json()["total"] >= 1
         early = c.get(f"/sessions/{sid}/estimate").json()
-        assert early["identifiable"] is False and early["free"] and early["cables"] is None
-        assert post(c, sid, ROWS[3:]).json() == {"accepted": 41, "total": 44}
+        assert early["identifiable"] is False and early["free"] and early["cables"] is None and early["state"] == "collecting"
+        assert post(c, sid, ROWS[3:]).json() == {"accepted": 41, "total": 44, "state": "tracking"}
         estimate = c.get(f"/sessions/{sid}/estimate").json()
         assert estimate["identifiable"] and estimate["configurations"] == 44 and len(estimate["covariance"]["names"]) == 32
         assert_matches_batch(estimate, batch_result())
