@@ -1,67 +1,20 @@
 """The service as a real server process on localhost, with a real HTTP client."""
 import json
 import os
-import signal
-import socket
+import sqlite3
+import stat
 import subprocess
 import sys
 import threading
 import time
-from pathlib import Path
 
 import httpx
 import numpy as np
-import pandas as pd
 import pytest
 
-from conftest import ROOT
 from factorgraph_cal.io import load_measurements, load_robot
 from factorgraph_cal.solve import calibrate
-
-DATA = ROOT / "data" / "reelax8"
-ROBOT_TEXT = (DATA / "robot.toml").read_text()
-ROWS = pd.read_csv(DATA / "measurements.csv", dtype=str, keep_default_na=False).to_dict(orient="records")
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-class Server:
-    """``serve`` in a process of its own on 127.0.0.1; its output goes to a log file beside the store
-    (a pipe nobody reads would block the server once full)."""
-
-    def __init__(self, db, *args, env=None):
-        self.db, self.port, self.args, self.env = db, free_port(), list(args), env
-        self.url = f"http://127.0.0.1:{self.port}"
-        self.log = Path(db).with_suffix(".log")
-
-    def start(self, headers=None):
-        with open(self.log, "ab") as log:
-            self.proc = subprocess.Popen([sys.executable, "-m", "factorgraph_cal.cli", "serve", "--port", str(self.port),
-                                          "--db", str(self.db), *self.args], stdout=log, stderr=subprocess.STDOUT,
-                                         env=None if self.env is None else {**os.environ, **self.env})
-        deadline = time.time() + 60
-        while time.time() < deadline:
-            try:
-                if httpx.get(self.url + "/openapi.json", headers=headers, timeout=1).status_code == 200:
-                    return self
-            except httpx.HTTPError:
-                time.sleep(0.05)
-            if self.proc.poll() is not None:
-                break
-        raise RuntimeError(f"the service did not start: {self.log.read_text()}")
-
-    def kill(self):
-        self.proc.send_signal(signal.SIGKILL)
-        self.proc.wait()
-
-    def stop(self):
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            self.proc.wait(10)
+from servers import DATA, ROBOT_TEXT, ROWS, Server
 
 
 @pytest.fixture()
@@ -123,16 +76,34 @@ def test_sigkill_mid_stream_loses_nothing(server):
         for row in ROWS[:25]:
             assert post(c, sid, [row]).status_code == 200
         before = c.get(f"/sessions/{sid}/estimate").json()
+    acknowledged = []
+
+    def stream():  # keeps posting until the server dies under it
+        with httpx.Client(base_url=server.url, timeout=120) as c:
+            for row in ROWS[25:]:
+                try:
+                    if post(c, sid, [row]).status_code == 200:
+                        acknowledged.append(row["config"])
+                except httpx.HTTPError:
+                    return
+
+    t = threading.Thread(target=stream)
+    t.start()
+    time.sleep(0.5)
     server.kill()
+    t.join()
+    assert len(acknowledged) < len(ROWS) - 25  # killed mid-stream
     server.start()
     with httpx.Client(base_url=server.url, timeout=120) as c:
         after = c.get(f"/sessions/{sid}/estimate").json()
-        assert after["configurations"] == 25
-        a0 = np.array([x["anchor"] for x in before["cables"]])
-        a1 = np.array([x["anchor"] for x in after["cables"]])
-        assert np.abs(a0 - a1).max() < 1e-9 and after["outliers"] == before["outliers"]
-        for row in ROWS[25:]:
-            assert post(c, sid, [row]).status_code == 200
+        stored = {r for (r,) in sqlite3.connect(server.db).execute("SELECT config FROM configurations")}
+        assert set(acknowledged) <= stored and after["configurations"] == len(stored) >= 25 + len(acknowledged)
+        if len(stored) == 25:
+            a0 = np.array([x["anchor"] for x in before["cables"]])
+            a1 = np.array([x["anchor"] for x in after["cables"]])
+            assert np.abs(a0 - a1).max() < 1e-9 and after["outliers"] == before["outliers"]
+        for row in ROWS[25:]:  # the client resends what it has no reply for: 409 "already stored" is success
+            assert post(c, sid, [row]).status_code in (200, 409)
         assert_matches_batch(c.get(f"/sessions/{sid}/estimate").json(), batch_result())
 
 
@@ -188,3 +159,200 @@ def test_bad_requests_leave_the_store_unchanged(server):
             assert message in response.json()["error"], response.json()
         assert c.get("/sessions").json()[0]["configurations"] == 2
         assert len(c.get("/sessions").json()) == 1
+
+
+def healthy(c, sid):
+    """Every read of a session answers 2xx and its state is not degraded; returns the estimate."""
+    estimate = c.get(f"/sessions/{sid}/estimate")
+    assert estimate.status_code == 200, estimate.text
+    assert c.get(f"/sessions/{sid}/history").status_code == 200
+    doc = estimate.json()
+    assert doc["state"] in ("collecting", "tracking"), doc
+    return doc
+
+
+def test_rows_the_solver_cannot_take_leave_every_session_healthy_and_replayable(server):
+    """c017–c026 in one batch (a singular first solve), and the file streamed from every starting row."""
+    with httpx.Client(base_url=server.url, timeout=120) as c:
+        sid = new_session(c)
+        r = post(c, sid, ROWS[16:26])
+        assert r.status_code == 200 and r.json()["total"] == 10, r.text
+        doc = healthy(c, sid)
+        assert not doc["identifiable"] and doc["free"] and "singular system" in doc["warnings"][0]
+        assert c.get("/sessions").json()[0]["configurations"] == 10
+        assert post(c, sid, ROWS[26:]).status_code == 200
+        assert healthy(c, sid)["identifiable"]
+        assert c.get(f"/sessions/{sid}/report").status_code == 200
+        streams = {}
+        for start in range(len(ROWS)):
+            streams[start] = new_session(c)
+            for row in ROWS[start:]:
+                r = post(c, streams[start], [row])
+                assert r.status_code == 200, (start, row["config"], r.text)
+        estimates = {start: healthy(c, s) for start, s in streams.items()}
+        assert all(estimates[start]["identifiable"] for start in range(30))
+    server.stop()
+    server.start()
+    with httpx.Client(base_url=server.url, timeout=120) as c:
+        listed = {x["id"]: x for x in c.get("/sessions").json()}
+        assert len(listed) == len(ROWS) + 1
+        for start, s in streams.items():
+            doc = healthy(c, s)
+            assert doc["configurations"] == len(ROWS) - start == listed[s]["configurations"]
+            assert doc["identifiable"] == estimates[start]["identifiable"]
+            if doc["identifiable"]:
+                a0 = np.array([x["anchor"] for x in estimates[start]["cables"]])
+                a1 = np.array([x["anchor"] for x in doc["cables"]])
+                assert np.abs(a0 - a1).max() < 1e-6 and sorted(doc["outliers"]) == sorted(estimates[start]["outliers"])
+
+
+def test_impossible_values_and_the_two_500_inputs_answer_4xx(server):
+    with httpx.Client(base_url=server.url, timeout=60) as c:
+        sid = new_session(c)
+        padded = {(k.replace("rho_", "rho_0") if k.startswith("rho_") else k): v for k, v in ROWS[0].items()}
+        json_header = {"content-type": "application/json"}
+        surrogate = b'{"configurations": [' + json.dumps({**ROWS[0], "config": "X"}).encode().replace(b'"X"', b'"\\ud800"') + b"]}"
+        cases = [
+            (post(c, sid, [padded]), 400, "column rho_01: cable columns are numbered from 1 without leading zeros"),
+            (c.post(f"/sessions/{sid}/configurations", content=surrogate, headers=json_header), 400, "row 1, column config"),
+            (post(c, sid, [{**ROWS[0], "x": "1e155"}]), 400, "row 1, column x: tracker position"),
+            (post(c, sid, [ROWS[1], {**ROWS[0], "rho_3": "0"}]), 400, "row 2, column rho_3: cable length 0 m must be positive"),
+            (post(c, sid, [{**ROWS[0], "rho_5": "1e3"}]), 400, "row 1, column rho_5: cable length 1000 m is longer than 10×"),
+            (post(c, sid, [{**ROWS[0], "tau_2": "-1"}]), 400, "row 1, column tau_2: negative value"),
+            (post(c, sid, [{**ROWS[0], "config": "c" * 129}]), 400, "configuration id of 129 characters (at most 128)"),
+            (post(c, sid, [{**ROWS[0], "config": "a\tb"}]), 400, "not printable"),
+            (c.post("/sessions", json={"robot": many_cables(65)}), 400, "65 cables (at most 64)"),
+            (c.post("/sessions", content=b'{"robot": "\\ud800"}', headers=json_header), 400, "lone surrogate"),
+        ]
+        for response, status, message in cases:
+            assert response.status_code == status, (message, response.text)
+            assert response.headers["content-type"] == "application/json"
+            assert message in response.json().get("error", ""), response.json()
+        assert c.get(f"/sessions/{sid}/estimate").json()["configurations"] == 0
+        assert sqlite3.connect(server.db).execute("SELECT COUNT(*) FROM configurations").fetchone() == (0,)
+
+
+def many_cables(m: int) -> str:
+    cables = "".join(f"[[cables]]\nanchor = [{np.cos(k):.6f}, {np.sin(k):.6f}, {k % 2}]\nattachment = [0, 0, 0]\noffset = 0.5\n\n"
+                     for k in range(m))
+    return f'name = "big"\n{cables}[uncertainty]\n' + ROBOT_TEXT.split("[uncertainty]")[1]
+
+
+def test_a_database_written_before_these_checks_is_served(tmp_path):
+    """Rows the old service stored and then failed on, a tracker x of 1e155, an unreadable robot:
+    the restart serves every session, the broken ones degraded and saying why."""
+    db = tmp_path / "old.sqlite"
+    con = sqlite3.connect(db)
+    con.executescript("""
+        CREATE TABLE sessions (id TEXT PRIMARY KEY, created REAL, robot TEXT, options TEXT);
+        CREATE TABLE configurations (session TEXT REFERENCES sessions(id), seq INTEGER, config TEXT, row TEXT,
+            PRIMARY KEY (session, seq), UNIQUE (session, config));""")
+    options = json.dumps({"method": "odr", "self_calibration": False, "robust": "welsch", "estimate": ["anchors", "offsets"]})
+    for k, (sid, robot, rows) in enumerate([("failed", ROBOT_TEXT, ROWS[16:26]), ("huge", ROBOT_TEXT, [{**ROWS[0], "x": "1e155"}, *ROWS[1:]]),
+                                            ("broken", "not toml [", ROWS[:3]), ("good", ROBOT_TEXT, ROWS)]):
+        con.execute("INSERT INTO sessions VALUES (?, ?, ?, ?)", (sid, k, robot, options))
+        con.executemany("INSERT INTO configurations VALUES (?, ?, ?, ?)", [(sid, j, r["config"], json.dumps(r)) for j, r in enumerate(rows)])
+    con.commit()
+    con.close()
+    server = Server(db).start()
+    try:
+        with httpx.Client(base_url=server.url, timeout=120) as c:
+            assert [x["id"] for x in c.get("/sessions").json()] == ["failed", "huge", "broken", "good"]
+            failed = healthy(c, "failed")
+            assert failed["configurations"] == 10 and not failed["identifiable"]
+            assert post(c, "failed", ROWS[26:]).status_code == 200 and healthy(c, "failed")["identifiable"]
+            huge = c.get("/sessions/huge/estimate").json()
+            assert huge["state"] == "degraded" and huge["identifiable"] and "'c001' left out" in huge["warnings"][0]
+            broken = c.get("/sessions/broken/estimate")
+            assert broken.status_code == 200 and broken.json()["state"] == "degraded" and "robot" in broken.json()["warnings"][0]
+            assert post(c, "broken", ROWS[3:4]).status_code == 409
+            assert c.get("/sessions/broken/history").status_code == 200
+            assert_matches_batch(healthy(c, "good"), batch_result())
+    finally:
+        server.stop()
+
+
+def test_thirty_two_clients_on_thirty_two_sessions(server):
+    """32 clients, each on its own session (created concurrently), for 30 s: no error, and every
+    acknowledged configuration stored exactly once."""
+    errors, acknowledged = [], {}
+    deadline = time.time() + 30
+
+    def client(j):
+        with httpx.Client(base_url=server.url, timeout=120) as c:
+            try:
+                sid = new_session(c)
+                acknowledged[sid] = []
+                for n in range(100_000):  # bounded by the deadline
+                    if time.time() > deadline:
+                        return
+                    row = {**ROWS[n % len(ROWS)], "config": f"r{n // len(ROWS)}-{ROWS[n % len(ROWS)]['config']}"}
+                    r = post(c, sid, [row])
+                    if r.status_code != 200:
+                        errors.append((r.status_code, r.text))
+                        continue
+                    acknowledged[sid].append(row["config"])
+                    if n % 10 == 9:
+                        for path in (f"/sessions/{sid}/estimate", "/sessions"):
+                            r = c.get(path)
+                            if r.status_code != 200:
+                                errors.append((r.status_code, r.text))
+            except httpx.HTTPError as exc:
+                errors.append(repr(exc))
+
+    threads = [threading.Thread(target=client, args=(j,)) for j in range(32)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert errors == [] and len(acknowledged) == 32
+    db = sqlite3.connect(server.db)
+    for sid, ids in acknowledged.items():
+        stored = [c for (c,) in db.execute("SELECT config FROM configurations WHERE session = ? ORDER BY seq", (sid,))]
+        assert stored == ids and len(ids) > 0
+    with httpx.Client(base_url=server.url, timeout=120) as c:
+        listed = {x["id"]: x["configurations"] for x in c.get("/sessions").json()}
+    assert listed == {sid: len(ids) for sid, ids in acknowledged.items()}
+
+
+def test_a_non_loopback_address_needs_a_token(tmp_path):
+    run = subprocess.run([sys.executable, "-m", "factorgraph_cal.cli", "serve", "--host", "0.0.0.0", "--db", str(tmp_path / "x.sqlite")],
+                         capture_output=True, text=True, timeout=60, env={k: v for k, v in os.environ.items() if k != "FACTORGRAPH_CAL_TOKEN"})
+    assert run.returncode == 2 and len(run.stderr.strip().splitlines()) == 1
+    assert "FACTORGRAPH_CAL_TOKEN" in run.stderr and "--token-file" in run.stderr and not (tmp_path / "x.sqlite").exists()
+
+
+def test_token_host_check_and_private_store(tmp_path):
+    token = "s3cret-" + "x" * 20
+    (tmp_path / "token").write_text(token + "\n")
+    data = tmp_path / "data"
+    server = Server(tmp_path / "store.sqlite", "--token-file", tmp_path / "token", "--allowed-host", "cal.lab")
+    auth = {"Authorization": f"Bearer {token}"}
+    server.start(headers=auth)
+    try:
+        assert httpx.get(server.url + "/sessions", timeout=10).status_code == 401
+        wrong = httpx.get(server.url + "/sessions", headers={"Authorization": "Bearer " + "y" * 27}, timeout=10)
+        assert wrong.status_code == 401 and wrong.headers["www-authenticate"] == "Bearer" and "token" in wrong.json()["error"]
+        assert httpx.get(server.url + "/sessions", headers=auth, timeout=10).status_code == 200
+        assert httpx.get(server.url + "/sessions", headers={**auth, "Host": "cal.lab:8750"}, timeout=10).status_code == 200
+        rebinding = httpx.get(server.url + "/sessions", headers={**auth, "Host": "evil.example"}, timeout=10)
+        assert rebinding.status_code == 400 and "Host header" in rebinding.json()["error"]
+        assert stat.S_IMODE(os.stat(server.db).st_mode) == 0o600
+    finally:
+        server.stop()
+    env = {**os.environ, "XDG_DATA_HOME": str(data)}
+    port = Server(tmp_path / "unused").port
+    proc = subprocess.Popen([sys.executable, "-m", "factorgraph_cal.cli", "serve", "--port", str(port)], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        first = proc.stdout.readline()
+        expected = data / "factorgraph-cal" / "service.sqlite"
+        assert str(expected) in first
+        for _ in range(100):
+            if expected.exists():
+                break
+            time.sleep(0.1)
+        assert stat.S_IMODE(os.stat(expected).st_mode) == 0o600
+    finally:
+        proc.terminate()
+        proc.wait(10)
