@@ -13,11 +13,9 @@ import json
 import pandas as pd
 
 from .io import InputError, check_physical, measurements_from_frame
+from .limits import MAX_CONFIG_ID
 from .measurements import Measurements
 from .robot import Robot
-
-MAX_CONFIG_ID = 128
-"""Characters in a configuration id."""
 
 
 def _text(value, where: str, row: int, column: str) -> str:

@@ -36,16 +36,12 @@ from fastapi.responses import HTMLResponse, JSONResponse
 from pydantic import BaseModel, ConfigDict, Field
 from starlette.exceptions import HTTPException
 
-from .incremental import DEGRADED, IncrementalCalibration
-from .io import InputError, robot_from_toml
-from .rows import MAX_CONFIG_ID, measurements_from_rows
-from .solve import ProblemError
+from .limits import MAX_BODY, MAX_CABLES, MAX_CONFIG_ID, MAX_CONFIGURATIONS, MAX_SESSIONS
 from .store import Store, StoreError
 
-MAX_BODY = 4 * 1024 * 1024  # bytes
-MAX_SESSIONS = 1_000  # per database
-MAX_CABLES = 64  # per robot
-MAX_CONFIGURATIONS = 100_000  # per session
+# The engine (gtsam, numpy, pandas) is imported where it is first used, so that a restarted service
+# listens before any session is rebuilt.
+
 LOCK_WAIT = 30.0  # s a request waits for its session (rebuilding, or busy) before 503
 RETRY_AFTER = 2  # s, the Retry-After of a 503
 REBUILDING = "rebuilding"
@@ -124,7 +120,7 @@ class Session:
         self.lock = threading.Lock()
         self.built = False
         self.robot = None
-        self.engine: IncrementalCalibration | None = None
+        self.engine = None  # IncrementalCalibration once built
         self.problems: list[str] = []  # why the session is degraded (replay)
         self.version = 0  # data changes; the cached estimate is of _cached[0]
         self._cached: tuple[int, dict] | None = None
@@ -134,6 +130,9 @@ class Session:
             self.name = None
 
     def new_engine(self):
+        from .incremental import IncrementalCalibration
+        from .io import InputError, robot_from_toml
+
         self.robot = robot_from_toml(self.robot_text, "robot")
         if self.robot.m > MAX_CABLES:
             raise InputError("robot", "cables", f"{self.robot.m} cables (at most {MAX_CABLES})")
@@ -143,6 +142,9 @@ class Session:
 
     def build(self, store: Store):
         """Rebuild from the store with one batch solve; any problem leaves the session degraded, saying so."""
+        from .io import InputError
+        from .rows import measurements_from_rows
+
         self.built, self.problems = True, []
         try:
             self.new_engine()
@@ -182,12 +184,14 @@ class Session:
     def state(self) -> str:
         if not self.built:
             return REBUILDING
-        if self.engine is None:
-            return DEGRADED
-        return self.engine.state
+        from .incremental import DEGRADED
+
+        return DEGRADED if self.engine is None or self.problems else self.engine.state
 
     def estimate(self) -> dict:
         """The refined estimate, computed once per data change."""
+        from .incremental import DEGRADED
+
         if self._cached is not None and self._cached[0] == self.version:
             return self._cached[1]
         if self.engine is None:
@@ -338,8 +342,13 @@ def create_app(db_path, max_body: int = MAX_BODY, token: str | None = None, rebu
         return _error(400, f"{where}: {first.get('msg')}" if where else first.get("msg"))
 
     @app.exception_handler(HTTPException)
-    async def http_error(_, exc: HTTPException):
-        return _error(exc.status_code, str(exc.detail), getattr(exc, "headers", None))
+    async def http_error(request, exc: HTTPException):
+        headers = getattr(exc, "headers", None)
+        if exc.status_code == 405:  # every method of the path (Starlette names only the first route's)
+            methods = sorted({m for r in app.routes if getattr(r, "methods", None) and r.path_regex.match(request.url.path)
+                              for m in r.methods})
+            headers = {**(headers or {}), "Allow": ", ".join(methods)}
+        return _error(exc.status_code, str(exc.detail), headers)
 
     def find(sid: str) -> Session:
         with registry_lock:
@@ -369,6 +378,9 @@ def create_app(db_path, max_body: int = MAX_BODY, token: str | None = None, rebu
     @app.post("/sessions", status_code=201, response_model=Created, responses=declared(409, 413),
               summary="Create a calibration session")
     def create(body: NewSession):
+        from .io import InputError
+        from .solve import ProblemError
+
         options = body.model_dump(exclude={"robot"})
         sid = uuid.uuid4().hex[:12]
         s = Session(sid, body.robot, options, 0)
@@ -398,6 +410,9 @@ def create_app(db_path, max_body: int = MAX_BODY, token: str | None = None, rebu
     @app.post("/sessions/{sid}/configurations", response_model=Accepted, responses=declared(404, 409, 413, 503),
               summary="Add configurations (validated in full, stored before the reply)")
     def add(sid: str, body: Configurations):
+        from .io import InputError
+        from .rows import measurements_from_rows
+
         with use(sid) as s:
             if s.engine is None:
                 raise HTTPException(409, f"session {sid} cannot take configurations: " + "; ".join(s.problems))
@@ -451,9 +466,17 @@ def create_app(db_path, max_body: int = MAX_BODY, token: str | None = None, rebu
     def openapi():
         if app.openapi_schema is None:
             doc = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
+            error = {"application/json": {"schema": {"$ref": "#/components/schemas/Error"}}}
             for path in doc["paths"].values():
                 for operation in path.values():
                     operation["responses"].pop("422", None)
+                    for status, response in operation["responses"].items():
+                        if status[0] in "45":
+                            response["content"] = error
+                            if status == "503":
+                                response["headers"] = {"Retry-After": {"description": "seconds", "schema": {"type": "integer"}}}
+                            if status == "401" and token:
+                                response["headers"] = {"WWW-Authenticate": {"schema": {"type": "string"}}}
             for name in ("HTTPValidationError", "ValidationError"):
                 doc.get("components", {}).get("schemas", {}).pop(name, None)
             if token:

@@ -89,7 +89,10 @@ def test_sigkill_mid_stream_loses_nothing(server):
 
     t = threading.Thread(target=stream)
     t.start()
-    time.sleep(0.5)
+    for _ in range(1000):  # kill once a few rows are acknowledged
+        if len(acknowledged) >= 5:
+            break
+        time.sleep(0.005)
     server.kill()
     t.join()
     assert len(acknowledged) < len(ROWS) - 25  # killed mid-stream
@@ -115,14 +118,17 @@ def test_eight_concurrent_clients_store_each_configuration_once(server):
     def client(j):
         with httpx.Client(base_url=server.url, timeout=120) as c:
             for k in range(j, len(ROWS), 4):  # every row is posted by two of the eight clients
-                statuses.append(post(c, sid, [ROWS[k]]).status_code)
+                try:
+                    statuses.append(post(c, sid, [ROWS[k]]).status_code)
+                except httpx.HTTPError as exc:  # recorded, so that the assertion below shows it
+                    statuses.append(repr(exc))
 
     threads = [threading.Thread(target=client, args=(j % 4,)) for j in range(8)]
     for t in threads:
         t.start()
     for t in threads:
         t.join()
-    assert statuses.count(200) == 44 and statuses.count(409) == 44
+    assert statuses.count(200) == 44 and statuses.count(409) == 44, [x for x in statuses if x not in (200, 409)]
     with httpx.Client(base_url=server.url, timeout=120) as c:
         assert c.get("/sessions").json()[0]["configurations"] == 44
     import sqlite3
