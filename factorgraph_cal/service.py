@@ -328,8 +328,14 @@ def create_app(db_path, max_body: int = MAX_BODY, token: str | None = None, rebu
                 if not s.built:
                     s.build(store)
 
-    if rebuild and sessions:
-        threading.Thread(target=rebuild_all, name="rebuild", daemon=True).start()
+    def start_rebuild():
+        """Rebuild every stored session in a background thread (the first request to one rebuilds it at once)."""
+        if sessions:
+            threading.Thread(target=rebuild_all, name="rebuild", daemon=True).start()
+
+    app.state.start_rebuild = start_rebuild
+    if rebuild:
+        start_rebuild()
 
     @app.exception_handler(RequestValidationError)
     async def bad_request(_, exc: RequestValidationError):
@@ -503,15 +509,24 @@ def session_report(robot, options: dict, meas, history: dict) -> str:
         return Path(html).read_text()
 
 
-def application(db, host: str = "127.0.0.1", token: str | None = None, extra_hosts=(), max_body: int = MAX_BODY):
-    """The ASGI application as served: Guard (Host, token) → BodyLimit → the FastAPI app."""
-    return Guard(BodyLimit(create_app(db, max_body, token), max_body), allowed_hosts(host, extra_hosts), token)
+def application(app: FastAPI, host: str = "127.0.0.1", token: str | None = None, extra_hosts=(), max_body: int = MAX_BODY):
+    """The ASGI application as served: Guard (Host, token) → BodyLimit → ``app``."""
+    return Guard(BodyLimit(app, max_body), allowed_hosts(host, extra_hosts), token)
 
 
 def serve(host: str, port: int, db: str, token: str | None = None, extra_hosts=()):
+    """Serve until stopped. Stored sessions are rebuilt in the background once the socket listens
+    (a rebuild holds the interpreter: started earlier, it would delay listening)."""
     import uvicorn
 
-    started = time.perf_counter()
-    app = application(db, host, token, extra_hosts)
-    log.info("ready in %.3f s", time.perf_counter() - started)
-    uvicorn.run(app, host=host, port=port, log_level="warning")
+    app = create_app(db, MAX_BODY, token, rebuild=False)
+    server = uvicorn.Server(uvicorn.Config(application(app, host, token, extra_hosts), host=host, port=port, log_level="warning"))
+
+    def when_listening():
+        while not server.started and not server.should_exit:
+            time.sleep(0.01)
+        if server.started:
+            app.state.start_rebuild()
+
+    threading.Thread(target=when_listening, name="rebuild-start", daemon=True).start()
+    server.run()
