@@ -20,6 +20,7 @@ from __future__ import annotations
 import hmac
 import json
 import logging
+import os
 import tempfile
 import threading
 import time
@@ -45,6 +46,11 @@ from .store import Store, StoreError
 LOCK_WAIT = 30.0  # s a request waits for its session (rebuilding, or busy) before 503
 RETRY_AFTER = 2  # s, the Retry-After of a 503
 REBUILDING = "rebuilding"
+ENGINE_SLOTS = max(1, os.cpu_count() or 1)
+"""Engine computations (updates, rebuilds, refines, reports) running at once, across sessions. The
+interpreter runs one thread at a time: 32 solves time-sliced together each take 32 times longer,
+whereas queued (FIFO) each waits only for those before it. Reads of a cached estimate, lists and
+refusals never wait for a slot."""
 
 log = logging.getLogger("factorgraph_cal.service")
 
@@ -188,11 +194,15 @@ class Session:
 
         return DEGRADED if self.engine is None or self.problems else self.engine.state
 
+    def fresh(self) -> bool:
+        """The cached estimate is of the data now."""
+        return self._cached is not None and self._cached[0] == self.version
+
     def estimate(self) -> dict:
         """The refined estimate, computed once per data change."""
         from .incremental import DEGRADED
 
-        if self._cached is not None and self._cached[0] == self.version:
+        if self.fresh():
             return self._cached[1]
         if self.engine is None:
             doc = {"configurations": self.stored, "identifiable": False, "free": [], "cables": None, "outliers": [],
@@ -313,6 +323,7 @@ def create_app(db_path, max_body: int = MAX_BODY, token: str | None = None, rebu
                               f"characters, bodies of at most {max_body} bytes.")
     store = Store(db_path)
     registry_lock = threading.Lock()
+    engine_slots = threading.BoundedSemaphore(ENGINE_SLOTS)
     sessions: dict[str, Session] = {}
     for sid, robot, options, n in store.sessions():
         try:
@@ -326,7 +337,8 @@ def create_app(db_path, max_body: int = MAX_BODY, token: str | None = None, rebu
         for s in list(sessions.values()):
             with s.lock:
                 if not s.built:
-                    s.build(store)
+                    with engine_slots:
+                        s.build(store)
 
     def start_rebuild():
         """Rebuild every stored session in a background thread (the first request to one rebuilds it at once)."""
@@ -371,7 +383,8 @@ def create_app(db_path, max_body: int = MAX_BODY, token: str | None = None, rebu
             raise _unavailable(f"session {sid} is {'being rebuilt' if not s.built else 'busy'}: retry later")
         try:
             if not s.built:
-                s.build(store)
+                with engine_slots:
+                    s.build(store)
             yield s
         finally:
             s.lock.release()
@@ -433,7 +446,8 @@ def create_app(db_path, max_body: int = MAX_BODY, token: str | None = None, rebu
                 raise HTTPException(exc.status, str(exc)) from None
             s.version += 1
             try:
-                s.engine.add(meas)
+                with engine_slots:
+                    s.engine.add(meas)
             except Exception as exc:  # stored, so accepted: the session is rebuilt from the store on next use
                 log.exception("session %s: engine failed on stored configurations", sid)
                 s.built = False
@@ -444,6 +458,9 @@ def create_app(db_path, max_body: int = MAX_BODY, token: str | None = None, rebu
              summary="Parameters, certainty, outliers and state now (cached until new data arrive)")
     def estimate(sid: str):
         with use(sid) as s:
+            if not s.fresh():
+                with engine_slots:
+                    return s.estimate()
             return s.estimate()
 
     @app.get("/sessions/{sid}/history", response_model=History, responses=declared(404, 503),
@@ -464,7 +481,8 @@ def create_app(db_path, max_body: int = MAX_BODY, token: str | None = None, rebu
                                     f"no estimate yet (state {s.state})")
             meas, hist, robot, options = s.engine.measurements, s.engine.history_json(), s.robot, dict(s.options)
         try:
-            return HTMLResponse(session_report(robot, options, meas, hist))
+            with engine_slots:
+                return HTMLResponse(session_report(robot, options, meas, hist))
         except Exception as exc:  # the batch solve of these data failed: say so, the session is unaffected
             log.exception("report of session %s", sid)
             raise HTTPException(409, f"the batch solve of the session's data failed: {exc}") from None
