@@ -52,7 +52,8 @@ NUMERICAL_FAILURES = (RuntimeError, ArithmeticError, ValueError, np.linalg.LinAl
 """What GTSAM and the batch solver raise on data they cannot take (ProblemError is a ValueError)."""
 
 
-def _stack(parts: list[Measurements]) -> Measurements:
+def stack_measurements(parts: list[Measurements]) -> Measurements:
+    """The configurations of ``parts`` one after another (tensions kept when every part has them)."""
     return Measurements(
         ids=tuple(i for p in parts for i in p.ids),
         rho=np.vstack([p.rho for p in parts]),
@@ -118,7 +119,7 @@ class IncrementalCalibration:
     @property
     def measurements(self) -> Measurements | None:
         """Every configuration received, in order."""
-        return _stack(self._parts) if self._parts else None
+        return stack_measurements(self._parts) if self._parts else None
 
     def __len__(self) -> int:
         return sum(len(p) for p in self._parts)
@@ -153,7 +154,7 @@ class IncrementalCalibration:
         self._parts.append(row)
         self._ids.add(row.ids[0])
         if row.sets[0] == IDENTIFICATION:
-            self.ident = row if self.ident is None else _stack([self.ident, row])
+            self.ident = row if self.ident is None else stack_measurements([self.ident, row])
 
     # ------------------------------------------------------------ failures
     def _guarded(self, step, *args):

@@ -147,41 +147,37 @@ class Session:
                                              robust=o["robust"], estimate=tuple(o["estimate"]))
 
     def build(self, store: Store):
-        """Rebuild from the store with one batch solve; any problem leaves the session degraded, saying so."""
-        from .io import InputError
+        """Rebuild from the store with one batch solve. Nothing here may fail: a stored robot or row
+        this version cannot read leaves the session degraded, saying so, and the process serving."""
+        from .incremental import stack_measurements
         from .rows import measurements_from_rows
 
-        self.built, self.problems = True, []
+        self.built, self.problems, self._cached = True, [], None
         try:
             self.new_engine()
-        except Exception as exc:  # a stored robot this version cannot read: serve the session degraded
+        except Exception as exc:  # e.g. a robot file or options an older version accepted
             self.engine = None
             self.problems.append(f"stored robot cannot be used: {exc}")
             return
-        rows = [(c, text) for c, text in store.rows(self.id)]
+        rows = store.rows(self.id)
         self.stored = len(rows)
         if not rows:
             return
         where = f"stored session {self.id}"
         try:
-            parsed = [json.loads(text) for _, text in rows]
-            meas = measurements_from_rows(parsed, self.robot, where)
-        except (InputError, ValueError):
-            meas = None
-        if meas is None:  # find the rows this version refuses, keep the others
+            meas = measurements_from_rows([json.loads(text) for _, text in rows], self.robot, where)
+        except Exception:  # row by row (requests may have had different columns): keep those this version reads
             good = []
             for c, text in rows:
                 try:
-                    row = json.loads(text)
-                    measurements_from_rows([row], self.robot, where)
-                    good.append(row)
-                except (InputError, ValueError) as exc:
+                    good.append(measurements_from_rows([json.loads(text)], self.robot, where))
+                except Exception as exc:
                     self.problems.append(f"stored configuration {c!r} left out: {exc}")
-            meas = measurements_from_rows(good, self.robot, where) if good else None
+            meas = stack_measurements(good) if good else None
         try:
             if meas is not None:
                 self.engine.load(meas)
-        except Exception as exc:  # never take the process down: the session says what happened
+        except Exception as exc:  # the engine contains numerical failures; this is the last net
             log.exception("replay of session %s", self.id)
             self.problems.append(f"replay failed: {type(exc).__name__}: {exc}")
             self.new_engine()

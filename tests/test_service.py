@@ -255,7 +255,8 @@ def test_a_database_written_before_these_checks_is_served(tmp_path):
             PRIMARY KEY (session, seq), UNIQUE (session, config));""")
     options = json.dumps({"method": "odr", "self_calibration": False, "robust": "welsch", "estimate": ["anchors", "offsets"]})
     for k, (sid, robot, rows) in enumerate([("failed", ROBOT_TEXT, ROWS[16:26]), ("huge", ROBOT_TEXT, [{**ROWS[0], "x": "1e155"}, *ROWS[1:]]),
-                                            ("broken", "not toml [", ROWS[:3]), ("good", ROBOT_TEXT, ROWS)]):
+                                            ("broken", "not toml [", ROWS[:3]), ("good", ROBOT_TEXT, ROWS),
+                                            ("mixed", ROBOT_TEXT, [{k: v for k, v in r.items() if not k.startswith("tau_")} for r in ROWS[:3]] + ROWS[3:])]):
         con.execute("INSERT INTO sessions VALUES (?, ?, ?, ?)", (sid, k, robot, options))
         con.executemany("INSERT INTO configurations VALUES (?, ?, ?, ?)", [(sid, j, r["config"], json.dumps(r)) for j, r in enumerate(rows)])
     con.commit()
@@ -263,7 +264,7 @@ def test_a_database_written_before_these_checks_is_served(tmp_path):
     server = Server(db).start()
     try:
         with httpx.Client(base_url=server.url, timeout=120) as c:
-            assert [x["id"] for x in c.get("/sessions").json()] == ["failed", "huge", "broken", "good"]
+            assert [x["id"] for x in c.get("/sessions").json()] == ["failed", "huge", "broken", "good", "mixed"]
             failed = healthy(c, "failed")
             assert failed["configurations"] == 10 and not failed["identifiable"]
             assert post(c, "failed", ROWS[26:]).status_code == 200 and healthy(c, "failed")["identifiable"]
@@ -274,6 +275,8 @@ def test_a_database_written_before_these_checks_is_served(tmp_path):
             assert post(c, "broken", ROWS[3:4]).status_code == 409
             assert c.get("/sessions/broken/history").status_code == 200
             assert_matches_batch(healthy(c, "good"), batch_result())
+            mixed = healthy(c, "mixed")  # requests with and without tension columns
+            assert mixed["configurations"] == 44 and mixed["warnings"] == [] and mixed["identifiable"]
     finally:
         server.stop()
 

@@ -42,3 +42,15 @@ def test_json_lines_and_a_bad_row():
     errors = [o["error"] for o in out if "error" in o]
     assert errors == ["stdin line 6: row 1, column rho_2: 'abc' is not a number", "stdin: line 13: malformed JSON: Expecting property name enclosed in double quotes"]
     assert out[-1]["configurations"] == 11 and "Traceback" not in run.stderr
+
+
+def test_the_service_door_checks_apply_to_stream_rows():
+    """stream and the service share one row parser (factorgraph_cal.rows): the same refusals, naming row and column."""
+    rows = pd.read_csv(DATA / "measurements.csv", dtype=str, keep_default_na=False).to_dict(orient="records")[:3]
+    bad = [{**rows[1], "x": "1e155"}, {**rows[2], "config": "c" * 129}]
+    text = "\n".join(json.dumps(r) for r in [rows[0], *bad]) + "\n"
+    run = stream(text)
+    assert run.returncode == 2
+    errors = [o["error"] for o in map(json.loads, run.stdout.splitlines()) if "error" in o]
+    assert errors[0].startswith("stdin line 2: row 1, column x: tracker position") and "10× its diagonal" in errors[0]
+    assert errors[1] == "stdin line 3: row 1, column config: configuration id of 129 characters (at most 128)"
