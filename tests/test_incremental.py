@@ -71,3 +71,59 @@ def test_bad_session_requests(data):
     session.add(meas.subset([0]))
     with pytest.raises(ProblemError, match="duplicate configuration id 'c001'"):
         session.add(meas.subset([0]))
+
+
+def test_a_singular_first_solve_is_a_state_and_more_data_recover(data):
+    """c017–c026 at once: the first iSAM2 solve is singular (GTSAM: indeterminate near a7)."""
+    robot, meas = data
+    session = IncrementalCalibration(robot, method="odr")
+    session.add(meas.subset(range(16, 26)))
+    est = session.estimate()
+    assert not est.identifiable and est.state == "collecting" and {"a7.x", "a7.y", "a7.z"} == set(est.free)
+    assert "singular system" in est.warnings[0] and "a7" in est.warnings[0]
+    session.add(meas.subset(range(26, 44)))
+    session.add(meas.subset(range(0, 16)))
+    session.refine()
+    batch = calibrate(robot, meas, method="odr")
+    est = session.estimate()
+    assert est.state == "tracking" and np.abs(est.robot.anchors - batch.robot.anchors).max() < 1e-6
+    assert sorted(est.outliers) == sorted(o.config for o in batch.outliers)
+
+
+def test_a_failure_while_tracking_rebuilds_from_the_accepted_data(data):
+    """A numerical failure inside an iSAM2 update: the configuration is kept, the engine re-bootstraps
+    with one batch solve of every accepted configuration, and the estimate is batch's."""
+    robot, meas = data
+    session = IncrementalCalibration(robot, method="odr")
+    session.add(meas.subset(range(0, 30)))
+    assert session.state == "tracking"
+    real = session.isam
+
+    class Failing:
+        def __getattr__(self, name):
+            if name == "update":
+                raise RuntimeError("Indeterminate linear system detected while working near variable 1 (Symbol: a3).")
+            return getattr(real, name)
+
+    session.isam = Failing()
+    k = next(k for k in range(30, 44) if meas.sets[k] == "identification")
+    session.add(meas.subset([k]))
+    assert session.state == "tracking" and len(session) == 31 and session.isam is not real and not isinstance(session.isam, Failing)
+    assert session.warnings[-1].startswith("update: singular system (GTSAM: indeterminate linear system near a3); rebuilt from the")
+    session.add(meas.subset([j for j in range(30, 44) if j != k]))
+    session.refine()
+    batch = calibrate(robot, meas, method="odr")
+    assert np.abs(session.estimate().robot.anchors - batch.robot.anchors).max() < 1e-6
+
+
+def test_load_is_one_batch_solve_that_agrees_with_the_stream(data):
+    robot, meas = data
+    streamed, loaded = IncrementalCalibration(robot, method="odr"), IncrementalCalibration(robot, method="odr")
+    streamed.add(meas)
+    loaded.load(meas)
+    assert len(loaded.history) == 1 and len(streamed.history) > 10
+    streamed.refine()
+    loaded.refine()
+    assert np.abs(streamed.estimate().robot.anchors - loaded.estimate().robot.anchors).max() < 1e-9
+    with pytest.raises(ProblemError, match="load"):
+        loaded.load(meas)
