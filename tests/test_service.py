@@ -365,3 +365,28 @@ def test_token_host_check_and_private_store(tmp_path):
     finally:
         proc.terminate()
         proc.wait(10)
+
+
+def test_a_session_still_rebuilding_answers_503_with_retry_after(tmp_path, monkeypatch):
+    """In process (the rebuild held deterministically): a stored session is rebuilt by its first
+    request when no background rebuild runs; a request that cannot get the session in time is 503."""
+    from fastapi.testclient import TestClient
+
+    from factorgraph_cal import service
+    from factorgraph_cal.store import Store
+
+    store = Store(tmp_path / "store.sqlite")
+    store.add_session("s1", ROBOT_TEXT, {"method": "odr", "self_calibration": False, "robust": "welsch",
+                                         "estimate": ["anchors", "offsets"]}, 10)
+    store.add_configurations("s1", ROWS, 100)
+    app = service.create_app(tmp_path / "store.sqlite", rebuild=False)
+    monkeypatch.setattr(service, "LOCK_WAIT", 0.2)
+    with TestClient(service.application(app), base_url="http://127.0.0.1") as c:
+        assert c.get("/sessions").json()[0]["state"] == "rebuilding"
+        session = app.state.sessions["s1"]
+        with session.lock:  # as the background rebuild holds it
+            busy = c.get("/sessions/s1/estimate")
+        assert busy.status_code == 503 and busy.headers["retry-after"] == "2" and "being rebuilt" in busy.json()["error"]
+        first = c.get("/sessions/s1/estimate")
+        assert first.status_code == 200 and first.json()["configurations"] == 44 and first.json()["state"] == "tracking"
+        assert c.get("/sessions").json()[0]["state"] == "tracking"
