@@ -88,18 +88,21 @@ class Service:
         self.proc.wait(30)
 
 
-def restart(db, tree, repeats):
+def restart(db, tree, repeats, estimate=True):
     """Median (listening, first estimate) over ``repeats`` starts on the same store."""
     listen, first = [], []
     for _ in range(repeats):
         s = Service(db, tree)
         listen.append(s.start())
+        if not estimate:
+            s.stop()
+            continue
         sid = httpx.get(s.url + "/sessions", timeout=60).json()[0]["id"]
         r = httpx.get(f"{s.url}/sessions/{sid}/estimate", timeout=300)
         assert r.status_code == 200 and r.json()["identifiable"], r.text
         first.append(time.perf_counter() - s.t0)
         s.stop()
-    return statistics.median(listen), statistics.median(first)
+    return statistics.median(listen), statistics.median(first) if first else None
 
 
 def post_latency(tree, clients, robot, rows, n=40):
@@ -183,6 +186,8 @@ def main():
         print(f"import factorgraph_cal: {imp:.2f} s", flush=True)
         new_restart = restart(db, None, args.repeats)
         print("restart", new_restart, flush=True)
+        empty = restart(base / "empty.sqlite", None, args.repeats, estimate=False)[0]
+        print("empty store", empty, flush=True)
         old_restart = restart(db, tree, 1)
         print("baseline restart", old_restart, flush=True)
 
@@ -202,9 +207,11 @@ def main():
         "|---|---|---|",
         f"| listening (first answer) | {new_restart[0]:.2f} s | {old_restart[0]:.2f} s |",
         f"| first estimate of a session | {new_restart[1]:.2f} s | {old_restart[1]:.2f} s |",
+        f"| listening on an empty store | {empty:.2f} s | |",
         "",
-        f"Of the listening time, `import factorgraph_cal` alone takes {imp:.2f} s (the package's `__init__` imports gtsam, "
-        "scipy and pandas; the service itself imports the engine only when a session is rebuilt). "
+        f"Of the listening time, a bare `python -c 'import factorgraph_cal'` takes {imp:.2f} s: the package's `__init__` "
+        "imports gtsam, scipy.stats and pandas eagerly; the service itself imports the engine only when a session is "
+        "rebuilt, which starts once the socket listens, so the stored configurations add nothing to the listening time. "
         f"Medians of {args.repeats} starts (baseline: 1).",
         "",
         "POST of one configuration, each client on its own session (40 POSTs per client):",
