@@ -390,3 +390,31 @@ def test_a_session_still_rebuilding_answers_503_with_retry_after(tmp_path, monke
         first = c.get("/sessions/s1/estimate")
         assert first.status_code == 200 and first.json()["configurations"] == 44 and first.json()["state"] == "tracking"
         assert c.get("/sessions").json()[0]["state"] == "tracking"
+
+
+def test_listing_sessions_while_others_create_them(server):
+    created, listed, errors = [], [], []
+
+    def creator():
+        with httpx.Client(base_url=server.url, timeout=60) as c:
+            for _ in range(10):
+                r = c.post("/sessions", json={"robot": ROBOT_TEXT})
+                created.append(r.json()["id"]) if r.status_code == 201 else errors.append(r.text)
+
+    def lister():
+        with httpx.Client(base_url=server.url, timeout=60) as c:
+            for _ in range(2000):  # bounded; stops once every creator is done
+                r = c.get("/sessions")
+                listed.append(len(r.json())) if r.status_code == 200 else errors.append(r.text)
+                if not any(t.is_alive() for t in creators):
+                    return
+
+    creators = [threading.Thread(target=creator) for _ in range(4)]
+    listers = [threading.Thread(target=lister) for _ in range(2)]
+    for t in creators + listers:
+        t.start()
+    for t in creators + listers:
+        t.join()
+    assert errors == [] and len(created) == 40 and listed and all(0 <= n <= 40 for n in listed)
+    with httpx.Client(base_url=server.url, timeout=60) as c:
+        assert sorted(x["id"] for x in c.get("/sessions").json()) == sorted(created)
