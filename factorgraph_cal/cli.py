@@ -185,22 +185,39 @@ def _cmd_certify(args) -> int:
     return EXIT_DONE if cert.certified else EXIT_NOT_CERTIFIED
 
 
-def _cmd_serve(args) -> int:
-    from .service import serve
+TOKEN_ENV = "FACTORGRAPH_CAL_TOKEN"
+MIN_TOKEN = 16  # characters
 
-    print(f"factorgraph-cal service on http://{args.host}:{args.port} (store {args.db})", flush=True)
-    serve(args.host, args.port, args.db)
-    return 0
+
+def _cmd_serve(args) -> int:
+    import os
+
+    from .service import is_loopback, serve
+    from .store import default_path
+
+    token = os.environ.get(TOKEN_ENV) or None
+    if args.token_file:
+        try:
+            token = Path(args.token_file).read_text().strip()
+        except OSError as exc:
+            raise UsageError(f"{args.token_file}: cannot read the token file: {exc.strerror}") from None
+    if token is not None and len(token) < MIN_TOKEN:
+        raise UsageError(f"the token has {len(token)} characters: use at least {MIN_TOKEN} (e.g. `openssl rand -hex 32`)")
+    if token is None and not is_loopback(args.host):
+        raise UsageError(f"serving on {args.host} (not loopback) needs a token: set {TOKEN_ENV} or pass --token-file PATH; "
+                         "clients then send 'Authorization: Bearer <token>'")
+    db = Path(args.db) if args.db else default_path()
+    print(f"factorgraph-cal service on http://{args.host}:{args.port} (store {db}{', token required' if token else ''})", flush=True)
+    serve(args.host, args.port, str(db), token, args.allowed_host)
+    return EXIT_DONE
 
 
 def _cmd_stream(args) -> int:
-    import csv
     import json
 
-    import pandas as pd
-
     from .incremental import IncrementalCalibration
-    from .io import InputError, load_robot, measurements_from_frame
+    from .io import InputError, load_robot
+    from .rows import LineReader
     from .solve import ProblemError
 
     robot = load_robot(args.robot)
@@ -209,37 +226,23 @@ def _cmd_stream(args) -> int:
         session = IncrementalCalibration(robot, method=args.method, self_calibration=args.self, robust=args.robust, estimate=estimate)
     except ProblemError as exc:
         raise UsageError(str(exc)) from None
-    header, errors = None, 0
+    reader, errors = LineReader(robot, "stdin"), 0
     for n, line in enumerate(sys.stdin, 1):
-        line = line.strip()
-        if not line:
-            continue
         try:
-            if line.startswith("{"):
-                try:
-                    row = json.loads(line)
-                except json.JSONDecodeError as exc:
-                    raise InputError("stdin", f"line {n}", f"malformed JSON: {exc.msg}") from None
-                frame = pd.DataFrame([{k: "" if v is None else str(v) for k, v in row.items()}], dtype=str)
-            elif header is None:
-                header = [c.strip() for c in next(csv.reader([line]))]
+            meas = reader.parse(n, line)
+            if meas is None:
                 continue
-            else:
-                cells = [c.strip() for c in next(csv.reader([line]))]
-                if len(cells) != len(header):
-                    raise InputError("stdin", f"line {n}", f"{len(cells)} cells for {len(header)} columns")
-                frame = pd.DataFrame([cells], columns=header, dtype=str)
-            meas = measurements_from_frame(frame, robot.m, f"stdin line {n}", lines=False)
             session.add(meas)
         except (InputError, ProblemError) as exc:
             errors += 1
-            print(f"error: {exc}", file=sys.stderr)
+            for text in str(exc).splitlines():  # an InputError: one line per problem
+                print(f"error: {text}", file=sys.stderr)
             print(json.dumps({"error": str(exc)}), flush=True)
             continue
         print(json.dumps(session.to_json()), flush=True)
     session.refine()
     print(json.dumps({**session.to_json(covariance=True), "final": True}), flush=True)
-    return EXIT_BAD_INPUT if errors else 0
+    return EXIT_BAD_INPUT if errors else EXIT_DONE
 
 
 def _cmd_plan(args) -> int:
@@ -375,9 +378,12 @@ def _args_certify(p):
 
 
 def _args_serve(p):
-    p.add_argument("--host", default="127.0.0.1", help="address to listen on (loopback: this machine only)")
+    p.add_argument("--host", default="127.0.0.1", help="address to listen on (loopback: this machine only; any other needs a token)")
     p.add_argument("--port", type=int, default=8750, help="TCP port")
-    p.add_argument("--db", default="factorgraph-cal.sqlite", metavar="PATH", help="SQLite store of the sessions (created if missing)")
+    p.add_argument("--db", metavar="PATH", help="SQLite store of the sessions, created if missing (default: service.sqlite in the per-user data directory)")
+    p.add_argument("--token-file", metavar="PATH", help=f"file holding the bearer token every request must send (or set {TOKEN_ENV}; default: none)")
+    p.add_argument("--allowed-host", action="append", default=[], metavar="NAME",
+                   help="a further name clients may use in the Host header (repeatable; default: only the bound address)")
 
 
 

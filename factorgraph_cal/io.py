@@ -323,11 +323,15 @@ def _numeric_column(table: Table, column: str, problems: Problems, *, nonnegativ
 
 
 def _indexed_columns(table: Table, prefix: str) -> list[int]:
-    return sorted(int(c[len(prefix):]) for c in table.columns if re.fullmatch(rf"{prefix}\d+", c))
+    """The cable numbers of the columns prefix1, prefix2, … (zero-padded names such as rho_01 are not cable columns)."""
+    return sorted(int(c[len(prefix):]) for c in table.columns if re.fullmatch(rf"{prefix}[1-9]\d*", c))
 
 
 def _cable_columns(table: Table, prefix, m, problems: Problems, what) -> list[str]:
-    """The m columns prefix1..prefixm present (each missing or extra one recorded)."""
+    """The m columns prefix1..prefixm present (each missing, extra or zero-padded one recorded)."""
+    for c in table.columns:
+        if re.fullmatch(rf"{prefix}0\d*", c):
+            problems.add(f"column {c}", f"cable columns are numbered from 1 without leading zeros ({prefix}1 … {prefix}{m})")
     found = _indexed_columns(table, prefix)
     for i in range(1, m + 1):
         if i not in found:
@@ -429,6 +433,30 @@ def read_table(path) -> Table:
             problems.add(f"row {k} (line {k + 1})", f"{len(r)} cells for the header's {len(header)} columns")
     problems.check()
     return Table({c: [r[j] for r in body] for j, c in enumerate(header)})
+
+
+PHYSICAL_SCALE = 10.0
+"""A cable length or a tracker position beyond this many frame diagonals (of the anchors' bounding box) is impossible."""
+
+
+def check_physical(meas: Measurements, robot: Robot, path="measurements.csv", lines: bool = True) -> None:
+    """Refuse physically impossible values, every one named by row and column (InputError): a cable
+    length not positive or longer than PHYSICAL_SCALE frame diagonals, a tracker position farther than
+    that from the frame (the anchors' bounding box). Negative tensions are refused by measurements_from_frame."""
+    problems = Problems(path)
+    low, high = robot.anchors.min(axis=0), robot.anchors.max(axis=0)
+    bound = PHYSICAL_SCALE * float(np.linalg.norm(high - low))
+    for i, j in zip(*np.nonzero((meas.rho <= 0) | (meas.rho > bound))):
+        rho = meas.rho[i, j]
+        reason = (f"cable length {rho:g} m must be positive" if rho <= 0 else
+                  f"cable length {rho:g} m is longer than {PHYSICAL_SCALE:g}× the frame's diagonal ({bound:.3g} m)")
+        problems.add(_place(int(i) + 1, f"rho_{j + 1}", lines), reason)
+    outside = np.linalg.norm(np.clip(meas.tracker_positions, low, high) - meas.tracker_positions, axis=1)
+    for i in np.flatnonzero(np.nan_to_num(outside) > bound):
+        column = POSE_COLUMNS[int(np.argmax(np.abs(np.clip(meas.tracker_positions[i], low, high) - meas.tracker_positions[i])))]
+        problems.add(_place(int(i) + 1, column, lines), f"tracker position {outside[i]:.3g} m from the frame, more than "
+                     f"{PHYSICAL_SCALE:g}× its diagonal ({bound:.3g} m)")
+    problems.check()
 
 
 def load_measurements(path, m: int) -> Measurements:
