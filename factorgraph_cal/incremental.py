@@ -92,9 +92,13 @@ class IncrementalCalibration:
     """An iSAM2 calibration session."""
 
     def __init__(self, robot: Robot, method: str = "odr", self_calibration: bool = False, robust: str = "welsch",
-                 estimate=("anchors", "offsets")):
+                 estimate=("anchors", "offsets"), target_sigma: float | None = None):
         check_options(robot, method, self_calibration, robust, estimate)
+        if target_sigma is not None and not target_sigma > 0:
+            raise ProblemError(f"target_sigma must be a positive σ in m, not {target_sigma!r}")
         self.robot, self.method, self.self_calibration, self.robust = robot, method, self_calibration, robust
+        self.target_sigma = target_sigma
+        """The σ (m) every estimated parameter should reach: the estimate says ``done`` then. None: no target."""
         attachments = "attachments" in estimate
         gauge, b_gauge, self.gauge_note = _gauges(robot, method, self_calibration, attachments)
         self._template = Problem(robot, None, method, self_calibration, attachments, gauge, b_gauge)
@@ -432,10 +436,27 @@ class IncrementalCalibration:
             est = est if C is not None else self.estimate()
         doc = {"configurations": est.configurations, "identifiable": est.identifiable, "free": est.free,
                "cables": cables_table(est.robot, est.names, est.sigmas) if est.identifiable else None,
-               "outliers": est.outliers, "state": est.state, "warnings": est.warnings}
+               "outliers": est.outliers, "state": est.state, "warnings": est.warnings,
+               "target_sigma": self.target_sigma, "done": self.target_reached(est)}
         if covariance:
             doc["covariance"] = {"names": est.names, "matrix": C.tolist()} if C is not None else None
         return doc
+
+    def target_reached(self, est: Estimate | None = None) -> bool:
+        """Every estimated parameter's σ is at or below target_sigma (False without a target or an estimate)."""
+        est = est or self.estimate()
+        if self.target_sigma is None or not est.identifiable:
+            return False
+        free = est.sigmas[est.sigmas > 0]
+        return bool(free.size and free.max() <= self.target_sigma)
+
+    def next_best(self, k: int = 1, **options):
+        """The k feasible poses that most reduce the current uncertainty, best first, with the cable
+        lengths to command and the σ predicted after each (plan.next_best; ``options`` as there:
+        criterion, centre, workspace, rotation_deg, candidates, clearance, seed)."""
+        from .plan import next_best
+
+        return next_best(self, k, target_sigma=self.target_sigma, **options)
 
     def history_json(self) -> dict:
         """σ of every parameter after each identification configuration that joined the graph."""

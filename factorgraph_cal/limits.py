@@ -10,3 +10,5 @@ MAX_CABLES = 64
 """Cables of a session's robot (400 beyond)."""
 MAX_CONFIG_ID = 128
 """Characters of a configuration id, all printable (400 otherwise)."""
+MAX_NEXT = 50
+"""Poses one GET /sessions/{id}/next may ask for (400 beyond)."""

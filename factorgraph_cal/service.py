@@ -30,14 +30,14 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-from fastapi import FastAPI
+from fastapi import FastAPI, Query
 from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.utils import get_openapi
 from fastapi.responses import HTMLResponse, JSONResponse
 from pydantic import BaseModel, ConfigDict, Field
 from starlette.exceptions import HTTPException
 
-from .limits import MAX_BODY, MAX_CABLES, MAX_CONFIG_ID, MAX_CONFIGURATIONS, MAX_SESSIONS
+from .limits import MAX_BODY, MAX_CABLES, MAX_CONFIG_ID, MAX_CONFIGURATIONS, MAX_NEXT, MAX_SESSIONS
 from .store import Store, StoreError
 
 # The engine (gtsam, numpy, pandas) is imported where it is first used, so that a restarted service
@@ -61,6 +61,7 @@ class NewSession(BaseModel):
     self_calibration: bool = Field(False, description="cable lengths only (§3.2.2)")
     robust: str = Field("welsch", description="welsch, huber, cauchy, tukey, gemanmcclure or none")
     estimate: list[str] = Field(["anchors", "offsets"], description="anchors, offsets and optionally attachments")
+    target_sigma: float | None = Field(None, gt=0, description="m: the estimate says done once every estimated parameter's σ is at or below it")
 
 
 class Configurations(BaseModel):
@@ -101,6 +102,25 @@ class EstimateDoc(BaseModel):
     state: str = Field(description="collecting, tracking or degraded")
     warnings: list[str] = Field(description="numerical failures met, and problems of a replay")
     covariance: dict[str, Any] | None = Field(description="{names, matrix}: the joint covariance of the parameters")
+    target_sigma: float | None = Field(None, description="the session's target σ (m), or None")
+    done: bool = Field(False, description="every estimated parameter's σ is at or below target_sigma")
+
+
+class NextPose(BaseModel):
+    position: list[float] = Field(description="x, y, z (m), base frame")
+    quaternion: list[float] = Field(description="qw, qx, qy, qz")
+    rho: list[float] = Field(description="cable lengths to command with the current estimate (m)")
+    sigma: list[float | None] = Field(description="σ of every parameter predicted after this pose and those before it (None: undetermined)")
+    max_sigma: float | None = Field(description="the largest of them")
+
+
+class NextDoc(BaseModel):
+    names: list[str]
+    done: bool = Field(description="the target σ is reached now")
+    target_sigma: float | None
+    reached_after: int | None = Field(description="how many of the poses are predicted to reach the target (None: not within them)")
+    current_sigma: list[float | None]
+    poses: list[NextPose] = Field(description="best first")
 
 
 class History(BaseModel):
@@ -144,7 +164,7 @@ class Session:
             raise InputError("robot", "cables", f"{self.robot.m} cables (at most {MAX_CABLES})")
         o = self.options
         self.engine = IncrementalCalibration(self.robot, method=o["method"], self_calibration=o["self_calibration"],
-                                             robust=o["robust"], estimate=tuple(o["estimate"]))
+                                             robust=o["robust"], estimate=tuple(o["estimate"]), target_sigma=o.get("target_sigma"))
 
     def build(self, store: Store):
         """Rebuild from the store with one batch solve. Nothing here may fail: a stored robot or row
@@ -458,6 +478,20 @@ def create_app(db_path, max_body: int = MAX_BODY, token: str | None = None, rebu
                 with engine_slots:
                     return s.estimate()
             return s.estimate()
+
+    @app.get("/sessions/{sid}/next", response_model=NextDoc, responses=declared(404, 409, 503),
+             summary="The feasible poses that most reduce the current uncertainty, with the cable lengths to command")
+    def next_poses(sid: str, count: int = Query(1, ge=1, le=MAX_NEXT, description=f"poses to propose (1 to {MAX_NEXT})")):
+        from .design import DesignError
+
+        with use(sid) as s:
+            if s.engine is None:
+                raise HTTPException(409, f"session {sid} has no engine: " + "; ".join(s.problems))
+            try:
+                with engine_slots:
+                    return s.engine.next_best(count).to_json()
+            except DesignError as exc:
+                raise HTTPException(409, str(exc)) from None
 
     @app.get("/sessions/{sid}/history", response_model=History, responses=declared(404, 503),
              summary="σ of every parameter after each configuration (since the last rebuild)")
