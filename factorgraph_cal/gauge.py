@@ -10,8 +10,6 @@ import itertools
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import least_squares
-from scipy.spatial.transform import Rotation
 
 AXES = "xyz"
 PAPER_CHOICE = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))  # a1x a1y a1z a2y a2z a3z (0-based)
@@ -24,8 +22,6 @@ class Gauge:
 
     held: tuple[tuple[int, int], ...]
     """(point index, axis index), 0-based."""
-    conditioning: float
-    """Smallest singular value of the 6×6 constraint matrix (m), relative to the frame size."""
     paper_choice_ratio: float
     """Conditioning of the paper's a1x a1y a1z a2y a2z a3z relative to the best choice (1: it is the best)."""
 
@@ -68,13 +64,15 @@ def choose_gauge(points: np.ndarray) -> Gauge:
     paper = float(_scores(points, np.array([PAPER_CHOICE]))[0])
     ratio = paper / scores[best]
     if ratio >= ACCEPT_RATIO:
-        return Gauge(PAPER_CHOICE, paper, 1.0)
-    return Gauge(tuple(map(tuple, candidates[best].tolist())), float(scores[best]), float(ratio))
+        return Gauge(PAPER_CHOICE, 1.0)
+    return Gauge(tuple(map(tuple, candidates[best].tolist())), float(ratio))
 
 
 def align_to_gauge(points: np.ndarray, held, targets: np.ndarray):
     """The rigid motion (R, t) that brings ``points`` onto a gauge: its ``held`` components ((point,
     axis) pairs, as Gauge.held) equal those of ``targets``. Returns (R, t) with x' = R x + t."""
+    from scipy.optimize import least_squares
+    from scipy.spatial.transform import Rotation
 
     def residual(z):
         moved = points @ Rotation.from_rotvec(z[:3]).as_matrix().T + z[3:]
@@ -88,7 +86,10 @@ def in_gauge_frame(points: np.ndarray, held_names, targets: np.ndarray) -> np.nd
     """``points`` (anchors, e.g. the truth) moved rigidly onto the gauge a self-calibration held:
     ``held_names`` as in a result's gauge (['a1.x', …]; attachment components are ignored), at the
     values of ``targets`` (the nominal anchors). Unchanged without a gauge."""
-    held = tuple((int(n[1:n.index(".")]) - 1, AXES.index(n[-1])) for n in held_names or () if n[0] == "a")
+    from .graph import ANCHORS, ATTACHMENTS, ParameterLayout
+
+    parsed = [ParameterLayout((ANCHORS, ATTACHMENTS), len(points)).parse(n) for n in held_names or ()]
+    held = tuple((i, axis) for group, i, axis in parsed if group is ANCHORS)
     if not held:
         return points
     R, t = align_to_gauge(points, held, targets)

@@ -7,12 +7,12 @@ A method is a choice of factor sets:
 """
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
-from functools import cached_property
+from functools import cached_property, lru_cache
 
 import gtsam
 import numpy as np
-from scipy.stats import chi2
 
 from factors import (
     attachment_transform, cable_length_attachment_factor, cable_length_factor, fixed_pose_configuration_factor, gauge_factor,
@@ -30,6 +30,177 @@ OUTLIER_TAIL = 1e-5  # an inlier's whitened residual exceeds the threshold with 
 AXES = "xyz"
 
 
+@dataclass(frozen=True)
+class ParameterGroup:
+    """One kind of shared parameter, one GTSAM variable per cable: how it is named, keyed and stored.
+
+    A new kind (pulley radii, cable stiffness, tracker targets) is one more group: its name is the
+    Robot field it estimates, its variables are a Point3 (``axes`` 'xyz') or a double (``axes`` '')."""
+
+    name: str
+    """The Robot field it estimates and its name in results ('anchors', 'offsets', 'attachments')."""
+    prefix: str
+    """Parameter name prefix: 'a' gives a3.z, 'dl' gives dl3."""
+    axes: str
+    """Component suffixes ('xyz'), or '' for a scalar."""
+    symbol: str
+    """GTSAM symbol character of its variables (cable i is symbol(symbol, i + 1))."""
+    sign: float = 1.0
+    """User value = sign × stored value: −1 where the graph stores the negative (offsets hold β = −Δl)."""
+
+    @property
+    def dim(self) -> int:
+        """Components per cable."""
+        return max(len(self.axes), 1)
+
+    def key(self, i: int) -> int:
+        """GTSAM key of cable i's variable (i 0-based)."""
+        return gtsam.symbol(self.symbol, i + 1)
+
+    def names(self, m: int) -> list[str]:
+        """Parameter names of its m variables, e.g. a1.x … am.z or dl1 … dlm."""
+        if not self.axes:
+            return [f"{self.prefix}{i + 1}" for i in range(m)]
+        return [f"{self.prefix}{i + 1}.{c}" for i in range(m) for c in self.axes]
+
+    def read(self, values: gtsam.Values, i: int) -> np.ndarray:
+        """Cable i's variable in user sign, shape (dim,)."""
+        stored = values.atDouble(self.key(i)) if not self.axes else values.atPoint3(self.key(i))
+        return self.sign * np.atleast_1d(np.asarray(stored, float))
+
+    def stored(self, values: gtsam.Values, i: int):
+        """Cable i's variable as GTSAM stores it (a double or a Point3), to insert in other Values."""
+        return values.atDouble(self.key(i)) if not self.axes else values.atPoint3(self.key(i))
+
+
+ANCHORS = ParameterGroup("anchors", "a", AXES, "a")
+OFFSETS = ParameterGroup("offsets", "dl", "", "l", sign=offset_value(1.0))  # the factors store β = −Δl
+ATTACHMENTS = ParameterGroup("attachments", "b", AXES, "b")
+GROUPS = (ANCHORS, OFFSETS, ATTACHMENTS)
+"""Every parameter group, in results order."""
+_NAME = re.compile(r"([a-z]+)(\d+)(?:\.([a-z]))?")  # prefix, cable number, component
+
+
+def parameter_group(name: str) -> ParameterGroup:
+    """The group of a parameter name ('a3.z' → ANCHORS, 'dl3' → OFFSETS)."""
+    found = _NAME.fullmatch(name)
+    group = next((g for g in GROUPS if found and g.prefix == found.group(1)), None)
+    if group is None:
+        raise ValueError(f"not a parameter name: {name!r}")
+    return group
+
+
+@dataclass(frozen=True)
+class ParameterLayout:
+    """The estimated parameters of a problem in results order: names, GTSAM keys, user signs, groups,
+    the components held by the gauge, and the conversion of GTSAM's values and covariances to user
+    signs. The one place that knows how a parameter name is made and read."""
+
+    groups: tuple[ParameterGroup, ...]
+    """Estimated groups, in order."""
+    m: int
+    """Cables (variables per group)."""
+    held: tuple[str, ...] = ()
+    """Names of the components held at nominal by the gauge."""
+
+    @classmethod
+    def from_names(cls, names, held=()) -> "ParameterLayout":
+        """The layout a list of parameter names was made by (e.g. results.json's covariance names)."""
+        names = list(names)
+        groups, m = [], 0
+        for n in names:
+            g = parameter_group(n)
+            if g not in groups:
+                groups.append(g)
+            m = max(m, int(_NAME.fullmatch(n).group(2)))
+        layout = cls(tuple(groups), m, tuple(held))
+        if layout.names != names:
+            raise ValueError(f"parameter names out of order or incomplete: {' '.join(names[:6])} …")
+        return layout
+
+    @cached_property
+    def names(self) -> list[str]:
+        """a1.x … am.z, dl1 … dlm, b1.x … (the groups' names, in order)."""
+        return [n for g in self.groups for n in g.names(self.m)]
+
+    @cached_property
+    def keys(self) -> list[int]:
+        """GTSAM keys of the variables, in names order (one key per variable: 3 or 1 names each)."""
+        return [g.key(i) for g in self.groups for i in range(self.m)]
+
+    @cached_property
+    def signs(self) -> np.ndarray:
+        """Per name: user value = sign × GTSAM value."""
+        return np.concatenate([np.full(g.dim * self.m, g.sign) for g in self.groups]) if self.groups else np.zeros(0)
+
+    @cached_property
+    def group_of(self) -> list[str]:
+        """Per name: its group's name."""
+        return [g.name for g in self.groups for _ in range(g.dim * self.m)]
+
+    @cached_property
+    def held_mask(self) -> np.ndarray:
+        """Per name: held by the gauge."""
+        held = set(self.held)
+        return np.array([n in held for n in self.names], bool)
+
+    @cached_property
+    def held_indices(self) -> list[int]:
+        """Indices of the held names, in the order of ``held``."""
+        return [self.names.index(n) for n in self.held]
+
+    def group(self, name: str) -> ParameterGroup:
+        """The group by its name ('anchors', …)."""
+        return next(g for g in self.groups if g.name == name)
+
+    def has(self, name: str) -> bool:
+        """Whether the group ``name`` is estimated."""
+        return any(g.name == name for g in self.groups)
+
+    def indices(self) -> dict[str, list[int]]:
+        """Per estimated group: the indices of its names."""
+        out: dict[str, list[int]] = {g.name: [] for g in self.groups}
+        for j, g in enumerate(self.group_of):
+            out[g].append(j)
+        return out
+
+    def parse(self, name: str) -> tuple[ParameterGroup, int, int | None]:
+        """(group, cable index 0-based, axis index or None for a scalar) of a parameter name."""
+        g, found = parameter_group(name), _NAME.fullmatch(name)
+        if g not in self.groups or not 1 <= int(found.group(2)) <= self.m or (found.group(3) or "") not in (g.axes or [""]):
+            raise ValueError(f"not a parameter of this layout: {name!r}")
+        return g, int(found.group(2)) - 1, (g.axes.index(found.group(3)) if found.group(3) else None)
+
+    def vector(self, values: gtsam.Values) -> np.ndarray:
+        """The parameters in ``values``, names order, user signs."""
+        return np.concatenate([g.read(values, i) for g in self.groups for i in range(self.m)])
+
+    def of_robot(self, robot) -> np.ndarray:
+        """The same parameters of a Robot (each group's field), names order."""
+        return np.concatenate([np.asarray(getattr(robot, g.name), float).ravel() for g in self.groups])
+
+    def parameter_values(self, values: gtsam.Values) -> gtsam.Values:
+        """A Values holding only the parameter variables of ``values``."""
+        out = gtsam.Values()
+        for g in self.groups:
+            for i in range(self.m):
+                out.insert(g.key(i), g.stored(values, i))
+        return out
+
+    def to_user(self, matrix: np.ndarray) -> np.ndarray:
+        """A covariance or information matrix over the GTSAM variables (keys order) in user signs:
+        S M S with S = diag(signs) (its own inverse, so the same for both)."""
+        return matrix * np.outer(self.signs, self.signs)
+
+    def user_covariance(self, covariance: np.ndarray) -> np.ndarray:
+        """GTSAM's joint covariance of the parameters in user signs, held components exactly zero."""
+        C = self.to_user(covariance)
+        held = self.held_indices
+        C[held, :] = 0.0
+        C[:, held] = 0.0
+        return C
+
+
 def pose_key(k: int) -> int:
     """Pose of configuration k (0-based)."""
     return gtsam.symbol("x", k)
@@ -37,17 +208,17 @@ def pose_key(k: int) -> int:
 
 def anchor_key(i: int) -> int:
     """Anchor a_{i+1} (i 0-based)."""
-    return gtsam.symbol("a", i + 1)
+    return ANCHORS.key(i)
 
 
 def offset_key(i: int) -> int:
     """Offset Δl_{i+1}, stored as β = −Δl."""
-    return gtsam.symbol("l", i + 1)
+    return OFFSETS.key(i)
 
 
 def attachment_key(i: int) -> int:
     """Attachment b_{i+1}."""
-    return gtsam.symbol("b", i + 1)
+    return ATTACHMENTS.key(i)
 
 
 @dataclass(frozen=True)
@@ -74,25 +245,25 @@ class Problem:
         """WLS with tracker poses holds every pose at its measured value (§3.1.1)."""
         return self.method == "wls" and not self.self_calibration
 
+    @cached_property
+    def layout(self) -> ParameterLayout:
+        """The estimated parameters: names, keys, signs, groups and held components."""
+        groups = (ANCHORS, OFFSETS) + ((ATTACHMENTS,) if self.estimate_attachments else ())
+        held = (self.gauge.names(ANCHORS.prefix) if self.gauge else []) + (
+            self.attachment_gauge.names(ATTACHMENTS.prefix) if self.attachment_gauge else [])
+        return ParameterLayout(groups, self.robot.m, tuple(held))
+
     def parameter_names(self) -> list[str]:
         """Estimated parameters in results order: a1.x … am.z, dl1 … dlm, then b1.x … bm.z."""
-        m = self.robot.m
-        names = [f"a{i + 1}.{c}" for i in range(m) for c in AXES] + [f"dl{i + 1}" for i in range(m)]
-        if self.estimate_attachments:
-            names += [f"b{i + 1}.{c}" for i in range(m) for c in AXES]
-        return names
+        return list(self.layout.names)
 
     def parameter_keys(self) -> list[int]:
         """GTSAM keys of the estimated parameters, in the order of parameter_names (3, 1 or 3 each)."""
-        m = self.robot.m
-        keys = [anchor_key(i) for i in range(m)] + [offset_key(i) for i in range(m)]
-        if self.estimate_attachments:
-            keys += [attachment_key(i) for i in range(m)]
-        return keys
+        return list(self.layout.keys)
 
     def parameter_signs(self) -> np.ndarray:
         """+1 per name, −1 for offsets: the graph stores β = −Δl."""
-        return np.array([-1.0 if n.startswith("dl") else 1.0 for n in self.parameter_names()])
+        return self.layout.signs.copy()
 
     @cached_property
     def attachment_transforms(self) -> list:
@@ -101,18 +272,28 @@ class Problem:
 
     def held_names(self) -> list[str]:
         """Parameter names held by the gauge."""
-        names = self.gauge.names("a") if self.gauge else []
-        return names + (self.attachment_gauge.names("b") if self.attachment_gauge else [])
+        return list(self.layout.held)
 
 
+@lru_cache(maxsize=None)
 def kernel_threshold(dim: int) -> float:
-    """Whitened-residual norm above which a factor of this dimension is an outlier."""
+    """Whitened-residual norm above which a factor of this dimension is an outlier: the
+    (1 − OUTLIER_TAIL) quantile of a χ with ``dim`` degrees of freedom. It depends on ``dim`` alone,
+    so it is computed once per dimension (scipy's ppf costs ~100 µs a call)."""
+    from scipy.stats import chi2
+
     return float(np.sqrt(chi2.ppf(1 - OUTLIER_TAIL, dim)))
 
 
 def robust_noise(base, kernel: str | None, dim: int):
     """``base`` wrapped in an M-estimator, tuned so that a factor of dimension ``dim`` is cut
-    like the paper's scaled Gaussian: weight 3 % at kernel_threshold(dim)."""
+    like the paper's scaled Gaussian: weight 3 % at kernel_threshold(dim).
+
+    Welsch's weight is exp(−(r/c)²), so c = t/√ln(1/0.03) puts the 3 % weight exactly at the
+    threshold t. The other kernels keep their textbook constants for 95 % efficiency under Gaussian
+    noise in one dimension (Huber 1.345, Cauchy 2.3849, Tukey 4.6851, Geman–McClure 2.5, in σ
+    units), scaled by t(dim)/t(1) so that a dim-dimensional factor's whitened norm, which grows like
+    √dim for an inlier, is cut at the same tail probability as a scalar one."""
     if kernel in (None, "none"):
         return base
     t = kernel_threshold(dim)
@@ -154,7 +335,13 @@ class CalibrationGraph:
     """(values, covariance) of the last parameter_covariance call."""
 
     def parameter_covariance(self, problem: Problem, values: gtsam.Values) -> np.ndarray:
-        """parameter_covariance of this graph at ``values``, computed once per solution."""
+        """parameter_covariance of this graph at ``values``, computed once per solution.
+
+        The cache is keyed by the identity of ``values`` (``is``), not its contents: comparing two
+        Values costs as much as the covariance, and a solution's Values object is never modified
+        after the solve that returned it (every solve returns a new one). Pass the same object to
+        reuse the covariance (the innovation test and the final covariance of one solution do);
+        a Values modified in place would be served a stale covariance."""
         if self._covariance is None or self._covariance[0] is not values:
             self._covariance = (values, parameter_covariance(problem, self.graph, values))
         return self._covariance[1]
@@ -176,6 +363,20 @@ def initial_values(problem: Problem, poses) -> gtsam.Values:
     return v
 
 
+@lru_cache(maxsize=None)
+def _cable_keys(m: int, attachments: bool) -> tuple:
+    """(anchor keys, offset keys, attachment keys or None) of m cables, made once."""
+    return ([anchor_key(i) for i in range(m)], [offset_key(i) for i in range(m)],
+            [attachment_key(i) for i in range(m)] if attachments else None)
+
+
+@lru_cache(maxsize=64)
+def _cable_noise(sigma: float, kernel: str | None):
+    """The noise model of one cable-length factor, shared by every factor of that σ and kernel
+    (noise models are immutable in GTSAM)."""
+    return robust_noise(gtsam.noiseModel.Isotropic.Sigma(1, sigma), kernel, 1)
+
+
 def configuration_factors(problem: Problem, k: int, pose_index: int, kernel: str | None = None, fixed_pose=None) -> list:
     """The factors of configuration k of problem.measurements, its pose keyed pose_key(pose_index):
     [(factor, cable index or None for a whole-configuration factor, or 'tracker')].
@@ -184,15 +385,13 @@ def configuration_factors(problem: Problem, k: int, pose_index: int, kernel: str
     step); WLS with tracker poses holds the tracker pose with Σ_F (§3.1.1)."""
     robot, meas = problem.robot, problem.measurements
     u, m = robot.uncertainty, robot.m
-    a_keys = [anchor_key(i) for i in range(m)]
-    l_keys = [offset_key(i) for i in range(m)]
-    b_keys = [attachment_key(i) for i in range(m)] if problem.estimate_attachments else None
+    a_keys, l_keys, b_keys = _cable_keys(m, problem.estimate_attachments)
     if problem.poses_fixed or fixed_pose is not None:
         P, R = (meas.tracker_positions[k], meas.tracker_rotations[k]) if fixed_pose is None else fixed_pose
         cov = wls_covariance(robot, P, R) if fixed_pose is None else u.cable_length**2 * np.eye(m)
         noise = robust_noise(gtsam.noiseModel.Gaussian.Covariance(cov), kernel, m)
         return [(fixed_pose_configuration_factor(a_keys, l_keys, b_keys, P, R, meas.rho[k], robot.attachments, noise), None)]
-    noise = robust_noise(gtsam.noiseModel.Isotropic.Sigma(1, u.cable_length), kernel, 1)
+    noise = _cable_noise(u.cable_length, kernel)
     x = pose_key(pose_index)
     out = []
     for i in range(m):
@@ -201,7 +400,7 @@ def configuration_factors(problem: Problem, k: int, pose_index: int, kernel: str
         else:
             f = cable_length_attachment_factor(x, a_keys[i], l_keys[i], b_keys[i], meas.rho[k, i], noise)
         out.append((f, i))
-    if not problem.self_calibration and meas.has_tracker[k]:
+    if not problem.self_calibration and not np.isnan(meas.tracker_positions[k, 0]):  # has_tracker[k], in O(1)
         out.append((tracker_pose_prior(x, meas.tracker_positions[k], meas.tracker_rotations[k], u.tracker_position, u.tracker_rotation), "tracker"))
     return out
 
@@ -228,12 +427,14 @@ def build_graph(problem: Problem, initial: gtsam.Values, kernel: str | None = No
     """The factor graph of ``problem``: every configuration's factors, then the parameter factors.
     ``fixed_poses`` (P, R): hold these poses (Algorithm 1's identification step)."""
     g = CalibrationGraph(gtsam.NonlinearFactorGraph(), initial)
+    add, size = g.graph.add, 0
     for k in range(len(problem.measurements)):
         fixed = None if fixed_poses is None else (fixed_poses[0][k], fixed_poses[1][k])
         for factor, cable in configuration_factors(problem, k, k, kernel, fixed):
             if cable != "tracker":
-                g.cable_factors.append((g.graph.size(), k, cable))
-            g.graph.add(factor)
+                g.cable_factors.append((size, k, cable))
+            add(factor)
+            size += 1
     priors, gauges = parameter_factors(problem)
     for f in priors:
         g.graph.add(f)
@@ -249,9 +450,7 @@ def innovation_ratio(problem: Problem, k: int, parameters: gtsam.Values, covaria
     threshold (≤ 1: consistent). Its pose, started at ``pose`` = (P, R), is eliminated; in whitened
     units S = I + J_θ Σ_θ J_θᵀ."""
     keys = problem.parameter_keys()
-    values = gtsam.Values()
-    for key in keys:
-        values.insert(key, parameters.atDouble(key) if gtsam.Symbol(key).chr() == ord("l") else parameters.atPoint3(key))
+    values = problem.layout.parameter_values(parameters)
     ordering = gtsam.Ordering()
     npose = 0 if problem.poses_fixed else 6
     if npose:

@@ -13,7 +13,7 @@ import gtsam
 import numpy as np
 import scipy.linalg
 
-from .graph import CalibrationGraph, Problem, parameter_information
+from .graph import ANCHORS, CalibrationGraph, ParameterLayout, Problem, parameter_group, parameter_information
 
 RANK_RTOL = 1e-5  # a direction 1e5 times less determined than the best one counts as unobserved
 COMBINATION_SHARE = 0.2  # a parameter takes part in a combination above this fraction of its largest coefficient
@@ -78,11 +78,11 @@ class Identifiability:
 
 
 def _suggestions(combinations) -> list[str]:
-    kinds = {re.match(r"[a-z]+", n).group() for combo in combinations for n, _ in combo}
+    kinds = {parameter_group(n).name for combo in combinations for n, _ in combo}
     out = []
-    if "b" in kinds:
+    if "attachments" in kinds:
         out.append("larger platform rotations, or fixed attachments (--estimate anchors,offsets)")
-    if kinds & {"a", "dl"}:
+    if kinds & {"anchors", "offsets"}:
         out.append("more configurations spread over a larger workspace")
     out.append("priors on the nominal parameters (--method chi2)")
     return out
@@ -96,11 +96,26 @@ def _parameter_hessian(problem: Problem, cg: CalibrationGraph, values: gtsam.Val
     try:
         H, _ = parameter_information(problem, cg.graph, values).hessian(order)
     except RuntimeError as exc:
-        found = re.search(r"variable (x)(\d+)", str(exc))
-        which = problem.measurements.ids[int(found.group(2))] if found else "some configuration"
+        which = _undetermined_configuration(problem, str(exc))
         raise NotIdentifiable(None, f"not identifiable: the pose of configuration {which} is not determined by its measurements") from None
-    s = problem.parameter_signs()
-    return H * np.outer(s, s)
+    return problem.layout.to_user(H)
+
+
+def _undetermined_configuration(problem: Problem, text: str) -> str:
+    """The configuration whose pose GTSAM could not determine, from the text of its error.
+
+    GTSAM's IndeterminantLinearSystemException reaches Python as a RuntimeError whose text is all
+    that is left of it: "Indeterminate linear system detected while working near variable
+    8646911284551352332 (Symbol: x12). …". The number is the GTSAM key; with the poses eliminated
+    first it is a pose, whose symbol index is the configuration's row (pose_key). Only the key is
+    read, not the symbol's printed form; when the text has no key (another GTSAM version) or the key
+    is not a pose, the message stays true without the id."""
+    found = re.search(r"variable\s+(\d+)", text)
+    if found:
+        symbol = gtsam.Symbol(int(found.group(1)))
+        if symbol.chr() == ord("x") and symbol.index() < len(problem.measurements):
+            return problem.measurements.ids[symbol.index()]
+    return "some configuration"
 
 
 def analyse(problem: Problem, cg: CalibrationGraph, values: gtsam.Values | None = None) -> Identifiability:
@@ -112,9 +127,9 @@ def analyse(problem: Problem, cg: CalibrationGraph, values: gtsam.Values | None 
 def analyse_information(problem: Problem, information: np.ndarray) -> Identifiability:
     """The same from the parameters' information matrix (parameter_names order, Δl's sign), e.g. the
     inverse of their joint covariance; held gauge components are left out."""
-    names = problem.parameter_names()
-    held = set(problem.held_names())
-    free = [j for j, n in enumerate(names) if n not in held]
+    layout = problem.layout
+    names, held = layout.names, set(layout.held)
+    free = list(np.flatnonzero(~layout.held_mask))
     H = information[np.ix_(free, free)]
     free_names = [names[j] for j in free]
     lam, V = np.linalg.eigh(H)
@@ -129,21 +144,20 @@ def analyse_information(problem: Problem, information: np.ndarray) -> Identifiab
     base = [free_names[j] for j in piv[:rank]]
     combos = [_combination(free_names, v) for v in _sparse_null_basis(V[:, rank:]).T]
     weakest = _combination(free_names, V[:, -1])
-    frame = _rigid_motions_in(V[:, rank:], free_names, problem.robot.anchors)
+    frame = _rigid_motions_in(V[:, rank:], layout, free, problem.robot.anchors)
     return Identifiability(free_names, sorted(held, key=names.index), s, rank, cond, base, combos, weakest, frame)
 
 
-def _rigid_motions_in(null: np.ndarray, names: list[str], anchors: np.ndarray) -> int:
+def _rigid_motions_in(null: np.ndarray, layout: ParameterLayout, free: list[int], anchors: np.ndarray) -> int:
     """Dimension of the rigid motions of the anchors (δa = v + ω × a) inside the null space."""
     if null.shape[1] == 0:
         return 0
-    motions = np.zeros((len(names), 6))
-    for j, n in enumerate(names):
-        found = re.fullmatch(r"a(\d+)\.([xyz])", n)
-        if found:
-            a, c = anchors[int(found.group(1)) - 1], "xyz".index(found.group(2))
+    motions = np.zeros((len(free), 6))
+    for j, index in enumerate(free):
+        group, i, c = layout.parse(layout.names[index])
+        if group is ANCHORS:
             e = np.eye(3)[c]
-            motions[j] = np.concatenate([e, np.cross(a, e)])
+            motions[j] = np.concatenate([e, np.cross(anchors[i], e)])
     if not motions.any():
         return 0
     cosines = np.linalg.svd(null.T @ scipy.linalg.orth(motions), compute_uv=False)  # principal angles

@@ -24,9 +24,7 @@ from .identifiability import analyse
 from .kinematics import forward_kinematics
 from .measurements import IDENTIFICATION, Measurements
 from .robot import Robot
-from .solve import (
-    ProblemError, _gauges, _initial_poses, _screen, _solve_without, check_options, degrees_of_freedom,
-)
+from .pipeline import ProblemError, check_options, choose_gauges, degrees_of_freedom, initial_poses, screen, solve_without
 
 RELINEARIZE_THRESHOLD = 1e-3  # streaming: fast updates; polish() relinearises everything when asked
 REFINE_TOLERANCE = 1e-10  # m: settle() updates until no parameter moves more than this
@@ -73,7 +71,7 @@ class IncrementalCalibration:
         check_options(robot, method, self_calibration, robust, estimate)
         self.robot, self.method, self.self_calibration, self.robust = robot, method, self_calibration, robust
         attachments = "attachments" in estimate
-        gauge, b_gauge, self.gauge_note = _gauges(robot, method, self_calibration, attachments)
+        gauge, b_gauge, self.gauge_note = choose_gauges(robot, method, self_calibration, attachments)
         self._template = Problem(robot, None, method, self_calibration, attachments, gauge, b_gauge)
         self._parts: list[Measurements] = []
         self._ids: set[str] = set()
@@ -135,23 +133,21 @@ class IncrementalCalibration:
         at least as many redundant equations as parameters."""
         problem = self._problem(self.ident)
         warnings: list = []
-        P0, R0 = _initial_poses(self.robot, self.ident, self.self_calibration, warnings)
+        P0, R0 = initial_poses(self.robot, self.ident, self.self_calibration, warnings)
         values0 = initial_values(problem, (P0, R0))
         graph0 = build_graph(problem, values0)
         redundancy = degrees_of_freedom(replace(problem, method="odr" if problem.method == "chi2" else problem.method))
         if not self._identifiable(problem, graph0) or redundancy < len(self.names):
             return
         stages: list = []
-        flagged = _screen(problem, values0, self.robust, "complete", 200, stages)[1] if self.robust != "none" else []
-        solved, values, outliers, final = _solve_without(problem, P0, R0, flagged, "complete", 200, stages, graph0)
+        flagged = screen(problem, values0, self.robust, "complete", 200, stages, graph0)[1] if self.robust != "none" else []
+        solved, values, outliers, final = solve_without(problem, P0, R0, flagged, "complete", 200, stages, graph0)
         if not self._identifiable(solved, final):
             return
         out_ids = {o.config for o in outliers}
         self._free = []
         self.isam = self._new_isam(RELINEARIZE_THRESHOLD)
-        graph, theta = gtsam.NonlinearFactorGraph(), gtsam.Values()
-        for key in problem.parameter_keys():
-            theta.insert(key, values.atPoint3(key) if gtsam.Symbol(key).chr() != ord("l") else values.atDouble(key))
+        graph, theta = gtsam.NonlinearFactorGraph(), problem.layout.parameter_values(values)
         priors, gauges = parameter_factors(problem)
         for f in priors + gauges:
             graph.add(f)
@@ -249,12 +245,11 @@ class IncrementalCalibration:
         return robot_from_values(self._template, self.isam.calculateEstimate())
 
     def _marginal_sigmas(self) -> np.ndarray:
-        held = set(self._template.held_names())
         out = []
         for key in self._template.parameter_keys():
             out.extend(np.sqrt(np.clip(np.diag(np.atleast_2d(self.isam.marginalCovariance(key))), 0, None)))
         s = np.array(out)
-        s[[i for i, n in enumerate(self.names) if n in held]] = 0.0
+        s[self._template.layout.held_mask] = 0.0
         return s
 
     def _record(self):
@@ -307,12 +302,7 @@ class IncrementalCalibration:
         """Joint covariance of the parameters (user signs, held components zero)."""
         keys = self._template.parameter_keys()
         C = joint_parameter_covariance(self.isam.jointMarginalCovariance(gtsam.KeyVector(keys)))
-        s = self._template.parameter_signs()
-        C = C * np.outer(s, s)
-        held = [self.names.index(n) for n in self._template.held_names()]
-        C[held, :] = 0.0
-        C[:, held] = 0.0
-        return C
+        return self._template.layout.user_covariance(C)
 
     def to_json(self, covariance: bool = False) -> dict:
         """The estimate as JSON: configurations, identifiable, free, cables (as in results.json), outliers,

@@ -1,66 +1,28 @@
 """Calibration (§3, §4.4): complete identification (Algorithm 2) or alternating (Algorithm 1),
-covariances from gtsam.Marginals, identifiability, outliers, validation → Result."""
+covariances from gtsam.Marginals, identifiability, outliers, validation → Result.
+
+The steps are in pipeline.py (shared with incremental sessions); calibrate strings them together."""
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import gtsam
 import numpy as np
-from scipy.stats import chi2 as chi2_distribution
 
-from .gauge import PAPER_CHOICE, choose_gauge
-from .graph import (
-    KERNELS, METHODS, CalibrationGraph, Problem, anchor_key, attachment_key, build_graph, initial_values,
-    elimination_ordering, innovation_ratio, kernel_threshold, offset_key, pose_key, poses_from_values,
-    robot_from_values,
-)
-from .identifiability import Identifiability, NotIdentifiable, analyse, analyse_information, weakest_as_unobserved
+from .graph import CalibrationGraph, Problem, build_graph, initial_values, poses_from_values, robot_from_values
+from .identifiability import Identifiability
 from .kinematics import forward_kinematics
 from .measurements import IDENTIFICATION, VALIDATION, Measurements
+from .pipeline import (  # noqa: F401  (re-exported: the public names of a calibration)
+    ESTIMATES, LM_LAMBDA_INITIAL, LM_LAMBDA_MAX, MAX_OUTLIER_FRACTION, REDESCENDING, RELATIVE_TOLERANCE, SCHEMES,
+    Outlier, ProblemError, Stage, check_options, choose_gauges, covariance, degrees_of_freedom, initial_poses, screen,
+    solve_without, subset_poses,
+)
 from .robot import Robot, calibration_residuals
 from .validation import DisplacementErrors, displacement_errors, equation_residuals, register_frame
 
-SCHEMES = ("complete", "alternating")
-ESTIMATES = ("anchors", "offsets", "attachments")
-RELATIVE_TOLERANCE = 1e-10
 CORRELATED_PAIRS = 10
-LM_LAMBDA_MAX = 1e12
-LM_LAMBDA_INITIAL = 1e-9
-MAX_OUTLIER_FRACTION = 1 / 3  # more flagged configurations than this: the screening broke down
 CHI2_WARNING_TAIL = 1e-3  # a χ² this far in the upper tail is reported
-REDESCENDING = ("welsch", "tukey", "gemanmcclure")
-
-
-class ProblemError(ValueError):
-    """A calibration request that cannot be served as asked (bad option combination or data)."""
-
-
-@dataclass(frozen=True)
-class Stage:
-    """One optimisation run."""
-
-    name: str
-    """'least squares', 'robust (welsch)', 'without outliers', …"""
-    iterations: int
-    """LM iterations (alternating: outer FK/identification rounds)."""
-    initial_error: float
-    """Graph error ½Σ‖whitened residual‖² before."""
-    final_error: float
-    """And after."""
-    converged: bool
-    """Stopped on the tolerance, not the iteration limit."""
-
-
-@dataclass(frozen=True)
-class Outlier:
-    """A configuration whose cable lengths the robust solution rejects."""
-
-    config: str
-    """Configuration id."""
-    cables: list[int]
-    """1-based cables whose whitened residual exceeds the threshold (empty: the configuration as a whole)."""
-    residual: float
-    """Largest whitened residual (σ units)."""
 
 
 @dataclass(frozen=True)
@@ -159,166 +121,6 @@ class Result:
         return [(self.names[i[k]], self.names[j[k]], float(c[i[k], j[k]])) for k in order]
 
 
-def _lm(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, max_iterations: int, name: str):
-    params = gtsam.LevenbergMarquardtParams()
-    params.setRelativeErrorTol(RELATIVE_TOLERANCE)
-    params.setAbsoluteErrorTol(1e-12)
-    params.setMaxIterations(max_iterations)
-    params.setDiagonalDamping(True)  # Marquardt's scaling: the whitened curvature spans many decades
-    params.setUseFixedLambdaFactor(False)  # Nielsen's adaptive λ: fewest iterations in weakly observed problems
-    params.setlambdaUpperBound(LM_LAMBDA_MAX)
-    params.setlambdaInitial(LM_LAMBDA_INITIAL)  # relative to the diagonal: a Gauss–Newton first step
-    params.setOrdering(elimination_ordering(values))
-    opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
-    before = graph.error(values)
-    out = opt.optimize()
-    converged = opt.iterations() < max_iterations and opt.lambda_() < params.getlambdaUpperBound()
-    return out, Stage(name, int(opt.iterations()), float(before), float(graph.error(out)), bool(converged))
-
-
-def _parameter_values(problem: Problem, values: gtsam.Values) -> gtsam.Values:
-    out = gtsam.Values()
-    for i in range(problem.robot.m):
-        out.insert(anchor_key(i), values.atPoint3(anchor_key(i)))
-        out.insert(offset_key(i), values.atDouble(offset_key(i)))
-        if problem.estimate_attachments:
-            out.insert(attachment_key(i), values.atPoint3(attachment_key(i)))
-    return out
-
-
-def _with_poses(problem: Problem, params: gtsam.Values, P, R) -> gtsam.Values:
-    out = gtsam.Values(params)
-    for k in range(len(P)):
-        out.insert(pose_key(k), gtsam.Pose3(gtsam.Rot3(R[k]), P[k]))
-    return out
-
-
-def _optimise(problem: Problem, values: gtsam.Values, kernel, scheme: str, max_iterations: int, name: str, graph=None):
-    """One solve of ``problem`` from ``values``: complete identification, or Algorithm 1.
-    Returns the values, the Stage and the complete graph (``graph`` if given: it is reused)."""
-    cg = graph or build_graph(problem, values, kernel)
-    if scheme == "complete":
-        return (*_lm(cg.graph, values, max_iterations, name), cg)
-    n = len(problem.measurements)
-    P, R = poses_from_values(values, n)
-    params = _parameter_values(problem, values)
-    before = cg.graph.error(values)
-    previous = np.inf
-    for rounds in range(1, max_iterations + 1):
-        fk = forward_kinematics(robot_from_values(problem, params), problem.measurements.rho, initial=(P, R))
-        P, R = fk.positions, fk.rotations
-        params, stage = _lm(build_graph(problem, params, kernel, fixed_poses=(P, R)).graph, params, max_iterations, name)
-        if abs(previous - stage.final_error) <= RELATIVE_TOLERANCE * max(stage.final_error, 1e-300):
-            break
-        previous = stage.final_error
-    out = _with_poses(problem, params, P, R)
-    return out, Stage(name, rounds, float(before), float(cg.graph.error(out)), rounds < max_iterations), cg
-
-
-def _flag_outliers(problem: Problem, cg: CalibrationGraph, values: gtsam.Values) -> list[Outlier]:
-    """Configurations with a whitened cable residual past the scaled Gaussian's 3 % point."""
-    worst: dict[int, list] = {}
-    for index, k, cable in cg.cable_factors:
-        r = cg.graph.at(index).whitenedError(values)
-        norm = float(np.linalg.norm(r))
-        if norm > kernel_threshold(len(r)):
-            entry = worst.setdefault(k, [[], 0.0])
-            if cable is not None:
-                entry[0].append(cable + 1)
-            entry[1] = max(entry[1], norm)
-    ids = problem.measurements.ids
-    return [Outlier(ids[k], sorted(c), r) for k, (c, r) in sorted(worst.items())]
-
-
-def _screen(problem: Problem, values, robust: str, scheme: str, max_iterations: int, stages: list):
-    """The robust solution and the configurations it rejects. A redescending kernel is warm-started
-    by the convex Huber kernel (least squares would be dragged far off by gross errors). WLS
-    self-calibration screens with the χ² priors, which keep its weakly observed directions from
-    wandering while outliers are present."""
-    screen = replace(problem, method="chi2") if problem.self_calibration and problem.method == "wls" else problem
-    label = " with χ² priors" if screen is not problem else ""
-    for kernel in (["huber"] if robust in REDESCENDING else []) + [robust]:
-        values, stage, _ = _optimise(screen, values, kernel, scheme, max_iterations, f"robust ({kernel}){label}")
-        stages.append(stage)
-    return values, _flag_outliers(screen, build_graph(screen, values), values)
-
-
-def _consistent_suspects(problem: Problem, solved: Problem, values: gtsam.Values, cg: CalibrationGraph, suspects) -> set:
-    """The flagged configurations that pass the innovation test against the solution without them."""
-    try:
-        covariance = cg.parameter_covariance(solved, values)
-    except RuntimeError:  # the solution without them is not determined: keep them out, identifiability will say why
-        return set()
-    robot = robot_from_values(solved, values)
-    ident = problem.measurements
-    back = set()
-    for c in suspects:
-        k = ident.ids.index(c)
-        pose = None
-        if not problem.poses_fixed:
-            if not problem.self_calibration and ident.has_tracker[k]:
-                pose = (ident.tracker_positions[k], ident.tracker_rotations[k])
-            else:
-                fk = forward_kinematics(robot, ident.rho[k : k + 1])
-                pose = (fk.positions[0], fk.rotations[0])
-        if innovation_ratio(problem, k, values, covariance, pose) <= 1.0:
-            back.add(c)
-    return back
-
-
-def _subset_poses(full: Measurements, part: Measurements, P, R):
-    index = {c: k for k, c in enumerate(full.ids)}
-    rows = [index[c] for c in part.ids]
-    return P[rows], R[rows]
-
-
-def _solve_without(problem: Problem, P0, R0, flagged: list[Outlier], scheme, max_iterations, stages, graph=None):
-    """Least squares afresh from the nominal values without the flagged configurations; a flagged
-    configuration consistent with that solution is put back and the solve repeated once.
-    ``graph``: the complete graph of ``problem`` from its nominal values, reused when nothing is flagged."""
-    ident = problem.measurements
-    outliers = list(flagged)
-    for attempt in range(2):
-        kept = ident.without(o.config for o in outliers)
-        if len(kept) == 0:
-            raise ProblemError("every identification configuration was flagged as an outlier")
-        current = replace(problem, measurements=kept)
-        # the final solve starts from the nominal values: its result is that of the inliers alone
-        reuse = graph is not None and not outliers
-        values = graph.initial if reuse else initial_values(current, _subset_poses(ident, kept, P0, R0))
-        name = "least squares" + (" without outliers" if outliers else "")
-        values, stage, cg = _optimise(current, values, None, scheme, max_iterations, name, graph if reuse else None)
-        stages.append(stage)
-        if not outliers or attempt == 1:
-            break
-        back = _consistent_suspects(problem, current, values, cg, [o.config for o in outliers])
-        if not back:
-            break
-        outliers = [o for o in outliers if o.config not in back]
-    return current, values, outliers, cg
-
-
-def check_options(robot: Robot, method, self_calibration, robust, estimate, scheme="complete"):
-    """Raise ProblemError for an option combination that cannot be served."""
-    if method not in METHODS:
-        raise ProblemError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
-    if robust not in KERNELS:
-        raise ProblemError(f"unknown robust kernel {robust!r}; choose one of {', '.join(KERNELS)}")
-    if scheme not in SCHEMES:
-        raise ProblemError(f"unknown scheme {scheme!r}; choose one of {', '.join(SCHEMES)}")
-    unknown = set(estimate) - set(ESTIMATES)
-    if unknown or not {"anchors", "offsets"} <= set(estimate):
-        raise ProblemError(f"--estimate takes anchors,offsets or anchors,offsets,attachments, not {','.join(estimate)}")
-    if self_calibration and robot.m <= 6:
-        raise ProblemError(
-            f"self-calibration needs at least 7 cables, this robot has {robot.m}: with 6 cables the lengths "
-            "fix the pose exactly and leave no redundant equation to identify parameters from (eq 9)")
-    if self_calibration and method == "odr":
-        raise ProblemError("odr weighs the tracker poses, which self-calibration does not use: choose wls or chi2")
-    if scheme == "alternating" and not self_calibration:
-        raise ProblemError("the alternating scheme is Algorithm 1 of self-calibration (§3.2.2): use it with --self")
-
-
 def _check(robot: Robot, meas: Measurements, method, self_calibration, robust, estimate, scheme):
     check_options(robot, method, self_calibration, robust, estimate, scheme)
     ident = meas.of_set(IDENTIFICATION)
@@ -328,32 +130,6 @@ def _check(robot: Robot, meas: Measurements, method, self_calibration, robust, e
         missing = ident.ids[int(np.flatnonzero(~ident.has_tracker)[0])]
         raise ProblemError(f"wls calibration holds every pose at its tracker measurement, but configuration {missing} has none (use odr, or --self)")
     return ident, meas.of_set(VALIDATION)
-
-
-def _initial_poses(robot: Robot, ident: Measurements, self_calibration: bool, warnings: list):
-    """Tracker poses where there are (calibration), FK_LS with the nominal parameters elsewhere."""
-    use_tracker = ident.has_tracker if not self_calibration else np.zeros(len(ident), bool)
-    P, R = ident.tracker_positions.copy(), ident.tracker_rotations.copy()
-    bad = np.zeros(len(ident), bool)
-    if (~use_tracker).any():
-        fk = forward_kinematics(robot, ident.rho[~use_tracker])
-        P[~use_tracker], R[~use_tracker] = fk.positions, fk.rotations
-        bad[~use_tracker] = ~fk.converged
-    if bad.any():
-        warnings.append(f"FK_LS with the nominal parameters did not converge for {', '.join(np.array(ident.ids)[bad])}: "
-                        "the nominal parameters may be too rough to start from (§4.4.3)")
-    return P, R
-
-
-def _gauges(robot: Robot, method: str, self_calibration: bool, attachments: bool):
-    if not (self_calibration and method == "wls"):
-        return None, None, None
-    gauge = choose_gauge(robot.anchors)
-    note = None
-    if gauge.held != PAPER_CHOICE:
-        note = (f"the paper's a1.x a1.y a1.z a2.y a2.z a3.z is {gauge.paper_choice_ratio:.1e} times as well conditioned "
-                f"as the best choice here (a1, a2, a3 nearly aligned or sharing a post): held {' '.join(gauge.names())} instead")
-    return gauge, (choose_gauge(robot.attachments) if attachments else None), note
 
 
 def calibrate(
@@ -372,28 +148,31 @@ def calibrate(
     separate some parameters (the message names them).
     """
     ident, val = _check(robot, measurements, method, self_calibration, robust, estimate, scheme)
+    with single_threaded_blas():
+        return _calibrate(robot, measurements, ident, val, method, self_calibration, robust, estimate, scheme, max_iterations)
+
+
+def _calibrate(robot, measurements, ident, val, method, self_calibration, robust, estimate, scheme, max_iterations) -> Result:
     warnings: list[str] = []
     attachments = "attachments" in estimate
-    gauge, b_gauge, gauge_note = _gauges(robot, method, self_calibration, attachments)
+    gauge, b_gauge, gauge_note = choose_gauges(robot, method, self_calibration, attachments)
     problem = Problem(robot, ident, method, self_calibration, attachments, gauge, b_gauge)
-    P0, R0 = _initial_poses(robot, ident, self_calibration, warnings)
+    P0, R0 = initial_poses(robot, ident, self_calibration, warnings)
     values0 = initial_values(problem, (P0, R0))
     graph0 = build_graph(problem, values0)
-    ident_report = analyse(problem, graph0)
-    if not ident_report.identifiable:
-        raise NotIdentifiable(ident_report, ident_report.explain())
+    start = (problem, graph0)  # checked for identifiability only if the solution is not determined (pipeline.covariance)
 
     stages: list[Stage] = []
-    flagged = _screen(problem, values0, robust, scheme, max_iterations, stages)[1] if robust != "none" else []
+    flagged = screen(problem, values0, robust, scheme, max_iterations, stages, graph0)[1] if robust != "none" else []
     if len(flagged) > MAX_OUTLIER_FRACTION * len(ident):
         warnings.append(f"the robust screening ({robust}) flagged {len(flagged)} of the {len(ident)} identification configurations: "
                         "more than a third cannot all be outliers, so it broke down (the nominal parameters are probably too rough "
                         "for these outliers). None was removed; check the worst configurations by hand")
         flagged = []
-    problem, values, outliers, final = _solve_without(problem, P0, R0, flagged, scheme, max_iterations, stages, graph0)
-    P0, R0 = _subset_poses(ident, problem.measurements, P0, R0)
-    covariance, report = _covariance(problem, final, values)
-    chi2_value, dof = _chi2(problem, final, values)
+    problem, values, outliers, final = solve_without(problem, P0, R0, flagged, scheme, max_iterations, stages, graph0)
+    P0, R0 = subset_poses(ident, problem.measurements, P0, R0)
+    cov, report = covariance(problem, final, values, start)
+    chi2_value, dof = _chi2(problem, final, values, stages[-1].final_error)
     warnings += _chi2_warning(chi2_value, dof)
     identified = robot_from_values(problem, values)
     ident = problem.measurements
@@ -405,9 +184,13 @@ def calibrate(
     final_res = calibration_residuals(identified, Pf, Rf, ident.rho)
 
     use_tracker = not self_calibration
-    v_init = equation_residuals(robot, val, use_tracker) if len(val) else None
-    v_final = equation_residuals(identified, val, use_tracker) if len(val) else None
-    pose_ids, positions, rotations, rms = _all_poses(identified, measurements, ident, Pf, Rf)
+    # FK_LS of the validation configurations, once per robot: shared by the residuals, the
+    # displacement errors and the reported poses
+    fk0 = forward_kinematics(robot, val.rho) if len(val) else None
+    fk1 = forward_kinematics(identified, val.rho) if len(val) else None
+    v_init = equation_residuals(robot, val, use_tracker, fk0) if len(val) else None
+    v_final = equation_residuals(identified, val, use_tracker, fk1) if len(val) else None
+    pose_ids, positions, rotations, rms = _all_poses(identified, measurements, ident, Pf, Rf, val, fk1)
     frames, registration = (None, None), None
     if self_calibration and len(val) and ident.has_tracker.sum() >= 3:
         has = ident.has_tracker
@@ -417,27 +200,46 @@ def calibrate(
     return Result(
         method=method, self_calibration=self_calibration, scheme=scheme, robust=robust,
         converged=stages[-1].converged, iterations=stages[-1].iterations, stages=stages,
-        nominal=robot, robot=identified, gauge=gauge.names() + (b_gauge.names("b") if b_gauge else []) if gauge else None,
-        gauge_note=gauge_note, names=problem.parameter_names(), covariance=covariance, identifiability=report,
+        nominal=robot, robot=identified, gauge=list(problem.layout.held) if gauge else None,
+        gauge_note=gauge_note, names=problem.parameter_names(), covariance=cov, identifiability=report,
         outliers=outliers, identification_ids=list(ident.ids),
         initial_residuals=np.abs(initial_res), final_residuals=np.abs(final_res),
         initial_costs=0.5 * ((initial_res / sigma) ** 2).sum(axis=1), final_costs=0.5 * ((final_res / sigma) ** 2).sum(axis=1),
         validation_ids=list(val.ids), validation_initial=v_init, validation_final=v_final,
-        displacement_initial=displacement_errors(robot, val, frames[0]) if len(val) else None,
-        displacement_final=displacement_errors(identified, val, frames[1]) if len(val) else None,
+        displacement_initial=displacement_errors(robot, val, frames[0], fk0) if len(val) else None,
+        displacement_final=displacement_errors(identified, val, frames[1], fk1) if len(val) else None,
         registration=registration, chi2=chi2_value, dof=dof,
         pose_ids=pose_ids, positions=positions, rotations=rotations, pose_residual_rms=rms, warnings=warnings,
     )
 
 
-def _chi2(problem: Problem, cg: CalibrationGraph, values: gtsam.Values) -> tuple[float, int]:
-    """χ² of the whitened residuals at the solution and its degrees of freedom."""
-    value = 2 * (cg.graph.error(values) - sum(cg.graph.at(i).error(values) for i in cg.gauge_factors))
+def single_threaded_blas():
+    """A context in which numpy's BLAS runs on one thread. The matrices of a calibration are small
+    (parameter blocks of 30–60): on a loaded machine BLAS threads made one 32×32 eigh take 11–16 ms
+    instead of 0.1 ms (notes/gtsam.md). GTSAM's own linear algebra (Eigen, no TBB) is unaffected."""
+    global _CONTROLLER
+    if _CONTROLLER is None:
+        from threadpoolctl import ThreadpoolController
+
+        _CONTROLLER = ThreadpoolController()  # finds the loaded BLAS libraries once (~1 ms)
+    return _CONTROLLER.limit(limits=1, user_api="blas")
+
+
+_CONTROLLER = None
+
+
+def _chi2(problem: Problem, cg: CalibrationGraph, values: gtsam.Values, error: float | None = None) -> tuple[float, int]:
+    """χ² of the whitened residuals at the solution and its degrees of freedom. ``error``: the graph
+    error at ``values`` when already known (the final LM stage's)."""
+    total = cg.graph.error(values) if error is None else error
+    value = 2 * (total - sum(cg.graph.at(i).error(values) for i in cg.gauge_factors))
     return float(value), degrees_of_freedom(problem)
 
 
 def _chi2_warning(value: float, dof: int) -> list[str]:
     """A solution whose χ² is far above its degrees of freedom is not to be trusted as it stands."""
+    from scipy.stats import chi2 as chi2_distribution
+
     if dof <= 0 or chi2_distribution.sf(value, dof) >= CHI2_WARNING_TAIL:
         return []
     return [f"χ² = {value:.1f} for {dof} degrees of freedom (p = {chi2_distribution.sf(value, dof):.1g}): the solution does not fit the data "
@@ -445,47 +247,17 @@ def _chi2_warning(value: float, dof: int) -> list[str]:
             "stopped in a local minimum because the nominal parameters are too rough to start from (§4.4.3)"]
 
 
-def degrees_of_freedom(problem: Problem) -> int:
-    """Measurement rows (cables, tracker, priors) minus free unknowns (parameters not held, poses)."""
-    meas, m = problem.measurements, problem.robot.m
-    rows = len(meas) * m
-    if not problem.poses_fixed and not problem.self_calibration:
-        rows += 6 * int(meas.has_tracker.sum())
-    if problem.method == "chi2":
-        rows += 4 * m + (3 * m if problem.estimate_attachments else 0)
-    unknowns = len(problem.parameter_names()) - len(problem.held_names()) + (0 if problem.poses_fixed else 6 * len(meas))
-    return rows - unknowns
-
-
-def _covariance(problem: Problem, cg: CalibrationGraph, values) -> tuple[np.ndarray, Identifiability]:
-    """Joint marginal covariance of the parameters from gtsam.Marginals (user signs, held components
-    exactly zero) and the identifiability at the solution, from its inverse on the free parameters."""
-    try:
-        C = cg.parameter_covariance(problem, values)
-    except RuntimeError:
-        report = weakest_as_unobserved(analyse(problem, cg, values))
-        raise NotIdentifiable(report, report.explain()) from None
-    s = problem.parameter_signs()
-    C = C * np.outer(s, s)
-    names = problem.parameter_names()
-    held = [names.index(n) for n in problem.held_names()]
-    free = np.setdiff1d(np.arange(len(names)), held)
-    information = np.zeros_like(C)
-    information[np.ix_(free, free)] = np.linalg.inv(C[np.ix_(free, free)])
-    report = analyse_information(problem, information)
-    if not report.identifiable:
-        raise NotIdentifiable(report, report.explain())
-    C[held, :] = 0.0
-    C[:, held] = 0.0
-    return C, report
-
-
-def _all_poses(identified: Robot, measurements: Measurements, ident: Measurements, Pf, Rf):
-    """Every input configuration's pose: estimated where identified, FK_LS with the identified robot elsewhere."""
+def _all_poses(identified: Robot, measurements: Measurements, ident: Measurements, Pf, Rf, val=None, fk_val=None):
+    """Every input configuration's pose: estimated where identified, FK_LS with the identified robot elsewhere
+    (``fk_val``: FK_LS of the configurations of ``val`` with it, already solved)."""
     P, R = np.empty((len(measurements), 3)), np.empty((len(measurements), 3, 3))
     index = {c: k for k, c in enumerate(measurements.ids)}
     rows = [index[c] for c in ident.ids]
     P[rows], R[rows] = Pf, Rf
+    if fk_val is not None:
+        solved = [index[c] for c in val.ids]
+        P[solved], R[solved] = fk_val.positions, fk_val.rotations
+        rows = rows + solved
     other = np.setdiff1d(np.arange(len(measurements)), rows)
     if len(other):
         fk = forward_kinematics(identified, measurements.rho[other])

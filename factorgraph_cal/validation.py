@@ -6,7 +6,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from .kinematics import forward_kinematics
+from .kinematics import FKResult, forward_kinematics
 from .measurements import Measurements
 from .robot import Robot, calibration_residuals
 
@@ -23,11 +23,12 @@ class DisplacementErrors:
     """The configuration ids of each pair."""
 
 
-def equation_residuals(robot: Robot, meas: Measurements, use_tracker: bool) -> np.ndarray:
-    """|f_{k,i}| per configuration and cable: at the tracker poses, or at the FK_LS pose (self-calibration)."""
+def equation_residuals(robot: Robot, meas: Measurements, use_tracker: bool, fk: FKResult | None = None) -> np.ndarray:
+    """|f_{k,i}| per configuration and cable: at the tracker poses, or at the FK_LS pose (self-calibration).
+    ``fk``: FK_LS of ``meas`` with ``robot`` when already solved."""
     if use_tracker and meas.has_tracker.all():
         return np.abs(calibration_residuals(robot, meas.tracker_positions, meas.tracker_rotations, meas.rho))
-    fk = forward_kinematics(robot, meas.rho)
+    fk = forward_kinematics(robot, meas.rho) if fk is None else fk
     return np.abs(calibration_residuals(robot, fk.positions, fk.rotations, meas.rho))
 
 
@@ -43,14 +44,17 @@ def register_frame(model_positions: np.ndarray, tracker_positions: np.ndarray) -
     return rotation.as_matrix()
 
 
-def displacement_errors(robot: Robot, meas: Measurements, frame: np.ndarray | None = None) -> DisplacementErrors | None:
+def displacement_errors(robot: Robot, meas: Measurements, frame: np.ndarray | None = None,
+                        fk: FKResult | None = None) -> DisplacementErrors | None:
     """§4.4.4's positioning and orienting errors with the parameters of ``robot``; None without
     at least two validation configurations carrying tracker poses. ``frame``: rotation from the
-    robot's base frame to the tracker's (register_frame), identity by default."""
-    meas = meas.subset(meas.has_tracker)
+    robot's base frame to the tracker's (register_frame), identity by default. ``fk``: FK_LS of
+    every configuration of ``meas`` with ``robot`` when already solved."""
+    has = meas.has_tracker
+    meas = meas.subset(has)
     if len(meas) < 2:
         return None
-    fk = forward_kinematics(robot, meas.rho)
+    fk = forward_kinematics(robot, meas.rho) if fk is None else _rows(fk, has)
     j, k = np.triu_indices(len(meas), 1)
     dP_meas = meas.tracker_positions[k] - meas.tracker_positions[j]
     dP_fk = (fk.positions[k] - fk.positions[j]) @ (np.eye(3) if frame is None else frame).T
@@ -62,3 +66,8 @@ def displacement_errors(robot: Robot, meas: Measurements, frame: np.ndarray | No
     pos = 100 * np.linalg.norm(dP_fk - dP_meas, axis=1) / np.linalg.norm(dP_meas, axis=1)
     ori = 100 * np.linalg.norm(dr_fk - dr_meas, axis=1) / np.linalg.norm(dr_meas, axis=1)
     return DisplacementErrors(pos, ori, [(meas.ids[a], meas.ids[b]) for a, b in zip(j, k)])
+
+
+def _rows(fk: FKResult, mask) -> FKResult:
+    """The FK results of the configurations selected by ``mask``."""
+    return FKResult(fk.positions[mask], fk.rotations[mask], fk.residual_rms[mask], fk.iterations[mask], fk.converged[mask])

@@ -1,6 +1,8 @@
 """Priors: the laser tracker's pose measurement, nominal parameters (χ², §3.1.3), and the gauge."""
 from __future__ import annotations
 
+from functools import lru_cache
+
 import gtsam
 import numpy as np
 
@@ -10,11 +12,16 @@ HELD_SIGMA = 1e-6  # m: a held gauge component
 FREE_SIGMA = 1e6  # m: a component the gauge leaves free
 
 
+@lru_cache(maxsize=64)
+def _tracker_noise(sigma_position: float, sigma_rotation: float):
+    """The tracker's pose noise, in GTSAM's tangent order [ω, v]; one shared model per σ pair."""
+    return gtsam.noiseModel.Diagonal.Sigmas(np.array([sigma_rotation] * 3 + [sigma_position] * 3))
+
+
 def tracker_pose_prior(pose_key, position, rotation, sigma_position: float, sigma_rotation: float) -> gtsam.PriorFactorPose3:
     """The tracker's pose of the platform, with its σ in GTSAM's tangent order [ω, v] (ODR, §3.1.2)."""
     pose = gtsam.Pose3(gtsam.Rot3(np.asarray(rotation, float)), np.asarray(position, float))
-    sigmas = np.array([sigma_rotation] * 3 + [sigma_position] * 3)
-    return gtsam.PriorFactorPose3(pose_key, pose, gtsam.noiseModel.Diagonal.Sigmas(sigmas))
+    return gtsam.PriorFactorPose3(pose_key, pose, _tracker_noise(float(sigma_position), float(sigma_rotation)))
 
 
 def point_prior(key, nominal, sigma: float) -> gtsam.PriorFactorPoint3:

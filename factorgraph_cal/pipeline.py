@@ -1,0 +1,303 @@
+"""The steps of a calibration, shared by batch (solve.calibrate) and incremental (iSAM2) sessions.
+
+    initial_poses → initial_values/build_graph → screen (robust kernels, flag_outliers)
+    → solve_without (least squares on the inliers, innovation re-test) → covariance
+
+Each step is a function of a Problem and GTSAM values; solve.calibrate strings them together and
+assembles the Result, incremental.IncrementalCalibration runs them on its first buffer.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+import gtsam
+import numpy as np
+
+from .gauge import PAPER_CHOICE, choose_gauge
+from .graph import (
+    KERNELS, METHODS, CalibrationGraph, Problem, build_graph, elimination_ordering, initial_values, innovation_ratio,
+    kernel_threshold, pose_key, poses_from_values, robot_from_values,
+)
+from .identifiability import Identifiability, NotIdentifiable, analyse, analyse_information, weakest_as_unobserved
+from .kinematics import forward_kinematics
+from .measurements import Measurements
+from .robot import Robot
+
+SCHEMES = ("complete", "alternating")
+ESTIMATES = ("anchors", "offsets", "attachments")
+RELATIVE_TOLERANCE = 1e-10
+LM_LAMBDA_MAX = 1e12
+LM_LAMBDA_INITIAL = 1e-9
+MAX_OUTLIER_FRACTION = 1 / 3  # more flagged configurations than this: the screening broke down
+REDESCENDING = ("welsch", "tukey", "gemanmcclure")
+
+
+class ProblemError(ValueError):
+    """A calibration request that cannot be served as asked (bad option combination or data)."""
+
+
+@dataclass(frozen=True)
+class Stage:
+    """One optimisation run."""
+
+    name: str
+    """'least squares', 'robust (welsch)', 'without outliers', …"""
+    iterations: int
+    """LM iterations (alternating: outer FK/identification rounds)."""
+    initial_error: float
+    """Graph error ½Σ‖whitened residual‖² before."""
+    final_error: float
+    """And after."""
+    converged: bool
+    """Stopped on the tolerance, not the iteration limit."""
+
+
+@dataclass(frozen=True)
+class Outlier:
+    """A configuration whose cable lengths the robust solution rejects."""
+
+    config: str
+    """Configuration id."""
+    cables: list[int]
+    """1-based cables whose whitened residual exceeds the threshold (empty: the configuration as a whole)."""
+    residual: float
+    """Largest whitened residual (σ units)."""
+
+
+def check_options(robot: Robot, method, self_calibration, robust, estimate, scheme="complete"):
+    """Raise ProblemError for an option combination that cannot be served."""
+    if method not in METHODS:
+        raise ProblemError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
+    if robust not in KERNELS:
+        raise ProblemError(f"unknown robust kernel {robust!r}; choose one of {', '.join(KERNELS)}")
+    if scheme not in SCHEMES:
+        raise ProblemError(f"unknown scheme {scheme!r}; choose one of {', '.join(SCHEMES)}")
+    unknown = set(estimate) - set(ESTIMATES)
+    if unknown or not {"anchors", "offsets"} <= set(estimate):
+        raise ProblemError(f"--estimate takes anchors,offsets or anchors,offsets,attachments, not {','.join(estimate)}")
+    if self_calibration and robot.m <= 6:
+        raise ProblemError(
+            f"self-calibration needs at least 7 cables, this robot has {robot.m}: with 6 cables the lengths "
+            "fix the pose exactly and leave no redundant equation to identify parameters from (eq 9)")
+    if self_calibration and method == "odr":
+        raise ProblemError("odr weighs the tracker poses, which self-calibration does not use: choose wls or chi2")
+    if scheme == "alternating" and not self_calibration:
+        raise ProblemError("the alternating scheme is Algorithm 1 of self-calibration (§3.2.2): use it with --self")
+
+
+def degrees_of_freedom(problem: Problem) -> int:
+    """Measurement rows (cables, tracker, priors) minus free unknowns (parameters not held, poses)."""
+    meas, m = problem.measurements, problem.robot.m
+    rows = len(meas) * m
+    if not problem.poses_fixed and not problem.self_calibration:
+        rows += 6 * int(meas.has_tracker.sum())
+    if problem.method == "chi2":
+        rows += 4 * m + (3 * m if problem.estimate_attachments else 0)
+    layout = problem.layout
+    unknowns = len(layout.names) - len(layout.held) + (0 if problem.poses_fixed else 6 * len(meas))
+    return rows - unknowns
+
+
+def choose_gauges(robot: Robot, method: str, self_calibration: bool, attachments: bool):
+    """(anchor gauge, attachment gauge, note) of a WLS self-calibration (§4.4.1); (None, None, None)
+    otherwise. The note says why the paper's choice was not taken, when it was not."""
+    if not (self_calibration and method == "wls"):
+        return None, None, None
+    gauge = choose_gauge(robot.anchors)
+    note = None
+    if gauge.held != PAPER_CHOICE:
+        note = (f"the paper's a1.x a1.y a1.z a2.y a2.z a3.z is {gauge.paper_choice_ratio:.1e} times as well conditioned "
+                f"as the best choice here (a1, a2, a3 nearly aligned or sharing a post): held {' '.join(gauge.names())} instead")
+    return gauge, (choose_gauge(robot.attachments) if attachments else None), note
+
+
+def initial_poses(robot: Robot, ident: Measurements, self_calibration: bool, warnings: list):
+    """Tracker poses where there are (calibration), FK_LS with the nominal parameters elsewhere."""
+    use_tracker = ident.has_tracker if not self_calibration else np.zeros(len(ident), bool)
+    P, R = ident.tracker_positions.copy(), ident.tracker_rotations.copy()
+    bad = np.zeros(len(ident), bool)
+    if (~use_tracker).any():
+        fk = forward_kinematics(robot, ident.rho[~use_tracker])
+        P[~use_tracker], R[~use_tracker] = fk.positions, fk.rotations
+        bad[~use_tracker] = ~fk.converged
+    if bad.any():
+        warnings.append(f"FK_LS with the nominal parameters did not converge for {', '.join(np.array(ident.ids)[bad])}: "
+                        "the nominal parameters may be too rough to start from (§4.4.3)")
+    return P, R
+
+
+def levenberg_marquardt(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, max_iterations: int, name: str):
+    """GTSAM's LM on ``graph`` from ``values`` with this project's settings: (solution, Stage)."""
+    params = gtsam.LevenbergMarquardtParams()
+    params.setRelativeErrorTol(RELATIVE_TOLERANCE)
+    params.setAbsoluteErrorTol(1e-12)
+    params.setMaxIterations(max_iterations)
+    params.setDiagonalDamping(True)  # Marquardt's scaling: the whitened curvature spans many decades
+    params.setUseFixedLambdaFactor(False)  # Nielsen's adaptive λ: fewest iterations in weakly observed problems
+    params.setlambdaUpperBound(LM_LAMBDA_MAX)
+    params.setlambdaInitial(LM_LAMBDA_INITIAL)  # relative to the diagonal: a Gauss–Newton first step
+    params.setOrdering(elimination_ordering(values))
+    opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
+    before = opt.error()  # the optimizer evaluated graph.error(values) when it was made
+    out = opt.optimize()
+    converged = opt.iterations() < max_iterations and opt.lambda_() < params.getlambdaUpperBound()
+    return out, Stage(name, int(opt.iterations()), float(before), float(opt.error()), bool(converged))
+
+
+def with_poses(params: gtsam.Values, P, R) -> gtsam.Values:
+    """``params`` and the poses (P, R) keyed pose_key(k)."""
+    out = gtsam.Values(params)
+    for k in range(len(P)):
+        out.insert(pose_key(k), gtsam.Pose3(gtsam.Rot3(R[k]), P[k]))
+    return out
+
+
+def optimise(problem: Problem, values: gtsam.Values, kernel, scheme: str, max_iterations: int, name: str, graph=None):
+    """One solve of ``problem`` from ``values``: complete identification, or Algorithm 1.
+    Returns the values, the Stage and the complete graph (``graph`` if given: it is reused)."""
+    cg = graph or build_graph(problem, values, kernel)
+    if scheme == "complete":
+        return (*levenberg_marquardt(cg.graph, values, max_iterations, name), cg)
+    n = len(problem.measurements)
+    P, R = poses_from_values(values, n)
+    params = problem.layout.parameter_values(values)
+    before = cg.graph.error(values)
+    previous = np.inf
+    for rounds in range(1, max_iterations + 1):
+        fk = forward_kinematics(robot_from_values(problem, params), problem.measurements.rho, initial=(P, R))
+        P, R = fk.positions, fk.rotations
+        fixed = build_graph(problem, params, kernel, fixed_poses=(P, R)).graph
+        params, stage = levenberg_marquardt(fixed, params, max_iterations, name)
+        if abs(previous - stage.final_error) <= RELATIVE_TOLERANCE * max(stage.final_error, 1e-300):
+            break
+        previous = stage.final_error
+    out = with_poses(params, P, R)
+    return out, Stage(name, rounds, float(before), float(cg.graph.error(out)), rounds < max_iterations), cg
+
+
+def flag_outliers(problem: Problem, cg: CalibrationGraph, values: gtsam.Values) -> list[Outlier]:
+    """Configurations with a whitened cable residual past the scaled Gaussian's 3 % point.
+
+    ``cg``: a graph of ``problem`` without a robust kernel (its own least-squares graph; the
+    screening's graph of a WLS self-calibration differs only in its priors, not in its cable
+    factors). Its factors are Gaussian, so ‖whitened residual‖ = √(2 · factor error)."""
+    worst: dict[int, list] = {}
+    at = cg.graph.at
+    for index, k, cable in cg.cable_factors:
+        factor = at(index)
+        norm = math.sqrt(2.0 * factor.error(values))
+        if norm > kernel_threshold(factor.dim()):
+            entry = worst.setdefault(k, [[], 0.0])
+            if cable is not None:
+                entry[0].append(cable + 1)
+            entry[1] = max(entry[1], norm)
+    ids = problem.measurements.ids
+    return [Outlier(ids[k], sorted(c), r) for k, (c, r) in sorted(worst.items())]
+
+
+def screen(problem: Problem, values, robust: str, scheme: str, max_iterations: int, stages: list, graph: CalibrationGraph | None = None):
+    """Robust solve(s) from the nominal values, then the flagged configurations. A redescending kernel
+    is warm-started by the convex Huber kernel (least squares would be dragged far off by gross errors).
+    WLS self-calibration screens with the χ² priors, which keep its weakly observed directions from
+    wandering while outliers are present. ``graph``: the least-squares graph of ``problem`` (built
+    when not given), on whose cable factors the outliers are flagged."""
+    screened = replace(problem, method="chi2") if problem.self_calibration and problem.method == "wls" else problem
+    label = " with χ² priors" if screened is not problem else ""
+    for kernel in (["huber"] if robust in REDESCENDING else []) + [robust]:
+        values, stage, _ = optimise(screened, values, kernel, scheme, max_iterations, f"robust ({kernel}){label}")
+        stages.append(stage)
+    return values, flag_outliers(screened, graph or build_graph(problem, values), values)
+
+
+def consistent_suspects(problem: Problem, solved: Problem, values: gtsam.Values, cg: CalibrationGraph, suspects) -> set:
+    """The flagged configurations that pass the innovation test against the solution without them."""
+    try:
+        covariance = cg.parameter_covariance(solved, values)
+    except RuntimeError:  # the solution without them is not determined: keep them out, identifiability will say why
+        return set()
+    robot = robot_from_values(solved, values)
+    ident = problem.measurements
+    back = set()
+    for c in suspects:
+        k = ident.ids.index(c)
+        pose = None
+        if not problem.poses_fixed:
+            if not problem.self_calibration and ident.has_tracker[k]:
+                pose = (ident.tracker_positions[k], ident.tracker_rotations[k])
+            else:
+                fk = forward_kinematics(robot, ident.rho[k : k + 1])
+                pose = (fk.positions[0], fk.rotations[0])
+        if innovation_ratio(problem, k, values, covariance, pose) <= 1.0:
+            back.add(c)
+    return back
+
+
+def subset_poses(full: Measurements, part: Measurements, P, R):
+    """The rows of (P, R), given for ``full``, of the configurations of ``part``."""
+    index = {c: k for k, c in enumerate(full.ids)}
+    rows = [index[c] for c in part.ids]
+    return P[rows], R[rows]
+
+
+def solve_without(problem: Problem, P0, R0, flagged: list[Outlier], scheme, max_iterations, stages, graph=None):
+    """Least squares afresh from the nominal values without the flagged configurations; a flagged
+    configuration consistent with that solution is put back and the solve repeated once.
+    ``graph``: the complete graph of ``problem`` from its nominal values, reused when nothing is flagged.
+    Returns (the problem solved, its solution, the outliers kept out, its graph)."""
+    ident = problem.measurements
+    outliers = list(flagged)
+    for attempt in range(2):
+        kept = ident.without(o.config for o in outliers)
+        if len(kept) == 0:
+            raise ProblemError("every identification configuration was flagged as an outlier")
+        current = replace(problem, measurements=kept)
+        # the final solve starts from the nominal values: its result is that of the inliers alone
+        reuse = graph is not None and not outliers
+        values = graph.initial if reuse else initial_values(current, subset_poses(ident, kept, P0, R0))
+        name = "least squares" + (" without outliers" if outliers else "")
+        values, stage, cg = optimise(current, values, None, scheme, max_iterations, name, graph if reuse else None)
+        stages.append(stage)
+        if not outliers or attempt == 1:
+            break
+        back = consistent_suspects(problem, current, values, cg, [o.config for o in outliers])
+        if not back:
+            break
+        outliers = [o for o in outliers if o.config not in back]
+    return current, values, outliers, cg
+
+
+def raise_if_unidentifiable(problem: Problem, graph: CalibrationGraph) -> None:
+    """NotIdentifiable, in terms of parameters, when ``problem`` is not identifiable at the graph's
+    initial values (rank of the parameters' information with the poses eliminated)."""
+    report = analyse(problem, graph)
+    if not report.identifiable:
+        raise NotIdentifiable(report, report.explain())
+
+
+def covariance(problem: Problem, cg: CalibrationGraph, values, start: tuple[Problem, CalibrationGraph] | None = None,
+               ) -> tuple[np.ndarray, Identifiability]:
+    """Joint marginal covariance of the parameters from gtsam.Marginals (user signs, held components
+    exactly zero) and the identifiability at the solution, from its inverse on the free parameters.
+
+    ``start`` (problem, graph at its nominal values): where the calibration started. The data are
+    checked for identifiability there only when the solution is not determined — the check costs
+    as much as an LM iteration, and an identifiable problem passes it — so that an unidentifiable
+    problem is explained as it was given, before any outlier was removed."""
+    layout = problem.layout
+    try:
+        C = layout.to_user(cg.parameter_covariance(problem, values))
+    except RuntimeError:
+        start and raise_if_unidentifiable(*start)
+        report = weakest_as_unobserved(analyse(problem, cg, values))
+        raise NotIdentifiable(report, report.explain()) from None
+    free = np.flatnonzero(~layout.held_mask)
+    information = np.zeros_like(C)
+    information[np.ix_(free, free)] = np.linalg.inv(C[np.ix_(free, free)])
+    report = analyse_information(problem, information)
+    if not report.identifiable:
+        start and raise_if_unidentifiable(*start)
+        raise NotIdentifiable(report, report.explain())
+    C[layout.held_indices, :] = 0.0
+    C[:, layout.held_indices] = 0.0
+    return C, report
