@@ -1,21 +1,33 @@
-"""Calibration speed: our solve plus covariances against scipy.optimize.least_squares.
+"""Calibration speed: the `calibrate` call users make, against GTSAM's LM alone and scipy.
 
-    python benchmarks/bench_calibrate.py [--sizes 44 500 2000] [--large 10000] [--repeats 3]
+    python benchmarks/bench_calibrate.py [--sizes 44 500 2000] [--large 10000] [--repeats 5] [--process-repeats 5]
 
-Both solve the same ODR problem (§3.1.2: poses with tracker priors, shared anchors and offsets,
-σ from the robot file) from the same start. The baseline is what a Python user would write:
-least_squares (trf) with an analytic sparse Jacobian, then the parameter covariance from a
-sparse LU of JᵀJ. Ours is the whole `calibrate` call (identifiability check, LM, Marginals,
-validation), so it does more than the baseline. The large run is timed in a child process to
-measure its peak memory alone.
+All solve the same ODR problem (§3.1.2: poses with tracker priors, shared anchors and offsets,
+σ from the robot file) from the same start, on simulated ReelAx8 data without outliers.
+- ours, default: `calibrate(robot, meas, method="odr")` with its default robust screening (welsch,
+  warm-started by huber, then least squares on the inliers with the innovation re-test).
+- ours, --robust none: `calibrate(..., robust="none")` (one least-squares solve, covariance,
+  identifiability, validation).
+- GTSAM LM alone: `LevenbergMarquardtOptimizer(graph, values, params).optimize()` on the graph
+  `calibrate` builds, with its parameters, timed alone (graph and parameters made beforehand): the
+  floor of any GTSAM-based solve.
+- scipy: `least_squares` (trf) with an analytic sparse Jacobian and default stopping as a user
+  would call it, and once with LSMR solved accurately so that it reaches our optimum; both plus
+  the parameter covariance from a sparse LU of JᵀJ.
+- whole process: a fresh interpreter running `factorgraph-cal calibrate ... --no-report` (default
+  path and --robust none), beside `python -c "import gtsam, numpy"` (the import floor), same run.
+Every figure is a median over repeats, each with its baseline from the same run; the large run
+is timed in a child process to measure its peak memory alone.
 """
 from __future__ import annotations
 
 import argparse
 import json
 import statistics
+import shutil
 import subprocess
 import sys
+import tempfile
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -26,15 +38,20 @@ from scipy.optimize import least_squares
 from scipy.sparse.linalg import splu
 from scipy.spatial.transform import Rotation
 
+import gtsam
+
+from factorgraph_cal.graph import Problem, build_graph, initial_values
 from factorgraph_cal.io import load_robot
+from factorgraph_cal.pipeline import lm_params
 from factorgraph_cal.robot import left_jacobian_so3, skew
 from factorgraph_cal.simulate import simulate
-from factorgraph_cal.graph import Problem, build_graph, initial_values
-from factorgraph_cal.solve import _lm, calibrate
+from factorgraph_cal.solve import calibrate, single_threaded_blas
 
 from results import write_section
 
-ROBOT = Path(__file__).resolve().parents[1] / "data" / "reelax8.toml"
+ROOT = Path(__file__).resolve().parents[1]
+ROBOT = ROOT / "data" / "reelax8.toml"
+CLI = Path(sys.executable).with_name("factorgraph-cal")
 
 
 def dataset(n: int, seed: int = 5):
@@ -100,19 +117,23 @@ def scipy_odr(robot, meas, same_optimum=False):
     return a, dl, cov, sol.nfev
 
 
-def ours(robot, meas):
-    r = calibrate(robot, meas, method="odr", robust="none")
+def ours(robot, meas, robust="none"):
+    r = calibrate(robot, meas, method="odr", robust=robust)
     return r.robot.anchors, r.robot.offsets, r.covariance, r.iterations
 
 
 def lm_alone(robot, meas):
-    """GTSAM's Levenberg–Marquardt on our ODR graph, nothing else: the floor of any GTSAM-based solve."""
+    """GTSAM's Levenberg–Marquardt on our ODR graph, nothing else: the floor of any GTSAM-based solve.
+    Timed: the optimizer's construction (it evaluates the initial error) and optimize(); BLAS
+    single-threaded as in calibrate."""
     problem = Problem(robot, meas.of_set("identification"), "odr", False, False, None, None)
     values = initial_values(problem, (problem.measurements.tracker_positions, problem.measurements.tracker_rotations))
     graph = build_graph(problem, values).graph
-    t0 = time.perf_counter()
-    _lm(graph, values, 200, "least squares")
-    return time.perf_counter() - t0
+    params = lm_params(values, 200)
+    with single_threaded_blas():
+        t0 = time.perf_counter()
+        gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
+        return time.perf_counter() - t0
 
 
 def timed(fn, *args, repeats=3):
@@ -137,15 +158,40 @@ print(json.dumps({{"wall": wall, "peak_kb": resource.getrusage(resource.RUSAGE_S
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
+def wall(command: list, repeats: int) -> float:
+    """Median wall time of a fresh process running ``command`` (it must succeed)."""
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        subprocess.run(command, capture_output=True, check=True)
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def whole_process(folder: Path, repeats: int) -> tuple[float, float, float]:
+    """(import floor, `calibrate --no-report` default, the same with --robust none), medians, interleaved."""
+    floor = [sys.executable, "-c", "import gtsam, numpy"]
+    base = [str(CLI), "calibrate", str(folder / "robot.toml"), str(folder / "measurements.csv"), "--no-report",
+            "--method", "odr", "--out", str(folder / "out")]
+    runs = {"floor": [], "default": [], "none": []}
+    for _ in range(repeats):
+        runs["floor"].append(wall(floor, 1))
+        runs["default"].append(wall(base, 1))
+        runs["none"].append(wall(base + ["--robust", "none"], 1))
+    return tuple(statistics.median(runs[k]) for k in ("floor", "default", "none"))
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--sizes", type=int, nargs="+", default=[44, 500, 2000])
     ap.add_argument("--large", type=int, default=10_000)
-    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--process-repeats", type=int, default=5)
     args = ap.parse_args()
-    rows = []
+    rows, speed, process = [], [], []
     for n in args.sizes:
         robot, meas = dataset(n)
+        t_default, _ = timed(ours, robot, meas, "welsch", repeats=args.repeats)
         t_ours, (a1, dl1, c1, it1) = timed(ours, robot, meas, repeats=args.repeats)
         t_sp, (a2, dl2, c2, nfev) = timed(scipy_odr, robot, meas, repeats=args.repeats)
         t_eq, (a3, dl3, _, _) = timed(scipy_odr, robot, meas, True, repeats=args.repeats)
@@ -156,29 +202,71 @@ def main():
         sig2 = np.sqrt(np.concatenate([np.diag(c2)[: 3 * robot.m], np.diag(c2)[3 * robot.m :]]))
         sig_agree = np.abs(sig1 / sig2 - 1).max()
         rows.append(f"| {n} | {t_ours:.3f} s | {t_sp:.3f} s | {t_sp / t_ours:.1f}× | {agree:.1e} m | {t_eq:.3f} s | {t_eq / t_ours:.1f}× | "
-                    f"{agree_eq:.1e} m | {it1} / {nfev} | {100 * sig_agree:.2f} % | {t_lm:.3f} s ({t_sp / t_lm:.1f}×) |")
-        print(rows[-1], flush=True)
+                    f"{agree_eq:.1e} m | {it1} / {nfev} | {100 * sig_agree:.2f} % |")
+        speed.append(f"| {n} | {t_default:.3f} s | {t_ours:.3f} s | {t_default / t_ours:.2f}× | {t_lm:.3f} s | {t_ours / t_lm:.2f}× | "
+                     f"{t_sp:.3f} s | {t_sp / t_ours:.2f}× |")
+        print(rows[-1], speed[-1], sep="\n", flush=True)
+    with tempfile.TemporaryDirectory() as tmp:
+        folders = [("bundled data/reelax8 (44 + 10 validation configurations, 4 outliers)", ROOT / "data" / "reelax8")]
+        for n in args.sizes[1:]:
+            robot = replace(load_robot(ROBOT), platform_mass=None)
+            folders.append((f"simulated, {n} configurations", simulate(robot, configs=n, validation=0, outliers=0, seed=5).write(Path(tmp) / str(n))))
+        for label, folder in folders:
+            out = Path(tmp) / "out"
+            floor, t_default, t_none = whole_process(folder if folder.is_relative_to(Path(tmp)) else _copy(folder, Path(tmp) / "bundled"), args.process_repeats)
+            process.append(f"| {label} | {floor:.2f} s | {t_default:.2f} s ({t_default / floor:.1f}×) | {t_none:.2f} s ({t_none / floor:.1f}×) |")
+            print(process[-1], flush=True)
     big = large_child(args.large) if args.large else None
     body = f"""
 ODR calibration of the ReelAx8-like robot (8 cables, anchors and offsets), simulated data without
-outliers, from the nominal parameters. Ours: the whole `calibrate(..., robust="none")` (identifiability
-check, LM, gtsam.Marginals covariance, validation). Baseline: `scipy.optimize.least_squares` (trf,
-analytic sparse Jacobian, tolerances 1e-10) plus the parameter covariance from a sparse LU of JᵀJ:
-once as a user would call it (its inexact LSMR steps stop it about 2e-7 above the optimum in relative
-cost), once with LSMR solved accurately so that it reaches the same optimum as ours. Median of
-{args.repeats} runs each, in the same process run. "agree": largest parameter difference from our solution;
-"σ agree": largest relative difference of the parameter σ. "GTSAM LM alone": `gtsam.LevenbergMarquardtOptimizer`
-on the built graph and nothing else (no graph building, identifiability, covariance or validation), with scipy's
-default time over it: the most any GTSAM-based solve could gain.
+outliers (`simulate(..., validation=0, outliers=0, seed=5)`), from the nominal parameters. Median of
+{args.repeats} runs each, every ratio within the same run. BLAS is single-threaded inside `calibrate`
+and in the LM-alone timing (threadpoolctl).
 
-| configurations | ours | scipy (default) | speed-up | agree | scipy (same optimum) | speed-up | agree | our LM iterations / scipy evaluations | σ agree | GTSAM LM alone (scipy default / it) |
-|---|---|---|---|---|---|---|---|---|---|---|
+**The path users wait for.** "default": `calibrate(robot, meas, method="odr")` with its default robust
+screening (welsch warm-started by huber, then least squares without the flagged configurations, the
+innovation re-test, and the solve repeated if one is put back: on these data one inlier of 4,000 or
+16,000 cable residuals passes the 4.4 σ flag at 500 and 2,000 configurations, so four LM solves run).
+"none": `calibrate(..., robust="none")`. "LM alone": `gtsam.LevenbergMarquardtOptimizer(graph, values,
+params).optimize()` on the graph and parameters `calibrate` uses, made beforehand. Targets: default
+≤ 2.5× none at 500 and 2,000; none ≤ 1.3× LM alone; none ahead of scipy (default stopping).
+
+| configurations | default | none | default / none | GTSAM LM alone | none / LM alone | scipy (default) | scipy / none |
+|---|---|---|---|---|---|---|---|
+{chr(10).join(speed)}
+
+**Whole process.** A fresh interpreter running `factorgraph-cal calibrate robot.toml measurements.csv
+--method odr --no-report --out DIR` (default robust screening, and `--robust none`), beside
+`python -c "import gtsam, numpy"`, interleaved, median of {args.process_repeats} each. Target (with the CLI's
+import work, issue 13 §1): `calibrate --no-report` on the bundled data ≤ 3× the import floor.
+
+| data | import floor | calibrate (default) | calibrate --robust none |
+|---|---|---|---|
+{chr(10).join(process)}
+
+**Against scipy.** Ours is the whole `calibrate(..., robust="none")` (identifiability, LM,
+gtsam.Marginals covariance, validation). Baseline: `scipy.optimize.least_squares` (trf, analytic
+sparse Jacobian, tolerances 1e-10) plus the parameter covariance from a sparse LU of JᵀJ: once as a
+user would call it (its inexact LSMR steps stop it about 2e-7 above the optimum in relative cost),
+once with LSMR solved accurately so that it reaches the same optimum as ours. "agree": largest
+parameter difference from our solution; "σ agree": largest relative difference of the parameter σ.
+
+| configurations | ours | scipy (default) | speed-up | agree | scipy (same optimum) | speed-up | agree | our LM iterations / scipy evaluations | σ agree |
+|---|---|---|---|---|---|---|---|---|---|
 {chr(10).join(rows)}
 """
     if big:
-        body += f"\n{args.large} configurations (ours, child process): {big['wall']:.1f} s wall, peak memory {big['peak_kb'] / 1024:.0f} MB (targets: under 30 s and 4 GB).\n"
+        body += f"\n{args.large} configurations (ours, --robust none, child process): {big['wall']:.1f} s wall, peak memory {big['peak_kb'] / 1024:.0f} MB (targets: under 30 s and 4 GB).\n"
     write_section("Calibration: ours against scipy.optimize.least_squares", body)
     print(body)
+
+
+def _copy(folder: Path, to: Path) -> Path:
+    """The robot and measurements of ``folder`` in ``to`` (the run writes its results beside them)."""
+    to.mkdir(parents=True, exist_ok=True)
+    for name in ("robot.toml", "measurements.csv"):
+        shutil.copy(folder / name, to / name)
+    return to
 
 
 if __name__ == "__main__":

@@ -19,6 +19,7 @@ from scipy.spatial.transform import Rotation
 from scipy.stats import chi2
 
 from .gauge import in_gauge_frame
+from .graph import ParameterLayout
 from .io import atomic_write, load_measurements, load_robot
 from .measurements import IDENTIFICATION, Measurements
 from .results import MEASUREMENTS, NOMINAL
@@ -97,10 +98,7 @@ class _Setup:
 
 
 def _groups(names: list[str]) -> dict[str, list[int]]:
-    groups = {"anchors": [], "offsets": [], "attachments": []}
-    for j, n in enumerate(names):
-        groups["anchors" if n[0] == "a" else "offsets" if n.startswith("dl") else "attachments"].append(j)
-    return {k: v for k, v in groups.items() if v}
+    return ParameterLayout.from_names(names).indices()
 
 
 def _trial(setup: _Setup, seed: int) -> dict[str, tuple[float, int]]:

@@ -475,7 +475,8 @@ def elimination_ordering(values: gtsam.Values) -> gtsam.Ordering:
     factors, and what is left is the parameters' reduced system (the Schur complement). No COLAMD."""
     keys = list(values.keys())
     ordering = gtsam.Ordering()
-    for key in sorted(keys, key=lambda k: gtsam.Symbol(k).chr() != ord("x")):
+    pose = ord("x")
+    for key in sorted(keys, key=lambda k: (k >> 56) != pose):  # a Symbol key is chr << 56 | index
         ordering.push_back(key)
     return ordering
 
@@ -518,5 +519,9 @@ def robot_from_values(problem: Problem, values: gtsam.Values) -> Robot:
 
 def poses_from_values(values: gtsam.Values, n: int):
     """(P, R) arrays of the n configuration poses."""
+    if n and values.exists(pose_key(n - 1)):
+        rows = gtsam.utilities.extractPose3(values)  # every Pose3, in key order: [R row-major, t] per row, in C++
+        if len(rows) == n:  # the poses are pose_key(0 … n−1), nothing else
+            return rows[:, 9:].copy(), rows[:, :9].reshape(n, 3, 3).copy()
     poses = [values.atPose3(pose_key(k)) for k in range(n)]
     return np.array([p.translation() for p in poses]), np.array([p.rotation().matrix() for p in poses])

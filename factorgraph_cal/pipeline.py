@@ -27,6 +27,13 @@ from .robot import Robot
 SCHEMES = ("complete", "alternating")
 ESTIMATES = ("anchors", "offsets", "attachments")
 RELATIVE_TOLERANCE = 1e-10
+# The huber solve that warm-starts a redescending kernel only has to bring it into its basin: the
+# redescending solve, run to RELATIVE_TOLERANCE, decides the flags. At 1e-5 the warm-up takes 7
+# iterations instead of 12-13, and the flagged configurations and their residuals were the same to
+# every printed digit on the bundled data (odr, wls, wls self, chi2 self) and simulated 500 and
+# 2,000 configurations. (A looser tolerance on the welsch solve itself changed the flags of the
+# bundled wls self-calibration: it is not loosened.)
+WARM_START_TOLERANCE = 1e-5
 LM_LAMBDA_MAX = 1e12
 LM_LAMBDA_INITIAL = 1e-9
 MAX_OUTLIER_FRACTION = 1 / 3  # more flagged configurations than this: the screening broke down
@@ -127,10 +134,10 @@ def initial_poses(robot: Robot, ident: Measurements, self_calibration: bool, war
     return P, R
 
 
-def levenberg_marquardt(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, max_iterations: int, name: str):
-    """GTSAM's LM on ``graph`` from ``values`` with this project's settings: (solution, Stage)."""
+def lm_params(values: gtsam.Values, max_iterations: int, relative_tolerance: float = RELATIVE_TOLERANCE) -> gtsam.LevenbergMarquardtParams:
+    """This project's LM settings for a solve from ``values``."""
     params = gtsam.LevenbergMarquardtParams()
-    params.setRelativeErrorTol(RELATIVE_TOLERANCE)
+    params.setRelativeErrorTol(relative_tolerance)
     params.setAbsoluteErrorTol(1e-12)
     params.setMaxIterations(max_iterations)
     params.setDiagonalDamping(True)  # Marquardt's scaling: the whitened curvature spans many decades
@@ -138,6 +145,13 @@ def levenberg_marquardt(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
     params.setlambdaUpperBound(LM_LAMBDA_MAX)
     params.setlambdaInitial(LM_LAMBDA_INITIAL)  # relative to the diagonal: a Gauss–Newton first step
     params.setOrdering(elimination_ordering(values))
+    return params
+
+
+def levenberg_marquardt(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, max_iterations: int, name: str,
+                        relative_tolerance: float = RELATIVE_TOLERANCE):
+    """GTSAM's LM on ``graph`` from ``values`` with this project's settings: (solution, Stage)."""
+    params = lm_params(values, max_iterations, relative_tolerance)
     opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
     before = opt.error()  # the optimizer evaluated graph.error(values) when it was made
     out = opt.optimize()
@@ -153,12 +167,14 @@ def with_poses(params: gtsam.Values, P, R) -> gtsam.Values:
     return out
 
 
-def optimise(problem: Problem, values: gtsam.Values, kernel, scheme: str, max_iterations: int, name: str, graph=None):
+def optimise(problem: Problem, values: gtsam.Values, kernel, scheme: str, max_iterations: int, name: str, graph=None,
+             relative_tolerance: float = RELATIVE_TOLERANCE):
     """One solve of ``problem`` from ``values``: complete identification, or Algorithm 1.
-    Returns the values, the Stage and the complete graph (``graph`` if given: it is reused)."""
+    Returns the values, the Stage and the complete graph (``graph`` if given: it is reused).
+    ``relative_tolerance``: of the complete solve (Algorithm 1 keeps RELATIVE_TOLERANCE)."""
     cg = graph or build_graph(problem, values, kernel)
     if scheme == "complete":
-        return (*levenberg_marquardt(cg.graph, values, max_iterations, name), cg)
+        return (*levenberg_marquardt(cg.graph, values, max_iterations, name, relative_tolerance), cg)
     n = len(problem.measurements)
     P, R = poses_from_values(values, n)
     params = problem.layout.parameter_values(values)
@@ -204,9 +220,12 @@ def screen(problem: Problem, values, robust: str, scheme: str, max_iterations: i
     when not given), on whose cable factors the outliers are flagged."""
     screened = replace(problem, method="chi2") if problem.self_calibration and problem.method == "wls" else problem
     label = " with χ² priors" if screened is not problem else ""
-    for kernel in (["huber"] if robust in REDESCENDING else []) + [robust]:
-        values, stage, _ = optimise(screened, values, kernel, scheme, max_iterations, f"robust ({kernel}){label}")
+    if robust in REDESCENDING:
+        values, stage, _ = optimise(screened, values, "huber", scheme, max_iterations, f"robust (huber){label}",
+                                    relative_tolerance=WARM_START_TOLERANCE)
         stages.append(stage)
+    values, stage, _ = optimise(screened, values, robust, scheme, max_iterations, f"robust ({robust}){label}")
+    stages.append(stage)
     return values, flag_outliers(screened, graph or build_graph(problem, values), values)
 
 

@@ -166,15 +166,18 @@ def figure_sigma_history(history: dict) -> Figure:
     names = history["names"]
     n = [h["configurations"] for h in history["history"]]
     sig = np.array([h["sigma"] for h in history["history"]]) * MM
+    from .graph import parameter_group
+
+    kinds = [parameter_group(name).name for name in names]
+    colors = {"anchors": "tab:blue", "offsets": "tab:orange", "attachments": "tab:green"}
     fig, ax = plt.subplots(figsize=(10, 4.5))
-    for j, name in enumerate(names):
+    for j, kind in enumerate(kinds):
         if not sig[:, j].any():
             continue
-        kind = name[0] if not name.startswith("dl") else "dl"
-        ax.semilogy(n, sig[:, j], color={"a": "tab:blue", "dl": "tab:orange", "b": "tab:green"}[kind], lw=0.8, alpha=0.7)
-    for kind, color, label in (("a", "tab:blue", "anchor coordinates"), ("dl", "tab:orange", "offsets"), ("b", "tab:green", "attachment coordinates")):
-        if any((nm.startswith("dl") if kind == "dl" else nm[0] == kind and not nm.startswith("dl")) for nm in names):
-            ax.plot([], [], color=color, label=label)
+        ax.semilogy(n, sig[:, j], color=colors[kind], lw=0.8, alpha=0.7)
+    for kind, label in (("anchors", "anchor coordinates"), ("offsets", "offsets"), ("attachments", "attachment coordinates")):
+        if kind in kinds:
+            ax.plot([], [], color=colors[kind], label=label)
     ax.set_xlabel("identification configurations in the graph")
     ax.set_ylabel("σ (mm)")
     ax.set_title("Certainty of every parameter as configurations arrive", fontsize=10)

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .graph import ParameterLayout
 from .io import atomic_write, save_measurements, save_poses, save_robot
 from .solve import Result
 
@@ -88,7 +89,7 @@ def to_json(result: Result) -> dict:
         ],
         "warnings": result.warnings,
         "robot_name": result.robot.name,
-        "estimate": ["anchors", "offsets"] + (["attachments"] if any(n.startswith("b") for n in result.names) else []),
+        "estimate": [g.name for g in ParameterLayout.from_names(result.names).groups],
         "nominal": _parameters(result.nominal),
         "uncertainty": {k: getattr(result.nominal.uncertainty, k) for k in result.nominal.uncertainty.FIELDS},
         "identifiability": {
