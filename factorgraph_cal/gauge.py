@@ -11,7 +11,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-AXES = "xyz"
+from .units import AXES
+
 PAPER_CHOICE = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))  # a1x a1y a1z a2y a2z a3z (0-based)
 ACCEPT_RATIO = 0.5  # keep the paper's pattern when it is at least this well conditioned
 

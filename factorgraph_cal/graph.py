@@ -22,12 +22,12 @@ from factors import (
 from .gauge import Gauge
 from .measurements import Measurements
 from .robot import Robot, jacobian_pose3
+from .units import AXES
 
 METHODS = ("wls", "odr", "chi2")
 KERNELS = ("welsch", "huber", "cauchy", "tukey", "gemanmcclure", "none")
 OUTLIER_WEIGHT = 0.03  # the paper's scaled Gaussian is forced to zero below 3 % (§4.2.2)
 OUTLIER_TAIL = 1e-5  # an inlier's whitened residual exceeds the threshold with this probability
-AXES = "xyz"
 
 
 @dataclass(frozen=True)

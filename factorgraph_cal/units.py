@@ -1,0 +1,21 @@
+"""Units, axis names and exit codes: the constants every module shares (no imports: free to load).
+
+SI inside (m, rad, N, kg); millimetres only on the way out to people: ``2 * MM`` is 2 mm in
+metres, ``x / MM`` is a length x (m) in millimetres.
+"""
+
+MM = 1e-3
+"""One millimetre, in metres."""
+AXES = "xyz"
+"""Component names of a point, in order (parameter names a3.z, b1.x)."""
+
+EXIT_OK = 0
+"""The command did what was asked."""
+EXIT_BAD_INPUT = 2
+"""Bad input (file, row, column and problem on one line) or a request that cannot be served."""
+EXIT_NOT_IDENTIFIABLE = 3
+"""The data cannot determine some parameters (named in the message)."""
+EXIT_NOT_CONVERGED = 4
+"""The final optimisation did not converge (results written, converged = false)."""
+EXIT_NOT_CERTIFIED = 5
+"""certify: at least one check failed."""
