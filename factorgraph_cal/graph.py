@@ -289,11 +289,13 @@ def robust_noise(base, kernel: str | None, dim: int):
     """``base`` wrapped in an M-estimator, tuned so that a factor of dimension ``dim`` is cut
     like the paper's scaled Gaussian: weight 3 % at kernel_threshold(dim).
 
-    Welsch's weight is exp(−(r/c)²), so c = t/√ln(1/0.03) puts the 3 % weight exactly at the
-    threshold t. The other kernels keep their textbook constants for 95 % efficiency under Gaussian
-    noise in one dimension (Huber 1.345, Cauchy 2.3849, Tukey 4.6851, Geman–McClure 2.5, in σ
-    units), scaled by t(dim)/t(1) so that a dim-dimensional factor's whitened norm, which grows like
-    √dim for an inlier, is cut at the same tail probability as a scalar one."""
+    Welsch (the default) is the paper's scaled Gaussian: its weight is exp(−(r/c)²) in GTSAM, so
+    c = t/√ln(1/0.03) puts the 3 % weight exactly at the threshold t (4.42 σ for one cable). The
+    other kernels are not tuned to that point: Huber 1.345, Cauchy 2.3849 and Tukey 4.6851 are the
+    usual constants for 95 % asymptotic efficiency under Gaussian noise in one dimension (σ units);
+    Geman–McClure's 2.5 is a conventional choice without that property. All are multiplied by
+    t(dim)/t(1), so that a dim-dimensional factor, whose inlier whitened norm grows like √dim, is cut
+    at the same tail probability as a scalar one."""
     if kernel in (None, "none"):
         return base
     t = kernel_threshold(dim)
