@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import resource
 import statistics
 import shutil
 import subprocess
@@ -131,18 +132,24 @@ def lm_alone(robot, meas):
     graph = build_graph(problem, values).graph
     params = lm_params(values, 200)
     with single_threaded_blas():
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
-        return time.perf_counter() - t0
+        return time.perf_counter() - t0, time.process_time() - c0
 
 
 def timed(fn, *args, repeats=3):
-    times, out = [], None
+    """(median wall time, result); the median CPU time of the process is kept in CPU[fn, args]."""
+    times, cpu, out = [], [], None
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         out = fn(*args)
         times.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    CPU[(fn.__name__,) + tuple(a for a in args if isinstance(a, (str, bool)))] = statistics.median(cpu)
     return statistics.median(times), out
+
+
+CPU: dict = {}
 
 
 def large_child(n: int) -> dict:
@@ -158,27 +165,26 @@ print(json.dumps({{"wall": wall, "peak_kb": resource.getrusage(resource.RUSAGE_S
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-def wall(command: list, repeats: int) -> float:
-    """Median wall time of a fresh process running ``command`` (it must succeed)."""
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        subprocess.run(command, capture_output=True, check=True)
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+def wall(command: list) -> tuple[float, float]:
+    """(wall time, CPU time) of a fresh process running ``command`` (it must succeed)."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    t0 = time.perf_counter()
+    subprocess.run(command, capture_output=True, check=True)
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return time.perf_counter() - t0, (after.ru_utime + after.ru_stime) - (before.ru_utime + before.ru_stime)
 
 
-def whole_process(folder: Path, repeats: int) -> tuple[float, float, float]:
-    """(import floor, `calibrate --no-report` default, the same with --robust none), medians, interleaved."""
+def whole_process(folder: Path, repeats: int) -> dict:
+    """Median (wall, CPU) of the import floor, `calibrate --no-report` (default) and with --robust none, interleaved."""
     floor = [sys.executable, "-c", "import gtsam, numpy"]
     base = [str(CLI), "calibrate", str(folder / "robot.toml"), str(folder / "measurements.csv"), "--no-report",
             "--method", "odr", "--out", str(folder / "out")]
     runs = {"floor": [], "default": [], "none": []}
     for _ in range(repeats):
-        runs["floor"].append(wall(floor, 1))
-        runs["default"].append(wall(base, 1))
-        runs["none"].append(wall(base + ["--robust", "none"], 1))
-    return tuple(statistics.median(runs[k]) for k in ("floor", "default", "none"))
+        runs["floor"].append(wall(floor))
+        runs["default"].append(wall(base))
+        runs["none"].append(wall(base + ["--robust", "none"]))
+    return {k: (statistics.median(w for w, _ in v), statistics.median(c for _, c in v)) for k, v in runs.items()}
 
 
 def main():
@@ -195,7 +201,9 @@ def main():
         t_ours, (a1, dl1, c1, it1) = timed(ours, robot, meas, repeats=args.repeats)
         t_sp, (a2, dl2, c2, nfev) = timed(scipy_odr, robot, meas, repeats=args.repeats)
         t_eq, (a3, dl3, _, _) = timed(scipy_odr, robot, meas, True, repeats=args.repeats)
-        t_lm = statistics.median(lm_alone(robot, meas) for _ in range(args.repeats))
+        lm_runs = [lm_alone(robot, meas) for _ in range(args.repeats)]
+        t_lm, c_lm = statistics.median(w for w, _ in lm_runs), statistics.median(c for _, c in lm_runs)
+        c_default, c_ours, c_sp = CPU[("ours", "welsch")], CPU[("ours",)], CPU[("scipy_odr",)]
         agree_eq = max(np.abs(a1 - a3).max(), np.abs(dl1 - dl3).max())
         agree = max(np.abs(a1 - a2).max(), np.abs(dl1 - dl2).max())
         sig1 = np.sqrt(np.diag(c1))
@@ -203,8 +211,8 @@ def main():
         sig_agree = np.abs(sig1 / sig2 - 1).max()
         rows.append(f"| {n} | {t_ours:.3f} s | {t_sp:.3f} s | {t_sp / t_ours:.1f}× | {agree:.1e} m | {t_eq:.3f} s | {t_eq / t_ours:.1f}× | "
                     f"{agree_eq:.1e} m | {it1} / {nfev} | {100 * sig_agree:.2f} % |")
-        speed.append(f"| {n} | {t_default:.3f} s | {t_ours:.3f} s | {t_default / t_ours:.2f}× | {t_lm:.3f} s | {t_ours / t_lm:.2f}× | "
-                     f"{t_sp:.3f} s | {t_sp / t_ours:.2f}× |")
+        speed.append(f"| {n} | {t_default:.3f} s | {t_ours:.3f} s | {t_default / t_ours:.2f}× ({c_default / c_ours:.2f}×) | "
+                     f"{t_lm:.3f} s | {t_ours / t_lm:.2f}× ({c_ours / c_lm:.2f}×) | {t_sp:.3f} s | {t_sp / t_ours:.2f}× ({c_sp / c_ours:.2f}×) |")
         print(rows[-1], speed[-1], sep="\n", flush=True)
     with tempfile.TemporaryDirectory() as tmp:
         folders = [("bundled data/reelax8 (44 + 10 validation configurations, 4 outliers)", ROOT / "data" / "reelax8")]
@@ -213,15 +221,18 @@ def main():
             folders.append((f"simulated, {n} configurations", simulate(robot, configs=n, validation=0, outliers=0, seed=5).write(Path(tmp) / str(n))))
         for label, folder in folders:
             out = Path(tmp) / "out"
-            floor, t_default, t_none = whole_process(folder if folder.is_relative_to(Path(tmp)) else _copy(folder, Path(tmp) / "bundled"), args.process_repeats)
-            process.append(f"| {label} | {floor:.2f} s | {t_default:.2f} s ({t_default / floor:.1f}×) | {t_none:.2f} s ({t_none / floor:.1f}×) |")
+            t = whole_process(folder if folder.is_relative_to(Path(tmp)) else _copy(folder, Path(tmp) / "bundled"), args.process_repeats)
+            (floor, c_floor), (t_default, c_default), (t_none, c_none) = t["floor"], t["default"], t["none"]
+            process.append(f"| {label} | {floor:.2f} s | {t_default:.2f} s: {t_default / floor:.1f}× ({c_default / c_floor:.1f}×) | "
+                           f"{t_none:.2f} s: {t_none / floor:.1f}× ({c_none / c_floor:.1f}×) |")
             print(process[-1], flush=True)
     big = large_child(args.large) if args.large else None
     body = f"""
 ODR calibration of the ReelAx8-like robot (8 cables, anchors and offsets), simulated data without
 outliers (`simulate(..., validation=0, outliers=0, seed=5)`), from the nominal parameters. Median of
-{args.repeats} runs each, every ratio within the same run. BLAS is single-threaded inside `calibrate`
-and in the LM-alone timing (threadpoolctl).
+{args.repeats} runs each, every ratio within the same run: wall time, and in brackets the ratio of
+the process's CPU time (time.process_time), which the other jobs of a shared machine disturb less.
+BLAS is single-threaded inside `calibrate` and in the LM-alone timing (threadpoolctl).
 
 **The path users wait for.** "default": `calibrate(robot, meas, method="odr")` with its default robust
 screening (welsch warm-started by huber, then least squares without the flagged configurations, the
@@ -231,16 +242,17 @@ innovation re-test, and the solve repeated if one is put back: on these data one
 params).optimize()` on the graph and parameters `calibrate` uses, made beforehand. Targets: default
 ≤ 2.5× none at 500 and 2,000; none ≤ 1.3× LM alone; none ahead of scipy (default stopping).
 
-| configurations | default | none | default / none | GTSAM LM alone | none / LM alone | scipy (default) | scipy / none |
+| configurations | default | none | default / none (CPU) | GTSAM LM alone | none / LM alone (CPU) | scipy (default) | scipy / none (CPU) |
 |---|---|---|---|---|---|---|---|
 {chr(10).join(speed)}
 
 **Whole process.** A fresh interpreter running `factorgraph-cal calibrate robot.toml measurements.csv
 --method odr --no-report --out DIR` (default robust screening, and `--robust none`), beside
-`python -c "import gtsam, numpy"`, interleaved, median of {args.process_repeats} each. Target (with the CLI's
+`python -c "import gtsam, numpy"`, interleaved, median of {args.process_repeats} each; ratios to the floor in wall
+time and (in brackets) in CPU time of the child process. Target (with the CLI's
 import work, issue 13 §1): `calibrate --no-report` on the bundled data ≤ 3× the import floor.
 
-| data | import floor | calibrate (default) | calibrate --robust none |
+| data | import floor (wall) | calibrate (default) / floor | calibrate --robust none / floor |
 |---|---|---|---|
 {chr(10).join(process)}
 
