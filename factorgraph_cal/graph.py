@@ -63,14 +63,13 @@ class ParameterGroup:
             return [f"{self.prefix}{i + 1}" for i in range(m)]
         return [f"{self.prefix}{i + 1}.{c}" for i in range(m) for c in self.axes]
 
-    def read(self, values: gtsam.Values, i: int) -> np.ndarray:
-        """Cable i's variable in user sign, shape (dim,)."""
-        stored = values.atDouble(self.key(i)) if not self.axes else values.atPoint3(self.key(i))
-        return self.sign * np.atleast_1d(np.asarray(stored, float))
-
     def stored(self, values: gtsam.Values, i: int):
         """Cable i's variable as GTSAM stores it (a double or a Point3), to insert in other Values."""
         return values.atDouble(self.key(i)) if not self.axes else values.atPoint3(self.key(i))
+
+    def read(self, values: gtsam.Values, i: int) -> np.ndarray:
+        """Cable i's variable in user sign, shape (dim,)."""
+        return self.sign * np.atleast_1d(np.asarray(self.stored(values, i), float))
 
 
 ANCHORS = ParameterGroup("anchors", "a", AXES, "a")
