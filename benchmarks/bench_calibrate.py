@@ -187,13 +187,77 @@ def whole_process(folder: Path, repeats: int) -> dict:
     return {k: (statistics.median(w for w, _ in v), statistics.median(c for _, c in v)) for k, v in runs.items()}
 
 
+BEFORE_CHILD = """
+import json, sys, time
+from dataclasses import replace
+from pathlib import Path
+from factorgraph_cal.io import load_robot
+from factorgraph_cal.simulate import simulate
+from factorgraph_cal.solve import calibrate
+robot = replace(load_robot(Path({robot!r})), platform_mass=None)
+data = simulate(robot, configs={n}, validation=0, outliers=0, seed=5)
+calibrate(data.nominal_robot, data.measurements, method="odr", robust="none")  # warm caches and imports
+out = {{}}
+for robust in ("welsch", "none"):
+    t0, c0 = time.perf_counter(), time.process_time()
+    calibrate(data.nominal_robot, data.measurements, method="odr", robust=robust)
+    out[robust] = [time.perf_counter() - t0, time.process_time() - c0]
+print(json.dumps(out))
+"""
+
+
+def before_after(tree: Path, sizes, repeats: int) -> list[str]:
+    """The in-process default and --robust none figures of the source tree ``tree`` (e.g. a checkout of
+    an earlier commit) and of this one, in child processes that alternate, so that both see the same
+    load: median (wall, CPU) per tree, size and path."""
+    import os
+
+    rows = []
+    for n in sizes:
+        runs = {"before": [], "after": []}
+        for _ in range(repeats):
+            for label, path in (("before", str(tree)), ("after", str(ROOT))):
+                env = dict(os.environ, PYTHONPATH=path)
+                out = subprocess.run([sys.executable, "-c", BEFORE_CHILD.format(robot=str(ROBOT), n=n)], env=env,
+                                     capture_output=True, text=True, check=True)
+                runs[label].append(json.loads(out.stdout.strip().splitlines()[-1]))
+        med = {(label, path, i): statistics.median(r[path][i] for r in runs[label])
+               for label in runs for path in ("welsch", "none") for i in (0, 1)}
+        cells = []
+        for path in ("welsch", "none"):
+            b, a = med[("before", path, 0)], med[("after", path, 0)]
+            cb, ca = med[("before", path, 1)], med[("after", path, 1)]
+            cells.append(f"{b:.3f} s → {a:.3f} s ({b / a:.1f}×; CPU {cb / ca:.1f}×)")
+        ratio_b = med[("before", "welsch", 1)] / med[("before", "none", 1)]
+        ratio_a = med[("after", "welsch", 1)] / med[("after", "none", 1)]
+        rows.append(f"| {n} | {cells[0]} | {cells[1]} | {ratio_b:.2f}× → {ratio_a:.2f}× |")
+        print(rows[-1], flush=True)
+    return rows
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--sizes", type=int, nargs="+", default=[44, 500, 2000])
     ap.add_argument("--large", type=int, default=10_000)
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--process-repeats", type=int, default=5)
+    ap.add_argument("--before", type=Path, help="a source tree of an earlier commit: only its before → after table is made")
     args = ap.parse_args()
+    if args.before:
+        rows = before_after(args.before, args.sizes, args.repeats)
+        body = f"""
+The same `calibrate(robot, meas, method="odr")` (default robust screening) and `--robust none` on the data
+of the table above, timed in child processes that alternate between the source tree `{args.before.name}` (the
+code before) and this one, so that both see the same load; median of {args.repeats} alternations, wall time
+before → after, with the speed-up in wall and CPU time; last column: default / none in CPU time.
+
+| configurations | default | --robust none | default / none (CPU) |
+|---|---|---|---|
+{chr(10).join(rows)}
+"""
+        write_section("Calibration: before and after issue 13", body)
+        print(body)
+        return
     rows, speed, process = [], [], []
     for n in args.sizes:
         robot, meas = dataset(n)
