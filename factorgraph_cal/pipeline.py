@@ -307,7 +307,8 @@ def covariance(problem: Problem, cg: CalibrationGraph, values, start: tuple[Prob
     try:
         C = layout.to_user(cg.parameter_covariance(problem, values))
     except RuntimeError:
-        start and raise_if_unidentifiable(*start)
+        if start is not None:
+            raise_if_unidentifiable(*start)
         report = weakest_as_unobserved(analyse(problem, cg, values))
         raise NotIdentifiable(report, report.explain()) from None
     free = np.flatnonzero(~layout.held_mask)
@@ -315,7 +316,8 @@ def covariance(problem: Problem, cg: CalibrationGraph, values, start: tuple[Prob
     information[np.ix_(free, free)] = np.linalg.inv(C[np.ix_(free, free)])
     report = analyse_information(problem, information)
     if not report.identifiable:
-        start and raise_if_unidentifiable(*start)
+        if start is not None:
+            raise_if_unidentifiable(*start)
         raise NotIdentifiable(report, report.explain())
     C[layout.held_indices, :] = 0.0
     C[:, layout.held_indices] = 0.0
