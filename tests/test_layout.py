@@ -143,3 +143,20 @@ def test_blas_single_threaded_inside_a_calibration():
         inside = [p["num_threads"] for p in threadpool_info() if p["user_api"] == "blas"]
     assert inside and set(inside) == {1}
     assert isinstance(gtsam.Values(), gtsam.Values)
+
+
+def test_an_undetermined_pose_is_named():
+    """GTSAM's indeterminant-system error names a key; the message names that configuration."""
+    from factorgraph_cal.graph import CalibrationGraph, configuration_factors
+    from factorgraph_cal.identifiability import analyse
+
+    data = simulate(load_robot(ROBOT), configs=12, validation=0, outliers=0, seed=2)
+    problem = Problem(data.nominal_robot, data.measurements, "odr")
+    P0, R0 = initial_poses(problem.robot, problem.measurements, False, [])
+    graph = gtsam.NonlinearFactorGraph()
+    for k in range(len(data.measurements)):
+        for factor, cable in configuration_factors(problem, k, k):
+            if k != 7 or cable in (0, 1):  # configuration 8 keeps two cables and no tracker pose
+                graph.add(factor)
+    with pytest.raises(NotIdentifiable, match=f"the pose of configuration {data.measurements.ids[7]} is not determined"):
+        analyse(problem, CalibrationGraph(graph, initial_values(problem, (P0, R0))))
