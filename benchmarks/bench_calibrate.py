@@ -235,6 +235,37 @@ def before_after(tree: Path, sizes, repeats: int) -> list[str]:
     return rows
 
 
+def blas_threads(sizes, blocks: int = 4) -> list[str]:
+    """The default `calibrate` with BLAS limited to one thread (as it is) and without the limit, in
+    blocks of consecutive runs (OpenBLAS's threads cost most when they have gone to sleep between
+    calls, so strict alternation hides part of it): median (wall, CPU) of each."""
+    import contextlib
+
+    import factorgraph_cal.solve as solve
+
+    limited = solve.single_threaded_blas
+    rows = []
+    try:
+        for n in sizes:
+            robot, meas = dataset(n)
+            calibrate(robot, meas, method="odr")
+            runs = {"limited": [], "unlimited": []}
+            for _ in range(blocks):
+                for label, ctx in (("unlimited", contextlib.nullcontext), ("limited", limited)):
+                    solve.single_threaded_blas = ctx
+                    for _ in range(max(2, 400 // n)):
+                        t0, c0 = time.perf_counter(), time.process_time()
+                        calibrate(robot, meas, method="odr")
+                        runs[label].append((time.perf_counter() - t0, time.process_time() - c0))
+            med = {k: (statistics.median(w for w, _ in v), statistics.median(c for _, c in v)) for k, v in runs.items()}
+            (wu, cu), (wl, cl) = med["unlimited"], med["limited"]
+            rows.append(f"| {n} | {wu:.3f} s | {wl:.3f} s | {wu / wl:.2f}× (CPU {cu / cl:.2f}×) | {len(runs['limited'])} |")
+            print(rows[-1], flush=True)
+    finally:
+        solve.single_threaded_blas = limited
+    return rows
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--sizes", type=int, nargs="+", default=[44, 500, 2000])
@@ -242,7 +273,24 @@ def main():
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--process-repeats", type=int, default=5)
     ap.add_argument("--before", type=Path, help="a source tree of an earlier commit: only its before → after table is made")
+    ap.add_argument("--blas", action="store_true", help="only the table of calibrate with and without the BLAS thread limit")
     args = ap.parse_args()
+    if args.blas:
+        rows = blas_threads(args.sizes)
+        body = f"""
+The default `calibrate(robot, meas, method="odr")` with numpy's BLAS limited to one thread inside it
+(threadpoolctl, as `calibrate` does) and without the limit (2 OpenBLAS threads), {4} blocks of
+consecutive runs each, alternating; medians. GTSAM's own linear algebra does not use OpenBLAS: the
+limit acts on numpy's and scipy's small dense matrices (eigh and QR of the 32 × 32 information,
+inverse of the covariance, batched 6 × 6 solves of FK).
+
+| configurations | unlimited | limited | speed-up | runs each |
+|---|---|---|---|---|
+{chr(10).join(rows)}
+"""
+        write_section("Calibration: BLAS threads", body)
+        print(body)
+        return
     if args.before:
         rows = before_after(args.before, args.sizes, args.repeats)
         body = f"""
