@@ -309,13 +309,19 @@ before → after, with the speed-up in wall and CPU time; last column: default /
     rows, speed, process = [], [], []
     for n in args.sizes:
         robot, meas = dataset(n)
-        t_default, _ = timed(ours, robot, meas, "welsch", repeats=args.repeats)
-        t_ours, (a1, dl1, c1, it1) = timed(ours, robot, meas, repeats=args.repeats)
+        # the default path, --robust none and LM alone alternate, so that their ratios see the same load
+        paired = {"default": [], "none": [], "lm": []}
+        for _ in range(args.repeats):
+            t_default, _ = timed(ours, robot, meas, "welsch", repeats=1)
+            paired["default"].append((t_default, CPU[("ours", "welsch")]))
+            t_ours, (a1, dl1, c1, it1) = timed(ours, robot, meas, repeats=1)
+            paired["none"].append((t_ours, CPU[("ours",)]))
+            paired["lm"].append(lm_alone(robot, meas))
+        (t_default, c_default), (t_ours, c_ours), (t_lm, c_lm) = (
+            (statistics.median(w for w, _ in v), statistics.median(c for _, c in v)) for v in paired.values())
         t_sp, (a2, dl2, c2, nfev) = timed(scipy_odr, robot, meas, repeats=args.repeats)
         t_eq, (a3, dl3, _, _) = timed(scipy_odr, robot, meas, True, repeats=args.repeats)
-        lm_runs = [lm_alone(robot, meas) for _ in range(args.repeats)]
-        t_lm, c_lm = statistics.median(w for w, _ in lm_runs), statistics.median(c for _, c in lm_runs)
-        c_default, c_ours, c_sp = CPU[("ours", "welsch")], CPU[("ours",)], CPU[("scipy_odr",)]
+        c_sp = CPU[("scipy_odr",)]
         agree_eq = max(np.abs(a1 - a3).max(), np.abs(dl1 - dl3).max())
         agree = max(np.abs(a1 - a2).max(), np.abs(dl1 - dl2).max())
         sig1 = np.sqrt(np.diag(c1))
@@ -342,7 +348,7 @@ before → after, with the speed-up in wall and CPU time; last column: default /
     body = f"""
 ODR calibration of the ReelAx8-like robot (8 cables, anchors and offsets), simulated data without
 outliers (`simulate(..., validation=0, outliers=0, seed=5)`), from the nominal parameters. Median of
-{args.repeats} runs each, every ratio within the same run: wall time, and in brackets the ratio of
+{args.repeats} runs each (default, none and LM alone alternating), every ratio within the same run: wall time, and in brackets the ratio of
 the process's CPU time (time.process_time), which the other jobs of a shared machine disturb less.
 BLAS is single-threaded inside `calibrate` and in the LM-alone timing (threadpoolctl).
 

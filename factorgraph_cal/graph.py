@@ -16,7 +16,7 @@ import numpy as np
 
 from factors import (
     attachment_transform, cable_length_attachment_factor, cable_length_factor, fixed_pose_configuration_factor, gauge_factor,
-    offset_from_value, offset_prior, offset_value, point_prior, tracker_pose_prior,
+    offset_prior, offset_value, point_prior, tracker_pose_prior,
 )
 
 from .gauge import Gauge
@@ -70,6 +70,15 @@ class ParameterGroup:
     def read(self, values: gtsam.Values, i: int) -> np.ndarray:
         """Cable i's variable in user sign, shape (dim,)."""
         return self.sign * np.atleast_1d(np.asarray(self.stored(values, i), float))
+
+    def to_stored(self, value):
+        """A user value (a float, or a 3-vector) as the graph stores it: a double, or a Point3."""
+        return float(self.sign * value) if not self.axes else self.sign * np.array(value, float)
+
+    def of_values(self, values: gtsam.Values, m: int) -> np.ndarray:
+        """Its m variables in user sign, shaped like the Robot field: (m,) or (m, 3)."""
+        out = np.array([self.read(values, i) for i in range(m)])
+        return out[:, 0] if not self.axes else out
 
 
 ANCHORS = ParameterGroup("anchors", "a", AXES, "a")
@@ -352,11 +361,10 @@ def initial_values(problem: Problem, poses) -> gtsam.Values:
     """Nominal parameters and the given poses ((P, R) arrays, ignored when poses are held)."""
     robot = problem.robot
     v = gtsam.Values()
-    for i in range(robot.m):
-        v.insert(anchor_key(i), robot.anchors[i].copy())
-        v.insert(offset_key(i), offset_value(robot.offsets[i]))
-        if problem.estimate_attachments:
-            v.insert(attachment_key(i), robot.attachments[i].copy())
+    for g in problem.layout.groups:
+        nominal = getattr(robot, g.name)
+        for i in range(robot.m):
+            v.insert(g.key(i), g.to_stored(nominal[i]))
     if not problem.poses_fixed:
         P, R = poses
         for k in range(len(P)):
@@ -509,13 +517,8 @@ def joint_parameter_covariance(joint) -> np.ndarray:
 
 
 def robot_from_values(problem: Problem, values: gtsam.Values) -> Robot:
-    """The nominal robot with the estimated parameters of ``values``."""
-    m = problem.robot.m
-    return problem.robot.with_parameters(
-        anchors=np.array([values.atPoint3(anchor_key(i)) for i in range(m)]),
-        offsets=np.array([offset_from_value(values.atDouble(offset_key(i))) for i in range(m)]),
-        attachments=np.array([values.atPoint3(attachment_key(i)) for i in range(m)]) if problem.estimate_attachments else None,
-    )
+    """The nominal robot with the estimated parameters of ``values`` (each group's Robot field)."""
+    return problem.robot.with_parameters(**{g.name: g.of_values(values, problem.robot.m) for g in problem.layout.groups})
 
 
 def poses_from_values(values: gtsam.Values, n: int):

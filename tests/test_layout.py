@@ -160,3 +160,15 @@ def test_an_undetermined_pose_is_named():
                 graph.add(factor)
     with pytest.raises(NotIdentifiable, match=f"the pose of configuration {data.measurements.ids[7]} is not determined"):
         analyse(problem, CalibrationGraph(graph, initial_values(problem, (P0, R0))))
+
+
+def test_initial_values_and_robot_from_values_are_inverse(data):
+    """Each group's Robot field goes into the graph in stored sign and comes back unchanged."""
+    from factorgraph_cal.graph import robot_from_values
+
+    problem = Problem(data.nominal_robot, data.measurements, "odr", False, True)
+    values = initial_values(problem, (data.measurements.tracker_positions, data.measurements.tracker_rotations))
+    back = robot_from_values(problem, values)
+    for field in ("anchors", "offsets", "attachments"):
+        assert np.array_equal(getattr(back, field), getattr(data.nominal_robot, field))
+    assert back.offsets.shape == (problem.robot.m,)
