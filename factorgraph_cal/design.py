@@ -24,7 +24,7 @@ from tqdm import tqdm
 from .graph import Problem
 from .identifiability import RANK_RTOL
 from .robot import Robot, cable_vectors, jacobian_pose3
-from .solve import _gauges, check_options
+from .pipeline import check_options, choose_gauges
 
 CRITERIA = ("d", "a", "e")
 REGULARISATION = 1e-6  # of the nominal parameters' prior information: ranks the first poses before the data determine θ
@@ -40,7 +40,7 @@ class DesignError(ValueError):
 def design_problem(robot: Robot, method: str = "odr", self_calibration: bool = False) -> Problem:
     """The calibration problem (without data) a design is for: names, gauge, signs as calibrate has them."""
     check_options(robot, method, self_calibration, "none", ("anchors", "offsets"))
-    gauge = _gauges(robot, method, self_calibration, False)[0]
+    gauge = choose_gauges(robot, method, self_calibration, False)[0]
     return Problem(robot, None, method, self_calibration, False, gauge, None)
 
 

@@ -7,6 +7,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from .graph import ParameterLayout
 from .io import atomic_write, save_measurements, save_poses, save_robot
 
 if TYPE_CHECKING:  # solve imports this module (fit_warnings): no import of solve at run time
@@ -14,14 +15,13 @@ if TYPE_CHECKING:  # solve imports this module (fit_warnings): no import of solv
 
 MM_PER_M = 1e3
 """Millimetres per metre: a length in m times MM_PER_M is in mm (printed and reported σ and residuals)."""
-PRIORS = {"a": "anchor", "dl": "offset", "b": "attachment"}
-"""Parameter name prefix → the [uncertainty] entry that is its prior σ."""
 
 
 def prior_sigma(name: str, uncertainty) -> float:
     """The prior σ of a parameter ('a3.z', 'dl3', 'b1.x') from the robot file's [uncertainty]."""
-    prefix = "dl" if name.startswith("dl") else name[0]
-    return float(getattr(uncertainty, PRIORS[prefix]))
+    from .graph import parameter_group
+
+    return float(getattr(uncertainty, parameter_group(name).prior))
 
 
 def fit_warnings(result: Result) -> list[str]:
@@ -117,7 +117,7 @@ def to_json(result: Result) -> dict:
         ],
         "warnings": result.warnings,
         "robot_name": result.robot.name,
-        "estimate": ["anchors", "offsets"] + (["attachments"] if any(n.startswith("b") for n in result.names) else []),
+        "estimate": [g.name for g in ParameterLayout.from_names(result.names).groups],
         "nominal": _parameters(result.nominal),
         "uncertainty": {k: getattr(result.nominal.uncertainty, k) for k in result.nominal.uncertainty.FIELDS},
         "identifiability": {
