@@ -11,7 +11,7 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from .measurements import Measurements
-from .robot import GRAVITY, Robot, cable_vectors, tension_distribution
+from .robot import GRAVITY, Robot, cable_lengths, cable_vectors, tension_distribution
 
 DEFAULT_DIAMETER = 0.0012  # m: the paper's 1.2 mm 1×19 galvanised steel strand (§4.1.1)
 DEFAULT_YOUNGS_MODULUS = 1.0e11  # Pa on the nominal section: ≈130 GPa on the metallic area of a 1×19 strand
@@ -158,13 +158,16 @@ def check_cables(robot: Robot, meas: Measurements, positions, rotations, cable: 
     else:
         raise ValueError("check-cables needs tensions: tau_i columns in the measurements or platform_mass in the robot file")
     v = cable_vectors(robot, positions, rotations)
-    attachments = v + robot.anchors[None]
-    L = np.linalg.norm(v, axis=-1)
+    # the straight part starts at the anchor, or where the cable leaves its pulley
+    leaving = robot.pulley_geometry(positions, rotations).leaving_points if robot.has_pulleys else robot.anchors[None]
+    leaving = np.broadcast_to(leaving, v.shape)
+    attachments = v + leaving
+    L = cable_lengths(robot, positions, rotations).reshape(v.shape[:2])
     stretch = tau * L / cable.axial_stiffness
     sag = np.empty_like(L)
     for k in range(len(L)):
         for i in range(robot.m):
-            c = elastic_catenary(robot.anchors[i], attachments[k, i], max(tau[k, i], 1e-6), cable)
+            c = elastic_catenary(leaving[k, i], attachments[k, i], max(tau[k, i], 1e-6), cable)
             sag[k, i] = c.arc_length - c.chord
     return CableCheck(list(meas.ids), tau, source, stretch, sag, robot.uncertainty.cable_length, cable)
 

@@ -18,11 +18,15 @@ import tomli_w
 from scipy.spatial.transform import Rotation
 
 from .measurements import IDENTIFICATION, SETS, Measurements
-from .robot import Robot, Uncertainty
+from .robot import Robot, Uncertainty, Workspace
 
 QUATERNION_TOLERANCE = 1e-3
 POSE_COLUMNS = ("x", "y", "z", "qw", "qx", "qy", "qz")
-ROBOT_KEYS = {"name", "platform_mass", "tension_min", "tension_max", "cables", "uncertainty"}
+ROBOT_KEYS = {"name", "platform_mass", "tension_min", "tension_max", "cables", "uncertainty",
+              "home", "workspace", "stiffness", "linear_mass"}
+CABLE_KEYS = {"anchor", "attachment", "offset", "pulley_radius", "pulley_axis", "stiffness", "linear_mass"}
+WORKSPACE_KEYS = {"min", "max", "rotation_deg"}
+UNCERTAINTY_KEYS = set(Uncertainty.FIELDS) | set(Uncertainty.OPTIONAL_FIELDS)
 
 
 class InputError(ValueError):
@@ -72,6 +76,17 @@ def _toml_line(text: str, cable: int | None, key: str) -> int | None:
     return None
 
 
+def _table_line(text: str, table: str, key: str) -> int | None:
+    """Line (1-based) of ``key`` inside the [table] table."""
+    inside = False
+    for n, line in enumerate(text.splitlines(), 1):
+        if re.match(r"\s*\[", line):
+            inside = re.match(rf"\s*\[{re.escape(table)}\]", line) is not None
+        elif inside and re.match(rf"\s*{re.escape(key)}\s*=", line):
+            return n
+    return None
+
+
 def _number(value, path, where, *, positive=False, nonnegative=False) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise InputError(path, where, f"{value!r} is not a number")
@@ -116,6 +131,9 @@ def robot_from_toml(text: str, path="robot.toml") -> Robot:
         attachments.append(_vector3(cable["attachment"], path, where(k, "attachment")))
         offsets.append(_number(cable["offset"], path, where(k, "offset")))
     anchors = np.array(anchors)
+    pulley_radius, pulley_axis = _pulleys(cables, path, where)
+    stiffness = _per_cable(doc, cables, "stiffness", path, where)
+    linear_mass = _per_cable(doc, cables, "linear_mass", path, where)
     for i in range(len(anchors)):
         for j in range(i + 1, len(anchors)):
             if np.linalg.norm(anchors[i] - anchors[j]) < 1e-6:
@@ -129,6 +147,10 @@ def robot_from_toml(text: str, path="robot.toml") -> Robot:
         if key not in unc:
             raise InputError(path, where(None, "uncertainty"), f"[uncertainty] has no '{key}'")
         values[key] = _number(unc[key], path, f"uncertainty.{key}", positive=True)
+    for key in Uncertainty.OPTIONAL_FIELDS:
+        if key in unc:
+            line = _table_line(text, "uncertainty", key)
+            values[key] = _number(unc[key], path, f"line {line}, uncertainty.{key}" if line else f"uncertainty.{key}", positive=True)
 
     name = doc.get("name", Path(str(path)).stem)
     if not isinstance(name, str):
@@ -140,6 +162,13 @@ def robot_from_toml(text: str, path="robot.toml") -> Robot:
     t_max = _number(doc.get("tension_max", 1000.0), path, where(None, "tension_max"), positive=True)
     if t_max <= t_min:
         raise InputError(path, where(None, "tension_max"), f"tension_max {t_max:g} must exceed tension_min {t_min:g}")
+    workspace = _workspace(doc.get("workspace"), text, path)
+    home = doc.get("home")
+    if home is not None:
+        home = _vector3(home, path, where(None, "home"))
+        if workspace is not None and not workspace.contains(home):
+            raise InputError(path, where(None, "home"), f"{home.tolist()} is outside the [workspace] box "
+                             f"{workspace.min.tolist()} to {workspace.max.tolist()}")
     return Robot(
         name=name,
         anchors=anchors,
@@ -149,8 +178,81 @@ def robot_from_toml(text: str, path="robot.toml") -> Robot:
         platform_mass=mass,
         tension_min=t_min,
         tension_max=t_max,
+        pulley_radius=pulley_radius,
+        pulley_axis=pulley_axis,
+        home=home,
+        workspace=workspace,
+        stiffness=stiffness,
+        linear_mass=linear_mass,
         extra={k: v for k, v in doc.items() if k not in ROBOT_KEYS},
     )
+
+
+def _pulleys(cables: list[dict], path, where):
+    """(pulley_radius (m,), pulley_axis (m, 3)) from the cables' optional pulley keys, or (None, None)."""
+    if not any("pulley_radius" in c or "pulley_axis" in c for c in cables):
+        return None, None
+    radius, axis = np.zeros(len(cables)), np.zeros((len(cables), 3))
+    for k, cable in enumerate(cables, 1):
+        has_r, has_v = "pulley_radius" in cable, "pulley_axis" in cable
+        if has_r != has_v:
+            given, missing = ("pulley_radius", "pulley_axis") if has_r else ("pulley_axis", "pulley_radius")
+            raise InputError(path, where(k, given), f"cable {k} has '{given}' but no '{missing}': a pulley needs both")
+        if not has_r:
+            continue
+        radius[k - 1] = _number(cable["pulley_radius"], path, where(k, "pulley_radius"), positive=True)
+        v = _vector3(cable["pulley_axis"], path, where(k, "pulley_axis"))
+        norm = np.linalg.norm(v)
+        if norm < 1e-12:
+            raise InputError(path, where(k, "pulley_axis"), f"{cable['pulley_axis']!r} is the zero vector: the swivel axis needs a direction")
+        axis[k - 1] = v / norm
+    return radius, axis
+
+
+def _per_cable(doc: dict, cables: list[dict], key: str, path, where) -> np.ndarray | None:
+    """A positive per-cable property given once at top level, per cable, or both (per cable wins)."""
+    top = doc.get(key)
+    if top is not None:
+        top = _number(top, path, where(None, key), positive=True)
+    if top is None and not any(key in c for c in cables):
+        return None
+    out = np.empty(len(cables))
+    for k, cable in enumerate(cables, 1):
+        if key in cable:
+            out[k - 1] = _number(cable[key], path, where(k, key), positive=True)
+        elif top is None:
+            first = next(j for j, c in enumerate(cables, 1) if key in c)
+            raise InputError(path, f"cable {k}", f"cable {k} has no '{key}' but cable {first} has: give it for every cable, or once at top level")
+        else:
+            out[k - 1] = top
+    return out
+
+
+def _workspace(table, text: str, path) -> Workspace | None:
+    """The optional [workspace] table: min and max corners (m), optional rotation_deg."""
+    if table is None:
+        return None
+
+    def where(key):
+        line = _table_line(text, "workspace", key)
+        return f"line {line}, workspace.{key}" if line else f"workspace.{key}"
+
+    if not isinstance(table, dict):
+        raise InputError(path, "workspace", "is not a table: write [workspace] with min = [x, y, z] and max = [x, y, z]")
+    for key in table:
+        if key not in WORKSPACE_KEYS:
+            raise InputError(path, where(key), f"unknown key; [workspace] takes {', '.join(sorted(WORKSPACE_KEYS))}")
+    for key in ("min", "max"):
+        if key not in table:
+            raise InputError(path, "workspace", f"[workspace] has no '{key}'")
+    low, high = _vector3(table["min"], path, where("min")), _vector3(table["max"], path, where("max"))
+    if not (low < high).all():
+        axis = "xyz"[int(np.flatnonzero(low >= high)[0])]
+        raise InputError(path, where("max"), f"max.{axis} must exceed min.{axis}")
+    rotation = table.get("rotation_deg")
+    if rotation is not None:
+        rotation = _number(rotation, path, where("rotation_deg"), nonnegative=True)
+    return Workspace(low, high, rotation)
 
 
 def load_robot(path) -> Robot:
@@ -169,11 +271,33 @@ def robot_to_dict(robot: Robot) -> dict:
         doc["platform_mass"] = float(robot.platform_mass)
     doc["tension_min"] = float(robot.tension_min)
     doc["tension_max"] = float(robot.tension_max)
+    if robot.home is not None:
+        doc["home"] = [float(v) for v in robot.home]
     doc["cables"] = [
         {"anchor": [float(v) for v in a], "attachment": [float(v) for v in b], "offset": float(dl)}
         for a, b, dl in zip(robot.anchors, robot.attachments, robot.offsets)
     ]
+    if robot.pulley_radius is not None:
+        for cable, r, v in zip(doc["cables"], robot.pulley_radius, robot.pulley_axis):
+            if r > 0:
+                cable["pulley_radius"], cable["pulley_axis"] = float(r), [float(x) for x in v]
+    for key in ("stiffness", "linear_mass"):
+        values = getattr(robot, key)
+        if values is None:
+            continue
+        if np.all(values == values[0]):
+            doc[key] = float(values[0])
+        else:
+            for cable, x in zip(doc["cables"], values):
+                cable[key] = float(x)
+    if robot.workspace is not None:
+        w = robot.workspace
+        doc["workspace"] = {"min": [float(v) for v in w.min], "max": [float(v) for v in w.max]}
+        if w.rotation_deg is not None:
+            doc["workspace"]["rotation_deg"] = float(w.rotation_deg)
     doc["uncertainty"] = {k: float(getattr(robot.uncertainty, k)) for k in Uncertainty.FIELDS}
+    doc["uncertainty"].update({k: float(getattr(robot.uncertainty, k)) for k in Uncertainty.OPTIONAL_FIELDS
+                               if getattr(robot.uncertainty, k) is not None})
     return doc
 
 

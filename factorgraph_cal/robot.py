@@ -10,6 +10,8 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from scipy.optimize import linprog
 
+from .pulleys import PulleyGeometry, pulley_geometry
+
 GRAVITY = 9.80665  # m/s²
 
 
@@ -29,8 +31,39 @@ class Uncertainty:
     """Noise of each position coordinate of a tracker pose (m)."""
     tracker_rotation: float
     """Noise of each rotation component of a tracker pose, in the pose's own frame (rad)."""
+    pulley_radius: float | None = None
+    """σ of each pulley radius r_i around its nominal value (m); None: not stated."""
+    stiffness: float | None = None
+    """Relative σ of each axial stiffness EA_i (σ_EA / EA); None: not stated."""
+    tension: float | None = None
+    """Noise of a measured cable tension τ_i (N); None: not stated."""
 
     FIELDS = ("anchor", "attachment", "offset", "cable_length", "tracker_position", "tracker_rotation")
+    """The required fields, in file order."""
+    OPTIONAL_FIELDS = ("pulley_radius", "stiffness", "tension")
+    """The optional fields, in file order."""
+
+
+@dataclass(frozen=True)
+class Workspace:
+    """The box the platform works in (robot file ``[workspace]``), base frame."""
+
+    min: np.ndarray
+    """Lowest x, y, z of the platform origin (m), shape (3,)."""
+    max: np.ndarray
+    """Highest x, y, z of the platform origin (m), shape (3,)."""
+    rotation_deg: float | None = None
+    """Largest platform rotation angle away from the base frame's orientation (degrees); None: not stated."""
+
+    @property
+    def centre(self) -> np.ndarray:
+        """Centre of the box (m)."""
+        return 0.5 * (self.min + self.max)
+
+    def contains(self, P, tolerance: float = 0.0) -> np.ndarray:
+        """Per position (…, 3): inside the box grown by ``tolerance`` (m) on every side."""
+        P = np.asarray(P, float)
+        return np.all((P >= self.min - tolerance) & (P <= self.max + tolerance), axis=-1)
 
 
 @dataclass(frozen=True)
@@ -53,6 +86,22 @@ class Robot:
     """Lowest admissible cable tension (N)."""
     tension_max: float = 1000.0
     """Highest admissible cable tension (N)."""
+    pulley_radius: np.ndarray | None = None
+    """r_i, radius of cable i's swivelling exit pulley (m), shape (m,); 0 for a cable without a pulley.
+    None: no pulleys, every cable leaves from its anchor point (eq 1)."""
+    pulley_axis: np.ndarray | None = None
+    """v_i, unit direction in which cable i runs along its pulley's swivel axis as it enters the pulley
+    (CASPR's cable_entry_vector), base frame, shape (m, 3); zero rows for cables without a pulley.
+    With a pulley, ``anchors[i]`` is the fixed entry point F_i on that axis. None with pulley_radius."""
+    home: np.ndarray | None = None
+    """A platform position inside the workspace, base frame (m), shape (3,): where FK starts on a
+    suspended robot. None: not given."""
+    workspace: Workspace | None = None
+    """The platform's workspace box. None: not given."""
+    stiffness: np.ndarray | None = None
+    """EA_i, axial stiffness of each cable (N), shape (m,). None: not given (inextensible cables)."""
+    linear_mass: np.ndarray | None = None
+    """μ_i, mass per unit length of each cable (kg/m), shape (m,). None: not given (massless cables)."""
     extra: dict = field(default_factory=dict, compare=False)
     """Unknown TOML keys, kept so that a saved robot round-trips."""
 
@@ -69,6 +118,16 @@ class Robot:
             attachments=self.attachments if attachments is None else np.asarray(attachments, float),
             offsets=self.offsets if offsets is None else np.asarray(offsets, float),
         )
+
+    @property
+    def has_pulleys(self) -> bool:
+        """Some cable leaves over a swivelling pulley (pulley_radius given)."""
+        return self.pulley_radius is not None
+
+    def pulley_geometry(self, P, R) -> PulleyGeometry:
+        """The cable paths over the pulleys at the poses (P, R), batched (N, m) (robots with pulleys)."""
+        P, R, _ = _batch(P, R)
+        return pulley_geometry(self.anchors, self.pulley_axis, self.pulley_radius, attachment_points(self, P, R))
 
     def home_position(self) -> np.ndarray:
         """Centre of the anchors' bounding box: a natural middle of the workspace (m)."""
@@ -92,18 +151,31 @@ def skew(v: np.ndarray) -> np.ndarray:
     return S
 
 
-def cable_vectors(robot: Robot, P, R, anchors=None, attachments=None) -> np.ndarray:
-    """A_iB_i = P + R b_i − a_i for every pose and cable, shape (N, m, 3) (eq 1)."""
+def attachment_points(robot: Robot, P, R) -> np.ndarray:
+    """B_i = P + R b_i, the attachment points in the base frame, shape (N, m, 3)."""
     P, R, _ = _batch(P, R)
-    a = robot.anchors if anchors is None else anchors
-    b = robot.attachments if attachments is None else attachments
-    return P[:, None, :] + np.einsum("nij,mj->nmi", R, b) - a[None, :, :]
+    return P[:, None, :] + np.einsum("nij,mj->nmi", R, robot.attachments)
+
+
+def cable_vectors(robot: Robot, P, R, anchors=None, attachments=None) -> np.ndarray:
+    """The straight part of every cable, shape (N, m, 3): A_iB_i = P + R b_i − a_i (eq 1); with
+    pulleys from the leaving point A_i on the pulley to B_i (``anchors``, ``attachments``: instead of the robot's)."""
+    if anchors is not None or attachments is not None:
+        robot = robot.with_parameters(anchors=anchors, attachments=attachments)
+    if robot.has_pulleys:
+        return attachment_points(robot, P, R) - robot.pulley_geometry(P, R).leaving_points
+    P, R, _ = _batch(P, R)
+    return P[:, None, :] + np.einsum("nij,mj->nmi", R, robot.attachments) - robot.anchors[None, :, :]
 
 
 def cable_lengths(robot: Robot, P, R) -> np.ndarray:
-    """Inverse kinematics L_i = ||P + R b_i − a_i|| (eq 1), shape (N, m), or (m,) for one pose."""
+    """Inverse kinematics L_i = ||P + R b_i − a_i|| (eq 1), shape (N, m), or (m,) for one pose;
+    with pulleys L_i = r_i β_i + ||B_i − A_i|| from the entry point (pulleys.py)."""
     P_, R_, single = _batch(P, R)
-    L = np.linalg.norm(cable_vectors(robot, P_, R_), axis=-1)
+    if robot.has_pulleys:
+        L = robot.pulley_geometry(P_, R_).lengths
+    else:
+        L = np.linalg.norm(cable_vectors(robot, P_, R_), axis=-1)
     return L[0] if single else L
 
 
@@ -119,8 +191,11 @@ def unwound_lengths(robot: Robot, P, R) -> np.ndarray:
 
 def _unit_and_lever(robot: Robot, P, R):
     P, R, single = _batch(P, R)
-    v = cable_vectors(robot, P, R)
-    n = v / np.linalg.norm(v, axis=-1, keepdims=True)  # unit vector from A_i to B_i
+    if robot.has_pulleys:
+        n = robot.pulley_geometry(P, R).directions  # from the leaving point: ∂L_i/∂B_i
+    else:
+        v = cable_vectors(robot, P, R)
+        n = v / np.linalg.norm(v, axis=-1, keepdims=True)  # unit vector from A_i to B_i
     Rb = np.einsum("nij,mj->nmi", R, robot.attachments)  # C→B_i in base frame, = −B_iC
     return n, Rb, R, single
 

@@ -1,0 +1,72 @@
+"""Swivelling exit pulleys (CASPR's ``base_rotating_pulley``; Pott 2018, pulley kinematics).
+
+Cable i enters its pulley at the fixed point F_i (the robot file's ``anchor``) running along the
+swivel axis v_i. The pulley turns about that axis into the plane holding F_i, v_i and the platform
+attachment B_i; its centre is C = F + r e with e the unit component of B − F perpendicular to v, so
+F lies on the pulley circle. The cable wraps the angle β from F to the tangent point A and leaves
+along the straight segment A→B:
+
+    L = r β + sqrt(|B − C|² − r²)                                   (the cable length from F to B)
+
+In the pulley plane (axes e, v, origin C) with w = B − C = (w_e, w_v), s = sqrt(|w|² − r²):
+β = atan2(w_e, w_v) + atan2(r, s), A = C + r(−cos β e + sin β v), and the unit direction of the
+straight part is t = (B − A)/s = sin β e + cos β v. The derivatives are those of a string on a
+wheel: ∂L/∂B = tᵀ (the swivel angle is stationary by symmetry), ∂L/∂F = −tᵀ (a rigid shift of the
+pulley and B leaves L unchanged), ∂L/∂r = β − sin β. With r = 0 everything reduces to eq 1:
+L = |B − F| and t = (B − F)/|B − F|, whatever v.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class PulleyGeometry:
+    """The cable path over swivelling pulleys, batched over leading axes (…, m)."""
+
+    lengths: np.ndarray
+    """L_i = r β + |B − A|, the cable length from the entry point F_i to B_i (m), shape (…, m)."""
+    directions: np.ndarray
+    """t_i, unit vector from the leaving point A_i to B_i, shape (…, m, 3): ∂L_i/∂B_i."""
+    leaving_points: np.ndarray
+    """A_i, where the cable leaves the pulley (base frame, m), shape (…, m, 3)."""
+    centres: np.ndarray
+    """C_i, the pulley centres (base frame, m), shape (…, m, 3)."""
+    wrap: np.ndarray
+    """β_i, the angle wrapped on the pulley from F_i to A_i (rad), shape (…, m)."""
+
+    @property
+    def radius_derivative(self) -> np.ndarray:
+        """∂L_i/∂r_i = β − sin β, shape (…, m)."""
+        return self.wrap - np.sin(self.wrap)
+
+
+def pulley_geometry(entry_points, axes, radii, attachments) -> PulleyGeometry:
+    """The cable path from the entry points F (…, m, 3) along the unit axes v (m, 3) over pulleys of
+    radii r (m,) to the attachment points B (…, m, 3), all in the base frame."""
+    F = np.asarray(entry_points, float)
+    v = np.asarray(axes, float)
+    r = np.asarray(radii, float)
+    B = np.asarray(attachments, float)
+    d = B - F
+    q = np.einsum("...i,...i->...", d, v)  # along the swivel axis
+    d_perp = d - q[..., None] * v
+    p = np.linalg.norm(d_perp, axis=-1)  # distance of B from the swivel axis
+    # B on the axis: the pulley plane is undetermined; any direction perpendicular to v will do
+    fallback = np.cross(v, np.where(np.abs(v[..., :1]) < 0.9, [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]))
+    fallback = np.broadcast_to(fallback, d.shape)
+    on_axis = p < 1e-12
+    e = np.where(on_axis[..., None], fallback / np.maximum(np.linalg.norm(fallback, axis=-1, keepdims=True), 1e-300),
+                 d_perp / np.where(on_axis, 1.0, p)[..., None])
+    w_e, w_v = p - r, q
+    s = np.sqrt(np.maximum(w_e**2 + w_v**2 - r**2, 0.0))
+    psi = np.arctan2(w_e, w_v)
+    psi = np.where(psi < -np.pi / 2, psi + 2 * np.pi, psi)  # branch cut behind the pulley: β runs smoothly through 180°
+    beta = psi + np.arctan2(r, s)
+    sb, cb = np.sin(beta)[..., None], np.cos(beta)[..., None]
+    C = F + r[..., None] * e
+    A = C + r[..., None] * (-cb * e + sb * v)
+    t = sb * e + cb * v
+    return PulleyGeometry(lengths=r * beta + s, directions=t, leaving_points=A, centres=C, wrap=beta)
