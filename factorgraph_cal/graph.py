@@ -16,7 +16,7 @@ from scipy.stats import chi2
 
 from factors import (
     attachment_transform, cable_length_attachment_factor, cable_length_factor, fixed_pose_configuration_factor, gauge_factor,
-    offset_from_value, offset_prior, offset_value, point_prior, tracker_pose_prior,
+    offset_from_value, offset_prior, offset_value, point_prior, pulley_configuration_factor, tracker_pose_prior,
 )
 
 from .gauge import Gauge
@@ -191,16 +191,24 @@ def configuration_factors(problem: Problem, k: int, pose_index: int, kernel: str
         P, R = (meas.tracker_positions[k], meas.tracker_rotations[k]) if fixed_pose is None else fixed_pose
         cov = wls_covariance(robot, P, R) if fixed_pose is None else u.cable_length**2 * np.eye(m)
         noise = robust_noise(gtsam.noiseModel.Gaussian.Covariance(cov), kernel, m)
+        if robot.has_pulleys:
+            return [(pulley_configuration_factor(None, a_keys, l_keys, b_keys, meas.rho[k], robot.attachments, robot.pulley_radius,
+                                                 robot.pulley_axis, noise, fixed_pose=(P, R)), None)]
         return [(fixed_pose_configuration_factor(a_keys, l_keys, b_keys, P, R, meas.rho[k], robot.attachments, noise), None)]
-    noise = robust_noise(gtsam.noiseModel.Isotropic.Sigma(1, u.cable_length), kernel, 1)
     x = pose_key(pose_index)
-    out = []
-    for i in range(m):
-        if b_keys is None:
-            f = cable_length_factor(x, a_keys[i], l_keys[i], meas.rho[k, i], problem.attachment_transforms[i], noise)
-        else:
-            f = cable_length_attachment_factor(x, a_keys[i], l_keys[i], b_keys[i], meas.rho[k, i], noise)
-        out.append((f, i))
+    if robot.has_pulleys:  # swivelling pulleys: one factor for all the configuration's cables
+        noise = robust_noise(gtsam.noiseModel.Isotropic.Sigma(m, u.cable_length), kernel, m)
+        out = [(pulley_configuration_factor(x, a_keys, l_keys, b_keys, meas.rho[k], robot.attachments, robot.pulley_radius,
+                                            robot.pulley_axis, noise), None)]
+    else:
+        noise = robust_noise(gtsam.noiseModel.Isotropic.Sigma(1, u.cable_length), kernel, 1)
+        out = []
+        for i in range(m):
+            if b_keys is None:
+                f = cable_length_factor(x, a_keys[i], l_keys[i], meas.rho[k, i], problem.attachment_transforms[i], noise)
+            else:
+                f = cable_length_attachment_factor(x, a_keys[i], l_keys[i], b_keys[i], meas.rho[k, i], noise)
+            out.append((f, i))
     if not problem.self_calibration and meas.has_tracker[k]:
         out.append((tracker_pose_prior(x, meas.tracker_positions[k], meas.tracker_rotations[k], u.tracker_position, u.tracker_rotation), "tracker"))
     return out

@@ -1,0 +1,72 @@
+"""Eq 1 over swivelling exit pulleys, one factor per configuration with all its cables:
+e_i = L_i(T, a_i, b_i; r_i, v_i) − (ρ_i + Δl_i), L_i = r_i β_i + ||B_i − A_i|| (factorgraph_cal.pulleys).
+
+One m-dimensional CustomFactor per configuration (not one per cable): a single Python callback
+computes every cable at once, vectorised. Jacobians, with t_i the unit direction of the straight part
+from the leaving point A_i to B_i = t + R b_i (GTSAM's Pose3 tangent [ω, v]):
+∂e_i/∂T = [−(t_iᵀR)[b_i]×, t_iᵀR], ∂e_i/∂a_i = −t_iᵀ, ∂e_i/∂β_i = 1 (β = −Δl), ∂e_i/∂b_i = t_iᵀR.
+The radii r_i and axes v_i are constants here (held at their robot-file values).
+"""
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+
+
+def _skew_rows(b: np.ndarray) -> np.ndarray:
+    """[b_i]× for every row of b (m, 3) → (m, 3, 3)."""
+    S = np.zeros(b.shape + (3,))
+    S[:, 0, 1], S[:, 0, 2], S[:, 1, 2] = -b[:, 2], b[:, 1], -b[:, 0]
+    S[:, 1, 0], S[:, 2, 0], S[:, 2, 1] = b[:, 2], -b[:, 1], b[:, 0]
+    return S
+
+
+def pulley_configuration_factor(pose_key, anchor_keys, offset_keys, attachment_keys, rho, attachments, radii, axes, noise,
+                                fixed_pose=None) -> gtsam.CustomFactor:
+    """All m cables of one configuration over their pulleys, an m-dimensional residual.
+
+    ``pose_key``: the configuration's Pose3, or None with ``fixed_pose`` = (P, R) held (WLS, §3.1.1).
+    ``attachment_keys`` None: the attachments are the constants ``attachments`` (m, 3).
+    ``radii`` (m,) and ``axes`` (m, 3): the pulleys (radius 0: a plain anchor point).
+    """
+    from factorgraph_cal.pulleys import pulley_geometry  # the pulley model: imported here to keep `factors` free of a cycle
+
+    m = len(anchor_keys)
+    rho = np.asarray(rho, float)
+    fixed_b = np.asarray(attachments, float)
+    radii, axes = np.asarray(radii, float), np.asarray(axes, float)
+    pose_keys = [] if pose_key is None else [pose_key]
+    keys = pose_keys + list(anchor_keys) + list(offset_keys) + (list(attachment_keys) if attachment_keys is not None else [])
+    first_anchor = len(pose_keys)
+    if fixed_pose is not None:
+        P_fixed, R_fixed = np.asarray(fixed_pose[0], float), np.asarray(fixed_pose[1], float)
+
+    def error(this: gtsam.CustomFactor, values: gtsam.Values, H):
+        if pose_key is None:
+            P, R = P_fixed, R_fixed
+        else:
+            T = values.atPose3(pose_key)
+            P, R = T.translation(), T.rotation().matrix()
+        a = np.array([values.atPoint3(k) for k in anchor_keys])
+        beta = np.array([values.atDouble(k) for k in offset_keys])
+        b = fixed_b if attachment_keys is None else np.array([values.atPoint3(k) for k in attachment_keys])
+        g = pulley_geometry(a, axes, radii, P + b @ R.T)
+        if H is not None:
+            t = g.directions
+            tR = t @ R
+            if pose_key is not None:
+                H[0] = np.hstack([-np.einsum("mj,mjk->mk", tR, _skew_rows(b)), tR])
+            for i in range(m):
+                Ha = np.zeros((m, 3))
+                Ha[i] = -t[i]
+                H[first_anchor + i] = Ha
+                Hl = np.zeros((m, 1))
+                Hl[i, 0] = 1.0
+                H[first_anchor + m + i] = Hl
+                if attachment_keys is not None:
+                    Hb = np.zeros((m, 3))
+                    Hb[i] = tR[i]
+                    H[first_anchor + 2 * m + i] = Hb
+        return g.lengths + beta - rho
+
+    return gtsam.CustomFactor(noise, gtsam.KeyVector(keys), error)
