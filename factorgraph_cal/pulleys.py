@@ -30,17 +30,32 @@ class PulleyGeometry:
     """L_i = r β + |B − A|, the cable length from the entry point F_i to B_i (m), shape (…, m)."""
     directions: np.ndarray
     """t_i, unit vector from the leaving point A_i to B_i, shape (…, m, 3): ∂L_i/∂B_i."""
-    leaving_points: np.ndarray
-    """A_i, where the cable leaves the pulley (base frame, m), shape (…, m, 3)."""
-    centres: np.ndarray
-    """C_i, the pulley centres (base frame, m), shape (…, m, 3)."""
     wrap: np.ndarray
     """β_i, the angle wrapped on the pulley from F_i to A_i (rad), shape (…, m)."""
+    entry_points: np.ndarray
+    """F_i, where the cables enter their pulleys (the anchors, base frame, m), shape (…, m, 3)."""
+    radial: np.ndarray
+    """e_i, unit vector from F_i toward the pulley centre, in the pulley plane ⊥ v_i, shape (…, m, 3)."""
+    axes: np.ndarray
+    """v_i, the unit swivel axes, shape (m, 3)."""
+    radii: np.ndarray
+    """r_i (m), shape (m,)."""
 
     @property
     def radius_derivative(self) -> np.ndarray:
         """∂L_i/∂r_i = β − sin β, shape (…, m)."""
         return self.wrap - np.sin(self.wrap)
+
+    @property
+    def centres(self) -> np.ndarray:
+        """C_i = F_i + r_i e_i, the pulley centres (base frame, m), shape (…, m, 3)."""
+        return self.entry_points + self.radii[..., None] * self.radial
+
+    @property
+    def leaving_points(self) -> np.ndarray:
+        """A_i = C_i + r_i (−cos β e_i + sin β v_i), where the cable leaves the pulley (m), shape (…, m, 3)."""
+        r = self.radii[..., None]
+        return self.centres + r * (-np.cos(self.wrap)[..., None] * self.radial + np.sin(self.wrap)[..., None] * self.axes)
 
 
 def pulley_geometry(entry_points, axes, radii, attachments) -> PulleyGeometry:
@@ -51,22 +66,21 @@ def pulley_geometry(entry_points, axes, radii, attachments) -> PulleyGeometry:
     r = np.asarray(radii, float)
     B = np.asarray(attachments, float)
     d = B - F
-    q = np.einsum("...i,...i->...", d, v)  # along the swivel axis
+    q = (d * v).sum(axis=-1)  # along the swivel axis
     d_perp = d - q[..., None] * v
-    p = np.linalg.norm(d_perp, axis=-1)  # distance of B from the swivel axis
-    # B on the axis: the pulley plane is undetermined; any direction perpendicular to v will do
-    fallback = np.cross(v, np.where(np.abs(v[..., :1]) < 0.9, [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]))
-    fallback = np.broadcast_to(fallback, d.shape)
+    p = np.sqrt((d_perp * d_perp).sum(axis=-1))  # distance of B from the swivel axis
     on_axis = p < 1e-12
-    e = np.where(on_axis[..., None], fallback / np.maximum(np.linalg.norm(fallback, axis=-1, keepdims=True), 1e-300),
-                 d_perp / np.where(on_axis, 1.0, p)[..., None])
-    w_e, w_v = p - r, q
-    s = np.sqrt(np.maximum(w_e**2 + w_v**2 - r**2, 0.0))
-    psi = np.arctan2(w_e, w_v)
-    psi = np.where(psi < -np.pi / 2, psi + 2 * np.pi, psi)  # branch cut behind the pulley: β runs smoothly through 180°
+    if on_axis.any():  # B on the axis: the pulley plane is undetermined; any direction perpendicular to v will do
+        other = np.where(np.abs(v[..., :1]) < 0.9, [1.0, 0.0, 0.0], [0.0, 1.0, 0.0])
+        fallback = np.broadcast_to(np.cross(v, other), d.shape)
+        fallback = fallback / np.maximum(np.linalg.norm(fallback, axis=-1, keepdims=True), 1e-300)
+        e = np.where(on_axis[..., None], fallback, d_perp / np.where(on_axis, 1.0, p)[..., None])
+    else:
+        e = d_perp / p[..., None]
+    w_e = p - r
+    s = np.sqrt(np.maximum(w_e * w_e + q * q - r * r, 0.0))
+    psi = np.arctan2(w_e, q)
+    psi[psi < -np.pi / 2] += 2 * np.pi  # branch cut behind the pulley: β runs smoothly through 180°
     beta = psi + np.arctan2(r, s)
-    sb, cb = np.sin(beta)[..., None], np.cos(beta)[..., None]
-    C = F + r[..., None] * e
-    A = C + r[..., None] * (-cb * e + sb * v)
-    t = sb * e + cb * v
-    return PulleyGeometry(lengths=r * beta + s, directions=t, leaving_points=A, centres=C, wrap=beta)
+    t = np.sin(beta)[..., None] * e + np.cos(beta)[..., None] * v
+    return PulleyGeometry(lengths=r * beta + s, directions=t, wrap=beta, entry_points=F, radial=e, axes=v, radii=r)

@@ -14,6 +14,7 @@ from .graph import (
     elimination_ordering, innovation_ratio, kernel_threshold, offset_key, pose_key, poses_from_values,
     robot_from_values,
 )
+from . import levenberg_marquardt
 from .identifiability import Identifiability, NotIdentifiable, analyse, analyse_information, weakest_as_unobserved
 from .kinematics import forward_kinematics
 from .measurements import IDENTIFICATION, VALIDATION, Measurements
@@ -159,7 +160,13 @@ class Result:
         return [(self.names[i[k]], self.names[j[k]], float(c[i[k], j[k]])) for k in order]
 
 
-def _lm(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, max_iterations: int, name: str):
+def _lm(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, max_iterations: int, name: str, python_driven: bool = False):
+    if python_driven:  # per-configuration CustomFactors (pulleys): O(N²) inside C++ LM, flat when Python drives it
+        out = levenberg_marquardt.optimize(
+            graph, values, elimination_ordering(values), max_iterations=max_iterations, relative_tolerance=RELATIVE_TOLERANCE,
+            absolute_tolerance=1e-12, lambda_initial=LM_LAMBDA_INITIAL, lambda_max=LM_LAMBDA_MAX)
+        converged = out.iterations < max_iterations and out.lambda_ < LM_LAMBDA_MAX
+        return out.values, Stage(name, out.iterations, float(out.initial_error), out.error, bool(converged))
     params = gtsam.LevenbergMarquardtParams()
     params.setRelativeErrorTol(RELATIVE_TOLERANCE)
     params.setAbsoluteErrorTol(1e-12)
@@ -198,7 +205,7 @@ def _optimise(problem: Problem, values: gtsam.Values, kernel, scheme: str, max_i
     Returns the values, the Stage and the complete graph (``graph`` if given: it is reused)."""
     cg = graph or build_graph(problem, values, kernel)
     if scheme == "complete":
-        return (*_lm(cg.graph, values, max_iterations, name), cg)
+        return (*_lm(cg.graph, values, max_iterations, name, problem.robot.has_pulleys), cg)
     n = len(problem.measurements)
     P, R = poses_from_values(values, n)
     params = _parameter_values(problem, values)
@@ -207,7 +214,8 @@ def _optimise(problem: Problem, values: gtsam.Values, kernel, scheme: str, max_i
     for rounds in range(1, max_iterations + 1):
         fk = forward_kinematics(robot_from_values(problem, params), problem.measurements.rho, initial=(P, R))
         P, R = fk.positions, fk.rotations
-        params, stage = _lm(build_graph(problem, params, kernel, fixed_poses=(P, R)).graph, params, max_iterations, name)
+        params, stage = _lm(build_graph(problem, params, kernel, fixed_poses=(P, R)).graph, params, max_iterations, name,
+                            problem.robot.has_pulleys)
         if abs(previous - stage.final_error) <= RELATIVE_TOLERANCE * max(stage.final_error, 1e-300):
             break
         previous = stage.final_error

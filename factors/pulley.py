@@ -38,6 +38,8 @@ def pulley_configuration_factor(pose_key, anchor_keys, offset_keys, attachment_k
     pose_keys = [] if pose_key is None else [pose_key]
     keys = pose_keys + list(anchor_keys) + list(offset_keys) + (list(attachment_keys) if attachment_keys is not None else [])
     first_anchor = len(pose_keys)
+    cables = np.arange(m)
+    offset_jacobians = [np.eye(m)[:, i : i + 1].copy() for i in range(m)]  # ∂e/∂β_i: constant
     if fixed_pose is not None:
         P_fixed, R_fixed = np.asarray(fixed_pose[0], float), np.asarray(fixed_pose[1], float)
 
@@ -56,17 +58,16 @@ def pulley_configuration_factor(pose_key, anchor_keys, offset_keys, attachment_k
             tR = t @ R
             if pose_key is not None:
                 H[0] = np.hstack([-np.einsum("mj,mjk->mk", tR, _skew_rows(b)), tR])
+            Ha = np.zeros((m, m, 3))  # Ha[:, i] is ∂e/∂a_i: row i only
+            Ha[cables, cables] = -t
             for i in range(m):
-                Ha = np.zeros((m, 3))
-                Ha[i] = -t[i]
-                H[first_anchor + i] = Ha
-                Hl = np.zeros((m, 1))
-                Hl[i, 0] = 1.0
-                H[first_anchor + m + i] = Hl
-                if attachment_keys is not None:
-                    Hb = np.zeros((m, 3))
-                    Hb[i] = tR[i]
-                    H[first_anchor + 2 * m + i] = Hb
+                H[first_anchor + i] = Ha[:, i]
+                H[first_anchor + m + i] = offset_jacobians[i]
+            if attachment_keys is not None:
+                Hb = np.zeros((m, m, 3))
+                Hb[cables, cables] = tR
+                for i in range(m):
+                    H[first_anchor + 2 * m + i] = Hb[:, i]
         return g.lengths + beta - rho
 
     return gtsam.CustomFactor(noise, gtsam.KeyVector(keys), error)

@@ -1,0 +1,101 @@
+"""Levenberg–Marquardt driven from Python: GTSAM linearises, eliminates and retracts; Python decides.
+
+Why: inside GTSAM's C++ optimisers every CustomFactor callback receives a copy of the whole Values,
+so a graph of per-configuration CustomFactors (the pulley model) costs O(N²) per solve. Called from
+Python on a Python-owned Values (``graph.linearize(values)``, ``graph.error(values)``) each callback
+costs the same whatever N (gtsam.md). This loop follows GTSAM's LevenbergMarquardtOptimizer as
+solve.py configures it: Marquardt's diagonal damping λ·diag(JᵀJ) (clamped to [1e-6, 1e32] like
+GTSAM), Nielsen's adaptive λ, GTSAM's acceptance test (model fidelity above 1e-3) and its
+convergence test (relative or absolute decrease of the error below the tolerances). Two departures:
+the model decrease is measured on the linearised graph itself (½‖b‖² − ½‖Aδ + b‖², which under a
+robust kernel is the reweighted decrease, where GTSAM subtracts it from the robust error), and the
+run stops when the model promises less than the tolerances, instead of raising λ to its bound
+through a dozen rejected steps.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+
+MIN_DIAGONAL, MAX_DIAGONAL = 1e-6, 1e32  # GTSAM's LevenbergMarquardtParams defaults
+MIN_MODEL_FIDELITY = 1e-3
+
+
+@dataclass(frozen=True)
+class LMOutcome:
+    """The end of a Python-driven Levenberg–Marquardt run."""
+
+    values: gtsam.Values
+    """The solution."""
+    iterations: int
+    """Linearisations that led to an accepted step, plus the last (failed) one, as GTSAM counts."""
+    lambda_: float
+    """The final damping λ (λ ≥ the upper bound: it gave up)."""
+    error: float
+    """Graph error ½Σ‖whitened residual‖² (robust kernels applied) at the solution."""
+    initial_error: float
+    """And at the start."""
+
+
+def _hessian_diagonal(linear: gtsam.GaussianFactorGraph, keys: list[int], dims: dict[int, int]) -> dict[int, np.ndarray]:
+    """diag(JᵀJ) per variable, from the whitened sparse Jacobian (columns in sorted key order)."""
+    rows, cols, vals = np.asarray(linear.sparseJacobian_())
+    offsets, start = {}, 0
+    for key in sorted(keys):
+        offsets[key] = start
+        start += dims[key]
+    diagonal = np.bincount(cols.astype(int), weights=vals**2, minlength=start + 1)
+    return {k: diagonal[offsets[k] : offsets[k] + dims[k]] for k in keys}
+
+
+def optimize(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, ordering: gtsam.Ordering, *, max_iterations: int,
+             relative_tolerance: float, absolute_tolerance: float, lambda_initial: float, lambda_max: float) -> LMOutcome:
+    """Minimise ``graph``'s error from ``values``, eliminating in ``ordering`` (poses first)."""
+    keys = list(values.keys())
+    dims = dict(values.dims())
+    zero = values.zeroVectors()
+    error = initial_error = graph.error(values)
+    lam, nu = lambda_initial, 2.0
+    iterations = 0
+    while iterations < max_iterations:
+        linear = graph.linearize(values)
+        iterations += 1
+        diagonal = _hessian_diagonal(linear, keys, dims)
+        linear_error = linear.error(zero)  # ½‖b‖²: the graph error, or its reweighted form under a robust kernel
+        accepted = False
+        while lam < lambda_max:
+            damped = linear.clone()
+            for key in keys:
+                d = np.sqrt(lam * np.clip(diagonal[key], MIN_DIAGONAL, MAX_DIAGONAL))
+                damped.add(gtsam.JacobianFactor(key, np.diag(d), np.zeros(dims[key]), gtsam.noiseModel.Unit.Create(dims[key])))
+            try:
+                delta = damped.optimize(ordering)
+            except RuntimeError:  # indeterminant even with damping: damp harder
+                lam *= nu
+                nu *= 2
+                continue
+            model_change = linear_error - linear.error(delta)
+            candidate = values.retract(delta)
+            new_error = graph.error(candidate)
+            if model_change <= max(absolute_tolerance, relative_tolerance * error):
+                # even the Gauss–Newton model promises less than the tolerance: converged (no λ climb to the bound)
+                if new_error < error:
+                    values, error = candidate, new_error
+                return LMOutcome(values, iterations, lam, float(error), initial_error)
+            fidelity = (error - new_error) / model_change if model_change > 1e-20 else -1.0
+            if model_change >= 0 and fidelity > MIN_MODEL_FIDELITY:
+                lam *= max(1 / 3, 1 - (2 * fidelity - 1) ** 3)
+                nu = 2.0
+                accepted = True
+                break
+            lam *= nu
+            nu *= 2
+        if not accepted:
+            break
+        decrease = error - new_error
+        values, error = candidate, new_error
+        if decrease <= absolute_tolerance or decrease <= relative_tolerance * max(error + decrease, 1e-300):
+            break
+    return LMOutcome(values, iterations, lam, float(error), initial_error)
