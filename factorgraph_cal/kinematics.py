@@ -2,6 +2,13 @@
 
 Both solve eq 1 for the pose given cable lengths L_i = ρ_i + Δl_i, batched over many
 configurations at once, in the paper's coordinates X = [x, y, z, α v].
+
+Eq 1 has several solutions (branches): on a suspended robot, the mirror of the platform through the
+anchors' plane fits the lengths too. A solution counts as physical when the platform lies below the
+highest anchor and within the anchors' horizontal extent; FK restarts any configuration whose first
+solution is not physical, or whose residual is inconsistent with σ_cable_length, from starts that
+cover the workspace, and keeps the lowest residual among the physical, wrench-feasible solutions
+(wrench-feasible under the platform weight when platform_mass is given).
 """
 from __future__ import annotations
 
@@ -9,10 +16,22 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.spatial.transform import Rotation
+from scipy.stats import chi2
 
-from .robot import ROTATION_VECTOR_JACOBIANS, Robot, cable_lengths, jacobian_rotation_vector
+from .robot import ROTATION_VECTOR_JACOBIANS, Robot, cable_lengths, is_wrench_feasible, jacobian_rotation_vector
 
 JACOBIANS = ("finite-differences",) + ROTATION_VECTOR_JACOBIANS
+CONSISTENCY_TAIL = 1e-5  # a solution at the true pose fails the consistency test with this probability
+EXACT_BOUND = 1e-6  # no redundant cable (6 used): consistent when Σ(r/σ)² is below this
+RESTART_LEVELS = (0.25, 0.5, 0.75)  # restart grid per axis, as fractions of the start box
+SAME_COST = 1e-9  # a restart must lower the squared residual by more than this fraction to replace the first solution
+
+
+def consistency_bound(cables: int) -> float:
+    """The bound on Σ_i (r_i/σ_cable_length)² at an FK solution from ``cables`` lengths: the
+    1 − CONSISTENCY_TAIL quantile of χ² with cables − 6 degrees of freedom (6 pose unknowns)."""
+    dof = cables - 6
+    return float(chi2.ppf(1 - CONSISTENCY_TAIL, dof)) if dof > 0 else EXACT_BOUND
 
 
 @dataclass(frozen=True)
@@ -29,6 +48,21 @@ class FKResult:
     """Iterations used per configuration."""
     converged: np.ndarray
     """Per configuration: the step fell below the tolerance before the iteration limit."""
+    consistent: np.ndarray | None = None
+    """Per configuration: the residual is consistent with σ_cable_length, Σ_i (r_i/σ)² ≤
+    consistency_bound(cables) (χ², cables − 6 dof, tail CONSISTENCY_TAIL). Converged but not
+    consistent: "converged to an inconsistent residual" (see ``inconsistent``)."""
+    physical: np.ndarray | None = None
+    """Per configuration: the platform is below the highest anchor and within the anchors' horizontal
+    extent (and, where restarts were compared, wrench-feasible under the platform weight)."""
+    restarted: np.ndarray | None = None
+    """Per configuration: the first solution was not physical or not consistent, so FK compared
+    solutions from starts covering the workspace."""
+
+    @property
+    def inconsistent(self) -> np.ndarray:
+        """Converged, but to a residual inconsistent with σ_cable_length (counted apart)."""
+        return self.converged & ~self.consistent
 
     @property
     def quaternions(self) -> np.ndarray:
@@ -52,21 +86,43 @@ def _jacobian(robot: Robot, X: np.ndarray, cables, kind: str, step: float = 1e-6
     return jacobian_rotation_vector(robot, X[:, :3], X[:, 3:], kind).reshape(len(X), robot.m, 6)[:, cables]
 
 
+def restart_positions(robot: Robot) -> np.ndarray:
+    """Starts covering the workspace, shape (27, 3): a 3×3×3 grid over the [workspace] box, or
+    without one over the anchors' horizontal extent and, vertically, from the highest anchor down by
+    the larger horizontal extent (or to the lowest anchor, if lower): below a suspended robot's anchors."""
+    if robot.workspace is not None:
+        low, high = robot.workspace.min, robot.workspace.max
+    else:
+        low, high = robot.anchors.min(axis=0).copy(), robot.anchors.max(axis=0).copy()
+        low[2] = min(low[2], high[2] - (high[:2] - low[:2]).max())
+    f = np.array(np.meshgrid(RESTART_LEVELS, RESTART_LEVELS, RESTART_LEVELS, indexing="ij")).reshape(3, -1).T
+    return low + f * (high - low)
+
+
+def physical_position(robot: Robot, P) -> np.ndarray:
+    """Per position (N, 3): below the highest anchor and within the anchors' horizontal extent."""
+    P = np.atleast_2d(P)
+    low, high = robot.anchors.min(axis=0), robot.anchors.max(axis=0)
+    return (P[:, 2] <= high[2]) & np.all((P[:, :2] >= low[:2]) & (P[:, :2] <= high[:2]), axis=1)
+
+
 def _initial_x(robot: Robot, n: int, initial) -> np.ndarray:
+    X = np.zeros((n, 6))
+    X[:, :3] = robot.home_position()
     if initial is None:
-        X = np.zeros((n, 6))
-        X[:, :3] = robot.home_position()
         return X
     P, R = initial
-    return np.hstack([np.atleast_2d(P), Rotation.from_matrix(np.reshape(R, (-1, 3, 3))).as_rotvec()])
+    P = np.atleast_2d(np.asarray(P, float))
+    R = np.reshape(np.asarray(R, float), (-1, 3, 3))
+    given = np.isfinite(P).all(axis=1) & np.isfinite(R).all(axis=(1, 2))  # NaN rows: no pose for that configuration
+    if given.all():
+        return np.hstack([P, Rotation.from_matrix(R).as_rotvec()])
+    X[given] = np.hstack([P[given], Rotation.from_matrix(R[given]).as_rotvec()]) if given.any() else X[given]
+    return X
 
 
-def _solve(robot, rho, initial, jacobian, cables, max_iterations, tolerance) -> FKResult:
-    if jacobian not in JACOBIANS:
-        raise ValueError(f"unknown Jacobian {jacobian!r}; choose one of {JACOBIANS}")
-    rho = np.atleast_2d(np.asarray(rho, float))
-    target = (rho + robot.offsets)[:, cables]
-    X = _initial_x(robot, len(rho), initial)
+def _lm(robot, target, X, jacobian, cables, max_iterations, tolerance):
+    """Levenberg–Marquardt on every row of X at once: (X, cost, iterations, converged)."""
     r = _lengths_from_x(robot, X, cables) - target
     cost = np.einsum("ni,ni->n", r, r)
     mu = np.full(len(X), 1e-6)
@@ -92,23 +148,79 @@ def _solve(robot, rho, initial, jacobian, cables, max_iterations, tolerance) -> 
         iterations[idx] += 1
         done = (np.linalg.norm(step, axis=1) < tolerance) | (mu[idx] > 1e8)
         active[idx[done]] = False
+    return X, cost, iterations, ~active
+
+
+def _choose_branches(robot, target, X, cost, iterations, converged, bad, jacobian, cables, max_iterations, tolerance):
+    """For the configurations ``bad``: solve again from restart_positions and keep, per configuration,
+    the lowest residual among physical (and, with a platform mass, wrench-feasible) solutions; the
+    first solution stays unless a restart lowers the residual by more than SAME_COST. Returns the
+    per-configuration wrench/branch verdict of the kept solutions (True where not compared)."""
+    starts = restart_positions(robot)
+    idx = np.flatnonzero(bad)
+    n, k = len(idx), len(starts)
+    Xs = np.zeros((n * k, 6))
+    Xs[:, :3] = np.tile(starts, (n, 1))
+    Xr, cr, itr, cvr = _lm(robot, np.repeat(target[idx], k, axis=0), Xs, jacobian, cables, max_iterations, tolerance)
+    feasible = np.ones(len(X), bool)
+    rotations = lambda x: Rotation.from_rotvec(x[3:]).as_matrix()  # noqa: E731
+    for j, c in enumerate(idx):
+        # candidates: the first solution (index −1), then the restarts, lowest residual first
+        cand = [(-1, X[c], cost[c])] + [(q, Xr[j * k + q], cr[j * k + q]) for q in range(k)]
+        cand = [x for x in cand if physical_position(robot, x[1][:3])[0]]
+        cand.sort(key=lambda x: x[2])
+        chosen = None
+        for q, x, cst in cand:
+            if robot.platform_mass is None or is_wrench_feasible(robot, x[:3], rotations(x)):
+                chosen = (q, x, cst)
+                break
+        if chosen is None:  # no physical, feasible branch found: keep the first solution, flagged
+            feasible[c] = False
+            continue
+        q, x, cst = chosen
+        if q >= 0 and not (physical_position(robot, X[c, :3])[0] and cost[c] <= cst * (1 + SAME_COST) + 1e-30
+                           and (robot.platform_mass is None or is_wrench_feasible(robot, X[c, :3], rotations(X[c])))):
+            X[c], cost[c] = x, cst
+            iterations[c] += itr[j * k + q]
+            converged[c] = cvr[j * k + q]
+    return feasible
+
+
+def _solve(robot, rho, initial, jacobian, cables, max_iterations, tolerance) -> FKResult:
+    if jacobian not in JACOBIANS:
+        raise ValueError(f"unknown Jacobian {jacobian!r}; choose one of {JACOBIANS}")
+    rho = np.atleast_2d(np.asarray(rho, float))
+    target = (rho + robot.offsets)[:, cables]
+    X = _initial_x(robot, len(rho), initial)
+    X, cost, iterations, converged = _lm(robot, target, X, jacobian, cables, max_iterations, tolerance)
+    bound = consistency_bound(len(cables)) * robot.uncertainty.cable_length**2
+    physical = physical_position(robot, X[:, :3])
+    restarted = ~physical | (cost > bound)
+    if restarted.any():
+        feasible = _choose_branches(robot, target, X, cost, iterations, converged, restarted, jacobian, cables, max_iterations, tolerance)
+        physical = physical_position(robot, X[:, :3]) & feasible
     R = Rotation.from_rotvec(X[:, 3:]).as_matrix()
     return FKResult(
         positions=X[:, :3].copy(),
         rotations=R,
         residual_rms=np.sqrt(cost / len(cables)),
         iterations=iterations,
-        converged=~active,
+        converged=converged,
+        consistent=cost <= bound,
+        physical=physical,
+        restarted=restarted,
     )
 
 
 def forward_kinematics(
     robot: Robot, rho, initial=None, jacobian: str = "exact", max_iterations: int = 100, tolerance: float = 1e-12
 ) -> FKResult:
-    """FK_LS (§2.1.3): the pose minimising Σ_i (||P + R b_i − a_i|| − ρ_i − Δl_i)² per configuration.
+    """FK_LS (§2.1.3): the pose minimising Σ_i (L_i(pose) − ρ_i − Δl_i)² per configuration (L_i of
+    eq 1, or over the pulleys), on the physical branch (module docstring).
 
-    ``rho``: unwound lengths, shape (N, m). ``initial``: (P, R) to start from, else the home pose.
-    ``jacobian``: one of JACOBIANS (§2.1.4). Levenberg–Marquardt, batched over configurations.
+    ``rho``: unwound lengths, shape (N, m). ``initial``: (P, R) to start from, e.g. the tracker poses
+    (rows of NaN: no pose for that configuration), else Robot.home_position(). ``jacobian``: one of JACOBIANS
+    (§2.1.4). Levenberg–Marquardt, batched over configurations.
     """
     return _solve(robot, rho, initial, jacobian, np.arange(robot.m), max_iterations, tolerance)
 

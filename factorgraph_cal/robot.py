@@ -130,7 +130,13 @@ class Robot:
         return pulley_geometry(self.anchors, self.pulley_axis, self.pulley_radius, attachment_points(self, P, R))
 
     def home_position(self) -> np.ndarray:
-        """Centre of the anchors' bounding box: a natural middle of the workspace (m)."""
+        """A natural middle of the workspace (m), where FK starts and the simulator samples around:
+        the robot file's ``home``, else the centre of its [workspace], else the centre of the anchors'
+        bounding box (on a suspended robot that lies in the anchors' plane: give ``home``)."""
+        if self.home is not None:
+            return np.asarray(self.home, float)
+        if self.workspace is not None:
+            return self.workspace.centre
         return 0.5 * (self.anchors.min(axis=0) + self.anchors.max(axis=0))
 
 
