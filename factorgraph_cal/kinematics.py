@@ -4,11 +4,12 @@ Both solve eq 1 for the pose given cable lengths L_i = ρ_i + Δl_i, batched ove
 configurations at once, in the paper's coordinates X = [x, y, z, α v].
 
 Eq 1 has several solutions (branches): on a suspended robot, the mirror of the platform through the
-anchors' plane fits the lengths too. A solution counts as physical when the platform lies below the
-highest anchor and within the anchors' horizontal extent; FK restarts any configuration whose first
-solution is not physical, or whose residual is inconsistent with σ_cable_length, from starts that
-cover the workspace, and keeps the lowest residual among the physical, wrench-feasible solutions
-(wrench-feasible under the platform weight when platform_mass is given).
+anchors' plane nearly fits the lengths too. A solution counts as physical when the platform lies below
+the highest anchor and within the anchors' horizontal extent. FK restarts any configuration whose
+first solution is not physical, or whose residual is inconsistent with σ_cable_length, from starts
+that cover the workspace: a non-physical first solution gives way to the lowest residual among the
+physical, wrench-feasible restarts (under the platform weight, when platform_mass is given); a
+physical one only to a restart whose residual is consistent where its own is not.
 """
 from __future__ import annotations
 
@@ -24,7 +25,6 @@ JACOBIANS = ("finite-differences",) + ROTATION_VECTOR_JACOBIANS
 CONSISTENCY_TAIL = 1e-5  # a solution at the true pose fails the consistency test with this probability
 EXACT_BOUND = 1e-6  # no redundant cable (6 used): consistent when Σ(r/σ)² is below this
 RESTART_LEVELS = (0.25, 0.5, 0.75)  # restart grid per axis, as fractions of the start box
-SAME_COST = 1e-9  # a restart must lower the squared residual by more than this fraction to replace the first solution
 
 
 def consistency_bound(cables: int) -> float:
@@ -54,7 +54,7 @@ class FKResult:
     consistent: "converged to an inconsistent residual" (see ``inconsistent``)."""
     physical: np.ndarray | None = None
     """Per configuration: the platform is below the highest anchor and within the anchors' horizontal
-    extent (and, where restarts were compared, wrench-feasible under the platform weight)."""
+    extent; where a restart replaced the first solution, also wrench-feasible under the platform weight."""
     restarted: np.ndarray | None = None
     """Per configuration: the first solution was not physical or not consistent, so FK compared
     solutions from starts covering the workspace."""
@@ -151,39 +151,36 @@ def _lm(robot, target, X, jacobian, cables, max_iterations, tolerance):
     return X, cost, iterations, ~active
 
 
-def _choose_branches(robot, target, X, cost, iterations, converged, bad, jacobian, cables, max_iterations, tolerance):
-    """For the configurations ``bad``: solve again from restart_positions and keep, per configuration,
-    the lowest residual among physical (and, with a platform mass, wrench-feasible) solutions; the
-    first solution stays unless a restart lowers the residual by more than SAME_COST. Returns the
-    per-configuration wrench/branch verdict of the kept solutions (True where not compared)."""
+def _choose_branches(robot, target, X, cost, iterations, converged, bad, bound, jacobian, cables, max_iterations, tolerance):
+    """For the configurations ``bad``, solve again from restart_positions. A first solution that is not
+    physical is replaced by the lowest residual among the physical, wrench-feasible restarts
+    (wrench-feasible under the platform weight when platform_mass is given); a physical first
+    solution only by a restart whose residual is consistent where the first one's is not (a better
+    branch, not a rounding-level improvement). Updates X, cost, iterations and converged in place;
+    returns per configuration False where no physical, wrench-feasible solution was found."""
     starts = restart_positions(robot)
     idx = np.flatnonzero(bad)
-    n, k = len(idx), len(starts)
-    Xs = np.zeros((n * k, 6))
-    Xs[:, :3] = np.tile(starts, (n, 1))
+    k = len(starts)
+    Xs = np.zeros((len(idx) * k, 6))
+    Xs[:, :3] = np.tile(starts, (len(idx), 1))
     Xr, cr, itr, cvr = _lm(robot, np.repeat(target[idx], k, axis=0), Xs, jacobian, cables, max_iterations, tolerance)
-    feasible = np.ones(len(X), bool)
-    rotations = lambda x: Rotation.from_rotvec(x[3:]).as_matrix()  # noqa: E731
+    found = np.ones(len(X), bool)
     for j, c in enumerate(idx):
-        # candidates: the first solution (index −1), then the restarts, lowest residual first
-        cand = [(-1, X[c], cost[c])] + [(q, Xr[j * k + q], cr[j * k + q]) for q in range(k)]
-        cand = [x for x in cand if physical_position(robot, x[1][:3])[0]]
-        cand.sort(key=lambda x: x[2])
+        rows = j * k + np.arange(k)
+        rows = rows[physical_position(robot, Xr[rows, :3])]
+        first_physical = physical_position(robot, X[c, :3])[0]
+        if first_physical:
+            rows = rows[(cr[rows] <= bound) & cvr[rows]] if cost[c] > bound else rows[:0]
         chosen = None
-        for q, x, cst in cand:
-            if robot.platform_mass is None or is_wrench_feasible(robot, x[:3], rotations(x)):
-                chosen = (q, x, cst)
+        for q in rows[np.argsort(cr[rows], kind="stable")]:
+            if robot.platform_mass is None or is_wrench_feasible(robot, Xr[q, :3], Rotation.from_rotvec(Xr[q, 3:]).as_matrix()):
+                chosen = q
                 break
-        if chosen is None:  # no physical, feasible branch found: keep the first solution, flagged
-            feasible[c] = False
+        if chosen is None:
+            found[c] = first_physical
             continue
-        q, x, cst = chosen
-        if q >= 0 and not (physical_position(robot, X[c, :3])[0] and cost[c] <= cst * (1 + SAME_COST) + 1e-30
-                           and (robot.platform_mass is None or is_wrench_feasible(robot, X[c, :3], rotations(X[c])))):
-            X[c], cost[c] = x, cst
-            iterations[c] += itr[j * k + q]
-            converged[c] = cvr[j * k + q]
-    return feasible
+        X[c], cost[c], iterations[c], converged[c] = Xr[chosen], cr[chosen], iterations[c] + itr[chosen], cvr[chosen]
+    return found
 
 
 def _solve(robot, rho, initial, jacobian, cables, max_iterations, tolerance) -> FKResult:
@@ -197,7 +194,7 @@ def _solve(robot, rho, initial, jacobian, cables, max_iterations, tolerance) -> 
     physical = physical_position(robot, X[:, :3])
     restarted = ~physical | (cost > bound)
     if restarted.any():
-        feasible = _choose_branches(robot, target, X, cost, iterations, converged, restarted, jacobian, cables, max_iterations, tolerance)
+        feasible = _choose_branches(robot, target, X, cost, iterations, converged, restarted, bound, jacobian, cables, max_iterations, tolerance)
         physical = physical_position(robot, X[:, :3]) & feasible
     R = Rotation.from_rotvec(X[:, 3:]).as_matrix()
     return FKResult(

@@ -1,0 +1,233 @@
+"""Swivelling exit pulleys: the kinematics, its derivatives (β near 90° and 180° too), the factor,
+and calibration against simulated truth, where the ideal model of eq 1 fails on the same data."""
+from dataclasses import replace
+
+import gtsam
+import numpy as np
+import pytest
+
+from conftest import REELAX8
+from factorgraph_cal.graph import Problem, build_graph, initial_values
+from factorgraph_cal.incremental import IncrementalCalibration
+from factorgraph_cal.io import load_robot
+from factorgraph_cal.kinematics import forward_kinematics
+from factorgraph_cal.measurements import IDENTIFICATION
+from factorgraph_cal.pulleys import pulley_geometry
+from factorgraph_cal.robot import cable_lengths, jacobian_pose3, unwound_lengths, wrench_matrix
+from factorgraph_cal.simulate import random_poses, simulate
+from factorgraph_cal.solve import calibrate
+from factors import offset_value, pulley_configuration_factor
+from test_factors import check_jacobians
+
+
+def with_pulleys(robot, radius):
+    """A pulley on every cable: upper cables enter running up their post, lower ones running down."""
+    axes = np.where(robot.anchors[:, 2:] > robot.anchors[:, 2].mean(), [0.0, 0.0, 1.0], [0.0, 0.0, -1.0])
+    return replace(robot, pulley_radius=np.full(robot.m, radius), pulley_axis=axes)
+
+
+def ideal(robot):
+    return replace(robot, pulley_radius=None, pulley_axis=None)
+
+
+def test_checked_example():
+    """cdpr-models.md: F = 0, v = (0, 0, 1), B = (1, 0, −1), r = 0.1."""
+    g = pulley_geometry(np.zeros((1, 3)), [[0.0, 0.0, 1.0]], [0.1], [[1.0, 0.0, -1.0]])
+    np.testing.assert_allclose(g.centres[0], [0.1, 0, 0], atol=1e-12)
+    np.testing.assert_allclose(g.leaving_points[0], [0.1791, 0, 0.0612], atol=1e-4)
+    assert g.wrap[0] == pytest.approx(2.484, abs=1e-3)
+    assert g.lengths[0] == pytest.approx(0.1 * g.wrap[0] + np.sqrt(0.9**2 + 1 - 0.01), abs=1e-12)
+    # the cable leaves tangentially: A − C ⊥ B − A
+    A, C = g.leaving_points[0], g.centres[0]
+    assert abs((A - C) @ (np.array([1.0, 0, -1]) - A)) < 1e-12
+
+
+def geometry_with_wrap(beta, radius=0.05, azimuth=0.7, tangent=1.3):
+    """Entry point F, axis v and attachment B whose cable wraps exactly ``beta`` on the pulley."""
+    v = np.array([0.0, 0.0, 1.0])
+    e = np.array([np.cos(azimuth), np.sin(azimuth), 0.0])
+    F = np.array([0.3, -0.2, 2.0])
+    C = F + radius * e
+    B = C + radius * (-np.cos(beta) * e + np.sin(beta) * v) + tangent * (np.sin(beta) * e + np.cos(beta) * v)
+    return F[None], v[None], np.array([radius]), B[None]
+
+
+WRAPS = {"45°": 45.0, "89.9°": 89.9, "90°": 90.0, "90.1°": 90.1, "135°": 135.0, "179.9°": 179.9, "180°": 180.0, "180.1°": 180.1}
+
+
+@pytest.mark.parametrize("deg", WRAPS.values(), ids=WRAPS.keys())
+def test_derivatives_against_finite_differences(deg):
+    F, v, r, B = geometry_with_wrap(np.deg2rad(deg))
+    g = pulley_geometry(F, v, r, B)
+    assert g.wrap[0] == pytest.approx(np.deg2rad(deg), abs=1e-12)
+    h = 1e-6
+
+    def length(F=F, r=r, B=B):
+        return pulley_geometry(F, v, r, B).lengths[0]
+
+    dB = [(length(B=B + h * np.eye(3)[k]) - length(B=B - h * np.eye(3)[k])) / (2 * h) for k in range(3)]
+    dF = [(length(F=F + h * np.eye(3)[k]) - length(F=F - h * np.eye(3)[k])) / (2 * h) for k in range(3)]
+    dr = (length(r=r + h) - length(r=r - h)) / (2 * h)
+    np.testing.assert_allclose(dB, g.directions[0], atol=1e-8)
+    np.testing.assert_allclose(dF, -g.directions[0], atol=1e-8)
+    assert dr == pytest.approx(g.radius_derivative[0], abs=1e-8)
+
+
+def test_zero_radius_is_eq1(reelax8):
+    P, R = random_poses(reelax8, 20, np.random.default_rng(3))
+    flat = with_pulleys(reelax8, 0.0)
+    np.testing.assert_allclose(cable_lengths(flat, P, R), cable_lengths(reelax8, P, R), rtol=0, atol=1e-14)
+    np.testing.assert_allclose(jacobian_pose3(flat, P, R), jacobian_pose3(reelax8, P, R), rtol=0, atol=1e-14)
+
+
+def test_pulleys_lengthen_cables_and_turn_the_wrench(reelax8):
+    robot = with_pulleys(reelax8, 0.05)
+    P, R = random_poses(reelax8, 20, np.random.default_rng(4))
+    assert (cable_lengths(robot, P, R) > cable_lengths(reelax8, P, R) + 1e-3).all()
+    g = robot.pulley_geometry(P, R)
+    B = P[:, None, :] + np.einsum("nij,mj->nmi", R, robot.attachments)
+    toward_A = (g.leaving_points - B) / np.linalg.norm(g.leaving_points - B, axis=-1, keepdims=True)
+    np.testing.assert_allclose(np.swapaxes(wrench_matrix(robot, P, R)[:, :3, :], 1, 2), toward_A, atol=1e-12)
+
+
+def test_pose_jacobian_against_finite_differences(reelax8):
+    robot = with_pulleys(reelax8, 0.05)
+    P, R = random_poses(reelax8, 5, np.random.default_rng(5))
+    J = jacobian_pose3(robot, P, R)
+    h = 1e-6
+    for n in range(len(P)):
+        T = gtsam.Pose3(gtsam.Rot3(R[n]), P[n])
+        cols = []
+        for j in range(6):
+            plus, minus = T.retract(h * np.eye(6)[j]), T.retract(-h * np.eye(6)[j])
+            L = [cable_lengths(robot, X.translation(), X.rotation().matrix()) for X in (plus, minus)]
+            cols.append((L[0] - L[1]) / (2 * h))
+        np.testing.assert_allclose(np.column_stack(cols), J[n], atol=1e-8)
+
+
+def _pulley_values(F, B_body, pose):
+    m = len(F)
+    keys = dict(x=gtsam.symbol("x", 1), a=[gtsam.symbol("a", i + 1) for i in range(m)],
+                l=[gtsam.symbol("l", i + 1) for i in range(m)], b=[gtsam.symbol("b", i + 1) for i in range(m)])
+    values = gtsam.Values()
+    values.insert(keys["x"], pose)
+    for i in range(m):
+        values.insert(keys["a"][i], F[i].copy())
+        values.insert(keys["l"][i], offset_value(0.4 + 0.01 * i))
+        values.insert(keys["b"][i], B_body[i].copy())
+    return keys, values
+
+
+@pytest.mark.parametrize("deg", [45.0, 90.0, 179.9, 180.0, 180.1])
+@pytest.mark.parametrize("kind", ["pose", "fixed pose", "attachments"])
+def test_factor_jacobians(deg, kind):
+    """One factor per configuration, 3 cables: the middle one wraps ``deg``."""
+    rng = np.random.default_rng(int(deg))
+    pose = gtsam.Pose3(gtsam.Rot3.Expmap(rng.normal(0, 0.2, 3)), rng.normal(0, 0.3, 3))
+    F, v, r, B = geometry_with_wrap(np.deg2rad(deg))
+    F = np.vstack([F, F + [1.0, 0.5, 0.0], F - [0.5, 1.0, 0.0]])
+    v = np.vstack([v, v, [[0.0, 0.0, -1.0]]])
+    r = np.array([0.03, r[0], 0.08])
+    B_base = np.vstack([B, B + [0.2, 0.0, -0.5], B + [0.0, 0.3, -0.4]])
+    B_body = np.array([pose.transformTo(b) for b in B_base])  # attachments that put B_i where wanted
+    keys, values = _pulley_values(F, B_body, pose)
+    noise = gtsam.noiseModel.Isotropic.Sigma(3, 1e-3)
+    rho = np.ones(3)
+    if kind == "fixed pose":
+        f = pulley_configuration_factor(None, keys["a"], keys["l"], None, rho, B_body, r, v, noise,
+                                        fixed_pose=(pose.translation(), pose.rotation().matrix()))
+    else:
+        f = pulley_configuration_factor(keys["x"], keys["a"], keys["l"], keys["b"] if kind == "attachments" else None,
+                                        rho, B_body, r, v, noise)
+    check_jacobians(f, values)
+    expected = pulley_geometry(F, v, r, B_base).lengths - 0.4 - 0.01 * np.arange(3) - rho
+    np.testing.assert_allclose(f.unwhitenedError(values), expected, atol=1e-12)
+
+
+def test_fk_with_pulleys_recovers_poses(reelax8):
+    robot = with_pulleys(reelax8, 0.05)
+    P, R = random_poses(robot, 100, np.random.default_rng(6))
+    fk = forward_kinematics(robot, unwound_lengths(robot, P, R))
+    assert fk.converged.all() and fk.consistent.all()
+    assert np.abs(fk.positions - P).max() < 1e-9 and np.abs(fk.rotations - R).max() < 1e-9
+
+
+def _estimate_errors(result, truth):
+    e = np.concatenate([result.robot.anchors.ravel() - truth.anchors.ravel(), result.robot.offsets - truth.offsets])
+    inside = np.mean(np.abs(e) <= 3 * result.sigmas)
+    return inside, float(e @ np.linalg.solve(result.covariance, e)) / len(e)
+
+
+SEEDS = range(5)
+
+
+@pytest.mark.parametrize("radius", [0.02, 0.05], ids=["2 cm", "5 cm"])
+def test_calibration_with_pulleys_recovers_the_truth(reelax8, radius):
+    """ODR (least squares) on 40 identification configurations, 5 seeds: the pulley model covers the truth, the ideal
+    model of eq 1 on the same data does not. Attachments are exact here: their stated σ is the held
+    parameters' question (issue 11 §3), not the pulleys'."""
+    truth = with_pulleys(reelax8, radius)
+    ours, theirs = [], []
+    for seed in SEEDS:
+        data = simulate(truth, configs=50, validation=10, outliers=0, seed=seed)
+        nominal = data.nominal_robot.with_parameters(attachments=truth.attachments)
+        ours.append(_estimate_errors(calibrate(nominal, data.measurements, robust="none"), truth))
+        theirs.append(_estimate_errors(calibrate(ideal(nominal), data.measurements, robust="none"), truth))
+    inside, nees = np.array(ours).T
+    assert inside.mean() >= 0.95 and nees.mean() <= 1.5, ours
+    inside_ideal, nees_ideal = np.array(theirs).T
+    assert inside_ideal.mean() < 0.95 or nees_ideal.mean() > 1.5, theirs
+
+
+def test_self_calibration_with_pulleys(reelax8):
+    """χ² self-calibration from cable lengths alone. Nominal values within 5 mm / 1 cm (the bundled
+    2 cm / 10 cm stop in a local minimum even without pulleys: issue 11 §5, not this test's subject)."""
+    robot = replace(reelax8, uncertainty=replace(reelax8.uncertainty, anchor=0.005, offset=0.01))
+    truth = with_pulleys(robot, 0.05)
+    data = simulate(truth, configs=60, validation=10, outliers=0, seed=2, tracker=False)
+    nominal = data.nominal_robot.with_parameters(attachments=truth.attachments)
+    result = calibrate(nominal, data.measurements, method="chi2", self_calibration=True, robust="none")
+    inside, nees = _estimate_errors(result, truth)
+    assert inside >= 0.95 and nees <= 2.0 and not result.warnings
+    result = calibrate(ideal(nominal), data.measurements, method="chi2", self_calibration=True, robust="none")
+    inside_ideal, nees_ideal = _estimate_errors(result, truth)
+    assert inside_ideal < 0.95 and nees_ideal > 100 and any("χ²" in w for w in result.warnings)
+
+
+def test_wls_with_pulleys_holds_the_tracker_poses(reelax8):
+    """WLS (tracker poses held, Σ_F from the pulley Jacobian) over the same 5 seeds."""
+    truth = with_pulleys(reelax8, 0.05)
+    out = []
+    for seed in SEEDS:
+        data = simulate(truth, configs=50, validation=10, outliers=0, seed=seed)
+        nominal = data.nominal_robot.with_parameters(attachments=truth.attachments)
+        out.append(_estimate_errors(calibrate(nominal, data.measurements, method="wls", robust="none"), truth))
+    inside, nees = np.array(out).T
+    assert inside.mean() >= 0.95 and nees.mean() <= 1.5, out
+
+
+def test_one_factor_per_configuration(reelax8):
+    truth = with_pulleys(reelax8, 0.05)
+    data = simulate(truth, configs=12, validation=0, outliers=0, seed=1)
+    problem = Problem(truth, data.measurements.of_set(IDENTIFICATION), "odr")
+    ident = problem.measurements
+    cg = build_graph(problem, initial_values(problem, (ident.tracker_positions, ident.tracker_rotations)))
+    assert [c for _, _, c in cg.cable_factors] == [None] * len(ident)
+    assert cg.graph.size() == 2 * len(ident)  # one pulley factor and one tracker prior each
+
+
+def test_incremental_session_with_pulleys_matches_batch(reelax8):
+    truth = with_pulleys(reelax8, 0.05)
+    data = simulate(truth, configs=30, validation=0, outliers=0, seed=4)
+    nominal = data.nominal_robot.with_parameters(attachments=truth.attachments)
+    session = IncrementalCalibration(nominal)
+    for k in range(len(data.measurements)):
+        session.add(data.measurements.subset([k]))
+    session.refine()
+    batch = calibrate(nominal, data.measurements)
+    assert np.abs(session.estimate().robot.anchors - batch.robot.anchors).max() < 1e-6
+
+
+def test_bundled_robot_has_no_pulleys():
+    robot = load_robot(REELAX8)
+    assert not robot.has_pulleys and robot.pulley_axis is None and robot.home is None and robot.workspace is None
