@@ -442,8 +442,10 @@ def save_measurements(meas: Measurements, path) -> Path:
     return atomic_write(path, measurements_to_frame(meas).to_csv(index=False, float_format="%.15g", na_rep=""))
 
 
-def save_poses(path, ids, positions, rotations, residual_rms) -> Path:
-    """The FK output format: config,x,y,z,qw,qx,qy,qz,residual_rms (m)."""
+def save_poses(path, ids, positions, rotations, residual_rms, consistent=None) -> Path:
+    """The FK output format: config,x,y,z,qw,qx,qy,qz,residual_rms (m), and with ``consistent``
+    (FKResult.consistent) a column consistent: true, or false where FK converged to a residual
+    inconsistent with σ_cable_length."""
     q = Rotation.from_matrix(np.reshape(rotations, (-1, 3, 3))).as_quat(scalar_first=True)
     frame = pd.DataFrame({"config": list(ids)})
     for j, c in enumerate(POSE_COLUMNS[:3]):
@@ -451,6 +453,8 @@ def save_poses(path, ids, positions, rotations, residual_rms) -> Path:
     for j, c in enumerate(POSE_COLUMNS[3:]):
         frame[c] = q[:, j]
     frame["residual_rms"] = residual_rms
+    if consistent is not None:
+        frame["consistent"] = np.where(np.asarray(consistent, bool), "true", "false")
     return atomic_write(path, frame.to_csv(index=False, float_format="%.12g"))
 
 
