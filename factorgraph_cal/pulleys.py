@@ -18,6 +18,7 @@ L = |B − F| and t = (B − F)/|B − F|, whatever v.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -28,8 +29,6 @@ class PulleyGeometry:
 
     lengths: np.ndarray
     """L_i = r β + |B − A|, the cable length from the entry point F_i to B_i (m), shape (…, m)."""
-    directions: np.ndarray
-    """t_i, unit vector from the leaving point A_i to B_i, shape (…, m, 3): ∂L_i/∂B_i."""
     wrap: np.ndarray
     """β_i, the angle wrapped on the pulley from F_i to A_i (rad), shape (…, m)."""
     entry_points: np.ndarray
@@ -40,6 +39,11 @@ class PulleyGeometry:
     """v_i, the unit swivel axes, shape (m, 3)."""
     radii: np.ndarray
     """r_i (m), shape (m,)."""
+
+    @cached_property
+    def directions(self) -> np.ndarray:
+        """t_i = sin β e_i + cos β v_i, unit vector from the leaving point A_i to B_i, shape (…, m, 3): ∂L_i/∂B_i."""
+        return np.sin(self.wrap)[..., None] * self.radial + np.cos(self.wrap)[..., None] * self.axes
 
     @property
     def radius_derivative(self) -> np.ndarray:
@@ -82,5 +86,4 @@ def pulley_geometry(entry_points, axes, radii, attachments) -> PulleyGeometry:
     psi = np.arctan2(w_e, q)
     psi[psi < -np.pi / 2] += 2 * np.pi  # branch cut behind the pulley: β runs smoothly through 180°
     beta = psi + np.arctan2(r, s)
-    t = np.sin(beta)[..., None] * e + np.cos(beta)[..., None] * v
-    return PulleyGeometry(lengths=r * beta + s, directions=t, wrap=beta, entry_points=F, radial=e, axes=v, radii=r)
+    return PulleyGeometry(lengths=r * beta + s, wrap=beta, entry_points=F, radial=e, axes=v, radii=r)

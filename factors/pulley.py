@@ -34,12 +34,14 @@ def pulley_configuration_factor(pose_key, anchor_keys, offset_keys, attachment_k
     m = len(anchor_keys)
     rho = np.asarray(rho, float)
     fixed_b = np.asarray(attachments, float)
+    fixed_bx = _skew_rows(fixed_b)
     radii, axes = np.asarray(radii, float), np.asarray(axes, float)
     pose_keys = [] if pose_key is None else [pose_key]
     keys = pose_keys + list(anchor_keys) + list(offset_keys) + (list(attachment_keys) if attachment_keys is not None else [])
     first_anchor = len(pose_keys)
     cables = np.arange(m)
     offset_jacobians = [np.eye(m)[:, i : i + 1].copy() for i in range(m)]  # ∂e/∂β_i: constant
+    last = []  # [a, B, geometry] of the last call
     if fixed_pose is not None:
         P_fixed, R_fixed = np.asarray(fixed_pose[0], float), np.asarray(fixed_pose[1], float)
 
@@ -52,22 +54,28 @@ def pulley_configuration_factor(pose_key, anchor_keys, offset_keys, attachment_k
         a = np.array([values.atPoint3(k) for k in anchor_keys])
         beta = np.array([values.atDouble(k) for k in offset_keys])
         b = fixed_b if attachment_keys is None else np.array([values.atPoint3(k) for k in attachment_keys])
-        g = pulley_geometry(a, axes, radii, P + b @ R.T)
+        B = P + b @ R.T
+        if last and np.array_equal(last[0], a) and np.array_equal(last[1], B):
+            g = last[2]  # LM linearises where it last evaluated the error: the same geometry
+        else:
+            g = pulley_geometry(a, axes, radii, B)
+            last[:] = [a, B, g]
         if H is not None:
             t = g.directions
             tR = t @ R
             if pose_key is not None:
-                H[0] = np.hstack([-np.einsum("mj,mjk->mk", tR, _skew_rows(b)), tR])
-            Ha = np.zeros((m, m, 3))  # Ha[:, i] is ∂e/∂a_i: row i only
+                bx = fixed_bx if attachment_keys is None else _skew_rows(b)
+                H[0] = np.concatenate([-np.einsum("mj,mjk->mk", tR, bx), tR], axis=1)
+            Ha = np.zeros((m, m, 3))  # Ha[i] is ∂e/∂a_i: row i only
             Ha[cables, cables] = -t
             for i in range(m):
-                H[first_anchor + i] = Ha[:, i]
+                H[first_anchor + i] = Ha[i]
                 H[first_anchor + m + i] = offset_jacobians[i]
             if attachment_keys is not None:
                 Hb = np.zeros((m, m, 3))
                 Hb[cables, cables] = tR
                 for i in range(m):
-                    H[first_anchor + 2 * m + i] = Hb[:, i]
+                    H[first_anchor + 2 * m + i] = Hb[i]
         return g.lengths + beta - rho
 
     return gtsam.CustomFactor(noise, gtsam.KeyVector(keys), error)
