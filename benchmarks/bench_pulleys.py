@@ -4,7 +4,8 @@
 
 The ReelAx8-like robot of data/reelax8.toml, once as it is (ideal model: eq 1, the built-in C++
 factor inside GTSAM's LM) and once with a swivelling pulley of radius --radius on every cable
-(pulley model: one CustomFactor per configuration; Python drives LM, see levenberg_marquardt.py).
+(pulley model: one CustomFactor per configuration; Python drives LM and evaluates those factors
+in one vectorised batch, see levenberg_marquardt.py and factors/pulley.py).
 Each is simulated on the same poses and calibrated with `calibrate`'s defaults (ODR, Welsch
 screening, Marginals covariance, validation): the path a user takes. The C++ LM on the pulley graph
 (what the O(N²) CustomFactor cost would give) is timed beside it, for one LM run from nominal.
@@ -21,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from factorgraph_cal.graph import Problem, build_graph, initial_values
+from factorgraph_cal.levenberg_marquardt import pulley_batch
 from factorgraph_cal.io import load_robot
 from factorgraph_cal.kinematics import forward_kinematics
 from factorgraph_cal.measurements import IDENTIFICATION
@@ -68,11 +70,14 @@ def main():
         problem = Problem(d.nominal_robot, d.measurements.of_set(IDENTIFICATION), "odr")
         ident = problem.measurements
         values = initial_values(problem, (ident.tracker_positions, ident.tracker_rotations))
-        graph = build_graph(problem, values).graph
+        cg = build_graph(problem, values)
+        graph, batch = cg.graph, pulley_batch(problem, cg)
         t_cpp, (_, s_cpp) = timed(lambda: _lm(graph, values, 200, "C++ LM"), 1)
         t_py, (_, s_py) = timed(lambda: _lm(graph, values, 200, "Python LM", python_driven=True), 1)
+        t_batch, (_, s_batch) = timed(lambda: _lm(graph, values, 200, "Python LM", python_driven=True, batch=batch), 1)
         rows.append(f"| {n} | {t['ideal']:.2f} s ({t['ideal_stages']}) | {t['pulley']:.2f} s ({t['pulley_stages']}) | "
-                    f"**{t['pulley'] / t['ideal']:.2f}×** | {t_cpp:.2f} s ({s_cpp.iterations} it.) | {t_py:.2f} s ({s_py.iterations} it.) |")
+                    f"**{t['pulley'] / t['ideal']:.2f}×** | {t_cpp:.2f} s ({s_cpp.iterations} it.) | {t_py:.2f} s ({s_py.iterations} it.) | "
+                    f"{t_batch:.2f} s ({s_batch.iterations} it.) |")
         print(rows[-1], flush=True)
     fk_rows = []
     for name, robot in (("ideal", ideal), ("pulley", pulley)):
@@ -85,11 +90,13 @@ def main():
 ReelAx8-like robot, ODR calibration with `calibrate`'s defaults (Welsch screening, final least
 squares, Marginals, 10 validation configurations), no outliers, seed 11; pulleys of radius
 {args.radius * 100:g} cm on every cable. Median of {args.repeats} runs; LM iterations per stage in brackets.
-Last two columns: one LM run on the pulley graph from nominal, GTSAM's C++ LM against the
-Python-driven LM that `calibrate` uses for it (the same tolerances).
+Last three columns: one least-squares LM run on the pulley graph from nominal: GTSAM's C++ LM
+(each CustomFactor callback gets a copy of the whole Values: O(N²)), the Python-driven LM calling
+the callbacks, and the Python-driven LM with the pulley factors evaluated in one vectorised batch
+(what `calibrate` uses; same tolerances).
 
-| configurations | ideal model | pulley model | ratio (target ≤ 3×) | pulley graph, C++ LM | pulley graph, Python LM |
-|---|---|---|---|---|---|
+| configurations | ideal model | pulley model | ratio (target ≤ 3×) | pulley graph, C++ LM | Python LM, callbacks | Python LM, batched |
+|---|---|---|---|---|---|---|
 {chr(10).join(rows)}
 
 FK of {args.poses} exact poses solved together (±0.30 m, ±5°), median of {args.repeats} runs (target with pulleys: under 5 s):

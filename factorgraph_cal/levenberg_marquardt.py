@@ -1,4 +1,6 @@
 """Levenberg–Marquardt driven from Python: GTSAM linearises, eliminates and retracts; Python decides.
+With a ``pulley_batch``, the pulley factors are evaluated in one vectorised pass (factors.PulleyBatch)
+instead of one Python callback each; the other factors stay GTSAM's.
 
 Why: inside GTSAM's C++ optimisers every CustomFactor callback receives a copy of the whole Values,
 so a graph of per-configuration CustomFactors (the pulley model) costs O(N²) per solve. Called from
@@ -50,9 +52,54 @@ def _hessian_diagonal(linear: gtsam.GaussianFactorGraph, keys: list[int], dims: 
     return {k: diagonal[offsets[k] : offsets[k] + dims[k]] for k in keys}
 
 
+def pulley_batch(problem, cg):
+    """The vectorised form (factors.PulleyBatch) of the pulley factors of a built calibration graph,
+    or None where it does not apply (no pulleys, held poses, estimated attachments)."""
+    from factors import PulleyBatch
+
+    from .graph import anchor_key, offset_key, pose_key
+
+    robot = problem.robot
+    if not robot.has_pulleys or problem.poses_fixed or problem.estimate_attachments:
+        return None
+    rows = [(index, k) for index, k, cable in cg.cable_factors if cable is None]
+    if len(rows) != len(problem.measurements):
+        return None
+    return PulleyBatch([i for i, _ in rows], [pose_key(k) for _, k in rows], [anchor_key(i) for i in range(robot.m)],
+                       [offset_key(i) for i in range(robot.m)], problem.measurements.rho[[k for _, k in rows]],
+                       robot.attachments, robot.pulley_radius, robot.pulley_axis, [cg.graph.at(i).noiseModel() for i, _ in rows])
+
+
+class _Split:
+    """A graph's error and linearisation with some factors evaluated by a batch instead."""
+
+    def __init__(self, graph: gtsam.NonlinearFactorGraph, batch):
+        self.graph, self.batch = graph, batch
+        if batch is not None:
+            skip = set(batch.factor_indices)
+            self.rest = gtsam.NonlinearFactorGraph()
+            for i in range(graph.size()):
+                if i not in skip:
+                    self.rest.add(graph.at(i))
+
+    def error(self, values: gtsam.Values) -> float:
+        if self.batch is None:
+            return self.graph.error(values)
+        return self.rest.error(values) + self.batch.error(values)
+
+    def linearize(self, values: gtsam.Values) -> gtsam.GaussianFactorGraph:
+        if self.batch is None:
+            return self.graph.linearize(values)
+        linear = self.rest.linearize(values)
+        self.batch.add_linear(linear, values)
+        return linear
+
+
 def optimize(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, ordering: gtsam.Ordering, *, max_iterations: int,
-             relative_tolerance: float, absolute_tolerance: float, lambda_initial: float, lambda_max: float) -> LMOutcome:
-    """Minimise ``graph``'s error from ``values``, eliminating in ``ordering`` (poses first)."""
+             relative_tolerance: float, absolute_tolerance: float, lambda_initial: float, lambda_max: float, batch=None) -> LMOutcome:
+    """Minimise ``graph``'s error from ``values``, eliminating in ``ordering`` (poses first).
+    ``batch`` (pulley_batch): evaluate those factors vectorised instead of through their callbacks."""
+    graph = _Split(graph, batch)
     keys = list(values.keys())
     dims = dict(values.dims())
     zero = values.zeroVectors()

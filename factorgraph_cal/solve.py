@@ -160,11 +160,12 @@ class Result:
         return [(self.names[i[k]], self.names[j[k]], float(c[i[k], j[k]])) for k in order]
 
 
-def _lm(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, max_iterations: int, name: str, python_driven: bool = False):
+def _lm(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, max_iterations: int, name: str, python_driven: bool = False,
+        batch=None):
     if python_driven:  # per-configuration CustomFactors (pulleys): O(N²) inside C++ LM, flat when Python drives it
         out = levenberg_marquardt.optimize(
             graph, values, elimination_ordering(values), max_iterations=max_iterations, relative_tolerance=RELATIVE_TOLERANCE,
-            absolute_tolerance=1e-12, lambda_initial=LM_LAMBDA_INITIAL, lambda_max=LM_LAMBDA_MAX)
+            absolute_tolerance=1e-12, lambda_initial=LM_LAMBDA_INITIAL, lambda_max=LM_LAMBDA_MAX, batch=batch)
         converged = out.iterations < max_iterations and out.lambda_ < LM_LAMBDA_MAX
         return out.values, Stage(name, out.iterations, float(out.initial_error), out.error, bool(converged))
     params = gtsam.LevenbergMarquardtParams()
@@ -205,7 +206,8 @@ def _optimise(problem: Problem, values: gtsam.Values, kernel, scheme: str, max_i
     Returns the values, the Stage and the complete graph (``graph`` if given: it is reused)."""
     cg = graph or build_graph(problem, values, kernel)
     if scheme == "complete":
-        return (*_lm(cg.graph, values, max_iterations, name, problem.robot.has_pulleys), cg)
+        batch = levenberg_marquardt.pulley_batch(problem, cg)
+        return (*_lm(cg.graph, values, max_iterations, name, problem.robot.has_pulleys, batch), cg)
     n = len(problem.measurements)
     P, R = poses_from_values(values, n)
     params = _parameter_values(problem, values)

@@ -79,3 +79,66 @@ def pulley_configuration_factor(pose_key, anchor_keys, offset_keys, attachment_k
         return g.lengths + beta - rho
 
     return gtsam.CustomFactor(noise, gtsam.KeyVector(keys), error)
+
+
+class PulleyBatch:
+    """The pulley factors of many configurations (free poses, constant attachments) evaluated at once.
+
+    Python-driven LM uses it instead of one callback per factor: it reads the shared anchors and
+    offsets once, computes every configuration's residuals and Jacobians in one vectorised pass, and
+    returns exactly what ``graph.linearize`` / ``graph.error`` give for those factors (per cable, a
+    1-row JacobianFactor on (pose, a_i, β_i), whitened by σ and reweighted like GTSAM's Robust noise
+    model: rows of a configuration × sqrt(w(‖whitened residual‖))). Tested against the factors.
+    """
+
+    def __init__(self, factor_indices, pose_keys, anchor_keys, offset_keys, rho, attachments, radii, axes, noise_models):
+        from factorgraph_cal.pulleys import pulley_geometry
+
+        self._geometry = pulley_geometry
+        self.factor_indices = list(factor_indices)
+        """Indices of these factors in the graph (to be left out of its own linearisation)."""
+        self.pose_keys, self.anchor_keys, self.offset_keys = list(pose_keys), list(anchor_keys), list(offset_keys)
+        self.rho = np.asarray(rho, float)
+        self.b = np.asarray(attachments, float)
+        self.bx = _skew_rows(self.b)
+        self.radii, self.axes = np.asarray(radii, float), np.asarray(axes, float)
+        self.noise = list(noise_models)
+        base = [nm.noise() if isinstance(nm, gtsam.noiseModel.Robust) else nm for nm in self.noise]
+        self.sigma = np.array([float(nm.sigmas()[0]) for nm in base])
+        """σ per configuration (isotropic)."""
+        self.robust = [isinstance(nm, gtsam.noiseModel.Robust) for nm in self.noise]
+
+    def _residuals(self, values: gtsam.Values, jacobians: bool):
+        poses = [values.atPose3(k) for k in self.pose_keys]
+        P = np.array([T.translation() for T in poses])
+        R = np.array([T.rotation().matrix() for T in poses])
+        a = np.array([values.atPoint3(k) for k in self.anchor_keys])
+        beta = np.array([values.atDouble(k) for k in self.offset_keys])
+        B = P[:, None, :] + np.einsum("nij,mj->nmi", R, self.b)
+        g = self._geometry(a, self.axes, self.radii, B)
+        e = g.lengths + beta - self.rho
+        return (e, g.directions, R) if jacobians else (e, None, None)
+
+    def error(self, values: gtsam.Values) -> float:
+        """Σ over these factors of their error (robust loss of the whitened residual)."""
+        e, _, _ = self._residuals(values, False)
+        d2 = ((e / self.sigma[:, None]) ** 2).sum(axis=1)
+        return float(sum(nm.loss(float(x)) for nm, x in zip(self.noise, d2)) if any(self.robust) else 0.5 * d2.sum())
+
+    def add_linear(self, linear: gtsam.GaussianFactorGraph, values: gtsam.Values) -> None:
+        """Add the whitened linearisation of these factors at ``values`` to ``linear``."""
+        e, t, R = self._residuals(values, True)
+        w = e / self.sigma[:, None]
+        scale = 1 / self.sigma
+        if any(self.robust):
+            scale = scale * np.sqrt([nm.weight(wk) if r else 1.0 for nm, wk, r in zip(self.noise, w, self.robust)])
+        tR = np.einsum("nmi,nij->nmj", t, R)
+        J = np.concatenate([-np.einsum("nmj,mjk->nmk", tR, self.bx), tR], axis=2) * scale[:, None, None]
+        Ja = -t * scale[:, None, None]
+        bvec = -e * scale[:, None]
+        unit = gtsam.noiseModel.Unit.Create(1)
+        m = len(self.anchor_keys)
+        for n, x in enumerate(self.pose_keys):
+            for i in range(m):
+                linear.add(gtsam.JacobianFactor(x, J[n, i][None], self.anchor_keys[i], Ja[n, i][None], self.offset_keys[i],
+                                                np.array([[scale[n]]]), bvec[n, i : i + 1], unit))

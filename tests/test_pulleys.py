@@ -231,3 +231,25 @@ def test_incremental_session_with_pulleys_matches_batch(reelax8):
 def test_bundled_robot_has_no_pulleys():
     robot = load_robot(REELAX8)
     assert not robot.has_pulleys and robot.pulley_axis is None and robot.home is None and robot.workspace is None
+
+
+@pytest.mark.parametrize("kernel", [None, "huber", "welsch"])
+def test_batched_pulley_factors_equal_the_factors(reelax8, kernel):
+    """Python-driven LM evaluates the pulley factors in one vectorised batch: the same error and the
+    same whitened linear system as the graph's own factors (robust reweighting included)."""
+    from factorgraph_cal.graph import elimination_ordering
+    from factorgraph_cal.levenberg_marquardt import _Split, pulley_batch
+
+    truth = with_pulleys(reelax8, 0.05)
+    data = simulate(truth, configs=15, validation=0, outliers=1, seed=7)
+    problem = Problem(truth, data.measurements, "odr")
+    ident = problem.measurements
+    values = initial_values(problem, (ident.tracker_positions, ident.tracker_rotations))  # near the truth: kernels matter
+    cg = build_graph(problem, values, kernel)
+    split = _Split(cg.graph, pulley_batch(problem, cg))
+    assert split.error(values) == pytest.approx(cg.graph.error(values), rel=1e-12)
+    ordering = elimination_ordering(values)
+    A1, b1 = cg.graph.linearize(values).jacobian(ordering)
+    A2, b2 = split.linearize(values).jacobian(ordering)
+    np.testing.assert_allclose(A2.T @ A2, A1.T @ A1, rtol=0, atol=1e-9 * np.abs(A1.T @ A1).max())
+    np.testing.assert_allclose(A2.T @ b2, A1.T @ b1, rtol=0, atol=1e-9 * np.abs(A1.T @ b1).max())
