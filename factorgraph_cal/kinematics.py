@@ -64,6 +64,19 @@ class FKResult:
         """Converged, but to a residual inconsistent with σ_cable_length (counted apart)."""
         return self.converged & ~self.consistent
 
+    def summary(self) -> str:
+        """One line for the user: converged to a consistent residual, to an inconsistent one (the
+        largest RMS residual among those), or not converged, each counted apart."""
+        n = len(self.converged)
+        text = f"converged {int((self.converged & self.consistent).sum())}/{n}"
+        bad = self.inconsistent
+        if bad.any():
+            text += (f"; {int(bad.sum())} converged to an inconsistent residual of up to "
+                     f"{self.residual_rms[bad].max() * 1e3:.3f} mm RMS")
+        if (~self.converged).any():
+            text += f"; {int((~self.converged).sum())} did not converge"
+        return text
+
     @property
     def quaternions(self) -> np.ndarray:
         """Scalar-first unit quaternions (qw, qx, qy, qz), shape (N, 4)."""

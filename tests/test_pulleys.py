@@ -253,3 +253,17 @@ def test_batched_pulley_factors_equal_the_factors(reelax8, kernel):
     A2, b2 = split.linearize(values).jacobian(ordering)
     np.testing.assert_allclose(A2.T @ A2, A1.T @ A1, rtol=0, atol=1e-9 * np.abs(A1.T @ A1).max())
     np.testing.assert_allclose(A2.T @ b2, A1.T @ b1, rtol=0, atol=1e-9 * np.abs(A1.T @ b1).max())
+
+
+def test_check_cables_follows_the_cable_off_its_pulley(reelax8):
+    """Stretch over the whole length (wrap included), sag on the straight part from A to B."""
+    from factorgraph_cal.cables import CableProperties, check_cables, elastic_catenary
+
+    robot = with_pulleys(reelax8, 0.05)
+    data = simulate(robot, configs=3, validation=0, outliers=0, seed=2)
+    check = check_cables(robot, data.measurements, data.true_positions, data.true_rotations)
+    g = robot.pulley_geometry(data.true_positions, data.true_rotations)
+    B = data.true_positions[:, None, :] + np.einsum("nij,mj->nmi", data.true_rotations, robot.attachments)
+    np.testing.assert_allclose(check.stretch, check.tensions * g.lengths / CableProperties().axial_stiffness, rtol=1e-12)
+    c = elastic_catenary(g.leaving_points[1, 2], B[1, 2], check.tensions[1, 2], CableProperties())
+    assert check.sag[1, 2] == pytest.approx(c.arc_length - c.chord, rel=1e-9)
