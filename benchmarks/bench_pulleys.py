@@ -89,7 +89,8 @@ def main():
     body = f"""
 ReelAx8-like robot, ODR calibration with `calibrate`'s defaults (Welsch screening, final least
 squares, Marginals, 10 validation configurations), no outliers, seed 11; pulleys of radius
-{args.radius * 100:g} cm on every cable. Median of {args.repeats} runs; LM iterations per stage in brackets.
+{args.radius * 100:g} cm on every cable. Median of {args.repeats} runs; LM iterations per stage in brackets (a fourth stage:
+the screening flagged a configuration that the innovation test then put back, and the least squares ran again).
 Last three columns: one least-squares LM run on the pulley graph from nominal: GTSAM's C++ LM
 (each CustomFactor callback gets a copy of the whole Values: O(N²)), the Python-driven LM calling
 the callbacks, and the Python-driven LM with the pulley factors evaluated in one vectorised batch

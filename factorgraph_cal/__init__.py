@@ -3,7 +3,7 @@ from .io import InputError, load_measurements, load_robot, save_measurements, sa
 from .kinematics import FKResult, forward_kinematics, forward_kinematics_nr
 from .measurements import Measurements
 from .robot import (
-    NotWrenchFeasible, Robot, Tensions, Uncertainty, cable_lengths, jacobian_classical, jacobian_pose3,
+    NotWrenchFeasible, Robot, Tensions, Uncertainty, Workspace, cable_lengths, jacobian_classical, jacobian_pose3,
     jacobian_rotation_vector, tension_distribution, wrench_matrix,
 )
 from .cables import CableProperties, check_cables, elastic_catenary
@@ -15,7 +15,7 @@ from .simulate import Dataset, simulate
 from .solve import ProblemError, Result, calibrate
 
 __all__ = [
-    "Dataset", "FKResult", "InputError", "Measurements", "NotWrenchFeasible", "Robot", "Tensions", "Uncertainty",
+    "Dataset", "FKResult", "InputError", "Measurements", "NotWrenchFeasible", "Robot", "Tensions", "Uncertainty", "Workspace",
     "cable_lengths", "forward_kinematics", "forward_kinematics_nr", "jacobian_classical", "jacobian_pose3",
     "jacobian_rotation_vector", "load_measurements", "load_robot", "save_measurements", "save_robot",
     "simulate", "tension_distribution", "wrench_matrix",
