@@ -8,8 +8,9 @@ anchors' plane nearly fits the lengths too. A solution counts as physical when t
 the highest anchor and within the anchors' horizontal extent. FK restarts any configuration whose
 first solution is not physical, or whose residual is inconsistent with σ_cable_length, from starts
 that cover the workspace: a non-physical first solution gives way to the lowest residual among the
-physical, wrench-feasible restarts (under the platform weight, when platform_mass is given); a
-physical one only to a restart whose residual is consistent where its own is not.
+physical, wrench-feasible restarts that converged within RESTART_ITERATIONS (wrench-feasible under
+the platform weight, when platform_mass is given); a physical one only to a restart whose residual
+is consistent where its own is not.
 """
 from __future__ import annotations
 
@@ -25,6 +26,7 @@ JACOBIANS = ("finite-differences",) + ROTATION_VECTOR_JACOBIANS
 CONSISTENCY_TAIL = 1e-5  # a solution at the true pose fails the consistency test with this probability
 EXACT_BOUND = 1e-6  # no redundant cable (6 used): consistent when Σ(r/σ)² is below this
 RESTART_LEVELS = (0.25, 0.5, 0.75)  # restart grid per axis, as fractions of the start box
+RESTART_ITERATIONS = 30  # a restart that has not converged by then is not a candidate
 
 
 def consistency_bound(cables: int) -> float:
@@ -166,7 +168,7 @@ def _lm(robot, target, X, jacobian, cables, max_iterations, tolerance):
 
 def _choose_branches(robot, target, X, cost, iterations, converged, bad, bound, jacobian, cables, max_iterations, tolerance):
     """For the configurations ``bad``, solve again from restart_positions. A first solution that is not
-    physical is replaced by the lowest residual among the physical, wrench-feasible restarts
+    physical is replaced by the lowest residual among the physical, wrench-feasible, converged restarts
     (wrench-feasible under the platform weight when platform_mass is given); a physical first
     solution only by a restart whose residual is consistent where the first one's is not (a better
     branch, not a rounding-level improvement). Updates X, cost, iterations and converged in place;
@@ -176,14 +178,14 @@ def _choose_branches(robot, target, X, cost, iterations, converged, bad, bound, 
     k = len(starts)
     Xs = np.zeros((len(idx) * k, 6))
     Xs[:, :3] = np.tile(starts, (len(idx), 1))
-    Xr, cr, itr, cvr = _lm(robot, np.repeat(target[idx], k, axis=0), Xs, jacobian, cables, max_iterations, tolerance)
+    Xr, cr, itr, cvr = _lm(robot, np.repeat(target[idx], k, axis=0), Xs, jacobian, cables, min(max_iterations, RESTART_ITERATIONS), tolerance)
     found = np.ones(len(X), bool)
     for j, c in enumerate(idx):
         rows = j * k + np.arange(k)
-        rows = rows[physical_position(robot, Xr[rows, :3])]
+        rows = rows[physical_position(robot, Xr[rows, :3]) & cvr[rows]]
         first_physical = physical_position(robot, X[c, :3])[0]
         if first_physical:
-            rows = rows[(cr[rows] <= bound) & cvr[rows]] if cost[c] > bound else rows[:0]
+            rows = rows[cr[rows] <= bound] if cost[c] > bound else rows[:0]
         chosen = None
         for q in rows[np.argsort(cr[rows], kind="stable")]:
             if robot.platform_mass is None or is_wrench_feasible(robot, Xr[q, :3], Rotation.from_rotvec(Xr[q, 3:]).as_matrix()):
