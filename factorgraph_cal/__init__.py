@@ -14,7 +14,7 @@ _EXPORTS = {
     "io": ("InputError", "load_measurements", "load_robot", "save_measurements", "save_robot"),
     "kinematics": ("FKResult", "forward_kinematics", "forward_kinematics_nr"),
     "measurements": ("Measurements",),
-    "robot": ("NotWrenchFeasible", "Robot", "Tensions", "Uncertainty", "cable_lengths", "jacobian_classical",
+    "robot": ("NotWrenchFeasible", "Robot", "Tensions", "Uncertainty", "Workspace", "cable_lengths", "jacobian_classical",
               "jacobian_pose3", "jacobian_rotation_vector", "tension_distribution", "wrench_matrix"),
     "cables": ("CableProperties", "check_cables", "elastic_catenary"),
     "certify": ("Certificate", "certify"),

@@ -26,13 +26,18 @@ QUATERNION_TOLERANCE = 1e-3
 POSE_COLUMNS = ("x", "y", "z", "qw", "qx", "qy", "qz")
 MAX_PROBLEMS = 20  # problems of one file reported before stopping
 ROBOT_KEYS = {
-    "": ("name", "platform_mass", "tension_min", "tension_max", "cables", "uncertainty"),
-    "cables": ("anchor", "attachment", "offset"),
+    "": ("name", "platform_mass", "tension_min", "tension_max", "home", "stiffness", "linear_mass", "workspace", "cables",
+         "uncertainty"),
+    "cables": ("anchor", "attachment", "offset", "pulley_radius", "pulley_axis", "stiffness", "linear_mass"),
+    "workspace": ("min", "max", "rotation_deg"),
 }
 """Every key a robot file may hold, per table ("": the top level; "cables": each [[cables]] table;
-[uncertainty] takes Uncertainty.FIELDS): any other key is an error naming it, since a misspelt or
-unsupported one would otherwise be ignored and the robot calibrated as if it were not there. A new
-robot field is declared here and read in robot_from_toml."""
+"workspace": [workspace]; [uncertainty] takes Uncertainty.FIELDS and Uncertainty.OPTIONAL_FIELDS):
+any other key is an error naming it, since a misspelt or unsupported one would otherwise be ignored
+and the robot calibrated as if it were not there. A new robot field is declared here and read in
+robot_from_toml."""
+REQUIRED_CABLE_KEYS = ("anchor", "attachment", "offset")
+"""The keys every [[cables]] table must have."""
 TRUTH_KEYS = ("outliers", "poses")
 """Top-level tables a simulator truth file adds to a robot file (save_truth)."""
 
@@ -186,12 +191,15 @@ def robot_from_toml(text: str, path="robot.toml", extra_keys=()) -> Robot:
     anchors, attachments, offsets = [], [], []
     for k, cable in enumerate(cables, 1):
         _unknown_keys(cable, ROBOT_KEYS["cables"], problems, lambda key: where("cables", k, key), "a [[cables]] table")
-        for key in ROBOT_KEYS["cables"]:
+        for key in REQUIRED_CABLE_KEYS:
             if key not in cable:
                 problems.add(where("cables", k, key), f"cable {k} has no '{key}'")
         anchors.append(_vector3(cable["anchor"], problems, where("cables", k, "anchor")) if "anchor" in cable else None)
         attachments.append(_vector3(cable["attachment"], problems, where("cables", k, "attachment")) if "attachment" in cable else None)
         offsets.append(_number(cable["offset"], problems, where("cables", k, "offset")) if "offset" in cable else None)
+    pulley_radius, pulley_axis = _pulleys(cables, problems, where)
+    stiffness = _per_cable(doc, cables, "stiffness", problems, where)
+    linear_mass = _per_cable(doc, cables, "linear_mass", problems, where)
     for i in range(len(anchors)):
         for j in range(i + 1, len(anchors)):
             if anchors[i] is not None and anchors[j] is not None and np.linalg.norm(anchors[i] - anchors[j]) < 1e-6:
@@ -202,11 +210,15 @@ def robot_from_toml(text: str, path="robot.toml", extra_keys=()) -> Robot:
     if not isinstance(unc, dict):
         problems.add("uncertainty", "missing [uncertainty] table")
     else:
-        _unknown_keys(unc, Uncertainty.FIELDS, problems, lambda k: where("uncertainty", None, k), "[uncertainty]")
+        known = Uncertainty.FIELDS + Uncertainty.OPTIONAL_FIELDS
+        _unknown_keys(unc, known, problems, lambda k: where("uncertainty", None, k), "[uncertainty]")
         for key in Uncertainty.FIELDS:
             if key not in unc:
                 problems.add(where("", None, "uncertainty"), f"[uncertainty] has no '{key}'")
             else:
+                values[key] = _number(unc[key], problems, where("uncertainty", None, key), positive=True)
+        for key in Uncertainty.OPTIONAL_FIELDS:
+            if key in unc:
                 values[key] = _number(unc[key], problems, where("uncertainty", None, key), positive=True)
 
     name = doc.get("name", Path(str(path)).stem)
@@ -219,6 +231,13 @@ def robot_from_toml(text: str, path="robot.toml", extra_keys=()) -> Robot:
     t_max = _number(doc.get("tension_max", 1000.0), problems, where("", None, "tension_max"), positive=True)
     if t_min is not None and t_max is not None and t_max <= t_min:
         problems.add(where("", None, "tension_max"), f"tension_max {t_max:g} must exceed tension_min {t_min:g}")
+    workspace = _workspace(doc.get("workspace"), problems, where)
+    home = doc.get("home")
+    if home is not None:
+        home = _vector3(home, problems, where("", None, "home"))
+        if home is not None and workspace is not None and not workspace.contains(home):
+            problems.add(where("", None, "home"), f"{home.tolist()} is outside the [workspace] box "
+                         f"{workspace.min.tolist()} to {workspace.max.tolist()}")
     problems.check()
     return Robot(
         name=name,
@@ -229,8 +248,86 @@ def robot_from_toml(text: str, path="robot.toml", extra_keys=()) -> Robot:
         platform_mass=mass,
         tension_min=t_min,
         tension_max=t_max,
+        pulley_radius=pulley_radius,
+        pulley_axis=pulley_axis,
+        home=home,
+        workspace=workspace,
+        stiffness=stiffness,
+        linear_mass=linear_mass,
         extra={k: v for k, v in doc.items() if k in extra_keys},
     )
+
+
+def _pulleys(cables: list[dict], problems, where):
+    """(pulley_radius (m,), pulley_axis (m, 3)) from the cables' optional pulley keys, or (None, None):
+    a cable without a pulley has radius 0 and a zero axis."""
+    if not any("pulley_radius" in c or "pulley_axis" in c for c in cables):
+        return None, None
+    radius, axis = np.zeros(len(cables)), np.zeros((len(cables), 3))
+    for k, cable in enumerate(cables, 1):
+        has_r, has_v = "pulley_radius" in cable, "pulley_axis" in cable
+        if has_r != has_v:
+            given, missing = ("pulley_radius", "pulley_axis") if has_r else ("pulley_axis", "pulley_radius")
+            problems.add(where("cables", k, given), f"cable {k} has '{given}' but no '{missing}': a pulley needs both")
+            continue
+        if not has_r:
+            continue
+        radius[k - 1] = _number(cable["pulley_radius"], problems, where("cables", k, "pulley_radius"), positive=True) or 0.0
+        v = _vector3(cable["pulley_axis"], problems, where("cables", k, "pulley_axis"))
+        if v is None:
+            continue
+        norm = np.linalg.norm(v)
+        if norm < 1e-12:
+            problems.add(where("cables", k, "pulley_axis"), f"{cable['pulley_axis']!r} is the zero vector: the swivel axis needs a direction")
+            continue
+        axis[k - 1] = v / norm
+    return radius, axis
+
+
+def _per_cable(doc: dict, cables: list[dict], key: str, problems, where) -> np.ndarray | None:
+    """A positive per-cable property given once at top level, per cable, or both (per cable wins)."""
+    top = doc.get(key)
+    if top is not None:
+        top = _number(top, problems, where("", None, key), positive=True)
+    if top is None and not any(key in c for c in cables):
+        return None
+    out = np.zeros(len(cables))
+    for k, cable in enumerate(cables, 1):
+        if key in cable:
+            out[k - 1] = _number(cable[key], problems, where("cables", k, key), positive=True) or 0.0
+        elif top is None:
+            first = next(j for j, c in enumerate(cables, 1) if key in c)
+            problems.add(f"cable {k}", f"cable {k} has no '{key}' but cable {first} has: give it for every cable, or once at top level")
+        else:
+            out[k - 1] = top
+    return out
+
+
+def _workspace(table, problems, where):
+    """The optional [workspace] table: min and max corners (m), optional rotation_deg."""
+    from .robot import Workspace
+
+    if table is None:
+        return None
+    if not isinstance(table, dict):
+        return problems.add(where("", None, "workspace"), "is not a table: write [workspace] with min = [x, y, z] and max = [x, y, z]")
+    _unknown_keys(table, ROBOT_KEYS["workspace"], problems, lambda k: where("workspace", None, k), "[workspace]")
+    for key in ("min", "max"):
+        if key not in table:
+            problems.add(where("", None, "workspace"), f"[workspace] has no '{key}'")
+    if "min" not in table or "max" not in table:
+        return None
+    low = _vector3(table["min"], problems, where("workspace", None, "min"))
+    high = _vector3(table["max"], problems, where("workspace", None, "max"))
+    if low is None or high is None:
+        return None
+    if not (low < high).all():
+        axis = "xyz"[int(np.flatnonzero(low >= high)[0])]
+        return problems.add(where("workspace", None, "max"), f"max.{axis} must exceed min.{axis}")
+    rotation = table.get("rotation_deg")
+    if rotation is not None:
+        rotation = _number(rotation, problems, where("workspace", None, "rotation_deg"), nonnegative=True)
+    return Workspace(low, high, rotation)
 
 
 def load_robot(path, extra_keys=()) -> Robot:
@@ -251,11 +348,33 @@ def robot_to_dict(robot: Robot) -> dict:
         doc["platform_mass"] = float(robot.platform_mass)
     doc["tension_min"] = float(robot.tension_min)
     doc["tension_max"] = float(robot.tension_max)
+    if robot.home is not None:
+        doc["home"] = [float(v) for v in robot.home]
     doc["cables"] = [
         {"anchor": [float(v) for v in a], "attachment": [float(v) for v in b], "offset": float(dl)}
         for a, b, dl in zip(robot.anchors, robot.attachments, robot.offsets)
     ]
+    if robot.pulley_radius is not None:
+        for cable, r, v in zip(doc["cables"], robot.pulley_radius, robot.pulley_axis):
+            if r > 0:
+                cable["pulley_radius"], cable["pulley_axis"] = float(r), [float(x) for x in v]
+    for key in ("stiffness", "linear_mass"):
+        values = getattr(robot, key)
+        if values is None:
+            continue
+        if np.all(values == values[0]):
+            doc[key] = float(values[0])
+        else:
+            for cable, x in zip(doc["cables"], values):
+                cable[key] = float(x)
+    if robot.workspace is not None:
+        w = robot.workspace
+        doc["workspace"] = {"min": [float(v) for v in w.min], "max": [float(v) for v in w.max]}
+        if w.rotation_deg is not None:
+            doc["workspace"]["rotation_deg"] = float(w.rotation_deg)
     doc["uncertainty"] = {k: float(getattr(robot.uncertainty, k)) for k in Uncertainty.FIELDS}
+    doc["uncertainty"].update({k: float(getattr(robot.uncertainty, k)) for k in Uncertainty.OPTIONAL_FIELDS
+                               if getattr(robot.uncertainty, k) is not None})
     return doc
 
 
@@ -509,8 +628,10 @@ def save_measurements(meas: Measurements, path) -> Path:
     return atomic_write(path, csv_text(measurements_columns(meas), "%.15g"))
 
 
-def save_poses(path, ids, positions, rotations, residual_rms) -> Path:
-    """The FK output format: config,x,y,z,qw,qx,qy,qz,residual_rms (m)."""
+def save_poses(path, ids, positions, rotations, residual_rms, consistent=None) -> Path:
+    """The FK output format: config,x,y,z,qw,qx,qy,qz,residual_rms (m), and with ``consistent``
+    (FKResult.consistent) a column consistent: true, or false where FK converged to a residual
+    inconsistent with σ_cable_length."""
     q = _quaternions(rotations)
     cols = {"config": list(ids)}
     for j, c in enumerate(POSE_COLUMNS[:3]):
@@ -518,6 +639,8 @@ def save_poses(path, ids, positions, rotations, residual_rms) -> Path:
     for j, c in enumerate(POSE_COLUMNS[3:]):
         cols[c] = q[:, j]
     cols["residual_rms"] = np.asarray(residual_rms)
+    if consistent is not None:
+        cols["consistent"] = ["true" if c else "false" for c in np.asarray(consistent, bool)]
     return atomic_write(path, csv_text(cols, "%.12g"))
 
 

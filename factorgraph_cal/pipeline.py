@@ -149,8 +149,20 @@ def lm_params(values: gtsam.Values, max_iterations: int, relative_tolerance: flo
 
 
 def levenberg_marquardt(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, max_iterations: int, name: str,
-                        relative_tolerance: float = RELATIVE_TOLERANCE):
-    """GTSAM's LM on ``graph`` from ``values`` with this project's settings: (solution, Stage)."""
+                        relative_tolerance: float = RELATIVE_TOLERANCE, python_driven: bool = False, batch=None):
+    """LM on ``graph`` from ``values`` with this project's settings: (solution, Stage). GTSAM's C++
+    optimizer, or with ``python_driven`` the loop of python_lm.py (the same settings), for graphs of
+    per-configuration CustomFactors (pulleys): those cost O(N²) inside C++ optimisers, each callback
+    copying the whole Values, and stay flat when Python drives the linearisation; ``batch`` (a
+    factors.PulleyBatch) evaluates them in one vectorised pass."""
+    if python_driven:
+        from . import python_lm
+
+        out = python_lm.optimize(graph, values, elimination_ordering(values), max_iterations=max_iterations,
+                                 relative_tolerance=relative_tolerance, absolute_tolerance=1e-12,
+                                 lambda_initial=LM_LAMBDA_INITIAL, lambda_max=LM_LAMBDA_MAX, batch=batch)
+        converged = out.iterations < max_iterations and out.lambda_ < LM_LAMBDA_MAX
+        return out.values, Stage(name, out.iterations, float(out.initial_error), float(out.error), bool(converged))
     params = lm_params(values, max_iterations, relative_tolerance)
     opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
     before = opt.error()  # the optimizer evaluated graph.error(values) when it was made
@@ -173,8 +185,12 @@ def optimise(problem: Problem, values: gtsam.Values, kernel, scheme: str, max_it
     Returns the values, the Stage and the complete graph (``graph`` if given: it is reused).
     ``relative_tolerance``: of the complete solve (Algorithm 1 keeps RELATIVE_TOLERANCE)."""
     cg = graph or build_graph(problem, values, kernel)
+    pulleys = problem.robot.has_pulleys
     if scheme == "complete":
-        return (*levenberg_marquardt(cg.graph, values, max_iterations, name, relative_tolerance), cg)
+        from .python_lm import pulley_batch
+
+        batch = pulley_batch(problem, cg) if pulleys else None
+        return (*levenberg_marquardt(cg.graph, values, max_iterations, name, relative_tolerance, pulleys, batch), cg)
     n = len(problem.measurements)
     P, R = poses_from_values(values, n)
     params = problem.layout.parameter_values(values)
@@ -184,7 +200,7 @@ def optimise(problem: Problem, values: gtsam.Values, kernel, scheme: str, max_it
         fk = forward_kinematics(robot_from_values(problem, params), problem.measurements.rho, initial=(P, R))
         P, R = fk.positions, fk.rotations
         fixed = build_graph(problem, params, kernel, fixed_poses=(P, R)).graph
-        params, stage = levenberg_marquardt(fixed, params, max_iterations, name)
+        params, stage = levenberg_marquardt(fixed, params, max_iterations, name, python_driven=pulleys)
         if abs(previous - stage.final_error) <= RELATIVE_TOLERANCE * max(stage.final_error, 1e-300):
             break
         previous = stage.final_error

@@ -126,8 +126,8 @@ def test_missing_file_is_one_line(tmp_path):
 UNKNOWN_KEYS = {
     "misspelt cable key": (_cables(6).replace("offset = 0.5", "ofset = 0.5", 1) + UNC,
                            ["line 4, cable 1, ofset: unknown key 'ofset': did you mean 'offset'?", "cable 1 has no 'offset'"]),
-    "unsupported cable key": (_cables(6).replace("offset = 0.5\n", "offset = 0.5\npulley_radius = 0.03\n", 1) + UNC,
-                              ["line 5, cable 1, pulley_radius: unknown key 'pulley_radius'"]),
+    "unsupported cable key": (_cables(6).replace("offset = 0.5\n", "offset = 0.5\npulley_diameter = 0.06\n", 1) + UNC,
+                              ["line 5, cable 1, pulley_diameter: unknown key 'pulley_diameter': did you mean 'pulley_radius'?"]),
     "unknown top-level key": ("platfrom_mass = 10.0\n" + _cables(6) + UNC, ["line 1, platfrom_mass: unknown key 'platfrom_mass': did you mean 'platform_mass'?"]),
     "unknown uncertainty key": (_cables(6) + UNC + "encoder = 0.001\n", ["uncertainty.encoder: unknown key 'encoder'"]),
 }
@@ -147,13 +147,28 @@ def test_a_key_the_tool_does_not_know_is_an_error_naming_it(tmp_path, case):
 
 
 def test_known_robot_keys_cover_what_the_tool_writes(tmp_path, reelax8):
-    """Every key save_robot writes is a known one (and [uncertainty] is Uncertainty.FIELDS)."""
-    from factorgraph_cal.io import ROBOT_KEYS, robot_to_dict
-    from factorgraph_cal.robot import Uncertainty
+    """Every key save_robot writes is a known one, for a robot with every optional field too, and
+    the file reads back to the same robot."""
+    from dataclasses import replace
+
+    import numpy as np
+
+    from factorgraph_cal.io import REQUIRED_CABLE_KEYS, ROBOT_KEYS, load_robot, robot_to_dict, save_robot
+    from factorgraph_cal.robot import Uncertainty, Workspace
 
     doc = robot_to_dict(reelax8)
-    assert set(doc) <= set(ROBOT_KEYS[""]) and set(doc["cables"][0]) == set(ROBOT_KEYS["cables"])
+    assert set(doc) <= set(ROBOT_KEYS[""]) and set(doc["cables"][0]) == set(REQUIRED_CABLE_KEYS)
     assert tuple(doc["uncertainty"]) == Uncertainty.FIELDS
+    m = reelax8.m
+    full = replace(reelax8, pulley_radius=np.full(m, 0.03), pulley_axis=np.tile([0.0, 0.0, 1.0], (m, 1)), home=np.array([0.0, 0.0, 1.5]),
+                   workspace=Workspace(np.array([-1.0, -1.0, 0.5]), np.array([1.0, 1.0, 2.5]), 10.0), stiffness=np.linspace(9e4, 1e5, m),
+                   linear_mass=np.full(m, 0.007), uncertainty=replace(reelax8.uncertainty, pulley_radius=1e-3, stiffness=0.05, tension=2.0))
+    doc = robot_to_dict(full)
+    assert set(doc) <= set(ROBOT_KEYS[""]) and set(doc["cables"][0]) <= set(ROBOT_KEYS["cables"])
+    assert set(doc["workspace"]) <= set(ROBOT_KEYS["workspace"])
+    assert set(doc["uncertainty"]) == set(Uncertainty.FIELDS) | set(Uncertainty.OPTIONAL_FIELDS)
+    back = load_robot(save_robot(full, tmp_path / "full.toml"))
+    assert robot_to_dict(back) == doc
 
 
 def test_every_problem_in_a_file_is_reported(good_csv):
