@@ -120,7 +120,7 @@ def scipy_odr(robot, meas, same_optimum=False):
 
 def ours(robot, meas, robust="none"):
     r = calibrate(robot, meas, method="odr", robust=robust)
-    return r.robot.anchors, r.robot.offsets, r.covariance, r.iterations
+    return r.robot.anchors, r.robot.offsets, r.covariance.matrix, r.diagnostics.iterations
 
 
 def lm_alone(robot, meas):

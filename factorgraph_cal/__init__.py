@@ -20,9 +20,10 @@ _EXPORTS = {
     "certify": ("Certificate", "certify"),
     "identifiability": ("Identifiability", "NotIdentifiable"),
     "incremental": ("IncrementalCalibration",),
-    "results": ("summary", "to_json", "write_results"),
+    "covariance": ("Covariance",),
+    "results": ("SCHEMA_VERSION", "ResultsFile", "load_results", "summary", "to_json", "write_results"),
     "simulate": ("Dataset", "simulate"),
-    "solve": ("ProblemError", "Result", "calibrate"),
+    "solve": ("Diagnostics", "Estimate", "Poses", "ProblemError", "Result", "Validation", "calibrate"),
 }
 """Module (in this package) → the public names it provides."""
 

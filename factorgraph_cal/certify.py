@@ -19,9 +19,9 @@ from scipy.stats import chi2
 
 from .gauge import in_gauge_frame
 from .graph import ParameterLayout
-from .io import atomic_write, load_measurements, load_robot
+from .io import atomic_write, load_measurements
 from .measurements import IDENTIFICATION, Measurements
-from .results import MEASUREMENTS, MM_PER_M, NOMINAL
+from .results import MEASUREMENTS, MM_PER_M, ResultsFile, load_results
 from .robot import unwound_lengths
 from .simulate import perturb, tracker_readings
 from .solve import calibrate
@@ -111,30 +111,30 @@ def _trial(setup: _Setup, seed: int) -> dict[str, tuple[float, int]]:
     meas = Measurements(setup.ids, rho, Pm, Rm, None, np.array([IDENTIFICATION] * n))
     result = calibrate(nominal, meas, method=setup.method, self_calibration=setup.self_calibration, robust="none",
                        estimate=setup.estimate)
-    anchors = in_gauge_frame(truth.anchors, result.gauge, nominal.anchors)
+    anchors = in_gauge_frame(truth.anchors, result.estimate.gauge, nominal.anchors)
     true = np.concatenate([anchors.ravel(), truth.offsets] + ([truth.attachments.ravel()] if "attachments" in setup.estimate else []))
     est = np.concatenate([result.robot.anchors.ravel(), result.robot.offsets]
                          + ([result.robot.attachments.ravel()] if "attachments" in setup.estimate else []))
-    out = {}
+    out, C = {}, result.covariance.matrix
     for name, idx in _groups(result.names).items():
-        idx = [j for j in idx if result.covariance[j, j] > 0]
+        idx = [j for j in idx if C[j, j] > 0]
         e = (est - true)[idx]
-        out[name] = (float(e @ np.linalg.solve(result.covariance[np.ix_(idx, idx)], e)), len(idx))
+        out[name] = (float(e @ np.linalg.solve(C[np.ix_(idx, idx)], e)), len(idx))
     return out
 
 
-def _setup(directory: Path, doc: dict) -> _Setup:
-    truth = load_robot(directory / "robot.toml")
-    nominal = load_robot(directory / NOMINAL)
+def _setup(doc: ResultsFile) -> _Setup:
+    directory = doc.directory
+    truth = doc.robot()
+    nominal = doc.nominal_robot()
     meas = load_measurements(directory / MEASUREMENTS, truth.m)
     poses = pd.read_csv(directory / "poses.csv", dtype={"config": str}).set_index("config")
-    ids = doc["residual_details"]["identification"]["ids"]
-    ident = meas.subset(np.isin(meas.ids, ids))
+    ident = meas.subset(np.isin(meas.ids, doc.residual_details.identification.ids))
     P = poses.loc[list(ident.ids), ["x", "y", "z"]].to_numpy()
     R = Rotation.from_quat(poses.loc[list(ident.ids), ["qw", "qx", "qy", "qz"]].to_numpy(), scalar_first=True).as_matrix()
     truth = replace(truth, uncertainty=nominal.uncertainty)
-    has = ident.has_tracker if not doc["self_calibration"] else np.zeros(len(ident), bool)
-    return _Setup(truth, P, R, has, tuple(ident.ids), doc["method"], doc["self_calibration"], tuple(doc["estimate"]))
+    has = ident.has_tracker if not doc.self_calibration else np.zeros(len(ident), bool)
+    return _Setup(truth, P, R, has, tuple(ident.ids), doc.method, doc.self_calibration, tuple(doc.estimate))
 
 
 def certify(directory, trials: int = 100, jobs: int = 1, progress: bool = True, seed: int = 0,
@@ -143,22 +143,22 @@ def certify(directory, trials: int = 100, jobs: int = 1, progress: bool = True, 
     trials run in this process, on a local Dask cluster of ``jobs`` workers, or on the Dask cluster
     at ``scheduler``; each trial has its own seed, so the certificate does not depend on which."""
     d = Path(directory)
-    doc = json.loads((d / "results.json").read_text())
-    checks = [Check("converged", f"{doc['iterations']} iterations", "stopped on tolerance", bool(doc["converged"]))]
-    idf = doc["identifiability"]
-    checks.append(Check("full rank", f"{idf['rank']}/{idf['size']}", f"{idf['size']}/{idf['size']}", idf["rank"] == idf["size"]))
-    checks.append(Check("condition number", f"{idf['condition_number']:.3g}", f"< {condition_bound:.3g}", idf["condition_number"] < condition_bound))
-    c2, dof = doc["chi2"]["value"], doc["chi2"]["dof"]
+    doc = load_results(d)
+    checks = [Check("converged", f"{doc.iterations} iterations", "stopped on tolerance", doc.converged)]
+    idf = doc.identifiability
+    checks.append(Check("full rank", f"{idf.rank}/{idf.size}", f"{idf.size}/{idf.size}", idf.rank == idf.size))
+    checks.append(Check("condition number", f"{idf.condition_number:.3g}", f"< {condition_bound:.3g}", idf.condition_number < condition_bound))
+    c2, dof = doc.chi2.value, doc.chi2.dof
     lo, hi = chi2.ppf(CHI2_TAIL, dof), chi2.ppf(1 - CHI2_TAIL, dof)
     checks.append(Check("χ² of whitened residuals", f"{c2:.1f} (dof {dof})", f"in [{lo:.1f}, {hi:.1f}]", bool(lo <= c2 <= hi)))
-    val = doc["residuals"]["validation"]
+    val = doc.residuals.validation
     if val:
-        checks.append(Check("validation residual", f"{val['final_mean'] * MM_PER_M:.4f} mm", f"≤ nominal {val['initial_mean'] * MM_PER_M:.4f} mm",
-                            val["final_mean"] <= val["initial_mean"]))
-    if doc["validation"]:
-        p = doc["validation"]["positioning_error_pct"]
-        checks.append(Check("validation positioning", f"{p['final_mean']:.3g} %", f"≤ nominal {p['initial_mean']:.3g} %", p["final_mean"] <= p["initial_mean"]))
-    setup = _setup(d, doc)
+        checks.append(Check("validation residual", f"{val.final_mean * MM_PER_M:.4f} mm", f"≤ nominal {val.initial_mean * MM_PER_M:.4f} mm",
+                            val.final_mean <= val.initial_mean))
+    if doc.validation:
+        p = doc.validation.positioning_error_pct
+        checks.append(Check("validation positioning", f"{p.final_mean:.3g} %", f"≤ nominal {p.initial_mean:.3g} %", p.final_mean <= p.initial_mean))
+    setup = _setup(doc)
     seeds = [seed * 1_000_003 + k for k in range(trials)]
     outcomes = run_trials(_trial, seeds, shared=setup, jobs=jobs, scheduler=scheduler, progress=progress, desc="Monte Carlo")
     tolerance = BINOMIAL_Z * np.sqrt(COVERAGE * (1 - COVERAGE) / trials)

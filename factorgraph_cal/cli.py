@@ -87,7 +87,7 @@ def _cmd_calibrate(args) -> int:
 
         html, _ = write_report(args.out)
         print(f"wrote the report: {html}")
-    if not result.converged:
+    if not result.diagnostics.converged:
         print("error: the final optimisation did not converge (results written, flagged converged = false)", file=sys.stderr)
         return EXIT_NOT_CONVERGED
     return EXIT_DONE

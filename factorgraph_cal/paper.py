@@ -41,11 +41,12 @@ TABLES = {"Table 1: calibration": [("wls", False), ("odr", False)], "Table 2: se
 
 def column_of(result: Result) -> TableColumn:
     """Our result in the paper's terms (displacement errors as means over validation pairs)."""
-    di, df = result.displacement_initial, result.displacement_final
+    dg, v = result.diagnostics, result.validation
+    di, df = v.displacement_initial, v.displacement_final
     return TableColumn(
-        (float(result.initial_residuals.mean()), float(result.initial_residuals.std())),
-        (float(result.final_residuals.mean()), float(result.final_residuals.std())),
-        float(result.validation_initial.mean()), float(result.validation_final.mean()),
+        (float(dg.initial_residuals.mean()), float(dg.initial_residuals.std())),
+        (float(dg.final_residuals.mean()), float(dg.final_residuals.std())),
+        float(v.initial.mean()), float(v.final.mean()),
         (float(di.positioning.mean()), float(df.positioning.mean())),
         (float(di.orienting.mean()), float(df.orienting.mean())),
     )
@@ -73,8 +74,8 @@ def markdown_tables(results: dict) -> str:
         head = " | ".join(f"{m.upper() if m != 'chi2' else 'χ²'} paper | ours" for m, _ in keys)
         out.append(f"### {title}\n\n| | {head} |\n|---|" + "---|---|" * len(keys))
         cols = [(PAPER[k], column_of(results[k])) for k in keys]
-        n_id = len(results[keys[0]].identification_ids)
-        n_val = len(results[keys[0]].validation_ids)
+        n_id = len(results[keys[0]].diagnostics.identification_ids)
+        n_val = len(results[keys[0]].validation.ids)
 
         def row(label, fmt):
             out.append(f"| {label} | " + " | ".join(f"{fmt(p)} | {fmt(o)}" for p, o in cols) + " |")
@@ -105,9 +106,9 @@ def figure_pairs(results: dict, key: str, ylabel: str, title: str):
 
     fig, ax = plt.subplots(figsize=(11, 4.5))
     first = next(iter(results.values()))
-    k = np.arange(len(first.displacement_initial.pairs))
-    ax.plot(k, getattr(first.displacement_initial, key), "k.-", lw=1, label="nominal parameters")
-    curves = {method: getattr(result.displacement_final, key) for method, result in results.items()}
+    k = np.arange(len(first.validation.displacement_initial.pairs))
+    ax.plot(k, getattr(first.validation.displacement_initial, key), "k.-", lw=1, label="nominal parameters")
+    curves = {method: getattr(result.validation.displacement_final, key) for method, result in results.items()}
     methods = list(curves)
     # a curve that coincides with one drawn after it would be hidden: it gets large open circles around the other's dots
     hidden = {a: b for i, a in enumerate(methods) for b in methods[i + 1:]
@@ -131,8 +132,8 @@ def predicted_orienting(result: Result, truth, validation, draws: int = 40, seed
     from .validation import displacement_errors
 
     m = truth.m
-    anchors = in_gauge_frame(truth.anchors, result.gauge, result.nominal.anchors)
-    lam, V = np.linalg.eigh(result.covariance[: 4 * m, : 4 * m])
+    anchors = in_gauge_frame(truth.anchors, result.estimate.gauge, result.estimate.nominal.anchors)
+    lam, V = np.linalg.eigh(result.covariance.matrix[: 4 * m, : 4 * m])
     root = V * np.sqrt(np.clip(lam, 0, None))
     rng = np.random.default_rng(seed)
     out = []
@@ -178,7 +179,7 @@ def orienting_study(results: dict, truth, validation, seeds, step=lambda what: N
     for key, result in results.items():
         p = predicted_orienting(result, truth, validation)
         step(f"prediction, {LABELS[key]}")
-        lines.append(f"| {LABELS[key]} | {result.displacement_final.orienting.mean():.2g} % | {np.median(p):.2g} % "
+        lines.append(f"| {LABELS[key]} | {result.validation.displacement_final.orienting.mean():.2g} % | {np.median(p):.2g} % "
                      f"({np.percentile(p, 10):.2g}–{np.percentile(p, 90):.2g} %) | {PAPER[key].orienting[1]:.2g} % |")
     lines += ["", f"## Other datasets like the bundled one (seeds {seeds[0]}–{seeds[-1]})\n",
               "Simulated as `make data` does, with other seeds; ✗: above the paper's value.\n", seed_study(truth, seeds, step)]

@@ -10,6 +10,7 @@ import html
 import json
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import matplotlib
 
@@ -19,6 +20,9 @@ import numpy as np  # noqa: E402
 
 from .io import atomic_write  # noqa: E402
 from .results import MM_PER_M  # noqa: E402
+
+if TYPE_CHECKING:
+    from .results import ResultsFile
 
 POOR = 0.5  # σ above this fraction of its prior: the data hardly determine the parameter
 STRONG = 0.9  # |correlation| above this is spelled out
@@ -48,20 +52,14 @@ def png_bytes(fig) -> bytes:
     return buf.getvalue()
 
 
-def _sigmas(doc):
-    C = np.array(doc["covariance"]["matrix"])
-    return dict(zip(doc["covariance"]["names"], np.sqrt(np.clip(np.diag(C), 0, None)))), C
-
-
 # ---------------------------------------------------------------- figures
 
-def figure_robot(doc) -> Figure:
+def figure_robot(doc: ResultsFile) -> Figure:
     """The frame in 3D: nominal and identified anchors, their 3σ ellipsoids magnified, cables to the home pose."""
-    names = doc["covariance"]["names"]
-    C = np.array(doc["covariance"]["matrix"])
-    nominal = np.array(doc["nominal"]["anchors"])
-    anchors = np.array([c["anchor"] for c in doc["cables"]])
-    b = np.array([c["attachment"] for c in doc["cables"]])
+    names, C = doc.covariance.names, doc.covariance.matrix
+    nominal = doc.nominal.anchors
+    anchors = np.array([c.anchor for c in doc.cables])
+    b = np.array([c.attachment for c in doc.cables])
     extent = np.ptp(anchors, axis=0).max()
     blocks = []
     for i in range(len(anchors)):
@@ -100,31 +98,27 @@ def figure_robot(doc) -> Figure:
     return Figure("robot", title + " (a σ of 1 mm is drawn as %.3g mm)" % scale, png_bytes(fig))
 
 
-def figure_correlation(doc) -> Figure:
+def figure_correlation(doc: ResultsFile) -> Figure:
     """The correlation matrix of the estimated parameters as a heat map."""
-    names = doc["covariance"]["names"]
-    C = np.array(doc["covariance"]["matrix"])
-    s = np.sqrt(np.clip(np.diag(C), 0, None))
-    with np.errstate(invalid="ignore", divide="ignore"):
-        R = np.nan_to_num(C / np.outer(s, s))
+    names, R = doc.covariance.names, doc.covariance.correlation
     n = len(names)
     fig, ax = plt.subplots(figsize=(0.19 * n + 2.5, 0.19 * n + 1.5))
     im = ax.imshow(R, cmap="RdBu_r", vmin=-1, vmax=1)
     ax.set_xticks(range(n), names, rotation=90, fontsize=6)
     ax.set_yticks(range(n), names, fontsize=6)
     fig.colorbar(im, ax=ax, shrink=0.8, label="correlation (1)")
-    held = f" ({', '.join(doc['gauge'])} held by the gauge: 0)" if doc["gauge"] else ""
+    held = f" ({', '.join(doc.gauge)} held by the gauge: 0)" if doc.gauge else ""
     ax.set_title(f"Correlation of the estimated parameters{held}", fontsize=10)
     return Figure("correlation", f"Correlation matrix of the estimated parameters{held}", png_bytes(fig))
 
 
-def figure_residuals(doc) -> Figure:
+def figure_residuals(doc: ResultsFile) -> Figure:
     """Cable-length residuals per cable and per configuration, before and after."""
-    det = doc["residual_details"]["identification"]
-    ini, fin = np.array(det["initial"]) * MM_PER_M, np.array(det["final"]) * MM_PER_M
+    det = doc.residual_details.identification
+    ini, fin = det.initial * MM_PER_M, det.final * MM_PER_M
     m = ini.shape[1]
-    val = doc["residual_details"].get("validation")
-    ids = list(det["ids"]) + (list(val["ids"]) if val else [])
+    val = doc.residual_details.validation
+    ids = list(det.ids) + (list(val.ids) if val else [])
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(13, 4.6), gridspec_kw={"width_ratios": [1, max(1.4, len(ids) / 30)]})
     x = np.arange(1, m + 1)
     a1.bar(x - 0.2, ini.mean(axis=0), 0.4, label="nominal parameters")
@@ -135,13 +129,13 @@ def figure_residuals(doc) -> Figure:
     a1.set_ylabel("mean |residual| (mm)")
     a1.set_title("Per cable (identification set)", fontsize=10)
     a1.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=2, frameon=False)  # below: hides no bar
-    k = np.arange(len(det["ids"]))
+    k = np.arange(len(det.ids))
     a2.semilogy(k, np.sqrt((ini**2).mean(axis=1)), "o-", ms=3, label="nominal parameters")
     a2.semilogy(k, np.sqrt((fin**2).mean(axis=1)), "o-", ms=3, label="identified parameters")
     if val:
-        kv = len(k) + np.arange(len(val["ids"]))
-        a2.semilogy(kv, np.sqrt((np.array(val["initial"]) ** 2 * MM_PER_M**2).mean(axis=1)), "s", ms=4, color="tab:blue", mfc="none", label="validation, nominal")
-        a2.semilogy(kv, np.sqrt((np.array(val["final"]) ** 2 * MM_PER_M**2).mean(axis=1)), "s", ms=4, color="tab:orange", mfc="none", label="validation, identified")
+        kv = len(k) + np.arange(len(val.ids))
+        a2.semilogy(kv, np.sqrt((val.initial ** 2 * MM_PER_M**2).mean(axis=1)), "s", ms=4, color="tab:blue", mfc="none", label="validation, nominal")
+        a2.semilogy(kv, np.sqrt((val.final ** 2 * MM_PER_M**2).mean(axis=1)), "s", ms=4, color="tab:orange", mfc="none", label="validation, identified")
         a2.axvline(len(k) - 0.5, color="0.7", lw=0.8)
     a2.set_xticks(np.arange(len(ids)), ids, rotation=90, fontsize=6 if len(ids) <= 80 else 4)
     if len(ids) > 160:  # too many to read: every n-th
@@ -156,16 +150,16 @@ def figure_residuals(doc) -> Figure:
     return Figure("residuals", "Cable-length residuals |f| before and after calibration", png_bytes(fig))
 
 
-def figure_displacements(doc) -> Figure | None:
+def figure_displacements(doc: ResultsFile) -> Figure | None:
     """Figures 4 and 5 of the paper: positioning and orienting errors per validation pair."""
-    pairs = doc.get("pair_errors")
+    pairs = doc.pair_errors
     if not pairs:
         return None
     fig, (a1, a2) = plt.subplots(2, 1, figsize=(12, 6.5), sharex=True)
     k = np.arange(len(pairs))
     for ax, key, label in ((a1, "positioning", "positioning error (%)"), (a2, "orienting", "orienting error (%)")):
-        ax.plot(k, [p[f"{key}_initial"] for p in pairs], "o-", ms=3, label="nominal parameters")
-        ax.plot(k, [p[f"{key}_final"] for p in pairs], "o-", ms=3, label="identified parameters")
+        ax.plot(k, [getattr(p, f"{key}_initial") for p in pairs], "o-", ms=3, label="nominal parameters")
+        ax.plot(k, [getattr(p, f"{key}_final") for p in pairs], "o-", ms=3, label="identified parameters")
         ax.set_ylabel(label)
         ax.set_yscale("log")
         ax.minorticks_off()  # decades only (drawing time)
@@ -210,51 +204,51 @@ def _table(header: list[str], rows: list[list[str]]) -> tuple[str, str]:
     return md, h
 
 
-def summary_rows(doc) -> list[list[str]]:
-    res = doc["residuals"]
-    kind = "self-calibration (cable lengths only)" if doc["self_calibration"] else "calibration with tracker poses"
+def summary_rows(doc: ResultsFile) -> list[list[str]]:
+    res = doc.residuals
+    kind = "self-calibration (cable lengths only)" if doc.self_calibration else "calibration with tracker poses"
     rows = [
-        ["robot", f"{doc['robot_name']} ({len(doc['cables'])} cables)"],
-        ["method", f"{doc['method'].upper()} {kind}, {doc['scheme']} identification, robust kernel {doc['robust']}"],
-        ["estimated", ", ".join(doc["estimate"])],
-        ["data used", f"{res['identification']['configurations']} identification configurations"
-         + (f", {res['validation']['configurations']} validation configurations" if res["validation"] else "")],
-        ["converged", f"{'yes' if doc['converged'] else 'NO'} ({doc['iterations']} iterations of the final solve)"],
-        ["outliers removed", ", ".join(f"{o['config']} (cable {', '.join(map(str, o['cables'])) or '–'}, {o['residual']:.0f}σ)" for o in doc["outlier_details"]) or "none"],
-        ["gauge", " ".join(doc["gauge"]) if doc["gauge"] else "none needed"],
+        ["robot", f"{doc.robot_name} ({len(doc.cables)} cables)"],
+        ["method", f"{doc.method.upper()} {kind}, {doc.scheme} identification, robust kernel {doc.robust}"],
+        ["estimated", ", ".join(doc.estimate)],
+        ["data used", f"{res.identification.configurations} identification configurations"
+         + (f", {res.validation.configurations} validation configurations" if res.validation else "")],
+        ["converged", f"{'yes' if doc.converged else 'NO'} ({doc.iterations} iterations of the final solve)"],
+        ["outliers removed", ", ".join(f"{o.config} (cable {', '.join(map(str, o.cables)) or '–'}, {o.residual:.0f}σ)" for o in doc.outliers) or "none"],
+        ["gauge", " ".join(doc.gauge) if doc.gauge else "none needed"],
     ]
     return rows
 
 
-def verdicts(doc) -> list[list[str]]:
-    res, idf = doc["residuals"], doc["identifiability"]
-    out = [["converged", "pass" if doc["converged"] else "FAIL", f"{doc['iterations']} iterations"],
-           ["identifiable", "pass" if idf["rank"] == idf["size"] else "FAIL",
-            f"rank {idf['rank']}/{idf['size']}, condition number {idf['condition_number']:.3g}"],
-           ["residuals reduced", "pass" if res["identification"]["final_mean"] < res["identification"]["initial_mean"] else "FAIL",
-            f"{res['identification']['initial_mean'] * MM_PER_M:.3f} → {res['identification']['final_mean'] * MM_PER_M:.3f} mm"]]
-    if res["validation"]:
-        v = res["validation"]
-        out.append(["validation improved", "pass" if v["final_mean"] <= v["initial_mean"] else "FAIL",
-                    f"{v['initial_mean'] * MM_PER_M:.3f} → {v['final_mean'] * MM_PER_M:.3f} mm on held-out configurations"])
+def verdicts(doc: ResultsFile) -> list[list[str]]:
+    ident, idf = doc.residuals.identification, doc.identifiability
+    out = [["converged", "pass" if doc.converged else "FAIL", f"{doc.iterations} iterations"],
+           ["identifiable", "pass" if idf.rank == idf.size else "FAIL",
+            f"rank {idf.rank}/{idf.size}, condition number {idf.condition_number:.3g}"],
+           ["residuals reduced", "pass" if ident.final_mean < ident.initial_mean else "FAIL",
+            f"{ident.initial_mean * MM_PER_M:.3f} → {ident.final_mean * MM_PER_M:.3f} mm"]]
+    if doc.residuals.validation:
+        v = doc.residuals.validation
+        out.append(["validation improved", "pass" if v.final_mean <= v.initial_mean else "FAIL",
+                    f"{v.initial_mean * MM_PER_M:.3f} → {v.final_mean * MM_PER_M:.3f} mm on held-out configurations"])
     return out
 
 
-def parameter_rows(doc) -> list[list[str]]:
-    sig, _ = _sigmas(doc)
-    unc = doc["uncertainty"]
-    held = set(doc["gauge"] or [])
+def parameter_rows(doc: ResultsFile) -> list[list[str]]:
+    sig = doc.covariance.sigma_of()
+    unc = doc.uncertainty
+    held = set(doc.gauge or [])
     rows = []
-    for i, c in enumerate(doc["cables"]):
+    for i, c in enumerate(doc.cables):
         n = i + 1
-        groups = [("a", "anchor", np.array(doc["nominal"]["anchors"][i]), c["anchor"], unc["anchor"])]
-        if "attachments" in doc["estimate"]:
-            groups.append(("b", "attachment", np.array(doc["nominal"]["attachments"][i]), c["attachment"], unc["attachment"]))
+        groups = [("a", "anchor", doc.nominal.anchors[i], c.anchor, unc.anchor)]
+        if "attachments" in doc.estimate:
+            groups.append(("b", "attachment", doc.nominal.attachments[i], c.attachment, unc.attachment))
         for prefix, _, nom, ide, prior in groups:
             for j, axis in enumerate("xyz"):
                 name = f"{prefix}{n}.{axis}"
                 rows.append(_param_row(name, nom[j], ide[j], sig.get(name, 0.0), prior, name in held))
-        rows.append(_param_row(f"dl{n}", doc["nominal"]["offsets"][i], c["offset"], sig.get(f"dl{n}", 0.0), unc["offset"], False))
+        rows.append(_param_row(f"dl{n}", doc.nominal.offsets[i], c.offset, sig.get(f"dl{n}", 0.0), unc.offset, False))
     return rows
 
 
@@ -268,9 +262,9 @@ def _param_row(name, nominal, identified, sigma, prior, held) -> list[str]:
     return [name, f"{nominal:.5f}", f"{identified:.5f}", f"{(identified - nominal) * MM_PER_M:+.2f}", f"{sigma * MM_PER_M:.3f}", note]
 
 
-def correlation_sentences(doc) -> list[str]:
+def correlation_sentences(doc: ResultsFile) -> list[str]:
     out = []
-    for a, b, r in doc["correlated_pairs"]:
+    for a, b, r in doc.correlated_pairs:
         if abs(r) < STRONG:
             continue
         what = "sum" if r < 0 else "difference"
@@ -282,25 +276,25 @@ def correlation_sentences(doc) -> list[str]:
 HOW_TO_READ = "How to read this report"
 
 
-def how_to_read(doc) -> list[tuple[str, str]]:
+def how_to_read(doc: ResultsFile) -> list[tuple[str, str]]:
     """What good looks like, per verdict and section: (item, explanation)."""
     items = [
         ("converged", "pass when the final Levenberg–Marquardt solve stopped on its tolerance. A FAIL means the numbers are "
                       "those of an unfinished solve: raise --max-iterations, or start from better nominal values."),
-        ("identifiable", f"pass when the rank equals the number of estimated parameters ({doc['identifiability']['size']} here) "
+        ("identifiable", f"pass when the rank equals the number of estimated parameters ({doc.identifiability.size} here) "
                          "and the condition number is moderate (below about 1e5: `certify` holds it to that). A high condition "
                          "number means some combination of parameters is barely seen by the data; the Identifiability "
                          "section names the strongest correlations."),
         ("residuals reduced", "pass when the identified parameters fit the identification data better than the nominal ones. "
                               "Good: a final mean residual near the encoder noise σ_ρ of the robot file "
-                              f"({doc['uncertainty']['cable_length'] * MM_PER_M:g} mm here), not far above it."),
+                              f"({doc.uncertainty.cable_length * MM_PER_M:g} mm here), not far above it."),
     ]
-    if doc["residuals"]["validation"]:
+    if doc.residuals.validation:
         items.append(("validation improved", "pass when held-out configurations (set = validation, never used to identify) "
                                             "fit better with the identified parameters: the real test of a calibration. Good: "
                                             "a validation residual close to the identification one; far above it means the "
                                             "model or the data have a problem that the fit hid."))
-    if doc["validation"]:
+    if doc.validation:
         items.append(("positioning and orienting errors", "errors of the displacement between every pair of validation "
                                                            "configurations, forward kinematics against the tracker (§4.4.4). Good: "
                                                            "far below the nominal column; the identified column should never be above it."))
@@ -313,7 +307,7 @@ def how_to_read(doc) -> list[tuple[str, str]]:
         ("warnings", "things the verdicts let pass, each with its evidence (χ², validation, σ against the prior). A good "
                      "calibration has none."),
     ]
-    if doc["gauge"]:
+    if doc.gauge:
         items.append(("gauge", "self-calibration cannot see where the frame is: the components listed are held at their "
                                "nominal values, their σ is 0, and every other value is relative to them."))
     return items
@@ -321,7 +315,7 @@ def how_to_read(doc) -> list[tuple[str, str]]:
 
 # ---------------------------------------------------------------- assembly
 
-def build_figures(doc, directory: Path) -> list[Figure]:
+def build_figures(doc: ResultsFile, directory: Path) -> list[Figure]:
     figs = [figure_robot(doc), figure_correlation(doc), figure_residuals(doc), figure_displacements(doc)]
     cables = directory / "cables.png"
     if cables.exists():  # written by check-cables --out into this folder
@@ -331,12 +325,15 @@ def build_figures(doc, directory: Path) -> list[Figure]:
 
 
 def write_report(directory, extra_figures: list[Figure] | None = None) -> tuple[Path, Path]:
-    """DIR/report.html (self-contained) and DIR/report.md with DIR/report_files/*.png, from DIR/results.json."""
+    """DIR/report.html (self-contained) and DIR/report.md with DIR/report_files/*.png, from DIR/results.json
+    (read by results.load_results: InputError for a file it cannot read)."""
+    from .results import load_results
+
     d = Path(directory)
-    doc = json.loads((d / "results.json").read_text())
+    doc = load_results(d)
     figures = build_figures(doc, d) + list(extra_figures or [])
-    kind = "self-calibration" if doc["self_calibration"] else "calibration"
-    title = f"{doc['robot_name']}: {doc['method'].upper()} {kind} report"
+    kind = "self-calibration" if doc.self_calibration else "calibration"
+    title = f"{doc.robot_name}: {doc.method.upper()} {kind} report"
     sections = []  # (heading, markdown, html)
 
     def add(heading, md, h):
@@ -346,19 +343,18 @@ def write_report(directory, extra_figures: list[Figure] | None = None) -> tuple[
     add("Summary", md, h)
     md, h = _table(["check", "verdict", "evidence"], verdicts(doc))
     add("Verdicts", md, h)
-    if doc["warnings"]:  # right after the verdicts: what they let pass
-        add("Warnings", "\n".join(f"- {w}" for w in doc["warnings"]) + "\n", "<ul>" + "".join(f"<li>{html.escape(w)}</li>" for w in doc["warnings"]) + "</ul>")
-    res = doc["residuals"]
-    rows = [["identification, mean (std)", f"{res['identification']['initial_mean'] * MM_PER_M:.3f} ({res['identification']['initial_std'] * MM_PER_M:.3f}) mm",
-             f"{res['identification']['final_mean'] * MM_PER_M:.3f} ({res['identification']['final_std'] * MM_PER_M:.3f}) mm"]]
-    if res["validation"]:
-        rows.append(["validation, calibration equation", f"{res['validation']['initial_mean'] * MM_PER_M:.3f} mm", f"{res['validation']['final_mean'] * MM_PER_M:.3f} mm"])
-    if doc["validation"]:
-        for key, label in (("positioning_error_pct", "positioning error"), ("orienting_error_pct", "orienting error")):
-            v = doc["validation"][key]
-            rows.append([f"{label}, mean (max)", f"{v['initial_mean']:.3g} % ({v['initial_max']:.3g} %)", f"{v['final_mean']:.3g} % ({v['final_max']:.3g} %)"])
+    if doc.warnings:  # right after the verdicts: what they let pass
+        add("Warnings", "\n".join(f"- {w}" for w in doc.warnings) + "\n", "<ul>" + "".join(f"<li>{html.escape(w)}</li>" for w in doc.warnings) + "</ul>")
+    ident, val = doc.residuals.identification, doc.residuals.validation
+    rows = [["identification, mean (std)", f"{ident.initial_mean * MM_PER_M:.3f} ({ident.initial_std * MM_PER_M:.3f}) mm",
+             f"{ident.final_mean * MM_PER_M:.3f} ({ident.final_std * MM_PER_M:.3f}) mm"]]
+    if val:
+        rows.append(["validation, calibration equation", f"{val.initial_mean * MM_PER_M:.3f} mm", f"{val.final_mean * MM_PER_M:.3f} mm"])
+    if doc.validation:
+        for v, label in ((doc.validation.positioning_error_pct, "positioning error"), (doc.validation.orienting_error_pct, "orienting error")):
+            rows.append([f"{label}, mean (max)", f"{v.initial_mean:.3g} % ({v.initial_max:.3g} %)", f"{v.final_mean:.3g} % ({v.final_max:.3g} %)"])
     md, h = _table(["", "nominal parameters", "identified parameters"], rows)
-    note = f"\n\n{doc['validation']['registration']}.\n" if doc["validation"] and doc["validation"].get("registration") else ""
+    note = f"\n\n{doc.validation.registration}.\n" if doc.validation and doc.validation.registration else ""
     add("Errors", md + note, h + (f"<p>{html.escape(note.strip())}.</p>" if note else ""))
     rows = parameter_rows(doc)
     md, h = _table(["parameter", "nominal (m)", "identified (m)", "change (mm)", "σ (mm)", "note"], rows)
@@ -366,11 +362,11 @@ def write_report(directory, extra_figures: list[Figure] | None = None) -> tuple[
         poor = "Marked POORLY IDENTIFIED: σ above half its prior σ, the data add little to the nominal value."
         md, h = md + "\n" + poor + "\n", h + f"<p>{html.escape(poor)}</p>"
     add("Parameters", md, h)
-    idf = doc["identifiability"]
-    text = [f"Rank of the whitened Jacobian (parameters, poses eliminated): {idf['rank']} of {idf['size']}.",
-            f"Condition number: {idf['condition_number']:.3g}."]
-    if doc["gauge"]:
-        text.append(f"Held at nominal to fix the base frame: {' '.join(doc['gauge'])}." + (f" {doc['gauge_note']}." if doc["gauge_note"] else ""))
+    idf = doc.identifiability
+    text = [f"Rank of the whitened Jacobian (parameters, poses eliminated): {idf.rank} of {idf.size}.",
+            f"Condition number: {idf.condition_number:.3g}."]
+    if doc.gauge:
+        text.append(f"Held at nominal to fix the base frame: {' '.join(doc.gauge)}." + (f" {doc.gauge_note}." if doc.gauge_note else ""))
     text += correlation_sentences(doc)
     add("Identifiability", "\n".join(f"- {t}" for t in text) + "\n",
         "<ul>" + "".join(f"<li>{html.escape(t)}</li>" for t in text) + "</ul>")

@@ -2,17 +2,26 @@
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
 
+from .covariance import Covariance
 from .graph import ParameterLayout
-from .io import atomic_write, save_measurements, save_poses, save_robot
+from .io import InputError, atomic_write, load_robot, save_measurements, save_poses, save_robot
+from .pipeline import Outlier, Stage
+from .robot import Robot, Uncertainty
 
 if TYPE_CHECKING:  # solve imports this module (fit_warnings): no import of solve at run time
     from .solve import Result
 
+SCHEMA_VERSION = 1
+"""Version of the results.json format written here (its top-level ``schema_version``); load_results
+refuses a file without one or with a newer one. Raise it when a key changes meaning or goes away."""
+RESULTS = "results.json"
+ROBOT = "robot.toml"
 MM_PER_M = 1e3
 """Millimetres per metre: a length in m times MM_PER_M is in mm (printed and reported σ and residuals)."""
 
@@ -29,7 +38,7 @@ def fit_warnings(result: Result) -> list[str]:
     determine worse than their prior (σ above the prior σ: the nominal value is more certain than the
     estimate), and validation displacement errors above those of the nominal parameters (§4.4.4)."""
     out = []
-    u = result.nominal.uncertainty
+    u = result.estimate.nominal.uncertainty
     above = [(n, s, prior_sigma(n, u)) for n, s in zip(result.names, result.sigmas) if s > prior_sigma(n, u)]
     if above:
         worst = sorted(above, key=lambda x: -x[1] / x[2])
@@ -38,7 +47,7 @@ def fit_warnings(result: Result) -> list[str]:
                    f"in the robot file: {listed}{' and more' if len(above) > 6 else ''}. There the identified values are less "
                    "certain than the nominal ones: measure poses that separate the parameters better (larger rotations, "
                    "nearer the workspace's borders, §4.3.1), or use chi2, which weighs the priors")
-    di, df = result.displacement_initial, result.displacement_final
+    di, df = result.validation.displacement_initial, result.validation.displacement_final
     if di is not None and df is not None:
         for label, a, b in (("positioning", di.positioning, df.positioning), ("orienting", di.orienting, df.orienting)):
             if b.mean() > a.mean():
@@ -73,69 +82,70 @@ def cables_table(robot, names: list[str], sigmas) -> list[dict]:
 
 
 def to_json(result: Result) -> dict:
-    """The results.json document (README)."""
-    idf = result.identifiability
+    """The results.json document (README), with its ``schema_version``."""
+    dg, v, cov = result.diagnostics, result.validation, result.covariance
+    idf = dg.identifiability
+    nominal = result.estimate.nominal
+    dv_i, dv_f = v.displacement_initial, v.displacement_final
     return {
+        "schema_version": SCHEMA_VERSION,
         "method": result.method,
         "self_calibration": result.self_calibration,
         "scheme": result.scheme,
         "robust": result.robust,
-        "converged": result.converged,
-        "iterations": result.iterations,
-        "stages": [s.__dict__ for s in result.stages],
-        "gauge": result.gauge,
-        "gauge_note": result.gauge_note,
-        "cables": cables_table(result.robot, result.names, result.sigmas),
-        "covariance": {"names": result.names, "matrix": result.covariance.tolist()},
+        "converged": dg.converged,
+        "iterations": dg.iterations,
+        "stages": [s.__dict__ for s in dg.stages],
+        "gauge": result.estimate.gauge,
+        "gauge_note": result.estimate.gauge_note,
+        "cables": cables_table(result.robot, cov.names, cov.sigmas),
+        "covariance": {"names": cov.names, "matrix": cov.matrix.tolist()},
         "condition_number": idf.condition_number,
         "rank": idf.rank,
-        "chi2": {"value": result.chi2, "dof": result.dof},
+        "chi2": {"value": dg.chi2, "dof": dg.dof},
         "base_parameters": idf.base_parameters,
-        "correlated_pairs": [list(p) for p in result.correlated_pairs()],
-        "outliers": [o.config for o in result.outliers],
-        "outlier_details": [o.__dict__ for o in result.outliers],
+        "correlated_pairs": [list(p) for p in cov.correlated_pairs()],
+        "outliers": [o.config for o in dg.outliers],
+        "outlier_details": [o.__dict__ for o in dg.outliers],
         "residuals": {
             "identification": {
-                "configurations": len(result.identification_ids),
-                "initial_mean": float(result.initial_residuals.mean()), "initial_std": float(result.initial_residuals.std()),
-                "final_mean": float(result.final_residuals.mean()), "final_std": float(result.final_residuals.std()),
+                "configurations": len(dg.identification_ids),
+                "initial_mean": float(dg.initial_residuals.mean()), "initial_std": float(dg.initial_residuals.std()),
+                "final_mean": float(dg.final_residuals.mean()), "final_std": float(dg.final_residuals.std()),
             },
-            "validation": None if result.validation_initial is None else {
-                "configurations": len(result.validation_ids),
-                "initial_mean": float(result.validation_initial.mean()), "final_mean": float(result.validation_final.mean()),
+            "validation": None if v.initial is None else {
+                "configurations": len(v.ids), "initial_mean": float(v.initial.mean()), "final_mean": float(v.final.mean()),
             },
         },
-        "validation": None if result.displacement_final is None else {
-            "pairs": len(result.displacement_final.pairs),
-            "positioning_error_pct": _pct(result.displacement_initial.positioning, result.displacement_final.positioning),
-            "orienting_error_pct": _pct(result.displacement_initial.orienting, result.displacement_final.orienting),
-            "registration": result.registration,
+        "validation": None if dv_f is None else {
+            "pairs": len(dv_f.pairs),
+            "positioning_error_pct": _pct(dv_i.positioning, dv_f.positioning),
+            "orienting_error_pct": _pct(dv_i.orienting, dv_f.orienting),
+            "registration": v.registration,
         },
         "configurations": [
             {"config": c, "initial_cost": float(a), "final_cost": float(b)}
-            for c, a, b in zip(result.identification_ids, result.initial_costs, result.final_costs)
+            for c, a, b in zip(dg.identification_ids, dg.initial_costs, dg.final_costs)
         ],
-        "warnings": result.warnings,
+        "warnings": dg.warnings,
         "robot_name": result.robot.name,
-        "estimate": [g.name for g in ParameterLayout.from_names(result.names).groups],
-        "nominal": _parameters(result.nominal),
-        "uncertainty": {k: getattr(result.nominal.uncertainty, k) for k in result.nominal.uncertainty.FIELDS},
+        "estimate": [g.name for g in ParameterLayout.from_names(cov.names).groups],
+        "nominal": _parameters(nominal),
+        "uncertainty": {k: getattr(nominal.uncertainty, k) for k in nominal.uncertainty.FIELDS},
         "identifiability": {
             "rank": idf.rank, "size": len(idf.names), "condition_number": idf.condition_number,
             "singular_values": idf.singular_values.tolist(), "base_parameters": idf.base_parameters, "held": idf.held,
         },
         "residual_details": {
-            "identification": {"ids": result.identification_ids, "initial": result.initial_residuals.tolist(),
-                               "final": result.final_residuals.tolist()},
-            "validation": None if result.validation_initial is None else {
-                "ids": result.validation_ids, "initial": result.validation_initial.tolist(), "final": result.validation_final.tolist()},
+            "identification": {"ids": dg.identification_ids, "initial": dg.initial_residuals.tolist(),
+                               "final": dg.final_residuals.tolist()},
+            "validation": None if v.initial is None else {
+                "ids": v.ids, "initial": v.initial.tolist(), "final": v.final.tolist()},
         },
-        "pair_errors": None if result.displacement_final is None else [
+        "pair_errors": None if dv_f is None else [
             {"pair": list(p), "positioning_initial": float(a), "positioning_final": float(b),
              "orienting_initial": float(c), "orienting_final": float(d)}
-            for p, a, b, c, d in zip(result.displacement_final.pairs, result.displacement_initial.positioning,
-                                     result.displacement_final.positioning, result.displacement_initial.orienting,
-                                     result.displacement_final.orienting)
+            for p, a, b, c, d in zip(dv_f.pairs, dv_i.positioning, dv_f.positioning, dv_i.orienting, dv_f.orienting)
         ],
     }
 
@@ -154,11 +164,12 @@ def write_results(result: Result, directory, measurements=None) -> Path:
     folder alone serves `report` and `certify`."""
     d = Path(directory)
     if measurements is not None:
-        save_robot(result.nominal, d / NOMINAL)
+        save_robot(result.estimate.nominal, d / NOMINAL)
         save_measurements(measurements, d / MEASUREMENTS)
-    save_robot(result.robot, d / "robot.toml")
-    save_poses(d / "poses.csv", result.pose_ids, result.positions, result.rotations, result.pose_residual_rms)
-    atomic_write(d / "results.json", json.dumps(to_json(result), indent=1, allow_nan=False, default=_finite))
+    save_robot(result.robot, d / ROBOT)
+    p = result.poses
+    save_poses(d / "poses.csv", p.ids, p.positions, p.rotations, p.residual_rms)
+    atomic_write(d / RESULTS, json.dumps(to_json(result), indent=1, allow_nan=False, default=_finite))
     return d
 
 
@@ -170,24 +181,25 @@ def summary(result: Result) -> str:
     """A short table for the terminal."""
     mm = MM_PER_M
     kind = "self-calibration" if result.self_calibration else "calibration"
+    dg, v = result.diagnostics, result.validation
     lines = [
         f"{result.method.upper()} {kind} of {result.robot.name} ({result.robot.m} cables, {result.scheme} identification): "
-        f"{'converged' if result.converged else 'DID NOT CONVERGE'} in {result.iterations} iterations",
-        f"  identification: {len(result.identification_ids)} configurations, outliers removed: "
-        f"{', '.join(o.config for o in result.outliers) or 'none'}",
+        f"{'converged' if dg.converged else 'DID NOT CONVERGE'} in {dg.iterations} iterations",
+        f"  identification: {len(dg.identification_ids)} configurations, outliers removed: "
+        f"{', '.join(o.config for o in dg.outliers) or 'none'}",
     ]
-    if result.gauge:
-        lines.append(f"  gauge held at nominal: {' '.join(result.gauge)}")
-    idf = result.identifiability
+    if result.estimate.gauge:
+        lines.append(f"  gauge held at nominal: {' '.join(result.estimate.gauge)}")
+    idf = dg.identifiability
     lines.append(f"  identifiability: rank {idf.rank}/{len(idf.names)}, condition number {idf.condition_number:.3g}")
     lines.append("")
     lines.append(f"  {'':34s}{'initial':>12s}{'final':>12s}")
-    lines.append(f"  {'identification residual mean (std)':34s}{result.initial_residuals.mean() * mm:9.3f} mm "
-                 f"{result.final_residuals.mean() * mm:9.3f} mm   (std {result.initial_residuals.std() * mm:.3f} → {result.final_residuals.std() * mm:.3f})")
-    if result.validation_initial is not None:
-        lines.append(f"  {'validation residual mean':34s}{result.validation_initial.mean() * mm:9.3f} mm {result.validation_final.mean() * mm:9.3f} mm")
-    if result.displacement_final is not None:
-        di, df = result.displacement_initial, result.displacement_final
+    lines.append(f"  {'identification residual mean (std)':34s}{dg.initial_residuals.mean() * mm:9.3f} mm "
+                 f"{dg.final_residuals.mean() * mm:9.3f} mm   (std {dg.initial_residuals.std() * mm:.3f} → {dg.final_residuals.std() * mm:.3f})")
+    if v.initial is not None:
+        lines.append(f"  {'validation residual mean':34s}{v.initial.mean() * mm:9.3f} mm {v.final.mean() * mm:9.3f} mm")
+    if v.displacement_final is not None:
+        di, df = v.displacement_initial, v.displacement_final
         lines.append(f"  {'positioning error mean (max)':34s}{di.positioning.mean():10.2f} % {df.positioning.mean():10.2f} %   (max {di.positioning.max():.2f} → {df.positioning.max():.2f})")
         lines.append(f"  {'orienting error mean (max)':34s}{di.orienting.mean():10.2f} % {df.orienting.mean():10.2f} %   (max {di.orienting.max():.2f} → {df.orienting.max():.2f})")
     lines.append("")
@@ -198,6 +210,360 @@ def summary(result: Result) -> str:
         a, s = c["anchor"], c["anchor_sigma"]
         lines.append(f"  {i + 1:<6d}{a[0]:10.4f}{a[1]:10.4f}{a[2]:10.4f}  {s[0] * mm:9.2f}{s[1] * mm:9.2f}{s[2] * mm:9.2f}"
                      f"  {c['offset']:10.4f}{c['offset_sigma'] * mm:9.2f}")
-    for w in result.warnings:
+    for w in dg.warnings:
         lines.append(f"  warning: {w}")
     return "\n".join(lines)
+
+
+
+# ---------------------------------------------------------------- results.json read back
+
+@dataclass(frozen=True)
+class CableRow:
+    """One cable of results.json ``cables`` (σ 0 where not estimated or held)."""
+
+    anchor: np.ndarray
+    """Identified anchor a_i (m)."""
+    anchor_sigma: np.ndarray
+    """Its σ per coordinate (m)."""
+    offset: float
+    """Identified cable length offset Δl_i (m)."""
+    offset_sigma: float
+    """Its σ (m)."""
+    attachment: np.ndarray
+    """Attachment b_i (m), identified or nominal."""
+    attachment_sigma: np.ndarray
+    """Its σ per coordinate (m)."""
+
+
+@dataclass(frozen=True)
+class Chi2:
+    """results.json ``chi2``."""
+
+    value: float
+    """Σ‖whitened residual‖² of the final solution (gauge factors left out)."""
+    dof: int
+    """Its degrees of freedom."""
+
+
+@dataclass(frozen=True)
+class IdentificationResiduals:
+    """results.json ``residuals.identification``: absolute cable-length residuals (m)."""
+
+    configurations: int
+    """Configurations used in the final solve."""
+    initial_mean: float
+    """Mean |f| with the nominal parameters."""
+    initial_std: float
+    """Its standard deviation."""
+    final_mean: float
+    """Mean |f| with the identified parameters."""
+    final_std: float
+    """Its standard deviation."""
+
+
+@dataclass(frozen=True)
+class ValidationResiduals:
+    """results.json ``residuals.validation``: absolute cable-length residuals of held-out configurations (m)."""
+
+    configurations: int
+    """Validation configurations."""
+    initial_mean: float
+    """Mean |f| with the nominal parameters."""
+    final_mean: float
+    """Mean |f| with the identified parameters."""
+
+
+@dataclass(frozen=True)
+class Residuals:
+    """results.json ``residuals``."""
+
+    identification: IdentificationResiduals
+    """Of the identification configurations."""
+    validation: ValidationResiduals | None
+    """Of the validation configurations (None without any)."""
+
+
+@dataclass(frozen=True)
+class ErrorSummary:
+    """A displacement error over validation pairs (§4.4.4), %."""
+
+    initial_mean: float
+    """Mean with the nominal parameters."""
+    initial_max: float
+    """Largest with the nominal parameters."""
+    final_mean: float
+    """Mean with the identified parameters."""
+    final_max: float
+    """Largest with the identified parameters."""
+
+
+@dataclass(frozen=True)
+class ValidationSummary:
+    """results.json ``validation``: displacement errors between validation configurations."""
+
+    pairs: int
+    """Validation pairs."""
+    positioning_error_pct: ErrorSummary
+    """100·|ΔP_λ − ΔP_meas| / |ΔP_meas|."""
+    orienting_error_pct: ErrorSummary
+    """The same for the rotation vector of the relative rotation."""
+    registration: str | None
+    """How a self-calibrated frame was registered to the tracker's (None: not needed)."""
+
+
+@dataclass(frozen=True)
+class ConfigurationCost:
+    """results.json ``configurations``: ½Σ_i (f_{k,i}/σ_ρ)² of one identification configuration."""
+
+    config: str
+    """Configuration id."""
+    initial_cost: float
+    """With the nominal parameters."""
+    final_cost: float
+    """With the identified parameters."""
+
+
+@dataclass(frozen=True)
+class Parameters:
+    """results.json ``nominal``: the parameters of the robot calibrated from (m)."""
+
+    anchors: np.ndarray
+    """m×3 anchors a_i."""
+    offsets: np.ndarray
+    """m cable length offsets Δl_i."""
+    attachments: np.ndarray
+    """m×3 attachments b_i."""
+
+
+@dataclass(frozen=True)
+class IdentifiabilitySummary:
+    """results.json ``identifiability``, at the solution."""
+
+    rank: int
+    """Numerical rank of the information of the estimated parameters."""
+    size: int
+    """How many free parameters were analysed, gauge components left out (full rank: rank == size)."""
+    condition_number: float
+    """Condition number of the scaled information."""
+    singular_values: np.ndarray
+    """Its singular values."""
+    base_parameters: list
+    """Base parameters (identifiable combinations)."""
+    held: list
+    """Components held by the gauge."""
+
+
+@dataclass(frozen=True)
+class ResidualTable:
+    """|f| per configuration and cable (m), results.json ``residual_details.*``."""
+
+    ids: list[str]
+    """Configuration ids, one per row."""
+    initial: np.ndarray
+    """With the nominal parameters (configurations × cables)."""
+    final: np.ndarray
+    """With the identified parameters."""
+
+
+@dataclass(frozen=True)
+class ResidualDetails:
+    """results.json ``residual_details``."""
+
+    identification: ResidualTable
+    """Of the identification configurations."""
+    validation: ResidualTable | None
+    """Of the validation configurations (None without any)."""
+
+
+@dataclass(frozen=True)
+class PairError:
+    """results.json ``pair_errors``: one validation pair's displacement errors (%)."""
+
+    pair: tuple[str, str]
+    """The two configuration ids."""
+    positioning_initial: float
+    """Positioning error with the nominal parameters."""
+    positioning_final: float
+    """And with the identified parameters."""
+    orienting_initial: float
+    """Orienting error with the nominal parameters."""
+    orienting_final: float
+    """And with the identified parameters."""
+
+
+@dataclass(frozen=True)
+class ResultsFile:
+    """DIR/results.json read back (README, "Output"), with the folder it came from. The top-level
+    ``condition_number``, ``rank`` and ``base_parameters`` are those of ``identifiability``, and
+    ``outliers`` the configs of ``outlier_details``: read there."""
+
+    directory: Path
+    """The results folder (robot.toml, nominal.toml, measurements.csv, poses.csv beside results.json)."""
+    schema_version: int
+    """Format version of the file (SCHEMA_VERSION or older)."""
+    method: str
+    """'wls', 'odr' or 'chi2'."""
+    self_calibration: bool
+    """Cable lengths only."""
+    scheme: str
+    """'complete' or 'alternating'."""
+    robust: str
+    """Robust kernel of the screening, or 'none'."""
+    converged: bool
+    """The final optimisation stopped on its tolerance."""
+    iterations: int
+    """Iterations of the final optimisation."""
+    stages: list[Stage]
+    """Every optimisation run, in order."""
+    gauge: list[str] | None
+    """Components held at nominal to fix the frame, or None."""
+    gauge_note: str | None
+    """Why this gauge (when the paper's choice was not taken)."""
+    cables: list[CableRow]
+    """Per cable: identified parameters and their σ."""
+    covariance: Covariance
+    """Joint covariance with names, σ and correlations."""
+    chi2: Chi2
+    """χ² of the whitened residuals and its degrees of freedom."""
+    correlated_pairs: list[tuple[str, str, float]]
+    """The most correlated parameter pairs, strongest first."""
+    outliers: list[Outlier]
+    """Configurations removed before the final solve (outlier_details)."""
+    residuals: Residuals
+    """Mean cable-length residuals before and after."""
+    validation: ValidationSummary | None
+    """Displacement errors on validation pairs (None without validation poses)."""
+    configurations: list[ConfigurationCost]
+    """Cost per identification configuration before and after."""
+    warnings: list[str]
+    """Things the user should know."""
+    robot_name: str
+    """The robot's name."""
+    estimate: list[str]
+    """Parameter groups estimated: 'anchors', 'offsets'(, 'attachments')."""
+    nominal: Parameters
+    """The parameters calibrated from."""
+    uncertainty: Uncertainty
+    """The [uncertainty] of the robot file calibrated from."""
+    identifiability: IdentifiabilitySummary
+    """Rank, condition number, singular values, base parameters."""
+    residual_details: ResidualDetails
+    """|f| per configuration and cable."""
+    pair_errors: list[PairError] | None
+    """Displacement errors per validation pair (None without validation poses)."""
+
+    def robot(self) -> Robot:
+        """The identified robot (DIR/robot.toml)."""
+        return load_robot(self.directory / ROBOT)
+
+    def nominal_robot(self) -> Robot:
+        """The robot calibrated from (DIR/nominal.toml, written beside results.json by `calibrate`)."""
+        return load_robot(self.directory / NOMINAL)
+
+
+class _Keys:
+    """A JSON object of results.json whose missing keys are an InputError naming the file and the key."""
+
+    def __init__(self, path: Path, doc, where: str = ""):
+        if not isinstance(doc, dict):
+            raise InputError(path, where or "top level", f"expected an object, found {type(doc).__name__}")
+        self.path, self.doc, self.where = path, doc, where
+
+    def _name(self, key: str) -> str:
+        return f"{self.where}.{key}" if self.where else key
+
+    def __getitem__(self, key: str):
+        if key not in self.doc:
+            raise InputError(self.path, f"key {self._name(key)}", "missing")
+        return self.doc[key]
+
+    def sub(self, key: str) -> _Keys | None:
+        """The object at ``key`` (None where the file has null)."""
+        value = self[key]
+        return None if value is None else _Keys(self.path, value, self._name(key))
+
+    def items(self, key: str) -> list[_Keys] | None:
+        """The objects of the list at ``key`` (None where the file has null)."""
+        value = self[key]
+        if value is None:
+            return None
+        if not isinstance(value, list):
+            raise InputError(self.path, f"key {self._name(key)}", f"expected a list, found {type(value).__name__}")
+        return [_Keys(self.path, v, f"{self._name(key)}[{k}]") for k, v in enumerate(value)]
+
+    def build(self, cls, **convert):
+        """``cls`` from the keys of its fields, each passed through ``convert[field]`` if given."""
+        from dataclasses import fields
+
+        out = {}
+        for f in fields(cls):
+            value = self[f.name]
+            out[f.name] = convert[f.name](value) if f.name in convert and value is not None else value
+        return cls(**out)
+
+
+def _array(value) -> np.ndarray:
+    return np.asarray(value, dtype=float)
+
+
+def load_results(directory) -> ResultsFile:
+    """DIR/results.json (written by `calibrate` or write_results) as a ResultsFile.
+
+    Raises InputError (one line naming the file) when the file is missing, is not JSON, has no
+    ``schema_version`` or a newer one than this version reads, or lacks a key (named, dotted)."""
+    d = Path(directory)
+    path = d / RESULTS
+    try:
+        raw = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise InputError(path, "", "not found (a results folder written by `factorgraph-cal calibrate`)") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise InputError(path, "", f"not a results.json: {exc}") from None
+    doc = _Keys(path, raw)
+    version = raw.get("schema_version") if isinstance(raw, dict) else None
+    if not isinstance(version, int) or isinstance(version, bool):
+        raise InputError(path, "key schema_version", "missing or not an integer: written by a version of factorgraph-cal "
+                         "before results.json had a schema_version; calibrate again")
+    if version > SCHEMA_VERSION:
+        raise InputError(path, "key schema_version", f"{version} is newer than this factorgraph-cal reads "
+                         f"({SCHEMA_VERSION}): upgrade factorgraph-cal")
+    try:
+        return _results_file(d, doc, version)
+    except (TypeError, ValueError) as exc:
+        if isinstance(exc, InputError):
+            raise
+        raise InputError(path, "", f"malformed results.json: {exc}") from None
+
+
+def _results_file(d: Path, doc: _Keys, version: int) -> ResultsFile:
+    res, det, idf, cov = doc.sub("residuals"), doc.sub("residual_details"), doc.sub("identifiability"), doc.sub("covariance")
+    val, val_det = doc.sub("validation"), det.sub("validation")
+    pairs = doc.items("pair_errors")
+    return ResultsFile(
+        directory=d, schema_version=version,
+        method=doc["method"], self_calibration=bool(doc["self_calibration"]), scheme=doc["scheme"], robust=doc["robust"],
+        converged=bool(doc["converged"]), iterations=int(doc["iterations"]),
+        stages=[s.build(Stage) for s in doc.items("stages")],
+        gauge=doc["gauge"], gauge_note=doc["gauge_note"],
+        cables=[c.build(CableRow, anchor=_array, anchor_sigma=_array, attachment=_array, attachment_sigma=_array)
+                for c in doc.items("cables")],
+        covariance=Covariance(names=list(cov["names"]), matrix=_array(cov["matrix"]).reshape(len(cov["names"]), len(cov["names"]))),
+        chi2=doc.sub("chi2").build(Chi2),
+        correlated_pairs=[(a, b, float(r)) for a, b, r in doc["correlated_pairs"]],
+        outliers=[o.build(Outlier) for o in doc.items("outlier_details")],
+        residuals=Residuals(res.sub("identification").build(IdentificationResiduals),
+                            None if res.sub("validation") is None else res.sub("validation").build(ValidationResiduals)),
+        validation=None if val is None else ValidationSummary(
+            pairs=int(val["pairs"]), positioning_error_pct=val.sub("positioning_error_pct").build(ErrorSummary),
+            orienting_error_pct=val.sub("orienting_error_pct").build(ErrorSummary), registration=val["registration"]),
+        configurations=[c.build(ConfigurationCost) for c in doc.items("configurations")],
+        warnings=list(doc["warnings"]), robot_name=doc["robot_name"], estimate=list(doc["estimate"]),
+        nominal=doc.sub("nominal").build(Parameters, anchors=_array, offsets=_array, attachments=_array),
+        uncertainty=doc.sub("uncertainty").build(Uncertainty, **{k: float for k in Uncertainty.FIELDS}),
+        identifiability=idf.build(IdentifiabilitySummary, singular_values=_array),
+        residual_details=ResidualDetails(
+            det.sub("identification").build(ResidualTable, initial=_array, final=_array),
+            None if val_det is None else val_det.build(ResidualTable, initial=_array, final=_array)),
+        pair_errors=None if pairs is None else [p.build(PairError, pair=tuple) for p in pairs],
+    )

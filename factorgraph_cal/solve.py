@@ -9,6 +9,7 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 
+from .covariance import Covariance
 from .graph import CalibrationGraph, Problem, build_graph, initial_values, poses_from_values, robot_from_values
 from .identifiability import Identifiability
 from .kinematics import forward_kinematics
@@ -22,40 +23,37 @@ from .results import fit_warnings
 from .robot import Robot, calibration_residuals
 from .validation import DisplacementErrors, displacement_errors, equation_residuals, register_frame
 
-CORRELATED_PAIRS = 10
 CHI2_WARNING_TAIL = 1e-3  # a χ² this far in the upper tail is reported
 
 
 @dataclass(frozen=True)
-class Result:
-    """A calibration: parameters with their certainty, residuals, outliers, validation."""
+class Estimate:
+    """The identified robot beside the one it was calibrated from, and how the frame was fixed."""
 
-    method: str
-    """'wls', 'odr' or 'chi2'."""
-    self_calibration: bool
-    """Cable lengths only."""
-    scheme: str
-    """'complete' (Algorithm 2) or 'alternating' (Algorithm 1)."""
-    robust: str
-    """The robust kernel used to flag outliers, or 'none'."""
-    converged: bool
-    """The final optimisation stopped on its tolerance."""
-    iterations: int
-    """Iterations of the final optimisation."""
-    stages: list[Stage]
-    """Every optimisation run, in order."""
     nominal: Robot
-    """The robot calibrated from."""
+    """The robot calibrated from (the robot file)."""
     robot: Robot
     """The identified robot."""
     gauge: list[str] | None
     """Parameters held at nominal to fix the frame, or None."""
     gauge_note: str | None
     """Why this gauge (when the paper's choice was not taken)."""
-    names: list[str]
-    """Estimated parameters: a1.x … dl1 … (b1.x …)."""
-    covariance: np.ndarray
-    """Their joint covariance (m², from gtsam.Marginals); zero rows for held components."""
+
+
+@dataclass(frozen=True)
+class Diagnostics:
+    """How the solve went: convergence, fit, identifiability, outliers, residuals per observation."""
+
+    converged: bool
+    """The final optimisation stopped on its tolerance."""
+    iterations: int
+    """Iterations of the final optimisation."""
+    stages: list[Stage]
+    """Every optimisation run, in order."""
+    chi2: float
+    """Σ‖whitened residual‖² of the final solution (gauge factors left out)."""
+    dof: int
+    """Its degrees of freedom: measurement rows (cables, tracker, priors) minus free unknowns."""
     identifiability: Identifiability
     """Rank, condition number, base parameters at the solution."""
     outliers: list[Outlier]
@@ -70,11 +68,19 @@ class Result:
     """Per identification configuration: ½Σ_i (f_{k,i}/σ_ρ)² before."""
     final_costs: np.ndarray
     """And after."""
-    validation_ids: list[str]
-    """Held-out configurations."""
-    validation_initial: np.ndarray | None
+    warnings: list[str]
+    """Things the user should know (each with its evidence)."""
+
+
+@dataclass(frozen=True)
+class Validation:
+    """The held-out configurations (§4.4.4) with the nominal and with the identified parameters."""
+
+    ids: list[str]
+    """Held-out configurations (empty: none)."""
+    initial: np.ndarray | None
     """|f| of validation configurations with the nominal parameters (self-calibration: at FK_LS), m."""
-    validation_final: np.ndarray | None
+    final: np.ndarray | None
     """And with the identified parameters."""
     displacement_initial: DisplacementErrors | None
     """§4.4.4 errors with the nominal parameters (None without validation tracker poses)."""
@@ -82,44 +88,68 @@ class Result:
     """And with the identified parameters."""
     registration: str | None
     """How a self-calibrated frame was registered to the tracker's for the displacement errors."""
-    chi2: float
-    """Σ‖whitened residual‖² of the final solution (gauge factors left out)."""
-    dof: int
-    """Its degrees of freedom: measurement rows (cables, tracker, priors) minus free unknowns."""
-    pose_ids: list[str]
-    """Every configuration of the input, in order."""
+
+
+@dataclass(frozen=True)
+class Poses:
+    """Every configuration of the input after calibration (poses.csv)."""
+
+    ids: list[str]
+    """Configuration ids, in input order."""
     positions: np.ndarray
-    """Its pose after calibration: estimated (identification) or FK_LS with the identified robot."""
+    """Positions (N×3, m): estimated (identification) or FK_LS with the identified robot."""
     rotations: np.ndarray
-    """Rotation matrices of those poses."""
-    pose_residual_rms: np.ndarray
+    """Rotation matrices (N×3×3) of those poses."""
+    residual_rms: np.ndarray
     """RMS cable residual at each pose with the identified robot, m."""
-    warnings: list[str]
-    """Things the user should know."""
+
+
+@dataclass(frozen=True)
+class Result:
+    """A calibration: the options it ran with, the estimate, its covariance, diagnostics, validation, poses."""
+
+    method: str
+    """'wls', 'odr' or 'chi2'."""
+    self_calibration: bool
+    """Cable lengths only."""
+    scheme: str
+    """'complete' (Algorithm 2) or 'alternating' (Algorithm 1)."""
+    robust: str
+    """The robust kernel used to flag outliers, or 'none'."""
+    estimate: Estimate
+    """The identified robot, the nominal one, the gauge."""
+    covariance: Covariance
+    """Joint covariance of the estimated parameters with their names, σ and correlations."""
+    diagnostics: Diagnostics
+    """Convergence, χ², identifiability, outliers, residuals, warnings."""
+    validation: Validation
+    """Held-out configurations."""
+    poses: Poses
+    """Every configuration's pose after calibration."""
+
+    @property
+    def robot(self) -> Robot:
+        """The identified robot (estimate.robot)."""
+        return self.estimate.robot
+
+    @property
+    def names(self) -> list[str]:
+        """Estimated parameters: a1.x … dl1 … (b1.x …) (covariance.names)."""
+        return self.covariance.names
 
     @property
     def sigmas(self) -> np.ndarray:
-        """Standard deviation of every estimated parameter."""
-        return np.sqrt(np.clip(np.diag(self.covariance), 0, None))
+        """Standard deviation of every estimated parameter (covariance.sigmas)."""
+        return self.covariance.sigmas
 
     def sigma(self, name: str) -> float:
-        """σ of one parameter by name ('a3.z', 'dl3', 'b1.x')."""
-        return float(self.sigmas[self.names.index(name)])
+        """σ of one parameter by name ('a3.z', 'dl3', 'b1.x') (covariance.sigma)."""
+        return self.covariance.sigma(name)
 
     @property
-    def correlation(self) -> np.ndarray:
-        """Correlation matrix (0 where a σ is 0)."""
-        s = self.sigmas
-        with np.errstate(invalid="ignore", divide="ignore"):
-            c = self.covariance / np.outer(s, s)
-        return np.nan_to_num(c)
-
-    def correlated_pairs(self, n: int = CORRELATED_PAIRS) -> list[tuple[str, str, float]]:
-        """The n most correlated parameter pairs."""
-        c = self.correlation
-        i, j = np.triu_indices(len(self.names), 1)
-        order = np.argsort(-np.abs(c[i, j]))[:n]
-        return [(self.names[i[k]], self.names[j[k]], float(c[i[k], j[k]])) for k in order]
+    def warnings(self) -> list[str]:
+        """Things the user should know (diagnostics.warnings)."""
+        return self.diagnostics.warnings
 
 
 def _check(robot: Robot, meas: Measurements, method, self_calibration, robust, estimate, scheme):
@@ -200,17 +230,20 @@ def _calibrate(robot, measurements, ident, val, method, self_calibration, robust
                         f"{int(has.sum())} identification poses to their tracker positions (no validation data used)")
     result = Result(
         method=method, self_calibration=self_calibration, scheme=scheme, robust=robust,
-        converged=stages[-1].converged, iterations=stages[-1].iterations, stages=stages,
-        nominal=robot, robot=identified, gauge=list(problem.layout.held) if gauge else None,
-        gauge_note=gauge_note, names=problem.parameter_names(), covariance=cov, identifiability=report,
-        outliers=outliers, identification_ids=list(ident.ids),
-        initial_residuals=np.abs(initial_res), final_residuals=np.abs(final_res),
-        initial_costs=0.5 * ((initial_res / sigma) ** 2).sum(axis=1), final_costs=0.5 * ((final_res / sigma) ** 2).sum(axis=1),
-        validation_ids=list(val.ids), validation_initial=v_init, validation_final=v_final,
-        displacement_initial=displacement_errors(robot, val, frames[0], fk0) if len(val) else None,
-        displacement_final=displacement_errors(identified, val, frames[1], fk1) if len(val) else None,
-        registration=registration, chi2=chi2_value, dof=dof,
-        pose_ids=pose_ids, positions=positions, rotations=rotations, pose_residual_rms=rms, warnings=warnings,
+        estimate=Estimate(nominal=robot, robot=identified, gauge=list(problem.layout.held) if gauge else None, gauge_note=gauge_note),
+        covariance=Covariance(names=problem.parameter_names(), matrix=cov),
+        diagnostics=Diagnostics(
+            converged=stages[-1].converged, iterations=stages[-1].iterations, stages=stages, chi2=chi2_value, dof=dof,
+            identifiability=report, outliers=outliers, identification_ids=list(ident.ids),
+            initial_residuals=np.abs(initial_res), final_residuals=np.abs(final_res),
+            initial_costs=0.5 * ((initial_res / sigma) ** 2).sum(axis=1), final_costs=0.5 * ((final_res / sigma) ** 2).sum(axis=1),
+            warnings=warnings),
+        validation=Validation(
+            ids=list(val.ids), initial=v_init, final=v_final,
+            displacement_initial=displacement_errors(robot, val, frames[0], fk0) if len(val) else None,
+            displacement_final=displacement_errors(identified, val, frames[1], fk1) if len(val) else None,
+            registration=registration),
+        poses=Poses(ids=pose_ids, positions=positions, rotations=rotations, residual_rms=rms),
     )
     result.warnings.extend(fit_warnings(result))  # parameters worse than their prior, validation worse than nominal
     return result

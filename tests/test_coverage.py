@@ -18,8 +18,8 @@ def coverage(method, self_calibration, datasets=DATASETS):
     for seed in range(datasets):
         data = simulate(truth, configs=30, validation=0, outliers=0, seed=1000 + seed)
         result = calibrate(data.nominal_robot, data.measurements, method=method, self_calibration=self_calibration, robust="none")
-        assert result.converged
-        anchors = in_gauge_frame(truth.anchors, result.gauge, data.nominal_robot.anchors)
+        assert result.diagnostics.converged
+        anchors = in_gauge_frame(truth.anchors, result.estimate.gauge, data.nominal_robot.anchors)
         error = np.concatenate([result.robot.anchors.ravel(), result.robot.offsets]) - np.concatenate([anchors.ravel(), truth.offsets])
         sigma = result.sigmas
         free = sigma > 0

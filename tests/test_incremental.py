@@ -26,13 +26,13 @@ def test_stream_matches_batch(data, method, self_calibration):
     session.refine()
     est = session.estimate()
     batch = calibrate(robot, meas, method=method, self_calibration=self_calibration)
-    assert est.identifiable and sorted(est.outliers) == sorted(o.config for o in batch.outliers)
+    assert est.identifiable and sorted(est.outliers) == sorted(o.config for o in batch.diagnostics.outliers)
     assert np.abs(est.robot.anchors - batch.robot.anchors).max() < 1e-6
     assert np.abs(est.robot.offsets - batch.robot.offsets).max() < 1e-6
     free = batch.sigmas > 0
     np.testing.assert_allclose(est.sigmas[free], batch.sigmas[free], rtol=0.01)
     assert (est.sigmas[~free] == 0).all()
-    np.testing.assert_allclose(session.covariance(), batch.covariance, atol=0.01 * np.abs(batch.covariance).max())
+    np.testing.assert_allclose(session.covariance(), batch.covariance.matrix, atol=0.01 * np.abs(batch.covariance.matrix).max())
 
 
 def test_session_says_what_is_still_free(data):
@@ -87,7 +87,7 @@ def test_a_singular_first_solve_is_a_state_and_more_data_recover(data):
     batch = calibrate(robot, meas, method="odr")
     est = session.estimate()
     assert est.state == "tracking" and np.abs(est.robot.anchors - batch.robot.anchors).max() < 1e-6
-    assert sorted(est.outliers) == sorted(o.config for o in batch.outliers)
+    assert sorted(est.outliers) == sorted(o.config for o in batch.diagnostics.outliers)
 
 
 def test_a_failure_while_tracking_rebuilds_from_the_accepted_data(data):

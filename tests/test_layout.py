@@ -111,7 +111,7 @@ def test_flagging_on_the_least_squares_graph_matches_whitened_errors(data):
     stages = []
     solved, final, outliers, _ = solve_without(problem, P0, R0, flagged, "complete", 200, stages, graph0)
     result = calibrate(robot, meas, method="odr")
-    assert [o.config for o in outliers] == [o.config for o in result.outliers]
+    assert [o.config for o in outliers] == [o.config for o in result.diagnostics.outliers]
     assert np.allclose(solved.layout.vector(final), solved.layout.of_robot(result.robot), rtol=0, atol=1e-12)
 
 

@@ -146,7 +146,7 @@ def test_predicted_covariance_is_the_one_calibrate_reports(reelax8, method, self
     assert held.sum() == (6 if (method, self_calibration) == ("wls", True) else 0)
     assert np.all(reported[held] == 0)
     np.testing.assert_allclose(reported[~held], predicted[~held], rtol=rtol)
-    poses = (meas.tracker_positions, meas.tracker_rotations) if method == "wls" and not self_calibration else (result.positions, result.rotations)
+    poses = (meas.tracker_positions, meas.tracker_rotations) if method == "wls" and not self_calibration else (result.poses.positions, result.poses.rotations)
     at_solution = predicted_covariance(replace(design_problem(nominal, method, self_calibration), robot=result.robot), *poses)
     # to 1e-4: at the solution a tracker prior's Jacobian is no longer exactly the identity
     np.testing.assert_allclose(result.sigmas, np.sqrt(np.diag(at_solution)), rtol=1e-4)

@@ -100,9 +100,8 @@ def test_figures_4_and_5_show_a_curve_that_coincides_with_another():
 
     errors = lambda v: SimpleNamespace(positioning=np.array(v), pairs=[("c1", "c2"), ("c1", "c3"), ("c2", "c3")])
     same, other = [0.1, 0.2, 0.05], [0.3, 0.1, 0.2]
-    results = {("wls", False): SimpleNamespace(displacement_initial=errors([3, 4, 5]), displacement_final=errors(same)),
-               ("odr", False): SimpleNamespace(displacement_initial=errors([3, 4, 5]), displacement_final=errors([x * 1.001 for x in same])),
-               ("wls", True): SimpleNamespace(displacement_initial=errors([3, 4, 5]), displacement_final=errors(other))}
+    result = lambda final: SimpleNamespace(validation=SimpleNamespace(displacement_initial=errors([3, 4, 5]), displacement_final=errors(final)))
+    results = {("wls", False): result(same), ("odr", False): result([x * 1.001 for x in same]), ("wls", True): result(other)}
     fig = figure_pairs(results, "positioning", "positioning error (%)", "Figure 4")
     ax = fig.axes[0]
     assert "WLS calibration coincides with ODR calibration" in ax.get_title()
@@ -146,3 +145,20 @@ def test_committed_paper_reproduction_is_current(tmp_path, capsys):
         decoded_png((tmp_path / name).read_bytes())
     for method in ("wls", "odr", "wls-self", "chi2-self"):
         assert (tmp_path / method / "report.html").exists()
+
+
+def test_report_and_certify_of_a_newer_results_json_exit_2_in_one_line(tmp_path):
+    import json
+
+    robot = load_robot(DATA / "robot.toml")
+    meas = load_measurements(DATA / "measurements.csv", robot.m)
+    write_results(calibrate(robot, meas, method="odr", robust="none"), tmp_path, meas)
+    path = tmp_path / "results.json"
+    doc = json.loads(path.read_text())
+    doc["schema_version"] = 99
+    path.write_text(json.dumps(doc))
+    for command in ("report", "certify"):
+        run = run_cli(command, tmp_path)
+        assert run.returncode == 2 and "Traceback" not in run.stderr
+        assert run.stderr.strip().splitlines() == [f"error: {path}: key schema_version: 99 is newer than this factorgraph-cal reads (1): upgrade factorgraph-cal"]
+    assert not (tmp_path / "report.html").exists()

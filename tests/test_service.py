@@ -45,7 +45,7 @@ def assert_matches_batch(estimate, batch):
     assert np.abs(anchors - batch.robot.anchors).max() < 1e-6 and np.abs(offsets - batch.robot.offsets).max() < 1e-6
     sig = np.array([c["anchor_sigma"] for c in estimate["cables"]]).ravel()
     np.testing.assert_allclose(sig, batch.sigmas[:24], rtol=0.01)
-    assert sorted(estimate["outliers"]) == sorted(o.config for o in batch.outliers)
+    assert sorted(estimate["outliers"]) == sorted(o.config for o in batch.diagnostics.outliers)
 
 
 def test_full_stream_matches_batch_and_report(server):

@@ -35,14 +35,14 @@ def bundled_results(bundled):
 def test_bundled_outliers_flagged_exactly(bundled, bundled_results, key):
     _, _, (_, _, outliers) = bundled
     result = bundled_results[key]
-    assert result.converged
-    assert sorted(o.config for o in result.outliers) == sorted(o["config"] for o in outliers)
-    assert len(result.identification_ids) == 30 and len(result.validation_ids) == 10
+    assert result.diagnostics.converged
+    assert sorted(o.config for o in result.diagnostics.outliers) == sorted(o["config"] for o in outliers)
+    assert len(result.diagnostics.identification_ids) == 30 and len(result.validation.ids) == 10
 
 
 def test_flagged_cable_is_the_slipped_one(bundled, bundled_results):
     _, _, (_, _, outliers) = bundled
-    flagged = {o.config: o.cables for o in bundled_results[("odr", False)].outliers}
+    flagged = {o.config: o.cables for o in bundled_results[("odr", False)].diagnostics.outliers}
     for o in outliers:
         assert o["cable"] in flagged[o["config"]]
 
@@ -64,7 +64,7 @@ def test_orienting_error_is_what_the_covariance_predicts(bundled, bundled_result
     result = bundled_results[key]
     predicted = predicted_orienting(result, truth, meas.of_set("validation"))
     low, high = np.percentile(predicted, [2.5, 97.5])
-    assert low <= result.displacement_final.orienting.mean() <= high
+    assert low <= result.validation.displacement_final.orienting.mean() <= high
     if key == ("chi2", True):  # the paper's 1.9 % is below what nine in ten such estimates reach on these data
         assert np.percentile(predicted, 10) > PAPER[key].orienting[1]
 
@@ -73,7 +73,7 @@ def test_orienting_error_is_what_the_covariance_predicts(bundled, bundled_result
 def test_estimates_match_the_truth_within_their_sigma(bundled, bundled_results, key):
     robot, _, (truth, _, _) = bundled
     result = bundled_results[key]
-    true_anchors = in_gauge_frame(truth.anchors, result.gauge, robot.anchors)  # self-calibration: in the estimate's frame
+    true_anchors = in_gauge_frame(truth.anchors, result.estimate.gauge, robot.anchors)  # self-calibration: in the estimate's frame
     truth_vector = np.concatenate([true_anchors.ravel(), truth.offsets])
     estimate = np.concatenate([result.robot.anchors.ravel(), result.robot.offsets])
     sigma = result.sigmas
@@ -88,13 +88,13 @@ def test_estimates_match_the_truth_within_their_sigma(bundled, bundled_results, 
 def test_self_calibration_gauge_is_chosen_and_held(bundled, bundled_results):
     robot, _, _ = bundled
     result = bundled_results[("wls", True)]
-    assert result.gauge == ["a1.x", "a1.y", "a1.z", "a5.x", "a5.z", "a8.y"]
-    assert "a2.y" in result.gauge_note and "instead" in result.gauge_note
-    for name in result.gauge:
+    assert result.estimate.gauge == ["a1.x", "a1.y", "a1.z", "a5.x", "a5.z", "a8.y"]
+    assert "a2.y" in result.estimate.gauge_note and "instead" in result.estimate.gauge_note
+    for name in result.estimate.gauge:
         i, c = int(name[1]) - 1, "xyz".index(name[-1])
         assert result.robot.anchors[i, c] == pytest.approx(robot.anchors[i, c], abs=1e-8)
         assert result.sigma(name) == 0.0
-    assert bundled_results[("chi2", True)].gauge is None
+    assert bundled_results[("chi2", True)].estimate.gauge is None
 
 
 def test_paper_gauge_kept_where_it_is_well_conditioned():
@@ -129,10 +129,10 @@ def test_results_files(tmp_path, bundled_results, bundled):
 def test_offsets_sign_in_covariance(bundled_results):
     """The graph stores β = −Δl; the reported covariance is Δl's: its correlation with the anchors is not flipped."""
     result = bundled_results[("odr", False)]
-    C = result.covariance
+    C = result.covariance.matrix
     i, j = result.names.index("a1.z"), result.names.index("dl1")
     # raising a1.z shortens cable 1 (it runs down from a1): Δl1 must rise with it for the same lengths
-    u = result.robot.anchors[0] - result.positions[0]
+    u = result.robot.anchors[0] - result.poses.positions[0]
     assert np.sign(C[i, j]) == np.sign(u[2] / np.linalg.norm(u))
 
 
@@ -143,12 +143,12 @@ def test_alternating_scheme_is_slower_than_complete_identification():
     complete = calibrate(data.nominal_robot, data.measurements, method="chi2", self_calibration=True, robust="none")
     alternating = calibrate(data.nominal_robot, data.measurements, method="chi2", self_calibration=True, robust="none",
                             scheme="alternating", max_iterations=30)
-    a, c = alternating.stages[-1], complete.stages[-1]
-    assert complete.converged and c.iterations < 30
+    a, c = alternating.diagnostics.stages[-1], complete.diagnostics.stages[-1]
+    assert complete.diagnostics.converged and c.iterations < 30
     assert a.initial_error == pytest.approx(c.initial_error)
     assert a.final_error < 0.05 * a.initial_error  # it does descend …
     assert a.final_error > 10 * c.final_error  # … but far from the optimum after as many rounds
-    assert not alternating.converged
+    assert not alternating.diagnostics.converged
 
 
 def _seven_cable_reelax():
@@ -164,8 +164,8 @@ def test_other_cable_counts_self_calibrate(m):
     robot, rotation, workspace = (_seven_cable_reelax(), 10, 0.3) if m == 7 else (ring_robot(m), 15, 0.4)
     data = simulate(robot, configs=40, validation=0, outliers=0, seed=7, rotation_deg=rotation, workspace=(workspace,) * 3)
     result = calibrate(data.nominal_robot, data.measurements, method="chi2", self_calibration=True, robust="none")
-    assert result.robot.m == m and result.converged
-    assert chi2.sf(result.chi2, result.dof) > 1e-3 and not any("χ²" in w for w in result.warnings)
+    assert result.robot.m == m and result.diagnostics.converged
+    assert chi2.sf(result.diagnostics.chi2, result.diagnostics.dof) > 1e-3 and not any("χ²" in w for w in result.warnings)
     for estimate, nominal, truth in ((result.robot.anchors, data.nominal_robot.anchors, robot.anchors),
                                      (result.robot.offsets, data.nominal_robot.offsets, robot.offsets)):
         assert np.abs(estimate - truth).max() < np.abs(nominal - truth).max()
@@ -177,7 +177,7 @@ def test_local_minimum_is_reported():
     robot = ring_robot(7)
     data = simulate(robot, configs=40, validation=0, outliers=0, seed=7, rotation_deg=15, workspace=(0.4, 0.4, 0.4))
     result = calibrate(data.nominal_robot, data.measurements, method="chi2", self_calibration=True, robust="none")
-    assert chi2.sf(result.chi2, result.dof) < 1e-3
+    assert chi2.sf(result.diagnostics.chi2, result.diagnostics.dof) < 1e-3
     assert any(w.startswith("χ² = ") and "local minimum" in w for w in result.warnings)
     assert any("FK_LS with the nominal parameters did not converge" in w for w in result.warnings)
 
@@ -186,7 +186,7 @@ def test_attachments_estimated_with_large_rotations():
     robot = load_robot(ROOT / "data" / "reelax8.toml")
     data = simulate(robot, configs=30, validation=0, outliers=0, seed=3, rotation_deg=30.0)
     result = calibrate(data.nominal_robot, data.measurements, method="odr", estimate=("anchors", "offsets", "attachments"), robust="none")
-    assert result.names[-1] == "b8.z" and result.covariance.shape == (56, 56)
+    assert result.names[-1] == "b8.z" and result.covariance.matrix.shape == (56, 56)
     z = (result.robot.attachments - robot.attachments).ravel() / result.sigmas[32:]
     assert np.abs(z).max() < 4.5
 
@@ -262,7 +262,7 @@ def test_self_calibration_flags_only_the_planted_outliers_on_other_seeds(seed, m
     test): weakly observed self-calibration does not throw inliers away."""
     data = simulate(load_robot(ROOT / "data" / "reelax8.toml"), seed=seed)
     result = calibrate(data.nominal_robot, data.measurements, method=method, self_calibration=True)
-    assert sorted(o.config for o in result.outliers) == sorted(o["config"] for o in data.outliers)
+    assert sorted(o.config for o in result.diagnostics.outliers) == sorted(o["config"] for o in data.outliers)
 
 
 def test_screening_breakdown_is_reported_not_disguised():
@@ -273,6 +273,6 @@ def test_screening_breakdown_is_reported_not_disguised():
     robot = replace(robot, uncertainty=replace(robot.uncertainty, anchor=0.005))
     data = simulate(robot, seed=11)
     result = calibrate(data.nominal_robot, data.measurements, method="wls", self_calibration=True)
-    assert result.outliers == []
+    assert result.diagnostics.outliers == []
     assert any("broke down" in w and "flagged 3" in w for w in result.warnings)
-    assert not result.converged or any(w.startswith("χ² = ") for w in result.warnings)
+    assert not result.diagnostics.converged or any(w.startswith("χ² = ") for w in result.warnings)

@@ -29,7 +29,7 @@ def test_csv_stream_ends_at_the_batch_estimate():
     batch = calibrate(robot, load_measurements(DATA / "measurements.csv", robot.m))
     anchors = np.array([c["anchor"] for c in final["cables"]])
     assert np.abs(anchors - batch.robot.anchors).max() < 1e-6
-    assert sorted(final["outliers"]) == sorted(o.config for o in batch.outliers)
+    assert sorted(final["outliers"]) == sorted(o.config for o in batch.diagnostics.outliers)
 
 
 def test_json_lines_and_a_bad_row():
