@@ -66,7 +66,7 @@ def main():
         t = {}
         for name, d in data.items():
             t[name], res = timed(lambda: calibrate(d.nominal_robot, d.measurements), args.repeats)
-            t[name + "_stages"] = "+".join(str(s.iterations) for s in res.stages)
+            t[name + "_stages"] = "+".join(str(s.iterations) for s in res.diagnostics.stages)
         d = data["pulley"]
         problem = Problem(d.nominal_robot, d.measurements.of_set(IDENTIFICATION), "odr")
         ident = problem.measurements

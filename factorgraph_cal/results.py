@@ -131,7 +131,8 @@ def to_json(result: Result) -> dict:
         "robot_name": result.robot.name,
         "estimate": [g.name for g in ParameterLayout.from_names(cov.names).groups],
         "nominal": _parameters(nominal),
-        "uncertainty": {k: getattr(nominal.uncertainty, k) for k in nominal.uncertainty.FIELDS},
+        "uncertainty": {k: getattr(nominal.uncertainty, k) for k in nominal.uncertainty.FIELDS + nominal.uncertainty.OPTIONAL_FIELDS
+                        if getattr(nominal.uncertainty, k) is not None},
         "identifiability": {
             "rank": idf.rank, "size": len(idf.names), "condition_number": idf.condition_number,
             "singular_values": idf.singular_values.tolist(), "base_parameters": idf.base_parameters, "held": idf.held,
@@ -493,11 +494,14 @@ class _Keys:
         return [_Keys(self.path, v, f"{self._name(key)}[{k}]") for k, v in enumerate(value)]
 
     def build(self, cls, **convert):
-        """``cls`` from the keys of its fields, each passed through ``convert[field]`` if given."""
-        from dataclasses import fields
+        """``cls`` from the keys of its fields, each passed through ``convert[field]`` if given; a field
+        with a default may be missing (an optional entry written only when set)."""
+        from dataclasses import MISSING, fields
 
         out = {}
         for f in fields(cls):
+            if f.name not in self.doc and (f.default is not MISSING or f.default_factory is not MISSING):
+                continue
             value = self[f.name]
             out[f.name] = convert[f.name](value) if f.name in convert and value is not None else value
         return cls(**out)
@@ -560,7 +564,7 @@ def _results_file(d: Path, doc: _Keys, version: int) -> ResultsFile:
         configurations=[c.build(ConfigurationCost) for c in doc.items("configurations")],
         warnings=list(doc["warnings"]), robot_name=doc["robot_name"], estimate=list(doc["estimate"]),
         nominal=doc.sub("nominal").build(Parameters, anchors=_array, offsets=_array, attachments=_array),
-        uncertainty=doc.sub("uncertainty").build(Uncertainty, **{k: float for k in Uncertainty.FIELDS}),
+        uncertainty=doc.sub("uncertainty").build(Uncertainty, **{k: float for k in Uncertainty.FIELDS + Uncertainty.OPTIONAL_FIELDS}),
         identifiability=idf.build(IdentifiabilitySummary, singular_values=_array),
         residual_details=ResidualDetails(
             det.sub("identification").build(ResidualTable, initial=_array, final=_array),

@@ -155,7 +155,7 @@ def test_fk_with_pulleys_recovers_poses(reelax8):
 def _estimate_errors(result, truth):
     e = np.concatenate([result.robot.anchors.ravel() - truth.anchors.ravel(), result.robot.offsets - truth.offsets])
     inside = np.mean(np.abs(e) <= 3 * result.sigmas)
-    return inside, float(e @ np.linalg.solve(result.covariance, e)) / len(e)
+    return inside, float(e @ np.linalg.solve(result.covariance.matrix, e)) / len(e)
 
 
 SEEDS = range(5)

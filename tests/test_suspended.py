@@ -87,5 +87,5 @@ def test_odr_validation_on_a_suspended_robot():
     truth = cogiro(home=HOME)
     data = simulate(truth, configs=50, validation=10, outliers=0, seed=3, workspace=(3, 2, 1), rotation_deg=5)
     result = calibrate(data.nominal_robot.with_parameters(attachments=truth.attachments), data.measurements)
-    assert result.displacement_final.positioning.max() < 1.0
+    assert result.validation.displacement_final.positioning.max() < 1.0
     assert not result.warnings
