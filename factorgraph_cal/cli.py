@@ -32,12 +32,14 @@ def _cmd_fk(args) -> int:
 
     robot = load_robot(args.robot)
     meas = load_measurements(args.measurements, robot.m)
-    fk = forward_kinematics(robot, meas.rho, jacobian=args.jacobian)
+    # from the tracker pose where there is one (rows without one start from the robot's home)
+    initial = (meas.tracker_positions, meas.tracker_rotations) if meas.has_tracker.any() else None
+    fk = forward_kinematics(robot, meas.rho, jacobian=args.jacobian, initial=initial)
     out = args.out or Path(args.measurements).with_name("poses.csv")
-    save_poses(out, meas.ids, fk.positions, fk.rotations, fk.residual_rms)
+    save_poses(out, meas.ids, fk.positions, fk.rotations, fk.residual_rms, fk.consistent)
     r = fk.residual_rms * 1e3
     print(f"FK_LS ({args.jacobian} Jacobian) on {len(meas)} configurations of {robot.name} ({robot.m} cables)")
-    print(f"  converged        {int(fk.converged.sum())}/{len(meas)}")
+    print(f"  {fk.summary()}  (consistent: Σ(r/σ_ρ)² within its χ² bound at m − 6 degrees of freedom)")
     print(f"  iterations       median {np.median(fk.iterations):.0f}, max {fk.iterations.max()}")
     print(f"  residual RMS     median {np.median(r):.3f} mm, max {r.max():.3f} mm  (quality index, §2.1.3)")
     print(f"  wrote {out}")
@@ -223,7 +225,8 @@ def _cmd_stream(args) -> int:
     robot = load_robot(args.robot)
     estimate = tuple(e.strip() for e in args.estimate.split(",") if e.strip())
     try:
-        session = IncrementalCalibration(robot, method=args.method, self_calibration=args.self, robust=args.robust, estimate=estimate)
+        session = IncrementalCalibration(robot, method=args.method, self_calibration=args.self, robust=args.robust, estimate=estimate,
+                                         target_sigma=args.target_sigma)
     except ProblemError as exc:
         raise UsageError(str(exc)) from None
     reader, errors = LineReader(robot, "stdin"), 0
@@ -239,7 +242,15 @@ def _cmd_stream(args) -> int:
                 print(f"error: {text}", file=sys.stderr)
             print(json.dumps({"error": str(exc)}), flush=True)
             continue
-        print(json.dumps(session.to_json()), flush=True)
+        doc = session.to_json()
+        if args.next and doc["identifiable"]:
+            from .design import DesignError
+
+            try:
+                doc["next"] = session.next_best(args.next).to_json()
+            except DesignError as exc:
+                doc["next"] = {"error": str(exc)}
+        print(json.dumps(doc), flush=True)
     session.refine()
     print(json.dumps({**session.to_json(covariance=True), "final": True}), flush=True)
     return EXIT_BAD_INPUT if errors else EXIT_DONE
@@ -422,6 +433,9 @@ def _args_export_caspr(p):
 def _args_stream(p):
     p.add_argument("robot", help=ROBOT_HELP)
     _calibration_options(p)
+    p.add_argument("--next", type=int, default=0, metavar="K",
+                   help="after each row, also the K feasible poses that most reduce the uncertainty, with the cable lengths to command (0: none)")
+    p.add_argument("--target-sigma", type=float, metavar="S", help="σ (m) every estimated parameter should reach: each line says done (default: none)")
 
 
 def _args_report(p):

@@ -54,3 +54,16 @@ def test_the_service_door_checks_apply_to_stream_rows():
     errors = [o["error"] for o in map(json.loads, run.stdout.splitlines()) if "error" in o]
     assert errors[0].startswith("stdin line 2: row 1, column x: tracker position") and "10× its diagonal" in errors[0]
     assert errors[1] == "stdin line 3: row 1, column config: configuration id of 129 characters (at most 128)"
+
+
+def test_next_poses_and_target_on_every_line():
+    """--next K: once identifiable, each line also proposes the K poses to measure next; --target-sigma: each says done."""
+    text = "\n".join((DATA / "measurements.csv").read_text().splitlines()[:13]) + "\n"
+    run = stream(text, "--next", "2", "--target-sigma", "0.5")
+    assert run.returncode == 0, run.stderr
+    lines = [json.loads(x) for x in run.stdout.splitlines()]
+    assert all(line["target_sigma"] == 0.5 for line in lines)
+    proposed = [line for line in lines if "next" in line]
+    assert proposed and all(line["identifiable"] for line in proposed)
+    assert all(len(line["next"]["poses"]) == 2 and len(line["next"]["poses"][0]["rho"]) == 8 for line in proposed)
+    assert lines[-1]["done"] is True  # 0.5 m: reached as soon as identifiable
