@@ -20,7 +20,6 @@ import argparse
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
@@ -31,19 +30,10 @@ from factorgraph_cal.io import load_robot
 from factorgraph_cal.plan import candidate_poses, make_plan
 from factorgraph_cal.robot import is_wrench_feasible
 
-from results import write_section
+from results import median_time, write_section
 
 ROOT = Path(__file__).resolve().parents[1]
 ROBOT = ROOT / "data" / "reelax8.toml"
-
-
-def median_time(fn, repeats):
-    times, out = [], None
-    for _ in range(repeats):
-        t = time.perf_counter()
-        out = fn()
-        times.append(time.perf_counter() - t)
-    return float(np.median(times)), out
 
 
 def feasibility_baseline(robot, n=1000):

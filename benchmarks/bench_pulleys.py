@@ -14,8 +14,6 @@ FK: --poses exact cable lengths solved together, with and without pulleys.
 from __future__ import annotations
 
 import argparse
-import statistics
-import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -31,7 +29,7 @@ from factorgraph_cal.simulate import random_poses, simulate
 from factorgraph_cal.pipeline import levenberg_marquardt
 from factorgraph_cal.solve import calibrate
 
-from results import write_section
+from results import median_time, write_section
 
 ROBOT = Path(__file__).resolve().parents[1] / "data" / "reelax8.toml"
 
@@ -40,15 +38,6 @@ def with_pulleys(robot, radius):
     """A pulley on every cable: upper cables enter running up their post, lower ones running down."""
     axes = np.where(robot.anchors[:, 2:] > robot.anchors[:, 2].mean(), [0.0, 0.0, 1.0], [0.0, 0.0, -1.0])
     return replace(robot, pulley_radius=np.full(robot.m, radius), pulley_axis=axes)
-
-
-def timed(f, repeats):
-    times, out = [], None
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        out = f()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times), out
 
 
 def main():
@@ -65,7 +54,7 @@ def main():
         data = {name: simulate(robot, configs=n + 10, validation=10, outliers=0, seed=11) for name, robot in (("ideal", ideal), ("pulley", pulley))}
         t = {}
         for name, d in data.items():
-            t[name], res = timed(lambda: calibrate(d.nominal_robot, d.measurements), args.repeats)
+            t[name], res = median_time(lambda: calibrate(d.nominal_robot, d.measurements), args.repeats)
             t[name + "_stages"] = "+".join(str(s.iterations) for s in res.diagnostics.stages)
         d = data["pulley"]
         problem = Problem(d.nominal_robot, d.measurements.of_set(IDENTIFICATION), "odr")
@@ -73,9 +62,9 @@ def main():
         values = initial_values(problem, (ident.tracker_positions, ident.tracker_rotations))
         cg = build_graph(problem, values)
         graph, batch = cg.graph, pulley_batch(problem, cg)
-        t_cpp, (_, s_cpp) = timed(lambda: levenberg_marquardt(graph, values, 200, "C++ LM"), 1)
-        t_py, (_, s_py) = timed(lambda: levenberg_marquardt(graph, values, 200, "Python LM", python_driven=True), 1)
-        t_batch, (_, s_batch) = timed(lambda: levenberg_marquardt(graph, values, 200, "Python LM", python_driven=True, batch=batch), 1)
+        t_cpp, (_, s_cpp) = median_time(lambda: levenberg_marquardt(graph, values, 200, "C++ LM"), 1)
+        t_py, (_, s_py) = median_time(lambda: levenberg_marquardt(graph, values, 200, "Python LM", python_driven=True), 1)
+        t_batch, (_, s_batch) = median_time(lambda: levenberg_marquardt(graph, values, 200, "Python LM", python_driven=True, batch=batch), 1)
         rows.append(f"| {n} | {t['ideal']:.2f} s ({t['ideal_stages']}) | {t['pulley']:.2f} s ({t['pulley_stages']}) | "
                     f"**{t['pulley'] / t['ideal']:.2f}×** | {t_cpp:.2f} s ({s_cpp.iterations} it.) | {t_py:.2f} s ({s_py.iterations} it.) | "
                     f"{t_batch:.2f} s ({s_batch.iterations} it.) |")
@@ -84,7 +73,7 @@ def main():
     for name, robot in (("ideal", ideal), ("pulley", pulley)):
         P, R = random_poses(robot, args.poses, np.random.default_rng(1))
         rho = unwound_lengths(robot, P, R)
-        wall, fk = timed(lambda: forward_kinematics(robot, rho), args.repeats)
+        wall, fk = median_time(lambda: forward_kinematics(robot, rho), args.repeats)
         fk_rows.append(f"| {name} | {wall:.2f} s | {np.abs(fk.positions - P).max():.1e} m | {int(fk.converged.sum())}/{args.poses} |")
         print(fk_rows[-1], flush=True)
     body = f"""

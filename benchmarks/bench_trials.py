@@ -7,29 +7,18 @@ from __future__ import annotations
 
 import argparse
 import math
-import statistics
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 from factorgraph_cal.certify import certify
 from factorgraph_cal.trials import run_trials
 
-from results import write_section
+from results import median_time, write_section
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT / "data" / "reelax8"
-
-
-def timed(fn, repeats=1):
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return statistics.median(times)
 
 
 def main():
@@ -40,13 +29,13 @@ def main():
     with tempfile.TemporaryDirectory() as d:
         subprocess.run([sys.executable, "-m", "factorgraph_cal.cli", "calibrate", str(DATA / "robot.toml"),
                         str(DATA / "measurements.csv"), "--no-report", "--out", d], check=True, capture_output=True)
-        t_in = timed(lambda: certify(d, trials=args.trials, jobs=1, progress=False))
-        t_1 = timed(lambda: run_cluster(d, args.trials, 1))
-        t_2 = timed(lambda: run_cluster(d, args.trials, 2))
+        t_in = median_time(lambda: certify(d, trials=args.trials, jobs=1, progress=False))[0]
+        t_1 = median_time(lambda: run_cluster(d, args.trials, 1))[0]
+        t_2 = median_time(lambda: run_cluster(d, args.trials, 2))[0]
     items = list(range(args.light))
-    light_in = timed(lambda: run_trials(math.factorial, items), 3)
-    light_2 = timed(lambda: run_trials(math.factorial, items, jobs=2), 3)
-    empty_2 = timed(lambda: run_trials(math.factorial, [1], jobs=2), 3)
+    light_in = median_time(lambda: run_trials(math.factorial, items), 3)[0]
+    light_2 = median_time(lambda: run_trials(math.factorial, items, jobs=2), 3)[0]
+    empty_2 = median_time(lambda: run_trials(math.factorial, [1], jobs=2), 3)[0]
     per_trial = max(light_2 - empty_2, 0.0) / args.light - light_in / args.light
     body = f"""
 `certify` of the bundled ODR calibration (44 identification configurations, 8 cables) with
