@@ -209,11 +209,11 @@ def main():
         f"| first estimate of a session | {new_restart[1]:.2f} s | {old_restart[1]:.2f} s |",
         f"| listening on an empty store | {empty:.2f} s | |",
         "",
-        f"Of the listening time, a bare `python -c 'import factorgraph_cal'` takes {imp:.2f} s: the package's `__init__` "
-        "imports gtsam, scipy.stats and pandas eagerly; the service itself imports the engine only when a session is "
+        f"Of the listening time, a bare `python -c 'import factorgraph_cal'` takes {imp:.2f} s (its public API is "
+        "imported on first use); the service imports FastAPI at start and the engine only when a session is "
         "rebuilt, which starts once the socket listens, so the stored configurations add nothing to the listening time. "
         f"Medians of {args.repeats} starts (baseline: 1). Target: listening under 1 s, "
-        f"{'met' if new_restart[0] < 1 else 'not met as a whole process: the import above is most of it'}.",
+        f"{'met' if new_restart[0] < 1 else 'not met as a whole process'}.",
         "",
         "POST of one configuration, each client on its own session (40 POSTs per client):",
         "",
