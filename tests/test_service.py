@@ -418,3 +418,26 @@ def test_listing_sessions_while_others_create_them(server):
     assert errors == [] and len(created) == 40 and listed and all(0 <= n <= 40 for n in listed)
     with httpx.Client(base_url=server.url, timeout=60) as c:
         assert sorted(x["id"] for x in c.get("/sessions").json()) == sorted(created)
+
+
+def test_session_and_configuration_limits_answer_409_and_store_nothing_more(tmp_path, monkeypatch):
+    """In process, with the limits lowered (the defaults, 1,000 sessions and 100,000 configurations,
+    are the same code path): the request past a limit gets 409 naming it, and the store is unchanged."""
+    from fastapi.testclient import TestClient
+
+    from factorgraph_cal import service
+
+    monkeypatch.setattr(service, "MAX_SESSIONS", 2)
+    monkeypatch.setattr(service, "MAX_CONFIGURATIONS", 3)
+    app = service.create_app(tmp_path / "store.sqlite", rebuild=False)
+    with TestClient(service.application(app), base_url="http://127.0.0.1") as c:
+        ids = [c.post("/sessions", json={"robot": ROBOT_TEXT}).json()["id"] for _ in range(2)]
+        third = c.post("/sessions", json={"robot": ROBOT_TEXT})
+        assert third.status_code == 409 and "2 sessions" in third.json()["error"], third.text
+        assert len(c.get("/sessions").json()) == 2
+        assert post(c, ids[0], ROWS[:3]).status_code == 200
+        over = post(c, ids[0], ROWS[3:4])
+        assert over.status_code == 409 and "3 configurations" in over.json()["error"], over.text
+        assert c.get("/sessions").json()[0]["configurations"] == 3
+        assert post(c, ids[1], ROWS[:4]).status_code == 409  # a batch past the limit is refused whole
+        assert [s["configurations"] for s in c.get("/sessions").json()] == [3, 0]
