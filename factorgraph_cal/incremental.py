@@ -238,8 +238,8 @@ class IncrementalCalibration:
         if not self._identifiable(problem, graph0) or redundancy < len(self.names):
             return
         stages: list = []
-        flagged = screen(problem, values0, self.robust, "complete", 200, stages, graph0)[1] if self.robust != "none" else []
-        solved, values, outliers, final = solve_without(problem, P0, R0, flagged, "complete", 200, stages, graph0)
+        screened, flagged = screen(problem, values0, self.robust, "complete", 200, stages, graph0) if self.robust != "none" else (values0, [])
+        solved, values, outliers, final = solve_without(problem, screened, flagged, "complete", 200, stages, graph0)
         if not self._identifiable(solved, final):
             return
         out_ids = {o.config for o in outliers}

@@ -38,6 +38,7 @@ LM_LAMBDA_MAX = 1e12
 LM_LAMBDA_INITIAL = 1e-9
 MAX_OUTLIER_FRACTION = 1 / 3  # more flagged configurations than this: the screening broke down
 REDESCENDING = ("welsch", "tukey", "gemanmcclure")
+CHI2_WARNING_TAIL = 1e-3  # a χ² this far in the upper tail is reported: the solution does not fit
 
 
 class ProblemError(ValueError):
@@ -259,10 +260,25 @@ def subset_poses(full: Measurements, part: Measurements, P, R):
     return P[rows], R[rows]
 
 
-def solve_without(problem: Problem, P0, R0, flagged: list[Outlier], scheme, max_iterations, stages, graph=None):
-    """Least squares afresh from the nominal values without the flagged configurations; a flagged
-    configuration consistent with that solution is put back and the solve repeated once.
-    ``graph``: the complete graph of ``problem`` from its nominal values, reused when nothing is flagged.
+def subset_values(problem: Problem, part: Measurements, values: gtsam.Values) -> gtsam.Values:
+    """The parameters of ``values`` (a solution of ``problem``) and the poses of the configurations of
+    ``part``, re-keyed pose_key(0 …) in the order of ``part``."""
+    out = problem.layout.parameter_values(values)
+    if not problem.poses_fixed:
+        index = {c: k for k, c in enumerate(problem.measurements.ids)}
+        for j, c in enumerate(part.ids):
+            out.insert(pose_key(j), values.atPose3(pose_key(index[c])))
+    return out
+
+
+def solve_without(problem: Problem, start: gtsam.Values, flagged: list[Outlier], scheme, max_iterations, stages, graph=None):
+    """Least squares without the flagged configurations, from ``start``: the screened solution (its
+    parameters and the poses of the configurations kept), or the nominal values when nothing was
+    screened. A flagged configuration consistent with that solution is put back and the solve repeated
+    once. The result is the inliers' own least-squares solution; starting it from the screened one
+    rather than from nominal keeps it in the basin the screening found (restarted from nominal, a
+    solve on large rotations fell into a local minimum: error 28,188 against 30.5).
+    ``graph``: the complete graph of ``problem``, reused when nothing is flagged.
     Returns (the problem solved, its solution, the outliers kept out, its graph)."""
     ident = problem.measurements
     outliers = list(flagged)
@@ -271,9 +287,8 @@ def solve_without(problem: Problem, P0, R0, flagged: list[Outlier], scheme, max_
         if len(kept) == 0:
             raise ProblemError("every identification configuration was flagged as an outlier")
         current = replace(problem, measurements=kept)
-        # the final solve starts from the nominal values: its result is that of the inliers alone
         reuse = graph is not None and not outliers
-        values = graph.initial if reuse else initial_values(current, subset_poses(ident, kept, P0, R0))
+        values = start if reuse else subset_values(problem, kept, start)
         name = "least squares" + (" without outliers" if outliers else "")
         values, stage, cg = optimise(current, values, None, scheme, max_iterations, name, graph if reuse else None)
         stages.append(stage)
@@ -284,6 +299,64 @@ def solve_without(problem: Problem, P0, R0, flagged: list[Outlier], scheme, max_
             break
         outliers = [o for o in outliers if o.config not in back]
     return current, values, outliers, cg
+
+
+@dataclass(frozen=True)
+class Fit:
+    """Screening and the least-squares solve without its outliers, from one start."""
+
+    problem: Problem
+    """The problem solved: the identification inliers."""
+    values: gtsam.Values
+    """Its least-squares solution."""
+    outliers: list[Outlier]
+    """Configurations kept out."""
+    graph: CalibrationGraph
+    """Its least-squares graph."""
+    stage: Stage
+    """The final solve."""
+    chi2: float
+    """Σ‖whitened residual‖² at the solution, gauge factors left out."""
+    dof: int
+    """Its degrees of freedom."""
+
+    @property
+    def log_p_value(self) -> float:
+        """log of the upper tail probability of ``chi2`` (0 when there is no redundancy to test):
+        comparable between two fits where the probability itself underflows to 0."""
+        from scipy.stats import chi2 as chi2_distribution
+
+        return float(chi2_distribution.logsf(self.chi2, self.dof)) if self.dof > 0 else 0.0
+
+    @property
+    def consistent(self) -> bool:
+        """The χ² test passes: the solution fits the data to their stated σ."""
+        return self.log_p_value >= math.log(CHI2_WARNING_TAIL)
+
+
+def fit(problem: Problem, start: gtsam.Values, robust: str, scheme: str, max_iterations: int, stages: list, warnings: list,
+        graph: CalibrationGraph | None = None) -> Fit:
+    """Robust screening from ``start`` (unless ``robust`` is 'none'), then least squares without the
+    outliers from the screened solution. ``graph``: the least-squares graph of ``problem``."""
+    screened, flagged = screen(problem, start, robust, scheme, max_iterations, stages, graph) if robust != "none" else (start, [])
+    n = len(problem.measurements)
+    if len(flagged) > MAX_OUTLIER_FRACTION * n:
+        warnings.append(f"the robust screening ({robust}) flagged {len(flagged)} of the {n} identification configurations: "
+                        "more than a third cannot all be outliers, so it broke down (the nominal parameters are probably too rough "
+                        "for these outliers). None was removed; check the worst configurations by hand")
+        flagged = []
+    solved, values, outliers, cg = solve_without(problem, screened, flagged, scheme, max_iterations, stages, graph)
+    stage = stages[-1]
+    value, dof = chi2_statistic(solved, cg, values, stage.final_error)
+    return Fit(solved, values, outliers, cg, stage, value, dof)
+
+
+def chi2_statistic(problem: Problem, cg: CalibrationGraph, values: gtsam.Values, error: float | None = None) -> tuple[float, int]:
+    """χ² of the whitened residuals at the solution and its degrees of freedom. ``error``: the graph
+    error at ``values`` when already known (the final LM stage's)."""
+    total = cg.graph.error(values) if error is None else error
+    value = 2 * (total - sum(cg.graph.at(i).error(values) for i in cg.gauge_factors))
+    return float(value), degrees_of_freedom(problem)
 
 
 def raise_if_unidentifiable(problem: Problem, graph: CalibrationGraph) -> None:

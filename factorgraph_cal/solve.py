@@ -13,17 +13,17 @@ from .graph import CalibrationGraph, Problem, build_graph, initial_values, poses
 from .identifiability import Identifiability
 from .kinematics import forward_kinematics
 from .measurements import IDENTIFICATION, VALIDATION, Measurements
+from .level_start import fit_self_calibration
 from .pipeline import (  # noqa: F401  (re-exported: the public names of a calibration)
-    ESTIMATES, LM_LAMBDA_INITIAL, LM_LAMBDA_MAX, MAX_OUTLIER_FRACTION, REDESCENDING, RELATIVE_TOLERANCE, SCHEMES,
-    Outlier, ProblemError, Stage, check_options, choose_gauges, covariance, degrees_of_freedom, initial_poses, screen,
-    solve_without, subset_poses,
+    CHI2_WARNING_TAIL, ESTIMATES, LM_LAMBDA_INITIAL, LM_LAMBDA_MAX, MAX_OUTLIER_FRACTION, REDESCENDING, RELATIVE_TOLERANCE,
+    SCHEMES, Outlier, ProblemError, Stage, check_options, chi2_statistic, choose_gauges, covariance, degrees_of_freedom,
+    initial_poses, screen, solve_without, subset_poses,
 )
 from .results import fit_warnings
 from .robot import Robot, calibration_residuals
 from .validation import DisplacementErrors, displacement_errors, equation_residuals, register_frame
 
 CORRELATED_PAIRS = 10
-CHI2_WARNING_TAIL = 1e-3  # a χ² this far in the upper tail is reported
 
 
 @dataclass(frozen=True)
@@ -164,16 +164,11 @@ def _calibrate(robot, measurements, ident, val, method, self_calibration, robust
     start = (problem, graph0)  # checked for identifiability only if the solution is not determined (pipeline.covariance)
 
     stages: list[Stage] = []
-    flagged = screen(problem, values0, robust, scheme, max_iterations, stages, graph0)[1] if robust != "none" else []
-    if len(flagged) > MAX_OUTLIER_FRACTION * len(ident):
-        warnings.append(f"the robust screening ({robust}) flagged {len(flagged)} of the {len(ident)} identification configurations: "
-                        "more than a third cannot all be outliers, so it broke down (the nominal parameters are probably too rough "
-                        "for these outliers). None was removed; check the worst configurations by hand")
-        flagged = []
-    problem, values, outliers, final = solve_without(problem, P0, R0, flagged, scheme, max_iterations, stages, graph0)
+    done = fit_self_calibration(problem, values0, robust, scheme, max_iterations, stages, warnings, graph0)
+    problem, values, outliers, final = done.problem, done.values, done.outliers, done.graph
     P0, R0 = subset_poses(ident, problem.measurements, P0, R0)
     cov, report = covariance(problem, final, values, start)
-    chi2_value, dof = _chi2(problem, final, values, stages[-1].final_error)
+    chi2_value, dof = done.chi2, done.dof
     warnings += _chi2_warning(chi2_value, dof)
     identified = robot_from_values(problem, values)
     ident = problem.measurements
@@ -200,7 +195,7 @@ def _calibrate(robot, measurements, ident, val, method, self_calibration, robust
                         f"{int(has.sum())} identification poses to their tracker positions (no validation data used)")
     result = Result(
         method=method, self_calibration=self_calibration, scheme=scheme, robust=robust,
-        converged=stages[-1].converged, iterations=stages[-1].iterations, stages=stages,
+        converged=done.stage.converged, iterations=done.stage.iterations, stages=stages,
         nominal=robot, robot=identified, gauge=list(problem.layout.held) if gauge else None,
         gauge_note=gauge_note, names=problem.parameter_names(), covariance=cov, identifiability=report,
         outliers=outliers, identification_ids=list(ident.ids),
@@ -229,14 +224,6 @@ def single_threaded_blas():
 
 
 _CONTROLLER = None
-
-
-def _chi2(problem: Problem, cg: CalibrationGraph, values: gtsam.Values, error: float | None = None) -> tuple[float, int]:
-    """χ² of the whitened residuals at the solution and its degrees of freedom. ``error``: the graph
-    error at ``values`` when already known (the final LM stage's)."""
-    total = cg.graph.error(values) if error is None else error
-    value = 2 * (total - sum(cg.graph.at(i).error(values) for i in cg.gauge_factors))
-    return float(value), degrees_of_freedom(problem)
 
 
 def _chi2_warning(value: float, dof: int) -> list[str]:

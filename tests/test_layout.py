@@ -109,7 +109,7 @@ def test_flagging_on_the_least_squares_graph_matches_whitened_errors(data):
     assert {o.config: o.residual for o in flagged} == pytest.approx(worst, rel=1e-12)
     # the public pipeline gives what calibrate gives
     stages = []
-    solved, final, outliers, _ = solve_without(problem, P0, R0, flagged, "complete", 200, stages, graph0)
+    solved, final, outliers, _ = solve_without(problem, values, flagged, "complete", 200, stages, graph0)
     result = calibrate(robot, meas, method="odr")
     assert [o.config for o in outliers] == [o.config for o in result.outliers]
     assert np.allclose(solved.layout.vector(final), solved.layout.of_robot(result.robot), rtol=0, atol=1e-12)

@@ -171,17 +171,6 @@ def test_other_cable_counts_self_calibrate(m):
         assert np.abs(estimate - truth).max() < np.abs(nominal - truth).max()
 
 
-def test_local_minimum_is_reported():
-    """A 7-cable ring robot whose nominal values are too rough: FK_LS fails for some configurations and
-    the solve stops in a local minimum. The χ² test says so instead of presenting it as a calibration."""
-    robot = ring_robot(7)
-    data = simulate(robot, configs=40, validation=0, outliers=0, seed=7, rotation_deg=15, workspace=(0.4, 0.4, 0.4))
-    result = calibrate(data.nominal_robot, data.measurements, method="chi2", self_calibration=True, robust="none")
-    assert chi2.sf(result.chi2, result.dof) < 1e-3
-    assert any(w.startswith("χ² = ") and "local minimum" in w for w in result.warnings)
-    assert any("FK_LS with the nominal parameters did not converge" in w for w in result.warnings)
-
-
 def test_attachments_estimated_with_large_rotations():
     robot = load_robot(ROOT / "data" / "reelax8.toml")
     data = simulate(robot, configs=30, validation=0, outliers=0, seed=3, rotation_deg=30.0)

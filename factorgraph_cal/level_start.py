@@ -1,0 +1,80 @@
+"""The level start: where self-calibration restarts when its first solution is a local minimum (issue 11 §5).
+
+Self-calibration starts its poses at FK_LS with the nominal parameters (§4.4.3). On a small robot
+whose offsets are uncertain to a sizeable fraction of a cable length (a 1 m frame, σ_Δl = 10 cm),
+FK_LS absorbs the length errors in the rotation, which a 16 cm platform barely constrains: the
+start poses are 30–160° off a platform that was never rotated by more than 6.5°, and the solve from
+there stops in a local minimum (χ² in the thousands for 68 degrees of freedom).
+
+The level start solves the self-calibration with the parameters held by their χ² priors and every
+platform held level by a prior on its rotation (identity in the base frame, the orientation FK_LS
+itself starts from, LEVEL_ROTATION_SIGMA): the lengths' errors go into the offsets and anchors,
+where the priors allow them, instead of into the rotations. Its solution is only a start: the
+screening and the least-squares solve run from it without the rotation priors, so the answer is
+the data's own least-squares solution, and the platform rotates as far as the data say.
+
+Measured (benchmarks/bench_global_minimum.py, figures in benchmarks/RESULTS.md): on an IRMA8-like
+1 m robot without gross errors, WLS and χ² self-calibration reach the global minimum on 10 of 10
+seeds with the restart (20° rotations: still 10 of 10). Also tried, from FK_LS: a homotopy in the
+priors' σ (parameters released in five steps) reached 3 of 10, so the FK_LS rotations are the trap,
+not the parameters; a graduated noise scale (robust kernels on σ from the residuals' MAD, the
+rotation prior released or kept) did no better than the Huber level start with gross errors.
+Only a solution that fails the χ² test is restarted: the default path is unchanged otherwise.
+"""
+from __future__ import annotations
+
+from dataclasses import replace
+
+import gtsam
+import numpy as np
+
+from .graph import Problem, build_graph, pose_key
+from .pipeline import Fit, fit, levenberg_marquardt
+
+LEVEL_ROTATION_SIGMA = 0.01
+"""σ of the rotation prior that holds each platform level in the level start (rad, ≈ 0.6°)."""
+FREE = 1e3
+"""σ of the same prior's translation components (m): no constraint."""
+LEVEL_KERNEL = "huber"
+"""The level start's cable factors are convex-robust: with 4 gross errors among 34 configurations,
+least squares there reached the global minimum afterwards on 1–3 of 10 seeds, Huber on 6 of 10."""
+
+
+def level_start(problem: Problem, start: gtsam.Values, max_iterations: int, stages: list) -> gtsam.Values:
+    """The self-calibration of ``problem`` with χ² priors on the parameters (no gauge), every pose's
+    rotation held at identity with σ LEVEL_ROTATION_SIGMA and the cable factors in LEVEL_KERNEL,
+    solved by LM from the parameters and positions of ``start`` with level rotations. Returns its
+    solution (a start for pipeline.fit)."""
+    levelled = replace(problem, method="chi2", gauge=None, attachment_gauge=None)
+    values = gtsam.Values(start)
+    noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([LEVEL_ROTATION_SIGMA] * 3 + [FREE] * 3))
+    cg = build_graph(levelled, values, LEVEL_KERNEL)
+    for k in range(len(problem.measurements)):
+        level = gtsam.Pose3(gtsam.Rot3(), values.atPose3(pose_key(k)).translation())
+        values.update(pose_key(k), level)
+        cg.graph.add(gtsam.PriorFactorPose3(pose_key(k), level, noise))
+    out, stage = levenberg_marquardt(cg.graph, values, max_iterations, "level start (χ² priors, platform held level)")
+    stages.append(stage)
+    return out
+
+
+def fit_self_calibration(problem: Problem, start: gtsam.Values, robust: str, scheme: str, max_iterations: int,
+                         stages: list, warnings: list, graph=None) -> Fit:
+    """pipeline.fit from ``start``; for a self-calibration by complete identification whose solution
+    fails the χ² test, fit again from the level start and keep the better fit (the higher χ² tail probability). A local
+    minimum that remains is kept and reported by the χ² warning, as before. Both fits' stages are
+    in ``stages``, in the order run (the restart's are named 'level start …'); the returned Fit's
+    ``stage`` is the final solve of the fit kept. Algorithm 1 (``scheme`` 'alternating') is not
+    restarted: it is the paper's slow reference scheme, run as asked."""
+    first_warnings: list = []
+    first = fit(problem, start, robust, scheme, max_iterations, stages, first_warnings, graph)
+    if not problem.self_calibration or scheme != "complete" or first.consistent:
+        warnings += first_warnings
+        return first
+    retry_warnings: list = []
+    restarted = level_start(problem, start, max_iterations, stages)
+    second = fit(problem, restarted, robust, scheme, max_iterations, stages, retry_warnings, graph)
+    better = second if second.log_p_value > first.log_p_value else first
+    warnings += first_warnings if better is first else retry_warnings
+    return better
+

@@ -1,0 +1,131 @@
+"""Self-calibration that finds the global minimum (issue 11 §5): the level start, and the final
+least-squares solve from the screened solution.
+
+Few seeds here (the suite stays fast); benchmarks/bench_global_minimum.py runs 10 per case."""
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from scipy.stats import chi2
+
+from factorgraph_cal.graph import Problem, build_graph, initial_values
+from factorgraph_cal.io import load_robot
+from factorgraph_cal.level_start import level_start
+from factorgraph_cal.measurements import IDENTIFICATION
+from factorgraph_cal.pipeline import choose_gauges, fit, initial_poses, optimise, screen, solve_without, subset_values
+from factorgraph_cal.simulate import simulate
+from factorgraph_cal.solve import calibrate
+
+from conftest import ROOT, ring_robot
+
+IRMA8 = ROOT / "data" / "irma8like.toml"
+IRMA8_POSES = dict(workspace=(0.2, 0.2, 0.2), rotation_deg=6.5)
+TAIL = 1e-3
+
+
+def _p(result) -> float:
+    return chi2.sf(result.chi2, result.dof)
+
+
+def _restarted(result) -> bool:
+    return any(s.name.startswith("level start") for s in result.stages)
+
+
+@pytest.fixture(scope="module")
+def irma8():
+    return load_robot(IRMA8)
+
+
+@pytest.mark.parametrize("method", ["wls", "chi2"])
+def test_irma8_like_self_calibration_reaches_the_global_minimum(irma8, method):
+    """From nominal values off by their stated σ (σ_Δl = 10 cm on a 1 m frame), FK_LS puts the
+    platforms 30–160° off and the solve from there stops in a local minimum: the level start gets
+    out of it. 4 seeds here (each also checked to fail without the restart, so the test can fail)."""
+    trapped = 0
+    for seed in range(4):
+        data = simulate(irma8, outliers=0, seed=seed, **IRMA8_POSES)
+        result = calibrate(data.nominal_robot, data.measurements, method=method, self_calibration=True)
+        assert _p(result) > TAIL, (seed, result.chi2, result.dof)
+        # the global minimum is the truth's: every anchor within 5σ of it (chi2: same frame as the truth)
+        if method == "chi2":
+            z = (result.robot.anchors - irma8.anchors).ravel() / result.sigmas[:24]
+            assert np.abs(z).max() < 5, seed
+        trapped += _restarted(result)
+        if _restarted(result):  # the first fit, from FK_LS, was a local minimum: the first least-squares stage says so
+            first = next(s for s in result.stages if s.name.startswith("least squares"))
+            assert chi2.sf(2 * first.final_error, result.dof) < TAIL
+    assert trapped >= 3  # the case is the hard one: most seeds needed the restart
+
+
+def test_level_start_alone_is_what_gets_out(irma8):
+    """The same fit from FK_LS and from the level start: only the second reaches the global minimum."""
+    data = simulate(irma8, outliers=0, seed=0, **IRMA8_POSES)
+    nominal, ident = data.nominal_robot, data.measurements.of_set(IDENTIFICATION)
+    gauge, _, _ = choose_gauges(nominal, "wls", True, False)
+    problem = Problem(nominal, ident, "wls", True, False, gauge)
+    values0 = initial_values(problem, initial_poses(nominal, ident, True, []))
+    graph0 = build_graph(problem, values0)
+    stages = []
+    from_fk = fit(problem, values0, "welsch", "complete", 200, stages, [], graph0)
+    levelled = level_start(problem, values0, 200, stages)
+    from_level = fit(problem, levelled, "welsch", "complete", 200, stages, [], graph0)
+    assert not from_fk.consistent and from_fk.chi2 > 100 * from_fk.dof
+    assert from_level.consistent and from_level.outliers == []
+
+
+@pytest.mark.parametrize("method", ["wls", "chi2"])
+def test_reelax8_self_calibration_reaches_the_global_minimum(reelax8, method):
+    """simulate's defaults (44 configurations, 4 gross errors): the first fit already fits, and no
+    restart is run (the default path is unchanged)."""
+    for seed in range(3):
+        data = simulate(reelax8, seed=seed)
+        result = calibrate(data.nominal_robot, data.measurements, method=method, self_calibration=True)
+        assert _p(result) > TAIL, seed
+        assert {o.config for o in result.outliers} == {o["config"] for o in data.outliers}
+        assert not _restarted(result)
+
+
+def test_ring_robot_local_minimum_is_left():
+    """The 7-cable ring robot whose nominal values were too rough (FK_LS fails for some configurations)
+    stopped in a local minimum; from the level start it reaches the global minimum."""
+    robot = ring_robot(7)
+    data = simulate(robot, configs=40, validation=0, outliers=0, seed=7, rotation_deg=15, workspace=(0.4, 0.4, 0.4))
+    result = calibrate(data.nominal_robot, data.measurements, method="chi2", self_calibration=True, robust="none")
+    assert _restarted(result) and _p(result) > TAIL
+    assert not any(w.startswith("χ² = ") for w in result.warnings)
+    assert any("FK_LS with the nominal parameters did not converge" in w for w in result.warnings)
+
+
+def test_a_local_minimum_that_remains_is_reported(irma8):
+    """With gross errors as well, the level start does not always get out (6 of 10 seeds in the
+    benchmark): the fit kept is the better one and the χ² warning says it does not fit."""
+    data = simulate(irma8, seed=0, **IRMA8_POSES)
+    result = calibrate(data.nominal_robot, data.measurements, method="chi2", self_calibration=True)
+    assert _restarted(result) and _p(result) < TAIL
+    assert any(w.startswith("χ² = ") and "local minimum" in w for w in result.warnings)
+
+
+def test_final_solve_starts_from_the_screened_solution_and_is_the_inliers_own(reelax8):
+    """The least-squares solve without the outliers starts where the screening ended, and its answer is
+    the least-squares solution of the inliers alone (the same data without the outliers, no screening)."""
+    data = simulate(reelax8, configs=30, validation=0, seed=5, rotation_deg=20)
+    result = calibrate(data.nominal_robot, data.measurements, method="chi2", self_calibration=True)
+    bad = {o["config"] for o in data.outliers}
+    assert {o.config for o in result.outliers} == bad
+    inliers = data.measurements.without(bad)
+    alone = calibrate(data.nominal_robot, inliers, method="chi2", self_calibration=True, robust="none")
+    assert np.allclose(result.robot.anchors, alone.robot.anchors, atol=1e-8)
+    assert np.allclose(result.robot.offsets, alone.robot.offsets, atol=1e-8)
+    # the screened solution is the start: the final stage starts at its error on the inliers
+    problem = Problem(data.nominal_robot, data.measurements, "chi2", True)
+    values0 = initial_values(problem, initial_poses(data.nominal_robot, data.measurements, True, []))
+    stages = []
+    screened, flagged = screen(problem, values0, "welsch", "complete", 200, stages)
+    kept, values, outliers, cg = solve_without(problem, screened, flagged, "complete", 200, stages)
+    final = stages[-1]
+    assert final.initial_error == pytest.approx(cg.graph.error(subset_values(problem, kept.measurements, screened)), rel=1e-12)
+    nominal_start = initial_values(replace(problem, measurements=kept.measurements),
+                                   initial_poses(data.nominal_robot, kept.measurements, True, []))
+    assert final.initial_error < 1e-3 * cg.graph.error(nominal_start)
+    _, from_nominal, _ = optimise(kept, nominal_start, None, "complete", 200, "from nominal")
+    assert final.final_error <= from_nominal.final_error * (1 + 1e-9)
