@@ -1,7 +1,11 @@
 """The steps of a calibration, shared by batch (solve.calibrate) and incremental (iSAM2) sessions.
 
     initial_poses → initial_values/build_graph → screen (robust kernels, flag_outliers)
-    → solve_without (least squares on the inliers, innovation re-test) → covariance
+    → solve_without (least squares on the inliers from the screened solution, innovation re-test)
+    → covariance
+
+fit is screen and solve_without from one start, with the χ² test of its solution; a
+self-calibration whose fit fails that test is fitted again from the level start (level_start.py).
 
 Each step is a function of a Problem and GTSAM values; solve.calibrate strings them together and
 assembles the Result, incremental.IncrementalCalibration runs them on its first buffer.

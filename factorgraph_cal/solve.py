@@ -6,10 +6,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import gtsam
 import numpy as np
 
-from .graph import CalibrationGraph, Problem, build_graph, initial_values, poses_from_values, robot_from_values
+from .graph import Problem, build_graph, initial_values, poses_from_values, robot_from_values
 from .identifiability import Identifiability
 from .kinematics import forward_kinematics
 from .measurements import IDENTIFICATION, VALIDATION, Measurements
