@@ -15,6 +15,7 @@ from pathlib import Path
 from scipy.stats import chi2
 
 from factorgraph_cal.graph import Problem, build_graph, initial_values
+from factorgraph_cal.identifiability import NotIdentifiable
 from factorgraph_cal.io import load_robot
 from factorgraph_cal.measurements import IDENTIFICATION
 from factorgraph_cal.level_start import fit_self_calibration
@@ -53,20 +54,24 @@ def solve(nominal, measurements, method, restart):
 
 
 def run_case(robot, keywords, method, seeds):
-    before, after, restarts, t_before, t_after, t_plain, t_restarted = 0, 0, 0, [], [], [], []
+    before, after, restarts, refused, t_before, t_after, t_plain, t_restarted = 0, 0, 0, 0, [], [], [], []
     for seed in range(seeds):
         data = simulate(robot, seed=seed, **keywords)
         p0, dt0, _ = solve(data.nominal_robot, data.measurements, method, False)
         p1, dt1, restarted = solve(data.nominal_robot, data.measurements, method, True)
-        result = calibrate(data.nominal_robot, data.measurements, method=method, self_calibration=True)
-        assert abs(chi2.sf(result.chi2, result.dof) - p1) <= 1e-9 * max(p1, 1e-300) + 1e-300  # calibrate runs this fit
+        try:
+            result = calibrate(data.nominal_robot, data.measurements, method=method, self_calibration=True)
+            assert abs(chi2.sf(result.chi2, result.dof) - p1) <= 1e-9 * max(p1, 1e-300) + 1e-300  # calibrate runs this fit
+        except NotIdentifiable:  # the fit kept removed so many configurations that its covariance is singular
+            refused += 1
+            p1 = 0.0
         before += p0 > TAIL
         after += p1 > TAIL
         restarts += restarted
         t_before.append(dt0)
         t_after.append(dt1)
         (t_restarted if restarted else t_plain).append(dt1 / dt0)
-    return before, after, restarts, statistics.median(t_before), statistics.median(t_after), t_plain, t_restarted
+    return before, after, restarts, refused, statistics.median(t_before), statistics.median(t_after), t_plain, t_restarted
 
 
 def ratio(values):
@@ -81,8 +86,8 @@ def main():
     for label, name, keywords in CASES:
         robot = load_robot(ROOT / "data" / name)
         for method in ("wls", "chi2"):
-            b, a, r, tb, ta, plain, restarted = run_case(robot, keywords, method, args.seeds)
-            rows.append(f"| {label} | {method} | {b}/{args.seeds} | {a}/{args.seeds} | {r} | {tb:.2f} s | {ta:.2f} s | "
+            b, a, r, n, tb, ta, plain, restarted = run_case(robot, keywords, method, args.seeds)
+            rows.append(f"| {label} | {method} | {b}/{args.seeds} | {a}/{args.seeds} | {r} | {n} | {tb:.2f} s | {ta:.2f} s | "
                         f"{ratio(plain)} | {ratio(restarted)} |")
             print(rows[-1], flush=True)
     body = f"""
@@ -92,19 +97,19 @@ values `simulate` writes (the truth off by one draw of the stated σ), {args.see
 (p > 1e-3). *First fit alone* is the baseline, run on the same data in the same run: screening from
 FK_LS with the nominal values and least squares without the outliers, no restart. *With restart*
 is the default path: the same, then, only if that solution fails the χ² test, the same fit again
-from the level start (factorgraph_cal/level_start.py), keeping the better; `calibrate` on the same
+from the level start (factorgraph_cal/level_start.py), keeping it if it passes; `calibrate` on the same
 data is checked to give the same χ². Times: median wall time of the fit (what `calibrate` adds,
 validation and covariance, is the same for both), and the median ratio of the default path to the
 first fit alone, on the seeds without and with a restart. data/irma8like.toml is a
 1.2 × 1.0 × 1.0 m frame with anchors on two levels and ReelAx8's stated σ (2 cm anchors, 10 cm
 offsets); its poses are in ±0.2 m.
 
-| case | method | global minimum, first fit alone | global minimum, with restart | seeds restarted | first fit alone | with restart | ratio, no restart | ratio, restarted |
-|---|---|---|---|---|---|---|---|---|
+| case | method | global minimum, first fit alone | global minimum, with restart | seeds restarted | refused by calibrate (not identifiable) | first fit alone | with restart | ratio, no restart | ratio, restarted |
+|---|---|---|---|---|---|---|---|---|---|
 """ + "\n".join(rows) + """
 
-Where the restart does not get out (IRMA8-like with gross errors) the fit kept is the better of the
-two and the χ² warning reports it, as before. Other strategies tried on the IRMA8-like case without
+Where the restart does not get out (IRMA8-like with gross errors) the first fit is kept and the χ²
+warning reports it, as before. Other strategies tried on the IRMA8-like case without
 gross errors, from FK_LS, are in level_start.py's docstring (a homotopy in the priors' σ: 3 of 10).
 """
     write_section("Self-calibration: global minimum (issue 11 §5)", body)

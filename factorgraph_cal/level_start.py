@@ -61,7 +61,9 @@ def level_start(problem: Problem, start: gtsam.Values, max_iterations: int, stag
 def fit_self_calibration(problem: Problem, start: gtsam.Values, robust: str, scheme: str, max_iterations: int,
                          stages: list, warnings: list, graph=None) -> Fit:
     """pipeline.fit from ``start``; for a self-calibration by complete identification whose solution
-    fails the χ² test, fit again from the level start and keep the better fit (the higher χ² tail probability). A local
+    fails the χ² test, fit again from the level start, and keep that fit if it passes the test.
+    Otherwise the first fit is kept, as before the restart existed (the restart's, when it fails too, may have flagged many
+    configurations as outliers; on one IRMA8-like seed so many that it was not identifiable). A local
     minimum that remains is kept and reported by the χ² warning, as before. Both fits' stages are
     in ``stages``, in the order run (the restart's are named 'level start …'); the returned Fit's
     ``stage`` is the final solve of the fit kept. Algorithm 1 (``scheme`` 'alternating') is not
@@ -74,7 +76,7 @@ def fit_self_calibration(problem: Problem, start: gtsam.Values, robust: str, sch
     retry_warnings: list = []
     restarted = level_start(problem, start, max_iterations, stages)
     second = fit(problem, restarted, robust, scheme, max_iterations, stages, retry_warnings, graph)
-    better = second if second.log_p_value > first.log_p_value else first
-    warnings += first_warnings if better is first else retry_warnings
-    return better
+    kept = second if second.consistent else first
+    warnings += first_warnings if kept is first else retry_warnings
+    return kept
 
