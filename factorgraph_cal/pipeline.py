@@ -341,14 +341,15 @@ class Fit:
 def fit(problem: Problem, start: gtsam.Values, robust: str, scheme: str, max_iterations: int, stages: list, warnings: list,
         graph: CalibrationGraph | None = None) -> Fit:
     """Robust screening from ``start`` (unless ``robust`` is 'none'), then least squares without the
-    outliers from the screened solution. ``graph``: the least-squares graph of ``problem``."""
+    outliers from the screened solution (from ``start`` when the screening broke down: flagged more
+    than MAX_OUTLIER_FRACTION). ``graph``: the least-squares graph of ``problem``."""
     screened, flagged = screen(problem, start, robust, scheme, max_iterations, stages, graph) if robust != "none" else (start, [])
     n = len(problem.measurements)
     if len(flagged) > MAX_OUTLIER_FRACTION * n:
         warnings.append(f"the robust screening ({robust}) flagged {len(flagged)} of the {n} identification configurations: "
                         "more than a third cannot all be outliers, so it broke down (the nominal parameters are probably too rough "
                         "for these outliers). None was removed; check the worst configurations by hand")
-        flagged = []
+        screened, flagged = start, []  # a screening that broke down is no start either
     solved, values, outliers, cg = solve_without(problem, screened, flagged, scheme, max_iterations, stages, graph)
     stage = stages[-1]
     value, dof = chi2_statistic(solved, cg, values, stage.final_error)
