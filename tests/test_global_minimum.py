@@ -40,7 +40,8 @@ def irma8():
 def test_irma8_like_self_calibration_reaches_the_global_minimum(irma8, method):
     """From nominal values off by their stated σ (σ_Δl = 10 cm on a 1 m frame), FK_LS puts the
     platforms 30–160° off and the solve from there stops in a local minimum: the level start gets
-    out of it. 4 seeds here (each also checked to fail without the restart, so the test can fail)."""
+    out of it. 4 seeds here (10 in the benchmark); at least 3 of them needed the restart, whose first
+    fit is checked to fail the χ² test, so the test can fail."""
     trapped = 0
     for seed in range(4):
         data = simulate(irma8, outliers=0, seed=seed, **IRMA8_POSES)
@@ -98,7 +99,7 @@ def test_ring_robot_local_minimum_is_left():
 
 def test_a_local_minimum_that_remains_is_reported(irma8):
     """With gross errors as well, the level start does not always get out (6 of 10 seeds in the
-    benchmark): the fit kept is the better one and the χ² warning says it does not fit."""
+    benchmark): the first fit is kept and the χ² warning says it does not fit."""
     data = simulate(irma8, seed=0, **IRMA8_POSES)
     result = calibrate(data.nominal_robot, data.measurements, method="chi2", self_calibration=True)
     assert _restarted(result) and _p(result) < TAIL
