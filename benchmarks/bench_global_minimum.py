@@ -97,7 +97,8 @@ values `simulate` writes (the truth off by one draw of the stated σ), {args.see
 (p > 1e-3). *First fit alone* is the baseline, run on the same data in the same run: screening from
 FK_LS with the nominal values and least squares without the outliers, no restart. *With restart*
 is the default path: the same, then, only if that solution fails the χ² test, the same fit again
-from the level start (factorgraph_cal/level_start.py), keeping it if it passes; `calibrate` on the same
+from the level start (factorgraph_cal/level_start.py; Huber, then Cauchy if that fails too), keeping
+the first that passes; `calibrate` on the same
 data is checked to give the same χ². Times: median wall time of the fit (what `calibrate` adds,
 validation and covariance, is the same for both), and the median ratio of the default path to the
 first fit alone, on the seeds without and with a restart. data/irma8like.toml is a

@@ -19,6 +19,7 @@ seeds with the restart (20° rotations: still 10 of 10). Also tried, from FK_LS:
 priors' σ (parameters released in five steps) reached 3 of 10, so the FK_LS rotations are the trap,
 not the parameters; a graduated noise scale (robust kernels on σ from the residuals' MAD, the
 rotation prior released or kept) did no better than the Huber level start with gross errors.
+With 4 gross errors the restarts reach it on 9 (WLS) and 6 (χ²) of 10 seeds.
 Only a solution that fails the χ² test is restarted: the default path is unchanged otherwise.
 """
 from __future__ import annotations
@@ -35,25 +36,27 @@ LEVEL_ROTATION_SIGMA = 0.01
 """σ of the rotation prior that holds each platform level in the level start (rad, ≈ 0.6°)."""
 FREE = 1e3
 """σ of the same prior's translation components (m): no constraint."""
-LEVEL_KERNEL = "huber"
-"""The level start's cable factors are convex-robust: with 4 gross errors among 34 configurations,
-least squares there reached the global minimum afterwards on 1–3 of 10 seeds, Huber on 6 of 10."""
+LEVEL_KERNELS = ("huber", "cauchy")
+"""The level start's kernels on the cable factors, tried in turn while the fit from it fails the χ²
+test. With 4 gross errors among 34 configurations of the IRMA8-like robot, the fit from a least-squares
+level start reached the global minimum on 1–3 of 10 seeds, from Huber on 6 (WLS) and 6 (χ²), from
+Cauchy on 8 and 4, from Geman–McClure on 1 and 3."""
 
 
-def level_start(problem: Problem, start: gtsam.Values, max_iterations: int, stages: list) -> gtsam.Values:
+def level_start(problem: Problem, start: gtsam.Values, max_iterations: int, stages: list, kernel: str = "huber") -> gtsam.Values:
     """The self-calibration of ``problem`` with χ² priors on the parameters (no gauge), every pose's
-    rotation held at identity with σ LEVEL_ROTATION_SIGMA and the cable factors in LEVEL_KERNEL,
+    rotation held at identity with σ LEVEL_ROTATION_SIGMA and the cable factors in ``kernel``,
     solved by LM from the parameters and positions of ``start`` with level rotations. Returns its
     solution (a start for pipeline.fit)."""
     levelled = replace(problem, method="chi2", gauge=None, attachment_gauge=None)
     values = gtsam.Values(start)
     noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([LEVEL_ROTATION_SIGMA] * 3 + [FREE] * 3))
-    cg = build_graph(levelled, values, LEVEL_KERNEL)
+    cg = build_graph(levelled, values, kernel)
     for k in range(len(problem.measurements)):
         level = gtsam.Pose3(gtsam.Rot3(), values.atPose3(pose_key(k)).translation())
         values.update(pose_key(k), level)
         cg.graph.add(gtsam.PriorFactorPose3(pose_key(k), level, noise))
-    out, stage = levenberg_marquardt(cg.graph, values, max_iterations, "level start (χ² priors, platform held level)")
+    out, stage = levenberg_marquardt(cg.graph, values, max_iterations, f"level start ({kernel}, χ² priors, platform held level)")
     stages.append(stage)
     return out
 
@@ -61,7 +64,8 @@ def level_start(problem: Problem, start: gtsam.Values, max_iterations: int, stag
 def fit_self_calibration(problem: Problem, start: gtsam.Values, robust: str, scheme: str, max_iterations: int,
                          stages: list, warnings: list, graph=None) -> Fit:
     """pipeline.fit from ``start``; for a self-calibration by complete identification whose solution
-    fails the χ² test, fit again from the level start, and keep that fit if it passes the test.
+    fails the χ² test, fit again from the level start with each of LEVEL_KERNELS in turn, and keep
+    the first such fit that passes the test.
     Otherwise the first fit is kept, as before the restart existed (the restart's, when it fails too, may have flagged many
     configurations as outliers; on one IRMA8-like seed so many that it was not identifiable). A local
     minimum that remains is kept and reported by the χ² warning, as before. Both fits' stages are
@@ -73,10 +77,13 @@ def fit_self_calibration(problem: Problem, start: gtsam.Values, robust: str, sch
     if not problem.self_calibration or scheme != "complete" or first.consistent:
         warnings += first_warnings
         return first
-    retry_warnings: list = []
-    restarted = level_start(problem, start, max_iterations, stages)
-    second = fit(problem, restarted, robust, scheme, max_iterations, stages, retry_warnings, graph)
-    kept = second if second.consistent else first
-    warnings += first_warnings if kept is first else retry_warnings
-    return kept
+    for kernel in LEVEL_KERNELS:
+        retry_warnings: list = []
+        restarted = level_start(problem, start, max_iterations, stages, kernel)
+        second = fit(problem, restarted, robust, scheme, max_iterations, stages, retry_warnings, graph)
+        if second.consistent:
+            warnings += retry_warnings
+            return second
+    warnings += first_warnings
+    return first
 

@@ -257,13 +257,13 @@ def test_self_calibration_flags_only_the_planted_outliers_on_other_seeds(seed, m
 def test_screening_breakdown_is_reported_not_disguised():
     """Self-calibration of the IRMA8-like robot (1 m frame, offsets 100 mm off) with four gross outliers,
     where the level start does not get out either: the robust screening flags most configurations.
-    That is a breakdown, not 31 outliers: nothing is removed, the result says so and is not presented
+    That is a breakdown, not 21 outliers: nothing is removed, the result says so and is not presented
     as converged, and no false 'not identifiable'."""
     robot = load_robot(ROOT / "data" / "irma8like.toml")
     data = simulate(robot, seed=0, workspace=(0.2, 0.2, 0.2), rotation_deg=6.5)
-    result = calibrate(data.nominal_robot, data.measurements, method="wls", self_calibration=True)
+    result = calibrate(data.nominal_robot, data.measurements, method="chi2", self_calibration=True)
     assert result.outliers == []
-    assert any("broke down" in w and "flagged 3" in w for w in result.warnings)
+    assert any("broke down" in w and "flagged 21 of the 34" in w for w in result.warnings)
     assert not result.converged or any(w.startswith("χ² = ") for w in result.warnings)
 
 
