@@ -65,11 +65,11 @@ def fit_self_calibration(problem: Problem, start: gtsam.Values, robust: str, sch
                          stages: list, warnings: list, graph=None) -> Fit:
     """pipeline.fit from ``start``; for a self-calibration by complete identification whose solution
     fails the χ² test, fit again from the level start with each of LEVEL_KERNELS in turn, and keep
-    the first such fit that passes the test.
-    Otherwise the first fit is kept, as before the restart existed (the restart's, when it fails too, may have flagged many
-    configurations as outliers; on one IRMA8-like seed so many that it was not identifiable). A local
-    minimum that remains is kept and reported by the χ² warning, as before. Both fits' stages are
-    in ``stages``, in the order run (the restart's are named 'level start …'); the returned Fit's
+    the first such fit that passes the test. Otherwise the first fit is kept, as before the restart
+    existed (a restarted fit that fails too may have flagged many configurations as outliers; on one
+    IRMA8-like seed so many that the rest was not identifiable). A local minimum that remains is
+    kept and reported by the χ² warning, as before. Every fit's stages are in ``stages``, in the
+    order run (the restarts' start with 'level start (kernel, …)'); the returned Fit's
     ``stage`` is the final solve of the fit kept. Algorithm 1 (``scheme`` 'alternating') is not
     restarted: it is the paper's slow reference scheme, run as asked."""
     first_warnings: list = []
