@@ -28,7 +28,8 @@ test: install
 	$(BIN)/python -m pytest
 
 bench: install
-	cd benchmarks && ../$(BIN)/python bench_fk.py && ../$(BIN)/python bench_calibrate.py && ../$(BIN)/python bench_incremental.py
+	cd benchmarks && for b in bench_fk bench_calibrate bench_incremental bench_cli bench_service bench_plan bench_pulleys bench_trials bench_global_minimum; do \
+		../$(BIN)/python $$b.py || exit 1; done
 
 # regenerate the bundled dataset (seeded: the same files every time)
 data: install
