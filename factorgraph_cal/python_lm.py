@@ -70,7 +70,7 @@ def pulley_batch(problem, cg):
                        robot.attachments, robot.pulley_radius, robot.pulley_axis, [cg.graph.at(i).noiseModel() for i, _ in rows])
 
 
-class _Split:
+class BatchedGraph:
     """A graph's error and linearisation with some factors evaluated by a batch instead."""
 
     def __init__(self, graph: gtsam.NonlinearFactorGraph, batch):
@@ -99,7 +99,7 @@ def optimize(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, ordering: 
              relative_tolerance: float, absolute_tolerance: float, lambda_initial: float, lambda_max: float, batch=None) -> LMOutcome:
     """Minimise ``graph``'s error from ``values``, eliminating in ``ordering`` (poses first).
     ``batch`` (pulley_batch): evaluate those factors vectorised instead of through their callbacks."""
-    graph = _Split(graph, batch)
+    graph = BatchedGraph(graph, batch)
     keys = list(values.keys())
     dims = dict(values.dims())
     zero = values.zeroVectors()

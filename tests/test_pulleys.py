@@ -238,7 +238,7 @@ def test_batched_pulley_factors_equal_the_factors(reelax8, kernel):
     """Python-driven LM evaluates the pulley factors in one vectorised batch: the same error and the
     same whitened linear system as the graph's own factors (robust reweighting included)."""
     from factorgraph_cal.graph import elimination_ordering
-    from factorgraph_cal.python_lm import _Split, pulley_batch
+    from factorgraph_cal.python_lm import BatchedGraph, pulley_batch
 
     truth = with_pulleys(reelax8, 0.05)
     data = simulate(truth, configs=15, validation=0, outliers=1, seed=7)
@@ -246,7 +246,7 @@ def test_batched_pulley_factors_equal_the_factors(reelax8, kernel):
     ident = problem.measurements
     values = initial_values(problem, (ident.tracker_positions, ident.tracker_rotations))  # near the truth: kernels matter
     cg = build_graph(problem, values, kernel)
-    split = _Split(cg.graph, pulley_batch(problem, cg))
+    split = BatchedGraph(cg.graph, pulley_batch(problem, cg))
     assert split.error(values) == pytest.approx(cg.graph.error(values), rel=1e-12)
     ordering = elimination_ordering(values)
     A1, b1 = cg.graph.linearize(values).jacobian(ordering)
