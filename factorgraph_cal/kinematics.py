@@ -15,10 +15,10 @@ is consistent where its own is not.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 from scipy.spatial.transform import Rotation
-from scipy.stats import chi2
 
 from .robot import ROTATION_VECTOR_JACOBIANS, Robot, cable_lengths, is_wrench_feasible, jacobian_rotation_vector
 
@@ -29,11 +29,17 @@ RESTART_LEVELS = (0.25, 0.5, 0.75)  # restart grid per axis, as fractions of the
 RESTART_ITERATIONS = 30  # a restart that has not converged by then is not a candidate
 
 
+@lru_cache(maxsize=None)
 def consistency_bound(cables: int) -> float:
     """The bound on Σ_i (r_i/σ_cable_length)² at an FK solution from ``cables`` lengths: the
-    1 − CONSISTENCY_TAIL quantile of χ² with cables − 6 degrees of freedom (6 pose unknowns)."""
+    1 − CONSISTENCY_TAIL quantile of χ² with cables − 6 degrees of freedom (6 pose unknowns).
+    scipy.stats is imported here, not at the top: `fk` would wait 0.3 s for it otherwise."""
     dof = cables - 6
-    return float(chi2.ppf(1 - CONSISTENCY_TAIL, dof)) if dof > 0 else EXACT_BOUND
+    if dof <= 0:
+        return EXACT_BOUND
+    from scipy.stats import chi2
+
+    return float(chi2.ppf(1 - CONSISTENCY_TAIL, dof))
 
 
 @dataclass(frozen=True)
