@@ -174,6 +174,15 @@ class ParameterLayout:
             out[g].append(j)
         return out
 
+    def names_of_key(self, key: int) -> list[str]:
+        """The parameter names of the variable with GTSAM key ``key`` ([] when it is not one of them)."""
+        for g in self.groups:
+            for i in range(self.m):
+                if g.key(i) == key:
+                    names = g.names(self.m)
+                    return names[i * g.dim:(i + 1) * g.dim]
+        return []
+
     def parse(self, name: str) -> tuple[ParameterGroup, int, int | None]:
         """(group, cable index 0-based, axis index or None for a scalar) of a parameter name."""
         g, found = parameter_group(name), _NAME.fullmatch(name)
@@ -487,6 +496,17 @@ def innovation_ratio(problem: Problem, k: int, parameters: gtsam.Values, covaria
         WAx = W @ Ax
         W = W - WAx @ np.linalg.solve(Ax.T @ WAx, WAx.T)
     return float(np.sqrt(max(float(b @ W @ b), 0.0)) / kernel_threshold(len(b) - npose))
+
+
+def indeterminate_key(error) -> int | None:
+    """The GTSAM key an indeterminate linear system was met at, from the error's text, or None.
+
+    GTSAM's IndeterminantLinearSystemException reaches Python as a RuntimeError whose text is all
+    that is left of it: "Indeterminate linear system detected while working near variable
+    8646911284551352332 (Symbol: x12). …". Only the key number is read, not the symbol's printed
+    form; a text without one (another GTSAM version) gives None."""
+    found = re.search(r"variable\s+(\d+)", str(error))
+    return int(found.group(1)) if found else None
 
 
 def elimination_ordering(values: gtsam.Values) -> gtsam.Ordering:

@@ -6,14 +6,13 @@ the number of configurations. Held gauge components are constants and are left o
 """
 from __future__ import annotations
 
-import re
 from dataclasses import dataclass, replace
 
 import gtsam
 import numpy as np
 import scipy.linalg
 
-from .graph import ANCHORS, CalibrationGraph, ParameterLayout, Problem, parameter_group, parameter_information
+from .graph import ANCHORS, CalibrationGraph, ParameterLayout, Problem, indeterminate_key, parameter_group, parameter_information
 
 RANK_RTOL = 1e-5  # a direction 1e5 times less determined than the best one counts as unobserved
 COMBINATION_SHARE = 0.2  # a parameter takes part in a combination above this fraction of its largest coefficient
@@ -104,15 +103,12 @@ def _parameter_hessian(problem: Problem, cg: CalibrationGraph, values: gtsam.Val
 def _undetermined_configuration(problem: Problem, text: str) -> str:
     """The configuration whose pose GTSAM could not determine, from the text of its error.
 
-    GTSAM's IndeterminantLinearSystemException reaches Python as a RuntimeError whose text is all
-    that is left of it: "Indeterminate linear system detected while working near variable
-    8646911284551352332 (Symbol: x12). …". The number is the GTSAM key; with the poses eliminated
-    first it is a pose, whose symbol index is the configuration's row (pose_key). Only the key is
-    read, not the symbol's printed form; when the text has no key (another GTSAM version) or the key
-    is not a pose, the message stays true without the id."""
-    found = re.search(r"variable\s+(\d+)", text)
-    if found:
-        symbol = gtsam.Symbol(int(found.group(1)))
+    With the poses eliminated first the key (graph.indeterminate_key) is a pose, whose symbol index
+    is the configuration's row (pose_key); when the text has no key or the key is not a pose, the
+    message stays true without the id."""
+    key = indeterminate_key(text)
+    if key is not None:
+        symbol = gtsam.Symbol(key)
         if symbol.chr() == ord("x") and symbol.index() < len(problem.measurements):
             return problem.measurements.ids[symbol.index()]
     return "some configuration"

@@ -16,13 +16,13 @@ configuration accepted so far, at once or when more data arrive.
 """
 from __future__ import annotations
 
-import re
 from dataclasses import dataclass, field, replace
 
 import gtsam
 import numpy as np
 
 from .graph import (
+    indeterminate_key,
     Problem, build_graph, configuration_factors, initial_values, innovation_ratio, joint_parameter_covariance,
     kernel_threshold, parameter_factors, pose_key, poses_from_values, robot_from_values,
 )
@@ -193,9 +193,8 @@ class IncrementalCalibration:
 
     def _failed_start(self, exc):
         """The names a failed bootstrap points at (GTSAM names the variable), else every parameter."""
-        symbol = re.search(r"Symbol: ([a-z]\d+)", str(exc))
-        near = [n for n in self.names if symbol and n.split(".")[0] == symbol.group(1)]
-        self._free = near or list(self.names)
+        key = indeterminate_key(exc)
+        self._free = (self._template.layout.names_of_key(key) if key is not None else []) or list(self.names)
 
     # ------------------------------------------------------------ engine
     def _problem(self, meas: Measurements) -> Problem:
@@ -468,6 +467,7 @@ def _short(exc: BaseException) -> str:
     """One line for an exception (GTSAM's messages run over many lines)."""
     text = " ".join(str(exc).split("Thrown when")[0].split())
     if "Indeterminate linear system" in text:
-        symbol = re.search(r"Symbol: ([a-z]\d+)", text)
-        return f"singular system (GTSAM: indeterminate linear system near {symbol.group(1) if symbol else 'a variable'})"
+        key = indeterminate_key(text)
+        near = gtsam.Symbol(key).string() if key is not None and gtsam.Symbol(key).chr() else "a variable"
+        return f"singular system (GTSAM: indeterminate linear system near {near})"
     return text or type(exc).__name__

@@ -1,4 +1,5 @@
 """The iSAM2 session agrees with batch at the end of a stream, and says what it cannot estimate yet."""
+import gtsam
 import numpy as np
 import pytest
 
@@ -102,7 +103,7 @@ def test_a_failure_while_tracking_rebuilds_from_the_accepted_data(data):
     class Failing:
         def __getattr__(self, name):
             if name == "update":
-                raise RuntimeError("Indeterminate linear system detected while working near variable 1 (Symbol: a3).")
+                raise RuntimeError(f"Indeterminate linear system detected while working near variable {gtsam.symbol('a', 3)} (Symbol: a3).")
             return getattr(real, name)
 
     session.isam = Failing()
