@@ -10,7 +10,6 @@ from dataclasses import dataclass, replace
 
 import gtsam
 import numpy as np
-import scipy.linalg
 
 from .graph import ANCHORS, CalibrationGraph, ParameterLayout, Problem, indeterminate_key, parameter_group, parameter_information
 
@@ -136,12 +135,35 @@ def analyse_information(problem: Problem, information: np.ndarray) -> Identifiab
     cond = float(s[0] / s[-1]) if s[-1] > tol else float("inf")
     # a square root of H plays the whitened Jacobian for pivoted QR
     root = (V * s).T
-    _, R, piv = scipy.linalg.qr(root, pivoting=True)
+    piv = pivot_order(root.T @ root)
     base = [free_names[j] for j in piv[:rank]]
     combos = [_combination(free_names, v) for v in _sparse_null_basis(V[:, rank:]).T]
     weakest = _combination(free_names, V[:, -1])
     frame = _rigid_motions_in(V[:, rank:], layout, free, problem.robot.anchors)
     return Identifiability(free_names, sorted(held, key=names.index), s, rank, cond, base, combos, weakest, frame)
+
+
+def pivot_order(gram: np.ndarray) -> np.ndarray:
+    """The column order that QR with column pivoting (LAPACK's geqp3, as scipy.linalg.qr(root,
+    pivoting=True)) chooses for a matrix ``root`` with ``gram`` = rootᵀ root: at each step the column
+    with the largest norm left after projecting out the chosen ones. That norm² is the diagonal of
+    the Schur complement, so pivoted Cholesky of ``gram`` chooses the same columns (ties to the
+    first, swapping as geqp3 does). numpy, not scipy.linalg: calibrate would import it for this
+    alone (0.15 s, issue 13 §1)."""
+    n = len(gram)
+    piv = np.arange(n)
+    L = np.zeros((n, n))
+    d = np.diag(gram).astype(float).copy()
+    for k in range(n):
+        j = k + int(np.argmax(d[piv[k:]]))
+        piv[k], piv[j] = piv[j], piv[k]
+        p, rest = piv[k], piv[k + 1:]
+        if d[p] <= 0:
+            break
+        L[p, k] = np.sqrt(d[p])
+        L[rest, k] = (gram[rest, p] - L[rest, :k] @ L[p, :k]) / L[p, k]
+        d[rest] -= L[rest, k] ** 2
+    return piv
 
 
 def _rigid_motions_in(null: np.ndarray, layout: ParameterLayout, free: list[int], anchors: np.ndarray) -> int:
@@ -156,6 +178,8 @@ def _rigid_motions_in(null: np.ndarray, layout: ParameterLayout, free: list[int]
             motions[j] = np.concatenate([e, np.cross(anchors[i], e)])
     if not motions.any():
         return 0
+    import scipy.linalg
+
     cosines = np.linalg.svd(null.T @ scipy.linalg.orth(motions), compute_uv=False)  # principal angles
     return int((cosines > 0.999).sum())
 
@@ -165,6 +189,8 @@ def _sparse_null_basis(N: np.ndarray) -> np.ndarray:
     parameter and 0 on the others' (the eigenvectors of a repeated zero eigenvalue mix freely)."""
     if N.shape[1] == 0:
         return N
+    import scipy.linalg
+
     _, _, piv = scipy.linalg.qr(N.T, pivoting=True)
     return N @ np.linalg.inv(N[piv[: N.shape[1]], :])
 

@@ -100,15 +100,15 @@ def atomic_write(path, data: str | bytes) -> Path:
 
 
 def _rotation_matrices(q: np.ndarray) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
+    from .rotations import quaternion_to_matrix
 
-    return Rotation.from_quat(q, scalar_first=True).as_matrix()
+    return quaternion_to_matrix(q)
 
 
 def _quaternions(R) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
+    from .rotations import matrix_to_quaternion
 
-    return Rotation.from_matrix(np.reshape(R, (-1, 3, 3))).as_quat(scalar_first=True)
+    return matrix_to_quaternion(np.reshape(R, (-1, 3, 3)))
 
 
 # ---------------------------------------------------------------- robot TOML

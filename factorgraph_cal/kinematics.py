@@ -18,9 +18,9 @@ from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
-from scipy.spatial.transform import Rotation
-
+from .chisquare import isf
 from .robot import ROTATION_VECTOR_JACOBIANS, Robot, cable_lengths, is_wrench_feasible, jacobian_rotation_vector
+from .rotations import matrix_to_quaternion, matrix_to_rotvec, rotvec_to_matrix
 
 JACOBIANS = ("finite-differences",) + ROTATION_VECTOR_JACOBIANS
 CONSISTENCY_TAIL = 1e-5  # a solution at the true pose fails the consistency test with this probability
@@ -33,13 +33,11 @@ RESTART_ITERATIONS = 30  # a restart that has not converged by then is not a can
 def consistency_bound(cables: int) -> float:
     """The bound on Σ_i (r_i/σ_cable_length)² at an FK solution from ``cables`` lengths: the
     1 − CONSISTENCY_TAIL quantile of χ² with cables − 6 degrees of freedom (6 pose unknowns).
-    scipy.stats is imported here, not at the top: `fk` would wait 0.3 s for it otherwise."""
+    chisquare.isf, not scipy.stats: `fk` would wait 0.3 s for its import (issue 13 §1)."""
     dof = cables - 6
     if dof <= 0:
         return EXACT_BOUND
-    from scipy.stats import chi2
-
-    return float(chi2.ppf(1 - CONSISTENCY_TAIL, dof))
+    return isf(CONSISTENCY_TAIL, dof)
 
 
 @dataclass(frozen=True)
@@ -88,11 +86,11 @@ class FKResult:
     @property
     def quaternions(self) -> np.ndarray:
         """Scalar-first unit quaternions (qw, qx, qy, qz), shape (N, 4)."""
-        return Rotation.from_matrix(self.rotations).as_quat(scalar_first=True)
+        return matrix_to_quaternion(self.rotations)
 
 
 def _lengths_from_x(robot: Robot, X: np.ndarray, cables) -> np.ndarray:
-    R = Rotation.from_rotvec(X[:, 3:]).as_matrix()
+    R = rotvec_to_matrix(X[:, 3:])
     return cable_lengths(robot, X[:, :3], R).reshape(len(X), -1)[:, cables]
 
 
@@ -137,8 +135,8 @@ def _initial_x(robot: Robot, n: int, initial) -> np.ndarray:
     R = np.reshape(np.asarray(R, float), (-1, 3, 3))
     given = np.isfinite(P).all(axis=1) & np.isfinite(R).all(axis=(1, 2))  # NaN rows: no pose for that configuration
     if given.all():
-        return np.hstack([P, Rotation.from_matrix(R).as_rotvec()])
-    X[given] = np.hstack([P[given], Rotation.from_matrix(R[given]).as_rotvec()]) if given.any() else X[given]
+        return np.hstack([P, matrix_to_rotvec(R)])
+    X[given] = np.hstack([P[given], matrix_to_rotvec(R[given])]) if given.any() else X[given]
     return X
 
 
@@ -194,7 +192,7 @@ def _choose_branches(robot, target, X, cost, iterations, converged, bad, bound, 
             rows = rows[cr[rows] <= bound] if cost[c] > bound else rows[:0]
         chosen = None
         for q in rows[np.argsort(cr[rows], kind="stable")]:
-            if robot.platform_mass is None or is_wrench_feasible(robot, Xr[q, :3], Rotation.from_rotvec(Xr[q, 3:]).as_matrix()):
+            if robot.platform_mass is None or is_wrench_feasible(robot, Xr[q, :3], rotvec_to_matrix(Xr[q, 3:])):
                 chosen = q
                 break
         if chosen is None:
@@ -217,7 +215,7 @@ def _solve(robot, rho, initial, jacobian, cables, max_iterations, tolerance) -> 
     if restarted.any():
         feasible = _choose_branches(robot, target, X, cost, iterations, converged, restarted, bound, jacobian, cables, max_iterations, tolerance)
         physical = physical_position(robot, X[:, :3]) & feasible
-    R = Rotation.from_rotvec(X[:, 3:]).as_matrix()
+    R = rotvec_to_matrix(X[:, 3:])
     return FKResult(
         positions=X[:, :3].copy(),
         rotations=R,

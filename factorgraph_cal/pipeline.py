@@ -344,9 +344,9 @@ class Fit:
     def log_p_value(self) -> float:
         """log of the upper tail probability of ``chi2`` (0 when there is no redundancy to test):
         comparable between two fits where the probability itself underflows to 0."""
-        from scipy.stats import chi2 as chi2_distribution
+        from .chisquare import logsf
 
-        return float(chi2_distribution.logsf(self.chi2, self.dof)) if self.dof > 0 else 0.0
+        return logsf(self.chi2, self.dof) if self.dof > 0 else 0.0
 
     @property
     def consistent(self) -> bool:

@@ -8,7 +8,6 @@ from __future__ import annotations
 from dataclasses import dataclass, field, replace
 
 import numpy as np
-from scipy.optimize import linprog
 
 from .pulleys import PulleyGeometry, pulley_geometry
 
@@ -238,11 +237,11 @@ def jacobian_rotation_vector(robot: Robot, P, delta, order: str = "exact") -> np
     ``first-order``: Ω ≈ δ̇ (eq 4), the classical J_inv. ``second-order``: Ω ≈ (I + M) δ̇ with
     M = [α v / 2]×, i.e. eq 5 / eq 6: J_inv2 = J_inv (I + M). ``exact``: Ω = J_l(δ) δ̇ (eq 3).
     """
-    from scipy.spatial.transform import Rotation
+    from .rotations import rotvec_to_matrix
 
     P_ = np.atleast_2d(P)
     delta_ = np.atleast_2d(delta)
-    R = Rotation.from_rotvec(delta_).as_matrix()
+    R = rotvec_to_matrix(delta_)
     J = jacobian_classical(robot, P_, R).reshape(-1, robot.m, 6)
     if order == "first-order":
         T = np.broadcast_to(np.eye(3), (len(P_), 3, 3))
@@ -302,6 +301,8 @@ def tension_distribution(robot: Robot, P, R, external_wrench=None, bounds=None) 
 
     ``external_wrench`` defaults to the platform weight. Raises NotWrenchFeasible when no such τ exists.
     """
+    from scipy.optimize import linprog  # here: fk and calibrate need it only for a platform mass (0.3 s to import)
+
     W = wrench_matrix(robot, np.asarray(P, float).reshape(3), np.asarray(R, float).reshape(3, 3))
     F = weight_wrench(robot) if external_wrench is None else np.asarray(external_wrench, float)
     lo, hi = (robot.tension_min, robot.tension_max) if bounds is None else bounds

@@ -260,11 +260,11 @@ _CONTROLLER = None
 
 def _chi2_warning(value: float, dof: int) -> list[str]:
     """A solution whose χ² is far above its degrees of freedom is not to be trusted as it stands."""
-    from scipy.stats import chi2 as chi2_distribution
+    from .chisquare import sf
 
-    if dof <= 0 or chi2_distribution.sf(value, dof) >= CHI2_WARNING_TAIL:
+    if dof <= 0 or sf(value, dof) >= CHI2_WARNING_TAIL:
         return []
-    return [f"χ² = {value:.1f} for {dof} degrees of freedom (p = {chi2_distribution.sf(value, dof):.1g}): the solution does not fit the data "
+    return [f"χ² = {value:.1f} for {dof} degrees of freedom (p = {sf(value, dof):.1g}): the solution does not fit the data "
             "to its stated σ. The σ in the robot file may be too small, some outliers may remain (--robust), or the solve "
             "stopped in a local minimum because the nominal parameters are too rough to start from (§4.4.3)"]
 

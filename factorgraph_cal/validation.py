@@ -4,11 +4,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from .kinematics import FKResult, forward_kinematics
 from .measurements import Measurements
 from .robot import Robot, calibration_residuals
+from .rotations import align_vectors, matrix_to_rotvec
 
 
 @dataclass(frozen=True)
@@ -40,8 +40,7 @@ def register_frame(model_positions: np.ndarray, tracker_positions: np.ndarray) -
     """
     a = model_positions - model_positions.mean(axis=0)
     b = tracker_positions - tracker_positions.mean(axis=0)
-    rotation, _ = Rotation.align_vectors(b, a)
-    return rotation.as_matrix()
+    return align_vectors(b, a)
 
 
 def displacement_errors(robot: Robot, meas: Measurements, frame: np.ndarray | None = None,
@@ -60,7 +59,7 @@ def displacement_errors(robot: Robot, meas: Measurements, frame: np.ndarray | No
     dP_fk = (fk.positions[k] - fk.positions[j]) @ (np.eye(3) if frame is None else frame).T
 
     def relative_rotvec(R):
-        return Rotation.from_matrix(np.swapaxes(R[j], 1, 2) @ R[k]).as_rotvec()
+        return matrix_to_rotvec(np.swapaxes(R[j], 1, 2) @ R[k])
 
     dr_meas, dr_fk = relative_rotvec(meas.tracker_rotations), relative_rotvec(fk.rotations)
     pos = 100 * np.linalg.norm(dP_fk - dP_meas, axis=1) / np.linalg.norm(dP_meas, axis=1)

@@ -89,7 +89,7 @@ def test_user_covariance_flips_offset_signs_and_zeroes_held():
 
 def test_kernel_threshold_is_the_chi_quantile():
     for dim in (1, 8):
-        assert kernel_threshold(dim) == math.sqrt(chi2.ppf(1 - 1e-5, dim))
+        assert kernel_threshold(dim) == pytest.approx(math.sqrt(chi2.isf(1e-5, dim)), rel=1e-12)
 
 
 def test_flagging_on_the_least_squares_graph_matches_whitened_errors(data):
