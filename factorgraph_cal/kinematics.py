@@ -10,7 +10,11 @@ first solution is not physical, or whose residual is inconsistent with σ_cable_
 that cover the workspace: a non-physical first solution gives way to the lowest residual among the
 physical, wrench-feasible restarts that converged within RESTART_ITERATIONS (wrench-feasible under
 the platform weight, when platform_mass is given); a physical one only to a restart whose residual
-is consistent where its own is not.
+is consistent where its own is not. A configuration started from a given pose (a tracker pose, or the
+previous estimate) whose first solution is physical is not restarted, consistent or not: the start is
+the pose measured, so the branch it reached is the measured one, and an inconsistent residual there is
+the model's (nominal parameters off by centimetres, as on the bundled data, where all 44 first
+solutions are inconsistent and none of 27 restarts each was consistent either), which no other start mends.
 """
 from __future__ import annotations
 
@@ -62,8 +66,9 @@ class FKResult:
     """Per configuration: the platform is below the highest anchor and within the anchors' horizontal
     extent; where a restart replaced the first solution, also wrench-feasible under the platform weight."""
     restarted: np.ndarray | None = None
-    """Per configuration: the first solution was not physical or not consistent, so FK compared
-    solutions from starts covering the workspace."""
+    """Per configuration: the first solution was not physical, or not consistent from the home position
+    (from a given pose a physical solution is kept), so FK compared solutions from starts covering the
+    workspace."""
 
     @property
     def inconsistent(self) -> np.ndarray:
@@ -125,19 +130,20 @@ def physical_position(robot: Robot, P) -> np.ndarray:
     return (P[:, 2] <= high[2]) & np.all((P[:, :2] >= low[:2]) & (P[:, :2] <= high[:2]), axis=1)
 
 
-def _initial_x(robot: Robot, n: int, initial) -> np.ndarray:
+def _initial_x(robot: Robot, n: int, initial) -> tuple[np.ndarray, np.ndarray]:
+    """The starts, shape (n, 6), and per configuration whether it was given (else the home position)."""
     X = np.zeros((n, 6))
     X[:, :3] = robot.home_position()
     if initial is None:
-        return X
+        return X, np.zeros(n, bool)
     P, R = initial
     P = np.atleast_2d(np.asarray(P, float))
     R = np.reshape(np.asarray(R, float), (-1, 3, 3))
     given = np.isfinite(P).all(axis=1) & np.isfinite(R).all(axis=(1, 2))  # NaN rows: no pose for that configuration
     if given.all():
-        return np.hstack([P, matrix_to_rotvec(R)])
+        return np.hstack([P, matrix_to_rotvec(R)]), given
     X[given] = np.hstack([P[given], matrix_to_rotvec(R[given])]) if given.any() else X[given]
-    return X
+    return X, given
 
 
 def _lm(robot, target, X, jacobian, cables, max_iterations, tolerance):
@@ -207,11 +213,11 @@ def _solve(robot, rho, initial, jacobian, cables, max_iterations, tolerance) -> 
         raise ValueError(f"unknown Jacobian {jacobian!r}; choose one of {JACOBIANS}")
     rho = np.atleast_2d(np.asarray(rho, float))
     target = (rho + robot.offsets)[:, cables]
-    X = _initial_x(robot, len(rho), initial)
+    X, given = _initial_x(robot, len(rho), initial)
     X, cost, iterations, converged = _lm(robot, target, X, jacobian, cables, max_iterations, tolerance)
     bound = consistency_bound(len(cables)) * robot.uncertainty.cable_length**2
     physical = physical_position(robot, X[:, :3])
-    restarted = ~physical | (cost > bound)
+    restarted = ~physical | ((cost > bound) & ~given)  # a physical solution from a given pose is kept (module docstring)
     if restarted.any():
         feasible = _choose_branches(robot, target, X, cost, iterations, converged, restarted, bound, jacobian, cables, max_iterations, tolerance)
         physical = physical_position(robot, X[:, :3]) & feasible
