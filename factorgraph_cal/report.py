@@ -15,8 +15,9 @@ from typing import TYPE_CHECKING
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from matplotlib.figure import Figure as _MplFigure  # noqa: E402
+from matplotlib.ticker import FormatStrFormatter  # noqa: E402
 
 from .io import atomic_write  # noqa: E402
 from .results import MM_PER_M  # noqa: E402
@@ -42,14 +43,75 @@ class Figure:
     """The image."""
 
 
-def png_bytes(fig) -> bytes:
-    """A matplotlib figure as PNG bytes (the figure is closed)."""
+def png_bytes(fig, tight: bool = True) -> bytes:
+    """A matplotlib figure as PNG bytes (a pyplot figure is closed). ``tight``: crop to what is drawn
+    (bbox_inches="tight"), which draws the figure twice; the report's figures lay themselves out and
+    pass False."""
     from io import BytesIO
 
     buf = BytesIO()
-    fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
-    plt.close(fig)
+    fig.savefig(buf, format="png", dpi=110, bbox_inches="tight" if tight else None)
+    if getattr(fig.canvas, "manager", None) is not None:  # made by pyplot: release it
+        import matplotlib.pyplot as plt
+
+        plt.close(fig)
     return buf.getvalue()
+
+
+# The report's figures are drawn once each, on the Agg canvas, without pyplot (issue 13 §1: the
+# report was 6 import floors of `calibrate`): margins are set in inches rather than found by a
+# tight bounding box (a second draw), and log axes label their decades as plain numbers ("0.1")
+# rather than mathtext ("10⁻¹", whose parser cost more than the figure's other text).
+
+def _figure(width: float, height: float, left: float, right: float, bottom: float, top: float, **subplots):
+    """A figure of width × height inches whose axes leave the given margins (inches); ``subplots``:
+    arguments of Figure.subplots (none: no axes)."""
+    fig = _MplFigure(figsize=(width, height))
+    fig.subplots_adjust(left=left / width, right=1 - right / width, bottom=bottom / height, top=1 - top / height)
+    return fig, (fig.subplots(**subplots) if subplots else None)
+
+
+def _decades(ax) -> None:
+    """A log y axis labelled at its decades only, as plain numbers (minor ticks and mathtext labels
+    were most of the drawing time and add little here)."""
+    ax.minorticks_off()
+    ax.yaxis.set_major_formatter(FormatStrFormatter("%g"))
+
+
+def _names_along(ax, axis: str, positions, labels, fontsize: float, pad: float = 0.01) -> None:
+    """Labels at data ``positions`` along the x axis (rotated, below it) or the y axis (left of it),
+    as plain texts in place of ticks: matplotlib builds five artists per tick (its marks, grid line
+    and two labels), which for the 30–60 names of a heat map or a configuration axis were most of
+    the figure's drawing time."""
+    if axis == "x":
+        ax.set_xticks([])
+        where = ax.get_xaxis_transform()  # x in data, y in axes fractions
+        for x, s in zip(positions, labels):
+            ax.text(x, -pad, s, transform=where, rotation=90, fontsize=fontsize, ha="center", va="top")
+    else:
+        ax.set_yticks([])
+        where = ax.get_yaxis_transform()
+        for y, s in zip(positions, labels):
+            ax.text(-pad, y, s, transform=where, fontsize=fontsize, ha="right", va="center")
+
+
+def _pulleys(doc: ResultsFile, anchors: np.ndarray, B: np.ndarray):
+    """For the cables over a swivelling pulley (robot.toml's pulley_radius and pulley_axis): the wheel
+    as a circle in the cable's plane at the home pose (radius r about C = F + r e, pulleys.py), and
+    the point A where the cable leaves it. None when the robot has no pulleys (or no robot.toml)."""
+    try:
+        robot = doc.robot()
+    except (OSError, ValueError):
+        return None
+    if not robot.has_pulleys or not (robot.pulley_radius > 0).any():
+        return None
+    from .pulleys import pulley_geometry
+
+    g = pulley_geometry(anchors, robot.pulley_axis, robot.pulley_radius, B)
+    t = np.linspace(0, 2 * np.pi, 33)[:, None, None]
+    circles = g.centres + g.radii[:, None] * (np.cos(t) * g.radial + np.sin(t) * g.axes)  # (33, m, 3)
+    has = robot.pulley_radius > 0
+    return circles[:, has], np.where(has[:, None], g.leaving_points, anchors), has
 
 
 # ---------------------------------------------------------------- figures
@@ -67,18 +129,26 @@ def figure_robot(doc: ResultsFile) -> Figure:
         blocks.append(C[np.ix_(idx, idx)])
     largest = max(np.sqrt(max(np.linalg.eigvalsh(B).max(), 0)) for B in blocks) * ELLIPSOID_SIGMAS
     scale = 0.08 * extent / largest if largest > 0 else 1.0
-    fig = plt.figure(figsize=(8, 6.5))
+    fig, _ = _figure(8, 6.5, 0.0, 0.0, 0.6, 0.3)
     ax = fig.add_subplot(projection="3d")
     home = 0.5 * (anchors.min(axis=0) + anchors.max(axis=0))
-    u, v = np.mgrid[0 : 2 * np.pi : 24j, 0 : np.pi : 12j]
+    pulleys = _pulleys(doc, anchors, home + b)
+    leaving = anchors if pulleys is None else pulleys[1]
+    u, v = np.mgrid[0 : 2 * np.pi : 16j, 0 : np.pi : 8j]
     sphere = np.stack([np.cos(u) * np.sin(v), np.sin(u) * np.sin(v), np.cos(v)], axis=-1)
     for i, (a, B) in enumerate(zip(anchors, blocks)):
         w, V = np.linalg.eigh(B)
         radii = ELLIPSOID_SIGMAS * np.sqrt(np.clip(w, 0, None)) * scale
         pts = sphere @ (V * radii).T + a
         ax.plot_surface(pts[..., 0], pts[..., 1], pts[..., 2], color="tab:orange", alpha=0.35, linewidth=0)
-        ax.plot(*zip(a, home + b[i]), color="0.6", lw=0.8)
         ax.text(*a, f" {i + 1}", fontsize=8)
+    cables = np.stack([leaving, home + b], axis=1)  # (m, 2, 3): one line per cable, from where it leaves the frame
+    from mpl_toolkits.mplot3d.art3d import Line3DCollection
+
+    ax.add_collection3d(Line3DCollection(cables, colors="0.6", linewidths=0.8))
+    if pulleys is not None:
+        for c in np.moveaxis(pulleys[0], 1, 0):
+            ax.plot(*c.T, color="tab:green", lw=1.0)
     ax.scatter(*nominal.T, marker="x", color="tab:blue", label="nominal anchor")
     ax.scatter(*anchors.T, marker="o", s=12, color="tab:red", label="identified anchor")
     corners = home + b
@@ -86,30 +156,35 @@ def figure_robot(doc: ResultsFile) -> Figure:
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     ax.set_zlabel("z (m)")
-    ax.set_box_aspect(np.ptp(np.vstack([anchors, corners]), axis=0))
+    ax.set_box_aspect(np.ptp(np.vstack([anchors, corners]), axis=0), zoom=1.1)
+    from matplotlib.lines import Line2D
     from matplotlib.patches import Patch
 
     handles, _ = ax.get_legend_handles_labels()
     handles.append(Patch(color="tab:orange", alpha=0.35, label=f"{ELLIPSOID_SIGMAS:g}σ ellipsoid of the identified anchor (×{scale:.3g})"))
-    handles.append(plt.Line2D([], [], color="0.6", lw=0.8, label="cable to the platform at the home pose"))
+    handles.append(Line2D([], [], color="0.6", lw=0.8, label="cable to the platform at the home pose"))
+    pulley_note = ""
+    if pulleys is not None:
+        handles.append(Line2D([], [], color="tab:green", lw=1.0, label="exit pulley in the cable's plane (true size)"))
+        pulley_note = f"; {int(pulleys[2].sum())} exit pulleys drawn at their radius in the plane of their cable at the home pose"
     fig.legend(handles=handles, loc="lower center", ncol=2, fontsize=8, frameon=False)
     title = f"Anchors with their {ELLIPSOID_SIGMAS:g}σ ellipsoids, magnified ×{scale:.3g}"
-    ax.set_title(title, fontsize=10)
-    return Figure("robot", title + " (a σ of 1 mm is drawn as %.3g mm)" % scale, png_bytes(fig))
+    fig.suptitle(title, fontsize=10, y=0.98)
+    return Figure("robot", title + " (a σ of 1 mm is drawn as %.3g mm)" % scale + pulley_note, png_bytes(fig, tight=False))
 
 
 def figure_correlation(doc: ResultsFile) -> Figure:
     """The correlation matrix of the estimated parameters as a heat map."""
     names, R = doc.covariance.names, doc.covariance.correlation
     n = len(names)
-    fig, ax = plt.subplots(figsize=(0.19 * n + 2.5, 0.19 * n + 1.5))
+    fig, ax = _figure(0.19 * n + 2.5, 0.19 * n + 1.5, 0.55, 0.1, 0.5, 0.35, nrows=1, ncols=1)
     im = ax.imshow(R, cmap="RdBu_r", vmin=-1, vmax=1)
-    ax.set_xticks(range(n), names, rotation=90, fontsize=6)
-    ax.set_yticks(range(n), names, fontsize=6)
+    _names_along(ax, "x", range(n), names, 6)
+    _names_along(ax, "y", range(n), names, 6)
     fig.colorbar(im, ax=ax, shrink=0.8, label="correlation (1)")
     held = f" ({', '.join(doc.gauge)} held by the gauge: 0)" if doc.gauge else ""
     ax.set_title(f"Correlation of the estimated parameters{held}", fontsize=10)
-    return Figure("correlation", f"Correlation matrix of the estimated parameters{held}", png_bytes(fig))
+    return Figure("correlation", f"Correlation matrix of the estimated parameters{held}", png_bytes(fig, tight=False))
 
 
 def figure_residuals(doc: ResultsFile) -> Figure:
@@ -119,7 +194,7 @@ def figure_residuals(doc: ResultsFile) -> Figure:
     m = ini.shape[1]
     val = doc.residual_details.validation
     ids = list(det.ids) + (list(val.ids) if val else [])
-    fig, (a1, a2) = plt.subplots(1, 2, figsize=(13, 4.6), gridspec_kw={"width_ratios": [1, max(1.4, len(ids) / 30)]})
+    fig, (a1, a2) = _figure(13, 4.6, 0.75, 0.15, 1.1, 0.3, nrows=1, ncols=2, gridspec_kw={"width_ratios": [1, max(1.4, len(ids) / 30)]})
     x = np.arange(1, m + 1)
     a1.bar(x - 0.2, ini.mean(axis=0), 0.4, label="nominal parameters")
     a1.bar(x + 0.2, fin.mean(axis=0), 0.4, label="identified parameters")
@@ -137,17 +212,18 @@ def figure_residuals(doc: ResultsFile) -> Figure:
         a2.semilogy(kv, np.sqrt((val.initial ** 2 * MM_PER_M**2).mean(axis=1)), "s", ms=4, color="tab:blue", mfc="none", label="validation, nominal")
         a2.semilogy(kv, np.sqrt((val.final ** 2 * MM_PER_M**2).mean(axis=1)), "s", ms=4, color="tab:orange", mfc="none", label="validation, identified")
         a2.axvline(len(k) - 0.5, color="0.7", lw=0.8)
-    a2.set_xticks(np.arange(len(ids)), ids, rotation=90, fontsize=6 if len(ids) <= 80 else 4)
-    if len(ids) > 160:  # too many to read: every n-th
-        a2.set_xticks(np.arange(len(ids))[:: len(ids) // 80], ids[:: len(ids) // 80], rotation=90, fontsize=4)
-    for ax in (a1, a2):  # decades only: minor ticks of log axes are most of the drawing time, and add little here
-        ax.minorticks_off()
+    every = len(ids) // 80 if len(ids) > 160 else 1  # too many to read: every n-th
+    _names_along(a2, "x", np.arange(len(ids))[::every], ids[::every], 6 if len(ids) <= 80 else 4)
+    a2.set_xlim(-0.7, len(ids) - 0.3)
+    a2.xaxis.set_label_coords(0.5, -0.035 - max(map(len, ids)) * 0.62 * (6 if len(ids) <= 80 else 4) / 72 / a2.get_position().height / 4.6)
+    for ax in (a1, a2):
+        _decades(ax)
     a2.set_xlabel("configuration (identification, then validation)")
     a2.set_ylabel("RMS residual over cables (mm)")
     a2.set_title("Per configuration", fontsize=10)
     a2.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.2), ncol=4, frameon=False)
     fig.subplots_adjust(wspace=0.22)
-    return Figure("residuals", "Cable-length residuals |f| before and after calibration", png_bytes(fig))
+    return Figure("residuals", "Cable-length residuals |f| before and after calibration", png_bytes(fig, tight=False))
 
 
 def figure_displacements(doc: ResultsFile) -> Figure | None:
@@ -155,18 +231,18 @@ def figure_displacements(doc: ResultsFile) -> Figure | None:
     pairs = doc.pair_errors
     if not pairs:
         return None
-    fig, (a1, a2) = plt.subplots(2, 1, figsize=(12, 6.5), sharex=True)
+    fig, (a1, a2) = _figure(12, 6.5, 0.75, 0.15, 0.9, 0.35, nrows=2, ncols=1, sharex=True)
     k = np.arange(len(pairs))
     for ax, key, label in ((a1, "positioning", "positioning error (%)"), (a2, "orienting", "orienting error (%)")):
         ax.plot(k, [getattr(p, f"{key}_initial") for p in pairs], "o-", ms=3, label="nominal parameters")
         ax.plot(k, [getattr(p, f"{key}_final") for p in pairs], "o-", ms=3, label="identified parameters")
         ax.set_ylabel(label)
         ax.set_yscale("log")
-        ax.minorticks_off()  # decades only (drawing time)
+        _decades(ax)
     a2.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.2), ncol=2, frameon=False)  # below: hides no point
     a1.set_title("Displacement errors between validation configurations (§4.4.4, as Figures 4 and 5)", fontsize=10)
     a2.set_xlabel("validation pair (results.json pair_errors names its configurations)")
-    return Figure("displacements", "Positioning and orienting errors of every validation pair, nominal against identified", png_bytes(fig))
+    return Figure("displacements", "Positioning and orienting errors of every validation pair, nominal against identified", png_bytes(fig, tight=False))
 
 
 def figure_sigma_history(history: dict) -> Figure:
@@ -178,7 +254,7 @@ def figure_sigma_history(history: dict) -> Figure:
 
     kinds = [parameter_group(name).name for name in names]
     colors = {"anchors": "tab:blue", "offsets": "tab:orange", "attachments": "tab:green"}
-    fig, ax = plt.subplots(figsize=(10, 4.5))
+    fig, ax = _figure(10, 4.5, 0.75, 0.15, 0.55, 0.35, nrows=1, ncols=1)
     for j, kind in enumerate(kinds):
         if not sig[:, j].any():
             continue
@@ -189,8 +265,9 @@ def figure_sigma_history(history: dict) -> Figure:
     ax.set_xlabel("identification configurations in the graph")
     ax.set_ylabel("σ (mm)")
     ax.set_title("Certainty of every parameter as configurations arrive", fontsize=10)
+    _decades(ax)
     ax.legend(fontsize=8)
-    return Figure("sigma_history", "σ of every parameter against the number of configurations", png_bytes(fig))
+    return Figure("sigma_history", "σ of every parameter against the number of configurations", png_bytes(fig, tight=False))
 
 
 # ---------------------------------------------------------------- tables

@@ -280,7 +280,9 @@ def _all_poses(identified: Robot, measurements: Measurements, ident: Measurement
         solved = [index[c] for c in val.ids]
         P[solved], R[solved] = fk_val.positions, fk_val.rotations
         rows = rows + solved
-    other = np.setdiff1d(np.arange(len(measurements)), rows)
+    missing = np.ones(len(measurements), bool)
+    missing[rows] = False
+    other = np.flatnonzero(missing)  # not np.setdiff1d: its np.unique imports numpy.ma (25 ms)
     if len(other):
         fk = forward_kinematics(identified, measurements.rho[other])
         P[other], R[other] = fk.positions, fk.rotations

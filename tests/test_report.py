@@ -162,3 +162,38 @@ def test_report_and_certify_of_a_newer_results_json_exit_2_in_one_line(tmp_path)
         assert run.returncode == 2 and "Traceback" not in run.stderr
         assert run.stderr.strip().splitlines() == [f"error: {path}: key schema_version: 99 is newer than this factorgraph-cal reads (1): upgrade factorgraph-cal"]
     assert not (tmp_path / "report.html").exists()
+
+
+def test_the_3d_figure_draws_the_exit_pulleys_in_their_cable_planes(results_dir, tmp_path):
+    """Issue 11: a robot with pulley_radius shows each pulley as a circle of radius r about C = F + r e,
+    in the plane of F, the swivel axis v and the cable's attachment B (pulleys.py); without, none."""
+    import shutil
+    from dataclasses import replace
+
+    import numpy as np
+
+    from factorgraph_cal.io import save_robot
+    from factorgraph_cal.report import _pulleys, figure_robot
+    from factorgraph_cal.results import load_results
+
+    folder = tmp_path / "pulleys"
+    shutil.copytree(results_dir, folder)
+    robot = load_robot(folder / "robot.toml")
+    radii = np.where(np.arange(robot.m) == 2, 0.0, 0.04)  # cable 3 leaves from its anchor point
+    axes = np.where(robot.anchors[:, 2:] > robot.anchors[:, 2].mean(), [0.0, 0.0, 1.0], [0.0, 0.0, -1.0])
+    save_robot(replace(robot, pulley_radius=radii, pulley_axis=axes), folder / "robot.toml")
+    doc = load_results(folder)
+    F = np.array([c.anchor for c in doc.cables])
+    B = F.mean(axis=0) + np.array([c.attachment for c in doc.cables])
+    circles, leaving, has = _pulleys(doc, F, B)
+    assert has.tolist() == (radii > 0).tolist() and circles.shape[1] == robot.m - 1
+    for j, i in enumerate(np.flatnonzero(has)):
+        c = circles[:, j]
+        normal = np.cross(axes[i], B[i] - F[i])
+        assert np.abs((c - F[i]) @ normal).max() < 1e-12 * np.linalg.norm(normal)  # in the cable's plane
+        centre = c[:-1].mean(axis=0)
+        assert np.allclose(np.linalg.norm(c - centre, axis=1), 0.04) and np.linalg.norm(c - F[i], axis=1).min() < 1e-12
+        assert abs(np.linalg.norm(leaving[i] - centre) - 0.04) < 1e-12  # the cable leaves from the wheel
+    assert np.array_equal(leaving[2], F[2])
+    assert "7 exit pulleys drawn" in figure_robot(doc).title
+    assert "pulley" not in figure_robot(load_results(results_dir)).title
