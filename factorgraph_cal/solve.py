@@ -210,12 +210,15 @@ def _calibrate(robot, measurements, ident, val, method, self_calibration, robust
 
     use_tracker = not self_calibration
     # FK_LS of the validation configurations, once per robot: shared by the residuals, the
-    # displacement errors and the reported poses
-    fk0 = forward_kinematics(robot, val.rho) if len(val) else None
-    fk1 = forward_kinematics(identified, val.rho) if len(val) else None
+    # displacement errors and the reported poses; from their tracker poses where the tracker frame is
+    # the robot's (not self-calibration): a physical solution from there is kept, without the 27
+    # restarts that the nominal robot's inconsistent residuals otherwise cost (kinematics.py)
+    val_start = (val.tracker_positions, val.tracker_rotations) if use_tracker and len(val) and val.has_tracker.any() else None
+    fk0 = forward_kinematics(robot, val.rho, initial=val_start) if len(val) else None
+    fk1 = forward_kinematics(identified, val.rho, initial=val_start) if len(val) else None
     v_init = equation_residuals(robot, val, use_tracker, fk0) if len(val) else None
     v_final = equation_residuals(identified, val, use_tracker, fk1) if len(val) else None
-    pose_ids, positions, rotations, rms = _all_poses(identified, measurements, ident, Pf, Rf, val, fk1)
+    pose_ids, positions, rotations, rms = _all_poses(identified, measurements, ident, Pf, Rf, val, fk1, from_tracker=use_tracker)
     frames, registration = (None, None), None
     if self_calibration and len(val) and ident.has_tracker.sum() >= 3:
         has = ident.has_tracker
@@ -269,9 +272,12 @@ def _chi2_warning(value: float, dof: int) -> list[str]:
             "stopped in a local minimum because the nominal parameters are too rough to start from (§4.4.3)"]
 
 
-def _all_poses(identified: Robot, measurements: Measurements, ident: Measurements, Pf, Rf, val=None, fk_val=None):
+def _all_poses(identified: Robot, measurements: Measurements, ident: Measurements, Pf, Rf, val=None, fk_val=None,
+               from_tracker: bool = False):
     """Every input configuration's pose: estimated where identified, FK_LS with the identified robot elsewhere
-    (``fk_val``: FK_LS of the configurations of ``val`` with it, already solved)."""
+    (``fk_val``: FK_LS of the configurations of ``val`` with it, already solved; ``from_tracker``: FK
+    starts from the tracker pose where there is one, e.g. of an outlier, whose gross error would
+    otherwise restart it from 27 starts for nothing)."""
     P, R = np.empty((len(measurements), 3)), np.empty((len(measurements), 3, 3))
     index = {c: k for k, c in enumerate(measurements.ids)}
     rows = [index[c] for c in ident.ids]
@@ -284,7 +290,8 @@ def _all_poses(identified: Robot, measurements: Measurements, ident: Measurement
     missing[rows] = False
     other = np.flatnonzero(missing)  # not np.setdiff1d: its np.unique imports numpy.ma (25 ms)
     if len(other):
-        fk = forward_kinematics(identified, measurements.rho[other])
+        start = (measurements.tracker_positions[other], measurements.tracker_rotations[other]) if from_tracker else None
+        fk = forward_kinematics(identified, measurements.rho[other], initial=start)
         P[other], R[other] = fk.positions, fk.rotations
     rms = np.sqrt(np.mean(calibration_residuals(identified, P, R, measurements.rho) ** 2, axis=1))
     return list(measurements.ids), P, R, rms
