@@ -218,8 +218,9 @@ def before_after(tree: Path, sizes, repeats: int) -> list[str]:
         for _ in range(repeats):
             for label, path in (("before", str(tree)), ("after", str(ROOT))):
                 env = dict(os.environ, PYTHONPATH=path)
+                # cwd outside the checkout: `python -c` puts the working directory first on sys.path, ahead of PYTHONPATH
                 out = subprocess.run([sys.executable, "-c", BEFORE_CHILD.format(robot=str(ROBOT), n=n)], env=env,
-                                     capture_output=True, text=True, check=True)
+                                     capture_output=True, text=True, check=True, cwd=tempfile.gettempdir())
                 runs[label].append(json.loads(out.stdout.strip().splitlines()[-1]))
         med = {(label, path, i): statistics.median(r[path][i] for r in runs[label])
                for label in runs for path in ("welsch", "none") for i in (0, 1)}
@@ -274,6 +275,7 @@ def main():
     ap.add_argument("--process-repeats", type=int, default=5)
     ap.add_argument("--before", type=Path, help="a source tree of an earlier commit: only its before → after table is made")
     ap.add_argument("--blas", action="store_true", help="only the table of calibrate with and without the BLAS thread limit")
+    ap.add_argument("--section-suffix", default="", help="appended to the RESULTS.md section titles (a new section beside the previous figures)")
     args = ap.parse_args()
     if args.blas:
         rows = blas_threads(args.sizes)
@@ -288,7 +290,7 @@ inverse of the covariance, batched 6 × 6 solves of FK).
 |---|---|---|---|---|
 {chr(10).join(rows)}
 """
-        write_section("Calibration: BLAS threads", body)
+        write_section("Calibration: BLAS threads" + args.section_suffix, body)
         print(body)
         return
     if args.before:
@@ -303,7 +305,7 @@ before → after, with the speed-up in wall and CPU time; last column: default /
 |---|---|---|---|
 {chr(10).join(rows)}
 """
-        write_section("Calibration: before and after issue 13", body)
+        write_section("Calibration: before and after issue 13" + args.section_suffix, body)
         print(body)
         return
     rows, speed, process = [], [], []
@@ -387,7 +389,7 @@ parameter difference from our solution; "σ agree": largest relative difference 
 """
     if big:
         body += f"\n{args.large} configurations (ours, --robust none, child process): {big['wall']:.1f} s wall, peak memory {big['peak_kb'] / 1024:.0f} MB (targets: under 30 s and 4 GB).\n"
-    write_section("Calibration: ours against scipy.optimize.least_squares", body)
+    write_section("Calibration: ours against scipy.optimize.least_squares" + args.section_suffix, body)
     print(body)
 
 

@@ -1,7 +1,7 @@
 """Commands as a user waits for them: the whole process, a fresh interpreter each time, against the floor
 `python -c "import gtsam, numpy"` measured in the same run (ratios; the machine is shared).
 
-    python benchmarks/bench_cli.py [--repeats 7] [--baseline-tree DIR [--baseline-label TEXT]]
+    python benchmarks/bench_cli.py [--repeats 7] [--baseline-tree DIR [--baseline-label TEXT]] [--section TITLE]
 
 ``--baseline-tree DIR``: also time the commands of another checkout of the project (for example the
 commit before a change, unpacked with `git archive COMMIT | tar -x -C DIR`), run on the same interpreter
@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import resource
 import statistics
 import subprocess
 import sys
@@ -26,10 +27,11 @@ ENTRY = "import sys; from factorgraph_cal.cli import main; sys.exit(main())"  # 
 FLOOR = ["-c", "import gtsam, numpy"]
 TARGETS = {"--help": 1.0, "fk": 3.0, "calibrate --no-report": 3.0, "calibrate": 6.0}
 IMPORTS = {  # cumulative: what the commands still import beyond the floor, and who imports it
-    "scipy.optimize, scipy.spatial.transform, scipy.linalg": "robot.py (linprog), kinematics.py, validation.py, gauge.py, identifiability.py",
-    "scipy.optimize, scipy.spatial.transform, scipy.linalg, scipy.stats": "+ scipy.stats: solve.py, graph.py (chi2), certify.py",
-    "scipy.optimize, scipy.spatial.transform, scipy.linalg, scipy.stats, matplotlib.pyplot": "+ matplotlib: report.py (calibrate with its report)",
+    "threadpoolctl": "solve.py (BLAS single-threaded in calibrate)",
+    "threadpoolctl, matplotlib.figure, mpl_toolkits.mplot3d": "+ report.py (calibrate with its report; the Agg canvas, no pyplot)",
 }
+"""fk imports numpy alone (not gtsam), calibrate --no-report gtsam, numpy and threadpoolctl: no scipy,
+pandas or matplotlib (tests/test_rotations.py holds them to it)."""
 
 
 def commands(out: Path) -> list[tuple[str, list[str]]]:
@@ -43,15 +45,25 @@ def commands(out: Path) -> list[tuple[str, list[str]]]:
 
 
 def wall(argv: list[str], tree: Path | None) -> float:
+    """Wall time of a fresh interpreter running ``argv``; its CPU time (user + system) is kept in CPU."""
     env = dict(os.environ)
     if tree is not None:
         env["PYTHONPATH"] = str(tree) + os.pathsep + env.get("PYTHONPATH", "")
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     start = time.perf_counter()
-    run = subprocess.run([sys.executable, *argv], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    # cwd outside the checkout: `python -c` puts the working directory first on sys.path, ahead of PYTHONPATH
+    run = subprocess.run([sys.executable, *argv], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                         cwd=tempfile.gettempdir())
     elapsed = time.perf_counter() - start
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    CPU.append(after.ru_utime + after.ru_stime - before.ru_utime - before.ru_stime)
     if run.returncode != 0:
         raise SystemExit(f"{' '.join(argv)} failed ({run.returncode}): {run.stderr[-500:]}")
     return elapsed
+
+
+CPU: list[float] = []
+"""CPU time of each child run by wall(), in order."""
 
 
 def as_console_script(argv: list[str]) -> str:
@@ -71,29 +83,40 @@ def main():
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--baseline-tree", type=Path, help="another checkout to time beside ours (e.g. the previous commit)")
     ap.add_argument("--baseline-label", default="the checkout in `--baseline-tree`", help="what that checkout is, for RESULTS.md")
+    ap.add_argument("--section", default="Commands: whole process against the import floor", help="RESULTS.md section to write")
     args = ap.parse_args()
     trees = {"ours": ROOT} | ({"baseline": args.baseline_tree.resolve()} if args.baseline_tree else {})
     with tempfile.TemporaryDirectory(prefix="bench-cli-") as tmp:
         out = Path(tmp)
         cmds = commands(out)
         times: dict[tuple[str, str], list[float]] = {}
+        cpu: dict[tuple[str, str], list[float]] = {}
+
+        def run(key, argv, tree=None):
+            times.setdefault(key, []).append(wall(argv, tree))
+            cpu.setdefault(key, []).append(CPU[-1])
+
         for _ in range(args.repeats):  # round robin: each repeat sees the same load on every command
-            times.setdefault(("floor", ""), []).append(wall(FLOOR, None))
+            run(("floor", ""), FLOOR)
             for modules in IMPORTS:
-                times.setdefault(("import", modules), []).append(wall(["-c", f"import gtsam, numpy, {modules}"], None))
+                run(("import", modules), ["-c", f"import gtsam, numpy, {modules}"])
             for tree_name, tree in trees.items():
                 for name, argv in cmds:
-                    times.setdefault((tree_name, name), []).append(wall(["-c", as_console_script(argv)], tree))
+                    run((tree_name, name), ["-c", as_console_script(argv)], tree)
         counts = {name: modules_imported(argv) for name, argv in cmds}
     floor = statistics.median(times[("floor", "")])
-    head = "| command | ours: median | ratio to the floor | target | met |" + (" before: median | ratio |" if "baseline" in trees else "") + " modules loaded |"
+    floor_cpu = statistics.median(cpu[("floor", "")])
+    head = ("| command | ours: median | ratio to the floor (CPU) | target | met (wall, CPU) |"
+            + (" before: median | ratio (CPU) |" if "baseline" in trees else "") + " modules loaded |")
     rows = [head, "|" + "---|" * (head.count("|") - 1)]
     for name, argv in cmds:
         ours = statistics.median(times[("ours", name)])
-        row = f"| `factorgraph-cal {name}` | {ours:.2f} s | {ours / floor:.1f}× | ≤ {TARGETS[name]:g}× | {'yes' if ours / floor <= TARGETS[name] else 'NO'} |"
+        ours_cpu = statistics.median(cpu[("ours", name)]) / floor_cpu
+        met = ", ".join("yes" if r <= TARGETS[name] else "NO" for r in (ours / floor, ours_cpu))
+        row = f"| `factorgraph-cal {name}` | {ours:.2f} s | {ours / floor:.1f}× ({ours_cpu:.1f}×) | ≤ {TARGETS[name]:g}× | {met} |"
         if "baseline" in trees:
             before = statistics.median(times[("baseline", name)])
-            row += f" {before:.2f} s | {before / floor:.1f}× |"
+            row += f" {before:.2f} s | {before / floor:.1f}× ({statistics.median(cpu[('baseline', name)]) / floor_cpu:.1f}×) |"
         rows.append(row + f" {counts[name]} |")
     imports = ["| `python -c \"import gtsam, numpy, …\"` | median | ratio to the floor | beyond the row above | imported by |",
                "|---|---|---|---|---|"]
@@ -105,7 +128,8 @@ def main():
     body = f"""
 Each command run {args.repeats} times in a fresh interpreter (`python -c "from factorgraph_cal.cli import main; ..."`,
 what the console script runs), round robin with the floor `python -c "import gtsam, numpy"`, whose median
-here is {floor:.2f} s; medians and their ratio to the floor. fk and calibrate on the bundled `data/reelax8`
+here is {floor:.2f} s ({floor_cpu:.2f} s CPU); medians and their ratio to the floor, in wall time and (in brackets)
+in the child's CPU time (user + system), which the other jobs of a shared machine disturb less. fk and calibrate on the bundled `data/reelax8`
 (54 configurations, 8 cables; calibrate: ODR with the default robust screening).{f" Before: the same commands of {args.baseline_label}, interleaved." if "baseline" in trees else ""}
 "Modules loaded": `len(sys.modules)` when the command ends (ours).
 
@@ -115,7 +139,7 @@ What the commands still wait for: the modules they import beyond gtsam and numpy
 (same run, round robin), and what each row adds in units of the floor.
 
 """ + "\n".join(imports)
-    write_section("Commands: whole process against the import floor", body)
+    write_section(args.section, body)
     print(body)
 
 
