@@ -46,11 +46,15 @@ class Figure:
 def png_bytes(fig, tight: bool = True) -> bytes:
     """A matplotlib figure as PNG bytes (a pyplot figure is closed). ``tight``: crop to what is drawn
     (bbox_inches="tight"), which draws the figure twice; the report's figures lay themselves out and
-    pass False."""
+    pass False, and are compressed lightly (zlib level 1: a tenth of the report's drawing time saved
+    for files a tenth larger)."""
     from io import BytesIO
 
     buf = BytesIO()
-    fig.savefig(buf, format="png", dpi=110, bbox_inches="tight" if tight else None)
+    if tight:
+        fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
+    else:
+        fig.savefig(buf, format="png", dpi=110, pil_kwargs={"compress_level": 1})
     if getattr(fig.canvas, "manager", None) is not None:  # made by pyplot: release it
         import matplotlib.pyplot as plt
 
@@ -136,15 +140,17 @@ def figure_robot(doc: ResultsFile) -> Figure:
     leaving = anchors if pulleys is None else pulleys[1]
     u, v = np.mgrid[0 : 2 * np.pi : 16j, 0 : np.pi : 8j]
     sphere = np.stack([np.cos(u) * np.sin(v), np.sin(u) * np.sin(v), np.cos(v)], axis=-1)
+    quads = []  # every ellipsoid's surface patches, drawn as one collection
     for i, (a, B) in enumerate(zip(anchors, blocks)):
         w, V = np.linalg.eigh(B)
         radii = ELLIPSOID_SIGMAS * np.sqrt(np.clip(w, 0, None)) * scale
-        pts = sphere @ (V * radii).T + a
-        ax.plot_surface(pts[..., 0], pts[..., 1], pts[..., 2], color="tab:orange", alpha=0.35, linewidth=0)
+        pts = sphere @ (V * radii).T + a  # (16, 8, 3)
+        quads.append(np.stack([pts[:-1, :-1], pts[1:, :-1], pts[1:, 1:], pts[:-1, 1:]], axis=2).reshape(-1, 4, 3))
         ax.text(*a, f" {i + 1}", fontsize=8)
-    cables = np.stack([leaving, home + b], axis=1)  # (m, 2, 3): one line per cable, from where it leaves the frame
-    from mpl_toolkits.mplot3d.art3d import Line3DCollection
+    from mpl_toolkits.mplot3d.art3d import Line3DCollection, Poly3DCollection
 
+    ax.add_collection3d(Poly3DCollection(np.concatenate(quads), facecolors="tab:orange", alpha=0.35, linewidths=0))
+    cables = np.stack([leaving, home + b], axis=1)  # (m, 2, 3): one line per cable, from where it leaves the frame
     ax.add_collection3d(Line3DCollection(cables, colors="0.6", linewidths=0.8))
     if pulleys is not None:
         for c in np.moveaxis(pulleys[0], 1, 0):
