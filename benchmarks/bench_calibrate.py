@@ -236,6 +236,37 @@ def before_after(tree: Path, sizes, repeats: int) -> list[str]:
     return rows
 
 
+def overhead(sizes, repeats: int) -> list[str]:
+    """Where `calibrate(..., robust="none")` spends its CPU time beside GTSAM's LM: the initial values,
+    the graph, LM alone, the covariance at the solution (linearise, eliminate the poses, Marginals),
+    each timed alone in this process (median CPU time of ``repeats``), and the whole call."""
+    from factorgraph_cal.graph import parameter_covariance
+
+    rows = []
+    for n in sizes:
+        robot, meas = dataset(n)
+        problem = Problem(robot, meas.of_set("identification"), "odr", False, False, None, None)
+        poses = (problem.measurements.tracker_positions, problem.measurements.tracker_rotations)
+        cpu = {k: [] for k in ("initial", "graph", "lm", "covariance", "none")}
+        ours(robot, meas)
+        for _ in range(repeats):
+            with single_threaded_blas():
+                c = time.process_time(); values = initial_values(problem, poses); cpu["initial"].append(time.process_time() - c)
+                c = time.process_time(); graph = build_graph(problem, values).graph; cpu["graph"].append(time.process_time() - c)
+                params = lm_params(values, 200)
+                c = time.process_time(); solution = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
+                cpu["lm"].append(time.process_time() - c)
+                c = time.process_time(); parameter_covariance(problem, graph, solution); cpu["covariance"].append(time.process_time() - c)
+            c = time.process_time(); ours(robot, meas); cpu["none"].append(time.process_time() - c)
+        med = {k: statistics.median(v) for k, v in cpu.items()}
+        rest = med["none"] - med["initial"] - med["graph"] - med["lm"] - med["covariance"]
+        rows.append(f"| {n} | {med['none'] * 1e3:.0f} ms | {med['lm'] * 1e3:.0f} ms | {med['none'] / med['lm']:.2f}× | "
+                    + " | ".join(f"{med[k] * 1e3:.0f} ms ({med[k] / med['lm']:.2f})" for k in ("graph", "initial", "covariance"))
+                    + f" | {rest * 1e3:.0f} ms ({rest / med['lm']:.2f}) |")
+        print(rows[-1], flush=True)
+    return rows
+
+
 def blas_threads(sizes, blocks: int = 4) -> list[str]:
     """The default `calibrate` with BLAS limited to one thread (as it is) and without the limit, in
     blocks of consecutive runs (OpenBLAS's threads cost most when they have gone to sleep between
@@ -275,6 +306,7 @@ def main():
     ap.add_argument("--process-repeats", type=int, default=5)
     ap.add_argument("--before", type=Path, help="a source tree of an earlier commit: only its before → after table is made")
     ap.add_argument("--blas", action="store_true", help="only the table of calibrate with and without the BLAS thread limit")
+    ap.add_argument("--overhead", action="store_true", help="only the table of --robust none's CPU time beside LM alone, by phase")
     ap.add_argument("--section-suffix", default="", help="appended to the RESULTS.md section titles (a new section beside the previous figures)")
     args = ap.parse_args()
     if args.blas:
@@ -291,6 +323,25 @@ inverse of the covariance, batched 6 × 6 solves of FK).
 {chr(10).join(rows)}
 """
         write_section("Calibration: BLAS threads" + args.section_suffix, body)
+        print(body)
+        return
+    if args.overhead:
+        rows = overhead(args.sizes, args.repeats)
+        body = f"""
+`calibrate(robot, meas, method="odr", robust="none")` on the data of the first table, and its phases
+timed alone in one process (CPU time, median of {args.repeats}; BLAS single-threaded): GTSAM's
+`LevenbergMarquardtOptimizer(graph, values, params).optimize()` ("LM alone", the floor), the graph
+(`build_graph`: one built-in C++ factor per cable and a tracker prior per configuration, made from
+Python), the initial values (one Pose3 per configuration) and the covariance at the solution
+(`parameter_covariance`: linearise, eliminate the poses, gtsam.Marginals on the parameters); "the rest":
+the whole call less these (identifiability from the covariance, residuals, the Result). In brackets:
+each as a fraction of LM alone. Target: the whole call ≤ 1.3× LM alone.
+
+| configurations | --robust none | LM alone | ratio | graph | initial values | covariance | the rest |
+|---|---|---|---|---|---|---|---|
+{chr(10).join(rows)}
+"""
+        write_section("Calibration: --robust none beside GTSAM's LM, by phase" + args.section_suffix, body)
         print(body)
         return
     if args.before:

@@ -123,7 +123,7 @@ def main():
     above = floor
     for modules, who in IMPORTS.items():
         t = statistics.median(times[("import", modules)])
-        imports.append(f"| {modules} | {t:.2f} s | {t / floor:.1f}× | +{(t - above) / floor:.1f}× | {who} |")
+        imports.append(f"| {modules} | {t:.2f} s | {t / floor:.1f}× | {(t - above) / floor:+.1f}× | {who} |")
         above = t
     body = f"""
 Each command run {args.repeats} times in a fresh interpreter (`python -c "from factorgraph_cal.cli import main; ..."`,
