@@ -27,9 +27,11 @@ POSE_COLUMNS = ("x", "y", "z", "qw", "qx", "qy", "qz")
 MAX_PROBLEMS = 20  # problems of one file reported before stopping
 ROBOT_KEYS = {
     "": ("name", "platform_mass", "tension_min", "tension_max", "home", "stiffness", "linear_mass", "workspace", "cables",
-         "uncertainty"),
+         "uncertainty", "targets", "references"),
     "cables": ("anchor", "attachment", "offset", "pulley_radius", "pulley_axis", "stiffness", "linear_mass"),
     "workspace": ("min", "max", "rotation_deg"),
+    "targets": ("position",),
+    "references": ("name", "position"),
 }
 """Every key a robot file may hold, per table ("": the top level; "cables": each [[cables]] table;
 "workspace": [workspace]; [uncertainty] takes Uncertainty.FIELDS and Uncertainty.OPTIONAL_FIELDS):
@@ -38,6 +40,8 @@ and the robot calibrated as if it were not there. A new robot field is declared 
 robot_from_toml."""
 REQUIRED_CABLE_KEYS = ("anchor", "attachment", "offset")
 """The keys every [[cables]] table must have."""
+TABLE_ITEMS = {"cables": "cable", "targets": "target", "references": "reference"}
+"""The arrays of tables of a robot file and how one of them is named in a message ('cable 3, anchor')."""
 TRUTH_KEYS = ("outliers", "poses")
 """Top-level tables a simulator truth file adds to a robot file (save_truth)."""
 
@@ -115,14 +119,15 @@ def _quaternions(R) -> np.ndarray:
 
 def _toml_line(text: str, table: str, index: int | None, key: str) -> int | None:
     """Line (1-based) of ``key`` in the top level (table ""), in [table], or in the index-th (1-based)
-    [[table]]; for a table's own name as key at the top level, the line of its header."""
+    [[table]]; for a table's own name as key at the top level, the line of its header; for key None,
+    the line of the index-th [[table]] header."""
     current, seen = "", 0
     for n, line in enumerate(text.splitlines(), 1):
         header = re.match(r"\s*\[(\[?)\s*([A-Za-z0-9_.-]+)\s*\]\]?\s*(#.*)?$", line)  # [table] or [[table]], not a value
         if header:
             current = header.group(2)
             seen += current == table and bool(header.group(1))
-            if table == "" and current == key:
+            if table == "" and current == key or key is None and current == table and seen == index:
                 return n
             continue
         if current == table and (index is None or seen == index) and re.match(rf"\s*{re.escape(key)}\s*=", line):
@@ -177,7 +182,7 @@ def robot_from_toml(text: str, path="robot.toml", extra_keys=()) -> Robot:
 
     def where(table, index, key):
         line = _toml_line(text, table, index, key)
-        place = f"cable {index}, {key}" if table == "cables" else f"{table}.{key}" if table else key
+        place = (f"{TABLE_ITEMS[table]} {index}" + (f", {key}" if key else "") if table in TABLE_ITEMS else f"{table}.{key}" if table else key)
         return f"line {line}, {place}" if line else place
 
     top = ROBOT_KEYS[""] + tuple(extra_keys)
@@ -238,6 +243,9 @@ def robot_from_toml(text: str, path="robot.toml", extra_keys=()) -> Robot:
         if home is not None and workspace is not None and not workspace.contains(home):
             problems.add(where("", None, "home"), f"{home.tolist()} is outside the [workspace] box "
                          f"{workspace.min.tolist()} to {workspace.max.tolist()}")
+    targets, references = _targets(doc, problems, where), _references(doc, problems, where)
+    if targets is not None and "tracker_point" not in values and isinstance(unc, dict):
+        problems.add(where("", None, "uncertainty"), "[uncertainty] has no 'tracker_point': the [[targets]] need the tracker's σ of a point (m)")
     problems.check()
     return Robot(
         name=name,
@@ -255,7 +263,61 @@ def robot_from_toml(text: str, path="robot.toml", extra_keys=()) -> Robot:
         stiffness=stiffness,
         linear_mass=linear_mass,
         extra={k: v for k, v in doc.items() if k in extra_keys},
+        targets=targets,
+        references=references,
     )
+
+
+def _array_of_tables(doc: dict, table: str, problems, where) -> list[dict] | None:
+    """The robot file's [[table]] entries (None when absent; a problem when it is not an array of tables)."""
+    items = doc.get(table)
+    if items is None:
+        return None
+    if not isinstance(items, list) or not all(isinstance(t, dict) for t in items):
+        problems.add(where("", None, table), f"is not an array of tables: write one [[{table}]] table per {TABLE_ITEMS[table]}")
+        return None
+    return items
+
+
+def _targets(doc: dict, problems, where) -> np.ndarray | None:
+    """The optional [[targets]]: position = [x, y, z] of each tracker target, platform frame (m)."""
+    items = _array_of_tables(doc, "targets", problems, where)
+    if items is None:
+        return None
+    out = []
+    for k, t in enumerate(items, 1):
+        _unknown_keys(t, ROBOT_KEYS["targets"], problems, lambda key: where("targets", k, key), "a [[targets]] table")
+        if "position" not in t:
+            problems.add(where("targets", k, None), f"target {k} has no 'position'")
+            out.append(np.zeros(3))
+            continue
+        out.append(_vector3(t["position"], problems, where("targets", k, "position")))
+    if not out:
+        return None
+    return np.array([np.zeros(3) if p is None else p for p in out])
+
+
+def _references(doc: dict, problems, where) -> dict:
+    """The optional [[references]]: name and position = [x, y, z] of points of the frame, base frame (m)."""
+    items = _array_of_tables(doc, "references", problems, where)
+    out: dict = {}
+    for k, t in enumerate(items or [], 1):
+        _unknown_keys(t, ROBOT_KEYS["references"], problems, lambda key: where("references", k, key), "a [[references]] table")
+        name = t.get("name")
+        if not isinstance(name, str) or not name.strip():
+            problems.add(where("references", k, "name" if "name" in t else None),
+                         f"reference {k} has no name (name = \"…\", text)")
+            continue
+        if name in out:
+            problems.add(where("references", k, "name"), f"reference name {name!r} appears twice")
+            continue
+        if "position" not in t:
+            problems.add(where("references", k, None), f"reference {k} ({name}) has no 'position'")
+            continue
+        p = _vector3(t["position"], problems, where("references", k, "position"))
+        if p is not None:
+            out[name] = p
+    return out
 
 
 def _pulleys(cables: list[dict], problems, where):
@@ -372,6 +434,10 @@ def robot_to_dict(robot: Robot) -> dict:
         doc["workspace"] = {"min": [float(v) for v in w.min], "max": [float(v) for v in w.max]}
         if w.rotation_deg is not None:
             doc["workspace"]["rotation_deg"] = float(w.rotation_deg)
+    if robot.targets is not None:
+        doc["targets"] = [{"position": [float(v) for v in p]} for p in robot.targets]
+    if robot.references:
+        doc["references"] = [{"name": n, "position": [float(v) for v in p]} for n, p in robot.references.items()]
     doc["uncertainty"] = {k: float(getattr(robot.uncertainty, k)) for k in Uncertainty.FIELDS}
     doc["uncertainty"].update({k: float(getattr(robot.uncertainty, k)) for k in Uncertainty.OPTIONAL_FIELDS
                                if getattr(robot.uncertainty, k) is not None})
@@ -461,10 +527,54 @@ def _cable_columns(table: Table, prefix, m, problems: Problems, what) -> list[st
     return [f"{prefix}{i}" for i in range(1, m + 1) if i in found]
 
 
-def measurements_from_frame(frame, m: int, path="measurements.csv", lines: bool = True) -> Measurements:
+TARGET_COLUMN = re.compile(r"t([1-9]\d*)_([xyz])")
+"""A tracker target column: t3_y is the y coordinate of target 3."""
+
+
+def _target_columns(table: Table, targets: int | None, problems: Problems, lines: bool) -> np.ndarray | None:
+    """The target points of columns tj_x, tj_y, tj_z, shape (N, J, 3), NaN where hidden (all three
+    cells empty), or None without such columns. ``targets``: the robot's J (None: the highest j found).
+    A column of an unknown target, a missing coordinate column and a partly empty triple are recorded."""
+    found: dict[int, list[str]] = {}
+    for c in table.columns:
+        hit = TARGET_COLUMN.fullmatch(c)
+        if hit:
+            found.setdefault(int(hit.group(1)), []).append(hit.group(2))
+        elif re.fullmatch(r"t0\d*_[xyz]", c):
+            problems.add(f"column {c}", "target columns are numbered from 1 without leading zeros (t1_x, t1_y, t1_z, t2_x …)")
+    if not found:
+        return None
+    J = max(found) if targets is None else targets
+    out = np.full((table.rows, J, 3), np.nan)
+    for j in sorted(found):
+        if j > J:
+            has = f"{J} [[targets]]" if J else "no [[targets]]"
+            problems.add(f"column t{j}_{found[j][0]}", f"unknown target {j}: the robot file has {has}")
+            continue
+        missing = [a for a in "xyz" if a not in found[j]]
+        for a in missing:
+            problems.add(f"column t{j}_{a}", f"missing: target {j} needs all of t{j}_x, t{j}_y, t{j}_z")
+        if missing:
+            continue
+        columns = [f"t{j}_{a}" for a in "xyz"]
+        empty = np.array([[text.strip() == "" for text in table[c]] for c in columns]).T
+        values = np.column_stack([_numeric_column(table, c, problems, allow_empty=True, lines=lines) for c in columns])
+        for i in range(table.rows):
+            if empty[i].all():
+                continue  # hidden in this configuration
+            if empty[i].any():
+                problems.add(_place(i + 1, columns[int(np.flatnonzero(empty[i])[0])], lines),
+                             f"target {j} partly hidden: give t{j}_x, t{j}_y and t{j}_z, or leave all three empty")
+                continue
+            out[i, j - 1] = values[i]  # NaN where a cell is bad, already reported
+    return out
+
+
+def measurements_from_frame(frame, m: int, path="measurements.csv", lines: bool = True, targets: int | None = None) -> Measurements:
     """Validate a table of text cells (README format) against a robot with m cables: a Table, a pandas
     DataFrame or a mapping column → cells. Every problem is reported (up to MAX_PROBLEMS).
-    ``lines``: name the file line of a row too (a CSV file, whose header is line 1)."""
+    ``lines``: name the file line of a row too (a CSV file, whose header is line 1). ``targets``:
+    the robot's number of tracker targets, which target columns may not exceed (None: not checked)."""
     table = Table.of(frame)
     problems = Problems(path)
     if "config" not in table:
@@ -520,6 +630,8 @@ def measurements_from_frame(frame, m: int, path="measurements.csv", lines: bool 
         tau_columns = _cable_columns(table, "tau_", m, problems, "tension")
         tensions = np.column_stack([_numeric_column(table, c, problems, nonnegative=True, lines=lines) for c in tau_columns]) if tau_columns else None
 
+    target_points = _target_columns(table, targets, problems, lines)
+
     sets = np.full(n, IDENTIFICATION, dtype=object)
     if "set" in table:
         for i, text in enumerate(table["set"], 1):
@@ -528,7 +640,7 @@ def measurements_from_frame(frame, m: int, path="measurements.csv", lines: bool 
                 problems.add(_place(i, "set", lines), f"{text!r} is not one of {', '.join(SETS)}")
             sets[i - 1] = text or IDENTIFICATION
     problems.check()
-    return Measurements(tuple(ids), rho, positions, rotations, tensions, sets.astype(str))
+    return Measurements(tuple(ids), rho, positions, rotations, tensions, sets.astype(str), target_points)
 
 
 def read_table(path) -> Table:
@@ -578,9 +690,51 @@ def check_physical(meas: Measurements, robot: Robot, path="measurements.csv", li
     problems.check()
 
 
-def load_measurements(path, m: int) -> Measurements:
-    """Read and validate a measurements CSV for a robot with m cables."""
-    return measurements_from_frame(read_table(path), m, path)
+def load_measurements(path, m: int, targets: int | None = None) -> Measurements:
+    """Read and validate a measurements CSV for a robot with m cables (``targets``: and J tracker targets)."""
+    return measurements_from_frame(read_table(path), m, path, targets=targets)
+
+
+REFERENCE_COLUMNS = ("name", "x", "y", "z")
+"""The columns of a references file: a reference point of the frame and its position measured by the tracker."""
+
+
+def load_references(path, robot: Robot) -> dict[str, np.ndarray]:
+    """A references CSV (name,x,y,z: the robot file's [[references]] points measured by the tracker,
+    tracker frame, m): name → measured position. Every problem is reported: a missing column, an
+    empty or bad cell, a name the robot file does not define, a name measured twice, no rows."""
+    table = read_table(path)
+    problems = Problems(path)
+    for c in REFERENCE_COLUMNS:
+        if c not in table:
+            problems.add(f"column {c}", f"missing: a references file has the columns {','.join(REFERENCE_COLUMNS)}")
+    problems.check()
+    if table.rows == 0:
+        raise InputError(path, "", "no reference points")
+    known = list(robot.references)
+    xyz = np.column_stack([_numeric_column(table, c, problems) for c in "xyz"])
+    out, first = {}, {}
+    for i, name in enumerate(table["name"]):
+        name = name.strip()
+        if not name:
+            problems.add(_place(i + 1, "name", True), "empty reference name")
+        elif name not in robot.references:
+            problems.add(_place(i + 1, "name", True), f"unknown reference {name!r}: the robot file's [[references]] are "
+                         + (", ".join(known) if known else "none (add [[references]] tables with name and base-frame position)"))
+        elif name in first:
+            problems.add(_place(i + 1, "name", True), f"reference {name!r} measured twice (first at row {first[name]})")
+        elif not np.isnan(xyz[i]).any():
+            first[name] = i + 1
+            out[name] = xyz[i]
+    problems.check()
+    return out
+
+
+def save_references(path, measured: dict) -> Path:
+    """Write a references CSV that load_references reads back."""
+    names = list(measured)
+    cols = {"name": names, **{c: [float(measured[n][j]) for n in names] for j, c in enumerate("xyz")}}
+    return atomic_write(path, csv_text(cols, "%.15g"))
 
 
 def measurements_columns(meas: Measurements) -> dict[str, list]:
@@ -598,6 +752,9 @@ def measurements_columns(meas: Measurements) -> dict[str, list]:
             cols[c] = q[:, j]
     if meas.tensions is not None:
         cols.update({f"tau_{i + 1}": meas.tensions[:, i] for i in range(m)})
+    if meas.target_points is not None:
+        for j in range(meas.target_points.shape[1]):
+            cols.update({f"t{j + 1}_{a}": meas.target_points[:, j, c] for c, a in enumerate("xyz")})
     cols["set"] = list(meas.sets)
     return cols
 

@@ -26,6 +26,9 @@ class Measurements:
     """Measured cable tensions τ_{k,i}, shape (N, m), N; None when the file has none."""
     sets: np.ndarray
     """Per configuration: 'identification' or 'validation'."""
+    target_points: np.ndarray | None = None
+    """Tracker target points t_{k,j} (columns tj_x, tj_y, tj_z), tracker frame, shape (N, J, 3), m;
+    NaN where target j was hidden. None when the file has none."""
 
     def __len__(self) -> int:
         return len(self.ids)
@@ -34,6 +37,13 @@ class Measurements:
     def has_tracker(self) -> np.ndarray:
         """Per configuration: a tracker pose was measured."""
         return ~np.isnan(self.tracker_positions[:, 0])
+
+    @property
+    def seen_targets(self) -> np.ndarray:
+        """Per configuration and target: seen (shape (N, J); (N, 0) without target columns)."""
+        if self.target_points is None:
+            return np.zeros((len(self), 0), bool)
+        return ~np.isnan(self.target_points[:, :, 0])
 
     def subset(self, mask) -> "Measurements":
         """The configurations selected by a boolean mask or index array, in order."""
@@ -46,6 +56,7 @@ class Measurements:
             tracker_rotations=self.tracker_rotations[idx],
             tensions=None if self.tensions is None else self.tensions[idx],
             sets=self.sets[idx],
+            target_points=None if self.target_points is None else self.target_points[idx],
         )
 
     def of_set(self, name: str) -> "Measurements":

@@ -37,10 +37,14 @@ class Uncertainty:
     """Relative σ of each axial stiffness EA_i (σ_EA / EA); None: not stated."""
     tension: float | None = None
     """Noise of a measured cable tension τ_i (N); None: not stated."""
+    tracker_point: float | None = None
+    """Noise of each coordinate of a target point (SMR) measured by the laser tracker (m); None: not stated."""
+    target: float | None = None
+    """σ of each coordinate of a target's platform position p_j around its nominal value (m); None: not stated."""
 
     FIELDS = ("anchor", "attachment", "offset", "cable_length", "tracker_position", "tracker_rotation")
     """The required fields, in file order."""
-    OPTIONAL_FIELDS = ("pulley_radius", "stiffness", "tension")
+    OPTIONAL_FIELDS = ("pulley_radius", "stiffness", "tension", "tracker_point", "target")
     """The optional fields, in file order."""
 
 
@@ -104,20 +108,32 @@ class Robot:
     """μ_i, mass per unit length of each cable (kg/m), shape (m,). None: not given (massless cables)."""
     extra: dict = field(default_factory=dict, compare=False)
     """Unknown TOML keys, kept so that a saved robot round-trips."""
+    targets: np.ndarray | None = None
+    """p_j, the laser tracker's reflector targets (SMRs) on the platform, platform frame (m), shape (J, 3)
+    (robot file ``[[targets]]``, target j+1 in file order). None: no targets."""
+    references: dict = field(default_factory=dict, compare=False)
+    """Reference points of the frame, name → position in the base frame (m), shape (3,) (robot file
+    ``[[references]]``): measured by the tracker, they tie its frame to the base frame."""
 
     @property
     def m(self) -> int:
         """Number of cables."""
         return len(self.offsets)
 
-    def with_parameters(self, anchors=None, attachments=None, offsets=None) -> "Robot":
+    def with_parameters(self, anchors=None, attachments=None, offsets=None, targets=None) -> "Robot":
         """A copy with some geometric parameters replaced."""
         return replace(
             self,
+            targets=self.targets if targets is None else np.asarray(targets, float),
             anchors=self.anchors if anchors is None else np.asarray(anchors, float),
             attachments=self.attachments if attachments is None else np.asarray(attachments, float),
             offsets=self.offsets if offsets is None else np.asarray(offsets, float),
         )
+
+    @property
+    def n_targets(self) -> int:
+        """Number of tracker targets on the platform (0: none)."""
+        return 0 if self.targets is None else len(self.targets)
 
     @property
     def has_pulleys(self) -> bool:

@@ -1,0 +1,137 @@
+"""Laser-tracker target points (issue 10 §2): the robot file's [[targets]] and [[references]], the
+measurements' t1_x… columns and references.csv, each bad input named by file, place and reason."""
+import dataclasses
+
+import numpy as np
+import pytest
+
+from conftest import REELAX8, run_cli
+from factorgraph_cal.io import (
+    InputError, load_measurements, load_references, load_robot, robot_from_toml, save_measurements, save_robot,
+)
+from factorgraph_cal.measurements import Measurements
+
+TARGETS = "\n[[targets]]\nposition = [0.15, 0.0, 0.22]\n[[targets]]\nposition = [-0.1, 0.15, 0.22]\n[[targets]]\nposition = [-0.1, -0.15, 0.22]\n"
+REFERENCES = ('\n[[references]]\nname = "R1"\nposition = [-2.0, -1.5, 0.0]\n[[references]]\nname = "R2"\nposition = [2.0, -1.5, 0.0]\n'
+              '[[references]]\nname = "R3"\nposition = [0.0, 1.5, 0.0]\n')
+
+
+def robot_text(extra=TARGETS + REFERENCES, point="tracker_point = 1e-5\n"):
+    text = REELAX8.read_text()
+    return text.replace("[uncertainty]\n", "[uncertainty]\n" + point) + extra
+
+
+def test_robot_targets_and_references_round_trip(tmp_path):
+    robot = robot_from_toml(robot_text(), "r.toml")
+    assert robot.n_targets == 3 and list(robot.references) == ["R1", "R2", "R3"] and robot.uncertainty.tracker_point == 1e-5
+    save_robot(robot, tmp_path / "r.toml")
+    again = load_robot(tmp_path / "r.toml")
+    np.testing.assert_array_equal(again.targets, robot.targets)
+    assert {n: p.tolist() for n, p in again.references.items()} == {n: p.tolist() for n, p in robot.references.items()}
+    assert again.uncertainty == robot.uncertainty
+
+
+BAD_ROBOTS = {
+    "target not a vector": (robot_text(TARGETS.replace("[0.15, 0.0, 0.22]", "[0.15, 0.0]")), "target 1, position: [0.15, 0.0] is not a list of 3 numbers"),
+    "target unknown key": (robot_text(TARGETS.replace("position = [-0.1, 0.15", "positon = [-0.1, 0.15")),
+                           "target 2, positon: unknown key 'positon': did you mean 'position'?"),
+    "target without position": (robot_text(TARGETS + "[[targets]]\n"), "target 4: target 4 has no 'position'"),
+    "no tracker_point": (robot_text(point=""), "[uncertainty] has no 'tracker_point': the [[targets]] need"),
+    "reference without name": (robot_text(REFERENCES.replace('name = "R2"\n', "")), "reference 2: reference 2 has no name"),
+    "reference twice": (robot_text(REFERENCES.replace('"R2"', '"R1"')), "reference name 'R1' appears twice"),
+    "targets not tables": (robot_text("targets = 3\n").replace("targets = 3\n", "").replace("name =", "targets = 3\nname =", 1),
+                           "targets: is not an array of tables"),
+}
+
+
+@pytest.mark.parametrize("case", BAD_ROBOTS)
+def test_bad_targets_in_robot_file(tmp_path, case):
+    text, message = BAD_ROBOTS[case]
+    path = tmp_path / "robot.toml"
+    path.write_text(text)
+    with pytest.raises(InputError) as err:
+        load_robot(path)
+    assert message in str(err.value) and str(path) in str(err.value)
+    assert "line " in str(err.value)
+
+
+def _measurements(n=4, J=3):
+    rng = np.random.default_rng(0)
+    points = rng.normal(0, 1, (n, J, 3))
+    points[1, 2] = np.nan  # target 3 hidden in row 2
+    nan = np.full((n, 3), np.nan)
+    return Measurements(tuple(f"c{k}" for k in range(n)), rng.uniform(1, 2, (n, 8)), nan, np.full((n, 3, 3), np.nan), None,
+                        np.array(["identification"] * n), points)
+
+
+def test_target_columns_round_trip(tmp_path):
+    meas = _measurements()
+    save_measurements(meas, tmp_path / "m.csv")
+    header = (tmp_path / "m.csv").read_text().splitlines()[0]
+    assert "t1_x,t1_y,t1_z,t2_x" in header
+    again = load_measurements(tmp_path / "m.csv", 8, targets=3)
+    np.testing.assert_allclose(again.target_points, meas.target_points)
+    assert again.seen_targets.sum() == 11 and not again.seen_targets[1, 2]
+
+
+def _edit_csv(path, fn):
+    lines = path.read_text().splitlines()
+    rows = [line.split(",") for line in lines]
+    fn(rows)
+    path.write_text("\n".join(",".join(r) for r in rows) + "\n")
+
+
+def _cell(rows, row, column, value):
+    rows[row][rows[0].index(column)] = value
+
+
+def _drop(rows, column):
+    j = rows[0].index(column)
+    for r in rows:
+        del r[j]
+
+
+BAD_CSV = {
+    "partly hidden": (lambda rows: _cell(rows, 3, "t2_y", ""),
+                      "row 3 (line 4), column t2_y: target 2 partly hidden: give t2_x, t2_y and t2_z, or leave all three empty"),
+    "unknown target": (lambda rows: [r.append("0.1" if k else "t4_x") for k, r in enumerate(rows)],
+                       "column t4_x: unknown target 4: the robot file has 3 [[targets]]"),
+    "missing coordinate": (lambda rows: _drop(rows, "t1_z"), "column t1_z: missing: target 1 needs all of t1_x, t1_y, t1_z"),
+    "not a number": (lambda rows: _cell(rows, 1, "t3_x", "abc"), "row 1 (line 2), column t3_x: 'abc' is not a number"),
+}
+
+
+@pytest.mark.parametrize("case", BAD_CSV)
+def test_bad_target_columns(tmp_path, case):
+    fn, message = BAD_CSV[case]
+    path = tmp_path / "m.csv"
+    save_measurements(_measurements(), path)
+    _edit_csv(path, fn)
+    with pytest.raises(InputError) as err:
+        load_measurements(path, 8, targets=3)
+    assert message in str(err.value) and str(path) in str(err.value)
+
+
+BAD_REFERENCES = {
+    "unknown name": ("name,x,y,z\nR1,1,2,3\nR9,1,2,3\n", "row 2 (line 3), column name: unknown reference 'R9': the robot file's [[references]] are R1, R2, R3"),
+    "twice": ("name,x,y,z\nR1,1,2,3\nR1,1,2,3\n", "reference 'R1' measured twice (first at row 1)"),
+    "missing column": ("name,x,y\nR1,1,2\n", "column z: missing: a references file has the columns name,x,y,z"),
+    "bad number": ("name,x,y,z\nR1,1,two,3\n", "row 1 (line 2), column y: 'two' is not a number"),
+    "empty cell": ("name,x,y,z\nR1,1,,3\n", "row 1 (line 2), column y: empty value"),
+    "no rows": ("name,x,y,z\n", "no reference points"),
+}
+
+
+@pytest.mark.parametrize("case", BAD_REFERENCES)
+def test_bad_references_file(tmp_path, case):
+    text, message = BAD_REFERENCES[case]
+    (tmp_path / "references.csv").write_text(text)
+    with pytest.raises(InputError) as err:
+        load_references(tmp_path / "references.csv", robot_from_toml(robot_text(), "r.toml"))
+    assert message in str(err.value) and "references.csv" in str(err.value)
+
+
+def test_references_of_a_robot_without_them(tmp_path):
+    (tmp_path / "references.csv").write_text("name,x,y,z\nR1,1,2,3\n")
+    with pytest.raises(InputError, match="the robot file's \\[\\[references\\]\\] are none"):
+        load_references(tmp_path / "references.csv", robot_from_toml(robot_text(TARGETS), "r.toml"))
