@@ -163,6 +163,8 @@ def test_known_robot_keys_cover_what_the_tool_writes(tmp_path, reelax8):
     full = replace(reelax8, pulley_radius=np.full(m, 0.03), pulley_axis=np.tile([0.0, 0.0, 1.0], (m, 1)), home=np.array([0.0, 0.0, 1.5]),
                    workspace=Workspace(np.array([-1.0, -1.0, 0.5]), np.array([1.0, 1.0, 2.5]), 10.0), stiffness=np.linspace(9e4, 1e5, m),
                    linear_mass=np.full(m, 0.007), uncertainty=replace(reelax8.uncertainty, pulley_radius=1e-3, stiffness=0.05, tension=2.0))
+    full = replace(full, targets=np.array([[0.1, 0.0, 0.2], [0.0, 0.1, 0.2]]), references={"R1": np.array([1.0, 2.0, 0.0])},
+                   uncertainty=replace(full.uncertainty, tracker_point=1e-5, target=1e-3))
     doc = robot_to_dict(full)
     assert set(doc) <= set(ROBOT_KEYS[""]) and set(doc["cables"][0]) <= set(ROBOT_KEYS["cables"])
     assert set(doc["workspace"]) <= set(ROBOT_KEYS["workspace"])
