@@ -14,6 +14,7 @@ from functools import cached_property, lru_cache
 import gtsam
 import numpy as np
 
+from factors.target import estimated_targets_factor, frame_point_prior, reference_point_factor, target_point_factor
 from factors import (
     attachment_transform, cable_length_attachment_factor, cable_length_factor, fixed_pose_configuration_factor, gauge_factor,
     offset_from_value, offset_prior, offset_value, point_prior, pulley_configuration_factor, tracker_pose_prior,
@@ -49,6 +50,8 @@ class ParameterGroup:
     """User value = sign × stored value: −1 where the graph stores the negative (offsets hold β = −Δl)."""
     prior: str = ""
     """The robot file's [uncertainty] key holding the σ of its nominal values ('anchor', 'offset', …)."""
+    per_cable: bool = True
+    """One variable per cable (m of them); False: one per tracker target (ParameterLayout.targets)."""
 
     @property
     def dim(self) -> int:
@@ -86,7 +89,8 @@ class ParameterGroup:
 ANCHORS = ParameterGroup("anchors", "a", AXES, "a", prior="anchor")
 OFFSETS = ParameterGroup("offsets", "dl", "", "l", sign=offset_value(1.0), prior="offset")  # the factors store β = −Δl
 ATTACHMENTS = ParameterGroup("attachments", "b", AXES, "b", prior="attachment")
-GROUPS = (ANCHORS, OFFSETS, ATTACHMENTS)
+TARGETS = ParameterGroup("targets", "p", AXES, "p", prior="target", per_cable=False)  # p_j, the tracker's targets on the platform
+GROUPS = (ANCHORS, OFFSETS, ATTACHMENTS, TARGETS)
 """Every parameter group, in results order."""
 _NAME = re.compile(r"([a-z]+)(\d+)(?:\.([a-z]))?")  # prefix, cable number, component
 
@@ -112,18 +116,27 @@ class ParameterLayout:
     """Cables (variables per group)."""
     held: tuple[str, ...] = ()
     """Names of the components held at nominal by the gauge."""
+    targets: int = 0
+    """Tracker targets (variables of each group that is not per cable)."""
+
+    def count(self, g: ParameterGroup) -> int:
+        """Variables of group ``g``: m, or the number of targets."""
+        return self.m if g.per_cable else self.targets
 
     @classmethod
     def from_names(cls, names, held=()) -> "ParameterLayout":
         """The layout a list of parameter names was made by (e.g. results.json's covariance names)."""
         names = list(names)
-        groups, m = [], 0
+        groups, m, targets = [], 0, 0
         for n in names:
             g = parameter_group(n)
             if g not in groups:
                 groups.append(g)
-            m = max(m, int(_NAME.fullmatch(n).group(2)))
-        layout = cls(tuple(groups), m, tuple(held))
+            if g.per_cable:
+                m = max(m, int(_NAME.fullmatch(n).group(2)))
+            else:
+                targets = max(targets, int(_NAME.fullmatch(n).group(2)))
+        layout = cls(tuple(groups), m, tuple(held), targets)
         if layout.names != names:
             raise ValueError(f"parameter names out of order or incomplete: {' '.join(names[:6])} …")
         return layout
@@ -131,22 +144,22 @@ class ParameterLayout:
     @cached_property
     def names(self) -> list[str]:
         """a1.x … am.z, dl1 … dlm, b1.x … (the groups' names, in order)."""
-        return [n for g in self.groups for n in g.names(self.m)]
+        return [n for g in self.groups for n in g.names(self.count(g))]
 
     @cached_property
     def keys(self) -> list[int]:
         """GTSAM keys of the variables, in names order (one key per variable: 3 or 1 names each)."""
-        return [g.key(i) for g in self.groups for i in range(self.m)]
+        return [g.key(i) for g in self.groups for i in range(self.count(g))]
 
     @cached_property
     def signs(self) -> np.ndarray:
         """Per name: user value = sign × GTSAM value."""
-        return np.concatenate([np.full(g.dim * self.m, g.sign) for g in self.groups]) if self.groups else np.zeros(0)
+        return np.concatenate([np.full(g.dim * self.count(g), g.sign) for g in self.groups]) if self.groups else np.zeros(0)
 
     @cached_property
     def group_of(self) -> list[str]:
         """Per name: its group's name."""
-        return [g.name for g in self.groups for _ in range(g.dim * self.m)]
+        return [g.name for g in self.groups for _ in range(g.dim * self.count(g))]
 
     @cached_property
     def held_mask(self) -> np.ndarray:
@@ -177,22 +190,22 @@ class ParameterLayout:
     def names_of_key(self, key: int) -> list[str]:
         """The parameter names of the variable with GTSAM key ``key`` ([] when it is not one of them)."""
         for g in self.groups:
-            for i in range(self.m):
+            for i in range(self.count(g)):
                 if g.key(i) == key:
-                    names = g.names(self.m)
+                    names = g.names(self.count(g))
                     return names[i * g.dim:(i + 1) * g.dim]
         return []
 
     def parse(self, name: str) -> tuple[ParameterGroup, int, int | None]:
         """(group, cable index 0-based, axis index or None for a scalar) of a parameter name."""
         g, found = parameter_group(name), _NAME.fullmatch(name)
-        if g not in self.groups or not 1 <= int(found.group(2)) <= self.m or (found.group(3) or "") not in (g.axes or [""]):
+        if g not in self.groups or not 1 <= int(found.group(2)) <= self.count(g) or (found.group(3) or "") not in (g.axes or [""]):
             raise ValueError(f"not a parameter of this layout: {name!r}")
         return g, int(found.group(2)) - 1, (g.axes.index(found.group(3)) if found.group(3) else None)
 
     def vector(self, values: gtsam.Values) -> np.ndarray:
         """The parameters in ``values``, names order, user signs."""
-        return np.concatenate([g.read(values, i) for g in self.groups for i in range(self.m)])
+        return np.concatenate([g.read(values, i) for g in self.groups for i in range(self.count(g))])
 
     def of_robot(self, robot) -> np.ndarray:
         """The same parameters of a Robot (each group's field), names order."""
@@ -202,7 +215,7 @@ class ParameterLayout:
         """A Values holding only the parameter variables of ``values``."""
         out = gtsam.Values()
         for g in self.groups:
-            for i in range(self.m):
+            for i in range(self.count(g)):
                 out.insert(g.key(i), g.stored(values, i))
         return out
 
@@ -240,6 +253,10 @@ def attachment_key(i: int) -> int:
     return ATTACHMENTS.key(i)
 
 
+FRAME_KEY = gtsam.symbol("w", 0)
+"""The tracker's frame W, its pose in the robot's base frame (with --tracker-frame estimate)."""
+
+
 @dataclass(frozen=True)
 class Problem:
     """What to calibrate, from which data, by which criterion."""
@@ -258,6 +275,13 @@ class Problem:
     """Anchor components held at nominal (self-calibration with WLS), else None."""
     attachment_gauge: Gauge | None = None
     """Attachment components held (self-calibration with WLS estimating attachments), else None."""
+    estimate_targets: bool = False
+    """Estimate the tracker targets' platform positions p_j (robot.targets are their nominal values)."""
+    estimate_frame: bool = False
+    """The tracker's frame W is a variable (FRAME_KEY): the graph is in the tracker's frame, tied to the
+    base frame by ``references`` or, without them, by priors on the nominal anchors (W a_i − a_i0)."""
+    references: tuple = ()
+    """(name, base-frame point, measured tracker-frame point) of each reference of the frame measured."""
 
     @property
     def poses_fixed(self) -> bool:
@@ -267,10 +291,20 @@ class Problem:
     @cached_property
     def layout(self) -> ParameterLayout:
         """The estimated parameters: names, keys, signs, groups and held components."""
-        groups = (ANCHORS, OFFSETS) + ((ATTACHMENTS,) if self.estimate_attachments else ())
+        groups = (ANCHORS, OFFSETS) + ((ATTACHMENTS,) if self.estimate_attachments else ()) + ((TARGETS,) if self.estimate_targets else ())
         held = (self.gauge.names(ANCHORS.prefix) if self.gauge else []) + (
             self.attachment_gauge.names(ATTACHMENTS.prefix) if self.attachment_gauge else [])
-        return ParameterLayout(groups, self.robot.m, tuple(held))
+        return ParameterLayout(groups, self.robot.m, tuple(held), self.robot.n_targets)
+
+    @property
+    def uses_targets(self) -> bool:
+        """Seen tracker targets enter the graph (poses are variables, tracker data are used)."""
+        return self.measurements.target_points is not None and not self.self_calibration and not self.poses_fixed
+
+    @property
+    def frame_priors(self) -> bool:
+        """The tracker's frame is tied by priors on the nominal anchors (estimated, no references)."""
+        return self.estimate_frame and not self.references
 
     def parameter_names(self) -> list[str]:
         """Estimated parameters in results order: a1.x … am.z, dl1 … dlm, then b1.x … bm.z."""
@@ -368,14 +402,21 @@ class CalibrationGraph:
         return self._covariance[1]
 
 
-def initial_values(problem: Problem, poses) -> gtsam.Values:
-    """Nominal parameters and the given poses ((P, R) arrays, ignored when poses are held)."""
+def initial_values(problem: Problem, poses, frame: gtsam.Pose3 | None = None) -> gtsam.Values:
+    """Nominal parameters and the given poses ((P, R) arrays, ignored when poses are held). With an
+    estimated tracker frame, ``frame`` is its start W0 (default identity) and the nominal anchors
+    start in the tracker's frame, W0⁻¹ a_i."""
     robot = problem.robot
     v = gtsam.Values()
     for g in problem.layout.groups:
         nominal = getattr(robot, g.name)
-        for i in range(robot.m):
+        for i in range(problem.layout.count(g)):
             v.insert(g.key(i), g.to_stored(nominal[i]))
+    if problem.estimate_frame:
+        frame = gtsam.Pose3() if frame is None else frame
+        v.insert(FRAME_KEY, frame)
+        for i in range(robot.m):
+            v.update(anchor_key(i), frame.transformTo(robot.anchors[i]))
     if not problem.poses_fixed:
         P, R = poses
         for k in range(len(P)):
@@ -430,6 +471,12 @@ def configuration_factors(problem: Problem, k: int, pose_index: int, kernel: str
             out.append((f, i))
     if not problem.self_calibration and not np.isnan(meas.tracker_positions[k, 0]):  # has_tracker[k], in O(1)
         out.append((tracker_pose_prior(x, meas.tracker_positions[k], meas.tracker_rotations[k], u.tracker_position, u.tracker_rotation), "tracker"))
+    if problem.uses_targets:  # a factor per seen target: T·p_j observed at t_{k,j} (tracker frame)
+        seen = np.flatnonzero(~np.isnan(meas.target_points[k, :, 0]))
+        if problem.estimate_targets and len(seen):
+            out.append((estimated_targets_factor(x, [TARGETS.key(j) for j in seen], meas.target_points[k, seen], u.tracker_point), "tracker"))
+        elif len(seen):
+            out += [(target_point_factor(x, meas.target_points[k, j], robot.targets[j], u.tracker_point), "tracker") for j in seen]
     return out
 
 
@@ -440,15 +487,35 @@ def parameter_factors(problem: Problem) -> tuple[list, list]:
     priors, gauges = [], []
     if problem.method == "chi2":
         for i in range(m):
-            priors.append(point_prior(anchor_key(i), robot.anchors[i], u.anchor))
+            if problem.estimate_frame:  # the nominal anchors are base-frame values: W a_i − a_i0
+                priors.append(frame_point_prior(FRAME_KEY, anchor_key(i), robot.anchors[i], u.anchor))
+            else:
+                priors.append(point_prior(anchor_key(i), robot.anchors[i], u.anchor))
             priors.append(offset_prior(offset_key(i), robot.offsets[i], u.offset))
             if problem.estimate_attachments:
                 priors.append(point_prior(attachment_key(i), robot.attachments[i], u.attachment))
+        if problem.estimate_targets:
+            priors += [point_prior(TARGETS.key(j), robot.targets[j], u.target) for j in range(robot.n_targets)]
+    priors += frame_factors(problem)
     for gauge, key, points in ((problem.gauge, anchor_key, robot.anchors), (problem.attachment_gauge, attachment_key, robot.attachments)):
         if gauge is not None:
             mask = gauge.mask(m)
             gauges += [gauge_factor(key(i), points[i], mask[i]) for i in np.flatnonzero(mask.any(axis=1))]
     return priors, gauges
+
+
+def frame_factors(problem: Problem) -> list:
+    """The ties of an estimated tracker frame W to the base frame: each measured reference point
+    (W⁻¹ r = m), or without references a χ² prior W a_i − a_i0 on each nominal anchor (in place of
+    chi2's point prior, which would hold the tracker-frame anchors at base-frame values)."""
+    if not problem.estimate_frame:
+        return []
+    robot, u = problem.robot, problem.robot.uncertainty
+    if problem.references:
+        return [reference_point_factor(FRAME_KEY, r, measured, u.tracker_point) for _, r, measured in problem.references]
+    if problem.method == "chi2":
+        return []  # chi2's priors on the anchors are these ties already (parameter_factors)
+    return [frame_point_prior(FRAME_KEY, anchor_key(i), robot.anchors[i], u.anchor) for i in range(robot.m)]
 
 
 def build_graph(problem: Problem, initial: gtsam.Values, kernel: str | None = None, fixed_poses=None) -> CalibrationGraph:
@@ -521,14 +588,16 @@ def elimination_ordering(values: gtsam.Values) -> gtsam.Ordering:
 
 
 def parameter_information(problem: Problem, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> gtsam.GaussianFactorGraph:
-    """The graph linearised at ``values`` with every pose eliminated: the information on the shared
-    parameters alone. Raises RuntimeError when a pose is not determined."""
+    """The graph linearised at ``values`` with every pose (and an estimated tracker frame) eliminated:
+    the information on the shared parameters alone. Raises RuntimeError when a pose is not determined."""
     lin = graph.linearize(values)
-    if problem.poses_fixed:
+    if problem.poses_fixed and not problem.estimate_frame:
         return lin
     poses = gtsam.Ordering()
-    for k in range(len(problem.measurements)):
+    for k in range(0 if problem.poses_fixed else len(problem.measurements)):
         poses.push_back(pose_key(k))
+    if problem.estimate_frame:
+        poses.push_back(FRAME_KEY)  # the tracker's frame is a nuisance here: the parameters are in its frame
     return lin.eliminatePartialSequential(poses)[1]
 
 
@@ -548,7 +617,7 @@ def joint_parameter_covariance(joint) -> np.ndarray:
 
 def robot_from_values(problem: Problem, values: gtsam.Values) -> Robot:
     """The nominal robot with the estimated parameters of ``values`` (each group's Robot field)."""
-    return problem.robot.with_parameters(**{g.name: g.of_values(values, problem.robot.m) for g in problem.layout.groups})
+    return problem.robot.with_parameters(**{g.name: g.of_values(values, problem.layout.count(g)) for g in problem.layout.groups})
 
 
 def poses_from_values(values: gtsam.Values, n: int):

@@ -42,7 +42,7 @@ REQUIRED_CABLE_KEYS = ("anchor", "attachment", "offset")
 """The keys every [[cables]] table must have."""
 TABLE_ITEMS = {"cables": "cable", "targets": "target", "references": "reference"}
 """The arrays of tables of a robot file and how one of them is named in a message ('cable 3, anchor')."""
-TRUTH_KEYS = ("outliers", "poses")
+TRUTH_KEYS = ("outliers", "poses", "tracker_frame")
 """Top-level tables a simulator truth file adds to a robot file (save_truth)."""
 
 
@@ -803,14 +803,19 @@ def save_poses(path, ids, positions, rotations, residual_rms, consistent=None) -
 
 # ---------------------------------------------------------------- truth TOML (simulator output)
 
-def save_truth(path, robot: Robot, ids, positions, rotations, outliers: list[dict]) -> Path:
-    """The simulator's truth: the true robot (a valid robot file), true poses and the outliers made."""
+def save_truth(path, robot: Robot, ids, positions, rotations, outliers: list[dict], tracker_frame=None) -> Path:
+    """The simulator's truth: the true robot (a valid robot file), true poses and the outliers made;
+    ``tracker_frame`` (position, rotation): the tracker's pose in the base frame, when simulated."""
     q = _quaternions(rotations)
     poses = [
         {"config": c, "position": [float(v) for v in p], "quaternion": [float(v) for v in qq]}
         for c, p, qq in zip(ids, positions, q)
     ]
-    return save_robot(robot, path, extra={"outliers": outliers, "poses": poses})
+    extra = {"outliers": outliers, "poses": poses}
+    if tracker_frame is not None:
+        extra["tracker_frame"] = {"position": [float(v) for v in tracker_frame[0]],
+                                  "quaternion": [float(v) for v in _quaternions(tracker_frame[1])[0]]}
+    return save_robot(robot, path, extra=extra)
 
 
 def load_truth(path):

@@ -20,7 +20,7 @@ import numpy as np
 
 from .gauge import PAPER_CHOICE, choose_gauge
 from .graph import (
-    KERNELS, METHODS, CalibrationGraph, Problem, build_graph, elimination_ordering, initial_values, innovation_ratio,
+    FRAME_KEY, KERNELS, METHODS, CalibrationGraph, Problem, build_graph, elimination_ordering, initial_values, innovation_ratio,
     kernel_threshold, pose_key, poses_from_values, robot_from_values,
 )
 from .identifiability import Identifiability, NotIdentifiable, analyse, analyse_information, weakest_as_unobserved
@@ -29,7 +29,7 @@ from .measurements import Measurements
 from .robot import Robot
 
 SCHEMES = ("complete", "alternating")
-ESTIMATES = ("anchors", "offsets", "attachments")
+ESTIMATES = ("anchors", "offsets", "attachments", "targets")
 RELATIVE_TOLERANCE = 1e-10
 # The huber solve that warm-starts a redescending kernel only has to bring it into its basin: the
 # redescending solve, run to RELATIVE_TOLERANCE, decides the flags. At 1e-5 the warm-up takes 7
@@ -87,7 +87,12 @@ def check_options(robot: Robot, method, self_calibration, robust, estimate, sche
         raise ProblemError(f"unknown scheme {scheme!r}; choose one of {', '.join(SCHEMES)}")
     unknown = set(estimate) - set(ESTIMATES)
     if unknown or not {"anchors", "offsets"} <= set(estimate):
-        raise ProblemError(f"--estimate takes anchors,offsets or anchors,offsets,attachments, not {','.join(estimate)}")
+        raise ProblemError(f"--estimate takes anchors,offsets and optionally attachments and targets (e.g. anchors,offsets,targets), "
+                           f"not {','.join(estimate)}")
+    if "targets" in estimate and not robot.n_targets:
+        raise ProblemError("--estimate ...,targets: the robot file has no [[targets]] to estimate")
+    if "targets" in estimate and robot.uncertainty.target is None:
+        raise ProblemError("--estimate ...,targets needs [uncertainty] target in the robot file: the σ of the nominal target positions (m)")
     if self_calibration and robot.m <= 6:
         raise ProblemError(
             f"self-calibration needs at least 7 cables, this robot has {robot.m}: with 6 cables the lengths "
@@ -106,8 +111,15 @@ def degrees_of_freedom(problem: Problem) -> int:
         rows += 6 * int(meas.has_tracker.sum())
     if problem.method == "chi2":
         rows += 4 * m + (3 * m if problem.estimate_attachments else 0)
+    if problem.uses_targets:
+        rows += 3 * int(meas.seen_targets.sum())
+        if problem.method == "chi2" and problem.estimate_targets:
+            rows += 3 * problem.robot.n_targets
+    if problem.estimate_frame:  # its ties: the references, or anchor priors (chi2 counted them already)
+        rows += 3 * len(problem.references) if problem.references else (0 if problem.method == "chi2" else 3 * m)
     layout = problem.layout
-    unknowns = len(layout.names) - len(layout.held) + (0 if problem.poses_fixed else 6 * len(meas))
+    unknowns = (len(layout.names) - len(layout.held) + (0 if problem.poses_fixed else 6 * len(meas))
+                + (6 if problem.estimate_frame else 0))
     return rows - unknowns
 
 
@@ -284,6 +296,8 @@ def subset_values(problem: Problem, part: Measurements, values: gtsam.Values) ->
     """The parameters of ``values`` (a solution of ``problem``) and the poses of the configurations of
     ``part``, re-keyed pose_key(0 …) in the order of ``part``."""
     out = problem.layout.parameter_values(values)
+    if problem.estimate_frame:
+        out.insert(FRAME_KEY, values.atPose3(FRAME_KEY))
     if not problem.poses_fixed:
         index = {c: k for k, c in enumerate(problem.measurements.ids)}
         for j, c in enumerate(part.ids):

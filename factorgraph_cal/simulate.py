@@ -1,13 +1,13 @@
 """Simulated datasets with ground truth: wrench-feasible poses, noisy sensors, gross outliers."""
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from .io import save_measurements, save_robot, save_truth
+from .io import save_measurements, save_references, save_robot, save_truth
 from .measurements import IDENTIFICATION, VALIDATION, Measurements
 from .robot import Robot, is_wrench_feasible, left_jacobian_so3, tension_distribution, unwound_lengths
 
@@ -31,13 +31,20 @@ class Dataset:
     """True platform rotations, shape (N, 3, 3)."""
     outliers: list
     """One dict per gross error made: config, cable (1-based), error (m)."""
+    tracker_frame: tuple | None = None
+    """(position, rotation) of the tracker's frame in the base frame, when offset (its readings are in it)."""
+    references: dict | None = None
+    """The robot's reference points measured by the tracker (name → tracker-frame position), or None."""
 
     def write(self, directory) -> Path:
         """robot.toml (nominal), measurements.csv and truth.toml in ``directory``."""
         d = Path(directory)
         save_robot(self.nominal_robot, d / "robot.toml")
         save_measurements(self.measurements, d / "measurements.csv")
-        save_truth(d / "truth.toml", self.true_robot, self.measurements.ids, self.true_positions, self.true_rotations, self.outliers)
+        save_truth(d / "truth.toml", self.true_robot, self.measurements.ids, self.true_positions, self.true_rotations, self.outliers,
+                   self.tracker_frame)
+        if self.references:
+            save_references(d / "references.csv", self.references)
         return d
 
 
@@ -92,6 +99,33 @@ def tracker_readings(P, R, uncertainty, rng):
     return Pm, Rm
 
 
+def default_targets(robot: Robot) -> np.ndarray:
+    """Three tracker targets for a robot without [[targets]]: on a circle of the attachments' radius,
+    120° apart, at the height of the highest attachment (platform frame)."""
+    r = float(np.linalg.norm(robot.attachments[:, :2], axis=1).max())
+    z = float(robot.attachments[:, 2].max())
+    phi = np.deg2rad([0.0, 120.0, 240.0])
+    return np.column_stack([r * np.cos(phi), r * np.sin(phi), np.full(3, z)])
+
+
+def with_targets(robot: Robot) -> Robot:
+    """The robot with tracker targets (default_targets where it has none) and a tracker point σ
+    (the tracker's position σ where none is stated)."""
+    u = robot.uncertainty
+    if robot.targets is None:
+        robot = replace(robot, targets=default_targets(robot))
+    if u.tracker_point is None:
+        robot = replace(robot, uncertainty=replace(u, tracker_point=u.tracker_position))
+    return robot
+
+
+def random_frame(offset: float, angle: float, rng) -> tuple[np.ndarray, np.ndarray]:
+    """A tracker frame ``offset`` m and ``angle`` rad from the base frame, in random directions: (position, rotation)."""
+    axis, direction = rng.normal(size=3), rng.normal(size=3)
+    rotation = Rotation.from_rotvec(axis / np.linalg.norm(axis) * angle).as_matrix()
+    return direction / np.linalg.norm(direction) * offset, rotation
+
+
 def simulate(
     robot: Robot,
     configs: int = 44,
@@ -102,13 +136,22 @@ def simulate(
     rotation_deg: float = 5.0,
     tracker: bool = True,
     sampling: str = "uniform",
+    points: bool = False,
+    frame_offset: tuple[float, float] = (0.0, 0.0),
 ) -> Dataset:
     """A dataset measured on ``robot`` (the truth). ``validation`` of the ``configs`` are held out;
-    ``outliers`` identification configurations get one gross cable-length error each."""
+    ``outliers`` identification configurations get one gross cable-length error each.
+
+    ``points``: the tracker also measures its targets (the robot's [[targets]], else default_targets):
+    1, 2 or 3 of them seen at random per configuration, σ ``tracker_point``. ``frame_offset`` (m, rad):
+    the tracker's frame is that far from the base frame (random directions); its poses, points and
+    the robot's [[references]] (written to references.csv) are measured in it."""
     if not 0 <= validation <= configs:
         raise ValueError(f"--validation {validation} must be between 0 and --configs {configs}")
     if not 0 <= outliers <= configs - validation:
         raise ValueError(f"--outliers {outliers} must be between 0 and the {configs - validation} identification configurations")
+    if points:
+        robot = with_targets(robot)
     rng = np.random.default_rng(seed)
     u = robot.uncertainty
     nominal = perturb(robot, rng)
@@ -133,5 +176,34 @@ def simulate(
     if robot.platform_mass is not None:
         tensions = np.array([tension_distribution(robot, p, r).tensions for p, r in zip(P, R)])
         tensions = np.maximum(tensions + rng.normal(0, TENSION_NOISE, tensions.shape), 0.0)
-    meas = Measurements(ids, rho, Pm, Rm, tensions, sets)
-    return Dataset(robot, nominal, meas, P, R, made)
+    frame, seen_points, references = None, None, None
+    if points or any(frame_offset):  # drawn after everything else: the other readings stay those of the same seed without them
+        frame = random_frame(*frame_offset, rng) if any(frame_offset) else (np.zeros(3), np.eye(3))
+        Wt, WR = frame
+        if tracker:  # T_tracker = W⁻¹ T
+            Pm, Rm = np.einsum("ji,nj->ni", WR, Pm - Wt), np.einsum("ji,njk->nik", WR, Rm)
+        if points:
+            seen_points = target_readings(robot, P, R, frame, rng)
+            nominal = replace(nominal, targets=robot.targets + (rng.normal(0, u.target, robot.targets.shape) if u.target else 0.0))
+        if robot.references:
+            references = {n: WR.T @ (r - Wt) + rng.normal(0, robot.uncertainty.tracker_point or u.tracker_position, 3)
+                          for n, r in robot.references.items()}
+        if not any(frame_offset):
+            frame = None
+    meas = Measurements(ids, rho, Pm, Rm, tensions, sets, seen_points)
+    return Dataset(robot, nominal, meas, P, R, made, frame, references)
+
+
+def target_readings(robot: Robot, P, R, frame, rng) -> np.ndarray:
+    """The tracker's readings of the robot's targets at the true poses (P, R), in the tracker's frame
+    (position, rotation) with σ tracker_point: 1 to 3 targets (at most J) seen at random per
+    configuration, the others hidden (NaN), shape (N, J, 3)."""
+    n, J = len(P), robot.n_targets
+    Wt, WR = frame
+    base = P[:, None, :] + np.einsum("nij,tj->nti", R, robot.targets)
+    out = np.einsum("ji,ntj->nti", WR, base - Wt) + rng.normal(0, robot.uncertainty.tracker_point, (n, J, 3))
+    for k in range(n):
+        seen = rng.choice(J, int(rng.integers(1, min(3, J) + 1)), replace=False)
+        hidden = np.setdiff1d(np.arange(J), seen)
+        out[k, hidden] = np.nan
+    return out

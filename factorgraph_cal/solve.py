@@ -4,13 +4,14 @@ covariances from gtsam.Marginals, identifiability, outliers, validation → Resu
 The steps are in pipeline.py (shared with incremental sessions); calibrate strings them together."""
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from .covariance import Covariance
 from .graph import Problem, build_graph, initial_values, poses_from_values, robot_from_values
-from .identifiability import Identifiability
+from .identifiability import Identifiability, NotIdentifiable
 from .kinematics import forward_kinematics
 from .measurements import IDENTIFICATION, VALIDATION, Measurements
 from .level_start import fit_self_calibration
@@ -23,6 +24,8 @@ from .results import fit_warnings
 from .robot import Robot, calibration_residuals
 from .validation import DisplacementErrors, displacement_errors, equation_residuals, register_frame
 
+if TYPE_CHECKING:
+    from .tracker_frame import TrackerFrame
 
 
 @dataclass(frozen=True)
@@ -125,6 +128,9 @@ class Result:
     """Held-out configurations."""
     poses: Poses
     """Every configuration's pose after calibration."""
+    tracker_frame: "TrackerFrame | None" = None
+    """The estimated tracker frame (--tracker-frame estimate): the results are then in the base frame;
+    None: the results are in the tracker's frame."""
 
     @property
     def robot(self) -> Robot:
@@ -151,8 +157,21 @@ class Result:
         return self.diagnostics.warnings
 
 
-def _check(robot: Robot, meas: Measurements, method, self_calibration, robust, estimate, scheme):
+def _check(robot: Robot, meas: Measurements, method, self_calibration, robust, estimate, scheme, tracker_frame="tracker", references=None):
     check_options(robot, method, self_calibration, robust, estimate, scheme)
+    from .tracker_frame import FRAMES
+
+    if tracker_frame not in FRAMES:
+        raise ProblemError(f"unknown tracker frame {tracker_frame!r}; choose one of {', '.join(FRAMES)}")
+    if references and tracker_frame != "estimate":
+        raise ProblemError("the references tie an estimated tracker frame to the base frame: use them with --tracker-frame estimate")
+    if tracker_frame == "estimate" and self_calibration:
+        raise ProblemError("self-calibration uses no tracker measurement: there is no tracker frame to estimate (leave out --tracker-frame)")
+    if meas.target_points is not None and robot.n_targets < meas.target_points.shape[1]:
+        raise ProblemError(f"the measurements have target columns up to t{meas.target_points.shape[1]}, the robot file "
+                           f"{robot.n_targets} [[targets]]: give each target's platform position")
+    if meas.target_points is not None and robot.uncertainty.tracker_point is None:
+        raise ProblemError("the measurements have target points: the robot file needs [uncertainty] tracker_point (m)")
     ident = meas.of_set(IDENTIFICATION)
     if len(ident) == 0:
         raise ProblemError("no identification configurations (every row is set = validation)")
@@ -171,24 +190,43 @@ def calibrate(
     estimate=("anchors", "offsets"),
     scheme: str = "complete",
     max_iterations: int = 200,
+    tracker_frame: str = "tracker",
+    references: dict | None = None,
 ) -> Result:
     """Identify the parameters of ``robot`` (nominal) from ``measurements``.
+
+    ``tracker_frame``: 'tracker' (the results are in the tracker's frame) or 'estimate' (the tracker's
+    pose in the base frame is estimated, tied by ``references`` — name → tracker-frame position of
+    the robot's [[references]] — or by the priors on the nominal anchors; the results are in the base frame).
 
     Raises ProblemError for a request that cannot be served and NotIdentifiable when the data cannot
     separate some parameters (the message names them).
     """
-    ident, val = _check(robot, measurements, method, self_calibration, robust, estimate, scheme)
+    ident, val = _check(robot, measurements, method, self_calibration, robust, estimate, scheme, tracker_frame, references)
     with single_threaded_blas():
-        return _calibrate(robot, measurements, ident, val, method, self_calibration, robust, estimate, scheme, max_iterations)
+        return _calibrate(robot, measurements, ident, val, method, self_calibration, robust, estimate, scheme, max_iterations,
+                          tracker_frame == "estimate", references or {})
 
 
-def _calibrate(robot, measurements, ident, val, method, self_calibration, robust, estimate, scheme, max_iterations) -> Result:
+def _calibrate(robot, measurements, ident, val, method, self_calibration, robust, estimate, scheme, max_iterations,
+               estimate_frame=False, references=None) -> Result:
     warnings: list[str] = []
     attachments = "attachments" in estimate
     gauge, b_gauge, gauge_note = choose_gauges(robot, method, self_calibration, attachments)
-    problem = Problem(robot, ident, method, self_calibration, attachments, gauge, b_gauge)
+    refs = tuple((n, robot.references[n], np.asarray(m, float)) for n, m in (references or {}).items())
+    problem = Problem(robot, ident, method, self_calibration, attachments, gauge, b_gauge, "targets" in estimate, estimate_frame, refs)
+    if ident.target_points is not None and problem.poses_fixed:
+        warnings.append("wls holds every pose at its tracker pose: the target points (t1_x …) are not used (use odr or chi2 to use them)")
     P0, R0 = initial_poses(robot, ident, self_calibration, warnings)
-    values0 = initial_values(problem, (P0, R0))
+    frame0, Pt, Rt = None, P0, R0
+    if estimate_frame:
+        from .tracker_frame import frame_determined, initial_frame
+
+        why = frame_determined(problem)
+        if why:
+            raise NotIdentifiable(None, f"not identifiable: {why}")
+        frame0, P0, R0, Pt, Rt = initial_frame(problem, P0, R0)  # P0, R0 in the base frame, Pt, Rt in the tracker's
+    values0 = initial_values(problem, (Pt, Rt), frame0)
     graph0 = build_graph(problem, values0)
     start = (problem, graph0)  # checked for identifiability only if the solution is not determined (pipeline.covariance)
 
@@ -197,6 +235,14 @@ def _calibrate(robot, measurements, ident, val, method, self_calibration, robust
     problem, values, outliers, final = done.problem, done.values, done.outliers, done.graph
     P0, R0 = subset_poses(ident, problem.measurements, P0, R0)
     cov, report = covariance(problem, final, values, start)
+    frame = None
+    if estimate_frame:  # the solution, its covariance and the validation tracker data in the base frame
+        from .tracker_frame import in_base_frame, joint_covariance, to_base_frame
+
+        values, cov, frame = to_base_frame(problem, values, joint_covariance(problem, final.graph, values))
+        cov = problem.layout.user_covariance(cov)
+        val = in_base_frame(val, frame)
+        problem = replace(problem, measurements=in_base_frame(problem.measurements, frame))
     chi2_value, dof = done.chi2, done.dof
     warnings += _chi2_warning(chi2_value, dof)
     identified = robot_from_values(problem, values)
@@ -238,6 +284,7 @@ def _calibrate(robot, measurements, ident, val, method, self_calibration, robust
             displacement_final=displacement_errors(identified, val, frames[1], fk1) if len(val) else None,
             registration=registration),
         poses=Poses(ids=pose_ids, positions=positions, rotations=rotations, residual_rms=rms),
+        tracker_frame=frame,
     )
     result.warnings.extend(fit_warnings(result))  # parameters worse than their prior, validation worse than nominal
     return result

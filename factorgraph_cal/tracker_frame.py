@@ -1,0 +1,153 @@
+"""The laser tracker's frame W, its pose in the robot's base frame (`--tracker-frame estimate`).
+
+A tracker measures in its own frame. By default that frame is taken as the base frame and every
+result is in it. With the frame estimated, the calibration runs in the tracker's frame (the poses,
+the target points and the anchors a_i are tracker-frame quantities) and W is one more variable,
+tied to the base frame by reference points of the frame measured by the tracker (W⁻¹ r = m) or by
+the χ² priors on the nominal anchors (W a_i − a_i0, σ_anchor). The anchors are then reported in the
+base frame, W a_i, with their covariance propagated from the joint covariance of W and the
+parameters:  δ(W a) = R_W (−[a]× δω + δv) + R_W δa  (GTSAM's right perturbation W Exp([δω, δv])).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import gtsam
+import numpy as np
+
+from .graph import ANCHORS, FRAME_KEY, Problem, joint_parameter_covariance, pose_key
+from .kinematics import forward_kinematics
+from .measurements import Measurements
+from .robot import skew
+
+FRAMES = ("tracker", "estimate")
+"""--tracker-frame: results in the tracker's frame (default), or the tracker's frame estimated."""
+
+
+@dataclass(frozen=True)
+class TrackerFrame:
+    """The estimated pose of the tracker's frame in the robot's base frame, W."""
+
+    position: np.ndarray
+    """Origin of the tracker's frame in the base frame (m), shape (3,)."""
+    rotation: np.ndarray
+    """Rotation from the tracker's frame to the base frame, shape (3, 3)."""
+    covariance: np.ndarray
+    """6×6 covariance of W in GTSAM's tangent order [ω (rad), v (m)], right perturbation W Exp(ξ)."""
+    tie: str
+    """What fixed it: the references measured, or the priors on the nominal anchors."""
+
+    @property
+    def sigmas(self) -> np.ndarray:
+        """σ of [ω_x, ω_y, ω_z (rad), v_x, v_y, v_z (m)]."""
+        return np.sqrt(np.clip(np.diag(self.covariance), 0, None))
+
+    @property
+    def pose(self) -> gtsam.Pose3:
+        return gtsam.Pose3(gtsam.Rot3(self.rotation), self.position)
+
+
+def rigid_fit(base: np.ndarray, tracker: np.ndarray) -> gtsam.Pose3 | None:
+    """The W with base ≈ W·tracker for paired points (least squares, Kabsch), or None for fewer
+    than 3 points or points on a line."""
+    from scipy.spatial.transform import Rotation
+
+    base, tracker = np.asarray(base, float).reshape(-1, 3), np.asarray(tracker, float).reshape(-1, 3)
+    if len(base) < 3:
+        return None
+    a, b = base - base.mean(axis=0), tracker - tracker.mean(axis=0)
+    s = np.linalg.svd(b, compute_uv=False)
+    if s[1] <= 1e-9 * max(s[0], 1e-300):
+        return None
+    R = Rotation.align_vectors(a, b)[0].as_matrix()
+    return gtsam.Pose3(gtsam.Rot3(R), base.mean(axis=0) - R @ tracker.mean(axis=0))
+
+
+def initial_frame(problem: Problem, P, R) -> tuple[gtsam.Pose3, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """A start for W and the poses: (W0, base-frame P, R, tracker-frame P, R). ``P``, ``R``: the
+    initial poses of pipeline.initial_poses (tracker poses, tracker frame, where measured; FK_LS with
+    the nominal robot, base frame, elsewhere). W0 is the rigid fit of what the tracker measured
+    (references, target points, pose positions) to the same points in the base frame (FK_LS of
+    every configuration with the nominal robot); identity when they are fewer than 3 or on a line."""
+    robot, meas = problem.robot, problem.measurements
+    fk = forward_kinematics(robot, meas.rho, initial=(P, R))
+    base, tracker = [r for _, r, _ in problem.references], [m for _, _, m in problem.references]
+    has = meas.has_tracker
+    base += list(fk.positions[has])
+    tracker += list(meas.tracker_positions[has])
+    if meas.target_points is not None and robot.n_targets:
+        k, j = np.nonzero(meas.seen_targets)
+        base += list(fk.positions[k] + np.einsum("nij,nj->ni", fk.rotations[k], robot.targets[j]))
+        tracker += list(meas.target_points[k, j])
+    W = rigid_fit(np.array(base), np.array(tracker)) if len(base) else None
+    W = W or gtsam.Pose3()
+    RW, tW = W.rotation().matrix(), W.translation()
+    Pb, Rb = P.copy(), R.copy()
+    Pb[has], Rb[has] = P[has] @ RW.T + tW, RW @ R[has]
+    Pt, Rt = P.copy(), R.copy()
+    Pt[~has], Rt[~has] = (P[~has] - tW) @ RW, RW.T @ R[~has]
+    return W, Pb, Rb, Pt, Rt
+
+
+def frame_determined(problem: Problem) -> str | None:
+    """Why the tracker's frame is not determined by its ties, or None when it is: fewer than 3
+    references, or references on a line, leave a rigid motion of W free (its 6 columns of the ties'
+    Jacobian are then rank-deficient). Priors on m ≥ 3 distinct anchors always determine it."""
+    if not problem.estimate_frame or not problem.references or problem.method == "chi2":
+        return None
+    points = np.array([r for _, r, _ in problem.references])
+    J = np.vstack([np.hstack([-skew(r), np.eye(3)]) for r in points])  # ∂(W r)/∂W at W = I, up to a rotation
+    rank = np.linalg.matrix_rank(J / np.abs(J).max(), tol=1e-8)
+    if rank == 6:
+        return None
+    return (f"the tracker's frame is not determined: {len(points)} reference point{'s' * (len(points) > 1)} "
+            f"{'on a line ' if len(points) > 1 else ''}leave{'s' * (len(points) == 1)} {6 - rank} of its 6 degrees of freedom free "
+            "(rotations about them). Measure at least 3 references not on a line, or leave out --references to tie the frame "
+            "by the priors on the nominal anchors, or use --method chi2")
+
+
+def joint_covariance(problem: Problem, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> np.ndarray:
+    """Joint marginal covariance of [W, parameters] (GTSAM's variables, W first in [ω, v], then
+    parameter_keys order), from Marginals on the graph with the poses eliminated."""
+    lin = graph.linearize(values)
+    poses = gtsam.Ordering()
+    for k in range(0 if problem.poses_fixed else len(problem.measurements)):
+        poses.push_back(pose_key(k))
+    reduced = lin.eliminatePartialSequential(poses)[1] if poses.size() else lin
+    keys = gtsam.KeyVector([FRAME_KEY, *problem.parameter_keys()])
+    return joint_parameter_covariance(gtsam.Marginals(reduced, values).jointMarginalCovariance(keys))
+
+
+def to_base_frame(problem: Problem, values: gtsam.Values, joint: np.ndarray) -> tuple[gtsam.Values, np.ndarray, TrackerFrame]:
+    """The solution in the base frame: a copy of ``values`` with every anchor W a_i and every pose
+    W T_k, the parameters' covariance (GTSAM's variables, parameter_keys order) propagated to it,
+    and W with its covariance."""
+    W = values.atPose3(FRAME_KEY)
+    RW = W.rotation().matrix()
+    out = gtsam.Values(values)
+    layout = problem.layout
+    n = len(layout.names)
+    J = np.zeros((n, 6 + n))
+    J[:, 6:] = np.eye(n)
+    names = layout.names
+    for i in range(problem.robot.m):
+        a = values.atPoint3(ANCHORS.key(i))
+        rows = [names.index(f"{ANCHORS.prefix}{i + 1}.{c}") for c in ANCHORS.axes]
+        J[rows, :3] = RW @ -skew(a)
+        J[rows, 3:6] = RW
+        J[np.ix_(rows, [6 + r for r in rows])] = RW
+        out.update(ANCHORS.key(i), W.transformFrom(a))
+    for k in range(0 if problem.poses_fixed else len(problem.measurements)):
+        out.update(pose_key(k), W.compose(values.atPose3(pose_key(k))))
+    tie = (f"{len(problem.references)} reference points of the frame measured by the tracker ({', '.join(n for n, _, _ in problem.references)})"
+           if problem.references else f"the χ² priors on the {problem.robot.m} nominal anchors (σ {problem.robot.uncertainty.anchor:g} m)")
+    frame = TrackerFrame(W.translation().copy(), RW.copy(), joint[:6, :6].copy(), tie)
+    return out, J @ joint @ J.T, frame
+
+
+def in_base_frame(meas: Measurements, frame: TrackerFrame) -> Measurements:
+    """``meas`` with its tracker poses and target points moved from the tracker's frame to the base frame."""
+    RW, t = frame.rotation, frame.position
+    points = None if meas.target_points is None else meas.target_points @ RW.T + t
+    return replace(meas, tracker_positions=meas.tracker_positions @ RW.T + t,
+                   tracker_rotations=np.einsum("ij,njk->nik", RW, meas.tracker_rotations), target_points=points)
