@@ -55,12 +55,14 @@ def _cmd_simulate(args) -> int:
         data = simulate(
             robot, configs=args.configs, validation=args.validation, outliers=args.outliers, seed=args.seed,
             workspace=tuple(args.workspace), rotation_deg=args.rotation_deg, tracker=not args.no_tracker, sampling=args.sampling,
+            points=args.points, frame_offset=tuple(args.tracker_offset),
         )
     except ValueError as exc:
         raise UsageError(str(exc)) from None
     data.write(args.out)
     print(f"simulated {args.configs} configurations of {robot.name} ({args.validation} validation, "
-          f"{len(data.outliers)} outliers, seed {args.seed}) in {args.out}/: robot.toml measurements.csv truth.toml")
+          f"{len(data.outliers)} outliers, seed {args.seed}) in {args.out}/: robot.toml measurements.csv truth.toml"
+          + (" references.csv" if data.references else ""))
     return EXIT_DONE
 
 
@@ -71,11 +73,17 @@ def _cmd_calibrate(args) -> int:
     from .solve import ProblemError, calibrate
 
     robot = load_robot(args.robot)
-    meas = load_measurements(args.measurements, robot.m)
+    meas = load_measurements(args.measurements, robot.m, robot.n_targets)
     estimate = tuple(e.strip() for e in args.estimate.split(",") if e.strip())
+    references = None
+    if args.references:
+        from .io import load_references
+
+        references = load_references(args.references, robot)
     try:
         result = calibrate(robot, meas, method=args.method, self_calibration=args.self, robust=args.robust,
-                           estimate=estimate, scheme=args.scheme, max_iterations=args.max_iterations)
+                           estimate=estimate, scheme=args.scheme, max_iterations=args.max_iterations,
+                           tracker_frame=args.tracker_frame, references=references)
     except ProblemError as exc:
         raise UsageError(str(exc)) from None
     except NotIdentifiable as exc:
@@ -317,7 +325,8 @@ def _calibration_options(p) -> None:
                    help=f"M-estimator that flags outliers before the final least-squares solve: {', '.join(KERNELS)} "
                         "(welsch: the paper's scaled Gaussian, §4.2.2; none: no screening)")
     p.add_argument("--estimate", default="anchors,offsets", metavar="GROUPS",
-                   help="parameter groups to identify: anchors,offsets or anchors,offsets,attachments")
+                   help="parameter groups to identify: anchors,offsets, and optionally attachments and targets "
+                        "(the tracker's [[targets]] on the platform), e.g. anchors,offsets,targets")
 
 
 def _args_fk(p):
@@ -345,6 +354,12 @@ def _args_simulate(p):
     p.add_argument("--no-tracker", action="store_true", help="no tracker poses in measurements.csv (cable lengths only)")
     p.add_argument("--sampling", choices=SAMPLINGS, default="uniform",
                    help="uniform: poses anywhere in the workspace; border: near its borders, as the paper measured (§4.3.1)")
+    p.add_argument("--points", action="store_true",
+                   help="the tracker also measures its targets (t1_x… columns): 1, 2 or 3 of the robot's [[targets]] seen at random per "
+                        "configuration (three default targets on a robot without them)")
+    p.add_argument("--tracker-offset", type=float, nargs=2, default=[0.0, 0.0], metavar=("M", "RAD"),
+                   help="the tracker's frame is this far (m) and this much rotated (rad) from the base frame, in random directions; "
+                        "its poses, points and the robot's [[references]] (references.csv) are measured in it")
 
 
 def _args_calibrate(p):
@@ -358,6 +373,12 @@ def _args_calibrate(p):
     p.add_argument("--scheme", choices=SCHEMES, default="complete",
                    help="complete: one solve over poses and parameters (Algorithm 2); alternating: Algorithm 1, with --self")
     p.add_argument("--max-iterations", type=int, default=200, metavar="N", help="Levenberg–Marquardt iterations per solve")
+    p.add_argument("--tracker-frame", choices=("tracker", "estimate"), default="tracker",
+                   help="tracker: the results are in the tracker's frame; estimate: the tracker's pose in the robot's base frame is "
+                        "estimated (tied by --references, else by the priors on the nominal anchors) and the results are in the base frame")
+    p.add_argument("--references", metavar="CSV",
+                   help="the robot file's [[references]] measured by the tracker (name,x,y,z, tracker frame, m), with "
+                        "--tracker-frame estimate (default: none)")
     p.add_argument("--no-report", action="store_true", help="do not write report.html and report.md (`factorgraph-cal report DIR` does it later)")
 
 

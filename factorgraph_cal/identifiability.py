@@ -69,7 +69,8 @@ class Identifiability:
             lines.append(f"  {joined} cannot be separated by these configurations (unobserved: {terms})")
         if self.free_frame:
             lines.append(f"  {self.free_frame} of them move the whole base frame rigidly: nothing fixes the frame "
-                         "(give tracker poses, or self-calibrate with --self, whose wls holds six anchor components)")
+                         "(give tracker poses, or target points seen in at least 3 configurations, not on a line, "
+                         "or self-calibrate with --self, whose wls holds six anchor components)")
         if len(self.combinations) > SHOWN_COMBINATIONS:
             lines.append(f"  … and {len(self.combinations) - SHOWN_COMBINATIONS} more unobserved combinations")
         lines.append("  what would help: " + "; ".join(_suggestions(self.combinations)))
@@ -79,6 +80,11 @@ class Identifiability:
 def _suggestions(combinations) -> list[str]:
     kinds = {parameter_group(n).name for combo in combinations for n, _ in combo}
     out = []
+    if {"attachments", "targets"} <= kinds:
+        out.append("tracker poses (x,y,z,qw,qx,qy,qz): with both attachments and targets estimated, only they fix the "
+                   "platform frame (a rigid motion of the platform frame moves every b_i and p_j alike); or hold one of the two")
+    elif "targets" in kinds:
+        out.append("each target seen in more configurations, or the targets held at their file positions (--estimate without targets)")
     if "attachments" in kinds:
         out.append("larger platform rotations, or fixed attachments (--estimate anchors,offsets)")
     if kinds & {"anchors", "offsets"}:
@@ -112,6 +118,20 @@ def _undetermined_configuration(problem: Problem, text: str) -> str:
         if symbol.chr() == ord("x") and symbol.index() < len(problem.measurements):
             return problem.measurements.ids[symbol.index()]
     return "some configuration"
+
+
+def unseen_targets(problem: Problem) -> str | None:
+    """Why estimated targets are not identifiable before any solve, or None: a target seen in no
+    identification configuration has nothing but its prior (chi2) to determine it."""
+    if not problem.estimate_targets or problem.method == "chi2" or not problem.uses_targets:
+        return None
+    never = np.flatnonzero(~problem.measurements.seen_targets.any(axis=0))
+    if not len(never):
+        return None
+    names = ", ".join(f"p{j + 1} (target {j + 1})" for j in never)
+    return (f"not identifiable: {names} {'is' if len(never) == 1 else 'are'} seen in no identification configuration, so nothing "
+            "determines its position; what would help: measure it, hold the targets at their file positions "
+            "(--estimate without targets), or priors on the nominal parameters (--method chi2)")
 
 
 def analyse(problem: Problem, cg: CalibrationGraph, values: gtsam.Values | None = None) -> Identifiability:

@@ -19,7 +19,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from .io import atomic_write  # noqa: E402
-from .results import MM_PER_M  # noqa: E402
+from .results import MM_PER_M, frame_sentence  # noqa: E402
 
 if TYPE_CHECKING:
     from .results import ResultsFile
@@ -216,6 +216,7 @@ def summary_rows(doc: ResultsFile) -> list[list[str]]:
         ["converged", f"{'yes' if doc.converged else 'NO'} ({doc.iterations} iterations of the final solve)"],
         ["outliers removed", ", ".join(f"{o.config} (cable {', '.join(map(str, o.cables)) or '–'}, {o.residual:.0f}σ)" for o in doc.outliers) or "none"],
         ["gauge", " ".join(doc.gauge) if doc.gauge else "none needed"],
+        ["frame", "results in " + frame_sentence(doc.self_calibration, doc.tracker_frame)],
     ]
     return rows
 
@@ -249,6 +250,11 @@ def parameter_rows(doc: ResultsFile) -> list[list[str]]:
                 name = f"{prefix}{n}.{axis}"
                 rows.append(_param_row(name, nom[j], ide[j], sig.get(name, 0.0), prior, name in held))
         rows.append(_param_row(f"dl{n}", doc.nominal.offsets[i], c.offset, sig.get(f"dl{n}", 0.0), unc.offset, False))
+    if "targets" in doc.estimate and doc.targets:  # the tracker's targets p_j, platform frame
+        for j, t in enumerate(doc.targets):
+            for k, axis in enumerate("xyz"):
+                name = f"p{j + 1}.{axis}"
+                rows.append(_param_row(name, doc.nominal.targets[j][k], t["position"][k], sig.get(name, 0.0), unc.target, False))
     return rows
 
 

@@ -99,6 +99,11 @@ def to_json(result: Result) -> dict:
         "gauge": result.estimate.gauge,
         "gauge_note": result.estimate.gauge_note,
         "cables": cables_table(result.robot, cov.names, cov.sigmas),
+        "targets": None if result.robot.targets is None else [
+            {"position": p.tolist(), "position_sigma": [float(cov.sigma_of().get(f"p{j + 1}.{c}", 0.0)) for c in "xyz"]}
+            for j, p in enumerate(result.robot.targets)],
+        "frame": "base" if result.tracker_frame is not None else "nominal" if result.self_calibration else "tracker",
+        "tracker_frame": tracker_frame_json(result),
         "covariance": {"names": cov.names, "matrix": cov.matrix.tolist()},
         "condition_number": idf.condition_number,
         "rank": idf.rank,
@@ -152,7 +157,56 @@ def to_json(result: Result) -> dict:
 
 
 def _parameters(robot) -> dict:
-    return {"anchors": robot.anchors.tolist(), "offsets": robot.offsets.tolist(), "attachments": robot.attachments.tolist()}
+    out = {"anchors": robot.anchors.tolist(), "offsets": robot.offsets.tolist(), "attachments": robot.attachments.tolist()}
+    if robot.targets is not None:
+        out["targets"] = robot.targets.tolist()
+    return out
+
+
+@dataclass(frozen=True)
+class TrackerFrameSummary:
+    """results.json ``tracker_frame``: the tracker's frame W estimated in the base frame (--tracker-frame estimate)."""
+
+    position: np.ndarray
+    """Origin of the tracker's frame in the base frame (m)."""
+    quaternion: np.ndarray
+    """Its rotation to the base frame, scalar-first (qw, qx, qy, qz)."""
+    covariance: np.ndarray
+    """6×6 covariance in GTSAM's tangent order [ω (rad), v (m)] (right perturbation W Exp(ξ))."""
+    sigma_rotation: np.ndarray
+    """σ of the rotation about x, y, z (rad)."""
+    sigma_position: np.ndarray
+    """σ of the position (m), in the tracker's axes."""
+    tie: str
+    """What tied it to the base frame."""
+
+
+def tracker_frame_json(result: Result) -> dict | None:
+    """results.json ``tracker_frame`` (None: not estimated, the results are in the tracker's frame)."""
+    f = result.tracker_frame
+    if f is None:
+        return None
+    from scipy.spatial.transform import Rotation
+
+    s = f.sigmas
+    return {"position": f.position.tolist(), "quaternion": Rotation.from_matrix(f.rotation).as_quat(scalar_first=True).tolist(), "covariance": f.covariance.tolist(),
+            "sigma_rotation": s[:3].tolist(), "sigma_position": s[3:].tolist(), "tie": f.tie}
+
+
+def frame_sentence(self_calibration: bool, frame: TrackerFrameSummary | None) -> str:
+    """Which frame the results are in, in words (summary and report)."""
+    mm = MM_PER_M
+    if self_calibration:
+        return "the nominal base frame (self-calibration has no tracker: the gauge or the priors hold it)"
+    if frame is None:
+        return ("the tracker's frame (default): the tracker's poses and points define it, wherever the tracker stood; "
+                "--tracker-frame estimate gives the results in the robot's base frame")
+    from scipy.spatial.transform import Rotation
+
+    rv = Rotation.from_quat(frame.quaternion, scalar_first=True).as_rotvec()
+    return (f"the robot's base frame: the tracker's frame was estimated, tied by {frame.tie}: origin "
+            f"[{', '.join(f'{v:.4f}' for v in frame.position)}] m (σ {', '.join(f'{v * mm:.3f}' for v in frame.sigma_position)} mm), "
+            f"rotation vector [{', '.join(f'{v * 1e3:.3f}' for v in rv)}] mrad (σ {', '.join(f'{v * 1e3:.3f}' for v in frame.sigma_rotation)} mrad)")
 
 
 NOMINAL = "nominal.toml"
@@ -191,6 +245,9 @@ def summary(result: Result) -> str:
     ]
     if result.estimate.gauge:
         lines.append(f"  gauge held at nominal: {' '.join(result.estimate.gauge)}")
+    frame = None if result.tracker_frame is None else TrackerFrameSummary(**{k: np.asarray(v) if k != "tie" else v
+                                                                            for k, v in tracker_frame_json(result).items()})
+    lines.append(f"  results in {frame_sentence(result.self_calibration, frame)}")
     idf = dg.identifiability
     lines.append(f"  identifiability: rank {idf.rank}/{len(idf.names)}, condition number {idf.condition_number:.3g}")
     lines.append("")
@@ -335,6 +392,8 @@ class Parameters:
     """m cable length offsets Δl_i."""
     attachments: np.ndarray
     """m×3 attachments b_i."""
+    targets: np.ndarray | None = None
+    """J×3 tracker targets p_j (platform frame), or None without [[targets]]."""
 
 
 @dataclass(frozen=True)
@@ -453,6 +512,12 @@ class ResultsFile:
     """|f| per configuration and cable."""
     pair_errors: list[PairError] | None
     """Displacement errors per validation pair (None without validation poses)."""
+    tracker_frame: TrackerFrameSummary | None = None
+    """The estimated tracker frame (None: not estimated, the results are in the tracker's frame)."""
+    frame: str = "tracker"
+    """Which frame the results are in: 'tracker', 'base' (tracker frame estimated) or 'nominal' (self-calibration)."""
+    targets: list[dict] | None = None
+    """Per tracker target: position (platform frame, m) and position_sigma (0 where not estimated); None without [[targets]]."""
 
     def robot(self) -> Robot:
         """The identified robot (DIR/robot.toml)."""
@@ -563,11 +628,15 @@ def _results_file(d: Path, doc: _Keys, version: int) -> ResultsFile:
             orienting_error_pct=val.sub("orienting_error_pct").build(ErrorSummary), registration=val["registration"]),
         configurations=[c.build(ConfigurationCost) for c in doc.items("configurations")],
         warnings=list(doc["warnings"]), robot_name=doc["robot_name"], estimate=list(doc["estimate"]),
-        nominal=doc.sub("nominal").build(Parameters, anchors=_array, offsets=_array, attachments=_array),
+        nominal=doc.sub("nominal").build(Parameters, anchors=_array, offsets=_array, attachments=_array, targets=_array),
         uncertainty=doc.sub("uncertainty").build(Uncertainty, **{k: float for k in Uncertainty.FIELDS + Uncertainty.OPTIONAL_FIELDS}),
         identifiability=idf.build(IdentifiabilitySummary, singular_values=_array),
         residual_details=ResidualDetails(
             det.sub("identification").build(ResidualTable, initial=_array, final=_array),
             None if val_det is None else val_det.build(ResidualTable, initial=_array, final=_array)),
         pair_errors=None if pairs is None else [p.build(PairError, pair=tuple) for p in pairs],
+        tracker_frame=None if doc.doc.get("tracker_frame") is None else doc.sub("tracker_frame").build(
+            TrackerFrameSummary, position=_array, quaternion=_array, covariance=_array, sigma_rotation=_array, sigma_position=_array),
+        frame=doc.doc.get("frame", "nominal" if doc["self_calibration"] else "tracker"),
+        targets=doc.doc.get("targets"),
     )

@@ -11,7 +11,7 @@ import numpy as np
 
 from .covariance import Covariance
 from .graph import Problem, build_graph, initial_values, poses_from_values, robot_from_values
-from .identifiability import Identifiability, NotIdentifiable
+from .identifiability import Identifiability, NotIdentifiable, unseen_targets
 from .kinematics import forward_kinematics
 from .measurements import IDENTIFICATION, VALIDATION, Measurements
 from .level_start import fit_self_calibration
@@ -217,6 +217,9 @@ def _calibrate(robot, measurements, ident, val, method, self_calibration, robust
     problem = Problem(robot, ident, method, self_calibration, attachments, gauge, b_gauge, "targets" in estimate, estimate_frame, refs)
     if ident.target_points is not None and problem.poses_fixed:
         warnings.append("wls holds every pose at its tracker pose: the target points (t1_x …) are not used (use odr or chi2 to use them)")
+    why = unseen_targets(problem)
+    if why:
+        raise NotIdentifiable(None, why)
     P0, R0 = initial_poses(robot, ident, self_calibration, warnings)
     frame0, Pt, Rt = None, P0, R0
     if estimate_frame:
