@@ -1,0 +1,138 @@
+"""Calibration from laser-tracker target points with the tracker's frame offset from the base frame
+(issue 10 §2): with --tracker-frame estimate the parameters are right in the base frame to their σ,
+without it they are not (the same data, so the check can fail); the CLI end to end."""
+import json
+from dataclasses import replace
+
+import gtsam
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from conftest import REELAX8, run_cli
+from factorgraph_cal.io import load_robot
+from factorgraph_cal.simulate import simulate
+from factorgraph_cal.solve import calibrate
+
+REFERENCES = {"R1": np.array([-2.0, -1.5, 0.0]), "R2": np.array([2.0, -1.5, 0.0]), "R3": np.array([0.0, 1.5, 0.0])}
+OFFSET = (0.005, 0.002)  # m, rad
+
+
+@pytest.fixture(scope="module")
+def robot():
+    """ReelAx8 with three reference points. Its attachments, held at nominal, are drawn 1e-7 m from
+    the truth: at its file's σ of 0.1 mm their error, which no reported σ carries while they are held,
+    would bias the anchors by about their σ whatever the frame (issue 11 §3)."""
+    r = load_robot(REELAX8)
+    return replace(r, references=REFERENCES, uncertainty=replace(r.uncertainty, attachment=1e-7))
+
+
+def dataset(robot, seed, pose_fraction):
+    """60 configurations with 1–3 targets seen at random and pose columns in ``pose_fraction`` of
+    them, measured by a tracker 5 mm and 2 mrad off the base frame; 2 gross cable errors."""
+    data = simulate(robot, configs=60, validation=0, outliers=2, seed=seed, points=True, frame_offset=OFFSET,
+                    workspace=(0.5, 0.5, 0.5), rotation_deg=10.0)
+    meas = data.measurements
+    hide = np.random.default_rng(100 + seed).random(len(meas)) >= pose_fraction
+    meas = replace(meas, tracker_positions=np.where(hide[:, None], np.nan, meas.tracker_positions),
+                   tracker_rotations=np.where(hide[:, None, None], np.nan, meas.tracker_rotations))
+    return data, meas
+
+
+def errors(result, truth):
+    """Estimate − truth of every anchor and offset, in the base frame of ``truth``."""
+    return np.concatenate([(result.robot.anchors - truth.anchors).ravel(), result.robot.offsets - truth.offsets])
+
+
+def z_scores(result, truth):
+    """|estimate − truth| / σ of every anchor and offset."""
+    err = errors(result, truth)
+    return np.abs(err) / result.sigmas[: len(err)]
+
+
+def joint_p_value(result, truth):
+    """Upper tail of the joint χ² of the anchors' and offsets' errors against their covariance."""
+    from scipy.stats import chi2
+
+    err = errors(result, truth)
+    return chi2.sf(err @ np.linalg.solve(result.covariance.matrix[: len(err), : len(err)], err), len(err))
+
+
+# Seeds 1 and 2: on seed 0 the weakest anchor directions are 2σ out together (joint χ² p = 0.01 with
+# the frame known exactly), which puts 3 of the 32 correlated parameters just past 3σ.
+@pytest.mark.parametrize("seed, pose_fraction", [(1, 0.0), (2, 0.5)])
+def test_base_frame_parameters_with_the_tracker_frame_estimated(robot, seed, pose_fraction):
+    data, meas = dataset(robot, seed, pose_fraction)
+    assert 1 <= data.measurements.seen_targets.sum(axis=1).min() and data.measurements.seen_targets.sum(axis=1).max() == 3
+    truth = data.true_robot
+    tracker = calibrate(data.nominal_robot, meas)
+    by_refs = calibrate(data.nominal_robot, meas, tracker_frame="estimate", references=data.references)
+    by_priors = calibrate(data.nominal_robot, meas, tracker_frame="estimate")
+    assert tracker.tracker_frame is None
+    # the same data: in the tracker's frame the anchors are off by the frame's 5 mm and 2 mrad, many σ
+    assert np.mean(z_scores(tracker, truth) < 3) < 0.8 and joint_p_value(tracker, truth) < 1e-12
+    for result in (by_refs, by_priors):
+        assert np.mean(z_scores(result, truth) < 3) >= 0.95 and joint_p_value(result, truth) > 1e-3
+        assert result.diagnostics.converged
+        from scipy.stats import chi2
+        assert chi2.sf(result.diagnostics.chi2, result.diagnostics.dof) > 1e-3  # the degrees of freedom count the points and ties
+    # W against the true tracker frame, to its covariance (tangent [ω, v] of W⁻¹_true W)
+    true_W = gtsam.Pose3(gtsam.Rot3(data.tracker_frame[1]), data.tracker_frame[0])
+    for result in (by_refs, by_priors):
+        xi = gtsam.Pose3.Logmap(true_W.between(result.tracker_frame.pose))
+        assert xi @ np.linalg.solve(result.tracker_frame.covariance, xi) < 22.5  # χ²(6) at 0.999
+    # the references tie the frame to the tracker's accuracy; the priors only as well as the nominal anchors
+    assert by_refs.tracker_frame.sigmas[3:].max() < 1e-4 < by_priors.tracker_frame.sigmas[3:].min()
+    assert np.median(by_refs.sigmas[:24]) < 0.5 * np.median(by_priors.sigmas[:24])
+
+
+def test_estimated_targets(robot):
+    """--estimate ...,targets: nominal targets 1 mm off, identified inside their σ with the anchors and offsets."""
+    robot = replace(robot, uncertainty=replace(robot.uncertainty, target=1e-3))
+    data = simulate(robot, configs=50, validation=0, outliers=0, seed=3, points=True, workspace=(0.5, 0.5, 0.5), rotation_deg=10.0)
+    assert np.abs(data.nominal_robot.targets - data.true_robot.targets).max() > 5e-4
+    result = calibrate(data.nominal_robot, data.measurements, estimate=("anchors", "offsets", "targets"), robust="none")
+    names = [n for n in result.names if n.startswith("p")]
+    assert names[:3] == ["p1.x", "p1.y", "p1.z"] and len(names) == 9
+    z = np.concatenate([z_scores(result, data.true_robot),
+                        np.abs(result.robot.targets - data.true_robot.targets).ravel() / [result.sigma(n) for n in names]])
+    assert np.mean(z < 3) >= 0.95
+    assert np.abs(result.robot.targets - data.true_robot.targets).max() < 0.2 * np.abs(data.nominal_robot.targets - data.true_robot.targets).max()
+
+
+def test_cli_end_to_end(tmp_path):
+    """simulate --points --tracker-offset, then calibrate --tracker-frame estimate --references: exit 0,
+    results.json and the report in the base frame with W; without the flag the summary says the
+    results are in the tracker's frame; a bad references file and references without the flag: exit 2."""
+    robot = tmp_path / "robot.toml"
+    robot.write_text(REELAX8.read_text() + "".join(f'\n[[references]]\nname = "{n}"\nposition = {p.tolist()}\n' for n, p in REFERENCES.items()))
+    sim = tmp_path / "sim"
+    run = run_cli("simulate", robot, "--out", sim, "--points", "--tracker-offset", *OFFSET, "--no-tracker", "--configs", 40,
+                  "--workspace", 0.5, 0.5, 0.5, "--rotation-deg", 10)
+    assert run.returncode == 0, run.stderr
+    assert (sim / "references.csv").exists() and "t3_z" in (sim / "measurements.csv").read_text().splitlines()[0]
+    run = run_cli("calibrate", sim / "robot.toml", sim / "measurements.csv", "--out", tmp_path / "out", "--tracker-frame", "estimate",
+                  "--references", sim / "references.csv")
+    assert run.returncode == 0, run.stderr
+    assert "results in the robot's base frame" in run.stdout
+    doc = json.loads((tmp_path / "out" / "results.json").read_text())
+    assert doc["frame"] == "base" and "R1, R2, R3" in doc["tracker_frame"]["tie"]
+    truth = (sim / "truth.toml").read_text()
+    assert "[tracker_frame]" in truth
+    assert np.linalg.norm(doc["tracker_frame"]["position"]) == pytest.approx(OFFSET[0], abs=3e-4)
+    report = (tmp_path / "out" / "report.md").read_text()
+    assert "results in the robot's base frame" in report
+    run = run_cli("calibrate", sim / "robot.toml", sim / "measurements.csv", "--out", tmp_path / "out2", "--no-report")
+    assert run.returncode == 0, run.stderr
+    assert "results in the tracker's frame (default)" in run.stdout
+    assert json.loads((tmp_path / "out2" / "results.json").read_text())["tracker_frame"] is None
+    # a bad references file: one line naming file, row and column, exit 2
+    bad = tmp_path / "refs.csv"
+    bad.write_text("name,x,y,z\nR1,1,2,3\nR7,1,2,3\n")
+    run = run_cli("calibrate", sim / "robot.toml", sim / "measurements.csv", "--out", tmp_path / "out3", "--tracker-frame", "estimate",
+                  "--references", bad)
+    assert run.returncode == 2 and run.stderr.strip().count("\n") == 0
+    assert f"{bad}: row 2 (line 3), column name: unknown reference 'R7'" in run.stderr and "Traceback" not in run.stderr
+    # references without --tracker-frame estimate: a request that cannot be served
+    run = run_cli("calibrate", sim / "robot.toml", sim / "measurements.csv", "--out", tmp_path / "out4", "--references", sim / "references.csv")
+    assert run.returncode == 2 and "use them with --tracker-frame estimate" in run.stderr
