@@ -135,3 +135,101 @@ def test_references_of_a_robot_without_them(tmp_path):
     (tmp_path / "references.csv").write_text("name,x,y,z\nR1,1,2,3\n")
     with pytest.raises(InputError, match="the robot file's \\[\\[references\\]\\] are none"):
         load_references(tmp_path / "references.csv", robot_from_toml(robot_text(TARGETS), "r.toml"))
+
+
+# ---------------------------------------------------------------- identifiability and requests that cannot be served
+
+from factorgraph_cal.identifiability import NotIdentifiable  # noqa: E402
+from factorgraph_cal.simulate import simulate  # noqa: E402
+from factorgraph_cal.solve import ProblemError, calibrate  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def points_only():
+    """30 configurations of ReelAx8 with target points only (no pose columns), targets' σ 1 mm."""
+    robot = robot_from_toml(robot_text(), "r.toml")
+    robot = dataclasses.replace(robot, uncertainty=dataclasses.replace(robot.uncertainty, target=1e-3))
+    data = simulate(robot, configs=30, validation=0, outliers=0, seed=0, points=True, tracker=False)
+    return data.nominal_robot, data.measurements, data
+
+
+def _only(meas, rows, target=0):
+    """The measurements with target ``target`` seen in ``rows`` only, every other point hidden."""
+    points = np.full_like(meas.target_points, np.nan)
+    points[rows, target] = meas.target_points[rows, target]
+    return dataclasses.replace(meas, target_points=points)
+
+
+def test_one_target_per_configuration_is_enough(points_only):
+    """A configuration's pose is fixed by its 8 cables: one target per configuration still identifies everything."""
+    robot, meas, _ = points_only
+    rows = np.flatnonzero(meas.seen_targets[:, 0])
+    result = calibrate(robot, _only(meas, rows), robust="none")
+    assert result.diagnostics.identifiability.identifiable and (_only(meas, rows).seen_targets.sum(axis=1) <= 1).all()
+
+
+@pytest.mark.parametrize("sightings, free", [(1, 3), (2, 1)])
+def test_too_few_points_leave_the_frame_free(points_only, sightings, free):
+    """Points of only 1 or 2 configurations (and no pose columns): the whole base frame can still turn
+    about them (3 or 1 rigid motions unobserved), said in parameter terms, never a GTSAM exception."""
+    robot, meas, _ = points_only
+    rows = np.flatnonzero(meas.seen_targets[:, 0])[:sightings]
+    with pytest.raises(NotIdentifiable) as err:
+        calibrate(robot, _only(meas, rows), robust="none")
+    text = str(err.value)
+    assert f"rank {32 - free} for 32 parameters" in text
+    assert f"{free} of them move the whole base frame rigidly" in text and "target points seen in at least 3 configurations" in text
+
+
+def test_a_target_never_seen_cannot_be_estimated(points_only):
+    robot, meas, _ = points_only
+    points = meas.target_points.copy()
+    points[:, 2] = np.nan
+    with pytest.raises(NotIdentifiable, match=r"p3 \(target 3\) is seen in no identification configuration"):
+        calibrate(robot, dataclasses.replace(meas, target_points=points), robust="none", estimate=("anchors", "offsets", "targets"))
+    # with chi2 its prior holds it: identifiable
+    result = calibrate(robot, dataclasses.replace(meas, target_points=points), method="chi2", robust="none",
+                       estimate=("anchors", "offsets", "targets"))
+    assert result.diagnostics.identifiability.identifiable
+
+
+def test_attachments_and_targets_without_poses_leave_the_platform_frame_free(points_only):
+    robot, meas, _ = points_only
+    with pytest.raises(NotIdentifiable) as err:
+        calibrate(robot, meas, robust="none", estimate=("anchors", "offsets", "attachments", "targets"))
+    assert "(6 combinations unobserved)" in str(err.value) and "only they fix the platform frame" in str(err.value)
+
+
+def test_references_on_a_line_leave_the_tracker_frame_free(points_only):
+    robot, meas, data = points_only
+    two = {n: p for n, p in list(data.references.items())[:2]}
+    with pytest.raises(NotIdentifiable, match="2 reference points on a line leave 1 of its 6 degrees of freedom free"):
+        calibrate(robot, meas, tracker_frame="estimate", references=two)
+
+
+PROBLEMS = {
+    "references without the frame": (dict(references={"R1": np.zeros(3)}), "use them with --tracker-frame estimate"),
+    "frame with self-calibration": (dict(tracker_frame="estimate", self_calibration=True, method="wls"), "there is no tracker frame to estimate"),
+    "unknown frame": (dict(tracker_frame="base"), "unknown tracker frame 'base'"),
+    "targets without a prior": (dict(estimate=("anchors", "offsets", "targets"), robot="no target σ"), "needs [uncertainty] target"),
+}
+
+
+@pytest.mark.parametrize("case", PROBLEMS)
+def test_requests_that_cannot_be_served(points_only, case):
+    robot, meas, _ = points_only
+    kwargs, message = dict(PROBLEMS[case][0]), PROBLEMS[case][1]
+    if kwargs.pop("robot", None):
+        robot = dataclasses.replace(robot, uncertainty=dataclasses.replace(robot.uncertainty, target=None))
+    with pytest.raises(ProblemError, match=message.replace("[", r"\[").replace("]", r"\]")):
+        calibrate(robot, meas, **kwargs)
+
+
+def test_cli_target_columns_beyond_the_robot(tmp_path, points_only):
+    """A target column the robot file does not define: exit 2, one line naming the column."""
+    robot, meas, _ = points_only
+    save_robot(dataclasses.replace(robot, targets=robot.targets[:2]), tmp_path / "r.toml")
+    save_measurements(meas, tmp_path / "m.csv")
+    run = run_cli("calibrate", tmp_path / "r.toml", tmp_path / "m.csv", "--out", tmp_path / "out")
+    assert run.returncode == 2 and "Traceback" not in run.stderr
+    assert run.stderr.strip().splitlines() == [f"error: {tmp_path / 'm.csv'}: column t3_x: unknown target 3: the robot file has 2 [[targets]]"]
