@@ -299,7 +299,8 @@ class Problem:
     @property
     def uses_targets(self) -> bool:
         """Seen tracker targets enter the graph (poses are variables, tracker data are used)."""
-        return self.measurements.target_points is not None and not self.self_calibration and not self.poses_fixed
+        return (self.measurements.target_points is not None and self.robot.n_targets > 0 and not self.self_calibration
+                and not self.poses_fixed)
 
     @property
     def frame_priors(self) -> bool:

@@ -12,7 +12,7 @@ import json
 
 import pandas as pd
 
-from .io import InputError, check_physical, measurements_from_frame
+from .io import TARGET_COLUMN, InputError, check_physical, measurements_from_frame
 from .limits import MAX_CONFIG_ID
 from .measurements import Measurements
 from .robot import Robot
@@ -45,6 +45,10 @@ def measurements_from_rows(rows: list[dict], robot: Robot, where: str = "request
         if not c.isprintable():
             raise InputError(where, f"row {i}, column config", f"configuration id {c!r} has characters that are not printable")
     check_physical(meas, robot, where, lines=False)
+    if meas.target_points is not None:  # refused rather than silently dropped
+        column = next(c for c in columns if TARGET_COLUMN.fullmatch(c))
+        raise InputError(where, f"column {column}", "target points are not used by incremental sessions (stream, the service) "
+                         "in this version: `factorgraph-cal calibrate` uses them")
     return meas
 
 

@@ -233,3 +233,13 @@ def test_cli_target_columns_beyond_the_robot(tmp_path, points_only):
     run = run_cli("calibrate", tmp_path / "r.toml", tmp_path / "m.csv", "--out", tmp_path / "out")
     assert run.returncode == 2 and "Traceback" not in run.stderr
     assert run.stderr.strip().splitlines() == [f"error: {tmp_path / 'm.csv'}: column t3_x: unknown target 3: the robot file has 2 [[targets]]"]
+
+
+def test_stream_refuses_target_points_it_would_not_use(points_only):
+    """Incremental sessions do not use target points yet: a row with them is refused, naming the column."""
+    from factorgraph_cal.rows import measurements_from_rows
+
+    robot, meas, _ = points_only
+    row = {"config": "c1", **{f"rho_{i + 1}": str(v) for i, v in enumerate(meas.rho[0])}, "t1_x": "0.1", "t1_y": "0.2", "t1_z": "1.0"}
+    with pytest.raises(InputError, match="request: column t1_x: target points are not used by incremental sessions"):
+        measurements_from_rows([row], robot)
