@@ -552,13 +552,18 @@ def innovation_ratio(problem: Problem, k: int, parameters: gtsam.Values, covaria
     if npose:
         values.insert(pose_key(k), gtsam.Pose3(gtsam.Rot3(pose[1]), pose[0]))
         ordering.push_back(pose_key(k))
-    for key in keys:
-        ordering.push_back(key)
     graph = gtsam.NonlinearFactorGraph()
     for factor, _ in configuration_factors(problem, k, k):
         graph.add(factor)
+    touched = set(graph.keyVector())  # estimated targets: a configuration touches only those it saw
+    dims = [g.dim for g in problem.layout.groups for _ in range(problem.layout.count(g))]  # per key, in keys order
+    starts = np.cumsum([0] + dims[:-1])
+    used = [j for j, key in enumerate(keys) if key in touched]
+    for j in used:
+        ordering.push_back(keys[j])
     A, b = graph.linearize(values).jacobian(ordering)
-    At, Ax = A[:, npose:], A[:, :npose]
+    At, Ax = np.zeros((len(b), sum(dims))), A[:, :npose]
+    At[:, [c for j in used for c in range(starts[j], starts[j] + dims[j])]] = A[:, npose:]
     W = np.linalg.inv(np.eye(len(b)) + At @ covariance @ At.T)
     if npose:
         WAx = W @ Ax

@@ -87,17 +87,20 @@ def test_base_frame_parameters_with_the_tracker_frame_estimated(robot, seed, pos
 
 
 def test_estimated_targets(robot):
-    """--estimate ...,targets: nominal targets 1 mm off, identified inside their σ with the anchors and offsets."""
+    """--estimate ...,targets: nominal targets 1 mm off, identified inside their σ with the anchors and
+    offsets; held at the nominal values instead, the same data do not fit (χ² warning)."""
     robot = replace(robot, uncertainty=replace(robot.uncertainty, target=1e-3))
-    data = simulate(robot, configs=50, validation=0, outliers=0, seed=3, points=True, workspace=(0.5, 0.5, 0.5), rotation_deg=10.0)
+    data = simulate(robot, configs=50, validation=0, outliers=2, seed=3, points=True, workspace=(0.5, 0.5, 0.5), rotation_deg=10.0)
     assert np.abs(data.nominal_robot.targets - data.true_robot.targets).max() > 5e-4
-    result = calibrate(data.nominal_robot, data.measurements, estimate=("anchors", "offsets", "targets"), robust="none")
+    result = calibrate(data.nominal_robot, data.measurements, estimate=("anchors", "offsets", "targets"))  # the outliers' innovation test too
     names = [n for n in result.names if n.startswith("p")]
     assert names[:3] == ["p1.x", "p1.y", "p1.z"] and len(names) == 9
     z = np.concatenate([z_scores(result, data.true_robot),
                         np.abs(result.robot.targets - data.true_robot.targets).ravel() / [result.sigma(n) for n in names]])
     assert np.mean(z < 3) >= 0.95
     assert np.abs(result.robot.targets - data.true_robot.targets).max() < 0.2 * np.abs(data.nominal_robot.targets - data.true_robot.targets).max()
+    held = calibrate(data.nominal_robot, data.measurements)
+    assert any(w.startswith("χ² =") for w in held.warnings) and not any(w.startswith("χ² =") for w in result.warnings)
 
 
 def test_cli_end_to_end(tmp_path):
