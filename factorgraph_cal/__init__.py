@@ -11,7 +11,7 @@ import sys
 import types
 
 _EXPORTS = {
-    "io": ("InputError", "load_measurements", "load_robot", "save_measurements", "save_robot"),
+    "io": ("InputError", "load_measurements", "load_references", "load_robot", "save_measurements", "save_robot"),
     "kinematics": ("FKResult", "forward_kinematics", "forward_kinematics_nr"),
     "measurements": ("Measurements",),
     "robot": ("NotWrenchFeasible", "Robot", "Tensions", "Uncertainty", "Workspace", "cable_lengths", "jacobian_classical",
@@ -24,6 +24,7 @@ _EXPORTS = {
     "results": ("SCHEMA_VERSION", "ResultsFile", "load_results", "summary", "to_json", "write_results"),
     "simulate": ("Dataset", "simulate"),
     "solve": ("Diagnostics", "Estimate", "Poses", "ProblemError", "Result", "Validation", "calibrate"),
+    "tracker_frame": ("TrackerFrame",),
 }
 """Module (in this package) → the public names it provides."""
 

@@ -243,3 +243,15 @@ def test_stream_refuses_target_points_it_would_not_use(points_only):
     row = {"config": "c1", **{f"rho_{i + 1}": str(v) for i, v in enumerate(meas.rho[0])}, "t1_x": "0.1", "t1_y": "0.2", "t1_z": "1.0"}
     with pytest.raises(InputError, match="request: column t1_x: target points are not used by incremental sessions"):
         measurements_from_rows([row], robot)
+
+
+def test_layout_of_target_names():
+    """p1.x … pJ.z: a group of J variables (not m), read back from results.json's names."""
+    from factorgraph_cal.graph import TARGETS, ParameterLayout
+
+    names = [f"a{i}.{c}" for i in range(1, 9) for c in "xyz"] + [f"dl{i}" for i in range(1, 9)] + [f"p{j}.{c}" for j in (1, 2) for c in "xyz"]
+    layout = ParameterLayout.from_names(names)
+    assert layout.m == 8 and layout.targets == 2 and layout.groups[-1] is TARGETS and layout.names == names
+    assert layout.names_of_key(TARGETS.key(1)) == ["p2.x", "p2.y", "p2.z"] and layout.parse("p2.z")[1:] == (1, 2)
+    with pytest.raises(ValueError):
+        layout.parse("p3.x")
