@@ -220,15 +220,19 @@ def _calibrate(robot, measurements, ident, val, method, self_calibration, robust
     why = unseen_targets(problem)
     if why:
         raise NotIdentifiable(None, why)
-    P0, R0 = initial_poses(robot, ident, self_calibration, warnings)
-    frame0, Pt, Rt = None, P0, R0
     if estimate_frame:
-        from .tracker_frame import frame_determined, initial_frame
+        from .tracker_frame import frame_determined
 
         why = frame_determined(problem)
         if why:
             raise NotIdentifiable(None, f"not identifiable: {why}")
-        frame0, P0, R0, Pt, Rt = initial_frame(problem, P0, R0)  # P0, R0 in the base frame, Pt, Rt in the tracker's
+    if problem.uses_targets or estimate_frame:
+        from .tracker_frame import start_poses
+
+        frame0, P0, R0, Pt, Rt = start_poses(problem, warnings)  # P0, R0 in the base frame, Pt, Rt in the tracker's
+    else:
+        P0, R0 = initial_poses(robot, ident, self_calibration, warnings)
+        frame0, Pt, Rt = None, P0, R0
     values0 = initial_values(problem, (Pt, Rt), frame0)
     graph0 = build_graph(problem, values0)
     start = (problem, graph0)  # checked for identifiability only if the solution is not determined (pipeline.covariance)

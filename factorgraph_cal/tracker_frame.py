@@ -63,30 +63,67 @@ def rigid_fit(base: np.ndarray, tracker: np.ndarray) -> gtsam.Pose3 | None:
     return gtsam.Pose3(gtsam.Rot3(R), base.mean(axis=0) - R @ tracker.mean(axis=0))
 
 
-def initial_frame(problem: Problem, P, R) -> tuple[gtsam.Pose3, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """A start for W and the poses: (W0, base-frame P, R, tracker-frame P, R). ``P``, ``R``: the
-    initial poses of pipeline.initial_poses (tracker poses, tracker frame, where measured; FK_LS with
-    the nominal robot, base frame, elsewhere). W0 is the rigid fit of what the tracker measured
-    (references, target points, pose positions) to the same points in the base frame (FK_LS of
-    every configuration with the nominal robot); identity when they are fewer than 3 or on a line."""
+FRAME_START_CONFIGURATIONS = 20
+"""At most this many configurations are solved by FK_LS only to pair their positions for W's start."""
+
+
+def start_poses(problem: Problem, warnings: list):
+    """Where the solve starts: (W0 or None, base-frame P, R, tracker-frame P, R) of the identification
+    configurations.
+
+    A configuration's start is its tracker pose where it has one; else, with targets seen, the pose
+    that puts the targets p_j on their readings (the rigid fit of 3; with 2 the smallest rotation that
+    turns p_1→p_2 onto their readings' direction, with 1 no rotation — the platform's home orientation,
+    where FK_LS starts too — and the position that meets the readings' centroid); else FK_LS with
+    the nominal robot (pipeline.initial_poses). FK_LS of a configuration from nominal parameters cm
+    off is inconsistent and restarted from 27 positions: the points spare it. The first two are in
+    the tracker's frame, FK_LS in the base frame. With the frame estimated, W0 is the rigid fit of
+    what the tracker measured (references, else the positions of up to FRAME_START_CONFIGURATIONS
+    tracker-frame poses, solved by FK_LS too) to the same points in the base frame; identity when
+    they are fewer than 3 or on a line. Without it the two frames are one (None)."""
+    from .pipeline import initial_poses
+
     robot, meas = problem.robot, problem.measurements
-    fk = forward_kinematics(robot, meas.rho, initial=(P, R))
-    base, tracker = [r for _, r, _ in problem.references], [m for _, _, m in problem.references]
-    has = meas.has_tracker
-    base += list(fk.positions[has])
-    tracker += list(meas.tracker_positions[has])
-    if meas.target_points is not None and robot.n_targets:
-        k, j = np.nonzero(meas.seen_targets)
-        base += list(fk.positions[k] + np.einsum("nij,nj->ni", fk.rotations[k], robot.targets[j]))
-        tracker += list(meas.target_points[k, j])
-    W = rigid_fit(np.array(base), np.array(tracker)) if len(base) else None
-    W = W or gtsam.Pose3()
-    RW, tW = W.rotation().matrix(), W.translation()
-    Pb, Rb = P.copy(), R.copy()
-    Pb[has], Rb[has] = P[has] @ RW.T + tW, RW @ R[has]
-    Pt, Rt = P.copy(), R.copy()
-    Pt[~has], Rt[~has] = (P[~has] - tW) @ RW, RW.T @ R[~has]
+    fitted = np.zeros(len(meas), bool)
+    P, R = meas.tracker_positions.copy(), meas.tracker_rotations.copy()
+    if problem.uses_targets:
+        seen = meas.seen_targets
+        for k in np.flatnonzero(~meas.has_tracker & seen.any(axis=1)):
+            P[k], R[k] = pose_on_points(robot.targets[seen[k]], meas.target_points[k, seen[k]])
+            fitted[k] = True
+    tracked = meas.has_tracker | fitted  # poses in the tracker's frame
+    P, R = initial_poses(robot, replace(meas, tracker_positions=P, tracker_rotations=R), problem.self_calibration, warnings)
+    if problem.self_calibration:
+        return None, P, R, P, R
+    W = None
+    if problem.estimate_frame:
+        base, tracker = [r for _, r, _ in problem.references], [m for _, _, m in problem.references]
+        if rigid_fit(np.array(base), np.array(tracker)) is None and tracked.any():
+            rows = np.flatnonzero(tracked)[:FRAME_START_CONFIGURATIONS]
+            fk = forward_kinematics(robot, meas.rho[rows])
+            base += list(fk.positions)
+            tracker += list(P[rows])
+        W = rigid_fit(np.array(base), np.array(tracker)) or gtsam.Pose3()
+    RW, tW = (np.eye(3), np.zeros(3)) if W is None else (W.rotation().matrix(), W.translation())
+    Pb, Rb, Pt, Rt = P.copy(), R.copy(), P.copy(), R.copy()
+    Pb[tracked], Rb[tracked] = P[tracked] @ RW.T + tW, RW @ R[tracked]
+    Pt[~tracked], Rt[~tracked] = (P[~tracked] - tW) @ RW, RW.T @ R[~tracked]
     return W, Pb, Rb, Pt, Rt
+
+
+def pose_on_points(targets: np.ndarray, readings: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(P, R) putting the platform points ``targets`` (J×3) on the measured ``readings`` (J×3): the
+    rigid fit for 3 or more; for 2, the smallest rotation turning p_2 − p_1 onto m_2 − m_1; for 1,
+    no rotation; then P meets the centroid of the readings."""
+    from scipy.spatial.transform import Rotation
+
+    fit = rigid_fit(readings, targets) if len(targets) >= 3 else None
+    if fit is not None:
+        return fit.translation(), fit.rotation().matrix()
+    R = np.eye(3)
+    if len(targets) == 2:
+        R = Rotation.align_vectors([readings[1] - readings[0]], [targets[1] - targets[0]])[0].as_matrix()
+    return (readings - targets @ R.T).mean(axis=0), R
 
 
 def frame_determined(problem: Problem) -> str | None:
