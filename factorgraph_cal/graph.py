@@ -302,11 +302,6 @@ class Problem:
         return (self.measurements.target_points is not None and self.robot.n_targets > 0 and not self.self_calibration
                 and not self.poses_fixed)
 
-    @property
-    def frame_priors(self) -> bool:
-        """The tracker's frame is tied by priors on the nominal anchors (estimated, no references)."""
-        return self.estimate_frame and not self.references
-
     def parameter_names(self) -> list[str]:
         """Estimated parameters in results order: a1.x … am.z, dl1 … dlm, then b1.x … bm.z."""
         return list(self.layout.names)

@@ -255,3 +255,22 @@ def test_layout_of_target_names():
     assert layout.names_of_key(TARGETS.key(1)) == ["p2.x", "p2.y", "p2.z"] and layout.parse("p2.z")[1:] == (1, 2)
     with pytest.raises(ValueError):
         layout.parse("p3.x")
+
+
+def test_start_pose_on_points():
+    """The start of a point-only configuration: exact with 3 targets, their centroid met with 1 or 2."""
+    from scipy.spatial.transform import Rotation
+
+    from factorgraph_cal.tracker_frame import pose_on_points, rigid_fit
+
+    rng = np.random.default_rng(4)
+    targets = rng.normal(0, 0.2, (3, 3))
+    R, P = Rotation.from_rotvec([0.05, -0.08, 0.1]).as_matrix(), np.array([0.3, -0.2, 1.5])
+    readings = P + targets @ R.T
+    P3, R3 = pose_on_points(targets, readings)
+    np.testing.assert_allclose(P3, P, atol=1e-12)
+    np.testing.assert_allclose(R3, R, atol=1e-12)
+    for n in (1, 2):
+        Pn, Rn = pose_on_points(targets[:n], readings[:n])
+        np.testing.assert_allclose((Pn + targets[:n] @ Rn.T).mean(axis=0), readings[:n].mean(axis=0), atol=1e-12)
+    assert rigid_fit(readings[:2], targets[:2]) is None  # 2 points: no rigid fit
