@@ -207,7 +207,8 @@ def optimise(problem: Problem, values: gtsam.Values, kernel, scheme: str, max_it
         from .python_lm import pulley_batch
 
         batch = pulley_batch(problem, cg) if pulleys else None
-        return (*levenberg_marquardt(cg.graph, values, max_iterations, name, relative_tolerance, pulleys, batch), cg)
+        python_driven = pulleys or problem.estimate_targets  # per-configuration CustomFactors: O(N²) inside C++ LM
+        return (*levenberg_marquardt(cg.graph, values, max_iterations, name, relative_tolerance, python_driven, batch), cg)
     n = len(problem.measurements)
     P, R = poses_from_values(values, n)
     params = problem.layout.parameter_values(values)
