@@ -8,8 +8,16 @@ the frame measured by the tracker.
 """
 from __future__ import annotations
 
+from functools import lru_cache
+
 import gtsam
 import numpy as np
+
+
+@lru_cache(maxsize=64)
+def _point_noise(dim: int, sigma: float):
+    """The isotropic noise of ``dim`` tracker point coordinates, one shared model per σ (noise models are immutable)."""
+    return gtsam.noiseModel.Isotropic.Sigma(dim, sigma)
 
 
 def _skew(v):
@@ -21,8 +29,7 @@ def target_point_factor(pose_key, measured, position, sigma: float) -> gtsam.Non
 
     GTSAM's built-in C++ factor computes T⁻¹m − p_j, the same residual rotated into the platform
     frame: with the isotropic noise σ of a tracker point its χ² is exactly ‖T p_j − m‖²/σ²."""
-    return gtsam.KnownLandmarkFactorPose3(pose_key, np.asarray(measured, float), np.asarray(position, float),
-                                          gtsam.noiseModel.Isotropic.Sigma(3, sigma))
+    return gtsam.KnownLandmarkFactorPose3(pose_key, np.asarray(measured, float), np.asarray(position, float), _point_noise(3, float(sigma)))
 
 
 def estimated_targets_factor(pose_key, target_keys, measured, sigma: float) -> gtsam.CustomFactor:
@@ -44,7 +51,7 @@ def estimated_targets_factor(pose_key, target_keys, measured, sigma: float) -> g
                 H[1 + j] = Hj
         return (t + p @ R.T - measured).ravel()
 
-    return gtsam.CustomFactor(gtsam.noiseModel.Isotropic.Sigma(3 * J, sigma), gtsam.KeyVector([pose_key, *target_keys]), error)
+    return gtsam.CustomFactor(_point_noise(3 * J, float(sigma)), gtsam.KeyVector([pose_key, *target_keys]), error)
 
 
 def frame_point_prior(frame_key, point_key, nominal, sigma: float) -> gtsam.CustomFactor:
