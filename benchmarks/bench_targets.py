@@ -12,7 +12,9 @@ covariance): the path a user takes.
 - points, frame estimated: the same with --tracker-frame estimate tied by the nominal anchors'
   priors (m CustomFactors W a_i − a_i0) and the base-frame covariance;
 - points, targets estimated: --estimate anchors,offsets,targets (one CustomFactor per configuration,
-  which GTSAM's C++ LM calls with a copy of the whole Values: O(N²), notes/gtsam.md).
+  which GTSAM's C++ LM calls with a copy of the whole Values: O(N²), notes/gtsam.md; `calibrate`
+  drives LM from Python for it, python_lm.py). Below the table, one least-squares LM run on that
+  graph from the same start, Python-driven against GTSAM's C++ optimizer, in the same run.
 """
 from __future__ import annotations
 
@@ -22,7 +24,10 @@ from pathlib import Path
 
 import numpy as np
 
+from factorgraph_cal.graph import Problem, build_graph, initial_values
 from factorgraph_cal.io import load_robot
+from factorgraph_cal.pipeline import levenberg_marquardt
+from factorgraph_cal.tracker_frame import start_poses
 from factorgraph_cal.simulate import simulate
 from factorgraph_cal.solve import calibrate
 
@@ -38,7 +43,7 @@ def main():
     args = ap.parse_args()
     robot = load_robot(ROBOT)
     robot = replace(robot, platform_mass=None, uncertainty=replace(robot.uncertainty, target=1e-3))
-    rows = []
+    rows, lm_rows = [], []
     for n in args.sizes:
         data = simulate(robot, configs=n, validation=0, outliers=0, seed=5, points=True, frame_offset=(0.005, 0.002))
         meas = data.measurements
@@ -54,8 +59,17 @@ def main():
             base = base or t
             rows.append(f"| {n} | {name} | {t:.2f} s | {t / base:.2f}× | {'+'.join(str(s.iterations) for s in res.diagnostics.stages)} |")
             print(rows[-1], flush=True)
+        problem = Problem(data.nominal_robot, points, "odr", estimate_targets=True)
+        values = initial_values(problem, start_poses(problem, [])[3:])
+        graph = build_graph(problem, values).graph
+        t_py, (_, st_py) = median_time(lambda: levenberg_marquardt(graph, values, 200, "py", python_driven=True), args.repeats)
+        t_cpp, (_, st_cpp) = median_time(lambda: levenberg_marquardt(graph, values, 200, "c++"), args.repeats)
+        lm_rows.append(f"| {n} | {t_py:.2f} s ({st_py.iterations} it.) | {t_cpp:.2f} s ({st_cpp.iterations} it.) | {t_cpp / t_py:.2f}× |")
+        print(lm_rows[-1], flush=True)
     body = (__doc__.split("\n", 3)[3].strip() + "\n\n| configurations | data | calibrate (median of "
-            f"{args.repeats}) | ratio to pose columns | LM iterations per stage |\n|---|---|---|---|---|\n" + "\n".join(rows))
+            f"{args.repeats}) | ratio to pose columns | LM iterations per stage |\n|---|---|---|---|---|\n" + "\n".join(rows)
+            + "\n\nOne least-squares LM run with the targets estimated, from the same start:\n\n| configurations | Python-driven | "
+            "GTSAM's C++ LM | C++ / Python |\n|---|---|---|---|\n" + "\n".join(lm_rows))
     write_section("Laser-tracker target points (issue 10 §2)", body)
 
 
