@@ -170,6 +170,9 @@ def _check(robot: Robot, meas: Measurements, method, self_calibration, robust, e
     if meas.target_points is not None and robot.n_targets < meas.target_points.shape[1]:
         raise ProblemError(f"the measurements have target columns up to t{meas.target_points.shape[1]}, the robot file "
                            f"{robot.n_targets} [[targets]]: give each target's platform position")
+    if "targets" in estimate and (meas.target_points is None or self_calibration):
+        raise ProblemError("--estimate ...,targets needs target points: " + ("self-calibration uses none" if self_calibration else
+                           "the measurements have no target columns (t1_x, t1_y, t1_z, …)"))
     if meas.target_points is not None and robot.uncertainty.tracker_point is None:
         raise ProblemError("the measurements have target points: the robot file needs [uncertainty] tracker_point (m)")
     ident = meas.of_set(IDENTIFICATION)

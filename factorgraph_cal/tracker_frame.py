@@ -63,7 +63,7 @@ def rigid_fit(base: np.ndarray, tracker: np.ndarray) -> gtsam.Pose3 | None:
     return gtsam.Pose3(gtsam.Rot3(R), base.mean(axis=0) - R @ tracker.mean(axis=0))
 
 
-FRAME_START_CONFIGURATIONS = 20
+FRAME_START_CONFIGURATIONS = 8
 """At most this many configurations are solved by FK_LS only to pair their positions for W's start."""
 
 

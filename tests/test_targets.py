@@ -212,6 +212,8 @@ PROBLEMS = {
     "frame with self-calibration": (dict(tracker_frame="estimate", self_calibration=True, method="wls"), "there is no tracker frame to estimate"),
     "unknown frame": (dict(tracker_frame="base"), "unknown tracker frame 'base'"),
     "targets without a prior": (dict(estimate=("anchors", "offsets", "targets"), robot="no target σ"), "needs [uncertainty] target"),
+    "targets without points": (dict(estimate=("anchors", "offsets", "targets"), measurements="no points"),
+                               "the measurements have no target columns"),
 }
 
 
@@ -221,6 +223,8 @@ def test_requests_that_cannot_be_served(points_only, case):
     kwargs, message = dict(PROBLEMS[case][0]), PROBLEMS[case][1]
     if kwargs.pop("robot", None):
         robot = dataclasses.replace(robot, uncertainty=dataclasses.replace(robot.uncertainty, target=None))
+    if kwargs.pop("measurements", None):
+        meas = dataclasses.replace(meas, target_points=None)
     with pytest.raises(ProblemError, match=message.replace("[", r"\[").replace("]", r"\]")):
         calibrate(robot, meas, **kwargs)
 
