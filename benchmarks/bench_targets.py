@@ -15,6 +15,13 @@ covariance): the path a user takes.
   which GTSAM's C++ LM calls with a copy of the whole Values: O(N²), notes/gtsam.md; `calibrate`
   drives LM from Python for it, python_lm.py). Below the table, one least-squares LM run on that
   graph from the same start, Python-driven against GTSAM's C++ optimizer, in the same run.
+
+The points' extra time is in the Welsch screening stage (the middle number of the last column):
+GTSAM's robust LM reweights the cable factors at every iteration and, with points only, converges
+linearly in the weakly determined anchor directions (cost change falling by ×0.72 per iteration at
+200 configurations, λ at its floor), 36–107 iterations to the 1e-10 tolerance against 11–13 with
+pose columns; the least-squares stages take 3–5 in both. FK_LS is not run for configurations with
+points (their start is put on the points), which took 60 % of the time before.
 """
 from __future__ import annotations
 
