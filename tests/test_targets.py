@@ -1,0 +1,280 @@
+"""Laser-tracker target points (issue 10 §2): the robot file's [[targets]] and [[references]], the
+measurements' t1_x… columns and references.csv, each bad input named by file, place and reason."""
+import dataclasses
+
+import numpy as np
+import pytest
+
+from conftest import REELAX8, run_cli
+from factorgraph_cal.io import (
+    InputError, load_measurements, load_references, load_robot, robot_from_toml, save_measurements, save_robot,
+)
+from factorgraph_cal.measurements import Measurements
+
+TARGETS = "\n[[targets]]\nposition = [0.15, 0.0, 0.22]\n[[targets]]\nposition = [-0.1, 0.15, 0.22]\n[[targets]]\nposition = [-0.1, -0.15, 0.22]\n"
+REFERENCES = ('\n[[references]]\nname = "R1"\nposition = [-2.0, -1.5, 0.0]\n[[references]]\nname = "R2"\nposition = [2.0, -1.5, 0.0]\n'
+              '[[references]]\nname = "R3"\nposition = [0.0, 1.5, 0.0]\n')
+
+
+def robot_text(extra=TARGETS + REFERENCES, point="tracker_point = 1e-5\n"):
+    text = REELAX8.read_text()
+    return text.replace("[uncertainty]\n", "[uncertainty]\n" + point) + extra
+
+
+def test_robot_targets_and_references_round_trip(tmp_path):
+    robot = robot_from_toml(robot_text(), "r.toml")
+    assert robot.n_targets == 3 and list(robot.references) == ["R1", "R2", "R3"] and robot.uncertainty.tracker_point == 1e-5
+    save_robot(robot, tmp_path / "r.toml")
+    again = load_robot(tmp_path / "r.toml")
+    np.testing.assert_array_equal(again.targets, robot.targets)
+    assert {n: p.tolist() for n, p in again.references.items()} == {n: p.tolist() for n, p in robot.references.items()}
+    assert again.uncertainty == robot.uncertainty
+
+
+BAD_ROBOTS = {
+    "target not a vector": (robot_text(TARGETS.replace("[0.15, 0.0, 0.22]", "[0.15, 0.0]")), "target 1, position: [0.15, 0.0] is not a list of 3 numbers"),
+    "target unknown key": (robot_text(TARGETS.replace("position = [-0.1, 0.15", "positon = [-0.1, 0.15")),
+                           "target 2, positon: unknown key 'positon': did you mean 'position'?"),
+    "target without position": (robot_text(TARGETS + "[[targets]]\n"), "target 4: target 4 has no 'position'"),
+    "no tracker_point": (robot_text(point=""), "[uncertainty] has no 'tracker_point': the [[targets]] need"),
+    "reference without name": (robot_text(REFERENCES.replace('name = "R2"\n', "")), "reference 2: reference 2 has no name"),
+    "reference twice": (robot_text(REFERENCES.replace('"R2"', '"R1"')), "reference name 'R1' appears twice"),
+    "targets not tables": (robot_text("targets = 3\n").replace("targets = 3\n", "").replace("name =", "targets = 3\nname =", 1),
+                           "targets: is not an array of tables"),
+}
+
+
+@pytest.mark.parametrize("case", BAD_ROBOTS)
+def test_bad_targets_in_robot_file(tmp_path, case):
+    text, message = BAD_ROBOTS[case]
+    path = tmp_path / "robot.toml"
+    path.write_text(text)
+    with pytest.raises(InputError) as err:
+        load_robot(path)
+    assert message in str(err.value) and str(path) in str(err.value)
+    assert "line " in str(err.value)
+
+
+def _measurements(n=4, J=3):
+    rng = np.random.default_rng(0)
+    points = rng.normal(0, 1, (n, J, 3))
+    points[1, 2] = np.nan  # target 3 hidden in row 2
+    nan = np.full((n, 3), np.nan)
+    return Measurements(tuple(f"c{k}" for k in range(n)), rng.uniform(1, 2, (n, 8)), nan, np.full((n, 3, 3), np.nan), None,
+                        np.array(["identification"] * n), points)
+
+
+def test_target_columns_round_trip(tmp_path):
+    meas = _measurements()
+    save_measurements(meas, tmp_path / "m.csv")
+    header = (tmp_path / "m.csv").read_text().splitlines()[0]
+    assert "t1_x,t1_y,t1_z,t2_x" in header
+    again = load_measurements(tmp_path / "m.csv", 8, targets=3)
+    np.testing.assert_allclose(again.target_points, meas.target_points)
+    assert again.seen_targets.sum() == 11 and not again.seen_targets[1, 2]
+
+
+def _edit_csv(path, fn):
+    lines = path.read_text().splitlines()
+    rows = [line.split(",") for line in lines]
+    fn(rows)
+    path.write_text("\n".join(",".join(r) for r in rows) + "\n")
+
+
+def _cell(rows, row, column, value):
+    rows[row][rows[0].index(column)] = value
+
+
+def _drop(rows, column):
+    j = rows[0].index(column)
+    for r in rows:
+        del r[j]
+
+
+BAD_CSV = {
+    "partly hidden": (lambda rows: _cell(rows, 3, "t2_y", ""),
+                      "row 3 (line 4), column t2_y: target 2 partly hidden: give t2_x, t2_y and t2_z, or leave all three empty"),
+    "unknown target": (lambda rows: [r.append("0.1" if k else "t4_x") for k, r in enumerate(rows)],
+                       "column t4_x: unknown target 4: the robot file has 3 [[targets]]"),
+    "missing coordinate": (lambda rows: _drop(rows, "t1_z"), "column t1_z: missing: target 1 needs all of t1_x, t1_y, t1_z"),
+    "not a number": (lambda rows: _cell(rows, 1, "t3_x", "abc"), "row 1 (line 2), column t3_x: 'abc' is not a number"),
+}
+
+
+@pytest.mark.parametrize("case", BAD_CSV)
+def test_bad_target_columns(tmp_path, case):
+    fn, message = BAD_CSV[case]
+    path = tmp_path / "m.csv"
+    save_measurements(_measurements(), path)
+    _edit_csv(path, fn)
+    with pytest.raises(InputError) as err:
+        load_measurements(path, 8, targets=3)
+    assert message in str(err.value) and str(path) in str(err.value)
+
+
+BAD_REFERENCES = {
+    "unknown name": ("name,x,y,z\nR1,1,2,3\nR9,1,2,3\n", "row 2 (line 3), column name: unknown reference 'R9': the robot file's [[references]] are R1, R2, R3"),
+    "twice": ("name,x,y,z\nR1,1,2,3\nR1,1,2,3\n", "reference 'R1' measured twice (first at row 1)"),
+    "missing column": ("name,x,y\nR1,1,2\n", "column z: missing: a references file has the columns name,x,y,z"),
+    "bad number": ("name,x,y,z\nR1,1,two,3\n", "row 1 (line 2), column y: 'two' is not a number"),
+    "empty cell": ("name,x,y,z\nR1,1,,3\n", "row 1 (line 2), column y: empty value"),
+    "no rows": ("name,x,y,z\n", "no reference points"),
+}
+
+
+@pytest.mark.parametrize("case", BAD_REFERENCES)
+def test_bad_references_file(tmp_path, case):
+    text, message = BAD_REFERENCES[case]
+    (tmp_path / "references.csv").write_text(text)
+    with pytest.raises(InputError) as err:
+        load_references(tmp_path / "references.csv", robot_from_toml(robot_text(), "r.toml"))
+    assert message in str(err.value) and "references.csv" in str(err.value)
+
+
+def test_references_of_a_robot_without_them(tmp_path):
+    (tmp_path / "references.csv").write_text("name,x,y,z\nR1,1,2,3\n")
+    with pytest.raises(InputError, match="the robot file's \\[\\[references\\]\\] are none"):
+        load_references(tmp_path / "references.csv", robot_from_toml(robot_text(TARGETS), "r.toml"))
+
+
+# ---------------------------------------------------------------- identifiability and requests that cannot be served
+
+from factorgraph_cal.identifiability import NotIdentifiable  # noqa: E402
+from factorgraph_cal.simulate import simulate  # noqa: E402
+from factorgraph_cal.solve import ProblemError, calibrate  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def points_only():
+    """30 configurations of ReelAx8 with target points only (no pose columns), targets' σ 1 mm."""
+    robot = robot_from_toml(robot_text(), "r.toml")
+    robot = dataclasses.replace(robot, uncertainty=dataclasses.replace(robot.uncertainty, target=1e-3))
+    data = simulate(robot, configs=30, validation=0, outliers=0, seed=0, points=True, tracker=False)
+    return data.nominal_robot, data.measurements, data
+
+
+def _only(meas, rows, target=0):
+    """The measurements with target ``target`` seen in ``rows`` only, every other point hidden."""
+    points = np.full_like(meas.target_points, np.nan)
+    points[rows, target] = meas.target_points[rows, target]
+    return dataclasses.replace(meas, target_points=points)
+
+
+def test_one_target_per_configuration_is_enough(points_only):
+    """A configuration's pose is fixed by its 8 cables: one target per configuration still identifies everything."""
+    robot, meas, _ = points_only
+    rows = np.flatnonzero(meas.seen_targets[:, 0])
+    result = calibrate(robot, _only(meas, rows), robust="none")
+    assert result.diagnostics.identifiability.identifiable and (_only(meas, rows).seen_targets.sum(axis=1) <= 1).all()
+
+
+@pytest.mark.parametrize("sightings, free", [(1, 3), (2, 1)])
+def test_too_few_points_leave_the_frame_free(points_only, sightings, free):
+    """Points of only 1 or 2 configurations (and no pose columns): the whole base frame can still turn
+    about them (3 or 1 rigid motions unobserved), said in parameter terms, never a GTSAM exception."""
+    robot, meas, _ = points_only
+    rows = np.flatnonzero(meas.seen_targets[:, 0])[:sightings]
+    with pytest.raises(NotIdentifiable) as err:
+        calibrate(robot, _only(meas, rows), robust="none")
+    text = str(err.value)
+    assert f"rank {32 - free} for 32 parameters" in text
+    assert f"{free} of them move the whole base frame rigidly" in text and "target points seen in at least 3 configurations" in text
+
+
+def test_a_target_never_seen_cannot_be_estimated(points_only):
+    robot, meas, _ = points_only
+    points = meas.target_points.copy()
+    points[:, 2] = np.nan
+    with pytest.raises(NotIdentifiable, match=r"p3 \(target 3\) is seen in no identification configuration"):
+        calibrate(robot, dataclasses.replace(meas, target_points=points), robust="none", estimate=("anchors", "offsets", "targets"))
+    # with chi2 its prior holds it: identifiable
+    result = calibrate(robot, dataclasses.replace(meas, target_points=points), method="chi2", robust="none",
+                       estimate=("anchors", "offsets", "targets"))
+    assert result.diagnostics.identifiability.identifiable
+
+
+def test_attachments_and_targets_without_poses_leave_the_platform_frame_free(points_only):
+    robot, meas, _ = points_only
+    with pytest.raises(NotIdentifiable) as err:
+        calibrate(robot, meas, robust="none", estimate=("anchors", "offsets", "attachments", "targets"))
+    assert "(6 combinations unobserved)" in str(err.value) and "only they fix the platform frame" in str(err.value)
+
+
+def test_references_on_a_line_leave_the_tracker_frame_free(points_only):
+    robot, meas, data = points_only
+    two = {n: p for n, p in list(data.references.items())[:2]}
+    with pytest.raises(NotIdentifiable, match="2 reference points on a line leave 1 of its 6 degrees of freedom free"):
+        calibrate(robot, meas, tracker_frame="estimate", references=two)
+
+
+PROBLEMS = {
+    "references without the frame": (dict(references={"R1": np.zeros(3)}), "use them with --tracker-frame estimate"),
+    "frame with self-calibration": (dict(tracker_frame="estimate", self_calibration=True, method="wls"), "there is no tracker frame to estimate"),
+    "unknown frame": (dict(tracker_frame="base"), "unknown tracker frame 'base'"),
+    "targets without a prior": (dict(estimate=("anchors", "offsets", "targets"), robot="no target σ"), "needs [uncertainty] target"),
+    "targets without points": (dict(estimate=("anchors", "offsets", "targets"), measurements="no points"),
+                               "the measurements have no target columns"),
+}
+
+
+@pytest.mark.parametrize("case", PROBLEMS)
+def test_requests_that_cannot_be_served(points_only, case):
+    robot, meas, _ = points_only
+    kwargs, message = dict(PROBLEMS[case][0]), PROBLEMS[case][1]
+    if kwargs.pop("robot", None):
+        robot = dataclasses.replace(robot, uncertainty=dataclasses.replace(robot.uncertainty, target=None))
+    if kwargs.pop("measurements", None):
+        meas = dataclasses.replace(meas, target_points=None)
+    with pytest.raises(ProblemError, match=message.replace("[", r"\[").replace("]", r"\]")):
+        calibrate(robot, meas, **kwargs)
+
+
+def test_cli_target_columns_beyond_the_robot(tmp_path, points_only):
+    """A target column the robot file does not define: exit 2, one line naming the column."""
+    robot, meas, _ = points_only
+    save_robot(dataclasses.replace(robot, targets=robot.targets[:2]), tmp_path / "r.toml")
+    save_measurements(meas, tmp_path / "m.csv")
+    run = run_cli("calibrate", tmp_path / "r.toml", tmp_path / "m.csv", "--out", tmp_path / "out")
+    assert run.returncode == 2 and "Traceback" not in run.stderr
+    assert run.stderr.strip().splitlines() == [f"error: {tmp_path / 'm.csv'}: column t3_x: unknown target 3: the robot file has 2 [[targets]]"]
+
+
+def test_stream_refuses_target_points_it_would_not_use(points_only):
+    """Incremental sessions do not use target points yet: a row with them is refused, naming the column."""
+    from factorgraph_cal.rows import measurements_from_rows
+
+    robot, meas, _ = points_only
+    row = {"config": "c1", **{f"rho_{i + 1}": str(v) for i, v in enumerate(meas.rho[0])}, "t1_x": "0.1", "t1_y": "0.2", "t1_z": "1.0"}
+    with pytest.raises(InputError, match="request: column t1_x: target points are not used by incremental sessions"):
+        measurements_from_rows([row], robot)
+
+
+def test_layout_of_target_names():
+    """p1.x … pJ.z: a group of J variables (not m), read back from results.json's names."""
+    from factorgraph_cal.graph import TARGETS, ParameterLayout
+
+    names = [f"a{i}.{c}" for i in range(1, 9) for c in "xyz"] + [f"dl{i}" for i in range(1, 9)] + [f"p{j}.{c}" for j in (1, 2) for c in "xyz"]
+    layout = ParameterLayout.from_names(names)
+    assert layout.m == 8 and layout.targets == 2 and layout.groups[-1] is TARGETS and layout.names == names
+    assert layout.names_of_key(TARGETS.key(1)) == ["p2.x", "p2.y", "p2.z"] and layout.parse("p2.z")[1:] == (1, 2)
+    with pytest.raises(ValueError):
+        layout.parse("p3.x")
+
+
+def test_start_pose_on_points():
+    """The start of a point-only configuration: exact with 3 targets, their centroid met with 1 or 2."""
+    from scipy.spatial.transform import Rotation
+
+    from factorgraph_cal.tracker_frame import pose_on_points, rigid_fit
+
+    rng = np.random.default_rng(4)
+    targets = rng.normal(0, 0.2, (3, 3))
+    R, P = Rotation.from_rotvec([0.05, -0.08, 0.1]).as_matrix(), np.array([0.3, -0.2, 1.5])
+    readings = P + targets @ R.T
+    P3, R3 = pose_on_points(targets, readings)
+    np.testing.assert_allclose(P3, P, atol=1e-12)
+    np.testing.assert_allclose(R3, R, atol=1e-12)
+    for n in (1, 2):
+        Pn, Rn = pose_on_points(targets[:n], readings[:n])
+        np.testing.assert_allclose((Pn + targets[:n] @ Rn.T).mean(axis=0), readings[:n].mean(axis=0), atol=1e-12)
+    assert rigid_fit(readings[:2], targets[:2]) is None  # 2 points: no rigid fit
