@@ -111,16 +111,17 @@ def _trial(setup: _Setup, seed: int) -> dict[str, tuple[float, int]]:
     meas = Measurements(setup.ids, rho, Pm, Rm, None, np.array([IDENTIFICATION] * n))
     result = calibrate(nominal, meas, method=setup.method, self_calibration=setup.self_calibration, robust="none",
                        estimate=setup.estimate)
-    anchors = in_gauge_frame(truth.anchors, result.estimate.gauge, nominal.anchors)
-    true = np.concatenate([anchors.ravel(), truth.offsets] + ([truth.attachments.ravel()] if "attachments" in setup.estimate else []))
-    est = np.concatenate([result.robot.anchors.ravel(), result.robot.offsets]
-                         + ([result.robot.attachments.ravel()] if "attachments" in setup.estimate else []))
-    out, C = {}, result.covariance.matrix
-    for name, idx in _groups(result.names).items():
-        idx = [j for j in idx if C[j, j] > 0]
-        e = (est - true)[idx]
-        out[name] = (float(e @ np.linalg.solve(C[np.ix_(idx, idx)], e)), len(idx))
-    return out
+    error = estimate_error(result, truth)
+    return {name: result.covariance.nees(error, idx) for name, idx in _groups(result.names).items()}
+
+
+def estimate_error(result, truth) -> np.ndarray:
+    """The error of a calibration's estimated parameters against the ``truth`` (a Robot), names order
+    (m): a self-calibration's anchors against the truth moved rigidly onto the gauge it held (its
+    frame is the nominal one; gauge.in_gauge_frame)."""
+    layout = ParameterLayout.from_names(result.names)
+    anchors = in_gauge_frame(truth.anchors, result.estimate.gauge, result.estimate.nominal.anchors)
+    return layout.of_robot(result.robot) - layout.of_robot(truth.with_parameters(anchors=anchors))
 
 
 def _setup(doc: ResultsFile) -> _Setup:

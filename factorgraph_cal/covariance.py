@@ -3,7 +3,7 @@
 and results.json read back (results.load_results)."""
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -12,13 +12,34 @@ CORRELATED_PAIRS = 10
 
 
 @dataclass(frozen=True)
+class Considered:
+    """A parameter group held at its nominal values (not estimated) whose stated σ is part of the
+    covariance: the consider term S Σc Sᵀ (consider.py)."""
+
+    group: str
+    """The group's name ('attachments', …)."""
+    names: list[str]
+    """Its parameters (b1.x … bm.z)."""
+    sigmas: np.ndarray
+    """Their stated σ, in the order of ``names`` (m)."""
+
+
+@dataclass(frozen=True)
 class Covariance:
-    """The joint covariance of the estimated parameters (from gtsam.Marginals)."""
+    """The joint covariance of the estimated parameters: gtsam.Marginals' covariance from the data,
+    plus the effect of the held parameters' stated σ (the consider covariance, consider.py)."""
 
     names: list[str]
     """Parameter names, in the order of the matrix's rows: a1.x … dl1 … (b1.x …)."""
     matrix: np.ndarray
-    """The covariance (m²); zero rows and columns for components held by the gauge."""
+    """The covariance (m²); zero rows and columns for components held by the gauge. It includes
+    the held parameters of ``considered``."""
+    considered: list[Considered] = field(default_factory=list)
+    """The held groups whose σ it includes (empty: none had a σ > 0, or a results.json from before
+    consider covariances)."""
+    data_matrix: np.ndarray | None = None
+    """P_x, the covariance from the data alone with the held parameters exact (gtsam.Marginals);
+    None where not kept (read back from results.json). ``matrix`` itself when nothing is considered."""
 
     @property
     def sigmas(self) -> np.ndarray:
@@ -47,3 +68,14 @@ class Covariance:
         i, j = np.triu_indices(len(self.names), 1)
         order = np.argsort(-np.abs(c[i, j]))[:n]
         return [(self.names[i[k]], self.names[j[k]], float(c[i[k], j[k]])) for k in order]
+
+    def nees(self, error, indices=None) -> tuple[float, int]:
+        """(eᵀ P⁻¹ e, its dimension): the normalised estimation error squared of an estimate's error
+        ``error`` (names order, m) over the parameters ``indices`` (default: all), those held by the
+        gauge (σ = 0) left out — P's pseudo-inverse over the rest. χ² with that dimension when the
+        covariance is honest."""
+        e = np.asarray(error, float)
+        idx = np.arange(len(self.names)) if indices is None else np.asarray(indices, int)
+        idx = idx[np.diag(self.matrix)[idx] > 0]
+        e = e[idx]
+        return float(e @ np.linalg.solve(self.matrix[np.ix_(idx, idx)], e)), len(idx)

@@ -333,11 +333,12 @@ def robust_noise(base, kernel: str | None, dim: int):
 
 
 def wls_covariance(robot: Robot, P, R) -> np.ndarray:
-    """Σ_F = σ_ρ² I + J_M Σ_M J_Mᵀ (§3.1.1): the tracker pose noise carried into the m residuals."""
+    """Σ_F = σ_ρ² I + J_M Σ_M J_Mᵀ (§3.1.1): the tracker pose noise carried into the m residuals;
+    shape (m, m), or (K, m, m) for K poses."""
     u = robot.uncertainty
     J = jacobian_pose3(robot, P, R)
     sigma_m = np.diag([u.tracker_rotation**2] * 3 + [u.tracker_position**2] * 3)
-    return u.cable_length**2 * np.eye(robot.m) + J @ sigma_m @ J.T
+    return u.cable_length**2 * np.eye(robot.m) + J @ sigma_m @ np.swapaxes(J, -1, -2)
 
 
 @dataclass

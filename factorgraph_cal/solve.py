@@ -1,5 +1,5 @@
 """Calibration (§3, §4.4): complete identification (Algorithm 2) or alternating (Algorithm 1),
-covariances from gtsam.Marginals, identifiability, outliers, validation → Result.
+covariances from gtsam.Marginals with the held parameters' stated σ (consider.py), identifiability, outliers, validation → Result.
 
 The steps are in pipeline.py (shared with incremental sessions); calibrate strings them together."""
 from __future__ import annotations
@@ -8,6 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .consider import consider_covariance
 from .covariance import Covariance
 from .graph import Problem, build_graph, initial_values, poses_from_values, robot_from_values
 from .identifiability import Identifiability
@@ -197,6 +198,7 @@ def _calibrate(robot, measurements, ident, val, method, self_calibration, robust
     problem, values, outliers, final = done.problem, done.values, done.outliers, done.graph
     P0, R0 = subset_poses(ident, problem.measurements, P0, R0)
     cov, report = covariance(problem, final, values, start)
+    full, considered = consider_covariance(problem, values, cov)  # held parameters keep their uncertainty
     chi2_value, dof = done.chi2, done.dof
     warnings += _chi2_warning(chi2_value, dof)
     identified = robot_from_values(problem, values)
@@ -225,7 +227,7 @@ def _calibrate(robot, measurements, ident, val, method, self_calibration, robust
     result = Result(
         method=method, self_calibration=self_calibration, scheme=scheme, robust=robust,
         estimate=Estimate(nominal=robot, robot=identified, gauge=list(problem.layout.held) if gauge else None, gauge_note=gauge_note),
-        covariance=Covariance(names=problem.parameter_names(), matrix=cov),
+        covariance=Covariance(names=problem.parameter_names(), matrix=full, considered=considered, data_matrix=cov),
         diagnostics=Diagnostics(
             converged=done.stage.converged, iterations=done.stage.iterations, stages=stages, chi2=chi2_value, dof=dof,
             identifiability=report, outliers=outliers, identification_ids=list(ident.ids),

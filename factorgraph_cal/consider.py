@@ -1,0 +1,218 @@
+"""Held parameters keep their uncertainty: the consider covariance (issue 11 §3).
+
+A parameter with a stated σ that the calibration does not estimate (the attachments b_i by default;
+pulley radii and cable stiffness where the model has them) is held at its nominal value c₀ in the
+solve. The solve is unchanged: held parameters are no GTSAM variables (as variables, the attachments'
+per-cable CustomFactor would cost O(N²) inside the C++ optimiser, notes/gtsam.md). Their error
+still moves the estimate: to first order at the solution x̂,
+
+    x̂(c) − x̂(c₀) = S (c − c₀),        S = −Λxx⁻¹ Λxc,
+
+with Λ the information of the data over (x the estimated parameters, c the held ones) with every
+pose eliminated (the Schur complement of identifiability and experiment design, §3.1.4). The
+reported covariance is the *consider covariance*
+
+    P = P_x + S Σc Sᵀ,        P_x = Λxx⁻¹ (gtsam.Marginals, as reported without held parameters),
+
+Σc = diag(σc²) from the robot file's [uncertainty]. The measurement noise and the held parameters'
+errors are independent, so the two terms add. χ² priors on x and the gauge enter Λxx alone (P_x
+carries them); Λxc comes from the cable factors only, so S = −P_x Λxc with P_x as reported: gauge
+components held by a WLS self-calibration have zero rows in P_x and stay exactly 0. A held group
+with σ = 0 adds nothing: the covariance is then P_x, bit for bit.
+
+Λ is computed here in numpy, vectorised over configurations (design.py's per-pose information):
+per configuration k with cable-residual Jacobians J_θ = [J_x J_c] (user signs) and J_p (Pose3
+tangent [ω, v]), W = I/σ_ρ² and Λ_k the tracker pose information (0 in self-calibration),
+
+    Λ = Σ_k J_θᵀ (W − W J_p (J_pᵀ W J_p + Λ_k)⁻¹ J_pᵀ W) J_θ;
+
+WLS with tracker poses holds every pose with Σ_F = σ_ρ² I + J_M Σ_M J_Mᵀ, so there W̃ = Σ_F⁻¹. A
+test holds Λxx to GTSAM's parameter_information (1e-9) for every method and with pulleys: a model
+that changes the cable factors must change CABLE_PARAMETERS (and ``residual_information``) with it.
+
+Extending it (pulley radii, stiffness): a held group is a ParameterGroup (graph.py) with a
+Jacobian provider and a σ provider, registered once with ``register(CableParameter(group,
+jacobian, sigmas))``. ``jacobian(problem, robot, P, R)`` returns ∂f_{k,i}/∂(cable i's parameters of
+the group) in user sign, shape (K, m, dim), f the cable residual of the graph at the poses (P, R)
+of problem.measurements; ``sigmas(robot)`` the stated σ of the nominal values, shape (m, dim), or
+None where the robot file states none or the model has no such parameter. Every registered group
+not estimated with a σ > 0 somewhere is considered.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from .covariance import Considered
+from .graph import ANCHORS, ATTACHMENTS, OFFSETS, ParameterGroup, Problem, poses_from_values, robot_from_values, wls_covariance
+from .robot import Robot, jacobian_pose3
+
+CableJacobian = Callable[[Problem, Robot, np.ndarray, np.ndarray], np.ndarray]
+"""(problem, robot at the solution, P (K, 3), R (K, 3, 3)) → ∂f_{k,i}/∂(cable i's parameters), (K, m, dim)."""
+StatedSigmas = Callable[[Robot], "np.ndarray | None"]
+"""robot → σ of its nominal values per cable and component (m, dim), or None: not stated."""
+
+
+def _directions(robot: Robot, P, R) -> np.ndarray:
+    """∂L_i/∂B_i (base frame), shape (K, m, 3): the unit cable vector u_i (eq 1), with pulleys the
+    direction t_i of the straight part leaving the pulley (pulleys.py: ∂L/∂B = tᵀ, ∂L/∂F = −tᵀ)."""
+    if robot.has_pulleys:
+        return robot.pulley_geometry(P, R).directions
+    v = np.atleast_2d(P)[:, None, :] + np.einsum("nij,mj->nmi", np.reshape(R, (-1, 3, 3)), robot.attachments) - robot.anchors
+    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+
+
+def anchor_jacobian(problem: Problem, robot: Robot, P, R) -> np.ndarray:
+    """∂f_{k,i}/∂a_i = −u_iᵀ (with pulleys −t_iᵀ: ∂L/∂F), shape (K, m, 3)."""
+    return -_directions(robot, P, R)
+
+
+def offset_jacobian(problem: Problem, robot: Robot, P, R) -> np.ndarray:
+    """∂f_{k,i}/∂Δl_i = −1, shape (K, m, 1)."""
+    return -np.ones((len(np.atleast_2d(P)), robot.m, 1))
+
+
+def attachment_jacobian(problem: Problem, robot: Robot, P, R) -> np.ndarray:
+    """∂f_{k,i}/∂b_i = u_iᵀ R (with pulleys t_iᵀ R: ∂L/∂B, B = P + R b), shape (K, m, 3)."""
+    return np.einsum("kmi,kij->kmj", _directions(robot, P, R), np.reshape(R, (-1, 3, 3)))
+
+
+def stated_sigmas(group: ParameterGroup) -> StatedSigmas:
+    """The σ provider of a group whose robot-file key (group.prior) holds one σ for every component."""
+    def sigmas(robot: Robot):
+        value = getattr(robot.uncertainty, group.prior, None)
+        return None if value is None else np.full((robot.m, group.dim), float(value))
+    return sigmas
+
+
+@dataclass(frozen=True)
+class CableParameter:
+    """A kind of per-cable parameter the cable residuals depend on: its group, its Jacobian, its stated σ."""
+
+    group: ParameterGroup
+    """How its parameters are named (graph.py)."""
+    jacobian: CableJacobian
+    """∂f_{k,i}/∂(cable i's parameters of the group), user sign, shape (K, m, dim)."""
+    sigmas: StatedSigmas
+    """The stated σ of its nominal values (m, dim), or None: not stated, or not in this robot's model."""
+
+
+CABLE_PARAMETERS: dict[str, CableParameter] = {}
+"""Every kind of cable parameter, by group name, in registration order (the order held groups are considered in)."""
+
+
+def register(parameter: CableParameter) -> None:
+    """Add (or replace) a kind of cable parameter: estimated, its Jacobian enters J_x; held with a
+    stated σ, its Jacobian enters J_c and its σ the consider term."""
+    CABLE_PARAMETERS[parameter.group.name] = parameter
+
+
+for _p in (CableParameter(ANCHORS, anchor_jacobian, stated_sigmas(ANCHORS)),
+           CableParameter(OFFSETS, offset_jacobian, stated_sigmas(OFFSETS)),
+           CableParameter(ATTACHMENTS, attachment_jacobian, stated_sigmas(ATTACHMENTS))):
+    register(_p)
+
+
+@dataclass(frozen=True)
+class HeldGroup:
+    """A group held at its nominal values whose stated σ enters the consider covariance."""
+
+    parameter: CableParameter
+    """Its group, Jacobian and σ providers."""
+    sigmas: np.ndarray
+    """σ of each held parameter, in the order of group.names(m) (m)."""
+
+    @property
+    def group(self) -> ParameterGroup:
+        return self.parameter.group
+
+
+def held_groups(problem: Problem) -> list[HeldGroup]:
+    """The registered groups ``problem`` does not estimate that have a stated σ > 0 (σ = 0 or not
+    stated: held exactly, nothing to consider)."""
+    out = []
+    for p in CABLE_PARAMETERS.values():
+        if problem.layout.has(p.group.name):
+            continue
+        s = p.sigmas(problem.robot)
+        if s is not None and np.any(np.asarray(s) > 0):
+            out.append(HeldGroup(p, np.asarray(s, float).reshape(-1)))
+    return out
+
+
+def cable_jacobian(problem: Problem, robot: Robot, P, R, parameters) -> np.ndarray:
+    """J_θ of the cable residuals over the groups of ``parameters`` (CableParameters), in names order
+    (group after group, cable-major), shape (K, m, Σ m·dim)."""
+    K, m = len(np.atleast_2d(P)), robot.m
+    blocks = []
+    i = np.arange(m)
+    for p in parameters:
+        d = p.group.dim
+        per_cable = p.jacobian(problem, robot, P, R)  # (K, m, d)
+        J = np.zeros((K, m, m, d))
+        J[:, i, i, :] = per_cable
+        blocks.append(J.reshape(K, m, m * d))
+    return np.concatenate(blocks, axis=-1)
+
+
+def residual_information(problem: Problem, robot: Robot, P, R) -> np.ndarray:
+    """W̃_k, the information of configuration k's m cable residuals on the parameters with its pose
+    eliminated (module docstring), shape (K, m, m): Σ_F⁻¹ where WLS holds the tracker poses."""
+    u, m = problem.robot.uncertainty, robot.m
+    P, R = np.atleast_2d(P), np.reshape(R, (-1, 3, 3))
+    if problem.poses_fixed:  # Σ_F's J_M is the nominal robot's, as in the factors
+        return np.linalg.inv(wls_covariance(problem.robot, P, R))
+    Jp = jacobian_pose3(robot, P, R) / u.cable_length  # whitened
+    A = np.einsum("kmi,kmj->kij", Jp, Jp)
+    if not problem.self_calibration:
+        has = ~np.isnan(problem.measurements.tracker_positions[:, 0])
+        A[has] += np.diag([u.tracker_rotation**-2] * 3 + [u.tracker_position**-2] * 3)
+    W = np.eye(m) - Jp @ np.linalg.solve(A, np.swapaxes(Jp, 1, 2))
+    return W / u.cable_length**2
+
+
+def solution_poses(problem: Problem, values):
+    """(P, R) of the identification configurations at a solution: the tracker poses WLS holds, else the estimated ones."""
+    if problem.poses_fixed:
+        return problem.measurements.tracker_positions, problem.measurements.tracker_rotations
+    return poses_from_values(values, len(problem.measurements))
+
+
+def information(problem: Problem, robot: Robot, P, R, rows, columns=None) -> np.ndarray:
+    """Λ = Σ_k J_rowsᵀ W̃_k J_columns, the information of the cable factors with the poses eliminated,
+    between the groups of ``rows`` and of ``columns`` (CableParameters; default: ``rows``), names
+    order, user signs; no χ² priors, no gauge. At the poses (P, R) of problem.measurements, with the
+    parameters of ``robot``."""
+    J_r = cable_jacobian(problem, robot, P, R, rows)
+    J_c = J_r if columns is None else cable_jacobian(problem, robot, P, R, columns)
+    WJ = residual_information(problem, robot, P, R) @ J_c
+    return J_r.reshape(-1, J_r.shape[-1]).T @ WJ.reshape(-1, J_c.shape[-1])
+
+
+def sensitivity(problem: Problem, values, covariance: np.ndarray, held: list[HeldGroup]) -> np.ndarray:
+    """S = ∂x̂/∂c = −P_x Λxc at the solution ``values`` of ``problem``: how the estimate moves with
+    the held parameters of ``held`` (columns: their names, group after group), rows in layout names
+    order, user signs. ``covariance``: P_x (user signs, gauge rows zero, so S's gauge rows are 0)."""
+    P, R = solution_poses(problem, values)
+    estimated = [CABLE_PARAMETERS[g.name] for g in problem.layout.groups]
+    cross = information(problem, robot_from_values(problem, values), P, R, estimated, [h.parameter for h in held])  # Λxc
+    return -covariance @ cross
+
+
+def consider_covariance(problem: Problem, values, covariance: np.ndarray) -> tuple[np.ndarray, list[Considered]]:
+    """(P_x + S Σc Sᵀ, the groups considered) at the solution ``values`` of ``problem``.
+
+    ``covariance``: P_x, the joint covariance of the estimated parameters from the data (layout
+    names order, user signs, gauge components zero). Without a held group with σ > 0 it is returned
+    as it is (the same object)."""
+    held = held_groups(problem)
+    if not held:
+        return covariance, []
+    Ss = sensitivity(problem, values, covariance, held) * np.concatenate([h.sigmas for h in held])
+    out = covariance + Ss @ Ss.T
+    gauge = problem.layout.held_indices
+    out[gauge, :] = 0.0  # S's gauge rows are 0 already: keep them exactly so
+    out[:, gauge] = 0.0
+    return out, [Considered(h.group.name, h.group.names(problem.robot.m), h.sigmas) for h in held]

@@ -1,0 +1,144 @@
+"""Held parameters keep their uncertainty (issue 11 §3): the consider covariance P_x + S Σc Sᵀ.
+
+Its information equals GTSAM's for every method (with pulleys too), its sensitivity S equals the
+estimate's finite-difference response to the held parameters, σ = 0 gives exactly the covariance
+from the data, and on data whose attachments are off nominal by their stated σ the consider
+covariance covers the truth jointly while the covariance from the data alone does not."""
+from dataclasses import replace
+
+import gtsam
+import numpy as np
+import pytest
+
+from conftest import ROOT
+from factorgraph_cal import consider
+from factorgraph_cal.certify import estimate_error
+from factorgraph_cal.covariance import Covariance
+from factorgraph_cal.graph import Problem, build_graph, initial_values, parameter_information
+from factorgraph_cal.io import load_measurements, load_robot
+from factorgraph_cal.measurements import IDENTIFICATION
+from factorgraph_cal.pipeline import choose_gauges, covariance, levenberg_marquardt
+from factorgraph_cal.simulate import simulate
+from factorgraph_cal.solve import calibrate
+from test_pulleys import with_pulleys
+
+DATA = ROOT / "data" / "reelax8"
+METHODS = [("odr", False), ("wls", False), ("chi2", False), ("wls", True), ("chi2", True)]
+IDS = ["odr", "wls", "chi2", "wls-self", "chi2-self"]
+
+
+def with_attachment_sigma(robot, sigma):
+    return replace(robot, uncertainty=replace(robot.uncertainty, attachment=sigma))
+
+
+@pytest.mark.parametrize("pulleys", [False, True], ids=["eq1", "pulleys"])
+@pytest.mark.parametrize("method,self_calibration", METHODS, ids=IDS)
+def test_information_equals_gtsam(reelax8, method, self_calibration, pulleys):
+    """Λ over anchors, offsets and attachments (all GTSAM variables here, so that GTSAM computes the
+    cross terms the consider covariance uses) with the poses eliminated, against GTSAM's
+    parameter_information; χ² priors and the gauge's held diagonal are GTSAM's alone."""
+    robot = with_pulleys(reelax8, 0.05) if pulleys else reelax8
+    data = simulate(robot, configs=20, validation=0, outliers=0, seed=3, tracker=not self_calibration)
+    meas = data.measurements
+    gauge, b_gauge, _ = choose_gauges(robot, method, self_calibration, True)
+    problem = Problem(data.nominal_robot, meas, method, self_calibration, True, gauge, b_gauge)
+    # linearised at the tracker poses (there the tracker prior's Jacobian is exactly I), else the true ones
+    P, R = (data.true_positions, data.true_rotations) if self_calibration else (meas.tracker_positions, meas.tracker_rotations)
+    values = initial_values(problem, (P, R))
+    order = gtsam.Ordering()
+    for key in problem.parameter_keys():
+        order.push_back(key)
+    H = problem.layout.to_user(parameter_information(problem, build_graph(problem, values).graph, values).hessian(order)[0])
+    u, m = problem.robot.uncertainty, robot.m
+    if method == "chi2":
+        H -= np.diag(np.r_[np.full(3 * m, u.anchor**-2), np.full(m, u.offset**-2), np.full(3 * m, u.attachment**-2)])
+    groups = [consider.CABLE_PARAMETERS[g.name] for g in problem.layout.groups]
+    L = consider.information(problem, problem.robot, P, R, groups)
+    held = problem.layout.held_indices
+    H[held, held] = L[held, held] = 0.0  # the gauge's 1e12
+    np.testing.assert_allclose(L, H, rtol=0, atol=1e-9 * np.abs(H).max())
+
+
+def _odr_solution(nominal, meas):
+    problem = Problem(nominal, meas, "odr")
+    values = initial_values(problem, (meas.tracker_positions, meas.tracker_rotations))
+    cg = build_graph(problem, values)
+    values, _ = levenberg_marquardt(cg.graph, values, 100, "least squares")
+    return problem, values, covariance(problem, cg, values)[0]
+
+
+def test_sensitivity_is_the_estimates_response(reelax8):
+    """S = −P_x Λxc against re-solving with the nominal attachments moved by δ (10 µm per coordinate):
+    x̂(b + δ) − x̂(b) = S δ to first order. On exact data (and exact attachments), where Gauss–Newton's
+    information is the exact Hessian: on noisy data the residuals' curvature, which the covariance
+    leaves out too, makes a difference of 2e-3."""
+    robot = with_pulleys(reelax8, 0.03)
+    exact = replace(robot, uncertainty=replace(robot.uncertainty, cable_length=1e-12, tracker_position=1e-12, tracker_rotation=1e-12))
+    data = simulate(exact, configs=30, validation=0, outliers=0, seed=5)
+    nominal = replace(data.nominal_robot, uncertainty=robot.uncertainty).with_parameters(attachments=robot.attachments)
+    problem, values, P_x = _odr_solution(nominal, data.measurements)
+    held = consider.held_groups(problem)
+    assert [h.group.name for h in held] == ["attachments"]
+    S = consider.sensitivity(problem, values, P_x, held)
+    delta = np.random.default_rng(0).normal(0, 1e-5, (robot.m, 3))
+    moved, moved_values, _ = _odr_solution(nominal.with_parameters(attachments=nominal.attachments + delta), data.measurements)
+    response = moved.layout.vector(moved_values) - problem.layout.vector(values)
+    predicted = S @ delta.ravel()
+    assert np.abs(response - predicted).max() < 1e-4 * np.abs(predicted).max()
+
+
+@pytest.fixture(scope="module")
+def bundled():
+    robot = load_robot(DATA / "robot.toml")
+    return robot, load_measurements(DATA / "measurements.csv", robot.m)
+
+
+@pytest.mark.parametrize("method,self_calibration", [("odr", False), ("wls", True)], ids=["odr", "wls-self"])
+def test_zero_sigma_is_the_covariance_of_the_data(bundled, method, self_calibration):
+    """σ = 0: nothing considered, the covariance is the data's, bit for bit. The bundled σ_b = 0.1 mm:
+    the same data covariance (the solve does not change) plus a positive semi-definite consider term;
+    gauge components stay exactly 0."""
+    robot, meas = bundled
+    exact = calibrate(with_attachment_sigma(robot, 0.0), meas, method=method, self_calibration=self_calibration)
+    assert exact.covariance.considered == [] and exact.covariance.matrix is exact.covariance.data_matrix
+    held = calibrate(robot, meas, method=method, self_calibration=self_calibration)
+    np.testing.assert_array_equal(held.covariance.data_matrix, exact.covariance.matrix)
+    [c] = held.covariance.considered
+    assert c.group == "attachments" and c.names[:2] == ["b1.x", "b1.y"] and (c.sigmas == 1e-4).all()
+    extra = held.covariance.matrix - exact.covariance.matrix
+    assert np.linalg.eigvalsh(extra).min() > -1e-12 * np.abs(extra).max()
+    assert (held.sigmas >= exact.sigmas).all() and (held.sigmas > exact.sigmas).any()
+    if held.estimate.gauge:
+        gauge = [held.names.index(n) for n in held.estimate.gauge]
+        assert not held.covariance.matrix[gauge].any() and not held.covariance.matrix[:, gauge].any()
+
+
+def _coverage(result, truth):
+    """(share of estimated parameters inside 3σ, joint NEES per dimension) with the reported
+    covariance and with the covariance of the data alone."""
+    error = estimate_error(result, truth)
+    out = []
+    for cov in (result.covariance, Covariance(result.names, result.covariance.data_matrix)):
+        free = cov.sigmas > 0
+        nees, dim = cov.nees(error)
+        out.append((np.mean(np.abs(error[free]) <= 3 * cov.sigmas[free]), nees / dim))
+    return out
+
+
+@pytest.mark.parametrize("method,self_calibration", [("odr", False), ("wls", True)], ids=["odr", "wls-self"])
+def test_attachments_off_by_their_sigma(reelax8, method, self_calibration):
+    """Attachments off nominal by draws of their stated σ = 1 mm, 60 identification configurations, 5
+    seeds: with the consider term ≥ 95 % of the parameters lie inside 3σ and the joint NEES averages
+    ≤ 1.5 per dimension; the covariance of the data alone fails the joint NEES (the issue: 7–48)."""
+    truth = with_attachment_sigma(reelax8, 1e-3)
+    ours, data_only = [], []
+    for seed in range(5):
+        data = simulate(truth, configs=70, validation=10, outliers=0, seed=seed, tracker=not self_calibration)
+        assert np.abs(data.nominal_robot.attachments - truth.attachments).max() > 1e-3
+        result = calibrate(data.nominal_robot, data.measurements, method=method, self_calibration=self_calibration, robust="none")
+        a, b = _coverage(result, truth)
+        ours.append(a)
+        data_only.append(b)
+    inside, nees = np.array(ours).T
+    assert inside.mean() >= 0.95 and nees.mean() <= 1.5, ours
+    assert np.array(data_only)[:, 1].mean() > 5, data_only
