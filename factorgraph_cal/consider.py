@@ -47,6 +47,7 @@ import numpy as np
 
 from .covariance import Considered
 from .graph import ANCHORS, ATTACHMENTS, OFFSETS, ParameterGroup, Problem, poses_from_values, robot_from_values, wls_covariance
+from .pulleys import pulley_geometry
 from .robot import Robot, jacobian_pose3
 
 CableJacobian = Callable[[Problem, Robot, np.ndarray, np.ndarray], np.ndarray]
@@ -58,10 +59,12 @@ StatedSigmas = Callable[[Robot], "np.ndarray | None"]
 def _directions(robot: Robot, P, R) -> np.ndarray:
     """∂L_i/∂B_i (base frame), shape (K, m, 3): the unit cable vector u_i (eq 1), with pulleys the
     direction t_i of the straight part leaving the pulley (pulleys.py: ∂L/∂B = tᵀ, ∂L/∂F = −tᵀ)."""
+    P, R = np.atleast_2d(P), np.reshape(R, (-1, 3, 3))
+    B = P[:, None, :] + np.swapaxes(R @ robot.attachments.T, 1, 2)  # P + R b_i
     if robot.has_pulleys:
-        return robot.pulley_geometry(P, R).directions
-    v = np.atleast_2d(P)[:, None, :] + np.einsum("nij,mj->nmi", np.reshape(R, (-1, 3, 3)), robot.attachments) - robot.anchors
-    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+        return pulley_geometry(robot.anchors, robot.pulley_axis, robot.pulley_radius, B).directions
+    v = B - robot.anchors
+    return v / np.sqrt((v * v).sum(axis=-1))[..., None]
 
 
 def anchor_jacobian(problem: Problem, robot: Robot, P, R) -> np.ndarray:
@@ -76,7 +79,7 @@ def offset_jacobian(problem: Problem, robot: Robot, P, R) -> np.ndarray:
 
 def attachment_jacobian(problem: Problem, robot: Robot, P, R) -> np.ndarray:
     """∂f_{k,i}/∂b_i = u_iᵀ R (with pulleys t_iᵀ R: ∂L/∂B, B = P + R b), shape (K, m, 3)."""
-    return np.einsum("kmi,kij->kmj", _directions(robot, P, R), np.reshape(R, (-1, 3, 3)))
+    return _directions(robot, P, R) @ np.reshape(R, (-1, 3, 3))
 
 
 def stated_sigmas(group: ParameterGroup) -> StatedSigmas:
@@ -142,19 +145,21 @@ def held_groups(problem: Problem) -> list[HeldGroup]:
     return out
 
 
-def cable_jacobian(problem: Problem, robot: Robot, P, R, parameters) -> np.ndarray:
-    """J_θ of the cable residuals over the groups of ``parameters`` (CableParameters), in names order
-    (group after group, cable-major), shape (K, m, Σ m·dim)."""
-    K, m = len(np.atleast_2d(P)), robot.m
-    blocks = []
-    i = np.arange(m)
+def _names_index(parameters, m: int) -> np.ndarray:
+    """Per (cable i, component a of the groups' stacked per-cable columns): its index in names order
+    (group after group, cable-major), shape (m, Σ dim)."""
+    out, start = [], 0
     for p in parameters:
         d = p.group.dim
-        per_cable = p.jacobian(problem, robot, P, R)  # (K, m, d)
-        J = np.zeros((K, m, m, d))
-        J[:, i, i, :] = per_cable
-        blocks.append(J.reshape(K, m, m * d))
-    return np.concatenate(blocks, axis=-1)
+        out.append(start + d * np.arange(m)[:, None] + np.arange(d))
+        start += m * d
+    return np.concatenate(out, axis=1)
+
+
+def cable_jacobian(problem: Problem, robot: Robot, P, R, parameters) -> np.ndarray:
+    """Per configuration and cable, ∂f_{k,i}/∂(cable i's parameters of each group of ``parameters``),
+    the groups' columns side by side, shape (K, m, Σ dim): f_{k,i} depends on cable i's parameters only."""
+    return np.concatenate([p.jacobian(problem, robot, P, R) for p in parameters], axis=-1)
 
 
 def residual_information(problem: Problem, robot: Robot, P, R) -> np.ndarray:
@@ -165,11 +170,12 @@ def residual_information(problem: Problem, robot: Robot, P, R) -> np.ndarray:
     if problem.poses_fixed:  # Σ_F's J_M is the nominal robot's, as in the factors
         return np.linalg.inv(wls_covariance(problem.robot, P, R))
     Jp = jacobian_pose3(robot, P, R) / u.cable_length  # whitened
-    A = np.einsum("kmi,kmj->kij", Jp, Jp)
+    JpT = np.swapaxes(Jp, 1, 2)
+    A = JpT @ Jp
     if not problem.self_calibration:
         has = ~np.isnan(problem.measurements.tracker_positions[:, 0])
         A[has] += np.diag([u.tracker_rotation**-2] * 3 + [u.tracker_position**-2] * 3)
-    W = np.eye(m) - Jp @ np.linalg.solve(A, np.swapaxes(Jp, 1, 2))
+    W = np.eye(m) - Jp @ np.linalg.solve(A, JpT)
     return W / u.cable_length**2
 
 
@@ -184,35 +190,49 @@ def information(problem: Problem, robot: Robot, P, R, rows, columns=None) -> np.
     """Λ = Σ_k J_rowsᵀ W̃_k J_columns, the information of the cable factors with the poses eliminated,
     between the groups of ``rows`` and of ``columns`` (CableParameters; default: ``rows``), names
     order, user signs; no χ² priors, no gauge. At the poses (P, R) of problem.measurements, with the
-    parameters of ``robot``."""
-    J_r = cable_jacobian(problem, robot, P, R, rows)
-    J_c = J_r if columns is None else cable_jacobian(problem, robot, P, R, columns)
-    WJ = residual_information(problem, robot, P, R) @ J_c
-    return J_r.reshape(-1, J_r.shape[-1]).T @ WJ.reshape(-1, J_c.shape[-1])
+    parameters of ``robot``. Block (i, j) of cables i, j is Σ_k J_r[k, i]ᵀ W̃_k[i, j] J_c[k, j]: one
+    batched matrix product over the cables, O(K m² dim²)."""
+    columns = rows if columns is None else columns
+    m = robot.m
+    W = residual_information(problem, robot, P, R)  # (K, m, m)
+    Jr = cable_jacobian(problem, robot, P, R, rows)  # (K, m, dr)
+    Jc = Jr if columns is rows else cable_jacobian(problem, robot, P, R, columns)  # (K, m, dc)
+    K, dr, dc = len(W), Jr.shape[-1], Jc.shape[-1]
+    X = (W[..., None] * Jc[:, None, :, :]).transpose(1, 0, 2, 3).reshape(m, K, m * dc)  # [i, k, (j, b)] = W̃_k[i, j] J_c[k, j, b]
+    blocks = (Jr.transpose(1, 2, 0) @ X).reshape(m * dr, m * dc)  # [(i, a), (j, b)]
+    out = np.empty((len(_names_index(rows, m).ravel()), len(_names_index(columns, m).ravel())))
+    out[np.ix_(_names_index(rows, m).ravel(), _names_index(columns, m).ravel())] = blocks
+    return out
 
 
-def sensitivity(problem: Problem, values, covariance: np.ndarray, held: list[HeldGroup]) -> np.ndarray:
-    """S = ∂x̂/∂c = −P_x Λxc at the solution ``values`` of ``problem``: how the estimate moves with
-    the held parameters of ``held`` (columns: their names, group after group), rows in layout names
-    order, user signs. ``covariance``: P_x (user signs, gauge rows zero, so S's gauge rows are 0)."""
-    P, R = solution_poses(problem, values)
+def sensitivity(problem: Problem, robot: Robot, P, R, covariance: np.ndarray, held: list[HeldGroup]) -> np.ndarray:
+    """S = ∂x̂/∂c = −P_x Λxc: how the estimate ``robot`` (at the poses (P, R) of
+    problem.measurements) moves with the held parameters of ``held`` (columns: their names, group
+    after group); rows in layout names order, user signs. ``covariance``: P_x (user signs, gauge
+    rows zero, so S's gauge rows are 0)."""
     estimated = [CABLE_PARAMETERS[g.name] for g in problem.layout.groups]
-    cross = information(problem, robot_from_values(problem, values), P, R, estimated, [h.parameter for h in held])  # Λxc
-    return -covariance @ cross
+    return -covariance @ information(problem, robot, P, R, estimated, [h.parameter for h in held])  # Λxc
 
 
-def consider_covariance(problem: Problem, values, covariance: np.ndarray) -> tuple[np.ndarray, list[Considered]]:
-    """(P_x + S Σc Sᵀ, the groups considered) at the solution ``values`` of ``problem``.
-
-    ``covariance``: P_x, the joint covariance of the estimated parameters from the data (layout
-    names order, user signs, gauge components zero). Without a held group with σ > 0 it is returned
-    as it is (the same object)."""
+def consider_at(problem: Problem, robot: Robot, P, R, covariance: np.ndarray) -> tuple[np.ndarray, list[Considered]]:
+    """(P_x + S Σc Sᵀ, the groups considered) for the estimate ``robot`` at the poses (P, R) of
+    problem.measurements. ``covariance``: P_x, the joint covariance of the estimated parameters
+    from the data (layout names order, user signs, gauge components zero). Without a held group
+    with σ > 0 it is returned as it is (the same object)."""
     held = held_groups(problem)
     if not held:
         return covariance, []
-    Ss = sensitivity(problem, values, covariance, held) * np.concatenate([h.sigmas for h in held])
+    Ss = sensitivity(problem, robot, P, R, covariance, held) * np.concatenate([h.sigmas for h in held])
     out = covariance + Ss @ Ss.T
     gauge = problem.layout.held_indices
     out[gauge, :] = 0.0  # S's gauge rows are 0 already: keep them exactly so
     out[:, gauge] = 0.0
     return out, [Considered(h.group.name, h.group.names(problem.robot.m), h.sigmas) for h in held]
+
+
+def consider_covariance(problem: Problem, values, covariance: np.ndarray) -> tuple[np.ndarray, list[Considered]]:
+    """consider_at at the solution ``values`` of ``problem`` (its parameters and poses)."""
+    if not held_groups(problem):
+        return covariance, []
+    P, R = solution_poses(problem, values)
+    return consider_at(problem, robot_from_values(problem, values), P, R, covariance)

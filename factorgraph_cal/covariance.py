@@ -9,6 +9,9 @@ import numpy as np
 
 CORRELATED_PAIRS = 10
 """How many of the most correlated parameter pairs are reported."""
+SIGMA_DISPLAY: dict[str, tuple[str, float]] = {}
+"""How a held group's σ is printed, by group name: (unit, factor from SI); a group not listed is a
+length, printed in mm (a stiffness group would list ("N", 1.0))."""
 
 
 @dataclass(frozen=True)
@@ -21,7 +24,13 @@ class Considered:
     names: list[str]
     """Its parameters (b1.x … bm.z)."""
     sigmas: np.ndarray
-    """Their stated σ, in the order of ``names`` (m)."""
+    """Their stated σ, in the order of ``names`` (SI: m for lengths)."""
+
+    def text(self) -> str:
+        """'attachments ±0.1 mm' (a range where the σ differ)."""
+        unit, factor = SIGMA_DISPLAY.get(self.group, ("mm", 1e3))
+        lo, hi = factor * float(np.min(self.sigmas)), factor * float(np.max(self.sigmas))
+        return f"{self.group} ±{lo:.3g} {unit}" if np.isclose(lo, hi) else f"{self.group} ±{lo:.3g}–{hi:.3g} {unit}"
 
 
 @dataclass(frozen=True)
@@ -40,6 +49,13 @@ class Covariance:
     data_matrix: np.ndarray | None = None
     """P_x, the covariance from the data alone with the held parameters exact (gtsam.Marginals);
     None where not kept (read back from results.json). ``matrix`` itself when nothing is considered."""
+
+    def considered_text(self) -> str:
+        """'includes held attachments ±0.1 mm' ('' when nothing is considered): what the σ carry
+        besides the data."""
+        if not self.considered:
+            return ""
+        return "includes held " + " and ".join(c.text() for c in self.considered)
 
     @property
     def sigmas(self) -> np.ndarray:

@@ -552,6 +552,16 @@ def robot_from_values(problem: Problem, values: gtsam.Values) -> Robot:
     return problem.robot.with_parameters(**{g.name: g.of_values(values, problem.robot.m) for g in problem.layout.groups})
 
 
+def pose_rows(values: gtsam.Values, configurations) -> tuple[np.ndarray, np.ndarray]:
+    """(P, R) of the poses pose_key(k) of the given configurations (sorted, each with a pose in
+    ``values``), read in one C++ pass (gtsam.utilities.extractPose3) rather than one call each."""
+    keys = np.array(values.keys(), dtype=np.uint64)
+    poses = np.sort(keys[(keys >> np.uint64(56)) == np.uint64(ord("x"))])  # extractPose3's rows, in key order
+    wanted = np.array([pose_key(k) for k in configurations], dtype=np.uint64)
+    rows = gtsam.utilities.extractPose3(values)[np.searchsorted(poses, wanted)]
+    return rows[:, 9:].copy(), rows[:, :9].reshape(-1, 3, 3).copy()
+
+
 def poses_from_values(values: gtsam.Values, n: int):
     """(P, R) arrays of the n configuration poses."""
     if n and values.exists(pose_key(n - 1)):

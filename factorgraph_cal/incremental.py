@@ -24,8 +24,9 @@ import numpy as np
 from .graph import (
     indeterminate_key,
     Problem, build_graph, configuration_factors, initial_values, innovation_ratio, joint_parameter_covariance,
-    kernel_threshold, parameter_factors, pose_key, poses_from_values, robot_from_values,
+    kernel_threshold, parameter_factors, pose_key, pose_rows, poses_from_values, robot_from_values,
 )
+from .consider import consider_at, held_groups
 from .identifiability import NotIdentifiable, analyse
 from .kinematics import forward_kinematics
 from .measurements import IDENTIFICATION, Measurements
@@ -342,19 +343,28 @@ class IncrementalCalibration:
     def current_robot(self) -> Robot:
         return robot_from_values(self._template, self.isam.calculateEstimate())
 
-    def _marginal_sigmas(self) -> np.ndarray:
+    def _marginal_sigmas(self, consider: bool = True) -> np.ndarray:
+        """σ of every parameter (gauge components 0); with ``consider`` the held parameters' stated σ
+        included (covariance()), else from the data alone. The marginal of each variable first:
+        GTSAM raises there on a singular system (which the joint marginal of all the parameters
+        let pass in a test), and the session recovers."""
         out = []
         for key in self._template.parameter_keys():
             out.extend(np.sqrt(np.clip(np.diag(np.atleast_2d(self.isam.marginalCovariance(key))), 0, None)))
         s = np.array(out)
         s[self._template.layout.held_mask] = 0.0
+        if consider and held_groups(self._template):
+            s = np.sqrt(np.clip(np.diag(self.covariance()), 0, None))
         return s
 
     def _parameters_and_sigmas(self):
         return self.current_robot(), self._marginal_sigmas()
 
     def _record(self):
-        self.history.append((len(self.ident) - len(self._outliers), self._marginal_sigmas()))
+        """The σ history, one entry per update, from the data alone: the held parameters' term costs
+        O(N) per evaluation (28 ms at 2,000 configurations against a 32 ms update), so it is computed
+        when σ are asked for (estimate, covariance, to_json), not after every update."""
+        self.history.append((len(self.ident) - len(self._outliers), self._marginal_sigmas(consider=False)))
 
     def audit(self) -> list[str]:
         """Take out of the graph the configurations whose whitened cable residual at the current estimate
@@ -407,10 +417,21 @@ class IncrementalCalibration:
         return REFINE_ROUNDS
 
     def covariance(self) -> np.ndarray:
-        """Joint covariance of the parameters (user signs, held components zero)."""
+        """Joint covariance of the parameters (user signs, gauge components zero), the stated σ of
+        the parameters held at nominal included: the consider covariance of batch (consider.py), at
+        the current estimate and the poses of the configurations in the graph."""
         keys = self._template.parameter_keys()
-        C = joint_parameter_covariance(self.isam.jointMarginalCovariance(gtsam.KeyVector(keys)))
-        return self._template.layout.user_covariance(C)
+        C = self._template.layout.user_covariance(joint_parameter_covariance(self.isam.jointMarginalCovariance(gtsam.KeyVector(keys))))
+        if not held_groups(self._template):
+            return C
+        estimate = self.isam.calculateEstimate()
+        kept = sorted(self._factors)
+        problem = self._problem(self.ident.subset(kept))
+        if problem.poses_fixed:
+            P, R = problem.measurements.tracker_positions, problem.measurements.tracker_rotations
+        else:
+            P, R = pose_rows(estimate, kept)
+        return consider_at(problem, robot_from_values(problem, estimate), P, R, C)[0]
 
     def to_json(self, covariance: bool = False) -> dict:
         """The estimate as JSON: configurations, identifiable, free, cables (as in results.json), outliers,
@@ -448,7 +469,8 @@ class IncrementalCalibration:
         return next_best(self, k, target_sigma=self.target_sigma, **options)
 
     def history_json(self) -> dict:
-        """σ of every parameter after each identification configuration that joined the graph."""
+        """σ of every parameter after each identification configuration that joined the graph, from
+        the data alone (without the held parameters' term that estimate() includes: _record)."""
         return {"names": self.names, "history": [{"configurations": n, "sigma": s.tolist()} for n, s in self.history]}
 
     def estimate(self) -> Estimate:

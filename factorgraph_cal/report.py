@@ -358,6 +358,9 @@ def write_report(directory, extra_figures: list[Figure] | None = None) -> tuple[
     add("Errors", md + note, h + (f"<p>{html.escape(note.strip())}.</p>" if note else ""))
     rows = parameter_rows(doc)
     md, h = _table(["parameter", "nominal (m)", "identified (m)", "change (mm)", "σ (mm)", "note"], rows)
+    if doc.covariance.considered:
+        held = f"σ {doc.covariance.considered_text()} (not estimated: their stated σ is carried into every σ, a consider covariance)."
+        md, h = md + "\n" + held + "\n", h + f"<p>{html.escape(held)}</p>"
     if any(r[-1].startswith("POORLY IDENTIFIED") for r in rows):
         poor = "Marked POORLY IDENTIFIED: σ above half its prior σ, the data add little to the nominal value."
         md, h = md + "\n" + poor + "\n", h + f"<p>{html.escape(poor)}</p>"

@@ -8,7 +8,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .covariance import Covariance
+from .covariance import Considered, Covariance
 from .graph import ParameterLayout
 from .io import InputError, atomic_write, load_robot, save_measurements, save_poses, save_robot
 from .pipeline import Outlier, Stage
@@ -100,6 +100,7 @@ def to_json(result: Result) -> dict:
         "gauge_note": result.estimate.gauge_note,
         "cables": cables_table(result.robot, cov.names, cov.sigmas),
         "covariance": {"names": cov.names, "matrix": cov.matrix.tolist()},
+        "considered": {c.group: {"names": c.names, "sigma": c.sigmas.tolist()} for c in cov.considered},
         "condition_number": idf.condition_number,
         "rank": idf.rank,
         "chi2": {"value": dg.chi2, "dof": dg.dof},
@@ -211,6 +212,8 @@ def summary(result: Result) -> str:
         a, s = c["anchor"], c["anchor_sigma"]
         lines.append(f"  {i + 1:<6d}{a[0]:10.4f}{a[1]:10.4f}{a[2]:10.4f}  {s[0] * mm:9.2f}{s[1] * mm:9.2f}{s[2] * mm:9.2f}"
                      f"  {c['offset']:10.4f}{c['offset_sigma'] * mm:9.2f}")
+    if result.covariance.considered:
+        lines.append(f"  σ {result.covariance.considered_text()} (not estimated; consider covariance)")
     for w in dg.warnings:
         lines.append(f"  warning: {w}")
     return "\n".join(lines)
@@ -540,6 +543,17 @@ def load_results(directory) -> ResultsFile:
         raise InputError(path, "", f"malformed results.json: {exc}") from None
 
 
+def _considered(doc: _Keys) -> list[Considered]:
+    """results.json ``considered``: the held groups whose σ the covariance includes (a file written
+    before consider covariances has none: its covariance is the data's alone)."""
+    if "considered" not in doc.doc:
+        return []
+    groups = doc.sub("considered")
+    if groups is None:
+        return []
+    return [Considered(name, list(g["names"]), _array(g["sigma"])) for name in groups.doc for g in [groups.sub(name)]]
+
+
 def _results_file(d: Path, doc: _Keys, version: int) -> ResultsFile:
     res, det, idf, cov = doc.sub("residuals"), doc.sub("residual_details"), doc.sub("identifiability"), doc.sub("covariance")
     val, val_det = doc.sub("validation"), det.sub("validation")
@@ -552,7 +566,8 @@ def _results_file(d: Path, doc: _Keys, version: int) -> ResultsFile:
         gauge=doc["gauge"], gauge_note=doc["gauge_note"],
         cables=[c.build(CableRow, anchor=_array, anchor_sigma=_array, attachment=_array, attachment_sigma=_array)
                 for c in doc.items("cables")],
-        covariance=Covariance(names=list(cov["names"]), matrix=_array(cov["matrix"]).reshape(len(cov["names"]), len(cov["names"]))),
+        covariance=Covariance(names=list(cov["names"]), matrix=_array(cov["matrix"]).reshape(len(cov["names"]), len(cov["names"])),
+                              considered=_considered(doc)),
         chi2=doc.sub("chi2").build(Chi2),
         correlated_pairs=[(a, b, float(r)) for a, b, r in doc["correlated_pairs"]],
         outliers=[o.build(Outlier) for o in doc.items("outlier_details")],

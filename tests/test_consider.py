@@ -14,7 +14,7 @@ from conftest import ROOT
 from factorgraph_cal import consider
 from factorgraph_cal.certify import estimate_error
 from factorgraph_cal.covariance import Covariance
-from factorgraph_cal.graph import Problem, build_graph, initial_values, parameter_information
+from factorgraph_cal.graph import Problem, build_graph, initial_values, parameter_information, robot_from_values
 from factorgraph_cal.io import load_measurements, load_robot
 from factorgraph_cal.measurements import IDENTIFICATION
 from factorgraph_cal.pipeline import choose_gauges, covariance, levenberg_marquardt
@@ -79,7 +79,7 @@ def test_sensitivity_is_the_estimates_response(reelax8):
     problem, values, P_x = _odr_solution(nominal, data.measurements)
     held = consider.held_groups(problem)
     assert [h.group.name for h in held] == ["attachments"]
-    S = consider.sensitivity(problem, values, P_x, held)
+    S = consider.sensitivity(problem, robot_from_values(problem, values), *consider.solution_poses(problem, values), P_x, held)
     delta = np.random.default_rng(0).normal(0, 1e-5, (robot.m, 3))
     moved, moved_values, _ = _odr_solution(nominal.with_parameters(attachments=nominal.attachments + delta), data.measurements)
     response = moved.layout.vector(moved_values) - problem.layout.vector(values)
@@ -142,3 +142,43 @@ def test_attachments_off_by_their_sigma(reelax8, method, self_calibration):
     inside, nees = np.array(ours).T
     assert inside.mean() >= 0.95 and nees.mean() <= 1.5, ours
     assert np.array(data_only)[:, 1].mean() > 5, data_only
+
+
+def test_results_json_records_what_was_considered(bundled, tmp_path):
+    """results.json ``considered`` and load_results; a file written before it (no key) reads as none."""
+    import json
+
+    from factorgraph_cal.results import load_results, summary, write_results
+
+    robot, meas = bundled
+    result = calibrate(robot, meas)
+    write_results(result, tmp_path, meas)
+    doc = json.loads((tmp_path / "results.json").read_text())
+    assert list(doc["considered"]) == ["attachments"] and doc["considered"]["attachments"]["sigma"] == [1e-4] * 24
+    back = load_results(tmp_path).covariance
+    [c] = back.considered
+    assert c.names == result.covariance.considered[0].names and back.considered_text() == "includes held attachments ±0.1 mm"
+    np.testing.assert_array_equal(back.matrix, result.covariance.matrix)
+    assert "σ includes held attachments ±0.1 mm" in summary(result)
+    del doc["considered"]
+    (tmp_path / "results.json").write_text(json.dumps(doc))
+    assert load_results(tmp_path).covariance.considered == []
+
+
+def test_incremental_session_reports_the_consider_covariance(reelax8):
+    """The session's σ and covariance (after refine) are batch's consider covariance; its per-update
+    σ history stays the data's alone (the term is computed when σ are asked for)."""
+    from factorgraph_cal.incremental import IncrementalCalibration
+
+    truth = with_attachment_sigma(reelax8, 1e-3)
+    data = simulate(truth, configs=40, validation=0, outliers=0, seed=2)
+    session = IncrementalCalibration(data.nominal_robot, robust="none")
+    for k in range(len(data.measurements)):
+        session.add(data.measurements.subset([k]))
+    session.refine()
+    batch = calibrate(data.nominal_robot, data.measurements, robust="none")
+    scale = np.abs(batch.covariance.matrix).max()
+    np.testing.assert_allclose(session.covariance(), batch.covariance.matrix, rtol=0, atol=1e-6 * scale)
+    np.testing.assert_allclose(session.estimate().sigmas, batch.sigmas, rtol=1e-5)
+    assert (batch.sigmas > 1.1 * np.sqrt(np.diag(batch.covariance.data_matrix))).any()  # the term matters here
+    np.testing.assert_allclose(session._marginal_sigmas(consider=False), np.sqrt(np.diag(batch.covariance.data_matrix)), rtol=1e-5)

@@ -73,6 +73,7 @@ def test_markdown_has_the_same_tables_and_png_figures(results_dir):
     for link in links:
         decoded_png((results_dir / link).read_bytes())
     assert "| a1.x | " in md and "held (gauge)" in md
+    assert "σ includes held attachments ±0.1 mm" in md.split("## Parameters")[1].split("## Identifiability")[0]
     assert "POORLY IDENTIFIED" in md and "Marked POORLY IDENTIFIED" in md  # self-calibration leaves anchors near their prior σ
     assert "correlated at" in md
     assert "held by the gauge: 0)*" in md  # the correlation caption names the gauge
