@@ -3,8 +3,10 @@
 A result is certified when all checks pass: it converged; it is full rank with a condition number
 below a bound; its whitened residuals are consistent with the stated noise (χ² test); validation is
 no worse than nominal; and its covariance is honest: recalibrating data simulated afresh from the
-identified robot, at the same poses and with the same sensor noise, puts the truth inside the 95 %
-ellipsoid of each parameter group in 95 % of trials, within the binomial tolerance (NEES).
+identified robot, at the same poses and with the same sensor noise, from nominal values drawn
+around it by every parameter's stated σ (held attachments too, which the covariance carries as a
+consider term, consider.py), puts the truth inside the 95 % ellipsoid of each parameter group in
+95 % of trials, within the binomial tolerance (NEES).
 """
 from __future__ import annotations
 

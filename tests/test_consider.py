@@ -14,7 +14,7 @@ from conftest import ROOT
 from factorgraph_cal import consider
 from factorgraph_cal.certify import estimate_error
 from factorgraph_cal.covariance import Covariance
-from factorgraph_cal.graph import Problem, build_graph, initial_values, parameter_information, robot_from_values
+from factorgraph_cal.graph import ParameterGroup, Problem, build_graph, initial_values, parameter_information, robot_from_values
 from factorgraph_cal.io import load_measurements, load_robot
 from factorgraph_cal.measurements import IDENTIFICATION
 from factorgraph_cal.pipeline import choose_gauges, covariance, levenberg_marquardt
@@ -182,3 +182,65 @@ def test_incremental_session_reports_the_consider_covariance(reelax8):
     np.testing.assert_allclose(session.estimate().sigmas, batch.sigmas, rtol=1e-5)
     assert (batch.sigmas > 1.1 * np.sqrt(np.diag(batch.covariance.data_matrix))).any()  # the term matters here
     np.testing.assert_allclose(session._marginal_sigmas(consider=False), np.sqrt(np.diag(batch.covariance.data_matrix)), rtol=1e-5)
+
+
+@pytest.fixture(scope="module")
+def held_off_results(tmp_path_factory, reelax8):
+    """A calibration of data whose attachments are off nominal by draws of their stated σ = 1 mm."""
+    from factorgraph_cal.results import write_results
+
+    truth = with_attachment_sigma(reelax8, 1e-3)
+    data = simulate(truth, configs=40, validation=0, outliers=0, seed=6)
+    out = tmp_path_factory.mktemp("held-off")
+    write_results(calibrate(data.nominal_robot, data.measurements, robust="none"), out, data.measurements)
+    return out
+
+
+def test_certify_passes_with_attachments_off_by_their_sigma(held_off_results, monkeypatch):
+    """certify's Monte Carlo draws the attachments off by their stated σ, as every other parameter:
+    with the consider covariance the ellipsoids cover the truth; without it (the covariance of the
+    data alone) they do not."""
+    from factorgraph_cal.certify import certify
+
+    cert = certify(held_off_results, trials=40, progress=False)
+    assert cert.certified, cert.table()
+    monkeypatch.setattr(consider, "held_groups", lambda problem: [])
+    cert = certify(held_off_results, trials=40, progress=False)
+    failed = [c.name for c in cert.checks if not c.passed]
+    assert "95 % ellipsoid covers truth: anchors" in failed and cert.nees["anchors"]["coverage"] < 0.5, cert.table()
+
+
+RADII = ParameterGroup("pulley_radius", "r", "", "r", prior="pulley_radius")
+"""A held group registered the way a new model registers its own (here only for these tests)."""
+
+
+def radius_jacobian(problem, robot, P, R):
+    """∂f_{k,i}/∂r_i = β − sin β (pulleys.py), shape (K, m, 1)."""
+    return robot.pulley_geometry(P, R).radius_derivative[..., None]
+
+
+def radius_sigmas(robot):
+    if not robot.has_pulleys or robot.uncertainty.pulley_radius is None:
+        return None
+    return np.where(robot.pulley_radius > 0, robot.uncertainty.pulley_radius, 0.0)[:, None]
+
+
+def test_a_registered_group_is_considered(reelax8, monkeypatch):
+    """The interface for held groups of other models: pulley radii off their nominal 5 cm by draws
+    of a stated σ = 1 mm, registered as a CableParameter (group, Jacobian, σ), are carried into the
+    covariance; without them the joint NEES fails. Attachments exact here (σ_b = 0)."""
+    nominal_robot = replace(with_pulleys(reelax8, 0.05), uncertainty=replace(reelax8.uncertainty, attachment=0.0, pulley_radius=1e-3))
+    ours, data_only = [], []
+    monkeypatch.setitem(consider.CABLE_PARAMETERS, "pulley_radius", consider.CableParameter(RADII, radius_jacobian, radius_sigmas))
+    for seed in range(3):
+        truth = replace(nominal_robot, pulley_radius=0.05 + np.random.default_rng(100 + seed).normal(0, 1e-3, reelax8.m))
+        data = simulate(truth, configs=50, validation=0, outliers=0, seed=seed)
+        nominal = replace(data.nominal_robot, pulley_radius=nominal_robot.pulley_radius).with_parameters(attachments=truth.attachments)
+        result = calibrate(nominal, data.measurements, robust="none")
+        assert [c.group for c in result.covariance.considered] == ["pulley_radius"]
+        a, b = _coverage(result, truth)
+        ours.append(a)
+        data_only.append(b)
+    inside, nees = np.array(ours).T
+    assert inside.mean() >= 0.95 and nees.mean() <= 1.5, ours
+    assert np.array(data_only)[:, 1].mean() > 5, data_only
