@@ -47,8 +47,7 @@ import numpy as np
 
 from .covariance import Considered
 from .graph import ANCHORS, ATTACHMENTS, OFFSETS, ParameterGroup, Problem, poses_from_values, robot_from_values, wls_covariance
-from .pulleys import pulley_geometry
-from .robot import Robot, jacobian_pose3
+from .robot import Robot, cable_directions, jacobian_pose3
 
 CableJacobian = Callable[[Problem, Robot, np.ndarray, np.ndarray], np.ndarray]
 """(problem, robot at the solution, P (K, 3), R (K, 3, 3)) → ∂f_{k,i}/∂(cable i's parameters), (K, m, dim)."""
@@ -56,20 +55,9 @@ StatedSigmas = Callable[[Robot], "np.ndarray | None"]
 """robot → σ of its nominal values per cable and component (m, dim), or None: not stated."""
 
 
-def _directions(robot: Robot, P, R) -> np.ndarray:
-    """∂L_i/∂B_i (base frame), shape (K, m, 3): the unit cable vector u_i (eq 1), with pulleys the
-    direction t_i of the straight part leaving the pulley (pulleys.py: ∂L/∂B = tᵀ, ∂L/∂F = −tᵀ)."""
-    P, R = np.atleast_2d(P), np.reshape(R, (-1, 3, 3))
-    B = P[:, None, :] + np.swapaxes(R @ robot.attachments.T, 1, 2)  # P + R b_i
-    if robot.has_pulleys:
-        return pulley_geometry(robot.anchors, robot.pulley_axis, robot.pulley_radius, B).directions
-    v = B - robot.anchors
-    return v / np.sqrt((v * v).sum(axis=-1))[..., None]
-
-
 def anchor_jacobian(problem: Problem, robot: Robot, P, R) -> np.ndarray:
     """∂f_{k,i}/∂a_i = −u_iᵀ (with pulleys −t_iᵀ: ∂L/∂F), shape (K, m, 3)."""
-    return -_directions(robot, P, R)
+    return -cable_directions(robot, P, R)
 
 
 def offset_jacobian(problem: Problem, robot: Robot, P, R) -> np.ndarray:
@@ -79,7 +67,7 @@ def offset_jacobian(problem: Problem, robot: Robot, P, R) -> np.ndarray:
 
 def attachment_jacobian(problem: Problem, robot: Robot, P, R) -> np.ndarray:
     """∂f_{k,i}/∂b_i = u_iᵀ R (with pulleys t_iᵀ R: ∂L/∂B, B = P + R b), shape (K, m, 3)."""
-    return _directions(robot, P, R) @ np.reshape(R, (-1, 3, 3))
+    return cable_directions(robot, P, R) @ np.reshape(R, (-1, 3, 3))
 
 
 def stated_sigmas(group: ParameterGroup) -> StatedSigmas:
@@ -172,8 +160,8 @@ def residual_information(problem: Problem, robot: Robot, P, R) -> np.ndarray:
     Jp = jacobian_pose3(robot, P, R) / u.cable_length  # whitened
     JpT = np.swapaxes(Jp, 1, 2)
     A = JpT @ Jp
-    if not problem.self_calibration:
-        has = ~np.isnan(problem.measurements.tracker_positions[:, 0])
+    if not problem.self_calibration:  # a tracker pose prior where there is a tracker pose (every pose of a design: no measurements)
+        has = slice(None) if problem.measurements is None else ~np.isnan(problem.measurements.tracker_positions[:, 0])
         A[has] += np.diag([u.tracker_rotation**-2] * 3 + [u.tracker_position**-2] * 3)
     W = np.eye(m) - Jp @ np.linalg.solve(A, JpT)
     return W / u.cable_length**2
@@ -200,8 +188,9 @@ def information(problem: Problem, robot: Robot, P, R, rows, columns=None) -> np.
     K, dr, dc = len(W), Jr.shape[-1], Jc.shape[-1]
     X = (W[..., None] * Jc[:, None, :, :]).transpose(1, 0, 2, 3).reshape(m, K, m * dc)  # [i, k, (j, b)] = W̃_k[i, j] J_c[k, j, b]
     blocks = (Jr.transpose(1, 2, 0) @ X).reshape(m * dr, m * dc)  # [(i, a), (j, b)]
-    out = np.empty((len(_names_index(rows, m).ravel()), len(_names_index(columns, m).ravel())))
-    out[np.ix_(_names_index(rows, m).ravel(), _names_index(columns, m).ravel())] = blocks
+    r, c = _names_index(rows, m).ravel(), _names_index(columns, m).ravel()
+    out = np.empty((len(r), len(c)))
+    out[np.ix_(r, c)] = blocks
     return out
 
 

@@ -195,13 +195,18 @@ def unwound_lengths(robot: Robot, P, R) -> np.ndarray:
     return cable_lengths(robot, P, R) - robot.offsets
 
 
+def cable_directions(robot: Robot, P, R) -> np.ndarray:
+    """∂L_i/∂B_i, the unit vector along the straight part of each cable toward B_i (base frame),
+    shape (N, m, 3): u_i = (P + R b_i − a_i)/|·| (eq 1), with pulleys from the leaving point A_i."""
+    if robot.has_pulleys:
+        return robot.pulley_geometry(P, R).directions
+    v = cable_vectors(robot, P, R)
+    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+
+
 def _unit_and_lever(robot: Robot, P, R):
     P, R, single = _batch(P, R)
-    if robot.has_pulleys:
-        n = robot.pulley_geometry(P, R).directions  # from the leaving point: ∂L_i/∂B_i
-    else:
-        v = cable_vectors(robot, P, R)
-        n = v / np.linalg.norm(v, axis=-1, keepdims=True)  # unit vector from A_i to B_i
+    n = cable_directions(robot, P, R)
     Rb = np.einsum("nij,mj->nmi", R, robot.attachments)  # C→B_i in base frame, = −B_iC
     return n, Rb, R, single
 

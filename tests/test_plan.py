@@ -141,7 +141,9 @@ def test_predicted_covariance_is_the_one_calibrate_reports(reelax8, method, self
     nominal = truth.with_parameters(offsets=truth.offsets + rng.choice([-0.05, 0.05], truth.m))
     meas = measure(truth, plan.positions, plan.rotations, rng, [f"d{k}" for k in range(24)])
     result = calibrate(nominal, meas, method=method, self_calibration=self_calibration, robust="none")
-    reported, predicted = result.sigmas, plan.sigma[-1]
+    # the design predicts the covariance from the data; calibrate adds the held attachments' stated σ (consider.py)
+    data_sigmas = np.sqrt(np.diag(result.covariance.data_matrix))
+    reported, predicted = data_sigmas, plan.sigma[-1]
     held = predicted == 0
     assert held.sum() == (6 if (method, self_calibration) == ("wls", True) else 0)
     assert np.all(reported[held] == 0)
@@ -149,7 +151,7 @@ def test_predicted_covariance_is_the_one_calibrate_reports(reelax8, method, self
     poses = (meas.tracker_positions, meas.tracker_rotations) if method == "wls" and not self_calibration else (result.poses.positions, result.poses.rotations)
     at_solution = predicted_covariance(replace(design_problem(nominal, method, self_calibration), robot=result.robot), *poses)
     # to 1e-4: at the solution a tracker prior's Jacobian is no longer exactly the identity
-    np.testing.assert_allclose(result.sigmas, np.sqrt(np.diag(at_solution)), rtol=1e-4)
+    np.testing.assert_allclose(data_sigmas, np.sqrt(np.diag(at_solution)), rtol=1e-4)
 
 
 def test_criteria_each_improve_their_own_measure(reelax8):
