@@ -199,6 +199,9 @@ def sensitivity(problem: Problem, robot: Robot, P, R, covariance: np.ndarray, he
     problem.measurements) moves with the held parameters of ``held`` (columns: their names, group
     after group); rows in layout names order, user signs. ``covariance``: P_x (user signs, gauge
     rows zero, so S's gauge rows are 0)."""
+    missing = [g.name for g in problem.layout.groups if g.name not in CABLE_PARAMETERS]
+    if missing:  # a new estimated group needs its Jacobian here too (module docstring)
+        raise NotImplementedError(f"no CableParameter registered for the estimated group(s) {', '.join(missing)} (consider.register)")
     estimated = [CABLE_PARAMETERS[g.name] for g in problem.layout.groups]
     return -covariance @ information(problem, robot, P, R, estimated, [h.parameter for h in held])  # Λxc
 

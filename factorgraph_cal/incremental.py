@@ -362,7 +362,7 @@ class IncrementalCalibration:
 
     def _record(self):
         """The σ history, one entry per update, from the data alone: the held parameters' term costs
-        O(N) per evaluation (28 ms at 2,000 configurations against a 32 ms update), so it is computed
+        O(N) per evaluation (20–45 ms at 2,000 configurations, about as much as the update itself), so it is computed
         when σ are asked for (estimate, covariance, to_json), not after every update."""
         self.history.append((len(self.ident) - len(self._outliers), self._marginal_sigmas(consider=False)))
 
