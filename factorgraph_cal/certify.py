@@ -3,8 +3,10 @@
 A result is certified when all checks pass: it converged; it is full rank with a condition number
 below a bound; its whitened residuals are consistent with the stated noise (χ² test); validation is
 no worse than nominal; and its covariance is honest: recalibrating data simulated afresh from the
-identified robot, at the same poses and with the same sensor noise, puts the truth inside the 95 %
-ellipsoid of each parameter group in 95 % of trials, within the binomial tolerance (NEES).
+identified robot, at the same poses and with the same sensor noise, from nominal values drawn
+around it by every parameter's stated σ (held attachments too, which the covariance carries as a
+consider term, consider.py), puts the truth inside the 95 % ellipsoid of each parameter group in
+95 % of trials, within the binomial tolerance (NEES).
 """
 from __future__ import annotations
 
@@ -111,16 +113,17 @@ def _trial(setup: _Setup, seed: int) -> dict[str, tuple[float, int]]:
     meas = Measurements(setup.ids, rho, Pm, Rm, None, np.array([IDENTIFICATION] * n))
     result = calibrate(nominal, meas, method=setup.method, self_calibration=setup.self_calibration, robust="none",
                        estimate=setup.estimate)
-    anchors = in_gauge_frame(truth.anchors, result.estimate.gauge, nominal.anchors)
-    true = np.concatenate([anchors.ravel(), truth.offsets] + ([truth.attachments.ravel()] if "attachments" in setup.estimate else []))
-    est = np.concatenate([result.robot.anchors.ravel(), result.robot.offsets]
-                         + ([result.robot.attachments.ravel()] if "attachments" in setup.estimate else []))
-    out, C = {}, result.covariance.matrix
-    for name, idx in _groups(result.names).items():
-        idx = [j for j in idx if C[j, j] > 0]
-        e = (est - true)[idx]
-        out[name] = (float(e @ np.linalg.solve(C[np.ix_(idx, idx)], e)), len(idx))
-    return out
+    error = estimate_error(result, truth)
+    return {name: result.covariance.nees(error, idx) for name, idx in _groups(result.names).items()}
+
+
+def estimate_error(result, truth) -> np.ndarray:
+    """The error of a calibration's estimated parameters against the ``truth`` (a Robot), names order
+    (m): a self-calibration's anchors against the truth moved rigidly onto the gauge it held (its
+    frame is the nominal one; gauge.in_gauge_frame)."""
+    layout = ParameterLayout.from_names(result.names)
+    anchors = in_gauge_frame(truth.anchors, result.estimate.gauge, result.estimate.nominal.anchors)
+    return layout.of_robot(result.robot) - layout.of_robot(truth.with_parameters(anchors=anchors))
 
 
 def _setup(doc: ResultsFile) -> _Setup:

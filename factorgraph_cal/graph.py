@@ -363,11 +363,12 @@ def robust_noise(base, kernel: str | None, dim: int):
 
 
 def wls_covariance(robot: Robot, P, R) -> np.ndarray:
-    """Σ_F = σ_ρ² I + J_M Σ_M J_Mᵀ (§3.1.1): the tracker pose noise carried into the m residuals."""
+    """Σ_F = σ_ρ² I + J_M Σ_M J_Mᵀ (§3.1.1): the tracker pose noise carried into the m residuals;
+    shape (m, m), or (K, m, m) for K poses."""
     u = robot.uncertainty
     J = jacobian_pose3(robot, P, R)
     sigma_m = np.diag([u.tracker_rotation**2] * 3 + [u.tracker_position**2] * 3)
-    return u.cable_length**2 * np.eye(robot.m) + J @ sigma_m @ J.T
+    return u.cable_length**2 * np.eye(robot.m) + J @ sigma_m @ np.swapaxes(J, -1, -2)
 
 
 @dataclass
@@ -619,6 +620,16 @@ def joint_parameter_covariance(joint) -> np.ndarray:
 def robot_from_values(problem: Problem, values: gtsam.Values) -> Robot:
     """The nominal robot with the estimated parameters of ``values`` (each group's Robot field)."""
     return problem.robot.with_parameters(**{g.name: g.of_values(values, problem.layout.count(g)) for g in problem.layout.groups})
+
+
+def pose_rows(values: gtsam.Values, configurations) -> tuple[np.ndarray, np.ndarray]:
+    """(P, R) of the poses pose_key(k) of the given configurations (sorted, each with a pose in
+    ``values``), read in one C++ pass (gtsam.utilities.extractPose3) rather than one call each."""
+    keys = np.array(values.keys(), dtype=np.uint64)
+    poses = np.sort(keys[(keys >> np.uint64(56)) == np.uint64(ord("x"))])  # extractPose3's rows, in key order
+    wanted = np.array([pose_key(k) for k in configurations], dtype=np.uint64)
+    rows = gtsam.utilities.extractPose3(values)[np.searchsorted(poses, wanted)]
+    return rows[:, 9:].copy(), rows[:, :9].reshape(-1, 3, 3).copy()
 
 
 def poses_from_values(values: gtsam.Values, n: int):
