@@ -163,8 +163,23 @@ def residual_information(problem: Problem, robot: Robot, P, R) -> np.ndarray:
     if not problem.self_calibration:  # a tracker pose prior where there is a tracker pose (every pose of a design: no measurements)
         has = slice(None) if problem.measurements is None else ~np.isnan(problem.measurements.tracker_positions[:, 0])
         A[has] += np.diag([u.tracker_rotation**-2] * 3 + [u.tracker_position**-2] * 3)
+    if problem.measurements is not None and problem.uses_targets:
+        A += target_point_information(problem.robot, problem.measurements.seen_targets, R)
     W = np.eye(m) - Jp @ np.linalg.solve(A, JpT)
     return W / u.cable_length**2
+
+
+def target_point_information(robot: Robot, seen: np.ndarray, R) -> np.ndarray:
+    """Σ_j seen J_jᵀ J_j / σ_t², the information on each pose of its seen tracker targets, shape (K, 6, 6):
+    the point T·p_j moves by J_j δ = R(−[p_j]× ω + v) (Pose3 tangent [ω, v]). The targets at their
+    nominal positions (estimated targets: their small correction is left out of this term)."""
+    p = np.asarray(robot.targets, float)
+    S = np.zeros(p.shape + (3,))
+    S[:, 0, 1], S[:, 0, 2], S[:, 1, 2] = -p[:, 2], p[:, 1], -p[:, 0]
+    S[:, 1, 0], S[:, 2, 0], S[:, 2, 1] = p[:, 2], -p[:, 1], p[:, 0]
+    J = np.concatenate([-np.einsum("kab,jbc->kjac", R, S), np.broadcast_to(R[:, None], (len(R), len(p), 3, 3))], axis=-1)  # (K, J, 3, 6)
+    J = J * seen[:, :, None, None]
+    return np.einsum("kjai,kjaq->kiq", J, J) / robot.uncertainty.tracker_point**2
 
 
 def solution_poses(problem: Problem, values):
@@ -199,11 +214,15 @@ def sensitivity(problem: Problem, robot: Robot, P, R, covariance: np.ndarray, he
     problem.measurements) moves with the held parameters of ``held`` (columns: their names, group
     after group); rows in layout names order, user signs. ``covariance``: P_x (user signs, gauge
     rows zero, so S's gauge rows are 0)."""
-    missing = [g.name for g in problem.layout.groups if g.name not in CABLE_PARAMETERS]
-    if missing:  # a new estimated group needs its Jacobian here too (module docstring)
+    missing = [g.name for g in problem.layout.groups if g.per_cable and g.name not in CABLE_PARAMETERS]
+    if missing:  # a new estimated cable group needs its Jacobian here too (module docstring)
         raise NotImplementedError(f"no CableParameter registered for the estimated group(s) {', '.join(missing)} (consider.register)")
-    estimated = [CABLE_PARAMETERS[g.name] for g in problem.layout.groups]
-    return -covariance @ information(problem, robot, P, R, estimated, [h.parameter for h in held])  # Λxc
+    # Groups not in the cable residuals (estimated tracker targets) have no direct rows in Λxc: they
+    # follow the held parameters through their correlations in P_x.
+    estimated = [CABLE_PARAMETERS[g.name] for g in problem.layout.groups if g.per_cable]
+    rows = np.concatenate([problem.layout.indices()[g.name] for g in problem.layout.groups if g.per_cable])
+    Lxc = information(problem, robot, P, R, estimated, [h.parameter for h in held])
+    return -covariance[:, rows] @ Lxc
 
 
 def consider_at(problem: Problem, robot: Robot, P, R, covariance: np.ndarray) -> tuple[np.ndarray, list[Considered]]:
