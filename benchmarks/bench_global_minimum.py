@@ -18,7 +18,7 @@ from factorgraph_cal.graph import Problem, build_graph, initial_values
 from factorgraph_cal.identifiability import NotIdentifiable
 from factorgraph_cal.io import load_robot
 from factorgraph_cal.measurements import IDENTIFICATION
-from factorgraph_cal.level_start import fit_self_calibration
+from factorgraph_cal.level_start import SCREEN_ROTATION_SIGMA, fit_self_calibration
 from factorgraph_cal.pipeline import choose_gauges, fit, initial_poses
 from factorgraph_cal.simulate import simulate
 from factorgraph_cal.solve import calibrate, single_threaded_blas
@@ -36,10 +36,11 @@ CASES = [  # (label, robot file, simulate keywords)
 ]
 
 
-def solve(nominal, measurements, method, restart):
+def solve(nominal, measurements, method, restart, held=True):
     """The fit of calibrate (screening from FK_LS with the nominal values, least squares without the
-    outliers), with the restart (``restart``: the default path) or without it (the baseline).
-    Returns (χ² test p, seconds, restarted)."""
+    outliers), with the restart (``restart``: the default path) or without it (the baseline);
+    ``held``: the restart's screening holds the platforms near level (the default path), or leaves the
+    rotations free (the restart before that prior, a baseline). Returns (χ² test p, seconds, restarted)."""
     t = time.perf_counter()
     with single_threaded_blas():
         ident = measurements.of_set(IDENTIFICATION)
@@ -47,17 +48,22 @@ def solve(nominal, measurements, method, restart):
         problem = Problem(nominal, ident, method, True, False, gauge, b_gauge)
         values0 = initial_values(problem, initial_poses(nominal, ident, True, []))
         stages = []
-        done = (fit_self_calibration if restart else fit)(problem, values0, "welsch", "complete", 200, stages, [],
-                                                           build_graph(problem, values0))
+        graph0 = build_graph(problem, values0)
+        if restart:
+            done = fit_self_calibration(problem, values0, "welsch", "complete", 200, stages, [], graph0,
+                                        SCREEN_ROTATION_SIGMA if held else None)
+        else:
+            done = fit(problem, values0, "welsch", "complete", 200, stages, [], graph0)
     restarted = any(s.name.startswith("level start") for s in stages)
     return chi2.sf(done.chi2, done.dof), time.perf_counter() - t, restarted
 
 
 def run_case(robot, keywords, method, seeds):
-    before, after, restarts, refused, t_before, t_after, t_plain, t_restarted = 0, 0, 0, 0, [], [], [], []
+    before, free, after, restarts, refused, t_before, t_after, t_plain, t_restarted = 0, 0, 0, 0, 0, [], [], [], []
     for seed in range(seeds):
         data = simulate(robot, seed=seed, **keywords)
         p0, dt0, _ = solve(data.nominal_robot, data.measurements, method, False)
+        free += solve(data.nominal_robot, data.measurements, method, True, held=False)[0] > TAIL
         p1, dt1, restarted = solve(data.nominal_robot, data.measurements, method, True)
         try:
             result = calibrate(data.nominal_robot, data.measurements, method=method, self_calibration=True)
@@ -71,7 +77,7 @@ def run_case(robot, keywords, method, seeds):
         t_before.append(dt0)
         t_after.append(dt1)
         (t_restarted if restarted else t_plain).append(dt1 / dt0)
-    return before, after, restarts, refused, statistics.median(t_before), statistics.median(t_after), t_plain, t_restarted
+    return before, free, after, restarts, refused, statistics.median(t_before), statistics.median(t_after), t_plain, t_restarted
 
 
 def ratio(values):
@@ -86,8 +92,8 @@ def main():
     for label, name, keywords in CASES:
         robot = load_robot(ROOT / "data" / name)
         for method in ("wls", "chi2"):
-            b, a, r, n, tb, ta, plain, restarted = run_case(robot, keywords, method, args.seeds)
-            rows.append(f"| {label} | {method} | {b}/{args.seeds} | {a}/{args.seeds} | {r} | {n} | {tb:.2f} s | {ta:.2f} s | "
+            b, f, a, r, n, tb, ta, plain, restarted = run_case(robot, keywords, method, args.seeds)
+            rows.append(f"| {label} | {method} | {b}/{args.seeds} | {f}/{args.seeds} | {a}/{args.seeds} | {r} | {n} | {tb:.2f} s | {ta:.2f} s | "
                         f"{ratio(plain)} | {ratio(restarted)} |")
             print(rows[-1], flush=True)
     body = f"""
@@ -97,20 +103,21 @@ values `simulate` writes (the truth off by one draw of the stated σ), {args.see
 (p > 1e-3). *First fit alone* is the baseline, run on the same data in the same run: screening from
 FK_LS with the nominal values and least squares without the outliers, no restart. *With restart*
 is the default path: the same, then, only if that solution fails the χ² test, the same fit again
-from the level start (factorgraph_cal/level_start.py; Huber, then Cauchy if that fails too), keeping
-the first that passes; `calibrate` on the same
+from the level start (factorgraph_cal/level_start.py; Huber, then Cauchy if that fails too), its
+robust screening with the platforms held near level (a rotation prior of σ SCREEN_ROTATION_SIGMA =
+0.05 rad, not in the least-squares solve after it), keeping the first that passes. *Restart, rotations
+free* is the restart as it was before that prior (a second baseline, same run); `calibrate` on the same
 data is checked to give the same χ². Times: median wall time of the fit (what `calibrate` adds,
 validation and covariance, is the same for both), and the median ratio of the default path to the
 first fit alone, on the seeds without and with a restart. data/irma8like.toml is a
 1.2 × 1.0 × 1.0 m frame with anchors on two levels and ReelAx8's stated σ (2 cm anchors, 10 cm
 offsets); its poses are in ±0.2 m.
 
-| case | method | global minimum, first fit alone | global minimum, with restart | seeds restarted | refused by calibrate (not identifiable) | first fit alone | with restart | ratio, no restart | ratio, restarted |
-|---|---|---|---|---|---|---|---|---|---|
+| case | method | global minimum, first fit alone | restart, rotations free | global minimum, with restart | seeds restarted | refused by calibrate (not identifiable) | first fit alone | with restart | ratio, no restart | ratio, restarted |
+|---|---|---|---|---|---|---|---|---|---|---|
 """ + "\n".join(rows) + """
 
-Where the restart does not get out (IRMA8-like with gross errors) the first fit is kept and the χ²
-warning reports it, as before. Other strategies tried on the IRMA8-like case without
+Where the restart does not get out the first fit is kept and the χ² warning reports it, as before. Other strategies tried on the IRMA8-like case without
 gross errors, from FK_LS, are in level_start.py's docstring (a homotopy in the priors' σ: 3 of 10).
 """
     write_section("Self-calibration: global minimum (issue 11 §5)", body)

@@ -185,11 +185,17 @@ def with_poses(params: gtsam.Values, P, R) -> gtsam.Values:
 
 
 def optimise(problem: Problem, values: gtsam.Values, kernel, scheme: str, max_iterations: int, name: str, graph=None,
-             relative_tolerance: float = RELATIVE_TOLERANCE):
+             relative_tolerance: float = RELATIVE_TOLERANCE, extra=()):
     """One solve of ``problem`` from ``values``: complete identification, or Algorithm 1.
     Returns the values, the Stage and the complete graph (``graph`` if given: it is reused).
-    ``relative_tolerance``: of the complete solve (Algorithm 1 keeps RELATIVE_TOLERANCE)."""
+    ``relative_tolerance``: of the complete solve (Algorithm 1 keeps RELATIVE_TOLERANCE).
+    ``extra``: factors added to the graph built here (complete identification only), e.g. the
+    rotation priors of level_start.level_priors."""
+    if extra and (graph is not None or scheme != "complete"):
+        raise ValueError("extra factors go into a graph built for a complete identification")
     cg = graph or build_graph(problem, values, kernel)
+    for f in extra:
+        cg.graph.add(f)
     pulleys = problem.robot.has_pulleys
     if scheme == "complete":
         from .python_lm import pulley_batch
@@ -233,19 +239,23 @@ def flag_outliers(problem: Problem, cg: CalibrationGraph, values: gtsam.Values) 
     return [Outlier(ids[k], sorted(c), r) for k, (c, r) in sorted(worst.items())]
 
 
-def screen(problem: Problem, values, robust: str, scheme: str, max_iterations: int, stages: list, graph: CalibrationGraph | None = None):
+def screen(problem: Problem, values, robust: str, scheme: str, max_iterations: int, stages: list, graph: CalibrationGraph | None = None,
+           extra: tuple[str, list] | None = None):
     """Robust solve(s) from the nominal values, then the flagged configurations. A redescending kernel
     is warm-started by the convex Huber kernel (least squares would be dragged far off by gross errors).
     WLS self-calibration screens with the χ² priors, which keep its weakly observed directions from
     wandering while outliers are present. ``graph``: the least-squares graph of ``problem`` (built
-    when not given), on whose cable factors the outliers are flagged."""
+    when not given), on whose cable factors the outliers are flagged. ``extra`` (label, factors):
+    more factors in the robust solves only, named in their stages (the restart from the level start
+    holds the platforms near level with them, level_start.py)."""
     screened = replace(problem, method="chi2") if problem.self_calibration and problem.method == "wls" else problem
     label = " with χ² priors" if screened is not problem else ""
+    label, factors = (label + extra[0], extra[1]) if extra else (label, ())
     if robust in REDESCENDING:
         values, stage, _ = optimise(screened, values, "huber", scheme, max_iterations, f"robust (huber){label}",
-                                    relative_tolerance=WARM_START_TOLERANCE)
+                                    relative_tolerance=WARM_START_TOLERANCE, extra=factors)
         stages.append(stage)
-    values, stage, _ = optimise(screened, values, robust, scheme, max_iterations, f"robust ({robust}){label}")
+    values, stage, _ = optimise(screened, values, robust, scheme, max_iterations, f"robust ({robust}){label}", extra=factors)
     stages.append(stage)
     return values, flag_outliers(screened, graph or build_graph(problem, values), values)
 
@@ -355,11 +365,13 @@ class Fit:
 
 
 def fit(problem: Problem, start: gtsam.Values, robust: str, scheme: str, max_iterations: int, stages: list, warnings: list,
-        graph: CalibrationGraph | None = None) -> Fit:
+        graph: CalibrationGraph | None = None, extra: tuple[str, list] | None = None) -> Fit:
     """Robust screening from ``start`` (unless ``robust`` is 'none'), then least squares without the
     outliers from the screened solution (from ``start`` when the screening broke down: flagged more
-    than MAX_OUTLIER_FRACTION). ``graph``: the least-squares graph of ``problem``."""
-    screened, flagged = screen(problem, start, robust, scheme, max_iterations, stages, graph) if robust != "none" else (start, [])
+    than MAX_OUTLIER_FRACTION). ``graph``: the least-squares graph of ``problem``; ``extra``: more
+    factors for the screening's robust solves (screen), not for the least-squares solve."""
+    screened, flagged = (screen(problem, start, robust, scheme, max_iterations, stages, graph, extra) if robust != "none"
+                         else (start, []))
     n = len(problem.measurements)
     if len(flagged) > MAX_OUTLIER_FRACTION * n:
         warnings.append(f"the robust screening ({robust}) flagged {len(flagged)} of the {n} identification configurations: "

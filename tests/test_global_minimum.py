@@ -8,15 +8,18 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
-from factorgraph_cal.graph import Problem, build_graph, initial_values
+from factorgraph_cal.graph import Problem, build_graph, initial_values, poses_from_values
+from factorgraph_cal.identifiability import NotIdentifiable
 from factorgraph_cal.io import load_robot
-from factorgraph_cal.level_start import level_start
+from factorgraph_cal.kinematics import physical_position
+from factorgraph_cal.level_start import fit_self_calibration, level_start
 from factorgraph_cal.measurements import IDENTIFICATION
 from factorgraph_cal.pipeline import choose_gauges, fit, initial_poses, optimise, screen, solve_without, subset_values
 from factorgraph_cal.simulate import simulate
 from factorgraph_cal.solve import calibrate
 
 from conftest import ROOT, ring_robot
+from test_suspended import HOME as SUSPENDED_HOME, TOP as SUSPENDED_TOP, cogiro
 
 IRMA8 = ROOT / "data" / "irma8like.toml"
 IRMA8_POSES = dict(workspace=(0.2, 0.2, 0.2), rotation_deg=6.5)
@@ -130,3 +133,62 @@ def test_final_solve_starts_from_the_screened_solution_and_is_the_inliers_own(re
     assert final.initial_error < 1e-3 * cg.graph.error(nominal_start)
     _, from_nominal, _ = optimise(kept, nominal_start, None, "complete", 200, "from nominal")
     assert final.final_error <= from_nominal.final_error * (1 + 1e-9)
+
+
+def _fit(nominal, measurements, method, **keywords):
+    """calibrate's fit (pipeline.fit with the level-start restarts) on the identification set."""
+    ident = measurements.of_set(IDENTIFICATION)
+    gauge, b_gauge, _ = choose_gauges(nominal, method, True, False)
+    problem = Problem(nominal, ident, method, True, False, gauge, b_gauge)
+    values0 = initial_values(problem, initial_poses(nominal, ident, True, []))
+    return fit_self_calibration(problem, values0, "welsch", "complete", 200, [], [], build_graph(problem, values0), **keywords)
+
+
+@pytest.mark.parametrize("seed", [2, 8])
+def test_gross_errors_are_screened_with_the_platforms_held_near_level(irma8, seed):
+    """χ² self-calibration of the IRMA8-like robot with 4 gross errors: screened from the level start
+    with the rotations free, the gross errors drag the poses 30–90° off and the screening breaks down
+    (these two seeds stayed in a local minimum); held near level by a rotation prior during the
+    screening only, it flags exactly the gross errors and reaches the global minimum."""
+    data = simulate(irma8, seed=seed, **IRMA8_POSES)
+    free = _fit(data.nominal_robot, data.measurements, "chi2", screen_rotation_sigma=None)
+    assert not free.consistent
+    result = calibrate(data.nominal_robot, data.measurements, method="chi2", self_calibration=True)
+    assert _restarted(result) and _p(result) > TAIL
+    assert {o.config for o in result.diagnostics.outliers} == {o["config"] for o in data.outliers}
+    assert any("platforms held near level" in s.name for s in result.diagnostics.stages)
+    assert not any("broke down" in w for w in result.warnings)
+
+
+@pytest.mark.parametrize("method", ["wls", "chi2"])
+def test_suspended_robot_self_calibration_is_never_the_mirror_branch(method):
+    """The CoGiRo-like suspended robot (anchors on top only), nominal values off by their σ, 4 gross
+    errors: self-calibration reaches the global minimum with every platform below the anchors. Started
+    on the mirror branch above the anchors, the first fit stays there (χ² ~ 10⁵) and the level start,
+    which takes FK_LS's physical branch for such a pose, gets out. WLS with too few configurations is
+    refused as not identifiable (the CLI's exit 3), not answered from a local minimum."""
+    truth = cogiro(home=SUSPENDED_HOME)
+    data = simulate(truth, configs=50, validation=10, outliers=4, seed=0, workspace=(3, 2, 1), rotation_deg=5)
+    result = calibrate(data.nominal_robot, data.measurements, method=method, self_calibration=True)
+    assert _p(result) > TAIL
+    assert {o.config for o in result.diagnostics.outliers} == {o["config"] for o in data.outliers}
+    assert physical_position(result.robot, result.poses.positions).all()
+    assert np.abs(result.poses.positions[:, 2] - np.concatenate([data.true_positions[:, 2]])).max() < 0.05
+
+    ident = data.measurements.of_set(IDENTIFICATION)
+    gauge, b_gauge, _ = choose_gauges(data.nominal_robot, method, True, False)
+    problem = Problem(data.nominal_robot, ident, method, True, False, gauge, b_gauge)
+    P, R = initial_poses(data.nominal_robot, ident, True, [])
+    P[:, 2] = 2 * SUSPENDED_TOP - P[:, 2]  # the mirror image through the anchors' plane
+    mirror = initial_values(problem, (P, R))
+    graph = build_graph(problem, mirror)
+    stuck = fit(problem, mirror, "welsch", "complete", 200, [], [], graph)
+    assert not stuck.consistent and stuck.chi2 > 1000 * stuck.dof
+    out = fit_self_calibration(problem, mirror, "welsch", "complete", 200, [], [], graph)
+    assert out.consistent
+    assert physical_position(truth, poses_from_values(out.values, len(out.problem.measurements))[0]).all()
+
+    if method == "wls":  # (χ² is always determined: its priors hold every parameter)
+        few = data.measurements.subset(np.isin(np.array(data.measurements.ids), ident.ids[:4]))
+        with pytest.raises(NotIdentifiable):
+            calibrate(data.nominal_robot, few, method=method, self_calibration=True)
