@@ -7,6 +7,7 @@ A method is a choice of factor sets:
 """
 from __future__ import annotations
 
+import math
 import re
 from dataclasses import dataclass, field
 from functools import cached_property, lru_cache
@@ -309,7 +310,9 @@ def robust_noise(base, kernel: str | None, dim: int):
     like the paper's scaled Gaussian: weight 3 % at kernel_threshold(dim).
 
     Welsch (the default) is the paper's scaled Gaussian: its weight is exp(−(r/c)²) in GTSAM, so
-    c = t/√ln(1/0.03) puts the 3 % weight exactly at the threshold t (4.42 σ for one cable). The
+    c = t/√ln(1/0.03) puts the 3 % weight exactly at the threshold t (4.42 σ for one cable); a factor
+    of several cables gets the shifted form of shifted_welsch, which weighs its inliers as a single
+    cable's are. The
     other kernels are not tuned to that point: Huber 1.345, Cauchy 2.3849 and Tukey 4.6851 are the
     usual constants for 95 % asymptotic efficiency under Gaussian noise in one dimension (σ units);
     Geman–McClure's 2.5 is a conventional choice without that property. All are multiplied by
@@ -321,7 +324,7 @@ def robust_noise(base, kernel: str | None, dim: int):
     scale = t / kernel_threshold(1)
     m = gtsam.noiseModel.mEstimator
     est = {
-        "welsch": lambda: m.Welsch.Create(t / np.sqrt(np.log(1 / OUTLIER_WEIGHT))),
+        "welsch": lambda: m.Welsch.Create(t / np.sqrt(np.log(1 / OUTLIER_WEIGHT))) if dim == 1 else shifted_welsch(dim),
         "huber": lambda: m.Huber.Create(1.345 * scale),
         "cauchy": lambda: m.Cauchy.Create(2.3849 * scale),
         "tukey": lambda: m.Tukey.Create(4.6851 * scale),
@@ -330,6 +333,36 @@ def robust_noise(base, kernel: str | None, dim: int):
     if kernel not in est:
         raise ValueError(f"unknown robust kernel {kernel!r}; choose one of {', '.join(KERNELS)}")
     return gtsam.noiseModel.Robust.Create(est[kernel](), base)
+
+
+def shifted_welsch(dim: int):
+    """The Welsch kernel of a ``dim``-dimensional factor (a configuration's m cables in one factor:
+    WLS with its poses held, pulley robots), as a GTSAM mEstimator.Custom on the whitened norm r:
+
+        w(r) = 1 for r² ≤ r0²,  exp(−(r² − r0²)/c²) beyond;  ρ(r) = ∫ r w(r) dr (ρ = r²/2 inside r0)
+        r0² = dim − 1,          c² = (t(dim)² − r0²) / ln(1/OUTLIER_WEIGHT)
+
+    An inlier's r² is χ² with ``dim`` degrees of freedom (mean dim), so r² − r0² has mean 1 like a
+    single cable's r²: the typical inlier weighs about what it weighs in a one-cable factor
+    (at r² = its mean, exp(−1/c²): 0.84 for one cable, 0.89 for 8; mean over Gaussian inliers 0.86 and
+    0.83). The plain Welsch on r with c = t(dim)/√ln(1/0.03) weighed it 0.47 at 8 cables: every
+    configuration half an outlier.
+    c puts the 3 % weight at kernel_threshold(dim) as before, so outliers are cut at the same tail
+    probability. For dim = 1, r0 = 0 and this is GTSAM's Welsch (which robust_noise uses there: it
+    runs in C++; this one calls back into Python, as the CustomFactors it wraps do anyway)."""
+    r0_squared = dim - 1.0
+    c2 = (kernel_threshold(dim) ** 2 - r0_squared) / np.log(1 / OUTLIER_WEIGHT)
+    exp = math.exp
+
+    def weight(r: float) -> float:
+        excess = r * r - r0_squared
+        return 1.0 if excess <= 0.0 else exp(-excess / c2)
+
+    def loss(r: float) -> float:
+        excess = r * r - r0_squared
+        return 0.5 * r * r if excess <= 0.0 else 0.5 * r0_squared + 0.5 * c2 * (1.0 - exp(-excess / c2))
+
+    return gtsam.noiseModel.mEstimator.Custom(weight, loss)
 
 
 def wls_covariance(robot: Robot, P, R) -> np.ndarray:
