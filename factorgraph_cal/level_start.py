@@ -19,7 +19,9 @@ seeds with the restart (20° rotations: still 10 of 10). Also tried, from FK_LS:
 priors' σ (parameters released in five steps) reached 3 of 10, so the FK_LS rotations are the trap,
 not the parameters; a graduated noise scale (robust kernels on σ from the residuals' MAD, the
 rotation prior released or kept) did no better than the Huber level start with gross errors.
-With 4 gross errors the restarts reach it on 9 (WLS) and 6 (χ²) of 10 seeds.
+With 4 gross errors the restarts reached it on 9 (WLS) and 6 (χ²) of 10 seeds while their robust
+screening left the rotations free, and reach it on 10 and 9 with the platforms held near level
+during the screening (SCREEN_ROTATION_SIGMA).
 Only a solution that fails the χ² test is restarted: the default path is unchanged otherwise.
 """
 from __future__ import annotations

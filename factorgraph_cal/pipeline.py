@@ -354,9 +354,7 @@ class Fit:
     def log_p_value(self) -> float:
         """log of the upper tail probability of ``chi2`` (0 when there is no redundancy to test):
         comparable between two fits where the probability itself underflows to 0."""
-        from scipy.stats import chi2 as chi2_distribution
-
-        return float(chi2_distribution.logsf(self.chi2, self.dof)) if self.dof > 0 else 0.0
+        return _log_sf(self.chi2, self.dof) if self.dof > 0 else 0.0
 
     @property
     def consistent(self) -> bool:
@@ -370,6 +368,10 @@ def fit(problem: Problem, start: gtsam.Values, robust: str, scheme: str, max_ite
     outliers from the screened solution (from ``start`` when the screening broke down: flagged more
     than MAX_OUTLIER_FRACTION). ``graph``: the least-squares graph of ``problem``; ``extra``: more
     factors for the screening's robust solves (screen), not for the least-squares solve."""
+    if robust != "none" and scheme == "complete" and extra is None:
+        clean = least_squares_first(problem, start, max_iterations, stages, graph)
+        if clean is not None:
+            return clean
     screened, flagged = (screen(problem, start, robust, scheme, max_iterations, stages, graph, extra) if robust != "none"
                          else (start, []))
     n = len(problem.measurements)
@@ -382,6 +384,61 @@ def fit(problem: Problem, start: gtsam.Values, robust: str, scheme: str, max_ite
     stage = stages[-1]
     value, dof = chi2_statistic(solved, cg, values, stage.final_error)
     return Fit(solved, values, outliers, cg, stage, value, dof)
+
+
+LS_FIRST_ITERATIONS = 20
+"""Iterations after which least_squares_first's solve must pass the χ² test to go on (to convergence,
+up to the calibration's limit): ODR and WLS with a tracker converge in 3–6; WLS self-calibration,
+whose gauge leaves weakly determined directions, takes 25–65 but fits to its χ² well before; a solve
+that does not fit by then started too far off (the self-calibration starts that level_start.py
+restarts took 50–200 iterations into a local minimum) and is left for the screening."""
+
+
+def least_squares_first(problem: Problem, start: gtsam.Values, max_iterations: int, stages: list,
+                        graph: CalibrationGraph | None = None) -> Fit | None:
+    """The data's least-squares solution from ``start``, as a Fit without outliers, when the robust
+    screening could only confirm it; None when the screening must run (pipeline.fit).
+
+    The screening's answer is always a least-squares solution: of the inliers, with every flagged
+    configuration that passes the innovation test against them put back. When least squares on all
+    the data passes the χ² test (after at most LS_FIRST_ITERATIONS, then run to convergence) and
+    every configuration it flags (flag_outliers) passes the innovation test against the solution
+    without them (the test solve_without applies), that answer is this solution, and the robust solves (Huber warm-up,
+    Welsch: 18–19 of the 24 LM iterations of the default path at 500–2,000 clean configurations)
+    would only have confirmed it. Gross errors fail the χ² test (one 15 mm error on a 0.1 mm cable
+    σ is χ² ≈ 2·10⁴), so data with outliers are screened exactly as before, after this one solve."""
+    name = "least squares (outlier check before screening)"
+    values, stage, cg = optimise(problem, start, None, "complete", min(max_iterations, LS_FIRST_ITERATIONS), name, graph)
+    value, dof = chi2_statistic(problem, cg, values, stage.final_error)
+    if dof > 0 and _log_sf(value, dof) < math.log(CHI2_WARNING_TAIL):
+        stages.append(stage)
+        return None
+    if not stage.converged and max_iterations > LS_FIRST_ITERATIONS:  # it fits already: let it converge
+        values, more, cg = optimise(problem, values, None, "complete", max_iterations - LS_FIRST_ITERATIONS, name, cg)
+        stage = Stage(name, stage.iterations + more.iterations, stage.initial_error, more.final_error, more.converged)
+        value, dof = chi2_statistic(problem, cg, values, stage.final_error)
+    stages.append(stage)
+    if not stage.converged:
+        return None
+    flagged = flag_outliers(problem, cg, values)
+    if len(flagged) > MAX_OUTLIER_FRACTION * len(problem.measurements):
+        return None
+    if flagged:
+        kept = problem.measurements.without(o.config for o in flagged)
+        current = replace(problem, measurements=kept)
+        without, check, cg_without = optimise(current, subset_values(problem, kept, values), None, "complete", max_iterations,
+                                              "least squares without the flagged configurations (innovation test)")
+        stages.append(check)
+        suspects = [o.config for o in flagged]
+        if consistent_suspects(problem, current, without, cg_without, suspects) != set(suspects):
+            return None
+    return Fit(problem, values, [], cg, stage, value, dof)
+
+
+def _log_sf(value: float, dof: int) -> float:
+    from scipy.stats import chi2 as chi2_distribution
+
+    return float(chi2_distribution.logsf(value, dof))
 
 
 def chi2_statistic(problem: Problem, cg: CalibrationGraph, values: gtsam.Values, error: float | None = None) -> tuple[float, int]:

@@ -101,8 +101,9 @@ def test_ring_robot_local_minimum_is_left():
 
 
 def test_a_local_minimum_that_remains_is_reported(irma8):
-    """With gross errors as well, the level start does not always get out (9 of 10 seeds with WLS and
-    6 of 10 with χ² in the benchmark): the first fit is kept and the χ² warning says it does not fit."""
+    """With gross errors as well, the level start does not always get out (10 of 10 seeds with WLS and
+    9 of 10 with χ² in the benchmark; this is the tenth): the first fit is kept and the χ² warning says
+    it does not fit."""
     data = simulate(irma8, seed=0, **IRMA8_POSES)
     result = calibrate(data.nominal_robot, data.measurements, method="chi2", self_calibration=True)
     assert _restarted(result) and _p(result) < TAIL

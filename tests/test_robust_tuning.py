@@ -1,5 +1,6 @@
-"""The Welsch kernel's tuning for factors of several cables (graph.robust_noise, shifted_welsch):
-an inlier weighs about what it weighs in a one-cable factor, the 3 % weight stays at the threshold."""
+"""The robust screening: the Welsch kernel's tuning for factors of several cables (graph.robust_noise,
+shifted_welsch: an inlier weighs about what it weighs in a one-cable factor, the 3 % weight stays at
+the threshold), and the least-squares check that answers clean data without screening."""
 import math
 
 import gtsam
@@ -54,3 +55,30 @@ def test_wls_with_tracker_poses_flags_the_gross_errors(reelax8):
         data = simulate(reelax8, seed=seed)
         result = calibrate(data.nominal_robot, data.measurements, method="wls")
         assert {o.config for o in result.diagnostics.outliers} == {o["config"] for o in data.outliers}, seed
+
+
+def test_clean_data_are_answered_by_least_squares_without_screening(reelax8, monkeypatch):
+    """pipeline.least_squares_first: least squares on all the data passes the χ² test and flags
+    nothing, so no robust solve runs and the answer is --robust none's; the screening, forced, would
+    have confirmed it (the same estimate, nothing flagged)."""
+    import factorgraph_cal.pipeline as pipeline
+
+    data = simulate(reelax8, outliers=0, seed=3)
+    quick = calibrate(data.nominal_robot, data.measurements, method="odr")
+    plain = calibrate(data.nominal_robot, data.measurements, method="odr", robust="none")
+    assert [s.name for s in quick.diagnostics.stages] == ["least squares (outlier check before screening)"]
+    assert quick.diagnostics.outliers == [] and not quick.warnings
+    assert np.array_equal(quick.robot.anchors, plain.robot.anchors) and np.array_equal(quick.covariance.matrix, plain.covariance.matrix)
+    monkeypatch.setattr(pipeline, "least_squares_first", lambda *args, **kwargs: None)
+    screened = calibrate(data.nominal_robot, data.measurements, method="odr")
+    assert any(s.name.startswith("robust (welsch)") for s in screened.diagnostics.stages)
+    assert screened.diagnostics.outliers == []
+    assert np.abs(screened.robot.anchors - quick.robot.anchors).max() < 1e-3 * quick.sigmas.min()
+
+
+def test_gross_errors_fail_the_check_and_are_screened(reelax8):
+    data = simulate(reelax8, seed=4)
+    result = calibrate(data.nominal_robot, data.measurements, method="odr")
+    names = [s.name for s in result.diagnostics.stages]
+    assert names[0] == "least squares (outlier check before screening)" and "robust (welsch)" in names
+    assert {o.config for o in result.diagnostics.outliers} == {o["config"] for o in data.outliers}
