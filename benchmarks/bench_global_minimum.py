@@ -33,6 +33,7 @@ CASES = [  # (label, robot file, simulate keywords)
     ("IRMA8-like, ±6.5°, no gross error", "irma8like.toml", dict(IRMA8, outliers=0)),
     ("IRMA8-like, ±6.5°, 4 gross errors", "irma8like.toml", IRMA8),
     ("IRMA8-like, ±20°, no gross error", "irma8like.toml", dict(IRMA8, rotation_deg=20.0, outliers=0)),
+    ("CoGiRo-like suspended, 4 gross errors", "cogirolike.toml", dict(configs=50, validation=10, workspace=(3, 2, 1), rotation_deg=5)),
 ]
 
 
@@ -111,7 +112,10 @@ data is checked to give the same χ². Times: median wall time of the fit (what 
 validation and covariance, is the same for both), and the median ratio of the default path to the
 first fit alone, on the seeds without and with a restart. data/irma8like.toml is a
 1.2 × 1.0 × 1.0 m frame with anchors on two levels and ReelAx8's stated σ (2 cm anchors, 10 cm
-offsets); its poses are in ±0.2 m.
+offsets); its poses are in ±0.2 m. data/cogirolike.toml is the suspended robot of
+tests/test_suspended.py (anchors on top only, at 5.4 m; 1 cm anchor and 5 cm offset σ), 40
+identification configurations in ±(3, 2, 1) m: a seed on the mirror branch above the anchors would
+fail the χ² test.
 
 | case | method | global minimum, first fit alone | restart, rotations free | global minimum, with restart | seeds restarted | refused by calibrate (not identifiable) | first fit alone | with restart | ratio, no restart | ratio, restarted |
 |---|---|---|---|---|---|---|---|---|---|---|

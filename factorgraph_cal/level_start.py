@@ -49,7 +49,11 @@ reached the global minimum on 6 of 10 seeds). Held by this prior the poses stay 
 of the truth while the kernel rejects the gross errors: 10 of 10 seeds with χ² and WLS, and 10 of 10
 at ±20° rotations without gross errors. A cable's 0.1 mm σ outweighs the prior, so it does not stop
 a platform that was rotated by 20° from fitting its lengths (7σ of the prior cost 25, one cable
-residual of 1 mm 100)."""
+residual of 1 mm 100). Also tried on the four seeds that failed: GTSAM's GncLMOptimizer
+(graduated non-convexity, Geman–McClure, the priors as known inliers) from a least-squares level
+start, rotations free: 0 of 4 (it flagged 5–18 configurations); without the gross errors, least
+squares from the level start reaches the global minimum on all four, so the rotations, not the
+priors or the kernel's scale, are what the gross errors act through."""
 LEVEL_KERNELS = ("huber", "cauchy")
 """The level start's kernels on the cable factors, tried in turn while the fit from it fails the χ²
 test. With 4 gross errors among 34 configurations of the IRMA8-like robot, the fit from a least-squares
