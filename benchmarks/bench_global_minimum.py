@@ -107,7 +107,8 @@ is the default path: the same, then, only if that solution fails the χ² test, 
 from the level start (factorgraph_cal/level_start.py; Huber, then Cauchy if that fails too), its
 robust screening with the platforms held near level (a rotation prior of σ SCREEN_ROTATION_SIGMA =
 0.05 rad, not in the least-squares solve after it), keeping the first that passes. *Restart, rotations
-free* is the restart as it was before that prior (a second baseline, same run); `calibrate` on the same
+free* is the restart as it was before that prior (a second baseline, same run: it reproduces this
+section's figures of 2026-12-14, 9/10 and 6/10 with 4 gross errors); `calibrate` on the same
 data is checked to give the same χ². Times: median wall time of the fit (what `calibrate` adds,
 validation and covariance, is the same for both), and the median ratio of the default path to the
 first fit alone, on the seeds without and with a restart. data/irma8like.toml is a
