@@ -403,10 +403,12 @@ def least_squares_first(problem: Problem, start: gtsam.Values, max_iterations: i
     configuration that passes the innovation test against them put back. When least squares on all
     the data passes the χ² test (after at most LS_FIRST_ITERATIONS, then run to convergence) and
     every configuration it flags (flag_outliers) passes the innovation test against the solution
-    without them (the test solve_without applies), that answer is this solution, and the robust solves (Huber warm-up,
-    Welsch: 18–19 of the 24 LM iterations of the default path at 500–2,000 clean configurations)
-    would only have confirmed it. Gross errors fail the χ² test (one 15 mm error on a 0.1 mm cable
-    σ is χ² ≈ 2·10⁴), so data with outliers are screened exactly as before, after this one solve."""
+    without them (the test solve_without applies), that answer is this solution, and the robust
+    solves (Huber warm-up, Welsch: 18–19 of the 24 LM iterations of the default path at 500–2,000
+    clean configurations) would only have confirmed it. Gross errors (15–60 mm, 150–600 σ of a cable)
+    fail the χ² test, and a smaller error that least squares flags but the innovation test rejects
+    sends the data to the screening too: data with outliers are screened exactly as before, after
+    this check (benchmarks/bench_screening.py: the same outliers and estimates on 70 datasets)."""
     name = "least squares (outlier check before screening)"
     values, stage, cg = optimise(problem, start, None, "complete", min(max_iterations, LS_FIRST_ITERATIONS), name, graph)
     value, dof = chi2_statistic(problem, cg, values, stage.final_error)

@@ -2,6 +2,7 @@
 shifted_welsch: an inlier weighs about what it weighs in a one-cable factor, the 3 % weight stays at
 the threshold), and the least-squares check that answers clean data without screening."""
 import math
+from dataclasses import replace
 
 import gtsam
 import numpy as np
@@ -82,3 +83,23 @@ def test_gross_errors_fail_the_check_and_are_screened(reelax8):
     names = [s.name for s in result.diagnostics.stages]
     assert names[0] == "least squares (outlier check before screening)" and "robust (welsch)" in names
     assert {o.config for o in result.diagnostics.outliers} == {o["config"] for o in data.outliers}
+
+
+def test_a_flagged_configuration_that_fails_the_innovation_test_is_screened(reelax8, monkeypatch):
+    """A 1 mm (10 σ) error on one cable: χ² on all the data still passes, least squares flags the
+    configuration, it fails the innovation test against the solution without it, so the screening
+    runs and keeps it out, as the screening alone does (same outliers, same χ²)."""
+    import factorgraph_cal.pipeline as pipeline
+
+    data = simulate(reelax8, outliers=0, seed=3)
+    rho = data.measurements.rho.copy()
+    rho[2, 4] += 1e-3
+    meas = replace(data.measurements, rho=rho)
+    result = calibrate(data.nominal_robot, meas, method="odr")
+    names = [s.name for s in result.diagnostics.stages]
+    assert names[:2] == ["least squares (outlier check before screening)", "least squares without the flagged configurations (innovation test)"]
+    assert "robust (welsch)" in names and [o.config for o in result.diagnostics.outliers] == [meas.ids[2]]
+    monkeypatch.setattr(pipeline, "least_squares_first", lambda *args, **kwargs: None)
+    alone = calibrate(data.nominal_robot, meas, method="odr")
+    assert [o.config for o in alone.diagnostics.outliers] == [meas.ids[2]]
+    assert result.diagnostics.chi2 == pytest.approx(alone.diagnostics.chi2, rel=1e-9)
