@@ -18,6 +18,7 @@ from dataclasses import dataclass, replace
 import gtsam
 import numpy as np
 
+from .chisquare import logsf
 from .gauge import PAPER_CHOICE, choose_gauge
 from .graph import (
     FRAME_KEY, KERNELS, METHODS, CalibrationGraph, Problem, build_graph, elimination_ordering, initial_values, innovation_ratio,
@@ -197,11 +198,17 @@ def with_poses(params: gtsam.Values, P, R) -> gtsam.Values:
 
 
 def optimise(problem: Problem, values: gtsam.Values, kernel, scheme: str, max_iterations: int, name: str, graph=None,
-             relative_tolerance: float = RELATIVE_TOLERANCE):
+             relative_tolerance: float = RELATIVE_TOLERANCE, extra=()):
     """One solve of ``problem`` from ``values``: complete identification, or Algorithm 1.
     Returns the values, the Stage and the complete graph (``graph`` if given: it is reused).
-    ``relative_tolerance``: of the complete solve (Algorithm 1 keeps RELATIVE_TOLERANCE)."""
+    ``relative_tolerance``: of the complete solve (Algorithm 1 keeps RELATIVE_TOLERANCE).
+    ``extra``: factors added to the graph built here (complete identification only), e.g. the
+    rotation priors of level_start.level_priors."""
+    if extra and (graph is not None or scheme != "complete"):
+        raise ValueError("extra factors go into a graph built for a complete identification")
     cg = graph or build_graph(problem, values, kernel)
+    for f in extra:
+        cg.graph.add(f)
     pulleys = problem.robot.has_pulleys
     if scheme == "complete":
         from .python_lm import pulley_batch
@@ -246,19 +253,23 @@ def flag_outliers(problem: Problem, cg: CalibrationGraph, values: gtsam.Values) 
     return [Outlier(ids[k], sorted(c), r) for k, (c, r) in sorted(worst.items())]
 
 
-def screen(problem: Problem, values, robust: str, scheme: str, max_iterations: int, stages: list, graph: CalibrationGraph | None = None):
+def screen(problem: Problem, values, robust: str, scheme: str, max_iterations: int, stages: list, graph: CalibrationGraph | None = None,
+           extra: tuple[str, list] | None = None):
     """Robust solve(s) from the nominal values, then the flagged configurations. A redescending kernel
     is warm-started by the convex Huber kernel (least squares would be dragged far off by gross errors).
     WLS self-calibration screens with the χ² priors, which keep its weakly observed directions from
     wandering while outliers are present. ``graph``: the least-squares graph of ``problem`` (built
-    when not given), on whose cable factors the outliers are flagged."""
+    when not given), on whose cable factors the outliers are flagged. ``extra`` (label, factors):
+    more factors in the robust solves only, named in their stages (the restart from the level start
+    holds the platforms near level with them, level_start.py)."""
     screened = replace(problem, method="chi2") if problem.self_calibration and problem.method == "wls" else problem
     label = " with χ² priors" if screened is not problem else ""
+    label, factors = (label + extra[0], extra[1]) if extra else (label, ())
     if robust in REDESCENDING:
         values, stage, _ = optimise(screened, values, "huber", scheme, max_iterations, f"robust (huber){label}",
-                                    relative_tolerance=WARM_START_TOLERANCE)
+                                    relative_tolerance=WARM_START_TOLERANCE, extra=factors)
         stages.append(stage)
-    values, stage, _ = optimise(screened, values, robust, scheme, max_iterations, f"robust ({robust}){label}")
+    values, stage, _ = optimise(screened, values, robust, scheme, max_iterations, f"robust ({robust}){label}", extra=factors)
     stages.append(stage)
     return values, flag_outliers(screened, graph or build_graph(problem, values), values)
 
@@ -359,8 +370,6 @@ class Fit:
     def log_p_value(self) -> float:
         """log of the upper tail probability of ``chi2`` (0 when there is no redundancy to test):
         comparable between two fits where the probability itself underflows to 0."""
-        from .chisquare import logsf
-
         return logsf(self.chi2, self.dof) if self.dof > 0 else 0.0
 
     @property
@@ -370,11 +379,17 @@ class Fit:
 
 
 def fit(problem: Problem, start: gtsam.Values, robust: str, scheme: str, max_iterations: int, stages: list, warnings: list,
-        graph: CalibrationGraph | None = None) -> Fit:
+        graph: CalibrationGraph | None = None, extra: tuple[str, list] | None = None) -> Fit:
     """Robust screening from ``start`` (unless ``robust`` is 'none'), then least squares without the
     outliers from the screened solution (from ``start`` when the screening broke down: flagged more
-    than MAX_OUTLIER_FRACTION). ``graph``: the least-squares graph of ``problem``."""
-    screened, flagged = screen(problem, start, robust, scheme, max_iterations, stages, graph) if robust != "none" else (start, [])
+    than MAX_OUTLIER_FRACTION). ``graph``: the least-squares graph of ``problem``; ``extra``: more
+    factors for the screening's robust solves (screen), not for the least-squares solve."""
+    if robust != "none" and scheme == "complete" and extra is None:
+        clean = least_squares_first(problem, start, max_iterations, stages, graph)
+        if clean is not None:
+            return clean
+    screened, flagged = (screen(problem, start, robust, scheme, max_iterations, stages, graph, extra) if robust != "none"
+                         else (start, []))
     n = len(problem.measurements)
     if len(flagged) > MAX_OUTLIER_FRACTION * n:
         warnings.append(f"the robust screening ({robust}) flagged {len(flagged)} of the {n} identification configurations: "
@@ -385,6 +400,57 @@ def fit(problem: Problem, start: gtsam.Values, robust: str, scheme: str, max_ite
     stage = stages[-1]
     value, dof = chi2_statistic(solved, cg, values, stage.final_error)
     return Fit(solved, values, outliers, cg, stage, value, dof)
+
+
+LS_FIRST_ITERATIONS = 20
+"""Iterations after which least_squares_first's solve must pass the χ² test to go on (to convergence,
+up to the calibration's limit): ODR and WLS with a tracker converge in 3–6; WLS self-calibration,
+whose gauge leaves weakly determined directions, takes 25–65 but fits to its χ² well before; a solve
+that does not fit by then started too far off (the self-calibration starts that level_start.py
+restarts took 50–200 iterations into a local minimum) and is left for the screening."""
+
+
+def least_squares_first(problem: Problem, start: gtsam.Values, max_iterations: int, stages: list,
+                        graph: CalibrationGraph | None = None) -> Fit | None:
+    """The data's least-squares solution from ``start``, as a Fit without outliers, when the robust
+    screening could only confirm it; None when the screening must run (pipeline.fit).
+
+    The screening's answer is always a least-squares solution: of the inliers, with every flagged
+    configuration that passes the innovation test against them put back. When least squares on all
+    the data passes the χ² test (after at most LS_FIRST_ITERATIONS, then run to convergence) and
+    every configuration it flags (flag_outliers) passes the innovation test against the solution
+    without them (the test solve_without applies), that answer is this solution, and the robust
+    solves (Huber warm-up, Welsch: 18–19 of the 24 LM iterations of the default path at 500–2,000
+    clean configurations) would only have confirmed it. Gross errors (15–60 mm, 150–600 σ of a cable)
+    fail the χ² test, and a smaller error that least squares flags but the innovation test rejects
+    sends the data to the screening too: data with outliers are screened exactly as before, after
+    this check (benchmarks/bench_screening.py: the same outliers and estimates on 70 datasets)."""
+    name = "least squares (outlier check before screening)"
+    values, stage, cg = optimise(problem, start, None, "complete", min(max_iterations, LS_FIRST_ITERATIONS), name, graph)
+    value, dof = chi2_statistic(problem, cg, values, stage.final_error)
+    if dof > 0 and logsf(value, dof) < math.log(CHI2_WARNING_TAIL):
+        stages.append(stage)
+        return None
+    if not stage.converged and max_iterations > LS_FIRST_ITERATIONS:  # it fits already: let it converge
+        values, more, cg = optimise(problem, values, None, "complete", max_iterations - LS_FIRST_ITERATIONS, name, cg)
+        stage = Stage(name, stage.iterations + more.iterations, stage.initial_error, more.final_error, more.converged)
+        value, dof = chi2_statistic(problem, cg, values, stage.final_error)
+    stages.append(stage)
+    if not stage.converged:
+        return None
+    flagged = flag_outliers(problem, cg, values)
+    if len(flagged) > MAX_OUTLIER_FRACTION * len(problem.measurements):
+        return None
+    if flagged:
+        kept = problem.measurements.without(o.config for o in flagged)
+        current = replace(problem, measurements=kept)
+        without, check, cg_without = optimise(current, subset_values(problem, kept, values), None, "complete", max_iterations,
+                                              "least squares without the flagged configurations (innovation test)")
+        stages.append(check)
+        suspects = [o.config for o in flagged]
+        if consistent_suspects(problem, current, without, cg_without, suspects) != set(suspects):
+            return None
+    return Fit(problem, values, [], cg, stage, value, dof)
 
 
 def chi2_statistic(problem: Problem, cg: CalibrationGraph, values: gtsam.Values, error: float | None = None) -> tuple[float, int]:
