@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -121,6 +121,7 @@ def to_json(result: Result) -> dict:
             },
             "validation": None if v.initial is None else {
                 "configurations": len(v.ids), "initial_mean": float(v.initial.mean()), "final_mean": float(v.final.mean()),
+                "fk_inconsistent_initial": v.fk_inconsistent_initial, "fk_inconsistent_final": v.fk_inconsistent_final,
             },
         },
         "validation": None if dv_f is None else {
@@ -257,6 +258,8 @@ def summary(result: Result) -> str:
                  f"{dg.final_residuals.mean() * mm:9.3f} mm   (std {dg.initial_residuals.std() * mm:.3f} → {dg.final_residuals.std() * mm:.3f})")
     if v.initial is not None:
         lines.append(f"  {'validation residual mean':34s}{v.initial.mean() * mm:9.3f} mm {v.final.mean() * mm:9.3f} mm")
+        lines.append(f"  {'validation FK inconsistent':34s}{len(v.fk_inconsistent_initial):9d}/{len(v.ids)} "
+                     f"{len(v.fk_inconsistent_final):9d}/{len(v.ids)}   (FK_LS residual beyond σ_cable_length)")
     if v.displacement_final is not None:
         di, df = v.displacement_initial, v.displacement_final
         lines.append(f"  {'positioning error mean (max)':34s}{di.positioning.mean():10.2f} % {df.positioning.mean():10.2f} %   (max {di.positioning.max():.2f} → {df.positioning.max():.2f})")
@@ -333,6 +336,11 @@ class ValidationResiduals:
     """Mean |f| with the nominal parameters."""
     final_mean: float
     """Mean |f| with the identified parameters."""
+    fk_inconsistent_initial: list[str] = field(default_factory=list)
+    """Configurations whose FK_LS with the nominal parameters converged to a residual inconsistent
+    with σ_cable_length (counted apart; older files: none recorded)."""
+    fk_inconsistent_final: list[str] = field(default_factory=list)
+    """And with the identified parameters."""
 
 
 @dataclass(frozen=True)

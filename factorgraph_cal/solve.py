@@ -4,7 +4,7 @@ covariances from gtsam.Marginals with the held parameters' stated σ (consider.p
 The steps are in pipeline.py (shared with incremental sessions); calibrate strings them together."""
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -91,6 +91,11 @@ class Validation:
     """And with the identified parameters."""
     registration: str | None
     """How a self-calibrated frame was registered to the tracker's for the displacement errors."""
+    fk_inconsistent_initial: list[str] = field(default_factory=list)
+    """Validation configurations whose FK_LS with the nominal parameters converged to a residual
+    inconsistent with σ_cable_length (kinematics.FKResult.inconsistent): counted apart."""
+    fk_inconsistent_final: list[str] = field(default_factory=list)
+    """And with the identified parameters: the identified model does not fit them (a warning says so)."""
 
 
 @dataclass(frozen=True)
@@ -274,6 +279,10 @@ def _calibrate(robot, measurements, ident, val, method, self_calibration, robust
     val_start = (val.tracker_positions, val.tracker_rotations) if use_tracker and len(val) and val.has_tracker.any() else None
     fk0 = forward_kinematics(robot, val.rho, initial=val_start) if len(val) else None
     fk1 = forward_kinematics(identified, val.rho, initial=val_start) if len(val) else None
+    if fk1 is not None and fk1.inconsistent.any():
+        warnings.append(f"FK_LS of {int(fk1.inconsistent.sum())} of {len(val)} validation configurations with the identified "
+                        f"parameters converged to a residual inconsistent with σ_cable_length ({fk1.summary()}): "
+                        f"the identified model does not fit them ({', '.join(_inconsistent_ids(val, fk1)[:5])})")
     v_init = equation_residuals(robot, val, use_tracker, fk0) if len(val) else None
     v_final = equation_residuals(identified, val, use_tracker, fk1) if len(val) else None
     pose_ids, positions, rotations, rms = _all_poses(identified, measurements, ident, Pf, Rf, val, fk1, from_tracker=use_tracker)
@@ -297,7 +306,8 @@ def _calibrate(robot, measurements, ident, val, method, self_calibration, robust
             ids=list(val.ids), initial=v_init, final=v_final,
             displacement_initial=displacement_errors(robot, val, frames[0], fk0) if len(val) else None,
             displacement_final=displacement_errors(identified, val, frames[1], fk1) if len(val) else None,
-            registration=registration),
+            registration=registration,
+            fk_inconsistent_initial=_inconsistent_ids(val, fk0), fk_inconsistent_final=_inconsistent_ids(val, fk1)),
         poses=Poses(ids=pose_ids, positions=positions, rotations=rotations, residual_rms=rms),
         tracker_frame=frame,
     )
@@ -318,6 +328,11 @@ def single_threaded_blas():
 
 
 _CONTROLLER = None
+
+
+def _inconsistent_ids(val: Measurements, fk) -> list[str]:
+    """Ids of the configurations whose FK_LS converged to an inconsistent residual ([] without FK)."""
+    return [] if fk is None or fk.consistent is None else [val.ids[k] for k in np.flatnonzero(fk.inconsistent)]
 
 
 def _chi2_warning(value: float, dof: int) -> list[str]:

@@ -153,3 +153,30 @@ def test_a_missing_key_is_named(odr, tmp_path):
         load_results(tmp_path)
     with pytest.raises(InputError, match="results.json: not found"):
         load_results(tmp_path / "nowhere")
+
+
+def test_validation_fk_to_an_inconsistent_residual_is_counted_apart_and_recorded(odr, data, tmp_path):
+    """Issue 11 §4: FK_LS that converges to a residual inconsistent with σ_cable_length is counted apart,
+    in the Result, the summary and results.json. The bundled nominal offsets are centimetres off, so
+    FK with the nominal parameters fits no validation configuration; with the identified ones every one."""
+    from factorgraph_cal.results import load_results, write_results
+
+    v = odr.validation
+    assert v.fk_inconsistent_initial == list(v.ids) and v.fk_inconsistent_final == []
+    assert not any("inconsistent with σ_cable_length" in w for w in odr.warnings)
+    assert "validation FK inconsistent" in summary(odr)
+    write_results(odr, tmp_path, data[1])
+    back = load_results(tmp_path).residuals.validation
+    assert back.fk_inconsistent_initial == list(v.ids) and back.fk_inconsistent_final == []
+
+
+def test_a_validation_configuration_the_identified_model_cannot_fit_is_warned(data):
+    """A 20 mm error on one validation cable length (200 σ): FK_LS with the identified parameters converges
+    to an inconsistent residual there, and the warning names the configuration."""
+    robot, meas = data
+    k = int(np.flatnonzero(meas.sets == "validation")[0])
+    rho = meas.rho.copy()
+    rho[k, 0] += 0.02
+    result = calibrate(robot, replace(meas, rho=rho), method="odr")
+    assert result.validation.fk_inconsistent_final == [meas.ids[k]]
+    assert any("inconsistent with σ_cable_length" in w and meas.ids[k] in w for w in result.warnings)
