@@ -112,8 +112,15 @@ def _cmd_reproduce(args) -> int:
     data = Path(args.data)
     robot = load_robot(data / "robot.toml")
     truth = load_truth(data / "truth.toml")[0] if args.seeds else None
-    text = reproduce(robot, load_measurements(data / "measurements.csv", robot.m), args.out, truth, range(1, args.seeds + 1),
-                     progress=True)
+    if args.jobs < 1:
+        raise UsageError("--jobs must be at least 1")
+    from .trials import ClusterUnavailable
+
+    try:
+        text = reproduce(robot, load_measurements(data / "measurements.csv", robot.m), args.out, truth, range(1, args.seeds + 1),
+                         progress=True, jobs=args.jobs, scheduler=args.scheduler)
+    except ClusterUnavailable as exc:
+        raise UsageError(str(exc)) from None
     print(text)
     print(f"wrote {args.out}/tables.md, figure4.png, figure5.png{', orienting.md, design.md' if args.seeds else ''} and a report per method")
     return EXIT_DONE
@@ -263,12 +270,17 @@ def _cmd_plan(args) -> int:
 
     robot = load_robot(args.robot)
     existing = load_measurements(args.existing, robot.m) if args.existing else None
+    if args.jobs < 1:
+        raise UsageError("--jobs must be at least 1")
+    from .trials import ClusterUnavailable, trial_client
+
     try:
-        plan = make_plan(robot, args.configs, method=args.method, self_calibration=args.self, criterion=args.criterion,
-                         centre=args.center, workspace=tuple(args.workspace), rotation_deg=args.rotation_deg,
-                         candidates=args.candidates, clearance=args.clearance, existing=existing, seed=args.seed,
-                         progress=not args.quiet)
-    except DesignError as exc:
+        with trial_client(args.jobs, args.scheduler) as client:  # an unreachable scheduler fails before the design
+            plan = make_plan(robot, args.configs, method=args.method, self_calibration=args.self, criterion=args.criterion,
+                             centre=args.center, workspace=tuple(args.workspace), rotation_deg=args.rotation_deg,
+                             candidates=args.candidates, clearance=args.clearance, existing=existing, seed=args.seed,
+                             progress=not args.quiet, client=client)
+    except (DesignError, ClusterUnavailable) as exc:
         raise UsageError(str(exc)) from None
     written = write_plan(plan, args.out)
     for item, value in summary_rows(plan):
@@ -366,6 +378,8 @@ def _args_reproduce(p):
     p.add_argument("--seeds", type=int, default=20, metavar="N",
                    help="also repeat the experiment on this many simulated datasets (orienting.md); 0 skips it")
     p.add_argument("--data", default=str(Path(__file__).resolve().parents[1] / "data" / "reelax8"), help=argparse.SUPPRESS)
+    p.add_argument("--jobs", type=int, default=1, metavar="J", help="local Dask workers for the simulated datasets of the seed studies")
+    p.add_argument("--scheduler", metavar="ADDRESS", help="run the seed studies on the Dask cluster at tcp://HOST:PORT (default: --jobs local workers)")
 
 
 def _args_check_cables(p):
@@ -414,6 +428,8 @@ def _args_plan(p):
     p.add_argument("--existing", metavar="CSV", help="measurements already taken: their information is the start, their poses are not proposed (default: none)")
     p.add_argument("--seed", type=int, default=0, help="seed of the candidate sampling")
     p.add_argument("--clearance", type=float, default=0.005, help="smallest distance between two cables, m")
+    p.add_argument("--jobs", type=int, default=1, metavar="J", help="local Dask workers for the random baselines")
+    p.add_argument("--scheduler", metavar="ADDRESS", help="run the random baselines on the Dask cluster at tcp://HOST:PORT (default: --jobs local workers)")
     p.add_argument("--quiet", action="store_true", help="no progress bar (default: shown)")
 
 

@@ -73,7 +73,35 @@ def run_seed(truth: Robot, seed: int, workspace, rotation_deg: float, candidates
     return out
 
 
-def figure_design(truth: Robot, seed: int = 1):
+def design_trial(truth: Robot, item) -> dict:
+    """One dataset of the design study (a trial of run_trials): ``item`` = (workspace, rotation_deg,
+    seed, candidates); run_seed's rows."""
+    workspace, rotation_deg, seed, candidates = item
+    return run_seed(truth, seed, workspace, rotation_deg, candidates)
+
+
+def design_rows(truth: Robot, seeds, workspaces=WORKSPACES, candidates: int = 5000, step=lambda what: None, jobs: int = 1,
+                scheduler: str | None = None, client=None) -> list[dict]:
+    """run_seed for every workspace and seed, through trials.run_trials (``jobs``, ``scheduler``,
+    ``client``: in this process by default; the same rows whatever the workers). Returns one
+    {method key: [row per seed]} per workspace; ``step(what)`` as each dataset finishes."""
+    from .trials import run_trials
+
+    seeds = list(seeds)
+    items = [(tuple(w), float(deg), int(seed), candidates) for w, deg in workspaces for seed in seeds]
+    done = run_trials(design_trial, items, shared=truth, jobs=jobs, scheduler=scheduler, client=client,
+                      on_done=lambda k: step(f"design study ±{items[k][0][0]:g} m, seed {items[k][2]}"))
+    out = []
+    for w in range(len(workspaces)):
+        rows = {key: [] for key in PAPER}
+        for result in done[w * len(seeds):(w + 1) * len(seeds)]:
+            for key, row in result.items():
+                rows[key].append(row)
+        out.append(rows)
+    return out
+
+
+def figure_design(truth: Robot, seed: int = 1, client=None):
     """Predicted largest anchor σ against the number of poses, designed and random (median of 20),
     per method and workspace, for the nominal robot of one dataset."""
     import matplotlib
@@ -89,7 +117,7 @@ def figure_design(truth: Robot, seed: int = 1):
         checked = candidate_poses(nominal, 5000, None, workspace, deg, seed=seed)
         n = np.arange(1, POSES + 1)
         for c, key in enumerate(PAPER):
-            plan = make_plan(nominal, POSES, *key, workspace=workspace, rotation_deg=deg, checked=checked, seed=seed)
+            plan = make_plan(nominal, POSES, *key, workspace=workspace, rotation_deg=deg, checked=checked, seed=seed, client=client)
             marker = dict(marker="o", markevery=5, ms=4) if key == ("wls", False) else {}  # WLS lies on ODR: same information
             with np.errstate(invalid="ignore"):
                 ax.plot(n, plan.max_sigma() * 1e3, "-", color=f"C{c}", lw=2, label=f"{LABELS[key]}, designed", **marker)
@@ -104,12 +132,12 @@ def figure_design(truth: Robot, seed: int = 1):
     return fig
 
 
-def design_study(truth: Robot, seeds) -> str:
+def design_study(truth: Robot, seeds, step=lambda what: None, jobs: int = 1, scheduler: str | None = None, client=None) -> str:
     """design.md's text: per workspace and method, medians over the seeds of the largest anchor σ
-    calibrate reports and of the validation errors, for 30 designed and 30 random poses."""
-    from tqdm import tqdm
-
+    calibrate reports and of the validation errors, for 30 designed and 30 random poses. The
+    datasets run through design_rows (``step``, ``jobs``, ``scheduler``, ``client``: as there)."""
     seeds = list(seeds)
+    by_workspace = design_rows(truth, seeds, step=step, jobs=jobs, scheduler=scheduler, client=client)
     lines = ["# The paper's experiment with designed poses\n",
              "Made by `factorgraph-cal reproduce-paper` (factorgraph_cal/design_study.py). For each seed, `simulate` makes a dataset "
              f"like seed_study's ({POSES} uniform random wrench-feasible identification poses, {VALIDATION_POSES} validation poses, "
@@ -126,11 +154,7 @@ def design_study(truth: Robot, seeds) -> str:
              "9 mm apart at home). WLS and ODR calibration get the same information from a pose (Σ_F of §3.1.1 is the tracker "
              "pose eliminated, by Woodbury), so they have the same plan and σ.\n"]
     summary = {}
-    for workspace, deg in WORKSPACES:
-        rows = {key: [] for key in PAPER}
-        for seed in tqdm(seeds, desc=f"design study ±{workspace[0]:g} m", leave=False):
-            for key, row in run_seed(truth, seed, workspace, deg).items():
-                rows[key].append(row)
+    for (workspace, deg), rows in zip(WORKSPACES, by_workspace):
         lines += [f"## Workspace ±{workspace[0]:g} m, ±{deg:g}°\n",
                   f"| method | σ max anchor, random | designed | ratio | predicted (designed) | designed poses for random's σ | "
                   "orienting, random | designed | paper | positioning, random | designed | designed orienting below the paper |",
@@ -163,12 +187,17 @@ def design_study(truth: Robot, seeds) -> str:
     return "\n".join(lines)
 
 
-def write_design_study(truth: Robot, seeds, out) -> Path:
-    """design.md and design.png in ``out``."""
+def write_design_study(truth: Robot, seeds, out, step=lambda what: None, jobs: int = 1, scheduler: str | None = None,
+                       client=None) -> Path:
+    """design.md and design.png in ``out`` (``step``, ``jobs``, ``scheduler``, ``client``: as design_study's)."""
     from .io import atomic_write
     from .report import png_bytes
+    from .trials import trial_client
 
-    text = design_study(truth, seeds)
-    png = png_bytes(figure_design(truth))
+    if client is None and (jobs > 1 or scheduler):
+        with trial_client(jobs, scheduler) as opened:
+            return write_design_study(truth, seeds, out, step, client=opened)
+    text = design_study(truth, seeds, step, client=client)
+    png = png_bytes(figure_design(truth, client=client))
     atomic_write(Path(out) / "design.png", png)
     return atomic_write(Path(out) / "design.md", text)

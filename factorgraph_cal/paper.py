@@ -144,20 +144,35 @@ def predicted_orienting(result: Result, truth, validation, draws: int = 40, seed
     return np.array(out)
 
 
-def seed_study(truth, seeds, step=lambda what: None) -> str:
-    """The four methods on datasets simulated like the bundled one (simulate's defaults, as `make data`)
-    with other seeds, and the orienting error each reaches: is the bundled dataset typical?
-    ``step(what)`` is called after each calibration (a progress bar)."""
+def seed_columns(truth, seed: int) -> dict:
+    """One dataset of seed_study (a trial of run_trials): simulated like the bundled one with
+    ``seed``, calibrated by the four methods; {method key: TableColumn}."""
     from .simulate import simulate
     from .solve import calibrate
 
+    data = simulate(truth, seed=seed)
+    return {key: column_of(calibrate(data.nominal_robot, data.measurements, method=key[0], self_calibration=key[1])) for key in PAPER}
+
+
+def seed_study(truth, seeds, step=lambda what: None, jobs: int = 1, scheduler: str | None = None, client=None) -> str:
+    """The four methods on datasets simulated like the bundled one (simulate's defaults, as `make data`)
+    with other seeds, and the orienting error each reaches: is the bundled dataset typical?
+    ``step(what)`` is called for each calibration as its dataset finishes (a progress bar). The
+    datasets run through trials.run_trials (``jobs``, ``scheduler``, ``client``), one trial per seed."""
+    from .trials import run_trials
+
+    seeds = list(seeds)
+
+    def finished(k: int) -> None:
+        for key in PAPER:
+            step(f"seed {seeds[k]}, {LABELS[key]}")
+
+    columns = run_trials(seed_columns, seeds, shared=truth, jobs=jobs, scheduler=scheduler, client=client, on_done=finished)
     rows, final = [], {k: [] for k in PAPER}
-    for seed in seeds:
-        data = simulate(truth, seed=seed)
+    for seed, by_key in zip(seeds, columns):
         cells = []
         for key in PAPER:
-            column = column_of(calibrate(data.nominal_robot, data.measurements, method=key[0], self_calibration=key[1]))
-            step(f"seed {seed}, {LABELS[key]}")
+            column = by_key[key]
             final[key].append(column.orienting[1])
             cells.append(f"{column.orienting[1]:.2g} %" + (" ✗" if column.orienting[1] > PAPER[key].orienting[1] else ""))
         rows.append(f"| {seed} | " + " | ".join(cells) + " |")
@@ -167,9 +182,11 @@ def seed_study(truth, seeds, step=lambda what: None) -> str:
             + f"\n| median (seeds above the paper) | {summary} |\n")
 
 
-def orienting_study(results: dict, truth, validation, seeds, step=lambda what: None) -> str:
+def orienting_study(results: dict, truth, validation, seeds, step=lambda what: None, jobs: int = 1, scheduler: str | None = None,
+                    client=None) -> str:
     """Is the orienting row information-limited? The covariance's prediction for the bundled data, and
-    the same experiment on datasets simulated like it with other seeds. ``step``: as seed_study's."""
+    the same experiment on datasets simulated like it with other seeds. ``step``, ``jobs``,
+    ``scheduler``, ``client``: as seed_study's."""
     lines = ["# Orienting error: what the data allow\n",
              "Made by `factorgraph-cal reproduce-paper`. Mean orienting error over the validation pairs (§4.4.4).\n",
              "## Predicted by the covariance, bundled data\n",
@@ -182,17 +199,32 @@ def orienting_study(results: dict, truth, validation, seeds, step=lambda what: N
         lines.append(f"| {LABELS[key]} | {result.validation.displacement_final.orienting.mean():.2g} % | {np.median(p):.2g} % "
                      f"({np.percentile(p, 10):.2g}–{np.percentile(p, 90):.2g} %) | {PAPER[key].orienting[1]:.2g} % |")
     lines += ["", f"## Other datasets like the bundled one (seeds {seeds[0]}–{seeds[-1]})\n",
-              "Simulated as `make data` does, with other seeds; ✗: above the paper's value.\n", seed_study(truth, seeds, step)]
+              "Simulated as `make data` does, with other seeds; ✗: above the paper's value.\n",
+              seed_study(truth, seeds, step, jobs, scheduler, client)]
     return "\n".join(lines)
 
 
-def reproduce(robot, measurements, out, truth=None, seeds=(), progress: bool = False) -> str:
+def reproduce(robot, measurements, out, truth=None, seeds=(), progress: bool = False, jobs: int = 1,
+              scheduler: str | None = None) -> str:
     """The paper's experiment (§4.4): the four methods of Tables 1 and 2, each with its results and
     report in ``out``/<method>/, the tables (tables.md) and Figures 4 and 5. Returns the tables.
-    With the ``truth`` robot and ``seeds``: also orienting.md (orienting_study).
-    ``progress``: a progress bar on stderr, one step per calibration, report and prediction."""
+    With the ``truth`` robot and ``seeds``: also orienting.md (orienting_study) and design.md
+    (design_study), whose datasets run on a local Dask cluster of ``jobs`` workers or on the cluster
+    at ``scheduler`` (trials.run_trials; the same tables whatever the workers).
+    ``progress``: a progress bar on stderr, one step per calibration, report, prediction and dataset."""
     from pathlib import Path
 
+    from .trials import trial_client
+
+    out = Path(out)
+    seeds = list(seeds) if truth is not None else []
+    with trial_client(jobs if seeds else 1, scheduler if seeds else None) as client:  # an unreachable scheduler fails first
+        return _reproduce(robot, measurements, out, truth, seeds, progress, client)
+
+
+def _reproduce(robot, measurements, out, truth, seeds, progress, client) -> str:
+    """reproduce's work, with the Dask ``client`` of its seed studies (None: in this process)."""
+    from .design_study import WORKSPACES, write_design_study
     from .io import atomic_write
     from .report import png_bytes, write_report
     from .results import write_results
@@ -200,9 +232,8 @@ def reproduce(robot, measurements, out, truth=None, seeds=(), progress: bool = F
 
     from tqdm import tqdm
 
-    out = Path(out)
-    seeds = list(seeds) if truth is not None else []
-    bar = tqdm(total=2 * len(PAPER) + (len(PAPER) * (len(seeds) + 1) + 1 if seeds else 0), desc="reproduce-paper",
+    bar = tqdm(total=2 * len(PAPER) + (len(PAPER) * (len(seeds) + 1) + len(WORKSPACES) * len(seeds) + 1 if seeds else 0),
+               desc="reproduce-paper",
                unit="step", disable=not progress, bar_format="{desc}: {percentage:3.0f}%|{bar}| {n}/{total} [{elapsed}<{remaining}]{postfix}")
 
     def step(what: str) -> None:
@@ -228,10 +259,8 @@ def reproduce(robot, measurements, out, truth=None, seeds=(), progress: bool = F
         atomic_write(out / f"{name}.png", png_bytes(figure_pairs(results, key, ylabel, title)))
     if seeds:
         validation = measurements.of_set(VALIDATION)
-        atomic_write(out / "orienting.md", orienting_study(results, truth, validation, seeds, step))
-        from .design_study import write_design_study
-
-        write_design_study(truth, seeds, out)  # design.md, design.png
+        atomic_write(out / "orienting.md", orienting_study(results, truth, validation, seeds, step, client=client))
+        write_design_study(truth, seeds, out, step, client=client)  # design.md, design.png
         step("designed experiment")
     bar.close()
     return text

@@ -16,6 +16,7 @@ from .feasibility import DEFAULT_CLEARANCE, check_poses, sample_poses
 from .identifiability import analyse_information
 from .measurements import IDENTIFICATION, Measurements
 from .robot import Robot, unwound_lengths
+from .trials import run_trials
 
 DEFAULT_CANDIDATES = 5000
 DEFAULT_WORKSPACE = (0.3, 0.3, 0.3)
@@ -175,10 +176,14 @@ def candidate_poses(robot: Robot, count: int, centre=None, workspace=DEFAULT_WOR
 def make_plan(robot: Robot, configs: int, method: str = "odr", self_calibration: bool = False, criterion: str = "d",
               centre=None, workspace=DEFAULT_WORKSPACE, rotation_deg: float = DEFAULT_ROTATION_DEG,
               candidates: int = DEFAULT_CANDIDATES, clearance: float = DEFAULT_CLEARANCE, existing: Measurements | None = None,
-              seed: int = 0, progress: bool = False, draws: int = RANDOM_DRAWS, checked=None) -> Plan:
+              seed: int = 0, progress: bool = False, draws: int = RANDOM_DRAWS, checked=None, jobs: int = 1,
+              scheduler: str | None = None, client=None) -> Plan:
     """The ``configs`` feasible poses that make the parameters' information largest by ``criterion``
     for ``method`` (and its gauge), starting from the ``existing`` measurements' information.
-    ``checked``: candidates already sampled and checked (candidate_poses), reused across methods."""
+    ``checked``: candidates already sampled and checked (candidate_poses), reused across methods.
+    The ``draws`` random baselines run through trials.run_trials (``jobs``, ``scheduler``, ``client``:
+    in this process by default); every draw's poses are drawn here from ``seed``, so the plan is the
+    same whatever the workers."""
     t0 = time.perf_counter()
     if configs < 1:
         raise DesignError(f"--configs must be at least 1, got {configs}")
@@ -211,11 +216,11 @@ def make_plan(robot: Robot, configs: int, method: str = "odr", self_calibration:
     covariances = designer.covariances(chosen)
     rng = np.random.default_rng(seed + 1)
     pool = np.flatnonzero(available)
-    random_sigma, random_cond = [], []
-    for _ in range(draws):
-        draw = rng.choice(pool, size=min(configs, len(pool)), replace=False)
-        random_sigma.append(sigmas_of(designer.covariances(draw)))
-        random_cond.append(_condition(problem, designer, designer.start + sum(designer.contribution(k) for k in draw)))
+    random_draws = [rng.choice(pool, size=min(configs, len(pool)), replace=False) for _ in range(draws)]
+    baselines = run_trials(random_baseline, random_draws, shared=designer, jobs=jobs, scheduler=scheduler, client=client,
+                           progress=progress and (jobs > 1 or bool(scheduler) or client is not None), desc="random baselines", unit="draw")
+    random_sigma = [b[0] for b in baselines]
+    random_cond = [b[1] for b in baselines]
     P, R = cand.positions[chosen], cand.rotations[chosen]
     order = visiting_order(P, R, platform_radius(robot), centre)
     rank = {k: v for v, k in enumerate(order)}
@@ -233,6 +238,14 @@ def make_plan(robot: Robot, configs: int, method: str = "odr", self_calibration:
                   "clearance": float(clearance), "seed": int(seed)},
         seconds=time.perf_counter() - t0,
     )
+
+
+@SMALL_MATRICES
+def random_baseline(designer: Designer, draw) -> tuple[np.ndarray, float]:
+    """One random baseline: the predicted σ after each pose of the candidate indices ``draw`` (in
+    their order), (n, p), and the condition number of the whole draw (a trial of run_trials)."""
+    return sigmas_of(designer.covariances(draw)), _condition(designer.problem, designer,
+                                                                 designer.start + sum(designer.contribution(k) for k in draw))
 
 
 def _condition(problem, designer: Designer, M_free: np.ndarray) -> float:

@@ -39,35 +39,63 @@ def dask_client(jobs: int, scheduler: str | None):
         yield client
 
 
+@contextmanager
+def trial_client(jobs: int = 1, scheduler: str | None = None):
+    """The Dask client several run_trials calls share (one local cluster started once), or None
+    when the trials run in this process (``jobs`` ≤ 1 and no ``scheduler``)."""
+    if jobs <= 1 and not scheduler:
+        yield None
+        return
+    with dask_client(jobs, scheduler) as client:
+        yield client
+
+
 def run_trials(function: Callable, items: Sequence, *, shared=None, jobs: int = 1, scheduler: str | None = None,
-               progress: bool = False, desc: str = "trials", unit: str = "trial") -> list:
+               progress: bool = False, desc: str = "trials", unit: str = "trial", client=None,
+               on_done: Callable[[int], None] | None = None) -> list:
     """``function(shared, item)`` for every item (``function(item)`` when ``shared`` is None), in the
-    order of ``items``. ``jobs`` > 1 runs them on a local Dask cluster of that many workers, and
-    ``scheduler`` on an existing cluster; ``shared`` is sent to every worker once. A progress bar
-    (tqdm) counts finished trials when ``progress``."""
+    order of ``items``. ``jobs`` > 1 runs them on a local Dask cluster of that many workers,
+    ``scheduler`` on an existing cluster, and ``client`` on an open dask.distributed Client
+    (trial_client; jobs and scheduler are then ignored); ``shared`` is sent to every worker once.
+    A progress bar (tqdm) counts finished trials when ``progress``; ``on_done(index)`` is called as
+    each trial finishes (index into ``items``), e.g. to step a caller's own progress bar."""
     bar = None
     if progress:
         from tqdm import tqdm
 
         bar = tqdm(total=len(items), desc=desc, unit=unit)
+
+    def done(index: int) -> None:
+        bar and bar.update()
+        on_done and on_done(index)
+
     call = (lambda item: function(item)) if shared is None else (lambda item: function(shared, item))
     try:
-        if jobs <= 1 and not scheduler:
+        if client is None and jobs <= 1 and not scheduler:
             out = []
-            for item in items:
+            for k, item in enumerate(items):
                 out.append(call(item))
-                bar and bar.update()
+                done(k)
             return out
-        from distributed import as_completed
-
-        with dask_client(jobs, scheduler) as client:
-            if shared is None:
-                futures = client.map(function, items, pure=False)
-            else:
-                handle = client.scatter(shared, broadcast=True)
-                futures = client.map(function, [handle] * len(items), items, pure=False)
-            for _ in as_completed(futures):
-                bar and bar.update()
-            return client.gather(futures)
+        if client is not None:
+            return _on_client(client, function, items, shared, done)
+        with dask_client(jobs, scheduler) as opened:
+            return _on_client(opened, function, items, shared, done)
     finally:
         bar and bar.close()
+
+
+def _on_client(client, function: Callable, items: Sequence, shared, done: Callable[[int], None]) -> list:
+    from distributed import as_completed
+
+    if not len(items):
+        return []
+    if shared is None:
+        futures = client.map(function, items, pure=False)
+    else:
+        handle = client.scatter(shared, broadcast=True)
+        futures = client.map(function, [handle] * len(items), items, pure=False)
+    index = {f.key: k for k, f in enumerate(futures)}
+    for future in as_completed(futures):
+        done(index[future.key])
+    return client.gather(futures)
