@@ -3,7 +3,8 @@
 A pose is feasible when
 - it is wrench-feasible (eq 2): tensions τ with W τ + F = 0 and τ_min ≤ τ ≤ τ_max exist for the platform
   weight F (the same problem tension_distribution solves with one linprog per pose);
-- no two cables come closer than a clearance (segment–segment distance of the straight cables);
+- no two cables come closer than a clearance (segment–segment distance of the straight cables, from
+  where they leave their pulleys on a robot with pulleys);
 - the platform (its attachment points) stays inside the frame (the anchors' bounding box).
 
 Every check works on thousands of poses at once. Wrench feasibility uses the nullspace of W: with
@@ -20,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from .robot import Robot, cable_vectors, tension_distribution, NotWrenchFeasible, weight_wrench, wrench_matrix
+from .robot import Robot, attachment_points, tension_distribution, NotWrenchFeasible, weight_wrench, wrench_matrix
 
 DEFAULT_CLEARANCE = 0.005  # m: two cables closer than this may touch
 TENSION_MARGIN = 1e-6  # N: the vertex test works on bounds tightened by this, so a pose it accepts passes linprog too
@@ -145,22 +146,32 @@ def cable_pairs(robot: Robot) -> np.ndarray:
     return np.array(pairs, int).reshape(-1, 2)
 
 
-def cable_clearances(robot: Robot, P, R) -> np.ndarray:
-    """Smallest distance between any two straight cables (of cable_pairs) per pose, shape (K,), m."""
+def cable_segments(robot: Robot, P, R):
+    """The straight part of every cable at each pose, as (start, end) points in the base frame, each
+    (K, m, 3): from the anchor a_i to the attachment point B_i = P + R b_i (eq 1), or with pulleys
+    from the point A_i where the cable leaves its pulley (pulleys.py) to B_i."""
     P, R = np.atleast_2d(P), np.reshape(R, (-1, 3, 3))
+    B = attachment_points(robot, P, R)
+    A = robot.pulley_geometry(P, R).leaving_points if robot.has_pulleys else np.broadcast_to(robot.anchors, B.shape)
+    return A, B
+
+
+def cable_clearances(robot: Robot, P, R) -> np.ndarray:
+    """Smallest distance between the straight parts of any two cables (of cable_pairs; with pulleys
+    from where they leave their pulleys, cable_segments) per pose, shape (K,), m. The cable wrapped on
+    a pulley stays within the pulley's radius of its entry point, on the frame."""
     pairs = cable_pairs(robot)
     if not len(pairs):
-        return np.full(len(P), np.inf)
-    a = robot.anchors
-    B = a[None] + cable_vectors(robot, P, R)  # attachment points in the base frame, (K, m, 3)
+        return np.full(len(np.atleast_2d(P)), np.inf)
+    A, B = cable_segments(robot, P, R)
     i, j = pairs[:, 0], pairs[:, 1]
-    return segment_distances(a[i][None], B[:, i], a[j][None], B[:, j]).min(axis=1)
+    return segment_distances(A[:, i], B[:, i], A[:, j], B[:, j]).min(axis=1)
 
 
 def inside_frame(robot: Robot, P, R) -> np.ndarray:
-    """Per pose: every attachment point inside the anchors' bounding box, shape (K,)."""
-    P, R = np.atleast_2d(P), np.reshape(R, (-1, 3, 3))
-    B = robot.anchors[None] + cable_vectors(robot, P, R)
+    """Per pose: every attachment point inside the anchors' bounding box (the pulleys' entry points
+    with pulleys), shape (K,)."""
+    B = attachment_points(robot, P, R)
     lo, hi = robot.anchors.min(axis=0), robot.anchors.max(axis=0)
     return ((B >= lo) & (B <= hi)).all(axis=(1, 2))
 

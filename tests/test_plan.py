@@ -275,3 +275,48 @@ def test_next_best_before_the_session_is_identifiable(session_data):
     assert np.isfinite(nb.sigma[-1]).all()  # eight designed poses make it identifiable
     with pytest.raises(DesignError, match="count"):
         next_best(s, 0)
+
+
+# ---------------------------------------------------------------- robots with pulleys
+
+def test_feasibility_follows_the_cables_off_their_pulleys(reelax8):
+    """With pulleys a cable runs from where it leaves its pulley, not from the entry point: the
+    clearance is that of the straight parts A_i B_i (pulleys.py), the frame check that of B_i."""
+    from test_pulleys import ideal, with_pulleys
+
+    from factorgraph_cal.robot import attachment_points
+
+    robot = with_pulleys(reelax8, 0.05)
+    P, R = sample_poses(robot.home_position(), (0.3, 0.3, 0.3), 5, 300, np.random.default_rng(11))
+    A, B = robot.pulley_geometry(P, R).leaving_points, attachment_points(robot, P, R)
+    pairs = [(i, j) for i in range(8) for j in range(i + 1, 8)]  # ReelAx8 shares no anchor or attachment point
+    expected = np.min([segment_distances(A[:, i], B[:, i], A[:, j], B[:, j]) for i, j in pairs], axis=0)
+    np.testing.assert_allclose(cable_clearances(robot, P, R), expected, rtol=1e-12)
+    straight = cable_clearances(ideal(robot), P, R)
+    assert np.abs(expected - straight).max() > 2e-4  # the entry points are not where the cables leave
+    verdict = check_poses(robot, P, R).clearance
+    assert (verdict != (straight >= 0.005)).sum() >= 3  # so the straight-cable check would decide other poses
+    B_far = attachment_points(robot, robot.home_position() + [1.9, 0, 0], np.eye(3))
+    assert not inside_frame(robot, robot.home_position() + [1.9, 0, 0], np.eye(3))[0] and (B_far[0, :, 0] > robot.anchors[:, 0].max()).any()
+
+
+def test_plan_for_a_pulley_robot_uses_its_cable_model_and_predicts_calibrates_covariance(reelax8):
+    """A plan for ReelAx8 with 5 cm pulleys: its poses pass the checks with the pulleys, its cable
+    lengths include the wrap on the pulley, and ODR with tracker poses simulated at its poses reports
+    the covariance the plan predicts (to 1 %)."""
+    from test_pulleys import ideal, with_pulleys
+
+    truth = with_pulleys(reelax8, 0.05)
+    plan = make_plan(truth, 24, "odr", candidates=1000, seed=4, draws=0)
+    assert check_poses(truth, plan.positions, plan.rotations).feasible.all()
+    assert not check_poses(ideal(truth), plan.positions, plan.rotations).feasible.all()  # straight cables would refuse some
+    np.testing.assert_allclose(plan.rho, unwound_lengths(truth, plan.positions, plan.rotations))
+    assert np.abs(plan.rho - unwound_lengths(ideal(truth), plan.positions, plan.rotations)).min() > 1e-3
+    rng = np.random.default_rng(5)
+    nominal = truth.with_parameters(anchors=truth.anchors + rng.normal(0, 0.01, truth.anchors.shape),
+                                    offsets=truth.offsets + rng.choice([-0.05, 0.05], truth.m))
+    meas = measure(truth, plan.positions, plan.rotations, rng, [f"d{k}" for k in range(24)])
+    result = calibrate(nominal, meas, method="odr", robust="none")
+    np.testing.assert_allclose(result.sigmas, plan.sigma[-1], rtol=0.01)
+    ideal_plan = predicted_covariance(design_problem(ideal(truth), "odr"), plan.positions, plan.rotations)
+    assert np.abs(np.sqrt(np.diag(ideal_plan)) / result.sigmas - 1).max() > 0.01  # the pulleys' Jacobians matter
