@@ -14,7 +14,7 @@ import numpy as np
 from .units import AXES
 
 PAPER_CHOICE = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))  # a1x a1y a1z a2y a2z a3z (0-based)
-ACCEPT_RATIO = 0.5  # keep the paper's pattern when it is at least this well conditioned
+ACCEPT_RATIO = 0.5  # take the first gauge (the paper's first) at least this well conditioned relative to the best
 
 
 @dataclass(frozen=True)
@@ -38,7 +38,7 @@ class Gauge:
         return mask
 
 
-def _scores(points, candidates: np.ndarray) -> np.ndarray:
+def conditioning(points, candidates: np.ndarray) -> np.ndarray:
     """Smallest singular value of each candidate's constraint matrix; candidates (K, 6, 2) of (point, axis).
 
     A held component changes under an infinitesimal rigid motion [v, ω] by δx_c = v_c + ωᵀ(x × e_c).
@@ -49,24 +49,36 @@ def _scores(points, candidates: np.ndarray) -> np.ndarray:
     return np.linalg.svd(rows, compute_uv=False)[..., -1]
 
 
-def choose_gauge(points: np.ndarray) -> Gauge:
-    """The paper's gauge if it is well conditioned here, else the best-conditioned one of the same
-    pattern: all of one point, two components of a second, one of a third."""
-    points = np.asarray(points, float)
-    m = len(points)
-    candidates = np.array([
+def gauge_candidates(m: int) -> np.ndarray:
+    """Every gauge of the paper's pattern on m points, in choose_gauge's fixed order of preference:
+    the paper's choice first, then by point indices (all of point p, two components of q, one of r),
+    shape (K, 6, 2) of (point, axis)."""
+    order = [PAPER_CHOICE] + [
         ((p, 0), (p, 1), (p, 2), (q, c1), (q, c2), (r, c))
         for p, q, r in itertools.permutations(range(m), 3)
         for c1, c2 in itertools.combinations(range(3), 2)
         for c in range(3)
-    ])
-    scores = _scores(points, candidates)
-    best = int(np.argmax(scores))
-    paper = float(_scores(points, np.array([PAPER_CHOICE]))[0])
-    ratio = paper / scores[best]
-    if ratio >= ACCEPT_RATIO:
+    ]
+    return np.array(order)
+
+
+def choose_gauge(points: np.ndarray) -> Gauge:
+    """The first gauge of the paper's pattern (all of one point, two components of a second, one of a
+    third), in gauge_candidates' fixed order, that is at least ACCEPT_RATIO as well conditioned as the
+    best one: the paper's own where it is good enough.
+
+    The first acceptable one rather than the best: many choices are nearly as good (on ReelAx8 the
+    best few agree to 1e-4), so the best changes with centimetre errors of the points, and `plan` (on
+    the nominal robot) and `calibrate` (on another nominal, or the same robot re-identified) would
+    hold different components. The first one at half the best conditioning does not move with them."""
+    points = np.asarray(points, float)
+    candidates = gauge_candidates(len(points))
+    scores = conditioning(points, candidates)
+    best = float(scores.max())
+    first = int(np.argmax(scores >= ACCEPT_RATIO * best))
+    if first == 0:
         return Gauge(PAPER_CHOICE, 1.0)
-    return Gauge(tuple(map(tuple, candidates[best].tolist())), float(ratio))
+    return Gauge(tuple(map(tuple, candidates[first].tolist())), float(scores[0] / best))
 
 
 def align_to_gauge(points: np.ndarray, held, targets: np.ndarray):

@@ -12,7 +12,7 @@ from scipy.spatial.transform import Rotation
 from threadpoolctl import threadpool_limits
 
 from .design import DesignError, Designer, design_problem, information_factors, sigmas_of
-from .feasibility import DEFAULT_CLEARANCE, check_poses, sample_poses
+from .feasibility import DEFAULT_CLEARANCE, cable_segments, check_poses, sample_poses
 from .identifiability import analyse_information
 from .measurements import IDENTIFICATION, Measurements
 from .robot import Robot, unwound_lengths
@@ -363,9 +363,9 @@ def figure_poses(plan: Plan):
     ax.scatter(*a.T, c="k", marker="^", s=30, label="anchors")
     _box_edges(ax, a.min(axis=0), a.max(axis=0), color="0.35", lw=0.8, ls="--")
     ax.scatter(*P.T, c=np.arange(len(P)), cmap="viridis", s=12, label="poses to measure")
-    B = P[0][:, None] + plan.rotations[0] @ robot.attachments.T
+    A, B = cable_segments(robot, P[0], plan.rotations[0])  # with pulleys from where the cables leave them
     for i in range(robot.m):
-        ax.plot(*np.array([a[i], B.T[i]]).T, color="C3", lw=0.6, alpha=0.7)
+        ax.plot(*np.array([A[0, i], B[0, i]]).T, color="C3", lw=0.6, alpha=0.7)
     ax.set_box_aspect(np.ptp(a, axis=0))
     ax.set_title("inside the frame (anchors' box dashed, cables at pose 1)", fontsize=9)
     ax.legend(fontsize=7, loc="upper left")

@@ -128,13 +128,14 @@ def test_a_designed_plan_predicts_a_smaller_max_anchor_sigma_than_random(reelax8
 @pytest.mark.parametrize("method,self_calibration,rtol", [("odr", False, 0.01), ("wls", False, 0.01), ("wls", True, 0.03), ("chi2", True, 0.03)])
 def test_predicted_covariance_is_the_one_calibrate_reports(reelax8, method, self_calibration, rtol):
     """The plan is made for the robot the data are then simulated on; calibrate starts from nominal
-    offsets 5 cm off (anchors at the truth, so that calibrate's gauge, chosen on its nominal anchors,
-    is the plan's: choose_gauge's choice on ReelAx8 changes with 2 cm anchor errors).
+    offsets 5 cm off (anchors at the truth: the held gauge components are then the truth's, see
+    test_plan_and_calibrate_hold_the_same_gauge_after_2_cm_anchor_errors for anchors off).
 
     With a tracker the estimate lands within a fraction of a millimetre of the truth and the
     prediction holds to 1 %. Self-calibration's estimate is 1–5 cm (its σ) from the truth, so
-    calibrate linearises elsewhere: 1.0–2.3 % apart here; at calibrate's own solution the same
-    formula gives its σ to 1e-4."""
+    calibrate linearises elsewhere: 1.0–2.3 % apart here (the gap scales with the noise:
+    test_self_calibration_prediction_gap_is_the_linearisation_point); at calibrate's own solution
+    the same formula gives its σ to 1e-4."""
     truth = reelax8
     plan = make_plan(truth, 24, method, self_calibration, candidates=1000, seed=4, draws=0)
     rng = np.random.default_rng(5)
@@ -320,3 +321,63 @@ def test_plan_for_a_pulley_robot_uses_its_cable_model_and_predicts_calibrates_co
     np.testing.assert_allclose(result.sigmas, plan.sigma[-1], rtol=0.01)
     ideal_plan = predicted_covariance(design_problem(ideal(truth), "odr"), plan.positions, plan.rotations)
     assert np.abs(np.sqrt(np.diag(ideal_plan)) / result.sigmas - 1).max() > 0.01  # the pulleys' Jacobians matter
+
+
+# ---------------------------------------------------------------- gauge and linearisation point of self-calibration
+
+@pytest.mark.parametrize("geometry", ["reelax8", "gantry8"])
+def test_the_gauge_does_not_move_with_2_cm_anchor_errors(reelax8, geometry):
+    """Many gauges are nearly as well conditioned (ReelAx8's best few agree to 1e-4): the best one
+    changes with 2 cm anchor errors, choose_gauge's first acceptable one in a fixed order does not."""
+    from factorgraph_cal.gauge import choose_gauge, conditioning, gauge_candidates
+
+    anchors = (reelax8 if geometry == "reelax8" else gantry8()).anchors
+    candidates = gauge_candidates(len(anchors))
+    chosen, best = choose_gauge(anchors).held, int(np.argmax(conditioning(anchors, candidates)))
+    rng = np.random.default_rng(21)
+    best_moved = 0
+    for _ in range(30):
+        off = anchors + rng.normal(0, 0.02, anchors.shape)
+        assert choose_gauge(off).held == chosen
+        best_moved += int(np.argmax(conditioning(off, candidates))) != best
+    assert best_moved >= 5  # taking the best would have changed the gauge
+
+
+def test_plan_and_calibrate_hold_the_same_gauge_after_2_cm_anchor_errors(reelax8):
+    """A WLS self-calibration plan made on one nominal robot and the calibration from another one,
+    2 cm (anchors) and 5 cm (offsets) off, hold the same six anchor components."""
+    plan = make_plan(reelax8, 20, "wls", True, candidates=600, seed=4, draws=0)
+    rng = np.random.default_rng(8)
+    nominal = reelax8.with_parameters(anchors=reelax8.anchors + rng.normal(0, 0.02, reelax8.anchors.shape),
+                                      offsets=reelax8.offsets + rng.choice([-0.05, 0.05], reelax8.m))
+    meas = measure(reelax8, plan.positions, plan.rotations, rng, [f"d{k}" for k in range(20)])
+    result = calibrate(nominal, meas, method="wls", self_calibration=True, robust="none")
+    assert result.estimate.gauge == plan.held and len(plan.held) == 6
+    assert np.all(result.sigmas[[result.names.index(n) for n in plan.held]] == 0)
+
+
+def scaled_noise(robot: Robot, scale: float) -> Robot:
+    """The robot with its sensor noise (cable length, tracker) scaled."""
+    u = robot.uncertainty
+    return replace(robot, uncertainty=replace(u, cable_length=u.cable_length * scale, tracker_position=u.tracker_position * scale,
+                                              tracker_rotation=u.tracker_rotation * scale))
+
+
+@pytest.mark.parametrize("method", ["wls", "chi2"])
+def test_self_calibration_prediction_gap_is_the_linearisation_point(reelax8, method):
+    """Self-calibration's reported σ differs from the plan's by 1–2.3 % at the stated noise because
+    calibrate linearises at its estimate, 1–5 cm from the plan's robot. The same data with a tenth of
+    the noise (the same random draws, scaled; the plan made for that robot) put the estimate ten
+    times closer, and the gap shrinks with it, below 1 %: the prediction itself is right."""
+    gaps = {}
+    for scale in (1.0, 0.1):
+        truth = scaled_noise(reelax8, scale)
+        plan = make_plan(truth, 24, method, True, candidates=1000, seed=4, draws=0)
+        rng = np.random.default_rng(5)
+        nominal = truth.with_parameters(offsets=truth.offsets + rng.choice([-0.05, 0.05], truth.m))
+        meas = measure(truth, plan.positions, plan.rotations, rng, [f"d{k}" for k in range(24)])
+        result = calibrate(nominal, meas, method=method, self_calibration=True, robust="none")
+        free = plan.sigma[-1] > 0
+        gaps[scale] = np.abs(result.sigmas[free] / plan.sigma[-1][free] - 1).max()
+    assert 0.005 < gaps[1.0] < 0.03 and gaps[0.1] < 0.01, gaps
+    assert 5 < gaps[1.0] / gaps[0.1] < 20, gaps  # proportional to the estimate's distance from the linearisation point

@@ -88,7 +88,7 @@ def test_estimates_match_the_truth_within_their_sigma(bundled, bundled_results, 
 def test_self_calibration_gauge_is_chosen_and_held(bundled, bundled_results):
     robot, _, _ = bundled
     result = bundled_results[("wls", True)]
-    assert result.estimate.gauge == ["a1.x", "a1.y", "a1.z", "a5.x", "a5.z", "a8.y"]
+    assert result.estimate.gauge == ["a1.x", "a1.y", "a1.z", "a2.x", "a2.y", "a3.y"]  # gauge.choose_gauge: the first at half the best conditioning
     assert "a2.y" in result.estimate.gauge_note and "instead" in result.estimate.gauge_note
     for name in result.estimate.gauge:
         i, c = int(name[1]) - 1, "xyz".index(name[-1])
