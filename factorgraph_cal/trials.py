@@ -93,7 +93,10 @@ def _on_client(client, function: Callable, items: Sequence, shared, done: Callab
     if shared is None:
         futures = client.map(function, items, pure=False)
     else:
-        handle = client.scatter(shared, broadcast=True)
+        # hash=False: a unique key per call. With the content's hash, a second run_trials on the same
+        # client with the same ``shared`` reused the key while the first call's release of it was in
+        # flight, and its trials failed with "lost dependencies"
+        handle = client.scatter(shared, broadcast=True, hash=False)
         futures = client.map(function, [handle] * len(items), items, pure=False)
     index = {f.key: k for k, f in enumerate(futures)}
     for future in as_completed(futures):

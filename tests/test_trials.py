@@ -69,7 +69,8 @@ def test_run_trials_reports_every_trial_as_it_finishes(two_workers):
     finished = []
     with trial_client(scheduler=two_workers) as client:
         out = run_trials(divmod, [7, 9, 11, 13], shared=2, client=client, on_done=finished.append)
-    assert out == [divmod(2, k) for k in (7, 9, 11, 13)] and sorted(finished) == [0, 1, 2, 3]
+        again = run_trials(divmod, [7, 9], shared=2, client=client)  # the same shared value again, on the same client
+    assert out == [divmod(2, k) for k in (7, 9, 11, 13)] and sorted(finished) == [0, 1, 2, 3] and again == out[:2]
     with trial_client() as client:
         assert client is None  # in process: no cluster
 
