@@ -133,7 +133,7 @@ def held_groups(problem: Problem) -> list[HeldGroup]:
     return out
 
 
-def _names_index(parameters, m: int) -> np.ndarray:
+def names_index(parameters, m: int) -> np.ndarray:
     """Per (cable i, component a of the groups' stacked per-cable columns): its index in names order
     (group after group, cable-major), shape (m, Σ dim)."""
     out, start = [], 0
@@ -203,7 +203,7 @@ def information(problem: Problem, robot: Robot, P, R, rows, columns=None) -> np.
     K, dr, dc = len(W), Jr.shape[-1], Jc.shape[-1]
     X = (W[..., None] * Jc[:, None, :, :]).transpose(1, 0, 2, 3).reshape(m, K, m * dc)  # [i, k, (j, b)] = W̃_k[i, j] J_c[k, j, b]
     blocks = (Jr.transpose(1, 2, 0) @ X).reshape(m * dr, m * dc)  # [(i, a), (j, b)]
-    r, c = _names_index(rows, m).ravel(), _names_index(columns, m).ravel()
+    r, c = names_index(rows, m).ravel(), names_index(columns, m).ravel()
     out = np.empty((len(r), len(c)))
     out[np.ix_(r, c)] = blocks
     return out

@@ -68,11 +68,37 @@ def parameter_jacobians(robot: Robot, P, R):
 def information_factors(problem: Problem, P, R) -> np.ndarray:
     """G_k with H_k = G_kᵀ G_k the information pose k adds to the parameters once its pose is
     eliminated (module docstring), shape (K, r, p), all p = 4m parameters (held ones included)."""
-    robot = problem.robot
-    u = robot.uncertainty
-    Jt, Jx = parameter_jacobians(robot, P, R)
-    Jt, Jx = Jt / u.cable_length, Jx / u.cable_length  # whitened: W = I
-    m = robot.m
+    Jt, Jx = parameter_jacobians(problem.robot, P, R)
+    return np.swapaxes(residual_square_root(problem, Jx), 1, 2) @ (Jt / problem.robot.uncertainty.cable_length)
+
+
+def held_factors(problem: Problem, P, R) -> tuple[np.ndarray, np.ndarray] | None:
+    """(G^c_k, σ_c): the factors of pose k on the parameters held at nominal with a stated σ
+    (consider.held_groups: the attachments by default), so that G_kᵀ G^c_k is the pose's Λxc once its
+    pose is eliminated, shape (K, r, c), and their σ (c,); None when nothing is held with a σ. With
+    them a plan predicts the consider covariance calibrate reports (Designer.covariances)."""
+    from .consider import cable_jacobian, held_groups, names_index
+
+    held = held_groups(problem)
+    if not held:
+        return None
+    robot, m = problem.robot, problem.robot.m
+    P, R = np.atleast_2d(P), np.reshape(R, (-1, 3, 3))
+    parameters = [h.parameter for h in held]
+    Jc = cable_jacobian(problem, robot, P, R, parameters) / robot.uncertainty.cable_length  # (K, m, Σ dim), whitened
+    index = names_index(parameters, m)  # (m, Σ dim): each cable's columns in the held names
+    J = np.zeros((len(P), m, index.size))
+    J[:, np.arange(m)[:, None], index] = Jc
+    _, Jx = parameter_jacobians(robot, P, R)
+    return np.swapaxes(residual_square_root(problem, Jx), 1, 2) @ J, np.concatenate([h.sigmas for h in held])
+
+
+def residual_square_root(problem: Problem, Jx: np.ndarray) -> np.ndarray:
+    """L_k with W̃_k = L_k L_kᵀ, the information of pose k's whitened cable residuals once its pose is
+    eliminated (module docstring), from the pose Jacobians Jx (K, m, 6) (not whitened); shape (K, m, r)."""
+    u = problem.robot.uncertainty
+    Jx = Jx / u.cable_length  # whitened: W = I
+    m = problem.robot.m
     if problem.self_calibration:
         Lam = np.zeros((6, 6))
     else:
@@ -81,8 +107,7 @@ def information_factors(problem: Problem, P, R) -> np.ndarray:
     Wr = np.eye(m) - Jx @ np.linalg.solve(A, np.swapaxes(Jx, 1, 2))
     lam, V = np.linalg.eigh(0.5 * (Wr + np.swapaxes(Wr, 1, 2)))
     r = m - 6 if problem.self_calibration else m
-    L = V[:, :, -r:] * np.sqrt(np.clip(lam[:, None, -r:], 0, None))  # W̃ = L Lᵀ
-    return np.swapaxes(L, 1, 2) @ Jt
+    return V[:, :, -r:] * np.sqrt(np.clip(lam[:, None, -r:], 0, None))  # W̃ = L Lᵀ
 
 
 @dataclass
@@ -105,13 +130,14 @@ class Designer:
     χ² priors or nothing) and ``regular`` (start plus REGULARISATION × the priors, which the
     selection ranks with; reported σ never include it)."""
 
-    def __init__(self, problem: Problem, G: np.ndarray, start: np.ndarray | None = None, criterion: str = "d"):
+    def __init__(self, problem: Problem, G: np.ndarray, start: np.ndarray | None = None, criterion: str = "d",
+                 held: tuple[np.ndarray, np.ndarray] | None = None, start_held: np.ndarray | None = None):
         if criterion not in CRITERIA:
             raise DesignError(f"unknown criterion {criterion!r}; choose one of {', '.join(CRITERIA)}")
         self.problem, self.criterion = problem, criterion
         names = problem.parameter_names()
-        held = set(problem.held_names())
-        self.free = np.array([j for j, n in enumerate(names) if n not in held])
+        gauge = set(problem.held_names())
+        self.free = np.array([j for j, n in enumerate(names) if n not in gauge])
         self.G = np.ascontiguousarray(G[:, :, self.free])
         prior = prior_information(problem)[np.ix_(self.free, self.free)]
         base = np.zeros_like(prior) if start is None else np.asarray(start, float)
@@ -119,6 +145,10 @@ class Designer:
             base = base + prior
         self.start = base
         self.regular = base + REGULARISATION * prior
+        # held parameters with a stated σ (held_factors): the consider term of the reported covariances
+        self.Gc, self.held_sigmas = (None, None) if held is None else (np.ascontiguousarray(held[0]), held[1])
+        self.start_held = None if held is None else (np.zeros((len(self.free), held[0].shape[-1])) if start_held is None
+                                                        else np.asarray(start_held, float))
 
     def contribution(self, k) -> np.ndarray:
         return self.G[k].T @ self.G[k]
@@ -209,9 +239,24 @@ class Designer:
         p = len(self.problem.parameter_names())
         out = np.zeros((len(sequence), p, p))
         M = self.start.copy()
+        Mc = None if self.Gc is None else self.start_held.copy()
         for n, k in enumerate(sequence):
             M = M + self.contribution(k)
             out[n] = self.embed(M)
+            if Mc is not None:
+                Mc = Mc + self.G[k].T @ self.Gc[k]
+                out[n] = self.consider(out[n], Mc)
+        return out
+
+    def consider(self, C: np.ndarray, Mc: np.ndarray) -> np.ndarray:
+        """C (embed's p × p covariance) plus the held parameters' effect S Σc Sᵀ, S = −C Λxc on the free
+        parameters (consider.py: what calibrate reports); Λxc = Mc, the cross information."""
+        if not np.isfinite(C).all():
+            return C
+        Cf = C[np.ix_(self.free, self.free)]
+        S = -(Cf @ Mc) * self.held_sigmas
+        out = C.copy()
+        out[np.ix_(self.free, self.free)] += S @ S.T
         return out
 
     def embed(self, M: np.ndarray) -> np.ndarray:
@@ -234,6 +279,7 @@ def sigmas_of(covariances: np.ndarray) -> np.ndarray:
 def predicted_covariance(problem: Problem, P, R) -> np.ndarray:
     """The parameter covariance calibrate would report from configurations at the poses (P, R),
     linearised at problem.robot and these poses (parameter_names order, user signs, held rows 0;
-    inf on the diagonal when undetermined)."""
-    d = Designer(problem, information_factors(problem, P, R))
-    return d.embed(d.start + np.einsum("krp,krq->pq", d.G, d.G))
+    inf on the diagonal when undetermined), with the held parameters' stated σ (held_factors)."""
+    d = Designer(problem, information_factors(problem, P, R), held=held_factors(problem, P, R))
+    C = d.embed(d.start + np.einsum("krp,krq->pq", d.G, d.G))
+    return C if d.Gc is None else d.consider(C, np.einsum("krp,krc->pc", d.G, d.Gc))

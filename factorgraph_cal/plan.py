@@ -11,7 +11,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 from threadpoolctl import threadpool_limits
 
-from .design import DesignError, Designer, design_problem, information_factors, sigmas_of
+from .design import DesignError, Designer, design_problem, held_factors, information_factors, sigmas_of
 from .feasibility import DEFAULT_CLEARANCE, cable_segments, check_poses, sample_poses
 from .identifiability import analyse_information
 from .measurements import IDENTIFICATION, Measurements
@@ -101,14 +101,16 @@ def measured_candidates(robot: Robot, cand, meas: Measurements) -> np.ndarray:
 
 
 def measured_information(problem, robot: Robot, meas: Measurements, criterion: str = "d"):
-    """(information on the free parameters, count) of the identification configurations of ``meas``
+    """(information on the free parameters, count, their cross information with the parameters held
+    with a stated σ or None: design.held_factors) of the identification configurations of ``meas``
     at their poses (existing_poses), the χ² priors included."""
     ident = meas.of_set(IDENTIFICATION)
     if not len(ident):
-        return None, 0
+        return None, 0, None
     P, R = existing_poses(robot, ident)
-    d = Designer(problem, information_factors(problem, P, R), None, criterion)
-    return d.start + np.einsum("krp,krq->pq", d.G, d.G), len(ident)
+    d = Designer(problem, information_factors(problem, P, R), None, criterion, held=held_factors(problem, P, R))
+    cross = None if d.Gc is None else np.einsum("krp,krc->pc", d.G, d.Gc)
+    return d.start + np.einsum("krp,krq->pq", d.G, d.G), len(ident), cross
 
 
 @dataclass
@@ -200,17 +202,18 @@ def make_plan(robot: Robot, configs: int, method: str = "odr", self_calibration:
     rejected = {"wrench": int((~checked.wrench).sum()), "clearance": int((~checked.clearance).sum()), "frame": int((~checked.inside).sum())}
     cand = checked.subset(checked.feasible)
     available = np.ones(len(cand), bool)
-    start, n_existing = None, 0
+    start, n_existing, start_held = None, 0, None
     if existing is not None and len(existing):
         near = measured_candidates(robot, cand, existing)
         rejected["measured"] = int(near.sum())
         available &= ~near
-        start, n_existing = measured_information(problem, robot, existing, criterion)
+        start, n_existing, start_held = measured_information(problem, robot, existing, criterion)
     G = information_factors(problem, cand.positions, cand.rotations)
+    held = held_factors(problem, cand.positions, cand.rotations)  # the held attachments' σ in every predicted σ
     if not available.any():
         raise DesignError(f"no feasible pose among {len(checked)} candidates in ±{list(np.round(workspace, 4))} m, ±{rotation_deg:g}° "
                           f"around {np.round(centre, 3).tolist()} (failing: {rejected}): move the centre or shrink the workspace")
-    designer = Designer(problem, G, start, criterion)
+    designer = Designer(problem, G, start, criterion, held=held, start_held=start_held)
     selection = designer.select(configs, available, progress)
     chosen = selection.chosen
     covariances = designer.covariances(chosen)

@@ -142,8 +142,8 @@ def test_predicted_covariance_is_the_one_calibrate_reports(reelax8, method, self
     nominal = truth.with_parameters(offsets=truth.offsets + rng.choice([-0.05, 0.05], truth.m))
     meas = measure(truth, plan.positions, plan.rotations, rng, [f"d{k}" for k in range(24)])
     result = calibrate(nominal, meas, method=method, self_calibration=self_calibration, robust="none")
-    # the design predicts the covariance from the data; calibrate adds the held attachments' stated σ (consider.py)
-    data_sigmas = np.sqrt(np.diag(result.covariance.data_matrix))
+    # both carry the held attachments' stated σ (consider.py, design.held_factors)
+    data_sigmas = result.sigmas
     reported, predicted = data_sigmas, plan.sigma[-1]
     held = predicted == 0
     assert held.sum() == (6 if (method, self_calibration) == ("wls", True) else 0)
@@ -383,3 +383,20 @@ def test_self_calibration_prediction_gap_is_the_linearisation_point(reelax8, met
         gaps[scale] = np.abs(result.sigmas[free] / plan.sigma[-1][free] - 1).max()
     assert 0.005 < gaps[1.0] < 0.03 and gaps[0.1] < 0.01, gaps
     assert 5 < gaps[1.0] / gaps[0.1] < 20, gaps  # proportional to the estimate's distance from the linearisation point
+
+
+def test_a_plan_predicts_the_held_attachments_share_of_the_reported_sigma(reelax8):
+    """Attachments held with σ = 1 mm (consider.py): the plan's σ carry it as calibrate's do (to 1 %),
+    and a plan without it would be well below what calibrate reports."""
+    truth = replace(reelax8, uncertainty=replace(reelax8.uncertainty, attachment=1e-3))
+    plan = make_plan(truth, 24, "odr", candidates=1000, seed=4, draws=0)
+    rng = np.random.default_rng(5)
+    meas = measure(truth, plan.positions, plan.rotations, rng, [f"d{k}" for k in range(24)])
+    result = calibrate(truth, meas, method="odr", robust="none")
+    np.testing.assert_allclose(plan.sigma[-1], result.sigmas, rtol=0.01)
+    data_only = predicted_covariance(design_problem(replace(truth, uncertainty=replace(truth.uncertainty, attachment=0.0)), "odr"),
+                                     plan.positions, plan.rotations)
+    assert (np.sqrt(np.diag(data_only)) < 0.8 * result.sigmas).any()  # up to a third of some σ is the attachments'
+    with_existing = make_plan(truth, 4, "odr", candidates=500, seed=6, draws=0, existing=meas)
+    # the measured 24 poses' held share is carried over (without it the first σ would fall to the data-only ones, up to a third lower)
+    np.testing.assert_allclose(with_existing.sigma[0], plan.sigma[-1], rtol=0.1)
