@@ -16,7 +16,7 @@ import numpy as np
 
 from factors import (
     attachment_transform, cable_length_attachment_factor, cable_length_factor, fixed_pose_configuration_factor, gauge_factor,
-    offset_from_value, offset_prior, offset_value, point_prior, pulley_configuration_factor, tracker_pose_prior,
+    cable_model_factor, offset_from_value, offset_prior, offset_value, point_prior, tracker_pose_prior,
 )
 
 from .gauge import Gauge
@@ -46,9 +46,28 @@ class ParameterGroup:
     symbol: str
     """GTSAM symbol character of its variables (cable i is symbol(symbol, i + 1))."""
     sign: float = 1.0
-    """User value = sign × stored value: −1 where the graph stores the negative (offsets hold β = −Δl)."""
+    """User value = sign × stored value: −1 where the graph stores the negative (offsets hold β = −Δl);
+    a unit where the graph stores another one (stiffness in units of STIFFNESS_UNIT N)."""
     prior: str = ""
     """The robot file's [uncertainty] key holding the σ of its nominal values ('anchor', 'offset', …)."""
+    field: str = ""
+    """The Robot field it estimates, when not ``name`` ('pulley_radius' for 'pulleys')."""
+    relative_prior: bool = False
+    """The [uncertainty] σ is relative to the nominal value (stiffness: σ_EA / EA)."""
+    unit: str = "m"
+    """Unit of its user values ('m', 'N')."""
+
+    @property
+    def robot_field(self) -> str:
+        """The Robot field holding its nominal values."""
+        return self.field or self.name
+
+    def prior_sigmas(self, robot) -> np.ndarray | None:
+        """σ of each of the m nominal values from the robot's [uncertainty], shape (m,), or None when not stated."""
+        sigma = getattr(robot.uncertainty, self.prior)
+        if sigma is None:
+            return None
+        return sigma * np.abs(np.asarray(getattr(robot, self.robot_field), float)) if self.relative_prior else np.full(robot.m, float(sigma))
 
     @property
     def dim(self) -> int:
@@ -75,7 +94,7 @@ class ParameterGroup:
 
     def to_stored(self, value):
         """A user value (a float, or a 3-vector) as the graph stores it: a double, or a Point3."""
-        return float(self.sign * value) if not self.axes else self.sign * np.array(value, float)
+        return float(value / self.sign) if not self.axes else np.array(value, float) / self.sign
 
     def of_values(self, values: gtsam.Values, m: int) -> np.ndarray:
         """Its m variables in user sign, shaped like the Robot field: (m,) or (m, 3)."""
@@ -86,7 +105,12 @@ class ParameterGroup:
 ANCHORS = ParameterGroup("anchors", "a", AXES, "a", prior="anchor")
 OFFSETS = ParameterGroup("offsets", "dl", "", "l", sign=offset_value(1.0), prior="offset")  # the factors store β = −Δl
 ATTACHMENTS = ParameterGroup("attachments", "b", AXES, "b", prior="attachment")
-GROUPS = (ANCHORS, OFFSETS, ATTACHMENTS)
+STIFFNESS_UNIT = 1e5
+"""N per stored unit of a stiffness variable: EA ~ 10⁵ N is stored ~ 1, so that its whitened
+sensitivity (ρ+Δl)τ/EA² per unit is commensurate with the lengths' in GTSAM's Cholesky and the rank test."""
+RADII = ParameterGroup("pulleys", "r", "", "r", prior="pulley_radius", field="pulley_radius")
+STIFFNESS = ParameterGroup("stiffness", "ea", "", "k", sign=STIFFNESS_UNIT, prior="stiffness", relative_prior=True, unit="N")
+GROUPS = (ANCHORS, OFFSETS, ATTACHMENTS, RADII, STIFFNESS)
 """Every parameter group, in results order."""
 _NAME = re.compile(r"([a-z]+)(\d+)(?:\.([a-z]))?")  # prefix, cable number, component
 
@@ -98,6 +122,12 @@ def parameter_group(name: str) -> ParameterGroup:
     if group is None:
         raise ValueError(f"not a parameter name: {name!r}")
     return group
+
+
+def parameter_cable(name: str) -> int:
+    """The 0-based cable of a parameter name ('a3.z' → 2, 'ea3' → 2)."""
+    parameter_group(name)
+    return int(_NAME.fullmatch(name).group(2)) - 1
 
 
 @dataclass(frozen=True)
@@ -196,7 +226,7 @@ class ParameterLayout:
 
     def of_robot(self, robot) -> np.ndarray:
         """The same parameters of a Robot (each group's field), names order."""
-        return np.concatenate([np.asarray(getattr(robot, g.name), float).ravel() for g in self.groups])
+        return np.concatenate([np.asarray(getattr(robot, g.robot_field), float).ravel() for g in self.groups])
 
     def parameter_values(self, values: gtsam.Values) -> gtsam.Values:
         """A Values holding only the parameter variables of ``values``."""
@@ -207,8 +237,17 @@ class ParameterLayout:
         return out
 
     def to_user(self, matrix: np.ndarray) -> np.ndarray:
-        """A covariance or information matrix over the GTSAM variables (keys order) in user signs:
-        S M S with S = diag(signs) (its own inverse, so the same for both)."""
+        """A covariance over the GTSAM variables (keys order) in user signs and units: S M S with
+        S = diag(signs); an information matrix where every sign is ±1 (S its own inverse)."""
+        return matrix * np.outer(self.signs, self.signs)
+
+    def information_to_user(self, matrix: np.ndarray) -> np.ndarray:
+        """An information matrix over the GTSAM variables in user signs and units: S⁻¹ M S⁻¹."""
+        return matrix / np.outer(self.signs, self.signs)
+
+    def information_to_stored(self, matrix: np.ndarray) -> np.ndarray:
+        """An information matrix in user units back in the GTSAM variables' units: S M S (the rank
+        test compares the parameters there, where a stiffness is commensurate with the lengths)."""
         return matrix * np.outer(self.signs, self.signs)
 
     def user_covariance(self, covariance: np.ndarray) -> np.ndarray:
@@ -258,6 +297,21 @@ class Problem:
     """Anchor components held at nominal (self-calibration with WLS), else None."""
     attachment_gauge: Gauge | None = None
     """Attachment components held (self-calibration with WLS estimating attachments), else None."""
+    estimate_pulleys: bool = False
+    """Estimate the pulley radii r_i (with their prior from [uncertainty] pulley_radius)."""
+    estimate_stiffness: bool = False
+    """Estimate the cable stiffness EA_i (with their prior from the relative [uncertainty] stiffness)."""
+
+    @property
+    def elastic(self) -> bool:
+        """Elastic cables: the robot states a stiffness and the configurations have tensions."""
+        return self.robot.elastic and self.measurements.tensions is not None
+
+    @property
+    def cable_model(self) -> bool:
+        """One cable-model factor per configuration (pulleys, elastic cables, estimated radii or stiffness)
+        instead of eq 1's built-in per-cable factors."""
+        return self.robot.has_pulleys or self.elastic or self.estimate_pulleys or self.estimate_stiffness
 
     @property
     def poses_fixed(self) -> bool:
@@ -267,7 +321,8 @@ class Problem:
     @cached_property
     def layout(self) -> ParameterLayout:
         """The estimated parameters: names, keys, signs, groups and held components."""
-        groups = (ANCHORS, OFFSETS) + ((ATTACHMENTS,) if self.estimate_attachments else ())
+        groups = (ANCHORS, OFFSETS) + ((ATTACHMENTS,) if self.estimate_attachments else ()) + (
+            (RADII,) if self.estimate_pulleys else ()) + ((STIFFNESS,) if self.estimate_stiffness else ())
         held = (self.gauge.names(ANCHORS.prefix) if self.gauge else []) + (
             self.attachment_gauge.names(ATTACHMENTS.prefix) if self.attachment_gauge else [])
         return ParameterLayout(groups, self.robot.m, tuple(held))
@@ -332,12 +387,24 @@ def robust_noise(base, kernel: str | None, dim: int):
     return gtsam.noiseModel.Robust.Create(est[kernel](), base)
 
 
-def wls_covariance(robot: Robot, P, R) -> np.ndarray:
-    """Σ_F = σ_ρ² I + J_M Σ_M J_Mᵀ (§3.1.1): the tracker pose noise carried into the m residuals."""
+def wls_covariance(robot: Robot, P, R, cable_sigmas=None) -> np.ndarray:
+    """Σ_F = σ_ρ² I + J_M Σ_M J_Mᵀ (§3.1.1): the tracker pose noise carried into the m residuals
+    (``cable_sigmas`` (m,): each cable's own σ in place of σ_ρ, elastic cables)."""
     u = robot.uncertainty
     J = jacobian_pose3(robot, P, R)
     sigma_m = np.diag([u.tracker_rotation**2] * 3 + [u.tracker_position**2] * 3)
-    return u.cable_length**2 * np.eye(robot.m) + J @ sigma_m @ J.T
+    cables = u.cable_length**2 * np.eye(robot.m) if cable_sigmas is None else np.diag(np.asarray(cable_sigmas, float) ** 2)
+    return cables + J @ sigma_m @ J.T
+
+
+def elastic_sigmas(robot: Robot, rho, tensions) -> np.ndarray:
+    """σ of each elastic cable residual e = L − (ρ + Δl)(1 + τ/EA), shape of ``rho``: the encoder and
+    tension noise propagated, σ² = (1 + τ/EA)² σ_ρ² + ((ρ + Δl) σ_τ / EA)² (nominal Δl and EA;
+    σ_τ = [uncertainty] tension, 0 when not stated)."""
+    u = robot.uncertainty
+    s = robot.stretch_factors(tensions)
+    sigma_tau = u.tension or 0.0
+    return np.sqrt((s * u.cable_length) ** 2 + ((np.asarray(rho, float) + robot.offsets) * sigma_tau / robot.stiffness) ** 2)
 
 
 @dataclass
@@ -373,7 +440,7 @@ def initial_values(problem: Problem, poses) -> gtsam.Values:
     robot = problem.robot
     v = gtsam.Values()
     for g in problem.layout.groups:
-        nominal = getattr(robot, g.name)
+        nominal = getattr(robot, g.robot_field)
         for i in range(robot.m):
             v.insert(g.key(i), g.to_stored(nominal[i]))
     if not problem.poses_fixed:
@@ -406,19 +473,21 @@ def configuration_factors(problem: Problem, k: int, pose_index: int, kernel: str
     robot, meas = problem.robot, problem.measurements
     u, m = robot.uncertainty, robot.m
     a_keys, l_keys, b_keys = _cable_keys(m, problem.estimate_attachments)
+    sigmas = elastic_sigmas(robot, meas.rho[k], meas.tensions[k]) if problem.elastic else None
     if problem.poses_fixed or fixed_pose is not None:
         P, R = (meas.tracker_positions[k], meas.tracker_rotations[k]) if fixed_pose is None else fixed_pose
-        cov = wls_covariance(robot, P, R) if fixed_pose is None else u.cable_length**2 * np.eye(m)
+        if fixed_pose is None:
+            cov = wls_covariance(robot, P, R, sigmas)
+        else:
+            cov = u.cable_length**2 * np.eye(m) if sigmas is None else np.diag(sigmas**2)
         noise = robust_noise(gtsam.noiseModel.Gaussian.Covariance(cov), kernel, m)
-        if robot.has_pulleys:
-            return [(pulley_configuration_factor(None, a_keys, l_keys, b_keys, meas.rho[k], robot.attachments, robot.pulley_radius,
-                                                 robot.pulley_axis, noise, fixed_pose=(P, R)), None)]
+        if problem.cable_model:
+            return [(cable_model_configuration_factor(problem, k, None, b_keys, noise, fixed_pose=(P, R)), None)]
         return [(fixed_pose_configuration_factor(a_keys, l_keys, b_keys, P, R, meas.rho[k], robot.attachments, noise), None)]
     x = pose_key(pose_index)
-    if robot.has_pulleys:  # swivelling pulleys: one factor for all the configuration's cables
-        noise = robust_noise(gtsam.noiseModel.Isotropic.Sigma(m, u.cable_length), kernel, m)
-        out = [(pulley_configuration_factor(x, a_keys, l_keys, b_keys, meas.rho[k], robot.attachments, robot.pulley_radius,
-                                            robot.pulley_axis, noise), None)]
+    if problem.cable_model:  # pulleys or elastic cables: one factor for all the configuration's cables
+        base = gtsam.noiseModel.Isotropic.Sigma(m, u.cable_length) if sigmas is None else gtsam.noiseModel.Diagonal.Sigmas(sigmas)
+        out = [(cable_model_configuration_factor(problem, k, x, b_keys, robust_noise(base, kernel, m)), None)]
     else:
         noise = _cable_noise(u.cable_length, kernel)
         out = []
@@ -433,6 +502,21 @@ def configuration_factors(problem: Problem, k: int, pose_index: int, kernel: str
     return out
 
 
+def cable_model_configuration_factor(problem: Problem, k: int, x, b_keys, noise, fixed_pose=None):
+    """The cable-model factor (factors.cable_model_factor) of configuration k: pulleys and elasticity
+    as the robot and the measurements have them, radii and stiffness variables when estimated."""
+    robot, meas = problem.robot, problem.measurements
+    a_keys, l_keys, _ = _cable_keys(robot.m, False)
+    elastic = problem.elastic
+    return cable_model_factor(
+        x, a_keys, l_keys, b_keys, meas.rho[k], robot.attachments, noise,
+        radii=robot.pulley_radius, axes=robot.pulley_axis,
+        tensions=meas.tensions[k] if elastic else None, stiffness=robot.stiffness if elastic else None,
+        radius_keys=[RADII.key(i) for i in range(robot.m)] if problem.estimate_pulleys else None,
+        stiffness_keys=[STIFFNESS.key(i) for i in range(robot.m)] if problem.estimate_stiffness else None,
+        stiffness_unit=STIFFNESS.sign, fixed_pose=fixed_pose)
+
+
 def parameter_factors(problem: Problem) -> tuple[list, list]:
     """(χ² priors, gauge factors) of the shared parameters."""
     robot, m = problem.robot, problem.robot.m
@@ -444,11 +528,21 @@ def parameter_factors(problem: Problem) -> tuple[list, list]:
             priors.append(offset_prior(offset_key(i), robot.offsets[i], u.offset))
             if problem.estimate_attachments:
                 priors.append(point_prior(attachment_key(i), robot.attachments[i], u.attachment))
+    for group in problem.layout.groups:
+        if group in PRIORED_GROUPS:  # estimated with their prior, whatever the method
+            nominal, sigma = getattr(robot, group.robot_field), group.prior_sigmas(robot)
+            for i in range(m):
+                priors.append(gtsam.PriorFactorDouble(group.key(i), group.to_stored(nominal[i]),
+                                                      gtsam.noiseModel.Isotropic.Sigma(1, sigma[i] / abs(group.sign))))
     for gauge, key, points in ((problem.gauge, anchor_key, robot.anchors), (problem.attachment_gauge, attachment_key, robot.attachments)):
         if gauge is not None:
             mask = gauge.mask(m)
             gauges += [gauge_factor(key(i), points[i], mask[i]) for i in np.flatnonzero(mask.any(axis=1))]
     return priors, gauges
+
+
+PRIORED_GROUPS = (RADII, STIFFNESS)
+"""Groups estimated with a prior from their stated σ by every method (the data alone determine them weakly)."""
 
 
 def build_graph(problem: Problem, initial: gtsam.Values, kernel: str | None = None, fixed_poses=None) -> CalibrationGraph:
@@ -548,7 +642,7 @@ def joint_parameter_covariance(joint) -> np.ndarray:
 
 def robot_from_values(problem: Problem, values: gtsam.Values) -> Robot:
     """The nominal robot with the estimated parameters of ``values`` (each group's Robot field)."""
-    return problem.robot.with_parameters(**{g.name: g.of_values(values, problem.robot.m) for g in problem.layout.groups})
+    return problem.robot.with_parameters(**{g.robot_field: g.of_values(values, problem.robot.m) for g in problem.layout.groups})
 
 
 def poses_from_values(values: gtsam.Values, n: int):

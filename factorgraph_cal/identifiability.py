@@ -97,7 +97,7 @@ def _parameter_hessian(problem: Problem, cg: CalibrationGraph, values: gtsam.Val
     except RuntimeError as exc:
         which = _undetermined_configuration(problem, str(exc))
         raise NotIdentifiable(None, f"not identifiable: the pose of configuration {which} is not determined by its measurements") from None
-    return problem.layout.to_user(H)
+    return problem.layout.information_to_user(H)
 
 
 def _undetermined_configuration(problem: Problem, text: str) -> str:
@@ -121,12 +121,12 @@ def analyse(problem: Problem, cg: CalibrationGraph, values: gtsam.Values | None 
 
 
 def analyse_information(problem: Problem, information: np.ndarray) -> Identifiability:
-    """The same from the parameters' information matrix (parameter_names order, Δl's sign), e.g. the
+    """The same from the parameters' information matrix (parameter_names order, user signs and units), e.g. the
     inverse of their joint covariance; held gauge components are left out."""
     layout = problem.layout
     names, held = layout.names, set(layout.held)
     free = list(np.flatnonzero(~layout.held_mask))
-    H = information[np.ix_(free, free)]
+    H = layout.information_to_stored(information)[np.ix_(free, free)]  # stiffness in its stored unit, commensurate with lengths
     free_names = [names[j] for j in free]
     lam, V = np.linalg.eigh(H)
     lam, V = lam[::-1], V[:, ::-1]

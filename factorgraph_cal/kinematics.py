@@ -204,11 +204,12 @@ def _choose_branches(robot, target, X, cost, iterations, converged, bad, bound, 
     return found
 
 
-def _solve(robot, rho, initial, jacobian, cables, max_iterations, tolerance) -> FKResult:
+def _solve(robot, rho, initial, jacobian, cables, max_iterations, tolerance, tensions=None) -> FKResult:
     if jacobian not in JACOBIANS:
         raise ValueError(f"unknown Jacobian {jacobian!r}; choose one of {JACOBIANS}")
     rho = np.atleast_2d(np.asarray(rho, float))
-    target = (rho + robot.offsets)[:, cables]
+    stretch = robot.stretch_factors(None if tensions is None else np.reshape(tensions, rho.shape))
+    target = ((rho + robot.offsets) * stretch)[:, cables]  # elastic cables: the stretched lengths
     X = _initial_x(robot, len(rho), initial)
     X, cost, iterations, converged = _lm(robot, target, X, jacobian, cables, max_iterations, tolerance)
     bound = consistency_bound(len(cables)) * robot.uncertainty.cable_length**2
@@ -231,23 +232,24 @@ def _solve(robot, rho, initial, jacobian, cables, max_iterations, tolerance) -> 
 
 
 def forward_kinematics(
-    robot: Robot, rho, initial=None, jacobian: str = "exact", max_iterations: int = 100, tolerance: float = 1e-12
+    robot: Robot, rho, initial=None, jacobian: str = "exact", max_iterations: int = 100, tolerance: float = 1e-12, tensions=None,
 ) -> FKResult:
     """FK_LS (§2.1.3): the pose minimising Σ_i (L_i(pose) − ρ_i − Δl_i)² per configuration (L_i of
     eq 1, or over the pulleys), on the physical branch (module docstring).
 
     ``rho``: unwound lengths, shape (N, m). ``initial``: (P, R) to start from, e.g. the tracker poses
     (rows of NaN: no pose for that configuration), else Robot.home_position(). ``jacobian``: one of JACOBIANS
-    (§2.1.4). Levenberg–Marquardt, batched over configurations.
+    (§2.1.4). Levenberg–Marquardt, batched over configurations. ``tensions`` (N, m), N: elastic cables
+    (a robot with stiffness) solve L_i(pose) = (ρ_i + Δl_i)(1 + τ_i/EA_i) instead.
     """
-    return _solve(robot, rho, initial, jacobian, np.arange(robot.m), max_iterations, tolerance)
+    return _solve(robot, rho, initial, jacobian, np.arange(robot.m), max_iterations, tolerance, tensions)
 
 
 def forward_kinematics_nr(
-    robot: Robot, rho, cables, initial=None, jacobian: str = "exact", max_iterations: int = 100, tolerance: float = 1e-12
+    robot: Robot, rho, cables, initial=None, jacobian: str = "exact", max_iterations: int = 100, tolerance: float = 1e-12, tensions=None,
 ) -> FKResult:
     """FK_NR (§2.1.3): Newton–Raphson on a chosen subset of exactly 6 cables (0-based indices)."""
     cables = np.asarray(cables, int)
     if len(cables) != 6 or len(set(cables.tolist())) != 6 or cables.min() < 0 or cables.max() >= robot.m:
         raise ValueError(f"FK_NR needs 6 distinct cables among 0..{robot.m - 1}, got {cables.tolist()}")
-    return _solve(robot, rho, initial, jacobian, cables, max_iterations, tolerance)
+    return _solve(robot, rho, initial, jacobian, cables, max_iterations, tolerance, tensions)

@@ -29,7 +29,7 @@ from .measurements import Measurements
 from .robot import Robot
 
 SCHEMES = ("complete", "alternating")
-ESTIMATES = ("anchors", "offsets", "attachments")
+ESTIMATES = ("anchors", "offsets", "attachments", "pulleys", "stiffness")
 RELATIVE_TOLERANCE = 1e-10
 # The huber solve that warm-starts a redescending kernel only has to bring it into its basin: the
 # redescending solve, run to RELATIVE_TOLERANCE, decides the flags. At 1e-5 the warm-up takes 7
@@ -87,7 +87,20 @@ def check_options(robot: Robot, method, self_calibration, robust, estimate, sche
         raise ProblemError(f"unknown scheme {scheme!r}; choose one of {', '.join(SCHEMES)}")
     unknown = set(estimate) - set(ESTIMATES)
     if unknown or not {"anchors", "offsets"} <= set(estimate):
-        raise ProblemError(f"--estimate takes anchors,offsets or anchors,offsets,attachments, not {','.join(estimate)}")
+        raise ProblemError(f"--estimate takes anchors,offsets and optionally attachments, pulleys, stiffness "
+                           f"(e.g. anchors,offsets,pulleys), not {','.join(estimate)}")
+    u = robot.uncertainty
+    if "pulleys" in estimate:
+        if not robot.has_pulleys or (robot.pulley_radius <= 0).any():
+            raise ProblemError("--estimate pulleys estimates the radius of every cable's pulley: give pulley_radius and "
+                               "pulley_axis for every cable in the robot file")
+        if u.pulley_radius is None:
+            raise ProblemError("--estimate pulleys needs the radii's prior σ: [uncertainty] pulley_radius (m) in the robot file")
+    if "stiffness" in estimate:
+        if not robot.elastic:
+            raise ProblemError("--estimate stiffness needs the nominal cable stiffness: stiffness = EA (N) in the robot file")
+        if u.stiffness is None:
+            raise ProblemError("--estimate stiffness needs its prior σ: [uncertainty] stiffness (relative, σ_EA / EA) in the robot file")
     if self_calibration and robot.m <= 6:
         raise ProblemError(
             f"self-calibration needs at least 7 cables, this robot has {robot.m}: with 6 cables the lengths "
@@ -106,6 +119,7 @@ def degrees_of_freedom(problem: Problem) -> int:
         rows += 6 * int(meas.has_tracker.sum())
     if problem.method == "chi2":
         rows += 4 * m + (3 * m if problem.estimate_attachments else 0)
+    rows += m * (problem.estimate_pulleys + problem.estimate_stiffness)  # their priors, whatever the method
     layout = problem.layout
     unknowns = len(layout.names) - len(layout.held) + (0 if problem.poses_fixed else 6 * len(meas))
     return rows - unknowns
@@ -130,7 +144,7 @@ def initial_poses(robot: Robot, ident: Measurements, self_calibration: bool, war
     P, R = ident.tracker_positions.copy(), ident.tracker_rotations.copy()
     bad = np.zeros(len(ident), bool)
     if (~use_tracker).any():
-        fk = forward_kinematics(robot, ident.rho[~use_tracker])
+        fk = forward_kinematics(robot, ident.rho[~use_tracker], tensions=None if ident.tensions is None else ident.tensions[~use_tracker])
         P[~use_tracker], R[~use_tracker] = fk.positions, fk.rotations
         bad[~use_tracker] = ~fk.converged
     if bad.any():
@@ -190,7 +204,7 @@ def optimise(problem: Problem, values: gtsam.Values, kernel, scheme: str, max_it
     Returns the values, the Stage and the complete graph (``graph`` if given: it is reused).
     ``relative_tolerance``: of the complete solve (Algorithm 1 keeps RELATIVE_TOLERANCE)."""
     cg = graph or build_graph(problem, values, kernel)
-    pulleys = problem.robot.has_pulleys
+    pulleys = problem.cable_model  # per-configuration CustomFactors: Python drives LM
     if scheme == "complete":
         from .python_lm import pulley_batch
 
@@ -202,7 +216,8 @@ def optimise(problem: Problem, values: gtsam.Values, kernel, scheme: str, max_it
     before = cg.graph.error(values)
     previous = np.inf
     for rounds in range(1, max_iterations + 1):
-        fk = forward_kinematics(robot_from_values(problem, params), problem.measurements.rho, initial=(P, R))
+        fk = forward_kinematics(robot_from_values(problem, params), problem.measurements.rho, initial=(P, R),
+                                tensions=problem.measurements.tensions)
         P, R = fk.positions, fk.rotations
         fixed = build_graph(problem, params, kernel, fixed_poses=(P, R)).graph
         params, stage = levenberg_marquardt(fixed, params, max_iterations, name, python_driven=pulleys)
@@ -266,7 +281,7 @@ def consistent_suspects(problem: Problem, solved: Problem, values: gtsam.Values,
             if not problem.self_calibration and ident.has_tracker[k]:
                 pose = (ident.tracker_positions[k], ident.tracker_rotations[k])
             else:
-                fk = forward_kinematics(robot, ident.rho[k : k + 1])
+                fk = forward_kinematics(robot, ident.rho[k : k + 1], tensions=None if ident.tensions is None else ident.tensions[k : k + 1])
                 pose = (fk.positions[0], fk.rotations[0])
         if innovation_ratio(problem, k, values, covariance, pose) <= 1.0:
             back.add(c)
@@ -407,7 +422,9 @@ def covariance(problem: Problem, cg: CalibrationGraph, values, start: tuple[Prob
         raise NotIdentifiable(report, report.explain()) from None
     free = np.flatnonzero(~layout.held_mask)
     information = np.zeros_like(C)
-    information[np.ix_(free, free)] = np.linalg.inv(C[np.ix_(free, free)])
+    stored = cg.parameter_covariance(problem, values)  # cached: GTSAM's units, where a stiffness is ~ 1 like the lengths
+    information[np.ix_(free, free)] = np.linalg.inv(stored[np.ix_(free, free)])
+    information = layout.information_to_user(information)
     report = analyse_information(problem, information)
     if not report.identifiable:
         if start is not None:

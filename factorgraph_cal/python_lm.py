@@ -53,21 +53,26 @@ def _hessian_diagonal(linear: gtsam.GaussianFactorGraph, keys: list[int], dims: 
 
 
 def pulley_batch(problem, cg):
-    """The vectorised form (factors.PulleyBatch) of the pulley factors of a built calibration graph,
-    or None where it does not apply (no pulleys, held poses, estimated attachments)."""
+    """The vectorised form (factors.PulleyBatch) of the cable-model factors (pulleys, elastic cables)
+    of a built calibration graph, or None where it does not apply (eq 1's built-in factors, held
+    poses, estimated attachments, radii or stiffness: those stay callbacks)."""
     from factors import PulleyBatch
 
     from .graph import anchor_key, offset_key, pose_key
 
     robot = problem.robot
-    if not robot.has_pulleys or problem.poses_fixed or problem.estimate_attachments:
+    if (not problem.cable_model or problem.poses_fixed or problem.estimate_attachments or problem.estimate_pulleys
+            or problem.estimate_stiffness):
         return None
     rows = [(index, k) for index, k, cable in cg.cable_factors if cable is None]
     if len(rows) != len(problem.measurements):
         return None
-    return PulleyBatch([i for i, _ in rows], [pose_key(k) for _, k in rows], [anchor_key(i) for i in range(robot.m)],
-                       [offset_key(i) for i in range(robot.m)], problem.measurements.rho[[k for _, k in rows]],
-                       robot.attachments, robot.pulley_radius, robot.pulley_axis, [cg.graph.at(i).noiseModel() for i, _ in rows])
+    configs = [k for _, k in rows]
+    elastic = problem.elastic
+    return PulleyBatch([i for i, _ in rows], [pose_key(k) for k in configs], [anchor_key(i) for i in range(robot.m)],
+                       [offset_key(i) for i in range(robot.m)], problem.measurements.rho[configs],
+                       robot.attachments, robot.pulley_radius, robot.pulley_axis, [cg.graph.at(i).noiseModel() for i, _ in rows],
+                       tensions=problem.measurements.tensions[configs] if elastic else None, stiffness=robot.stiffness if elastic else None)
 
 
 class BatchedGraph:

@@ -26,11 +26,23 @@ MM_PER_M = 1e3
 """Millimetres per metre: a length in m times MM_PER_M is in mm (printed and reported σ and residuals)."""
 
 
-def prior_sigma(name: str, uncertainty) -> float:
-    """The prior σ of a parameter ('a3.z', 'dl3', 'b1.x') from the robot file's [uncertainty]."""
+def prior_sigma(name: str, uncertainty, nominal=None) -> float:
+    """The prior σ of a parameter ('a3.z', 'dl3', 'b1.x', 'r3', 'ea3') from the robot file's [uncertainty];
+    a relative σ (stiffness) times the nominal value of ``nominal`` (the robot calibrated from)."""
+    from .graph import parameter_cable, parameter_group
+
+    group = parameter_group(name)
+    sigma = float(getattr(uncertainty, group.prior))
+    if group.relative_prior:
+        sigma *= abs(float(getattr(nominal, group.robot_field)[parameter_cable(name)]))
+    return sigma
+
+
+def _in_unit(name: str, value: float) -> str:
+    """A parameter value (or σ) in its reporting unit: mm for lengths, kN for a stiffness."""
     from .graph import parameter_group
 
-    return float(getattr(uncertainty, parameter_group(name).prior))
+    return f"{value * MM_PER_M:.1f} mm" if parameter_group(name).unit == "m" else f"{value / 1e3:.2f} kN"
 
 
 def fit_warnings(result: Result) -> list[str]:
@@ -39,10 +51,11 @@ def fit_warnings(result: Result) -> list[str]:
     estimate), and validation displacement errors above those of the nominal parameters (§4.4.4)."""
     out = []
     u = result.estimate.nominal.uncertainty
-    above = [(n, s, prior_sigma(n, u)) for n, s in zip(result.names, result.sigmas) if s > prior_sigma(n, u)]
+    nominal = result.estimate.nominal
+    above = [(n, s, p) for n, s in zip(result.names, result.sigmas) if s > (p := prior_sigma(n, u, nominal))]
     if above:
         worst = sorted(above, key=lambda x: -x[1] / x[2])
-        listed = ", ".join(f"{n} σ {s * MM_PER_M:.1f} mm (prior {p * MM_PER_M:.1f} mm)" for n, s, p in worst[:6])
+        listed = ", ".join(f"{n} σ {_in_unit(n, s)} (prior {_in_unit(n, p)})" for n, s, p in worst[:6])
         out.append(f"{len(above)} parameter{'s' if len(above) > 1 else ''} determined worse by the data than by the prior "
                    f"in the robot file: {listed}{' and more' if len(above) > 6 else ''}. There the identified values are less "
                    "certain than the nominal ones: measure poses that separate the parameters better (larger rotations, "
@@ -65,19 +78,25 @@ def _pct(initial, final) -> dict | None:
 
 
 def cables_table(robot, names: list[str], sigmas) -> list[dict]:
-    """Per cable: anchor, offset, attachment and their σ (0 where not estimated or held)."""
+    """Per cable: anchor, offset, attachment and their σ (0 where not estimated or held); with
+    pulleys the radius (m), with elastic cables the stiffness EA (N), each with its σ."""
     sig = dict(zip(names, sigmas))
     out = []
     for i in range(robot.m):
         n = i + 1
-        out.append({
+        row = {
             "anchor": robot.anchors[i].tolist(),
             "anchor_sigma": [float(sig.get(f"a{n}.{c}", 0.0)) for c in "xyz"],
             "offset": float(robot.offsets[i]),
             "offset_sigma": float(sig.get(f"dl{n}", 0.0)),
             "attachment": robot.attachments[i].tolist(),
             "attachment_sigma": [float(sig.get(f"b{n}.{c}", 0.0)) for c in "xyz"],
-        })
+        }
+        if robot.pulley_radius is not None:
+            row.update(pulley_radius=float(robot.pulley_radius[i]), pulley_radius_sigma=float(sig.get(f"r{n}", 0.0)))
+        if robot.stiffness is not None:
+            row.update(stiffness=float(robot.stiffness[i]), stiffness_sigma=float(sig.get(f"ea{n}", 0.0)))
+        out.append(row)
     return out
 
 
@@ -235,6 +254,14 @@ class CableRow:
     """Attachment b_i (m), identified or nominal."""
     attachment_sigma: np.ndarray
     """Its σ per coordinate (m)."""
+    pulley_radius: float | None = None
+    """Pulley radius r_i (m), identified or nominal; None without pulleys."""
+    pulley_radius_sigma: float | None = None
+    """Its σ (m), 0 where not estimated."""
+    stiffness: float | None = None
+    """Axial stiffness EA_i (N), identified or nominal; None for inextensible cables."""
+    stiffness_sigma: float | None = None
+    """Its σ (N), 0 where not estimated."""
 
 
 @dataclass(frozen=True)

@@ -110,14 +110,28 @@ class Robot:
         """Number of cables."""
         return len(self.offsets)
 
-    def with_parameters(self, anchors=None, attachments=None, offsets=None) -> "Robot":
-        """A copy with some geometric parameters replaced."""
+    def with_parameters(self, anchors=None, attachments=None, offsets=None, pulley_radius=None, stiffness=None) -> "Robot":
+        """A copy with some geometric parameters (and pulley radii, cable stiffness) replaced."""
         return replace(
             self,
             anchors=self.anchors if anchors is None else np.asarray(anchors, float),
             attachments=self.attachments if attachments is None else np.asarray(attachments, float),
             offsets=self.offsets if offsets is None else np.asarray(offsets, float),
+            pulley_radius=self.pulley_radius if pulley_radius is None else np.asarray(pulley_radius, float),
+            stiffness=self.stiffness if stiffness is None else np.asarray(stiffness, float),
         )
+
+    @property
+    def elastic(self) -> bool:
+        """The cables have a stated axial stiffness: with tensions, L_i = (ρ_i + Δl_i)(1 + τ_i/EA_i)."""
+        return self.stiffness is not None
+
+    def stretch_factors(self, tensions) -> np.ndarray | float:
+        """s_i = 1 + τ_i / EA_i for tensions τ (…, m) (N): the stretched over the unstretched length of
+        each cable (Hooke). 1.0 without tensions or without stiffness (inextensible)."""
+        if tensions is None or self.stiffness is None:
+            return 1.0
+        return 1.0 + np.asarray(tensions, float) / self.stiffness
 
     @property
     def has_pulleys(self) -> bool:
@@ -185,14 +199,23 @@ def cable_lengths(robot: Robot, P, R) -> np.ndarray:
     return L[0] if single else L
 
 
-def calibration_residuals(robot: Robot, P, R, rho) -> np.ndarray:
-    """f_{k,i} = ||P_k + R_k b_i − a_i|| − (ρ_{k,i} + Δl_i) (eq 1 as a residual, §3.2), shape (N, m)."""
-    return np.reshape(cable_lengths(robot, P, R), np.shape(rho)) - (np.asarray(rho, float) + robot.offsets)
+def calibration_residuals(robot: Robot, P, R, rho, tensions=None) -> np.ndarray:
+    """f_{k,i} = ||P_k + R_k b_i − a_i|| − (ρ_{k,i} + Δl_i) (eq 1 as a residual, §3.2), shape (N, m);
+    elastic cables with ``tensions`` (N, m): L_{k,i} − (ρ_{k,i} + Δl_i)(1 + τ_{k,i}/EA_i)."""
+    return np.reshape(cable_lengths(robot, P, R), np.shape(rho)) - (np.asarray(rho, float) + robot.offsets) * robot.stretch_factors(tensions)
 
 
-def unwound_lengths(robot: Robot, P, R) -> np.ndarray:
-    """The encoder readings ρ_i = L_i − Δl_i that put the platform at (P, R)."""
-    return cable_lengths(robot, P, R) - robot.offsets
+def unwound_lengths(robot: Robot, P, R, tensions=None) -> np.ndarray:
+    """The encoder readings ρ_i = L_i − Δl_i that put the platform at (P, R); elastic cables under
+    ``tensions`` (N, m): ρ_i = L_i / (1 + τ_i/EA_i) − Δl_i (the unstretched length unwound)."""
+    return cable_lengths(robot, P, R) / robot.stretch_factors(tensions) - robot.offsets
+
+
+def distributed_tensions(robot: Robot, P, R) -> np.ndarray:
+    """The tension distribution (least total tension under the platform weight) at each pose (N, m):
+    the tensions an elastic model uses when none were measured. Raises NotWrenchFeasible."""
+    P, R, _ = _batch(P, R)
+    return np.array([tension_distribution(robot, p, r).tensions for p, r in zip(P, R)])
 
 
 def _unit_and_lever(robot: Robot, P, R):

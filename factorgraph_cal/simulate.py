@@ -42,13 +42,21 @@ class Dataset:
 
 
 def perturb(robot: Robot, rng: np.random.Generator) -> Robot:
-    """The robot with every parameter moved by one draw of its stated uncertainty."""
+    """The robot with every parameter moved by one draw of its stated uncertainty (pulley radii and
+    cable stiffness too, where the robot has them and [uncertainty] states their σ; the stiffness σ
+    is relative)."""
     u = robot.uncertainty
-    return robot.with_parameters(
+    out = robot.with_parameters(
         anchors=robot.anchors + rng.normal(0, u.anchor, robot.anchors.shape),
         attachments=robot.attachments + rng.normal(0, u.attachment, robot.attachments.shape),
         offsets=robot.offsets + rng.normal(0, u.offset, robot.m),
     )
+    if robot.has_pulleys and u.pulley_radius is not None:
+        r = robot.pulley_radius
+        out = out.with_parameters(pulley_radius=np.where(r > 0, np.maximum(r + rng.normal(0, u.pulley_radius, robot.m), 0.0), 0.0))
+    if robot.elastic and u.stiffness is not None:
+        out = out.with_parameters(stiffness=robot.stiffness * (1 + rng.normal(0, u.stiffness, robot.m)))
+    return out
 
 
 SAMPLINGS = ("uniform", "border")
@@ -104,7 +112,9 @@ def simulate(
     sampling: str = "uniform",
 ) -> Dataset:
     """A dataset measured on ``robot`` (the truth). ``validation`` of the ``configs`` are held out;
-    ``outliers`` identification configurations get one gross cable-length error each."""
+    ``outliers`` identification configurations get one gross cable-length error each. With a platform
+    mass the tensions are those of the tension distribution at the true poses, measured with noise (tau
+    columns); elastic cables (the robot's stiffness) are stretched by them."""
     if not 0 <= validation <= configs:
         raise ValueError(f"--validation {validation} must be between 0 and --configs {configs}")
     if not 0 <= outliers <= configs - validation:
@@ -113,7 +123,11 @@ def simulate(
     u = robot.uncertainty
     nominal = perturb(robot, rng)
     P, R = random_poses(robot, configs, rng, workspace, rotation_deg, sampling)
-    rho = unwound_lengths(robot, P, R) + rng.normal(0, u.cable_length, (configs, robot.m))
+    true_tensions = None
+    if robot.platform_mass is not None:
+        true_tensions = np.array([tension_distribution(robot, p, r).tensions for p, r in zip(P, R)])
+    # elastic cables (stiffness and platform mass): the encoders unwind the unstretched length L/(1 + τ/EA) − Δl
+    rho = unwound_lengths(robot, P, R, true_tensions) + rng.normal(0, u.cable_length, (configs, robot.m))
     sets = np.array([IDENTIFICATION] * (configs - validation) + [VALIDATION] * validation)
     order = rng.permutation(configs)
     sets = sets[order]
@@ -130,8 +144,8 @@ def simulate(
     else:
         Pm, Rm = np.full((configs, 3), np.nan), np.full((configs, 3, 3), np.nan)
     tensions = None
-    if robot.platform_mass is not None:
-        tensions = np.array([tension_distribution(robot, p, r).tensions for p, r in zip(P, R)])
-        tensions = np.maximum(tensions + rng.normal(0, TENSION_NOISE, tensions.shape), 0.0)
+    if true_tensions is not None:  # measured with the noise σ_τ of [uncertainty] tension, TENSION_NOISE when not stated
+        sigma_tau = TENSION_NOISE if u.tension is None else u.tension
+        tensions = np.maximum(true_tensions + rng.normal(0, sigma_tau, true_tensions.shape), 0.0)
     meas = Measurements(ids, rho, Pm, Rm, tensions, sets)
     return Dataset(robot, nominal, meas, P, R, made)

@@ -178,15 +178,54 @@ def calibrate(
     separate some parameters (the message names them).
     """
     ident, val = _check(robot, measurements, method, self_calibration, robust, estimate, scheme)
-    with single_threaded_blas():
-        return _calibrate(robot, measurements, ident, val, method, self_calibration, robust, estimate, scheme, max_iterations)
-
-
-def _calibrate(robot, measurements, ident, val, method, self_calibration, robust, estimate, scheme, max_iterations) -> Result:
     warnings: list[str] = []
+    measurements = cable_tensions(robot, measurements, self_calibration, warnings)
+    if "stiffness" in estimate and measurements.tensions is None:
+        raise ProblemError("--estimate stiffness needs tensions: tau_1..tau_m columns in the measurements, or platform_mass "
+                           "in the robot file for the tension distribution")
+    ident, val = measurements.of_set(IDENTIFICATION), measurements.of_set(VALIDATION)
+    with single_threaded_blas():
+        return _calibrate(robot, measurements, ident, val, method, self_calibration, robust, estimate, scheme, max_iterations, warnings)
+
+
+def cable_tensions(robot: Robot, measurements: Measurements, self_calibration: bool, warnings: list) -> Measurements:
+    """The measurements an elastic model needs: as they are with tau_i columns (or for inextensible
+    cables); without them but with platform_mass, with the tension distribution (least total tension
+    under the platform weight) at each configuration's tracker pose, or without one (self-calibration)
+    at its FK pose with the nominal inextensible robot, said in ``warnings``; otherwise as they are,
+    the stiffness unused, said in ``warnings``."""
+    from dataclasses import replace
+
+    from .robot import NotWrenchFeasible, distributed_tensions
+
+    if not robot.elastic or measurements.tensions is not None:
+        return measurements
+    if robot.platform_mass is None:
+        warnings.append("the robot file gives the cable stiffness but the measurements have no tau_1..tau_m columns and the robot "
+                        "file no platform_mass: without tensions the cables are calibrated as inextensible (eq 1)")
+        return measurements
+    use = measurements.has_tracker & (not self_calibration)
+    P, R = measurements.tracker_positions.copy(), measurements.tracker_rotations.copy()
+    if (~use).any():
+        fk = forward_kinematics(robot, measurements.rho[~use])
+        P[~use], R[~use] = fk.positions, fk.rotations
+    try:
+        tensions = distributed_tensions(robot, P, R)
+    except NotWrenchFeasible as exc:
+        raise ProblemError(f"the elastic cable model needs tensions, and the tension distribution has none: {exc}. "
+                           "Give measured tensions (tau_1..tau_m columns)") from None
+    where = "tracker poses" if use.all() else "FK poses with the nominal parameters" if not use.any() else "tracker poses (FK poses elsewhere)"
+    warnings.append(f"elastic cables without measured tensions: the tensions are those of the tension distribution for the "
+                    f"platform mass ({robot.platform_mass:g} kg, least total tension in [{robot.tension_min:g}, {robot.tension_max:g}] N) "
+                    f"at the {where}; the robot's real tensions may differ: measure them (tau_1..tau_m columns) where you can")
+    return replace(measurements, tensions=tensions)
+
+
+def _calibrate(robot, measurements, ident, val, method, self_calibration, robust, estimate, scheme, max_iterations, warnings) -> Result:
     attachments = "attachments" in estimate
     gauge, b_gauge, gauge_note = choose_gauges(robot, method, self_calibration, attachments)
-    problem = Problem(robot, ident, method, self_calibration, attachments, gauge, b_gauge)
+    problem = Problem(robot, ident, method, self_calibration, attachments, gauge, b_gauge,
+                      estimate_pulleys="pulleys" in estimate, estimate_stiffness="stiffness" in estimate)
     P0, R0 = initial_poses(robot, ident, self_calibration, warnings)
     values0 = initial_values(problem, (P0, R0))
     graph0 = build_graph(problem, values0)
@@ -205,14 +244,14 @@ def _calibrate(robot, measurements, ident, val, method, self_calibration, robust
     if problem.poses_fixed:
         P0, R0 = Pf, Rf
     sigma = robot.uncertainty.cable_length
-    initial_res = calibration_residuals(robot, P0, R0, ident.rho)
-    final_res = calibration_residuals(identified, Pf, Rf, ident.rho)
+    initial_res = calibration_residuals(robot, P0, R0, ident.rho, ident.tensions)
+    final_res = calibration_residuals(identified, Pf, Rf, ident.rho, ident.tensions)
 
     use_tracker = not self_calibration
     # FK_LS of the validation configurations, once per robot: shared by the residuals, the
     # displacement errors and the reported poses
-    fk0 = forward_kinematics(robot, val.rho) if len(val) else None
-    fk1 = forward_kinematics(identified, val.rho) if len(val) else None
+    fk0 = forward_kinematics(robot, val.rho, tensions=val.tensions) if len(val) else None
+    fk1 = forward_kinematics(identified, val.rho, tensions=val.tensions) if len(val) else None
     v_init = equation_residuals(robot, val, use_tracker, fk0) if len(val) else None
     v_final = equation_residuals(identified, val, use_tracker, fk1) if len(val) else None
     pose_ids, positions, rotations, rms = _all_poses(identified, measurements, ident, Pf, Rf, val, fk1)
@@ -282,7 +321,8 @@ def _all_poses(identified: Robot, measurements: Measurements, ident: Measurement
         rows = rows + solved
     other = np.setdiff1d(np.arange(len(measurements)), rows)
     if len(other):
-        fk = forward_kinematics(identified, measurements.rho[other])
+        fk = forward_kinematics(identified, measurements.rho[other],
+                                tensions=None if measurements.tensions is None else measurements.tensions[other])
         P[other], R[other] = fk.positions, fk.rotations
-    rms = np.sqrt(np.mean(calibration_residuals(identified, P, R, measurements.rho) ** 2, axis=1))
+    rms = np.sqrt(np.mean(calibration_residuals(identified, P, R, measurements.rho, measurements.tensions) ** 2, axis=1))
     return list(measurements.ids), P, R, rms

@@ -27,9 +27,9 @@ def equation_residuals(robot: Robot, meas: Measurements, use_tracker: bool, fk: 
     """|f_{k,i}| per configuration and cable: at the tracker poses, or at the FK_LS pose (self-calibration).
     ``fk``: FK_LS of ``meas`` with ``robot`` when already solved."""
     if use_tracker and meas.has_tracker.all():
-        return np.abs(calibration_residuals(robot, meas.tracker_positions, meas.tracker_rotations, meas.rho))
-    fk = forward_kinematics(robot, meas.rho) if fk is None else fk
-    return np.abs(calibration_residuals(robot, fk.positions, fk.rotations, meas.rho))
+        return np.abs(calibration_residuals(robot, meas.tracker_positions, meas.tracker_rotations, meas.rho, meas.tensions))
+    fk = forward_kinematics(robot, meas.rho, tensions=meas.tensions) if fk is None else fk
+    return np.abs(calibration_residuals(robot, fk.positions, fk.rotations, meas.rho, meas.tensions))
 
 
 def register_frame(model_positions: np.ndarray, tracker_positions: np.ndarray) -> np.ndarray:
@@ -54,7 +54,7 @@ def displacement_errors(robot: Robot, meas: Measurements, frame: np.ndarray | No
     meas = meas.subset(has)
     if len(meas) < 2:
         return None
-    fk = forward_kinematics(robot, meas.rho) if fk is None else _rows(fk, has)
+    fk = forward_kinematics(robot, meas.rho, tensions=meas.tensions) if fk is None else _rows(fk, has)
     j, k = np.triu_indices(len(meas), 1)
     dP_meas = meas.tracker_positions[k] - meas.tracker_positions[j]
     dP_fk = (fk.positions[k] - fk.positions[j]) @ (np.eye(3) if frame is None else frame).T

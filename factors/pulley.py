@@ -1,11 +1,20 @@
-"""Eq 1 over swivelling exit pulleys, one factor per configuration with all its cables:
-e_i = L_i(T, a_i, b_i; r_i, v_i) − (ρ_i + Δl_i), L_i = r_i β_i + ||B_i − A_i|| (factorgraph_cal.pulleys).
+"""Eq 1 with a cable model, one factor per configuration with all its cables: swivelling exit pulleys
+(factorgraph_cal.pulleys) and elastic cables, each optional.
+
+    e_i = L_i(T, a_i, b_i; r_i, v_i) − (ρ_i + Δl_i)(1 + τ_i / EA_i)
+
+L_i is the geometric length from the anchor (or the pulley's entry point) to B_i = t + R b_i: the
+straight ||B_i − a_i|| of eq 1, or r_i β_i + ||B_i − A_i|| over a pulley. ρ_i + Δl_i is the unstretched
+length; a cable of axial stiffness EA_i under the measured tension τ_i is stretched by the factor
+s_i = 1 + τ_i / EA_i (Hooke). Without tensions or stiffness s_i = 1.
 
 One m-dimensional CustomFactor per configuration (not one per cable): a single Python callback
 computes every cable at once, vectorised. Jacobians, with t_i the unit direction of the straight part
-from the leaving point A_i to B_i = t + R b_i (GTSAM's Pose3 tangent [ω, v]):
-∂e_i/∂T = [−(t_iᵀR)[b_i]×, t_iᵀR], ∂e_i/∂a_i = −t_iᵀ, ∂e_i/∂β_i = 1 (β = −Δl), ∂e_i/∂b_i = t_iᵀR.
-The radii r_i and axes v_i are constants here (held at their robot-file values).
+toward B_i (GTSAM's Pose3 tangent [ω, v]; the offset variable stores β_i = −Δl_i):
+∂e_i/∂T = [−(t_iᵀR)[b_i]×, t_iᵀR], ∂e_i/∂a_i = −t_iᵀ, ∂e_i/∂β_i = s_i, ∂e_i/∂b_i = t_iᵀR,
+∂e_i/∂r_i = β_wrap,i − sin β_wrap,i (the wrap angle), ∂e_i/∂EA_i = (ρ_i + Δl_i) τ_i / EA_i².
+Radii and stiffness are constants unless their keys are given (the stiffness variable stores EA in
+units of ``stiffness_unit`` N).
 """
 from __future__ import annotations
 
@@ -21,29 +30,66 @@ def _skew_rows(b: np.ndarray) -> np.ndarray:
     return S
 
 
-def pulley_configuration_factor(pose_key, anchor_keys, offset_keys, attachment_keys, rho, attachments, radii, axes, noise,
-                                fixed_pose=None) -> gtsam.CustomFactor:
-    """All m cables of one configuration over their pulleys, an m-dimensional residual.
+def cable_paths(anchors, attachment_points, radii=None, axes=None):
+    """(L, t, ∂L/∂r or None) of the cables from the anchors (…, m, 3) to the attachment points B
+    (…, m, 3): straight (eq 1) without radii, else over the pulleys (factorgraph_cal.pulleys)."""
+    if radii is None:
+        d = attachment_points - anchors
+        L = np.sqrt((d * d).sum(axis=-1))
+        return L, d / L[..., None], None
+    from factorgraph_cal.pulleys import pulley_geometry  # the pulley model: imported here to keep `factors` free of a cycle
+
+    g = pulley_geometry(anchors, axes, radii, attachment_points)
+    return g.lengths, g.directions, g.radius_derivative
+
+
+def stretch(tensions, stiffness):
+    """s_i = 1 + τ_i / EA_i (1 without tensions or stiffness)."""
+    if tensions is None or stiffness is None:
+        return 1.0
+    return 1.0 + np.asarray(tensions, float) / np.asarray(stiffness, float)
+
+
+def cable_model_factor(pose_key, anchor_keys, offset_keys, attachment_keys, rho, attachments, noise, *, radii=None, axes=None,
+                       tensions=None, stiffness=None, radius_keys=None, stiffness_keys=None, stiffness_unit: float = 1.0,
+                       fixed_pose=None) -> gtsam.CustomFactor:
+    """All m cables of one configuration with the cable model, an m-dimensional residual (module docstring).
 
     ``pose_key``: the configuration's Pose3, or None with ``fixed_pose`` = (P, R) held (WLS, §3.1.1).
     ``attachment_keys`` None: the attachments are the constants ``attachments`` (m, 3).
-    ``radii`` (m,) and ``axes`` (m, 3): the pulleys (radius 0: a plain anchor point).
+    ``radii`` (m,) and ``axes`` (m, 3): the pulleys (None: straight cables); ``radius_keys``: the radii
+    are variables (doubles, m) instead. ``tensions`` (m,, N) with ``stiffness`` (m,, N): elastic cables;
+    ``stiffness_keys``: EA_i are variables (doubles, in units of ``stiffness_unit`` N) instead.
     """
-    from factorgraph_cal.pulleys import pulley_geometry  # the pulley model: imported here to keep `factors` free of a cycle
-
     m = len(anchor_keys)
     rho = np.asarray(rho, float)
     fixed_b = np.asarray(attachments, float)
     fixed_bx = _skew_rows(fixed_b)
-    radii, axes = np.asarray(radii, float), np.asarray(axes, float)
+    fixed_r = None if radii is None else np.asarray(radii, float)
+    axes = None if axes is None else np.asarray(axes, float)
+    tau = None if tensions is None else np.asarray(tensions, float)
+    fixed_ea = None if stiffness is None else np.asarray(stiffness, float)
+    if radius_keys is not None and axes is None:
+        raise ValueError("estimated pulley radii need the pulley axes")
+    if stiffness_keys is not None and tau is None:
+        raise ValueError("estimated stiffness needs the tensions")
     pose_keys = [] if pose_key is None else [pose_key]
-    keys = pose_keys + list(anchor_keys) + list(offset_keys) + (list(attachment_keys) if attachment_keys is not None else [])
+    extra = [list(k) for k in (attachment_keys, radius_keys, stiffness_keys) if k is not None]
+    keys = pose_keys + list(anchor_keys) + list(offset_keys) + [k for group in extra for k in group]
     first_anchor = len(pose_keys)
+    at_b = first_anchor + 2 * m
+    at_r = at_b + (m if attachment_keys is not None else 0)
+    at_k = at_r + (m if radius_keys is not None else 0)
     cables = np.arange(m)
-    offset_jacobians = [np.eye(m)[:, i : i + 1].copy() for i in range(m)]  # ∂e/∂β_i: constant
-    last = []  # [a, B, geometry] of the last call
+    last = []  # [a, B, r, path] of the last call
     if fixed_pose is not None:
         P_fixed, R_fixed = np.asarray(fixed_pose[0], float), np.asarray(fixed_pose[1], float)
+
+    def columns(values_on_diagonal):
+        """Per cable i, the (m, 1) Jacobian with value_i in row i."""
+        out = np.zeros((m, m, 1))
+        out[cables, cables, 0] = values_on_diagonal
+        return out
 
     def error(this: gtsam.CustomFactor, values: gtsam.Values, H):
         if pose_key is None:
@@ -54,58 +100,82 @@ def pulley_configuration_factor(pose_key, anchor_keys, offset_keys, attachment_k
         a = np.array([values.atPoint3(k) for k in anchor_keys])
         beta = np.array([values.atDouble(k) for k in offset_keys])
         b = fixed_b if attachment_keys is None else np.array([values.atPoint3(k) for k in attachment_keys])
+        r = fixed_r if radius_keys is None else np.array([values.atDouble(k) for k in radius_keys])
+        ea = fixed_ea if stiffness_keys is None else stiffness_unit * np.array([values.atDouble(k) for k in stiffness_keys])
         B = P + b @ R.T
-        if last and np.array_equal(last[0], a) and np.array_equal(last[1], B):
-            g = last[2]  # LM linearises where it last evaluated the error: the same geometry
+        if last and np.array_equal(last[0], a) and np.array_equal(last[1], B) and (r is None or np.array_equal(last[2], r)):
+            path = last[3]  # LM linearises where it last evaluated the error: the same geometry
         else:
-            g = pulley_geometry(a, axes, radii, B)
-            last[:] = [a, B, g]
+            path = cable_paths(a, B, r, axes)
+            last[:] = [a, B, r, path]
+        L, t, dL_dr = path
+        s = stretch(tau, ea)
+        unstretched = rho - beta
         if H is not None:
-            t = g.directions
             tR = t @ R
             if pose_key is not None:
                 bx = fixed_bx if attachment_keys is None else _skew_rows(b)
                 H[0] = np.concatenate([-np.einsum("mj,mjk->mk", tR, bx), tR], axis=1)
             Ha = np.zeros((m, m, 3))  # Ha[i] is ∂e/∂a_i: row i only
             Ha[cables, cables] = -t
+            Hl = columns(np.broadcast_to(s, (m,)))
             for i in range(m):
                 H[first_anchor + i] = Ha[i]
-                H[first_anchor + m + i] = offset_jacobians[i]
+                H[first_anchor + m + i] = Hl[i]
             if attachment_keys is not None:
                 Hb = np.zeros((m, m, 3))
                 Hb[cables, cables] = tR
                 for i in range(m):
-                    H[first_anchor + 2 * m + i] = Hb[i]
-        return g.lengths + beta - rho
+                    H[at_b + i] = Hb[i]
+            if radius_keys is not None:
+                Hr = columns(dL_dr)
+                for i in range(m):
+                    H[at_r + i] = Hr[i]
+            if stiffness_keys is not None:
+                Hk = columns(unstretched * tau / ea**2 * stiffness_unit)
+                for i in range(m):
+                    H[at_k + i] = Hk[i]
+        return L - unstretched * s
 
     return gtsam.CustomFactor(noise, gtsam.KeyVector(keys), error)
 
 
+def pulley_configuration_factor(pose_key, anchor_keys, offset_keys, attachment_keys, rho, attachments, radii, axes, noise,
+                                fixed_pose=None) -> gtsam.CustomFactor:
+    """All m cables of one configuration over their pulleys (radius 0: a plain anchor point), inextensible:
+    cable_model_factor with constant radii ``radii`` (m,) and axes ``axes`` (m, 3)."""
+    return cable_model_factor(pose_key, anchor_keys, offset_keys, attachment_keys, rho, attachments, noise, radii=radii, axes=axes,
+                              fixed_pose=fixed_pose)
+
+
 class PulleyBatch:
-    """The pulley factors of many configurations (free poses, constant attachments) evaluated at once.
+    """The cable-model factors of many configurations (free poses, constant attachments, radii and
+    stiffness) evaluated at once: pulleys and elastic cables, each optional.
 
     Python-driven LM uses it instead of one callback per factor: it reads the shared anchors and
     offsets once, computes every configuration's residuals and Jacobians in one vectorised pass, and
     returns exactly what ``graph.linearize`` / ``graph.error`` give for those factors (per cable, a
-    1-row JacobianFactor on (pose, a_i, β_i), whitened by σ and reweighted like GTSAM's Robust noise
+    1-row JacobianFactor on (pose, a_i, β_i), whitened by its σ and reweighted like GTSAM's Robust noise
     model: rows of a configuration × sqrt(w(‖whitened residual‖))). Tested against the factors.
     """
 
-    def __init__(self, factor_indices, pose_keys, anchor_keys, offset_keys, rho, attachments, radii, axes, noise_models):
-        from factorgraph_cal.pulleys import pulley_geometry
-
-        self._geometry = pulley_geometry
+    def __init__(self, factor_indices, pose_keys, anchor_keys, offset_keys, rho, attachments, radii, axes, noise_models,
+                 tensions=None, stiffness=None):
         self.factor_indices = list(factor_indices)
         """Indices of these factors in the graph (to be left out of its own linearisation)."""
         self.pose_keys, self.anchor_keys, self.offset_keys = list(pose_keys), list(anchor_keys), list(offset_keys)
         self.rho = np.asarray(rho, float)
         self.b = np.asarray(attachments, float)
         self.bx = _skew_rows(self.b)
-        self.radii, self.axes = np.asarray(radii, float), np.asarray(axes, float)
+        self.radii = None if radii is None else np.asarray(radii, float)
+        self.axes = None if axes is None else np.asarray(axes, float)
+        self.s = np.broadcast_to(stretch(tensions, stiffness), self.rho.shape)
+        """s_{k,i} = 1 + τ_{k,i} / EA_i per configuration and cable (1: inextensible)."""
         self.noise = list(noise_models)
         base = [nm.noise() if isinstance(nm, gtsam.noiseModel.Robust) else nm for nm in self.noise]
-        self.sigma = np.array([float(nm.sigmas()[0]) for nm in base])
-        """σ per configuration (isotropic)."""
+        m = len(self.anchor_keys)
+        self.sigma = np.array([np.broadcast_to(np.asarray(nm.sigmas(), float), (m,)) for nm in base]).reshape(-1, m)
+        """σ per configuration and cable."""
         self.robust = [isinstance(nm, gtsam.noiseModel.Robust) for nm in self.noise]
 
     def _residuals(self, values: gtsam.Values, jacobians: bool):
@@ -115,30 +185,31 @@ class PulleyBatch:
         a = np.array([values.atPoint3(k) for k in self.anchor_keys])
         beta = np.array([values.atDouble(k) for k in self.offset_keys])
         B = P[:, None, :] + np.einsum("nij,mj->nmi", R, self.b)
-        g = self._geometry(a, self.axes, self.radii, B)
-        e = g.lengths + beta - self.rho
-        return (e, g.directions, R) if jacobians else (e, None, None)
+        L, t, _ = cable_paths(np.broadcast_to(a, B.shape), B, self.radii, self.axes)
+        e = L - (self.rho - beta) * self.s
+        return (e, t, R) if jacobians else (e, None, None)
 
     def error(self, values: gtsam.Values) -> float:
         """Σ over these factors of their error (robust loss of the whitened residual)."""
         e, _, _ = self._residuals(values, False)
-        d2 = ((e / self.sigma[:, None]) ** 2).sum(axis=1)
+        d2 = ((e / self.sigma) ** 2).sum(axis=1)
         return float(sum(nm.loss(float(x)) for nm, x in zip(self.noise, d2)) if any(self.robust) else 0.5 * d2.sum())
 
     def add_linear(self, linear: gtsam.GaussianFactorGraph, values: gtsam.Values) -> None:
         """Add the whitened linearisation of these factors at ``values`` to ``linear``."""
         e, t, R = self._residuals(values, True)
-        w = e / self.sigma[:, None]
+        w = e / self.sigma
         scale = 1 / self.sigma
         if any(self.robust):
-            scale = scale * np.sqrt([nm.weight(wk) if r else 1.0 for nm, wk, r in zip(self.noise, w, self.robust)])
+            scale = scale * np.sqrt([nm.weight(wk) if r else 1.0 for nm, wk, r in zip(self.noise, w, self.robust)])[:, None]
         tR = np.einsum("nmi,nij->nmj", t, R)
-        J = np.concatenate([-np.einsum("nmj,mjk->nmk", tR, self.bx), tR], axis=2) * scale[:, None, None]
-        Ja = -t * scale[:, None, None]
-        bvec = -e * scale[:, None]
+        J = np.concatenate([-np.einsum("nmj,mjk->nmk", tR, self.bx), tR], axis=2) * scale[..., None]
+        Ja = -t * scale[..., None]
+        Jl = self.s * scale
+        bvec = -e * scale
         unit = gtsam.noiseModel.Unit.Create(1)
         m = len(self.anchor_keys)
         for n, x in enumerate(self.pose_keys):
             for i in range(m):
                 linear.add(gtsam.JacobianFactor(x, J[n, i][None], self.anchor_keys[i], Ja[n, i][None], self.offset_keys[i],
-                                                np.array([[scale[n]]]), bvec[n, i : i + 1], unit))
+                                                np.array([[Jl[n, i]]]), bvec[n, i : i + 1], unit))

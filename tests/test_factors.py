@@ -14,7 +14,7 @@ UNIT = gtsam.noiseModel.Unit.Create(1)
 
 
 
-DIM = {"x": 6, "a": 3, "b": 3, "l": 1}
+DIM = {"x": 6, "a": 3, "b": 3, "l": 1, "r": 1, "k": 1}  # r: pulley radius, k: cable stiffness
 
 
 def key_dim(key):

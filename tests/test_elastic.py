@@ -1,0 +1,306 @@
+"""Elastic cables, L_i = (ρ_i + Δl_i)(1 + τ_i/EA_i), and estimated pulley radii and stiffness: the
+cable-model factor's Jacobians, the measured-tension columns, FK/IK with tensions, and calibration
+against simulated truth where the ideal (inextensible) model fails on the same data."""
+from dataclasses import replace
+
+import gtsam
+import numpy as np
+import pytest
+
+from factorgraph_cal.graph import RADII, STIFFNESS, ParameterLayout, Problem, build_graph, elastic_sigmas, initial_values
+from factorgraph_cal.incremental import IncrementalCalibration
+from factorgraph_cal.io import InputError, load_measurements, measurements_to_frame, save_measurements
+from factorgraph_cal.kinematics import forward_kinematics
+from factorgraph_cal.robot import cable_lengths, unwound_lengths
+from factorgraph_cal.simulate import random_poses, simulate
+from factorgraph_cal.solve import ProblemError, calibrate
+from factors import cable_model_factor, offset_value
+from test_factors import check_jacobians
+from test_pulleys import geometry_with_wrap, with_pulleys
+
+STEEL, DYNEEMA = 9e4, 3e5  # N: EA of the issue's steel and Dyneema cables
+SEEDS = range(5)
+
+
+def elastic(robot, stiffness, mass, tension=1.0, relative=0.05):
+    """The robot with cables of axial stiffness EA = ``stiffness`` (N), a platform of ``mass`` (kg) and
+    tensions measured with σ_τ = ``tension`` (N); tension_max raised so that 50 kg stays wrench-feasible."""
+    return replace(robot, stiffness=np.full(robot.m, float(stiffness)), platform_mass=float(mass), tension_max=3000.0,
+                   uncertainty=replace(robot.uncertainty, tension=tension, stiffness=relative))
+
+
+def inextensible(robot):
+    return replace(robot, stiffness=None)
+
+
+def nees(result, truth, groups=("anchors", "offsets")):
+    """(share of the estimated parameters inside 3σ, joint NEES per dimension with the full covariance)."""
+    layout = ParameterLayout.from_names(result.names)
+    e = layout.of_robot(result.robot) - layout.of_robot(truth)
+    keep = [j for j, g in enumerate(layout.group_of) if g in groups]
+    e, C = e[keep], result.covariance.matrix[np.ix_(keep, keep)]
+    return float(np.mean(np.abs(e) <= 3 * np.sqrt(np.diag(C)))), float(e @ np.linalg.solve(C, e)) / len(e)
+
+
+# ---------------------------------------------------------------- the factor
+
+
+def _values(F, B_body, pose, radii, ea_stored):
+    m = len(F)
+    keys = {c: [gtsam.symbol(c, i + 1) for i in range(m)] for c in "alrkb"}
+    values = gtsam.Values()
+    values.insert(gtsam.symbol("x", 1), pose)
+    for i in range(m):
+        values.insert(keys["a"][i], F[i].copy())
+        values.insert(keys["l"][i], offset_value(0.4 + 0.01 * i))
+        values.insert(keys["b"][i], B_body[i].copy())
+        values.insert(keys["r"][i], float(radii[i]))
+        values.insert(keys["k"][i], float(ea_stored[i]))
+    return keys, values
+
+
+@pytest.mark.parametrize("deg", [45.0, 90.0, 179.9])
+@pytest.mark.parametrize("kind", ["elastic", "elastic pulleys", "radii", "stiffness", "radii and stiffness, fixed pose"])
+def test_cable_model_factor_jacobians(deg, kind):
+    """Pose, anchors, offsets, attachments, radii and stiffness against central differences; the
+    residual is L − (ρ + Δl)(1 + τ/EA)."""
+    rng = np.random.default_rng(int(deg))
+    pose = gtsam.Pose3(gtsam.Rot3.Expmap(rng.normal(0, 0.2, 3)), rng.normal(0, 0.3, 3))
+    F, v, r, B = geometry_with_wrap(np.deg2rad(deg))
+    F = np.vstack([F, F + [1.0, 0.5, 0.0], F - [0.5, 1.0, 0.0]])
+    v = np.vstack([v, v, [[0.0, 0.0, -1.0]]])
+    r = np.array([0.03, r[0], 0.08])
+    B_base = np.vstack([B, B + [0.2, 0.0, -0.5], B + [0.0, 0.3, -0.4]])
+    B_body = np.array([pose.transformTo(b) for b in B_base])
+    unit, ea = 1e5, np.array([9e4, 1.2e5, 3e5])
+    tau = np.array([40.0, 120.0, 300.0])
+    keys, values = _values(F, B_body, pose, r, ea / unit)
+    noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([1e-3, 2e-3, 1.5e-3]))
+    rho = np.array([1.0, 1.1, 0.9])
+    pulleys = kind != "elastic"
+    f = cable_model_factor(
+        None if "fixed" in kind else gtsam.symbol("x", 1), keys["a"], keys["l"], None if "fixed" in kind else keys["b"], rho, B_body, noise,
+        radii=r if pulleys else None, axes=v if pulleys else None, tensions=tau, stiffness=ea,
+        radius_keys=keys["r"] if "radii" in kind else None, stiffness_keys=keys["k"] if "stiffness" in kind else None,
+        stiffness_unit=unit, fixed_pose=(pose.translation(), pose.rotation().matrix()) if "fixed" in kind else None)
+    check_jacobians(f, values)
+    if pulleys:
+        from factorgraph_cal.pulleys import pulley_geometry
+        L = pulley_geometry(F, v, r, B_base).lengths
+    else:
+        L = np.linalg.norm(B_base - F, axis=1)
+    expected = L - (rho + 0.4 + 0.01 * np.arange(3)) * (1 + tau / ea)
+    np.testing.assert_allclose(f.unwhitenedError(values), expected, atol=1e-12)
+
+
+def test_elastic_batch_equals_the_factors(reelax8):
+    """The vectorised batch of elastic factors (per-cable σ, robust kernel) gives the graph's own
+    error and whitened linear system."""
+    from factorgraph_cal.graph import elimination_ordering
+    from factorgraph_cal.python_lm import BatchedGraph, pulley_batch
+
+    truth = elastic(reelax8, STEEL, 10.0)
+    data = simulate(truth, configs=12, validation=0, outliers=1, seed=3)
+    problem = Problem(truth, data.measurements, "odr")
+    assert problem.elastic and problem.cable_model
+    values = initial_values(problem, (data.measurements.tracker_positions, data.measurements.tracker_rotations))
+    cg = build_graph(problem, values, "welsch")
+    batch = pulley_batch(problem, cg)
+    assert batch is not None
+    split = BatchedGraph(cg.graph, batch)
+    assert split.error(values) == pytest.approx(cg.graph.error(values), rel=1e-12)
+    ordering = elimination_ordering(values)
+    A1, b1 = cg.graph.linearize(values).jacobian(ordering)
+    A2, b2 = split.linearize(values).jacobian(ordering)
+    np.testing.assert_allclose(A2.T @ A2, A1.T @ A1, rtol=0, atol=1e-9 * np.abs(A1.T @ A1).max())
+    np.testing.assert_allclose(A2.T @ b2, A1.T @ b1, rtol=0, atol=1e-9 * np.abs(A1.T @ b1).max())
+
+
+def test_elastic_sigma_propagates_the_tension_noise(reelax8):
+    robot = elastic(reelax8, STEEL, 10.0, tension=2.0)
+    rho, tau = np.array([[2.0] * 8]), np.array([[100.0] * 8])
+    s = 1 + 100.0 / STEEL
+    expected = np.sqrt((s * robot.uncertainty.cable_length) ** 2 + ((2.0 + robot.offsets) * 2.0 / STEEL) ** 2)
+    np.testing.assert_allclose(elastic_sigmas(robot, rho, tau), expected[None], rtol=1e-12)
+
+
+# ---------------------------------------------------------------- kinematics and files
+
+
+def test_ik_and_fk_with_tensions_round_trip(reelax8):
+    robot = elastic(reelax8, STEEL, 10.0)
+    P, R = random_poses(robot, 20, np.random.default_rng(1))
+    tau = np.random.default_rng(2).uniform(20, 200, (20, robot.m))
+    rho = unwound_lengths(robot, P, R, tau)
+    np.testing.assert_allclose((rho + robot.offsets) * (1 + tau / STEEL), cable_lengths(robot, P, R), rtol=0, atol=1e-12)
+    fk = forward_kinematics(robot, rho, tensions=tau)
+    assert fk.converged.all() and fk.consistent.all() and np.abs(fk.positions - P).max() < 1e-9
+    # without the tensions the same lengths put the platform elsewhere by the stretch (mm)
+    assert np.abs(forward_kinematics(robot, rho).positions - P).max() > 1e-4
+
+
+def test_tension_columns_round_trip_and_errors(reelax8, tmp_path):
+    data = simulate(elastic(reelax8, STEEL, 10.0), configs=4, validation=0, outliers=0, seed=1)
+    path = save_measurements(data.measurements, tmp_path / "m.csv")
+    back = load_measurements(path, reelax8.m)
+    np.testing.assert_allclose(back.tensions, data.measurements.tensions, rtol=1e-14)
+    frame = measurements_to_frame(data.measurements).astype(str)
+    for edit, message in [(lambda f: f.drop(columns=["tau_3"]), "column tau_3: missing tension column"),
+                          (lambda f: f.assign(tau_2=["12", "-1", "30", "4"]), "row 2 (line 3), column tau_2: negative value"),
+                          (lambda f: f.assign(tau_5=["12", "13", "x", "4"]), "row 3 (line 4), column tau_5: 'x' is not a number")]:
+        edit(frame).to_csv(tmp_path / "bad.csv", index=False)
+        with pytest.raises(InputError) as err:
+            load_measurements(tmp_path / "bad.csv", reelax8.m)
+        assert f"bad.csv: {message}" in str(err.value)
+
+
+def test_cli_refuses_a_bad_tension_cell(reelax8, tmp_path):
+    from conftest import REELAX8, run_cli
+
+    data = simulate(reelax8, configs=12, validation=0, outliers=0, seed=1)
+    frame = measurements_to_frame(data.measurements).astype(str)
+    frame["tau_4"] = ["nan?"] + list(frame["tau_4"][1:])
+    frame.to_csv(tmp_path / "m.csv", index=False)
+    out = run_cli("calibrate", REELAX8, tmp_path / "m.csv", "--out", tmp_path / "out")
+    assert out.returncode == 2 and "row 1 (line 2), column tau_4: 'nan?' is not a number" in out.stderr
+    assert "Traceback" not in out.stderr
+
+
+# ---------------------------------------------------------------- calibration against the truth
+
+
+CASES = {"steel 10 kg": (STEEL, 10.0), "steel 50 kg": (STEEL, 50.0), "Dyneema 10 kg": (DYNEEMA, 10.0), "Dyneema 50 kg": (DYNEEMA, 50.0)}
+
+
+@pytest.mark.parametrize("stiffness,mass", CASES.values(), ids=CASES.keys())
+def test_elastic_calibration_recovers_the_truth(reelax8, stiffness, mass):
+    """ODR with a tracker, 60 identification configurations, 5 seeds, tensions of the tension
+    distribution measured with σ_τ = 1 N: the elastic model covers the truth (≥ 95 % inside 3σ, joint
+    NEES ≤ 1.5 per dimension on average); the ideal model on the same data does not, and says so by its
+    χ² warning. Attachments and stiffness are held at their true values here."""
+    truth = elastic(reelax8, stiffness, mass)
+    ours, theirs, warned = [], [], []
+    for seed in SEEDS:
+        data = simulate(truth, configs=70, validation=10, outliers=0, seed=seed)
+        nominal = data.nominal_robot.with_parameters(attachments=truth.attachments, stiffness=truth.stiffness)
+        result = calibrate(nominal, data.measurements, robust="none")
+        assert not result.warnings, result.warnings
+        ours.append(nees(result, truth))
+        ideal = calibrate(inextensible(nominal), data.measurements, robust="none")
+        theirs.append(nees(ideal, truth))
+        warned.append(any(w.startswith("χ² = ") for w in ideal.warnings))
+    inside, joint = np.array(ours).T
+    assert inside.mean() >= 0.95 and joint.mean() <= 1.5, ours
+    inside_ideal, joint_ideal = np.array(theirs).T
+    assert inside_ideal.mean() < 0.95 or joint_ideal.mean() > 1.5, theirs
+    assert all(warned)
+
+
+def test_tensions_from_the_distribution_when_none_were_measured(reelax8):
+    """Without tau columns, platform_mass gives the tensions at the tracker poses, said in warnings."""
+    truth = elastic(reelax8, STEEL, 10.0)
+    data = simulate(truth, configs=50, validation=10, outliers=0, seed=1)
+    meas = replace(data.measurements, tensions=None)
+    nominal = data.nominal_robot.with_parameters(attachments=truth.attachments, stiffness=truth.stiffness)
+    result = calibrate(nominal, meas, robust="none")
+    assert any("tension distribution" in w for w in result.warnings)
+    inside, joint = nees(result, truth)
+    assert inside >= 0.95 and joint <= 2.0
+    no_mass = replace(nominal, platform_mass=None)
+    result = calibrate(no_mass, meas, robust="none")
+    assert any("calibrated as inextensible" in w for w in result.warnings)
+
+
+def test_elastic_wls_and_self_calibration(reelax8):
+    """WLS (poses held at the tracker, Σ_F with the elastic σ) and χ² self-calibration from cable
+    lengths and tensions alone (nominal within 5 mm / 1 cm, as the pulley test)."""
+    truth = elastic(reelax8, STEEL, 10.0)
+    out = []
+    for seed in range(3):
+        data = simulate(truth, configs=60, validation=10, outliers=0, seed=seed)
+        nominal = data.nominal_robot.with_parameters(attachments=truth.attachments, stiffness=truth.stiffness)
+        out.append(nees(calibrate(nominal, data.measurements, method="wls", robust="none"), truth))
+    inside, joint = np.array(out).T
+    assert inside.mean() >= 0.95 and joint.mean() <= 1.5, out
+    close = replace(truth, uncertainty=replace(truth.uncertainty, anchor=0.005, offset=0.01))
+    data = simulate(close, configs=60, validation=10, outliers=0, seed=2, tracker=False)
+    nominal = data.nominal_robot.with_parameters(attachments=truth.attachments, stiffness=truth.stiffness)
+    result = calibrate(nominal, data.measurements, method="chi2", self_calibration=True, robust="none")
+    inside, joint = nees(result, close)
+    assert inside >= 0.95 and joint <= 2.0 and not result.warnings, result.warnings
+
+
+def test_elastic_incremental_session_matches_batch(reelax8):
+    truth = elastic(reelax8, STEEL, 10.0)
+    data = simulate(truth, configs=30, validation=0, outliers=0, seed=4)
+    nominal = data.nominal_robot.with_parameters(attachments=truth.attachments, stiffness=truth.stiffness)
+    session = IncrementalCalibration(nominal)
+    for k in range(len(data.measurements)):
+        session.add(data.measurements.subset([k]))
+    session.refine()
+    batch = calibrate(nominal, data.measurements)
+    assert np.abs(session.estimate().robot.anchors - batch.robot.anchors).max() < 1e-6
+
+
+# ---------------------------------------------------------------- estimated radii and stiffness
+
+
+def test_parameter_names_of_radii_and_stiffness():
+    layout = ParameterLayout.from_names(["a1.x", "a1.y", "a1.z", "dl1", "r1", "ea1"])
+    assert layout.groups[2:] == (RADII, STIFFNESS)
+    assert layout.parse("ea1") == (STIFFNESS, 0, None) and layout.parse("r1") == (RADII, 0, None)
+    assert RADII.robot_field == "pulley_radius" and STIFFNESS.robot_field == "stiffness"
+
+
+@pytest.mark.parametrize("radius", [0.02, 0.05], ids=["2 cm", "5 cm"])
+def test_radii_estimation_recovers_the_truth(reelax8, radius):
+    """Nominal radii off the truth by their σ (2 mm): --estimate anchors,offsets,pulleys recovers them,
+    jointly consistent over 3 seeds; holding the wrong radii does not."""
+    truth = with_pulleys(replace(reelax8, uncertainty=replace(reelax8.uncertainty, pulley_radius=0.002)), radius)
+    ours, held = [], []
+    for seed in range(3):
+        data = simulate(truth, configs=70, validation=10, outliers=0, seed=seed)
+        nominal = data.nominal_robot.with_parameters(attachments=truth.attachments)
+        assert np.abs(nominal.pulley_radius - radius).max() > 1e-3  # the nominal radii are off
+        result = calibrate(nominal, data.measurements, robust="none", estimate=("anchors", "offsets", "pulleys"))
+        assert result.names[-8:] == [f"r{i}" for i in range(1, 9)] and not result.warnings, result.warnings
+        ours.append(nees(result, truth, ("anchors", "offsets", "pulleys")))
+        held.append(nees(calibrate(nominal, data.measurements, robust="none"), truth))
+    inside, joint = np.array(ours).T
+    assert inside.mean() >= 0.95 and joint.mean() <= 1.5, ours
+    assert np.array(held)[:, 1].mean() > 1.5, held
+
+
+def test_stiffness_estimation_recovers_the_truth(reelax8, tmp_path):
+    """Nominal EA off by its relative σ (10 %): --estimate anchors,offsets,stiffness recovers EA_i in N."""
+    truth = elastic(reelax8, STEEL, 50.0, relative=0.10)
+    out = []
+    for seed in range(3):
+        data = simulate(truth, configs=70, validation=10, outliers=0, seed=seed)
+        nominal = data.nominal_robot.with_parameters(attachments=truth.attachments)
+        assert np.abs(nominal.stiffness / STEEL - 1).max() > 0.03
+        result = calibrate(nominal, data.measurements, robust="none", estimate=("anchors", "offsets", "stiffness"))
+        assert result.names[-1] == "ea8" and 1e2 < result.sigma("ea1") < 0.1 * STEEL
+        assert not result.warnings, result.warnings  # σ in N against the relative prior × nominal EA
+        if seed == 0:
+            from factorgraph_cal.results import load_results, write_results
+            doc = load_results(write_results(result, tmp_path / "out", data.measurements))
+            assert doc.estimate == ["anchors", "offsets", "stiffness"]
+            assert doc.cables[0].stiffness == pytest.approx(result.robot.stiffness[0])
+            assert doc.cables[0].stiffness_sigma == pytest.approx(result.sigma("ea1"))
+            assert doc.robot().stiffness[0] == pytest.approx(result.robot.stiffness[0])
+        out.append(nees(result, truth, ("anchors", "offsets", "stiffness")))
+    inside, joint = np.array(out).T
+    assert inside.mean() >= 0.95 and joint.mean() <= 1.5, out
+
+
+def test_estimate_options_are_checked(reelax8):
+    data = simulate(reelax8, configs=12, validation=0, outliers=0, seed=1)
+    with pytest.raises(ProblemError, match="pulley_radius and pulley_axis"):
+        calibrate(reelax8, data.measurements, estimate=("anchors", "offsets", "pulleys"))
+    with pytest.raises(ProblemError, match=r"\[uncertainty\] pulley_radius"):
+        calibrate(with_pulleys(reelax8, 0.02), data.measurements, estimate=("anchors", "offsets", "pulleys"))
+    with pytest.raises(ProblemError, match="stiffness = EA"):
+        calibrate(reelax8, data.measurements, estimate=("anchors", "offsets", "stiffness"))
+    with pytest.raises(ProblemError, match="optionally attachments, pulleys, stiffness"):
+        calibrate(reelax8, data.measurements, estimate=("anchors", "offsets", "radii"))
