@@ -93,6 +93,8 @@ class _Setup:
     method: str
     self_calibration: bool
     estimate: tuple
+    tensions: np.ndarray | None = None
+    """The tensions of the identification configurations (measured, or of the tension distribution), elastic cables."""
 
 
 def _groups(names: list[str]) -> dict[str, list[int]]:
@@ -105,16 +107,17 @@ def _trial(setup: _Setup, seed: int) -> dict[str, tuple[float, int]]:
     truth, u = setup.truth, setup.truth.uncertainty
     n = len(setup.ids)
     nominal = perturb(truth, rng)
-    rho = unwound_lengths(truth, setup.positions, setup.rotations) + rng.normal(0, u.cable_length, (n, truth.m))
+    tau = setup.tensions  # elastic cables: stretched by these, measured with σ_τ
+    rho = unwound_lengths(truth, setup.positions, setup.rotations, tau) + rng.normal(0, u.cable_length, (n, truth.m))
     Pm, Rm = tracker_readings(setup.positions, setup.rotations, u, rng)
     Pm[~setup.has_tracker], Rm[~setup.has_tracker] = np.nan, np.nan
-    meas = Measurements(setup.ids, rho, Pm, Rm, None, np.array([IDENTIFICATION] * n))
+    measured = None if tau is None else tau + rng.normal(0, u.tension or 0.0, tau.shape)
+    meas = Measurements(setup.ids, rho, Pm, Rm, measured, np.array([IDENTIFICATION] * n))
     result = calibrate(nominal, meas, method=setup.method, self_calibration=setup.self_calibration, robust="none",
                        estimate=setup.estimate)
-    anchors = in_gauge_frame(truth.anchors, result.estimate.gauge, nominal.anchors)
-    true = np.concatenate([anchors.ravel(), truth.offsets] + ([truth.attachments.ravel()] if "attachments" in setup.estimate else []))
-    est = np.concatenate([result.robot.anchors.ravel(), result.robot.offsets]
-                         + ([result.robot.attachments.ravel()] if "attachments" in setup.estimate else []))
+    layout = ParameterLayout.from_names(result.names)
+    true = layout.of_robot(truth.with_parameters(anchors=in_gauge_frame(truth.anchors, result.estimate.gauge, nominal.anchors)))
+    est = layout.of_robot(result.robot)
     out, C = {}, result.covariance.matrix
     for name, idx in _groups(result.names).items():
         idx = [j for j in idx if C[j, j] > 0]
@@ -134,7 +137,12 @@ def _setup(doc: ResultsFile) -> _Setup:
     R = Rotation.from_quat(poses.loc[list(ident.ids), ["qw", "qx", "qy", "qz"]].to_numpy(), scalar_first=True).as_matrix()
     truth = replace(truth, uncertainty=nominal.uncertainty)
     has = ident.has_tracker if not doc.self_calibration else np.zeros(len(ident), bool)
-    return _Setup(truth, P, R, has, tuple(ident.ids), doc.method, doc.self_calibration, tuple(doc.estimate))
+    tensions = None
+    if truth.elastic:
+        from .robot import distributed_tensions
+
+        tensions = ident.tensions if ident.tensions is not None else distributed_tensions(truth, P, R) if truth.platform_mass is not None else None
+    return _Setup(truth, P, R, has, tuple(ident.ids), doc.method, doc.self_calibration, tuple(doc.estimate), tensions)
 
 
 def certify(directory, trials: int = 100, jobs: int = 1, progress: bool = True, seed: int = 0,

@@ -34,11 +34,14 @@ def _cmd_fk(args) -> int:
     meas = load_measurements(args.measurements, robot.m)
     # from the tracker pose where there is one (rows without one start from the robot's home)
     initial = (meas.tracker_positions, meas.tracker_rotations) if meas.has_tracker.any() else None
-    fk = forward_kinematics(robot, meas.rho, jacobian=args.jacobian, initial=initial)
+    fk = forward_kinematics(robot, meas.rho, jacobian=args.jacobian, initial=initial, tensions=meas.tensions)
     out = args.out or Path(args.measurements).with_name("poses.csv")
     save_poses(out, meas.ids, fk.positions, fk.rotations, fk.residual_rms, fk.consistent)
     r = fk.residual_rms * 1e3
     print(f"FK_LS ({args.jacobian} Jacobian) on {len(meas)} configurations of {robot.name} ({robot.m} cables)")
+    if robot.elastic:
+        print("  elastic cables: " + ("stretched by the measured tensions (tau columns)" if meas.tensions is not None else
+                                      "no tau columns, so solved as inextensible (give the measured tensions)"))
     print(f"  {fk.summary()}  (consistent: Σ(r/σ_ρ)² within its χ² bound at m − 6 degrees of freedom)")
     print(f"  iterations       median {np.median(fk.iterations):.0f}, max {fk.iterations.max()}")
     print(f"  residual RMS     median {np.median(r):.3f} mm, max {r.max():.3f} mm  (quality index, §2.1.3)")

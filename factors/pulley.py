@@ -177,11 +177,20 @@ class PulleyBatch:
         self.sigma = np.array([np.broadcast_to(np.asarray(nm.sigmas(), float), (m,)) for nm in base]).reshape(-1, m)
         """σ per configuration and cable."""
         self.robust = [isinstance(nm, gtsam.noiseModel.Robust) for nm in self.noise]
+        self._sorted = all(a < b for a, b in zip(self.pose_keys, self.pose_keys[1:]))
+
+    def _poses(self, values: gtsam.Values):
+        """(P, R) of the configurations' poses: read in one C++ call when they are every Pose3 of
+        ``values`` in key order (a calibration graph's), else one by one."""
+        if self._sorted:
+            rows = gtsam.utilities.extractPose3(values)  # every Pose3, in key order: [R row-major, t] per row
+            if len(rows) == len(self.pose_keys):
+                return rows[:, 9:], rows[:, :9].reshape(-1, 3, 3)
+        poses = [values.atPose3(k) for k in self.pose_keys]
+        return np.array([T.translation() for T in poses]), np.array([T.rotation().matrix() for T in poses])
 
     def _residuals(self, values: gtsam.Values, jacobians: bool):
-        poses = [values.atPose3(k) for k in self.pose_keys]
-        P = np.array([T.translation() for T in poses])
-        R = np.array([T.rotation().matrix() for T in poses])
+        P, R = self._poses(values)
         a = np.array([values.atPoint3(k) for k in self.anchor_keys])
         beta = np.array([values.atDouble(k) for k in self.offset_keys])
         B = P[:, None, :] + np.einsum("nij,mj->nmi", R, self.b)

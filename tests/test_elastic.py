@@ -181,7 +181,7 @@ def test_elastic_calibration_recovers_the_truth(reelax8, stiffness, mass):
     truth = elastic(reelax8, stiffness, mass)
     ours, theirs, warned = [], [], []
     for seed in SEEDS:
-        data = simulate(truth, configs=70, validation=10, outliers=0, seed=seed)
+        data = simulate(truth, configs=60, validation=0, outliers=0, seed=seed)
         nominal = data.nominal_robot.with_parameters(attachments=truth.attachments, stiffness=truth.stiffness)
         result = calibrate(nominal, data.measurements, robust="none")
         assert not result.warnings, result.warnings
@@ -217,13 +217,13 @@ def test_elastic_wls_and_self_calibration(reelax8):
     truth = elastic(reelax8, STEEL, 10.0)
     out = []
     for seed in range(3):
-        data = simulate(truth, configs=60, validation=10, outliers=0, seed=seed)
+        data = simulate(truth, configs=60, validation=0, outliers=0, seed=seed)
         nominal = data.nominal_robot.with_parameters(attachments=truth.attachments, stiffness=truth.stiffness)
         out.append(nees(calibrate(nominal, data.measurements, method="wls", robust="none"), truth))
     inside, joint = np.array(out).T
     assert inside.mean() >= 0.95 and joint.mean() <= 1.5, out
     close = replace(truth, uncertainty=replace(truth.uncertainty, anchor=0.005, offset=0.01))
-    data = simulate(close, configs=60, validation=10, outliers=0, seed=2, tracker=False)
+    data = simulate(close, configs=60, validation=0, outliers=0, seed=2, tracker=False)
     nominal = data.nominal_robot.with_parameters(attachments=truth.attachments, stiffness=truth.stiffness)
     result = calibrate(nominal, data.measurements, method="chi2", self_calibration=True, robust="none")
     inside, joint = nees(result, close)
@@ -259,7 +259,7 @@ def test_radii_estimation_recovers_the_truth(reelax8, radius):
     truth = with_pulleys(replace(reelax8, uncertainty=replace(reelax8.uncertainty, pulley_radius=0.002)), radius)
     ours, held = [], []
     for seed in range(3):
-        data = simulate(truth, configs=70, validation=10, outliers=0, seed=seed)
+        data = simulate(truth, configs=60, validation=0, outliers=0, seed=seed)
         nominal = data.nominal_robot.with_parameters(attachments=truth.attachments)
         assert np.abs(nominal.pulley_radius - radius).max() > 1e-3  # the nominal radii are off
         result = calibrate(nominal, data.measurements, robust="none", estimate=("anchors", "offsets", "pulleys"))
@@ -276,7 +276,7 @@ def test_stiffness_estimation_recovers_the_truth(reelax8, tmp_path):
     truth = elastic(reelax8, STEEL, 50.0, relative=0.10)
     out = []
     for seed in range(3):
-        data = simulate(truth, configs=70, validation=10, outliers=0, seed=seed)
+        data = simulate(truth, configs=60, validation=0, outliers=0, seed=seed)
         nominal = data.nominal_robot.with_parameters(attachments=truth.attachments)
         assert np.abs(nominal.stiffness / STEEL - 1).max() > 0.03
         result = calibrate(nominal, data.measurements, robust="none", estimate=("anchors", "offsets", "stiffness"))
@@ -304,3 +304,18 @@ def test_estimate_options_are_checked(reelax8):
         calibrate(reelax8, data.measurements, estimate=("anchors", "offsets", "stiffness"))
     with pytest.raises(ProblemError, match="optionally attachments, pulleys, stiffness"):
         calibrate(reelax8, data.measurements, estimate=("anchors", "offsets", "radii"))
+
+
+def test_elastic_calibration_is_certified(reelax8, tmp_path):
+    """certify's Monte Carlo simulates elastic cables under the same tensions (measured afresh with
+    σ_τ) and passes on consistent elastic data. No stiffness σ is stated: a held stiffness with a σ is
+    drawn from it by each trial, which is the held parameters' question (issue 11 §3)."""
+    from factorgraph_cal.certify import certify
+    from factorgraph_cal.results import write_results
+
+    truth = elastic(reelax8, STEEL, 10.0, relative=None)
+    data = simulate(truth, configs=50, validation=10, outliers=0, seed=5)
+    nominal = data.nominal_robot.with_parameters(attachments=truth.attachments, stiffness=truth.stiffness)
+    result = calibrate(nominal, data.measurements)
+    cert = certify(write_results(result, tmp_path / "out", data.measurements), trials=60, jobs=1, progress=False)
+    assert cert.certified, cert.table()
