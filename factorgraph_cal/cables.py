@@ -195,3 +195,128 @@ def figure_cables(check: CableCheck):
     ax.set_title("Cable model check: stretch and sag per cable over the configurations", fontsize=10)
     ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.15), ncol=3, frameon=False)
     return fig
+
+
+# ---------------------------------------------------------------- choosing a cable model from the data
+
+MODELS = ("inextensible", "elastic")
+"""The calibration models check-cables compares (the catenary is not a calibration model in this version)."""
+
+
+@dataclass(frozen=True)
+class ModelFit:
+    """One cable model fitted to the data: its χ², likelihood, information criteria and validation."""
+
+    name: str
+    """'inextensible' (eq 1) or 'elastic' (L = (ρ + Δl)(1 + τ/EA))."""
+    chi2: float
+    """Σ‖whitened residual‖² at the least-squares solution."""
+    dof: int
+    """Its degrees of freedom."""
+    log_p_value: float
+    """log of the χ² upper tail probability."""
+    parameters: int
+    """Estimated parameters k (poses counted apart: the same for every model)."""
+    observations: int
+    """Cable-length residuals n."""
+    neg2_log_likelihood: float
+    """−2 log L = χ² + Σ log(2π σ_i²) over the cable residuals (σ_i: each model's own σ; the tracker
+    terms are the same for both models and left out)."""
+    validation_residual: float | None
+    """Mean |f| of the validation configurations with the identified parameters (m), None without any."""
+    validation_positioning: float | None
+    """Mean positioning error over validation pairs (%), None without validation tracker poses."""
+    warnings: list[str]
+    """The calibration's warnings."""
+
+    @property
+    def aic(self) -> float:
+        """Akaike's information criterion −2 log L + 2k."""
+        return self.neg2_log_likelihood + 2 * self.parameters
+
+    @property
+    def bic(self) -> float:
+        """Schwarz's criterion −2 log L + k ln n."""
+        return self.neg2_log_likelihood + self.parameters * float(np.log(self.observations))
+
+
+@dataclass(frozen=True)
+class ModelChoice:
+    """The cable models fitted to the same data and the one the data support."""
+
+    fits: list[ModelFit]
+    """One per model, in MODELS order."""
+    criterion: str = "AIC"
+    """The information criterion the choice is made by (the lowest wins)."""
+
+    @property
+    def recommended(self) -> str:
+        """The model of lowest AIC."""
+        return min(self.fits, key=lambda f: f.aic).name
+
+    def fit(self, name: str) -> ModelFit:
+        return next(f for f in self.fits if f.name == name)
+
+    def verdict(self) -> str:
+        best = self.fit(self.recommended)
+        other = min((f for f in self.fits if f is not best), key=lambda f: f.aic)
+        consistent = best.log_p_value >= np.log(1e-3)
+        return (f"the data support the {best.name} cable model: AIC {best.aic:.1f} against {other.aic:.1f} for the {other.name} model "
+                f"(ΔAIC = {other.aic - best.aic:.1f}; χ²/dof {best.chi2:.1f}/{best.dof} against {other.chi2:.1f}/{other.dof})"
+                + ("" if consistent else f"; but even its χ² fails the test (p = {np.exp(best.log_p_value):.1g}): some effect is still unmodelled"))
+
+    def to_json(self) -> dict:
+        return {"criterion": f"{self.criterion}: −2 log L + 2k, lowest wins (−2 log L = χ² + Σ log 2πσ² over the cable residuals)",
+                "recommended": self.recommended, "verdict": self.verdict(),
+                "models": [{"name": f.name, "chi2": f.chi2, "dof": f.dof, "log_p_value": f.log_p_value, "parameters": f.parameters,
+                            "observations": f.observations, "neg2_log_likelihood": f.neg2_log_likelihood, "aic": f.aic, "bic": f.bic,
+                            "validation_residual": f.validation_residual, "validation_positioning_pct": f.validation_positioning,
+                            "warnings": f.warnings} for f in self.fits]}
+
+
+def compare_cable_models(robot: Robot, meas: Measurements, stiffness=None) -> ModelChoice:
+    """Calibrate the same data with the inextensible and the elastic cable model and compare them by
+    AIC (equal parameter counts: the likelihood ratio itself). Each model is first calibrated with
+    the default robust screening; the configurations either flags are left out, and both are then
+    fitted by least squares on the same remaining identification configurations (so that both see
+    the same data): ODR when every configuration has a tracker pose, else χ² self-calibration.
+    ``stiffness`` (N, per cable): the EA of the elastic model when the robot file states none.
+    Tensions as calibrate takes them (tau columns, else the tension distribution). Raises
+    ProblemError / NotIdentifiable as calibrate does."""
+    from dataclasses import replace
+
+    from .graph import elastic_sigmas
+    from .measurements import IDENTIFICATION
+    from .solve import cable_tensions, calibrate
+
+    EA = robot.stiffness if robot.stiffness is not None else np.broadcast_to(np.asarray(stiffness, float), (robot.m,)).copy()
+    elastic = replace(robot, stiffness=EA)
+    self_calibration = not meas.has_tracker.all()
+    method = "chi2" if self_calibration else "odr"
+    notes: list[str] = []
+    meas = cable_tensions(elastic, meas, self_calibration, notes)
+    models = (("inextensible", replace(robot, stiffness=None)), ("elastic", elastic))
+    flagged = set()
+    for _, model in models:
+        flagged |= {o.config for o in calibrate(model, meas, method=method, self_calibration=self_calibration).diagnostics.outliers}
+    if flagged:
+        notes.append(f"{len(flagged)} configurations flagged by the robust screening of either model left out of both: "
+                     + ", ".join(sorted(flagged)))
+        meas = meas.without(flagged)
+    fits = []
+    for name, model in models:
+        result = calibrate(model, meas, method=method, self_calibration=self_calibration, robust="none")
+        dg, v = result.diagnostics, result.validation
+        ident = meas.subset(np.isin(meas.ids, dg.identification_ids))
+        sigma = (elastic_sigmas(elastic, ident.rho, ident.tensions) if name == "elastic"
+                 else np.full(ident.rho.shape, robot.uncertainty.cable_length))
+        from scipy.stats import chi2 as chi2_distribution
+
+        fits.append(ModelFit(
+            name=name, chi2=dg.chi2, dof=dg.dof, log_p_value=float(chi2_distribution.logsf(dg.chi2, dg.dof)) if dg.dof > 0 else 0.0,
+            parameters=len(result.names) - len(result.estimate.gauge or []), observations=int(sigma.size),
+            neg2_log_likelihood=float(dg.chi2 + np.log(2 * np.pi * sigma**2).sum()),
+            validation_residual=None if v.final is None else float(v.final.mean()),
+            validation_positioning=None if v.displacement_final is None else float(v.displacement_final.positioning.mean()),
+            warnings=list(notes) + list(result.warnings)))
+    return ModelChoice(fits)

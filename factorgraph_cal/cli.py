@@ -122,6 +122,30 @@ def _cmd_reproduce(args) -> int:
     return EXIT_DONE
 
 
+def _compare_cable_models(robot, meas, cable):
+    """check-cables' test of the data: the inextensible and the elastic model calibrated on the same
+    data, compared by AIC (cables.compare_cable_models), printed; None (said) where it cannot run."""
+    from .cables import compare_cable_models
+    from .identifiability import NotIdentifiable
+    from .solve import ProblemError
+
+    stiffness = None if robot.elastic else cable.axial_stiffness
+    try:
+        choice = compare_cable_models(robot, meas, stiffness)
+    except (ProblemError, NotIdentifiable) as exc:
+        print(f"  model comparison not possible: {str(exc).splitlines()[0]}")
+        return None
+    source = "the robot file's stiffness" if robot.elastic else f"EA = {cable.axial_stiffness / 1e3:.1f} kN of the cable options"
+    print(f"  calibrated with each cable model (least squares on every identification configuration; elastic: {source}):")
+    print(f"  {'model':14s}{'χ²':>10s}{'dof':>6s}{'−2 log L':>12s}{'AIC':>12s}{'BIC':>12s}{'validation (mm)':>17s}{'positioning (%)':>17s}")
+    for f in choice.fits:
+        val = "–" if f.validation_residual is None else f"{f.validation_residual * 1e3:.4f}"
+        pos = "–" if f.validation_positioning is None else f"{f.validation_positioning:.4f}"
+        print(f"  {f.name:14s}{f.chi2:10.1f}{f.dof:6d}{f.neg2_log_likelihood:12.1f}{f.aic:12.1f}{f.bic:12.1f}{val:>17s}{pos:>17s}")
+    print(f"  recommended ({choice.criterion}, lowest wins): {choice.verdict()}")
+    return choice
+
+
 def _cmd_check_cables(args) -> int:
     import json
 
@@ -152,13 +176,16 @@ def _cmd_check_cables(args) -> int:
         print(f"  {i + 1:<6d}{check.tensions[:, i].min():7.1f}–{check.tensions[:, i].max():<7.1f}"
               f"{check.stretch[:, i].max() * 1e3:14.3f}{check.sag[:, i].max() * 1e3:15.4f}")
     print(f"  verdict: {check.verdict()}")
+    choice = _compare_cable_models(robot, meas, cable)
+    verdict = check.verdict() if choice is None else f"{check.verdict()}; {choice.verdict()}"
     if args.out:
         from .report import png_bytes
 
         out = Path(args.out)
         atomic_write(out / "cables.png", png_bytes(figure_cables(check)))
         atomic_write(out / "cables.json", json.dumps({
-            "holds": check.holds, "verdict": check.verdict(), "tension_source": check.tension_source,
+            "holds": check.holds, "verdict": verdict, "tension_source": check.tension_source,
+            "cable_model": None if choice is None else choice.to_json(),
             "sigma_cable_length": check.sigma, "stretch_max": float(check.stretch.max()), "sag_max": float(check.sag.max()),
             "cable": {"diameter": cable.diameter, "youngs_modulus": cable.youngs_modulus, "linear_mass": cable.linear_mass},
             "configurations": check.ids, "stretch": check.stretch.tolist(), "sag": check.sag.tolist(), "tensions": check.tensions.tolist(),

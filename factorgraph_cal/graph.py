@@ -421,6 +421,9 @@ class CalibrationGraph:
     """Indices of the gauge factors."""
     _covariance: tuple | None = field(default=None, repr=False)
     """(values, covariance) of the last parameter_covariance call."""
+    batch: object | None = field(default=None, repr=False)
+    """The vectorised form of its cable-model factors (python_lm.pulley_batch), set by the solve that
+    made one: the covariance then linearises them in one pass too."""
 
     def parameter_covariance(self, problem: Problem, values: gtsam.Values) -> np.ndarray:
         """parameter_covariance of this graph at ``values``, computed once per solution.
@@ -431,7 +434,12 @@ class CalibrationGraph:
         reuse the covariance (the innovation test and the final covariance of one solution do);
         a Values modified in place would be served a stale covariance."""
         if self._covariance is None or self._covariance[0] is not values:
-            self._covariance = (values, parameter_covariance(problem, self.graph, values))
+            graph = self.graph
+            if self.batch is not None:
+                from .python_lm import BatchedGraph
+
+                graph = BatchedGraph(self.graph, self.batch)  # the same linearisation, vectorised
+            self._covariance = (values, parameter_covariance(problem, graph, values))
         return self._covariance[1]
 
 
@@ -614,7 +622,7 @@ def elimination_ordering(values: gtsam.Values) -> gtsam.Ordering:
     return ordering
 
 
-def parameter_information(problem: Problem, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> gtsam.GaussianFactorGraph:
+def parameter_information(problem: Problem, graph, values: gtsam.Values) -> gtsam.GaussianFactorGraph:
     """The graph linearised at ``values`` with every pose eliminated: the information on the shared
     parameters alone. Raises RuntimeError when a pose is not determined."""
     lin = graph.linearize(values)

@@ -209,6 +209,7 @@ def optimise(problem: Problem, values: gtsam.Values, kernel, scheme: str, max_it
         from .python_lm import pulley_batch
 
         batch = pulley_batch(problem, cg) if pulleys else None
+        cg.batch = batch
         return (*levenberg_marquardt(cg.graph, values, max_iterations, name, relative_tolerance, pulleys, batch), cg)
     n = len(problem.measurements)
     P, R = poses_from_values(values, n)

@@ -108,6 +108,9 @@ def optimize(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, ordering: 
     keys = list(values.keys())
     dims = dict(values.dims())
     zero = values.zeroVectors()
+    identity = {n: np.eye(n) for n in set(dims.values())}  # the damping factors' pieces, made once per dimension
+    zeros = {n: np.zeros(n) for n in identity}
+    units = {n: gtsam.noiseModel.Unit.Create(n) for n in identity}
     error = initial_error = graph.error(values)
     lam, nu = lambda_initial, 2.0
     iterations = 0
@@ -121,7 +124,8 @@ def optimize(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, ordering: 
             damped = linear.clone()
             for key in keys:
                 d = np.sqrt(lam * np.clip(diagonal[key], MIN_DIAGONAL, MAX_DIAGONAL))
-                damped.add(gtsam.JacobianFactor(key, np.diag(d), np.zeros(dims[key]), gtsam.noiseModel.Unit.Create(dims[key])))
+                n = dims[key]
+                damped.add(gtsam.JacobianFactor(key, identity[n] * d, zeros[n], units[n]))
             try:
                 delta = damped.optimize(ordering)
             except RuntimeError:  # indeterminant even with damping: damp harder

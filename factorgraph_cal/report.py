@@ -231,6 +231,11 @@ def verdicts(doc: ResultsFile) -> list[list[str]]:
         v = doc.residuals.validation
         out.append(["validation improved", "pass" if v.final_mean <= v.initial_mean else "FAIL",
                     f"{v.initial_mean * MM_PER_M:.3f} → {v.final_mean * MM_PER_M:.3f} mm on held-out configurations"])
+    cables = doc.directory / "cables.json"  # check-cables --out into this folder: the cable model the data support
+    choice = json.loads(cables.read_text()).get("cable_model") if cables.exists() else None
+    if choice:
+        out.append(["cable model", "pass" if choice["recommended"] == doc.cable_model else "FAIL",
+                    f"calibrated with the {doc.cable_model} model; check-cables: {choice['verdict']}"])
     return out
 
 

@@ -117,6 +117,7 @@ def to_json(result: Result) -> dict:
         "stages": [s.__dict__ for s in dg.stages],
         "gauge": result.estimate.gauge,
         "gauge_note": result.estimate.gauge_note,
+        "cable_model": result.estimate.cable_model,
         "cables": cables_table(result.robot, cov.names, cov.sigmas),
         "covariance": {"names": cov.names, "matrix": cov.matrix.tolist()},
         "condition_number": idf.condition_number,
@@ -480,6 +481,8 @@ class ResultsFile:
     """|f| per configuration and cable."""
     pair_errors: list[PairError] | None
     """Displacement errors per validation pair (None without validation poses)."""
+    cable_model: str = "inextensible"
+    """The cable model calibrated with: 'inextensible' (eq 1) or 'elastic' (written since the elastic model; absent: inextensible)."""
 
     def robot(self) -> Robot:
         """The identified robot (DIR/robot.toml)."""
@@ -597,4 +600,5 @@ def _results_file(d: Path, doc: _Keys, version: int) -> ResultsFile:
             det.sub("identification").build(ResidualTable, initial=_array, final=_array),
             None if val_det is None else val_det.build(ResidualTable, initial=_array, final=_array)),
         pair_errors=None if pairs is None else [p.build(PairError, pair=tuple) for p in pairs],
+        cable_model=str(doc.doc.get("cable_model", "inextensible")),
     )

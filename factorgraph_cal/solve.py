@@ -37,6 +37,9 @@ class Estimate:
     """Parameters held at nominal to fix the frame, or None."""
     gauge_note: str | None
     """Why this gauge (when the paper's choice was not taken)."""
+    cable_model: str = "inextensible"
+    """'elastic' (the robot's stiffness with tensions: L = (ρ + Δl)(1 + τ/EA)) or 'inextensible' (eq 1);
+    with pulleys either runs over them."""
 
 
 @dataclass(frozen=True)
@@ -263,7 +266,8 @@ def _calibrate(robot, measurements, ident, val, method, self_calibration, robust
                         f"{int(has.sum())} identification poses to their tracker positions (no validation data used)")
     result = Result(
         method=method, self_calibration=self_calibration, scheme=scheme, robust=robust,
-        estimate=Estimate(nominal=robot, robot=identified, gauge=list(problem.layout.held) if gauge else None, gauge_note=gauge_note),
+        estimate=Estimate(nominal=robot, robot=identified, gauge=list(problem.layout.held) if gauge else None, gauge_note=gauge_note,
+                          cable_model="elastic" if problem.elastic else "inextensible"),
         covariance=Covariance(names=problem.parameter_names(), matrix=cov),
         diagnostics=Diagnostics(
             converged=done.stage.converged, iterations=done.stage.iterations, stages=stages, chi2=chi2_value, dof=dof,
