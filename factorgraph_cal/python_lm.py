@@ -100,14 +100,97 @@ class BatchedGraph:
         return linear
 
 
+THETA = gtsam.symbol("~", 0)
+"""The linear variable that stands for all of a batch's shared parameters at once (GroupedSystem)."""
+
+
+class GroupedSystem:
+    """The linearisation of a BatchedGraph with the batch's shared parameters (anchors and offsets)
+    stacked into one linear variable Θ: each configuration's m cable rows become one JacobianFactor
+    on (pose, Θ) instead of m on (pose, a_i, β_i). The same linear system, column for column (so the
+    same LM steps and damping), with an eighth of the factors to make in Python: making 4000
+    JacobianFactors per linearisation was most of the Python-driven LM's time at 500 configurations.
+    Applies when the graph's other factors touch either no shared parameter or only shared
+    parameters (tracker priors; χ² priors and gauge factors): ``applies`` says."""
+
+    def __init__(self, graph: BatchedGraph, values: gtsam.Values):
+        self.graph, self.batch = graph, graph.batch
+        dims = dict(values.dims())
+        self.parameter_keys = list(self.batch.anchor_keys) + list(self.batch.offset_keys)
+        self.columns, start = {}, 0
+        for k in self.parameter_keys:
+            self.columns[k] = (start, dims[k])
+            start += dims[k]
+        self.size = start
+        shared = set(self.parameter_keys)
+        self.applies = not values.exists(THETA)
+        for i in range(graph.rest.size()):
+            keys = set(graph.rest.at(i).keys())
+            if keys & shared and not keys <= shared:
+                self.applies = False
+        self.keys = [k for k in values.keys() if k not in shared] + [THETA]
+        self.dims = {k: dims[k] for k in self.keys[:-1]} | {THETA: self.size}
+        self.ordering = gtsam.Ordering()
+        for k in self.keys:  # poses first (elimination_ordering puts them first), Θ last
+            self.ordering.push_back(k)
+        self.unit = {}
+
+    def linearize(self, values: gtsam.Values) -> gtsam.GaussianFactorGraph:
+        rest = self.graph.rest.linearize(values)
+        linear = gtsam.GaussianFactorGraph()
+        for i in range(rest.size()):
+            f = rest.at(i)
+            keys = list(f.keys())
+            if keys and keys[0] in self.columns:  # a factor on shared parameters only: its columns placed in Θ
+                A, b = f.jacobian()
+                wide = np.zeros((A.shape[0], self.size))
+                at = 0
+                for k in keys:
+                    start, n = self.columns[k]
+                    wide[:, start:start + n] = A[:, at:at + n]
+                    at += n
+                linear.add(gtsam.JacobianFactor(THETA, wide, b, self._unit(A.shape[0])))
+            else:
+                linear.push_back(f)
+        self.batch.add_linear_grouped(linear, values, THETA, [self.columns[k][0] for k in self.batch.anchor_keys],
+                                      [self.columns[k][0] for k in self.batch.offset_keys], self.size)
+        return linear
+
+    def _unit(self, n: int):
+        if n not in self.unit:
+            self.unit[n] = gtsam.noiseModel.Unit.Create(n)
+        return self.unit[n]
+
+    def ungroup(self, delta: gtsam.VectorValues) -> gtsam.VectorValues:
+        """The step with Θ split back into the shared parameters' own keys."""
+        theta = delta.at(THETA)
+        out = gtsam.VectorValues()
+        for k in self.keys[:-1]:
+            out.insert(k, delta.at(k))
+        for k, (start, n) in self.columns.items():
+            out.insert(k, theta[start:start + n])
+        return out
+
+
 def optimize(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, ordering: gtsam.Ordering, *, max_iterations: int,
-             relative_tolerance: float, absolute_tolerance: float, lambda_initial: float, lambda_max: float, batch=None) -> LMOutcome:
+             relative_tolerance: float, absolute_tolerance: float, lambda_initial: float, lambda_max: float, batch=None,
+             group: bool = True) -> LMOutcome:
     """Minimise ``graph``'s error from ``values``, eliminating in ``ordering`` (poses first).
-    ``batch`` (pulley_batch): evaluate those factors vectorised instead of through their callbacks."""
+    ``batch`` (pulley_batch): evaluate those factors vectorised instead of through their callbacks;
+    ``group``: with the shared parameters stacked in one linear variable where that applies
+    (GroupedSystem: the same steps, fewer factors to make)."""
     graph = BatchedGraph(graph, batch)
     keys = list(values.keys())
     dims = dict(values.dims())
-    zero = values.zeroVectors()
+    grouped = GroupedSystem(graph, values) if batch is not None and group else None
+    if grouped is not None and grouped.applies:
+        keys, dims, ordering = grouped.keys, grouped.dims, grouped.ordering
+        zero = gtsam.VectorValues()
+        for k in keys:
+            zero.insert(k, np.zeros(dims[k]))
+    else:
+        grouped = None
+        zero = values.zeroVectors()
     identity = {n: np.eye(n) for n in set(dims.values())}  # the damping factors' pieces, made once per dimension
     zeros = {n: np.zeros(n) for n in identity}
     units = {n: gtsam.noiseModel.Unit.Create(n) for n in identity}
@@ -115,7 +198,7 @@ def optimize(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, ordering: 
     lam, nu = lambda_initial, 2.0
     iterations = 0
     while iterations < max_iterations:
-        linear = graph.linearize(values)
+        linear = graph.linearize(values) if grouped is None else grouped.linearize(values)
         iterations += 1
         diagonal = _hessian_diagonal(linear, keys, dims)
         linear_error = linear.error(zero)  # ½‖b‖²: the graph error, or its reweighted form under a robust kernel
@@ -133,7 +216,7 @@ def optimize(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, ordering: 
                 nu *= 2
                 continue
             model_change = linear_error - linear.error(delta)
-            candidate = values.retract(delta)
+            candidate = values.retract(delta if grouped is None else grouped.ungroup(delta))
             new_error = graph.error(candidate)
             if model_change <= max(absolute_tolerance, relative_tolerance * error):
                 # even the Gauss–Newton model promises less than the tolerance: converged (no λ climb to the bound)

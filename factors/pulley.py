@@ -206,6 +206,31 @@ class PulleyBatch:
 
     def add_linear(self, linear: gtsam.GaussianFactorGraph, values: gtsam.Values) -> None:
         """Add the whitened linearisation of these factors at ``values`` to ``linear``."""
+        J, Ja, Jl, bvec = self._whitened(values)
+        unit = gtsam.noiseModel.Unit.Create(1)
+        m = len(self.anchor_keys)
+        for n, x in enumerate(self.pose_keys):
+            for i in range(m):
+                linear.add(gtsam.JacobianFactor(x, J[n, i][None], self.anchor_keys[i], Ja[n, i][None], self.offset_keys[i],
+                                                np.array([[Jl[n, i]]]), bvec[n, i : i + 1], unit))
+
+    def add_linear_grouped(self, linear: gtsam.GaussianFactorGraph, values: gtsam.Values, theta_key, anchor_columns, offset_columns,
+                           size: int) -> None:
+        """The same linearisation with the anchors and offsets stacked in one linear variable ``theta_key``
+        of dimension ``size`` (anchor i at columns anchor_columns[i]…+3, offset i at offset_columns[i]):
+        one m-row JacobianFactor on (pose, Θ) per configuration (python_lm.GroupedSystem)."""
+        J, Ja, Jl, bvec = self._whitened(values)
+        n, m = bvec.shape
+        A = np.zeros((n, m, size))
+        for i in range(m):
+            A[:, i, anchor_columns[i]:anchor_columns[i] + 3] = Ja[:, i]
+            A[:, i, offset_columns[i]] = Jl[:, i]
+        unit = gtsam.noiseModel.Unit.Create(m)
+        for k, x in enumerate(self.pose_keys):
+            linear.add(gtsam.JacobianFactor(x, J[k], theta_key, A[k], bvec[k], unit))
+
+    def _whitened(self, values: gtsam.Values):
+        """(∂/∂pose (n, m, 6), ∂/∂a (n, m, 3), ∂/∂β (n, m), b (n, m)), whitened and reweighted."""
         e, t, R = self._residuals(values, True)
         w = e / self.sigma
         scale = 1 / self.sigma
@@ -213,12 +238,4 @@ class PulleyBatch:
             scale = scale * np.sqrt([nm.weight(wk) if r else 1.0 for nm, wk, r in zip(self.noise, w, self.robust)])[:, None]
         tR = np.einsum("nmi,nij->nmj", t, R)
         J = np.concatenate([-np.einsum("nmj,mjk->nmk", tR, self.bx), tR], axis=2) * scale[..., None]
-        Ja = -t * scale[..., None]
-        Jl = self.s * scale
-        bvec = -e * scale
-        unit = gtsam.noiseModel.Unit.Create(1)
-        m = len(self.anchor_keys)
-        for n, x in enumerate(self.pose_keys):
-            for i in range(m):
-                linear.add(gtsam.JacobianFactor(x, J[n, i][None], self.anchor_keys[i], Ja[n, i][None], self.offset_keys[i],
-                                                np.array([[Jl[n, i]]]), bvec[n, i : i + 1], unit))
+        return J, -t * scale[..., None], self.s * scale, -e * scale

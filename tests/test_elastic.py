@@ -358,3 +358,26 @@ def test_report_verdict_table_carries_the_cable_model(reelax8, tmp_path):
     assert run_cli("report", tmp_path / "out").returncode == 0
     md = (tmp_path / "out" / "report.md").read_text()
     assert "| cable model | pass | calibrated with the elastic model; check-cables: the data support the elastic cable model" in md
+
+
+@pytest.mark.parametrize("method", ["odr", "chi2"])
+def test_grouped_linear_system_takes_the_same_steps(reelax8, method):
+    """Python-driven LM with the anchors and offsets stacked in one linear variable (one factor per
+    configuration) reaches the same solution in the same iterations as with one factor per cable;
+    chi2's priors on the parameters are moved onto the stacked variable."""
+    from factorgraph_cal import python_lm
+    from factorgraph_cal.graph import elimination_ordering
+    from factorgraph_cal.python_lm import GroupedSystem, pulley_batch
+
+    truth = elastic(reelax8, STEEL, 10.0)
+    data = simulate(truth, configs=20, validation=0, outliers=1, seed=8)
+    problem = Problem(data.nominal_robot, data.measurements, method)
+    values = initial_values(problem, (data.measurements.tracker_positions, data.measurements.tracker_rotations))
+    cg = build_graph(problem, values, "huber")
+    batch = pulley_batch(problem, cg)
+    assert GroupedSystem(python_lm.BatchedGraph(cg.graph, batch), values).applies
+    options = dict(max_iterations=50, relative_tolerance=1e-10, absolute_tolerance=1e-12, lambda_initial=1e-9, lambda_max=1e12, batch=batch)
+    one = python_lm.optimize(cg.graph, values, elimination_ordering(values), **options)
+    per_cable = python_lm.optimize(cg.graph, values, elimination_ordering(values), group=False, **options)
+    assert one.iterations == per_cable.iterations and one.error == pytest.approx(per_cable.error, rel=1e-9)
+    assert one.values.equals(per_cable.values, 1e-9)
