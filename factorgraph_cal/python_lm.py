@@ -1,6 +1,8 @@
 """Levenberg–Marquardt driven from Python: GTSAM linearises, eliminates and retracts; Python decides.
-With a ``pulley_batch``, the pulley factors are evaluated in one vectorised pass (factors.PulleyBatch)
-instead of one Python callback each; the other factors stay GTSAM's.
+With a ``pulley_batch``, the cable-model factors (pulleys, elastic cables) are evaluated in one
+vectorised pass (factors.PulleyBatch) instead of one Python callback each, and linearised with the
+anchors and offsets stacked into one linear variable (GroupedSystem: one JacobianFactor per
+configuration rather than one per cable); the other factors stay GTSAM's.
 
 Why: inside GTSAM's C++ optimisers every CustomFactor callback receives a copy of the whole Values,
 so a graph of per-configuration CustomFactors (the pulley model) costs O(N²) per solve. Called from
