@@ -231,6 +231,11 @@ def summary(result: Result) -> str:
         a, s = c["anchor"], c["anchor_sigma"]
         lines.append(f"  {i + 1:<6d}{a[0]:10.4f}{a[1]:10.4f}{a[2]:10.4f}  {s[0] * mm:9.2f}{s[1] * mm:9.2f}{s[2] * mm:9.2f}"
                      f"  {c['offset']:10.4f}{c['offset_sigma'] * mm:9.2f}")
+    sig = result.covariance.sigma_of()
+    for prefix, label, values, fmt in (("r", "pulley radius (mm)", result.robot.pulley_radius, lambda v: f"{v * mm:.3f}"),
+                                       ("ea", "stiffness EA (kN)", result.robot.stiffness, lambda v: f"{v / 1e3:.2f}")):
+        if f"{prefix}1" in sig:  # estimated: value ± σ per cable
+            lines.append(f"  {label}: " + ", ".join(f"{prefix}{i + 1} {fmt(v)} ± {fmt(sig[f'{prefix}{i + 1}'])}" for i, v in enumerate(values)))
     for w in dg.warnings:
         lines.append(f"  warning: {w}")
     return "\n".join(lines)

@@ -289,6 +289,8 @@ def test_stiffness_estimation_recovers_the_truth(reelax8, tmp_path):
             assert doc.cables[0].stiffness == pytest.approx(result.robot.stiffness[0])
             assert doc.cables[0].stiffness_sigma == pytest.approx(result.sigma("ea1"))
             assert doc.robot().stiffness[0] == pytest.approx(result.robot.stiffness[0])
+            from factorgraph_cal.results import summary
+            assert f"stiffness EA (kN): ea1 {result.robot.stiffness[0] / 1e3:.2f} ± " in summary(result)
         out.append(nees(result, truth, ("anchors", "offsets", "stiffness")))
     inside, joint = np.array(out).T
     assert inside.mean() >= 0.95 and joint.mean() <= 1.5, out
