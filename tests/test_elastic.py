@@ -326,8 +326,7 @@ def test_elastic_calibration_is_certified(reelax8, tmp_path):
 def test_check_cables_chooses_the_model_the_data_support(reelax8, tmp_path):
     """check-cables calibrates with each cable model and recommends the lower AIC: the elastic model
     on elastic data, the inextensible one on inextensible data (the same robot, poses and tensions);
-    cables.json and results.json record it."""
-    from conftest import run_cli
+    results.json records the model calibrated with."""
     from factorgraph_cal.cables import compare_cable_models
     from factorgraph_cal.results import load_results, write_results
 
@@ -339,24 +338,27 @@ def test_check_cables_chooses_the_model_the_data_support(reelax8, tmp_path):
     rigid = simulate(inextensible(truth), configs=40, validation=8, outliers=0, seed=6)
     choice = compare_cable_models(inextensible(rigid.nominal_robot), rigid.measurements, stiffness=STEEL)
     assert choice.recommended == "inextensible"
-    stretched.write(tmp_path / "data")
-    run = run_cli("check-cables", tmp_path / "data" / "robot.toml", tmp_path / "data" / "measurements.csv", "--out", tmp_path / "out")
-    assert run.returncode == 0 and "recommended (AIC, lowest wins): the data support the elastic cable model" in run.stdout, run.stdout
-    import json
-    doc = json.loads((tmp_path / "out" / "cables.json").read_text())
-    assert doc["cable_model"]["recommended"] == "elastic" and "elastic cable model" in doc["verdict"]
     result = calibrate(stretched.nominal_robot, stretched.measurements)
     assert load_results(write_results(result, tmp_path / "res")).cable_model == "elastic"
 
 
 def test_report_verdict_table_carries_the_cable_model(reelax8, tmp_path):
+    """check-cables --out prints and writes its recommendation (cables.json); the report's verdict
+    table carries it beside the model the calibration used."""
     from conftest import run_cli
 
+    from factorgraph_cal.results import write_results
+
     truth = elastic(reelax8, STEEL, 10.0)
-    simulate(truth, configs=30, validation=6, outliers=0, seed=7).write(tmp_path / "data")
+    data = simulate(truth, configs=30, validation=6, outliers=0, seed=7)
+    data.write(tmp_path / "data")
     robot, meas = tmp_path / "data" / "robot.toml", tmp_path / "data" / "measurements.csv"
-    assert run_cli("calibrate", robot, meas, "--no-report", "--out", tmp_path / "out").returncode == 0
-    assert run_cli("check-cables", robot, meas, "--out", tmp_path / "out").returncode == 0
+    write_results(calibrate(data.nominal_robot, data.measurements), tmp_path / "out", data.measurements)
+    run = run_cli("check-cables", robot, meas, "--out", tmp_path / "out")
+    assert run.returncode == 0 and "recommended (AIC, lowest wins): the data support the elastic cable model" in run.stdout, run.stdout
+    import json
+    doc = json.loads((tmp_path / "out" / "cables.json").read_text())
+    assert doc["cable_model"]["recommended"] == "elastic" and "elastic cable model" in doc["verdict"]
     assert run_cli("report", tmp_path / "out").returncode == 0
     md = (tmp_path / "out" / "report.md").read_text()
     assert "| cable model | pass | calibrated with the elastic model; check-cables: the data support the elastic cable model" in md
