@@ -130,6 +130,7 @@ class IncrementalCalibration:
         """Take one or more configurations (validated rows with unique new ids), one update each.
         Raises ProblemError only for a duplicate id; a numerical failure becomes the session's state."""
         self._check_new(meas)
+        meas = self._with_tensions(meas)
         for k in range(len(meas)):
             row = meas.subset([k])
             self._append(row)
@@ -142,6 +143,7 @@ class IncrementalCalibration:
         if self._parts:
             raise ProblemError("load() rebuilds a new session; use add() for further configurations")
         self._check_new(meas)
+        meas = self._with_tensions(meas)
         for k in range(len(meas)):
             self._append(meas.subset([k]))
         if self.ident is not None:
@@ -151,6 +153,19 @@ class IncrementalCalibration:
         dup = [c for c in meas.ids if c in self._ids]
         if dup or len(set(meas.ids)) != len(meas.ids):
             raise ProblemError(f"duplicate configuration id {(dup or [c for c in meas.ids if meas.ids.count(c) > 1])[0]!r}")
+
+    def _with_tensions(self, meas: Measurements) -> Measurements:
+        """Elastic cables without tau columns: the tensions of the tension distribution, as batch
+        calibration takes them (solve.cable_tensions, said once in ``warnings``), so that every
+        configuration of the session has tensions and the elastic model holds for all of them."""
+        if not self.robot.elastic or meas.tensions is not None:
+            return meas
+        from .solve import cable_tensions
+
+        said: list[str] = []
+        out = cable_tensions(self.robot, meas, self.self_calibration, said)
+        self.warnings.extend(w for w in said if w not in self.warnings)
+        return out
 
     def _append(self, row: Measurements):
         self._parts.append(row)

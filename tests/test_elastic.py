@@ -240,6 +240,15 @@ def test_elastic_incremental_session_matches_batch(reelax8):
     session.refine()
     batch = calibrate(nominal, data.measurements)
     assert np.abs(session.estimate().robot.anchors - batch.robot.anchors).max() < 1e-6
+    # without tau columns: the tension distribution at the tracker poses, as batch calibration takes it
+    untensioned = replace(data.measurements, tensions=None)
+    session = IncrementalCalibration(nominal)
+    for k in range(len(untensioned)):
+        session.add(untensioned.subset([k]))
+    session.refine()
+    batch = calibrate(nominal, untensioned)
+    assert any("tension distribution" in w for w in session.warnings)
+    assert np.abs(session.estimate().robot.anchors - batch.robot.anchors).max() < 1e-6
 
 
 # ---------------------------------------------------------------- estimated radii and stiffness
