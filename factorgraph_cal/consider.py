@@ -46,7 +46,7 @@ from typing import Callable
 import numpy as np
 
 from .covariance import Considered
-from .graph import ANCHORS, ATTACHMENTS, OFFSETS, ParameterGroup, Problem, poses_from_values, robot_from_values, wls_covariance
+from .graph import ANCHORS, ATTACHMENTS, OFFSETS, RADII, STIFFNESS, ParameterGroup, Problem, poses_from_values, robot_from_values, wls_covariance
 from .robot import Robot, cable_directions, jacobian_pose3
 
 CableJacobian = Callable[[Problem, Robot, np.ndarray, np.ndarray], np.ndarray]
@@ -100,9 +100,44 @@ def register(parameter: CableParameter) -> None:
     CABLE_PARAMETERS[parameter.group.name] = parameter
 
 
+def radius_jacobian(problem: Problem, robot: Robot, P, R) -> np.ndarray:
+    """∂f_{k,i}/∂r_i = ∂L_i/∂r_i = β_i − sin β_i over the pulley (pulleys.py), shape (K, m, 1); 0 without pulleys."""
+    if not robot.has_pulleys:
+        return np.zeros((len(np.atleast_2d(P)), robot.m, 1))
+    return robot.pulley_geometry(np.atleast_2d(P), np.reshape(R, (-1, 3, 3))).radius_derivative.reshape(-1, robot.m, 1)
+
+
+def radius_sigmas(robot: Robot):
+    """[uncertainty] pulley_radius (m) for every cable with a pulley, 0 for one without; None: not stated."""
+    sigma = robot.uncertainty.pulley_radius
+    if sigma is None or not robot.has_pulleys:
+        return None
+    return np.where(np.asarray(robot.pulley_radius) > 0, float(sigma), 0.0).reshape(-1, 1)
+
+
+def stiffness_jacobian(problem: Problem, robot: Robot, P, R) -> np.ndarray:
+    """∂f_{k,i}/∂EA_i = (ρ_{k,i} + Δl_i) τ_{k,i} / EA_i² (f = L − (ρ + Δl)(1 + τ/EA), per N), shape (K, m, 1);
+    0 without tensions (a design, or inextensible cables)."""
+    K = len(np.atleast_2d(P))
+    meas = problem.measurements
+    if meas is None or meas.tensions is None or robot.stiffness is None:
+        return np.zeros((K, robot.m, 1))
+    return ((meas.rho + robot.offsets) * meas.tensions / np.asarray(robot.stiffness, float) ** 2)[..., None]
+
+
+def stiffness_sigmas(robot: Robot):
+    """None: a held stiffness is not yet considered. Its σ_EA (relative σ × EA_i) is stated, but the
+    consider term it gives was checked against re-solving with EA moved and disagreed (issue 11 §3,
+    open), so held stiffness keeps σ_EA out of the reported σ for now; estimate it (--estimate
+    ...,stiffness) to carry its uncertainty. Registered for its Jacobian: an estimated stiffness enters J_x."""
+    return None
+
+
 for _p in (CableParameter(ANCHORS, anchor_jacobian, stated_sigmas(ANCHORS)),
            CableParameter(OFFSETS, offset_jacobian, stated_sigmas(OFFSETS)),
-           CableParameter(ATTACHMENTS, attachment_jacobian, stated_sigmas(ATTACHMENTS))):
+           CableParameter(ATTACHMENTS, attachment_jacobian, stated_sigmas(ATTACHMENTS)),
+           CableParameter(RADII, radius_jacobian, radius_sigmas),
+           CableParameter(STIFFNESS, stiffness_jacobian, stiffness_sigmas)):
     register(_p)
 
 

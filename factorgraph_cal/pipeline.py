@@ -30,7 +30,7 @@ from .measurements import Measurements
 from .robot import Robot
 
 SCHEMES = ("complete", "alternating")
-ESTIMATES = ("anchors", "offsets", "attachments", "targets")
+ESTIMATES = ("anchors", "offsets", "attachments", "pulleys", "stiffness", "targets")
 RELATIVE_TOLERANCE = 1e-10
 # The huber solve that warm-starts a redescending kernel only has to bring it into its basin: the
 # redescending solve, run to RELATIVE_TOLERANCE, decides the flags. At 1e-5 the warm-up takes 7
@@ -88,8 +88,20 @@ def check_options(robot: Robot, method, self_calibration, robust, estimate, sche
         raise ProblemError(f"unknown scheme {scheme!r}; choose one of {', '.join(SCHEMES)}")
     unknown = set(estimate) - set(ESTIMATES)
     if unknown or not {"anchors", "offsets"} <= set(estimate):
-        raise ProblemError(f"--estimate takes anchors,offsets and optionally attachments and targets (e.g. anchors,offsets,targets), "
-                           f"not {','.join(estimate)}")
+        raise ProblemError(f"--estimate takes anchors,offsets and optionally attachments, pulleys, stiffness, targets "
+                           f"(e.g. anchors,offsets,pulleys), not {','.join(estimate)}")
+    u = robot.uncertainty
+    if "pulleys" in estimate:
+        if not robot.has_pulleys or (robot.pulley_radius <= 0).any():
+            raise ProblemError("--estimate pulleys estimates the radius of every cable's pulley: give pulley_radius and "
+                               "pulley_axis for every cable in the robot file")
+        if u.pulley_radius is None:
+            raise ProblemError("--estimate pulleys needs the radii's prior σ: [uncertainty] pulley_radius (m) in the robot file")
+    if "stiffness" in estimate:
+        if not robot.elastic:
+            raise ProblemError("--estimate stiffness needs the nominal cable stiffness: stiffness = EA (N) in the robot file")
+        if u.stiffness is None:
+            raise ProblemError("--estimate stiffness needs its prior σ: [uncertainty] stiffness (relative, σ_EA / EA) in the robot file")
     if "targets" in estimate and not robot.n_targets:
         raise ProblemError("--estimate ...,targets: the robot file has no [[targets]] to estimate")
     if "targets" in estimate and robot.uncertainty.target is None:
@@ -118,6 +130,7 @@ def degrees_of_freedom(problem: Problem) -> int:
             rows += 3 * problem.robot.n_targets
     if problem.estimate_frame:  # its ties: the references, or anchor priors (chi2 counted them already)
         rows += 3 * len(problem.references) if problem.references else (0 if problem.method == "chi2" else 3 * m)
+    rows += m * (problem.estimate_pulleys + problem.estimate_stiffness)  # their priors, whatever the method
     layout = problem.layout
     unknowns = (len(layout.names) - len(layout.held) + (0 if problem.poses_fixed else 6 * len(meas))
                 + (6 if problem.estimate_frame else 0))
@@ -143,7 +156,7 @@ def initial_poses(robot: Robot, ident: Measurements, self_calibration: bool, war
     P, R = ident.tracker_positions.copy(), ident.tracker_rotations.copy()
     bad = np.zeros(len(ident), bool)
     if (~use_tracker).any():
-        fk = forward_kinematics(robot, ident.rho[~use_tracker])
+        fk = forward_kinematics(robot, ident.rho[~use_tracker], tensions=None if ident.tensions is None else ident.tensions[~use_tracker])
         P[~use_tracker], R[~use_tracker] = fk.positions, fk.rotations
         bad[~use_tracker] = ~fk.converged
     if bad.any():
@@ -209,11 +222,12 @@ def optimise(problem: Problem, values: gtsam.Values, kernel, scheme: str, max_it
     cg = graph or build_graph(problem, values, kernel)
     for f in extra:
         cg.graph.add(f)
-    pulleys = problem.robot.has_pulleys
+    pulleys = problem.cable_model  # per-configuration CustomFactors: Python drives LM
     if scheme == "complete":
         from .python_lm import pulley_batch
 
         batch = pulley_batch(problem, cg) if pulleys else None
+        cg.batch = batch
         python_driven = pulleys or problem.estimate_targets  # per-configuration CustomFactors: O(N²) inside C++ LM
         return (*levenberg_marquardt(cg.graph, values, max_iterations, name, relative_tolerance, python_driven, batch), cg)
     n = len(problem.measurements)
@@ -222,7 +236,8 @@ def optimise(problem: Problem, values: gtsam.Values, kernel, scheme: str, max_it
     before = cg.graph.error(values)
     previous = np.inf
     for rounds in range(1, max_iterations + 1):
-        fk = forward_kinematics(robot_from_values(problem, params), problem.measurements.rho, initial=(P, R))
+        fk = forward_kinematics(robot_from_values(problem, params), problem.measurements.rho, initial=(P, R),
+                                tensions=problem.measurements.tensions)
         P, R = fk.positions, fk.rotations
         fixed = build_graph(problem, params, kernel, fixed_poses=(P, R)).graph
         params, stage = levenberg_marquardt(fixed, params, max_iterations, name, python_driven=pulleys)
@@ -290,7 +305,7 @@ def consistent_suspects(problem: Problem, solved: Problem, values: gtsam.Values,
             if not problem.self_calibration and ident.has_tracker[k]:
                 pose = (ident.tracker_positions[k], ident.tracker_rotations[k])
             else:
-                fk = forward_kinematics(robot, ident.rho[k : k + 1])
+                fk = forward_kinematics(robot, ident.rho[k : k + 1], tensions=None if ident.tensions is None else ident.tensions[k : k + 1])
                 pose = (fk.positions[0], fk.rotations[0])
         if innovation_ratio(problem, k, values, covariance, pose) <= 1.0:
             back.add(c)
@@ -488,7 +503,9 @@ def covariance(problem: Problem, cg: CalibrationGraph, values, start: tuple[Prob
         raise NotIdentifiable(report, report.explain()) from None
     free = np.flatnonzero(~layout.held_mask)
     information = np.zeros_like(C)
-    information[np.ix_(free, free)] = np.linalg.inv(C[np.ix_(free, free)])
+    stored = cg.parameter_covariance(problem, values)  # cached: GTSAM's units, where a stiffness is ~ 1 like the lengths
+    information[np.ix_(free, free)] = np.linalg.inv(stored[np.ix_(free, free)])
+    information = layout.information_to_user(information)
     report = analyse_information(problem, information)
     if not report.identifiable:
         if start is not None:

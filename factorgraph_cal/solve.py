@@ -41,6 +41,9 @@ class Estimate:
     """Parameters held at nominal to fix the frame, or None."""
     gauge_note: str | None
     """Why this gauge (when the paper's choice was not taken)."""
+    cable_model: str = "inextensible"
+    """'elastic' (the robot's stiffness with tensions: L = (ρ + Δl)(1 + τ/EA)) or 'inextensible' (eq 1);
+    with pulleys either runs over them."""
 
 
 @dataclass(frozen=True)
@@ -212,18 +215,59 @@ def calibrate(
     separate some parameters (the message names them).
     """
     ident, val = _check(robot, measurements, method, self_calibration, robust, estimate, scheme, tracker_frame, references)
+    warnings: list[str] = []
+    with_tensions = cable_tensions(robot, measurements, self_calibration, warnings)
+    if "stiffness" in estimate and with_tensions.tensions is None:
+        raise ProblemError("--estimate stiffness needs tensions: tau_1..tau_m columns in the measurements, or platform_mass "
+                           "in the robot file for the tension distribution")
+    if with_tensions is not measurements:
+        measurements = with_tensions
+        ident, val = measurements.of_set(IDENTIFICATION), measurements.of_set(VALIDATION)
     with single_threaded_blas():
         return _calibrate(robot, measurements, ident, val, method, self_calibration, robust, estimate, scheme, max_iterations,
-                          tracker_frame == "estimate", references or {})
+                          warnings, tracker_frame == "estimate", references or {})
 
 
-def _calibrate(robot, measurements, ident, val, method, self_calibration, robust, estimate, scheme, max_iterations,
+def cable_tensions(robot: Robot, measurements: Measurements, self_calibration: bool, warnings: list) -> Measurements:
+    """The measurements an elastic model needs: as they are with tau_i columns (or for inextensible
+    cables); without them but with platform_mass, with the tension distribution (least total tension
+    under the platform weight) at each configuration's tracker pose, or without one (self-calibration)
+    at its FK pose with the nominal inextensible robot, said in ``warnings``; otherwise as they are,
+    the stiffness unused, said in ``warnings``."""
+    from dataclasses import replace
+
+    from .robot import NotWrenchFeasible, distributed_tensions
+
+    if not robot.elastic or measurements.tensions is not None:
+        return measurements
+    if robot.platform_mass is None:
+        warnings.append("the robot file gives the cable stiffness but the measurements have no tau_1..tau_m columns and the robot "
+                        "file no platform_mass: without tensions the cables are calibrated as inextensible (eq 1)")
+        return measurements
+    use = measurements.has_tracker & (not self_calibration)
+    P, R = measurements.tracker_positions.copy(), measurements.tracker_rotations.copy()
+    if (~use).any():
+        fk = forward_kinematics(robot, measurements.rho[~use])
+        P[~use], R[~use] = fk.positions, fk.rotations
+    try:
+        tensions = distributed_tensions(robot, P, R)
+    except NotWrenchFeasible as exc:
+        raise ProblemError(f"the elastic cable model needs tensions, and the tension distribution has none: {exc}. "
+                           "Give measured tensions (tau_1..tau_m columns)") from None
+    where = "tracker poses" if use.all() else "FK poses with the nominal parameters" if not use.any() else "tracker poses (FK poses elsewhere)"
+    warnings.append(f"elastic cables without measured tensions: the tensions are those of the tension distribution for the "
+                    f"platform mass ({robot.platform_mass:g} kg, least total tension in [{robot.tension_min:g}, {robot.tension_max:g}] N) "
+                    f"at the {where}; the robot's real tensions may differ: measure them (tau_1..tau_m columns) where you can")
+    return replace(measurements, tensions=tensions)
+
+
+def _calibrate(robot, measurements, ident, val, method, self_calibration, robust, estimate, scheme, max_iterations, warnings,
                estimate_frame=False, references=None) -> Result:
-    warnings: list[str] = []
     attachments = "attachments" in estimate
     gauge, b_gauge, gauge_note = choose_gauges(robot, method, self_calibration, attachments)
     refs = tuple((n, robot.references[n], np.asarray(m, float)) for n, m in (references or {}).items())
-    problem = Problem(robot, ident, method, self_calibration, attachments, gauge, b_gauge, "targets" in estimate, estimate_frame, refs)
+    problem = Problem(robot, ident, method, self_calibration, attachments, gauge, b_gauge, "targets" in estimate, estimate_frame, refs,
+                      estimate_pulleys="pulleys" in estimate, estimate_stiffness="stiffness" in estimate)
     if ident.target_points is not None and problem.poses_fixed:
         warnings.append("wls holds every pose at its tracker pose: the target points (t1_x …) are not used (use odr or chi2 to use them)")
     why = unseen_targets(problem)
@@ -268,8 +312,8 @@ def _calibrate(robot, measurements, ident, val, method, self_calibration, robust
     if problem.poses_fixed:
         P0, R0 = Pf, Rf
     sigma = robot.uncertainty.cable_length
-    initial_res = calibration_residuals(robot, P0, R0, ident.rho)
-    final_res = calibration_residuals(identified, Pf, Rf, ident.rho)
+    initial_res = calibration_residuals(robot, P0, R0, ident.rho, ident.tensions)
+    final_res = calibration_residuals(identified, Pf, Rf, ident.rho, ident.tensions)
 
     use_tracker = not self_calibration
     # FK_LS of the validation configurations, once per robot: shared by the residuals, the
@@ -277,8 +321,8 @@ def _calibrate(robot, measurements, ident, val, method, self_calibration, robust
     # the robot's (not self-calibration): a physical solution from there is kept, without the 27
     # restarts that the nominal robot's inconsistent residuals otherwise cost (kinematics.py)
     val_start = (val.tracker_positions, val.tracker_rotations) if use_tracker and len(val) and val.has_tracker.any() else None
-    fk0 = forward_kinematics(robot, val.rho, initial=val_start) if len(val) else None
-    fk1 = forward_kinematics(identified, val.rho, initial=val_start) if len(val) else None
+    fk0 = forward_kinematics(robot, val.rho, initial=val_start, tensions=val.tensions) if len(val) else None
+    fk1 = forward_kinematics(identified, val.rho, initial=val_start, tensions=val.tensions) if len(val) else None
     if fk1 is not None and fk1.inconsistent.any():
         warnings.append(f"FK_LS of {int(fk1.inconsistent.sum())} of {len(val)} validation configurations with the identified "
                         f"parameters converged to a residual inconsistent with σ_cable_length ({fk1.summary()}): "
@@ -294,7 +338,8 @@ def _calibrate(robot, measurements, ident, val, method, self_calibration, robust
                         f"{int(has.sum())} identification poses to their tracker positions (no validation data used)")
     result = Result(
         method=method, self_calibration=self_calibration, scheme=scheme, robust=robust,
-        estimate=Estimate(nominal=robot, robot=identified, gauge=list(problem.layout.held) if gauge else None, gauge_note=gauge_note),
+        estimate=Estimate(nominal=robot, robot=identified, gauge=list(problem.layout.held) if gauge else None, gauge_note=gauge_note,
+                          cable_model="elastic" if problem.elastic else "inextensible"),
         covariance=Covariance(names=problem.parameter_names(), matrix=full, considered=considered, data_matrix=cov),
         diagnostics=Diagnostics(
             converged=done.stage.converged, iterations=done.stage.iterations, stages=stages, chi2=chi2_value, dof=dof,
@@ -365,7 +410,8 @@ def _all_poses(identified: Robot, measurements: Measurements, ident: Measurement
     other = np.flatnonzero(missing)  # not np.setdiff1d: its np.unique imports numpy.ma (25 ms)
     if len(other):
         start = (measurements.tracker_positions[other], measurements.tracker_rotations[other]) if from_tracker else None
-        fk = forward_kinematics(identified, measurements.rho[other], initial=start)
+        fk = forward_kinematics(identified, measurements.rho[other], initial=start,
+                                tensions=None if measurements.tensions is None else measurements.tensions[other])
         P[other], R[other] = fk.positions, fk.rotations
-    rms = np.sqrt(np.mean(calibration_residuals(identified, P, R, measurements.rho) ** 2, axis=1))
+    rms = np.sqrt(np.mean(calibration_residuals(identified, P, R, measurements.rho, measurements.tensions) ** 2, axis=1))
     return list(measurements.ids), P, R, rms

@@ -210,34 +210,18 @@ def test_certify_passes_with_attachments_off_by_their_sigma(held_off_results, mo
     assert "95 % ellipsoid covers truth: anchors" in failed and cert.nees["anchors"]["coverage"] < 0.5, cert.table()
 
 
-RADII = ParameterGroup("pulley_radius", "r", "", "r", prior="pulley_radius")
-"""A held group registered the way a new model registers its own (here only for these tests)."""
-
-
-def radius_jacobian(problem, robot, P, R):
-    """∂f_{k,i}/∂r_i = β − sin β (pulleys.py), shape (K, m, 1)."""
-    return robot.pulley_geometry(P, R).radius_derivative[..., None]
-
-
-def radius_sigmas(robot):
-    if not robot.has_pulleys or robot.uncertainty.pulley_radius is None:
-        return None
-    return np.where(robot.pulley_radius > 0, robot.uncertainty.pulley_radius, 0.0)[:, None]
-
-
 def test_a_registered_group_is_considered(reelax8, monkeypatch):
     """The interface for held groups of other models: pulley radii off their nominal 5 cm by draws
-    of a stated σ = 1 mm, registered as a CableParameter (group, Jacobian, σ), are carried into the
-    covariance; without them the joint NEES fails. Attachments exact here (σ_b = 0)."""
+    of a stated σ = 1 mm, registered as a CableParameter (consider.RADII: group, Jacobian, σ), are
+    carried into the covariance; without them the joint NEES fails. Attachments exact here (σ_b = 0)."""
     nominal_robot = replace(with_pulleys(reelax8, 0.05), uncertainty=replace(reelax8.uncertainty, attachment=0.0, pulley_radius=1e-3))
     ours, data_only = [], []
-    monkeypatch.setitem(consider.CABLE_PARAMETERS, "pulley_radius", consider.CableParameter(RADII, radius_jacobian, radius_sigmas))
     for seed in range(3):
         truth = replace(nominal_robot, pulley_radius=0.05 + np.random.default_rng(100 + seed).normal(0, 1e-3, reelax8.m))
         data = simulate(truth, configs=50, validation=0, outliers=0, seed=seed)
         nominal = replace(data.nominal_robot, pulley_radius=nominal_robot.pulley_radius).with_parameters(attachments=truth.attachments)
         result = calibrate(nominal, data.measurements, robust="none")
-        assert [c.group for c in result.covariance.considered] == ["pulley_radius"]
+        assert [c.group for c in result.covariance.considered] == ["pulleys"]
         a, b = _coverage(result, truth)
         ours.append(a)
         data_only.append(b)
