@@ -46,8 +46,8 @@ from typing import Callable
 import numpy as np
 
 from .covariance import Considered
-from .graph import ANCHORS, ATTACHMENTS, OFFSETS, ParameterGroup, Problem, poses_from_values, robot_from_values, wls_covariance
-from .robot import Robot, cable_directions, jacobian_pose3
+from .graph import ANCHORS, ATTACHMENTS, OFFSETS, TARGETS, ParameterGroup, Problem, poses_from_values, robot_from_values, wls_covariance
+from .robot import Robot, cable_directions, jacobian_pose3, skew
 
 CableJacobian = Callable[[Problem, Robot, np.ndarray, np.ndarray], np.ndarray]
 """(problem, robot at the solution, P (K, 3), R (K, 3, 3)) → ∂f_{k,i}/∂(cable i's parameters), (K, m, dim)."""
@@ -150,6 +150,23 @@ def cable_jacobian(problem: Problem, robot: Robot, P, R, parameters) -> np.ndarr
     return np.concatenate([p.jacobian(problem, robot, P, R) for p in parameters], axis=-1)
 
 
+def pose_information(problem: Problem, robot: Robot, P, R) -> tuple[np.ndarray, np.ndarray]:
+    """(J_p/σ_ρ, A_k): the whitened pose Jacobians of configuration k's cable residuals, shape (K, m, 6),
+    and the information on its pose from all its data, A_k = J_pᵀ J_p/σ_ρ² + Λ_k (its tracker pose
+    prior where it has one, the targets it sees where targets are used), shape (K, 6, 6). Not for WLS
+    with tracker poses (poses held: nothing to eliminate)."""
+    u = problem.robot.uncertainty
+    P, R = np.atleast_2d(P), np.reshape(R, (-1, 3, 3))
+    Jp = jacobian_pose3(robot, P, R) / u.cable_length  # whitened
+    A = np.swapaxes(Jp, 1, 2) @ Jp
+    if not problem.self_calibration:  # a tracker pose prior where there is a tracker pose (every pose of a design: no measurements)
+        has = slice(None) if problem.measurements is None else ~np.isnan(problem.measurements.tracker_positions[:, 0])
+        A[has] += np.diag([u.tracker_rotation**-2] * 3 + [u.tracker_position**-2] * 3)
+    if problem.measurements is not None and problem.uses_targets:
+        A += target_point_information(robot, problem.measurements.seen_targets, R)
+    return Jp, A
+
+
 def residual_information(problem: Problem, robot: Robot, P, R) -> np.ndarray:
     """W̃_k, the information of configuration k's m cable residuals on the parameters with its pose
     eliminated (module docstring), shape (K, m, m): Σ_F⁻¹ where WLS holds the tracker poses."""
@@ -157,29 +174,47 @@ def residual_information(problem: Problem, robot: Robot, P, R) -> np.ndarray:
     P, R = np.atleast_2d(P), np.reshape(R, (-1, 3, 3))
     if problem.poses_fixed:  # Σ_F's J_M is the nominal robot's, as in the factors
         return np.linalg.inv(wls_covariance(problem.robot, P, R))
-    Jp = jacobian_pose3(robot, P, R) / u.cable_length  # whitened
-    JpT = np.swapaxes(Jp, 1, 2)
-    A = JpT @ Jp
-    if not problem.self_calibration:  # a tracker pose prior where there is a tracker pose (every pose of a design: no measurements)
-        has = slice(None) if problem.measurements is None else ~np.isnan(problem.measurements.tracker_positions[:, 0])
-        A[has] += np.diag([u.tracker_rotation**-2] * 3 + [u.tracker_position**-2] * 3)
-    if problem.measurements is not None and problem.uses_targets:
-        A += target_point_information(problem.robot, problem.measurements.seen_targets, R)
-    W = np.eye(m) - Jp @ np.linalg.solve(A, JpT)
+    Jp, A = pose_information(problem, robot, P, R)
+    W = np.eye(m) - Jp @ np.linalg.solve(A, np.swapaxes(Jp, 1, 2))
     return W / u.cable_length**2
 
 
-def target_point_information(robot: Robot, seen: np.ndarray, R) -> np.ndarray:
-    """Σ_j seen J_jᵀ J_j / σ_t², the information on each pose of its seen tracker targets, shape (K, 6, 6):
-    the point T·p_j moves by J_j δ = R(−[p_j]× ω + v) (Pose3 tangent [ω, v]). The targets at their
-    nominal positions (estimated targets: their small correction is left out of this term)."""
+def target_point_jacobian(robot: Robot, R) -> np.ndarray:
+    """∂(T p_j)/∂ξ = R(−[p_j]× ω + v) of every target j at every pose (Pose3 tangent [ω, v], right
+    perturbation), shape (K, J, 3, 6); p_j from ``robot`` (the estimate where targets are estimated)."""
     p = np.asarray(robot.targets, float)
-    S = np.zeros(p.shape + (3,))
-    S[:, 0, 1], S[:, 0, 2], S[:, 1, 2] = -p[:, 2], p[:, 1], -p[:, 0]
-    S[:, 1, 0], S[:, 2, 0], S[:, 2, 1] = p[:, 2], -p[:, 1], p[:, 0]
-    J = np.concatenate([-np.einsum("kab,jbc->kjac", R, S), np.broadcast_to(R[:, None], (len(R), len(p), 3, 3))], axis=-1)  # (K, J, 3, 6)
-    J = J * seen[:, :, None, None]
+    R = np.reshape(R, (-1, 3, 3))
+    rot = -np.einsum("kab,jbc->kjac", R, skew(p))
+    return np.concatenate([rot, np.broadcast_to(R[:, None], (len(R), len(p), 3, 3))], axis=-1)
+
+
+def target_point_information(robot: Robot, seen: np.ndarray, R) -> np.ndarray:
+    """Σ_j seen J_jᵀ J_j / σ_t², the information on each pose of its seen tracker targets, shape (K, 6, 6),
+    J_j = target_point_jacobian."""
+    J = target_point_jacobian(robot, R) * seen[:, :, None, None]
     return np.einsum("kjai,kjaq->kiq", J, J) / robot.uncertainty.tracker_point**2
+
+
+def target_information(problem: Problem, robot: Robot, P, R, columns) -> np.ndarray:
+    """Λ between estimated tracker targets p_j (rows: names order, 3 per target) and the cable parameters
+    of ``columns``, with the poses eliminated. No factor holds both, but a pose does: a seen target's
+    reading T_k p_j − m_kj (∂/∂p_j = R_k, ∂/∂ξ = G_kj) and the cable residuals (∂/∂ξ = J_p, ∂/∂c = J_c)
+    share ξ_k, so eliminating it leaves
+        Λ_{p_j c} = −Σ_k seen_kj R_kᵀ G_kj A_k⁻¹ J_pᵀ J_c / (σ_t² σ_ρ²)
+    (A_k, pose_information). Shape (3 J, Σ m dim of columns)."""
+    u, m = problem.robot.uncertainty, robot.m
+    P, R = np.atleast_2d(P), np.reshape(R, (-1, 3, 3))
+    Jp, A = pose_information(problem, robot, P, R)
+    Jc = cable_jacobian(problem, robot, P, R, columns) / u.cable_length  # (K, m, d), whitened
+    K, d = Jc.shape[0], Jc.shape[-1]
+    X = np.linalg.solve(A, np.einsum("kmi,kmb->kmib", Jp, Jc).reshape(K, m, 6, d).transpose(0, 2, 1, 3).reshape(K, 6, m * d))  # A⁻¹ J_pᵀ J_c per cable's columns
+    G = target_point_jacobian(robot, R) * problem.measurements.seen_targets[:, :, None, None]  # (K, J, 3, 6)
+    RtG = np.einsum("kba,kjbi->kjai", R, G)  # R_kᵀ G_kj
+    blocks = -np.einsum("kjai,kic->jac", RtG, X) / u.tracker_point**2  # [(j, a), (i, b)]
+    c = _names_index(columns, m).ravel()
+    out = np.empty((3 * robot.n_targets, len(c)))
+    out[:, c] = blocks.reshape(3 * robot.n_targets, m * d)
+    return out
 
 
 def solution_poses(problem: Problem, values):
@@ -209,41 +244,51 @@ def information(problem: Problem, robot: Robot, P, R, rows, columns=None) -> np.
     return out
 
 
-def sensitivity(problem: Problem, robot: Robot, P, R, covariance: np.ndarray, held: list[HeldGroup]) -> np.ndarray:
+def sensitivity(problem: Problem, robot: Robot, P, R, covariance: np.ndarray, held: list[HeldGroup], lead: int = 0) -> np.ndarray:
     """S = ∂x̂/∂c = −P_x Λxc: how the estimate ``robot`` (at the poses (P, R) of
     problem.measurements) moves with the held parameters of ``held`` (columns: their names, group
-    after group); rows in layout names order, user signs. ``covariance``: P_x (user signs, gauge
-    rows zero, so S's gauge rows are 0)."""
+    after group); rows those of ``covariance``, user signs. ``covariance``: P_x (user signs, gauge
+    rows zero, so S's gauge rows are 0) over ``lead`` variables that no cable residual and no pose
+    shares (an estimated tracker frame W: its ties hold W and the anchors only, so its rows of Λxc
+    are 0), then the layout's names."""
     missing = [g.name for g in problem.layout.groups if g.per_cable and g.name not in CABLE_PARAMETERS]
     if missing:  # a new estimated cable group needs its Jacobian here too (module docstring)
         raise NotImplementedError(f"no CableParameter registered for the estimated group(s) {', '.join(missing)} (consider.register)")
-    # Groups not in the cable residuals (estimated tracker targets) have no direct rows in Λxc: they
-    # follow the held parameters through their correlations in P_x.
-    estimated = [CABLE_PARAMETERS[g.name] for g in problem.layout.groups if g.per_cable]
-    rows = np.concatenate([problem.layout.indices()[g.name] for g in problem.layout.groups if g.per_cable])
-    Lxc = information(problem, robot, P, R, estimated, [h.parameter for h in held])
-    return -covariance[:, rows] @ Lxc
+    columns = [h.parameter for h in held]
+    index = problem.layout.indices()
+    Lxc = np.zeros((len(problem.layout.names), sum(len(h.sigmas) for h in held)))
+    estimated = [g for g in problem.layout.groups if g.per_cable]
+    rows = np.concatenate([index[g.name] for g in estimated])
+    Lxc[rows] = information(problem, robot, P, R, [CABLE_PARAMETERS[g.name] for g in estimated], columns)
+    if problem.layout.has(TARGETS.name):  # in no cable residual, but they share the poses with them
+        Lxc[index[TARGETS.name]] = target_information(problem, robot, P, R, columns)
+    return -covariance[:, lead:] @ Lxc
 
 
-def consider_at(problem: Problem, robot: Robot, P, R, covariance: np.ndarray) -> tuple[np.ndarray, list[Considered]]:
+def consider_at(problem: Problem, robot: Robot, P, R, covariance: np.ndarray, lead: int = 0) -> tuple[np.ndarray, list[Considered]]:
     """(P_x + S Σc Sᵀ, the groups considered) for the estimate ``robot`` at the poses (P, R) of
     problem.measurements. ``covariance``: P_x, the joint covariance of the estimated parameters
-    from the data (layout names order, user signs, gauge components zero). Without a held group
-    with σ > 0 it is returned as it is (the same object)."""
+    from the data (layout names order, user signs, gauge components zero), after ``lead`` rows and
+    columns of variables that share no factor with the held parameters or the poses (sensitivity).
+    Without a held group with σ > 0 it is returned as it is (the same object)."""
     held = held_groups(problem)
     if not held:
         return covariance, []
-    Ss = sensitivity(problem, robot, P, R, covariance, held) * np.concatenate([h.sigmas for h in held])
+    Ss = sensitivity(problem, robot, P, R, covariance, held, lead) * np.concatenate([h.sigmas for h in held])
     out = covariance + Ss @ Ss.T
-    gauge = problem.layout.held_indices
+    gauge = [lead + i for i in problem.layout.held_indices]
     out[gauge, :] = 0.0  # S's gauge rows are 0 already: keep them exactly so
     out[:, gauge] = 0.0
     return out, [Considered(h.group.name, h.group.names(problem.robot.m), h.sigmas) for h in held]
 
 
-def consider_covariance(problem: Problem, values, covariance: np.ndarray) -> tuple[np.ndarray, list[Considered]]:
-    """consider_at at the solution ``values`` of ``problem`` (its parameters and poses)."""
+def consider_covariance(problem: Problem, values, covariance: np.ndarray, lead: int = 0) -> tuple[np.ndarray, list[Considered]]:
+    """consider_at at the solution ``values`` of ``problem`` (its parameters and poses). With an
+    estimated tracker frame: in the tracker's frame, where the graph was solved, on the joint
+    covariance of [W, parameters] (``lead`` = 6), before it is taken to the base frame
+    (tracker_frame.to_base_frame): there the anchors W a_i carry W's uncertainty, which the
+    cable factors' Λxc, in either frame, knows nothing of."""
     if not held_groups(problem):
         return covariance, []
     P, R = solution_poses(problem, values)
-    return consider_at(problem, robot_from_values(problem, values), P, R, covariance)
+    return consider_at(problem, robot_from_values(problem, values), P, R, covariance, lead)

@@ -248,13 +248,18 @@ def _calibrate(robot, measurements, ident, val, method, self_calibration, robust
     cov, report = covariance(problem, final, values, start)
     frame = None
     if estimate_frame:  # the solution, its covariance and the validation tracker data in the base frame
-        from .tracker_frame import in_base_frame, joint_covariance, to_base_frame
+        from .tracker_frame import base_frame_jacobian, in_base_frame, joint_covariance, to_base_frame
 
-        values, cov, frame = to_base_frame(problem, values, joint_covariance(problem, final.graph, values))
-        cov = problem.layout.user_covariance(cov)
+        signs = np.r_[np.ones(6), problem.layout.signs]
+        joint = joint_covariance(problem, final.graph, values) * np.outer(signs, signs)  # [W, parameters], user signs
+        joint_full, considered = consider_covariance(problem, values, joint, lead=6)  # held parameters: in the tracker's frame
+        J = base_frame_jacobian(problem, values)
+        values, full, frame = to_base_frame(problem, values, joint_full)  # W's σ include the held parameters' too
+        cov = J @ joint @ J.T if considered else full
         val = in_base_frame(val, frame)
         problem = replace(problem, measurements=in_base_frame(problem.measurements, frame))
-    full, considered = consider_covariance(problem, values, cov)  # held parameters keep their uncertainty
+    else:
+        full, considered = consider_covariance(problem, values, cov)  # held parameters keep their uncertainty
     chi2_value, dof = done.chi2, done.dof
     warnings += _chi2_warning(chi2_value, dof)
     identified = robot_from_values(problem, values)

@@ -155,30 +155,40 @@ def joint_covariance(problem: Problem, graph: gtsam.NonlinearFactorGraph, values
     return joint_parameter_covariance(gtsam.Marginals(reduced, values).jointMarginalCovariance(keys))
 
 
-def to_base_frame(problem: Problem, values: gtsam.Values, joint: np.ndarray) -> tuple[gtsam.Values, np.ndarray, TrackerFrame]:
-    """The solution in the base frame: a copy of ``values`` with every anchor W a_i and every pose
-    W T_k, the parameters' covariance (GTSAM's variables, parameter_keys order) propagated to it,
-    and W with its covariance."""
+def base_frame_jacobian(problem: Problem, values: gtsam.Values) -> np.ndarray:
+    """∂(base-frame parameters)/∂[W, tracker-frame parameters] at ``values``, shape (n, 6 + n): the
+    anchors' rows δ(W a) = R_W (−[a]× δω + δv) + R_W δa, the rest the identity. The same in GTSAM's
+    and the user's signs (the anchors' sign is +1)."""
     W = values.atPose3(FRAME_KEY)
     RW = W.rotation().matrix()
-    out = gtsam.Values(values)
-    layout = problem.layout
-    n = len(layout.names)
+    names = problem.layout.names
+    n = len(names)
     J = np.zeros((n, 6 + n))
     J[:, 6:] = np.eye(n)
-    names = layout.names
     for i in range(problem.robot.m):
         a = values.atPoint3(ANCHORS.key(i))
         rows = [names.index(f"{ANCHORS.prefix}{i + 1}.{c}") for c in ANCHORS.axes]
         J[rows, :3] = RW @ -skew(a)
         J[rows, 3:6] = RW
         J[np.ix_(rows, [6 + r for r in rows])] = RW
-        out.update(ANCHORS.key(i), W.transformFrom(a))
+    return J
+
+
+def to_base_frame(problem: Problem, values: gtsam.Values, joint: np.ndarray) -> tuple[gtsam.Values, np.ndarray, TrackerFrame]:
+    """The solution in the base frame: a copy of ``values`` with every anchor W a_i and every pose
+    W T_k, the parameters' covariance propagated to it from ``joint``, the covariance of [W,
+    parameters] (tracker frame, parameter_keys order, GTSAM's or the user's signs: the result is in
+    the same), and W with its covariance (``joint``'s first 6 rows and columns)."""
+    W = values.atPose3(FRAME_KEY)
+    out = gtsam.Values(values)
+    for i in range(problem.robot.m):
+        out.update(ANCHORS.key(i), W.transformFrom(values.atPoint3(ANCHORS.key(i))))
     for k in range(0 if problem.poses_fixed else len(problem.measurements)):
         out.update(pose_key(k), W.compose(values.atPose3(pose_key(k))))
     tie = (f"{len(problem.references)} reference points of the frame measured by the tracker ({', '.join(n for n, _, _ in problem.references)})"
            if problem.references else f"the χ² priors on the {problem.robot.m} nominal anchors (σ {problem.robot.uncertainty.anchor:g} m)")
-    frame = TrackerFrame(W.translation().copy(), RW.copy(), joint[:6, :6].copy(), tie)
+    frame = TrackerFrame(W.translation().copy(), W.rotation().matrix().copy(), joint[:6, :6].copy(), tie)
+    J = base_frame_jacobian(problem, values)
     return out, J @ joint @ J.T, frame
 
 

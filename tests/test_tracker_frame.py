@@ -20,11 +20,12 @@ OFFSET = (0.005, 0.002)  # m, rad
 
 @pytest.fixture(scope="module")
 def robot():
-    """ReelAx8 with three reference points. Its attachments, held at nominal, are drawn 1e-7 m from
-    the truth: at its file's σ of 0.1 mm their error, which no reported σ carries while they are held,
-    would bias the anchors by about their σ whatever the frame (issue 11 §3)."""
+    """ReelAx8 with three reference points. Its attachments, held at nominal, are drawn from the truth
+    by the file's σ of 0.1 mm: the reported σ carry them (the consider covariance, computed in the
+    tracker's frame on the joint covariance of W and the parameters, issue 11 §3)."""
     r = load_robot(REELAX8)
-    return replace(r, references=REFERENCES, uncertainty=replace(r.uncertainty, attachment=1e-7))
+    assert r.uncertainty.attachment == 1e-4
+    return replace(r, references=REFERENCES)
 
 
 def dataset(robot, seed, pose_fraction):
