@@ -244,3 +244,75 @@ def test_a_registered_group_is_considered(reelax8, monkeypatch):
     inside, nees = np.array(ours).T
     assert inside.mean() >= 0.95 and nees.mean() <= 1.5, ours
     assert np.array(data_only)[:, 1].mean() > 5, data_only
+
+
+def _with_points(robot, pose_fraction, seed, exact=False):
+    """Data with 1–3 tracker targets seen per configuration, tracker poses in ``pose_fraction`` of
+    them (the others points-only); ``exact``: noise-free data, solved with the file's σ."""
+    sigmas = robot.uncertainty
+    if exact:
+        robot = replace(robot, uncertainty=replace(sigmas, cable_length=1e-12, tracker_position=1e-12, tracker_rotation=1e-12,
+                                                   tracker_point=1e-12, target=None))
+    data = simulate(robot, configs=30, validation=0, outliers=0, seed=seed, points=True, workspace=(0.5, 0.5, 0.5), rotation_deg=10.0)
+    meas = data.measurements
+    hide = np.random.default_rng(seed).random(len(meas)) >= pose_fraction
+    meas = replace(meas, tracker_positions=np.where(hide[:, None], np.nan, meas.tracker_positions),
+                   tracker_rotations=np.where(hide[:, None, None], np.nan, meas.tracker_rotations))
+    nominal = replace(data.nominal_robot, uncertainty=replace(sigmas, tracker_point=sigmas.tracker_position)) if exact else data.nominal_robot
+    return data, meas, nominal
+
+
+@pytest.mark.parametrize("pose_fraction", [0.0, 0.5], ids=["points-only", "mixed"])
+def test_information_with_target_points_equals_gtsam(reelax8, pose_fraction):
+    """Seen targets inform the poses eliminated (points-only configurations have no tracker pose prior),
+    and estimated targets share those poses with the cable residuals: Λ over anchors, offsets and
+    attachments, and Λ between the targets and them (target_information), against GTSAM's."""
+    data, meas, _ = _with_points(reelax8, pose_fraction, seed=4)
+    problem = Problem(data.nominal_robot, meas, "odr", False, True, estimate_targets=True)
+    has = meas.has_tracker
+    P = np.where(has[:, None], meas.tracker_positions, data.true_positions)  # the tracker prior's Jacobian is I at its pose
+    R = np.where(has[:, None, None], meas.tracker_rotations, data.true_rotations)
+    values = initial_values(problem, (P, R))
+    order = gtsam.Ordering()
+    for key in problem.parameter_keys():
+        order.push_back(key)
+    H = problem.layout.to_user(parameter_information(problem, build_graph(problem, values).graph, values).hessian(order)[0])
+    groups = [consider.CABLE_PARAMETERS[g.name] for g in problem.layout.groups if g.per_cable]
+    index = problem.layout.indices()
+    cable = np.concatenate([index[g.group.name] for g in groups])
+    scale = np.abs(H[np.ix_(cable, cable)]).max()
+    np.testing.assert_allclose(consider.information(problem, problem.robot, P, R, groups), H[np.ix_(cable, cable)], rtol=0, atol=1e-9 * scale)
+    L = consider.target_information(problem, problem.robot, P, R, groups)
+    block = H[np.ix_(index["targets"], cable)]
+    assert np.abs(block).max() > 1e-3 * scale  # the poses couple them
+    np.testing.assert_allclose(L, block, rtol=0, atol=1e-9 * np.abs(block).max())
+
+
+def test_sensitivity_of_estimated_targets_is_their_response(reelax8):
+    """Estimated targets, points-only configurations: S = −P_x Λxc (the targets' rows of Λxc from
+    target_information) against re-solving with the attachments moved by δ, as above. Without the
+    targets' rows (the cable residuals' alone) S is wrong in every row, by more than the response."""
+    data, meas, nominal = _with_points(reelax8, 0.0, seed=5, exact=True)
+    problem = Problem(nominal, meas, "odr", estimate_targets=True)
+
+    def solve(problem):
+        values = initial_values(problem, (data.true_positions, data.true_rotations))
+        cg = build_graph(problem, values)
+        values, _ = levenberg_marquardt(cg.graph, values, 100, "least squares")
+        return values, covariance(problem, cg, values)[0]
+
+    values, P_x = solve(problem)
+    held = consider.held_groups(problem)
+    robot, poses = robot_from_values(problem, values), consider.solution_poses(problem, values)
+    S = consider.sensitivity(problem, robot, *poses, P_x, held)
+    delta = np.random.default_rng(0).normal(0, 1e-5, (reelax8.m, 3))
+    moved = replace(problem, robot=nominal.with_parameters(attachments=nominal.attachments + delta))
+    response = problem.layout.vector(solve(moved)[0]) - problem.layout.vector(values)
+    predicted = S @ delta.ravel()
+    targets = problem.layout.indices()["targets"]
+    assert np.abs(response[targets]).max() > 0.1 * np.abs(response).max()  # the targets move too
+    assert np.abs(response - predicted).max() < 1e-3 * np.abs(predicted).max()
+    cable = [consider.CABLE_PARAMETERS[g.name] for g in problem.layout.groups if g.per_cable]
+    L_cable = consider.information(problem, robot, *poses, cable, [h.parameter for h in held])
+    without = -P_x[:, : len(L_cable)] @ L_cable @ delta.ravel()
+    assert np.abs(response - without).max() > np.abs(response).max()

@@ -140,3 +140,47 @@ def test_cli_end_to_end(tmp_path):
     # references without --tracker-frame estimate: a request that cannot be served
     run = run_cli("calibrate", sim / "robot.toml", sim / "measurements.csv", "--out", tmp_path / "out4", "--references", sim / "references.csv")
     assert run.returncode == 2 and "use them with --tracker-frame estimate" in run.stderr
+
+
+@pytest.mark.parametrize("tie", ["references", "priors"])
+def test_consider_sensitivity_with_the_frame_estimated(robot, tie):
+    """The held attachments' effect on the base-frame results, W a_i and Δl_i: J S δ (S = −P Λxc on the
+    joint covariance P of [W, parameters] in the tracker's frame, J = ∂(base)/∂[W, tracker-frame])
+    against re-solving with the nominal attachments moved by δ, on exact data. S computed in the base
+    frame from the base-frame covariance, whose anchors carry W's uncertainty, misses it."""
+    from factorgraph_cal import consider
+    from factorgraph_cal.graph import Problem, build_graph, initial_values, robot_from_values
+    from factorgraph_cal.pipeline import levenberg_marquardt
+    from factorgraph_cal.tracker_frame import base_frame_jacobian, in_base_frame, joint_covariance, to_base_frame
+
+    u = robot.uncertainty
+    exact = replace(robot, uncertainty=replace(u, cable_length=1e-12, tracker_position=1e-12, tracker_rotation=1e-12, tracker_point=1e-12))
+    data = simulate(exact, configs=30, validation=0, outliers=0, seed=4, points=True, frame_offset=OFFSET, workspace=(0.5, 0.5, 0.5),
+                    rotation_deg=10.0)
+    nominal = replace(data.nominal_robot, uncertainty=replace(u, tracker_point=u.tracker_position))
+    refs = tuple((n, robot.references[n], m) for n, m in data.references.items()) if tie == "references" else ()
+    problem = Problem(nominal, data.measurements, "odr", estimate_frame=True, references=refs)
+    Wt, WR = data.tracker_frame
+    W = gtsam.Pose3(gtsam.Rot3(WR), Wt)
+    tracker_poses = ((data.true_positions - Wt) @ WR, WR.T @ data.true_rotations)
+
+    def solve(problem):
+        values = initial_values(problem, tracker_poses, W)
+        graph = build_graph(problem, values).graph
+        values, _ = levenberg_marquardt(graph, values, 100, "least squares")
+        signs = np.r_[np.ones(6), problem.layout.signs]
+        return values, joint_covariance(problem, graph, values) * np.outer(signs, signs)
+
+    values, joint = solve(problem)
+    held = consider.held_groups(problem)
+    S = consider.sensitivity(problem, robot_from_values(problem, values), *consider.solution_poses(problem, values), joint, held, lead=6)
+    delta = np.random.default_rng(1).normal(0, 1e-5, (robot.m, 3))
+    moved = replace(problem, robot=nominal.with_parameters(attachments=nominal.attachments + delta))
+    base, cov, frame = to_base_frame(problem, values, joint)
+    response = problem.layout.vector(to_base_frame(moved, solve(moved)[0], joint)[0]) - problem.layout.vector(base)
+    predicted = base_frame_jacobian(problem, values) @ S @ delta.ravel()
+    assert np.abs(response - predicted).max() < 2e-3 * np.abs(response).max()
+    in_base = replace(problem, measurements=in_base_frame(problem.measurements, frame))
+    P, R = consider.solution_poses(in_base, base)
+    old = consider.sensitivity(in_base, robot_from_values(in_base, base), P, R, cov, held) @ delta.ravel()
+    assert np.abs(response - old).max() > np.abs(response).max()  # worse than predicting no change
