@@ -7,6 +7,12 @@ identified robot, at the same poses and with the same sensor noise, from nominal
 around it by every parameter's stated σ (held attachments too, which the covariance carries as a
 consider term, consider.py), puts the truth inside the 95 % ellipsoid of each parameter group in
 95 % of trials, within the binomial tolerance (NEES).
+
+Each trial measures what the user's data hold: the tracker poses of the configurations that have
+them, the targets each configuration saw (t1_x …, σ tracker_point; estimated targets start from
+nominal positions drawn by their σ ``target``), and with `--tracker-frame estimate` all of it in the
+estimated tracker frame W, with the [[references]] that tied it measured again; W's 6-D error
+against its covariance is one more group ("tracker frame").
 """
 from __future__ import annotations
 
@@ -21,11 +27,11 @@ from scipy.stats import chi2
 
 from .gauge import in_gauge_frame
 from .graph import ParameterLayout
-from .io import atomic_write, load_measurements
+from .io import InputError, atomic_write, load_measurements
 from .measurements import IDENTIFICATION, Measurements
-from .results import MEASUREMENTS, MM_PER_M, ResultsFile, load_results
+from .results import MEASUREMENTS, MM_PER_M, RESULTS, ResultsFile, load_results
 from .robot import unwound_lengths
-from .simulate import perturb, tracker_readings
+from .simulate import in_tracker_frame, perturb, perturb_targets, reference_readings, target_readings, tracker_readings
 from .solve import calibrate
 from .trials import run_trials
 
@@ -95,6 +101,12 @@ class _Setup:
     method: str
     self_calibration: bool
     estimate: tuple
+    seen: np.ndarray | None = None
+    """Per configuration and target: seen in the user's data (None: no target columns)."""
+    frame: tuple | None = None
+    """(position, rotation) of the estimated tracker frame W (--tracker-frame estimate), else None."""
+    references: tuple = ()
+    """Names of the [[references]] that tied it."""
 
 
 def _groups(names: list[str]) -> dict[str, list[int]]:
@@ -109,12 +121,35 @@ def _trial(setup: _Setup, seed: int) -> dict[str, tuple[float, int]]:
     nominal = perturb(truth, rng)
     rho = unwound_lengths(truth, setup.positions, setup.rotations) + rng.normal(0, u.cable_length, (n, truth.m))
     Pm, Rm = tracker_readings(setup.positions, setup.rotations, u, rng)
+    frame = setup.frame or (np.zeros(3), np.eye(3))
+    if setup.frame is not None:  # what the tracker measures is in its own frame
+        Pm, Rm = in_tracker_frame(frame, Pm, Rm)
     Pm[~setup.has_tracker], Rm[~setup.has_tracker] = np.nan, np.nan
-    meas = Measurements(setup.ids, rho, Pm, Rm, None, np.array([IDENTIFICATION] * n))
+    points, references = None, None
+    if setup.seen is not None:
+        points = target_readings(truth, setup.positions, setup.rotations, frame, rng, setup.seen)
+        if "targets" in setup.estimate:
+            nominal = perturb_targets(nominal, truth, rng)
+    if setup.references:
+        references = reference_readings(truth, frame, setup.references, rng)
+    meas = Measurements(setup.ids, rho, Pm, Rm, None, np.array([IDENTIFICATION] * n), points)
     result = calibrate(nominal, meas, method=setup.method, self_calibration=setup.self_calibration, robust="none",
-                       estimate=setup.estimate)
+                       estimate=setup.estimate, tracker_frame="tracker" if setup.frame is None else "estimate", references=references)
     error = estimate_error(result, truth)
-    return {name: result.covariance.nees(error, idx) for name, idx in _groups(result.names).items()}
+    out = {name: result.covariance.nees(error, idx) for name, idx in _groups(result.names).items()}
+    if setup.frame is not None:
+        out["tracker frame"] = frame_nees(result.tracker_frame, setup.frame)
+    return out
+
+
+def frame_nees(estimate, truth) -> tuple[float, int]:
+    """(ξᵀ Σ⁻¹ ξ, 6) of an estimated tracker frame (TrackerFrame) against the true (position,
+    rotation): ξ = Log(W_true⁻¹ W), its covariance's tangent [ω, v]."""
+    import gtsam
+
+    true_W = gtsam.Pose3(gtsam.Rot3(truth[1]), truth[0])
+    xi = gtsam.Pose3.Logmap(true_W.between(estimate.pose))
+    return float(xi @ np.linalg.solve(estimate.covariance, xi)), 6
 
 
 def estimate_error(result, truth) -> np.ndarray:
@@ -137,7 +172,16 @@ def _setup(doc: ResultsFile) -> _Setup:
     R = Rotation.from_quat(poses.loc[list(ident.ids), ["qw", "qx", "qy", "qz"]].to_numpy(), scalar_first=True).as_matrix()
     truth = replace(truth, uncertainty=nominal.uncertainty)
     has = ident.has_tracker if not doc.self_calibration else np.zeros(len(ident), bool)
-    return _Setup(truth, P, R, has, tuple(ident.ids), doc.method, doc.self_calibration, tuple(doc.estimate))
+    seen = None if ident.target_points is None or doc.self_calibration else ident.seen_targets
+    frame, references = None, ()
+    if doc.tracker_frame is not None:  # the poses and the identified robot are in the base frame; the tracker measured in W
+        f = doc.tracker_frame
+        frame = (np.asarray(f.position, float), Rotation.from_quat(f.quaternion, scalar_first=True).as_matrix())
+        if f.references is None:
+            raise InputError(directory / RESULTS, "tracker_frame.references",
+                             "missing: which [[references]] tied the frame is not recorded (calibrate again with this version to certify it)")
+        references = tuple(f.references)
+    return _Setup(truth, P, R, has, tuple(ident.ids), doc.method, doc.self_calibration, tuple(doc.estimate), seen, frame, references)
 
 
 def certify(directory, trials: int = 100, jobs: int = 1, progress: bool = True, seed: int = 0,

@@ -180,6 +180,8 @@ class TrackerFrameSummary:
     """σ of the position (m), in the tracker's axes."""
     tie: str
     """What tied it to the base frame."""
+    references: list | None = None
+    """Names of the robot's [[references]] measured to tie it ([]: the anchors' priors; None: not recorded, a file before it)."""
 
 
 def tracker_frame_json(result: Result) -> dict | None:
@@ -191,7 +193,8 @@ def tracker_frame_json(result: Result) -> dict | None:
 
     s = f.sigmas
     return {"position": f.position.tolist(), "quaternion": Rotation.from_matrix(f.rotation).as_quat(scalar_first=True).tolist(), "covariance": f.covariance.tolist(),
-            "sigma_rotation": s[:3].tolist(), "sigma_position": s[3:].tolist(), "tie": f.tie}
+            "sigma_rotation": s[:3].tolist(), "sigma_position": s[3:].tolist(), "tie": f.tie,
+            "references": list(f.references)}
 
 
 def frame_sentence(self_calibration: bool, frame: TrackerFrameSummary | None) -> str:

@@ -179,31 +179,52 @@ def simulate(
     frame, seen_points, references = None, None, None
     if points or any(frame_offset):  # drawn after everything else: the other readings stay those of the same seed without them
         frame = random_frame(*frame_offset, rng) if any(frame_offset) else (np.zeros(3), np.eye(3))
-        Wt, WR = frame
-        if tracker:  # T_tracker = W⁻¹ T
-            Pm, Rm = np.einsum("ji,nj->ni", WR, Pm - Wt), np.einsum("ji,njk->nik", WR, Rm)
+        if tracker:
+            Pm, Rm = in_tracker_frame(frame, Pm, Rm)
         if points:
             seen_points = target_readings(robot, P, R, frame, rng)
-            nominal = replace(nominal, targets=robot.targets + (rng.normal(0, u.target, robot.targets.shape) if u.target else 0.0))
+            nominal = perturb_targets(nominal, robot, rng)
         if robot.references:
-            references = {n: WR.T @ (r - Wt) + rng.normal(0, robot.uncertainty.tracker_point or u.tracker_position, 3)
-                          for n, r in robot.references.items()}
+            references = reference_readings(robot, frame, robot.references, rng)
         if not any(frame_offset):
             frame = None
     meas = Measurements(ids, rho, Pm, Rm, tensions, sets, seen_points)
     return Dataset(robot, nominal, meas, P, R, made, frame, references)
 
 
-def target_readings(robot: Robot, P, R, frame, rng) -> np.ndarray:
+def in_tracker_frame(frame, P, R) -> tuple[np.ndarray, np.ndarray]:
+    """Base-frame poses (P, R) as the tracker measures them in its frame ``frame`` = (position,
+    rotation) of W in the base frame: W⁻¹ T."""
+    Wt, WR = frame
+    return np.einsum("ji,nj->ni", WR, P - Wt), np.einsum("ji,njk->nik", WR, R)
+
+
+def perturb_targets(nominal: Robot, truth: Robot, rng) -> Robot:
+    """``nominal`` with the targets of ``truth`` moved by one draw of their stated σ (``target``; exact without one)."""
+    u = truth.uncertainty
+    return replace(nominal, targets=truth.targets + (rng.normal(0, u.target, truth.targets.shape) if u.target else 0.0))
+
+
+def reference_readings(robot: Robot, frame, names, rng) -> dict:
+    """The tracker's readings of the robot's [[references]] ``names`` in its frame, σ tracker_point: name → position."""
+    Wt, WR = frame
+    u = robot.uncertainty
+    return {n: WR.T @ (robot.references[n] - Wt) + rng.normal(0, u.tracker_point or u.tracker_position, 3) for n in names}
+
+
+def target_readings(robot: Robot, P, R, frame, rng, seen: np.ndarray | None = None) -> np.ndarray:
     """The tracker's readings of the robot's targets at the true poses (P, R), in the tracker's frame
-    (position, rotation) with σ tracker_point: 1 to 3 targets (at most J) seen at random per
-    configuration, the others hidden (NaN), shape (N, J, 3)."""
+    (position, rotation) with σ tracker_point, shape (N, J, 3): the targets ``seen`` (N×J booleans),
+    by default 1 to 3 (at most J) at random per configuration; the others hidden (NaN)."""
     n, J = len(P), robot.n_targets
     Wt, WR = frame
     base = P[:, None, :] + np.einsum("nij,tj->nti", R, robot.targets)
     out = np.einsum("ji,ntj->nti", WR, base - Wt) + rng.normal(0, robot.uncertainty.tracker_point, (n, J, 3))
+    if seen is not None:
+        out[~np.asarray(seen, bool)] = np.nan
+        return out
     for k in range(n):
-        seen = rng.choice(J, int(rng.integers(1, min(3, J) + 1)), replace=False)
-        hidden = np.setdiff1d(np.arange(J), seen)
+        chosen = rng.choice(J, int(rng.integers(1, min(3, J) + 1)), replace=False)
+        hidden = np.setdiff1d(np.arange(J), chosen)
         out[k, hidden] = np.nan
     return out

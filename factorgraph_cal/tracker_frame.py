@@ -36,6 +36,8 @@ class TrackerFrame:
     """6×6 covariance of W in GTSAM's tangent order [ω (rad), v (m)], right perturbation W Exp(ξ)."""
     tie: str
     """What fixed it: the references measured, or the priors on the nominal anchors."""
+    references: tuple = ()
+    """Names of the robot's [[references]] measured to tie it (empty: tied by the anchors' priors)."""
 
     @property
     def sigmas(self) -> np.ndarray:
@@ -187,7 +189,8 @@ def to_base_frame(problem: Problem, values: gtsam.Values, joint: np.ndarray) -> 
         out.update(pose_key(k), W.compose(values.atPose3(pose_key(k))))
     tie = (f"{len(problem.references)} reference points of the frame measured by the tracker ({', '.join(n for n, _, _ in problem.references)})"
            if problem.references else f"the χ² priors on the {problem.robot.m} nominal anchors (σ {problem.robot.uncertainty.anchor:g} m)")
-    frame = TrackerFrame(W.translation().copy(), W.rotation().matrix().copy(), joint[:6, :6].copy(), tie)
+    frame = TrackerFrame(W.translation().copy(), W.rotation().matrix().copy(), joint[:6, :6].copy(), tie,
+                         tuple(n for n, _, _ in problem.references))
     J = base_frame_jacobian(problem, values)
     return out, J @ joint @ J.T, frame
 

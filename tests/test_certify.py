@@ -3,6 +3,7 @@ import json
 from dataclasses import replace
 
 import nbformat
+import numpy as np
 import pytest
 
 from conftest import REELAX8, ROOT, run_cli
@@ -80,3 +81,54 @@ def test_the_notebook_option_runs_the_monte_carlo_once(odr_dir, monkeypatch, cap
 def test_certify_needs_a_results_folder(tmp_path):
     run = run_cli("certify", tmp_path)
     assert run.returncode == 2 and "no results.json" in run.stderr
+
+
+@pytest.mark.parametrize("tracker_frame, pose_fraction", [("estimate", 0.5), ("tracker", 0.0)])
+def test_certify_simulates_target_points_and_the_tracker_frame(tmp_path, monkeypatch, tracker_frame, pose_fraction):
+    """Data with tracker target points (1–3 seen per configuration, tracker poses in ``pose_fraction``
+    of them, the others points-only), measured by a tracker 5 mm and 2 mrad off the base frame, whose
+    frame is estimated (tied by the references) or taken as the base frame: certified. Each Monte Carlo
+    trial measures what the user's data hold: the same targets seen, the same tracker poses, in the
+    tracker's frame; with the frame estimated the references too, and W's covariance is checked."""
+    import importlib
+
+    from factorgraph_cal.results import write_results
+    from factorgraph_cal.solve import calibrate
+
+    references = {"R1": [-2.0, -1.5, 0.0], "R2": [2.0, -1.5, 0.0], "R3": [0.0, 1.5, 0.0]}
+    robot = replace(load_robot(REELAX8), references={n: np.array(p) for n, p in references.items()})
+    data = simulate(robot, configs=40, validation=0, outliers=0, seed=2, points=True, frame_offset=(0.005, 0.002),
+                    workspace=(0.5, 0.5, 0.5), rotation_deg=10.0)
+    meas = data.measurements
+    hide = np.random.default_rng(7).random(len(meas)) >= pose_fraction
+    meas = replace(meas, tracker_positions=np.where(hide[:, None], np.nan, meas.tracker_positions),
+                   tracker_rotations=np.where(hide[:, None, None], np.nan, meas.tracker_rotations))
+    refs = data.references if tracker_frame == "estimate" else None
+    result = calibrate(data.nominal_robot, meas, robust="none", tracker_frame=tracker_frame, references=refs)
+    write_results(result, tmp_path, meas)
+    certify_module = importlib.import_module("factorgraph_cal.certify")  # the module (factorgraph_cal.certify is the function)
+    seen = []
+    real = certify_module.calibrate
+
+    def spy(nominal, trial, **options):
+        seen.append((trial, options))
+        return real(nominal, trial, **options)
+
+    monkeypatch.setattr(certify_module, "calibrate", spy)
+    cert = certify_module.certify(tmp_path, trials=40, progress=False)
+    assert cert.certified, cert.table()
+    assert ("tracker frame" in cert.nees) == (tracker_frame == "estimate")
+    trial, options = seen[0]
+    np.testing.assert_array_equal(trial.seen_targets, meas.seen_targets)
+    np.testing.assert_array_equal(trial.has_tracker, meas.has_tracker)
+    assert options["tracker_frame"] == tracker_frame
+    if tracker_frame == "estimate":
+        assert sorted(options["references"]) == ["R1", "R2", "R3"]
+        # the simulated readings are in the tracker's frame: W maps them onto the base-frame poses
+        W = result.tracker_frame
+        has = trial.has_tracker
+        P = result.poses.positions[np.isin(result.poses.ids, trial.ids)]
+        np.testing.assert_allclose(trial.tracker_positions[has] @ W.rotation.T + W.position, P[has], atol=5e-4)
+        assert np.abs(trial.tracker_positions[has] - P[has]).max() > 2e-3
+    else:
+        assert options["references"] is None
