@@ -83,20 +83,25 @@ def test_certify_needs_a_results_folder(tmp_path):
     assert run.returncode == 2 and "no results.json" in run.stderr
 
 
-@pytest.mark.parametrize("tracker_frame, pose_fraction", [("estimate", 0.5), ("tracker", 0.0)])
-def test_certify_simulates_target_points_and_the_tracker_frame(tmp_path, monkeypatch, tracker_frame, pose_fraction):
+@pytest.mark.parametrize("tracker_frame, pose_fraction, estimate", [("estimate", 0.5, ("anchors", "offsets")), ("tracker", 0.0, ("anchors", "offsets")),
+                                                                    ("estimate", 0.5, ("anchors", "offsets", "targets"))],
+                         ids=["frame", "points-only", "frame-targets"])
+def test_certify_simulates_target_points_and_the_tracker_frame(tmp_path, monkeypatch, tracker_frame, pose_fraction, estimate):
     """Data with tracker target points (1–3 seen per configuration, tracker poses in ``pose_fraction``
     of them, the others points-only), measured by a tracker 5 mm and 2 mrad off the base frame, whose
     frame is estimated (tied by the references) or taken as the base frame: certified. Each Monte Carlo
     trial measures what the user's data hold: the same targets seen, the same tracker poses, in the
-    tracker's frame; with the frame estimated the references too, and W's covariance is checked."""
+    tracker's frame; with the frame estimated the references too, and W's covariance is checked;
+    estimated targets (nominal 1 mm off) start from nominal targets drawn by their σ."""
     import importlib
 
     from factorgraph_cal.results import write_results
     from factorgraph_cal.solve import calibrate
 
     references = {"R1": [-2.0, -1.5, 0.0], "R2": [2.0, -1.5, 0.0], "R3": [0.0, 1.5, 0.0]}
-    robot = replace(load_robot(REELAX8), references={n: np.array(p) for n, p in references.items()})
+    robot = load_robot(REELAX8)
+    robot = replace(robot, references={n: np.array(p) for n, p in references.items()},
+                    uncertainty=replace(robot.uncertainty, target=1e-3 if "targets" in estimate else None))  # else the targets are exact
     data = simulate(robot, configs=40, validation=0, outliers=0, seed=2, points=True, frame_offset=(0.005, 0.002),
                     workspace=(0.5, 0.5, 0.5), rotation_deg=10.0)
     meas = data.measurements
@@ -104,24 +109,29 @@ def test_certify_simulates_target_points_and_the_tracker_frame(tmp_path, monkeyp
     meas = replace(meas, tracker_positions=np.where(hide[:, None], np.nan, meas.tracker_positions),
                    tracker_rotations=np.where(hide[:, None, None], np.nan, meas.tracker_rotations))
     refs = data.references if tracker_frame == "estimate" else None
-    result = calibrate(data.nominal_robot, meas, robust="none", tracker_frame=tracker_frame, references=refs)
+    result = calibrate(data.nominal_robot, meas, robust="none", tracker_frame=tracker_frame, references=refs, estimate=estimate)
     write_results(result, tmp_path, meas)
     certify_module = importlib.import_module("factorgraph_cal.certify")  # the module (factorgraph_cal.certify is the function)
     seen = []
     real = certify_module.calibrate
 
+    nominal_targets = []
+
     def spy(nominal, trial, **options):
         seen.append((trial, options))
+        nominal_targets.append(nominal.targets)
         return real(nominal, trial, **options)
 
     monkeypatch.setattr(certify_module, "calibrate", spy)
     cert = certify_module.certify(tmp_path, trials=40, progress=False)
     assert cert.certified, cert.table()
-    assert ("tracker frame" in cert.nees) == (tracker_frame == "estimate")
+    assert ("tracker frame" in cert.nees) == (tracker_frame == "estimate") and ("targets" in cert.nees) == ("targets" in estimate)
     trial, options = seen[0]
     np.testing.assert_array_equal(trial.seen_targets, meas.seen_targets)
     np.testing.assert_array_equal(trial.has_tracker, meas.has_tracker)
-    assert options["tracker_frame"] == tracker_frame
+    assert options["tracker_frame"] == tracker_frame and options["estimate"] == estimate
+    if "targets" in estimate:
+        assert 0 < np.abs(nominal_targets[0] - result.robot.targets).max() < 5e-3  # drawn around the truth by σ_target
     if tracker_frame == "estimate":
         assert sorted(options["references"]) == ["R1", "R2", "R3"]
         # the simulated readings are in the tracker's frame: W maps them onto the base-frame poses
