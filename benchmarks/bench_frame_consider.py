@@ -14,7 +14,9 @@ three covariances of the same run:
   base-frame covariance, whose anchors W a_i carry W's uncertainty, and Λxc the cable factors';
 - data only: no consider term.
 Figures: mean NEES per dimension (1 when honest), the share of seeds inside the 95 % ellipsoid, and
-the share with joint p < 1e-3 (0.1 % when honest).
+the share with joint p < 1e-3 (0.1 % when honest). Tied by the references, W is known to the
+tracker's accuracy and the two consider computations agree; tied by the anchors' priors, W is as
+uncertain as the nominal anchors and the base-frame computation is overconfident.
 """
 from __future__ import annotations
 

@@ -30,6 +30,15 @@ WLS with tracker poses holds every pose with Σ_F = σ_ρ² I + J_M Σ_M J_Mᵀ,
 test holds Λxx to GTSAM's parameter_information (1e-9) for every method and with pulleys: a model
 that changes the cable factors must change CABLE_PARAMETERS (and ``residual_information``) with it.
 
+Tracker targets: the targets a configuration saw add to Λ_k (target_point_information); estimated
+targets are in no cable residual, but they share the pose with them, so eliminating it gives them
+rows of Λxc of their own (target_information; against GTSAM in tests). An estimated tracker frame W
+(tracker_frame.py) shares no factor with the poses or the held parameters: its rows of Λxc are 0
+and the term is computed in the tracker's frame, where the graph is solved, on the joint covariance
+of [W, parameters] (``lead`` = 6), then propagated to the base frame as that covariance is. In the
+base frame the anchors W a_i carry W's uncertainty, which Λxc does not know of: S = −P_x Λxc there
+is wrong (by far, with the frame tied by the anchors' priors).
+
 Extending it (pulley radii, stiffness): a held group is a ParameterGroup (graph.py) with a
 Jacobian provider and a σ provider, registered once with ``register(CableParameter(group,
 jacobian, sigmas))``. ``jacobian(problem, robot, P, R)`` returns ∂f_{k,i}/∂(cable i's parameters of
@@ -260,7 +269,7 @@ def sensitivity(problem: Problem, robot: Robot, P, R, covariance: np.ndarray, he
     estimated = [g for g in problem.layout.groups if g.per_cable]
     rows = np.concatenate([index[g.name] for g in estimated])
     Lxc[rows] = information(problem, robot, P, R, [CABLE_PARAMETERS[g.name] for g in estimated], columns)
-    if problem.layout.has(TARGETS.name):  # in no cable residual, but they share the poses with them
+    if problem.layout.has(TARGETS.name) and problem.uses_targets:  # in no cable residual, but they share the poses with them
         Lxc[index[TARGETS.name]] = target_information(problem, robot, P, R, columns)
     return -covariance[:, lead:] @ Lxc
 
