@@ -255,7 +255,7 @@ def target_information(problem: Problem, robot: Robot, P, R, columns) -> np.ndar
     G = target_point_jacobian(robot, R) * problem.measurements.seen_targets[:, :, None, None]  # (K, J, 3, 6)
     RtG = np.einsum("kba,kjbi->kjai", R, G)  # R_kᵀ G_kj
     blocks = -np.einsum("kjai,kic->jac", RtG, X) / u.tracker_point**2  # [(j, a), (i, b)]
-    c = _names_index(columns, m).ravel()
+    c = names_index(columns, m).ravel()
     out = np.empty((3 * robot.n_targets, len(c)))
     out[:, c] = blocks.reshape(3 * robot.n_targets, m * d)
     return out
