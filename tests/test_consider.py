@@ -139,9 +139,7 @@ def test_attachments_off_by_their_sigma(reelax8, method, self_calibration):
         a, b = _coverage(result, truth)
         ours.append(a)
         data_only.append(b)
-    inside, nees = np.array(ours).T
-    assert inside.mean() >= 0.95 and nees.mean() <= 1.5, ours
-    assert np.array(data_only)[:, 1].mean() > 5, data_only
+    assert_covered_only_with_the_term(ours, data_only)
 
 
 def test_results_json_records_what_was_considered(bundled, tmp_path):
@@ -210,6 +208,14 @@ def test_certify_passes_with_attachments_off_by_their_sigma(held_off_results, mo
     assert "95 % ellipsoid covers truth: anchors" in failed and cert.nees["anchors"]["coverage"] < 0.5, cert.table()
 
 
+def assert_covered_only_with_the_term(ours, data_only):
+    """(inside 3σ, joint NEES/dim) per seed: ≥ 95 % and ≤ 1.5 on average with the consider term; the
+    data-only covariance's NEES far above (> 5), so the test can fail."""
+    inside, nees = np.array(ours).T
+    assert inside.mean() >= 0.95 and nees.mean() <= 1.5, ours
+    assert np.array(data_only)[:, 1].mean() > 5, data_only
+
+
 def test_a_registered_group_is_considered(reelax8, monkeypatch):
     """The interface for held groups of other models: pulley radii off their nominal 5 cm by draws
     of a stated σ = 1 mm, registered as a CableParameter (consider.RADII: group, Jacobian, σ), are
@@ -225,9 +231,7 @@ def test_a_registered_group_is_considered(reelax8, monkeypatch):
         a, b = _coverage(result, truth)
         ours.append(a)
         data_only.append(b)
-    inside, nees = np.array(ours).T
-    assert inside.mean() >= 0.95 and nees.mean() <= 1.5, ours
-    assert np.array(data_only)[:, 1].mean() > 5, data_only
+    assert_covered_only_with_the_term(ours, data_only)
 
 
 def _with_points(robot, pose_fraction, seed, exact=False):

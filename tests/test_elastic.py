@@ -16,7 +16,7 @@ from factorgraph_cal.simulate import random_poses, simulate
 from factorgraph_cal.solve import ProblemError, calibrate
 from factors import cable_model_factor, offset_value
 from test_factors import check_jacobians
-from test_pulleys import geometry_with_wrap, with_pulleys
+from test_pulleys import assert_batch_is_the_graph, geometry_with_wrap, with_pulleys
 
 STEEL, DYNEEMA = 9e4, 3e5  # N: EA of the issue's steel and Dyneema cables
 SEEDS = range(5)
@@ -96,8 +96,7 @@ def test_cable_model_factor_jacobians(deg, kind):
 def test_elastic_batch_equals_the_factors(reelax8):
     """The vectorised batch of elastic factors (per-cable σ, robust kernel) gives the graph's own
     error and whitened linear system."""
-    from factorgraph_cal.graph import elimination_ordering
-    from factorgraph_cal.python_lm import BatchedGraph, pulley_batch
+    from factorgraph_cal.python_lm import pulley_batch
 
     truth = elastic(reelax8, STEEL, 10.0)
     data = simulate(truth, configs=12, validation=0, outliers=1, seed=3)
@@ -107,13 +106,7 @@ def test_elastic_batch_equals_the_factors(reelax8):
     cg = build_graph(problem, values, "welsch")
     batch = pulley_batch(problem, cg)
     assert batch is not None
-    split = BatchedGraph(cg.graph, batch)
-    assert split.error(values) == pytest.approx(cg.graph.error(values), rel=1e-12)
-    ordering = elimination_ordering(values)
-    A1, b1 = cg.graph.linearize(values).jacobian(ordering)
-    A2, b2 = split.linearize(values).jacobian(ordering)
-    np.testing.assert_allclose(A2.T @ A2, A1.T @ A1, rtol=0, atol=1e-9 * np.abs(A1.T @ A1).max())
-    np.testing.assert_allclose(A2.T @ b2, A1.T @ b1, rtol=0, atol=1e-9 * np.abs(A1.T @ b1).max())
+    assert_batch_is_the_graph(cg, batch, values)
 
 
 def test_elastic_sigma_propagates_the_tension_noise(reelax8):

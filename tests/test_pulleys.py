@@ -237,8 +237,7 @@ def test_bundled_robot_has_no_pulleys():
 def test_batched_pulley_factors_equal_the_factors(reelax8, kernel):
     """Python-driven LM evaluates the pulley factors in one vectorised batch: the same error and the
     same whitened linear system as the graph's own factors (robust reweighting included)."""
-    from factorgraph_cal.graph import elimination_ordering
-    from factorgraph_cal.python_lm import BatchedGraph, pulley_batch
+    from factorgraph_cal.python_lm import pulley_batch
 
     truth = with_pulleys(reelax8, 0.05)
     data = simulate(truth, configs=15, validation=0, outliers=1, seed=7)
@@ -246,7 +245,15 @@ def test_batched_pulley_factors_equal_the_factors(reelax8, kernel):
     ident = problem.measurements
     values = initial_values(problem, (ident.tracker_positions, ident.tracker_rotations))  # near the truth: kernels matter
     cg = build_graph(problem, values, kernel)
-    split = BatchedGraph(cg.graph, pulley_batch(problem, cg))
+    assert_batch_is_the_graph(cg, pulley_batch(problem, cg), values)
+
+
+def assert_batch_is_the_graph(cg, batch, values):
+    """The Python-driven batch gives the graph's error and the same normal equations at ``values``."""
+    from factorgraph_cal.graph import elimination_ordering
+    from factorgraph_cal.python_lm import BatchedGraph
+
+    split = BatchedGraph(cg.graph, batch)
     assert split.error(values) == pytest.approx(cg.graph.error(values), rel=1e-12)
     ordering = elimination_ordering(values)
     A1, b1 = cg.graph.linearize(values).jacobian(ordering)
