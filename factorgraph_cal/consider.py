@@ -55,7 +55,8 @@ from typing import Callable
 import numpy as np
 
 from .covariance import Considered
-from .graph import ANCHORS, ATTACHMENTS, OFFSETS, RADII, STIFFNESS, TARGETS, ParameterGroup, Problem, poses_from_values, robot_from_values, wls_covariance
+from .graph import (ANCHORS, ATTACHMENTS, OFFSETS, RADII, STIFFNESS, TARGETS, ParameterGroup, Problem, elastic_sigmas, poses_from_values,
+                    robot_from_values, wls_covariance)
 from .robot import Robot, cable_directions, jacobian_pose3, skew
 
 CableJacobian = Callable[[Problem, Robot, np.ndarray, np.ndarray], np.ndarray]
@@ -70,8 +71,14 @@ def anchor_jacobian(problem: Problem, robot: Robot, P, R) -> np.ndarray:
 
 
 def offset_jacobian(problem: Problem, robot: Robot, P, R) -> np.ndarray:
-    """∂f_{k,i}/∂Δl_i = −1, shape (K, m, 1)."""
-    return -np.ones((len(np.atleast_2d(P)), robot.m, 1))
+    """∂f_{k,i}/∂Δl_i = −1, shape (K, m, 1); for elastic cables −(1 + τ_{k,i}/EA_i), the stretch factor
+    (f = L − (ρ + Δl)(1 + τ/EA)). It must be the factors' own: the covariance P_x is nearly singular along
+    each cable's anchor-plus-offset combination, so a 0.5 % mismatch there multiplies S many times over."""
+    K = len(np.atleast_2d(P))
+    meas = problem.measurements
+    if meas is None or not problem.elastic:
+        return -np.ones((K, robot.m, 1))
+    return -np.broadcast_to(robot.stretch_factors(meas.tensions), (K, robot.m))[..., None].copy()
 
 
 def attachment_jacobian(problem: Problem, robot: Robot, P, R) -> np.ndarray:
@@ -135,11 +142,11 @@ def stiffness_jacobian(problem: Problem, robot: Robot, P, R) -> np.ndarray:
 
 
 def stiffness_sigmas(robot: Robot):
-    """None: a held stiffness is not yet considered. Its σ_EA (relative σ × EA_i) is stated, but the
-    consider term it gives was checked against re-solving with EA moved and disagreed (issue 11 §3,
-    open), so held stiffness keeps σ_EA out of the reported σ for now; estimate it (--estimate
-    ...,stiffness) to carry its uncertainty. Registered for its Jacobian: an estimated stiffness enters J_x."""
-    return None
+    """σ_EA = [uncertainty] stiffness (relative) × EA_i (N); None: not stated (or inextensible cables)."""
+    if robot.stiffness is None:
+        return None
+    sigma = STIFFNESS.prior_sigmas(robot)
+    return None if sigma is None else sigma.reshape(-1, 1)
 
 
 for _p in (CableParameter(ANCHORS, anchor_jacobian, stated_sigmas(ANCHORS)),
@@ -201,7 +208,7 @@ def pose_information(problem: Problem, robot: Robot, P, R) -> tuple[np.ndarray, 
     with tracker poses (poses held: nothing to eliminate)."""
     u = problem.robot.uncertainty
     P, R = np.atleast_2d(P), np.reshape(R, (-1, 3, 3))
-    Jp = jacobian_pose3(robot, P, R) / u.cable_length  # whitened
+    Jp = jacobian_pose3(robot, P, R) / cable_sigmas(problem, len(P))[..., None]  # whitened
     A = np.swapaxes(Jp, 1, 2) @ Jp
     if not problem.self_calibration:  # a tracker pose prior where there is a tracker pose (every pose of a design: no measurements)
         has = slice(None) if problem.measurements is None else ~np.isnan(problem.measurements.tracker_positions[:, 0])
@@ -214,13 +221,26 @@ def pose_information(problem: Problem, robot: Robot, P, R) -> tuple[np.ndarray, 
 def residual_information(problem: Problem, robot: Robot, P, R) -> np.ndarray:
     """W̃_k, the information of configuration k's m cable residuals on the parameters with its pose
     eliminated (module docstring), shape (K, m, m): Σ_F⁻¹ where WLS holds the tracker poses."""
-    u, m = problem.robot.uncertainty, robot.m
+    m = robot.m
     P, R = np.atleast_2d(P), np.reshape(R, (-1, 3, 3))
     if problem.poses_fixed:  # Σ_F's J_M is the nominal robot's, as in the factors
-        return np.linalg.inv(wls_covariance(problem.robot, P, R))
+        if not problem.elastic:
+            return np.linalg.inv(wls_covariance(problem.robot, P, R))
+        s = cable_sigmas(problem, len(P))
+        return np.linalg.inv(np.array([wls_covariance(problem.robot, P[k], R[k], s[k]) for k in range(len(P))]))
     Jp, A = pose_information(problem, robot, P, R)
     W = np.eye(m) - Jp @ np.linalg.solve(A, np.swapaxes(Jp, 1, 2))
-    return W / u.cable_length**2
+    s = cable_sigmas(problem, len(P))
+    return W / (s[:, :, None] * s[:, None, :])
+
+
+def cable_sigmas(problem: Problem, K: int) -> np.ndarray:
+    """σ of each configuration's cable residuals, as the factors weigh them, shape (K, m): σ_ρ, or for
+    elastic cables graph.elastic_sigmas (the tension noise propagated, nominal Δl and EA)."""
+    robot = problem.robot
+    if problem.measurements is not None and problem.elastic:
+        return elastic_sigmas(robot, problem.measurements.rho, problem.measurements.tensions)
+    return np.full((K, robot.m), robot.uncertainty.cable_length)
 
 
 def target_point_jacobian(robot: Robot, R) -> np.ndarray:
@@ -249,7 +269,7 @@ def target_information(problem: Problem, robot: Robot, P, R, columns) -> np.ndar
     u, m = problem.robot.uncertainty, robot.m
     P, R = np.atleast_2d(P), np.reshape(R, (-1, 3, 3))
     Jp, A = pose_information(problem, robot, P, R)
-    Jc = cable_jacobian(problem, robot, P, R, columns) / u.cable_length  # (K, m, d), whitened
+    Jc = cable_jacobian(problem, robot, P, R, columns) / cable_sigmas(problem, len(P))[..., None]  # (K, m, d), whitened
     K, d = Jc.shape[0], Jc.shape[-1]
     X = np.linalg.solve(A, np.einsum("kmi,kmb->kmib", Jp, Jc).reshape(K, m, 6, d).transpose(0, 2, 1, 3).reshape(K, 6, m * d))  # A⁻¹ J_pᵀ J_c per cable's columns
     G = target_point_jacobian(robot, R) * problem.measurements.seen_targets[:, :, None, None]  # (K, J, 3, 6)

@@ -31,13 +31,16 @@ def with_attachment_sigma(robot, sigma):
     return replace(robot, uncertainty=replace(robot.uncertainty, attachment=sigma))
 
 
-@pytest.mark.parametrize("pulleys", [False, True], ids=["eq1", "pulleys"])
+@pytest.mark.parametrize("model", ["eq1", "pulleys", "elastic"])
 @pytest.mark.parametrize("method,self_calibration", METHODS, ids=IDS)
-def test_information_equals_gtsam(reelax8, method, self_calibration, pulleys):
+def test_information_equals_gtsam(reelax8, method, self_calibration, model):
     """Λ over anchors, offsets and attachments (all GTSAM variables here, so that GTSAM computes the
     cross terms the consider covariance uses) with the poses eliminated, against GTSAM's
-    parameter_information; χ² priors and the gauge's held diagonal are GTSAM's alone."""
-    robot = with_pulleys(reelax8, 0.05) if pulleys else reelax8
+    parameter_information; χ² priors and the gauge's held diagonal are GTSAM's alone. Elastic cables
+    (steel, 50 kg): each cable's propagated σ and the stretch factor on the offsets, as the factors have them."""
+    from test_elastic import STEEL, elastic
+
+    robot = {"eq1": reelax8, "pulleys": with_pulleys(reelax8, 0.05), "elastic": elastic(reelax8, STEEL, 50.0)}[model]
     data = simulate(robot, configs=20, validation=0, outliers=0, seed=3, tracker=not self_calibration)
     meas = data.measurements
     gauge, b_gauge, _ = choose_gauges(robot, method, self_calibration, True)

@@ -395,3 +395,24 @@ def test_grouped_linear_system_takes_the_same_steps(reelax8, method):
     per_cable = python_lm.optimize(cg.graph, values, elimination_ordering(values), group=False, **options)
     assert one.iterations == per_cable.iterations and one.error == pytest.approx(per_cable.error, rel=1e-9)
     assert one.values.equals(per_cable.values, 1e-9)
+
+
+def test_a_held_stiffness_keeps_its_uncertainty(reelax8):
+    """Issue 11 §3 for the stiffness: steel at 50 kg, the nominal EA off the truth by draws of its stated
+    5 % σ and held there. The consider covariance (consider.py) carries σ_EA into every σ: the joint
+    NEES of anchors and offsets stays ≤ 1.5 per dimension on average over 3 seeds, where the data-only
+    covariance gives more than 5; the data show the wrong EA, so the χ² warning fires too."""
+    truth = elastic(reelax8, STEEL, 50.0)
+    ours, data_only = [], []
+    for seed in range(3):
+        data = simulate(truth, configs=60, validation=0, outliers=0, seed=seed)
+        nominal = data.nominal_robot.with_parameters(attachments=truth.attachments)
+        nominal = replace(nominal, uncertainty=replace(nominal.uncertainty, attachment=1e-9))  # held exactly: the stiffness alone
+        assert np.abs(nominal.stiffness / STEEL - 1).max() > 0.02
+        result = calibrate(nominal, data.measurements, robust="none")
+        assert "stiffness" in [c.group for c in result.covariance.considered]
+        assert any("χ²" in w for w in result.warnings)
+        ours.append(nees(result, truth))
+        data_only.append(nees(replace(result, covariance=replace(result.covariance, matrix=result.covariance.data_matrix)), truth))
+    assert np.mean([n for _, n in ours]) <= 1.5, ours
+    assert np.mean([n for _, n in data_only]) > 5, data_only
