@@ -320,12 +320,12 @@ def test_estimate_options_are_checked(reelax8):
 
 def test_elastic_calibration_is_certified(reelax8, tmp_path):
     """certify's Monte Carlo simulates elastic cables under the same tensions (measured afresh with
-    σ_τ) and passes on consistent elastic data. No stiffness σ is stated: a held stiffness with a σ is
-    drawn from it by each trial, which is the held parameters' question (issue 11 §3)."""
+    σ_τ) and passes on consistent elastic data. The stiffness is held with its stated 5 % σ: each
+    trial draws it from that σ, and the consider covariance carries it (issue 11 §3)."""
     from factorgraph_cal.certify import certify
     from factorgraph_cal.results import write_results
 
-    truth = elastic(reelax8, STEEL, 10.0, relative=None)
+    truth = elastic(reelax8, STEEL, 10.0)
     data = simulate(truth, configs=50, validation=10, outliers=0, seed=5)
     nominal = data.nominal_robot.with_parameters(attachments=truth.attachments, stiffness=truth.stiffness)
     result = calibrate(nominal, data.measurements)
