@@ -16,7 +16,7 @@ from factorgraph_cal.simulate import random_poses, simulate
 from factorgraph_cal.solve import ProblemError, calibrate
 from factors import cable_model_factor, offset_value
 from test_factors import check_jacobians
-from test_pulleys import assert_batch_is_the_graph, geometry_with_wrap, with_pulleys
+from test_pulleys import assert_batch_is_the_graph, three_cables_with_wrap, with_pulleys
 
 STEEL, DYNEEMA = 9e4, 3e5  # N: EA of the issue's steel and Dyneema cables
 SEEDS = range(5)
@@ -64,14 +64,7 @@ def _values(F, B_body, pose, radii, ea_stored):
 def test_cable_model_factor_jacobians(deg, kind):
     """Pose, anchors, offsets, attachments, radii and stiffness against central differences; the
     residual is L − (ρ + Δl)(1 + τ/EA)."""
-    rng = np.random.default_rng(int(deg))
-    pose = gtsam.Pose3(gtsam.Rot3.Expmap(rng.normal(0, 0.2, 3)), rng.normal(0, 0.3, 3))
-    F, v, r, B = geometry_with_wrap(np.deg2rad(deg))
-    F = np.vstack([F, F + [1.0, 0.5, 0.0], F - [0.5, 1.0, 0.0]])
-    v = np.vstack([v, v, [[0.0, 0.0, -1.0]]])
-    r = np.array([0.03, r[0], 0.08])
-    B_base = np.vstack([B, B + [0.2, 0.0, -0.5], B + [0.0, 0.3, -0.4]])
-    B_body = np.array([pose.transformTo(b) for b in B_base])
+    pose, F, v, r, B_base, B_body = three_cables_with_wrap(deg)
     unit, ea = 1e5, np.array([9e4, 1.2e5, 3e5])
     tau = np.array([40.0, 120.0, 300.0])
     keys, values = _values(F, B_body, pose, r, ea / unit)

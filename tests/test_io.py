@@ -39,14 +39,20 @@ BAD_ROBOTS = {
 }
 
 
-@pytest.mark.parametrize("case", BAD_ROBOTS)
-def test_bad_robot_file(tmp_path, case):
-    text, message = BAD_ROBOTS[case]
-    path = tmp_path / "robot.toml"
+def assert_robot_file_refused(path, text, message) -> str:
+    """``text`` written to ``path`` is refused by load_robot with ``message`` and the path; the error text."""
     path.write_text(text)
     with pytest.raises(InputError) as err:
         load_robot(path)
     assert message in str(err.value) and str(path) in str(err.value)
+    return str(err.value)
+
+
+@pytest.mark.parametrize("case", BAD_ROBOTS)
+def test_bad_robot_file(tmp_path, case):
+    text, message = BAD_ROBOTS[case]
+    path = tmp_path / "robot.toml"
+    assert_robot_file_refused(path, text, message)
     run = run_cli("fk", path, tmp_path / "m.csv")
     assert run.returncode == 2
     assert run.stderr.strip().count("\n") == 0 and message in run.stderr and "Traceback" not in run.stderr

@@ -118,10 +118,9 @@ def _pulley_values(F, B_body, pose):
     return keys, values
 
 
-@pytest.mark.parametrize("deg", [45.0, 90.0, 179.9, 180.0, 180.1])
-@pytest.mark.parametrize("kind", ["pose", "fixed pose", "attachments"])
-def test_factor_jacobians(deg, kind):
-    """One factor per configuration, 3 cables: the middle one wraps ``deg``."""
+def three_cables_with_wrap(deg: float):
+    """(pose, F, v, r, B_base, B_body): a random pose and 3 cables over pulleys whose middle one wraps
+    ``deg``, B_base the attachment points wanted (base frame), B_body the attachments that put them there."""
     rng = np.random.default_rng(int(deg))
     pose = gtsam.Pose3(gtsam.Rot3.Expmap(rng.normal(0, 0.2, 3)), rng.normal(0, 0.3, 3))
     F, v, r, B = geometry_with_wrap(np.deg2rad(deg))
@@ -129,7 +128,14 @@ def test_factor_jacobians(deg, kind):
     v = np.vstack([v, v, [[0.0, 0.0, -1.0]]])
     r = np.array([0.03, r[0], 0.08])
     B_base = np.vstack([B, B + [0.2, 0.0, -0.5], B + [0.0, 0.3, -0.4]])
-    B_body = np.array([pose.transformTo(b) for b in B_base])  # attachments that put B_i where wanted
+    return pose, F, v, r, B_base, np.array([pose.transformTo(b) for b in B_base])
+
+
+@pytest.mark.parametrize("deg", [45.0, 90.0, 179.9, 180.0, 180.1])
+@pytest.mark.parametrize("kind", ["pose", "fixed pose", "attachments"])
+def test_factor_jacobians(deg, kind):
+    """One factor per configuration, 3 cables: the middle one wraps ``deg``."""
+    pose, F, v, r, B_base, B_body = three_cables_with_wrap(deg)
     keys, values = _pulley_values(F, B_body, pose)
     noise = gtsam.noiseModel.Isotropic.Sigma(3, 1e-3)
     rho = np.ones(3)

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from conftest import REELAX8, run_cli
+from test_io import assert_robot_file_refused
 from factorgraph_cal.io import (
     InputError, load_measurements, load_references, load_robot, robot_from_toml, save_measurements, save_robot,
 )
@@ -47,12 +48,7 @@ BAD_ROBOTS = {
 @pytest.mark.parametrize("case", BAD_ROBOTS)
 def test_bad_targets_in_robot_file(tmp_path, case):
     text, message = BAD_ROBOTS[case]
-    path = tmp_path / "robot.toml"
-    path.write_text(text)
-    with pytest.raises(InputError) as err:
-        load_robot(path)
-    assert message in str(err.value) and str(path) in str(err.value)
-    assert "line " in str(err.value)
+    assert "line " in assert_robot_file_refused(tmp_path / "robot.toml", text, message)
 
 
 def _measurements(n=4, J=3):
