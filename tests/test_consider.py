@@ -12,8 +12,6 @@ import pytest
 
 from conftest import ROOT
 from factorgraph_cal import consider
-from factorgraph_cal.certify import estimate_error
-from factorgraph_cal.covariance import Covariance
 from factorgraph_cal.graph import ParameterGroup, Problem, build_graph, initial_values, parameter_information, robot_from_values
 from factorgraph_cal.io import load_measurements, load_robot
 from factorgraph_cal.measurements import IDENTIFICATION
@@ -21,6 +19,7 @@ from factorgraph_cal.pipeline import choose_gauges, covariance, levenberg_marqua
 from factorgraph_cal.simulate import simulate
 from factorgraph_cal.solve import calibrate
 from test_pulleys import with_pulleys
+from truth import coverage
 
 DATA = ROOT / "data" / "reelax8"
 METHODS = [("odr", False), ("wls", False), ("chi2", False), ("wls", True), ("chi2", True)]
@@ -117,15 +116,9 @@ def test_zero_sigma_is_the_covariance_of_the_data(bundled, method, self_calibrat
 
 
 def _coverage(result, truth):
-    """(share of estimated parameters inside 3σ, joint NEES per dimension) with the reported
-    covariance and with the covariance of the data alone."""
-    error = estimate_error(result, truth)
-    out = []
-    for cov in (result.covariance, Covariance(result.names, result.covariance.data_matrix)):
-        free = cov.sigmas > 0
-        nees, dim = cov.nees(error)
-        out.append((np.mean(np.abs(error[free]) <= 3 * cov.sigmas[free]), nees / dim))
-    return out
+    """(share inside 3σ, joint NEES per dimension) with the reported covariance and with the
+    covariance of the data alone (tests/truth.coverage)."""
+    return coverage(result, truth), coverage(result, truth, data_only=True)
 
 
 @pytest.mark.parametrize("method,self_calibration", [("odr", False), ("wls", True)], ids=["odr", "wls-self"])

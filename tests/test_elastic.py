@@ -17,6 +17,7 @@ from factorgraph_cal.solve import ProblemError, calibrate
 from factors import cable_model_factor, offset_value
 from test_factors import check_jacobians
 from test_pulleys import assert_batch_is_the_graph, three_cables_with_wrap, with_pulleys
+from truth import coverage
 
 STEEL, DYNEEMA = 9e4, 3e5  # N: EA of the issue's steel and Dyneema cables
 SEEDS = range(5)
@@ -33,13 +34,8 @@ def inextensible(robot):
     return replace(robot, stiffness=None)
 
 
-def nees(result, truth, groups=("anchors", "offsets")):
-    """(share of the estimated parameters inside 3σ, joint NEES per dimension with the full covariance)."""
-    layout = ParameterLayout.from_names(result.names)
-    e = layout.of_robot(result.robot) - layout.of_robot(truth)
-    keep = [j for j, g in enumerate(layout.group_of) if g in groups]
-    e, C = e[keep], result.covariance.matrix[np.ix_(keep, keep)]
-    return float(np.mean(np.abs(e) <= 3 * np.sqrt(np.diag(C)))), float(e @ np.linalg.solve(C, e)) / len(e)
+JUDGED = ("anchors", "offsets")
+"""The groups judged against the truth (tests/truth.coverage), with the estimated radii or stiffness where they are."""
 
 
 # ---------------------------------------------------------------- the factor
@@ -174,9 +170,9 @@ def test_elastic_calibration_recovers_the_truth(reelax8, stiffness, mass):
         nominal = replace(nominal, uncertainty=replace(nominal.uncertainty, stiffness=None, attachment=0.0))
         result = calibrate(nominal, data.measurements, robust="none")
         assert not result.warnings, result.warnings
-        ours.append(nees(result, truth))
+        ours.append(coverage(result, truth, JUDGED))
         ideal = calibrate(inextensible(nominal), data.measurements, robust="none")
-        theirs.append(nees(ideal, truth))
+        theirs.append(coverage(ideal, truth, JUDGED))
         warned.append(any(w.startswith("χ² = ") for w in ideal.warnings))
     inside, joint = np.array(ours).T
     assert inside.mean() >= 0.95 and joint.mean() <= 1.5, ours
@@ -193,7 +189,7 @@ def test_tensions_from_the_distribution_when_none_were_measured(reelax8):
     nominal = data.nominal_robot.with_parameters(attachments=truth.attachments, stiffness=truth.stiffness)
     result = calibrate(nominal, meas, robust="none")
     assert any("tension distribution" in w for w in result.warnings)
-    inside, joint = nees(result, truth)
+    inside, joint = coverage(result, truth, JUDGED)
     assert inside >= 0.95 and joint <= 2.0
     no_mass = replace(nominal, platform_mass=None)
     result = calibrate(no_mass, meas, robust="none")
@@ -208,14 +204,14 @@ def test_elastic_wls_and_self_calibration(reelax8):
     for seed in range(3):
         data = simulate(truth, configs=60, validation=0, outliers=0, seed=seed)
         nominal = data.nominal_robot.with_parameters(attachments=truth.attachments, stiffness=truth.stiffness)
-        out.append(nees(calibrate(nominal, data.measurements, method="wls", robust="none"), truth))
+        out.append(coverage(calibrate(nominal, data.measurements, method="wls", robust="none"), truth, JUDGED))
     inside, joint = np.array(out).T
     assert inside.mean() >= 0.95 and joint.mean() <= 1.5, out
     close = replace(truth, uncertainty=replace(truth.uncertainty, anchor=0.005, offset=0.01))
     data = simulate(close, configs=60, validation=0, outliers=0, seed=2, tracker=False)
     nominal = data.nominal_robot.with_parameters(attachments=truth.attachments, stiffness=truth.stiffness)
     result = calibrate(nominal, data.measurements, method="chi2", self_calibration=True, robust="none")
-    inside, joint = nees(result, close)
+    inside, joint = coverage(result, close, JUDGED)
     assert inside >= 0.95 and joint <= 2.0 and not result.warnings, result.warnings
 
 
@@ -265,9 +261,9 @@ def test_radii_estimation_recovers_the_truth(reelax8, radius):
         assert np.abs(nominal.pulley_radius - radius).max() > 1e-3  # the nominal radii are off
         result = calibrate(nominal, data.measurements, robust="none", estimate=("anchors", "offsets", "pulleys"))
         assert result.names[-8:] == [f"r{i}" for i in range(1, 9)] and not result.warnings, result.warnings
-        ours.append(nees(result, truth, ("anchors", "offsets", "pulleys")))
+        ours.append(coverage(result, truth, ("anchors", "offsets", "pulleys")))
         exact = replace(nominal, uncertainty=replace(nominal.uncertainty, pulley_radius=None))
-        held.append(nees(calibrate(exact, data.measurements, robust="none"), truth))
+        held.append(coverage(calibrate(exact, data.measurements, robust="none"), truth, ("anchors", "offsets", "pulleys")))
     inside, joint = np.array(ours).T
     assert inside.mean() >= 0.95 and joint.mean() <= 1.5, ours
     assert np.array(held)[:, 1].mean() > 1.5, held
@@ -294,7 +290,7 @@ def test_stiffness_estimation_recovers_the_truth(reelax8, tmp_path):
             assert doc.robot().stiffness[0] == pytest.approx(result.robot.stiffness[0])
             from factorgraph_cal.results import summary
             assert f"stiffness EA (kN): ea1 {result.robot.stiffness[0] / 1e3:.2f} ± " in summary(result)
-        out.append(nees(result, truth, ("anchors", "offsets", "stiffness")))
+        out.append(coverage(result, truth, ("anchors", "offsets", "stiffness")))
     inside, joint = np.array(out).T
     assert inside.mean() >= 0.95 and joint.mean() <= 1.5, out
 
@@ -405,7 +401,7 @@ def test_a_held_stiffness_keeps_its_uncertainty(reelax8):
         result = calibrate(nominal, data.measurements, robust="none")
         assert "stiffness" in [c.group for c in result.covariance.considered]
         assert any("χ²" in w for w in result.warnings)
-        ours.append(nees(result, truth))
-        data_only.append(nees(replace(result, covariance=replace(result.covariance, matrix=result.covariance.data_matrix)), truth))
+        ours.append(coverage(result, truth, JUDGED))
+        data_only.append(coverage(result, truth, JUDGED, data_only=True))
     assert np.mean([n for _, n in ours]) <= 1.5, ours
     assert np.mean([n for _, n in data_only]) > 5, data_only

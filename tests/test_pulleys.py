@@ -18,6 +18,7 @@ from factorgraph_cal.simulate import random_poses, simulate
 from factorgraph_cal.solve import calibrate
 from factors import offset_value, pulley_configuration_factor
 from test_factors import check_jacobians
+from truth import coverage
 
 
 def with_pulleys(robot, radius):
@@ -158,12 +159,6 @@ def test_fk_with_pulleys_recovers_poses(reelax8):
     assert np.abs(fk.positions - P).max() < 1e-9 and np.abs(fk.rotations - R).max() < 1e-9
 
 
-def _estimate_errors(result, truth):
-    e = np.concatenate([result.robot.anchors.ravel() - truth.anchors.ravel(), result.robot.offsets - truth.offsets])
-    inside = np.mean(np.abs(e) <= 3 * result.sigmas)
-    return inside, float(e @ np.linalg.solve(result.covariance.matrix, e)) / len(e)
-
-
 SEEDS = range(5)
 
 
@@ -177,8 +172,8 @@ def test_calibration_with_pulleys_recovers_the_truth(reelax8, radius):
     for seed in SEEDS:
         data = simulate(truth, configs=50, validation=10, outliers=0, seed=seed)
         nominal = data.nominal_robot.with_parameters(attachments=truth.attachments)
-        ours.append(_estimate_errors(calibrate(nominal, data.measurements, robust="none"), truth))
-        theirs.append(_estimate_errors(calibrate(ideal(nominal), data.measurements, robust="none"), truth))
+        ours.append(coverage(calibrate(nominal, data.measurements, robust="none"), truth))
+        theirs.append(coverage(calibrate(ideal(nominal), data.measurements, robust="none"), truth))
     inside, nees = np.array(ours).T
     assert inside.mean() >= 0.95 and nees.mean() <= 1.5, ours
     inside_ideal, nees_ideal = np.array(theirs).T
@@ -193,10 +188,10 @@ def test_self_calibration_with_pulleys(reelax8):
     data = simulate(truth, configs=60, validation=10, outliers=0, seed=2, tracker=False)
     nominal = data.nominal_robot.with_parameters(attachments=truth.attachments)
     result = calibrate(nominal, data.measurements, method="chi2", self_calibration=True, robust="none")
-    inside, nees = _estimate_errors(result, truth)
+    inside, nees = coverage(result, truth)
     assert inside >= 0.95 and nees <= 2.0 and not result.warnings
     result = calibrate(ideal(nominal), data.measurements, method="chi2", self_calibration=True, robust="none")
-    inside_ideal, nees_ideal = _estimate_errors(result, truth)
+    inside_ideal, nees_ideal = coverage(result, truth)
     assert inside_ideal < 0.95 and nees_ideal > 100 and any("χ²" in w for w in result.warnings)
 
 
@@ -207,7 +202,7 @@ def test_wls_with_pulleys_holds_the_tracker_poses(reelax8):
     for seed in SEEDS:
         data = simulate(truth, configs=50, validation=10, outliers=0, seed=seed)
         nominal = data.nominal_robot.with_parameters(attachments=truth.attachments)
-        out.append(_estimate_errors(calibrate(nominal, data.measurements, method="wls", robust="none"), truth))
+        out.append(coverage(calibrate(nominal, data.measurements, method="wls", robust="none"), truth))
     inside, nees = np.array(out).T
     assert inside.mean() >= 0.95 and nees.mean() <= 1.5, out
 

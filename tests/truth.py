@@ -1,0 +1,29 @@
+"""Estimates against simulated ground truth, as the tests check them: the share of the estimated
+parameters whose truth lies inside 3σ, and the joint NEES per dimension with the full covariance
+(the figure that shows an unmodelled effect first: issue 11)."""
+from __future__ import annotations
+
+import numpy as np
+
+from factorgraph_cal.certify import estimate_error
+from factorgraph_cal.covariance import Covariance
+from factorgraph_cal.graph import ParameterLayout
+
+
+def coverage(result, truth, groups=None, data_only: bool = False) -> tuple[float, float]:
+    """(share inside 3σ, joint NEES / dimension) of ``result``'s estimate against the Robot ``truth``.
+
+    The error is certify.estimate_error's (a self-calibration's truth moved rigidly onto the gauge it
+    held); parameters held by the gauge (σ = 0) are left out. ``groups``: the ParameterLayout groups
+    to judge (e.g. ("anchors", "offsets")), default every estimated parameter. ``data_only``: with
+    the covariance of the data alone, without the consider term of held parameters (consider.py).
+    """
+    error = estimate_error(result, truth)
+    cov = Covariance(result.names, result.covariance.data_matrix) if data_only else result.covariance
+    idx = np.arange(len(result.names))
+    if groups is not None:
+        group_of = ParameterLayout.from_names(result.names).group_of
+        idx = idx[[group_of[j] in groups for j in idx]]
+    idx = idx[cov.sigmas[idx] > 0]
+    nees, dim = cov.nees(error, idx)
+    return float(np.mean(np.abs(error[idx]) <= 3 * cov.sigmas[idx])), nees / dim
