@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 
 from factorgraph_cal.graph import RADII, STIFFNESS, ParameterLayout, Problem, build_graph, elastic_sigmas, initial_values
-from factorgraph_cal.incremental import IncrementalCalibration
 from factorgraph_cal.io import InputError, load_measurements, measurements_to_frame, save_measurements
 from factorgraph_cal.kinematics import forward_kinematics
 from factorgraph_cal.robot import cable_lengths, unwound_lengths
@@ -16,7 +15,7 @@ from factorgraph_cal.simulate import random_poses, simulate
 from factorgraph_cal.solve import ProblemError, calibrate
 from factors import cable_model_factor, offset_value
 from test_factors import check_jacobians
-from test_pulleys import assert_batch_is_the_graph, three_cables_with_wrap, with_pulleys
+from test_pulleys import assert_batch_is_the_graph, assert_session_matches_batch, three_cables_with_wrap, with_pulleys
 from truth import coverage
 
 STEEL, DYNEEMA = 9e4, 3e5  # N: EA of the steel and Dyneema cables
@@ -219,21 +218,10 @@ def test_elastic_incremental_session_matches_batch(reelax8):
     truth = elastic(reelax8, STEEL, 10.0)
     data = simulate(truth, configs=30, validation=0, outliers=0, seed=4)
     nominal = data.nominal_robot.with_parameters(attachments=truth.attachments, stiffness=truth.stiffness)
-    session = IncrementalCalibration(nominal)
-    for k in range(len(data.measurements)):
-        session.add(data.measurements.subset([k]))
-    session.refine()
-    batch = calibrate(nominal, data.measurements)
-    assert np.abs(session.estimate().robot.anchors - batch.robot.anchors).max() < 1e-6
+    assert_session_matches_batch(nominal, data.measurements)
     # without tau columns: the tension distribution at the tracker poses, as batch calibration takes it
-    untensioned = replace(data.measurements, tensions=None)
-    session = IncrementalCalibration(nominal)
-    for k in range(len(untensioned)):
-        session.add(untensioned.subset([k]))
-    session.refine()
-    batch = calibrate(nominal, untensioned)
+    session = assert_session_matches_batch(nominal, replace(data.measurements, tensions=None))
     assert any("tension distribution" in w for w in session.warnings)
-    assert np.abs(session.estimate().robot.anchors - batch.robot.anchors).max() < 1e-6
 
 
 # ---------------------------------------------------------------- estimated radii and stiffness

@@ -217,16 +217,22 @@ def test_one_factor_per_configuration(reelax8):
     assert cg.graph.size() == 2 * len(ident)  # one pulley factor and one tracker prior each
 
 
+def assert_session_matches_batch(nominal, meas) -> IncrementalCalibration:
+    """An iSAM2 session fed ``meas`` one configuration at a time, refined, lands on batch calibrate's
+    anchors to 1 µm; returns the session."""
+    session = IncrementalCalibration(nominal)
+    for k in range(len(meas)):
+        session.add(meas.subset([k]))
+    session.refine()
+    batch = calibrate(nominal, meas)
+    assert np.abs(session.estimate().robot.anchors - batch.robot.anchors).max() < 1e-6
+    return session
+
+
 def test_incremental_session_with_pulleys_matches_batch(reelax8):
     truth = with_pulleys(reelax8, 0.05)
     data = simulate(truth, configs=30, validation=0, outliers=0, seed=4)
-    nominal = data.nominal_robot.with_parameters(attachments=truth.attachments)
-    session = IncrementalCalibration(nominal)
-    for k in range(len(data.measurements)):
-        session.add(data.measurements.subset([k]))
-    session.refine()
-    batch = calibrate(nominal, data.measurements)
-    assert np.abs(session.estimate().robot.anchors - batch.robot.anchors).max() < 1e-6
+    assert_session_matches_batch(data.nominal_robot.with_parameters(attachments=truth.attachments), data.measurements)
 
 
 def test_bundled_robot_has_no_pulleys():
