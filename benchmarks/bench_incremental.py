@@ -1,6 +1,11 @@
 """Incremental calibration: iSAM2 update latency, and a stream against batch after every configuration.
 
     python benchmarks/bench_incremental.py [--sizes 100 1000 5000] [--compare 500]
+    python benchmarks/bench_incremental.py --models [--sizes 100 1000]
+
+--models: the update latency of sessions whose cable factors are CustomFactors inside GTSAM's C++
+iSAM2 (pulleys of 3 cm; elastic steel cables EA 9·10⁴ N under a 10 kg platform with tau columns)
+beside the ideal model's built-in factors, in the same run on the same poses.
 
 Latency: the wall time of `IncrementalCalibration.add` for one configuration (innovation test,
 iSAM2 update, marginal σ of every parameter), median and p95 over the 50 updates that end at each
@@ -44,11 +49,51 @@ def stream_times(robot, meas):
     return np.array(times), session
 
 
+def model_robots():
+    """(name, robot) of the cable models compared by --models: ReelAx8 ideal, with pulleys, elastic."""
+    base = load_robot(ROBOT)
+    m = base.m
+    ideal = replace(base, platform_mass=None)
+    pulleys = replace(ideal, pulley_radius=np.full(m, 0.03), pulley_axis=np.tile([0.0, 0.0, 1.0], (m, 1)))
+    elastic = replace(base, stiffness=np.full(m, 9e4), platform_mass=10.0,
+                      uncertainty=replace(base.uncertainty, tension=1.0, stiffness=0.05))
+    return [("ideal (eq 1, built-in factors)", ideal), ("pulleys, r = 3 cm", pulleys), ("elastic, EA 9·10⁴ N, 10 kg", elastic)]
+
+
+def models(sizes):
+    rows = []
+    for name, truth in model_robots():
+        data = simulate(truth, configs=max(sizes), validation=0, outliers=0, seed=3)
+        times, _ = stream_times(data.nominal_robot, data.measurements)
+        for n in sizes:
+            w = times[n - WINDOW : n] * 1e3
+            rows.append(f"| {name} | {n} | {np.median(w):.1f} ms | {np.percentile(w, 95):.1f} ms |")
+            print(rows[-1], flush=True)
+    body = f"""
+ODR sessions, one configuration per update, default robust screening, the same simulated poses for
+each model (seed 3); latency of `IncrementalCalibration.add` over the {WINDOW} updates that end at
+each size. The pulley and elastic cable factors are one CustomFactor per configuration, run inside
+GTSAM's C++ iSAM2 (each callback receives a copy of the Values: ../shared/notes/gtsam.md); iSAM2
+relinearises only the factors whose variables moved beyond the threshold, so this is what a session
+pays.
+
+| model | configurations | update latency, median | p95 |
+|---|---|---|---|
+{chr(10).join(rows)}
+"""
+    write_section("Incremental: update latency by cable model", body)
+    print(body)
+
+
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--sizes", type=int, nargs="+", default=[100, 1000, 5000])
+    ap.add_argument("--sizes", type=int, nargs="+", default=None)
     ap.add_argument("--compare", type=int, default=500)
+    ap.add_argument("--models", action="store_true", help="latency of pulley and elastic sessions beside the ideal model")
     args = ap.parse_args()
+    if args.models:
+        return models(args.sizes or [100, 1000])
+    args.sizes = args.sizes or [100, 1000, 5000]
     robot, meas = dataset(max(args.sizes))
     times, session = stream_times(robot, meas)
     rows = []
