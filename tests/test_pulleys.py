@@ -281,3 +281,28 @@ def test_check_cables_follows_the_cable_off_its_pulley(reelax8):
     np.testing.assert_allclose(check.stretch, check.tensions * g.lengths / CableProperties().axial_stiffness, rtol=1e-12)
     c = elastic_catenary(g.leaving_points[1, 2], B[1, 2], check.tensions[1, 2], CableProperties())
     assert check.sag[1, 2] == pytest.approx(c.arc_length - c.chord, rel=1e-9)
+
+
+def test_target_points_on_a_pulley_robot():
+    """Laser-tracker target points only (1–3 of three targets seen per configuration, no pose
+    columns, issue 10 §2) on ReelAx8 with 3 cm pulleys, 60 configurations, 3 seeds, default robust
+    path: the pulley model covers the truth (≥ 95 % inside 3σ and joint NEES ≤ 1.5 per dimension on
+    average) without a warning; the ideal model on the same points fails both and χ² warns."""
+    from test_targets import robot_text
+    from factorgraph_cal.io import robot_from_toml
+
+    truth = with_pulleys(robot_from_toml(robot_text(), "r.toml"), 0.03)
+    ours, theirs = [], []
+    for seed in range(3):
+        data = simulate(truth, configs=60, validation=0, outliers=0, seed=seed, points=True, tracker=False)
+        assert data.measurements.tracker_positions is None or np.isnan(data.measurements.tracker_positions).all()
+        result = calibrate(data.nominal_robot, data.measurements)
+        assert not result.warnings, result.warnings
+        ours.append(coverage(result, data.true_robot))
+        plain = calibrate(ideal(data.nominal_robot), data.measurements)
+        assert any(w.startswith("χ² =") for w in plain.warnings)
+        theirs.append(coverage(plain, data.true_robot))
+    inside, joint = np.array(ours).T
+    assert inside.mean() >= 0.95 and joint.mean() <= 1.5, ours
+    inside, joint = np.array(theirs).T
+    assert inside.mean() < 0.95 and joint.mean() > 100, theirs
