@@ -31,7 +31,9 @@ from .identifiability import NotIdentifiable, analyse
 from .kinematics import forward_kinematics
 from .measurements import IDENTIFICATION, Measurements
 from .robot import Robot
-from .pipeline import ProblemError, check_options, choose_gauges, degrees_of_freedom, initial_poses, screen, solve_without
+from .pipeline import (
+    MAX_OUTLIER_FRACTION, ProblemError, check_options, choose_gauges, degrees_of_freedom, initial_poses, screen, solve_without,
+)
 
 RELINEARIZE_THRESHOLD = 1e-3  # streaming: fast updates; polish() relinearises everything when asked
 REFINE_TOLERANCE = 1e-10  # m: settle() updates until no parameter moves more than this
@@ -52,7 +54,16 @@ NUMERICAL_FAILURES = (RuntimeError, ArithmeticError, ValueError, np.linalg.LinAl
 
 
 def stack_measurements(parts: list[Measurements]) -> Measurements:
-    """The configurations of ``parts`` one after another (tensions kept when every part has them)."""
+    """The configurations of ``parts`` one after another (tensions kept when every part has them;
+    tracker target points kept when any part has them, NaN — not seen — in the parts without)."""
+    targets = max((p.target_points.shape[1] for p in parts if p.target_points is not None), default=0)
+
+    def points(p: Measurements) -> np.ndarray:
+        out = np.full((len(p), targets, 3), np.nan)
+        if p.target_points is not None:
+            out[:, : p.target_points.shape[1]] = p.target_points
+        return out
+
     return Measurements(
         ids=tuple(i for p in parts for i in p.ids),
         rho=np.vstack([p.rho for p in parts]),
@@ -60,6 +71,7 @@ def stack_measurements(parts: list[Measurements]) -> Measurements:
         tracker_rotations=np.vstack([p.tracker_rotations for p in parts]),
         tensions=None if any(p.tensions is None for p in parts) else np.vstack([p.tensions for p in parts]),
         sets=np.concatenate([p.sets for p in parts]),
+        target_points=np.vstack([points(p) for p in parts]) if targets else None,
     )
 
 
@@ -113,6 +125,7 @@ class IncrementalCalibration:
         self.state = COLLECTING
         self.warnings: list[str] = []
         self._retry_at = 0  # identification rows needed before the next bootstrap attempt
+        self._rebuild_at = 0  # identification rows needed before the next rebuild for too many outliers
 
     # ------------------------------------------------------------ data
     @property
@@ -224,7 +237,21 @@ class IncrementalCalibration:
             self._add_if_consistent(len(self.ident) - 1)
             for k in list(self._outliers):
                 self._add_if_consistent(k)
+            if self._broke_down():
+                n = len(self.ident)
+                self._rebuild_at = n + max(1, int(RETRY_GROWTH * n))
+                self._recover(f"{len(self._outliers)} of the {n} identification configurations failed the innovation test: more than "
+                              "a third cannot all be outliers, so the estimate they were tested against was wrong")
+                return
             self._record()
+
+    def _broke_down(self) -> bool:
+        """More than MAX_OUTLIER_FRACTION of the identification configurations are held out (batch's
+        breakdown rule, pipeline.fit): the estimate they failed against, not they, is wrong. Checked
+        again once the buffer grew by RETRY_GROWTH, so a rebuild that cannot do better is not redone
+        on every row."""
+        n = len(self.ident)
+        return len(self._outliers) > MAX_OUTLIER_FRACTION * n and n >= self._rebuild_at
 
     def _identifiable(self, problem, graph) -> bool:
         report = analyse(problem, graph)
@@ -246,7 +273,12 @@ class IncrementalCalibration:
     def _start(self):
         problem = self._problem(self.ident)
         warnings: list = []
-        P0, R0 = initial_poses(self.robot, self.ident, self.self_calibration, warnings)
+        if problem.uses_targets:  # as batch starts: the poses that put the seen targets on their readings
+            from .tracker_frame import start_poses
+
+            _, _, _, P0, R0 = start_poses(problem, warnings)  # a session has no tracker frame: the two frames are one
+        else:
+            P0, R0 = initial_poses(self.robot, self.ident, self.self_calibration, warnings)
         values0 = initial_values(problem, (P0, R0))
         graph0 = build_graph(problem, values0)
         redundancy = degrees_of_freedom(replace(problem, method="odr" if problem.method == "chi2" else problem.method))
@@ -325,6 +357,8 @@ class IncrementalCalibration:
         return len(factors)
 
     def _initial_pose(self, k):
+        """Configuration k's start: its tracker pose, else FK_LS with the current estimate (closer, and
+        consistent with its cables, than a pose on 1–3 seen targets: batch's start from nominal)."""
         if not self.self_calibration and self.ident.has_tracker[k]:
             return self.ident.tracker_positions[k], self.ident.tracker_rotations[k]
         fk = forward_kinematics(self.current_robot(), self.ident.rho[k : k + 1])

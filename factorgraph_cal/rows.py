@@ -1,8 +1,8 @@
 """Measurement rows that arrive one at a time: JSON objects (the service, JSON lines on stdin) or
 CSV lines under a header (stdin). The one parser of the `stream` command and the service.
 
-A row is validated as a measurements CSV row (io.measurements_from_frame, README format), then at
-the door: a printable configuration id of at most MAX_CONFIG_ID characters, physically possible
+A row is validated as a measurements CSV row (io.measurements_from_frame, README format: target
+columns tj_x… for the robot's [[targets]] only), then at the door: a printable configuration id of at most MAX_CONFIG_ID characters, physically possible
 values (io.check_physical). Every refusal is an InputError naming the row and the column.
 """
 from __future__ import annotations
@@ -38,17 +38,16 @@ def measurements_from_rows(rows: list[dict], robot: Robot, where: str = "request
             _text(k, where, i, "name")
     columns = list(dict.fromkeys(str(k) for r in rows for k in r))
     cells = [{c: _text(r.get(c), where, i, c) for c in columns} for i, r in enumerate(rows, 1)]
-    meas = measurements_from_frame(pd.DataFrame(cells, columns=columns, dtype=str), robot.m, where, lines=False)
+    meas = measurements_from_frame(pd.DataFrame(cells, columns=columns, dtype=str), robot.m, where, lines=False, targets=robot.n_targets)
     for i, c in enumerate(meas.ids, 1):
         if len(c) > MAX_CONFIG_ID:
             raise InputError(where, f"row {i}, column config", f"configuration id of {len(c)} characters (at most {MAX_CONFIG_ID})")
         if not c.isprintable():
             raise InputError(where, f"row {i}, column config", f"configuration id {c!r} has characters that are not printable")
     check_physical(meas, robot, where, lines=False)
-    if meas.target_points is not None:  # refused rather than silently dropped
+    if meas.target_points is not None and robot.uncertainty.tracker_point is None:
         column = next(c for c in columns if TARGET_COLUMN.fullmatch(c))
-        raise InputError(where, f"column {column}", "target points are not used by incremental sessions (stream, the service) "
-                         "in this version: `factorgraph-cal calibrate` uses them")
+        raise InputError(where, f"column {column}", "target points need [uncertainty] tracker_point (m) in the session's robot file")
     return meas
 
 

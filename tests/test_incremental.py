@@ -128,3 +128,34 @@ def test_load_is_one_batch_solve_that_agrees_with_the_stream(data):
     assert np.abs(streamed.estimate().robot.anchors - loaded.estimate().robot.anchors).max() < 1e-9
     with pytest.raises(ProblemError, match="load"):
         loaded.load(meas)
+
+
+def test_a_session_whose_estimate_rejects_most_rows_rebuilds(monkeypatch):
+    """A bootstrap that lands on a wrong estimate makes every later row fail the innovation test.
+    Observed with target points when the bootstrap started every pose from FK with the nominal
+    robot (before it started on the seen targets, as batch does): 24 of 30 rows held out, anchors
+    up to 0.98 m off batch. That start is put back here; more than a third held out is batch's
+    breakdown rule, and the session rebuilds from every row, says so, and ends on batch's estimate."""
+    import factorgraph_cal.tracker_frame as tracker_frame
+    from factorgraph_cal.pipeline import initial_poses
+    from test_targets import points_and_poses
+
+    nominal, meas = points_and_poses(seed=5, pose_fraction=0.5)
+    batch = calibrate(nominal, meas)
+
+    def fk_start(problem, warnings):
+        P, R = initial_poses(problem.robot, problem.measurements, False, warnings)
+        return None, P, R, P, R
+
+    monkeypatch.setattr(tracker_frame, "start_poses", fk_start)
+    session = IncrementalCalibration(nominal)
+    for k in range(len(meas)):
+        session.add(meas.subset([k]))
+    session.refine()
+    assert any("more than a third cannot all be outliers" in w for w in session.warnings), session.warnings
+    assert session.estimate().outliers == [] and np.abs(session.estimate().robot.anchors - batch.robot.anchors).max() < 1e-6
+    monkeypatch.setattr(IncrementalCalibration, "_broke_down", lambda self: False)  # without the rule: the wrong estimate stays
+    stuck = IncrementalCalibration(nominal)
+    for k in range(15):
+        stuck.add(meas.subset([k]))
+    assert len(stuck.estimate().outliers) > 15 / 3

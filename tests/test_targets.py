@@ -235,14 +235,98 @@ def test_cli_target_columns_beyond_the_robot(tmp_path, points_only):
     assert run.stderr.strip().splitlines() == [f"error: {tmp_path / 'm.csv'}: column t3_x: unknown target 3: the robot file has 2 [[targets]]"]
 
 
-def test_stream_refuses_target_points_it_would_not_use(points_only):
-    """Incremental sessions do not use target points yet: a row with them is refused, naming the column."""
+def rows_of(meas) -> list[dict]:
+    """The measurements as the rows a client posts: {column: text}, empty where the CSV is empty."""
+    from factorgraph_cal.io import measurements_to_frame
+
+    frame = measurements_to_frame(meas)
+    return [{c: "" if isinstance(v, float) and np.isnan(v) else str(v) for c, v in row.items()} for row in frame.to_dict(orient="records")]
+
+
+def points_and_poses(seed: int, pose_fraction: float):
+    """(nominal robot, measurements): 30 configurations of ReelAx8 with its three targets (the
+    targets known, σ as the file states), target points in every configuration and pose columns in
+    ``pose_fraction`` of them."""
+    robot = robot_from_toml(robot_text(), "r.toml")
+    data = simulate(robot, configs=30, validation=0, outliers=0, seed=seed, points=True, tracker=pose_fraction > 0)
+    meas = data.measurements
+    if 0 < pose_fraction < 1:
+        hide = np.random.default_rng(seed).random(len(meas)) >= pose_fraction
+        meas = dataclasses.replace(meas, tracker_positions=np.where(hide[:, None], np.nan, meas.tracker_positions),
+                                   tracker_rotations=np.where(hide[:, None, None], np.nan, meas.tracker_rotations))
+    return data.nominal_robot, meas
+
+
+def test_incremental_sessions_use_target_points():
+    """Rows with target points only (no pose columns), one at a time through the stream/service row
+    parser into an iSAM2 session: refined, it lands on batch calibrate's estimate and σ."""
+    from factorgraph_cal.incremental import IncrementalCalibration
+    from factorgraph_cal.rows import measurements_from_rows
+
+    robot, meas = points_and_poses(seed=1, pose_fraction=0.0)
+    rows = rows_of(meas)
+    assert "t1_x" in rows[0] and "x" not in rows[0]  # no pose columns
+    session = IncrementalCalibration(robot)
+    for row in rows:
+        session.add(measurements_from_rows([row], robot))
+    session.refine()
+    batch = calibrate(robot, meas)
+    assert not batch.warnings, batch.warnings
+    estimate = session.estimate()
+    assert np.abs(estimate.robot.anchors - batch.robot.anchors).max() < 1e-6
+    np.testing.assert_allclose(estimate.sigmas, batch.sigmas, rtol=1e-3)
+
+
+@pytest.mark.parametrize("case", ["beyond the robot's targets", "no tracker_point"])
+def test_session_rows_with_target_points_the_robot_cannot_use(points_only, case):
+    """At the door of stream and the service, one line naming the column, as calibrate does."""
     from factorgraph_cal.rows import measurements_from_rows
 
     robot, meas, _ = points_only
-    row = {"config": "c1", **{f"rho_{i + 1}": str(v) for i, v in enumerate(meas.rho[0])}, "t1_x": "0.1", "t1_y": "0.2", "t1_z": "1.0"}
-    with pytest.raises(InputError, match="request: column t1_x: target points are not used by incremental sessions"):
+    row = {"config": "c1", **{f"rho_{i + 1}": str(v) for i, v in enumerate(meas.rho[0])}, "t3_x": "0.1", "t3_y": "0.2", "t3_z": "1.0"}
+    if case == "no tracker_point":
+        robot = dataclasses.replace(robot, uncertainty=dataclasses.replace(robot.uncertainty, tracker_point=None))
+        message = "request: column t3_x: target points need [uncertainty] tracker_point (m) in the session's robot file"
+    else:
+        robot = dataclasses.replace(robot, targets=robot.targets[:2])
+        message = "request: column t3_x: unknown target 3: the robot file has 2 [[targets]]"
+    with pytest.raises(InputError) as info:
         measurements_from_rows([row], robot)
+    assert str(info.value) == message
+
+
+def test_service_takes_target_points_and_replays_them(tmp_path):
+    """The service on loopback: rows with target points (half of them with pose columns too) posted
+    over HTTP give batch calibrate's estimate, and again after a SIGKILL and restart (replayed from
+    the store)."""
+    import httpx
+
+    from servers import Server
+
+    nominal, meas = points_and_poses(seed=5, pose_fraction=0.5)
+    assert 0 < meas.has_tracker.sum() < len(meas)
+    rows = rows_of(meas)
+    batch = calibrate(nominal, meas)
+    assert not batch.warnings, batch.warnings
+    server = Server(tmp_path / "store.sqlite").start()
+    try:
+        text = tmp_path / "r.toml"
+        save_robot(nominal, text)
+        with httpx.Client(base_url=server.url, timeout=120) as c:
+            sid = c.post("/sessions", json={"robot": text.read_text()}).json()["id"]
+            for k in range(0, len(rows), 10):
+                r = c.post(f"/sessions/{sid}/configurations", json={"configurations": rows[k : k + 10]})
+                assert r.status_code == 200, r.text
+            first = c.get(f"/sessions/{sid}/estimate").json()
+        server.kill()
+        server.start()
+        with httpx.Client(base_url=server.url, timeout=120) as c:
+            again = c.get(f"/sessions/{sid}/estimate").json()
+        for estimate in (first, again):
+            anchors = np.array([cable["anchor"] for cable in estimate["cables"]])
+            assert np.abs(anchors - batch.robot.anchors).max() < 1e-6
+    finally:
+        server.stop()
 
 
 def test_layout_of_target_names():
