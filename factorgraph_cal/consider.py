@@ -20,15 +20,11 @@ carries them); Λxc comes from the cable factors only, so S = −P_x Λxc with P
 components held by a WLS self-calibration have zero rows in P_x and stay exactly 0. A held group
 with σ = 0 adds nothing: the covariance is then P_x, bit for bit.
 
-Λ is computed here in numpy, vectorised over configurations (design.py's per-pose information):
-per configuration k with cable-residual Jacobians J_θ = [J_x J_c] (user signs) and J_p (Pose3
-tangent [ω, v]), W = I/σ_ρ² and Λ_k the tracker pose information (0 in self-calibration),
-
-    Λ = Σ_k J_θᵀ (W − W J_p (J_pᵀ W J_p + Λ_k)⁻¹ J_pᵀ W) J_θ;
-
-WLS with tracker poses holds every pose with Σ_F = σ_ρ² I + J_M Σ_M J_Mᵀ, so there W̃ = Σ_F⁻¹. A
-test holds Λxx to GTSAM's parameter_information (1e-9) for every method and with pulleys: a model
-that changes the cable factors must change CABLE_PARAMETERS (and ``residual_information``) with it.
+Λ is the information of the data with every pose eliminated, information.py (its eq 1, one
+formula for every method, with tracker priors, targets, pulleys and elastic cables): Λxx and Λxc
+are its blocks between the estimated groups and the held ones. A model that changes the cable
+factors must change CABLE_PARAMETERS (the Jacobians) and cable_sigmas (the σ the factors weigh
+with) with it; a test holds Λxx to GTSAM's parameter_information (1e-9) for every method.
 
 Tracker targets: the targets a configuration saw add to Λ_k (target_point_information); estimated
 targets are in no cable residual, but they share the pose with them, so eliminating it gives them
@@ -56,8 +52,11 @@ import numpy as np
 
 from .covariance import Considered
 from .graph import (ANCHORS, ATTACHMENTS, OFFSETS, RADII, STIFFNESS, TARGETS, ParameterGroup, Problem, elastic_sigmas, poses_from_values,
-                    robot_from_values, wls_covariance)
-from .robot import Robot, cable_directions, jacobian_pose3, skew
+                    robot_from_values)
+# the pose-eliminated information, here as before (consider.information etc. are these functions)
+from .information import (cable_jacobian, information, names_index, pose_information, residual_information, target_information,
+                          target_point_information, target_point_jacobian)
+from .robot import Robot, cable_directions
 
 CableJacobian = Callable[[Problem, Robot, np.ndarray, np.ndarray], np.ndarray]
 """(problem, robot at the solution, P (K, 3), R (K, 3, 3)) → ∂f_{k,i}/∂(cable i's parameters), (K, m, dim)."""
@@ -184,56 +183,6 @@ def held_groups(problem: Problem) -> list[HeldGroup]:
     return out
 
 
-def names_index(parameters, m: int) -> np.ndarray:
-    """Per (cable i, component a of the groups' stacked per-cable columns): its index in names order
-    (group after group, cable-major), shape (m, Σ dim)."""
-    out, start = [], 0
-    for p in parameters:
-        d = p.group.dim
-        out.append(start + d * np.arange(m)[:, None] + np.arange(d))
-        start += m * d
-    return np.concatenate(out, axis=1)
-
-
-def cable_jacobian(problem: Problem, robot: Robot, P, R, parameters) -> np.ndarray:
-    """Per configuration and cable, ∂f_{k,i}/∂(cable i's parameters of each group of ``parameters``),
-    the groups' columns side by side, shape (K, m, Σ dim): f_{k,i} depends on cable i's parameters only."""
-    return np.concatenate([p.jacobian(problem, robot, P, R) for p in parameters], axis=-1)
-
-
-def pose_information(problem: Problem, robot: Robot, P, R) -> tuple[np.ndarray, np.ndarray]:
-    """(J_p/σ_ρ, A_k): the whitened pose Jacobians of configuration k's cable residuals, shape (K, m, 6),
-    and the information on its pose from all its data, A_k = J_pᵀ J_p/σ_ρ² + Λ_k (its tracker pose
-    prior where it has one, the targets it sees where targets are used), shape (K, 6, 6). Not for WLS
-    with tracker poses (poses held: nothing to eliminate)."""
-    u = problem.robot.uncertainty
-    P, R = np.atleast_2d(P), np.reshape(R, (-1, 3, 3))
-    Jp = jacobian_pose3(robot, P, R) / cable_sigmas(problem, len(P))[..., None]  # whitened
-    A = np.swapaxes(Jp, 1, 2) @ Jp
-    if not problem.self_calibration:  # a tracker pose prior where there is a tracker pose (every pose of a design: no measurements)
-        has = slice(None) if problem.measurements is None else ~np.isnan(problem.measurements.tracker_positions[:, 0])
-        A[has] += np.diag([u.tracker_rotation**-2] * 3 + [u.tracker_position**-2] * 3)
-    if problem.measurements is not None and problem.uses_targets:
-        A += target_point_information(robot, problem.measurements.seen_targets, R)
-    return Jp, A
-
-
-def residual_information(problem: Problem, robot: Robot, P, R) -> np.ndarray:
-    """W̃_k, the information of configuration k's m cable residuals on the parameters with its pose
-    eliminated (module docstring), shape (K, m, m): Σ_F⁻¹ where WLS holds the tracker poses."""
-    m = robot.m
-    P, R = np.atleast_2d(P), np.reshape(R, (-1, 3, 3))
-    if problem.poses_fixed:  # Σ_F's J_M is the nominal robot's, as in the factors
-        if not problem.elastic:
-            return np.linalg.inv(wls_covariance(problem.robot, P, R))
-        s = cable_sigmas(problem, len(P))
-        return np.linalg.inv(np.array([wls_covariance(problem.robot, P[k], R[k], s[k]) for k in range(len(P))]))
-    Jp, A = pose_information(problem, robot, P, R)
-    W = np.eye(m) - Jp @ np.linalg.solve(A, np.swapaxes(Jp, 1, 2))
-    s = cable_sigmas(problem, len(P))
-    return W / (s[:, :, None] * s[:, None, :])
-
-
 def cable_sigmas(problem: Problem, K: int) -> np.ndarray:
     """σ of each configuration's cable residuals, as the factors weigh them, shape (K, m): σ_ρ, or for
     elastic cables graph.elastic_sigmas (the tension noise propagated, nominal Δl and EA)."""
@@ -243,69 +192,11 @@ def cable_sigmas(problem: Problem, K: int) -> np.ndarray:
     return np.full((K, robot.m), robot.uncertainty.cable_length)
 
 
-def target_point_jacobian(robot: Robot, R) -> np.ndarray:
-    """∂(T p_j)/∂ξ = R(−[p_j]× ω + v) of every target j at every pose (Pose3 tangent [ω, v], right
-    perturbation), shape (K, J, 3, 6); p_j from ``robot`` (the estimate where targets are estimated)."""
-    p = np.asarray(robot.targets, float)
-    R = np.reshape(R, (-1, 3, 3))
-    rot = -np.einsum("kab,jbc->kjac", R, skew(p))
-    return np.concatenate([rot, np.broadcast_to(R[:, None], (len(R), len(p), 3, 3))], axis=-1)
-
-
-def target_point_information(robot: Robot, seen: np.ndarray, R) -> np.ndarray:
-    """Σ_j seen J_jᵀ J_j / σ_t², the information on each pose of its seen tracker targets, shape (K, 6, 6),
-    J_j = target_point_jacobian."""
-    J = target_point_jacobian(robot, R) * seen[:, :, None, None]
-    return np.einsum("kjai,kjaq->kiq", J, J) / robot.uncertainty.tracker_point**2
-
-
-def target_information(problem: Problem, robot: Robot, P, R, columns) -> np.ndarray:
-    """Λ between estimated tracker targets p_j (rows: names order, 3 per target) and the cable parameters
-    of ``columns``, with the poses eliminated. No factor holds both, but a pose does: a seen target's
-    reading T_k p_j − m_kj (∂/∂p_j = R_k, ∂/∂ξ = G_kj) and the cable residuals (∂/∂ξ = J_p, ∂/∂c = J_c)
-    share ξ_k, so eliminating it leaves
-        Λ_{p_j c} = −Σ_k seen_kj R_kᵀ G_kj A_k⁻¹ J_pᵀ J_c / (σ_t² σ_ρ²)
-    (A_k, pose_information). Shape (3 J, Σ m dim of columns)."""
-    u, m = problem.robot.uncertainty, robot.m
-    P, R = np.atleast_2d(P), np.reshape(R, (-1, 3, 3))
-    Jp, A = pose_information(problem, robot, P, R)
-    Jc = cable_jacobian(problem, robot, P, R, columns) / cable_sigmas(problem, len(P))[..., None]  # (K, m, d), whitened
-    K, d = Jc.shape[0], Jc.shape[-1]
-    X = np.linalg.solve(A, np.einsum("kmi,kmb->kmib", Jp, Jc).reshape(K, m, 6, d).transpose(0, 2, 1, 3).reshape(K, 6, m * d))  # A⁻¹ J_pᵀ J_c per cable's columns
-    G = target_point_jacobian(robot, R) * problem.measurements.seen_targets[:, :, None, None]  # (K, J, 3, 6)
-    RtG = np.einsum("kba,kjbi->kjai", R, G)  # R_kᵀ G_kj
-    blocks = -np.einsum("kjai,kic->jac", RtG, X) / u.tracker_point**2  # [(j, a), (i, b)]
-    c = names_index(columns, m).ravel()
-    out = np.empty((3 * robot.n_targets, len(c)))
-    out[:, c] = blocks.reshape(3 * robot.n_targets, m * d)
-    return out
-
-
 def solution_poses(problem: Problem, values):
     """(P, R) of the identification configurations at a solution: the tracker poses WLS holds, else the estimated ones."""
     if problem.poses_fixed:
         return problem.measurements.tracker_positions, problem.measurements.tracker_rotations
     return poses_from_values(values, len(problem.measurements))
-
-
-def information(problem: Problem, robot: Robot, P, R, rows, columns=None) -> np.ndarray:
-    """Λ = Σ_k J_rowsᵀ W̃_k J_columns, the information of the cable factors with the poses eliminated,
-    between the groups of ``rows`` and of ``columns`` (CableParameters; default: ``rows``), names
-    order, user signs; no χ² priors, no gauge. At the poses (P, R) of problem.measurements, with the
-    parameters of ``robot``. Block (i, j) of cables i, j is Σ_k J_r[k, i]ᵀ W̃_k[i, j] J_c[k, j]: one
-    batched matrix product over the cables, O(K m² dim²)."""
-    columns = rows if columns is None else columns
-    m = robot.m
-    W = residual_information(problem, robot, P, R)  # (K, m, m)
-    Jr = cable_jacobian(problem, robot, P, R, rows)  # (K, m, dr)
-    Jc = Jr if columns is rows else cable_jacobian(problem, robot, P, R, columns)  # (K, m, dc)
-    K, dr, dc = len(W), Jr.shape[-1], Jc.shape[-1]
-    X = (W[..., None] * Jc[:, None, :, :]).transpose(1, 0, 2, 3).reshape(m, K, m * dc)  # [i, k, (j, b)] = W̃_k[i, j] J_c[k, j, b]
-    blocks = (Jr.transpose(1, 2, 0) @ X).reshape(m * dr, m * dc)  # [(i, a), (j, b)]
-    r, c = names_index(rows, m).ravel(), names_index(columns, m).ravel()
-    out = np.empty((len(r), len(c)))
-    out[np.ix_(r, c)] = blocks
-    return out
 
 
 def sensitivity(problem: Problem, robot: Robot, P, R, covariance: np.ndarray, held: list[HeldGroup], lead: int = 0) -> np.ndarray:

@@ -2,17 +2,15 @@
 poses chosen to make it largest (D-, A- or E-optimal), greedily with exchange passes.
 
 The information of one configuration on the shared parameters θ (anchors and offsets) is the
-identifiability analysis' Schur complement with its pose x eliminated (§3.1.4):
+identifiability analysis' Schur complement with its pose eliminated (§3.1.4), information.py's eq 1:
 
-    H_k = J_θᵀ (W − W J_x (J_xᵀ W J_x + Λ)⁻¹ J_xᵀ W) J_θ
+    H_k = J_θᵀ W̃_k J_θ,      W̃_k = W − W J_x (J_xᵀ W J_x + Λ)⁻¹ J_xᵀ W,
 
-with J_θ, J_x the cable-length Jacobians of eq 1 (∂e/∂a_i = −u_iᵀ, ∂e/∂Δl_i = −1, ∂e/∂ξ from
-jacobian_pose3), W = I/σ_ρ² and Λ the tracker pose information of ODR and χ² calibration (0 in
-self-calibration). WLS with tracker poses holds the pose with Σ_F = σ_ρ² I + J_x Σ_M J_xᵀ (§3.1.1):
-by Woodbury Σ_F⁻¹ is the same matrix with Λ = Σ_M⁻¹, so one formula serves every method. χ² adds
-the priors of the nominal parameters once; WLS self-calibration leaves its gauge components out.
-H_k = G_kᵀ G_k is kept as its factor G_k (r × p, r = m with a tracker, m − 6 without), computed for
-thousands of candidates at once.
+one formula for every method (Λ the tracker pose information, Σ_M⁻¹ for WLS with tracker poses,
+0 in self-calibration), the same W̃ the consider covariance of calibrate uses. χ² adds the priors
+of the nominal parameters once; WLS self-calibration leaves its gauge components out. H_k = G_kᵀ G_k
+is kept as its factor G_k (r × p, r = m with a tracker, m − 6 without:
+information.square_root_information), computed for thousands of candidates at once.
 """
 from __future__ import annotations
 
@@ -21,10 +19,12 @@ from dataclasses import dataclass
 import numpy as np
 from tqdm import tqdm
 
+from .consider import CABLE_PARAMETERS, held_groups
 from .graph import Problem
 from .identifiability import RANK_RTOL
-from .robot import Robot, cable_vectors, jacobian_pose3
+from .information import square_root_information
 from .pipeline import check_options, choose_gauges
+from .robot import Robot
 
 CRITERIA = ("d", "a", "e")
 REGULARISATION = 1e-6  # of the nominal parameters' prior information: ranks the first poses before the data determine θ
@@ -50,26 +50,16 @@ def prior_information(problem: Problem) -> np.ndarray:
     return np.diag(np.r_[np.full(3 * m, u.anchor ** -2), np.full(m, u.offset ** -2)])
 
 
-def parameter_jacobians(robot: Robot, P, R):
-    """(J_θ, J_x) of the m cable residuals of each pose: shapes (K, m, 4m) in parameter_names order
-    with the user's sign of Δl, and (K, m, 6) in Pose3's tangent [ω, v]."""
-    P, R = np.atleast_2d(P), np.reshape(R, (-1, 3, 3))
-    m = robot.m
-    v = cable_vectors(robot, P, R)
-    u = v / np.linalg.norm(v, axis=-1, keepdims=True)
-    Jt = np.zeros((len(P), m, 4 * m))
-    i = np.arange(m)
-    for c in range(3):
-        Jt[:, i, 3 * i + c] = -u[:, :, c]
-    Jt[:, i, 3 * m + i] = -1.0
-    return Jt, jacobian_pose3(robot, P, R).reshape(len(P), m, 6)
+def estimated_parameters(problem: Problem) -> list:
+    """The consider.CableParameter of each estimated per-cable group (anchors, offsets), layout order."""
+    return [CABLE_PARAMETERS[g.name] for g in problem.layout.groups if g.per_cable]
 
 
 def information_factors(problem: Problem, P, R) -> np.ndarray:
     """G_k with H_k = G_kᵀ G_k the information pose k adds to the parameters once its pose is
-    eliminated (module docstring), shape (K, r, p), all p = 4m parameters (held ones included)."""
-    Jt, Jx = parameter_jacobians(problem.robot, P, R)
-    return np.swapaxes(residual_square_root(problem, Jx), 1, 2) @ (Jt / problem.robot.uncertainty.cable_length)
+    eliminated (information.square_root_information at problem.robot), shape (K, r, p), all p = 4m
+    parameters (held ones included)."""
+    return square_root_information(problem, problem.robot, P, R, estimated_parameters(problem))
 
 
 def held_factors(problem: Problem, P, R) -> tuple[np.ndarray, np.ndarray] | None:
@@ -77,37 +67,11 @@ def held_factors(problem: Problem, P, R) -> tuple[np.ndarray, np.ndarray] | None
     (consider.held_groups: the attachments by default), so that G_kᵀ G^c_k is the pose's Λxc once its
     pose is eliminated, shape (K, r, c), and their σ (c,); None when nothing is held with a σ. With
     them a plan predicts the consider covariance calibrate reports (Designer.covariances)."""
-    from .consider import cable_jacobian, held_groups, names_index
-
     held = held_groups(problem)
     if not held:
         return None
-    robot, m = problem.robot, problem.robot.m
-    P, R = np.atleast_2d(P), np.reshape(R, (-1, 3, 3))
-    parameters = [h.parameter for h in held]
-    Jc = cable_jacobian(problem, robot, P, R, parameters) / robot.uncertainty.cable_length  # (K, m, Σ dim), whitened
-    index = names_index(parameters, m)  # (m, Σ dim): each cable's columns in the held names
-    J = np.zeros((len(P), m, index.size))
-    J[:, np.arange(m)[:, None], index] = Jc
-    _, Jx = parameter_jacobians(robot, P, R)
-    return np.swapaxes(residual_square_root(problem, Jx), 1, 2) @ J, np.concatenate([h.sigmas for h in held])
-
-
-def residual_square_root(problem: Problem, Jx: np.ndarray) -> np.ndarray:
-    """L_k with W̃_k = L_k L_kᵀ, the information of pose k's whitened cable residuals once its pose is
-    eliminated (module docstring), from the pose Jacobians Jx (K, m, 6) (not whitened); shape (K, m, r)."""
-    u = problem.robot.uncertainty
-    Jx = Jx / u.cable_length  # whitened: W = I
-    m = problem.robot.m
-    if problem.self_calibration:
-        Lam = np.zeros((6, 6))
-    else:
-        Lam = np.diag([u.tracker_rotation ** -2] * 3 + [u.tracker_position ** -2] * 3)
-    A = np.einsum("kmi,kmj->kij", Jx, Jx) + Lam
-    Wr = np.eye(m) - Jx @ np.linalg.solve(A, np.swapaxes(Jx, 1, 2))
-    lam, V = np.linalg.eigh(0.5 * (Wr + np.swapaxes(Wr, 1, 2)))
-    r = m - 6 if problem.self_calibration else m
-    return V[:, :, -r:] * np.sqrt(np.clip(lam[:, None, -r:], 0, None))  # W̃ = L Lᵀ
+    G = square_root_information(problem, problem.robot, P, R, [h.parameter for h in held])
+    return G, np.concatenate([h.sigmas for h in held])
 
 
 @dataclass

@@ -1,0 +1,177 @@
+"""The information of the data on the shared parameters, with every configuration's pose eliminated.
+
+A configuration k measures its m cable lengths (eq 1) and, with a tracker, its pose and the tracker
+targets it sees. Its pose ξ_k (Pose3 tangent [ω, v]) is a variable of that configuration alone, so it
+is eliminated: the Schur complement of the identifiability analysis (§3.1.4) leaves, on the
+parameters θ of the cable residuals,
+
+    Λ = Σ_k J_θᵀ W̃_k J_θ,      W̃_k = W_k − W_k J_p (J_pᵀ W_k J_p + Λ_k)⁻¹ J_pᵀ W_k,          (1)
+
+with J_θ the residuals' Jacobians on the parameters (consider.CABLE_PARAMETERS, user signs), J_p their
+pose Jacobians (robot.jacobian_pose3), W_k = diag(σ_{k,i}⁻²) the weights the factors give them
+(consider.cable_sigmas: σ_ρ, or for elastic cables the encoder and tension noise propagated), and
+Λ_k the information on ξ_k from the configuration's other data:
+
+- ODR and χ² with a tracker (§3.1.2, §3.1.3): the tracker pose prior diag(σ_rot⁻² I₃, σ_pos⁻² I₃),
+  where the configuration has a tracker pose (every pose of a design);
+- the tracker targets it saw: Σ_j J_jᵀ J_j / σ_t² (target_point_information);
+- self-calibration (§3.2.2): nothing, so W̃_k has rank m − 6;
+- WLS with tracker poses (§3.1.1) holds the pose and weighs the residuals with
+  Σ_F = W_k⁻¹ + J_M Σ_M J_Mᵀ. By Woodbury Σ_F⁻¹ is (1) with Λ_k = Σ_M⁻¹ and J_p = J_M, the nominal
+  robot's Jacobian (the factors' noise model is computed once, on it): one formula for every method.
+
+χ² priors and the gauge are not in Λ (P_x and the designer add them). Pulleys and elasticity enter
+through the Jacobians and σ the factors have (J_θ, J_p with the cable leaving its pulley, the
+stretch factor on ∂e/∂Δl, each cable's propagated σ). test_consider holds Λ to GTSAM's
+parameter_information (1e-9) for every method, with pulleys, elastic cables and target points;
+test_plan holds the design's factors to it too. Users: consider.py (Λxx and Λxc of the consider
+covariance) and design.py (the per-pose factors G_k, G_kᵀ G_k = J_kᵀ W̃_k J_k, of the greedy selection).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .graph import Problem
+from .robot import Robot, jacobian_pose3, skew
+
+
+def residual_sigmas(problem: Problem, K: int) -> np.ndarray:
+    """σ_{k,i} of every configuration's cable residuals as the factors weigh them, shape (K, m)
+    (consider.cable_sigmas, where each cable model states its own)."""
+    from .consider import cable_sigmas  # consider imports this module
+
+    return cable_sigmas(problem, K)
+
+
+def target_point_jacobian(robot: Robot, R) -> np.ndarray:
+    """∂(T p_j)/∂ξ = R(−[p_j]× ω + v) of every target j at every pose (Pose3 tangent [ω, v], right
+    perturbation), shape (K, J, 3, 6); p_j from ``robot`` (the estimate where targets are estimated)."""
+    p = np.asarray(robot.targets, float)
+    R = np.reshape(R, (-1, 3, 3))
+    rot = -np.einsum("kab,jbc->kjac", R, skew(p))
+    return np.concatenate([rot, np.broadcast_to(R[:, None], (len(R), len(p), 3, 3))], axis=-1)
+
+
+def target_point_information(robot: Robot, seen: np.ndarray, R) -> np.ndarray:
+    """Σ_j seen J_jᵀ J_j / σ_t², the information on each pose of its seen tracker targets, shape (K, 6, 6),
+    J_j = target_point_jacobian."""
+    J = target_point_jacobian(robot, R) * seen[:, :, None, None]
+    return np.einsum("kjai,kjaq->kiq", J, J) / robot.uncertainty.tracker_point**2
+
+
+def pose_information(problem: Problem, robot: Robot, P, R) -> tuple[np.ndarray, np.ndarray]:
+    """(J_p/σ, A_k): the whitened pose Jacobians of configuration k's cable residuals, shape (K, m, 6),
+    and A_k = J_pᵀ W_k J_p + Λ_k, the information on its pose from all its data (module docstring, (1)),
+    shape (K, 6, 6). WLS with tracker poses: J_M of the nominal robot and Λ_k = Σ_M⁻¹ (Woodbury)."""
+    u = problem.robot.uncertainty
+    P, R = np.atleast_2d(P), np.reshape(R, (-1, 3, 3))
+    Jp = jacobian_pose3(problem.robot if problem.poses_fixed else robot, P, R) / residual_sigmas(problem, len(P))[..., None]
+    A = np.einsum("kmi,kmj->kij", Jp, Jp)
+    if not problem.self_calibration:  # a tracker pose prior where there is a tracker pose (every pose of a design: no measurements)
+        has = slice(None) if problem.measurements is None else ~np.isnan(problem.measurements.tracker_positions[:, 0])
+        A[has] += np.diag([u.tracker_rotation**-2] * 3 + [u.tracker_position**-2] * 3)
+    if problem.measurements is not None and problem.uses_targets:
+        A += target_point_information(robot, problem.measurements.seen_targets, R)
+    return Jp, A
+
+
+def whitened_residual_information(problem: Problem, robot: Robot, P, R) -> tuple[np.ndarray, np.ndarray]:
+    """(σ W̃_k σ, σ): W̃_k of (1) for the whitened residuals, I − J̃_p A_k⁻¹ J̃_pᵀ, shape (K, m, m),
+    and the residuals' σ (residual_sigmas), shape (K, m)."""
+    Jp, A = pose_information(problem, robot, P, R)
+    return np.eye(Jp.shape[1]) - Jp @ np.linalg.solve(A, np.swapaxes(Jp, 1, 2)), residual_sigmas(problem, len(Jp))
+
+
+def residual_information(problem: Problem, robot: Robot, P, R) -> np.ndarray:
+    """W̃_k of (1), the information of configuration k's m cable residuals on the parameters with its
+    pose eliminated, shape (K, m, m): Σ_F⁻¹ where WLS holds the tracker poses."""
+    W, s = whitened_residual_information(problem, robot, P, R)
+    return W / (s[:, :, None] * s[:, None, :])
+
+
+def residual_square_root(problem: Problem, robot: Robot, P, R) -> tuple[np.ndarray, np.ndarray]:
+    """(L̃_k, σ): σ W̃_k σ = L̃_k L̃_kᵀ for the whitened residuals (whitened_residual_information), shape
+    (K, m, r), r = m − 6 in self-calibration (the pose takes 6 of the m residuals' information), else
+    m, from its eigenvectors; and the residuals' σ (K, m). So W̃_k = (L̃_k/σ)(L̃_k/σ)ᵀ."""
+    W, s = whitened_residual_information(problem, robot, P, R)
+    lam, V = np.linalg.eigh(0.5 * (W + np.swapaxes(W, 1, 2)))
+    r = W.shape[1] - 6 if problem.self_calibration else W.shape[1]
+    return V[:, :, -r:] * np.sqrt(np.clip(lam[:, None, -r:], 0, None)), s
+
+
+def names_index(parameters, m: int) -> np.ndarray:
+    """Per (cable i, component a of the groups' stacked per-cable columns): its index in names order
+    (group after group, cable-major), shape (m, Σ dim)."""
+    out, start = [], 0
+    for p in parameters:
+        d = p.group.dim
+        out.append(start + d * np.arange(m)[:, None] + np.arange(d))
+        start += m * d
+    return np.concatenate(out, axis=1)
+
+
+def cable_jacobian(problem: Problem, robot: Robot, P, R, parameters) -> np.ndarray:
+    """Per configuration and cable, ∂f_{k,i}/∂(cable i's parameters of each group of ``parameters``
+    (consider.CableParameter)), the groups' columns side by side, shape (K, m, Σ dim): f_{k,i} depends
+    on cable i's parameters only."""
+    return np.concatenate([p.jacobian(problem, robot, P, R) for p in parameters], axis=-1)
+
+
+def parameter_jacobian(problem: Problem, robot: Robot, P, R, parameters) -> np.ndarray:
+    """J_θ of (1): ∂f_k/∂(the parameters of ``parameters``, names order), shape (K, m, Σ m dim);
+    cable i's row holds its own columns only (cable_jacobian)."""
+    m = robot.m
+    Jc = cable_jacobian(problem, robot, P, R, parameters)
+    index = names_index(parameters, m)  # (m, Σ dim)
+    J = np.zeros((len(Jc), m, index.size))
+    J[:, np.arange(m)[:, None], index] = Jc
+    return J
+
+
+def square_root_information(problem: Problem, robot: Robot, P, R, parameters) -> np.ndarray:
+    """G_k = L̃_kᵀ J_θ/σ, configuration k's information on the parameters of ``parameters`` (names
+    order) in square-root form, G_kᵀ G_k = J_θᵀ W̃_k J_θ (1), shape (K, r, Σ m dim) (residual_square_root)."""
+    L, s = residual_square_root(problem, robot, P, R)
+    return np.swapaxes(L, 1, 2) @ (parameter_jacobian(problem, robot, P, R, parameters) / s[:, :, None])
+
+
+def information(problem: Problem, robot: Robot, P, R, rows, columns=None) -> np.ndarray:
+    """Λ = Σ_k J_rowsᵀ W̃_k J_columns (1), the information of the cable factors with the poses eliminated,
+    between the groups of ``rows`` and of ``columns`` (CableParameters; default: ``rows``), names
+    order, user signs; no χ² priors, no gauge. At the poses (P, R) of problem.measurements, with the
+    parameters of ``robot``. Block (i, j) of cables i, j is Σ_k J_r[k, i]ᵀ W̃_k[i, j] J_c[k, j]: one
+    batched matrix product over the cables, O(K m² dim²)."""
+    columns = rows if columns is None else columns
+    m = robot.m
+    W = residual_information(problem, robot, P, R)  # (K, m, m)
+    Jr = cable_jacobian(problem, robot, P, R, rows)  # (K, m, dr)
+    Jc = Jr if columns is rows else cable_jacobian(problem, robot, P, R, columns)  # (K, m, dc)
+    K, dr, dc = len(W), Jr.shape[-1], Jc.shape[-1]
+    X = (W[..., None] * Jc[:, None, :, :]).transpose(1, 0, 2, 3).reshape(m, K, m * dc)  # [i, k, (j, b)] = W̃_k[i, j] J_c[k, j, b]
+    blocks = (Jr.transpose(1, 2, 0) @ X).reshape(m * dr, m * dc)  # [(i, a), (j, b)]
+    r, c = names_index(rows, m).ravel(), names_index(columns, m).ravel()
+    out = np.empty((len(r), len(c)))
+    out[np.ix_(r, c)] = blocks
+    return out
+
+
+def target_information(problem: Problem, robot: Robot, P, R, columns) -> np.ndarray:
+    """Λ between estimated tracker targets p_j (rows: names order, 3 per target) and the cable parameters
+    of ``columns``, with the poses eliminated. No factor holds both, but a pose does: a seen target's
+    reading T_k p_j − m_kj (∂/∂p_j = R_k, ∂/∂ξ = G_kj) and the cable residuals (∂/∂ξ = J_p, ∂/∂c = J_c)
+    share ξ_k, so eliminating it leaves
+        Λ_{p_j c} = −Σ_k seen_kj R_kᵀ G_kj A_k⁻¹ J_pᵀ W_k J_c / σ_t²
+    (A_k, pose_information). Shape (3 J, Σ m dim of columns)."""
+    u, m = problem.robot.uncertainty, robot.m
+    P, R = np.atleast_2d(P), np.reshape(R, (-1, 3, 3))
+    Jp, A = pose_information(problem, robot, P, R)
+    Jc = cable_jacobian(problem, robot, P, R, columns) / residual_sigmas(problem, len(P))[..., None]  # (K, m, d), whitened
+    K, d = Jc.shape[0], Jc.shape[-1]
+    X = np.linalg.solve(A, np.einsum("kmi,kmb->kmib", Jp, Jc).reshape(K, m, 6, d).transpose(0, 2, 1, 3).reshape(K, 6, m * d))  # A⁻¹ J_pᵀ J_c per cable's columns
+    G = target_point_jacobian(robot, R) * problem.measurements.seen_targets[:, :, None, None]  # (K, J, 3, 6)
+    RtG = np.einsum("kba,kjbi->kjai", R, G)  # R_kᵀ G_kj
+    blocks = -np.einsum("kjai,kic->jac", RtG, X) / u.tracker_point**2  # [(j, a), (i, b)]
+    c = names_index(columns, m).ravel()
+    out = np.empty((3 * robot.n_targets, len(c)))
+    out[:, c] = blocks.reshape(3 * robot.n_targets, m * d)
+    return out
