@@ -431,14 +431,16 @@ class IncrementalCalibration:
             before = now
         return REFINE_ROUNDS
 
-    def covariance(self) -> np.ndarray:
-        """Joint covariance of the parameters (user signs, gauge components zero), the stated σ of
-        the parameters held at nominal included: the consider covariance of batch (consider.py), at
-        the current estimate and the poses of the configurations in the graph."""
+    def data_covariance(self) -> np.ndarray:
+        """P_x: the joint covariance of the parameters from the data in the graph alone (user signs,
+        gauge components zero), before the held parameters' term."""
         keys = self._template.parameter_keys()
-        C = self._template.layout.user_covariance(joint_parameter_covariance(self.isam.jointMarginalCovariance(gtsam.KeyVector(keys))))
-        if not held_groups(self._template):
-            return C
+        return self._template.layout.user_covariance(joint_parameter_covariance(self.isam.jointMarginalCovariance(gtsam.KeyVector(keys))))
+
+    def linearisation_point(self):
+        """(problem, robot, P, R): the problem of the configurations in the graph, the current estimate
+        and their poses (the tracker poses WLS holds, else the estimated ones): where covariance()
+        computes the held parameters' term."""
         estimate = self.isam.calculateEstimate()
         kept = sorted(self._factors)
         problem = self._problem(self.ident.subset(kept))
@@ -446,7 +448,16 @@ class IncrementalCalibration:
             P, R = problem.measurements.tracker_positions, problem.measurements.tracker_rotations
         else:
             P, R = pose_rows(estimate, kept)
-        return consider_at(problem, robot_from_values(problem, estimate), P, R, C)[0]
+        return problem, robot_from_values(problem, estimate), P, R
+
+    def covariance(self) -> np.ndarray:
+        """Joint covariance of the parameters (user signs, gauge components zero), the stated σ of
+        the parameters held at nominal included: the consider covariance of batch (consider.py), at
+        the current estimate and the poses of the configurations in the graph."""
+        C = self.data_covariance()
+        if not held_groups(self._template):
+            return C
+        return consider_at(*self.linearisation_point(), C)[0]
 
     def to_json(self, covariance: bool = False) -> dict:
         """The estimate as JSON: configurations, identifiable, free, cables (as in results.json), outliers,

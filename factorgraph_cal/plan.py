@@ -11,9 +11,11 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 from threadpoolctl import threadpool_limits
 
-from .design import DesignError, Designer, design_problem, held_factors, information_factors, sigmas_of
+from .consider import held_groups
+from .design import DesignError, Designer, design_problem, estimated_parameters, held_factors, information_factors, sigmas_of
 from .feasibility import DEFAULT_CLEARANCE, cable_segments, check_poses, sample_poses
 from .identifiability import analyse_information
+from .information import information
 from .measurements import IDENTIFICATION, Measurements
 from .robot import Robot, unwound_lengths
 from .trials import run_trials
@@ -488,6 +490,21 @@ class NextBest:
                            "max_sigma": _finite(s.max())} for p, qq, r, s in zip(self.positions, q, self.rho, self.sigma)]}
 
 
+def session_information(session, problem, free, held: bool):
+    """(information on the free parameters, its cross information with the held parameters or None)
+    of an identifiable session's data: the inverse of its data covariance (priors and outlier removal
+    included), and Λxc of its configurations at the current estimate and poses (consider.py), so that
+    the design's consider term is the one the session reports. Not the inverse of the session's
+    consider covariance: the held parameters' error is common to old and new configurations, not
+    noise of the old ones."""
+    start = np.linalg.inv(session.data_covariance()[np.ix_(free, free)])
+    if not held:
+        return start, None
+    at = session.linearisation_point()
+    cross = information(*at, estimated_parameters(problem), [h.parameter for h in held_groups(problem)])
+    return start, cross[free]
+
+
 @SMALL_MATRICES
 def next_best(session, k: int = 1, target_sigma: float | None = None, criterion: str = "d", centre=None,
               workspace=DEFAULT_WORKSPACE, rotation_deg: float = DEFAULT_ROTATION_DEG, candidates: int = DEFAULT_CANDIDATES,
@@ -495,9 +512,10 @@ def next_best(session, k: int = 1, target_sigma: float | None = None, criterion:
     """The k feasible poses that most reduce the uncertainty of an IncrementalCalibration ``session``,
     best first, with the cable lengths to command and the σ predicted after each.
 
-    The starting information is the inverse of the session's current covariance once it is
+    The starting information is the inverse of the session's data covariance once it is
     identifiable (priors and outlier removal included), else that of the identification
-    configurations received, at their tracker or FK_LS poses. Candidates are checked with the current
+    configurations received, at their tracker or FK_LS poses; the parameters held with a stated σ
+    enter as in a plan (session_information, Designer.covariances). Candidates are checked with the current
     estimate of the robot; poses already received are never proposed. ``target_sigma`` (m): ``done``
     once every free parameter's σ is at or below it."""
     if k < 1:
@@ -517,18 +535,17 @@ def next_best(session, k: int = 1, target_sigma: float | None = None, criterion:
     if not available.any():
         raise DesignError(f"no feasible pose that has not been measured among {sampled} candidates: widen the workspace")
     G = information_factors(problem, cand.positions, cand.rotations)
+    held = held_factors(problem, cand.positions, cand.rotations)  # the held parameters' σ in every predicted σ
+    start, start_held = None, None
     if identifiable:
-        free = Designer(problem, G[:1], None, criterion).free
-        start = np.linalg.inv(session.covariance()[np.ix_(free, free)])
+        start, start_held = session_information(session, problem, Designer(problem, G[:1], None, criterion).free, held is not None)
     elif session.ident is not None:
-        start = measured_information(problem, robot, session.ident, criterion)[0]
-    else:
-        start = None
-    designer = Designer(problem, G, start, criterion)
-    start = designer.start
+        start, _, start_held = measured_information(problem, robot, session.ident, criterion)
+    designer = Designer(problem, G, start, criterion, held=held, start_held=start_held)
     chosen = designer.select(min(k, int(available.sum())), available).chosen
     sigma = sigmas_of(designer.covariances(chosen))
-    now = sigmas_of(designer.embed(start))
+    now = designer.embed(designer.start)
+    now = sigmas_of(now if held is None else designer.consider(now, designer.start_held))
     free_max = sigma[:, designer.free].max(axis=1)
     done = target_sigma is not None and bool(now[designer.free].max() <= target_sigma)
     reached = None

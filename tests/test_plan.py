@@ -280,6 +280,31 @@ def test_next_best_before_the_session_is_identifiable(session_data):
         next_best(s, 0)
 
 
+def test_next_best_predicts_the_sigma_the_session_then_reports(reelax8):
+    """Attachments held with σ = 1 mm: next_best keeps the information of the session's data and the
+    held parameters' term apart (session_information), so the σ it predicts after its first pose is
+    the σ the session reports once that pose is measured (an exact reading at the current estimate;
+    both polished, so that iSAM2 is linearised at the estimate). The inverse of the session's consider
+    covariance as the starting information, what next_best used before, is far off."""
+    from factorgraph_cal.design import Designer
+
+    truth = replace(reelax8, uncertainty=replace(reelax8.uncertainty, attachment=1e-3))
+    data = simulate(truth, configs=16, validation=0, outliers=0, seed=3)
+    s = IncrementalCalibration(data.nominal_robot, method="odr")
+    s.add(data.measurements)
+    s.polish()
+    nb = next_best(s, 2, candidates=800)
+    np.testing.assert_allclose(nb.current_sigma, s.estimate().sigmas, rtol=1e-6)
+    robot, before = s.current_robot(), s.covariance()
+    P, R = nb.positions[:1], nb.rotations[:1]
+    s.add(Measurements(("next",), unwound_lengths(robot, P, R).reshape(1, robot.m), P, R, None, np.array([IDENTIFICATION])))
+    s.polish()
+    np.testing.assert_allclose(nb.sigma[0], s.estimate().sigmas, rtol=1e-6)
+    problem = replace(design_problem(s.robot, "odr"), robot=robot)
+    old = Designer(problem, information_factors(problem, P, R), np.linalg.inv(before))
+    assert np.abs(np.sqrt(np.diag(old.embed(old.start + old.contribution(0)))) / nb.sigma[0] - 1).max() > 0.2
+
+
 # ---------------------------------------------------------------- robots with pulleys
 
 def test_feasibility_follows_the_cables_off_their_pulleys(reelax8):
