@@ -59,33 +59,37 @@ def target_point_information(robot: Robot, seen: np.ndarray, R) -> np.ndarray:
     return np.einsum("kjai,kjaq->kiq", J, J) / robot.uncertainty.tracker_point**2
 
 
-def pose_information(problem: Problem, robot: Robot, P, R) -> tuple[np.ndarray, np.ndarray]:
+def pose_information(problem: Problem, robot: Robot, P, R, tracker=None) -> tuple[np.ndarray, np.ndarray]:
     """(J_p/σ, A_k): the whitened pose Jacobians of configuration k's cable residuals, shape (K, m, 6),
     and A_k = J_pᵀ W_k J_p + Λ_k, the information on its pose from all its data (module docstring, (1)),
-    shape (K, 6, 6). WLS with tracker poses: J_M of the nominal robot and Λ_k = Σ_M⁻¹ (Woodbury)."""
+    shape (K, 6, 6). WLS with tracker poses: J_M of the nominal robot and Λ_k = Σ_M⁻¹ (Woodbury).
+    ``tracker``: the tracker pose prior's information of each configuration that has a tracker pose,
+    (K', 6, 6), in place of diag(σ_rot⁻² I₃, σ_pos⁻² I₃), which is exact at the tracker pose only
+    (H_kᵀ Σ_T⁻¹ H_k, H_k = Jr⁻¹(Logmap(T_m⁻¹ T_k)) at a solution)."""
     u = problem.robot.uncertainty
     P, R = np.atleast_2d(P), np.reshape(R, (-1, 3, 3))
     Jp = jacobian_pose3(problem.robot if problem.poses_fixed else robot, P, R) / residual_sigmas(problem, len(P))[..., None]
     A = np.einsum("kmi,kmj->kij", Jp, Jp)
     if not problem.self_calibration:  # a tracker pose prior where there is a tracker pose (every pose of a design: no measurements)
         has = slice(None) if problem.measurements is None else ~np.isnan(problem.measurements.tracker_positions[:, 0])
-        A[has] += np.diag([u.tracker_rotation**-2] * 3 + [u.tracker_position**-2] * 3)
+        A[has] += np.diag([u.tracker_rotation**-2] * 3 + [u.tracker_position**-2] * 3) if tracker is None else tracker
     if problem.measurements is not None and problem.uses_targets:
         A += target_point_information(robot, problem.measurements.seen_targets, R)
     return Jp, A
 
 
-def whitened_residual_information(problem: Problem, robot: Robot, P, R) -> tuple[np.ndarray, np.ndarray]:
+def whitened_residual_information(problem: Problem, robot: Robot, P, R, tracker=None) -> tuple[np.ndarray, np.ndarray]:
     """(σ W̃_k σ, σ): W̃_k of (1) for the whitened residuals, I − J̃_p A_k⁻¹ J̃_pᵀ, shape (K, m, m),
-    and the residuals' σ (residual_sigmas), shape (K, m)."""
-    Jp, A = pose_information(problem, robot, P, R)
+    and the residuals' σ (residual_sigmas), shape (K, m); ``tracker`` as in pose_information."""
+    Jp, A = pose_information(problem, robot, P, R, tracker)
     return np.eye(Jp.shape[1]) - Jp @ np.linalg.solve(A, np.swapaxes(Jp, 1, 2)), residual_sigmas(problem, len(Jp))
 
 
-def residual_information(problem: Problem, robot: Robot, P, R) -> np.ndarray:
+def residual_information(problem: Problem, robot: Robot, P, R, tracker=None) -> np.ndarray:
     """W̃_k of (1), the information of configuration k's m cable residuals on the parameters with its
-    pose eliminated, shape (K, m, m): Σ_F⁻¹ where WLS holds the tracker poses."""
-    W, s = whitened_residual_information(problem, robot, P, R)
+    pose eliminated, shape (K, m, m): Σ_F⁻¹ where WLS holds the tracker poses; ``tracker`` as in
+    pose_information."""
+    W, s = whitened_residual_information(problem, robot, P, R, tracker)
     return W / (s[:, :, None] * s[:, None, :])
 
 
@@ -142,16 +146,22 @@ def information(problem: Problem, robot: Robot, P, R, rows, columns=None) -> np.
     parameters of ``robot``. Block (i, j) of cables i, j is Σ_k J_r[k, i]ᵀ W̃_k[i, j] J_c[k, j]: one
     batched matrix product over the cables, O(K m² dim²)."""
     columns = rows if columns is None else columns
-    m = robot.m
     W = residual_information(problem, robot, P, R)  # (K, m, m)
     Jr = cable_jacobian(problem, robot, P, R, rows)  # (K, m, dr)
     Jc = Jr if columns is rows else cable_jacobian(problem, robot, P, R, columns)  # (K, m, dc)
-    K, dr, dc = len(W), Jr.shape[-1], Jc.shape[-1]
-    X = (W[..., None] * Jc[:, None, :, :]).transpose(1, 0, 2, 3).reshape(m, K, m * dc)  # [i, k, (j, b)] = W̃_k[i, j] J_c[k, j, b]
-    blocks = (Jr.transpose(1, 2, 0) @ X).reshape(m * dr, m * dc)  # [(i, a), (j, b)]
-    r, c = names_index(rows, m).ravel(), names_index(columns, m).ravel()
+    return cable_blocks(W, Jr, Jc, names_index(rows, robot.m).ravel(), names_index(columns, robot.m).ravel())
+
+
+def cable_blocks(W: np.ndarray, Jr: np.ndarray, Jc: np.ndarray, r: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """Σ_k J_rᵀ W̃_k J_c from per-cable Jacobians Jr (K, m, dr), Jc (K, m, dc) (cable_jacobian) and W̃
+    (K, m, m): block (i, a) × (j, b) of cables i, j is Σ_k J_r[k, i, a] W̃_k[i, j] J_c[k, j, b], placed at
+    the names indices r (m dr) × c (m dc); one batched matrix product over the cables."""
+    K, m, dr = Jr.shape
+    dc = Jc.shape[-1]
     out = np.empty((len(r), len(c)))
-    out[np.ix_(r, c)] = blocks
+    if dc:
+        X = (W[..., None] * Jc[:, None, :, :]).transpose(1, 0, 2, 3).reshape(m, K, m * dc)  # [i, k, (j, b)] = W̃_k[i, j] J_c[k, j, b]
+        out[np.ix_(r, c)] = (Jr.transpose(1, 2, 0) @ X).reshape(m * dr, m * dc)  # [(i, a), (j, b)]
     return out
 
 
