@@ -42,6 +42,23 @@ def max_anchor_sigma(result) -> float:
     return float(max(result.sigma(n) for n in result.names if n.startswith("a")))
 
 
+def reported_covariances(truth: Robot, plan, seeds, offset_error: float = 0.05) -> np.ndarray:
+    """The covariance calibrate reports (plan's method, robust none) on data measured at the plan's
+    poses on ``truth``, one per seed, shape (len(seeds), p, p): per seed the readings with the
+    sensors' noise (measure) and a nominal robot whose offsets are ±offset_error off (anchors at the
+    truth), both drawn from default_rng(seed). Their mean against plan.covariance is what the
+    prediction claims (benchmarks/bench_prediction.py)."""
+    from .solve import calibrate
+
+    out = []
+    for seed in seeds:
+        rng = np.random.default_rng(seed)
+        nominal = truth.with_parameters(offsets=truth.offsets + rng.choice([-offset_error, offset_error], truth.m))
+        meas = measure(truth, plan.positions, plan.rotations, rng, [f"d{k}" for k in range(len(plan.positions))])
+        out.append(calibrate(nominal, meas, method=plan.method, self_calibration=plan.self_calibration, robust="none").covariance.matrix)
+    return np.array(out)
+
+
 def run_seed(truth: Robot, seed: int, workspace, rotation_deg: float, candidates: int = 5000) -> dict:
     """One dataset: simulate's nominal robot, random identification poses and validation set (as
     seed_study's datasets, without outliers), and a designed plan per method measured on the truth.

@@ -410,6 +410,23 @@ def test_self_calibration_prediction_gap_is_the_linearisation_point(reelax8, met
     assert 5 < gaps[1.0] / gaps[0.1] < 20, gaps  # proportional to the estimate's distance from the linearisation point
 
 
+@pytest.mark.parametrize("method,seeds", [("wls", 40), ("chi2", 10)])
+def test_self_calibration_prediction_is_the_mean_over_seeds(reelax8, method, seeds):
+    """Self-calibration's gap of one seed (calibrate linearises at its estimate, σ away from the plan's
+    robot: up to 5 % with WLS here, 2 % with χ²) is a first-order term in the estimate's error, of mean
+    zero: over seeds of data at the plan's poses, the mean reported σ is the plan's to 1 % for every
+    parameter. benchmarks/bench_prediction.py over 800 seeds: within 0.2 % (WLS) and 0.03 % (χ²); WLS
+    needs about 40 seeds for 1 % (its per-seed gap is 2.8 % in the median), χ² 5."""
+    from factorgraph_cal.design_study import reported_covariances
+
+    plan = make_plan(reelax8, 24, method, True, candidates=1000, seed=4, draws=0)
+    free = plan.sigma[-1] > 0
+    C = reported_covariances(reelax8, plan, range(seeds))
+    ratio = np.sqrt(np.einsum("kii->ki", C)[:, free]) / plan.sigma[-1][free]
+    assert np.abs(ratio - 1).max() > 0.015  # single seeds miss the 1 %
+    np.testing.assert_allclose(ratio.mean(axis=0), 1, atol=0.01)
+
+
 def test_a_plan_predicts_the_held_attachments_share_of_the_reported_sigma(reelax8):
     """Attachments held with σ = 1 mm (consider.py): the plan's σ carry it as calibrate's do (to 1 %),
     and a plan without it would be well below what calibrate reports."""
