@@ -280,6 +280,31 @@ def test_next_best_before_the_session_is_identifiable(session_data):
         next_best(s, 0)
 
 
+def test_next_best_predicts_the_sigma_the_session_then_reports(reelax8):
+    """Attachments held with σ = 1 mm: next_best keeps the information of the session's data and the
+    held parameters' term apart (session_information), so the σ it predicts after its first pose is
+    the σ the session reports once that pose is measured (an exact reading at the current estimate;
+    both polished, so that iSAM2 is linearised at the estimate). The inverse of the session's consider
+    covariance as the starting information, what next_best used before, is far off."""
+    from factorgraph_cal.design import Designer
+
+    truth = replace(reelax8, uncertainty=replace(reelax8.uncertainty, attachment=1e-3))
+    data = simulate(truth, configs=16, validation=0, outliers=0, seed=3)
+    s = IncrementalCalibration(data.nominal_robot, method="odr")
+    s.add(data.measurements)
+    s.polish()
+    nb = next_best(s, 2, candidates=800)
+    np.testing.assert_allclose(nb.current_sigma, s.estimate().sigmas, rtol=1e-6)
+    robot, before = s.current_robot(), s.covariance()
+    P, R = nb.positions[:1], nb.rotations[:1]
+    s.add(Measurements(("next",), unwound_lengths(robot, P, R).reshape(1, robot.m), P, R, None, np.array([IDENTIFICATION])))
+    s.polish()
+    np.testing.assert_allclose(nb.sigma[0], s.estimate().sigmas, rtol=1e-6)
+    problem = replace(design_problem(s.robot, "odr"), robot=robot)
+    old = Designer(problem, information_factors(problem, P, R), np.linalg.inv(before))
+    assert np.abs(np.sqrt(np.diag(old.embed(old.start + old.contribution(0)))) / nb.sigma[0] - 1).max() > 0.2
+
+
 # ---------------------------------------------------------------- robots with pulleys
 
 def test_feasibility_follows_the_cables_off_their_pulleys(reelax8):
@@ -383,6 +408,23 @@ def test_self_calibration_prediction_gap_is_the_linearisation_point(reelax8, met
         gaps[scale] = np.abs(result.sigmas[free] / plan.sigma[-1][free] - 1).max()
     assert 0.005 < gaps[1.0] < 0.03 and gaps[0.1] < 0.01, gaps
     assert 5 < gaps[1.0] / gaps[0.1] < 20, gaps  # proportional to the estimate's distance from the linearisation point
+
+
+@pytest.mark.parametrize("method,seeds", [("wls", 40), ("chi2", 10)])
+def test_self_calibration_prediction_is_the_mean_over_seeds(reelax8, method, seeds):
+    """Self-calibration's gap of one seed (calibrate linearises at its estimate, σ away from the plan's
+    robot: up to 5 % with WLS here, 2 % with χ²) is a first-order term in the estimate's error, of mean
+    zero: over seeds of data at the plan's poses, the mean reported σ is the plan's to 1 % for every
+    parameter. benchmarks/bench_prediction.py over 800 seeds: within 0.2 % (WLS) and 0.03 % (χ²); WLS
+    needs about 40 seeds for 1 % (its per-seed gap is 2.8 % in the median), χ² 5."""
+    from factorgraph_cal.design_study import reported_covariances
+
+    plan = make_plan(reelax8, 24, method, True, candidates=1000, seed=4, draws=0)
+    free = plan.sigma[-1] > 0
+    C = reported_covariances(reelax8, plan, range(seeds))
+    ratio = np.sqrt(np.einsum("kii->ki", C)[:, free]) / plan.sigma[-1][free]
+    assert np.abs(ratio - 1).max() > 0.015  # single seeds miss the 1 %
+    np.testing.assert_allclose(ratio.mean(axis=0), 1, atol=0.01)
 
 
 def test_a_plan_predicts_the_held_attachments_share_of_the_reported_sigma(reelax8):
