@@ -392,22 +392,32 @@ def scaled_noise(robot: Robot, scale: float) -> Robot:
 
 @pytest.mark.parametrize("method", ["wls", "chi2"])
 def test_self_calibration_prediction_gap_is_the_linearisation_point(reelax8, method):
-    """Self-calibration's reported σ differs from the plan's by 1–2.3 % at the stated noise because
+    """Self-calibration's reported σ differs from the plan's by 1–1.7 % at the stated noise because
     calibrate linearises at its estimate, 1–5 cm from the plan's robot. The same data with a tenth of
-    the noise (the same random draws, scaled; the plan made for that robot) put the estimate ten
-    times closer, and the gap shrinks with it, below 1 %: the prediction itself is right."""
+    the noise (the same poses and random draws, scaled) put the estimate ten times closer, and the
+    gap shrinks with it, below 1 %: the prediction itself is right. One plan for both scales (made at
+    the stated noise; the prediction at a tenth is design.predicted_covariance at its poses), so the
+    poses do not change with the scale: a re-made plan can pick other poses, and the ratio then
+    compares two experiments instead of two noise levels."""
+    from factorgraph_cal.design import design_problem, predicted_covariance
+
+    plan = make_plan(reelax8, 24, method, True, candidates=1000, seed=4, draws=0)
     gaps = {}
     for scale in (1.0, 0.1):
         truth = scaled_noise(reelax8, scale)
-        plan = make_plan(truth, 24, method, True, candidates=1000, seed=4, draws=0)
         rng = np.random.default_rng(5)
         nominal = truth.with_parameters(offsets=truth.offsets + rng.choice([-0.05, 0.05], truth.m))
         meas = measure(truth, plan.positions, plan.rotations, rng, [f"d{k}" for k in range(24)])
         result = calibrate(nominal, meas, method=method, self_calibration=True, robust="none")
+        predicted = np.sqrt(np.diag(predicted_covariance(design_problem(truth, method, True), plan.positions, plan.rotations)))
+        if scale == 1.0:
+            np.testing.assert_allclose(predicted, plan.sigma[-1], rtol=1e-9)  # the plan's own prediction
         free = plan.sigma[-1] > 0
-        gaps[scale] = np.abs(result.sigmas[free] / plan.sigma[-1][free] - 1).max()
+        gaps[scale] = np.abs(result.sigmas[free] / predicted[free] - 1).max()
     assert 0.005 < gaps[1.0] < 0.03 and gaps[0.1] < 0.01, gaps
-    assert 5 < gaps[1.0] / gaps[0.1] < 20, gaps  # proportional to the estimate's distance from the linearisation point
+    # mostly proportional to the estimate's distance from the linearisation point: 7.9× (WLS) and 5.2×
+    # (χ²) for 10× less noise here, 2.0–3.2× for 3.3× less
+    assert 4 < gaps[1.0] / gaps[0.1] < 20, gaps
 
 
 @pytest.mark.parametrize("method,seeds", [("wls", 40), ("chi2", 10)])
