@@ -8,8 +8,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import least_squares
-
 from .measurements import Measurements
 from .robot import GRAVITY, Robot, cable_lengths, cable_vectors, tension_distribution
 
@@ -59,56 +57,28 @@ class Catenary:
 GAUSS_POINTS = 24
 
 
-def _asinhc(q):
-    """asinh(q)/q, smooth at 0."""
-    q = np.asarray(q, float)
-    small = np.abs(q) < 1e-4
-    safe = np.where(small, 1.0, q)
-    return np.where(small, 1 - q**2 / 6, np.arcsinh(safe) / safe)
-
-
-def _irvine(fx, fz, L0, w, EA):
-    """End position (horizontal, vertical) of B relative to A, and the arc length (Irvine 1981).
-
-    Irvine's closed forms x = fx L0/EA + (fx/w)[asinh(u2/fx) − asinh(u1/fx)] and
-    z = (fz L0 − w L0²/2)/EA + [√(fx²+u2²) − √(fx²+u1²)]/w with u2 = fz, u1 = fz − w L0, written
-    without the cancellation of their differences divided by w (u2 − u1 = w L0 exactly).
-    """
-    u2, u1 = fz, fz - w * L0
-    h2, h1 = np.hypot(fx, u2), np.hypot(fx, u1)
-    a, b = u2 / fx, u1 / fx
-    if a * b > 0:  # asinh(a) − asinh(b) = asinh(q), q = (a² − b²)/(a√(1+b²) + b√(1+a²)), a − b = w L0/fx
-        d = a * h1 / fx + b * h2 / fx
-        x = fx * L0 / EA + L0 * (a + b) / d * _asinhc((a - b) * (a + b) / d)
-    else:  # opposite signs: the difference does not cancel, and w L0 ≥ fx |a| is not small
-        x = fx * L0 / EA + fx / w * (np.arcsinh(a) - np.arcsinh(b))
-    z = (fz * L0 - w * L0**2 / 2) / EA + L0 * (u2 + u1) / (h2 + h1)
-    s, weights = np.polynomial.legendre.leggauss(GAUSS_POINTS)  # ∫|T| ds over the unstretched length
+def arc_length(fx, fz, L0, w, EA) -> float:
+    """The stretched length along the cable, L0 + (1/EA)∫|T| ds over the unstretched length (Gauss–Legendre),
+    for the tension (fx, fz) at B and the weight w (N/m)."""
+    s, weights = np.polynomial.legendre.leggauss(GAUSS_POINTS)
     tension = np.hypot(fx, fz - w * L0 * (1 - s) / 2)
-    arc = L0 + L0 / 2 * (weights @ tension) / EA
-    return x, z, arc
+    return float(L0 + L0 / 2 * (weights @ tension) / EA)
 
 
 def elastic_catenary(anchor, attachment, tension: float, cable: CableProperties) -> Catenary:
-    """The elastic catenary from the anchor A to the attachment B with tension ``tension`` at B."""
+    """The elastic catenary from the anchor A to the attachment B with tension ``tension`` at B
+    (catenary.solve_irvine). Raises CatenaryError when there is none (a slack cable)."""
+    from .catenary import CatenaryError, solve_irvine
+
     d = np.asarray(attachment, float) - np.asarray(anchor, float)
-    span, rise = float(np.hypot(d[0], d[1])), float(d[2])
     chord = float(np.linalg.norm(d))
     w, EA = cable.weight_per_length, cable.axial_stiffness
-    if span < 1e-9 * chord:  # vertical: no sag, the weight of the cable below stretches it too
-        L0 = chord / (1 + (tension - w * chord / 2) / EA) if rise > 0 else chord / (1 + (tension + w * chord / 2) / EA)
-        return Catenary(chord, L0, chord, 0.0, tension)
-    start = np.array([tension * span / chord, tension * rise / chord, chord * (1 - tension / EA)])
-
-    def residual(z):
-        fx, fz, L0 = z
-        x, y, _ = _irvine(fx, fz, L0, w, EA)
-        return [(x - span) / chord, (y - rise) / chord, np.hypot(fx, fz) / tension - 1]
-
-    sol = least_squares(residual, start, xtol=1e-15, ftol=1e-15, gtol=1e-15,
-                        bounds=([1e-12 * tension, -np.inf, 0.5 * chord], [np.inf, np.inf, 2 * chord]))
-    fx, fz, L0 = sol.x
-    return Catenary(chord, float(L0), float(_irvine(fx, fz, L0, w, EA)[2]), float(fx), float(fz))
+    sol = solve_irvine(np.hypot(d[0], d[1]), d[2], tension, w, EA)
+    if not sol.converged:
+        raise CatenaryError(f"no elastic catenary spans {chord:.4g} m under {tension:.4g} N with {w:.4g} N/m of cable weight "
+                            "(the cable would be slack)")
+    fx, fz, L0 = float(sol.horizontal_force), float(sol.vertical_force), float(sol.unstretched)
+    return Catenary(chord, L0, arc_length(fx, fz, L0, w, EA), fx, fz)
 
 
 @dataclass(frozen=True)

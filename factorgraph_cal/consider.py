@@ -57,7 +57,7 @@ import numpy as np
 from .covariance import Considered
 from .graph import (ANCHORS, ATTACHMENTS, OFFSETS, RADII, STIFFNESS, TARGETS, ParameterGroup, Problem, elastic_sigmas, poses_from_values,
                     robot_from_values, wls_covariance)
-from .robot import Robot, cable_directions, jacobian_pose3, skew
+from .robot import Robot, catenary_sag, jacobian_pose3, model_directions, skew
 
 CableJacobian = Callable[[Problem, Robot, np.ndarray, np.ndarray], np.ndarray]
 """(problem, robot at the solution, P (K, 3), R (K, 3, 3)) → ∂f_{k,i}/∂(cable i's parameters), (K, m, dim)."""
@@ -66,8 +66,8 @@ StatedSigmas = Callable[[Robot], "np.ndarray | None"]
 
 
 def anchor_jacobian(problem: Problem, robot: Robot, P, R) -> np.ndarray:
-    """∂f_{k,i}/∂a_i = −u_iᵀ (with pulleys −t_iᵀ: ∂L/∂F), shape (K, m, 3)."""
-    return -cable_directions(robot, P, R)
+    """∂f_{k,i}/∂a_i = −u_iᵀ (with pulleys −t_iᵀ: ∂L/∂F; the catenary −(t_i + ∂c_i/∂D_i)ᵀ), shape (K, m, 3)."""
+    return -model_directions(robot, P, R, problem.sag_tensions)
 
 
 def offset_jacobian(problem: Problem, robot: Robot, P, R) -> np.ndarray:
@@ -82,8 +82,8 @@ def offset_jacobian(problem: Problem, robot: Robot, P, R) -> np.ndarray:
 
 
 def attachment_jacobian(problem: Problem, robot: Robot, P, R) -> np.ndarray:
-    """∂f_{k,i}/∂b_i = u_iᵀ R (with pulleys t_iᵀ R: ∂L/∂B, B = P + R b), shape (K, m, 3)."""
-    return cable_directions(robot, P, R) @ np.reshape(R, (-1, 3, 3))
+    """∂f_{k,i}/∂b_i = u_iᵀ R (with pulleys t_iᵀ R: ∂L/∂B, B = P + R b; the catenary (t_i + ∂c_i/∂D_i)ᵀ R), shape (K, m, 3)."""
+    return model_directions(robot, P, R, problem.sag_tensions) @ np.reshape(R, (-1, 3, 3))
 
 
 def stated_sigmas(group: ParameterGroup) -> StatedSigmas:
@@ -138,7 +138,10 @@ def stiffness_jacobian(problem: Problem, robot: Robot, P, R) -> np.ndarray:
     meas = problem.measurements
     if meas is None or meas.tensions is None or robot.stiffness is None:
         return np.zeros((K, robot.m, 1))
-    return ((meas.rho + robot.offsets) * meas.tensions / np.asarray(robot.stiffness, float) ** 2)[..., None]
+    d = (meas.rho + robot.offsets) * meas.tensions / np.asarray(robot.stiffness, float) ** 2
+    if problem.catenary:  # f = L + c − (ρ + Δl)(1 + τ/EA)
+        d = d + catenary_sag(robot, P, R, meas.tensions).d_stiffness
+    return d[..., None]
 
 
 def stiffness_sigmas(robot: Robot):
@@ -208,7 +211,7 @@ def pose_information(problem: Problem, robot: Robot, P, R) -> tuple[np.ndarray, 
     with tracker poses (poses held: nothing to eliminate)."""
     u = problem.robot.uncertainty
     P, R = np.atleast_2d(P), np.reshape(R, (-1, 3, 3))
-    Jp = jacobian_pose3(robot, P, R) / cable_sigmas(problem, len(P))[..., None]  # whitened
+    Jp = jacobian_pose3(robot, P, R, model_directions(robot, P, R, problem.sag_tensions)) / cable_sigmas(problem, len(P))[..., None]  # whitened
     A = np.swapaxes(Jp, 1, 2) @ Jp
     if not problem.self_calibration:  # a tracker pose prior where there is a tracker pose (every pose of a design: no measurements)
         has = slice(None) if problem.measurements is None else ~np.isnan(problem.measurements.tracker_positions[:, 0])
@@ -239,7 +242,7 @@ def cable_sigmas(problem: Problem, K: int) -> np.ndarray:
     elastic cables graph.elastic_sigmas (the tension noise propagated, nominal Δl and EA)."""
     robot = problem.robot
     if problem.measurements is not None and problem.elastic:
-        return elastic_sigmas(robot, problem.measurements.rho, problem.measurements.tensions)
+        return elastic_sigmas(robot, problem.measurements.rho, problem.measurements.tensions, problem.sag_chords)
     return np.full((K, robot.m), robot.uncertainty.cable_length)
 
 

@@ -333,6 +333,35 @@ class Problem:
         return self.robot.elastic and self.measurements.tensions is not None
 
     @property
+    def catenary(self) -> bool:
+        """Elastic cables with a linear mass as well: the elastic catenary (catenary.py)."""
+        return self.elastic and self.robot.catenary
+
+    @property
+    def sag_tensions(self) -> np.ndarray | None:
+        """The tensions the catenary's sag terms take (measurements.tensions), None without the catenary."""
+        return self.measurements.tensions if self.measurements is not None and self.catenary else None
+
+    @cached_property
+    def sag_chords(self) -> np.ndarray | None:
+        """D_{k,i} = B_{k,i} − a_i with the nominal robot at each configuration's tracker pose (without
+        one, or in self-calibration, its FK pose), shape (K, m, 3): where the catenary's tension noise is
+        propagated into each cable's σ (elastic_sigmas), as the tensions are taken (solve.cable_tensions).
+        None without the catenary or without a tension noise."""
+        if not self.catenary or not self.robot.uncertainty.tension:
+            return None
+        from .kinematics import forward_kinematics
+        from .robot import attachment_points
+
+        meas, robot = self.measurements, self.robot
+        use = meas.has_tracker & (not self.self_calibration)
+        P, R = meas.tracker_positions.copy(), meas.tracker_rotations.copy()
+        if (~use).any():
+            fk = forward_kinematics(robot, meas.rho[~use], tensions=meas.tensions[~use])
+            P[~use], R[~use] = fk.positions, fk.rotations
+        return attachment_points(robot, P, R) - robot.anchors
+
+    @property
     def cable_model(self) -> bool:
         """One cable-model factor per configuration (pulleys, elastic cables, estimated radii or stiffness)
         instead of eq 1's built-in per-cable factors."""
@@ -461,14 +490,23 @@ def wls_covariance(robot: Robot, P, R, cable_sigmas=None) -> np.ndarray:
     return cables + J @ sigma_m @ np.swapaxes(J, -1, -2)
 
 
-def elastic_sigmas(robot: Robot, rho, tensions) -> np.ndarray:
+def elastic_sigmas(robot: Robot, rho, tensions, chords=None) -> np.ndarray:
     """σ of each elastic cable residual e = L − (ρ + Δl)(1 + τ/EA), shape of ``rho``: the encoder and
     tension noise propagated, σ² = (1 + τ/EA)² σ_ρ² + ((ρ + Δl) σ_τ / EA)² (nominal Δl and EA;
-    σ_τ = [uncertainty] tension, 0 when not stated)."""
+    σ_τ = [uncertainty] tension, 0 when not stated). The catenary (a robot with linear_mass):
+    e = L + c − (ρ + Δl)(1 + τ/EA), so ∂e/∂τ = ∂c/∂τ − (ρ + Δl)/EA, with c over ``chords`` (…, m, 3)
+    (Problem.sag_chords; needed when σ_τ > 0)."""
     u = robot.uncertainty
     s = robot.stretch_factors(tensions)
     sigma_tau = u.tension or 0.0
-    return np.sqrt((s * u.cable_length) ** 2 + ((np.asarray(rho, float) + robot.offsets) * sigma_tau / robot.stiffness) ** 2)
+    d_tau = (np.asarray(rho, float) + robot.offsets) / robot.stiffness
+    if robot.catenary and sigma_tau > 0:
+        if chords is None:
+            raise ValueError("the catenary's tension noise needs the cables' chords")
+        from .catenary import sag_terms
+
+        d_tau = d_tau - sag_terms(chords, tensions, robot.cable_weights, robot.stiffness).d_tension
+    return np.sqrt((s * u.cable_length) ** 2 + (d_tau * sigma_tau) ** 2)
 
 
 @dataclass
@@ -552,7 +590,7 @@ def configuration_factors(problem: Problem, k: int, pose_index: int, kernel: str
     robot, meas = problem.robot, problem.measurements
     u, m = robot.uncertainty, robot.m
     a_keys, l_keys, b_keys = _cable_keys(m, problem.estimate_attachments)
-    sigmas = elastic_sigmas(robot, meas.rho[k], meas.tensions[k]) if problem.elastic else None
+    sigmas = elastic_sigmas(robot, meas.rho[k], meas.tensions[k], None if problem.sag_chords is None else problem.sag_chords[k]) if problem.elastic else None
     if problem.poses_fixed or fixed_pose is not None:
         P, R = (meas.tracker_positions[k], meas.tracker_rotations[k]) if fixed_pose is None else fixed_pose
         if fixed_pose is None:
@@ -599,7 +637,7 @@ def cable_model_configuration_factor(problem: Problem, k: int, x, b_keys, noise,
         tensions=meas.tensions[k] if elastic else None, stiffness=robot.stiffness if elastic else None,
         radius_keys=[RADII.key(i) for i in range(robot.m)] if problem.estimate_pulleys else None,
         stiffness_keys=[STIFFNESS.key(i) for i in range(robot.m)] if problem.estimate_stiffness else None,
-        stiffness_unit=STIFFNESS.sign, fixed_pose=fixed_pose)
+        stiffness_unit=STIFFNESS.sign, fixed_pose=fixed_pose, weights=robot.cable_weights if problem.catenary else None)
 
 
 def parameter_factors(problem: Problem) -> tuple[list, list]:

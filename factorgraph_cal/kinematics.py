@@ -23,7 +23,7 @@ from functools import lru_cache
 
 import numpy as np
 from .chisquare import isf
-from .robot import ROTATION_VECTOR_JACOBIANS, Robot, cable_lengths, is_wrench_feasible, jacobian_rotation_vector
+from .robot import ROTATION_VECTOR_JACOBIANS, Robot, cable_lengths, catenary_sag, is_wrench_feasible, jacobian_rotation_vector
 from .rotations import matrix_to_quaternion, matrix_to_rotvec, rotvec_to_matrix
 
 JACOBIANS = ("finite-differences",) + ROTATION_VECTOR_JACOBIANS
@@ -31,6 +31,8 @@ CONSISTENCY_TAIL = 1e-5  # a solution at the true pose fails the consistency tes
 EXACT_BOUND = 1e-6  # no redundant cable (6 used): consistent when Σ(r/σ)² is below this
 RESTART_LEVELS = (0.25, 0.5, 0.75)  # restart grid per axis, as fractions of the start box
 RESTART_ITERATIONS = 30  # a restart that has not converged by then is not a candidate
+SAG_ITERATIONS = 20  # the catenary's fixed point on its sag term (it contracts by about |∂c/∂B| ≈ c/L per round)
+SAG_TOLERANCE = 1e-13  # m: the fixed point stops when no sag term moves by more
 
 
 @lru_cache(maxsize=None)
@@ -176,7 +178,28 @@ def _lm(robot, target, X, jacobian, cables, max_iterations, tolerance):
     return X, cost, iterations, ~active
 
 
-def _choose_branches(robot, target, X, cost, iterations, converged, bad, bound, jacobian, cables, max_iterations, tolerance):
+def _lm_model(robot, target, X, jacobian, cables, max_iterations, tolerance, tensions=None):
+    """_lm on the cable model: with the catenary (robot.catenary and ``tensions``), L_i(pose) + c_i(pose)
+    = target by a fixed point on the sag term c (c is millimetres and varies by ∂c/∂B ≈ c/L with the
+    pose: each round solves L_i = target − c_i(previous pose) and contracts the error in c by about
+    c/L); else _lm itself. A configuration whose catenary fails (slack at the pose reached) is not converged."""
+    if tensions is None or not robot.catenary:
+        return _lm(robot, target, X, jacobian, cables, max_iterations, tolerance)
+    c = np.zeros_like(target)
+    iterations = np.zeros(len(X), int)
+    for _ in range(SAG_ITERATIONS):
+        X, cost, it, converged = _lm(robot, target - c, X, jacobian, cables, max_iterations, tolerance)
+        iterations += it
+        sag = catenary_sag(robot, X[:, :3], rotvec_to_matrix(X[:, 3:]), tensions, strict=False)
+        change = np.abs(sag.terms[:, cables] - c).max()
+        c = sag.terms[:, cables]
+        if change < SAG_TOLERANCE:
+            break
+    r = _lengths_from_x(robot, X, cables) + c - target
+    return X, np.einsum("ni,ni->n", r, r), iterations, converged & sag.converged[:, cables].all(axis=1)
+
+
+def _choose_branches(robot, target, X, cost, iterations, converged, bad, bound, jacobian, cables, max_iterations, tolerance, tensions=None):
     """For the configurations ``bad``, solve again from restart_positions. A first solution that is not
     physical is replaced by the lowest residual among the physical, wrench-feasible, converged restarts
     (wrench-feasible under the platform weight when platform_mass is given); a physical first
@@ -188,7 +211,8 @@ def _choose_branches(robot, target, X, cost, iterations, converged, bad, bound, 
     k = len(starts)
     Xs = np.zeros((len(idx) * k, 6))
     Xs[:, :3] = np.tile(starts, (len(idx), 1))
-    Xr, cr, itr, cvr = _lm(robot, np.repeat(target[idx], k, axis=0), Xs, jacobian, cables, min(max_iterations, RESTART_ITERATIONS), tolerance)
+    Xr, cr, itr, cvr = _lm_model(robot, np.repeat(target[idx], k, axis=0), Xs, jacobian, cables, min(max_iterations, RESTART_ITERATIONS), tolerance,
+                                 None if tensions is None else np.repeat(tensions[idx], k, axis=0))
     found = np.ones(len(X), bool)
     for j, c in enumerate(idx):
         rows = j * k + np.arange(k)
@@ -212,15 +236,17 @@ def _solve(robot, rho, initial, jacobian, cables, max_iterations, tolerance, ten
     if jacobian not in JACOBIANS:
         raise ValueError(f"unknown Jacobian {jacobian!r}; choose one of {JACOBIANS}")
     rho = np.atleast_2d(np.asarray(rho, float))
-    stretch = robot.stretch_factors(None if tensions is None else np.reshape(tensions, rho.shape))
+    tensions = None if tensions is None else np.reshape(np.asarray(tensions, float), rho.shape)
+    stretch = robot.stretch_factors(tensions)
     target = ((rho + robot.offsets) * stretch)[:, cables]  # elastic cables: the stretched lengths
     X, given = _initial_x(robot, len(rho), initial)
-    X, cost, iterations, converged = _lm(robot, target, X, jacobian, cables, max_iterations, tolerance)
+    X, cost, iterations, converged = _lm_model(robot, target, X, jacobian, cables, max_iterations, tolerance, tensions)
     bound = consistency_bound(len(cables)) * robot.uncertainty.cable_length**2
     physical = physical_position(robot, X[:, :3])
     restarted = ~physical | ((cost > bound) & ~given)  # a physical solution from a given pose is kept (module docstring)
     if restarted.any():
-        feasible = _choose_branches(robot, target, X, cost, iterations, converged, restarted, bound, jacobian, cables, max_iterations, tolerance)
+        feasible = _choose_branches(robot, target, X, cost, iterations, converged, restarted, bound, jacobian, cables, max_iterations, tolerance,
+                                    tensions)
         physical = physical_position(robot, X[:, :3]) & feasible
     R = rotvec_to_matrix(X[:, 3:])
     return FKResult(

@@ -74,7 +74,8 @@ def pulley_batch(problem, cg):
     return PulleyBatch([i for i, _ in rows], [pose_key(k) for k in configs], [anchor_key(i) for i in range(robot.m)],
                        [offset_key(i) for i in range(robot.m)], problem.measurements.rho[configs],
                        robot.attachments, robot.pulley_radius, robot.pulley_axis, [cg.graph.at(i).noiseModel() for i, _ in rows],
-                       tensions=problem.measurements.tensions[configs] if elastic else None, stiffness=robot.stiffness if elastic else None)
+                       tensions=problem.measurements.tensions[configs] if elastic else None, stiffness=robot.stiffness if elastic else None,
+                       weights=robot.cable_weights if problem.catenary else None)
 
 
 class BatchedGraph:

@@ -149,6 +149,18 @@ class Robot:
         return 1.0 + np.asarray(tensions, float) / self.stiffness
 
     @property
+    def catenary(self) -> bool:
+        """The cables have a stated stiffness and linear mass: with tensions, the elastic catenary
+        (catenary.py) in place of the straight elastic cable. A linear mass without stiffness is not
+        used (the catenary needs EA; for a practically inextensible cable give a large EA)."""
+        return self.stiffness is not None and self.linear_mass is not None
+
+    @property
+    def cable_weights(self) -> np.ndarray | None:
+        """w_i = μ_i g, the cables' weight per unstretched length (N/m), shape (m,); None without linear_mass."""
+        return None if self.linear_mass is None else np.asarray(self.linear_mass, float) * GRAVITY
+
+    @property
     def has_pulleys(self) -> bool:
         """Some cable leaves over a swivelling pulley (pulley_radius given)."""
         return self.pulley_radius is not None
@@ -214,16 +226,40 @@ def cable_lengths(robot: Robot, P, R) -> np.ndarray:
     return L[0] if single else L
 
 
+def catenary_sag(robot: Robot, P, R, tensions, strict: bool = True):
+    """The elastic catenary's sag terms (catenary.Sag, shape (N, m)) at the poses under the tensions
+    (N, m) at the platform, over the chords D_i = B_i − a_i from the anchors (with pulleys from the
+    entry points F_i: the approximation of factors/pulley.py). Raises catenary.CatenaryError for a slack cable."""
+    from .catenary import sag_terms
+
+    P_, R_, _ = _batch(P, R)
+    D = attachment_points(robot, P_, R_) - robot.anchors
+    return sag_terms(D, np.reshape(tensions, D.shape[:-1]), robot.cable_weights, robot.stiffness, strict)
+
+
+def model_lengths(robot: Robot, P, R, tensions=None) -> np.ndarray:
+    """The cable lengths the cable model equates with (ρ + Δl)(1 + τ/EA), shape (N, m), or (m,) for
+    one pose: L_i (eq 1, or over the pulleys), plus the catenary's sag term c_i with ``tensions`` on
+    a robot with stiffness and linear mass (catenary.py)."""
+    L = cable_lengths(robot, P, R)
+    if tensions is None or not robot.catenary:
+        return L
+    return L + np.reshape(catenary_sag(robot, P, R, tensions).terms, np.shape(L))
+
+
 def calibration_residuals(robot: Robot, P, R, rho, tensions=None) -> np.ndarray:
     """f_{k,i} = ||P_k + R_k b_i − a_i|| − (ρ_{k,i} + Δl_i) (eq 1 as a residual, §3.2), shape (N, m);
-    elastic cables with ``tensions`` (N, m): L_{k,i} − (ρ_{k,i} + Δl_i)(1 + τ_{k,i}/EA_i)."""
-    return np.reshape(cable_lengths(robot, P, R), np.shape(rho)) - (np.asarray(rho, float) + robot.offsets) * robot.stretch_factors(tensions)
+    elastic cables with ``tensions`` (N, m): L_{k,i} − (ρ_{k,i} + Δl_i)(1 + τ_{k,i}/EA_i); the catenary
+    (linear mass too): L_{k,i} + c_{k,i} − (ρ_{k,i} + Δl_i)(1 + τ_{k,i}/EA_i) (model_lengths)."""
+    L = model_lengths(robot, P, R, None if tensions is None else np.reshape(tensions, np.shape(rho)))
+    return np.reshape(L, np.shape(rho)) - (np.asarray(rho, float) + robot.offsets) * robot.stretch_factors(tensions)
 
 
 def unwound_lengths(robot: Robot, P, R, tensions=None) -> np.ndarray:
     """The encoder readings ρ_i = L_i − Δl_i that put the platform at (P, R); elastic cables under
-    ``tensions`` (N, m): ρ_i = L_i / (1 + τ_i/EA_i) − Δl_i (the unstretched length unwound)."""
-    return cable_lengths(robot, P, R) / robot.stretch_factors(tensions) - robot.offsets
+    ``tensions`` (N, m): ρ_i = L_i / (1 + τ_i/EA_i) − Δl_i (the unstretched length unwound); the
+    catenary: ρ_i = (L_i + c_i) / (1 + τ_i/EA_i) − Δl_i (model_lengths)."""
+    return model_lengths(robot, P, R, tensions) / robot.stretch_factors(tensions) - robot.offsets
 
 
 def distributed_tensions(robot: Robot, P, R) -> np.ndarray:
@@ -242,9 +278,20 @@ def cable_directions(robot: Robot, P, R) -> np.ndarray:
     return v / np.linalg.norm(v, axis=-1, keepdims=True)
 
 
-def _unit_and_lever(robot: Robot, P, R):
+def model_directions(robot: Robot, P, R, tensions=None) -> np.ndarray:
+    """∂(L_i + c_i)/∂B_i, shape (N, m, 3): cable_directions, plus the gradient of the catenary's sag
+    term (catenary_sag) with ``tensions`` on a robot with stiffness and linear mass. The residual's
+    derivative in B (so in the pose and the attachments, and minus it in the anchors); the wrench
+    matrix keeps the straight cable's directions."""
+    u = cable_directions(robot, P, R)
+    if tensions is None or not robot.catenary:
+        return u
+    return u + catenary_sag(robot, P, R, tensions).gradient
+
+
+def _unit_and_lever(robot: Robot, P, R, directions=None):
     P, R, single = _batch(P, R)
-    n = cable_directions(robot, P, R)
+    n = cable_directions(robot, P, R) if directions is None else np.reshape(directions, (len(P), robot.m, 3))
     Rb = np.einsum("nij,mj->nmi", R, robot.attachments)  # C→B_i in base frame, = −B_iC
     return n, Rb, R, single
 
@@ -299,12 +346,13 @@ def jacobian_rotation_vector(robot: Robot, P, delta, order: str = "exact") -> np
     return out[0] if np.ndim(P) == 1 else out
 
 
-def jacobian_pose3(robot: Robot, P, R) -> np.ndarray:
+def jacobian_pose3(robot: Robot, P, R, directions=None) -> np.ndarray:
     """Exact ∂L_i/∂ξ in GTSAM's Pose3 tangent space ξ = [ω, v] (right perturbation).
 
-    With u the unit cable vector: ∂L/∂ξ = [−(uᵀR)[b]×, uᵀR], shape (N, m, 6).
+    With u the unit cable vector: ∂L/∂ξ = [−(uᵀR)[b]×, uᵀR], shape (N, m, 6). ``directions`` (N, m, 3):
+    ∂L/∂B in place of u (model_directions: the catenary's).
     """
-    n, _, R_, single = _unit_and_lever(robot, P, R)
+    n, _, R_, single = _unit_and_lever(robot, P, R, directions)
     uR = np.einsum("nmi,nij->nmj", n, R_)  # (uᵀR) per cable
     rot = -np.einsum("nmj,mjk->nmk", uR, skew(robot.attachments))
     J = np.concatenate([rot, uR], axis=-1)

@@ -3,9 +3,9 @@ from .cable import (
     attachment_transform, cable_length_attachment_factor, cable_length_factor, fixed_pose_configuration_factor, offset_from_value, offset_value,
 )
 from .priors import gauge_factor, offset_prior, point_prior, tracker_pose_prior
-from .pulley import PulleyBatch, cable_model_factor, cable_paths, pulley_configuration_factor, stretch
+from .pulley import PulleyBatch, cable_model_factor, cable_model_lengths, cable_paths, pulley_configuration_factor, stretch
 
 __all__ = [
-    "PulleyBatch", "attachment_transform", "cable_model_factor", "cable_paths", "cable_length_attachment_factor", "cable_length_factor", "fixed_pose_configuration_factor", "gauge_factor",
+    "PulleyBatch", "attachment_transform", "cable_model_factor", "cable_model_lengths", "cable_paths", "cable_length_attachment_factor", "cable_length_factor", "fixed_pose_configuration_factor", "gauge_factor",
     "offset_from_value", "offset_prior", "offset_value", "point_prior", "pulley_configuration_factor", "stretch", "tracker_pose_prior",
 ]

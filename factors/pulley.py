@@ -15,6 +15,13 @@ toward B_i (GTSAM's Pose3 tangent [ω, v]; the offset variable stores β_i = −
 ∂e_i/∂r_i = β_wrap,i − sin β_wrap,i (the wrap angle), ∂e_i/∂EA_i = (ρ_i + Δl_i) τ_i / EA_i².
 Radii and stiffness are constants unless their keys are given (the stiffness variable stores EA in
 units of ``stiffness_unit`` N).
+
+With cable weights w_i as well (the robot's linear_mass × g): the elastic catenary
+(factorgraph_cal.catenary), e_i = L_i + c_i − (ρ_i + Δl_i) s_i with the sag term
+c_i = s_i L0_i(D_i, τ_i) − |D_i| over the chord D_i = B_i − a_i from the anchor (with a pulley, from its
+entry point F_i rather than the leaving point A_i: an approximation of relative size r/L on the
+millimetre-sized c_i, which keeps c_i independent of the radius and exactly differentiable). Every
+Jacobian above then has g_i = t_i + ∂c_i/∂D_i in place of t_i, and ∂e_i/∂EA_i gains ∂c_i/∂EA_i.
 """
 from __future__ import annotations
 
@@ -43,6 +50,18 @@ def cable_paths(anchors, attachment_points, radii=None, axes=None):
     return g.lengths, g.directions, g.radius_derivative
 
 
+def cable_model_lengths(anchors, attachment_points, radii=None, axes=None, tensions=None, weights=None, stiffness=None):
+    """(L + c, g, ∂L/∂r or None, ∂c/∂EA or None): the modelled cable lengths with the sag term c of
+    the elastic catenary when ``weights`` (N/m) are given (else c = 0), and g = ∂(L + c)/∂B (module docstring)."""
+    L, t, dL_dr = cable_paths(anchors, attachment_points, radii, axes)
+    if weights is None:
+        return L, t, dL_dr, None
+    from factorgraph_cal.catenary import sag_terms  # imported here to keep `factors` free of a cycle
+
+    sag = sag_terms(attachment_points - anchors, tensions, weights, stiffness)
+    return L + sag.terms, t + sag.gradient, dL_dr, sag.d_stiffness
+
+
 def stretch(tensions, stiffness):
     """s_i = 1 + τ_i / EA_i (1 without tensions or stiffness)."""
     if tensions is None or stiffness is None:
@@ -52,7 +71,7 @@ def stretch(tensions, stiffness):
 
 def cable_model_factor(pose_key, anchor_keys, offset_keys, attachment_keys, rho, attachments, noise, *, radii=None, axes=None,
                        tensions=None, stiffness=None, radius_keys=None, stiffness_keys=None, stiffness_unit: float = 1.0,
-                       fixed_pose=None) -> gtsam.CustomFactor:
+                       fixed_pose=None, weights=None) -> gtsam.CustomFactor:
     """All m cables of one configuration with the cable model, an m-dimensional residual (module docstring).
 
     ``pose_key``: the configuration's Pose3, or None with ``fixed_pose`` = (P, R) held (WLS, §3.1.1).
@@ -60,6 +79,7 @@ def cable_model_factor(pose_key, anchor_keys, offset_keys, attachment_keys, rho,
     ``radii`` (m,) and ``axes`` (m, 3): the pulleys (None: straight cables); ``radius_keys``: the radii
     are variables (doubles, m) instead. ``tensions`` (m,, N) with ``stiffness`` (m,, N): elastic cables;
     ``stiffness_keys``: EA_i are variables (doubles, in units of ``stiffness_unit`` N) instead.
+    ``weights`` (m,, N/m) with tensions and stiffness: the elastic catenary (module docstring).
     """
     m = len(anchor_keys)
     rho = np.asarray(rho, float)
@@ -73,6 +93,9 @@ def cable_model_factor(pose_key, anchor_keys, offset_keys, attachment_keys, rho,
         raise ValueError("estimated pulley radii need the pulley axes")
     if stiffness_keys is not None and tau is None:
         raise ValueError("estimated stiffness needs the tensions")
+    weights = None if weights is None else np.asarray(weights, float)
+    if weights is not None and (tau is None or (fixed_ea is None and stiffness_keys is None)):
+        raise ValueError("the catenary needs the tensions and the stiffness")
     pose_keys = [] if pose_key is None else [pose_key]
     extra = [list(k) for k in (attachment_keys, radius_keys, stiffness_keys) if k is not None]
     keys = pose_keys + list(anchor_keys) + list(offset_keys) + [k for group in extra for k in group]
@@ -81,7 +104,7 @@ def cable_model_factor(pose_key, anchor_keys, offset_keys, attachment_keys, rho,
     at_r = at_b + (m if attachment_keys is not None else 0)
     at_k = at_r + (m if radius_keys is not None else 0)
     cables = np.arange(m)
-    last = []  # [a, B, r, path] of the last call
+    last = []  # [a, B, r, EA, path] of the last call
     if fixed_pose is not None:
         P_fixed, R_fixed = np.asarray(fixed_pose[0], float), np.asarray(fixed_pose[1], float)
 
@@ -103,12 +126,13 @@ def cable_model_factor(pose_key, anchor_keys, offset_keys, attachment_keys, rho,
         r = fixed_r if radius_keys is None else np.array([values.atDouble(k) for k in radius_keys])
         ea = fixed_ea if stiffness_keys is None else stiffness_unit * np.array([values.atDouble(k) for k in stiffness_keys])
         B = P + b @ R.T
-        if last and np.array_equal(last[0], a) and np.array_equal(last[1], B) and (r is None or np.array_equal(last[2], r)):
-            path = last[3]  # LM linearises where it last evaluated the error: the same geometry
+        if (last and np.array_equal(last[0], a) and np.array_equal(last[1], B) and (r is None or np.array_equal(last[2], r))
+                and (ea is None or np.array_equal(last[3], ea))):
+            path = last[4]  # LM linearises where it last evaluated the error: the same geometry
         else:
-            path = cable_paths(a, B, r, axes)
-            last[:] = [a, B, r, path]
-        L, t, dL_dr = path
+            path = cable_model_lengths(a, B, r, axes, tau, weights, ea)
+            last[:] = [a, B, r, ea, path]
+        L, t, dL_dr, dc_dea = path
         s = stretch(tau, ea)
         unstretched = rho - beta
         if H is not None:
@@ -132,7 +156,7 @@ def cable_model_factor(pose_key, anchor_keys, offset_keys, attachment_keys, rho,
                 for i in range(m):
                     H[at_r + i] = Hr[i]
             if stiffness_keys is not None:
-                Hk = columns(unstretched * tau / ea**2 * stiffness_unit)
+                Hk = columns((unstretched * tau / ea**2 + (0 if dc_dea is None else dc_dea)) * stiffness_unit)
                 for i in range(m):
                     H[at_k + i] = Hk[i]
         return L - unstretched * s
@@ -150,7 +174,7 @@ def pulley_configuration_factor(pose_key, anchor_keys, offset_keys, attachment_k
 
 class PulleyBatch:
     """The cable-model factors of many configurations (free poses, constant attachments, radii and
-    stiffness) evaluated at once: pulleys and elastic cables, each optional.
+    stiffness) evaluated at once: pulleys, elastic cables and the catenary, each optional.
 
     Python-driven LM uses it instead of one callback per factor: it reads the shared anchors and
     offsets once, computes every configuration's residuals and Jacobians in one vectorised pass, and
@@ -160,7 +184,7 @@ class PulleyBatch:
     """
 
     def __init__(self, factor_indices, pose_keys, anchor_keys, offset_keys, rho, attachments, radii, axes, noise_models,
-                 tensions=None, stiffness=None):
+                 tensions=None, stiffness=None, weights=None):
         self.factor_indices = list(factor_indices)
         """Indices of these factors in the graph (to be left out of its own linearisation)."""
         self.pose_keys, self.anchor_keys, self.offset_keys = list(pose_keys), list(anchor_keys), list(offset_keys)
@@ -171,6 +195,9 @@ class PulleyBatch:
         self.axes = None if axes is None else np.asarray(axes, float)
         self.s = np.broadcast_to(stretch(tensions, stiffness), self.rho.shape)
         """s_{k,i} = 1 + τ_{k,i} / EA_i per configuration and cable (1: inextensible)."""
+        self.tensions, self.stiffness = tensions, stiffness
+        self.weights = None if weights is None else np.asarray(weights, float)
+        """w_i = μ_i g (N/m): the elastic catenary (module docstring); None: straight cables."""
         self.noise = list(noise_models)
         base = [nm.noise() if isinstance(nm, gtsam.noiseModel.Robust) else nm for nm in self.noise]
         m = len(self.anchor_keys)
@@ -194,7 +221,7 @@ class PulleyBatch:
         a = np.array([values.atPoint3(k) for k in self.anchor_keys])
         beta = np.array([values.atDouble(k) for k in self.offset_keys])
         B = P[:, None, :] + np.einsum("nij,mj->nmi", R, self.b)
-        L, t, _ = cable_paths(np.broadcast_to(a, B.shape), B, self.radii, self.axes)
+        L, t, _, _ = cable_model_lengths(np.broadcast_to(a, B.shape), B, self.radii, self.axes, self.tensions, self.weights, self.stiffness)
         e = L - (self.rho - beta) * self.s
         return (e, t, R) if jacobians else (e, None, None)
 

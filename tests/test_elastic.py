@@ -45,7 +45,8 @@ def nees(result, truth, groups=("anchors", "offsets")):
 # ---------------------------------------------------------------- the factor
 
 
-def _values(F, B_body, pose, radii, ea_stored):
+def factor_values(F, B_body, pose, radii, ea_stored):
+    """(keys by letter a, l, r, k, b; Values) of the cable-model factor tests: pose x1, anchors F, offsets, attachments, radii, stiffness."""
     m = len(F)
     keys = {c: [gtsam.symbol(c, i + 1) for i in range(m)] for c in "alrkb"}
     values = gtsam.Values()
@@ -67,7 +68,7 @@ def test_cable_model_factor_jacobians(deg, kind):
     pose, F, v, r, B_base, B_body = three_cables_with_wrap(deg)
     unit, ea = 1e5, np.array([9e4, 1.2e5, 3e5])
     tau = np.array([40.0, 120.0, 300.0])
-    keys, values = _values(F, B_body, pose, r, ea / unit)
+    keys, values = factor_values(F, B_body, pose, r, ea / unit)
     noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([1e-3, 2e-3, 1.5e-3]))
     rho = np.array([1.0, 1.1, 0.9])
     pulleys = kind != "elastic"
