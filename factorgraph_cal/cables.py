@@ -169,8 +169,8 @@ def figure_cables(check: CableCheck):
 
 # ---------------------------------------------------------------- choosing a cable model from the data
 
-MODELS = ("inextensible", "elastic")
-"""The calibration models check-cables compares (the catenary is not a calibration model in this version)."""
+MODELS = ("inextensible", "elastic", "catenary")
+"""The calibration models check-cables compares ('catenary' only where a linear mass is known)."""
 
 
 @dataclass(frozen=True)
@@ -178,7 +178,7 @@ class ModelFit:
     """One cable model fitted to the data: its χ², likelihood, information criteria and validation."""
 
     name: str
-    """'inextensible' (eq 1) or 'elastic' (L = (ρ + Δl)(1 + τ/EA))."""
+    """'inextensible' (eq 1), 'elastic' (L = (ρ + Δl)(1 + τ/EA)) or 'catenary' (L + c = (ρ + Δl)(1 + τ/EA), catenary.py)."""
     chi2: float
     """Σ‖whitened residual‖² at the least-squares solution."""
     dof: int
@@ -244,9 +244,10 @@ class ModelChoice:
                             "warnings": f.warnings} for f in self.fits]}
 
 
-def compare_cable_models(robot: Robot, meas: Measurements, stiffness=None) -> ModelChoice:
-    """Calibrate the same data with the inextensible and the elastic cable model and compare them by
-    AIC (equal parameter counts: the likelihood ratio itself). Each model is first calibrated with
+def compare_cable_models(robot: Robot, meas: Measurements, stiffness=None, linear_mass=None) -> ModelChoice:
+    """Calibrate the same data with the inextensible, the elastic and (where a linear mass is known:
+    the robot file's, else ``linear_mass`` kg/m) the catenary cable model and compare them by AIC
+    (equal parameter counts: the likelihood ratio itself). Each model is first calibrated with
     the default robust screening; the configurations either flags are left out, and both are then
     fitted by least squares on the same remaining identification configurations (so that both see
     the same data): ODR when every configuration has a tracker pose, else χ² self-calibration.
@@ -255,17 +256,21 @@ def compare_cable_models(robot: Robot, meas: Measurements, stiffness=None) -> Mo
     ProblemError / NotIdentifiable as calibrate does."""
     from dataclasses import replace
 
-    from .graph import elastic_sigmas
+    from .consider import cable_sigmas
+    from .graph import Problem
     from .measurements import IDENTIFICATION
     from .solve import cable_tensions, calibrate
 
     EA = robot.stiffness if robot.stiffness is not None else np.broadcast_to(np.asarray(stiffness, float), (robot.m,)).copy()
-    elastic = replace(robot, stiffness=EA)
+    elastic = replace(robot, stiffness=EA, linear_mass=None)
+    mu = robot.linear_mass if robot.linear_mass is not None else None if linear_mass is None else np.broadcast_to(
+        np.asarray(linear_mass, float), (robot.m,)).copy()
     self_calibration = not meas.has_tracker.all()
     method = "chi2" if self_calibration else "odr"
     notes: list[str] = []
     meas = cable_tensions(elastic, meas, self_calibration, notes)
-    models = (("inextensible", replace(robot, stiffness=None)), ("elastic", elastic))
+    models = (("inextensible", replace(robot, stiffness=None, linear_mass=None)), ("elastic", elastic)) + (
+        (("catenary", replace(elastic, linear_mass=mu)),) if mu is not None else ())
     flagged = set()
     for _, model in models:
         flagged |= {o.config for o in calibrate(model, meas, method=method, self_calibration=self_calibration).diagnostics.outliers}
@@ -278,8 +283,7 @@ def compare_cable_models(robot: Robot, meas: Measurements, stiffness=None) -> Mo
         result = calibrate(model, meas, method=method, self_calibration=self_calibration, robust="none")
         dg, v = result.diagnostics, result.validation
         ident = meas.subset(np.isin(meas.ids, dg.identification_ids))
-        sigma = (elastic_sigmas(elastic, ident.rho, ident.tensions) if name == "elastic"
-                 else np.full(ident.rho.shape, robot.uncertainty.cable_length))
+        sigma = cable_sigmas(Problem(model, ident, method, self_calibration), len(ident))  # each model's own, as its factors weigh
         from scipy.stats import chi2 as chi2_distribution
 
         fits.append(ModelFit(

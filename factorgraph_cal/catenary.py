@@ -15,7 +15,8 @@ so that w → 0 gives the straight elastic cable L0 (1 + τ/EA) = |B − A| to r
 
 ``solve_irvine``: given the chord (X, Z), the tension τ at B, w and EA, Newton's method on the two
 equations x = X, z = Z in the unknowns (θ, L0), f = τ (cos θ, sin θ), started from the straight
-elastic cable (θ along the chord, L0 = |AB|/(1 + τ/EA)). The same 2×2 Jacobian J gives the implicit
+elastic cable's L0 = |AB|/(1 + τ/EA) and the parabolic cable's θ (f_z = f_x Z/X + w L0/2, f_x ≈ τ X/|AB|):
+three iterations to 1e-13 of the chord on metre-scale robots. The same 2×2 Jacobian J gives the implicit
 derivatives of L0 (J⁻¹ applied to the equations' derivatives in X, Z, τ, EA).
 
 The sag term (``sag_terms``): a cable's residual with the stretch s = 1 + τ/EA is
@@ -110,9 +111,10 @@ def solve_irvine(span, rise, tension, weight, stiffness) -> IrvineSolution:
     X, Z, tau, w, EA = (v.ravel().copy() for v in (X, Z, tau, w, EA))
     chord = np.hypot(X, Z)
     X = np.maximum(X, VERTICAL * chord)
-    theta = np.arctan2(Z, X)
     L0 = chord / (1 + tau / EA)
     limit = np.pi / 2 - 1e-12
+    # the parabolic cable: the mean vertical force is along the chord, and B's exceeds it by half the weight
+    theta = np.clip(np.arctan2(Z / X + w * L0 * chord / (2 * tau * X), 1.0), -limit, limit)
     active = np.ones(len(X), bool)
     for _ in range(MAX_ITERATIONS):
         i = np.flatnonzero(active)

@@ -137,21 +137,24 @@ def _cmd_reproduce(args) -> int:
     return EXIT_DONE
 
 
-def _compare_cable_models(robot, meas, cable):
-    """check-cables' test of the data: the inextensible and the elastic model calibrated on the same
-    data, compared by AIC (cables.compare_cable_models), printed; None (said) where it cannot run."""
+def _compare_cable_models(robot, meas, cable, linear_mass=None):
+    """check-cables' test of the data: the inextensible, the elastic and (robot file's linear_mass, else
+    an explicit --linear-mass) the catenary model calibrated on the same data, compared by AIC
+    (cables.compare_cable_models), printed; None (said) where it cannot run."""
     from .cables import compare_cable_models
     from .identifiability import NotIdentifiable
     from .solve import ProblemError
 
     stiffness = None if robot.elastic else cable.axial_stiffness
     try:
-        choice = compare_cable_models(robot, meas, stiffness)
+        choice = compare_cable_models(robot, meas, stiffness, linear_mass)
     except (ProblemError, NotIdentifiable) as exc:
         print(f"  model comparison not possible: {str(exc).splitlines()[0]}")
         return None
     source = "the robot file's stiffness" if robot.elastic else f"EA = {cable.axial_stiffness / 1e3:.1f} kN of the cable options"
-    print(f"  calibrated with each cable model (least squares on every identification configuration; elastic: {source}):")
+    mass = ("" if len(choice.fits) < 3 else "; catenary: the robot file's linear_mass" if robot.linear_mass is not None
+            else f"; catenary: {linear_mass * 1e3:g} g/m of --linear-mass")
+    print(f"  calibrated with each cable model (least squares on every identification configuration; elastic: {source}{mass}):")
     print(f"  {'model':14s}{'χ²':>10s}{'dof':>6s}{'−2 log L':>12s}{'AIC':>12s}{'BIC':>12s}{'validation (mm)':>17s}{'positioning (%)':>17s}")
     for f in choice.fits:
         val = "–" if f.validation_residual is None else f"{f.validation_residual * 1e3:.4f}"
@@ -164,12 +167,17 @@ def _compare_cable_models(robot, meas, cable):
 def _cmd_check_cables(args) -> int:
     import json
 
-    from .cables import CableProperties, check_cables, figure_cables
+    import numpy as np
+
+    from .cables import DEFAULT_LINEAR_MASS, CableProperties, check_cables, figure_cables
     from .io import atomic_write, load_measurements, load_robot
     from .kinematics import forward_kinematics
 
     robot = load_robot(args.robot)
     meas = load_measurements(args.measurements, robot.m)
+    explicit_mass = args.linear_mass is not None  # an explicit --linear-mass adds the catenary to the models compared
+    if not explicit_mass:
+        args.linear_mass = float(np.mean(robot.linear_mass)) if robot.linear_mass is not None else DEFAULT_LINEAR_MASS
     for name in ("diameter", "youngs_modulus", "linear_mass"):
         if not getattr(args, name) > 0:
             raise UsageError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
@@ -191,7 +199,7 @@ def _cmd_check_cables(args) -> int:
         print(f"  {i + 1:<6d}{check.tensions[:, i].min():7.1f}–{check.tensions[:, i].max():<7.1f}"
               f"{check.stretch[:, i].max() * 1e3:14.3f}{check.sag[:, i].max() * 1e3:15.4f}")
     print(f"  verdict: {check.verdict()}")
-    choice = _compare_cable_models(robot, meas, cable)
+    choice = _compare_cable_models(robot, meas, cable, args.linear_mass if explicit_mass else None)
     verdict = check.verdict() if choice is None else f"{check.verdict()}; {choice.verdict()}"
     if args.out:
         from .report import png_bytes
@@ -440,7 +448,9 @@ def _args_check_cables(p):
     p.add_argument("measurements", help=MEASUREMENTS_HELP + "; tau_1..tau_m tensions used when present")
     p.add_argument("--diameter", type=float, default=DEFAULT_DIAMETER, metavar="D", help="cable diameter, m (the paper's 1.2 mm 1×19 steel strand)")
     p.add_argument("--youngs-modulus", type=float, default=DEFAULT_YOUNGS_MODULUS, metavar="E", help="Young's modulus on the nominal section, Pa")
-    p.add_argument("--linear-mass", type=float, default=DEFAULT_LINEAR_MASS, metavar="MU", help="cable mass per length, kg/m")
+    p.add_argument("--linear-mass", type=float, default=None, metavar="MU",
+                   help=f"cable mass per length, kg/m (default: the robot file's linear_mass, else {DEFAULT_LINEAR_MASS:g}); given, "
+                        "the catenary model is compared too")
     p.add_argument("--out", metavar="DIR", help="folder for cables.json and cables.png; a results folder's report then shows them (default: write nothing)")
 
 

@@ -23,7 +23,7 @@ from factors import (
 
 from .gauge import Gauge
 from .measurements import Measurements
-from .robot import Robot, jacobian_pose3
+from .robot import Robot, jacobian_pose3, model_sigmas
 from .units import AXES
 
 METHODS = ("wls", "odr", "chi2")
@@ -361,6 +361,15 @@ class Problem:
             P[~use], R[~use] = fk.positions, fk.rotations
         return attachment_points(robot, P, R) - robot.anchors
 
+    @cached_property
+    def elastic_sigma_rows(self) -> np.ndarray | None:
+        """elastic_sigmas of every configuration's cables, shape (K, m), computed once (the catenary's
+        sag derivatives for all configurations in one vectorised pass); None for inextensible cables."""
+        if not self.elastic:
+            return None
+        meas = self.measurements
+        return elastic_sigmas(self.robot, meas.rho, meas.tensions, self.sag_chords)
+
     @property
     def cable_model(self) -> bool:
         """One cable-model factor per configuration (pulleys, elastic cables, estimated radii or stiffness)
@@ -496,17 +505,7 @@ def elastic_sigmas(robot: Robot, rho, tensions, chords=None) -> np.ndarray:
     σ_τ = [uncertainty] tension, 0 when not stated). The catenary (a robot with linear_mass):
     e = L + c − (ρ + Δl)(1 + τ/EA), so ∂e/∂τ = ∂c/∂τ − (ρ + Δl)/EA, with c over ``chords`` (…, m, 3)
     (Problem.sag_chords; needed when σ_τ > 0)."""
-    u = robot.uncertainty
-    s = robot.stretch_factors(tensions)
-    sigma_tau = u.tension or 0.0
-    d_tau = (np.asarray(rho, float) + robot.offsets) / robot.stiffness
-    if robot.catenary and sigma_tau > 0:
-        if chords is None:
-            raise ValueError("the catenary's tension noise needs the cables' chords")
-        from .catenary import sag_terms
-
-        d_tau = d_tau - sag_terms(chords, tensions, robot.cable_weights, robot.stiffness).d_tension
-    return np.sqrt((s * u.cable_length) ** 2 + (d_tau * sigma_tau) ** 2)
+    return model_sigmas(robot, rho, tensions, chords)
 
 
 @dataclass
@@ -590,7 +589,7 @@ def configuration_factors(problem: Problem, k: int, pose_index: int, kernel: str
     robot, meas = problem.robot, problem.measurements
     u, m = robot.uncertainty, robot.m
     a_keys, l_keys, b_keys = _cable_keys(m, problem.estimate_attachments)
-    sigmas = elastic_sigmas(robot, meas.rho[k], meas.tensions[k], None if problem.sag_chords is None else problem.sag_chords[k]) if problem.elastic else None
+    sigmas = problem.elastic_sigma_rows[k] if problem.elastic else None
     if problem.poses_fixed or fixed_pose is not None:
         P, R = (meas.tracker_positions[k], meas.tracker_rotations[k]) if fixed_pose is None else fixed_pose
         if fixed_pose is None:

@@ -23,7 +23,8 @@ from functools import lru_cache
 
 import numpy as np
 from .chisquare import isf
-from .robot import ROTATION_VECTOR_JACOBIANS, Robot, cable_lengths, catenary_sag, is_wrench_feasible, jacobian_rotation_vector
+from .robot import (ROTATION_VECTOR_JACOBIANS, Robot, attachment_points, cable_lengths, catenary_sag, is_wrench_feasible, jacobian_rotation_vector,
+                    model_sigmas)
 from .rotations import matrix_to_quaternion, matrix_to_rotvec, rotvec_to_matrix
 
 JACOBIANS = ("finite-differences",) + ROTATION_VECTOR_JACOBIANS
@@ -31,8 +32,6 @@ CONSISTENCY_TAIL = 1e-5  # a solution at the true pose fails the consistency tes
 EXACT_BOUND = 1e-6  # no redundant cable (6 used): consistent when Σ(r/σ)² is below this
 RESTART_LEVELS = (0.25, 0.5, 0.75)  # restart grid per axis, as fractions of the start box
 RESTART_ITERATIONS = 30  # a restart that has not converged by then is not a candidate
-SAG_ITERATIONS = 20  # the catenary's fixed point on its sag term (it contracts by about |∂c/∂B| ≈ c/L per round)
-SAG_TOLERANCE = 1e-13  # m: the fixed point stops when no sag term moves by more
 
 
 @lru_cache(maxsize=None)
@@ -62,7 +61,8 @@ class FKResult:
     """Per configuration: the step fell below the tolerance before the iteration limit."""
     consistent: np.ndarray | None = None
     """Per configuration: the residual is consistent with σ_cable_length, Σ_i (r_i/σ)² ≤
-    consistency_bound(cables) (χ², cables − 6 dof, tail CONSISTENCY_TAIL). Converged but not
+    consistency_bound(cables) (χ², cables − 6 dof, tail CONSISTENCY_TAIL); with tensions on elastic
+    cables σ_i is each cable's with the tension noise propagated (cable_sigmas_at). Converged but not
     consistent: "converged to an inconsistent residual" (see ``inconsistent``)."""
     physical: np.ndarray | None = None
     """Per configuration: the platform is below the highest anchor and within the anchors' horizontal
@@ -148,9 +148,24 @@ def _initial_x(robot: Robot, n: int, initial) -> tuple[np.ndarray, np.ndarray]:
     return X, given
 
 
-def _lm(robot, target, X, jacobian, cables, max_iterations, tolerance):
-    """Levenberg–Marquardt on every row of X at once: (X, cost, iterations, converged)."""
-    r = _lengths_from_x(robot, X, cables) - target
+def _model_lengths_from_x(robot: Robot, X: np.ndarray, cables, tensions=None) -> tuple[np.ndarray, np.ndarray]:
+    """(L_i(X) of the cables, per row whether the cable model holds there): with the catenary (robot.catenary
+    and ``tensions``) L_i + c_i(X), False where a cable is slack at X (its c then 0)."""
+    if tensions is None or not robot.catenary:
+        return _lengths_from_x(robot, X, cables), np.ones(len(X), bool)
+    R = rotvec_to_matrix(X[:, 3:])
+    sag = catenary_sag(robot, X[:, :3], R, tensions, strict=False)
+    L = cable_lengths(robot, X[:, :3], R).reshape(len(X), -1) + sag.terms
+    return L[:, cables], sag.converged[:, cables].all(axis=1)
+
+
+def _lm(robot, target, X, jacobian, cables, max_iterations, tolerance, tensions=None):
+    """Levenberg–Marquardt on every row of X at once: (X, cost, iterations, converged). With the
+    catenary (``tensions`` on a robot with stiffness and linear mass) the residual is the model's,
+    L_i + c_i − target, and the Jacobian eq 1's: c varies with the pose by ∂c/∂B ≈ c/L (millimetres
+    over metres), so the steps converge to the exact solution, linearly at that rate (a fixed point
+    on c inside the iterations); a row whose catenary fails where it ends is not converged."""
+    r = _model_lengths_from_x(robot, X, cables, tensions)[0] - target
     cost = np.einsum("ni,ni->n", r, r)
     mu = np.full(len(X), 1e-6)
     iterations = np.zeros(len(X), int)
@@ -165,7 +180,7 @@ def _lm(robot, target, X, jacobian, cables, max_iterations, tolerance):
         damped = JtJ + mu[idx, None, None] * np.eye(6) * (1 + np.einsum("nii->ni", JtJ)[:, :, None])
         step = -np.linalg.solve(damped, Jtr[..., None])[..., 0]
         X_new = X[idx] + step
-        r_new = _lengths_from_x(robot, X_new, cables) - target[idx]
+        r_new = _model_lengths_from_x(robot, X_new, cables, None if tensions is None else tensions[idx])[0] - target[idx]
         cost_new = np.einsum("ni,ni->n", r_new, r_new)
         better = cost_new <= cost[idx]
         accept = idx[better]
@@ -175,28 +190,19 @@ def _lm(robot, target, X, jacobian, cables, max_iterations, tolerance):
         iterations[idx] += 1
         done = (np.linalg.norm(step, axis=1) < tolerance) | (mu[idx] > 1e8)
         active[idx[done]] = False
-    return X, cost, iterations, ~active
+    converged = ~active
+    if tensions is not None and robot.catenary:
+        converged &= _model_lengths_from_x(robot, X, cables, tensions)[1]
+    return X, cost, iterations, converged
 
 
-def _lm_model(robot, target, X, jacobian, cables, max_iterations, tolerance, tensions=None):
-    """_lm on the cable model: with the catenary (robot.catenary and ``tensions``), L_i(pose) + c_i(pose)
-    = target by a fixed point on the sag term c (c is millimetres and varies by ∂c/∂B ≈ c/L with the
-    pose: each round solves L_i = target − c_i(previous pose) and contracts the error in c by about
-    c/L); else _lm itself. A configuration whose catenary fails (slack at the pose reached) is not converged."""
-    if tensions is None or not robot.catenary:
-        return _lm(robot, target, X, jacobian, cables, max_iterations, tolerance)
-    c = np.zeros_like(target)
-    iterations = np.zeros(len(X), int)
-    for _ in range(SAG_ITERATIONS):
-        X, cost, it, converged = _lm(robot, target - c, X, jacobian, cables, max_iterations, tolerance)
-        iterations += it
-        sag = catenary_sag(robot, X[:, :3], rotvec_to_matrix(X[:, 3:]), tensions, strict=False)
-        change = np.abs(sag.terms[:, cables] - c).max()
-        c = sag.terms[:, cables]
-        if change < SAG_TOLERANCE:
-            break
-    r = _lengths_from_x(robot, X, cables) + c - target
-    return X, np.einsum("ni,ni->n", r, r), iterations, converged & sag.converged[:, cables].all(axis=1)
+def cable_sigmas_at(robot: Robot, rho, tensions, X) -> np.ndarray:
+    """σ of each cable's FK residual, shape (N, m): σ_cable_length, or with tensions on elastic cables
+    the encoder and tension noise propagated (robot.model_sigmas; the catenary's over the chords at the poses X)."""
+    if tensions is None or not robot.elastic:
+        return np.full(np.shape(rho), robot.uncertainty.cable_length)
+    P, R = X[:, :3], rotvec_to_matrix(X[:, 3:])
+    return model_sigmas(robot, rho, tensions, attachment_points(robot, P, R) - robot.anchors if robot.catenary else None)
 
 
 def _choose_branches(robot, target, X, cost, iterations, converged, bad, bound, jacobian, cables, max_iterations, tolerance, tensions=None):
@@ -211,15 +217,15 @@ def _choose_branches(robot, target, X, cost, iterations, converged, bad, bound, 
     k = len(starts)
     Xs = np.zeros((len(idx) * k, 6))
     Xs[:, :3] = np.tile(starts, (len(idx), 1))
-    Xr, cr, itr, cvr = _lm_model(robot, np.repeat(target[idx], k, axis=0), Xs, jacobian, cables, min(max_iterations, RESTART_ITERATIONS), tolerance,
-                                 None if tensions is None else np.repeat(tensions[idx], k, axis=0))
+    Xr, cr, itr, cvr = _lm(robot, np.repeat(target[idx], k, axis=0), Xs, jacobian, cables, min(max_iterations, RESTART_ITERATIONS), tolerance,
+                           None if tensions is None else np.repeat(tensions[idx], k, axis=0))
     found = np.ones(len(X), bool)
     for j, c in enumerate(idx):
         rows = j * k + np.arange(k)
         rows = rows[physical_position(robot, Xr[rows, :3]) & cvr[rows]]
         first_physical = physical_position(robot, X[c, :3])[0]
         if first_physical:
-            rows = rows[cr[rows] <= bound] if cost[c] > bound else rows[:0]
+            rows = rows[cr[rows] <= bound[c]] if cost[c] > bound[c] else rows[:0]
         chosen = None
         for q in rows[np.argsort(cr[rows], kind="stable")]:
             if robot.platform_mass is None or is_wrench_feasible(robot, Xr[q, :3], rotvec_to_matrix(Xr[q, 3:])):
@@ -240,8 +246,9 @@ def _solve(robot, rho, initial, jacobian, cables, max_iterations, tolerance, ten
     stretch = robot.stretch_factors(tensions)
     target = ((rho + robot.offsets) * stretch)[:, cables]  # elastic cables: the stretched lengths
     X, given = _initial_x(robot, len(rho), initial)
-    X, cost, iterations, converged = _lm_model(robot, target, X, jacobian, cables, max_iterations, tolerance, tensions)
-    bound = consistency_bound(len(cables)) * robot.uncertainty.cable_length**2
+    X, cost, iterations, converged = _lm(robot, target, X, jacobian, cables, max_iterations, tolerance, tensions)
+    sigma = cable_sigmas_at(robot, rho, tensions, X)[:, cables]
+    bound = consistency_bound(len(cables)) * (sigma**2).max(axis=1)  # Σ r² against the largest σ: for choosing branches
     physical = physical_position(robot, X[:, :3])
     restarted = ~physical | ((cost > bound) & ~given)  # a physical solution from a given pose is kept (module docstring)
     if restarted.any():
@@ -249,13 +256,18 @@ def _solve(robot, rho, initial, jacobian, cables, max_iterations, tolerance, ten
                                     tensions)
         physical = physical_position(robot, X[:, :3]) & feasible
     R = rotvec_to_matrix(X[:, 3:])
+    if tensions is not None and robot.elastic:  # each cable's own σ (the tension noise propagated)
+        r = _model_lengths_from_x(robot, X, cables, tensions)[0] - target
+        consistent = ((r / cable_sigmas_at(robot, rho, tensions, X)[:, cables]) ** 2).sum(axis=1) <= consistency_bound(len(cables))
+    else:
+        consistent = cost <= bound
     return FKResult(
         positions=X[:, :3].copy(),
         rotations=R,
         residual_rms=np.sqrt(cost / len(cables)),
         iterations=iterations,
         converged=converged,
-        consistent=cost <= bound,
+        consistent=consistent,
         physical=physical,
         restarted=restarted,
     )

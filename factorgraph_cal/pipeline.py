@@ -256,9 +256,13 @@ def flag_outliers(problem: Problem, cg: CalibrationGraph, values: gtsam.Values) 
     factors). Its factors are Gaussian, so ‖whitened residual‖ = √(2 · factor error)."""
     worst: dict[int, list] = {}
     at = cg.graph.at
+    from .python_lm import pulley_batch
+
+    batch = (cg.batch or pulley_batch(problem, cg)) if problem.cable_model else None  # cable-model factors in one vectorised pass
+    norms = {} if batch is None else dict(zip(batch.factor_indices, batch.whitened_norms(values)))
     for index, k, cable in cg.cable_factors:
         factor = at(index)
-        norm = math.sqrt(2.0 * factor.error(values))
+        norm = norms[index] if index in norms else math.sqrt(2.0 * factor.error(values))
         if norm > kernel_threshold(factor.dim()):
             entry = worst.setdefault(k, [[], 0.0])
             if cable is not None:

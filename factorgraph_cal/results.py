@@ -566,7 +566,7 @@ class ResultsFile:
     targets: list[dict] | None = None
     """Per tracker target: position (platform frame, m) and position_sigma (0 where not estimated); None without [[targets]]."""
     cable_model: str = "inextensible"
-    """The cable model calibrated with: 'inextensible' (eq 1) or 'elastic' (written since the elastic model; absent: inextensible)."""
+    """The cable model calibrated with: 'inextensible' (eq 1), 'elastic' or 'catenary' (written since the elastic model; absent: inextensible)."""
 
     def robot(self) -> Robot:
         """The identified robot (DIR/robot.toml)."""

@@ -255,6 +255,25 @@ def calibration_residuals(robot: Robot, P, R, rho, tensions=None) -> np.ndarray:
     return np.reshape(L, np.shape(rho)) - (np.asarray(rho, float) + robot.offsets) * robot.stretch_factors(tensions)
 
 
+def model_sigmas(robot: Robot, rho, tensions, chords=None) -> np.ndarray:
+    """σ of each elastic cable residual e = L − (ρ + Δl)(1 + τ/EA), shape of ``rho``: the encoder and
+    tension noise propagated, σ² = (1 + τ/EA)² σ_ρ² + ((ρ + Δl) σ_τ / EA)² (nominal Δl and EA;
+    σ_τ = [uncertainty] tension, 0 when not stated). The catenary (a robot with linear_mass):
+    e = L + c − (ρ + Δl)(1 + τ/EA), so ∂e/∂τ = ∂c/∂τ − (ρ + Δl)/EA, with c over ``chords`` D_i = B_i − a_i
+    (…, m, 3), needed when σ_τ > 0. graph.elastic_sigmas is this."""
+    u = robot.uncertainty
+    s = robot.stretch_factors(tensions)
+    sigma_tau = u.tension or 0.0
+    d_tau = (np.asarray(rho, float) + robot.offsets) / robot.stiffness
+    if robot.catenary and sigma_tau > 0:
+        if chords is None:
+            raise ValueError("the catenary's tension noise needs the cables' chords")
+        from .catenary import sag_terms
+
+        d_tau = d_tau - sag_terms(chords, tensions, robot.cable_weights, robot.stiffness).d_tension
+    return np.sqrt((s * u.cable_length) ** 2 + (d_tau * sigma_tau) ** 2)
+
+
 def unwound_lengths(robot: Robot, P, R, tensions=None) -> np.ndarray:
     """The encoder readings ρ_i = L_i − Δl_i that put the platform at (P, R); elastic cables under
     ``tensions`` (N, m): ρ_i = L_i / (1 + τ_i/EA_i) − Δl_i (the unstretched length unwound); the

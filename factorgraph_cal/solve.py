@@ -42,8 +42,9 @@ class Estimate:
     gauge_note: str | None
     """Why this gauge (when the paper's choice was not taken)."""
     cable_model: str = "inextensible"
-    """'elastic' (the robot's stiffness with tensions: L = (ρ + Δl)(1 + τ/EA)) or 'inextensible' (eq 1);
-    with pulleys either runs over them."""
+    """'elastic' (the robot's stiffness with tensions: L = (ρ + Δl)(1 + τ/EA)), 'catenary' (its
+    linear_mass as well: Irvine's elastic catenary, catenary.py) or 'inextensible' (eq 1); with pulleys
+    each runs over them."""
 
 
 @dataclass(frozen=True)
@@ -238,6 +239,9 @@ def cable_tensions(robot: Robot, measurements: Measurements, self_calibration: b
 
     from .robot import NotWrenchFeasible, distributed_tensions
 
+    if robot.linear_mass is not None and not robot.elastic:
+        warnings.append("the robot file gives the cables' linear_mass but no stiffness: the catenary model needs EA, so the "
+                        "cables are calibrated as massless (give stiffness = EA, a large one for a practically inextensible cable)")
     if not robot.elastic or measurements.tensions is not None:
         return measurements
     if robot.platform_mass is None:
@@ -344,7 +348,7 @@ def _calibrate(robot, measurements, ident, val, method, self_calibration, robust
     result = Result(
         method=method, self_calibration=self_calibration, scheme=scheme, robust=robust,
         estimate=Estimate(nominal=robot, robot=identified, gauge=list(problem.layout.held) if gauge else None, gauge_note=gauge_note,
-                          cable_model="elastic" if problem.elastic else "inextensible"),
+                          cable_model="catenary" if problem.catenary else "elastic" if problem.elastic else "inextensible"),
         covariance=Covariance(names=problem.parameter_names(), matrix=full, considered=considered, data_matrix=cov),
         diagnostics=Diagnostics(
             converged=done.stage.converged, iterations=done.stage.iterations, stages=stages, chi2=chi2_value, dof=dof,

@@ -231,6 +231,11 @@ class PulleyBatch:
         d2 = ((e / self.sigma) ** 2).sum(axis=1)
         return float(sum(nm.loss(float(x)) for nm, x in zip(self.noise, d2)) if any(self.robust) else 0.5 * d2.sum())
 
+    def whitened_norms(self, values: gtsam.Values) -> np.ndarray:
+        """‖whitened residual‖ of each configuration's factor (its Gaussian noise model, no robust kernel), shape (n,)."""
+        e, _, _ = self._residuals(values, False)
+        return np.sqrt(((e / self.sigma) ** 2).sum(axis=1))
+
     def add_linear(self, linear: gtsam.GaussianFactorGraph, values: gtsam.Values) -> None:
         """Add the whitened linearisation of these factors at ``values`` to ``linear``."""
         J, Ja, Jl, bvec = self._whitened(values)

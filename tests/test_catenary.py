@@ -12,6 +12,7 @@ from factorgraph_cal.graph import Problem, build_graph, elastic_sigmas, initial_
 from factorgraph_cal.kinematics import forward_kinematics
 from factorgraph_cal.robot import GRAVITY, calibration_residuals, catenary_sag, unwound_lengths
 from factorgraph_cal.simulate import random_poses, simulate
+from factorgraph_cal.solve import calibrate
 from factors import cable_model_factor
 from test_elastic import STEEL, elastic, factor_values
 from test_factors import check_jacobians
@@ -172,3 +173,99 @@ def test_ik_and_fk_of_catenary_data_round_trip():
     assert np.abs(fk.positions - P).max() < 1e-9
     straight = forward_kinematics(replace(robot, linear_mass=None), rho, tensions=tau)
     assert np.abs(straight.positions - P).max() > 1e-4
+
+
+# ---------------------------------------------------------------- calibration against the truth
+
+
+SEEDS = range(5)
+SUSPENDED = dict(workspace=(3.0, 2.0, 1.0), rotation_deg=5.0)
+
+
+def held_exactly(data, truth):
+    """The nominal robot of ``data`` with the attachments and stiffness held at their true values, no σ
+    stated for them (as test_elastic's calibration tests), and the true linear mass."""
+    nominal = data.nominal_robot.with_parameters(attachments=truth.attachments, stiffness=truth.stiffness)
+    return replace(nominal, linear_mass=truth.linear_mass, uncertainty=replace(nominal.uncertainty, stiffness=None, attachment=0.0))
+
+
+def test_catenary_calibration_recovers_the_truth():
+    """A 15 m suspended robot with a heavy rope (0.2 kg/m, sag terms of 0.2–33 mm against σ_ρ = 0.1 mm),
+    ODR with a tracker, 60 configurations, 5 seeds, tensions measured with σ_τ = 1 N: the catenary
+    model covers the truth (≥ 95 % inside 3σ, joint NEES ≤ 1.5 per dimension on average) without a
+    warning; the straight elastic model on the same data does not, and its χ² warning fires."""
+    from test_elastic import nees
+
+    truth = catenary(cogiro(home=HOME))
+    ours, theirs, warned = [], [], []
+    for seed in SEEDS:
+        data = simulate(truth, configs=60, validation=0, outliers=0, seed=seed, **SUSPENDED)
+        nominal = held_exactly(data, truth)
+        result = calibrate(nominal, data.measurements, robust="none")
+        assert not result.warnings, result.warnings
+        assert result.estimate.cable_model == "catenary"
+        ours.append(nees(result, truth))
+        straight = calibrate(replace(nominal, linear_mass=None), data.measurements, robust="none")
+        assert straight.estimate.cable_model == "elastic"
+        theirs.append(nees(straight, truth))
+        warned.append(any(w.startswith("χ² = ") for w in straight.warnings))
+    inside, joint = np.array(ours).T
+    assert inside.mean() >= 0.95 and joint.mean() <= 1.5, ours
+    inside_straight, joint_straight = np.array(theirs).T
+    assert inside_straight.mean() < 0.95 or joint_straight.mean() > 1.5, theirs
+    assert all(warned)
+
+
+def test_check_cables_recommends_the_catenary_the_data_support():
+    """compare_cable_models with a linear mass: the catenary on heavy-rope data; the elastic model on
+    data of a rope too light to sag (1 g/m) when the robot file claims 0.2 kg/m (same poses and tensions)."""
+    from factorgraph_cal.cables import compare_cable_models
+
+    truth = catenary(cogiro(home=HOME))
+    heavy = simulate(truth, configs=40, validation=8, outliers=0, seed=6, **SUSPENDED)
+    choice = compare_cable_models(held_exactly(heavy, truth), heavy.measurements)
+    assert [f.name for f in choice.fits] == ["inextensible", "elastic", "catenary"]
+    assert choice.recommended == "catenary" and "support the catenary" in choice.verdict()
+    assert choice.fit("elastic").aic - choice.fit("catenary").aic > 100
+    light = simulate(replace(truth, linear_mass=np.full(truth.m, 1e-3)), configs=40, validation=8, outliers=0, seed=6, **SUSPENDED)
+    choice = compare_cable_models(held_exactly(light, truth), light.measurements)
+    assert choice.recommended == "elastic", choice.verdict()
+    assert choice.fit("catenary").aic - choice.fit("elastic").aic > 100
+    without = compare_cable_models(replace(held_exactly(heavy, truth), linear_mass=None), heavy.measurements)
+    assert [f.name for f in without.fits] == ["inextensible", "elastic"]
+
+
+def test_check_cables_cli_and_the_report_carry_the_catenary(tmp_path):
+    """The robot file's linear_mass: calibrate uses the catenary (results.json cable_model), check-cables
+    compares it (cables.json) and the report's verdict table carries it; without linear_mass in the
+    file, an explicit --linear-mass adds it to the comparison."""
+    import json
+
+    from conftest import run_cli
+
+    from factorgraph_cal.io import save_robot
+    from factorgraph_cal.results import write_results
+
+    truth = catenary(cogiro(home=HOME))
+    data = simulate(truth, configs=30, validation=6, outliers=0, seed=7, **SUSPENDED)
+    data.write(tmp_path / "data")
+    robot, meas = tmp_path / "data" / "robot.toml", tmp_path / "data" / "measurements.csv"
+    write_results(calibrate(data.nominal_robot, data.measurements), tmp_path / "out", data.measurements)
+    assert json.loads((tmp_path / "out" / "results.json").read_text())["cable_model"] == "catenary"
+    run = run_cli("check-cables", robot, meas, "--out", tmp_path / "out")
+    assert run.returncode == 0 and "the data support the catenary cable model" in run.stdout, run.stdout
+    assert json.loads((tmp_path / "out" / "cables.json").read_text())["cable_model"]["recommended"] == "catenary"
+    assert run_cli("report", tmp_path / "out").returncode == 0
+    md = (tmp_path / "out" / "report.md").read_text()
+    assert "| cable model | pass | calibrated with the catenary model; check-cables: the data support the catenary cable model" in md
+    bare = save_robot(replace(data.nominal_robot, linear_mass=None), tmp_path / "bare.toml")
+    run = run_cli("check-cables", bare, meas, "--linear-mass", str(HEAVY))
+    assert run.returncode == 0 and "catenary: 200 g/m of --linear-mass" in run.stdout and "support the catenary" in run.stdout, run.stdout
+
+
+def test_linear_mass_without_stiffness_is_said():
+    truth = catenary(cogiro(home=HOME))
+    data = simulate(truth, configs=30, validation=0, outliers=0, seed=2, **SUSPENDED)
+    result = calibrate(replace(held_exactly(data, truth), stiffness=None), data.measurements, robust="none")
+    assert result.estimate.cable_model == "inextensible"
+    assert any("linear_mass but no stiffness" in w for w in result.warnings)

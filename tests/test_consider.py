@@ -31,16 +31,20 @@ def with_attachment_sigma(robot, sigma):
     return replace(robot, uncertainty=replace(robot.uncertainty, attachment=sigma))
 
 
-@pytest.mark.parametrize("model", ["eq1", "pulleys", "elastic"])
+@pytest.mark.parametrize("model", ["eq1", "pulleys", "elastic", "catenary"])
 @pytest.mark.parametrize("method,self_calibration", METHODS, ids=IDS)
 def test_information_equals_gtsam(reelax8, method, self_calibration, model):
     """Λ over anchors, offsets and attachments (all GTSAM variables here, so that GTSAM computes the
     cross terms the consider covariance uses) with the poses eliminated, against GTSAM's
     parameter_information; χ² priors and the gauge's held diagonal are GTSAM's alone. Elastic cables
-    (steel, 50 kg): each cable's propagated σ and the stretch factor on the offsets, as the factors have them."""
+    (steel, 50 kg): each cable's propagated σ and the stretch factor on the offsets, as the factors have them;
+    the catenary (a 2 kg/m rope over 5 cm pulleys): the sag term's gradient in the pose, anchor and attachment rows."""
     from test_elastic import STEEL, elastic
 
-    robot = {"eq1": reelax8, "pulleys": with_pulleys(reelax8, 0.05), "elastic": elastic(reelax8, STEEL, 50.0)}[model]
+    from test_catenary import catenary
+
+    robot = {"eq1": reelax8, "pulleys": with_pulleys(reelax8, 0.05), "elastic": elastic(reelax8, STEEL, 50.0),
+             "catenary": catenary(with_pulleys(reelax8, 0.05), linear_mass=2.0, mass=50.0)}[model]
     data = simulate(robot, configs=20, validation=0, outliers=0, seed=3, tracker=not self_calibration)
     meas = data.measurements
     gauge, b_gauge, _ = choose_gauges(robot, method, self_calibration, True)
