@@ -342,24 +342,28 @@ class Problem:
         """The tensions the catenary's sag terms take (measurements.tensions), None without the catenary."""
         return self.measurements.tensions if self.measurements is not None and self.catenary else None
 
-    @cached_property
-    def sag_chords(self) -> np.ndarray | None:
-        """D_{k,i} = B_{k,i} − a_i with the nominal robot at each configuration's tracker pose (without
-        one, or in self-calibration, its FK pose), shape (K, m, 3): where the catenary's tension noise is
-        propagated into each cable's σ (elastic_sigmas), as the tensions are taken (solve.cable_tensions).
-        None without the catenary or without a tension noise."""
+    def sag_chords_of(self, rows) -> np.ndarray | None:
+        """D_{k,i} = B_{k,i} − a_i with the nominal robot at the tracker pose of each configuration of
+        ``rows`` (without one, or in self-calibration, its FK pose), shape (len(rows), m, 3): where the
+        catenary's tension noise is propagated into each cable's σ (elastic_sigmas), as the tensions are
+        taken (solve.cable_tensions). None without the catenary or without a tension noise."""
         if not self.catenary or not self.robot.uncertainty.tension:
             return None
         from .kinematics import forward_kinematics
         from .robot import attachment_points
 
         meas, robot = self.measurements, self.robot
-        use = meas.has_tracker & (not self.self_calibration)
-        P, R = meas.tracker_positions.copy(), meas.tracker_rotations.copy()
+        use = meas.has_tracker[rows] & (not self.self_calibration)
+        P, R = meas.tracker_positions[rows].copy(), meas.tracker_rotations[rows].copy()
         if (~use).any():
-            fk = forward_kinematics(robot, meas.rho[~use], tensions=meas.tensions[~use])
+            fk = forward_kinematics(robot, meas.rho[rows][~use], tensions=meas.tensions[rows][~use])
             P[~use], R[~use] = fk.positions, fk.rotations
         return attachment_points(robot, P, R) - robot.anchors
+
+    @cached_property
+    def sag_chords(self) -> np.ndarray | None:
+        """sag_chords_of every configuration, shape (K, m, 3), computed once."""
+        return self.sag_chords_of(np.arange(len(self.measurements)))
 
     @cached_property
     def elastic_sigma_rows(self) -> np.ndarray | None:
@@ -369,6 +373,16 @@ class Problem:
             return None
         meas = self.measurements
         return elastic_sigmas(self.robot, meas.rho, meas.tensions, self.sag_chords)
+
+    def elastic_sigma_row(self, k: int) -> np.ndarray:
+        """elastic_sigmas of configuration k, shape (m,): from elastic_sigma_rows once those are computed
+        (build_graph computes them for all configurations at once), else of k alone (a problem made for
+        one new configuration, as the incremental session makes them)."""
+        if "elastic_sigma_rows" in self.__dict__:
+            return self.elastic_sigma_rows[k]
+        meas = self.measurements
+        chords = self.sag_chords_of([k])
+        return elastic_sigmas(self.robot, meas.rho[k], meas.tensions[k], None if chords is None else chords[0])
 
     @property
     def cable_model(self) -> bool:
@@ -589,7 +603,7 @@ def configuration_factors(problem: Problem, k: int, pose_index: int, kernel: str
     robot, meas = problem.robot, problem.measurements
     u, m = robot.uncertainty, robot.m
     a_keys, l_keys, b_keys = _cable_keys(m, problem.estimate_attachments)
-    sigmas = problem.elastic_sigma_rows[k] if problem.elastic else None
+    sigmas = problem.elastic_sigma_row(k) if problem.elastic else None
     if problem.poses_fixed or fixed_pose is not None:
         P, R = (meas.tracker_positions[k], meas.tracker_rotations[k]) if fixed_pose is None else fixed_pose
         if fixed_pose is None:
@@ -692,6 +706,8 @@ def build_graph(problem: Problem, initial: gtsam.Values, kernel: str | None = No
     ``fixed_poses`` (P, R): hold these poses (Algorithm 1's identification step)."""
     g = CalibrationGraph(gtsam.NonlinearFactorGraph(), initial)
     add, size = g.graph.add, 0
+    if problem.elastic:
+        problem.elastic_sigma_rows  # every configuration's σ in one vectorised pass (elastic_sigma_row)
     for k in range(len(problem.measurements)):
         fixed = None if fixed_poses is None else (fixed_poses[0][k], fixed_poses[1][k])
         for factor, cable in configuration_factors(problem, k, k, kernel, fixed):

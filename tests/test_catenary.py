@@ -269,3 +269,18 @@ def test_linear_mass_without_stiffness_is_said():
     result = calibrate(replace(held_exactly(data, truth), stiffness=None), data.measurements, robust="none")
     assert result.estimate.cable_model == "inextensible"
     assert any("linear_mass but no stiffness" in w for w in result.warnings)
+
+
+def test_catenary_incremental_session_matches_batch():
+    from factorgraph_cal.incremental import IncrementalCalibration
+
+    truth = catenary(cogiro(home=HOME))
+    data = simulate(truth, configs=30, validation=0, outliers=0, seed=4, **SUSPENDED)
+    nominal = held_exactly(data, truth)
+    session = IncrementalCalibration(nominal)
+    for k in range(len(data.measurements)):
+        session.add(data.measurements.subset([k]))
+    session.refine()
+    batch = calibrate(nominal, data.measurements)
+    assert batch.estimate.cable_model == "catenary"
+    assert np.abs(session.estimate().robot.anchors - batch.robot.anchors).max() < 1e-6
