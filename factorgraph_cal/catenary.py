@@ -75,31 +75,30 @@ class IrvineSolution:
 
 def irvine_ends(fx, fz, L0, w, EA):
     """(x, z) of B relative to A and their partial derivatives in (f_x, f_z, L0) (module docstring):
-    a tuple x, z, x_fx, x_fz, x_L, z_fx, z_fz, z_L, elementwise. w > 0, f_x > 0; EA may be inf."""
-    fx, fz, L0, w, EA = np.broadcast_arrays(*(np.asarray(v, float) for v in (fx, fz, L0, w, EA)))
+    a tuple x, z, x_fx, x_fz, x_L, z_fx, z_fz, z_L, elementwise (broadcast). w > 0, f_x > 0; EA may be inf."""
+    fx, fz, L0, w, EA = (np.asarray(v, float) for v in (fx, fz, L0, w, EA))
     u2, u1 = fz, fz - w * L0
     h2, h1 = np.hypot(fx, u2), np.hypot(fx, u1)
     same = u1 * u2 > 0  # the asinh difference and g(u) = u/h differences cancel: rewritten
+    everywhere = bool(np.all(same))
     a, b = u2 / fx, u1 / fx
-    d = np.where(same, (a * h1 + b * h2) / fx, 1.0)  # asinh a − asinh b = asinh((a² − b²)/d), a − b = w L0/f_x
-    q = np.where(same, (a - b) * (a + b) / d, 0.0)
+    # asinh a − asinh b = asinh((a² − b²)/d), d = (a h1 + b h2)/f_x, a − b = w L0/f_x
+    d = (a * h1 + b * h2) / fx if everywhere else np.where(same, (a * h1 + b * h2) / fx, 1.0)
+    q = (a - b) * (a + b) / d
     small = np.abs(q) < 1e-4
     q_safe = np.where(small, 1.0, q)
-    asinhc = np.where(small, 1 - q * q / 6, np.arcsinh(q_safe) / q_safe)
-    w_safe = np.where(w > 0, w, 1.0)
-    x_sag = np.where(same, L0 * (a + b) / d * asinhc, fx / w_safe * (np.arcsinh(a) - np.arcsinh(b)))
+    x_sag = L0 * (a + b) / d * np.where(small, 1 - q * q / 6, np.arcsinh(q_safe) / q_safe)
+    den = u2 * h1 + u1 * h2 if everywhere else np.where(same, u2 * h1 + u1 * h2, 1.0)
+    G = fx * fx * L0 * (u2 + u1) / (den * h1 * h2)  # (u_2/h_2 − u_1/h_1)/w without the cancellation
+    if not everywhere:  # opposite signs (the cable's low point inside the span): the differences do not cancel
+        w_safe = np.where(w > 0, w, 1.0)
+        x_sag = np.where(same, x_sag, fx / w_safe * (np.arcsinh(a) - np.arcsinh(b)))
+        G = np.where(same, G, (u2 / h2 - u1 / h1) / w_safe)
     x = fx * L0 / EA + x_sag
     z = (fz * L0 - w * L0**2 / 2) / EA + L0 * (u2 + u1) / (h2 + h1)
-    # G = (u_2/h_2 − u_1/h_1)/w and K = (1/h_2 − 1/h_1)/w without the cancellation
-    den = np.where(same, u2 * h1 + u1 * h2, 1.0)
-    G = np.where(same, fx * fx * L0 * (u2 + u1) / (den * h1 * h2), (u2 / h2 - u1 / h1) / w_safe)
-    K = -L0 * (u1 + u2) / ((h1 + h2) * h1 * h2)
-    x_fx = L0 / EA + x_sag / fx - G
+    K = -L0 * (u1 + u2) / ((h1 + h2) * h1 * h2)  # (1/h_2 − 1/h_1)/w without the cancellation
     x_fz = fx * K
-    x_L = fx / EA + fx / h1
-    z_fz = L0 / EA + G
-    z_L = u1 / EA + u1 / h1
-    return x, z, x_fx, x_fz, x_L, x_fz, z_fz, z_L
+    return x, z, L0 / EA + x_sag / fx - G, x_fz, fx / EA + fx / h1, x_fz, L0 / EA + G, u1 / EA + u1 / h1
 
 
 def solve_irvine(span, rise, tension, weight, stiffness) -> IrvineSolution:
@@ -108,40 +107,30 @@ def solve_irvine(span, rise, tension, weight, stiffness) -> IrvineSolution:
     method from the straight elastic cable (module docstring)."""
     X, Z, tau, w, EA = np.broadcast_arrays(*(np.asarray(v, float) for v in (span, rise, tension, weight, stiffness)))
     shape = X.shape
-    X, Z, tau, w, EA = (v.ravel().copy() for v in (X, Z, tau, w, EA))
+    X, Z, tau, w, EA = (v.ravel() for v in (X, Z, tau, w, EA))
     chord = np.hypot(X, Z)
+    vertical = X <= VERTICAL * chord
     X = np.maximum(X, VERTICAL * chord)
     L0 = chord / (1 + tau / EA)
     limit = np.pi / 2 - 1e-12
     # the parabolic cable: the mean vertical force is along the chord, and B's exceeds it by half the weight
     theta = np.clip(np.arctan2(Z / X + w * L0 * chord / (2 * tau * X), 1.0), -limit, limit)
-    active = np.ones(len(X), bool)
-    for _ in range(MAX_ITERATIONS):
-        i = np.flatnonzero(active)
-        if not len(i):
-            break
-        c, s = np.cos(theta[i]), np.sin(theta[i])
-        fx, fz = tau[i] * c, tau[i] * s
-        x, z, x_fx, x_fz, x_L, z_fx, z_fz, z_L = irvine_ends(fx, fz, L0[i], w[i], EA[i])
-        rx, rz = x - X[i], z - Z[i]
-        done = np.maximum(np.abs(rx), np.abs(rz)) <= RELATIVE_TOLERANCE * chord[i]
+    for iteration in range(MAX_ITERATIONS + 1):  # every entry each round: cheaper than indexing the few left
+        fx, fz = tau * np.cos(theta), tau * np.sin(theta)
+        x, z, x_fx, x_fz, x_L, z_fx, z_fz, z_L = irvine_ends(fx, fz, L0, w, EA)
+        rx, rz = x - X, z - Z
         x_t, z_t = -fz * x_fx + fx * x_fz, -fz * z_fx + fx * z_fz  # ∂/∂θ
         det = x_t * z_L - x_L * z_t
-        ok = np.abs(det) > 0
-        det = np.where(ok, det, 1.0)
-        d_theta = -(z_L * rx - x_L * rz) / det
+        done = (np.maximum(np.abs(rx), np.abs(rz)) <= RELATIVE_TOLERANCE * chord) | ~(np.abs(det) > 0)
+        if done.all() or iteration == MAX_ITERATIONS:
+            break
+        det = np.where(done, 1.0, det)
+        d_theta = np.clip(-(z_L * rx - x_L * rz) / det, -0.3, 0.3)  # a damped step: θ inside (−π/2, π/2), L0 positive
         d_L = -(-z_t * rx + x_t * rz) / det
-        d_theta = np.clip(d_theta, -0.3, 0.3)  # a damped step: θ stays inside (−π/2, π/2), L0 positive
-        d_L = np.where(L0[i] + d_L <= 0.5 * L0[i], -0.5 * L0[i], d_L)
-        theta[i] = np.where(done | ~ok, theta[i], np.clip(theta[i] + d_theta, -limit, limit))
-        L0[i] = np.where(done | ~ok, L0[i], L0[i] + d_L)
-        active[i[done | ~ok]] = False
-    c, s = np.cos(theta), np.sin(theta)
-    fx, fz = tau * c, tau * s
-    x, z, x_fx, x_fz, x_L, z_fx, z_fz, z_L = irvine_ends(fx, fz, L0, w, EA)
-    converged = np.maximum(np.abs(x - X), np.abs(z - Z)) <= ACCEPT_TOLERANCE * chord
-    x_t, z_t = -fz * x_fx + fx * x_fz, -fz * z_fx + fx * z_fz
-    det = x_t * z_L - x_L * z_t
+        d_L = np.maximum(d_L, -0.5 * L0)
+        theta = np.where(done, theta, np.clip(theta + d_theta, -limit, limit))
+        L0 = np.where(done, L0, L0 + d_L)
+    converged = np.maximum(np.abs(rx), np.abs(rz)) <= ACCEPT_TOLERANCE * chord
     det = np.where(det != 0, det, np.inf)
     # implicit derivatives: J (dθ, dL0) = (dX, dZ) − (x_p, z_p) dp; the L0 row of J⁻¹ is (−z_t, x_t)/det
     dL_dX, dL_dZ = -z_t / det, x_t / det
@@ -149,7 +138,7 @@ def solve_irvine(span, rise, tension, weight, stiffness) -> IrvineSolution:
     x_ea, z_ea = -fx * L0 / EA**2, -(fz * L0 - w * L0**2 / 2) / EA**2
     dL_dtau = -(dL_dX * x_tau + dL_dZ * z_tau)
     dL_dea = -(dL_dX * x_ea + dL_dZ * z_ea)
-    dL_dX = np.where(X <= VERTICAL * chord, 0.0, dL_dX)  # the vertical limit: L0 is even in X
+    dL_dX = np.where(vertical, 0.0, dL_dX)  # the vertical limit: L0 is even in X
     out = (L0, fx, fz, dL_dX, dL_dZ, dL_dtau, dL_dea)
     return IrvineSolution(*(v.reshape(shape) for v in out), converged=converged.reshape(shape))
 

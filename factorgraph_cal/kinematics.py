@@ -23,8 +23,8 @@ from functools import lru_cache
 
 import numpy as np
 from .chisquare import isf
-from .robot import (ROTATION_VECTOR_JACOBIANS, Robot, attachment_points, cable_lengths, catenary_sag, is_wrench_feasible, jacobian_rotation_vector,
-                    model_sigmas)
+from .robot import (ROTATION_VECTOR_JACOBIANS, Robot, attachment_points, cable_directions, cable_lengths, catenary_sag, is_wrench_feasible,
+                    jacobian_rotation_vector, model_sigmas)
 from .rotations import matrix_to_quaternion, matrix_to_rotvec, rotvec_to_matrix
 
 JACOBIANS = ("finite-differences",) + ROTATION_VECTOR_JACOBIANS
@@ -101,7 +101,7 @@ def _lengths_from_x(robot: Robot, X: np.ndarray, cables) -> np.ndarray:
     return cable_lengths(robot, X[:, :3], R).reshape(len(X), -1)[:, cables]
 
 
-def _jacobian(robot: Robot, X: np.ndarray, cables, kind: str, step: float = 1e-6) -> np.ndarray:
+def _jacobian(robot: Robot, X: np.ndarray, cables, kind: str, step: float = 1e-6, directions=None) -> np.ndarray:
     if kind == "finite-differences":
         J = np.empty((len(X), len(cables), 6))
         for k in range(6):
@@ -109,7 +109,7 @@ def _jacobian(robot: Robot, X: np.ndarray, cables, kind: str, step: float = 1e-6
             dX[k] = step
             J[:, :, k] = (_lengths_from_x(robot, X + dX, cables) - _lengths_from_x(robot, X - dX, cables)) / (2 * step)
         return J
-    return jacobian_rotation_vector(robot, X[:, :3], X[:, 3:], kind).reshape(len(X), robot.m, 6)[:, cables]
+    return jacobian_rotation_vector(robot, X[:, :3], X[:, 3:], kind, directions).reshape(len(X), robot.m, 6)[:, cables]
 
 
 def restart_positions(robot: Robot) -> np.ndarray:
@@ -148,24 +148,25 @@ def _initial_x(robot: Robot, n: int, initial) -> tuple[np.ndarray, np.ndarray]:
     return X, given
 
 
-def _model_lengths_from_x(robot: Robot, X: np.ndarray, cables, tensions=None) -> tuple[np.ndarray, np.ndarray]:
-    """(L_i(X) of the cables, per row whether the cable model holds there): with the catenary (robot.catenary
-    and ``tensions``) L_i + c_i(X), False where a cable is slack at X (its c then 0)."""
+def _model_lengths_from_x(robot: Robot, X: np.ndarray, cables, tensions=None):
+    """(L_i(X) of the cables, per row whether the cable model holds there, ∂L/∂B or None): with the
+    catenary (robot.catenary and ``tensions``) L_i + c_i(X), False where a cable is slack at X (its c
+    then 0), and robot.model_directions."""
     if tensions is None or not robot.catenary:
-        return _lengths_from_x(robot, X, cables), np.ones(len(X), bool)
+        return _lengths_from_x(robot, X, cables), np.ones(len(X), bool), None
     R = rotvec_to_matrix(X[:, 3:])
     sag = catenary_sag(robot, X[:, :3], R, tensions, strict=False)
     L = cable_lengths(robot, X[:, :3], R).reshape(len(X), -1) + sag.terms
-    return L[:, cables], sag.converged[:, cables].all(axis=1)
+    return L[:, cables], sag.converged[:, cables].all(axis=1), cable_directions(robot, X[:, :3], R) + sag.gradient
 
 
 def _lm(robot, target, X, jacobian, cables, max_iterations, tolerance, tensions=None):
     """Levenberg–Marquardt on every row of X at once: (X, cost, iterations, converged). With the
     catenary (``tensions`` on a robot with stiffness and linear mass) the residual is the model's,
-    L_i + c_i − target, and the Jacobian eq 1's: c varies with the pose by ∂c/∂B ≈ c/L (millimetres
-    over metres), so the steps converge to the exact solution, linearly at that rate (a fixed point
-    on c inside the iterations); a row whose catenary fails where it ends is not converged."""
-    r = _model_lengths_from_x(robot, X, cables, tensions)[0] - target
+    L_i + c_i − target, and the Jacobian has ∂(L + c)/∂B (robot.model_directions); a row whose
+    catenary fails where it ends is not converged."""
+    L, ok, g = _model_lengths_from_x(robot, X, cables, tensions)
+    r = L - target
     cost = np.einsum("ni,ni->n", r, r)
     mu = np.full(len(X), 1e-6)
     iterations = np.zeros(len(X), int)
@@ -174,26 +175,26 @@ def _lm(robot, target, X, jacobian, cables, max_iterations, tolerance, tensions=
         if not active.any():
             break
         idx = np.flatnonzero(active)
-        J = _jacobian(robot, X[idx], cables, jacobian)
+        J = _jacobian(robot, X[idx], cables, jacobian, directions=None if g is None else g[idx])
         JtJ = np.einsum("nki,nkj->nij", J, J)
         Jtr = np.einsum("nki,nk->ni", J, r[idx])
         damped = JtJ + mu[idx, None, None] * np.eye(6) * (1 + np.einsum("nii->ni", JtJ)[:, :, None])
         step = -np.linalg.solve(damped, Jtr[..., None])[..., 0]
         X_new = X[idx] + step
-        r_new = _model_lengths_from_x(robot, X_new, cables, None if tensions is None else tensions[idx])[0] - target[idx]
+        L_new, ok_new, g_new = _model_lengths_from_x(robot, X_new, cables, None if tensions is None else tensions[idx])
+        r_new = L_new - target[idx]
         cost_new = np.einsum("ni,ni->n", r_new, r_new)
         better = cost_new <= cost[idx]
         accept = idx[better]
-        X[accept], r[accept], cost[accept] = X_new[better], r_new[better], cost_new[better]
+        X[accept], r[accept], cost[accept], ok[accept] = X_new[better], r_new[better], cost_new[better], ok_new[better]
+        if g is not None:
+            g[accept] = g_new[better]
         mu[accept] = np.maximum(mu[accept] / 10, 1e-12)
         mu[idx[~better]] *= 10
         iterations[idx] += 1
         done = (np.linalg.norm(step, axis=1) < tolerance) | (mu[idx] > 1e8)
         active[idx[done]] = False
-    converged = ~active
-    if tensions is not None and robot.catenary:
-        converged &= _model_lengths_from_x(robot, X, cables, tensions)[1]
-    return X, cost, iterations, converged
+    return X, cost, iterations, ~active & ok
 
 
 def cable_sigmas_at(robot: Robot, rho, tensions, X) -> np.ndarray:
@@ -211,15 +212,23 @@ def _choose_branches(robot, target, X, cost, iterations, converged, bad, bound, 
     (wrench-feasible under the platform weight when platform_mass is given); a physical first
     solution only by a restart whose residual is consistent where the first one's is not (a better
     branch, not a rounding-level improvement). Updates X, cost, iterations and converged in place;
-    returns per configuration False where no physical, wrench-feasible solution was found."""
+    returns per configuration False where no physical, wrench-feasible solution was found.
+
+    With the catenary the restarts hold each configuration's sag terms at those of its first solution
+    (they find the branch; c changes by ∂c/∂B ≈ c/L with the pose), and the chosen one is then solved
+    with the full model from there."""
     starts = restart_positions(robot)
     idx = np.flatnonzero(bad)
     k = len(starts)
     Xs = np.zeros((len(idx) * k, 6))
     Xs[:, :3] = np.tile(starts, (len(idx), 1))
-    Xr, cr, itr, cvr = _lm(robot, np.repeat(target[idx], k, axis=0), Xs, jacobian, cables, min(max_iterations, RESTART_ITERATIONS), tolerance,
-                           None if tensions is None else np.repeat(tensions[idx], k, axis=0))
+    sagging = tensions is not None and robot.catenary
+    frozen = target[idx]
+    if sagging:
+        frozen = frozen - _model_lengths_from_x(robot, X[idx], cables, tensions[idx])[0] + _lengths_from_x(robot, X[idx], cables)
+    Xr, cr, itr, cvr = _lm(robot, np.repeat(frozen, k, axis=0), Xs, jacobian, cables, min(max_iterations, RESTART_ITERATIONS), tolerance)
     found = np.ones(len(X), bool)
+    polish = []
     for j, c in enumerate(idx):
         rows = j * k + np.arange(k)
         rows = rows[physical_position(robot, Xr[rows, :3]) & cvr[rows]]
@@ -235,6 +244,11 @@ def _choose_branches(robot, target, X, cost, iterations, converged, bad, bound, 
             found[c] = first_physical
             continue
         X[c], cost[c], iterations[c], converged[c] = Xr[chosen], cr[chosen], iterations[c] + itr[chosen], cvr[chosen]
+        polish.append(c)
+    if sagging and polish:
+        X[polish], cost[polish], it, converged[polish] = _lm(robot, target[polish], X[polish], jacobian, cables, max_iterations, tolerance,
+                                                             tensions[polish])
+        iterations[polish] += it
     return found
 
 

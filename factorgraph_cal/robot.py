@@ -315,13 +315,14 @@ def _unit_and_lever(robot: Robot, P, R, directions=None):
     return n, Rb, R, single
 
 
-def jacobian_classical(robot: Robot, P, R) -> np.ndarray:
+def jacobian_classical(robot: Robot, P, R, directions=None) -> np.ndarray:
     """Inverse kinematic Jacobian J_inv = [n_i, n_i × B_iC] (§2.1.4), shape (N, m, 6).
 
     Maps the platform twist [v, Ω] (velocity of C and angular velocity, both in the base frame)
-    to the cable length rates: L̇ = J_inv [v; Ω].
+    to the cable length rates: L̇ = J_inv [v; Ω]. ``directions`` (N, m, 3): ∂L/∂B in place of n
+    (model_directions: the catenary's).
     """
-    n, Rb, _, single = _unit_and_lever(robot, P, R)
+    n, Rb, _, single = _unit_and_lever(robot, P, R, directions)
     J = np.concatenate([n, np.cross(n, -Rb)], axis=-1)
     return J[0] if single else J
 
@@ -341,18 +342,19 @@ def left_jacobian_so3(delta: np.ndarray) -> np.ndarray:
 ROTATION_VECTOR_JACOBIANS = ("first-order", "second-order", "exact")
 
 
-def jacobian_rotation_vector(robot: Robot, P, delta, order: str = "exact") -> np.ndarray:
+def jacobian_rotation_vector(robot: Robot, P, delta, order: str = "exact", directions=None) -> np.ndarray:
     """∂L/∂X for the paper's coordinates X = [x, y, z, α v] (§2.1.4), shape (N, m, 6).
 
     ``first-order``: Ω ≈ δ̇ (eq 4), the classical J_inv. ``second-order``: Ω ≈ (I + M) δ̇ with
     M = [α v / 2]×, i.e. eq 5 / eq 6: J_inv2 = J_inv (I + M). ``exact``: Ω = J_l(δ) δ̇ (eq 3).
+    ``directions``: as jacobian_classical.
     """
     from .rotations import rotvec_to_matrix
 
     P_ = np.atleast_2d(P)
     delta_ = np.atleast_2d(delta)
     R = rotvec_to_matrix(delta_)
-    J = jacobian_classical(robot, P_, R).reshape(-1, robot.m, 6)
+    J = jacobian_classical(robot, P_, R, directions).reshape(-1, robot.m, 6)
     if order == "first-order":
         T = np.broadcast_to(np.eye(3), (len(P_), 3, 3))
     elif order == "second-order":

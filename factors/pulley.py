@@ -221,7 +221,12 @@ class PulleyBatch:
         a = np.array([values.atPoint3(k) for k in self.anchor_keys])
         beta = np.array([values.atDouble(k) for k in self.offset_keys])
         B = P[:, None, :] + np.einsum("nij,mj->nmi", R, self.b)
-        L, t, _, _ = cable_model_lengths(np.broadcast_to(a, B.shape), B, self.radii, self.axes, self.tensions, self.weights, self.stiffness)
+        last = getattr(self, "_last", None)  # LM linearises where it last evaluated the error: the same geometry
+        if last is not None and np.array_equal(last[0], a) and np.array_equal(last[1], B):
+            L, t = last[2]
+        else:
+            L, t, _, _ = cable_model_lengths(np.broadcast_to(a, B.shape), B, self.radii, self.axes, self.tensions, self.weights, self.stiffness)
+            self._last = (a, B, (L, t))
         e = L - (self.rho - beta) * self.s
         return (e, t, R) if jacobians else (e, None, None)
 

@@ -173,6 +173,9 @@ def test_ik_and_fk_of_catenary_data_round_trip():
     assert np.abs(fk.positions - P).max() < 1e-9
     straight = forward_kinematics(replace(robot, linear_mass=None), rho, tensions=tau)
     assert np.abs(straight.positions - P).max() > 1e-4
+    mirror = P * [1, 1, -1] + [0, 0, 2 * 5.4]  # started from the mirror pose above the anchors: restarts, then the catenary
+    fk = forward_kinematics(robot, rho, initial=(mirror, R), tensions=tau)
+    assert fk.restarted.all() and fk.consistent.all() and np.abs(fk.positions - P).max() < 1e-9
 
 
 # ---------------------------------------------------------------- calibration against the truth
