@@ -39,8 +39,11 @@ from dataclasses import dataclass
 import numpy as np
 
 MAX_ITERATIONS = 60
-RELATIVE_TOLERANCE = 1e-13
-"""Newton stops when the end-position mismatch is below this fraction of the chord."""
+RELATIVE_TOLERANCE = 1e-10
+"""Once every end-position mismatch is below this fraction of its chord, Newton takes one more step
+(quadratic convergence: to rounding) on every cable and stops. Every cable takes every step, so L0 is
+a smooth function of the chord and tension (no cable frozen at a tolerance: an optimiser on top sees
+no jumps)."""
 ACCEPT_TOLERANCE = 1e-9
 """A solution is accepted (converged) when its end-position mismatch is below this fraction of the chord."""
 VERTICAL = 1e-9
@@ -115,21 +118,22 @@ def solve_irvine(span, rise, tension, weight, stiffness) -> IrvineSolution:
     limit = np.pi / 2 - 1e-12
     # the parabolic cable: the mean vertical force is along the chord, and B's exceeds it by half the weight
     theta = np.clip(np.arctan2(Z / X + w * L0 * chord / (2 * tau * X), 1.0), -limit, limit)
-    for iteration in range(MAX_ITERATIONS + 1):  # every entry each round: cheaper than indexing the few left
+    last = False
+    for iteration in range(MAX_ITERATIONS + 1):
         fx, fz = tau * np.cos(theta), tau * np.sin(theta)
         x, z, x_fx, x_fz, x_L, z_fx, z_fz, z_L = irvine_ends(fx, fz, L0, w, EA)
         rx, rz = x - X, z - Z
         x_t, z_t = -fz * x_fx + fx * x_fz, -fz * z_fx + fx * z_fz  # ∂/∂θ
         det = x_t * z_L - x_L * z_t
-        done = (np.maximum(np.abs(rx), np.abs(rz)) <= RELATIVE_TOLERANCE * chord) | ~(np.abs(det) > 0)
-        if done.all() or iteration == MAX_ITERATIONS:
+        if last or iteration == MAX_ITERATIONS:
             break
-        det = np.where(done, 1.0, det)
+        last = bool((np.maximum(np.abs(rx), np.abs(rz)) <= RELATIVE_TOLERANCE * chord).all())  # then one more step
+        ok = np.abs(det) > 0
+        det = np.where(ok, det, 1.0)
         d_theta = np.clip(-(z_L * rx - x_L * rz) / det, -0.3, 0.3)  # a damped step: θ inside (−π/2, π/2), L0 positive
-        d_L = -(-z_t * rx + x_t * rz) / det
-        d_L = np.maximum(d_L, -0.5 * L0)
-        theta = np.where(done, theta, np.clip(theta + d_theta, -limit, limit))
-        L0 = np.where(done, L0, L0 + d_L)
+        d_L = np.maximum(-(-z_t * rx + x_t * rz) / det, -0.5 * L0)
+        theta = np.where(ok, np.clip(theta + d_theta, -limit, limit), theta)
+        L0 = np.where(ok, L0 + d_L, L0)
     converged = np.maximum(np.abs(rx), np.abs(rz)) <= ACCEPT_TOLERANCE * chord
     det = np.where(det != 0, det, np.inf)
     # implicit derivatives: J (dθ, dL0) = (dX, dZ) − (x_p, z_p) dp; the L0 row of J⁻¹ is (−z_t, x_t)/det

@@ -62,7 +62,9 @@ class FKResult:
     consistent: np.ndarray | None = None
     """Per configuration: the residual is consistent with σ_cable_length, Σ_i (r_i/σ)² ≤
     consistency_bound(cables) (χ², cables − 6 dof, tail CONSISTENCY_TAIL); with tensions on elastic
-    cables σ_i is each cable's with the tension noise propagated (cable_sigmas_at). Converged but not
+    cables and a stated tension noise σ_i is each cable's with it propagated (cable_sigmas_at), and
+    FK is the least squares weighted by them (``weighted``) wherever the unweighted one does not
+    already prove the configuration inconsistent. Converged but not
     consistent: "converged to an inconsistent residual" (see ``inconsistent``)."""
     physical: np.ndarray | None = None
     """Per configuration: the platform is below the highest anchor and within the anchors' horizontal
@@ -160,13 +162,15 @@ def _model_lengths_from_x(robot: Robot, X: np.ndarray, cables, tensions=None):
     return L[:, cables], sag.converged[:, cables].all(axis=1), cable_directions(robot, X[:, :3], R) + sag.gradient
 
 
-def _lm(robot, target, X, jacobian, cables, max_iterations, tolerance, tensions=None):
+def _lm(robot, target, X, jacobian, cables, max_iterations, tolerance, tensions=None, weights=None):
     """Levenberg–Marquardt on every row of X at once: (X, cost, iterations, converged). With the
     catenary (``tensions`` on a robot with stiffness and linear mass) the residual is the model's,
     L_i + c_i − target, and the Jacobian has ∂(L + c)/∂B (robot.model_directions); a row whose
-    catenary fails where it ends is not converged."""
+    catenary fails where it ends is not converged. ``weights`` (N, cables): each residual's weight
+    σ_ρ/σ_i (cost Σ (w r)²)."""
+    w = 1.0 if weights is None else weights
     L, ok, g = _model_lengths_from_x(robot, X, cables, tensions)
-    r = L - target
+    r = (L - target) * w
     cost = np.einsum("ni,ni->n", r, r)
     mu = np.full(len(X), 1e-6)
     iterations = np.zeros(len(X), int)
@@ -176,13 +180,15 @@ def _lm(robot, target, X, jacobian, cables, max_iterations, tolerance, tensions=
             break
         idx = np.flatnonzero(active)
         J = _jacobian(robot, X[idx], cables, jacobian, directions=None if g is None else g[idx])
+        if weights is not None:
+            J = J * weights[idx, :, None]
         JtJ = np.einsum("nki,nkj->nij", J, J)
         Jtr = np.einsum("nki,nk->ni", J, r[idx])
         damped = JtJ + mu[idx, None, None] * np.eye(6) * (1 + np.einsum("nii->ni", JtJ)[:, :, None])
         step = -np.linalg.solve(damped, Jtr[..., None])[..., 0]
         X_new = X[idx] + step
         L_new, ok_new, g_new = _model_lengths_from_x(robot, X_new, cables, None if tensions is None else tensions[idx])
-        r_new = L_new - target[idx]
+        r_new = (L_new - target[idx]) * (1.0 if weights is None else weights[idx])
         cost_new = np.einsum("ni,ni->n", r_new, r_new)
         better = cost_new <= cost[idx]
         accept = idx[better]
@@ -197,6 +203,11 @@ def _lm(robot, target, X, jacobian, cables, max_iterations, tolerance, tensions=
     return X, cost, iterations, ~active & ok
 
 
+def weighted(robot: Robot, tensions) -> bool:
+    """FK weighs each cable by its own σ: tensions on elastic cables with a stated tension noise."""
+    return tensions is not None and robot.elastic and bool(robot.uncertainty.tension)
+
+
 def cable_sigmas_at(robot: Robot, rho, tensions, X) -> np.ndarray:
     """σ of each cable's FK residual, shape (N, m): σ_cable_length, or with tensions on elastic cables
     the encoder and tension noise propagated (robot.model_sigmas; the catenary's over the chords at the poses X)."""
@@ -206,7 +217,8 @@ def cable_sigmas_at(robot: Robot, rho, tensions, X) -> np.ndarray:
     return model_sigmas(robot, rho, tensions, attachment_points(robot, P, R) - robot.anchors if robot.catenary else None)
 
 
-def _choose_branches(robot, target, X, cost, iterations, converged, bad, bound, jacobian, cables, max_iterations, tolerance, tensions=None):
+def _choose_branches(robot, target, X, cost, iterations, converged, bad, bound, jacobian, cables, max_iterations, tolerance, tensions=None,
+                     weights=None):
     """For the configurations ``bad``, solve again from restart_positions. A first solution that is not
     physical is replaced by the lowest residual among the physical, wrench-feasible, converged restarts
     (wrench-feasible under the platform weight when platform_mass is given); a physical first
@@ -226,7 +238,8 @@ def _choose_branches(robot, target, X, cost, iterations, converged, bad, bound, 
     frozen = target[idx]
     if sagging:
         frozen = frozen - _model_lengths_from_x(robot, X[idx], cables, tensions[idx])[0] + _lengths_from_x(robot, X[idx], cables)
-    Xr, cr, itr, cvr = _lm(robot, np.repeat(frozen, k, axis=0), Xs, jacobian, cables, min(max_iterations, RESTART_ITERATIONS), tolerance)
+    Xr, cr, itr, cvr = _lm(robot, np.repeat(frozen, k, axis=0), Xs, jacobian, cables, min(max_iterations, RESTART_ITERATIONS), tolerance,
+                           weights=None if weights is None else np.repeat(weights[idx], k, axis=0))
     found = np.ones(len(X), bool)
     polish = []
     for j, c in enumerate(idx):
@@ -234,7 +247,7 @@ def _choose_branches(robot, target, X, cost, iterations, converged, bad, bound, 
         rows = rows[physical_position(robot, Xr[rows, :3]) & cvr[rows]]
         first_physical = physical_position(robot, X[c, :3])[0]
         if first_physical:
-            rows = rows[cr[rows] <= bound[c]] if cost[c] > bound[c] else rows[:0]
+            rows = rows[cr[rows] <= bound] if cost[c] > bound else rows[:0]
         chosen = None
         for q in rows[np.argsort(cr[rows], kind="stable")]:
             if robot.platform_mass is None or is_wrench_feasible(robot, Xr[q, :3], rotvec_to_matrix(Xr[q, 3:])):
@@ -247,7 +260,7 @@ def _choose_branches(robot, target, X, cost, iterations, converged, bad, bound, 
         polish.append(c)
     if sagging and polish:
         X[polish], cost[polish], it, converged[polish] = _lm(robot, target[polish], X[polish], jacobian, cables, max_iterations, tolerance,
-                                                             tensions[polish])
+                                                             tensions[polish], None if weights is None else weights[polish])
         iterations[polish] += it
     return found
 
@@ -261,27 +274,34 @@ def _solve(robot, rho, initial, jacobian, cables, max_iterations, tolerance, ten
     target = ((rho + robot.offsets) * stretch)[:, cables]  # elastic cables: the stretched lengths
     X, given = _initial_x(robot, len(rho), initial)
     X, cost, iterations, converged = _lm(robot, target, X, jacobian, cables, max_iterations, tolerance, tensions)
-    sigma = cable_sigmas_at(robot, rho, tensions, X)[:, cables]
-    bound = consistency_bound(len(cables)) * (sigma**2).max(axis=1)  # Σ r² against the largest σ: for choosing branches
+    bound = consistency_bound(len(cables)) * robot.uncertainty.cable_length**2
+    weights = None
+    if weighted(robot, tensions):  # each cable by its own σ (the tension noise propagated; the catenary's at the chords of this first solution)
+        sigma = cable_sigmas_at(robot, rho, tensions, X)[:, cables]
+        weights = robot.uncertainty.cable_length / sigma
+        # Σ r² ≥ Σ r_unweighted² > bound · max σ²/σ_ρ² proves a configuration inconsistent under any weights: it keeps its unweighted
+        # solution (a large residual, where the weighted problem converges slowly) and its verdict
+        maybe = cost <= consistency_bound(len(cables)) * (sigma**2).max(axis=1)
+        weights[~maybe] = 1.0
+        if maybe.any():
+            X[maybe], cost[maybe], more, converged[maybe] = _lm(robot, target[maybe], X[maybe], jacobian, cables, max_iterations, tolerance,
+                                                                None if tensions is None else tensions[maybe], weights[maybe])
+            iterations[maybe] += more
     physical = physical_position(robot, X[:, :3])
     restarted = ~physical | ((cost > bound) & ~given)  # a physical solution from a given pose is kept (module docstring)
     if restarted.any():
         feasible = _choose_branches(robot, target, X, cost, iterations, converged, restarted, bound, jacobian, cables, max_iterations, tolerance,
-                                    tensions)
+                                    tensions, weights)
         physical = physical_position(robot, X[:, :3]) & feasible
     R = rotvec_to_matrix(X[:, 3:])
-    if tensions is not None and robot.elastic:  # each cable's own σ (the tension noise propagated)
-        r = _model_lengths_from_x(robot, X, cables, tensions)[0] - target
-        consistent = ((r / cable_sigmas_at(robot, rho, tensions, X)[:, cables]) ** 2).sum(axis=1) <= consistency_bound(len(cables))
-    else:
-        consistent = cost <= bound
+    r = _model_lengths_from_x(robot, X, cables, tensions)[0] - target if weights is not None else None
     return FKResult(
         positions=X[:, :3].copy(),
         rotations=R,
-        residual_rms=np.sqrt(cost / len(cables)),
+        residual_rms=np.sqrt(cost / len(cables)) if r is None else np.sqrt((r**2).mean(axis=1)),
         iterations=iterations,
         converged=converged,
-        consistent=consistent,
+        consistent=cost <= bound,
         physical=physical,
         restarted=restarted,
     )
