@@ -316,7 +316,9 @@ def forward_kinematics(
     ``rho``: unwound lengths, shape (N, m). ``initial``: (P, R) to start from, e.g. the tracker poses
     (rows of NaN: no pose for that configuration), else Robot.home_position(). ``jacobian``: one of JACOBIANS
     (§2.1.4). Levenberg–Marquardt, batched over configurations. ``tensions`` (N, m), N: elastic cables
-    (a robot with stiffness) solve L_i(pose) = (ρ_i + Δl_i)(1 + τ_i/EA_i) instead.
+    (a robot with stiffness) solve L_i(pose) = (ρ_i + Δl_i)(1 + τ_i/EA_i) instead, the catenary (linear
+    mass too) L_i(pose) + c_i(pose) = (ρ_i + Δl_i)(1 + τ_i/EA_i) (catenary.py), each weighted by its
+    cable's σ when the tension noise is stated (FKResult.consistent).
     """
     return _solve(robot, rho, initial, jacobian, np.arange(robot.m), max_iterations, tolerance, tensions)
 
