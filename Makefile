@@ -28,7 +28,7 @@ test: install
 	$(BIN)/python -m pytest
 
 bench: install
-	cd benchmarks && for b in bench_fk bench_calibrate bench_incremental bench_cli bench_service bench_plan bench_pulleys bench_trials bench_trials_heavy bench_global_minimum bench_screening bench_consider bench_elastic bench_targets bench_frame_consider; do \
+	cd benchmarks && for b in bench_fk bench_calibrate bench_incremental bench_cli bench_service bench_plan bench_pulleys bench_trials bench_trials_heavy bench_global_minimum bench_screening bench_consider bench_elastic bench_catenary bench_targets bench_frame_consider; do \
 		../$(BIN)/python $$b.py || exit 1; done
 
 # regenerate the bundled dataset (seeded: the same files every time)
