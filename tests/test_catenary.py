@@ -287,3 +287,20 @@ def test_catenary_incremental_session_matches_batch():
     batch = calibrate(nominal, data.measurements)
     assert batch.estimate.cable_model == "catenary"
     assert np.abs(session.estimate().robot.anchors - batch.robot.anchors).max() < 1e-6
+
+
+def test_stiffness_estimated_with_the_catenary():
+    """--estimate ...,stiffness on catenary data (EA drawn 5 % off, its prior): the sag term's ∂c/∂EA in
+    the factor; the truth covered jointly with the anchors and offsets, EA to well inside its prior."""
+    from test_elastic import nees
+
+    truth = catenary(cogiro(home=HOME))
+    for seed in range(2):
+        data = simulate(truth, configs=60, validation=0, outliers=0, seed=seed, **SUSPENDED)
+        nominal = data.nominal_robot.with_parameters(attachments=truth.attachments)
+        nominal = replace(nominal, uncertainty=replace(nominal.uncertainty, attachment=0.0))
+        result = calibrate(nominal, data.measurements, robust="none", estimate=("anchors", "offsets", "stiffness"))
+        assert result.estimate.cable_model == "catenary" and not result.warnings, result.warnings
+        inside, joint = nees(result, truth, ("anchors", "offsets", "stiffness"))
+        assert inside >= 0.95 and joint <= 1.5
+        assert np.abs(result.robot.stiffness / truth.stiffness - 1).max() < 0.5 * np.abs(nominal.stiffness / truth.stiffness - 1).max()
