@@ -40,8 +40,10 @@ def _cmd_fk(args) -> int:
     r = fk.residual_rms * 1e3
     print(f"FK_LS ({args.jacobian} Jacobian) on {len(meas)} configurations of {robot.name} ({robot.m} cables)")
     if robot.elastic:
-        print("  elastic cables: " + ("stretched by the measured tensions (tau columns)" if meas.tensions is not None else
-                                      "no tau columns, so solved as inextensible (give the measured tensions)"))
+        print(("  elastic catenary (linear_mass): " if robot.catenary else "  elastic cables: ")
+              + ("sagging and stretched by the measured tensions (tau columns)" if meas.tensions is not None and robot.catenary else
+                 "stretched by the measured tensions (tau columns)" if meas.tensions is not None else
+                 "no tau columns, so solved as inextensible (give the measured tensions)"))
     print(f"  {fk.summary()}  (consistent: Σ(r/σ_ρ)² within its χ² bound at m − 6 degrees of freedom)")
     print(f"  iterations       median {np.median(fk.iterations):.0f}, max {fk.iterations.max()}")
     print(f"  residual RMS     median {np.median(r):.3f} mm, max {r.max():.3f} mm  (quality index, §2.1.3)")
