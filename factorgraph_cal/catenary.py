@@ -16,8 +16,9 @@ so that w → 0 gives the straight elastic cable L0 (1 + τ/EA) = |B − A| to r
 ``solve_irvine``: given the chord (X, Z), the tension τ at B, w and EA, Newton's method on the two
 equations x = X, z = Z in the unknowns (θ, L0), f = τ (cos θ, sin θ), started from the straight
 elastic cable's L0 = |AB|/(1 + τ/EA) and the parabolic cable's θ (f_z = f_x Z/X + w L0/2, f_x ≈ τ X/|AB|):
-three iterations to 1e-13 of the chord on metre-scale robots. The same 2×2 Jacobian J gives the implicit
-derivatives of L0 (J⁻¹ applied to the equations' derivatives in X, Z, τ, EA).
+two or three iterations to 1e-10 of the chord, then one more (to rounding; RELATIVE_TOLERANCE). The
+same 2×2 Jacobian J, at the solution, gives the implicit derivatives of L0 (J⁻¹ applied to the
+equations' derivatives in X, Z, τ, EA).
 
 The sag term (``sag_terms``): a cable's residual with the stretch s = 1 + τ/EA is
 e = L_geo + c − (ρ + Δl) s with c = s L0(chord, τ) − |chord|: the unstretched length of the
