@@ -193,7 +193,7 @@ def held_exactly(data, truth):
 
 
 def test_catenary_calibration_recovers_the_truth():
-    """A 15 m suspended robot with a heavy rope (0.2 kg/m, sag terms of 0.2–33 mm against σ_ρ = 0.1 mm),
+    """A 15 m suspended robot with a heavy rope (0.2 kg/m, sag terms of median 1.6–1.9 mm and up to 35 mm against σ_ρ = 0.1 mm),
     ODR with a tracker, 60 configurations, 5 seeds, tensions measured with σ_τ = 1 N: the catenary
     model covers the truth (≥ 95 % inside 3σ, joint NEES ≤ 1.5 per dimension on average) without a
     warning; the straight elastic model on the same data does not, and its χ² warning fires."""
