@@ -56,7 +56,7 @@ from .graph import (ANCHORS, ATTACHMENTS, OFFSETS, RADII, STIFFNESS, TARGETS, Pa
 # the pose-eliminated information, here as before (consider.information etc. are these functions)
 from .information import (cable_jacobian, information, names_index, pose_information, residual_information, target_information,
                           target_point_information, target_point_jacobian)
-from .robot import Robot, cable_directions
+from .robot import Robot, catenary_sag, model_directions
 
 CableJacobian = Callable[[Problem, Robot, np.ndarray, np.ndarray], np.ndarray]
 """(problem, robot at the solution, P (K, 3), R (K, 3, 3)) → ∂f_{k,i}/∂(cable i's parameters), (K, m, dim)."""
@@ -65,8 +65,8 @@ StatedSigmas = Callable[[Robot], "np.ndarray | None"]
 
 
 def anchor_jacobian(problem: Problem, robot: Robot, P, R) -> np.ndarray:
-    """∂f_{k,i}/∂a_i = −u_iᵀ (with pulleys −t_iᵀ: ∂L/∂F), shape (K, m, 3)."""
-    return -cable_directions(robot, P, R)
+    """∂f_{k,i}/∂a_i = −u_iᵀ (with pulleys −t_iᵀ: ∂L/∂F; the catenary −(t_i + ∂c_i/∂D_i)ᵀ), shape (K, m, 3)."""
+    return -model_directions(robot, P, R, problem.sag_tensions)
 
 
 def offset_jacobian(problem: Problem, robot: Robot, P, R) -> np.ndarray:
@@ -81,8 +81,8 @@ def offset_jacobian(problem: Problem, robot: Robot, P, R) -> np.ndarray:
 
 
 def attachment_jacobian(problem: Problem, robot: Robot, P, R) -> np.ndarray:
-    """∂f_{k,i}/∂b_i = u_iᵀ R (with pulleys t_iᵀ R: ∂L/∂B, B = P + R b), shape (K, m, 3)."""
-    return cable_directions(robot, P, R) @ np.reshape(R, (-1, 3, 3))
+    """∂f_{k,i}/∂b_i = u_iᵀ R (with pulleys t_iᵀ R: ∂L/∂B, B = P + R b; the catenary (t_i + ∂c_i/∂D_i)ᵀ R), shape (K, m, 3)."""
+    return model_directions(robot, P, R, problem.sag_tensions) @ np.reshape(R, (-1, 3, 3))
 
 
 def stated_sigmas(group: ParameterGroup) -> StatedSigmas:
@@ -137,7 +137,10 @@ def stiffness_jacobian(problem: Problem, robot: Robot, P, R) -> np.ndarray:
     meas = problem.measurements
     if meas is None or meas.tensions is None or robot.stiffness is None:
         return np.zeros((K, robot.m, 1))
-    return ((meas.rho + robot.offsets) * meas.tensions / np.asarray(robot.stiffness, float) ** 2)[..., None]
+    d = (meas.rho + robot.offsets) * meas.tensions / np.asarray(robot.stiffness, float) ** 2
+    if problem.catenary:  # f = L + c − (ρ + Δl)(1 + τ/EA)
+        d = d + catenary_sag(robot, P, R, meas.tensions).d_stiffness
+    return d[..., None]
 
 
 def stiffness_sigmas(robot: Robot):
@@ -188,7 +191,7 @@ def cable_sigmas(problem: Problem, K: int) -> np.ndarray:
     elastic cables graph.elastic_sigmas (the tension noise propagated, nominal Δl and EA)."""
     robot = problem.robot
     if problem.measurements is not None and problem.elastic:
-        return elastic_sigmas(robot, problem.measurements.rho, problem.measurements.tensions)
+        return elastic_sigmas(robot, problem.measurements.rho, problem.measurements.tensions, problem.sag_chords)
     return np.full((K, robot.m), robot.uncertainty.cable_length)
 
 

@@ -23,7 +23,7 @@ from factors import (
 
 from .gauge import Gauge
 from .measurements import Measurements
-from .robot import Robot, jacobian_pose3
+from .robot import Robot, jacobian_pose3, model_sigmas
 from .units import AXES
 
 METHODS = ("wls", "odr", "chi2")
@@ -333,6 +333,58 @@ class Problem:
         return self.robot.elastic and self.measurements.tensions is not None
 
     @property
+    def catenary(self) -> bool:
+        """Elastic cables with a linear mass as well: the elastic catenary (catenary.py)."""
+        return self.elastic and self.robot.catenary
+
+    @property
+    def sag_tensions(self) -> np.ndarray | None:
+        """The tensions the catenary's sag terms take (measurements.tensions), None without the catenary."""
+        return self.measurements.tensions if self.measurements is not None and self.catenary else None
+
+    def sag_chords_of(self, rows) -> np.ndarray | None:
+        """D_{k,i} = B_{k,i} − a_i with the nominal robot at the tracker pose of each configuration of
+        ``rows`` (without one, or in self-calibration, its FK pose), shape (len(rows), m, 3): where the
+        catenary's tension noise is propagated into each cable's σ (elastic_sigmas), as the tensions are
+        taken (solve.cable_tensions). None without the catenary or without a tension noise."""
+        if not self.catenary or not self.robot.uncertainty.tension:
+            return None
+        from .kinematics import forward_kinematics
+        from .robot import attachment_points
+
+        meas, robot = self.measurements, self.robot
+        use = meas.has_tracker[rows] & (not self.self_calibration)
+        P, R = meas.tracker_positions[rows].copy(), meas.tracker_rotations[rows].copy()
+        if (~use).any():
+            fk = forward_kinematics(robot, meas.rho[rows][~use], tensions=meas.tensions[rows][~use])
+            P[~use], R[~use] = fk.positions, fk.rotations
+        return attachment_points(robot, P, R) - robot.anchors
+
+    @cached_property
+    def sag_chords(self) -> np.ndarray | None:
+        """sag_chords_of every configuration, shape (K, m, 3), computed once."""
+        return self.sag_chords_of(np.arange(len(self.measurements)))
+
+    @cached_property
+    def elastic_sigma_rows(self) -> np.ndarray | None:
+        """elastic_sigmas of every configuration's cables, shape (K, m), computed once (the catenary's
+        sag derivatives for all configurations in one vectorised pass); None for inextensible cables."""
+        if not self.elastic:
+            return None
+        meas = self.measurements
+        return elastic_sigmas(self.robot, meas.rho, meas.tensions, self.sag_chords)
+
+    def elastic_sigma_row(self, k: int) -> np.ndarray:
+        """elastic_sigmas of configuration k, shape (m,): from elastic_sigma_rows once those are computed
+        (build_graph computes them for all configurations at once), else of k alone (a problem made for
+        one new configuration, as the incremental session makes them)."""
+        if "elastic_sigma_rows" in self.__dict__:
+            return self.elastic_sigma_rows[k]
+        meas = self.measurements
+        chords = self.sag_chords_of([k])
+        return elastic_sigmas(self.robot, meas.rho[k], meas.tensions[k], None if chords is None else chords[0])
+
+    @property
     def cable_model(self) -> bool:
         """One cable-model factor per configuration (pulleys, elastic cables, estimated radii or stiffness)
         instead of eq 1's built-in per-cable factors."""
@@ -461,14 +513,13 @@ def wls_covariance(robot: Robot, P, R, cable_sigmas=None) -> np.ndarray:
     return cables + J @ sigma_m @ np.swapaxes(J, -1, -2)
 
 
-def elastic_sigmas(robot: Robot, rho, tensions) -> np.ndarray:
+def elastic_sigmas(robot: Robot, rho, tensions, chords=None) -> np.ndarray:
     """σ of each elastic cable residual e = L − (ρ + Δl)(1 + τ/EA), shape of ``rho``: the encoder and
     tension noise propagated, σ² = (1 + τ/EA)² σ_ρ² + ((ρ + Δl) σ_τ / EA)² (nominal Δl and EA;
-    σ_τ = [uncertainty] tension, 0 when not stated)."""
-    u = robot.uncertainty
-    s = robot.stretch_factors(tensions)
-    sigma_tau = u.tension or 0.0
-    return np.sqrt((s * u.cable_length) ** 2 + ((np.asarray(rho, float) + robot.offsets) * sigma_tau / robot.stiffness) ** 2)
+    σ_τ = [uncertainty] tension, 0 when not stated). The catenary (a robot with linear_mass):
+    e = L + c − (ρ + Δl)(1 + τ/EA), so ∂e/∂τ = ∂c/∂τ − (ρ + Δl)/EA, with c over ``chords`` (…, m, 3)
+    (Problem.sag_chords; needed when σ_τ > 0)."""
+    return model_sigmas(robot, rho, tensions, chords)
 
 
 @dataclass
@@ -552,7 +603,7 @@ def configuration_factors(problem: Problem, k: int, pose_index: int, kernel: str
     robot, meas = problem.robot, problem.measurements
     u, m = robot.uncertainty, robot.m
     a_keys, l_keys, b_keys = _cable_keys(m, problem.estimate_attachments)
-    sigmas = elastic_sigmas(robot, meas.rho[k], meas.tensions[k]) if problem.elastic else None
+    sigmas = problem.elastic_sigma_row(k) if problem.elastic else None
     if problem.poses_fixed or fixed_pose is not None:
         P, R = (meas.tracker_positions[k], meas.tracker_rotations[k]) if fixed_pose is None else fixed_pose
         if fixed_pose is None:
@@ -599,7 +650,7 @@ def cable_model_configuration_factor(problem: Problem, k: int, x, b_keys, noise,
         tensions=meas.tensions[k] if elastic else None, stiffness=robot.stiffness if elastic else None,
         radius_keys=[RADII.key(i) for i in range(robot.m)] if problem.estimate_pulleys else None,
         stiffness_keys=[STIFFNESS.key(i) for i in range(robot.m)] if problem.estimate_stiffness else None,
-        stiffness_unit=STIFFNESS.sign, fixed_pose=fixed_pose)
+        stiffness_unit=STIFFNESS.sign, fixed_pose=fixed_pose, weights=robot.cable_weights if problem.catenary else None)
 
 
 def parameter_factors(problem: Problem) -> tuple[list, list]:
@@ -655,6 +706,8 @@ def build_graph(problem: Problem, initial: gtsam.Values, kernel: str | None = No
     ``fixed_poses`` (P, R): hold these poses (Algorithm 1's identification step)."""
     g = CalibrationGraph(gtsam.NonlinearFactorGraph(), initial)
     add, size = g.graph.add, 0
+    if problem.elastic:
+        problem.elastic_sigma_rows  # every configuration's σ in one vectorised pass (elastic_sigma_row)
     for k in range(len(problem.measurements)):
         fixed = None if fixed_poses is None else (fixed_poses[0][k], fixed_poses[1][k])
         for factor, cable in configuration_factors(problem, k, k, kernel, fixed):

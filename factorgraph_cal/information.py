@@ -22,7 +22,8 @@ pose Jacobians (robot.jacobian_pose3), W_k = diag(σ_{k,i}⁻²) the weights the
 
 χ² priors and the gauge are not in Λ (P_x and the designer add them). Pulleys and elasticity enter
 through the Jacobians and σ the factors have (J_θ, J_p with the cable leaving its pulley, the
-stretch factor on ∂e/∂Δl, each cable's propagated σ). test_consider holds Λ to GTSAM's
+stretch factor on ∂e/∂Δl, each cable's propagated σ, the catenary's sag gradient in the pose
+Jacobian). test_consider holds Λ to GTSAM's
 parameter_information (1e-9) for every method, with pulleys, elastic cables and target points;
 test_plan holds the design's factors to it too. Users: consider.py (Λxx and Λxc of the consider
 covariance) and design.py (the per-pose factors G_k, G_kᵀ G_k = J_kᵀ W̃_k J_k, of the greedy selection).
@@ -32,7 +33,7 @@ from __future__ import annotations
 import numpy as np
 
 from .graph import Problem
-from .robot import Robot, jacobian_pose3, skew
+from .robot import Robot, jacobian_pose3, model_directions, skew
 
 
 def residual_sigmas(problem: Problem, K: int) -> np.ndarray:
@@ -68,7 +69,11 @@ def pose_information(problem: Problem, robot: Robot, P, R, tracker=None) -> tupl
     (H_kᵀ Σ_T⁻¹ H_k, H_k = Jr⁻¹(Logmap(T_m⁻¹ T_k)) at a solution)."""
     u = problem.robot.uncertainty
     P, R = np.atleast_2d(P), np.reshape(R, (-1, 3, 3))
-    Jp = jacobian_pose3(problem.robot if problem.poses_fixed else robot, P, R) / residual_sigmas(problem, len(P))[..., None]
+    if problem.poses_fixed:  # Σ_F's J_M: the nominal robot's straight cables, as the factors' noise model (graph.wls_covariance)
+        Jp = jacobian_pose3(problem.robot, P, R)
+    else:  # the catenary's sag gradient on top of the cable direction (robot.model_directions)
+        Jp = jacobian_pose3(robot, P, R, model_directions(robot, P, R, problem.sag_tensions))
+    Jp = Jp / residual_sigmas(problem, len(P))[..., None]
     A = np.einsum("kmi,kmj->kij", Jp, Jp)
     if not problem.self_calibration:  # a tracker pose prior where there is a tracker pose (every pose of a design: no measurements)
         has = slice(None) if problem.measurements is None else ~np.isnan(problem.measurements.tracker_positions[:, 0])

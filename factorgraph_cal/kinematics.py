@@ -23,7 +23,8 @@ from functools import lru_cache
 
 import numpy as np
 from .chisquare import isf
-from .robot import ROTATION_VECTOR_JACOBIANS, Robot, cable_lengths, is_wrench_feasible, jacobian_rotation_vector
+from .robot import (ROTATION_VECTOR_JACOBIANS, Robot, attachment_points, cable_directions, cable_lengths, catenary_sag, is_wrench_feasible,
+                    jacobian_rotation_vector, model_sigmas)
 from .rotations import matrix_to_quaternion, matrix_to_rotvec, rotvec_to_matrix
 
 JACOBIANS = ("finite-differences",) + ROTATION_VECTOR_JACOBIANS
@@ -60,7 +61,10 @@ class FKResult:
     """Per configuration: the step fell below the tolerance before the iteration limit."""
     consistent: np.ndarray | None = None
     """Per configuration: the residual is consistent with σ_cable_length, Σ_i (r_i/σ)² ≤
-    consistency_bound(cables) (χ², cables − 6 dof, tail CONSISTENCY_TAIL). Converged but not
+    consistency_bound(cables) (χ², cables − 6 dof, tail CONSISTENCY_TAIL); with tensions on elastic
+    cables and a stated tension noise σ_i is each cable's with it propagated (cable_sigmas_at), and
+    FK is the least squares weighted by them (``weighted``) wherever the unweighted one does not
+    already prove the configuration inconsistent. Converged but not
     consistent: "converged to an inconsistent residual" (see ``inconsistent``)."""
     physical: np.ndarray | None = None
     """Per configuration: the platform is below the highest anchor and within the anchors' horizontal
@@ -99,7 +103,7 @@ def _lengths_from_x(robot: Robot, X: np.ndarray, cables) -> np.ndarray:
     return cable_lengths(robot, X[:, :3], R).reshape(len(X), -1)[:, cables]
 
 
-def _jacobian(robot: Robot, X: np.ndarray, cables, kind: str, step: float = 1e-6) -> np.ndarray:
+def _jacobian(robot: Robot, X: np.ndarray, cables, kind: str, step: float = 1e-6, directions=None) -> np.ndarray:
     if kind == "finite-differences":
         J = np.empty((len(X), len(cables), 6))
         for k in range(6):
@@ -107,7 +111,7 @@ def _jacobian(robot: Robot, X: np.ndarray, cables, kind: str, step: float = 1e-6
             dX[k] = step
             J[:, :, k] = (_lengths_from_x(robot, X + dX, cables) - _lengths_from_x(robot, X - dX, cables)) / (2 * step)
         return J
-    return jacobian_rotation_vector(robot, X[:, :3], X[:, 3:], kind).reshape(len(X), robot.m, 6)[:, cables]
+    return jacobian_rotation_vector(robot, X[:, :3], X[:, 3:], kind, directions).reshape(len(X), robot.m, 6)[:, cables]
 
 
 def restart_positions(robot: Robot) -> np.ndarray:
@@ -146,9 +150,27 @@ def _initial_x(robot: Robot, n: int, initial) -> tuple[np.ndarray, np.ndarray]:
     return X, given
 
 
-def _lm(robot, target, X, jacobian, cables, max_iterations, tolerance):
-    """Levenberg–Marquardt on every row of X at once: (X, cost, iterations, converged)."""
-    r = _lengths_from_x(robot, X, cables) - target
+def _model_lengths_from_x(robot: Robot, X: np.ndarray, cables, tensions=None):
+    """(L_i(X) of the cables, per row whether the cable model holds there, ∂L/∂B or None): with the
+    catenary (robot.catenary and ``tensions``) L_i + c_i(X), False where a cable is slack at X (its c
+    then 0), and robot.model_directions."""
+    if tensions is None or not robot.catenary:
+        return _lengths_from_x(robot, X, cables), np.ones(len(X), bool), None
+    R = rotvec_to_matrix(X[:, 3:])
+    sag = catenary_sag(robot, X[:, :3], R, tensions, strict=False)
+    L = cable_lengths(robot, X[:, :3], R).reshape(len(X), -1) + sag.terms
+    return L[:, cables], sag.converged[:, cables].all(axis=1), cable_directions(robot, X[:, :3], R) + sag.gradient
+
+
+def _lm(robot, target, X, jacobian, cables, max_iterations, tolerance, tensions=None, weights=None):
+    """Levenberg–Marquardt on every row of X at once: (X, cost, iterations, converged). With the
+    catenary (``tensions`` on a robot with stiffness and linear mass) the residual is the model's,
+    L_i + c_i − target, and the Jacobian has ∂(L + c)/∂B (robot.model_directions); a row whose
+    catenary fails where it ends is not converged. ``weights`` (N, cables): each residual's weight
+    σ_ρ/σ_i (cost Σ (w r)²)."""
+    w = 1.0 if weights is None else weights
+    L, ok, g = _model_lengths_from_x(robot, X, cables, tensions)
+    r = (L - target) * w
     cost = np.einsum("ni,ni->n", r, r)
     mu = np.full(len(X), 1e-6)
     iterations = np.zeros(len(X), int)
@@ -157,39 +179,69 @@ def _lm(robot, target, X, jacobian, cables, max_iterations, tolerance):
         if not active.any():
             break
         idx = np.flatnonzero(active)
-        J = _jacobian(robot, X[idx], cables, jacobian)
+        J = _jacobian(robot, X[idx], cables, jacobian, directions=None if g is None else g[idx])
+        if weights is not None:
+            J = J * weights[idx, :, None]
         JtJ = np.einsum("nki,nkj->nij", J, J)
         Jtr = np.einsum("nki,nk->ni", J, r[idx])
         damped = JtJ + mu[idx, None, None] * np.eye(6) * (1 + np.einsum("nii->ni", JtJ)[:, :, None])
         step = -np.linalg.solve(damped, Jtr[..., None])[..., 0]
         X_new = X[idx] + step
-        r_new = _lengths_from_x(robot, X_new, cables) - target[idx]
+        L_new, ok_new, g_new = _model_lengths_from_x(robot, X_new, cables, None if tensions is None else tensions[idx])
+        r_new = (L_new - target[idx]) * (1.0 if weights is None else weights[idx])
         cost_new = np.einsum("ni,ni->n", r_new, r_new)
         better = cost_new <= cost[idx]
         accept = idx[better]
-        X[accept], r[accept], cost[accept] = X_new[better], r_new[better], cost_new[better]
+        X[accept], r[accept], cost[accept], ok[accept] = X_new[better], r_new[better], cost_new[better], ok_new[better]
+        if g is not None:
+            g[accept] = g_new[better]
         mu[accept] = np.maximum(mu[accept] / 10, 1e-12)
         mu[idx[~better]] *= 10
         iterations[idx] += 1
         done = (np.linalg.norm(step, axis=1) < tolerance) | (mu[idx] > 1e8)
         active[idx[done]] = False
-    return X, cost, iterations, ~active
+    return X, cost, iterations, ~active & ok
 
 
-def _choose_branches(robot, target, X, cost, iterations, converged, bad, bound, jacobian, cables, max_iterations, tolerance):
+def weighted(robot: Robot, tensions) -> bool:
+    """FK weighs each cable by its own σ: tensions on elastic cables with a stated tension noise."""
+    return tensions is not None and robot.elastic and bool(robot.uncertainty.tension)
+
+
+def cable_sigmas_at(robot: Robot, rho, tensions, X) -> np.ndarray:
+    """σ of each cable's FK residual, shape (N, m): σ_cable_length, or with tensions on elastic cables
+    the encoder and tension noise propagated (robot.model_sigmas; the catenary's over the chords at the poses X)."""
+    if tensions is None or not robot.elastic:
+        return np.full(np.shape(rho), robot.uncertainty.cable_length)
+    P, R = X[:, :3], rotvec_to_matrix(X[:, 3:])
+    return model_sigmas(robot, rho, tensions, attachment_points(robot, P, R) - robot.anchors if robot.catenary else None)
+
+
+def _choose_branches(robot, target, X, cost, iterations, converged, bad, bound, jacobian, cables, max_iterations, tolerance, tensions=None,
+                     weights=None):
     """For the configurations ``bad``, solve again from restart_positions. A first solution that is not
     physical is replaced by the lowest residual among the physical, wrench-feasible, converged restarts
     (wrench-feasible under the platform weight when platform_mass is given); a physical first
     solution only by a restart whose residual is consistent where the first one's is not (a better
     branch, not a rounding-level improvement). Updates X, cost, iterations and converged in place;
-    returns per configuration False where no physical, wrench-feasible solution was found."""
+    returns per configuration False where no physical, wrench-feasible solution was found.
+
+    With the catenary the restarts hold each configuration's sag terms at those of its first solution
+    (they find the branch; c changes by ∂c/∂B ≈ c/L with the pose), and the chosen one is then solved
+    with the full model from there."""
     starts = restart_positions(robot)
     idx = np.flatnonzero(bad)
     k = len(starts)
     Xs = np.zeros((len(idx) * k, 6))
     Xs[:, :3] = np.tile(starts, (len(idx), 1))
-    Xr, cr, itr, cvr = _lm(robot, np.repeat(target[idx], k, axis=0), Xs, jacobian, cables, min(max_iterations, RESTART_ITERATIONS), tolerance)
+    sagging = tensions is not None and robot.catenary
+    frozen = target[idx]
+    if sagging:
+        frozen = frozen - _model_lengths_from_x(robot, X[idx], cables, tensions[idx])[0] + _lengths_from_x(robot, X[idx], cables)
+    Xr, cr, itr, cvr = _lm(robot, np.repeat(frozen, k, axis=0), Xs, jacobian, cables, min(max_iterations, RESTART_ITERATIONS), tolerance,
+                           weights=None if weights is None else np.repeat(weights[idx], k, axis=0))
     found = np.ones(len(X), bool)
+    polish = []
     for j, c in enumerate(idx):
         rows = j * k + np.arange(k)
         rows = rows[physical_position(robot, Xr[rows, :3]) & cvr[rows]]
@@ -205,6 +257,11 @@ def _choose_branches(robot, target, X, cost, iterations, converged, bad, bound, 
             found[c] = first_physical
             continue
         X[c], cost[c], iterations[c], converged[c] = Xr[chosen], cr[chosen], iterations[c] + itr[chosen], cvr[chosen]
+        polish.append(c)
+    if sagging and polish:
+        X[polish], cost[polish], it, converged[polish] = _lm(robot, target[polish], X[polish], jacobian, cables, max_iterations, tolerance,
+                                                             tensions[polish], None if weights is None else weights[polish])
+        iterations[polish] += it
     return found
 
 
@@ -212,21 +269,36 @@ def _solve(robot, rho, initial, jacobian, cables, max_iterations, tolerance, ten
     if jacobian not in JACOBIANS:
         raise ValueError(f"unknown Jacobian {jacobian!r}; choose one of {JACOBIANS}")
     rho = np.atleast_2d(np.asarray(rho, float))
-    stretch = robot.stretch_factors(None if tensions is None else np.reshape(tensions, rho.shape))
+    tensions = None if tensions is None else np.reshape(np.asarray(tensions, float), rho.shape)
+    stretch = robot.stretch_factors(tensions)
     target = ((rho + robot.offsets) * stretch)[:, cables]  # elastic cables: the stretched lengths
     X, given = _initial_x(robot, len(rho), initial)
-    X, cost, iterations, converged = _lm(robot, target, X, jacobian, cables, max_iterations, tolerance)
+    X, cost, iterations, converged = _lm(robot, target, X, jacobian, cables, max_iterations, tolerance, tensions)
     bound = consistency_bound(len(cables)) * robot.uncertainty.cable_length**2
+    weights = None
+    if weighted(robot, tensions):  # each cable by its own σ (the tension noise propagated; the catenary's at the chords of this first solution)
+        sigma = cable_sigmas_at(robot, rho, tensions, X)[:, cables]
+        weights = robot.uncertainty.cable_length / sigma
+        # Σ r² ≥ Σ r_unweighted² > bound · max σ²/σ_ρ² proves a configuration inconsistent under any weights: it keeps its unweighted
+        # solution (a large residual, where the weighted problem converges slowly) and its verdict
+        maybe = cost <= consistency_bound(len(cables)) * (sigma**2).max(axis=1)
+        weights[~maybe] = 1.0
+        if maybe.any():
+            X[maybe], cost[maybe], more, converged[maybe] = _lm(robot, target[maybe], X[maybe], jacobian, cables, max_iterations, tolerance,
+                                                                None if tensions is None else tensions[maybe], weights[maybe])
+            iterations[maybe] += more
     physical = physical_position(robot, X[:, :3])
     restarted = ~physical | ((cost > bound) & ~given)  # a physical solution from a given pose is kept (module docstring)
     if restarted.any():
-        feasible = _choose_branches(robot, target, X, cost, iterations, converged, restarted, bound, jacobian, cables, max_iterations, tolerance)
+        feasible = _choose_branches(robot, target, X, cost, iterations, converged, restarted, bound, jacobian, cables, max_iterations, tolerance,
+                                    tensions, weights)
         physical = physical_position(robot, X[:, :3]) & feasible
     R = rotvec_to_matrix(X[:, 3:])
+    r = _model_lengths_from_x(robot, X, cables, tensions)[0] - target if weights is not None else None
     return FKResult(
         positions=X[:, :3].copy(),
         rotations=R,
-        residual_rms=np.sqrt(cost / len(cables)),
+        residual_rms=np.sqrt(cost / len(cables)) if r is None else np.sqrt((r**2).mean(axis=1)),
         iterations=iterations,
         converged=converged,
         consistent=cost <= bound,
@@ -244,7 +316,9 @@ def forward_kinematics(
     ``rho``: unwound lengths, shape (N, m). ``initial``: (P, R) to start from, e.g. the tracker poses
     (rows of NaN: no pose for that configuration), else Robot.home_position(). ``jacobian``: one of JACOBIANS
     (§2.1.4). Levenberg–Marquardt, batched over configurations. ``tensions`` (N, m), N: elastic cables
-    (a robot with stiffness) solve L_i(pose) = (ρ_i + Δl_i)(1 + τ_i/EA_i) instead.
+    (a robot with stiffness) solve L_i(pose) = (ρ_i + Δl_i)(1 + τ_i/EA_i) instead, the catenary (linear
+    mass too) L_i(pose) + c_i(pose) = (ρ_i + Δl_i)(1 + τ_i/EA_i) (catenary.py), each weighted by its
+    cable's σ when the tension noise is stated (FKResult.consistent).
     """
     return _solve(robot, rho, initial, jacobian, np.arange(robot.m), max_iterations, tolerance, tensions)
 
