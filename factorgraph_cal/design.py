@@ -11,10 +11,15 @@ one formula for every method (Λ the tracker pose information, Σ_M⁻¹ for WLS
 of the nominal parameters once; WLS self-calibration leaves its gauge components out. H_k = G_kᵀ G_k
 is kept as its factor G_k (r × p, r = m with a tracker, m − 6 without:
 information.square_root_information), computed for thousands of candidates at once.
+
+Elastic cables (a stiffness and a platform mass) and the catenary enter through what a pose would
+measure (at_poses): the tensions of the tension distribution at each pose (feasibility's vectorised
+least_total_tensions), which set the stretch factor on ∂e/∂Δl, the sag term and each cable's
+propagated σ, as calibrate takes them.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from tqdm import tqdm
@@ -55,11 +60,35 @@ def estimated_parameters(problem: Problem) -> list:
     return [CABLE_PARAMETERS[g.name] for g in problem.layout.groups if g.per_cable]
 
 
+def design_measurements(robot: Robot, P, R):
+    """What configurations at the poses (P, R) would measure, where the cable model needs it: for
+    elastic cables (a stiffness and a platform mass) the tensions of the tension distribution
+    (feasibility.least_total_tensions, NaN where a pose is not wrench-feasible), the unstretched
+    lengths the encoders would unwind (robot.unwound_lengths) and the tracker pose; None for
+    inextensible cables, whose information needs only the poses."""
+    if not robot.elastic or robot.platform_mass is None:
+        return None
+    from .feasibility import least_total_tensions
+    from .measurements import IDENTIFICATION, Measurements
+    from .robot import unwound_lengths
+
+    P, R = np.atleast_2d(P), np.reshape(R, (-1, 3, 3))
+    tau = least_total_tensions(robot, P, R)
+    rho = unwound_lengths(robot, P, R, tau)
+    return Measurements(tuple(f"pose{k + 1}" for k in range(len(P))), rho, P, R, tau, np.full(len(P), IDENTIFICATION))
+
+
+def at_poses(problem: Problem, P, R) -> Problem:
+    """``problem`` with the measurements its cable model needs at the poses (design_measurements)."""
+    meas = design_measurements(problem.robot, P, R)
+    return problem if meas is None else replace(problem, measurements=meas)
+
+
 def information_factors(problem: Problem, P, R) -> np.ndarray:
     """G_k with H_k = G_kᵀ G_k the information pose k adds to the parameters once its pose is
     eliminated (information.square_root_information at problem.robot), shape (K, r, p), all p = 4m
     parameters (held ones included)."""
-    return square_root_information(problem, problem.robot, P, R, estimated_parameters(problem))
+    return square_root_information(at_poses(problem, P, R), problem.robot, P, R, estimated_parameters(problem))
 
 
 def held_factors(problem: Problem, P, R) -> tuple[np.ndarray, np.ndarray] | None:
@@ -70,7 +99,7 @@ def held_factors(problem: Problem, P, R) -> tuple[np.ndarray, np.ndarray] | None
     held = held_groups(problem)
     if not held:
         return None
-    G = square_root_information(problem, problem.robot, P, R, [h.parameter for h in held])
+    G = square_root_information(at_poses(problem, P, R), problem.robot, P, R, [h.parameter for h in held])
     return G, np.concatenate([h.sigmas for h in held])
 
 

@@ -20,13 +20,17 @@ VALIDATION_POSES = 10
 
 def measure(truth: Robot, P, R, rng, ids) -> Measurements:
     """Identification readings at the poses (P, R) of the true robot: cable lengths and tracker poses
-    with the sensors' noise, as simulate makes them."""
-    from .simulate import tracker_readings
+    with the sensors' noise, as simulate makes them; elastic cables (a stiffness and a platform mass)
+    are stretched by the tension distribution's tensions, read with their noise (tau columns)."""
+    from .feasibility import least_total_tensions
+    from .simulate import tension_readings, tracker_readings
 
     u = truth.uncertainty
-    rho = unwound_lengths(truth, P, R).reshape(len(P), truth.m) + rng.normal(0, u.cable_length, (len(P), truth.m))
+    true_tensions = least_total_tensions(truth, P, R) if truth.elastic and truth.platform_mass is not None else None
+    rho = unwound_lengths(truth, P, R, true_tensions).reshape(len(P), truth.m) + rng.normal(0, u.cable_length, (len(P), truth.m))
     Pm, Rm = tracker_readings(P, R, u, rng)
-    return Measurements(tuple(ids), rho, Pm, Rm, None, np.array([IDENTIFICATION] * len(P)))
+    tensions = None if true_tensions is None else tension_readings(true_tensions, u, rng)  # drawn last: the other readings as without
+    return Measurements(tuple(ids), rho, Pm, Rm, tensions, np.array([IDENTIFICATION] * len(P)))
 
 
 def with_validation(ident: Measurements, validation: Measurements) -> Measurements:

@@ -92,12 +92,14 @@ def _linprog_feasible(robot, p, r, F) -> bool:
         return False
 
 
-def _vertex_feasible(W: np.ndarray, F: np.ndarray, lo: float, hi: float) -> np.ndarray:
-    """W (K, 6, m): is {τ : W τ = −F, lo ≤ τ ≤ hi} non-empty, per pose."""
+def _vertices(W: np.ndarray, F: np.ndarray, lo: float, hi: float):
+    """The vertices of {τ : W τ = −F, lo ≤ τ ≤ hi} for W (K, 6, m): (τ (K, V, m) of every candidate
+    vertex, which are vertices of the set (K, V), the poses whose W has full rank (K,)). τ = τ_p + N z
+    with τ_p = −W⁺ F the least-norm solution and N (m, d) the nullspace basis; a vertex has d of the
+    2m bounds active. d = m − 6 = 0: the one solution τ_p."""
     K, _, m = W.shape
     U, s, Vt = np.linalg.svd(W)
     regular = s[:, -1] > SINGULAR * s[:, 0]
-    # least-norm particular solution τ_p = −W⁺ F and the nullspace basis N (K, m, d)
     tau = -np.einsum("kji,kj->ki", Vt[:, :6], np.einsum("kij,i->kj", U, F) / s)
     N = np.swapaxes(Vt[:, 6:], 1, 2)
     d = m - 6
@@ -106,7 +108,7 @@ def _vertex_feasible(W: np.ndarray, F: np.ndarray, lo: float, hi: float) -> np.n
     c = np.concatenate([hi - tau, tau - lo], axis=1)  # (K, 2m)
     tol = 1e-9 * max(hi, 1.0)
     if d == 0:
-        return regular & (c >= -tol).all(axis=1)
+        return tau[:, None, :], (c >= -tol).all(axis=1)[:, None], regular
     rows = np.array(list(itertools.combinations(range(2 * m), d)))  # (V, d): the active bounds of each vertex
     As = A[:, rows]  # (K, V, d, d)
     cs = c[:, rows]  # (K, V, d)
@@ -115,7 +117,41 @@ def _vertex_feasible(W: np.ndarray, F: np.ndarray, lo: float, hi: float) -> np.n
     As = np.where(ok[..., None, None], As, np.eye(d))
     z = np.linalg.solve(As, cs[..., None])[..., 0]  # (K, V, d)
     slack = c[:, None, :] - np.einsum("kid,kvd->kvi", A, z)  # (K, V, 2m)
-    return regular & ((slack >= -tol).all(axis=2) & ok).any(axis=1)
+    return tau[:, None, :] + np.einsum("kmd,kvd->kvm", N, z), (slack >= -tol).all(axis=2) & ok, regular
+
+
+def _vertex_feasible(W: np.ndarray, F: np.ndarray, lo: float, hi: float) -> np.ndarray:
+    """W (K, 6, m): is {τ : W τ = −F, lo ≤ τ ≤ hi} non-empty, per pose."""
+    _, vertex, regular = _vertices(W, F, lo, hi)
+    return regular & vertex.any(axis=1)
+
+
+def least_total_tensions(robot: Robot, P, R) -> np.ndarray:
+    """tension_distribution at many poses at once: the tensions of least total tension with W τ + F = 0
+    (eq 2, F the platform weight) and tension_min ≤ τ ≤ tension_max, shape (K, m), NaN rows where
+    there are none. A linear programme's optimum is a vertex of its feasible set, so it is the
+    feasible vertex of least Σ τ of the enumeration wrench_feasible uses (one linprog per pose beyond
+    MAX_VERTEX_DIMENSION). A plan's poses take these tensions, as the simulator and an elastic
+    calibration without tau columns do."""
+    P, R = np.atleast_2d(P), np.reshape(R, (-1, 3, 3))
+    out = np.full((len(P), robot.m), np.nan)
+    if robot.m - 6 > MAX_VERTEX_DIMENSION:
+        for k, (p, r) in enumerate(zip(P, R)):
+            try:
+                out[k] = tension_distribution(robot, p, r).tensions
+            except NotWrenchFeasible:
+                pass
+        return out
+    F = weight_wrench(robot)
+    for start in range(0, len(P), CHUNK):
+        s = slice(start, start + CHUNK)
+        tau, vertex, regular = _vertices(wrench_matrix(robot, P[s], R[s]).reshape(-1, 6, robot.m), F, robot.tension_min, robot.tension_max)
+        total = np.where(vertex, tau.sum(axis=2), np.inf)
+        best = np.argmin(total, axis=1)
+        found = regular & np.isfinite(total[np.arange(len(best)), best])
+        chosen = np.clip(tau[np.arange(len(best)), best], robot.tension_min, robot.tension_max)  # rounding at an active bound
+        out[s] = np.where(found[:, None], chosen, np.nan)
+    return out
 
 
 def segment_distances(p1, q1, p2, q2) -> np.ndarray:
@@ -168,11 +204,32 @@ def cable_clearances(robot: Robot, P, R) -> np.ndarray:
     return segment_distances(A[:, i], B[:, i], A[:, j], B[:, j]).min(axis=1)
 
 
+SUSPENDED_FLATNESS = 0.1
+"""Anchors whose heights span less than this fraction of their horizontal extent are on one level:
+a suspended robot, whose platform hangs below them."""
+
+
+def frame_box(robot: Robot) -> tuple[np.ndarray, np.ndarray]:
+    """(low, high) corners of the volume the frame encloses: the anchors' bounding box (the pulleys'
+    entry points with pulleys). A suspended robot's anchors lie on one level (SUSPENDED_FLATNESS), so
+    their box has no height: its volume reaches down from them to the floor, the bottom of the robot
+    file's [workspace] when it has one, else z = 0 of the base frame (where frames put the floor)
+    when the anchors are above it, else by their larger horizontal extent (as FK's restarts,
+    kinematics.restart_positions)."""
+    low, high = robot.anchors.min(axis=0).copy(), robot.anchors.max(axis=0).copy()
+    horizontal = float((high[:2] - low[:2]).max())
+    if high[2] - low[2] < SUSPENDED_FLATNESS * horizontal:
+        if robot.workspace is not None:
+            low[2] = min(low[2], float(robot.workspace.min[2]))
+        else:
+            low[2] = 0.0 if low[2] > 0 else high[2] - horizontal
+    return low, high
+
+
 def inside_frame(robot: Robot, P, R) -> np.ndarray:
-    """Per pose: every attachment point inside the anchors' bounding box (the pulleys' entry points
-    with pulleys), shape (K,)."""
+    """Per pose: every attachment point inside the frame's volume (frame_box), shape (K,)."""
     B = attachment_points(robot, P, R)
-    lo, hi = robot.anchors.min(axis=0), robot.anchors.max(axis=0)
+    lo, hi = frame_box(robot)
     return ((B >= lo) & (B <= hi)).all(axis=(1, 2))
 
 

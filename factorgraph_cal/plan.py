@@ -13,7 +13,7 @@ from threadpoolctl import threadpool_limits
 
 from .consider import held_groups
 from .design import DesignError, Designer, design_problem, estimated_parameters, held_factors, information_factors, sigmas_of
-from .feasibility import DEFAULT_CLEARANCE, cable_segments, check_poses, sample_poses
+from .feasibility import DEFAULT_CLEARANCE, cable_segments, check_poses, frame_box, sample_poses
 from .identifiability import analyse_information
 from .information import information
 from .measurements import IDENTIFICATION, Measurements
@@ -366,13 +366,14 @@ def figure_poses(plan: Plan):
     fig = plt.figure(figsize=(12, 5.5))
     ax = fig.add_subplot(1, 2, 1, projection="3d")
     ax.scatter(*a.T, c="k", marker="^", s=30, label="anchors")
-    _box_edges(ax, a.min(axis=0), a.max(axis=0), color="0.35", lw=0.8, ls="--")
+    low, high = frame_box(robot)  # a suspended robot's box reaches down from its anchors
+    _box_edges(ax, low, high, color="0.35", lw=0.8, ls="--")
     ax.scatter(*P.T, c=np.arange(len(P)), cmap="viridis", s=12, label="poses to measure")
     A, B = cable_segments(robot, P[0], plan.rotations[0])  # with pulleys from where the cables leave them
     for i in range(robot.m):
         ax.plot(*np.array([A[0, i], B[0, i]]).T, color="C3", lw=0.6, alpha=0.7)
-    ax.set_box_aspect(np.ptp(a, axis=0))
-    ax.set_title("inside the frame (anchors' box dashed, cables at pose 1)", fontsize=9)
+    ax.set_box_aspect(np.maximum(high - low, 1e-3))
+    ax.set_title("inside the frame (its box dashed, cables at pose 1)", fontsize=9)
     ax.legend(fontsize=7, loc="upper left")
     ax = fig.add_subplot(1, 2, 2, projection="3d")
     c, w = np.array(plan.settings["centre"]), np.array(plan.settings["workspace"])

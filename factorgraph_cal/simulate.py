@@ -186,10 +186,7 @@ def simulate(
         Pm, Rm = tracker_readings(P, R, u, rng)
     else:
         Pm, Rm = np.full((configs, 3), np.nan), np.full((configs, 3, 3), np.nan)
-    tensions = None
-    if true_tensions is not None:  # measured with the noise σ_τ of [uncertainty] tension, TENSION_NOISE when not stated
-        sigma_tau = TENSION_NOISE if u.tension is None else u.tension
-        tensions = np.maximum(true_tensions + rng.normal(0, sigma_tau, true_tensions.shape), 0.0)
+    tensions = None if true_tensions is None else tension_readings(true_tensions, u, rng)
     frame, seen_points, references = None, None, None
     if points or any(frame_offset):  # drawn after everything else: the other readings stay those of the same seed without them
         frame = random_frame(*frame_offset, rng) if any(frame_offset) else (np.zeros(3), np.eye(3))
@@ -204,6 +201,13 @@ def simulate(
             frame = None
     meas = Measurements(ids, rho, Pm, Rm, tensions, sets, seen_points)
     return Dataset(robot, nominal, meas, P, R, made, frame, references)
+
+
+def tension_readings(true_tensions, u, rng) -> np.ndarray:
+    """The tensions (N) a force sensor reads: the true ones with the noise σ_τ of [uncertainty]
+    tension (TENSION_NOISE when not stated), never negative."""
+    sigma_tau = TENSION_NOISE if u.tension is None else u.tension
+    return np.maximum(true_tensions + rng.normal(0, sigma_tau, np.shape(true_tensions)), 0.0)
 
 
 def in_tracker_frame(frame, P, R) -> tuple[np.ndarray, np.ndarray]:

@@ -452,3 +452,80 @@ def test_a_plan_predicts_the_held_attachments_share_of_the_reported_sigma(reelax
     with_existing = make_plan(truth, 4, "odr", candidates=500, seed=6, draws=0, existing=meas)
     # the measured 24 poses' held share is carried over (without it the first σ would fall to the data-only ones, up to a third lower)
     np.testing.assert_allclose(with_existing.sigma[0], plan.sigma[-1], rtol=0.1)
+
+
+@pytest.mark.parametrize("mass", [10.0, 50.0])
+def test_a_plan_for_elastic_cables_predicts_what_calibrate_reports(reelax8, mass):
+    """Steel cables (EA 9·10⁴ N) under a 10 or 50 kg platform, tensions read with σ 1 N: a plan's
+    poses take the tension distribution's tensions (design.at_poses), which set the stretch on
+    ∂e/∂Δl and each cable's propagated σ. Its prediction is what calibrate reports on data measured
+    at those poses (ODR, to 1 %); the same poses predicted as inextensible cables miss by more."""
+    from factorgraph_cal.feasibility import least_total_tensions
+    from factorgraph_cal.robot import tension_distribution
+
+    truth = replace(reelax8, stiffness=np.full(reelax8.m, 9e4), platform_mass=mass, tension_max=3000.0,
+                    uncertainty=replace(reelax8.uncertainty, tension=1.0))
+    plan = make_plan(truth, 24, "odr", False, candidates=1000, seed=4, draws=0)
+    # the vectorised tension distribution is linprog's
+    np.testing.assert_allclose(least_total_tensions(truth, plan.positions[:5], plan.rotations[:5]),
+                               [tension_distribution(truth, p, r).tensions for p, r in zip(plan.positions[:5], plan.rotations[:5])], atol=1e-8)
+    rng = np.random.default_rng(5)
+    nominal = truth.with_parameters(offsets=truth.offsets + rng.choice([-0.05, 0.05], truth.m))
+    meas = measure(truth, plan.positions, plan.rotations, rng, [f"d{k}" for k in range(24)])
+    assert meas.tensions is not None
+    result = calibrate(nominal, meas, method="odr", robust="none")
+    np.testing.assert_allclose(result.sigmas, plan.sigma[-1], rtol=0.01)
+    inextensible = np.sqrt(np.diag(predicted_covariance(design_problem(replace(truth, stiffness=None), "odr", False),
+                                                        plan.positions, plan.rotations)))
+    assert np.abs(inextensible / result.sigmas - 1).max() > 0.02
+
+
+def test_a_plan_for_a_catenary_robot_predicts_what_calibrate_reports():
+    """The 15 m suspended robot with a heavy rope (test_catenary; its platform hangs below the
+    anchors, which all lie at one level: feasibility.frame_box): the sag term's gradient and its
+    tension noise (∂c/∂τ up to 0.7 mm/N) enter the plan through the same tensions (design.at_poses).
+    calibrate's σ (ODR) are within 3 % of the prediction on each of 6 seeds (2.5 % at worst) and their mean within
+    1 % (the sag's derivatives are taken at the noisy measured tensions, the plan's at the true ones);
+    the straight elastic cable's prediction misses by more than half."""
+    from test_catenary import SUSPENDED, catenary
+    from test_suspended import HOME, cogiro
+
+    truth = catenary(cogiro(home=HOME))
+    truth = replace(truth, uncertainty=replace(truth.uncertainty, attachment=0.0))
+    plan = make_plan(truth, 30, "odr", False, candidates=1000, seed=4, draws=0, workspace=SUSPENDED["workspace"],
+                     rotation_deg=SUSPENDED["rotation_deg"])
+    reported = []
+    for seed in range(6):
+        meas = measure(truth, plan.positions, plan.rotations, np.random.default_rng(seed), [f"d{k}" for k in range(30)])
+        result = calibrate(truth, meas, method="odr", robust="none")
+        assert result.estimate.cable_model == "catenary"
+        reported.append(result.sigmas)
+    ratios = np.array(reported) / plan.sigma[-1]
+    assert np.abs(ratios - 1).max() < 0.03 and np.abs(ratios.mean(axis=0) - 1).max() < 0.01
+    straight = np.sqrt(np.diag(predicted_covariance(design_problem(replace(truth, linear_mass=None), "odr", False),
+                                                    plan.positions, plan.rotations)))
+    assert np.abs(straight / plan.sigma[-1] - 1).max() > 0.5
+
+
+def test_a_plan_for_the_bundled_suspended_robot(tmp_path):
+    """data/cogirolike.toml: every anchor at 5.4 m, so the anchors' box has no height; the frame's
+    volume reaches down to the floor (feasibility.frame_box). Before, no candidate was 'inside the
+    frame' and, with the check passed, the poses figure raised a singular-matrix traceback."""
+    import pandas as pd
+
+    from conftest import ROOT
+    from factorgraph_cal.feasibility import frame_box
+    from factorgraph_cal.io import load_robot
+    from factorgraph_cal.rotations import quaternion_to_matrix
+
+    robot = load_robot(ROOT / "data" / "cogirolike.toml")
+    low, high = frame_box(robot)
+    assert high[2] == 5.4 and low[2] == 0.0 and (low[:2] == robot.anchors.min(axis=0)[:2]).all()
+    run = run_cli("plan", ROOT / "data" / "cogirolike.toml", "--configs", "12", "--out", tmp_path / "p", "--candidates", "500",
+                  "--workspace", "3", "2", "1", "--quiet")
+    assert run.returncode == 0, run.stderr
+    plan = pd.read_csv(tmp_path / "p" / "plan.csv")
+    P = plan[["x", "y", "z"]].to_numpy()
+    R = quaternion_to_matrix(plan[["qw", "qx", "qy", "qz"]].to_numpy())
+    assert len(P) == 12 and check_poses(robot, P, R).feasible.all() and (P[:, 2] < 5.4).all()
+    assert (tmp_path / "p" / "plan_files" / "poses.png").stat().st_size > 10_000
