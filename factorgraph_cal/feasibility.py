@@ -19,9 +19,9 @@ import itertools
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from .robot import Robot, attachment_points, tension_distribution, NotWrenchFeasible, weight_wrench, wrench_matrix
+from .rotations import rotvec_to_matrix
 
 DEFAULT_CLEARANCE = 0.005  # m: two cables closer than this may touch
 TENSION_MARGIN = 1e-6  # N: the vertex test works on bounds tightened by this, so a pose it accepts passes linprog too
@@ -65,7 +65,7 @@ def sample_poses(centre, workspace, rotation_deg: float, count: int, rng: np.ran
     axis = rng.normal(size=(count, 3))
     axis /= np.linalg.norm(axis, axis=1, keepdims=True)
     angle = np.deg2rad(rotation_deg) * rng.uniform(size=count) ** (1 / 3)
-    return P, Rotation.from_rotvec(axis * angle[:, None]).as_matrix()
+    return P, rotvec_to_matrix(axis * angle[:, None])
 
 
 def wrench_feasible(robot: Robot, P, R, external_wrench=None) -> np.ndarray:

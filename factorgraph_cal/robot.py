@@ -281,11 +281,21 @@ def unwound_lengths(robot: Robot, P, R, tensions=None) -> np.ndarray:
     return model_lengths(robot, P, R, tensions) / robot.stretch_factors(tensions) - robot.offsets
 
 
-def distributed_tensions(robot: Robot, P, R) -> np.ndarray:
+def distributed_tensions(robot: Robot, P, R, ids=None) -> np.ndarray:
     """The tension distribution (least total tension under the platform weight) at each pose (N, m):
-    the tensions an elastic model uses when none were measured. Raises NotWrenchFeasible."""
+    the tensions an elastic model uses when none were measured, all poses at once
+    (feasibility.least_total_tensions, tension_distribution's linear programme). Raises
+    NotWrenchFeasible naming the first pose without tensions (by its configuration id in ``ids``)."""
+    from .feasibility import least_total_tensions  # feasibility imports this module
+
     P, R, _ = _batch(P, R)
-    return np.array([tension_distribution(robot, p, r).tensions for p, r in zip(P, R)])
+    tau = least_total_tensions(robot, P, R)
+    bad = np.flatnonzero(np.isnan(tau[:, 0]))
+    if len(bad):
+        where = f"configuration {ids[bad[0]]}" if ids is not None else f"pose {bad[0] + 1} of {len(P)}"
+        raise NotWrenchFeasible(f"not wrench-feasible at {where}: no tensions in "
+                                f"[{robot.tension_min:g}, {robot.tension_max:g}] N balance the platform weight")
+    return tau
 
 
 def cable_directions(robot: Robot, P, R) -> np.ndarray:

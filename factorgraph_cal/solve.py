@@ -254,7 +254,7 @@ def cable_tensions(robot: Robot, measurements: Measurements, self_calibration: b
         fk = forward_kinematics(robot, measurements.rho[~use])
         P[~use], R[~use] = fk.positions, fk.rotations
     try:
-        tensions = distributed_tensions(robot, P, R)
+        tensions = distributed_tensions(robot, P, R, measurements.ids)
     except NotWrenchFeasible as exc:
         raise ProblemError(f"the elastic cable model needs tensions, and the tension distribution has none: {exc}. "
                            "Give measured tensions (tau_1..tau_m columns)") from None
