@@ -241,28 +241,35 @@ def overhead(sizes, repeats: int) -> list[str]:
     the graph, LM alone, the covariance at the solution (linearise, eliminate the poses, Marginals),
     each timed alone in this process (median CPU time of ``repeats``), and the whole call."""
     from factorgraph_cal.graph import parameter_covariance
+    from factorgraph_cal.pipeline import covariance
+    from factorgraph_cal.pose_eliminated import consider_covariance
 
     rows = []
     for n in sizes:
         robot, meas = dataset(n)
         problem = Problem(robot, meas.of_set("identification"), "odr", False, False, None, None)
         poses = (problem.measurements.tracker_positions, problem.measurements.tracker_rotations)
-        cpu = {k: [] for k in ("initial", "graph", "lm", "covariance", "none")}
+        cpu = {k: [] for k in ("initial", "graph", "lm", "covariance", "marginals", "none")}
         ours(robot, meas)
         for _ in range(repeats):
             with single_threaded_blas():
                 c = time.process_time(); values = initial_values(problem, poses); cpu["initial"].append(time.process_time() - c)
-                c = time.process_time(); graph = build_graph(problem, values).graph; cpu["graph"].append(time.process_time() - c)
+                c = time.process_time(); cg = build_graph(problem, values); cpu["graph"].append(time.process_time() - c)
+                graph = cg.graph
                 params = lm_params(values, 200)
                 c = time.process_time(); solution = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
                 cpu["lm"].append(time.process_time() - c)
-                c = time.process_time(); parameter_covariance(problem, graph, solution); cpu["covariance"].append(time.process_time() - c)
+                c = time.process_time()  # as calibrate: P_x and the identifiability, then the held attachments' consider term
+                C, _ = covariance(problem, cg, solution)
+                consider_covariance(problem, cg, solution, C)
+                cpu["covariance"].append(time.process_time() - c)
+                c = time.process_time(); parameter_covariance(problem, graph, solution); cpu["marginals"].append(time.process_time() - c)
             c = time.process_time(); ours(robot, meas); cpu["none"].append(time.process_time() - c)
         med = {k: statistics.median(v) for k, v in cpu.items()}
         rest = med["none"] - med["initial"] - med["graph"] - med["lm"] - med["covariance"]
         rows.append(f"| {n} | {med['none'] * 1e3:.0f} ms | {med['lm'] * 1e3:.0f} ms | {med['none'] / med['lm']:.2f}× | "
                     + " | ".join(f"{med[k] * 1e3:.0f} ms ({med[k] / med['lm']:.2f})" for k in ("graph", "initial", "covariance"))
-                    + f" | {rest * 1e3:.0f} ms ({rest / med['lm']:.2f}) |")
+                    + f" | {rest * 1e3:.0f} ms ({rest / med['lm']:.2f}) | {med['marginals'] * 1e3:.0f} ms ({med['marginals'] / med['lm']:.2f}) |")
         print(rows[-1], flush=True)
     return rows
 
@@ -332,13 +339,16 @@ inverse of the covariance, batched 6 × 6 solves of FK).
 timed alone in one process (CPU time, median of {args.repeats}; BLAS single-threaded): GTSAM's
 `LevenbergMarquardtOptimizer(graph, values, params).optimize()` ("LM alone", the floor), the graph
 (`build_graph`: one built-in C++ factor per cable and a tracker prior per configuration, made from
-Python), the initial values (one Pose3 per configuration) and the covariance at the solution
-(`parameter_covariance`: linearise, eliminate the poses, gtsam.Marginals on the parameters); "the rest":
-the whole call less these (identifiability from the covariance, residuals, the Result). In brackets:
+Python), the initial values (one Pose3 per configuration) and the covariance at the solution as
+`calibrate` computes it (`pipeline.covariance`, from the pose-eliminated information in numpy where it
+applies (pose_eliminated.py), with the identifiability, then the held attachments' consider term from
+the same information); "the rest": the whole call less these (residuals, the Result, freeing the
+graph). Last column, for reference: gtsam.Marginals on the graph with its poses eliminated
+(`graph.parameter_covariance`, what the covariance cost before, without the consider term). In brackets:
 each as a fraction of LM alone. Target: the whole call ≤ 1.3× LM alone.
 
-| configurations | --robust none | LM alone | ratio | graph | initial values | covariance | the rest |
-|---|---|---|---|---|---|---|---|
+| configurations | --robust none | LM alone | ratio | graph | initial values | covariance | the rest | Marginals (reference) |
+|---|---|---|---|---|---|---|---|---|
 {chr(10).join(rows)}
 """
         write_section("Calibration: --robust none beside GTSAM's LM, by phase" + args.section_suffix, body)

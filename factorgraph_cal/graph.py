@@ -17,8 +17,8 @@ import numpy as np
 
 from factors.target import estimated_targets_factor, frame_point_prior, reference_point_factor, target_point_factor
 from factors import (
-    attachment_transform, cable_length_attachment_factor, cable_length_factor, fixed_pose_configuration_factor, gauge_factor,
-    cable_model_factor, offset_from_value, offset_prior, offset_value, point_prior, tracker_pose_prior,
+    attachment_transform, cable_length_attachment_factor, cable_length_factor, cable_length_factors, fixed_pose_configuration_factor,
+    gauge_factor, cable_model_factor, offset_from_value, offset_prior, offset_value, point_prior, tracker_pose_prior, tracker_pose_priors,
 )
 
 from .gauge import Gauge
@@ -488,6 +488,16 @@ class CalibrationGraph:
     batch: object | None = field(default=None, repr=False)
     """The vectorised form of its cable-model factors (python_lm.pulley_batch), set by the solve that
     made one: the covariance then linearises them in one pass too."""
+    kernel: str | None = None
+    """The robust kernel of its cable factors (None: least squares)."""
+    parameter_start: int = 0
+    """Index of its first parameter factor (χ² priors, gauge): the configurations' factors come before."""
+    built_size: int | None = None
+    """Its size as build_graph made it (a factor added since, e.g. level priors, makes it differ)."""
+    information: np.ndarray | None = field(default=None, repr=False)
+    """Λxc, the information between the estimated and the held parameters with the poses eliminated
+    (user signs; consider.py), at the values of the cached covariance when pose_eliminated computed
+    that covariance with it; else None."""
 
     def parameter_covariance(self, problem: Problem, values: gtsam.Values) -> np.ndarray:
         """parameter_covariance of this graph at ``values``, computed once per solution.
@@ -498,6 +508,13 @@ class CalibrationGraph:
         reuse the covariance (the innovation test and the final covariance of one solution do);
         a Values modified in place would be served a stale covariance."""
         if self._covariance is None or self._covariance[0] is not values:
+            from .pose_eliminated import covariance as numpy_covariance
+
+            fast = numpy_covariance(problem, self, values)  # the same matrix from the numpy information, where it applies
+            self.information = None if fast is None else fast[1]
+            if fast is not None:
+                self._covariance = (values, fast[0])
+                return fast[0]
             graph = self.graph
             if self.batch is not None:
                 from .python_lm import BatchedGraph
@@ -505,6 +522,10 @@ class CalibrationGraph:
                 graph = BatchedGraph(self.graph, self.batch)  # the same linearisation, vectorised
             self._covariance = (values, parameter_covariance(problem, graph, values))
         return self._covariance[1]
+
+    def information_at(self, values: gtsam.Values) -> np.ndarray | None:
+        """``information`` when the cached covariance is that of ``values`` (the same object), else None."""
+        return self.information if self._covariance is not None and self._covariance[0] is values else None
 
 
 def initial_values(problem: Problem, poses, frame: gtsam.Pose3 | None = None) -> gtsam.Values:
@@ -653,22 +674,56 @@ PRIORED_GROUPS = (RADII, STIFFNESS)
 def build_graph(problem: Problem, initial: gtsam.Values, kernel: str | None = None, fixed_poses=None) -> CalibrationGraph:
     """The factor graph of ``problem``: every configuration's factors, then the parameter factors.
     ``fixed_poses`` (P, R): hold these poses (Algorithm 1's identification step)."""
-    g = CalibrationGraph(gtsam.NonlinearFactorGraph(), initial)
+    g = CalibrationGraph(gtsam.NonlinearFactorGraph(), initial, kernel=None if kernel in (None, "none") else kernel)
     add, size = g.graph.add, 0
-    for k in range(len(problem.measurements)):
+    plain = fixed_poses is None and not (problem.cable_model or problem.poses_fixed or problem.estimate_attachments or problem.uses_targets)
+    for k in range(0 if plain else len(problem.measurements)):
         fixed = None if fixed_poses is None else (fixed_poses[0][k], fixed_poses[1][k])
         for factor, cable in configuration_factors(problem, k, k, kernel, fixed):
             if cable != "tracker":
                 g.cable_factors.append((size, k, cable))
             add(factor)
             size += 1
+    if plain:
+        size = _add_cable_length_configurations(problem, g, kernel)
+    g.parameter_start = size
     priors, gauges = parameter_factors(problem)
     for f in priors:
         g.graph.add(f)
     for f in gauges:
         g.gauge_factors.append(g.graph.size())
         g.graph.add(f)
+    g.built_size = g.graph.size() if fixed_poses is None else None  # Algorithm 1's graphs with poses held: Marginals
     return g
+
+
+def _add_cable_length_configurations(problem: Problem, g: CalibrationGraph, kernel: str | None) -> int:
+    """build_graph's configuration loop where every configuration's factors are eq 1's built-in cable
+    factors and its tracker prior (configuration_factors' factors, in its order), made with fewer
+    Python calls around each GTSAM constructor; returns the number of factors added."""
+    meas, robot = problem.measurements, problem.robot
+    u, m = robot.uncertainty, robot.m
+    a_keys, l_keys, _ = _cable_keys(m, False)
+    noise, transforms = _cable_noise(u.cable_length, kernel), problem.attachment_transforms
+    x_keys = [pose_key(k) for k in range(len(meas))]
+    priors = [None] * len(meas)
+    if not problem.self_calibration:
+        has = np.flatnonzero(~np.isnan(meas.tracker_positions[:, 0]))
+        for k, f in zip(has, tracker_pose_priors([x_keys[k] for k in has], meas.tracker_positions[has], meas.tracker_rotations[has],
+                                                 u.tracker_position, u.tracker_rotation)):
+            priors[k] = f
+    add = g.graph.add
+    for x, rho, prior in zip(x_keys, meas.rho.tolist(), priors):
+        for f in cable_length_factors(x, a_keys, l_keys, rho, transforms, noise):
+            add(f)
+        if prior is not None:
+            add(prior)
+    sizes = np.full(len(meas), m)  # factors per configuration: m cables, then its tracker prior where it has one
+    sizes[[k for k, p in enumerate(priors) if p is not None]] += 1
+    first = np.cumsum(sizes) - sizes
+    g.cable_factors.extend(zip((first[:, None] + np.arange(m)).ravel().tolist(), np.repeat(np.arange(len(meas)), m).tolist(),
+                               np.tile(np.arange(m), len(meas)).tolist()))
+    return int(sizes.sum())
 
 
 def innovation_ratio(problem: Problem, k: int, parameters: gtsam.Values, covariance: np.ndarray, pose=None) -> float:
@@ -716,12 +771,9 @@ def indeterminate_key(error) -> int | None:
 def elimination_ordering(values: gtsam.Values) -> gtsam.Ordering:
     """Poses first, shared parameters last: eliminating a pose touches only its configuration's
     factors, and what is left is the parameters' reduced system (the Schur complement). No COLAMD."""
-    keys = list(values.keys())
-    ordering = gtsam.Ordering()
-    pose = ord("x")
-    for key in sorted(keys, key=lambda k: (k >> 56) != pose):  # a Symbol key is chr << 56 | index
-        ordering.push_back(key)
-    return ordering
+    keys = np.array(values.keys(), dtype=np.uint64)
+    later = (keys >> np.uint64(56)) != np.uint64(ord("x"))  # a Symbol key is chr << 56 | index
+    return gtsam.Ordering(keys[np.argsort(later, kind="stable")].tolist())  # poses first, each group in key order
 
 
 def parameter_information(problem: Problem, graph, values: gtsam.Values) -> gtsam.GaussianFactorGraph:

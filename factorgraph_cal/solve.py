@@ -308,7 +308,9 @@ def _calibrate(robot, measurements, ident, val, method, self_calibration, robust
         val = in_base_frame(val, frame)
         problem = replace(problem, measurements=in_base_frame(problem.measurements, frame))
     else:
-        full, considered = consider_covariance(problem, values, cov)  # held parameters keep their uncertainty
+        from .pose_eliminated import consider_covariance as consider_from_information
+
+        full, considered = consider_from_information(problem, final, values, cov)  # held parameters keep their uncertainty
     chi2_value, dof = done.chi2, done.dof
     warnings += _chi2_warning(chi2_value, dof)
     identified = robot_from_values(problem, values)

@@ -31,6 +31,14 @@ def cable_length_factor(pose_key, anchor_key, offset_key, rho: float, attachment
     return gtsam.RangeFactorWithTransformBias3D(pose_key, anchor_key, offset_key, float(rho), noise, body_T_b)
 
 
+def cable_length_factors(pose_key, anchor_keys, offset_keys, rho, attachments, noise) -> list:
+    """cable_length_factor of each cable of one configuration: ``rho`` its m lengths (floats),
+    ``attachments`` the cables' shared attachment_transforms (graph building: 16,000 factors at 2,000
+    configurations, where the Python around each constructor call cost as much as the call)."""
+    factor = gtsam.RangeFactorWithTransformBias3D
+    return [factor(pose_key, a, l, r, noise, T) for a, l, r, T in zip(anchor_keys, offset_keys, rho, attachments)]
+
+
 def _unit(v):
     n = np.linalg.norm(v)
     return v / n, n

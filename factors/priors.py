@@ -24,6 +24,13 @@ def tracker_pose_prior(pose_key, position, rotation, sigma_position: float, sigm
     return gtsam.PriorFactorPose3(pose_key, pose, _tracker_noise(float(sigma_position), float(sigma_rotation)))
 
 
+def tracker_pose_priors(pose_keys, positions, rotations, sigma_position: float, sigma_rotation: float) -> list:
+    """tracker_pose_prior of many configurations (one shared noise model)."""
+    noise = _tracker_noise(float(sigma_position), float(sigma_rotation))
+    Pose3, Rot3, prior = gtsam.Pose3, gtsam.Rot3, gtsam.PriorFactorPose3
+    return [prior(k, Pose3(Rot3(R), P), noise) for k, P, R in zip(pose_keys, np.asarray(positions, float), np.asarray(rotations, float))]
+
+
 def point_prior(key, nominal, sigma: float) -> gtsam.PriorFactorPoint3:
     """A nominal anchor or attachment with its σ per coordinate (χ², §3.1.3)."""
     return gtsam.PriorFactorPoint3(key, np.asarray(nominal, float), gtsam.noiseModel.Isotropic.Sigma(3, sigma))

@@ -1,0 +1,205 @@
+"""The parameters' covariance from the pose-eliminated information in numpy (issue 13 §1).
+
+gtsam.Marginals on the graph with its poses eliminated (graph.parameter_covariance) linearises every
+factor, eliminates the N poses and inverts what is left: at 2,000 configurations a fifth of what LM
+itself costs, on top of which the consider covariance (consider.py) computes the same
+pose-eliminated information again in numpy, for its cross terms Λxc. Here both come from one numpy
+computation, vectorised over configurations: per configuration k with whitened cable Jacobians
+J_θ (parameters, user signs) and J_p (its pose, Pose3 tangent [ω, v]),
+
+    Λ = Σ_k J_θᵀ (W − W J_p (J_pᵀ W J_p + Λ_k)⁻¹ J_pᵀ W) J_θ + the parameter factors' information,
+
+Λ_k = H_kᵀ Σ_T⁻¹ H_k the tracker pose prior's, with its exact Jacobian at the solution:
+the prior's error is Logmap(T_m⁻¹ T), so H_k = Jr⁻¹(ξ_k), the inverse right Jacobian of SE(3) at
+ξ_k = Logmap(T_m,k⁻¹ T_k). The χ² priors and the gauge's factors are GTSAM's own, linearised (a
+few dozen small factors). P_x is Λxx⁻¹ in GTSAM's variables, as Marginals returns it.
+
+consider.pose_information takes H_k = I, exact only at the tracker pose (O(|ξ|) ~ 10⁻⁴ relative
+at a solution). Its Λxc is kept as it is, computed here from the same pose and cable Jacobians
+with that H_k, so the consider covariance is what consider.consider_covariance gives (to rounding):
+with 1 mm attachments held, using the exact H_k in Λxc too would move σ by ~4·10⁻⁵ relative and
+small cross-covariances by up to 5 %, and the incremental session (consider.py's Λxc) would then
+differ from the batch. Whether Λxc should use the exact H_k is consider.py's question.
+
+Where it applies (``applies``): a least-squares graph exactly as build_graph made it (no robust
+kernel, no factor added after), cable factors eq 1's or the cable-model factor's (pulleys,
+elastic cables, estimated radii and stiffness), no tracker target points (their information is
+consider.target_information's, not covered here) and no estimated tracker frame. Elsewhere, and
+whenever Λ is not clearly positive definite (the unidentifiable cases, which Marginals detects and
+pipeline.covariance explains), Marginals is used as before. tests/test_pose_eliminated.py holds
+the two equal to 1e-9 for every method variant, with pulleys and elastic cables.
+"""
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+
+from . import consider
+from .graph import Problem, pose_key, robot_from_values
+from .robot import Robot, skew
+
+SERIES_RADIUS = 0.5
+"""|ξ| (tracker pose to estimated pose, rad and m) up to which Jr⁻¹'s Bernoulli series, cut after
+ad⁸, is exact to double precision (the next term is |ξ|¹⁰/4.8·10⁹ relative): beyond, Marginals."""
+CHOLESKY_FLOOR = 1e-12
+"""The smallest pivot² of Λ's Cholesky (Jacobi-scaled) accepted: below it the parameters are not
+clearly determined and Marginals decides (its own check, and pipeline.covariance's explanation)."""
+
+
+def se3_log(Rm, tm, R, t) -> np.ndarray:
+    """ξ_k = Logmap(T_m,k⁻¹ T_k) = [ω, v] of every pair of poses, shape (K, 6) (GTSAM's Pose3 Logmap:
+    ω the rotation vector of R_mᵀ R, v = J_l(ω)⁻¹ R_mᵀ (t − t_m))."""
+    from .rotations import matrix_to_rotvec
+
+    Rd = np.swapaxes(Rm, 1, 2) @ R
+    td = np.einsum("kba,kb->ka", Rm, t - tm)
+    w = matrix_to_rotvec(Rd)
+    theta = np.linalg.norm(w, axis=1)[:, None, None]
+    W = skew(w)
+    small = theta < 1e-4
+    th = np.where(small, 1.0, theta)
+    c = np.where(small, 1 / 12 + theta**2 / 720, 1 / th**2 - (1 + np.cos(th)) / (2 * th * np.sin(th)))
+    Jl_inv = np.eye(3) - 0.5 * W + c * (W @ W)
+    return np.concatenate([w, np.einsum("kab,kb->ka", Jl_inv, td)], axis=1)
+
+
+def right_jacobian_inverse(xi) -> np.ndarray:
+    """Jr⁻¹(ξ) of SE(3), shape (K, 6, 6): GTSAM's Pose3.LogmapDerivative, as its Bernoulli series
+    I + ad/2 + ad²/12 − ad⁴/720 + ad⁶/30240 − ad⁸/1209600 in ad_ξ = [[ω×, 0], [v×, ω×]] (valid for
+    |ξ| ≤ SERIES_RADIUS)."""
+    xi = np.atleast_2d(xi)
+    ad = np.zeros((len(xi), 6, 6))
+    w, v = skew(xi[:, :3]), skew(xi[:, 3:])
+    ad[:, :3, :3] = ad[:, 3:, 3:] = w
+    ad[:, 3:, :3] = v
+    ad2 = ad @ ad
+    ad4 = ad2 @ ad2
+    return np.eye(6) + ad / 2 + ad2 / 12 - ad4 / 720 + (ad4 @ ad2) / 30240 - (ad4 @ ad4) / 1209600
+
+
+def applies(problem: Problem, cg) -> bool:
+    """The numpy covariance computes what Marginals would on ``cg`` (module docstring)."""
+    return (getattr(cg, "built_size", None) == cg.graph.size() and cg.kernel is None and not problem.uses_targets
+            and not problem.estimate_frame and not problem.estimate_targets)
+
+
+def residual_informations(problem: Problem, robot: Robot, P, R, tracker) -> tuple[np.ndarray, np.ndarray]:
+    """(W̃_k with the tracker prior's exact information ``tracker`` (K', 6, 6, tracker_information),
+    W̃_k as consider.residual_information has it, with the prior's information at the tracker pose),
+    each shape (K, m, m); the same array twice where no pose has a tracker prior."""
+    if problem.poses_fixed:
+        W = consider.residual_information(problem, robot, P, R)
+        return W, W
+    Jp, A = consider.pose_information(problem, robot, P, R)
+    s = consider.cable_sigmas(problem, len(P))
+    scale = s[:, :, None] * s[:, None, :]
+    JpT = np.swapaxes(Jp, 1, 2)
+    at_tracker = (np.eye(robot.m) - Jp @ np.linalg.solve(A, JpT)) / scale
+    if tracker is None:
+        return at_tracker, at_tracker
+    u = problem.robot.uncertainty
+    has = ~np.isnan(problem.measurements.tracker_positions[:, 0])
+    A[has] += tracker - np.diag([u.tracker_rotation**-2] * 3 + [u.tracker_position**-2] * 3)
+    return (np.eye(robot.m) - Jp @ np.linalg.solve(A, JpT)) / scale, at_tracker
+
+
+def tracker_information(problem: Problem, P, R) -> np.ndarray | None:
+    """H_kᵀ Σ_T⁻¹ H_k of each configuration with a tracker pose (rows: those configurations), shape
+    (K', 6, 6), H_k = Jr⁻¹(Logmap(T_m,k⁻¹ T_k)); None without tracker priors; raises ValueError when
+    a pose is too far from its tracker pose for the series (SERIES_RADIUS)."""
+    if problem.self_calibration or problem.poses_fixed:
+        return None
+    meas, u = problem.measurements, problem.robot.uncertainty
+    has = ~np.isnan(meas.tracker_positions[:, 0])
+    xi = se3_log(meas.tracker_rotations[has], meas.tracker_positions[has], R[has], P[has])
+    if len(xi) and np.abs(xi).max() > SERIES_RADIUS:
+        raise ValueError("a pose is far from its tracker pose")
+    H = right_jacobian_inverse(xi) / np.r_[[u.tracker_rotation] * 3, [u.tracker_position] * 3][:, None]
+    return np.swapaxes(H, 1, 2) @ H
+
+
+def information(problem: Problem, robot: Robot, P, R, rows, columns, tracker=None) -> tuple[np.ndarray, np.ndarray]:
+    """(Λ over the CableParameters ``rows`` with the tracker prior's exact information ``tracker``
+    (tracker_information): what Marginals inverts; Λ between ``rows`` and ``columns`` as
+    consider.information computes it: consider's Λxc), names order of the groups in turn, user
+    signs. One pose Jacobian, one cable Jacobian for both."""
+    m = robot.m
+    exact, at_tracker = residual_informations(problem, robot, P, R, tracker)
+    J = consider.cable_jacobian(problem, robot, P, R, list(rows) + list(columns))  # (K, m, dr + dc)
+    dr = sum(p.group.dim for p in rows)
+    r, c = consider.names_index(rows, m).ravel(), consider.names_index(columns, m).ravel() if columns else np.zeros(0, int)
+    return _blocks(exact, J[..., :dr], J[..., :dr], r, r), _blocks(at_tracker, J[..., :dr], J[..., dr:], r, c)
+
+
+def _blocks(W, Jr, Jc, r, c) -> np.ndarray:
+    """Σ_k J_rᵀ W̃_k J_c, (i, a) × (j, b) blocks of cables i, j placed at names indices ``r`` × ``c``
+    (the assembly of consider.information)."""
+    K, m, dr = Jr.shape
+    dc = Jc.shape[-1]
+    out = np.empty((len(r), len(c)))
+    if dc:
+        X = (W[..., None] * Jc[:, None, :, :]).transpose(1, 0, 2, 3).reshape(m, K, m * dc)
+        out[np.ix_(r, c)] = (Jr.transpose(1, 2, 0) @ X).reshape(m * dr, m * dc)
+    return out
+
+
+def parameter_factor_information(problem: Problem, cg, values: gtsam.Values) -> np.ndarray:
+    """The information of the graph's parameter factors (χ² priors, priors of the radii and stiffness,
+    the gauge), linearised by GTSAM at ``values``, over the parameter keys (GTSAM's variables)."""
+    layout = problem.layout
+    dims = [g.dim for g in layout.groups for _ in range(layout.count(g))]
+    start = dict(zip(layout.keys, np.cumsum([0] + dims[:-1])))
+    dim = dict(zip(layout.keys, dims))
+    out = np.zeros((sum(dims), sum(dims)))
+    for i in range(cg.parameter_start, cg.graph.size()):
+        lf = cg.graph.at(i).linearize(values)
+        cols = np.concatenate([start[k] + np.arange(dim[k]) for k in lf.keys()])
+        out[np.ix_(cols, cols)] += lf.information()
+    return out
+
+
+def covariance(problem: Problem, cg, values: gtsam.Values) -> tuple[np.ndarray, np.ndarray] | None:
+    """(P_x over the parameter keys in GTSAM's variables, as graph.parameter_covariance returns it;
+    consider's Λxc, estimated × held parameters, user signs: consider_covariance's) at the solution
+    ``values``, or None where Marginals must decide (``applies`` false, a pose too far from its
+    tracker pose, Λ not clearly positive definite)."""
+    if not applies(problem, cg):
+        return None
+    layout = problem.layout
+    P, R = consider.solution_poses(problem, values)
+    try:
+        tracker = tracker_information(problem, P, R)
+    except ValueError:
+        return None
+    rows = [consider.CABLE_PARAMETERS[g.name] for g in layout.groups]
+    Lxx, Lxc = information(problem, robot_from_values(problem, values), P, R, rows, [h.parameter for h in consider.held_groups(problem)],
+                           tracker)
+    Lxx = layout.information_to_stored(Lxx) + parameter_factor_information(problem, cg, values)
+    d = np.sqrt(np.diag(Lxx))
+    if not (d > 0).all():
+        return None
+    try:
+        C = np.linalg.cholesky(Lxx / np.outer(d, d))
+    except np.linalg.LinAlgError:
+        return None
+    if np.diag(C).min() ** 2 < CHOLESKY_FLOOR:
+        return None
+    inv = np.linalg.inv(C)
+    return (inv.T @ inv) / np.outer(d, d), Lxc
+
+
+def consider_covariance(problem: Problem, cg, values: gtsam.Values, covariance: np.ndarray):
+    """consider.consider_covariance at the solution ``values`` (no tracker frame), its Λxc the one
+    computed with ``cg``'s covariance at ``values`` (cg.information_at) rather than computed again;
+    without it, consider.consider_covariance itself. The term is consider.consider_at's,
+    S = −P_x Λxc, P = P_x + S Σc Sᵀ, gauge rows and columns exactly 0 (consider.py's docstring)."""
+    Lxc = cg.information_at(values)
+    held = consider.held_groups(problem)
+    if Lxc is None or not held:
+        return consider.consider_covariance(problem, values, covariance)
+    Ss = -covariance @ Lxc * np.concatenate([h.sigmas for h in held])
+    out = covariance + Ss @ Ss.T
+    gauge = problem.layout.held_indices
+    out[gauge, :] = 0.0
+    out[:, gauge] = 0.0
+    return out, [consider.Considered(h.group.name, h.group.names(problem.robot.m), h.sigmas) for h in held]

@@ -1,0 +1,119 @@
+"""The parameters' covariance from the numpy pose-eliminated information (pose_eliminated.py) is
+gtsam.Marginals' (graph.parameter_covariance), to 1e-9 relative, at a least-squares solution of
+every method variant, with the gauge of a WLS self-calibration, with attachments, pulley radii and
+stiffness estimated, pulleys and elastic cables; and where it does not apply Marginals is used."""
+from dataclasses import replace
+
+import gtsam
+import numpy as np
+import pytest
+
+from factorgraph_cal import pose_eliminated
+from factorgraph_cal.graph import Problem, build_graph, initial_values, parameter_covariance
+from factorgraph_cal.pipeline import choose_gauges, initial_poses, levenberg_marquardt
+from factorgraph_cal.simulate import simulate
+from test_pulleys import with_pulleys
+
+METHODS = [("odr", False), ("wls", False), ("chi2", False), ("wls", True), ("chi2", True)]
+IDS = ["odr", "wls", "chi2", "wls-self", "chi2-self"]
+
+
+def solved(robot, method, self_calibration, attachments=False, configs=20, seed=3, **estimate):
+    """A problem, its least-squares graph and solution on simulated data."""
+    data = simulate(robot, configs=configs, validation=0, outliers=0, seed=seed, tracker=not self_calibration)
+    gauge, b_gauge, _ = choose_gauges(robot, method, self_calibration, attachments)
+    problem = Problem(data.nominal_robot, data.measurements, method, self_calibration, attachments, gauge, b_gauge, **estimate)
+    P, R = initial_poses(problem.robot, problem.measurements, self_calibration, [])
+    values = initial_values(problem, (P, R))
+    cg = build_graph(problem, values)
+    values, _ = levenberg_marquardt(cg.graph, values, 200, "least squares", python_driven=problem.cable_model)
+    return problem, cg, values
+
+
+def assert_equals_marginals(problem, cg, values):
+    fast = pose_eliminated.covariance(problem, cg, values)
+    assert fast is not None
+    reference = parameter_covariance(problem, cg.graph, values)
+    free = np.flatnonzero(~problem.layout.held_mask)
+    F, M = fast[0][np.ix_(free, free)], reference[np.ix_(free, free)]
+    s = np.sqrt(np.diag(M))
+    # two double-precision inversions of one matrix agree to about cond × ε: 1e-9 relative, or that
+    # where the correlations are so ill-conditioned that it is larger (WLS self-calibration: cond 8e7)
+    tol = max(1e-9, 1e-15 * np.linalg.cond(M / np.outer(s, s)))
+    np.testing.assert_allclose(F, M, rtol=0, atol=tol * np.abs(M).max())
+    np.testing.assert_allclose(np.sqrt(np.diag(F)), s, rtol=tol)
+
+
+@pytest.mark.parametrize("method,self_calibration", METHODS, ids=IDS)
+@pytest.mark.parametrize("attachments", [False, True], ids=["ab", "abb"])
+def test_equals_marginals(reelax8, method, self_calibration, attachments):
+    configs = 60 if attachments and self_calibration else 20  # 20: attachments not identifiable from cable lengths alone
+    assert_equals_marginals(*solved(reelax8, method, self_calibration, attachments, configs=configs))
+
+
+@pytest.mark.parametrize("model", ["pulleys", "elastic", "radii", "stiffness"])
+@pytest.mark.parametrize("method,self_calibration", [("odr", False), ("wls", False), ("wls", True)], ids=["odr", "wls", "wls-self"])
+def test_cable_models_equal_marginals(reelax8, method, self_calibration, model):
+    """Pulleys and elastic cables (the cable-model factor), pulley radii and stiffness estimated with their priors."""
+    from test_elastic import STEEL, elastic
+
+    robot = {"pulleys": with_pulleys(reelax8, 0.05), "elastic": elastic(reelax8, STEEL, 50.0),
+             "radii": with_pulleys(replace(reelax8, uncertainty=replace(reelax8.uncertainty, pulley_radius=2e-3)), 0.05), "stiffness": elastic(reelax8, STEEL, 50.0)}[model]
+    estimate = {"radii": {"estimate_pulleys": True}, "stiffness": {"estimate_stiffness": True}}.get(model, {})
+    assert_equals_marginals(*solved(robot, method, self_calibration, **estimate))
+
+
+def test_unidentifiable_is_left_to_marginals(reelax8):
+    """Attachments from 20 configurations' cable lengths alone: Λ is singular, Marginals raises as before."""
+    problem, cg, values = solved(reelax8, "wls", True, True, configs=20)
+    assert pose_eliminated.covariance(problem, cg, values) is None
+    with pytest.raises(RuntimeError, match="Indeterminate"):
+        cg.parameter_covariance(problem, values)
+
+
+def test_not_applied_where_it_does_not_compute_marginals(reelax8):
+    """A robust graph, a graph with a factor added after build_graph, target points: Marginals."""
+    problem, cg, values = solved(reelax8, "odr", False)
+    assert pose_eliminated.applies(problem, cg)
+    robust = build_graph(problem, values, "huber")
+    assert not pose_eliminated.applies(problem, robust)
+    cg.graph.add(gtsam.PriorFactorPoint3(gtsam.symbol("a", 1), np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(3, 1.0)))
+    assert not pose_eliminated.applies(problem, cg) and pose_eliminated.covariance(problem, cg, values) is None
+    targets = replace(problem, estimate_targets=True)
+    assert not pose_eliminated.applies(targets, build_graph(problem, values))
+
+
+def test_tracker_prior_jacobian_is_gtsams():
+    """Jr⁻¹(Logmap(T_m⁻¹ T)), the tracker prior's Jacobian, against Pose3.LogmapDerivative, up to 0.3 rad and 0.3 m."""
+    rng = np.random.default_rng(1)
+    Rm, tm, R, t, want = [], [], [], [], []
+    for scale in (1e-6, 1e-3, 0.1, 0.3):
+        Tm = gtsam.Pose3(gtsam.Rot3.Expmap(rng.normal(size=3)), rng.normal(size=3))
+        T = Tm.compose(gtsam.Pose3.Expmap(scale * rng.uniform(-1, 1, 6)))
+        Rm.append(Tm.rotation().matrix()), tm.append(Tm.translation()), R.append(T.rotation().matrix()), t.append(T.translation())
+        want.append((gtsam.Pose3.Logmap(Tm.between(T)), gtsam.Pose3.LogmapDerivative(Tm.between(T))))
+    xi = pose_eliminated.se3_log(np.array(Rm), np.array(tm), np.array(R), np.array(t))
+    np.testing.assert_allclose(xi, [w[0] for w in want], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(pose_eliminated.right_jacobian_inverse(xi), [w[1] for w in want], rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("method,self_calibration", [("odr", False), ("wls", False), ("wls", True)], ids=["odr", "wls", "wls-self"])
+def test_consider_covariance_is_considers(reelax8, method, self_calibration):
+    """With the attachments held at σ = 1 mm (a consider term larger than P_x): the covariance
+    calibrate reports, from the information of the numpy covariance, is consider.consider_covariance
+    on Marginals' P_x."""
+    from factorgraph_cal import consider
+    from factorgraph_cal.pipeline import covariance
+
+    robot = replace(reelax8, uncertainty=replace(reelax8.uncertainty, attachment=1e-3))
+    problem, cg, values = solved(robot, method, self_calibration, configs=30)
+    C, _ = covariance(problem, cg, values)
+    assert cg.information_at(values) is not None  # the numpy path was taken
+    full, considered = pose_eliminated.consider_covariance(problem, cg, values, C)
+    reference, expected = consider.consider_covariance(problem, values, problem.layout.user_covariance(parameter_covariance(problem, cg.graph, values)))
+    assert [c.names for c in considered] == [c.names for c in expected] and considered
+    assert (np.sqrt(np.diag(reference)) > 1.1 * np.sqrt(np.diag(C))).any()  # the term matters
+    s = np.sqrt(np.diag(reference))
+    free = s > 0
+    tol = max(1e-9, 1e-15 * np.linalg.cond(reference[np.ix_(free, free)] / np.outer(s[free], s[free])))
+    np.testing.assert_allclose(full, reference, rtol=0, atol=tol * np.abs(reference).max())
