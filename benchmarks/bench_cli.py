@@ -25,7 +25,9 @@ ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT / "data" / "reelax8"
 ENTRY = "import sys; from factorgraph_cal.cli import main; sys.exit(main())"  # what the console script runs
 FLOOR = ["-c", "import gtsam, numpy"]
-TARGETS = {"--help": 1.0, "fk": 3.0, "calibrate --no-report": 3.0, "calibrate": 6.0}
+TARGETS = {"--help": 1.0, "fk": 3.0, "calibrate --no-report": 3.0, "calibrate": 6.0, "calibrate, one core": 6.0}
+ONE_CORE = "import os; os.sched_setaffinity(0, {min(os.sched_getaffinity(0))}); "
+"""Pins the command to one CPU: `calibrate` then draws its report in the process (report_worker.py)."""
 IMPORTS = {  # cumulative: what the commands still import beyond the floor, and who imports it
     "threadpoolctl": "solve.py (BLAS single-threaded in calibrate)",
     "threadpoolctl, matplotlib.figure, mpl_toolkits.mplot3d": "+ report.py (calibrate with its report; the Agg canvas, no pyplot)",
@@ -41,6 +43,7 @@ def commands(out: Path) -> list[tuple[str, list[str]]]:
         ("fk", ["fk", robot, meas, "--out", str(out / "poses.csv")]),
         ("calibrate --no-report", ["calibrate", robot, meas, "--no-report", "--out", str(out / "no-report")]),
         ("calibrate", ["calibrate", robot, meas, "--out", str(out / "report")]),
+        ("calibrate, one core", ["calibrate", robot, meas, "--out", str(out / "one-core")]),
     ]
 
 
@@ -66,14 +69,15 @@ CPU: list[float] = []
 """CPU time of each child run by wall(), in order."""
 
 
-def as_console_script(argv: list[str]) -> str:
-    """Python code that runs `factorgraph-cal ARGV...` as the installed console script does."""
-    return f"import sys; sys.argv = ['factorgraph-cal', *{argv!r}]; {ENTRY}"
+def as_console_script(argv: list[str], name: str = "") -> str:
+    """Python code that runs `factorgraph-cal ARGV...` as the installed console script does (pinned to
+    one CPU for the command named 'calibrate, one core')."""
+    return (ONE_CORE if name.endswith("one core") else "") + f"import sys; sys.argv = ['factorgraph-cal', *{argv!r}]; {ENTRY}"
 
 
-def modules_imported(argv: list[str]) -> int:
+def modules_imported(argv: list[str], name: str = "") -> int:
     """Modules a fresh interpreter has loaded when the command ends."""
-    code = "import sys, atexit; atexit.register(lambda: print(len(sys.modules), file=sys.stderr)); " + as_console_script(argv)
+    code = "import sys, atexit; atexit.register(lambda: print(len(sys.modules), file=sys.stderr)); " + as_console_script(argv, name)
     run = subprocess.run([sys.executable, "-c", code], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     return int(run.stderr.strip().splitlines()[-1])
 
@@ -102,8 +106,8 @@ def main():
                 run(("import", modules), ["-c", f"import gtsam, numpy, {modules}"])
             for tree_name, tree in trees.items():
                 for name, argv in cmds:
-                    run((tree_name, name), ["-c", as_console_script(argv)], tree)
-        counts = {name: modules_imported(argv) for name, argv in cmds}
+                    run((tree_name, name), ["-c", as_console_script(argv, name)], tree)
+        counts = {name: modules_imported(argv, name) for name, argv in cmds}
     floor = statistics.median(times[("floor", "")])
     floor_cpu = statistics.median(cpu[("floor", "")])
     head = ("| command | ours: median | ratio to the floor (CPU) | target | met (wall, CPU) |"
@@ -113,7 +117,8 @@ def main():
         ours = statistics.median(times[("ours", name)])
         ours_cpu = statistics.median(cpu[("ours", name)]) / floor_cpu
         met = ", ".join("yes" if r <= TARGETS[name] else "NO" for r in (ours / floor, ours_cpu))
-        row = f"| `factorgraph-cal {name}` | {ours:.2f} s | {ours / floor:.1f}× ({ours_cpu:.1f}×) | ≤ {TARGETS[name]:g}× | {met} |"
+        label = f"`factorgraph-cal {name}`" if "," not in name else f"`factorgraph-cal {name.split(',')[0]}`{name[name.index(','):]}"
+        row = f"| {label} | {ours:.2f} s | {ours / floor:.1f}× ({ours_cpu:.1f}×) | ≤ {TARGETS[name]:g}× | {met} |"
         if "baseline" in trees:
             before = statistics.median(times[("baseline", name)])
             row += f" {before:.2f} s | {before / floor:.1f}× ({statistics.median(cpu[('baseline', name)]) / floor_cpu:.1f}×) |"
@@ -131,7 +136,10 @@ what the console script runs), round robin with the floor `python -c "import gts
 here is {floor:.2f} s ({floor_cpu:.2f} s CPU); medians and their ratio to the floor, in wall time and (in brackets)
 in the child's CPU time (user + system), which the other jobs of a shared machine disturb less. fk and calibrate on the bundled `data/reelax8`
 (54 configurations, 8 cables; calibrate: ODR with the default robust screening).{f" Before: the same commands of {args.baseline_label}, interleaved." if "baseline" in trees else ""}
-"Modules loaded": `len(sys.modules)` when the command ends (ours).
+"Modules loaded": `len(sys.modules)` when the command ends (ours; for `calibrate` with two CPUs or more, the
+parent's: its report worker, a forked child, imports matplotlib). "calibrate, one core": the same command
+pinned to one CPU (`os.sched_setaffinity`), which draws its report in the process as before the worker.
+CPU times include the report worker's (a waited-for child of the child).
 
 """ + "\n".join(rows) + """
 

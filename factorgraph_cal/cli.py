@@ -70,6 +70,19 @@ def _cmd_simulate(args) -> int:
 
 
 def _cmd_calibrate(args) -> int:
+    worker = None
+    if not args.no_report:  # matplotlib is imported by a child while this process imports gtsam and calibrates (report_worker.py)
+        from .report_worker import ReportWorker
+
+        worker = ReportWorker.start()
+    try:
+        return _calibrate_command(args, worker)
+    finally:
+        if worker is not None:
+            worker.cancel()  # a no-op once the report is written
+
+
+def _calibrate_command(args, worker) -> int:
     from .identifiability import NotIdentifiable
     from .io import load_measurements, load_robot
     from .results import summary, write_results
@@ -96,14 +109,30 @@ def _cmd_calibrate(args) -> int:
     print(summary(result))
     print(f"\nwrote {args.out}/results.json, robot.toml, poses.csv")
     if not args.no_report:
-        from .report import write_report
+        written = _worker_report(worker, args.out) if worker is not None else None
+        if written is None:  # one core, or the worker stopped: drawn here, as before
+            from .report import write_report
 
-        html, _ = write_report(args.out)
-        print(f"wrote the report: {html}")
+            written = write_report(args.out)
+        elif isinstance(written, str):
+            print(f"error: {written}", file=sys.stderr)
+            return 1
+        print(f"wrote the report: {written[0]}")
     if not result.diagnostics.converged:
         print("error: the final optimisation did not converge (results written, flagged converged = false)", file=sys.stderr)
         return EXIT_NOT_CONVERGED
     return EXIT_DONE
+
+
+def _worker_report(worker, out):
+    """The report paths from the worker, None when it gave no answer, or the error message of an
+    unexpected failure in it (its InputError is raised again, as in the process)."""
+    from .report_worker import ReportFailed
+
+    try:
+        return worker.write(out)
+    except ReportFailed as exc:
+        return (f"the report was not written ({exc}); the results are: `factorgraph-cal report {out}` draws it again")
 
 
 def _cmd_report(args) -> int:

@@ -94,13 +94,33 @@ def residual_informations(problem: Problem, robot: Robot, P, R, tracker) -> tupl
     s = consider.cable_sigmas(problem, len(P))
     scale = s[:, :, None] * s[:, None, :]
     JpT = np.swapaxes(Jp, 1, 2)
-    at_tracker = (np.eye(robot.m) - Jp @ np.linalg.solve(A, JpT)) / scale
+    at_tracker = (np.eye(robot.m) - projected_inverse(A, JpT)) / scale
     if tracker is None:
         return at_tracker, at_tracker
     u = problem.robot.uncertainty
     has = ~np.isnan(problem.measurements.tracker_positions[:, 0])
     A[has] += tracker - np.diag([u.tracker_rotation**-2] * 3 + [u.tracker_position**-2] * 3)
-    return (np.eye(robot.m) - Jp @ np.linalg.solve(A, JpT)) / scale, at_tracker
+    return (np.eye(robot.m) - projected_inverse(A, JpT)) / scale, at_tracker
+
+
+def projected_inverse(A, B) -> np.ndarray:
+    """Bᵀ A⁻¹ B for a stack of symmetric positive definite A (K, n, n) and B (K, n, p): Cholesky
+    A = L Lᵀ, Y = L⁻¹ B, Bᵀ A⁻¹ B = Yᵀ Y, computed column by column for the whole stack at once.
+    numpy's batched solve calls LAPACK once per 6 × 6 matrix (2–4 µs each: 4–8 ms at 2,000
+    configurations); these n steps over arrays of K take a fifth of that (tested against
+    numpy.linalg.solve)."""
+    K, n, _ = np.shape(A)
+    a = np.ascontiguousarray(np.transpose(A, (1, 2, 0)))  # (n, n, K): each step acts on contiguous rows of K
+    y = np.array(np.transpose(B, (1, 2, 0)), float)  # (n, p, K), becomes L⁻¹ B in place
+    L = np.zeros_like(a)
+    for j in range(n):
+        d = np.sqrt(a[j, j] - (L[j, :j] ** 2).sum(0))
+        L[j, j] = d
+        if j + 1 < n:
+            L[j + 1:, j] = (a[j + 1:, j] - (L[j + 1:, :j] * L[j, :j]).sum(1)) / d
+        y[j] = (y[j] - (L[j, :j, None] * y[:j]).sum(0)) / d
+    Y = np.transpose(y, (2, 0, 1))  # (K, n, p)
+    return np.swapaxes(Y, 1, 2) @ Y
 
 
 def tracker_information(problem: Problem, P, R) -> np.ndarray | None:

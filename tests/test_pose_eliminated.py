@@ -113,7 +113,18 @@ def test_consider_covariance_is_considers(reelax8, method, self_calibration):
     reference, expected = consider.consider_covariance(problem, values, problem.layout.user_covariance(parameter_covariance(problem, cg.graph, values)))
     assert [c.names for c in considered] == [c.names for c in expected] and considered
     assert (np.sqrt(np.diag(reference)) > 1.1 * np.sqrt(np.diag(C))).any()  # the term matters
-    s = np.sqrt(np.diag(reference))
-    free = s > 0
-    tol = max(1e-9, 1e-15 * np.linalg.cond(reference[np.ix_(free, free)] / np.outer(s[free], s[free])))
+    s = np.sqrt(np.diag(C))
+    free = s > 0  # rounding grows with the conditioning of P_x, from which the term is computed
+    tol = max(1e-9, 1e-15 * np.linalg.cond(C[np.ix_(free, free)] / np.outer(s[free], s[free])))
     np.testing.assert_allclose(full, reference, rtol=0, atol=tol * np.abs(reference).max())
+
+
+def test_projected_inverse_is_numpys():
+    """Bᵀ A⁻¹ B by the stacked Cholesky against numpy.linalg.solve, on badly scaled 6 × 6 matrices."""
+    rng = np.random.default_rng(0)
+    M = rng.normal(size=(300, 6, 6))
+    scale = np.logspace(0, 8, 6)
+    A = (M @ np.swapaxes(M, 1, 2) + 0.1 * np.eye(6)) * np.outer(scale, scale)
+    B = rng.normal(size=(300, 6, 8))
+    expected = np.swapaxes(B, 1, 2) @ np.linalg.solve(A, B)
+    np.testing.assert_allclose(pose_eliminated.projected_inverse(A, B), expected, rtol=0, atol=1e-12 * np.abs(expected).max())

@@ -1,0 +1,113 @@
+"""`calibrate`'s report drawn by a forked worker (report_worker.py): the same files as drawn in the
+process; a failure in the child is one clear message (bad input as before, anything else exit 1),
+never a traceback or a hang; a child that dies or hangs leaves the report to the process; one core,
+or a calibration that fails, leaves no worker behind."""
+import os
+import signal
+import time
+
+import pytest
+
+from conftest import ROOT
+from factorgraph_cal import cli, report, report_worker
+from factorgraph_cal.io import InputError
+
+DATA = ROOT / "data" / "reelax8"
+PARENT = os.getpid()
+
+
+def calibrate(out, *extra):
+    return cli.main(["calibrate", str(DATA / "robot.toml"), str(DATA / "measurements.csv"), "--out", str(out), *extra])
+
+
+@pytest.fixture
+def workers(monkeypatch):
+    """Every worker started, to check what became of it."""
+    started = []
+    start = report_worker.ReportWorker.start.__func__
+
+    def recording(cls):
+        w = start(cls)
+        started.append(w)
+        return w
+
+    monkeypatch.setattr(report_worker.ReportWorker, "start", classmethod(recording))
+    monkeypatch.setattr(report_worker, "cores", lambda: 2)
+    return started
+
+
+def in_child(child, parent=None):
+    """A write_report that runs ``child`` in the worker and the real one (or ``parent``) in this process."""
+    real = report.write_report
+
+    def write_report(directory, *a, **k):
+        if os.getpid() != PARENT:
+            return child(directory)
+        return (parent or real)(directory, *a, **k)
+    return write_report
+
+
+def test_the_worker_writes_the_report_drawn_in_the_process(tmp_path, workers, monkeypatch, capsys):
+    assert calibrate(tmp_path / "worker") == 0
+    assert len(workers) == 1 and workers[0] is not None and workers[0]._reaped
+    monkeypatch.setattr(report_worker, "cores", lambda: 1)  # one core: no worker, drawn here
+    assert calibrate(tmp_path / "here") == 0
+    assert workers[1] is None
+    for name in ("report.md", "report.html", "report_files/robot.png", "report_files/correlation.png",
+                 "report_files/residuals.png", "report_files/displacements.png"):
+        assert (tmp_path / "worker" / name).read_bytes() == (tmp_path / "here" / name).read_bytes(), name
+    assert f"wrote the report: {tmp_path / 'worker' / 'report.html'}" in capsys.readouterr().out
+
+
+def test_an_exception_in_the_child_is_one_clear_line(tmp_path, workers, monkeypatch, capsys):
+    def boom(directory):
+        raise RuntimeError("the figure could not be drawn")
+
+    monkeypatch.setattr(report, "write_report", in_child(boom))
+    assert calibrate(tmp_path) == 1
+    err = capsys.readouterr().err
+    assert "error: the report was not written (RuntimeError: the figure could not be drawn)" in err
+    assert f"factorgraph-cal report {tmp_path}" in err and "Traceback" not in err
+    assert (tmp_path / "results.json").exists() and not (tmp_path / "report.html").exists()
+    assert workers[0]._reaped
+
+
+def test_bad_input_in_the_child_is_reported_as_in_the_process(tmp_path, workers, monkeypatch, capsys):
+    def bad(directory):
+        raise InputError(os.path.join(directory, "results.json"), "", "not a results file", [("line 3", "no method")])
+
+    monkeypatch.setattr(report, "write_report", in_child(bad))
+    assert calibrate(tmp_path) == cli.EXIT_BAD_INPUT
+    err = capsys.readouterr().err.splitlines()
+    assert err == [f"error: {tmp_path / 'results.json'}: not a results file", f"error: {tmp_path / 'results.json'}: line 3: no method"]
+
+
+def test_a_child_that_dies_leaves_the_report_to_the_process(tmp_path, workers, monkeypatch):
+    monkeypatch.setattr(report, "write_report", in_child(lambda d: os.kill(os.getpid(), signal.SIGKILL)))
+    assert calibrate(tmp_path) == 0
+    assert (tmp_path / "report.html").exists() and workers[0]._reaped
+
+
+def test_a_child_that_hangs_is_stopped(tmp_path, workers, monkeypatch):
+    monkeypatch.setattr(report_worker, "TIMEOUT", 1.0)
+    monkeypatch.setattr(report, "write_report", in_child(lambda d: time.sleep(60)))
+    started = time.monotonic()
+    assert calibrate(tmp_path) == 0
+    assert time.monotonic() - started < 30 and (tmp_path / "report.html").exists() and workers[0]._reaped
+
+
+def test_a_failed_calibration_stops_the_worker(tmp_path, workers, capsys):
+    code = cli.main(["calibrate", str(DATA / "robot.toml"), str(tmp_path / "missing.csv"), "--out", str(tmp_path / "out")])
+    assert code == cli.EXIT_BAD_INPUT and "missing.csv" in capsys.readouterr().err
+    assert workers[0]._reaped
+    with pytest.raises(ProcessLookupError):
+        os.kill(workers[0].pid, 0)
+
+
+def test_no_fork_draws_in_the_process(tmp_path, workers, monkeypatch):
+    def no_fork():
+        raise OSError("fork refused")
+
+    monkeypatch.setattr(os, "fork", no_fork)
+    assert calibrate(tmp_path) == 0
+    assert workers == [None] and (tmp_path / "report.html").exists()
