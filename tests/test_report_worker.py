@@ -111,3 +111,21 @@ def test_no_fork_draws_in_the_process(tmp_path, workers, monkeypatch):
     monkeypatch.setattr(os, "fork", no_fork)
     assert calibrate(tmp_path) == 0
     assert workers == [None] and (tmp_path / "report.html").exists()
+
+
+def test_a_drawing_child_that_dies_leaves_its_figures_to_the_worker(tmp_path, workers, monkeypatch):
+    """The worker's own child draws the heat map and the residuals: killed, the worker draws them."""
+    real = report.figure_correlation
+
+    def figure_correlation(doc):
+        if os.getpid() != PARENT and os.getppid() != PARENT:  # the worker's child
+            os.kill(os.getpid(), signal.SIGKILL)
+        return real(doc)
+
+    monkeypatch.setattr(report, "figure_correlation", figure_correlation)
+    assert calibrate(tmp_path / "worker") == 0
+    monkeypatch.setattr(report_worker, "cores", lambda: 1)
+    assert calibrate(tmp_path / "here") == 0
+    assert (tmp_path / "worker" / "report.md").read_bytes() == (tmp_path / "here" / "report.md").read_bytes()
+    assert ((tmp_path / "worker" / "report_files" / "correlation.png").read_bytes()
+            == (tmp_path / "here" / "report_files" / "correlation.png").read_bytes())
