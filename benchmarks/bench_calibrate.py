@@ -438,7 +438,7 @@ import work, issue 13 §1): `calibrate --no-report` on the bundled data ≤ 3× 
 {chr(10).join(process)}
 
 **Against scipy.** Ours is the whole `calibrate(..., robust="none")` (identifiability, LM,
-gtsam.Marginals covariance, validation). Baseline: `scipy.optimize.least_squares` (trf, analytic
+the covariance (numpy pose-eliminated information, gtsam.Marginals where it does not apply), validation). Baseline: `scipy.optimize.least_squares` (trf, analytic
 sparse Jacobian, tolerances 1e-10) plus the parameter covariance from a sparse LU of JᵀJ: once as a
 user would call it (its inexact LSMR steps stop it about 2e-7 above the optimum in relative cost),
 once with LSMR solved accurately so that it reaches the same optimum as ours. "agree": largest

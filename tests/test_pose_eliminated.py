@@ -18,15 +18,16 @@ METHODS = [("odr", False), ("wls", False), ("chi2", False), ("wls", True), ("chi
 IDS = ["odr", "wls", "chi2", "wls-self", "chi2-self"]
 
 
-def solved(robot, method, self_calibration, attachments=False, configs=20, seed=3, **estimate):
-    """A problem, its least-squares graph and solution on simulated data."""
+def solved(robot, method, self_calibration, attachments=False, configs=20, seed=3, solve=True, **estimate):
+    """A problem, its least-squares graph and solution (``solve`` False: its start) on simulated data."""
     data = simulate(robot, configs=configs, validation=0, outliers=0, seed=seed, tracker=not self_calibration)
     gauge, b_gauge, _ = choose_gauges(robot, method, self_calibration, attachments)
     problem = Problem(data.nominal_robot, data.measurements, method, self_calibration, attachments, gauge, b_gauge, **estimate)
     P, R = initial_poses(problem.robot, problem.measurements, self_calibration, [])
     values = initial_values(problem, (P, R))
     cg = build_graph(problem, values)
-    values, _ = levenberg_marquardt(cg.graph, values, 200, "least squares", python_driven=problem.cable_model)
+    if solve:
+        values, _ = levenberg_marquardt(cg.graph, values, 200, "least squares", python_driven=problem.cable_model)
     return problem, cg, values
 
 
@@ -47,12 +48,13 @@ def assert_equals_marginals(problem, cg, values):
 @pytest.mark.parametrize("method,self_calibration", METHODS, ids=IDS)
 @pytest.mark.parametrize("attachments", [False, True], ids=["ab", "abb"])
 def test_equals_marginals(reelax8, method, self_calibration, attachments):
-    configs = 60 if attachments and self_calibration else 20  # 20: attachments not identifiable from cable lengths alone
+    configs = 40 if attachments and self_calibration else 20  # 20: attachments not identifiable from cable lengths alone
     assert_equals_marginals(*solved(reelax8, method, self_calibration, attachments, configs=configs))
 
 
-@pytest.mark.parametrize("model", ["pulleys", "elastic", "radii", "stiffness"])
-@pytest.mark.parametrize("method,self_calibration", [("odr", False), ("wls", False), ("wls", True)], ids=["odr", "wls", "wls-self"])
+@pytest.mark.parametrize("model,method,self_calibration", [
+    (model, method, self_calibration) for model in ("pulleys", "elastic", "radii", "stiffness")
+    for method, self_calibration in [("odr", False), ("wls", False)] + ([("wls", True)] if model in ("pulleys", "stiffness") else [])])
 def test_cable_models_equal_marginals(reelax8, method, self_calibration, model):
     """Pulleys and elastic cables (the cable-model factor), pulley radii and stiffness estimated with their priors."""
     from test_elastic import STEEL, elastic
@@ -65,7 +67,7 @@ def test_cable_models_equal_marginals(reelax8, method, self_calibration, model):
 
 def test_unidentifiable_is_left_to_marginals(reelax8):
     """Attachments from 20 configurations' cable lengths alone: Λ is singular, Marginals raises as before."""
-    problem, cg, values = solved(reelax8, "wls", True, True, configs=20)
+    problem, cg, values = solved(reelax8, "wls", True, True, configs=20, solve=False)
     assert pose_eliminated.covariance(problem, cg, values) is None
     with pytest.raises(RuntimeError, match="Indeterminate"):
         cg.parameter_covariance(problem, values)

@@ -89,7 +89,7 @@ def test_a_child_that_dies_leaves_the_report_to_the_process(tmp_path, workers, m
 
 
 def test_a_child_that_hangs_is_stopped(tmp_path, workers, monkeypatch):
-    monkeypatch.setattr(report_worker, "TIMEOUT", 1.0)
+    monkeypatch.setattr(report_worker, "TIMEOUT", 0.3)
     monkeypatch.setattr(report, "write_report", in_child(lambda d: time.sleep(60)))
     started = time.monotonic()
     assert calibrate(tmp_path) == 0
