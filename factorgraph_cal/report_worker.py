@@ -53,6 +53,10 @@ def cores() -> int:
         return os.cpu_count() or 1
 
 
+_TO_PARENT: list[int] = []
+"""In a forked child: its ends of the pipes to its parent (closed in any child it forks in turn)."""
+
+
 class Child:
     """A forked child running ``run(request, answer)`` on two pipes: it reads its request (until EOF)
     and writes its answer; the parent sends, reads the answer, and waits for it."""
@@ -87,6 +91,9 @@ class Child:
             try:
                 os.close(request_w)
                 os.close(answer_r)
+                for fd in _TO_PARENT:  # the pipes of this process's own parent are not the child's to hold open
+                    os.close(fd)
+                _TO_PARENT[:] = [request_r, answer_w]
                 signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle: it stops the child
                 run(request_r, answer_w)
             except BaseException:  # noqa: BLE001 (no answer written: the parent reads EOF and does the work itself)
@@ -106,10 +113,10 @@ class Child:
         os.close(self._request)
         self._request = -1
 
-    def answer(self) -> bytes:
-        """The child's answer (b"": it ended without one, or gave none within TIMEOUT and was killed);
-        the child is waited for."""
-        chunks, deadline = [], time.monotonic() + TIMEOUT
+    def answer(self, timeout: float | None = None) -> bytes:
+        """The child's answer (b"": it ended without one, or gave none within ``timeout`` (default
+        TIMEOUT) seconds and was killed); the child is waited for."""
+        chunks, deadline = [], time.monotonic() + (TIMEOUT if timeout is None else timeout)
         while True:
             left = deadline - time.monotonic()
             if left <= 0 or not select.select([self._answer], [], [], left)[0]:
@@ -199,7 +206,7 @@ def draw_figures(doc) -> list:
     here = [i for i in range(len(report.FIGURES)) if i not in THERE]
     other = Child.fork(lambda request, answer: _write_all(answer, pickle.dumps(draw(THERE)))) if cores() >= 2 else None
     out = dict(zip(here, draw(here)))
-    data = other.answer() if other is not None else b""
+    data = other.answer(TIMEOUT / 3) if other is not None else b""  # well within the parent's wait for the report
     out.update(zip(THERE, pickle.loads(data) if data else draw(THERE)))
     return [out[i] for i in range(len(report.FIGURES))]
 
