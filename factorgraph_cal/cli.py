@@ -132,7 +132,7 @@ def _worker_report(worker, out):
     try:
         return worker.write(out)
     except ReportFailed as exc:
-        return (f"the report was not written ({exc}); the results are: `factorgraph-cal report {out}` draws it again")
+        return f"the report was not written ({exc}); the results are written: `factorgraph-cal report {out}` draws it again"
 
 
 def _cmd_report(args) -> int:

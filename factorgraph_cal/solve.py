@@ -15,6 +15,7 @@ from .graph import Problem, build_graph, initial_values, poses_from_values, robo
 from .identifiability import Identifiability, NotIdentifiable, unseen_targets
 from .kinematics import forward_kinematics
 from .measurements import IDENTIFICATION, VALIDATION, Measurements
+from .pose_eliminated import consider_covariance as consider_from_information  # Λxc from the covariance's own information
 from .level_start import fit_self_calibration
 from .pipeline import (  # noqa: F401  (re-exported: the public names of a calibration)
     CHI2_WARNING_TAIL, ESTIMATES, LM_LAMBDA_INITIAL, LM_LAMBDA_MAX, MAX_OUTLIER_FRACTION, REDESCENDING, RELATIVE_TOLERANCE,
@@ -308,8 +309,6 @@ def _calibrate(robot, measurements, ident, val, method, self_calibration, robust
         val = in_base_frame(val, frame)
         problem = replace(problem, measurements=in_base_frame(problem.measurements, frame))
     else:
-        from .pose_eliminated import consider_covariance as consider_from_information
-
         full, considered = consider_from_information(problem, final, values, cov)  # held parameters keep their uncertainty
     chi2_value, dof = done.chi2, done.dof
     warnings += _chi2_warning(chi2_value, dof)
