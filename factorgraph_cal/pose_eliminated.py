@@ -24,10 +24,12 @@ differ from the batch. Whether Λxc should use the exact H_k is consider.py's qu
 Where it applies (``applies``): a least-squares graph exactly as build_graph made it (no robust
 kernel, no factor added after), cable factors eq 1's or the cable-model factor's (pulleys,
 elastic cables, estimated radii and stiffness), no tracker target points (their information is
-consider.target_information's, not covered here) and no estimated tracker frame. Elsewhere, and
+consider.target_information's, not covered here) and no estimated tracker frame. Elsewhere,
 whenever Λ is not clearly positive definite (the unidentifiable cases, which Marginals detects and
-pipeline.covariance explains), Marginals is used as before. tests/test_pose_eliminated.py holds
-the two equal to 1e-9 for every method variant, with pulleys and elastic cables.
+pipeline.covariance explains), and when the first configuration's numpy information is not GTSAM's
+linearisation of its own factors (agrees_with_gtsam: a cable model consider.py's Jacobians do not
+follow), Marginals is used as before. tests/test_pose_eliminated.py holds the two equal to 1e-9
+for every method variant, with pulleys and elastic cables.
 """
 from __future__ import annotations
 
@@ -41,6 +43,9 @@ from .robot import Robot, skew
 SERIES_RADIUS = 0.5
 """|ξ| (tracker pose to estimated pose, rad and m) up to which Jr⁻¹'s Bernoulli series, cut after
 ad⁸, is exact to double precision (the next term is |ξ|¹⁰/4.8·10⁹ relative): beyond, Marginals."""
+CHECK_TOLERANCE = 1e-7
+"""Largest difference, relative to the largest entry, between the numpy and GTSAM's information of one
+configuration (agrees_with_gtsam): rounding is ~1e-12; a Jacobian not the factors' is far above."""
 CHOLESKY_FLOOR = 1e-12
 """The smallest pivot² of Λ's Cholesky (Jacobi-scaled) accepted: below it the parameters are not
 clearly determined and Marginals decides (its own check, and pipeline.covariance's explanation)."""
@@ -178,11 +183,35 @@ def parameter_factor_information(problem: Problem, cg, values: gtsam.Values) -> 
     return out
 
 
+def agrees_with_gtsam(problem: Problem, values: gtsam.Values, robot: Robot, rows, P, R) -> bool:
+    """The numpy information of the first configuration equals, to CHECK_TOLERANCE, GTSAM's
+    linearisation of that configuration's own factors (graph.configuration_factors) with its pose
+    eliminated: a guard, so that a cable model whose factors consider.py's Jacobians do not follow is
+    left to Marginals rather than given a wrong covariance. One configuration: about 0.3 ms."""
+    from dataclasses import replace
+
+    from .graph import configuration_factors
+
+    one = replace(problem, measurements=problem.measurements.subset([0]))
+    L, _ = information(one, robot, P[:1], R[:1], rows, [], tracker_information(one, P[:1], R[:1]))
+    graph = gtsam.NonlinearFactorGraph()
+    for factor, _ in configuration_factors(one, 0, 0):
+        graph.add(factor)
+    lin = graph.linearize(values)
+    if not problem.poses_fixed:
+        lin = lin.eliminatePartialSequential(gtsam.Ordering([pose_key(0)]))[1]
+    H = lin.hessian(gtsam.Ordering(problem.layout.keys))[0]
+    if H.shape != L.shape:  # a parameter in no factor of the configuration: not the model this module knows
+        return False
+    H = problem.layout.information_to_user(H)
+    return bool(np.abs(H - L).max() <= CHECK_TOLERANCE * np.abs(H).max())
+
+
 def covariance(problem: Problem, cg, values: gtsam.Values) -> tuple[np.ndarray, np.ndarray] | None:
     """(P_x over the parameter keys in GTSAM's variables, as graph.parameter_covariance returns it;
     consider's Λxc, estimated × held parameters, user signs: consider_covariance's) at the solution
     ``values``, or None where Marginals must decide (``applies`` false, a pose too far from its
-    tracker pose, Λ not clearly positive definite)."""
+    tracker pose, the first configuration's information not GTSAM's, Λ not clearly positive definite)."""
     if not applies(problem, cg):
         return None
     layout = problem.layout
@@ -192,8 +221,10 @@ def covariance(problem: Problem, cg, values: gtsam.Values) -> tuple[np.ndarray, 
     except ValueError:
         return None
     rows = [consider.CABLE_PARAMETERS[g.name] for g in layout.groups]
-    Lxx, Lxc = information(problem, robot_from_values(problem, values), P, R, rows, [h.parameter for h in consider.held_groups(problem)],
-                           tracker)
+    robot = robot_from_values(problem, values)
+    if not agrees_with_gtsam(problem, values, robot, rows, P, R):
+        return None
+    Lxx, Lxc = information(problem, robot, P, R, rows, [h.parameter for h in consider.held_groups(problem)], tracker)
     Lxx = layout.information_to_stored(Lxx) + parameter_factor_information(problem, cg, values)
     d = np.sqrt(np.diag(Lxx))
     if not (d > 0).all():

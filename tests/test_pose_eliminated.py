@@ -130,3 +130,19 @@ def test_projected_inverse_is_numpys():
     B = rng.normal(size=(300, 6, 8))
     expected = np.swapaxes(B, 1, 2) @ np.linalg.solve(A, B)
     np.testing.assert_allclose(pose_eliminated.projected_inverse(A, B), expected, rtol=0, atol=1e-12 * np.abs(expected).max())
+
+
+def test_a_jacobian_not_the_factors_is_left_to_marginals(reelax8, monkeypatch):
+    """A cable Jacobian 1 % off the factors' (a model consider.py does not follow): the one-configuration
+    check against GTSAM's linearisation refuses the numpy path, and the covariance is Marginals'."""
+    from factorgraph_cal import consider
+
+    problem, cg, values = solved(reelax8, "odr", False)
+    P, R = consider.solution_poses(problem, values)
+    rows = [consider.CABLE_PARAMETERS[g.name] for g in problem.layout.groups]
+    robot = pose_eliminated.robot_from_values(problem, values)
+    assert pose_eliminated.agrees_with_gtsam(problem, values, robot, rows, P, R)
+    offsets = consider.CABLE_PARAMETERS["offsets"]
+    monkeypatch.setitem(consider.CABLE_PARAMETERS, "offsets", replace(offsets, jacobian=lambda *a: 1.01 * offsets.jacobian(*a)))
+    assert pose_eliminated.covariance(problem, cg, values) is None
+    np.testing.assert_array_equal(cg.parameter_covariance(problem, values), parameter_covariance(problem, cg.graph, values))
