@@ -202,13 +202,10 @@ def solution_poses(problem: Problem, values):
     return poses_from_values(values, len(problem.measurements))
 
 
-def sensitivity(problem: Problem, robot: Robot, P, R, covariance: np.ndarray, held: list[HeldGroup], lead: int = 0) -> np.ndarray:
-    """S = ∂x̂/∂c = −P_x Λxc: how the estimate ``robot`` (at the poses (P, R) of
-    problem.measurements) moves with the held parameters of ``held`` (columns: their names, group
-    after group); rows those of ``covariance``, user signs. ``covariance``: P_x (user signs, gauge
-    rows zero, so S's gauge rows are 0) over ``lead`` variables that no cable residual and no pose
-    shares (an estimated tracker frame W: its ties hold W and the anchors only, so its rows of Λxc
-    are 0), then the layout's names."""
+def cross_information(problem: Problem, robot: Robot, P, R, held: list[HeldGroup]) -> np.ndarray:
+    """Λxc: the information between the estimated parameters (rows: the layout's names) and the held
+    parameters of ``held`` (columns: their names, group after group), with the poses eliminated, for
+    the estimate ``robot`` at the poses (P, R) of problem.measurements, user signs."""
     missing = [g.name for g in problem.layout.groups if g.per_cable and g.name not in CABLE_PARAMETERS]
     if missing:  # a new estimated cable group needs its Jacobian here too (module docstring)
         raise NotImplementedError(f"no CableParameter registered for the estimated group(s) {', '.join(missing)} (consider.register)")
@@ -220,7 +217,29 @@ def sensitivity(problem: Problem, robot: Robot, P, R, covariance: np.ndarray, he
     Lxc[rows] = information(problem, robot, P, R, [CABLE_PARAMETERS[g.name] for g in estimated], columns)
     if problem.layout.has(TARGETS.name) and problem.uses_targets:  # in no cable residual, but they share the poses with them
         Lxc[index[TARGETS.name]] = target_information(problem, robot, P, R, columns)
-    return -covariance[:, lead:] @ Lxc
+    return Lxc
+
+
+def sensitivity(problem: Problem, robot: Robot, P, R, covariance: np.ndarray, held: list[HeldGroup], lead: int = 0) -> np.ndarray:
+    """S = ∂x̂/∂c = −P_x Λxc (cross_information): how the estimate ``robot`` (at the poses (P, R) of
+    problem.measurements) moves with the held parameters of ``held`` (columns: their names, group
+    after group); rows those of ``covariance``, user signs. ``covariance``: P_x (user signs, gauge
+    rows zero, so S's gauge rows are 0) over ``lead`` variables that no cable residual and no pose
+    shares (an estimated tracker frame W: its ties hold W and the anchors only, so its rows of Λxc
+    are 0), then the layout's names."""
+    return -covariance[:, lead:] @ cross_information(problem, robot, P, R, held)
+
+
+def considered_covariance(problem: Problem, covariance: np.ndarray, Lxc: np.ndarray, held: list[HeldGroup],
+                          lead: int = 0) -> tuple[np.ndarray, list[Considered]]:
+    """(P_x + S Σc Sᵀ, S = −P_x Λxc, the groups considered) from P_x ``covariance`` (as consider_at's)
+    and Λxc (cross_information, or the same computed elsewhere: pose_eliminated.covariance)."""
+    Ss = -covariance[:, lead:] @ Lxc * np.concatenate([h.sigmas for h in held])
+    out = covariance + Ss @ Ss.T
+    gauge = [lead + i for i in problem.layout.held_indices]
+    out[gauge, :] = 0.0  # S's gauge rows are 0 already: keep them exactly so
+    out[:, gauge] = 0.0
+    return out, [Considered(h.group.name, h.group.names(problem.robot.m), h.sigmas) for h in held]
 
 
 def consider_at(problem: Problem, robot: Robot, P, R, covariance: np.ndarray, lead: int = 0) -> tuple[np.ndarray, list[Considered]]:
@@ -232,12 +251,7 @@ def consider_at(problem: Problem, robot: Robot, P, R, covariance: np.ndarray, le
     held = held_groups(problem)
     if not held:
         return covariance, []
-    Ss = sensitivity(problem, robot, P, R, covariance, held, lead) * np.concatenate([h.sigmas for h in held])
-    out = covariance + Ss @ Ss.T
-    gauge = [lead + i for i in problem.layout.held_indices]
-    out[gauge, :] = 0.0  # S's gauge rows are 0 already: keep them exactly so
-    out[:, gauge] = 0.0
-    return out, [Considered(h.group.name, h.group.names(problem.robot.m), h.sigmas) for h in held]
+    return considered_covariance(problem, covariance, cross_information(problem, robot, P, R, held), held, lead)
 
 
 def consider_covariance(problem: Problem, values, covariance: np.ndarray, lead: int = 0) -> tuple[np.ndarray, list[Considered]]:
