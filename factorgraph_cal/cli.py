@@ -5,13 +5,11 @@ import argparse
 import sys
 from pathlib import Path
 
-EXIT_DONE = 0
-EXIT_BAD_INPUT = 2
-EXIT_NOT_IDENTIFIABLE = 3
-EXIT_NOT_CONVERGED = 4
-EXIT_NOT_CERTIFIED = 5
+from .units import EXIT_BAD_INPUT, EXIT_DONE, EXIT_NOT_CERTIFIED, EXIT_NOT_CONVERGED, EXIT_NOT_IDENTIFIABLE, EXIT_REPORT_FAILED
+
 EXIT_CODES = {
     EXIT_DONE: "done",
+    EXIT_REPORT_FAILED: "calibrate: results written, the report not (the message says how to draw it again)",
     EXIT_BAD_INPUT: "bad input or a request that cannot be served",
     EXIT_NOT_IDENTIFIABLE: "not identifiable (the message names the parameters)",
     EXIT_NOT_CONVERGED: "did not converge (results still written)",
@@ -118,7 +116,7 @@ def _calibrate_command(args, worker) -> int:
             written = write_report(args.out)
         elif isinstance(written, str):
             print(f"error: {written}", file=sys.stderr)
-            return 1
+            return EXIT_REPORT_FAILED
         print(f"wrote the report: {written[0]}")
     if not result.diagnostics.converged:
         print("error: the final optimisation did not converge (results written, flagged converged = false)", file=sys.stderr)

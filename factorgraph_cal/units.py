@@ -9,8 +9,11 @@ MM = 1e-3
 AXES = "xyz"
 """Component names of a point, in order (parameter names a3.z, b1.x)."""
 
-EXIT_OK = 0
+EXIT_DONE = 0
 """The command did what was asked."""
+EXIT_REPORT_FAILED = 1
+"""calibrate: the results are written but drawing the report failed (the message says why, and that
+`factorgraph-cal report DIR` draws it again)."""
 EXIT_BAD_INPUT = 2
 """Bad input (file, row, column and problem on one line) or a request that cannot be served."""
 EXIT_NOT_IDENTIFIABLE = 3
