@@ -9,7 +9,7 @@ from .units import EXIT_BAD_INPUT, EXIT_DONE, EXIT_NOT_CERTIFIED, EXIT_NOT_CONVE
 
 EXIT_CODES = {
     EXIT_DONE: "done",
-    EXIT_REPORT_FAILED: "calibrate: results written, the report not (the message says how to draw it again)",
+    EXIT_REPORT_FAILED: "results written, the report not (calibrate: the message says how to draw it again)",
     EXIT_BAD_INPUT: "bad input or a request that cannot be served",
     EXIT_NOT_IDENTIFIABLE: "not identifiable (the message names the parameters)",
     EXIT_NOT_CONVERGED: "did not converge (results still written)",

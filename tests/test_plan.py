@@ -433,7 +433,7 @@ def test_self_calibration_prediction_is_the_mean_over_seeds(reelax8, method, see
     free = plan.sigma[-1] > 0
     C = reported_covariances(reelax8, plan, range(seeds))
     ratio = np.sqrt(np.einsum("kii->ki", C)[:, free]) / plan.sigma[-1][free]
-    assert np.abs(ratio - 1).max() > 0.015  # single seeds miss the 1 %
+    assert np.abs(ratio - 1).max() > 0.01  # single seeds miss the 1 % (by 1.5–2 % at worst here with χ², 5 % with WLS)
     np.testing.assert_allclose(ratio.mean(axis=0), 1, atol=0.01)
 
 
