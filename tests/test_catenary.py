@@ -18,7 +18,7 @@ from test_elastic import JUDGED, STEEL, elastic, factor_values
 from test_factors import check_jacobians
 from test_pulleys import assert_batch_is_the_graph, three_cables_with_wrap, with_pulleys
 from test_suspended import HOME, cogiro
-from truth import coverage
+from truth import assert_covers, assert_does_not_cover, coverage
 
 HEAVY = 0.2  # kg/m: a heavy steel rope (about 6 mm)
 
@@ -212,10 +212,8 @@ def test_catenary_calibration_recovers_the_truth():
         assert straight.estimate.cable_model == "elastic"
         theirs.append(coverage(straight, truth, JUDGED))
         warned.append(any(w.startswith("χ² = ") for w in straight.warnings))
-    inside, joint = np.array(ours).T
-    assert inside.mean() >= 0.95 and joint.mean() <= 1.5, ours
-    inside_straight, joint_straight = np.array(theirs).T
-    assert inside_straight.mean() < 0.95 or joint_straight.mean() > 1.5, theirs
+    assert_covers(ours)
+    assert_does_not_cover(theirs)
     assert all(warned)
 
 

@@ -16,7 +16,7 @@ from factorgraph_cal.solve import ProblemError, calibrate
 from factors import cable_model_factor, offset_value
 from test_factors import check_jacobians
 from test_pulleys import assert_batch_is_the_graph, assert_session_matches_batch, three_cables_with_wrap, with_pulleys
-from truth import coverage
+from truth import assert_covers, assert_does_not_cover, coverage
 
 STEEL, DYNEEMA = 9e4, 3e5  # N: EA of the steel and Dyneema cables
 SEEDS = range(5)
@@ -174,10 +174,8 @@ def test_elastic_calibration_recovers_the_truth(reelax8, stiffness, mass):
         ideal = calibrate(inextensible(nominal), data.measurements, robust="none")
         theirs.append(coverage(ideal, truth, JUDGED))
         warned.append(any(w.startswith("χ² = ") for w in ideal.warnings))
-    inside, joint = np.array(ours).T
-    assert inside.mean() >= 0.95 and joint.mean() <= 1.5, ours
-    inside_ideal, joint_ideal = np.array(theirs).T
-    assert inside_ideal.mean() < 0.95 or joint_ideal.mean() > 1.5, theirs
+    assert_covers(ours)
+    assert_does_not_cover(theirs)
     assert all(warned)
 
 
@@ -205,8 +203,7 @@ def test_elastic_wls_and_self_calibration(reelax8):
         data = simulate(truth, configs=60, validation=0, outliers=0, seed=seed)
         nominal = data.nominal_robot.with_parameters(attachments=truth.attachments, stiffness=truth.stiffness)
         out.append(coverage(calibrate(nominal, data.measurements, method="wls", robust="none"), truth, JUDGED))
-    inside, joint = np.array(out).T
-    assert inside.mean() >= 0.95 and joint.mean() <= 1.5, out
+    assert_covers(out)
     close = replace(truth, uncertainty=replace(truth.uncertainty, anchor=0.005, offset=0.01))
     data = simulate(close, configs=60, validation=0, outliers=0, seed=2, tracker=False)
     nominal = data.nominal_robot.with_parameters(attachments=truth.attachments, stiffness=truth.stiffness)
@@ -253,8 +250,7 @@ def test_radii_estimation_recovers_the_truth(reelax8, radius):
         ours.append(coverage(result, truth, ("anchors", "offsets", "pulleys")))
         exact = replace(nominal, uncertainty=replace(nominal.uncertainty, pulley_radius=None))
         held.append(coverage(calibrate(exact, data.measurements, robust="none"), truth, ("anchors", "offsets", "pulleys")))
-    inside, joint = np.array(ours).T
-    assert inside.mean() >= 0.95 and joint.mean() <= 1.5, ours
+    assert_covers(ours)
     assert np.array(held)[:, 1].mean() > 1.5, held
 
 
@@ -280,8 +276,7 @@ def test_stiffness_estimation_recovers_the_truth(reelax8, tmp_path):
             from factorgraph_cal.results import summary
             assert f"stiffness EA (kN): ea1 {result.robot.stiffness[0] / 1e3:.2f} ± " in summary(result)
         out.append(coverage(result, truth, ("anchors", "offsets", "stiffness")))
-    inside, joint = np.array(out).T
-    assert inside.mean() >= 0.95 and joint.mean() <= 1.5, out
+    assert_covers(out)
 
 
 def test_estimate_options_are_checked(reelax8):

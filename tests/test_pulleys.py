@@ -18,7 +18,7 @@ from factorgraph_cal.simulate import random_poses, simulate
 from factorgraph_cal.solve import calibrate
 from factors import offset_value, pulley_configuration_factor
 from test_factors import check_jacobians
-from truth import coverage
+from truth import assert_covers, assert_does_not_cover, coverage
 
 
 def with_pulleys(robot, radius):
@@ -174,10 +174,8 @@ def test_calibration_with_pulleys_recovers_the_truth(reelax8, radius):
         nominal = data.nominal_robot.with_parameters(attachments=truth.attachments)
         ours.append(coverage(calibrate(nominal, data.measurements, robust="none"), truth))
         theirs.append(coverage(calibrate(ideal(nominal), data.measurements, robust="none"), truth))
-    inside, nees = np.array(ours).T
-    assert inside.mean() >= 0.95 and nees.mean() <= 1.5, ours
-    inside_ideal, nees_ideal = np.array(theirs).T
-    assert inside_ideal.mean() < 0.95 or nees_ideal.mean() > 1.5, theirs
+    assert_covers(ours)
+    assert_does_not_cover(theirs)
 
 
 def test_self_calibration_with_pulleys(reelax8):
@@ -203,8 +201,7 @@ def test_wls_with_pulleys_holds_the_tracker_poses(reelax8):
         data = simulate(truth, configs=50, validation=10, outliers=0, seed=seed)
         nominal = data.nominal_robot.with_parameters(attachments=truth.attachments)
         out.append(coverage(calibrate(nominal, data.measurements, method="wls", robust="none"), truth))
-    inside, nees = np.array(out).T
-    assert inside.mean() >= 0.95 and nees.mean() <= 1.5, out
+    assert_covers(out)
 
 
 def test_one_factor_per_configuration(reelax8):
@@ -302,7 +299,6 @@ def test_target_points_on_a_pulley_robot():
         plain = calibrate(ideal(data.nominal_robot), data.measurements)
         assert any(w.startswith("χ² =") for w in plain.warnings)
         theirs.append(coverage(plain, data.true_robot))
-    inside, joint = np.array(ours).T
-    assert inside.mean() >= 0.95 and joint.mean() <= 1.5, ours
+    assert_covers(ours)
     inside, joint = np.array(theirs).T
     assert inside.mean() < 0.95 and joint.mean() > 100, theirs

@@ -27,3 +27,16 @@ def coverage(result, truth, groups=None, data_only: bool = False) -> tuple[float
     idx = idx[cov.sigmas[idx] > 0]
     nees, dim = cov.nees(error, idx)
     return float(np.mean(np.abs(error[idx]) <= 3 * cov.sigmas[idx])), nees / dim
+
+
+def assert_covers(coverages) -> None:
+    """Issue 11's criterion over seeds of ``coverage`` pairs: on average ≥ 95 % of the parameters
+    inside 3σ and a joint NEES ≤ 1.5 per dimension."""
+    inside, joint = np.array(coverages).T
+    assert inside.mean() >= 0.95 and joint.mean() <= 1.5, coverages
+
+
+def assert_does_not_cover(coverages) -> None:
+    """The same data with a simpler model fail that criterion (so the test can fail)."""
+    inside, joint = np.array(coverages).T
+    assert inside.mean() < 0.95 or joint.mean() > 1.5, coverages
