@@ -722,6 +722,26 @@ PRIORED_GROUPS = (RADII, STIFFNESS)
 """Groups estimated with a prior from their stated σ by every method (the data alone determine them weakly)."""
 
 
+def parameter_factor_information(problem: Problem, cg: CalibrationGraph, values: gtsam.Values, skip=()) -> np.ndarray:
+    """The information of the graph's parameter factors (χ² priors, priors of the radii and stiffness,
+    the gauge), linearised by GTSAM at ``values``, over the parameter keys (GTSAM's variables);
+    ``skip``: graph indices of factors left out (cg.gauge_factors: the priors alone); factors that
+    hold another variable too (the estimated tracker frame's ties) are left out."""
+    layout = problem.layout
+    dims = [g.dim for g in layout.groups for _ in range(layout.count(g))]
+    start = dict(zip(layout.keys, np.cumsum([0] + dims[:-1])))
+    dim = dict(zip(layout.keys, dims))
+    out = np.zeros((sum(dims), sum(dims)))
+    skip = set(skip)
+    for i in range(cg.parameter_start, cg.graph.size()):
+        if i in skip or any(k not in start for k in cg.graph.at(i).keys()):  # skipped, or it ties in the tracker frame W
+            continue
+        lf = cg.graph.at(i).linearize(values)
+        cols = np.concatenate([start[k] + np.arange(dim[k]) for k in lf.keys()])
+        out[np.ix_(cols, cols)] += lf.information()
+    return out
+
+
 def build_graph(problem: Problem, initial: gtsam.Values, kernel: str | None = None, fixed_poses=None) -> CalibrationGraph:
     """The factor graph of ``problem``: every configuration's factors, then the parameter factors.
     ``fixed_poses`` (P, R): hold these poses (Algorithm 1's identification step)."""

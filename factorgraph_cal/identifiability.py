@@ -11,7 +11,7 @@ from dataclasses import dataclass, replace
 import gtsam
 import numpy as np
 
-from .graph import ANCHORS, CalibrationGraph, ParameterLayout, Problem, indeterminate_key, parameter_group, parameter_information
+from .graph import ANCHORS, CalibrationGraph, ParameterLayout, Problem, indeterminate_key, parameter_factor_information, parameter_group, parameter_information
 
 RANK_RTOL = 1e-5  # a direction 1e5 times less determined than the best one counts as unobserved
 COMBINATION_SHARE = 0.2  # a parameter takes part in a combination above this fraction of its largest coefficient
@@ -135,13 +135,29 @@ def unseen_targets(problem: Problem) -> str | None:
 
 def analyse(problem: Problem, cg: CalibrationGraph, values: gtsam.Values | None = None) -> Identifiability:
     """Rank, condition number, base parameters and unidentifiable combinations at ``values``
-    (default: the graph's initial values)."""
-    return analyse_information(problem, _parameter_hessian(problem, cg, cg.initial if values is None else values))
+    (default: the graph's initial values); directions only the priors determine count as determined
+    (analyse_information's ``prior``)."""
+    values = cg.initial if values is None else values
+    return analyse_information(problem, _parameter_hessian(problem, cg, values),
+                               parameter_factor_information(problem, cg, values, skip=cg.gauge_factors))
 
 
-def analyse_information(problem: Problem, information: np.ndarray) -> Identifiability:
+PRIOR_SHARE = 0.5
+"""A direction below the rank tolerance still counts as determined when its prior gives at least this
+share of its information (analyse_information's ``prior``)."""
+
+
+def analyse_information(problem: Problem, information: np.ndarray, prior: np.ndarray | None = None) -> Identifiability:
     """The same from the parameters' information matrix (parameter_names order, user signs and units), e.g. the
-    inverse of their joint covariance; held gauge components are left out."""
+    inverse of their joint covariance; held gauge components are left out.
+
+    ``prior``: the information of the parameter factors alone (the χ² priors, the priors of estimated
+    radii and stiffness, the gauge), in GTSAM's variables (graph.parameter_factor_information). The
+    rank test is relative (RANK_RTOL of the best-determined direction), so with cables 10⁵ times more
+    precise than a prior, a direction only that prior determines would fall under it and a χ²
+    self-calibration from encoders of a few µm be called unidentifiable. A direction whose
+    information is at least PRIOR_SHARE its prior's is determined, by that prior (the warning that
+    a parameter is "determined worse by the data than by the prior" then says so)."""
     layout = problem.layout
     names, held = layout.names, set(layout.held)
     free = list(np.flatnonzero(~layout.held_mask))
@@ -151,8 +167,14 @@ def analyse_information(problem: Problem, information: np.ndarray) -> Identifiab
     lam, V = lam[::-1], V[:, ::-1]
     s = np.sqrt(np.clip(lam, 0, None))
     tol = RANK_RTOL * s[0]
-    rank = int((s > tol).sum())
-    cond = float(s[0] / s[-1]) if s[-1] > tol else float("inf")
+    observed = s > tol
+    if prior is not None and not observed.all():
+        from_prior = np.einsum("ij,ik,kj->j", V, np.asarray(prior, float)[np.ix_(free, free)], V)  # vᵀ H_prior v per direction
+        observed |= (lam > 0) & (from_prior >= PRIOR_SHARE * lam)
+        order = np.argsort(~observed, kind="stable")  # the determined directions first, each part still by s
+        s, V, lam = s[order], V[:, order], lam[order]
+    rank = int(observed.sum())
+    cond = float(s[:rank].max() / s[:rank].min()) if rank == len(s) else float("inf")
     # a square root of H plays the whitened Jacobian for pivoted QR
     root = (V * s).T
     piv = pivot_order(root.T @ root)

@@ -22,7 +22,7 @@ from .chisquare import logsf
 from .gauge import PAPER_CHOICE, choose_gauge
 from .graph import (
     FRAME_KEY, KERNELS, METHODS, CalibrationGraph, Problem, build_graph, elimination_ordering, initial_values, innovation_ratio,
-    kernel_threshold, pose_key, poses_from_values, robot_from_values,
+    kernel_threshold, parameter_factor_information, pose_key, poses_from_values, robot_from_values,
 )
 from .identifiability import Identifiability, NotIdentifiable, analyse, analyse_information, weakest_as_unobserved
 from .kinematics import forward_kinematics
@@ -510,7 +510,7 @@ def covariance(problem: Problem, cg: CalibrationGraph, values, start: tuple[Prob
     stored = cg.parameter_covariance(problem, values)  # cached: GTSAM's units, where a stiffness is ~ 1 like the lengths
     information[np.ix_(free, free)] = np.linalg.inv(stored[np.ix_(free, free)])
     information = layout.information_to_user(information)
-    report = analyse_information(problem, information)
+    report = analyse_information(problem, information, parameter_factor_information(problem, cg, values, skip=cg.gauge_factors))
     if not report.identifiable:
         if start is not None:
             raise_if_unidentifiable(*start)

@@ -38,7 +38,7 @@ import numpy as np
 
 from . import consider
 from . import information as pose_elimination
-from .graph import Problem, pose_key, robot_from_values
+from .graph import Problem, parameter_factor_information, pose_key, robot_from_values
 from .robot import Robot, skew
 
 SERIES_RADIUS = 0.5
@@ -118,21 +118,6 @@ def information(problem: Problem, robot: Robot, P, R, rows, columns, tracker=Non
     c = pose_elimination.names_index(columns, m).ravel() if columns else np.zeros(0, int)
     return (pose_elimination.cable_blocks(exact, J[..., :dr], J[..., :dr], r, r),
             pose_elimination.cable_blocks(at_tracker, J[..., :dr], J[..., dr:], r, c))
-
-
-def parameter_factor_information(problem: Problem, cg, values: gtsam.Values) -> np.ndarray:
-    """The information of the graph's parameter factors (χ² priors, priors of the radii and stiffness,
-    the gauge), linearised by GTSAM at ``values``, over the parameter keys (GTSAM's variables)."""
-    layout = problem.layout
-    dims = [g.dim for g in layout.groups for _ in range(layout.count(g))]
-    start = dict(zip(layout.keys, np.cumsum([0] + dims[:-1])))
-    dim = dict(zip(layout.keys, dims))
-    out = np.zeros((sum(dims), sum(dims)))
-    for i in range(cg.parameter_start, cg.graph.size()):
-        lf = cg.graph.at(i).linearize(values)
-        cols = np.concatenate([start[k] + np.arange(dim[k]) for k in lf.keys()])
-        out[np.ix_(cols, cols)] += lf.information()
-    return out
 
 
 def agrees_with_gtsam(problem: Problem, values: gtsam.Values, robot: Robot, rows, P, R) -> bool:

@@ -529,3 +529,30 @@ def test_a_plan_for_the_bundled_suspended_robot(tmp_path):
     R = quaternion_to_matrix(plan[["qw", "qx", "qy", "qz"]].to_numpy())
     assert len(P) == 12 and check_poses(robot, P, R).feasible.all() and (P[:, 2] < 5.4).all()
     assert (tmp_path / "p" / "plan_files" / "poses.png").stat().st_size > 10_000
+
+
+def test_precise_encoders_are_not_called_unidentifiable(reelax8):
+    """χ² self-calibration with ReelAx8's sensors 30 times more precise (σ_ρ a few µm): the directions
+    only the nominal values' priors determine fall below the relative rank tolerance (the cables are
+    10⁵ times more precise than a 1 cm prior), and this was 'not identifiable, rank 31 for 32'. They
+    are determined, by their priors (identifiability.PRIOR_SHARE), so calibrate answers, with the σ
+    the plan predicts (to 1 %); a direction nothing determines is still refused."""
+    from factorgraph_cal.identifiability import analyse_information
+
+    truth = scaled_noise(reelax8, 0.03)
+    plan = make_plan(reelax8, 24, "chi2", True, candidates=1000, seed=4, draws=0)
+    rng = np.random.default_rng(5)
+    nominal = truth.with_parameters(offsets=truth.offsets + rng.choice([-0.05, 0.05], truth.m))
+    meas = measure(truth, plan.positions, plan.rotations, rng, [f"d{k}" for k in range(24)])
+    result = calibrate(nominal, meas, method="chi2", self_calibration=True, robust="none")
+    predicted = np.sqrt(np.diag(predicted_covariance(design_problem(truth, "chi2", True), plan.positions, plan.rotations)))
+    np.testing.assert_allclose(result.sigmas, predicted, rtol=0.01)
+    assert result.diagnostics.identifiability.identifiable
+    # the rule on a controlled information: one direction 10¹¹ times weaker than the others
+    problem = design_problem(truth, "chi2", True)
+    n = len(problem.layout.names)
+    information = np.diag(np.r_[10.0, np.full(n - 1, 1e12)])
+    assert not analyse_information(problem, information).identifiable  # below RANK_RTOL
+    assert analyse_information(problem, information, np.diag(np.full(n, 10.0))).identifiable  # its prior determines it
+    hollow = np.diag(np.r_[1e-12, np.full(n - 1, 1e12)])  # neither data nor prior
+    assert not analyse_information(problem, hollow, np.diag(np.r_[0.0, np.full(n - 1, 10.0)])).identifiable
