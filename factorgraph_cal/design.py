@@ -79,7 +79,11 @@ def design_measurements(robot: Robot, P, R):
 
 
 def at_poses(problem: Problem, P, R) -> Problem:
-    """``problem`` with the measurements its cable model needs at the poses (design_measurements)."""
+    """``problem`` with the measurements its cable model needs at the poses (design_measurements);
+    as it is when it has them at these poses already (at_poses' own result: the tension distribution
+    is solved once for information_factors and held_factors)."""
+    if problem.measurements is not None and np.array_equal(problem.measurements.tracker_positions, np.atleast_2d(P)):
+        return problem
     meas = design_measurements(problem.robot, P, R)
     return problem if meas is None else replace(problem, measurements=meas)
 
@@ -273,6 +277,7 @@ def predicted_covariance(problem: Problem, P, R) -> np.ndarray:
     """The parameter covariance calibrate would report from configurations at the poses (P, R),
     linearised at problem.robot and these poses (parameter_names order, user signs, held rows 0;
     inf on the diagonal when undetermined), with the held parameters' stated σ (held_factors)."""
-    d = Designer(problem, information_factors(problem, P, R), held=held_factors(problem, P, R))
+    measured = at_poses(problem, P, R)
+    d = Designer(problem, information_factors(measured, P, R), held=held_factors(measured, P, R))
     C = d.embed(d.start + np.einsum("krp,krq->pq", d.G, d.G))
     return C if d.Gc is None else d.consider(C, np.einsum("krp,krc->pc", d.G, d.Gc))

@@ -17,7 +17,7 @@ import numpy as np
 
 from factors.target import estimated_targets_factor, frame_point_prior, reference_point_factor, target_point_factor
 from factors import (
-    attachment_transform, cable_length_attachment_factor, cable_length_factor, cable_length_factors, fixed_pose_configuration_factor,
+    attachment_transform, cable_length_attachment_factor, cable_length_factors, fixed_pose_configuration_factor,
     gauge_factor, cable_model_factor, offset_from_value, offset_prior, offset_value, point_prior, tracker_pose_prior, tracker_pose_priors,
 )
 
@@ -641,13 +641,11 @@ def configuration_factors(problem: Problem, k: int, pose_index: int, kernel: str
         out = [(cable_model_configuration_factor(problem, k, x, b_keys, robust_noise(base, kernel, m)), None)]
     else:
         noise = _cable_noise(u.cable_length, kernel)
-        out = []
-        for i in range(m):
-            if b_keys is None:
-                f = cable_length_factor(x, a_keys[i], l_keys[i], meas.rho[k, i], problem.attachment_transforms[i], noise)
-            else:
-                f = cable_length_attachment_factor(x, a_keys[i], l_keys[i], b_keys[i], meas.rho[k, i], noise)
-            out.append((f, i))
+        if b_keys is None:  # eq 1's built-in factors, as build_graph's fast loop makes them (_add_cable_length_configurations)
+            factors = cable_length_factors(x, a_keys, l_keys, meas.rho[k].tolist(), problem.attachment_transforms, noise)
+        else:
+            factors = [cable_length_attachment_factor(x, a_keys[i], l_keys[i], b_keys[i], meas.rho[k, i], noise) for i in range(m)]
+        out = list(zip(factors, range(m)))
     if not problem.self_calibration and not np.isnan(meas.tracker_positions[k, 0]):  # has_tracker[k], in O(1)
         out.append((tracker_pose_prior(x, meas.tracker_positions[k], meas.tracker_rotations[k], u.tracker_position, u.tracker_rotation), "tracker"))
     if problem.uses_targets:  # a factor per seen target: T·p_j observed at t_{k,j} (tracker frame)

@@ -32,8 +32,9 @@ from .kinematics import forward_kinematics
 from .measurements import IDENTIFICATION, Measurements
 from .robot import Robot
 from .pipeline import (
-    MAX_OUTLIER_FRACTION, ProblemError, check_options, choose_gauges, degrees_of_freedom, initial_poses, screen, solve_without,
+    MAX_OUTLIER_FRACTION, ProblemError, check_options, choose_gauges, degrees_of_freedom, screen, solve_without,
 )
+from .tracker_frame import start_poses
 
 RELINEARIZE_THRESHOLD = 1e-3  # streaming: fast updates; polish() relinearises everything when asked
 REFINE_TOLERANCE = 1e-10  # m: settle() updates until no parameter moves more than this
@@ -273,12 +274,7 @@ class IncrementalCalibration:
     def _start(self):
         problem = self._problem(self.ident)
         warnings: list = []
-        if problem.uses_targets:  # as batch starts: the poses that put the seen targets on their readings
-            from .tracker_frame import start_poses
-
-            _, _, _, P0, R0 = start_poses(problem, warnings)  # a session has no tracker frame: the two frames are one
-        else:
-            P0, R0 = initial_poses(self.robot, self.ident, self.self_calibration, warnings)
+        _, P0, R0, _, _ = start_poses(problem, warnings)  # as batch starts (poses on seen targets too); no tracker frame here
         values0 = initial_values(problem, (P0, R0))
         graph0 = build_graph(problem, values0)
         redundancy = degrees_of_freedom(replace(problem, method="odr" if problem.method == "chi2" else problem.method))

@@ -12,7 +12,7 @@ from scipy.spatial.transform import Rotation
 from threadpoolctl import threadpool_limits
 
 from .consider import held_groups
-from .design import DesignError, Designer, design_problem, estimated_parameters, held_factors, information_factors, sigmas_of
+from .design import DesignError, Designer, at_poses, design_problem, estimated_parameters, held_factors, information_factors, sigmas_of
 from .feasibility import DEFAULT_CLEARANCE, cable_segments, check_poses, frame_box, sample_poses
 from .identifiability import analyse_information
 from .information import information
@@ -110,7 +110,8 @@ def measured_information(problem, robot: Robot, meas: Measurements, criterion: s
     if not len(ident):
         return None, 0, None
     P, R = existing_poses(robot, ident)
-    d = Designer(problem, information_factors(problem, P, R), None, criterion, held=held_factors(problem, P, R))
+    measured = at_poses(problem, P, R)
+    d = Designer(problem, information_factors(measured, P, R), None, criterion, held=held_factors(measured, P, R))
     cross = None if d.Gc is None else np.einsum("krp,krc->pc", d.G, d.Gc)
     return d.start + np.einsum("krp,krq->pq", d.G, d.G), len(ident), cross
 
@@ -210,8 +211,9 @@ def make_plan(robot: Robot, configs: int, method: str = "odr", self_calibration:
         rejected["measured"] = int(near.sum())
         available &= ~near
         start, n_existing, start_held = measured_information(problem, robot, existing, criterion)
-    G = information_factors(problem, cand.positions, cand.rotations)
-    held = held_factors(problem, cand.positions, cand.rotations)  # the held attachments' σ in every predicted σ
+    measured = at_poses(problem, cand.positions, cand.rotations)  # the tensions of elastic cables, once
+    G = information_factors(measured, cand.positions, cand.rotations)
+    held = held_factors(measured, cand.positions, cand.rotations)  # the held attachments' σ in every predicted σ
     if not available.any():
         raise DesignError(f"no feasible pose among {len(checked)} candidates in ±{list(np.round(workspace, 4))} m, ±{rotation_deg:g}° "
                           f"around {np.round(centre, 3).tolist()} (failing: {rejected}): move the centre or shrink the workspace")
@@ -535,8 +537,9 @@ def next_best(session, k: int = 1, target_sigma: float | None = None, criterion:
         available &= ~measured_candidates(robot, cand, received)
     if not available.any():
         raise DesignError(f"no feasible pose that has not been measured among {sampled} candidates: widen the workspace")
-    G = information_factors(problem, cand.positions, cand.rotations)
-    held = held_factors(problem, cand.positions, cand.rotations)  # the held parameters' σ in every predicted σ
+    measured = at_poses(problem, cand.positions, cand.rotations)  # the tensions of elastic cables, once
+    G = information_factors(measured, cand.positions, cand.rotations)
+    held = held_factors(measured, cand.positions, cand.rotations)  # the held parameters' σ in every predicted σ
     start, start_held = None, None
     if identifiable:
         start, start_held = session_information(session, problem, Designer(problem, G[:1], None, criterion).free, held is not None)

@@ -284,13 +284,9 @@ def _calibrate(robot, measurements, ident, val, method, self_calibration, robust
         why = frame_determined(problem)
         if why:
             raise NotIdentifiable(None, f"not identifiable: {why}")
-    if problem.uses_targets or estimate_frame:
-        from .tracker_frame import start_poses
+    from .tracker_frame import start_poses
 
-        frame0, P0, R0, Pt, Rt = start_poses(problem, warnings)  # P0, R0 in the base frame, Pt, Rt in the tracker's
-    else:
-        P0, R0 = initial_poses(robot, ident, self_calibration, warnings)
-        frame0, Pt, Rt = None, P0, R0
+    frame0, P0, R0, Pt, Rt = start_poses(problem, warnings)  # P0, R0 in the base frame, Pt, Rt in the tracker's (the same without a frame)
     values0 = initial_values(problem, (Pt, Rt), frame0)
     graph0 = build_graph(problem, values0)
     start = (problem, graph0)  # checked for identifiability only if the solution is not determined (pipeline.covariance)

@@ -8,13 +8,13 @@ import numpy as np
 import pytest
 
 from factorgraph_cal.catenary import CatenaryError, sag_terms, solve_irvine
-from factorgraph_cal.graph import Problem, build_graph, elastic_sigmas, initial_values
+from factorgraph_cal.graph import elastic_sigmas
 from factorgraph_cal.kinematics import forward_kinematics
 from factorgraph_cal.robot import GRAVITY, calibration_residuals, catenary_sag, unwound_lengths
 from factorgraph_cal.simulate import random_poses, simulate
 from factorgraph_cal.solve import calibrate
 from factors import cable_model_factor
-from test_elastic import JUDGED, STEEL, elastic, factor_values
+from test_elastic import JUDGED, STEEL, elastic, factor_values, robust_batch
 from test_factors import check_jacobians
 from test_pulleys import assert_batch_is_the_graph, three_cables_with_wrap, with_pulleys
 from test_suspended import HOME, cogiro
@@ -125,15 +125,8 @@ def test_cable_model_factor_jacobians_with_the_catenary(deg, kind):
 
 @pytest.mark.parametrize("pulleys", [False, True])
 def test_catenary_batch_equals_the_factors(reelax8, pulleys):
-    from factorgraph_cal.python_lm import pulley_batch
-
-    truth = catenary(with_pulleys(reelax8, 0.03) if pulleys else reelax8, mass=10.0)
-    data = simulate(truth, configs=12, validation=0, outliers=1, seed=3)
-    problem = Problem(truth, data.measurements, "odr")
+    problem, cg, batch, values = robust_batch(catenary(with_pulleys(reelax8, 0.03) if pulleys else reelax8, mass=10.0))
     assert problem.catenary and problem.cable_model
-    values = initial_values(problem, (data.measurements.tracker_positions, data.measurements.tracker_rotations))
-    cg = build_graph(problem, values, "welsch")
-    batch = pulley_batch(problem, cg)
     assert batch is not None and batch.weights is not None
     assert_batch_is_the_graph(cg, batch, values)
 

@@ -85,17 +85,21 @@ def test_cable_model_factor_jacobians(deg, kind):
 def test_elastic_batch_equals_the_factors(reelax8):
     """The vectorised batch of elastic factors (per-cable σ, robust kernel) gives the graph's own
     error and whitened linear system."""
+    problem, cg, batch, values = robust_batch(elastic(reelax8, STEEL, 10.0))
+    assert problem.elastic and problem.cable_model and batch is not None
+    assert_batch_is_the_graph(cg, batch, values)
+
+
+def robust_batch(truth):
+    """(problem, Welsch graph, its python_lm.pulley_batch, values) of 12 ODR configurations of ``truth``
+    (one gross error) at their tracker poses."""
     from factorgraph_cal.python_lm import pulley_batch
 
-    truth = elastic(reelax8, STEEL, 10.0)
     data = simulate(truth, configs=12, validation=0, outliers=1, seed=3)
     problem = Problem(truth, data.measurements, "odr")
-    assert problem.elastic and problem.cable_model
     values = initial_values(problem, (data.measurements.tracker_positions, data.measurements.tracker_rotations))
     cg = build_graph(problem, values, "welsch")
-    batch = pulley_batch(problem, cg)
-    assert batch is not None
-    assert_batch_is_the_graph(cg, batch, values)
+    return problem, cg, pulley_batch(problem, cg), values
 
 
 def test_elastic_sigma_propagates_the_tension_noise(reelax8):

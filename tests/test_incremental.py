@@ -136,7 +136,7 @@ def test_a_session_whose_estimate_rejects_most_rows_rebuilds(monkeypatch):
     robot (before it started on the seen targets, as batch does): 24 of 30 rows held out, anchors
     up to 0.98 m off batch. That start is put back here; more than a third held out is batch's
     breakdown rule, and the session rebuilds from every row, says so, and ends on batch's estimate."""
-    import factorgraph_cal.tracker_frame as tracker_frame
+    import factorgraph_cal.incremental as incremental
     from factorgraph_cal.pipeline import initial_poses
     from test_targets import points_and_poses
 
@@ -147,7 +147,7 @@ def test_a_session_whose_estimate_rejects_most_rows_rebuilds(monkeypatch):
         P, R = initial_poses(problem.robot, problem.measurements, False, warnings)
         return None, P, R, P, R
 
-    monkeypatch.setattr(tracker_frame, "start_poses", fk_start)
+    monkeypatch.setattr(incremental, "start_poses", fk_start)
     session = IncrementalCalibration(nominal)
     for k in range(len(meas)):
         session.add(meas.subset([k]))
