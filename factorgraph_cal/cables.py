@@ -9,7 +9,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from .measurements import Measurements
-from .robot import GRAVITY, Robot, cable_lengths, cable_vectors, tension_distribution
+from .robot import GRAVITY, Robot, cable_lengths, cable_vectors, distributed_tensions
 
 DEFAULT_DIAMETER = 0.0012  # m: the paper's 1.2 mm 1×19 galvanised steel strand (§4.1.1)
 DEFAULT_YOUNGS_MODULUS = 1.0e11  # Pa on the nominal section: ≈130 GPa on the metallic area of a 1×19 strand
@@ -57,28 +57,47 @@ class Catenary:
 GAUSS_POINTS = 24
 
 
-def arc_length(fx, fz, L0, w, EA) -> float:
+def arc_length(fx, fz, L0, w, EA):
     """The stretched length along the cable, L0 + (1/EA)∫|T| ds over the unstretched length (Gauss–Legendre),
-    for the tension (fx, fz) at B and the weight w (N/m)."""
+    for the tension (fx, fz) at B and the weight w (N/m), elementwise (broadcast)."""
     s, weights = np.polynomial.legendre.leggauss(GAUSS_POINTS)
+    fx, fz, L0, w = (np.asarray(v, float)[..., None] for v in (fx, fz, L0, w))
     tension = np.hypot(fx, fz - w * L0 * (1 - s) / 2)
-    return float(L0 + L0 / 2 * (weights @ tension) / EA)
+    return L0[..., 0] + L0[..., 0] / 2 * (tension @ weights) / EA
+
+
+def irvine_between(anchors, attachments, tensions, cable: CableProperties, where):
+    """(catenary.solve_irvine of the cables from the anchors A to the attachments B (..., 3) under the
+    tensions at B (...), their chords ||B − A|| (...)). Raises CatenaryError where there is none (a
+    slack cable), naming it by ``where(index)`` (the index of the first one, a tuple)."""
+    from .catenary import CatenaryError, solve_irvine
+
+    d = np.asarray(attachments, float) - np.asarray(anchors, float)
+    chord = np.linalg.norm(d, axis=-1)
+    tensions = np.broadcast_to(np.asarray(tensions, float), chord.shape)
+    w = cable.weight_per_length
+    sol = solve_irvine(np.hypot(d[..., 0], d[..., 1]), d[..., 2], tensions, w, cable.axial_stiffness)
+    if not np.all(sol.converged):
+        index = tuple(np.argwhere(~np.asarray(sol.converged))[0]) if chord.ndim else ()
+        raise CatenaryError(f"{where(index)}no elastic catenary spans {chord[index]:.4g} m under {tensions[index]:.4g} N "
+                            f"with {w:.4g} N/m of cable weight (the cable would be slack)")
+    return sol, chord
 
 
 def elastic_catenary(anchor, attachment, tension: float, cable: CableProperties) -> Catenary:
     """The elastic catenary from the anchor A to the attachment B with tension ``tension`` at B
     (catenary.solve_irvine). Raises CatenaryError when there is none (a slack cable)."""
-    from .catenary import CatenaryError, solve_irvine
-
-    d = np.asarray(attachment, float) - np.asarray(anchor, float)
-    chord = float(np.linalg.norm(d))
-    w, EA = cable.weight_per_length, cable.axial_stiffness
-    sol = solve_irvine(np.hypot(d[0], d[1]), d[2], tension, w, EA)
-    if not sol.converged:
-        raise CatenaryError(f"no elastic catenary spans {chord:.4g} m under {tension:.4g} N with {w:.4g} N/m of cable weight "
-                            "(the cable would be slack)")
+    sol, chord = irvine_between(anchor, attachment, tension, cable, lambda index: "")
     fx, fz, L0 = float(sol.horizontal_force), float(sol.vertical_force), float(sol.unstretched)
-    return Catenary(chord, L0, arc_length(fx, fz, L0, w, EA), fx, fz)
+    return Catenary(float(chord), L0, float(arc_length(fx, fz, L0, cable.weight_per_length, cable.axial_stiffness)), fx, fz)
+
+
+def catenary_sags(anchors, attachments, tensions, cable: CableProperties, ids) -> np.ndarray:
+    """Arc length minus chord of the elastic catenary (elastic_catenary) of every configuration k and
+    cable i, anchors and attachments (K, m, 3), tensions (K, m) at B, all at once. Raises CatenaryError
+    naming the first configuration (its id in ``ids``) and cable without one."""
+    sol, chord = irvine_between(anchors, attachments, tensions, cable, lambda index: f"configuration {ids[index[0]]}, cable {index[1] + 1}: ")
+    return arc_length(sol.horizontal_force, sol.vertical_force, sol.unstretched, cable.weight_per_length, cable.axial_stiffness) - chord
 
 
 @dataclass(frozen=True)
@@ -123,7 +142,7 @@ def check_cables(robot: Robot, meas: Measurements, positions, rotations, cable: 
     if meas.tensions is not None:
         tau, source = meas.tensions, "measured (tau_i columns)"
     elif robot.platform_mass is not None:
-        tau = np.array([tension_distribution(robot, p, r).tensions for p, r in zip(positions, rotations)])
+        tau = distributed_tensions(robot, positions, rotations, meas.ids)
         source = f"tension distribution for the platform mass ({robot.platform_mass:g} kg)"
     else:
         raise ValueError("check-cables needs tensions: tau_i columns in the measurements or platform_mass in the robot file")
@@ -134,11 +153,7 @@ def check_cables(robot: Robot, meas: Measurements, positions, rotations, cable: 
     attachments = v + leaving
     L = cable_lengths(robot, positions, rotations).reshape(v.shape[:2])
     stretch = tau * L / cable.axial_stiffness
-    sag = np.empty_like(L)
-    for k in range(len(L)):
-        for i in range(robot.m):
-            c = elastic_catenary(leaving[k, i], attachments[k, i], max(tau[k, i], 1e-6), cable)
-            sag[k, i] = c.arc_length - c.chord
+    sag = catenary_sags(leaving, attachments, np.maximum(tau, 1e-6), cable, meas.ids)
     return CableCheck(list(meas.ids), tau, source, stretch, sag, robot.uncertainty.cable_length, cable)
 
 

@@ -9,7 +9,7 @@ from scipy.spatial.transform import Rotation
 
 from .io import save_measurements, save_references, save_robot, save_truth
 from .measurements import IDENTIFICATION, VALIDATION, Measurements
-from .robot import Robot, is_wrench_feasible, left_jacobian_so3, tension_distribution, unwound_lengths
+from .robot import Robot, distributed_tensions, is_wrench_feasible, left_jacobian_so3, unwound_lengths
 
 OUTLIER_RANGE = (0.015, 0.060)  # m: a slipped encoder on one cable
 TENSION_NOISE = 1.0  # N
@@ -168,7 +168,7 @@ def simulate(
     P, R = random_poses(robot, configs, rng, workspace, rotation_deg, sampling)
     true_tensions = None
     if robot.platform_mass is not None:
-        true_tensions = np.array([tension_distribution(robot, p, r).tensions for p, r in zip(P, R)])
+        true_tensions = distributed_tensions(robot, P, R)  # least total tension, all poses at once
     # elastic cables (stiffness and platform mass): the encoders unwind the unstretched length L/(1 + τ/EA) − Δl
     rho = unwound_lengths(robot, P, R, true_tensions) + rng.normal(0, u.cable_length, (configs, robot.m))
     sets = np.array([IDENTIFICATION] * (configs - validation) + [VALIDATION] * validation)
