@@ -90,7 +90,7 @@ def _calibrate_command(args, worker) -> int:
 
     robot = load_robot(args.robot)
     meas = load_measurements(args.measurements, robot.m, robot.n_targets)
-    estimate = tuple(e.strip() for e in args.estimate.split(",") if e.strip())
+    estimate = estimate_groups(args.estimate)
     references = None
     if args.references:
         from .io import load_references
@@ -305,7 +305,7 @@ def _cmd_stream(args) -> int:
     from .solve import ProblemError
 
     robot = load_robot(args.robot)
-    estimate = tuple(e.strip() for e in args.estimate.split(",") if e.strip())
+    estimate = estimate_groups(args.estimate)
     try:
         session = IncrementalCalibration(robot, method=args.method, self_calibration=args.self, robust=args.robust, estimate=estimate,
                                          target_sigma=args.target_sigma)
@@ -354,7 +354,7 @@ def _cmd_plan(args) -> int:
             plan = make_plan(robot, args.configs, method=args.method, self_calibration=args.self, criterion=args.criterion,
                              centre=args.center, workspace=tuple(args.workspace), rotation_deg=args.rotation_deg,
                              candidates=args.candidates, clearance=args.clearance, existing=existing, seed=args.seed,
-                             progress=not args.quiet, client=client)
+                             progress=not args.quiet, client=client, estimate=estimate_groups(args.estimate))
     except (DesignError, ClusterUnavailable) as exc:
         raise UsageError(str(exc)) from None
     written = write_plan(plan, args.out)
@@ -403,9 +403,17 @@ def _calibration_options(p) -> None:
     p.add_argument("--robust", choices=KERNELS, default="welsch", metavar="KERNEL",
                    help=f"M-estimator that flags outliers before the final least-squares solve: {', '.join(KERNELS)} "
                         "(welsch: the paper's scaled Gaussian, §4.2.2; none: no screening)")
-    p.add_argument("--estimate", default="anchors,offsets", metavar="GROUPS",
-                   help="parameter groups to identify: anchors,offsets, and optionally attachments and targets "
-                        "(the tracker's [[targets]] on the platform), e.g. anchors,offsets,targets")
+    _estimate_option(p, "parameter groups to identify: anchors,offsets, and optionally attachments, pulleys (the radii), "
+                        "stiffness (EA) and targets (the tracker's [[targets]] on the platform), e.g. anchors,offsets,targets")
+
+
+def _estimate_option(p, text: str) -> None:
+    p.add_argument("--estimate", default="anchors,offsets", metavar="GROUPS", help=text + " (default: anchors,offsets)")
+
+
+def estimate_groups(text: str) -> tuple[str, ...]:
+    """The groups of an --estimate value (comma-separated, blanks ignored)."""
+    return tuple(e.strip() for e in text.split(",") if e.strip())
 
 
 def _args_fk(p):
@@ -510,6 +518,8 @@ def _args_plan(p):
     p.add_argument("--out", required=True, help="folder for plan.csv, plan.json, plan.md and plan.html")
     p.add_argument("--method", choices=METHODS, default="odr", help="the calibration the plan is for")
     p.add_argument("--self", action="store_true", help="plan for self-calibration from cable lengths alone (default: with tracker poses)")
+    _estimate_option(p, "parameter groups the calibration will identify: anchors,offsets, and optionally attachments, "
+                        "pulleys (the radii) and stiffness (EA), e.g. anchors,offsets,attachments")
     p.add_argument("--center", type=float, nargs=3, metavar=("X", "Y", "Z"), help="workspace centre, m (default: the robot's home)")
     p.add_argument("--workspace", type=float, nargs=3, default=[0.3, 0.3, 0.3], metavar=("DX", "DY", "DZ"), help="half-widths of the box, m")
     p.add_argument("--rotation-deg", type=float, default=5.0, help="largest platform rotation, degrees")

@@ -1,7 +1,8 @@
 """Optimal experiment design: the information each candidate pose adds to the parameters, and the
 poses chosen to make it largest (D-, A- or E-optimal), greedily with exchange passes.
 
-The information of one configuration on the shared parameters θ (anchors and offsets) is the
+The information of one configuration on the shared parameters θ (anchors and offsets, and the
+attachments, pulley radii or stiffness where they are estimated) is the
 identifiability analysis' Schur complement with its pose eliminated (§3.1.4), information.py's eq 1:
 
     H_k = J_θᵀ W̃_k J_θ,      W̃_k = W − W J_x (J_xᵀ W J_x + Λ)⁻¹ J_xᵀ W,
@@ -25,10 +26,10 @@ import numpy as np
 from tqdm import tqdm
 
 from .consider import CABLE_PARAMETERS, held_groups
-from .graph import Problem
+from .graph import PRIORED_GROUPS, Problem
 from .identifiability import RANK_RTOL
 from .information import square_root_information
-from .pipeline import check_options, choose_gauges
+from .pipeline import calibration_problem, check_options
 from .robot import Robot
 
 CRITERIA = ("d", "a", "e")
@@ -42,17 +43,27 @@ class DesignError(ValueError):
     """A design request that cannot be served (no feasible pose, too few candidates, bad option)."""
 
 
-def design_problem(robot: Robot, method: str = "odr", self_calibration: bool = False) -> Problem:
-    """The calibration problem (without data) a design is for: names, gauge, signs as calibrate has them."""
-    check_options(robot, method, self_calibration, "none", ("anchors", "offsets"))
-    gauge = choose_gauges(robot, method, self_calibration, False)[0]
-    return Problem(robot, None, method, self_calibration, False, gauge, None)
+def design_problem(robot: Robot, method: str = "odr", self_calibration: bool = False, estimate=("anchors", "offsets")) -> Problem:
+    """The calibration problem (without data) a design is for: names, gauge, signs as calibrate has them
+    for the groups of ``estimate`` (--estimate; per-cable groups only: the tracker targets' information
+    comes from target readings, which a design does not predict)."""
+    if "targets" in estimate:
+        raise DesignError("a design predicts cable-length and tracker-pose information only: plan without targets in --estimate")
+    check_options(robot, method, self_calibration, "none", estimate)
+    return calibration_problem(robot, None, method, self_calibration, estimate)[0]
 
 
 def prior_information(problem: Problem) -> np.ndarray:
-    """Diagonal information of the nominal parameters' stated uncertainty (parameter_names order)."""
-    u, m = problem.robot.uncertainty, problem.robot.m
-    return np.diag(np.r_[np.full(3 * m, u.anchor ** -2), np.full(m, u.offset ** -2)])
+    """Diagonal information of the nominal parameters' stated uncertainty (parameter_names order):
+    each estimated group's [uncertainty] σ (consider.CABLE_PARAMETERS' σ providers, user units)."""
+    sigmas = [CABLE_PARAMETERS[g.name].sigmas(problem.robot) for g in problem.layout.groups]
+    return np.diag(np.concatenate([np.asarray(s, float).ravel() for s in sigmas]) ** -2.0)
+
+
+def always_priored(problem: Problem) -> np.ndarray:
+    """Per parameter (parameter_names order): its prior is in the graph whatever the method (graph.PRIORED_GROUPS:
+    pulley radii, stiffness), not only with χ²."""
+    return np.concatenate([np.full(problem.layout.count(g) * g.dim, g in PRIORED_GROUPS) for g in problem.layout.groups])
 
 
 def estimated_parameters(problem: Problem) -> list:
@@ -90,8 +101,8 @@ def at_poses(problem: Problem, P, R) -> Problem:
 
 def information_factors(problem: Problem, P, R) -> np.ndarray:
     """G_k with H_k = G_kᵀ G_k the information pose k adds to the parameters once its pose is
-    eliminated (information.square_root_information at problem.robot), shape (K, r, p), all p = 4m
-    parameters (held ones included)."""
+    eliminated (information.square_root_information at problem.robot), shape (K, r, p), all p
+    estimated parameters (the gauge's held components included)."""
     return square_root_information(at_poses(problem, P, R), problem.robot, P, R, estimated_parameters(problem))
 
 
@@ -138,8 +149,8 @@ class Designer:
         self.G = np.ascontiguousarray(G[:, :, self.free])
         prior = prior_information(problem)[np.ix_(self.free, self.free)]
         base = np.zeros_like(prior) if start is None else np.asarray(start, float)
-        if problem.method == "chi2" and start is None:
-            base = base + prior
+        if start is None:  # the priors the graph has: all with χ², else those of radii and stiffness
+            base = base + (prior if problem.method == "chi2" else prior * always_priored(problem)[self.free])
         self.start = base
         self.regular = base + REGULARISATION * prior
         # held parameters with a stated σ (held_factors): the consider term of the reported covariances
@@ -260,7 +271,10 @@ class Designer:
         """The covariance of information M on the free parameters, as a p × p matrix."""
         p = len(self.problem.parameter_names())
         C = np.zeros((p, p))
-        lam = np.linalg.eigvalsh(M)
+        d = np.sqrt(np.clip(np.diag(M), 0, None))
+        # the rank rule on the Jacobi-scaled information: stiffness σ in N beside lengths in m puts ~10¹⁶
+        # between their raw eigenvalues although both are well determined
+        lam = np.linalg.eigvalsh(M / np.outer(d, d)) if (d > 0).all() else np.zeros(1)
         if lam[0] <= (RANK_RTOL ** 2) * lam[-1]:
             C[self.free, self.free] = np.inf
             return C

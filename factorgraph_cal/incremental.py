@@ -23,16 +23,16 @@ import numpy as np
 
 from .graph import (
     indeterminate_key,
-    Problem, build_graph, configuration_factors, initial_values, innovation_ratio, joint_parameter_covariance,
+    TARGETS, Problem, build_graph, configuration_factors, initial_values, innovation_ratio, joint_parameter_covariance,
     kernel_threshold, parameter_factors, pose_key, pose_rows, poses_from_values, robot_from_values,
 )
 from .consider import consider_at, held_groups
-from .identifiability import NotIdentifiable, analyse
+from .identifiability import NotIdentifiable, analyse, unseen_targets
 from .kinematics import forward_kinematics
 from .measurements import IDENTIFICATION, Measurements
 from .robot import Robot
 from .pipeline import (
-    MAX_OUTLIER_FRACTION, ProblemError, check_options, choose_gauges, degrees_of_freedom, screen, solve_without,
+    MAX_OUTLIER_FRACTION, ProblemError, calibration_problem, check_options, degrees_of_freedom, screen, solve_without,
 )
 from .tracker_frame import start_poses
 
@@ -97,7 +97,8 @@ class Estimate:
     state: str = COLLECTING
     """collecting, tracking or degraded (STATES)."""
     warnings: list[str] = field(default_factory=list)
-    """Numerical failures met and how the session recovered, oldest first."""
+    """Numerical failures met and how the session recovered, oldest first; then, once identifiable, the
+    parameters the data determine worse than their prior (results.prior_warnings, as batch says it)."""
 
 
 class IncrementalCalibration:
@@ -111,9 +112,9 @@ class IncrementalCalibration:
         self.robot, self.method, self.self_calibration, self.robust = robot, method, self_calibration, robust
         self.target_sigma = target_sigma
         """The σ (m) every estimated parameter should reach: the estimate says ``done`` then. None: no target."""
-        attachments = "attachments" in estimate
-        gauge, b_gauge, self.gauge_note = choose_gauges(robot, method, self_calibration, attachments)
-        self._template = Problem(robot, None, method, self_calibration, attachments, gauge, b_gauge)
+        self.estimated = tuple(estimate)
+        """The estimated groups (pipeline.ESTIMATES), as --estimate gives them."""
+        self._template, self.gauge_note = calibration_problem(robot, None, method, self_calibration, estimate)
         self._parts: list[Measurements] = []
         self._ids: set[str] = set()
         self.ident: Measurements | None = None
@@ -255,6 +256,11 @@ class IncrementalCalibration:
         return len(self._outliers) > MAX_OUTLIER_FRACTION * n and n >= self._rebuild_at
 
     def _identifiable(self, problem, graph) -> bool:
+        if unseen_targets(problem):  # an estimated target no configuration has seen yet: nothing determines it
+            never = ~problem.measurements.seen_targets.any(axis=0)
+            parsed = [(n, *problem.layout.parse(n)[:2]) for n in self.names]
+            self._free = [n for n, group, j in parsed if group is TARGETS and never[j]]
+            return False
         report = analyse(problem, graph)
         if not report.identifiable:
             self._free = sorted({n for combo in report.combinations for n, _ in combo}, key=self.names.index)
@@ -536,8 +542,10 @@ class IncrementalCalibration:
                 break
             now = self._guarded(self._parameters_and_sigmas)
             if now is not None:
-                return Estimate(len(self), True, [], now[0], self.names, now[1],
-                                [self.ident.ids[k] for k in sorted(self._outliers)], self.state, list(self.warnings))
+                from .results import prior_warnings  # σ above the robot file's prior: said as batch says it
+
+                return Estimate(len(self), True, [], now[0], self.names, now[1], [self.ident.ids[k] for k in sorted(self._outliers)],
+                                self.state, list(self.warnings) + prior_warnings(self.names, now[1], self.robot))
         return Estimate(len(self), False, self._free, None, self.names, None, [], self.state, list(self.warnings))
 
 

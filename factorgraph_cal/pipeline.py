@@ -150,6 +150,18 @@ def choose_gauges(robot: Robot, method: str, self_calibration: bool, attachments
     return gauge, (choose_gauge(robot.attachments) if attachments else None), note
 
 
+def calibration_problem(robot: Robot, measurements: Measurements | None, method: str, self_calibration: bool,
+                        estimate=("anchors", "offsets"), estimate_frame: bool = False, references: tuple = ()) -> tuple[Problem, str | None]:
+    """(the Problem that estimates the groups of ``estimate`` (ESTIMATES) by ``method`` from
+    ``measurements``, with its gauge (choose_gauges), the gauge note): the one reading of --estimate
+    that batch (solve.calibrate), incremental sessions and designs (design.design_problem) share."""
+    attachments = "attachments" in estimate
+    gauge, b_gauge, note = choose_gauges(robot, method, self_calibration, attachments)
+    problem = Problem(robot, measurements, method, self_calibration, attachments, gauge, b_gauge, "targets" in estimate,
+                      estimate_frame, references, estimate_pulleys="pulleys" in estimate, estimate_stiffness="stiffness" in estimate)
+    return problem, note
+
+
 def initial_poses(robot: Robot, ident: Measurements, self_calibration: bool, warnings: list):
     """Tracker poses where there are (calibration), FK_LS with the nominal parameters elsewhere."""
     use_tracker = ident.has_tracker if not self_calibration else np.zeros(len(ident), bool)

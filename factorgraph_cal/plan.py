@@ -182,9 +182,10 @@ def make_plan(robot: Robot, configs: int, method: str = "odr", self_calibration:
               centre=None, workspace=DEFAULT_WORKSPACE, rotation_deg: float = DEFAULT_ROTATION_DEG,
               candidates: int = DEFAULT_CANDIDATES, clearance: float = DEFAULT_CLEARANCE, existing: Measurements | None = None,
               seed: int = 0, progress: bool = False, draws: int = RANDOM_DRAWS, checked=None, jobs: int = 1,
-              scheduler: str | None = None, client=None) -> Plan:
+              scheduler: str | None = None, client=None, estimate=("anchors", "offsets")) -> Plan:
     """The ``configs`` feasible poses that make the parameters' information largest by ``criterion``
-    for ``method`` (and its gauge), starting from the ``existing`` measurements' information.
+    for ``method`` (and its gauge) and the groups of ``estimate`` (as calibrate's --estimate: also
+    attachments, pulley radii or stiffness), starting from the ``existing`` measurements' information.
     ``checked``: candidates already sampled and checked (candidate_poses), reused across methods.
     The ``draws`` random baselines run through trials.run_trials (``jobs``, ``scheduler``, ``client``:
     in this process by default); every draw's poses are drawn here from ``seed``, so the plan is the
@@ -197,7 +198,7 @@ def make_plan(robot: Robot, configs: int, method: str = "odr", self_calibration:
     if np.any(np.asarray(workspace) < 0) or rotation_deg < 0 or clearance < 0:
         raise DesignError("--workspace, --rotation-deg and --clearance must not be negative")
     try:
-        problem = design_problem(robot, method, self_calibration)
+        problem = design_problem(robot, method, self_calibration, estimate)
     except ValueError as exc:
         raise DesignError(str(exc)) from None
     centre = plan_centre(robot) if centre is None else np.asarray(centre, float)
@@ -525,7 +526,7 @@ def next_best(session, k: int = 1, target_sigma: float | None = None, criterion:
         raise DesignError(f"count must be at least 1, got {k}")
     if target_sigma is not None and not target_sigma > 0:
         raise DesignError(f"target_sigma must be positive, got {target_sigma}")
-    problem = design_problem(session.robot, session.method, session.self_calibration)
+    problem = design_problem(session.robot, session.method, session.self_calibration, session.estimated)
     identifiable = session.isam is not None
     robot = session.current_robot() if identifiable else session.robot
     problem = replace(problem, robot=robot)  # the session's gauge (chosen on the nominal robot), the current parameters

@@ -49,17 +49,7 @@ def fit_warnings(result: Result) -> list[str]:
     """Warnings with their evidence for a solution that the other checks let pass: parameters the data
     determine worse than their prior (σ above the prior σ: the nominal value is more certain than the
     estimate), and validation displacement errors above those of the nominal parameters (§4.4.4)."""
-    out = []
-    u = result.estimate.nominal.uncertainty
-    nominal = result.estimate.nominal
-    above = [(n, s, p) for n, s in zip(result.names, result.sigmas) if s > (p := prior_sigma(n, u, nominal))]
-    if above:
-        worst = sorted(above, key=lambda x: -x[1] / x[2])
-        listed = ", ".join(f"{n} σ {_in_unit(n, s)} (prior {_in_unit(n, p)})" for n, s, p in worst[:6])
-        out.append(f"{len(above)} parameter{'s' if len(above) > 1 else ''} determined worse by the data than by the prior "
-                   f"in the robot file: {listed}{' and more' if len(above) > 6 else ''}. There the identified values are less "
-                   "certain than the nominal ones: measure poses that separate the parameters better (larger rotations, "
-                   "nearer the workspace's borders, §4.3.1), or use chi2, which weighs the priors")
+    out = prior_warnings(result.names, result.sigmas, result.estimate.nominal)
     di, df = result.validation.displacement_initial, result.validation.displacement_final
     if di is not None and df is not None:
         for label, a, b in (("positioning", di.positioning, df.positioning), ("orienting", di.orienting, df.orienting)):
@@ -68,6 +58,22 @@ def fit_warnings(result: Result) -> list[str]:
                            f"{a.mean():.3g} % with the nominal ones (mean over {len(b)} pairs, §4.4.4): the calibration "
                            f"makes {label} worse on held-out configurations")
     return out
+
+
+def prior_warnings(names, sigmas, nominal) -> list[str]:
+    """The warning, with its evidence, for parameters the data determine worse than their prior in the
+    robot file of ``nominal`` (σ above the prior σ: the nominal value is more certain than the
+    estimate), or none: batch (fit_warnings) and incremental sessions (their estimate) give the same."""
+    u = nominal.uncertainty
+    above = [(n, s, p) for n, s in zip(names, sigmas) if s > (p := prior_sigma(n, u, nominal))]
+    if not above:
+        return []
+    worst = sorted(above, key=lambda x: -x[1] / x[2])
+    listed = ", ".join(f"{n} σ {_in_unit(n, s)} (prior {_in_unit(n, p)})" for n, s, p in worst[:6])
+    return [f"{len(above)} parameter{'s' if len(above) > 1 else ''} determined worse by the data than by the prior "
+            f"in the robot file: {listed}{' and more' if len(above) > 6 else ''}. There the identified values are less "
+            "certain than the nominal ones: measure poses that separate the parameters better (larger rotations, "
+            "nearer the workspace's borders, §4.3.1), or use chi2, which weighs the priors"]
 
 
 def _pct(initial, final) -> dict | None:

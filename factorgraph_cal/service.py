@@ -60,7 +60,7 @@ class NewSession(BaseModel):
     method: str = Field("odr", description="wls, odr or chi2")
     self_calibration: bool = Field(False, description="cable lengths only (§3.2.2)")
     robust: str = Field("welsch", description="welsch, huber, cauchy, tukey, gemanmcclure or none")
-    estimate: list[str] = Field(["anchors", "offsets"], description="anchors, offsets and optionally attachments")
+    estimate: list[str] = Field(["anchors", "offsets"], description="anchors, offsets and optionally attachments, pulleys (the radii), stiffness (EA), targets")
     target_sigma: float | None = Field(None, gt=0, description="m: the estimate says done once every estimated parameter's σ is at or below it")
 
 
@@ -100,7 +100,7 @@ class EstimateDoc(BaseModel):
     cables: list[dict[str, Any]] | None = Field(description="per cable: anchor, offset, attachment and their σ (as in results.json)")
     outliers: list[str]
     state: str = Field(description="collecting, tracking or degraded")
-    warnings: list[str] = Field(description="numerical failures met, and problems of a replay")
+    warnings: list[str] = Field(description="numerical failures met, problems of a replay, and parameters the data determine worse than their prior")
     covariance: dict[str, Any] | None = Field(description="{names, matrix}: the joint covariance of the parameters")
     target_sigma: float | None = Field(None, description="the session's target σ (m), or None")
     done: bool = Field(False, description="every estimated parameter's σ is at or below target_sigma")

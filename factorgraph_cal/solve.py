@@ -19,7 +19,7 @@ from .pose_eliminated import consider_covariance as consider_from_information  #
 from .level_start import fit_self_calibration
 from .pipeline import (  # noqa: F401  (re-exported: the public names of a calibration)
     CHI2_WARNING_TAIL, ESTIMATES, LM_LAMBDA_INITIAL, LM_LAMBDA_MAX, MAX_OUTLIER_FRACTION, REDESCENDING, RELATIVE_TOLERANCE,
-    SCHEMES, Outlier, ProblemError, Stage, check_options, chi2_statistic, choose_gauges, covariance, degrees_of_freedom,
+    SCHEMES, Outlier, ProblemError, Stage, calibration_problem, check_options, chi2_statistic, choose_gauges, covariance, degrees_of_freedom,
     initial_poses, screen, solve_without, subset_poses,
 )
 from .results import fit_warnings
@@ -268,11 +268,8 @@ def cable_tensions(robot: Robot, measurements: Measurements, self_calibration: b
 
 def _calibrate(robot, measurements, ident, val, method, self_calibration, robust, estimate, scheme, max_iterations, warnings,
                estimate_frame=False, references=None) -> Result:
-    attachments = "attachments" in estimate
-    gauge, b_gauge, gauge_note = choose_gauges(robot, method, self_calibration, attachments)
     refs = tuple((n, robot.references[n], np.asarray(m, float)) for n, m in (references or {}).items())
-    problem = Problem(robot, ident, method, self_calibration, attachments, gauge, b_gauge, "targets" in estimate, estimate_frame, refs,
-                      estimate_pulleys="pulleys" in estimate, estimate_stiffness="stiffness" in estimate)
+    problem, gauge_note = calibration_problem(robot, ident, method, self_calibration, estimate, estimate_frame, refs)
     if ident.target_points is not None and problem.poses_fixed:
         warnings.append("wls holds every pose at its tracker pose: the target points (t1_x …) are not used (use odr or chi2 to use them)")
     why = unseen_targets(problem)
@@ -344,7 +341,7 @@ def _calibrate(robot, measurements, ident, val, method, self_calibration, robust
                         f"{int(has.sum())} identification poses to their tracker positions (no validation data used)")
     result = Result(
         method=method, self_calibration=self_calibration, scheme=scheme, robust=robust,
-        estimate=Estimate(nominal=robot, robot=identified, gauge=list(problem.layout.held) if gauge else None, gauge_note=gauge_note,
+        estimate=Estimate(nominal=robot, robot=identified, gauge=list(problem.layout.held) if problem.gauge else None, gauge_note=gauge_note,
                           cable_model="catenary" if problem.catenary else "elastic" if problem.elastic else "inextensible"),
         covariance=Covariance(names=problem.parameter_names(), matrix=full, considered=considered, data_matrix=cov),
         diagnostics=Diagnostics(

@@ -258,6 +258,14 @@ def test_radii_estimation_recovers_the_truth(reelax8, radius):
     assert np.array(held)[:, 1].mean() > 1.5, held
 
 
+def test_incremental_session_estimates_the_stiffness(reelax8):
+    """stream/serve --estimate anchors,offsets,stiffness estimates EA_i as batch does."""
+    truth = elastic(reelax8, STEEL, 50.0, relative=0.10)
+    data = simulate(truth, configs=30, validation=0, outliers=0, seed=1)
+    session = assert_session_matches_batch(data.nominal_robot, data.measurements, ("anchors", "offsets", "stiffness"))
+    assert session.estimate().names[-1] == "ea8"
+
+
 def test_stiffness_estimation_recovers_the_truth(reelax8, tmp_path):
     """Nominal EA off by its relative σ (10 %): --estimate anchors,offsets,stiffness recovers EA_i in N."""
     truth = elastic(reelax8, STEEL, 50.0, relative=0.10)

@@ -14,7 +14,7 @@ from factorgraph_cal.design_study import measure, with_validation
 from factorgraph_cal.feasibility import cable_clearances, check_poses, inside_frame, sample_poses, segment_distances, wrench_feasible
 from factorgraph_cal.graph import build_graph, initial_values, parameter_information
 from factorgraph_cal.incremental import IncrementalCalibration
-from factorgraph_cal.io import load_measurements, save_measurements
+from factorgraph_cal.io import load_measurements, save_measurements, save_robot
 from factorgraph_cal.measurements import IDENTIFICATION, Measurements
 from factorgraph_cal.plan import (
     MEASURED_DISTANCE, make_plan, next_best, platform_radius, pose_distances, visiting_order,
@@ -153,6 +153,34 @@ def test_predicted_covariance_is_the_one_calibrate_reports(reelax8, method, self
     at_solution = predicted_covariance(replace(design_problem(nominal, method, self_calibration), robot=result.robot), *poses)
     # to 1e-4: at the solution a tracker prior's Jacobian is no longer exactly the identity
     np.testing.assert_allclose(data_sigmas, np.sqrt(np.diag(at_solution)), rtol=1e-4)
+
+
+@pytest.mark.parametrize("method", ["odr", "chi2"])
+def test_a_plan_for_estimated_attachments_predicts_what_calibrate_reports(reelax8, method, tmp_path):
+    """plan --estimate anchors,offsets,attachments: the plan's parameters are calibrate's with the same
+    --estimate (56), and its σ are those calibrate reports on data at its poses: to 3 %, since the
+    estimate lands σ (mm) from the truth the plan linearises at (1.5 % here), and to 1e-4 when the
+    design is evaluated at calibrate's solution; the default plan (attachments held with their σ)
+    predicts other σ for the anchors."""
+    truth = replace(reelax8, uncertainty=replace(reelax8.uncertainty, attachment=2e-3))
+    estimate = ("anchors", "offsets", "attachments")
+    plan = make_plan(truth, 30, method, candidates=1000, seed=4, draws=0, estimate=estimate)
+    rng = np.random.default_rng(5)
+    nominal = truth.with_parameters(offsets=truth.offsets + rng.choice([-0.05, 0.05], truth.m))
+    meas = measure(truth, plan.positions, plan.rotations, rng, [f"d{k}" for k in range(30)])
+    result = calibrate(nominal, meas, method=method, robust="none", estimate=estimate)
+    assert plan.names == result.names and len(plan.names) == 56
+    np.testing.assert_allclose(result.sigmas, plan.sigma[-1], rtol=0.03)
+    at_solution = predicted_covariance(replace(design_problem(nominal, method, False, estimate), robot=result.robot),
+                                       result.poses.positions, result.poses.rotations)
+    np.testing.assert_allclose(result.sigmas, np.sqrt(np.diag(at_solution)), rtol=1e-4)
+    held = make_plan(truth, 30, method, candidates=1000, seed=4, draws=0)
+    assert np.abs(held.sigma[-1][:24] / plan.sigma[-1][:24] - 1).max() > 0.05
+    if method == "odr":  # the CLI option
+        run = run_cli("plan", save_robot(truth, tmp_path / "r.toml"), "--configs", "12", "--candidates", "400", "--quiet",
+                      "--estimate", "anchors,offsets,attachments", "--out", tmp_path / "plan")
+        assert run.returncode == 0, run.stderr
+        assert json.loads((tmp_path / "plan" / "plan.json").read_text())["names"][-3:] == ["b8.x", "b8.y", "b8.z"]
 
 
 def test_criteria_each_improve_their_own_measure(reelax8):
@@ -303,6 +331,38 @@ def test_next_best_predicts_the_sigma_the_session_then_reports(reelax8):
     problem = replace(design_problem(s.robot, "odr"), robot=robot)
     old = Designer(problem, information_factors(problem, P, R), np.linalg.inv(before))
     assert np.abs(np.sqrt(np.diag(old.embed(old.start + old.contribution(0)))) / nb.sigma[0] - 1).max() > 0.2
+
+
+@pytest.mark.parametrize("case", ["attachments", "pulleys", "stiffness"])
+def test_next_best_for_a_session_that_estimates_more(reelax8, case):
+    """A session estimating attachments, pulley radii or stiffness too: next_best plans for the
+    session's parameters (it once planned for anchors and offsets only, its σ then not the session's),
+    its current σ are the session's, and the σ it predicts after its first pose are those the session
+    reports once that pose is measured (exact reading, both polished). Stiffness to 1 %: the session's
+    factors weigh the tension noise with the nominal EA (graph.elastic_sigmas), the prediction with the
+    current estimate, 25 % off nominal here (0.5 %; 0.15 % with EA 8 % off)."""
+    from test_elastic import STEEL, elastic
+    from test_pulleys import with_pulleys
+
+    from factorgraph_cal.robot import distributed_tensions
+
+    u = reelax8.uncertainty
+    truth = {"attachments": replace(reelax8, uncertainty=replace(u, attachment=1e-3)),
+             "pulleys": with_pulleys(replace(reelax8, uncertainty=replace(u, pulley_radius=0.002)), 0.03),
+             "stiffness": elastic(reelax8, STEEL, 50.0, relative=0.10)}[case]
+    data = simulate(truth, configs=24, validation=0, outliers=0, seed=3)
+    s = IncrementalCalibration(data.nominal_robot, method="odr", estimate=("anchors", "offsets", case))
+    s.add(data.measurements)
+    s.polish()
+    nb = next_best(s, 2, candidates=800)
+    assert nb.names == s.estimate().names and len(nb.names) > 32
+    np.testing.assert_allclose(nb.current_sigma, s.estimate().sigmas, rtol=1e-6)
+    robot = s.current_robot()
+    P, R = nb.positions[:1], nb.rotations[:1]
+    tau = distributed_tensions(robot, P, R) if case == "stiffness" else None
+    s.add(Measurements(("next",), unwound_lengths(robot, P, R, tau).reshape(1, robot.m), P, R, tau, np.array([IDENTIFICATION])))
+    s.polish()
+    np.testing.assert_allclose(nb.sigma[0], s.estimate().sigmas, rtol=1e-2 if case == "stiffness" else 1e-6)
 
 
 # ---------------------------------------------------------------- robots with pulleys

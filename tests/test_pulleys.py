@@ -214,22 +214,46 @@ def test_one_factor_per_configuration(reelax8):
     assert cg.graph.size() == 2 * len(ident)  # one pulley factor and one tracker prior each
 
 
-def assert_session_matches_batch(nominal, meas) -> IncrementalCalibration:
-    """An iSAM2 session fed ``meas`` one configuration at a time, refined, lands on batch calibrate's
-    anchors to 1 µm; returns the session."""
-    session = IncrementalCalibration(nominal)
+def assert_session_matches_batch(nominal, meas, estimate=("anchors", "offsets")) -> IncrementalCalibration:
+    """An iSAM2 session fed ``meas`` one configuration at a time, refined, estimates the same
+    parameters as batch calibrate (``estimate``) and lands on its values (anchors to 1 µm) and σ
+    (1e-5 relative); returns the session."""
+    session = IncrementalCalibration(nominal, estimate=estimate)
     for k in range(len(meas)):
         session.add(meas.subset([k]))
     session.refine()
-    batch = calibrate(nominal, meas)
-    assert np.abs(session.estimate().robot.anchors - batch.robot.anchors).max() < 1e-6
+    batch = calibrate(nominal, meas, estimate=estimate)
+    now = session.estimate()
+    assert now.names == batch.names
+    assert np.abs(now.robot.anchors - batch.robot.anchors).max() < 1e-6
+    np.testing.assert_allclose(now.sigmas, batch.sigmas, rtol=1e-5)
+    worse = [[w for w in warnings if "determined worse by the data than by the prior" in w] for warnings in (now.warnings, batch.warnings)]
+    assert worse[0] == worse[1]  # σ above the robot file's prior: the session says it as batch does
     return session
+
+
+def test_incremental_session_warns_of_parameters_worse_than_their_prior(reelax8):
+    """Attachments estimated with a 0.1 mm prior from 30 configurations: the data determine them to
+    millimetres, worse than the file's prior; the session's estimate says so, as batch does (it was silent)."""
+    data = simulate(reelax8, configs=30, validation=0, outliers=0, seed=1)
+    session = assert_session_matches_batch(data.nominal_robot, data.measurements, ("anchors", "offsets", "attachments"))
+    assert any(w.startswith("24 parameters determined worse by the data than by the prior") for w in session.estimate().warnings)
 
 
 def test_incremental_session_with_pulleys_matches_batch(reelax8):
     truth = with_pulleys(reelax8, 0.05)
     data = simulate(truth, configs=30, validation=0, outliers=0, seed=4)
     assert_session_matches_batch(data.nominal_robot.with_parameters(attachments=truth.attachments), data.measurements)
+
+
+def test_incremental_session_estimates_the_radii(reelax8):
+    """stream/serve --estimate anchors,offsets,pulleys estimates the radii as batch does (the session
+    once accepted the option and left the radii at nominal without a word)."""
+    truth = with_pulleys(replace(reelax8, uncertainty=replace(reelax8.uncertainty, pulley_radius=0.002)), 0.03)
+    data = simulate(truth, configs=30, validation=0, outliers=0, seed=1)
+    session = assert_session_matches_batch(data.nominal_robot, data.measurements, ("anchors", "offsets", "pulleys"))
+    assert session.estimate().names[-8:] == [f"r{i}" for i in range(1, 9)]
+    assert np.abs(session.estimate().robot.pulley_radius - data.nominal_robot.pulley_radius).max() > 1e-4  # moved off nominal
 
 
 def test_bundled_robot_has_no_pulleys():

@@ -277,6 +277,32 @@ def test_incremental_sessions_use_target_points():
     np.testing.assert_allclose(estimate.sigmas, batch.sigmas, rtol=1e-3)
 
 
+def test_incremental_session_estimates_the_targets():
+    """--estimate anchors,offsets,targets in a session: until every target has been seen the session
+    collects and names the unseen targets as free (once a numpy broadcast error, reported as a failed
+    bootstrap); refined, it lands on batch calibrate's targets, anchors and σ."""
+    from factorgraph_cal.incremental import IncrementalCalibration
+
+    robot, meas = points_and_poses(seed=2, pose_fraction=1.0)
+    robot = dataclasses.replace(robot, uncertainty=dataclasses.replace(robot.uncertainty, target=1e-3))
+    estimate = ("anchors", "offsets", "targets")
+    session = IncrementalCalibration(robot, estimate=estimate)
+    k0 = int(np.argmin(meas.seen_targets.sum(axis=1)))  # a configuration that did not see every target
+    session.add(meas.subset([k0]))
+    unseen = [j + 1 for j in np.flatnonzero(~meas.seen_targets[k0])]
+    assert unseen and session.estimate().free == [f"p{j}.{a}" for j in unseen for a in "xyz"]
+    for k in range(len(meas)):
+        if k != k0:
+            session.add(meas.subset([k]))
+    session.refine()
+    assert not session.warnings, session.warnings
+    batch, now = calibrate(robot, meas, estimate=estimate), session.estimate()
+    assert now.names == batch.names and now.names[-9:] == [f"p{j}.{a}" for j in (1, 2, 3) for a in "xyz"]
+    assert np.abs(now.robot.targets - batch.robot.targets).max() < 1e-6
+    assert np.abs(now.robot.anchors - batch.robot.anchors).max() < 1e-6
+    np.testing.assert_allclose(now.sigmas, batch.sigmas, rtol=1e-5)
+
+
 @pytest.mark.parametrize("case", ["beyond the robot's targets", "no tracker_point"])
 def test_session_rows_with_target_points_the_robot_cannot_use(points_only, case):
     """At the door of stream and the service, one line naming the column, as calibrate does."""
