@@ -246,6 +246,15 @@ def robot_from_toml(text: str, path="robot.toml", extra_keys=()) -> Robot:
     targets, references = _targets(doc, problems, where), _references(doc, problems, where)
     if targets is not None and "tracker_point" not in values and isinstance(unc, dict):
         problems.add(where("", None, "uncertainty"), "[uncertainty] has no 'tracker_point': the [[targets]] need the tracker's σ of a point (m)")
+    # a σ for parameters the robot does not have: what it was meant for is not there (a key placed after
+    # [uncertainty] lands in that table: `pulley_radius = 0.03` there is read as the radii's σ)
+    for key, present, what in (("pulley_radius", pulley_radius is not None, "pulley radii, but no cable has a pulley (pulley_radius and pulley_axis "
+                                "in its [[cables]] entry)"),
+                               ("stiffness", stiffness is not None, "cable stiffness EA (relative), but no cable states a stiffness "
+                                "(stiffness = EA in N, at the top level or in its [[cables]] entry)"),
+                               ("target", targets is not None, "tracker targets' positions, but the file has no [[targets]]")):
+        if key in values and not present:
+            problems.add(where("uncertainty", None, key), f"the σ of the {what}")
     problems.check()
     return Robot(
         name=name,

@@ -370,14 +370,15 @@ def correlation_sentences(doc: ResultsFile) -> list[str]:
 HOW_TO_READ = "How to read this report"
 
 
-def how_to_read(doc: ResultsFile) -> list[tuple[str, str]]:
-    """What good looks like, per verdict and section: (item, explanation)."""
+def how_to_read(doc: ResultsFile, checks=()) -> list[tuple[str, str]]:
+    """What good looks like, per verdict (``checks``: the verdicts the report shows, by name) and
+    section: (item, explanation)."""
     items = [
         ("converged", "pass when the final Levenberg–Marquardt solve stopped on its tolerance. A FAIL means the numbers are "
                       "those of an unfinished solve: raise --max-iterations, or start from better nominal values."),
-        ("identifiable", f"pass when the rank equals the number of estimated parameters ({doc.identifiability.size} here) "
-                         "and the condition number is moderate (below about 1e5: `certify` holds it to that). A high condition "
-                         "number means some combination of parameters is barely seen by the data; the Identifiability "
+        ("identifiable", f"pass when the rank equals the number of estimated parameters ({doc.identifiability.size} here). "
+                         "Good beyond that: a moderate condition number (below about 1e5, which `certify` holds it to). A "
+                         "high one means some combination of parameters is barely seen by the data; the Identifiability "
                          "section names the strongest correlations."),
         ("residuals reduced", "pass when the identified parameters fit the identification data better than the nominal ones. "
                               "Good: a final mean residual near the encoder noise σ_ρ of the robot file "
@@ -388,6 +389,12 @@ def how_to_read(doc: ResultsFile) -> list[tuple[str, str]]:
                                             "fit better with the identified parameters: the real test of a calibration. Good: "
                                             "a validation residual close to the identification one; far above it means the "
                                             "model or the data have a problem that the fit hid."))
+    if "cable model" in checks:
+        items.append(("cable model", "pass when the cable model calibrated with (inextensible, elastic or the catenary) is the "
+                                     "one `check-cables` recommends for these data (cables.json in this folder: the models "
+                                     "compared by AIC on the same configurations). A FAIL means another model explains the "
+                                     "data better, e.g. stretch or sag that the calibration left out: calibrate again with "
+                                     "the recommended one."))
     if doc.validation:
         items.append(("positioning and orienting errors", "errors of the displacement between every pair of validation "
                                                            "configurations, forward kinematics against the tracker (§4.4.4). Good: "
@@ -441,7 +448,8 @@ def write_report(directory, extra_figures: list[Figure] | None = None, drawn: li
 
     md, h = _table(["item", "value"], summary_rows(doc))
     add("Summary", md, h)
-    md, h = _table(["check", "verdict", "evidence"], verdicts(doc))
+    checks = verdicts(doc)
+    md, h = _table(["check", "verdict", "evidence"], checks)
     add("Verdicts", md, h)
     if doc.warnings:  # right after the verdicts: what they let pass
         add("Warnings", "\n".join(f"- {w}" for w in doc.warnings) + "\n", "<ul>" + "".join(f"<li>{html.escape(w)}</li>" for w in doc.warnings) + "</ul>")
@@ -482,7 +490,7 @@ def write_report(directory, extra_figures: list[Figure] | None = None, drawn: li
         data = base64.b64encode(f.png).decode()
         html_figs.append(f'<figure><img alt="{html.escape(f.title)}" src="data:image/png;base64,{data}"><figcaption>{html.escape(f.title)}</figcaption></figure>')
     add("Figures", "\n".join(md_figs), "".join(html_figs))
-    items = how_to_read(doc)
+    items = how_to_read(doc, [c[0] for c in checks])
     add(HOW_TO_READ, "\n".join(f"- **{k}**: {v}" for k, v in items) + "\n",
         "<ul>" + "".join(f"<li><b>{html.escape(k)}</b>: {html.escape(v)}</li>" for k, v in items) + "</ul>")
 

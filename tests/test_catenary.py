@@ -252,6 +252,7 @@ def test_check_cables_cli_and_the_report_carry_the_catenary(tmp_path):
     assert run_cli("report", tmp_path / "out").returncode == 0
     md = (tmp_path / "out" / "report.md").read_text()
     assert "| cable model | pass | calibrated with the catenary model; check-cables: the data support the catenary cable model" in md
+    assert "**cable model**: pass when the cable model calibrated with" in md.split("## How to read this report")[1]
     run = run_cli("fk", tmp_path / "out" / "robot.toml", meas, "--out", tmp_path / "poses.csv")  # the identified robot
     assert run.returncode == 0 and "elastic catenary (linear_mass): sagging and stretched by the measured tensions" in run.stdout, run.stdout
     bare = save_robot(replace(data.nominal_robot, linear_mass=None), tmp_path / "bare.toml")

@@ -136,6 +136,13 @@ UNKNOWN_KEYS = {
                               ["line 5, cable 1, pulley_diameter: unknown key 'pulley_diameter': did you mean 'pulley_radius'?"]),
     "unknown top-level key": ("platfrom_mass = 10.0\n" + _cables(6) + UNC, ["line 1, platfrom_mass: unknown key 'platfrom_mass': did you mean 'platform_mass'?"]),
     "unknown uncertainty key": (_cables(6) + UNC + "encoder = 0.001\n", ["uncertainty.encoder: unknown key 'encoder'"]),
+    # a cable key written after [uncertainty] lands in that table, where it is the σ of a parameter the robot does not have
+    "pulley radius after [uncertainty]": (_cables(6) + UNC + "pulley_radius = 0.03\n",
+                                          ["uncertainty.pulley_radius: the σ of the pulley radii, but no cable has a pulley"]),
+    "stiffness σ without a stiffness": (_cables(6) + UNC + "stiffness = 0.05\n",
+                                        ["uncertainty.stiffness: the σ of the cable stiffness EA (relative), but no cable states a stiffness"]),
+    "target σ without targets": (_cables(6) + UNC + "target = 0.001\n",
+                                 ["uncertainty.target: the σ of the tracker targets' positions, but the file has no [[targets]]"]),
 }
 
 

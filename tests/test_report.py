@@ -90,6 +90,7 @@ def test_a_calibration_without_gauge_or_poor_parameters_says_neither(tmp_path):
     assert "POORLY IDENTIFIED" not in md.split("## Identifiability")[0]  # no parameter marked: no footnote
     assert "gauge" not in md.split("## Figures")[1].split("## How to read")[0]
     assert "## Warnings" not in md and "**validation improved**" in md
+    assert "**cable model**" not in md  # no cables.json here: no such verdict, nothing to explain
 
 
 def test_figures_4_and_5_show_a_curve_that_coincides_with_another():
