@@ -71,32 +71,55 @@ def estimated_parameters(problem: Problem) -> list:
     return [CABLE_PARAMETERS[g.name] for g in problem.layout.groups if g.per_cable]
 
 
-def design_measurements(robot: Robot, P, R):
-    """What configurations at the poses (P, R) would measure, where the cable model needs it: for
+def design_measurements(robot: Robot, P, R, tracker_pose: bool = True, target_points: bool = False):
+    """What configurations at the poses (P, R) would measure, where the information needs it: for
     elastic cables (a stiffness and a platform mass) the tensions of the tension distribution
-    (feasibility.least_total_tensions, NaN where a pose is not wrench-feasible), the unstretched
-    lengths the encoders would unwind (robot.unwound_lengths) and the tracker pose; None for
-    inextensible cables, whose information needs only the poses."""
-    if not robot.elastic or robot.platform_mass is None:
+    (feasibility.least_total_tensions, NaN where a pose is not wrench-feasible) and the unstretched
+    lengths the encoders would unwind (robot.unwound_lengths); the tracker pose unless ``tracker_pose``
+    is False (a tracker that reads only targets); with ``target_points`` every one of the robot's
+    [[targets]] seen (design_target_points). None for inextensible cables with a tracker pose only,
+    whose information needs only the poses."""
+    elastic = robot.elastic and robot.platform_mass is not None
+    if not elastic and tracker_pose and not target_points:
         return None
-    from .feasibility import least_total_tensions
     from .measurements import IDENTIFICATION, Measurements
     from .robot import unwound_lengths
 
     P, R = np.atleast_2d(P), np.reshape(R, (-1, 3, 3))
-    tau = least_total_tensions(robot, P, R)
+    tau = None
+    if elastic:
+        from .feasibility import least_total_tensions
+
+        tau = least_total_tensions(robot, P, R)
     rho = unwound_lengths(robot, P, R, tau)
-    return Measurements(tuple(f"pose{k + 1}" for k in range(len(P))), rho, P, R, tau, np.full(len(P), IDENTIFICATION))
+    Pm, Rm = (P, R) if tracker_pose else (np.full(P.shape, np.nan), np.full(R.shape, np.nan))
+    return Measurements(tuple(f"pose{k + 1}" for k in range(len(P))), rho, Pm, Rm, tau, np.full(len(P), IDENTIFICATION),
+                        target_points=design_target_points(robot, P, R) if target_points else None)
 
 
-def at_poses(problem: Problem, P, R) -> Problem:
-    """``problem`` with the measurements its cable model needs at the poses (design_measurements);
+def design_target_points(robot: Robot, P, R) -> np.ndarray:
+    """p = P + R p_j of every target j of the robot at every pose (K, J, 3): a tracker that sees them all
+    (in the base frame: a design has no tracker frame of its own)."""
+    return np.atleast_2d(P)[:, None, :] + np.einsum("kab,jb->kja", np.reshape(R, (-1, 3, 3)), np.asarray(robot.targets, float))
+
+
+def at_poses(problem: Problem, P, R, tracker_pose: bool | None = None, target_points: bool | None = None) -> Problem:
+    """``problem`` with the measurements its information needs at the poses (design_measurements);
     as it is when it has them at these poses already (at_poses' own result: the tension distribution
-    is solved once for information_factors and held_factors)."""
-    if problem.measurements is not None and np.array_equal(problem.measurements.tracker_positions, np.atleast_2d(P)):
-        return problem
-    meas = design_measurements(problem.robot, P, R)
-    return problem if meas is None else replace(problem, measurements=meas)
+    is solved once for information_factors and held_factors). ``tracker_pose``, ``target_points``:
+    what the tracker reads (design_measurements); None: as the design measurements ``problem``
+    already has (a tracker pose, no targets for a problem without any)."""
+    meas, P2 = problem.measurements, np.atleast_2d(P)
+    ours = meas is not None and len(meas) == len(P2)
+    tracker_pose = (bool(meas.has_tracker.any()) if ours else True) if tracker_pose is None else tracker_pose
+    target_points = (ours and meas.target_points is not None) if target_points is None else target_points
+    if ours and tracker_pose == bool(meas.has_tracker.any()) and target_points == (meas.target_points is not None):
+        here = (np.array_equal(meas.tracker_positions, P2) if tracker_pose else
+                np.array_equal(meas.target_points, design_target_points(problem.robot, P, R)))
+        if here:
+            return problem
+    new = design_measurements(problem.robot, P, R, tracker_pose, target_points)
+    return problem if new is None else replace(problem, measurements=new)
 
 
 def information_factors(problem: Problem, P, R) -> np.ndarray:

@@ -102,15 +102,16 @@ def measured_candidates(robot: Robot, cand, meas: Measurements) -> np.ndarray:
     return (pose_distances(cand.positions, cand.rotations, Pe, Re, platform_radius(robot)) < MEASURED_DISTANCE).any(axis=1)
 
 
-def measured_information(problem, robot: Robot, meas: Measurements, criterion: str = "d"):
+def measured_information(problem, robot: Robot, meas: Measurements, criterion: str = "d", readings=(True, False)):
     """(information on the free parameters, count, their cross information with the parameters held
     with a stated σ or None: design.held_factors) of the identification configurations of ``meas``
-    at their poses (existing_poses), the χ² priors included."""
+    at their poses (existing_poses), the χ² priors included; ``readings``: what the tracker read
+    (tracker_readings)."""
     ident = meas.of_set(IDENTIFICATION)
     if not len(ident):
         return None, 0, None
     P, R = existing_poses(robot, ident)
-    measured = at_poses(problem, P, R)
+    measured = at_poses(problem, P, R, *readings)
     d = Designer(problem, information_factors(measured, P, R), None, criterion, held=held_factors(measured, P, R))
     cross = None if d.Gc is None else np.einsum("krp,krc->pc", d.G, d.Gc)
     return d.start + np.einsum("krp,krq->pq", d.G, d.G), len(ident), cross
@@ -509,6 +510,17 @@ def session_information(session, problem, free, held: bool):
     return start, cross[free]
 
 
+def tracker_readings(ident: Measurements | None) -> tuple[bool, bool]:
+    """(a tracker pose, target points): what the tracker is predicted to read at a session's next poses,
+    as it read its identification configurations: a pose where any had one; every target where any
+    target was seen (a pose where some are hidden gives less than predicted). Without configurations,
+    or with neither, a tracker pose (it is not used in self-calibration)."""
+    if ident is None or not len(ident):
+        return True, False
+    points = ident.target_points is not None and bool(ident.seen_targets.any())
+    return bool(ident.has_tracker.any()) or not points, points
+
+
 @SMALL_MATRICES
 def next_best(session, k: int = 1, target_sigma: float | None = None, criterion: str = "d", centre=None,
               workspace=DEFAULT_WORKSPACE, rotation_deg: float = DEFAULT_ROTATION_DEG, candidates: int = DEFAULT_CANDIDATES,
@@ -519,8 +531,9 @@ def next_best(session, k: int = 1, target_sigma: float | None = None, criterion:
     The starting information is the inverse of the session's data covariance once it is
     identifiable (priors and outlier removal included), else that of the identification
     configurations received, at their tracker or FK_LS poses; the parameters held with a stated σ
-    enter as in a plan (session_information, Designer.covariances). Candidates are checked with the current
-    estimate of the robot; poses already received are never proposed. ``target_sigma`` (m): ``done``
+    enter as in a plan (session_information, Designer.covariances). Each candidate's information is that of
+    the tracker readings the session has had (tracker_readings: its pose, or its targets, or both).
+    Candidates are checked with the current estimate of the robot; poses already received are never proposed. ``target_sigma`` (m): ``done``
     once every free parameter's σ is at or below it."""
     if k < 1:
         raise DesignError(f"count must be at least 1, got {k}")
@@ -538,14 +551,16 @@ def next_best(session, k: int = 1, target_sigma: float | None = None, criterion:
         available &= ~measured_candidates(robot, cand, received)
     if not available.any():
         raise DesignError(f"no feasible pose that has not been measured among {sampled} candidates: widen the workspace")
-    measured = at_poses(problem, cand.positions, cand.rotations)  # the tensions of elastic cables, once
+    # the tensions of elastic cables, once; what the tracker reads as it has read the session's configurations
+    readings = tracker_readings(session.ident)
+    measured = at_poses(problem, cand.positions, cand.rotations, *readings)
     G = information_factors(measured, cand.positions, cand.rotations)
     held = held_factors(measured, cand.positions, cand.rotations)  # the held parameters' σ in every predicted σ
     start, start_held = None, None
     if identifiable:
         start, start_held = session_information(session, problem, Designer(problem, G[:1], None, criterion).free, held is not None)
     elif session.ident is not None:
-        start, _, start_held = measured_information(problem, robot, session.ident, criterion)
+        start, _, start_held = measured_information(problem, robot, session.ident, criterion, readings)
     designer = Designer(problem, G, start, criterion, held=held, start_held=start_held)
     chosen = designer.select(min(k, int(available.sum())), available).chosen
     sigma = sigmas_of(designer.covariances(chosen))

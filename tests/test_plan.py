@@ -365,6 +365,28 @@ def test_next_best_for_a_session_that_estimates_more(reelax8, case):
     np.testing.assert_allclose(nb.sigma[0], s.estimate().sigmas, rtol=1e-2 if case == "stiffness" else 1e-6)
 
 
+def test_next_best_for_a_session_that_reads_target_points():
+    """A session whose tracker reads target points, not poses: next_best predicts each pose's
+    information from the targets' readings (every target seen), so the σ it predicts after its first
+    pose are those the session reports once that pose is measured with its three targets, to 1e-6
+    (it predicted a tracker pose there, 4 % off)."""
+    from test_targets import points_and_poses
+
+    robot, meas = points_and_poses(seed=1, pose_fraction=0.0)
+    s = IncrementalCalibration(robot)
+    s.add(meas)
+    s.polish()
+    nb = next_best(s, 1, candidates=800)
+    np.testing.assert_allclose(nb.current_sigma, s.estimate().sigmas, rtol=1e-6)
+    now = s.current_robot()
+    P, R = nb.positions[:1], nb.rotations[:1]
+    points = P[:, None, :] + np.einsum("kab,jb->kja", R, now.targets)
+    s.add(Measurements(("next",), unwound_lengths(now, P, R).reshape(1, now.m), np.full((1, 3), np.nan), np.full((1, 3, 3), np.nan),
+                       None, np.array([IDENTIFICATION]), target_points=points))
+    s.polish()
+    np.testing.assert_allclose(nb.sigma[0], s.estimate().sigmas, rtol=1e-6)
+
+
 # ---------------------------------------------------------------- robots with pulleys
 
 def test_feasibility_follows_the_cables_off_their_pulleys(reelax8):
