@@ -44,6 +44,9 @@ from .robot import Robot, skew
 SERIES_RADIUS = 0.5
 """|ξ| (tracker pose to estimated pose, rad and m) up to which Jr⁻¹'s Bernoulli series, cut after
 ad⁸, is exact to double precision (the next term is |ξ|¹⁰/4.8·10⁹ relative): beyond, Marginals."""
+SERIES_NEGLIGIBLE = 1e-17
+"""A term of Jr⁻¹'s series whose norm bound is below this (relative to I, a tenth of double precision's
+ε) is left out: it could not change the sum beyond rounding."""
 CHECK_TOLERANCE = 1e-7
 """Largest difference, relative to the largest entry, between the numpy and GTSAM's information of one
 configuration (agrees_with_gtsam): rounding is ~1e-12; a Jacobian not the factors' is far above."""
@@ -79,8 +82,18 @@ def right_jacobian_inverse(xi) -> np.ndarray:
     ad[:, :3, :3] = ad[:, 3:, 3:] = w
     ad[:, 3:, :3] = v
     ad2 = ad @ ad
-    ad4 = ad2 @ ad2
-    return np.eye(6) + ad / 2 + ad2 / 12 - ad4 / 720 + (ad4 @ ad2) / 30240 - (ad4 @ ad4) / 1209600
+    # ‖ad^n‖ ≤ r^n (r the largest Frobenius norm): a term below SERIES_NEGLIGIBLE of I is left out, as
+    # all but I + ad/2 + ad²/12 (+ ad⁴/720) are at a solution (|ξ| ~ 10⁻⁴): the same to rounding, 2–3 products fewer
+    r = float(np.sqrt((ad * ad).sum(axis=(1, 2)).max())) if len(xi) else 0.0
+    out = np.eye(6) + ad / 2 + ad2 / 12
+    if r**4 / 720 > SERIES_NEGLIGIBLE:
+        ad4 = ad2 @ ad2
+        out = out - ad4 / 720
+        if r**6 / 30240 > SERIES_NEGLIGIBLE:
+            out = out + (ad4 @ ad2) / 30240
+            if r**8 / 1209600 > SERIES_NEGLIGIBLE:
+                out = out - (ad4 @ ad4) / 1209600
+    return out
 
 
 def applies(problem: Problem, cg) -> bool:
@@ -104,33 +117,40 @@ def tracker_information(problem: Problem, P, R) -> np.ndarray | None:
     return np.swapaxes(H, 1, 2) @ H
 
 
-def information(problem: Problem, robot: Robot, P, R, rows, columns, tracker=None) -> tuple[np.ndarray, np.ndarray]:
+def information(problem: Problem, robot: Robot, P, R, rows, columns, tracker=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(Λ over the CableParameters ``rows`` with the tracker prior's exact information ``tracker``
     (tracker_information): what Marginals inverts; Λ between ``rows`` and ``columns`` with the prior's
-    information at the tracker pose: consider's Λxc), names order of the groups in turn, user signs.
-    information.py's W̃_k and block assembly; one cable Jacobian for both."""
+    information at the tracker pose: consider's Λxc; the first configuration's term of the first
+    alone, for agrees_with_gtsam), names order of the groups in turn, user signs.
+    information.py's W̃_k and block assembly; one pose Jacobian, one stacked Cholesky and one cable
+    Jacobian for both (the two W̃_k differ only in A_k's tracker term; without ``columns``, Λxc is
+    empty and only the exact one is computed)."""
     m = robot.m
-    exact = pose_elimination.residual_information(problem, robot, P, R, tracker)
-    at_tracker = exact if tracker is None else pose_elimination.residual_information(problem, robot, P, R)
+    if tracker is None or not columns:
+        exact = at_tracker = pose_elimination.residual_information(problem, robot, P, R, tracker)
+    else:
+        exact, at_tracker = pose_elimination.residual_informations(problem, robot, P, R, [tracker, None])
     J = pose_elimination.cable_jacobian(problem, robot, P, R, list(rows) + list(columns))  # (K, m, dr + dc)
     dr = sum(p.group.dim for p in rows)
     r = pose_elimination.names_index(rows, m).ravel()
     c = pose_elimination.names_index(columns, m).ravel() if columns else np.zeros(0, int)
-    return (pose_elimination.cable_blocks(exact, J[..., :dr], J[..., :dr], r, r),
-            pose_elimination.cable_blocks(at_tracker, J[..., :dr], J[..., dr:], r, c))
+    Jr = J[..., :dr]
+    return (pose_elimination.cable_blocks(exact, Jr, Jr, r, r), pose_elimination.cable_blocks(at_tracker, Jr, J[..., dr:], r, c),
+            pose_elimination.cable_blocks(exact[:1], Jr[:1], Jr[:1], r, r))
 
 
-def agrees_with_gtsam(problem: Problem, values: gtsam.Values, robot: Robot, rows, P, R) -> bool:
-    """The numpy information of the first configuration equals, to CHECK_TOLERANCE, GTSAM's
-    linearisation of that configuration's own factors (graph.configuration_factors) with its pose
-    eliminated: a guard, so that a cable model whose factors consider.py's Jacobians do not follow is
-    left to Marginals rather than given a wrong covariance. One configuration: about 0.3 ms."""
+def agrees_with_gtsam(problem: Problem, values: gtsam.Values, robot: Robot, rows, P, R, first=None) -> bool:
+    """The numpy information of the first configuration (``first``: information's third term, computed
+    with the others; None: computed here) equals, to CHECK_TOLERANCE, GTSAM's linearisation of that
+    configuration's own factors (graph.configuration_factors) with its pose eliminated: a guard, so
+    that a cable model whose factors consider.py's Jacobians do not follow is left to Marginals rather
+    than given a wrong covariance. GTSAM's side, one configuration: about 0.2 ms."""
     from dataclasses import replace
 
     from .graph import configuration_factors
 
     one = replace(problem, measurements=problem.measurements.subset([0]))
-    L, _ = information(one, robot, P[:1], R[:1], rows, [], tracker_information(one, P[:1], R[:1]))
+    L = information(one, robot, P[:1], R[:1], rows, [], tracker_information(one, P[:1], R[:1]))[0] if first is None else first
     graph = gtsam.NonlinearFactorGraph()
     for factor, _ in configuration_factors(one, 0, 0):
         graph.add(factor)
@@ -159,9 +179,9 @@ def covariance(problem: Problem, cg, values: gtsam.Values) -> tuple[np.ndarray, 
         return None
     rows = [consider.CABLE_PARAMETERS[g.name] for g in layout.groups]
     robot = robot_from_values(problem, values)
-    if not agrees_with_gtsam(problem, values, robot, rows, P, R):
+    Lxx, Lxc, first = information(problem, robot, P, R, rows, [h.parameter for h in consider.held_groups(problem)], tracker)
+    if not agrees_with_gtsam(problem, values, robot, rows, P, R, first):
         return None
-    Lxx, Lxc = information(problem, robot, P, R, rows, [h.parameter for h in consider.held_groups(problem)], tracker)
     Lxx = layout.information_to_stored(Lxx) + parameter_factor_information(problem, cg, values)
     d = np.sqrt(np.diag(Lxx))
     if not (d > 0).all():
