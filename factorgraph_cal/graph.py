@@ -278,6 +278,11 @@ def pose_key(k: int) -> int:
     return gtsam.symbol("x", k)
 
 
+def pose_keys(n: int) -> list[int]:
+    """pose_key(k) of k = 0 … n − 1 at once (gtsam.Symbol: the character in the top byte, the index below)."""
+    return (np.uint64(ord("x")) << np.uint64(56) | np.arange(n, dtype=np.uint64)).tolist()
+
+
 def anchor_key(i: int) -> int:
     """Anchor a_{i+1} (i 0-based)."""
     return ANCHORS.key(i)
@@ -421,6 +426,18 @@ class Problem:
     def parameter_signs(self) -> np.ndarray:
         """+1 per name, −1 for offsets: the graph stores β = −Δl."""
         return self.layout.signs.copy()
+
+    @cached_property
+    def tracker_poses(self) -> list:
+        """The tracker pose of each configuration as a gtsam.Pose3 (None without one), made once: the
+        tracker pose priors and the initial values that start there share them (initial_values)."""
+        meas = self.measurements
+        has = np.flatnonzero(~np.isnan(meas.tracker_positions[:, 0]))
+        out = [None] * len(meas)
+        Pose3, Rot3 = gtsam.Pose3, gtsam.Rot3
+        for k, P, R in zip(has.tolist(), meas.tracker_positions[has], meas.tracker_rotations[has]):
+            out[k] = Pose3(Rot3(R), P)
+        return out
 
     @cached_property
     def attachment_transforms(self) -> list:
@@ -596,8 +613,14 @@ def initial_values(problem: Problem, poses, frame: gtsam.Pose3 | None = None) ->
             v.update(anchor_key(i), frame.transformTo(robot.anchors[i]))
     if not problem.poses_fixed:
         P, R = poses
-        for k in range(len(P)):
-            v.insert(pose_key(k), gtsam.Pose3(gtsam.Rot3(R[k]), P[k]))
+        shared = np.zeros(len(P), bool)
+        if not problem.self_calibration and problem.measurements is not None:  # a start at the tracker pose: its prior's Pose3
+            meas = problem.measurements
+            shared = (P == meas.tracker_positions).all(axis=1) & (R == meas.tracker_rotations).all(axis=(1, 2))
+        tracker = problem.tracker_poses if shared.any() else None
+        Pose3, Rot3, insert = gtsam.Pose3, gtsam.Rot3, v.insert
+        for k, (key, same) in enumerate(zip(pose_keys(len(P)), shared.tolist())):
+            insert(key, tracker[k] if same else Pose3(Rot3(R[k]), P[k]))
     return v
 
 
@@ -776,12 +799,13 @@ def _add_cable_length_configurations(problem: Problem, g: CalibrationGraph, kern
     u, m = robot.uncertainty, robot.m
     a_keys, l_keys, _ = _cable_keys(m, False)
     noise, transforms = _cable_noise(u.cable_length, kernel), problem.attachment_transforms
-    x_keys = [pose_key(k) for k in range(len(meas))]
+    x_keys = pose_keys(len(meas))
     priors = [None] * len(meas)
     if not problem.self_calibration:
-        has = np.flatnonzero(~np.isnan(meas.tracker_positions[:, 0]))
+        has = np.flatnonzero(~np.isnan(meas.tracker_positions[:, 0])).tolist()
+        poses = problem.tracker_poses  # the Pose3 objects initial_values started from, where it started there
         for k, f in zip(has, tracker_pose_priors([x_keys[k] for k in has], meas.tracker_positions[has], meas.tracker_rotations[has],
-                                                 u.tracker_position, u.tracker_rotation)):
+                                                 u.tracker_position, u.tracker_rotation, poses=[poses[k] for k in has])):
             priors[k] = f
     add = g.graph.add
     for x, rho, prior in zip(x_keys, meas.rho.tolist(), priors):

@@ -318,6 +318,8 @@ def consistent_suspects(problem: Problem, solved: Problem, values: gtsam.Values,
 
 def subset_poses(full: Measurements, part: Measurements, P, R):
     """The rows of (P, R), given for ``full``, of the configurations of ``part``."""
+    if part.ids == full.ids:  # nothing was left out (the usual case: a dict over every id cost 0.3 ms at 500)
+        return P.copy(), R.copy()
     index = {c: k for k, c in enumerate(full.ids)}
     rows = [index[c] for c in part.ids]
     return P[rows], R[rows]
@@ -348,10 +350,10 @@ def solve_without(problem: Problem, start: gtsam.Values, flagged: list[Outlier],
     ident = problem.measurements
     outliers = list(flagged)
     for attempt in range(2):
-        kept = ident.without(o.config for o in outliers)
+        kept = ident.without(o.config for o in outliers) if outliers else ident
         if len(kept) == 0:
             raise ProblemError("every identification configuration was flagged as an outlier")
-        current = replace(problem, measurements=kept)
+        current = replace(problem, measurements=kept) if outliers else problem  # the same problem keeps its cached layout
         reuse = graph is not None and not outliers
         values = start if reuse else subset_values(problem, kept, start)
         name = "least squares" + (" without outliers" if outliers else "")

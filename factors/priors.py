@@ -24,10 +24,13 @@ def tracker_pose_prior(pose_key, position, rotation, sigma_position: float, sigm
     return gtsam.PriorFactorPose3(pose_key, pose, _tracker_noise(float(sigma_position), float(sigma_rotation)))
 
 
-def tracker_pose_priors(pose_keys, positions, rotations, sigma_position: float, sigma_rotation: float) -> list:
-    """tracker_pose_prior of many configurations (one shared noise model)."""
+def tracker_pose_priors(pose_keys, positions, rotations, sigma_position: float, sigma_rotation: float, poses=None) -> list:
+    """tracker_pose_prior of many configurations (one shared noise model); ``poses``: the same
+    positions and rotations as gtsam.Pose3 already made (the factor copies its pose)."""
     noise = _tracker_noise(float(sigma_position), float(sigma_rotation))
     Pose3, Rot3, prior = gtsam.Pose3, gtsam.Rot3, gtsam.PriorFactorPose3
+    if poses is not None:
+        return [prior(k, T, noise) for k, T in zip(pose_keys, poses)]
     return [prior(k, Pose3(Rot3(R), P), noise) for k, P, R in zip(pose_keys, np.asarray(positions, float), np.asarray(rotations, float))]
 
 

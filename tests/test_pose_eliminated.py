@@ -147,3 +147,36 @@ def test_a_jacobian_not_the_factors_is_left_to_marginals(reelax8, monkeypatch):
     monkeypatch.setitem(consider.CABLE_PARAMETERS, "offsets", replace(offsets, jacobian=lambda *a: 1.01 * offsets.jacobian(*a)))
     assert pose_eliminated.covariance(problem, cg, values) is None
     np.testing.assert_array_equal(cg.parameter_covariance(problem, values), parameter_covariance(problem, cg.graph, values))
+
+
+def test_fast_graph_and_initial_values_are_the_factor_by_factor_ones(reelax8):
+    """build_graph's loop for eq 1's built-in factors (shared tracker Pose3s, pose_keys) and
+    initial_values (a start at the tracker pose shares its prior's Pose3) give, bit for bit, what
+    configuration_factors and a Pose3 per configuration give; configurations without a tracker pose
+    included (no prior, and their start made from the arrays)."""
+    from factorgraph_cal.graph import configuration_factors, pose_key, pose_keys
+
+    data = simulate(reelax8, configs=12, validation=0, outliers=0, seed=4)
+    meas = data.measurements
+    P, R = meas.tracker_positions.copy(), meas.tracker_rotations.copy()
+    P[[2, 7]] += 1e-3  # two starts away from their tracker pose
+    tp = meas.tracker_positions.copy()
+    tp[[4, 9]] = np.nan  # two configurations without one
+    meas = replace(meas, tracker_positions=tp)
+    P[[4, 9]] = data.measurements.tracker_positions[[4, 9]]
+    problem = Problem(data.nominal_robot, meas, "odr")
+    assert pose_keys(len(meas)) == [pose_key(k) for k in range(len(meas))]
+    values = initial_values(problem, (P, R))
+    for k in range(len(meas)):
+        assert values.atPose3(pose_key(k)).equals(gtsam.Pose3(gtsam.Rot3(R[k]), P[k]), 0.0)
+    fast = build_graph(problem, values).graph
+    slow = gtsam.NonlinearFactorGraph()
+    for k in range(len(meas)):
+        for factor, _ in configuration_factors(problem, k, k):
+            slow.add(factor)
+    assert fast.size() == slow.size()  # ODR: no parameter factors
+    for i in range(slow.size()):
+        f, s = fast.at(i), slow.at(i)
+        assert list(f.keys()) == list(s.keys()) and type(f) is type(s)
+        assert f.error(values) == s.error(values)
+        np.testing.assert_array_equal(f.linearize(values).jacobian()[0], s.linearize(values).jacobian()[0])
