@@ -247,11 +247,13 @@ def overhead(sizes, repeats: int) -> list[str]:
     rows = []
     for n in sizes:
         robot, meas = dataset(n)
-        problem = Problem(robot, meas.of_set("identification"), "odr", False, False, None, None)
-        poses = (problem.measurements.tracker_positions, problem.measurements.tracker_rotations)
+        ident = meas.of_set("identification")
+        poses = (ident.tracker_positions, ident.tracker_rotations)
         cpu = {k: [] for k in ("initial", "graph", "lm", "covariance", "marginals", "none")}
         ours(robot, meas)
         for _ in range(repeats):
+            # a new Problem each time, as calibrate makes one: what it caches (the tracker poses' Pose3) is made in the phases timed
+            problem = Problem(robot, ident, "odr", False, False, None, None)
             with single_threaded_blas():
                 c = time.process_time(); values = initial_values(problem, poses); cpu["initial"].append(time.process_time() - c)
                 c = time.process_time(); cg = build_graph(problem, values); cpu["graph"].append(time.process_time() - c)

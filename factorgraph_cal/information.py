@@ -221,8 +221,10 @@ def cable_blocks(W: np.ndarray, Jr: np.ndarray, Jc: np.ndarray, r: np.ndarray, c
     dc = Jc.shape[-1]
     out = np.empty((len(r), len(c)))
     if dc:
-        X = (W[..., None] * Jc[:, None, :, :]).transpose(1, 0, 2, 3).reshape(m, K, m * dc)  # [i, k, (j, b)] = W̃_k[i, j] J_c[k, j, b]
-        out[np.ix_(r, c)] = (Jr.transpose(1, 2, 0) @ X).reshape(m * dr, m * dc)  # [(i, a), (j, b)]
+        # [i, (j, b), k] = W̃_k[i, j] J_c[k, j, b], configurations last: the product's inner loop runs over K
+        # (with the 1–4 components last it took twice as long), the same numbers as [i, k, (j, b)]
+        X = np.ascontiguousarray(W.transpose(1, 2, 0))[:, :, None, :] * np.ascontiguousarray(Jc.transpose(1, 2, 0))[None]
+        out[np.ix_(r, c)] = (Jr.transpose(1, 2, 0) @ X.reshape(m, m * dc, K).transpose(0, 2, 1)).reshape(m * dr, m * dc)  # [(i, a), (j, b)]
     return out
 
 

@@ -335,7 +335,8 @@ def _calibrate(robot, measurements, ident, val, method, self_calibration, robust
                         f"the identified model does not fit them ({', '.join(_inconsistent_ids(val, fk1)[:5])})")
     v_init = equation_residuals(robot, val, use_tracker, fk0) if len(val) else None
     v_final = equation_residuals(identified, val, use_tracker, fk1) if len(val) else None
-    pose_ids, positions, rotations, rms = _all_poses(identified, measurements, ident, Pf, Rf, val, fk1, from_tracker=use_tracker)
+    pose_ids, positions, rotations, rms = _all_poses(identified, measurements, ident, Pf, Rf, val, fk1, from_tracker=use_tracker,
+                                                     residuals=final_res)
     frames, registration = (None, None), None
     if self_calibration and len(val) and ident.has_tracker.sum() >= 3:
         has = ident.has_tracker
@@ -398,14 +399,16 @@ def _chi2_warning(value: float, dof: int) -> list[str]:
 
 
 def _all_poses(identified: Robot, measurements: Measurements, ident: Measurements, Pf, Rf, val=None, fk_val=None,
-               from_tracker: bool = False):
+               from_tracker: bool = False, residuals=None):
     """Every input configuration's pose: estimated where identified, FK_LS with the identified robot elsewhere
     (``fk_val``: FK_LS of the configurations of ``val`` with it, already solved; ``from_tracker``: FK
     starts from the tracker pose where there is one, e.g. of an outlier, whose gross error would
-    otherwise restart it from 27 starts for nothing)."""
+    otherwise restart it from 27 starts for nothing), and each one's residual RMS (``residuals``: the
+    identified configurations' residuals at (Pf, Rf), already computed; each row is its own)."""
     P, R = np.empty((len(measurements), 3)), np.empty((len(measurements), 3, 3))
     index = {c: k for k, c in enumerate(measurements.ids)}
     rows = [index[c] for c in ident.ids]
+    identified_rows = rows
     P[rows], R[rows] = Pf, Rf
     if fk_val is not None:
         solved = [index[c] for c in val.ids]
@@ -419,5 +422,14 @@ def _all_poses(identified: Robot, measurements: Measurements, ident: Measurement
         fk = forward_kinematics(identified, measurements.rho[other], initial=start,
                                 tensions=None if measurements.tensions is None else measurements.tensions[other])
         P[other], R[other] = fk.positions, fk.rotations
-    rms = np.sqrt(np.mean(calibration_residuals(identified, P, R, measurements.rho, measurements.tensions) ** 2, axis=1))
+    if residuals is None:
+        rms = np.sqrt(np.mean(calibration_residuals(identified, P, R, measurements.rho, measurements.tensions) ** 2, axis=1))
+        return list(measurements.ids), P, R, rms
+    rms = np.empty(len(measurements))
+    rms[identified_rows] = np.sqrt(np.mean(np.asarray(residuals) ** 2, axis=1))
+    left = np.ones(len(measurements), bool)
+    left[identified_rows] = False
+    if left.any():
+        tau = None if measurements.tensions is None else measurements.tensions[left]
+        rms[left] = np.sqrt(np.mean(calibration_residuals(identified, P[left], R[left], measurements.rho[left], tau) ** 2, axis=1))
     return list(measurements.ids), P, R, rms
