@@ -76,7 +76,7 @@ def pose_informations(problem: Problem, robot: Robot, P, R, trackers) -> tuple[n
     informations (each None or (K', 6, 6), as its ``tracker``), the pose Jacobians and J_pᵀ W_k J_p
     computed once: pose_eliminated needs A_k with the exact prior and at the tracker pose."""
     u = problem.robot.uncertainty
-    P, R = np.atleast_2d(P), np.reshape(R, (-1, 3, 3))
+    P, R = np.atleast_2d(P), (R if np.ndim(R) == 3 else np.reshape(R, (-1, 3, 3)))  # the same objects where they are (robot.reused_directions)
     if problem.poses_fixed:  # Σ_F's J_M: the nominal robot's straight cables, as the factors' noise model (graph.wls_covariance)
         Jp = jacobian_pose3(problem.robot, P, R)
     else:  # the catenary's sag gradient on top of the cable direction (robot.model_directions)

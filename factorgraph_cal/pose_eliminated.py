@@ -39,7 +39,7 @@ import numpy as np
 from . import consider
 from . import information as pose_elimination
 from .graph import Problem, parameter_factor_information, pose_key, robot_from_values
-from .robot import Robot, skew
+from .robot import Robot, reused_directions, skew
 
 SERIES_RADIUS = 0.5
 """|ξ| (tracker pose to estimated pose, rad and m) up to which Jr⁻¹'s Bernoulli series, cut after
@@ -126,11 +126,12 @@ def information(problem: Problem, robot: Robot, P, R, rows, columns, tracker=Non
     Jacobian for both (the two W̃_k differ only in A_k's tracker term; without ``columns``, Λxc is
     empty and only the exact one is computed)."""
     m = robot.m
-    if tracker is None or not columns:
-        exact = at_tracker = pose_elimination.residual_information(problem, robot, P, R, tracker)
-    else:
-        exact, at_tracker = pose_elimination.residual_informations(problem, robot, P, R, [tracker, None])
-    J = pose_elimination.cable_jacobian(problem, robot, P, R, list(rows) + list(columns))  # (K, m, dr + dc)
+    with reused_directions():  # ∂f/∂B once for the pose Jacobian, ∂f/∂a and ∂f/∂b
+        if tracker is None or not columns:
+            exact = at_tracker = pose_elimination.residual_information(problem, robot, P, R, tracker)
+        else:
+            exact, at_tracker = pose_elimination.residual_informations(problem, robot, P, R, [tracker, None])
+        J = pose_elimination.cable_jacobian(problem, robot, P, R, list(rows) + list(columns))  # (K, m, dr + dc)
     dr = sum(p.group.dim for p in rows)
     r = pose_elimination.names_index(rows, m).ravel()
     c = pose_elimination.names_index(columns, m).ravel() if columns else np.zeros(0, int)

@@ -180,3 +180,22 @@ def test_fast_graph_and_initial_values_are_the_factor_by_factor_ones(reelax8):
         assert list(f.keys()) == list(s.keys()) and type(f) is type(s)
         assert f.error(values) == s.error(values)
         np.testing.assert_array_equal(f.linearize(values).jacobian()[0], s.linearize(values).jacobian()[0])
+
+
+def test_reused_directions_are_the_directions(reelax8):
+    """robot.reused_directions: the same (robot, P, R) objects give the same read-only array, equal to
+    model_directions outside it; other objects (equal contents or not) are computed anew; none is kept after."""
+    from factorgraph_cal.robot import model_directions, reused_directions
+
+    data = simulate(reelax8, configs=5, validation=0, outliers=0, seed=1)
+    P, R = data.measurements.tracker_positions, data.measurements.tracker_rotations
+    outside = model_directions(reelax8, P, R)
+    with reused_directions():
+        first = model_directions(reelax8, P, R)
+        assert model_directions(reelax8, P, R) is first and not first.flags.writeable
+        np.testing.assert_array_equal(first, outside)
+        moved = P + 0.01
+        assert model_directions(reelax8, moved, R) is not first
+        np.testing.assert_array_equal(model_directions(reelax8, moved, R), model_directions(reelax8, P + 0.01, R))
+    after = model_directions(reelax8, P, R)
+    assert after is not first and after.flags.writeable
