@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 import re
+from collections import deque
 from dataclasses import dataclass, field
 from functools import cached_property, lru_cache
 
@@ -17,7 +18,7 @@ import numpy as np
 
 from factors.target import estimated_targets_factor, frame_point_prior, reference_point_factor, target_point_factor
 from factors import (
-    attachment_transform, cable_length_attachment_factor, cable_length_factors, fixed_pose_configuration_factor,
+    attachment_transform, cable_length_attachment_factor, cable_length_factors, cable_length_factors_of, fixed_pose_configuration_factor,
     gauge_factor, cable_model_factor, offset_from_value, offset_prior, offset_value, point_prior, tracker_pose_prior, tracker_pose_priors,
 )
 
@@ -807,12 +808,13 @@ def _add_cable_length_configurations(problem: Problem, g: CalibrationGraph, kern
         for k, f in zip(has, tracker_pose_priors([x_keys[k] for k in has], meas.tracker_positions[has], meas.tracker_rotations[has],
                                                  u.tracker_position, u.tracker_rotation, poses=[poses[k] for k in has])):
             priors[k] = f
-    add = g.graph.add
-    for x, rho, prior in zip(x_keys, meas.rho.tolist(), priors):
-        for f in cable_length_factors(x, a_keys, l_keys, rho, transforms, noise):
-            add(f)
+    cables = cable_length_factors_of(x_keys, a_keys, l_keys, meas.rho, transforms, noise)
+    ordered = []  # configuration after configuration: its m cables, then its tracker prior
+    for k, prior in enumerate(priors):
+        ordered += cables[k * m:(k + 1) * m]
         if prior is not None:
-            add(prior)
+            ordered.append(prior)
+    deque(map(g.graph.add, ordered), maxlen=0)  # add each, without a Python frame per factor
     sizes = np.full(len(meas), m)  # factors per configuration: m cables, then its tracker prior where it has one
     sizes[[k for k, p in enumerate(priors) if p is not None]] += 1
     first = np.cumsum(sizes) - sizes

@@ -35,8 +35,20 @@ def cable_length_factors(pose_key, anchor_keys, offset_keys, rho, attachments, n
     """cable_length_factor of each cable of one configuration: ``rho`` its m lengths (floats),
     ``attachments`` the cables' shared attachment_transforms (graph building: 16,000 factors at 2,000
     configurations, where the Python around each constructor call cost as much as the call)."""
-    factor = gtsam.RangeFactorWithTransformBias3D
-    return [factor(pose_key, a, l, r, noise, T) for a, l, r, T in zip(anchor_keys, offset_keys, rho, attachments)]
+    return cable_length_factors_of([pose_key], anchor_keys, offset_keys, [rho], attachments, noise)
+
+
+def cable_length_factors_of(pose_keys, anchor_keys, offset_keys, rho, attachments, noise) -> list:
+    """cable_length_factors of many configurations, cable after cable within each: ``pose_keys`` (K),
+    ``rho`` (K, m). One map over the C++ constructor: no Python frame per factor (a tenth of the
+    graph's build at 500 configurations)."""
+    from itertools import repeat
+
+    m, K = len(anchor_keys), len(pose_keys)
+    keys = [x for x in pose_keys for _ in range(m)]
+    lengths = np.asarray(rho, float).reshape(K * m).tolist()
+    return list(map(gtsam.RangeFactorWithTransformBias3D, keys, list(anchor_keys) * K, list(offset_keys) * K, lengths, repeat(noise),
+                    list(attachments) * K))
 
 
 def _unit(v):

@@ -30,7 +30,9 @@ def tracker_pose_priors(pose_keys, positions, rotations, sigma_position: float, 
     noise = _tracker_noise(float(sigma_position), float(sigma_rotation))
     Pose3, Rot3, prior = gtsam.Pose3, gtsam.Rot3, gtsam.PriorFactorPose3
     if poses is not None:
-        return [prior(k, T, noise) for k, T in zip(pose_keys, poses)]
+        from itertools import repeat
+
+        return list(map(prior, pose_keys, poses, repeat(noise)))
     return [prior(k, Pose3(Rot3(R), P), noise) for k, P, R in zip(pose_keys, np.asarray(positions, float), np.asarray(rotations, float))]
 
 
