@@ -60,8 +60,9 @@ def se3_log(Rm, tm, R, t) -> np.ndarray:
     ω the rotation vector of R_mᵀ R, v = J_l(ω)⁻¹ R_mᵀ (t − t_m))."""
     from .rotations import matrix_to_rotvec
 
-    Rd = np.swapaxes(Rm, 1, 2) @ R
-    td = np.einsum("kba,kb->ka", Rm, t - tm)
+    Rmt = np.swapaxes(Rm, 1, 2)
+    Rd = Rmt @ R
+    td = (Rmt @ (t - tm)[:, :, None])[:, :, 0]  # R_mᵀ (t − t_m); batched matmuls, not einsum (a fifth of its time at 500)
     w = matrix_to_rotvec(Rd)
     theta = np.linalg.norm(w, axis=1)[:, None, None]
     W = skew(w)
@@ -69,7 +70,7 @@ def se3_log(Rm, tm, R, t) -> np.ndarray:
     th = np.where(small, 1.0, theta)
     c = np.where(small, 1 / 12 + theta**2 / 720, 1 / th**2 - (1 + np.cos(th)) / (2 * th * np.sin(th)))
     Jl_inv = np.eye(3) - 0.5 * W + c * (W @ W)
-    return np.concatenate([w, np.einsum("kab,kb->ka", Jl_inv, td)], axis=1)
+    return np.concatenate([w, (Jl_inv @ td[:, :, None])[:, :, 0]], axis=1)
 
 
 def right_jacobian_inverse(xi) -> np.ndarray:
