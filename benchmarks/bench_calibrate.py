@@ -259,7 +259,11 @@ def overhead(sizes, repeats: int) -> list[str]:
                 c = time.process_time(); cg = build_graph(problem, values); cpu["graph"].append(time.process_time() - c)
                 graph = cg.graph
                 params = lm_params(values, 200)
-                c = time.process_time(); solution = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
+                # as lm_alone: the optimizer, which the Values optimize() returns keeps alive, is freed inside the timing
+                # (0.6–1.3 ms at 500; calibrate pays it too, when its solution goes)
+                c = time.process_time(); result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
+                solution = gtsam.Values(result)
+                del result
                 cpu["lm"].append(time.process_time() - c)
                 c = time.process_time()  # as calibrate: P_x and the identifiability, then the held attachments' consider term
                 C, _ = covariance(problem, cg, solution)

@@ -45,7 +45,7 @@ def cable_length_factors_of(pose_keys, anchor_keys, offset_keys, rho, attachment
     from itertools import repeat
 
     m, K = len(anchor_keys), len(pose_keys)
-    keys = [x for x in pose_keys for _ in range(m)]
+    keys = np.repeat(np.asarray(pose_keys, np.uint64), m).tolist()  # each configuration's pose key, m times
     lengths = np.asarray(rho, float).reshape(K * m).tolist()
     return list(map(gtsam.RangeFactorWithTransformBias3D, keys, list(anchor_keys) * K, list(offset_keys) * K, lengths, repeat(noise),
                     list(attachments) * K))
