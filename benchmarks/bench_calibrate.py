@@ -275,7 +275,8 @@ def overhead(sizes, repeats: int) -> list[str]:
         rest = med["none"] - med["initial"] - med["graph"] - med["lm"] - med["covariance"]
         rows.append(f"| {n} | {med['none'] * 1e3:.0f} ms | {med['lm'] * 1e3:.0f} ms | {med['none'] / med['lm']:.2f}× | "
                     + " | ".join(f"{med[k] * 1e3:.0f} ms ({med[k] / med['lm']:.2f})" for k in ("graph", "initial", "covariance"))
-                    + f" | {rest * 1e3:.0f} ms ({rest / med['lm']:.2f}) | {med['marginals'] * 1e3:.0f} ms ({med['marginals'] / med['lm']:.2f}) |")
+                    + f" | {rest * 1e3:.0f} ms ({rest / med['lm']:.2f}) | {med['marginals'] * 1e3:.0f} ms ({med['marginals'] / med['lm']:.2f}) | "
+                    f"{min(cpu['none']) / min(cpu['lm']):.2f}× |")
         print(rows[-1], flush=True)
     return rows
 
@@ -351,10 +352,11 @@ applies (pose_eliminated.py), with the identifiability, then the held attachment
 the same information); "the rest": the whole call less these (residuals, the Result, freeing the
 graph). Last column, for reference: gtsam.Marginals on the graph with its poses eliminated
 (`graph.parameter_covariance`, what the covariance cost before, without the consider term). In brackets:
-each as a fraction of LM alone. Target: the whole call ≤ 1.3× LM alone.
+each as a fraction of LM alone. Target: the whole call ≤ 1.3× LM alone. Last column: the same ratio of
+the fastest of the {args.repeats} runs of each, which another job on a shared machine can only slow down.
 
-| configurations | --robust none | LM alone | ratio | graph | initial values | covariance | the rest | Marginals (reference) |
-|---|---|---|---|---|---|---|---|---|
+| configurations | --robust none | LM alone | ratio | graph | initial values | covariance | the rest | Marginals (reference) | ratio of the minima |
+|---|---|---|---|---|---|---|---|---|---|
 {chr(10).join(rows)}
 """
         write_section("Calibration: --robust none beside GTSAM's LM, by phase" + args.section_suffix, body)
