@@ -281,6 +281,61 @@ def overhead(sizes, repeats: int) -> list[str]:
     return rows
 
 
+def in_call(sizes, repeats: int) -> list[str]:
+    """The phases of `calibrate(..., robust="none")` timed inside each call (CPU time), so that the
+    whole call and its LM see the same load: the initial values, the graph, LM
+    (pipeline.levenberg_marquardt: the optimizer made, which evaluates the initial error, and
+    optimize()), the covariance (pipeline.covariance and the consider term), and the rest (the whole
+    call less these: start poses, residuals, χ², the Result, freeing the graph and the optimizer).
+    Medians over ``repeats`` calls of each phase and of the rest, and the median of the per-call
+    ratio whole / LM."""
+    import factorgraph_cal.pipeline as pipeline
+    import factorgraph_cal.solve as solve
+
+    phases = {"initial": (solve, "initial_values"), "graph": (solve, "build_graph"), "lm": (pipeline, "levenberg_marquardt"),
+              "covariance": (solve, "covariance"), "consider": (solve, "consider_from_information")}
+    spent: dict = {}
+    originals = {label: getattr(module, name) for label, (module, name) in phases.items()}
+
+    def timed_phase(label, f):
+        def run(*args, **kwargs):
+            c = time.process_time()
+            try:
+                return f(*args, **kwargs)
+            finally:
+                spent[label] = spent.get(label, 0.0) + time.process_time() - c
+        return run
+
+    rows = []
+    try:
+        for label, (module, name) in phases.items():
+            setattr(module, name, timed_phase(label, originals[label]))
+        for n in sizes:
+            robot, meas = dataset(n)
+            ours(robot, meas)
+            cpu = {k: [] for k in ("none", "initial", "graph", "lm", "covariance", "rest", "ratio")}
+            for _ in range(repeats):
+                spent.clear()
+                c = time.process_time()
+                ours(robot, meas)
+                whole = time.process_time() - c
+                cov = spent["covariance"] + spent.get("consider", 0.0)
+                cpu["none"].append(whole)
+                for k in ("initial", "graph", "lm"):
+                    cpu[k].append(spent[k])
+                cpu["covariance"].append(cov)
+                cpu["rest"].append(whole - spent["initial"] - spent["graph"] - spent["lm"] - cov)
+                cpu["ratio"].append(whole / spent["lm"])
+            med = {k: statistics.median(v) for k, v in cpu.items()}
+            rows.append(f"| {n} | {med['none'] * 1e3:.1f} ms | {med['lm'] * 1e3:.1f} ms | {med['ratio']:.3f}× | "
+                        + " | ".join(f"{med[k] * 1e3:.1f} ms ({med[k] / med['lm']:.3f})" for k in ("graph", "initial", "covariance", "rest")) + " |")
+            print(rows[-1], flush=True)
+    finally:
+        for label, (module, name) in phases.items():
+            setattr(module, name, originals[label])
+    return rows
+
+
 def blas_threads(sizes, blocks: int = 4) -> list[str]:
     """The default `calibrate` with BLAS limited to one thread (as it is) and without the limit, in
     blocks of consecutive runs (OpenBLAS's threads cost most when they have gone to sleep between
@@ -321,6 +376,7 @@ def main():
     ap.add_argument("--before", type=Path, help="a source tree of an earlier commit: only its before → after table is made")
     ap.add_argument("--blas", action="store_true", help="only the table of calibrate with and without the BLAS thread limit")
     ap.add_argument("--overhead", action="store_true", help="only the table of --robust none's CPU time beside LM alone, by phase")
+    ap.add_argument("--in-call", action="store_true", help="only the table of --robust none's phases timed inside each call (CPU)")
     ap.add_argument("--section-suffix", default="", help="appended to the RESULTS.md section titles (a new section beside the previous figures)")
     args = ap.parse_args()
     if args.blas:
@@ -337,6 +393,24 @@ inverse of the covariance, batched 6 × 6 solves of FK).
 {chr(10).join(rows)}
 """
         write_section("Calibration: BLAS threads" + args.section_suffix, body)
+        print(body)
+        return
+    if args.in_call:
+        rows = in_call(args.sizes, args.repeats)
+        body = f"""
+`calibrate(robot, meas, method="odr", robust="none")` on the data of the first table, its phases timed
+inside each of {args.repeats} calls (CPU time; bench_calibrate.in_call), so that the whole call and its LM
+run under the same load: "LM" is `pipeline.levenberg_marquardt` (the optimizer made, which evaluates the
+initial error, and `optimize()`), the graph `build_graph`, the initial values `initial_values`, the
+covariance `pipeline.covariance` and the consider term, "the rest" the whole call less these (start poses,
+residuals, χ², the Result, freeing the graph and the optimizer). Medians; "ratio": the median of the
+per-call ratio whole / LM. In brackets: each as a fraction of LM. Target: the whole call ≤ 1.3× LM alone.
+
+| configurations | --robust none | LM | ratio | graph | initial values | covariance | the rest |
+|---|---|---|---|---|---|---|---|
+{chr(10).join(rows)}
+"""
+        write_section("Calibration: --robust none, phases inside the call" + args.section_suffix, body)
         print(body)
         return
     if args.overhead:
