@@ -424,7 +424,7 @@ Python), the initial values (one Pose3 per configuration) and the covariance at 
 `calibrate` computes it (`pipeline.covariance`, from the pose-eliminated information in numpy where it
 applies (pose_eliminated.py), with the identifiability, then the held attachments' consider term from
 the same information); "the rest": the whole call less these (residuals, the Result, freeing the
-graph). Last column, for reference: gtsam.Marginals on the graph with its poses eliminated
+graph). "Marginals", for reference: gtsam.Marginals on the graph with its poses eliminated
 (`graph.parameter_covariance`, what the covariance cost before, without the consider term). In brackets:
 each as a fraction of LM alone. Target: the whole call ≤ 1.3× LM alone. Last column: the same ratio of
 the fastest of the {args.repeats} runs of each, which another job on a shared machine can only slow down.
