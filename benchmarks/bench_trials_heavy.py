@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from factorgraph_cal.certify import _setup, _trial, certify
+from factorgraph_cal.certify import certify, trial, trial_setup
 from factorgraph_cal.results import load_results
 
 from results import write_section
@@ -77,8 +77,8 @@ def main():
         cli("simulate", ROBOT, "--out", data, "--configs", args.configs, "--validation", 10, "--outliers", 0, "--seed", 1)
         cli("calibrate", data / "robot.toml", data / "measurements.csv", "--method", args.method, *(["--self"] if args.self else []),
             "--no-report", "--out", res)
-        setup = _setup(load_results(res))
-        single = [timed(lambda: _trial(setup, 10_000 + k))[0] for k in range(5)]  # one trial, called directly
+        setup = trial_setup(load_results(res))
+        single = [timed(lambda: trial(setup, 10_000 + k))[0] for k in range(5)]  # one trial, called directly
         t_in, cert_in = timed(lambda: certify(res, trials=args.trials, jobs=1, progress=False))
         t_1, start_1, cert_1, light_1 = on_cluster(res, args.trials, 1)
         t_2, start_2, cert_2, light_2 = on_cluster(res, args.trials, 2)

@@ -90,8 +90,9 @@ class Certificate:
 
 
 @dataclass(frozen=True)
-class _Setup:
-    """What a Monte Carlo trial needs (picklable)."""
+class TrialSetup:
+    """What a Monte Carlo trial needs (picklable): the identified robot taken as the truth, the poses
+    and what the user's data measured at them (trial_setup)."""
 
     truth: object
     positions: np.ndarray
@@ -115,7 +116,7 @@ def _groups(names: list[str]) -> dict[str, list[int]]:
     return ParameterLayout.from_names(names).indices()
 
 
-def _trial(setup: _Setup, seed: int) -> dict[str, tuple[float, int]]:
+def trial(setup: TrialSetup, seed: int) -> dict[str, tuple[float, int]]:
     """One trial: measurements simulated from the truth, recalibrated; NEES per parameter group."""
     rng = np.random.default_rng(seed)
     truth, u = setup.truth, setup.truth.uncertainty
@@ -165,7 +166,9 @@ def estimate_error(result, truth) -> np.ndarray:
     return layout.of_robot(result.robot) - layout.of_robot(truth.with_parameters(anchors=anchors))
 
 
-def _setup(doc: ResultsFile) -> _Setup:
+def trial_setup(doc: ResultsFile) -> TrialSetup:
+    """The TrialSetup of a results folder: its identified robot (with the [uncertainty] calibrated from) as
+    the truth, the estimated poses of the identification configurations, and what was measured there."""
     directory = doc.directory
     truth = doc.robot()
     nominal = doc.nominal_robot()
@@ -190,7 +193,7 @@ def _setup(doc: ResultsFile) -> _Setup:
             raise InputError(directory / RESULTS, "tracker_frame.references",
                              "missing: which [[references]] tied the frame is not recorded (calibrate again with this version to certify it)")
         references = tuple(f.references)
-    return _Setup(truth, P, R, has, tuple(ident.ids), doc.method, doc.self_calibration, tuple(doc.estimate), tensions, seen, frame, references)
+    return TrialSetup(truth, P, R, has, tuple(ident.ids), doc.method, doc.self_calibration, tuple(doc.estimate), tensions, seen, frame, references)
 
 
 def certify(directory, trials: int = 100, jobs: int = 1, progress: bool = True, seed: int = 0,
@@ -214,9 +217,9 @@ def certify(directory, trials: int = 100, jobs: int = 1, progress: bool = True, 
     if doc.validation:
         p = doc.validation.positioning_error_pct
         checks.append(Check("validation positioning", f"{p.final_mean:.3g} %", f"≤ nominal {p.initial_mean:.3g} %", p.final_mean <= p.initial_mean))
-    setup = _setup(doc)
+    setup = trial_setup(doc)
     seeds = [seed * 1_000_003 + k for k in range(trials)]
-    outcomes = run_trials(_trial, seeds, shared=setup, jobs=jobs, scheduler=scheduler, progress=progress, desc="Monte Carlo")
+    outcomes = run_trials(trial, seeds, shared=setup, jobs=jobs, scheduler=scheduler, progress=progress, desc="Monte Carlo")
     tolerance = BINOMIAL_Z * np.sqrt(COVERAGE * (1 - COVERAGE) / trials)
     nees = {}
     for group in outcomes[0]:

@@ -99,7 +99,7 @@ def _names_along(ax, axis: str, positions, labels, fontsize: float, pad: float =
             ax.text(-pad, y, s, transform=where, fontsize=fontsize, ha="right", va="center")
 
 
-def _pulleys(doc: ResultsFile, anchors: np.ndarray, B: np.ndarray):
+def pulley_outlines(doc: ResultsFile, anchors: np.ndarray, B: np.ndarray):
     """For the cables over a swivelling pulley (robot.toml's pulley_radius and pulley_axis): the wheel
     as a circle in the cable's plane at the home pose (radius r about C = F + r e, pulleys.py), and
     the point A where the cable leaves it. None when the robot has no pulleys (or no robot.toml)."""
@@ -136,7 +136,7 @@ def figure_robot(doc: ResultsFile) -> Figure:
     fig, _ = _figure(8, 6.5, 0.0, 0.0, 0.6, 0.3)
     ax = fig.add_subplot(projection="3d")
     home = 0.5 * (anchors.min(axis=0) + anchors.max(axis=0))
-    pulleys = _pulleys(doc, anchors, home + b)
+    pulleys = pulley_outlines(doc, anchors, home + b)
     leaving = anchors if pulleys is None else pulleys[1]
     u, v = np.mgrid[0 : 2 * np.pi : 16j, 0 : np.pi : 8j]
     sphere = np.stack([np.cos(u) * np.sin(v), np.sin(u) * np.sin(v), np.cos(v)], axis=-1)

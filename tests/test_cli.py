@@ -51,7 +51,7 @@ def test_every_argument_is_described_with_its_default():
                 continue
             assert action.help, f"{name} {action.dest} has no help"
             if action.option_strings and action.nargs != 0 and action.default is not None:
-                assert "default" in cli._HelpFormatter(name)._get_help_string(action), f"{name} {action.dest}"
+                assert "default" in p.formatter_class(name)._get_help_string(action), f"{name} {action.dest}"
         if name in ("calibrate", "stream"):
             assert "(default: odr)" in " ".join(text.split())
 

@@ -174,7 +174,7 @@ def test_the_3d_figure_draws_the_exit_pulleys_in_their_cable_planes(results_dir,
     import numpy as np
 
     from factorgraph_cal.io import save_robot
-    from factorgraph_cal.report import _pulleys, figure_robot
+    from factorgraph_cal.report import figure_robot, pulley_outlines
     from factorgraph_cal.results import load_results
 
     folder = tmp_path / "pulleys"
@@ -186,7 +186,7 @@ def test_the_3d_figure_draws_the_exit_pulleys_in_their_cable_planes(results_dir,
     doc = load_results(folder)
     F = np.array([c.anchor for c in doc.cables])
     B = F.mean(axis=0) + np.array([c.attachment for c in doc.cables])
-    circles, leaving, has = _pulleys(doc, F, B)
+    circles, leaving, has = pulley_outlines(doc, F, B)
     assert has.tolist() == (radii > 0).tolist() and circles.shape[1] == robot.m - 1
     for j, i in enumerate(np.flatnonzero(has)):
         c = circles[:, j]
