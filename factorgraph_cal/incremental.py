@@ -414,7 +414,7 @@ class IncrementalCalibration:
     def _record(self):
         """The σ history, one entry per update, from the data alone: the held parameters' term costs
         O(N) per evaluation (20–45 ms at 2,000 configurations, about as much as the update itself), so it is computed
-        when σ are asked for (estimate, covariance, to_json), not after every update."""
+        when σ are asked for (estimate, covariance, session_json), not after every update."""
         self.history.append((len(self.ident) - len(self._outliers), self._marginal_sigmas(consider=False)))
 
     def audit(self) -> list[str]:
@@ -495,32 +495,23 @@ class IncrementalCalibration:
             return C
         return consider_at(*self.linearisation_point(), C)[0]
 
-    def to_json(self, covariance: bool = False) -> dict:
-        """The estimate as JSON: configurations, identifiable, free, cables (as in results.json), outliers,
-        and with ``covariance`` the joint covariance {names, matrix}."""
-        from .results import cables_table
-
+    def estimate_and_covariance(self) -> tuple[Estimate, np.ndarray | None]:
+        """(Estimate, joint covariance or None): the current state and, once identifiable, covariance().
+        A covariance that fails numerically makes the engine recover; the state after the recovery is
+        returned, with the covariance of the recovered engine (None if that fails too)."""
         est = self.estimate()
-        C = self._guarded(self.covariance) if covariance and est.identifiable else None
-        if covariance and est.identifiable and C is None:
+        C = self._guarded(self.covariance) if est.identifiable else None
+        if est.identifiable and C is None:
             est = self.estimate()  # the covariance failed: the engine recovered, report its new state
             C = self._guarded(self.covariance) if est.identifiable else None
             est = est if C is not None else self.estimate()
-        doc = {"configurations": est.configurations, "identifiable": est.identifiable, "free": est.free,
-               "cables": cables_table(est.robot, est.names, est.sigmas) if est.identifiable else None,
-               "outliers": est.outliers, "state": est.state, "warnings": est.warnings,
-               "target_sigma": self.target_sigma, "done": self.target_reached(est)}
-        if covariance:
-            doc["covariance"] = {"names": est.names, "matrix": C.tolist()} if C is not None else None
-        return doc
+        return est, C
 
-    def target_reached(self, est: Estimate | None = None) -> bool:
-        """Every estimated parameter's σ is at or below target_sigma (False without a target or an estimate)."""
-        est = est or self.estimate()
-        if self.target_sigma is None or not est.identifiable:
-            return False
-        free = est.sigmas[est.sigmas > 0]
-        return bool(free.size and free.max() <= self.target_sigma)
+    def to_json(self, covariance: bool = False) -> dict:
+        """session_json.estimate_json of this session (`stream` prints it)."""
+        from .session_json import estimate_json
+
+        return estimate_json(self, covariance)
 
     def next_best(self, k: int = 1, **options):
         """The k feasible poses that most reduce the current uncertainty, best first, with the cable
@@ -529,11 +520,6 @@ class IncrementalCalibration:
         from .plan import next_best
 
         return next_best(self, k, target_sigma=self.target_sigma, **options)
-
-    def history_json(self) -> dict:
-        """σ of every parameter after each identification configuration that joined the graph, from
-        the data alone (without the held parameters' term that estimate() includes: _record)."""
-        return {"names": self.names, "history": [{"configurations": n, "sigma": s.tolist()} for n, s in self.history]}
 
     def estimate(self) -> Estimate:
         """The current state (parameters and σ once identifiable); never raises on numerical trouble."""

@@ -38,6 +38,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from starlette.exceptions import HTTPException
 
 from .limits import MAX_BODY, MAX_CABLES, MAX_CONFIG_ID, MAX_CONFIGURATIONS, MAX_NEXT, MAX_SESSIONS
+from .session_json import estimate_json, history_json
 from .store import Store, StoreError
 
 # The engine (gtsam, numpy, pandas) is imported where it is first used, so that a restarted service
@@ -225,7 +226,7 @@ class Session:
                    "state": DEGRADED, "warnings": list(self.problems), "covariance": None}
         else:
             self.engine.refine()
-            doc = self.engine.to_json(covariance=True)
+            doc = estimate_json(self.engine, covariance=True)
             doc["warnings"] = self.problems + doc["warnings"]
             if self.problems and doc["state"] != DEGRADED:
                 doc["state"] = DEGRADED
@@ -499,7 +500,7 @@ def create_app(db_path, max_body: int = MAX_BODY, token: str | None = None, rebu
         with use(sid) as s:
             if s.engine is None:
                 return {"names": [], "history": []}
-            return s.engine.history_json()
+            return history_json(s.engine)
 
     @app.get("/sessions/{sid}/report", response_class=HTMLResponse, responses=declared(404, 409, 503),
              summary="The batch report of the session's data")
@@ -509,7 +510,7 @@ def create_app(db_path, max_body: int = MAX_BODY, token: str | None = None, rebu
                 free = s.engine.estimate().free if s.engine is not None else []
                 raise HTTPException(409, "not identifiable yet: free " + ", ".join(free) if free else
                                     f"no estimate yet (state {s.state})")
-            meas, hist, robot, options = s.engine.measurements, s.engine.history_json(), s.robot, dict(s.options)
+            meas, hist, robot, options = s.engine.measurements, history_json(s.engine), s.robot, dict(s.options)
         try:
             with engine_slots:
                 return HTMLResponse(session_report(robot, options, meas, hist))

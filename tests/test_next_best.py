@@ -7,6 +7,7 @@ import pytest
 from factorgraph_cal.incremental import IncrementalCalibration
 from factorgraph_cal.io import load_measurements, load_robot
 from factorgraph_cal.robot import is_wrench_feasible, unwound_lengths
+from factorgraph_cal.session_json import estimate_json
 from servers import DATA, ROBOT_TEXT, ROWS, Server
 
 CANDIDATES = 800
@@ -33,10 +34,10 @@ def test_next_poses_reduce_the_uncertainty_and_are_feasible(session):
 def test_target_sigma_says_done(session):
     sigmas = session.estimate().sigmas
     worst = sigmas[sigmas > 0].max()
-    assert session.to_json()["done"] is bool(worst <= 1e-3)
+    assert estimate_json(session)["done"] is bool(worst <= 1e-3)
     session.target_sigma = 2 * worst
     try:
-        doc = session.to_json()
+        doc = estimate_json(session)
         assert doc["done"] is True and doc["target_sigma"] == 2 * worst
         assert session.next_best(1, candidates=CANDIDATES).done is True
     finally:
