@@ -10,6 +10,7 @@ from dataclasses import dataclass
 import numpy as np
 from .measurements import Measurements
 from .robot import GRAVITY, Robot, cable_lengths, cable_vectors, distributed_tensions
+from .units import MM
 
 DEFAULT_DIAMETER = 0.0012  # m: the paper's 1.2 mm 1×19 galvanised steel strand (§4.1.1)
 DEFAULT_YOUNGS_MODULUS = 1.0e11  # Pa on the nominal section: ≈130 GPa on the metallic area of a 1×19 strand
@@ -128,11 +129,11 @@ class CableCheck:
         st, sg = self.stretch.max(), self.sag.max()
         spread = (self.stretch.max(axis=0) - self.stretch.min(axis=0)).max()
         if self.holds:
-            return (f"the massless, inextensible cable model holds: stretch ≤ {st * 1e3:.3f} mm and sag ≤ {sg * 1e3:.4f} mm, "
-                    f"both below σ_cable_length = {self.sigma * 1e3:.3f} mm")
-        worse = [f"stretch up to {st * 1e3:.3f} mm" if st >= self.sigma else "", f"sag up to {sg * 1e3:.4f} mm" if sg >= self.sigma else ""]
-        return (f"the massless, inextensible cable model does not hold at σ_cable_length = {self.sigma * 1e3:.3f} mm: "
-                f"{' and '.join(w for w in worse if w)} (the stretch varies by up to {spread * 1e3:.3f} mm per cable across "
+            return (f"the massless, inextensible cable model holds: stretch ≤ {st / MM:.3f} mm and sag ≤ {sg / MM:.4f} mm, "
+                    f"both below σ_cable_length = {self.sigma / MM:.3f} mm")
+        worse = [f"stretch up to {st / MM:.3f} mm" if st >= self.sigma else "", f"sag up to {sg / MM:.4f} mm" if sg >= self.sigma else ""]
+        return (f"the massless, inextensible cable model does not hold at σ_cable_length = {self.sigma / MM:.3f} mm: "
+                f"{' and '.join(w for w in worse if w)} (the stretch varies by up to {spread / MM:.3f} mm per cable across "
                 "configurations: only its constant part is absorbed by the offsets Δl)")
 
 
@@ -169,10 +170,10 @@ def figure_cables(check: CableCheck):
     fig, ax = plt.subplots(figsize=(9, 4))
     for data, label, dx, color in ((check.stretch, "elastic stretch τL/(EA)", -0.15, "tab:blue"),
                                    (check.sag, "catenary length − chord (sag)", 0.15, "tab:green")):
-        mm = data * 1e3
+        mm = data / MM
         ax.errorbar(x + dx, np.median(mm, axis=0), yerr=[np.median(mm, axis=0) - mm.min(axis=0), mm.max(axis=0) - np.median(mm, axis=0)],
                     fmt="o", capsize=3, color=color, label=label + " (median, min–max)")
-    ax.axhline(check.sigma * 1e3, color="tab:red", ls="--", label="σ of the cable length")
+    ax.axhline(check.sigma / MM, color="tab:red", ls="--", label="σ of the cable length")
     ax.set_yscale("log")
     ax.set_xticks(x)
     ax.set_xlabel("cable")

@@ -29,11 +29,12 @@ from .graph import ParameterLayout
 from .io import InputError, atomic_write, load_measurements
 from .rotations import quaternion_to_matrix
 from .measurements import IDENTIFICATION, Measurements
-from .results import MEASUREMENTS, MM_PER_M, RESULTS, ResultsFile, load_results
+from .results import MEASUREMENTS, RESULTS, ResultsFile, load_results
 from .robot import unwound_lengths
 from .simulate import in_tracker_frame, perturb, perturb_targets, reference_readings, target_readings, tracker_readings
 from .solve import calibrate
 from .trials import run_trials
+from .units import MM
 
 CONDITION_BOUND = 1e5
 CHI2_TAIL = 0.005  # two-sided: the χ² statistic must not fall in either 0.5 % tail
@@ -212,7 +213,7 @@ def certify(directory, trials: int = 100, jobs: int = 1, progress: bool = True, 
     checks.append(Check("χ² of whitened residuals", f"{c2:.1f} (dof {dof})", f"in [{lo:.1f}, {hi:.1f}]", bool(lo <= c2 <= hi)))
     val = doc.residuals.validation
     if val:
-        checks.append(Check("validation residual", f"{val.final_mean * MM_PER_M:.4f} mm", f"≤ nominal {val.initial_mean * MM_PER_M:.4f} mm",
+        checks.append(Check("validation residual", f"{val.final_mean / MM:.4f} mm", f"≤ nominal {val.initial_mean / MM:.4f} mm",
                             val.final_mean <= val.initial_mean))
     if doc.validation:
         p = doc.validation.positioning_error_pct

@@ -7,6 +7,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .units import MM
+
 CORRELATED_PAIRS = 10
 """How many of the most correlated parameter pairs are reported."""
 SIGMA_DISPLAY: dict[str, tuple[str, float]] = {}
@@ -28,7 +30,7 @@ class Considered:
 
     def text(self) -> str:
         """'attachments ±0.1 mm' (a range where the σ differ)."""
-        unit, factor = SIGMA_DISPLAY.get(self.group, ("mm", 1e3))
+        unit, factor = SIGMA_DISPLAY.get(self.group, ("mm", 1 / MM))
         lo, hi = factor * float(np.min(self.sigmas)), factor * float(np.max(self.sigmas))
         return f"{self.group} ±{lo:.3g} {unit}" if np.isclose(lo, hi) else f"{self.group} ±{lo:.3g}–{hi:.3g} {unit}"
 

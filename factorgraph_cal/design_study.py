@@ -8,10 +8,12 @@ from pathlib import Path
 
 import numpy as np
 
+from .graph import ANCHORS, parameter_group
 from .measurements import IDENTIFICATION, VALIDATION, Measurements
 from .paper import LABELS, PAPER, column_of
 from .plan import candidate_poses, make_plan
 from .robot import Robot, unwound_lengths
+from .units import MM
 
 WORKSPACES = (((0.30, 0.30, 0.30), 5.0), ((0.45, 0.45, 0.45), 10.0))
 POSES = 30
@@ -43,7 +45,7 @@ def with_validation(ident: Measurements, validation: Measurements) -> Measuremen
 
 def max_anchor_sigma(result) -> float:
     """Largest σ of an anchor coordinate that calibrate reports (m)."""
-    return float(max(result.sigma(n) for n in result.names if n.startswith("a")))
+    return float(max(result.sigma(n) for n in result.names if parameter_group(n) is ANCHORS))
 
 
 def reported_covariances(truth: Robot, plan, seeds, offset_error: float = 0.05) -> np.ndarray:
@@ -141,8 +143,8 @@ def figure_design(truth: Robot, seed: int = 1, client=None):
             plan = make_plan(nominal, POSES, *key, workspace=workspace, rotation_deg=deg, checked=checked, seed=seed, client=client)
             marker = dict(marker="o", markevery=5, ms=4) if key == ("wls", False) else {}  # WLS lies on ODR: same information
             with np.errstate(invalid="ignore"):
-                ax.plot(n, plan.max_sigma() * 1e3, "-", color=f"C{c}", lw=2, label=f"{LABELS[key]}, designed", **marker)
-                ax.plot(n, plan.max_sigma(random=True) * 1e3, "--", color=f"C{c}", lw=1.2, label=f"{LABELS[key]}, random", **marker)
+                ax.plot(n, plan.max_sigma() / MM, "-", color=f"C{c}", lw=2, label=f"{LABELS[key]}, designed", **marker)
+                ax.plot(n, plan.max_sigma(random=True) / MM, "--", color=f"C{c}", lw=1.2, label=f"{LABELS[key]}, random", **marker)
         ax.set_yscale("log")
         ax.set_xlabel("identification configurations")
         ax.set_title(f"±{workspace[0]:g} m, ±{deg:g}°", fontsize=10)
@@ -186,8 +188,8 @@ def design_study(truth: Robot, seeds, step=lambda what: None, jobs: int = 1, sch
             ratio = float(np.median(d[:, 0] / r[:, 0]))
             below = int((d[:, 1] < PAPER[key].orienting[1]).sum())
             summary[(workspace[0], key)] = {"ratio": ratio, "orienting": float(np.median(d[:, 1]))}
-            lines.append(f"| {LABELS[key]} | {np.median(r[:, 0]) * 1e3:.3g} mm | {np.median(d[:, 0]) * 1e3:.3g} mm | {ratio:.2f} | "
-                         f"{np.median([x['predicted'] for x in rs]) * 1e3:.3g} mm | {POSES} : {np.median([x['equivalent'] for x in rs]):.0f} | "
+            lines.append(f"| {LABELS[key]} | {np.median(r[:, 0]) / MM:.3g} mm | {np.median(d[:, 0]) / MM:.3g} mm | {ratio:.2f} | "
+                         f"{np.median([x['predicted'] for x in rs]) / MM:.3g} mm | {POSES} : {np.median([x['equivalent'] for x in rs]):.0f} | "
                          f"{np.median(r[:, 1]):.2g} % | {np.median(d[:, 1]):.2g} % | "
                          f"{PAPER[key].orienting[1]:.2g} % | {np.median(r[:, 2]):.2g} % | {np.median(d[:, 2]):.2g} % | {below}/{len(rs)} |")
         lines.append("")

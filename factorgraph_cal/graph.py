@@ -88,6 +88,15 @@ class ParameterGroup:
             return [f"{self.prefix}{i + 1}" for i in range(m)]
         return [f"{self.prefix}{i + 1}.{c}" for i in range(m) for c in self.axes]
 
+    def name_of(self, i: int, axis: str = "") -> str:
+        """The parameter name of cable (or target) i's variable (i 0-based), its component ``axis`` for a
+        point: name_of(2, 'z') is a3.z, OFFSETS.name_of(2) is dl3."""
+        return f"{self.prefix}{i + 1}.{axis}" if axis else f"{self.prefix}{i + 1}"
+
+    def names_of(self, i: int) -> list[str]:
+        """The parameter names of cable (or target) i's variable, one per component: [a3.x, a3.y, a3.z] or [dl3]."""
+        return [self.name_of(i, c) for c in self.axes] if self.axes else [self.name_of(i)]
+
     def stored(self, values: gtsam.Values, i: int):
         """Cable i's variable as GTSAM stores it (a double or a Point3), to insert in other Values."""
         return values.atDouble(self.key(i)) if not self.axes else values.atPoint3(self.key(i))

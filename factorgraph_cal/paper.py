@@ -7,9 +7,7 @@ import numpy as np
 
 from .measurements import VALIDATION
 from .solve import Result
-
-MILLIMETRE = 1e-3
-"""One millimetre in metres: the paper's values are written as 20 * MILLIMETRE (stored in m, SI)."""
+from .units import MM
 
 
 @dataclass(frozen=True)
@@ -31,10 +29,10 @@ class TableColumn:
 
 
 PAPER = {
-    ("wls", False): TableColumn((20 * MILLIMETRE, 20 * MILLIMETRE), (3 * MILLIMETRE, 6 * MILLIMETRE), 40 * MILLIMETRE, 6 * MILLIMETRE, (37, 9), (40.2, 25)),
-    ("odr", False): TableColumn((20 * MILLIMETRE, 20 * MILLIMETRE), (1 * MILLIMETRE, 4 * MILLIMETRE), 40 * MILLIMETRE, 9 * MILLIMETRE, (37, 10), (40.2, 21)),
-    ("wls", True): TableColumn((20 * MILLIMETRE, 30 * MILLIMETRE), (0.5 * MILLIMETRE, 0.5 * MILLIMETRE), 40 * MILLIMETRE, 1 * MILLIMETRE, (37, 1.2), (40.2, 12)),
-    ("chi2", True): TableColumn((20 * MILLIMETRE, 30 * MILLIMETRE), (2 * MILLIMETRE, 4 * MILLIMETRE), 40 * MILLIMETRE, 0.7 * MILLIMETRE, (37, 0.3), (40.2, 1.9)),
+    ("wls", False): TableColumn((20 * MM, 20 * MM), (3 * MM, 6 * MM), 40 * MM, 6 * MM, (37, 9), (40.2, 25)),
+    ("odr", False): TableColumn((20 * MM, 20 * MM), (1 * MM, 4 * MM), 40 * MM, 9 * MM, (37, 10), (40.2, 21)),
+    ("wls", True): TableColumn((20 * MM, 30 * MM), (0.5 * MM, 0.5 * MM), 40 * MM, 1 * MM, (37, 1.2), (40.2, 12)),
+    ("chi2", True): TableColumn((20 * MM, 30 * MM), (2 * MM, 4 * MM), 40 * MM, 0.7 * MM, (37, 0.3), (40.2, 1.9)),
 }
 TABLES = {"Table 1: calibration": [("wls", False), ("odr", False)], "Table 2: self-calibration": [("wls", True), ("chi2", True)]}
 
@@ -67,7 +65,7 @@ def worse_than_paper(ours: TableColumn, paper: TableColumn) -> list[str]:
 def markdown_tables(results: dict) -> str:
     """Tables 1 and 2 with the paper's value beside ours; ``results`` maps (method, self) to a Result."""
     def mm(x):
-        return f"{x / MILLIMETRE:.3g} mm"
+        return f"{x / MM:.3g} mm"
 
     out = []
     for title, keys in TABLES.items():

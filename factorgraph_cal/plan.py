@@ -14,11 +14,13 @@ from threadpoolctl import threadpool_limits
 from .consider import held_groups
 from .design import DesignError, Designer, at_poses, design_problem, estimated_parameters, held_factors, information_factors, sigmas_of
 from .feasibility import DEFAULT_CLEARANCE, cable_segments, check_poses, frame_box, sample_poses
+from .graph import ANCHORS, OFFSETS, ParameterLayout
 from .identifiability import analyse_information
 from .information import information
 from .measurements import IDENTIFICATION, Measurements
 from .robot import Robot, unwound_lengths
 from .trials import run_trials
+from .units import AXES, MM
 
 DEFAULT_CANDIDATES = 5000
 DEFAULT_WORKSPACE = (0.3, 0.3, 0.3)
@@ -163,9 +165,9 @@ class Plan:
     seconds: float = 0.0
     """Wall time to make the plan."""
 
-    def max_sigma(self, prefix: str = "a", random: bool = False) -> np.ndarray:
-        """Largest σ among the parameters starting with ``prefix`` ('a': anchors, 'dl': offsets) after each pose."""
-        cols = [j for j, n in enumerate(self.names) if n.startswith(prefix)]
+    def max_sigma(self, group: str = ANCHORS.name, random: bool = False) -> np.ndarray:
+        """Largest σ among the parameters of ``group`` ('anchors', 'offsets', …) after each pose."""
+        cols = ParameterLayout.from_names(self.names).indices()[group]
         return (self.sigma_random if random else self.sigma)[:, cols].max(axis=1)
 
 
@@ -290,7 +292,7 @@ def plan_frame(plan: Plan):
 
     q = Rotation.from_matrix(plan.rotations).as_quat(scalar_first=True)
     frame = pd.DataFrame({"config": config_ids(plan)})
-    for j, c in enumerate("xyz"):
+    for j, c in enumerate(AXES):
         frame[c] = plan.positions[:, j]
     for j, c in enumerate(("qw", "qx", "qy", "qz")):
         frame[c] = q[:, j]
@@ -302,7 +304,7 @@ def plan_frame(plan: Plan):
 def plan_json(plan: Plan) -> dict:
     """plan.json: criterion, predicted σ after each added pose (designed and random), condition numbers."""
     ids = config_ids(plan)
-    anchors = [j for j, n in enumerate(plan.names) if n.startswith("a")]
+    anchors = ParameterLayout.from_names(plan.names).indices()[ANCHORS.name]
     return {
         "robot": plan.robot.name, "method": plan.method, "self_calibration": plan.self_calibration,
         "criterion": plan.criterion, "criterion_description": CRITERION_NAMES[plan.criterion],
@@ -329,10 +331,10 @@ def figure_sigma(plan: Plan):
 
     fig, ax = plt.subplots(figsize=(7, 4))
     n = np.arange(1, len(plan.sigma) + 1) + plan.existing
-    for prefix, label, colour in (("a", "largest anchor σ", "C0"), ("dl", "largest offset σ", "C1")):
+    for group, label, colour in ((ANCHORS.name, "largest anchor σ", "C0"), (OFFSETS.name, "largest offset σ", "C1")):
         with np.errstate(invalid="ignore"):
-            ax.plot(n, plan.max_sigma(prefix) * 1e3, "-", color=colour, lw=2, label=f"{label}, designed")
-            ax.plot(n, plan.max_sigma(prefix, random=True) * 1e3, "--", color=colour, lw=1.5, label=f"{label}, random (median of {RANDOM_DRAWS})")
+            ax.plot(n, plan.max_sigma(group) / MM, "-", color=colour, lw=2, label=f"{label}, designed")
+            ax.plot(n, plan.max_sigma(group, random=True) / MM, "--", color=colour, lw=1.5, label=f"{label}, random (median of {RANDOM_DRAWS})")
     ax.set_yscale("log")
     ax.set_xlabel("identification configurations" + (f" (the first {plan.existing} already measured)" if plan.existing else ""))
     ax.set_ylabel("predicted σ (mm)")
@@ -404,19 +406,19 @@ def summary_rows(plan: Plan) -> list[tuple[str, str]]:
     kind = "self-calibration" if plan.self_calibration else "calibration with tracker poses"
 
     def mm(x):
-        return f"{x * 1e3:.3g} mm" if np.isfinite(x) else "undetermined"
+        return f"{x / MM:.3g} mm" if np.isfinite(x) else "undetermined"
 
     rows = [("robot", f"{plan.robot.name} ({plan.robot.m} cables)"), ("method", f"{plan.method.upper()} {kind}"),
             ("criterion", CRITERION_NAMES[plan.criterion]),
             ("candidates", f"{plan.candidates} sampled, {plan.feasible} feasible and new (failing: "
                            + ", ".join(f"{k} {v}" for k, v in plan.rejected.items()) + ")"),
             ("workspace", f"±{plan.settings['workspace']} m, ±{plan.settings['rotation_deg']:g}° around {(np.round(plan.settings['centre'], 3) + 0.0).tolist()}, "
-                          f"cable clearance {plan.settings['clearance'] * 1e3:g} mm")]
+                          f"cable clearance {plan.settings['clearance'] / MM:g} mm")]
     if plan.existing:
         rows.append(("already measured", f"{plan.existing} identification configurations (their information is the start)"))
     rows += [("configurations planned", str(len(plan.sigma))),
              ("largest anchor σ", f"{mm(plan.max_sigma()[last])} designed, {mm(plan.max_sigma(random=True)[last])} random (median)"),
-             ("largest offset σ", f"{mm(plan.max_sigma('dl')[last])} designed, {mm(plan.max_sigma('dl', random=True)[last])} random (median)"),
+             ("largest offset σ", f"{mm(plan.max_sigma(OFFSETS.name)[last])} designed, {mm(plan.max_sigma(OFFSETS.name, random=True)[last])} random (median)"),
              ("condition number", f"{plan.condition_number:.3g} designed, {plan.condition_random:.3g} random (median)")]
     if plan.held:
         rows.append(("gauge (held at nominal)", " ".join(plan.held)))

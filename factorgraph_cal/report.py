@@ -20,7 +20,9 @@ from matplotlib.figure import Figure as _MplFigure  # noqa: E402
 from matplotlib.ticker import FormatStrFormatter  # noqa: E402
 
 from .io import atomic_write  # noqa: E402
-from .results import MM_PER_M, frame_sentence  # noqa: E402
+from .results import frame_sentence  # noqa: E402
+from .graph import ANCHORS, ATTACHMENTS, OFFSETS, TARGETS  # noqa: E402
+from .units import MM  # noqa: E402
 
 if TYPE_CHECKING:
     from .results import ResultsFile
@@ -129,7 +131,7 @@ def figure_robot(doc: ResultsFile) -> Figure:
     extent = np.ptp(anchors, axis=0).max()
     blocks = []
     for i in range(len(anchors)):
-        idx = [names.index(f"a{i + 1}.{c}") for c in "xyz"]
+        idx = [names.index(n) for n in ANCHORS.names_of(i)]
         blocks.append(C[np.ix_(idx, idx)])
     largest = max(np.sqrt(max(np.linalg.eigvalsh(B).max(), 0)) for B in blocks) * ELLIPSOID_SIGMAS
     scale = 0.08 * extent / largest if largest > 0 else 1.0
@@ -196,7 +198,7 @@ def figure_correlation(doc: ResultsFile) -> Figure:
 def figure_residuals(doc: ResultsFile) -> Figure:
     """Cable-length residuals per cable and per configuration, before and after."""
     det = doc.residual_details.identification
-    ini, fin = det.initial * MM_PER_M, det.final * MM_PER_M
+    ini, fin = det.initial / MM, det.final / MM
     m = ini.shape[1]
     val = doc.residual_details.validation
     ids = list(det.ids) + (list(val.ids) if val else [])
@@ -215,8 +217,8 @@ def figure_residuals(doc: ResultsFile) -> Figure:
     a2.semilogy(k, np.sqrt((fin**2).mean(axis=1)), "o-", ms=3, label="identified parameters")
     if val:
         kv = len(k) + np.arange(len(val.ids))
-        a2.semilogy(kv, np.sqrt((val.initial ** 2 * MM_PER_M**2).mean(axis=1)), "s", ms=4, color="tab:blue", mfc="none", label="validation, nominal")
-        a2.semilogy(kv, np.sqrt((val.final ** 2 * MM_PER_M**2).mean(axis=1)), "s", ms=4, color="tab:orange", mfc="none", label="validation, identified")
+        a2.semilogy(kv, np.sqrt(((val.initial / MM) ** 2).mean(axis=1)), "s", ms=4, color="tab:blue", mfc="none", label="validation, nominal")
+        a2.semilogy(kv, np.sqrt(((val.final / MM) ** 2).mean(axis=1)), "s", ms=4, color="tab:orange", mfc="none", label="validation, identified")
         a2.axvline(len(k) - 0.5, color="0.7", lw=0.8)
     every = len(ids) // 80 if len(ids) > 160 else 1  # too many to read: every n-th
     _names_along(a2, "x", np.arange(len(ids))[::every], ids[::every], 6 if len(ids) <= 80 else 4)
@@ -255,7 +257,7 @@ def figure_sigma_history(history: dict) -> Figure:
     """σ of every parameter against the number of configurations in the graph (an incremental session)."""
     names = history["names"]
     n = [h["configurations"] for h in history["history"]]
-    sig = np.array([h["sigma"] for h in history["history"]]) * MM_PER_M
+    sig = np.array([h["sigma"] for h in history["history"]]) / MM
     from .graph import parameter_group
 
     kinds = [parameter_group(name).name for name in names]
@@ -310,11 +312,11 @@ def verdicts(doc: ResultsFile) -> list[list[str]]:
            ["identifiable", "pass" if idf.rank == idf.size else "FAIL",
             f"rank {idf.rank}/{idf.size}, condition number {idf.condition_number:.3g}"],
            ["residuals reduced", "pass" if ident.final_mean < ident.initial_mean else "FAIL",
-            f"{ident.initial_mean * MM_PER_M:.3f} → {ident.final_mean * MM_PER_M:.3f} mm"]]
+            f"{ident.initial_mean / MM:.3f} → {ident.final_mean / MM:.3f} mm"]]
     if doc.residuals.validation:
         v = doc.residuals.validation
         out.append(["validation improved", "pass" if v.final_mean <= v.initial_mean else "FAIL",
-                    f"{v.initial_mean * MM_PER_M:.3f} → {v.final_mean * MM_PER_M:.3f} mm on held-out configurations"])
+                    f"{v.initial_mean / MM:.3f} → {v.final_mean / MM:.3f} mm on held-out configurations"])
     cables = doc.directory / "cables.json"  # check-cables --out into this folder: the cable model the data support
     choice = json.loads(cables.read_text()).get("cable_model") if cables.exists() else None
     if choice:
@@ -329,20 +331,18 @@ def parameter_rows(doc: ResultsFile) -> list[list[str]]:
     held = set(doc.gauge or [])
     rows = []
     for i, c in enumerate(doc.cables):
-        n = i + 1
-        groups = [("a", "anchor", doc.nominal.anchors[i], c.anchor, unc.anchor)]
-        if "attachments" in doc.estimate:
-            groups.append(("b", "attachment", doc.nominal.attachments[i], c.attachment, unc.attachment))
-        for prefix, _, nom, ide, prior in groups:
-            for j, axis in enumerate("xyz"):
-                name = f"{prefix}{n}.{axis}"
+        groups = [(ANCHORS, doc.nominal.anchors[i], c.anchor, unc.anchor)]
+        if ATTACHMENTS.name in doc.estimate:
+            groups.append((ATTACHMENTS, doc.nominal.attachments[i], c.attachment, unc.attachment))
+        for group, nom, ide, prior in groups:
+            for j, name in enumerate(group.names_of(i)):
                 rows.append(_param_row(name, nom[j], ide[j], sig.get(name, 0.0), prior, name in held))
-        rows.append(_param_row(f"dl{n}", doc.nominal.offsets[i], c.offset, sig.get(f"dl{n}", 0.0), unc.offset, False))
-    if "targets" in doc.estimate and doc.targets:  # the tracker's targets p_j, platform frame
+        name = OFFSETS.name_of(i)
+        rows.append(_param_row(name, doc.nominal.offsets[i], c.offset, sig.get(name, 0.0), unc.offset, False))
+    if TARGETS.name in doc.estimate and doc.targets:  # the tracker's targets p_j, platform frame
         for j, t in enumerate(doc.targets):
-            for k, axis in enumerate("xyz"):
-                name = f"p{j + 1}.{axis}"
-                rows.append(_param_row(name, doc.nominal.targets[j][k], t["position"][k], sig.get(name, 0.0), unc.target, False))
+            for k, name in enumerate(TARGETS.names_of(j)):
+                rows.append(_param_row(name, doc.nominal.targets[j][k], t.position[k], sig.get(name, 0.0), unc.target, False))
     return rows
 
 
@@ -353,7 +353,7 @@ def _param_row(name, nominal, identified, sigma, prior, held) -> list[str]:
         note = f"POORLY IDENTIFIED (σ is {sigma / prior:.0%} of its prior)"
     else:
         note = ""
-    return [name, f"{nominal:.5f}", f"{identified:.5f}", f"{(identified - nominal) * MM_PER_M:+.2f}", f"{sigma * MM_PER_M:.3f}", note]
+    return [name, f"{nominal:.5f}", f"{identified:.5f}", f"{(identified - nominal) / MM:+.2f}", f"{sigma / MM:.3f}", note]
 
 
 def correlation_sentences(doc: ResultsFile) -> list[str]:
@@ -381,7 +381,7 @@ def how_to_read(doc: ResultsFile) -> list[tuple[str, str]]:
                          "section names the strongest correlations."),
         ("residuals reduced", "pass when the identified parameters fit the identification data better than the nominal ones. "
                               "Good: a final mean residual near the encoder noise σ_ρ of the robot file "
-                              f"({doc.uncertainty.cable_length * MM_PER_M:g} mm here), not far above it."),
+                              f"({doc.uncertainty.cable_length / MM:g} mm here), not far above it."),
     ]
     if doc.residuals.validation:
         items.append(("validation improved", "pass when held-out configurations (set = validation, never used to identify) "
@@ -446,10 +446,10 @@ def write_report(directory, extra_figures: list[Figure] | None = None, drawn: li
     if doc.warnings:  # right after the verdicts: what they let pass
         add("Warnings", "\n".join(f"- {w}" for w in doc.warnings) + "\n", "<ul>" + "".join(f"<li>{html.escape(w)}</li>" for w in doc.warnings) + "</ul>")
     ident, val = doc.residuals.identification, doc.residuals.validation
-    rows = [["identification, mean (std)", f"{ident.initial_mean * MM_PER_M:.3f} ({ident.initial_std * MM_PER_M:.3f}) mm",
-             f"{ident.final_mean * MM_PER_M:.3f} ({ident.final_std * MM_PER_M:.3f}) mm"]]
+    rows = [["identification, mean (std)", f"{ident.initial_mean / MM:.3f} ({ident.initial_std / MM:.3f}) mm",
+             f"{ident.final_mean / MM:.3f} ({ident.final_std / MM:.3f}) mm"]]
     if val:
-        rows.append(["validation, calibration equation", f"{val.initial_mean * MM_PER_M:.3f} mm", f"{val.final_mean * MM_PER_M:.3f} mm"])
+        rows.append(["validation, calibration equation", f"{val.initial_mean / MM:.3f} mm", f"{val.final_mean / MM:.3f} mm"])
     if doc.validation:
         for v, label in ((doc.validation.positioning_error_pct, "positioning error"), (doc.validation.orienting_error_pct, "orienting error")):
             rows.append([f"{label}, mean (max)", f"{v.initial_mean:.3g} % ({v.initial_max:.3g} %)", f"{v.final_mean:.3g} % ({v.final_max:.3g} %)"])

@@ -9,10 +9,11 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from .covariance import Considered, Covariance
-from .graph import ParameterLayout
+from .graph import ANCHORS, ATTACHMENTS, OFFSETS, RADII, STIFFNESS, TARGETS, ParameterLayout
 from .io import InputError, atomic_write, load_robot, save_measurements, save_poses, save_robot
 from .pipeline import Outlier, Stage
 from .robot import Robot, Uncertainty
+from .units import MM
 
 if TYPE_CHECKING:  # solve imports this module (fit_warnings): no import of solve at run time
     from .solve import Result
@@ -22,8 +23,6 @@ SCHEMA_VERSION = 1
 refuses a file without one or with a newer one. Raise it when a key changes meaning or goes away."""
 RESULTS = "results.json"
 ROBOT = "robot.toml"
-MM_PER_M = 1e3
-"""Millimetres per metre: a length in m times MM_PER_M is in mm (printed and reported σ and residuals)."""
 
 
 def prior_sigma(name: str, uncertainty, nominal=None) -> float:
@@ -42,7 +41,7 @@ def _in_unit(name: str, value: float) -> str:
     """A parameter value (or σ) in its reporting unit: mm for lengths, kN for a stiffness."""
     from .graph import parameter_group
 
-    return f"{value * MM_PER_M:.1f} mm" if parameter_group(name).unit == "m" else f"{value / 1e3:.2f} kN"
+    return f"{value / MM:.1f} mm" if parameter_group(name).unit == "m" else f"{value / 1e3:.2f} kN"
 
 
 def fit_warnings(result: Result) -> list[str]:
@@ -89,19 +88,18 @@ def cables_table(robot, names: list[str], sigmas) -> list[dict]:
     sig = dict(zip(names, sigmas))
     out = []
     for i in range(robot.m):
-        n = i + 1
         row = {
             "anchor": robot.anchors[i].tolist(),
-            "anchor_sigma": [float(sig.get(f"a{n}.{c}", 0.0)) for c in "xyz"],
+            "anchor_sigma": [float(sig.get(n, 0.0)) for n in ANCHORS.names_of(i)],
             "offset": float(robot.offsets[i]),
-            "offset_sigma": float(sig.get(f"dl{n}", 0.0)),
+            "offset_sigma": float(sig.get(OFFSETS.name_of(i), 0.0)),
             "attachment": robot.attachments[i].tolist(),
-            "attachment_sigma": [float(sig.get(f"b{n}.{c}", 0.0)) for c in "xyz"],
+            "attachment_sigma": [float(sig.get(n, 0.0)) for n in ATTACHMENTS.names_of(i)],
         }
         if robot.pulley_radius is not None:
-            row.update(pulley_radius=float(robot.pulley_radius[i]), pulley_radius_sigma=float(sig.get(f"r{n}", 0.0)))
+            row.update(pulley_radius=float(robot.pulley_radius[i]), pulley_radius_sigma=float(sig.get(RADII.name_of(i), 0.0)))
         if robot.stiffness is not None:
-            row.update(stiffness=float(robot.stiffness[i]), stiffness_sigma=float(sig.get(f"ea{n}", 0.0)))
+            row.update(stiffness=float(robot.stiffness[i]), stiffness_sigma=float(sig.get(STIFFNESS.name_of(i), 0.0)))
         out.append(row)
     return out
 
@@ -126,7 +124,7 @@ def to_json(result: Result) -> dict:
         "cable_model": result.estimate.cable_model,
         "cables": cables_table(result.robot, cov.names, cov.sigmas),
         "targets": None if result.robot.targets is None else [
-            {"position": p.tolist(), "position_sigma": [float(cov.sigma_of().get(f"p{j + 1}.{c}", 0.0)) for c in "xyz"]}
+            {"position": p.tolist(), "position_sigma": [float(cov.sigma_of().get(n, 0.0)) for n in TARGETS.names_of(j)]}
             for j, p in enumerate(result.robot.targets)],
         "frame": "base" if result.tracker_frame is not None else "nominal" if result.self_calibration else "tracker",
         "tracker_frame": tracker_frame_json(result),
@@ -226,7 +224,6 @@ def tracker_frame_json(result: Result) -> dict | None:
 
 def frame_sentence(self_calibration: bool, frame: TrackerFrameSummary | None) -> str:
     """Which frame the results are in, in words (summary and report)."""
-    mm = MM_PER_M
     if self_calibration:
         return "the nominal base frame (self-calibration has no tracker: the gauge or the priors hold it)"
     if frame is None:
@@ -236,7 +233,7 @@ def frame_sentence(self_calibration: bool, frame: TrackerFrameSummary | None) ->
 
     rv = Rotation.from_quat(frame.quaternion, scalar_first=True).as_rotvec()
     return (f"the robot's base frame: the tracker's frame was estimated, tied by {frame.tie}: origin "
-            f"[{', '.join(f'{v:.4f}' for v in frame.position)}] m (σ {', '.join(f'{v * mm:.3f}' for v in frame.sigma_position)} mm), "
+            f"[{', '.join(f'{v:.4f}' for v in frame.position)}] m (σ {', '.join(f'{v / MM:.3f}' for v in frame.sigma_position)} mm), "
             f"rotation vector [{', '.join(f'{v * 1e3:.3f}' for v in rv)}] mrad (σ {', '.join(f'{v * 1e3:.3f}' for v in frame.sigma_rotation)} mrad)")
 
 
@@ -265,7 +262,6 @@ def _finite(x):
 
 def summary(result: Result) -> str:
     """A short table for the terminal."""
-    mm = MM_PER_M
     kind = "self-calibration" if result.self_calibration else "calibration"
     dg, v = result.diagnostics, result.validation
     lines = [
@@ -283,10 +279,10 @@ def summary(result: Result) -> str:
     lines.append(f"  identifiability: rank {idf.rank}/{len(idf.names)}, condition number {idf.condition_number:.3g}")
     lines.append("")
     lines.append(f"  {'':34s}{'initial':>12s}{'final':>12s}")
-    lines.append(f"  {'identification residual mean (std)':34s}{dg.initial_residuals.mean() * mm:9.3f} mm "
-                 f"{dg.final_residuals.mean() * mm:9.3f} mm   (std {dg.initial_residuals.std() * mm:.3f} → {dg.final_residuals.std() * mm:.3f})")
+    lines.append(f"  {'identification residual mean (std)':34s}{dg.initial_residuals.mean() / MM:9.3f} mm "
+                 f"{dg.final_residuals.mean() / MM:9.3f} mm   (std {dg.initial_residuals.std() / MM:.3f} → {dg.final_residuals.std() / MM:.3f})")
     if v.initial is not None:
-        lines.append(f"  {'validation residual mean':34s}{v.initial.mean() * mm:9.3f} mm {v.final.mean() * mm:9.3f} mm")
+        lines.append(f"  {'validation residual mean':34s}{v.initial.mean() / MM:9.3f} mm {v.final.mean() / MM:9.3f} mm")
         lines.append(f"  {'validation FK inconsistent':34s}{len(v.fk_inconsistent_initial):9d}/{len(v.ids)} "
                      f"{len(v.fk_inconsistent_final):9d}/{len(v.ids)}   (FK_LS residual beyond σ_cable_length)")
     if v.displacement_final is not None:
@@ -299,15 +295,15 @@ def summary(result: Result) -> str:
     lines.append(f"  {'cable':<6s}{'x':>10s}{'y':>10s}{'z':>10s}  {'x':>9s}{'y':>9s}{'z':>9s}  {'(m)':>10s}{'(mm)':>9s}")
     for i, c in enumerate(cables_table(result.robot, result.names, result.sigmas)):
         a, s = c["anchor"], c["anchor_sigma"]
-        lines.append(f"  {i + 1:<6d}{a[0]:10.4f}{a[1]:10.4f}{a[2]:10.4f}  {s[0] * mm:9.2f}{s[1] * mm:9.2f}{s[2] * mm:9.2f}"
-                     f"  {c['offset']:10.4f}{c['offset_sigma'] * mm:9.2f}")
+        lines.append(f"  {i + 1:<6d}{a[0]:10.4f}{a[1]:10.4f}{a[2]:10.4f}  {s[0] / MM:9.2f}{s[1] / MM:9.2f}{s[2] / MM:9.2f}"
+                     f"  {c['offset']:10.4f}{c['offset_sigma'] / MM:9.2f}")
     if result.covariance.considered:
         lines.append(f"  σ {result.covariance.considered_text()} (not estimated; consider covariance)")
-    sig = result.covariance.sigma_of()
-    for prefix, label, values, fmt in (("r", "pulley radius (mm)", result.robot.pulley_radius, lambda v: f"{v * mm:.3f}"),
-                                       ("ea", "stiffness EA (kN)", result.robot.stiffness, lambda v: f"{v / 1e3:.2f}")):
-        if f"{prefix}1" in sig:  # estimated: value ± σ per cable
-            lines.append(f"  {label}: " + ", ".join(f"{prefix}{i + 1} {fmt(v)} ± {fmt(sig[f'{prefix}{i + 1}'])}" for i, v in enumerate(values)))
+    sig, layout = result.covariance.sigma_of(), ParameterLayout.from_names(result.covariance.names)
+    for group, label, values, fmt in ((RADII, "pulley radius (mm)", result.robot.pulley_radius, lambda v: f"{v / MM:.3f}"),
+                                      (STIFFNESS, "stiffness EA (kN)", result.robot.stiffness, lambda v: f"{v / 1e3:.2f}")):
+        if layout.has(group.name):  # estimated: value ± σ per cable
+            lines.append(f"  {label}: " + ", ".join(f"{group.name_of(i)} {fmt(v)} ± {fmt(sig[group.name_of(i)])}" for i, v in enumerate(values)))
     for w in dg.warnings:
         lines.append(f"  warning: {w}")
     return "\n".join(lines)
@@ -340,6 +336,16 @@ class CableRow:
     """Axial stiffness EA_i (N), identified or nominal; None for inextensible cables."""
     stiffness_sigma: float | None = None
     """Its σ (N), 0 where not estimated."""
+
+
+@dataclass(frozen=True)
+class TargetRow:
+    """One tracker target of results.json ``targets`` (σ 0 where not estimated)."""
+
+    position: np.ndarray
+    """Its position p_j on the platform (platform frame, m), identified or nominal, shape (3,)."""
+    position_sigma: np.ndarray
+    """Its σ per coordinate (m), shape (3,)."""
 
 
 @dataclass(frozen=True)
@@ -569,8 +575,8 @@ class ResultsFile:
     """The estimated tracker frame (None: not estimated, the results are in the tracker's frame)."""
     frame: str = "tracker"
     """Which frame the results are in: 'tracker', 'base' (tracker frame estimated) or 'nominal' (self-calibration)."""
-    targets: list[dict] | None = None
-    """Per tracker target: position (platform frame, m) and position_sigma (0 where not estimated); None without [[targets]]."""
+    targets: list[TargetRow] | None = None
+    """Per tracker target: its position (platform frame) and σ; None without [[targets]]."""
     cable_model: str = "inextensible"
     """The cable model calibrated with: 'inextensible' (eq 1), 'elastic' or 'catenary' (written since the elastic model; absent: inextensible)."""
 
@@ -705,6 +711,6 @@ def _results_file(d: Path, doc: _Keys, version: int) -> ResultsFile:
         tracker_frame=None if doc.doc.get("tracker_frame") is None else doc.sub("tracker_frame").build(
             TrackerFrameSummary, position=_array, quaternion=_array, covariance=_array, sigma_rotation=_array, sigma_position=_array),
         frame=doc.doc.get("frame", "nominal" if doc["self_calibration"] else "tracker"),
-        targets=doc.doc.get("targets"),
+        targets=None if doc.doc.get("targets") is None else [t.build(TargetRow, position=_array, position_sigma=_array) for t in doc.items("targets")],
         cable_model=str(doc.doc.get("cable_model", "inextensible")),
     )

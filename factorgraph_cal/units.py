@@ -5,7 +5,8 @@ metres, ``x / MM`` is a length x (m) in millimetres.
 """
 
 MM = 1e-3
-"""One millimetre, in metres."""
+"""One millimetre, in metres: the one unit factor for millimetres (values written ``20 * MM``, lengths
+printed ``x / MM``)."""
 AXES = "xyz"
 """Component names of a point, in order (parameter names a3.z, b1.x)."""
 
