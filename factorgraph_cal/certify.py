@@ -167,6 +167,23 @@ def estimate_error(result, truth) -> np.ndarray:
     return layout.of_robot(result.robot) - layout.of_robot(truth.with_parameters(anchors=anchors))
 
 
+def _poses(path: Path, ids) -> tuple[np.ndarray, np.ndarray]:
+    """Positions and rotations of the configurations ``ids`` in DIR/poses.csv (written by calibrate);
+    an InputError naming the file when it is missing, not a poses table, or lacks one of them."""
+    try:
+        table = pd.read_csv(path, dtype={"config": str}).set_index("config")[["x", "y", "z", "qw", "qx", "qy", "qz"]].astype(float)
+    except FileNotFoundError:
+        raise InputError(path, "", "no such file (calibrate writes it beside results.json)") from None
+    except (KeyError, ValueError, pd.errors.ParserError, pd.errors.EmptyDataError) as exc:
+        raise InputError(path, "", f"not a poses.csv (config, x, y, z, qw, qx, qy, qz): {' '.join(str(exc).split())}") from None
+    missing = [c for c in ids if c not in table.index]
+    if missing:
+        raise InputError(path, "", f"no pose of {', '.join(missing[:5])}{' …' if len(missing) > 5 else ''}, "
+                         "identification configurations of results.json")
+    rows = table.loc[list(ids)].to_numpy()
+    return rows[:, :3], quaternion_to_matrix(rows[:, 3:])
+
+
 def trial_setup(doc: ResultsFile) -> TrialSetup:
     """The TrialSetup of a results folder: its identified robot (with the [uncertainty] calibrated from) as
     the truth, the estimated poses of the identification configurations, and what was measured there."""
@@ -174,10 +191,8 @@ def trial_setup(doc: ResultsFile) -> TrialSetup:
     truth = doc.robot()
     nominal = doc.nominal_robot()
     meas = load_measurements(directory / MEASUREMENTS, truth.m)
-    poses = pd.read_csv(directory / "poses.csv", dtype={"config": str}).set_index("config")
     ident = meas.subset(np.isin(meas.ids, doc.residual_details.identification.ids))
-    P = poses.loc[list(ident.ids), ["x", "y", "z"]].to_numpy()
-    R = quaternion_to_matrix(poses.loc[list(ident.ids), ["qw", "qx", "qy", "qz"]].to_numpy())
+    P, R = _poses(directory / "poses.csv", ident.ids)
     truth = replace(truth, uncertainty=nominal.uncertainty)
     has = ident.has_tracker if not doc.self_calibration else np.zeros(len(ident), bool)
     tensions = None

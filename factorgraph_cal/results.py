@@ -2,16 +2,20 @@
 from __future__ import annotations
 
 import json
+import types
+import typing
 from dataclasses import dataclass, field
+from functools import lru_cache
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
 
+from .cables import MODELS
 from .covariance import Considered, Covariance
-from .graph import ANCHORS, ATTACHMENTS, OFFSETS, RADII, STIFFNESS, TARGETS, ParameterLayout
+from .graph import ANCHORS, ATTACHMENTS, KERNELS, METHODS, OFFSETS, RADII, STIFFNESS, TARGETS, ParameterLayout
 from .io import InputError, atomic_write, load_robot, save_measurements, save_poses, save_robot
-from .pipeline import Outlier, Stage
+from .pipeline import SCHEMES, Outlier, Stage
 from .robot import Robot, Uncertainty
 from .units import MM
 
@@ -590,20 +594,52 @@ class ResultsFile:
 
 
 class _Keys:
-    """A JSON object of results.json whose missing keys are an InputError naming the file and the key."""
+    """A JSON object of results.json whose missing keys, and values of the wrong type or shape, are an
+    InputError naming the file and the key (dotted: residuals.identification.final_mean)."""
 
     def __init__(self, path: Path, doc, where: str = ""):
         if not isinstance(doc, dict):
-            raise InputError(path, where or "top level", f"expected an object, found {type(doc).__name__}")
+            raise InputError(path, f"key {where}" if where else "top level", f"expected an object, found {_shown(doc)}")
         self.path, self.doc, self.where = path, doc, where
 
     def _name(self, key: str) -> str:
         return f"{self.where}.{key}" if self.where else key
 
+    def error(self, key: str, reason: str) -> InputError:
+        """The InputError of a bad value at ``key``."""
+        return InputError(self.path, f"key {self._name(key)}", reason)
+
     def __getitem__(self, key: str):
         if key not in self.doc:
-            raise InputError(self.path, f"key {self._name(key)}", "missing")
+            raise self.error(key, "missing")
         return self.doc[key]
+
+    def get(self, key: str, hint, shape: tuple | None = None, choices=None):
+        """The value at ``key`` checked against the type ``hint`` (float: a number, int, bool, str,
+        list[str], tuple[str, str], X | None; np.ndarray: numbers, of ``shape`` if given, returned as an
+        array) and, for strings, ``choices``."""
+        return self._checked(key, self[key], hint, shape, choices)
+
+    def optional(self, key: str, hint, default, **check):
+        """get for a key written only since a later version of the format (absent: ``default``)."""
+        return self.get(key, hint, **check) if key in self.doc else default
+
+    def _checked(self, key: str, value, hint, shape=None, choices=None):
+        if not _fits(value, hint):
+            item = _item_type(hint)
+            if item is not None and isinstance(value, list):  # name the element that is wrong
+                k = next(k for k, v in enumerate(value) if not _fits(v, item))
+                raise self.error(f"{key}[{k}]", f"expected {_describe(item)}, found {_shown(value[k])}")
+            raise self.error(key, f"expected {_describe(hint)}, found {_shown(value)}")
+        if choices is not None and value is not None:
+            bad = next((v for v in (value if isinstance(value, list) else [value]) if v not in choices), None)
+            if bad is not None:
+                raise self.error(key, f"{_shown(bad)} is not one of {', '.join(choices)}")
+        if value is not None and _is_array(hint):
+            value = np.asarray(value, dtype=float)
+            if shape is not None and (len(shape) != value.ndim or any(n is not None and n != k for n, k in zip(shape, value.shape))):
+                raise self.error(key, f"expected {_shape_text(shape)} numbers, found {_shape_text(value.shape)}")
+        return value
 
     def sub(self, key: str) -> _Keys | None:
         """The object at ``key`` (None where the file has null)."""
@@ -616,32 +652,122 @@ class _Keys:
         if value is None:
             return None
         if not isinstance(value, list):
-            raise InputError(self.path, f"key {self._name(key)}", f"expected a list, found {type(value).__name__}")
+            raise self.error(key, f"expected a list, found {_shown(value)}")
         return [_Keys(self.path, v, f"{self._name(key)}[{k}]") for k, v in enumerate(value)]
 
-    def build(self, cls, **convert):
-        """``cls`` from the keys of its fields, each passed through ``convert[field]`` if given; a field
-        with a default may be missing (an optional entry written only when set)."""
+    def build(self, cls, shapes: dict | None = None, **convert):
+        """``cls`` from the keys of its fields, each checked against the field's type (and its shape in
+        ``shapes``: arrays come back as numpy arrays), then passed through ``convert[field]`` if given; a
+        field with a default may be missing (an optional entry written only when set)."""
         from dataclasses import MISSING, fields
 
+        hints = _hints(cls)
         out = {}
         for f in fields(cls):
             if f.name not in self.doc and (f.default is not MISSING or f.default_factory is not MISSING):
                 continue
-            value = self[f.name]
+            value = self._checked(f.name, self[f.name], hints[f.name], (shapes or {}).get(f.name))
             out[f.name] = convert[f.name](value) if f.name in convert and value is not None else value
         return cls(**out)
 
 
-def _array(value) -> np.ndarray:
-    return np.asarray(value, dtype=float)
+@lru_cache(maxsize=None)
+def _hints(cls) -> dict:
+    """The field types of a dataclass, resolved (its module uses postponed annotations)."""
+    return typing.get_type_hints(cls)
+
+
+def _is_number(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def _numbers(value) -> bool:
+    """A number or a (nested, regular) list of numbers."""
+    def leaves(v):
+        return _is_number(v) or (isinstance(v, list) and all(map(leaves, v)))
+    if not leaves(value):
+        return False
+    try:
+        np.asarray(value, dtype=float)
+    except ValueError:  # ragged
+        return False
+    return True
+
+
+def _union(hint) -> tuple | None:
+    return typing.get_args(hint) if typing.get_origin(hint) in (typing.Union, types.UnionType) else None
+
+
+def _item_type(hint):
+    """X of a hint list[X] (or list[X] | None), else None."""
+    for h in _union(hint) or (hint,):
+        if typing.get_origin(h) is list and typing.get_args(h):
+            return typing.get_args(h)[0]
+    return None
+
+
+def _is_array(hint) -> bool:
+    return hint is np.ndarray or np.ndarray in (_union(hint) or ())
+
+
+def _fits(value, hint) -> bool:
+    """Whether a JSON value is of the type ``hint`` (a field annotation)."""
+    if (options := _union(hint)) is not None:
+        return any(_fits(value, h) for h in options)
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if hint is type(None):
+        return value is None
+    if hint is float:
+        return _is_number(value)
+    if hint is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    if hint in (bool, str):
+        return isinstance(value, hint)
+    if hint is np.ndarray:
+        return _numbers(value)
+    if hint is list or origin is list:
+        return isinstance(value, list) and (not args or all(_fits(v, args[0]) for v in value))
+    if origin is tuple:
+        return isinstance(value, list) and len(value) == len(args) and all(map(_fits, value, args))
+    if hint is dict or origin is dict:
+        return isinstance(value, dict)
+    return True
+
+
+_PLURAL = {float: "numbers", int: "integers", str: "strings", bool: "booleans"}
+
+
+def _describe(hint) -> str:
+    """The type ``hint`` in words: 'a number', 'a list of strings', 'a string or null'."""
+    if (options := _union(hint)) is not None:
+        return " or ".join("null" if h is type(None) else _describe(h) for h in options)
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if hint is list or origin is list:
+        return (f"a list of {_PLURAL[args[0]]}" if args[0] in _PLURAL else f"a list, each {_describe(args[0])}") if args else "a list"
+    if origin is tuple:
+        return f"a list [{', '.join(_describe(a).split(' ', 1)[1] for a in args)}]"
+    return {float: "a number", int: "an integer", bool: "true or false", str: "a string", np.ndarray: "an array of numbers",
+            dict: "an object"}.get(hint, "an object")
+
+
+def _shown(value) -> str:
+    """A JSON value as the message shows it (cut after 40 characters)."""
+    text = json.dumps(value, ensure_ascii=False)
+    return text if len(text) <= 40 else text[:39] + "…"
+
+
+def _shape_text(shape) -> str:
+    return "×".join("n" if n is None else str(n) for n in shape) if shape else "a single number"
 
 
 def load_results(directory) -> ResultsFile:
     """DIR/results.json (written by `calibrate` or write_results) as a ResultsFile.
 
-    Raises InputError (one line naming the file) when the file is missing, is not JSON, has no
-    ``schema_version`` or a newer one than this version reads, or lacks a key (named, dotted)."""
+    Raises InputError (one line naming the file and the key, dotted) when the file is missing, is not
+    JSON, has no ``schema_version`` or a newer one than this version reads, lacks a key, or holds a
+    value of the wrong type (a string where a number belongs), shape (an anchor of 2 numbers, a
+    residual table of another number of cables) or name (covariance names of other cables or groups
+    than ``cables`` and ``estimate``)."""
     d = Path(directory)
     path = d / RESULTS
     try:
@@ -669,48 +795,83 @@ def load_results(directory) -> ResultsFile:
 def _considered(doc: _Keys) -> list[Considered]:
     """results.json ``considered``: the held groups whose σ the covariance includes (a file written
     before consider covariances has none: its covariance is the data's alone)."""
-    if "considered" not in doc.doc:
-        return []
-    groups = doc.sub("considered")
-    if groups is None:
-        return []
-    return [Considered(name, list(g["names"]), _array(g["sigma"])) for name in groups.doc for g in [groups.sub(name)]]
+    groups = doc.sub("considered") if "considered" in doc.doc else None
+    out = []
+    for name in [] if groups is None else groups.doc:
+        g = groups.sub(name)
+        names = g.get("names", list[str])
+        out.append(Considered(name, names, g.get("sigma", np.ndarray, shape=(len(names),))))
+    return out
+
+
+def _table(t: _Keys, m: int) -> ResidualTable:
+    """results.json ``residual_details.*``: |f| of len(ids) configurations × m cables."""
+    rows = (len(t.get("ids", list[str])), m)
+    return t.build(ResidualTable, shapes={"initial": rows, "final": rows})
+
+
+FRAMES = ("tracker", "base", "nominal")
+"""results.json ``frame``: the frames the results can be in."""
 
 
 def _results_file(d: Path, doc: _Keys, version: int) -> ResultsFile:
+    """The ResultsFile of a results.json, every value checked against its field's type, every array
+    against the m cables of ``cables`` (and the J targets of ``targets``), the covariance's names against
+    both and ``estimate``."""
     res, det, idf, cov = doc.sub("residuals"), doc.sub("residual_details"), doc.sub("identifiability"), doc.sub("covariance")
     val, val_det = doc.sub("validation"), det.sub("validation")
     pairs = doc.items("pair_errors")
+    m = len(doc.items("cables"))
+    point = (3,)
+    cables = [c.build(CableRow, shapes={"anchor": point, "anchor_sigma": point, "attachment": point, "attachment_sigma": point})
+              for c in doc.items("cables")]
+    targets = None if doc.doc.get("targets") is None else [
+        t.build(TargetRow, shapes={"position": point, "position_sigma": point}) for t in doc.items("targets")]
+    names = cov.get("names", list[str])
+    try:
+        layout = ParameterLayout.from_names(names)
+    except ValueError as exc:
+        raise cov.error("names", str(exc)) from None
+    if layout.m != m:
+        raise cov.error("names", f"parameters of {layout.m} cables, but the file has {m} in cables")
+    if layout.targets > len(targets or []):
+        raise cov.error("names", f"parameters of {layout.targets} targets, but the file has {len(targets or [])} in targets")
+    estimate = doc.get("estimate", list[str])
+    if estimate != [g.name for g in layout.groups]:
+        raise doc.error("estimate", f"{_shown(estimate)} is not the groups of covariance.names ({', '.join(g.name for g in layout.groups)})")
+    gauge = doc.get("gauge", list[str] | None)
+    if any(n not in names for n in gauge or []):
+        raise doc.error("gauge", f"{_shown(next(n for n in gauge if n not in names))} is not one of covariance.names")
+    self_calibration = doc.get("self_calibration", bool)
+    nominal_shapes = {"anchors": (m, 3), "offsets": (m,), "attachments": (m, 3), "targets": (None if targets is None else len(targets), 3)}
     return ResultsFile(
         directory=d, schema_version=version,
-        method=doc["method"], self_calibration=bool(doc["self_calibration"]), scheme=doc["scheme"], robust=doc["robust"],
-        converged=bool(doc["converged"]), iterations=int(doc["iterations"]),
+        method=doc.get("method", str, choices=METHODS), self_calibration=self_calibration,
+        scheme=doc.get("scheme", str, choices=SCHEMES), robust=doc.get("robust", str, choices=KERNELS),
+        converged=doc.get("converged", bool), iterations=doc.get("iterations", int),
         stages=[s.build(Stage) for s in doc.items("stages")],
-        gauge=doc["gauge"], gauge_note=doc["gauge_note"],
-        cables=[c.build(CableRow, anchor=_array, anchor_sigma=_array, attachment=_array, attachment_sigma=_array)
-                for c in doc.items("cables")],
-        covariance=Covariance(names=list(cov["names"]), matrix=_array(cov["matrix"]).reshape(len(cov["names"]), len(cov["names"])),
+        gauge=gauge, gauge_note=doc.get("gauge_note", str | None),
+        cables=cables,
+        covariance=Covariance(names=names, matrix=cov.get("matrix", np.ndarray, shape=(len(names), len(names))),
                               considered=_considered(doc)),
         chi2=doc.sub("chi2").build(Chi2),
-        correlated_pairs=[(a, b, float(r)) for a, b, r in doc["correlated_pairs"]],
+        correlated_pairs=[(a, b, float(r)) for a, b, r in doc.get("correlated_pairs", list[tuple[str, str, float]])],
         outliers=[o.build(Outlier) for o in doc.items("outlier_details")],
         residuals=Residuals(res.sub("identification").build(IdentificationResiduals),
                             None if res.sub("validation") is None else res.sub("validation").build(ValidationResiduals)),
         validation=None if val is None else ValidationSummary(
-            pairs=int(val["pairs"]), positioning_error_pct=val.sub("positioning_error_pct").build(ErrorSummary),
-            orienting_error_pct=val.sub("orienting_error_pct").build(ErrorSummary), registration=val["registration"]),
+            pairs=val.get("pairs", int), positioning_error_pct=val.sub("positioning_error_pct").build(ErrorSummary),
+            orienting_error_pct=val.sub("orienting_error_pct").build(ErrorSummary), registration=val.get("registration", str | None)),
         configurations=[c.build(ConfigurationCost) for c in doc.items("configurations")],
-        warnings=list(doc["warnings"]), robot_name=doc["robot_name"], estimate=list(doc["estimate"]),
-        nominal=doc.sub("nominal").build(Parameters, anchors=_array, offsets=_array, attachments=_array, targets=_array),
+        warnings=doc.get("warnings", list[str]), robot_name=doc.get("robot_name", str), estimate=estimate,
+        nominal=doc.sub("nominal").build(Parameters, shapes=nominal_shapes),
         uncertainty=doc.sub("uncertainty").build(Uncertainty, **{k: float for k in Uncertainty.FIELDS + Uncertainty.OPTIONAL_FIELDS}),
-        identifiability=idf.build(IdentifiabilitySummary, singular_values=_array),
-        residual_details=ResidualDetails(
-            det.sub("identification").build(ResidualTable, initial=_array, final=_array),
-            None if val_det is None else val_det.build(ResidualTable, initial=_array, final=_array)),
+        identifiability=idf.build(IdentifiabilitySummary, shapes={"singular_values": (None,)}),
+        residual_details=ResidualDetails(_table(det.sub("identification"), m), None if val_det is None else _table(val_det, m)),
         pair_errors=None if pairs is None else [p.build(PairError, pair=tuple) for p in pairs],
         tracker_frame=None if doc.doc.get("tracker_frame") is None else doc.sub("tracker_frame").build(
-            TrackerFrameSummary, position=_array, quaternion=_array, covariance=_array, sigma_rotation=_array, sigma_position=_array),
-        frame=doc.doc.get("frame", "nominal" if doc["self_calibration"] else "tracker"),
-        targets=None if doc.doc.get("targets") is None else [t.build(TargetRow, position=_array, position_sigma=_array) for t in doc.items("targets")],
-        cable_model=str(doc.doc.get("cable_model", "inextensible")),
+            TrackerFrameSummary, shapes={"position": point, "quaternion": (4,), "covariance": (6, 6), "sigma_rotation": point, "sigma_position": point}),
+        frame=doc.optional("frame", str, "nominal" if self_calibration else "tracker", choices=FRAMES),
+        targets=targets,
+        cable_model=doc.optional("cable_model", str, "inextensible", choices=MODELS),
     )

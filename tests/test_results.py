@@ -155,6 +155,85 @@ def test_a_missing_key_is_named(odr, tmp_path):
         load_results(tmp_path / "nowhere")
 
 
+def _set(path, value):
+    """A change of results.json: the value at ``path`` (keys and list indices) set to ``value``."""
+    def change(doc):
+        for k in path[:-1]:
+            doc = doc[k]
+        doc[path[-1]] = value(doc[path[-1]]) if callable(value) else value
+    return change
+
+
+WRONG_VALUES = [  # (change, the key named, the reason given)
+    (_set(["chi2", "value"], "abc"), "chi2.value", 'expected a number, found "abc"'),
+    (_set(["converged"], "yes"), "converged", 'expected true or false, found "yes"'),
+    (_set(["iterations"], 3.5), "iterations", "expected an integer, found 3.5"),
+    (_set(["warnings"], "none"), "warnings", 'expected a list of strings, found "none"'),
+    (_set(["gauge_note"], 7), "gauge_note", "expected a string or null, found 7"),
+    (_set(["method"], "lsq"), "method", '"lsq" is not one of wls, odr, chi2'),
+    (_set(["cables", 2, "anchor"], [1.0, 2.0]), "cables[2].anchor", "expected 3 numbers, found 2"),
+    (_set(["cables", 2, "anchor_sigma"], [0.0, "0", 0.0]), "cables[2].anchor_sigma", 'expected an array of numbers, found [0.0, "0", 0.0]'),
+    (_set(["nominal", "offsets"], lambda v: v[:-1]), "nominal.offsets", "expected 8 numbers, found 7"),
+    (_set(["residual_details", "identification", "final"], lambda t: [r[:-1] for r in t]), "residual_details.identification.final",
+     "expected 30×8 numbers, found 30×7"),
+    (_set(["covariance", "matrix"], lambda c: c[:-1]), "covariance.matrix", "expected 32×32 numbers, found 31×32"),
+    (_set(["covariance", "names", 0], "q1.x"), "covariance.names", "not a parameter name: 'q1.x'"),
+    (_set(["cables"], lambda c: c[:-1]), "covariance.names", "parameters of 8 cables, but the file has 7 in cables"),
+    (_set(["estimate"], ["anchors"]), "estimate", '["anchors"] is not the groups of covariance.names (anchors, offsets)'),
+    (_set(["outlier_details", 0, "cables"], ["1"]), "outlier_details[0].cables[0]", 'expected an integer, found "1"'),
+    (_set(["correlated_pairs", 0], ["a1.x", 0.5]), "correlated_pairs[0]", 'expected a list [string, string, number], found ["a1.x", 0.5]'),
+]
+
+
+@pytest.mark.parametrize("change, key, reason", WRONG_VALUES, ids=[k for _, k, _ in WRONG_VALUES])
+def test_a_value_of_the_wrong_type_or_shape_is_named_in_one_line(odr, tmp_path, change, key, reason):
+    """Audit 17 Dec item 2: the typed loader checks what it reads (numbers are numbers, arrays have
+    the shape of m cables, names match), so a wrong value is one line naming the file and the key."""
+    from factorgraph_cal.io import InputError
+    from factorgraph_cal.results import load_results, write_results
+
+    write_results(odr, tmp_path)
+    assert load_results(tmp_path).chi2.dof == odr.diagnostics.dof  # the file as written loads
+    path = _rewrite(tmp_path, change)
+    with pytest.raises(InputError) as exc:
+        load_results(tmp_path)
+    assert str(exc.value) == f"{path}: key {key}: {reason}"
+
+
+@pytest.mark.parametrize("command", ["report", "certify"])
+def test_report_and_certify_of_a_wrong_value_exit_2_with_one_line(odr, data, tmp_path, capsys, command):
+    """`certify` crashed on chi2.value = "abc" (a format code applied to a string) and `report`
+    accepted it silently: both now say which key of which file, on one line, exit 2, write nothing."""
+    from factorgraph_cal import cli
+    from factorgraph_cal.results import write_results
+
+    write_results(odr, tmp_path, data[1])
+    path = _rewrite(tmp_path, _set(["chi2", "value"], "abc"))
+    before = sorted(p.name for p in tmp_path.iterdir())
+    assert cli.main([command, str(tmp_path), *(["--trials", "10", "--quiet"] if command == "certify" else [])]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f'error: {path}: key chi2.value: expected a number, found "abc"']
+    assert sorted(p.name for p in tmp_path.iterdir()) == before
+
+
+def test_certify_of_poses_that_do_not_match_exits_2_with_one_line(odr, data, tmp_path, capsys):
+    """certify reads DIR/poses.csv at the identification configurations of results.json: a missing
+    file or configuration is one line naming poses.csv (it was a pandas KeyError traceback)."""
+    from factorgraph_cal import cli
+    from factorgraph_cal.results import write_results
+
+    write_results(odr, tmp_path, data[1])
+    poses = tmp_path / "poses.csv"
+    lines = poses.read_text().splitlines(keepends=True)
+    gone = lines[2].split(",")[0]
+    poses.write_text("".join(lines[:2] + lines[3:]))
+    assert cli.main(["certify", str(tmp_path), "--trials", "10", "--quiet"]) == 2
+    assert capsys.readouterr().err.strip().splitlines() == [f"error: {poses}: no pose of {gone}, identification configurations of results.json"]
+    poses.unlink()
+    assert cli.main(["certify", str(tmp_path), "--trials", "10", "--quiet"]) == 2
+    assert capsys.readouterr().err.strip().splitlines() == [f"error: {poses}: no such file (calibrate writes it beside results.json)"]
+
+
 def test_validation_fk_to_an_inconsistent_residual_is_counted_apart_and_recorded(odr, data, tmp_path):
     """Issue 11 §4: FK_LS that converges to a residual inconsistent with σ_cable_length is counted apart,
     in the Result, the summary and results.json. The bundled nominal offsets are centimetres off, so
