@@ -636,7 +636,10 @@ class _Keys:
             if bad is not None:
                 raise self.error(key, f"{_shown(bad)} is not one of {', '.join(choices)}")
         if value is not None and _is_array(hint):
-            value = np.asarray(value, dtype=float)
+            try:
+                value = np.asarray(value, dtype=float)
+            except ValueError:  # rows of unequal length
+                raise self.error(key, f"expected an array of numbers, found rows of unequal length: {_shown(value)}") from None
             if shape is not None and (len(shape) != value.ndim or any(n is not None and n != k for n, k in zip(shape, value.shape))):
                 raise self.error(key, f"expected {_shape_text(shape)} numbers, found {_shape_text(value.shape)}")
         return value
@@ -659,45 +662,44 @@ class _Keys:
         """``cls`` from the keys of its fields, each checked against the field's type (and its shape in
         ``shapes``: arrays come back as numpy arrays), then passed through ``convert[field]`` if given; a
         field with a default may be missing (an optional entry written only when set)."""
-        from dataclasses import MISSING, fields
-
-        hints = _hints(cls)
         out = {}
-        for f in fields(cls):
-            if f.name not in self.doc and (f.default is not MISSING or f.default_factory is not MISSING):
+        for name, hint, optional in _fields(cls):
+            if optional and name not in self.doc:
                 continue
-            value = self._checked(f.name, self[f.name], hints[f.name], (shapes or {}).get(f.name))
-            out[f.name] = convert[f.name](value) if f.name in convert and value is not None else value
+            value = self._checked(name, self[name], hint, shapes.get(name) if shapes else None)
+            out[name] = convert[name](value) if name in convert and value is not None else value
         return cls(**out)
 
 
 @lru_cache(maxsize=None)
-def _hints(cls) -> dict:
-    """The field types of a dataclass, resolved (its module uses postponed annotations)."""
-    return typing.get_type_hints(cls)
+def _fields(cls) -> tuple:
+    """(name, type, has a default) of each field of a dataclass, its types resolved (its module uses
+    postponed annotations)."""
+    from dataclasses import MISSING, fields
+
+    hints = typing.get_type_hints(cls)
+    return tuple((f.name, hints[f.name], f.default is not MISSING or f.default_factory is not MISSING) for f in fields(cls))
 
 
-def _is_number(value) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool)
+_NUMBER_TYPES = frozenset((int, float))  # what json.loads makes of a number (True is a bool, not one)
 
 
 def _numbers(value) -> bool:
-    """A number or a (nested, regular) list of numbers."""
-    def leaves(v):
-        return _is_number(v) or (isinstance(v, list) and all(map(leaves, v)))
-    if not leaves(value):
+    """A number or a nested list of numbers (rows of unequal length are found when made an array)."""
+    t = type(value)
+    if t in _NUMBER_TYPES:
+        return True
+    if t is not list:
         return False
-    try:
-        np.asarray(value, dtype=float)
-    except ValueError:  # ragged
-        return False
-    return True
+    return all(type(v) in _NUMBER_TYPES for v in value) or all(type(v) is list and _numbers(v) for v in value)
 
 
+@lru_cache(maxsize=None)
 def _union(hint) -> tuple | None:
     return typing.get_args(hint) if typing.get_origin(hint) in (typing.Union, types.UnionType) else None
 
 
+@lru_cache(maxsize=None)
 def _item_type(hint):
     """X of a hint list[X] (or list[X] | None), else None."""
     for h in _union(hint) or (hint,):
@@ -706,32 +708,40 @@ def _item_type(hint):
     return None
 
 
+@lru_cache(maxsize=None)
 def _is_array(hint) -> bool:
     return hint is np.ndarray or np.ndarray in (_union(hint) or ())
 
 
 def _fits(value, hint) -> bool:
     """Whether a JSON value is of the type ``hint`` (a field annotation)."""
+    return _checker(hint)(value)
+
+
+@lru_cache(maxsize=None)
+def _checker(hint):
+    """The test value → whether it is of the type ``hint``, made once per hint (a file holds thousands of values)."""
     if (options := _union(hint)) is not None:
-        return any(_fits(value, h) for h in options)
+        checks = tuple(map(_checker, options))
+        return lambda v: any(c(v) for c in checks)
     origin, args = typing.get_origin(hint), typing.get_args(hint)
     if hint is type(None):
-        return value is None
+        return lambda v: v is None
     if hint is float:
-        return _is_number(value)
-    if hint is int:
-        return isinstance(value, int) and not isinstance(value, bool)
-    if hint in (bool, str):
-        return isinstance(value, hint)
+        return lambda v: type(v) in _NUMBER_TYPES
+    if hint in (int, bool, str):
+        return lambda v: type(v) is hint
     if hint is np.ndarray:
-        return _numbers(value)
+        return _numbers
     if hint is list or origin is list:
-        return isinstance(value, list) and (not args or all(_fits(v, args[0]) for v in value))
+        item = _checker(args[0]) if args else None
+        return lambda v: type(v) is list and (item is None or all(map(item, v)))
     if origin is tuple:
-        return isinstance(value, list) and len(value) == len(args) and all(map(_fits, value, args))
+        items = tuple(map(_checker, args))
+        return lambda v: type(v) is list and len(v) == len(items) and all(c(x) for c, x in zip(items, v))
     if hint is dict or origin is dict:
-        return isinstance(value, dict)
-    return True
+        return lambda v: type(v) is dict
+    return lambda v: True  # an object: built by its own _Keys
 
 
 _PLURAL = {float: "numbers", int: "integers", str: "strings", bool: "booleans"}

@@ -181,6 +181,9 @@ WRONG_VALUES = [  # (change, the key named, the reason given)
     (_set(["cables"], lambda c: c[:-1]), "covariance.names", "parameters of 8 cables, but the file has 7 in cables"),
     (_set(["estimate"], ["anchors"]), "estimate", '["anchors"] is not the groups of covariance.names (anchors, offsets)'),
     (_set(["outlier_details", 0, "cables"], ["1"]), "outlier_details[0].cables[0]", 'expected an integer, found "1"'),
+    (_set(["identifiability", "singular_values"], [[1.0, 2.0], [3.0]]), "identifiability.singular_values",
+     "expected an array of numbers, found rows of unequal length: [[1.0, 2.0], [3.0]]"),
+    (_set(["cables", 0, "offset"], True), "cables[0].offset", "expected a number, found true"),
     (_set(["correlated_pairs", 0], ["a1.x", 0.5]), "correlated_pairs[0]", 'expected a list [string, string, number], found ["a1.x", 0.5]'),
 ]
 
