@@ -11,7 +11,6 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .cables import MODELS
 from .covariance import Considered, Covariance
 from .graph import ANCHORS, ATTACHMENTS, KERNELS, METHODS, OFFSETS, RADII, STIFFNESS, TARGETS, ParameterLayout
 from .io import InputError, atomic_write, load_robot, save_measurements, save_poses, save_robot
@@ -828,6 +827,8 @@ def _results_file(d: Path, doc: _Keys, version: int) -> ResultsFile:
     """The ResultsFile of a results.json, every value checked against its field's type, every array
     against the m cables of ``cables`` (and the J targets of ``targets``), the covariance's names against
     both and ``estimate``."""
+    from .cables import MODELS  # here: the cable check is not needed to import results
+
     res, det, idf, cov = doc.sub("residuals"), doc.sub("residual_details"), doc.sub("identifiability"), doc.sub("covariance")
     val, val_det = doc.sub("validation"), det.sub("validation")
     pairs = doc.items("pair_errors")
