@@ -29,11 +29,12 @@ from .graph import ParameterLayout
 from .io import InputError, atomic_write, load_measurements
 from .rotations import quaternion_to_matrix
 from .measurements import IDENTIFICATION, Measurements
-from .results import MEASUREMENTS, MM_PER_M, RESULTS, ResultsFile, load_results
+from .results import MEASUREMENTS, RESULTS, ResultsFile, load_results
 from .robot import unwound_lengths
 from .simulate import in_tracker_frame, perturb, perturb_targets, reference_readings, target_readings, tracker_readings
 from .solve import calibrate
 from .trials import run_trials
+from .units import MM
 
 CONDITION_BOUND = 1e5
 CHI2_TAIL = 0.005  # two-sided: the χ² statistic must not fall in either 0.5 % tail
@@ -90,8 +91,9 @@ class Certificate:
 
 
 @dataclass(frozen=True)
-class _Setup:
-    """What a Monte Carlo trial needs (picklable)."""
+class TrialSetup:
+    """What a Monte Carlo trial needs (picklable): the identified robot taken as the truth, the poses
+    and what the user's data measured at them (trial_setup)."""
 
     truth: object
     positions: np.ndarray
@@ -115,7 +117,7 @@ def _groups(names: list[str]) -> dict[str, list[int]]:
     return ParameterLayout.from_names(names).indices()
 
 
-def _trial(setup: _Setup, seed: int) -> dict[str, tuple[float, int]]:
+def trial(setup: TrialSetup, seed: int) -> dict[str, tuple[float, int]]:
     """One trial: measurements simulated from the truth, recalibrated; NEES per parameter group."""
     rng = np.random.default_rng(seed)
     truth, u = setup.truth, setup.truth.uncertainty
@@ -165,15 +167,32 @@ def estimate_error(result, truth) -> np.ndarray:
     return layout.of_robot(result.robot) - layout.of_robot(truth.with_parameters(anchors=anchors))
 
 
-def _setup(doc: ResultsFile) -> _Setup:
+def _poses(path: Path, ids) -> tuple[np.ndarray, np.ndarray]:
+    """Positions and rotations of the configurations ``ids`` in DIR/poses.csv (written by calibrate);
+    an InputError naming the file when it is missing, not a poses table, or lacks one of them."""
+    try:
+        table = pd.read_csv(path, dtype={"config": str}).set_index("config")[["x", "y", "z", "qw", "qx", "qy", "qz"]].astype(float)
+    except FileNotFoundError:
+        raise InputError(path, "", "no such file (calibrate writes it beside results.json)") from None
+    except (KeyError, ValueError, pd.errors.ParserError, pd.errors.EmptyDataError) as exc:
+        raise InputError(path, "", f"not a poses.csv (config, x, y, z, qw, qx, qy, qz): {' '.join(str(exc).split())}") from None
+    missing = [c for c in ids if c not in table.index]
+    if missing:
+        raise InputError(path, "", f"no pose of {', '.join(missing[:5])}{' …' if len(missing) > 5 else ''}, "
+                         "identification configurations of results.json")
+    rows = table.loc[list(ids)].to_numpy()
+    return rows[:, :3], quaternion_to_matrix(rows[:, 3:])
+
+
+def trial_setup(doc: ResultsFile) -> TrialSetup:
+    """The TrialSetup of a results folder: its identified robot (with the [uncertainty] calibrated from) as
+    the truth, the estimated poses of the identification configurations, and what was measured there."""
     directory = doc.directory
     truth = doc.robot()
     nominal = doc.nominal_robot()
     meas = load_measurements(directory / MEASUREMENTS, truth.m)
-    poses = pd.read_csv(directory / "poses.csv", dtype={"config": str}).set_index("config")
     ident = meas.subset(np.isin(meas.ids, doc.residual_details.identification.ids))
-    P = poses.loc[list(ident.ids), ["x", "y", "z"]].to_numpy()
-    R = quaternion_to_matrix(poses.loc[list(ident.ids), ["qw", "qx", "qy", "qz"]].to_numpy())
+    P, R = _poses(directory / "poses.csv", ident.ids)
     truth = replace(truth, uncertainty=nominal.uncertainty)
     has = ident.has_tracker if not doc.self_calibration else np.zeros(len(ident), bool)
     tensions = None
@@ -190,7 +209,7 @@ def _setup(doc: ResultsFile) -> _Setup:
             raise InputError(directory / RESULTS, "tracker_frame.references",
                              "missing: which [[references]] tied the frame is not recorded (calibrate again with this version to certify it)")
         references = tuple(f.references)
-    return _Setup(truth, P, R, has, tuple(ident.ids), doc.method, doc.self_calibration, tuple(doc.estimate), tensions, seen, frame, references)
+    return TrialSetup(truth, P, R, has, tuple(ident.ids), doc.method, doc.self_calibration, tuple(doc.estimate), tensions, seen, frame, references)
 
 
 def certify(directory, trials: int = 100, jobs: int = 1, progress: bool = True, seed: int = 0,
@@ -209,14 +228,14 @@ def certify(directory, trials: int = 100, jobs: int = 1, progress: bool = True, 
     checks.append(Check("χ² of whitened residuals", f"{c2:.1f} (dof {dof})", f"in [{lo:.1f}, {hi:.1f}]", bool(lo <= c2 <= hi)))
     val = doc.residuals.validation
     if val:
-        checks.append(Check("validation residual", f"{val.final_mean * MM_PER_M:.4f} mm", f"≤ nominal {val.initial_mean * MM_PER_M:.4f} mm",
+        checks.append(Check("validation residual", f"{val.final_mean / MM:.4f} mm", f"≤ nominal {val.initial_mean / MM:.4f} mm",
                             val.final_mean <= val.initial_mean))
     if doc.validation:
         p = doc.validation.positioning_error_pct
         checks.append(Check("validation positioning", f"{p.final_mean:.3g} %", f"≤ nominal {p.initial_mean:.3g} %", p.final_mean <= p.initial_mean))
-    setup = _setup(doc)
+    setup = trial_setup(doc)
     seeds = [seed * 1_000_003 + k for k in range(trials)]
-    outcomes = run_trials(_trial, seeds, shared=setup, jobs=jobs, scheduler=scheduler, progress=progress, desc="Monte Carlo")
+    outcomes = run_trials(trial, seeds, shared=setup, jobs=jobs, scheduler=scheduler, progress=progress, desc="Monte Carlo")
     tolerance = BINOMIAL_Z * np.sqrt(COVERAGE * (1 - COVERAGE) / trials)
     nees = {}
     for group in outcomes[0]:
