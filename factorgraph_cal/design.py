@@ -26,7 +26,7 @@ from tqdm import tqdm
 
 from .consider import CABLE_PARAMETERS, held_groups
 from .graph import Problem
-from .identifiability import RANK_RTOL
+from .identifiability import determined
 from .information import square_root_information
 from .pipeline import check_options, choose_gauges
 from .robot import Robot
@@ -260,11 +260,12 @@ class Designer:
         """The covariance of information M on the free parameters, as a p × p matrix."""
         p = len(self.problem.parameter_names())
         C = np.zeros((p, p))
-        lam = np.linalg.eigvalsh(M)
-        if lam[0] <= (RANK_RTOL ** 2) * lam[-1]:
+        prior = prior_information(self.problem)[np.ix_(self.free, self.free)] if self.problem.method == "chi2" else None
+        if not determined(*np.linalg.eigh(M), prior).all():  # calibrate's rule: a direction only the χ² priors determine counts
             C[self.free, self.free] = np.inf
             return C
-        C[np.ix_(self.free, self.free)] = np.linalg.inv(M)
+        d = np.sqrt(np.diag(M))  # Jacobi-scaled: µm encoders beside 2 cm priors put cond(M) at 10¹⁰
+        C[np.ix_(self.free, self.free)] = np.linalg.inv(M / np.outer(d, d)) / np.outer(d, d)
         return C
 
 

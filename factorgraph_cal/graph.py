@@ -867,7 +867,26 @@ def parameter_covariance(problem: Problem, graph: gtsam.NonlinearFactorGraph, va
     the whole graph, at a fraction of the cost. Raises RuntimeError when it is singular."""
     keys = gtsam.KeyVector(problem.parameter_keys())
     reduced = parameter_information(problem, graph, values)
-    return joint_parameter_covariance(gtsam.Marginals(reduced, values).jointMarginalCovariance(keys))
+    return condition_on_gauge(problem, joint_parameter_covariance(gtsam.Marginals(reduced, values).jointMarginalCovariance(keys)))
+
+
+def condition_on_gauge(problem: Problem, covariance: np.ndarray) -> np.ndarray:
+    """The covariance (parameter keys, GTSAM's variables) with the gauge's held components held
+    exactly: conditioned on them, P_ff − P_fh P_hh⁻¹ P_hf, held rows and columns 0 — the inverse of
+    the information on the free components alone, as the plan and the numpy covariance
+    (pose_eliminated) have it. Marginals sees the gauge as priors of σ HELD_SIGMA (1e-6 m), which
+    leave the rigid motion they fix that much variance: 1e-12 m², nothing beside σ_ρ = 0.1 mm, but
+    comparable to µm encoders' own, and the consider term, S = −P_x Λxc with Λxc ~ σ_ρ⁻², then
+    multiplies it into millimetres (tests/test_precision.py)."""
+    held = problem.layout.held_mask
+    if not held.any():
+        return covariance
+    free = np.flatnonzero(~held)
+    h = np.flatnonzero(held)
+    Pfh = covariance[np.ix_(free, h)]
+    out = np.zeros_like(covariance)
+    out[np.ix_(free, free)] = covariance[np.ix_(free, free)] - Pfh @ np.linalg.solve(covariance[np.ix_(h, h)], Pfh.T)
+    return out
 
 
 def joint_parameter_covariance(joint) -> np.ndarray:

@@ -166,11 +166,8 @@ def analyse_information(problem: Problem, information: np.ndarray, prior: np.nda
     lam, V = np.linalg.eigh(H)
     lam, V = lam[::-1], V[:, ::-1]
     s = np.sqrt(np.clip(lam, 0, None))
-    tol = RANK_RTOL * s[0]
-    observed = s > tol
-    if prior is not None and not observed.all():
-        from_prior = np.einsum("ij,ik,kj->j", V, np.asarray(prior, float)[np.ix_(free, free)], V)  # vᵀ H_prior v per direction
-        observed |= (lam > 0) & (from_prior >= PRIOR_SHARE * lam)
+    observed = determined(lam, V, None if prior is None else np.asarray(prior, float)[np.ix_(free, free)])
+    if not observed.all():
         order = np.argsort(~observed, kind="stable")  # the determined directions first, each part still by s
         s, V, lam = s[order], V[:, order], lam[order]
     rank = int(observed.sum())
@@ -183,6 +180,19 @@ def analyse_information(problem: Problem, information: np.ndarray, prior: np.nda
     weakest = _combination(free_names, V[:, -1])
     frame = _rigid_motions_in(V[:, rank:], layout, free, problem.robot.anchors)
     return Identifiability(free_names, sorted(held, key=names.index), s, rank, cond, base, combos, weakest, frame)
+
+
+def determined(lam: np.ndarray, V: np.ndarray, prior: np.ndarray | None = None) -> np.ndarray:
+    """Per eigenpair (λ_j, V[:, j]) of an information matrix: whether that direction is determined —
+    its singular value √λ above RANK_RTOL of the largest one, or (``prior``: the priors' information,
+    same variables) at least PRIOR_SHARE of its information from a prior (analyse_information). The
+    one rule of calibrate's identifiability and the plan's (design.Designer.embed)."""
+    s = np.sqrt(np.clip(lam, 0, None))
+    observed = s > RANK_RTOL * s.max()
+    if prior is not None and not observed.all():
+        from_prior = np.einsum("ij,ik,kj->j", V, prior, V)  # vᵀ H_prior v per direction
+        observed |= (lam > 0) & (from_prior >= PRIOR_SHARE * lam)
+    return observed
 
 
 def pivot_order(gram: np.ndarray) -> np.ndarray:

@@ -512,6 +512,10 @@ def covariance(problem: Problem, cg: CalibrationGraph, values, start: tuple[Prob
     information = layout.information_to_user(information)
     report = analyse_information(problem, information, parameter_factor_information(problem, cg, values, skip=cg.gauge_factors))
     if not report.identifiable:
+        # the covariance inverted back loses its weakest directions' information once their condition number
+        # nears 1/ε^½ (χ² from µm encoders: priors of 2,500 m⁻² beside data of 10¹³); the information itself decides
+        report = analyse(problem, cg, values)
+    if not report.identifiable:
         if start is not None:
             raise_if_unidentifiable(*start)
         raise NotIdentifiable(report, report.explain())

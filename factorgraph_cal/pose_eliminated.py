@@ -163,17 +163,21 @@ def covariance(problem: Problem, cg, values: gtsam.Values) -> tuple[np.ndarray, 
         return None
     Lxx, Lxc = information(problem, robot, P, R, rows, [h.parameter for h in consider.held_groups(problem)], tracker)
     Lxx = layout.information_to_stored(Lxx) + parameter_factor_information(problem, cg, values)
-    d = np.sqrt(np.diag(Lxx))
+    free = np.flatnonzero(~layout.held_mask)  # the gauge's held components are constants (graph.condition_on_gauge)
+    L = Lxx[np.ix_(free, free)]
+    d = np.sqrt(np.diag(L))
     if not (d > 0).all():
         return None
     try:
-        C = np.linalg.cholesky(Lxx / np.outer(d, d))
+        C = np.linalg.cholesky(L / np.outer(d, d))
     except np.linalg.LinAlgError:
         return None
     if np.diag(C).min() ** 2 < CHOLESKY_FLOOR:
         return None
     inv = np.linalg.inv(C)
-    return (inv.T @ inv) / np.outer(d, d), Lxc
+    out = np.zeros_like(Lxx)
+    out[np.ix_(free, free)] = (inv.T @ inv) / np.outer(d, d)
+    return out, Lxc
 
 
 def consider_covariance(problem: Problem, cg, values: gtsam.Values, covariance: np.ndarray):

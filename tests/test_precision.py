@@ -1,0 +1,107 @@
+"""Very precise sensors (σ_ρ of a few µm): calibrate and the plan stay right, and stay honest.
+
+ReelAx8 at 24 designed poses with its cable-length and tracker noise scaled down (test_plan.scaled_noise;
+the attachments, held at nominal with their stated 0.1 mm, are not scaled, so they dominate what is
+reported). Three defects made calibrate wrong or refuse here (benchmarks/RESULTS.md, "Numerical
+conditioning at µm encoders"):
+
+- the gauge was priors of σ 1e-6 m on the held components, whose 1e-12 m² of rigid-motion variance the
+  covariance kept (graph.condition_on_gauge); the consider term S = −P_x Λxc, with Λxc ~ σ_ρ⁻², then
+  multiplied it into millimetres: WLS self-calibration's σ 255 % off the plan at 0.01×, 3,995 % at 0.003×;
+- the rank test inverted the covariance back to an information matrix, which loses the prior-determined
+  directions once cond nears 10¹⁰ (χ²: priors of 2,500 m⁻² beside data of 10¹³): 'rank 31 for 32';
+- the plan's own rank rule (design.Designer.embed) did not count the χ² priors' directions and
+  predicted σ = inf for the same problem.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from test_plan import make_plan, measure, scaled_noise
+
+from factorgraph_cal.design import design_problem, predicted_covariance
+from factorgraph_cal.identifiability import NotIdentifiable
+from factorgraph_cal.simulate import simulate
+from factorgraph_cal.solve import calibrate
+
+SCALE = 0.01  # σ_ρ = 1 µm, tracker 0.5 µm and 1.5 µrad
+
+
+@pytest.fixture(scope="module")
+def plans(reelax8):
+    return {method: make_plan(reelax8, 24, method, True, candidates=1000, seed=4, draws=0) for method in ("wls", "chi2")}
+
+
+def precise_calibration(robot, plan, method, self_calibration=True, scale=SCALE, robust="none"):
+    """(calibrate's σ, the plan's predicted σ) for the data of one seed at the plan's poses."""
+    truth = scaled_noise(robot, scale)
+    rng = np.random.default_rng(5)
+    nominal = truth.with_parameters(offsets=truth.offsets + rng.choice([-0.05, 0.05], truth.m))
+    meas = measure(truth, plan.positions, plan.rotations, rng, [f"d{k}" for k in range(len(plan.positions))])
+    result = calibrate(nominal, meas, method=method, self_calibration=self_calibration, robust=robust)
+    predicted = np.sqrt(np.diag(predicted_covariance(design_problem(truth, method, self_calibration), plan.positions, plan.rotations)))
+    return result, predicted
+
+
+@pytest.mark.parametrize("scale", [0.01, 0.003])
+def test_chi2_self_calibration_from_um_encoders_is_answered_with_the_plans_sigma(reelax8, plans, scale):
+    """Was 'not identifiable: rank 31 for 32' (28 at 0.003×), and the plan σ = inf."""
+    result, predicted = precise_calibration(reelax8, plans["chi2"], "chi2", scale=scale)
+    assert np.isfinite(predicted).all()
+    assert result.diagnostics.identifiability.identifiable
+    np.testing.assert_allclose(result.sigmas, predicted, rtol=0.01)
+
+
+@pytest.mark.parametrize("robust", ["none", "welsch"])
+def test_wls_self_calibration_sigma_from_um_encoders_is_the_plans(reelax8, plans, robust):
+    """Was 255 % off at 0.01×: the gauge priors' variance times Λxc. The default kernel too."""
+    result, predicted = precise_calibration(reelax8, plans["wls"], "wls", robust=robust)
+    free = predicted > 0
+    assert (result.sigmas[~free] == 0).all()
+    np.testing.assert_allclose(result.sigmas[free], predicted[free], rtol=0.01)
+
+
+def test_odr_from_um_sensors_is_the_plans(reelax8):
+    plan = make_plan(reelax8, 24, "odr", False, candidates=1000, seed=4, draws=0)
+    result, predicted = precise_calibration(reelax8, plan, "odr", self_calibration=False, scale=0.003)
+    np.testing.assert_allclose(result.sigmas, predicted, rtol=0.01)
+
+
+def test_marginals_is_conditioned_on_the_gauge_as_the_numpy_covariance(reelax8, plans):
+    """gtsam.Marginals (graph.parameter_covariance, the path of robust graphs, targets …) and the numpy
+    covariance give the same P_x with the held components exactly held, at µm encoders too."""
+    from factorgraph_cal import solve
+    from factorgraph_cal.graph import parameter_covariance
+    from factorgraph_cal.pose_eliminated import covariance
+
+    seen = {}
+    original = solve.covariance
+
+    def spy(problem, cg, values, start=None):
+        seen.update(problem=problem, cg=cg, values=values)
+        return original(problem, cg, values, start)
+
+    solve.covariance = spy
+    try:
+        precise_calibration(reelax8, plans["wls"], "wls")
+    finally:
+        solve.covariance = original
+    problem, cg, values = seen["problem"], seen["cg"], seen["values"]
+    fast = covariance(problem, cg, values)[0]
+    marginals = parameter_covariance(problem, cg.graph, values)
+    held = problem.layout.held_mask
+    assert (marginals[held] == 0).all() and (marginals[:, held] == 0).all()
+    np.testing.assert_allclose(np.sqrt(np.diag(marginals)), np.sqrt(np.diag(fast)), rtol=1e-6)
+
+
+def test_unidentifiable_from_um_sensors_is_still_refused(reelax8):
+    """The rank test on the information itself still finds what no data determine: attachments without
+    rotations, and a frame nothing fixes."""
+    robot = scaled_noise(reelax8, SCALE)
+    flat = simulate(robot, configs=30, validation=0, outliers=0, seed=3, rotation_deg=0.0)
+    with pytest.raises(NotIdentifiable, match="cannot be separated by these configurations"):
+        calibrate(flat.nominal_robot, flat.measurements, method="odr", estimate=("anchors", "offsets", "attachments"), robust="none")
+    untracked = simulate(robot, configs=30, validation=0, outliers=0, seed=3, tracker=False)
+    with pytest.raises(NotIdentifiable) as err:
+        calibrate(untracked.nominal_robot, untracked.measurements, method="odr", robust="none")
+    assert err.value.report.free_frame == 6
