@@ -33,7 +33,8 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 ROBOT = ROOT / "data" / "reelax8.toml"
-CASES = (("wls", True, "WLS self-calibration"), ("chi2", True, "χ² self-calibration"), ("odr", False, "ODR (tracker)"))
+CASES = (("wls", True, "WLS self-calibration"), ("chi2", True, "χ² self-calibration"), ("odr", False, "ODR (tracker)"),
+         ("wls", False, "WLS (tracker poses)"))
 
 
 def scaled(robot, scale: float):

@@ -631,7 +631,9 @@ def configuration_factors(problem: Problem, k: int, pose_index: int, kernel: str
             cov = wls_covariance(robot, P, R, sigmas)
         else:
             cov = u.cable_length**2 * np.eye(m) if sigmas is None else np.diag(sigmas**2)
-        noise = robust_noise(gtsam.noiseModel.Gaussian.Covariance(cov), kernel, m)
+        # smart=False: GTSAM's default reads a covariance whose off-diagonal entries are all below 1e-9 (absolute)
+        # as diagonal and drops them: Σ_F's correlations with µm sensors (σ_ρ = 10 µm: entries of 10⁻¹⁰ m²)
+        noise = robust_noise(gtsam.noiseModel.Gaussian.Covariance(cov, False), kernel, m)
         if problem.cable_model:
             return [(cable_model_configuration_factor(problem, k, None, b_keys, noise, fixed_pose=(P, R)), None)]
         return [(fixed_pose_configuration_factor(a_keys, l_keys, b_keys, P, R, meas.rho[k], robot.attachments, noise), None)]
@@ -867,7 +869,29 @@ def parameter_covariance(problem: Problem, graph: gtsam.NonlinearFactorGraph, va
     the whole graph, at a fraction of the cost. Raises RuntimeError when it is singular."""
     keys = gtsam.KeyVector(problem.parameter_keys())
     reduced = parameter_information(problem, graph, values)
-    return condition_on_gauge(problem, joint_parameter_covariance(gtsam.Marginals(reduced, values).jointMarginalCovariance(keys)))
+    try:
+        joint = gtsam.Marginals(reduced, values).jointMarginalCovariance(keys)
+    except RuntimeError:  # Marginals' unscaled Cholesky: µm encoders beside χ²'s priors (cond ~10¹⁰) read as indeterminate
+        inverse = free_information_inverse(problem, reduced.hessian(gtsam.Ordering(problem.parameter_keys()))[0])
+        if inverse is None:
+            raise
+        return inverse
+    return condition_on_gauge(problem, joint_parameter_covariance(joint))
+
+
+def free_information_inverse(problem: Problem, information: np.ndarray) -> np.ndarray | None:
+    """The covariance (parameter keys, GTSAM's variables) from the parameters' information with the
+    gauge's held components held exactly (rows and columns 0): the free block's Jacobi-scaled inverse
+    (pose_eliminated.scaled_inverse), or None when that block is not clearly positive definite."""
+    from .pose_eliminated import scaled_inverse
+
+    free = np.flatnonzero(~problem.layout.held_mask)
+    inverse = scaled_inverse(information[np.ix_(free, free)])
+    if inverse is None:
+        return None
+    out = np.zeros_like(information)
+    out[np.ix_(free, free)] = inverse
+    return out
 
 
 def condition_on_gauge(problem: Problem, covariance: np.ndarray) -> np.ndarray:

@@ -38,7 +38,7 @@ import numpy as np
 
 from . import consider
 from . import information as pose_elimination
-from .graph import Problem, parameter_factor_information, pose_key, robot_from_values
+from .graph import Problem, free_information_inverse, parameter_factor_information, pose_key, robot_from_values
 from .robot import Robot, skew
 
 SERIES_RADIUS = 0.5
@@ -163,21 +163,27 @@ def covariance(problem: Problem, cg, values: gtsam.Values) -> tuple[np.ndarray, 
         return None
     Lxx, Lxc = information(problem, robot, P, R, rows, [h.parameter for h in consider.held_groups(problem)], tracker)
     Lxx = layout.information_to_stored(Lxx) + parameter_factor_information(problem, cg, values)
-    free = np.flatnonzero(~layout.held_mask)  # the gauge's held components are constants (graph.condition_on_gauge)
-    L = Lxx[np.ix_(free, free)]
-    d = np.sqrt(np.diag(L))
+    inverse = free_information_inverse(problem, Lxx)  # the gauge's held components held exactly, as the plan has them
+    return None if inverse is None else (inverse, Lxc)
+
+
+def scaled_inverse(information: np.ndarray) -> np.ndarray | None:
+    """``information``⁻¹ from the Cholesky factor of its Jacobi scaling D⁻¹ Λ D⁻¹ (D² = diag Λ), or None
+    when it is not clearly positive definite (a scaled pivot² below CHOLESKY_FLOOR). The scaling takes
+    the units out (µm encoders: 10¹³ m⁻² beside 2 cm priors' 2,500), so what is left of cond(Λ) is the
+    problem's own; GTSAM's Marginals factorises unscaled and calls such a χ² graph indeterminate
+    (graph.parameter_covariance falls back on this)."""
+    d = np.sqrt(np.diag(information))
     if not (d > 0).all():
         return None
     try:
-        C = np.linalg.cholesky(L / np.outer(d, d))
+        C = np.linalg.cholesky(information / np.outer(d, d))
     except np.linalg.LinAlgError:
         return None
     if np.diag(C).min() ** 2 < CHOLESKY_FLOOR:
         return None
     inv = np.linalg.inv(C)
-    out = np.zeros_like(Lxx)
-    out[np.ix_(free, free)] = (inv.T @ inv) / np.outer(d, d)
-    return out, Lxc
+    return (inv.T @ inv) / np.outer(d, d)
 
 
 def consider_covariance(problem: Problem, cg, values: gtsam.Values, covariance: np.ndarray):

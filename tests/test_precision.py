@@ -11,7 +11,10 @@ conditioning at µm encoders"):
 - the rank test inverted the covariance back to an information matrix, which loses the prior-determined
   directions once cond nears 10¹⁰ (χ²: priors of 2,500 m⁻² beside data of 10¹³): 'rank 31 for 32';
 - the plan's own rank rule (design.Designer.embed) did not count the χ² priors' directions and
-  predicted σ = inf for the same problem.
+  predicted σ = inf for the same problem;
+- where the numpy covariance does not apply, gtsam.Marginals' unscaled Cholesky called that χ² graph
+  indeterminate (graph.free_information_inverse now inverts the same information Jacobi-scaled);
+- WLS with tracker poses lost Σ_F's correlations in GTSAM's "smart" noise model (σ 32 % off at 0.1×).
 """
 from __future__ import annotations
 
@@ -105,3 +108,28 @@ def test_unidentifiable_from_um_sensors_is_still_refused(reelax8):
     with pytest.raises(NotIdentifiable) as err:
         calibrate(untracked.nominal_robot, untracked.measurements, method="odr", robust="none")
     assert err.value.report.free_frame == 6
+
+
+def test_chi2_from_um_encoders_where_marginals_computes_the_covariance(reelax8, plans, monkeypatch):
+    """Where the numpy covariance does not apply (robust graphs, targets, an estimated tracker frame),
+    gtsam.Marginals' unscaled Cholesky calls the χ² graph indeterminate from 0.03× on; the parameters'
+    information from the same elimination, inverted Jacobi-scaled (graph.free_information_inverse),
+    answers with the plan's σ."""
+    from factorgraph_cal import pose_eliminated
+
+    monkeypatch.setattr(pose_eliminated, "applies", lambda problem, cg: False)
+    result, predicted = precise_calibration(reelax8, plans["chi2"], "chi2")
+    assert result.diagnostics.identifiability.identifiable
+    np.testing.assert_allclose(result.sigmas, predicted, rtol=0.01)
+
+
+@pytest.mark.parametrize("scale", [0.1, 0.01])
+def test_wls_with_tracker_poses_keeps_sigma_f_correlations(reelax8, scale):
+    """WLS with tracker poses weighs each configuration with Σ_F = σ_ρ² I + J_M Σ_M J_Mᵀ. GTSAM's
+    noiseModel.Gaussian.Covariance reads a covariance whose off-diagonal entries are all below 1e-9
+    (absolute) as diagonal and drops them: from a tenth of ReelAx8's sensor noise on (σ_ρ 10 µm,
+    entries ~10⁻¹¹ m²) the factors lost Σ_F's correlations, and the σ were 32 % off the plan (191 % at
+    0.01×). With them kept (smart=False) calibrate is the plan again."""
+    plan = make_plan(reelax8, 24, "wls", False, candidates=1000, seed=4, draws=0)
+    result, predicted = precise_calibration(reelax8, plan, "wls", self_calibration=False, scale=scale)
+    np.testing.assert_allclose(result.sigmas, predicted, rtol=0.01)
