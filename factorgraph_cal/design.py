@@ -141,6 +141,8 @@ class Designer:
         if problem.method == "chi2" and start is None:
             base = base + prior
         self.start = base
+        self.priors = prior if problem.method == "chi2" else None
+        """The priors' information in ``start`` (free parameters), or None: embed's rank rule counts the directions they determine."""
         self.regular = base + REGULARISATION * prior
         # held parameters with a stated σ (held_factors): the consider term of the reported covariances
         self.Gc, self.held_sigmas = (None, None) if held is None else (np.ascontiguousarray(held[0]), held[1])
@@ -260,11 +262,13 @@ class Designer:
         """The covariance of information M on the free parameters, as a p × p matrix."""
         p = len(self.problem.parameter_names())
         C = np.zeros((p, p))
-        prior = prior_information(self.problem)[np.ix_(self.free, self.free)] if self.problem.method == "chi2" else None
-        if not determined(*np.linalg.eigh(M), prior).all():  # calibrate's rule: a direction only the χ² priors determine counts
+        d = np.sqrt(np.clip(np.diag(M), 0, None))
+        # calibrate's rank rule (identifiability.determined), on the Jacobi-scaled information: a direction
+        # only the priors determine counts, as χ² from µm encoders has them (2 cm priors beside data of 10¹³ m⁻²)
+        if not (d > 0).all() or not determined(*np.linalg.eigh(M / np.outer(d, d)),
+                                               None if self.priors is None else self.priors / np.outer(d, d)).all():
             C[self.free, self.free] = np.inf
             return C
-        d = np.sqrt(np.diag(M))  # Jacobi-scaled: µm encoders beside 2 cm priors put cond(M) at 10¹⁰
         C[np.ix_(self.free, self.free)] = np.linalg.inv(M / np.outer(d, d)) / np.outer(d, d)
         return C
 
