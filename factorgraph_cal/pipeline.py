@@ -179,13 +179,22 @@ def lm_params(values: gtsam.Values, max_iterations: int, relative_tolerance: flo
     return params
 
 
+QR_FALLBACK = "MULTIFRONTAL_QR"
+"""The linear solver of a second LM pass from where a first one (GTSAM's default, Cholesky) stopped
+unconverged, with max_iterations of its own (levenberg_marquardt): χ² self-calibration from µm
+encoders beside 2 cm priors (cond ~10¹² in the directions only the priors determine) crept 200
+iterations without converging and stopped 1.8σ from the optimum at σ_ρ = 0.3 µm; QR converges in
+55–100 (tests/test_precision.py). Converged solves never take it."""
+
+
 def levenberg_marquardt(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, max_iterations: int, name: str,
                         relative_tolerance: float = RELATIVE_TOLERANCE, python_driven: bool = False, batch=None):
     """LM on ``graph`` from ``values`` with this project's settings: (solution, Stage). GTSAM's C++
     optimizer, or with ``python_driven`` the loop of python_lm.py (the same settings), for graphs of
     per-configuration CustomFactors (pulleys): those cost O(N²) inside C++ optimisers, each callback
     copying the whole Values, and stay flat when Python drives the linearisation; ``batch`` (a
-    factors.PulleyBatch) evaluates them in one vectorised pass."""
+    factors.PulleyBatch) evaluates them in one vectorised pass. GTSAM's optimizer stopping unconverged
+    is given a second pass with QR (QR_FALLBACK); the Stage counts both passes' iterations."""
     if python_driven:
         from . import python_lm
 
@@ -199,7 +208,16 @@ def levenberg_marquardt(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
     before = opt.error()  # the optimizer evaluated graph.error(values) when it was made
     out = opt.optimize()
     converged = opt.iterations() < max_iterations and opt.lambda_() < params.getlambdaUpperBound()
-    return out, Stage(name, int(opt.iterations()), float(before), float(opt.error()), bool(converged))
+    iterations, error = int(opt.iterations()), float(opt.error())
+    if not converged:  # QR_FALLBACK: Cholesky's steps lose the directions only weak priors determine
+        params.setLinearSolverType(QR_FALLBACK)
+        qr = gtsam.LevenbergMarquardtOptimizer(graph, out, params)
+        again = qr.optimize()
+        iterations += int(qr.iterations())
+        if qr.error() <= error:
+            out, error = again, float(qr.error())
+            converged = qr.iterations() < max_iterations and qr.lambda_() < params.getlambdaUpperBound()
+    return out, Stage(name, iterations, float(before), error, bool(converged))
 
 
 def with_poses(params: gtsam.Values, P, R) -> gtsam.Values:

@@ -133,3 +133,14 @@ def test_wls_with_tracker_poses_keeps_sigma_f_correlations(reelax8, scale):
     plan = make_plan(reelax8, 24, "wls", False, candidates=1000, seed=4, draws=0)
     result, predicted = precise_calibration(reelax8, plan, "wls", self_calibration=False, scale=scale)
     np.testing.assert_allclose(result.sigmas, predicted, rtol=0.01)
+
+
+def test_chi2_from_sub_um_encoders_converges_to_the_optimum(reelax8, plans):
+    """σ_ρ = 0.3 µm: GTSAM's LM with its Cholesky steps crept 200 iterations along the directions only the
+    2 cm priors determine, stopped unconverged and 1.8σ from the optimum (χ² 26.8 for 23.5); a second pass
+    with QR (pipeline.QR_FALLBACK) converges there."""
+    result, predicted = precise_calibration(reelax8, plans["chi2"], "chi2", scale=0.003)
+    assert result.diagnostics.converged
+    truth = scaled_noise(reelax8, 0.003)
+    z = (result.robot.anchors - truth.anchors).ravel() / result.sigmas[: 3 * reelax8.m]
+    assert np.abs(z).max() < 0.1  # the truth is the priors' mean: the optimum sits on it
