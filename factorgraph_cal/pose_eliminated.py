@@ -12,7 +12,8 @@ J_θ (parameters, user signs) and J_p (its pose, Pose3 tangent [ω, v]),
 Λ_k = H_kᵀ Σ_T⁻¹ H_k the tracker pose prior's, with its exact Jacobian at the solution:
 the prior's error is Logmap(T_m⁻¹ T), so H_k = Jr⁻¹(ξ_k), the inverse right Jacobian of SE(3) at
 ξ_k = Logmap(T_m,k⁻¹ T_k). The χ² priors and the gauge's factors are GTSAM's own, linearised (a
-few dozen small factors). P_x is Λxx⁻¹ in GTSAM's variables, as Marginals returns it.
+few dozen small factors). P_x is Λxx⁻¹ on the free components in GTSAM's variables, the gauge's held
+ones held exactly (rows 0), Jacobi-scaled (scaled_inverse), as graph.parameter_covariance returns it.
 
 information.pose_information takes H_k = I by default, exact only at the tracker pose (O(|ξ|) ~ 10⁻⁴ relative
 at a solution). Its Λxc is kept as it is, computed here from the same pose and cable Jacobians
