@@ -27,7 +27,7 @@ from tqdm import tqdm
 
 from .consider import CABLE_PARAMETERS, held_groups
 from .graph import PRIORED_GROUPS, Problem
-from .identifiability import RANK_RTOL
+from .identifiability import determined
 from .information import square_root_information
 from .pipeline import calibration_problem, check_options
 from .robot import Robot
@@ -175,6 +175,8 @@ class Designer:
         if start is None:  # the priors the graph has: all with χ², else those of radii and stiffness
             base = base + (prior if problem.method == "chi2" else prior * always_priored(problem)[self.free])
         self.start = base
+        self.priors = prior if problem.method == "chi2" else (prior * always_priored(problem)[self.free] if always_priored(problem).any() else None)
+        """The priors' information in ``start`` (free parameters), or None: embed's rank rule counts the directions they determine."""
         self.regular = base + REGULARISATION * prior
         # held parameters with a stated σ (held_factors): the consider term of the reported covariances
         self.Gc, self.held_sigmas = (None, None) if held is None else (np.ascontiguousarray(held[0]), held[1])
@@ -295,13 +297,13 @@ class Designer:
         p = len(self.problem.parameter_names())
         C = np.zeros((p, p))
         d = np.sqrt(np.clip(np.diag(M), 0, None))
-        # the rank rule on the Jacobi-scaled information: stiffness σ in N beside lengths in m puts ~10¹⁶
-        # between their raw eigenvalues although both are well determined
-        lam = np.linalg.eigvalsh(M / np.outer(d, d)) if (d > 0).all() else np.zeros(1)
-        if lam[0] <= (RANK_RTOL ** 2) * lam[-1]:
+        # calibrate's rank rule (identifiability.determined), on the Jacobi-scaled information: a direction
+        # only the priors determine counts, as χ² from µm encoders has them (2 cm priors beside data of 10¹³ m⁻²)
+        if not (d > 0).all() or not determined(*np.linalg.eigh(M / np.outer(d, d)),
+                                               None if self.priors is None else self.priors / np.outer(d, d)).all():
             C[self.free, self.free] = np.inf
             return C
-        C[np.ix_(self.free, self.free)] = np.linalg.inv(M)
+        C[np.ix_(self.free, self.free)] = np.linalg.inv(M / np.outer(d, d)) / np.outer(d, d)
         return C
 
 

@@ -12,7 +12,8 @@ J_θ (parameters, user signs) and J_p (its pose, Pose3 tangent [ω, v]),
 Λ_k = H_kᵀ Σ_T⁻¹ H_k the tracker pose prior's, with its exact Jacobian at the solution:
 the prior's error is Logmap(T_m⁻¹ T), so H_k = Jr⁻¹(ξ_k), the inverse right Jacobian of SE(3) at
 ξ_k = Logmap(T_m,k⁻¹ T_k). The χ² priors and the gauge's factors are GTSAM's own, linearised (a
-few dozen small factors). P_x is Λxx⁻¹ in GTSAM's variables, as Marginals returns it.
+few dozen small factors). P_x is Λxx⁻¹ on the free components in GTSAM's variables, the gauge's held
+ones held exactly (rows 0), Jacobi-scaled (scaled_inverse), as graph.parameter_covariance returns it.
 
 information.pose_information takes H_k = I by default, exact only at the tracker pose (O(|ξ|) ~ 10⁻⁴ relative
 at a solution). Its Λxc is kept as it is, computed here from the same pose and cable Jacobians
@@ -38,7 +39,7 @@ import numpy as np
 
 from . import consider
 from . import information as pose_elimination
-from .graph import Problem, parameter_factor_information, pose_key, robot_from_values
+from .graph import Problem, free_information_inverse, parameter_factor_information, pose_key, robot_from_values
 from .robot import Robot, reused_directions, skew
 
 SERIES_RADIUS = 0.5
@@ -185,17 +186,27 @@ def covariance(problem: Problem, cg, values: gtsam.Values) -> tuple[np.ndarray, 
     if not agrees_with_gtsam(problem, values, robot, rows, P, R, first):
         return None
     Lxx = layout.information_to_stored(Lxx) + parameter_factor_information(problem, cg, values)
-    d = np.sqrt(np.diag(Lxx))
+    inverse = free_information_inverse(problem, Lxx)  # the gauge's held components held exactly, as the plan has them
+    return None if inverse is None else (inverse, Lxc)
+
+
+def scaled_inverse(information: np.ndarray) -> np.ndarray | None:
+    """``information``⁻¹ from the Cholesky factor of its Jacobi scaling D⁻¹ Λ D⁻¹ (D² = diag Λ), or None
+    when it is not clearly positive definite (a scaled pivot² below CHOLESKY_FLOOR). The scaling takes
+    the units out (µm encoders: 10¹³ m⁻² beside 2 cm priors' 2,500), so what is left of cond(Λ) is the
+    problem's own; GTSAM's Marginals factorises unscaled and calls such a χ² graph indeterminate
+    (graph.parameter_covariance falls back on this)."""
+    d = np.sqrt(np.diag(information))
     if not (d > 0).all():
         return None
     try:
-        C = np.linalg.cholesky(Lxx / np.outer(d, d))
+        C = np.linalg.cholesky(information / np.outer(d, d))
     except np.linalg.LinAlgError:
         return None
     if np.diag(C).min() ** 2 < CHOLESKY_FLOOR:
         return None
     inv = np.linalg.inv(C)
-    return (inv.T @ inv) / np.outer(d, d), Lxc
+    return (inv.T @ inv) / np.outer(d, d)
 
 
 def consider_covariance(problem: Problem, cg, values: gtsam.Values, covariance: np.ndarray):
