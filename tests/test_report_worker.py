@@ -3,7 +3,10 @@ process; a failure in the child is one clear message (bad input as before, anyth
 never a traceback or a hang; a child that dies or hangs leaves the report to the process; one core,
 or a calibration that fails, leaves no worker behind."""
 import os
+import shutil
 import signal
+import subprocess
+import sys
 import time
 
 import pytest
@@ -129,3 +132,31 @@ def test_a_drawing_child_that_dies_leaves_its_figures_to_the_worker(tmp_path, wo
     assert (tmp_path / "worker" / "report.md").read_bytes() == (tmp_path / "here" / "report.md").read_bytes()
     assert ((tmp_path / "worker" / "report_files" / "correlation.png").read_bytes()
             == (tmp_path / "here" / "report_files" / "correlation.png").read_bytes())
+
+
+DRAW = """import sys
+from factorgraph_cal import report_worker
+if sys.argv[2] == "worker":
+    report_worker.import_matplotlib()
+from factorgraph_cal import report
+from matplotlib.lines import Line2D
+report.write_report(sys.argv[1])
+print("Supported properties" in (Line2D.set.__doc__ or ""))
+"""
+
+
+def test_the_worker_s_lighter_matplotlib_import_draws_the_same_files(tmp_path):
+    """import_matplotlib skips the docstrings matplotlib writes for its artists' set(): in fresh
+    interpreters, the report drawn after it is byte for byte the one drawn after a plain import."""
+    assert calibrate(tmp_path / "worker", "--no-report") == 0
+    shutil.copytree(tmp_path / "worker", tmp_path / "plain")
+    docs = {}
+    for how in ("worker", "plain"):
+        run = subprocess.run([sys.executable, "-c", DRAW, str(tmp_path / how), how], capture_output=True, text=True, cwd=tmp_path)
+        assert run.returncode == 0, run.stderr
+        docs[how] = run.stdout.split()[-1]
+    assert docs == {"worker": "False", "plain": "True"}  # the import was the lighter one, and only there
+    names = ["report.html", "report.md"] + sorted(f"report_files/{p.name}" for p in (tmp_path / "plain" / "report_files").glob("*.png"))
+    assert len(names) == 6
+    for name in names:
+        assert (tmp_path / "worker" / name).read_bytes() == (tmp_path / "plain" / name).read_bytes(), name
