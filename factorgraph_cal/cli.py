@@ -111,6 +111,9 @@ def _calibrate_command(args, worker) -> int:
     if not args.no_report:
         written = _worker_report(worker, args.out) if worker is not None else None
         if written is None:  # one core, or the worker stopped: drawn here, as before
+            from .report_worker import import_matplotlib
+
+            import_matplotlib()  # this process ends after the report: the worker's lighter import
             from .report import write_report
 
             written = write_report(args.out)
@@ -136,6 +139,9 @@ def _worker_report(worker, out):
 
 
 def _cmd_report(args) -> int:
+    from .report_worker import import_matplotlib
+
+    import_matplotlib()  # this process ends after the report: the worker's lighter import
     from .report import write_report
 
     if not (Path(args.results) / "results.json").exists():
