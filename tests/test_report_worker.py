@@ -160,3 +160,42 @@ def test_the_worker_s_lighter_matplotlib_import_draws_the_same_files(tmp_path):
     assert len(names) == 6
     for name in names:
         assert (tmp_path / "worker" / name).read_bytes() == (tmp_path / "plain" / name).read_bytes(), name
+
+
+def gone(pid: int, within: float = 10.0) -> bool:
+    """The process has ended (a zombie counts: its parent, gone too, no longer reaps it) within seconds."""
+    deadline = time.monotonic() + within
+    while time.monotonic() < deadline:
+        try:
+            state = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()[0]
+        except FileNotFoundError:
+            return True
+        if state in ("Z", "X"):
+            return True
+        time.sleep(0.05)
+    return False
+
+
+def test_a_calibration_that_fails_once_the_drawing_child_waits_leaves_no_child(tmp_path, workers, monkeypatch, capsys):
+    """The worker forks its drawing child before the results exist: when the calibration fails then,
+    the worker is stopped and that child, reading EOF from it, ends too."""
+    started = tmp_path / "drawing-child"
+    real = report_worker.draw_there
+
+    def draw_there(request, answer):
+        started.write_text(str(os.getpid()))
+        return real(request, answer)
+
+    monkeypatch.setattr(report_worker, "draw_there", draw_there)
+    from factorgraph_cal import io
+
+    def load_measurements(*a, **k):  # fails once the drawing child is waiting
+        deadline = time.monotonic() + 60
+        while not started.exists() and time.monotonic() < deadline:
+            time.sleep(0.02)
+        raise InputError(str(tmp_path / "m.csv"), "row 2", "not a number")
+
+    monkeypatch.setattr(io, "load_measurements", load_measurements)
+    assert calibrate(tmp_path / "out") == cli.EXIT_BAD_INPUT and "not a number" in capsys.readouterr().err
+    assert workers[0]._reaped and started.exists()
+    assert gone(int(started.read_text()))
