@@ -205,31 +205,32 @@ def draw_figures(doc, other: "Child | None" = None) -> list:
     none is given; the rest here. All here with one CPU, or when that child fails."""
     from . import report
 
-    def draw(indices):
-        return [getattr(report, report.FIGURES[i])(doc) for i in indices]
-
     here = [i for i in range(len(report.FIGURES)) if i not in THERE]
     if other is not None:
         other.send(os.fsencode(str(doc.directory)))
     elif cores() >= 2:
-        other = Child.fork(lambda request, answer: _write_all(answer, pickle.dumps(draw(THERE))))
-    out = dict(zip(here, draw(here)))
+        other = Child.fork(lambda request, answer: _write_all(answer, pickle.dumps(_draw(doc, THERE))))
+    out = dict(zip(here, _draw(doc, here)))
     data = other.answer(TIMEOUT / 3) if other is not None else b""  # well within the parent's wait for the report
-    out.update(zip(THERE, pickle.loads(data) if data else draw(THERE)))
+    out.update(zip(THERE, pickle.loads(data) if data else _draw(doc, THERE)))
     return [out[i] for i in range(len(report.FIGURES))]
+
+
+def _draw(doc, indices) -> list:
+    """The figures report.FIGURES[i] of ``doc`` for i in ``indices``."""
+    from . import report
+
+    return [getattr(report, report.FIGURES[i])(doc) for i in indices]
 
 
 def draw_there(request: int, answer: int) -> None:
     """The drawing child, forked by the worker once matplotlib is loaded and before the results
     exist: sent a results folder (EOF: nothing to do), answer with the pickled figures of THERE."""
-    from . import report
     from .results import load_results
 
     folder = os.fsdecode(_read_all(request))
-    if not folder:
-        return
-    doc = load_results(folder)
-    _write_all(answer, pickle.dumps([getattr(report, report.FIGURES[i])(doc) for i in THERE]))
+    if folder:
+        _write_all(answer, pickle.dumps(_draw(load_results(folder), THERE)))
 
 
 def import_matplotlib() -> None:
