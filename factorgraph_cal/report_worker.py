@@ -7,8 +7,8 @@ with two CPUs or more, `calibrate` forks this worker once its command line is pa
 has imported numpy, gtsam and the solver's modules, which the fork shares: the child imports them
 no second time). The child imports matplotlib (import_matplotlib: without the docstrings matplotlib
 writes for its artists' set(), a third of the import) and report.py while the parent calibrates,
-then forks a drawing child of its own and both wait for the results folder. Sent it, the worker
-draws two of the figures while the drawing child draws the other two (THERE), and writes the report
+then forks drawing children of its own and all wait for the results folder. Sent it, the worker
+draws one of the figures while each drawing child draws another (ELSEWHERE), and writes the report
 with report.write_report, whose files are written atomically. The parent's wall time saves the
 import and half the drawing; the CPU time is about the same.
 
@@ -39,10 +39,11 @@ from typing import Callable
 
 TIMEOUT = 300.0
 """Seconds a parent waits for its child's answer (drawing the report takes about a second)."""
-THERE = (0, 1)
-"""Indices in report.FIGURES of the figures the drawing child draws (the frame in 3-D and the heat
-map: about half the drawing time on the bundled data); the worker draws the others, then writes the
-report."""
+ELSEWHERE = ((0,), (1,), (3,))
+"""Indices in report.FIGURES of the figures each drawing child draws (one each: the frame in 3-D, the
+heat map, the displacement errors); the worker draws the rest (the residuals), then writes the
+report. With two CPUs, four processes draw in the time of two halves; on a machine other jobs load,
+they get four shares of it rather than two."""
 
 
 class ReportFailed(Exception):
@@ -59,6 +60,9 @@ def cores() -> int:
 
 _TO_PARENT: list[int] = []
 """In a forked child: its ends of the pipes to its parent (closed in any child it forks in turn)."""
+_TO_CHILDREN: set[int] = set()
+"""This process's open ends of the pipes to its children (closed in any child it forks: a sibling
+holding a child's request pipe open would keep it from ever reading EOF)."""
 
 
 class Child:
@@ -95,9 +99,10 @@ class Child:
             try:
                 os.close(request_w)
                 os.close(answer_r)
-                for fd in _TO_PARENT:  # the pipes of this process's own parent are not the child's to hold open
+                for fd in [*_TO_PARENT, *_TO_CHILDREN]:  # the pipes of its parent and of its siblings are not the child's to hold open
                     os.close(fd)
                 _TO_PARENT[:] = [request_r, answer_w]
+                _TO_CHILDREN.clear()
                 signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle: it stops the child
                 run(request_r, answer_w)
             except BaseException:  # noqa: BLE001 (no answer written: the parent reads EOF and does the work itself)
@@ -106,6 +111,7 @@ class Child:
                 os._exit(code)
         os.close(request_r)
         os.close(answer_w)
+        _TO_CHILDREN.update((request_w, answer_r))
         return cls(pid, request_w, answer_r)
 
     def send(self, data: bytes) -> None:
@@ -114,8 +120,7 @@ class Child:
             os.write(self._request, data)
         except OSError:  # the child is gone: its answer will be empty
             pass
-        os.close(self._request)
-        self._request = -1
+        self._request = _close(self._request)
 
     def answer(self, timeout: float | None = None) -> bytes:
         """The child's answer (b"": it ended without one, or gave none within ``timeout`` (default
@@ -138,24 +143,26 @@ class Child:
         """Stop the child, unless it has ended already."""
         if self._reaped:
             return
-        if self._request >= 0:
-            os.close(self._request)
-            self._request = -1
+        self._request = _close(self._request)
         os.kill(self.pid, signal.SIGTERM)  # not reaped yet: the pid is still this child's
         self._reap()
 
     def _reap(self) -> None:
-        if self._answer >= 0:
-            os.close(self._answer)
-            self._answer = -1
-        if self._request >= 0:
-            os.close(self._request)
-            self._request = -1
+        self._answer = _close(self._answer)
+        self._request = _close(self._request)
         try:
             os.waitpid(self.pid, 0)
         except ChildProcessError:
             pass
         self._reaped = True
+
+
+def _close(fd: int) -> int:
+    """Close this process's end ``fd`` of a pipe to a child (-1: closed already); -1."""
+    if fd >= 0:
+        os.close(fd)
+        _TO_CHILDREN.discard(fd)
+    return -1
 
 
 class ReportWorker(Child):
@@ -199,20 +206,26 @@ def _write_all(fd: int, data: bytes) -> None:
         data = data[os.write(fd, data):]
 
 
-def draw_figures(doc, other: "Child | None" = None) -> list:
-    """report.FIGURES drawn for ``doc``, in order: THERE by ``other`` (a child running draw_there,
-    forked before the results existed; it is sent ``doc``'s folder), or by a child forked now when
-    none is given; the rest here. All here with one CPU, or when that child fails."""
+def draw_figures(doc, others: "list[Child | None] | None" = None) -> list:
+    """report.FIGURES drawn for ``doc``, in order: those of each part of ELSEWHERE by the child of
+    ``others`` at its place (running draw_elsewhere, forked before the results existed; it is sent
+    ``doc``'s folder), or by children forked now when none are given; the rest here. Here with one
+    CPU, or where a child is None (its fork failed) or fails."""
     from . import report
 
-    here = [i for i in range(len(report.FIGURES)) if i not in THERE]
-    if other is not None:
-        other.send(os.fsencode(str(doc.directory)))
+    here = [i for i in range(len(report.FIGURES)) if not any(i in part for part in ELSEWHERE)]
+    if others:
+        for child in others:
+            if child is not None:
+                child.send(os.fsencode(str(doc.directory)))
     elif cores() >= 2:
-        other = Child.fork(lambda request, answer: _write_all(answer, pickle.dumps(_draw(doc, THERE))))
+        others = [Child.fork(lambda request, answer, part=part: _write_all(answer, pickle.dumps(_draw(doc, part))))
+                  for part in ELSEWHERE]
     out = dict(zip(here, _draw(doc, here)))
-    data = other.answer(TIMEOUT / 3) if other is not None else b""  # well within the parent's wait for the report
-    out.update(zip(THERE, pickle.loads(data) if data else _draw(doc, THERE)))
+    deadline = time.monotonic() + TIMEOUT / 3  # well within the parent's wait for the report
+    for part, child in zip(ELSEWHERE, others or [None] * len(ELSEWHERE)):
+        data = child.answer(max(deadline - time.monotonic(), 0.0)) if child is not None else b""
+        out.update(zip(part, pickle.loads(data) if data else _draw(doc, part)))
     return [out[i] for i in range(len(report.FIGURES))]
 
 
@@ -223,14 +236,17 @@ def _draw(doc, indices) -> list:
     return [getattr(report, report.FIGURES[i])(doc) for i in indices]
 
 
-def draw_there(request: int, answer: int) -> None:
-    """The drawing child, forked by the worker once matplotlib is loaded and before the results
-    exist: sent a results folder (EOF: nothing to do), answer with the pickled figures of THERE."""
-    from .results import load_results
+def draw_elsewhere(part: tuple[int, ...]) -> Callable[[int, int], None]:
+    """What a drawing child runs (Child.fork), forked by the worker once matplotlib is loaded and
+    before the results exist: sent a results folder (EOF: nothing to do), it answers with the pickled
+    figures report.FIGURES[i], i in ``part``."""
+    def run(request: int, answer: int) -> None:
+        from .results import load_results
 
-    folder = os.fsdecode(_read_all(request))
-    if folder:
-        _write_all(answer, pickle.dumps(_draw(load_results(folder), THERE)))
+        folder = os.fsdecode(_read_all(request))
+        if folder:
+            _write_all(answer, pickle.dumps(_draw(load_results(folder), part)))
+    return run
 
 
 def import_matplotlib() -> None:
@@ -259,24 +275,26 @@ def _serve(request: int, answer: int) -> None:
     """The worker: import the report's modules (matplotlib first: the parent imports gtsam meanwhile),
     fork the drawing child, wait for a folder (EOF: nothing to do), write its report, answer with the
     files' paths or the exception's kind and message."""
-    other = None
+    others: list[Child | None] = []
     try:
         import_matplotlib()
         from . import report
         from .results import load_results
 
         gc.freeze()  # what is loaded stays: the collector no longer walks it while drawing, nor does the child copy it
-        other = Child.fork(draw_there) if cores() >= 2 else None
+        if cores() >= 2:
+            others = [Child.fork(draw_elsewhere(part)) for part in ELSEWHERE]  # None: that fork failed
         folder = os.fsdecode(_read_all(request))
         if not folder:
             return
-        html, markdown = report.write_report(folder, drawn=draw_figures(load_results(folder), other))
+        html, markdown = report.write_report(folder, drawn=draw_figures(load_results(folder), others))
         reply = {"html": str(html), "markdown": str(markdown)}
     except Exception as exc:  # noqa: BLE001 (every failure becomes the parent's message)
         reply = {"kind": type(exc).__name__, "message": str(exc)}
         if hasattr(exc, "problems") and hasattr(exc, "path"):  # an InputError: raised again in the parent as it is
             reply.update(kind="InputError", path=exc.path, problems=[list(p) for p in exc.problems])
     finally:
-        if other is not None:
-            other.cancel()  # a no-op once it has answered
+        for child in others:
+            if child is not None:
+                child.cancel()  # a no-op once it has answered
     _write_all(answer, json.dumps(reply).encode())

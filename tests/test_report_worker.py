@@ -117,7 +117,7 @@ def test_no_fork_draws_in_the_process(tmp_path, workers, monkeypatch):
 
 
 def test_a_drawing_child_that_dies_leaves_its_figures_to_the_worker(tmp_path, workers, monkeypatch):
-    """The worker's own child draws the heat map and the residuals: killed, the worker draws them."""
+    """A drawing child of the worker draws the heat map: killed, the worker draws it."""
     real = report.figure_correlation
 
     def figure_correlation(doc):
@@ -176,26 +176,46 @@ def gone(pid: int, within: float = 10.0) -> bool:
     return False
 
 
-def test_a_calibration_that_fails_once_the_drawing_child_waits_leaves_no_child(tmp_path, workers, monkeypatch, capsys):
-    """The worker forks its drawing child before the results exist: when the calibration fails then,
-    the worker is stopped and that child, reading EOF from it, ends too."""
-    started = tmp_path / "drawing-child"
-    real = report_worker.draw_there
+def test_a_calibration_that_fails_once_the_drawing_children_wait_leaves_no_child(tmp_path, workers, monkeypatch, capsys):
+    """The worker forks its drawing children before the results exist: when the calibration fails then,
+    the worker is stopped and those children, reading EOF from it, end too."""
+    started = tmp_path / "drawing-children"
+    real = report_worker.draw_elsewhere
 
-    def draw_there(request, answer):
-        started.write_text(str(os.getpid()))
-        return real(request, answer)
+    def draw_elsewhere(part):
+        run = real(part)
 
-    monkeypatch.setattr(report_worker, "draw_there", draw_there)
+        def recording(request, answer):
+            with open(started, "a") as f:
+                f.write(f"{os.getpid()}\n")
+            return run(request, answer)
+        return recording
+
+    monkeypatch.setattr(report_worker, "draw_elsewhere", draw_elsewhere)
     from factorgraph_cal import io
 
     def load_measurements(*a, **k):  # fails once the drawing child is waiting
         deadline = time.monotonic() + 60
-        while not started.exists() and time.monotonic() < deadline:
+        while len(started.read_text().split() if started.exists() else []) < len(report_worker.ELSEWHERE) and time.monotonic() < deadline:
             time.sleep(0.02)
         raise InputError(str(tmp_path / "m.csv"), "row 2", "not a number")
 
     monkeypatch.setattr(io, "load_measurements", load_measurements)
     assert calibrate(tmp_path / "out") == cli.EXIT_BAD_INPUT and "not a number" in capsys.readouterr().err
-    assert workers[0]._reaped and started.exists()
-    assert gone(int(started.read_text()))
+    pids = [int(p) for p in started.read_text().split()]
+    assert workers[0]._reaped and len(pids) == len(report_worker.ELSEWHERE)
+    assert all(gone(pid) for pid in pids)
+
+
+def test_children_forked_one_after_another_each_read_their_request_to_the_end():
+    """A child must not hold its siblings' request pipes open: the first would read no EOF until the
+    later ones end, and they cannot while their answers (larger than a pipe holds, as figures are)
+    wait to be read after the first's."""
+    def echo(request, answer):
+        report_worker._write_all(answer, report_worker._read_all(request) * 100_000)
+
+    children = [report_worker.Child.fork(echo) for _ in range(3)]
+    for i, child in enumerate(children):
+        child.send(f"{i}".encode())
+    assert [child.answer(timeout=20) for child in children] == [f"{i}".encode() * 100_000 for i in range(3)]
+    assert not report_worker._TO_CHILDREN
