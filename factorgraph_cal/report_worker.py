@@ -7,8 +7,8 @@ with two CPUs or more, `calibrate` forks this worker once its command line is pa
 has imported numpy, gtsam and the solver's modules, which the fork shares: the child imports them
 no second time). The child imports matplotlib (import_matplotlib: without the docstrings matplotlib
 writes for its artists' set(), a third of the import) and report.py while the parent calibrates,
-then forks drawing children of its own and all wait for the results folder. Sent it, the worker
-draws one of the figures while each drawing child draws another (ELSEWHERE), and writes the report
+then forks a drawing child of its own and both wait for the results folder. Sent it, the worker
+draws two of the figures while the drawing child draws the other two (ELSEWHERE), and writes the report
 with report.write_report, whose files are written atomically. The parent's wall time saves the
 import and half the drawing; the CPU time is about the same.
 
@@ -39,11 +39,11 @@ from typing import Callable
 
 TIMEOUT = 300.0
 """Seconds a parent waits for its child's answer (drawing the report takes about a second)."""
-ELSEWHERE = ((0,), (1,), (3,))
-"""Indices in report.FIGURES of the figures each drawing child draws (one each: the frame in 3-D, the
-heat map, the displacement errors); the worker draws the rest (the residuals), then writes the
-report. With two CPUs, four processes draw in the time of two halves; on a machine other jobs load,
-they get four shares of it rather than two."""
+ELSEWHERE = ((0, 1),)
+"""Indices in report.FIGURES of the figures each drawing child draws: one child, the frame in 3-D and
+the heat map (about half the drawing time on the bundled data); the worker draws the rest, then
+writes the report. One child per figure (((0,), (1,), (3,))) was measured too: no faster with two
+CPUs, and more CPU time (benchmarks/RESULTS.md, helper "report")."""
 
 
 class ReportFailed(Exception):
