@@ -272,7 +272,7 @@ def import_matplotlib() -> None:
 
 
 def _serve(request: int, answer: int) -> None:
-    """The worker: import the report's modules (matplotlib first: the parent imports gtsam meanwhile),
+    """The worker: import the report's modules (matplotlib first: the parent calibrates meanwhile),
     fork the drawing child, wait for a folder (EOF: nothing to do), write its report, answer with the
     files' paths or the exception's kind and message."""
     others: list[Child | None] = []
