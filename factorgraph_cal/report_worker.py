@@ -3,12 +3,14 @@
 Importing matplotlib (Figure, the Agg canvas, mplot3d) takes about 2 import floors of
 `python -c "import gtsam, numpy"`, longer than the calibration of the bundled data, and drawing the
 four figures as long again; the user waited for one after the other (issue 13 §1). On a machine
-with two CPUs or more, `calibrate` forks this worker before its own imports: the child imports
-report.py (matplotlib first) while the parent imports gtsam and calibrates; sent the results
-folder, it draws two of the figures while a child of its own (forked then: matplotlib is loaded)
-draws the other two, and writes the report with report.write_report, whose files are written
-atomically. The parent's wall time saves the import and half the drawing; the CPU time is about the
-same (the child imports numpy and gtsam again, which results.py needs).
+with two CPUs or more, `calibrate` forks this worker once its command line is parsed (parsing it
+has imported numpy, gtsam and the solver's modules, which the fork shares: the child imports them
+no second time). The child imports matplotlib (import_matplotlib: without the docstrings matplotlib
+writes for its artists' set(), a third of the import) and report.py while the parent calibrates,
+then forks a drawing child of its own and both wait for the results folder. Sent it, the worker
+draws two of the figures while the drawing child draws the other two (ELSEWHERE), and writes the report
+with report.write_report, whose files are written atomically. The parent's wall time saves the
+import and half the drawing; the CPU time is about the same.
 
 Failures are the parent's to tell, never a hang or a traceback:
 - an InputError in the child (results.json unreadable) is raised again in the parent: the same
@@ -24,6 +26,7 @@ report is drawn in the process.
 """
 from __future__ import annotations
 
+import gc
 import json
 import os
 import pickle
@@ -36,9 +39,11 @@ from typing import Callable
 
 TIMEOUT = 300.0
 """Seconds a parent waits for its child's answer (drawing the report takes about a second)."""
-THERE = (1, 2)
-"""Indices in report.FIGURES of the figures the drawing child draws (the heat map and the residuals:
-about half the drawing time); the worker draws the others."""
+ELSEWHERE = ((0, 1),)
+"""Indices in report.FIGURES of the figures each drawing child draws: one child, the frame in 3-D and
+the heat map (about half the drawing time on the bundled data); the worker draws the rest, then
+writes the report. One child per figure (((0,), (1,), (3,))) was measured too: no faster with two
+CPUs, and more CPU time (benchmarks/RESULTS.md, helper "report")."""
 
 
 class ReportFailed(Exception):
@@ -55,6 +60,9 @@ def cores() -> int:
 
 _TO_PARENT: list[int] = []
 """In a forked child: its ends of the pipes to its parent (closed in any child it forks in turn)."""
+_TO_CHILDREN: set[int] = set()
+"""This process's open ends of the pipes to its children (closed in any child it forks: a sibling
+holding a child's request pipe open would keep it from ever reading EOF)."""
 
 
 class Child:
@@ -91,9 +99,10 @@ class Child:
             try:
                 os.close(request_w)
                 os.close(answer_r)
-                for fd in _TO_PARENT:  # the pipes of this process's own parent are not the child's to hold open
+                for fd in [*_TO_PARENT, *_TO_CHILDREN]:  # the pipes of its parent and of its siblings are not the child's to hold open
                     os.close(fd)
                 _TO_PARENT[:] = [request_r, answer_w]
+                _TO_CHILDREN.clear()
                 signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle: it stops the child
                 run(request_r, answer_w)
             except BaseException:  # noqa: BLE001 (no answer written: the parent reads EOF and does the work itself)
@@ -102,6 +111,7 @@ class Child:
                 os._exit(code)
         os.close(request_r)
         os.close(answer_w)
+        _TO_CHILDREN.update((request_w, answer_r))
         return cls(pid, request_w, answer_r)
 
     def send(self, data: bytes) -> None:
@@ -110,8 +120,7 @@ class Child:
             os.write(self._request, data)
         except OSError:  # the child is gone: its answer will be empty
             pass
-        os.close(self._request)
-        self._request = -1
+        self._request = _close(self._request)
 
     def answer(self, timeout: float | None = None) -> bytes:
         """The child's answer (b"": it ended without one, or gave none within ``timeout`` (default
@@ -134,24 +143,26 @@ class Child:
         """Stop the child, unless it has ended already."""
         if self._reaped:
             return
-        if self._request >= 0:
-            os.close(self._request)
-            self._request = -1
+        self._request = _close(self._request)
         os.kill(self.pid, signal.SIGTERM)  # not reaped yet: the pid is still this child's
         self._reap()
 
     def _reap(self) -> None:
-        if self._answer >= 0:
-            os.close(self._answer)
-            self._answer = -1
-        if self._request >= 0:
-            os.close(self._request)
-            self._request = -1
+        self._answer = _close(self._answer)
+        self._request = _close(self._request)
         try:
             os.waitpid(self.pid, 0)
         except ChildProcessError:
             pass
         self._reaped = True
+
+
+def _close(fd: int) -> int:
+    """Close this process's end ``fd`` of a pipe to a child (-1: closed already); -1."""
+    if fd >= 0:
+        os.close(fd)
+        _TO_CHILDREN.discard(fd)
+    return -1
 
 
 class ReportWorker(Child):
@@ -195,38 +206,95 @@ def _write_all(fd: int, data: bytes) -> None:
         data = data[os.write(fd, data):]
 
 
-def draw_figures(doc) -> list:
-    """report.FIGURES drawn for ``doc``, in order: THERE by a forked child, the rest here (all here
-    with one CPU, or when that child fails)."""
+def draw_figures(doc, others: "list[Child | None] | None" = None) -> list:
+    """report.FIGURES drawn for ``doc``, in order: those of each part of ELSEWHERE by the child of
+    ``others`` at its place (running draw_elsewhere, forked before the results existed; it is sent
+    ``doc``'s folder), or by children forked now when none are given; the rest here. Here with one
+    CPU, or where a child is None (its fork failed) or fails."""
     from . import report
 
-    def draw(indices):
-        return [getattr(report, report.FIGURES[i])(doc) for i in indices]
-
-    here = [i for i in range(len(report.FIGURES)) if i not in THERE]
-    other = Child.fork(lambda request, answer: _write_all(answer, pickle.dumps(draw(THERE)))) if cores() >= 2 else None
-    out = dict(zip(here, draw(here)))
-    data = other.answer(TIMEOUT / 3) if other is not None else b""  # well within the parent's wait for the report
-    out.update(zip(THERE, pickle.loads(data) if data else draw(THERE)))
+    here = [i for i in range(len(report.FIGURES)) if not any(i in part for part in ELSEWHERE)]
+    if others:
+        for child in others:
+            if child is not None:
+                child.send(os.fsencode(str(doc.directory)))
+    elif cores() >= 2:
+        others = [Child.fork(lambda request, answer, part=part: _write_all(answer, pickle.dumps(_draw(doc, part))))
+                  for part in ELSEWHERE]
+    out = dict(zip(here, _draw(doc, here)))
+    deadline = time.monotonic() + TIMEOUT / 3  # well within the parent's wait for the report
+    for part, child in zip(ELSEWHERE, others or [None] * len(ELSEWHERE)):
+        data = child.answer(max(deadline - time.monotonic(), 0.0)) if child is not None else b""
+        out.update(zip(part, pickle.loads(data) if data else _draw(doc, part)))
     return [out[i] for i in range(len(report.FIGURES))]
 
 
-def _serve(request: int, answer: int) -> None:
-    """The worker: import the report's modules (matplotlib first: the parent imports gtsam meanwhile),
-    wait for a folder (EOF: nothing to do), write its report, answer with the files' paths or the
-    exception's kind and message."""
-    try:
-        import matplotlib.figure  # noqa: F401
-        from . import report
+def _draw(doc, indices) -> list:
+    """The figures report.FIGURES[i] of ``doc`` for i in ``indices``."""
+    from . import report
+
+    return [getattr(report, report.FIGURES[i])(doc) for i in indices]
+
+
+def draw_elsewhere(part: tuple[int, ...]) -> Callable[[int, int], None]:
+    """What a drawing child runs (Child.fork), forked by the worker once matplotlib is loaded and
+    before the results exist: sent a results folder (EOF: nothing to do), it answers with the pickled
+    figures report.FIGURES[i], i in ``part``."""
+    def run(request: int, answer: int) -> None:
         from .results import load_results
 
         folder = os.fsdecode(_read_all(request))
+        if folder:
+            _write_all(answer, pickle.dumps(_draw(load_results(folder), part)))
+    return run
+
+
+def import_matplotlib() -> None:
+    """Import what the report draws with (matplotlib.figure, the Agg canvas, mplot3d), in a process
+    that only draws the report and ends: without the docstring and signature matplotlib builds at
+    import for the ``set`` method of each of its ~100 Artist classes (Artist.__init_subclass__ calls
+    Artist._update_set_signature_and_docstring, whose kwdoc inspects every setter's docstring: about
+    0.1 s, a third of the import). ``set`` itself is unchanged (Artist.set, which reads neither), so
+    are the figures (the worker's PNGs equal the in-process ones byte for byte:
+    tests/test_report_worker.py); only help() on those methods is poorer. Nothing is patched when
+    matplotlib's artists are loaded already or the private hook is not there (another matplotlib)."""
+    if "matplotlib.figure" not in sys.modules:
+        import matplotlib.artist
+
+        artist = matplotlib.artist.Artist
+        if hasattr(artist, "_update_set_signature_and_docstring") and hasattr(artist.set, "_autogenerated_signature"):
+            def mark_only(cls):  # what __init_subclass__ looks for in a parent's set(): the flag
+                cls.set._autogenerated_signature = True
+
+            artist._update_set_signature_and_docstring = classmethod(mark_only)
+    import matplotlib.figure  # noqa: F401
+    import mpl_toolkits.mplot3d  # noqa: F401
+
+
+def _serve(request: int, answer: int) -> None:
+    """The worker: import the report's modules (matplotlib first: the parent calibrates meanwhile),
+    fork the drawing child, wait for a folder (EOF: nothing to do), write its report, answer with the
+    files' paths or the exception's kind and message."""
+    others: list[Child | None] = []
+    try:
+        import_matplotlib()
+        from . import report
+        from .results import load_results
+
+        gc.freeze()  # what is loaded stays: the collector no longer walks it while drawing, nor does the child copy it
+        if cores() >= 2:
+            others = [Child.fork(draw_elsewhere(part)) for part in ELSEWHERE]  # None: that fork failed
+        folder = os.fsdecode(_read_all(request))
         if not folder:
             return
-        html, markdown = report.write_report(folder, drawn=draw_figures(load_results(folder)))
+        html, markdown = report.write_report(folder, drawn=draw_figures(load_results(folder), others))
         reply = {"html": str(html), "markdown": str(markdown)}
     except Exception as exc:  # noqa: BLE001 (every failure becomes the parent's message)
         reply = {"kind": type(exc).__name__, "message": str(exc)}
         if hasattr(exc, "problems") and hasattr(exc, "path"):  # an InputError: raised again in the parent as it is
             reply.update(kind="InputError", path=exc.path, problems=[list(p) for p in exc.problems])
+    finally:
+        for child in others:
+            if child is not None:
+                child.cancel()  # a no-op once it has answered
     _write_all(answer, json.dumps(reply).encode())

@@ -3,7 +3,10 @@ process; a failure in the child is one clear message (bad input as before, anyth
 never a traceback or a hang; a child that dies or hangs leaves the report to the process; one core,
 or a calibration that fails, leaves no worker behind."""
 import os
+import shutil
 import signal
+import subprocess
+import sys
 import time
 
 import pytest
@@ -114,7 +117,7 @@ def test_no_fork_draws_in_the_process(tmp_path, workers, monkeypatch):
 
 
 def test_a_drawing_child_that_dies_leaves_its_figures_to_the_worker(tmp_path, workers, monkeypatch):
-    """The worker's own child draws the heat map and the residuals: killed, the worker draws them."""
+    """A drawing child of the worker draws the heat map: killed, the worker draws it."""
     real = report.figure_correlation
 
     def figure_correlation(doc):
@@ -129,3 +132,90 @@ def test_a_drawing_child_that_dies_leaves_its_figures_to_the_worker(tmp_path, wo
     assert (tmp_path / "worker" / "report.md").read_bytes() == (tmp_path / "here" / "report.md").read_bytes()
     assert ((tmp_path / "worker" / "report_files" / "correlation.png").read_bytes()
             == (tmp_path / "here" / "report_files" / "correlation.png").read_bytes())
+
+
+DRAW = """import sys
+from factorgraph_cal import report_worker
+if sys.argv[2] == "worker":
+    report_worker.import_matplotlib()
+from factorgraph_cal import report
+from matplotlib.lines import Line2D
+report.write_report(sys.argv[1])
+print("Supported properties" in (Line2D.set.__doc__ or ""))
+"""
+
+
+def test_the_worker_s_lighter_matplotlib_import_draws_the_same_files(tmp_path):
+    """import_matplotlib skips the docstrings matplotlib writes for its artists' set(): in fresh
+    interpreters, the report drawn after it is byte for byte the one drawn after a plain import."""
+    assert calibrate(tmp_path / "worker", "--no-report") == 0
+    shutil.copytree(tmp_path / "worker", tmp_path / "plain")
+    docs = {}
+    for how in ("worker", "plain"):
+        run = subprocess.run([sys.executable, "-c", DRAW, str(tmp_path / how), how], capture_output=True, text=True, cwd=tmp_path)
+        assert run.returncode == 0, run.stderr
+        docs[how] = run.stdout.split()[-1]
+    assert docs == {"worker": "False", "plain": "True"}  # the import was the lighter one, and only there
+    names = ["report.html", "report.md"] + sorted(f"report_files/{p.name}" for p in (tmp_path / "plain" / "report_files").glob("*.png"))
+    assert len(names) == 6
+    for name in names:
+        assert (tmp_path / "worker" / name).read_bytes() == (tmp_path / "plain" / name).read_bytes(), name
+
+
+def gone(pid: int, within: float = 10.0) -> bool:
+    """The process has ended (a zombie counts: its parent, gone too, no longer reaps it) within seconds."""
+    deadline = time.monotonic() + within
+    while time.monotonic() < deadline:
+        try:
+            state = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()[0]
+        except FileNotFoundError:
+            return True
+        if state in ("Z", "X"):
+            return True
+        time.sleep(0.05)
+    return False
+
+
+def test_a_calibration_that_fails_once_the_drawing_children_wait_leaves_no_child(tmp_path, workers, monkeypatch, capsys):
+    """The worker forks its drawing children before the results exist: when the calibration fails then,
+    the worker is stopped and those children, reading EOF from it, end too."""
+    started = tmp_path / "drawing-children"
+    real = report_worker.draw_elsewhere
+
+    def draw_elsewhere(part):
+        run = real(part)
+
+        def recording(request, answer):
+            with open(started, "a") as f:
+                f.write(f"{os.getpid()}\n")
+            return run(request, answer)
+        return recording
+
+    monkeypatch.setattr(report_worker, "draw_elsewhere", draw_elsewhere)
+    from factorgraph_cal import io
+
+    def load_measurements(*a, **k):  # fails once the drawing child is waiting
+        deadline = time.monotonic() + 60
+        while len(started.read_text().split() if started.exists() else []) < len(report_worker.ELSEWHERE) and time.monotonic() < deadline:
+            time.sleep(0.02)
+        raise InputError(str(tmp_path / "m.csv"), "row 2", "not a number")
+
+    monkeypatch.setattr(io, "load_measurements", load_measurements)
+    assert calibrate(tmp_path / "out") == cli.EXIT_BAD_INPUT and "not a number" in capsys.readouterr().err
+    pids = [int(p) for p in started.read_text().split()]
+    assert workers[0]._reaped and len(pids) == len(report_worker.ELSEWHERE)
+    assert all(gone(pid) for pid in pids)
+
+
+def test_children_forked_one_after_another_each_read_their_request_to_the_end():
+    """A child must not hold its siblings' request pipes open: the first would read no EOF until the
+    later ones end, and they cannot while their answers (larger than a pipe holds, as figures are)
+    wait to be read after the first's."""
+    def echo(request, answer):
+        report_worker._write_all(answer, report_worker._read_all(request) * 100_000)
+
+    children = [report_worker.Child.fork(echo) for _ in range(3)]
+    for i, child in enumerate(children):
+        child.send(f"{i}".encode())
+    assert [child.answer(timeout=20) for child in children] == [f"{i}".encode() * 100_000 for i in range(3)]
+    assert not report_worker._TO_CHILDREN
