@@ -5,7 +5,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from .units import EXIT_BAD_INPUT, EXIT_DONE, EXIT_NOT_CERTIFIED, EXIT_NOT_CONVERGED, EXIT_NOT_IDENTIFIABLE, EXIT_REPORT_FAILED
+from .units import EXIT_BAD_INPUT, EXIT_BROKEN_PIPE, EXIT_DONE, EXIT_NOT_CERTIFIED, EXIT_NOT_CONVERGED, EXIT_NOT_IDENTIFIABLE, EXIT_REPORT_FAILED
 
 EXIT_CODES = {
     EXIT_DONE: "done",
@@ -14,6 +14,7 @@ EXIT_CODES = {
     EXIT_NOT_IDENTIFIABLE: "not identifiable (the message names the parameters)",
     EXIT_NOT_CONVERGED: "did not converge (results still written)",
     EXIT_NOT_CERTIFIED: "not certified",
+    EXIT_BROKEN_PIPE: "stopped quietly: its output was closed early (e.g. piped into head)",
 }
 """Every exit code of the command, and what it means (README, 'Commands')."""
 
@@ -606,18 +607,34 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     return parser
 
 
+OUTPUT_FILE_COMMANDS = ("fk", "import-caspr")
+"""The commands whose --out names a file; every other command's --out names a folder."""
+
+
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     # the top-level parser takes no option with a value: the first word that is no option is the command
     command = next((a for a in argv if not a.startswith("-")), None)
     args = build_parser(command if command in COMMANDS else "").parse_args(argv)
-    from .io import InputError
+    from .io import InputError, OutputError, check_output
 
     try:
-        return args.func(args)
+        if getattr(args, "out", None) is not None:  # an unusable --out is refused before any work
+            check_output(args.out, folder=args.command not in OUTPUT_FILE_COMMANDS)
+        code = args.func(args)
+        sys.stdout.flush()  # a closed pipe is found here, not by the interpreter's flush at exit
+        return code
     except (InputError, UsageError) as exc:
         for line in str(exc).splitlines():  # an InputError: one line per problem in the file
             print(f"error: {line}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except BrokenPipeError:  # stdout closed early (piped into head): stop quietly, as command-line tools do
+        import os
+
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # nor a second error flushing it at exit
+        return EXIT_BROKEN_PIPE
+    except OutputError as exc:  # an output that became unwritable while the command ran (the disk full, a folder removed)
+        print(f"error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
 
 

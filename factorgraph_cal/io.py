@@ -85,11 +85,20 @@ class Problems:
         return bool(self.found)
 
 
+class OutputError(OSError):
+    """An output file that could not be written (its folder unusable, the disk full): "path: cannot
+    write: why", one line; nothing of it is left behind."""
+
+
 def atomic_write(path, data: str | bytes) -> Path:
-    """Write a file under a temporary name in the same folder, then rename it into place."""
+    """Write a file under a temporary name in the same folder, then rename it into place (OutputError
+    when it cannot be written)."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    except OSError as exc:
+        raise OutputError(f"{path}: cannot write: {exc.strerror}") from None
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(data.encode() if isinstance(data, str) else data)
@@ -97,9 +106,32 @@ def atomic_write(path, data: str | bytes) -> Path:
         os.umask(umask)
         os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; outputs are ordinary files
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         Path(tmp).unlink(missing_ok=True)
+        if isinstance(exc, OSError):
+            raise OutputError(f"{path}: cannot write: {exc.strerror}") from None
         raise
+    return path
+
+
+def check_output(path, folder: bool = True) -> Path:
+    """Refuse, before any work, an output path the command could not write (InputError naming it):
+    ``folder``: a folder to write into (created when missing), else a file (its folder created when
+    missing). It is refused when it is a file where a folder is wanted or the reverse, or when the
+    nearest existing folder above it is a file (``/dev/null/x``) or not writable. Nothing is created."""
+    path = Path(path)
+    what = "folder" if folder else "file"
+    if folder and path.exists() and not path.is_dir():
+        raise InputError(path, "", "cannot write into it: it is a file, not a folder")
+    if not folder and path.is_dir():
+        raise InputError(path, "", "cannot write this file: it is a folder")
+    above = path if folder else path.parent
+    while not above.exists() and above != above.parent:
+        above = above.parent
+    if not above.is_dir():
+        raise InputError(path, "", f"cannot create this {what}: {above} is not a folder")
+    if not os.access(above, os.W_OK | os.X_OK):
+        raise InputError(path, "", f"cannot create this {what}: {above} is not writable")
     return path
 
 

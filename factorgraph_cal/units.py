@@ -22,3 +22,6 @@ EXIT_NOT_CONVERGED = 4
 """The final optimisation did not converge (results written, converged = false)."""
 EXIT_NOT_CERTIFIED = 5
 """certify: at least one check failed."""
+EXIT_BROKEN_PIPE = 141
+"""Standard output closed before the command finished (piped into ``head``): it stops quietly, with
+the code of a process ended by SIGPIPE (128 + 13), as command-line tools do."""

@@ -6,7 +6,7 @@ import sys
 
 import pytest
 
-from conftest import ROOT
+from conftest import ROOT, run_cli
 from factorgraph_cal import cli
 
 HEAVY = ("gtsam", "scipy.stats", "pandas", "matplotlib")
@@ -81,3 +81,56 @@ def test_exit_codes_are_listed_in_the_help_and_the_readme():
     for code, meaning in cli.EXIT_CODES.items():
         assert f"  {code}  {meaning}" in run.stdout
         assert f"{code} {meaning}" in readme
+
+
+DATA = ROOT / "data" / "reelax8"
+
+
+@pytest.mark.parametrize("args, message", [
+    (("calibrate", DATA / "robot.toml", DATA / "measurements.csv", "--out", "FILE", "--no-report"), "FILE: cannot write into it: it is a file, not a folder"),
+    (("reproduce-paper", "--out", "FILE", "--seeds", "0"), "FILE: cannot write into it: it is a file, not a folder"),
+    (("fk", DATA / "robot.toml", DATA / "measurements.csv", "--out", "/dev/null/p.csv"), "/dev/null/p.csv: cannot create this file: /dev/null is not a folder"),
+    (("simulate", DATA / "robot.toml", "--out", "/dev/null/s"), "/dev/null/s: cannot create this folder: /dev/null is not a folder"),
+])
+def test_an_unusable_out_path_is_one_line_before_any_work(tmp_path, args, message):
+    (tmp_path / "FILE").write_text("mine\n")
+    run = run_cli(*args, cwd=tmp_path)
+    assert (run.returncode, run.stderr) == (2, f"error: {message}\n")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["FILE"] and (tmp_path / "FILE").read_text() == "mine\n"
+
+
+def test_every_command_that_writes_checks_its_out_path(tmp_path, monkeypatch, capsys):
+    """Every --out of every command is checked in cli.main: a file where a folder is wanted, a folder
+    where a file is wanted, a path under /dev/null; nothing is written."""
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "FILE").write_text("")
+    (tmp_path / "DIR").mkdir()
+    positional = {"fk": ["r.toml", "m.csv"], "simulate": ["r.toml"], "calibrate": ["r.toml", "m.csv"], "check-cables": ["r.toml", "m.csv"],
+                  "plan": ["r.toml", "--configs", "3"], "import-caspr": ["c.xml"], "export-caspr": ["r.toml"], "reproduce-paper": []}
+    writers = [name for name, p in _subparsers(cli.build_parser()).items() if any(a.dest == "out" for a in p._actions)]
+    assert sorted(writers) == sorted(positional)
+    for name in writers:
+        wrong = "DIR" if name in cli.OUTPUT_FILE_COMMANDS else "FILE"
+        for out in (wrong, "/dev/null/x"):
+            assert cli.main([name, *positional[name], "--out", out]) == 2, (name, out)
+            err = capsys.readouterr().err
+            assert err.startswith(f"error: {out}: cannot ") and err.count("\n") == 1, (name, err)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["DIR", "FILE"] and not list((tmp_path / "DIR").iterdir())
+
+
+def test_an_output_that_cannot_be_written_midway_is_one_line(tmp_path):
+    (tmp_path / "out" / "results.json").mkdir(parents=True)  # a folder where the results file goes
+    run = run_cli("calibrate", DATA / "robot.toml", DATA / "measurements.csv", "--out", tmp_path / "out", "--no-report")
+    assert (run.returncode, run.stderr) == (2, f"error: {tmp_path / 'out' / 'results.json'}: cannot write: Is a directory\n")
+    assert not [p for p in (tmp_path / "out").iterdir() if p.name.endswith(".tmp")]
+
+
+def test_output_piped_into_head_stops_quietly(tmp_path):
+    """`factorgraph-cal fk … | head -1`: no BrokenPipeError traceback, the code of a process ended by SIGPIPE."""
+    from factorgraph_cal.units import EXIT_BROKEN_PIPE
+
+    fk = subprocess.Popen([sys.executable, "-m", "factorgraph_cal.cli", "fk", DATA / "robot.toml", DATA / "measurements.csv",
+                           "--out", tmp_path / "p.csv"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    fk.stdout.close()  # the reader is gone before the first line
+    err = fk.stderr.read()
+    assert (fk.wait(), err) == (EXIT_BROKEN_PIPE, "")
