@@ -254,6 +254,13 @@ def _cmd_certify(args) -> int:
         raise UsageError(f"{args.results}: no results.json (run `factorgraph-cal calibrate ... --out {args.results}` first)")
     if args.trials < 10 or args.jobs < 1:
         raise UsageError("--trials must be at least 10 and --jobs at least 1")
+    if args.notebook:  # before the Monte Carlo, not after it
+        from .notebook import NotebookUnavailable, check_packages
+
+        try:
+            check_packages()
+        except NotebookUnavailable as exc:
+            raise UsageError(f"certify --notebook: {exc}") from None
     from .trials import ClusterUnavailable
 
     try:

@@ -4,6 +4,33 @@ from __future__ import annotations
 from pathlib import Path
 
 TEMPLATE = Path(__file__).resolve().parents[1] / "reports" / "certification.ipynb"
+PACKAGES = ("nbformat", "nbclient", "jupyter_client", "ipykernel")
+"""What running the notebook needs (the 'notebook' extra of pyproject.toml)."""
+INSTALL = "pip install 'factorgraph-cal[notebook]'"
+
+
+class NotebookUnavailable(RuntimeError):
+    """The notebook packages are not installed: which, and what to install."""
+
+
+def check_packages() -> None:
+    """NotebookUnavailable naming the PACKAGES that cannot be imported, if any (before any work).
+    ipykernel is only looked for: the kernel's own process imports it."""
+    import importlib
+    import importlib.util
+
+    missing = []
+    for name in PACKAGES:
+        try:
+            if name == "ipykernel":
+                if importlib.util.find_spec(name) is None:
+                    missing.append(name)
+            else:
+                importlib.import_module(name)
+        except ImportError:
+            missing.append(name)
+    if missing:
+        raise NotebookUnavailable(f"the notebook needs {', '.join(PACKAGES)}; not installed: {', '.join(missing)} ({INSTALL})")
 
 
 def inject_parameters(nb, **parameters):
@@ -25,13 +52,12 @@ def run_certification_notebook(results_dir, trials: int = 100, jobs: int = 1, te
     """Execute the notebook for ``results_dir`` and write it there as certification.ipynb.
     ``reuse_certificate``: the notebook shows the certificate.json already in the folder (written by
     `certify` with the same trials) instead of running the Monte Carlo again."""
-    try:
-        import nbformat
-        from jupyter_client import KernelManager
-        from nbclient import NotebookClient
-    except ImportError:
-        raise RuntimeError("the notebook needs nbclient, nbformat and ipykernel: pip install 'factorgraph-cal[notebook]'") from None
+    check_packages()
     import tempfile
+
+    import nbformat
+    from jupyter_client import KernelManager
+    from nbclient import NotebookClient
 
     from .io import atomic_write
 

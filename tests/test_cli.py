@@ -134,3 +134,20 @@ def test_output_piped_into_head_stops_quietly(tmp_path):
     fk.stdout.close()  # the reader is gone before the first line
     err = fk.stderr.read()
     assert (fk.wait(), err) == (EXIT_BROKEN_PIPE, "")
+
+
+def test_certify_notebook_without_the_notebook_packages_is_one_line(tmp_path):
+    """nbclient blocked on PYTHONPATH: one line saying what to install, exit 2, before the Monte Carlo
+    (it was a RuntimeError traceback with exit code 1 after it)."""
+    import os
+
+    (tmp_path / "block").mkdir()
+    (tmp_path / "block" / "nbclient.py").write_text("raise ImportError('blocked by the test')\n")
+    (tmp_path / "res").mkdir()
+    (tmp_path / "res" / "results.json").write_text("{}")  # never read: the packages are checked first
+    env = {**os.environ, "PYTHONPATH": str(tmp_path / "block")}
+    run = subprocess.run([sys.executable, "-m", "factorgraph_cal.cli", "certify", tmp_path / "res", "--notebook", "--trials", "10"],
+                         capture_output=True, text=True, env=env)
+    assert (run.returncode, run.stderr) == (2, "error: certify --notebook: the notebook needs nbformat, nbclient, jupyter_client, "
+                                               "ipykernel; not installed: nbclient (pip install 'factorgraph-cal[notebook]')\n")
+    assert sorted(p.name for p in (tmp_path / "res").iterdir()) == ["results.json"]
