@@ -6,6 +6,7 @@ of Irvine's elastic catenary (the cable sagging under its own weight) and the ch
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 from .measurements import Measurements
@@ -309,3 +310,58 @@ def compare_cable_models(robot: Robot, meas: Measurements, stiffness=None, linea
             validation_positioning=None if v.displacement_final is None else float(v.displacement_final.positioning.mean()),
             warnings=list(notes) + list(result.warnings)))
     return ModelChoice(fits)
+
+
+CHECK_FILE = "cables.json"
+"""What `check-cables --out DIR` writes beside cables.png, and the report of that folder reads."""
+
+
+@dataclass(frozen=True)
+class CheckFile:
+    """What a results folder's report reads of check-cables' cables.json (load_check_file)."""
+
+    verdict: str
+    """The whole verdict line: the prediction's and, where it ran, the data's model comparison."""
+    recommended: str | None
+    """The cable model the data support (cable_model.recommended, one of MODELS); None where the
+    comparison could not run (cable_model null)."""
+    model_verdict: str | None
+    """The comparison's own verdict (cable_model.verdict); None with ``recommended``."""
+
+
+def load_check_file(path) -> CheckFile:
+    """A cables.json written by `check-cables --out`, validated: InputError (one line naming the file
+    and the key) where it is not JSON, not an object, or lacks a key or has one of the wrong type."""
+    import json
+
+    from .io import InputError
+
+    def fail(where, reason):
+        raise InputError(path, where, f"{reason} (written by `factorgraph-cal check-cables --out`: run it again)")
+
+    try:
+        doc = json.loads(Path(path).read_text())
+    except FileNotFoundError:
+        fail("", "no such file")
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        fail("", f"not valid JSON: {exc}")
+    if not isinstance(doc, dict):
+        fail("top level", f"expected an object, found {type(doc).__name__}")
+
+    def text(table, key, name):
+        if key not in table:
+            fail(f"key {name}", "missing")
+        if not isinstance(table[key], str):
+            fail(f"key {name}", f"expected text, found {type(table[key]).__name__}")
+        return table[key]
+
+    verdict = text(doc, "verdict", "verdict")
+    model = doc.get("cable_model")
+    if model is None:
+        return CheckFile(verdict, None, None)
+    if not isinstance(model, dict):
+        fail("key cable_model", f"expected an object or null, found {type(model).__name__}")
+    recommended = text(model, "recommended", "cable_model.recommended")
+    if recommended not in MODELS:
+        fail("key cable_model.recommended", f"{recommended!r} is not one of {', '.join(MODELS)}")
+    return CheckFile(verdict, recommended, text(model, "verdict", "cable_model.verdict"))

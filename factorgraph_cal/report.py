@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import base64
 import html
-import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -19,6 +18,7 @@ import numpy as np  # noqa: E402
 from matplotlib.figure import Figure as _MplFigure  # noqa: E402
 from matplotlib.ticker import FormatStrFormatter  # noqa: E402
 
+from .cables import load_check_file  # noqa: E402
 from .io import atomic_write  # noqa: E402
 from .results import MM_PER_M, frame_sentence  # noqa: E402
 
@@ -316,10 +316,10 @@ def verdicts(doc: ResultsFile) -> list[list[str]]:
         out.append(["validation improved", "pass" if v.final_mean <= v.initial_mean else "FAIL",
                     f"{v.initial_mean * MM_PER_M:.3f} → {v.final_mean * MM_PER_M:.3f} mm on held-out configurations"])
     cables = doc.directory / "cables.json"  # check-cables --out into this folder: the cable model the data support
-    choice = json.loads(cables.read_text()).get("cable_model") if cables.exists() else None
-    if choice:
-        out.append(["cable model", "pass" if choice["recommended"] == doc.cable_model else "FAIL",
-                    f"calibrated with the {doc.cable_model} model; check-cables: {choice['verdict']}"])
+    choice = load_check_file(cables) if cables.exists() else None
+    if choice is not None and choice.recommended is not None:
+        out.append(["cable model", "pass" if choice.recommended == doc.cable_model else "FAIL",
+                    f"calibrated with the {doc.cable_model} model; check-cables: {choice.model_verdict}"])
     return out
 
 
@@ -418,7 +418,7 @@ def build_figures(doc: ResultsFile, directory: Path, drawn: list | None = None) 
     figs = [globals()[name](doc) for name in FIGURES] if drawn is None else list(drawn)
     cables = directory / "cables.png"
     if cables.exists():  # written by check-cables --out into this folder
-        verdict = json.loads((directory / "cables.json").read_text())["verdict"]
+        verdict = load_check_file(directory / "cables.json").verdict
         figs.append(Figure("cables_check", f"Cable model check: {verdict}", cables.read_bytes()))
     return [f for f in figs if f is not None]
 

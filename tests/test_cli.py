@@ -151,3 +151,53 @@ def test_certify_notebook_without_the_notebook_packages_is_one_line(tmp_path):
     assert (run.returncode, run.stderr) == (2, "error: certify --notebook: the notebook needs nbformat, nbclient, jupyter_client, "
                                                "ipykernel; not installed: nbclient (pip install 'factorgraph-cal[notebook]')\n")
     assert sorted(p.name for p in (tmp_path / "res").iterdir()) == ["results.json"]
+
+
+@pytest.fixture(scope="module")
+def results_dir(tmp_path_factory):
+    """A results folder of the bundled data (calibrate --no-report)."""
+    out = tmp_path_factory.mktemp("results") / "res"
+    run = run_cli("calibrate", DATA / "robot.toml", DATA / "measurements.csv", "--out", out, "--no-report")
+    assert run.returncode == 0, run.stderr
+    return out
+
+
+def test_a_broken_cables_json_is_one_line_naming_file_and_key(results_dir, tmp_path):
+    """`report DIR` with cables.json `{}`: it was a KeyError traceback (and `{` a JSONDecodeError one)."""
+    import shutil
+
+    out = tmp_path / "res"
+    shutil.copytree(results_dir, out)
+    (out / "cables.json").write_text("{}\n")
+    (out / "cables.png").write_bytes(b"")
+    run = run_cli("report", out)
+    assert (run.returncode, run.stderr) == (2, f"error: {out / 'cables.json'}: key verdict: missing "
+                                               "(written by `factorgraph-cal check-cables --out`: run it again)\n")
+    assert not (out / "report.html").exists()
+
+
+@pytest.mark.parametrize("doc, message", [
+    ("{", "not valid JSON: Expecting property name enclosed in double quotes: line 1 column 2 (char 1)"),
+    ([1], "top level: expected an object, found list"),
+    ({"verdict": 3}, "key verdict: expected text, found int"),
+    ({"verdict": "v", "cable_model": "elastic"}, "key cable_model: expected an object or null, found str"),
+    ({"verdict": "v", "cable_model": {"verdict": "w"}}, "key cable_model.recommended: missing"),
+    ({"verdict": "v", "cable_model": {"recommended": "rope", "verdict": "w"}},
+     "key cable_model.recommended: 'rope' is not one of inextensible, elastic, catenary"),
+    ({"verdict": "v", "cable_model": {"recommended": "elastic"}}, "key cable_model.verdict: missing"),
+])
+def test_cables_json_is_read_through_a_validating_loader(tmp_path, doc, message):
+    import json
+
+    from factorgraph_cal.cables import CheckFile, load_check_file
+    from factorgraph_cal.io import InputError
+
+    path = tmp_path / "cables.json"
+    path.write_text(doc if isinstance(doc, str) else json.dumps(doc))
+    with pytest.raises(InputError) as err:
+        load_check_file(path)
+    assert str(err.value) == f"{path}: {message} (written by `factorgraph-cal check-cables --out`: run it again)"
+    path.write_text(json.dumps({"verdict": "v", "cable_model": {"recommended": "elastic", "verdict": "w", "models": []}}))
+    assert load_check_file(path) == CheckFile("v", "elastic", "w")
+    path.write_text(json.dumps({"verdict": "v", "cable_model": None}))
+    assert load_check_file(path) == CheckFile("v", None, None)
