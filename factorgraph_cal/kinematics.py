@@ -65,7 +65,7 @@ class FKResult:
     cables and a stated tension noise σ_i is each cable's with it propagated (cable_sigmas_at), and
     FK is the least squares weighted by them (``weighted``) wherever the unweighted one does not
     already prove the configuration inconsistent. Converged but not
-    consistent: "converged to an inconsistent residual" (see ``inconsistent``)."""
+    consistent: "to an inconsistent residual" (see ``inconsistent`` and ``summary``)."""
     physical: np.ndarray | None = None
     """Per configuration: the platform is below the highest anchor and within the anchors' horizontal
     extent; where a restart replaced the first solution, also wrench-feasible under the platform weight."""
@@ -80,16 +80,18 @@ class FKResult:
         return self.converged & ~self.consistent
 
     def summary(self) -> str:
-        """One line for the user: converged to a consistent residual, to an inconsistent one (the
-        largest RMS residual among those), or not converged, each counted apart."""
-        n = len(self.converged)
-        text = f"converged {int((self.converged & self.consistent).sum())}/{n}"
-        bad = self.inconsistent
+        """One line for the user: how many converged, and of those how many to a consistent and to an
+        inconsistent residual (the largest RMS residual among those), then how many did not converge,
+        e.g. "converged 44/44: 40 to a consistent residual, 4 to an inconsistent one of up to 3.2 mm RMS"."""
+        n, converged, bad = len(self.converged), int(self.converged.sum()), self.inconsistent
+        text = f"converged {converged}/{n}"
         if bad.any():
-            text += (f"; {int(bad.sum())} converged to an inconsistent residual of up to "
+            text += (f": {converged - int(bad.sum())} to a consistent residual, {int(bad.sum())} to an inconsistent one of up to "
                      f"{self.residual_rms[bad].max() * 1e3:.3f} mm RMS")
-        if (~self.converged).any():
-            text += f"; {int((~self.converged).sum())} did not converge"
+        elif converged:
+            text += ", all to a consistent residual"
+        if converged < n:
+            text += f"; {n - converged} did not converge"
         return text
 
     @property

@@ -201,3 +201,26 @@ def test_cables_json_is_read_through_a_validating_loader(tmp_path, doc, message)
     assert load_check_file(path) == CheckFile("v", "elastic", "w")
     path.write_text(json.dumps({"verdict": "v", "cable_model": None}))
     assert load_check_file(path) == CheckFile("v", None, None)
+
+
+def test_fk_summary_counts_are_not_contradictory(tmp_path):
+    """`fk` on the bundled data (nominal parameters: every residual inconsistent) said
+    'converged 0/44; 44 converged to an inconsistent residual'. Now: how many converged, then of those
+    how many to a consistent and to an inconsistent residual, then how many did not converge."""
+    import numpy as np
+
+    from factorgraph_cal.kinematics import FKResult
+
+    run = run_cli("fk", DATA / "robot.toml", DATA / "measurements.csv", "--out", tmp_path / "poses.csv")
+    assert run.returncode == 0 and "Traceback" not in run.stderr
+    assert run.stdout.splitlines()[1].startswith("  converged 44/44: 0 to a consistent residual, 44 to an inconsistent one of up to 82.885 mm RMS  (")
+
+    def fk(converged, consistent):
+        n = len(converged)
+        return FKResult(np.zeros((n, 3)), np.tile(np.eye(3), (n, 1, 1)), np.arange(1, n + 1) * 1e-3, np.ones(n, int),
+                        np.array(converged), np.array(consistent))
+
+    assert fk([True] * 3, [True] * 3).summary() == "converged 3/3, all to a consistent residual"
+    assert fk([True, True, False], [True, False, False]).summary() == (
+        "converged 2/3: 1 to a consistent residual, 1 to an inconsistent one of up to 2.000 mm RMS; 1 did not converge")
+    assert fk([False, False], [False, False]).summary() == "converged 0/2; 2 did not converge"

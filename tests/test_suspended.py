@@ -77,7 +77,7 @@ def test_fk_counts_inconsistent_residuals_apart(poses, tmp_path):
     chi2 = (fk.residual_rms**2 * robot.m) / robot.uncertainty.cable_length**2
     assert (chi2[:5] > consistency_bound(robot.m)).all()
     worst = fk.residual_rms[:5].max() * 1e3
-    assert fk.summary() == f"converged {len(P) - 5}/{len(P)}; 5 converged to an inconsistent residual of up to {worst:.3f} mm RMS"
+    assert fk.summary() == f"converged {len(P)}/{len(P)}: {len(P) - 5} to a consistent residual, 5 to an inconsistent one of up to {worst:.3f} mm RMS"
     save_poses(tmp_path / "poses.csv", [f"c{k}" for k in range(len(P))], fk.positions, fk.rotations, fk.residual_rms, fk.consistent)
     table = pd.read_csv(tmp_path / "poses.csv")
     assert table["consistent"].tolist() == [False] * 5 + [True] * (len(P) - 5)
