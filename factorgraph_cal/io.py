@@ -59,21 +59,34 @@ class InputError(ValueError):
 
 
 class Problems:
-    """The problems found in one file, collected so that all of them are reported together."""
+    """The problems found in one file, collected so that all of them are reported together: in file
+    order (those of the file or of a whole column first, as found; then the cells by row, and in a
+    row by column, ``at``), the first ``limit`` of them.
 
-    def __init__(self, path, limit: int = MAX_PROBLEMS):
-        self.path, self.limit, self.found = path, limit, []
+    ``rows`` names a row in messages (a function of its 1-based number: file_rows, numbered_row,
+    no_row); ``columns``, the table's columns in file order, orders the cells of a row."""
 
-    def add(self, where: str, reason: str) -> None:
-        """Record a problem; past ``limit`` of them, stop reading the file."""
-        self.found.append((where, reason))
-        if len(self.found) >= self.limit:
-            raise self.error(stopped=True)
+    def __init__(self, path, limit: int = MAX_PROBLEMS, rows=None, columns=()):
+        self.path, self.limit, self.found, self.count = path, limit, [], 0
+        self.rows, self.columns = rows or numbered_row, {c: k for k, c in enumerate(columns)}
 
-    def error(self, stopped: bool = False) -> InputError:
-        found = list(self.found)
-        if stopped:
-            found.append(("", f"stopped after {self.limit} problems; fix these and run again"))
+    def add(self, where: str, reason: str, at: tuple = ()) -> None:
+        """Record a problem at ``at`` (its place in the file's order; (): the file or a column). Only
+        the first ``limit`` in that order are kept, so that a file of bad cells costs no more than a good one."""
+        self.found.append((at, self.count, where, reason))
+        self.count += 1
+        if len(self.found) > 4 * self.limit:
+            self.found = sorted(self.found)[:self.limit]
+
+    def cell(self, row: int, column: str, reason: str) -> None:
+        """Record a problem of the cell at ``row`` (1-based) and ``column``."""
+        name = self.rows(row)
+        self.add(f"{name}, column {column}" if name else f"column {column}", reason, (row, self.columns.get(column, len(self.columns))))
+
+    def error(self) -> InputError:
+        found = [(where, reason) for *_, where, reason in sorted(self.found)[:self.limit]]
+        if self.count > self.limit:
+            found.append(("", f"stopped after {self.limit} problems ({self.count} in all); fix these and run again"))
         return InputError(self.path, *found[0], found[1:])
 
     def check(self) -> None:
@@ -83,6 +96,21 @@ class Problems:
 
     def __bool__(self) -> bool:
         return bool(self.found)
+
+
+def numbered_row(row: int) -> str:
+    """A row named by its number in the rows given (a request's)."""
+    return f"row {row}"
+
+
+def no_row(row: int) -> str:
+    """A row not named: the source is one row, named by the error's path (a stream's line)."""
+    return ""
+
+
+def file_rows(table: "Table"):
+    """A CSV file's row named by its number and its line in the file (the header is line 1)."""
+    return lambda row: f"row {row} (line {table.line(row)})"
 
 
 class OutputError(OSError):
@@ -492,9 +520,15 @@ def save_robot(robot: Robot, path, extra: dict | None = None) -> Path:
 class Table:
     """Text cells by column, in row order: a measurements file as read, before validation."""
 
-    def __init__(self, columns: dict[str, list[str]]):
+    def __init__(self, columns: dict[str, list[str]], lines: list[int] | None = None):
         self.columns = {str(c).strip(): [str(v) for v in cells] for c, cells in columns.items()}
         self.rows = len(next(iter(self.columns.values()), []))
+        self.lines = lines
+        """The file line of each row (None: row k on line k + 1, under a one-line header)."""
+
+    def line(self, row: int) -> int:
+        """The file line of ``row`` (1-based)."""
+        return row + 1 if self.lines is None else self.lines[row - 1]
 
     @classmethod
     def of(cls, frame) -> "Table":
@@ -512,28 +546,24 @@ class Table:
         return self.columns[column]
 
 
-def _place(row: int, column: str, lines: bool) -> str:
-    return f"row {row} (line {row + 1}), column {column}" if lines else f"row {row}, column {column}"
-
-
-def _numeric_column(table: Table, column: str, problems: Problems, *, nonnegative=False, allow_empty=False, lines=True) -> np.ndarray:
+def _numeric_column(table: Table, column: str, problems: Problems, *, nonnegative=False, allow_empty=False) -> np.ndarray:
     """The column's values (NaN where empty or bad; each bad cell recorded)."""
     out = np.full(table.rows, np.nan)
     for i, text in enumerate(table[column]):
         text = text.strip()
         if text == "":
             if not allow_empty:
-                problems.add(_place(i + 1, column, lines), "empty value")
+                problems.cell(i + 1, column, "empty value")
             continue
         try:
             value = float(text)
         except ValueError:
-            problems.add(_place(i + 1, column, lines), f"{text!r} is not a number")
+            problems.cell(i + 1, column, f"{text!r} is not a number")
             continue
         if not math.isfinite(value):
-            problems.add(_place(i + 1, column, lines), f"{text!r} is not finite")
+            problems.cell(i + 1, column, f"{text!r} is not finite")
         elif nonnegative and value < 0:
-            problems.add(_place(i + 1, column, lines), f"negative value {value:g}")
+            problems.cell(i + 1, column, f"negative value {value:g}")
         else:
             out[i] = value
     return out
@@ -563,7 +593,7 @@ TARGET_COLUMN = re.compile(r"t([1-9]\d*)_([xyz])")
 """A tracker target column: t3_y is the y coordinate of target 3."""
 
 
-def _target_columns(table: Table, targets: int | None, problems: Problems, lines: bool) -> np.ndarray | None:
+def _target_columns(table: Table, targets: int | None, problems: Problems) -> np.ndarray | None:
     """The target points of columns tj_x, tj_y, tj_z, shape (N, J, 3), NaN where hidden (all three
     cells empty), or None without such columns. ``targets``: the robot's J (None: the highest j found).
     A column of an unknown target, a missing coordinate column and a partly empty triple are recorded."""
@@ -590,25 +620,27 @@ def _target_columns(table: Table, targets: int | None, problems: Problems, lines
             continue
         columns = [f"t{j}_{a}" for a in "xyz"]
         empty = np.array([[text.strip() == "" for text in table[c]] for c in columns]).T
-        values = np.column_stack([_numeric_column(table, c, problems, allow_empty=True, lines=lines) for c in columns])
+        values = np.column_stack([_numeric_column(table, c, problems, allow_empty=True) for c in columns])
         for i in range(table.rows):
             if empty[i].all():
                 continue  # hidden in this configuration
             if empty[i].any():
-                problems.add(_place(i + 1, columns[int(np.flatnonzero(empty[i])[0])], lines),
+                problems.cell(i + 1, columns[int(np.flatnonzero(empty[i])[0])],
                              f"target {j} partly hidden: give t{j}_x, t{j}_y and t{j}_z, or leave all three empty")
                 continue
             out[i, j - 1] = values[i]  # NaN where a cell is bad, already reported
     return out
 
 
-def measurements_from_frame(frame, m: int, path="measurements.csv", lines: bool = True, targets: int | None = None) -> Measurements:
+def measurements_from_frame(frame, m: int, path="measurements.csv", lines: bool = True, targets: int | None = None,
+                            rows=None) -> Measurements:
     """Validate a table of text cells (README format) against a robot with m cables: a Table, a pandas
-    DataFrame or a mapping column → cells. Every problem is reported (up to MAX_PROBLEMS).
+    DataFrame or a mapping column → cells. Every problem is reported (up to MAX_PROBLEMS), in file order.
     ``lines``: name the file line of a row too (a CSV file, whose header is line 1). ``targets``:
-    the robot's number of tracker targets, which target columns may not exceed (None: not checked)."""
+    the robot's number of tracker targets, which target columns may not exceed (None: not checked).
+    ``rows``: how a row is named instead (numbered_row, no_row or a function of the row number)."""
     table = Table.of(frame)
-    problems = Problems(path)
+    problems = Problems(path, rows=rows or (file_rows(table) if lines else numbered_row), columns=table.columns)
     if "config" not in table:
         raise InputError(path, "column config", "missing: every row needs a configuration id")
     if table.rows == 0:
@@ -618,15 +650,15 @@ def measurements_from_frame(frame, m: int, path="measurements.csv", lines: bool 
     for i, text in enumerate(table["config"], 1):
         text = text.strip()
         if not text:
-            problems.add(_place(i, "config", lines), "empty configuration id")
+            problems.cell(i, "config", "empty configuration id")
         elif text in first_row:
-            problems.add(_place(i, "config", lines), f"duplicate configuration id {text!r} (first at row {first_row[text]})")
+            problems.cell(i, "config", f"duplicate configuration id {text!r} (first at row {first_row[text]})")
         else:
             first_row[text] = i
         ids.append(text)
 
     rho_columns = _cable_columns(table, "rho_", m, problems, "cable length")
-    rho = np.column_stack([_numeric_column(table, c, problems, nonnegative=True, lines=lines) for c in rho_columns]) if rho_columns else None
+    rho = np.column_stack([_numeric_column(table, c, problems, nonnegative=True) for c in rho_columns]) if rho_columns else None
 
     positions, rotations = np.full((n, 3), np.nan), np.full((n, 3, 3), np.nan)
     present = [c for c in POSE_COLUMNS if c in table]
@@ -636,20 +668,20 @@ def measurements_from_frame(frame, m: int, path="measurements.csv", lines: bool 
             problems.add(f"column {c}", f"missing: a tracker pose needs all of {','.join(POSE_COLUMNS)}")
         if not missing:
             cells = np.array([[text.strip() == "" for text in table[c]] for c in POSE_COLUMNS]).T
-            pose = np.column_stack([_numeric_column(table, c, problems, allow_empty=True, lines=lines) for c in POSE_COLUMNS])
+            pose = np.column_stack([_numeric_column(table, c, problems, allow_empty=True) for c in POSE_COLUMNS])
             good = np.zeros(n, bool)
             for i in range(n):
                 if cells[i].all():
                     continue
                 if cells[i].any():
                     col = POSE_COLUMNS[int(np.flatnonzero(cells[i])[0])]
-                    problems.add(_place(i + 1, col, lines), "incomplete tracker pose: give all 7 values or none")
+                    problems.cell(i + 1, col, "incomplete tracker pose: give all 7 values or none")
                     continue
                 if np.isnan(pose[i]).any():
                     continue  # a bad cell, already reported
                 norm = np.linalg.norm(pose[i, 3:])
                 if abs(norm - 1) > QUATERNION_TOLERANCE:
-                    problems.add(_place(i + 1, "qw", lines), f"quaternion norm {norm:.6f} is not 1 (tolerance {QUATERNION_TOLERANCE:g})")
+                    problems.cell(i + 1, "qw", f"quaternion norm {norm:.6f} is not 1 (tolerance {QUATERNION_TOLERANCE:g})")
                     continue
                 good[i] = True
             if good.any():
@@ -660,16 +692,16 @@ def measurements_from_frame(frame, m: int, path="measurements.csv", lines: bool 
     tensions = None
     if _indexed_columns(table, "tau_"):
         tau_columns = _cable_columns(table, "tau_", m, problems, "tension")
-        tensions = np.column_stack([_numeric_column(table, c, problems, nonnegative=True, lines=lines) for c in tau_columns]) if tau_columns else None
+        tensions = np.column_stack([_numeric_column(table, c, problems, nonnegative=True) for c in tau_columns]) if tau_columns else None
 
-    target_points = _target_columns(table, targets, problems, lines)
+    target_points = _target_columns(table, targets, problems)
 
     sets = np.full(n, IDENTIFICATION, dtype=object)
     if "set" in table:
         for i, text in enumerate(table["set"], 1):
             text = text.strip()
             if text and text not in SETS:
-                problems.add(_place(i, "set", lines), f"{text!r} is not one of {', '.join(SETS)}")
+                problems.cell(i, "set", f"{text!r} is not one of {', '.join(SETS)}")
             sets[i - 1] = text or IDENTIFICATION
     problems.check()
     return Measurements(tuple(ids), rho, positions, rotations, tensions, sets.astype(str), target_points)
@@ -679,45 +711,47 @@ def read_table(path) -> Table:
     """A CSV file's cells as text (header on line 1; spaces after a comma ignored)."""
     try:
         with open(path, newline="", encoding="utf-8-sig") as f:  # -sig: a byte-order mark (spreadsheet exports) is not part of the header
-            rows = list(csv.reader(f, skipinitialspace=True))
+            reader = csv.reader(f, skipinitialspace=True)
+            rows = [(reader.line_num, r) for r in reader if r]  # (the file line where each row ends, its cells): blank lines skipped
     except FileNotFoundError:
         raise InputError(path, "", "no such file") from None
     except (OSError, UnicodeDecodeError, csv.Error) as exc:
         raise InputError(path, "", f"not a readable CSV table: {exc}") from None
-    rows = [r for r in rows if r]  # blank lines
     if not rows:
         raise InputError(path, "", "not a readable CSV table: the file is empty")
-    header, body = [c.strip() for c in rows[0]], rows[1:]
+    header, body, lines = [c.strip() for c in rows[0][1]], [r for _, r in rows[1:]], [n for n, _ in rows[1:]]
     problems = Problems(path)
-    for c in {c for c in header if header.count(c) > 1}:
+    for c in sorted({c for c in header if header.count(c) > 1}, key=header.index):
         problems.add(f"column {c}", "appears twice in the header")
     for k, r in enumerate(body, 1):
         if len(r) != len(header):
-            problems.add(f"row {k} (line {k + 1})", f"{len(r)} cells for the header's {len(header)} columns")
+            problems.add(f"row {k} (line {lines[k - 1]})", f"{len(r)} cells for the header's {len(header)} columns")
     problems.check()
-    return Table({c: [r[j] for r in body] for j, c in enumerate(header)})
+    return Table({c: [r[j] for r in body] for j, c in enumerate(header)}, lines)
 
 
 PHYSICAL_SCALE = 10.0
 """A cable length or a tracker position beyond this many frame diagonals (of the anchors' bounding box) is impossible."""
 
 
-def check_physical(meas: Measurements, robot: Robot, path="measurements.csv", lines: bool = True) -> None:
+def check_physical(meas: Measurements, robot: Robot, path="measurements.csv", lines: bool = True, rows=None) -> None:
     """Refuse physically impossible values, every one named by row and column (InputError): a cable
     length not positive or longer than PHYSICAL_SCALE frame diagonals, a tracker position farther than
-    that from the frame (the anchors' bounding box). Negative tensions are refused by measurements_from_frame."""
-    problems = Problems(path)
+    that from the frame (the anchors' bounding box). Negative tensions are refused by measurements_from_frame.
+    ``lines`` and ``rows``: as measurements_from_frame (a file's lines are taken as k + 1 here)."""
+    problems = Problems(path, rows=rows or (file_rows(Table({})) if lines else numbered_row),
+                        columns=[f"rho_{j + 1}" for j in range(meas.rho.shape[1])] + list(POSE_COLUMNS))
     low, high = robot.anchors.min(axis=0), robot.anchors.max(axis=0)
     bound = PHYSICAL_SCALE * float(np.linalg.norm(high - low))
     for i, j in zip(*np.nonzero((meas.rho <= 0) | (meas.rho > bound))):
         rho = meas.rho[i, j]
         reason = (f"cable length {rho:g} m must be positive" if rho <= 0 else
                   f"cable length {rho:g} m is longer than {PHYSICAL_SCALE:g}× the frame's diagonal ({bound:.3g} m)")
-        problems.add(_place(int(i) + 1, f"rho_{j + 1}", lines), reason)
+        problems.cell(int(i) + 1, f"rho_{j + 1}", reason)
     outside = np.linalg.norm(np.clip(meas.tracker_positions, low, high) - meas.tracker_positions, axis=1)
     for i in np.flatnonzero(np.nan_to_num(outside) > bound):
         column = POSE_COLUMNS[int(np.argmax(np.abs(np.clip(meas.tracker_positions[i], low, high) - meas.tracker_positions[i])))]
-        problems.add(_place(int(i) + 1, column, lines), f"tracker position {outside[i]:.3g} m from the frame, more than "
+        problems.cell(int(i) + 1, column, f"tracker position {outside[i]:.3g} m from the frame, more than "
                      f"{PHYSICAL_SCALE:g}× its diagonal ({bound:.3g} m)")
     problems.check()
 
@@ -736,7 +770,7 @@ def load_references(path, robot: Robot) -> dict[str, np.ndarray]:
     tracker frame, m): name → measured position. Every problem is reported: a missing column, an
     empty or bad cell, a name the robot file does not define, a name measured twice, no rows."""
     table = read_table(path)
-    problems = Problems(path)
+    problems = Problems(path, rows=file_rows(table), columns=table.columns)
     for c in REFERENCE_COLUMNS:
         if c not in table:
             problems.add(f"column {c}", f"missing: a references file has the columns {','.join(REFERENCE_COLUMNS)}")
@@ -749,12 +783,12 @@ def load_references(path, robot: Robot) -> dict[str, np.ndarray]:
     for i, name in enumerate(table["name"]):
         name = name.strip()
         if not name:
-            problems.add(_place(i + 1, "name", True), "empty reference name")
+            problems.cell(i + 1, "name", "empty reference name")
         elif name not in robot.references:
-            problems.add(_place(i + 1, "name", True), f"unknown reference {name!r}: the robot file's [[references]] are "
+            problems.cell(i + 1, "name", f"unknown reference {name!r}: the robot file's [[references]] are "
                          + (", ".join(known) if known else "none (add [[references]] tables with name and base-frame position)"))
         elif name in first:
-            problems.add(_place(i + 1, "name", True), f"reference {name!r} measured twice (first at row {first[name]})")
+            problems.cell(i + 1, "name", f"reference {name!r} measured twice (first at row {first[name]})")
         elif not np.isnan(xyz[i]).any():
             first[name] = i + 1
             out[name] = xyz[i]

@@ -12,39 +12,46 @@ import json
 
 import pandas as pd
 
-from .io import TARGET_COLUMN, InputError, check_physical, measurements_from_frame
+from .io import TARGET_COLUMN, InputError, check_physical, measurements_from_frame, no_row, numbered_row
 from .limits import MAX_CONFIG_ID
 from .measurements import Measurements
 from .robot import Robot
 
 
-def _text(value, where: str, row: int, column: str) -> str:
+def _place(name_row, row: int, column: str | None = None) -> str:
+    name = name_row(row)
+    return ", ".join(p for p in (name, None if column is None else f"column {column}") if p)
+
+
+def _text(value, where: str, place: str) -> str:
     text = "" if value is None else str(value)
     try:
         text.encode("utf-8")
     except UnicodeEncodeError:
-        raise InputError(where, f"row {row}, column {column}", "not valid Unicode text (a lone surrogate)") from None
+        raise InputError(where, place, "not valid Unicode text (a lone surrogate)") from None
     return text
 
 
-def measurements_from_rows(rows: list[dict], robot: Robot, where: str = "request") -> Measurements:
-    """Validated Measurements of ``rows`` ({column: value}, the measurements CSV's columns) for ``robot``."""
+def measurements_from_rows(rows: list[dict], robot: Robot, where: str = "request", name_row=numbered_row) -> Measurements:
+    """Validated Measurements of ``rows`` ({column: value}, the measurements CSV's columns) for ``robot``.
+    ``name_row``: how a row is named in messages (io.numbered_row: 'row 2'; io.no_row for one row that
+    ``where`` names, a stream's 'stdin line 4')."""
     if not rows:
         raise InputError(where, "configurations", "no configurations given")
     for i, r in enumerate(rows, 1):
         if not isinstance(r, dict):
-            raise InputError(where, f"row {i}", "a row is an object of column: value")
+            raise InputError(where, _place(name_row, i), "a row is an object of column: value")
         for k in r:
-            _text(k, where, i, "name")
+            _text(k, where, _place(name_row, i, "name"))
     columns = list(dict.fromkeys(str(k) for r in rows for k in r))
-    cells = [{c: _text(r.get(c), where, i, c) for c in columns} for i, r in enumerate(rows, 1)]
-    meas = measurements_from_frame(pd.DataFrame(cells, columns=columns, dtype=str), robot.m, where, lines=False, targets=robot.n_targets)
+    cells = [{c: _text(r.get(c), where, _place(name_row, i, c)) for c in columns} for i, r in enumerate(rows, 1)]
+    meas = measurements_from_frame(pd.DataFrame(cells, columns=columns, dtype=str), robot.m, where, targets=robot.n_targets, rows=name_row)
     for i, c in enumerate(meas.ids, 1):
         if len(c) > MAX_CONFIG_ID:
-            raise InputError(where, f"row {i}, column config", f"configuration id of {len(c)} characters (at most {MAX_CONFIG_ID})")
+            raise InputError(where, _place(name_row, i, "config"), f"configuration id of {len(c)} characters (at most {MAX_CONFIG_ID})")
         if not c.isprintable():
-            raise InputError(where, f"row {i}, column config", f"configuration id {c!r} has characters that are not printable")
-    check_physical(meas, robot, where, lines=False)
+            raise InputError(where, _place(name_row, i, "config"), f"configuration id {c!r} has characters that are not printable")
+    check_physical(meas, robot, where, rows=name_row)
     if meas.target_points is not None and robot.uncertainty.tracker_point is None:
         column = next(c for c in columns if TARGET_COLUMN.fullmatch(c))
         raise InputError(where, f"column {column}", "target points need [uncertainty] tracker_point (m) in the session's robot file")
@@ -52,14 +59,22 @@ def measurements_from_rows(rows: list[dict], robot: Robot, where: str = "request
 
 
 class LineReader:
-    """Lines of a stream: a CSV header then CSV rows, or JSON objects (one per line), mixed freely."""
+    """Lines of a stream: a CSV header then CSV rows, or JSON objects (one per line), mixed freely.
+    Every refusal names the line: "stdin line 4: column rho_3: 'abc' is not a number"."""
 
     def __init__(self, robot: Robot, name: str = "stdin"):
         self.robot, self.name = robot, name
         self.header: list[str] | None = None
 
+    def required_columns(self) -> list[str]:
+        """The columns a CSV header must name: config and the robot's rho_1..rho_m."""
+        return ["config", *(f"rho_{i + 1}" for i in range(self.robot.m))]
+
     def parse(self, n: int, line: str) -> Measurements | None:
-        """Line n's configuration; None for a blank line or the CSV header. InputError otherwise."""
+        """Line n's configuration; None for a blank line or the CSV header. InputError otherwise: a
+        line that is neither a JSON object nor, before any header, a CSV header with the required
+        columns (it would otherwise be taken as the header, silently) is refused."""
+        where = f"{self.name} line {n}"
         line = line.strip()
         if not line:
             return None
@@ -67,13 +82,18 @@ class LineReader:
             try:
                 row = json.loads(line)
             except json.JSONDecodeError as exc:
-                raise InputError(self.name, f"line {n}", f"malformed JSON: {exc.msg}") from None
+                raise InputError(where, "", f"malformed JSON: {exc.msg}") from None
         elif self.header is None:
-            self.header = [c.strip() for c in next(csv.reader([line]))]
+            header = [c.strip() for c in next(csv.reader([line]))]
+            missing = [c for c in self.required_columns() if c not in header]
+            if missing:
+                raise InputError(where, "", f"neither a JSON object nor a CSV header: a header names config and rho_1..rho_{self.robot.m} "
+                                 f"(missing {', '.join(missing[:3])}{' …' if len(missing) > 3 else ''})")
+            self.header = header
             return None
         else:
             cells = [c.strip() for c in next(csv.reader([line]))]
             if len(cells) != len(self.header):
-                raise InputError(self.name, f"line {n}", f"{len(cells)} cells for {len(self.header)} columns")
+                raise InputError(where, "", f"{len(cells)} cells for the header's {len(self.header)} columns")
             row = dict(zip(self.header, cells))
-        return measurements_from_rows([row], self.robot, f"{self.name} line {n}")
+        return measurements_from_rows([row], self.robot, where, name_row=no_row)

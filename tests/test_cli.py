@@ -224,3 +224,30 @@ def test_fk_summary_counts_are_not_contradictory(tmp_path):
     assert fk([True, True, False], [True, False, False]).summary() == (
         "converged 2/3: 1 to a consistent residual, 1 to an inconsistent one of up to 2.000 mm RMS; 1 did not converge")
     assert fk([False, False], [False, False]).summary() == "converged 0/2; 2 did not converge"
+
+
+def _stream(text):
+    return subprocess.run([sys.executable, "-m", "factorgraph_cal.cli", "stream", DATA / "robot.toml"], input=text,
+                          capture_output=True, text=True)
+
+
+def test_stream_messages_name_the_line_and_column():
+    """A bad cell on stdin line 4 said 'stdin line 4: row 1, column rho_3' ('row 1' of a one-row batch)."""
+    lines = (DATA / "measurements.csv").read_text().splitlines()
+    cells = lines[3].split(",")
+    cells[3] = "abc"  # rho_3
+    run = _stream("\n".join([*lines[:3], ",".join(cells)]) + "\n")
+    assert (run.returncode, run.stderr) == (2, "error: stdin line 4: column rho_3: 'abc' is not a number\n")
+
+
+def test_stream_refuses_a_line_that_is_neither_json_nor_a_header():
+    """JSON lines with `not json` among them: it was taken silently as the CSV header (rc 0)."""
+    import csv
+    import json
+
+    rows = list(csv.DictReader(open(DATA / "measurements.csv")))
+    run = _stream(f"{json.dumps(rows[0])}\nnot json\n{json.dumps(rows[1])}\n")
+    assert (run.returncode, run.stderr) == (2, "error: stdin line 2: neither a JSON object nor a CSV header: a header names config "
+                                               "and rho_1..rho_8 (missing config, rho_1, rho_2 …)\n")
+    out = [json.loads(line) for line in run.stdout.splitlines()]
+    assert [o.get("configurations") for o in out] == [1, None, 2, 2] and out[-1]["final"]

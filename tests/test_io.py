@@ -210,3 +210,36 @@ def test_a_row_with_the_wrong_number_of_cells(good_csv):
 def test_a_spreadsheet_export_with_a_byte_order_mark_reads(good_csv):
     good_csv.write_bytes(b"\xef\xbb\xbf" + good_csv.read_bytes())
     assert len(load_measurements(good_csv, 8)) == 6  # the fixture's 6 configurations
+
+
+def test_problems_are_listed_in_file_order(good_csv):
+    """Problems in five columns (found column by column) are listed by row, then by column in the
+    file: they were listed as rows 5, 2, 4, 3 (rho, pose, tau, set checked in turn)."""
+    def edit(f):
+        for row, col, value in ((4, "rho_2", "-1"), (1, "x", "nan"), (3, "tau_3", "x"), (2, "set", "train"), (3, "rho_7", "abc")):
+            f.loc[row, col] = value
+        return f
+
+    _edit(good_csv, edit)
+    run = run_cli("fk", REELAX8, good_csv)
+    assert run.returncode == 2 and run.stderr.splitlines() == [f"error: {good_csv}: {line}" for line in (
+        "row 2 (line 3), column x: 'nan' is not finite",
+        "row 3 (line 4), column set: 'train' is not one of identification, validation",
+        "row 4 (line 5), column rho_7: 'abc' is not a number",
+        "row 4 (line 5), column tau_3: 'x' is not a number",
+        "row 5 (line 6), column rho_2: negative value -1")]
+
+
+def test_problems_past_the_limit_are_the_first_in_file_order(good_csv):
+    """6 rows × 8 cables bad: the 20 reported are rows 1–3 (cables 1–8 each), not column rho_1's 6
+    rows then rho_2's; the last line says how many there were; a blank line keeps the line numbers true."""
+    from factorgraph_cal.io import MAX_PROBLEMS
+
+    _edit(good_csv, lambda f: f.assign(**{f"rho_{i}": "x" for i in range(1, 9)}))
+    lines = good_csv.read_text().splitlines()
+    good_csv.write_text("\n".join([lines[0], "", *lines[1:]]) + "\n")  # a blank line 2: row 1 is on line 3
+    with pytest.raises(InputError) as err:
+        load_measurements(good_csv, 8)
+    places = [where for where, _ in err.value.problems]
+    assert places[:MAX_PROBLEMS] == [f"row {r} (line {r + 2}), column rho_{c}" for r in (1, 2, 3) for c in range(1, 9)][:MAX_PROBLEMS]
+    assert err.value.problems[-1] == ("", f"stopped after {MAX_PROBLEMS} problems (48 in all); fix these and run again")

@@ -40,7 +40,7 @@ def test_json_lines_and_a_bad_row():
     assert run.returncode == 2
     out = [json.loads(x) for x in run.stdout.splitlines()]
     errors = [o["error"] for o in out if "error" in o]
-    assert errors == ["stdin line 6: row 1, column rho_2: 'abc' is not a number", "stdin: line 13: malformed JSON: Expecting property name enclosed in double quotes"]
+    assert errors == ["stdin line 6: column rho_2: 'abc' is not a number", "stdin line 13: malformed JSON: Expecting property name enclosed in double quotes"]
     assert out[-1]["configurations"] == 11 and "Traceback" not in run.stderr
 
 
@@ -52,8 +52,8 @@ def test_the_service_door_checks_apply_to_stream_rows():
     run = stream(text)
     assert run.returncode == 2
     errors = [o["error"] for o in map(json.loads, run.stdout.splitlines()) if "error" in o]
-    assert errors[0].startswith("stdin line 2: row 1, column x: tracker position") and "10× its diagonal" in errors[0]
-    assert errors[1] == "stdin line 3: row 1, column config: configuration id of 129 characters (at most 128)"
+    assert errors[0].startswith("stdin line 2: column x: tracker position") and "10× its diagonal" in errors[0]
+    assert errors[1] == "stdin line 3: column config: configuration id of 129 characters (at most 128)"
 
 
 def test_next_poses_and_target_on_every_line():
