@@ -442,7 +442,7 @@ def _args_simulate(p):
     p.add_argument("--configs", type=int, default=44, metavar="N", help="configurations in all, validation ones included")
     p.add_argument("--validation", type=int, default=10, metavar="K", help="of these, held out for validation (set = validation)")
     p.add_argument("--outliers", type=int, default=4, metavar="J", help="identification configurations given one gross cable-length error")
-    p.add_argument("--seed", type=int, default=0, help="random seed: the same seed writes the same files")
+    p.add_argument("--seed", type=int, default=0, metavar="S", help="random seed: the same seed writes the same files")
     p.add_argument("--workspace", type=float, nargs=3, default=[0.3, 0.3, 0.3], metavar=("DX", "DY", "DZ"),
                    help="half-widths of the box of platform positions around the home position, m")
     p.add_argument("--rotation-deg", type=float, default=5.0, metavar="D", help="largest platform rotation, degrees")
@@ -459,6 +459,7 @@ def _args_simulate(p):
 
 def _args_calibrate(p):
     from .solve import SCHEMES
+    from .tracker_frame import FRAMES
 
     p.add_argument("robot", help=ROBOT_HELP + "; its values are the nominal ones calibration starts from")
     p.add_argument("measurements", help=MEASUREMENTS_HELP)
@@ -468,7 +469,7 @@ def _args_calibrate(p):
     p.add_argument("--scheme", choices=SCHEMES, default="complete",
                    help="complete: one solve over poses and parameters (Algorithm 2); alternating: Algorithm 1, with --self")
     p.add_argument("--max-iterations", type=int, default=200, metavar="N", help="Levenberg–Marquardt iterations per solve")
-    p.add_argument("--tracker-frame", choices=("tracker", "estimate"), default="tracker",
+    p.add_argument("--tracker-frame", choices=FRAMES, default="tracker",
                    help="tracker: the results are in the tracker's frame; estimate: the tracker's pose in the robot's base frame is "
                         "estimated (tied by --references, else by the priors on the nominal anchors) and the results are in the base frame")
     p.add_argument("--references", metavar="CSV",
@@ -478,9 +479,11 @@ def _args_calibrate(p):
 
 
 def _args_reproduce(p):
-    p.add_argument("--out", default="reports/paper", metavar="DIR", help="folder for tables.md, figures, orienting.md and a folder per method")
+    p.add_argument("--out", default="reports/paper", metavar="DIR",
+                   help="folder for tables.md, figures 4 and 5, a folder per method, and with --seeds orienting.md and design.md")
     p.add_argument("--seeds", type=int, default=20, metavar="N",
-                   help="also repeat the experiment on this many simulated datasets (orienting.md); 0 skips it")
+                   help="also repeat the experiment on this many simulated datasets (orienting.md) and compare designed "
+                        "with random poses on them (design.md); 0 skips both")
     p.add_argument("--data", default=str(Path(__file__).resolve().parents[1] / "data" / "reelax8"), help=argparse.SUPPRESS)
     p.add_argument("--jobs", type=int, default=1, metavar="J", help="local Dask workers for the simulated datasets of the seed studies")
     p.add_argument("--scheduler", metavar="ADDRESS", help="run the seed studies on the Dask cluster at tcp://HOST:PORT (default: --jobs local workers)")
@@ -519,23 +522,24 @@ def _args_serve(p):
 
 
 def _args_plan(p):
+    from .design import CRITERIA
     from .graph import METHODS
 
     p.add_argument("robot", help=ROBOT_HELP)
-    p.add_argument("--configs", type=int, required=True, help="poses to plan")
-    p.add_argument("--out", required=True, help="folder for plan.csv, plan.json, plan.md and plan.html")
+    p.add_argument("--configs", type=int, required=True, metavar="N", help="poses to plan (required)")
+    p.add_argument("--out", required=True, metavar="DIR", help="folder for plan.csv, plan.json, plan.md and plan.html (required)")
     p.add_argument("--method", choices=METHODS, default="odr", help="the calibration the plan is for")
     p.add_argument("--self", action="store_true", help="plan for self-calibration from cable lengths alone (default: with tracker poses)")
     _estimate_option(p, "parameter groups the calibration will identify: anchors,offsets, and optionally attachments, "
                         "pulleys (the radii) and stiffness (EA), e.g. anchors,offsets,attachments")
-    p.add_argument("--center", type=float, nargs=3, metavar=("X", "Y", "Z"), help="workspace centre, m (default: the robot's home)")
+    p.add_argument("--center", type=float, nargs=3, metavar=("X", "Y", "Z"), help="workspace centre, m (default: the robot's home, else the middle of the anchors' box)")
     p.add_argument("--workspace", type=float, nargs=3, default=[0.3, 0.3, 0.3], metavar=("DX", "DY", "DZ"), help="half-widths of the box, m")
-    p.add_argument("--rotation-deg", type=float, default=5.0, help="largest platform rotation, degrees")
-    p.add_argument("--candidates", type=int, default=5000, help="candidate poses sampled")
-    p.add_argument("--criterion", choices=("d", "a", "e"), default="d", help="D-, A- or E-optimal")
+    p.add_argument("--rotation-deg", type=float, default=5.0, metavar="D", help="largest platform rotation, degrees")
+    p.add_argument("--candidates", type=int, default=5000, metavar="K", help="candidate poses sampled")
+    p.add_argument("--criterion", choices=CRITERIA, default="d", help="D-, A- or E-optimal")
     p.add_argument("--existing", metavar="CSV", help="measurements already taken: their information is the start, their poses are not proposed (default: none)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the candidate sampling")
-    p.add_argument("--clearance", type=float, default=0.005, help="smallest distance between two cables, m")
+    p.add_argument("--seed", type=int, default=0, metavar="S", help="seed of the candidate sampling")
+    p.add_argument("--clearance", type=float, default=0.005, metavar="C", help="smallest distance between two cables, m")
     p.add_argument("--jobs", type=int, default=1, metavar="J", help="local Dask workers for the random baselines")
     p.add_argument("--scheduler", metavar="ADDRESS", help="run the random baselines on the Dask cluster at tcp://HOST:PORT (default: --jobs local workers)")
     p.add_argument("--quiet", action="store_true", help="no progress bar (default: shown)")
@@ -546,12 +550,12 @@ def _args_import_caspr(p):
     p.add_argument("--bodies", metavar="XML", help="CASPR bodies file: platform mass, home (q_initial), workspace (q_min, q_max), "
                                                    "centre of mass for attachment_reference='com' (default: none)")
     p.add_argument("--cable-set", metavar="ID", help="the cable_set id to read (default: the file's default_cable_set)")
-    p.add_argument("--out", required=True, metavar="TOML", help="robot file to write")
+    p.add_argument("--out", required=True, metavar="TOML", help="robot file to write (required)")
 
 
 def _args_export_caspr(p):
     p.add_argument("robot", help=ROBOT_HELP + " (e.g. an identified robot.toml)")
-    p.add_argument("--out", required=True, metavar="DIR", help="folder for NAME_cables.xml (cable set 'calibrated') and NAME_bodies.xml")
+    p.add_argument("--out", required=True, metavar="DIR", help="folder for NAME_cables.xml (cable set 'calibrated') and NAME_bodies.xml (required)")
 
 
 def _args_stream(p):
@@ -578,7 +582,7 @@ COMMANDS = {
     "plan": ("where to measure: the feasible poses that determine the parameters best (experiment design)", _args_plan, _cmd_plan),
     "import-caspr": ("a robot file from a CASPR model (cables and bodies XML)", _args_import_caspr, _cmd_import_caspr),
     "export-caspr": ("a robot file as CASPR cables and bodies XML (cable set 'calibrated')", _args_export_caspr, _cmd_export_caspr),
-    "report": ("report.html and report.md of a results folder", _args_report, _cmd_report),
+    "report": ("the report of a results folder: report.html and report.md", _args_report, _cmd_report),
 }
 """Command → (one-line help, function adding its arguments, function running it)."""
 
@@ -607,7 +611,8 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
                                      epilog=EPILOG, formatter_class=_HelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name, (text, add_arguments, run) in COMMANDS.items():
-        p = sub.add_parser(name, help=text, description=text[0].upper() + text[1:] + ".", formatter_class=_HelpFormatter)
+        description = text[0].upper() + text[1:] + ("" if text.endswith(("?", ".")) else ".")
+        p = sub.add_parser(name, help=text, description=description, formatter_class=_HelpFormatter)
         if command in (None, name):
             add_arguments(p)
         p.set_defaults(func=run)

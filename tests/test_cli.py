@@ -1,6 +1,7 @@
 """The command line explains itself and starts fast: help without the solver, every option described
 with its default, choices from the library's constants, exit codes in one table."""
 import argparse
+import re
 import subprocess
 import sys
 
@@ -67,6 +68,72 @@ def test_choices_are_the_library_constants():
         assert tuple(options["method"].choices) == METHODS and tuple(options["robust"].choices) == KERNELS
     assert tuple({a.dest: a for a in subs["calibrate"]._actions}["scheme"].choices) == SCHEMES
     assert tuple({a.dest: a for a in subs["simulate"]._actions}["sampling"].choices) == SAMPLINGS
+
+
+def test_tracker_frame_and_criterion_choices_are_the_library_constants():
+    """They were literal tuples in cli.py (audit item 20)."""
+    from factorgraph_cal.design import CRITERIA
+    from factorgraph_cal.tracker_frame import FRAMES
+
+    subs = _subparsers(cli.build_parser())
+    assert {a.dest: a for a in subs["calibrate"]._actions}["tracker_frame"].choices is FRAMES
+    assert {a.dest: a for a in subs["plan"]._actions}["criterion"].choices is CRITERIA
+
+
+def test_help_texts_say_what_they_do():
+    """Required options say so; --center its fallback; reproduce-paper's options name every file they
+    write; descriptions are sentences ('(stretch, sag)?.' and 'Report.html' were not)."""
+    subs = _subparsers(cli.build_parser())
+    for name, p in subs.items():
+        for action in p._actions:
+            if action.required and action.option_strings:
+                assert "(required)" in action.help, (name, action.dest)
+        assert re.fullmatch(r"[A-Z][a-z]* .*[^.?][.?]", p.description), (name, p.description)
+    assert subs["check-cables"].description == "Is the massless, inextensible cable model good enough (stretch, sag)?"
+    assert subs["report"].description == "The report of a results folder: report.html and report.md."
+    options = {a.dest: a for a in subs["plan"]._actions}
+    assert options["center"].help.endswith("(default: the robot's home, else the middle of the anchors' box)")
+    reproduce = {a.dest: a for a in subs["reproduce-paper"]._actions}
+    assert "orienting.md" in reproduce["seeds"].help and "design.md" in reproduce["seeds"].help
+    assert "orienting.md" in reproduce["out"].help and "design.md" in reproduce["out"].help
+
+
+def readme_synopses() -> list[tuple[str, list[str]]]:
+    """(command, words) of every `factorgraph-cal COMMAND …` line in the README's sh blocks (continuations
+    joined) and inline code."""
+    text = (ROOT / "README.md").read_text().replace("\\\n", " ")
+    out = []
+    for block in re.findall(r"```sh\n(.*?)```", text, re.S) + re.findall(r"`(factorgraph-cal [^`\n]*)`", text):
+        for line in block.splitlines():
+            words = line.split("#")[0].split()
+            if words[:1] == ["factorgraph-cal"] and len(words) > 1 and words[1] in cli.COMMANDS:
+                out.append((words[1], words[2:]))
+    return out
+
+
+def test_readme_synopses_use_the_metavars_and_choices_of_the_help():
+    """`plan --configs N --out DIR` in the README, `--configs CONFIGS --out OUT` in the help: every
+    option of a README synopsis is followed by the help's metavar (an upper-case word) or its choices."""
+    subs = _subparsers(cli.build_parser())
+    synopses = readme_synopses()
+    assert {name for name, _ in synopses} == set(cli.COMMANDS)
+    checked = 0
+    for name, words in synopses:
+        options = {o: a for a in subs[name]._actions for o in a.option_strings}
+        for word, value in zip(words, [*words[1:], ""]):
+            action = options.get(word.strip("[]"))
+            if action is None or action.nargs == 0:
+                continue
+            value = value.strip("[]")
+            if action.choices is not None and "|" in value:
+                assert value.split("|") == list(action.choices), (name, word, value)
+            elif re.fullmatch(r"[A-Z]+", value):
+                metavar = action.metavar[0] if isinstance(action.metavar, tuple) else action.metavar or action.dest.upper()
+                assert value == metavar, (name, word, value, metavar)
+            else:
+                continue
+            checked += 1
+    assert checked > 40
 
 
 def test_a_bad_choice_is_refused_with_exit_code_2():
