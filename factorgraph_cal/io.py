@@ -1,6 +1,6 @@
 """File formats: robot TOML, measurements CSV, poses CSV, truth TOML. The only reader of user files.
 
-Every problem in a file is reported, up to MAX_PROBLEMS of them: InputError names the file, the
+Every problem in a file is reported, the first MAX_PROBLEMS of them in file order: InputError names the file, the
 place of each (row and column, or TOML table and key with its line) and the reason; the CLI prints
 one line per problem and exits with code 2.
 
@@ -24,7 +24,7 @@ from .measurements import IDENTIFICATION, SETS, Measurements
 
 QUATERNION_TOLERANCE = 1e-3
 POSE_COLUMNS = ("x", "y", "z", "qw", "qx", "qy", "qz")
-MAX_PROBLEMS = 20  # problems of one file reported before stopping
+MAX_PROBLEMS = 20  # problems of one file reported (the first in file order; the last line says how many in all)
 ROBOT_KEYS = {
     "": ("name", "platform_mass", "tension_min", "tension_max", "home", "stiffness", "linear_mass", "workspace", "cables",
          "uncertainty", "targets", "references"),
