@@ -80,8 +80,7 @@ class Problems:
 
     def cell(self, row: int, column: str, reason: str) -> None:
         """Record a problem of the cell at ``row`` (1-based) and ``column``."""
-        name = self.rows(row)
-        self.add(f"{name}, column {column}" if name else f"column {column}", reason, (row, self.columns.get(column, len(self.columns))))
+        self.add(cell_place(self.rows, row, column), reason, (row, self.columns.get(column, len(self.columns))))
 
     def error(self) -> InputError:
         found = [(where, reason) for *_, where, reason in sorted(self.found)[:self.limit]]
@@ -96,6 +95,12 @@ class Problems:
 
     def __bool__(self) -> bool:
         return bool(self.found)
+
+
+def cell_place(rows, row: int, column: str | None = None) -> str:
+    """How a message names a cell, or a whole row (``column`` None), with ``rows`` naming the row:
+    'row 3 (line 4), column rho_3'; 'column rho_3' where rows names no row (no_row)."""
+    return ", ".join(p for p in (rows(row), None if column is None else f"column {column}") if p)
 
 
 def numbered_row(row: int) -> str:
@@ -159,7 +164,7 @@ def check_output(path, folder: bool = True) -> Path:
     if not above.is_dir():
         raise InputError(path, "", f"cannot create this {what}: {above} is not a folder")
     if not os.access(above, os.W_OK | os.X_OK):
-        raise InputError(path, "", f"cannot create this {what}: {above} is not writable")
+        raise InputError(path, "", f"cannot write there: {above} is not writable")
     return path
 
 

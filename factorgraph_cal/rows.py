@@ -12,15 +12,10 @@ import json
 
 import pandas as pd
 
-from .io import TARGET_COLUMN, InputError, check_physical, measurements_from_frame, no_row, numbered_row
+from .io import TARGET_COLUMN, InputError, cell_place, check_physical, measurements_from_frame, no_row, numbered_row
 from .limits import MAX_CONFIG_ID
 from .measurements import Measurements
 from .robot import Robot
-
-
-def _place(name_row, row: int, column: str | None = None) -> str:
-    name = name_row(row)
-    return ", ".join(p for p in (name, None if column is None else f"column {column}") if p)
 
 
 def _text(value, where: str, place: str) -> str:
@@ -40,17 +35,17 @@ def measurements_from_rows(rows: list[dict], robot: Robot, where: str = "request
         raise InputError(where, "configurations", "no configurations given")
     for i, r in enumerate(rows, 1):
         if not isinstance(r, dict):
-            raise InputError(where, _place(name_row, i), "a row is an object of column: value")
+            raise InputError(where, cell_place(name_row, i), "a row is an object of column: value")
         for k in r:
-            _text(k, where, _place(name_row, i, "name"))
+            _text(k, where, cell_place(name_row, i, "name"))
     columns = list(dict.fromkeys(str(k) for r in rows for k in r))
-    cells = [{c: _text(r.get(c), where, _place(name_row, i, c)) for c in columns} for i, r in enumerate(rows, 1)]
+    cells = [{c: _text(r.get(c), where, cell_place(name_row, i, c)) for c in columns} for i, r in enumerate(rows, 1)]
     meas = measurements_from_frame(pd.DataFrame(cells, columns=columns, dtype=str), robot.m, where, targets=robot.n_targets, rows=name_row)
     for i, c in enumerate(meas.ids, 1):
         if len(c) > MAX_CONFIG_ID:
-            raise InputError(where, _place(name_row, i, "config"), f"configuration id of {len(c)} characters (at most {MAX_CONFIG_ID})")
+            raise InputError(where, cell_place(name_row, i, "config"), f"configuration id of {len(c)} characters (at most {MAX_CONFIG_ID})")
         if not c.isprintable():
-            raise InputError(where, _place(name_row, i, "config"), f"configuration id {c!r} has characters that are not printable")
+            raise InputError(where, cell_place(name_row, i, "config"), f"configuration id {c!r} has characters that are not printable")
     check_physical(meas, robot, where, rows=name_row)
     if meas.target_points is not None and robot.uncertainty.tracker_point is None:
         column = next(c for c in columns if TARGET_COLUMN.fullmatch(c))
