@@ -23,7 +23,7 @@ import numpy as np
 
 from .graph import (
     indeterminate_key,
-    TARGETS, Problem, build_graph, configuration_factors, initial_values, innovation_ratio, joint_parameter_covariance,
+    TARGETS, Problem, build_graph, condition_on_gauge, configuration_factors, initial_values, innovation_ratio, joint_parameter_covariance,
     kernel_threshold, parameter_factors, pose_key, pose_rows, poses_from_values, robot_from_values,
 )
 from .consider import consider_at, held_groups
@@ -112,6 +112,8 @@ class IncrementalCalibration:
         self.robot, self.method, self.self_calibration, self.robust = robot, method, self_calibration, robust
         self.target_sigma = target_sigma
         """The σ (m) every estimated parameter should reach: the estimate says ``done`` then. None: no target."""
+        self.factorization = "CHOLESKY"
+        """iSAM2's factorisation: GTSAM's Cholesky, or QR once Cholesky has failed on this session (_use_qr)."""
         self.estimated = tuple(estimate)
         """The estimated groups (pipeline.ESTIMATES), as --estimate gives them."""
         self._template, self.gauge_note = calibration_problem(robot, None, method, self_calibration, estimate)
@@ -196,6 +198,7 @@ class IncrementalCalibration:
         try:
             return step(*args)
         except NUMERICAL_FAILURES as exc:
+            self._use_qr(exc)  # the rebuild below then factorises with QR
             what = "bootstrap" if self.isam is None else STEPS.get(step.__name__, step.__name__)
             self._recover(f"{what}: {_short(exc)}")
             return None
@@ -283,8 +286,11 @@ class IncrementalCalibration:
         _, P0, R0, _, _ = start_poses(problem, warnings)  # as batch starts (poses on seen targets too); no tracker frame here
         values0 = initial_values(problem, (P0, R0))
         graph0 = build_graph(problem, values0)
+        if not self._identifiable(problem, graph0):
+            return
         redundancy = degrees_of_freedom(replace(problem, method="odr" if problem.method == "chi2" else problem.method))
-        if not self._identifiable(problem, graph0) or redundancy < len(self.names):
+        if redundancy < len(self.names):  # every parameter determined, too few equations to screen outliers yet
+            self._free = []
             return
         stages: list = []
         screened, flagged = screen(problem, values0, self.robust, "complete", 200, stages, graph0) if self.robust != "none" else (values0, [])
@@ -307,7 +313,13 @@ class IncrementalCalibration:
                 continue
             start = None if kept_poses is None else (kept_poses[0][kept[c]], kept_poses[1][kept[c]])
             pending.append((k, self._append_configuration(graph, theta, k, start)))
-        result = self.isam.update(graph, theta)
+        try:
+            result = self.isam.update(graph, theta)
+        except RuntimeError as exc:
+            if not self._use_qr(exc):
+                raise
+            self.isam = self._new_isam(RELINEARIZE_THRESHOLD)
+            result = self.isam.update(graph, theta)
         indices = list(result.getNewFactorsIndices())
         self._parameter_factors = indices[: len(priors) + len(gauges)]
         at = len(self._parameter_factors)
@@ -317,12 +329,24 @@ class IncrementalCalibration:
         self._record()
         self.state, self._retry_at = TRACKING, 0
 
-    @staticmethod
-    def _new_isam(threshold: float) -> gtsam.ISAM2:
+    def _new_isam(self, threshold: float) -> gtsam.ISAM2:
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(threshold)
         params.relinearizeSkip = 1
+        params.setFactorization(self.factorization)
         return gtsam.ISAM2(params)
+
+    def _use_qr(self, exc: BaseException) -> bool:
+        """After iSAM2's Cholesky called the system indeterminate, switch the session to QR (slower: 1.5–2.3×
+        per update, bench_incremental), which factorises the ill-conditioned systems of µm sensors beside
+        cm priors that Cholesky cannot (χ² self-calibration at σ_ρ = 1 µm, tests/test_precision.py); True
+        when it switched."""
+        if self.factorization == "QR" or "Indeterminate" not in str(exc):
+            return False
+        self.factorization = "QR"
+        self.warnings.append("iSAM2's Cholesky factorisation called the system indeterminate (" + _short(exc) +
+                             "): the session factorises with QR from now on")
+        return True
 
     def polish(self) -> int:
         """The exact estimate of the current graph: an iSAM2 over the same factors that relinearises
@@ -471,7 +495,8 @@ class IncrementalCalibration:
         """P_x: the joint covariance of the parameters from the data in the graph alone (user signs,
         gauge components zero), before the held parameters' term."""
         keys = self._template.parameter_keys()
-        return self._template.layout.user_covariance(joint_parameter_covariance(self.isam.jointMarginalCovariance(gtsam.KeyVector(keys))))
+        joint = joint_parameter_covariance(self.isam.jointMarginalCovariance(gtsam.KeyVector(keys)))
+        return self._template.layout.user_covariance(condition_on_gauge(self._template, joint))  # the gauge held exactly, as batch
 
     def linearisation_point(self):
         """(problem, robot, P, R): the problem of the configurations in the graph, the current estimate

@@ -47,6 +47,24 @@ def test_session_says_what_is_still_free(data):
     assert session.estimate().identifiable and session.estimate().free == []
 
 
+def test_a_session_waiting_for_redundancy_lists_nothing_free():
+    """WLS self-calibration: after 14 configurations every parameter is determined but there are too
+    few equations to screen outliers (the session starts at 29): the session collects with no
+    parameter free (it listed the 15 of an earlier count), then tracks."""
+    from factorgraph_cal.simulate import simulate
+
+    robot = load_robot(ROOT / "data" / "reelax8.toml")
+    data = simulate(robot, configs=30, validation=0, outliers=0, seed=3, sampling="border")
+    session = IncrementalCalibration(data.nominal_robot, method="wls", self_calibration=True)
+    session.add(data.measurements.subset(range(13)))
+    assert session.estimate().free  # not determined yet
+    session.add(data.measurements.subset(range(13, 20)))
+    est = session.estimate()
+    assert not est.identifiable and est.state == "collecting" and est.free == []
+    session.add(data.measurements.subset(range(20, 30)))
+    assert session.estimate().identifiable
+
+
 def test_sigma_history_shrinks(data):
     robot, meas = data
     session = IncrementalCalibration(robot, method="odr", robust="none")

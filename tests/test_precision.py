@@ -144,3 +144,30 @@ def test_chi2_from_sub_um_encoders_converges_to_the_optimum(reelax8, plans):
     truth = scaled_noise(reelax8, 0.003)
     z = (result.robot.anchors - truth.anchors).ravel() / result.sigmas[: 3 * reelax8.m]
     assert np.abs(z).max() < 0.1  # the truth is the priors' mean: the optimum sits on it
+
+
+@pytest.mark.parametrize("method", ["wls", "chi2"])
+def test_an_incremental_session_from_um_encoders_reports_batch_s_sigma(reelax8, method):
+    """Self-calibration at σ_ρ = 1 µm, 40 designed poses (enough redundancy to screen: the session
+    starts at 32–36), one configuration at a time into an iSAM2 session, refined: batch's σ.
+    WLS: the session's data covariance is conditioned on the gauge as batch's (it was 5× off: the
+    gauge priors' variance times Λxc, as in batch before). χ²: iSAM2's Cholesky calls the system
+    indeterminate at the bootstrap; the session switches to QR and says so (it stayed collecting)."""
+    from factorgraph_cal.incremental import IncrementalCalibration
+
+    plan = make_plan(reelax8, 40, method, True, candidates=1000, seed=4, draws=0)
+    truth = scaled_noise(reelax8, SCALE)
+    rng = np.random.default_rng(5)
+    nominal = truth.with_parameters(offsets=truth.offsets + rng.choice([-0.05, 0.05], truth.m))
+    meas = measure(truth, plan.positions, plan.rotations, rng, [f"d{k}" for k in range(40)])
+    batch = calibrate(nominal, meas, method=method, self_calibration=True, robust="none")
+    session = IncrementalCalibration(nominal, method=method, self_calibration=True, robust="none")
+    for k in range(len(meas)):
+        session.add(meas.subset([k]))
+    session.refine()
+    now = session.estimate()
+    assert now.identifiable, (now.free, session.warnings)
+    free = batch.sigmas > 0
+    np.testing.assert_allclose(np.asarray(now.sigmas)[free], batch.sigmas[free], rtol=1e-5)
+    assert (session.factorization == "QR") == (method == "chi2")
+    assert any("factorises with QR" in w for w in now.warnings) == (method == "chi2")
