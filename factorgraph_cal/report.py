@@ -253,29 +253,38 @@ def figure_displacements(doc: ResultsFile) -> Figure | None:
     return Figure("displacements", "Positioning and orienting errors of every validation pair, nominal against identified", png_bytes(fig, tight=False))
 
 
+HISTORY_COLORS = {"anchors": "tab:blue", "offsets": "tab:orange", "attachments": "tab:green", "pulleys": "tab:red", "targets": "tab:purple"}
+HISTORY_LABELS = {"anchors": "anchor coordinates", "offsets": "offsets", "attachments": "attachment coordinates",
+                  "pulleys": "pulley radii", "targets": "target coordinates"}
+
+
 def figure_sigma_history(history: dict) -> Figure:
-    """σ of every parameter against the number of configurations in the graph (an incremental session)."""
+    """σ of every parameter against the number of configurations in the graph (an incremental session):
+    the lengths in mm; a stiffness (N) is left out, and the caption says so."""
+    from .graph import parameter_group
+
     names = history["names"]
     n = [h["configurations"] for h in history["history"]]
     sig = np.array([h["sigma"] for h in history["history"]]) / MM
-    from .graph import parameter_group
-
-    kinds = [parameter_group(name).name for name in names]
-    colors = {"anchors": "tab:blue", "offsets": "tab:orange", "attachments": "tab:green"}
-    fig, ax = _figure(10, 4.5, 0.75, 0.15, 0.55, 0.35, nrows=1, ncols=1)
-    for j, kind in enumerate(kinds):
-        if not sig[:, j].any():
-            continue
-        ax.semilogy(n, sig[:, j], color=colors[kind], lw=0.8, alpha=0.7)
-    for kind, label in (("anchors", "anchor coordinates"), ("offsets", "offsets"), ("attachments", "attachment coordinates")):
-        if kind in kinds:
-            ax.plot([], [], color=colors[kind], label=label)
+    groups = [parameter_group(name) for name in names]
+    fig, ax = _figure(10, 4.5, 0.75, 1.85, 0.55, 0.35, nrows=1, ncols=1)  # the legend right of the axes
+    drawn = [j for j, g in enumerate(groups) if g.unit == "m" and sig[:, j].any()]
+    for j in drawn:
+        ax.semilogy(n, sig[:, j], color=HISTORY_COLORS[groups[j].name], lw=0.8, alpha=0.7)
+    for kind in dict.fromkeys(groups[j].name for j in drawn):
+        ax.plot([], [], color=HISTORY_COLORS[kind], label=HISTORY_LABELS[kind])
     ax.set_xlabel("identification configurations in the graph")
     ax.set_ylabel("σ (mm)")
     ax.set_title("Certainty of every parameter as configurations arrive", fontsize=10)
     _decades(ax)
-    ax.legend(fontsize=8)
-    return Figure("sigma_history", "σ of every parameter against the number of configurations", png_bytes(fig, tight=False))
+    if drawn:
+        low, high = np.nanmin(sig[:, drawn][sig[:, drawn] > 0]), np.nanmax(sig[:, drawn])
+        if high < 10 * low:  # within a decade the decades alone label one tick or none: five labelled ticks instead
+            ax.set_yticks(np.geomspace(low, high, 5), [f"{v:.3g}" for v in np.geomspace(low, high, 5)])
+        ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0)  # outside: it hides no curve
+    others = sorted({g.name for g in groups if g.unit != "m"})
+    caption = "σ of every parameter against the number of configurations" + (f" ({', '.join(others)} in N not drawn)" if others else "")
+    return Figure("sigma_history", caption, png_bytes(fig, tight=False))
 
 
 # ---------------------------------------------------------------- tables

@@ -199,3 +199,18 @@ def test_the_3d_figure_draws_the_exit_pulleys_in_their_cable_planes(results_dir,
     assert np.array_equal(leaving[2], F[2])
     assert "7 exit pulleys drawn" in figure_robot(doc).title
     assert "pulley" not in figure_robot(load_results(results_dir)).title
+
+
+def test_the_sigma_history_of_a_session_that_estimates_radii_and_stiffness():
+    """The session report's σ-history figure takes every group a session can estimate (it raised a
+    KeyError for pulley radii), draws the lengths in mm and says the stiffness (N) is not drawn."""
+    import numpy as np
+
+    from factorgraph_cal.report import figure_sigma_history
+
+    names = ["a1.x", "a1.y", "a1.z", "dl1", "r1", "ea1"]
+    sigma = np.array([3e-3, 3e-3, 3e-3, 2e-3, 1e-3, 5e3])
+    history = {"names": names, "history": [{"configurations": k, "sigma": list(sigma * (1 + 1 / k))} for k in range(10, 30)]}
+    figure = figure_sigma_history(history)
+    assert figure.title.endswith("(stiffness in N not drawn)")
+    decoded_png(figure.png)
