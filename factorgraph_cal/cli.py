@@ -30,7 +30,7 @@ def _cmd_fk(args) -> int:
     from .kinematics import forward_kinematics
 
     robot = load_robot(args.robot)
-    meas = load_measurements(args.measurements, robot.m)
+    meas = load_measurements(args.measurements, robot.m, robot=robot)
     # from the tracker pose where there is one (rows without one start from the robot's home)
     initial = (meas.tracker_positions, meas.tracker_rotations) if meas.has_tracker.any() else None
     fk = forward_kinematics(robot, meas.rho, jacobian=args.jacobian, initial=initial, tensions=meas.tensions)
@@ -90,7 +90,7 @@ def _calibrate_command(args, worker) -> int:
     from .solve import ProblemError, calibrate
 
     robot = load_robot(args.robot)
-    meas = load_measurements(args.measurements, robot.m, robot.n_targets)
+    meas = load_measurements(args.measurements, robot.m, robot.n_targets, robot=robot)
     estimate = estimate_groups(args.estimate)
     references = None
     if args.references:
@@ -210,7 +210,7 @@ def _cmd_check_cables(args) -> int:
     from .kinematics import forward_kinematics
 
     robot = load_robot(args.robot)
-    meas = load_measurements(args.measurements, robot.m)
+    meas = load_measurements(args.measurements, robot.m, robot=robot)
     explicit_mass = args.linear_mass is not None  # an explicit --linear-mass adds the catenary to the models compared
     if not explicit_mass:
         args.linear_mass = float(np.mean(robot.linear_mass)) if robot.linear_mass is not None else DEFAULT_LINEAR_MASS
@@ -358,7 +358,7 @@ def _cmd_plan(args) -> int:
     from .plan import make_plan, summary_rows, write_plan
 
     robot = load_robot(args.robot)
-    existing = load_measurements(args.existing, robot.m) if args.existing else None
+    existing = load_measurements(args.existing, robot.m, robot=robot) if args.existing else None
     if args.jobs < 1:
         raise UsageError("--jobs must be at least 1")
     from .trials import ClusterUnavailable, trial_client

@@ -770,9 +770,15 @@ def check_physical(meas: Measurements, robot: Robot, path="measurements.csv", li
     problems.check()
 
 
-def load_measurements(path, m: int, targets: int | None = None) -> Measurements:
-    """Read and validate a measurements CSV for a robot with m cables (``targets``: and J tracker targets)."""
-    return measurements_from_frame(read_table(path), m, path, targets=targets)
+def load_measurements(path, m: int, targets: int | None = None, robot: Robot | None = None) -> Measurements:
+    """Read and validate a measurements CSV for a robot with m cables (``targets``: and J tracker targets);
+    with ``robot``, its physically impossible values refused too (check_physical, as the service and
+    stream refuse them)."""
+    table = read_table(path)
+    meas = measurements_from_frame(table, m, path, targets=targets)
+    if robot is not None:
+        check_physical(meas, robot, path, rows=file_rows(table))
+    return meas
 
 
 REFERENCE_COLUMNS = ("name", "x", "y", "z")

@@ -250,3 +250,13 @@ def test_problems_past_the_limit_are_the_first_in_file_order(good_csv):
     places = [where for where, _ in err.value.problems]
     assert places[:MAX_PROBLEMS] == [f"row {r} (line {r + 2}), column rho_{c}" for r in (1, 2, 3) for c in range(1, 9)][:MAX_PROBLEMS]
     assert err.value.problems[-1] == ("", f"stopped after {MAX_PROBLEMS} problems (48 in all); fix these and run again")
+
+
+@pytest.mark.parametrize("command", ["fk", "calibrate", "check-cables"])
+def test_a_file_with_a_physically_impossible_value_is_refused_as_rows_are(good_csv, tmp_path, command):
+    """A cable length of 0 in a measurements file: one line naming row, line and column, exit 2, as
+    stream and the service refuse the same row (io.check_physical); files were not checked."""
+    _edit(good_csv, _set(1, "rho_3", "0"))
+    run = run_cli(command, REELAX8, good_csv, "--out", tmp_path / ("out.csv" if command == "fk" else "out"))
+    assert run.returncode == 2 and "Traceback" not in run.stderr
+    assert run.stderr.strip() == f"error: {good_csv}: row 2 (line 3), column rho_3: cable length 0 m must be positive"
