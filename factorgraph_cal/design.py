@@ -172,10 +172,11 @@ class Designer:
         self.G = np.ascontiguousarray(G[:, :, self.free])
         prior = prior_information(problem)[np.ix_(self.free, self.free)]
         base = np.zeros_like(prior) if start is None else np.asarray(start, float)
-        if start is None:  # the priors the graph has: all with χ², else those of radii and stiffness
-            base = base + (prior if problem.method == "chi2" else prior * always_priored(problem)[self.free])
+        in_graph = prior if problem.method == "chi2" else prior * always_priored(problem)[self.free]  # all with χ², else radii and stiffness
+        if start is None:
+            base = base + in_graph
         self.start = base
-        self.priors = prior if problem.method == "chi2" else (prior * always_priored(problem)[self.free] if always_priored(problem).any() else None)
+        self.priors = in_graph if in_graph.any() else None
         """The priors' information in ``start`` (free parameters), or None: embed's rank rule counts the directions they determine."""
         self.regular = base + REGULARISATION * prior
         # held parameters with a stated σ (held_factors): the consider term of the reported covariances

@@ -260,9 +260,8 @@ class IncrementalCalibration:
 
     def _identifiable(self, problem, graph) -> bool:
         if unseen_targets(problem):  # an estimated target no configuration has seen yet: nothing determines it
-            never = ~problem.measurements.seen_targets.any(axis=0)
-            parsed = [(n, *problem.layout.parse(n)[:2]) for n in self.names]
-            self._free = [n for n, group, j in parsed if group is TARGETS and never[j]]
+            never = np.flatnonzero(~problem.measurements.seen_targets.any(axis=0))
+            self._free = [n for j in never for n in TARGETS.names_of(int(j))]
             return False
         report = analyse(problem, graph)
         if not report.identifiable:
@@ -341,7 +340,7 @@ class IncrementalCalibration:
         per update, bench_incremental), which factorises the ill-conditioned systems of µm sensors beside
         cm priors that Cholesky cannot (χ² self-calibration at σ_ρ = 1 µm, tests/test_precision.py); True
         when it switched."""
-        if self.factorization == "QR" or "Indeterminate" not in str(exc):
+        if self.factorization == "QR" or indeterminate_key(exc) is None:  # not GTSAM's indeterminate system
             return False
         self.factorization = "QR"
         self.warnings.append("iSAM2's Cholesky factorisation called the system indeterminate (" + _short(exc) +

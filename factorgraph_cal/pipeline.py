@@ -219,7 +219,7 @@ def levenberg_marquardt(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
     opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
     before = opt.error()  # the optimizer evaluated graph.error(values) when it was made
     out = opt.optimize()
-    converged = opt.iterations() < max_iterations and opt.lambda_() < params.getlambdaUpperBound()
+    converged = stopped_on_tolerance(opt, params, max_iterations)
     iterations, error = int(opt.iterations()), float(opt.error())
     if not converged:  # QR_FALLBACK: Cholesky's steps lose the directions only weak priors determine
         params.setLinearSolverType(QR_FALLBACK)
@@ -228,8 +228,13 @@ def levenberg_marquardt(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
         iterations += int(qr.iterations())
         if qr.error() <= error:
             out, error = again, float(qr.error())
-            converged = qr.iterations() < max_iterations and qr.lambda_() < params.getlambdaUpperBound()
+            converged = stopped_on_tolerance(qr, params, max_iterations)
     return out, Stage(name, iterations, float(before), error, bool(converged))
+
+
+def stopped_on_tolerance(optimizer, params, max_iterations: int) -> bool:
+    """GTSAM's LM stopped on its tolerance: within the iteration limit, λ below its upper bound."""
+    return optimizer.iterations() < max_iterations and optimizer.lambda_() < params.getlambdaUpperBound()
 
 
 def with_poses(params: gtsam.Values, P, R) -> gtsam.Values:
