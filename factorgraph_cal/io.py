@@ -770,6 +770,17 @@ def check_physical(meas: Measurements, robot: Robot, path="measurements.csv", li
     problems.check()
 
 
+def check_target_points(meas: Measurements, robot: Robot, path="measurements", robot_file: str = "the robot file") -> None:
+    """Refuse target points a robot without [uncertainty] tracker_point cannot weigh (their factors'
+    σ): InputError naming the first target column seen. The one check of calibrate (solve) and of
+    the rows of stream and the service (rows.measurements_from_rows, ``robot_file`` "the session's robot file")."""
+    if meas.target_points is None or robot.uncertainty.tracker_point is not None:
+        return
+    seen = np.flatnonzero(meas.seen_targets.any(axis=0))
+    column = f"t{int(seen[0]) + 1 if seen.size else 1}_x"
+    raise InputError(path, f"column {column}", f"target points need [uncertainty] tracker_point (m) in {robot_file}")
+
+
 def load_measurements(path, m: int, targets: int | None = None, robot: Robot | None = None) -> Measurements:
     """Read and validate a measurements CSV for a robot with m cables (``targets``: and J tracker targets);
     with ``robot``, its physically impossible values refused too (check_physical, as the service and

@@ -3,7 +3,7 @@ CSV lines under a header (stdin). The one parser of the `stream` command and the
 
 A row is validated as a measurements CSV row (io.measurements_from_frame, README format: target
 columns tj_x… for the robot's [[targets]] only), then at the door: a printable configuration id of at most MAX_CONFIG_ID characters, physically possible
-values (io.check_physical). Every refusal is an InputError naming the row and the column.
+values (io.check_physical), target points the robot can weigh (io.check_target_points). Every refusal is an InputError naming the row and the column.
 """
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ import json
 
 import pandas as pd
 
-from .io import TARGET_COLUMN, InputError, cell_place, check_physical, measurements_from_frame, no_row, numbered_row
+from .io import InputError, cell_place, check_physical, check_target_points, measurements_from_frame, no_row, numbered_row
 from .limits import MAX_CONFIG_ID
 from .measurements import Measurements
 from .robot import Robot
@@ -47,9 +47,7 @@ def measurements_from_rows(rows: list[dict], robot: Robot, where: str = "request
         if not c.isprintable():
             raise InputError(where, cell_place(name_row, i, "config"), f"configuration id {c!r} has characters that are not printable")
     check_physical(meas, robot, where, rows=name_row)
-    if meas.target_points is not None and robot.uncertainty.tracker_point is None:
-        column = next(c for c in columns if TARGET_COLUMN.fullmatch(c))
-        raise InputError(where, f"column {column}", "target points need [uncertainty] tracker_point (m) in the session's robot file")
+    check_target_points(meas, robot, where, "the session's robot file")
     return meas
 
 

@@ -170,6 +170,7 @@ class Result:
 
 def _check(robot: Robot, meas: Measurements, method, self_calibration, robust, estimate, scheme, tracker_frame="tracker", references=None):
     check_options(robot, method, self_calibration, robust, estimate, scheme)
+    from .io import check_target_points
     from .tracker_frame import FRAMES
 
     if tracker_frame not in FRAMES:
@@ -184,8 +185,7 @@ def _check(robot: Robot, meas: Measurements, method, self_calibration, robust, e
     if "targets" in estimate and (meas.target_points is None or self_calibration):
         raise ProblemError("--estimate ...,targets needs target points: " + ("self-calibration uses none" if self_calibration else
                            "the measurements have no target columns (t1_x, t1_y, t1_z, …)"))
-    if meas.target_points is not None and robot.uncertainty.tracker_point is None:
-        raise ProblemError("the measurements have target points: the robot file needs [uncertainty] tracker_point (m)")
+    check_target_points(meas, robot)
     ident = meas.of_set(IDENTIFICATION)
     if len(ident) == 0:
         raise ProblemError("no identification configurations (every row is set = validation)")

@@ -321,6 +321,17 @@ def test_session_rows_with_target_points_the_robot_cannot_use(points_only, case)
     assert str(info.value) == message
 
 
+def test_calibrate_refuses_target_points_without_their_sigma_as_the_rows_do(points_only):
+    """calibrate and the session rows share one check (io.check_target_points): the first target column seen."""
+    robot, meas, _ = points_only
+    robot = dataclasses.replace(robot, uncertainty=dataclasses.replace(robot.uncertainty, tracker_point=None))
+    hidden = meas.target_points.copy()
+    hidden[:, 0] = np.nan
+    with pytest.raises(InputError) as info:
+        calibrate(robot, dataclasses.replace(meas, target_points=hidden))
+    assert str(info.value) == "measurements: column t2_x: target points need [uncertainty] tracker_point (m) in the robot file"
+
+
 def test_service_takes_target_points_and_replays_them(tmp_path):
     """The service on loopback: rows with target points (half of them with pose columns too) posted
     over HTTP give batch calibrate's estimate, and again after a SIGKILL and restart (replayed from
