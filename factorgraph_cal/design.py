@@ -29,6 +29,7 @@ from .consider import CABLE_PARAMETERS, held_groups
 from .graph import PRIORED_GROUPS, Problem
 from .identifiability import determined
 from .information import square_root_information
+from .measurements import IDENTIFICATION, Measurements
 from .pipeline import calibration_problem, check_options
 from .robot import Robot
 
@@ -71,7 +72,20 @@ def estimated_parameters(problem: Problem) -> list:
     return [CABLE_PARAMETERS[g.name] for g in problem.layout.groups if g.per_cable]
 
 
-def design_measurements(robot: Robot, P, R, tracker_pose: bool = True, target_points: bool = False):
+@dataclass(frozen=True)
+class DesignMeasurements(Measurements):
+    """What configurations at some poses would measure (design_measurements), with those poses."""
+
+    poses: tuple[np.ndarray, np.ndarray] | None = None
+    """(P (K, 3), R (K, 3, 3)): the poses the measurements are predicted at, kept also where the tracker
+    reads no pose (tracker_positions NaN): how at_poses recognises its own result."""
+
+    def subset(self, mask) -> "DesignMeasurements":
+        idx = np.arange(len(self))[mask]
+        return replace(super().subset(mask), poses=(self.poses[0][idx], self.poses[1][idx]))
+
+
+def design_measurements(robot: Robot, P, R, tracker_pose: bool = True, target_points: bool = False) -> DesignMeasurements | None:
     """What configurations at the poses (P, R) would measure, where the information needs it: for
     elastic cables (a stiffness and a platform mass) the tensions of the tension distribution
     (feasibility.least_total_tensions, NaN where a pose is not wrench-feasible) and the unstretched
@@ -82,7 +96,6 @@ def design_measurements(robot: Robot, P, R, tracker_pose: bool = True, target_po
     elastic = robot.elastic and robot.platform_mass is not None
     if not elastic and tracker_pose and not target_points:
         return None
-    from .measurements import IDENTIFICATION, Measurements
     from .robot import unwound_lengths
 
     P, R = np.atleast_2d(P), np.reshape(R, (-1, 3, 3))
@@ -93,8 +106,8 @@ def design_measurements(robot: Robot, P, R, tracker_pose: bool = True, target_po
         tau = least_total_tensions(robot, P, R)
     rho = unwound_lengths(robot, P, R, tau)
     Pm, Rm = (P, R) if tracker_pose else (np.full(P.shape, np.nan), np.full(R.shape, np.nan))
-    return Measurements(tuple(f"pose{k + 1}" for k in range(len(P))), rho, Pm, Rm, tau, np.full(len(P), IDENTIFICATION),
-                        target_points=design_target_points(robot, P, R) if target_points else None)
+    return DesignMeasurements(tuple(f"pose{k + 1}" for k in range(len(P))), rho, Pm, Rm, tau, np.full(len(P), IDENTIFICATION),
+                              target_points=design_target_points(robot, P, R) if target_points else None, poses=(P, R))
 
 
 def design_target_points(robot: Robot, P, R) -> np.ndarray:
@@ -105,19 +118,18 @@ def design_target_points(robot: Robot, P, R) -> np.ndarray:
 
 def at_poses(problem: Problem, P, R, tracker_pose: bool | None = None, target_points: bool | None = None) -> Problem:
     """``problem`` with the measurements its information needs at the poses (design_measurements);
-    as it is when it has them at these poses already (at_poses' own result: the tension distribution
-    is solved once for information_factors and held_factors). ``tracker_pose``, ``target_points``:
-    what the tracker reads (design_measurements); None: as the design measurements ``problem``
-    already has (a tracker pose, no targets for a problem without any)."""
-    meas, P2 = problem.measurements, np.atleast_2d(P)
-    ours = meas is not None and len(meas) == len(P2)
-    tracker_pose = (bool(meas.has_tracker.any()) if ours else True) if tracker_pose is None else tracker_pose
-    target_points = (ours and meas.target_points is not None) if target_points is None else target_points
-    if ours and tracker_pose == bool(meas.has_tracker.any()) and target_points == (meas.target_points is not None):
-        here = (np.array_equal(meas.tracker_positions, P2) if tracker_pose else
-                np.array_equal(meas.target_points, design_target_points(problem.robot, P, R)))
-        if here:
-            return problem
+    as it is when it has them at these poses already (at_poses' own result, known by the poses its
+    DesignMeasurements keep: the tension distribution is solved once for information_factors and
+    held_factors). ``tracker_pose``, ``target_points``: what the tracker reads (design_measurements);
+    None: as the design measurements ``problem`` already has (a tracker pose, no targets for a problem
+    without any)."""
+    meas = problem.measurements
+    designed = isinstance(meas, DesignMeasurements)
+    tracker_pose = (bool(meas.has_tracker.any()) if designed else True) if tracker_pose is None else tracker_pose
+    target_points = (designed and meas.target_points is not None) if target_points is None else target_points
+    if (designed and tracker_pose == bool(meas.has_tracker.any()) and target_points == (meas.target_points is not None)
+            and np.array_equal(meas.poses[0], np.atleast_2d(P)) and np.array_equal(meas.poses[1], np.reshape(R, (-1, 3, 3)))):
+        return problem
     new = design_measurements(problem.robot, P, R, tracker_pose, target_points)
     return problem if new is None else replace(problem, measurements=new)
 

@@ -562,6 +562,32 @@ def test_a_plan_for_elastic_cables_predicts_what_calibrate_reports(reelax8, mass
     assert np.abs(inextensible / result.sigmas - 1).max() > 0.02
 
 
+def test_the_tension_distribution_of_a_designs_poses_is_solved_once(reelax8, monkeypatch):
+    """design.at_poses knows its own result by the poses its measurements keep, also where the tracker
+    reads only targets (no pose to compare): information_factors and held_factors of a measured
+    problem solve no tension distribution again; other poses, or other readings, are measured anew."""
+    import factorgraph_cal.feasibility as feasibility
+    from factorgraph_cal.design import at_poses, held_factors
+    from factorgraph_cal.plan import plan_centre
+
+    truth = replace(reelax8, stiffness=np.full(reelax8.m, 9e4), platform_mass=10.0, tension_max=3000.0, targets=0.05 * np.eye(3),
+                    uncertainty=replace(reelax8.uncertainty, tension=1.0, attachment=1e-3, tracker_point=1e-5))
+    problem = design_problem(truth, "odr")
+    P, R = sample_poses(plan_centre(truth), [0.1, 0.1, 0.1], 5.0, 6, np.random.default_rng(0))
+    calls = []
+    solve = feasibility.least_total_tensions
+    monkeypatch.setattr(feasibility, "least_total_tensions", lambda *a: calls.append(1) or solve(*a))
+    for readings in ((True, False), (False, True)):
+        calls.clear()
+        measured = at_poses(problem, P, R, *readings)
+        assert at_poses(measured, P, R) is measured and len(calls) == 1
+        information_factors(measured, P, R), held_factors(measured, P, R)
+        assert len(calls) == 1
+        assert at_poses(measured, P[::-1], R[::-1]) is not measured and len(calls) == 2
+        assert at_poses(measured, P, R, not readings[0], True) is not measured
+        assert at_poses(measured, P[:3], R[:3]).measurements.has_tracker.any() == readings[0]
+
+
 def test_a_plan_for_a_catenary_robot_predicts_what_calibrate_reports():
     """The 15 m suspended robot with a heavy rope (test_catenary; its platform hangs below the
     anchors, which all lie at one level: feasibility.frame_box): the sag term's gradient and its
