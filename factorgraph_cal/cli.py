@@ -291,7 +291,7 @@ def _cmd_serve(args) -> int:
     import os
 
     from .service import is_loopback, serve
-    from .store import default_path
+    from .store import StoreUnusable, default_path
 
     token = os.environ.get(TOKEN_ENV) or None
     if args.token_file:
@@ -305,8 +305,11 @@ def _cmd_serve(args) -> int:
         raise UsageError(f"serving on {args.host} (not loopback) needs a token: set {TOKEN_ENV} or pass --token-file PATH; "
                          "clients then send 'Authorization: Bearer <token>'")
     db = Path(args.db) if args.db else default_path()
-    print(f"factorgraph-cal service on http://{args.host}:{args.port} (store {db}{', token required' if token else ''})", flush=True)
-    serve(args.host, args.port, str(db), token, args.allowed_host)
+    try:
+        serve(args.host, args.port, str(db), token, args.allowed_host,
+              banner=f"factorgraph-cal service on http://{args.host}:{args.port} (store {db}{', token required' if token else ''})")
+    except StoreUnusable as exc:  # a folder, a file SQLite cannot read, a place that cannot be written
+        raise UsageError(str(exc)) from None
     return EXIT_DONE
 
 

@@ -563,12 +563,15 @@ def application(app: FastAPI, host: str = "127.0.0.1", token: str | None = None,
     return Guard(BodyLimit(app, max_body), allowed_hosts(host, extra_hosts), token)
 
 
-def serve(host: str, port: int, db: str, token: str | None = None, extra_hosts=()):
+def serve(host: str, port: int, db: str, token: str | None = None, extra_hosts=(), banner: str | None = None):
     """Serve until stopped. Stored sessions are rebuilt in the background once the socket listens
-    (a rebuild holds the interpreter: started earlier, it would delay listening)."""
+    (a rebuild holds the interpreter: started earlier, it would delay listening). ``banner`` is
+    printed once the store opened (an unusable one raises store.StoreUnusable before)."""
     import uvicorn
 
     app = create_app(db, MAX_BODY, token, rebuild=False)
+    if banner:
+        print(banner, flush=True)
     server = uvicorn.Server(uvicorn.Config(application(app, host, token, extra_hosts), host=host, port=port, log_level="warning"))
 
     def when_listening():

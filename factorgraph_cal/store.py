@@ -31,27 +31,49 @@ def default_path() -> Path:
     return user_data_path("factorgraph-cal", appauthor=False) / "service.sqlite"
 
 
+class StoreUnusable(Exception):
+    """A path that cannot hold the store (a folder, a file SQLite cannot read, a place that cannot be
+    written): "path: cannot be used as the service's store: why", one line."""
+
+    def __init__(self, path, why: str):
+        super().__init__(f"{path}: cannot be used as the service's store: {why}")
+
+
 class Store:
     """Sessions (id, creation time, robot TOML, options JSON) and configurations (session, seq, config id, row JSON)."""
 
     def __init__(self, path):
         path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
+        if path.is_dir():
+            raise StoreUnusable(path, "it is a folder (give a file name, e.g. service.sqlite)")
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+        except (FileExistsError, NotADirectoryError):
+            file = next((p for p in path.parents if p.exists() and not p.is_dir()), path.parent)
+            raise StoreUnusable(path, f"{file} is a file, not a folder") from None
+        except OSError as exc:
+            raise StoreUnusable(path, f"cannot create its folder: {exc.strerror}") from None
         try:
             os.close(os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o600))
         except FileExistsError:
             pass
+        except OSError as exc:
+            raise StoreUnusable(path, f"cannot create the file: {exc.strerror}") from None
         self.path = path
         self.lock = threading.Lock()
         self.db = sqlite3.connect(str(path), check_same_thread=False, isolation_level=None)
-        self.db.execute("PRAGMA journal_mode=WAL")
-        self.db.execute("PRAGMA synchronous=FULL")
-        self.db.executescript("""
-            CREATE TABLE IF NOT EXISTS sessions (id TEXT PRIMARY KEY, created REAL, robot TEXT, options TEXT);
-            CREATE TABLE IF NOT EXISTS configurations (
-                session TEXT REFERENCES sessions(id), seq INTEGER, config TEXT, row TEXT,
-                PRIMARY KEY (session, seq), UNIQUE (session, config));
-        """)
+        try:
+            self.db.execute("PRAGMA journal_mode=WAL")
+            self.db.execute("PRAGMA synchronous=FULL")
+            self.db.executescript("""
+                CREATE TABLE IF NOT EXISTS sessions (id TEXT PRIMARY KEY, created REAL, robot TEXT, options TEXT);
+                CREATE TABLE IF NOT EXISTS configurations (
+                    session TEXT REFERENCES sessions(id), seq INTEGER, config TEXT, row TEXT,
+                    PRIMARY KEY (session, seq), UNIQUE (session, config));
+            """)
+        except sqlite3.DatabaseError as exc:  # not an SQLite file, or one that cannot be written
+            self.db.close()
+            raise StoreUnusable(path, f"SQLite: {exc}") from None
 
     def add_session(self, sid: str, robot: str, options: dict, limit: int) -> None:
         """Store a new session, unless the store already holds ``limit`` sessions (StoreError 409)."""

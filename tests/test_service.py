@@ -331,6 +331,29 @@ def test_a_non_loopback_address_needs_a_token(tmp_path):
     assert "FACTORGRAPH_CAL_TOKEN" in run.stderr and "--token-file" in run.stderr and not (tmp_path / "x.sqlite").exists()
 
 
+def test_an_unusable_store_path_is_one_line_and_exit_2(tmp_path):
+    """`serve --db` on a folder, under a file, in a folder that cannot be written and on a file that is
+    not SQLite: real processes on loopback, each one line naming the path and the problem, exit 2, no
+    traceback and no banner (nothing listens)."""
+    (tmp_path / "plain").write_text("config,rho_1\n")
+    (tmp_path / "notes.sqlite").write_text("not a database\n")
+    if os.geteuid() == 0:  # root writes any folder whatever its mode: sysfs takes no new file, even from root
+        unwritable = "/sys/factorgraph-cal-store.sqlite"
+    else:
+        (tmp_path / "locked").mkdir(mode=0o555)
+        unwritable = str(tmp_path / "locked" / "store.sqlite")
+    cases = {str(tmp_path): "it is a folder", str(tmp_path / "plain" / "store.sqlite"): f"{tmp_path / 'plain'} is a file, not a folder",
+             unwritable: "cannot create the file: Permission denied", str(tmp_path / "notes.sqlite"): "SQLite: file is not a database"}
+    port = Server(tmp_path / "unused").port
+    procs = {db: subprocess.Popen([sys.executable, "-m", "factorgraph_cal.cli", "serve", "--port", str(port), "--db", db],
+                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for db in cases}
+    for db, problem in cases.items():
+        out, err = procs[db].communicate(timeout=60)
+        assert procs[db].returncode == 2 and out == "" and len(err.strip().splitlines()) == 1, (db, out, err)
+        assert err.startswith(f"error: {db}: cannot be used as the service's store: ") and problem in err, err
+    assert not (tmp_path / "plain").is_dir() and (tmp_path / "notes.sqlite").read_text() == "not a database\n"
+
+
 def test_token_host_check_and_private_store(tmp_path):
     token = "s3cret-" + "x" * 20
     (tmp_path / "token").write_text(token + "\n")
