@@ -170,7 +170,7 @@ class Session:
     def build(self, store: Store):
         """Rebuild from the store with one batch solve. Nothing here may fail: a stored robot or row
         this version cannot read leaves the session degraded, saying so, and the process serving."""
-        from .incremental import stack_measurements
+        from .session_data import stack_measurements
         from .rows import measurements_from_rows
 
         self.built, self.problems, self._cached = True, [], None
@@ -207,7 +207,7 @@ class Session:
     def state(self) -> str:
         if not self.built:
             return REBUILDING
-        from .incremental import DEGRADED
+        from .session_lifecycle import DEGRADED
 
         return DEGRADED if self.engine is None or self.problems else self.engine.state
 
@@ -217,7 +217,7 @@ class Session:
 
     def estimate(self) -> dict:
         """The refined estimate, computed once per data change."""
-        from .incremental import DEGRADED
+        from .session_lifecycle import DEGRADED
 
         if self.fresh():
             return self._cached[1]

@@ -5,7 +5,8 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
-    from .incremental import Estimate, IncrementalCalibration
+    from .incremental import IncrementalCalibration
+    from .session_estimate import Estimate
 
 
 def estimate_json(session: IncrementalCalibration, covariance: bool = False) -> dict:
@@ -34,5 +35,5 @@ def target_reached(est: Estimate, target_sigma: float | None) -> bool:
 
 def history_json(session: IncrementalCalibration) -> dict:
     """σ of every parameter after each identification configuration that joined the graph, from the
-    data alone (without the held parameters' term that estimate() includes: IncrementalCalibration._record)."""
+    data alone (without the held parameters' term that estimate() includes: session_lifecycle.Lifecycle.record)."""
     return {"names": session.names, "history": [{"configurations": n, "sigma": s.tolist()} for n, s in session.history]}

@@ -179,7 +179,7 @@ def test_incremental_session_reports_the_consider_covariance(reelax8):
     np.testing.assert_allclose(session.covariance(), batch.covariance.matrix, rtol=0, atol=1e-6 * scale)
     np.testing.assert_allclose(session.estimate().sigmas, batch.sigmas, rtol=1e-5)
     assert (batch.sigmas > 1.1 * np.sqrt(np.diag(batch.covariance.data_matrix))).any()  # the term matters here
-    np.testing.assert_allclose(session._marginal_sigmas(consider=False), np.sqrt(np.diag(batch.covariance.data_matrix)), rtol=1e-5)
+    np.testing.assert_allclose(session.data_sigmas(), np.sqrt(np.diag(batch.covariance.data_matrix)), rtol=1e-5)
 
 
 @pytest.fixture(scope="module")

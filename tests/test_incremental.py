@@ -154,8 +154,9 @@ def test_a_session_whose_estimate_rejects_most_rows_rebuilds(monkeypatch):
     robot (before it started on the seen targets, as batch does): 24 of 30 rows held out, anchors
     up to 0.98 m off batch. That start is put back here; more than a third held out is batch's
     breakdown rule, and the session rebuilds from every row, says so, and ends on batch's estimate."""
-    import factorgraph_cal.incremental as incremental
+    import factorgraph_cal.session_lifecycle as lifecycle
     from factorgraph_cal.pipeline import initial_poses
+    from factorgraph_cal.session_admission import Admission
     from test_targets import points_and_poses
 
     nominal, meas = points_and_poses(seed=5, pose_fraction=0.5)
@@ -165,14 +166,14 @@ def test_a_session_whose_estimate_rejects_most_rows_rebuilds(monkeypatch):
         P, R = initial_poses(problem.robot, problem.measurements, False, warnings)
         return None, P, R, P, R
 
-    monkeypatch.setattr(incremental, "start_poses", fk_start)
+    monkeypatch.setattr(lifecycle, "start_poses", fk_start)
     session = IncrementalCalibration(nominal)
     for k in range(len(meas)):
         session.add(meas.subset([k]))
     session.refine()
     assert any("more than a third cannot all be outliers" in w for w in session.warnings), session.warnings
     assert session.estimate().outliers == [] and np.abs(session.estimate().robot.anchors - batch.robot.anchors).max() < 1e-6
-    monkeypatch.setattr(IncrementalCalibration, "_broke_down", lambda self: False)  # without the rule: the wrong estimate stays
+    monkeypatch.setattr(Admission, "broke_down", lambda self, n: False)  # without the rule: the wrong estimate stays
     stuck = IncrementalCalibration(nominal)
     for k in range(15):
         stuck.add(meas.subset([k]))

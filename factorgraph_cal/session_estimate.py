@@ -1,0 +1,81 @@
+"""What an incremental session reports: its Estimate, and the parameters' covariance read from its
+iSAM2 graph (session_graph) as batch reports it: user signs, the gauge held exactly, the stated σ of
+the parameters held at nominal included (consider.py's consider covariance)."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .consider import consider_at, held_groups
+from .graph import condition_on_gauge, pose_rows, robot_from_values
+from .measurements import Measurements
+from .robot import Robot
+from .session_graph import SessionGraph
+from .session_lifecycle import COLLECTING
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """The session's state after an update."""
+
+    configurations: int
+    """Configurations received (identification and validation)."""
+    identifiable: bool
+    """The identification configurations so far determine every parameter."""
+    free: list[str]
+    """Parameters the data do not determine yet (empty once identifiable)."""
+    robot: Robot | None
+    """The current estimate (None before identifiable)."""
+    names: list[str]
+    """Estimated parameter names."""
+    sigmas: np.ndarray | None
+    """Their marginal σ (0 for held components)."""
+    outliers: list[str]
+    """Identification configurations kept out of the graph."""
+    state: str = COLLECTING
+    """collecting, tracking or degraded (session_lifecycle.STATES)."""
+    warnings: list[str] = field(default_factory=list)
+    """Numerical failures met and how the session recovered, oldest first; then, once identifiable, the
+    parameters the data determine worse than their prior (results.prior_warnings, as batch says it)."""
+
+
+def data_covariance(graph: SessionGraph) -> np.ndarray:
+    """P_x: the joint covariance of the parameters from the data in the graph alone (user signs,
+    gauge components zero), before the held parameters' term."""
+    template = graph.template
+    return template.layout.user_covariance(condition_on_gauge(template, graph.joint_covariance()))  # the gauge held exactly, as batch
+
+
+def linearisation_point(graph: SessionGraph, ident: Measurements):
+    """(problem, robot, P, R): the problem of the configurations in the graph, the current estimate
+    and their poses (the tracker poses WLS holds, else the estimated ones): where covariance()
+    computes the held parameters' term."""
+    estimate = graph.estimate()
+    kept = sorted(graph.factors)
+    problem = graph.problem(ident.subset(kept))
+    if problem.poses_fixed:
+        P, R = problem.measurements.tracker_positions, problem.measurements.tracker_rotations
+    else:
+        P, R = pose_rows(estimate, kept)
+    return problem, robot_from_values(problem, estimate), P, R
+
+
+def covariance(graph: SessionGraph, ident: Measurements) -> np.ndarray:
+    """Joint covariance of the parameters (user signs, gauge components zero), the stated σ of
+    the parameters held at nominal included: the consider covariance of batch (consider.py), at
+    the current estimate and the poses of the configurations in the graph."""
+    C = data_covariance(graph)
+    if not held_groups(graph.template):
+        return C
+    return consider_at(*linearisation_point(graph, ident), C)[0]
+
+
+def sigmas(graph: SessionGraph, ident: Measurements) -> np.ndarray:
+    """σ of every parameter (gauge components 0), the held parameters' stated σ included (covariance).
+    Each variable's marginal is computed first even then: GTSAM raises there on a singular system
+    (SessionGraph.marginal_sigmas), and the session recovers."""
+    s = graph.marginal_sigmas()
+    if held_groups(graph.template):
+        s = np.sqrt(np.clip(np.diag(covariance(graph, ident)), 0, None))
+    return s
