@@ -55,7 +55,7 @@ class IncrementalCalibration:
         """The configurations received."""
         self.graph = SessionGraph(template, self.warnings)
         """The iSAM2 factorisation of the graph."""
-        self.admission = Admission(self.graph)
+        self.admission = Admission(self.graph, robust)
         """The configurations held out, and the tests that decide it."""
         self.lifecycle = Lifecycle(self.data, self.graph, self.admission, robust)
         """The session's state and the steps that move it."""

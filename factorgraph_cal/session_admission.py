@@ -8,6 +8,7 @@
   others held out.
 - More than MAX_OUTLIER_FRACTION held out is batch's breakdown (pipeline.fit): the estimate they were
   tested against, not they, is wrong; the session's life cycle then rebuilds (session_lifecycle).
+With ``--robust none`` batch keeps every configuration (plain least squares), and so does a session.
 """
 from __future__ import annotations
 
@@ -22,8 +23,10 @@ from .session_graph import SessionGraph
 class Admission:
     """The configurations a session's graph holds out, and the tests that decide it."""
 
-    def __init__(self, graph: SessionGraph):
+    def __init__(self, graph: SessionGraph, robust: str = "welsch"):
         self.graph = graph
+        self.tests = robust != "none"
+        """Configurations are tested; with ``--robust none`` every one joins, as batch keeps every one."""
         self.outliers: list[int] = []
         """Identification configurations held out of the graph, in the order they were held out."""
 
@@ -47,7 +50,7 @@ class Admission:
     def offer(self, problem: Problem, k: int):
         """Configuration k joins the graph if it passes the innovation test, else it is held out."""
         pose = None if problem.poses_fixed else self.start_pose(problem, k)
-        if self.innovation_ratio(problem, k, pose) > 1.0:
+        if self.tests and self.innovation_ratio(problem, k, pose) > 1.0:
             if k not in self.outliers:
                 self.outliers.append(k)
             return
@@ -64,6 +67,8 @@ class Admission:
     def audit(self, problem: Problem) -> list[int]:
         """Take out of the graph the configurations whose whitened cable residual at the current estimate
         exceeds the outlier threshold (the batch flag), then re-test every outlier; returns those taken out."""
+        if not self.tests:
+            return []
         estimate = self.graph.estimate()
         graph = self.graph.isam.getFactorsUnsafe()
         out = []

@@ -36,6 +36,23 @@ def test_stream_matches_batch(data, method, self_calibration):
     np.testing.assert_allclose(session.covariance(), batch.covariance.matrix, atol=0.01 * np.abs(batch.covariance.matrix).max())
 
 
+@pytest.mark.parametrize("method", ["odr", "wls", "chi2"])
+def test_robust_none_keeps_every_configuration_as_batch_does(data, method):
+    """--robust none is plain least squares of every configuration in batch, and in a session: the
+    bundled data's gross outliers included, no configuration is held out. Before, the session still
+    tested each one; its audit then took every configuration out and refine raised GTSAM's IndexError
+    (odr, wls: a traceback from `stream --robust none`), or chi2 ended 0.24 m off batch."""
+    robot, meas = data
+    session = IncrementalCalibration(robot, method=method, robust="none")
+    for k in range(len(meas)):
+        session.add(meas.subset([k]))
+    session.refine()
+    est, batch = session.estimate(), calibrate(robot, meas, method=method, robust="none")
+    assert est.state == "tracking" and est.outliers == [] and batch.diagnostics.outliers == []
+    assert np.abs(est.robot.anchors - batch.robot.anchors).max() < 1e-6
+    np.testing.assert_allclose(est.sigmas, batch.sigmas, rtol=1e-5)
+
+
 def test_session_says_what_is_still_free(data):
     robot, meas = data
     session = IncrementalCalibration(robot, method="odr")
