@@ -5,7 +5,7 @@
   covariance as well as its own noise); else it is held out, and tested again after every update.
 - The audit takes out the configurations in the graph whose whitened cable residual at the current
   estimate exceeds the outlier threshold (graph.kernel_threshold: batch's flag), then re-tests the
-  others held out.
+  others held out; unless that would hold out more than MAX_OUTLIER_FRACTION.
 - More than MAX_OUTLIER_FRACTION held out is batch's breakdown (pipeline.fit): the estimate they were
   tested against, not they, is wrong; the session's life cycle then rebuilds (session_lifecycle).
 With ``--robust none`` batch keeps every configuration (plain least squares), and so does a session.
@@ -66,7 +66,9 @@ class Admission:
 
     def audit(self, problem: Problem) -> list[int]:
         """Take out of the graph the configurations whose whitened cable residual at the current estimate
-        exceeds the outlier threshold (the batch flag), then re-test every outlier; returns those taken out."""
+        exceeds the outlier threshold (the batch flag), then re-test every outlier; returns those taken out.
+        A flag that would hold out more than MAX_OUTLIER_FRACTION takes none out and says so, as batch's
+        screening that broke down (pipeline.fit): an empty graph has no estimate at all."""
         if not self.tests:
             return []
         estimate = self.graph.estimate()
@@ -80,6 +82,13 @@ class Admission:
                 if np.linalg.norm(r) > kernel_threshold(len(r)):
                     out.append(k)
                     break
+        n = len(problem.measurements)
+        if len(self.outliers) + len(out) > MAX_OUTLIER_FRACTION * n:  # batch's breakdown rule: none is taken out
+            said = (f"the audit flagged {len(out)} of the {len(self.graph.factors)} configurations in the graph: with the "
+                    f"{len(self.outliers)} held out, more than a third of the {n} cannot all be outliers, so none was taken out")
+            if said not in self.graph.warnings:
+                self.graph.warnings.append(said)
+            out = []
         if out:
             self.graph.remove(out)
             self.outliers.extend(out)

@@ -53,6 +53,25 @@ def test_robust_none_keeps_every_configuration_as_batch_does(data, method):
     np.testing.assert_allclose(est.sigmas, batch.sigmas, rtol=1e-5)
 
 
+def test_an_audit_that_would_hold_out_most_configurations_takes_none_out(data, monkeypatch):
+    """Every configuration flagged by the audit (its threshold made 0): batch's breakdown rule, none
+    taken out, said once; refine still polishes to batch's estimate. Before, the audit emptied the
+    graph and refine raised GTSAM's IndexError (a 500 from the service's estimate)."""
+    import factorgraph_cal.session_admission as admission
+
+    robot, meas = data
+    session = IncrementalCalibration(robot, method="odr")
+    session.add(meas)
+    held = session.estimate().outliers
+    monkeypatch.setattr(admission, "kernel_threshold", lambda dim: 0.0)
+    session.refine()
+    session.refine()
+    est, batch = session.estimate(), calibrate(robot, meas, method="odr")
+    assert est.state == "tracking" and est.outliers == held == sorted(o.config for o in batch.diagnostics.outliers)
+    assert sum("more than a third of the 34 cannot all be outliers, so none was taken out" in w for w in est.warnings) == 1
+    assert np.abs(est.robot.anchors - batch.robot.anchors).max() < 1e-6
+
+
 def test_session_says_what_is_still_free(data):
     robot, meas = data
     session = IncrementalCalibration(robot, method="odr")
