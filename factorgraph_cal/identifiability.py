@@ -54,6 +54,12 @@ class Identifiability:
     def identifiable(self) -> bool:
         return self.rank == len(self.names)
 
+    @property
+    def undetermined(self) -> list[str]:
+        """The parameters in some unobserved combination, in parameter order (a session's ``free``)."""
+        named = {n for combo in self.combinations for n, _ in combo}
+        return [n for n in self.names if n in named]
+
     def explain(self) -> str:
         """Unidentifiable combinations in words, with what would help."""
         if self.identifiable:

@@ -9,8 +9,8 @@ from pathlib import Path
 
 import numpy as np
 from scipy.spatial.transform import Rotation
-from threadpoolctl import threadpool_limits
 
+from .blas import single_threaded
 from .consider import held_groups
 from .design import DesignError, Designer, at_poses, design_problem, estimated_parameters, held_factors, information_factors, sigmas_of
 from .feasibility import DEFAULT_CLEARANCE, cable_segments, check_poses, frame_box, sample_poses
@@ -28,9 +28,6 @@ DEFAULT_ROTATION_DEG = 5.0
 RANDOM_DRAWS = 20
 MEASURED_DISTANCE = 0.01  # m (position + platform radius × angle): a candidate this close to a measured pose counts as measured
 TWO_OPT_ROUNDS = 20
-# Thousands of small (8 × 32, 32 × 32) products and decompositions: OpenBLAS threads only add overhead
-# on a loaded machine (notes/gtsam.md; 5,000 candidates and 60 poses: 6.4 s threaded, 2.5 s with one thread)
-SMALL_MATRICES = threadpool_limits.wrap(limits=1, user_api="blas")
 
 
 def plan_centre(robot: Robot) -> np.ndarray:
@@ -180,7 +177,7 @@ def candidate_poses(robot: Robot, count: int, centre=None, workspace=DEFAULT_WOR
     return check_poses(robot, P, R, clearance)
 
 
-@SMALL_MATRICES
+@single_threaded  # thousands of small (8 × 32, 32 × 32) products and decompositions (blas.py)
 def make_plan(robot: Robot, configs: int, method: str = "odr", self_calibration: bool = False, criterion: str = "d",
               centre=None, workspace=DEFAULT_WORKSPACE, rotation_deg: float = DEFAULT_ROTATION_DEG,
               candidates: int = DEFAULT_CANDIDATES, clearance: float = DEFAULT_CLEARANCE, existing: Measurements | None = None,
@@ -251,7 +248,7 @@ def make_plan(robot: Robot, configs: int, method: str = "odr", self_calibration:
     )
 
 
-@SMALL_MATRICES
+@single_threaded  # thousands of small (8 × 32, 32 × 32) products and decompositions (blas.py)
 def random_baseline(designer: Designer, draw) -> tuple[np.ndarray, float]:
     """One random baseline: the predicted σ after each pose of the candidate indices ``draw`` (in
     their order), (n, p), and the condition number of the whole draw (a trial of run_trials)."""
@@ -523,7 +520,7 @@ def tracker_readings(ident: Measurements | None) -> tuple[bool, bool]:
     return bool(ident.has_tracker.any()) or not points, points
 
 
-@SMALL_MATRICES
+@single_threaded  # thousands of small (8 × 32, 32 × 32) products and decompositions (blas.py)
 def next_best(session, k: int = 1, target_sigma: float | None = None, criterion: str = "d", centre=None,
               workspace=DEFAULT_WORKSPACE, rotation_deg: float = DEFAULT_ROTATION_DEG, candidates: int = DEFAULT_CANDIDATES,
               clearance: float = DEFAULT_CLEARANCE, seed: int = 0) -> NextBest:

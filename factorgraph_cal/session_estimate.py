@@ -3,12 +3,13 @@ iSAM2 graph (session_graph) as batch reports it: user signs, the gauge held exac
 the parameters held at nominal included (consider.py's consider covariance)."""
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from .consider import consider_at, held_groups
-from .graph import condition_on_gauge, pose_rows, robot_from_values
+from .graph import build_graph, condition_on_gauge, initial_values, pose_rows, robot_from_values
+from .identifiability import Identifiability, analyse, analyse_information
 from .measurements import Measurements
 from .robot import Robot
 from .session_graph import SessionGraph
@@ -69,6 +70,37 @@ def covariance(graph: SessionGraph, ident: Measurements) -> np.ndarray:
     if not held_groups(graph.template):
         return C
     return consider_at(*linearisation_point(graph, ident), C)[0]
+
+
+def undetermined(graph: SessionGraph, ident: Measurements) -> Identifiability | None:
+    """None while the data in the session's graph determine every parameter at its current estimate;
+    else the identifiability report there (in terms of parameters), as batch's covariance reports it
+    (pipeline.covariance). The data can stop determining them after the start: configurations the
+    session admits without screening (--robust none) can pull the estimate to where some
+    combination is unobserved; batch then refuses, and the session says so too instead of σ of 10⁹ m.
+
+    First the screen batch uses: the rank of the joint covariance inverted back (0.4 ms for the
+    covariance, 1 ms the analysis); only when it finds a direction unobserved, the check on the
+    information itself (analyse on the graph linearised at the session's estimate, O(N)): the
+    inverted covariance loses the weakest directions' information once their condition number nears
+    1/ε^½, so it could call determined by a prior alone (χ² from µm encoders) unobserved."""
+    template = graph.template
+    layout = template.layout
+    stored = graph.joint_covariance()
+    free = np.flatnonzero(~layout.held_mask)
+    information = np.zeros_like(stored)
+    try:
+        information[np.ix_(free, free)] = np.linalg.inv(stored[np.ix_(free, free)])
+    except np.linalg.LinAlgError:
+        pass  # singular: every direction is checked on the information below
+    else:
+        if analyse_information(template, layout.information_to_user(information)).identifiable:
+            return None
+    problem, robot, P, R = linearisation_point(graph, ident)
+    problem = replace(problem, robot=robot)  # the parameters at their current estimate
+    values = initial_values(problem, (P, R))
+    report = analyse(problem, build_graph(problem, values), values)
+    return None if report.identifiable else report
 
 
 def sigmas(graph: SessionGraph, ident: Measurements) -> np.ndarray:

@@ -175,5 +175,5 @@ class Lifecycle:
             return False
         report = analyse(problem, graph)
         if not report.identifiable:
-            self.free = sorted({n for combo in report.combinations for n, _ in combo}, key=self.names.index)
+            self.free = report.undetermined
         return report.identifiable

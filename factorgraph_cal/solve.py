@@ -9,6 +9,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from .blas import single_threaded_blas  # noqa: F401  (public here before; benchmarks patch it here)
 from .consider import consider_covariance
 from .covariance import Covariance
 from .graph import Problem, build_graph, initial_values, poses_from_values, robot_from_values
@@ -362,21 +363,6 @@ def _calibrate(robot, measurements, ident, val, method, self_calibration, robust
     )
     result.warnings.extend(fit_warnings(result))  # parameters worse than their prior, validation worse than nominal
     return result
-
-
-def single_threaded_blas():
-    """A context in which numpy's BLAS runs on one thread. The matrices of a calibration are small
-    (parameter blocks of 30–60): on a loaded machine BLAS threads made one 32×32 eigh take 11–16 ms
-    instead of 0.1 ms (notes/gtsam.md). GTSAM's own linear algebra (Eigen, no TBB) is unaffected."""
-    global _CONTROLLER
-    if _CONTROLLER is None:
-        from threadpoolctl import ThreadpoolController
-
-        _CONTROLLER = ThreadpoolController()  # finds the loaded BLAS libraries once (~1 ms)
-    return _CONTROLLER.limit(limits=1, user_api="blas")
-
-
-_CONTROLLER = None
 
 
 def _inconsistent_ids(val: Measurements, fk) -> list[str]:

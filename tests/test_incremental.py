@@ -53,6 +53,54 @@ def test_robust_none_keeps_every_configuration_as_batch_does(data, method):
     np.testing.assert_allclose(est.sigmas, batch.sigmas, rtol=1e-5)
 
 
+def test_a_session_whose_data_stop_determining_the_parameters_says_so_as_batch(data):
+    """WLS self-calibration of the bundled data with --robust none: the gross outliers, admitted
+    unscreened, pull the estimate to where cable 4's anchor and offset are no longer separated. Batch
+    refuses (not identifiable, naming them); the session says the same: not identifiable, those
+    parameters free, the explanation in its warnings. Before, it said identifiable and tracking with
+    σ of 10⁹ m."""
+    from factorgraph_cal.identifiability import NotIdentifiable
+
+    robot, meas = data
+    with pytest.raises(NotIdentifiable) as refused:
+        calibrate(robot, meas, method="wls", self_calibration=True, robust="none")
+    session = IncrementalCalibration(robot, method="wls", self_calibration=True, robust="none")
+    for k in range(len(meas)):
+        session.add(meas.subset([k]))
+    est = session.estimate()
+    assert not est.identifiable and est.robot is None and est.sigmas is None
+    assert {"a4.x", "dl4"} <= set(est.free) and {"a4.x", "dl4"} <= set(refused.value.report.undetermined)
+    assert "no longer determine every parameter" in est.warnings[-1] and "cannot be separated" in est.warnings[-1]
+    assert session.to_json()["cables"] is None
+    # an identifiable session is untouched by the check: the same data screened (default welsch)
+    screened = IncrementalCalibration(robot, method="wls", self_calibration=True)
+    screened.add(meas)
+    assert screened.estimate().identifiable
+
+
+def test_a_sessions_steps_run_on_one_blas_thread(data, monkeypatch):
+    """The session's linear algebra is small (26 × 26 here): its public steps (add, estimate, …) run
+    with numpy's BLAS on one thread (blas.py), as calibrate and plan do; threaded, the identifiability
+    check's eigh took 24 ms instead of 1.3 ms on a loaded machine."""
+    from threadpoolctl import threadpool_info
+
+    import factorgraph_cal.session_estimate as session_estimate
+
+    seen = []
+    check = session_estimate.analyse_information
+
+    def recording(*args, **kwargs):
+        seen.append({p["num_threads"] for p in threadpool_info() if p["user_api"] == "blas"})
+        return check(*args, **kwargs)
+
+    monkeypatch.setattr(session_estimate, "analyse_information", recording)
+    robot, meas = data
+    session = IncrementalCalibration(robot, method="odr")
+    session.add(meas)
+    session.estimate_and_covariance()
+    assert seen and all(threads == {1} for threads in seen)
+
+
 def test_an_audit_that_would_hold_out_most_configurations_takes_none_out(data, monkeypatch):
     """Every configuration flagged by the audit (its threshold made 0): batch's breakdown rule, none
     taken out, said once; refine still polishes to batch's estimate. Before, the audit emptied the
