@@ -557,8 +557,9 @@ class CalibrationGraph:
     """All factors."""
     initial: gtsam.Values
     """Initial values of every variable."""
-    cable_factors: list[tuple[int, int, int | None]] = field(default_factory=list)
-    """(factor index, configuration index, cable index or None for a whole-configuration factor)."""
+    _cable_factors: list | tuple = field(default_factory=list, repr=False)
+    """cable_factors, or (the index of each configuration's first factor, m): m eq-1 factors from there,
+    one per cable (build_graph's fast loop), from which the list is made when first asked for."""
     gauge_factors: list[int] = field(default_factory=list)
     """Indices of the gauge factors."""
     _covariance: tuple | None = field(default=None, repr=False)
@@ -576,6 +577,17 @@ class CalibrationGraph:
     """Λxc, the information between the estimated and the held parameters with the poses eliminated
     (user signs; consider.py), at the values of the cached covariance when pose_eliminated computed
     that covariance with it; else None."""
+
+    @property
+    def cable_factors(self) -> list[tuple[int, int, int | None]]:
+        """(factor index, configuration index, cable index or None for a whole-configuration factor).
+        Made from the configurations' first factors when first asked for: the robust screening and
+        the tests read it, a least-squares calibration does not (4,000 tuples: 0.4 ms at 500 configurations)."""
+        if isinstance(self._cable_factors, tuple):
+            first, m = self._cable_factors
+            self._cable_factors = list(zip((first[:, None] + np.arange(m)).ravel().tolist(), np.repeat(np.arange(len(first)), m).tolist(),
+                                           np.tile(np.arange(m), len(first)).tolist()))
+        return self._cable_factors
 
     def parameter_covariance(self, problem: Problem, values: gtsam.Values) -> np.ndarray:
         """parameter_covariance of this graph at ``values``, computed once per solution.
@@ -615,7 +627,7 @@ def initial_values(problem: Problem, poses, frame: gtsam.Pose3 | None = None) ->
     for g in problem.layout.groups:
         nominal = getattr(robot, g.robot_field)
         for i in range(problem.layout.count(g)):
-            v.insert(g.key(i), g.to_stored(nominal[i]))
+            insert_stored(v, g.key(i), g.to_stored(nominal[i]))
     if problem.estimate_frame:
         frame = gtsam.Pose3() if frame is None else frame
         v.insert(FRAME_KEY, frame)
@@ -630,8 +642,23 @@ def initial_values(problem: Problem, poses, frame: gtsam.Pose3 | None = None) ->
         tracker = problem.tracker_poses if shared.any() else None
         Pose3, Rot3, insert = gtsam.Pose3, gtsam.Rot3, v.insert
         for k, (key, same) in enumerate(zip(pose_keys(len(P)), shared.tolist())):
-            insert(key, tracker[k] if same else Pose3(Rot3(R[k]), P[k]))
+            insert(j=key, pose3=tracker[k] if same else Pose3(Rot3(R[k]), P[k]))  # by keyword (insert_stored)
     return v
+
+
+def insert_stored(values: gtsam.Values, key: int, value) -> None:
+    """values.insert(key, value) of a parameter as ParameterGroup.to_stored gives it: a double or a vector.
+
+    A double (and initial_values' Pose3) is inserted by keyword (``j=``, ``c=``, ``pose3=``: the argument
+    names of the wheel's Values.insert overloads): pybind11 tries the 47 overloads in turn, and
+    positionally a Pose3 is the 10th (3.3 µs a call, 1.6 ms for 500 poses), a double the 46th (33 µs);
+    by keyword the overloads whose argument is named otherwise are passed over (1.9 µs and 8.7 µs).
+    The same overload is called, storing the same type. A vector (a Point3 parameter) is the 2nd,
+    faster positionally (0.6 µs against 1.7)."""
+    if isinstance(value, float):
+        values.insert(j=key, c=value)
+    else:
+        values.insert(key, value)
 
 
 @lru_cache(maxsize=None)
@@ -828,9 +855,7 @@ def _add_cable_length_configurations(problem: Problem, g: CalibrationGraph, kern
     deque(map(g.graph.add, ordered), maxlen=0)  # add each, without a Python frame per factor
     sizes = np.full(len(meas), m)  # factors per configuration: m cables, then its tracker prior where it has one
     sizes[[k for k, p in enumerate(priors) if p is not None]] += 1
-    first = np.cumsum(sizes) - sizes
-    g.cable_factors.extend(zip((first[:, None] + np.arange(m)).ravel().tolist(), np.repeat(np.arange(len(meas)), m).tolist(),
-                               np.tile(np.arange(m), len(meas)).tolist()))
+    g._cable_factors = (np.cumsum(sizes) - sizes, m)  # the list when asked for (CalibrationGraph.cable_factors)
     return int(sizes.sum())
 
 

@@ -229,7 +229,9 @@ def levenberg_marquardt(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
         if qr.error() <= error:
             out, error = again, float(qr.error())
             converged = stopped_on_tolerance(qr, params, max_iterations)
-    return out, Stage(name, iterations, float(before), error, bool(converged))
+    # a copy: the Values optimize() returns keeps its optimizer alive (pybind's keep-alive), which is then
+    # freed here, with the solve, rather than with the solution (0.5–1.3 ms at 500 configurations)
+    return gtsam.Values(out), Stage(name, iterations, float(before), error, bool(converged))
 
 
 def stopped_on_tolerance(optimizer, params, max_iterations: int) -> bool:
