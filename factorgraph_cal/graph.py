@@ -577,6 +577,10 @@ class CalibrationGraph:
     """Λxc, the information between the estimated and the held parameters with the poses eliminated
     (user signs; consider.py), at the values of the cached covariance when pose_eliminated computed
     that covariance with it; else None."""
+    eliminated_information: np.ndarray | None = field(default=None, repr=False)
+    """Λ over the parameter keys (GTSAM's variables), the data's with every pose eliminated and the
+    parameter factors', whose free block the cached covariance inverts, when pose_eliminated computed
+    that covariance; else None."""
 
     @property
     def cable_factors(self) -> list[tuple[int, int, int | None]]:
@@ -601,7 +605,7 @@ class CalibrationGraph:
             from .pose_eliminated import covariance as numpy_covariance
 
             fast = numpy_covariance(problem, self, values)  # the same matrix from the numpy information, where it applies
-            self.information = None if fast is None else fast[1]
+            self.information, self.eliminated_information = (None, None) if fast is None else fast[1:]
             if fast is not None:
                 self._covariance = (values, fast[0])
                 return fast[0]
@@ -616,6 +620,10 @@ class CalibrationGraph:
     def information_at(self, values: gtsam.Values) -> np.ndarray | None:
         """``information`` when the cached covariance is that of ``values`` (the same object), else None."""
         return self.information if self._covariance is not None and self._covariance[0] is values else None
+
+    def eliminated_information_at(self, values: gtsam.Values) -> np.ndarray | None:
+        """``eliminated_information`` when the cached covariance is that of ``values`` (the same object), else None."""
+        return self.eliminated_information if self._covariance is not None and self._covariance[0] is values else None
 
 
 def initial_values(problem: Problem, poses, frame: gtsam.Pose3 | None = None) -> gtsam.Values:

@@ -182,6 +182,21 @@ def analyse_information(problem: Problem, information: np.ndarray, prior: np.nda
     return Identifiability(free_names, sorted(held, key=names.index), s, rank, cond, base, combos, weakest, frame)
 
 
+def analyse_eliminated(problem: Problem, information: np.ndarray, prior: np.ndarray | None = None) -> Identifiability:
+    """analyse_information from the parameters' information with every pose eliminated in GTSAM's
+    variables (parameter keys, stored units and signs), the matrix whose free block the covariance
+    inverts (pose_eliminated.covariance, graph.CalibrationGraph.eliminated_information): the same
+    verdict, rank, condition number and base parameters as from the inverse of that covariance
+    (tests/test_pose_eliminated.py), without inverting it back, and without losing the weakest
+    directions' information to that round trip. Held gauge components are left out; ``prior`` as in
+    analyse_information."""
+    layout = problem.layout
+    free = np.flatnonzero(~layout.held_mask)
+    H = np.zeros_like(information)
+    H[np.ix_(free, free)] = information[np.ix_(free, free)]
+    return analyse_information(problem, layout.information_to_user(H), prior)
+
+
 def determined(lam: np.ndarray, V: np.ndarray, prior: np.ndarray | None = None) -> np.ndarray:
     """Per eigenpair (λ_j, V[:, j]) of an information matrix: whether that direction is determined —
     its singular value √λ above RANK_RTOL of the largest one, or (``prior``: the priors' information,

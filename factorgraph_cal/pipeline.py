@@ -24,7 +24,7 @@ from .graph import (
     FRAME_KEY, KERNELS, METHODS, CalibrationGraph, Problem, build_graph, elimination_ordering, initial_values, innovation_ratio,
     kernel_threshold, parameter_factor_information, pose_key, poses_from_values, robot_from_values,
 )
-from .identifiability import Identifiability, NotIdentifiable, analyse, analyse_information, weakest_as_unobserved
+from .identifiability import Identifiability, NotIdentifiable, analyse, analyse_eliminated, analyse_information, weakest_as_unobserved
 from .kinematics import forward_kinematics
 from .measurements import Measurements
 from .robot import Robot
@@ -544,12 +544,16 @@ def covariance(problem: Problem, cg: CalibrationGraph, values, start: tuple[Prob
             raise_if_unidentifiable(*start)
         report = weakest_as_unobserved(analyse(problem, cg, values))
         raise NotIdentifiable(report, report.explain()) from None
-    free = np.flatnonzero(~layout.held_mask)
-    information = np.zeros_like(C)
-    stored = cg.parameter_covariance(problem, values)  # cached: GTSAM's units, where a stiffness is ~ 1 like the lengths
-    information[np.ix_(free, free)] = np.linalg.inv(stored[np.ix_(free, free)])
-    information = layout.information_to_user(information)
-    report = analyse_information(problem, information, parameter_factor_information(problem, cg, values, skip=cg.gauge_factors))
+    prior = parameter_factor_information(problem, cg, values, skip=cg.gauge_factors)
+    eliminated = cg.eliminated_information_at(values)  # the information the numpy covariance inverted, where it did
+    if eliminated is not None:
+        report = analyse_eliminated(problem, eliminated, prior)
+    else:
+        free = np.flatnonzero(~layout.held_mask)
+        information = np.zeros_like(C)
+        stored = cg.parameter_covariance(problem, values)  # cached: GTSAM's units, where a stiffness is ~ 1 like the lengths
+        information[np.ix_(free, free)] = np.linalg.inv(stored[np.ix_(free, free)])
+        report = analyse_information(problem, layout.information_to_user(information), prior)
     if not report.identifiable:
         # the covariance inverted back loses its weakest directions' information once their condition number
         # nears 1/ε^½ (χ² from µm encoders: priors of 2,500 m⁻² beside data of 10¹³); the information itself decides

@@ -167,11 +167,12 @@ def agrees_with_gtsam(problem: Problem, values: gtsam.Values, robot: Robot, rows
     return bool(np.abs(H - L).max() <= CHECK_TOLERANCE * np.abs(H).max())
 
 
-def covariance(problem: Problem, cg, values: gtsam.Values) -> tuple[np.ndarray, np.ndarray] | None:
-    """(P_x over the parameter keys in GTSAM's variables, as graph.parameter_covariance returns it;
-    consider's Λxc, estimated × held parameters, user signs: consider_covariance's) at the solution
+def eliminated_information(problem: Problem, cg, values: gtsam.Values) -> tuple[np.ndarray, np.ndarray] | None:
+    """(Λ over the parameter keys in GTSAM's variables: the data's information with every pose
+    eliminated and the parameter factors' (χ² priors, priors of radii and stiffness, the gauge), what
+    Marginals inverts; consider's Λxc, estimated × held parameters, user signs) at the solution
     ``values``, or None where Marginals must decide (``applies`` false, a pose too far from its
-    tracker pose, the first configuration's information not GTSAM's, Λ not clearly positive definite)."""
+    tracker pose, the first configuration's information not GTSAM's)."""
     if not applies(problem, cg):
         return None
     layout = problem.layout
@@ -185,9 +186,20 @@ def covariance(problem: Problem, cg, values: gtsam.Values) -> tuple[np.ndarray, 
     Lxx, Lxc, first = information(problem, robot, P, R, rows, [h.parameter for h in consider.held_groups(problem)], tracker)
     if not agrees_with_gtsam(problem, values, robot, rows, P, R, first):
         return None
-    Lxx = layout.information_to_stored(Lxx) + parameter_factor_information(problem, cg, values)
-    inverse = free_information_inverse(problem, Lxx)  # the gauge's held components held exactly, as the plan has them
-    return None if inverse is None else (inverse, Lxc)
+    return layout.information_to_stored(Lxx) + parameter_factor_information(problem, cg, values), Lxc
+
+
+def covariance(problem: Problem, cg, values: gtsam.Values) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """(P_x over the parameter keys in GTSAM's variables, as graph.parameter_covariance returns it;
+    consider's Λxc, estimated × held parameters, user signs: consider_covariance's; Λ, whose free
+    block P_x inverts: eliminated_information's, for the identifiability, identifiability.analyse_eliminated)
+    at the solution ``values``, or None where Marginals must decide (eliminated_information None, Λ
+    not clearly positive definite)."""
+    out = eliminated_information(problem, cg, values)
+    if out is None:
+        return None
+    inverse = free_information_inverse(problem, out[0])  # the gauge's held components held exactly, as the plan has them
+    return None if inverse is None else (inverse, out[1], out[0])
 
 
 def scaled_inverse(information: np.ndarray) -> np.ndarray | None:

@@ -154,7 +154,7 @@ def test_fast_graph_and_initial_values_are_the_factor_by_factor_ones(reelax8):
     initial_values (a start at the tracker pose shares its prior's Pose3) give, bit for bit, what
     configuration_factors and a Pose3 per configuration give; configurations without a tracker pose
     included (no prior, and their start made from the arrays)."""
-    from factorgraph_cal.graph import configuration_factors, pose_key, pose_keys
+    from factorgraph_cal.graph import OFFSETS, configuration_factors, pose_key, pose_keys
 
     data = simulate(reelax8, configs=12, validation=0, outliers=0, seed=4)
     meas = data.measurements
@@ -169,11 +169,16 @@ def test_fast_graph_and_initial_values_are_the_factor_by_factor_ones(reelax8):
     values = initial_values(problem, (P, R))
     for k in range(len(meas)):
         assert values.atPose3(pose_key(k)).equals(gtsam.Pose3(gtsam.Rot3(R[k]), P[k]), 0.0)
-    fast = build_graph(problem, values).graph
-    slow = gtsam.NonlinearFactorGraph()
+    assert values.atDouble(OFFSETS.key(0)) == -data.nominal_robot.offsets[0]  # a double, inserted by keyword (graph.insert_stored)
+    cg = build_graph(problem, values)
+    fast = cg.graph
+    slow, where = gtsam.NonlinearFactorGraph(), []
     for k in range(len(meas)):
-        for factor, _ in configuration_factors(problem, k, k):
+        for factor, cable in configuration_factors(problem, k, k):
+            if cable != "tracker":
+                where.append((slow.size(), k, cable))
             slow.add(factor)
+    assert cg.cable_factors == where  # made when first read (CalibrationGraph.cable_factors)
     assert fast.size() == slow.size()  # ODR: no parameter factors
     for i in range(slow.size()):
         f, s = fast.at(i), slow.at(i)
@@ -199,3 +204,55 @@ def test_reused_directions_are_the_directions(reelax8):
         np.testing.assert_array_equal(model_directions(reelax8, moved, R), model_directions(reelax8, P + 0.01, R))
     after = model_directions(reelax8, P, R)
     assert after is not first and after.flags.writeable
+
+
+def assert_same_identifiability(got, want, rtol=1e-6):
+    """Two Identifiability reports say the same: verdict, rank, names, base parameters, combinations."""
+    assert (got.identifiable, got.rank, got.names, got.held, got.free_frame) == (want.identifiable, want.rank, want.names, want.held, want.free_frame)
+    assert got.base_parameters == want.base_parameters
+    assert [[n for n, _ in c] for c in got.combinations] == [[n for n, _ in c] for c in want.combinations]
+    np.testing.assert_allclose(got.singular_values, want.singular_values, rtol=rtol, atol=rtol * want.singular_values.max())
+    if want.identifiable:
+        assert abs(got.condition_number / want.condition_number - 1) < rtol
+
+
+@pytest.mark.parametrize("method,self_calibration", METHODS, ids=IDS)
+def test_eliminated_identifiability_is_the_covariances(reelax8, method, self_calibration):
+    """identifiability.analyse_eliminated on the information the numpy covariance inverted (what
+    pipeline.covariance now analyses) gives the report of GTSAM's own linearisation
+    (identifiability.analyse) to 1e-8, and the verdict, rank and base parameters analyse_information
+    gave on the inverse of that covariance, whose round trip loses the weakest directions' last
+    digits (WLS self-calibration, condition number 1e4: 6e-5 relative); every method variant."""
+    from factorgraph_cal.graph import parameter_factor_information
+    from factorgraph_cal.identifiability import analyse, analyse_eliminated, analyse_information
+
+    problem, cg, values = solved(reelax8, method, self_calibration, configs=30)
+    P_x = cg.parameter_covariance(problem, values)
+    eliminated = cg.eliminated_information_at(values)
+    assert eliminated is not None  # the numpy path was taken
+    prior = parameter_factor_information(problem, cg, values, skip=cg.gauge_factors)
+    got = analyse_eliminated(problem, eliminated, prior)
+    assert got.identifiable
+    layout = problem.layout
+    free = np.flatnonzero(~layout.held_mask)
+    back = np.zeros_like(P_x)
+    back[np.ix_(free, free)] = np.linalg.inv(P_x[np.ix_(free, free)])
+    assert_same_identifiability(got, analyse(problem, cg, values), rtol=1e-8)
+    assert_same_identifiability(got, analyse_information(problem, layout.information_to_user(back), prior), rtol=1e-3)
+
+
+def test_eliminated_identifiability_names_what_is_not_identifiable(reelax8):
+    """Attachments from 20 configurations' cable lengths alone: the information eliminated_information
+    computes (Marginals then decides the covariance) is called unidentifiable by analyse_eliminated
+    with the rank, the combinations and the words of GTSAM's linearisation (identifiability.analyse)."""
+    from factorgraph_cal.graph import parameter_factor_information
+    from factorgraph_cal.identifiability import analyse, analyse_eliminated
+
+    problem, cg, values = solved(reelax8, "wls", True, True, configs=20, solve=False)
+    eliminated, _ = pose_eliminated.eliminated_information(problem, cg, values)
+    got = analyse_eliminated(problem, eliminated, parameter_factor_information(problem, cg, values, skip=cg.gauge_factors))
+    want = analyse(problem, cg, values)
+    assert not got.identifiable and got.rank < len(got.names)
+    assert_same_identifiability(got, want)
+    assert got.explain().splitlines()[0] == want.explain().splitlines()[0]
+    assert "attachments" in got.explain() or "b1" in got.explain()
