@@ -285,8 +285,8 @@ def in_call(sizes, repeats: int) -> list[str]:
     """The phases of `calibrate(..., robust="none")` timed inside each call (CPU time), so that the
     whole call and its LM see the same load: the initial values, the graph, LM
     (pipeline.levenberg_marquardt: the optimizer made, which evaluates the initial error, and
-    optimize()), the covariance (pipeline.covariance and the consider term), and the rest (the whole
-    call less these: start poses, residuals, χ², the Result, freeing the graph and the optimizer).
+    optimize(), freeing the optimizer), the covariance (pipeline.covariance and the consider term), and the
+    rest (the whole call less these: start poses, residuals, χ², the Result, freeing the graph).
     Medians over ``repeats`` calls of each phase and of the rest, and the median of the per-call
     ratio whole / LM."""
     import factorgraph_cal.pipeline as pipeline
@@ -327,12 +327,55 @@ def in_call(sizes, repeats: int) -> list[str]:
                 cpu["rest"].append(whole - spent["initial"] - spent["graph"] - spent["lm"] - cov)
                 cpu["ratio"].append(whole / spent["lm"])
             med = {k: statistics.median(v) for k, v in cpu.items()}
+            IN_CALL[n] = med
             rows.append(f"| {n} | {med['none'] * 1e3:.1f} ms | {med['lm'] * 1e3:.1f} ms | {med['ratio']:.3f}× | "
                         + " | ".join(f"{med[k] * 1e3:.1f} ms ({med[k] / med['lm']:.3f})" for k in ("graph", "initial", "covariance", "rest")) + " |")
             print(rows[-1], flush=True)
     finally:
         for label, (module, name) in phases.items():
             setattr(module, name, originals[label])
+    return rows
+
+
+IN_CALL: dict = {}
+"""The medians of in_call's last run, by size: {'none', 'initial', 'graph', 'lm', 'covariance', 'rest', 'ratio'}."""
+
+IN_CALL_CHILD = """
+import json, sys
+sys.path.insert(0, {benchmarks!r})
+import bench_calibrate
+bench_calibrate.in_call({sizes!r}, {repeats})
+print(json.dumps(bench_calibrate.IN_CALL))
+"""
+
+
+def in_call_before_after(tree: Path, sizes, repeats: int, rounds: int) -> list[str]:
+    """in_call of the package in the source tree ``tree`` (e.g. an earlier commit, timed by this
+    file's in_call: the phases it times have the same names there) and of this one, in child
+    processes that alternate ``rounds`` times, so that both see the same load: per size, each round's
+    ratio whole / LM, and the medians over the rounds of each phase as a fraction of LM, before → after."""
+    import os
+
+    runs = {"before": [], "after": []}
+    for _ in range(rounds):
+        for label, path in (("before", str(tree)), ("after", str(ROOT))):
+            env = dict(os.environ, PYTHONPATH=path)
+            code = IN_CALL_CHILD.format(benchmarks=str(Path(__file__).parent), sizes=list(sizes), repeats=repeats)
+            # cwd outside the checkout: `python -c` puts the working directory first on sys.path, ahead of PYTHONPATH
+            out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True,
+                                 cwd=tempfile.gettempdir())
+            runs[label].append(json.loads(out.stdout.strip().splitlines()[-1]))
+            print(label, {n: round(r["ratio"], 3) for n, r in runs[label][-1].items()}, flush=True)
+    rows = []
+    for n in sizes:
+        k = str(n)
+        ratios = {label: ", ".join(f"{r[k]['ratio']:.3f}×" for r in v) for label, v in runs.items()}
+        share = {label: {p: statistics.median(r[k][p] / r[k]["lm"] for r in v) for p in ("graph", "initial", "covariance", "rest")}
+                 for label, v in runs.items()}
+        lm = {label: statistics.median(r[k]["lm"] for r in v) * 1e3 for label, v in runs.items()}
+        rows.append(f"| {n} | {ratios['before']} | {ratios['after']} | {lm['before']:.1f} ms, {lm['after']:.1f} ms | "
+                    + " | ".join(f"{share['before'][p]:.3f} → {share['after'][p]:.3f}" for p in ("graph", "initial", "covariance", "rest")) + " |")
+        print(rows[-1], flush=True)
     return rows
 
 
@@ -373,10 +416,12 @@ def main():
     ap.add_argument("--large", type=int, default=10_000)
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--process-repeats", type=int, default=5)
-    ap.add_argument("--before", type=Path, help="a source tree of an earlier commit: only its before → after table is made")
+    ap.add_argument("--before", type=Path, help="a source tree of an earlier commit: only its before → after table is made "
+                    "(with --in-call: of the phases inside the call)")
     ap.add_argument("--blas", action="store_true", help="only the table of calibrate with and without the BLAS thread limit")
     ap.add_argument("--overhead", action="store_true", help="only the table of --robust none's CPU time beside LM alone, by phase")
     ap.add_argument("--in-call", action="store_true", help="only the table of --robust none's phases timed inside each call (CPU)")
+    ap.add_argument("--rounds", type=int, default=3, help="with --in-call and --before: alternations of the two trees")
     ap.add_argument("--section-suffix", default="", help="appended to the RESULTS.md section titles (a new section beside the previous figures)")
     args = ap.parse_args()
     if args.blas:
@@ -395,6 +440,23 @@ inverse of the covariance, batched 6 × 6 solves of FK).
         write_section("Calibration: BLAS threads" + args.section_suffix, body)
         print(body)
         return
+    if args.in_call and args.before:
+        rows = in_call_before_after(args.before, args.sizes, args.repeats, args.rounds)
+        body = f"""
+`calibrate(robot, meas, method="odr", robust="none")` on the data of the first table, its phases timed
+inside each of {args.repeats} calls (CPU time; bench_calibrate.in_call, as in the section "phases inside the
+call"), in child processes that alternate {args.rounds} times between the package of the source tree
+`{args.before}` ("before") and this one ("after"), so that both see the same load. Per round, the median
+over the calls of the ratio whole / LM; the phases (medians over the rounds, as a fraction of LM),
+before → after. Target: the whole call ≤ 1.3× LM alone.
+
+| configurations | before: ratio per round | after: ratio per round | LM (median), before, after | graph | initial values | covariance | the rest |
+|---|---|---|---|---|---|---|---|
+{chr(10).join(rows)}
+"""
+        write_section("Calibration: --robust none, phases inside the call, before and after" + args.section_suffix, body)
+        print(body)
+        return
     if args.in_call:
         rows = in_call(args.sizes, args.repeats)
         body = f"""
@@ -403,7 +465,8 @@ inside each of {args.repeats} calls (CPU time; bench_calibrate.in_call), so that
 run under the same load: "LM" is `pipeline.levenberg_marquardt` (the optimizer made, which evaluates the
 initial error, and `optimize()`), the graph `build_graph`, the initial values `initial_values`, the
 covariance `pipeline.covariance` and the consider term, "the rest" the whole call less these (start poses,
-residuals, χ², the Result, freeing the graph and the optimizer). Medians; "ratio": the median of the
+residuals, χ², the Result, freeing the graph; the optimizer is freed inside LM, as LM alone frees it:
+before the fifth pass of issue 13 §1 B the solution kept it alive to the end of the call). Medians; "ratio": the median of the
 per-call ratio whole / LM. In brackets: each as a fraction of LM. Target: the whole call ≤ 1.3× LM alone.
 
 | configurations | --robust none | LM | ratio | graph | initial values | covariance | the rest |
