@@ -12,13 +12,15 @@ import re
 from collections import deque
 from dataclasses import dataclass, field
 from functools import cached_property, lru_cache
+from itertools import chain
 
 import gtsam
 import numpy as np
 
 from factors.target import estimated_targets_factor, frame_point_prior, reference_point_factor, target_point_factor
 from factors import (
-    attachment_transform, cable_length_attachment_factor, cable_length_factors, cable_length_factors_of, fixed_pose_configuration_factor,
+    attachment_transform, cable_length_attachment_factor, cable_length_factor_stream, cable_length_factors, cable_length_factors_of,
+    fixed_pose_configuration_factor,
     gauge_factor, cable_model_factor, offset_from_value, offset_prior, offset_value, point_prior, tracker_pose_prior, tracker_pose_priors,
 )
 
@@ -854,13 +856,18 @@ def _add_cable_length_configurations(problem: Problem, g: CalibrationGraph, kern
         for k, f in zip(has, tracker_pose_priors([x_keys[k] for k in has], meas.tracker_positions[has], meas.tracker_rotations[has],
                                                  u.tracker_position, u.tracker_rotation, poses=[poses[k] for k in has])):
             priors[k] = f
-    cables = cable_length_factors_of(x_keys, a_keys, l_keys, meas.rho, transforms, noise)
-    ordered = []  # configuration after configuration: its m cables, then its tracker prior
-    for k, prior in enumerate(priors):
-        ordered += cables[k * m:(k + 1) * m]
-        if prior is not None:
-            ordered.append(prior)
-    deque(map(g.graph.add, ordered), maxlen=0)  # add each, without a Python frame per factor
+    with_prior = sum(p is not None for p in priors)
+    if with_prior in (0, len(meas)):  # configuration after configuration: its m cables, then its tracker prior (if every one has one)
+        cables = cable_length_factor_stream(x_keys, a_keys, l_keys, meas.rho, transforms, noise)  # each made as it is added
+        deque(map(g.graph.add, chain.from_iterable(zip(*[cables] * m, priors)) if with_prior else cables), maxlen=0)
+    else:
+        cables = cable_length_factors_of(x_keys, a_keys, l_keys, meas.rho, transforms, noise)
+        ordered = []  # configuration after configuration: its m cables, then its tracker prior
+        for k, prior in enumerate(priors):
+            ordered += cables[k * m:(k + 1) * m]
+            if prior is not None:
+                ordered.append(prior)
+        deque(map(g.graph.add, ordered), maxlen=0)  # add each, without a Python frame per factor
     sizes = np.full(len(meas), m)  # factors per configuration: m cables, then its tracker prior where it has one
     sizes[[k for k, p in enumerate(priors) if p is not None]] += 1
     g._cable_factors = (np.cumsum(sizes) - sizes, m)  # the list when asked for (CalibrationGraph.cable_factors)

@@ -149,22 +149,25 @@ def test_a_jacobian_not_the_factors_is_left_to_marginals(reelax8, monkeypatch):
     np.testing.assert_array_equal(cg.parameter_covariance(problem, values), parameter_covariance(problem, cg.graph, values))
 
 
-def test_fast_graph_and_initial_values_are_the_factor_by_factor_ones(reelax8):
-    """build_graph's loop for eq 1's built-in factors (shared tracker Pose3s, pose_keys) and
-    initial_values (a start at the tracker pose shares its prior's Pose3) give, bit for bit, what
-    configuration_factors and a Pose3 per configuration give; configurations without a tracker pose
-    included (no prior, and their start made from the arrays)."""
+@pytest.mark.parametrize("case", ["some without a tracker pose", "every one with one", "self-calibration"])
+def test_fast_graph_and_initial_values_are_the_factor_by_factor_ones(reelax8, case):
+    """build_graph's loop for eq 1's built-in factors (shared tracker Pose3s, pose_keys; made as they
+    are added where every configuration has a tracker prior or none has) and initial_values (a start
+    at the tracker pose shares its prior's Pose3) give, bit for bit, what configuration_factors and a
+    Pose3 per configuration give; configurations without a tracker pose included (no prior, and their
+    start made from the arrays)."""
     from factorgraph_cal.graph import OFFSETS, configuration_factors, pose_key, pose_keys
 
     data = simulate(reelax8, configs=12, validation=0, outliers=0, seed=4)
     meas = data.measurements
     P, R = meas.tracker_positions.copy(), meas.tracker_rotations.copy()
     P[[2, 7]] += 1e-3  # two starts away from their tracker pose
-    tp = meas.tracker_positions.copy()
-    tp[[4, 9]] = np.nan  # two configurations without one
-    meas = replace(meas, tracker_positions=tp)
-    P[[4, 9]] = data.measurements.tracker_positions[[4, 9]]
-    problem = Problem(data.nominal_robot, meas, "odr")
+    if case == "some without a tracker pose":
+        tp = meas.tracker_positions.copy()
+        tp[[4, 9]] = np.nan  # two configurations without one
+        meas = replace(meas, tracker_positions=tp)
+        P[[4, 9]] = data.measurements.tracker_positions[[4, 9]]
+    problem = Problem(data.nominal_robot, meas, "wls" if case == "self-calibration" else "odr", case == "self-calibration")
     assert pose_keys(len(meas)) == [pose_key(k) for k in range(len(meas))]
     values = initial_values(problem, (P, R))
     for k in range(len(meas)):
