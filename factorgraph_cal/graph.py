@@ -12,13 +12,15 @@ import re
 from collections import deque
 from dataclasses import dataclass, field
 from functools import cached_property, lru_cache
+from itertools import chain
 
 import gtsam
 import numpy as np
 
 from factors.target import estimated_targets_factor, frame_point_prior, reference_point_factor, target_point_factor
 from factors import (
-    attachment_transform, cable_length_attachment_factor, cable_length_factors, cable_length_factors_of, fixed_pose_configuration_factor,
+    attachment_transform, cable_length_attachment_factor, cable_length_factor_stream, cable_length_factors, cable_length_factors_of,
+    fixed_pose_configuration_factor,
     gauge_factor, cable_model_factor, offset_from_value, offset_prior, offset_value, point_prior, tracker_pose_prior, tracker_pose_priors,
 )
 
@@ -557,8 +559,9 @@ class CalibrationGraph:
     """All factors."""
     initial: gtsam.Values
     """Initial values of every variable."""
-    cable_factors: list[tuple[int, int, int | None]] = field(default_factory=list)
-    """(factor index, configuration index, cable index or None for a whole-configuration factor)."""
+    _cable_factors: list | tuple = field(default_factory=list, repr=False)
+    """cable_factors, or (the index of each configuration's first factor, m): m eq-1 factors from there,
+    one per cable (build_graph's fast loop), from which the list is made when first asked for."""
     gauge_factors: list[int] = field(default_factory=list)
     """Indices of the gauge factors."""
     _covariance: tuple | None = field(default=None, repr=False)
@@ -576,6 +579,21 @@ class CalibrationGraph:
     """Λxc, the information between the estimated and the held parameters with the poses eliminated
     (user signs; consider.py), at the values of the cached covariance when pose_eliminated computed
     that covariance with it; else None."""
+    eliminated_information: np.ndarray | None = field(default=None, repr=False)
+    """Λ over the parameter keys (GTSAM's variables), the data's with every pose eliminated and the
+    parameter factors', whose free block the cached covariance inverts, when pose_eliminated computed
+    that covariance; else None."""
+
+    @property
+    def cable_factors(self) -> list[tuple[int, int, int | None]]:
+        """(factor index, configuration index, cable index or None for a whole-configuration factor).
+        Made from the configurations' first factors when first asked for: the robust screening and
+        the tests read it, a least-squares calibration does not (4,000 tuples: 0.4 ms at 500 configurations)."""
+        if isinstance(self._cable_factors, tuple):
+            first, m = self._cable_factors
+            self._cable_factors = list(zip((first[:, None] + np.arange(m)).ravel().tolist(), np.repeat(np.arange(len(first)), m).tolist(),
+                                           np.tile(np.arange(m), len(first)).tolist()))
+        return self._cable_factors
 
     def parameter_covariance(self, problem: Problem, values: gtsam.Values) -> np.ndarray:
         """parameter_covariance of this graph at ``values``, computed once per solution.
@@ -589,7 +607,7 @@ class CalibrationGraph:
             from .pose_eliminated import covariance as numpy_covariance
 
             fast = numpy_covariance(problem, self, values)  # the same matrix from the numpy information, where it applies
-            self.information = None if fast is None else fast[1]
+            self.information, self.eliminated_information = (None, None) if fast is None else fast[1:]
             if fast is not None:
                 self._covariance = (values, fast[0])
                 return fast[0]
@@ -605,6 +623,10 @@ class CalibrationGraph:
         """``information`` when the cached covariance is that of ``values`` (the same object), else None."""
         return self.information if self._covariance is not None and self._covariance[0] is values else None
 
+    def eliminated_information_at(self, values: gtsam.Values) -> np.ndarray | None:
+        """``eliminated_information`` when the cached covariance is that of ``values`` (the same object), else None."""
+        return self.eliminated_information if self._covariance is not None and self._covariance[0] is values else None
+
 
 def initial_values(problem: Problem, poses, frame: gtsam.Pose3 | None = None) -> gtsam.Values:
     """Nominal parameters and the given poses ((P, R) arrays, ignored when poses are held). With an
@@ -615,7 +637,7 @@ def initial_values(problem: Problem, poses, frame: gtsam.Pose3 | None = None) ->
     for g in problem.layout.groups:
         nominal = getattr(robot, g.robot_field)
         for i in range(problem.layout.count(g)):
-            v.insert(g.key(i), g.to_stored(nominal[i]))
+            insert_stored(v, g.key(i), g.to_stored(nominal[i]))
     if problem.estimate_frame:
         frame = gtsam.Pose3() if frame is None else frame
         v.insert(FRAME_KEY, frame)
@@ -630,8 +652,23 @@ def initial_values(problem: Problem, poses, frame: gtsam.Pose3 | None = None) ->
         tracker = problem.tracker_poses if shared.any() else None
         Pose3, Rot3, insert = gtsam.Pose3, gtsam.Rot3, v.insert
         for k, (key, same) in enumerate(zip(pose_keys(len(P)), shared.tolist())):
-            insert(key, tracker[k] if same else Pose3(Rot3(R[k]), P[k]))
+            insert(j=key, pose3=tracker[k] if same else Pose3(Rot3(R[k]), P[k]))  # by keyword (insert_stored)
     return v
+
+
+def insert_stored(values: gtsam.Values, key: int, value) -> None:
+    """values.insert(key, value) of a parameter as ParameterGroup.to_stored gives it: a double or a vector.
+
+    A double (and initial_values' Pose3) is inserted by keyword (``j=``, ``c=``, ``pose3=``: the argument
+    names of the wheel's Values.insert overloads): pybind11 tries the 47 overloads in turn, and
+    positionally a Pose3 is the 10th (3.3 µs a call, 1.6 ms for 500 poses), a double the 46th (33 µs);
+    by keyword the overloads whose argument is named otherwise are passed over (1.9 µs and 8.7 µs).
+    The same overload is called, storing the same type. A vector (a Point3 parameter) is the 2nd,
+    faster positionally (0.6 µs against 1.7)."""
+    if isinstance(value, float):
+        values.insert(j=key, c=value)
+    else:
+        values.insert(key, value)
 
 
 @lru_cache(maxsize=None)
@@ -819,18 +856,21 @@ def _add_cable_length_configurations(problem: Problem, g: CalibrationGraph, kern
         for k, f in zip(has, tracker_pose_priors([x_keys[k] for k in has], meas.tracker_positions[has], meas.tracker_rotations[has],
                                                  u.tracker_position, u.tracker_rotation, poses=[poses[k] for k in has])):
             priors[k] = f
-    cables = cable_length_factors_of(x_keys, a_keys, l_keys, meas.rho, transforms, noise)
-    ordered = []  # configuration after configuration: its m cables, then its tracker prior
-    for k, prior in enumerate(priors):
-        ordered += cables[k * m:(k + 1) * m]
-        if prior is not None:
-            ordered.append(prior)
-    deque(map(g.graph.add, ordered), maxlen=0)  # add each, without a Python frame per factor
+    with_prior = sum(p is not None for p in priors)
+    if with_prior in (0, len(meas)):  # configuration after configuration: its m cables, then its tracker prior (if every one has one)
+        cables = cable_length_factor_stream(x_keys, a_keys, l_keys, meas.rho, transforms, noise)  # each made as it is added
+        deque(map(g.graph.add, chain.from_iterable(zip(*[cables] * m, priors)) if with_prior else cables), maxlen=0)
+    else:
+        cables = cable_length_factors_of(x_keys, a_keys, l_keys, meas.rho, transforms, noise)
+        ordered = []  # configuration after configuration: its m cables, then its tracker prior
+        for k, prior in enumerate(priors):
+            ordered += cables[k * m:(k + 1) * m]
+            if prior is not None:
+                ordered.append(prior)
+        deque(map(g.graph.add, ordered), maxlen=0)  # add each, without a Python frame per factor
     sizes = np.full(len(meas), m)  # factors per configuration: m cables, then its tracker prior where it has one
     sizes[[k for k, p in enumerate(priors) if p is not None]] += 1
-    first = np.cumsum(sizes) - sizes
-    g.cable_factors.extend(zip((first[:, None] + np.arange(m)).ravel().tolist(), np.repeat(np.arange(len(meas)), m).tolist(),
-                               np.tile(np.arange(m), len(meas)).tolist()))
+    g._cable_factors = (np.cumsum(sizes) - sizes, m)  # the list when asked for (CalibrationGraph.cable_factors)
     return int(sizes.sum())
 
 
