@@ -397,8 +397,9 @@ def _cmd_export_caspr(args) -> int:
 
 # ---------------------------------------------------------------- the parser
 # Each command adds its own arguments, and only the command being run is built: its choices come from
-# the library's constants (graph.METHODS, graph.KERNELS, ...), and importing them loads GTSAM and
-# scipy, which `factorgraph-cal --help` must not wait for.
+# the library's constants (units.METHODS, units.KERNELS, kinematics.JACOBIANS, ...), and importing some
+# of them loads GTSAM and scipy, which `factorgraph-cal --help` must not wait for. calibrate's come from
+# units.py: its report worker is forked once the command line is parsed, before GTSAM is imported.
 
 ROBOT_HELP = "robot file (TOML: nominal anchors, attachments, offsets and their uncertainty; README, 'Robot file')"
 MEASUREMENTS_HELP = "measurements file (CSV: one row per configuration, cable lengths rho_1..rho_m, optional tracker pose; README)"
@@ -407,7 +408,7 @@ RESULTS_HELP = "results folder written by `factorgraph-cal calibrate --out` (hol
 
 def _calibration_options(p) -> None:
     """--method, --self, --robust and --estimate: shared by calibrate and stream."""
-    from .graph import KERNELS, METHODS
+    from .units import KERNELS, METHODS
 
     p.add_argument("--method", choices=METHODS, default="odr",
                    help="wls: poses held at the tracker; odr: poses estimated with tracker priors; chi2: odr with priors on "
@@ -464,8 +465,7 @@ def _args_simulate(p):
 
 
 def _args_calibrate(p):
-    from .solve import SCHEMES
-    from .tracker_frame import FRAMES
+    from .units import SCHEMES, TRACKER_FRAMES as FRAMES  # not solve's and tracker_frame's: parsing imports no GTSAM (report_worker.py)
 
     p.add_argument("robot", help=ROBOT_HELP + "; its values are the nominal ones calibration starts from")
     p.add_argument("measurements", help=MEASUREMENTS_HELP)

@@ -19,6 +19,7 @@ import gtsam
 import numpy as np
 
 from .chisquare import logsf
+from .diagnostics import Outlier, Stage  # noqa: F401  (re-exported: the records of a calibration, read without GTSAM)
 from .gauge import PAPER_CHOICE, choose_gauge
 from .graph import (
     FRAME_KEY, KERNELS, METHODS, CalibrationGraph, Problem, build_graph, elimination_ordering, initial_values, innovation_ratio,
@@ -28,8 +29,8 @@ from .identifiability import Identifiability, NotIdentifiable, analyse, analyse_
 from .kinematics import forward_kinematics
 from .measurements import Measurements
 from .robot import Robot
+from .units import SCHEMES  # noqa: F401  (re-exported)
 
-SCHEMES = ("complete", "alternating")
 ESTIMATES = ("anchors", "offsets", "attachments", "pulleys", "stiffness", "targets")
 RELATIVE_TOLERANCE = 1e-10
 # The huber solve that warm-starts a redescending kernel only has to bring it into its basin: the
@@ -48,34 +49,6 @@ CHI2_WARNING_TAIL = 1e-3  # a χ² this far in the upper tail is reported: the s
 
 class ProblemError(ValueError):
     """A calibration request that cannot be served as asked (bad option combination or data)."""
-
-
-@dataclass(frozen=True)
-class Stage:
-    """One optimisation run."""
-
-    name: str
-    """'least squares', 'robust (welsch)', 'without outliers', …"""
-    iterations: int
-    """LM iterations (alternating: outer FK/identification rounds)."""
-    initial_error: float
-    """Graph error ½Σ‖whitened residual‖² before."""
-    final_error: float
-    """And after."""
-    converged: bool
-    """Stopped on the tolerance, not the iteration limit."""
-
-
-@dataclass(frozen=True)
-class Outlier:
-    """A configuration whose cable lengths the robust solution rejects."""
-
-    config: str
-    """Configuration id."""
-    cables: list[int]
-    """1-based cables whose whitened residual exceeds the threshold (empty: the configuration as a whole)."""
-    residual: float
-    """Largest whitened residual (σ units)."""
 
 
 def check_options(robot: Robot, method, self_calibration, robust, estimate, scheme="complete"):

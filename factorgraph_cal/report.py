@@ -21,7 +21,7 @@ from matplotlib.ticker import FormatStrFormatter  # noqa: E402
 from .cables import load_check_file  # noqa: E402
 from .io import atomic_write  # noqa: E402
 from .results import frame_sentence  # noqa: E402
-from .graph import ANCHORS, ATTACHMENTS, OFFSETS, TARGETS  # noqa: E402
+from .layout import ANCHORS, ATTACHMENTS, OFFSETS, TARGETS  # noqa: E402
 from .units import MM  # noqa: E402
 
 if TYPE_CHECKING:
@@ -261,7 +261,7 @@ HISTORY_LABELS = {"anchors": "anchor coordinates", "offsets": "offsets", "attach
 def figure_sigma_history(history: dict) -> Figure:
     """σ of every parameter against the number of configurations in the graph (an incremental session):
     the lengths in mm; a stiffness (N) is left out, and the caption says so."""
-    from .graph import parameter_group
+    from .layout import parameter_group
 
     names = history["names"]
     n = [h["configurations"] for h in history["history"]]

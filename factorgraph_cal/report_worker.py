@@ -3,11 +3,12 @@
 Importing matplotlib (Figure, the Agg canvas, mplot3d) takes about 2 import floors of
 `python -c "import gtsam, numpy"`, longer than the calibration of the bundled data, and drawing the
 four figures as long again; the user waited for one after the other (issue 13 §1). On a machine
-with two CPUs or more, `calibrate` forks this worker once its command line is parsed (parsing it
-has imported numpy, gtsam and the solver's modules, which the fork shares: the child imports them
-no second time). The child imports matplotlib (import_matplotlib: without the docstrings matplotlib
-writes for its artists' set(), a third of the import) and report.py while the parent calibrates,
-then forks a drawing child of its own and both wait for the results folder. Sent it, the worker
+with two CPUs or more, `calibrate` forks this worker once its command line is parsed, before GTSAM is
+imported: parsing imports numpy and the choices of units.py, not GTSAM, and the path from results.json
+to the figures (results.py, layout.py, diagnostics.py, report.py) never imports it (tests/test_cli.py),
+so the child never does. The child imports matplotlib (import_matplotlib: without the docstrings
+matplotlib writes for its artists' set(), a third of the import) and report.py while the parent
+imports GTSAM and calibrates, then forks a drawing child of its own and both wait for the results folder. Sent it, the worker
 draws two of the figures while the drawing child draws the other two (ELSEWHERE), and writes the report
 with report.write_report, whose files are written atomically. The parent's wall time saves the
 import and half the drawing; the CPU time is about the same.

@@ -12,11 +12,11 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from .covariance import Considered, Covariance
-from .graph import ANCHORS, ATTACHMENTS, KERNELS, METHODS, OFFSETS, RADII, STIFFNESS, TARGETS, ParameterLayout
+from .diagnostics import Outlier, Stage
 from .io import InputError, atomic_write, load_robot, save_measurements, save_poses, save_robot
-from .pipeline import SCHEMES, Outlier, Stage
+from .layout import ANCHORS, ATTACHMENTS, OFFSETS, RADII, STIFFNESS, TARGETS, ParameterLayout, parameter_cable, parameter_group
 from .robot import Robot, Uncertainty
-from .units import MM
+from .units import KERNELS, METHODS, MM, SCHEMES
 
 if TYPE_CHECKING:  # solve imports this module (fit_warnings): no import of solve at run time
     from .solve import Result
@@ -31,8 +31,6 @@ ROBOT = "robot.toml"
 def prior_sigma(name: str, uncertainty, nominal=None) -> float:
     """The prior σ of a parameter ('a3.z', 'dl3', 'b1.x', 'r3', 'ea3') from the robot file's [uncertainty];
     a relative σ (stiffness) times the nominal value of ``nominal`` (the robot calibrated from)."""
-    from .graph import parameter_cable, parameter_group
-
     group = parameter_group(name)
     sigma = float(getattr(uncertainty, group.prior))
     if group.relative_prior:
@@ -42,8 +40,6 @@ def prior_sigma(name: str, uncertainty, nominal=None) -> float:
 
 def _in_unit(name: str, value: float) -> str:
     """A parameter value (or σ) in its reporting unit: mm for lengths, kN for a stiffness."""
-    from .graph import parameter_group
-
     return f"{value / MM:.1f} mm" if parameter_group(name).unit == "m" else f"{value / 1e3:.2f} kN"
 
 

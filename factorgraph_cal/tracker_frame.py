@@ -19,8 +19,9 @@ from .graph import ANCHORS, FRAME_KEY, Problem, joint_parameter_covariance, pose
 from .kinematics import forward_kinematics
 from .measurements import Measurements
 from .robot import skew
+from .units import TRACKER_FRAMES
 
-FRAMES = ("tracker", "estimate")
+FRAMES = TRACKER_FRAMES
 """--tracker-frame: results in the tracker's frame (default), or the tracker's frame estimated."""
 
 

@@ -1,4 +1,5 @@
-"""Units, axis names and exit codes: the constants every module shares (no imports: free to load).
+"""Units, axis names, exit codes and the calibration's choices: the constants every module shares (no
+imports: free to load; the command line's parser takes its choices from here without importing GTSAM).
 
 SI inside (m, rad, N, kg); millimetres only on the way out to people: ``2 * MM`` is 2 mm in
 metres, ``x / MM`` is a length x (m) in millimetres.
@@ -9,6 +10,15 @@ MM = 1e-3
 printed ``x / MM``)."""
 AXES = "xyz"
 """Component names of a point, in order (parameter names a3.z, b1.x)."""
+
+METHODS = ("wls", "odr", "chi2")
+"""Calibration methods (§3.1): poses held at the tracker, estimated with tracker priors, and with priors on the parameters."""
+KERNELS = ("welsch", "huber", "cauchy", "tukey", "gemanmcclure", "none")
+"""M-estimators of the robust screening ('none': no screening)."""
+SCHEMES = ("complete", "alternating")
+"""Solve schemes: one solve over poses and parameters (Algorithm 2), or FK and identification alternating (Algorithm 1)."""
+TRACKER_FRAMES = ("tracker", "estimate")
+"""--tracker-frame: results in the tracker's frame, or the tracker's pose in the base frame estimated."""
 
 EXIT_DONE = 0
 """The command did what was asked."""

@@ -37,6 +37,27 @@ def test_importing_the_package_is_lazy_and_its_api_complete():
     assert run.returncode == 0, run.stderr
 
 
+def test_the_report_and_the_path_from_results_json_to_the_figures_import_no_gtsam(tmp_path):
+    """`factorgraph-cal report DIR` draws without GTSAM, and so can calibrate's report worker, forked
+    once calibrate's command line is parsed and before GTSAM is imported (report_worker.py): parsing it
+    and the report's modules (results.json's typed loader, the figures) import none of it."""
+    data = ROOT / "data" / "reelax8"
+    assert run_cli("calibrate", data / "robot.toml", data / "measurements.csv", "--out", tmp_path, "--no-report").returncode == 0
+    modules = imported_modules("report", str(tmp_path))
+    assert "matplotlib.figure" in modules and "factorgraph_cal.results" in modules  # it drew the report
+    assert (tmp_path / "report.html").exists()
+    assert not [m for m in modules if m.split(".")[0] in ("gtsam", "factors")]
+    code = ("import sys; from factorgraph_cal.cli import build_parser; "
+            f"build_parser('calibrate').parse_args(['calibrate', 'r.toml', 'm.csv', '--out', 'o']); "
+            "assert 'gtsam' not in sys.modules, 'parsing calibrate imported gtsam'; "
+            "import factorgraph_cal.report, factorgraph_cal.report_worker, factorgraph_cal.layout, factorgraph_cal.diagnostics; "
+            f"from factorgraph_cal.results import load_results; doc = load_results({str(tmp_path)!r}); "
+            "from factorgraph_cal import report; report.build_figures(doc, doc.directory); "
+            "assert not [m for m in sys.modules if m.split('.')[0] in ('gtsam', 'factors')], 'the report imported gtsam'")
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr[-2000:]
+
+
 def _subparsers(parser):
     action = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
     return action.choices

@@ -172,3 +172,14 @@ def test_initial_values_and_robot_from_values_are_inverse(data):
     for field in ("anchors", "offsets", "attachments"):
         assert np.array_equal(getattr(back, field), getattr(data.nominal_robot, field))
     assert back.offsets.shape == (problem.robot.m,)
+
+
+def test_the_gtsam_free_layout_is_the_graph_s():
+    """layout.py (read without GTSAM: results.json, the report) holds the factors' sign convention and
+    GTSAM's keys, and graph.py re-exports it."""
+    from factors import offset_value
+    from factorgraph_cal import graph, layout, units
+
+    assert layout.OFFSETS.sign == offset_value(1.0) == layout.OFFSET_SIGN
+    assert graph.ParameterLayout is layout.ParameterLayout and graph.GROUPS is layout.GROUPS and graph.METHODS is units.METHODS
+    assert [g.key(4) for g in layout.GROUPS] == [gtsam.symbol(g.symbol, 5) for g in layout.GROUPS]

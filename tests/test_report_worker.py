@@ -219,3 +219,32 @@ def test_children_forked_one_after_another_each_read_their_request_to_the_end():
         child.send(f"{i}".encode())
     assert [child.answer(timeout=20) for child in children] == [f"{i}".encode() * 100_000 for i in range(3)]
     assert not report_worker._TO_CHILDREN
+
+
+CHILD_IMPORTS = """
+import os, sys
+parent, marks = os.getpid(), sys.argv[1]
+def hook(event, args):  # inherited by the forked worker and its drawing child: what they import, and have
+    if event == "import" and os.getpid() != parent and args[0].split(".")[0] in ("gtsam", "matplotlib"):
+        for name in {args[0].split(".")[0]} | ({"gtsam"} if "gtsam" in sys.modules else set()):
+            open(os.path.join(marks, name), "w").close()
+sys.addaudithook(hook)
+from factorgraph_cal import report_worker
+assert report_worker.cores() >= 2
+from factorgraph_cal.cli import main
+sys.exit(main(sys.argv[2:]))
+"""
+
+
+@pytest.mark.skipif(report_worker.cores() < 2, reason="the worker runs with two CPUs or more")
+def test_the_worker_is_forked_before_gtsam_and_never_imports_it(tmp_path):
+    """calibrate forks its report worker once the command line is parsed, before GTSAM is imported, and
+    the worker and its drawing child draw the report without importing it (they import matplotlib):
+    the worker's import of matplotlib runs beside the parent's of GTSAM (issue 13 §1)."""
+    marks = tmp_path / "marks"
+    marks.mkdir()
+    run = subprocess.run([sys.executable, "-c", CHILD_IMPORTS, str(marks), "calibrate", str(DATA / "robot.toml"),
+                          str(DATA / "measurements.csv"), "--out", str(tmp_path / "out")], capture_output=True, text=True, cwd=tmp_path)
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert (tmp_path / "out" / "report.html").exists()
+    assert sorted(p.name for p in marks.iterdir()) == ["matplotlib"]  # a child drew; none imported gtsam, nor had it
