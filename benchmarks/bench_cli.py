@@ -27,7 +27,10 @@ ENTRY = "import sys; from factorgraph_cal.cli import main; sys.exit(main())"  # 
 FLOOR = ["-c", "import gtsam, numpy"]
 TARGETS = {"--help": 1.0, "fk": 3.0, "calibrate --no-report": 3.0, "calibrate": 6.0, "calibrate, one core": 6.0}
 ONE_CORE = "import os; os.sched_setaffinity(0, {min(os.sched_getaffinity(0))}); "
-"""Pins the command to one CPU: `calibrate` then draws its report in the process (report_worker.py)."""
+"""Pins the command to one CPU (as `taskset -c 0` would, from inside, before anything is imported):
+`calibrate` then draws its report in the process (report_worker.py)."""
+FLOOR_ONE_CORE = ["-c", ONE_CORE + "import gtsam, numpy"]
+"""The floor pinned the same way (shown beside the targets, which are against the floor as a user runs it)."""
 IMPORTS = {  # cumulative: what the commands still import beyond the floor, and who imports it
     "threadpoolctl": "solve.py (BLAS single-threaded in calibrate)",
     "threadpoolctl, matplotlib.figure, mpl_toolkits.mplot3d": "+ report.py (calibrate with its report; the Agg canvas, no pyplot)",
@@ -48,8 +51,12 @@ def commands(out: Path) -> list[tuple[str, list[str]]]:
 
 
 def wall(argv: list[str], tree: Path | None) -> float:
-    """Wall time of a fresh interpreter running ``argv``; its CPU time (user + system) is kept in CPU."""
+    """Wall time of a fresh interpreter running ``argv``; its CPU time (user + system) is kept in CPU.
+    Bytecode is written and read as in an installed package (pip compiles it on install): without
+    PYTHONDONTWRITEBYTECODE, which would have every run compile the project's modules again while the
+    floor reads numpy's and gtsam's compiled files (main's untimed first round writes them)."""
     env = dict(os.environ)
+    env.pop("PYTHONDONTWRITEBYTECODE", None)
     if tree is not None:
         env["PYTHONPATH"] = str(tree) + os.pathsep + env.get("PYTHONPATH", "")
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
@@ -100,8 +107,12 @@ def main():
             times.setdefault(key, []).append(wall(argv, tree))
             cpu.setdefault(key, []).append(CPU[-1])
 
+        for tree_name, tree in trees.items():  # untimed: each tree's bytecode written, the files in the page cache
+            for name, argv in cmds:
+                wall(["-c", as_console_script(argv, name)], tree)
         for _ in range(args.repeats):  # round robin: each repeat sees the same load on every command
             run(("floor", ""), FLOOR)
+            run(("floor", "one core"), FLOOR_ONE_CORE)
             for modules in IMPORTS:
                 run(("import", modules), ["-c", f"import gtsam, numpy, {modules}"])
             for tree_name, tree in trees.items():
@@ -110,6 +121,7 @@ def main():
         counts = {name: modules_imported(argv, name) for name, argv in cmds}
     floor = statistics.median(times[("floor", "")])
     floor_cpu = statistics.median(cpu[("floor", "")])
+    floor_one, floor_one_cpu = statistics.median(times[("floor", "one core")]), statistics.median(cpu[("floor", "one core")])
     head = ("| command | ours: median | ratio to the floor (CPU) | target | met (wall, CPU) |"
             + (" before: median | ratio (CPU) |" if "baseline" in trees else "") + " modules loaded |")
     rows = [head, "|" + "---|" * (head.count("|") - 1)]
@@ -133,13 +145,14 @@ def main():
     body = f"""
 Each command run {args.repeats} times in a fresh interpreter (`python -c "from factorgraph_cal.cli import main; ..."`,
 what the console script runs), round robin with the floor `python -c "import gtsam, numpy"`, whose median
-here is {floor:.2f} s ({floor_cpu:.2f} s CPU); medians and their ratio to the floor, in wall time and (in brackets)
+here is {floor:.2f} s ({floor_cpu:.2f} s CPU; pinned to one CPU {floor_one:.2f} s, {floor_one_cpu:.2f} s CPU); medians and their ratio to the floor, in wall time and (in brackets)
 in the child's CPU time (user + system), which the other jobs of a shared machine disturb less. fk and calibrate on the bundled `data/reelax8`
 (54 configurations, 8 cables; calibrate: ODR with the default robust screening).{f" Before: the same commands of {args.baseline_label}, interleaved." if "baseline" in trees else ""}
 "Modules loaded": `len(sys.modules)` when the command ends (ours; for `calibrate` with two CPUs or more, the
 parent's: its report worker, a forked child, imports matplotlib). "calibrate, one core": the same command
-pinned to one CPU (`os.sched_setaffinity`), which draws its report in the process as before the worker.
-CPU times include the report worker's (a waited-for child of the child).
+pinned to one CPU (`os.sched_setaffinity`, as `taskset -c 0`), which draws its report in the process as before the worker.
+CPU times include the report worker's (a waited-for child of the child). Bytecode cached as in an installed
+package: every command run once, untimed, first, without PYTHONDONTWRITEBYTECODE.
 
 """ + "\n".join(rows) + """
 
