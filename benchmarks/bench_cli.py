@@ -23,7 +23,8 @@ from results import write_section
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT / "data" / "reelax8"
-ENTRY = "import sys; from factorgraph_cal.cli import main; sys.exit(main())"  # what the console script runs
+ENTRY = "import sys; from factorgraph_cal import cli; sys.exit(getattr(cli, 'run', cli.main)())"
+"""What the console script runs (cli.run; cli.main in a checkout from before cli.run)."""
 FLOOR = ["-c", "import gtsam, numpy"]
 TARGETS = {"--help": 1.0, "fk": 3.0, "calibrate --no-report": 3.0, "calibrate": 6.0, "calibrate, one core": 6.0}
 ONE_CORE = "import os; os.sched_setaffinity(0, {min(os.sched_getaffinity(0))}); "
@@ -143,8 +144,8 @@ def main():
         imports.append(f"| {modules} | {t:.2f} s | {t / floor:.1f}× | {(t - above) / floor:+.1f}× | {who} |")
         above = t
     body = f"""
-Each command run {args.repeats} times in a fresh interpreter (`python -c "from factorgraph_cal.cli import main; ..."`,
-what the console script runs), round robin with the floor `python -c "import gtsam, numpy"`, whose median
+Each command run {args.repeats} times in a fresh interpreter (`python -c "from factorgraph_cal import cli; sys.exit(cli.run())"`,
+what the console script runs; `cli.main` in a checkout without `cli.run`), round robin with the floor `python -c "import gtsam, numpy"`, whose median
 here is {floor:.2f} s ({floor_cpu:.2f} s CPU; pinned to one CPU {floor_one:.2f} s, {floor_one_cpu:.2f} s CPU); medians and their ratio to the floor, in wall time and (in brackets)
 in the child's CPU time (user + system), which the other jobs of a shared machine disturb less. fk and calibrate on the bundled `data/reelax8`
 (54 configurations, 8 cables; calibrate: ODR with the default robust screening).{f" Before: the same commands of {args.baseline_label}, interleaved." if "baseline" in trees else ""}

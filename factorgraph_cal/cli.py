@@ -656,5 +656,20 @@ def main(argv=None) -> int:
         return EXIT_BAD_INPUT
 
 
+def run() -> int:
+    """The console script `factorgraph-cal` (and `python -m factorgraph_cal.cli`): main(), then every
+    object left is frozen (gc.freeze), since the process ends next. The interpreter's last garbage
+    collections at exit would otherwise walk every object of GTSAM, matplotlib and the calibration
+    only to free memory that the end of the process frees anyway: 0.1–0.3 s for `calibrate` with its
+    report, longer than the import floor (benchmarks/RESULTS.md, helper "report2"). Exit handlers and
+    the modules' teardown run as before. Not in main(), which a long-lived caller (a test) may call
+    many times."""
+    code = main()
+    import gc
+
+    gc.freeze()
+    return code
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run())

@@ -58,6 +58,20 @@ def test_the_report_and_the_path_from_results_json_to_the_figures_import_no_gtsa
     assert run.returncode == 0, run.stderr[-2000:]
 
 
+def test_the_console_script_returns_main_s_code_and_leaves_its_objects_to_the_end_of_the_process(tmp_path):
+    """cli.run (the console script, `python -m factorgraph_cal.cli`) is main() with every object left
+    frozen, so that the interpreter's last collections skip them; its exit code and output are main's."""
+    data = ROOT / "data" / "reelax8"
+    code = ("import gc, sys; from factorgraph_cal import cli; "
+            f"sys.argv = ['factorgraph-cal', 'fk', {str(data / 'robot.toml')!r}, {str(data / 'measurements.csv')!r}, '--out', {str(tmp_path / 'p.csv')!r}]; "
+            "code = cli.run(); print('frozen', gc.get_freeze_count() > 1000); sys.exit(code)")
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert run.returncode == 0 and "frozen True" in run.stdout and "converged" in run.stdout, run.stderr[-2000:]
+    assert (tmp_path / "p.csv").exists()
+    bad = subprocess.run([sys.executable, "-m", "factorgraph_cal.cli", "fk", str(tmp_path / "none.toml"), "m.csv"], capture_output=True, text=True)
+    assert bad.returncode == 2 and bad.stderr.startswith("error: "), bad.stderr
+
+
 def _subparsers(parser):
     action = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
     return action.choices
