@@ -19,7 +19,7 @@ import numpy as np
 from factors.target import estimated_targets_factor, frame_point_prior, reference_point_factor, target_point_factor
 from factors import (
     attachment_transform, cable_length_attachment_factor, cable_length_factors, cable_length_factors_of, fixed_pose_configuration_factor,
-    gauge_factor, cable_model_factor, offset_from_value, offset_prior, point_prior, tracker_pose_prior, tracker_pose_priors,
+    gauge_factor, cable_model_factor, offset_from_value, offset_prior, offset_value, point_prior, tracker_pose_prior, tracker_pose_priors,
 )
 
 from .gauge import Gauge
