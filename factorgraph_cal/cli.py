@@ -400,8 +400,9 @@ def _cmd_export_caspr(args) -> int:
 
 # ---------------------------------------------------------------- the parser
 # Each command adds its own arguments, and only the command being run is built: its choices come from
-# the library's constants (graph.METHODS, graph.KERNELS, ...), and importing them loads GTSAM and
-# scipy, which `factorgraph-cal --help` must not wait for.
+# the library's constants (units.METHODS, units.KERNELS, kinematics.JACOBIANS, ...), and importing some
+# of them loads GTSAM and scipy, which `factorgraph-cal --help` must not wait for. calibrate's come from
+# units.py: its report worker is forked once the command line is parsed, before GTSAM is imported.
 
 ROBOT_HELP = "robot file (TOML: nominal anchors, attachments, offsets and their uncertainty; README, 'Robot file')"
 MEASUREMENTS_HELP = "measurements file (CSV: one row per configuration, cable lengths rho_1..rho_m, optional tracker pose; README)"
@@ -410,7 +411,7 @@ RESULTS_HELP = "results folder written by `factorgraph-cal calibrate --out` (hol
 
 def _calibration_options(p) -> None:
     """--method, --self, --robust and --estimate: shared by calibrate and stream."""
-    from .graph import KERNELS, METHODS
+    from .units import KERNELS, METHODS
 
     p.add_argument("--method", choices=METHODS, default="odr",
                    help="wls: poses held at the tracker; odr: poses estimated with tracker priors; chi2: odr with priors on "
@@ -467,8 +468,7 @@ def _args_simulate(p):
 
 
 def _args_calibrate(p):
-    from .solve import SCHEMES
-    from .tracker_frame import FRAMES
+    from .units import SCHEMES, TRACKER_FRAMES as FRAMES  # not solve's and tracker_frame's: parsing imports no GTSAM (report_worker.py)
 
     p.add_argument("robot", help=ROBOT_HELP + "; its values are the nominal ones calibration starts from")
     p.add_argument("measurements", help=MEASUREMENTS_HELP)
@@ -659,5 +659,20 @@ def main(argv=None) -> int:
         return EXIT_BAD_INPUT
 
 
+def run() -> int:
+    """The console script `factorgraph-cal` (and `python -m factorgraph_cal.cli`): main(), then every
+    object left is frozen (gc.freeze), since the process ends next. The interpreter's last garbage
+    collections at exit would otherwise walk every object of GTSAM, matplotlib and the calibration
+    only to free memory that the end of the process frees anyway: 0.1–0.3 s for `calibrate` with its
+    report, longer than the import floor (benchmarks/RESULTS.md, helper "report2"). Exit handlers and
+    the modules' teardown run as before. Not in main(), which a long-lived caller (a test) may call
+    many times."""
+    code = main()
+    import gc
+
+    gc.freeze()
+    return code
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run())
