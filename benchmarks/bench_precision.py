@@ -35,6 +35,10 @@ ROOT = Path(__file__).resolve().parents[1]
 ROBOT = ROOT / "data" / "reelax8.toml"
 CASES = (("wls", True, "WLS self-calibration"), ("chi2", True, "χ² self-calibration"), ("odr", False, "ODR (tracker)"),
          ("wls", False, "WLS (tracker poses)"))
+EXACT = "χ² self-calibration, attachments exact (σ_b = 0)"
+"""A case with the attachments known exactly (their σ 0: nothing held with a σ, no consider term), so that
+the data's own covariance P_x is all that is reported: the frame's curvature (consider.frame_curvature)
+is then the whole gap of a first-order covariance."""
 
 
 def scaled(robot, scale: float):
@@ -45,8 +49,12 @@ def scaled(robot, scale: float):
                                               tracker_rotation=u.tracker_rotation * scale))
 
 
-def run_case(method: str, self_calibration: bool, scales, seeds: int) -> dict:
-    """The figures of one case at every scale (this process's factorgraph_cal)."""
+def run_case(method: str, self_calibration: bool, scales, seeds: int, exact: bool = False) -> dict:
+    """The figures of one case at every scale (this process's factorgraph_cal); ``exact``: the
+    attachments' σ set to 0 (EXACT)."""
+    import time
+    from dataclasses import replace
+
     from factorgraph_cal.design import design_problem, predicted_covariance
     from factorgraph_cal.design_study import measure
     from factorgraph_cal.identifiability import NotIdentifiable
@@ -56,11 +64,13 @@ def run_case(method: str, self_calibration: bool, scales, seeds: int) -> dict:
 
     robot = load_robot(ROBOT)
     plan = make_plan(robot, 24, method, self_calibration, candidates=1000, seed=4, draws=0)
+    if exact:
+        robot = replace(robot, uncertainty=replace(robot.uncertainty, attachment=0.0))
     out = {}
     for scale in scales:
         nominal0 = scaled(robot, scale)
         predicted = np.sqrt(np.diag(predicted_covariance(design_problem(nominal0, method, self_calibration), plan.positions, plan.rotations)))
-        errors, covariances, refused = [], [], []
+        errors, covariances, refused, seconds, iterations = [], [], [], [], []
         for seed in range(seeds):
             rng = np.random.default_rng(seed)
             b = nominal0.attachments + rng.normal(0.0, nominal0.uncertainty.attachment, nominal0.attachments.shape)
@@ -72,14 +82,19 @@ def run_case(method: str, self_calibration: bool, scales, seeds: int) -> dict:
                 nominal = nominal0.with_parameters(offsets=nominal0.offsets + rng.choice([-0.05, 0.05], robot.m))
             truth = nominal0.with_parameters(attachments=b)
             meas = measure(truth, plan.positions, plan.rotations, rng, [f"d{k}" for k in range(24)])
+            start = time.perf_counter()
             try:
                 r = calibrate(nominal, meas, method=method, self_calibration=self_calibration, robust="none")
             except NotIdentifiable as exc:
                 refused.append(str(exc).splitlines()[0])
                 continue
+            seconds.append(time.perf_counter() - start)
+            iterations.append(sum(stage.iterations for stage in r.diagnostics.stages))
             errors.append(np.r_[r.robot.anchors.ravel() - truth.anchors.ravel(), r.robot.offsets - truth.offsets])
             covariances.append(r.covariance.matrix)
-        row = {"seeds": seeds, "refused": len(refused), "refusal": refused[0] if refused else ""}
+        row = {"seeds": seeds, "refused": len(refused), "refusal": refused[0] if refused else "",
+               "seconds": float(np.median(seconds)) if seconds else float("nan"),
+               "iterations": float(np.median(iterations)) if iterations else float("nan")}
         if errors:
             e, C = np.array(errors), np.array(covariances)
             free = np.diag(C[0]) > 0
@@ -96,7 +111,8 @@ def run_case(method: str, self_calibration: bool, scales, seeds: int) -> dict:
 
 
 def worker(scales, seeds) -> dict:
-    return {label: run_case(method, self_cal, scales, seeds) for method, self_cal, label in CASES}
+    out = {label: run_case(method, self_cal, scales, seeds) for method, self_cal, label in CASES}
+    return out | {EXACT: run_case("chi2", True, scales, seeds, exact=True)}
 
 
 def in_tree(tree: Path, scales, seeds) -> dict:
@@ -116,9 +132,10 @@ def main():
     args = ap.parse_args()
     trees = {"now": ROOT} | ({"before": args.baseline_tree.resolve()} if args.baseline_tree else {})
     results = {name: in_tree(tree, args.scales, args.seeds) for name, tree in trees.items()}
-    lines = ["| case | scale (σ_ρ) | tree | refused | NEES/dim (± se) | spread / σ: median [min, max] | σ / plan, largest gap |",
-             "|---|---|---|---|---|---|---|"]
-    for _, _, label in CASES:
+    lines = ["| case | scale (σ_ρ) | tree | refused | NEES/dim (± se) | spread / σ: median [min, max] | σ / plan, largest gap "
+             "| calibrate: median s (LM iterations) |",
+             "|---|---|---|---|---|---|---|---|"]
+    for label in [c[2] for c in CASES] + [EXACT]:
         for scale in args.scales:
             for name in trees:
                 r = results[name][label][str(scale)]
@@ -127,13 +144,15 @@ def main():
                                f"{100 * r['plan_gap']:.3g} %")
                 else:
                     figures = "– | – | –"
+                timing = f"{r['seconds']:.2f} ({r['iterations']:.0f})" if "seconds" in r and np.isfinite(r["seconds"]) else "–"
                 refused = f"{r['refused']}/{r['seeds']}" + (f" ({r['refusal'][:60]}…)" if r["refused"] else "")
-                lines.append(f"| {label} | {scale:g} ({100 * scale:g} µm) | {name} | {refused} | {figures} |")
+                lines.append(f"| {label} | {scale:g} ({100 * scale:g} µm) | {name} | {refused} | {figures} | {timing} |")
         print("\n".join(lines[-len(args.scales) * len(trees):]), flush=True)
     body = (f"ReelAx8, 24 designed poses per case, {args.seeds} seeds (truth attachments drawn with their 0.1 mm, the readings' "
             "noise), calibrate --robust none. NEES/dim: mean eᵀC⁻¹e/dim of the estimate's error against the covariance calibrate "
             "reported (1 when right); spread / σ: per parameter RMS error over seeds / median reported σ (sampling noise "
-            f"±{1 / np.sqrt(2 * args.seeds):.1%}); σ / plan: median reported σ against design.predicted_covariance."
+            f"±{1 / np.sqrt(2 * args.seeds):.1%}); σ / plan: median reported σ against design.predicted_covariance; "
+            "calibrate: median wall time of one calibrate call and of its LM iterations (every stage), over the seeds."
             + (f" before: `{args.baseline_tree}`, in the same run." if args.baseline_tree else "") + "\n\n" + "\n".join(lines))
     from results import write_section
 

@@ -42,6 +42,16 @@ the group) in user sign, shape (K, m, dim), f the cable residual of the graph at
 of problem.measurements; ``sigmas(robot)`` the stated σ of the nominal values, shape (m, dim), or
 None where the robot file states none or the model has no such parameter. Every registered group
 not estimated with a σ > 0 somewhere is considered.
+
+The frame's curvature (frame_curvature): a χ² self-calibration has no gauge held; the data fix the
+anchors' shape and the priors place it, with a rigid motion of the base frame uncertain to a few mrad
+(2 cm priors). That motion is linear in its tangent only to first order: rotating the anchors by ω
+about their centroid c moves a_i by ω×(a_i − c) + ½ ω×(ω×(a_i − c)) + O(ω³), and the second-order
+term (½ |a − c| ω² ≈ 16 µm on ReelAx8) lands in directions that µm encoders determine to a few µm.
+The reported covariance adds its second moment (with its mean: the mean squared error about the
+truth, which coverage and NEES test), so that P is the estimate's error in the anchors' coordinates to
+second order in the frame's rotation; per parameter it moves σ by a few 10⁻⁶ relative
+(benchmarks/RESULTS.md, "µm encoders, second round").
 """
 from __future__ import annotations
 
@@ -56,7 +66,7 @@ from .graph import (ANCHORS, ATTACHMENTS, OFFSETS, RADII, STIFFNESS, TARGETS, Pa
 # the pose-eliminated information, here as before (consider.information etc. are these functions)
 from .information import (cable_jacobian, information, names_index, pose_information, residual_information, target_information,
                           target_point_information, target_point_jacobian)
-from .robot import Robot, catenary_sag, model_directions
+from .robot import Robot, catenary_sag, model_directions, skew
 
 CableJacobian = Callable[[Problem, Robot, np.ndarray, np.ndarray], np.ndarray]
 """(problem, robot at the solution, P (K, 3), R (K, 3, 3)) → ∂f_{k,i}/∂(cable i's parameters), (K, m, dim)."""
@@ -231,15 +241,113 @@ def sensitivity(problem: Problem, robot: Robot, P, R, covariance: np.ndarray, he
 
 
 def considered_covariance(problem: Problem, covariance: np.ndarray, Lxc: np.ndarray, held: list[HeldGroup],
-                          lead: int = 0) -> tuple[np.ndarray, list[Considered]]:
+                          lead: int = 0, anchors: np.ndarray | None = None) -> tuple[np.ndarray, list[Considered]]:
     """(P_x + S Σc Sᵀ, S = −P_x Λxc, the groups considered) from P_x ``covariance`` (as consider_at's)
-    and Λxc (cross_information, or the same computed elsewhere: pose_eliminated.covariance)."""
-    Ss = -covariance[:, lead:] @ Lxc * np.concatenate([h.sigmas for h in held])
+    and Λxc (cross_information, or the same computed elsewhere: pose_eliminated.covariance), with the
+    frame's motion taken out of S (frame_projection) and the frame's curvature added
+    (with_frame_curvature) where the priors place the frame; ``anchors``: those of the linearisation
+    point (None: problem.robot's)."""
+    project = frame_projection(problem, anchors)
+    if project is None:
+        S = -covariance[:, lead:] @ Lxc
+    else:
+        S = -covariance[:, lead:] @ project(Lxc)
+        S[lead:] = project(S[lead:])
+    Ss = S * np.concatenate([h.sigmas for h in held])
     out = covariance + Ss @ Ss.T
     gauge = [lead + i for i in problem.layout.held_indices]
     out[gauge, :] = 0.0  # S's gauge rows are 0 already: keep them exactly so
     out[:, gauge] = 0.0
-    return out, [Considered(h.group.name, h.group.names(problem.robot.m), h.sigmas) for h in held]
+    return with_frame_curvature(problem, out, lead), [Considered(h.group.name, h.group.names(problem.robot.m), h.sigmas) for h in held]
+
+
+def frame_invariant(problem: Problem) -> bool:
+    """The cable factors of ``problem`` do not change under a rigid motion of the base frame (anchors and
+    poses together): a self-calibration (no tracker reading) with eq 1 or elastic cables. Pulleys' axes
+    are fixed in the base frame and a catenary hangs along gravity: those change."""
+    return problem.self_calibration and not problem.robot.has_pulleys and not problem.robot.catenary
+
+
+def frame_free(problem: Problem) -> bool:
+    """frame_invariant and no gauge held: priors place the frame (χ² self-calibration), a rigid motion
+    the data know nothing of (frame_projection, frame_curvature)."""
+    return frame_invariant(problem) and problem.gauge is None and problem.layout.has(ANCHORS.name)
+
+
+def frame_tangent(problem: Problem, anchors: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(∂a/∂[ω, t], shape (3m, 6), of a rigid motion of the frame at ``anchors`` (None: the nominal
+    ones), ω a rotation about their centroid c and t a translation; r_i = a_i − c, shape (m, 3))."""
+    a = np.asarray(problem.robot.anchors if anchors is None else anchors, float)
+    r = a - a.mean(axis=0)
+    return np.concatenate([-skew(r), np.broadcast_to(np.eye(3), (len(r), 3, 3))], axis=2).reshape(-1, 6), r
+
+
+def frame_projection(problem: Problem, anchors: np.ndarray | None = None):
+    """Π = I − T T⁺, the projection onto the complement of the frame's rigid motion T (frame_tangent at
+    ``anchors``, the linearisation point's; None: the nominal ones), as a function ``project(X)`` of a
+    matrix whose rows are the layout's names; None where the priors do not place the frame
+    (frame_free false).
+
+    What it is for: the data and the held parameters (attachments in the platform frame, stiffness)
+    are the same in any frame, so Tᵀ Λ_data = 0 and Tᵀ Λxc = 0; with equal anchor priors Λ is then
+    block-diagonal between T's span and its complement U, and the consider sensitivity
+    S = −Λ⁻¹ Λxc = −U (UᵀΛU)⁻¹ Uᵀ Λxc lies in U exactly: held attachments do not move the frame.
+    Computed as −P_x Λxc it does not: P_x = Λ⁻¹ holds the frame's (2 cm)² beside the shape's µm², its
+    T–U coupling is rounding of that size (cond(Λ) ~ 10¹², σ_ρ = 0.1 µm), and Λxc (~10¹⁶ m⁻²)
+    multiplies it: on 40 designed poses at 0.001× the plan's consider σ of a1.x was 33 mm for
+    0.26 mm, calibrate's a different wrong value. S = −Π P_x Π Λxc is the exact form to 1e-4
+    (tests/test_precision.py)."""
+    if not frame_free(problem):
+        return None
+    T = frame_tangent(problem, anchors)[0]
+    rows = np.asarray(problem.layout.indices()[ANCHORS.name])
+    pinv = np.linalg.solve(T.T @ T, T.T)  # T⁺
+
+    def project(X: np.ndarray) -> np.ndarray:
+        out = np.array(X, float)
+        out[rows] -= T @ (pinv @ out[rows])
+        return out
+    return project
+
+
+def frame_curvature(problem: Problem, covariance: np.ndarray, lead: int = 0) -> np.ndarray | None:
+    """E[b bᵀ] of the second-order term b of the base frame's rigid motion (module docstring), over the
+    rows of ``covariance`` (``lead`` rows first, then the layout's names; only the anchors' are not 0),
+    or None where the anchors' priors do not place the frame: frame_free (χ² self-calibration), or an
+    estimated tracker frame tied by them (no references), whose base-frame covariance
+    tracker_frame.to_base_frame adds it to.
+
+    The rotation ω about the anchors' centroid c (where a rotation and a translation of the frame are
+    uncorrelated under equal anchor priors; the translation itself is linear) has the covariance Σ_ω
+    of the rigid-motion tangent's least-squares projection of ``covariance``'s anchor block. Its
+    term on a_i is b_i = ½ ω×(ω×r_i) = ωᵀ A_p ω per coordinate p = (i, α), r_i = a_i − c,
+    A_p = ½ (½ (e_α r_iᵀ + r_i e_αᵀ) − r_iα I); for ω ~ N(0, Σ_ω) (Isserlis)
+
+        E[b_p b_q] = tr(A_p Σ_ω) tr(A_q Σ_ω) + 2 tr(A_p Σ_ω A_q Σ_ω),
+
+    the first term the mean's (the anchors' coordinates drawn in toward c on average). Linearised at
+    the nominal anchors (problem.robot): a second-order term, the same for calibrate, its sessions and
+    the plan."""
+    if not (frame_free(problem) or (problem.estimate_frame and not problem.references)):
+        return None
+    tangent, r = frame_tangent(problem)
+    rows = lead + np.asarray(problem.layout.indices()[ANCHORS.name])
+    project = np.linalg.pinv(tangent)
+    rotation = (project @ covariance[np.ix_(rows, rows)] @ project.T)[:3, :3]  # Σ_ω
+    e = np.eye(3)
+    outer = 0.5 * (e[None, :, :, None] * r[:, None, None, :] + r[:, None, :, None] * e[None, :, None, :])  # (m, α, 3, 3)
+    A = 0.5 * (outer - r[:, :, None, None] * e).reshape(-1, 3, 3)
+    AS = A @ rotation
+    mean = np.einsum("pii->p", AS)
+    out = np.zeros_like(covariance)
+    out[np.ix_(rows, rows)] = np.outer(mean, mean) + 2 * np.einsum("pij,qji->pq", AS, AS)
+    return out
+
+
+def with_frame_curvature(problem: Problem, covariance: np.ndarray, lead: int = 0) -> np.ndarray:
+    """``covariance`` plus frame_curvature's second moment where frame_free (else the same object)."""
+    term = frame_curvature(problem, covariance, lead) if frame_free(problem) else None
+    return covariance if term is None else covariance + term
 
 
 def consider_at(problem: Problem, robot: Robot, P, R, covariance: np.ndarray, lead: int = 0) -> tuple[np.ndarray, list[Considered]]:
@@ -247,11 +355,12 @@ def consider_at(problem: Problem, robot: Robot, P, R, covariance: np.ndarray, le
     problem.measurements. ``covariance``: P_x, the joint covariance of the estimated parameters
     from the data (layout names order, user signs, gauge components zero), after ``lead`` rows and
     columns of variables that share no factor with the held parameters or the poses (sensitivity).
-    Without a held group with σ > 0 it is returned as it is (the same object)."""
+    Without a held group with σ > 0 it is returned as it is (the same object), but for the frame's
+    curvature (with_frame_curvature)."""
     held = held_groups(problem)
     if not held:
-        return covariance, []
-    return considered_covariance(problem, covariance, cross_information(problem, robot, P, R, held), held, lead)
+        return with_frame_curvature(problem, covariance, lead), []
+    return considered_covariance(problem, covariance, cross_information(problem, robot, P, R, held), held, lead, robot.anchors)
 
 
 def consider_covariance(problem: Problem, values, covariance: np.ndarray, lead: int = 0) -> tuple[np.ndarray, list[Considered]]:
@@ -261,6 +370,6 @@ def consider_covariance(problem: Problem, values, covariance: np.ndarray, lead: 
     (tracker_frame.to_base_frame): there the anchors W a_i carry W's uncertainty, which the
     cable factors' Λxc, in either frame, knows nothing of."""
     if not held_groups(problem):
-        return covariance, []
+        return with_frame_curvature(problem, covariance, lead), []
     P, R = solution_poses(problem, values)
     return consider_at(problem, robot_from_values(problem, values), P, R, covariance, lead)

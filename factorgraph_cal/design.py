@@ -25,7 +25,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 from tqdm import tqdm
 
-from .consider import CABLE_PARAMETERS, held_groups
+from .consider import CABLE_PARAMETERS, frame_projection, held_groups, with_frame_curvature
 from .graph import PRIORED_GROUPS, Problem
 from .identifiability import determined
 from .information import square_root_information
@@ -279,19 +279,25 @@ class Designer:
             out[n] = self.embed(M)
             if Mc is not None:
                 Mc = Mc + self.G[k].T @ self.Gc[k]
-                out[n] = self.consider(out[n], Mc)
+            out[n] = self.consider(out[n], Mc)
         return out
 
-    def consider(self, C: np.ndarray, Mc: np.ndarray) -> np.ndarray:
+    def consider(self, C: np.ndarray, Mc: np.ndarray | None) -> np.ndarray:
         """C (embed's p × p covariance) plus the held parameters' effect S Σc Sᵀ, S = −C Λxc on the free
-        parameters (consider.py: what calibrate reports); Λxc = Mc, the cross information."""
+        parameters (consider.py: what calibrate reports); Λxc = Mc, the cross information (None: nothing
+        held with a σ), S without the frame's motion (consider.frame_projection); then the frame's
+        curvature where it applies (consider.with_frame_curvature)."""
         if not np.isfinite(C).all():
             return C
-        Cf = C[np.ix_(self.free, self.free)]
-        S = -(Cf @ Mc) * self.held_sigmas
-        out = C.copy()
-        out[np.ix_(self.free, self.free)] += S @ S.T
-        return out
+        out = C
+        if Mc is not None:
+            Cf = C[np.ix_(self.free, self.free)]
+            project = frame_projection(self.problem)  # no gauge where it applies: the free parameters are all of them
+            S = -(Cf @ Mc) if project is None else -project(Cf @ project(Mc))
+            S = S * self.held_sigmas
+            out = C.copy()
+            out[np.ix_(self.free, self.free)] += S @ S.T
+        return with_frame_curvature(self.problem, out)
 
     def embed(self, M: np.ndarray) -> np.ndarray:
         """The covariance of information M on the free parameters, as a p × p matrix."""
@@ -320,4 +326,4 @@ def predicted_covariance(problem: Problem, P, R) -> np.ndarray:
     measured = at_poses(problem, P, R)
     d = Designer(problem, information_factors(measured, P, R), held=held_factors(measured, P, R))
     C = d.embed(d.start + np.einsum("krp,krq->pq", d.G, d.G))
-    return C if d.Gc is None else d.consider(C, np.einsum("krp,krc->pc", d.G, d.Gc))
+    return d.consider(C, None if d.Gc is None else np.einsum("krp,krc->pc", d.G, d.Gc))

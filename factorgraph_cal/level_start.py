@@ -33,7 +33,7 @@ import numpy as np
 
 from .graph import Problem, build_graph, pose_key, poses_from_values
 from .kinematics import forward_kinematics, physical_position
-from .pipeline import Fit, fit, levenberg_marquardt
+from .pipeline import Fit, fit, frame_step, levenberg_marquardt
 
 LEVEL_ROTATION_SIGMA = 0.01
 """σ of the rotation prior that holds each platform level in the level start (rad, ≈ 0.6°)."""
@@ -89,7 +89,8 @@ def level_start(problem: Problem, start: gtsam.Values, max_iterations: int, stag
     cg = build_graph(levelled, values, kernel)
     for f in level_priors(values, len(problem.measurements), LEVEL_ROTATION_SIGMA):
         cg.graph.add(f)
-    out, stage = levenberg_marquardt(cg.graph, values, max_iterations, f"level start ({kernel}, χ² priors, platform held level)")
+    out, stage = levenberg_marquardt(cg.graph, values, max_iterations, f"level start ({kernel}, χ² priors, platform held level)",
+                                     frame=frame_step(levelled, cg))
     stages.append(stage)
     return out
 

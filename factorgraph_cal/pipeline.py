@@ -19,15 +19,16 @@ import gtsam
 import numpy as np
 
 from .chisquare import logsf
+from .consider import frame_invariant
 from .gauge import PAPER_CHOICE, choose_gauge
 from .graph import (
     FRAME_KEY, KERNELS, METHODS, CalibrationGraph, Problem, build_graph, elimination_ordering, initial_values, innovation_ratio,
-    kernel_threshold, parameter_factor_information, pose_key, poses_from_values, robot_from_values,
+    kernel_threshold, parameter_factor_information, pose_key, poses_from_values, robot_from_values, anchor_key,
 )
 from .identifiability import Identifiability, NotIdentifiable, analyse, analyse_information, weakest_as_unobserved
 from .kinematics import forward_kinematics
 from .measurements import Measurements
-from .robot import Robot
+from .robot import Robot, skew
 
 SCHEMES = ("complete", "alternating")
 ESTIMATES = ("anchors", "offsets", "attachments", "pulleys", "stiffness", "targets")
@@ -196,31 +197,138 @@ QR_FALLBACK = "MULTIFRONTAL_QR"
 unconverged, with max_iterations of its own (levenberg_marquardt): χ² self-calibration from µm
 encoders beside 2 cm priors (cond ~10¹² in the directions only the priors determine) crept 200
 iterations without converging and stopped 1.8σ from the optimum at σ_ρ = 0.3 µm; QR converges in
-55–100 (tests/test_precision.py). Converged solves never take it."""
+55–100 (tests/test_precision.py). Converged solves never take it. That creep was mostly the frame's
+(CREEP_ITERATIONS: a frame step now converges it first); the Python-driven LM (python_lm.optimize,
+qr=True) has the same second pass."""
+
+
+CREEP_ITERATIONS = 25
+"""LM iterations after which a self-calibration whose frame the χ² priors place (FrameStep) is given a
+frame step if it has not converged, and again after each as many: its data fix the anchors' shape in
+about 20, then a linear step along the frame's rotation leaves the rigid-motion orbit by ½ |a| ω² and
+the µm encoders' information caps each step (σ_ρ = 0.3 µm: 200 Cholesky iterations, then 56–100 with
+QR, error still 0.1 above the optimum; QR from the start: 145). The frame step moves the frame there
+at once: converged in 26–32. A solve converged in fewer is the same, bit for bit, as without."""
+
+
+@dataclass(frozen=True)
+class FrameStep:
+    """The base frame moved by the rigid motion that most lowers the graph error, applied exactly to
+    every anchor and pose: the cable factors of a self-calibration do not change under it (eq 1
+    holds in any frame), so only ``priors`` do (the χ² priors, a level start's rotation priors).
+    Gauss–Newton in the 6-vector g = [ω, t] of a rotation ω about the anchors' centroid c and a
+    translation t: a_i → c + R(ω)(a_i − c) + t, T_k → G T_k."""
+
+    priors: gtsam.NonlinearFactorGraph
+    """The graph's factors that a rigid motion of the base frame changes."""
+    anchors: list[int]
+    """The anchors' keys."""
+    poses: list[int]
+    """Every configuration's pose key."""
+
+    def motion(self, values: gtsam.Values, g) -> gtsam.Values:
+        """``values`` with the frame moved by g = [ω, t] (about the anchors' centroid)."""
+        a = np.array([values.atPoint3(k) for k in self.anchors])
+        c = a.mean(axis=0)
+        R = gtsam.Rot3.Expmap(np.asarray(g[:3], float))
+        G = gtsam.Pose3(R, c - R.matrix() @ c + np.asarray(g[3:], float))
+        out = gtsam.Values(values)
+        for k, ai in zip(self.anchors, a):
+            out.update(k, G.transformFrom(ai))
+        for k in self.poses:
+            out.update(k, G.compose(values.atPose3(k)))
+        return out
+
+    def tangent(self, values: gtsam.Values, keys) -> np.ndarray:
+        """∂(each key's tangent)/∂g at g = 0, stacked in the order of ``keys`` (rows: their dims)."""
+        a = np.array([values.atPoint3(k) for k in self.anchors])
+        c = a.mean(axis=0)
+        anchors, poses = dict(zip(self.anchors, a)), set(self.poses)
+        dims = dict(values.dims())
+        world = np.eye(6)
+        world[3:, :3] = skew(c)  # the world twist [ω, t + c × ω] of a rotation about c
+        rows = []
+        for k in keys:
+            if k in anchors:
+                rows.append(np.hstack([-skew(anchors[k] - c), np.eye(3)]))
+            elif k in poses:
+                rows.append(values.atPose3(k).inverse().AdjointMap() @ world)  # body tangent of G T_k
+            else:
+                rows.append(np.zeros((dims[k], 6)))  # offsets, attachments …: a frame motion leaves them
+        return np.vstack(rows)
+
+    def __call__(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, steps: int = 3) -> gtsam.Values:
+        """``values`` with the frame moved to lower ``graph``'s error (at most ``steps`` Gauss–Newton
+        steps on ``priors``, each kept only if the whole graph's error falls); ``values`` if none does."""
+        keys = list(self.priors.keyVector())
+        ordering = gtsam.Ordering(keys)
+        best, error = values, graph.error(values)
+        for _ in range(steps):
+            A, b = self.priors.linearize(best).jacobian(ordering)
+            g = np.linalg.lstsq(A @ self.tangent(best, keys), b, rcond=None)[0]
+            moved = self.motion(best, g)
+            moved_error = graph.error(moved)
+            if not moved_error < error:
+                break
+            best, error = moved, moved_error
+        return best
+
+
+def frame_step(problem: Problem, cg: CalibrationGraph) -> FrameStep | None:
+    """The FrameStep of ``cg`` where its cable factors do not change under a rigid motion of the base
+    frame and priors place the frame (consider.frame_invariant): a self-calibration with χ² priors (χ²,
+    a level start, and the χ² screening of a WLS self-calibration); None elsewhere. GTSAM's optimizer
+    takes it; the Python-driven LM of cable-model graphs (levenberg_marquardt) does not."""
+    if not (frame_invariant(problem) and problem.method == "chi2"):
+        return None
+    priors = gtsam.NonlinearFactorGraph()
+    for i in range(cg.parameter_start, cg.graph.size()):  # the parameter factors, then any added since (level priors)
+        priors.add(cg.graph.at(i))
+    return FrameStep(priors, [anchor_key(i) for i in range(problem.robot.m)], [pose_key(k) for k in range(len(problem.measurements))])
 
 
 def levenberg_marquardt(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, max_iterations: int, name: str,
-                        relative_tolerance: float = RELATIVE_TOLERANCE, python_driven: bool = False, batch=None):
+                        relative_tolerance: float = RELATIVE_TOLERANCE, python_driven: bool = False, batch=None,
+                        frame: FrameStep | None = None):
     """LM on ``graph`` from ``values`` with this project's settings: (solution, Stage). GTSAM's C++
     optimizer, or with ``python_driven`` the loop of python_lm.py (the same settings), for graphs of
     per-configuration CustomFactors (pulleys): those cost O(N²) inside C++ optimisers, each callback
     copying the whole Values, and stay flat when Python drives the linearisation; ``batch`` (a
-    factors.PulleyBatch) evaluates them in one vectorised pass. GTSAM's optimizer stopping unconverged
-    is given a second pass with QR (QR_FALLBACK); the Stage counts both passes' iterations."""
+    factors.PulleyBatch) evaluates them in one vectorised pass. ``frame`` (frame_step): a solve not
+    converged after CREEP_ITERATIONS is given a frame step, and again after as many, up to
+    ``max_iterations`` in all. GTSAM's optimizer stopping unconverged is given a second pass with QR
+    (QR_FALLBACK); the Stage counts both passes' iterations."""
     if python_driven:
         from . import python_lm
 
-        out = python_lm.optimize(graph, values, elimination_ordering(values), max_iterations=max_iterations,
-                                 relative_tolerance=relative_tolerance, absolute_tolerance=1e-12,
-                                 lambda_initial=LM_LAMBDA_INITIAL, lambda_max=LM_LAMBDA_MAX, batch=batch)
+        settings = dict(max_iterations=max_iterations, relative_tolerance=relative_tolerance, absolute_tolerance=1e-12,
+                        lambda_initial=LM_LAMBDA_INITIAL, lambda_max=LM_LAMBDA_MAX, batch=batch)
+        out = python_lm.optimize(graph, values, elimination_ordering(values), **settings)
         converged = out.iterations < max_iterations and out.lambda_ < LM_LAMBDA_MAX
-        return out.values, Stage(name, out.iterations, float(out.initial_error), float(out.error), bool(converged))
+        iterations, before, solution, error = out.iterations, out.initial_error, out.values, out.error
+        if not converged:  # QR_FALLBACK, as for GTSAM's optimizer below
+            again = python_lm.optimize(graph, solution, elimination_ordering(solution), qr=True, **settings)
+            iterations += again.iterations
+            if again.error <= error:
+                solution, error = again.values, again.error
+                converged = again.iterations < max_iterations and again.lambda_ < LM_LAMBDA_MAX
+        return solution, Stage(name, iterations, float(before), float(error), bool(converged))
     params = lm_params(values, max_iterations, relative_tolerance)
+    if frame is not None:
+        params.setMaxIterations(min(CREEP_ITERATIONS, max_iterations))
     opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
     before = opt.error()  # the optimizer evaluated graph.error(values) when it was made
     out = opt.optimize()
-    converged = stopped_on_tolerance(opt, params, max_iterations)
+    converged = stopped_on_tolerance(opt, params, params.getMaxIterations())
     iterations, error = int(opt.iterations()), float(opt.error())
+    while frame is not None and not converged and iterations < max_iterations:
+        out = frame(graph, out)
+        params.setMaxIterations(min(CREEP_ITERATIONS, max_iterations - iterations))
+        opt = gtsam.LevenbergMarquardtOptimizer(graph, out, params)
+        out = opt.optimize()
+        converged = stopped_on_tolerance(opt, params, params.getMaxIterations())
+        iterations, error = iterations + int(opt.iterations()), float(opt.error())
+    params.setMaxIterations(max_iterations)
     if not converged:  # QR_FALLBACK: Cholesky's steps lose the directions only weak priors determine
         params.setLinearSolverType(QR_FALLBACK)
         qr = gtsam.LevenbergMarquardtOptimizer(graph, out, params)
@@ -264,7 +372,8 @@ def optimise(problem: Problem, values: gtsam.Values, kernel, scheme: str, max_it
         batch = pulley_batch(problem, cg) if pulleys else None
         cg.batch = batch
         python_driven = pulleys or problem.estimate_targets  # per-configuration CustomFactors: O(N²) inside C++ LM
-        return (*levenberg_marquardt(cg.graph, values, max_iterations, name, relative_tolerance, python_driven, batch), cg)
+        return (*levenberg_marquardt(cg.graph, values, max_iterations, name, relative_tolerance, python_driven, batch,
+                                     frame_step(problem, cg)), cg)
     n = len(problem.measurements)
     P, R = poses_from_values(values, n)
     params = problem.layout.parameter_values(values)

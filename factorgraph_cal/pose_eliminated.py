@@ -217,4 +217,4 @@ def consider_covariance(problem: Problem, cg, values: gtsam.Values, covariance: 
     held = consider.held_groups(problem)
     if Lxc is None or not held:
         return consider.consider_covariance(problem, values, covariance)
-    return consider.considered_covariance(problem, covariance, Lxc, held)
+    return consider.considered_covariance(problem, covariance, Lxc, held, anchors=robot_from_values(problem, values).anchors)

@@ -177,11 +177,12 @@ class GroupedSystem:
 
 def optimize(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, ordering: gtsam.Ordering, *, max_iterations: int,
              relative_tolerance: float, absolute_tolerance: float, lambda_initial: float, lambda_max: float, batch=None,
-             group: bool = True) -> LMOutcome:
+             group: bool = True, qr: bool = False) -> LMOutcome:
     """Minimise ``graph``'s error from ``values``, eliminating in ``ordering`` (poses first).
     ``batch`` (pulley_batch): evaluate those factors vectorised instead of through their callbacks;
     ``group``: with the shared parameters stacked in one linear variable where that applies
-    (GroupedSystem: the same steps, fewer factors to make)."""
+    (GroupedSystem: the same steps, fewer factors to make); ``qr``: each damped system eliminated by
+    QR (gtsam.EliminateQR) instead of GTSAM's default Cholesky (pipeline.QR_FALLBACK)."""
     graph = BatchedGraph(graph, batch)
     keys = list(values.keys())
     dims = dict(values.dims())
@@ -213,7 +214,7 @@ def optimize(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, ordering: 
                 n = dims[key]
                 damped.add(gtsam.JacobianFactor(key, identity[n] * d, zeros[n], units[n]))
             try:
-                delta = damped.optimize(ordering)
+                delta = damped.optimize(ordering, gtsam.EliminateQR) if qr else damped.optimize(ordering)
             except RuntimeError:  # indeterminant even with damping: damp harder
                 lam *= nu
                 nu *= 2

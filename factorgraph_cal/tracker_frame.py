@@ -15,6 +15,7 @@ from dataclasses import dataclass, replace
 import gtsam
 import numpy as np
 
+from . import consider
 from .graph import ANCHORS, FRAME_KEY, Problem, joint_parameter_covariance, pose_key
 from .kinematics import forward_kinematics
 from .measurements import Measurements
@@ -147,14 +148,22 @@ def frame_determined(problem: Problem) -> str | None:
 
 def joint_covariance(problem: Problem, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> np.ndarray:
     """Joint marginal covariance of [W, parameters] (GTSAM's variables, W first in [ω, v], then
-    parameter_keys order), from Marginals on the graph with the poses eliminated."""
+    parameter_keys order): the Jacobi-scaled inverse (pose_eliminated.scaled_inverse) of their
+    information with the poses eliminated, as graph.parameter_covariance falls back on and the numpy
+    covariance computes; Marginals' unscaled Cholesky (which also explains a system that is not
+    determined, raising RuntimeError) where that inverse is not clearly positive definite."""
+    from .pose_eliminated import scaled_inverse
+
     lin = graph.linearize(values)
     poses = gtsam.Ordering()
     for k in range(0 if problem.poses_fixed else len(problem.measurements)):
         poses.push_back(pose_key(k))
     reduced = lin.eliminatePartialSequential(poses)[1] if poses.size() else lin
-    keys = gtsam.KeyVector([FRAME_KEY, *problem.parameter_keys()])
-    return joint_parameter_covariance(gtsam.Marginals(reduced, values).jointMarginalCovariance(keys))
+    keys = [FRAME_KEY, *problem.parameter_keys()]
+    inverse = scaled_inverse(reduced.hessian(gtsam.Ordering(keys))[0])
+    if inverse is not None:
+        return inverse
+    return joint_parameter_covariance(gtsam.Marginals(reduced, values).jointMarginalCovariance(gtsam.KeyVector(keys)))
 
 
 def base_frame_jacobian(problem: Problem, values: gtsam.Values) -> np.ndarray:
@@ -180,7 +189,10 @@ def to_base_frame(problem: Problem, values: gtsam.Values, joint: np.ndarray) -> 
     """The solution in the base frame: a copy of ``values`` with every anchor W a_i and every pose
     W T_k, the parameters' covariance propagated to it from ``joint``, the covariance of [W,
     parameters] (tracker frame, parameter_keys order, GTSAM's or the user's signs: the result is in
-    the same), and W with its covariance (``joint``'s first 6 rows and columns)."""
+    the same), and W with its covariance (``joint``'s first 6 rows and columns). Tied by the anchors'
+    priors (no references), W's rotation is uncertain to mrad: the covariance adds its second-order
+    term on the base-frame anchors (consider.frame_curvature), which µm encoders resolve (NEES/dim
+    4 at σ_ρ = 0.1 µm, 40 at 0.03 µm without it)."""
     W = values.atPose3(FRAME_KEY)
     out = gtsam.Values(values)
     for i in range(problem.robot.m):
@@ -192,7 +204,9 @@ def to_base_frame(problem: Problem, values: gtsam.Values, joint: np.ndarray) -> 
     frame = TrackerFrame(W.translation().copy(), W.rotation().matrix().copy(), joint[:6, :6].copy(), tie,
                          tuple(n for n, _, _ in problem.references))
     J = base_frame_jacobian(problem, values)
-    return out, J @ joint @ J.T, frame
+    base = J @ joint @ J.T
+    curvature = consider.frame_curvature(problem, base)  # tied by the anchors' priors: W's rotation, to second order
+    return out, base if curvature is None else base + curvature, frame
 
 
 def in_base_frame(meas: Measurements, frame: TrackerFrame) -> Measurements:

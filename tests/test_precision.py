@@ -138,9 +138,15 @@ def test_wls_with_tracker_poses_keeps_sigma_f_correlations(reelax8, scale):
 def test_chi2_from_sub_um_encoders_converges_to_the_optimum(reelax8, plans):
     """σ_ρ = 0.3 µm: GTSAM's LM with its Cholesky steps crept 200 iterations along the directions only the
     2 cm priors determine, stopped unconverged and 1.8σ from the optimum (χ² 26.8 for 23.5); a second pass
-    with QR (pipeline.QR_FALLBACK) converges there."""
+    with QR (pipeline.QR_FALLBACK) converged there in 56 more. What crept was the frame: a linear step
+    along its rotation leaves the rigid-motion orbit by ½ |a| ω², which the encoders' information caps
+    (QR from the start crept too: 145 iterations). A frame step (pipeline.FrameStep) after
+    CREEP_ITERATIONS moves the frame there at once: converged in 27 (256 before)."""
+    from factorgraph_cal.pipeline import CREEP_ITERATIONS
+
     result, predicted = precise_calibration(reelax8, plans["chi2"], "chi2", scale=0.003)
     assert result.diagnostics.converged
+    assert result.diagnostics.iterations <= 2 * CREEP_ITERATIONS
     truth = scaled_noise(reelax8, 0.003)
     z = (result.robot.anchors - truth.anchors).ravel() / result.sigmas[: 3 * reelax8.m]
     assert np.abs(z).max() < 0.1  # the truth is the priors' mean: the optimum sits on it
@@ -171,3 +177,177 @@ def test_an_incremental_session_from_um_encoders_reports_batch_s_sigma(reelax8, 
     np.testing.assert_allclose(np.asarray(now.sigmas)[free], batch.sigmas[free], rtol=1e-5)
     assert (session.factorization == "QR") == (method == "chi2")
     assert any("factorises with QR" in w for w in now.warnings) == (method == "chi2")
+
+
+def frame_tangent(anchors: np.ndarray) -> np.ndarray:
+    """∂a/∂[ω, t] of a rigid motion of the frame about the anchors' centroid, shape (3m, 6)."""
+    from factorgraph_cal.robot import skew
+
+    r = anchors - anchors.mean(axis=0)
+    return np.concatenate([-skew(r), np.broadcast_to(np.eye(3), (len(r), 3, 3))], axis=2).reshape(-1, 6)
+
+
+def test_frame_curvature_is_the_second_moment_of_a_rotation_of_the_frame(reelax8):
+    """consider.frame_curvature against a Monte Carlo of exact rotations: the anchors' covariance of a
+    frame whose rotation ω (about the anchors' centroid) has covariance Σ_ω gives E[b bᵀ] of
+    b_i = R(ω) r_i − r_i − ω×r_i, the part of a rotation its tangent leaves out (mean included)."""
+    from factorgraph_cal.consider import frame_curvature
+    from factorgraph_cal.rotations import rotvec_to_matrix
+
+    problem = design_problem(reelax8, "chi2", True)
+    m, p = reelax8.m, len(problem.parameter_names())
+    sigma_g = np.diag([3.5e-3, 2.9e-3, 2.9e-3, 0.01, 0.01, 0.01]) ** 2
+    sigma_g[0, 1] = sigma_g[1, 0] = 0.5 * 3.5e-3 * 2.9e-3
+    C = np.diag(np.full(p, 1e-10))
+    C[: 3 * m, : 3 * m] += frame_tangent(reelax8.anchors) @ sigma_g @ frame_tangent(reelax8.anchors).T
+    B = frame_curvature(problem, C)
+    w = np.random.default_rng(0).multivariate_normal(np.zeros(3), sigma_g[:3, :3], 200_000)
+    r = reelax8.anchors - reelax8.anchors.mean(axis=0)
+    b = (np.einsum("kab,ib->kia", rotvec_to_matrix(w), r) - r - np.cross(w[:, None, :], r)).reshape(len(w), -1)
+    np.testing.assert_allclose(B[: 3 * m, : 3 * m], b.T @ b / len(w), atol=0.02 * np.abs(B).max())
+    assert (B[3 * m :] == 0).all() and (B[:, 3 * m :] == 0).all()  # offsets: a rigid motion leaves them
+    assert frame_curvature(design_problem(reelax8, "wls", True), C) is None  # the gauge holds the frame
+    assert frame_curvature(design_problem(reelax8, "odr", False), C) is None  # the tracker does
+
+
+def test_chi2_self_calibration_from_sub_um_encoders_covers_its_error_in_the_anchors_coordinates(reelax8, plans):
+    """σ_ρ = 0.3 µm, attachments known exactly (nothing considered): the data fix the anchors' shape to
+    ~0.05 µm, the 2 cm priors place it, a rotation of the frame uncertain to ~3 mrad. A first-order
+    covariance left out that rotation's second-order term (½ |a − c| ω² ≈ 16 µm), so the error
+    estimate − truth was ~10⁴ times its σ² in the shape's directions (NEES/dim 2.8·10⁴ on these four seeds);
+    with the frame's curvature (consider.frame_curvature) it is covered. Four seeds of the benchmark's
+    draws (priors about the truth, as χ² assumes)."""
+    from dataclasses import replace
+
+    truth = replace(scaled_noise(reelax8, 0.003), uncertainty=replace(scaled_noise(reelax8, 0.003).uncertainty, attachment=0.0))
+    plan, u = plans["chi2"], truth.uncertainty
+    nees = []
+    for seed in range(4):
+        rng = np.random.default_rng(seed)
+        nominal = truth.with_parameters(anchors=truth.anchors + rng.normal(0.0, u.anchor, truth.anchors.shape),
+                                        offsets=truth.offsets + rng.normal(0.0, u.offset, truth.m))
+        meas = measure(truth, plan.positions, plan.rotations, rng, [f"d{k}" for k in range(len(plan.positions))])
+        result = calibrate(nominal, meas, method="chi2", self_calibration=True, robust="none")
+        e = np.r_[(result.robot.anchors - truth.anchors).ravel(), result.robot.offsets - truth.offsets]
+        nees.append(e @ np.linalg.solve(result.covariance.matrix, e) / len(e))
+    assert np.mean(nees) < 2.0, nees  # χ²(128)/128 over the four: 1 ± 0.125; 4·10⁴ before
+
+
+def test_a_frame_step_moves_the_frame_to_the_priors_and_leaves_the_cable_factors(reelax8, plans):
+    """pipeline.FrameStep on a χ² self-calibration graph whose anchors and poses were moved together by a
+    rigid motion (0.012 rad, 22 mm): the cable factors' error stays what it was (eq 1 holds in any
+    frame), and the step brings the anchors back onto their prior means (here the truth) to 1e-9 m. A
+    tracker (ODR) or a gauge (WLS self-calibration) fixes the frame: no frame step there."""
+    import gtsam
+
+    from factorgraph_cal.graph import anchor_key, build_graph, initial_values, pose_key
+    from factorgraph_cal.pipeline import calibration_problem, frame_step
+
+    truth, plan = scaled_noise(reelax8, 0.003), plans["chi2"]
+    meas = measure(truth, plan.positions, plan.rotations, np.random.default_rng(1), [f"d{k}" for k in range(len(plan.positions))])
+    problem = calibration_problem(truth, meas, "chi2", True)[0]
+    values = initial_values(problem, (plan.positions, plan.rotations))
+    cg = build_graph(problem, values)
+    cables = gtsam.NonlinearFactorGraph()
+    for i in range(cg.parameter_start):
+        cables.add(cg.graph.at(i))
+    G = gtsam.Pose3(gtsam.Rot3.Expmap(np.array([0.01, -0.004, 0.006])), np.array([0.01, 0.0, -0.02]))
+    moved = gtsam.Values(values)
+    for i in range(truth.m):
+        moved.update(anchor_key(i), G.transformFrom(values.atPoint3(anchor_key(i))))
+    for k in range(len(meas)):
+        moved.update(pose_key(k), G.compose(values.atPose3(pose_key(k))))
+    back = frame_step(problem, cg)(cg.graph, moved)
+    np.testing.assert_allclose(cables.error(back), cables.error(values), rtol=1e-9)
+    anchors = np.array([back.atPoint3(anchor_key(i)) for i in range(truth.m)])
+    np.testing.assert_allclose(anchors, truth.anchors, atol=1e-9)
+    for method, self_calibration in (("odr", False), ("wls", True)):
+        other = calibration_problem(truth, meas, method, self_calibration)[0]
+        assert frame_step(other, build_graph(other, initial_values(other, (plan.positions, plan.rotations)))) is None
+
+
+@pytest.fixture(scope="module")
+def chi2_plan40(reelax8):
+    return make_plan(reelax8, 40, "chi2", True, candidates=1000, seed=4, draws=0)
+
+
+def test_chi2_consider_term_at_0_1_um_is_the_plans_and_the_exact_one(reelax8, chi2_plan40):
+    """σ_ρ = 0.1 µm, 40 designed poses, attachments held with their 0.1 mm. The held attachments cannot
+    move the frame (data and attachments are the same in any frame, and the anchors' priors are equal),
+    so the exact consider sensitivity lies in the complement U of the frame's motion T:
+    S = −U (UᵀΛU)⁻¹ Uᵀ Λxc. As −P_x Λxc, rounding of P_x's frame–shape coupling times Λxc ~ 10¹⁶ gave
+    the plan a consider σ of 33 mm for a1.x (0.26 mm exact) and calibrate 9.2 mm beside the plan's
+    35 mm (σ 0.23–0.27 of the plan's). consider.frame_projection: the plan is the exact form, and
+    calibrate is the plan."""
+    from factorgraph_cal import design
+    from factorgraph_cal.consider import frame_curvature, frame_tangent
+
+    plan, truth = chi2_plan40, scaled_noise(reelax8, 0.001)
+    problem = design_problem(truth, "chi2", True)
+    d = design.Designer(problem, design.information_factors(problem, plan.positions, plan.rotations),
+                        held=design.held_factors(problem, plan.positions, plan.rotations))
+    M, Mc = d.start + np.einsum("krp,krq->pq", d.G, d.G), np.einsum("krp,krc->pc", d.G, d.Gc)
+    C = d.embed(M)
+    T = np.zeros((len(M), 6))
+    T[: 3 * truth.m] = frame_tangent(problem)[0]
+    U = np.linalg.svd(np.eye(len(M)) - T @ np.linalg.pinv(T))[0][:, : len(M) - 6]
+    exact = -U @ np.linalg.solve(U.T @ M @ U, U.T @ Mc) * d.held_sigmas
+    exact = C + exact @ exact.T
+    exact = exact + frame_curvature(problem, exact)
+    np.testing.assert_allclose(np.sqrt(np.diag(d.consider(C, Mc))), np.sqrt(np.diag(exact)), rtol=1e-4)
+    assert np.sqrt(exact[0, 0] - C[0, 0]) < 1e-3  # the consider σ of a1.x: 0.26 mm (33 mm before)
+
+    rng = np.random.default_rng(5)
+    nominal = truth.with_parameters(offsets=truth.offsets + rng.choice([-0.05, 0.05], truth.m))
+    meas = measure(truth, plan.positions, plan.rotations, rng, [f"d{k}" for k in range(len(plan.positions))])
+    result = calibrate(nominal, meas, method="chi2", self_calibration=True, robust="none")
+    predicted = np.sqrt(np.diag(predicted_covariance(problem, plan.positions, plan.rotations)))
+    np.testing.assert_allclose(result.sigmas, predicted, rtol=0.01)
+
+
+def test_python_driven_lm_with_pulleys_from_sub_um_encoders_gets_the_qr_pass(reelax8):
+    """Pulleys make the graph per-configuration CustomFactors, which Python's LM loop drives
+    (python_lm.py). χ² self-calibration at σ_ρ = 0.3 µm, 30 configurations: its Cholesky steps creep
+    (200 iterations, unconverged, 2.7 s) as GTSAM's do; it had no QR pass. With a budget of 30 it stopped
+    unconverged 0.36 above the optimum's error; the QR pass (python_lm.optimize(qr=True)) converges there
+    in 8 more."""
+    from dataclasses import replace
+
+    from test_pulleys import with_pulleys
+
+    robot = replace(reelax8, uncertainty=replace(reelax8.uncertainty, anchor=0.005, offset=0.01))
+    truth = scaled_noise(with_pulleys(robot, 0.05), 0.003)
+    data = simulate(truth, configs=30, validation=0, outliers=0, seed=2, tracker=False)
+    nominal = data.nominal_robot.with_parameters(attachments=truth.attachments)
+    result = calibrate(nominal, data.measurements, method="chi2", self_calibration=True, robust="none", max_iterations=30)
+    stage = result.diagnostics.stages[-1]
+    assert result.diagnostics.converged and stage.iterations > 30  # the QR pass ran, and converged
+    assert stage.final_error < 28.89  # the optimum's 28.8885 (the Cholesky pass alone: 29.248)
+
+
+def test_estimated_tracker_frame_from_sub_um_sensors(reelax8):
+    """--tracker-frame estimate, ODR from tracker poses 5 mm and 2 mrad off the base frame, σ_ρ = 0.03 µm.
+    Tied by three references, W is known to the tracker's accuracy and the base-frame σ are the plan's
+    (design.predicted_covariance at the true poses, which knows no tracker frame) to 1 %. Tied by the
+    anchors' priors, W's rotation is uncertain to ~3 mrad and the base-frame anchors W a_i carry its
+    second-order term (consider.frame_curvature in tracker_frame.to_base_frame): without it the error
+    was ~40 times its covariance (NEES/dim 39.7 on seed 4), now about 1. The joint covariance of [W,
+    parameters] is the Jacobi-scaled inverse of their information (tracker_frame.joint_covariance)."""
+    from dataclasses import replace
+
+    references = {"R1": np.array([-2.0, -1.5, 0.0]), "R2": np.array([2.0, -1.5, 0.0]), "R3": np.array([0.0, 1.5, 0.0])}
+    robot = scaled_noise(replace(reelax8, references=references), 0.0003)
+    robot = replace(robot, uncertainty=replace(robot.uncertainty, tracker_point=robot.uncertainty.tracker_position))
+    nees = []
+    for seed in (4, 5, 6):
+        data = simulate(robot, configs=30, validation=0, outliers=0, seed=seed, frame_offset=(0.005, 0.002), workspace=(0.5, 0.5, 0.5),
+                        rotation_deg=10.0)
+        truth = data.true_robot
+        if seed == 4:
+            tied = calibrate(data.nominal_robot, data.measurements, robust="none", tracker_frame="estimate", references=data.references)
+            predicted = np.sqrt(np.diag(predicted_covariance(design_problem(truth, "odr", False), data.true_positions, data.true_rotations)))
+            np.testing.assert_allclose(tied.sigmas, predicted, rtol=0.01)
+        result = calibrate(data.nominal_robot, data.measurements, robust="none", tracker_frame="estimate")
+        e = np.r_[(result.robot.anchors - truth.anchors).ravel(), result.robot.offsets - truth.offsets]
+        nees.append(e @ np.linalg.solve(result.covariance.matrix, e) / len(e))
+    assert np.mean(nees) < 2.0, nees
