@@ -258,7 +258,7 @@ def considered_covariance(problem: Problem, covariance: np.ndarray, Lxc: np.ndar
     gauge = [lead + i for i in problem.layout.held_indices]
     out[gauge, :] = 0.0  # S's gauge rows are 0 already: keep them exactly so
     out[:, gauge] = 0.0
-    return with_frame_curvature(problem, out, lead), [Considered(h.group.name, h.group.names(problem.robot.m), h.sigmas) for h in held]
+    return with_frame_curvature(problem, out, lead, anchors), [Considered(h.group.name, h.group.names(problem.robot.m), h.sigmas) for h in held]
 
 
 def frame_invariant(problem: Problem) -> bool:
@@ -310,7 +310,7 @@ def frame_projection(problem: Problem, anchors: np.ndarray | None = None):
     return project
 
 
-def frame_curvature(problem: Problem, covariance: np.ndarray, lead: int = 0) -> np.ndarray | None:
+def frame_curvature(problem: Problem, covariance: np.ndarray, lead: int = 0, anchors: np.ndarray | None = None) -> np.ndarray | None:
     """E[b bᵀ] of the second-order term b of the base frame's rigid motion (module docstring), over the
     rows of ``covariance`` (``lead`` rows first, then the layout's names; only the anchors' are not 0),
     or None where the anchors' priors do not place the frame: frame_free (χ² self-calibration), or an
@@ -325,12 +325,14 @@ def frame_curvature(problem: Problem, covariance: np.ndarray, lead: int = 0) -> 
 
         E[b_p b_q] = tr(A_p Σ_ω) tr(A_q Σ_ω) + 2 tr(A_p Σ_ω A_q Σ_ω),
 
-    the first term the mean's (the anchors' coordinates drawn in toward c on average). Linearised at
-    the nominal anchors (problem.robot): a second-order term, the same for calibrate, its sessions and
-    the plan."""
+    the first term the mean's (the anchors' coordinates drawn in toward c on average). At ``anchors``,
+    the linearisation point's (None: problem.robot's): the term is exact there to fourth order in ω
+    (the third, −|ω|² ω×r/6, is along the frame's own motion), but its directions move with r, and
+    at the nominal anchors, 2 cm from the estimate, they missed ~1 % of it, which the µm encoders'
+    tightest direction (0.06 µm at σ_ρ = 0.3 µm) saw: NEES/dim 1.17."""
     if not (frame_free(problem) or (problem.estimate_frame and not problem.references)):
         return None
-    tangent, r = frame_tangent(problem)
+    tangent, r = frame_tangent(problem, anchors)
     rows = lead + np.asarray(problem.layout.indices()[ANCHORS.name])
     project = np.linalg.pinv(tangent)
     rotation = (project @ covariance[np.ix_(rows, rows)] @ project.T)[:3, :3]  # Σ_ω
@@ -344,9 +346,10 @@ def frame_curvature(problem: Problem, covariance: np.ndarray, lead: int = 0) -> 
     return out
 
 
-def with_frame_curvature(problem: Problem, covariance: np.ndarray, lead: int = 0) -> np.ndarray:
-    """``covariance`` plus frame_curvature's second moment where frame_free (else the same object)."""
-    term = frame_curvature(problem, covariance, lead) if frame_free(problem) else None
+def with_frame_curvature(problem: Problem, covariance: np.ndarray, lead: int = 0, anchors: np.ndarray | None = None) -> np.ndarray:
+    """``covariance`` plus frame_curvature's second moment (at ``anchors``) where frame_free (else the
+    same object)."""
+    term = frame_curvature(problem, covariance, lead, anchors) if frame_free(problem) else None
     return covariance if term is None else covariance + term
 
 
@@ -359,7 +362,7 @@ def consider_at(problem: Problem, robot: Robot, P, R, covariance: np.ndarray, le
     curvature (with_frame_curvature)."""
     held = held_groups(problem)
     if not held:
-        return with_frame_curvature(problem, covariance, lead), []
+        return with_frame_curvature(problem, covariance, lead, robot.anchors), []
     return considered_covariance(problem, covariance, cross_information(problem, robot, P, R, held), held, lead, robot.anchors)
 
 
@@ -370,6 +373,6 @@ def consider_covariance(problem: Problem, values, covariance: np.ndarray, lead: 
     (tracker_frame.to_base_frame): there the anchors W a_i carry W's uncertainty, which the
     cable factors' Λxc, in either frame, knows nothing of."""
     if not held_groups(problem):
-        return with_frame_curvature(problem, covariance, lead), []
+        return with_frame_curvature(problem, covariance, lead, robot_from_values(problem, values).anchors), []
     P, R = solution_poses(problem, values)
     return consider_at(problem, robot_from_values(problem, values), P, R, covariance, lead)

@@ -205,7 +205,8 @@ def to_base_frame(problem: Problem, values: gtsam.Values, joint: np.ndarray) -> 
                          tuple(n for n, _, _ in problem.references))
     J = base_frame_jacobian(problem, values)
     base = J @ joint @ J.T
-    curvature = consider.frame_curvature(problem, base)  # tied by the anchors' priors: W's rotation, to second order
+    anchors = np.array([out.atPoint3(ANCHORS.key(i)) for i in range(problem.robot.m)])
+    curvature = consider.frame_curvature(problem, base, anchors=anchors)  # tied by the anchors' priors: W's rotation, to second order
     return out, base if curvature is None else base + curvature, frame
 
 

@@ -179,19 +179,11 @@ def test_an_incremental_session_from_um_encoders_reports_batch_s_sigma(reelax8, 
     assert any("factorises with QR" in w for w in now.warnings) == (method == "chi2")
 
 
-def frame_tangent(anchors: np.ndarray) -> np.ndarray:
-    """∂a/∂[ω, t] of a rigid motion of the frame about the anchors' centroid, shape (3m, 6)."""
-    from factorgraph_cal.robot import skew
-
-    r = anchors - anchors.mean(axis=0)
-    return np.concatenate([-skew(r), np.broadcast_to(np.eye(3), (len(r), 3, 3))], axis=2).reshape(-1, 6)
-
-
 def test_frame_curvature_is_the_second_moment_of_a_rotation_of_the_frame(reelax8):
     """consider.frame_curvature against a Monte Carlo of exact rotations: the anchors' covariance of a
     frame whose rotation ω (about the anchors' centroid) has covariance Σ_ω gives E[b bᵀ] of
     b_i = R(ω) r_i − r_i − ω×r_i, the part of a rotation its tangent leaves out (mean included)."""
-    from factorgraph_cal.consider import frame_curvature
+    from factorgraph_cal.consider import frame_curvature, frame_tangent
     from factorgraph_cal.rotations import rotvec_to_matrix
 
     problem = design_problem(reelax8, "chi2", True)
@@ -199,7 +191,8 @@ def test_frame_curvature_is_the_second_moment_of_a_rotation_of_the_frame(reelax8
     sigma_g = np.diag([3.5e-3, 2.9e-3, 2.9e-3, 0.01, 0.01, 0.01]) ** 2
     sigma_g[0, 1] = sigma_g[1, 0] = 0.5 * 3.5e-3 * 2.9e-3
     C = np.diag(np.full(p, 1e-10))
-    C[: 3 * m, : 3 * m] += frame_tangent(reelax8.anchors) @ sigma_g @ frame_tangent(reelax8.anchors).T
+    T = frame_tangent(problem)[0]
+    C[: 3 * m, : 3 * m] += T @ sigma_g @ T.T
     B = frame_curvature(problem, C)
     w = np.random.default_rng(0).multivariate_normal(np.zeros(3), sigma_g[:3, :3], 200_000)
     r = reelax8.anchors - reelax8.anchors.mean(axis=0)
