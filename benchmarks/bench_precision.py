@@ -115,10 +115,17 @@ def worker(scales, seeds) -> dict:
     return out | {EXACT: run_case("chi2", True, scales, seeds, exact=True)}
 
 
-def in_tree(tree: Path, scales, seeds) -> dict:
+def timing_worker(scales, seeds) -> dict:
+    """Median calibrate wall time and LM iterations of the χ² self-calibration cases (held and exact
+    attachments) over ``seeds`` seeds, per scale (one tree's process; --timing)."""
+    return {label: {str(scale): {k: run_case("chi2", True, [scale], seeds, exact)[str(scale)][k] for k in ("seconds", "iterations")}
+                    for scale in scales} for label, exact in (("χ² self-calibration", False), (EXACT, True))}
+
+
+def in_tree(tree: Path, scales, seeds, function: str = "worker") -> dict:
     env = dict(os.environ, PYTHONPATH=str(tree), OPENBLAS_NUM_THREADS="1")
     code = (f"import sys, json; sys.path.insert(0, {str(Path(__file__).parent)!r}); import bench_precision as b; "
-            f"print(json.dumps(b.worker({list(scales)!r}, {seeds})))")
+            f"print(json.dumps(b.{function}({list(scales)!r}, {seeds})))")
     run = subprocess.run([sys.executable, "-c", code], env=env, cwd=str(tree), capture_output=True, text=True, check=True)
     return json.loads(run.stdout.strip().splitlines()[-1])
 
@@ -129,8 +136,12 @@ def main():
     ap.add_argument("--scales", type=float, nargs="+", default=[0.01, 0.003])
     ap.add_argument("--baseline-tree", type=Path, help="another checkout (e.g. main, unpacked) run beside ours")
     ap.add_argument("--section", default="Numerical conditioning at µm encoders (bench_precision)")
+    ap.add_argument("--timing", type=int, metavar="ROUNDS",
+                    help="only time the χ² cases: ROUNDS rounds, each running --seeds seeds in every tree in turn (medians over all)")
     args = ap.parse_args()
     trees = {"now": ROOT} | ({"before": args.baseline_tree.resolve()} if args.baseline_tree else {})
+    if args.timing:
+        return time_cases(args, trees)
     results = {name: in_tree(tree, args.scales, args.seeds) for name, tree in trees.items()}
     lines = ["| case | scale (σ_ρ) | tree | refused | NEES/dim (± se) | spread / σ: median [min, max] | σ / plan, largest gap "
              "| calibrate: median s (LM iterations) |",
@@ -154,6 +165,32 @@ def main():
             f"±{1 / np.sqrt(2 * args.seeds):.1%}); σ / plan: median reported σ against design.predicted_covariance; "
             "calibrate: median wall time of one calibrate call and of its LM iterations (every stage), over the seeds."
             + (f" before: `{args.baseline_tree}`, in the same run." if args.baseline_tree else "") + "\n\n" + "\n".join(lines))
+    from results import write_section
+
+    write_section(args.section, body)
+
+
+def time_cases(args, trees) -> None:
+    """--timing: the χ² cases' calibrate time, the trees interleaved round by round (a shared machine's
+    load then falls on both alike); the median of the rounds' medians."""
+    rounds = {name: [] for name in trees}
+    for _ in range(args.timing):
+        for name, tree in trees.items():
+            rounds[name].append(in_tree(tree, args.scales, args.seeds, "timing_worker"))
+    lines = ["| case | scale (σ_ρ) | " + " | ".join(f"{name}: median s (LM iterations)" for name in trees) + " |",
+             "|---|---|" + "---|" * len(trees)]
+    for label in ("χ² self-calibration", EXACT):
+        for scale in args.scales:
+            cells = []
+            for name in trees:
+                runs = [r[label][str(scale)] for r in rounds[name]]
+                cells.append(f"{np.median([r['seconds'] for r in runs]):.3f} ({np.median([r['iterations'] for r in runs]):.0f})")
+            lines.append(f"| {label} | {scale:g} ({100 * scale:g} µm) | " + " | ".join(cells) + " |")
+    print("\n".join(lines), flush=True)
+    body = (f"calibrate (robust none) of the benchmark's χ² cases on seeds 0–{args.seeds - 1}, {args.timing} rounds, each running "
+            "every tree once in turn in its own process (OPENBLAS_NUM_THREADS=1): the median over the rounds of each round's "
+            "median wall time per calibrate call, and its LM iterations (every stage)."
+            + (f" before: `{args.baseline_tree}`." if args.baseline_tree else "") + "\n\n" + "\n".join(lines))
     from results import write_section
 
     write_section(args.section, body)
