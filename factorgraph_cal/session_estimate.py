@@ -9,7 +9,7 @@ import numpy as np
 
 from .consider import consider_at, held_groups
 from .graph import build_graph, condition_on_gauge, initial_values, pose_rows, robot_from_values
-from .identifiability import Identifiability, analyse, analyse_information
+from .identifiability import Identifiability, analyse, determined
 from .measurements import Measurements
 from .robot import Robot
 from .session_graph import SessionGraph
@@ -79,23 +79,19 @@ def undetermined(graph: SessionGraph, ident: Measurements) -> Identifiability | 
     session admits without screening (--robust none) can pull the estimate to where some
     combination is unobserved; batch then refuses, and the session says so too instead of σ of 10⁹ m.
 
-    First the screen batch uses: the rank of the joint covariance inverted back (0.4 ms for the
-    covariance, 1 ms the analysis); only when it finds a direction unobserved, the check on the
-    information itself (analyse on the graph linearised at the session's estimate, O(N)): the
-    inverted covariance loses the weakest directions' information once their condition number nears
-    1/ε^½, so it could call determined by a prior alone (χ² from µm encoders) unobserved."""
-    template = graph.template
-    layout = template.layout
-    stored = graph.joint_covariance()
+    First a screen: the rank rule of batch's (identifiability.determined) on the eigenvalues of the joint
+    covariance, whose inverses are the information's (0.4 ms for the covariance, 0.05 ms the
+    eigenvalues: not the whole analysis, whose pivoted QR of the base parameters alone took 0.5 ms);
+    only when it finds a direction unobserved, the check on the information itself (analyse on the
+    graph linearised at the session's estimate, O(N)), which also names the parameters: the
+    covariance's weakest directions lose their information to rounding once their condition number
+    nears 1/ε^½, so the screen could call a direction that only a prior determines (χ² from µm
+    encoders) unobserved."""
+    layout = graph.template.layout
     free = np.flatnonzero(~layout.held_mask)
-    information = np.zeros_like(stored)
-    try:
-        information[np.ix_(free, free)] = np.linalg.inv(stored[np.ix_(free, free)])
-    except np.linalg.LinAlgError:
-        pass  # singular: every direction is checked on the information below
-    else:
-        if analyse_information(template, layout.information_to_user(information)).identifiable:
-            return None
+    variances = np.linalg.eigvalsh(graph.joint_covariance()[np.ix_(free, free)])  # stored units, as analyse_information's
+    if variances.min() > 0 and determined(1.0 / variances, None).all():
+        return None
     problem, robot, P, R = linearisation_point(graph, ident)
     problem = replace(problem, robot=robot)  # the parameters at their current estimate
     values = initial_values(problem, (P, R))

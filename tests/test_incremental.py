@@ -87,13 +87,13 @@ def test_a_sessions_steps_run_on_one_blas_thread(data, monkeypatch):
     import factorgraph_cal.session_estimate as session_estimate
 
     seen = []
-    check = session_estimate.analyse_information
+    check = session_estimate.determined
 
     def recording(*args, **kwargs):
         seen.append({p["num_threads"] for p in threadpool_info() if p["user_api"] == "blas"})
         return check(*args, **kwargs)
 
-    monkeypatch.setattr(session_estimate, "analyse_information", recording)
+    monkeypatch.setattr(session_estimate, "determined", recording)
     robot, meas = data
     session = IncrementalCalibration(robot, method="odr")
     session.add(meas)
