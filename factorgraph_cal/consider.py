@@ -66,7 +66,7 @@ from .graph import (ANCHORS, ATTACHMENTS, OFFSETS, RADII, STIFFNESS, TARGETS, Pa
 # the pose-eliminated information, here as before (consider.information etc. are these functions)
 from .information import (cable_jacobian, information, names_index, pose_information, residual_information, target_information,
                           target_point_information, target_point_jacobian)
-from .robot import Robot, catenary_sag, model_directions, skew
+from .robot import Robot, catenary_sag, model_directions, rigid_motion_jacobian
 
 CableJacobian = Callable[[Problem, Robot, np.ndarray, np.ndarray], np.ndarray]
 """(problem, robot at the solution, P (K, 3), R (K, 3, 3)) → ∂f_{k,i}/∂(cable i's parameters), (K, m, dim)."""
@@ -279,7 +279,7 @@ def frame_tangent(problem: Problem, anchors: np.ndarray | None = None) -> tuple[
     ones), ω a rotation about their centroid c and t a translation; r_i = a_i − c, shape (m, 3))."""
     a = np.asarray(problem.robot.anchors if anchors is None else anchors, float)
     r = a - a.mean(axis=0)
-    return np.concatenate([-skew(r), np.broadcast_to(np.eye(3), (len(r), 3, 3))], axis=2).reshape(-1, 6), r
+    return rigid_motion_jacobian(a, a.mean(axis=0)).reshape(-1, 6), r
 
 
 def frame_projection(problem: Problem, anchors: np.ndarray | None = None):

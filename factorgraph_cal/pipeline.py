@@ -29,7 +29,7 @@ from .graph import (
 from .identifiability import Identifiability, NotIdentifiable, analyse, analyse_eliminated, analyse_information, weakest_as_unobserved
 from .kinematics import forward_kinematics
 from .measurements import Measurements
-from .robot import Robot, skew
+from .robot import Robot, rigid_motion_jacobian, skew
 from .units import SCHEMES  # noqa: F401  (re-exported)
 
 ESTIMATES = ("anchors", "offsets", "attachments", "pulleys", "stiffness", "targets")
@@ -216,14 +216,14 @@ class FrameStep:
         """∂(each key's tangent)/∂g at g = 0, stacked in the order of ``keys`` (rows: their dims)."""
         a = np.array([values.atPoint3(k) for k in self.anchors])
         c = a.mean(axis=0)
-        anchors, poses = dict(zip(self.anchors, a)), set(self.poses)
+        anchors, poses = dict(zip(self.anchors, rigid_motion_jacobian(a, c))), set(self.poses)
         dims = dict(values.dims())
         world = np.eye(6)
         world[3:, :3] = skew(c)  # the world twist [ω, t + c × ω] of a rotation about c
         rows = []
         for k in keys:
             if k in anchors:
-                rows.append(np.hstack([-skew(anchors[k] - c), np.eye(3)]))
+                rows.append(anchors[k])
             elif k in poses:
                 rows.append(values.atPose3(k).inverse().AdjointMap() @ world)  # body tangent of G T_k
             else:

@@ -200,6 +200,13 @@ def skew(v: np.ndarray) -> np.ndarray:
     return S
 
 
+def rigid_motion_jacobian(points: np.ndarray, centre=0.0) -> np.ndarray:
+    """∂p_i/∂[ω, t] of points p_i (n, 3) moved rigidly by a small rotation ω about ``centre`` and a
+    translation t, p_i → c + R(ω)(p_i − c) + t: [−[p_i − c]×, I] per point, shape (n, 3, 6)."""
+    r = np.asarray(points, float) - centre
+    return np.concatenate([-skew(r), np.broadcast_to(np.eye(3), r.shape[:-1] + (3, 3))], axis=-1)
+
+
 def attachment_points(robot: Robot, P, R) -> np.ndarray:
     """B_i = P + R b_i, the attachment points in the base frame, shape (N, m, 3)."""
     P, R, _ = _batch(P, R)

@@ -19,7 +19,7 @@ from . import consider
 from .graph import ANCHORS, FRAME_KEY, Problem, joint_parameter_covariance, pose_key
 from .kinematics import forward_kinematics
 from .measurements import Measurements
-from .robot import skew
+from .robot import rigid_motion_jacobian, skew
 from .units import TRACKER_FRAMES
 
 FRAMES = TRACKER_FRAMES
@@ -137,7 +137,7 @@ def frame_determined(problem: Problem) -> str | None:
     if not problem.estimate_frame or not problem.references or problem.method == "chi2":
         return None
     points = np.array([r for _, r, _ in problem.references])
-    J = np.vstack([np.hstack([-skew(r), np.eye(3)]) for r in points])  # ∂(W r)/∂W at W = I, up to a rotation
+    J = rigid_motion_jacobian(points).reshape(-1, 6)  # ∂(W r)/∂W at W = I, up to a rotation
     rank = np.linalg.matrix_rank(J / np.abs(J).max(), tol=1e-8)
     if rank == 6:
         return None
