@@ -5,7 +5,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
 
-.PHONY: install demo test bench data clean
+.PHONY: install demo test docs bench data clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -26,6 +26,10 @@ demo: install
 
 test: install
 	$(BIN)/python -m pytest
+
+# the manual (docs/, mkdocs.yml) as a site in site/
+docs: install
+	$(BIN)/python -m mkdocs build --strict
 
 bench: install
 	cd benchmarks && for b in bench_fk bench_calibrate bench_incremental bench_cli bench_service bench_plan bench_pulleys bench_trials bench_trials_heavy bench_global_minimum bench_screening bench_consider bench_elastic bench_catenary bench_targets bench_frame_consider bench_prediction; do \

@@ -83,7 +83,7 @@ def models(sizes):
 ODR sessions, one configuration per update, default robust screening, the same simulated poses for
 each model (seed 3); latency of `IncrementalCalibration.add` over the {WINDOW} updates that end at
 each size. The pulley and elastic cable factors are one CustomFactor per configuration, run inside
-GTSAM's C++ iSAM2 (each callback receives a copy of the Values: ../shared/notes/gtsam.md); iSAM2
+GTSAM's C++ iSAM2 (each callback receives a copy of the Values: docs/gtsam.md); iSAM2
 relinearises only the factors whose variables moved beyond the threshold, so this is what a session
 pays.
 

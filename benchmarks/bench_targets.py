@@ -12,7 +12,7 @@ covariance): the path a user takes.
 - points, frame estimated: the same with --tracker-frame estimate tied by the nominal anchors'
   priors (m CustomFactors W a_i − a_i0) and the base-frame covariance;
 - points, targets estimated: --estimate anchors,offsets,targets (one CustomFactor per configuration,
-  which GTSAM's C++ LM calls with a copy of the whole Values: O(N²), notes/gtsam.md; `calibrate`
+  which GTSAM's C++ LM calls with a copy of the whole Values: O(N²), docs/gtsam.md; `calibrate`
   drives LM from Python for it, python_lm.py). Below the table, one least-squares LM run on that
   graph from the same start, Python-driven against GTSAM's C++ optimizer, in the same run.
 

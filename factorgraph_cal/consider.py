@@ -3,7 +3,7 @@
 A parameter with a stated σ that the calibration does not estimate (the attachments b_i by default;
 pulley radii and cable stiffness where the model has them) is held at its nominal value c₀ in the
 solve. The solve is unchanged: held parameters are no GTSAM variables (as variables, the attachments'
-per-cable CustomFactor would cost O(N²) inside the C++ optimiser, notes/gtsam.md). Their error
+per-cable CustomFactor would cost O(N²) inside the C++ optimiser, docs/gtsam.md). Their error
 still moves the estimate: to first order at the solution x̂,
 
     x̂(c) − x̂(c₀) = S (c − c₀),        S = −Λxx⁻¹ Λxc,

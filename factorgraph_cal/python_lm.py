@@ -7,7 +7,7 @@ configuration rather than one per cable); the other factors stay GTSAM's.
 Why: inside GTSAM's C++ optimisers every CustomFactor callback receives a copy of the whole Values,
 so a graph of per-configuration CustomFactors (the pulley model) costs O(N²) per solve. Called from
 Python on a Python-owned Values (``graph.linearize(values)``, ``graph.error(values)``) each callback
-costs the same whatever N (gtsam.md). This loop follows GTSAM's LevenbergMarquardtOptimizer as
+costs the same whatever N (docs/gtsam.md). This loop follows GTSAM's LevenbergMarquardtOptimizer as
 solve.py configures it: Marquardt's diagonal damping λ·diag(JᵀJ) (clamped to [1e-6, 1e32] like
 GTSAM), Nielsen's adaptive λ, GTSAM's acceptance test (model fidelity above 1e-3) and its
 convergence test (relative or absolute decrease of the error below the tolerances). Two departures:

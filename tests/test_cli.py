@@ -8,6 +8,7 @@ import sys
 import pytest
 
 from conftest import ROOT, run_cli
+from doc_pages import all_text
 from factorgraph_cal import cli
 
 HEAVY = ("gtsam", "scipy.stats", "pandas", "matplotlib")
@@ -134,9 +135,9 @@ def test_help_texts_say_what_they_do():
 
 
 def readme_synopses() -> list[tuple[str, list[str]]]:
-    """(command, words) of every `factorgraph-cal COMMAND …` line in the README's sh blocks (continuations
-    joined) and inline code."""
-    text = (ROOT / "README.md").read_text().replace("\\\n", " ")
+    """(command, words) of every `factorgraph-cal COMMAND …` line in the sh blocks (continuations joined) and
+    inline code of the README and the manual (docs/)."""
+    text = all_text().replace("\\\n", " ")
     out = []
     for block in re.findall(r"```sh\n(.*?)```", text, re.S) + re.findall(r"`(factorgraph-cal [^`\n]*)`", text):
         for line in block.splitlines():
@@ -179,7 +180,7 @@ def test_a_bad_choice_is_refused_with_exit_code_2():
 
 def test_exit_codes_are_listed_in_the_help_and_the_readme():
     run = subprocess.run([sys.executable, "-m", "factorgraph_cal.cli", "--help"], capture_output=True, text=True)
-    readme = (ROOT / "README.md").read_text()
+    readme = all_text()
     for code, meaning in cli.EXIT_CODES.items():
         assert f"  {code}  {meaning}" in run.stdout
         assert f"{code} {meaning}" in readme

@@ -1,16 +1,16 @@
-"""The README's "Bad input" example is what the command prints: its two commands are run on the files
-it describes and their output compared line by line with the README's."""
+"""The manual's "Bad input" example (docs/measurements.md) is what the command prints: its two commands are
+run on the files it describes and their output compared line by line with the manual's."""
 import csv
 import re
 import shutil
 
 from conftest import ROOT, run_cli
+from doc_pages import section
 
 
 def readme_example() -> list[tuple[list[str], list[str]]]:
     """(command arguments, expected stderr lines) of each `$ factorgraph-cal ...` in the Bad input section."""
-    text = (ROOT / "README.md").read_text()
-    block = text.split("### Bad input", 1)[1].split("\n## ", 1)[0]
+    block = section("### Bad input")
     runs = []
     for line in block.splitlines():
         line = line.strip()

@@ -70,8 +70,9 @@ def test_every_results_json_key_is_documented_in_the_readme(self_wls):
 
     from factorgraph_cal.results import to_json
 
-    readme = (ROOT / "README.md").read_text()
-    block = readme.split("### Output", 1)[1].split("```", 2)[1]
+    from doc_pages import section
+
+    block = section("### Output").split("```", 2)[1]
     words = set(re.findall(r"[a-z_0-9]+", block))
     doc = to_json(self_wls)
     missing = [k for k in doc if k not in words]
