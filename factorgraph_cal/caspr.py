@@ -307,9 +307,13 @@ def robot_toml(model: CasprModel, source: str = "") -> str:
         lines += ["", "[workspace]  # from the joint's q_min / q_max",
                   f"min = {_toml_value(body.q_min[:3])}", f"max = {_toml_value(body.q_max[:3])}",
                   f"rotation_deg = {_toml_value(rotation)}"]
-    for c in cables:
+    anchor_of, attachment_of = shared_points(model)
+    for i, c in enumerate(cables):
         lines += ["", f"[[cables]]  # CASPR {c.name!r}", f"anchor = {_toml_value(c.anchor)}",
                   f"attachment = {_toml_value(c.attachment)}", "offset = 0.0  # set this: CASPR has no cable length offset"]
+        for key, of in (("anchor_of", anchor_of), ("attachment_of", attachment_of)):
+            if of[i] != i:
+                lines.append(f"{key} = {of[i] + 1}  # the same point as cable {of[i] + 1}'s: one point, calibrated once")
         if c.pulley_radius is not None:
             lines += [f"pulley_radius = {_toml_value(c.pulley_radius)}", f"pulley_axis = {_toml_value(c.pulley_axis)}"]
     lines += ["", "[uncertainty]  # one standard deviation each: set this"]
@@ -321,14 +325,53 @@ def robot_toml(model: CasprModel, source: str = "") -> str:
     return "\n".join(lines) + "\n"
 
 
-def import_caspr(cables_path, out, bodies_path=None, cable_set: str | None = None) -> Path:
+def shared_points(model: CasprModel) -> tuple[np.ndarray, np.ndarray]:
+    """(anchor_of, attachment_of): per cable the first cable (0-based) whose anchor (attachment) coincides
+    with its own to the robot file's SHARED_TOLERANCE, its own index where none does: cables from one
+    point (an octahedral crane such as NIST's RoboCrane) share one variable. Anchors over a pulley
+    are not shared (each pulley has its own entry point)."""
+    from .io import SHARED_TOLERANCE
+
+    cables = model.cables
+    out = []
+    for field in ("anchor", "attachment"):
+        of = np.arange(len(cables))
+        for i, c in enumerate(cables):
+            if field == "anchor" and c.pulley_radius is not None:
+                continue
+            for j in range(i):
+                if of[j] == j and not (field == "anchor" and cables[j].pulley_radius is not None) and \
+                        np.linalg.norm(getattr(c, field) - getattr(cables[j], field)) < SHARED_TOLERANCE:
+                    of[i] = j
+                    break
+        out.append(of)
+    return out[0], out[1]
+
+
+def shared_messages(model: CasprModel) -> list[str]:
+    """One line per shared point of the imported model: 'cables 5 and 6 share one anchor: …'."""
+    lines = []
+    for field, of in zip(("anchor", "attachment"), shared_points(model)):
+        for j in np.flatnonzero(of == np.arange(len(of))):
+            group = np.flatnonzero(of == j)
+            if len(group) > 1:
+                names = ", ".join(str(i + 1) for i in group[:-1]) + f" and {group[-1] + 1}"
+                lines.append(f"cables {names} share one {field} (the same point in the CASPR model): "
+                             f"one variable, {field}_of = {j + 1} in the robot file")
+    return lines
+
+
+def import_caspr(cables_path, out, bodies_path=None, cable_set: str | None = None, messages: list | None = None) -> Path:
     """Read a CASPR model and write its robot file to ``out`` (atomically); returns the path.
-    The written file is read back as a robot before it is kept, so what is written is valid."""
+    The written file is read back as a robot before it is kept, so what is written is valid.
+    ``messages``: a list the lines of shared_messages are appended to (points the model's cables share)."""
     from .io import robot_from_toml
 
     model = read_model(cables_path, bodies_path, cable_set)
     text = robot_toml(model, str(cables_path))
     robot_from_toml(text, out)
+    if messages is not None:
+        messages.extend(shared_messages(model))
     return atomic_write(out, text)
 
 

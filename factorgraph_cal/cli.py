@@ -384,7 +384,10 @@ def _cmd_plan(args) -> int:
 def _cmd_import_caspr(args) -> int:
     from .caspr import import_caspr
 
-    out = import_caspr(args.cables, args.out, args.bodies, args.cable_set)
+    shared: list[str] = []
+    out = import_caspr(args.cables, args.out, args.bodies, args.cable_set, messages=shared)
+    for line in shared:
+        print(line)
     print(f"wrote {out}: check the lines marked 'set this' (offsets and the [uncertainty] table)")
     return EXIT_DONE
 

@@ -191,8 +191,8 @@ def held_groups(problem: Problem) -> list[HeldGroup]:
         if problem.layout.has(p.group.name):
             continue
         s = p.sigmas(problem.robot)
-        if s is not None and np.any(np.asarray(s) > 0):
-            out.append(HeldGroup(p, np.asarray(s, float).reshape(-1)))
+        if s is not None and np.any(np.asarray(s) > 0):  # one σ per variable: a point shared by cables once
+            out.append(HeldGroup(p, np.asarray(s, float)[problem.robot.distinct(p.group.robot_field)].reshape(-1)))
     return out
 
 
@@ -258,7 +258,8 @@ def considered_covariance(problem: Problem, covariance: np.ndarray, Lxc: np.ndar
     gauge = [lead + i for i in problem.layout.held_indices]
     out[gauge, :] = 0.0  # S's gauge rows are 0 already: keep them exactly so
     out[:, gauge] = 0.0
-    return with_frame_curvature(problem, out, lead, anchors), [Considered(h.group.name, h.group.names(problem.robot.m), h.sigmas) for h in held]
+    return with_frame_curvature(problem, out, lead, anchors), [
+        Considered(h.group.name, [n for i in problem.robot.distinct(h.group.robot_field) for n in h.group.names_of(i)], h.sigmas) for h in held]
 
 
 def frame_invariant(problem: Problem) -> bool:
@@ -277,7 +278,7 @@ def frame_free(problem: Problem) -> bool:
 def frame_tangent(problem: Problem, anchors: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(∂a/∂[ω, t], shape (3m, 6), of a rigid motion of the frame at ``anchors`` (None: the nominal
     ones), ω a rotation about their centroid c and t a translation; r_i = a_i − c, shape (m, 3))."""
-    a = np.asarray(problem.robot.anchors if anchors is None else anchors, float)
+    a = np.asarray(problem.robot.anchors if anchors is None else anchors, float)[problem.robot.distinct("anchors")]  # the anchor variables
     r = a - a.mean(axis=0)
     return rigid_motion_jacobian(a, a.mean(axis=0)).reshape(-1, 6), r
 

@@ -57,7 +57,7 @@ def design_problem(robot: Robot, method: str = "odr", self_calibration: bool = F
 def prior_information(problem: Problem) -> np.ndarray:
     """Diagonal information of the nominal parameters' stated uncertainty (parameter_names order):
     each estimated group's [uncertainty] σ (consider.CABLE_PARAMETERS' σ providers, user units)."""
-    sigmas = [CABLE_PARAMETERS[g.name].sigmas(problem.robot) for g in problem.layout.groups]
+    sigmas = [np.asarray(CABLE_PARAMETERS[g.name].sigmas(problem.robot))[problem.layout.cables(g)] for g in problem.layout.groups]  # one per variable
     return np.diag(np.concatenate([np.asarray(s, float).ravel() for s in sigmas]) ** -2.0)
 
 

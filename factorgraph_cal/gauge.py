@@ -62,7 +62,7 @@ def gauge_candidates(m: int) -> np.ndarray:
     return np.array(order)
 
 
-def choose_gauge(points: np.ndarray) -> Gauge:
+def choose_gauge(points: np.ndarray, cables=None) -> Gauge:
     """The first gauge of the paper's pattern (all of one point, two components of a second, one of a
     third), in gauge_candidates' fixed order, that is at least ACCEPT_RATIO as well conditioned as the
     best one: the paper's own where it is good enough.
@@ -70,8 +70,13 @@ def choose_gauge(points: np.ndarray) -> Gauge:
     The first acceptable one rather than the best: many choices are nearly as good (on ReelAx8 the
     best few agree to 1e-4), so the best changes with centimetre errors of the points, and `plan` (on
     the nominal robot) and `calibrate` (on another nominal, or the same robot re-identified) would
-    hold different components. The first one at half the best conditioning does not move with them."""
+    hold different components. The first one at half the best conditioning does not move with them.
+    ``cables``: the indices of the distinct points (Robot.distinct: cables that share a point are one
+    variable); the gauge holds components of those, named by their cables."""
     points = np.asarray(points, float)
+    if cables is not None and len(cables) < len(points):
+        inner = choose_gauge(points[cables])
+        return Gauge(tuple((int(cables[i]), c) for i, c in inner.held), inner.paper_choice_ratio)
     candidates = gauge_candidates(len(points))
     scores = conditioning(points, candidates)
     best = float(scores.max())

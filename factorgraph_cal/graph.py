@@ -171,7 +171,7 @@ class Problem:
             (RADII,) if self.estimate_pulleys else ()) + ((STIFFNESS,) if self.estimate_stiffness else ()) + ((TARGETS,) if self.estimate_targets else ())
         held = (self.gauge.names(ANCHORS.prefix) if self.gauge else []) + (
             self.attachment_gauge.names(ATTACHMENTS.prefix) if self.attachment_gauge else [])
-        return ParameterLayout(groups, self.robot.m, tuple(held), self.robot.n_targets)
+        return ParameterLayout(groups, self.robot.m, tuple(held), self.robot.n_targets, self.robot.sharing)
 
     @property
     def uses_targets(self) -> bool:
@@ -388,12 +388,12 @@ def initial_values(problem: Problem, poses, frame: gtsam.Pose3 | None = None) ->
     v = gtsam.Values()
     for g in problem.layout.groups:
         nominal = getattr(robot, g.robot_field)
-        for i in range(problem.layout.count(g)):
+        for i in problem.layout.cables(g):
             insert_stored(v, g.key(i), g.to_stored(nominal[i]))
     if problem.estimate_frame:
         frame = gtsam.Pose3() if frame is None else frame
         v.insert(FRAME_KEY, frame)
-        for i in range(robot.m):
+        for i in robot.distinct("anchors"):
             v.update(anchor_key(i), frame.transformTo(robot.anchors[i]))
     if not problem.poses_fixed:
         P, R = poses
@@ -424,10 +424,13 @@ def insert_stored(values: gtsam.Values, key: int, value) -> None:
 
 
 @lru_cache(maxsize=None)
-def _cable_keys(m: int, attachments: bool) -> tuple:
-    """(anchor keys, offset keys, attachment keys or None) of m cables, made once."""
-    return ([anchor_key(i) for i in range(m)], [offset_key(i) for i in range(m)],
-            [attachment_key(i) for i in range(m)] if attachments else None)
+def _cable_keys(m: int, attachments: bool, sharing: tuple = ()) -> tuple:
+    """(anchor keys, offset keys, attachment keys or None) of m cables, made once; ``sharing``
+    (Robot.sharing): a cable that shares a point has its owner's key."""
+    of = {f: np.asarray(o) for f, o in sharing}
+    own = np.arange(m)
+    return ([anchor_key(int(i)) for i in of.get("anchors", own)], [offset_key(i) for i in range(m)],
+            [attachment_key(int(i)) for i in of.get("attachments", own)] if attachments else None)
 
 
 @lru_cache(maxsize=64)
@@ -445,7 +448,7 @@ def configuration_factors(problem: Problem, k: int, pose_index: int, kernel: str
     step); WLS with tracker poses holds the tracker pose with Σ_F (§3.1.1)."""
     robot, meas = problem.robot, problem.measurements
     u, m = robot.uncertainty, robot.m
-    a_keys, l_keys, b_keys = _cable_keys(m, problem.estimate_attachments)
+    a_keys, l_keys, b_keys = _cable_keys(m, problem.estimate_attachments, robot.sharing)
     sigmas = problem.elastic_sigma_row(k) if problem.elastic else None
     if problem.poses_fixed or fixed_pose is not None:
         P, R = (meas.tracker_positions[k], meas.tracker_rotations[k]) if fixed_pose is None else fixed_pose
@@ -485,7 +488,7 @@ def cable_model_configuration_factor(problem: Problem, k: int, x, b_keys, noise,
     """The cable-model factor (factors.cable_model_factor) of configuration k: pulleys and elasticity
     as the robot and the measurements have them, radii and stiffness variables when estimated."""
     robot, meas = problem.robot, problem.measurements
-    a_keys, l_keys, _ = _cable_keys(robot.m, False)
+    a_keys, l_keys, _ = _cable_keys(robot.m, False, robot.sharing)
     elastic = problem.elastic
     return cable_model_factor(
         x, a_keys, l_keys, b_keys, meas.rho[k], robot.attachments, noise,
@@ -501,15 +504,16 @@ def parameter_factors(problem: Problem) -> tuple[list, list]:
     robot, m = problem.robot, problem.robot.m
     u = robot.uncertainty
     priors, gauges = [], []
-    if problem.method == "chi2":
-        for i in range(m):
+    if problem.method == "chi2":  # one prior per variable: a point shared by cables once
+        for i in robot.distinct("anchors"):
             if problem.estimate_frame:  # the nominal anchors are base-frame values: W a_i − a_i0
                 priors.append(frame_point_prior(FRAME_KEY, anchor_key(i), robot.anchors[i], u.anchor))
             else:
                 priors.append(point_prior(anchor_key(i), robot.anchors[i], u.anchor))
+        for i in range(m):
             priors.append(offset_prior(offset_key(i), robot.offsets[i], u.offset))
-            if problem.estimate_attachments:
-                priors.append(point_prior(attachment_key(i), robot.attachments[i], u.attachment))
+        if problem.estimate_attachments:
+            priors += [point_prior(attachment_key(i), robot.attachments[i], u.attachment) for i in robot.distinct("attachments")]
         if problem.estimate_targets:
             priors += [point_prior(TARGETS.key(j), robot.targets[j], u.target) for j in range(robot.n_targets)]
     priors += frame_factors(problem)
@@ -537,7 +541,7 @@ def frame_factors(problem: Problem) -> list:
         return [reference_point_factor(FRAME_KEY, r, measured, u.tracker_point) for _, r, measured in problem.references]
     if problem.method == "chi2":
         return []  # chi2's priors on the anchors are these ties already (parameter_factors)
-    return [frame_point_prior(FRAME_KEY, anchor_key(i), robot.anchors[i], u.anchor) for i in range(robot.m)]
+    return [frame_point_prior(FRAME_KEY, anchor_key(i), robot.anchors[i], u.anchor) for i in robot.distinct("anchors")]
 
 
 PRIORED_GROUPS = (RADII, STIFFNESS)
@@ -598,7 +602,7 @@ def _add_cable_length_configurations(problem: Problem, g: CalibrationGraph, kern
     Python calls around each GTSAM constructor; returns the number of factors added."""
     meas, robot = problem.measurements, problem.robot
     u, m = robot.uncertainty, robot.m
-    a_keys, l_keys, _ = _cable_keys(m, False)
+    a_keys, l_keys, _ = _cable_keys(m, False, robot.sharing)
     noise, transforms = _cable_noise(u.cable_length, kernel), problem.attachment_transforms
     x_keys = pose_keys(len(meas))
     priors = [None] * len(meas)
@@ -747,7 +751,7 @@ def joint_parameter_covariance(joint) -> np.ndarray:
 
 def robot_from_values(problem: Problem, values: gtsam.Values) -> Robot:
     """The nominal robot with the estimated parameters of ``values`` (each group's Robot field)."""
-    return problem.robot.with_parameters(**{g.robot_field: g.of_values(values, problem.layout.count(g)) for g in problem.layout.groups})
+    return problem.robot.with_parameters(**{g.robot_field: problem.layout.field_values(values, g) for g in problem.layout.groups})
 
 
 def pose_rows(values: gtsam.Values, configurations) -> tuple[np.ndarray, np.ndarray]:

@@ -164,15 +164,37 @@ def residual_square_root(problem: Problem, robot: Robot, P, R) -> tuple[np.ndarr
     return V[:, :, -r:] * np.sqrt(np.clip(lam[:, None, -r:], 0, None)), s
 
 
-def names_index(parameters, m: int) -> np.ndarray:
+def names_index(parameters, m: int, robot: Robot | None = None) -> np.ndarray:
     """Per (cable i, component a of the groups' stacked per-cable columns): its index in names order
-    (group after group, cable-major), shape (m, Σ dim)."""
+    (group after group, cable-major), shape (m, Σ dim). With ``robot``'s shared points (Robot.sharing)
+    a cable's columns are its owner's: one variable, the names of the distinct points only."""
+    shared = dict(robot.sharing) if robot is not None else {}
     out, start = [], 0
     for p in parameters:
         d = p.group.dim
-        out.append(start + d * np.arange(m)[:, None] + np.arange(d))
-        start += m * d
+        of = shared.get(p.group.name)
+        if of is None:
+            out.append(start + d * np.arange(m)[:, None] + np.arange(d))
+            start += m * d
+        else:
+            of = np.asarray(of)
+            distinct = np.flatnonzero(of == np.arange(m))
+            out.append(start + d * np.searchsorted(distinct, of)[:, None] + np.arange(d))
+            start += len(distinct) * d
     return np.concatenate(out, axis=1)
+
+
+def _placed(full: np.ndarray, r: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """``full`` (len r × len c) summed into the names indices r × c (a shared point's cables add up)."""
+    nr, nc = (int(x.max()) + 1 if len(x) else 0 for x in (r, c))
+    if len(np.unique(r)) == len(r) == nr and len(np.unique(c)) == len(c) == nc:
+        out = np.empty((nr, nc))
+        out[np.ix_(r, c)] = full
+        return out
+    Tr, Tc = np.zeros((len(r), nr)), np.zeros((len(c), nc))
+    Tr[np.arange(len(r)), r] = 1.0
+    Tc[np.arange(len(c)), c] = 1.0
+    return Tr.T @ full @ Tc
 
 
 def cable_jacobian(problem: Problem, robot: Robot, P, R, parameters) -> np.ndarray:
@@ -187,8 +209,8 @@ def parameter_jacobian(problem: Problem, robot: Robot, P, R, parameters) -> np.n
     cable i's row holds its own columns only (cable_jacobian)."""
     m = robot.m
     Jc = cable_jacobian(problem, robot, P, R, parameters)
-    index = names_index(parameters, m)  # (m, Σ dim)
-    J = np.zeros((len(Jc), m, index.size))
+    index = names_index(parameters, m, robot)  # (m, Σ dim)
+    J = np.zeros((len(Jc), m, int(index.max()) + 1))
     J[:, np.arange(m)[:, None], index] = Jc
     return J
 
@@ -210,7 +232,7 @@ def information(problem: Problem, robot: Robot, P, R, rows, columns=None) -> np.
     W = residual_information(problem, robot, P, R)  # (K, m, m)
     Jr = cable_jacobian(problem, robot, P, R, rows)  # (K, m, dr)
     Jc = Jr if columns is rows else cable_jacobian(problem, robot, P, R, columns)  # (K, m, dc)
-    return cable_blocks(W, Jr, Jc, names_index(rows, robot.m).ravel(), names_index(columns, robot.m).ravel())
+    return cable_blocks(W, Jr, Jc, names_index(rows, robot.m, robot).ravel(), names_index(columns, robot.m, robot).ravel())
 
 
 def cable_blocks(W: np.ndarray, Jr: np.ndarray, Jc: np.ndarray, r: np.ndarray, c: np.ndarray) -> np.ndarray:
@@ -219,13 +241,13 @@ def cable_blocks(W: np.ndarray, Jr: np.ndarray, Jc: np.ndarray, r: np.ndarray, c
     the names indices r (m dr) × c (m dc); one batched matrix product over the cables."""
     K, m, dr = Jr.shape
     dc = Jc.shape[-1]
-    out = np.empty((len(r), len(c)))
-    if dc:
-        # [i, (j, b), k] = W̃_k[i, j] J_c[k, j, b], configurations last: the product's inner loop runs over K
-        # (with the 1–4 components last it took twice as long), the same numbers as [i, k, (j, b)]
-        X = np.ascontiguousarray(W.transpose(1, 2, 0))[:, :, None, :] * np.ascontiguousarray(Jc.transpose(1, 2, 0))[None]
-        out[np.ix_(r, c)] = (Jr.transpose(1, 2, 0) @ X.reshape(m, m * dc, K).transpose(0, 2, 1)).reshape(m * dr, m * dc)  # [(i, a), (j, b)]
-    return out
+    if not dc:
+        return np.empty((int(r.max()) + 1 if len(r) else 0, 0))
+    # [i, (j, b), k] = W̃_k[i, j] J_c[k, j, b], configurations last: the product's inner loop runs over K
+    # (with the 1–4 components last it took twice as long), the same numbers as [i, k, (j, b)]
+    X = np.ascontiguousarray(W.transpose(1, 2, 0))[:, :, None, :] * np.ascontiguousarray(Jc.transpose(1, 2, 0))[None]
+    full = (Jr.transpose(1, 2, 0) @ X.reshape(m, m * dc, K).transpose(0, 2, 1)).reshape(m * dr, m * dc)  # [(i, a), (j, b)]
+    return _placed(full, r, c)  # at the names indices; a shared point's cables summed
 
 
 def target_information(problem: Problem, robot: Robot, P, R, columns) -> np.ndarray:
@@ -244,7 +266,5 @@ def target_information(problem: Problem, robot: Robot, P, R, columns) -> np.ndar
     G = target_point_jacobian(robot, R) * problem.measurements.seen_targets[:, :, None, None]  # (K, J, 3, 6)
     RtG = np.einsum("kba,kjbi->kjai", R, G)  # R_kᵀ G_kj
     blocks = -np.einsum("kjai,kic->jac", RtG, X) / u.tracker_point**2  # [(j, a), (i, b)]
-    c = names_index(columns, m).ravel()
-    out = np.empty((3 * robot.n_targets, len(c)))
-    out[:, c] = blocks.reshape(3 * robot.n_targets, m * d)
-    return out
+    c = names_index(columns, m, robot).ravel()
+    return _placed(blocks.reshape(3 * robot.n_targets, m * d), np.arange(3 * robot.n_targets), c)

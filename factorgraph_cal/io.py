@@ -28,7 +28,7 @@ MAX_PROBLEMS = 20  # problems of one file reported (the first in file order; the
 ROBOT_KEYS = {
     "": ("name", "platform_mass", "tension_min", "tension_max", "home", "stiffness", "linear_mass", "workspace", "cables",
          "uncertainty", "targets", "references"),
-    "cables": ("anchor", "attachment", "offset", "pulley_radius", "pulley_axis", "stiffness", "linear_mass"),
+    "cables": ("anchor", "attachment", "offset", "pulley_radius", "pulley_axis", "stiffness", "linear_mass", "anchor_of", "attachment_of"),
     "workspace": ("min", "max", "rotation_deg"),
     "targets": ("position",),
     "references": ("name", "position"),
@@ -262,7 +262,7 @@ def robot_from_toml(text: str, path="robot.toml", extra_keys=()) -> Robot:
     for k, cable in enumerate(cables, 1):
         _unknown_keys(cable, ROBOT_KEYS["cables"], problems, lambda key: where("cables", k, key), "a [[cables]] table")
         for key in REQUIRED_CABLE_KEYS:
-            if key not in cable:
+            if key not in cable and f"{key}_of" not in cable:  # a shared point may be stated by its owner alone
                 problems.add(where("cables", k, key), f"cable {k} has no '{key}'")
         anchors.append(_vector3(cable["anchor"], problems, where("cables", k, "anchor")) if "anchor" in cable else None)
         attachments.append(_vector3(cable["attachment"], problems, where("cables", k, "attachment")) if "attachment" in cable else None)
@@ -270,10 +270,14 @@ def robot_from_toml(text: str, path="robot.toml", extra_keys=()) -> Robot:
     pulley_radius, pulley_axis = _pulleys(cables, problems, where)
     stiffness = _per_cable(doc, cables, "stiffness", problems, where)
     linear_mass = _per_cable(doc, cables, "linear_mass", problems, where)
-    for i in range(len(anchors)):
-        for j in range(i + 1, len(anchors)):
-            if anchors[i] is not None and anchors[j] is not None and np.linalg.norm(anchors[i] - anchors[j]) < 1e-6:
-                problems.add(where("cables", j + 1, "anchor"), f"cables {i + 1} and {j + 1} have the same anchor")
+    anchor_of = _shared_points(cables, "anchor", anchors, problems, where)
+    attachment_of = _shared_points(cables, "attachment", attachments, problems, where)
+    own = range(len(anchors)) if anchor_of is None else np.flatnonzero(anchor_of == np.arange(len(anchors)))
+    for i in own:
+        for j in (j for j in own if j > i):
+            if anchors[i] is not None and anchors[j] is not None and np.linalg.norm(anchors[i] - anchors[j]) < SHARED_TOLERANCE:
+                problems.add(where("cables", j + 1, "anchor"), f"cables {i + 1} and {j + 1} have the same anchor: "
+                             f"if they leave from one point, write anchor_of = {i + 1} in cable {j + 1}")
 
     unc = doc.get("uncertainty")
     values = {}
@@ -339,7 +343,51 @@ def robot_from_toml(text: str, path="robot.toml", extra_keys=()) -> Robot:
         extra={k: v for k, v in doc.items() if k in extra_keys},
         targets=targets,
         references=references,
+        anchor_of=anchor_of,
+        attachment_of=attachment_of,
     )
+
+
+SHARED_TOLERANCE = 1e-6
+"""Two points closer than this (m) are one point: a cable's stated anchor (attachment) beside its
+``anchor_of`` (``attachment_of``) must agree with its owner's to this; two own anchors this close are refused."""
+
+
+def _shared_points(cables: list[dict], key: str, points: list, problems, where) -> np.ndarray | None:
+    """The owner of each cable's ``key`` point (0-based, shape (m,)) from ``{key}_of = n`` (1-based: this
+    cable's point is cable n's), or None when no cable shares one. The owner must be another cable
+    that has its own point (no chains); a point stated beside ``{key}_of`` must agree with the owner's
+    (SHARED_TOLERANCE), and is filled in from it when omitted."""
+    name = f"{key}_of"
+    if not any(name in c for c in cables):
+        return None
+    owner = np.arange(len(cables))
+    for k, cable in enumerate(cables, 1):
+        if name not in cable:
+            continue
+        n, at = cable[name], where("cables", k, name)
+        if isinstance(n, bool) or not isinstance(n, int):
+            problems.add(at, f"{n!r} is not a cable number (1 to {len(cables)})")
+        elif not 1 <= n <= len(cables):
+            problems.add(at, f"{n} is not a cable of this robot (1 to {len(cables)})")
+        elif n == k:
+            problems.add(at, f"cable {k} cannot share its {key} with itself")
+        elif name in cables[n - 1]:
+            problems.add(at, f"cable {n} shares its {key} with cable {cables[n - 1][name]}: "
+                         f"write {name} = {cables[n - 1][name]} (the cable that owns the point)")
+        else:
+            owner[k - 1] = n - 1
+    for i, j in enumerate(owner):
+        if j == i:
+            continue
+        if points[j] is None or (points[i] is None and key in cables[i]):
+            continue  # the owner's (or this cable's) problem with its point was said
+        if points[i] is None:
+            points[i] = points[j].copy()
+        elif np.linalg.norm(points[i] - points[j]) >= SHARED_TOLERANCE:
+            problems.add(where("cables", i + 1, key), f"cable {i + 1}'s {key} {points[i].tolist()} is not cable {j + 1}'s "
+                         f"{points[j].tolist()}, which {name} = {j + 1} says it shares: give the same point or leave '{key}' out")
+    return owner
 
 
 def _array_of_tables(doc: dict, table: str, problems, where) -> list[dict] | None:
@@ -490,6 +538,10 @@ def robot_to_dict(robot: Robot) -> dict:
         {"anchor": [float(v) for v in a], "attachment": [float(v) for v in b], "offset": float(dl)}
         for a, b, dl in zip(robot.anchors, robot.attachments, robot.offsets)
     ]
+    for field, key in (("anchors", "anchor_of"), ("attachments", "attachment_of")):
+        for i, j in enumerate(robot.shared_of(field)):
+            if j != i:
+                doc["cables"][i][key] = int(j) + 1
     if robot.pulley_radius is not None:
         for cable, r, v in zip(doc["cables"], robot.pulley_radius, robot.pulley_axis):
             if r > 0:

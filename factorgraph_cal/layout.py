@@ -150,25 +150,81 @@ class ParameterLayout:
     """Names of the components held at nominal by the gauge."""
     targets: int = 0
     """Tracker targets (variables of each group that is not per cable)."""
+    shared: tuple = ()
+    """((group name, owner per cable), …) of the groups whose cables share points (Robot.sharing): cable i
+    uses the variable of cable owner[i], and only the owners' variables are parameters (a5 for a5 = a6)."""
+    present: tuple = ()
+    """((group name, cables), …): the 0-based cables whose variables a list of names holds, where it
+    skips some (from_names of a robot with shared points, read without its sharing)."""
 
-    def count(self, g: ParameterGroup) -> int:
-        """Variables of group ``g``: m, or the number of targets."""
+    def owners(self, g: ParameterGroup) -> np.ndarray | None:
+        """Per cable, the cable whose variable of ``g`` it uses; None where every cable has its own."""
+        found = dict(self.shared).get(g.name)
+        return None if found is None else np.asarray(found, int)
+
+    def cables(self, g: ParameterGroup) -> list[int]:
+        """The 0-based cables (targets) whose variables of ``g`` are parameters, in order: every one,
+        or the owners of shared points."""
+        of = self.owners(g)
+        if of is None:
+            found = dict(self.present).get(g.name)
+            return list(range(self.count_all(g))) if found is None else list(found)
+        return np.flatnonzero(of == np.arange(len(of))).tolist()
+
+    def count_all(self, g: ParameterGroup) -> int:
+        """Cables (or targets) of group ``g``, shared or not: m, or the number of targets."""
         return self.m if g.per_cable else self.targets
 
+    def count(self, g: ParameterGroup) -> int:
+        """Variables of group ``g``: m (fewer where cables share points), or the number of targets."""
+        return len(self.cables(g)) if self.owners(g) is not None or g.name in dict(self.present) else self.count_all(g)
+
+    def key_of(self, g: ParameterGroup, i: int) -> int:
+        """GTSAM key of cable i's variable of ``g``: its owner's where it shares a point."""
+        of = self.owners(g)
+        return g.key(i if of is None else int(of[i]))
+
+    def group_names(self, g: ParameterGroup) -> list[str]:
+        """The parameter names of ``g``'s variables (group.names, without the cables that share another's point)."""
+        shared = self.owners(g) is not None or g.name in dict(self.present)
+        return [n for i in self.cables(g) for n in g.names_of(i)] if shared else g.names(self.count(g))
+
+    def field_values(self, values: gtsam.Values, g: ParameterGroup) -> np.ndarray:
+        """``g``'s Robot field from ``values`` in user sign, every cable's (a shared point repeated), (m,) or (m, 3)."""
+        of = self.owners(g)
+        if of is None:
+            return g.of_values(values, self.count_all(g))
+        own = {i: g.read(values, i) for i in self.cables(g)}
+        out = np.array([own[int(j)] for j in of])
+        return out[:, 0] if not g.axes else out
+
+    def share_label(self, g: ParameterGroup, i: int) -> str:
+        """The label of cable i's variable of ``g`` naming every cable that shares it: 'a5 = a6', or 'a3'."""
+        of = self.owners(g)
+        if of is None:
+            return g.name_of(i)
+        return " = ".join(g.name_of(int(j)) for j in np.flatnonzero(of == of[i]))
+
     @classmethod
-    def from_names(cls, names, held=()) -> "ParameterLayout":
-        """The layout a list of parameter names was made by (e.g. results.json's covariance names)."""
+    def from_names(cls, names, held=(), shared=(), m: int | None = None) -> "ParameterLayout":
+        """The layout a list of parameter names was made by (e.g. results.json's covariance names);
+        ``shared`` and ``m`` as the layout had them, where cables share points."""
         names = list(names)
-        groups, m, targets = [], 0, 0
+        groups, m_seen, targets, seen = [], 0, 0, {}
         for n in names:
             g = parameter_group(n)
+            seen.setdefault(g.name, set()).add(int(_NAME.fullmatch(n).group(2)) - 1)
             if g not in groups:
                 groups.append(g)
             if g.per_cable:
-                m = max(m, int(_NAME.fullmatch(n).group(2)))
+                m_seen = max(m_seen, int(_NAME.fullmatch(n).group(2)))
             else:
                 targets = max(targets, int(_NAME.fullmatch(n).group(2)))
-        layout = cls(tuple(groups), m, tuple(held), targets)
+        shared = tuple((name, tuple(of)) for name, of in shared if any(g.name == name for g in groups))
+        m = m_seen if m is None else m  # the offsets are never shared: dl1 … dlm
+        present = tuple((g.name, tuple(sorted(seen[g.name]))) for g in groups
+                        if g.per_cable and g.name not in dict(shared) and len(seen[g.name]) < m)  # a shared point named once
+        layout = cls(tuple(groups), m, tuple(held), targets, shared, present)
         if layout.names != names:
             raise ValueError(f"parameter names out of order or incomplete: {' '.join(names[:6])} …")
         return layout
@@ -176,12 +232,12 @@ class ParameterLayout:
     @cached_property
     def names(self) -> list[str]:
         """a1.x … am.z, dl1 … dlm, b1.x … (the groups' names, in order)."""
-        return [n for g in self.groups for n in g.names(self.count(g))]
+        return [n for g in self.groups for n in self.group_names(g)]
 
     @cached_property
     def keys(self) -> list[int]:
         """GTSAM keys of the variables, in names order (one key per variable: 3 or 1 names each)."""
-        return [g.key(i) for g in self.groups for i in range(self.count(g))]
+        return [g.key(i) for g in self.groups for i in self.cables(g)]
 
     @cached_property
     def signs(self) -> np.ndarray:
@@ -222,26 +278,25 @@ class ParameterLayout:
     def names_of_key(self, key: int) -> list[str]:
         """The parameter names of the variable with GTSAM key ``key`` ([] when it is not one of them)."""
         for g in self.groups:
-            for i in range(self.count(g)):
+            for i in self.cables(g):
                 if g.key(i) == key:
-                    names = g.names(self.count(g))
-                    return names[i * g.dim:(i + 1) * g.dim]
+                    return g.names_of(i)
         return []
 
     def parse(self, name: str) -> tuple[ParameterGroup, int, int | None]:
         """(group, cable index 0-based, axis index or None for a scalar) of a parameter name."""
         g, found = parameter_group(name), _NAME.fullmatch(name)
-        if g not in self.groups or not 1 <= int(found.group(2)) <= self.count(g) or (found.group(3) or "") not in (g.axes or [""]):
+        if g not in self.groups or int(found.group(2)) - 1 not in self.cables(g) or (found.group(3) or "") not in (g.axes or [""]):
             raise ValueError(f"not a parameter of this layout: {name!r}")
         return g, int(found.group(2)) - 1, (g.axes.index(found.group(3)) if found.group(3) else None)
 
     def vector(self, values: gtsam.Values) -> np.ndarray:
         """The parameters in ``values``, names order, user signs."""
-        return np.concatenate([g.read(values, i) for g in self.groups for i in range(self.count(g))])
+        return np.concatenate([g.read(values, i) for g in self.groups for i in self.cables(g)])
 
     def of_robot(self, robot) -> np.ndarray:
         """The same parameters of a Robot (each group's field), names order."""
-        return np.concatenate([np.asarray(getattr(robot, g.robot_field), float).ravel() for g in self.groups])
+        return np.concatenate([np.asarray(getattr(robot, g.robot_field), float)[self.cables(g)].ravel() for g in self.groups])
 
     def parameter_values(self, values: gtsam.Values) -> gtsam.Values:
         """A Values holding only the parameter variables of ``values``."""
@@ -249,7 +304,7 @@ class ParameterLayout:
 
         out = gtsam.Values()
         for g in self.groups:
-            for i in range(self.count(g)):
+            for i in self.cables(g):
                 out.insert(g.key(i), g.stored(values, i))
         return out
 

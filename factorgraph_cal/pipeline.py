@@ -93,17 +93,18 @@ def check_options(robot: Robot, method, self_calibration, robust, estimate, sche
 def degrees_of_freedom(problem: Problem) -> int:
     """Measurement rows (cables, tracker, priors) minus free unknowns (parameters not held, poses)."""
     meas, m = problem.measurements, problem.robot.m
+    na = len(problem.robot.distinct("anchors"))  # one prior per anchor variable (cables may share one)
     rows = len(meas) * m
     if not problem.poses_fixed and not problem.self_calibration:
         rows += 6 * int(meas.has_tracker.sum())
     if problem.method == "chi2":
-        rows += 4 * m + (3 * m if problem.estimate_attachments else 0)
+        rows += 3 * na + m + (3 * len(problem.robot.distinct("attachments")) if problem.estimate_attachments else 0)
     if problem.uses_targets:
         rows += 3 * int(meas.seen_targets.sum())
         if problem.method == "chi2" and problem.estimate_targets:
             rows += 3 * problem.robot.n_targets
     if problem.estimate_frame:  # its ties: the references, or anchor priors (chi2 counted them already)
-        rows += 3 * len(problem.references) if problem.references else (0 if problem.method == "chi2" else 3 * m)
+        rows += 3 * len(problem.references) if problem.references else (0 if problem.method == "chi2" else 3 * na)
     rows += m * (problem.estimate_pulleys + problem.estimate_stiffness)  # their priors, whatever the method
     layout = problem.layout
     unknowns = (len(layout.names) - len(layout.held) + (0 if problem.poses_fixed else 6 * len(meas))
@@ -116,12 +117,12 @@ def choose_gauges(robot: Robot, method: str, self_calibration: bool, attachments
     otherwise. The note says why the paper's choice was not taken, when it was not."""
     if not (self_calibration and method == "wls"):
         return None, None, None
-    gauge = choose_gauge(robot.anchors)
+    gauge = choose_gauge(robot.anchors, robot.distinct("anchors"))
     note = None
     if gauge.held != PAPER_CHOICE:
         note = (f"the paper's a1.x a1.y a1.z a2.y a2.z a3.z is {gauge.paper_choice_ratio:.1e} times as well conditioned "
                 f"as the best choice here (a1, a2, a3 nearly aligned or sharing a post): held {' '.join(gauge.names())} instead")
-    return gauge, (choose_gauge(robot.attachments) if attachments else None), note
+    return gauge, (choose_gauge(robot.attachments, robot.distinct("attachments")) if attachments else None), note
 
 
 def calibration_problem(robot: Robot, measurements: Measurements | None, method: str, self_calibration: bool,

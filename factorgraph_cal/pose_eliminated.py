@@ -135,8 +135,8 @@ def information(problem: Problem, robot: Robot, P, R, rows, columns, tracker=Non
             exact, at_tracker = pose_elimination.residual_informations(problem, robot, P, R, [tracker, None])
         J = pose_elimination.cable_jacobian(problem, robot, P, R, list(rows) + list(columns))  # (K, m, dr + dc)
     dr = sum(p.group.dim for p in rows)
-    r = pose_elimination.names_index(rows, m).ravel()
-    c = pose_elimination.names_index(columns, m).ravel() if columns else np.zeros(0, int)
+    r = pose_elimination.names_index(rows, m, robot).ravel()
+    c = pose_elimination.names_index(columns, m, robot).ravel() if columns else np.zeros(0, int)
     Jr = J[..., :dr]
     return (pose_elimination.cable_blocks(exact, Jr, Jr, r, r), pose_elimination.cable_blocks(at_tracker, Jr, J[..., dr:], r, c),
             pose_elimination.cable_blocks(exact[:1], Jr[:1], Jr[:1], r, r))

@@ -64,7 +64,7 @@ def pulley_batch(problem, cg):
 
     robot = problem.robot
     if (not problem.cable_model or problem.poses_fixed or problem.estimate_attachments or problem.estimate_pulleys
-            or problem.estimate_stiffness):
+            or problem.estimate_stiffness or robot.sharing):  # shared points: the factors' own (deduplicated) keys
         return None
     rows = [(index, k) for index, k, cable in cg.cable_factors if cable is None]
     if len(rows) != len(problem.measurements):

@@ -130,8 +130,8 @@ def figure_robot(doc: ResultsFile) -> Figure:
     b = np.array([c.attachment for c in doc.cables])
     extent = np.ptp(anchors, axis=0).max()
     blocks = []
-    for i in range(len(anchors)):
-        idx = [names.index(n) for n in ANCHORS.names_of(i)]
+    for i, c in enumerate(doc.cables):  # a shared anchor: its one variable's block
+        idx = [names.index(n) for n in ANCHORS.names_of(i if c.anchor_of is None else c.anchor_of - 1)]
         blocks.append(C[np.ix_(idx, idx)])
     largest = max(np.sqrt(max(np.linalg.eigvalsh(B).max(), 0)) for B in blocks) * ELLIPSOID_SIGMAS
     scale = 0.08 * extent / largest if largest > 0 else 1.0
@@ -339,13 +339,19 @@ def parameter_rows(doc: ResultsFile) -> list[list[str]]:
     unc = doc.uncertainty
     held = set(doc.gauge or [])
     rows = []
+    of = {ANCHORS: [i if c.anchor_of is None else c.anchor_of - 1 for i, c in enumerate(doc.cables)],
+          ATTACHMENTS: [i if c.attachment_of is None else c.attachment_of - 1 for i, c in enumerate(doc.cables)]}
     for i, c in enumerate(doc.cables):
         groups = [(ANCHORS, doc.nominal.anchors[i], c.anchor, unc.anchor)]
         if ATTACHMENTS.name in doc.estimate:
             groups.append((ATTACHMENTS, doc.nominal.attachments[i], c.attachment, unc.attachment))
         for group, nom, ide, prior in groups:
+            if of[group][i] != i:
+                continue  # a point shared with an earlier cable: listed once, under its owner
+            sharing = [k for k, o in enumerate(of[group]) if o == i]
             for j, name in enumerate(group.names_of(i)):
-                rows.append(_param_row(name, nom[j], ide[j], sig.get(name, 0.0), prior, name in held))
+                label = " = ".join(group.name_of(k, name.split(".")[1]) for k in sharing)  # 'a5.x = a6.x': one variable
+                rows.append(_param_row(label, nom[j], ide[j], sig.get(name, 0.0), prior, name in held))
         name = OFFSETS.name_of(i)
         rows.append(_param_row(name, doc.nominal.offsets[i], c.offset, sig.get(name, 0.0), unc.offset, False))
     if TARGETS.name in doc.estimate and doc.targets:  # the tracker's targets p_j, platform frame

@@ -83,18 +83,23 @@ def _pct(initial, final) -> dict | None:
 
 def cables_table(robot, names: list[str], sigmas) -> list[dict]:
     """Per cable: anchor, offset, attachment and their σ (0 where not estimated or held); with
-    pulleys the radius (m), with elastic cables the stiffness EA (N), each with its σ."""
+    pulleys the radius (m), with elastic cables the stiffness EA (N), each with its σ. A cable that
+    shares another's point has ``anchor_of`` / ``attachment_of`` (1-based) and that point's σ: one variable."""
     sig = dict(zip(names, sigmas))
+    a_of, b_of = robot.shared_of("anchors"), robot.shared_of("attachments")
     out = []
     for i in range(robot.m):
         row = {
             "anchor": robot.anchors[i].tolist(),
-            "anchor_sigma": [float(sig.get(n, 0.0)) for n in ANCHORS.names_of(i)],
+            "anchor_sigma": [float(sig.get(n, 0.0)) for n in ANCHORS.names_of(int(a_of[i]))],
             "offset": float(robot.offsets[i]),
             "offset_sigma": float(sig.get(OFFSETS.name_of(i), 0.0)),
             "attachment": robot.attachments[i].tolist(),
-            "attachment_sigma": [float(sig.get(n, 0.0)) for n in ATTACHMENTS.names_of(i)],
+            "attachment_sigma": [float(sig.get(n, 0.0)) for n in ATTACHMENTS.names_of(int(b_of[i]))],
         }
+        for key, of in (("anchor_of", a_of), ("attachment_of", b_of)):
+            if of[i] != i:
+                row[key] = int(of[i]) + 1
         if robot.pulley_radius is not None:
             row.update(pulley_radius=float(robot.pulley_radius[i]), pulley_radius_sigma=float(sig.get(RADII.name_of(i), 0.0)))
         if robot.stiffness is not None:
@@ -294,8 +299,9 @@ def summary(result: Result) -> str:
     lines.append(f"  {'cable':<6s}{'x':>10s}{'y':>10s}{'z':>10s}  {'x':>9s}{'y':>9s}{'z':>9s}  {'(m)':>10s}{'(mm)':>9s}")
     for i, c in enumerate(cables_table(result.robot, result.names, result.sigmas)):
         a, s = c["anchor"], c["anchor_sigma"]
+        shared = f"  (= a{c['anchor_of']}: one point)" if "anchor_of" in c else ""
         lines.append(f"  {i + 1:<6d}{a[0]:10.4f}{a[1]:10.4f}{a[2]:10.4f}  {s[0] / MM:9.2f}{s[1] / MM:9.2f}{s[2] / MM:9.2f}"
-                     f"  {c['offset']:10.4f}{c['offset_sigma'] / MM:9.2f}")
+                     f"  {c['offset']:10.4f}{c['offset_sigma'] / MM:9.2f}{shared}")
     if result.covariance.considered:
         lines.append(f"  σ {result.covariance.considered_text()} (not estimated; consider covariance)")
     sig, layout = result.covariance.sigma_of(), ParameterLayout.from_names(result.covariance.names)
@@ -335,6 +341,10 @@ class CableRow:
     """Axial stiffness EA_i (N), identified or nominal; None for inextensible cables."""
     stiffness_sigma: float | None = None
     """Its σ (N), 0 where not estimated."""
+    anchor_of: int | None = None
+    """The cable (1-based) whose anchor this one shares: one variable, its σ that one's; None: its own."""
+    attachment_of: int | None = None
+    """The cable (1-based) whose attachment this one shares; None: its own."""
 
 
 @dataclass(frozen=True)

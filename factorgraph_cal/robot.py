@@ -115,6 +115,12 @@ class Robot:
     references: dict = field(default_factory=dict, compare=False)
     """Reference points of the frame, name → position in the base frame (m), shape (3,) (robot file
     ``[[references]]``): measured by the tracker, they tie its frame to the base frame."""
+    anchor_of: np.ndarray | None = None
+    """Per cable, the 0-based cable whose anchor it shares (its own index where it has its own), shape (m,)
+    (robot file ``anchor_of``): cables from one point of the frame, one variable calibrated once.
+    None: every anchor is its own."""
+    attachment_of: np.ndarray | None = None
+    """Per cable, the 0-based cable whose platform attachment it shares, as ``anchor_of``. None: every one its own."""
 
     @property
     def m(self) -> int:
@@ -132,6 +138,24 @@ class Robot:
             pulley_radius=self.pulley_radius if pulley_radius is None else np.asarray(pulley_radius, float),
             stiffness=self.stiffness if stiffness is None else np.asarray(stiffness, float),
         )
+
+    def shared_of(self, field: str) -> np.ndarray:
+        """Per cable, the cable whose point of ``field`` ('anchors' or 'attachments') it uses, shape (m,):
+        arange(m) where every point is its own."""
+        of = {"anchors": self.anchor_of, "attachments": self.attachment_of}.get(field)
+        return np.arange(self.m) if of is None else np.asarray(of, int)
+
+    def distinct(self, field: str) -> np.ndarray:
+        """The cables that own a point of ``field`` (their own index in ``shared_of``), in cable order:
+        one variable each."""
+        of = self.shared_of(field)
+        return np.flatnonzero(of == np.arange(self.m))
+
+    @property
+    def sharing(self) -> tuple:
+        """((field, owner per cable), …) of the fields with a shared point, hashable (ParameterLayout.shared)."""
+        return tuple((f, tuple(int(i) for i in self.shared_of(f))) for f in ("anchors", "attachments")
+                     if getattr(self, f[:-1] + "_of") is not None and (self.shared_of(f) != np.arange(self.m)).any())
 
     @property
     def n_targets(self) -> int:

@@ -53,9 +53,9 @@ def perturb(robot: Robot, rng: np.random.Generator) -> Robot:
     cable stiffness too, where the robot has them and [uncertainty] states their σ; the stiffness σ
     is relative)."""
     u = robot.uncertainty
-    out = robot.with_parameters(
-        anchors=robot.anchors + rng.normal(0, u.anchor, robot.anchors.shape),
-        attachments=robot.attachments + rng.normal(0, u.attachment, robot.attachments.shape),
+    out = robot.with_parameters(  # a point cables share is one point: moved once (its owner's draw)
+        anchors=robot.anchors + rng.normal(0, u.anchor, robot.anchors.shape)[robot.shared_of("anchors")],
+        attachments=robot.attachments + rng.normal(0, u.attachment, robot.attachments.shape)[robot.shared_of("attachments")],
         offsets=robot.offsets + rng.normal(0, u.offset, robot.m),
     )
     if robot.has_pulleys and u.pulley_radius is not None:

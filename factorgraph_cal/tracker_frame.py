@@ -177,7 +177,7 @@ def base_frame_jacobian(problem: Problem, values: gtsam.Values) -> np.ndarray:
     n = len(names)
     J = np.zeros((n, 6 + n))
     J[:, 6:] = np.eye(n)
-    for i in range(problem.robot.m):
+    for i in problem.robot.distinct("anchors"):  # one variable per anchor point (cables may share one)
         a = values.atPoint3(ANCHORS.key(i))
         rows = [names.index(f"{ANCHORS.prefix}{i + 1}.{c}") for c in ANCHORS.axes]
         J[rows, :3] = RW @ -skew(a)
@@ -196,7 +196,7 @@ def to_base_frame(problem: Problem, values: gtsam.Values, joint: np.ndarray) -> 
     4 at σ_ρ = 0.1 µm, 40 at 0.03 µm without it)."""
     W = values.atPose3(FRAME_KEY)
     out = gtsam.Values(values)
-    for i in range(problem.robot.m):
+    for i in problem.robot.distinct("anchors"):
         out.update(ANCHORS.key(i), W.transformFrom(values.atPoint3(ANCHORS.key(i))))
     for k in range(0 if problem.poses_fixed else len(problem.measurements)):
         out.update(pose_key(k), W.compose(values.atPose3(pose_key(k))))
@@ -206,7 +206,7 @@ def to_base_frame(problem: Problem, values: gtsam.Values, joint: np.ndarray) -> 
                          tuple(n for n, _, _ in problem.references))
     J = base_frame_jacobian(problem, values)
     base = J @ joint @ J.T
-    anchors = np.array([out.atPoint3(ANCHORS.key(i)) for i in range(problem.robot.m)])
+    anchors = problem.layout.field_values(out, ANCHORS)
     curvature = consider.frame_curvature(problem, base, anchors=anchors)  # tied by the anchors' priors: W's rotation, to second order
     return out, base if curvature is None else base + curvature, frame
 

@@ -121,4 +121,26 @@ def fixed_pose_configuration_factor(anchor_keys, offset_keys, attachment_keys, p
                     H[2 * m + i] = Hb
         return length + beta - rho
 
-    return gtsam.CustomFactor(noise, gtsam.KeyVector(keys), error)
+    return deduplicated_factor(noise, keys, error)
+
+
+def deduplicated_factor(noise, keys, error) -> gtsam.CustomFactor:
+    """A CustomFactor on the distinct keys of ``keys`` (cables that share a point give its key twice):
+    ``error`` fills one Jacobian per position of ``keys``, and a key's Jacobian is the sum of its
+    positions' (the residual depends on the one variable through each cable). GTSAM's factors take
+    each key once."""
+    unique = list(dict.fromkeys(keys))
+    if len(unique) == len(keys):
+        return gtsam.CustomFactor(noise, gtsam.KeyVector(keys), error)
+    positions = [[p for p, k in enumerate(keys) if k == u] for u in unique]
+
+    def merged(this, values, H):
+        if H is None:
+            return error(this, values, None)
+        full = [None] * len(keys)
+        e = error(this, values, full)
+        for j, where in enumerate(positions):
+            H[j] = full[where[0]] if len(where) == 1 else sum(full[p] for p in where)
+        return e
+
+    return gtsam.CustomFactor(noise, gtsam.KeyVector(unique), merged)

@@ -28,6 +28,8 @@ from __future__ import annotations
 import gtsam
 import numpy as np
 
+from .cable import deduplicated_factor
+
 
 def _skew_rows(b: np.ndarray) -> np.ndarray:
     """[b_i]× for every row of b (m, 3) → (m, 3, 3)."""
@@ -161,7 +163,7 @@ def cable_model_factor(pose_key, anchor_keys, offset_keys, attachment_keys, rho,
                     H[at_k + i] = Hk[i]
         return L - unstretched * s
 
-    return gtsam.CustomFactor(noise, gtsam.KeyVector(keys), error)
+    return deduplicated_factor(noise, keys, error)
 
 
 def pulley_configuration_factor(pose_key, anchor_keys, offset_keys, attachment_keys, rho, attachments, radii, axes, noise,
