@@ -272,7 +272,7 @@ def robot_from_toml(text: str, path="robot.toml", extra_keys=()) -> Robot:
     linear_mass = _per_cable(doc, cables, "linear_mass", problems, where)
     anchor_of = _shared_points(cables, "anchor", anchors, problems, where)
     attachment_of = _shared_points(cables, "attachment", attachments, problems, where)
-    own = range(len(anchors)) if anchor_of is None else np.flatnonzero(anchor_of == np.arange(len(anchors)))
+    own = [i for i, c in enumerate(cables) if "anchor_of" not in c]  # one message per condition: a bad anchor_of was said
     for i in own:
         for j in (j for j in own if j > i):
             if anchors[i] is not None and anchors[j] is not None and np.linalg.norm(anchors[i] - anchors[j]) < SHARED_TOLERANCE:
