@@ -3,6 +3,7 @@ cables pull on (NIST's RoboCrane, the octahedral crane: 3 anchors and 3 attachme
 2 of its 6 cables). A shared point is one variable: declared in the robot file (anchor_of /
 attachment_of) or found on CASPR import, calibrated once with its covariance, and listed once."""
 import json
+import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -11,7 +12,7 @@ import pytest
 from scipy.stats import chi2
 
 from conftest import run_cli
-from factorgraph_cal.caspr import import_caspr
+from factorgraph_cal.caspr import export_caspr, import_caspr
 from factorgraph_cal.covariance import Covariance
 from factorgraph_cal.design import design_problem, predicted_covariance
 from factorgraph_cal.design_study import measure
@@ -21,7 +22,7 @@ from factorgraph_cal.kinematics import forward_kinematics
 from factorgraph_cal.plan import make_plan
 from factorgraph_cal.report import parameter_rows
 from factorgraph_cal.results import load_results, write_results
-from factorgraph_cal.robot import is_wrench_feasible, jacobian_classical
+from factorgraph_cal.robot import is_wrench_feasible, jacobian_classical, unwound_lengths
 from factorgraph_cal.simulate import simulate
 from factorgraph_cal.solve import calibrate
 from test_caspr import bodies_file, cables_file
@@ -174,6 +175,22 @@ def test_caspr_import_of_a_robocrane_shares_the_points_and_says_so(octahedral, t
     messages = []
     import_caspr(cables, tmp_path / "again.toml", bodies, messages=messages)
     assert len(messages) == 6
+    exported, _ = export_caspr(robot, tmp_path / "out")  # every cable's own point written: read back shared again
+    assert load_robot(import_caspr(exported, tmp_path / "back.toml")).sharing == octahedral.sharing
+
+
+def test_calibrate_on_the_command_line(tmp_path):
+    """simulate, calibrate and the summary on a robot file with shared points, as a user runs them."""
+    (tmp_path / "octahedral.toml").write_text(octahedral_toml())
+    run = run_cli("simulate", tmp_path / "octahedral.toml", "--out", tmp_path / "sim", "--configs", 30, "--outliers", 0)
+    assert run.returncode == 0, run.stderr
+    run = run_cli("calibrate", tmp_path / "sim" / "robot.toml", tmp_path / "sim" / "measurements.csv", "--out", tmp_path / "out",
+                  "--robust", "none")
+    assert run.returncode == 0, run.stderr
+    rows = [line.split() for line in run.stdout.splitlines() if line.strip().startswith(("1 ", "2 ", "6 "))]
+    assert [r[0] for r in rows] == ["1", "2", "6"] and rows[1][1:7] == rows[0][1:7]  # cable 2's anchor and σ: cable 1's
+    assert run.stdout.count("one point)") == 3 and "(= a5: one point)" in run.stdout
+    assert load_robot(tmp_path / "out" / "robot.toml").sharing == robot_from_toml(octahedral_toml(), "o.toml").sharing
 
 
 # ---------------------------------------------------------------- FK, calibration
@@ -182,8 +199,11 @@ def test_fk_on_shared_points(octahedral):
     data = simulate(octahedral, configs=20, validation=0, outliers=0, seed=2)
     truth = data.true_robot
     assert (truth.anchors[1] == truth.anchors[0]).all() and (truth.attachments[5] == truth.attachments[0]).all()
-    fk = forward_kinematics(truth, data.measurements.rho)
-    assert np.abs(fk.positions - data.true_positions).max() < 1e-3  # σ_ρ 0.1 mm, 6 cables: no redundancy
+    rho = unwound_lengths(truth, data.true_positions, data.true_rotations)  # exact lengths: FK from home recovers the poses
+    fk = forward_kinematics(truth, rho)
+    assert np.abs(fk.positions - data.true_positions).max() < 1e-9 and np.abs(fk.rotations - data.true_rotations).max() < 1e-9
+    noisy = forward_kinematics(truth, data.measurements.rho)  # σ_ρ 0.1 mm, 6 cables: no redundancy, the pose takes the noise
+    assert np.abs(noisy.positions - data.true_positions).max() < 0.01
 
 
 @pytest.fixture(scope="module")
@@ -309,3 +329,48 @@ def test_plan_predicts_what_calibrate_reports_with_shared_points(octahedral):
     at_solution = predicted_covariance(replace(design_problem(nominal, "odr", False), robot=result.robot),
                                        result.poses.positions, result.poses.rotations)
     np.testing.assert_allclose(result.sigmas, np.sqrt(np.diag(at_solution)), rtol=1e-4)
+
+
+def test_a_served_session_with_shared_points_matches_batch_across_a_restart(tmp_path):
+    """The service, a real server process: a session on the octahedral crane's robot file tracks, its
+    estimate has one variable per shared point and is batch's, the same after a restart (replay), and
+    its report is drawn."""
+    import httpx
+    import pandas as pd
+
+    from factorgraph_cal.io import load_measurements
+    from servers import Server
+
+    robot_text = octahedral_toml()
+    data = simulate(robot_from_toml(robot_text, "o.toml"), configs=30, validation=0, outliers=0, seed=3)
+    (tmp_path / "sim").mkdir()
+    data.write(tmp_path / "sim")
+    nominal_text = (tmp_path / "sim" / "robot.toml").read_text()
+    rows = pd.read_csv(tmp_path / "sim" / "measurements.csv", dtype=str, keep_default_na=False).to_dict(orient="records")
+    nominal = load_robot(tmp_path / "sim" / "robot.toml")
+    batch = calibrate(nominal, load_measurements(tmp_path / "sim" / "measurements.csv", nominal.m), method="odr", robust="none")
+    server = Server(tmp_path / "store.sqlite").start()
+    try:
+        with httpx.Client(base_url=server.url, timeout=120) as c:
+            created = c.post("/sessions", json={"robot": nominal_text, "method": "odr", "robust": "none"})
+            assert created.status_code == 201, created.text
+            sid = created.json()["id"]
+            assert c.post(f"/sessions/{sid}/configurations", json={"configurations": rows}).status_code == 200
+            before = c.get(f"/sessions/{sid}/estimate").json()
+            assert before["state"] == "tracking" and before["covariance"]["names"] == batch.names
+            assert before["cables"][1]["anchor_of"] == 1
+            anchors = np.array([cable["anchor"] for cable in before["cables"]])
+            assert np.abs(anchors - batch.robot.anchors).max() < 1e-6
+            report = c.get(f"/sessions/{sid}/report")
+            assert report.status_code == 200 and "a1.x = a2.x" in report.text
+        server.stop()
+        server.start()
+        with httpx.Client(base_url=server.url, timeout=120) as c:
+            for _ in range(200):  # the store is replayed in the background
+                after = c.get(f"/sessions/{sid}/estimate").json()
+                if after.get("configurations") == 30 and after.get("state") == "tracking":
+                    break
+                time.sleep(0.05)
+            np.testing.assert_allclose(np.array([cable["anchor"] for cable in after["cables"]]), anchors, atol=1e-9)
+    finally:
+        server.stop()
