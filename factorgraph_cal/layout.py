@@ -179,11 +179,6 @@ class ParameterLayout:
         """Variables of group ``g``: m (fewer where cables share points), or the number of targets."""
         return len(self.cables(g)) if self.owners(g) is not None or g.name in dict(self.present) else self.count_all(g)
 
-    def key_of(self, g: ParameterGroup, i: int) -> int:
-        """GTSAM key of cable i's variable of ``g``: its owner's where it shares a point."""
-        of = self.owners(g)
-        return g.key(i if of is None else int(of[i]))
-
     def group_names(self, g: ParameterGroup) -> list[str]:
         """The parameter names of ``g``'s variables (group.names, without the cables that share another's point)."""
         shared = self.owners(g) is not None or g.name in dict(self.present)
@@ -198,17 +193,10 @@ class ParameterLayout:
         out = np.array([own[int(j)] for j in of])
         return out[:, 0] if not g.axes else out
 
-    def share_label(self, g: ParameterGroup, i: int) -> str:
-        """The label of cable i's variable of ``g`` naming every cable that shares it: 'a5 = a6', or 'a3'."""
-        of = self.owners(g)
-        if of is None:
-            return g.name_of(i)
-        return " = ".join(g.name_of(int(j)) for j in np.flatnonzero(of == of[i]))
-
     @classmethod
-    def from_names(cls, names, held=(), shared=(), m: int | None = None) -> "ParameterLayout":
+    def from_names(cls, names, held=()) -> "ParameterLayout":
         """The layout a list of parameter names was made by (e.g. results.json's covariance names);
-        ``shared`` and ``m`` as the layout had them, where cables share points."""
+        a group that names a shared point once (a1 for a1 = a2) holds the cables it names (``present``)."""
         names = list(names)
         groups, m_seen, targets, seen = [], 0, 0, {}
         for n in names:
@@ -220,11 +208,10 @@ class ParameterLayout:
                 m_seen = max(m_seen, int(_NAME.fullmatch(n).group(2)))
             else:
                 targets = max(targets, int(_NAME.fullmatch(n).group(2)))
-        shared = tuple((name, tuple(of)) for name, of in shared if any(g.name == name for g in groups))
-        m = m_seen if m is None else m  # the offsets are never shared: dl1 … dlm
+        m = m_seen  # the offsets are never shared: dl1 … dlm
         present = tuple((g.name, tuple(sorted(seen[g.name]))) for g in groups
-                        if g.per_cable and g.name not in dict(shared) and len(seen[g.name]) < m)  # a shared point named once
-        layout = cls(tuple(groups), m, tuple(held), targets, shared, present)
+                        if g.per_cable and len(seen[g.name]) < m)  # a shared point named once
+        layout = cls(tuple(groups), m, tuple(held), targets, (), present)
         if layout.names != names:
             raise ValueError(f"parameter names out of order or incomplete: {' '.join(names[:6])} …")
         return layout

@@ -851,6 +851,11 @@ def _results_file(d: Path, doc: _Keys, version: int) -> ResultsFile:
         raise cov.error("names", str(exc)) from None
     if layout.m != m:
         raise cov.error("names", f"parameters of {layout.m} cables, but the file has {m} in cables")
+    for group, key in ((ANCHORS, "anchor_of"), (ATTACHMENTS, "attachment_of")):  # a shared point is named once, by its owner
+        own = [i for i, c in enumerate(cables) if getattr(c, key) is None]
+        if layout.has(group.name) and layout.cables(group) != own:
+            raise cov.error("names", f"{group.name} of cables {', '.join(str(i + 1) for i in layout.cables(group))}, but cables "
+                            f"has its own {group.name[:-1]} at {', '.join(str(i + 1) for i in own)} ({key})")
     if layout.targets > len(targets or []):
         raise cov.error("names", f"parameters of {layout.targets} targets, but the file has {len(targets or [])} in targets")
     estimate = doc.get("estimate", list[str])

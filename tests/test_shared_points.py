@@ -125,19 +125,21 @@ BAD = {  # cable 2's (or 4's) anchor_of line replaced: the one message, naming i
     "out of range": (2, "anchor_of = 9", "9 is not a cable of this robot (1 to 6)"),
     "not a number": (2, 'anchor_of = "1"', "'1' is not a cable number (1 to 6)"),
     "a chain": (4, "anchor_of = 2", "cable 2 shares its anchor with cable 1: write anchor_of = 1 (the cable that owns the point)"),
+    "an attachment chain": (6, "attachment_of = 3", "cable 3 shares its attachment with cable 2: write attachment_of = 2 (the cable that owns the point)"),
 }
 
 
 @pytest.mark.parametrize("case", BAD, ids=list(BAD))
 def test_bad_sharing_is_refused_naming_the_line(case):
     cable, line, message = BAD[case]
+    key = line.split(" =")[0]
     text = octahedral_toml().split("[[cables]]")
-    text[cable] = text[cable].replace(f"anchor_of = {ANCHOR_OF[cable]}", line)
+    text[cable] = text[cable].replace(f"{key} = {(ANCHOR_OF if key == 'anchor_of' else ATTACHMENT_OF)[cable]}", line)
     text = "[[cables]]".join(text)
     with pytest.raises(InputError) as err:
         robot_from_toml(text, "r.toml")
     number = [n for n, t in enumerate(text.splitlines(), 1) if t == line][0]
-    assert str(err.value) == f"r.toml: line {number}, cable {cable}, anchor_of: {message}"
+    assert str(err.value) == f"r.toml: line {number}, cable {cable}, {key}: {message}"
 
 
 def test_a_shared_point_stated_otherwise_is_refused():
@@ -258,6 +260,11 @@ def test_results_json_holds_the_shared_anchor_once(odr_runs, tmp_path):
     labels = [r[0] for r in rows]
     assert "a1.x = a2.x" in labels and not any(label.startswith("a2.") for label in labels)
     assert "a5.z = a6.z" in labels
+    del doc["cables"][1]["anchor_of"]  # cable 2 then claims its own anchor, which the covariance does not name
+    (tmp_path / "results.json").write_text(json.dumps(doc))
+    with pytest.raises(InputError) as err:
+        load_results(tmp_path)
+    assert str(err.value).endswith("key covariance.names: anchors of cables 1, 3, 5, but cables has its own anchor at 1, 2, 3, 5 (anchor_of)")
 
 
 def test_the_report_lists_shared_anchors_once(odr_runs, tmp_path):
