@@ -43,6 +43,16 @@ def __getattr__(name: str):
     return value
 
 
+def package_version() -> str:
+    """The installed package's version: the service's OpenAPI version and `factorgraph-cal --version`."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("factorgraph-cal")
+    except PackageNotFoundError:  # a source tree that was never installed
+        return "0+unknown"
+
+
 def __dir__():
     return sorted(set(globals()) | set(__all__))
 

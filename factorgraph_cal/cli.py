@@ -293,12 +293,17 @@ def _cmd_serve(args) -> int:
     from .service import is_loopback, serve
     from .store import StoreUnusable, default_path
 
-    token = os.environ.get(TOKEN_ENV) or None
+    token, source = os.environ.get(TOKEN_ENV), TOKEN_ENV
     if args.token_file:
         try:
-            token = Path(args.token_file).read_text().strip()
+            token, source = Path(args.token_file).read_text(), args.token_file
         except OSError as exc:
             raise UsageError(f"{args.token_file}: cannot read the token file: {exc.strerror}") from None
+    if token is not None:  # surrounding spaces and newlines are not part of a token; one of spaces alone is none
+        token = token.strip()
+        if not token:
+            raise UsageError(f"{source}: the token is empty (or only spaces): give one of at least {MIN_TOKEN} characters, "
+                             "e.g. `openssl rand -hex 32`")
     if token is not None and len(token) < MIN_TOKEN:
         raise UsageError(f"the token has {len(token)} characters: use at least {MIN_TOKEN} (e.g. `openssl rand -hex 32`)")
     if token is None and not is_loopback(args.host):
@@ -596,6 +601,16 @@ COMMANDS = {
 """Command → (one-line help, function adding its arguments, function running it)."""
 
 
+class _Version(argparse.Action):
+    """--version: the installed package's version (the service's OpenAPI version too), read only when asked."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        from . import package_version
+
+        print(f"factorgraph-cal {package_version()}")
+        parser.exit()
+
+
 class _HelpFormatter(argparse.RawDescriptionHelpFormatter):
     """Every option's help ends with its default (unless the text already says it, or there is none)."""
 
@@ -618,6 +633,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     keep their one-line help and are not built, so that nothing they need is imported."""
     parser = argparse.ArgumentParser(prog="factorgraph-cal", description="Calibration of cable-driven parallel robots (GTSAM factor graph).",
                                      epilog=EPILOG, formatter_class=_HelpFormatter)
+    parser.add_argument("--version", action=_Version, nargs=0, help="print the version and exit")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name, (text, add_arguments, run) in COMMANDS.items():
         description = text[0].upper() + text[1:] + ("" if text.endswith(("?", ".")) else ".")

@@ -200,16 +200,24 @@ def _toml_line(text: str, table: str, index: int | None, key: str) -> int | None
     return None
 
 
-def _number(value, problems, where, *, positive=False, nonnegative=False) -> float | None:
-    """The value as a float, or None after recording why it is not an acceptable number."""
+MIN_SIGMA = 1e-9
+"""The smallest [uncertainty] entry (in its unit: m, rad, N, or relative): below it, no instrument
+measures and the weights overflow the solvers (a σ of 1e-300 m)."""
+
+
+def _number(value, problems, where, *, positive=False, nonnegative=False, sigma=False) -> float | None:
+    """The value as a float, or None after recording why it is not an acceptable number. ``sigma``:
+    an uncertainty, at least MIN_SIGMA."""
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         return problems.add(where, f"{value!r} is not a number")
     if not math.isfinite(value):
         return problems.add(where, f"{value!r} is not finite")
-    if positive and value <= 0:
+    if (positive or sigma) and value <= 0:
         return problems.add(where, f"{value!r} must be positive")
     if nonnegative and value < 0:
         return problems.add(where, f"{value!r} must not be negative")
+    if sigma and value < MIN_SIGMA:
+        return problems.add(where, f"{value!r} is below {MIN_SIGMA:g}: not an uncertainty any instrument has")
     return float(value)
 
 
@@ -286,10 +294,10 @@ def robot_from_toml(text: str, path="robot.toml", extra_keys=()) -> Robot:
             if key not in unc:
                 problems.add(where("", None, "uncertainty"), f"[uncertainty] has no '{key}'")
             else:
-                values[key] = _number(unc[key], problems, where("uncertainty", None, key), positive=True)
+                values[key] = _number(unc[key], problems, where("uncertainty", None, key), sigma=True)
         for key in Uncertainty.OPTIONAL_FIELDS:
             if key in unc:
-                values[key] = _number(unc[key], problems, where("uncertainty", None, key), positive=True)
+                values[key] = _number(unc[key], problems, where("uncertainty", None, key), sigma=True)
 
     name = doc.get("name", Path(str(path)).stem)
     if not isinstance(name, str):
@@ -560,8 +568,26 @@ class Table:
         return self.columns[column]
 
 
+DECIMAL = re.compile(r"[+-]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][+-]?[0-9]+)?")
+"""A number in a cell: a plain decimal literal in ASCII digits (1.25, -3, 2.5e-3). Python's float()
+also reads '1_9' as 19, full-width digits and 'inf'; a cell is none of these."""
+NOT_FINITE = re.compile(r"[+-]?(?:inf|infinity|nan)", re.IGNORECASE)
+
+
+def parse_number(text: str) -> tuple[float | None, str | None]:
+    """The one reading of a number written as text (a CSV cell, a row's value in the service or a
+    stream): (value, None), or (None, why not) for anything but a finite plain decimal literal."""
+    text = text.strip()
+    if not DECIMAL.fullmatch(text):
+        return None, f"{text!r} is not finite" if NOT_FINITE.fullmatch(text) else f"{text!r} is not a number"
+    value = float(text)
+    if not math.isfinite(value):
+        return None, f"{text!r} is not finite"
+    return value, None
+
+
 def _numeric_column(table: Table, column: str, problems: Problems, *, nonnegative=False, allow_empty=False) -> np.ndarray:
-    """The column's values (NaN where empty or bad; each bad cell recorded)."""
+    """The column's values (NaN where empty or bad; each bad cell recorded): parse_number of each cell."""
     out = np.full(table.rows, np.nan)
     for i, text in enumerate(table[column]):
         text = text.strip()
@@ -569,13 +595,9 @@ def _numeric_column(table: Table, column: str, problems: Problems, *, nonnegativ
             if not allow_empty:
                 problems.cell(i + 1, column, "empty value")
             continue
-        try:
-            value = float(text)
-        except ValueError:
-            problems.cell(i + 1, column, f"{text!r} is not a number")
-            continue
-        if not math.isfinite(value):
-            problems.cell(i + 1, column, f"{text!r} is not finite")
+        value, why = parse_number(text)
+        if why is not None:
+            problems.cell(i + 1, column, why)
         elif nonnegative and value < 0:
             problems.cell(i + 1, column, f"negative value {value:g}")
         else:
@@ -746,20 +768,23 @@ def read_table(path) -> Table:
 
 PHYSICAL_SCALE = 10.0
 """A cable length or a tracker position beyond this many frame diagonals (of the anchors' bounding box) is impossible."""
+MIN_LENGTH = 1e-9
+"""m: the shortest unwound cable length ρ a row may give (a nanometre; 5e-324 is a number, not a length)."""
 
 
 def check_physical(meas: Measurements, robot: Robot, path="measurements.csv", lines: bool = True, rows=None) -> None:
     """Refuse physically impossible values, every one named by row and column (InputError): a cable
-    length not positive or longer than PHYSICAL_SCALE frame diagonals, a tracker position farther than
+    length below MIN_LENGTH or longer than PHYSICAL_SCALE frame diagonals, a tracker position farther than
     that from the frame (the anchors' bounding box). Negative tensions are refused by measurements_from_frame.
     ``lines`` and ``rows``: as measurements_from_frame (a file's lines are taken as k + 1 here)."""
     problems = Problems(path, rows=rows or (file_rows(Table({})) if lines else numbered_row),
                         columns=[f"rho_{j + 1}" for j in range(meas.rho.shape[1])] + list(POSE_COLUMNS))
     low, high = robot.anchors.min(axis=0), robot.anchors.max(axis=0)
     bound = PHYSICAL_SCALE * float(np.linalg.norm(high - low))
-    for i, j in zip(*np.nonzero((meas.rho <= 0) | (meas.rho > bound))):
+    for i, j in zip(*np.nonzero((meas.rho < MIN_LENGTH) | (meas.rho > bound))):
         rho = meas.rho[i, j]
         reason = (f"cable length {rho:g} m must be positive" if rho <= 0 else
+                  f"cable length {rho:g} m is shorter than {MIN_LENGTH:g} m: not a cable length" if rho < MIN_LENGTH else
                   f"cable length {rho:g} m is longer than {PHYSICAL_SCALE:g}× the frame's diagonal ({bound:.3g} m)")
         problems.cell(int(i) + 1, f"rho_{j + 1}", reason)
     outside = np.linalg.norm(np.clip(meas.tracker_positions, low, high) - meas.tracker_positions, axis=1)

@@ -2,18 +2,19 @@
 CSV lines under a header (stdin). The one parser of the `stream` command and the service.
 
 A row is validated as a measurements CSV row (io.measurements_from_frame, README format: target
-columns tj_x… for the robot's [[targets]] only), then at the door: a printable configuration id of at most MAX_CONFIG_ID characters, physically possible
+columns tj_x… for the robot's [[targets]] only), then at the door: a configuration id of at most MAX_CONFIG_ID characters without control or format characters (limits.CONFIG_ID), physically possible
 values (io.check_physical), target points the robot can weigh (io.check_target_points). Every refusal is an InputError naming the row and the column.
 """
 from __future__ import annotations
 
 import csv
 import json
+import re
 
 import pandas as pd
 
 from .io import InputError, cell_place, check_physical, check_target_points, measurements_from_frame, no_row, numbered_row
-from .limits import MAX_CONFIG_ID
+from .limits import CONFIG_ID, MAX_CONFIG_ID
 from .measurements import Measurements
 from .robot import Robot
 
@@ -44,8 +45,8 @@ def measurements_from_rows(rows: list[dict], robot: Robot, where: str = "request
     for i, c in enumerate(meas.ids, 1):
         if len(c) > MAX_CONFIG_ID:
             raise InputError(where, cell_place(name_row, i, "config"), f"configuration id of {len(c)} characters (at most {MAX_CONFIG_ID})")
-        if not c.isprintable():
-            raise InputError(where, cell_place(name_row, i, "config"), f"configuration id {c!r} has characters that are not printable")
+        if not re.fullmatch(CONFIG_ID.removeprefix("^").removesuffix("$"), c):
+            raise InputError(where, cell_place(name_row, i, "config"), f"configuration id {c!r} has control or format characters")
     check_physical(meas, robot, where, rows=name_row)
     check_target_points(meas, robot, where, "the session's robot file")
     return meas

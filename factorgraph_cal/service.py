@@ -1,7 +1,7 @@
 """The calibration service: an HTTP JSON API (FastAPI) over incremental sessions, stored in SQLite.
 
 Integrity: a configuration is validated in full at the door (rows.measurements_from_rows: format,
-printable id, physical bounds), then committed to the store, then given to the engine, which never
+an id without control characters, physical bounds), then committed to the store, then given to the engine, which never
 fails on it (a numerical failure is the session's ``state`` and ``warnings``). So every stored
 configuration is accepted and every accepted one is stored; a refused one is a 4xx saying why.
 
@@ -21,6 +21,8 @@ import hmac
 import json
 import logging
 import os
+import re
+import sqlite3
 import tempfile
 import threading
 import time
@@ -28,16 +30,19 @@ import tomllib
 import uuid
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from fastapi import FastAPI, Query
 from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.utils import get_openapi
 from fastapi.responses import HTMLResponse, JSONResponse
-from pydantic import BaseModel, ConfigDict, Field
+from fastapi_offline import FastAPIOffline
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 from starlette.exceptions import HTTPException
 
-from .limits import MAX_BODY, MAX_CABLES, MAX_CONFIG_ID, MAX_CONFIGURATIONS, MAX_NEXT, MAX_SESSIONS
+from . import package_version
+from .limits import CONFIG_ID, MAX_BODY, MAX_CABLES, MAX_CONFIG_ID, MAX_CONFIGURATIONS, MAX_NEXT, MAX_SESSIONS
+from .units import KERNELS, METHODS
 from .session_json import estimate_json, history_json
 from .store import Store, StoreError
 
@@ -56,18 +61,135 @@ refusals never wait for a slot."""
 log = logging.getLogger("factorgraph_cal.service")
 
 
+ESTIMATES = ("anchors", "offsets", "attachments", "pulleys", "stiffness", "targets")
+"""The parameter groups a session may estimate: pipeline.ESTIMATES (which imports GTSAM; tests hold the two equal)."""
+ROBOT_FORMAT = "factorgraph-cal-robot"
+"""The OpenAPI format of a robot file's text (TOML, the README's robot format)."""
+
+
 class NewSession(BaseModel):
-    robot: str = Field(description="The robot file (TOML text, the README's format)")
-    method: str = Field("odr", description="wls, odr or chi2")
+    """The options of a session. Unknown keys are refused (a misspelt option is never silently the
+    default), booleans are JSON booleans, target_sigma a finite positive number."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+    robot: str = Field(min_length=1, json_schema_extra={"format": ROBOT_FORMAT},
+                       description="The robot file (TOML text, the README's format)")
+    method: Literal[METHODS] = Field("odr", description="wls, odr or chi2")
     self_calibration: bool = Field(False, description="cable lengths only (§3.2.2)")
-    robust: str = Field("welsch", description="welsch, huber, cauchy, tukey, gemanmcclure or none")
-    estimate: list[str] = Field(["anchors", "offsets"], description="anchors, offsets and optionally attachments, pulleys (the radii), stiffness (EA), targets")
-    target_sigma: float | None = Field(None, gt=0, description="m: the estimate says done once every estimated parameter's σ is at or below it")
+    robust: Literal[KERNELS] = Field("welsch", description="welsch, huber, cauchy, tukey, gemanmcclure or none")
+    estimate: list[Literal[ESTIMATES]] = Field(
+        ["anchors", "offsets"], json_schema_extra={"uniqueItems": True, "allOf": [{"contains": {"const": "anchors"}}, {"contains": {"const": "offsets"}}]},
+        description="anchors, offsets and optionally attachments, pulleys (the radii), stiffness (EA), targets")
+    target_sigma: float | None = Field(None, gt=0, allow_inf_nan=False,
+                                       description="m: the estimate says done once every estimated parameter's σ is at or below it")
+
+    @field_validator("estimate")
+    @classmethod
+    def _groups(cls, groups):
+        if len(set(groups)) != len(groups):
+            raise ValueError("each group at most once")
+        if not {"anchors", "offsets"} <= set(groups):
+            raise ValueError("anchors and offsets are always estimated: list both")
+        return groups
+
+
+NUMBER_TEXT = r"^\s*[+-]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][+-]?[0-9]+)?\s*$"
+"""A number written as text in a row: a plain decimal literal (io.DECIMAL, spaces around it allowed)."""
+OPTIONAL_TEXT = r"^\s*(?:[+-]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][+-]?[0-9]+)?)?\s*$"
+"""The same, or blank: a pose or target cell left empty (not measured in this configuration)."""
+CABLE_COLUMN = r"^(?:rho|tau)_[1-9][0-9]*$"
+TARGET_COLUMN = r"^t[1-9][0-9]*_[xyz]$"
+POSE_COLUMNS = ("x", "y", "z", "qw", "qx", "qy", "qz")
+SETS = ("identification", "validation")
+
+
+def _cell_schema(pattern: str) -> dict:
+    return {"anyOf": [{"type": "number"}, {"type": "string", "pattern": pattern}]}
+
+
+ROW_SCHEMA = {
+    "type": "object", "required": ["config"], "additionalProperties": False,
+    "properties": {"config": {"type": "string", "minLength": 1, "maxLength": MAX_CONFIG_ID, "pattern": CONFIG_ID,
+                              "description": "the configuration's id (its surrounding spaces are not part of it)"},
+                   "set": {"type": "string", "enum": [*SETS, ""], "description": "identification (the default) or validation"},
+                   **{c: _cell_schema(OPTIONAL_TEXT) for c in POSE_COLUMNS}},
+    "patternProperties": {CABLE_COLUMN: _cell_schema(NUMBER_TEXT), TARGET_COLUMN: _cell_schema(OPTIONAL_TEXT)},
+    "description": "a row of the measurements CSV: config, rho_1..rho_m (m), optionally the tracker pose x, y, z (m), qw, qx, qy, "
+                   "qz, tensions tau_1..tau_m (N), target points tj_x, tj_y, tj_z (m) and set; numbers as JSON numbers or "
+                   "decimal text. Whether the row fits the session's robot (its cables, frame and targets) is the session's "
+                   "to say (409)",
+}
+"""The JSON Schema of a row (the OpenAPI's): the columns, and each cell a number or decimal text."""
+
+
+def _matches(pattern: str, text: str) -> bool:
+    """``text`` matches ``pattern`` (^…$) as JSON Schema reads it: all of it (Python's $ would also
+    take a text ending in a newline)."""
+    return re.fullmatch(pattern.removeprefix("^").removesuffix("$"), text) is not None
+
+
+def _unicode(text: str) -> bool:
+    try:
+        text.encode("utf-8")
+        return True
+    except UnicodeEncodeError:
+        return False
+
+
+def _row_problem(row) -> str | None:
+    """Why ``row`` does not fit ROW_SCHEMA (the same rules, in Python), or None."""
+    if not isinstance(row, dict):
+        return "a row is an object of column: value"
+    if "config" not in row:
+        return "column config: missing: every row needs a configuration id"
+    for column, value in row.items():
+        where = f"column {column}: "
+        if not _unicode(column) or isinstance(value, str) and not _unicode(value):
+            return where + "not valid Unicode text (a lone surrogate)"
+        if column == "config":
+            if not isinstance(value, str):
+                return where + f"{value!r} is not text"
+            if len(value) > MAX_CONFIG_ID:
+                return where + f"configuration id of {len(value)} characters (at most {MAX_CONFIG_ID})"
+            if not _matches(CONFIG_ID, value):
+                return where + (f"configuration id {value!r} has control or format characters" if value.strip() else "empty configuration id")
+        elif column == "set":
+            if value not in (*SETS, ""):
+                return where + f"{value!r} is not one of {', '.join(SETS)}"
+        else:
+            if column in POSE_COLUMNS or _matches(TARGET_COLUMN, column):
+                pattern = OPTIONAL_TEXT
+            elif _matches(CABLE_COLUMN, column):
+                pattern = NUMBER_TEXT
+            elif re.fullmatch(r"(?:rho|tau)_0[0-9]*|t0[0-9]*_[xyz]", column):
+                return where + "cable and target columns are numbered from 1 without leading zeros (rho_1, tau_1, t1_x …)"
+            else:
+                return where + "unknown column: a row has config, rho_i, tau_i, x, y, z, qw, qx, qy, qz, tj_x, tj_y, tj_z and set"
+            if isinstance(value, bool) or not isinstance(value, (int, float, str)):
+                return where + f"{value!r} is not a number"
+            if isinstance(value, float) and value != value or value in (float("inf"), float("-inf")):
+                return where + f"{value!r} is not finite"
+            if isinstance(value, str) and not _matches(pattern, value):
+                return where + f"{value!r} is not a number (a plain decimal number such as 1.25 or 2.5e-3)"
+    return None
 
 
 class Configurations(BaseModel):
-    configurations: list[dict[str, Any]] = Field(
-        description=f"rows with the measurements CSV's columns as keys (config: a printable id of at most {MAX_CONFIG_ID} characters)")
+    """A batch of rows; each row is checked against ROW_SCHEMA here (400 naming row and column),
+    then against the session's robot (409)."""
+
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"properties": {"configurations": {
+        "type": "array", "minItems": 1, "items": ROW_SCHEMA,
+        "description": "the rows of the measurements CSV, one object each (column: value)"}}})
+    configurations: list[Any] = Field(min_length=1)
+
+    @model_validator(mode="after")
+    def _rows(self):
+        for i, row in enumerate(self.configurations, 1):
+            problem = _row_problem(row)
+            if problem is not None:
+                raise ValueError(f"row {i}, {problem}" if problem.startswith("column") else f"row {i}: {problem}")
+        return self
 
 
 class Error(BaseModel):
@@ -89,6 +211,7 @@ class SessionInfo(BaseModel):
 
 class Accepted(BaseModel):
     accepted: int = Field(description="configurations of this request, stored and given to the engine")
+    already_stored: int = Field(0, description="configurations of this request already stored with the same values (a retry): not stored again")
     total: int = Field(description="configurations of the session")
     state: str = Field(description="collecting (not identifiable yet), tracking or degraded")
 
@@ -137,6 +260,44 @@ def _error(status: int, message: str, headers: dict | None = None) -> JSONRespon
 
 def _unavailable(message: str) -> HTTPException:
     return HTTPException(503, message, headers={"Retry-After": str(RETRY_AFTER)})
+
+
+def store_failure(exc: sqlite3.Error) -> tuple[int, str]:
+    """The status and reason of a store that failed under a request: its disk full (507), the file
+    read-only (503: e.g. its file removed or replaced under the service, or a read-only mount), else 500."""
+    text = str(exc)
+    if "database or disk is full" in text:
+        return 507, f"the store's disk is full ({text}): nothing of this request was stored; free space and retry"
+    if "readonly" in text or "read-only" in text:
+        return 503, f"the store cannot be written ({text}): nothing of this request was stored"
+    return 500, f"the store failed ({type(exc).__name__}: {text}): nothing of this request was stored"
+
+
+class CatchAll:
+    """The last resort: an exception no handler turned into an answer becomes a JSON 500 naming it
+    (and is logged with its traceback), so that the client gets JSON and its connection stays open.
+    Every failure the service knows of has its own status; this one is declared for each operation."""
+
+    def __init__(self, app):
+        self.app = app
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        started = False
+
+        async def sending(message):
+            nonlocal started
+            started = started or message["type"] == "http.response.start"
+            await send(message)
+
+        try:
+            await self.app(scope, receive, sending)
+        except Exception as exc:
+            log.exception("%s %s", scope.get("method"), scope.get("path"))
+            if started:
+                raise
+            await _error(500, f"internal error: {type(exc).__name__}: {exc}")(scope, receive, send)
 
 
 class Session:
@@ -264,18 +425,27 @@ class Guard:
     400 otherwise; with a token, ``Authorization: Bearer <token>`` is required (constant-time
     comparison), 401 otherwise."""
 
-    def __init__(self, app, allowed_hosts, token: str | None = None):
-        self.app, self.allowed = app, {h.lower() for h in allowed_hosts}
+    def __init__(self, app, allowed_hosts, token: str | None = None, port: int | None = None):
+        self.app = app
+        self.allowed = {h.lower() for h in allowed_hosts if _host_port(h) is None}
+        self.pairs = {(_host_name(h), _host_port(h)) for h in allowed_hosts if _host_port(h) is not None}
+        """--allowed-host NAME:PORT: that name with that port (a reverse proxy's), whatever port the service listens on."""
         self.expected = f"Bearer {token}".encode() if token else None
+        self.port = port
+        """The port the service listens on: a Host header naming another port is refused (None: not checked)."""
 
     async def __call__(self, scope, receive, send):
         if scope["type"] != "http":
             return await self.app(scope, receive, send)
         headers = dict(scope.get("headers") or [])
-        host = _host_name(headers.get(b"host", b"").decode("latin-1"))
-        if host not in self.allowed:
+        header = headers.get(b"host", b"").decode("latin-1")
+        host, port = _host_name(header), _host_port(header)
+        if host not in self.allowed and (host, port) not in self.pairs:
             return await _error(400, f"Host header {host!r} is not a name of this service (serve --allowed-host NAME adds one)")(
                 scope, receive, send)
+        listening = self.port if self.port is not None else (scope.get("server") or (None, None))[1]
+        if (host, port) not in self.pairs and port is not None and listening is not None and port != listening:
+            return await _error(400, f"Host header {header!r} names port {port}: this service listens on {listening}")(scope, receive, send)
         if self.expected is not None and not hmac.compare_digest(headers.get(b"authorization", b""), self.expected):
             return await _error(401, "missing or wrong token: send 'Authorization: Bearer <token>'",
                                 {"WWW-Authenticate": "Bearer"})(scope, receive, send)
@@ -288,6 +458,15 @@ def _host_name(host: str) -> str:
     if host.startswith("["):
         return host[1 : host.find("]")] if "]" in host else host
     return host.rsplit(":", 1)[0] if host.count(":") == 1 else host
+
+
+def _host_port(host: str) -> int | None:
+    """The port of a Host header ('[::1]:80' → 80), None without one; -1 for a port that is not a number."""
+    host = host.strip()
+    tail = host[host.find("]") + 1:] if host.startswith("[") else host[host.find(":"):] if host.count(":") == 1 else ""
+    if not tail.startswith(":"):
+        return None
+    return int(tail[1:]) if tail[1:].isdigit() and tail[1:].isascii() else -1
 
 
 LOOPBACK_NAMES = ("127.0.0.1", "localhost", "::1")
@@ -315,29 +494,50 @@ def allowed_hosts(host: str, extra=()) -> set[str]:
         names.update(LOOPBACK_NAMES)
     if host in ("0.0.0.0", "::", ""):
         names.update({socket.gethostname().lower(), socket.getfqdn().lower()})
+        names.update(own_addresses())
     return names
 
 
+def own_addresses() -> set[str]:
+    """This machine's addresses as its name resolves them (getaddrinfo of the host name and of its
+    fully qualified name), which a client reaching a wildcard-bound service by address sends as Host."""
+    import socket
+
+    found = set()
+    for name in {socket.gethostname(), socket.getfqdn()}:
+        try:
+            found.update(info[4][0].split("%")[0].lower() for info in socket.getaddrinfo(name, None))
+        except OSError:  # a name that does not resolve: its names above still apply
+            continue
+    return found
+
+
 ERRORS = {
-    400: "bad request: the reason names the row and column of a refused configuration (nothing of the request is stored), "
-         "or the Host header is not a name of this service",
+    400: "the request does not fit this document's schema (the reason names the key, or the row and column of a refused "
+         "configuration; nothing of the request is stored), the robot file is not a valid robot, or the Host header is not "
+         "a name and port of this service",
     401: "a token is required (the service runs with one): send 'Authorization: Bearer <token>'",
     404: "unknown session",
-    409: "a configuration id already stored (a client retrying after a lost reply may treat it as success), "
-         "a limit reached, a session that cannot take data, or a report of a session not yet identifiable",
+    405: "the path does not take this method (Allow names those it takes)",
+    409: "the request fits the schema but conflicts with the session: rows that do not fit its robot (cables, frame, "
+         "targets) or are physically impossible; a configuration id already stored with other values (\"conflict: differs "
+         "in …\"; a retry of the same values is 200); options the robot cannot serve; a limit reached; a session that "
+         "cannot take data; no poses can be planned; a report of a session not yet identifiable. Never a success",
     413: f"request body larger than {MAX_BODY} bytes",
-    503: "the session is being rebuilt after a restart (or busy): retry after the Retry-After seconds",
+    500: "an internal error (a defect): the reason names it",
+    503: "the session is being rebuilt after a restart (or busy), or the store cannot be written: retry after the Retry-After seconds",
+    507: "the store's disk is full: nothing of the request was stored",
 }
 
 
 def create_app(db_path, max_body: int = MAX_BODY, token: str | None = None, rebuild: bool = True) -> FastAPI:
     """The service over the SQLite file ``db_path``; stored sessions are rebuilt in the background
     (``rebuild``) or on first use, each with one batch solve."""
-    app = FastAPI(title="factorgraph-cal", version="0.2.0",
+    app = FastAPIOffline(title="factorgraph-cal", version=package_version(),
                   description="Incremental calibration of cable-driven parallel robots (iSAM2), one session per robot. "
                               "Limits: " f"{MAX_SESSIONS} sessions per database, {MAX_CONFIGURATIONS} configurations per "
-                              f"session, {MAX_CABLES} cables per robot, config ids of at most {MAX_CONFIG_ID} printable "
-                              f"characters, bodies of at most {max_body} bytes.")
+                              f"session, {MAX_CABLES} cables per robot, config ids of at most {MAX_CONFIG_ID} characters "
+                              f"without control or format characters, bodies of at most {max_body} bytes.")
     store = Store(db_path)
     registry_lock = threading.Lock()
     engine_slots = threading.BoundedSemaphore(ENGINE_SLOTS)
@@ -349,6 +549,7 @@ def create_app(db_path, max_body: int = MAX_BODY, token: str | None = None, rebu
             opts = {}
         sessions[sid] = Session(sid, robot, opts, n)
     app.state.store, app.state.sessions = store, sessions
+    app.add_middleware(CatchAll)
 
     def rebuild_all():
         for s in list(sessions.values()):
@@ -367,14 +568,30 @@ def create_app(db_path, max_body: int = MAX_BODY, token: str | None = None, rebu
         start_rebuild()
 
     @app.exception_handler(RequestValidationError)
-    async def bad_request(_, exc: RequestValidationError):
-        first = exc.errors()[0]
-        if first.get("type") == "json_invalid":
+    async def bad_request(request, exc: RequestValidationError):
+        errors = exc.errors()
+        first = errors[0]
+        kind, loc = first.get("type"), [p for p in first.get("loc", ()) if p != "body"]
+        where = ".".join(str(p) for p in loc)
+        if kind == "json_invalid":
             return _error(400, f"malformed JSON: {first.get('ctx', {}).get('error', first.get('msg'))}")
-        if tuple(first.get("loc", ())) == ("body",):
+        if kind == "extra_forbidden":
+            unknown = [str(e["loc"][-1]) for e in errors if e.get("type") == "extra_forbidden"]
+            model = NewSession if request.url.path == "/sessions" else Configurations
+            return _error(400, f"unknown key{'s' if len(unknown) > 1 else ''} {', '.join(map(repr, unknown))}: "
+                               f"the body takes {', '.join(model.model_fields)}")
+        if not loc and kind != "value_error":
             return _error(400, "malformed JSON: the body must be a JSON object")
-        where = ".".join(str(p) for p in first.get("loc", ()) if p != "body")
-        return _error(400, f"{where}: {first.get('msg')}" if where else first.get("msg"))
+        message = first.get("msg", "").removeprefix("Value error, ")
+        if kind != "value_error" and "input" in first:
+            message += f" (got {first['input']!r})"
+        return _error(400, f"{where}: {message}" if where else message)
+
+    @app.exception_handler(sqlite3.Error)
+    async def store_failed(request, exc: sqlite3.Error):
+        status, message = store_failure(exc)
+        log.error("%s %s: store: %s", request.method, request.url.path, exc)
+        return _error(status, message, {"Retry-After": str(RETRY_AFTER)} if status == 503 else None)
 
     @app.exception_handler(HTTPException)
     async def http_error(request, exc: HTTPException):
@@ -409,9 +626,9 @@ def create_app(db_path, max_body: int = MAX_BODY, token: str | None = None, rebu
     responses = {k: {"model": Error, "description": v} for k, v in ERRORS.items()}
 
     def declared(*codes):
-        return {k: responses[k] for k in (400, 401, *codes)}
+        return {k: responses[k] for k in sorted({400, 401, 405, 500, *codes})}
 
-    @app.post("/sessions", status_code=201, response_model=Created, responses=declared(409, 413),
+    @app.post("/sessions", status_code=201, response_model=Created, responses=declared(409, 413, 503, 507),
               summary="Create a calibration session")
     def create(body: NewSession):
         from .io import InputError
@@ -425,8 +642,10 @@ def create_app(db_path, max_body: int = MAX_BODY, token: str | None = None, rebu
             s.new_engine()
         except UnicodeEncodeError:
             raise HTTPException(400, "robot: not valid Unicode text (a lone surrogate)") from None
-        except (InputError, ProblemError) as exc:
+        except InputError as exc:  # the robot file
             raise HTTPException(400, str(exc)) from None
+        except ProblemError as exc:  # options this robot cannot serve (e.g. pulleys on a robot without any)
+            raise HTTPException(409, str(exc)) from None
         s.built = True
         try:
             store.add_session(sid, body.robot, options, MAX_SESSIONS)
@@ -443,7 +662,7 @@ def create_app(db_path, max_body: int = MAX_BODY, token: str | None = None, rebu
         return [{"id": s.id, "robot": s.name, "method": s.options.get("method"), "self_calibration": s.options.get("self_calibration"),
                  "configurations": s.stored, "state": s.state} for s in listed]
 
-    @app.post("/sessions/{sid}/configurations", response_model=Accepted, responses=declared(404, 409, 413, 503),
+    @app.post("/sessions/{sid}/configurations", response_model=Accepted, responses=declared(404, 409, 413, 503, 507),
               summary="Add configurations (validated in full, stored before the reply)")
     def add(sid: str, body: Configurations):
         from .io import InputError
@@ -454,13 +673,25 @@ def create_app(db_path, max_body: int = MAX_BODY, token: str | None = None, rebu
                 raise HTTPException(409, f"session {sid} cannot take configurations: " + "; ".join(s.problems))
             try:
                 meas = measurements_from_rows(body.configurations, s.robot)
-            except InputError as exc:
-                raise HTTPException(400, str(exc)) from None
+            except InputError as exc:  # rows of the schema that this session's robot cannot take
+                raise HTTPException(409, str(exc)) from None
             rows = [{**r, "config": c} for r, c in zip(body.configurations, meas.ids)]
             try:
                 s.stored = store.add_configurations(sid, rows, MAX_CONFIGURATIONS)
             except StoreError as exc:
-                raise HTTPException(exc.status, str(exc)) from None
+                if "duplicate configuration id" not in str(exc):
+                    raise HTTPException(exc.status, str(exc)) from None
+                new = new_rows(rows, dict(store.rows(sid)), sid)  # 409 for an id stored with other values
+                if len(new) < len(rows) and not new:
+                    return {"accepted": 0, "already_stored": len(rows), "total": s.stored, "state": s.state}
+                try:
+                    s.stored = store.add_configurations(sid, new, MAX_CONFIGURATIONS)
+                except StoreError as again:  # a limit (every id is new now)
+                    raise HTTPException(again.status, str(again)) from None
+                meas = meas.subset([i for i, r in enumerate(rows) if r in new])
+                already, rows = len(rows) - len(new), new
+            else:
+                already = 0
             s.version += 1
             try:
                 with engine_slots:
@@ -468,8 +699,8 @@ def create_app(db_path, max_body: int = MAX_BODY, token: str | None = None, rebu
             except Exception as exc:  # stored, so accepted: the session is rebuilt from the store on next use
                 log.exception("session %s: engine failed on stored configurations", sid)
                 s.built = False
-                return {"accepted": len(rows), "total": s.stored, "state": REBUILDING}
-            return {"accepted": len(rows), "total": s.stored, "state": s.state}
+                return {"accepted": len(rows), "already_stored": already, "total": s.stored, "state": REBUILDING}
+            return {"accepted": len(rows), "already_stored": already, "total": s.stored, "state": s.state}
 
     @app.get("/sessions/{sid}/estimate", response_model=EstimateDoc, responses=declared(404, 503),
              summary="Parameters, certainty, outliers and state now (cached until new data arrive)")
@@ -493,6 +724,9 @@ def create_app(db_path, max_body: int = MAX_BODY, token: str | None = None, rebu
                     return s.engine.next_best(count).to_json()
             except DesignError as exc:
                 raise HTTPException(409, str(exc)) from None
+            except Exception as exc:  # a numerical failure of the planner on this robot: the session's reason
+                log.exception("session %s: next poses", sid)
+                raise HTTPException(409, f"no poses can be planned for this session's robot: {type(exc).__name__}: {exc}") from None
 
     @app.get("/sessions/{sid}/history", response_model=History, responses=declared(404, 503),
              summary="σ of every parameter after each configuration (since the last rebuild)")
@@ -542,6 +776,34 @@ def create_app(db_path, max_body: int = MAX_BODY, token: str | None = None, rebu
 
     app.openapi = openapi
     return app
+
+
+def _cell(value) -> float | str:
+    """A row's value as compared: the number it reads as (1.5, "1.50" and " 1.5" are one value), else its text."""
+    from .io import parse_number
+
+    text = "" if value is None else str(value).strip()
+    number, why = parse_number(text) if text else (None, "empty")
+    return text if why else number
+
+
+def new_rows(rows: list[dict], stored: dict[str, str], sid: str) -> list[dict]:
+    """The rows whose id is not stored yet. A row whose id is stored with the same values (a client's
+    retry after a lost reply) is left out; one stored with other values is a conflict: HTTPException
+    409 naming the id and the columns that differ, and nothing of the request is stored."""
+    new = []
+    for row in rows:
+        before = stored.get(row["config"])
+        if before is None:
+            new.append(row)
+            continue
+        before = json.loads(before)
+        differ = [c for c in dict.fromkeys([*before, *row]) if c != "config" and _cell(before.get(c)) != _cell(row.get(c))]
+        if differ:
+            shown = ", ".join(f"{c} (stored {before.get(c)!r}, sent {row.get(c)!r})" for c in differ[:3])
+            raise HTTPException(409, f"conflict: configuration {row['config']!r} is already stored in session {sid} with other "
+                                     f"values: differs in {shown}{' …' if len(differ) > 3 else ''}; nothing of this request was stored")
+    return new
 
 
 def session_report(robot, options: dict, meas, history: dict) -> str:

@@ -84,10 +84,10 @@ class Store:
                 if n >= limit:
                     raise StoreError(409, f"limit reached: this database holds {n} sessions (at most {limit})")
                 self.db.execute("INSERT INTO sessions VALUES (?, ?, ?, ?)", (sid, time.time(), robot, json.dumps(options)))
+                self.db.execute("COMMIT")
             except BaseException:
-                self.db.execute("ROLLBACK")
+                self._rollback()
                 raise
-            self.db.execute("COMMIT")
 
     def add_configurations(self, sid: str, rows: list[dict], limit: int) -> int:
         """Append ``rows`` (each with its "config" id) in one transaction, committed before returning;
@@ -107,11 +107,17 @@ class Store:
                 start = 0 if top is None else top + 1
                 self.db.executemany("INSERT INTO configurations VALUES (?, ?, ?, ?)",
                                     [(sid, start + j, c, json.dumps(r)) for j, (c, r) in enumerate(zip(ids, rows))])
+                self.db.execute("COMMIT")
             except BaseException:
-                self.db.execute("ROLLBACK")
+                self._rollback()
                 raise
-            self.db.execute("COMMIT")
             return n + len(rows)
+
+    def _rollback(self) -> None:
+        """Undo the open transaction, if SQLite has not already (it rolls back itself on a full disk):
+        the error that stopped the write is the one raised, and the next write starts clean."""
+        if self.db.in_transaction:
+            self.db.execute("ROLLBACK")
 
     def sessions(self) -> list[tuple[str, str, str, int]]:
         """(id, robot TOML, options JSON, configurations stored) in creation order."""

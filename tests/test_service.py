@@ -105,8 +105,8 @@ def test_sigkill_mid_stream_loses_nothing(server):
             a0 = np.array([x["anchor"] for x in before["cables"]])
             a1 = np.array([x["anchor"] for x in after["cables"]])
             assert np.abs(a0 - a1).max() < 1e-9 and after["outliers"] == before["outliers"]
-        for row in ROWS[25:]:  # the client resends what it has no reply for: 409 "already stored" is success
-            assert post(c, sid, [row]).status_code in (200, 409)
+        for row in ROWS[25:]:  # the client resends what it has no reply for: a retry of stored values is 200
+            assert post(c, sid, [row]).status_code == 200
         assert_matches_batch(c.get(f"/sessions/{sid}/estimate").json(), batch_result())
 
 
@@ -128,7 +128,7 @@ def test_eight_concurrent_clients_store_each_configuration_once(server):
         t.start()
     for t in threads:
         t.join()
-    assert statuses.count(200) == 44 and statuses.count(409) == 44, [x for x in statuses if x not in (200, 409)]
+    assert statuses.count(200) == 88, [x for x in statuses if x != 200]  # the second of two identical posts: already stored
     with httpx.Client(base_url=server.url, timeout=120) as c:
         assert c.get("/sessions").json()[0]["configurations"] == 44
     import sqlite3
@@ -147,17 +147,17 @@ def test_bad_requests_leave_the_store_unchanged(server):
         extra_row = {**ROWS[2], "rho_9": "1.0"}
         cases = [
             (c.post("/sessions/nope/configurations", json={"configurations": [ROWS[2]]}), 404, "unknown session 'nope'"),
-            (post(c, sid, [short_row]), 400, "column rho_8: missing cable length column: the robot has 8 cables"),
-            (post(c, sid, [extra_row]), 400, "column rho_9: extra cable column"),
+            (post(c, sid, [short_row]), 409, "column rho_8: missing cable length column: the robot has 8 cables"),
+            (post(c, sid, [extra_row]), 409, "column rho_9: extra cable column"),
             (c.post(f"/sessions/{sid}/configurations", content=json.dumps({"configurations": [nan_row]}), headers=json_header), 400, "is not finite"),
-            (post(c, sid, [ROWS[0]]), 409, "duplicate configuration id 'c001'"),
-            (post(c, sid, [ROWS[2], ROWS[2]]), 400, "duplicate configuration id 'c003'"),
-            (post(c, sid, [ROWS[3], short_row]), 400, "request: row 2, column rho_8: empty value"),  # nothing of the batch is stored
+            (post(c, sid, [{**ROWS[0], "rho_2": "1.5"}]), 409, "conflict: configuration 'c001' is already stored"),
+            (post(c, sid, [ROWS[2], ROWS[2]]), 409, "duplicate configuration id 'c003'"),
+            (post(c, sid, [ROWS[3], short_row]), 409, "request: row 2, column rho_8: empty value"),  # nothing of the batch is stored
             (c.post(f"/sessions/{sid}/configurations", content=b'{"configurations": [', headers=json_header), 400, "malformed JSON"),
             (c.post(f"/sessions/{sid}/configurations", content=b"x" * (5 * 1024 * 1024), headers=json_header), 413, "larger than"),
-            (post(c, sid, []), 400, "no configurations given"),
+            (post(c, sid, []), 400, "configurations: List should have at least 1 item"),
             (c.post("/sessions", json={"robot": "not toml [", "method": "odr"}), 400, "not valid TOML"),
-            (c.post("/sessions", json={"robot": ROBOT_TEXT, "method": "lsq"}), 400, "unknown method 'lsq'"),
+            (c.post("/sessions", json={"robot": ROBOT_TEXT, "method": "lsq"}), 400, "method: Input should be 'wls', 'odr' or 'chi2'"),
             (c.get("/sessions/nope/estimate"), 404, "unknown session"),
         ]
         for response, status, message in cases:
@@ -219,16 +219,16 @@ def test_impossible_values_and_the_two_500_inputs_answer_4xx(server):
         json_header = {"content-type": "application/json"}
         surrogate = b'{"configurations": [' + json.dumps({**ROWS[0], "config": "X"}).encode().replace(b'"X"', b'"\\ud800"') + b"]}"
         cases = [
-            (post(c, sid, [padded]), 400, "column rho_01: cable columns are numbered from 1 without leading zeros"),
+            (post(c, sid, [padded]), 400, "column rho_01: cable and target columns are numbered from 1 without leading zeros"),
             (c.post(f"/sessions/{sid}/configurations", content=surrogate, headers=json_header), 400, "row 1, column config"),
-            (post(c, sid, [{**ROWS[0], "x": "1e155"}]), 400, "row 1, column x: tracker position"),
-            (post(c, sid, [ROWS[1], {**ROWS[0], "rho_3": "0"}]), 400, "row 2, column rho_3: cable length 0 m must be positive"),
-            (post(c, sid, [{**ROWS[0], "rho_5": "1e3"}]), 400, "row 1, column rho_5: cable length 1000 m is longer than 10×"),
-            (post(c, sid, [{**ROWS[0], "tau_2": "-1"}]), 400, "row 1, column tau_2: negative value"),
+            (post(c, sid, [{**ROWS[0], "x": "1e155"}]), 409, "row 1, column x: tracker position"),
+            (post(c, sid, [ROWS[1], {**ROWS[0], "rho_3": "0"}]), 409, "row 2, column rho_3: cable length 0 m must be positive"),
+            (post(c, sid, [{**ROWS[0], "rho_5": "1e3"}]), 409, "row 1, column rho_5: cable length 1000 m is longer than 10×"),
+            (post(c, sid, [{**ROWS[0], "tau_2": "-1"}]), 409, "row 1, column tau_2: negative value"),
             (post(c, sid, [{**ROWS[0], "config": "c" * 129}]), 400, "configuration id of 129 characters (at most 128)"),
-            (post(c, sid, [{**ROWS[0], "config": "a\tb"}]), 400, "not printable"),
+            (post(c, sid, [{**ROWS[0], "config": "a\tb"}]), 400, "control or format characters"),
             (c.post("/sessions", json={"robot": many_cables(65)}), 400, "65 cables (at most 64)"),
-            (c.post("/sessions", content=b'{"robot": "\\ud800"}', headers=json_header), 400, "lone surrogate"),
+            (c.post("/sessions", content=b'{"robot": "\\ud800"}', headers=json_header), 400, "robot: Input should be a valid string, unable to parse raw data as a unicode string"),
         ]
         for response, status, message in cases:
             assert response.status_code == status, (message, response.text)
@@ -366,7 +366,7 @@ def test_token_host_check_and_private_store(tmp_path):
         wrong = httpx.get(server.url + "/sessions", headers={"Authorization": "Bearer " + "y" * 27}, timeout=10)
         assert wrong.status_code == 401 and wrong.headers["www-authenticate"] == "Bearer" and "token" in wrong.json()["error"]
         assert httpx.get(server.url + "/sessions", headers=auth, timeout=10).status_code == 200
-        assert httpx.get(server.url + "/sessions", headers={**auth, "Host": "cal.lab:8750"}, timeout=10).status_code == 200
+        assert httpx.get(server.url + "/sessions", headers={**auth, "Host": f"cal.lab:{server.port}"}, timeout=10).status_code == 200
         rebinding = httpx.get(server.url + "/sessions", headers={**auth, "Host": "evil.example"}, timeout=10)
         assert rebinding.status_code == 400 and "Host header" in rebinding.json()["error"]
         assert stat.S_IMODE(os.stat(server.db).st_mode) == 0o600
@@ -464,3 +464,177 @@ def test_session_and_configuration_limits_answer_409_and_store_nothing_more(tmp_
         assert c.get("/sessions").json()[0]["configurations"] == 3
         assert post(c, ids[1], ROWS[:4]).status_code == 409  # a batch past the limit is refused whole
         assert [s["configurations"] for s in c.get("/sessions").json()] == [3, 0]
+
+
+def test_a_robot_the_planner_fails_on_answers_json_and_keeps_the_connection(server):
+    """GET /next on a robot whose heavy cables cannot span the planner's poses (a catenary error): a
+    JSON 409 with the reason, on a connection that stays open for the next request. A σ of 1e-300 m is
+    no instrument's: refused at creation, naming the field."""
+    import http.client
+
+    heavy = ROBOT_TEXT.replace("[[cables]]", "stiffness = 9e4\nlinear_mass = 0.5\n\n[[cables]]", 1)
+    tiny = ROBOT_TEXT.replace("cable_length = 0.0001", "cable_length = 1e-300")
+    with httpx.Client(base_url=server.url, timeout=120) as c:
+        sid = c.post("/sessions", json={"robot": heavy}).json()["id"]
+        refused = c.post("/sessions", json={"robot": tiny})
+        assert refused.status_code == 400 and "uncertainty.cable_length: 1e-300 is below 1e-09" in refused.json()["error"]
+    conn = http.client.HTTPConnection("127.0.0.1", server.port, timeout=120)
+    try:
+        conn.request("GET", f"/sessions/{sid}/next")
+        r = conn.getresponse()
+        body = json.loads(r.read())
+        assert r.status == 409 and r.getheader("content-type") == "application/json", body
+        assert "no poses can be planned" in body["error"] and "no elastic catenary spans" in body["error"]
+        conn.request("GET", "/sessions")  # the same connection: kept alive
+        again = conn.getresponse()
+        assert again.status == 200 and len(json.loads(again.read())) == 1
+    finally:
+        conn.close()
+
+
+def test_an_unexpected_exception_is_a_json_500_and_the_store_failures_507_and_503(tmp_path, monkeypatch):
+    """In process: a real SQLite store made full (its connection's max_page_count pinned at the pages
+    it has) and then read-only (query_only): the writes answer 507 and 503 with the reason and store
+    nothing, and once space is back the same write is stored (nothing left half-done). A defect
+    (an exception no handler knows) is a JSON 500 declared in the OpenAPI. (A full disk or a read-only
+    file cannot be made deterministically under a server process run as root, so these run in process.)"""
+    from fastapi.testclient import TestClient
+
+    from factorgraph_cal import service
+
+    app = service.create_app(tmp_path / "store.sqlite", rebuild=False)
+    store = app.state.store
+    with TestClient(service.application(app), base_url="http://127.0.0.1", raise_server_exceptions=False) as c:
+        sid = new_session(c)
+        (pages,) = store.db.execute("PRAGMA page_count").fetchone()
+        store.db.execute(f"PRAGMA max_page_count = {pages}")
+        full = post(c, sid, ROWS)
+        assert full.status_code == 507 and "disk is full" in full.json()["error"] and "nothing of this request was stored" in full.json()["error"]
+        assert c.post("/sessions", json={"robot": ROBOT_TEXT}).status_code in (201, 507)  # a session row may still fit a page
+        store.db.execute("PRAGMA max_page_count = 1073741823")
+        store.db.execute("PRAGMA query_only = 1")
+        read_only = post(c, sid, ROWS[:3])
+        assert read_only.status_code == 503 and "cannot be written" in read_only.json()["error"] and read_only.headers["retry-after"]
+        store.db.execute("PRAGMA query_only = 0")
+        assert post(c, sid, ROWS[:3]).json() == {"accepted": 3, "already_stored": 0, "total": 3, "state": "collecting"}
+        monkeypatch.setattr(service.Session, "estimate", lambda self: 1 / 0)
+        broken = c.get(f"/sessions/{sid}/estimate")
+        assert broken.status_code == 500 and broken.json() == {"error": "internal error: ZeroDivisionError: division by zero"}
+        spec = c.get("/openapi.json").json()
+        add = spec["paths"]["/sessions/{sid}/configurations"]["post"]["responses"]
+        assert {"405", "500", "503", "507"} <= set(add) and all({"405", "500"} <= set(op["responses"])
+                                                               for path in spec["paths"].values() for op in path.values())
+
+
+def test_a_retry_of_stored_values_is_200_and_other_values_under_a_stored_id_a_conflict(server):
+    """Ids are read as a CSV cell is, without their surrounding spaces. The same values again (as
+    numbers or as text, with spaces or not) are a retry: 200, not stored twice; other values under a
+    stored id are 409 "conflict: … differs in rho_3", and nothing of that request is stored."""
+    with httpx.Client(base_url=server.url, timeout=120) as c:
+        sid = new_session(c)
+        assert post(c, sid, ROWS[:2]).json() == {"accepted": 2, "already_stored": 0, "total": 2, "state": "collecting"}
+        assert post(c, sid, ROWS[:1]).json() == {"accepted": 0, "already_stored": 1, "total": 2, "state": "collecting"}
+        as_numbers = {**ROWS[0], "config": "  c001 ", "rho_1": float(ROWS[0]["rho_1"])}
+        assert post(c, sid, [as_numbers]).json()["already_stored"] == 1
+        assert post(c, sid, [ROWS[1], ROWS[2]]).json() == {"accepted": 1, "already_stored": 1, "total": 3, "state": "collecting"}
+        moved = {**ROWS[0], "config": " c001", "rho_3": str(float(ROWS[0]["rho_3"]) + 0.001)}
+        conflict = post(c, sid, [ROWS[3], moved])
+        assert conflict.status_code == 409, conflict.text
+        assert conflict.json()["error"].startswith("conflict: configuration 'c001' is already stored in session")
+        assert "differs in rho_3 (stored" in conflict.json()["error"] and "nothing of this request was stored" in conflict.json()["error"]
+        assert c.get("/sessions").json()[0]["configurations"] == 3
+    stored = [r for (r,) in sqlite3.connect(server.db).execute("SELECT config FROM configurations ORDER BY seq")]
+    assert stored == ["c001", "c002", "c003"]
+
+
+def test_unknown_options_loose_booleans_and_numbers_that_are_not_plain_decimals_are_refused(server):
+    """POST /sessions refuses unknown keys (naming them), a boolean given as text and an infinite
+    target σ; a row's cell is a JSON number or plain decimal text: '1_9' and full-width digits are
+    refused by the schema (400), 5e-324 m is no cable length (409: the session's physical range)."""
+    with httpx.Client(base_url=server.url, timeout=60) as c:
+        json_header = {"content-type": "application/json"}
+        robot = json.dumps(ROBOT_TEXT)
+        cases = [
+            (c.post("/sessions", json={"robot": ROBOT_TEXT, "robus": "none"}), 400, "unknown key 'robus': the body takes robot, method"),
+            (c.post("/sessions", json={"robot": ROBOT_TEXT, "self_calibration": "yes"}), 400, "self_calibration: Input should be a valid boolean"),
+            (c.post("/sessions", content=f'{{"robot": {robot}, "target_sigma": Infinity}}', headers=json_header), 400, "target_sigma"),
+            (c.post("/sessions", json={"robot": ROBOT_TEXT, "estimate": ["anchors"]}), 400, "anchors and offsets are always estimated"),
+            (c.post("/sessions", json={"robot": ""}), 400, "robot: String should have at least 1 character"),
+        ]
+        sid = new_session(c)
+        cases += [
+            (post(c, sid, [{**ROWS[0], "rho_3": "1_9"}]), 400, "row 1, column rho_3: '1_9' is not a number"),
+            (post(c, sid, [{**ROWS[0], "rho_3": "１９"}]), 400, "row 1, column rho_3: '１９' is not a number"),
+            (post(c, sid, [{**ROWS[0], "rho_3": 5e-324}]), 409, "row 1, column rho_3: cable length 4.94066e-324 m is shorter than 1e-09 m"),
+            (post(c, sid, [{**ROWS[0], "rho_3": True}]), 400, "row 1, column rho_3: True is not a number"),
+            (post(c, sid, [{**ROWS[0], "colour": "red"}]), 400, "row 1, column colour: unknown column"),
+            (post(c, sid, [{}]), 400, "row 1, column config: missing"),
+        ]
+        for response, status, message in cases:
+            assert response.status_code == status, (message, response.text)
+            assert message in response.json()["error"], (message, response.json())
+        assert [s["configurations"] for s in c.get("/sessions").json()] == [0]
+
+
+def test_a_csv_file_reads_numbers_as_the_service_does(tmp_path):
+    """The one number parser: a measurements file's '1_9', full-width digits and 5e-324 are refused,
+    each naming the file, row, line and column."""
+    from factorgraph_cal.io import InputError
+
+    robot = load_robot(DATA / "robot.toml")
+    lines = (DATA / "measurements.csv").read_text().splitlines()
+    header = lines[0].split(",")
+    k = header.index("rho_3")
+    for cell, message in [("1_9", "'1_9' is not a number"), ("１９", "'１９' is not a number"), ("5e-324", "is shorter than 1e-09 m")]:
+        cells = lines[1].split(",")
+        cells[k] = cell
+        (tmp_path / "m.csv").write_text("\n".join([lines[0], ",".join(cells), *lines[2:]]) + "\n", encoding="utf-8")
+        with pytest.raises(InputError) as caught:
+            load_measurements(tmp_path / "m.csv", robot.m, robot=robot)
+        assert f"m.csv: row 1 (line 2), column rho_3: " in str(caught.value) and message in str(caught.value), str(caught.value)
+
+
+def test_docs_are_served_from_the_package_and_the_version_is_the_package_version(server):
+    """/docs loads Swagger UI from the service itself (no CDN: it works without internet); the
+    OpenAPI version is the package's, as `factorgraph-cal --version` prints it."""
+    import re
+    from importlib.metadata import version
+
+    with httpx.Client(base_url=server.url, timeout=60) as c:
+        page = c.get("/docs")
+        assert page.status_code == 200
+        assets = re.findall(r'(?:src|href)="([^"]+)"', page.text) + re.findall(r"url: '([^']+)'", page.text)
+        assert assets and all(a.startswith("/") for a in assets), assets
+        for asset in assets:
+            served = c.get(asset)
+            assert served.status_code == 200 and len(served.content) > 0, asset
+        assert c.get("/openapi.json").json()["info"]["version"] == version("factorgraph-cal")
+    run = subprocess.run([sys.executable, "-m", "factorgraph_cal.cli", "--version"], capture_output=True, text=True, timeout=60)
+    assert run.returncode == 0 and run.stdout == f"factorgraph-cal {version('factorgraph-cal')}\n"
+
+
+def test_a_token_of_spaces_is_refused_and_the_host_check_reads_the_port(tmp_path):
+    run = subprocess.run([sys.executable, "-m", "factorgraph_cal.cli", "serve", "--db", str(tmp_path / "x.sqlite")],
+                         capture_output=True, text=True, timeout=60, env={**os.environ, "FACTORGRAPH_CAL_TOKEN": "      "})
+    assert run.returncode == 2 and run.stderr == ("error: FACTORGRAPH_CAL_TOKEN: the token is empty (or only spaces): give one "
+                                                  "of at least 16 characters, e.g. `openssl rand -hex 32`\n")
+    server = Server(tmp_path / "store.sqlite").start()
+    try:
+        ok = httpx.get(server.url + "/sessions", headers={"Host": f"localhost:{server.port}"}, timeout=10)
+        other = httpx.get(server.url + "/sessions", headers={"Host": f"localhost:{server.port + 1}"}, timeout=10)
+        assert ok.status_code == 200 and other.status_code == 400 and f"this service listens on {server.port}" in other.json()["error"]
+    finally:
+        server.stop()
+
+
+def test_a_wildcard_bind_answers_to_this_machines_addresses():
+    """On 0.0.0.0 the Host check takes this machine's own addresses (what a client reaching it by
+    address sends), beside its names and the loopback ones; a foreign name is still refused."""
+    import socket
+
+    from factorgraph_cal.service import allowed_hosts
+
+    names = allowed_hosts("0.0.0.0")
+    own = {info[4][0] for info in socket.getaddrinfo(socket.gethostname(), None)}
+    assert own and own <= names and socket.gethostname().lower() in names and "evil.example" not in names
+    assert not (own - {"127.0.0.1", "::1"}) & allowed_hosts("127.0.0.1")
