@@ -55,7 +55,7 @@ def test_full_stream_matches_batch_and_report(server):
             assert post(c, sid, [row]).json()["total"] >= 1
         early = c.get(f"/sessions/{sid}/estimate").json()
         assert early["identifiable"] is False and early["free"] and early["cables"] is None and early["state"] == "collecting"
-        assert post(c, sid, ROWS[3:]).json() == {"accepted": 41, "total": 44, "state": "tracking"}
+        assert post(c, sid, ROWS[3:]).json() == {"accepted": 41, "already_stored": 0, "total": 44, "state": "tracking"}
         estimate = c.get(f"/sessions/{sid}/estimate").json()
         assert estimate["identifiable"] and estimate["configurations"] == 44 and len(estimate["covariance"]["names"]) == 32
         assert_matches_batch(estimate, batch_result())
