@@ -499,16 +499,36 @@ def allowed_hosts(host: str, extra=()) -> set[str]:
 
 
 def own_addresses() -> set[str]:
-    """This machine's addresses as its name resolves them (getaddrinfo of the host name and of its
-    fully qualified name), which a client reaching a wildcard-bound service by address sends as Host."""
+    """This machine's addresses, which a client reaching a wildcard-bound service by address sends as
+    Host: those its names resolve to, each interface's IPv4 address (SIOCGIFADDR) and its IPv6
+    addresses (/proc/net/if_inet6). The last two are Linux's; elsewhere the names' addresses remain."""
+    import ipaddress
     import socket
 
     found = set()
     for name in {socket.gethostname(), socket.getfqdn()}:
         try:
             found.update(info[4][0].split("%")[0].lower() for info in socket.getaddrinfo(name, None))
-        except OSError:  # a name that does not resolve: its names above still apply
+        except OSError:  # a name that does not resolve: its names still apply
             continue
+    try:
+        import fcntl
+        import struct
+
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+            for _, interface in socket.if_nameindex():
+                try:
+                    packed = fcntl.ioctl(probe.fileno(), 0x8915, struct.pack("256s", interface.encode()[:15]))  # SIOCGIFADDR
+                    found.add(socket.inet_ntoa(packed[20:24]))
+                except OSError:  # an interface without an IPv4 address
+                    continue
+    except (ImportError, OSError, AttributeError):
+        pass
+    try:
+        with open("/proc/net/if_inet6") as table:
+            found.update(str(ipaddress.IPv6Address(bytes.fromhex(line.split()[0]))) for line in table if line.strip())
+    except (OSError, ValueError):
+        pass
     return found
 
 

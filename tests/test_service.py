@@ -476,8 +476,6 @@ def test_a_robot_the_planner_fails_on_answers_json_and_keeps_the_connection(serv
     tiny = ROBOT_TEXT.replace("cable_length = 0.0001", "cable_length = 1e-300")
     with httpx.Client(base_url=server.url, timeout=120) as c:
         sid = c.post("/sessions", json={"robot": heavy}).json()["id"]
-        refused = c.post("/sessions", json={"robot": tiny})
-        assert refused.status_code == 400 and "uncertainty.cable_length: 1e-300 is below 1e-09" in refused.json()["error"]
     conn = http.client.HTTPConnection("127.0.0.1", server.port, timeout=120)
     try:
         conn.request("GET", f"/sessions/{sid}/next")
@@ -490,6 +488,9 @@ def test_a_robot_the_planner_fails_on_answers_json_and_keeps_the_connection(serv
         assert again.status == 200 and len(json.loads(again.read())) == 1
     finally:
         conn.close()
+    with httpx.Client(base_url=server.url, timeout=120) as c:
+        refused = c.post("/sessions", json={"robot": tiny})
+        assert refused.status_code == 400 and "uncertainty.cable_length: 1e-300 is below 1e-09" in refused.json()["error"]
 
 
 def test_an_unexpected_exception_is_a_json_500_and_the_store_failures_507_and_503(tmp_path, monkeypatch):
@@ -615,7 +616,7 @@ def test_docs_are_served_from_the_package_and_the_version_is_the_package_version
 
 def test_a_token_of_spaces_is_refused_and_the_host_check_reads_the_port(tmp_path):
     run = subprocess.run([sys.executable, "-m", "factorgraph_cal.cli", "serve", "--db", str(tmp_path / "x.sqlite")],
-                         capture_output=True, text=True, timeout=60, env={**os.environ, "FACTORGRAPH_CAL_TOKEN": "      "})
+                         capture_output=True, text=True, timeout=60, env={**os.environ, "FACTORGRAPH_CAL_TOKEN": " " * 20})
     assert run.returncode == 2 and run.stderr == ("error: FACTORGRAPH_CAL_TOKEN: the token is empty (or only spaces): give one "
                                                   "of at least 16 characters, e.g. `openssl rand -hex 32`\n")
     server = Server(tmp_path / "store.sqlite").start()
@@ -627,14 +628,32 @@ def test_a_token_of_spaces_is_refused_and_the_host_check_reads_the_port(tmp_path
         server.stop()
 
 
-def test_a_wildcard_bind_answers_to_this_machines_addresses():
-    """On 0.0.0.0 the Host check takes this machine's own addresses (what a client reaching it by
-    address sends), beside its names and the loopback ones; a foreign name is still refused."""
+def test_a_wildcard_bind_with_a_token_answers_to_this_machines_addresses(tmp_path):
+    """`serve --host 0.0.0.0` with a token: a client reaching it by one of this machine's own
+    addresses (as `ip addr` lists them: here read from /proc, as the kernel gives them) is served; a
+    foreign name and another port are still refused."""
+    import ipaddress
     import socket
 
     from factorgraph_cal.service import allowed_hosts
 
+    lines = open("/proc/net/fib_trie").read().splitlines()  # the kernel's local IPv4 addresses, independent of the service's ioctl
+    own = {lines[k - 1].split()[-1] for k, line in enumerate(lines) if line.strip() == "/32 host LOCAL"}
+    own = {a for a in own if not ipaddress.ip_address(a).is_loopback}
     names = allowed_hosts("0.0.0.0")
-    own = {info[4][0] for info in socket.getaddrinfo(socket.gethostname(), None)}
     assert own and own <= names and socket.gethostname().lower() in names and "evil.example" not in names
-    assert not (own - {"127.0.0.1", "::1"}) & allowed_hosts("127.0.0.1")
+    assert not own & allowed_hosts("127.0.0.1")
+    token = "w" * 24
+    (tmp_path / "token").write_text(token)
+    server = Server(tmp_path / "store.sqlite", "--host", "0.0.0.0", "--token-file", tmp_path / "token")
+    auth = {"Authorization": f"Bearer {token}"}
+    server.start(headers=auth)
+    try:
+        addresses = sorted(own)
+        for address in addresses:
+            r = httpx.get(server.url + "/sessions", headers={**auth, "Host": f"{address}:{server.port}"}, timeout=10)
+            assert r.status_code == 200, (address, r.text)
+        for host in ("evil.example", f"{addresses[0]}:{server.port + 1}"):
+            assert httpx.get(server.url + "/sessions", headers={**auth, "Host": host}, timeout=10).status_code == 400
+    finally:
+        server.stop()
