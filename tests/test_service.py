@@ -493,12 +493,48 @@ def test_a_robot_the_planner_fails_on_answers_json_and_keeps_the_connection(serv
         assert refused.status_code == 400 and "uncertainty.cable_length: 1e-300 is below 1e-09" in refused.json()["error"]
 
 
+def test_a_full_disk_answers_507_stores_nothing_and_takes_the_retry_once_space_is_back(tmp_path):
+    """A real server process with its store on a 2 MiB tmpfs, which a filler file then fills: every
+    write answers a JSON 507 with the reason and nothing is stored; the same request succeeds once the
+    filler is removed. (Mounting needs root with CAP_SYS_ADMIN; elsewhere the test is skipped and the
+    in-process test below still covers the mapping.)"""
+    disk = tmp_path / "disk"
+    disk.mkdir()
+    mounted = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=2m", "tmpfs", str(disk)], capture_output=True, text=True)
+    if mounted.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {mounted.stderr.strip()}")
+    server = None
+    try:
+        server = Server(disk / "store.sqlite").start()
+        with httpx.Client(base_url=server.url, timeout=120) as c:
+            sid = new_session(c)
+            assert post(c, sid, ROWS[:2]).status_code == 200
+            fd = os.open(disk / "filler", os.O_WRONLY | os.O_CREAT)
+            with pytest.raises(OSError):
+                while True:
+                    os.write(fd, bytes(512))
+            os.close(fd)
+            for request in (lambda: post(c, sid, ROWS[2:]), lambda: c.post("/sessions", json={"robot": ROBOT_TEXT})):
+                r = request()
+                assert r.status_code == 507 and r.headers["content-type"] == "application/json", r.text
+                assert r.json()["error"] == ("the store's disk is full (database or disk is full): nothing of this request was "
+                                             "stored; free space and retry")
+            assert [x["configurations"] for x in c.get("/sessions").json()] == [2]
+            os.remove(disk / "filler")
+            assert post(c, sid, ROWS[2:]).json() == {"accepted": 42, "already_stored": 0, "total": 44, "state": "tracking"}
+    finally:
+        if server is not None:
+            server.stop()
+        subprocess.run(["umount", str(disk)], check=True)
+
+
 def test_an_unexpected_exception_is_a_json_500_and_the_store_failures_507_and_503(tmp_path, monkeypatch):
     """In process: a real SQLite store made full (its connection's max_page_count pinned at the pages
     it has) and then read-only (query_only): the writes answer 507 and 503 with the reason and store
     nothing, and once space is back the same write is stored (nothing left half-done). A defect
-    (an exception no handler knows) is a JSON 500 declared in the OpenAPI. (A full disk or a read-only
-    file cannot be made deterministically under a server process run as root, so these run in process.)"""
+    (an exception no handler knows) is a JSON 500 declared in the OpenAPI. (A store file turning
+    read-only under a running server cannot be made deterministically: the server's open descriptor
+    keeps writing, and a remount read-only is refused while it is open; so 503 is tested here.)"""
     from fastapi.testclient import TestClient
 
     from factorgraph_cal import service
