@@ -93,9 +93,9 @@ class NewSession(BaseModel):
         return groups
 
 
-NUMBER_TEXT = r"^\s*[+-]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][+-]?[0-9]+)?\s*$"
-"""A number written as text in a row: a plain decimal literal (io.DECIMAL, spaces around it allowed)."""
-OPTIONAL_TEXT = r"^\s*(?:[+-]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][+-]?[0-9]+)?)?\s*$"
+NUMBER_TEXT = r"^[ \t\n\r\f\v]*[+-]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][+-]?[0-9]+)?[ \t\n\r\f\v]*$"
+"""A number written as text in a row: a plain decimal literal (io.DECIMAL), ASCII spaces around it allowed."""
+OPTIONAL_TEXT = r"^[ \t\n\r\f\v]*(?:[+-]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][+-]?[0-9]+)?)?[ \t\n\r\f\v]*$"
 """The same, or blank: a pose or target cell left empty (not measured in this configuration)."""
 CABLE_COLUMN = r"^(?:rho|tau)_[1-9][0-9]*$"
 TARGET_COLUMN = r"^t[1-9][0-9]*_[xyz]$"
