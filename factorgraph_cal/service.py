@@ -3,7 +3,11 @@
 Integrity: a configuration is validated in full at the door (rows.measurements_from_rows: format,
 an id without control characters, physical bounds), then committed to the store, then given to the engine, which never
 fails on it (a numerical failure is the session's ``state`` and ``warnings``). So every stored
-configuration is accepted and every accepted one is stored; a refused one is a 4xx saying why.
+configuration is accepted and every accepted one is stored; a refused one is a 4xx saying why: 400
+when the request does not fit the OpenAPI document's schema (the models below state it and check
+it), 409 when it fits but the session cannot take it (its robot's cables or frame, an id stored
+with other values). A retry of stored values is 200. A failure of the store is 507 (disk full) or
+503 (read-only); anything else unforeseen a JSON 500 (CatchAll), never text/plain.
 
 Restart: the service listens at once; each session is rebuilt from its stored configurations with
 one batch solve (IncrementalCalibration.load), by a background thread or by the first request that
