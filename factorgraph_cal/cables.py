@@ -126,16 +126,37 @@ class CableCheck:
         """The massless, inextensible model is good to the measurement noise: both effects below σ."""
         return bool(self.stretch.max() < self.sigma and self.sag.max() < self.sigma)
 
-    def verdict(self) -> str:
+    def prediction(self) -> str:
+        """What the cable properties predict (not a verdict on the data: cable_verdict weighs both)."""
         st, sg = self.stretch.max(), self.sag.max()
         spread = (self.stretch.max(axis=0) - self.stretch.min(axis=0)).max()
         if self.holds:
-            return (f"the massless, inextensible cable model holds: stretch ≤ {st / MM:.3f} mm and sag ≤ {sg / MM:.4f} mm, "
-                    f"both below σ_cable_length = {self.sigma / MM:.3f} mm")
+            return (f"stretch ≤ {st / MM:.3f} mm and sag ≤ {sg / MM:.4f} mm, both below σ_cable_length = {self.sigma / MM:.3f} mm")
         worse = [f"stretch up to {st / MM:.3f} mm" if st >= self.sigma else "", f"sag up to {sg / MM:.4f} mm" if sg >= self.sigma else ""]
-        return (f"the massless, inextensible cable model does not hold at σ_cable_length = {self.sigma / MM:.3f} mm: "
-                f"{' and '.join(w for w in worse if w)} (the stretch varies by up to {spread / MM:.3f} mm per cable across "
-                "configurations: only its constant part is absorbed by the offsets Δl)")
+        return (f"{' and '.join(w for w in worse if w)}, above σ_cable_length = {self.sigma / MM:.3f} mm (the stretch varies by up "
+                f"to {spread / MM:.3f} mm per cable across configurations: only its constant part is absorbed by the offsets Δl)")
+
+    def verdict(self) -> str:
+        """The verdict of the prediction alone, where the data cannot be compared (cable_verdict)."""
+        return (f"the massless, inextensible cable model {'holds' if self.holds else 'does not hold'} by the prediction "
+                f"(the data not compared): {self.prediction()}")
+
+
+def cable_verdict(check: CableCheck, choice: "ModelChoice | None") -> str:
+    """check-cables' one verdict: the data's (the models calibrated and compared, ``choice``) where
+    they could be compared, with what the prediction said beside it; else the prediction's."""
+    if choice is None:
+        return check.verdict()
+    inextensible = choice.recommended == "inextensible"
+    predicted = (f"stretch up to {check.stretch.max() / MM:.3f} mm and sag up to {check.sag.max() / MM:.4f} mm predicted "
+                 f"against σ_cable_length = {check.sigma / MM:.3f} mm")
+    if inextensible == check.holds:
+        agrees = f"as predicted ({predicted})"
+    elif inextensible:
+        agrees = f"the prediction ({predicted}) is not borne out by the data (are the cable options those of this cable?)"
+    else:
+        agrees = f"although the prediction has both below σ ({predicted})"
+    return f"{choice.verdict()}; {agrees}"
 
 
 def check_cables(robot: Robot, meas: Measurements, positions, rotations, cable: CableProperties = CableProperties()) -> CableCheck:
@@ -322,7 +343,7 @@ class CheckFile:
     """What a results folder's report reads of check-cables' cables.json (load_check_file)."""
 
     verdict: str
-    """The whole verdict line: the prediction's and, where it ran, the data's model comparison."""
+    """check-cables' one verdict (cable_verdict): the data's where the models were compared, else the prediction's."""
     recommended: str | None
     """The cable model the data support (cable_model.recommended, one of MODELS); None where the
     comparison could not run (cable_model null)."""

@@ -196,7 +196,6 @@ def _compare_cable_models(robot, meas, cable, linear_mass=None):
         val = "–" if f.validation_residual is None else f"{f.validation_residual * 1e3:.4f}"
         pos = "–" if f.validation_positioning is None else f"{f.validation_positioning:.4f}"
         print(f"  {f.name:14s}{f.chi2:10.1f}{f.dof:6d}{f.neg2_log_likelihood:12.1f}{f.aic:12.1f}{f.bic:12.1f}{val:>17s}{pos:>17s}")
-    print(f"  recommended ({choice.criterion}, lowest wins): {choice.verdict()}")
     return choice
 
 
@@ -205,7 +204,7 @@ def _cmd_check_cables(args) -> int:
 
     import numpy as np
 
-    from .cables import DEFAULT_LINEAR_MASS, CableProperties, check_cables, figure_cables
+    from .cables import DEFAULT_LINEAR_MASS, CableProperties, cable_verdict, check_cables, figure_cables
     from .io import atomic_write, load_measurements, load_robot
     from .kinematics import forward_kinematics
 
@@ -234,16 +233,17 @@ def _cmd_check_cables(args) -> int:
     for i in range(robot.m):
         print(f"  {i + 1:<6d}{check.tensions[:, i].min():7.1f}–{check.tensions[:, i].max():<7.1f}"
               f"{check.stretch[:, i].max() * 1e3:14.3f}{check.sag[:, i].max() * 1e3:15.4f}")
-    print(f"  verdict: {check.verdict()}")
+    print(f"  predicted from the cable options: {check.prediction()}")
     choice = _compare_cable_models(robot, meas, cable, args.linear_mass if explicit_mass else None)
-    verdict = check.verdict() if choice is None else f"{check.verdict()}; {choice.verdict()}"
+    verdict = cable_verdict(check, choice)
+    print(f"  verdict{'' if choice is None else f' ({choice.criterion}, lowest wins)'}: {verdict}")
     if args.out:
         from .report import png_bytes
 
         out = Path(args.out)
         atomic_write(out / "cables.png", png_bytes(figure_cables(check)))
         atomic_write(out / "cables.json", json.dumps({
-            "holds": check.holds, "verdict": verdict, "tension_source": check.tension_source,
+            "verdict": verdict, "prediction": {"holds": check.holds, "text": check.prediction()}, "tension_source": check.tension_source,
             "cable_model": None if choice is None else choice.to_json(),
             "sigma_cable_length": check.sigma, "stretch_max": float(check.stretch.max()), "sag_max": float(check.sag.max()),
             "cable": {"diameter": cable.diameter, "youngs_modulus": cable.youngs_modulus, "linear_mass": cable.linear_mass},

@@ -330,7 +330,7 @@ def verdicts(doc: ResultsFile) -> list[list[str]]:
     choice = load_check_file(cables) if cables.exists() else None
     if choice is not None and choice.recommended is not None:
         out.append(["cable model", "pass" if choice.recommended == doc.cable_model else "FAIL",
-                    f"calibrated with the {doc.cable_model} model; check-cables: {choice.model_verdict}"])
+                    f"calibrated with the {doc.cable_model} model; check-cables: {choice.verdict}"])
     return out
 
 
@@ -434,8 +434,9 @@ def build_figures(doc: ResultsFile, directory: Path, drawn: list | None = None) 
     figs = [globals()[name](doc) for name in FIGURES] if drawn is None else list(drawn)
     cables = directory / "cables.png"
     if cables.exists():  # written by check-cables --out into this folder
-        verdict = load_check_file(directory / "cables.json").verdict
-        figs.append(Figure("cables_check", f"Cable model check: {verdict}", cables.read_bytes()))
+        check = load_check_file(directory / "cables.json")  # its verdict is in the verdict table when the data were compared
+        said = "" if check.recommended is not None else f": {check.verdict}"
+        figs.append(Figure("cables_check", f"Cable model check: stretch and sag predicted from the cable options{said}", cables.read_bytes()))
     return [f for f in figs if f is not None]
 
 

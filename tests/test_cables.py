@@ -57,9 +57,9 @@ def test_check_on_the_bundled_data(tmp_path):
     np.testing.assert_allclose(check.stretch, meas.tensions * L / CableProperties().axial_stiffness)
     assert (check.sag > 0).all() and check.sag.max() < check.stretch.max()
     run = run_cli("check-cables", DATA / "robot.toml", DATA / "measurements.csv", "--out", tmp_path)
-    assert run.returncode == 0 and "verdict:" in run.stdout
+    assert run.returncode == 0 and "verdict (AIC, lowest wins):" in run.stdout
     doc = json.loads((tmp_path / "cables.json").read_text())
-    assert doc["stretch_max"] == pytest.approx(check.stretch.max()) and doc["holds"] is check.holds
+    assert doc["stretch_max"] == pytest.approx(check.stretch.max()) and doc["prediction"]["holds"] is check.holds
 
 
 def test_a_stiff_cable_passes(tmp_path):
@@ -67,7 +67,7 @@ def test_a_stiff_cable_passes(tmp_path):
     meas = load_measurements(DATA / "measurements.csv", robot.m)
     stiff = CableProperties(diameter=0.006, youngs_modulus=2e11, linear_mass=0.002)
     check = check_cables(robot, meas, meas.tracker_positions, meas.tracker_rotations, stiff)
-    assert check.holds and "holds" in check.verdict()
+    assert check.holds and check.verdict().startswith("the massless, inextensible cable model holds by the prediction (the data not compared)")
 
 
 def test_tensions_from_the_distribution_when_not_measured(tmp_path):
@@ -87,8 +87,22 @@ def test_bad_cable_option():
 
 
 def test_report_shows_the_cable_check(tmp_path):
+    """On the bundled data the predicted stretch (EA of the default cable options) exceeds σ, but the
+    data support the inextensible model: check-cables says one verdict, the data's, with the prediction
+    beside it, and the report shows that verdict and no other."""
     assert run_cli("calibrate", DATA / "robot.toml", DATA / "measurements.csv", "--no-report", "--out", tmp_path).returncode == 0
-    assert run_cli("check-cables", DATA / "robot.toml", DATA / "measurements.csv", "--out", tmp_path).returncode == 0
+    run = run_cli("check-cables", DATA / "robot.toml", DATA / "measurements.csv", "--out", tmp_path)
+    assert run.returncode == 0, run.stderr
+    verdicts = [line for line in run.stdout.splitlines() if "verdict" in line or "recommended" in line]
+    assert len(verdicts) == 1 and "does not hold" not in run.stdout
+    assert verdicts[0].startswith("  verdict (AIC, lowest wins): the data support the inextensible cable model: AIC ")
+    assert verdicts[0].endswith("; the prediction (stretch up to 2.316 mm and sag up to 0.0716 mm predicted against σ_cable_length = "
+                                "0.100 mm) is not borne out by the data (are the cable options those of this cable?)")
+    assert "  predicted from the cable options: stretch up to 2.316 mm, above σ_cable_length = 0.100 mm (" in run.stdout
+    doc = json.loads((tmp_path / "cables.json").read_text())
+    assert verdicts[0] == f"  verdict (AIC, lowest wins): {doc['verdict']}" and doc["prediction"]["holds"] is False
     assert run_cli("report", tmp_path).returncode == 0
     md = (tmp_path / "report.md").read_text()
-    assert "report_files/cables_check.png" in md and "Cable model check:" in md
+    assert "report_files/cables_check.png" in md and "Cable model check: stretch and sag predicted from the cable options" in md
+    assert f"| cable model | pass | calibrated with the inextensible model; check-cables: {doc['verdict']} |" in md
+    assert "does not hold" not in md and md.count("the data support") == 1

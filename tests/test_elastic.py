@@ -350,7 +350,7 @@ def test_report_verdict_table_carries_the_cable_model(reelax8, tmp_path):
     robot, meas = tmp_path / "data" / "robot.toml", tmp_path / "data" / "measurements.csv"
     write_results(calibrate(data.nominal_robot, data.measurements), tmp_path / "out", data.measurements)
     run = run_cli("check-cables", robot, meas, "--out", tmp_path / "out")
-    assert run.returncode == 0 and "recommended (AIC, lowest wins): the data support the elastic cable model" in run.stdout, run.stdout
+    assert run.returncode == 0 and "verdict (AIC, lowest wins): the data support the elastic cable model" in run.stdout, run.stdout
     import json
     doc = json.loads((tmp_path / "out" / "cables.json").read_text())
     assert doc["cable_model"]["recommended"] == "elastic" and "elastic cable model" in doc["verdict"]
