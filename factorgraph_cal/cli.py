@@ -328,7 +328,9 @@ def _cmd_stream(args) -> int:
                                          target_sigma=args.target_sigma)
     except ProblemError as exc:
         raise UsageError(str(exc)) from None
-    reader, errors = LineReader(robot, "stdin"), 0
+    if args.next_every < 1:
+        raise UsageError(f"--next-every must be at least 1, got {args.next_every}")
+    reader, errors, since = LineReader(robot, "stdin"), 0, None  # since: identifiable rows since the next poses were last computed
     for n, line in enumerate(sys.stdin, 1):
         try:
             meas = reader.parse(n, line)
@@ -343,16 +345,26 @@ def _cmd_stream(args) -> int:
             continue
         doc = session.to_json()
         if args.next and doc["identifiable"]:
-            from .design import DesignError
-
-            try:
-                doc["next"] = session.next_best(args.next).to_json()
-            except DesignError as exc:
-                doc["next"] = {"error": str(exc)}
+            since = 0 if since is None else since + 1
+            if since % args.next_every == 0:  # the first identifiable row, then every --next-every rows
+                doc["next"] = _next_poses(session, args.next)
         print(json.dumps(doc), flush=True)
     session.refine()
-    print(json.dumps({**session.to_json(covariance=True), "final": True}), flush=True)
+    final = {**session.to_json(covariance=True), "final": True}
+    if args.next and final["identifiable"]:
+        final["next"] = _next_poses(session, args.next)
+    print(json.dumps(final), flush=True)
     return EXIT_BAD_INPUT if errors else EXIT_DONE
+
+
+def _next_poses(session, k: int) -> dict:
+    """stream's ``next``: the k poses to measure next (a design over the candidate poses), or its error."""
+    from .design import DesignError
+
+    try:
+        return session.next_best(k).to_json()
+    except DesignError as exc:
+        return {"error": str(exc)}
 
 
 def _cmd_plan(args) -> int:
@@ -571,7 +583,11 @@ def _args_stream(p):
     p.add_argument("robot", help=ROBOT_HELP)
     _calibration_options(p)
     p.add_argument("--next", type=int, default=0, metavar="K",
-                   help="after each row, also the K feasible poses that most reduce the uncertainty, with the cable lengths to command (0: none)")
+                   help="also the K feasible poses that most reduce the uncertainty, with the cable lengths to command, on the first "
+                        "identifiable row, every --next-every rows after it and on the final line (0: none). Each is a design over "
+                        "thousands of candidate poses: it costs tens of times a row's update (README, 'stream')")
+    p.add_argument("--next-every", type=int, default=10, metavar="N",
+                   help="rows between two computations of the next poses (1: after every row, the slowest)")
     p.add_argument("--target-sigma", type=float, metavar="S", help="σ (m) every estimated parameter should reach: each line says done (default: none)")
 
 

@@ -67,3 +67,34 @@ def test_next_poses_and_target_on_every_line():
     assert proposed and all(line["identifiable"] for line in proposed)
     assert all(len(line["next"]["poses"]) == 2 and len(line["next"]["poses"][0]["rho"]) == 8 for line in proposed)
     assert lines[-1]["done"] is True  # 0.5 m: reached as soon as identifiable
+
+
+def test_next_poses_are_designed_every_n_rows_and_at_the_end(monkeypatch, capsys):
+    """--next K designs the next poses on the first identifiable row, then every --next-every rows,
+    and on the final line: the planner runs that many times, not once per row."""
+    import io
+
+    import factorgraph_cal.plan as plan
+    from factorgraph_cal.cli import main
+
+    calls = []
+    design = plan.next_best
+
+    def counted(*args, **kwargs):
+        calls.append(1)
+        return design(*args, **kwargs)
+
+    monkeypatch.setattr(plan, "next_best", counted)
+    text = "\n".join((DATA / "measurements.csv").read_text().splitlines()[:31]) + "\n"  # 30 rows
+    monkeypatch.setattr("sys.stdin", io.StringIO(text))
+    assert main(["stream", str(DATA / "robot.toml"), "--method", "chi2", "--next", "1", "--next-every", "7"]) == 0
+    lines = [json.loads(x) for x in capsys.readouterr().out.splitlines()]
+    first = next(k for k, line in enumerate(lines) if line["identifiable"])
+    proposed = [k for k, line in enumerate(lines) if "next" in line]
+    assert proposed == [k for k in range(first, 30, 7)] + [30]  # the rows, then the final line
+    assert len(calls) == len(proposed) and lines[-1]["final"] and len(lines[-1]["next"]["poses"]) == 1
+
+
+def test_next_every_must_be_positive():
+    run = stream("", "--next", "1", "--next-every", "0")
+    assert run.returncode == 2 and run.stderr == "error: --next-every must be at least 1, got 0\n"
