@@ -354,7 +354,7 @@ def cables_xml(robot) -> str:
            "     offset (L = rho + offset) is given in a comment; the robot file keeps it. -->",
            f'<cables default_cable_set="{CALIBRATED_SET}">', f'  <cable_set id="{CALIBRATED_SET}">']
     for i in range(robot.m):
-        out += [f"    <!-- offset {robot.offsets[i]!r} m -->",
+        out += [f"    <!-- offset {float(robot.offsets[i])!r} m -->",
                 f'    <cable_ideal name={quoteattr(f"cable {i + 1}")} attachment_reference="joint">',
                 "      <properties>", f"        <force_min>{float(robot.tension_min)!r}</force_min>",
                 f"        <force_max>{float(robot.tension_max)!r}</force_max>", "      </properties>", "      <attachments>"]

@@ -3,9 +3,13 @@ from __future__ import annotations
 
 import argparse
 import sys
+import time
 from pathlib import Path
 
 from .units import EXIT_BAD_INPUT, EXIT_BROKEN_PIPE, EXIT_DONE, EXIT_NOT_CERTIFIED, EXIT_NOT_CONVERGED, EXIT_NOT_IDENTIFIABLE, EXIT_REPORT_FAILED
+
+STARTED = time.perf_counter()
+"""When the command line module was loaded: `plan` says its whole run from here (libraries, design, figures, files)."""
 
 EXIT_CODES = {
     EXIT_DONE: "done",
@@ -52,9 +56,12 @@ def _cmd_fk(args) -> int:
 
 def _cmd_simulate(args) -> int:
     from .io import load_robot
-    from .simulate import simulate
+    from .simulate import simulate, workspace_outside_frame
 
     robot = load_robot(args.robot)
+    outside = workspace_outside_frame(robot, args.workspace)
+    if outside:
+        raise UsageError(outside)
     try:
         data = simulate(
             robot, configs=args.configs, validation=args.validation, outliers=args.outliers, seed=args.seed,
@@ -389,7 +396,8 @@ def _cmd_plan(args) -> int:
     written = write_plan(plan, args.out)
     for item, value in summary_rows(plan):
         print(f"  {item:24s}{value}")
-    print(f"planned in {plan.seconds:.1f} s; wrote " + ", ".join(str(p) for p in written))
+    print(f"planned in {time.perf_counter() - STARTED:.1f} s (the design {plan.seconds:.1f} s of it; the rest loading the libraries, "
+          "drawing the figures and writing the files); wrote " + ", ".join(str(p) for p in written))
     return EXIT_DONE
 
 

@@ -224,14 +224,19 @@ def _vector3(value, problems, where) -> np.ndarray | None:
     return np.array(numbers)
 
 
-def _unknown_keys(table: dict, known, problems, where, what: str) -> None:
+def _unknown_keys(table: dict, known, problems, where, what: str) -> set[str]:
+    """Record each key of ``table`` not in ``known``; returns the known keys suggested for them ("did
+    you mean"), whose absence is then the same problem and not said again."""
     import difflib
 
+    meant = set()
     for key in table:
         if key not in known:
             close = difflib.get_close_matches(key, known, n=1)
             hint = f"did you mean '{close[0]}'? " if close else ""
             problems.add(where(key), f"unknown key '{key}': {hint}{what} takes {', '.join(known)}")
+            meant.update(close)
+    return meant
 
 
 def robot_from_toml(text: str, path="robot.toml", extra_keys=()) -> Robot:
@@ -260,9 +265,9 @@ def robot_from_toml(text: str, path="robot.toml", extra_keys=()) -> Robot:
         problems.add("cables", f"fewer than 6 cables ({len(cables)}): a 6-DOF platform needs at least 6")
     anchors, attachments, offsets = [], [], []
     for k, cable in enumerate(cables, 1):
-        _unknown_keys(cable, ROBOT_KEYS["cables"], problems, lambda key: where("cables", k, key), "a [[cables]] table")
+        meant = _unknown_keys(cable, ROBOT_KEYS["cables"], problems, lambda key: where("cables", k, key), "a [[cables]] table")
         for key in REQUIRED_CABLE_KEYS:
-            if key not in cable:
+            if key not in cable and key not in meant:
                 problems.add(where("cables", k, key), f"cable {k} has no '{key}'")
         anchors.append(_vector3(cable["anchor"], problems, where("cables", k, "anchor")) if "anchor" in cable else None)
         attachments.append(_vector3(cable["attachment"], problems, where("cables", k, "attachment")) if "attachment" in cable else None)
@@ -281,10 +286,11 @@ def robot_from_toml(text: str, path="robot.toml", extra_keys=()) -> Robot:
         problems.add("uncertainty", "missing [uncertainty] table")
     else:
         known = Uncertainty.FIELDS + Uncertainty.OPTIONAL_FIELDS
-        _unknown_keys(unc, known, problems, lambda k: where("uncertainty", None, k), "[uncertainty]")
+        meant = _unknown_keys(unc, known, problems, lambda k: where("uncertainty", None, k), "[uncertainty]")
         for key in Uncertainty.FIELDS:
             if key not in unc:
-                problems.add(where("", None, "uncertainty"), f"[uncertainty] has no '{key}'")
+                if key not in meant:  # a misspelling of it is said already
+                    problems.add(where("", None, "uncertainty"), f"[uncertainty] has no '{key}'")
             else:
                 values[key] = _number(unc[key], problems, where("uncertainty", None, key), positive=True)
         for key in Uncertainty.OPTIONAL_FIELDS:
@@ -588,6 +594,24 @@ def _indexed_columns(table: Table, prefix: str) -> list[int]:
     return sorted(int(c[len(prefix):]) for c in table.columns if re.fullmatch(rf"{prefix}[1-9]\d*", c))
 
 
+KNOWN_COLUMN = re.compile(r"config|set|[xyz]|q[wxyz]|(rho|tau)_[1-9]\d*|t[1-9]\d*_[xyz]")
+"""The columns a measurements file may have (README); any other is not read."""
+
+
+def _spelt_like(table: Table, name: str) -> str:
+    """For a missing column ``name``: ' (column rho3 is not known (did you mean rho_3?))' when the
+    table has an unknown column spelt like it (case and separators aside, or a close misspelling),
+    else ''."""
+    import difflib
+
+    def key(c):
+        return re.sub(r"[^0-9a-z]", "", c.lower())
+
+    unknown = [c for c in table.columns if not KNOWN_COLUMN.fullmatch(c)]
+    like = [c for c in unknown if key(c) == key(name)] or difflib.get_close_matches(name, unknown, n=1, cutoff=0.8)
+    return f"; column {like[0]} is not known (did you mean {name}?)" if like else ""
+
+
 def _cable_columns(table: Table, prefix, m, problems: Problems, what) -> list[str]:
     """The m columns prefix1..prefixm present (each missing, extra or zero-padded one recorded)."""
     for c in table.columns:
@@ -596,7 +620,7 @@ def _cable_columns(table: Table, prefix, m, problems: Problems, what) -> list[st
     found = _indexed_columns(table, prefix)
     for i in range(1, m + 1):
         if i not in found:
-            problems.add(f"column {prefix}{i}", f"missing {what} column: the robot has {m} cables")
+            problems.add(f"column {prefix}{i}", f"missing {what} column: the robot has {m} cables{_spelt_like(table, f'{prefix}{i}')}")
     for i in found:
         if i > m or i < 1:
             problems.add(f"column {prefix}{i}", f"extra cable column: the robot has {m} cables")

@@ -96,6 +96,26 @@ def random_poses(robot: Robot, n: int, rng, workspace=(0.3, 0.3, 0.3), rotation_
     return np.array(P), np.array(R)
 
 
+def workspace_outside_frame(robot: Robot, workspace) -> str | None:
+    """Why poses home ± ``workspace`` would put the platform's centre outside the frame's volume
+    (feasibility.frame_box: the anchors' box, down to the floor for a suspended robot), with the
+    largest workspace that stays inside; None when it stays inside. Poses outside the frame can
+    still be wrench-feasible (the cables then all pull one way), so feasibility does not catch it."""
+    from .feasibility import frame_box
+
+    home, w = robot.home_position(), np.asarray(workspace, float)
+    low, high = frame_box(robot)
+    fits = np.minimum(home - low, high - home)
+    if (w <= fits).all():
+        return None
+    def spans(lo, hi):
+        return ", ".join(f"{axis} {a:.3g}…{b:.3g}" for axis, a, b in zip("xyz", lo, hi))
+
+    return (f"--workspace {' '.join(f'{v:g}' for v in w)} puts the platform outside the frame: around the home position "
+            f"({', '.join(f'{v:.3g}' for v in home)}) its centre would reach {spans(home - w, home + w)} m, the frame (anchors' box) "
+            f"spans {spans(low, high)} m: give at most --workspace {' '.join(f'{np.floor(v * 1000) / 1000:g}' for v in fits)}")
+
+
 def tracker_readings(P, R, uncertainty, rng):
     """Tracker poses T ∘ Exp([δω, δv]) with the tracker's σ: the noise model of a Pose3 prior."""
     n = len(P)

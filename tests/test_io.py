@@ -131,7 +131,9 @@ def test_missing_file_is_one_line(tmp_path):
 
 UNKNOWN_KEYS = {
     "misspelt cable key": (_cables(6).replace("offset = 0.5", "ofset = 0.5", 1) + UNC,
-                           ["line 4, cable 1, ofset: unknown key 'ofset': did you mean 'offset'?", "cable 1 has no 'offset'"]),
+                           ["line 4, cable 1, ofset: unknown key 'ofset': did you mean 'offset'?"]),  # one message: not also "no 'offset'"
+    "misspelt uncertainty key": (_cables(6) + UNC.replace("cable_length", "cable_lenght"),
+                                 ["uncertainty.cable_lenght: unknown key 'cable_lenght': did you mean 'cable_length'?"]),
     "unsupported cable key": (_cables(6).replace("offset = 0.5\n", "offset = 0.5\npulley_diameter = 0.06\n", 1) + UNC,
                               ["line 5, cable 1, pulley_diameter: unknown key 'pulley_diameter': did you mean 'pulley_radius'?"]),
     "unknown top-level key": ("platfrom_mass = 10.0\n" + _cables(6) + UNC, ["line 1, platfrom_mass: unknown key 'platfrom_mass': did you mean 'platform_mass'?"]),
