@@ -371,7 +371,7 @@ def figure_poses(plan: Plan):
     ax.scatter(*a.T, c="k", marker="^", s=30, label="anchors")
     low, high = frame_box(robot)  # a suspended robot's box reaches down from its anchors
     _box_edges(ax, low, high, color="0.35", lw=0.8, ls="--")
-    ax.scatter(*P.T, c=np.arange(len(P)), cmap="viridis", s=12, label="poses to measure")
+    ax.scatter(*P.T, c=np.arange(1, len(P) + 1), cmap="viridis", s=12, label="poses to measure")
     A, B = cable_segments(robot, P[0], plan.rotations[0])  # with pulleys from where the cables leave them
     for i in range(robot.m):
         ax.plot(*np.array([A[0, i], B[0, i]]).T, color="C3", lw=0.6, alpha=0.7)
@@ -382,7 +382,7 @@ def figure_poses(plan: Plan):
     c, w = np.array(plan.settings["centre"]), np.array(plan.settings["workspace"])
     _box_edges(ax, c - w, c + w, color="0.35", lw=0.8, ls="--")
     ax.plot(*P.T, "-", color="C0", lw=0.8, alpha=0.7, label="path (visiting order)")
-    ax.scatter(*P.T, c=np.arange(len(P)), cmap="viridis", s=18)
+    order = ax.scatter(*P.T, c=np.arange(1, len(P) + 1), cmap="viridis", s=18)
     arrow = 0.25 * max(w.max(), 1e-3)
     X = plan.rotations[:, :, 0] * arrow
     ax.quiver(*P.T, *X.T, color="C1", lw=0.6, label="platform x axis")
@@ -395,6 +395,7 @@ def figure_poses(plan: Plan):
         ax.set_xlabel("x (m)")
         ax.set_ylabel("y (m)")
         ax.set_zlabel("z (m)")
+    fig.colorbar(order, ax=fig.axes, shrink=0.6, pad=0.08, label="visiting order (pose number)")  # both panels' colours
     return fig
 
 

@@ -196,22 +196,35 @@ def figure_correlation(doc: ResultsFile) -> Figure:
 
 
 def figure_residuals(doc: ResultsFile) -> Figure:
-    """Cable-length residuals per cable and per configuration, before and after."""
+    """Cable-length residuals per cable and per configuration, before and after (residuals_axes)."""
+    return Figure("residuals", "Cable-length residuals |f| before and after calibration, against the stated σ_ρ; removed outliers marked",
+                  png_bytes(residuals_axes(doc), tight=False))
+
+
+def residuals_axes(doc: ResultsFile):
+    """figure_residuals' matplotlib figure: per cable and per configuration, before and after, with
+    the stated cable-length σ_ρ as a line on both, and the configurations the robust screening
+    removed marked after the others at their largest whitened residual × σ_ρ (the evidence they were
+    removed on), rather than left out."""
     det = doc.residual_details.identification
     ini, fin = det.initial / MM, det.final / MM
     m = ini.shape[1]
     val = doc.residual_details.validation
-    ids = list(det.ids) + (list(val.ids) if val else [])
+    sigma = doc.uncertainty.cable_length / MM
+    removed = list(doc.outliers)
+    ids = list(det.ids) + (list(val.ids) if val else []) + [o.config for o in removed]
     fig, (a1, a2) = _figure(13, 4.6, 0.75, 0.15, 1.1, 0.3, nrows=1, ncols=2, gridspec_kw={"width_ratios": [1, max(1.4, len(ids) / 30)]})
     x = np.arange(1, m + 1)
     a1.bar(x - 0.2, ini.mean(axis=0), 0.4, label="nominal parameters")
     a1.bar(x + 0.2, fin.mean(axis=0), 0.4, label="identified parameters")
+    for ax in (a1, a2):
+        ax.axhline(sigma, color="tab:red", ls="--", lw=1, label=f"σ_ρ = {sigma:g} mm (stated)")
     a1.set_yscale("log")
     a1.set_xticks(x)
     a1.set_xlabel("cable")
     a1.set_ylabel("mean |residual| (mm)")
     a1.set_title("Per cable (identification set)", fontsize=10)
-    a1.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=2, frameon=False)  # below: hides no bar
+    a1.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=3, frameon=False)  # below: hides no bar
     k = np.arange(len(det.ids))
     a2.semilogy(k, np.sqrt((ini**2).mean(axis=1)), "o-", ms=3, label="nominal parameters")
     a2.semilogy(k, np.sqrt((fin**2).mean(axis=1)), "o-", ms=3, label="identified parameters")
@@ -220,18 +233,23 @@ def figure_residuals(doc: ResultsFile) -> Figure:
         a2.semilogy(kv, np.sqrt(((val.initial / MM) ** 2).mean(axis=1)), "s", ms=4, color="tab:blue", mfc="none", label="validation, nominal")
         a2.semilogy(kv, np.sqrt(((val.final / MM) ** 2).mean(axis=1)), "s", ms=4, color="tab:orange", mfc="none", label="validation, identified")
         a2.axvline(len(k) - 0.5, color="0.7", lw=0.8)
+    if removed:
+        ko = len(ids) - len(removed) + np.arange(len(removed))
+        a2.semilogy(ko, [o.residual * sigma for o in removed], "x", ms=7, mew=1.5, color="tab:red",
+                    label="removed outlier (largest whitened residual × σ_ρ)")
+        a2.axvline(ko[0] - 0.5, color="0.7", lw=0.8)
     every = len(ids) // 80 if len(ids) > 160 else 1  # too many to read: every n-th
     _names_along(a2, "x", np.arange(len(ids))[::every], ids[::every], 6 if len(ids) <= 80 else 4)
     a2.set_xlim(-0.7, len(ids) - 0.3)
     a2.xaxis.set_label_coords(0.5, -0.035 - max(map(len, ids)) * 0.62 * (6 if len(ids) <= 80 else 4) / 72 / a2.get_position().height / 4.6)
     for ax in (a1, a2):
         _decades(ax)
-    a2.set_xlabel("configuration (identification, then validation)")
+    a2.set_xlabel("configuration (identification, then validation" + (", then removed outliers)" if removed else ")"))
     a2.set_ylabel("RMS residual over cables (mm)")
     a2.set_title("Per configuration", fontsize=10)
-    a2.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.2), ncol=4, frameon=False)
+    a2.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.2), ncol=3, frameon=False)
     fig.subplots_adjust(wspace=0.22)
-    return Figure("residuals", "Cable-length residuals |f| before and after calibration", png_bytes(fig, tight=False))
+    return fig
 
 
 def figure_displacements(doc: ResultsFile) -> Figure | None:
