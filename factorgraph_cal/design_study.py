@@ -155,12 +155,45 @@ def figure_design(truth: Robot, seed: int = 1, client=None):
     return fig
 
 
+ROWS_FILE = "design-rows.json"
+"""Beside design.md: the per-seed rows its medians are taken from (design_rows), so that a test can
+recompute a few seeds and check that design.md is what the code makes (rows_json, rows_from_json)."""
+
+
+def rows_json(seeds, by_workspace) -> dict:
+    """design_rows' output as JSON: per workspace, per method (its results folder name), a row per seed."""
+    from .paper import FOLDERS
+
+    return {"seeds": [int(s) for s in seeds],
+            "workspaces": [{"workspace": list(w), "rotation_deg": deg,
+                            "rows": {FOLDERS[key]: [_row_json(r) for r in rows[key]] for key in PAPER}}
+                           for (w, deg), rows in zip(WORKSPACES, by_workspace)]}
+
+
+def _row_json(row: dict) -> dict:
+    return {k: list(map(float, v)) if isinstance(v, tuple) else v for k, v in row.items()}
+
+
+def rows_from_json(doc: dict) -> tuple[list[int], list[dict]]:
+    """(seeds, by_workspace) of a rows_json document, as design_rows returns them."""
+    from .paper import FOLDERS
+
+    by_workspace = [{key: [{k: tuple(v) if isinstance(v, list) else v for k, v in r.items()} for r in w["rows"][FOLDERS[key]]]
+                     for key in PAPER} for w in doc["workspaces"]]
+    return list(doc["seeds"]), by_workspace
+
+
 def design_study(truth: Robot, seeds, step=lambda what: None, jobs: int = 1, scheduler: str | None = None, client=None) -> str:
     """design.md's text: per workspace and method, medians over the seeds of the largest anchor σ
     calibrate reports and of the validation errors, for 30 designed and 30 random poses. The
     datasets run through design_rows (``step``, ``jobs``, ``scheduler``, ``client``: as there)."""
     seeds = list(seeds)
-    by_workspace = design_rows(truth, seeds, step=step, jobs=jobs, scheduler=scheduler, client=client)
+    return design_text(seeds, design_rows(truth, seeds, step=step, jobs=jobs, scheduler=scheduler, client=client))
+
+
+def design_text(seeds, by_workspace) -> str:
+    """design.md's text from design_rows' output (``by_workspace``) for ``seeds``."""
+    seeds = list(seeds)
     lines = ["# The paper's experiment with designed poses\n",
              "Made by `factorgraph-cal reproduce-paper` (factorgraph_cal/design_study.py). For each seed, `simulate` makes a dataset "
              f"like seed_study's ({POSES} uniform random wrench-feasible identification poses, {VALIDATION_POSES} validation poses, "
@@ -212,7 +245,8 @@ def design_study(truth: Robot, seeds, step=lambda what: None, jobs: int = 1, sch
 
 def write_design_study(truth: Robot, seeds, out, step=lambda what: None, jobs: int = 1, scheduler: str | None = None,
                        client=None) -> Path:
-    """design.md and design.png in ``out`` (``step``, ``jobs``, ``scheduler``, ``client``: as design_study's)."""
+    """design.md, design.png and the per-seed rows (ROWS_FILE) in ``out`` (``step``, ``jobs``,
+    ``scheduler``, ``client``: as design_study's)."""
     from .io import atomic_write
     from .report import png_bytes
     from .trials import trial_client
@@ -220,7 +254,11 @@ def write_design_study(truth: Robot, seeds, out, step=lambda what: None, jobs: i
     if client is None and (jobs > 1 or scheduler):
         with trial_client(jobs, scheduler) as opened:
             return write_design_study(truth, seeds, out, step, client=opened)
-    text = design_study(truth, seeds, step, client=client)
+    import json
+
+    seeds = list(seeds)
+    rows = design_rows(truth, seeds, step=step, client=client)
     png = png_bytes(figure_design(truth, client=client))
     atomic_write(Path(out) / "design.png", png)
-    return atomic_write(Path(out) / "design.md", text)
+    atomic_write(Path(out) / ROWS_FILE, json.dumps(rows_json(seeds, rows), indent=1))
+    return atomic_write(Path(out) / "design.md", design_text(seeds, rows))
