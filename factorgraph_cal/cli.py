@@ -514,7 +514,12 @@ def _args_reproduce(p):
                    help="also repeat the experiment on this many simulated datasets (orienting.md) and compare designed "
                         "with random poses on them (design.md); 0 skips both")
     p.add_argument("--data", default=str(Path(__file__).resolve().parents[1] / "data" / "reelax8"), help=argparse.SUPPRESS)
-    p.add_argument("--jobs", type=int, default=1, metavar="J", help="local Dask workers for the simulated datasets of the seed studies")
+    from .report_worker import cores
+
+    p.add_argument("--jobs", type=int, default=cores(), metavar="J",
+                   help="local Dask workers for the simulated datasets of the seed studies (default: the CPUs this process may use, "
+                        f"{cores()} here; 1: in this process). The seed studies (3 datasets per seed) are most of the work, shared "
+                        "among the workers: README, 'reproduce-paper', gives the measured times")
     p.add_argument("--scheduler", metavar="ADDRESS", help="run the seed studies on the Dask cluster at tcp://HOST:PORT (default: --jobs local workers)")
 
 

@@ -51,3 +51,16 @@ def test_a_misspelt_cable_column_is_named(tmp_path):
     assert run.returncode == 2
     assert run.stderr == (f"error: {tmp_path / 'm.csv'}: column rho_3: missing cable length column: the robot has 8 cables; "
                           "column rho3 is not known (did you mean rho_3?)\n")
+
+
+def test_reproduce_paper_runs_its_seed_studies_on_every_cpu_by_default():
+    """The seed studies are most of reproduce-paper's work: by default one Dask worker per CPU this
+    process may use, and --help says so with what it depends on."""
+    from factorgraph_cal import cli
+    from factorgraph_cal.report_worker import cores
+
+    parser = cli.build_parser("reproduce-paper")
+    args = parser.parse_args(["reproduce-paper"])
+    assert args.jobs == cores()
+    text = " ".join(parser._subparsers._group_actions[0].choices["reproduce-paper"].format_help().split())
+    assert f"(default: the CPUs this process may use, {cores()} here; 1: in this process)" in text
