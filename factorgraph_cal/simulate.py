@@ -108,9 +108,13 @@ def workspace_outside_frame(robot: Robot, workspace) -> str | None:
     fits = np.minimum(home - low, high - home)
     if (w <= fits).all():
         return None
+
     def spans(lo, hi):
         return ", ".join(f"{axis} {a:.3g}…{b:.3g}" for axis, a, b in zip("xyz", lo, hi))
 
+    if (fits < 0).any():
+        return (f"the home position ({', '.join(f'{v:.3g}' for v in home)}) is outside the frame (anchors' box {spans(low, high)} m): "
+                "set home in the robot file")
     return (f"--workspace {' '.join(f'{v:g}' for v in w)} puts the platform outside the frame: around the home position "
             f"({', '.join(f'{v:.3g}' for v in home)}) its centre would reach {spans(home - w, home + w)} m, the frame (anchors' box) "
             f"spans {spans(low, high)} m: give at most --workspace {' '.join(f'{np.floor(v * 1000) / 1000:g}' for v in fits)}")

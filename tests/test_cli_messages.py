@@ -64,3 +64,10 @@ def test_reproduce_paper_runs_its_seed_studies_on_every_cpu_by_default():
     assert args.jobs == cores()
     text = " ".join(parser._subparsers._group_actions[0].choices["reproduce-paper"].format_help().split())
     assert f"(default: the CPUs this process may use, {cores()} here; 1: in this process)" in text
+
+
+def test_simulate_refuses_a_home_outside_the_frame(tmp_path):
+    (tmp_path / "r.toml").write_text("home = [0.0, 0.0, 5.0]\n" + (DATA / "robot.toml").read_text())
+    run = run_cli("simulate", tmp_path / "r.toml", "--out", tmp_path / "s")
+    assert run.returncode == 2 and run.stderr == ("error: the home position (0, 0, 5) is outside the frame (anchors' box x -2.01…2.03, "
+                                                  "y -1.53…1.53, z 0.144…2.92 m): set home in the robot file\n")
