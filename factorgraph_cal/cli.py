@@ -3,9 +3,13 @@ from __future__ import annotations
 
 import argparse
 import sys
+import time
 from pathlib import Path
 
 from .units import EXIT_BAD_INPUT, EXIT_BROKEN_PIPE, EXIT_DONE, EXIT_NOT_CERTIFIED, EXIT_NOT_CONVERGED, EXIT_NOT_IDENTIFIABLE, EXIT_REPORT_FAILED
+
+STARTED = time.perf_counter()
+"""When the command line module was loaded: `plan` says its whole run from here (libraries, design, figures, files)."""
 
 EXIT_CODES = {
     EXIT_DONE: "done",
@@ -52,9 +56,12 @@ def _cmd_fk(args) -> int:
 
 def _cmd_simulate(args) -> int:
     from .io import load_robot
-    from .simulate import simulate
+    from .simulate import simulate, workspace_outside_frame
 
     robot = load_robot(args.robot)
+    outside = workspace_outside_frame(robot, args.workspace)
+    if outside:
+        raise UsageError(outside)
     try:
         data = simulate(
             robot, configs=args.configs, validation=args.validation, outliers=args.outliers, seed=args.seed,
@@ -196,7 +203,6 @@ def _compare_cable_models(robot, meas, cable, linear_mass=None):
         val = "–" if f.validation_residual is None else f"{f.validation_residual * 1e3:.4f}"
         pos = "–" if f.validation_positioning is None else f"{f.validation_positioning:.4f}"
         print(f"  {f.name:14s}{f.chi2:10.1f}{f.dof:6d}{f.neg2_log_likelihood:12.1f}{f.aic:12.1f}{f.bic:12.1f}{val:>17s}{pos:>17s}")
-    print(f"  recommended ({choice.criterion}, lowest wins): {choice.verdict()}")
     return choice
 
 
@@ -205,7 +211,7 @@ def _cmd_check_cables(args) -> int:
 
     import numpy as np
 
-    from .cables import DEFAULT_LINEAR_MASS, CableProperties, check_cables, figure_cables
+    from .cables import DEFAULT_LINEAR_MASS, CableProperties, cable_verdict, check_cables, figure_cables
     from .io import atomic_write, load_measurements, load_robot
     from .kinematics import forward_kinematics
 
@@ -234,16 +240,17 @@ def _cmd_check_cables(args) -> int:
     for i in range(robot.m):
         print(f"  {i + 1:<6d}{check.tensions[:, i].min():7.1f}–{check.tensions[:, i].max():<7.1f}"
               f"{check.stretch[:, i].max() * 1e3:14.3f}{check.sag[:, i].max() * 1e3:15.4f}")
-    print(f"  verdict: {check.verdict()}")
+    print(f"  predicted from the cable options: {check.prediction()}")
     choice = _compare_cable_models(robot, meas, cable, args.linear_mass if explicit_mass else None)
-    verdict = check.verdict() if choice is None else f"{check.verdict()}; {choice.verdict()}"
+    verdict = cable_verdict(check, choice)
+    print(f"  verdict{'' if choice is None else f' ({choice.criterion}, lowest wins)'}: {verdict}")
     if args.out:
         from .report import png_bytes
 
         out = Path(args.out)
         atomic_write(out / "cables.png", png_bytes(figure_cables(check)))
         atomic_write(out / "cables.json", json.dumps({
-            "holds": check.holds, "verdict": verdict, "tension_source": check.tension_source,
+            "verdict": verdict, "prediction": {"holds": check.holds, "text": check.prediction()}, "tension_source": check.tension_source,
             "cable_model": None if choice is None else choice.to_json(),
             "sigma_cable_length": check.sigma, "stretch_max": float(check.stretch.max()), "sag_max": float(check.sag.max()),
             "cable": {"diameter": cable.diameter, "youngs_modulus": cable.youngs_modulus, "linear_mass": cable.linear_mass},
@@ -333,7 +340,9 @@ def _cmd_stream(args) -> int:
                                          target_sigma=args.target_sigma)
     except ProblemError as exc:
         raise UsageError(str(exc)) from None
-    reader, errors = LineReader(robot, "stdin"), 0
+    if args.next_every < 1:
+        raise UsageError(f"--next-every must be at least 1, got {args.next_every}")
+    reader, errors, since = LineReader(robot, "stdin"), 0, None  # since: identifiable rows since the next poses were last computed
     for n, line in enumerate(sys.stdin, 1):
         try:
             meas = reader.parse(n, line)
@@ -348,16 +357,26 @@ def _cmd_stream(args) -> int:
             continue
         doc = session.to_json()
         if args.next and doc["identifiable"]:
-            from .design import DesignError
-
-            try:
-                doc["next"] = session.next_best(args.next).to_json()
-            except DesignError as exc:
-                doc["next"] = {"error": str(exc)}
+            since = 0 if since is None else since + 1
+            if since % args.next_every == 0:  # the first identifiable row, then every --next-every rows
+                doc["next"] = _next_poses(session, args.next)
         print(json.dumps(doc), flush=True)
     session.refine()
-    print(json.dumps({**session.to_json(covariance=True), "final": True}), flush=True)
+    final = {**session.to_json(covariance=True), "final": True}
+    if args.next and final["identifiable"]:
+        final["next"] = _next_poses(session, args.next)
+    print(json.dumps(final), flush=True)
     return EXIT_BAD_INPUT if errors else EXIT_DONE
+
+
+def _next_poses(session, k: int) -> dict:
+    """stream's ``next``: the k poses to measure next (a design over the candidate poses), or its error."""
+    from .design import DesignError
+
+    try:
+        return session.next_best(k).to_json()
+    except DesignError as exc:
+        return {"error": str(exc)}
 
 
 def _cmd_plan(args) -> int:
@@ -382,7 +401,8 @@ def _cmd_plan(args) -> int:
     written = write_plan(plan, args.out)
     for item, value in summary_rows(plan):
         print(f"  {item:24s}{value}")
-    print(f"planned in {plan.seconds:.1f} s; wrote " + ", ".join(str(p) for p in written))
+    print(f"planned in {time.perf_counter() - STARTED:.1f} s (the design {plan.seconds:.1f} s of it; the rest loading the libraries, "
+          "drawing the figures and writing the files); wrote " + ", ".join(str(p) for p in written))
     return EXIT_DONE
 
 
@@ -502,7 +522,12 @@ def _args_reproduce(p):
                    help="also repeat the experiment on this many simulated datasets (orienting.md) and compare designed "
                         "with random poses on them (design.md); 0 skips both")
     p.add_argument("--data", default=str(Path(__file__).resolve().parents[1] / "data" / "reelax8"), help=argparse.SUPPRESS)
-    p.add_argument("--jobs", type=int, default=1, metavar="J", help="local Dask workers for the simulated datasets of the seed studies")
+    from .report_worker import cores
+
+    p.add_argument("--jobs", type=int, default=cores(), metavar="J",
+                   help="local Dask workers for the simulated datasets of the seed studies (default: the CPUs this process may use, "
+                        f"{cores()} here; 1: in this process). The seed studies (3 datasets per seed) are most of the work, shared "
+                        "among the workers: README, 'reproduce-paper', gives the measured times")
     p.add_argument("--scheduler", metavar="ADDRESS", help="run the seed studies on the Dask cluster at tcp://HOST:PORT (default: --jobs local workers)")
 
 
@@ -579,7 +604,11 @@ def _args_stream(p):
     p.add_argument("robot", help=ROBOT_HELP)
     _calibration_options(p)
     p.add_argument("--next", type=int, default=0, metavar="K",
-                   help="after each row, also the K feasible poses that most reduce the uncertainty, with the cable lengths to command (0: none)")
+                   help="also the K feasible poses that most reduce the uncertainty, with the cable lengths to command, on the first "
+                        "identifiable row, every --next-every rows after it and on the final line (0: none). Each is a design over "
+                        "thousands of candidate poses: it costs tens of times a row's update (README, 'stream')")
+    p.add_argument("--next-every", type=int, default=10, metavar="N",
+                   help="rows between two computations of the next poses (1: after every row, the slowest)")
     p.add_argument("--target-sigma", type=float, metavar="S", help="σ (m) every estimated parameter should reach: each line says done (default: none)")
 
 
