@@ -114,16 +114,87 @@ class IncrementalCalibration:
                 self.lifecycle.guarded(self.lifecycle.identification_added, "update")
 
     @single_threaded
-    def load(self, meas: Measurements) -> None:
+    def load(self, meas: Measurements | list[Measurements]) -> None:
         """Take stored configurations at once (a restart): one batch solve of them all, not one
-        update per configuration. The σ history then starts at this solve."""
+        update per configuration. The σ history then starts at this solve. ``meas``: the
+        configurations, or the parts they arrived in (each checked as add() checks it: an elastic
+        part without tensions takes the tension distribution's, the others keep their own)."""
         if len(self.data):
             raise ProblemError("load() rebuilds a new session; use add() for further configurations")
-        meas = self.data.checked(meas)
-        for k in range(len(meas)):
-            self.data.append(meas.subset([k]))
+        self._take(meas)
         if self.ident is not None:
             self.lifecycle.guarded(self.lifecycle.identification_added, "update")
+
+    def _take(self, meas: Measurements | list[Measurements]) -> None:
+        for part in [meas] if isinstance(meas, Measurements) else meas:
+            part = self.data.checked(part)
+            for k in range(len(part)):
+                self.data.append(part.subset([k]))
+
+    # ------------------------------------------------------------ restart
+    def checkpoint(self) -> dict:
+        """What restore() needs to rebuild this session as it is now (JSON): the configurations taken,
+        the state, the identification configurations held out (ids, in the order held out), the
+        parameters of the current estimate (GTSAM's stored values, in the layout's order), the
+        factorisation, the life cycle's counters and the warnings. Taken after refine(), when the
+        graph is the least-squares solution of the configurations it holds, so that restore() lands
+        on that same solution."""
+        life, graph, ident = self.lifecycle, self.graph, self.ident
+        parameters = None
+        if graph.isam is not None:
+            values, layout = graph.estimate(), graph.template.layout
+            parameters = [np.atleast_1d(g.stored(values, i)).tolist() for g in layout.groups for i in range(layout.count(g))]
+        return {"configurations": len(self), "last": self.data.parts[-1].ids[0] if self.data.parts else None, "state": life.state,
+                "outliers": [ident.ids[k] for k in self.admission.outliers] if ident is not None else [],
+                "parameters": parameters, "free": list(life.free), "retry_at": life.retry_at, "rebuild_at": life.rebuild_at,
+                "factorization": graph.factorization, "warnings": list(self.warnings)}
+
+    @single_threaded
+    def restore(self, meas: Measurements | list[Measurements], checkpoint: dict) -> None:
+        """Rebuild a new session from the configurations it had taken (``meas``, or its parts as
+        load() takes them) as it stood at ``checkpoint`` (checkpoint() of it then): the same
+        configurations held out, the graph of the others solved from the parameters it had (polish:
+        the same least-squares solution), the same state, counters and warnings; a restart then
+        serves what was served, and the configurations after it are add()ed as they were.
+        ProblemError when the checkpoint is not of these configurations."""
+        from .graph import insert_stored, robot_from_values
+        from .kinematics import forward_kinematics
+
+        if len(self.data):
+            raise ProblemError("restore() rebuilds a new session; use add() for further configurations")
+        self._take(meas)
+        last = self.data.parts[-1].ids[0] if self.data.parts else None
+        if checkpoint["configurations"] != len(self) or checkpoint["last"] != last:
+            raise ProblemError(f"the checkpoint is of {checkpoint['configurations']} configurations up to {checkpoint['last']!r}, "
+                               f"not of these {len(self)} up to {last!r}")
+        life, graph, ident = self.lifecycle, self.graph, self.ident
+        position = {c: k for k, c in enumerate(ident.ids)} if ident is not None else {}
+        life.state, life.free, life.retry_at, life.rebuild_at = checkpoint["state"], list(checkpoint["free"]), checkpoint["retry_at"], checkpoint["rebuild_at"]
+        graph.factorization = checkpoint["factorization"]
+        self.warnings[:] = checkpoint["warnings"]
+        self.admission.outliers = [position[c] for c in checkpoint["outliers"]]
+        if checkpoint["parameters"] is None:  # collecting or degraded: no graph, as then
+            return
+        problem, layout = graph.problem(ident), graph.template.layout
+        values = gtsam.Values()
+        stored = iter(checkpoint["parameters"])
+        for g in layout.groups:
+            for i in range(layout.count(g)):
+                v = next(stored)
+                insert_stored(values, g.key(i), float(v[0]) if not g.axes else np.array(v, float))
+        held = set(self.admission.outliers)
+        kept = [k for k in range(len(ident)) if k not in held]
+        poses = None
+        if not problem.poses_fixed:  # each pose starts as admission starts it: its tracker pose, else FK with these parameters
+            P, R = ident.tracker_positions[kept].copy(), ident.tracker_rotations[kept].copy()
+            fk = np.array([self.self_calibration or not ident.has_tracker[k] for k in kept], bool)
+            if fk.any():
+                solved = forward_kinematics(robot_from_values(problem, values), ident.rho[np.array(kept)[fk]])
+                P[fk], R[fk] = solved.positions, solved.rotations
+            poses = list(zip(P, R))
+        graph.start(problem, values, [(k, None if poses is None else poses[j]) for j, k in enumerate(kept)])
+        graph.polish()
+        life.record()
 
     # ------------------------------------------------------------ the engine
     @single_threaded

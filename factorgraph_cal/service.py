@@ -21,6 +21,7 @@ import hmac
 import json
 import logging
 import os
+import sqlite3
 import tempfile
 import threading
 import time
@@ -149,6 +150,7 @@ class Session:
         self.robot = None
         self.engine = None  # IncrementalCalibration once built
         self.problems: list[str] = []  # why the session is degraded (replay)
+        self.restored: int | None = None  # the data version at which the engine is its checkpoint's refined estimate
         self.version = 0  # data changes; the cached estimate is of _cached[0]
         self._cached: tuple[int, dict] | None = None
         try:
@@ -156,52 +158,115 @@ class Session:
         except (tomllib.TOMLDecodeError, TypeError):
             self.name = None
 
-    def new_engine(self):
+    def make_engine(self):
+        """(robot, a new IncrementalCalibration) of the session's robot file and options."""
         from .incremental import IncrementalCalibration
         from .io import InputError, robot_from_toml
 
-        self.robot = robot_from_toml(self.robot_text, "robot")
-        if self.robot.m > MAX_CABLES:
-            raise InputError("robot", "cables", f"{self.robot.m} cables (at most {MAX_CABLES})")
+        robot = robot_from_toml(self.robot_text, "robot")
+        if robot.m > MAX_CABLES:
+            raise InputError("robot", "cables", f"{robot.m} cables (at most {MAX_CABLES})")
         o = self.options
-        self.engine = IncrementalCalibration(self.robot, method=o["method"], self_calibration=o["self_calibration"],
+        return robot, IncrementalCalibration(robot, method=o["method"], self_calibration=o["self_calibration"],
                                              robust=o["robust"], estimate=tuple(o["estimate"]), target_sigma=o.get("target_sigma"))
 
+    def new_engine(self):
+        self.robot, self.engine = self.make_engine()
+
     def build(self, store: Store):
-        """Rebuild from the store with one batch solve. Nothing here may fail: a stored robot or row
-        this version cannot read leaves the session degraded, saying so, and the process serving."""
-        from .session_data import stack_measurements
+        """Rebuild from the store what was served: from the session's checkpoint (its engine at its
+        last estimate: IncrementalCalibration.restore), the configurations stored after it added one by
+        one as they arrived; a session stored by an older version (no checkpoint) with one batch solve.
+        The session is published whole at the end (``built`` last), so that it reads ``rebuilding``
+        until then, never a half-built state. Nothing here may fail: a stored robot or row this
+        version cannot read, or a store that cannot be read, leaves the session degraded, saying so,
+        and the process serving."""
+        robot = engine = None
+        problems: list[str] = []
+        stored, restored = self.stored, False
+        try:
+            robot, engine = self.make_engine()
+        except Exception as exc:  # e.g. a robot file or options an older version accepted
+            problems.append(f"stored robot cannot be used: {exc}")
+        else:
+            try:
+                rows, checkpoint = store.rows(self.id), store.checkpoint(self.id)
+            except sqlite3.DatabaseError as exc:  # a damaged page: degraded and saying so, never empty; no data taken
+                log.error("session %s: %s", self.id, exc)
+                problems.append(f"its {self.stored} stored configurations cannot be read: {store.read_failed(exc)}")
+                engine = None
+            else:
+                stored = len(rows)
+                parts = self._parts(rows, robot, problems)
+                try:
+                    restored = self._replay(engine, parts, checkpoint, problems)
+                except Exception:  # the engine contains numerical failures; these nets are the last
+                    log.exception("replay of session %s: rebuilt with one batch solve instead", self.id)
+                    robot, engine = self.make_engine()
+                    try:
+                        engine.load(parts)
+                    except Exception as exc:
+                        log.exception("replay of session %s", self.id)
+                        problems.append(f"replay failed: {type(exc).__name__}: {exc}")
+                        robot, engine = self.make_engine()
+        self.robot, self.engine, self.problems, self.stored, self._cached = robot, engine, problems, stored, None
+        self.restored = self.version if restored else None
+        self.built = True
+
+    def _parts(self, rows, robot, problems: list[str]) -> list:
+        """The stored rows as Measurements, one per run of rows with the same columns (each request's
+        rows share them: an elastic run without tau_* columns then takes the tension distribution's,
+        a run with them keeps its own, as when they arrived); a row this version cannot read is left
+        out, said in ``problems``."""
         from .rows import measurements_from_rows
 
-        self.built, self.problems, self._cached = True, [], None
-        try:
-            self.new_engine()
-        except Exception as exc:  # e.g. a robot file or options an older version accepted
-            self.engine = None
-            self.problems.append(f"stored robot cannot be used: {exc}")
-            return
-        rows = store.rows(self.id)
-        self.stored = len(rows)
-        if not rows:
-            return
         where = f"stored session {self.id}"
-        try:
-            meas = measurements_from_rows([json.loads(text) for _, text in rows], self.robot, where)
-        except Exception:  # row by row (requests may have had different columns): keep those this version reads
-            good = []
-            for c, text in rows:
-                try:
-                    good.append(measurements_from_rows([json.loads(text)], self.robot, where))
-                except Exception as exc:
-                    self.problems.append(f"stored configuration {c!r} left out: {exc}")
-            meas = stack_measurements(good) if good else None
-        try:
-            if meas is not None:
-                self.engine.load(meas)
-        except Exception as exc:  # the engine contains numerical failures; this is the last net
-            log.exception("replay of session %s", self.id)
-            self.problems.append(f"replay failed: {type(exc).__name__}: {exc}")
-            self.new_engine()
+        runs: list[list[tuple[str, dict]]] = []
+        for c, text in rows:
+            try:
+                row = json.loads(text)
+            except ValueError as exc:
+                problems.append(f"stored configuration {c!r} left out: not JSON ({exc})")
+                continue
+            if runs and isinstance(row, dict) and set(row) == set(runs[-1][-1][1]):
+                runs[-1].append((c, row))
+            else:
+                runs.append([(c, row)])
+        parts = []
+        for run in runs:
+            try:
+                parts.append(measurements_from_rows([r for _, r in run], robot, where))
+            except Exception:  # row by row: keep those this version reads
+                for c, r in run:
+                    try:
+                        parts.append(measurements_from_rows([r], robot, where))
+                    except Exception as exc:
+                        problems.append(f"stored configuration {c!r} left out: {exc}")
+        return parts
+
+    @staticmethod
+    def _replay(engine, parts: list, checkpoint, problems: list[str]) -> bool:
+        """Give the engine the stored ``parts``: restored at the checkpoint and the rest added, or (no
+        usable checkpoint) one batch solve. True when the engine is then exactly at the checkpoint's
+        estimate (nothing stored after it)."""
+        if not parts:
+            return False
+        if checkpoint is None or problems:  # an older version's session, or rows left out: one batch solve
+            engine.load(parts)
+            return False
+        n, state = checkpoint
+        before, after, seen = [], [], 0
+        for part in parts:
+            cut = min(max(n - seen, 0), len(part))
+            if cut:
+                before.append(part if cut == len(part) else part.subset(list(range(cut))))
+            if cut < len(part):
+                after.append(part if cut == 0 else part.subset(list(range(cut, len(part)))))
+            seen += len(part)
+        engine.restore(before, state)
+        for part in after:
+            engine.add(part)
+        return not after
 
     @property
     def state(self) -> str:
@@ -215,8 +280,9 @@ class Session:
         """The cached estimate is of the data now."""
         return self._cached is not None and self._cached[0] == self.version
 
-    def estimate(self) -> dict:
-        """The refined estimate, computed once per data change."""
+    def estimate(self, store: Store | None = None) -> dict:
+        """The refined estimate, computed once per data change; then the engine's checkpoint is
+        written to ``store``, from which a restart rebuilds this same estimate (build)."""
         from .session_lifecycle import DEGRADED
 
         if self.fresh():
@@ -225,8 +291,15 @@ class Session:
             doc = {"configurations": self.stored, "identifiable": False, "free": [], "cables": None, "outliers": [],
                    "state": DEGRADED, "warnings": list(self.problems), "covariance": None}
         else:
-            self.engine.refine()
+            if self.restored != self.version:  # restored at a checkpoint and nothing since, it is refined already: a refine could move it
+                self.engine.refine()
+            self.restored = None
             doc = estimate_json(self.engine, covariance=True)
+            if store is not None and not self.problems:
+                try:
+                    store.set_checkpoint(self.id, len(self.engine), self.engine.checkpoint())
+                except (StoreError, sqlite3.Error) as exc:  # the estimate stands; a restart then rebuilds from the previous checkpoint
+                    log.error("session %s: checkpoint not written: %s", self.id, exc)
             doc["warnings"] = self.problems + doc["warnings"]
             if self.problems and doc["state"] != DEGRADED:
                 doc["state"] = DEGRADED
@@ -429,7 +502,7 @@ def create_app(db_path, max_body: int = MAX_BODY, token: str | None = None, rebu
             raise HTTPException(400, str(exc)) from None
         s.built = True
         try:
-            store.add_session(sid, body.robot, options, MAX_SESSIONS)
+            store.add_session(sid, body.robot, options, MAX_SESSIONS, checkpoint=s.engine.checkpoint())
         except StoreError as exc:
             raise HTTPException(exc.status, str(exc)) from None
         with registry_lock:
@@ -477,8 +550,8 @@ def create_app(db_path, max_body: int = MAX_BODY, token: str | None = None, rebu
         with use(sid) as s:
             if not s.fresh():
                 with engine_slots:
-                    return s.estimate()
-            return s.estimate()
+                    return s.estimate(store)
+            return s.estimate(store)
 
     @app.get("/sessions/{sid}/next", response_model=NextDoc, responses=declared(404, 409, 503),
              summary="The feasible poses that most reduce the current uncertainty, with the cable lengths to command")
