@@ -61,6 +61,9 @@ def make_folders(folder: Path) -> None:
     """Create ``folder`` and its missing parents with mode 0700 whatever the umask (they hold the
     sessions' data); folders that exist are left as they are."""
     missing = [p for p in (folder, *folder.parents) if not p.exists()]
+    existing = next((p for p in (folder, *folder.parents) if p.exists()), None)
+    if existing is not None and not existing.is_dir():
+        raise NotADirectoryError(existing)
     for p in reversed(missing):
         try:
             os.mkdir(p, 0o700)
@@ -92,20 +95,25 @@ def check_schema(db: sqlite3.Connection, path) -> bool:
 def check_integrity(db: sqlite3.Connection, path) -> None:
     """SQLite's quick_check (every page and index readable and consistent; O(size), no write):
     a damaged store is StoreUnusable saying what to do."""
-    problems = [row[0] for row in db.execute("PRAGMA quick_check(3)")]
+    problems = [" ".join(str(row[0]).split()) for row in db.execute("PRAGMA quick_check(1)")]
     if problems != ["ok"]:
         raise StoreUnusable(path, f"the store is damaged (SQLite quick_check: {problems[0]}): {DAMAGED}")
 
 
-def check_writable(db: sqlite3.Connection, path: Path) -> None:
-    """The file and its folder (where SQLite writes the -wal and -shm files) can be written: a
-    store that cannot be would fail every request that adds data. Checked by a write that is rolled
-    back, after the permissions (which root passes whatever the mode)."""
+def check_permissions(path: Path) -> None:
+    """The file and its folder (where SQLite writes the -wal and -shm files) may be written by this
+    process (root passes whatever the mode, not an immutable file)."""
     if not os.access(path, os.W_OK):
         raise StoreUnusable(path, "the file is read-only: make it writable (chmod u+w), or serve a copy")
     if not os.access(path.parent, os.W_OK | os.X_OK):
         raise StoreUnusable(path, f"its folder {path.parent} cannot be written (SQLite writes the -wal and -shm files beside the "
                                   "store): make it writable, or serve a copy elsewhere")
+
+
+def check_writable(db: sqlite3.Connection, path: Path) -> None:
+    """The file and its folder (where SQLite writes the -wal and -shm files) can be written: a
+    store that cannot be would fail every request that adds data. Checked by a write that is rolled
+    back, after the permissions (check_permissions)."""
     try:
         db.execute("BEGIN IMMEDIATE")
         db.execute("CREATE TABLE write_probe (x)")
@@ -119,6 +127,7 @@ def check_writable(db: sqlite3.Connection, path: Path) -> None:
 def open_checked(path: Path) -> sqlite3.Connection:
     """A connection to the store at ``path`` once it passed every check (integrity, schema, writable),
     its tables created if it is new."""
+    check_permissions(path)
     db = sqlite3.connect(str(path), check_same_thread=False, isolation_level=None)
     try:
         check_integrity(db, path)
@@ -138,8 +147,8 @@ def open_checked(path: Path) -> sqlite3.Connection:
         raise
     except sqlite3.DatabaseError as exc:  # not an SQLite file, a damaged one, or one that cannot be written
         db.close()
-        damaged = "malformed" in str(exc)
-        raise StoreUnusable(path, f"the store is damaged (SQLite: {exc}): {DAMAGED}" if damaged else f"SQLite: {exc}") from None
+        text = " ".join(str(exc).split())
+        raise StoreUnusable(path, f"the store is damaged (SQLite: {text}): {DAMAGED}" if "malformed" in text else f"SQLite: {text}") from None
     return db
 
 

@@ -85,3 +85,84 @@ def test_a_restart_rebuilds_exactly_what_was_served(tmp_path):
             assert_same(estimate(c, sids["twin"]), before["half"])
     finally:
         server.stop()
+
+
+def serve_refused(*dbs):
+    """`serve` on each store at once (real processes): {db: (exit code, stdout, stderr)}."""
+    procs = {db: subprocess.Popen([sys.executable, "-m", "factorgraph_cal.cli", "serve", "--port", "0", "--db", str(db)],
+                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for db in dbs}
+    return {db: (p.returncode, *p.communicate(timeout=120)) if p.wait(120) is not None else None for db, p in procs.items()}
+
+
+def written_store(path, rows=ROWS):
+    """A store as the service writes it, its WAL checkpointed into the file (as at a clean stop)."""
+    from factorgraph_cal.store import Store
+
+    store = Store(path)
+    store.add_session("s1", ROBOT_TEXT, OPTIONS, 10)
+    store.add_configurations("s1", rows, 1000)
+    store.db.execute("PRAGMA wal_checkpoint(TRUNCATE)")
+    store.db.close()
+    return path
+
+
+def test_a_damaged_or_foreign_store_is_refused_at_start_in_one_line(tmp_path):
+    """8 KiB of garbage in the middle of a store, a garbled page 2, another program's SQLite file,
+    a table of the service's name with other columns: `serve` exits 2 with one line naming the file
+    and what to do, no traceback, nothing listening, and the file is not written."""
+    middle = written_store(tmp_path / "middle.sqlite", ROWS * 1)
+    data = bytearray(middle.read_bytes())
+    assert len(data) > 24 * 1024
+    at = len(data) // 2 // 4096 * 4096
+    data[at : at + 8192] = np.random.default_rng(0).integers(0, 256, 8192, dtype=np.uint8).tobytes()
+    middle.write_bytes(bytes(data))
+    page2 = written_store(tmp_path / "page2.sqlite")
+    data = bytearray(page2.read_bytes())
+    data[4096 + 8 : 4096 + 4096] = b"\x5a" * (4096 - 8)
+    page2.write_bytes(bytes(data))
+    foreign = tmp_path / "foreign.sqlite"
+    con = sqlite3.connect(foreign)
+    con.executescript("CREATE TABLE users (name TEXT); INSERT INTO users VALUES ('ada');")
+    con.close()
+    renamed = tmp_path / "columns.sqlite"
+    con = sqlite3.connect(renamed)
+    con.executescript("CREATE TABLE sessions (id TEXT, robot TEXT); CREATE TABLE configurations (session TEXT, row TEXT);")
+    con.close()
+    before = {db: db.read_bytes() for db in (middle, page2, foreign, renamed)}
+    expected = {middle: "the store is damaged", page2: "the store is damaged", foreign: "an SQLite file of another program (its tables: users)",
+                renamed: "its table configurations has the columns session, row, not the service's"}
+    for db, (code, out, err) in serve_refused(*expected).items():
+        assert code == 2 and out == "" and len(err.strip().splitlines()) == 1, (db, code, out, err)
+        assert err.startswith(f"error: {db}: cannot be used as the service's store: ") and expected[db] in err, err
+        if "damaged" in expected[db]:
+            assert "factorgraph-cal backup" in err and "move it aside" in err, err
+        assert db.read_bytes() == before[db] and not db.with_name(db.name + "-wal").exists()
+
+
+def read_only(path):
+    """Make ``path`` unwritable for this process: its mode without write bits, and for root (whom the
+    mode does not stop) the immutable attribute. Returns the undo."""
+    os.chmod(path, stat.S_IMODE(os.stat(path).st_mode) & ~0o222)
+    if os.geteuid() != 0:
+        return lambda: os.chmod(path, 0o700 if path.is_dir() else 0o600)
+    if subprocess.run(["chattr", "+i", str(path)], capture_output=True).returncode != 0:
+        pytest.skip("root, and no immutable attribute on this file system")
+    return lambda: (subprocess.run(["chattr", "-i", str(path)], check=True), os.chmod(path, 0o700 if path.is_dir() else 0o600))
+
+
+def test_a_read_only_store_or_folder_is_refused_at_start(tmp_path):
+    """A store file that cannot be written, or one in a folder that cannot be (SQLite writes its
+    -wal and -shm there): refused at start, exit 2, one line; every write would have failed."""
+    (tmp_path / "ro").mkdir()
+    (tmp_path / "locked").mkdir()
+    ro = written_store(tmp_path / "ro" / "store.sqlite")
+    locked = written_store(tmp_path / "locked" / "store.sqlite")
+    undo = [read_only(ro), read_only(tmp_path / "locked")]
+    try:
+        expected = {ro: "the file is read-only", locked: f"its folder {tmp_path / 'locked'} cannot be written"}
+        for db, (code, out, err) in serve_refused(*expected).items():
+            assert code == 2 and out == "" and len(err.strip().splitlines()) == 1, (db, code, out, err)
+            assert err.startswith(f"error: {db}: cannot be used as the service's store: ") and expected[db] in err, err
+    finally:
+        for u in undo:
+            u()
