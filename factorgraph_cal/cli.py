@@ -313,6 +313,17 @@ def _cmd_serve(args) -> int:
     return EXIT_DONE
 
 
+def _cmd_backup(args) -> int:
+    from .store import BackupFailed, StoreUnusable, backup
+
+    try:
+        sessions, configurations = backup(args.db, args.out)
+    except (StoreUnusable, BackupFailed) as exc:
+        raise UsageError(str(exc)) from None
+    print(f"{args.out}: {sessions} sessions, {configurations} configurations (a consistent copy of {args.db})")
+    return EXIT_DONE
+
+
 def _cmd_stream(args) -> int:
     import json
 
@@ -530,6 +541,11 @@ def _args_serve(p):
 
 
 
+def _args_backup(p):
+    p.add_argument("db", metavar="DB", help="the service's SQLite store (it may be in use by a running service)")
+    p.add_argument("out", metavar="OUT", help="the copy to write: one self-contained SQLite file, written under a temporary name then renamed")
+
+
 def _args_plan(p):
     from .design import CRITERIA
     from .graph import METHODS
@@ -587,6 +603,7 @@ COMMANDS = {
     "check-cables": ("is the massless, inextensible cable model good enough (stretch, sag)?", _args_check_cables, _cmd_check_cables),
     "certify": ("certify a calibration: checks and Monte Carlo covariance consistency", _args_certify, _cmd_certify),
     "serve": ("the HTTP JSON service (incremental sessions, SQLite store)", _args_serve, _cmd_serve),
+    "backup": ("a consistent copy of the service's store, even while it serves (SQLite's online backup)", _args_backup, _cmd_backup),
     "stream": ("incremental calibration of measurement rows read on stdin (CSV or JSON lines)", _args_stream, _cmd_stream),
     "plan": ("where to measure: the feasible poses that determine the parameters best (experiment design)", _args_plan, _cmd_plan),
     "import-caspr": ("a robot file from a CASPR model (cables and bodies XML)", _args_import_caspr, _cmd_import_caspr),
@@ -628,7 +645,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     return parser
 
 
-OUTPUT_FILE_COMMANDS = ("fk", "import-caspr")
+OUTPUT_FILE_COMMANDS = ("fk", "import-caspr", "backup")
 """The commands whose --out names a file; every other command's --out names a folder."""
 
 

@@ -86,6 +86,7 @@ class SessionInfo(BaseModel):
     self_calibration: bool | None
     configurations: int = Field(description="configurations stored")
     state: str = Field(description="rebuilding, collecting, tracking or degraded")
+    reason: str | None = Field(None, description="why the session is degraded (None otherwise)")
 
 
 class Accepted(BaseModel):
@@ -275,6 +276,19 @@ class Session:
         from .session_lifecycle import DEGRADED
 
         return DEGRADED if self.engine is None or self.problems else self.engine.state
+
+    @property
+    def reason(self) -> str | None:
+        """Why the session is degraded: its replay's problems, else the engine's last warning (the
+        failure that left it without an estimate); None when it is not degraded."""
+        from .session_lifecycle import DEGRADED
+
+        if not self.built or self.state != DEGRADED:
+            return None
+        if self.problems:
+            return "; ".join(self.problems)
+        warnings = self.engine.warnings if self.engine is not None else []
+        return warnings[-1] if warnings else "a numerical failure left no estimate"
 
     def fresh(self) -> bool:
         """The cached estimate is of the data now."""
@@ -514,7 +528,7 @@ def create_app(db_path, max_body: int = MAX_BODY, token: str | None = None, rebu
         with registry_lock:
             listed = list(sessions.values())
         return [{"id": s.id, "robot": s.name, "method": s.options.get("method"), "self_calibration": s.options.get("self_calibration"),
-                 "configurations": s.stored, "state": s.state} for s in listed]
+                 "configurations": s.stored, "state": s.state, "reason": s.reason} for s in listed]
 
     @app.post("/sessions/{sid}/configurations", response_model=Accepted, responses=declared(404, 409, 413, 503),
               summary="Add configurations (validated in full, stored before the reply)")

@@ -84,7 +84,7 @@ def check_schema(db: sqlite3.Connection, path) -> bool:
     if foreign or not {"sessions", "configurations"} <= tables:
         listed = ", ".join(sorted(tables)[:5]) + (" …" if len(tables) > 5 else "")
         raise StoreUnusable(path, f"it is an SQLite file of another program (its tables: {listed}), not a store of the service")
-    for table in tables:
+    for table in sorted(tables):
         columns = tuple(row[1] for row in db.execute(f"PRAGMA table_info({table})"))
         if columns != SCHEMA[table]:
             raise StoreUnusable(path, f"its table {table} has the columns {', '.join(columns)}, not the service's "
@@ -266,8 +266,6 @@ def backup(source, out) -> tuple[int, int]:
     source, out = Path(source), Path(out)
     if not source.is_file():
         raise StoreUnusable(source, "no such file" if not source.exists() else "it is not a file")
-    if out.is_dir():
-        out = out / source.name
     tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp")
     src = sqlite3.connect(str(source), isolation_level=None)
     try:

@@ -166,3 +166,146 @@ def test_a_read_only_store_or_folder_is_refused_at_start(tmp_path):
     finally:
         for u in undo:
             u()
+
+
+def test_a_session_reads_rebuilding_until_it_is_rebuilt_whole(tmp_path):
+    """A store of 12 sessions of 44 configurations: the service answers GET /sessions while they are
+    being rebuilt (listening does not wait on the rebuild), and each session reads `rebuilding` until
+    its rebuild is complete, then `tracking`: never `degraded` or `collecting` on the way."""
+    from factorgraph_cal.store import Store
+
+    store = Store(tmp_path / "store.sqlite")
+    for k in range(12):
+        store.add_session(f"s{k:02d}", ROBOT_TEXT, OPTIONS, 100)
+        store.add_configurations(f"s{k:02d}", ROWS, 1000)
+    store.db.close()
+    server = Server(tmp_path / "store.sqlite").start()
+    seen = {f"s{k:02d}": [] for k in range(12)}
+    try:
+        with httpx.Client(base_url=server.url, timeout=60) as c:
+            for _ in range(100_000):  # bounded: ends once every session is rebuilt
+                listed = c.get("/sessions").json()
+                for s in listed:
+                    if not seen[s["id"]] or seen[s["id"]][-1] != s["state"]:
+                        seen[s["id"]].append(s["state"])
+                if all(s["state"] != "rebuilding" for s in listed):
+                    break
+    finally:
+        server.stop()
+    assert seen["s11"][0] == "rebuilding"  # listening before the rebuild ends
+    assert all(states in (["rebuilding", "tracking"], ["tracking"]) for states in seen.values()), seen
+
+
+def test_a_degraded_session_says_why_in_the_list(tmp_path):
+    """GET /sessions gives a degraded session's reason: an unreadable stored robot; and a session
+    whose rows are a third off by 5 cm, when it ends degraded, the failure that left it so."""
+    from factorgraph_cal.store import Store
+
+    store = Store(tmp_path / "store.sqlite")
+    store.add_session("broken", "not toml [", OPTIONS, 10)
+    store.add_configurations("broken", ROWS[:3], 100)
+    store.db.close()
+    rows = [{**r, "x": str(float(r["x"]) + 0.05)} if k % 3 == 1 else r for k, r in enumerate(ROWS)]
+    server = Server(tmp_path / "store.sqlite").start()
+    try:
+        with httpx.Client(base_url=server.url, timeout=120) as c:
+            sid = new_session(c, ROBOT_TEXT)
+            post(c, sid, rows)
+            est = estimate(c, sid)
+            listed = {s["id"]: s for s in c.get("/sessions").json()}
+    finally:
+        server.stop()
+    assert listed["broken"]["state"] == "degraded" and "stored robot cannot be used" in listed["broken"]["reason"]
+    assert listed[sid]["state"] == est["state"]
+    if est["state"] == "degraded":
+        assert listed[sid]["reason"] == est["warnings"][-1] and "outlier" in listed[sid]["reason"]
+    else:
+        assert listed[sid]["reason"] is None
+
+
+def test_rows_that_cannot_be_read_leave_the_session_degraded_and_the_store_unwritten(tmp_path, monkeypatch):
+    """In process (a read failing after the start-up check passed cannot be made on purpose): a
+    session whose stored rows cannot be read is degraded with the reason and keeps its count, never
+    an empty session; the store takes no write from then on."""
+    from fastapi.testclient import TestClient
+
+    from factorgraph_cal import service
+
+    written_store(tmp_path / "store.sqlite")
+    app = service.create_app(tmp_path / "store.sqlite", rebuild=False)
+
+    def malformed(sid):
+        raise sqlite3.DatabaseError("database disk image is malformed")
+
+    monkeypatch.setattr(app.state.store, "rows", malformed)
+    with TestClient(service.application(app), base_url="http://127.0.0.1") as c:
+        est = estimate(c, "s1")
+        assert est["state"] == "degraded" and est["configurations"] == 44 and est["cables"] is None
+        assert "its 44 stored configurations cannot be read" in est["warnings"][0] and "malformed" in est["warnings"][0]
+        listed = c.get("/sessions").json()
+        assert listed[0]["state"] == "degraded" and "malformed" in listed[0]["reason"] and listed[0]["configurations"] == 44
+        refused = c.post("/sessions/s1/configurations", json={"configurations": ROWS[:1]})
+        assert refused.status_code == 409 and "cannot be read" in refused.json()["error"]
+        new = c.post("/sessions", json={"robot": ROBOT_TEXT})
+        assert new.status_code == 503 and "factorgraph-cal backup" in new.json()["error"]
+    con = sqlite3.connect(tmp_path / "store.sqlite")
+    assert con.execute("SELECT COUNT(*) FROM sessions").fetchone() == (1,)
+
+
+def cli(*args, **kw):
+    return subprocess.run([sys.executable, "-m", "factorgraph_cal.cli", *map(str, args)], capture_output=True, text=True, timeout=120, **kw)
+
+
+def test_a_backup_of_a_live_wal_store_opens_with_every_session(tmp_path):
+    """While the service runs (its data still in the -wal file, which a copy of the store file alone
+    misses), `factorgraph-cal backup DB OUT` writes one self-contained file, mode 0600, that a new
+    service serves with every session, its configurations and its estimate."""
+    db = tmp_path / "live.sqlite"
+    server = Server(db).start()
+    try:
+        with httpx.Client(base_url=server.url, timeout=120) as c:
+            sids = [new_session(c, ROBOT_TEXT) for _ in range(3)]
+            for k, sid in enumerate(sids):
+                post(c, sid, ROWS[: 20 + 12 * k])
+            served = estimate(c, sids[2])
+            assert (tmp_path / "live.sqlite-wal").stat().st_size > 0
+            plain = tmp_path / "plain-copy.sqlite"
+            plain.write_bytes(db.read_bytes())
+            tables = sqlite3.connect(plain).execute("SELECT name FROM sqlite_master WHERE type = 'table'").fetchall()
+            in_plain = sqlite3.connect(plain).execute("SELECT COUNT(*) FROM configurations").fetchone()[0] if ("configurations",) in tables else 0
+            run = cli("backup", db, tmp_path / "copy.sqlite")
+            assert run.returncode == 0 and run.stderr == "", run.stderr
+            assert run.stdout.strip() == f"{tmp_path / 'copy.sqlite'}: 3 sessions, 96 configurations (a consistent copy of {db})"
+    finally:
+        server.stop()
+    copy = tmp_path / "copy.sqlite"
+    assert in_plain < 96  # the file alone is not the store
+    assert stat.S_IMODE(os.stat(copy).st_mode) == 0o600 and not (tmp_path / "copy.sqlite-wal").exists()
+    assert not [p for p in tmp_path.iterdir() if p.name.endswith(".tmp")]
+    restored = Server(copy).start()
+    try:
+        with httpx.Client(base_url=restored.url, timeout=120) as c:
+            assert {s["id"]: s["configurations"] for s in c.get("/sessions").json()} == dict(zip(sids, (20, 32, 44)))
+            assert_same(estimate(c, sids[2]), served)
+    finally:
+        restored.stop()
+    missing = cli("backup", tmp_path / "nothing.sqlite", tmp_path / "out.sqlite")
+    assert missing.returncode == 2 and missing.stderr.strip() == f"error: {tmp_path / 'nothing.sqlite'}: cannot be used as the service's store: no such file"
+    folder = cli("backup", copy, tmp_path)
+    assert folder.returncode == 2 and len(folder.stderr.strip().splitlines()) == 1 and "it is a folder" in folder.stderr
+
+
+def test_the_data_directory_is_created_owner_only_whatever_the_umask(tmp_path):
+    """`serve` with its default store under umask 000: the folders it creates are 0700, the store 0600."""
+    data = tmp_path / "xdg"
+    proc = subprocess.Popen([sys.executable, "-m", "factorgraph_cal.cli", "serve", "--port", "0"], env={**os.environ, "XDG_DATA_HOME": str(data)},
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, preexec_fn=lambda: os.umask(0))
+    try:
+        first = proc.stdout.readline()  # the banner, printed once the store is open
+        store = data / "factorgraph-cal" / "service.sqlite"
+        assert str(store) in first, first
+        assert stat.S_IMODE(os.stat(data).st_mode) == 0o700 and stat.S_IMODE(os.stat(store.parent).st_mode) == 0o700
+        assert stat.S_IMODE(os.stat(store).st_mode) == 0o600
+    finally:
+        proc.terminate()
+        proc.wait(10)
