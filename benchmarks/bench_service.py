@@ -1,11 +1,14 @@
 """The service as users run it: `factorgraph-cal serve` in its own process, a real HTTP client on 127.0.0.1.
 
     python benchmarks/bench_service.py [--baseline COMMIT] [--repeats 3]
+    python benchmarks/bench_service.py --listen [--repeats 7] [--tree DIR]
 
 - Restart: a store written by the service with 2,000 configurations in 10 sessions (simulated
   ReelAx8 data); the time from starting the process to its first answer (listening), and to the
   first estimate of a session (its rebuild: one batch solve). Also the interpreter's
   `import factorgraph_cal` alone, which the listening time includes.
+- Restart to listen (--listen alone): the same store against an empty one, starts alternated in
+  the same run.
 - POST latency: 1, 8 and 32 clients, each on its own new session, posting 40 configurations one
   at a time; p50 and p95 over every POST.
 - GET estimate at 40, 500 and 2,000 configurations of one session: the first GET after new data
@@ -162,11 +165,50 @@ def import_time(repeats=3):
     return statistics.median(times)
 
 
+def stored(path, robot, rows, sessions=10):
+    """A store of ``rows`` in ``sessions`` sessions, as the service writes it."""
+    store = Store(path)
+    per = len(rows) // sessions
+    for k in range(sessions):
+        sid = f"s{k}"
+        store.add_session(sid, robot, OPTIONS, 1000)
+        store.add_configurations(sid, [{**r, "config": f"{sid}-{r['config']}"} for r in rows[per * k:per * (k + 1)]], 100_000)
+    store.db.close()
+
+
+def restart_to_listen(repeats: int, tree: Path | None = None) -> None:
+    """From starting `serve` to its first answer (GET /sessions), on a store of 2,000 configurations
+    in 10 sessions and on an empty store, the two starts alternated in the same run (the machine's
+    load shared alike); the stored sessions' rebuild runs in the background after listening.
+    Target: with the store at most 1.2× the empty store's, and under 1.5 s."""
+    robot, rows = dataset(2000, seed=5)
+    base = Path(tempfile.mkdtemp(prefix="bench-listen-"))
+    try:
+        stored(base / "full.sqlite", robot, rows)
+        full, empty = [], []
+        for k in range(repeats):
+            for db, out in ((base / "full.sqlite", full), (base / f"empty{k}.sqlite", empty)):
+                s = Service(db, tree)
+                out.append(s.start())
+                s.stop()
+            print(f"start {k + 1}: 2,000 stored {full[-1]:.3f} s, empty {empty[-1]:.3f} s", flush=True)
+    finally:
+        shutil.rmtree(base, ignore_errors=True)
+    f, e = statistics.median(full), statistics.median(empty)
+    print(f"restart to listen, median of {repeats}: 2,000 stored {f:.3f} s, empty store {e:.3f} s, ratio {f / e:.2f} "
+          f"(target ≤ 1.2 and < 1.5 s: {'met' if f / e <= 1.2 and f < 1.5 else 'not met'})")
+
+
 def main():
     parser = argparse.ArgumentParser()
     parser.add_argument("--baseline", default=BASELINE)
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--listen", action="store_true", help="only the restart-to-listen measure (2,000 stored against an empty store, "
+                                                              "alternated in the same run); prints, writes nothing")
+    parser.add_argument("--tree", type=Path, help="with --listen: the checkout to run (default: this one)")
     args = parser.parse_args()
+    if args.listen:
+        return restart_to_listen(args.repeats, args.tree)
     robot, rows = dataset(2000, seed=5)
     base = Path(tempfile.mkdtemp(prefix="bench-service-"))
     try:
@@ -176,12 +218,7 @@ def main():
         subprocess.run(["tar", "-x", "-C", str(tree)], input=archive, check=True)
 
         db = base / "restart.sqlite"
-        store = Store(db)
-        for k in range(10):
-            sid = f"s{k}"
-            store.add_session(sid, robot, OPTIONS, 1000)
-            store.add_configurations(sid, [{**r, "config": f"{sid}-{r['config']}"} for r in rows[200 * k:200 * (k + 1)]], 100_000)
-        store.db.close()
+        stored(db, robot, rows)
         imp = import_time()
         print(f"import factorgraph_cal: {imp:.2f} s", flush=True)
         new_restart = restart(db, None, args.repeats)

@@ -654,15 +654,19 @@ def main(argv=None) -> int:
     # the top-level parser takes no option with a value: the first word that is no option is the command
     command = next((a for a in argv if not a.startswith("-")), None)
     args = build_parser(command if command in COMMANDS else "").parse_args(argv)
-    from .io import InputError, OutputError, check_output
+
+    def io(name):  # io (and numpy with it) imported when needed: `serve` listens without them
+        from . import io
+
+        return getattr(io, name)
 
     try:
         if getattr(args, "out", None) is not None:  # an unusable --out is refused before any work
-            check_output(args.out, folder=args.command not in OUTPUT_FILE_COMMANDS)
+            io("check_output")(args.out, folder=args.command not in OUTPUT_FILE_COMMANDS)
         code = args.func(args)
         sys.stdout.flush()  # a closed pipe is found here, not by the interpreter's flush at exit
         return code
-    except (InputError, UsageError) as exc:
+    except (io("InputError"), UsageError) as exc:
         for line in str(exc).splitlines():  # an InputError: one line per problem in the file
             print(f"error: {line}", file=sys.stderr)
         return EXIT_BAD_INPUT
@@ -671,7 +675,7 @@ def main(argv=None) -> int:
 
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # nor a second error flushing it at exit
         return EXIT_BROKEN_PIPE
-    except OutputError as exc:  # an output that became unwritable while the command ran (the disk full, a folder removed)
+    except io("OutputError") as exc:  # an output that became unwritable while the command ran (the disk full, a folder removed)
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
 

@@ -281,9 +281,11 @@ class Session:
     def reason(self) -> str | None:
         """Why the session is degraded: its replay's problems, else the engine's last warning (the
         failure that left it without an estimate); None when it is not degraded."""
+        if not self.built:  # (before any import: the list of a restarted service does not wait for the engine's)
+            return None
         from .session_lifecycle import DEGRADED
 
-        if not self.built or self.state != DEGRADED:
+        if self.state != DEGRADED:
             return None
         if self.problems:
             return "; ".join(self.problems)
@@ -650,21 +652,39 @@ def application(app: FastAPI, host: str = "127.0.0.1", token: str | None = None,
     return Guard(BodyLimit(app, max_body), allowed_hosts(host, extra_hosts), token)
 
 
+REBUILD_DELAY = 1.0
+"""s after listening at which the rebuild starts if no request came before (serve)."""
+
+
 def serve(host: str, port: int, db: str, token: str | None = None, extra_hosts=(), banner: str | None = None):
-    """Serve until stopped. Stored sessions are rebuilt in the background once the socket listens
-    (a rebuild holds the interpreter: started earlier, it would delay listening). ``banner`` is
-    printed once the store opened (an unusable one raises store.StoreUnusable before)."""
+    """Serve until stopped. Stored sessions are rebuilt in the background once the service has
+    answered its first request, or REBUILD_DELAY after it listens if none comes: a rebuild holds the
+    interpreter (GTSAM's import keeps it for a quarter of a second at a time, its solves too), so
+    started earlier it would delay listening, and started at the same moment the first answer. A
+    request to a session not rebuilt yet rebuilds it at once. ``banner`` is printed once the store
+    opened (an unusable one raises store.StoreUnusable before)."""
     import uvicorn
 
     app = create_app(db, MAX_BODY, token, rebuild=False)
     if banner:
         print(banner, flush=True)
-    server = uvicorn.Server(uvicorn.Config(application(app, host, token, extra_hosts), host=host, port=port, log_level="warning"))
+    served = application(app, host, token, extra_hosts)
+    answered = threading.Event()
+
+    async def first_answer_starts_rebuild(scope, receive, send):
+        try:
+            await served(scope, receive, send)
+        finally:
+            if scope["type"] == "http":
+                answered.set()
+
+    server = uvicorn.Server(uvicorn.Config(first_answer_starts_rebuild, host=host, port=port, log_level="warning"))
 
     def when_listening():
         while not server.started and not server.should_exit:
             time.sleep(0.01)
         if server.started:
+            answered.wait(REBUILD_DELAY)
             app.state.start_rebuild()
 
     threading.Thread(target=when_listening, name="rebuild-start", daemon=True).start()
