@@ -314,13 +314,15 @@ def _cmd_serve(args) -> int:
 
 
 def _cmd_backup(args) -> int:
+    from .io import check_output
     from .store import BackupFailed, StoreUnusable, backup
 
+    check_output(args.copy, folder=False)  # a folder, or a place that cannot be written: refused before any work
     try:
-        sessions, configurations = backup(args.db, args.out)
+        sessions, configurations = backup(args.db, args.copy)
     except (StoreUnusable, BackupFailed) as exc:
         raise UsageError(str(exc)) from None
-    print(f"{args.out}: {sessions} sessions, {configurations} configurations (a consistent copy of {args.db})")
+    print(f"{args.copy}: {sessions} sessions, {configurations} configurations (a consistent copy of {args.db})")
     return EXIT_DONE
 
 
@@ -543,7 +545,7 @@ def _args_serve(p):
 
 def _args_backup(p):
     p.add_argument("db", metavar="DB", help="the service's SQLite store (it may be in use by a running service)")
-    p.add_argument("out", metavar="OUT", help="the copy to write: one self-contained SQLite file, written under a temporary name then renamed")
+    p.add_argument("copy", metavar="OUT", help="the copy to write: one self-contained SQLite file, written under a temporary name then renamed")
 
 
 def _args_plan(p):
@@ -645,7 +647,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     return parser
 
 
-OUTPUT_FILE_COMMANDS = ("fk", "import-caspr", "backup")
+OUTPUT_FILE_COMMANDS = ("fk", "import-caspr")
 """The commands whose --out names a file; every other command's --out names a folder."""
 
 
