@@ -309,3 +309,37 @@ def test_the_data_directory_is_created_owner_only_whatever_the_umask(tmp_path):
     finally:
         proc.terminate()
         proc.wait(10)
+
+
+@pytest.mark.parametrize("method", ["wls", "chi2"])
+def test_a_rebuilt_self_calibration_session_is_the_one_served(tmp_path, method):
+    """In process, self-calibration (poses from FK, no tracker): an estimate read at 26 rows, 18 more
+    rows, the estimate read again; a rebuild from the store (its checkpoint) gives that estimate and
+    the same outliers and warnings, and so does a rebuild whose last rows came after the checkpoint."""
+    from factorgraph_cal.service import Session
+    from factorgraph_cal.rows import measurements_from_rows
+    from factorgraph_cal.store import Store
+
+    options = {**OPTIONS, "method": method, "self_calibration": True, "target_sigma": None}
+    store = Store(tmp_path / "store.sqlite")
+    live = Session("s", ROBOT_TEXT, options, 0)
+    live.new_engine()
+    live.built = True
+    store.add_session("s", ROBOT_TEXT, options, 10, checkpoint=live.engine.checkpoint())
+    for k, row in enumerate(ROWS):
+        store.add_configurations("s", [row], 100)
+        live.engine.add(measurements_from_rows([row], live.robot))
+        live.version += 1
+        if k == 25:
+            at_26 = live.estimate(store)
+    last_checkpoint = store.checkpoint("s")
+    served = live.estimate(store)
+    rebuilt = Session("s", ROBOT_TEXT, options, 44)
+    rebuilt.build(store)
+    assert rebuilt.restored == rebuilt.version and rebuilt.problems == []
+    assert_same(rebuilt.estimate(), served)
+    store.set_checkpoint("s", *last_checkpoint)  # as if the process had stopped before the last estimate
+    replayed = Session("s", ROBOT_TEXT, options, 44)
+    replayed.build(store)
+    assert replayed.restored is None and at_26["configurations"] == 26
+    assert_same(replayed.estimate(), served)
