@@ -443,8 +443,11 @@ def create_app(db_path, max_body: int = MAX_BODY, token: str | None = None, rebu
         for s in list(sessions.values()):
             with s.lock:
                 if not s.built:
-                    with engine_slots:
-                        s.build(store)
+                    try:
+                        with engine_slots:
+                            s.build(store)
+                    except Exception:  # build contains every failure it knows; the others leave it to its first request
+                        log.exception("rebuild of session %s", s.id)
 
     def start_rebuild():
         """Rebuild every stored session in a background thread (the first request to one rebuilds it at once)."""

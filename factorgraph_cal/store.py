@@ -201,10 +201,18 @@ class Store:
                 self.db.execute("INSERT INTO sessions VALUES (?, ?, ?, ?)", (sid, time.time(), robot, json.dumps(options)))
                 if checkpoint is not None:
                     self.db.execute("INSERT INTO checkpoints VALUES (?, ?, ?)", (sid, 0, json.dumps(checkpoint)))
-            except BaseException:
-                self.db.execute("ROLLBACK")
+            except BaseException as exc:
+                self._rollback(exc)
                 raise
             self.db.execute("COMMIT")
+
+    def _rollback(self, exc: BaseException):
+        """Roll the transaction back; a write that met a damaged file (SQLite's corrupt error, not a
+        full disk or a lock) is StoreError 503 and the store takes no further write."""
+        if self.db.in_transaction:
+            self.db.execute("ROLLBACK")
+        if type(exc) is sqlite3.DatabaseError:
+            raise StoreError(503, self.read_failed(exc)) from None
 
     def add_configurations(self, sid: str, rows: list[dict], limit: int) -> int:
         """Append ``rows`` (each with its "config" id) in one transaction, committed before returning;
@@ -225,8 +233,8 @@ class Store:
                 start = 0 if top is None else top + 1
                 self.db.executemany("INSERT INTO configurations VALUES (?, ?, ?, ?)",
                                     [(sid, start + j, c, json.dumps(r)) for j, (c, r) in enumerate(zip(ids, rows))])
-            except BaseException:
-                self.db.execute("ROLLBACK")
+            except BaseException as exc:
+                self._rollback(exc)
                 raise
             self.db.execute("COMMIT")
             return n + len(rows)
