@@ -5,11 +5,14 @@ printable id, physical bounds), then committed to the store, then given to the e
 fails on it (a numerical failure is the session's ``state`` and ``warnings``). So every stored
 configuration is accepted and every accepted one is stored; a refused one is a 4xx saying why.
 
-Restart: the service listens at once; each session is rebuilt from its stored configurations with
-one batch solve (IncrementalCalibration.load), by a background thread or by the first request that
-needs it, whichever comes first. A request that waits longer than LOCK_WAIT for its session gets 503
-with Retry-After. A session whose replay meets a problem (its robot or a row unreadable) is served
-degraded and says so.
+Restart: the service listens at once (the store checked first: store.open_checked); each session is
+rebuilt from the store by a background thread or by the first request that needs it, whichever comes
+first: from its checkpoint (the engine as it stood at its last estimate, written by every estimate:
+IncrementalCalibration.checkpoint/restore), the configurations stored after it added one by one as
+they arrived, so that a restart serves what was served; a session of an older store with one batch
+solve (IncrementalCalibration.load). It reads ``rebuilding`` until it is whole. A request that waits
+longer than LOCK_WAIT for its session gets 503 with Retry-After. A session whose replay meets a
+problem (its robot, a row or the store unreadable) is served degraded and says why.
 
 Concurrency: one lock per session (work on one never blocks another); the store's lock is held
 only for the SQL. Security: loopback by default; a bearer token (compared in constant time) and a
