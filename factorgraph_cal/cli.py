@@ -325,6 +325,19 @@ def _cmd_serve(args) -> int:
     return EXIT_DONE
 
 
+def _cmd_backup(args) -> int:
+    from .io import check_output
+    from .store import BackupFailed, StoreUnusable, backup
+
+    check_output(args.copy, folder=False)  # a folder, or a place that cannot be written: refused before any work
+    try:
+        sessions, configurations = backup(args.db, args.copy)
+    except (StoreUnusable, BackupFailed) as exc:
+        raise UsageError(str(exc)) from None
+    print(f"{args.copy}: {sessions} sessions, {configurations} configurations (a consistent copy of {args.db})")
+    return EXIT_DONE
+
+
 def _cmd_stream(args) -> int:
     import json
 
@@ -563,6 +576,11 @@ def _args_serve(p):
 
 
 
+def _args_backup(p):
+    p.add_argument("db", metavar="DB", help="the service's SQLite store (it may be in use by a running service)")
+    p.add_argument("copy", metavar="OUT", help="the copy to write: one self-contained SQLite file, written under a temporary name then renamed")
+
+
 def _args_plan(p):
     from .design import CRITERIA
     from .graph import METHODS
@@ -624,6 +642,7 @@ COMMANDS = {
     "check-cables": ("is the massless, inextensible cable model good enough (stretch, sag)?", _args_check_cables, _cmd_check_cables),
     "certify": ("certify a calibration: checks and Monte Carlo covariance consistency", _args_certify, _cmd_certify),
     "serve": ("the HTTP JSON service (incremental sessions, SQLite store)", _args_serve, _cmd_serve),
+    "backup": ("a consistent copy of the service's store, even while it serves (SQLite's online backup)", _args_backup, _cmd_backup),
     "stream": ("incremental calibration of measurement rows read on stdin (CSV or JSON lines)", _args_stream, _cmd_stream),
     "plan": ("where to measure: the feasible poses that determine the parameters best (experiment design)", _args_plan, _cmd_plan),
     "import-caspr": ("a robot file from a CASPR model (cables and bodies XML)", _args_import_caspr, _cmd_import_caspr),
@@ -685,15 +704,19 @@ def main(argv=None) -> int:
     # the top-level parser takes no option with a value: the first word that is no option is the command
     command = next((a for a in argv if not a.startswith("-")), None)
     args = build_parser(command if command in COMMANDS else "").parse_args(argv)
-    from .io import InputError, OutputError, check_output
+
+    def io(name):  # io (and numpy with it) imported when needed: `serve` listens without them
+        from . import io
+
+        return getattr(io, name)
 
     try:
         if getattr(args, "out", None) is not None:  # an unusable --out is refused before any work
-            check_output(args.out, folder=args.command not in OUTPUT_FILE_COMMANDS)
+            io("check_output")(args.out, folder=args.command not in OUTPUT_FILE_COMMANDS)
         code = args.func(args)
         sys.stdout.flush()  # a closed pipe is found here, not by the interpreter's flush at exit
         return code
-    except (InputError, UsageError) as exc:
+    except (io("InputError"), UsageError) as exc:
         for line in str(exc).splitlines():  # an InputError: one line per problem in the file
             print(f"error: {line}", file=sys.stderr)
         return EXIT_BAD_INPUT
@@ -702,7 +725,7 @@ def main(argv=None) -> int:
 
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # nor a second error flushing it at exit
         return EXIT_BROKEN_PIPE
-    except OutputError as exc:  # an output that became unwritable while the command ran (the disk full, a folder removed)
+    except io("OutputError") as exc:  # an output that became unwritable while the command ran (the disk full, a folder removed)
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
 

@@ -9,11 +9,14 @@ it), 409 when it fits but the session cannot take it (its robot's cables or fram
 with other values). A retry of stored values is 200. A failure of the store is 507 (disk full) or
 503 (read-only); anything else unforeseen a JSON 500 (CatchAll), never text/plain.
 
-Restart: the service listens at once; each session is rebuilt from its stored configurations with
-one batch solve (IncrementalCalibration.load), by a background thread or by the first request that
-needs it, whichever comes first. A request that waits longer than LOCK_WAIT for its session gets 503
-with Retry-After. A session whose replay meets a problem (its robot or a row unreadable) is served
-degraded and says so.
+Restart: the service listens at once (the store checked first: store.open_checked); each session is
+rebuilt from the store by a background thread or by the first request that needs it, whichever comes
+first: from its checkpoint (the engine as it stood at its last estimate, written by every estimate:
+IncrementalCalibration.checkpoint/restore), the configurations stored after it added one by one as
+they arrived, so that a restart serves what was served; a session of an older store with one batch
+solve (IncrementalCalibration.load). It reads ``rebuilding`` until it is whole. A request that waits
+longer than LOCK_WAIT for its session gets 503 with Retry-After. A session whose replay meets a
+problem (its robot, a row or the store unreadable) is served degraded and says why.
 
 Concurrency: one lock per session (work on one never blocks another); the store's lock is held
 only for the SQL. Security: loopback by default; a bearer token (compared in constant time) and a
@@ -211,6 +214,7 @@ class SessionInfo(BaseModel):
     self_calibration: bool | None
     configurations: int = Field(description="configurations stored")
     state: str = Field(description="rebuilding, collecting, tracking or degraded")
+    reason: str | None = Field(None, description="why the session is degraded (None otherwise)")
 
 
 class Accepted(BaseModel):
@@ -314,6 +318,7 @@ class Session:
         self.robot = None
         self.engine = None  # IncrementalCalibration once built
         self.problems: list[str] = []  # why the session is degraded (replay)
+        self.restored: int | None = None  # the data version at which the engine is its checkpoint's refined estimate
         self.version = 0  # data changes; the cached estimate is of _cached[0]
         self._cached: tuple[int, dict] | None = None
         try:
@@ -321,52 +326,115 @@ class Session:
         except (tomllib.TOMLDecodeError, TypeError):
             self.name = None
 
-    def new_engine(self):
+    def make_engine(self):
+        """(robot, a new IncrementalCalibration) of the session's robot file and options."""
         from .incremental import IncrementalCalibration
         from .io import InputError, robot_from_toml
 
-        self.robot = robot_from_toml(self.robot_text, "robot")
-        if self.robot.m > MAX_CABLES:
-            raise InputError("robot", "cables", f"{self.robot.m} cables (at most {MAX_CABLES})")
+        robot = robot_from_toml(self.robot_text, "robot")
+        if robot.m > MAX_CABLES:
+            raise InputError("robot", "cables", f"{robot.m} cables (at most {MAX_CABLES})")
         o = self.options
-        self.engine = IncrementalCalibration(self.robot, method=o["method"], self_calibration=o["self_calibration"],
+        return robot, IncrementalCalibration(robot, method=o["method"], self_calibration=o["self_calibration"],
                                              robust=o["robust"], estimate=tuple(o["estimate"]), target_sigma=o.get("target_sigma"))
 
+    def new_engine(self):
+        self.robot, self.engine = self.make_engine()
+
     def build(self, store: Store):
-        """Rebuild from the store with one batch solve. Nothing here may fail: a stored robot or row
-        this version cannot read leaves the session degraded, saying so, and the process serving."""
-        from .session_data import stack_measurements
+        """Rebuild from the store what was served: from the session's checkpoint (its engine at its
+        last estimate: IncrementalCalibration.restore), the configurations stored after it added one by
+        one as they arrived; a session stored by an older version (no checkpoint) with one batch solve.
+        The session is published whole at the end (``built`` last), so that it reads ``rebuilding``
+        until then, never a half-built state. Nothing here may fail: a stored robot or row this
+        version cannot read, or a store that cannot be read, leaves the session degraded, saying so,
+        and the process serving."""
+        robot = engine = None
+        problems: list[str] = []
+        stored, restored = self.stored, False
+        try:
+            robot, engine = self.make_engine()
+        except Exception as exc:  # e.g. a robot file or options an older version accepted
+            problems.append(f"stored robot cannot be used: {exc}")
+        else:
+            try:
+                rows, checkpoint = store.rows(self.id), store.checkpoint(self.id)
+            except sqlite3.DatabaseError as exc:  # a damaged page: degraded and saying so, never empty; no data taken
+                log.error("session %s: %s", self.id, exc)
+                problems.append(f"its {self.stored} stored configurations cannot be read: {store.read_failed(exc)}")
+                engine = None
+            else:
+                stored = len(rows)
+                parts = self._parts(rows, robot, problems)
+                try:
+                    restored = self._replay(engine, parts, checkpoint, problems)
+                except Exception:  # the engine contains numerical failures; these nets are the last
+                    log.exception("replay of session %s: rebuilt with one batch solve instead", self.id)
+                    robot, engine = self.make_engine()
+                    try:
+                        engine.load(parts)
+                    except Exception as exc:
+                        log.exception("replay of session %s", self.id)
+                        problems.append(f"replay failed: {type(exc).__name__}: {exc}")
+                        robot, engine = self.make_engine()
+        self.robot, self.engine, self.problems, self.stored, self._cached = robot, engine, problems, stored, None
+        self.restored = self.version if restored else None
+        self.built = True
+
+    def _parts(self, rows, robot, problems: list[str]) -> list:
+        """The stored rows as Measurements, one per run of rows with the same columns (each request's
+        rows share them: an elastic run without tau_* columns then takes the tension distribution's,
+        a run with them keeps its own, as when they arrived); a row this version cannot read is left
+        out, said in ``problems``."""
         from .rows import measurements_from_rows
 
-        self.built, self.problems, self._cached = True, [], None
-        try:
-            self.new_engine()
-        except Exception as exc:  # e.g. a robot file or options an older version accepted
-            self.engine = None
-            self.problems.append(f"stored robot cannot be used: {exc}")
-            return
-        rows = store.rows(self.id)
-        self.stored = len(rows)
-        if not rows:
-            return
         where = f"stored session {self.id}"
-        try:
-            meas = measurements_from_rows([json.loads(text) for _, text in rows], self.robot, where)
-        except Exception:  # row by row (requests may have had different columns): keep those this version reads
-            good = []
-            for c, text in rows:
-                try:
-                    good.append(measurements_from_rows([json.loads(text)], self.robot, where))
-                except Exception as exc:
-                    self.problems.append(f"stored configuration {c!r} left out: {exc}")
-            meas = stack_measurements(good) if good else None
-        try:
-            if meas is not None:
-                self.engine.load(meas)
-        except Exception as exc:  # the engine contains numerical failures; this is the last net
-            log.exception("replay of session %s", self.id)
-            self.problems.append(f"replay failed: {type(exc).__name__}: {exc}")
-            self.new_engine()
+        runs: list[list[tuple[str, dict]]] = []
+        for c, text in rows:
+            try:
+                row = json.loads(text)
+            except ValueError as exc:
+                problems.append(f"stored configuration {c!r} left out: not JSON ({exc})")
+                continue
+            if runs and isinstance(row, dict) and set(row) == set(runs[-1][-1][1]):
+                runs[-1].append((c, row))
+            else:
+                runs.append([(c, row)])
+        parts = []
+        for run in runs:
+            try:
+                parts.append(measurements_from_rows([r for _, r in run], robot, where))
+            except Exception:  # row by row: keep those this version reads
+                for c, r in run:
+                    try:
+                        parts.append(measurements_from_rows([r], robot, where))
+                    except Exception as exc:
+                        problems.append(f"stored configuration {c!r} left out: {exc}")
+        return parts
+
+    @staticmethod
+    def _replay(engine, parts: list, checkpoint, problems: list[str]) -> bool:
+        """Give the engine the stored ``parts``: restored at the checkpoint and the rest added, or (no
+        usable checkpoint) one batch solve. True when the engine is then exactly at the checkpoint's
+        estimate (nothing stored after it)."""
+        if not parts:
+            return False
+        if checkpoint is None or problems:  # an older version's session, or rows left out: one batch solve
+            engine.load(parts)
+            return False
+        n, state = checkpoint
+        before, after, seen = [], [], 0
+        for part in parts:
+            cut = min(max(n - seen, 0), len(part))
+            if cut:
+                before.append(part if cut == len(part) else part.subset(list(range(cut))))
+            if cut < len(part):
+                after.append(part if cut == 0 else part.subset(list(range(cut, len(part)))))
+            seen += len(part)
+        engine.restore(before, state)
+        for part in after:
+            engine.add(part)
+        return not after
 
     @property
     def state(self) -> str:
@@ -376,12 +444,28 @@ class Session:
 
         return DEGRADED if self.engine is None or self.problems else self.engine.state
 
+    @property
+    def reason(self) -> str | None:
+        """Why the session is degraded: its replay's problems, else the engine's last warning (the
+        failure that left it without an estimate); None when it is not degraded."""
+        if not self.built:  # (before any import: the list of a restarted service does not wait for the engine's)
+            return None
+        from .session_lifecycle import DEGRADED
+
+        if self.state != DEGRADED:
+            return None
+        if self.problems:
+            return "; ".join(self.problems)
+        warnings = self.engine.warnings if self.engine is not None else []
+        return warnings[-1] if warnings else "a numerical failure left no estimate"
+
     def fresh(self) -> bool:
         """The cached estimate is of the data now."""
         return self._cached is not None and self._cached[0] == self.version
 
-    def estimate(self) -> dict:
-        """The refined estimate, computed once per data change."""
+    def estimate(self, store: Store | None = None) -> dict:
+        """The refined estimate, computed once per data change; then the engine's checkpoint is
+        written to ``store``, from which a restart rebuilds this same estimate (build)."""
         from .session_lifecycle import DEGRADED
 
         if self.fresh():
@@ -390,8 +474,15 @@ class Session:
             doc = {"configurations": self.stored, "identifiable": False, "free": [], "cables": None, "outliers": [],
                    "state": DEGRADED, "warnings": list(self.problems), "covariance": None}
         else:
-            self.engine.refine()
+            if self.restored != self.version:  # restored at a checkpoint and nothing since, it is refined already: a refine could move it
+                self.engine.refine()
+            self.restored = None
             doc = estimate_json(self.engine, covariance=True)
+            if store is not None and not self.problems:
+                try:
+                    store.set_checkpoint(self.id, len(self.engine), self.engine.checkpoint())
+                except (StoreError, sqlite3.Error) as exc:  # the estimate stands; a restart then rebuilds from the previous checkpoint
+                    log.error("session %s: checkpoint not written: %s", self.id, exc)
             doc["warnings"] = self.problems + doc["warnings"]
             if self.problems and doc["state"] != DEGRADED:
                 doc["state"] = DEGRADED
@@ -579,8 +670,11 @@ def create_app(db_path, max_body: int = MAX_BODY, token: str | None = None, rebu
         for s in list(sessions.values()):
             with s.lock:
                 if not s.built:
-                    with engine_slots:
-                        s.build(store)
+                    try:
+                        with engine_slots:
+                            s.build(store)
+                    except Exception:  # build contains every failure it knows; the others leave it to its first request
+                        log.exception("rebuild of session %s", s.id)
 
     def start_rebuild():
         """Rebuild every stored session in a background thread (the first request to one rebuilds it at once)."""
@@ -672,7 +766,7 @@ def create_app(db_path, max_body: int = MAX_BODY, token: str | None = None, rebu
             raise HTTPException(409, str(exc)) from None
         s.built = True
         try:
-            store.add_session(sid, body.robot, options, MAX_SESSIONS)
+            store.add_session(sid, body.robot, options, MAX_SESSIONS, checkpoint=s.engine.checkpoint())
         except StoreError as exc:
             raise HTTPException(exc.status, str(exc)) from None
         with registry_lock:
@@ -684,7 +778,7 @@ def create_app(db_path, max_body: int = MAX_BODY, token: str | None = None, rebu
         with registry_lock:
             listed = list(sessions.values())
         return [{"id": s.id, "robot": s.name, "method": s.options.get("method"), "self_calibration": s.options.get("self_calibration"),
-                 "configurations": s.stored, "state": s.state} for s in listed]
+                 "configurations": s.stored, "state": s.state, "reason": s.reason} for s in listed]
 
     @app.post("/sessions/{sid}/configurations", response_model=Accepted, responses=declared(404, 409, 413, 503, 507),
               summary="Add configurations (validated in full, stored before the reply)")
@@ -732,8 +826,8 @@ def create_app(db_path, max_body: int = MAX_BODY, token: str | None = None, rebu
         with use(sid) as s:
             if not s.fresh():
                 with engine_slots:
-                    return s.estimate()
-            return s.estimate()
+                    return s.estimate(store)
+            return s.estimate(store)
 
     @app.get("/sessions/{sid}/next", response_model=NextDoc, responses=declared(404, 409, 503),
              summary="The feasible poses that most reduce the current uncertainty, with the cable lengths to command")
@@ -849,21 +943,39 @@ def application(app: FastAPI, host: str = "127.0.0.1", token: str | None = None,
     return Guard(BodyLimit(app, max_body), allowed_hosts(host, extra_hosts), token)
 
 
+REBUILD_DELAY = 1.0
+"""s after listening at which the rebuild starts if no request came before (serve)."""
+
+
 def serve(host: str, port: int, db: str, token: str | None = None, extra_hosts=(), banner: str | None = None):
-    """Serve until stopped. Stored sessions are rebuilt in the background once the socket listens
-    (a rebuild holds the interpreter: started earlier, it would delay listening). ``banner`` is
-    printed once the store opened (an unusable one raises store.StoreUnusable before)."""
+    """Serve until stopped. Stored sessions are rebuilt in the background once the service has
+    answered its first request, or REBUILD_DELAY after it listens if none comes: a rebuild holds the
+    interpreter (GTSAM's import keeps it for a quarter of a second at a time, its solves too), so
+    started earlier it would delay listening, and started at the same moment the first answer. A
+    request to a session not rebuilt yet rebuilds it at once. ``banner`` is printed once the store
+    opened (an unusable one raises store.StoreUnusable before)."""
     import uvicorn
 
     app = create_app(db, MAX_BODY, token, rebuild=False)
     if banner:
         print(banner, flush=True)
-    server = uvicorn.Server(uvicorn.Config(application(app, host, token, extra_hosts), host=host, port=port, log_level="warning"))
+    served = application(app, host, token, extra_hosts)
+    answered = threading.Event()
+
+    async def first_answer_starts_rebuild(scope, receive, send):
+        try:
+            await served(scope, receive, send)
+        finally:
+            if scope["type"] == "http":
+                answered.set()
+
+    server = uvicorn.Server(uvicorn.Config(first_answer_starts_rebuild, host=host, port=port, log_level="warning"))
 
     def when_listening():
         while not server.started and not server.should_exit:
             time.sleep(0.01)
         if server.started:
+            answered.wait(REBUILD_DELAY)
             app.state.start_rebuild()
 
     threading.Thread(target=when_listening, name="rebuild-start", daemon=True).start()
