@@ -554,7 +554,7 @@ def test_an_unexpected_exception_is_a_json_500_and_the_store_failures_507_and_50
         assert read_only.status_code == 503 and "cannot be written" in read_only.json()["error"] and read_only.headers["retry-after"]
         store.db.execute("PRAGMA query_only = 0")
         assert post(c, sid, ROWS[:3]).json() == {"accepted": 3, "already_stored": 0, "total": 3, "state": "collecting"}
-        monkeypatch.setattr(service.Session, "estimate", lambda self: 1 / 0)
+        monkeypatch.setattr(service.Session, "estimate", lambda self, *args, **kwargs: 1 / 0)
         broken = c.get(f"/sessions/{sid}/estimate")
         assert broken.status_code == 500 and broken.json() == {"error": "internal error: ZeroDivisionError: division by zero"}
         spec = c.get("/openapi.json").json()
