@@ -189,7 +189,7 @@ def held_exactly(data, truth):
 def test_catenary_calibration_recovers_the_truth():
     """A 15 m suspended robot with a heavy rope (0.2 kg/m, sag terms of median 1.6–1.9 mm and up to 35 mm against σ_ρ = 0.1 mm),
     ODR with a tracker, 60 configurations, 5 seeds, tensions measured with σ_τ = 1 N: the catenary
-    model covers the truth (≥ 95 % inside 3σ, joint NEES ≤ 1.5 per dimension on average) without a
+    model covers the truth (≥ 95 % inside 3σ, pooled joint NEES inside its two-sided χ² bounds) without a
     warning; the straight elastic model on the same data does not, and its χ² warning fires."""
 
     truth = catenary(cogiro(home=HOME))
@@ -288,12 +288,13 @@ def test_stiffness_estimated_with_the_catenary():
     the factor; the truth covered jointly with the anchors and offsets, EA to well inside its prior."""
 
     truth = catenary(cogiro(home=HOME))
+    out = []
     for seed in range(2):
         data = simulate(truth, configs=60, validation=0, outliers=0, seed=seed, **SUSPENDED)
         nominal = data.nominal_robot.with_parameters(attachments=truth.attachments)
         nominal = replace(nominal, uncertainty=replace(nominal.uncertainty, attachment=0.0))
         result = calibrate(nominal, data.measurements, robust="none", estimate=("anchors", "offsets", "stiffness"))
         assert result.estimate.cable_model == "catenary" and not result.warnings, result.warnings
-        inside, joint = coverage(result, truth, ("anchors", "offsets", "stiffness"))
-        assert inside >= 0.95 and joint <= 1.5
+        out.append(coverage(result, truth, ("anchors", "offsets", "stiffness")))
         assert np.abs(result.robot.stiffness / truth.stiffness - 1).max() < 0.5 * np.abs(nominal.stiffness / truth.stiffness - 1).max()
+    assert_covers(out)

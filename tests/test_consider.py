@@ -19,7 +19,7 @@ from factorgraph_cal.pipeline import choose_gauges, covariance, levenberg_marqua
 from factorgraph_cal.simulate import simulate
 from factorgraph_cal.solve import calibrate
 from test_pulleys import with_pulleys
-from truth import coverage
+from truth import assert_covers, assert_does_not_cover, coverage
 
 DATA = ROOT / "data" / "reelax8"
 METHODS = [("odr", False), ("wls", False), ("chi2", False), ("wls", True), ("chi2", True)]
@@ -128,8 +128,8 @@ def _coverage(result, truth):
 @pytest.mark.parametrize("method,self_calibration", [("odr", False), ("wls", True)], ids=["odr", "wls-self"])
 def test_attachments_off_by_their_sigma(reelax8, method, self_calibration):
     """Attachments off nominal by draws of their stated σ = 1 mm, 60 identification configurations, 5
-    seeds: with the consider term ≥ 95 % of the parameters lie inside 3σ and the joint NEES averages
-    ≤ 1.5 per dimension; the covariance of the data alone fails the joint NEES (the issue: 7–48)."""
+    seeds: with the consider term ≥ 95 % of the parameters lie inside 3σ and the joint NEES pooled over
+    the seeds is inside its two-sided χ² bounds; the covariance of the data alone fails it (the issue: 7–48)."""
     truth = with_attachment_sigma(reelax8, 1e-3)
     ours, data_only = [], []
     for seed in range(5):
@@ -209,11 +209,11 @@ def test_certify_passes_with_attachments_off_by_their_sigma(held_off_results, mo
 
 
 def assert_covered_only_with_the_term(ours, data_only):
-    """(inside 3σ, joint NEES/dim) per seed: ≥ 95 % and ≤ 1.5 on average with the consider term; the
-    data-only covariance's NEES far above (> 5), so the test can fail."""
-    inside, nees = np.array(ours).T
-    assert inside.mean() >= 0.95 and nees.mean() <= 1.5, ours
-    assert np.array(data_only)[:, 1].mean() > 5, data_only
+    """Over seeds: the consider covariance covers the truth (truth.assert_covers: pooled NEES inside
+    its two-sided χ² bounds, and ×4 or ÷4 rejected); the data-only covariance fails that check, so the
+    test can fail."""
+    assert_covers(ours)
+    assert_does_not_cover(data_only)
 
 
 def test_a_registered_group_is_considered(reelax8, monkeypatch):

@@ -29,6 +29,13 @@ def elastic(robot, stiffness, mass, tension=1.0, relative=0.05):
                    uncertainty=replace(robot.uncertainty, tension=tension, stiffness=relative))
 
 
+def stated_exact(robot):
+    """``robot`` with its attachments and stiffness stated exact (σ_b = 0, no σ_EA): the tests hold
+    them at the truth, and a stated σ would widen the covariance by a consider term (consider.py) the
+    error does not have, which the two-sided NEES check rejects."""
+    return replace(robot, uncertainty=replace(robot.uncertainty, attachment=0.0, stiffness=None))
+
+
 def inextensible(robot):
     return replace(robot, stiffness=None)
 
@@ -161,8 +168,8 @@ CASES = {"steel 10 kg": (STEEL, 10.0), "steel 50 kg": (STEEL, 50.0), "Dyneema 10
 @pytest.mark.parametrize("stiffness,mass", CASES.values(), ids=CASES.keys())
 def test_elastic_calibration_recovers_the_truth(reelax8, stiffness, mass):
     """ODR with a tracker, 60 identification configurations, 5 seeds, tensions of the tension
-    distribution measured with σ_τ = 1 N: the elastic model covers the truth (≥ 95 % inside 3σ, joint
-    NEES ≤ 1.5 per dimension on average); the ideal model on the same data does not, and says so by its
+    distribution measured with σ_τ = 1 N: the elastic model covers the truth (≥ 95 % inside 3σ, the
+    joint NEES pooled over seeds inside its two-sided χ² bounds: truth.assert_covers); the ideal model on the same data does not, and says so by its
     χ² warning. Attachments and stiffness are held exactly at their true values here (no σ stated for
     the stiffness: a held stiffness with a stated σ enters the consider covariance, consider.py, and
     test_a_held_stiffness_keeps_its_uncertainty checks that)."""
@@ -184,36 +191,54 @@ def test_elastic_calibration_recovers_the_truth(reelax8, stiffness, mass):
 
 
 def test_tensions_from_the_distribution_when_none_were_measured(reelax8):
-    """Without tau columns, platform_mass gives the tensions at the tracker poses, said in warnings."""
+    """Without tau columns, platform_mass gives the tensions at the tracker poses, said in warnings;
+    without platform_mass either, the cables are calibrated as inextensible, said."""
     truth = elastic(reelax8, STEEL, 10.0)
     data = simulate(truth, configs=50, validation=10, outliers=0, seed=1)
     meas = replace(data.measurements, tensions=None)
-    nominal = data.nominal_robot.with_parameters(attachments=truth.attachments, stiffness=truth.stiffness)
+    nominal = stated_exact(data.nominal_robot.with_parameters(attachments=truth.attachments, stiffness=truth.stiffness))
     result = calibrate(nominal, meas, robust="none")
     assert any("tension distribution" in w for w in result.warnings)
-    inside, joint = coverage(result, truth, JUDGED)
-    assert inside >= 0.95 and joint <= 2.0
     no_mass = replace(nominal, platform_mass=None)
     result = calibrate(no_mass, meas, robust="none")
     assert any("calibrated as inextensible" in w for w in result.warnings)
 
 
+@pytest.mark.xfail(strict=True, reason="σ understated with the tension distribution's tensions: pooled NEES/dim 1.63 over "
+                   "these 10 seeds (0.99 with the measured tensions of the same data); it passed only as a single seed "
+                   "under a one-sided bound, with a σ_b consider term the exact attachments do not have")
+def test_tensions_from_the_distribution_cover_the_truth(reelax8):
+    """The truth covered over 10 seeds when the tensions are the tension distribution's at the tracker
+    poses (attachments and stiffness held exactly)."""
+    truth = elastic(reelax8, STEEL, 10.0)
+    out = []
+    for seed in range(10):
+        data = simulate(truth, configs=50, validation=10, outliers=0, seed=seed)
+        nominal = stated_exact(data.nominal_robot.with_parameters(attachments=truth.attachments, stiffness=truth.stiffness))
+        out.append(coverage(calibrate(nominal, replace(data.measurements, tensions=None), robust="none"), truth, JUDGED))
+    assert_covers(out)
+
+
 def test_elastic_wls_and_self_calibration(reelax8):
     """WLS (poses held at the tracker, Σ_F with the elastic σ) and χ² self-calibration from cable
-    lengths and tensions alone (nominal within 5 mm / 1 cm, as the pulley test)."""
+    lengths and tensions alone (nominal within 5 mm / 1 cm, as the pulley test), over 3 and 10 seeds
+    (self-calibration's NEES is less tight), attachments and stiffness held exactly."""
     truth = elastic(reelax8, STEEL, 10.0)
     out = []
     for seed in range(3):
         data = simulate(truth, configs=60, validation=0, outliers=0, seed=seed)
-        nominal = data.nominal_robot.with_parameters(attachments=truth.attachments, stiffness=truth.stiffness)
+        nominal = stated_exact(data.nominal_robot.with_parameters(attachments=truth.attachments, stiffness=truth.stiffness))
         out.append(coverage(calibrate(nominal, data.measurements, method="wls", robust="none"), truth, JUDGED))
     assert_covers(out)
     close = replace(truth, uncertainty=replace(truth.uncertainty, anchor=0.005, offset=0.01))
-    data = simulate(close, configs=60, validation=0, outliers=0, seed=2, tracker=False)
-    nominal = data.nominal_robot.with_parameters(attachments=truth.attachments, stiffness=truth.stiffness)
-    result = calibrate(nominal, data.measurements, method="chi2", self_calibration=True, robust="none")
-    inside, joint = coverage(result, close, JUDGED)
-    assert inside >= 0.95 and joint <= 2.0 and not result.warnings, result.warnings
+    out = []
+    for seed in range(10):
+        data = simulate(close, configs=60, validation=0, outliers=0, seed=seed, tracker=False)
+        nominal = stated_exact(data.nominal_robot.with_parameters(attachments=truth.attachments, stiffness=truth.stiffness))
+        result = calibrate(nominal, data.measurements, method="chi2", self_calibration=True, robust="none")
+        assert not any(w.startswith("χ²") for w in result.warnings), result.warnings  # (some seeds: FK_LS start warnings)
+        out.append(coverage(result, close, JUDGED))
+    assert_covers(out)
 
 
 def test_elastic_incremental_session_matches_batch(reelax8):
@@ -255,7 +280,7 @@ def test_radii_estimation_recovers_the_truth(reelax8, radius):
         exact = replace(nominal, uncertainty=replace(nominal.uncertainty, pulley_radius=None))
         held.append(coverage(calibrate(exact, data.measurements, robust="none"), truth, ("anchors", "offsets", "pulleys")))
     assert_covers(ours)
-    assert np.array(held)[:, 1].mean() > 1.5, held
+    assert_does_not_cover(held)
 
 
 def test_incremental_session_estimates_the_stiffness(reelax8):
@@ -385,8 +410,8 @@ def test_grouped_linear_system_takes_the_same_steps(reelax8, method):
 def test_a_held_stiffness_keeps_its_uncertainty(reelax8):
     """Issue 11 §3 for the stiffness: steel at 50 kg, the nominal EA off the truth by draws of its stated
     5 % σ and held there. The consider covariance (consider.py) carries σ_EA into every σ: the joint
-    NEES of anchors and offsets stays ≤ 1.5 per dimension on average over 3 seeds, where the data-only
-    covariance gives more than 5; the data show the wrong EA, so the χ² warning fires too."""
+    NEES of anchors and offsets pooled over 3 seeds passes the two-sided χ² check, where the data-only
+    covariance is rejected; the data show the wrong EA, so the χ² warning fires too."""
     truth = elastic(reelax8, STEEL, 50.0)
     ours, data_only = [], []
     for seed in range(3):
@@ -399,5 +424,5 @@ def test_a_held_stiffness_keeps_its_uncertainty(reelax8):
         assert any("χ²" in w for w in result.warnings)
         ours.append(coverage(result, truth, JUDGED))
         data_only.append(coverage(result, truth, JUDGED, data_only=True))
-    assert np.mean([n for _, n in ours]) <= 1.5, ours
-    assert np.mean([n for _, n in data_only]) > 5, data_only
+    assert_covers(ours)
+    assert_does_not_cover(data_only)

@@ -21,6 +21,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from test_plan import make_plan, measure, scaled_noise
+from truth import assert_covers, coverage
 
 from factorgraph_cal.design import design_problem, predicted_covariance
 from factorgraph_cal.identifiability import NotIdentifiable
@@ -221,9 +222,8 @@ def test_chi2_self_calibration_from_sub_um_encoders_covers_its_error_in_the_anch
                                         offsets=truth.offsets + rng.normal(0.0, u.offset, truth.m))
         meas = measure(truth, plan.positions, plan.rotations, rng, [f"d{k}" for k in range(len(plan.positions))])
         result = calibrate(nominal, meas, method="chi2", self_calibration=True, robust="none")
-        e = np.r_[(result.robot.anchors - truth.anchors).ravel(), result.robot.offsets - truth.offsets]
-        nees.append(e @ np.linalg.solve(result.covariance.matrix, e) / len(e))
-    assert np.mean(nees) < 2.0, nees  # χ²(128)/128 over the four: 1 ± 0.125; 4·10⁴ before
+        nees.append(coverage(result, truth, ("anchors", "offsets")))
+    assert_covers(nees)  # pooled χ²(128) two-sided; NEES/dim 4·10⁴ before
 
 
 def test_a_frame_step_moves_the_frame_to_the_priors_and_leaves_the_cable_factors(reelax8, plans):
@@ -324,7 +324,7 @@ def test_estimated_tracker_frame_from_sub_um_sensors(reelax8):
     (design.predicted_covariance at the true poses, which knows no tracker frame) to 1 %. Tied by the
     anchors' priors, W's rotation is uncertain to ~3 mrad and the base-frame anchors W a_i carry its
     second-order term (consider.frame_curvature in tracker_frame.to_base_frame): without it the error
-    was ~40 times its covariance (NEES/dim 39.7 on seed 4), now about 1. The joint covariance of [W,
+    was ~40 times its covariance (NEES/dim 39.7 on one seed), now consistent over three (pooled, two-sided). The joint covariance of [W,
     parameters] is the Jacobi-scaled inverse of their information (tracker_frame.joint_covariance)."""
     from dataclasses import replace
 
@@ -332,15 +332,14 @@ def test_estimated_tracker_frame_from_sub_um_sensors(reelax8):
     robot = scaled_noise(replace(reelax8, references=references), 0.0003)
     robot = replace(robot, uncertainty=replace(robot.uncertainty, tracker_point=robot.uncertainty.tracker_position))
     nees = []
-    for seed in (4, 5, 6):
+    for seed in range(3):
         data = simulate(robot, configs=30, validation=0, outliers=0, seed=seed, frame_offset=(0.005, 0.002), workspace=(0.5, 0.5, 0.5),
                         rotation_deg=10.0)
         truth = data.true_robot
-        if seed == 4:
+        if seed == 0:
             tied = calibrate(data.nominal_robot, data.measurements, robust="none", tracker_frame="estimate", references=data.references)
             predicted = np.sqrt(np.diag(predicted_covariance(design_problem(truth, "odr", False), data.true_positions, data.true_rotations)))
             np.testing.assert_allclose(tied.sigmas, predicted, rtol=0.01)
         result = calibrate(data.nominal_robot, data.measurements, robust="none", tracker_frame="estimate")
-        e = np.r_[(result.robot.anchors - truth.anchors).ravel(), result.robot.offsets - truth.offsets]
-        nees.append(e @ np.linalg.solve(result.covariance.matrix, e) / len(e))
-    assert np.mean(nees) < 2.0, nees
+        nees.append(coverage(result, truth, ("anchors", "offsets")))
+    assert_covers(nees)

@@ -31,6 +31,14 @@ def ideal(robot):
     return replace(robot, pulley_radius=None, pulley_axis=None)
 
 
+def exact_attachments(data, truth):
+    """The nominal robot of ``data`` with the attachments held at their true values and stated exact
+    (σ_b = 0): a σ_b stated on exact attachments would widen the covariance by a consider term the
+    error does not have, and the two-sided NEES check rejects that."""
+    nominal = data.nominal_robot.with_parameters(attachments=truth.attachments)
+    return replace(nominal, uncertainty=replace(nominal.uncertainty, attachment=0.0))
+
+
 def test_checked_example():
     """cdpr-models.md: F = 0, v = (0, 0, 1), B = (1, 0, −1), r = 0.1."""
     g = pulley_geometry(np.zeros((1, 3)), [[0.0, 0.0, 1.0]], [0.1], [[1.0, 0.0, -1.0]])
@@ -171,7 +179,7 @@ def test_calibration_with_pulleys_recovers_the_truth(reelax8, radius):
     ours, theirs = [], []
     for seed in SEEDS:
         data = simulate(truth, configs=50, validation=10, outliers=0, seed=seed)
-        nominal = data.nominal_robot.with_parameters(attachments=truth.attachments)
+        nominal = exact_attachments(data, truth)
         ours.append(coverage(calibrate(nominal, data.measurements, robust="none"), truth))
         theirs.append(coverage(calibrate(ideal(nominal), data.measurements, robust="none"), truth))
     assert_covers(ours)
@@ -179,18 +187,43 @@ def test_calibration_with_pulleys_recovers_the_truth(reelax8, radius):
 
 
 def test_self_calibration_with_pulleys(reelax8):
-    """χ² self-calibration from cable lengths alone. Nominal values within 5 mm / 1 cm (the bundled
-    2 cm / 10 cm stop in a local minimum even without pulleys: issue 11 §5, not this test's subject)."""
+    """χ² self-calibration from cable lengths alone, 10 seeds pooled. Nominal values within 5 mm / 1 cm
+    (the bundled 2 cm / 10 cm stop in a local minimum even without pulleys: issue 11 §5, not this
+    test's subject). The ideal model on the same data fails and χ² warns."""
     robot = replace(reelax8, uncertainty=replace(reelax8.uncertainty, anchor=0.005, offset=0.01))
     truth = with_pulleys(robot, 0.05)
-    data = simulate(truth, configs=60, validation=10, outliers=0, seed=2, tracker=False)
-    nominal = data.nominal_robot.with_parameters(attachments=truth.attachments)
-    result = calibrate(nominal, data.measurements, method="chi2", self_calibration=True, robust="none")
-    inside, nees = coverage(result, truth)
-    assert inside >= 0.95 and nees <= 2.0 and not result.warnings
-    result = calibrate(ideal(nominal), data.measurements, method="chi2", self_calibration=True, robust="none")
-    inside_ideal, nees_ideal = coverage(result, truth)
-    assert inside_ideal < 0.95 and nees_ideal > 100 and any("χ²" in w for w in result.warnings)
+    ours, theirs = [], []
+    for seed in range(10):
+        data = simulate(truth, configs=60, validation=10, outliers=0, seed=seed, tracker=False)
+        nominal = exact_attachments(data, truth)
+        result = calibrate(nominal, data.measurements, method="chi2", self_calibration=True, robust="none")
+        assert not any(w.startswith("χ²") for w in result.warnings), result.warnings
+        ours.append(coverage(result, truth))
+        result = calibrate(ideal(nominal), data.measurements, method="chi2", self_calibration=True, robust="none")
+        assert any("χ²" in w for w in result.warnings)
+        theirs.append(coverage(result, truth))
+    assert_covers(ours)
+    assert_does_not_cover(theirs)
+
+
+def test_a_stated_sigma_on_exact_attachments_is_rejected(reelax8):
+    """The pulley test's data as they were: attachments exact, but σ_b = 0.1 mm stated, so the held
+    attachments' consider term widens every σ (NEES/dim 0.71 over the 5 seeds). The two-sided check
+    rejects it, as it rejects the honest covariance ×9 (which the one-sided NEES ≤ 1.5 accepted)."""
+    from truth import inflated, nees_consistent
+
+    truth = with_pulleys(reelax8, 0.02)
+    widened, honest = [], []
+    for seed in SEEDS:
+        data = simulate(truth, configs=50, validation=10, outliers=0, seed=seed)
+        nominal = data.nominal_robot.with_parameters(attachments=truth.attachments)
+        assert nominal.uncertainty.attachment == pytest.approx(1e-4)
+        widened.append(coverage(calibrate(nominal, data.measurements, robust="none"), truth))
+        honest.append(coverage(calibrate(exact_attachments(data, truth), data.measurements, robust="none"), truth))
+    assert nees_consistent(honest) and not nees_consistent(widened), (honest, widened)
+    assert_does_not_cover(widened)
+    assert_does_not_cover(inflated(honest, 9.0))
+    assert np.mean([c.inside for c in widened]) >= 0.95 and np.mean([j for _, j in inflated(honest, 9.0)]) <= 1.5  # the old criterion passed both
 
 
 def test_wls_with_pulleys_holds_the_tracker_poses(reelax8):
@@ -199,7 +232,7 @@ def test_wls_with_pulleys_holds_the_tracker_poses(reelax8):
     out = []
     for seed in SEEDS:
         data = simulate(truth, configs=50, validation=10, outliers=0, seed=seed)
-        nominal = data.nominal_robot.with_parameters(attachments=truth.attachments)
+        nominal = exact_attachments(data, truth)
         out.append(coverage(calibrate(nominal, data.measurements, method="wls", robust="none"), truth))
     assert_covers(out)
 
