@@ -6,7 +6,10 @@ no worse than nominal; and its covariance is honest: recalibrating data simulate
 identified robot, at the same poses and with the same sensor noise, from nominal values drawn
 around it by every parameter's stated σ (held attachments too, which the covariance carries as a
 consider term, consider.py), puts the truth inside the 95 % ellipsoid of each parameter group in
-95 % of trials, within the binomial tolerance (NEES).
+95 % of trials (a two-sided binomial test), and the NEES summed over the trials, χ² with trials ×
+dimension degrees of freedom when the covariance is honest, falls in neither tail: both tests
+two-sided, so a covariance too wide fails as one too narrow does (below 107 trials a covering rate of
+100 % is not far enough from 95 % to tell; the pooled NEES of a covariance ×4 is).
 
 Each trial measures what the user's data hold: the tracker poses of the configurations that have
 them, the targets each configuration saw (t1_x …, σ tracker_point; estimated targets start from
@@ -39,7 +42,8 @@ from .units import MM
 CONDITION_BOUND = 1e5
 CHI2_TAIL = 0.005  # two-sided: the χ² statistic must not fall in either 0.5 % tail
 COVERAGE = 0.95
-BINOMIAL_Z = 2.576  # 99 % two-sided tolerance of a binomial proportion
+COVERAGE_ALPHA = 0.01  # false-fail rate of the two-sided binomial test of the covering rate
+NEES_ALPHA = 1e-4  # of the two-sided pooled NEES test: small, as the χ² law of the NEES is linear theory (×4 still fails from 10 trials)
 
 
 @dataclass(frozen=True)
@@ -236,16 +240,40 @@ def certify(directory, trials: int = 100, jobs: int = 1, progress: bool = True, 
     setup = trial_setup(doc)
     seeds = [seed * 1_000_003 + k for k in range(trials)]
     outcomes = run_trials(trial, seeds, shared=setup, jobs=jobs, scheduler=scheduler, progress=progress, desc="Monte Carlo")
-    tolerance = BINOMIAL_Z * np.sqrt(COVERAGE * (1 - COVERAGE) / trials)
     nees = {}
+    lo_k, hi_k = coverage_bounds(trials)
     for group in outcomes[0]:
         values = np.array([o[group][0] for o in outcomes])
         dim = outcomes[0][group][1]
-        rate = float(np.mean(values <= chi2.ppf(COVERAGE, dim)))
+        inside = int(np.sum(values <= chi2.ppf(COVERAGE, dim)))
+        rate = inside / trials
         nees[group] = {"dim": dim, "values": values.tolist(), "coverage": rate}
         checks.append(Check(f"95 % ellipsoid covers truth: {group}", f"{100 * rate:.1f} % of {trials}",
-                            f"{100 * COVERAGE:.0f} ± {100 * tolerance:.1f} %", abs(rate - COVERAGE) <= tolerance))
+                            f"{lo_k}–{hi_k} of {trials} (binomial)", lo_k <= inside <= hi_k))
+        total, lo, hi = pooled_nees_bounds(values, dim)
+        checks.append(Check(f"pooled NEES: {group}", f"{total / (trials * dim):.3f} per dof",
+                            f"in [{lo / (trials * dim):.3f}, {hi / (trials * dim):.3f}]", lo <= total <= hi))
     return Certificate(str(d), checks, trials, nees)
+
+
+def coverage_bounds(trials: int, alpha: float = COVERAGE_ALPHA) -> tuple[int, int]:
+    """The numbers of trials covered (of ``trials``) that a two-sided binomial test of the rate
+    COVERAGE accepts at level ``alpha`` (scipy.stats.binomtest): the first and last. Below ~90 trials
+    the upper one is all of them, so coverage alone cannot reject a covariance too wide; the pooled
+    NEES (pooled_nees_bounds) can."""
+    from scipy.stats import binomtest
+
+    accepted = [k for k in range(trials + 1) if binomtest(k, trials, COVERAGE).pvalue >= alpha]
+    return accepted[0], accepted[-1]
+
+
+def pooled_nees_bounds(values, dim: int, alpha: float = NEES_ALPHA) -> tuple[float, float, float]:
+    """(Σ NEES, lower, upper) over independent trials of one group of dimension ``dim``: the sum is
+    χ²(trials × dim) when the covariance is honest; the bounds are that law's alpha/2 and 1 − alpha/2
+    quantiles (two-sided)."""
+    values = np.asarray(values, float)
+    dof = len(values) * dim
+    return float(values.sum()), float(chi2.ppf(alpha / 2, dof)), float(chi2.ppf(1 - alpha / 2, dof))
 
 
 CERTIFICATE = "certificate.json"

@@ -32,6 +32,50 @@ def test_bundled_calibration_is_certified(odr_dir):
     assert len(doc["nees"]["anchors"]["values"]) == 60
 
 
+def scaled_covariance(monkeypatch, factor):
+    """certify's trials recalibrate and report their covariance × ``factor`` (as a covariance bug would)."""
+    import importlib
+
+    from factorgraph_cal.covariance import Covariance
+
+    certify_module = importlib.import_module("factorgraph_cal.certify")  # the module (factorgraph_cal.certify is the function)
+    real = certify_module.calibrate
+
+    def scaled(*args, **options):
+        result = real(*args, **options)
+        return replace(result, covariance=Covariance(result.names, factor * result.covariance.matrix))
+
+    monkeypatch.setattr(certify_module, "calibrate", scaled)
+    return certify_module.certify
+
+
+@pytest.mark.parametrize("factor", [4.0, 0.25], ids=["too wide ×4", "too narrow ÷4"])
+@pytest.mark.parametrize("trials", [10, 60])
+def test_a_covariance_off_by_4_is_not_certified(odr_dir, monkeypatch, factor, trials):
+    """Certify is two-sided: the trials' covariance ×4 (σ ×2) fails as ÷4 does, at 10 trials and at 60.
+    The covering rate alone is 100 % with a covariance too wide, inside the binomial bounds below 107
+    trials; the NEES pooled over the trials rejects it."""
+    cert = scaled_covariance(monkeypatch, factor)(odr_dir, trials=trials, progress=False)
+    failed = [c.name for c in cert.checks if not c.passed]
+    assert "pooled NEES: anchors" in failed and "pooled NEES: offsets" in failed, cert.table()
+    if factor > 1:
+        assert cert.nees["anchors"]["coverage"] == 1.0 and "95 % ellipsoid covers truth: anchors" not in failed, cert.table()
+    assert not cert.certified
+
+
+def test_the_pooled_nees_bounds():
+    """Σ NEES over trials is χ²(trials × dim): the two-sided bounds at NEES_ALPHA, and the binomial
+    test's accepted counts (two-sided at COVERAGE_ALPHA)."""
+    from scipy.stats import chi2
+
+    from factorgraph_cal.certify import NEES_ALPHA, coverage_bounds, pooled_nees_bounds
+
+    total, lo, hi = pooled_nees_bounds(np.full(60, 24.0), 24)
+    assert total == 1440 and lo == pytest.approx(chi2.ppf(NEES_ALPHA / 2, 1440)) and hi == pytest.approx(chi2.ppf(1 - NEES_ALPHA / 2, 1440))
+    assert 0.85 < lo / 1440 < 0.87 and 1.14 < hi / 1440 < 1.16  # a covariance ×4 gives 0.25
+    assert coverage_bounds(60) == (53, 60) and coverage_bounds(200) == (182, 197)
+
+
 def test_inconsistent_noise_is_not_certified(tmp_path):
     """Cable noise 10× the stated σ: the χ² test must fail, and say so."""
     truth = load_robot(REELAX8)
