@@ -83,9 +83,16 @@ def test_fk_counts_inconsistent_residuals_apart(poses, tmp_path):
     assert table["consistent"].tolist() == [False] * 5 + [True] * (len(P) - 5)
 
 
+POSITIONING_BOUND = 0.1  # % of the displacement: the calibrated robot's worst, which the nominal one fails
+
+
 def test_odr_validation_on_a_suspended_robot():
+    """Seeds 0–2: the calibrated robot positions every validation configuration within
+    POSITIONING_BOUND, where the nominal robot fails that bound on each seed (so the test can fail)."""
     truth = cogiro(home=HOME)
-    data = simulate(truth, configs=50, validation=10, outliers=0, seed=3, workspace=(3, 2, 1), rotation_deg=5)
-    result = calibrate(data.nominal_robot.with_parameters(attachments=truth.attachments), data.measurements)
-    assert result.validation.displacement_final.positioning.max() < 1.0
-    assert not result.warnings
+    for seed in range(3):
+        data = simulate(truth, configs=50, validation=10, outliers=0, seed=seed, workspace=(3, 2, 1), rotation_deg=5)
+        result = calibrate(data.nominal_robot.with_parameters(attachments=truth.attachments), data.measurements)
+        v = result.validation
+        assert v.displacement_final.positioning.max() < POSITIONING_BOUND < v.displacement_initial.positioning.max(), seed
+        assert not result.warnings

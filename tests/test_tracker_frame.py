@@ -51,40 +51,48 @@ def z_scores(result, truth):
     return np.abs(err) / result.sigmas[: len(err)]
 
 
-def joint_p_value(result, truth):
-    """Upper tail of the joint χ² of the anchors' and offsets' errors against their covariance."""
+SEEDS = range(6)
+"""Pooled: the even seeds with no tracker pose (points only), the odd ones with poses in half the configurations."""
+
+
+def test_base_frame_parameters_with_the_tracker_frame_estimated(robot):
+    """Over SEEDS, with W estimated (tied by the references, or by the anchors' priors) the base-frame
+    anchors and offsets cover the truth (truth.assert_covers, pooled two-sided) and W its true frame
+    (its 6-D NEES pooled the same way); in the tracker's frame they do not (the same data)."""
     from scipy.stats import chi2
 
-    err = errors(result, truth)
-    return chi2.sf(err @ np.linalg.solve(result.covariance.matrix[: len(err), : len(err)], err), len(err))
+    from truth import Coverage, assert_covers, assert_does_not_cover, coverage
 
-
-# Seeds 1 and 2: on seed 0 the weakest anchor directions are 2σ out together (joint χ² p = 0.01 with
-# the frame known exactly), which puts 3 of the 32 correlated parameters just past 3σ.
-@pytest.mark.parametrize("seed, pose_fraction", [(1, 0.0), (2, 0.5)])
-def test_base_frame_parameters_with_the_tracker_frame_estimated(robot, seed, pose_fraction):
-    data, meas = dataset(robot, seed, pose_fraction)
-    assert 1 <= data.measurements.seen_targets.sum(axis=1).min() and data.measurements.seen_targets.sum(axis=1).max() == 3
-    truth = data.true_robot
-    tracker = calibrate(data.nominal_robot, meas)
-    by_refs = calibrate(data.nominal_robot, meas, tracker_frame="estimate", references=data.references)
-    by_priors = calibrate(data.nominal_robot, meas, tracker_frame="estimate")
-    assert tracker.tracker_frame is None
-    # the same data: in the tracker's frame the anchors are off by the frame's 5 mm and 2 mrad, many σ
-    assert np.mean(z_scores(tracker, truth) < 3) < 0.8 and joint_p_value(tracker, truth) < 1e-12
-    for result in (by_refs, by_priors):
-        assert np.mean(z_scores(result, truth) < 3) >= 0.95 and joint_p_value(result, truth) > 1e-3
-        assert result.diagnostics.converged
-        from scipy.stats import chi2
-        assert chi2.sf(result.diagnostics.chi2, result.diagnostics.dof) > 1e-3  # the degrees of freedom count the points and ties
-    # W against the true tracker frame, to its covariance (tangent [ω, v] of W⁻¹_true W)
-    true_W = gtsam.Pose3(gtsam.Rot3(data.tracker_frame[1]), data.tracker_frame[0])
-    for result in (by_refs, by_priors):
-        xi = gtsam.Pose3.Logmap(true_W.between(result.tracker_frame.pose))
-        assert xi @ np.linalg.solve(result.tracker_frame.covariance, xi) < 22.5  # χ²(6) at 0.999
-    # the references tie the frame to the tracker's accuracy; the priors only as well as the nominal anchors
-    assert by_refs.tracker_frame.sigmas[3:].max() < 1e-4 < by_priors.tracker_frame.sigmas[3:].min()
-    assert np.median(by_refs.sigmas[:24]) < 0.5 * np.median(by_priors.sigmas[:24])
+    tracker, by_refs, by_priors = [], [], []
+    frame = {"refs": [], "priors": []}
+    for seed in SEEDS:
+        data, meas = dataset(robot, seed, (0.0, 0.5)[seed % 2])
+        assert 1 <= data.measurements.seen_targets.sum(axis=1).min() and data.measurements.seen_targets.sum(axis=1).max() == 3
+        truth = data.true_robot
+        plain = calibrate(data.nominal_robot, meas)
+        assert plain.tracker_frame is None
+        tracker.append(coverage(plain, truth, ("anchors", "offsets")))
+        true_W = gtsam.Pose3(gtsam.Rot3(data.tracker_frame[1]), data.tracker_frame[0])
+        for name, out, refs in (("refs", by_refs, data.references), ("priors", by_priors, None)):
+            result = calibrate(data.nominal_robot, meas, tracker_frame="estimate", references=refs)
+            assert result.diagnostics.converged
+            assert chi2.sf(result.diagnostics.chi2, result.diagnostics.dof) > 1e-3  # the degrees of freedom count the points and ties
+            out.append(coverage(result, truth, ("anchors", "offsets")))
+            # W against the true tracker frame, to its covariance (tangent [ω, v] of W⁻¹_true W)
+            xi = gtsam.Pose3.Logmap(true_W.between(result.tracker_frame.pose))
+            frame[name].append(Coverage(1.0, xi @ np.linalg.solve(result.tracker_frame.covariance, xi), 6))
+            if name == "refs":
+                tied = result
+            else:  # the references tie the frame to the tracker's accuracy; the priors only as well as the nominal anchors
+                assert tied.tracker_frame.sigmas[3:].max() < 1e-4 < result.tracker_frame.sigmas[3:].min()
+                assert np.median(tied.sigmas[:24]) < 0.5 * np.median(result.sigmas[:24])
+    assert_covers(by_refs)
+    assert_covers(by_priors)
+    assert_covers(frame["refs"])
+    assert_covers(frame["priors"])
+    # in the tracker's frame the anchors are off by the frame's 5 mm and 2 mrad, many σ
+    assert_does_not_cover(tracker)
+    assert np.mean([c.inside for c in tracker]) < 0.8
 
 
 def test_estimated_targets(robot):
