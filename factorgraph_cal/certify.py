@@ -36,7 +36,7 @@ from .results import MEASUREMENTS, RESULTS, ResultsFile, load_results
 from .robot import unwound_lengths
 from .simulate import in_tracker_frame, perturb, perturb_targets, reference_readings, target_readings, tracker_readings
 from .solve import calibrate
-from .trials import run_trials
+from .trials import SCHEDULER_TIMEOUT, run_trials
 from .units import MM
 
 CONDITION_BOUND = 1e5
@@ -217,10 +217,12 @@ def trial_setup(doc: ResultsFile) -> TrialSetup:
 
 
 def certify(directory, trials: int = 100, jobs: int = 1, progress: bool = True, seed: int = 0,
-            condition_bound: float = CONDITION_BOUND, scheduler: str | None = None) -> Certificate:
+            condition_bound: float = CONDITION_BOUND, scheduler: str | None = None,
+            scheduler_timeout: float = SCHEDULER_TIMEOUT) -> Certificate:
     """Run every check on the results folder ``directory`` (written by `calibrate`). The Monte Carlo
     trials run in this process, on a local Dask cluster of ``jobs`` workers, or on the Dask cluster
-    at ``scheduler``; each trial has its own seed, so the certificate does not depend on which."""
+    at ``scheduler`` (reached within ``scheduler_timeout`` s); each trial has its own seed, so the
+    certificate does not depend on which."""
     d = Path(directory)
     doc = load_results(d)
     checks = [Check("converged", f"{doc.iterations} iterations", "stopped on tolerance", doc.converged)]
@@ -239,7 +241,8 @@ def certify(directory, trials: int = 100, jobs: int = 1, progress: bool = True, 
         checks.append(Check("validation positioning", f"{p.final_mean:.3g} %", f"≤ nominal {p.initial_mean:.3g} %", p.final_mean <= p.initial_mean))
     setup = trial_setup(doc)
     seeds = [seed * 1_000_003 + k for k in range(trials)]
-    outcomes = run_trials(trial, seeds, shared=setup, jobs=jobs, scheduler=scheduler, progress=progress, desc="Monte Carlo")
+    outcomes = run_trials(trial, seeds, shared=setup, jobs=jobs, scheduler=scheduler, progress=progress, desc="Monte Carlo",
+                          timeout=scheduler_timeout)
     nees = {}
     lo_k, hi_k = coverage_bounds(trials)
     for group in outcomes[0]:

@@ -165,7 +165,7 @@ def _cmd_reproduce(args) -> int:
 
     try:
         text = reproduce(robot, load_measurements(data / "measurements.csv", robot.m), args.out, truth, range(1, args.seeds + 1),
-                         progress=True, jobs=args.jobs, scheduler=args.scheduler)
+                         progress=True, jobs=args.jobs, scheduler=args.scheduler, scheduler_timeout=args.scheduler_timeout)
     except ClusterUnavailable as exc:
         raise UsageError(str(exc)) from None
     print(text)
@@ -270,7 +270,8 @@ def _cmd_certify(args) -> int:
     from .trials import ClusterUnavailable
 
     try:
-        cert = certify(args.results, trials=args.trials, jobs=args.jobs, progress=not args.quiet, scheduler=args.scheduler)
+        cert = certify(args.results, trials=args.trials, jobs=args.jobs, progress=not args.quiet, scheduler=args.scheduler,
+                       scheduler_timeout=args.scheduler_timeout)
     except ClusterUnavailable as exc:
         raise UsageError(str(exc)) from None
     print(cert.table())
@@ -290,7 +291,7 @@ MIN_TOKEN = 16  # characters
 def _cmd_serve(args) -> int:
     import os
 
-    from .service import is_loopback, serve
+    from .service import CannotListen, is_loopback, serve
     from .store import StoreUnusable, default_path
 
     token = os.environ.get(TOKEN_ENV) or None
@@ -307,8 +308,10 @@ def _cmd_serve(args) -> int:
     db = Path(args.db) if args.db else default_path()
     try:
         serve(args.host, args.port, str(db), token, args.allowed_host,
-              banner=f"factorgraph-cal service on http://{args.host}:{args.port} (store {db}{', token required' if token else ''})")
+              banner=lambda port: f"factorgraph-cal service on http://{args.host}:{port} (store {db}{', token required' if token else ''})")
     except StoreUnusable as exc:  # a folder, a file SQLite cannot read, a place that cannot be written
+        raise UsageError(str(exc)) from None
+    except CannotListen as exc:  # the port taken, or the address not this machine's
         raise UsageError(str(exc)) from None
     return EXIT_DONE
 
@@ -367,7 +370,7 @@ def _cmd_plan(args) -> int:
     from .trials import ClusterUnavailable, trial_client
 
     try:
-        with trial_client(args.jobs, args.scheduler) as client:  # an unreachable scheduler fails before the design
+        with trial_client(args.jobs, args.scheduler, args.scheduler_timeout) as client:  # an unreachable scheduler fails before the design
             plan = make_plan(robot, args.configs, method=args.method, self_calibration=args.self, criterion=args.criterion,
                              centre=args.center, workspace=tuple(args.workspace), rotation_deg=args.rotation_deg,
                              candidates=args.candidates, clearance=args.clearance, existing=existing, seed=args.seed,
@@ -496,6 +499,7 @@ def _args_reproduce(p):
     p.add_argument("--data", default=str(Path(__file__).resolve().parents[1] / "data" / "reelax8"), help=argparse.SUPPRESS)
     p.add_argument("--jobs", type=int, default=1, metavar="J", help="local Dask workers for the simulated datasets of the seed studies")
     p.add_argument("--scheduler", metavar="ADDRESS", help="run the seed studies on the Dask cluster at tcp://HOST:PORT (default: --jobs local workers)")
+    _scheduler_timeout(p)
 
 
 def _args_check_cables(p):
@@ -511,18 +515,26 @@ def _args_check_cables(p):
     p.add_argument("--out", metavar="DIR", help="folder for cables.json and cables.png; a results folder's report then shows them (default: write nothing)")
 
 
+def _scheduler_timeout(p):
+    from .trials import SCHEDULER_TIMEOUT
+
+    p.add_argument("--scheduler-timeout", type=float, default=SCHEDULER_TIMEOUT, metavar="S",
+                   help=f"seconds to wait for --scheduler before it is said unreachable (default {SCHEDULER_TIMEOUT:g})")
+
+
 def _args_certify(p):
     p.add_argument("results", help=RESULTS_HELP)
     p.add_argument("--trials", type=int, default=100, metavar="R", help="Monte Carlo recalibrations (at least 10)")
     p.add_argument("--jobs", type=int, default=1, metavar="J", help="processes for the Monte Carlo trials")
     p.add_argument("--notebook", action="store_true", help="also write the executed certification notebook (certification.ipynb) beside the results")
     p.add_argument("--scheduler", metavar="ADDRESS", help="run the trials on the Dask cluster at tcp://HOST:PORT (default: --jobs local workers)")
+    _scheduler_timeout(p)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
 def _args_serve(p):
     p.add_argument("--host", default="127.0.0.1", help="address to listen on (loopback: this machine only; any other needs a token)")
-    p.add_argument("--port", type=int, default=8750, help="TCP port")
+    p.add_argument("--port", type=int, default=8750, help="TCP port (0: a free one, printed in the first line)")
     p.add_argument("--db", metavar="PATH", help="SQLite store of the sessions, created if missing (default: service.sqlite in the per-user data directory)")
     p.add_argument("--token-file", metavar="PATH", help=f"file holding the bearer token every request must send (or set {TOKEN_ENV}; default: none)")
     p.add_argument("--allowed-host", action="append", default=[], metavar="NAME",
@@ -551,6 +563,7 @@ def _args_plan(p):
     p.add_argument("--clearance", type=float, default=0.005, metavar="C", help="smallest distance between two cables, m")
     p.add_argument("--jobs", type=int, default=1, metavar="J", help="local Dask workers for the random baselines")
     p.add_argument("--scheduler", metavar="ADDRESS", help="run the random baselines on the Dask cluster at tcp://HOST:PORT (default: --jobs local workers)")
+    _scheduler_timeout(p)
     p.add_argument("--quiet", action="store_true", help="no progress bar (default: shown)")
 
 

@@ -203,20 +203,22 @@ def orienting_study(results: dict, truth, validation, seeds, step=lambda what: N
 
 
 def reproduce(robot, measurements, out, truth=None, seeds=(), progress: bool = False, jobs: int = 1,
-              scheduler: str | None = None) -> str:
+              scheduler: str | None = None, scheduler_timeout: float | None = None) -> str:
     """The paper's experiment (§4.4): the four methods of Tables 1 and 2, each with its results and
     report in ``out``/<method>/, the tables (tables.md) and Figures 4 and 5. Returns the tables.
     With the ``truth`` robot and ``seeds``: also orienting.md (orienting_study) and design.md
     (design_study), whose datasets run on a local Dask cluster of ``jobs`` workers or on the cluster
-    at ``scheduler`` (trials.run_trials; the same tables whatever the workers).
+    at ``scheduler`` (trials.run_trials; the same tables whatever the workers), reached within
+    ``scheduler_timeout`` s (default trials.SCHEDULER_TIMEOUT).
     ``progress``: a progress bar on stderr, one step per calibration, report, prediction and dataset."""
     from pathlib import Path
 
-    from .trials import trial_client
+    from .trials import SCHEDULER_TIMEOUT, trial_client
 
     out = Path(out)
     seeds = list(seeds) if truth is not None else []
-    with trial_client(jobs if seeds else 1, scheduler if seeds else None) as client:  # an unreachable scheduler fails first
+    timeout = SCHEDULER_TIMEOUT if scheduler_timeout is None else scheduler_timeout
+    with trial_client(jobs if seeds else 1, scheduler if seeds else None, timeout) as client:  # an unreachable scheduler fails first
         return _reproduce(robot, measurements, out, truth, seeds, progress, client)
 
 

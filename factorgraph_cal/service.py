@@ -563,15 +563,28 @@ def application(app: FastAPI, host: str = "127.0.0.1", token: str | None = None,
     return Guard(BodyLimit(app, max_body), allowed_hosts(host, extra_hosts), token)
 
 
-def serve(host: str, port: int, db: str, token: str | None = None, extra_hosts=(), banner: str | None = None):
+class CannotListen(Exception):
+    """serve could not bind its address (the port taken, or the address not this machine's)."""
+
+
+def serve(host: str, port: int, db: str, token: str | None = None, extra_hosts=(), banner=None):
     """Serve until stopped. Stored sessions are rebuilt in the background once the socket listens
-    (a rebuild holds the interpreter: started earlier, it would delay listening). ``banner`` is
-    printed once the store opened (an unusable one raises store.StoreUnusable before)."""
+    (a rebuild holds the interpreter: started earlier, it would delay listening). The socket is bound
+    here and handed to uvicorn, so ``port`` 0 takes a free port with no window in which another
+    process could take it; ``banner(port)`` (the port bound) is printed once the store opened and
+    the socket listens (an unusable store raises store.StoreUnusable before, an address that cannot
+    be bound CannotListen)."""
+    import socket
+
     import uvicorn
 
     app = create_app(db, MAX_BODY, token, rebuild=False)
+    try:
+        sock = socket.create_server((host, port), family=socket.AF_INET6 if ":" in host else socket.AF_INET)
+    except OSError as exc:
+        raise CannotListen(f"cannot listen on {host} port {port}: {os.strerror(exc.errno) if exc.errno else exc}") from None
     if banner:
-        print(banner, flush=True)
+        print(banner(sock.getsockname()[1]), flush=True)
     server = uvicorn.Server(uvicorn.Config(application(app, host, token, extra_hosts), host=host, port=port, log_level="warning"))
 
     def when_listening():
@@ -581,4 +594,4 @@ def serve(host: str, port: int, db: str, token: str | None = None, extra_hosts=(
             app.state.start_rebuild()
 
     threading.Thread(target=when_listening, name="rebuild-start", daemon=True).start()
-    server.run()
+    server.run(sockets=[sock])

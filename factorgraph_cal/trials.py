@@ -16,17 +16,22 @@ class ClusterUnavailable(RuntimeError):
     """The Dask scheduler named by the user cannot be reached."""
 
 
+SCHEDULER_TIMEOUT = 10.0
+"""Seconds to wait for a Dask scheduler named by the user before it is said unreachable."""
+
+
 @contextmanager
-def dask_client(jobs: int, scheduler: str | None):
-    """A dask.distributed Client: on ``scheduler`` (``tcp://HOST:PORT``) when given, else on a local
-    cluster of ``jobs`` single-threaded worker processes, closed on exit."""
+def dask_client(jobs: int, scheduler: str | None, timeout: float = SCHEDULER_TIMEOUT):
+    """A dask.distributed Client: on ``scheduler`` (``tcp://HOST:PORT``, reached within ``timeout``
+    seconds) when given, else on a local cluster of ``jobs`` single-threaded worker processes,
+    closed on exit."""
     from distributed import Client, LocalCluster
 
     if scheduler:
         try:
-            client = Client(scheduler, timeout="10s")
+            client = Client(scheduler, timeout=f"{timeout}s")
         except (OSError, TimeoutError, ValueError) as exc:
-            raise ClusterUnavailable(f"cannot reach the Dask scheduler {scheduler}: {str(exc).splitlines()[0]}") from None
+            raise ClusterUnavailable(f"cannot reach the Dask scheduler {scheduler} within {timeout:g} s: {str(exc).splitlines()[0]}") from None
         try:
             yield client
         finally:
@@ -40,23 +45,24 @@ def dask_client(jobs: int, scheduler: str | None):
 
 
 @contextmanager
-def trial_client(jobs: int = 1, scheduler: str | None = None):
+def trial_client(jobs: int = 1, scheduler: str | None = None, timeout: float = SCHEDULER_TIMEOUT):
     """The Dask client several run_trials calls share (one local cluster started once), or None
-    when the trials run in this process (``jobs`` ≤ 1 and no ``scheduler``)."""
+    when the trials run in this process (``jobs`` ≤ 1 and no ``scheduler``); ``timeout``: dask_client's."""
     if jobs <= 1 and not scheduler:
         yield None
         return
-    with dask_client(jobs, scheduler) as client:
+    with dask_client(jobs, scheduler, timeout) as client:
         yield client
 
 
 def run_trials(function: Callable, items: Sequence, *, shared=None, jobs: int = 1, scheduler: str | None = None,
                progress: bool = False, desc: str = "trials", unit: str = "trial", client=None,
-               on_done: Callable[[int], None] | None = None) -> list:
+               on_done: Callable[[int], None] | None = None, timeout: float = SCHEDULER_TIMEOUT) -> list:
     """``function(shared, item)`` for every item (``function(item)`` when ``shared`` is None), in the
     order of ``items``. ``jobs`` > 1 runs them on a local Dask cluster of that many workers,
     ``scheduler`` on an existing cluster, and ``client`` on an open dask.distributed Client
-    (trial_client; jobs and scheduler are then ignored); ``shared`` is sent to every worker once.
+    (trial_client; jobs and scheduler are then ignored); ``shared`` is sent to every worker once;
+    ``timeout``: seconds to reach ``scheduler`` (dask_client).
     A progress bar (tqdm) counts finished trials when ``progress``; ``on_done(index)`` is called as
     each trial finishes (index into ``items``), e.g. to step a caller's own progress bar."""
     bar = None
@@ -79,7 +85,7 @@ def run_trials(function: Callable, items: Sequence, *, shared=None, jobs: int = 
             return out
         if client is not None:
             return _on_client(client, function, items, shared, done)
-        with dask_client(jobs, scheduler) as opened:
+        with dask_client(jobs, scheduler, timeout) as opened:
             return _on_client(opened, function, items, shared, done)
     finally:
         bar and bar.close()

@@ -281,20 +281,22 @@ def test_a_database_written_before_these_checks_is_served(tmp_path):
         server.stop()
 
 
+LOAD_ROWS = 12
+"""Rows each of the 32 load-test clients posts."""
+
+
 def test_thirty_two_clients_on_thirty_two_sessions(server):
-    """32 clients, each on its own session (created concurrently), for 30 s: no error, and every
-    acknowledged configuration stored exactly once."""
+    """32 clients, each on its own session (created concurrently), each posting LOAD_ROWS rows (a
+    count, not a clock: the same work on any machine) and reading its estimate and the list every 10:
+    no error, and every acknowledged configuration stored exactly once."""
     errors, acknowledged = [], {}
-    deadline = time.time() + 30
 
     def client(j):
         with httpx.Client(base_url=server.url, timeout=120) as c:
             try:
                 sid = new_session(c)
                 acknowledged[sid] = []
-                for n in range(100_000):  # bounded by the deadline
-                    if time.time() > deadline:
-                        return
+                for n in range(LOAD_ROWS):
                     row = {**ROWS[n % len(ROWS)], "config": f"r{n // len(ROWS)}-{ROWS[n % len(ROWS)]['config']}"}
                     r = post(c, sid, [row])
                     if r.status_code != 200:
@@ -318,10 +320,31 @@ def test_thirty_two_clients_on_thirty_two_sessions(server):
     db = sqlite3.connect(server.db)
     for sid, ids in acknowledged.items():
         stored = [c for (c,) in db.execute("SELECT config FROM configurations WHERE session = ? ORDER BY seq", (sid,))]
-        assert stored == ids and len(ids) > 0
+        assert stored == ids and len(ids) == LOAD_ROWS
     with httpx.Client(base_url=server.url, timeout=120) as c:
         listed = {x["id"]: x["configurations"] for x in c.get("/sessions").json()}
     assert listed == {sid: len(ids) for sid, ids in acknowledged.items()}
+
+
+def test_serve_binds_port_0_itself_and_says_which(tmp_path):
+    """`serve --port 0` binds a free port itself and prints it in its first line (the tests' servers
+    use it: a port picked by the client and released could be taken before the server binds it); a
+    port already taken is one line and exit 2, before any banner."""
+    import socket
+
+    with socket.create_server(("127.0.0.1", 0)) as taken:
+        port = taken.getsockname()[1]
+        run = subprocess.run([sys.executable, "-m", "factorgraph_cal.cli", "serve", "--port", str(port), "--db", str(tmp_path / "x.sqlite")],
+                             capture_output=True, text=True, timeout=60)
+    assert run.returncode == 2 and run.stdout == "", run.stdout + run.stderr
+    assert run.stderr.strip() == f"error: cannot listen on 127.0.0.1 port {port}: Address already in use", run.stderr
+    server = Server(tmp_path / "store.sqlite").start()
+    try:
+        first = server.log.read_text().splitlines()[0]
+        assert server.port > 0 and first.startswith(f"factorgraph-cal service on http://127.0.0.1:{server.port} (store "), first
+        assert httpx.get(server.url + "/sessions", timeout=10).json() == []
+    finally:
+        server.stop()
 
 
 def test_a_non_loopback_address_needs_a_token(tmp_path):
@@ -344,8 +367,7 @@ def test_an_unusable_store_path_is_one_line_and_exit_2(tmp_path):
         unwritable = str(tmp_path / "locked" / "store.sqlite")
     cases = {str(tmp_path): "it is a folder", str(tmp_path / "plain" / "store.sqlite"): f"{tmp_path / 'plain'} is a file, not a folder",
              unwritable: "cannot create the file: Permission denied", str(tmp_path / "notes.sqlite"): "SQLite: file is not a database"}
-    port = Server(tmp_path / "unused").port
-    procs = {db: subprocess.Popen([sys.executable, "-m", "factorgraph_cal.cli", "serve", "--port", str(port), "--db", db],
+    procs = {db: subprocess.Popen([sys.executable, "-m", "factorgraph_cal.cli", "serve", "--port", "0", "--db", db],
                                   stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for db in cases}
     for db, problem in cases.items():
         out, err = procs[db].communicate(timeout=60)
@@ -373,8 +395,7 @@ def test_token_host_check_and_private_store(tmp_path):
     finally:
         server.stop()
     env = {**os.environ, "XDG_DATA_HOME": str(data)}
-    port = Server(tmp_path / "unused").port
-    proc = subprocess.Popen([sys.executable, "-m", "factorgraph_cal.cli", "serve", "--port", str(port)], env=env,
+    proc = subprocess.Popen([sys.executable, "-m", "factorgraph_cal.cli", "serve", "--port", "0"], env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         first = proc.stdout.readline()

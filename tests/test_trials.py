@@ -47,8 +47,8 @@ def test_existing_cluster_by_scheduler_address(odr_dir, in_process):
 
 
 def test_unreachable_scheduler_is_one_line(odr_dir):
-    run = run_cli("certify", odr_dir, "--trials", TRIALS, "--quiet", "--scheduler", "tcp://127.0.0.1:9")
-    assert run.returncode == 2 and "Traceback" not in run.stderr and "tcp://127.0.0.1:9" in run.stderr
+    run = run_cli("certify", odr_dir, "--trials", TRIALS, "--quiet", "--scheduler", "tcp://127.0.0.1:9", "--scheduler-timeout", 0.5)
+    assert run.returncode == 2 and "Traceback" not in run.stderr and "tcp://127.0.0.1:9 within 0.5 s" in run.stderr, run.stderr
 
 
 # ---------------------------------------------------------------- plan's baselines and reproduce-paper's seed studies
@@ -120,6 +120,6 @@ def test_plan_command_on_two_local_workers(tmp_path, reelax8):
 
 
 def test_reproduce_paper_unreachable_scheduler_is_one_line(tmp_path):
-    run = run_cli("reproduce-paper", "--seeds", 1, "--out", tmp_path / "out", "--scheduler", "tcp://127.0.0.1:9")
-    assert run.returncode == 2 and "Traceback" not in run.stderr and "tcp://127.0.0.1:9" in run.stderr.strip().splitlines()[-1]
+    run = run_cli("reproduce-paper", "--seeds", 1, "--out", tmp_path / "out", "--scheduler", "tcp://127.0.0.1:9", "--scheduler-timeout", 0.5)
+    assert run.returncode == 2 and "Traceback" not in run.stderr and "tcp://127.0.0.1:9 within 0.5 s" in run.stderr.strip().splitlines()[-1]
     assert not (tmp_path / "out").exists()  # it fails before any work
