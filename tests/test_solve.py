@@ -172,12 +172,18 @@ def test_other_cable_counts_self_calibrate(m):
 
 
 def test_attachments_estimated_with_large_rotations():
+    """Attachments estimated from 30° rotations: anchors, offsets and attachments cover the truth over
+    3 seeds (truth.assert_covers: the NEES pooled, two-sided)."""
+    from truth import assert_covers, coverage
+
     robot = load_robot(ROOT / "data" / "reelax8.toml")
-    data = simulate(robot, configs=30, validation=0, outliers=0, seed=3, rotation_deg=30.0)
-    result = calibrate(data.nominal_robot, data.measurements, method="odr", estimate=("anchors", "offsets", "attachments"), robust="none")
-    assert result.names[-1] == "b8.z" and result.covariance.matrix.shape == (56, 56)
-    z = (result.robot.attachments - robot.attachments).ravel() / result.sigmas[32:]
-    assert np.abs(z).max() < 4.5
+    out = []
+    for seed in range(3):
+        data = simulate(robot, configs=30, validation=0, outliers=0, seed=seed, rotation_deg=30.0)
+        result = calibrate(data.nominal_robot, data.measurements, method="odr", estimate=("anchors", "offsets", "attachments"), robust="none")
+        assert result.names[-1] == "b8.z" and result.covariance.matrix.shape == (56, 56)
+        out.append(coverage(result, robot))
+    assert_covers(out)
 
 
 def test_unidentifiable_attachments_named(tmp_path):

@@ -40,17 +40,6 @@ def dataset(robot, seed, pose_fraction):
     return data, meas
 
 
-def errors(result, truth):
-    """Estimate − truth of every anchor and offset, in the base frame of ``truth``."""
-    return np.concatenate([(result.robot.anchors - truth.anchors).ravel(), result.robot.offsets - truth.offsets])
-
-
-def z_scores(result, truth):
-    """|estimate − truth| / σ of every anchor and offset."""
-    err = errors(result, truth)
-    return np.abs(err) / result.sigmas[: len(err)]
-
-
 SEEDS = range(6)
 """Pooled: the even seeds with no tracker pose (points only), the odd ones with poses in half the configurations."""
 
@@ -96,20 +85,24 @@ def test_base_frame_parameters_with_the_tracker_frame_estimated(robot):
 
 
 def test_estimated_targets(robot):
-    """--estimate ...,targets: nominal targets 1 mm off, identified inside their σ with the anchors and
-    offsets; held at the nominal values instead, the same data do not fit (χ² warning)."""
+    """--estimate ...,targets: nominal targets 1 mm off, identified with the anchors and offsets to
+    their σ (truth.assert_covers over 3 seeds, pooled two-sided); held at the nominal values instead,
+    the same data do not fit (χ² warning)."""
+    from truth import assert_covers, coverage
+
     robot = replace(robot, uncertainty=replace(robot.uncertainty, target=1e-3))
-    data = simulate(robot, configs=50, validation=0, outliers=2, seed=3, points=True, workspace=(0.5, 0.5, 0.5), rotation_deg=10.0)
-    assert np.abs(data.nominal_robot.targets - data.true_robot.targets).max() > 5e-4
-    result = calibrate(data.nominal_robot, data.measurements, estimate=("anchors", "offsets", "targets"))  # the outliers' innovation test too
-    names = [n for n in result.names if n.startswith("p")]
-    assert names[:3] == ["p1.x", "p1.y", "p1.z"] and len(names) == 9
-    z = np.concatenate([z_scores(result, data.true_robot),
-                        np.abs(result.robot.targets - data.true_robot.targets).ravel() / [result.sigma(n) for n in names]])
-    assert np.mean(z < 3) >= 0.95
-    assert np.abs(result.robot.targets - data.true_robot.targets).max() < 0.2 * np.abs(data.nominal_robot.targets - data.true_robot.targets).max()
-    held = calibrate(data.nominal_robot, data.measurements)
-    assert any(w.startswith("χ² =") for w in held.warnings) and not any(w.startswith("χ² =") for w in result.warnings)
+    out = []
+    for seed in range(3):
+        data = simulate(robot, configs=50, validation=0, outliers=2, seed=seed, points=True, workspace=(0.5, 0.5, 0.5), rotation_deg=10.0)
+        assert np.abs(data.nominal_robot.targets - data.true_robot.targets).max() > 5e-4
+        result = calibrate(data.nominal_robot, data.measurements, estimate=("anchors", "offsets", "targets"))  # the outliers' innovation test too
+        names = [n for n in result.names if n.startswith("p")]
+        assert names[:3] == ["p1.x", "p1.y", "p1.z"] and len(names) == 9
+        out.append(coverage(result, data.true_robot, ("anchors", "offsets", "targets")))
+        assert np.abs(result.robot.targets - data.true_robot.targets).max() < 0.2 * np.abs(data.nominal_robot.targets - data.true_robot.targets).max()
+        held = calibrate(data.nominal_robot, data.measurements)
+        assert any(w.startswith("χ² =") for w in held.warnings) and not any(w.startswith("χ² =") for w in result.warnings)
+    assert_covers(out)
 
 
 def test_cli_end_to_end(tmp_path):
