@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-from scipy.stats import chi2
+from scipy.stats import binomtest, chi2
 
 from .gauge import in_gauge_frame
 from .graph import ParameterLayout
@@ -264,8 +264,6 @@ def coverage_bounds(trials: int, alpha: float = COVERAGE_ALPHA) -> tuple[int, in
     COVERAGE accepts at level ``alpha`` (scipy.stats.binomtest): the first and last. Below ~90 trials
     the upper one is all of them, so coverage alone cannot reject a covariance too wide; the pooled
     NEES (pooled_nees_bounds) can."""
-    from scipy.stats import binomtest
-
     accepted = [k for k in range(trials + 1) if binomtest(k, trials, COVERAGE).pvalue >= alpha]
     return accepted[0], accepted[-1]
 
