@@ -261,7 +261,7 @@ def certify(directory, trials: int = 100, jobs: int = 1, progress: bool = True, 
 
 def coverage_bounds(trials: int, alpha: float = COVERAGE_ALPHA) -> tuple[int, int]:
     """The numbers of trials covered (of ``trials``) that a two-sided binomial test of the rate
-    COVERAGE accepts at level ``alpha`` (scipy.stats.binomtest): the first and last. Below ~90 trials
+    COVERAGE accepts at level ``alpha`` (scipy.stats.binomtest): the first and last. Below 107 trials
     the upper one is all of them, so coverage alone cannot reject a covariance too wide; the pooled
     NEES (pooled_nees_bounds) can."""
     accepted = [k for k in range(trials + 1) if binomtest(k, trials, COVERAGE).pvalue >= alpha]
