@@ -947,18 +947,30 @@ REBUILD_DELAY = 1.0
 """s after listening at which the rebuild starts if no request came before (serve)."""
 
 
-def serve(host: str, port: int, db: str, token: str | None = None, extra_hosts=(), banner: str | None = None):
+class CannotListen(Exception):
+    """serve could not bind its address (the port taken, or the address not this machine's)."""
+
+
+def serve(host: str, port: int, db: str, token: str | None = None, extra_hosts=(), banner=None):
     """Serve until stopped. Stored sessions are rebuilt in the background once the service has
     answered its first request, or REBUILD_DELAY after it listens if none comes: a rebuild holds the
     interpreter (GTSAM's import keeps it for a quarter of a second at a time, its solves too), so
     started earlier it would delay listening, and started at the same moment the first answer. A
-    request to a session not rebuilt yet rebuilds it at once. ``banner`` is printed once the store
-    opened (an unusable one raises store.StoreUnusable before)."""
+    request to a session not rebuilt yet rebuilds it at once. The socket is bound here and handed to
+    uvicorn, so ``port`` 0 takes a free port with no window in which another process could take it;
+    ``banner(port)`` (the port bound) is printed once the store opened and the socket listens (an
+    unusable store raises store.StoreUnusable before, an address that cannot be bound CannotListen)."""
+    import socket
+
     import uvicorn
 
     app = create_app(db, MAX_BODY, token, rebuild=False)
+    try:
+        sock = socket.create_server((host, port), family=socket.AF_INET6 if ":" in host else socket.AF_INET)
+    except OSError as exc:
+        raise CannotListen(f"cannot listen on {host} port {port}: {os.strerror(exc.errno) if exc.errno else exc}") from None
     if banner:
-        print(banner, flush=True)
+        print(banner(sock.getsockname()[1]), flush=True)
     served = application(app, host, token, extra_hosts)
     answered = threading.Event()
 
@@ -979,4 +991,4 @@ def serve(host: str, port: int, db: str, token: str | None = None, extra_hosts=(
             app.state.start_rebuild()
 
     threading.Thread(target=when_listening, name="rebuild-start", daemon=True).start()
-    server.run()
+    server.run(sockets=[sock])
