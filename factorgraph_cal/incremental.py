@@ -143,7 +143,7 @@ class IncrementalCalibration:
         parameters = None
         if graph.isam is not None:
             values, layout = graph.estimate(), graph.template.layout
-            parameters = [np.atleast_1d(g.stored(values, i)).tolist() for g in layout.groups for i in range(layout.count(g))]
+            parameters = [np.atleast_1d(g.stored(values, i)).tolist() for g in layout.groups for i in layout.cables(g)]
         return {"configurations": len(self), "last": self.data.parts[-1].ids[0] if self.data.parts else None, "state": life.state,
                 "outliers": [ident.ids[k] for k in self.admission.outliers] if ident is not None else [],
                 "parameters": parameters, "free": list(life.free), "retry_at": life.retry_at, "rebuild_at": life.rebuild_at,
@@ -179,7 +179,7 @@ class IncrementalCalibration:
         values = gtsam.Values()
         stored = iter(checkpoint["parameters"])
         for g in layout.groups:
-            for i in range(layout.count(g)):
+            for i in layout.cables(g):
                 v = next(stored)
                 insert_stored(values, g.key(i), float(v[0]) if not g.axes else np.array(v, float))
         held = set(self.admission.outliers)
