@@ -71,6 +71,8 @@ class Certificate:
     """Monte Carlo trials run."""
     nees: dict
     """Per parameter group: the NEES of every trial and its dimension."""
+    cause: str | None = None
+    """Why a coverage check failed, where calibrate measured it (its nonlinearity flagged), else None."""
 
     @property
     def certified(self) -> bool:
@@ -83,11 +85,13 @@ class Certificate:
             lines.append(f"  {c.name:{w}s}  {c.value:>24s}  {c.threshold:>26s}  {'pass' if c.passed else 'FAIL'}")
         failed = [c.name for c in self.checks if not c.passed]
         lines.append("CERTIFIED" if not failed else f"NOT CERTIFIED: failed {', '.join(failed)}")
+        if failed and self.cause:
+            lines.append(f"cause: {self.cause}")
         return "\n".join(lines)
 
     def to_json(self) -> dict:
         return {"results_dir": self.results_dir, "certified": self.certified, "checks": [asdict(c) for c in self.checks],
-                "trials": self.trials, "nees": self.nees}
+                "trials": self.trials, "nees": self.nees, "cause": self.cause}
 
 
 @dataclass(frozen=True)
@@ -245,7 +249,18 @@ def certify(directory, trials: int = 100, jobs: int = 1, progress: bool = True, 
         nees[group] = {"dim": dim, "values": values.tolist(), "coverage": rate}
         checks.append(Check(f"95 % ellipsoid covers truth: {group}", f"{100 * rate:.1f} % of {trials}",
                             f"{100 * COVERAGE:.0f} ± {100 * tolerance:.1f} %", abs(rate - COVERAGE) <= tolerance))
-    return Certificate(str(d), checks, trials, nees)
+    return Certificate(str(d), checks, trials, nees, coverage_cause(doc, checks))
+
+
+def coverage_cause(doc: ResultsFile, checks: list[Check]) -> str | None:
+    """One line naming why an ellipsoid's coverage failed, when calibrate's nonlinearity measure
+    (nonlinearity.py) flagged the design; None otherwise."""
+    n = doc.nonlinearity
+    if n is None or not n.flagged or all(c.passed for c in checks if c.name.startswith("95 % ellipsoid")):
+        return None
+    return (f"nonlinearity: the weakest directions (σ up to {n.sigmas[0] / MM:.3g} mm) put a second-order error of {n.figure:.3g} × the "
+            f"linear error² into the worst direction of the {n.group} (threshold {n.threshold:g}; predicted coverage "
+            f"{100 * n.worst_group.coverage:.0f} %): the linear σ do not hold for this design; use χ², or measure the plan's poses")
 
 
 CERTIFICATE = "certificate.json"
@@ -259,4 +274,4 @@ def write_certificate(cert: Certificate, directory) -> Path:
 def read_certificate(directory) -> Certificate:
     """The Certificate in DIR/certificate.json (written by write_certificate)."""
     doc = json.loads((Path(directory) / CERTIFICATE).read_text())
-    return Certificate(doc["results_dir"], [Check(**c) for c in doc["checks"]], doc["trials"], doc["nees"])
+    return Certificate(doc["results_dir"], [Check(**c) for c in doc["checks"]], doc["trials"], doc["nees"], doc.get("cause"))

@@ -108,6 +108,8 @@ def _calibrate_command(args, worker) -> int:
         return EXIT_NOT_IDENTIFIABLE
     write_results(result, args.out, meas)
     print(summary(result))
+    if result.nonlinearity is not None and result.nonlinearity.flagged:  # on stderr too: the σ printed are not to be trusted
+        print(f"warning: {result.nonlinearity.warning()}", file=sys.stderr)
     print(f"\nwrote {args.out}/results.json, robot.toml, poses.csv")
     if not args.no_report:
         written = _worker_report(worker, args.out) if worker is not None else None

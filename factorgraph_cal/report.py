@@ -326,6 +326,9 @@ def verdicts(doc: ResultsFile) -> list[list[str]]:
         v = doc.residuals.validation
         out.append(["validation improved", "pass" if v.final_mean <= v.initial_mean else "FAIL",
                     f"{v.initial_mean / MM:.3f} → {v.final_mean / MM:.3f} mm on held-out configurations"])
+    n = doc.nonlinearity  # the second-order error along the weakest directions (nonlinearity.py); None: a file before it
+    if n is not None:
+        out.append(["linear σ", "FAIL" if n.flagged else "pass", n.text().removeprefix("nonlinearity: ")])
     cables = doc.directory / "cables.json"  # check-cables --out into this folder: the cable model the data support
     choice = load_check_file(cables) if cables.exists() else None
     if choice is not None and choice.recommended is not None:

@@ -15,6 +15,7 @@ from .covariance import Considered, Covariance
 from .diagnostics import Outlier, Stage
 from .io import InputError, atomic_write, load_robot, save_measurements, save_poses, save_robot
 from .layout import ANCHORS, ATTACHMENTS, OFFSETS, RADII, STIFFNESS, TARGETS, ParameterLayout, parameter_cable, parameter_group
+from .nonlinearity import GroupNonlinearity, Nonlinearity
 from .robot import Robot, Uncertainty
 from .units import KERNELS, METHODS, MM, SCHEMES
 
@@ -158,6 +159,7 @@ def to_json(result: Result) -> dict:
             for c, a, b in zip(dg.identification_ids, dg.initial_costs, dg.final_costs)
         ],
         "warnings": dg.warnings,
+        "nonlinearity": None if result.nonlinearity is None else result.nonlinearity.to_json(),
         "robot_name": result.robot.name,
         "estimate": [g.name for g in ParameterLayout.from_names(cov.names).groups],
         "nominal": _parameters(nominal),
@@ -276,6 +278,8 @@ def summary(result: Result) -> str:
     lines.append(f"  results in {frame_sentence(result.self_calibration, frame)}")
     idf = dg.identifiability
     lines.append(f"  identifiability: rank {idf.rank}/{len(idf.names)}, condition number {idf.condition_number:.3g}")
+    if result.nonlinearity is not None:
+        lines.append(f"  {result.nonlinearity.text()}")
     lines.append("")
     lines.append(f"  {'':34s}{'initial':>12s}{'final':>12s}")
     lines.append(f"  {'identification residual mean (std)':34s}{dg.initial_residuals.mean() / MM:9.3f} mm "
@@ -578,6 +582,8 @@ class ResultsFile:
     """Per tracker target: its position (platform frame) and σ; None without [[targets]]."""
     cable_model: str = "inextensible"
     """The cable model calibrated with: 'inextensible' (eq 1), 'elastic' or 'catenary' (written since the elastic model; absent: inextensible)."""
+    nonlinearity: Nonlinearity | None = None
+    """The second-order error along the weakest directions (nonlinearity.py); None: a file written before it, or not computed."""
 
     def robot(self) -> Robot:
         """The identified robot (DIR/robot.toml)."""
@@ -881,4 +887,14 @@ def _results_file(d: Path, doc: _Keys, version: int) -> ResultsFile:
         frame=doc.optional("frame", str, "nominal" if self_calibration else "tracker", choices=FRAMES),
         targets=targets,
         cable_model=doc.optional("cable_model", str, "inextensible", choices=MODELS),
+        nonlinearity=_nonlinearity(doc),
     )
+
+
+def _nonlinearity(doc: _Keys) -> Nonlinearity | None:
+    """results.json ``nonlinearity`` (absent or null: a file written before it, or not computed)."""
+    if doc.doc.get("nonlinearity") is None:
+        return None
+    n = doc.sub("nonlinearity")
+    return Nonlinearity(n.get("figure", float), n.get("group", str), n.get("threshold", float),
+                        [g.build(GroupNonlinearity) for g in n.items("groups")], n.get("sigmas", list[float]))

@@ -18,6 +18,7 @@ from .kinematics import forward_kinematics
 from .measurements import IDENTIFICATION, VALIDATION, Measurements
 from .pose_eliminated import consider_covariance as consider_from_information  # Λxc from the covariance's own information
 from .level_start import fit_self_calibration
+from .nonlinearity import Nonlinearity, measure as measure_nonlinearity  # noqa: F401  (Nonlinearity: Result's type)
 from .pipeline import (  # noqa: F401  (re-exported: the public names of a calibration)
     CHI2_WARNING_TAIL, ESTIMATES, LM_LAMBDA_INITIAL, LM_LAMBDA_MAX, MAX_OUTLIER_FRACTION, REDESCENDING, RELATIVE_TOLERANCE,
     SCHEMES, Outlier, ProblemError, Stage, calibration_problem, check_options, chi2_statistic, choose_gauges, covariance, degrees_of_freedom,
@@ -143,6 +144,9 @@ class Result:
     tracker_frame: "TrackerFrame | None" = None
     """The estimated tracker frame (--tracker-frame estimate): the results are then in the base frame;
     None: the results are in the tracker's frame."""
+    nonlinearity: "Nonlinearity | None" = None
+    """The second-order error of the estimate along its weakest directions (nonlinearity.py): whether
+    the linear σ can be trusted; None where it could not be computed."""
 
     @property
     def robot(self) -> Robot:
@@ -294,6 +298,7 @@ def _calibrate(robot, measurements, ident, val, method, self_calibration, robust
     problem, values, outliers, final = done.problem, done.values, done.outliers, done.graph
     P0, R0 = subset_poses(ident, problem.measurements, P0, R0)
     cov, report = covariance(problem, final, values, start)
+    solved = (problem, values, cov)  # in the graph's frame, for the nonlinearity measure
     frame = None
     if estimate_frame:  # the solution, its covariance and the validation tracker data in the base frame
         from .tracker_frame import base_frame_jacobian, in_base_frame, joint_covariance, to_base_frame
@@ -310,6 +315,9 @@ def _calibrate(robot, measurements, ident, val, method, self_calibration, robust
         full, considered = consider_from_information(problem, final, values, cov)  # held parameters keep their uncertainty
     chi2_value, dof = done.chi2, done.dof
     warnings += _chi2_warning(chi2_value, dof)
+    nonlinear = measure_nonlinearity(solved[0], final, solved[1], solved[2], full if frame is None else solved[2])  # can the linear σ be trusted
+    if nonlinear is not None and nonlinear.warning():
+        warnings.append(nonlinear.warning())
     identified = robot_from_values(problem, values)
     ident = problem.measurements
     Pf, Rf = (ident.tracker_positions, ident.tracker_rotations) if problem.poses_fixed else poses_from_values(values, len(ident))
@@ -360,6 +368,7 @@ def _calibrate(robot, measurements, ident, val, method, self_calibration, robust
             fk_inconsistent_initial=_inconsistent_ids(val, fk0), fk_inconsistent_final=_inconsistent_ids(val, fk1)),
         poses=Poses(ids=pose_ids, positions=positions, rotations=rotations, residual_rms=rms),
         tracker_frame=frame,
+        nonlinearity=nonlinear,
     )
     result.warnings.extend(fit_warnings(result))  # parameters worse than their prior, validation worse than nominal
     return result

@@ -1,0 +1,279 @@
+"""Can the linear covariance be trusted? The second-order error of the estimate along its weakest directions.
+
+The σ a calibration reports are linear: the estimate's error δ₁ = J⁺ε (whitened residuals, J their
+Jacobian over every unknown, poses included) has the covariance P. To second order in the noise the
+least-squares estimate is x̂ = x + δ₁ + δ₂ with (Box 1971; Bates & Watts 1980, the parameter-effects
+curvature)
+
+    δ₂ = −½ (JᵀJ)⁻¹ Jᵀ D²f[δ₁, δ₁],
+
+D²f the second derivative of the whitened residuals. Where the data determine some directions
+weakly (WLS self-calibration from few configurations: anchors σ up to 0.2 m), ½ D²f along them is
+large and the projection J⁺ carries it into directions the data determine to a fraction of a mm:
+there the estimate's error is no longer inside the linear ellipsoid, and `certify` (whose Monte Carlo
+recalibrates) finds its coverage short. Computed here at the estimate, from the graph's own
+linearisation (every factor of every method):
+
+- δ₁ = Σ_a σ_a z_a u_a over the eigen-directions of the reported covariance P (user parameters,
+  held parameters' consider term included), z ~ N(0, I); only the WEAK_DIRECTIONS widest matter (the
+  term scales with σ_a σ_b);
+- each is extended to the poses (and an estimated tracker frame) as the solve moves them,
+  d_a = [σ_a u_a; −H_ξξ⁻¹ H_ξθ σ_a u_a], H = JᵀJ;
+- dJ[d_a] = (J(x̂ ⊕ d_a) − J(x̂ ⊖ d_a)) / 2, a central difference over ±1σ (2 linearisations per
+  direction), and D²f[d_a, d_b] = dJ[d_a] d_b (a ≤ b);
+- the parameters' part of J⁺ is P_x (J T)ᵀ with T = [I; −H_ξξ⁻¹ H_ξθ] (the poses eliminated), P_x
+  the data's covariance: Q_ab = −½ P_x (J T)ᵀ D²f[d_a, d_b], δ₂ = Σ_ab z_a z_b Q_ab.
+
+Per parameter group (as `certify` and the σ tables read it), whitened by the group's covariance
+(w = L_g⁻¹ δ₂, P_gg = L_g L_gᵀ): E[w wᵀ] = m mᵀ + 2 Σ_ab Q̃_ab Q̃_abᵀ with m = Σ_a Q̃_aa (Gaussian
+moments). Its largest eigenvalue is the expected whitened second-order error² in the worst direction,
+to compare with 1, the linear error's own; its trace is the expected excess of NEES over the
+dimension; |m| the expected bias in σ. The coverage of the group's 95 % ellipsoid is predicted from
+the same quadratic model by sampling z (no further linearisation). The residuals' other
+second-order term, (JᵀJ)⁻¹ dJ[δ₁]ᵀ e with e the residual (the intrinsic curvature), is left out: on
+the bundled WLS self-calibration it added 0.07 to a NEES excess of 4.8.
+
+The figure is the worst group's worst direction; above THRESHOLD the linear ellipsoid cannot be
+trusted (benchmarks/bench_nonlinearity.py: the figure against certify's coverage, pooled over seeds).
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+WEAK_DIRECTIONS = 4
+"""How many of the covariance's widest eigen-directions are followed (2 linearisations each): on the
+bundled WLS self-calibration the figure moved < 1 % from 4 to 10 directions."""
+THRESHOLD = 1.0
+"""The expected whitened second-order error² in the worst direction above which the design is
+flagged: the second-order error as large as the linear one there."""
+SAMPLES = 4000
+"""Draws of the quadratic model for the predicted coverage (seeded: the same figure every run)."""
+COVERAGE = 0.95
+
+
+@dataclass(frozen=True)
+class GroupNonlinearity:
+    """The second-order error of one parameter group, whitened by the group's covariance."""
+
+    group: str
+    """'anchors', 'offsets', …"""
+    dim: int
+    """Its free parameters (those held by the gauge left out)."""
+    worst: float
+    """Expected whitened second-order error² in its worst direction (1: as large as the linear error)."""
+    excess: float
+    """Expected excess of its NEES over ``dim`` (the trace of E[w wᵀ])."""
+    bias: float
+    """Largest expected second-order bias, in σ of the group's whitened directions."""
+    coverage: float
+    """Predicted coverage of its 95 % ellipsoid with the second-order error (0.95: linear)."""
+
+
+@dataclass(frozen=True)
+class Nonlinearity:
+    """How far the linear ellipsoid can be trusted (results.json ``nonlinearity``)."""
+
+    figure: float
+    """The worst group's ``worst``: expected whitened second-order error² in the worst direction."""
+    group: str
+    """The group it is in."""
+    threshold: float
+    """Above it the linear σ are flagged (THRESHOLD)."""
+    groups: list[GroupNonlinearity]
+    """Every estimated group."""
+    sigmas: list[float]
+    """σ of the weak directions followed (user units, m for lengths)."""
+
+    @property
+    def flagged(self) -> bool:
+        return self.figure > self.threshold
+
+    @property
+    def worst_group(self) -> GroupNonlinearity:
+        return next(g for g in self.groups if g.group == self.group)
+
+    def text(self) -> str:
+        """One line: the figure, what it means and the verdict."""
+        g = self.worst_group
+        verdict = "the linear σ cannot be trusted" if self.flagged else "the linear σ hold"
+        return (f"nonlinearity: second-order error² {self.figure:.3g} × the linear one in the worst direction of the {g.group} "
+                f"(threshold {self.threshold:g}; predicted 95 % ellipsoid coverage {100 * g.coverage:.0f} %, "
+                f"weakest σ {self.sigmas[0] / 1e-3:.3g} mm): {verdict}" if self.sigmas else
+                f"nonlinearity: none measured: {verdict}")
+
+    def warning(self) -> str | None:
+        """The warning a flagged design gets (None: not flagged)."""
+        if not self.flagged:
+            return None
+        g = self.worst_group
+        return (f"σ below are linear; this design would not certify: the weakest directions (σ up to {self.sigmas[0] / 1e-3:.3g} mm) "
+                f"are curved enough that their second-order error in the {g.group} is {self.figure:.3g} × the linear error² in the "
+                f"worst direction (threshold {self.threshold:g}), so their 95 % ellipsoid would cover the truth about "
+                f"{100 * g.coverage:.0f} % of the time: use χ² (--method chi2), or measure the plan's poses (`factorgraph-cal plan`)")
+
+    def to_json(self) -> dict:
+        return {"figure": self.figure, "group": self.group, "threshold": self.threshold, "flagged": self.flagged,
+                "groups": [asdict(g) for g in self.groups], "sigmas": list(self.sigmas)}
+
+
+def measure(problem, cg, values, data_covariance: np.ndarray, covariance: np.ndarray | None = None,
+            directions: int = WEAK_DIRECTIONS) -> Nonlinearity | None:
+    """The Nonlinearity of the least-squares solution ``values`` of ``problem`` on the graph ``cg``
+    (module docstring). ``data_covariance``: P_x, the data's covariance of the parameters (user signs,
+    layout order, held components 0); ``covariance``: the reported one δ₁ is drawn from (with the
+    consider term; default P_x). None when it cannot be computed (a pose block not determined)."""
+    from .chisquare import isf
+
+    layout = problem.layout
+    signs = np.asarray(layout.signs, float)
+    to_stored = np.outer(signs, signs)
+    Px = np.asarray(data_covariance, float) / to_stored
+    Cu = np.asarray(covariance if covariance is not None else data_covariance, float)
+    C = Cu / to_stored
+    free = np.flatnonzero(np.diag(C) > 0)
+    if len(free) == 0:
+        return None
+    lam, V = np.linalg.eigh(C[np.ix_(free, free)])
+    lam, V = np.clip(lam[::-1], 0, None), V[:, ::-1]
+    n = len(signs)
+    U = np.zeros((n, len(free)))
+    U[free] = V
+    sig = np.sqrt(lam)
+    k = min(directions, len(free))
+    system = LinearSystem(problem, cg, values)
+    if not system.eliminate():
+        return None
+    d = [system.full(sig[a] * U[:, a]) for a in range(k)]
+    plus_minus = [(system.jacobian(system.retract(x)), system.jacobian(system.retract(-x))) for x in d]
+
+    Q = np.zeros((k, k, n))  # stored units
+    for a in range(k):
+        for b in range(a, k):  # D²f[d_a, d_b] = dJ[d_a] d_b, dJ[d_a] = (J(x̂ ⊕ d_a) − J(x̂ ⊖ d_a)) / 2
+            D2 = 0.5 * (system.product(plus_minus[a][0], d[b]) - system.product(plus_minus[a][1], d[b]))
+            Q[a, b] = Q[b, a] = -0.5 * (Px @ (system.JT.T @ D2))
+    Q = Q * signs  # user signs, as the covariance
+
+    rng = np.random.default_rng(0)
+    z = rng.standard_normal((SAMPLES, len(free)))
+    e = (z * sig) @ (U * signs[:, None]).T + np.einsum("sa,sb,abi->si", z[:, :k], z[:, :k], Q)
+    groups = []
+    for name, idx in layout.indices().items():
+        idx = [i for i in idx if Cu[i, i] > 0]
+        if not idx:
+            continue
+        lg, Vg = np.linalg.eigh(Cu[np.ix_(idx, idx)])
+        W = (Vg / np.sqrt(np.clip(lg, 1e-300, None))).T
+        Qg = np.einsum("ij,abj->abi", W, Q[:, :, idx])
+        mean = np.einsum("aai->i", Qg)
+        M2 = np.outer(mean, mean) + 2 * np.einsum("abi,abj->ij", Qg, Qg)
+        nees = ((e[:, idx] @ W.T) ** 2).sum(axis=1)
+        groups.append(GroupNonlinearity(name, len(idx), float(np.linalg.eigvalsh(M2).max()), float(np.trace(M2)),
+                                        float(np.abs(mean).max()), float(np.mean(nees <= isf(1 - COVERAGE, len(idx))))))
+    worst = max(groups, key=lambda g: g.worst)
+    return Nonlinearity(worst.worst, worst.group, THRESHOLD, groups, [float(s) for s in sig[:k]])
+
+
+DENSE_NUISANCE = 1500
+"""Nuisance columns (poses, an estimated tracker frame) up to which their information is solved densely
+where factors couple two of them (the frame's ties); beyond, block by block only."""
+
+
+class LinearSystem:
+    """The whitened Jacobian of a calibration graph, as GTSAM's sparseJacobian_ triplets (numpy only:
+    scipy.sparse would cost a calibration its import), split into the parameters θ (layout order) and
+    the nuisance variables ξ (poses, an estimated tracker frame), with ξ eliminated: T_ξ = −H_ξξ⁻¹ H_ξθ."""
+
+    def __init__(self, problem, cg, values):
+        self.graph, self.values = cg.graph, values
+        keys = sorted(cg.graph.keys())  # sparseJacobian_'s columns: the keys in order
+        zero = values.zeroVectors()
+        self.keys, self.dims = keys, [zero.at(key).size for key in keys]
+        self.start = dict(zip(keys, np.cumsum([0] + self.dims[:-1]).tolist()))
+        self.width = int(sum(self.dims))
+        dim = dict(zip(keys, self.dims))
+        parameters = set(problem.layout.keys)
+        self.theta = np.concatenate([self.start[key] + np.arange(dim[key]) for key in problem.layout.keys])
+        self.nuisance = np.concatenate([self.start[key] + np.arange(dim[key]) for key in keys if key not in parameters] or [np.zeros(0, int)])
+        self.rows = None
+        self.J = self.jacobian(values)
+
+    def jacobian(self, at) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(rows, columns, values), 0-based, of the whitened Jacobian at ``at`` (b left out)."""
+        r, c, v = np.asarray(self.graph.linearize(at).sparseJacobian_())
+        if self.rows is None:  # every row has an entry (its b, or a Jacobian entry): the height
+            self.rows = int(r.max())
+        keep = c <= self.width
+        return r[keep].astype(int) - 1, c[keep].astype(int) - 1, v[keep]
+
+    def product(self, J, x) -> np.ndarray:
+        """J x for the triplets ``J``."""
+        r, c, v = J
+        return np.bincount(r, v * x[c], minlength=self.rows)
+
+    def eliminate(self) -> bool:
+        """T_ξ and J T = J_θ + J_ξ T_ξ (the parameters' Jacobian with the poses following them); False
+        when H_ξξ is singular or too large to solve."""
+        r, c, v = self.J
+        n, rows = len(self.theta), self.rows
+        where = np.full(self.width, -1)
+        where[self.theta] = np.arange(n)
+        on = where[c] >= 0
+        Jt = np.bincount(r[on] * n + where[c[on]], v[on], minlength=rows * n).reshape(rows, n)
+        self.JT, self.Tx = Jt, np.zeros((len(self.nuisance), n))
+        if not len(self.nuisance):
+            return True
+        nr, nv = r[~on], v[~on]
+        column = np.full(self.width, -1)
+        column[self.nuisance] = np.arange(len(self.nuisance))
+        nc = column[c[~on]]
+        block = nc // 6
+        lo, hi = np.full(rows, len(self.nuisance)), np.full(rows, -1)
+        np.minimum.at(lo, nr, block)
+        np.maximum.at(hi, nr, block)
+        touched = np.flatnonzero(hi >= 0)
+        try:
+            if (lo[touched] == hi[touched]).all() and len(self.nuisance) % 6 == 0:  # each row one pose: 6×6 blocks
+                Rx = np.bincount(nr * 6 + nc % 6, nv, minlength=rows * 6).reshape(rows, 6)
+                order = touched[np.argsort(hi[touched], kind="stable")]
+                blocks, first = np.unique(hi[order], return_index=True)
+                H = np.zeros((len(self.nuisance) // 6, 6, 6))
+                Hxt = np.zeros((len(H), 6, n))
+                H[blocks] = np.add.reduceat(Rx[order, :, None] * Rx[order, None, :], first)
+                Hxt[blocks] = np.add.reduceat(Rx[order, :, None] * Jt[order, None, :], first)
+                T = -np.linalg.solve(H, Hxt)
+                self.Tx = T.reshape(-1, n)
+                self.JT = Jt.copy()
+                self.JT[touched] += np.einsum("ri,rin->rn", Rx[touched], T[hi[touched]])
+            elif len(self.nuisance) <= DENSE_NUISANCE:
+                Jx = np.bincount(nr * len(self.nuisance) + nc, nv, minlength=rows * len(self.nuisance)).reshape(rows, -1)
+                self.Tx = -np.linalg.solve(Jx.T @ Jx, Jx.T @ Jt)
+                self.JT = Jt + Jx @ self.Tx
+            else:
+                return False
+        except np.linalg.LinAlgError:
+            return False
+        return bool(np.isfinite(self.JT).all())
+
+    def full(self, direction) -> np.ndarray:
+        """A parameter direction (stored units, layout order) with the nuisance variables following it."""
+        out = np.zeros(self.width)
+        out[self.theta] = direction
+        out[self.nuisance] = self.Tx @ direction
+        return out
+
+    def retract(self, d):
+        """x̂ ⊕ d (GTSAM's retraction, every variable)."""
+        import gtsam
+
+        delta = gtsam.VectorValues()
+        for key, dim in zip(self.keys, self.dims):
+            delta.insert(key, d[self.start[key]:self.start[key] + dim])
+        return self.values.retract(delta)
+
+
+def from_json(doc: dict) -> Nonlinearity:
+    """results.json ``nonlinearity`` back (its ``flagged`` is recomputed from figure and threshold)."""
+    return Nonlinearity(float(doc["figure"]), str(doc["group"]), float(doc["threshold"]),
+                        [GroupNonlinearity(**g) for g in doc["groups"]], [float(s) for s in doc["sigmas"]])
