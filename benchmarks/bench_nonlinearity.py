@@ -57,6 +57,12 @@ def main() -> None:
                       f"{'FAIL' if failed else 'pass'}", flush=True)
     agree = sum(r[7] == r[8] for r in rows)
     print(f"\nflag agrees with certify's coverage verdict in {agree} of {len(rows)} runs ({args.trials} trials each)")
+    for flag in (True, False):  # certify's coverage of the worst group, pooled over the runs flagged (not flagged)
+        runs = [r for r in rows if r[7] is flag]
+        if runs:
+            pooled = np.mean([r[6][r[4]] for r in runs])
+            print(f"{'flagged' if flag else 'not flagged'}: {len(runs)} runs, figures {min(r[3] for r in runs):.3g}–"
+                  f"{max(r[3] for r in runs):.3g}, certify's pooled coverage {100 * pooled:.1f} % of {len(runs) * args.trials} trials")
     predicted = np.array([r[5] for r in rows])
     measured = np.array([r[6][r[4]] for r in rows])
     print(f"predicted − certify coverage of the worst group: mean {100 * np.mean(predicted - measured):+.1f} points, "

@@ -35,6 +35,8 @@ the bundled WLS self-calibration it added 0.07 to a NEES excess of 4.8.
 
 The figure is the worst group's worst direction; above THRESHOLD the linear ellipsoid cannot be
 trusted (benchmarks/bench_nonlinearity.py: the figure against certify's coverage, pooled over seeds).
+Not modelled: each Monte Carlo trial whitens by the covariance at its own estimate, which moves with
+it along the weak directions; the predicted coverage comes out a point or so optimistic.
 """
 from __future__ import annotations
 
@@ -44,10 +46,14 @@ import numpy as np
 
 WEAK_DIRECTIONS = 4
 """How many of the covariance's widest eigen-directions are followed (2 linearisations each): on the
-bundled WLS self-calibration the figure moved < 1 % from 4 to 10 directions."""
+bundled WLS self-calibration the figure is 4.33 with 4, 4.38 with 6 (the widest carries most of it)."""
 THRESHOLD = 1.0
 """The expected whitened second-order error² in the worst direction above which the design is
-flagged: the second-order error as large as the linear one there."""
+flagged: the second-order error as large as the linear one there. Against certify's Monte Carlo on
+ReelAx8 (benchmarks/bench_nonlinearity.py, seeds pooled): the anchors' 95 % ellipsoid covered the
+truth 86.4 % of the time over the WLS self-calibrations above it (44 and 60 configurations), 91.3 %
+below it (60–120 configurations: within certify's tolerance of 100 trials), χ² self-calibration
+and ODR (≤ 0.01) 92–100 %."""
 SAMPLES = 4000
 """Draws of the quadratic model for the predicted coverage (seeded: the same figure every run)."""
 COVERAGE = 0.95
@@ -108,7 +114,7 @@ class Nonlinearity:
         if not self.flagged:
             return None
         g = self.worst_group
-        return (f"σ below are linear; this design would not certify: the weakest directions (σ up to {self.sigmas[0] / 1e-3:.3g} mm) "
+        return (f"the σ reported are linear; this design would not certify: the weakest directions (σ up to {self.sigmas[0] / 1e-3:.3g} mm) "
                 f"are curved enough that their second-order error in the {g.group} is {self.figure:.3g} × the linear error² in the "
                 f"worst direction (threshold {self.threshold:g}), so their 95 % ellipsoid would cover the truth about "
                 f"{100 * g.coverage:.0f} % of the time: use χ² (--method chi2), or measure the plan's poses (`factorgraph-cal plan`)")

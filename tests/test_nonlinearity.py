@@ -22,7 +22,7 @@ from factorgraph_cal.solve import calibrate
 from factorgraph_cal.tracker_frame import start_poses
 
 DATA = ROOT / "data" / "reelax8"
-WARNING = "σ below are linear; this design would not certify"
+WARNING = "the σ reported are linear; this design would not certify"
 
 
 @pytest.fixture(scope="module")
