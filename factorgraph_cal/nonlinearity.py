@@ -44,6 +44,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from .units import MM
+
 WEAK_DIRECTIONS = 4
 """How many of the covariance's widest eigen-directions are followed (2 linearisations each): on the
 bundled WLS self-calibration the figure is 4.33 with 4, 4.38 with 6 (the widest carries most of it)."""
@@ -90,7 +92,7 @@ class Nonlinearity:
     groups: list[GroupNonlinearity]
     """Every estimated group."""
     sigmas: list[float]
-    """σ of the weak directions followed (user units, m for lengths)."""
+    """σ of the weak directions followed, widest first (m where the parameters are lengths: GTSAM's units)."""
 
     @property
     def flagged(self) -> bool:
@@ -106,7 +108,7 @@ class Nonlinearity:
         verdict = "the linear σ cannot be trusted" if self.flagged else "the linear σ hold"
         return (f"nonlinearity: second-order error² {self.figure:.3g} × the linear one in the worst direction of the {g.group} "
                 f"(threshold {self.threshold:g}; predicted 95 % ellipsoid coverage {100 * g.coverage:.0f} %, "
-                f"weakest σ {self.sigmas[0] / 1e-3:.3g} mm): {verdict}" if self.sigmas else
+                f"the weakest direction's σ {self.sigmas[0] / MM:.3g} mm): {verdict}" if self.sigmas else
                 f"nonlinearity: none measured: {verdict}")
 
     def warning(self) -> str | None:
@@ -114,7 +116,7 @@ class Nonlinearity:
         if not self.flagged:
             return None
         g = self.worst_group
-        return (f"the σ reported are linear; this design would not certify: the weakest directions (σ up to {self.sigmas[0] / 1e-3:.3g} mm) "
+        return (f"the σ reported are linear; this design would not certify: the weakest directions (σ up to {self.sigmas[0] / MM:.3g} mm) "
                 f"are curved enough that their second-order error in the {g.group} is {self.figure:.3g} × the linear error² in the "
                 f"worst direction (threshold {self.threshold:g}), so their 95 % ellipsoid would cover the truth about "
                 f"{100 * g.coverage:.0f} % of the time: use χ² (--method chi2), or measure the plan's poses (`factorgraph-cal plan`)")
@@ -152,7 +154,10 @@ def measure(problem, cg, values, data_covariance: np.ndarray, covariance: np.nda
     if not system.eliminate():
         return None
     d = [system.full(sig[a] * U[:, a]) for a in range(k)]
-    plus_minus = [(system.jacobian(system.retract(x)), system.jacobian(system.retract(-x))) for x in d]
+    try:
+        plus_minus = [(system.jacobian(system.retract(x)), system.jacobian(system.retract(-x))) for x in d]
+    except (RuntimeError, ValueError, FloatingPointError):  # a model not defined 1σ away (a cable model's callback refusing it)
+        return None
 
     Q = np.zeros((k, k, n))  # stored units
     for a in range(k):
@@ -277,9 +282,3 @@ class LinearSystem:
         for key, dim in zip(self.keys, self.dims):
             delta.insert(key, d[self.start[key]:self.start[key] + dim])
         return self.values.retract(delta)
-
-
-def from_json(doc: dict) -> Nonlinearity:
-    """results.json ``nonlinearity`` back (its ``flagged`` is recomputed from figure and threshold)."""
-    return Nonlinearity(float(doc["figure"]), str(doc["group"]), float(doc["threshold"]),
-                        [GroupNonlinearity(**g) for g in doc["groups"]], [float(s) for s in doc["sigmas"]])

@@ -160,3 +160,23 @@ def test_certify_names_the_cause_when_the_measure_flagged(wls_self):
     assert coverage_cause(doc, other) is None  # not a coverage failure
     unflagged = replace(doc, nonlinearity=replace(doc.nonlinearity, threshold=1e9))
     assert coverage_cause(unflagged, failed) is None
+
+
+@pytest.mark.parametrize("options", [dict(method="odr"), dict(method="odr", estimate_frame=True), dict(method="wls")])
+def test_the_poses_are_eliminated_as_a_dense_solve_would(options):
+    """LinearSystem's J T (poses, and an estimated tracker frame, following the parameters) against the
+    dense whitened Jacobian of the same graph: J T = J_θ − J_ξ (J_ξᵀ J_ξ)⁻¹ J_ξᵀ J_θ."""
+    import gtsam
+
+    robot = load_robot(DATA / "robot.toml")
+    ident = load_measurements(DATA / "measurements.csv", robot.m).of_set(IDENTIFICATION).subset(np.arange(12))
+    problem, _ = calibration_problem(robot, ident, options["method"], False, estimate_frame=options.get("estimate_frame", False))
+    frame, _, _, P, R = start_poses(problem, [])
+    values = initial_values(problem, (P, R), frame)
+    cg = build_graph(problem, values)
+    system = LinearSystem(problem, cg, values)
+    assert system.eliminate()
+    A, _ = cg.graph.linearize(values).jacobian(gtsam.Ordering(system.keys))
+    Jt, Jx = A[:, system.theta], A[:, system.nuisance]
+    expected = Jt - Jx @ np.linalg.solve(Jx.T @ Jx, Jx.T @ Jt) if Jx.size else Jt
+    np.testing.assert_allclose(system.JT, expected, atol=1e-9 * np.abs(expected).max())
