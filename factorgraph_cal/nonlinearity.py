@@ -48,7 +48,8 @@ from .units import MM
 
 WEAK_DIRECTIONS = 4
 """How many of the covariance's widest eigen-directions are followed (2 linearisations each): on the
-bundled WLS self-calibration the figure is 4.33 with 4, 4.38 with 6 (the widest carries most of it)."""
+bundled WLS self-calibration the figure is 4.33 with 4, 4.38 with 6 (the widest carries most of it);
+χ² self-calibration's 0.005 with 4 is 0.008 with 6, far below THRESHOLD either way."""
 THRESHOLD = 1.0
 """The expected whitened second-order error² in the worst direction above which the design is
 flagged: the second-order error as large as the linear one there. Against certify's Monte Carlo on
@@ -132,8 +133,6 @@ def measure(problem, cg, values, data_covariance: np.ndarray, covariance: np.nda
     (module docstring). ``data_covariance``: P_x, the data's covariance of the parameters (user signs,
     layout order, held components 0); ``covariance``: the reported one δ₁ is drawn from (with the
     consider term; default P_x). None when it cannot be computed (a pose block not determined)."""
-    from .chisquare import isf
-
     layout = problem.layout
     signs = np.asarray(layout.signs, float)
     to_stored = np.outer(signs, signs)
@@ -154,21 +153,28 @@ def measure(problem, cg, values, data_covariance: np.ndarray, covariance: np.nda
     if not system.eliminate():
         return None
     d = [system.full(sig[a] * U[:, a]) for a in range(k)]
-    try:
-        plus_minus = [(system.jacobian(system.retract(x)), system.jacobian(system.retract(-x))) for x in d]
-    except (RuntimeError, ValueError, FloatingPointError):  # a model not defined 1σ away (a cable model's callback refusing it)
-        return None
-
+    plus_minus = []
     Q = np.zeros((k, k, n))  # stored units
     for a in range(k):
-        for b in range(a, k):  # D²f[d_a, d_b] = dJ[d_a] d_b, dJ[d_a] = (J(x̂ ⊕ d_a) − J(x̂ ⊖ d_a)) / 2
-            D2 = 0.5 * (system.product(plus_minus[a][0], d[b]) - system.product(plus_minus[a][1], d[b]))
+        try:
+            plus_minus.append((system.jacobian(system.retract(d[a])), system.jacobian(system.retract(-d[a]))))
+        except (RuntimeError, ValueError, FloatingPointError):  # a model not defined 1σ away (a cable model's callback refusing it)
+            return None
+        for b in range(a + 1):  # D²f[d_b, d_a] = dJ[d_b] d_a, dJ[d_b] = (J(x̂ ⊕ d_b) − J(x̂ ⊖ d_b)) / 2
+            D2 = 0.5 * (system.product(plus_minus[b][0], d[a]) - system.product(plus_minus[b][1], d[a]))
             Q[a, b] = Q[b, a] = -0.5 * (Px @ (system.JT.T @ D2))
-    Q = Q * signs  # user signs, as the covariance
+    return _summary(layout, Cu, Q * signs, sig, U * signs[:, None])
 
+
+def _summary(layout, Cu, Q, sig, U) -> Nonlinearity:
+    """The Nonlinearity of the quadratic model δ = Σ_a σ_a z_a u_a + Σ_ab z_a z_b Q_ab, z ~ N(0, I)
+    (user signs; ``sig``, ``U``: every direction of the covariance ``Cu``, the weak ones, those of Q, first)."""
+    from .chisquare import isf
+
+    k = len(Q)
     rng = np.random.default_rng(0)
-    z = rng.standard_normal((SAMPLES, len(free)))
-    e = (z * sig) @ (U * signs[:, None]).T + np.einsum("sa,sb,abi->si", z[:, :k], z[:, :k], Q)
+    z = rng.standard_normal((SAMPLES, len(sig)))
+    e = (z * sig) @ U.T + np.einsum("sa,sb,abi->si", z[:, :k], z[:, :k], Q)
     groups = []
     for name, idx in layout.indices().items():
         idx = [i for i in idx if Cu[i, i] > 0]
