@@ -247,16 +247,22 @@ def certify(directory, trials: int = 100, jobs: int = 1, progress: bool = True, 
         dim = outcomes[0][group][1]
         rate = float(np.mean(values <= chi2.ppf(COVERAGE, dim)))
         nees[group] = {"dim": dim, "values": values.tolist(), "coverage": rate}
-        checks.append(Check(f"95 % ellipsoid covers truth: {group}", f"{100 * rate:.1f} % of {trials}",
+        checks.append(Check(f"{COVERAGE_CHECK}{group}", f"{100 * rate:.1f} % of {trials}",
                             f"{100 * COVERAGE:.0f} ± {100 * tolerance:.1f} %", abs(rate - COVERAGE) <= tolerance))
-    return Certificate(str(d), checks, trials, nees, coverage_cause(doc, checks))
+    return Certificate(str(d), checks, trials, nees, coverage_cause(doc, checks, nees))
 
 
-def coverage_cause(doc: ResultsFile, checks: list[Check]) -> str | None:
-    """One line naming why an ellipsoid's coverage failed, when calibrate's nonlinearity measure
-    (nonlinearity.py) flagged the design; None otherwise."""
+COVERAGE_CHECK = "95 % ellipsoid covers truth: "
+
+
+def coverage_cause(doc: ResultsFile, checks: list[Check], nees: dict) -> str | None:
+    """One line naming why an ellipsoid covered the truth too rarely, when calibrate's nonlinearity
+    measure (nonlinearity.py) flagged the design; None otherwise (an ellipsoid covering it too often
+    is not that)."""
     n = doc.nonlinearity
-    if n is None or not n.flagged or all(c.passed for c in checks if c.name.startswith("95 % ellipsoid")):
+    short = [c for c in checks if c.name.startswith(COVERAGE_CHECK) and not c.passed
+             and nees.get(c.name[len(COVERAGE_CHECK):], {}).get("coverage", 1.0) < COVERAGE]
+    if n is None or not n.flagged or not short:
         return None
     return (f"nonlinearity: the weakest directions (σ up to {n.sigmas[0] / MM:.3g} mm) put a second-order error of {n.figure:.3g} × the "
             f"linear error² into the worst direction of the {n.group} (threshold {n.threshold:g}; predicted coverage "

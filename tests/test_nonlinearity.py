@@ -150,16 +150,18 @@ def test_certify_names_the_cause_when_the_measure_flagged(wls_self):
     out, _ = wls_self
     doc = load_results(out)
     failed = [Check("converged", "1", "", True), Check("95 % ellipsoid covers truth: anchors", "86.0 % of 100", "95 ± 5.6 %", False)]
-    cause = coverage_cause(doc, failed)
+    nees = {"anchors": {"coverage": 0.86}}
+    cause = coverage_cause(doc, failed, nees)
     assert cause.startswith("nonlinearity: the weakest directions") and "anchors" in cause and "use χ²" in cause
-    table = Certificate(str(out), failed, 100, {}, cause).table()
+    table = Certificate(str(out), failed, 100, nees, cause).table()
     assert table.splitlines()[-2].startswith("NOT CERTIFIED") and table.splitlines()[-1] == f"cause: {cause}"
     passed = [replace(c, passed=True) for c in failed]
-    assert coverage_cause(doc, passed) is None  # nothing failed: nothing to explain
+    assert coverage_cause(doc, passed, nees) is None  # nothing failed: nothing to explain
     other = [Check("χ² of whitened residuals", "1", "", False), passed[1]]
-    assert coverage_cause(doc, other) is None  # not a coverage failure
+    assert coverage_cause(doc, other, nees) is None  # not a coverage failure
+    assert coverage_cause(doc, failed, {"anchors": {"coverage": 1.0}}) is None  # too wide an ellipsoid is not this
     unflagged = replace(doc, nonlinearity=replace(doc.nonlinearity, threshold=1e9))
-    assert coverage_cause(unflagged, failed) is None
+    assert coverage_cause(unflagged, failed, nees) is None
 
 
 @pytest.mark.parametrize("options", [dict(method="odr"), dict(method="odr", estimate_frame=True), dict(method="wls")])
