@@ -54,7 +54,7 @@ THRESHOLD = 1.0
 """The expected whitened second-order error² in the worst direction above which the design is
 flagged: the second-order error as large as the linear one there. Against certify's Monte Carlo on
 ReelAx8 (benchmarks/bench_nonlinearity.py, seeds pooled): the anchors' 95 % ellipsoid covered the
-truth 86.4 % of the time over the WLS self-calibrations above it (44 and 60 configurations), 91.3 %
+truth 86.4 % of the time over the WLS self-calibrations above it (44 and 60 configurations), 91.5 %
 below it (60–120 configurations: within certify's tolerance of 100 trials), χ² self-calibration
 and ODR (≤ 0.01) 92–100 %."""
 SAMPLES = 4000
