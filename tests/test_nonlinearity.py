@@ -83,6 +83,21 @@ def test_the_flag_holds_over_seeds(configs, flagged):
         assert any(w.startswith(WARNING) for w in result.warnings) is flagged
 
 
+def test_the_figure_shrinks_as_the_noise_squared():
+    """The second-order error grows as σ², the linear one as σ: their ratio squared, the figure, as σ².
+    With the encoders' σ ×0.3 (the same poses and draws) it falls about 11× (pooled over seeds), and
+    the design is no longer flagged (certify's coverage recovers as the noise shrinks)."""
+    truth = load_robot(REELAX8)
+    quiet = replace(truth, uncertainty=replace(truth.uncertainty, cable_length=0.3 * truth.uncertainty.cable_length))
+    figures = {}
+    for robot in (truth, quiet):
+        runs = [calibrate(d.nominal_robot, d.measurements, method="wls", self_calibration=True).nonlinearity
+                for d in (simulate(robot, configs=44, validation=10, outliers=4, seed=seed) for seed in (1, 2))]
+        figures[robot is quiet] = sum(n.figure for n in runs)
+        assert all(n.flagged is (robot is truth) for n in runs)
+    assert 0.3**-2 / 2 < figures[False] / figures[True] < 0.3**-2 * 2.5, figures
+
+
 def _solved_wls_self():
     robot = load_robot(DATA / "robot.toml")
     ident = load_measurements(DATA / "measurements.csv", robot.m).of_set(IDENTIFICATION)
