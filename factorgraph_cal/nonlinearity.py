@@ -19,8 +19,10 @@ linearisation (every factor of every method):
   term scales with σ_a σ_b);
 - each is extended to the poses (and an estimated tracker frame) as the solve moves them,
   d_a = [σ_a u_a; −H_ξξ⁻¹ H_ξθ σ_a u_a], H = JᵀJ;
-- dJ[d_a] = (J(x̂ ⊕ d_a) − J(x̂ ⊖ d_a)) / 2, a central difference over ±1σ (2 linearisations per
-  direction), and D²f[d_a, d_b] = dJ[d_a] d_b (a ≤ b);
+- dJ[d_a] = J(x̂ ⊕ d_a) − J(x̂), a difference over 1σ (one linearisation per direction; the central
+  difference over ±1σ gave the same figure to 0.1 % on WLS self-calibration from 44 and 120
+  configurations and χ² self-calibration: the third-order terms are small), and
+  D²f[d_a, d_b] = dJ[d_a] d_b (a ≤ b);
 - the parameters' part of J⁺ is P_x (J T)ᵀ with T = [I; −H_ξξ⁻¹ H_ξθ] (the poses eliminated), P_x
   the data's covariance: Q_ab = −½ P_x (J T)ᵀ D²f[d_a, d_b], δ₂ = Σ_ab z_a z_b Q_ab.
 
@@ -47,7 +49,7 @@ import numpy as np
 from .units import MM
 
 WEAK_DIRECTIONS = 4
-"""How many of the covariance's widest eigen-directions are followed (2 linearisations each): on the
+"""How many of the covariance's widest eigen-directions are followed (a linearisation each): on the
 bundled WLS self-calibration the figure is 4.33 with 4, 4.38 with 6 (the widest carries most of it);
 χ² self-calibration's 0.005 with 4 is 0.008 with 6, far below THRESHOLD either way."""
 THRESHOLD = 1.0
@@ -153,16 +155,16 @@ def measure(problem, cg, values, data_covariance: np.ndarray, covariance: np.nda
     if not system.eliminate():
         return None
     d = [system.full(sig[a] * U[:, a]) for a in range(k)]
-    plus_minus = []
+    moved = []
     Q = np.zeros((k, k, n))  # stored units
     for a in range(k):
         try:
-            plus_minus.append((system.jacobian(system.retract(d[a])), system.jacobian(system.retract(-d[a]))))
+            moved.append(system.jacobian(system.retract(d[a])))
         except (RuntimeError, ValueError, FloatingPointError):  # a model not defined 1σ away (a cable model's callback refusing it)
             return None
-        for b in range(a + 1):  # D²f[d_b, d_a] = dJ[d_b] d_a, dJ[d_b] = (J(x̂ ⊕ d_b) − J(x̂ ⊖ d_b)) / 2
-            D2 = 0.5 * (system.product(plus_minus[b][0], d[a]) - system.product(plus_minus[b][1], d[a]))
-            Q[a, b] = Q[b, a] = -0.5 * (Px @ (system.JT.T @ D2))
+        for b in range(a + 1):  # D²f[d_b, d_a] = dJ[d_b] d_a, dJ[d_b] = J(x̂ ⊕ d_b) − J(x̂)
+            D2 = system.product(moved[b], d[a]) - system.product(system.J, d[a])
+            Q[a, b] = Q[b, a] = -0.5 * (Px @ system.gradient(D2))
     return _summary(layout, Cu, Q * signs, sig, U * signs[:, None])
 
 
@@ -230,48 +232,57 @@ class LinearSystem:
         return np.bincount(r, v * x[c], minlength=self.rows)
 
     def eliminate(self) -> bool:
-        """T_ξ and J T = J_θ + J_ξ T_ξ (the parameters' Jacobian with the poses following them); False
-        when H_ξξ is singular or too large to solve."""
+        """T_ξ = −H_ξξ⁻¹ H_ξθ (the nuisance variables following the parameters); False when H_ξξ is
+        singular or too large to solve."""
         r, c, v = self.J
         n, rows = len(self.theta), self.rows
         where = np.full(self.width, -1)
         where[self.theta] = np.arange(n)
         on = where[c] >= 0
-        Jt = np.bincount(r[on] * n + where[c[on]], v[on], minlength=rows * n).reshape(rows, n)
-        self.JT, self.Tx = Jt, np.zeros((len(self.nuisance), n))
-        if not len(self.nuisance):
-            return True
-        nr, nv = r[~on], v[~on]
+        self.Jt = np.bincount(r[on] * n + where[c[on]], v[on], minlength=rows * n).reshape(rows, n)
         column = np.full(self.width, -1)
         column[self.nuisance] = np.arange(len(self.nuisance))
-        nc = column[c[~on]]
+        self.Jx = (r[~on], column[c[~on]], v[~on])  # the nuisance columns' triplets, columns 0 … len(nuisance) − 1
+        self.Tx = np.zeros((len(self.nuisance), n))
+        if not len(self.nuisance):
+            return True
+        nr, nc, nv = self.Jx
         block = nc // 6
-        lo, hi = np.full(rows, len(self.nuisance)), np.full(rows, -1)
-        np.minimum.at(lo, nr, block)
-        np.maximum.at(hi, nr, block)
-        touched = np.flatnonzero(hi >= 0)
+        row_block = np.full(rows, -1)
+        row_block[nr] = block
         try:
-            if (lo[touched] == hi[touched]).all() and len(self.nuisance) % 6 == 0:  # each row one pose: 6×6 blocks
+            if (row_block[nr] == block).all() and len(self.nuisance) % 6 == 0:  # each row one pose: 6×6 blocks
                 Rx = np.bincount(nr * 6 + nc % 6, nv, minlength=rows * 6).reshape(rows, 6)
-                order = touched[np.argsort(hi[touched], kind="stable")]
-                blocks, first = np.unique(hi[order], return_index=True)
+                touched = np.flatnonzero(row_block >= 0)
+                order = touched[np.argsort(row_block[touched], kind="stable")]
+                blocks, first = np.unique(row_block[order], return_index=True)
                 H = np.zeros((len(self.nuisance) // 6, 6, 6))
                 Hxt = np.zeros((len(H), 6, n))
                 H[blocks] = np.add.reduceat(Rx[order, :, None] * Rx[order, None, :], first)
-                Hxt[blocks] = np.add.reduceat(Rx[order, :, None] * Jt[order, None, :], first)
-                T = -np.linalg.solve(H, Hxt)
-                self.Tx = T.reshape(-1, n)
-                self.JT = Jt.copy()
-                self.JT[touched] += np.einsum("ri,rin->rn", Rx[touched], T[hi[touched]])
+                Hxt[blocks] = np.add.reduceat(Rx[order, :, None] * self.Jt[order, None, :], first)
+                self.Tx = -np.linalg.solve(H, Hxt).reshape(-1, n)
             elif len(self.nuisance) <= DENSE_NUISANCE:
                 Jx = np.bincount(nr * len(self.nuisance) + nc, nv, minlength=rows * len(self.nuisance)).reshape(rows, -1)
-                self.Tx = -np.linalg.solve(Jx.T @ Jx, Jx.T @ Jt)
-                self.JT = Jt + Jx @ self.Tx
+                self.Tx = -np.linalg.solve(Jx.T @ Jx, Jx.T @ self.Jt)
             else:
                 return False
         except np.linalg.LinAlgError:
             return False
-        return bool(np.isfinite(self.JT).all())
+        return bool(np.isfinite(self.Tx).all())
+
+    def gradient(self, y) -> np.ndarray:
+        """(J T)ᵀ y = J_θᵀ y + T_ξᵀ J_ξᵀ y: the parameters' gradient of ½‖y − J δ‖² with the nuisance
+        variables eliminated, for a whitened residual vector y."""
+        nr, nc, nv = self.Jx
+        return self.Jt.T @ y + self.Tx.T @ np.bincount(nc, nv * y[nr], minlength=len(self.nuisance))
+
+    @property
+    def JT(self) -> np.ndarray:
+        """J T = J_θ + J_ξ T_ξ, dense (rows × parameters): the parameters' Jacobian with the nuisance following."""
+        nr, nc, nv = self.Jx
+        out = self.Jt.copy()
+        np.add.at(out, nr, nv[:, None] * self.Tx[nc])
+        return out
 
     def full(self, direction) -> np.ndarray:
         """A parameter direction (stored units, layout order) with the nuisance variables following it."""

@@ -128,9 +128,8 @@ def test_the_second_order_term_is_the_nonlinear_solve():
     system = LinearSystem(problem, cg, values)
     assert system.eliminate()
     d = system.full(np.sqrt(lam[-1]) * u)
-    plus, minus = system.jacobian(system.retract(d)), system.jacobian(system.retract(-d))
-    D2 = 0.5 * (system.product(plus, d) - system.product(minus, d))
-    predicted = -0.5 * Px @ (system.JT.T @ D2)
+    D2 = system.product(system.jacobian(system.retract(d)), d) - system.product(system.J, d)
+    predicted = -0.5 * Px @ system.gradient(D2)
     meas, m, sigma = problem.measurements, problem.robot.m, problem.robot.uncertainty.cable_length
     K = len(meas)
     r0 = np.asarray(cg.graph.linearize(values).jacobian()[1])[:K * m].reshape(K, m) * -sigma
@@ -197,3 +196,5 @@ def test_the_poses_are_eliminated_as_a_dense_solve_would(options):
     Jt, Jx = A[:, system.theta], A[:, system.nuisance]
     expected = Jt - Jx @ np.linalg.solve(Jx.T @ Jx, Jx.T @ Jt) if Jx.size else Jt
     np.testing.assert_allclose(system.JT, expected, atol=1e-9 * np.abs(expected).max())
+    y = np.random.default_rng(0).standard_normal(len(A))
+    np.testing.assert_allclose(system.gradient(y), expected.T @ y, atol=1e-9 * np.abs(expected.T @ y).max())
