@@ -75,6 +75,8 @@ class Certificate:
     """Monte Carlo trials run."""
     nees: dict
     """Per parameter group: the NEES of every trial and its dimension."""
+    cause: str | None = None
+    """Why a coverage check failed, where calibrate measured it (its nonlinearity flagged), else None."""
 
     @property
     def certified(self) -> bool:
@@ -87,11 +89,13 @@ class Certificate:
             lines.append(f"  {c.name:{w}s}  {c.value:>24s}  {c.threshold:>26s}  {'pass' if c.passed else 'FAIL'}")
         failed = [c.name for c in self.checks if not c.passed]
         lines.append("CERTIFIED" if not failed else f"NOT CERTIFIED: failed {', '.join(failed)}")
+        if failed and self.cause:
+            lines.append(f"cause: {self.cause}")
         return "\n".join(lines)
 
     def to_json(self) -> dict:
         return {"results_dir": self.results_dir, "certified": self.certified, "checks": [asdict(c) for c in self.checks],
-                "trials": self.trials, "nees": self.nees}
+                "trials": self.trials, "nees": self.nees, "cause": self.cause}
 
 
 @dataclass(frozen=True)
@@ -251,12 +255,32 @@ def certify(directory, trials: int = 100, jobs: int = 1, progress: bool = True, 
         inside = int(np.sum(values <= chi2.ppf(COVERAGE, dim)))
         rate = inside / trials
         nees[group] = {"dim": dim, "values": values.tolist(), "coverage": rate}
-        checks.append(Check(f"95 % ellipsoid covers truth: {group}", f"{100 * rate:.1f} % of {trials}",
+        checks.append(Check(f"{COVERAGE_CHECK}{group}", f"{100 * rate:.1f} % of {trials}",
                             f"{lo_k}–{hi_k} of {trials} (binomial)", lo_k <= inside <= hi_k))
         total, lo, hi = pooled_nees_bounds(values, dim)
-        checks.append(Check(f"pooled NEES: {group}", f"{total / (trials * dim):.3f} per dof",
+        checks.append(Check(f"{POOLED_CHECK}{group}", f"{total / (trials * dim):.3f} per dof",
                             f"in [{lo / (trials * dim):.3f}, {hi / (trials * dim):.3f}]", lo <= total <= hi))
-    return Certificate(str(d), checks, trials, nees)
+    return Certificate(str(d), checks, trials, nees, coverage_cause(doc, checks, nees))
+
+
+COVERAGE_CHECK = "95 % ellipsoid covers truth: "
+POOLED_CHECK = "pooled NEES: "
+
+
+def coverage_cause(doc: ResultsFile, checks: list[Check], nees: dict) -> str | None:
+    """One line naming why an ellipsoid covered the truth too rarely (its coverage, or its pooled
+    NEES too high), when calibrate's nonlinearity measure (nonlinearity.py) flagged the design; None
+    otherwise (an ellipsoid covering it too often is not that)."""
+    n = doc.nonlinearity
+    short = [c for c in checks if c.name.startswith(COVERAGE_CHECK) and not c.passed
+             and nees.get(c.name[len(COVERAGE_CHECK):], {}).get("coverage", 1.0) < COVERAGE]
+    short += [c for c in checks if c.name.startswith(POOLED_CHECK) and not c.passed
+              and float(c.value.split()[0]) > 1.0]
+    if n is None or not n.flagged or not short:
+        return None
+    return (f"nonlinearity: the weakest directions (σ up to {n.sigmas[0] / MM:.3g} mm) put a second-order error of {n.figure:.3g} × the "
+            f"linear error² into the worst direction of the {n.group} (threshold {n.threshold:g}; predicted coverage "
+            f"{100 * n.worst_group.coverage:.0f} %): the linear σ do not hold for this design; use χ², or measure the plan's poses")
 
 
 def coverage_bounds(trials: int, alpha: float = COVERAGE_ALPHA) -> tuple[int, int]:
@@ -288,4 +312,4 @@ def write_certificate(cert: Certificate, directory) -> Path:
 def read_certificate(directory) -> Certificate:
     """The Certificate in DIR/certificate.json (written by write_certificate)."""
     doc = json.loads((Path(directory) / CERTIFICATE).read_text())
-    return Certificate(doc["results_dir"], [Check(**c) for c in doc["checks"]], doc["trials"], doc["nees"])
+    return Certificate(doc["results_dir"], [Check(**c) for c in doc["checks"]], doc["trials"], doc["nees"], doc.get("cause"))
