@@ -412,6 +412,114 @@ def screen(problem: Problem, values, robust: str, scheme: str, max_iterations: i
     return values, flag_outliers(screened, graph or build_graph(problem, values), values)
 
 
+CONSENSUS_BLOCKS = 4
+"""The subsets of consensus_screen: the identification configurations are dealt into this many
+interleaved blocks, and each subset leaves one block out, so one gross configuration (or several in
+one block) is absent from at least one subset."""
+
+
+def broke_down(flagged: list, n: int) -> bool:
+    """More than MAX_OUTLIER_FRACTION of ``n`` configurations flagged: the screening broke down."""
+    return len(flagged) > MAX_OUTLIER_FRACTION * n
+
+
+def prior_suspects(problem: Problem, values: gtsam.Values) -> list[int]:
+    """The configurations whose cables the nominal parameters cannot explain within their stated σ:
+    the innovation test (graph.innovation_ratio) of each against ``values``' parameters (the nominal
+    ones) with the robot file's priors as their covariance, its pose from ``values`` (the tracker's,
+    or FK_LS with the nominal robot). A tracker pose metres off its cable lengths fails it by far;
+    configurations within the robot's stated uncertainty pass, whatever their order."""
+    priored = replace(problem, method="chi2", gauge=None, attachment_gauge=None)
+    graph = build_graph(priored, values)
+    covariance = np.linalg.inv(parameter_factor_information(priored, graph, values))
+    n = len(problem.measurements)
+    poses = None if problem.poses_fixed else poses_from_values(values, n)
+    return [k for k in range(n) if innovation_ratio(priored, k, values, covariance,
+                                                    None if poses is None else (poses[0][k], poses[1][k])) > 1.0]
+
+
+def consensus_candidates(problem: Problem, values: gtsam.Values) -> list[list[int]]:
+    """The configurations each subset of consensus_screen leaves out: those prior_suspects names
+    (when any, and no more than MAX_OUTLIER_FRACTION), then each of CONSENSUS_BLOCKS interleaved blocks."""
+    n = len(problem.measurements)
+    out = []
+    try:
+        suspects = prior_suspects(problem, values)
+    except (RuntimeError, np.linalg.LinAlgError):  # no prior covariance to test against: the blocks alone
+        suspects = []
+    if suspects and not broke_down(suspects, n):
+        out.append(suspects)
+    return out + [list(range(b, n, CONSENSUS_BLOCKS)) for b in range(min(CONSENSUS_BLOCKS, n))]
+
+
+def values_from_subset(problem: Problem, part: Measurements, solved: gtsam.Values) -> gtsam.Values:
+    """Values of every configuration of ``problem`` from a solution ``solved`` of the subset ``part``:
+    its parameters, the poses it solved, and for the configurations it left out their tracker pose
+    (calibration) or FK_LS with its robot (self-calibration, or no tracker)."""
+    out = problem.layout.parameter_values(solved)
+    if problem.estimate_frame:
+        out.insert(FRAME_KEY, solved.atPose3(FRAME_KEY))
+    if problem.poses_fixed:
+        return out
+    meas = problem.measurements
+    index = {c: j for j, c in enumerate(part.ids)}
+    left = [k for k, c in enumerate(meas.ids) if c not in index]
+    fk = None
+    if left:
+        robot = robot_from_values(replace(problem, measurements=part), solved)
+        fk = forward_kinematics(robot, meas.rho[left], tensions=None if meas.tensions is None else meas.tensions[left])
+    at = {k: j for j, k in enumerate(left)}
+    for k, c in enumerate(meas.ids):
+        if c in index:
+            pose = solved.atPose3(pose_key(index[c]))
+        elif not problem.self_calibration and meas.has_tracker[k]:
+            pose = gtsam.Pose3(gtsam.Rot3(meas.tracker_rotations[k]), meas.tracker_positions[k])
+        else:
+            pose = gtsam.Pose3(gtsam.Rot3(fk.rotations[at[k]]), fk.positions[at[k]])
+        out.insert(pose_key(k), pose)
+    return out
+
+
+def consensus_screen(problem: Problem, values, robust: str, scheme: str, max_iterations: int, stages: list,
+                     graph: CalibrationGraph | None = None, extra: tuple[str, list] | None = None):
+    """screen, and where it broke down (flagged more than MAX_OUTLIER_FRACTION) the consensus of
+    subsets: M-estimators have no breakdown point against a configuration of high leverage (a tracker
+    pose 2 m off drew the Huber warm start to anchors 10⁴ m away, and every configuration was
+    flagged), so the robust screening is run on subsets that each leave some configurations out
+    (consensus_candidates: those the priors reject, then each interleaved block; ``extra`` is not
+    given to them, its factors hold the whole problem's poses), each subset's
+    solution flags every configuration, and the one that flags the fewest (the largest inlier set)
+    starts the robust solve of all of them (no Huber warm-up: the start is in the basin already, and
+    Huber's own minimum is the one the gross configuration drew), whose flags are the answer. Returns (screened
+    values, flagged) as screen; the first screening's when no subset does better."""
+    screened, flagged = screen(problem, values, robust, scheme, max_iterations, stages, graph, extra)
+    n = len(problem.measurements)
+    if not broke_down(flagged, n) or scheme != "complete" or n < 2:
+        return screened, flagged
+    check = replace(problem, method="chi2") if problem.self_calibration and problem.method == "wls" else problem
+    ls_graph = graph or build_graph(problem, values)
+    best = None
+    for leave in consensus_candidates(problem, values):
+        part = problem.measurements.without(problem.measurements.ids[k] for k in leave)
+        sub = replace(problem, measurements=part)
+        try:
+            solved, _ = screen(sub, subset_values(problem, part, values), robust, scheme, max_iterations, stages)
+            start = values_from_subset(problem, part, solved)
+            count = len(flag_outliers(check, ls_graph, start))
+        except (RuntimeError, ArithmeticError, ValueError, np.linalg.LinAlgError):  # a subset that cannot be solved: the next
+            continue
+        if best is None or count < best[0]:
+            best = (count, start)
+    if best is None or best[0] >= len(flagged):
+        return screened, flagged
+    label = (" with χ² priors" if check is not problem else "") + (extra[0] if extra else "")
+    out, stage, _ = optimise(check, best[1], robust, scheme, max_iterations, f"robust ({robust}) from the consensus of subsets{label}",
+                             extra=extra[1] if extra else ())
+    stages.append(stage)
+    again = flag_outliers(check, ls_graph, out)
+    return (out, again) if len(again) <= best[0] else (best[1], flag_outliers(check, ls_graph, best[1]))
+
+
 def consistent_suspects(problem: Problem, solved: Problem, values: gtsam.Values, cg: CalibrationGraph, suspects) -> set:
     """The flagged configurations that pass the innovation test against the solution without them."""
     try:
@@ -520,7 +628,7 @@ class Fit:
 
 def fit(problem: Problem, start: gtsam.Values, robust: str, scheme: str, max_iterations: int, stages: list, warnings: list,
         graph: CalibrationGraph | None = None, extra: tuple[str, list] | None = None) -> Fit:
-    """Robust screening from ``start`` (unless ``robust`` is 'none'), then least squares without the
+    """Robust screening from ``start`` (consensus_screen, unless ``robust`` is 'none'), then least squares without the
     outliers from the screened solution (from ``start`` when the screening broke down: flagged more
     than MAX_OUTLIER_FRACTION). ``graph``: the least-squares graph of ``problem``; ``extra``: more
     factors for the screening's robust solves (screen), not for the least-squares solve."""
@@ -528,10 +636,10 @@ def fit(problem: Problem, start: gtsam.Values, robust: str, scheme: str, max_ite
         clean = least_squares_first(problem, start, max_iterations, stages, graph)
         if clean is not None:
             return clean
-    screened, flagged = (screen(problem, start, robust, scheme, max_iterations, stages, graph, extra) if robust != "none"
+    screened, flagged = (consensus_screen(problem, start, robust, scheme, max_iterations, stages, graph, extra) if robust != "none"
                          else (start, []))
     n = len(problem.measurements)
-    if len(flagged) > MAX_OUTLIER_FRACTION * n:
+    if broke_down(flagged, n):
         warnings.append(f"the robust screening ({robust}) flagged {len(flagged)} of the {n} identification configurations: "
                         "more than a third cannot all be outliers, so it broke down (the nominal parameters are probably too rough "
                         "for these outliers). None was removed; check the worst configurations by hand")

@@ -2,7 +2,7 @@
 
 - collecting: identification configurations are buffered until the buffer is identifiable with
   enough redundancy to screen outliers; then the buffer is solved like batch (robust screening,
-  least squares on the inliers: pipeline.screen, pipeline.solve_without) and iSAM2 starts from that
+  least squares on the inliers: pipeline.consensus_screen, pipeline.solve_without) and iSAM2 starts from that
   graph, its outliers held out (session_graph.SessionGraph.start);
 - tracking: each new identification configuration is offered to the graph, one iSAM2 update
   (session_admission), and the σ history gets an entry;
@@ -20,7 +20,7 @@ import numpy as np
 
 from .graph import TARGETS, build_graph, indeterminate_key, initial_values, poses_from_values
 from .identifiability import NotIdentifiable, analyse, unseen_targets
-from .pipeline import degrees_of_freedom, screen, solve_without
+from .pipeline import ProblemError, broke_down, consensus_screen, degrees_of_freedom, solve_without
 from .session_admission import Admission
 from .session_data import SessionData
 from .session_graph import SessionGraph, one_line
@@ -153,7 +153,11 @@ class Lifecycle:
             self.free = []
             return
         stages: list = []
-        screened, flagged = screen(problem, values0, self.robust, "complete", 200, stages, graph0) if self.robust != "none" else (values0, [])
+        screened, flagged = (consensus_screen(problem, values0, self.robust, "complete", 200, stages, graph0) if self.robust != "none"
+                             else (values0, []))
+        if broke_down(flagged, len(ident)):  # batch's breakdown rule: no start for iSAM2 either; retried when more arrive
+            raise ProblemError(f"the robust screening flagged {len(flagged)} of the {len(ident)} identification configurations, "
+                               "also from the consensus of subsets: more than a third cannot all be outliers")
         solved, values, outliers, final = solve_without(problem, screened, flagged, "complete", 200, stages, graph0)
         if not self._identifiable(solved, final):
             return
