@@ -427,15 +427,14 @@ def prior_suspects(problem: Problem, values: gtsam.Values) -> list[int]:
     """The configurations whose cables the nominal parameters cannot explain within their stated σ:
     the innovation test (graph.innovation_ratio) of each against ``values``' parameters (the nominal
     ones) with the robot file's priors as their covariance, its pose from ``values`` (the tracker's,
-    or FK_LS with the nominal robot). A tracker pose metres off its cable lengths fails it by far;
+    or FK_LS with the nominal robot; WLS's held tracker pose). A tracker pose metres off its cable lengths fails it by far;
     configurations within the robot's stated uncertainty pass, whatever their order."""
     priored = replace(problem, method="chi2", gauge=None, attachment_gauge=None)
     graph = build_graph(priored, values)
     covariance = np.linalg.inv(parameter_factor_information(priored, graph, values))
-    n = len(problem.measurements)
-    poses = None if problem.poses_fixed else poses_from_values(values, n)
-    return [k for k in range(n) if innovation_ratio(priored, k, values, covariance,
-                                                    None if poses is None else (poses[0][k], poses[1][k])) > 1.0]
+    meas = problem.measurements
+    P, R = (meas.tracker_positions, meas.tracker_rotations) if problem.poses_fixed else poses_from_values(values, len(meas))
+    return [k for k in range(len(meas)) if innovation_ratio(priored, k, values, covariance, (P[k], R[k])) > 1.0]
 
 
 def consensus_candidates(problem: Problem, values: gtsam.Values) -> list[list[int]]:

@@ -100,14 +100,16 @@ def test_ring_robot_local_minimum_is_left():
     assert any("FK_LS with the nominal parameters did not converge" in w for w in result.warnings)
 
 
-def test_a_local_minimum_that_remains_is_reported(irma8):
-    """With gross errors as well, the level start does not always get out (10 of 10 seeds with WLS and
-    9 of 10 with χ² in the benchmark; this is the tenth): the first fit is kept and the χ² warning says
-    it does not fit."""
+def test_gross_errors_that_broke_the_level_start_s_screening_are_found_by_consensus(irma8):
+    """With gross errors as well, the level start alone did not get out on this seed (9 of 10 with χ²
+    in the benchmark): its screening broke down. The consensus of subsets (pipeline.consensus_screen)
+    screens it: the global minimum, exactly the gross errors flagged. (A local minimum that remains is
+    reported as such: test_local_minimum.py.)"""
     data = simulate(irma8, seed=0, **IRMA8_POSES)
     result = calibrate(data.nominal_robot, data.measurements, method="chi2", self_calibration=True)
-    assert _restarted(result) and _p(result) < TAIL
-    assert any(w.startswith("χ² = ") and "local minimum" in w for w in result.warnings)
+    assert _restarted(result) and _p(result) > TAIL
+    assert any("consensus of subsets" in s.name for s in result.diagnostics.stages)
+    assert {o.config for o in result.diagnostics.outliers} == {o["config"] for o in data.outliers}
 
 
 def test_final_solve_starts_from_the_screened_solution_and_is_the_inliers_own(reelax8):
@@ -145,12 +147,13 @@ def _fit(nominal, measurements, method, **keywords):
     return fit_self_calibration(problem, values0, "welsch", "complete", 200, [], [], build_graph(problem, values0), **keywords)
 
 
-@pytest.mark.parametrize("seed", [2, 8])
+@pytest.mark.parametrize("seed", [2])
 def test_gross_errors_are_screened_with_the_platforms_held_near_level(irma8, seed):
     """χ² self-calibration of the IRMA8-like robot with 4 gross errors: screened from the level start
     with the rotations free, the gross errors drag the poses 30–90° off and the screening breaks down
-    (these two seeds stayed in a local minimum); held near level by a rotation prior during the
-    screening only, it flags exactly the gross errors and reaches the global minimum."""
+    (seeds 2 and 8 stayed in a local minimum; on 8 the consensus of subsets now gets out with the
+    rotations free too); held near level by a rotation prior during the screening only, it flags
+    exactly the gross errors and reaches the global minimum."""
     data = simulate(irma8, seed=seed, **IRMA8_POSES)
     free = _fit(data.nominal_robot, data.measurements, "chi2", screen_rotation_sigma=None)
     assert not free.consistent

@@ -176,11 +176,23 @@ def test_bad_session_requests(data):
         session.add(meas.subset([0]))
 
 
-def test_a_singular_first_solve_is_a_state_and_more_data_recover(data):
-    """c017–c026 at once: the first iSAM2 solve is singular (GTSAM: indeterminate near a7)."""
+def test_a_singular_first_solve_is_a_state_and_more_data_recover(data, monkeypatch):
+    """c017–c026 at once, GTSAM calling the first iSAM2 solves singular (indeterminate near a7). These
+    rows made that failure themselves while the screening of their first 8 broke down and left 4
+    configurations; the consensus of subsets now screens them (only c024 flagged), so GTSAM's
+    error is given here."""
     robot, meas = data
     session = IncrementalCalibration(robot, method="odr")
+    start, singular = session.graph.start, [True]
+
+    def first_starts_singular(*args):
+        if singular[0]:
+            raise RuntimeError(f"Indeterminate linear system detected while working near variable {gtsam.symbol('a', 7)} (Symbol: a7).")
+        return start(*args)
+
+    monkeypatch.setattr(session.graph, "start", first_starts_singular)
     session.add(meas.subset(range(16, 26)))
+    singular[0] = False
     est = session.estimate()
     assert not est.identifiable and est.state == "collecting" and {"a7.x", "a7.y", "a7.z"} == set(est.free)
     assert "singular system" in est.warnings[0] and "a7" in est.warnings[0]
