@@ -123,7 +123,16 @@ def _calibrate_command(args, worker) -> int:
             return EXIT_REPORT_FAILED
         print(f"wrote the report: {written[0]}")
     if not result.diagnostics.converged:
-        print("error: the final optimisation did not converge (results written, flagged converged = false)", file=sys.stderr)
+        from .solve import LOCAL_MINIMUM
+
+        local = next((w for w in result.warnings if w.startswith(LOCAL_MINIMUM)), None)
+        if local is not None:  # converged where the χ² is impossible: said with what to measure
+            plan = (f"factorgraph-cal plan {args.robot} --existing {args.measurements} --method {args.method}"
+                    + (" --self" if args.self else "") + " --out plan")
+            print(f"error: {local.replace('factorgraph-cal plan ROBOT --existing MEASUREMENTS', plan)} "
+                  "(results written, flagged converged = false)", file=sys.stderr)
+        else:
+            print("error: the final optimisation did not converge (results written, flagged converged = false)", file=sys.stderr)
         return EXIT_NOT_CONVERGED
     return EXIT_DONE
 

@@ -54,7 +54,8 @@ class Diagnostics:
     """How the solve went: convergence, fit, identifiability, outliers, residuals per observation."""
 
     converged: bool
-    """The final optimisation stopped on its tolerance."""
+    """The final optimisation stopped on its tolerance, at a χ² possible for the data's stated σ
+    (local_minimum_warning)."""
     iterations: int
     """Iterations of the final optimisation."""
     stages: list[Stage]
@@ -309,7 +310,8 @@ def _calibrate(robot, measurements, ident, val, method, self_calibration, robust
     else:
         full, considered = consider_from_information(problem, final, values, cov)  # held parameters keep their uncertainty
     chi2_value, dof = done.chi2, done.dof
-    warnings += _chi2_warning(chi2_value, dof)
+    impossible = local_minimum_warning(chi2_value, dof, any(s.name.startswith("level start") for s in stages)) if done.stage.converged else []
+    warnings += impossible or _chi2_warning(chi2_value, dof)
     identified = robot_from_values(problem, values)
     ident = problem.measurements
     Pf, Rf = (ident.tracker_positions, ident.tracker_rotations) if problem.poses_fixed else poses_from_values(values, len(ident))
@@ -347,7 +349,7 @@ def _calibrate(robot, measurements, ident, val, method, self_calibration, robust
                           cable_model="catenary" if problem.catenary else "elastic" if problem.elastic else "inextensible"),
         covariance=Covariance(names=problem.parameter_names(), matrix=full, considered=considered, data_matrix=cov),
         diagnostics=Diagnostics(
-            converged=done.stage.converged, iterations=done.stage.iterations, stages=stages, chi2=chi2_value, dof=dof,
+            converged=done.stage.converged and not impossible, iterations=done.stage.iterations, stages=stages, chi2=chi2_value, dof=dof,
             identifiability=report, outliers=outliers, identification_ids=list(ident.ids),
             initial_residuals=np.abs(initial_res), final_residuals=np.abs(final_res),
             initial_costs=0.5 * ((initial_res / sigma) ** 2).sum(axis=1), final_costs=0.5 * ((final_res / sigma) ** 2).sum(axis=1),
@@ -368,6 +370,31 @@ def _calibrate(robot, measurements, ident, val, method, self_calibration, robust
 def _inconsistent_ids(val: Measurements, fk) -> list[str]:
     """Ids of the configurations whose FK_LS converged to an inconsistent residual ([] without FK)."""
     return [] if fk is None or fk.consistent is None else [val.ids[k] for k in np.flatnonzero(fk.inconsistent)]
+
+
+LOCAL_MINIMUM_TAIL = 1e-6
+"""A χ² this far in the upper tail of its distribution is impossible for a solution of the data to
+their stated σ: the calibration is reported as not converged (local_minimum_warning). Between this
+and CHI2_WARNING_TAIL the χ² warning alone says it fits poorly."""
+LOCAL_MINIMUM = "a local minimum: "
+"""How the warning of a χ²-impossible solution starts (the CLI prints it as its error, exit 4)."""
+
+
+def local_minimum_warning(value: float, dof: int, restarted: bool) -> list[str]:
+    """[the warning] when the χ² of a converged solve is impossible (upper tail below
+    LOCAL_MINIMUM_TAIL): whatever the cause, the solution is not the data's least-squares solution to
+    their stated σ, and is not called converged; [] otherwise."""
+    from .chisquare import logsf
+
+    if dof <= 0 or logsf(value, dof) >= np.log(LOCAL_MINIMUM_TAIL):
+        return []
+    p = np.exp(logsf(value, dof))
+    return [f"{LOCAL_MINIMUM}χ² = {value:.1f} for {dof} degrees of freedom (p = {p:.1g}) where the optimisation stopped"
+            + (", after the restarts from the level start" if restarted else "")
+            + ": not a solution of the data to their stated σ, so it is not reported as converged. The poses may not "
+            "separate the weakly observed directions from a start this far off (measure the plan's next poses: "
+            "`factorgraph-cal plan ROBOT --existing MEASUREMENTS`), outliers may remain (--robust), the cable model may not hold "
+            "(check-cables), or the σ in the robot file are too small"]
 
 
 def _chi2_warning(value: float, dof: int) -> list[str]:

@@ -255,27 +255,27 @@ def test_self_calibration_flags_only_the_planted_outliers_on_other_seeds(seed, m
 
 
 def test_screening_breakdown_is_reported_not_disguised():
-    """Self-calibration of the IRMA8-like robot (1 m frame, offsets 100 mm off) with four gross outliers,
-    where the level start does not get out either: the robust screening flags most configurations.
-    That is a breakdown, not 21 outliers: nothing is removed, the result says so and is not presented
-    as converged, and no false 'not identifiable'."""
+    """Self-calibration of the IRMA8-like robot (1 m frame, offsets 100 mm off) with 14 gross outliers
+    among 34 configurations (with four, the consensus of subsets now screens this seed): the robust
+    screening flags most configurations. That is a breakdown, not 24 outliers: nothing is removed,
+    the result says so and is not presented as converged, and no false 'not identifiable'."""
     robot = load_robot(ROOT / "data" / "irma8like.toml")
-    data = simulate(robot, seed=0, workspace=(0.2, 0.2, 0.2), rotation_deg=6.5)
+    data = simulate(robot, seed=0, outliers=14, workspace=(0.2, 0.2, 0.2), rotation_deg=6.5)
     result = calibrate(data.nominal_robot, data.measurements, method="chi2", self_calibration=True)
     assert result.diagnostics.outliers == []
-    assert any("broke down" in w and "flagged 21 of the 34" in w for w in result.warnings)
+    assert any("broke down" in w and "flagged 24 of the 34" in w for w in result.warnings)
     assert not result.diagnostics.converged or any(w.startswith("χ² = ") for w in result.warnings)
 
 
 def test_screening_breakdown_from_fk_ls_is_left_by_the_level_start():
     """ReelAx8 from nominal anchors 5 mm off and offsets 100 mm off, with four gross outliers: from
-    FK_LS the screening broke down (it flagged more than a third); from the level start it flags
-    exactly the four and the solution passes the χ² test."""
+    FK_LS the screening broke down (it flagged more than a third); from the consensus of subsets (or,
+    before it existed, the level start) it flags exactly the four and the solution passes the χ² test."""
     robot = load_robot(ROOT / "data" / "reelax8.toml")
     robot = replace(robot, uncertainty=replace(robot.uncertainty, anchor=0.005))
     data = simulate(robot, seed=11)
     result = calibrate(data.nominal_robot, data.measurements, method="wls", self_calibration=True)
-    assert any(s.name.startswith("level start") for s in result.diagnostics.stages)
+    assert any(s.name.startswith("level start") or "consensus of subsets" in s.name for s in result.diagnostics.stages)
     assert sorted(o.config for o in result.diagnostics.outliers) == sorted(o["config"] for o in data.outliers)
     assert chi2.sf(result.diagnostics.chi2, result.diagnostics.dof) > 1e-3 and result.diagnostics.converged
     assert not any("broke down" in w for w in result.warnings)
