@@ -204,7 +204,7 @@ def test_catenary_calibration_recovers_the_truth():
         straight = calibrate(replace(nominal, linear_mass=None), data.measurements, robust="none")
         assert straight.estimate.cable_model == "elastic"
         theirs.append(coverage(straight, truth, JUDGED))
-        warned.append(any(w.startswith("χ² = ") for w in straight.warnings))
+        warned.append(any(w.startswith(("χ² = ", "a local minimum: χ² = ")) for w in straight.warnings))
     assert_covers(ours)
     assert_does_not_cover(theirs)
     assert all(warned)

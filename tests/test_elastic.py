@@ -177,7 +177,7 @@ def test_elastic_calibration_recovers_the_truth(reelax8, stiffness, mass):
         ours.append(coverage(result, truth, JUDGED))
         ideal = calibrate(inextensible(nominal), data.measurements, robust="none")
         theirs.append(coverage(ideal, truth, JUDGED))
-        warned.append(any(w.startswith("χ² = ") for w in ideal.warnings))
+        warned.append(any(w.startswith(("χ² = ", "a local minimum: χ² = ")) for w in ideal.warnings))
     assert_covers(ours)
     assert_does_not_cover(theirs)
     assert all(warned)
