@@ -178,13 +178,15 @@ def healthy(c, sid):
 
 
 def test_rows_the_solver_cannot_take_leave_every_session_healthy_and_replayable(server):
-    """c017–c026 in one batch (a singular first solve), and the file streamed from every starting row."""
+    """c017–c026 in one batch (the screening of their first 8 broke down and left a singular first
+    solve; the consensus of subsets screens them, c024 held out), and the file streamed from every
+    starting row."""
     with httpx.Client(base_url=server.url, timeout=120) as c:
         sid = new_session(c)
         r = post(c, sid, ROWS[16:26])
         assert r.status_code == 200 and r.json()["total"] == 10, r.text
         doc = healthy(c, sid)
-        assert not doc["identifiable"] and doc["free"] and "singular system" in doc["warnings"][0]
+        assert doc["identifiable"] and doc["state"] == "tracking" and doc["outliers"] == ["c024"], doc["warnings"]
         assert c.get("/sessions").json()[0]["configurations"] == 10
         assert post(c, sid, ROWS[26:]).status_code == 200
         assert healthy(c, sid)["identifiable"]
