@@ -268,7 +268,7 @@ def test_a_database_written_before_these_checks_is_served(tmp_path):
         with httpx.Client(base_url=server.url, timeout=120) as c:
             assert [x["id"] for x in c.get("/sessions").json()] == ["failed", "huge", "broken", "good", "mixed"]
             failed = healthy(c, "failed")
-            assert failed["configurations"] == 10 and not failed["identifiable"]
+            assert failed["configurations"] == 10 and failed["identifiable"]  # c017–c026: the consensus of subsets screens them now
             assert post(c, "failed", ROWS[26:]).status_code == 200 and healthy(c, "failed")["identifiable"]
             huge = c.get("/sessions/huge/estimate").json()
             assert huge["state"] == "degraded" and huge["identifiable"] and "'c001' left out" in huge["warnings"][0]
