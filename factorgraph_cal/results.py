@@ -265,7 +265,8 @@ def summary(result: Result) -> str:
     dg, v = result.diagnostics, result.validation
     lines = [
         f"{result.method.upper()} {kind} of {result.robot.name} ({result.robot.m} cables, {result.scheme} identification): "
-        f"{'converged' if dg.converged else 'DID NOT CONVERGE'} in {dg.iterations} iterations",
+        f"{'converged' if dg.converged else 'A LOCAL MINIMUM (χ² impossible)' if dg.stages and dg.stages[-1].converged else 'DID NOT CONVERGE'}"
+        f" in {dg.iterations} iterations",
         f"  identification: {len(dg.identification_ids)} configurations, outliers removed: "
         f"{', '.join(o.config for o in dg.outliers) or 'none'}",
     ]
