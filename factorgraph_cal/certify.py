@@ -219,7 +219,7 @@ def certify(directory, trials: int = 100, jobs: int = 1, progress: bool = True, 
     at ``scheduler``; each trial has its own seed, so the certificate does not depend on which."""
     d = Path(directory)
     doc = load_results(d)
-    checks = [Check("converged", f"{doc.iterations} iterations", "stopped on tolerance", doc.converged)]
+    checks = [Check("converged", f"{doc.iterations} iterations", "stopped on tolerance, χ² possible", doc.converged)]
     idf = doc.identifiability
     checks.append(Check("full rank", f"{idf.rank}/{idf.size}", f"{idf.size}/{idf.size}", idf.rank == idf.size))
     checks.append(Check("condition number", f"{idf.condition_number:.3g}", f"< {condition_bound:.3g}", idf.condition_number < condition_bound))

@@ -33,17 +33,18 @@ def test_bundled_calibration_is_certified(odr_dir):
 
 
 def test_inconsistent_noise_is_not_certified(tmp_path):
-    """Cable noise 10× the stated σ: the χ² test must fail, and say so."""
+    """Cable noise 10× the stated σ: calibrate calls the χ²-impossible solution a local minimum (exit 4,
+    results written), and certify's χ² test must fail, and say so."""
     truth = load_robot(REELAX8)
     noisy = replace(truth, uncertainty=replace(truth.uncertainty, cable_length=10 * truth.uncertainty.cable_length))
     data = simulate(noisy, configs=40, validation=8, outliers=0, seed=4)
     data = replace(data, nominal_robot=replace(data.nominal_robot, uncertainty=truth.uncertainty))
     data.write(tmp_path / "data")
     assert run_cli("calibrate", tmp_path / "data" / "robot.toml", tmp_path / "data" / "measurements.csv", "--robust", "none",
-                   "--no-report", "--out", tmp_path / "out").returncode == 0
+                   "--no-report", "--out", tmp_path / "out").returncode == 4
     run = run_cli("certify", tmp_path / "out", "--trials", 20, "--quiet")
     assert run.returncode == 5
-    assert "NOT CERTIFIED: failed χ² of whitened residuals" in run.stdout
+    assert "NOT CERTIFIED: failed converged, χ² of whitened residuals" in run.stdout
     assert json.loads((tmp_path / "out" / "certificate.json").read_text())["certified"] is False
 
 

@@ -321,7 +321,7 @@ def test_target_points_on_a_pulley_robot():
         assert not result.warnings, result.warnings
         ours.append(coverage(result, data.true_robot))
         plain = calibrate(ideal(data.nominal_robot), data.measurements)
-        assert any(w.startswith("χ² =") for w in plain.warnings)
+        assert any(w.startswith(("χ² =", "a local minimum: χ² =")) for w in plain.warnings)
         theirs.append(coverage(plain, data.true_robot))
     assert_covers(ours)
     inside, joint = np.array(theirs).T

@@ -101,7 +101,7 @@ def test_estimated_targets(robot):
     assert np.mean(z < 3) >= 0.95
     assert np.abs(result.robot.targets - data.true_robot.targets).max() < 0.2 * np.abs(data.nominal_robot.targets - data.true_robot.targets).max()
     held = calibrate(data.nominal_robot, data.measurements)
-    assert any(w.startswith("χ² =") for w in held.warnings) and not any(w.startswith("χ² =") for w in result.warnings)
+    assert any(w.startswith(("χ² =", "a local minimum: χ² =")) for w in held.warnings) and not any(w.startswith(("χ² =", "a local minimum: χ² =")) for w in result.warnings)
 
 
 def test_cli_end_to_end(tmp_path):
