@@ -427,8 +427,9 @@ def prior_suspects(problem: Problem, values: gtsam.Values) -> list[int]:
     """The configurations whose cables the nominal parameters cannot explain within their stated σ:
     the innovation test (graph.innovation_ratio) of each against ``values``' parameters (the nominal
     ones) with the robot file's priors as their covariance, its pose from ``values`` (the tracker's,
-    or FK_LS with the nominal robot; WLS's held tracker pose). A tracker pose metres off its cable lengths fails it by far;
-    configurations within the robot's stated uncertainty pass, whatever their order."""
+    or FK_LS with the nominal robot; WLS's held tracker pose). A tracker pose metres off its cable
+    lengths fails it by far; configurations within the robot's stated uncertainty pass, whatever
+    their order."""
     priored = replace(problem, method="chi2", gauge=None, attachment_gauge=None)
     graph = build_graph(priored, values)
     covariance = np.linalg.inv(parameter_factor_information(priored, graph, values))
@@ -489,8 +490,8 @@ def consensus_screen(problem: Problem, values, robust: str, scheme: str, max_ite
     given to them, its factors hold the whole problem's poses), each subset's
     solution flags every configuration, and the one that flags the fewest (the largest inlier set)
     starts the robust solve of all of them (no Huber warm-up: the start is in the basin already, and
-    Huber's own minimum is the one the gross configuration drew), whose flags are the answer. Returns (screened
-    values, flagged) as screen; the first screening's when no subset does better."""
+    Huber's own minimum is the one the gross configuration drew), whose flags are the answer.
+    Returns (screened values, flagged) as screen; the first screening's when no subset does better."""
     screened, flagged = screen(problem, values, robust, scheme, max_iterations, stages, graph, extra)
     n = len(problem.measurements)
     if not broke_down(flagged, n) or scheme != "complete" or n < 2:
@@ -504,19 +505,19 @@ def consensus_screen(problem: Problem, values, robust: str, scheme: str, max_ite
         try:
             solved, _ = screen(sub, subset_values(problem, part, values), robust, scheme, max_iterations, stages)
             start = values_from_subset(problem, part, solved)
-            count = len(flag_outliers(check, ls_graph, start))
+            flags = flag_outliers(check, ls_graph, start)
         except (RuntimeError, ArithmeticError, ValueError, np.linalg.LinAlgError):  # a subset that cannot be solved: the next
             continue
-        if best is None or count < best[0]:
-            best = (count, start)
-    if best is None or best[0] >= len(flagged):
+        if best is None or len(flags) < len(best[1]):
+            best = (start, flags)
+    if best is None or len(best[1]) >= len(flagged):
         return screened, flagged
     label = (" with χ² priors" if check is not problem else "") + (extra[0] if extra else "")
-    out, stage, _ = optimise(check, best[1], robust, scheme, max_iterations, f"robust ({robust}) from the consensus of subsets{label}",
+    out, stage, _ = optimise(check, best[0], robust, scheme, max_iterations, f"robust ({robust}) from the consensus of subsets{label}",
                              extra=extra[1] if extra else ())
     stages.append(stage)
     again = flag_outliers(check, ls_graph, out)
-    return (out, again) if len(again) <= best[0] else (best[1], flag_outliers(check, ls_graph, best[1]))
+    return (out, again) if len(again) <= len(best[1]) else best
 
 
 def consistent_suspects(problem: Problem, solved: Problem, values: gtsam.Values, cg: CalibrationGraph, suspects) -> set:
