@@ -62,7 +62,7 @@ def test_suspended_wls_self_calibration_is_the_global_minimum_or_refused():
     and validation better than nominal) or is reported a local minimum (converged false: exit 4);
     none is called converged with p ≈ 0."""
     robot = load_robot(COGIRO)
-    for seed in range(3):
+    for seed in range(5):
         data = simulate(robot, configs=120, outliers=0, seed=seed, workspace=(3.9, 2.6, 1.3), rotation_deg=5)
         result = calibrate(data.nominal_robot, data.measurements, method="wls", self_calibration=True)
         dg = result.diagnostics
