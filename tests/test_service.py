@@ -178,13 +178,15 @@ def healthy(c, sid):
 
 
 def test_rows_the_solver_cannot_take_leave_every_session_healthy_and_replayable(server):
-    """c017–c026 in one batch (a singular first solve), and the file streamed from every starting row."""
+    """c017–c026 in one batch (the screening of their first 8 broke down and left a singular first
+    solve; the consensus of subsets screens them, c024 held out), and the file streamed from every
+    starting row."""
     with httpx.Client(base_url=server.url, timeout=120) as c:
         sid = new_session(c)
         r = post(c, sid, ROWS[16:26])
         assert r.status_code == 200 and r.json()["total"] == 10, r.text
         doc = healthy(c, sid)
-        assert not doc["identifiable"] and doc["free"] and "singular system" in doc["warnings"][0]
+        assert doc["identifiable"] and doc["state"] == "tracking" and doc["outliers"] == ["c024"], doc["warnings"]
         assert c.get("/sessions").json()[0]["configurations"] == 10
         assert post(c, sid, ROWS[26:]).status_code == 200
         assert healthy(c, sid)["identifiable"]
@@ -266,7 +268,7 @@ def test_a_database_written_before_these_checks_is_served(tmp_path):
         with httpx.Client(base_url=server.url, timeout=120) as c:
             assert [x["id"] for x in c.get("/sessions").json()] == ["failed", "huge", "broken", "good", "mixed"]
             failed = healthy(c, "failed")
-            assert failed["configurations"] == 10 and not failed["identifiable"]
+            assert failed["configurations"] == 10 and failed["identifiable"]  # c017–c026: the consensus of subsets screens them now
             assert post(c, "failed", ROWS[26:]).status_code == 200 and healthy(c, "failed")["identifiable"]
             huge = c.get("/sessions/huge/estimate").json()
             assert huge["state"] == "degraded" and huge["identifiable"] and "'c001' left out" in huge["warnings"][0]

@@ -101,7 +101,8 @@ def test_estimated_targets(robot):
         out.append(coverage(result, data.true_robot, ("anchors", "offsets", "targets")))
         assert np.abs(result.robot.targets - data.true_robot.targets).max() < 0.2 * np.abs(data.nominal_robot.targets - data.true_robot.targets).max()
         held = calibrate(data.nominal_robot, data.measurements)
-        assert any(w.startswith("χ² =") for w in held.warnings) and not any(w.startswith("χ² =") for w in result.warnings)
+        misfit = ("χ² =", "a local minimum: χ² =")
+        assert any(w.startswith(misfit) for w in held.warnings) and not any(w.startswith(misfit) for w in result.warnings)
     assert_covers(out)
 
 
