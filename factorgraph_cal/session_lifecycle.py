@@ -36,6 +36,10 @@ RETRY_GROWTH = 0.1  # after a failed bootstrap, try again once the buffer grew b
 MAX_WARNINGS = 20  # the most recent are kept
 
 
+RETRIED = "retried when more arrive)"
+"""How the warning of a start that failed and will be retried ends (only the latest is kept)."""
+
+
 def grown(n: int) -> int:
     """The buffer size at which to try again after n identification rows: n grown by RETRY_GROWTH (at least one row)."""
     return n + max(1, int(RETRY_GROWTH * n))
@@ -89,8 +93,9 @@ class Lifecycle:
                 self.warnings.append(f"rebuild: {one_line(exc)}")
             if self.graph.isam is None:
                 self.state = DEGRADED
-        else:
-            self.warnings.append(f"{reason} (at {n} identification configurations; retried when more arrive)")
+        else:  # a start that failed is retried as data arrive: the latest attempt says why, once
+            self.warnings[:] = [w for w in self.warnings if not w.endswith(RETRIED)]
+            self.warnings.append(f"{reason} (at {n} identification configurations; {RETRIED}")
         if self.graph.isam is None:
             self.retry_at = grown(n)
         del self.warnings[:-MAX_WARNINGS]
@@ -170,6 +175,7 @@ class Lifecycle:
         self.graph.start(problem, values, kept)  # the solve's poses as the kept configurations' starts
         self.record()
         self.state, self.retry_at = TRACKING, 0
+        self.warnings[:] = [w for w in self.warnings if not w.endswith(RETRIED)]  # started: the failed attempts are past
 
     def _identifiable(self, problem, graph) -> bool:
         """The buffer determines every parameter; else ``free`` names those it does not."""

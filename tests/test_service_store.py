@@ -15,7 +15,7 @@ import pytest
 
 from servers import ROBOT_TEXT, ROWS, Server
 
-ELASTIC = ROBOT_TEXT.replace("tension_max = 300.0", "tension_max = 300.0\nstiffness = 9.0e4")
+ELASTIC = ROBOT_TEXT.replace("tension_max = 300.0", "tension_max = 300.0\nstiffness = 3.0e5")
 OPTIONS = {"method": "odr", "self_calibration": False, "robust": "welsch", "estimate": ["anchors", "offsets"]}
 
 
@@ -53,12 +53,14 @@ def assert_same(after, before):
 
 
 def test_a_restart_rebuilds_exactly_what_was_served(tmp_path):
-    """Elastic cables (EA = 9e4 N) on the bundled rows: every row with tensions, none with them,
+    """Elastic cables (EA = 3e5 N) on the bundled rows: every row with tensions, none with them,
     22 with then 22 without, posted in requests of 1–4 rows with an estimate read midway. The
     estimate after a restart is the one served before it, its outliers the same; a session with
     rows posted after its last estimate, restarted, gives what its twin gave without a restart.
-    On these rows the elastic model fits badly (half the configurations held out, the screening
-    breaking down and recovering): the path matters, which a batch rebuild does not retrace."""
+    On these rows (simulated inextensible) the elastic model fits loosely: configurations are held
+    out as they arrive and the bootstrap is retried, so the path matters, which a batch rebuild
+    does not retrace. (At EA = 9e4 N the model does not fit at all: the session keeps collecting
+    and says why.)"""
     mixes = {"all": ROWS, "none": [without_tensions(r) for r in ROWS], "half": ROWS[:22] + [without_tensions(r) for r in ROWS[22:]]}
     server = Server(tmp_path / "store.sqlite").start()
     before, sids = {}, {}
@@ -74,7 +76,7 @@ def test_a_restart_rebuilds_exactly_what_was_served(tmp_path):
                     post(c, sid, rows[k:k + size])
                 if name != "twin":  # the twin's last rows come after its last estimate
                     before[name] = estimate(c, sid)
-            assert len(before["all"]["outliers"]) > 5  # the case where a rebuild by one batch solve differs
+            assert all(b["state"] == "tracking" and len(b["outliers"]) > 3 for b in before.values())  # a path a batch rebuild would not retrace
     finally:
         server.stop()
     server.start()
@@ -343,3 +345,21 @@ def test_a_rebuilt_self_calibration_session_is_the_one_served(tmp_path, method):
     replayed.build(store)
     assert replayed.restored is None and at_26["configurations"] == 26
     assert_same(replayed.estimate(), served)
+
+
+def test_a_model_that_does_not_fit_keeps_collecting_and_says_why_once(tmp_path):
+    """Elastic cables of EA = 9e4 N on rows simulated inextensible: no start finds two thirds of the
+    configurations consistent, so the session keeps collecting (never tracking on a third of its
+    data) and says why, once: the latest failed start, not one warning per retry."""
+    server = Server(tmp_path / "store.sqlite").start()
+    try:
+        with httpx.Client(base_url=server.url, timeout=300) as c:
+            sid = new_session(c, ROBOT_TEXT.replace("tension_max = 300.0", "tension_max = 300.0\nstiffness = 9.0e4"))
+            for k in range(0, len(ROWS), 4):
+                post(c, sid, ROWS[k:k + 4])
+            e = estimate(c, sid)
+    finally:
+        server.stop()
+    assert e["state"] == "collecting" and e["outliers"] == [] and not e["identifiable"]
+    said = [w for w in e["warnings"] if w.startswith("bootstrap: the robust screening flagged")]
+    assert len(said) == 1 and said[0].endswith("retried when more arrive)"), e["warnings"]
