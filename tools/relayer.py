@@ -68,6 +68,7 @@ MODULES = {
     "covariance": "uncertainty.covariance",
     "pose_eliminated": "uncertainty.pose_eliminated",
     "identifiability": "uncertainty.identifiability",
+    "nonlinearity": "uncertainty.nonlinearity",
     # calibration
     "pipeline": "calibration.pipeline",
     "solve": "calibration.solve",
