@@ -145,10 +145,10 @@ def break_cycles():
     add_import("tests/test_pose_eliminated.py", "from factorgraph_cal.pose_eliminated import solution_covariance")
     # incremental -> plan: a session does not plan; the command line and the service call plan.next_best
     cut_method("incremental", "IncrementalCalibration", "next_best")
-    replace("factorgraph_cal/cli.py", 'doc["next"] = session.next_best(args.next).to_json()',
-            'doc["next"] = next_best(session, args.next, target_sigma=session.target_sigma).to_json()')
-    replace("factorgraph_cal/cli.py", '        if args.next and doc["identifiable"]:\n            from .design import DesignError\n',
-            '        if args.next and doc["identifiable"]:\n            from .design import DesignError\n            from .plan import next_best\n')
+    replace("factorgraph_cal/cli.py", "        return session.next_best(k).to_json()",
+            "        return next_best(session, k, target_sigma=session.target_sigma).to_json()")
+    replace("factorgraph_cal/cli.py", "    from .design import DesignError\n\n    try:\n        return next_best(",
+            "    from .design import DesignError\n    from .plan import next_best\n\n    try:\n        return next_best(")
     replace("factorgraph_cal/service.py", "return s.engine.next_best(count).to_json()",
             "return next_best(s.engine, count, target_sigma=s.engine.target_sigma).to_json()")
     replace("factorgraph_cal/service.py", "        from .design import DesignError\n\n        with use(sid) as s:",
