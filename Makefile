@@ -25,7 +25,8 @@ demo: install
 	@echo "The calibration report: reports/demo/report.html (and report.md)"
 
 test: install
-	$(BIN)/python -m pytest
+	$(BIN)/lint-imports
+	$(BIN)/python -m pytest -n auto
 
 # the manual (docs/, mkdocs.yml) as a site in site/
 docs: install

@@ -41,12 +41,12 @@ from scipy.spatial.transform import Rotation
 
 import gtsam
 
-from factorgraph_cal.graph import Problem, build_graph, initial_values
-from factorgraph_cal.io import load_robot
-from factorgraph_cal.pipeline import lm_params
-from factorgraph_cal.robot import left_jacobian_so3, skew
-from factorgraph_cal.simulate import simulate
-from factorgraph_cal.solve import calibrate, single_threaded_blas
+from factorgraph_cal.graph.factor_graph import Problem, build_graph, initial_values
+from factorgraph_cal.files.io import load_robot
+from factorgraph_cal.calibration.pipeline import lm_params
+from factorgraph_cal.model.robot import left_jacobian_so3, skew
+from factorgraph_cal.files.simulate import simulate
+from factorgraph_cal.calibration.solve import calibrate, single_threaded_blas
 
 from results import write_section
 
@@ -191,9 +191,9 @@ BEFORE_CHILD = """
 import json, sys, time
 from dataclasses import replace
 from pathlib import Path
-from factorgraph_cal.io import load_robot
-from factorgraph_cal.simulate import simulate
-from factorgraph_cal.solve import calibrate
+from factorgraph_cal.files.io import load_robot
+from factorgraph_cal.files.simulate import simulate
+from factorgraph_cal.calibration.solve import calibrate
 robot = replace(load_robot(Path({robot!r})), platform_mass=None)
 data = simulate(robot, configs={n}, validation=0, outliers=0, seed=5)
 calibrate(data.nominal_robot, data.measurements, method="odr", robust="none")  # warm caches and imports
@@ -240,9 +240,9 @@ def overhead(sizes, repeats: int) -> list[str]:
     """Where `calibrate(..., robust="none")` spends its CPU time beside GTSAM's LM: the initial values,
     the graph, LM alone, the covariance at the solution (linearise, eliminate the poses, Marginals),
     each timed alone in this process (median CPU time of ``repeats``), and the whole call."""
-    from factorgraph_cal.graph import parameter_covariance
-    from factorgraph_cal.pipeline import covariance
-    from factorgraph_cal.pose_eliminated import consider_covariance
+    from factorgraph_cal.graph.factor_graph import parameter_covariance
+    from factorgraph_cal.calibration.pipeline import covariance
+    from factorgraph_cal.uncertainty.pose_eliminated import consider_covariance
 
     rows = []
     for n in sizes:
@@ -289,8 +289,8 @@ def in_call(sizes, repeats: int) -> list[str]:
     rest (the whole call less these: start poses, residuals, χ², the Result, freeing the graph).
     Medians over ``repeats`` calls of each phase and of the rest, and the median of the per-call
     ratio whole / LM."""
-    import factorgraph_cal.pipeline as pipeline
-    import factorgraph_cal.solve as solve
+    import factorgraph_cal.calibration.pipeline as pipeline
+    import factorgraph_cal.calibration.solve as solve
 
     phases = {"initial": (solve, "initial_values"), "graph": (solve, "build_graph"), "lm": (pipeline, "levenberg_marquardt"),
               "covariance": (solve, "covariance"), "consider": (solve, "consider_from_information")}
@@ -385,7 +385,7 @@ def blas_threads(sizes, blocks: int = 4) -> list[str]:
     calls, so strict alternation hides part of it): median (wall, CPU) of each."""
     import contextlib
 
-    import factorgraph_cal.solve as solve
+    import factorgraph_cal.calibration.solve as solve
 
     limited = solve.single_threaded_blas
     rows = []

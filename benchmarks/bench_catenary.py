@@ -19,9 +19,9 @@ from pathlib import Path
 
 import numpy as np
 
-from factorgraph_cal.io import load_robot
-from factorgraph_cal.simulate import simulate
-from factorgraph_cal.solve import calibrate
+from factorgraph_cal.files.io import load_robot
+from factorgraph_cal.files.simulate import simulate
+from factorgraph_cal.calibration.solve import calibrate
 
 from results import median_time, write_section
 

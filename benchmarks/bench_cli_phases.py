@@ -35,12 +35,12 @@ data, out, freeze = sys.argv[1], sys.argv[2], sys.argv[3] == "freeze"
 from factorgraph_cal.cli import build_parser
 args = build_parser("calibrate").parse_args(["calibrate", f"{data}/robot.toml", f"{data}/measurements.csv", "--out", out])
 mark("parse the command line")
-from factorgraph_cal.io import load_measurements, load_robot
-from factorgraph_cal.results import summary, write_results
+from factorgraph_cal.files.io import load_measurements, load_robot
+from factorgraph_cal.calibration.results import summary, write_results
 mark("import io, results (numpy)")
 import gtsam
 mark("import gtsam")
-from factorgraph_cal.solve import calibrate
+from factorgraph_cal.calibration.solve import calibrate
 mark("import the solver's modules")
 robot = load_robot(args.robot)
 meas = load_measurements(args.measurements, robot.m, robot.n_targets, robot=robot)
@@ -50,11 +50,11 @@ mark("calibrate()")
 write_results(result, out, meas)
 print(summary(result))
 mark("write results, print the summary")
-from factorgraph_cal.report_worker import import_matplotlib
+from factorgraph_cal.report.worker import import_matplotlib
 import_matplotlib()
-from factorgraph_cal import report
+from factorgraph_cal.report import report
 mark("import matplotlib, report.py")
-from factorgraph_cal.results import load_results
+from factorgraph_cal.calibration.results import load_results
 doc = load_results(out)
 mark("read results.json (load_results)")
 drawn = []

@@ -21,11 +21,12 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-from factorgraph_cal import consider, solve
-from factorgraph_cal.incremental import IncrementalCalibration
-from factorgraph_cal.io import load_robot
-from factorgraph_cal.simulate import simulate
-from factorgraph_cal.solve import calibrate
+from factorgraph_cal.uncertainty import consider
+from factorgraph_cal.calibration import solve
+from factorgraph_cal.session.incremental import IncrementalCalibration
+from factorgraph_cal.files.io import load_robot
+from factorgraph_cal.files.simulate import simulate
+from factorgraph_cal.calibration.solve import calibrate
 
 from results import write_section
 

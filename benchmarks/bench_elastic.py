@@ -21,13 +21,13 @@ from pathlib import Path
 
 import numpy as np
 
-from factorgraph_cal.graph import Problem, build_graph, initial_values
-from factorgraph_cal.io import load_robot
-from factorgraph_cal.measurements import IDENTIFICATION
-from factorgraph_cal.pipeline import levenberg_marquardt
-from factorgraph_cal.python_lm import pulley_batch
-from factorgraph_cal.simulate import simulate
-from factorgraph_cal.solve import calibrate
+from factorgraph_cal.graph.factor_graph import Problem, build_graph, initial_values
+from factorgraph_cal.files.io import load_robot
+from factorgraph_cal.model.measurements import IDENTIFICATION
+from factorgraph_cal.calibration.pipeline import levenberg_marquardt
+from factorgraph_cal.graph.python_lm import pulley_batch
+from factorgraph_cal.files.simulate import simulate
+from factorgraph_cal.calibration.solve import calibrate
 
 from results import median_time, write_section
 

@@ -11,10 +11,10 @@ from pathlib import Path
 
 import numpy as np
 
-from factorgraph_cal.io import load_robot
-from factorgraph_cal.kinematics import JACOBIANS, forward_kinematics
-from factorgraph_cal.robot import cable_lengths, unwound_lengths
-from factorgraph_cal.simulate import random_poses
+from factorgraph_cal.files.io import load_robot
+from factorgraph_cal.model.kinematics import JACOBIANS, forward_kinematics
+from factorgraph_cal.model.robot import cable_lengths, unwound_lengths
+from factorgraph_cal.files.simulate import random_poses
 
 from results import write_section
 

@@ -33,11 +33,11 @@ sys.path.insert(0, str(ROOT / "tests"))
 
 from test_tracker_frame import REFERENCES, dataset, errors  # noqa: E402  (the test's data)
 
-from factorgraph_cal import consider  # noqa: E402
-from factorgraph_cal.graph import Problem  # noqa: E402
-from factorgraph_cal.io import load_robot  # noqa: E402
-from factorgraph_cal.solve import calibrate  # noqa: E402
-from factorgraph_cal.tracker_frame import in_base_frame  # noqa: E402
+from factorgraph_cal.uncertainty import consider  # noqa: E402
+from factorgraph_cal.graph.factor_graph import Problem  # noqa: E402
+from factorgraph_cal.files.io import load_robot  # noqa: E402
+from factorgraph_cal.calibration.solve import calibrate  # noqa: E402
+from factorgraph_cal.calibration.tracker_frame import in_base_frame  # noqa: E402
 
 from results import write_section  # noqa: E402
 

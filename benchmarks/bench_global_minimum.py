@@ -14,14 +14,14 @@ from pathlib import Path
 
 from scipy.stats import chi2
 
-from factorgraph_cal.graph import Problem, build_graph, initial_values
-from factorgraph_cal.identifiability import NotIdentifiable
-from factorgraph_cal.io import load_robot
-from factorgraph_cal.measurements import IDENTIFICATION
-from factorgraph_cal.level_start import SCREEN_ROTATION_SIGMA, fit_self_calibration
-from factorgraph_cal.pipeline import choose_gauges, fit, initial_poses
-from factorgraph_cal.simulate import simulate
-from factorgraph_cal.solve import calibrate, single_threaded_blas
+from factorgraph_cal.graph.factor_graph import Problem, build_graph, initial_values
+from factorgraph_cal.uncertainty.identifiability import NotIdentifiable
+from factorgraph_cal.files.io import load_robot
+from factorgraph_cal.model.measurements import IDENTIFICATION
+from factorgraph_cal.calibration.level_start import SCREEN_ROTATION_SIGMA, fit_self_calibration
+from factorgraph_cal.calibration.pipeline import choose_gauges, fit, initial_poses
+from factorgraph_cal.files.simulate import simulate
+from factorgraph_cal.calibration.solve import calibrate, single_threaded_blas
 
 from results import write_section
 
@@ -104,7 +104,7 @@ values `simulate` writes (the truth off by one draw of the stated σ), {args.see
 (p > 1e-3). *First fit alone* is the baseline, run on the same data in the same run: screening from
 FK_LS with the nominal values and least squares without the outliers, no restart. *With restart*
 is the default path: the same, then, only if that solution fails the χ² test, the same fit again
-from the level start (factorgraph_cal/level_start.py; Huber, then Cauchy if that fails too), its
+from the level start (factorgraph_cal/calibration/level_start.py; Huber, then Cauchy if that fails too), its
 robust screening with the platforms held near level (a rotation prior of σ SCREEN_ROTATION_SIGMA =
 0.05 rad, not in the least-squares solve after it), keeping the first that passes. *Restart, rotations
 free* is the restart as it was before that prior (a second baseline, same run: it reproduces this

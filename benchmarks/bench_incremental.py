@@ -32,10 +32,10 @@ from pathlib import Path
 
 import numpy as np
 
-from factorgraph_cal.incremental import IncrementalCalibration
-from factorgraph_cal.io import load_robot
-from factorgraph_cal.simulate import simulate
-from factorgraph_cal.solve import calibrate
+from factorgraph_cal.session.incremental import IncrementalCalibration
+from factorgraph_cal.files.io import load_robot
+from factorgraph_cal.files.simulate import simulate
+from factorgraph_cal.calibration.solve import calibrate
 
 from results import write_section
 
@@ -99,9 +99,9 @@ ESTIMATE_CHILD = r"""
 import json, sys, time
 from dataclasses import replace
 import numpy as np
-from factorgraph_cal.incremental import IncrementalCalibration
-from factorgraph_cal.io import load_robot
-from factorgraph_cal.simulate import simulate
+from factorgraph_cal.session.incremental import IncrementalCalibration
+from factorgraph_cal.files.io import load_robot
+from factorgraph_cal.files.simulate import simulate
 n, tail = int(sys.argv[1]), int(sys.argv[2])
 robot = replace(load_robot(sys.argv[3]), platform_mass=None)
 data = simulate(robot, configs=n, validation=0, outliers=0, seed=3)

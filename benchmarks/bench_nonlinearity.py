@@ -19,11 +19,11 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from factorgraph_cal.certify import certify  # noqa: E402
-from factorgraph_cal.io import load_robot  # noqa: E402
-from factorgraph_cal.results import write_results  # noqa: E402
-from factorgraph_cal.simulate import simulate  # noqa: E402
-from factorgraph_cal.solve import calibrate  # noqa: E402
+from factorgraph_cal.report.certify import certify  # noqa: E402
+from factorgraph_cal.files.io import load_robot  # noqa: E402
+from factorgraph_cal.calibration.results import write_results  # noqa: E402
+from factorgraph_cal.files.simulate import simulate  # noqa: E402
+from factorgraph_cal.calibration.solve import calibrate  # noqa: E402
 
 METHODS = (("wls", True), ("chi2", True), ("odr", False))
 

@@ -24,11 +24,11 @@ from pathlib import Path
 
 import numpy as np
 
-from factorgraph_cal.design import Designer, design_problem, information_factors
-from factorgraph_cal.feasibility import sample_poses, wrench_feasible
-from factorgraph_cal.io import load_robot
-from factorgraph_cal.plan import candidate_poses, make_plan
-from factorgraph_cal.robot import is_wrench_feasible
+from factorgraph_cal.design.optimal import Designer, design_problem, information_factors
+from factorgraph_cal.model.feasibility import sample_poses, wrench_feasible
+from factorgraph_cal.files.io import load_robot
+from factorgraph_cal.design.plan import candidate_poses, make_plan
+from factorgraph_cal.model.robot import is_wrench_feasible
 
 from results import median_time, write_section
 

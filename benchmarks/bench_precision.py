@@ -55,12 +55,12 @@ def run_case(method: str, self_calibration: bool, scales, seeds: int, exact: boo
     import time
     from dataclasses import replace
 
-    from factorgraph_cal.design import design_problem, predicted_covariance
-    from factorgraph_cal.design_study import measure
-    from factorgraph_cal.identifiability import NotIdentifiable
-    from factorgraph_cal.io import load_robot
-    from factorgraph_cal.plan import make_plan
-    from factorgraph_cal.solve import calibrate
+    from factorgraph_cal.design.optimal import design_problem, predicted_covariance
+    from factorgraph_cal.paper.design_study import measure
+    from factorgraph_cal.uncertainty.identifiability import NotIdentifiable
+    from factorgraph_cal.files.io import load_robot
+    from factorgraph_cal.design.plan import make_plan
+    from factorgraph_cal.calibration.solve import calibrate
 
     robot = load_robot(ROBOT)
     plan = make_plan(robot, 24, method, self_calibration, candidates=1000, seed=4, draws=0)

@@ -24,9 +24,9 @@ from pathlib import Path
 
 import numpy as np
 
-from factorgraph_cal.design_study import reported_covariances
-from factorgraph_cal.io import load_robot
-from factorgraph_cal.plan import make_plan
+from factorgraph_cal.paper.design_study import reported_covariances
+from factorgraph_cal.files.io import load_robot
+from factorgraph_cal.design.plan import make_plan
 
 from results import write_section
 

@@ -31,23 +31,23 @@ ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT / "data" / "reelax8"
 
 IMPORT = """import sys, time
-import gtsam, numpy, factorgraph_cal.solve
-from factorgraph_cal import report_worker
+import gtsam, numpy, factorgraph_cal.calibration.solve
+from factorgraph_cal.report import worker as report_worker
 t = time.process_time()
 if sys.argv[1] == "light":
     report_worker.import_matplotlib()
 else:
     import matplotlib.figure, mpl_toolkits.mplot3d
-from factorgraph_cal import report
+from factorgraph_cal.report import report
 print(time.process_time() - t)
 """
 
 FIGURES = """import gc, sys, time
-from factorgraph_cal import report_worker
+from factorgraph_cal.report import worker as report_worker
 report_worker.import_matplotlib()
 import gtsam, numpy
-from factorgraph_cal import report
-from factorgraph_cal.results import load_results
+from factorgraph_cal.report import report
+from factorgraph_cal.calibration.results import load_results
 doc = load_results(sys.argv[1])
 gc.freeze()
 variant = sys.argv[2]

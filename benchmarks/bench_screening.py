@@ -19,10 +19,10 @@ from pathlib import Path
 
 import numpy as np
 
-import factorgraph_cal.pipeline as pipeline
-from factorgraph_cal.io import load_robot
-from factorgraph_cal.simulate import simulate
-from factorgraph_cal.solve import calibrate
+import factorgraph_cal.calibration.pipeline as pipeline
+from factorgraph_cal.files.io import load_robot
+from factorgraph_cal.files.simulate import simulate
+from factorgraph_cal.calibration.solve import calibrate
 
 from results import write_section
 

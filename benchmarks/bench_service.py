@@ -35,9 +35,9 @@ import httpx
 import numpy as np
 import tomli_w
 
-from factorgraph_cal.io import load_robot, measurements_to_frame, robot_to_dict
-from factorgraph_cal.simulate import simulate
-from factorgraph_cal.store import Store
+from factorgraph_cal.files.io import load_robot, measurements_to_frame, robot_to_dict
+from factorgraph_cal.files.simulate import simulate
+from factorgraph_cal.service.store import Store
 
 from results import write_section
 

@@ -12,8 +12,8 @@ import sys
 import tempfile
 from pathlib import Path
 
-from factorgraph_cal.certify import certify
-from factorgraph_cal.trials import run_trials
+from factorgraph_cal.report.certify import certify
+from factorgraph_cal.calibration.trials import run_trials
 
 from results import median_time, write_section
 

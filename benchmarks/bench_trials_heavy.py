@@ -21,8 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-from factorgraph_cal.certify import certify, trial, trial_setup
-from factorgraph_cal.results import load_results
+from factorgraph_cal.report.certify import certify, trial, trial_setup
+from factorgraph_cal.calibration.results import load_results
 
 from results import write_section
 
@@ -51,7 +51,7 @@ def on_cluster(d, trials, workers):
 
     from distributed import Client, LocalCluster
 
-    from factorgraph_cal.trials import run_trials
+    from factorgraph_cal.calibration.trials import run_trials
 
     t0 = time.perf_counter()
     with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None, host="127.0.0.1",
@@ -84,7 +84,7 @@ def main():
         t_2, start_2, cert_2, light_2 = on_cluster(res, args.trials, 2)
     import math
 
-    from factorgraph_cal.trials import run_trials
+    from factorgraph_cal.calibration.trials import run_trials
 
     light_in = timed(lambda: run_trials(math.sqrt, [float(k) for k in range(LIGHT)]))[0]
     same = all(np.array_equal(cert_in.nees[g]["values"], c.nees[g]["values"]) for c in (cert_1, cert_2) for g in cert_in.nees)

@@ -11,21 +11,21 @@ import sys
 import types
 
 _EXPORTS = {
-    "io": ("InputError", "load_measurements", "load_references", "load_robot", "save_measurements", "save_robot"),
-    "kinematics": ("FKResult", "forward_kinematics", "forward_kinematics_nr"),
-    "measurements": ("Measurements",),
-    "robot": ("NotWrenchFeasible", "Robot", "Tensions", "Uncertainty", "Workspace", "cable_lengths", "jacobian_classical",
+    "files.io": ("InputError", "load_measurements", "load_references", "load_robot", "save_measurements", "save_robot"),
+    "model.kinematics": ("FKResult", "forward_kinematics", "forward_kinematics_nr"),
+    "model.measurements": ("Measurements",),
+    "model.robot": ("NotWrenchFeasible", "Robot", "Tensions", "Uncertainty", "Workspace", "cable_lengths", "jacobian_classical",
               "jacobian_pose3", "jacobian_rotation_vector", "tension_distribution", "wrench_matrix"),
-    "cables": ("CableProperties", "check_cables", "elastic_catenary"),
-    "certify": ("Certificate", "certify"),
-    "identifiability": ("Identifiability", "NotIdentifiable"),
-    "incremental": ("IncrementalCalibration",),
-    "covariance": ("Considered", "Covariance"),
-    "consider": ("CableParameter", "consider_covariance", "register"),
-    "results": ("SCHEMA_VERSION", "ResultsFile", "load_results", "summary", "to_json", "write_results"),
-    "simulate": ("Dataset", "simulate"),
-    "solve": ("Diagnostics", "Estimate", "Poses", "ProblemError", "Result", "Validation", "calibrate"),
-    "tracker_frame": ("TrackerFrame",),
+    "report.cables": ("CableProperties", "check_cables", "elastic_catenary"),
+    "report.certify": ("Certificate", "certify"),
+    "uncertainty.identifiability": ("Identifiability", "NotIdentifiable"),
+    "session.incremental": ("IncrementalCalibration",),
+    "uncertainty.covariance": ("Considered", "Covariance"),
+    "uncertainty.consider": ("CableParameter", "consider_covariance", "register"),
+    "calibration.results": ("SCHEMA_VERSION", "ResultsFile", "load_results", "summary", "to_json", "write_results"),
+    "files.simulate": ("Dataset", "simulate"),
+    "calibration.solve": ("Diagnostics", "Estimate", "Poses", "ProblemError", "Result", "Validation", "calibrate"),
+    "calibration.tracker_frame": ("TrackerFrame",),
 }
 """Module (in this package) → the public names it provides."""
 
@@ -60,11 +60,11 @@ def __dir__():
 class _Package(types.ModuleType):
     """This package, keeping the functions ``certify`` and ``simulate`` public under their names.
 
-    Importing the submodule ``factorgraph_cal.certify`` makes the import system set the package
+    Importing the submodule ``factorgraph_cal.report.certify`` makes the import system set the package
     attribute ``certify`` to that submodule, which would hide the function once the command line (or
     anyone) has imported the submodule. Eager imports used to overwrite it with the function; here
     the attribute takes the function of the same name whenever it is set to its submodule.
-    ``from factorgraph_cal.certify import ...`` is unaffected (it reads sys.modules).
+    ``from factorgraph_cal.report.certify import ...`` is unaffected (it reads sys.modules).
     """
 
     def __setattr__(self, name, value):

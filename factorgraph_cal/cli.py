@@ -6,7 +6,7 @@ import sys
 import time
 from pathlib import Path
 
-from .units import EXIT_BAD_INPUT, EXIT_BROKEN_PIPE, EXIT_DONE, EXIT_NOT_CERTIFIED, EXIT_NOT_CONVERGED, EXIT_NOT_IDENTIFIABLE, EXIT_REPORT_FAILED
+from .model.units import EXIT_BAD_INPUT, EXIT_BROKEN_PIPE, EXIT_DONE, EXIT_NOT_CERTIFIED, EXIT_NOT_CONVERGED, EXIT_NOT_IDENTIFIABLE, EXIT_REPORT_FAILED
 
 STARTED = time.perf_counter()
 """When the command line module was loaded: `plan` says its whole run from here (libraries, design, figures, files)."""
@@ -30,8 +30,8 @@ class UsageError(Exception):
 def _cmd_fk(args) -> int:
     import numpy as np
 
-    from .io import load_measurements, load_robot, save_poses
-    from .kinematics import forward_kinematics
+    from .files.io import load_measurements, load_robot, save_poses
+    from .model.kinematics import forward_kinematics
 
     robot = load_robot(args.robot)
     meas = load_measurements(args.measurements, robot.m, robot=robot)
@@ -55,8 +55,8 @@ def _cmd_fk(args) -> int:
 
 
 def _cmd_simulate(args) -> int:
-    from .io import load_robot
-    from .simulate import simulate, workspace_outside_frame
+    from .files.io import load_robot
+    from .files.simulate import simulate, workspace_outside_frame
 
     robot = load_robot(args.robot)
     outside = workspace_outside_frame(robot, args.workspace)
@@ -80,7 +80,7 @@ def _cmd_simulate(args) -> int:
 def _cmd_calibrate(args) -> int:
     worker = None
     if not args.no_report:  # matplotlib is imported by a child while this process imports gtsam and calibrates (report_worker.py)
-        from .report_worker import ReportWorker
+        from .report.worker import ReportWorker
 
         worker = ReportWorker.start()
     try:
@@ -91,17 +91,17 @@ def _cmd_calibrate(args) -> int:
 
 
 def _calibrate_command(args, worker) -> int:
-    from .identifiability import NotIdentifiable
-    from .io import load_measurements, load_robot
-    from .results import summary, write_results
-    from .solve import ProblemError, calibrate
+    from .uncertainty.identifiability import NotIdentifiable
+    from .files.io import load_measurements, load_robot
+    from .calibration.results import summary, write_results
+    from .calibration.solve import ProblemError, calibrate
 
     robot = load_robot(args.robot)
     meas = load_measurements(args.measurements, robot.m, robot.n_targets, robot=robot)
     estimate = estimate_groups(args.estimate)
     references = None
     if args.references:
-        from .io import load_references
+        from .files.io import load_references
 
         references = load_references(args.references, robot)
     try:
@@ -121,10 +121,10 @@ def _calibrate_command(args, worker) -> int:
     if not args.no_report:
         written = _worker_report(worker, args.out) if worker is not None else None
         if written is None:  # one core, or the worker stopped: drawn here, as before
-            from .report_worker import import_matplotlib
+            from .report.worker import import_matplotlib
 
             import_matplotlib()  # this process ends after the report: the worker's lighter import
-            from .report import write_report
+            from .report.report import write_report
 
             written = write_report(args.out)
         elif isinstance(written, str):
@@ -132,7 +132,7 @@ def _calibrate_command(args, worker) -> int:
             return EXIT_REPORT_FAILED
         print(f"wrote the report: {written[0]}")
     if not result.diagnostics.converged:
-        from .solve import LOCAL_MINIMUM
+        from .calibration.solve import LOCAL_MINIMUM
 
         local = next((w for w in result.warnings if w.startswith(LOCAL_MINIMUM)), None)
         if local is not None:  # converged where the χ² is impossible: said with what to measure
@@ -149,7 +149,7 @@ def _calibrate_command(args, worker) -> int:
 def _worker_report(worker, out):
     """The report paths from the worker, None when it gave no answer, or the error message of an
     unexpected failure in it (its InputError is raised again, as in the process)."""
-    from .report_worker import ReportFailed
+    from .report.worker import ReportFailed
 
     try:
         return worker.write(out)
@@ -158,10 +158,10 @@ def _worker_report(worker, out):
 
 
 def _cmd_report(args) -> int:
-    from .report_worker import import_matplotlib
+    from .report.worker import import_matplotlib
 
     import_matplotlib()  # this process ends after the report: the worker's lighter import
-    from .report import write_report
+    from .report.report import write_report
 
     if not (Path(args.results) / "results.json").exists():
         raise UsageError(f"{args.results}: no results.json (run `factorgraph-cal calibrate ... --out {args.results}` first)")
@@ -171,15 +171,15 @@ def _cmd_report(args) -> int:
 
 
 def _cmd_reproduce(args) -> int:
-    from .io import load_measurements, load_robot, load_truth
-    from .paper import reproduce
+    from .files.io import load_measurements, load_robot, load_truth
+    from .paper.reproduce import reproduce
 
     data = Path(args.data)
     robot = load_robot(data / "robot.toml")
     truth = load_truth(data / "truth.toml")[0] if args.seeds else None
     if args.jobs < 1:
         raise UsageError("--jobs must be at least 1")
-    from .trials import ClusterUnavailable
+    from .calibration.trials import ClusterUnavailable
 
     try:
         text = reproduce(robot, load_measurements(data / "measurements.csv", robot.m), args.out, truth, range(1, args.seeds + 1),
@@ -195,9 +195,9 @@ def _compare_cable_models(robot, meas, cable, linear_mass=None):
     """check-cables' test of the data: the inextensible, the elastic and (robot file's linear_mass, else
     an explicit --linear-mass) the catenary model calibrated on the same data, compared by AIC
     (cables.compare_cable_models), printed; None (said) where it cannot run."""
-    from .cables import compare_cable_models
-    from .identifiability import NotIdentifiable
-    from .solve import ProblemError
+    from .report.cables import compare_cable_models
+    from .uncertainty.identifiability import NotIdentifiable
+    from .calibration.solve import ProblemError
 
     stiffness = None if robot.elastic else cable.axial_stiffness
     try:
@@ -222,9 +222,9 @@ def _cmd_check_cables(args) -> int:
 
     import numpy as np
 
-    from .cables import DEFAULT_LINEAR_MASS, CableProperties, cable_verdict, check_cables, figure_cables
-    from .io import atomic_write, load_measurements, load_robot
-    from .kinematics import forward_kinematics
+    from .report.cables import DEFAULT_LINEAR_MASS, CableProperties, cable_verdict, check_cables, figure_cables
+    from .files.io import atomic_write, load_measurements, load_robot
+    from .model.kinematics import forward_kinematics
 
     robot = load_robot(args.robot)
     meas = load_measurements(args.measurements, robot.m, robot=robot)
@@ -256,7 +256,7 @@ def _cmd_check_cables(args) -> int:
     verdict = cable_verdict(check, choice)
     print(f"  verdict{'' if choice is None else f' ({choice.criterion}, lowest wins)'}: {verdict}")
     if args.out:
-        from .report import png_bytes
+        from .report.report import png_bytes
 
         out = Path(args.out)
         atomic_write(out / "cables.png", png_bytes(figure_cables(check)))
@@ -272,20 +272,20 @@ def _cmd_check_cables(args) -> int:
 
 
 def _cmd_certify(args) -> int:
-    from .certify import certify, write_certificate
+    from .report.certify import certify, write_certificate
 
     if not (Path(args.results) / "results.json").exists():
         raise UsageError(f"{args.results}: no results.json (run `factorgraph-cal calibrate ... --out {args.results}` first)")
     if args.trials < 10 or args.jobs < 1:
         raise UsageError("--trials must be at least 10 and --jobs at least 1")
     if args.notebook:  # before the Monte Carlo, not after it
-        from .notebook import NotebookUnavailable, check_packages
+        from .report.notebook import NotebookUnavailable, check_packages
 
         try:
             check_packages()
         except NotebookUnavailable as exc:
             raise UsageError(f"certify --notebook: {exc}") from None
-    from .trials import ClusterUnavailable
+    from .calibration.trials import ClusterUnavailable
 
     try:
         cert = certify(args.results, trials=args.trials, jobs=args.jobs, progress=not args.quiet, scheduler=args.scheduler,
@@ -295,7 +295,7 @@ def _cmd_certify(args) -> int:
     print(cert.table())
     print(f"wrote {write_certificate(cert, args.results)}")
     if args.notebook:  # the notebook shows this certificate: the Monte Carlo runs once
-        from .notebook import run_certification_notebook
+        from .report.notebook import run_certification_notebook
 
         path = run_certification_notebook(args.results, trials=args.trials, jobs=args.jobs, reuse_certificate=True)
         print(f"wrote the executed notebook {path}")
@@ -309,8 +309,8 @@ MIN_TOKEN = 16  # characters
 def _cmd_serve(args) -> int:
     import os
 
-    from .service import CannotListen, is_loopback, serve
-    from .store import StoreUnusable, default_path
+    from .service.app import CannotListen, is_loopback, serve
+    from .service.store import StoreUnusable, default_path
 
     token, source = os.environ.get(TOKEN_ENV), TOKEN_ENV
     if args.token_file:
@@ -340,8 +340,8 @@ def _cmd_serve(args) -> int:
 
 
 def _cmd_backup(args) -> int:
-    from .io import check_output
-    from .store import BackupFailed, StoreUnusable, backup
+    from .files.io import check_output
+    from .service.store import BackupFailed, StoreUnusable, backup
 
     check_output(args.copy, folder=False)  # a folder, or a place that cannot be written: refused before any work
     try:
@@ -355,10 +355,11 @@ def _cmd_backup(args) -> int:
 def _cmd_stream(args) -> int:
     import json
 
-    from .incremental import IncrementalCalibration
-    from .io import InputError, load_robot
-    from .rows import LineReader
-    from .solve import ProblemError
+    from .session.incremental import IncrementalCalibration
+    from .session.json_doc import estimate_json
+    from .files.io import InputError, load_robot
+    from .files.rows import LineReader
+    from .calibration.solve import ProblemError
 
     robot = load_robot(args.robot)
     estimate = estimate_groups(args.estimate)
@@ -382,14 +383,14 @@ def _cmd_stream(args) -> int:
                 print(f"error: {text}", file=sys.stderr)
             print(json.dumps({"error": str(exc)}), flush=True)
             continue
-        doc = session.to_json()
+        doc = estimate_json(session)
         if args.next and doc["identifiable"]:
             since = 0 if since is None else since + 1
             if since % args.next_every == 0:  # the first identifiable row, then every --next-every rows
                 doc["next"] = _next_poses(session, args.next)
         print(json.dumps(doc), flush=True)
     session.refine()
-    final = {**session.to_json(covariance=True), "final": True}
+    final = {**estimate_json(session, covariance=True), "final": True}
     if args.next and final["identifiable"]:
         final["next"] = _next_poses(session, args.next)
     print(json.dumps(final), flush=True)
@@ -398,24 +399,25 @@ def _cmd_stream(args) -> int:
 
 def _next_poses(session, k: int) -> dict:
     """stream's ``next``: the k poses to measure next (a design over the candidate poses), or its error."""
-    from .design import DesignError
+    from .design.optimal import DesignError
+    from .design.plan import next_best
 
     try:
-        return session.next_best(k).to_json()
+        return next_best(session, k, target_sigma=session.target_sigma).to_json()
     except DesignError as exc:
         return {"error": str(exc)}
 
 
 def _cmd_plan(args) -> int:
-    from .design import DesignError
-    from .io import load_measurements, load_robot
-    from .plan import make_plan, summary_rows, write_plan
+    from .design.optimal import DesignError
+    from .files.io import load_measurements, load_robot
+    from .design.plan import make_plan, summary_rows, write_plan
 
     robot = load_robot(args.robot)
     existing = load_measurements(args.existing, robot.m, robot=robot) if args.existing else None
     if args.jobs < 1:
         raise UsageError("--jobs must be at least 1")
-    from .trials import ClusterUnavailable, trial_client
+    from .calibration.trials import ClusterUnavailable, trial_client
 
     try:
         with trial_client(args.jobs, args.scheduler, args.scheduler_timeout) as client:  # an unreachable scheduler fails before the design
@@ -434,7 +436,7 @@ def _cmd_plan(args) -> int:
 
 
 def _cmd_import_caspr(args) -> int:
-    from .caspr import import_caspr
+    from .files.caspr import import_caspr
 
     shared: list[str] = []
     out = import_caspr(args.cables, args.out, args.bodies, args.cable_set, messages=shared)
@@ -445,8 +447,8 @@ def _cmd_import_caspr(args) -> int:
 
 
 def _cmd_export_caspr(args) -> int:
-    from .caspr import export_caspr
-    from .io import load_robot
+    from .files.caspr import export_caspr
+    from .files.io import load_robot
 
     cables, bodies = export_caspr(load_robot(args.robot), args.out)
     print(f"wrote {cables} (cable set 'calibrated') and {bodies}")
@@ -466,7 +468,7 @@ RESULTS_HELP = "results folder written by `factorgraph-cal calibrate --out` (hol
 
 def _calibration_options(p) -> None:
     """--method, --self, --robust and --estimate: shared by calibrate and stream."""
-    from .units import KERNELS, METHODS
+    from .model.units import KERNELS, METHODS
 
     p.add_argument("--method", choices=METHODS, default="odr",
                    help="wls: poses held at the tracker; odr: poses estimated with tracker priors; chi2: odr with priors on "
@@ -490,7 +492,7 @@ def estimate_groups(text: str) -> tuple[str, ...]:
 
 
 def _args_fk(p):
-    from .kinematics import JACOBIANS
+    from .model.kinematics import JACOBIANS
 
     p.add_argument("robot", help=ROBOT_HELP)
     p.add_argument("measurements", help=MEASUREMENTS_HELP)
@@ -500,7 +502,7 @@ def _args_fk(p):
 
 
 def _args_simulate(p):
-    from .simulate import SAMPLINGS
+    from .files.simulate import SAMPLINGS
 
     p.add_argument("robot", help="robot file (TOML) taken as the truth; the written robot.toml is it perturbed by its uncertainties")
     p.add_argument("--out", required=True, metavar="DIR", help="folder for robot.toml, measurements.csv and truth.toml (required)")
@@ -523,7 +525,7 @@ def _args_simulate(p):
 
 
 def _args_calibrate(p):
-    from .units import SCHEMES, TRACKER_FRAMES as FRAMES  # not solve's and tracker_frame's: parsing imports no GTSAM (report_worker.py)
+    from .model.units import SCHEMES, TRACKER_FRAMES as FRAMES  # not solve's and tracker_frame's: parsing imports no GTSAM (report_worker.py)
 
     p.add_argument("robot", help=ROBOT_HELP + "; its values are the nominal ones calibration starts from")
     p.add_argument("measurements", help=MEASUREMENTS_HELP)
@@ -549,7 +551,7 @@ def _args_reproduce(p):
                    help="also repeat the experiment on this many simulated datasets (orienting.md) and compare designed "
                         "with random poses on them (design.md); 0 skips both")
     p.add_argument("--data", default=str(Path(__file__).resolve().parents[1] / "data" / "reelax8"), help=argparse.SUPPRESS)
-    from .report_worker import cores
+    from .report.worker import cores
 
     p.add_argument("--jobs", type=int, default=cores(), metavar="J",
                    help="local Dask workers for the simulated datasets of the seed studies (default: the CPUs this process may use, "
@@ -560,7 +562,7 @@ def _args_reproduce(p):
 
 
 def _args_check_cables(p):
-    from .cables import DEFAULT_DIAMETER, DEFAULT_LINEAR_MASS, DEFAULT_YOUNGS_MODULUS
+    from .report.cables import DEFAULT_DIAMETER, DEFAULT_LINEAR_MASS, DEFAULT_YOUNGS_MODULUS
 
     p.add_argument("robot", help=ROBOT_HELP + "; platform_mass gives the tensions when the measurements have none")
     p.add_argument("measurements", help=MEASUREMENTS_HELP + "; tau_1..tau_m tensions used when present")
@@ -573,7 +575,7 @@ def _args_check_cables(p):
 
 
 def _scheduler_timeout(p):
-    from .trials import SCHEDULER_TIMEOUT
+    from .calibration.trials import SCHEDULER_TIMEOUT
 
     p.add_argument("--scheduler-timeout", type=float, default=SCHEDULER_TIMEOUT, metavar="S",
                    help=f"seconds to wait for --scheduler before it is said unreachable (default {SCHEDULER_TIMEOUT:g})")
@@ -605,8 +607,8 @@ def _args_backup(p):
 
 
 def _args_plan(p):
-    from .design import CRITERIA
-    from .graph import METHODS
+    from .design.optimal import CRITERIA
+    from .graph.factor_graph import METHODS
 
     p.add_argument("robot", help=ROBOT_HELP)
     p.add_argument("--configs", type=int, required=True, metavar="N", help="poses to plan (required)")
@@ -730,7 +732,7 @@ def main(argv=None) -> int:
     args = build_parser(command if command in COMMANDS else "").parse_args(argv)
 
     def io(name):  # io (and numpy with it) imported when needed: `serve` listens without them
-        from . import io
+        from .files import io
 
         return getattr(io, name)
 

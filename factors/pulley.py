@@ -1,5 +1,5 @@
 """Eq 1 with a cable model, one factor per configuration with all its cables: swivelling exit pulleys
-(factorgraph_cal.pulleys) and elastic cables, each optional.
+(factors.pulley_geometry) and elastic cables, each optional.
 
     e_i = L_i(T, a_i, b_i; r_i, v_i) − (ρ_i + Δl_i)(1 + τ_i / EA_i)
 
@@ -17,7 +17,7 @@ Radii and stiffness are constants unless their keys are given (the stiffness var
 units of ``stiffness_unit`` N).
 
 With cable weights w_i as well (the robot's linear_mass × g): the elastic catenary
-(factorgraph_cal.catenary), e_i = L_i + c_i − (ρ_i + Δl_i) s_i with the sag term
+(factors.catenary), e_i = L_i + c_i − (ρ_i + Δl_i) s_i with the sag term
 c_i = s_i L0_i(D_i, τ_i) − |D_i| over the chord D_i = B_i − a_i from the anchor (with a pulley, from its
 entry point F_i rather than the leaving point A_i: an approximation of relative size r/L on the
 millimetre-sized c_i, which keeps c_i independent of the radius and exactly differentiable). Every
@@ -41,12 +41,12 @@ def _skew_rows(b: np.ndarray) -> np.ndarray:
 
 def cable_paths(anchors, attachment_points, radii=None, axes=None):
     """(L, t, ∂L/∂r or None) of the cables from the anchors (…, m, 3) to the attachment points B
-    (…, m, 3): straight (eq 1) without radii, else over the pulleys (factorgraph_cal.pulleys)."""
+    (…, m, 3): straight (eq 1) without radii, else over the pulleys (factors.pulley_geometry)."""
     if radii is None:
         d = attachment_points - anchors
         L = np.sqrt((d * d).sum(axis=-1))
         return L, d / L[..., None], None
-    from factorgraph_cal.pulleys import pulley_geometry  # the pulley model: imported here to keep `factors` free of a cycle
+    from factors.pulley_geometry import pulley_geometry  # the pulley model: imported here to keep `factors` free of a cycle
 
     g = pulley_geometry(anchors, axes, radii, attachment_points)
     return g.lengths, g.directions, g.radius_derivative
@@ -58,7 +58,7 @@ def cable_model_lengths(anchors, attachment_points, radii=None, axes=None, tensi
     L, t, dL_dr = cable_paths(anchors, attachment_points, radii, axes)
     if weights is None:
         return L, t, dL_dr, None
-    from factorgraph_cal.catenary import sag_terms  # imported here to keep `factors` free of a cycle
+    from factors.catenary import sag_terms  # imported here to keep `factors` free of a cycle
 
     sag = sag_terms(attachment_points - anchors, tensions, weights, stiffness)
     return L + sag.terms, t + sag.gradient, dL_dr, sag.d_stiffness

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from factorgraph_cal.io import load_robot
-from factorgraph_cal.robot import Robot, Uncertainty
+from factorgraph_cal.files.io import load_robot
+from factorgraph_cal.model.robot import Robot, Uncertainty
 
 ROOT = Path(__file__).resolve().parents[1]
 REELAX8 = ROOT / "data" / "reelax8.toml"

@@ -6,8 +6,8 @@ import sys
 import numpy as np
 import pytest
 
-from factorgraph_cal.caspr import export_caspr, import_caspr, read_model
-from factorgraph_cal.io import InputError, load_robot, robot_to_dict
+from factorgraph_cal.files.caspr import export_caspr, import_caspr, read_model
+from factorgraph_cal.files.io import InputError, load_robot, robot_to_dict
 
 # An 8-cable spatial robot (IPAnema-like: a 4 m × 3 m × 3 m frame, anchors at its corners).
 FRAME = [(-2.0, -1.5, 3.0), (2.0, -1.5, 3.0), (2.0, 1.5, 3.0), (-2.0, 1.5, 3.0),

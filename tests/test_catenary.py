@@ -7,12 +7,12 @@ import gtsam
 import numpy as np
 import pytest
 
-from factorgraph_cal.catenary import CatenaryError, sag_terms, solve_irvine
-from factorgraph_cal.graph import elastic_sigmas
-from factorgraph_cal.kinematics import forward_kinematics
-from factorgraph_cal.robot import GRAVITY, calibration_residuals, catenary_sag, unwound_lengths
-from factorgraph_cal.simulate import random_poses, simulate
-from factorgraph_cal.solve import calibrate
+from factors.catenary import CatenaryError, sag_terms, solve_irvine
+from factorgraph_cal.graph.factor_graph import elastic_sigmas
+from factorgraph_cal.model.kinematics import forward_kinematics
+from factorgraph_cal.model.robot import GRAVITY, calibration_residuals, catenary_sag, unwound_lengths
+from factorgraph_cal.files.simulate import random_poses, simulate
+from factorgraph_cal.calibration.solve import calibrate
 from factors import cable_model_factor
 from test_elastic import JUDGED, STEEL, elastic, factor_values, robust_batch
 from test_factors import check_jacobians
@@ -61,7 +61,7 @@ def test_the_solution_satisfies_irvine_and_the_vertical_limit():
     """The end position closes to 1e-12 of the chord; a vertical cable is only stretched, by its
     tension less (rising) or more (hanging) half its own weight."""
     D, tau = chords_and_tensions()
-    from factorgraph_cal.catenary import irvine_ends
+    from factors.catenary import irvine_ends
 
     X, Z = np.hypot(D[:, 0], D[:, 1]), D[:, 2]
     sol = solve_irvine(X, Z, tau, 2.0, STEEL)
@@ -155,7 +155,7 @@ def test_ik_and_fk_of_catenary_data_round_trip():
     pose within 1e-9 m, and the straight elastic model misses it by the sag (millimetres)."""
     robot = catenary(cogiro(home=HOME))
     P, R = random_poses(robot, 20, np.random.default_rng(1), np.array([3.0, 2.0, 1.0]), 5.0)
-    from factorgraph_cal.robot import distributed_tensions
+    from factorgraph_cal.model.feasibility import distributed_tensions
 
     tau = distributed_tensions(robot, P, R)
     rho = unwound_lengths(robot, P, R, tau)
@@ -213,7 +213,7 @@ def test_catenary_calibration_recovers_the_truth():
 def test_check_cables_recommends_the_catenary_the_data_support():
     """compare_cable_models with a linear mass: the catenary on heavy-rope data; the elastic model on
     data of a rope too light to sag (1 g/m) when the robot file claims 0.2 kg/m (same poses and tensions)."""
-    from factorgraph_cal.cables import compare_cable_models
+    from factorgraph_cal.report.cables import compare_cable_models
 
     truth = catenary(cogiro(home=HOME))
     heavy = simulate(truth, configs=40, validation=8, outliers=0, seed=6, **SUSPENDED)
@@ -237,8 +237,8 @@ def test_check_cables_cli_and_the_report_carry_the_catenary(tmp_path):
 
     from conftest import run_cli
 
-    from factorgraph_cal.io import save_robot
-    from factorgraph_cal.results import write_results
+    from factorgraph_cal.files.io import save_robot
+    from factorgraph_cal.calibration.results import write_results
 
     truth = catenary(cogiro(home=HOME))
     data = simulate(truth, configs=30, validation=6, outliers=0, seed=7, **SUSPENDED)
@@ -269,7 +269,7 @@ def test_linear_mass_without_stiffness_is_said():
 
 
 def test_catenary_incremental_session_matches_batch():
-    from factorgraph_cal.incremental import IncrementalCalibration
+    from factorgraph_cal.session.incremental import IncrementalCalibration
 
     truth = catenary(cogiro(home=HOME))
     data = simulate(truth, configs=30, validation=0, outliers=0, seed=4, **SUSPENDED)

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from conftest import REELAX8, ROOT, run_cli
-from factorgraph_cal.io import load_robot
-from factorgraph_cal.simulate import simulate
+from factorgraph_cal.files.io import load_robot
+from factorgraph_cal.files.simulate import simulate
 
 DATA = ROOT / "data" / "reelax8"
 
@@ -36,9 +36,9 @@ def scaled_covariance(monkeypatch, factor):
     """certify's trials recalibrate and report their covariance × ``factor`` (as a covariance bug would)."""
     import importlib
 
-    from factorgraph_cal.covariance import Covariance
+    from factorgraph_cal.uncertainty.covariance import Covariance
 
-    certify_module = importlib.import_module("factorgraph_cal.certify")  # the module (factorgraph_cal.certify is the function)
+    certify_module = importlib.import_module("factorgraph_cal.report.certify")  # the module (factorgraph_cal.report.certify is the function)
     real = certify_module.calibrate
 
     def scaled(*args, **options):
@@ -68,7 +68,7 @@ def test_the_pooled_nees_bounds():
     test's accepted counts (two-sided at COVERAGE_ALPHA)."""
     from scipy.stats import chi2
 
-    from factorgraph_cal.certify import NEES_ALPHA, coverage_bounds, pooled_nees_bounds
+    from factorgraph_cal.report.certify import NEES_ALPHA, coverage_bounds, pooled_nees_bounds
 
     total, lo, hi = pooled_nees_bounds(np.full(60, 24.0), 24)
     assert total == 1440 and lo == pytest.approx(chi2.ppf(NEES_ALPHA / 2, 1440)) and hi == pytest.approx(chi2.ppf(1 - NEES_ALPHA / 2, 1440))
@@ -113,7 +113,7 @@ def test_the_notebook_option_runs_the_monte_carlo_once(odr_dir, monkeypatch, cap
 
     from factorgraph_cal import cli
 
-    certify_module = importlib.import_module("factorgraph_cal.certify")  # the attribute is the function certify
+    certify_module = importlib.import_module("factorgraph_cal.report.certify")  # the attribute is the function certify
 
     calls = []
     original = certify_module.certify
@@ -140,8 +140,8 @@ def test_certify_simulates_target_points_and_the_tracker_frame(tmp_path, monkeyp
     estimated targets (nominal 1 mm off) start from nominal targets drawn by their σ."""
     import importlib
 
-    from factorgraph_cal.results import write_results
-    from factorgraph_cal.solve import calibrate
+    from factorgraph_cal.calibration.results import write_results
+    from factorgraph_cal.calibration.solve import calibrate
 
     references = {"R1": [-2.0, -1.5, 0.0], "R2": [2.0, -1.5, 0.0], "R3": [0.0, 1.5, 0.0]}
     robot = load_robot(REELAX8)
@@ -156,7 +156,7 @@ def test_certify_simulates_target_points_and_the_tracker_frame(tmp_path, monkeyp
     refs = data.references if tracker_frame == "estimate" else None
     result = calibrate(data.nominal_robot, meas, robust="none", tracker_frame=tracker_frame, references=refs, estimate=estimate)
     write_results(result, tmp_path, meas)
-    certify_module = importlib.import_module("factorgraph_cal.certify")  # the module (factorgraph_cal.certify is the function)
+    certify_module = importlib.import_module("factorgraph_cal.report.certify")  # the module (factorgraph_cal.report.certify is the function)
     seen = []
     real = certify_module.calibrate
 

@@ -31,7 +31,7 @@ def test_help_imports_nothing_heavy(args):
 
 def test_importing_the_package_is_lazy_and_its_api_complete():
     code = ("import sys, factorgraph_cal as fc; assert 'gtsam' not in sys.modules and 'pandas' not in sys.modules; "
-            "import factorgraph_cal.certify, factorgraph_cal.simulate; "
+            "import factorgraph_cal.report.certify, factorgraph_cal.files.simulate; "
             "assert callable(fc.certify) and callable(fc.simulate) and callable(fc.calibrate); "
             "assert all(getattr(fc, n) is not None for n in fc.__all__)")
     run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
@@ -45,16 +45,16 @@ def test_the_report_and_the_path_from_results_json_to_the_figures_import_no_gtsa
     data = ROOT / "data" / "reelax8"
     assert run_cli("calibrate", data / "robot.toml", data / "measurements.csv", "--out", tmp_path, "--no-report").returncode == 0
     modules = imported_modules("report", str(tmp_path))
-    assert "matplotlib.figure" in modules and "factorgraph_cal.results" in modules  # it drew the report
+    assert "matplotlib.figure" in modules and "factorgraph_cal.calibration.results" in modules  # it drew the report
     assert (tmp_path / "report.html").exists()
-    assert not [m for m in modules if m.split(".")[0] in ("gtsam", "factors")]
+    assert not [m for m in modules if m.split(".")[0] == "gtsam"]
     code = ("import sys; from factorgraph_cal.cli import build_parser; "
             f"build_parser('calibrate').parse_args(['calibrate', 'r.toml', 'm.csv', '--out', 'o']); "
             "assert 'gtsam' not in sys.modules, 'parsing calibrate imported gtsam'; "
-            "import factorgraph_cal.report, factorgraph_cal.report_worker, factorgraph_cal.layout, factorgraph_cal.diagnostics; "
-            f"from factorgraph_cal.results import load_results; doc = load_results({str(tmp_path)!r}); "
-            "from factorgraph_cal import report; report.build_figures(doc, doc.directory); "
-            "assert not [m for m in sys.modules if m.split('.')[0] in ('gtsam', 'factors')], 'the report imported gtsam'")
+            "import factorgraph_cal.report.report, factorgraph_cal.report.worker, factorgraph_cal.graph.layout, factorgraph_cal.calibration.diagnostics; "
+            f"from factorgraph_cal.calibration.results import load_results; doc = load_results({str(tmp_path)!r}); "
+            "from factorgraph_cal.report import report; report.build_figures(doc, doc.directory); "
+            "assert not [m for m in sys.modules if m.split('.')[0] == 'gtsam'], 'the report imported gtsam'")
     run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert run.returncode == 0, run.stderr[-2000:]
 
@@ -94,9 +94,9 @@ def test_every_argument_is_described_with_its_default():
 
 
 def test_choices_are_the_library_constants():
-    from factorgraph_cal.graph import KERNELS, METHODS
-    from factorgraph_cal.simulate import SAMPLINGS
-    from factorgraph_cal.solve import SCHEMES
+    from factorgraph_cal.graph.factor_graph import KERNELS, METHODS
+    from factorgraph_cal.files.simulate import SAMPLINGS
+    from factorgraph_cal.calibration.solve import SCHEMES
 
     subs = _subparsers(cli.build_parser())
     for command in ("calibrate", "stream"):
@@ -108,8 +108,8 @@ def test_choices_are_the_library_constants():
 
 def test_tracker_frame_and_criterion_choices_are_the_library_constants():
     """They were literal tuples in cli.py (audit item 20)."""
-    from factorgraph_cal.design import CRITERIA
-    from factorgraph_cal.tracker_frame import FRAMES
+    from factorgraph_cal.design.optimal import CRITERIA
+    from factorgraph_cal.calibration.tracker_frame import FRAMES
 
     subs = _subparsers(cli.build_parser())
     assert {a.dest: a for a in subs["calibrate"]._actions}["tracker_frame"].choices is FRAMES
@@ -230,7 +230,7 @@ def test_an_output_that_cannot_be_written_midway_is_one_line(tmp_path):
 
 def test_output_piped_into_head_stops_quietly(tmp_path):
     """`factorgraph-cal fk … | head -1`: no BrokenPipeError traceback, the code of a process ended by SIGPIPE."""
-    from factorgraph_cal.units import EXIT_BROKEN_PIPE
+    from factorgraph_cal.model.units import EXIT_BROKEN_PIPE
 
     fk = subprocess.Popen([sys.executable, "-m", "factorgraph_cal.cli", "fk", DATA / "robot.toml", DATA / "measurements.csv",
                            "--out", tmp_path / "p.csv"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -292,8 +292,8 @@ def test_a_broken_cables_json_is_one_line_naming_file_and_key(results_dir, tmp_p
 def test_cables_json_is_read_through_a_validating_loader(tmp_path, doc, message):
     import json
 
-    from factorgraph_cal.cables import CheckFile, load_check_file
-    from factorgraph_cal.io import InputError
+    from factorgraph_cal.report.cables import CheckFile, load_check_file
+    from factorgraph_cal.files.io import InputError
 
     path = tmp_path / "cables.json"
     path.write_text(doc if isinstance(doc, str) else json.dumps(doc))
@@ -312,7 +312,7 @@ def test_fk_summary_counts_are_not_contradictory(tmp_path):
     how many to a consistent and to an inconsistent residual, then how many did not converge."""
     import numpy as np
 
-    from factorgraph_cal.kinematics import FKResult
+    from factorgraph_cal.model.kinematics import FKResult
 
     run = run_cli("fk", DATA / "robot.toml", DATA / "measurements.csv", "--out", tmp_path / "poses.csv")
     assert run.returncode == 0 and "Traceback" not in run.stderr

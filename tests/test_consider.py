@@ -11,13 +11,13 @@ import numpy as np
 import pytest
 
 from conftest import ROOT
-from factorgraph_cal import consider
-from factorgraph_cal.graph import ParameterGroup, Problem, build_graph, initial_values, parameter_information, robot_from_values
-from factorgraph_cal.io import load_measurements, load_robot
-from factorgraph_cal.measurements import IDENTIFICATION
-from factorgraph_cal.pipeline import choose_gauges, covariance, levenberg_marquardt
-from factorgraph_cal.simulate import simulate
-from factorgraph_cal.solve import calibrate
+from factorgraph_cal.uncertainty import consider
+from factorgraph_cal.graph.factor_graph import ParameterGroup, Problem, build_graph, initial_values, parameter_information, robot_from_values
+from factorgraph_cal.files.io import load_measurements, load_robot
+from factorgraph_cal.model.measurements import IDENTIFICATION
+from factorgraph_cal.calibration.pipeline import choose_gauges, covariance, levenberg_marquardt
+from factorgraph_cal.files.simulate import simulate
+from factorgraph_cal.calibration.solve import calibrate
 from test_pulleys import with_pulleys
 from truth import assert_covers, assert_does_not_cover, coverage
 
@@ -146,7 +146,7 @@ def test_results_json_records_what_was_considered(bundled, tmp_path):
     """results.json ``considered`` and load_results; a file written before it (no key) reads as none."""
     import json
 
-    from factorgraph_cal.results import load_results, summary, write_results
+    from factorgraph_cal.calibration.results import load_results, summary, write_results
 
     robot, meas = bundled
     result = calibrate(robot, meas)
@@ -166,7 +166,7 @@ def test_results_json_records_what_was_considered(bundled, tmp_path):
 def test_incremental_session_reports_the_consider_covariance(reelax8):
     """The session's σ and covariance (after refine) are batch's consider covariance; its per-update
     σ history stays the data's alone (the term is computed when σ are asked for)."""
-    from factorgraph_cal.incremental import IncrementalCalibration
+    from factorgraph_cal.session.incremental import IncrementalCalibration
 
     truth = with_attachment_sigma(reelax8, 1e-3)
     data = simulate(truth, configs=40, validation=0, outliers=0, seed=2)
@@ -185,7 +185,7 @@ def test_incremental_session_reports_the_consider_covariance(reelax8):
 @pytest.fixture(scope="module")
 def held_off_results(tmp_path_factory, reelax8):
     """A calibration of data whose attachments are off nominal by draws of their stated σ = 1 mm."""
-    from factorgraph_cal.results import write_results
+    from factorgraph_cal.calibration.results import write_results
 
     truth = with_attachment_sigma(reelax8, 1e-3)
     data = simulate(truth, configs=40, validation=0, outliers=0, seed=6)
@@ -198,7 +198,7 @@ def test_certify_passes_with_attachments_off_by_their_sigma(held_off_results, mo
     """certify's Monte Carlo draws the attachments off by their stated σ, as every other parameter:
     with the consider covariance the ellipsoids cover the truth; without it (the covariance of the
     data alone) they do not."""
-    from factorgraph_cal.certify import certify
+    from factorgraph_cal.report.certify import certify
 
     cert = certify(held_off_results, trials=40, progress=False)
     assert cert.certified, cert.table()
@@ -310,7 +310,7 @@ def test_a_given_tracker_information_replaces_the_tracker_prior(reelax8):
     """information.residual_information(tracker=…): the tracker prior's information per configuration
     (an exact Jacobian at a solution) in place of diag(σ_rot⁻², σ_pos⁻²); twice that diagonal is the
     prior of a tracker √2 times better."""
-    from factorgraph_cal import information
+    from factorgraph_cal.uncertainty import information
 
     data = simulate(reelax8, configs=6, validation=0, outliers=0, seed=2)
     meas = data.measurements

@@ -55,9 +55,9 @@ def test_the_schemas_rules_are_the_services():
     estimate are the calibration's."""
     import unicodedata
 
-    from factorgraph_cal.limits import CONFIG_ID_FORBIDDEN
-    from factorgraph_cal.pipeline import ESTIMATES
-    from factorgraph_cal.service import ESTIMATES as SERVED
+    from factorgraph_cal.files.limits import CONFIG_ID_FORBIDDEN
+    from factorgraph_cal.calibration.pipeline import ESTIMATES
+    from factorgraph_cal.service.app import ESTIMATES as SERVED
 
     import re
 

@@ -7,12 +7,13 @@ import gtsam
 import numpy as np
 import pytest
 
-from factorgraph_cal.graph import RADII, STIFFNESS, ParameterLayout, Problem, build_graph, elastic_sigmas, initial_values
-from factorgraph_cal.io import InputError, load_measurements, measurements_to_frame, save_measurements
-from factorgraph_cal.kinematics import forward_kinematics
-from factorgraph_cal.robot import cable_lengths, unwound_lengths
-from factorgraph_cal.simulate import random_poses, simulate
-from factorgraph_cal.solve import ProblemError, calibrate
+from factorgraph_cal.graph.factor_graph import RADII, STIFFNESS, Problem, build_graph, elastic_sigmas, initial_values
+from factorgraph_cal.graph.layout import ParameterLayout
+from factorgraph_cal.files.io import InputError, load_measurements, measurements_to_frame, save_measurements
+from factorgraph_cal.model.kinematics import forward_kinematics
+from factorgraph_cal.model.robot import cable_lengths, unwound_lengths
+from factorgraph_cal.files.simulate import random_poses, simulate
+from factorgraph_cal.calibration.solve import ProblemError, calibrate
 from factors import cable_model_factor, offset_value
 from test_factors import check_jacobians
 from test_pulleys import assert_batch_is_the_graph, assert_session_matches_batch, three_cables_with_wrap, with_pulleys
@@ -81,7 +82,7 @@ def test_cable_model_factor_jacobians(deg, kind):
         stiffness_unit=unit, fixed_pose=(pose.translation(), pose.rotation().matrix()) if "fixed" in kind else None)
     check_jacobians(f, values)
     if pulleys:
-        from factorgraph_cal.pulleys import pulley_geometry
+        from factors.pulley_geometry import pulley_geometry
         L = pulley_geometry(F, v, r, B_base).lengths
     else:
         L = np.linalg.norm(B_base - F, axis=1)
@@ -100,7 +101,7 @@ def test_elastic_batch_equals_the_factors(reelax8):
 def robust_batch(truth):
     """(problem, Welsch graph, its python_lm.pulley_batch, values) of 12 ODR configurations of ``truth``
     (one gross error) at their tracker poses."""
-    from factorgraph_cal.python_lm import pulley_batch
+    from factorgraph_cal.graph.python_lm import pulley_batch
 
     data = simulate(truth, configs=12, validation=0, outliers=1, seed=3)
     problem = Problem(truth, data.measurements, "odr")
@@ -304,13 +305,13 @@ def test_stiffness_estimation_recovers_the_truth(reelax8, tmp_path):
         assert result.names[-1] == "ea8" and 1e2 < result.sigma("ea1") < 0.1 * STEEL
         assert not result.warnings, result.warnings  # σ in N against the relative prior × nominal EA
         if seed == 0:
-            from factorgraph_cal.results import load_results, write_results
+            from factorgraph_cal.calibration.results import load_results, write_results
             doc = load_results(write_results(result, tmp_path / "out", data.measurements))
             assert doc.estimate == ["anchors", "offsets", "stiffness"]
             assert doc.cables[0].stiffness == pytest.approx(result.robot.stiffness[0])
             assert doc.cables[0].stiffness_sigma == pytest.approx(result.sigma("ea1"))
             assert doc.robot().stiffness[0] == pytest.approx(result.robot.stiffness[0])
-            from factorgraph_cal.results import summary
+            from factorgraph_cal.calibration.results import summary
             assert f"stiffness EA (kN): ea1 {result.robot.stiffness[0] / 1e3:.2f} ± " in summary(result)
         out.append(coverage(result, truth, ("anchors", "offsets", "stiffness")))
     assert_covers(out)
@@ -332,8 +333,8 @@ def test_elastic_calibration_is_certified(reelax8, tmp_path):
     """certify's Monte Carlo simulates elastic cables under the same tensions (measured afresh with
     σ_τ) and passes on consistent elastic data. The stiffness is held with its stated 5 % σ: each
     trial draws it from that σ, and the consider covariance carries it (issue 11 §3)."""
-    from factorgraph_cal.certify import certify
-    from factorgraph_cal.results import write_results
+    from factorgraph_cal.report.certify import certify
+    from factorgraph_cal.calibration.results import write_results
 
     truth = elastic(reelax8, STEEL, 10.0)
     data = simulate(truth, configs=50, validation=10, outliers=0, seed=5)
@@ -347,8 +348,8 @@ def test_check_cables_chooses_the_model_the_data_support(reelax8, tmp_path):
     """check-cables calibrates with each cable model and recommends the lower AIC: the elastic model
     on elastic data, the inextensible one on inextensible data (the same robot, poses and tensions);
     results.json records the model calibrated with."""
-    from factorgraph_cal.cables import compare_cable_models
-    from factorgraph_cal.results import load_results, write_results
+    from factorgraph_cal.report.cables import compare_cable_models
+    from factorgraph_cal.calibration.results import load_results, write_results
 
     truth = elastic(reelax8, STEEL, 10.0)
     stretched = simulate(truth, configs=40, validation=8, outliers=0, seed=6)
@@ -367,7 +368,7 @@ def test_report_verdict_table_carries_the_cable_model(reelax8, tmp_path):
     table carries it beside the model the calibration used."""
     from conftest import run_cli
 
-    from factorgraph_cal.results import write_results
+    from factorgraph_cal.calibration.results import write_results
 
     truth = elastic(reelax8, STEEL, 10.0)
     data = simulate(truth, configs=30, validation=6, outliers=0, seed=7)
@@ -389,9 +390,9 @@ def test_grouped_linear_system_takes_the_same_steps(reelax8, method):
     """Python-driven LM with the anchors and offsets stacked in one linear variable (one factor per
     configuration) reaches the same solution in the same iterations as with one factor per cable;
     chi2's priors on the parameters are moved onto the stacked variable."""
-    from factorgraph_cal import python_lm
-    from factorgraph_cal.graph import elimination_ordering
-    from factorgraph_cal.python_lm import GroupedSystem, pulley_batch
+    from factorgraph_cal.graph import python_lm
+    from factorgraph_cal.graph.factor_graph import elimination_ordering
+    from factorgraph_cal.graph.python_lm import GroupedSystem, pulley_batch
 
     truth = elastic(reelax8, STEEL, 10.0)
     data = simulate(truth, configs=20, validation=0, outliers=1, seed=8)

@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 
 from conftest import ROOT
-from factorgraph_cal.io import load_measurements, load_robot
-from factorgraph_cal.results import load_results, write_results
-from factorgraph_cal.solve import calibrate
+from factorgraph_cal.files.io import load_measurements, load_robot
+from factorgraph_cal.calibration.results import load_results, write_results
+from factorgraph_cal.calibration.solve import calibrate
 
 DATA = ROOT / "data" / "reelax8"
 
@@ -21,7 +21,7 @@ def odr_results(tmp_path_factory):
 
 
 def test_residuals_figure_draws_sigma_and_marks_the_removed_outliers(odr_results):
-    from factorgraph_cal.report import residuals_axes
+    from factorgraph_cal.report.report import residuals_axes
 
     doc = odr_results
     assert [o.config for o in doc.outliers] == ["c001", "c007", "c009", "c024"]  # the bundled data's four gross errors
@@ -42,7 +42,7 @@ def test_residuals_figure_draws_sigma_and_marks_the_removed_outliers(odr_results
 
 
 def test_plan_poses_figure_has_a_colour_bar_of_the_visiting_order(reelax8):
-    from factorgraph_cal.plan import figure_poses, make_plan
+    from factorgraph_cal.design.plan import figure_poses, make_plan
 
     plan = make_plan(reelax8, 6, candidates=300, draws=0)
     fig = figure_poses(plan)

@@ -8,15 +8,15 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
-from factorgraph_cal.graph import Problem, build_graph, initial_values, poses_from_values
-from factorgraph_cal.identifiability import NotIdentifiable
-from factorgraph_cal.io import load_robot
-from factorgraph_cal.kinematics import physical_position
-from factorgraph_cal.level_start import fit_self_calibration, level_start
-from factorgraph_cal.measurements import IDENTIFICATION
-from factorgraph_cal.pipeline import choose_gauges, fit, initial_poses, optimise, screen, solve_without, subset_values
-from factorgraph_cal.simulate import simulate
-from factorgraph_cal.solve import calibrate
+from factorgraph_cal.graph.factor_graph import Problem, build_graph, initial_values, poses_from_values
+from factorgraph_cal.uncertainty.identifiability import NotIdentifiable
+from factorgraph_cal.files.io import load_robot
+from factorgraph_cal.model.kinematics import physical_position
+from factorgraph_cal.calibration.level_start import fit_self_calibration, level_start
+from factorgraph_cal.model.measurements import IDENTIFICATION
+from factorgraph_cal.calibration.pipeline import choose_gauges, fit, initial_poses, optimise, screen, solve_without, subset_values
+from factorgraph_cal.files.simulate import simulate
+from factorgraph_cal.calibration.solve import calibrate
 
 from conftest import ROOT, ring_robot
 from test_suspended import HOME as SUSPENDED_HOME, TOP as SUSPENDED_TOP, cogiro

@@ -4,9 +4,10 @@ import numpy as np
 import pytest
 
 from conftest import ROOT
-from factorgraph_cal.incremental import IncrementalCalibration
-from factorgraph_cal.io import load_measurements, load_robot
-from factorgraph_cal.solve import ProblemError, calibrate
+from factorgraph_cal.session.incremental import IncrementalCalibration
+from factorgraph_cal.files.io import load_measurements, load_robot
+from factorgraph_cal.calibration.solve import ProblemError, calibrate
+from factorgraph_cal.session.json_doc import estimate_json
 
 DATA = ROOT / "data" / "reelax8"
 METHODS = [("wls", False), ("odr", False), ("chi2", False), ("wls", True), ("chi2", True)]
@@ -59,7 +60,7 @@ def test_a_session_whose_data_stop_determining_the_parameters_says_so_as_batch(d
     refuses (not identifiable, naming them); the session says the same: not identifiable, those
     parameters free, the explanation in its warnings. Before, it said identifiable and tracking with
     σ of 10⁹ m."""
-    from factorgraph_cal.identifiability import NotIdentifiable
+    from factorgraph_cal.uncertainty.identifiability import NotIdentifiable
 
     robot, meas = data
     with pytest.raises(NotIdentifiable) as refused:
@@ -71,7 +72,7 @@ def test_a_session_whose_data_stop_determining_the_parameters_says_so_as_batch(d
     assert not est.identifiable and est.robot is None and est.sigmas is None
     assert {"a4.x", "dl4"} <= set(est.free) and {"a4.x", "dl4"} <= set(refused.value.report.undetermined)
     assert "no longer determine every parameter" in est.warnings[-1] and "cannot be separated" in est.warnings[-1]
-    assert session.to_json()["cables"] is None
+    assert estimate_json(session)["cables"] is None
     # an identifiable session is untouched by the check: the same data screened (default welsch)
     screened = IncrementalCalibration(robot, method="wls", self_calibration=True)
     screened.add(meas)
@@ -84,7 +85,7 @@ def test_a_sessions_steps_run_on_one_blas_thread(data, monkeypatch):
     check's eigh took 24 ms instead of 1.3 ms on a loaded machine."""
     from threadpoolctl import threadpool_info
 
-    import factorgraph_cal.session_estimate as session_estimate
+    import factorgraph_cal.session.estimate as session_estimate
 
     seen = []
     check = session_estimate.determined
@@ -105,7 +106,7 @@ def test_an_audit_that_would_hold_out_most_configurations_takes_none_out(data, m
     """Every configuration flagged by the audit (its threshold made 0): batch's breakdown rule, none
     taken out, said once; refine still polishes to batch's estimate. Before, the audit emptied the
     graph and refine raised GTSAM's IndexError (a 500 from the service's estimate)."""
-    import factorgraph_cal.session_admission as admission
+    import factorgraph_cal.session.admission as admission
 
     robot, meas = data
     session = IncrementalCalibration(robot, method="odr")
@@ -135,7 +136,7 @@ def test_a_session_waiting_for_redundancy_lists_nothing_free():
     """WLS self-calibration: after 14 configurations every parameter is determined but there are too
     few equations to screen outliers (the session starts at 29): the session collects with no
     parameter free (it listed the 15 of an earlier count), then tracks."""
-    from factorgraph_cal.simulate import simulate
+    from factorgraph_cal.files.simulate import simulate
 
     robot = load_robot(ROOT / "data" / "reelax8.toml")
     data = simulate(robot, configs=30, validation=0, outliers=0, seed=3, sampling="border")
@@ -250,9 +251,9 @@ def test_a_session_whose_estimate_rejects_most_rows_rebuilds(monkeypatch):
     robot (before it started on the seen targets, as batch does): 24 of 30 rows held out, anchors
     up to 0.98 m off batch. That start is put back here; more than a third held out is batch's
     breakdown rule, and the session rebuilds from every row, says so, and ends on batch's estimate."""
-    import factorgraph_cal.session_lifecycle as lifecycle
-    from factorgraph_cal.pipeline import initial_poses
-    from factorgraph_cal.session_admission import Admission
+    import factorgraph_cal.session.lifecycle as lifecycle
+    from factorgraph_cal.calibration.pipeline import initial_poses
+    from factorgraph_cal.session.admission import Admission
     from test_targets import points_and_poses
 
     nominal, meas = points_and_poses(seed=5, pose_fraction=0.5)

@@ -4,10 +4,10 @@ import pandas as pd
 import pytest
 
 from conftest import REELAX8, run_cli
-from factorgraph_cal.io import (
+from factorgraph_cal.files.io import (
     InputError, load_measurements, load_robot, save_robot, save_measurements,
 )
-from factorgraph_cal.simulate import simulate
+from factorgraph_cal.files.simulate import simulate
 
 GOOD_ROBOT = REELAX8.read_text()
 
@@ -168,8 +168,8 @@ def test_known_robot_keys_cover_what_the_tool_writes(tmp_path, reelax8):
 
     import numpy as np
 
-    from factorgraph_cal.io import REQUIRED_CABLE_KEYS, ROBOT_KEYS, load_robot, robot_to_dict, save_robot
-    from factorgraph_cal.robot import Uncertainty, Workspace
+    from factorgraph_cal.files.io import REQUIRED_CABLE_KEYS, ROBOT_KEYS, load_robot, robot_to_dict, save_robot
+    from factorgraph_cal.model.robot import Uncertainty, Workspace
 
     doc = robot_to_dict(reelax8)
     assert set(doc) <= set(ROBOT_KEYS[""]) and set(doc["cables"][0]) == set(REQUIRED_CABLE_KEYS)
@@ -201,7 +201,7 @@ def test_every_problem_in_a_file_is_reported(good_csv):
 
 
 def test_problems_are_reported_up_to_a_limit(good_csv):
-    from factorgraph_cal.io import MAX_PROBLEMS
+    from factorgraph_cal.files.io import MAX_PROBLEMS
 
     _edit(good_csv, lambda f: f.assign(**{f"rho_{i}": "x" for i in range(1, 9)}))  # 8 rows × 8 cables bad
     run = run_cli("fk", REELAX8, good_csv)
@@ -242,7 +242,7 @@ def test_problems_are_listed_in_file_order(good_csv):
 def test_problems_past_the_limit_are_the_first_in_file_order(good_csv):
     """6 rows × 8 cables bad: the 20 reported are rows 1–3 (cables 1–8 each), not column rho_1's 6
     rows then rho_2's; the last line says how many there were; a blank line keeps the line numbers true."""
-    from factorgraph_cal.io import MAX_PROBLEMS
+    from factorgraph_cal.files.io import MAX_PROBLEMS
 
     _edit(good_csv, lambda f: f.assign(**{f"rho_{i}": "x" for i in range(1, 9)}))
     lines = good_csv.read_text().splitlines()

@@ -7,18 +7,16 @@ import pytest
 from scipy.stats import chi2
 
 from conftest import ROOT
-from factorgraph_cal.gauge import choose_gauge
-from factorgraph_cal.graph import (
-    ANCHORS, ATTACHMENTS, OFFSETS, ParameterLayout, Problem, anchor_key, attachment_key, build_graph, initial_values,
-    kernel_threshold, offset_key, parameter_group,
-)
-from factorgraph_cal.identifiability import NotIdentifiable
-from factorgraph_cal.io import load_robot
-from factorgraph_cal.pipeline import (
+from factorgraph_cal.graph.gauge import choose_gauge
+from factorgraph_cal.graph.layout import ANCHORS, ATTACHMENTS, ParameterLayout
+from factorgraph_cal.graph.factor_graph import OFFSETS, Problem, anchor_key, attachment_key, build_graph, initial_values, kernel_threshold, offset_key, parameter_group
+from factorgraph_cal.uncertainty.identifiability import NotIdentifiable
+from factorgraph_cal.files.io import load_robot
+from factorgraph_cal.calibration.pipeline import (
     choose_gauges, flag_outliers, initial_poses, raise_if_unidentifiable, screen, solve_without,
 )
-from factorgraph_cal.simulate import simulate
-from factorgraph_cal.solve import calibrate, single_threaded_blas
+from factorgraph_cal.files.simulate import simulate
+from factorgraph_cal.calibration.solve import calibrate, single_threaded_blas
 
 ROBOT = ROOT / "data" / "reelax8.toml"
 
@@ -147,8 +145,8 @@ def test_blas_single_threaded_inside_a_calibration():
 
 def test_an_undetermined_pose_is_named():
     """GTSAM's indeterminant-system error names a key; the message names that configuration."""
-    from factorgraph_cal.graph import CalibrationGraph, configuration_factors
-    from factorgraph_cal.identifiability import analyse
+    from factorgraph_cal.graph.factor_graph import CalibrationGraph, configuration_factors
+    from factorgraph_cal.uncertainty.identifiability import analyse
 
     data = simulate(load_robot(ROBOT), configs=12, validation=0, outliers=0, seed=2)
     problem = Problem(data.nominal_robot, data.measurements, "odr")
@@ -164,7 +162,7 @@ def test_an_undetermined_pose_is_named():
 
 def test_initial_values_and_robot_from_values_are_inverse(data):
     """Each group's Robot field goes into the graph in stored sign and comes back unchanged."""
-    from factorgraph_cal.graph import robot_from_values
+    from factorgraph_cal.graph.factor_graph import robot_from_values
 
     problem = Problem(data.nominal_robot, data.measurements, "odr", False, True)
     values = initial_values(problem, (data.measurements.tracker_positions, data.measurements.tracker_rotations))
@@ -178,7 +176,8 @@ def test_the_gtsam_free_layout_is_the_graph_s():
     """layout.py (read without GTSAM: results.json, the report) holds the factors' sign convention and
     GTSAM's keys, and graph.py re-exports it."""
     from factors import offset_value
-    from factorgraph_cal import graph, layout, units
+    from factorgraph_cal.graph import factor_graph as graph, layout
+    from factorgraph_cal.model import units
 
     assert layout.OFFSETS.sign == offset_value(1.0) == layout.OFFSET_SIGN
     assert graph.ParameterLayout is layout.ParameterLayout and graph.GROUPS is layout.GROUPS and graph.METHODS is units.METHODS

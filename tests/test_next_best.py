@@ -4,11 +4,12 @@ import httpx
 import numpy as np
 import pytest
 
-from factorgraph_cal.incremental import IncrementalCalibration
-from factorgraph_cal.io import load_measurements, load_robot
-from factorgraph_cal.robot import is_wrench_feasible, unwound_lengths
-from factorgraph_cal.session_json import estimate_json
+from factorgraph_cal.session.incremental import IncrementalCalibration
+from factorgraph_cal.files.io import load_measurements, load_robot
+from factorgraph_cal.model.robot import is_wrench_feasible, unwound_lengths
+from factorgraph_cal.session.json_doc import estimate_json
 from servers import DATA, ROBOT_TEXT, ROWS, Server
+from factorgraph_cal.design.plan import next_best
 
 CANDIDATES = 800
 
@@ -22,7 +23,7 @@ def session():
 
 
 def test_next_poses_reduce_the_uncertainty_and_are_feasible(session):
-    best = session.next_best(3, candidates=CANDIDATES)
+    best = next_best(session, 3, target_sigma=session.target_sigma, candidates=CANDIDATES)
     assert best.positions.shape == (3, 3) and best.rho.shape == (3, session.robot.m)
     robot = session.current_robot()
     np.testing.assert_allclose(best.rho, unwound_lengths(robot, best.positions, best.rotations), atol=1e-12)
@@ -39,7 +40,7 @@ def test_target_sigma_says_done(session):
     try:
         doc = estimate_json(session)
         assert doc["done"] is True and doc["target_sigma"] == 2 * worst
-        assert session.next_best(1, candidates=CANDIDATES).done is True
+        assert next_best(session, 1, target_sigma=session.target_sigma, candidates=CANDIDATES).done is True
     finally:
         session.target_sigma = 1e-3
 

@@ -9,19 +9,19 @@ import pytest
 
 from conftest import REELAX8, ring_robot, run_cli
 from factorgraph_cal.cli import main
-from factorgraph_cal.design import DesignError, design_problem, information_factors, predicted_covariance, prior_information
-from factorgraph_cal.design_study import measure, with_validation
-from factorgraph_cal.feasibility import cable_clearances, check_poses, inside_frame, sample_poses, segment_distances, wrench_feasible
-from factorgraph_cal.graph import build_graph, initial_values, parameter_information
-from factorgraph_cal.incremental import IncrementalCalibration
-from factorgraph_cal.io import load_measurements, save_measurements, save_robot
-from factorgraph_cal.measurements import IDENTIFICATION, Measurements
-from factorgraph_cal.plan import (
+from factorgraph_cal.design.optimal import DesignError, design_problem, information_factors, predicted_covariance, prior_information
+from factorgraph_cal.paper.design_study import measure, with_validation
+from factorgraph_cal.model.feasibility import cable_clearances, check_poses, inside_frame, sample_poses, segment_distances, wrench_feasible
+from factorgraph_cal.graph.factor_graph import build_graph, initial_values, parameter_information
+from factorgraph_cal.session.incremental import IncrementalCalibration
+from factorgraph_cal.files.io import load_measurements, save_measurements, save_robot
+from factorgraph_cal.model.measurements import IDENTIFICATION, Measurements
+from factorgraph_cal.design.plan import (
     MEASURED_DISTANCE, make_plan, next_best, platform_radius, pose_distances, visiting_order,
 )
-from factorgraph_cal.robot import Robot, Uncertainty, is_wrench_feasible, unwound_lengths
-from factorgraph_cal.simulate import perturb, simulate
-from factorgraph_cal.solve import calibrate
+from factorgraph_cal.model.robot import Robot, Uncertainty, is_wrench_feasible, unwound_lengths
+from factorgraph_cal.files.simulate import perturb, simulate
+from factorgraph_cal.calibration.solve import calibrate
 
 
 def gantry8() -> Robot:
@@ -314,7 +314,7 @@ def test_next_best_predicts_the_sigma_the_session_then_reports(reelax8):
     the σ the session reports once that pose is measured (an exact reading at the current estimate;
     both polished, so that iSAM2 is linearised at the estimate). The inverse of the session's consider
     covariance as the starting information, what next_best used before, is far off."""
-    from factorgraph_cal.design import Designer
+    from factorgraph_cal.design.optimal import Designer
 
     truth = replace(reelax8, uncertainty=replace(reelax8.uncertainty, attachment=1e-3))
     data = simulate(truth, configs=16, validation=0, outliers=0, seed=3)
@@ -344,7 +344,7 @@ def test_next_best_for_a_session_that_estimates_more(reelax8, case):
     from test_elastic import STEEL, elastic
     from test_pulleys import with_pulleys
 
-    from factorgraph_cal.robot import distributed_tensions
+    from factorgraph_cal.model.feasibility import distributed_tensions
 
     u = reelax8.uncertainty
     truth = {"attachments": replace(reelax8, uncertainty=replace(u, attachment=1e-3)),
@@ -394,7 +394,7 @@ def test_feasibility_follows_the_cables_off_their_pulleys(reelax8):
     clearance is that of the straight parts A_i B_i (pulleys.py), the frame check that of B_i."""
     from test_pulleys import ideal, with_pulleys
 
-    from factorgraph_cal.robot import attachment_points
+    from factorgraph_cal.model.robot import attachment_points
 
     robot = with_pulleys(reelax8, 0.05)
     P, R = sample_poses(robot.home_position(), (0.3, 0.3, 0.3), 5, 300, np.random.default_rng(11))
@@ -438,7 +438,7 @@ def test_plan_for_a_pulley_robot_uses_its_cable_model_and_predicts_calibrates_co
 def test_the_gauge_does_not_move_with_2_cm_anchor_errors(reelax8, geometry):
     """Many gauges are nearly as well conditioned (ReelAx8's best few agree to 1e-4): the best one
     changes with 2 cm anchor errors, choose_gauge's first acceptable one in a fixed order does not."""
-    from factorgraph_cal.gauge import choose_gauge, conditioning, gauge_candidates
+    from factorgraph_cal.graph.gauge import choose_gauge, conditioning, gauge_candidates
 
     anchors = (reelax8 if geometry == "reelax8" else gantry8()).anchors
     candidates = gauge_candidates(len(anchors))
@@ -481,7 +481,7 @@ def test_self_calibration_prediction_gap_is_the_linearisation_point(reelax8, met
     the stated noise; the prediction at a tenth is design.predicted_covariance at its poses), so the
     poses do not change with the scale: a re-made plan can pick other poses, and the ratio then
     compares two experiments instead of two noise levels."""
-    from factorgraph_cal.design import design_problem, predicted_covariance
+    from factorgraph_cal.design.optimal import design_problem, predicted_covariance
 
     plan = make_plan(reelax8, 24, method, True, candidates=1000, seed=4, draws=0)
     gaps = {}
@@ -509,7 +509,7 @@ def test_self_calibration_prediction_is_the_mean_over_seeds(reelax8, method, see
     zero: over seeds of data at the plan's poses, the mean reported σ is the plan's to 1 % for every
     parameter. benchmarks/bench_prediction.py over 800 seeds: within 0.2 % (WLS) and 0.03 % (χ²); WLS
     needs about 40 seeds for 1 % (its per-seed gap is 2.8 % in the median), χ² 5."""
-    from factorgraph_cal.design_study import reported_covariances
+    from factorgraph_cal.paper.design_study import reported_covariances
 
     plan = make_plan(reelax8, 24, method, True, candidates=1000, seed=4, draws=0)
     free = plan.sigma[-1] > 0
@@ -542,8 +542,8 @@ def test_a_plan_for_elastic_cables_predicts_what_calibrate_reports(reelax8, mass
     poses take the tension distribution's tensions (design.at_poses), which set the stretch on
     ∂e/∂Δl and each cable's propagated σ. Its prediction is what calibrate reports on data measured
     at those poses (ODR, to 1 %); the same poses predicted as inextensible cables miss by more."""
-    from factorgraph_cal.feasibility import least_total_tensions
-    from factorgraph_cal.robot import tension_distribution
+    from factorgraph_cal.model.feasibility import least_total_tensions
+    from factorgraph_cal.model.robot import tension_distribution
 
     truth = replace(reelax8, stiffness=np.full(reelax8.m, 9e4), platform_mass=mass, tension_max=3000.0,
                     uncertainty=replace(reelax8.uncertainty, tension=1.0))
@@ -566,9 +566,9 @@ def test_the_tension_distribution_of_a_designs_poses_is_solved_once(reelax8, mon
     """design.at_poses knows its own result by the poses its measurements keep, also where the tracker
     reads only targets (no pose to compare): information_factors and held_factors of a measured
     problem solve no tension distribution again; other poses, or other readings, are measured anew."""
-    import factorgraph_cal.feasibility as feasibility
-    from factorgraph_cal.design import at_poses, held_factors
-    from factorgraph_cal.plan import plan_centre
+    import factorgraph_cal.model.feasibility as feasibility
+    from factorgraph_cal.design.optimal import at_poses, held_factors
+    from factorgraph_cal.design.plan import plan_centre
 
     truth = replace(reelax8, stiffness=np.full(reelax8.m, 9e4), platform_mass=10.0, tension_max=3000.0, targets=0.05 * np.eye(3),
                     uncertainty=replace(reelax8.uncertainty, tension=1.0, attachment=1e-3, tracker_point=1e-5))
@@ -622,9 +622,9 @@ def test_a_plan_for_the_bundled_suspended_robot(tmp_path):
     import pandas as pd
 
     from conftest import ROOT
-    from factorgraph_cal.feasibility import frame_box
-    from factorgraph_cal.io import load_robot
-    from factorgraph_cal.rotations import quaternion_to_matrix
+    from factorgraph_cal.model.feasibility import frame_box
+    from factorgraph_cal.files.io import load_robot
+    from factorgraph_cal.model.rotations import quaternion_to_matrix
 
     robot = load_robot(ROOT / "data" / "cogirolike.toml")
     low, high = frame_box(robot)
@@ -645,7 +645,7 @@ def test_precise_encoders_are_not_called_unidentifiable(reelax8):
     10⁵ times more precise than a 1 cm prior), and this was 'not identifiable, rank 31 for 32'. They
     are determined, by their priors (identifiability.PRIOR_SHARE), so calibrate answers, with the σ
     the plan predicts (to 1 %); a direction nothing determines is still refused."""
-    from factorgraph_cal.identifiability import analyse_information
+    from factorgraph_cal.uncertainty.identifiability import analyse_information
 
     truth = scaled_noise(reelax8, 0.03)
     plan = make_plan(reelax8, 24, "chi2", True, candidates=1000, seed=4, draws=0)

@@ -8,11 +8,12 @@ import gtsam
 import numpy as np
 import pytest
 
-from factorgraph_cal import information, pose_eliminated
-from factorgraph_cal.graph import Problem, build_graph, initial_values, parameter_covariance
-from factorgraph_cal.pipeline import choose_gauges, initial_poses, levenberg_marquardt
-from factorgraph_cal.simulate import simulate
+from factorgraph_cal.uncertainty import information, pose_eliminated
+from factorgraph_cal.graph.factor_graph import Problem, build_graph, initial_values, parameter_covariance
+from factorgraph_cal.calibration.pipeline import choose_gauges, initial_poses, levenberg_marquardt
+from factorgraph_cal.files.simulate import simulate
 from test_pulleys import with_pulleys
+from factorgraph_cal.uncertainty.pose_eliminated import solution_covariance
 
 METHODS = [("odr", False), ("wls", False), ("chi2", False), ("wls", True), ("chi2", True)]
 IDS = ["odr", "wls", "chi2", "wls-self", "chi2-self"]
@@ -71,7 +72,7 @@ def test_unidentifiable_is_left_to_marginals(reelax8):
     problem, cg, values = solved(reelax8, "wls", True, True, configs=20, solve=False)
     assert pose_eliminated.covariance(problem, cg, values) is None
     with pytest.raises(RuntimeError, match="Indeterminate"):
-        cg.parameter_covariance(problem, values)
+        solution_covariance(cg, problem, values)
 
 
 def test_not_applied_where_it_does_not_compute_marginals(reelax8):
@@ -105,8 +106,8 @@ def test_consider_covariance_is_considers(reelax8, method, self_calibration):
     """With the attachments held at σ = 1 mm (a consider term larger than P_x): the covariance
     calibrate reports, from the information of the numpy covariance, is consider.consider_covariance
     on Marginals' P_x."""
-    from factorgraph_cal import consider
-    from factorgraph_cal.pipeline import covariance
+    from factorgraph_cal.uncertainty import consider
+    from factorgraph_cal.calibration.pipeline import covariance
 
     robot = replace(reelax8, uncertainty=replace(reelax8.uncertainty, attachment=1e-3))
     problem, cg, values = solved(robot, method, self_calibration, configs=30)
@@ -136,7 +137,7 @@ def test_projected_inverse_is_numpys():
 def test_a_jacobian_not_the_factors_is_left_to_marginals(reelax8, monkeypatch):
     """A cable Jacobian 1 % off the factors' (a model consider.py does not follow): the one-configuration
     check against GTSAM's linearisation refuses the numpy path, and the covariance is Marginals'."""
-    from factorgraph_cal import consider
+    from factorgraph_cal.uncertainty import consider
 
     problem, cg, values = solved(reelax8, "odr", False)
     P, R = consider.solution_poses(problem, values)
@@ -146,7 +147,7 @@ def test_a_jacobian_not_the_factors_is_left_to_marginals(reelax8, monkeypatch):
     offsets = consider.CABLE_PARAMETERS["offsets"]
     monkeypatch.setitem(consider.CABLE_PARAMETERS, "offsets", replace(offsets, jacobian=lambda *a: 1.01 * offsets.jacobian(*a)))
     assert pose_eliminated.covariance(problem, cg, values) is None
-    np.testing.assert_array_equal(cg.parameter_covariance(problem, values), parameter_covariance(problem, cg.graph, values))
+    np.testing.assert_array_equal(solution_covariance(cg, problem, values), parameter_covariance(problem, cg.graph, values))
 
 
 @pytest.mark.parametrize("case", ["some without a tracker pose", "every one with one", "self-calibration"])
@@ -156,7 +157,7 @@ def test_fast_graph_and_initial_values_are_the_factor_by_factor_ones(reelax8, ca
     at the tracker pose shares its prior's Pose3) give, bit for bit, what configuration_factors and a
     Pose3 per configuration give; configurations without a tracker pose included (no prior, and their
     start made from the arrays)."""
-    from factorgraph_cal.graph import OFFSETS, configuration_factors, pose_key, pose_keys
+    from factorgraph_cal.graph.factor_graph import OFFSETS, configuration_factors, pose_key, pose_keys
 
     data = simulate(reelax8, configs=12, validation=0, outliers=0, seed=4)
     meas = data.measurements
@@ -193,7 +194,7 @@ def test_fast_graph_and_initial_values_are_the_factor_by_factor_ones(reelax8, ca
 def test_reused_directions_are_the_directions(reelax8):
     """robot.reused_directions: the same (robot, P, R) objects give the same read-only array, equal to
     model_directions outside it; other objects (equal contents or not) are computed anew; none is kept after."""
-    from factorgraph_cal.robot import model_directions, reused_directions
+    from factorgraph_cal.model.robot import model_directions, reused_directions
 
     data = simulate(reelax8, configs=5, validation=0, outliers=0, seed=1)
     P, R = data.measurements.tracker_positions, data.measurements.tracker_rotations
@@ -226,11 +227,11 @@ def test_eliminated_identifiability_is_the_covariances(reelax8, method, self_cal
     (identifiability.analyse) to 1e-8, and the verdict, rank and base parameters analyse_information
     gave on the inverse of that covariance, whose round trip loses the weakest directions' last
     digits (WLS self-calibration, condition number 1e4: 6e-5 relative); every method variant."""
-    from factorgraph_cal.graph import parameter_factor_information
-    from factorgraph_cal.identifiability import analyse, analyse_eliminated, analyse_information
+    from factorgraph_cal.graph.factor_graph import parameter_factor_information
+    from factorgraph_cal.uncertainty.identifiability import analyse, analyse_eliminated, analyse_information
 
     problem, cg, values = solved(reelax8, method, self_calibration, configs=30)
-    P_x = cg.parameter_covariance(problem, values)
+    P_x = solution_covariance(cg, problem, values)
     eliminated = cg.eliminated_information_at(values)
     assert eliminated is not None  # the numpy path was taken
     prior = parameter_factor_information(problem, cg, values, skip=cg.gauge_factors)
@@ -248,8 +249,8 @@ def test_eliminated_identifiability_names_what_is_not_identifiable(reelax8):
     """Attachments from 20 configurations' cable lengths alone: the information eliminated_information
     computes (Marginals then decides the covariance) is called unidentifiable by analyse_eliminated
     with the rank, the combinations and the words of GTSAM's linearisation (identifiability.analyse)."""
-    from factorgraph_cal.graph import parameter_factor_information
-    from factorgraph_cal.identifiability import analyse, analyse_eliminated
+    from factorgraph_cal.graph.factor_graph import parameter_factor_information
+    from factorgraph_cal.uncertainty.identifiability import analyse, analyse_eliminated
 
     problem, cg, values = solved(reelax8, "wls", True, True, configs=20, solve=False)
     eliminated, _ = pose_eliminated.eliminated_information(problem, cg, values)

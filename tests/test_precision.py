@@ -23,10 +23,10 @@ import pytest
 from test_plan import make_plan, measure, scaled_noise
 from truth import assert_covers, coverage
 
-from factorgraph_cal.design import design_problem, predicted_covariance
-from factorgraph_cal.identifiability import NotIdentifiable
-from factorgraph_cal.simulate import simulate
-from factorgraph_cal.solve import calibrate
+from factorgraph_cal.design.optimal import design_problem, predicted_covariance
+from factorgraph_cal.uncertainty.identifiability import NotIdentifiable
+from factorgraph_cal.files.simulate import simulate
+from factorgraph_cal.calibration.solve import calibrate
 
 SCALE = 0.01  # σ_ρ = 1 µm, tracker 0.5 µm and 1.5 µrad
 
@@ -74,9 +74,9 @@ def test_odr_from_um_sensors_is_the_plans(reelax8):
 def test_marginals_is_conditioned_on_the_gauge_as_the_numpy_covariance(reelax8, plans):
     """gtsam.Marginals (graph.parameter_covariance, the path of robust graphs, targets …) and the numpy
     covariance give the same P_x with the held components exactly held, at µm encoders too."""
-    from factorgraph_cal import solve
-    from factorgraph_cal.graph import parameter_covariance
-    from factorgraph_cal.pose_eliminated import covariance
+    from factorgraph_cal.calibration import solve
+    from factorgraph_cal.graph.factor_graph import parameter_covariance
+    from factorgraph_cal.uncertainty.pose_eliminated import covariance
 
     seen = {}
     original = solve.covariance
@@ -116,7 +116,7 @@ def test_chi2_from_um_encoders_where_marginals_computes_the_covariance(reelax8, 
     gtsam.Marginals' unscaled Cholesky calls the χ² graph indeterminate from 0.03× on; the parameters'
     information from the same elimination, inverted Jacobi-scaled (graph.free_information_inverse),
     answers with the plan's σ."""
-    from factorgraph_cal import pose_eliminated
+    from factorgraph_cal.uncertainty import pose_eliminated
 
     monkeypatch.setattr(pose_eliminated, "applies", lambda problem, cg: False)
     result, predicted = precise_calibration(reelax8, plans["chi2"], "chi2")
@@ -143,7 +143,7 @@ def test_chi2_from_sub_um_encoders_converges_to_the_optimum(reelax8, plans):
     along its rotation leaves the rigid-motion orbit by ½ |a| ω², which the encoders' information caps
     (QR from the start crept too: 145 iterations). A frame step (pipeline.FrameStep) after
     CREEP_ITERATIONS moves the frame there at once: converged in 27 (256 before)."""
-    from factorgraph_cal.pipeline import CREEP_ITERATIONS
+    from factorgraph_cal.calibration.pipeline import CREEP_ITERATIONS
 
     result, predicted = precise_calibration(reelax8, plans["chi2"], "chi2", scale=0.003)
     assert result.diagnostics.converged
@@ -160,7 +160,7 @@ def test_an_incremental_session_from_um_encoders_reports_batch_s_sigma(reelax8, 
     WLS: the session's data covariance is conditioned on the gauge as batch's (it was 5× off: the
     gauge priors' variance times Λxc, as in batch before). χ²: iSAM2's Cholesky calls the system
     indeterminate at the bootstrap; the session switches to QR and says so (it stayed collecting)."""
-    from factorgraph_cal.incremental import IncrementalCalibration
+    from factorgraph_cal.session.incremental import IncrementalCalibration
 
     plan = make_plan(reelax8, 40, method, True, candidates=1000, seed=4, draws=0)
     truth = scaled_noise(reelax8, SCALE)
@@ -184,8 +184,8 @@ def test_frame_curvature_is_the_second_moment_of_a_rotation_of_the_frame(reelax8
     """consider.frame_curvature against a Monte Carlo of exact rotations: the anchors' covariance of a
     frame whose rotation ω (about the anchors' centroid) has covariance Σ_ω gives E[b bᵀ] of
     b_i = R(ω) r_i − r_i − ω×r_i, the part of a rotation its tangent leaves out (mean included)."""
-    from factorgraph_cal.consider import frame_curvature, frame_tangent
-    from factorgraph_cal.rotations import rotvec_to_matrix
+    from factorgraph_cal.uncertainty.consider import frame_curvature, frame_tangent
+    from factorgraph_cal.model.rotations import rotvec_to_matrix
 
     problem = design_problem(reelax8, "chi2", True)
     m, p = reelax8.m, len(problem.parameter_names())
@@ -233,8 +233,8 @@ def test_a_frame_step_moves_the_frame_to_the_priors_and_leaves_the_cable_factors
     tracker (ODR) or a gauge (WLS self-calibration) fixes the frame: no frame step there."""
     import gtsam
 
-    from factorgraph_cal.graph import anchor_key, build_graph, initial_values, pose_key
-    from factorgraph_cal.pipeline import calibration_problem, frame_step
+    from factorgraph_cal.graph.factor_graph import anchor_key, build_graph, initial_values, pose_key
+    from factorgraph_cal.calibration.pipeline import calibration_problem, frame_step
 
     truth, plan = scaled_noise(reelax8, 0.003), plans["chi2"]
     meas = measure(truth, plan.positions, plan.rotations, np.random.default_rng(1), [f"d{k}" for k in range(len(plan.positions))])
@@ -272,8 +272,8 @@ def test_chi2_consider_term_at_0_1_um_is_the_plans_and_the_exact_one(reelax8, ch
     the plan a consider σ of 33 mm for a1.x (0.26 mm exact) and calibrate 9.2 mm beside the plan's
     35 mm (σ 0.23–0.27 of the plan's). consider.frame_projection: the plan is the exact form, and
     calibrate is the plan."""
-    from factorgraph_cal import design
-    from factorgraph_cal.consider import frame_curvature, frame_tangent
+    from factorgraph_cal.design import optimal as design
+    from factorgraph_cal.uncertainty.consider import frame_curvature, frame_tangent
 
     plan, truth = chi2_plan40, scaled_noise(reelax8, 0.001)
     problem = design_problem(truth, "chi2", True)

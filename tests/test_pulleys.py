@@ -7,15 +7,15 @@ import numpy as np
 import pytest
 
 from conftest import REELAX8
-from factorgraph_cal.graph import Problem, build_graph, initial_values
-from factorgraph_cal.incremental import IncrementalCalibration
-from factorgraph_cal.io import load_robot
-from factorgraph_cal.kinematics import forward_kinematics
-from factorgraph_cal.measurements import IDENTIFICATION
-from factorgraph_cal.pulleys import pulley_geometry
-from factorgraph_cal.robot import cable_lengths, jacobian_pose3, unwound_lengths, wrench_matrix
-from factorgraph_cal.simulate import random_poses, simulate
-from factorgraph_cal.solve import calibrate
+from factorgraph_cal.graph.factor_graph import Problem, build_graph, initial_values
+from factorgraph_cal.session.incremental import IncrementalCalibration
+from factorgraph_cal.files.io import load_robot
+from factorgraph_cal.model.kinematics import forward_kinematics
+from factorgraph_cal.model.measurements import IDENTIFICATION
+from factors.pulley_geometry import pulley_geometry
+from factorgraph_cal.model.robot import cable_lengths, jacobian_pose3, unwound_lengths, wrench_matrix
+from factorgraph_cal.files.simulate import random_poses, simulate
+from factorgraph_cal.calibration.solve import calibrate
 from factors import offset_value, pulley_configuration_factor
 from test_factors import check_jacobians
 from truth import assert_covers, assert_does_not_cover, coverage
@@ -298,7 +298,7 @@ def test_bundled_robot_has_no_pulleys():
 def test_batched_pulley_factors_equal_the_factors(reelax8, kernel):
     """Python-driven LM evaluates the pulley factors in one vectorised batch: the same error and the
     same whitened linear system as the graph's own factors (robust reweighting included)."""
-    from factorgraph_cal.python_lm import pulley_batch
+    from factorgraph_cal.graph.python_lm import pulley_batch
 
     truth = with_pulleys(reelax8, 0.05)
     data = simulate(truth, configs=15, validation=0, outliers=1, seed=7)
@@ -311,8 +311,8 @@ def test_batched_pulley_factors_equal_the_factors(reelax8, kernel):
 
 def assert_batch_is_the_graph(cg, batch, values):
     """The Python-driven batch gives the graph's error and the same normal equations at ``values``."""
-    from factorgraph_cal.graph import elimination_ordering
-    from factorgraph_cal.python_lm import BatchedGraph
+    from factorgraph_cal.graph.factor_graph import elimination_ordering
+    from factorgraph_cal.graph.python_lm import BatchedGraph
 
     split = BatchedGraph(cg.graph, batch)
     assert split.error(values) == pytest.approx(cg.graph.error(values), rel=1e-12)
@@ -325,7 +325,7 @@ def assert_batch_is_the_graph(cg, batch, values):
 
 def test_check_cables_follows_the_cable_off_its_pulley(reelax8):
     """Stretch over the whole length (wrap included), sag on the straight part from A to B."""
-    from factorgraph_cal.cables import CableProperties, check_cables, elastic_catenary
+    from factorgraph_cal.report.cables import CableProperties, check_cables, elastic_catenary
 
     robot = with_pulleys(reelax8, 0.05)
     data = simulate(robot, configs=3, validation=0, outliers=0, seed=2)
@@ -343,7 +343,7 @@ def test_target_points_on_a_pulley_robot():
     path: the pulley model covers the truth (≥ 95 % inside 3σ and joint NEES ≤ 1.5 per dimension on
     average) without a warning; the ideal model on the same points fails both and χ² warns."""
     from test_targets import robot_text
-    from factorgraph_cal.io import robot_from_toml
+    from factorgraph_cal.files.io import robot_from_toml
 
     truth = with_pulleys(robot_from_toml(robot_text(), "r.toml"), 0.03)
     ours, theirs = [], []

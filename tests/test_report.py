@@ -8,11 +8,11 @@ import matplotlib.image
 import pytest
 
 from conftest import ROOT, run_cli
-from factorgraph_cal.io import load_measurements, load_robot
-from factorgraph_cal.paper import reproduce
-from factorgraph_cal.report import write_report
-from factorgraph_cal.results import write_results
-from factorgraph_cal.solve import calibrate
+from factorgraph_cal.files.io import load_measurements, load_robot
+from factorgraph_cal.paper.reproduce import reproduce
+from factorgraph_cal.report.report import write_report
+from factorgraph_cal.calibration.results import write_results
+from factorgraph_cal.calibration.solve import calibrate
 
 DATA = ROOT / "data" / "reelax8"
 SECTIONS = ["Summary", "Verdicts", "Warnings", "Errors", "Parameters", "Identifiability", "Figures", "How to read this report"]
@@ -98,7 +98,7 @@ def test_figures_4_and_5_show_a_curve_that_coincides_with_another():
 
     import numpy as np
 
-    from factorgraph_cal.paper import figure_pairs
+    from factorgraph_cal.paper.tables import figure_pairs
 
     errors = lambda v: SimpleNamespace(positioning=np.array(v), pairs=[("c1", "c2"), ("c1", "c3"), ("c2", "c3")])
     same, other = [0.1, 0.2, 0.05], [0.3, 0.1, 0.2]
@@ -174,9 +174,9 @@ def test_the_3d_figure_draws_the_exit_pulleys_in_their_cable_planes(results_dir,
 
     import numpy as np
 
-    from factorgraph_cal.io import save_robot
-    from factorgraph_cal.report import figure_robot, pulley_outlines
-    from factorgraph_cal.results import load_results
+    from factorgraph_cal.files.io import save_robot
+    from factorgraph_cal.report.report import figure_robot, pulley_outlines
+    from factorgraph_cal.calibration.results import load_results
 
     folder = tmp_path / "pulleys"
     shutil.copytree(results_dir, folder)
@@ -206,7 +206,7 @@ def test_the_sigma_history_of_a_session_that_estimates_radii_and_stiffness():
     KeyError for pulley radii), draws the lengths in mm and says the stiffness (N) is not drawn."""
     import numpy as np
 
-    from factorgraph_cal.report import figure_sigma_history
+    from factorgraph_cal.report.report import figure_sigma_history
 
     names = ["a1.x", "a1.y", "a1.z", "dl1", "r1", "ea1"]
     sigma = np.array([3e-3, 3e-3, 3e-3, 2e-3, 1e-3, 5e3])

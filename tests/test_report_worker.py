@@ -12,8 +12,9 @@ import time
 import pytest
 
 from conftest import ROOT
-from factorgraph_cal import cli, report, report_worker
-from factorgraph_cal.io import InputError
+from factorgraph_cal import cli
+from factorgraph_cal.report import report, worker as report_worker
+from factorgraph_cal.files.io import InputError
 
 DATA = ROOT / "data" / "reelax8"
 PARENT = os.getpid()
@@ -135,10 +136,10 @@ def test_a_drawing_child_that_dies_leaves_its_figures_to_the_worker(tmp_path, wo
 
 
 DRAW = """import sys
-from factorgraph_cal import report_worker
+from factorgraph_cal.report import worker as report_worker
 if sys.argv[2] == "worker":
     report_worker.import_matplotlib()
-from factorgraph_cal import report
+from factorgraph_cal.report import report
 from matplotlib.lines import Line2D
 report.write_report(sys.argv[1])
 print("Supported properties" in (Line2D.set.__doc__ or ""))
@@ -192,7 +193,7 @@ def test_a_calibration_that_fails_once_the_drawing_children_wait_leaves_no_child
         return recording
 
     monkeypatch.setattr(report_worker, "draw_elsewhere", draw_elsewhere)
-    from factorgraph_cal import io
+    from factorgraph_cal.files import io
 
     def load_measurements(*a, **k):  # fails once the drawing child is waiting
         deadline = time.monotonic() + 60
@@ -229,7 +230,7 @@ def hook(event, args):  # inherited by the forked worker and its drawing child: 
         for name in {args[0].split(".")[0]} | ({"gtsam"} if "gtsam" in sys.modules else set()):
             open(os.path.join(marks, name), "w").close()
 sys.addaudithook(hook)
-from factorgraph_cal import report_worker
+from factorgraph_cal.report import worker as report_worker
 assert report_worker.cores() >= 2
 from factorgraph_cal.cli import main
 sys.exit(main(sys.argv[2:]))

@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 
 from conftest import ROOT
-from factorgraph_cal.io import load_measurements, load_robot
-from factorgraph_cal.results import fit_warnings, prior_sigma, summary
-from factorgraph_cal.solve import calibrate
+from factorgraph_cal.files.io import load_measurements, load_robot
+from factorgraph_cal.calibration.results import fit_warnings, prior_sigma, summary
+from factorgraph_cal.calibration.solve import calibrate
 
 DATA = ROOT / "data" / "reelax8"
 
@@ -68,7 +68,7 @@ def test_summary_columns_hold_four_digit_millimetres(odr):
 def test_every_results_json_key_is_documented_in_the_readme(self_wls):
     import re
 
-    from factorgraph_cal.results import to_json
+    from factorgraph_cal.calibration.results import to_json
 
     from doc_pages import section
 
@@ -87,7 +87,7 @@ def test_results_json_round_trips_through_the_typed_loader(self_wls, data, tmp_p
     """write_results → load_results gives back what the Result holds, typed."""
     import json
 
-    from factorgraph_cal.results import SCHEMA_VERSION, ResultsFile, load_results, write_results
+    from factorgraph_cal.calibration.results import SCHEMA_VERSION, ResultsFile, load_results, write_results
 
     write_results(self_wls, tmp_path, data[1])
     assert json.loads((tmp_path / "results.json").read_text())["schema_version"] == SCHEMA_VERSION == 1
@@ -126,8 +126,8 @@ def _rewrite(directory, change):
 
 
 def test_a_newer_or_missing_schema_version_is_refused_in_one_line(odr, tmp_path):
-    from factorgraph_cal.io import InputError
-    from factorgraph_cal.results import load_results, write_results
+    from factorgraph_cal.files.io import InputError
+    from factorgraph_cal.calibration.results import load_results, write_results
 
     write_results(odr, tmp_path)
     path = _rewrite(tmp_path, lambda d: d.update(schema_version=99))
@@ -141,8 +141,8 @@ def test_a_newer_or_missing_schema_version_is_refused_in_one_line(odr, tmp_path)
 
 
 def test_a_missing_key_is_named(odr, tmp_path):
-    from factorgraph_cal.io import InputError
-    from factorgraph_cal.results import load_results, write_results
+    from factorgraph_cal.files.io import InputError
+    from factorgraph_cal.calibration.results import load_results, write_results
 
     write_results(odr, tmp_path)
     path = _rewrite(tmp_path, lambda d: d["residuals"]["identification"].pop("final_mean"))
@@ -193,8 +193,8 @@ WRONG_VALUES = [  # (change, the key named, the reason given)
 def test_a_value_of_the_wrong_type_or_shape_is_named_in_one_line(odr, tmp_path, change, key, reason):
     """Audit 17 Dec item 2: the typed loader checks what it reads (numbers are numbers, arrays have
     the shape of m cables, names match), so a wrong value is one line naming the file and the key."""
-    from factorgraph_cal.io import InputError
-    from factorgraph_cal.results import load_results, write_results
+    from factorgraph_cal.files.io import InputError
+    from factorgraph_cal.calibration.results import load_results, write_results
 
     write_results(odr, tmp_path)
     assert load_results(tmp_path).chi2.dof == odr.diagnostics.dof  # the file as written loads
@@ -209,7 +209,7 @@ def test_report_and_certify_of_a_wrong_value_exit_2_with_one_line(odr, data, tmp
     """`certify` crashed on chi2.value = "abc" (a format code applied to a string) and `report`
     accepted it silently: both now say which key of which file, on one line, exit 2, write nothing."""
     from factorgraph_cal import cli
-    from factorgraph_cal.results import write_results
+    from factorgraph_cal.calibration.results import write_results
 
     write_results(odr, tmp_path, data[1])
     path = _rewrite(tmp_path, _set(["chi2", "value"], "abc"))
@@ -224,7 +224,7 @@ def test_certify_of_poses_that_do_not_match_exits_2_with_one_line(odr, data, tmp
     """certify reads DIR/poses.csv at the identification configurations of results.json: a missing
     file or configuration is one line naming poses.csv (it was a pandas KeyError traceback)."""
     from factorgraph_cal import cli
-    from factorgraph_cal.results import write_results
+    from factorgraph_cal.calibration.results import write_results
 
     write_results(odr, tmp_path, data[1])
     poses = tmp_path / "poses.csv"
@@ -242,7 +242,7 @@ def test_validation_fk_to_an_inconsistent_residual_is_counted_apart_and_recorded
     """Issue 11 §4: FK_LS that converges to a residual inconsistent with σ_cable_length is counted apart,
     in the Result, the summary and results.json. The bundled nominal offsets are centimetres off, so
     FK with the nominal parameters fits no validation configuration; with the identified ones every one."""
-    from factorgraph_cal.results import load_results, write_results
+    from factorgraph_cal.calibration.results import load_results, write_results
 
     v = odr.validation
     assert v.fk_inconsistent_initial == list(v.ids) and v.fk_inconsistent_final == []

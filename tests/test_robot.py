@@ -4,7 +4,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from conftest import random_pose, ring_robot
-from factorgraph_cal.robot import (
+from factorgraph_cal.model.robot import (
     NotWrenchFeasible, cable_lengths, jacobian_classical, jacobian_pose3, jacobian_rotation_vector,
     tension_distribution, weight_wrench, wrench_matrix,
 )

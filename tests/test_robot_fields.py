@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from conftest import run_cli
-from factorgraph_cal.io import InputError, load_robot, save_robot
+from factorgraph_cal.files.io import InputError, load_robot, save_robot
 
 
 def cables(n=6, extra=None):

@@ -8,9 +8,9 @@ import gtsam
 import numpy as np
 import pytest
 
-from factorgraph_cal.graph import OUTLIER_WEIGHT, kernel_threshold, robust_noise, shifted_welsch
-from factorgraph_cal.simulate import simulate
-from factorgraph_cal.solve import calibrate
+from factorgraph_cal.graph.factor_graph import OUTLIER_WEIGHT, kernel_threshold, robust_noise, shifted_welsch
+from factorgraph_cal.files.simulate import simulate
+from factorgraph_cal.calibration.solve import calibrate
 
 
 def _weights(dim: int, noise, n: int = 4000, seed: int = 0) -> np.ndarray:
@@ -62,7 +62,7 @@ def test_clean_data_are_answered_by_least_squares_without_screening(reelax8, mon
     """pipeline.least_squares_first: least squares on all the data passes the χ² test and flags
     nothing, so no robust solve runs and the answer is --robust none's; the screening, forced, would
     have confirmed it (the same estimate, nothing flagged)."""
-    import factorgraph_cal.pipeline as pipeline
+    import factorgraph_cal.calibration.pipeline as pipeline
 
     data = simulate(reelax8, outliers=0, seed=3)
     quick = calibrate(data.nominal_robot, data.measurements, method="odr")
@@ -89,7 +89,7 @@ def test_a_flagged_configuration_that_fails_the_innovation_test_is_screened(reel
     """A 1 mm (10 σ) error on one cable: χ² on all the data still passes, least squares flags the
     configuration, it fails the innovation test against the solution without it, so the screening
     runs and keeps it out, as the screening alone does (same outliers, same χ²)."""
-    import factorgraph_cal.pipeline as pipeline
+    import factorgraph_cal.calibration.pipeline as pipeline
 
     data = simulate(reelax8, outliers=0, seed=3)
     rho = data.measurements.rho.copy()

@@ -10,8 +10,8 @@ from scipy.spatial.transform import Rotation
 from scipy.stats import chi2
 
 from conftest import ROOT
-from factorgraph_cal import chisquare, rotations
-from factorgraph_cal.identifiability import pivot_order
+from factorgraph_cal.model import chisquare, rotations
+from factorgraph_cal.uncertainty.identifiability import pivot_order
 
 
 @pytest.fixture(scope="module")

@@ -12,8 +12,8 @@ import httpx
 import numpy as np
 import pytest
 
-from factorgraph_cal.io import load_measurements, load_robot
-from factorgraph_cal.solve import calibrate
+from factorgraph_cal.files.io import load_measurements, load_robot
+from factorgraph_cal.calibration.solve import calibrate
 from servers import DATA, ROBOT_TEXT, ROWS, Server
 
 
@@ -418,8 +418,8 @@ def test_a_session_still_rebuilding_answers_503_with_retry_after(tmp_path, monke
     request when no background rebuild runs; a request that cannot get the session in time is 503."""
     from fastapi.testclient import TestClient
 
-    from factorgraph_cal import service
-    from factorgraph_cal.store import Store
+    from factorgraph_cal.service import app as service
+    from factorgraph_cal.service.store import Store
 
     store = Store(tmp_path / "store.sqlite")
     store.add_session("s1", ROBOT_TEXT, {"method": "odr", "self_calibration": False, "robust": "welsch",
@@ -471,7 +471,7 @@ def test_session_and_configuration_limits_answer_409_and_store_nothing_more(tmp_
     are the same code path): the request past a limit gets 409 naming it, and the store is unchanged."""
     from fastapi.testclient import TestClient
 
-    from factorgraph_cal import service
+    from factorgraph_cal.service import app as service
 
     monkeypatch.setattr(service, "MAX_SESSIONS", 2)
     monkeypatch.setattr(service, "MAX_CONFIGURATIONS", 3)
@@ -560,7 +560,7 @@ def test_an_unexpected_exception_is_a_json_500_and_the_store_failures_507_and_50
     keeps writing, and a remount read-only is refused while it is open; so 503 is tested here.)"""
     from fastapi.testclient import TestClient
 
-    from factorgraph_cal import service
+    from factorgraph_cal.service import app as service
 
     app = service.create_app(tmp_path / "store.sqlite", rebuild=False)
     store = app.state.store
@@ -639,7 +639,7 @@ def test_unknown_options_loose_booleans_and_numbers_that_are_not_plain_decimals_
 def test_a_csv_file_reads_numbers_as_the_service_does(tmp_path):
     """The one number parser: a measurements file's '1_9', full-width digits and 5e-324 are refused,
     each naming the file, row, line and column."""
-    from factorgraph_cal.io import InputError
+    from factorgraph_cal.files.io import InputError
 
     robot = load_robot(DATA / "robot.toml")
     lines = (DATA / "measurements.csv").read_text().splitlines()
@@ -694,7 +694,7 @@ def test_a_wildcard_bind_with_a_token_answers_to_this_machines_addresses(tmp_pat
     import ipaddress
     import socket
 
-    from factorgraph_cal.service import allowed_hosts
+    from factorgraph_cal.service.app import allowed_hosts
 
     lines = open("/proc/net/fib_trie").read().splitlines()  # the kernel's local IPv4 addresses, independent of the service's ioctl
     own = {lines[k - 1].split()[-1] for k, line in enumerate(lines) if line.strip() == "/32 host LOCAL"}

@@ -98,7 +98,7 @@ def serve_refused(*dbs):
 
 def written_store(path, rows=ROWS):
     """A store as the service writes it, its WAL checkpointed into the file (as at a clean stop)."""
-    from factorgraph_cal.store import Store
+    from factorgraph_cal.service.store import Store
 
     store = Store(path)
     store.add_session("s1", ROBOT_TEXT, OPTIONS, 10)
@@ -174,7 +174,7 @@ def test_a_session_reads_rebuilding_until_it_is_rebuilt_whole(tmp_path):
     """A store of 12 sessions of 44 configurations: the service answers GET /sessions while they are
     being rebuilt (listening does not wait on the rebuild), and each session reads `rebuilding` until
     its rebuild is complete, then `tracking`: never `degraded` or `collecting` on the way."""
-    from factorgraph_cal.store import Store
+    from factorgraph_cal.service.store import Store
 
     store = Store(tmp_path / "store.sqlite")
     for k in range(12):
@@ -201,7 +201,7 @@ def test_a_session_reads_rebuilding_until_it_is_rebuilt_whole(tmp_path):
 def test_a_degraded_session_says_why_in_the_list(tmp_path):
     """GET /sessions gives a degraded session's reason: an unreadable stored robot; and a session
     whose rows are a third off by 5 cm, when it ends degraded, the failure that left it so."""
-    from factorgraph_cal.store import Store
+    from factorgraph_cal.service.store import Store
 
     store = Store(tmp_path / "store.sqlite")
     store.add_session("broken", "not toml [", OPTIONS, 10)
@@ -231,7 +231,7 @@ def test_rows_that_cannot_be_read_leave_the_session_degraded_and_the_store_unwri
     an empty session; the store takes no write from then on."""
     from fastapi.testclient import TestClient
 
-    from factorgraph_cal import service
+    from factorgraph_cal.service import app as service
 
     written_store(tmp_path / "store.sqlite")
     app = service.create_app(tmp_path / "store.sqlite", rebuild=False)
@@ -318,9 +318,9 @@ def test_a_rebuilt_self_calibration_session_is_the_one_served(tmp_path, method):
     """In process, self-calibration (poses from FK, no tracker): an estimate read at 26 rows, 18 more
     rows, the estimate read again; a rebuild from the store (its checkpoint) gives that estimate and
     the same outliers and warnings, and so does a rebuild whose last rows came after the checkpoint."""
-    from factorgraph_cal.service import Session
-    from factorgraph_cal.rows import measurements_from_rows
-    from factorgraph_cal.store import Store
+    from factorgraph_cal.service.app import Session
+    from factorgraph_cal.files.rows import measurements_from_rows
+    from factorgraph_cal.service.store import Store
 
     options = {**OPTIONS, "method": method, "self_calibration": True, "target_sigma": None}
     store = Store(tmp_path / "store.sqlite")

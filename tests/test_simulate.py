@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 
 from conftest import REELAX8, ring_robot, run_cli
-from factorgraph_cal.io import load_measurements, load_robot, load_truth
-from factorgraph_cal.robot import is_wrench_feasible, unwound_lengths
-from factorgraph_cal.simulate import simulate
+from factorgraph_cal.files.io import load_measurements, load_robot, load_truth
+from factorgraph_cal.model.robot import is_wrench_feasible, unwound_lengths
+from factorgraph_cal.files.simulate import simulate
 
 
 def test_simulate_load_round_trip(tmp_path):

@@ -7,8 +7,8 @@ import numpy as np
 import pandas as pd
 
 from conftest import ROOT
-from factorgraph_cal.io import load_measurements, load_robot
-from factorgraph_cal.solve import calibrate
+from factorgraph_cal.files.io import load_measurements, load_robot
+from factorgraph_cal.calibration.solve import calibrate
 
 DATA = ROOT / "data" / "reelax8"
 
@@ -45,7 +45,7 @@ def test_json_lines_and_a_bad_row():
 
 
 def test_the_service_door_checks_apply_to_stream_rows():
-    """stream and the service share one row parser (factorgraph_cal.rows): the same refusals, naming row and column."""
+    """stream and the service share one row parser (factorgraph_cal.files.rows): the same refusals, naming row and column."""
     rows = pd.read_csv(DATA / "measurements.csv", dtype=str, keep_default_na=False).to_dict(orient="records")[:3]
     bad = [{**rows[1], "x": "1e155"}, {**rows[2], "config": "c" * 129}]
     text = "\n".join(json.dumps(r) for r in [rows[0], *bad]) + "\n"
@@ -74,7 +74,7 @@ def test_next_poses_are_designed_every_n_rows_and_at_the_end(monkeypatch, capsys
     and on the final line: the planner runs that many times, not once per row."""
     import io
 
-    import factorgraph_cal.plan as plan
+    import factorgraph_cal.design.plan as plan
     from factorgraph_cal.cli import main
 
     calls = []

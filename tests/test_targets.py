@@ -7,10 +7,10 @@ import pytest
 
 from conftest import REELAX8, run_cli
 from test_io import assert_robot_file_refused
-from factorgraph_cal.io import (
+from factorgraph_cal.files.io import (
     InputError, load_measurements, load_references, load_robot, robot_from_toml, save_measurements, save_robot,
 )
-from factorgraph_cal.measurements import Measurements
+from factorgraph_cal.model.measurements import Measurements
 
 TARGETS = "\n[[targets]]\nposition = [0.15, 0.0, 0.22]\n[[targets]]\nposition = [-0.1, 0.15, 0.22]\n[[targets]]\nposition = [-0.1, -0.15, 0.22]\n"
 REFERENCES = ('\n[[references]]\nname = "R1"\nposition = [-2.0, -1.5, 0.0]\n[[references]]\nname = "R2"\nposition = [2.0, -1.5, 0.0]\n'
@@ -135,9 +135,9 @@ def test_references_of_a_robot_without_them(tmp_path):
 
 # ---------------------------------------------------------------- identifiability and requests that cannot be served
 
-from factorgraph_cal.identifiability import NotIdentifiable  # noqa: E402
-from factorgraph_cal.simulate import simulate  # noqa: E402
-from factorgraph_cal.solve import ProblemError, calibrate  # noqa: E402
+from factorgraph_cal.uncertainty.identifiability import NotIdentifiable  # noqa: E402
+from factorgraph_cal.files.simulate import simulate  # noqa: E402
+from factorgraph_cal.calibration.solve import ProblemError, calibrate  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -237,7 +237,7 @@ def test_cli_target_columns_beyond_the_robot(tmp_path, points_only):
 
 def rows_of(meas) -> list[dict]:
     """The measurements as the rows a client posts: {column: text}, empty where the CSV is empty."""
-    from factorgraph_cal.io import measurements_to_frame
+    from factorgraph_cal.files.io import measurements_to_frame
 
     frame = measurements_to_frame(meas)
     return [{c: "" if isinstance(v, float) and np.isnan(v) else str(v) for c, v in row.items()} for row in frame.to_dict(orient="records")]
@@ -260,8 +260,8 @@ def points_and_poses(seed: int, pose_fraction: float):
 def test_incremental_sessions_use_target_points():
     """Rows with target points only (no pose columns), one at a time through the stream/service row
     parser into an iSAM2 session: refined, it lands on batch calibrate's estimate and σ."""
-    from factorgraph_cal.incremental import IncrementalCalibration
-    from factorgraph_cal.rows import measurements_from_rows
+    from factorgraph_cal.session.incremental import IncrementalCalibration
+    from factorgraph_cal.files.rows import measurements_from_rows
 
     robot, meas = points_and_poses(seed=1, pose_fraction=0.0)
     rows = rows_of(meas)
@@ -281,7 +281,7 @@ def test_incremental_session_estimates_the_targets():
     """--estimate anchors,offsets,targets in a session: until every target has been seen the session
     collects and names the unseen targets as free (once a numpy broadcast error, reported as a failed
     bootstrap); refined, it lands on batch calibrate's targets, anchors and σ."""
-    from factorgraph_cal.incremental import IncrementalCalibration
+    from factorgraph_cal.session.incremental import IncrementalCalibration
 
     robot, meas = points_and_poses(seed=2, pose_fraction=1.0)
     robot = dataclasses.replace(robot, uncertainty=dataclasses.replace(robot.uncertainty, target=1e-3))
@@ -306,7 +306,7 @@ def test_incremental_session_estimates_the_targets():
 @pytest.mark.parametrize("case", ["beyond the robot's targets", "no tracker_point"])
 def test_session_rows_with_target_points_the_robot_cannot_use(points_only, case):
     """At the door of stream and the service, one line naming the column, as calibrate does."""
-    from factorgraph_cal.rows import measurements_from_rows
+    from factorgraph_cal.files.rows import measurements_from_rows
 
     robot, meas, _ = points_only
     row = {"config": "c1", **{f"rho_{i + 1}": str(v) for i, v in enumerate(meas.rho[0])}, "t3_x": "0.1", "t3_y": "0.2", "t3_z": "1.0"}
@@ -368,7 +368,8 @@ def test_service_takes_target_points_and_replays_them(tmp_path):
 
 def test_layout_of_target_names():
     """p1.x … pJ.z: a group of J variables (not m), read back from results.json's names."""
-    from factorgraph_cal.graph import TARGETS, ParameterLayout
+    from factorgraph_cal.graph.factor_graph import TARGETS
+    from factorgraph_cal.graph.layout import ParameterLayout
 
     names = [f"a{i}.{c}" for i in range(1, 9) for c in "xyz"] + [f"dl{i}" for i in range(1, 9)] + [f"p{j}.{c}" for j in (1, 2) for c in "xyz"]
     layout = ParameterLayout.from_names(names)
@@ -382,7 +383,7 @@ def test_start_pose_on_points():
     """The start of a point-only configuration: exact with 3 targets, their centroid met with 1 or 2."""
     from scipy.spatial.transform import Rotation
 
-    from factorgraph_cal.tracker_frame import pose_on_points, rigid_fit
+    from factorgraph_cal.calibration.tracker_frame import pose_on_points, rigid_fit
 
     rng = np.random.default_rng(4)
     targets = rng.normal(0, 0.2, (3, 3))

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from conftest import ROOT, run_cli
-from factorgraph_cal.certify import certify
+from factorgraph_cal.report.certify import certify
 
 DATA = ROOT / "data" / "reelax8"
 TRIALS = 10
@@ -64,7 +64,7 @@ def two_workers():
 
 
 def test_run_trials_reports_every_trial_as_it_finishes(two_workers):
-    from factorgraph_cal.trials import run_trials, trial_client
+    from factorgraph_cal.calibration.trials import run_trials, trial_client
 
     finished = []
     with trial_client(scheduler=two_workers) as client:
@@ -76,7 +76,7 @@ def test_run_trials_reports_every_trial_as_it_finishes(two_workers):
 
 
 def test_plan_random_baselines_are_the_same_on_two_workers(reelax8, two_workers, capsys):
-    from factorgraph_cal.plan import make_plan
+    from factorgraph_cal.design.plan import make_plan
 
     kwargs = dict(candidates=400, seed=3, draws=6)
     here = make_plan(reelax8, 10, "wls", True, **kwargs)
@@ -88,7 +88,7 @@ def test_plan_random_baselines_are_the_same_on_two_workers(reelax8, two_workers,
 
 
 def test_seed_study_is_the_same_on_two_workers(reelax8, two_workers):
-    from factorgraph_cal.paper import PAPER, seed_study
+    from factorgraph_cal.paper.tables import PAPER, seed_study
 
     steps_here, steps_there = [], []
     here = seed_study(reelax8, [1, 2], steps_here.append)
@@ -98,7 +98,7 @@ def test_seed_study_is_the_same_on_two_workers(reelax8, two_workers):
 
 
 def test_design_study_dataset_is_the_same_on_a_cluster(reelax8, two_workers):
-    from factorgraph_cal.design_study import design_rows
+    from factorgraph_cal.paper.design_study import design_rows
 
     workspaces = (((0.3, 0.3, 0.3), 5.0),)
     here = design_rows(reelax8, [1], workspaces, candidates=300)
@@ -110,7 +110,7 @@ def test_plan_command_on_two_local_workers(tmp_path, reelax8):
     """`plan --jobs 2` starts its own local cluster of 2 workers: the plan is the one made in process."""
     import json
 
-    from factorgraph_cal.plan import make_plan, plan_json
+    from factorgraph_cal.design.plan import make_plan, plan_json
 
     run = run_cli("plan", ROOT / "data" / "reelax8.toml", "--configs", 6, "--candidates", 300, "--quiet", "--out", tmp_path, "--jobs", 2)
     assert run.returncode == 0, run.stderr

@@ -12,9 +12,9 @@ from __future__ import annotations
 import numpy as np
 from scipy.stats import chi2
 
-from factorgraph_cal.certify import estimate_error
-from factorgraph_cal.covariance import Covariance
-from factorgraph_cal.graph import ParameterLayout
+from factorgraph_cal.report.certify import estimate_error
+from factorgraph_cal.uncertainty.covariance import Covariance
+from factorgraph_cal.graph.layout import ParameterLayout
 
 ALPHA = 0.01
 """False-fail rate of one pooled check with honest σ (the seeds are fixed, so a given check passes

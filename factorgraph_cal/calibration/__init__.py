@@ -1,0 +1,1 @@
+"""The pipeline: problem, graph, LM, outliers, covariance, the Result, its validation and results.json."""

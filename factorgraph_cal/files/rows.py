@@ -1,0 +1,93 @@
+"""Measurement rows that arrive one at a time: JSON objects (the service, JSON lines on stdin) or
+CSV lines under a header (stdin). The one parser of the `stream` command and the service.
+
+A row is validated as a measurements CSV row (io.measurements_from_frame, README format: target
+columns tj_x… for the robot's [[targets]] only), then at the door: a configuration id of at most MAX_CONFIG_ID characters without control or format characters (limits.CONFIG_ID), physically possible
+values (io.check_physical), target points the robot can weigh (io.check_target_points). Every refusal is an InputError naming the row and the column.
+"""
+from __future__ import annotations
+
+import csv
+import json
+import re
+
+import pandas as pd
+
+from .io import InputError, cell_place, check_physical, check_target_points, measurements_from_frame, no_row, numbered_row
+from .limits import CONFIG_ID, MAX_CONFIG_ID
+from ..model.measurements import Measurements
+from ..model.robot import Robot
+
+
+def _text(value, where: str, place: str) -> str:
+    text = "" if value is None else str(value)
+    try:
+        text.encode("utf-8")
+    except UnicodeEncodeError:
+        raise InputError(where, place, "not valid Unicode text (a lone surrogate)") from None
+    return text
+
+
+def measurements_from_rows(rows: list[dict], robot: Robot, where: str = "request", name_row=numbered_row) -> Measurements:
+    """Validated Measurements of ``rows`` ({column: value}, the measurements CSV's columns) for ``robot``.
+    ``name_row``: how a row is named in messages (io.numbered_row: 'row 2'; io.no_row for one row that
+    ``where`` names, a stream's 'stdin line 4')."""
+    if not rows:
+        raise InputError(where, "configurations", "no configurations given")
+    for i, r in enumerate(rows, 1):
+        if not isinstance(r, dict):
+            raise InputError(where, cell_place(name_row, i), "a row is an object of column: value")
+        for k in r:
+            _text(k, where, cell_place(name_row, i, "name"))
+    columns = list(dict.fromkeys(str(k) for r in rows for k in r))
+    cells = [{c: _text(r.get(c), where, cell_place(name_row, i, c)) for c in columns} for i, r in enumerate(rows, 1)]
+    meas = measurements_from_frame(pd.DataFrame(cells, columns=columns, dtype=str), robot.m, where, targets=robot.n_targets, rows=name_row)
+    for i, c in enumerate(meas.ids, 1):
+        if len(c) > MAX_CONFIG_ID:
+            raise InputError(where, cell_place(name_row, i, "config"), f"configuration id of {len(c)} characters (at most {MAX_CONFIG_ID})")
+        if not re.fullmatch(CONFIG_ID.removeprefix("^").removesuffix("$"), c):
+            raise InputError(where, cell_place(name_row, i, "config"), f"configuration id {c!r} has control or format characters")
+    check_physical(meas, robot, where, rows=name_row)
+    check_target_points(meas, robot, where, "the session's robot file")
+    return meas
+
+
+class LineReader:
+    """Lines of a stream: a CSV header then CSV rows, or JSON objects (one per line), mixed freely.
+    Every refusal names the line: "stdin line 4: column rho_3: 'abc' is not a number"."""
+
+    def __init__(self, robot: Robot, name: str = "stdin"):
+        self.robot, self.name = robot, name
+        self.header: list[str] | None = None
+
+    def required_columns(self) -> list[str]:
+        """The columns a CSV header must name: config and the robot's rho_1..rho_m."""
+        return ["config", *(f"rho_{i + 1}" for i in range(self.robot.m))]
+
+    def parse(self, n: int, line: str) -> Measurements | None:
+        """Line n's configuration; None for a blank line or the CSV header. InputError otherwise: a
+        line that is neither a JSON object nor, before any header, a CSV header with the required
+        columns (it would otherwise be taken as the header, silently) is refused."""
+        where = f"{self.name} line {n}"
+        line = line.strip()
+        if not line:
+            return None
+        if line.startswith("{"):
+            try:
+                row = json.loads(line)
+            except json.JSONDecodeError as exc:
+                raise InputError(where, "", f"malformed JSON: {exc.msg}") from None
+        elif self.header is None:
+            header = [c.strip() for c in next(csv.reader([line]))]
+            missing = [c for c in self.required_columns() if c not in header]
+            if missing:
+                raise InputError(where, "", f"neither a JSON object nor a CSV header: a header names config and rho_1..rho_{self.robot.m} "
+                                 f"(missing {', '.join(missing[:3])}{' …' if len(missing) > 3 else ''})")
+            self.header = header
+            return None
+        else:
+            cells = [c.strip() for c in next(csv.reader([line]))]
+            if len(cells) != len(self.header):
+                raise InputError(where, "", f"{len(cells)} cells for the header's {len(self.header)} columns")
+            row = dict(zip(self.header, cells))
+        return measurements_from_rows([row], self.robot, where, name_row=no_row)

@@ -1,0 +1,1 @@
+"""The factor graph of a problem: variables, keys, the parameters' layout, the gauge, LM backends."""

@@ -1,0 +1,244 @@
+"""Levenberg–Marquardt driven from Python: GTSAM linearises, eliminates and retracts; Python decides.
+With a ``pulley_batch``, the cable-model factors (pulleys, elastic cables) are evaluated in one
+vectorised pass (factors.PulleyBatch) instead of one Python callback each, and linearised with the
+anchors and offsets stacked into one linear variable (GroupedSystem: one JacobianFactor per
+configuration rather than one per cable); the other factors stay GTSAM's.
+
+Why: inside GTSAM's C++ optimisers every CustomFactor callback receives a copy of the whole Values,
+so a graph of per-configuration CustomFactors (the pulley model) costs O(N²) per solve. Called from
+Python on a Python-owned Values (``graph.linearize(values)``, ``graph.error(values)``) each callback
+costs the same whatever N (docs/gtsam.md). This loop follows GTSAM's LevenbergMarquardtOptimizer as
+solve.py configures it: Marquardt's diagonal damping λ·diag(JᵀJ) (clamped to [1e-6, 1e32] like
+GTSAM), Nielsen's adaptive λ, GTSAM's acceptance test (model fidelity above 1e-3) and its
+convergence test (relative or absolute decrease of the error below the tolerances). Two departures:
+the model decrease is measured on the linearised graph itself (½‖b‖² − ½‖Aδ + b‖², which under a
+robust kernel is the reweighted decrease, where GTSAM subtracts it from the robust error), and the
+run stops when the model promises less than the tolerances, instead of raising λ to its bound
+through a dozen rejected steps.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+
+MIN_DIAGONAL, MAX_DIAGONAL = 1e-6, 1e32  # GTSAM's LevenbergMarquardtParams defaults
+MIN_MODEL_FIDELITY = 1e-3
+
+
+@dataclass(frozen=True)
+class LMOutcome:
+    """The end of a Python-driven Levenberg–Marquardt run."""
+
+    values: gtsam.Values
+    """The solution."""
+    iterations: int
+    """Linearisations that led to an accepted step, plus the last (failed) one, as GTSAM counts."""
+    lambda_: float
+    """The final damping λ (λ ≥ the upper bound: it gave up)."""
+    error: float
+    """Graph error ½Σ‖whitened residual‖² (robust kernels applied) at the solution."""
+    initial_error: float
+    """And at the start."""
+
+
+def _hessian_diagonal(linear: gtsam.GaussianFactorGraph, keys: list[int], dims: dict[int, int]) -> dict[int, np.ndarray]:
+    """diag(JᵀJ) per variable, from the whitened sparse Jacobian (columns in sorted key order)."""
+    rows, cols, vals = np.asarray(linear.sparseJacobian_())
+    offsets, start = {}, 0
+    for key in sorted(keys):
+        offsets[key] = start
+        start += dims[key]
+    diagonal = np.bincount(cols.astype(int), weights=vals**2, minlength=start + 1)
+    return {k: diagonal[offsets[k] : offsets[k] + dims[k]] for k in keys}
+
+
+def pulley_batch(problem, cg):
+    """The vectorised form (factors.PulleyBatch) of the cable-model factors (pulleys, elastic cables)
+    of a built calibration graph, or None where it does not apply (eq 1's built-in factors, held
+    poses, estimated attachments, radii or stiffness: those stay callbacks)."""
+    from factors import PulleyBatch
+
+    from .factor_graph import anchor_key, offset_key, pose_key
+
+    robot = problem.robot
+    if (not problem.cable_model or problem.poses_fixed or problem.estimate_attachments or problem.estimate_pulleys
+            or problem.estimate_stiffness or robot.sharing):  # shared points: the factors' own (deduplicated) keys
+        return None
+    rows = [(index, k) for index, k, cable in cg.cable_factors if cable is None]
+    if len(rows) != len(problem.measurements):
+        return None
+    configs = [k for _, k in rows]
+    elastic = problem.elastic
+    return PulleyBatch([i for i, _ in rows], [pose_key(k) for k in configs], [anchor_key(i) for i in range(robot.m)],
+                       [offset_key(i) for i in range(robot.m)], problem.measurements.rho[configs],
+                       robot.attachments, robot.pulley_radius, robot.pulley_axis, [cg.graph.at(i).noiseModel() for i, _ in rows],
+                       tensions=problem.measurements.tensions[configs] if elastic else None, stiffness=robot.stiffness if elastic else None,
+                       weights=robot.cable_weights if problem.catenary else None)
+
+
+class BatchedGraph:
+    """A graph's error and linearisation with some factors evaluated by a batch instead."""
+
+    def __init__(self, graph: gtsam.NonlinearFactorGraph, batch):
+        self.graph, self.batch = graph, batch
+        if batch is not None:
+            skip = set(batch.factor_indices)
+            self.rest = gtsam.NonlinearFactorGraph()
+            for i in range(graph.size()):
+                if i not in skip:
+                    self.rest.add(graph.at(i))
+
+    def error(self, values: gtsam.Values) -> float:
+        if self.batch is None:
+            return self.graph.error(values)
+        return self.rest.error(values) + self.batch.error(values)
+
+    def linearize(self, values: gtsam.Values) -> gtsam.GaussianFactorGraph:
+        if self.batch is None:
+            return self.graph.linearize(values)
+        linear = self.rest.linearize(values)
+        self.batch.add_linear(linear, values)
+        return linear
+
+
+THETA = gtsam.symbol("~", 0)
+"""The linear variable that stands for all of a batch's shared parameters at once (GroupedSystem)."""
+
+
+class GroupedSystem:
+    """The linearisation of a BatchedGraph with the batch's shared parameters (anchors and offsets)
+    stacked into one linear variable Θ: each configuration's m cable rows become one JacobianFactor
+    on (pose, Θ) instead of m on (pose, a_i, β_i). The same linear system, column for column (so the
+    same LM steps and damping), with an eighth of the factors to make in Python: making 4000
+    JacobianFactors per linearisation was most of the Python-driven LM's time at 500 configurations.
+    Applies when the graph's other factors touch either no shared parameter or only shared
+    parameters (tracker priors; χ² priors and gauge factors): ``applies`` says."""
+
+    def __init__(self, graph: BatchedGraph, values: gtsam.Values):
+        self.graph, self.batch = graph, graph.batch
+        dims = dict(values.dims())
+        self.parameter_keys = list(self.batch.anchor_keys) + list(self.batch.offset_keys)
+        self.columns, start = {}, 0
+        for k in self.parameter_keys:
+            self.columns[k] = (start, dims[k])
+            start += dims[k]
+        self.size = start
+        shared = set(self.parameter_keys)
+        self.applies = not values.exists(THETA)
+        for i in range(graph.rest.size()):
+            keys = set(graph.rest.at(i).keys())
+            if keys & shared and not keys <= shared:
+                self.applies = False
+        self.keys = [k for k in values.keys() if k not in shared] + [THETA]
+        self.dims = {k: dims[k] for k in self.keys[:-1]} | {THETA: self.size}
+        self.ordering = gtsam.Ordering()
+        for k in self.keys:  # poses first (elimination_ordering puts them first), Θ last
+            self.ordering.push_back(k)
+        self.unit = {}
+
+    def linearize(self, values: gtsam.Values) -> gtsam.GaussianFactorGraph:
+        rest = self.graph.rest.linearize(values)
+        linear = gtsam.GaussianFactorGraph()
+        for i in range(rest.size()):
+            f = rest.at(i)
+            keys = list(f.keys())
+            if keys and keys[0] in self.columns:  # a factor on shared parameters only: its columns placed in Θ
+                A, b = f.jacobian()
+                wide = np.zeros((A.shape[0], self.size))
+                at = 0
+                for k in keys:
+                    start, n = self.columns[k]
+                    wide[:, start:start + n] = A[:, at:at + n]
+                    at += n
+                linear.add(gtsam.JacobianFactor(THETA, wide, b, self._unit(A.shape[0])))
+            else:
+                linear.push_back(f)
+        self.batch.add_linear_grouped(linear, values, THETA, [self.columns[k][0] for k in self.batch.anchor_keys],
+                                      [self.columns[k][0] for k in self.batch.offset_keys], self.size)
+        return linear
+
+    def _unit(self, n: int):
+        if n not in self.unit:
+            self.unit[n] = gtsam.noiseModel.Unit.Create(n)
+        return self.unit[n]
+
+    def ungroup(self, delta: gtsam.VectorValues) -> gtsam.VectorValues:
+        """The step with Θ split back into the shared parameters' own keys."""
+        theta = delta.at(THETA)
+        out = gtsam.VectorValues()
+        for k in self.keys[:-1]:
+            out.insert(k, delta.at(k))
+        for k, (start, n) in self.columns.items():
+            out.insert(k, theta[start:start + n])
+        return out
+
+
+def optimize(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, ordering: gtsam.Ordering, *, max_iterations: int,
+             relative_tolerance: float, absolute_tolerance: float, lambda_initial: float, lambda_max: float, batch=None,
+             group: bool = True, qr: bool = False) -> LMOutcome:
+    """Minimise ``graph``'s error from ``values``, eliminating in ``ordering`` (poses first).
+    ``batch`` (pulley_batch): evaluate those factors vectorised instead of through their callbacks;
+    ``group``: with the shared parameters stacked in one linear variable where that applies
+    (GroupedSystem: the same steps, fewer factors to make); ``qr``: each damped system eliminated by
+    QR (gtsam.EliminateQR) instead of GTSAM's default Cholesky (pipeline.QR_FALLBACK)."""
+    graph = BatchedGraph(graph, batch)
+    keys = list(values.keys())
+    dims = dict(values.dims())
+    grouped = GroupedSystem(graph, values) if batch is not None and group else None
+    if grouped is not None and grouped.applies:
+        keys, dims, ordering = grouped.keys, grouped.dims, grouped.ordering
+        zero = gtsam.VectorValues()
+        for k in keys:
+            zero.insert(k, np.zeros(dims[k]))
+    else:
+        grouped = None
+        zero = values.zeroVectors()
+    identity = {n: np.eye(n) for n in set(dims.values())}  # the damping factors' pieces, made once per dimension
+    zeros = {n: np.zeros(n) for n in identity}
+    units = {n: gtsam.noiseModel.Unit.Create(n) for n in identity}
+    error = initial_error = graph.error(values)
+    lam, nu = lambda_initial, 2.0
+    iterations = 0
+    while iterations < max_iterations:
+        linear = graph.linearize(values) if grouped is None else grouped.linearize(values)
+        iterations += 1
+        diagonal = _hessian_diagonal(linear, keys, dims)
+        linear_error = linear.error(zero)  # ½‖b‖²: the graph error, or its reweighted form under a robust kernel
+        accepted = False
+        while lam < lambda_max:
+            damped = linear.clone()
+            for key in keys:
+                d = np.sqrt(lam * np.clip(diagonal[key], MIN_DIAGONAL, MAX_DIAGONAL))
+                n = dims[key]
+                damped.add(gtsam.JacobianFactor(key, identity[n] * d, zeros[n], units[n]))
+            try:
+                delta = damped.optimize(ordering, gtsam.EliminateQR) if qr else damped.optimize(ordering)
+            except RuntimeError:  # indeterminant even with damping: damp harder
+                lam *= nu
+                nu *= 2
+                continue
+            model_change = linear_error - linear.error(delta)
+            candidate = values.retract(delta if grouped is None else grouped.ungroup(delta))
+            new_error = graph.error(candidate)
+            if model_change <= max(absolute_tolerance, relative_tolerance * error):
+                # even the Gauss–Newton model promises less than the tolerance: converged (no λ climb to the bound)
+                if new_error < error:
+                    values, error = candidate, new_error
+                return LMOutcome(values, iterations, lam, float(error), initial_error)
+            fidelity = (error - new_error) / model_change if model_change > 1e-20 else -1.0
+            if model_change >= 0 and fidelity > MIN_MODEL_FIDELITY:
+                lam *= max(1 / 3, 1 - (2 * fidelity - 1) ** 3)
+                nu = 2.0
+                accepted = True
+                break
+            lam *= nu
+            nu *= 2
+        if not accepted:
+            break
+        decrease = error - new_error
+        values, error = candidate, new_error
+        if decrease <= absolute_tolerance or decrease <= relative_tolerance * max(error + decrease, 1e-300):
+            break
+    return LMOutcome(values, iterations, lam, float(error), initial_error)

@@ -1,0 +1,1 @@
+"""The cable robot: geometry, inverse and forward kinematics, statics and tensions, measurements."""

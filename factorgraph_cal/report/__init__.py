@@ -1,0 +1,1 @@
+"""Readers of a calibration: the report and its figures, the cable-model check, certification."""

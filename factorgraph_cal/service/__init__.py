@@ -1,0 +1,1 @@
+"""The HTTP service over incremental sessions, and its SQLite store."""

@@ -1,0 +1,1 @@
+"""Incremental calibration: iSAM2 sessions fed configurations one at a time."""

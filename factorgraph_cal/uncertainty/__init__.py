@@ -1,0 +1,1 @@
+"""What the data say about the parameters: information, covariance, consider term, identifiability."""
