@@ -304,22 +304,3 @@ def test_sensitivity_of_estimated_targets_is_their_response(reelax8):
     L_cable = consider.information(problem, robot, *poses, cable, [h.parameter for h in held])
     without = -P_x[:, : len(L_cable)] @ L_cable @ delta.ravel()
     assert np.abs(response - without).max() > np.abs(response).max()
-
-
-def test_a_given_tracker_information_replaces_the_tracker_prior(reelax8):
-    """information.residual_information(tracker=…): the tracker prior's information per configuration
-    (an exact Jacobian at a solution) in place of diag(σ_rot⁻², σ_pos⁻²); twice that diagonal is the
-    prior of a tracker √2 times better."""
-    from factorgraph_cal.uncertainty import information
-
-    data = simulate(reelax8, configs=6, validation=0, outliers=0, seed=2)
-    meas = data.measurements
-    P, R = meas.tracker_positions, meas.tracker_rotations
-    u = reelax8.uncertainty
-    problem = Problem(data.nominal_robot, meas, "odr")
-    better = replace(problem, robot=replace(data.nominal_robot, uncertainty=replace(
-        data.nominal_robot.uncertainty, tracker_position=u.tracker_position / np.sqrt(2), tracker_rotation=u.tracker_rotation / np.sqrt(2))))
-    twice = np.broadcast_to(2 * np.diag([u.tracker_rotation**-2] * 3 + [u.tracker_position**-2] * 3), (len(P), 6, 6))
-    W = information.residual_information(problem, problem.robot, P, R, tracker=twice)
-    np.testing.assert_allclose(W, information.residual_information(better, better.robot, P, R), rtol=1e-10, atol=0)
-    assert np.abs(W - consider.residual_information(problem, problem.robot, P, R)).max() > 1e-3 * np.abs(W).max()

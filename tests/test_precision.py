@@ -12,8 +12,8 @@ conditioning at µm encoders"):
   directions once cond nears 10¹⁰ (χ²: priors of 2,500 m⁻² beside data of 10¹³): 'rank 31 for 32';
 - the plan's own rank rule (design.Designer.embed) did not count the χ² priors' directions and
   predicted σ = inf for the same problem;
-- where the numpy covariance does not apply, gtsam.Marginals' unscaled Cholesky called that χ² graph
-  indeterminate (graph.free_information_inverse now inverts the same information Jacobi-scaled);
+- gtsam.Marginals' unscaled Cholesky calls that χ² graph indeterminate (covariance.parameter_covariance
+  inverts the same information Jacobi-scaled);
 - WLS with tracker poses lost Σ_F's correlations in GTSAM's "smart" noise model (σ 32 % off at 0.1×).
 """
 from __future__ import annotations
@@ -71,12 +71,13 @@ def test_odr_from_um_sensors_is_the_plans(reelax8):
     np.testing.assert_allclose(result.sigmas, predicted, rtol=0.01)
 
 
-def test_marginals_is_conditioned_on_the_gauge_as_the_numpy_covariance(reelax8, plans):
-    """gtsam.Marginals (graph.parameter_covariance, the path of robust graphs, targets …) and the numpy
-    covariance give the same P_x with the held components exactly held, at µm encoders too."""
+def test_marginals_is_conditioned_on_the_gauge_as_the_covariance(reelax8, plans):
+    """gtsam.Marginals conditioned on the gauge (graph.condition_on_gauge) and covariance.parameter_covariance
+    give the same P_x with the held components exactly held, at µm encoders too."""
+    from test_covariance import marginals
+
     from factorgraph_cal.calibration import solve
-    from factorgraph_cal.graph.factor_graph import parameter_covariance
-    from factorgraph_cal.uncertainty.pose_eliminated import covariance
+    from factorgraph_cal.uncertainty.covariance import parameter_covariance
 
     seen = {}
     original = solve.covariance
@@ -91,11 +92,11 @@ def test_marginals_is_conditioned_on_the_gauge_as_the_numpy_covariance(reelax8, 
     finally:
         solve.covariance = original
     problem, cg, values = seen["problem"], seen["cg"], seen["values"]
-    fast = covariance(problem, cg, values)[0]
-    marginals = parameter_covariance(problem, cg.graph, values)
+    fast = parameter_covariance(problem, cg, values)[0]
+    reference = marginals(problem, cg, values)
     held = problem.layout.held_mask
-    assert (marginals[held] == 0).all() and (marginals[:, held] == 0).all()
-    np.testing.assert_allclose(np.sqrt(np.diag(marginals)), np.sqrt(np.diag(fast)), rtol=1e-6)
+    assert (reference[held] == 0).all() and (reference[:, held] == 0).all()
+    np.testing.assert_allclose(np.sqrt(np.diag(reference)), np.sqrt(np.diag(fast)), rtol=1e-6)
 
 
 def test_unidentifiable_from_um_sensors_is_still_refused(reelax8):
@@ -111,14 +112,10 @@ def test_unidentifiable_from_um_sensors_is_still_refused(reelax8):
     assert err.value.report.free_frame == 6
 
 
-def test_chi2_from_um_encoders_where_marginals_computes_the_covariance(reelax8, plans, monkeypatch):
-    """Where the numpy covariance does not apply (robust graphs, targets, an estimated tracker frame),
-    gtsam.Marginals' unscaled Cholesky calls the χ² graph indeterminate from 0.03× on; the parameters'
-    information from the same elimination, inverted Jacobi-scaled (graph.free_information_inverse),
+def test_chi2_from_um_encoders_is_the_plans(reelax8, plans):
+    """gtsam.Marginals' unscaled Cholesky calls the χ² graph indeterminate from 0.03× on; the parameters'
+    information from the same elimination, inverted Jacobi-scaled (covariance.parameter_covariance),
     answers with the plan's σ."""
-    from factorgraph_cal.uncertainty import pose_eliminated
-
-    monkeypatch.setattr(pose_eliminated, "applies", lambda problem, cg: False)
     result, predicted = precise_calibration(reelax8, plans["chi2"], "chi2")
     assert result.diagnostics.identifiability.identifiable
     np.testing.assert_allclose(result.sigmas, predicted, rtol=0.01)
@@ -325,7 +322,7 @@ def test_estimated_tracker_frame_from_sub_um_sensors(reelax8):
     anchors' priors, W's rotation is uncertain to ~3 mrad and the base-frame anchors W a_i carry its
     second-order term (consider.frame_curvature in tracker_frame.to_base_frame): without it the error
     was ~40 times its covariance (NEES/dim 39.7 on one seed), now consistent over three (pooled, two-sided). The joint covariance of [W,
-    parameters] is the Jacobi-scaled inverse of their information (tracker_frame.joint_covariance)."""
+    parameters] is the Jacobi-scaled inverse of their information (covariance.parameter_covariance)."""
     from dataclasses import replace
 
     references = {"R1": np.array([-2.0, -1.5, 0.0]), "R2": np.array([2.0, -1.5, 0.0]), "R3": np.array([0.0, 1.5, 0.0])}

@@ -26,7 +26,7 @@ from factorgraph_cal.model.robot import is_wrench_feasible, jacobian_classical, 
 from factorgraph_cal.files.simulate import simulate
 from factorgraph_cal.calibration.solve import calibrate
 from test_caspr import bodies_file, cables_file
-from test_pose_eliminated import assert_equals_marginals, solved
+from test_covariance import assert_equals_marginals, solved
 from truth import coverage
 
 FALSE_FAIL = 1e-3

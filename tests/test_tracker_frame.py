@@ -153,7 +153,8 @@ def test_consider_sensitivity_with_the_frame_estimated(robot, tie):
     from factorgraph_cal.uncertainty import consider
     from factorgraph_cal.graph.factor_graph import Problem, build_graph, initial_values, robot_from_values
     from factorgraph_cal.calibration.pipeline import levenberg_marquardt
-    from factorgraph_cal.calibration.tracker_frame import base_frame_jacobian, in_base_frame, joint_covariance, to_base_frame
+    from factorgraph_cal.calibration.tracker_frame import base_frame_jacobian, in_base_frame, to_base_frame
+    from factorgraph_cal.uncertainty.covariance import parameter_covariance
 
     u = robot.uncertainty
     exact = replace(robot, uncertainty=replace(u, cable_length=1e-12, tracker_position=1e-12, tracker_rotation=1e-12, tracker_point=1e-12))
@@ -168,10 +169,10 @@ def test_consider_sensitivity_with_the_frame_estimated(robot, tie):
 
     def solve(problem):
         values = initial_values(problem, tracker_poses, W)
-        graph = build_graph(problem, values).graph
-        values, _ = levenberg_marquardt(graph, values, 100, "least squares")
+        cg = build_graph(problem, values)
+        values, _ = levenberg_marquardt(cg.graph, values, 100, "least squares")
         signs = np.r_[np.ones(6), problem.layout.signs]
-        return values, joint_covariance(problem, graph, values) * np.outer(signs, signs)
+        return values, parameter_covariance(problem, cg, values, frame=True)[0] * np.outer(signs, signs)
 
     values, joint = solve(problem)
     held = consider.held_groups(problem)

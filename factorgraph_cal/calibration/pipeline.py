@@ -26,12 +26,12 @@ from ..graph.factor_graph import (
     FRAME_KEY, KERNELS, METHODS, CalibrationGraph, Problem, build_graph, elimination_ordering, initial_values, innovation_ratio,
     kernel_threshold, parameter_factor_information, pose_key, poses_from_values, robot_from_values, anchor_key,
 )
-from ..uncertainty.identifiability import Identifiability, NotIdentifiable, analyse, analyse_eliminated, analyse_information, weakest_as_unobserved
+from ..uncertainty.identifiability import Identifiability, NotIdentifiable, analyse, analyse_eliminated, weakest_as_unobserved
 from ..model.kinematics import forward_kinematics
 from ..model.measurements import Measurements
 from ..model.robot import Robot, rigid_motion_jacobian, skew
 from ..model.units import SCHEMES  # noqa: F401  (re-exported)
-from ..uncertainty.pose_eliminated import solution_covariance
+from ..uncertainty.covariance import parameter_covariance
 
 ESTIMATES = ("anchors", "offsets", "attachments", "pulleys", "stiffness", "targets")
 RELATIVE_TOLERANCE = 1e-10
@@ -525,7 +525,7 @@ def consensus_screen(problem: Problem, values, robust: str, scheme: str, max_ite
 def consistent_suspects(problem: Problem, solved: Problem, values: gtsam.Values, cg: CalibrationGraph, suspects) -> set:
     """The flagged configurations that pass the innovation test against the solution without them."""
     try:
-        covariance = solution_covariance(cg, solved, values)
+        covariance = parameter_covariance(solved, cg, values)[0]
     except RuntimeError:  # the solution without them is not determined: keep them out, identifiability will say why
         return set()
     robot = robot_from_values(solved, values)
@@ -721,8 +721,8 @@ def raise_if_unidentifiable(problem: Problem, graph: CalibrationGraph) -> None:
 
 def covariance(problem: Problem, cg: CalibrationGraph, values, start: tuple[Problem, CalibrationGraph] | None = None,
                ) -> tuple[np.ndarray, Identifiability]:
-    """Joint marginal covariance of the parameters from gtsam.Marginals (user signs, held components
-    exactly zero) and the identifiability at the solution, from its inverse on the free parameters.
+    """Joint marginal covariance of the parameters (covariance.parameter_covariance, user signs, held
+    components exactly zero) and the identifiability at the solution, from the information it inverted.
 
     ``start`` (problem, graph at its nominal values): where the calibration started. The data are
     checked for identifiability there only when the solution is not determined — the check costs
@@ -730,22 +730,14 @@ def covariance(problem: Problem, cg: CalibrationGraph, values, start: tuple[Prob
     problem is explained as it was given, before any outlier was removed."""
     layout = problem.layout
     try:
-        C = layout.to_user(solution_covariance(cg, problem, values))
+        stored, information = parameter_covariance(problem, cg, values)
     except RuntimeError:
         if start is not None:
             raise_if_unidentifiable(*start)
         report = weakest_as_unobserved(analyse(problem, cg, values))
         raise NotIdentifiable(report, report.explain()) from None
-    prior = parameter_factor_information(problem, cg, values, skip=cg.gauge_factors)
-    eliminated = cg.eliminated_information_at(values)  # the information the numpy covariance inverted, where it did
-    if eliminated is not None:
-        report = analyse_eliminated(problem, eliminated, prior)
-    else:
-        free = np.flatnonzero(~layout.held_mask)
-        information = np.zeros_like(C)
-        stored = solution_covariance(cg, problem, values)  # cached: GTSAM's units, where a stiffness is ~ 1 like the lengths
-        information[np.ix_(free, free)] = np.linalg.inv(stored[np.ix_(free, free)])
-        report = analyse_information(problem, layout.information_to_user(information), prior)
+    C = layout.to_user(stored)
+    report = analyse_eliminated(problem, information, parameter_factor_information(problem, cg, values, skip=cg.gauge_factors))
     if not report.identifiable:
         # the covariance inverted back loses its weakest directions' information once their condition number
         # nears 1/ε^½ (χ² from µm encoders: priors of 2,500 m⁻² beside data of 10¹³); the information itself decides

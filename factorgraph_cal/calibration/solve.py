@@ -11,12 +11,11 @@ import numpy as np
 
 from ..model.blas import single_threaded_blas  # noqa: F401  (public here before; benchmarks patch it here)
 from ..uncertainty.consider import consider_covariance
-from ..uncertainty.covariance import Covariance
+from ..uncertainty.covariance import Covariance, parameter_covariance
 from ..graph.factor_graph import Problem, build_graph, initial_values, poses_from_values, robot_from_values
 from ..uncertainty.identifiability import Identifiability, NotIdentifiable, unseen_targets
 from ..model.kinematics import forward_kinematics
 from ..model.measurements import IDENTIFICATION, VALIDATION, Measurements
-from ..uncertainty.pose_eliminated import consider_covariance as consider_from_information  # Λxc from the covariance's own information
 from .level_start import fit_self_calibration
 from ..uncertainty.nonlinearity import Nonlinearity, measure as measure_nonlinearity  # noqa: F401  (Nonlinearity: Result's type)
 from .pipeline import (  # noqa: F401  (re-exported: the public names of a calibration)
@@ -303,10 +302,10 @@ def _calibrate(robot, measurements, ident, val, method, self_calibration, robust
     solved = (problem, values, cov)  # in the graph's frame, for the nonlinearity measure
     frame = None
     if estimate_frame:  # the solution, its covariance and the validation tracker data in the base frame
-        from .tracker_frame import base_frame_jacobian, in_base_frame, joint_covariance, to_base_frame
+        from .tracker_frame import base_frame_jacobian, in_base_frame, to_base_frame
 
         signs = np.r_[np.ones(6), problem.layout.signs]
-        joint = joint_covariance(problem, final.graph, values) * np.outer(signs, signs)  # [W, parameters], user signs
+        joint = parameter_covariance(problem, final, values, frame=True)[0] * np.outer(signs, signs)  # [W, parameters], user signs
         joint_full, considered = consider_covariance(problem, values, joint, lead=6)  # held parameters: in the tracker's frame
         J = base_frame_jacobian(problem, values)
         values, full, frame = to_base_frame(problem, values, joint_full)  # W's σ include the held parameters' too
@@ -314,7 +313,7 @@ def _calibrate(robot, measurements, ident, val, method, self_calibration, robust
         val = in_base_frame(val, frame)
         problem = replace(problem, measurements=in_base_frame(problem.measurements, frame))
     else:
-        full, considered = consider_from_information(problem, final, values, cov)  # held parameters keep their uncertainty
+        full, considered = consider_covariance(problem, values, cov)  # held parameters keep their uncertainty
     chi2_value, dof = done.chi2, done.dof
     impossible = local_minimum_warning(chi2_value, dof, any(s.name.startswith("level start") for s in stages)) if done.stage.converged else []
     warnings += impossible or _chi2_warning(chi2_value, dof)

@@ -17,7 +17,7 @@ import numpy as np
 
 from ..uncertainty import consider
 from ..graph.layout import ANCHORS
-from ..graph.factor_graph import FRAME_KEY, Problem, joint_parameter_covariance, pose_key
+from ..graph.factor_graph import FRAME_KEY, Problem, pose_key
 from ..model.kinematics import forward_kinematics
 from ..model.measurements import Measurements
 from ..model.robot import rigid_motion_jacobian, skew
@@ -146,26 +146,6 @@ def frame_determined(problem: Problem) -> str | None:
             f"{'on a line ' if len(points) > 1 else ''}leave{'s' * (len(points) == 1)} {6 - rank} of its 6 degrees of freedom free "
             "(rotations about them). Measure at least 3 references not on a line, or leave out --references to tie the frame "
             "by the priors on the nominal anchors, or use --method chi2")
-
-
-def joint_covariance(problem: Problem, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> np.ndarray:
-    """Joint marginal covariance of [W, parameters] (GTSAM's variables, W first in [ω, v], then
-    parameter_keys order): the Jacobi-scaled inverse (pose_eliminated.scaled_inverse) of their
-    information with the poses eliminated, as graph.parameter_covariance falls back on and the numpy
-    covariance computes; Marginals' unscaled Cholesky (which also explains a system that is not
-    determined, raising RuntimeError) where that inverse is not clearly positive definite."""
-    from ..graph.factor_graph import scaled_inverse
-
-    lin = graph.linearize(values)
-    poses = gtsam.Ordering()
-    for k in range(0 if problem.poses_fixed else len(problem.measurements)):
-        poses.push_back(pose_key(k))
-    reduced = lin.eliminatePartialSequential(poses)[1] if poses.size() else lin
-    keys = [FRAME_KEY, *problem.parameter_keys()]
-    inverse = scaled_inverse(reduced.hessian(gtsam.Ordering(keys))[0])
-    if inverse is not None:
-        return inverse
-    return joint_parameter_covariance(gtsam.Marginals(reduced, values).jointMarginalCovariance(gtsam.KeyVector(keys)))
 
 
 def base_frame_jacobian(problem: Problem, values: gtsam.Values) -> np.ndarray:

@@ -316,8 +316,6 @@ class CalibrationGraph:
     one per cable (build_graph's fast loop), from which the list is made when first asked for."""
     gauge_factors: list[int] = field(default_factory=list)
     """Indices of the gauge factors."""
-    _covariance: tuple | None = field(default=None, repr=False)
-    """(values, covariance) of the last parameter_covariance call."""
     batch: object | None = field(default=None, repr=False)
     """The vectorised form of its cable-model factors (python_lm.pulley_batch), set by the solve that
     made one: the covariance then linearises them in one pass too."""
@@ -325,16 +323,6 @@ class CalibrationGraph:
     """The robust kernel of its cable factors (None: least squares)."""
     parameter_start: int = 0
     """Index of its first parameter factor (χ² priors, gauge): the configurations' factors come before."""
-    built_size: int | None = None
-    """Its size as build_graph made it (a factor added since, e.g. level priors, makes it differ)."""
-    information: np.ndarray | None = field(default=None, repr=False)
-    """Λxc, the information between the estimated and the held parameters with the poses eliminated
-    (user signs; consider.py), at the values of the cached covariance when pose_eliminated computed
-    that covariance with it; else None."""
-    eliminated_information: np.ndarray | None = field(default=None, repr=False)
-    """Λ over the parameter keys (GTSAM's variables), the data's with every pose eliminated and the
-    parameter factors', whose free block the cached covariance inverts, when pose_eliminated computed
-    that covariance; else None."""
 
     @property
     def cable_factors(self) -> list[tuple[int, int, int | None]]:
@@ -346,14 +334,6 @@ class CalibrationGraph:
             self._cable_factors = list(zip((first[:, None] + np.arange(m)).ravel().tolist(), np.repeat(np.arange(len(first)), m).tolist(),
                                            np.tile(np.arange(m), len(first)).tolist()))
         return self._cable_factors
-
-    def information_at(self, values: gtsam.Values) -> np.ndarray | None:
-        """``information`` when the cached covariance is that of ``values`` (the same object), else None."""
-        return self.information if self._covariance is not None and self._covariance[0] is values else None
-
-    def eliminated_information_at(self, values: gtsam.Values) -> np.ndarray | None:
-        """``eliminated_information`` when the cached covariance is that of ``values`` (the same object), else None."""
-        return self.eliminated_information if self._covariance is not None and self._covariance[0] is values else None
 
 
 def initial_values(problem: Problem, poses, frame: gtsam.Pose3 | None = None) -> gtsam.Values:
@@ -568,7 +548,6 @@ def build_graph(problem: Problem, initial: gtsam.Values, kernel: str | None = No
     for f in gauges:
         g.gauge_factors.append(g.graph.size())
         g.graph.add(f)
-    g.built_size = g.graph.size() if fixed_poses is None else None  # Algorithm 1's graphs with poses held: Marginals
     return g
 
 
@@ -656,55 +635,27 @@ def elimination_ordering(values: gtsam.Values) -> gtsam.Ordering:
     return gtsam.Ordering(keys[np.argsort(later, kind="stable")].tolist())  # poses first, each group in key order
 
 
-def parameter_information(problem: Problem, graph, values: gtsam.Values) -> gtsam.GaussianFactorGraph:
-    """The graph linearised at ``values`` with every pose (and an estimated tracker frame) eliminated:
-    the information on the shared parameters alone. Raises RuntimeError when a pose is not determined."""
+def parameter_information(problem: Problem, graph, values: gtsam.Values, frame: bool = False) -> gtsam.GaussianFactorGraph:
+    """The graph linearised at ``values`` with every pose (and an estimated tracker frame, unless
+    ``frame``) eliminated: the information on the shared parameters alone. Raises RuntimeError when a
+    pose is not determined."""
     lin = graph.linearize(values)
-    if problem.poses_fixed and not problem.estimate_frame:
+    eliminate_frame = problem.estimate_frame and not frame
+    if problem.poses_fixed and not eliminate_frame:
         return lin
     poses = gtsam.Ordering()
     for k in range(0 if problem.poses_fixed else len(problem.measurements)):
         poses.push_back(pose_key(k))
-    if problem.estimate_frame:
+    if eliminate_frame:
         poses.push_back(FRAME_KEY)  # the tracker's frame is a nuisance here: the parameters are in its frame
     return lin.eliminatePartialSequential(poses)[1]
-
-
-def parameter_covariance(problem: Problem, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> np.ndarray:
-    """Joint marginal covariance of the parameters (parameter_keys order, GTSAM's variables), from
-    gtsam.Marginals on their information with the poses eliminated: the same matrix as Marginals on
-    the whole graph, at a fraction of the cost. Raises RuntimeError when it is singular."""
-    keys = gtsam.KeyVector(problem.parameter_keys())
-    reduced = parameter_information(problem, graph, values)
-    try:
-        joint = gtsam.Marginals(reduced, values).jointMarginalCovariance(keys)
-    except RuntimeError:  # Marginals' unscaled Cholesky: µm encoders beside χ²'s priors (cond ~10¹⁰) read as indeterminate
-        inverse = free_information_inverse(problem, reduced.hessian(gtsam.Ordering(problem.parameter_keys()))[0])
-        if inverse is None:
-            raise
-        return inverse
-    return condition_on_gauge(problem, joint_parameter_covariance(joint))
-
-
-def free_information_inverse(problem: Problem, information: np.ndarray) -> np.ndarray | None:
-    """The covariance (parameter keys, GTSAM's variables) from the parameters' information with the
-    gauge's held components held exactly (rows and columns 0): the free block's Jacobi-scaled inverse
-    (pose_eliminated.scaled_inverse), or None when that block is not clearly positive definite."""
-
-    free = np.flatnonzero(~problem.layout.held_mask)
-    inverse = scaled_inverse(information[np.ix_(free, free)])
-    if inverse is None:
-        return None
-    out = np.zeros_like(information)
-    out[np.ix_(free, free)] = inverse
-    return out
 
 
 def condition_on_gauge(problem: Problem, covariance: np.ndarray) -> np.ndarray:
     """The covariance (parameter keys, GTSAM's variables) with the gauge's held components held
     exactly: conditioned on them, P_ff − P_fh P_hh⁻¹ P_hf, held rows and columns 0 — the inverse of
-    the information on the free components alone, as the plan and the numpy covariance
-    (pose_eliminated) have it. Marginals sees the gauge as priors of σ HELD_SIGMA (1e-6 m), which
+    the information on the free components alone, as the plan and covariance.parameter_covariance
+    have it. Marginals sees the gauge as priors of σ HELD_SIGMA (1e-6 m), which
     leave the rigid motion they fix that much variance: 1e-12 m², nothing beside σ_ρ = 0.1 mm, but
     comparable to µm encoders' own, and the consider term, S = −P_x Λxc with Λxc ~ σ_ρ⁻², then
     multiplies it into millimetres (tests/test_precision.py)."""
@@ -747,27 +698,3 @@ def poses_from_values(values: gtsam.Values, n: int):
             return rows[:, 9:].copy(), rows[:, :9].reshape(n, 3, 3).copy()
     poses = [values.atPose3(pose_key(k)) for k in range(n)]
     return np.array([p.translation() for p in poses]), np.array([p.rotation().matrix() for p in poses])
-
-
-CHOLESKY_FLOOR = 1e-12
-"""The smallest pivot² of Λ's Cholesky (Jacobi-scaled) accepted: below it the parameters are not
-clearly determined and Marginals decides (its own check, and pipeline.covariance's explanation)."""
-
-
-def scaled_inverse(information: np.ndarray) -> np.ndarray | None:
-    """``information``⁻¹ from the Cholesky factor of its Jacobi scaling D⁻¹ Λ D⁻¹ (D² = diag Λ), or None
-    when it is not clearly positive definite (a scaled pivot² below CHOLESKY_FLOOR). The scaling takes
-    the units out (µm encoders: 10¹³ m⁻² beside 2 cm priors' 2,500), so what is left of cond(Λ) is the
-    problem's own; GTSAM's Marginals factorises unscaled and calls such a χ² graph indeterminate
-    (graph.parameter_covariance falls back on this)."""
-    d = np.sqrt(np.diag(information))
-    if not (d > 0).all():
-        return None
-    try:
-        C = np.linalg.cholesky(information / np.outer(d, d))
-    except np.linalg.LinAlgError:
-        return None
-    if np.diag(C).min() ** 2 < CHOLESKY_FLOOR:
-        return None
-    inv = np.linalg.inv(C)
-    return (inv.T @ inv) / np.outer(d, d)

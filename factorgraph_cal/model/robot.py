@@ -5,8 +5,6 @@ both in the base frame. Every function accepts a single pose too (shapes (3,) an
 """
 from __future__ import annotations
 
-import threading
-from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -327,40 +325,11 @@ def model_directions(robot: Robot, P, R, tensions=None) -> np.ndarray:
     """∂(L_i + c_i)/∂B_i, shape (N, m, 3): cable_directions, plus the gradient of the catenary's sag
     term (catenary_sag) with ``tensions`` on a robot with stiffness and linear mass. The residual's
     derivative in B (so in the pose and the attachments, and minus it in the anchors); the wrench
-    matrix keeps the straight cable's directions. Inside reused_directions, computed once per
-    (robot, P, R, tensions) objects."""
-    memo = getattr(_REUSED, "memo", None)
-    if memo is not None:
-        key = (id(robot), id(P), id(R), id(tensions))
-        if key in memo:
-            return memo[key][1]
+    matrix keeps the straight cable's directions."""
     u = cable_directions(robot, P, R)
     if tensions is not None and robot.catenary:
         u = u + catenary_sag(robot, P, R, tensions).gradient
-    if memo is not None:
-        u.flags.writeable = False  # shared by every caller inside: a write would change the others' Jacobians
-        memo[key] = ((robot, P, R, tensions), u)  # the objects held, so their ids stay theirs inside
     return u
-
-
-_REUSED = threading.local()
-
-
-@contextmanager
-def reused_directions():
-    """Inside it, model_directions of the same robot, P, R and tensions objects (by identity, not
-    contents) is computed once and the same read-only array returned. The covariance at a solution
-    (pose_eliminated.information) asks for it three times at the same poses: the pose Jacobian and
-    consider.py's ∂f/∂a and ∂f/∂b (0.4 ms each at 500 configurations). The arrays passed must not be
-    modified inside. Per thread; nested uses share the outer one's."""
-    outer = getattr(_REUSED, "memo", None)
-    if outer is None:
-        _REUSED.memo = {}
-    try:
-        yield
-    finally:
-        if outer is None:
-            _REUSED.memo = None
 
 
 def _unit_and_lever(robot: Robot, P, R, directions=None):

@@ -231,28 +231,6 @@ def sensitivity(problem: Problem, robot: Robot, P, R, covariance: np.ndarray, he
     return -covariance[:, lead:] @ cross_information(problem, robot, P, R, held)
 
 
-def considered_covariance(problem: Problem, covariance: np.ndarray, Lxc: np.ndarray, held: list[HeldGroup],
-                          lead: int = 0, anchors: np.ndarray | None = None) -> tuple[np.ndarray, list[Considered]]:
-    """(P_x + S Σc Sᵀ, S = −P_x Λxc, the groups considered) from P_x ``covariance`` (as consider_at's)
-    and Λxc (cross_information, or the same computed elsewhere: pose_eliminated.covariance), with the
-    frame's motion taken out of S (frame_projection) and the frame's curvature added
-    (with_frame_curvature) where the priors place the frame; ``anchors``: those of the linearisation
-    point (None: problem.robot's)."""
-    project = frame_projection(problem, anchors)
-    if project is None:
-        S = -covariance[:, lead:] @ Lxc
-    else:
-        S = -covariance[:, lead:] @ project(Lxc)
-        S[lead:] = project(S[lead:])
-    Ss = S * np.concatenate([h.sigmas for h in held])
-    out = covariance + Ss @ Ss.T
-    gauge = [lead + i for i in problem.layout.held_indices]
-    out[gauge, :] = 0.0  # S's gauge rows are 0 already: keep them exactly so
-    out[:, gauge] = 0.0
-    return with_frame_curvature(problem, out, lead, anchors), [
-        Considered(h.group.name, [n for i in problem.robot.distinct(h.group.robot_field) for n in h.group.names_of(i)], h.sigmas) for h in held]
-
-
 def frame_invariant(problem: Problem) -> bool:
     """The cable factors of ``problem`` do not change under a rigid motion of the base frame (anchors and
     poses together): a self-calibration (no tracker reading) with eq 1 or elastic cables. Pulleys' axes
@@ -346,16 +324,31 @@ def with_frame_curvature(problem: Problem, covariance: np.ndarray, lead: int = 0
 
 
 def consider_at(problem: Problem, robot: Robot, P, R, covariance: np.ndarray, lead: int = 0) -> tuple[np.ndarray, list[Considered]]:
-    """(P_x + S Σc Sᵀ, the groups considered) for the estimate ``robot`` at the poses (P, R) of
-    problem.measurements. ``covariance``: P_x, the joint covariance of the estimated parameters
-    from the data (layout names order, user signs, gauge components zero), after ``lead`` rows and
-    columns of variables that share no factor with the held parameters or the poses (sensitivity).
-    Without a held group with σ > 0 it is returned as it is (the same object), but for the frame's
-    curvature (with_frame_curvature)."""
+    """(P_x + S Σc Sᵀ, S = −P_x Λxc, the groups considered) for the estimate ``robot`` at the poses (P, R)
+    of problem.measurements, with the frame's motion taken out of S (frame_projection) and the frame's
+    curvature added (with_frame_curvature) where the priors place the frame. ``covariance``: P_x, the
+    joint covariance of the estimated parameters from the data (layout names order, user signs, gauge
+    components zero), after ``lead`` rows and columns of variables that share no factor with the held
+    parameters or the poses (sensitivity). Without a held group with σ > 0 it is returned as it is
+    (the same object), but for the frame's curvature."""
     held = held_groups(problem)
+    anchors = robot.anchors
     if not held:
-        return with_frame_curvature(problem, covariance, lead, robot.anchors), []
-    return considered_covariance(problem, covariance, cross_information(problem, robot, P, R, held), held, lead, robot.anchors)
+        return with_frame_curvature(problem, covariance, lead, anchors), []
+    Lxc = cross_information(problem, robot, P, R, held)
+    project = frame_projection(problem, anchors)
+    if project is None:
+        S = -covariance[:, lead:] @ Lxc
+    else:
+        S = -covariance[:, lead:] @ project(Lxc)
+        S[lead:] = project(S[lead:])
+    Ss = S * np.concatenate([h.sigmas for h in held])
+    out = covariance + Ss @ Ss.T
+    gauge = [lead + i for i in problem.layout.held_indices]
+    out[gauge, :] = 0.0  # S's gauge rows are 0 already: keep them exactly so
+    out[:, gauge] = 0.0
+    return with_frame_curvature(problem, out, lead, anchors), [
+        Considered(h.group.name, [n for i in problem.robot.distinct(h.group.robot_field) for n in h.group.names_of(i)], h.sigmas) for h in held]
 
 
 def consider_covariance(problem: Problem, values, covariance: np.ndarray, lead: int = 0) -> tuple[np.ndarray, list[Considered]]:
@@ -364,7 +357,5 @@ def consider_covariance(problem: Problem, values, covariance: np.ndarray, lead: 
     covariance of [W, parameters] (``lead`` = 6), before it is taken to the base frame
     (tracker_frame.to_base_frame): there the anchors W a_i carry W's uncertainty, which the
     cable factors' Λxc, in either frame, knows nothing of."""
-    if not held_groups(problem):
-        return with_frame_curvature(problem, covariance, lead, robot_from_values(problem, values).anchors), []
     P, R = solution_poses(problem, values)
     return consider_at(problem, robot_from_values(problem, values), P, R, covariance, lead)

@@ -1,12 +1,15 @@
-"""A joint covariance with named parameters: σ by name, correlations, the most correlated pairs
-(the covariance object of ROS-Industrial industrial_calibration). Shared by a calibration's Result
-and results.json read back (results.load_results)."""
+"""The covariance of a solved calibration (parameter_covariance, the one computation for every
+problem class) and a joint covariance with named parameters: σ by name, correlations, the most
+correlated pairs (the covariance object of ROS-Industrial industrial_calibration), shared by a
+calibration's Result and results.json read back (results.load_results)."""
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import gtsam
 import numpy as np
 
+from ..graph.factor_graph import FRAME_KEY, CalibrationGraph, Problem, parameter_information
 from ..model.units import MM
 
 CORRELATED_PAIRS = 10
@@ -97,3 +100,55 @@ class Covariance:
         idx = idx[np.diag(self.matrix)[idx] > 0]
         e = e[idx]
         return float(e @ np.linalg.solve(self.matrix[np.ix_(idx, idx)], e)), len(idx)
+
+
+CHOLESKY_FLOOR = 1e-12
+"""The smallest pivot² of Λ's Cholesky (Jacobi-scaled) accepted: below it the parameters are not
+clearly determined (pipeline.covariance explains which)."""
+
+
+def scaled_inverse(information: np.ndarray) -> np.ndarray | None:
+    """``information``⁻¹ from the Cholesky factor of its Jacobi scaling D⁻¹ Λ D⁻¹ (D² = diag Λ), or None
+    when it is not clearly positive definite (a scaled pivot² below CHOLESKY_FLOOR). The scaling takes
+    the units out (µm encoders: 10¹³ m⁻² beside 2 cm priors' 2,500), so what is left of cond(Λ) is the
+    problem's own; gtsam.Marginals factorises unscaled and calls such a χ² graph indeterminate."""
+    d = np.sqrt(np.diag(information))
+    if not (d > 0).all():
+        return None
+    try:
+        C = np.linalg.cholesky(information / np.outer(d, d))
+    except np.linalg.LinAlgError:
+        return None
+    if np.diag(C).min() ** 2 < CHOLESKY_FLOOR:
+        return None
+    inv = np.linalg.inv(C)
+    return (inv.T @ inv) / np.outer(d, d)
+
+
+def parameter_covariance(problem: Problem, cg: CalibrationGraph, values: gtsam.Values, frame: bool = False
+                         ) -> tuple[np.ndarray, np.ndarray]:
+    """(P_x, Λ) at the solution ``values`` of ``cg``, over the parameter keys (GTSAM's variables;
+    ``frame``: the estimated tracker frame W first, [ω, v]): what gtsam.Marginals gives on the solved
+    graph, for every problem class (robust kernels, targets, tracker frame, cable models, shared
+    points, gauges). GTSAM linearises the graph (its cable-model factors in one batch, where the
+    solve made one) and eliminates every pose (and W unless ``frame``): Λ, the parameters'
+    information, §3.1.4's Schur complement. P_x is the Jacobi-scaled inverse of Λ on the free
+    components, the gauge's held ones held exactly (rows and columns 0), as the plan has them: where
+    Marginals' unscaled Cholesky works it gives the same (tests/test_covariance.py), and it also
+    answers for µm encoders beside χ²'s priors. Raises RuntimeError when Λ is not clearly positive
+    definite (not identifiable: pipeline.covariance says why)."""
+    graph = cg.graph
+    if cg.batch is not None:
+        from ..graph.python_lm import BatchedGraph
+
+        graph = BatchedGraph(cg.graph, cg.batch)  # the same linearisation, vectorised
+    keys = ([FRAME_KEY] if frame else []) + problem.parameter_keys()
+    information = parameter_information(problem, graph, values, frame).hessian(gtsam.Ordering(keys))[0]
+    held = np.r_[np.zeros(6 if frame else 0, bool), problem.layout.held_mask]
+    free = np.flatnonzero(~held)
+    inverse = scaled_inverse(information[np.ix_(free, free)])
+    if inverse is None:
+        raise RuntimeError("Indeterminate linear system: the parameters' information is not positive definite")
+    out = np.zeros_like(information)
+    out[np.ix_(free, free)] = inverse
+    return out, information

@@ -192,9 +192,8 @@ def analyse_information(problem: Problem, information: np.ndarray, prior: np.nda
 def analyse_eliminated(problem: Problem, information: np.ndarray, prior: np.ndarray | None = None) -> Identifiability:
     """analyse_information from the parameters' information with every pose eliminated in GTSAM's
     variables (parameter keys, stored units and signs), the matrix whose free block the covariance
-    inverts (pose_eliminated.covariance, graph.CalibrationGraph.eliminated_information): the same
-    verdict, rank, condition number and base parameters as from the inverse of that covariance
-    (tests/test_pose_eliminated.py), without inverting it back, and without losing the weakest
+    inverts (covariance.parameter_covariance): the same verdict, rank, condition number and base
+    parameters as from the inverse of that covariance (tests/test_covariance.py), without inverting it back, and without losing the weakest
     directions' information to that round trip. Held gauge components are left out; ``prior`` as in
     analyse_information."""
     layout = problem.layout

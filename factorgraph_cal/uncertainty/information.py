@@ -59,71 +59,40 @@ def target_point_information(robot: Robot, seen: np.ndarray, R) -> np.ndarray:
     return np.einsum("kjai,kjaq->kiq", J, J) / robot.uncertainty.tracker_point**2
 
 
-def pose_information(problem: Problem, robot: Robot, P, R, tracker=None) -> tuple[np.ndarray, np.ndarray]:
+def pose_information(problem: Problem, robot: Robot, P, R) -> tuple[np.ndarray, np.ndarray]:
     """(J_p/σ, A_k): the whitened pose Jacobians of configuration k's cable residuals, shape (K, m, 6),
     and A_k = J_pᵀ W_k J_p + Λ_k, the information on its pose from all its data (module docstring, (1)),
-    shape (K, 6, 6). WLS with tracker poses: J_M of the nominal robot and Λ_k = Σ_M⁻¹ (Woodbury).
-    ``tracker``: the tracker pose prior's information of each configuration that has a tracker pose,
-    (K', 6, 6), in place of diag(σ_rot⁻² I₃, σ_pos⁻² I₃), which is exact at the tracker pose only
-    (H_kᵀ Σ_T⁻¹ H_k, H_k = Jr⁻¹(Logmap(T_m⁻¹ T_k)) at a solution)."""
-    Jp, (A,) = pose_informations(problem, robot, P, R, [tracker])
-    return Jp, A
-
-
-def pose_informations(problem: Problem, robot: Robot, P, R, trackers) -> tuple[np.ndarray, list[np.ndarray]]:
-    """(J_p/σ, [A_k with each of ``trackers``]): pose_information for several tracker prior
-    informations (each None or (K', 6, 6), as its ``tracker``), the pose Jacobians and J_pᵀ W_k J_p
-    computed once: pose_eliminated needs A_k with the exact prior and at the tracker pose."""
+    shape (K, 6, 6). WLS with tracker poses: J_M of the nominal robot and Λ_k = Σ_M⁻¹ (Woodbury)."""
     u = problem.robot.uncertainty
-    P, R = np.atleast_2d(P), (R if np.ndim(R) == 3 else np.reshape(R, (-1, 3, 3)))  # the same objects where they are (robot.reused_directions)
+    P, R = np.atleast_2d(P), np.reshape(R, (-1, 3, 3))
     if problem.poses_fixed:  # Σ_F's J_M: the nominal robot's straight cables, as the factors' noise model (graph.wls_covariance)
         Jp = jacobian_pose3(problem.robot, P, R)
     else:  # the catenary's sag gradient on top of the cable direction (robot.model_directions)
         Jp = jacobian_pose3(robot, P, R, model_directions(robot, P, R, problem.sag_tensions))
     Jp = Jp / residual_sigmas(problem, len(P))[..., None]
-    # Σ_i J_p[i]ᵀ J_p[i] per configuration. einsum, not the batched matmul (a quarter of its time): the other
-    # rounding tips test_plan's µm-encoder χ² self-calibration (cond ~1e13) into 'rank 31 for 32'
-    JtJ = np.einsum("kmi,kmj->kij", Jp, Jp)
+    # Σ_i J_p[i]ᵀ J_p[i] per configuration. einsum, not the batched matmul: the other rounding tips
+    # test_plan's µm-encoder χ² self-calibration (cond ~1e13) into 'rank 31 for 32'
+    A = np.einsum("kmi,kmj->kij", Jp, Jp)
     if not problem.self_calibration:  # a tracker pose prior where there is a tracker pose (every pose of a design: no measurements)
         has = slice(None) if problem.measurements is None else ~np.isnan(problem.measurements.tracker_positions[:, 0])
-        diagonal = np.diag([u.tracker_rotation**-2] * 3 + [u.tracker_position**-2] * 3)
-    targets = None
+        A[has] += np.diag([u.tracker_rotation**-2] * 3 + [u.tracker_position**-2] * 3)
     if problem.measurements is not None and problem.uses_targets:
-        targets = target_point_information(robot, problem.measurements.seen_targets, R)
-    out = []
-    for tracker in trackers:
-        A = JtJ.copy()
-        if not problem.self_calibration:
-            A[has] += diagonal if tracker is None else tracker
-        if targets is not None:
-            A += targets
-        out.append(A)
-    return Jp, out
+        A += target_point_information(robot, problem.measurements.seen_targets, R)
+    return Jp, A
 
 
-def whitened_residual_information(problem: Problem, robot: Robot, P, R, tracker=None) -> tuple[np.ndarray, np.ndarray]:
+def whitened_residual_information(problem: Problem, robot: Robot, P, R) -> tuple[np.ndarray, np.ndarray]:
     """(σ W̃_k σ, σ): W̃_k of (1) for the whitened residuals, I − J̃_p A_k⁻¹ J̃_pᵀ, shape (K, m, m),
-    and the residuals' σ (residual_sigmas), shape (K, m); ``tracker`` as in pose_information."""
-    (W,), s = whitened_residual_informations(problem, robot, P, R, [tracker])
-    return W, s
-
-
-def whitened_residual_informations(problem: Problem, robot: Robot, P, R, trackers) -> tuple[list[np.ndarray], np.ndarray]:
-    """([σ W̃_k σ with each of ``trackers``], σ): whitened_residual_information for several tracker
-    prior informations (pose_informations), the projected inverses of all in one stacked Cholesky."""
-    Jp, As = pose_informations(problem, robot, P, R, trackers)
+    and the residuals' σ (residual_sigmas), shape (K, m)."""
+    Jp, A = pose_information(problem, robot, P, R)
     K, m = Jp.shape[:2]
-    B = np.swapaxes(Jp, 1, 2)
-    Q = projected_inverse(np.concatenate(As), np.concatenate([B] * len(As)) if len(As) > 1 else B)
-    return [np.eye(m) - Q[i * K:(i + 1) * K] for i in range(len(As))], residual_sigmas(problem, K)
+    return np.eye(m) - projected_inverse(A, np.swapaxes(Jp, 1, 2)), residual_sigmas(problem, K)
 
 
 def projected_inverse(A, B) -> np.ndarray:
     """Bᵀ A⁻¹ B for a stack of symmetric positive definite A (K, n, n) and B (K, n, p): Cholesky
-    A = L Lᵀ, Y = L⁻¹ B, Bᵀ A⁻¹ B = Yᵀ Y, computed column by column for the whole stack at once.
-    numpy's batched solve calls LAPACK once per 6 × 6 matrix (2–4 µs each: 4–8 ms at 2,000
-    configurations); these n steps over arrays of K take a fifth of that (tested against
-    numpy.linalg.solve)."""
+    A = L Lᵀ, Y = L⁻¹ B, Bᵀ A⁻¹ B = Yᵀ Y, computed column by column for the whole stack at once
+    (numpy's batched solve calls LAPACK once per 6 × 6 matrix; tested against numpy.linalg.solve)."""
     K, n, _ = np.shape(A)
     a = np.ascontiguousarray(np.transpose(A, (1, 2, 0)))  # (n, n, K): each step acts on contiguous rows of K
     y = np.array(np.transpose(B, (1, 2, 0)), float)  # (n, p, K), becomes L⁻¹ B in place
@@ -138,19 +107,11 @@ def projected_inverse(A, B) -> np.ndarray:
     return np.swapaxes(Y, 1, 2) @ Y
 
 
-def residual_information(problem: Problem, robot: Robot, P, R, tracker=None) -> np.ndarray:
+def residual_information(problem: Problem, robot: Robot, P, R) -> np.ndarray:
     """W̃_k of (1), the information of configuration k's m cable residuals on the parameters with its
-    pose eliminated, shape (K, m, m): Σ_F⁻¹ where WLS holds the tracker poses; ``tracker`` as in
-    pose_information."""
-    return residual_informations(problem, robot, P, R, [tracker])[0]
-
-
-def residual_informations(problem: Problem, robot: Robot, P, R, trackers) -> list[np.ndarray]:
-    """[W̃_k with each of ``trackers``]: residual_information for several tracker prior informations,
-    the pose Jacobians computed once (whitened_residual_informations)."""
-    Ws, s = whitened_residual_informations(problem, robot, P, R, trackers)
-    ss = s[:, :, None] * s[:, None, :]
-    return [W / ss for W in Ws]
+    pose eliminated, shape (K, m, m): Σ_F⁻¹ where WLS holds the tracker poses."""
+    W, s = whitened_residual_information(problem, robot, P, R)
+    return W / (s[:, :, None] * s[:, None, :])
 
 
 def residual_square_root(problem: Problem, robot: Robot, P, R) -> tuple[np.ndarray, np.ndarray]:

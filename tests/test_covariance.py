@@ -1,43 +1,56 @@
-"""The parameters' covariance from the numpy pose-eliminated information (pose_eliminated.py) is
-gtsam.Marginals' (graph.parameter_covariance), to 1e-9 relative, at a least-squares solution of
-every method variant, with the gauge of a WLS self-calibration, with attachments, pulley radii and
-stiffness estimated, pulleys and elastic cables; and where it does not apply Marginals is used."""
+"""The parameters' covariance of a solved calibration (covariance.parameter_covariance, the one
+computation: GTSAM's linearisation with the poses eliminated, inverted Jacobi-scaled) is
+gtsam.Marginals' on the whole solved graph, to 1e-9 relative, for every problem class: every method
+variant with its gauges, attachments, pulley radii and stiffness estimated, pulleys, elastic cables
+and the catenary, robust kernels, tracker targets, an estimated tracker frame (and shared points,
+test_shared_points); the covariance calibrate reports is that with the consider term."""
 from dataclasses import replace
 
 import gtsam
 import numpy as np
 import pytest
 
-from factorgraph_cal.uncertainty import information, pose_eliminated
-from factorgraph_cal.graph.factor_graph import Problem, build_graph, initial_values, parameter_covariance
+from factorgraph_cal.uncertainty import information
+from factorgraph_cal.uncertainty.covariance import parameter_covariance
+from factorgraph_cal.graph.factor_graph import FRAME_KEY, Problem, build_graph, condition_on_gauge, initial_values
 from factorgraph_cal.calibration.pipeline import choose_gauges, initial_poses, levenberg_marquardt
 from factorgraph_cal.files.simulate import simulate
 from test_pulleys import with_pulleys
-from factorgraph_cal.uncertainty.pose_eliminated import solution_covariance
 
 METHODS = [("odr", False), ("wls", False), ("chi2", False), ("wls", True), ("chi2", True)]
 IDS = ["odr", "wls", "chi2", "wls-self", "chi2-self"]
 
 
-def solved(robot, method, self_calibration, attachments=False, configs=20, seed=3, solve=True, **estimate):
-    """A problem, its least-squares graph and solution (``solve`` False: its start) on simulated data."""
-    data = simulate(robot, configs=configs, validation=0, outliers=0, seed=seed, tracker=not self_calibration)
+def solved(robot, method, self_calibration, attachments=False, configs=20, seed=3, solve=True, kernel=None, outliers=0, **estimate):
+    """A problem, its graph (least squares, or with the robust ``kernel``) and solution (``solve`` False:
+    its start) on simulated data."""
+    data = simulate(robot, configs=configs, validation=0, outliers=outliers, seed=seed, tracker=not self_calibration)
     gauge, b_gauge, _ = choose_gauges(robot, method, self_calibration, attachments)
     problem = Problem(data.nominal_robot, data.measurements, method, self_calibration, attachments, gauge, b_gauge, **estimate)
     P, R = initial_poses(problem.robot, problem.measurements, self_calibration, [])
     values = initial_values(problem, (P, R))
-    cg = build_graph(problem, values)
+    cg = build_graph(problem, values, kernel)
     if solve:
         values, _ = levenberg_marquardt(cg.graph, values, 200, "least squares", python_driven=problem.cable_model)
     return problem, cg, values
 
 
-def assert_equals_marginals(problem, cg, values):
-    fast = pose_eliminated.covariance(problem, cg, values)
-    assert fast is not None
-    reference = parameter_covariance(problem, cg.graph, values)
-    free = np.flatnonzero(~problem.layout.held_mask)
-    F, M = fast[0][np.ix_(free, free)], reference[np.ix_(free, free)]
+def marginals(problem, cg, values, frame=False):
+    """gtsam.Marginals on the whole solved graph: the joint covariance of the parameter keys (``frame``:
+    the tracker frame W first), conditioned on the gauge's held components (graph.condition_on_gauge)."""
+    keys = ([FRAME_KEY] if frame else []) + problem.parameter_keys()
+    joint = np.array(gtsam.Marginals(cg.graph, values).jointMarginalCovariance(gtsam.KeyVector(keys)).fullMatrix())
+    if frame:
+        assert not problem.layout.held_mask.any()
+        return joint
+    return condition_on_gauge(problem, joint)
+
+
+def assert_equals_marginals(problem, cg, values, frame=False):
+    fast = parameter_covariance(problem, cg, values, frame)[0]
+    reference = marginals(problem, cg, values, frame)
+    free = np.flatnonzero(~np.r_[np.zeros(6 if frame else 0, bool), problem.layout.held_mask])
+    F, M = fast[np.ix_(free, free)], reference[np.ix_(free, free)]
     s = np.sqrt(np.diag(M))
     # two double-precision inversions of one matrix agree to about cond × ε: 1e-9 relative, or that
     # where the correlations are so ill-conditioned that it is larger (WLS self-calibration: cond 8e7)
@@ -67,44 +80,71 @@ def test_cable_models_equal_marginals(reelax8, method, self_calibration, model):
     assert_equals_marginals(*solved(robot, method, self_calibration, **estimate))
 
 
-def test_unidentifiable_is_left_to_marginals(reelax8):
-    """Attachments from 20 configurations' cable lengths alone: Λ is singular, Marginals raises as before."""
+@pytest.mark.parametrize("method,self_calibration", [("odr", False), ("chi2", True)], ids=["odr", "chi2-self"])
+def test_robust_kernels_equal_marginals(reelax8, method, self_calibration):
+    """Robust graphs with two gross cable errors: Huber, then the redescending Cauchy warm-started from
+    it; their reweighted linearisation, as Marginals has it."""
+    problem, cg, values = solved(reelax8, method, self_calibration, configs=30, kernel="huber", outliers=2)
+    assert cg.kernel == "huber"
+    assert_equals_marginals(problem, cg, values)
+    cauchy = build_graph(problem, values, "cauchy")
+    values, _ = levenberg_marquardt(cauchy.graph, values, 200, "cauchy")
+    assert_equals_marginals(problem, cauchy, values)
+
+
+def test_unidentifiable_raises(reelax8):
+    """Attachments from 20 configurations' cable lengths alone: Λ is singular; it raises as Marginals does."""
     problem, cg, values = solved(reelax8, "wls", True, True, configs=20, solve=False)
-    assert pose_eliminated.covariance(problem, cg, values) is None
     with pytest.raises(RuntimeError, match="Indeterminate"):
-        solution_covariance(cg, problem, values)
+        gtsam.Marginals(cg.graph, values)
+    with pytest.raises(RuntimeError, match="Indeterminate"):
+        parameter_covariance(problem, cg, values)
 
 
-def test_not_applied_where_it_does_not_compute_marginals(reelax8):
-    """A robust graph, a graph with a factor added after build_graph, target points: Marginals."""
-    problem, cg, values = solved(reelax8, "odr", False)
-    assert pose_eliminated.applies(problem, cg)
-    robust = build_graph(problem, values, "huber")
-    assert not pose_eliminated.applies(problem, robust)
-    cg.graph.add(gtsam.PriorFactorPoint3(gtsam.symbol("a", 1), np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(3, 1.0)))
-    assert not pose_eliminated.applies(problem, cg) and pose_eliminated.covariance(problem, cg, values) is None
-    targets = replace(problem, estimate_targets=True)
-    assert not pose_eliminated.applies(targets, build_graph(problem, values))
+def calibrated(monkeypatch, robot, data, **options):
+    """(problem, graph, solution) of the final covariance of calibrate(robot, data, **options)."""
+    from factorgraph_cal.calibration import solve
+
+    seen, original = {}, solve.covariance
+
+    def spy(problem, cg, values, start=None):
+        seen.update(problem=problem, cg=cg, values=values)
+        return original(problem, cg, values, start)
+
+    monkeypatch.setattr(solve, "covariance", spy)
+    solve.calibrate(robot, data, **options)
+    return seen["problem"], seen["cg"], seen["values"]
 
 
-def test_tracker_prior_jacobian_is_gtsams():
-    """Jr⁻¹(Logmap(T_m⁻¹ T)), the tracker prior's Jacobian, against Pose3.LogmapDerivative, up to 0.3 rad and 0.3 m."""
-    rng = np.random.default_rng(1)
-    Rm, tm, R, t, want = [], [], [], [], []
-    for scale in (1e-6, 1e-3, 0.1, 0.3):
-        Tm = gtsam.Pose3(gtsam.Rot3.Expmap(rng.normal(size=3)), rng.normal(size=3))
-        T = Tm.compose(gtsam.Pose3.Expmap(scale * rng.uniform(-1, 1, 6)))
-        Rm.append(Tm.rotation().matrix()), tm.append(Tm.translation()), R.append(T.rotation().matrix()), t.append(T.translation())
-        want.append((gtsam.Pose3.Logmap(Tm.between(T)), gtsam.Pose3.LogmapDerivative(Tm.between(T))))
-    xi = pose_eliminated.se3_log(np.array(Rm), np.array(tm), np.array(R), np.array(t))
-    np.testing.assert_allclose(xi, [w[0] for w in want], rtol=0, atol=1e-12)
-    np.testing.assert_allclose(pose_eliminated.right_jacobian_inverse(xi), [w[1] for w in want], rtol=0, atol=1e-12)
+@pytest.mark.parametrize("case", ["huber", "welsch-self", "targets", "estimated targets", "frame by references", "frame by priors"])
+def test_pipeline_classes_equal_marginals(reelax8, monkeypatch, case):
+    """The graphs calibrate solves: robust kernels (with outliers), tracker targets seen beside
+    poses, estimated targets, an estimated tracker frame tied by references or by the anchors'
+    priors (the parameters with W eliminated, and the joint covariance of [W, parameters])."""
+    refs = {"R1": np.array([-2.0, -1.5, 0.0]), "R2": np.array([2.0, -1.5, 0.0]), "R3": np.array([0.0, 1.5, 0.0])}
+    robot = replace(reelax8, references=refs) if case.startswith("frame") else reelax8
+    if case == "estimated targets":
+        robot = replace(robot, uncertainty=replace(robot.uncertainty, target=1e-3))
+    points = case in ("targets", "estimated targets") or case.startswith("frame")
+    data = simulate(robot, configs=30, validation=0, outliers=2 if case in ("huber", "welsch-self") else 0, seed=5, points=points,
+                    tracker=case != "welsch-self", frame_offset=(0.005, 0.002) if case.startswith("frame") else (0.0, 0.0))
+    options = {"huber": {"robust": "huber"}, "welsch-self": {"method": "chi2", "self_calibration": True},
+               "targets": {"robust": "none"}, "estimated targets": {"robust": "none", "estimate": ("anchors", "offsets", "targets")},
+               "frame by references": {"robust": "none", "tracker_frame": "estimate", "references": data.references},
+               "frame by priors": {"robust": "none", "tracker_frame": "estimate"}}[case]
+    problem, cg, values = calibrated(monkeypatch, data.nominal_robot, data.measurements, **options)
+    assert_equals_marginals(problem, cg, values)
+    if case.startswith("frame"):
+        assert problem.estimate_frame
+        assert_equals_marginals(problem, cg, values, frame=True)
+    if points:
+        assert problem.uses_targets
 
 
 @pytest.mark.parametrize("method,self_calibration", [("odr", False), ("wls", False), ("wls", True)], ids=["odr", "wls", "wls-self"])
 def test_consider_covariance_is_considers(reelax8, method, self_calibration):
     """With the attachments held at σ = 1 mm (a consider term larger than P_x): the covariance
-    calibrate reports, from the information of the numpy covariance, is consider.consider_covariance
+    calibrate reports (pipeline.covariance, then the consider term) is consider.consider_covariance
     on Marginals' P_x."""
     from factorgraph_cal.uncertainty import consider
     from factorgraph_cal.calibration.pipeline import covariance
@@ -112,9 +152,8 @@ def test_consider_covariance_is_considers(reelax8, method, self_calibration):
     robot = replace(reelax8, uncertainty=replace(reelax8.uncertainty, attachment=1e-3))
     problem, cg, values = solved(robot, method, self_calibration, configs=30)
     C, _ = covariance(problem, cg, values)
-    assert cg.information_at(values) is not None  # the numpy path was taken
-    full, considered = pose_eliminated.consider_covariance(problem, cg, values, C)
-    reference, expected = consider.consider_covariance(problem, values, problem.layout.user_covariance(parameter_covariance(problem, cg.graph, values)))
+    full, considered = consider.consider_covariance(problem, values, C)
+    reference, expected = consider.consider_covariance(problem, values, problem.layout.user_covariance(marginals(problem, cg, values)))
     assert [c.names for c in considered] == [c.names for c in expected] and considered
     assert (np.sqrt(np.diag(reference)) > 1.1 * np.sqrt(np.diag(C))).any()  # the term matters
     s = np.sqrt(np.diag(C))
@@ -132,22 +171,6 @@ def test_projected_inverse_is_numpys():
     B = rng.normal(size=(300, 6, 8))
     expected = np.swapaxes(B, 1, 2) @ np.linalg.solve(A, B)
     np.testing.assert_allclose(information.projected_inverse(A, B), expected, rtol=0, atol=1e-12 * np.abs(expected).max())
-
-
-def test_a_jacobian_not_the_factors_is_left_to_marginals(reelax8, monkeypatch):
-    """A cable Jacobian 1 % off the factors' (a model consider.py does not follow): the one-configuration
-    check against GTSAM's linearisation refuses the numpy path, and the covariance is Marginals'."""
-    from factorgraph_cal.uncertainty import consider
-
-    problem, cg, values = solved(reelax8, "odr", False)
-    P, R = consider.solution_poses(problem, values)
-    rows = [consider.CABLE_PARAMETERS[g.name] for g in problem.layout.groups]
-    robot = pose_eliminated.robot_from_values(problem, values)
-    assert pose_eliminated.agrees_with_gtsam(problem, values, robot, rows, P, R)
-    offsets = consider.CABLE_PARAMETERS["offsets"]
-    monkeypatch.setitem(consider.CABLE_PARAMETERS, "offsets", replace(offsets, jacobian=lambda *a: 1.01 * offsets.jacobian(*a)))
-    assert pose_eliminated.covariance(problem, cg, values) is None
-    np.testing.assert_array_equal(solution_covariance(cg, problem, values), parameter_covariance(problem, cg.graph, values))
 
 
 @pytest.mark.parametrize("case", ["some without a tracker pose", "every one with one", "self-calibration"])
@@ -191,25 +214,6 @@ def test_fast_graph_and_initial_values_are_the_factor_by_factor_ones(reelax8, ca
         np.testing.assert_array_equal(f.linearize(values).jacobian()[0], s.linearize(values).jacobian()[0])
 
 
-def test_reused_directions_are_the_directions(reelax8):
-    """robot.reused_directions: the same (robot, P, R) objects give the same read-only array, equal to
-    model_directions outside it; other objects (equal contents or not) are computed anew; none is kept after."""
-    from factorgraph_cal.model.robot import model_directions, reused_directions
-
-    data = simulate(reelax8, configs=5, validation=0, outliers=0, seed=1)
-    P, R = data.measurements.tracker_positions, data.measurements.tracker_rotations
-    outside = model_directions(reelax8, P, R)
-    with reused_directions():
-        first = model_directions(reelax8, P, R)
-        assert model_directions(reelax8, P, R) is first and not first.flags.writeable
-        np.testing.assert_array_equal(first, outside)
-        moved = P + 0.01
-        assert model_directions(reelax8, moved, R) is not first
-        np.testing.assert_array_equal(model_directions(reelax8, moved, R), model_directions(reelax8, P + 0.01, R))
-    after = model_directions(reelax8, P, R)
-    assert after is not first and after.flags.writeable
-
-
 def assert_same_identifiability(got, want, rtol=1e-6):
     """Two Identifiability reports say the same: verdict, rank, names, base parameters, combinations."""
     assert (got.identifiable, got.rank, got.names, got.held, got.free_frame) == (want.identifiable, want.rank, want.names, want.held, want.free_frame)
@@ -222,8 +226,8 @@ def assert_same_identifiability(got, want, rtol=1e-6):
 
 @pytest.mark.parametrize("method,self_calibration", METHODS, ids=IDS)
 def test_eliminated_identifiability_is_the_covariances(reelax8, method, self_calibration):
-    """identifiability.analyse_eliminated on the information the numpy covariance inverted (what
-    pipeline.covariance now analyses) gives the report of GTSAM's own linearisation
+    """identifiability.analyse_eliminated on the information parameter_covariance inverted (what
+    pipeline.covariance analyses) gives the report of GTSAM's own linearisation
     (identifiability.analyse) to 1e-8, and the verdict, rank and base parameters analyse_information
     gave on the inverse of that covariance, whose round trip loses the weakest directions' last
     digits (WLS self-calibration, condition number 1e4: 6e-5 relative); every method variant."""
@@ -231,9 +235,7 @@ def test_eliminated_identifiability_is_the_covariances(reelax8, method, self_cal
     from factorgraph_cal.uncertainty.identifiability import analyse, analyse_eliminated, analyse_information
 
     problem, cg, values = solved(reelax8, method, self_calibration, configs=30)
-    P_x = solution_covariance(cg, problem, values)
-    eliminated = cg.eliminated_information_at(values)
-    assert eliminated is not None  # the numpy path was taken
+    P_x, eliminated = parameter_covariance(problem, cg, values)
     prior = parameter_factor_information(problem, cg, values, skip=cg.gauge_factors)
     got = analyse_eliminated(problem, eliminated, prior)
     assert got.identifiable
@@ -246,17 +248,30 @@ def test_eliminated_identifiability_is_the_covariances(reelax8, method, self_cal
 
 
 def test_eliminated_identifiability_names_what_is_not_identifiable(reelax8):
-    """Attachments from 20 configurations' cable lengths alone: the information eliminated_information
-    computes (Marginals then decides the covariance) is called unidentifiable by analyse_eliminated
+    """Attachments from 20 configurations' cable lengths alone: the parameters' information with the
+    poses eliminated (graph.parameter_information) is called unidentifiable by analyse_eliminated
     with the rank, the combinations and the words of GTSAM's linearisation (identifiability.analyse)."""
-    from factorgraph_cal.graph.factor_graph import parameter_factor_information
+    from factorgraph_cal.graph.factor_graph import parameter_factor_information, parameter_information
     from factorgraph_cal.uncertainty.identifiability import analyse, analyse_eliminated
 
     problem, cg, values = solved(reelax8, "wls", True, True, configs=20, solve=False)
-    eliminated, _ = pose_eliminated.eliminated_information(problem, cg, values)
+    eliminated = parameter_information(problem, cg.graph, values).hessian(gtsam.Ordering(problem.parameter_keys()))[0]
     got = analyse_eliminated(problem, eliminated, parameter_factor_information(problem, cg, values, skip=cg.gauge_factors))
     want = analyse(problem, cg, values)
     assert not got.identifiable and got.rank < len(got.names)
     assert_same_identifiability(got, want)
     assert got.explain().splitlines()[0] == want.explain().splitlines()[0]
     assert "attachments" in got.explain() or "b1" in got.explain()
+
+
+@pytest.mark.parametrize("options", [{"method": "odr"}, {"method": "wls"}, {"method": "chi2"}, {"method": "chi2", "self_calibration": True},
+                                     {"method": "odr", "robust": "none"}], ids=["odr", "wls", "chi2", "self", "robust-none"])
+def test_bundled_calibration_equals_marginals(monkeypatch, options):
+    """The bundled ReelAx8 calibration (data/reelax8), as the CLI runs it: its final covariance is Marginals'."""
+    from conftest import ROOT
+
+    from factorgraph_cal.files.io import load_measurements, load_robot
+
+    robot = load_robot(ROOT / "data" / "reelax8" / "robot.toml")
+    data = load_measurements(ROOT / "data" / "reelax8" / "measurements.csv", robot.m, robot.n_targets, robot)
+    assert_equals_marginals(*calibrated(monkeypatch, robot, data, **options))
