@@ -174,7 +174,7 @@ def test_certify_names_the_cause_when_the_measure_flagged(wls_self):
     other = [Check("χ² of whitened residuals", "1", "", False), passed[1]]
     assert coverage_cause(doc, other, nees) is None  # not a coverage failure
     assert coverage_cause(doc, failed, {"anchors": {"coverage": 1.0}}) is None  # too wide an ellipsoid is not this
-    unflagged = replace(doc, nonlinearity=replace(doc.nonlinearity, threshold=1e9))
+    unflagged = doc.model_copy(update={"nonlinearity": replace(doc.nonlinearity, threshold=1e9)})
     assert coverage_cause(unflagged, failed, nees) is None
 
 

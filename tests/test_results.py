@@ -263,3 +263,32 @@ def test_a_validation_configuration_the_identified_model_cannot_fit_is_warned(da
     result = calibrate(robot, replace(meas, rho=rho), method="odr")
     assert result.validation.fk_inconsistent_final == [meas.ids[k]]
     assert any("inconsistent with σ_cable_length" in w and meas.ids[k] in w for w in result.warnings)
+
+
+def _leaves(doc, at="") -> dict:
+    """Every number, string, true/false, null and empty list or object of a JSON document, by its path."""
+    if not isinstance(doc, (dict, list)) or not doc:
+        return {at: doc}
+    out = {}
+    for k, v in (doc.items() if isinstance(doc, dict) else enumerate(doc)):
+        out.update(_leaves(v, f"{at}/{k}"))
+    return out
+
+
+def test_the_bundled_calibration_writes_the_committed_results_json(tmp_path, capsys):
+    """`calibrate data/reelax8/robot.toml data/reelax8/measurements.csv --method odr --no-report` writes
+    tests/golden/reelax8-odr-results.json: the same keys in the same order, the same strings, the
+    numbers to rounding. A change of the code that is not meant to change the output holds it."""
+    import json
+
+    from factorgraph_cal import cli
+
+    assert cli.main(["calibrate", str(DATA / "robot.toml"), str(DATA / "measurements.csv"), "--method", "odr",
+                     "--no-report", "--out", str(tmp_path)]) == 0
+    capsys.readouterr()
+    new = _leaves(json.loads((tmp_path / "results.json").read_text()))
+    old = _leaves(json.loads((ROOT / "tests" / "golden" / "reelax8-odr-results.json").read_text()))
+    assert list(new) == list(old)
+    numbers = [k for k, v in old.items() if type(v) in (int, float)]
+    assert [new[k] for k in numbers] == pytest.approx([old[k] for k in numbers], rel=1e-6, abs=1e-12)
+    assert {k: v for k, v in new.items() if k not in numbers} == {k: v for k, v in old.items() if k not in numbers}

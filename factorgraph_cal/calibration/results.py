@@ -2,22 +2,21 @@
 from __future__ import annotations
 
 import json
-import types
-import typing
-from dataclasses import dataclass, field
-from functools import lru_cache
+from functools import cached_property
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Annotated
 
 import numpy as np
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, PlainValidator, Strict, ValidationError, WrapValidator
+from pydantic_core import PydanticCustomError
 
 from ..uncertainty.covariance import Considered, Covariance
 from .diagnostics import Outlier, Stage
 from ..files.io import InputError, atomic_write, load_robot, save_measurements, save_poses, save_robot
 from ..graph.layout import ANCHORS, ATTACHMENTS, OFFSETS, RADII, STIFFNESS, TARGETS, ParameterLayout, parameter_cable, parameter_group
-from ..uncertainty.nonlinearity import GroupNonlinearity, Nonlinearity
+from ..uncertainty.nonlinearity import Nonlinearity
 from ..model.robot import Robot, Uncertainty
-from ..model.units import KERNELS, METHODS, MM, SCHEMES
+from ..model.units import KERNELS, METHODS, MM, MODELS, SCHEMES
 
 if TYPE_CHECKING:  # solve imports this module (fit_warnings): no import of solve at run time
     from .solve import Result
@@ -195,26 +194,6 @@ def _parameters(robot) -> dict:
     return out
 
 
-@dataclass(frozen=True)
-class TrackerFrameSummary:
-    """results.json ``tracker_frame``: the tracker's frame W estimated in the base frame (--tracker-frame estimate)."""
-
-    position: np.ndarray
-    """Origin of the tracker's frame in the base frame (m)."""
-    quaternion: np.ndarray
-    """Its rotation to the base frame, scalar-first (qw, qx, qy, qz)."""
-    covariance: np.ndarray
-    """6×6 covariance in GTSAM's tangent order [ω (rad), v (m)] (right perturbation W Exp(ξ))."""
-    sigma_rotation: np.ndarray
-    """σ of the rotation about x, y, z (rad)."""
-    sigma_position: np.ndarray
-    """σ of the position (m), in the tracker's axes."""
-    tie: str
-    """What tied it to the base frame."""
-    references: list | None = None
-    """Names of the robot's [[references]] measured to tie it ([]: the anchors' priors; None: not recorded, a file before it)."""
-
-
 def tracker_frame_json(result: Result) -> dict | None:
     """results.json ``tracker_frame`` (None: not estimated, the results are in the tracker's frame)."""
     f = result.tracker_frame
@@ -279,8 +258,7 @@ def summary(result: Result) -> str:
     ]
     if result.estimate.gauge:
         lines.append(f"  gauge held at nominal: {' '.join(result.estimate.gauge)}")
-    frame = None if result.tracker_frame is None else TrackerFrameSummary(**{k: np.asarray(v) if k != "tie" else v
-                                                                            for k, v in tracker_frame_json(result).items()})
+    frame = None if result.tracker_frame is None else TrackerFrameSummary(**tracker_frame_json(result))
     lines.append(f"  results in {frame_sentence(result.self_calibration, frame)}")
     idf = dg.identifiability
     lines.append(f"  identifiability: rank {idf.rank}/{len(idf.names)}, condition number {idf.condition_number:.3g}")
@@ -321,22 +299,108 @@ def summary(result: Result) -> str:
 
 
 # ---------------------------------------------------------------- results.json read back
+# Its schema as pydantic models, read strictly as JSON (a number is never a string or true/false);
+# load_results adds the checks across keys (the m cables of ``cables``, the covariance's names).
 
-@dataclass(frozen=True)
-class CableRow:
+
+def _shown(value) -> str:
+    """A JSON value as the message shows it (cut after 40 characters)."""
+    text = json.dumps(value, ensure_ascii=False)
+    return text if len(text) <= 40 else text[:39] + "…"
+
+
+def _invalid(reason: str) -> PydanticCustomError:
+    """A wrong value, said as ``reason`` (load_results names the file and the key)."""
+    return PydanticCustomError("results_json", "{reason}", {"reason": reason})
+
+
+def _said(hint, words: str):
+    """The type ``hint``, a value not of it said whole: 'expected {words}, found {value}'."""
+    def check(value, handler):
+        try:
+            return handler(value)
+        except ValidationError:
+            raise _invalid(f"expected {words}, found {_shown(value)}") from None
+    return Annotated[hint, WrapValidator(check)]
+
+
+def _one_of(choices: tuple[str, ...]):
+    """A string among ``choices``."""
+    def check(value: str) -> str:
+        if value not in choices:
+            raise _invalid(f"{_shown(value)} is not one of {', '.join(choices)}")
+        return value
+    return Annotated[str, AfterValidator(check)]
+
+
+def _shape_text(shape) -> str:
+    return "×".join("n" if n is None else str(n) for n in shape) if shape else "a single number"
+
+
+def _wrong_shape(a: np.ndarray, shape: tuple) -> str | None:
+    """Why ``a`` is not of ``shape`` (None there: any length), or None when it is."""
+    if a.ndim == len(shape) and all(n is None or n == k for n, k in zip(shape, a.shape)):
+        return None
+    return f"expected {_shape_text(shape)} numbers, found {_shape_text(a.shape)}"
+
+
+def _array(*shape):
+    """A number or nested lists of numbers, read as a float array (of ``shape`` where given)."""
+    def read(value) -> np.ndarray:
+        try:
+            a = np.asarray(value)
+        except ValueError:
+            raise _invalid(f"expected an array of numbers, found rows of unequal length: {_shown(value)}") from None
+        if a.dtype.kind not in "iuf" or any(type(v) is bool for v in np.asarray(value, dtype=object).flat):  # true is no number
+            raise _invalid(f"expected an array of numbers, found {_shown(value)}")
+        if shape and (wrong := _wrong_shape(a, shape)):
+            raise _invalid(wrong)
+        return a.astype(float)
+    return Annotated[np.ndarray, PlainValidator(read)]
+
+
+Array = _array()
+"""An array of numbers of any shape (the m-cable shapes are checked by load_results)."""
+Vector = _array(None)
+Point = _array(3)
+Texts = _said(list[str], "a list of strings")
+MaybeText = _said(str | None, "a string or null")
+Pair = _said(Annotated[tuple[str, str], Strict(False)], "a list [string, string]")
+"""Two configuration ids: a JSON list made a tuple (its items strict)."""
+Correlation = _said(Annotated[tuple[str, str, float], Strict(False)], "a list [string, string, number]")
+"""(name, name, correlation), likewise."""
+
+
+def _readable(version) -> int:
+    """``schema_version``: refused where missing or newer than SCHEMA_VERSION."""
+    if type(version) is not int:
+        raise _invalid("missing or not an integer: written by a version of factorgraph-cal before results.json had "
+                       "a schema_version; calibrate again")
+    if version > SCHEMA_VERSION:
+        raise _invalid(f"{version} is newer than this factorgraph-cal reads ({SCHEMA_VERSION}): upgrade factorgraph-cal")
+    return version
+
+
+class _Schema(BaseModel):
+    """A part of results.json: its keys as fields (others ignored), JSON types strictly, frozen."""
+
+    model_config = ConfigDict(strict=True, frozen=True)
+
+
+class CableRow(_Schema):
     """One cable of results.json ``cables`` (σ 0 where not estimated or held)."""
 
-    anchor: np.ndarray
+    anchor: Point
     """Identified anchor a_i (m)."""
-    anchor_sigma: np.ndarray
+    anchor_sigma: Point
     """Its σ per coordinate (m)."""
     offset: float
     """Identified cable length offset Δl_i (m)."""
     offset_sigma: float
     """Its σ (m)."""
-    attachment: np.ndarray
+    attachment: Point
     """Attachment b_i (m), identified or nominal."""
-    attachment_sigma: np.ndarray
+    attachment_sigma: Point
     """Its σ per coordinate (m)."""
     pulley_radius: float | None = None
     """Pulley radius r_i (m), identified or nominal; None without pulleys."""
@@ -352,18 +416,53 @@ class CableRow:
     """The cable (1-based) whose attachment this one shares; None: its own."""
 
 
-@dataclass(frozen=True)
-class TargetRow:
+class TargetRow(_Schema):
     """One tracker target of results.json ``targets`` (σ 0 where not estimated)."""
 
-    position: np.ndarray
-    """Its position p_j on the platform (platform frame, m), identified or nominal, shape (3,)."""
-    position_sigma: np.ndarray
-    """Its σ per coordinate (m), shape (3,)."""
+    position: Point
+    """Its position p_j on the platform (platform frame, m), identified or nominal."""
+    position_sigma: Point
+    """Its σ per coordinate (m)."""
 
 
-@dataclass(frozen=True)
-class Chi2:
+class TrackerFrameSummary(_Schema):
+    """results.json ``tracker_frame``: the tracker's frame W estimated in the base frame (--tracker-frame estimate)."""
+
+    position: Point
+    """Origin of the tracker's frame in the base frame (m)."""
+    quaternion: _array(4)
+    """Its rotation to the base frame, scalar-first (qw, qx, qy, qz)."""
+    covariance: _array(6, 6)
+    """6×6 covariance in GTSAM's tangent order [ω (rad), v (m)] (right perturbation W Exp(ξ))."""
+    sigma_rotation: Point
+    """σ of the rotation about x, y, z (rad)."""
+    sigma_position: Point
+    """σ of the position (m), in the tracker's axes."""
+    tie: str
+    """What tied it to the base frame."""
+    references: list | None = None
+    """Names of the robot's [[references]] measured to tie it ([]: the anchors' priors; None: not recorded, a file before it)."""
+
+
+class NamedMatrix(_Schema):
+    """results.json ``covariance``: the matrix of the estimated parameters and their names."""
+
+    names: Texts
+    """Parameter names, in the order of the rows: a1.x … dl1 … (b1.x …)."""
+    matrix: Array
+    """The covariance (m²), names × names."""
+
+
+class ConsideredSigmas(_Schema):
+    """One group of results.json ``considered``: held parameters whose stated σ the covariance includes."""
+
+    names: Texts
+    """Its parameters."""
+    sigma: Vector
+    """Their stated σ, in the order of ``names``."""
+
+
+class Chi2(_Schema):
     """results.json ``chi2``."""
 
     value: float
@@ -372,8 +471,7 @@ class Chi2:
     """Its degrees of freedom."""
 
 
-@dataclass(frozen=True)
-class IdentificationResiduals:
+class IdentificationResiduals(_Schema):
     """results.json ``residuals.identification``: absolute cable-length residuals (m)."""
 
     configurations: int
@@ -388,8 +486,7 @@ class IdentificationResiduals:
     """Its standard deviation."""
 
 
-@dataclass(frozen=True)
-class ValidationResiduals:
+class ValidationResiduals(_Schema):
     """results.json ``residuals.validation``: absolute cable-length residuals of held-out configurations (m)."""
 
     configurations: int
@@ -398,15 +495,14 @@ class ValidationResiduals:
     """Mean |f| with the nominal parameters."""
     final_mean: float
     """Mean |f| with the identified parameters."""
-    fk_inconsistent_initial: list[str] = field(default_factory=list)
+    fk_inconsistent_initial: Texts = []
     """Configurations whose FK_LS with the nominal parameters converged to a residual inconsistent
     with σ_cable_length (counted apart; older files: none recorded)."""
-    fk_inconsistent_final: list[str] = field(default_factory=list)
+    fk_inconsistent_final: Texts = []
     """And with the identified parameters."""
 
 
-@dataclass(frozen=True)
-class Residuals:
+class Residuals(_Schema):
     """results.json ``residuals``."""
 
     identification: IdentificationResiduals
@@ -415,8 +511,7 @@ class Residuals:
     """Of the validation configurations (None without any)."""
 
 
-@dataclass(frozen=True)
-class ErrorSummary:
+class ErrorSummary(_Schema):
     """A displacement error over validation pairs (§4.4.4), %."""
 
     initial_mean: float
@@ -429,8 +524,7 @@ class ErrorSummary:
     """Largest with the identified parameters."""
 
 
-@dataclass(frozen=True)
-class ValidationSummary:
+class ValidationSummary(_Schema):
     """results.json ``validation``: displacement errors between validation configurations."""
 
     pairs: int
@@ -439,12 +533,11 @@ class ValidationSummary:
     """100·|ΔP_λ − ΔP_meas| / |ΔP_meas|."""
     orienting_error_pct: ErrorSummary
     """The same for the rotation vector of the relative rotation."""
-    registration: str | None
+    registration: MaybeText
     """How a self-calibrated frame was registered to the tracker's (None: not needed)."""
 
 
-@dataclass(frozen=True)
-class ConfigurationCost:
+class ConfigurationCost(_Schema):
     """results.json ``configurations``: ½Σ_i (f_{k,i}/σ_ρ)² of one identification configuration."""
 
     config: str
@@ -455,22 +548,20 @@ class ConfigurationCost:
     """With the identified parameters."""
 
 
-@dataclass(frozen=True)
-class Parameters:
+class Parameters(_Schema):
     """results.json ``nominal``: the parameters of the robot calibrated from (m)."""
 
-    anchors: np.ndarray
+    anchors: Array
     """m×3 anchors a_i."""
-    offsets: np.ndarray
+    offsets: Array
     """m cable length offsets Δl_i."""
-    attachments: np.ndarray
+    attachments: Array
     """m×3 attachments b_i."""
-    targets: np.ndarray | None = None
+    targets: Array | None = None
     """J×3 tracker targets p_j (platform frame), or None without [[targets]]."""
 
 
-@dataclass(frozen=True)
-class IdentifiabilitySummary:
+class IdentifiabilitySummary(_Schema):
     """results.json ``identifiability``, at the solution."""
 
     rank: int
@@ -479,7 +570,7 @@ class IdentifiabilitySummary:
     """How many free parameters were analysed, gauge components left out (full rank: rank == size)."""
     condition_number: float
     """Condition number of the scaled information."""
-    singular_values: np.ndarray
+    singular_values: Vector
     """Its singular values."""
     base_parameters: list
     """Base parameters (identifiable combinations)."""
@@ -487,20 +578,18 @@ class IdentifiabilitySummary:
     """Components held by the gauge."""
 
 
-@dataclass(frozen=True)
-class ResidualTable:
+class ResidualTable(_Schema):
     """|f| per configuration and cable (m), results.json ``residual_details.*``."""
 
-    ids: list[str]
+    ids: Texts
     """Configuration ids, one per row."""
-    initial: np.ndarray
+    initial: Array
     """With the nominal parameters (configurations × cables)."""
-    final: np.ndarray
+    final: Array
     """With the identified parameters."""
 
 
-@dataclass(frozen=True)
-class ResidualDetails:
+class ResidualDetails(_Schema):
     """results.json ``residual_details``."""
 
     identification: ResidualTable
@@ -509,11 +598,10 @@ class ResidualDetails:
     """Of the validation configurations (None without any)."""
 
 
-@dataclass(frozen=True)
-class PairError:
+class PairError(_Schema):
     """results.json ``pair_errors``: one validation pair's displacement errors (%)."""
 
-    pair: tuple[str, str]
+    pair: Pair
     """The two configuration ids."""
     positioning_initial: float
     """Positioning error with the nominal parameters."""
@@ -525,23 +613,27 @@ class PairError:
     """And with the identified parameters."""
 
 
-@dataclass(frozen=True)
-class ResultsFile:
+FRAMES = ("tracker", "base", "nominal")
+"""results.json ``frame``: the frames the results can be in."""
+
+
+class ResultsFile(_Schema):
     """DIR/results.json read back (README, "Output"), with the folder it came from. The top-level
     ``condition_number``, ``rank`` and ``base_parameters`` are those of ``identifiability``, and
-    ``outliers`` the configs of ``outlier_details``: read there."""
+    ``outliers`` the configs of ``outlier_details``: read there. Keys written only since a later version
+    of the format have a default (a file before it)."""
 
-    directory: Path
+    directory: Path | None = None
     """The results folder (robot.toml, nominal.toml, measurements.csv, poses.csv beside results.json)."""
-    schema_version: int
+    schema_version: Annotated[int, PlainValidator(_readable)] = Field(None, validate_default=True)
     """Format version of the file (SCHEMA_VERSION or older)."""
-    method: str
+    method: _one_of(METHODS)
     """'wls', 'odr' or 'chi2'."""
     self_calibration: bool
     """Cable lengths only."""
-    scheme: str
+    scheme: _one_of(SCHEMES)
     """'complete' or 'alternating'."""
-    robust: str
+    robust: _one_of(KERNELS)
     """Robust kernel of the screening, or 'none'."""
     converged: bool
     """The final optimisation stopped on its tolerance."""
@@ -549,19 +641,21 @@ class ResultsFile:
     """Iterations of the final optimisation."""
     stages: list[Stage]
     """Every optimisation run, in order."""
-    gauge: list[str] | None
+    gauge: Texts | None
     """Components held at nominal to fix the frame, or None."""
-    gauge_note: str | None
+    gauge_note: MaybeText
     """Why this gauge (when the paper's choice was not taken)."""
     cables: list[CableRow]
     """Per cable: identified parameters and their σ."""
-    covariance: Covariance
-    """Joint covariance with names, σ and correlations."""
+    named_covariance: NamedMatrix = Field(alias="covariance")
+    """results.json ``covariance``; ``covariance`` is it with the groups of ``considered``."""
+    considered: dict[str, ConsideredSigmas] = {}
+    """The held groups whose σ the covariance includes (none in a file before consider covariances)."""
     chi2: Chi2
     """χ² of the whitened residuals and its degrees of freedom."""
-    correlated_pairs: list[tuple[str, str, float]]
+    correlated_pairs: list[Correlation]
     """The most correlated parameter pairs, strongest first."""
-    outliers: list[Outlier]
+    outliers: list[Outlier] = Field(alias="outlier_details")
     """Configurations removed before the final solve (outlier_details)."""
     residuals: Residuals
     """Mean cable-length residuals before and after."""
@@ -569,11 +663,11 @@ class ResultsFile:
     """Displacement errors on validation pairs (None without validation poses)."""
     configurations: list[ConfigurationCost]
     """Cost per identification configuration before and after."""
-    warnings: list[str]
+    warnings: Texts
     """Things the user should know."""
     robot_name: str
     """The robot's name."""
-    estimate: list[str]
+    estimate: Texts
     """Parameter groups estimated: 'anchors', 'offsets'(, 'attachments')."""
     nominal: Parameters
     """The parameters calibrated from."""
@@ -587,14 +681,20 @@ class ResultsFile:
     """Displacement errors per validation pair (None without validation poses)."""
     tracker_frame: TrackerFrameSummary | None = None
     """The estimated tracker frame (None: not estimated, the results are in the tracker's frame)."""
-    frame: str = "tracker"
+    frame: _one_of(FRAMES) = Field(default_factory=lambda keys: "nominal" if keys.get("self_calibration") else "tracker")
     """Which frame the results are in: 'tracker', 'base' (tracker frame estimated) or 'nominal' (self-calibration)."""
     targets: list[TargetRow] | None = None
     """Per tracker target: its position (platform frame) and σ; None without [[targets]]."""
-    cable_model: str = "inextensible"
-    """The cable model calibrated with: 'inextensible' (eq 1), 'elastic' or 'catenary' (written since the elastic model; absent: inextensible)."""
+    cable_model: _one_of(MODELS) = "inextensible"
+    """The cable model calibrated with: 'inextensible' (eq 1), 'elastic' or 'catenary' (written since the elastic model)."""
     nonlinearity: Nonlinearity | None = None
     """The second-order error along the weakest directions (nonlinearity.py); None: a file written before it, or not computed."""
+
+    @cached_property
+    def covariance(self) -> Covariance:
+        """Joint covariance with names, σ and correlations, the held groups of ``considered`` included."""
+        c = self.named_covariance
+        return Covariance(c.names, c.matrix, [Considered(g, s.names, s.sigma) for g, s in self.considered.items()])
 
     def robot(self) -> Robot:
         """The identified robot (DIR/robot.toml)."""
@@ -605,181 +705,58 @@ class ResultsFile:
         return load_robot(self.directory / NOMINAL)
 
 
-class _Keys:
-    """A JSON object of results.json whose missing keys, and values of the wrong type or shape, are an
-    InputError naming the file and the key (dotted: residuals.identification.final_mean)."""
-
-    def __init__(self, path: Path, doc, where: str = ""):
-        if not isinstance(doc, dict):
-            raise InputError(path, f"key {where}" if where else "top level", f"expected an object, found {_shown(doc)}")
-        self.path, self.doc, self.where = path, doc, where
-
-    def _name(self, key: str) -> str:
-        return f"{self.where}.{key}" if self.where else key
-
-    def error(self, key: str, reason: str) -> InputError:
-        """The InputError of a bad value at ``key``."""
-        return InputError(self.path, f"key {self._name(key)}", reason)
-
-    def __getitem__(self, key: str):
-        if key not in self.doc:
-            raise self.error(key, "missing")
-        return self.doc[key]
-
-    def get(self, key: str, hint, shape: tuple | None = None, choices=None):
-        """The value at ``key`` checked against the type ``hint`` (float: a number, int, bool, str,
-        list[str], tuple[str, str], X | None; np.ndarray: numbers, of ``shape`` if given, returned as an
-        array) and, for strings, ``choices``."""
-        return self._checked(key, self[key], hint, shape, choices)
-
-    def optional(self, key: str, hint, default, **check):
-        """get for a key written only since a later version of the format (absent: ``default``)."""
-        return self.get(key, hint, **check) if key in self.doc else default
-
-    def _checked(self, key: str, value, hint, shape=None, choices=None):
-        if not _fits(value, hint):
-            item = _item_type(hint)
-            if item is not None and isinstance(value, list):  # name the element that is wrong
-                k = next(k for k, v in enumerate(value) if not _fits(v, item))
-                raise self.error(f"{key}[{k}]", f"expected {_describe(item)}, found {_shown(value[k])}")
-            raise self.error(key, f"expected {_describe(hint)}, found {_shown(value)}")
-        if choices is not None and value is not None:
-            bad = next((v for v in (value if isinstance(value, list) else [value]) if v not in choices), None)
-            if bad is not None:
-                raise self.error(key, f"{_shown(bad)} is not one of {', '.join(choices)}")
-        if value is not None and _is_array(hint):
-            try:
-                value = np.asarray(value, dtype=float)
-            except ValueError:  # rows of unequal length
-                raise self.error(key, f"expected an array of numbers, found rows of unequal length: {_shown(value)}") from None
-            if shape is not None and (len(shape) != value.ndim or any(n is not None and n != k for n, k in zip(shape, value.shape))):
-                raise self.error(key, f"expected {_shape_text(shape)} numbers, found {_shape_text(value.shape)}")
-        return value
-
-    def sub(self, key: str) -> _Keys | None:
-        """The object at ``key`` (None where the file has null)."""
-        value = self[key]
-        return None if value is None else _Keys(self.path, value, self._name(key))
-
-    def items(self, key: str) -> list[_Keys] | None:
-        """The objects of the list at ``key`` (None where the file has null)."""
-        value = self[key]
-        if value is None:
-            return None
-        if not isinstance(value, list):
-            raise self.error(key, f"expected a list, found {_shown(value)}")
-        return [_Keys(self.path, v, f"{self._name(key)}[{k}]") for k, v in enumerate(value)]
-
-    def build(self, cls, shapes: dict | None = None, **convert):
-        """``cls`` from the keys of its fields, each checked against the field's type (and its shape in
-        ``shapes``: arrays come back as numpy arrays), then passed through ``convert[field]`` if given; a
-        field with a default may be missing (an optional entry written only when set)."""
-        out = {}
-        for name, hint, optional in _fields(cls):
-            if optional and name not in self.doc:
-                continue
-            value = self._checked(name, self[name], hint, shapes.get(name) if shapes else None)
-            out[name] = convert[name](value) if name in convert and value is not None else value
-        return cls(**out)
+_EXPECTED = {"float_type": "a number", "int_type": "an integer", "bool_type": "true or false", "string_type": "a string",
+             "list_type": "a list", "tuple_type": "a list", "dict_type": "an object", "model_type": "an object",
+             "dataclass_type": "an object"}
+"""pydantic's type errors in the words of results.json's messages."""
 
 
-@lru_cache(maxsize=None)
-def _fields(cls) -> tuple:
-    """(name, type, has a default) of each field of a dataclass, its types resolved (its module uses
-    postponed annotations)."""
-    from dataclasses import MISSING, fields
-
-    hints = typing.get_type_hints(cls)
-    return tuple((f.name, hints[f.name], f.default is not MISSING or f.default_factory is not MISSING) for f in fields(cls))
-
-
-_NUMBER_TYPES = frozenset((int, float))  # what json.loads makes of a number (True is a bool, not one)
+def _input_error(path: Path, exc: ValidationError) -> InputError:
+    """The first error pydantic found, as one line naming the key (dotted: residuals.identification.final_mean)."""
+    e = exc.errors(include_url=False)[0]
+    if e["type"] == "json_invalid":
+        return InputError(path, "", f"not a results.json: {e['ctx']['error']}")
+    key = "".join(f"[{k}]" if isinstance(k, int) else f".{k}" for k in e["loc"]).lstrip(".")
+    reason = ("missing" if e["type"] == "missing" else
+              f"expected {_EXPECTED[e['type']]}, found {_shown(e['input'])}" if e["type"] in _EXPECTED else e["msg"])
+    return InputError(path, f"key {key}" if key else "top level", reason)
 
 
-def _numbers(value) -> bool:
-    """A number or a nested list of numbers (rows of unequal length are found when made an array)."""
-    t = type(value)
-    if t in _NUMBER_TYPES:
-        return True
-    if t is not list:
-        return False
-    return all(type(v) in _NUMBER_TYPES for v in value) or all(type(v) is list and _numbers(v) for v in value)
+def _check_across_keys(doc: ResultsFile, path: Path) -> None:
+    """What no one key's type says: the covariance's names are parameters of the m cables of ``cables`` (a
+    shared point named once, by its owner), of its targets and of the groups of ``estimate``; every array
+    has the shape of m cables, J targets, those names. Else an InputError naming the key."""
+    def error(key: str, reason: str) -> InputError:
+        return InputError(path, f"key {key}", reason)
 
-
-@lru_cache(maxsize=None)
-def _union(hint) -> tuple | None:
-    return typing.get_args(hint) if typing.get_origin(hint) in (typing.Union, types.UnionType) else None
-
-
-@lru_cache(maxsize=None)
-def _item_type(hint):
-    """X of a hint list[X] (or list[X] | None), else None."""
-    for h in _union(hint) or (hint,):
-        if typing.get_origin(h) is list and typing.get_args(h):
-            return typing.get_args(h)[0]
-    return None
-
-
-@lru_cache(maxsize=None)
-def _is_array(hint) -> bool:
-    return hint is np.ndarray or np.ndarray in (_union(hint) or ())
-
-
-def _fits(value, hint) -> bool:
-    """Whether a JSON value is of the type ``hint`` (a field annotation)."""
-    return _checker(hint)(value)
-
-
-@lru_cache(maxsize=None)
-def _checker(hint):
-    """The test value → whether it is of the type ``hint``, made once per hint (a file holds thousands of values)."""
-    if (options := _union(hint)) is not None:
-        checks = tuple(map(_checker, options))
-        return lambda v: any(c(v) for c in checks)
-    origin, args = typing.get_origin(hint), typing.get_args(hint)
-    if hint is type(None):
-        return lambda v: v is None
-    if hint is float:
-        return lambda v: type(v) in _NUMBER_TYPES
-    if hint in (int, bool, str):
-        return lambda v: type(v) is hint
-    if hint is np.ndarray:
-        return _numbers
-    if hint is list or origin is list:
-        item = _checker(args[0]) if args else None
-        return lambda v: type(v) is list and (item is None or all(map(item, v)))
-    if origin is tuple:
-        items = tuple(map(_checker, args))
-        return lambda v: type(v) is list and len(v) == len(items) and all(c(x) for c, x in zip(items, v))
-    if hint is dict or origin is dict:
-        return lambda v: type(v) is dict
-    return lambda v: True  # an object: built by its own _Keys
-
-
-_PLURAL = {float: "numbers", int: "integers", str: "strings", bool: "booleans"}
-
-
-def _describe(hint) -> str:
-    """The type ``hint`` in words: 'a number', 'a list of strings', 'a string or null'."""
-    if (options := _union(hint)) is not None:
-        return " or ".join("null" if h is type(None) else _describe(h) for h in options)
-    origin, args = typing.get_origin(hint), typing.get_args(hint)
-    if hint is list or origin is list:
-        return (f"a list of {_PLURAL[args[0]]}" if args[0] in _PLURAL else f"a list, each {_describe(args[0])}") if args else "a list"
-    if origin is tuple:
-        return f"a list [{', '.join(_describe(a).split(' ', 1)[1] for a in args)}]"
-    return {float: "a number", int: "an integer", bool: "true or false", str: "a string", np.ndarray: "an array of numbers",
-            dict: "an object"}.get(hint, "an object")
-
-
-def _shown(value) -> str:
-    """A JSON value as the message shows it (cut after 40 characters)."""
-    text = json.dumps(value, ensure_ascii=False)
-    return text if len(text) <= 40 else text[:39] + "…"
-
-
-def _shape_text(shape) -> str:
-    return "×".join("n" if n is None else str(n) for n in shape) if shape else "a single number"
+    names, m, targets = doc.named_covariance.names, len(doc.cables), doc.targets
+    try:
+        layout = ParameterLayout.from_names(names)
+    except ValueError as exc:
+        raise error("covariance.names", str(exc)) from None
+    if layout.m != m:
+        raise error("covariance.names", f"parameters of {layout.m} cables, but the file has {m} in cables")
+    for group, key in ((ANCHORS, "anchor_of"), (ATTACHMENTS, "attachment_of")):
+        own = [i for i, c in enumerate(doc.cables) if getattr(c, key) is None]
+        if layout.has(group.name) and layout.cables(group) != own:
+            raise error("covariance.names", f"{group.name} of cables {', '.join(str(i + 1) for i in layout.cables(group))}, but "
+                        f"cables has its own {group.name[:-1]} at {', '.join(str(i + 1) for i in own)} ({key})")
+    if layout.targets > len(targets or []):
+        raise error("covariance.names", f"parameters of {layout.targets} targets, but the file has {len(targets or [])} in targets")
+    if doc.estimate != [g.name for g in layout.groups]:
+        raise error("estimate", f"{_shown(doc.estimate)} is not the groups of covariance.names ({', '.join(g.name for g in layout.groups)})")
+    if any(n not in names for n in doc.gauge or []):
+        raise error("gauge", f"{_shown(next(n for n in doc.gauge if n not in names))} is not one of covariance.names")
+    p, tables = doc.nominal, {"identification": doc.residual_details.identification, "validation": doc.residual_details.validation}
+    arrays = [("covariance.matrix", doc.named_covariance.matrix, (len(names), len(names))),
+              *((f"considered.{g}.sigma", c.sigma, (len(c.names),)) for g, c in doc.considered.items()),
+              ("nominal.anchors", p.anchors, (m, 3)), ("nominal.offsets", p.offsets, (m,)), ("nominal.attachments", p.attachments, (m, 3)),
+              ("nominal.targets", p.targets, (None if targets is None else len(targets), 3)),
+              *((f"residual_details.{k}.{side}", getattr(t, side), (len(t.ids), m))
+                for k, t in tables.items() if t is not None for side in ("initial", "final"))]
+    for key, a, shape in arrays:
+        if a is not None and (wrong := _wrong_shape(a, shape)):
+            raise error(key, wrong)
 
 
 def load_results(directory) -> ResultsFile:
@@ -793,124 +770,14 @@ def load_results(directory) -> ResultsFile:
     d = Path(directory)
     path = d / RESULTS
     try:
-        raw = json.loads(path.read_text())
+        text = path.read_bytes()
     except FileNotFoundError:
         raise InputError(path, "", "not found (a results folder written by `factorgraph-cal calibrate`)") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+    except OSError as exc:
         raise InputError(path, "", f"not a results.json: {exc}") from None
-    doc = _Keys(path, raw)
-    version = raw.get("schema_version") if isinstance(raw, dict) else None
-    if not isinstance(version, int) or isinstance(version, bool):
-        raise InputError(path, "key schema_version", "missing or not an integer: written by a version of factorgraph-cal "
-                         "before results.json had a schema_version; calibrate again")
-    if version > SCHEMA_VERSION:
-        raise InputError(path, "key schema_version", f"{version} is newer than this factorgraph-cal reads "
-                         f"({SCHEMA_VERSION}): upgrade factorgraph-cal")
     try:
-        return _results_file(d, doc, version)
-    except (TypeError, ValueError) as exc:
-        if isinstance(exc, InputError):
-            raise
-        raise InputError(path, "", f"malformed results.json: {exc}") from None
-
-
-def _considered(doc: _Keys) -> list[Considered]:
-    """results.json ``considered``: the held groups whose σ the covariance includes (a file written
-    before consider covariances has none: its covariance is the data's alone)."""
-    groups = doc.sub("considered") if "considered" in doc.doc else None
-    out = []
-    for name in [] if groups is None else groups.doc:
-        g = groups.sub(name)
-        names = g.get("names", list[str])
-        out.append(Considered(name, names, g.get("sigma", np.ndarray, shape=(len(names),))))
-    return out
-
-
-def _table(t: _Keys, m: int) -> ResidualTable:
-    """results.json ``residual_details.*``: |f| of len(ids) configurations × m cables."""
-    rows = (len(t.get("ids", list[str])), m)
-    return t.build(ResidualTable, shapes={"initial": rows, "final": rows})
-
-
-FRAMES = ("tracker", "base", "nominal")
-"""results.json ``frame``: the frames the results can be in."""
-
-
-def _results_file(d: Path, doc: _Keys, version: int) -> ResultsFile:
-    """The ResultsFile of a results.json, every value checked against its field's type, every array
-    against the m cables of ``cables`` (and the J targets of ``targets``), the covariance's names against
-    both and ``estimate``."""
-    from ..model.units import MODELS  # here: the cable check is not needed to import results
-
-    res, det, idf, cov = doc.sub("residuals"), doc.sub("residual_details"), doc.sub("identifiability"), doc.sub("covariance")
-    val, val_det = doc.sub("validation"), det.sub("validation")
-    pairs = doc.items("pair_errors")
-    m = len(doc.items("cables"))
-    point = (3,)
-    cables = [c.build(CableRow, shapes={"anchor": point, "anchor_sigma": point, "attachment": point, "attachment_sigma": point})
-              for c in doc.items("cables")]
-    targets = None if doc.doc.get("targets") is None else [
-        t.build(TargetRow, shapes={"position": point, "position_sigma": point}) for t in doc.items("targets")]
-    names = cov.get("names", list[str])
-    try:
-        layout = ParameterLayout.from_names(names)
-    except ValueError as exc:
-        raise cov.error("names", str(exc)) from None
-    if layout.m != m:
-        raise cov.error("names", f"parameters of {layout.m} cables, but the file has {m} in cables")
-    for group, key in ((ANCHORS, "anchor_of"), (ATTACHMENTS, "attachment_of")):  # a shared point is named once, by its owner
-        own = [i for i, c in enumerate(cables) if getattr(c, key) is None]
-        if layout.has(group.name) and layout.cables(group) != own:
-            raise cov.error("names", f"{group.name} of cables {', '.join(str(i + 1) for i in layout.cables(group))}, but cables "
-                            f"has its own {group.name[:-1]} at {', '.join(str(i + 1) for i in own)} ({key})")
-    if layout.targets > len(targets or []):
-        raise cov.error("names", f"parameters of {layout.targets} targets, but the file has {len(targets or [])} in targets")
-    estimate = doc.get("estimate", list[str])
-    if estimate != [g.name for g in layout.groups]:
-        raise doc.error("estimate", f"{_shown(estimate)} is not the groups of covariance.names ({', '.join(g.name for g in layout.groups)})")
-    gauge = doc.get("gauge", list[str] | None)
-    if any(n not in names for n in gauge or []):
-        raise doc.error("gauge", f"{_shown(next(n for n in gauge if n not in names))} is not one of covariance.names")
-    self_calibration = doc.get("self_calibration", bool)
-    nominal_shapes = {"anchors": (m, 3), "offsets": (m,), "attachments": (m, 3), "targets": (None if targets is None else len(targets), 3)}
-    return ResultsFile(
-        directory=d, schema_version=version,
-        method=doc.get("method", str, choices=METHODS), self_calibration=self_calibration,
-        scheme=doc.get("scheme", str, choices=SCHEMES), robust=doc.get("robust", str, choices=KERNELS),
-        converged=doc.get("converged", bool), iterations=doc.get("iterations", int),
-        stages=[s.build(Stage) for s in doc.items("stages")],
-        gauge=gauge, gauge_note=doc.get("gauge_note", str | None),
-        cables=cables,
-        covariance=Covariance(names=names, matrix=cov.get("matrix", np.ndarray, shape=(len(names), len(names))),
-                              considered=_considered(doc)),
-        chi2=doc.sub("chi2").build(Chi2),
-        correlated_pairs=[(a, b, float(r)) for a, b, r in doc.get("correlated_pairs", list[tuple[str, str, float]])],
-        outliers=[o.build(Outlier) for o in doc.items("outlier_details")],
-        residuals=Residuals(res.sub("identification").build(IdentificationResiduals),
-                            None if res.sub("validation") is None else res.sub("validation").build(ValidationResiduals)),
-        validation=None if val is None else ValidationSummary(
-            pairs=val.get("pairs", int), positioning_error_pct=val.sub("positioning_error_pct").build(ErrorSummary),
-            orienting_error_pct=val.sub("orienting_error_pct").build(ErrorSummary), registration=val.get("registration", str | None)),
-        configurations=[c.build(ConfigurationCost) for c in doc.items("configurations")],
-        warnings=doc.get("warnings", list[str]), robot_name=doc.get("robot_name", str), estimate=estimate,
-        nominal=doc.sub("nominal").build(Parameters, shapes=nominal_shapes),
-        uncertainty=doc.sub("uncertainty").build(Uncertainty, **{k: float for k in Uncertainty.FIELDS + Uncertainty.OPTIONAL_FIELDS}),
-        identifiability=idf.build(IdentifiabilitySummary, shapes={"singular_values": (None,)}),
-        residual_details=ResidualDetails(_table(det.sub("identification"), m), None if val_det is None else _table(val_det, m)),
-        pair_errors=None if pairs is None else [p.build(PairError, pair=tuple) for p in pairs],
-        tracker_frame=None if doc.doc.get("tracker_frame") is None else doc.sub("tracker_frame").build(
-            TrackerFrameSummary, shapes={"position": point, "quaternion": (4,), "covariance": (6, 6), "sigma_rotation": point, "sigma_position": point}),
-        frame=doc.optional("frame", str, "nominal" if self_calibration else "tracker", choices=FRAMES),
-        targets=targets,
-        cable_model=doc.optional("cable_model", str, "inextensible", choices=MODELS),
-        nonlinearity=_nonlinearity(doc),
-    )
-
-
-def _nonlinearity(doc: _Keys) -> Nonlinearity | None:
-    """results.json ``nonlinearity`` (absent or null: a file written before it, or not computed)."""
-    if doc.doc.get("nonlinearity") is None:
-        return None
-    n = doc.sub("nonlinearity")
-    return Nonlinearity(n.get("figure", float), n.get("group", str), n.get("threshold", float),
-                        [g.build(GroupNonlinearity) for g in n.items("groups")], n.get("sigmas", list[float]))
+        doc = ResultsFile.model_validate_json(text)
+    except ValidationError as exc:
+        raise _input_error(path, exc) from None
+    _check_across_keys(doc, path)
+    return doc.model_copy(update={"directory": d})
