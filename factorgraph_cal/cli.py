@@ -20,7 +20,7 @@ EXIT_CODES = {
     EXIT_NOT_CERTIFIED: "not certified",
     EXIT_BROKEN_PIPE: "stopped quietly: its output was closed early (e.g. piped into head)",
 }
-"""Every exit code of the command, and what it means (README, 'Commands')."""
+"""Every exit code of the command, and what it means (docs/commands.md, 'Exit codes')."""
 
 
 class UsageError(Exception):
@@ -461,8 +461,8 @@ def _cmd_export_caspr(args) -> int:
 # of them loads GTSAM and scipy, which `factorgraph-cal --help` must not wait for. calibrate's come from
 # units.py: its report worker is forked once the command line is parsed, before GTSAM is imported.
 
-ROBOT_HELP = "robot file (TOML: nominal anchors, attachments, offsets and their uncertainty; README, 'Robot file')"
-MEASUREMENTS_HELP = "measurements file (CSV: one row per configuration, cable lengths rho_1..rho_m, optional tracker pose; README)"
+ROBOT_HELP = "robot file (TOML: nominal anchors, attachments, offsets and their uncertainty; docs/robot.md)"
+MEASUREMENTS_HELP = "measurements file (CSV: one row per configuration, cable lengths rho_1..rho_m, optional tracker pose; docs/measurements.md)"
 RESULTS_HELP = "results folder written by `factorgraph-cal calibrate --out` (holds results.json)"
 
 
@@ -556,7 +556,7 @@ def _args_reproduce(p):
     p.add_argument("--jobs", type=int, default=cores(), metavar="J",
                    help="local Dask workers for the simulated datasets of the seed studies (default: the CPUs this process may use, "
                         f"{cores()} here; 1: in this process). The seed studies (3 datasets per seed) are most of the work, shared "
-                        "among the workers: README, 'reproduce-paper', gives the measured times")
+                        "among the workers (docs/paper.md)")
     p.add_argument("--scheduler", metavar="ADDRESS", help="run the seed studies on the Dask cluster at tcp://HOST:PORT (default: --jobs local workers)")
     _scheduler_timeout(p)
 
@@ -650,7 +650,7 @@ def _args_stream(p):
     p.add_argument("--next", type=int, default=0, metavar="K",
                    help="also the K feasible poses that most reduce the uncertainty, with the cable lengths to command, on the first "
                         "identifiable row, every --next-every rows after it and on the final line (0: none). Each is a design over "
-                        "thousands of candidate poses: it costs tens of times a row's update (README, 'stream')")
+                        "thousands of candidate poses: it costs tens of times a row's update (docs/sessions.md)")
     p.add_argument("--next-every", type=int, default=10, metavar="N",
                    help="rows between two computations of the next poses (1: after every row, the slowest)")
     p.add_argument("--target-sigma", type=float, metavar="S", help="σ (m) every estimated parameter should reach: each line says done (default: none)")
@@ -760,9 +760,8 @@ def run() -> int:
     """The console script `factorgraph-cal` (and `python -m factorgraph_cal.cli`): main(), then every
     object left is frozen (gc.freeze), since the process ends next. The interpreter's last garbage
     collections at exit would otherwise walk every object of GTSAM, matplotlib and the calibration
-    only to free memory that the end of the process frees anyway: 0.1–0.3 s for `calibrate` with its
-    report, longer than the import floor (benchmarks/RESULTS.md, helper "report2"). Exit handlers and
-    the modules' teardown run as before. Not in main(), which a long-lived caller (a test) may call
+    only to free memory that the end of the process frees anyway. Exit handlers and the modules'
+    teardown run as before. Not in main(), which a long-lived caller (a test) may call
     many times."""
     code = main()
     import gc

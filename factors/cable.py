@@ -33,22 +33,21 @@ def cable_length_factor(pose_key, anchor_key, offset_key, rho: float, attachment
 
 def cable_length_factors(pose_key, anchor_keys, offset_keys, rho, attachments, noise) -> list:
     """cable_length_factor of each cable of one configuration: ``rho`` its m lengths (floats),
-    ``attachments`` the cables' shared attachment_transforms (graph building: 16,000 factors at 2,000
-    configurations, where the Python around each constructor call cost as much as the call)."""
+    ``attachments`` the cables' shared attachment_transforms (a graph has thousands of factors,
+    and the Python around each constructor call costs as much as the call)."""
     return cable_length_factors_of([pose_key], anchor_keys, offset_keys, [rho], attachments, noise)
 
 
 def cable_length_factors_of(pose_keys, anchor_keys, offset_keys, rho, attachments, noise) -> list:
     """cable_length_factors of many configurations, cable after cable within each: ``pose_keys`` (K),
-    ``rho`` (K, m). One map over the C++ constructor: no Python frame per factor (a tenth of the
-    graph's build at 500 configurations)."""
+    ``rho`` (K, m). One map over the C++ constructor: no Python frame per factor."""
     return list(cable_length_factor_stream(pose_keys, anchor_keys, offset_keys, rho, attachments, noise))
 
 
 def cable_length_factor_stream(pose_keys, anchor_keys, offset_keys, rho, attachments, noise):
     """cable_length_factors_of as an iterator that makes each factor when it is asked for: a graph
-    that adds them as they come frees each Python wrapper at once (graph.build_graph: 0.3 ms of 5
-    at 500 configurations, against holding 4,000 wrappers in a list)."""
+    that adds them as they come frees each Python wrapper at once (graph.build_graph), rather than
+    holding them all in a list."""
     from itertools import repeat
 
     m, K = len(anchor_keys), len(pose_keys)

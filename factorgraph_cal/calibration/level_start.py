@@ -1,4 +1,4 @@
-"""The level start: where self-calibration restarts when its first solution is a local minimum (issue 11 §5).
+"""The level start: where self-calibration restarts when its first solution is a local minimum.
 
 Self-calibration starts its poses at FK_LS with the nominal parameters (§4.4.3). On a small robot
 whose offsets are uncertain to a sizeable fraction of a cable length (a 1 m frame, σ_Δl = 10 cm),

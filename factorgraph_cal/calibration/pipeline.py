@@ -313,7 +313,7 @@ def levenberg_marquardt(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
             out, error = again, float(qr.error())
             converged = stopped_on_tolerance(qr, params, max_iterations)
     # a copy: the Values optimize() returns keeps its optimizer alive (pybind's keep-alive), which is then
-    # freed here, with the solve, rather than with the solution (0.5–1.3 ms at 500 configurations)
+    # freed here, with the solve, rather than with the solution
     return gtsam.Values(out), Stage(name, iterations, float(before), error, bool(converged))
 
 
@@ -547,7 +547,7 @@ def consistent_suspects(problem: Problem, solved: Problem, values: gtsam.Values,
 
 def subset_poses(full: Measurements, part: Measurements, P, R):
     """The rows of (P, R), given for ``full``, of the configurations of ``part``."""
-    if part.ids == full.ids:  # nothing was left out (the usual case: a dict over every id cost 0.3 ms at 500)
+    if part.ids == full.ids:  # nothing was left out (the usual case: no dict over every id)
         return P.copy(), R.copy()
     index = {c: k for k, c in enumerate(full.ids)}
     rows = [index[c] for c in part.ids]

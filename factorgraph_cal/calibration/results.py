@@ -110,7 +110,7 @@ def cables_table(robot, names: list[str], sigmas) -> list[dict]:
 
 
 def to_json(result: Result) -> dict:
-    """The results.json document (README), with its ``schema_version``."""
+    """The results.json document (docs/calibration.md), with its ``schema_version``."""
     dg, v, cov = result.diagnostics, result.validation, result.covariance
     idf = dg.identifiability
     nominal = result.estimate.nominal
@@ -527,7 +527,7 @@ class PairError:
 
 @dataclass(frozen=True)
 class ResultsFile:
-    """DIR/results.json read back (README, "Output"), with the folder it came from. The top-level
+    """DIR/results.json read back (docs/calibration.md, "Output"), with the folder it came from. The top-level
     ``condition_number``, ``rank`` and ``base_parameters`` are those of ``identifiability``, and
     ``outliers`` the configs of ``outlier_details``: read there."""
 

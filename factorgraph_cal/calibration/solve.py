@@ -436,7 +436,7 @@ def _all_poses(identified: Robot, measurements: Measurements, ident: Measurement
         rows = rows + solved
     missing = np.ones(len(measurements), bool)
     missing[rows] = False
-    other = np.flatnonzero(missing)  # not np.setdiff1d: its np.unique imports numpy.ma (25 ms)
+    other = np.flatnonzero(missing)  # not np.setdiff1d: its np.unique imports numpy.ma
     if len(other):
         start = (measurements.tracker_positions[other], measurements.tracker_rotations[other]) if from_tracker else None
         fk = forward_kinematics(identified, measurements.rho[other], initial=start,

@@ -280,7 +280,7 @@ def _toml_value(value) -> str:
 
 
 def robot_toml(model: CasprModel, source: str = "") -> str:
-    """The robot file (README format) of a CASPR model, with every default the user must check marked."""
+    """The robot file (docs/robot.md) of a CASPR model, with every default the user must check marked."""
     cables = model.cables
     f_min = max(c.force_min for c in cables)
     f_max = min(c.force_max for c in cables)

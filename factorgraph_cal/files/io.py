@@ -248,7 +248,7 @@ def _unknown_keys(table: dict, known, problems, where, what: str) -> set[str]:
 
 
 def robot_from_toml(text: str, path="robot.toml", extra_keys=()) -> Robot:
-    """Parse and validate a robot file's text (format in the README). ``extra_keys``: top-level keys
+    """Parse and validate a robot file's text (format in docs/robot.md). ``extra_keys``: top-level keys
     accepted besides ROBOT_KEYS and kept in Robot.extra (a truth file's TRUTH_KEYS)."""
     from ..model.robot import Robot, Uncertainty
 
@@ -538,7 +538,7 @@ def load_robot(path, extra_keys=()) -> Robot:
 
 
 def robot_to_dict(robot: Robot) -> dict:
-    """The robot file's structure (README format) as plain Python values."""
+    """The robot file's structure (docs/robot.md) as plain Python values."""
     from ..model.robot import Uncertainty
 
     doc = {"name": robot.name}
@@ -669,7 +669,7 @@ def _indexed_columns(table: Table, prefix: str) -> list[int]:
 
 
 KNOWN_COLUMN = re.compile(r"config|set|[xyz]|q[wxyz]|(rho|tau)_[1-9]\d*|t[1-9]\d*_[xyz]")
-"""The columns a measurements file may have (README); any other is not read."""
+"""The columns a measurements file may have (docs/measurements.md); any other is not read."""
 
 
 def _spelt_like(table: Table, name: str) -> str:
@@ -746,7 +746,7 @@ def _target_columns(table: Table, targets: int | None, problems: Problems) -> np
 
 def measurements_from_frame(frame, m: int, path="measurements.csv", lines: bool = True, targets: int | None = None,
                             rows=None) -> Measurements:
-    """Validate a table of text cells (README format) against a robot with m cables: a Table, a pandas
+    """Validate a table of text cells (docs/measurements.md) against a robot with m cables: a Table, a pandas
     DataFrame or a mapping column → cells. Every problem is reported (up to MAX_PROBLEMS), in file order.
     ``lines``: name the file line of a row too (a CSV file, whose header is line 1). ``targets``:
     the robot's number of tracker targets, which target columns may not exceed (None: not checked).
@@ -936,7 +936,7 @@ def save_references(path, measured: dict) -> Path:
 
 
 def measurements_columns(meas: Measurements) -> dict[str, list]:
-    """The README's CSV layout for a Measurements: column → values (NaN where empty)."""
+    """The CSV layout of docs/measurements.md for a Measurements: column → values (NaN where empty)."""
     m = meas.rho.shape[1]
     cols = {"config": list(meas.ids)}
     cols.update({f"rho_{i + 1}": meas.rho[:, i] for i in range(m)})
@@ -958,7 +958,7 @@ def measurements_columns(meas: Measurements) -> dict[str, list]:
 
 
 def measurements_to_frame(meas: Measurements):
-    """The README's CSV layout for a Measurements, as a pandas DataFrame."""
+    """The CSV layout of docs/measurements.md for a Measurements, as a pandas DataFrame."""
     import pandas as pd
 
     return pd.DataFrame(measurements_columns(meas))

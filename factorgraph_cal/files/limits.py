@@ -1,4 +1,4 @@
-"""The service's limits (README, "Incremental calibration and the service"); each refusal is a clear 4xx."""
+"""The service's limits (docs/sessions.md); each refusal is a clear 4xx."""
 
 MAX_BODY = 4 * 1024 * 1024
 """Bytes of a request body (413 beyond)."""

@@ -1,7 +1,7 @@
 """Measurement rows that arrive one at a time: JSON objects (the service, JSON lines on stdin) or
 CSV lines under a header (stdin). The one parser of the `stream` command and the service.
 
-A row is validated as a measurements CSV row (io.measurements_from_frame, README format: target
+A row is validated as a measurements CSV row (io.measurements_from_frame, docs/measurements.md: target
 columns tj_x… for the robot's [[targets]] only), then at the door: a configuration id of at most MAX_CONFIG_ID characters without control or format characters (limits.CONFIG_ID), physically possible
 values (io.check_physical), target points the robot can weigh (io.check_target_points). Every refusal is an InputError naming the row and the column.
 """

@@ -340,7 +340,7 @@ class CalibrationGraph:
     def cable_factors(self) -> list[tuple[int, int, int | None]]:
         """(factor index, configuration index, cable index or None for a whole-configuration factor).
         Made from the configurations' first factors when first asked for: the robust screening and
-        the tests read it, a least-squares calibration does not (4,000 tuples: 0.4 ms at 500 configurations)."""
+        the tests read it, a least-squares calibration does not."""
         if isinstance(self._cable_factors, tuple):
             first, m = self._cable_factors
             self._cable_factors = list(zip((first[:, None] + np.arange(m)).ravel().tolist(), np.repeat(np.arange(len(first)), m).tolist(),
@@ -389,10 +389,9 @@ def insert_stored(values: gtsam.Values, key: int, value) -> None:
 
     A double (and initial_values' Pose3) is inserted by keyword (``j=``, ``c=``, ``pose3=``: the argument
     names of the wheel's Values.insert overloads): pybind11 tries the 47 overloads in turn, and
-    positionally a Pose3 is the 10th (3.3 µs a call, 1.6 ms for 500 poses), a double the 46th (33 µs);
-    by keyword the overloads whose argument is named otherwise are passed over (1.9 µs and 8.7 µs).
-    The same overload is called, storing the same type. A vector (a Point3 parameter) is the 2nd,
-    faster positionally (0.6 µs against 1.7)."""
+    positionally a Pose3 is the 10th, a double the 46th; by keyword the overloads whose argument is
+    named otherwise are passed over. The same overload is called, storing the same type. A vector (a
+    Point3 parameter) is the 2nd, so it is found sooner positionally."""
     if isinstance(value, float):
         values.insert(j=key, c=value)
     else:

@@ -1,9 +1,8 @@
 """numpy's BLAS on one thread, where this package does its linear algebra.
 
-A calibration's matrices are small (parameter blocks of 30–60, pose blocks of 6): on a loaded
-machine OpenBLAS threads made one 32×32 eigh take 11–16 ms instead of 0.1 ms (docs/gtsam.md), a
-session's identifiability check 24 ms instead of 1.3 ms, and a plan of 5,000 candidates and 60 poses
-6.4 s instead of 2.5 s. GTSAM's own linear algebra (Eigen, no TBB) is unaffected."""
+A calibration's matrices are small (parameter blocks of 30–60, pose blocks of 6): on them OpenBLAS
+threads cost far more than they save, most of all on a loaded machine (docs/gtsam.md). GTSAM's own
+linear algebra (Eigen, no TBB) is unaffected."""
 from __future__ import annotations
 
 import functools
@@ -17,7 +16,7 @@ def single_threaded_blas():
     if _CONTROLLER is None:
         from threadpoolctl import ThreadpoolController
 
-        _CONTROLLER = ThreadpoolController()  # finds the loaded BLAS libraries once (~1 ms)
+        _CONTROLLER = ThreadpoolController()  # finds the loaded BLAS libraries once
     return _CONTROLLER.limit(limits=1, user_api="blas")
 
 

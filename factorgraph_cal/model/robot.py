@@ -351,7 +351,7 @@ def reused_directions():
     """Inside it, model_directions of the same robot, P, R and tensions objects (by identity, not
     contents) is computed once and the same read-only array returned. The covariance at a solution
     (pose_eliminated.information) asks for it three times at the same poses: the pose Jacobian and
-    consider.py's ∂f/∂a and ∂f/∂b (0.4 ms each at 500 configurations). The arrays passed must not be
+    consider.py's ∂f/∂a and ∂f/∂b. The arrays passed must not be
     modified inside. Per thread; nested uses share the outer one's."""
     outer = getattr(_REUSED, "memo", None)
     if outer is None:
@@ -430,7 +430,7 @@ def jacobian_pose3(robot: Robot, P, R, directions=None) -> np.ndarray:
     """
     P_, R_, single = _batch(P, R)
     n = cable_directions(robot, P_, R_) if directions is None else np.reshape(directions, (len(P_), robot.m, 3))
-    uR = n @ R_  # (uᵀR) per cable (batched matmul: einsum took 10× as long at 500 poses)
+    uR = n @ R_  # (uᵀR) per cable (a batched matmul: einsum is much slower here)
     b = np.asarray(robot.attachments, float)
     rot = np.stack([b[:, 1] * uR[..., 2] - b[:, 2] * uR[..., 1], b[:, 2] * uR[..., 0] - b[:, 0] * uR[..., 2],
                     b[:, 0] * uR[..., 1] - b[:, 1] * uR[..., 0]], axis=-1)  # −(uᵀR)[b]× = b × (uᵀR)
@@ -472,7 +472,7 @@ def tension_distribution(robot: Robot, P, R, external_wrench=None, bounds=None) 
 
     ``external_wrench`` defaults to the platform weight. Raises NotWrenchFeasible when no such τ exists.
     """
-    from scipy.optimize import linprog  # here: fk and calibrate need it only for a platform mass (0.3 s to import)
+    from scipy.optimize import linprog  # here: fk and calibrate need it only for a platform mass (a slow import)
 
     W = wrench_matrix(robot, np.asarray(P, float).reshape(3), np.asarray(R, float).reshape(3, 3))
     F = weight_wrench(robot) if external_wrench is None else np.asarray(external_wrench, float)

@@ -1,8 +1,8 @@
 """Rotation conversions in numpy, batched: rotation vectors, matrices and scalar-first quaternions.
 
 The same conventions and algorithms as scipy.spatial.transform.Rotation (from_rotvec, as_rotvec,
-from_matrix, as_quat, from_quat), which the commands used before: importing scipy.spatial costs a
-fresh `factorgraph-cal fk` or `calibrate` 0.3 s, more than the command's own work (issue 13 §1).
+from_matrix, as_quat, from_quat), which the commands used before: importing scipy.spatial cost a
+fresh `factorgraph-cal fk` or `calibrate` more than the command's own work.
 tests/test_rotations.py checks every function against scipy. Shapes: a rotation vector (…, 3), a
 matrix (…, 3, 3), a quaternion (…, 4) as (qw, qx, qy, qz).
 """

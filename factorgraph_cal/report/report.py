@@ -64,8 +64,8 @@ def png_bytes(fig, tight: bool = True) -> bytes:
     return buf.getvalue()
 
 
-# The report's figures are drawn once each, on the Agg canvas, without pyplot (issue 13 §1: the
-# report was 6 import floors of `calibrate`): margins are set in inches rather than found by a
+# The report's figures are drawn once each, on the Agg canvas, without pyplot, so that the report
+# costs little beside the calibration: margins are set in inches rather than found by a
 # tight bounding box (a second draw), and log axes label their decades as plain numbers ("0.1")
 # rather than mathtext ("10⁻¹", whose parser cost more than the figure's other text).
 

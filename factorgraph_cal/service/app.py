@@ -71,7 +71,7 @@ log = logging.getLogger("factorgraph_cal.service.app")
 ESTIMATES = ("anchors", "offsets", "attachments", "pulleys", "stiffness", "targets")
 """The parameter groups a session may estimate: pipeline.ESTIMATES (which imports GTSAM; tests hold the two equal)."""
 ROBOT_FORMAT = "factorgraph-cal-robot"
-"""The OpenAPI format of a robot file's text (TOML, the README's robot format)."""
+"""The OpenAPI format of a robot file's text (TOML, docs/robot.md)."""
 
 
 class NewSession(BaseModel):
@@ -80,7 +80,7 @@ class NewSession(BaseModel):
 
     model_config = ConfigDict(extra="forbid", strict=True)
     robot: str = Field(min_length=1, json_schema_extra={"format": ROBOT_FORMAT},
-                       description="The robot file (TOML text, the README's format)")
+                       description="The robot file (TOML text, docs/robot.md)")
     method: Literal[METHODS] = Field("odr", description="wls, odr or chi2")
     self_calibration: bool = Field(False, description="cable lengths only (§3.2.2)")
     robust: Literal[KERNELS] = Field("welsch", description="welsch, huber, cauchy, tukey, gemanmcclure or none")

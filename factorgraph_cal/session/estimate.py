@@ -80,9 +80,8 @@ def undetermined(graph: SessionGraph, ident: Measurements) -> Identifiability | 
     combination is unobserved; batch then refuses, and the session says so too instead of σ of 10⁹ m.
 
     First a screen: the rank rule of batch's (identifiability.determined) on the eigenvalues of the joint
-    covariance, whose inverses are the information's (0.4 ms for the covariance, 0.05 ms the
-    eigenvalues: not the whole analysis, whose pivoted QR of the base parameters alone took 0.5 ms);
-    only when it finds a direction unobserved, the check on the information itself (analyse on the
+    covariance, whose inverses are the information's (cheap beside the whole analysis and its pivoted
+    QR of the base parameters); only when it finds a direction unobserved, the check on the information itself (analyse on the
     graph linearised at the session's estimate, O(N)), which also names the parameters: the
     covariance's weakest directions lose their information to rounding once their condition number
     nears 1/ε^½, so the screen could call a direction that only a prior determines (χ² from µm

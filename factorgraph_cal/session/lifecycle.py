@@ -129,7 +129,7 @@ class Lifecycle:
 
     def record(self):
         """The σ history, one entry per update, from the data alone: the held parameters' term costs
-        O(N) per evaluation (20–45 ms at 2,000 configurations, about as much as the update itself), so it is computed
+        O(N) per evaluation (about as much as the update itself), so it is computed
         when σ are asked for (estimate, covariance, session_json), not after every update."""
         self.history.append((len(self.data.ident) - len(self.admission.outliers), self.graph.marginal_sigmas()))
 

@@ -1,4 +1,4 @@
-"""Held parameters keep their uncertainty: the consider covariance (issue 11 §3).
+"""Held parameters keep their uncertainty: the consider covariance.
 
 A parameter with a stated σ that the calibration does not estimate (the attachments b_i by default;
 pulley radii and cable stiffness where the model has them) is held at its nominal value c₀ in the
@@ -50,8 +50,7 @@ about their centroid c moves a_i by ω×(a_i − c) + ½ ω×(ω×(a_i − c)) +
 term (½ |a − c| ω² ≈ 16 µm on ReelAx8) lands in directions that µm encoders determine to a few µm.
 The reported covariance adds its second moment (with its mean: the mean squared error about the
 truth, which coverage and NEES test), so that P is the estimate's error in the anchors' coordinates to
-second order in the frame's rotation; per parameter it moves σ by a few 10⁻⁶ relative
-(benchmarks/RESULTS.md, "µm encoders, second round").
+second order in the frame's rotation; per parameter it moves σ by a few 10⁻⁶ relative.
 """
 from __future__ import annotations
 

@@ -222,8 +222,8 @@ def pivot_order(gram: np.ndarray) -> np.ndarray:
     pivoting=True)) chooses for a matrix ``root`` with ``gram`` = rootᵀ root: at each step the column
     with the largest norm left after projecting out the chosen ones. That norm² is the diagonal of
     the Schur complement, so pivoted Cholesky of ``gram`` chooses the same columns (ties to the
-    first, swapping as geqp3 does). numpy, not scipy.linalg: calibrate would import it for this
-    alone (0.15 s, issue 13 §1)."""
+    first, swapping as geqp3 does). numpy, not scipy.linalg, which calibrate imports for nothing
+    else."""
     n = len(gram)
     piv = np.arange(n)
     L = np.zeros((n, n))
