@@ -209,11 +209,13 @@ def _compare_cable_models(robot, meas, cable, linear_mass=None):
     mass = ("" if len(choice.fits) < 3 else "; catenary: the robot file's linear_mass" if robot.linear_mass is not None
             else f"; catenary: {linear_mass * 1e3:g} g/m of --linear-mass")
     print(f"  calibrated with each cable model (least squares on every identification configuration; elastic: {source}{mass}):")
-    print(f"  {'model':14s}{'χ²':>10s}{'dof':>6s}{'−2 log L':>12s}{'AIC':>12s}{'BIC':>12s}{'validation (mm)':>17s}{'positioning (%)':>17s}")
+    print(f"  {'model':14s}{'χ²':>10s}{'dof':>6s}{'−2 log L':>12s}{'AIC':>12s}{'BIC':>12s}"
+          f"{'validation (mm)':>17s}{'positioning (%)':>17s}")
     for f in choice.fits:
         val = "–" if f.validation_residual is None else f"{f.validation_residual * 1e3:.4f}"
         pos = "–" if f.validation_positioning is None else f"{f.validation_positioning:.4f}"
-        print(f"  {f.name:14s}{f.chi2:10.1f}{f.dof:6d}{f.neg2_log_likelihood:12.1f}{f.aic:12.1f}{f.bic:12.1f}{val:>17s}{pos:>17s}")
+        print(f"  {f.name:14s}{f.chi2:10.1f}{f.dof:6d}{f.neg2_log_likelihood:12.1f}{f.aic:12.1f}{f.bic:12.1f}"
+              f"{val:>17s}{pos:>17s}")
     return choice
 
 

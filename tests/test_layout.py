@@ -100,7 +100,7 @@ def test_flagging_on_the_least_squares_graph_matches_whitened_errors(data):
     values, flagged = screen(problem, values0, "welsch", "complete", 200, [], graph0)
     assert {o.config for o in flagged} >= {o["config"] for o in data.outliers}
     worst = {}
-    for index, k, cable in graph0.cable_factors:
+    for index, k, _cable in graph0.cable_factors:
         r = np.linalg.norm(graph0.graph.at(index).whitenedError(values))
         if r > kernel_threshold(1):
             worst[meas.ids[k]] = max(worst.get(meas.ids[k], 0.0), r)

@@ -100,9 +100,13 @@ def test_figures_4_and_5_show_a_curve_that_coincides_with_another():
 
     from factorgraph_cal.paper.tables import figure_pairs
 
-    errors = lambda v: SimpleNamespace(positioning=np.array(v), pairs=[("c1", "c2"), ("c1", "c3"), ("c2", "c3")])
+    def errors(v):
+        return SimpleNamespace(positioning=np.array(v), pairs=[("c1", "c2"), ("c1", "c3"), ("c2", "c3")])
+
+    def result(final):
+        return SimpleNamespace(validation=SimpleNamespace(displacement_initial=errors([3, 4, 5]), displacement_final=errors(final)))
+
     same, other = [0.1, 0.2, 0.05], [0.3, 0.1, 0.2]
-    result = lambda final: SimpleNamespace(validation=SimpleNamespace(displacement_initial=errors([3, 4, 5]), displacement_final=errors(final)))
     results = {("wls", False): result(same), ("odr", False): result([x * 1.001 for x in same]), ("wls", True): result(other)}
     fig = figure_pairs(results, "positioning", "positioning error (%)", "Figure 4")
     ax = fig.axes[0]

@@ -228,7 +228,7 @@ def test_odr_estimates_shared_anchors_against_the_truth(odr_runs):
     assert low <= nees <= high, (nees, low, high)
     assert pooled_nees(pairs, scale=4.0)[0] < low
     assert pooled_nees(pairs, scale=0.25)[0] > high
-    for r, t in pairs:
+    for r, _t in pairs:
         assert r.names[:9] == ["a1.x", "a1.y", "a1.z", "a3.x", "a3.y", "a3.z", "a5.x", "a5.y", "a5.z"]
         np.testing.assert_array_equal(r.robot.anchors[1], r.robot.anchors[0])
 

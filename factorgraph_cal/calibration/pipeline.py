@@ -20,7 +20,7 @@ import numpy as np
 
 from ..model.chisquare import logsf
 from ..uncertainty.consider import frame_invariant
-from .diagnostics import Outlier, Stage  # noqa: F401  (re-exported: the records of a calibration, read without GTSAM)
+from .diagnostics import Outlier, Stage  # noqa: F401  (re-exported records, read without GTSAM)
 from ..graph.gauge import PAPER_CHOICE, choose_gauge
 from ..graph.factor_graph import (
     FRAME_KEY, KERNELS, METHODS, CalibrationGraph, Problem, build_graph, elimination_ordering, initial_values, innovation_ratio,
@@ -356,7 +356,7 @@ def optimise(problem: Problem, values: gtsam.Values, kernel, scheme: str, max_it
     params = problem.layout.parameter_values(values)
     before = cg.graph.error(values)
     previous = np.inf
-    for rounds in range(1, max_iterations + 1):
+    for rounds in range(1, max_iterations + 1):  # noqa: B007  (read after the loop)
         fk = forward_kinematics(robot_from_values(problem, params), problem.measurements.rho, initial=(P, R),
                                 tensions=problem.measurements.tensions)
         P, R = fk.positions, fk.rotations

@@ -18,7 +18,8 @@ from ..model.kinematics import forward_kinematics
 from ..model.measurements import IDENTIFICATION, VALIDATION, Measurements
 from ..uncertainty.pose_eliminated import consider_covariance as consider_from_information  # Λxc from the covariance's own information
 from .level_start import fit_self_calibration
-from ..uncertainty.nonlinearity import Nonlinearity, measure as measure_nonlinearity  # noqa: F401  (Nonlinearity: Result's type)
+# Nonlinearity: Result's type
+from ..uncertainty.nonlinearity import Nonlinearity, measure as measure_nonlinearity  # noqa: F401
 from .pipeline import (  # noqa: F401  (re-exported: the public names of a calibration)
     CHI2_WARNING_TAIL, ESTIMATES, LM_LAMBDA_INITIAL, LM_LAMBDA_MAX, MAX_OUTLIER_FRACTION, REDESCENDING, RELATIVE_TOLERANCE,
     SCHEMES, Outlier, ProblemError, Stage, calibration_problem, check_options, chi2_statistic, choose_gauges, covariance, degrees_of_freedom,

@@ -431,7 +431,8 @@ def bodies_xml(robot) -> str:
     mass = robot.platform_mass or 0.0
     return "\n".join([
         '<?xml version="1.0" encoding="utf-8"?>',
-        "<!-- Written by factorgraph-cal export-caspr. The inertia is not identified by calibration: set it. -->",
+        "<!-- Written by factorgraph-cal export-caspr. "
+        "The inertia is not identified by calibration: set it. -->",
         "<bodies_system>", f'  <links display_range="{display}" view_angle="-37 32">',
         f"    <link_rigid num=\"1\" name={quoteattr(robot.name)}>", f"      <joint {attrs}/>", "      <physical>",
         f"        <mass>{float(mass)!r}</mass>" + ("  <!-- no platform_mass in the robot file -->" if not robot.platform_mass else ""),

@@ -17,10 +17,14 @@ import re
 import tempfile
 import tomllib
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from ..model.measurements import IDENTIFICATION, SETS, Measurements
+
+if TYPE_CHECKING:
+    from ..model.robot import Robot
 
 QUATERNION_TOLERANCE = 1e-3
 POSE_COLUMNS = ("x", "y", "z", "qw", "qx", "qy", "qz")

@@ -443,7 +443,8 @@ def configuration_factors(problem: Problem, k: int, pose_index: int, kernel: str
         out = [(cable_model_configuration_factor(problem, k, x, b_keys, robust_noise(base, kernel, m)), None)]
     else:
         noise = _cable_noise(u.cable_length, kernel)
-        if b_keys is None:  # eq 1's built-in factors, as build_graph's fast loop makes them (_add_cable_length_configurations)
+        # eq 1's built-in factors, as build_graph's fast loop makes them (_add_cable_length_configurations)
+        if b_keys is None:
             factors = cable_length_factors(x, a_keys, l_keys, meas.rho[k].tolist(), problem.attachment_transforms, noise)
         else:
             factors = [cable_length_attachment_factor(x, a_keys[i], l_keys[i], b_keys[i], meas.rho[k, i], noise) for i in range(m)]
@@ -549,7 +550,7 @@ def build_graph(problem: Problem, initial: gtsam.Values, kernel: str | None = No
     g = CalibrationGraph(gtsam.NonlinearFactorGraph(), initial, kernel=None if kernel in (None, "none") else kernel)
     add, size = g.graph.add, 0
     if problem.elastic:
-        problem.elastic_sigma_rows  # every configuration's σ in one vectorised pass (elastic_sigma_row)
+        _ = problem.elastic_sigma_rows  # every configuration's σ in one vectorised pass (elastic_sigma_row)
     plain = fixed_poses is None and not (problem.cable_model or problem.poses_fixed or problem.estimate_attachments or problem.uses_targets)
     for k in range(0 if plain else len(problem.measurements)):
         fixed = None if fixed_poses is None else (fixed_poses[0][k], fixed_poses[1][k])

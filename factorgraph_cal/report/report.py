@@ -178,7 +178,7 @@ def figure_robot(doc: ResultsFile) -> Figure:
     fig.legend(handles=handles, loc="lower center", ncol=2, fontsize=8, frameon=False)
     title = f"Anchors with their {ELLIPSOID_SIGMAS:g}σ ellipsoids, magnified ×{scale:.3g}"
     fig.suptitle(title, fontsize=10, y=0.98)
-    return Figure("robot", title + " (a σ of 1 mm is drawn as %.3g mm)" % scale + pulley_note, png_bytes(fig, tight=False))
+    return Figure("robot", title + f" (a σ of 1 mm is drawn as {scale:.3g} mm)" + pulley_note, png_bytes(fig, tight=False))
 
 
 def figure_correlation(doc: ResultsFile) -> Figure:
@@ -426,11 +426,11 @@ def how_to_read(doc: ResultsFile, checks=()) -> list[tuple[str, str]]:
                                             "a validation residual close to the identification one; far above it means the "
                                             "model or the data have a problem that the fit hid."))
     if "cable model" in checks:
-        items.append(("cable model", "pass when the cable model calibrated with (inextensible, elastic or the catenary) is the "
-                                     "one `check-cables` recommends for these data (cables.json in this folder: the models "
-                                     "compared by AIC on the same configurations). A FAIL means another model explains the "
-                                     "data better, e.g. stretch or sag that the calibration left out: calibrate again with "
-                                     "the recommended one."))
+        items.append(("cable model", "pass when the cable model calibrated with (inextensible, elastic or the "
+                                     "catenary) is the one `check-cables` recommends for these data (cables.json in "
+                                     "this folder: the models compared by AIC on the same configurations). A FAIL "
+                                     "means another model explains the data better, e.g. stretch or sag that the "
+                                     "calibration left out: calibrate again with the recommended one."))
     if doc.validation:
         items.append(("positioning and orienting errors", "errors of the displacement between every pair of validation "
                                                            "configurations, forward kinematics against the tracker (§4.4.4). Good: "
@@ -533,9 +533,11 @@ def write_report(directory, extra_figures: list[Figure] | None = None, drawn: li
 
     markdown = f"# {title}\n\n" + "\n".join(f"## {hd}\n\n{md}\n" for hd, md, _ in sections)
     page = (f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title><style>"
-            "body{font-family:sans-serif;max-width:1100px;margin:2em auto;color:#222}"
-            "table{border-collapse:collapse;margin:1em 0}td,th{border:1px solid #ccc;padding:3px 8px;font-size:13px;text-align:left}"
-            "th{background:#eee}figure{margin:1.5em 0}img{max-width:100%}figcaption{font-style:italic;font-size:13px}"
-            "</style></head><body>" + f"<h1>{html.escape(title)}</h1>"
+            + "".join(["body{font-family:sans-serif;max-width:1100px;margin:2em auto;color:#222}",
+                       "table{border-collapse:collapse;margin:1em 0}",
+                       "td,th{border:1px solid #ccc;padding:3px 8px;font-size:13px;text-align:left}",
+                       "th{background:#eee}figure{margin:1.5em 0}img{max-width:100%}",
+                       "figcaption{font-style:italic;font-size:13px}"])
+            + "</style></head><body>" + f"<h1>{html.escape(title)}</h1>"
             + "".join(f"<h2>{html.escape(hd)}</h2>{h}" for hd, _, h in sections) + "</body></html>")
     return atomic_write(d / "report.html", page), atomic_write(d / "report.md", markdown)

@@ -814,7 +814,7 @@ def create_app(db_path, max_body: int = MAX_BODY, token: str | None = None, rebu
             try:
                 with engine_slots:
                     s.engine.add(meas)
-            except Exception as exc:  # stored, so accepted: the session is rebuilt from the store on next use
+            except Exception:  # stored, so accepted: the session is rebuilt from the store on next use
                 log.exception("session %s: engine failed on stored configurations", sid)
                 s.built = False
                 return {"accepted": len(rows), "already_stored": already, "total": s.stored, "state": REBUILDING}

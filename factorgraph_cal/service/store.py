@@ -140,7 +140,8 @@ def open_checked(path: Path) -> sqlite3.Connection:
             CREATE TABLE IF NOT EXISTS configurations (
                 session TEXT REFERENCES sessions(id), seq INTEGER, config TEXT, row TEXT,
                 PRIMARY KEY (session, seq), UNIQUE (session, config));
-            CREATE TABLE IF NOT EXISTS checkpoints (session TEXT PRIMARY KEY REFERENCES sessions(id), configurations INTEGER, state TEXT);
+            CREATE TABLE IF NOT EXISTS checkpoints (
+                session TEXT PRIMARY KEY REFERENCES sessions(id), configurations INTEGER, state TEXT);
         """)
     except StoreUnusable:
         db.close()
@@ -256,7 +257,8 @@ class Store:
         """(id, robot TOML, options JSON, configurations stored) in creation order."""
         with self.lock:
             return self.db.execute("""
-                SELECT s.id, s.robot, s.options, (SELECT COUNT(*) FROM configurations c WHERE c.session = s.id)
+                SELECT s.id, s.robot, s.options,
+                    (SELECT COUNT(*) FROM configurations c WHERE c.session = s.id)
                 FROM sessions s ORDER BY s.created""").fetchall()
 
     def rows(self, sid: str) -> list[tuple[str, str]]:

@@ -75,7 +75,7 @@ class Admission:
         graph = self.graph.isam.getFactorsUnsafe()
         out = []
         for k, indices in list(self.graph.factors.items()):
-            for j, (factor, cable) in zip(indices, configuration_factors(problem, k, k)):
+            for j, (_, cable) in zip(indices, configuration_factors(problem, k, k)):
                 if cable == "tracker":
                     continue
                 r = graph.at(j).whitenedError(estimate)

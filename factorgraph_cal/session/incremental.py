@@ -33,7 +33,7 @@ from .admission import Admission
 from .data import SessionData, stack_measurements  # noqa: F401  (stack_measurements: public here before)
 from .estimate import Estimate
 from .isam2 import SessionGraph
-from .lifecycle import COLLECTING, DEGRADED, STATES, TRACKING, Lifecycle  # noqa: F401  (the states: public here before)
+from .lifecycle import COLLECTING, DEGRADED, STATES, TRACKING, Lifecycle  # noqa: F401  (public here before)
 
 
 class IncrementalCalibration:
