@@ -26,6 +26,9 @@ demo: install
 
 test: install
 	$(BIN)/lint-imports
+# ruff (pyproject.toml [tool.ruff]): remove the '#' before the next two lines once the tree is formatted
+#	$(BIN)/ruff check
+#	$(BIN)/ruff format --check
 	$(BIN)/python -m pytest -n auto
 
 # the manual (docs/, mkdocs.yml) as a site in site/
