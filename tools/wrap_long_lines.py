@@ -63,6 +63,15 @@ def cut(line: str, start: int) -> int | None:
     return p if p > start else None
 
 
+def balanced(line: str, start: int, p: int) -> int:
+    """A cut for a line of its own: the space nearest the middle of the text, if the tail is short."""
+    if len(line) - p > LIMIT // 3:
+        return p
+    middle = (start + len(line)) // 2
+    spaces = [i for i in range(start + 1, p + 1) if line[i] == " "]
+    return min(spaces, key=lambda i: abs(i - middle)) if spaces else p
+
+
 def indent(line: str) -> str:
     return line[: len(line) - len(line.lstrip())]
 
@@ -74,7 +83,8 @@ def wrap_doc(lines: list[str], k: int, first: int, last: int) -> bool:
     if k != first and len(ind) >= len(indent(lines[first])) + 4:  # a block: an equation, a command
         return False
     item = ITEM.match(line[len(ind):].lstrip("\"'"))
-    p = cut(line, len(ind) + (3 if k == first else 0) + (len(item.group()) if item else 0) + 8)
+    start = len(ind) + (3 if k == first else 0) + (len(item.group()) if item else 0) + 8
+    p = cut(line, start)
     if p is None:
         return False
     head, tail = line[:p].rstrip(), line[p + 1:].lstrip()
@@ -84,7 +94,8 @@ def wrap_doc(lines: list[str], k: int, first: int, last: int) -> bool:
             and not nxt.strip().startswith(('"""', "'''")):
         lines[k:k + 2] = [head, cont + tail + " " + nxt.strip()]
     else:
-        lines[k:k + 1] = [head, cont + tail]
+        p = balanced(line, start, p)
+        lines[k:k + 1] = [line[:p].rstrip(), cont + line[p + 1:].lstrip()]
     return True
 
 
@@ -106,7 +117,8 @@ def wrap_comment(lines: list[str], k: int, col: int, comment_cols: dict[int, int
             and nxt[len(prefix):].strip() and not ITEM.match(nxt[len(prefix):]):
         lines[k:k + 2] = [head, prefix + tail + " " + nxt[len(prefix):].strip()]
     else:
-        lines[k:k + 1] = [head, prefix + tail]
+        p = balanced(line, len(prefix) + 8, p)
+        lines[k:k + 1] = [line[:p].rstrip(), prefix + line[p + 1:].lstrip()]
     return True
 
 
