@@ -11,6 +11,7 @@ goes on its own line above the code. Nothing else changes: string literals, `# n
 and lines without a space to cut at are left and listed. A one-off for the switch to ruff: delete
 it once the tree is formatted.
 """
+
 from __future__ import annotations
 
 import io
@@ -28,8 +29,9 @@ KEEP = re.compile(r"#\s*(?:noqa|type:|pragma|fmt:)")
 
 
 def long_rows(paths) -> dict[str, list[int]]:
-    out = subprocess.run([RUFF, "check", "--select", "E501", "--output-format", "json", *paths],
-                         capture_output=True, text=True).stdout
+    out = subprocess.run(
+        [RUFF, "check", "--select", "E501", "--output-format", "json", *paths], capture_output=True, text=True
+    ).stdout
     rows: dict[str, list[int]] = {}
     for item in json.loads(out or "[]"):
         rows.setdefault(item["filename"], []).append(item["location"]["row"])
@@ -45,16 +47,24 @@ def docstrings(text: str) -> list[tuple[int, int]]:
             continue
         before = toks[i - 1].type if i else tokenize.NEWLINE
         after = toks[i + 1].type if i + 1 < len(toks) else tokenize.NEWLINE
-        if before in (tokenize.NEWLINE, tokenize.NL, tokenize.INDENT, tokenize.DEDENT, tokenize.ENCODING) and \
-                after in (tokenize.NEWLINE, tokenize.ENDMARKER):
+        if before in (
+            tokenize.NEWLINE,
+            tokenize.NL,
+            tokenize.INDENT,
+            tokenize.DEDENT,
+            tokenize.ENCODING,
+        ) and after in (tokenize.NEWLINE, tokenize.ENDMARKER):
             out.append((t.start[0], t.end[0]))
     return out
 
 
 def comments(text: str) -> dict[int, int]:
     """Line (1-based) → column of its comment."""
-    return {t.start[0]: t.start[1] for t in tokenize.generate_tokens(io.StringIO(text).readline)
-            if t.type == tokenize.COMMENT}
+    return {
+        t.start[0]: t.start[1]
+        for t in tokenize.generate_tokens(io.StringIO(text).readline)
+        if t.type == tokenize.COMMENT
+    }
 
 
 def cut(line: str, start: int) -> int | None:
@@ -82,20 +92,25 @@ def wrap_doc(lines: list[str], k: int, first: int, last: int) -> bool:
     ind = indent(line)
     if k != first and len(ind) >= len(indent(lines[first])) + 4:  # a block: an equation, a command
         return False
-    item = ITEM.match(line[len(ind):].lstrip("\"'"))
+    item = ITEM.match(line[len(ind) :].lstrip("\"'"))
     start = len(ind) + (3 if k == first else 0) + (len(item.group()) if item else 0) + 8
     p = cut(line, start)
     if p is None:
         return False
-    head, tail = line[:p].rstrip(), line[p + 1:].lstrip()
+    head, tail = line[:p].rstrip(), line[p + 1 :].lstrip()
     cont = ind + ("  " if item else "")
     nxt = lines[k + 1] if k < last else None
-    if nxt is not None and nxt.strip() and indent(nxt) == cont and not ITEM.match(nxt.strip()) \
-            and not nxt.strip().startswith(('"""', "'''")):
-        lines[k:k + 2] = [head, cont + tail + " " + nxt.strip()]
+    if (
+        nxt is not None
+        and nxt.strip()
+        and indent(nxt) == cont
+        and not ITEM.match(nxt.strip())
+        and not nxt.strip().startswith(('"""', "'''"))
+    ):
+        lines[k : k + 2] = [head, cont + tail + " " + nxt.strip()]
     else:
         p = balanced(line, start, p)
-        lines[k:k + 1] = [line[:p].rstrip(), cont + line[p + 1:].lstrip()]
+        lines[k : k + 1] = [line[:p].rstrip(), cont + line[p + 1 :].lstrip()]
     return True
 
 
@@ -105,20 +120,25 @@ def wrap_comment(lines: list[str], k: int, col: int, comment_cols: dict[int, int
     if KEEP.match(text):
         return False
     if code.strip():  # a trailing comment: on its own line above the code
-        lines[k:k + 1] = [indent(line) + text, code.rstrip()]
+        lines[k : k + 1] = [indent(line) + text, code.rstrip()]
         return True
     prefix = code + ("# " if text.startswith("# ") else "#")
     p = cut(line, len(prefix) + 8)
     if p is None:
         return False
-    head, tail = line[:p].rstrip(), line[p + 1:].lstrip()
+    head, tail = line[:p].rstrip(), line[p + 1 :].lstrip()
     nxt = lines[k + 1] if k + 1 < len(lines) else ""
-    if comment_cols.get(k + 2) == col and not nxt[:col].strip() and nxt[col:].startswith(prefix[col:]) \
-            and nxt[len(prefix):].strip() and not ITEM.match(nxt[len(prefix):]):
-        lines[k:k + 2] = [head, prefix + tail + " " + nxt[len(prefix):].strip()]
+    if (
+        comment_cols.get(k + 2) == col
+        and not nxt[:col].strip()
+        and nxt[col:].startswith(prefix[col:])
+        and nxt[len(prefix) :].strip()
+        and not ITEM.match(nxt[len(prefix) :])
+    ):
+        lines[k : k + 2] = [head, prefix + tail + " " + nxt[len(prefix) :].strip()]
     else:
         p = balanced(line, len(prefix) + 8, p)
-        lines[k:k + 1] = [line[:p].rstrip(), prefix + line[p + 1:].lstrip()]
+        lines[k : k + 1] = [line[:p].rstrip(), prefix + line[p + 1 :].lstrip()]
     return True
 
 
@@ -149,14 +169,18 @@ def fix(path: Path) -> None:
 
 
 def main(argv: list[str]) -> int:
-    paths = argv or [p for p in ("factorgraph_cal", "factors", "tests", "benchmarks", "examples") if Path(p).exists()]
+    paths = argv or [
+        p for p in ("factorgraph_cal", "factors", "tests", "benchmarks", "examples") if Path(p).exists()
+    ]
     for name in sorted(long_rows(paths)):
         fix(Path(name))
     left = long_rows(paths)
     for name in sorted(left):
         print("\n".join(f"{name}:{row}" for row in sorted(left[name])))
-    print(f"{sum(map(len, left.values()))} lines left over {LIMIT} characters (string literals, noqa comments, "
-          "blocks, unbreakable text)")
+    print(
+        f"{sum(map(len, left.values()))} lines left over {LIMIT} characters (string literals, noqa comments, "
+        "blocks, unbreakable text)"
+    )
     return 0
 
 
