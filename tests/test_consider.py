@@ -322,4 +322,4 @@ def test_a_given_tracker_information_replaces_the_tracker_prior(reelax8):
     twice = np.broadcast_to(2 * np.diag([u.tracker_rotation**-2] * 3 + [u.tracker_position**-2] * 3), (len(P), 6, 6))
     W = information.residual_information(problem, problem.robot, P, R, tracker=twice)
     np.testing.assert_allclose(W, information.residual_information(better, better.robot, P, R), rtol=1e-10, atol=0)
-    assert np.abs(W - information.residual_information(problem, problem.robot, P, R)).max() > 1e-3 * np.abs(W).max()
+    assert np.abs(W - consider.residual_information(problem, problem.robot, P, R)).max() > 1e-3 * np.abs(W).max()
