@@ -20,7 +20,7 @@ EXIT_CODES = {
     EXIT_NOT_CERTIFIED: "not certified",
     EXIT_BROKEN_PIPE: "stopped quietly: its output was closed early (e.g. piped into head)",
 }
-"""Every exit code of the command, and what it means (README, 'Commands')."""
+"""Every exit code of the command, and what it means (docs/commands.md, 'Exit codes')."""
 
 
 class UsageError(Exception):
@@ -209,11 +209,13 @@ def _compare_cable_models(robot, meas, cable, linear_mass=None):
     mass = ("" if len(choice.fits) < 3 else "; catenary: the robot file's linear_mass" if robot.linear_mass is not None
             else f"; catenary: {linear_mass * 1e3:g} g/m of --linear-mass")
     print(f"  calibrated with each cable model (least squares on every identification configuration; elastic: {source}{mass}):")
-    print(f"  {'model':14s}{'χ²':>10s}{'dof':>6s}{'−2 log L':>12s}{'AIC':>12s}{'BIC':>12s}{'validation (mm)':>17s}{'positioning (%)':>17s}")
+    print(f"  {'model':14s}{'χ²':>10s}{'dof':>6s}{'−2 log L':>12s}{'AIC':>12s}{'BIC':>12s}"
+          f"{'validation (mm)':>17s}{'positioning (%)':>17s}")
     for f in choice.fits:
         val = "–" if f.validation_residual is None else f"{f.validation_residual * 1e3:.4f}"
         pos = "–" if f.validation_positioning is None else f"{f.validation_positioning:.4f}"
-        print(f"  {f.name:14s}{f.chi2:10.1f}{f.dof:6d}{f.neg2_log_likelihood:12.1f}{f.aic:12.1f}{f.bic:12.1f}{val:>17s}{pos:>17s}")
+        print(f"  {f.name:14s}{f.chi2:10.1f}{f.dof:6d}{f.neg2_log_likelihood:12.1f}{f.aic:12.1f}{f.bic:12.1f}"
+              f"{val:>17s}{pos:>17s}")
     return choice
 
 
@@ -461,8 +463,8 @@ def _cmd_export_caspr(args) -> int:
 # of them loads GTSAM and scipy, which `factorgraph-cal --help` must not wait for. calibrate's come from
 # units.py: its report worker is forked once the command line is parsed, before GTSAM is imported.
 
-ROBOT_HELP = "robot file (TOML: nominal anchors, attachments, offsets and their uncertainty; README, 'Robot file')"
-MEASUREMENTS_HELP = "measurements file (CSV: one row per configuration, cable lengths rho_1..rho_m, optional tracker pose; README)"
+ROBOT_HELP = "robot file (TOML: nominal anchors, attachments, offsets and their uncertainty; docs/robot.md)"
+MEASUREMENTS_HELP = "measurements file (CSV: one row per configuration, cable lengths rho_1..rho_m, optional tracker pose; docs/measurements.md)"
 RESULTS_HELP = "results folder written by `factorgraph-cal calibrate --out` (holds results.json)"
 
 
@@ -556,7 +558,7 @@ def _args_reproduce(p):
     p.add_argument("--jobs", type=int, default=cores(), metavar="J",
                    help="local Dask workers for the simulated datasets of the seed studies (default: the CPUs this process may use, "
                         f"{cores()} here; 1: in this process). The seed studies (3 datasets per seed) are most of the work, shared "
-                        "among the workers: README, 'reproduce-paper', gives the measured times")
+                        "among the workers (docs/paper.md)")
     p.add_argument("--scheduler", metavar="ADDRESS", help="run the seed studies on the Dask cluster at tcp://HOST:PORT (default: --jobs local workers)")
     _scheduler_timeout(p)
 
@@ -650,7 +652,7 @@ def _args_stream(p):
     p.add_argument("--next", type=int, default=0, metavar="K",
                    help="also the K feasible poses that most reduce the uncertainty, with the cable lengths to command, on the first "
                         "identifiable row, every --next-every rows after it and on the final line (0: none). Each is a design over "
-                        "thousands of candidate poses: it costs tens of times a row's update (README, 'stream')")
+                        "thousands of candidate poses: it costs tens of times a row's update (docs/sessions.md)")
     p.add_argument("--next-every", type=int, default=10, metavar="N",
                    help="rows between two computations of the next poses (1: after every row, the slowest)")
     p.add_argument("--target-sigma", type=float, metavar="S", help="σ (m) every estimated parameter should reach: each line says done (default: none)")
@@ -760,9 +762,8 @@ def run() -> int:
     """The console script `factorgraph-cal` (and `python -m factorgraph_cal.cli`): main(), then every
     object left is frozen (gc.freeze), since the process ends next. The interpreter's last garbage
     collections at exit would otherwise walk every object of GTSAM, matplotlib and the calibration
-    only to free memory that the end of the process frees anyway: 0.1–0.3 s for `calibrate` with its
-    report, longer than the import floor (benchmarks/RESULTS.md, helper "report2"). Exit handlers and
-    the modules' teardown run as before. Not in main(), which a long-lived caller (a test) may call
+    only to free memory that the end of the process frees anyway. Exit handlers and the modules'
+    teardown run as before. Not in main(), which a long-lived caller (a test) may call
     many times."""
     code = main()
     import gc

@@ -20,7 +20,7 @@ import numpy as np
 
 from ..model.chisquare import logsf
 from ..uncertainty.consider import frame_invariant
-from .diagnostics import Outlier, Stage  # noqa: F401  (re-exported: the records of a calibration, read without GTSAM)
+from .diagnostics import Outlier, Stage  # noqa: F401  (re-exported records, read without GTSAM)
 from ..graph.gauge import PAPER_CHOICE, choose_gauge
 from ..graph.factor_graph import (
     FRAME_KEY, KERNELS, METHODS, CalibrationGraph, Problem, build_graph, elimination_ordering, initial_values, innovation_ratio,
@@ -313,7 +313,7 @@ def levenberg_marquardt(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
             out, error = again, float(qr.error())
             converged = stopped_on_tolerance(qr, params, max_iterations)
     # a copy: the Values optimize() returns keeps its optimizer alive (pybind's keep-alive), which is then
-    # freed here, with the solve, rather than with the solution (0.5–1.3 ms at 500 configurations)
+    # freed here, with the solve, rather than with the solution
     return gtsam.Values(out), Stage(name, iterations, float(before), error, bool(converged))
 
 
@@ -356,7 +356,7 @@ def optimise(problem: Problem, values: gtsam.Values, kernel, scheme: str, max_it
     params = problem.layout.parameter_values(values)
     before = cg.graph.error(values)
     previous = np.inf
-    for rounds in range(1, max_iterations + 1):
+    for rounds in range(1, max_iterations + 1):  # noqa: B007  (read after the loop)
         fk = forward_kinematics(robot_from_values(problem, params), problem.measurements.rho, initial=(P, R),
                                 tensions=problem.measurements.tensions)
         P, R = fk.positions, fk.rotations
@@ -547,7 +547,7 @@ def consistent_suspects(problem: Problem, solved: Problem, values: gtsam.Values,
 
 def subset_poses(full: Measurements, part: Measurements, P, R):
     """The rows of (P, R), given for ``full``, of the configurations of ``part``."""
-    if part.ids == full.ids:  # nothing was left out (the usual case: a dict over every id cost 0.3 ms at 500)
+    if part.ids == full.ids:  # nothing was left out (the usual case: no dict over every id)
         return P.copy(), R.copy()
     index = {c: k for k, c in enumerate(full.ids)}
     rows = [index[c] for c in part.ids]

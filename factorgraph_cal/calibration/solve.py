@@ -17,7 +17,8 @@ from ..uncertainty.identifiability import Identifiability, NotIdentifiable, unse
 from ..model.kinematics import forward_kinematics
 from ..model.measurements import IDENTIFICATION, VALIDATION, Measurements
 from .level_start import fit_self_calibration
-from ..uncertainty.nonlinearity import Nonlinearity, measure as measure_nonlinearity  # noqa: F401  (Nonlinearity: Result's type)
+# Nonlinearity: Result's type
+from ..uncertainty.nonlinearity import Nonlinearity, measure as measure_nonlinearity  # noqa: F401
 from .pipeline import (  # noqa: F401  (re-exported: the public names of a calibration)
     CHI2_WARNING_TAIL, ESTIMATES, LM_LAMBDA_INITIAL, LM_LAMBDA_MAX, MAX_OUTLIER_FRACTION, REDESCENDING, RELATIVE_TOLERANCE,
     SCHEMES, Outlier, ProblemError, Stage, calibration_problem, check_options, chi2_statistic, choose_gauges, covariance, degrees_of_freedom,
@@ -435,7 +436,7 @@ def _all_poses(identified: Robot, measurements: Measurements, ident: Measurement
         rows = rows + solved
     missing = np.ones(len(measurements), bool)
     missing[rows] = False
-    other = np.flatnonzero(missing)  # not np.setdiff1d: its np.unique imports numpy.ma (25 ms)
+    other = np.flatnonzero(missing)  # not np.setdiff1d: its np.unique imports numpy.ma
     if len(other):
         start = (measurements.tracker_positions[other], measurements.tracker_rotations[other]) if from_tracker else None
         fk = forward_kinematics(identified, measurements.rho[other], initial=start,

@@ -328,7 +328,7 @@ class CalibrationGraph:
     def cable_factors(self) -> list[tuple[int, int, int | None]]:
         """(factor index, configuration index, cable index or None for a whole-configuration factor).
         Made from the configurations' first factors when first asked for: the robust screening and
-        the tests read it, a least-squares calibration does not (4,000 tuples: 0.4 ms at 500 configurations)."""
+        the tests read it, a least-squares calibration does not."""
         if isinstance(self._cable_factors, tuple):
             first, m = self._cable_factors
             self._cable_factors = list(zip((first[:, None] + np.arange(m)).ravel().tolist(), np.repeat(np.arange(len(first)), m).tolist(),
@@ -369,10 +369,9 @@ def insert_stored(values: gtsam.Values, key: int, value) -> None:
 
     A double (and initial_values' Pose3) is inserted by keyword (``j=``, ``c=``, ``pose3=``: the argument
     names of the wheel's Values.insert overloads): pybind11 tries the 47 overloads in turn, and
-    positionally a Pose3 is the 10th (3.3 µs a call, 1.6 ms for 500 poses), a double the 46th (33 µs);
-    by keyword the overloads whose argument is named otherwise are passed over (1.9 µs and 8.7 µs).
-    The same overload is called, storing the same type. A vector (a Point3 parameter) is the 2nd,
-    faster positionally (0.6 µs against 1.7)."""
+    positionally a Pose3 is the 10th, a double the 46th; by keyword the overloads whose argument is
+    named otherwise are passed over. The same overload is called, storing the same type. A vector (a
+    Point3 parameter) is the 2nd, so it is found sooner positionally."""
     if isinstance(value, float):
         values.insert(j=key, c=value)
     else:
@@ -424,7 +423,8 @@ def configuration_factors(problem: Problem, k: int, pose_index: int, kernel: str
         out = [(cable_model_configuration_factor(problem, k, x, b_keys, robust_noise(base, kernel, m)), None)]
     else:
         noise = _cable_noise(u.cable_length, kernel)
-        if b_keys is None:  # eq 1's built-in factors, as build_graph's fast loop makes them (_add_cable_length_configurations)
+        # eq 1's built-in factors, as build_graph's fast loop makes them (_add_cable_length_configurations)
+        if b_keys is None:
             factors = cable_length_factors(x, a_keys, l_keys, meas.rho[k].tolist(), problem.attachment_transforms, noise)
         else:
             factors = [cable_length_attachment_factor(x, a_keys[i], l_keys[i], b_keys[i], meas.rho[k, i], noise) for i in range(m)]
@@ -530,7 +530,7 @@ def build_graph(problem: Problem, initial: gtsam.Values, kernel: str | None = No
     g = CalibrationGraph(gtsam.NonlinearFactorGraph(), initial, kernel=None if kernel in (None, "none") else kernel)
     add, size = g.graph.add, 0
     if problem.elastic:
-        problem.elastic_sigma_rows  # every configuration's σ in one vectorised pass (elastic_sigma_row)
+        _ = problem.elastic_sigma_rows  # every configuration's σ in one vectorised pass (elastic_sigma_row)
     plain = fixed_poses is None and not (problem.cable_model or problem.poses_fixed or problem.estimate_attachments or problem.uses_targets)
     for k in range(0 if plain else len(problem.measurements)):
         fixed = None if fixed_poses is None else (fixed_poses[0][k], fixed_poses[1][k])
