@@ -43,7 +43,7 @@ mark("import gtsam")
 from factorgraph_cal.calibration.solve import calibrate
 mark("import the solver's modules")
 robot = load_robot(args.robot)
-meas = load_measurements(args.measurements, robot.m, robot.n_targets, robot=robot)
+meas = load_measurements(args.measurements, robot)
 mark("read the robot and measurements")
 result = calibrate(robot, meas, method=args.method, self_calibration=args.self, robust=args.robust)
 mark("calibrate()")

@@ -34,7 +34,7 @@ def _cmd_fk(args) -> int:
     from .model.kinematics import forward_kinematics
 
     robot = load_robot(args.robot)
-    meas = load_measurements(args.measurements, robot.m, robot=robot)
+    meas = load_measurements(args.measurements, robot)
     # from the tracker pose where there is one (rows without one start from the robot's home)
     initial = (meas.tracker_positions, meas.tracker_rotations) if meas.has_tracker.any() else None
     fk = forward_kinematics(robot, meas.rho, jacobian=args.jacobian, initial=initial, tensions=meas.tensions)
@@ -97,7 +97,7 @@ def _calibrate_command(args, worker) -> int:
     from .calibration.solve import ProblemError, calibrate
 
     robot = load_robot(args.robot)
-    meas = load_measurements(args.measurements, robot.m, robot.n_targets, robot=robot)
+    meas = load_measurements(args.measurements, robot)
     estimate = estimate_groups(args.estimate)
     references = None
     if args.references:
@@ -182,7 +182,7 @@ def _cmd_reproduce(args) -> int:
     from .calibration.trials import ClusterUnavailable
 
     try:
-        text = reproduce(robot, load_measurements(data / "measurements.csv", robot.m), args.out, truth, range(1, args.seeds + 1),
+        text = reproduce(robot, load_measurements(data / "measurements.csv", robot), args.out, truth, range(1, args.seeds + 1),
                          progress=True, jobs=args.jobs, scheduler=args.scheduler, scheduler_timeout=args.scheduler_timeout)
     except ClusterUnavailable as exc:
         raise UsageError(str(exc)) from None
@@ -227,7 +227,7 @@ def _cmd_check_cables(args) -> int:
     from .model.kinematics import forward_kinematics
 
     robot = load_robot(args.robot)
-    meas = load_measurements(args.measurements, robot.m, robot=robot)
+    meas = load_measurements(args.measurements, robot)
     explicit_mass = args.linear_mass is not None  # an explicit --linear-mass adds the catenary to the models compared
     if not explicit_mass:
         args.linear_mass = float(np.mean(robot.linear_mass)) if robot.linear_mass is not None else DEFAULT_LINEAR_MASS
@@ -414,7 +414,7 @@ def _cmd_plan(args) -> int:
     from .design.plan import make_plan, summary_rows, write_plan
 
     robot = load_robot(args.robot)
-    existing = load_measurements(args.existing, robot.m, robot=robot) if args.existing else None
+    existing = load_measurements(args.existing, robot) if args.existing else None
     if args.jobs < 1:
         raise UsageError("--jobs must be at least 1")
     from .calibration.trials import ClusterUnavailable, trial_client

@@ -51,7 +51,7 @@ def test_inclined_steel_cable_sags_by_the_parabolic_estimate():
 
 def test_check_on_the_bundled_data(tmp_path):
     robot = load_robot(DATA / "robot.toml")
-    meas = load_measurements(DATA / "measurements.csv", robot.m)
+    meas = load_measurements(DATA / "measurements.csv", robot)
     check = check_cables(robot, meas, meas.tracker_positions, meas.tracker_rotations)
     L = np.linalg.norm(meas.tracker_positions[:, None] + np.einsum("nij,mj->nmi", meas.tracker_rotations, robot.attachments) - robot.anchors, axis=2)
     np.testing.assert_allclose(check.stretch, meas.tensions * L / CableProperties().axial_stiffness)
@@ -64,7 +64,7 @@ def test_check_on_the_bundled_data(tmp_path):
 
 def test_a_stiff_cable_passes(tmp_path):
     robot = load_robot(DATA / "robot.toml")
-    meas = load_measurements(DATA / "measurements.csv", robot.m)
+    meas = load_measurements(DATA / "measurements.csv", robot)
     stiff = CableProperties(diameter=0.006, youngs_modulus=2e11, linear_mass=0.002)
     check = check_cables(robot, meas, meas.tracker_positions, meas.tracker_rotations, stiff)
     assert check.holds and check.verdict().startswith("the massless, inextensible cable model holds by the prediction (the data not compared)")

@@ -96,7 +96,7 @@ def test_sensitivity_is_the_estimates_response(reelax8):
 @pytest.fixture(scope="module")
 def bundled():
     robot = load_robot(DATA / "robot.toml")
-    return robot, load_measurements(DATA / "measurements.csv", robot.m)
+    return robot, load_measurements(DATA / "measurements.csv", robot)
 
 
 @pytest.mark.parametrize("method,self_calibration", [("odr", False), ("wls", True)], ids=["odr", "wls-self"])

@@ -136,7 +136,7 @@ def test_ik_and_fk_with_tensions_round_trip(reelax8):
 def test_tension_columns_round_trip_and_errors(reelax8, tmp_path):
     data = simulate(elastic(reelax8, STEEL, 10.0), configs=4, validation=0, outliers=0, seed=1)
     path = save_measurements(data.measurements, tmp_path / "m.csv")
-    back = load_measurements(path, reelax8.m)
+    back = load_measurements(path, reelax8)
     np.testing.assert_allclose(back.tensions, data.measurements.tensions, rtol=1e-14)
     frame = measurements_to_frame(data.measurements).astype(str)
     for edit, message in [(lambda f: f.drop(columns=["tau_3"]), "column tau_3: missing tension column"),
@@ -144,7 +144,7 @@ def test_tension_columns_round_trip_and_errors(reelax8, tmp_path):
                           (lambda f: f.assign(tau_5=["12", "13", "x", "4"]), "row 3 (line 4), column tau_5: 'x' is not a number")]:
         edit(frame).to_csv(tmp_path / "bad.csv", index=False)
         with pytest.raises(InputError) as err:
-            load_measurements(tmp_path / "bad.csv", reelax8.m)
+            load_measurements(tmp_path / "bad.csv", reelax8)
         assert f"bad.csv: {message}" in str(err.value)
 
 

@@ -14,7 +14,7 @@ DATA = ROOT / "data" / "reelax8"
 @pytest.fixture(scope="module")
 def odr_results(tmp_path_factory):
     robot = load_robot(DATA / "robot.toml")
-    meas = load_measurements(DATA / "measurements.csv", robot.m)
+    meas = load_measurements(DATA / "measurements.csv", robot)
     out = tmp_path_factory.mktemp("odr")
     write_results(calibrate(robot, meas), out, meas)
     return load_results(out)

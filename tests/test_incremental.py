@@ -16,7 +16,7 @@ METHODS = [("wls", False), ("odr", False), ("chi2", False), ("wls", True), ("chi
 @pytest.fixture(scope="module")
 def data():
     robot = load_robot(DATA / "robot.toml")
-    return robot, load_measurements(DATA / "measurements.csv", robot.m)
+    return robot, load_measurements(DATA / "measurements.csv", robot)
 
 
 @pytest.mark.parametrize("method,self_calibration", METHODS, ids=["wls", "odr", "chi2", "wls-self", "chi2-self"])

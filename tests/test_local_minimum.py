@@ -43,7 +43,7 @@ def test_a_chi2_impossible_solution_is_not_converged_whatever_the_cause(cause):
     the optimisation stopped on its tolerance, the χ² says it is not a solution to the stated σ. With
     the robot file's σ the same data converge (the verdict is the χ²'s, not the data's)."""
     robot = load_robot(DATA / "robot.toml")
-    meas = load_measurements(DATA / "measurements.csv", robot.m)
+    meas = load_measurements(DATA / "measurements.csv", robot)
     clean = calibrate(robot, meas)
     assert clean.diagnostics.converged and not any(w.startswith(LOCAL_MINIMUM) for w in clean.warnings)
     if cause == "σ understated":

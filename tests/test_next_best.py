@@ -18,7 +18,7 @@ CANDIDATES = 800
 def session():
     robot = load_robot(DATA / "robot.toml")
     s = IncrementalCalibration(robot, method="odr", target_sigma=1e-3)
-    s.add(load_measurements(DATA / "measurements.csv", robot.m))
+    s.add(load_measurements(DATA / "measurements.csv", robot))
     return s
 
 

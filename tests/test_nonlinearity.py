@@ -100,7 +100,7 @@ def test_the_figure_shrinks_as_the_noise_squared():
 
 def _solved_wls_self():
     robot = load_robot(DATA / "robot.toml")
-    ident = load_measurements(DATA / "measurements.csv", robot.m).of_set(IDENTIFICATION)
+    ident = load_measurements(DATA / "measurements.csv", robot).of_set(IDENTIFICATION)
     problem, _ = calibration_problem(robot, ident, "wls", True)
     _, _, _, P, R = start_poses(problem, [])
     values = initial_values(problem, (P, R))
@@ -185,7 +185,7 @@ def test_the_poses_are_eliminated_as_a_dense_solve_would(options):
     import gtsam
 
     robot = load_robot(DATA / "robot.toml")
-    ident = load_measurements(DATA / "measurements.csv", robot.m).of_set(IDENTIFICATION).subset(np.arange(12))
+    ident = load_measurements(DATA / "measurements.csv", robot).of_set(IDENTIFICATION).subset(np.arange(12))
     problem, _ = calibration_problem(robot, ident, options["method"], False, estimate_frame=options.get("estimate_frame", False))
     frame, _, _, P, R = start_poses(problem, [])
     values = initial_values(problem, (P, R), frame)

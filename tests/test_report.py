@@ -46,7 +46,7 @@ def decoded_png(data: bytes):
 @pytest.fixture(scope="module")
 def results_dir(tmp_path_factory):
     robot = load_robot(DATA / "robot.toml")
-    meas = load_measurements(DATA / "measurements.csv", robot.m)
+    meas = load_measurements(DATA / "measurements.csv", robot)
     out = tmp_path_factory.mktemp("wls-self")
     write_results(calibrate(robot, meas, method="wls", self_calibration=True), out, meas)
     write_report(out)
@@ -83,7 +83,7 @@ def test_markdown_has_the_same_tables_and_png_figures(results_dir):
 
 def test_a_calibration_without_gauge_or_poor_parameters_says_neither(tmp_path):
     robot = load_robot(DATA / "robot.toml")
-    meas = load_measurements(DATA / "measurements.csv", robot.m)
+    meas = load_measurements(DATA / "measurements.csv", robot)
     write_results(calibrate(robot, meas, method="odr"), tmp_path, meas)
     write_report(tmp_path)
     md = (tmp_path / "report.md").read_text()
@@ -123,7 +123,7 @@ def test_calibrate_writes_the_report_unless_told_not_to(tmp_path):
 
 def test_report_without_validation_has_three_figures(tmp_path):
     robot = load_robot(DATA / "robot.toml")
-    meas = load_measurements(DATA / "measurements.csv", robot.m).of_set("identification")
+    meas = load_measurements(DATA / "measurements.csv", robot).of_set("identification")
     write_results(calibrate(robot, meas, method="odr"), tmp_path, meas)
     write_report(tmp_path)
     page = Page()
@@ -138,7 +138,7 @@ def test_report_of_a_folder_without_results(tmp_path):
 
 def test_committed_paper_reproduction_is_current(tmp_path, capsys):
     robot = load_robot(DATA / "robot.toml")
-    text = reproduce(robot, load_measurements(DATA / "measurements.csv", robot.m), tmp_path, progress=True)
+    text = reproduce(robot, load_measurements(DATA / "measurements.csv", robot), tmp_path, progress=True)
     bar = capsys.readouterr().err
     assert "reproduce-paper: 100%" in bar and "8/8" in bar  # a step per calibration and per report
     assert "### Table 1: calibration" in text and "### Table 2: self-calibration" in text
@@ -153,7 +153,7 @@ def test_report_and_certify_of_a_newer_results_json_exit_2_in_one_line(tmp_path)
     import json
 
     robot = load_robot(DATA / "robot.toml")
-    meas = load_measurements(DATA / "measurements.csv", robot.m)
+    meas = load_measurements(DATA / "measurements.csv", robot)
     write_results(calibrate(robot, meas, method="odr", robust="none"), tmp_path, meas)
     path = tmp_path / "results.json"
     doc = json.loads(path.read_text())

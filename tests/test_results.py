@@ -15,7 +15,7 @@ DATA = ROOT / "data" / "reelax8"
 @pytest.fixture(scope="module")
 def data():
     robot = load_robot(DATA / "robot.toml")
-    return robot, load_measurements(DATA / "measurements.csv", robot.m)
+    return robot, load_measurements(DATA / "measurements.csv", robot)
 
 
 @pytest.fixture(scope="module")

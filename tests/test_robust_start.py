@@ -48,7 +48,7 @@ def test_batch_calibrate_names_a_first_row_2_m_off_as_the_outlier(tmp_path):
     details = {o["config"]: o for o in doc["outlier_details"]}
     assert "bad" in details and details["bad"]["cables"] and details["bad"]["residual"] > 100 * kernel_threshold(1)
     robot = load_robot(DATA / "robot.toml")
-    clean = calibrate(robot, load_measurements(DATA / "measurements.csv", robot.m), method="odr")
+    clean = calibrate(robot, load_measurements(DATA / "measurements.csv", robot), method="odr")
     assert set(details) == {o.config for o in clean.diagnostics.outliers} | {"bad"}
     anchors = np.array([c["anchor"] for c in doc["cables"]])
     assert np.abs(anchors - clean.robot.anchors).max() < 1e-6

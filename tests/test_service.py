@@ -36,7 +36,7 @@ def post(client, sid, rows):
 
 def batch_result():
     robot = load_robot(DATA / "robot.toml")
-    return calibrate(robot, load_measurements(DATA / "measurements.csv", robot.m), method="odr")
+    return calibrate(robot, load_measurements(DATA / "measurements.csv", robot), method="odr")
 
 
 def assert_matches_batch(estimate, batch):
@@ -650,7 +650,7 @@ def test_a_csv_file_reads_numbers_as_the_service_does(tmp_path):
         cells[k] = cell
         (tmp_path / "m.csv").write_text("\n".join([lines[0], ",".join(cells), *lines[2:]]) + "\n", encoding="utf-8")
         with pytest.raises(InputError) as caught:
-            load_measurements(tmp_path / "m.csv", robot.m, robot=robot)
+            load_measurements(tmp_path / "m.csv", robot)
         assert f"m.csv: row 1 (line 2), column rho_3: " in str(caught.value) and message in str(caught.value), str(caught.value)
 
 

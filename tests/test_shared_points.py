@@ -355,7 +355,7 @@ def test_a_served_session_with_shared_points_matches_batch_across_a_restart(tmp_
     nominal_text = (tmp_path / "sim" / "robot.toml").read_text()
     rows = pd.read_csv(tmp_path / "sim" / "measurements.csv", dtype=str, keep_default_na=False).to_dict(orient="records")
     nominal = load_robot(tmp_path / "sim" / "robot.toml")
-    batch = calibrate(nominal, load_measurements(tmp_path / "sim" / "measurements.csv", nominal.m), method="odr", robust="none")
+    batch = calibrate(nominal, load_measurements(tmp_path / "sim" / "measurements.csv", nominal), method="odr", robust="none")
     server = Server(tmp_path / "store.sqlite").start()
     try:
         with httpx.Client(base_url=server.url, timeout=120) as c:

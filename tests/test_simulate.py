@@ -13,7 +13,7 @@ def test_simulate_load_round_trip(tmp_path):
     run = run_cli("simulate", REELAX8, "--out", tmp_path, "--configs", 20, "--validation", 5, "--outliers", 2, "--seed", 3)
     assert run.returncode == 0, run.stderr
     nominal = load_robot(tmp_path / "robot.toml")
-    meas = load_measurements(tmp_path / "measurements.csv", nominal.m)
+    meas = load_measurements(tmp_path / "measurements.csv", nominal)
     truth, poses, outliers = load_truth(tmp_path / "truth.toml")
     assert len(meas) == 20 and (meas.sets == "validation").sum() == 5 and len(outliers) == 2
     assert set(poses) == set(meas.ids)

@@ -22,7 +22,7 @@ METHODS = [("wls", False), ("odr", False), ("chi2", False), ("wls", True), ("chi
 @pytest.fixture(scope="module")
 def bundled():
     robot = load_robot(DATA / "robot.toml")
-    return robot, load_measurements(DATA / "measurements.csv", robot.m), load_truth(DATA / "truth.toml")
+    return robot, load_measurements(DATA / "measurements.csv", robot), load_truth(DATA / "truth.toml")
 
 
 @pytest.fixture(scope="module")

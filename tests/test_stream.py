@@ -26,7 +26,7 @@ def test_csv_stream_ends_at_the_batch_estimate():
     final = lines[-1]
     assert final["final"] and final["configurations"] == 44
     robot = load_robot(DATA / "robot.toml")
-    batch = calibrate(robot, load_measurements(DATA / "measurements.csv", robot.m))
+    batch = calibrate(robot, load_measurements(DATA / "measurements.csv", robot))
     anchors = np.array([c["anchor"] for c in final["cables"]])
     assert np.abs(anchors - batch.robot.anchors).max() < 1e-6
     assert sorted(final["outliers"]) == sorted(o.config for o in batch.diagnostics.outliers)

@@ -65,7 +65,7 @@ def test_target_columns_round_trip(tmp_path):
     save_measurements(meas, tmp_path / "m.csv")
     header = (tmp_path / "m.csv").read_text().splitlines()[0]
     assert "t1_x,t1_y,t1_z,t2_x" in header
-    again = load_measurements(tmp_path / "m.csv", 8, targets=3)
+    again = load_measurements(tmp_path / "m.csv", robot_from_toml(robot_text()))
     np.testing.assert_allclose(again.target_points, meas.target_points)
     assert again.seen_targets.sum() == 11 and not again.seen_targets[1, 2]
 
@@ -104,7 +104,7 @@ def test_bad_target_columns(tmp_path, case):
     save_measurements(_measurements(), path)
     _edit_csv(path, fn)
     with pytest.raises(InputError) as err:
-        load_measurements(path, 8, targets=3)
+        load_measurements(path, robot_from_toml(robot_text()))
     assert message in str(err.value) and str(path) in str(err.value)
 
 

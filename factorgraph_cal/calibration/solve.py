@@ -5,6 +5,7 @@ The steps are in pipeline.py (shared with incremental sessions); calibrate strin
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
+from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -24,7 +25,7 @@ from .pipeline import (  # noqa: F401  (re-exported: the public names of a calib
     SCHEMES, Outlier, ProblemError, Stage, calibration_problem, check_options, chi2_statistic, choose_gauges, covariance, degrees_of_freedom,
     initial_poses, screen, solve_without, subset_poses,
 )
-from .results import fit_warnings
+from .results import ResultsFile, fit_warnings, load_results, summary, write_results
 from ..model.robot import Robot, calibration_residuals
 from .validation import DisplacementErrors, displacement_errors, equation_residuals, register_frame
 
@@ -148,6 +149,29 @@ class Result:
     nonlinearity: "Nonlinearity | None" = None
     """The second-order error of the estimate along its weakest directions (nonlinearity.py): whether
     the linear σ can be trusted; None where it could not be computed."""
+    measurements: Measurements | None = None
+    """The measurements calibrated from, as given: save() copies them beside the results."""
+
+    def save(self, folder, report: bool = False) -> Path:
+        """DIR/results.json, robot.toml, poses.csv and the inputs (nominal.toml, measurements.csv), as
+        `factorgraph-cal calibrate --out DIR` writes them (results.write_results); with ``report``,
+        DIR/report.html and report.md as well, drawn from that folder (report.write_report)."""
+        write_results(self, folder, self.measurements)
+        if report:
+            from ..report.report import write_report
+
+            write_report(folder)
+        return Path(folder)
+
+    @classmethod
+    def load(cls, folder) -> ResultsFile:
+        """DIR/results.json read back, typed and checked (results.load_results): a ResultsFile, the
+        file's view of a Result (parameters, σ, residuals, diagnostics), not a Result."""
+        return load_results(folder)
+
+    def summary(self) -> str:
+        """The short table `factorgraph-cal calibrate` prints (results.summary)."""
+        return summary(self)
 
     @property
     def robot(self) -> Robot:
@@ -228,12 +252,14 @@ def calibrate(
     if "stiffness" in estimate and with_tensions.tensions is None:
         raise ProblemError("--estimate stiffness needs tensions: tau_1..tau_m columns in the measurements, or platform_mass "
                            "in the robot file for the tension distribution")
+    given = measurements
     if with_tensions is not measurements:
         measurements = with_tensions
         ident, val = measurements.of_set(IDENTIFICATION), measurements.of_set(VALIDATION)
     with single_threaded_blas():
-        return _calibrate(robot, measurements, ident, val, method, self_calibration, robust, estimate, scheme, max_iterations,
-                          warnings, tracker_frame == "estimate", references or {})
+        result = _calibrate(robot, measurements, ident, val, method, self_calibration, robust, estimate, scheme, max_iterations,
+                            warnings, tracker_frame == "estimate", references or {})
+    return replace(result, measurements=given)
 
 
 def cable_tensions(robot: Robot, measurements: Measurements, self_calibration: bool, warnings: list) -> Measurements:

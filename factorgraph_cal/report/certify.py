@@ -198,7 +198,7 @@ def trial_setup(doc: ResultsFile) -> TrialSetup:
     directory = doc.directory
     truth = doc.robot()
     nominal = doc.nominal_robot()
-    meas = load_measurements(directory / MEASUREMENTS, truth.m)
+    meas = load_measurements(directory / MEASUREMENTS, truth)
     ident = meas.subset(np.isin(meas.ids, doc.residual_details.identification.ids))
     P, R = _poses(directory / "poses.csv", ident.ids)
     truth = replace(truth, uncertainty=nominal.uncertainty)
