@@ -76,7 +76,7 @@ def test_tensions_from_the_distribution_when_not_measured(tmp_path):
     run = run_cli("check-cables", DATA / "robot.toml", tmp_path / "m.csv")
     assert run.returncode == 0 and "tension distribution for the platform mass (10 kg)" in run.stdout
     robot = replace(load_robot(DATA / "robot.toml"), platform_mass=None)
-    meas = load_measurements(tmp_path / "m.csv", 8)
+    meas = load_measurements(tmp_path / "m.csv", robot)
     with pytest.raises(ValueError, match="needs tensions"):
         check_cables(robot, meas, meas.tracker_positions, meas.tracker_rotations)
 

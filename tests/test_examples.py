@@ -5,9 +5,10 @@ import subprocess
 import sys
 
 import numpy as np
-from conftest import ROOT
+from conftest import ROOT, run_cli
 
 from factorgraph_cal.calibration.results import load_results
+from factorgraph_cal.calibration.solve import Result
 from factorgraph_cal.files.io import load_robot
 from factorgraph_cal.report.certify import read_certificate
 
@@ -45,6 +46,8 @@ def test_tracker_calibration_writes_what_calibrate_writes(tmp_path):
         assert (tmp_path / "out" / name).exists(), name
     doc = load_results(tmp_path / "out")
     assert doc.converged and doc.method == "odr" and not doc.self_calibration
+    back = Result.load(tmp_path / "out")  # the folder's ResultsFile
+    assert type(back) is type(doc) and back.chi2 == doc.chi2 and back.covariance.names == doc.covariance.names
     assert "ODR calibration of" in out and "outliers removed: c001, c007, c009, c024" in out
 
 
@@ -79,3 +82,20 @@ def test_certify_with_few_trials(tmp_path):
     cert = read_certificate(tmp_path)
     assert cert.trials == 3 and "pooled NEES" in out
     assert out.strip().splitlines()[-1].startswith("certified" if cert.certified else "NOT certified")
+
+
+def test_the_readme_script_writes_what_calibrate_writes(tmp_path):
+    """The README's Python quick start, run as it is from a folder holding data/: Result.save(report=True)
+    writes the files of `factorgraph-cal calibrate --out` (the same bytes) and prints its summary."""
+    readme = (ROOT / "README.md").read_text()
+    script = re.search(r"In Python .*?```python\n(.*?)```", readme, re.S).group(1)
+    assert 'result.save("out", report=True)' in script and "print(result.summary())" in script
+    (tmp_path / "data").symlink_to(ROOT / "data")
+    run = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, cwd=tmp_path)
+    assert run.returncode == 0, run.stderr[-2000:]
+    cli = run_cli("calibrate", "data/reelax8/robot.toml", "data/reelax8/measurements.csv", "--method", "odr", "--out", "cli",
+                  cwd=tmp_path)
+    assert cli.returncode == 0, cli.stderr
+    assert run.stdout.strip() in cli.stdout
+    for name in ("results.json", "robot.toml", "poses.csv", "nominal.toml", "measurements.csv", "report.md"):
+        assert (tmp_path / "out" / name).read_bytes() == (tmp_path / "cli" / name).read_bytes(), name

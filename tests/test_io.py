@@ -98,29 +98,29 @@ BAD_CSV = {
 
 
 @pytest.mark.parametrize("case", BAD_CSV)
-def test_bad_measurements(good_csv, case):
+def test_bad_measurements(good_csv, reelax8, case):
     fn, message = BAD_CSV[case]
     _edit(good_csv, fn)
     with pytest.raises(InputError) as err:
-        load_measurements(good_csv, 8)
+        load_measurements(good_csv, reelax8)
     assert message in str(err.value) and str(good_csv) in str(err.value)
     run = run_cli("fk", REELAX8, good_csv)
     assert run.returncode == 2
     assert run.stderr.strip().count("\n") == 0 and message in run.stderr and "Traceback" not in run.stderr
 
 
-def test_small_quaternion_deviation_is_normalised(good_csv):
+def test_small_quaternion_deviation_is_normalised(good_csv, reelax8):
     frame = pd.read_csv(good_csv)
     q = frame.loc[0, ["qw", "qx", "qy", "qz"]].to_numpy(float) * 1.0005
     frame.loc[0, ["qw", "qx", "qy", "qz"]] = q
     frame.to_csv(good_csv, index=False)
-    R = load_measurements(good_csv, 8).tracker_rotations[0]
+    R = load_measurements(good_csv, reelax8).tracker_rotations[0]
     np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
 
 
-def test_optional_columns_and_unknown_columns(good_csv):
+def test_optional_columns_and_unknown_columns(good_csv, reelax8):
     _edit(good_csv, lambda f: f.drop(columns=[c for c in f.columns if c[:4] in ("tau_", "set") or c in "x y z qw qx qy qz".split()]).assign(operator="ana"))
-    meas = load_measurements(good_csv, 8)
+    meas = load_measurements(good_csv, reelax8)
     assert not meas.has_tracker.any() and meas.tensions is None and (meas.sets == "identification").all()
 
 
@@ -188,11 +188,11 @@ def test_known_robot_keys_cover_what_the_tool_writes(tmp_path, reelax8):
     assert robot_to_dict(back) == doc
 
 
-def test_every_problem_in_a_file_is_reported(good_csv):
+def test_every_problem_in_a_file_is_reported(good_csv, reelax8):
     """Two bad cells: both lines, each naming file, row (line) and column, in file order."""
     _edit(good_csv, lambda f: _set(4, "rho_5", "-0.2")(_set(1, "rho_2", "abc")(f)))
     with pytest.raises(InputError) as err:
-        load_measurements(good_csv, 8)
+        load_measurements(good_csv, reelax8)
     assert len(err.value.problems) == 2
     run = run_cli("fk", REELAX8, good_csv)
     assert run.returncode == 2
@@ -216,9 +216,9 @@ def test_a_row_with_the_wrong_number_of_cells(good_csv):
     assert run.returncode == 2 and f"{good_csv}: row 1 (line 2): " in run.stderr and "cells for the header's" in run.stderr
 
 
-def test_a_spreadsheet_export_with_a_byte_order_mark_reads(good_csv):
+def test_a_spreadsheet_export_with_a_byte_order_mark_reads(good_csv, reelax8):
     good_csv.write_bytes(b"\xef\xbb\xbf" + good_csv.read_bytes())
-    assert len(load_measurements(good_csv, 8)) == 6  # the fixture's 6 configurations
+    assert len(load_measurements(good_csv, reelax8)) == 6  # the fixture's 6 configurations
 
 
 def test_problems_are_listed_in_file_order(good_csv):
@@ -239,7 +239,7 @@ def test_problems_are_listed_in_file_order(good_csv):
         "row 5 (line 6), column rho_2: negative value -1")]
 
 
-def test_problems_past_the_limit_are_the_first_in_file_order(good_csv):
+def test_problems_past_the_limit_are_the_first_in_file_order(good_csv, reelax8):
     """6 rows × 8 cables bad: the 20 reported are rows 1–3 (cables 1–8 each), not column rho_1's 6
     rows then rho_2's; the last line says how many there were; a blank line keeps the line numbers true."""
     from factorgraph_cal.files.io import MAX_PROBLEMS
@@ -248,7 +248,7 @@ def test_problems_past_the_limit_are_the_first_in_file_order(good_csv):
     lines = good_csv.read_text().splitlines()
     good_csv.write_text("\n".join([lines[0], "", *lines[1:]]) + "\n")  # a blank line 2: row 1 is on line 3
     with pytest.raises(InputError) as err:
-        load_measurements(good_csv, 8)
+        load_measurements(good_csv, reelax8)
     places = [where for where, _ in err.value.problems]
     assert places[:MAX_PROBLEMS] == [f"row {r} (line {r + 2}), column rho_{c}" for r in (1, 2, 3) for c in range(1, 9)][:MAX_PROBLEMS]
     assert err.value.problems[-1] == ("", f"stopped after {MAX_PROBLEMS} problems (48 in all); fix these and run again")

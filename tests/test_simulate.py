@@ -42,7 +42,7 @@ def test_same_seed_same_files(tmp_path):
 
 def test_no_tracker_option(tmp_path):
     assert run_cli("simulate", REELAX8, "--out", tmp_path, "--configs", 5, "--validation", 0, "--outliers", 0, "--no-tracker").returncode == 0
-    assert not load_measurements(tmp_path / "measurements.csv", 8).has_tracker.any()
+    assert not load_measurements(tmp_path / "measurements.csv", load_robot(tmp_path / "robot.toml")).has_tracker.any()
 
 
 @pytest.mark.parametrize("args,message", [(["--validation", "50"], "--validation 50"), (["--outliers", "40"], "--outliers 40")])

@@ -882,13 +882,10 @@ def check_target_points(meas: Measurements, robot: Robot, path="measurements", r
     raise InputError(path, f"column {column}", f"target points need [uncertainty] tracker_point (m) in {robot_file}")
 
 
-def load_measurements(path, robot: Robot | int) -> Measurements:
+def load_measurements(path, robot: Robot) -> Measurements:
     """Read and validate a measurements CSV for ``robot``: its cable count and tracker targets, and its
-    physically impossible values refused (check_physical, as the service and stream refuse them).
-    An int instead of a Robot: a file read by its cable count alone, nothing checked against a robot."""
+    physically impossible values refused (check_physical, as the service and stream refuse them)."""
     table = read_table(path)
-    if isinstance(robot, int):
-        return measurements_from_frame(table, robot, path)
     meas = measurements_from_frame(table, robot.m, path, targets=robot.n_targets)
     check_physical(meas, robot, path, rows=file_rows(table))
     return meas
