@@ -93,7 +93,6 @@ def _cmd_calibrate(args) -> int:
 def _calibrate_command(args, worker) -> int:
     from .uncertainty.identifiability import NotIdentifiable
     from .files.io import load_measurements, load_robot
-    from .calibration.results import summary, write_results
     from .calibration.solve import ProblemError, calibrate
 
     robot = load_robot(args.robot)
@@ -113,8 +112,8 @@ def _calibrate_command(args, worker) -> int:
     except NotIdentifiable as exc:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_NOT_IDENTIFIABLE
-    write_results(result, args.out, meas)
-    print(summary(result))
+    result.save(args.out)
+    print(result.summary())
     if result.nonlinearity is not None and result.nonlinearity.flagged:  # on stderr too: the σ printed are not to be trusted
         print(f"warning: {result.nonlinearity.warning()}", file=sys.stderr)
     print(f"\nwrote {args.out}/results.json, robot.toml, poses.csv")
