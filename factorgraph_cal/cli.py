@@ -34,7 +34,7 @@ def _cmd_fk(args) -> int:
     from .model.kinematics import forward_kinematics
 
     robot = load_robot(args.robot)
-    meas = load_measurements(args.measurements, robot.m, robot=robot)
+    meas = load_measurements(args.measurements, robot)
     # from the tracker pose where there is one (rows without one start from the robot's home)
     initial = (meas.tracker_positions, meas.tracker_rotations) if meas.has_tracker.any() else None
     fk = forward_kinematics(robot, meas.rho, jacobian=args.jacobian, initial=initial, tensions=meas.tensions)
@@ -93,11 +93,10 @@ def _cmd_calibrate(args) -> int:
 def _calibrate_command(args, worker) -> int:
     from .uncertainty.identifiability import NotIdentifiable
     from .files.io import load_measurements, load_robot
-    from .calibration.results import summary, write_results
     from .calibration.solve import ProblemError, calibrate
 
     robot = load_robot(args.robot)
-    meas = load_measurements(args.measurements, robot.m, robot.n_targets, robot=robot)
+    meas = load_measurements(args.measurements, robot)
     estimate = estimate_groups(args.estimate)
     references = None
     if args.references:
@@ -113,8 +112,8 @@ def _calibrate_command(args, worker) -> int:
     except NotIdentifiable as exc:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_NOT_IDENTIFIABLE
-    write_results(result, args.out, meas)
-    print(summary(result))
+    result.save(args.out)
+    print(result.summary())
     if result.nonlinearity is not None and result.nonlinearity.flagged:  # on stderr too: the σ printed are not to be trusted
         print(f"warning: {result.nonlinearity.warning()}", file=sys.stderr)
     print(f"\nwrote {args.out}/results.json, robot.toml, poses.csv")
@@ -182,7 +181,7 @@ def _cmd_reproduce(args) -> int:
     from .calibration.trials import ClusterUnavailable
 
     try:
-        text = reproduce(robot, load_measurements(data / "measurements.csv", robot.m), args.out, truth, range(1, args.seeds + 1),
+        text = reproduce(robot, load_measurements(data / "measurements.csv", robot), args.out, truth, range(1, args.seeds + 1),
                          progress=True, jobs=args.jobs, scheduler=args.scheduler, scheduler_timeout=args.scheduler_timeout)
     except ClusterUnavailable as exc:
         raise UsageError(str(exc)) from None
@@ -229,7 +228,7 @@ def _cmd_check_cables(args) -> int:
     from .model.kinematics import forward_kinematics
 
     robot = load_robot(args.robot)
-    meas = load_measurements(args.measurements, robot.m, robot=robot)
+    meas = load_measurements(args.measurements, robot)
     explicit_mass = args.linear_mass is not None  # an explicit --linear-mass adds the catenary to the models compared
     if not explicit_mass:
         args.linear_mass = float(np.mean(robot.linear_mass)) if robot.linear_mass is not None else DEFAULT_LINEAR_MASS
@@ -416,7 +415,7 @@ def _cmd_plan(args) -> int:
     from .design.plan import make_plan, summary_rows, write_plan
 
     robot = load_robot(args.robot)
-    existing = load_measurements(args.existing, robot.m, robot=robot) if args.existing else None
+    existing = load_measurements(args.existing, robot) if args.existing else None
     if args.jobs < 1:
         raise UsageError("--jobs must be at least 1")
     from .calibration.trials import ClusterUnavailable, trial_client

@@ -13,7 +13,7 @@ def test_simulate_load_round_trip(tmp_path):
     run = run_cli("simulate", REELAX8, "--out", tmp_path, "--configs", 20, "--validation", 5, "--outliers", 2, "--seed", 3)
     assert run.returncode == 0, run.stderr
     nominal = load_robot(tmp_path / "robot.toml")
-    meas = load_measurements(tmp_path / "measurements.csv", nominal.m)
+    meas = load_measurements(tmp_path / "measurements.csv", nominal)
     truth, poses, outliers = load_truth(tmp_path / "truth.toml")
     assert len(meas) == 20 and (meas.sets == "validation").sum() == 5 and len(outliers) == 2
     assert set(poses) == set(meas.ids)
@@ -42,7 +42,7 @@ def test_same_seed_same_files(tmp_path):
 
 def test_no_tracker_option(tmp_path):
     assert run_cli("simulate", REELAX8, "--out", tmp_path, "--configs", 5, "--validation", 0, "--outliers", 0, "--no-tracker").returncode == 0
-    assert not load_measurements(tmp_path / "measurements.csv", 8).has_tracker.any()
+    assert not load_measurements(tmp_path / "measurements.csv", load_robot(tmp_path / "robot.toml")).has_tracker.any()
 
 
 @pytest.mark.parametrize("args,message", [(["--validation", "50"], "--validation 50"), (["--outliers", "40"], "--outliers 40")])
