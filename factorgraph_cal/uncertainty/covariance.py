@@ -5,12 +5,16 @@ calibration's Result and results.json read back (results.load_results)."""
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
-import gtsam
 import numpy as np
 
-from ..graph.factor_graph import FRAME_KEY, CalibrationGraph, Problem, parameter_information
 from ..model.units import MM
+
+if TYPE_CHECKING:
+    import gtsam
+
+    from ..graph.factor_graph import CalibrationGraph, Problem
 
 CORRELATED_PAIRS = 10
 """How many of the most correlated parameter pairs are reported."""
@@ -136,7 +140,12 @@ def parameter_covariance(problem: Problem, cg: CalibrationGraph, values: gtsam.V
     components, the gauge's held ones held exactly (rows and columns 0), as the plan has them: where
     Marginals' unscaled Cholesky works it gives the same (tests/test_covariance.py), and it also
     answers for µm encoders beside χ²'s priors. Raises RuntimeError when Λ is not clearly positive
-    definite (not identifiable: pipeline.covariance says why)."""
+    definite (not identifiable: pipeline.covariance says why). GTSAM is imported here, not with the
+    module: results.json's reader uses the Covariance type without it."""
+    import gtsam
+
+    from ..graph.factor_graph import FRAME_KEY, parameter_information
+
     graph = cg.graph
     if cg.batch is not None:
         from ..graph.python_lm import BatchedGraph
