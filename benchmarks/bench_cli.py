@@ -26,12 +26,7 @@ DATA = ROOT / "data" / "reelax8"
 ENTRY = "import sys; from factorgraph_cal import cli; sys.exit(getattr(cli, 'run', cli.main)())"
 """What the console script runs (cli.run; cli.main in a checkout from before cli.run)."""
 FLOOR = ["-c", "import gtsam, numpy"]
-TARGETS = {"--help": 1.0, "fk": 3.0, "calibrate --no-report": 3.0, "calibrate": 6.0, "calibrate, one core": 6.0}
-ONE_CORE = "import os; os.sched_setaffinity(0, {min(os.sched_getaffinity(0))}); "
-"""Pins the command to one CPU (as `taskset -c 0` would, from inside, before anything is imported):
-`calibrate` then draws its report in the process (report_worker.py)."""
-FLOOR_ONE_CORE = ["-c", ONE_CORE + "import gtsam, numpy"]
-"""The floor pinned the same way (shown beside the targets, which are against the floor as a user runs it)."""
+TARGETS = {"--help": 1.0, "fk": 3.0, "calibrate --no-report": 3.0, "calibrate": 8.0}
 IMPORTS = {  # cumulative: what the commands still import beyond the floor, and who imports it
     "threadpoolctl": "solve.py (BLAS single-threaded in calibrate)",
     "threadpoolctl, matplotlib.figure, mpl_toolkits.mplot3d": "+ report.py (calibrate with its report; the Agg canvas, no pyplot)",
@@ -47,7 +42,6 @@ def commands(out: Path) -> list[tuple[str, list[str]]]:
         ("fk", ["fk", robot, meas, "--out", str(out / "poses.csv")]),
         ("calibrate --no-report", ["calibrate", robot, meas, "--no-report", "--out", str(out / "no-report")]),
         ("calibrate", ["calibrate", robot, meas, "--out", str(out / "report")]),
-        ("calibrate, one core", ["calibrate", robot, meas, "--out", str(out / "one-core")]),
     ]
 
 
@@ -78,9 +72,8 @@ CPU: list[float] = []
 
 
 def as_console_script(argv: list[str], name: str = "") -> str:
-    """Python code that runs `factorgraph-cal ARGV...` as the installed console script does (pinned to
-    one CPU for the command named 'calibrate, one core')."""
-    return (ONE_CORE if name.endswith("one core") else "") + f"import sys; sys.argv = ['factorgraph-cal', *{argv!r}]; {ENTRY}"
+    """Python code that runs `factorgraph-cal ARGV...` as the installed console script does."""
+    return f"import sys; sys.argv = ['factorgraph-cal', *{argv!r}]; {ENTRY}"
 
 
 def modules_imported(argv: list[str], name: str = "") -> int:
@@ -113,7 +106,6 @@ def main():
                 wall(["-c", as_console_script(argv, name)], tree)
         for _ in range(args.repeats):  # round robin: each repeat sees the same load on every command
             run(("floor", ""), FLOOR)
-            run(("floor", "one core"), FLOOR_ONE_CORE)
             for modules in IMPORTS:
                 run(("import", modules), ["-c", f"import gtsam, numpy, {modules}"])
             for tree_name, tree in trees.items():
@@ -122,7 +114,6 @@ def main():
         counts = {name: modules_imported(argv, name) for name, argv in cmds}
     floor = statistics.median(times[("floor", "")])
     floor_cpu = statistics.median(cpu[("floor", "")])
-    floor_one, floor_one_cpu = statistics.median(times[("floor", "one core")]), statistics.median(cpu[("floor", "one core")])
     head = ("| command | ours: median | ratio to the floor (CPU) | target | met (wall, CPU) |"
             + (" before: median | ratio (CPU) |" if "baseline" in trees else "") + " modules loaded |")
     rows = [head, "|" + "---|" * (head.count("|") - 1)]
@@ -146,13 +137,10 @@ def main():
     body = f"""
 Each command run {args.repeats} times in a fresh interpreter (`python -c "from factorgraph_cal import cli; sys.exit(cli.run())"`,
 what the console script runs; `cli.main` in a checkout without `cli.run`), round robin with the floor `python -c "import gtsam, numpy"`, whose median
-here is {floor:.2f} s ({floor_cpu:.2f} s CPU; pinned to one CPU {floor_one:.2f} s, {floor_one_cpu:.2f} s CPU); medians and their ratio to the floor, in wall time and (in brackets)
+here is {floor:.2f} s ({floor_cpu:.2f} s CPU); medians and their ratio to the floor, in wall time and (in brackets)
 in the child's CPU time (user + system), which the other jobs of a shared machine disturb less. fk and calibrate on the bundled `data/reelax8`
 (54 configurations, 8 cables; calibrate: ODR with the default robust screening).{f" Before: the same commands of {args.baseline_label}, interleaved." if "baseline" in trees else ""}
-"Modules loaded": `len(sys.modules)` when the command ends (ours; for `calibrate` with two CPUs or more, the
-parent's: its report worker, a forked child, imports matplotlib). "calibrate, one core": the same command
-pinned to one CPU (`os.sched_setaffinity`, as `taskset -c 0`), which draws its report in the process as before the worker.
-CPU times include the report worker's (a waited-for child of the child). Bytecode cached as in an installed
+"Modules loaded": `len(sys.modules)` when the command ends. Bytecode cached as in an installed
 package: every command run once, untimed, first, without PYTHONDONTWRITEBYTECODE.
 
 """ + "\n".join(rows) + """

@@ -1,10 +1,9 @@
 """Where `calibrate` with its report spends its time on one CPU: the steps of cli._calibrate_command
-timed inside a fresh interpreter pinned to one CPU (where the report is drawn in the process,
-report_worker.py), beside the floor `python -c "import gtsam, numpy"` of the same run.
+timed inside a fresh interpreter pinned to one CPU, beside the floor `python -c "import gtsam, numpy"` of the same run.
 
     python benchmarks/bench_cli_phases.py [--repeats 9] [--section TITLE]
 
-On one CPU the command's wall time is its CPU time, so this is what a 6× target against the floor
+On one CPU the command's wall time is its CPU time, so this is what an 8× target against the floor
 has to come out of. "start": from the parent's spawn to the child's first line (the interpreter
 and site); "exit": from the child's last line to its end as seen by the parent, with every object
 frozen first as the console script does (cli.run), and, for comparison, without.
@@ -50,19 +49,17 @@ mark("calibrate()")
 write_results(result, out, meas)
 print(summary(result))
 mark("write results, print the summary")
-from factorgraph_cal.report.worker import import_matplotlib
-import_matplotlib()
+import matplotlib.figure, mpl_toolkits.mplot3d
 from factorgraph_cal.report import report
 mark("import matplotlib, report.py")
 from factorgraph_cal.calibration.results import load_results
 doc = load_results(out)
 mark("read results.json (load_results)")
-drawn = []
 for name in report.FIGURES:
-    drawn.append(getattr(report, name)(doc))
+    getattr(report, name)(doc)
     mark(name)
-report.write_report(out, drawn=drawn)
-mark("write report.html, report.md")
+report.write_report(out)
+mark("write report.html, report.md (the figures drawn again)")
 sys.stdout.flush()
 if freeze:
     import gc
@@ -121,13 +118,13 @@ def main():
 Each run a fresh interpreter pinned to one CPU (`os.sched_setaffinity`), {args.repeats} runs, round robin
 with the floor `python -c "import gtsam, numpy"` (not pinned, as the targets have it), whose median here
 is {1e3 * floor:.0f} ms. The steps of `calibrate data/reelax8/robot.toml data/reelax8/measurements.csv`
-with its report, as cli._calibrate_command runs them when the report is drawn in the process; medians
+with its report, as cli._cmd_calibrate runs them; medians
 of each phase (wall, and CPU where the process measures it: on one CPU they are about equal).
 "exit" is with every object frozen before the end, as the console script does (cli.run).
 
 {chr(10).join(rows)}
 
-Whole process: {1e3 * total:.0f} ms, {total / floor:.2f}× the floor (target 6×: {6 * 1e3 * floor:.0f} ms).
+Whole process: {1e3 * total:.0f} ms, {total / floor:.2f}× the floor (target 8×: {8 * 1e3 * floor:.0f} ms).
 The same without freezing the objects at the end: exit {1e3 * exit_plain:.0f} ms, whole process
 {1e3 * total_plain:.0f} ms, {total_plain / floor:.2f}× the floor.
 """

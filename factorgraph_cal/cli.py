@@ -78,21 +78,8 @@ def _cmd_simulate(args) -> int:
 
 
 def _cmd_calibrate(args) -> int:
-    worker = None
-    if not args.no_report:  # matplotlib is imported by a child while this process imports gtsam and calibrates (report_worker.py)
-        from .report.worker import ReportWorker
-
-        worker = ReportWorker.start()
-    try:
-        return _calibrate_command(args, worker)
-    finally:
-        if worker is not None:
-            worker.cancel()  # a no-op once the report is written
-
-
-def _calibrate_command(args, worker) -> int:
     from .uncertainty.identifiability import NotIdentifiable
-    from .files.io import load_measurements, load_robot
+    from .files.io import InputError, load_measurements, load_robot
     from .calibration.results import summary, write_results
     from .calibration.solve import ProblemError, calibrate
 
@@ -119,16 +106,15 @@ def _calibrate_command(args, worker) -> int:
         print(f"warning: {result.nonlinearity.warning()}", file=sys.stderr)
     print(f"\nwrote {args.out}/results.json, robot.toml, poses.csv")
     if not args.no_report:
-        written = _worker_report(worker, args.out) if worker is not None else None
-        if written is None:  # one core, or the worker stopped: drawn here, as before
-            from .report.worker import import_matplotlib
+        from .report.report import write_report
 
-            import_matplotlib()  # this process ends after the report: the worker's lighter import
-            from .report.report import write_report
-
+        try:
             written = write_report(args.out)
-        elif isinstance(written, str):
-            print(f"error: {written}", file=sys.stderr)
+        except InputError:  # results.json unreadable: bad input, as for any file
+            raise
+        except Exception as exc:  # noqa: BLE001 (the results are written: one line says how to draw the report again)
+            print(f"error: the report was not written ({type(exc).__name__}: {exc}); the results are written: "
+                  f"`factorgraph-cal report {args.out}` draws it again", file=sys.stderr)
             return EXIT_REPORT_FAILED
         print(f"wrote the report: {written[0]}")
     if not result.diagnostics.converged:
@@ -146,21 +132,7 @@ def _calibrate_command(args, worker) -> int:
     return EXIT_DONE
 
 
-def _worker_report(worker, out):
-    """The report paths from the worker, None when it gave no answer, or the error message of an
-    unexpected failure in it (its InputError is raised again, as in the process)."""
-    from .report.worker import ReportFailed
-
-    try:
-        return worker.write(out)
-    except ReportFailed as exc:
-        return f"the report was not written ({exc}); the results are written: `factorgraph-cal report {out}` draws it again"
-
-
 def _cmd_report(args) -> int:
-    from .report.worker import import_matplotlib
-
-    import_matplotlib()  # this process ends after the report: the worker's lighter import
     from .report.report import write_report
 
     if not (Path(args.results) / "results.json").exists():
@@ -459,7 +431,7 @@ def _cmd_export_caspr(args) -> int:
 # Each command adds its own arguments, and only the command being run is built: its choices come from
 # the library's constants (units.METHODS, units.KERNELS, kinematics.JACOBIANS, ...), and importing some
 # of them loads GTSAM and scipy, which `factorgraph-cal --help` must not wait for. calibrate's come from
-# units.py: its report worker is forked once the command line is parsed, before GTSAM is imported.
+# units.py, so that parsing it imports no GTSAM.
 
 ROBOT_HELP = "robot file (TOML: nominal anchors, attachments, offsets and their uncertainty; README, 'Robot file')"
 MEASUREMENTS_HELP = "measurements file (CSV: one row per configuration, cable lengths rho_1..rho_m, optional tracker pose; README)"
@@ -525,7 +497,7 @@ def _args_simulate(p):
 
 
 def _args_calibrate(p):
-    from .model.units import SCHEMES, TRACKER_FRAMES as FRAMES  # not solve's and tracker_frame's: parsing imports no GTSAM (report_worker.py)
+    from .model.units import SCHEMES, TRACKER_FRAMES as FRAMES  # not solve's and tracker_frame's: parsing imports no GTSAM
 
     p.add_argument("robot", help=ROBOT_HELP + "; its values are the nominal ones calibration starts from")
     p.add_argument("measurements", help=MEASUREMENTS_HELP)
@@ -551,7 +523,7 @@ def _args_reproduce(p):
                    help="also repeat the experiment on this many simulated datasets (orienting.md) and compare designed "
                         "with random poses on them (design.md); 0 skips both")
     p.add_argument("--data", default=str(Path(__file__).resolve().parents[1] / "data" / "reelax8"), help=argparse.SUPPRESS)
-    from .report.worker import cores
+    from .calibration.trials import cores
 
     p.add_argument("--jobs", type=int, default=cores(), metavar="J",
                    help="local Dask workers for the simulated datasets of the seed studies (default: the CPUs this process may use, "

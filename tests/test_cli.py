@@ -39,8 +39,7 @@ def test_importing_the_package_is_lazy_and_its_api_complete():
 
 
 def test_the_report_and_the_path_from_results_json_to_the_figures_import_no_gtsam(tmp_path):
-    """`factorgraph-cal report DIR` draws without GTSAM, and so can calibrate's report worker, forked
-    once calibrate's command line is parsed and before GTSAM is imported (report_worker.py): parsing it
+    """`factorgraph-cal report DIR` draws without GTSAM: parsing calibrate's command line
     and the report's modules (results.json's typed loader, the figures) import none of it."""
     data = ROOT / "data" / "reelax8"
     assert run_cli("calibrate", data / "robot.toml", data / "measurements.csv", "--out", tmp_path, "--no-report").returncode == 0
@@ -51,7 +50,7 @@ def test_the_report_and_the_path_from_results_json_to_the_figures_import_no_gtsa
     code = ("import sys; from factorgraph_cal.cli import build_parser; "
             f"build_parser('calibrate').parse_args(['calibrate', 'r.toml', 'm.csv', '--out', 'o']); "
             "assert 'gtsam' not in sys.modules, 'parsing calibrate imported gtsam'; "
-            "import factorgraph_cal.report.report, factorgraph_cal.report.worker, factorgraph_cal.graph.layout, factorgraph_cal.calibration.diagnostics; "
+            "import factorgraph_cal.report.report, factorgraph_cal.graph.layout, factorgraph_cal.calibration.diagnostics; "
             f"from factorgraph_cal.calibration.results import load_results; doc = load_results({str(tmp_path)!r}); "
             "from factorgraph_cal.report import report; report.build_figures(doc, doc.directory); "
             "assert not [m for m in sys.modules if m.split('.')[0] == 'gtsam'], 'the report imported gtsam'")

@@ -57,7 +57,7 @@ def test_reproduce_paper_runs_its_seed_studies_on_every_cpu_by_default():
     """The seed studies are most of reproduce-paper's work: by default one Dask worker per CPU this
     process may use, and --help says so with what it depends on."""
     from factorgraph_cal import cli
-    from factorgraph_cal.report.worker import cores
+    from factorgraph_cal.calibration.trials import cores
 
     parser = cli.build_parser("reproduce-paper")
     args = parser.parse_args(["reproduce-paper"])

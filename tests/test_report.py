@@ -121,6 +121,43 @@ def test_calibrate_writes_the_report_unless_told_not_to(tmp_path):
     assert run.returncode == 0 and (tmp_path / "b" / "report.md").exists()
 
 
+def test_calibrate_s_report_is_the_one_report_draws_and_a_failure_is_one_line(tmp_path, monkeypatch, capsys):
+    """calibrate's report equals `factorgraph-cal report DIR`'s byte for byte; an exception while drawing
+    it is one line saying how to draw it again (exit 1), an unreadable results.json is bad input."""
+    from factorgraph_cal import cli
+    from factorgraph_cal.files.io import InputError
+    from factorgraph_cal.report import report
+
+    def calibrate_cli(out):
+        return cli.main(["calibrate", str(DATA / "robot.toml"), str(DATA / "measurements.csv"), "--out", str(out)])
+
+    assert calibrate_cli(tmp_path / "a") == 0
+    assert f"wrote the report: {tmp_path / 'a' / 'report.html'}" in capsys.readouterr().out
+    names = ["report.md", "report.html"] + [f"report_files/{p.name}" for p in (tmp_path / "a" / "report_files").glob("*.png")]
+    assert len(names) == 6
+    before = {name: (tmp_path / "a" / name).read_bytes() for name in names}
+    assert cli.main(["report", str(tmp_path / "a")]) == 0
+    assert {name: (tmp_path / "a" / name).read_bytes() for name in names} == before
+
+    def boom(directory):
+        raise RuntimeError("the figure could not be drawn")
+
+    monkeypatch.setattr(report, "write_report", boom)
+    assert calibrate_cli(tmp_path / "b") == 1
+    err = capsys.readouterr().err
+    assert "error: the report was not written (RuntimeError: the figure could not be drawn)" in err
+    assert f"factorgraph-cal report {tmp_path / 'b'}" in err and "Traceback" not in err
+    assert (tmp_path / "b" / "results.json").exists() and not (tmp_path / "b" / "report.html").exists()
+
+    def bad(directory):
+        raise InputError(str(tmp_path / "c" / "results.json"), "", "not a results file", [("line 3", "no method")])
+
+    monkeypatch.setattr(report, "write_report", bad)
+    assert calibrate_cli(tmp_path / "c") == cli.EXIT_BAD_INPUT
+    err = capsys.readouterr().err.splitlines()
+    assert err == [f"error: {tmp_path / 'c' / 'results.json'}: not a results file", f"error: {tmp_path / 'c' / 'results.json'}: line 3: no method"]
+
+
 def test_report_without_validation_has_three_figures(tmp_path):
     robot = load_robot(DATA / "robot.toml")
     meas = load_measurements(DATA / "measurements.csv", robot.m).of_set("identification")

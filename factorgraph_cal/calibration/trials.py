@@ -8,12 +8,21 @@ imported only when workers are asked for.
 from __future__ import annotations
 
 import logging
+import os
 from collections.abc import Callable, Sequence
 from contextlib import contextmanager
 
 
 class ClusterUnavailable(RuntimeError):
     """The Dask scheduler named by the user cannot be reached."""
+
+
+def cores() -> int:
+    """CPUs this process may run on: the default number of local workers."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
 
 
 SCHEDULER_TIMEOUT = 10.0

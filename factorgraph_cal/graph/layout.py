@@ -1,7 +1,6 @@
 """The estimated parameters' names and layout: which groups, how a name is made and read ('a3.z',
 'dl3'), GTSAM keys and user signs. Without GTSAM at import (it is imported by the methods that make
-keys or Values), so that results.json and the report are read and drawn without it (report_worker.py:
-the worker that draws the report is forked before the calibration imports GTSAM). graph.py re-exports
+keys or Values), so that results.json and the report are read and drawn without it. graph.py re-exports
 every name here.
 """
 from __future__ import annotations

@@ -456,9 +456,9 @@ FIGURES = ("figure_robot", "figure_correlation", "figure_residuals", "figure_dis
 """The report's figures, in order: names of this module's functions doc → Figure (None: not drawn)."""
 
 
-def build_figures(doc: ResultsFile, directory: Path, drawn: list | None = None) -> list[Figure]:
-    """The figures of FIGURES (``drawn``: their results, drawn elsewhere) and the cable-model check's."""
-    figs = [globals()[name](doc) for name in FIGURES] if drawn is None else list(drawn)
+def build_figures(doc: ResultsFile, directory: Path) -> list[Figure]:
+    """The figures of FIGURES and the cable-model check's."""
+    figs = [globals()[name](doc) for name in FIGURES]
     cables = directory / "cables.png"
     if cables.exists():  # written by check-cables --out into this folder
         check = load_check_file(directory / "cables.json")  # its verdict is in the verdict table when the data were compared
@@ -467,15 +467,14 @@ def build_figures(doc: ResultsFile, directory: Path, drawn: list | None = None) 
     return [f for f in figs if f is not None]
 
 
-def write_report(directory, extra_figures: list[Figure] | None = None, drawn: list | None = None) -> tuple[Path, Path]:
+def write_report(directory, extra_figures: list[Figure] | None = None) -> tuple[Path, Path]:
     """DIR/report.html (self-contained) and DIR/report.md with DIR/report_files/*.png, from DIR/results.json
-    (read by results.load_results: InputError for a file it cannot read). ``drawn``: the results of
-    the FIGURES functions on that file, drawn already (report_worker.draw_figures)."""
+    (read by results.load_results: InputError for a file it cannot read)."""
     from ..calibration.results import load_results
 
     d = Path(directory)
     doc = load_results(d)
-    figures = build_figures(doc, d, drawn) + list(extra_figures or [])
+    figures = build_figures(doc, d) + list(extra_figures or [])
     kind = "self-calibration" if doc.self_calibration else "calibration"
     title = f"{doc.robot_name}: {doc.method.upper()} {kind} report"
     sections = []  # (heading, markdown, html)
