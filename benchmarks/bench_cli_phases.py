@@ -1,4 +1,4 @@
-"""Where `calibrate` with its report spends its time on one CPU: the steps of cli._calibrate_command
+"""Where `calibrate` with its report spends its time on one CPU: the steps of cli._cmd_calibrate
 timed inside a fresh interpreter pinned to one CPU, beside the floor `python -c "import gtsam, numpy"` of the same run.
 
     python benchmarks/bench_cli_phases.py [--repeats 9] [--section TITLE]

@@ -1,5 +1,5 @@
-"""The numpy rotation conversions and the χ² tail the commands use instead of scipy (issue 13 §1) give
-scipy's values; fk and calibrate --no-report then load neither scipy, pandas nor matplotlib."""
+"""The numpy rotation conversions give scipy's values; fk and calibrate --no-report load neither pandas
+nor matplotlib (nor fk GTSAM)."""
 import subprocess
 import sys
 
@@ -7,10 +7,9 @@ import numpy as np
 import pytest
 import scipy.linalg
 from scipy.spatial.transform import Rotation
-from scipy.stats import chi2
 
 from conftest import ROOT
-from factorgraph_cal.model import chisquare, rotations
+from factorgraph_cal.model import rotations
 from factorgraph_cal.uncertainty.identifiability import pivot_order
 
 
@@ -42,17 +41,6 @@ def test_align_vectors_is_kabsch_as_scipy(random_rotations):
         assert np.abs(rotations.align_vectors(b, a) - Rotation.align_vectors(b, a)[0].as_matrix()).max() < 1e-12
 
 
-@pytest.mark.parametrize("dof", [1, 2, 3, 5, 8, 31, 250, 16000])
-def test_chi2_tail_and_quantile_match_scipy(dof):
-    for x in np.r_[np.linspace(0.01, 3 * dof + 50, 41), dof + 1, dof + 2]:
-        if np.isfinite(chi2.logsf(x, dof)):  # scipy's underflows to −inf far in the tail, ours does not
-            assert chisquare.logsf(x, dof) == pytest.approx(chi2.logsf(x, dof), rel=1e-10, abs=1e-300)
-        assert chisquare.sf(x, dof) == pytest.approx(chi2.sf(x, dof), rel=1e-9, abs=1e-300)
-    for tail in (1e-12, 1e-5, 1e-3, 0.05, 0.5, 0.9):
-        assert chisquare.isf(tail, dof) == pytest.approx(chi2.isf(tail, dof), rel=1e-11)
-    assert np.isfinite(chisquare.logsf(1e5, dof))  # where scipy's logsf gives −inf, a finite log tail
-
-
 def test_pivot_order_chooses_as_pivoted_qr():
     rng = np.random.default_rng(0)
     for _ in range(100):
@@ -63,7 +51,7 @@ def test_pivot_order_chooses_as_pivoted_qr():
         assert list(pivot_order(A.T @ A)[:rank]) == list(piv[:rank])
 
 
-HEAVY = {"fk": ("scipy", "pandas", "matplotlib", "gtsam"), "calibrate": ("scipy", "pandas", "matplotlib")}
+HEAVY = {"fk": ("pandas", "matplotlib", "gtsam"), "calibrate": ("pandas", "matplotlib")}
 """What a command must not import: fk needs numpy alone, calibrate --no-report numpy and GTSAM."""
 
 

@@ -18,7 +18,6 @@ from dataclasses import dataclass, replace
 import gtsam
 import numpy as np
 
-from ..model.chisquare import logsf
 from ..uncertainty.consider import frame_invariant
 from .diagnostics import Outlier, Stage  # noqa: F401  (re-exported: the records of a calibration, read without GTSAM)
 from ..graph.gauge import PAPER_CHOICE, choose_gauge
@@ -620,7 +619,9 @@ class Fit:
     def log_p_value(self) -> float:
         """log of the upper tail probability of ``chi2`` (0 when there is no redundancy to test):
         comparable between two fits where the probability itself underflows to 0."""
-        return logsf(self.chi2, self.dof) if self.dof > 0 else 0.0
+        from scipy.stats import chi2
+
+        return float(chi2.logsf(self.chi2, self.dof)) if self.dof > 0 else 0.0
 
     @property
     def consistent(self) -> bool:
@@ -675,10 +676,12 @@ def least_squares_first(problem: Problem, start: gtsam.Values, max_iterations: i
     fail the χ² test, and a smaller error that least squares flags but the innovation test rejects
     sends the data to the screening too: data with outliers are screened exactly as before, after
     this check (benchmarks/bench_screening.py: the same outliers and estimates on 70 datasets)."""
+    from scipy.stats import chi2
+
     name = "least squares (outlier check before screening)"
     values, stage, cg = optimise(problem, start, None, "complete", min(max_iterations, LS_FIRST_ITERATIONS), name, graph)
     value, dof = chi2_statistic(problem, cg, values, stage.final_error)
-    if dof > 0 and logsf(value, dof) < math.log(CHI2_WARNING_TAIL):
+    if dof > 0 and chi2.logsf(value, dof) < math.log(CHI2_WARNING_TAIL):
         stages.append(stage)
         return None
     if not stage.converged and max_iterations > LS_FIRST_ITERATIONS:  # it fits already: let it converge

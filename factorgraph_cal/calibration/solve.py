@@ -394,11 +394,11 @@ def local_minimum_warning(value: float, dof: int, restarted: bool) -> list[str]:
     """[the warning] when the χ² of a converged solve is impossible (upper tail below
     LOCAL_MINIMUM_TAIL): whatever the cause, the solution is not the data's least-squares solution to
     their stated σ, and is not called converged; [] otherwise."""
-    from ..model.chisquare import logsf
+    from scipy.stats import chi2
 
-    if dof <= 0 or logsf(value, dof) >= np.log(LOCAL_MINIMUM_TAIL):
+    if dof <= 0 or chi2.logsf(value, dof) >= np.log(LOCAL_MINIMUM_TAIL):
         return []
-    p = np.exp(logsf(value, dof))
+    p = chi2.sf(value, dof)
     return [f"{LOCAL_MINIMUM}χ² = {value:.1f} for {dof} degrees of freedom (p = {p:.1g}) where the optimisation stopped"
             + (", after the restarts from the level start" if restarted else "")
             + ": not a solution of the data to their stated σ, so it is not reported as converged. The poses may not "
@@ -409,11 +409,11 @@ def local_minimum_warning(value: float, dof: int, restarted: bool) -> list[str]:
 
 def _chi2_warning(value: float, dof: int) -> list[str]:
     """A solution whose χ² is far above its degrees of freedom is not to be trusted as it stands."""
-    from ..model.chisquare import sf
+    from scipy.stats import chi2
 
-    if dof <= 0 or sf(value, dof) >= CHI2_WARNING_TAIL:
+    if dof <= 0 or chi2.sf(value, dof) >= CHI2_WARNING_TAIL:
         return []
-    return [f"χ² = {value:.1f} for {dof} degrees of freedom (p = {sf(value, dof):.1g}): the solution does not fit the data "
+    return [f"χ² = {value:.1f} for {dof} degrees of freedom (p = {chi2.sf(value, dof):.1g}): the solution does not fit the data "
             "to its stated σ. The σ in the robot file may be too small, some outliers may remain (--robust), or the solve "
             "stopped in a local minimum because the nominal parameters are too rough to start from (§4.4.3)"]
 

@@ -217,10 +217,10 @@ class Problem:
 def kernel_threshold(dim: int) -> float:
     """Whitened-residual norm above which a factor of this dimension is an outlier: the
     (1 − OUTLIER_TAIL) quantile of a χ with ``dim`` degrees of freedom. It depends on ``dim`` alone,
-    so it is computed once per dimension (chisquare.isf: scipy.stats is not imported, issue 13 §1)."""
-    from ..model.chisquare import isf
+    so it is computed once per dimension."""
+    from scipy.stats import chi2
 
-    return float(np.sqrt(isf(OUTLIER_TAIL, dim)))
+    return float(np.sqrt(chi2.isf(OUTLIER_TAIL, dim)))
 
 
 def robust_noise(base, kernel: str | None, dim: int):

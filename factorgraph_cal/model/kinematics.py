@@ -22,7 +22,6 @@ from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
-from .chisquare import isf
 from .robot import (ROTATION_VECTOR_JACOBIANS, Robot, attachment_points, cable_directions, cable_lengths, catenary_sag, is_wrench_feasible,
                     jacobian_rotation_vector, model_sigmas)
 from .rotations import matrix_to_quaternion, matrix_to_rotvec, rotvec_to_matrix
@@ -37,12 +36,13 @@ RESTART_ITERATIONS = 30  # a restart that has not converged by then is not a can
 @lru_cache(maxsize=None)
 def consistency_bound(cables: int) -> float:
     """The bound on Σ_i (r_i/σ_cable_length)² at an FK solution from ``cables`` lengths: the
-    1 − CONSISTENCY_TAIL quantile of χ² with cables − 6 degrees of freedom (6 pose unknowns).
-    chisquare.isf, not scipy.stats: `fk` would wait 0.3 s for its import (issue 13 §1)."""
+    1 − CONSISTENCY_TAIL quantile of χ² with cables − 6 degrees of freedom (6 pose unknowns)."""
+    from scipy.stats import chi2
+
     dof = cables - 6
     if dof <= 0:
         return EXACT_BOUND
-    return isf(CONSISTENCY_TAIL, dof)
+    return float(chi2.isf(CONSISTENCY_TAIL, dof))
 
 
 @dataclass(frozen=True)

@@ -171,7 +171,7 @@ def measure(problem, cg, values, data_covariance: np.ndarray, covariance: np.nda
 def _summary(layout, Cu, Q, sig, U) -> Nonlinearity:
     """The Nonlinearity of the quadratic model δ = Σ_a σ_a z_a u_a + Σ_ab z_a z_b Q_ab, z ~ N(0, I)
     (user signs; ``sig``, ``U``: every direction of the covariance ``Cu``, the weak ones, those of Q, first)."""
-    from ..model.chisquare import isf
+    from scipy.stats import chi2
 
     k = len(Q)
     rng = np.random.default_rng(0)
@@ -189,7 +189,7 @@ def _summary(layout, Cu, Q, sig, U) -> Nonlinearity:
         M2 = np.outer(mean, mean) + 2 * np.einsum("abi,abj->ij", Qg, Qg)
         nees = ((e[:, idx] @ W.T) ** 2).sum(axis=1)
         groups.append(GroupNonlinearity(name, len(idx), float(np.linalg.eigvalsh(M2).max()), float(np.trace(M2)),
-                                        float(np.abs(mean).max()), float(np.mean(nees <= isf(1 - COVERAGE, len(idx))))))
+                                        float(np.abs(mean).max()), float(np.mean(nees <= chi2.isf(1 - COVERAGE, len(idx))))))
     worst = max(groups, key=lambda g: g.worst)
     return Nonlinearity(worst.worst, worst.group, THRESHOLD, groups, [float(s) for s in sig[:k]])
 
