@@ -46,7 +46,8 @@ from factorgraph_cal.files.io import load_robot
 from factorgraph_cal.calibration.pipeline import lm_params
 from factorgraph_cal.model.robot import left_jacobian_so3, skew
 from factorgraph_cal.files.simulate import simulate
-from factorgraph_cal.calibration.solve import calibrate, single_threaded_blas
+from factorgraph_cal.calibration.solve import calibrate
+from factorgraph_cal.model.blas import one_blas_thread
 
 from results import write_section
 
@@ -131,7 +132,7 @@ def lm_alone(robot, meas):
     values = initial_values(problem, (problem.measurements.tracker_positions, problem.measurements.tracker_rotations))
     graph = build_graph(problem, values).graph
     params = lm_params(values, 200)
-    with single_threaded_blas():
+    with one_blas_thread():
         t0, c0 = time.perf_counter(), time.process_time()
         gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
         return time.perf_counter() - t0, time.process_time() - c0
@@ -254,7 +255,7 @@ def overhead(sizes, repeats: int) -> list[str]:
         for _ in range(repeats):
             # a new Problem each time, as calibrate makes one: what it caches (the tracker poses' Pose3) is made in the phases timed
             problem = Problem(robot, ident, "odr", False, False, None, None)
-            with single_threaded_blas():
+            with one_blas_thread():
                 c = time.process_time(); values = initial_values(problem, poses); cpu["initial"].append(time.process_time() - c)
                 c = time.process_time(); cg = build_graph(problem, values); cpu["graph"].append(time.process_time() - c)
                 graph = cg.graph
@@ -380,33 +381,27 @@ def in_call_before_after(tree: Path, sizes, repeats: int, rounds: int) -> list[s
 
 
 def blas_threads(sizes, blocks: int = 4) -> list[str]:
-    """The default `calibrate` with BLAS limited to one thread (as it is) and without the limit, in
+    """The default `calibrate` with BLAS limited to one thread (as the CLI does) and without the limit, in
     blocks of consecutive runs (OpenBLAS's threads cost most when they have gone to sleep between
     calls, so strict alternation hides part of it): median (wall, CPU) of each."""
     import contextlib
 
-    import factorgraph_cal.calibration.solve as solve
-
-    limited = solve.single_threaded_blas
     rows = []
-    try:
-        for n in sizes:
-            robot, meas = dataset(n)
-            calibrate(robot, meas, method="odr")
-            runs = {"limited": [], "unlimited": []}
-            for _ in range(blocks):
-                for label, ctx in (("unlimited", contextlib.nullcontext), ("limited", limited)):
-                    solve.single_threaded_blas = ctx
-                    for _ in range(max(2, 400 // n)):
-                        t0, c0 = time.perf_counter(), time.process_time()
+    for n in sizes:
+        robot, meas = dataset(n)
+        calibrate(robot, meas, method="odr")
+        runs = {"limited": [], "unlimited": []}
+        for _ in range(blocks):
+            for label, ctx in (("unlimited", contextlib.nullcontext), ("limited", one_blas_thread)):
+                for _ in range(max(2, 400 // n)):
+                    t0, c0 = time.perf_counter(), time.process_time()
+                    with ctx():
                         calibrate(robot, meas, method="odr")
-                        runs[label].append((time.perf_counter() - t0, time.process_time() - c0))
-            med = {k: (statistics.median(w for w, _ in v), statistics.median(c for _, c in v)) for k, v in runs.items()}
-            (wu, cu), (wl, cl) = med["unlimited"], med["limited"]
-            rows.append(f"| {n} | {wu:.3f} s | {wl:.3f} s | {wu / wl:.2f}× (CPU {cu / cl:.2f}×) | {len(runs['limited'])} |")
-            print(rows[-1], flush=True)
-    finally:
-        solve.single_threaded_blas = limited
+                    runs[label].append((time.perf_counter() - t0, time.process_time() - c0))
+        med = {k: (statistics.median(w for w, _ in v), statistics.median(c for _, c in v)) for k, v in runs.items()}
+        (wu, cu), (wl, cl) = med["unlimited"], med["limited"]
+        rows.append(f"| {n} | {wu:.3f} s | {wl:.3f} s | {wu / wl:.2f}× (CPU {cu / cl:.2f}×) | {len(runs['limited'])} |")
+        print(rows[-1], flush=True)
     return rows
 
 
@@ -428,7 +423,7 @@ def main():
         rows = blas_threads(args.sizes)
         body = f"""
 The default `calibrate(robot, meas, method="odr")` with numpy's BLAS limited to one thread inside it
-(threadpoolctl, as `calibrate` does) and without the limit (2 OpenBLAS threads), {4} blocks of
+(threadpoolctl, as the CLI does for a command) and without the limit (2 OpenBLAS threads), {4} blocks of
 consecutive runs each, alternating; medians. GTSAM's own linear algebra does not use OpenBLAS: the
 limit acts on numpy's and scipy's small dense matrices (eigh and QR of the 32 × 32 information,
 inverse of the covariance, batched 6 × 6 solves of FK).
@@ -440,6 +435,7 @@ inverse of the covariance, batched 6 × 6 solves of FK).
         write_section("Calibration: BLAS threads" + args.section_suffix, body)
         print(body)
         return
+    one_blas_thread()  # for the process, as the CLI does for a command
     if args.in_call and args.before:
         rows = in_call_before_after(args.before, args.sizes, args.repeats, args.rounds)
         body = f"""

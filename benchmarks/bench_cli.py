@@ -28,11 +28,12 @@ ENTRY = "import sys; from factorgraph_cal import cli; sys.exit(getattr(cli, 'run
 FLOOR = ["-c", "import gtsam, numpy"]
 TARGETS = {"--help": 1.0, "fk": 3.0, "calibrate --no-report": 3.0, "calibrate": 8.0}
 IMPORTS = {  # cumulative: what the commands still import beyond the floor, and who imports it
-    "threadpoolctl": "solve.py (BLAS single-threaded in calibrate)",
-    "threadpoolctl, matplotlib.figure, mpl_toolkits.mplot3d": "+ report.py (calibrate with its report; the Agg canvas, no pyplot)",
+    "threadpoolctl": "cli.py (numpy's BLAS on one thread for the command)",
+    "threadpoolctl, scipy.stats": "+ the χ² quantiles and tails (scipy.stats.chi2: kernel thresholds, FK's bound, the χ² test)",
+    "threadpoolctl, scipy.stats, matplotlib.figure, mpl_toolkits.mplot3d": "+ report.py (calibrate with its report; the Agg canvas, no pyplot)",
 }
-"""fk imports numpy alone (not gtsam), calibrate --no-report gtsam, numpy and threadpoolctl: no scipy,
-pandas or matplotlib (tests/test_rotations.py holds them to it)."""
+"""fk imports numpy, threadpoolctl and scipy.stats (not gtsam), calibrate --no-report gtsam too: no pandas
+or matplotlib (tests/test_rotations.py holds them to it)."""
 
 
 def commands(out: Path) -> list[tuple[str, list[str]]]:

@@ -21,7 +21,8 @@ from factorgraph_cal.model.measurements import IDENTIFICATION
 from factorgraph_cal.calibration.level_start import SCREEN_ROTATION_SIGMA, fit_self_calibration
 from factorgraph_cal.calibration.pipeline import choose_gauges, fit, initial_poses
 from factorgraph_cal.files.simulate import simulate
-from factorgraph_cal.calibration.solve import calibrate, single_threaded_blas
+from factorgraph_cal.calibration.solve import calibrate
+from factorgraph_cal.model.blas import one_blas_thread
 
 from results import write_section
 
@@ -43,7 +44,7 @@ def solve(nominal, measurements, method, restart, held=True):
     ``held``: the restart's screening holds the platforms near level (the default path), or leaves the
     rotations free (the restart before that prior, a baseline). Returns (χ² test p, seconds, restarted)."""
     t = time.perf_counter()
-    with single_threaded_blas():
+    with one_blas_thread():
         ident = measurements.of_set(IDENTIFICATION)
         gauge, b_gauge, _ = choose_gauges(nominal, method, True, False)
         problem = Problem(nominal, ident, method, True, False, gauge, b_gauge)

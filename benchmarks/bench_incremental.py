@@ -32,6 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
+from factorgraph_cal.model.blas import one_blas_thread
 from factorgraph_cal.session.incremental import IncrementalCalibration
 from factorgraph_cal.files.io import load_robot
 from factorgraph_cal.files.simulate import simulate
@@ -99,6 +100,7 @@ ESTIMATE_CHILD = r"""
 import json, sys, time
 from dataclasses import replace
 import numpy as np
+from factorgraph_cal.model.blas import one_blas_thread
 from factorgraph_cal.session.incremental import IncrementalCalibration
 from factorgraph_cal.files.io import load_robot
 from factorgraph_cal.files.simulate import simulate
@@ -161,6 +163,7 @@ covariance, confirmed on the information only when that finds a direction unobse
 
 
 def main():
+    one_blas_thread()  # for the process, as `stream` and the service do
     ap = argparse.ArgumentParser()
     ap.add_argument("--sizes", type=int, nargs="+", default=None)
     ap.add_argument("--compare", type=int, default=500)

@@ -27,6 +27,7 @@ import numpy as np
 from factorgraph_cal.design.optimal import Designer, design_problem, information_factors
 from factorgraph_cal.model.feasibility import sample_poses, wrench_feasible
 from factorgraph_cal.files.io import load_robot
+from factorgraph_cal.model.blas import one_blas_thread
 from factorgraph_cal.design.plan import candidate_poses, make_plan
 from factorgraph_cal.model.robot import is_wrench_feasible
 
@@ -77,6 +78,7 @@ def selection_baseline(robot, candidates=5000, steps=10):
 
 
 def main():
+    one_blas_thread()  # for the process, as `plan` does
     ap = argparse.ArgumentParser()
     ap.add_argument("--candidates", type=int, nargs="+", default=[1000, 5000, 20000])
     ap.add_argument("--poses", type=int, nargs="+", default=[30, 60])

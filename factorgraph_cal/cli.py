@@ -711,7 +711,10 @@ def main(argv=None) -> int:
     try:
         if getattr(args, "out", None) is not None:  # an unusable --out is refused before any work
             io("check_output")(args.out, folder=args.command not in OUTPUT_FILE_COMMANDS)
-        code = args.func(args)
+        from .model.blas import one_blas_thread
+
+        with one_blas_thread():
+            code = args.func(args)
         sys.stdout.flush()  # a closed pipe is found here, not by the interpreter's flush at exit
         return code
     except (io("InputError"), UsageError) as exc:

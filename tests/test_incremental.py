@@ -79,11 +79,14 @@ def test_a_session_whose_data_stop_determining_the_parameters_says_so_as_batch(d
     assert screened.estimate().identifiable
 
 
-def test_a_sessions_steps_run_on_one_blas_thread(data, monkeypatch):
-    """The session's linear algebra is small (26 × 26 here): its public steps (add, estimate, …) run
-    with numpy's BLAS on one thread (blas.py), as calibrate and plan do; threaded, the identifiability
-    check's eigh took 24 ms instead of 1.3 ms on a loaded machine."""
+def test_a_sessions_steps_run_on_one_blas_thread(data, monkeypatch, capsys):
+    """The session's linear algebra is small (26 × 26 here): fed by the command line (`stream`) or the
+    service (test_service.py), its steps run with numpy's BLAS on one thread (blas.py), as calibrate's and plan's do."""
+    import io
+
     from threadpoolctl import threadpool_info
+
+    from factorgraph_cal import cli
 
     import factorgraph_cal.session.estimate as session_estimate
 
@@ -95,10 +98,9 @@ def test_a_sessions_steps_run_on_one_blas_thread(data, monkeypatch):
         return check(*args, **kwargs)
 
     monkeypatch.setattr(session_estimate, "determined", recording)
-    robot, meas = data
-    session = IncrementalCalibration(robot, method="odr")
-    session.add(meas)
-    session.estimate_and_covariance()
+    monkeypatch.setattr("sys.stdin", io.StringIO((DATA / "measurements.csv").read_text()))
+    assert cli.main(["stream", str(DATA / "robot.toml"), "--method", "odr"]) == 0
+    capsys.readouterr()
     assert seen and all(threads == {1} for threads in seen)
 
 

@@ -16,7 +16,8 @@ from factorgraph_cal.calibration.pipeline import (
     choose_gauges, flag_outliers, initial_poses, raise_if_unidentifiable, screen, solve_without,
 )
 from factorgraph_cal.files.simulate import simulate
-from factorgraph_cal.calibration.solve import calibrate, single_threaded_blas
+from factorgraph_cal.calibration.solve import calibrate
+from factorgraph_cal.model.blas import one_blas_thread
 
 ROBOT = ROOT / "data" / "reelax8.toml"
 
@@ -134,10 +135,10 @@ def test_choose_gauges_only_for_wls_self_calibration():
     assert len(gauge.held) == 6 and len(b_gauge.held) == 6
 
 
-def test_blas_single_threaded_inside_a_calibration():
+def test_blas_single_threaded_inside_a_command():
     from threadpoolctl import threadpool_info
 
-    with single_threaded_blas():
+    with one_blas_thread():
         inside = [p["num_threads"] for p in threadpool_info() if p["user_api"] == "blas"]
     assert inside and set(inside) == {1}
     assert isinstance(gtsam.Values(), gtsam.Values)

@@ -716,3 +716,15 @@ def test_a_wildcard_bind_with_a_token_answers_to_this_machines_addresses(tmp_pat
             assert httpx.get(server.url + "/sessions", headers={**auth, "Host": host}, timeout=10).status_code == 400
     finally:
         server.stop()
+
+
+def test_the_service_s_process_runs_numpy_s_blas_on_one_thread(tmp_path):
+    """create_app limits numpy's BLAS to one thread for its process (blas.py), as the CLI does per command."""
+    from threadpoolctl import threadpool_info, threadpool_limits
+
+    from factorgraph_cal.service import app as service
+
+    with threadpool_limits(limits=None):  # this test process's limits restored afterwards
+        service.create_app(tmp_path / "store.sqlite", rebuild=False)
+        threads = {p["num_threads"] for p in threadpool_info() if p["user_api"] == "blas"}
+    assert threads == {1}

@@ -9,7 +9,6 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ..model.blas import single_threaded_blas  # noqa: F401  (public here before; benchmarks patch it here)
 from ..uncertainty.consider import consider_covariance
 from ..uncertainty.covariance import Covariance
 from ..graph.factor_graph import Problem, build_graph, initial_values, poses_from_values, robot_from_values
@@ -231,9 +230,8 @@ def calibrate(
     if with_tensions is not measurements:
         measurements = with_tensions
         ident, val = measurements.of_set(IDENTIFICATION), measurements.of_set(VALIDATION)
-    with single_threaded_blas():
-        return _calibrate(robot, measurements, ident, val, method, self_calibration, robust, estimate, scheme, max_iterations,
-                          warnings, tracker_frame == "estimate", references or {})
+    return _calibrate(robot, measurements, ident, val, method, self_calibration, robust, estimate, scheme, max_iterations,
+                      warnings, tracker_frame == "estimate", references or {})
 
 
 def cable_tensions(robot: Robot, measurements: Measurements, self_calibration: bool, warnings: list) -> Measurements:

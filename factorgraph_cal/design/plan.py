@@ -10,7 +10,6 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from ..model.blas import single_threaded
 from ..uncertainty.consider import held_groups
 from .optimal import DesignError, Designer, at_poses, design_problem, estimated_parameters, held_factors, information_factors, sigmas_of
 from ..model.feasibility import DEFAULT_CLEARANCE, cable_segments, check_poses, frame_box, sample_poses
@@ -178,7 +177,6 @@ def candidate_poses(robot: Robot, count: int, centre=None, workspace=DEFAULT_WOR
     return check_poses(robot, P, R, clearance)
 
 
-@single_threaded  # thousands of small (8 × 32, 32 × 32) products and decompositions (blas.py)
 def make_plan(robot: Robot, configs: int, method: str = "odr", self_calibration: bool = False, criterion: str = "d",
               centre=None, workspace=DEFAULT_WORKSPACE, rotation_deg: float = DEFAULT_ROTATION_DEG,
               candidates: int = DEFAULT_CANDIDATES, clearance: float = DEFAULT_CLEARANCE, existing: Measurements | None = None,
@@ -249,7 +247,6 @@ def make_plan(robot: Robot, configs: int, method: str = "odr", self_calibration:
     )
 
 
-@single_threaded  # thousands of small (8 × 32, 32 × 32) products and decompositions (blas.py)
 def random_baseline(designer: Designer, draw) -> tuple[np.ndarray, float]:
     """One random baseline: the predicted σ after each pose of the candidate indices ``draw`` (in
     their order), (n, p), and the condition number of the whole draw (a trial of run_trials)."""
@@ -522,7 +519,6 @@ def tracker_readings(ident: Measurements | None) -> tuple[bool, bool]:
     return bool(ident.has_tracker.any()) or not points, points
 
 
-@single_threaded  # thousands of small (8 × 32, 32 × 32) products and decompositions (blas.py)
 def next_best(session, k: int = 1, target_sigma: float | None = None, criterion: str = "d", centre=None,
               workspace=DEFAULT_WORKSPACE, rotation_deg: float = DEFAULT_ROTATION_DEG, candidates: int = DEFAULT_CANDIDATES,
               clearance: float = DEFAULT_CLEARANCE, seed: int = 0) -> NextBest:

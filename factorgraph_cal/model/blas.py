@@ -1,32 +1,15 @@
-"""numpy's BLAS on one thread, where this package does its linear algebra.
+"""numpy's BLAS on one thread for a whole command or service process (threadpoolctl).
 
-A calibration's matrices are small (parameter blocks of 30–60, pose blocks of 6): on a loaded
-machine OpenBLAS threads made one 32×32 eigh take 11–16 ms instead of 0.1 ms (docs/gtsam.md), a
-session's identifiability check 24 ms instead of 1.3 ms, and a plan of 5,000 candidates and 60 poses
-6.4 s instead of 2.5 s. GTSAM's own linear algebra (Eigen, no TBB) is unaffected."""
+A calibration's matrices are small (parameter blocks of 30–60, pose blocks of 6): BLAS threads cost
+more in hand-over than they save on them (docs/gtsam.md). GTSAM's own linear algebra (Eigen) does not
+use BLAS. The CLI's main and the service's create_app set the limit; Dask's workers start with it."""
 from __future__ import annotations
 
-import functools
 
-_CONTROLLER = None
+def one_blas_thread():
+    """numpy's BLAS limited to one thread (threadpoolctl): restored on leaving it as a context, held
+    for the process otherwise. numpy is imported first: threadpoolctl limits the libraries loaded."""
+    import numpy  # noqa: F401
+    from threadpoolctl import threadpool_limits
 
-
-def single_threaded_blas():
-    """A context in which numpy's BLAS runs on one thread (threadpoolctl), restored on leaving."""
-    global _CONTROLLER
-    if _CONTROLLER is None:
-        from threadpoolctl import ThreadpoolController
-
-        _CONTROLLER = ThreadpoolController()  # finds the loaded BLAS libraries once (~1 ms)
-    return _CONTROLLER.limit(limits=1, user_api="blas")
-
-
-def single_threaded(function):
-    """``function`` run inside single_threaded_blas (a decorator)."""
-
-    @functools.wraps(function)
-    def run(*args, **kwargs):
-        with single_threaded_blas():
-            return function(*args, **kwargs)
-
-    return run
+    return threadpool_limits(limits=1, user_api="blas")

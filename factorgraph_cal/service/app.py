@@ -647,7 +647,11 @@ ERRORS = {
 
 def create_app(db_path, max_body: int = MAX_BODY, token: str | None = None, rebuild: bool = True) -> FastAPI:
     """The service over the SQLite file ``db_path``; stored sessions are rebuilt in the background
-    (``rebuild``) or on first use, each with one batch solve."""
+    (``rebuild``) or on first use, each with one batch solve. numpy's BLAS runs on one thread in
+    this process from here (blas.py)."""
+    from ..model.blas import one_blas_thread
+
+    one_blas_thread()
     app = FastAPIOffline(title="factorgraph-cal", version=package_version(),
                   description="Incremental calibration of cable-driven parallel robots (iSAM2), one session per robot. "
                               "Limits: " f"{MAX_SESSIONS} sessions per database, {MAX_CONFIGURATIONS} configurations per "

@@ -25,7 +25,6 @@ import gtsam
 import numpy as np
 
 from . import estimate as session_estimate
-from ..model.blas import single_threaded  # the session's small matrices (blas.py): its public steps run on one BLAS thread
 from ..model.measurements import IDENTIFICATION, Measurements
 from ..calibration.pipeline import ProblemError, calibration_problem, check_options
 from ..model.robot import Robot
@@ -104,7 +103,6 @@ class IncrementalCalibration:
         return self.lifecycle.history
 
     # ------------------------------------------------------------ data
-    @single_threaded
     def add(self, meas: Measurements) -> None:
         """Take one or more configurations (validated rows with unique new ids), one update each.
         Raises ProblemError only for a duplicate id; a numerical failure becomes the session's state."""
@@ -113,7 +111,6 @@ class IncrementalCalibration:
             if self.data.append(meas.subset([k])).sets[0] == IDENTIFICATION:
                 self.lifecycle.guarded(self.lifecycle.identification_added, "update")
 
-    @single_threaded
     def load(self, meas: Measurements | list[Measurements]) -> None:
         """Take stored configurations at once (a restart): one batch solve of them all, not one
         update per configuration. The σ history then starts at this solve. ``meas``: the
@@ -149,7 +146,6 @@ class IncrementalCalibration:
                 "parameters": parameters, "free": list(life.free), "retry_at": life.retry_at, "rebuild_at": life.rebuild_at,
                 "factorization": graph.factorization, "warnings": list(self.warnings)}
 
-    @single_threaded
     def restore(self, meas: Measurements | list[Measurements], checkpoint: dict) -> None:
         """Rebuild a new session from the configurations it had taken (``meas``, or its parts as
         load() takes them) as it stood at ``checkpoint`` (checkpoint() of it then): the same
@@ -197,12 +193,10 @@ class IncrementalCalibration:
         life.record()
 
     # ------------------------------------------------------------ the engine
-    @single_threaded
     def polish(self) -> int:
         """The exact estimate of the current graph (SessionGraph.polish); returns the updates it took."""
         return self.graph.polish()
 
-    @single_threaded
     def settle(self) -> int:
         """Extra iSAM2 updates until the parameters settle (the last relinearisations); returns the count."""
         return self.graph.settle()
@@ -212,13 +206,11 @@ class IncrementalCalibration:
         (``pose``: its starting pose, computed when not given)."""
         return self.admission.innovation_ratio(self.graph.problem(self.ident), k, pose)
 
-    @single_threaded
     def audit(self) -> list[str]:
         """Take out of the graph the configurations whose whitened cable residual at the current estimate
         exceeds the outlier threshold (the batch flag), then re-test every outlier; returns those taken out."""
         return [self.ident.ids[k] for k in self.admission.audit(self.graph.problem(self.ident))]
 
-    @single_threaded
     def refine(self) -> int:
         """The best estimate of the data so far (end of a stream, or when asked): audit, then polish.
         A degraded or collecting session tries its bootstrap again first."""
@@ -237,7 +229,6 @@ class IncrementalCalibration:
     def current_robot(self) -> Robot:
         return self.graph.robot()
 
-    @single_threaded
     def data_sigmas(self) -> np.ndarray:
         """σ of every parameter from the data in the graph alone, each variable's marginal (gauge
         components 0): the σ history's entries; estimate()'s σ add the held parameters' term."""
@@ -253,13 +244,11 @@ class IncrementalCalibration:
         (session_estimate.linearisation_point)."""
         return session_estimate.linearisation_point(self.graph, self.ident)
 
-    @single_threaded
     def covariance(self) -> np.ndarray:
         """Joint covariance of the parameters (user signs, gauge components zero), the stated σ of
         the parameters held at nominal included: the consider covariance of batch (session_estimate.covariance)."""
         return session_estimate.covariance(self.graph, self.ident)
 
-    @single_threaded
     def estimate(self) -> Estimate:
         """The current state (parameters and σ once identifiable); never raises on numerical trouble."""
         for _ in range(2):  # a failure here re-bootstraps once; the fresh solve is then read
@@ -282,7 +271,6 @@ class IncrementalCalibration:
                             self.state, list(self.warnings) + prior_warnings(self.names, now[1], self.robot))
         return Estimate(len(self), False, self.lifecycle.free, None, self.names, None, [], self.state, list(self.warnings))
 
-    @single_threaded
     def estimate_and_covariance(self) -> tuple[Estimate, np.ndarray | None]:
         """(Estimate, joint covariance or None): the current state and, once identifiable, covariance().
         A covariance that fails numerically makes the engine recover; the state after the recovery is
