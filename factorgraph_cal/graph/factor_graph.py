@@ -16,6 +16,7 @@ from itertools import chain
 
 import gtsam
 import numpy as np
+from gtsam.symbol_shorthand import X
 
 from factors.target import estimated_targets_factor, frame_point_prior, reference_point_factor, target_point_factor
 from factors import (
@@ -38,13 +39,18 @@ OUTLIER_TAIL = 1e-5  # an inlier's whitened residual exceeds the threshold with 
 
 
 def pose_key(k: int) -> int:
-    """Pose of configuration k (0-based)."""
-    return gtsam.symbol("x", k)
+    """Pose of configuration k (0-based): the symbol x_k."""
+    return X(k)
 
 
 def pose_keys(n: int) -> list[int]:
-    """pose_key(k) of k = 0 … n − 1 at once (gtsam.Symbol: the character in the top byte, the index below)."""
-    return (np.uint64(ord("x")) << np.uint64(56) | np.arange(n, dtype=np.uint64)).tolist()
+    """pose_key(k) of k = 0 … n − 1."""
+    return [X(k) for k in range(n)]
+
+
+def is_pose_key(key: int) -> bool:
+    """``key`` is a configuration's pose (an x symbol)."""
+    return gtsam.Symbol(key).chr() == ord("x")
 
 
 def anchor_key(i: int) -> int:
@@ -651,9 +657,7 @@ def indeterminate_key(error) -> int | None:
 def elimination_ordering(values: gtsam.Values) -> gtsam.Ordering:
     """Poses first, shared parameters last: eliminating a pose touches only its configuration's
     factors, and what is left is the parameters' reduced system (the Schur complement). No COLAMD."""
-    keys = np.array(values.keys(), dtype=np.uint64)
-    later = (keys >> np.uint64(56)) != np.uint64(ord("x"))  # a Symbol key is chr << 56 | index
-    return gtsam.Ordering(keys[np.argsort(later, kind="stable")].tolist())  # poses first, each group in key order
+    return gtsam.Ordering(sorted(values.keys(), key=lambda key: not is_pose_key(key)))  # poses first, each in key order
 
 
 def parameter_information(problem: Problem, graph, values: gtsam.Values) -> gtsam.GaussianFactorGraph:
@@ -732,8 +736,7 @@ def robot_from_values(problem: Problem, values: gtsam.Values) -> Robot:
 def pose_rows(values: gtsam.Values, configurations) -> tuple[np.ndarray, np.ndarray]:
     """(P, R) of the poses pose_key(k) of the given configurations (sorted, each with a pose in
     ``values``), read in one C++ pass (gtsam.utilities.extractPose3) rather than one call each."""
-    keys = np.array(values.keys(), dtype=np.uint64)
-    poses = np.sort(keys[(keys >> np.uint64(56)) == np.uint64(ord("x"))])  # extractPose3's rows, in key order
+    poses = np.array(sorted(filter(is_pose_key, values.keys())), dtype=np.uint64)  # extractPose3's rows, in key order
     wanted = np.array([pose_key(k) for k in configurations], dtype=np.uint64)
     rows = gtsam.utilities.extractPose3(values)[np.searchsorted(poses, wanted)]
     return rows[:, 9:].copy(), rows[:, :9].reshape(-1, 3, 3).copy()
