@@ -1,4 +1,4 @@
-"""What an incremental session reports: its Estimate, and the parameters' covariance read from its
+"""What an incremental session reports: its SessionEstimate, and the parameters' covariance read from its
 iSAM2 graph (session_graph) as batch reports it: user signs, the gauge held exactly, the stated σ of
 the parameters held at nominal included (consider.py's consider covariance)."""
 from __future__ import annotations
@@ -17,7 +17,7 @@ from .lifecycle import COLLECTING
 
 
 @dataclass(frozen=True)
-class Estimate:
+class SessionEstimate:
     """The session's state after an update."""
 
     configurations: int

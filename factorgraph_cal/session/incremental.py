@@ -30,7 +30,7 @@ from ..calibration.pipeline import ProblemError, calibration_problem, check_opti
 from ..model.robot import Robot
 from .admission import Admission
 from .data import SessionData, stack_measurements  # noqa: F401  (stack_measurements: public here before)
-from .estimate import Estimate
+from .estimate import SessionEstimate
 from .isam2 import SessionGraph
 from .lifecycle import COLLECTING, DEGRADED, STATES, TRACKING, Lifecycle  # noqa: F401  (the states: public here before)
 
@@ -249,7 +249,7 @@ class IncrementalCalibration:
         the parameters held at nominal included: the consider covariance of batch (session_estimate.covariance)."""
         return session_estimate.covariance(self.graph, self.ident)
 
-    def estimate(self) -> Estimate:
+    def estimate(self) -> SessionEstimate:
         """The current state (parameters and σ once identifiable); never raises on numerical trouble."""
         for _ in range(2):  # a failure here re-bootstraps once; the fresh solve is then read
             if self.isam is None:
@@ -262,17 +262,17 @@ class IncrementalCalibration:
                 continue
             lost = checked[0]
             if lost is not None:  # the data no longer determine every parameter: no estimate, as batch refuses one
-                return Estimate(len(self), False, lost.undetermined, None, self.names, None, [self.ident.ids[k] for k in sorted(self.admission.outliers)],
+                return SessionEstimate(len(self), False, lost.undetermined, None, self.names, None, [self.ident.ids[k] for k in sorted(self.admission.outliers)],
                                 self.state, list(self.warnings) + ["the session's data no longer determine every parameter at its estimate: "
                                                                    + lost.explain()])
             from ..calibration.results import prior_warnings  # σ above the robot file's prior: said as batch says it
 
-            return Estimate(len(self), True, [], now[0], self.names, now[1], [self.ident.ids[k] for k in sorted(self.admission.outliers)],
+            return SessionEstimate(len(self), True, [], now[0], self.names, now[1], [self.ident.ids[k] for k in sorted(self.admission.outliers)],
                             self.state, list(self.warnings) + prior_warnings(self.names, now[1], self.robot))
-        return Estimate(len(self), False, self.lifecycle.free, None, self.names, None, [], self.state, list(self.warnings))
+        return SessionEstimate(len(self), False, self.lifecycle.free, None, self.names, None, [], self.state, list(self.warnings))
 
-    def estimate_and_covariance(self) -> tuple[Estimate, np.ndarray | None]:
-        """(Estimate, joint covariance or None): the current state and, once identifiable, covariance().
+    def estimate_and_covariance(self) -> tuple[SessionEstimate, np.ndarray | None]:
+        """(SessionEstimate, joint covariance or None): the current state and, once identifiable, covariance().
         A covariance that fails numerically makes the engine recover; the state after the recovery is
         returned, with the covariance of the recovered engine (None if that fails too)."""
         est = self.estimate()

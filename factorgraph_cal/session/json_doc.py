@@ -6,7 +6,7 @@ from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
     from .incremental import IncrementalCalibration
-    from .estimate import Estimate
+    from .estimate import SessionEstimate
 
 
 def estimate_json(session: IncrementalCalibration, covariance: bool = False) -> dict:
@@ -25,7 +25,7 @@ def estimate_json(session: IncrementalCalibration, covariance: bool = False) -> 
     return doc
 
 
-def target_reached(est: Estimate, target_sigma: float | None) -> bool:
+def target_reached(est: SessionEstimate, target_sigma: float | None) -> bool:
     """Every estimated parameter's σ is at or below ``target_sigma`` (False without a target or an estimate)."""
     if target_sigma is None or not est.identifiable:
         return False
