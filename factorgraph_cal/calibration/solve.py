@@ -10,7 +10,6 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ..model.blas import single_threaded_blas  # noqa: F401  (public here before; benchmarks patch it here)
 from ..uncertainty.consider import consider_covariance
 from ..uncertainty.covariance import Covariance, parameter_covariance
 from ..graph.factor_graph import Problem, build_graph, initial_values, poses_from_values, robot_from_values
@@ -256,9 +255,8 @@ def calibrate(
     if with_tensions is not measurements:
         measurements = with_tensions
         ident, val = measurements.of_set(IDENTIFICATION), measurements.of_set(VALIDATION)
-    with single_threaded_blas():
-        result = _calibrate(robot, measurements, ident, val, method, self_calibration, robust, estimate, scheme, max_iterations,
-                            warnings, tracker_frame == "estimate", references or {})
+    result = _calibrate(robot, measurements, ident, val, method, self_calibration, robust, estimate, scheme, max_iterations,
+                        warnings, tracker_frame == "estimate", references or {})
     return replace(result, measurements=given)
 
 
@@ -420,11 +418,11 @@ def local_minimum_warning(value: float, dof: int, restarted: bool) -> list[str]:
     """[the warning] when the χ² of a converged solve is impossible (upper tail below
     LOCAL_MINIMUM_TAIL): whatever the cause, the solution is not the data's least-squares solution to
     their stated σ, and is not called converged; [] otherwise."""
-    from ..model.chisquare import logsf
+    from scipy.stats import chi2
 
-    if dof <= 0 or logsf(value, dof) >= np.log(LOCAL_MINIMUM_TAIL):
+    if dof <= 0 or chi2.logsf(value, dof) >= np.log(LOCAL_MINIMUM_TAIL):
         return []
-    p = np.exp(logsf(value, dof))
+    p = chi2.sf(value, dof)
     return [f"{LOCAL_MINIMUM}χ² = {value:.1f} for {dof} degrees of freedom (p = {p:.1g}) where the optimisation stopped"
             + (", after the restarts from the level start" if restarted else "")
             + ": not a solution of the data to their stated σ, so it is not reported as converged. The poses may not "
@@ -435,11 +433,11 @@ def local_minimum_warning(value: float, dof: int, restarted: bool) -> list[str]:
 
 def _chi2_warning(value: float, dof: int) -> list[str]:
     """A solution whose χ² is far above its degrees of freedom is not to be trusted as it stands."""
-    from ..model.chisquare import sf
+    from scipy.stats import chi2
 
-    if dof <= 0 or sf(value, dof) >= CHI2_WARNING_TAIL:
+    if dof <= 0 or chi2.sf(value, dof) >= CHI2_WARNING_TAIL:
         return []
-    return [f"χ² = {value:.1f} for {dof} degrees of freedom (p = {sf(value, dof):.1g}): the solution does not fit the data "
+    return [f"χ² = {value:.1f} for {dof} degrees of freedom (p = {chi2.sf(value, dof):.1g}): the solution does not fit the data "
             "to its stated σ. The σ in the robot file may be too small, some outliers may remain (--robust), or the solve "
             "stopped in a local minimum because the nominal parameters are too rough to start from (§4.4.3)"]
 
