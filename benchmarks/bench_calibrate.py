@@ -43,7 +43,7 @@ import gtsam
 
 from factorgraph_cal.graph.factor_graph import Problem, build_graph, initial_values
 from factorgraph_cal.files.io import load_robot
-from factorgraph_cal.calibration.pipeline import lm_params
+from factorgraph_cal.graph.lm import lm_params
 from factorgraph_cal.model.robot import left_jacobian_so3, skew
 from factorgraph_cal.files.simulate import simulate
 from factorgraph_cal.calibration.solve import calibrate, single_threaded_blas

@@ -7,7 +7,7 @@ The ReelAx8-like robot of data/reelax8.toml with a platform of --mass kg (tensio
 inside its C++ LM) and once with cables of axial stiffness EA = --stiffness N (elastic model: one
 cable-model CustomFactor per configuration with the measured tensions, σ per cable from the
 tension noise; Python drives LM and evaluates those factors in one vectorised batch, see
-python_lm.py and factors/pulley.py). Both on the same poses, tensions from the tension distribution
+graph/lm.py and factors/pulley.py). Both on the same poses, tensions from the tension distribution
 measured with σ_τ = 1 N (tau columns). Each is calibrated with `calibrate`'s defaults (ODR, Welsch
 screening, Marginals covariance, validation): the path a user takes. A third column: the elastic
 model with its factors evaluated through their callbacks (Python LM, no batch), for one LM run from
@@ -24,8 +24,7 @@ import numpy as np
 from factorgraph_cal.graph.factor_graph import Problem, build_graph, initial_values
 from factorgraph_cal.files.io import load_robot
 from factorgraph_cal.model.measurements import IDENTIFICATION
-from factorgraph_cal.calibration.pipeline import levenberg_marquardt
-from factorgraph_cal.graph.python_lm import pulley_batch
+from factorgraph_cal.graph.lm import levenberg_marquardt, pulley_batch
 from factorgraph_cal.files.simulate import simulate
 from factorgraph_cal.calibration.solve import calibrate
 
@@ -60,8 +59,8 @@ def main():
         values = initial_values(problem, (ident.tracker_positions, ident.tracker_rotations))
         cg = build_graph(problem, values)
         batch = pulley_batch(problem, cg)
-        t_py, (_, s_py) = median_time(lambda: levenberg_marquardt(cg.graph, values, 200, "Python LM", python_driven=True), 1)
-        t_batch, (_, s_batch) = median_time(lambda: levenberg_marquardt(cg.graph, values, 200, "Python LM", python_driven=True, batch=batch), 1)
+        t_py, s_py = median_time(lambda: levenberg_marquardt(cg.graph, values, 200, backend="python"), 1)
+        t_batch, s_batch = median_time(lambda: levenberg_marquardt(cg.graph, values, 200, backend="python", batch=batch), 1)
         rows.append(f"| {n} | {t['ideal']:.2f} s ({t['ideal_stages']}; χ² {chi2['ideal']}) | {t['elastic']:.2f} s ({t['elastic_stages']}; "
                     f"χ² {chi2['elastic']}) | **{t['elastic'] / t['ideal']:.2f}×** | {t_py:.2f} s ({s_py.iterations} it.) | "
                     f"{t_batch:.2f} s ({s_batch.iterations} it.) |")

@@ -5,7 +5,7 @@
 The ReelAx8-like robot of data/reelax8.toml, once as it is (ideal model: eq 1, the built-in C++
 factor inside GTSAM's LM) and once with a swivelling pulley of radius --radius on every cable
 (pulley model: one CustomFactor per configuration; Python drives LM and evaluates those factors
-in one vectorised batch, see python_lm.py and factors/pulley.py).
+in one vectorised batch, see graph/lm.py and factors/pulley.py).
 Each is simulated on the same poses and calibrated with `calibrate`'s defaults (ODR, Welsch
 screening, Marginals covariance, validation): the path a user takes. The C++ LM on the pulley graph
 (what the O(N²) CustomFactor cost would give) is timed beside it, for one LM run from nominal.
@@ -20,13 +20,13 @@ from pathlib import Path
 import numpy as np
 
 from factorgraph_cal.graph.factor_graph import Problem, build_graph, initial_values
-from factorgraph_cal.graph.python_lm import pulley_batch
+from factorgraph_cal.graph.lm import pulley_batch
 from factorgraph_cal.files.io import load_robot
 from factorgraph_cal.model.kinematics import forward_kinematics
 from factorgraph_cal.model.measurements import IDENTIFICATION
 from factorgraph_cal.model.robot import unwound_lengths
 from factorgraph_cal.files.simulate import random_poses, simulate
-from factorgraph_cal.calibration.pipeline import levenberg_marquardt
+from factorgraph_cal.graph.lm import levenberg_marquardt
 from factorgraph_cal.calibration.solve import calibrate
 
 from results import median_time, write_section
@@ -62,9 +62,9 @@ def main():
         values = initial_values(problem, (ident.tracker_positions, ident.tracker_rotations))
         cg = build_graph(problem, values)
         graph, batch = cg.graph, pulley_batch(problem, cg)
-        t_cpp, (_, s_cpp) = median_time(lambda: levenberg_marquardt(graph, values, 200, "C++ LM"), 1)
-        t_py, (_, s_py) = median_time(lambda: levenberg_marquardt(graph, values, 200, "Python LM", python_driven=True), 1)
-        t_batch, (_, s_batch) = median_time(lambda: levenberg_marquardt(graph, values, 200, "Python LM", python_driven=True, batch=batch), 1)
+        t_cpp, s_cpp = median_time(lambda: levenberg_marquardt(graph, values, 200), 1)
+        t_py, s_py = median_time(lambda: levenberg_marquardt(graph, values, 200, backend="python"), 1)
+        t_batch, s_batch = median_time(lambda: levenberg_marquardt(graph, values, 200, backend="python", batch=batch), 1)
         rows.append(f"| {n} | {t['ideal']:.2f} s ({t['ideal_stages']}) | {t['pulley']:.2f} s ({t['pulley_stages']}) | "
                     f"**{t['pulley'] / t['ideal']:.2f}×** | {t_cpp:.2f} s ({s_cpp.iterations} it.) | {t_py:.2f} s ({s_py.iterations} it.) | "
                     f"{t_batch:.2f} s ({s_batch.iterations} it.) |")

@@ -13,7 +13,7 @@ covariance): the path a user takes.
   priors (m CustomFactors W a_i − a_i0) and the base-frame covariance;
 - points, targets estimated: --estimate anchors,offsets,targets (one CustomFactor per configuration,
   which GTSAM's C++ LM calls with a copy of the whole Values: O(N²), docs/gtsam.md; `calibrate`
-  drives LM from Python for it, python_lm.py). Below the table, one least-squares LM run on that
+  drives LM from Python for it, graph/lm.py). Below the table, one least-squares LM run on that
   graph from the same start, Python-driven against GTSAM's C++ optimizer, in the same run.
 
 The points' extra time is in the Welsch screening stage (the middle number of the last column):
@@ -33,7 +33,7 @@ import numpy as np
 
 from factorgraph_cal.graph.factor_graph import Problem, build_graph, initial_values
 from factorgraph_cal.files.io import load_robot
-from factorgraph_cal.calibration.pipeline import levenberg_marquardt
+from factorgraph_cal.graph.lm import levenberg_marquardt
 from factorgraph_cal.calibration.tracker_frame import start_poses
 from factorgraph_cal.files.simulate import simulate
 from factorgraph_cal.calibration.solve import calibrate
@@ -69,8 +69,8 @@ def main():
         problem = Problem(data.nominal_robot, points, "odr", estimate_targets=True)
         values = initial_values(problem, start_poses(problem, [])[3:])
         graph = build_graph(problem, values).graph
-        t_py, (_, st_py) = median_time(lambda: levenberg_marquardt(graph, values, 200, "py", python_driven=True), args.repeats)
-        t_cpp, (_, st_cpp) = median_time(lambda: levenberg_marquardt(graph, values, 200, "c++"), args.repeats)
+        t_py, st_py = median_time(lambda: levenberg_marquardt(graph, values, 200, backend="python"), args.repeats)
+        t_cpp, st_cpp = median_time(lambda: levenberg_marquardt(graph, values, 200), args.repeats)
         lm_rows.append(f"| {n} | {t_py:.2f} s ({st_py.iterations} it.) | {t_cpp:.2f} s ({st_cpp.iterations} it.) | {t_cpp / t_py:.2f}× |")
         print(lm_rows[-1], flush=True)
     body = (__doc__.split("\n", 3)[3].strip() + "\n\n| configurations | data | calibrate (median of "

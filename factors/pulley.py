@@ -257,7 +257,7 @@ class PulleyBatch:
                            size: int) -> None:
         """The same linearisation with the anchors and offsets stacked in one linear variable ``theta_key``
         of dimension ``size`` (anchor i at columns anchor_columns[i]…+3, offset i at offset_columns[i]):
-        one m-row JacobianFactor on (pose, Θ) per configuration (python_lm.GroupedSystem)."""
+        one m-row JacobianFactor on (pose, Θ) per configuration (factorgraph_cal.graph.lm.GroupedSystem)."""
         J, Ja, Jl, bvec = self._whitened(values)
         n, m = bvec.shape
         A = np.zeros((n, m, size))

@@ -15,7 +15,8 @@ from factorgraph_cal.uncertainty import consider
 from factorgraph_cal.graph.factor_graph import ParameterGroup, Problem, build_graph, initial_values, parameter_information, robot_from_values
 from factorgraph_cal.files.io import load_measurements, load_robot
 from factorgraph_cal.model.measurements import IDENTIFICATION
-from factorgraph_cal.calibration.pipeline import choose_gauges, covariance, levenberg_marquardt
+from factorgraph_cal.calibration.pipeline import choose_gauges, covariance
+from factorgraph_cal.graph.lm import levenberg_marquardt
 from factorgraph_cal.files.simulate import simulate
 from factorgraph_cal.calibration.solve import calibrate
 from test_pulleys import with_pulleys
@@ -69,7 +70,7 @@ def _odr_solution(nominal, meas):
     problem = Problem(nominal, meas, "odr")
     values = initial_values(problem, (meas.tracker_positions, meas.tracker_rotations))
     cg = build_graph(problem, values)
-    values, _ = levenberg_marquardt(cg.graph, values, 100, "least squares")
+    values = levenberg_marquardt(cg.graph, values, 100).values
     return problem, values, covariance(problem, cg, values)[0]
 
 
@@ -286,7 +287,7 @@ def test_sensitivity_of_estimated_targets_is_their_response(reelax8):
     def solve(problem):
         values = initial_values(problem, (data.true_positions, data.true_rotations))
         cg = build_graph(problem, values)
-        values, _ = levenberg_marquardt(cg.graph, values, 100, "least squares")
+        values = levenberg_marquardt(cg.graph, values, 100).values
         return values, covariance(problem, cg, values)[0]
 
     values, P_x = solve(problem)

@@ -99,9 +99,9 @@ def test_elastic_batch_equals_the_factors(reelax8):
 
 
 def robust_batch(truth):
-    """(problem, Welsch graph, its python_lm.pulley_batch, values) of 12 ODR configurations of ``truth``
+    """(problem, Welsch graph, its lm.pulley_batch, values) of 12 ODR configurations of ``truth``
     (one gross error) at their tracker poses."""
-    from factorgraph_cal.graph.python_lm import pulley_batch
+    from factorgraph_cal.graph.lm import pulley_batch
 
     data = simulate(truth, configs=12, validation=0, outliers=1, seed=3)
     problem = Problem(truth, data.measurements, "odr")
@@ -390,9 +390,7 @@ def test_grouped_linear_system_takes_the_same_steps(reelax8, method):
     """Python-driven LM with the anchors and offsets stacked in one linear variable (one factor per
     configuration) reaches the same solution in the same iterations as with one factor per cable;
     chi2's priors on the parameters are moved onto the stacked variable."""
-    from factorgraph_cal.graph import python_lm
-    from factorgraph_cal.graph.factor_graph import elimination_ordering
-    from factorgraph_cal.graph.python_lm import GroupedSystem, pulley_batch
+    from factorgraph_cal.graph.lm import BatchedGraph, GroupedSystem, pulley_batch, python_optimize
 
     truth = elastic(reelax8, STEEL, 10.0)
     data = simulate(truth, configs=20, validation=0, outliers=1, seed=8)
@@ -400,10 +398,9 @@ def test_grouped_linear_system_takes_the_same_steps(reelax8, method):
     values = initial_values(problem, (data.measurements.tracker_positions, data.measurements.tracker_rotations))
     cg = build_graph(problem, values, "huber")
     batch = pulley_batch(problem, cg)
-    assert GroupedSystem(python_lm.BatchedGraph(cg.graph, batch), values).applies
-    options = dict(max_iterations=50, relative_tolerance=1e-10, absolute_tolerance=1e-12, lambda_initial=1e-9, lambda_max=1e12, batch=batch)
-    one = python_lm.optimize(cg.graph, values, elimination_ordering(values), **options)
-    per_cable = python_lm.optimize(cg.graph, values, elimination_ordering(values), group=False, **options)
+    assert GroupedSystem(BatchedGraph(cg.graph, batch), values).applies
+    one = python_optimize(cg.graph, values, 50, batch=batch)
+    per_cable = python_optimize(cg.graph, values, 50, batch=batch, group=False)
     assert one.iterations == per_cable.iterations and one.error == pytest.approx(per_cable.error, rel=1e-9)
     assert one.values.equals(per_cable.values, 1e-9)
 

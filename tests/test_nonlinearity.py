@@ -14,7 +14,8 @@ from factorgraph_cal.files.io import load_measurements, load_robot
 from factorgraph_cal.calibration.level_start import fit_self_calibration
 from factorgraph_cal.model.measurements import IDENTIFICATION
 from factorgraph_cal.uncertainty.nonlinearity import THRESHOLD, LinearSystem, measure
-from factorgraph_cal.calibration.pipeline import calibration_problem, covariance, lm_params
+from factorgraph_cal.calibration.pipeline import calibration_problem, covariance
+from factorgraph_cal.graph.lm import lm_params
 from factorgraph_cal.report.report import verdicts
 from factorgraph_cal.calibration.results import load_results
 from factorgraph_cal.files.simulate import simulate

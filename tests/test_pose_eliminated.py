@@ -10,7 +10,8 @@ import pytest
 
 from factorgraph_cal.uncertainty import information, pose_eliminated
 from factorgraph_cal.graph.factor_graph import Problem, build_graph, initial_values, parameter_covariance
-from factorgraph_cal.calibration.pipeline import choose_gauges, initial_poses, levenberg_marquardt
+from factorgraph_cal.calibration.pipeline import choose_gauges, initial_poses
+from factorgraph_cal.graph.lm import backend_for, levenberg_marquardt
 from factorgraph_cal.files.simulate import simulate
 from test_pulleys import with_pulleys
 from factorgraph_cal.uncertainty.pose_eliminated import solution_covariance
@@ -28,7 +29,7 @@ def solved(robot, method, self_calibration, attachments=False, configs=20, seed=
     values = initial_values(problem, (P, R))
     cg = build_graph(problem, values)
     if solve:
-        values, _ = levenberg_marquardt(cg.graph, values, 200, "least squares", python_driven=problem.cable_model)
+        values = levenberg_marquardt(cg.graph, values, 200, backend=backend_for(problem)).values
     return problem, cg, values
 
 

@@ -139,11 +139,11 @@ def test_wls_with_tracker_poses_keeps_sigma_f_correlations(reelax8, scale):
 def test_chi2_from_sub_um_encoders_converges_to_the_optimum(reelax8, plans):
     """σ_ρ = 0.3 µm: GTSAM's LM with its Cholesky steps crept 200 iterations along the directions only the
     2 cm priors determine, stopped unconverged and 1.8σ from the optimum (χ² 26.8 for 23.5); a second pass
-    with QR (pipeline.QR_FALLBACK) converged there in 56 more. What crept was the frame: a linear step
+    with QR (lm.QR_FALLBACK) converged there in 56 more. What crept was the frame: a linear step
     along its rotation leaves the rigid-motion orbit by ½ |a| ω², which the encoders' information caps
     (QR from the start crept too: 145 iterations). A frame step (pipeline.FrameStep) after
     CREEP_ITERATIONS moves the frame there at once: converged in 27 (256 before)."""
-    from factorgraph_cal.calibration.pipeline import CREEP_ITERATIONS
+    from factorgraph_cal.graph.lm import CREEP_ITERATIONS
 
     result, predicted = precise_calibration(reelax8, plans["chi2"], "chi2", scale=0.003)
     assert result.diagnostics.converged
@@ -300,9 +300,9 @@ def test_chi2_consider_term_at_0_1_um_is_the_plans_and_the_exact_one(reelax8, ch
 
 def test_python_driven_lm_with_pulleys_from_sub_um_encoders_gets_the_qr_pass(reelax8):
     """Pulleys make the graph per-configuration CustomFactors, which Python's LM loop drives
-    (python_lm.py). χ² self-calibration at σ_ρ = 0.3 µm, 30 configurations: its Cholesky steps creep
+    (lm.py, backend "python"). χ² self-calibration at σ_ρ = 0.3 µm, 30 configurations: its Cholesky steps creep
     (200 iterations, unconverged, 2.7 s) as GTSAM's do; it had no QR pass. With a budget of 30 it stopped
-    unconverged 0.36 above the optimum's error; the QR pass (python_lm.optimize(qr=True)) converges there
+    unconverged 0.36 above the optimum's error; the QR pass (lm.levenberg_marquardt's QR_FALLBACK) converges there
     in 8 more."""
     from dataclasses import replace
 

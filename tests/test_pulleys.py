@@ -298,7 +298,7 @@ def test_bundled_robot_has_no_pulleys():
 def test_batched_pulley_factors_equal_the_factors(reelax8, kernel):
     """Python-driven LM evaluates the pulley factors in one vectorised batch: the same error and the
     same whitened linear system as the graph's own factors (robust reweighting included)."""
-    from factorgraph_cal.graph.python_lm import pulley_batch
+    from factorgraph_cal.graph.lm import pulley_batch
 
     truth = with_pulleys(reelax8, 0.05)
     data = simulate(truth, configs=15, validation=0, outliers=1, seed=7)
@@ -312,7 +312,7 @@ def test_batched_pulley_factors_equal_the_factors(reelax8, kernel):
 def assert_batch_is_the_graph(cg, batch, values):
     """The Python-driven batch gives the graph's error and the same normal equations at ``values``."""
     from factorgraph_cal.graph.factor_graph import elimination_ordering
-    from factorgraph_cal.graph.python_lm import BatchedGraph
+    from factorgraph_cal.graph.lm import BatchedGraph
 
     split = BatchedGraph(cg.graph, batch)
     assert split.error(values) == pytest.approx(cg.graph.error(values), rel=1e-12)

@@ -152,7 +152,7 @@ def test_consider_sensitivity_with_the_frame_estimated(robot, tie):
     frame from the base-frame covariance, whose anchors carry W's uncertainty, misses it."""
     from factorgraph_cal.uncertainty import consider
     from factorgraph_cal.graph.factor_graph import Problem, build_graph, initial_values, robot_from_values
-    from factorgraph_cal.calibration.pipeline import levenberg_marquardt
+    from factorgraph_cal.graph.lm import levenberg_marquardt
     from factorgraph_cal.calibration.tracker_frame import base_frame_jacobian, in_base_frame, joint_covariance, to_base_frame
 
     u = robot.uncertainty
@@ -169,7 +169,7 @@ def test_consider_sensitivity_with_the_frame_estimated(robot, tie):
     def solve(problem):
         values = initial_values(problem, tracker_poses, W)
         graph = build_graph(problem, values).graph
-        values, _ = levenberg_marquardt(graph, values, 100, "least squares")
+        values = levenberg_marquardt(graph, values, 100).values
         signs = np.r_[np.ones(6), problem.layout.signs]
         return values, joint_covariance(problem, graph, values) * np.outer(signs, signs)
 

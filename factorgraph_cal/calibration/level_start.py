@@ -33,7 +33,8 @@ import numpy as np
 
 from ..graph.factor_graph import Problem, build_graph, pose_key, poses_from_values
 from ..model.kinematics import forward_kinematics, physical_position
-from .pipeline import Fit, fit, frame_step, levenberg_marquardt
+from ..graph.lm import backend_for, levenberg_marquardt, pulley_batch
+from .pipeline import Fit, fit, frame_step, lm_stage
 
 LEVEL_ROTATION_SIGMA = 0.01
 """σ of the rotation prior that holds each platform level in the level start (rad, ≈ 0.6°)."""
@@ -89,10 +90,10 @@ def level_start(problem: Problem, start: gtsam.Values, max_iterations: int, stag
     cg = build_graph(levelled, values, kernel)
     for f in level_priors(values, len(problem.measurements), LEVEL_ROTATION_SIGMA):
         cg.graph.add(f)
-    out, stage = levenberg_marquardt(cg.graph, values, max_iterations, f"level start ({kernel}, χ² priors, platform held level)",
-                                     frame=frame_step(levelled, cg))
-    stages.append(stage)
-    return out
+    run = levenberg_marquardt(cg.graph, values, max_iterations, backend=backend_for(levelled),
+                              batch=pulley_batch(levelled, cg), frame=frame_step(levelled, cg))
+    stages.append(lm_stage(f"level start ({kernel}, χ² priors, platform held level)", run))
+    return run.values
 
 
 def fit_self_calibration(problem: Problem, start: gtsam.Values, robust: str, scheme: str, max_iterations: int,

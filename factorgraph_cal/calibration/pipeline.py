@@ -22,8 +22,9 @@ from ..model.chisquare import logsf
 from ..uncertainty.consider import frame_invariant
 from .diagnostics import Outlier, Stage  # noqa: F401  (re-exported: the records of a calibration, read without GTSAM)
 from ..graph.gauge import PAPER_CHOICE, choose_gauge
+from ..graph.lm import RELATIVE_TOLERANCE, LMResult, backend_for, levenberg_marquardt, pulley_batch
 from ..graph.factor_graph import (
-    FRAME_KEY, KERNELS, METHODS, CalibrationGraph, Problem, build_graph, elimination_ordering, initial_values, innovation_ratio,
+    FRAME_KEY, KERNELS, METHODS, CalibrationGraph, Problem, build_graph, initial_values, innovation_ratio,
     kernel_threshold, parameter_factor_information, pose_key, poses_from_values, robot_from_values, anchor_key,
 )
 from ..uncertainty.identifiability import Identifiability, NotIdentifiable, analyse, analyse_eliminated, analyse_information, weakest_as_unobserved
@@ -34,7 +35,6 @@ from ..model.units import SCHEMES  # noqa: F401  (re-exported)
 from ..uncertainty.pose_eliminated import solution_covariance
 
 ESTIMATES = ("anchors", "offsets", "attachments", "pulleys", "stiffness", "targets")
-RELATIVE_TOLERANCE = 1e-10
 # The huber solve that warm-starts a redescending kernel only has to bring it into its basin: the
 # redescending solve, run to RELATIVE_TOLERANCE, decides the flags. At 1e-5 the warm-up takes 7
 # iterations instead of 12-13, and the flagged configurations and their residuals were the same to
@@ -42,8 +42,6 @@ RELATIVE_TOLERANCE = 1e-10
 # 2,000 configurations. (A looser tolerance on the welsch solve itself changed the flags of the
 # bundled wls self-calibration: it is not loosened.)
 WARM_START_TOLERANCE = 1e-5
-LM_LAMBDA_MAX = 1e12
-LM_LAMBDA_INITIAL = 1e-9
 MAX_OUTLIER_FRACTION = 1 / 3  # more flagged configurations than this: the screening broke down
 REDESCENDING = ("welsch", "tukey", "gemanmcclure")
 CHI2_WARNING_TAIL = 1e-3  # a χ² this far in the upper tail is reported: the solution does not fit
@@ -153,39 +151,6 @@ def initial_poses(robot: Robot, ident: Measurements, self_calibration: bool, war
     return P, R
 
 
-def lm_params(values: gtsam.Values, max_iterations: int, relative_tolerance: float = RELATIVE_TOLERANCE) -> gtsam.LevenbergMarquardtParams:
-    """This project's LM settings for a solve from ``values``."""
-    params = gtsam.LevenbergMarquardtParams()
-    params.setRelativeErrorTol(relative_tolerance)
-    params.setAbsoluteErrorTol(1e-12)
-    params.setMaxIterations(max_iterations)
-    params.setDiagonalDamping(True)  # Marquardt's scaling: the whitened curvature spans many decades
-    params.setUseFixedLambdaFactor(False)  # Nielsen's adaptive λ: fewest iterations in weakly observed problems
-    params.setlambdaUpperBound(LM_LAMBDA_MAX)
-    params.setlambdaInitial(LM_LAMBDA_INITIAL)  # relative to the diagonal: a Gauss–Newton first step
-    params.setOrdering(elimination_ordering(values))
-    return params
-
-
-QR_FALLBACK = "MULTIFRONTAL_QR"
-"""The linear solver of a second LM pass from where a first one (GTSAM's default, Cholesky) stopped
-unconverged, with max_iterations of its own (levenberg_marquardt): χ² self-calibration from µm
-encoders beside 2 cm priors (cond ~10¹² in the directions only the priors determine) crept 200
-iterations without converging and stopped 1.8σ from the optimum at σ_ρ = 0.3 µm; QR converges in
-55–100 (tests/test_precision.py). Converged solves never take it. That creep was mostly the frame's
-(CREEP_ITERATIONS: a frame step now converges it first); the Python-driven LM (python_lm.optimize,
-qr=True) has the same second pass."""
-
-
-CREEP_ITERATIONS = 25
-"""LM iterations after which a self-calibration whose frame the χ² priors place (FrameStep) is given a
-frame step if it has not converged, and again after each as many: its data fix the anchors' shape in
-about 20, then a linear step along the frame's rotation leaves the rigid-motion orbit by ½ |a| ω² and
-the µm encoders' information caps each step (σ_ρ = 0.3 µm: 200 Cholesky iterations, then 56–100 with
-QR, error still 0.1 above the optimum; QR from the start: 145). The frame step moves the frame there
-at once: converged in 26–32. A solve converged in fewer is the same, bit for bit, as without."""
-
-
 @dataclass(frozen=True)
 class FrameStep:
     """The base frame moved by the rigid motion that most lowers the graph error, applied exactly to
@@ -252,8 +217,8 @@ class FrameStep:
 def frame_step(problem: Problem, cg: CalibrationGraph) -> FrameStep | None:
     """The FrameStep of ``cg`` where its cable factors do not change under a rigid motion of the base
     frame and priors place the frame (consider.frame_invariant): a self-calibration with χ² priors (χ²,
-    a level start, and the χ² screening of a WLS self-calibration); None elsewhere. GTSAM's optimizer
-    takes it; the Python-driven LM of cable-model graphs (levenberg_marquardt) does not."""
+    a level start, and the χ² screening of a WLS self-calibration); None elsewhere. levenberg_marquardt
+    takes it, with either backend."""
     if not (frame_invariant(problem) and problem.method == "chi2"):
         return None
     priors = gtsam.NonlinearFactorGraph()
@@ -262,64 +227,9 @@ def frame_step(problem: Problem, cg: CalibrationGraph) -> FrameStep | None:
     return FrameStep(priors, [anchor_key(i) for i in range(problem.robot.m)], [pose_key(k) for k in range(len(problem.measurements))])
 
 
-def levenberg_marquardt(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, max_iterations: int, name: str,
-                        relative_tolerance: float = RELATIVE_TOLERANCE, python_driven: bool = False, batch=None,
-                        frame: FrameStep | None = None):
-    """LM on ``graph`` from ``values`` with this project's settings: (solution, Stage). GTSAM's C++
-    optimizer, or with ``python_driven`` the loop of python_lm.py (the same settings), for graphs of
-    per-configuration CustomFactors (pulleys): those cost O(N²) inside C++ optimisers, each callback
-    copying the whole Values, and stay flat when Python drives the linearisation; ``batch`` (a
-    factors.PulleyBatch) evaluates them in one vectorised pass. ``frame`` (frame_step): a solve not
-    converged after CREEP_ITERATIONS is given a frame step, and again after as many, up to
-    ``max_iterations`` in all. GTSAM's optimizer stopping unconverged is given a second pass with QR
-    (QR_FALLBACK); the Stage counts both passes' iterations."""
-    if python_driven:
-        from ..graph import python_lm
-
-        settings = dict(max_iterations=max_iterations, relative_tolerance=relative_tolerance, absolute_tolerance=1e-12,
-                        lambda_initial=LM_LAMBDA_INITIAL, lambda_max=LM_LAMBDA_MAX, batch=batch)
-        out = python_lm.optimize(graph, values, elimination_ordering(values), **settings)
-        converged = out.iterations < max_iterations and out.lambda_ < LM_LAMBDA_MAX
-        iterations, before, solution, error = out.iterations, out.initial_error, out.values, out.error
-        if not converged:  # QR_FALLBACK, as for GTSAM's optimizer below
-            again = python_lm.optimize(graph, solution, elimination_ordering(solution), qr=True, **settings)
-            iterations += again.iterations
-            if again.error <= error:
-                solution, error = again.values, again.error
-                converged = again.iterations < max_iterations and again.lambda_ < LM_LAMBDA_MAX
-        return solution, Stage(name, iterations, float(before), float(error), bool(converged))
-    params = lm_params(values, max_iterations, relative_tolerance)
-    if frame is not None:
-        params.setMaxIterations(min(CREEP_ITERATIONS, max_iterations))
-    opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
-    before = opt.error()  # the optimizer evaluated graph.error(values) when it was made
-    out = opt.optimize()
-    converged = stopped_on_tolerance(opt, params, params.getMaxIterations())
-    iterations, error = int(opt.iterations()), float(opt.error())
-    while frame is not None and not converged and iterations < max_iterations:
-        out = frame(graph, out)
-        params.setMaxIterations(min(CREEP_ITERATIONS, max_iterations - iterations))
-        opt = gtsam.LevenbergMarquardtOptimizer(graph, out, params)
-        out = opt.optimize()
-        converged = stopped_on_tolerance(opt, params, params.getMaxIterations())
-        iterations, error = iterations + int(opt.iterations()), float(opt.error())
-    params.setMaxIterations(max_iterations)
-    if not converged:  # QR_FALLBACK: Cholesky's steps lose the directions only weak priors determine
-        params.setLinearSolverType(QR_FALLBACK)
-        qr = gtsam.LevenbergMarquardtOptimizer(graph, out, params)
-        again = qr.optimize()
-        iterations += int(qr.iterations())
-        if qr.error() <= error:
-            out, error = again, float(qr.error())
-            converged = stopped_on_tolerance(qr, params, max_iterations)
-    # a copy: the Values optimize() returns keeps its optimizer alive (pybind's keep-alive), which is then
-    # freed here, with the solve, rather than with the solution (0.5–1.3 ms at 500 configurations)
-    return gtsam.Values(out), Stage(name, iterations, float(before), error, bool(converged))
-
-
-def stopped_on_tolerance(optimizer, params, max_iterations: int) -> bool:
-    """GTSAM's LM stopped on its tolerance: within the iteration limit, λ below its upper bound."""
-    return optimizer.iterations() < max_iterations and optimizer.lambda_() < params.getlambdaUpperBound()
+def lm_stage(name: str, run: LMResult) -> Stage:
+    """The Stage record of an LM solve."""
+    return Stage(name, run.iterations, run.initial_error, run.error, run.converged)
 
 
 def with_poses(params: gtsam.Values, P, R) -> gtsam.Values:
@@ -342,15 +252,11 @@ def optimise(problem: Problem, values: gtsam.Values, kernel, scheme: str, max_it
     cg = graph or build_graph(problem, values, kernel)
     for f in extra:
         cg.graph.add(f)
-    pulleys = problem.cable_model  # per-configuration CustomFactors: Python drives LM
     if scheme == "complete":
-        from ..graph.python_lm import pulley_batch
-
-        batch = pulley_batch(problem, cg) if pulleys else None
-        cg.batch = batch
-        python_driven = pulleys or problem.estimate_targets  # per-configuration CustomFactors: O(N²) inside C++ LM
-        return (*levenberg_marquardt(cg.graph, values, max_iterations, name, relative_tolerance, python_driven, batch,
-                                     frame_step(problem, cg)), cg)
+        cg.batch = pulley_batch(problem, cg)
+        run = levenberg_marquardt(cg.graph, values, max_iterations, backend=backend_for(problem), relative_tolerance=relative_tolerance,
+                                  batch=cg.batch, frame=frame_step(problem, cg))
+        return run.values, lm_stage(name, run), cg
     n = len(problem.measurements)
     P, R = poses_from_values(values, n)
     params = problem.layout.parameter_values(values)
@@ -361,10 +267,11 @@ def optimise(problem: Problem, values: gtsam.Values, kernel, scheme: str, max_it
                                 tensions=problem.measurements.tensions)
         P, R = fk.positions, fk.rotations
         fixed = build_graph(problem, params, kernel, fixed_poses=(P, R)).graph
-        params, stage = levenberg_marquardt(fixed, params, max_iterations, name, python_driven=pulleys)
-        if abs(previous - stage.final_error) <= RELATIVE_TOLERANCE * max(stage.final_error, 1e-300):
+        run = levenberg_marquardt(fixed, params, max_iterations, backend=backend_for(problem))
+        params = run.values
+        if abs(previous - run.error) <= RELATIVE_TOLERANCE * max(run.error, 1e-300):
             break
-        previous = stage.final_error
+        previous = run.error
     out = with_poses(params, P, R)
     return out, Stage(name, rounds, float(before), float(cg.graph.error(out)), rounds < max_iterations), cg
 
@@ -377,9 +284,7 @@ def flag_outliers(problem: Problem, cg: CalibrationGraph, values: gtsam.Values) 
     factors). Its factors are Gaussian, so ‖whitened residual‖ = √(2 · factor error)."""
     worst: dict[int, list] = {}
     at = cg.graph.at
-    from ..graph.python_lm import pulley_batch
-
-    batch = (cg.batch or pulley_batch(problem, cg)) if problem.cable_model else None  # cable-model factors in one vectorised pass
+    batch = cg.batch or pulley_batch(problem, cg)  # cable-model factors in one vectorised pass
     norms = {} if batch is None else dict(zip(batch.factor_indices, batch.whitened_norms(values)))
     for index, k, cable in cg.cable_factors:
         factor = at(index)

@@ -20,7 +20,7 @@ from ..uncertainty.pose_eliminated import consider_covariance as consider_from_i
 from .level_start import fit_self_calibration
 from ..uncertainty.nonlinearity import Nonlinearity, measure as measure_nonlinearity  # noqa: F401  (Nonlinearity: Result's type)
 from .pipeline import (  # noqa: F401  (re-exported: the public names of a calibration)
-    CHI2_WARNING_TAIL, ESTIMATES, LM_LAMBDA_INITIAL, LM_LAMBDA_MAX, MAX_OUTLIER_FRACTION, REDESCENDING, RELATIVE_TOLERANCE,
+    CHI2_WARNING_TAIL, ESTIMATES, MAX_OUTLIER_FRACTION, REDESCENDING, RELATIVE_TOLERANCE,
     SCHEMES, Outlier, ProblemError, Stage, calibration_problem, check_options, chi2_statistic, choose_gauges, covariance, degrees_of_freedom,
     initial_poses, screen, solve_without, subset_poses,
 )

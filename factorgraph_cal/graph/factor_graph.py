@@ -319,7 +319,7 @@ class CalibrationGraph:
     _covariance: tuple | None = field(default=None, repr=False)
     """(values, covariance) of the last parameter_covariance call."""
     batch: object | None = field(default=None, repr=False)
-    """The vectorised form of its cable-model factors (python_lm.pulley_batch), set by the solve that
+    """The vectorised form of its cable-model factors (lm.pulley_batch), set by the solve that
     made one: the covariance then linearises them in one pass too."""
     kernel: str | None = None
     """The robust kernel of its cable factors (None: least squares)."""

@@ -226,7 +226,7 @@ def solution_covariance(cg, problem: Problem, values: gtsam.Values) -> np.ndarra
             return fast[0]
         graph = cg.graph
         if cg.batch is not None:
-            from ..graph.python_lm import BatchedGraph
+            from ..graph.lm import BatchedGraph
 
             graph = BatchedGraph(cg.graph, cg.batch)  # the same linearisation, vectorised
         cg._covariance = (values, parameter_covariance(problem, graph, values))

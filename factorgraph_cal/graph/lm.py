@@ -1,46 +1,146 @@
-"""Levenberg–Marquardt driven from Python: GTSAM linearises, eliminates and retracts; Python decides.
-With a ``pulley_batch``, the cable-model factors (pulleys, elastic cables) are evaluated in one
-vectorised pass (factors.PulleyBatch) instead of one Python callback each, and linearised with the
-anchors and offsets stacked into one linear variable (GroupedSystem: one JacobianFactor per
-configuration rather than one per cable); the other factors stay GTSAM's.
+"""Levenberg–Marquardt: one function, levenberg_marquardt, with two backends of the same settings.
 
-Why: inside GTSAM's C++ optimisers every CustomFactor callback receives a copy of the whole Values,
-so a graph of per-configuration CustomFactors (the pulley model) costs O(N²) per solve. Called from
-Python on a Python-owned Values (``graph.linearize(values)``, ``graph.error(values)``) each callback
-costs the same whatever N (docs/gtsam.md). This loop follows GTSAM's LevenbergMarquardtOptimizer as
-solve.py configures it: Marquardt's diagonal damping λ·diag(JᵀJ) (clamped to [1e-6, 1e32] like
-GTSAM), Nielsen's adaptive λ, GTSAM's acceptance test (model fidelity above 1e-3) and its
-convergence test (relative or absolute decrease of the error below the tolerances). Two departures:
-the model decrease is measured on the linearised graph itself (½‖b‖² − ½‖Aδ + b‖², which under a
-robust kernel is the reweighted decrease, where GTSAM subtracts it from the robust error), and the
-run stops when the model promises less than the tolerances, instead of raising λ to its bound
-through a dozen rejected steps.
+- "gtsam": GTSAM's LevenbergMarquardtOptimizer, in C++.
+- "python": the same iteration driven from Python (python_optimize): GTSAM linearises, eliminates
+  and retracts; Python decides. Inside GTSAM's C++ optimisers every CustomFactor callback receives a
+  copy of the whole Values, so a graph of per-configuration CustomFactors on the poses costs O(N²)
+  per solve; called from Python on a Python-owned Values each callback costs the same whatever N
+  (docs/gtsam.md). With a ``pulley_batch`` the cable-model factors are evaluated in one vectorised
+  pass (factors.PulleyBatch) and linearised with the shared parameters stacked into one linear
+  variable (GroupedSystem).
+
+backend_for(problem) makes the choice. Both share the stopping rule (converged: stopped within the
+iteration limit with λ below its bound), the creep frame steps of a χ² self-calibration and the
+QR fallback (a second pass with QR elimination from where an unconverged Cholesky pass stopped).
+
+The Python loop follows GTSAM's optimizer as lm_params configures it: Marquardt's diagonal damping
+λ·diag(JᵀJ) (clamped to [1e-6, 1e32] like GTSAM), Nielsen's adaptive λ, GTSAM's acceptance test
+(model fidelity above 1e-3) and its convergence test (relative or absolute decrease of the error
+below the tolerances). Two departures: the model decrease is measured on the linearised graph
+itself (½‖b‖² − ½‖Aδ + b‖², which under a robust kernel is the reweighted decrease, where GTSAM
+subtracts it from the robust error), and the run stops when the model promises less than the
+tolerances, instead of raising λ to its bound through a dozen rejected steps.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Callable
 
 import gtsam
 import numpy as np
 
+from factors import PulleyBatch
+
+from .factor_graph import anchor_key, elimination_ordering, offset_key, pose_key
+
+RELATIVE_TOLERANCE = 1e-10
+ABSOLUTE_TOLERANCE = 1e-12
+LAMBDA_MAX = 1e12
+LAMBDA_INITIAL = 1e-9  # relative to the diagonal: a Gauss–Newton first step
 MIN_DIAGONAL, MAX_DIAGONAL = 1e-6, 1e32  # GTSAM's LevenbergMarquardtParams defaults
 MIN_MODEL_FIDELITY = 1e-3
+BACKENDS = ("gtsam", "python")
+
+QR_FALLBACK = "MULTIFRONTAL_QR"
+"""The linear solver of a second LM pass from where a first one (GTSAM's default, Cholesky) stopped
+unconverged, with max_iterations of its own: χ² self-calibration from µm encoders beside 2 cm priors
+(cond ~10¹² in the directions only the priors determine) crept 200 iterations without converging
+and stopped 1.8σ from the optimum at σ_ρ = 0.3 µm; QR converges in 55–100 (tests/test_precision.py).
+Converged solves never take it. That creep was mostly the frame's (CREEP_ITERATIONS: a frame step
+now converges it first)."""
+
+CREEP_ITERATIONS = 25
+"""LM iterations after which a self-calibration whose frame the χ² priors place (pipeline.FrameStep) is
+given a frame step if it has not converged, and again after each as many: its data fix the anchors'
+shape in about 20, then a linear step along the frame's rotation leaves the rigid-motion orbit by
+½ |a| ω² and the µm encoders' information caps each step (σ_ρ = 0.3 µm: 200 Cholesky iterations,
+then 56–100 with QR, error still 0.1 above the optimum; QR from the start: 145). The frame step
+moves the frame there at once: converged in 26–32. A solve converged in fewer is the same, bit for
+bit, as without."""
 
 
 @dataclass(frozen=True)
-class LMOutcome:
-    """The end of a Python-driven Levenberg–Marquardt run."""
+class LMResult:
+    """The end of a Levenberg–Marquardt solve (either backend, every pass counted)."""
 
     values: gtsam.Values
     """The solution."""
     iterations: int
     """Linearisations that led to an accepted step, plus the last (failed) one, as GTSAM counts."""
-    lambda_: float
-    """The final damping λ (λ ≥ the upper bound: it gave up)."""
+    converged: bool
+    """Stopped on the tolerance, within the iteration limit and with λ below its bound."""
     error: float
     """Graph error ½Σ‖whitened residual‖² (robust kernels applied) at the solution."""
     initial_error: float
     """And at the start."""
+    lambda_: float
+    """The final damping λ of the last pass."""
+
+
+def backend_for(problem) -> str:
+    """The backend for ``problem``'s graphs: "python" where per-configuration CustomFactors touch the
+    poses, the cable models (pulleys, elastic cables, catenary) and estimated targets, which cost O(N²)
+    in GTSAM's C++ optimizer; "gtsam" for the built-in factors of eq 1 and the rest."""
+    return "python" if problem.cable_model or problem.estimate_targets else "gtsam"
+
+
+def levenberg_marquardt(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, max_iterations: int, *,
+                        backend: str = "gtsam", relative_tolerance: float = RELATIVE_TOLERANCE, batch=None,
+                        frame: Callable[[gtsam.NonlinearFactorGraph, gtsam.Values], gtsam.Values] | None = None) -> LMResult:
+    """LM on ``graph`` from ``values`` with this project's settings, by ``backend`` (BACKENDS).
+    ``batch`` (pulley_batch, "python" only): those factors evaluated in one vectorised pass.
+    ``frame`` (pipeline.frame_step): a solve not converged after CREEP_ITERATIONS is given a frame
+    step, and again after as many, up to ``max_iterations`` in all. A solve stopping unconverged is
+    given a second pass with QR elimination (QR_FALLBACK); ``iterations`` counts every pass."""
+    if backend not in BACKENDS:
+        raise ValueError(f"unknown LM backend {backend!r}; choose one of {', '.join(BACKENDS)}")
+
+    def run(start: gtsam.Values, budget: int, qr: bool = False) -> LMResult:
+        if backend == "python":
+            return python_optimize(graph, start, budget, relative_tolerance, batch=batch, qr=qr)
+        return gtsam_optimize(graph, start, budget, relative_tolerance, qr=qr)
+
+    out = run(values, min(CREEP_ITERATIONS, max_iterations) if frame is not None else max_iterations)
+    initial_error, iterations = out.initial_error, out.iterations
+    while frame is not None and not out.converged and iterations < max_iterations:
+        out = run(frame(graph, out.values), min(CREEP_ITERATIONS, max_iterations - iterations))
+        iterations += out.iterations
+    if not out.converged:  # QR_FALLBACK: Cholesky's steps lose the directions only weak priors determine
+        again = run(out.values, max_iterations, qr=True)
+        iterations += again.iterations
+        if again.error <= out.error:
+            out = again
+    return LMResult(out.values, iterations, out.converged, out.error, initial_error, out.lambda_)
+
+
+def lm_params(values: gtsam.Values, max_iterations: int, relative_tolerance: float = RELATIVE_TOLERANCE,
+              qr: bool = False) -> gtsam.LevenbergMarquardtParams:
+    """GTSAM's LevenbergMarquardtParams with this project's settings for a solve from ``values``."""
+    params = gtsam.LevenbergMarquardtParams()
+    params.setRelativeErrorTol(relative_tolerance)
+    params.setAbsoluteErrorTol(ABSOLUTE_TOLERANCE)
+    params.setMaxIterations(max_iterations)
+    params.setDiagonalDamping(True)  # Marquardt's scaling: the whitened curvature spans many decades
+    params.setUseFixedLambdaFactor(False)  # Nielsen's adaptive λ: fewest iterations in weakly observed problems
+    params.setlambdaUpperBound(LAMBDA_MAX)
+    params.setlambdaInitial(LAMBDA_INITIAL)
+    params.setOrdering(elimination_ordering(values))
+    if qr:
+        params.setLinearSolverType(QR_FALLBACK)
+    return params
+
+
+def gtsam_optimize(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, max_iterations: int,
+                   relative_tolerance: float = RELATIVE_TOLERANCE, qr: bool = False) -> LMResult:
+    """One pass of GTSAM's LevenbergMarquardtOptimizer (the "gtsam" backend)."""
+    opt = gtsam.LevenbergMarquardtOptimizer(graph, values, lm_params(values, max_iterations, relative_tolerance, qr))
+    initial_error = opt.error()  # the optimizer evaluated graph.error(values) when it was made
+    out = opt.optimize()
+    iterations, lam = int(opt.iterations()), float(opt.lambda_())
+    # a copy: the Values optimize() returns keeps its optimizer alive (pybind's keep-alive), which is then
+    # freed here, with the solve, rather than with the solution
+    return LMResult(gtsam.Values(out), iterations, iterations < max_iterations and lam < LAMBDA_MAX, float(opt.error()),
+                    float(initial_error), lam)
 
 
 def _hessian_diagonal(linear: gtsam.GaussianFactorGraph, keys: list[int], dims: dict[int, int]) -> dict[int, np.ndarray]:
@@ -58,10 +158,6 @@ def pulley_batch(problem, cg):
     """The vectorised form (factors.PulleyBatch) of the cable-model factors (pulleys, elastic cables)
     of a built calibration graph, or None where it does not apply (eq 1's built-in factors, held
     poses, estimated attachments, radii or stiffness: those stay callbacks)."""
-    from factors import PulleyBatch
-
-    from .factor_graph import anchor_key, offset_key, pose_key
-
     robot = problem.robot
     if (not problem.cable_model or problem.poses_fixed or problem.estimate_attachments or problem.estimate_pulleys
             or problem.estimate_stiffness or robot.sharing):  # shared points: the factors' own (deduplicated) keys
@@ -175,14 +271,16 @@ class GroupedSystem:
         return out
 
 
-def optimize(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, ordering: gtsam.Ordering, *, max_iterations: int,
-             relative_tolerance: float, absolute_tolerance: float, lambda_initial: float, lambda_max: float, batch=None,
-             group: bool = True, qr: bool = False) -> LMOutcome:
-    """Minimise ``graph``'s error from ``values``, eliminating in ``ordering`` (poses first).
-    ``batch`` (pulley_batch): evaluate those factors vectorised instead of through their callbacks;
-    ``group``: with the shared parameters stacked in one linear variable where that applies
-    (GroupedSystem: the same steps, fewer factors to make); ``qr``: each damped system eliminated by
-    QR (gtsam.EliminateQR) instead of GTSAM's default Cholesky (pipeline.QR_FALLBACK)."""
+def python_optimize(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, max_iterations: int,
+                    relative_tolerance: float = RELATIVE_TOLERANCE, *, batch=None, group: bool = True, qr: bool = False) -> LMResult:
+    """One pass of the Python-driven loop (the "python" backend): ``graph``'s error minimised from
+    ``values``, eliminating poses first (elimination_ordering). ``batch`` (pulley_batch): those
+    factors evaluated vectorised instead of through their callbacks; ``group``: with the shared
+    parameters stacked in one linear variable where that applies (GroupedSystem: the same steps,
+    fewer factors to make); ``qr``: each damped system eliminated by QR (gtsam.EliminateQR) instead
+    of GTSAM's default Cholesky (QR_FALLBACK)."""
+    absolute_tolerance, lambda_max = ABSOLUTE_TOLERANCE, LAMBDA_MAX
+    ordering = elimination_ordering(values)
     graph = BatchedGraph(graph, batch)
     keys = list(values.keys())
     dims = dict(values.dims())
@@ -199,7 +297,7 @@ def optimize(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, ordering: 
     zeros = {n: np.zeros(n) for n in identity}
     units = {n: gtsam.noiseModel.Unit.Create(n) for n in identity}
     error = initial_error = graph.error(values)
-    lam, nu = lambda_initial, 2.0
+    lam, nu = LAMBDA_INITIAL, 2.0
     iterations = 0
     while iterations < max_iterations:
         linear = graph.linearize(values) if grouped is None else grouped.linearize(values)
@@ -226,7 +324,8 @@ def optimize(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, ordering: 
                 # even the Gauss–Newton model promises less than the tolerance: converged (no λ climb to the bound)
                 if new_error < error:
                     values, error = candidate, new_error
-                return LMOutcome(values, iterations, lam, float(error), initial_error)
+                return LMResult(values, iterations, iterations < max_iterations and lam < lambda_max, float(error),
+                                float(initial_error), lam)
             fidelity = (error - new_error) / model_change if model_change > 1e-20 else -1.0
             if model_change >= 0 and fidelity > MIN_MODEL_FIDELITY:
                 lam *= max(1 / 3, 1 - (2 * fidelity - 1) ** 3)
@@ -241,4 +340,4 @@ def optimize(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, ordering: 
         values, error = candidate, new_error
         if decrease <= absolute_tolerance or decrease <= relative_tolerance * max(error + decrease, 1e-300):
             break
-    return LMOutcome(values, iterations, lam, float(error), initial_error)
+    return LMResult(values, iterations, iterations < max_iterations and lam < lambda_max, float(error), float(initial_error), lam)
