@@ -1,17 +1,10 @@
-"""Levenberg–Marquardt: one function, levenberg_marquardt, with two backends of the same settings.
-
-- "gtsam": GTSAM's LevenbergMarquardtOptimizer, in C++.
-- "python": the same iteration driven from Python (python_optimize): GTSAM linearises, eliminates
-  and retracts; Python decides. Inside GTSAM's C++ optimisers every CustomFactor callback receives a
-  copy of the whole Values, so a graph of per-configuration CustomFactors on the poses costs O(N²)
-  per solve; called from Python on a Python-owned Values each callback costs the same whatever N
-  (docs/gtsam.md). With a ``pulley_batch`` the cable-model factors are evaluated in one vectorised
-  pass (factors.PulleyBatch) and linearised with the shared parameters stacked into one linear
-  variable (GroupedSystem).
-
-backend_for(problem) makes the choice. Both share the stopping rule (converged: stopped within the
-iteration limit with λ below its bound), the creep frame steps of a χ² self-calibration and the
-QR fallback (a second pass with QR elimination from where an unconverged Cholesky pass stopped).
+"""Levenberg–Marquardt: one function, levenberg_marquardt, with two backends of the same settings:
+"gtsam", GTSAM's LevenbergMarquardtOptimizer in C++, and "python", the same iteration driven from
+Python (python_optimize: GTSAM linearises, eliminates and retracts; Python decides). Inside GTSAM's
+C++ optimisers every CustomFactor callback receives a copy of the whole Values, so per-configuration
+CustomFactors on the poses cost O(N²) per solve; called from Python each costs the same whatever N
+(docs/gtsam.md). backend_for(problem) chooses. Both share the stopping rule, the frame steps of a χ²
+self-calibration and the QR fallback.
 
 The Python loop follows GTSAM's optimizer as lm_params configures it: Marquardt's diagonal damping
 λ·diag(JᵀJ) (clamped to [1e-6, 1e32] like GTSAM), Nielsen's adaptive λ, GTSAM's acceptance test
@@ -19,7 +12,9 @@ The Python loop follows GTSAM's optimizer as lm_params configures it: Marquardt'
 below the tolerances). Two departures: the model decrease is measured on the linearised graph
 itself (½‖b‖² − ½‖Aδ + b‖², which under a robust kernel is the reweighted decrease, where GTSAM
 subtracts it from the robust error), and the run stops when the model promises less than the
-tolerances, instead of raising λ to its bound through a dozen rejected steps.
+tolerances, instead of raising λ to its bound through a dozen rejected steps. With a
+``pulley_batch`` the cable-model factors are evaluated in one vectorised pass (factors.PulleyBatch)
+and linearised with the shared parameters stacked into one linear variable (GroupedSystem).
 """
 from __future__ import annotations
 
@@ -73,8 +68,6 @@ class LMResult:
     """Graph error ½Σ‖whitened residual‖² (robust kernels applied) at the solution."""
     initial_error: float
     """And at the start."""
-    lambda_: float
-    """The final damping λ of the last pass."""
 
 
 def backend_for(problem) -> str:
@@ -110,7 +103,7 @@ def levenberg_marquardt(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
         iterations += again.iterations
         if again.error <= out.error:
             out = again
-    return LMResult(out.values, iterations, out.converged, out.error, initial_error, out.lambda_)
+    return LMResult(out.values, iterations, out.converged, out.error, initial_error)
 
 
 def lm_params(values: gtsam.Values, max_iterations: int, relative_tolerance: float = RELATIVE_TOLERANCE,
@@ -136,11 +129,10 @@ def gtsam_optimize(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, max_
     opt = gtsam.LevenbergMarquardtOptimizer(graph, values, lm_params(values, max_iterations, relative_tolerance, qr))
     initial_error = opt.error()  # the optimizer evaluated graph.error(values) when it was made
     out = opt.optimize()
-    iterations, lam = int(opt.iterations()), float(opt.lambda_())
+    converged = opt.iterations() < max_iterations and opt.lambda_() < LAMBDA_MAX
     # a copy: the Values optimize() returns keeps its optimizer alive (pybind's keep-alive), which is then
     # freed here, with the solve, rather than with the solution
-    return LMResult(gtsam.Values(out), iterations, iterations < max_iterations and lam < LAMBDA_MAX, float(opt.error()),
-                    float(initial_error), lam)
+    return LMResult(gtsam.Values(out), int(opt.iterations()), converged, float(opt.error()), float(initial_error))
 
 
 def _hessian_diagonal(linear: gtsam.GaussianFactorGraph, keys: list[int], dims: dict[int, int]) -> dict[int, np.ndarray]:
@@ -296,7 +288,7 @@ def python_optimize(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, max
     identity = {n: np.eye(n) for n in set(dims.values())}  # the damping factors' pieces, made once per dimension
     zeros = {n: np.zeros(n) for n in identity}
     units = {n: gtsam.noiseModel.Unit.Create(n) for n in identity}
-    error = initial_error = graph.error(values)
+    error = initial_error = float(graph.error(values))
     lam, nu = LAMBDA_INITIAL, 2.0
     iterations = 0
     while iterations < max_iterations:
@@ -324,8 +316,7 @@ def python_optimize(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, max
                 # even the Gauss–Newton model promises less than the tolerance: converged (no λ climb to the bound)
                 if new_error < error:
                     values, error = candidate, new_error
-                return LMResult(values, iterations, iterations < max_iterations and lam < lambda_max, float(error),
-                                float(initial_error), lam)
+                return LMResult(values, iterations, iterations < max_iterations and lam < lambda_max, float(error), initial_error)
             fidelity = (error - new_error) / model_change if model_change > 1e-20 else -1.0
             if model_change >= 0 and fidelity > MIN_MODEL_FIDELITY:
                 lam *= max(1 / 3, 1 - (2 * fidelity - 1) ** 3)
@@ -340,4 +331,4 @@ def python_optimize(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, max
         values, error = candidate, new_error
         if decrease <= absolute_tolerance or decrease <= relative_tolerance * max(error + decrease, 1e-300):
             break
-    return LMResult(values, iterations, iterations < max_iterations and lam < lambda_max, float(error), float(initial_error), lam)
+    return LMResult(values, iterations, iterations < max_iterations and lam < lambda_max, float(error), initial_error)
