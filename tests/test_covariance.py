@@ -13,7 +13,8 @@ import pytest
 from factorgraph_cal.uncertainty import information
 from factorgraph_cal.uncertainty.covariance import parameter_covariance
 from factorgraph_cal.graph.factor_graph import FRAME_KEY, Problem, build_graph, condition_on_gauge, initial_values
-from factorgraph_cal.calibration.pipeline import choose_gauges, initial_poses, levenberg_marquardt
+from factorgraph_cal.calibration.pipeline import choose_gauges, initial_poses
+from factorgraph_cal.graph.lm import backend_for, levenberg_marquardt
 from factorgraph_cal.files.simulate import simulate
 from test_pulleys import with_pulleys
 
@@ -31,7 +32,7 @@ def solved(robot, method, self_calibration, attachments=False, configs=20, seed=
     values = initial_values(problem, (P, R))
     cg = build_graph(problem, values, kernel)
     if solve:
-        values, _ = levenberg_marquardt(cg.graph, values, 200, "least squares", python_driven=problem.cable_model)
+        values = levenberg_marquardt(cg.graph, values, 200, backend=backend_for(problem)).values
     return problem, cg, values
 
 
@@ -88,7 +89,7 @@ def test_robust_kernels_equal_marginals(reelax8, method, self_calibration):
     assert cg.kernel == "huber"
     assert_equals_marginals(problem, cg, values)
     cauchy = build_graph(problem, values, "cauchy")
-    values, _ = levenberg_marquardt(cauchy.graph, values, 200, "cauchy")
+    values = levenberg_marquardt(cauchy.graph, values, 200).values
     assert_equals_marginals(problem, cauchy, values)
 
 

@@ -323,7 +323,7 @@ class CalibrationGraph:
     gauge_factors: list[int] = field(default_factory=list)
     """Indices of the gauge factors."""
     batch: object | None = field(default=None, repr=False)
-    """The vectorised form of its cable-model factors (python_lm.pulley_batch), set by the solve that
+    """The vectorised form of its cable-model factors (lm.pulley_batch), set by the solve that
     made one: the covariance then linearises them in one pass too."""
     kernel: str | None = None
     """The robust kernel of its cable factors (None: least squares)."""

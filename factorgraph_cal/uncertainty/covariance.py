@@ -148,7 +148,7 @@ def parameter_covariance(problem: Problem, cg: CalibrationGraph, values: gtsam.V
 
     graph = cg.graph
     if cg.batch is not None:
-        from ..graph.python_lm import BatchedGraph
+        from ..graph.lm import BatchedGraph
 
         graph = BatchedGraph(cg.graph, cg.batch)  # the same linearisation, vectorised
     keys = ([FRAME_KEY] if frame else []) + problem.parameter_keys()
