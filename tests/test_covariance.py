@@ -274,5 +274,5 @@ def test_bundled_calibration_equals_marginals(monkeypatch, options):
     from factorgraph_cal.files.io import load_measurements, load_robot
 
     robot = load_robot(ROOT / "data" / "reelax8" / "robot.toml")
-    data = load_measurements(ROOT / "data" / "reelax8" / "measurements.csv", robot.m, robot.n_targets, robot)
+    data = load_measurements(ROOT / "data" / "reelax8" / "measurements.csv", robot)
     assert_equals_marginals(*calibrated(monkeypatch, robot, data, **options))
