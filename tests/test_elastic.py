@@ -205,12 +205,10 @@ def test_tensions_from_the_distribution_when_none_were_measured(reelax8):
     assert any("calibrated as inextensible" in w for w in result.warnings)
 
 
-@pytest.mark.xfail(strict=True, reason="σ understated with the tension distribution's tensions: pooled NEES/dim 1.63 over "
-                   "these 10 seeds (0.99 with the measured tensions of the same data); it passed only as a single seed "
-                   "under a one-sided bound, with a σ_b consider term the exact attachments do not have")
 def test_tensions_from_the_distribution_cover_the_truth(reelax8):
     """The truth covered over 10 seeds when the tensions are the tension distribution's at the tracker
-    poses (attachments and stiffness held exactly)."""
+    poses (attachments and stiffness held exactly): computed from the nominal anchors, they carry
+    those anchors' error, which the σ include (consider.distribution_term)."""
     truth = elastic(reelax8, STEEL, 10.0)
     out = []
     for seed in range(10):

@@ -10,7 +10,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ..model.blas import single_threaded_blas  # noqa: F401  (public here before; benchmarks patch it here)
-from ..uncertainty.consider import consider_covariance
+from ..uncertainty.consider import consider_covariance, distribution_term, solution_poses
 from ..uncertainty.covariance import Covariance
 from ..graph.factor_graph import Problem, build_graph, initial_values, poses_from_values, robot_from_values
 from ..uncertainty.identifiability import Identifiability, NotIdentifiable, unseen_targets
@@ -228,12 +228,13 @@ def calibrate(
     if "stiffness" in estimate and with_tensions.tensions is None:
         raise ProblemError("--estimate stiffness needs tensions: tau_1..tau_m columns in the measurements, or platform_mass "
                            "in the robot file for the tension distribution")
-    if with_tensions is not measurements:
+    distributed = with_tensions is not measurements  # the tension distribution's tensions: their model error is considered
+    if distributed:
         measurements = with_tensions
         ident, val = measurements.of_set(IDENTIFICATION), measurements.of_set(VALIDATION)
     with single_threaded_blas():
         return _calibrate(robot, measurements, ident, val, method, self_calibration, robust, estimate, scheme, max_iterations,
-                          warnings, tracker_frame == "estimate", references or {})
+                          warnings, tracker_frame == "estimate", references or {}, distributed)
 
 
 def cable_tensions(robot: Robot, measurements: Measurements, self_calibration: bool, warnings: list) -> Measurements:
@@ -273,8 +274,16 @@ def cable_tensions(robot: Robot, measurements: Measurements, self_calibration: b
     return replace(measurements, tensions=tensions)
 
 
+def with_distribution_term(problem: Problem, values, data, full, considered, lead: int = 0):
+    """(``full`` + consider.distribution_term, ``considered`` with its group): the model error of the
+    tension distribution's tensions in the σ, at the solution ``values``, from P_x ``data``."""
+    P, R = solution_poses(problem, values)
+    term, group = distribution_term(problem, robot_from_values(problem, values), P, R, data, lead)
+    return (full, considered) if group is None else (full + term, [*considered, group])
+
+
 def _calibrate(robot, measurements, ident, val, method, self_calibration, robust, estimate, scheme, max_iterations, warnings,
-               estimate_frame=False, references=None) -> Result:
+               estimate_frame=False, references=None, distributed=False) -> Result:
     refs = tuple((n, robot.references[n], np.asarray(m, float)) for n, m in (references or {}).items())
     problem, gauge_note = calibration_problem(robot, ident, method, self_calibration, estimate, estimate_frame, refs)
     if ident.target_points is not None and problem.poses_fixed:
@@ -308,6 +317,8 @@ def _calibrate(robot, measurements, ident, val, method, self_calibration, robust
         signs = np.r_[np.ones(6), problem.layout.signs]
         joint = joint_covariance(problem, final.graph, values) * np.outer(signs, signs)  # [W, parameters], user signs
         joint_full, considered = consider_covariance(problem, values, joint, lead=6)  # held parameters: in the tracker's frame
+        if distributed:
+            joint_full, considered = with_distribution_term(problem, values, joint, joint_full, considered, lead=6)
         J = base_frame_jacobian(problem, values)
         values, full, frame = to_base_frame(problem, values, joint_full)  # W's σ include the held parameters' too
         cov = J @ joint @ J.T if considered else full
@@ -315,6 +326,8 @@ def _calibrate(robot, measurements, ident, val, method, self_calibration, robust
         problem = replace(problem, measurements=in_base_frame(problem.measurements, frame))
     else:
         full, considered = consider_from_information(problem, final, values, cov)  # held parameters keep their uncertainty
+        if distributed:
+            full, considered = with_distribution_term(problem, values, cov, full, considered)
     chi2_value, dof = done.chi2, done.dof
     impossible = local_minimum_warning(chi2_value, dof, any(s.name.startswith("level start") for s in stages)) if done.stage.converged else []
     warnings += impossible or _chi2_warning(chi2_value, dof)

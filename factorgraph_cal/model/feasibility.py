@@ -253,3 +253,27 @@ def distributed_tensions(robot: Robot, P, R, ids=None) -> np.ndarray:
         raise NotWrenchFeasible(f"not wrench-feasible at {where}: no tensions in "
                                 f"[{robot.tension_min:g}, {robot.tension_max:g}] N balance the platform weight")
     return tau
+
+
+def tension_spread(robot: Robot, P, R) -> np.ndarray:
+    """How the tension distribution at the poses (P, R) (least_total_tensions, the tensions an elastic
+    calibration takes without tau columns) moves with the uncertainty of the geometry it is computed
+    from: per anchor and attachment coordinate j of ``robot`` with a stated σ_j > 0 (one per shared
+    point), (τ(θ + σ_j e_j) − τ(θ − σ_j e_j)) / 2, shape (K, m, q), q those coordinates in names order
+    (anchors, then attachments). These are the columns of G Σ_θ^½ (G = ∂τ/∂θ), a central difference
+    over ±1σ, so that a vertex the linear programme switches to within 1σ is counted."""
+    P, R = np.atleast_2d(P), np.reshape(R, (-1, 3, 3))
+    columns = []
+    for field, sigma in (("anchors", robot.uncertainty.anchor), ("attachments", robot.uncertainty.attachment)):
+        if not sigma:
+            continue
+        of, base = robot.shared_of(field), getattr(robot, field)
+        for j in robot.distinct(field):
+            for a in range(3):
+                step = np.zeros_like(base)
+                step[of == j, a] = sigma
+                plus = least_total_tensions(robot.with_parameters(**{field: base + step}), P, R)
+                minus = least_total_tensions(robot.with_parameters(**{field: base - step}), P, R)
+                columns.append(np.nan_to_num(0.5 * (plus - minus)))  # no tensions one σ away: that pose's column is left out
+    return np.stack(columns, axis=-1) if columns else np.zeros((len(P), robot.m, 0))
+

@@ -297,14 +297,21 @@ def model_sigmas(robot: Robot, rho, tensions, chords=None) -> np.ndarray:
     u = robot.uncertainty
     s = robot.stretch_factors(tensions)
     sigma_tau = u.tension or 0.0
-    d_tau = (np.asarray(rho, float) + robot.offsets) / robot.stiffness
-    if robot.catenary and sigma_tau > 0:
+    d_tau = -tension_derivative(robot, rho, tensions, chords) if sigma_tau > 0 else 0.0
+    return np.sqrt((s * u.cable_length) ** 2 + (d_tau * sigma_tau) ** 2)
+
+
+def tension_derivative(robot: Robot, rho, tensions, chords=None) -> np.ndarray:
+    """∂e/∂τ of each elastic cable residual e = L − (ρ + Δl)(1 + τ/EA): −(ρ + Δl)/EA (nominal Δl and
+    EA), shape of ``rho``; the catenary adds ∂c/∂τ over ``chords`` (…, m, 3), which it then needs."""
+    d = -(np.asarray(rho, float) + robot.offsets) / robot.stiffness
+    if robot.catenary:
         if chords is None:
             raise ValueError("the catenary's tension noise needs the cables' chords")
         from factors.catenary import sag_terms
 
-        d_tau = d_tau - sag_terms(chords, tensions, robot.cable_weights, robot.stiffness).d_tension
-    return np.sqrt((s * u.cable_length) ** 2 + (d_tau * sigma_tau) ** 2)
+        d = d + sag_terms(chords, tensions, robot.cable_weights, robot.stiffness).d_tension
+    return d
 
 
 def unwound_lengths(robot: Robot, P, R, tensions=None) -> np.ndarray:

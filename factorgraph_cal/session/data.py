@@ -45,6 +45,8 @@ class SessionData:
         """Their configuration ids."""
         self.ident: Measurements | None = None
         """The identification configurations stacked in arrival order (None before the first)."""
+        self.distributed: set[str] = set()
+        """The ids whose tensions the tension distribution gave (no tau columns): their σ carry its model error."""
 
     @property
     def measurements(self) -> Measurements | None:
@@ -68,6 +70,8 @@ class SessionData:
 
         said: list[str] = []
         out = cable_tensions(self.robot, meas, self.self_calibration, said)
+        if out is not meas:
+            self.distributed.update(meas.ids)
         self.warnings.extend(w for w in said if w not in self.warnings)
         return out
 

@@ -7,7 +7,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from ..uncertainty.consider import consider_at, held_groups
+from ..uncertainty.consider import consider_at, distribution_term, held_groups
 from ..graph.factor_graph import build_graph, condition_on_gauge, initial_values, pose_rows, robot_from_values
 from ..uncertainty.identifiability import Identifiability, analyse, determined
 from ..model.measurements import Measurements
@@ -62,14 +62,19 @@ def linearisation_point(graph: SessionGraph, ident: Measurements):
     return problem, robot_from_values(problem, estimate), P, R
 
 
-def covariance(graph: SessionGraph, ident: Measurements) -> np.ndarray:
+def covariance(graph: SessionGraph, ident: Measurements, distributed=frozenset()) -> np.ndarray:
     """Joint covariance of the parameters (user signs, gauge components zero), the stated σ of
     the parameters held at nominal included: the consider covariance of batch (consider.py), at
-    the current estimate and the poses of the configurations in the graph."""
+    the current estimate and the poses of the configurations in the graph; with the model error of
+    the tensions of the configurations ``distributed`` (ids) the tension distribution gave, as batch
+    (consider.distribution_term)."""
     C = data_covariance(graph)
-    if not held_groups(graph.template):
+    if not held_groups(graph.template) and not distributed:
         return C
-    return consider_at(*linearisation_point(graph, ident), C)[0]
+    problem, robot, P, R = linearisation_point(graph, ident)
+    out = consider_at(problem, robot, P, R, C)[0]
+    rows = np.array([i in distributed for i in problem.measurements.ids], bool)
+    return out + distribution_term(problem, robot, P, R, C, rows=rows)[0] if rows.any() else out
 
 
 def undetermined(graph: SessionGraph, ident: Measurements) -> Identifiability | None:
@@ -99,11 +104,11 @@ def undetermined(graph: SessionGraph, ident: Measurements) -> Identifiability | 
     return None if report.identifiable else report
 
 
-def sigmas(graph: SessionGraph, ident: Measurements) -> np.ndarray:
+def sigmas(graph: SessionGraph, ident: Measurements, distributed=frozenset()) -> np.ndarray:
     """σ of every parameter (gauge components 0), the held parameters' stated σ included (covariance).
     Each variable's marginal is computed first even then: GTSAM raises there on a singular system
     (SessionGraph.marginal_sigmas), and the session recovers."""
     s = graph.marginal_sigmas()
-    if held_groups(graph.template):
-        s = np.sqrt(np.clip(np.diag(covariance(graph, ident)), 0, None))
+    if held_groups(graph.template) or distributed:
+        s = np.sqrt(np.clip(np.diag(covariance(graph, ident, distributed)), 0, None))
     return s

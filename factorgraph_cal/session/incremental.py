@@ -257,7 +257,7 @@ class IncrementalCalibration:
     def covariance(self) -> np.ndarray:
         """Joint covariance of the parameters (user signs, gauge components zero), the stated σ of
         the parameters held at nominal included: the consider covariance of batch (session_estimate.covariance)."""
-        return session_estimate.covariance(self.graph, self.ident)
+        return session_estimate.covariance(self.graph, self.ident, self.data.distributed)
 
     @single_threaded
     def estimate(self) -> Estimate:
@@ -265,7 +265,7 @@ class IncrementalCalibration:
         for _ in range(2):  # a failure here re-bootstraps once; the fresh solve is then read
             if self.isam is None:
                 break
-            now = self.lifecycle.guarded(lambda: (self.current_robot(), session_estimate.sigmas(self.graph, self.ident)), "marginals")
+            now = self.lifecycle.guarded(lambda: (self.current_robot(), session_estimate.sigmas(self.graph, self.ident, self.data.distributed)), "marginals")
             if now is None:
                 continue  # the marginals failed: the engine recovered, read it again
             checked = self.lifecycle.guarded(lambda: (session_estimate.undetermined(self.graph, self.ident),), "identifiability")

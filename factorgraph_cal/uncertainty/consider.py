@@ -64,9 +64,10 @@ from .covariance import Considered
 from ..graph.layout import ANCHORS, ATTACHMENTS
 from ..graph.factor_graph import OFFSETS, RADII, STIFFNESS, TARGETS, ParameterGroup, Problem, elastic_sigmas, poses_from_values, robot_from_values
 # the pose-eliminated information, here as before (consider.information etc. are these functions)
-from .information import (cable_jacobian, information, names_index, pose_information, residual_information, target_information,
+from .information import (cable_blocks, cable_jacobian, information, names_index, pose_information, residual_information, target_information,
                           target_point_information, target_point_jacobian)
-from ..model.robot import Robot, catenary_sag, model_directions, rigid_motion_jacobian
+from ..model.feasibility import tension_spread
+from ..model.robot import Robot, attachment_points, catenary_sag, model_directions, rigid_motion_jacobian, tension_derivative
 
 CableJacobian = Callable[[Problem, Robot, np.ndarray, np.ndarray], np.ndarray]
 """(problem, robot at the solution, P (K, 3), R (K, 3, 3)) → ∂f_{k,i}/∂(cable i's parameters), (K, m, dim)."""
@@ -368,3 +369,56 @@ def consider_covariance(problem: Problem, values, covariance: np.ndarray, lead: 
         return with_frame_curvature(problem, covariance, lead, robot_from_values(problem, values).anchors), []
     P, R = solution_poses(problem, values)
     return consider_at(problem, robot_from_values(problem, values), P, R, covariance, lead)
+
+
+TENSION_DISTRIBUTION = "nominal geometry of the tension distribution"
+"""The Considered group of distribution_term: the nominal geometry the distributed tensions were computed from."""
+
+
+def distribution_term(problem: Problem, robot: Robot, P, R, covariance: np.ndarray, lead: int = 0,
+                      rows: np.ndarray | None = None) -> tuple[np.ndarray, Considered | None]:
+    """(the covariance the tension distribution's tensions add, its Considered) for elastic cables
+    calibrated without tau columns (solve.cable_tensions): those tensions were computed from the
+    nominal anchors and attachments, whose error δθ (stated σ) moves them by G δθ (G = ∂τ/∂θ), and
+    the estimate with them by ∂x̂/∂τ G δθ, ∂x̂/∂τ = −P_x Λxτ, Λxτ = Σ_k J_xᵀ W̃_k diag(∂e_k/∂τ_k) (the
+    information (1) of information.py with the poses eliminated). With B = −P_x Λxτ G Σ_θ^½
+    (feasibility.tension_spread's columns) the term is B Bᵀ; under χ² priors at those nominal values
+    the estimate moves with δθ through them too (A = P_x Σ_θ^-½ on their rows, already in P_x as
+    A Aᵀ), and the cross terms A Bᵀ + B Aᵀ are added. At the estimate ``robot`` and the poses (P, R)
+    of problem.measurements; ``covariance`` as consider_at's; ``rows``: the configurations whose
+    tensions the distribution gave (default: all; a session may mix them with measured ones). Not
+    included: the correlation with the consider term of held attachments whose σ > 0, estimated
+    targets' rows, and in self-calibration the move of the FK poses the tensions were computed at."""
+    spread = tension_spread(problem.robot, P, R)  # (K, m, q) at the nominal geometry, as the tensions were computed
+    if rows is not None:
+        spread[~np.asarray(rows, bool)] = 0.0
+    q = spread.shape[-1]
+    if not q:
+        return np.zeros_like(covariance), None
+    meas = problem.measurements
+    chords = attachment_points(robot, P, R) - robot.anchors if robot.catenary else None
+    Jt = tension_derivative(robot, meas.rho, meas.tensions, chords)  # ∂e/∂τ, (K, m)
+    estimated = [g for g in problem.layout.groups if g.per_cable]
+    parameters = [CABLE_PARAMETERS[g.name] for g in estimated]
+    index = problem.layout.indices()
+    L = np.zeros((len(problem.layout.names), q))
+    W, Jx = residual_information(problem, robot, P, R), cable_jacobian(problem, robot, P, R, parameters)
+    L[np.concatenate([index[g.name] for g in estimated])] = cable_blocks(  # Λxτ G Σ_θ^½, the q columns summed over the cables
+        W, Jx, Jt[..., None] * spread, names_index(parameters, robot.m, robot).ravel(), np.tile(np.arange(q), robot.m))
+    B = -covariance[:, lead:] @ L
+    u = problem.robot.uncertainty
+    groups = [(g, s) for g, s in ((ANCHORS, u.anchor), (ATTACHMENTS, u.attachment)) if s]
+    names = [n for g, _ in groups for i in problem.robot.distinct(g.robot_field) for n in g.names_of(i)]
+    sigmas = np.concatenate([np.full(3 * len(problem.robot.distinct(g.robot_field)), float(s)) for g, s in groups])
+    term = B @ B.T
+    if problem.method == "chi2":
+        layout_names = problem.layout.names
+        A = np.zeros_like(B)
+        for j, name in enumerate(names):
+            if name in layout_names:
+                A[:, j] = covariance[:, lead + layout_names.index(name)] / sigmas[j]
+        term += A @ B.T + B @ A.T
+    gauge = [lead + i for i in problem.layout.held_indices]
+    term[gauge, :] = 0.0
+    term[:, gauge] = 0.0
+    return term, Considered(TENSION_DISTRIBUTION, names, sigmas)
