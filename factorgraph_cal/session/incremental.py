@@ -247,14 +247,14 @@ class IncrementalCalibration:
     def covariance(self) -> np.ndarray:
         """Joint covariance of the parameters (user signs, gauge components zero), the stated σ of
         the parameters held at nominal included: the consider covariance of batch (session_estimate.covariance)."""
-        return session_estimate.covariance(self.graph, self.ident)
+        return session_estimate.covariance(self.graph, self.ident, self.data.distributed)
 
     def estimate(self) -> SessionEstimate:
         """The current state (parameters and σ once identifiable); never raises on numerical trouble."""
         for _ in range(2):  # a failure here re-bootstraps once; the fresh solve is then read
             if self.isam is None:
                 break
-            now = self.lifecycle.guarded(lambda: (self.current_robot(), session_estimate.sigmas(self.graph, self.ident)), "marginals")
+            now = self.lifecycle.guarded(lambda: (self.current_robot(), session_estimate.sigmas(self.graph, self.ident, self.data.distributed)), "marginals")
             if now is None:
                 continue  # the marginals failed: the engine recovered, read it again
             checked = self.lifecycle.guarded(lambda: (session_estimate.undetermined(self.graph, self.ident),), "identifiability")
