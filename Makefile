@@ -32,9 +32,9 @@ test: install
 docs: install
 	$(BIN)/python -m mkdocs build --strict
 
+# every benchmark (benchmarks/bench_*.py) beside its baseline; rewrites benchmarks/RESULTS.md
 bench: install
-	cd benchmarks && for b in bench_fk bench_calibrate bench_incremental bench_cli bench_service bench_plan bench_pulleys bench_trials bench_trials_heavy bench_global_minimum bench_screening bench_consider bench_elastic bench_catenary bench_targets bench_frame_consider bench_prediction; do \
-		../$(BIN)/python $$b.py || exit 1; done
+	$(BIN)/python benchmarks/results.py
 
 # regenerate the bundled dataset (seeded: the same files every time)
 data: install

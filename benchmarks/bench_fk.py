@@ -1,34 +1,42 @@
-"""Forward kinematics: the paper's Figure 2 table for every Jacobian variant, and 10,000 poses at once.
+"""Forward kinematics (`factorgraph-cal fk`): the paper's Figure 2 table for every Jacobian variant, beside
+the paper's own figures, and many poses solved at once.
 
-    python benchmarks/bench_fk.py [--poses 1000]
+    python benchmarks/bench_fk.py [--poses 300] [--batch 10000] [--repeats 3] [--smoke]
+
+FK_LS from the home pose to exact cable lengths of random wrench-feasible poses of data/reelax8.toml
+(±0.30 m, ±5°); Levenberg–Marquardt stops when the step is below TOLERANCE. Precision: median over
+poses of the largest |L_i(pose) − L_i|; time: median of single-pose solves (the Python call included).
 """
 from __future__ import annotations
 
-import argparse
-import statistics
+import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
 from factorgraph_cal.files.io import load_robot
+from factorgraph_cal.files.simulate import random_poses
 from factorgraph_cal.model.kinematics import JACOBIANS, forward_kinematics
 from factorgraph_cal.model.robot import cable_lengths, unwound_lengths
-from factorgraph_cal.files.simulate import random_poses
 
-from results import write_section
+from results import median_time, section, smoke_parser, table
 
 ROBOT = Path(__file__).resolve().parents[1] / "data" / "reelax8.toml"
 PAPER = {"finite-differences": ("2", "10e-7", "7 ms"), "first-order": ("8", "10e-5", "5 ms"),
          "second-order": ("5", "10e-6", "4 ms"), "exact": ("–", "–", "–")}
+"""Figure 2 of the paper (a C/GSL toolbox): iterations, precision, time per solve."""
 TOLERANCE = 1e-10  # stop when the step is below this (m, rad)
 
 
-def main():
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--poses", type=int, default=1000)
+def main(argv=None) -> str:
+    ap = smoke_parser(__doc__)
+    ap.add_argument("--poses", type=int, default=300)
     ap.add_argument("--batch", type=int, default=10_000)
-    args = ap.parse_args()
+    ap.add_argument("--repeats", type=int, default=3)
+    args = ap.parse_args(argv)
+    if args.smoke:
+        args.poses, args.batch, args.repeats = 3, 100, 1
     robot = load_robot(ROBOT)
     P, R = random_poses(robot, args.poses, np.random.default_rng(2012))
     rho = unwound_lengths(robot, P, R)
@@ -42,33 +50,20 @@ def main():
             forward_kinematics(robot, rho[k : k + 1], jacobian=jac, tolerance=TOLERANCE)
             times.append(time.perf_counter() - t0)
         pi, pp, pt = PAPER[jac]
-        rows.append(f"| {jac} | {np.median(batch.iterations):.0f} (max {batch.iterations.max()}) | {pi} | "
-                    f"{np.median(precision):.1e} m | {pp} | {statistics.median(times) * 1e3:.2f} ms | {pt} | "
-                    f"{int(batch.converged.sum())}/{args.poses} |")
+        rows.append([jac, f"{np.median(batch.iterations):.0f} (max {batch.iterations.max()})", pi, f"{np.median(precision):.1e} m",
+                     pp, f"{np.median(times) * 1e3:.2f} ms", pt, f"{int(batch.converged.sum())}/{args.poses}"])
     Pb, Rb = random_poses(robot, args.batch, np.random.default_rng(1))
-    rhob = unwound_lengths(robot, Pb, Rb)
-    walls = []
-    for _ in range(3):
-        t0 = time.perf_counter()
-        fk = forward_kinematics(robot, rhob)
-        walls.append(time.perf_counter() - t0)
-    err = np.abs(fk.positions - Pb).max()
+    wall, fk = median_time(lambda: forward_kinematics(robot, unwound_lengths(robot, Pb, Rb)), args.repeats)
     body = f"""
-FK_LS from the home pose (workspace centre, no rotation) to exact cable lengths of {args.poses} random
-wrench-feasible poses of `data/reelax8.toml` (±0.30 m, ±5°); Levenberg–Marquardt stops when the step
-is below {TOLERANCE:g}. Precision: median over poses of the largest |L_i(pose) − L_i|. Time: median of
-single-pose solves (Python call included). The paper's values (Figure 2, a C/GSL toolbox) beside ours.
+{args.poses} random poses, one solve at a time (ours) beside the paper's Figure 2 (a C/GSL toolbox).
 
-| Jacobian | iterations (ours) | paper | precision (ours) | paper | time per solve (ours) | paper | converged |
-|---|---|---|---|---|---|---|---|
-{chr(10).join(rows)}
+{table(["Jacobian", "iterations", "paper", "precision", "paper", "time per solve", "paper", "converged"], rows)}
 
-Batched: {args.batch} poses solved together (exact Jacobian) in a median of {statistics.median(walls):.2f} s
-over 3 runs (target: under 5 s); largest position error {err:.1e} m.
+Batched: {args.batch} poses solved together (exact Jacobian) in {wall:.2f} s (median of {args.repeats}; target under
+5 s); largest position error {np.abs(fk.positions - Pb).max():.1e} m.
 """
-    write_section("Forward kinematics (Figure 2)", body)
-    print(body)
+    return section("Forward kinematics (Figure 2)", __file__, argv if argv is not None else sys.argv[1:], body)
 
 
 if __name__ == "__main__":
-    main()
+    print(main())

@@ -1,24 +1,18 @@
-"""The service as users run it: `factorgraph-cal serve` in its own process, a real HTTP client on 127.0.0.1.
+"""The service as users run it (`factorgraph-cal serve` in its own process, an HTTP client on 127.0.0.1):
+restart to listening with a full store against an empty store, the first estimate after a restart, POST
+latency against the same update in process, and GET estimate.
 
-    python benchmarks/bench_service.py [--baseline COMMIT] [--repeats 3]
-    python benchmarks/bench_service.py --listen [--repeats 7] [--tree DIR]
+    python benchmarks/bench_service.py [--repeats 5] [--stored 2000] [--smoke]
 
-- Restart: a store written by the service with 2,000 configurations in 10 sessions (simulated
-  ReelAx8 data); the time from starting the process to its first answer (listening), and to the
-  first estimate of a session (its rebuild: one batch solve). Also the interpreter's
-  `import factorgraph_cal` alone, which the listening time includes.
-- Restart to listen (--listen alone): the same store against an empty one, starts alternated in
-  the same run.
-- POST latency: 1, 8 and 32 clients, each on its own new session, posting 40 configurations one
-  at a time; p50 and p95 over every POST.
-- GET estimate at 40, 500 and 2,000 configurations of one session: the first GET after new data
-  (refine: audit and polish) and the GETs after it with nothing new (median of 5).
-The baseline is the service at COMMIT (default: the commit before this work), extracted with
-`git archive` and run in the same way in the same run.
+Simulated ReelAx8 data (odr, default robust screening). Restart: a store written as the service writes
+it, holding --stored configurations in 10 sessions, and an empty store, the two starts alternated; from
+starting the process to its first answer (GET /sessions), and to the first estimate of a stored session
+(its rebuild). POST: clients each on their own new session, one configuration per POST; the baseline is
+`IncrementalCalibration.add` of the same configurations in this process. GET estimate: the first after
+new data (refine) and the median of 5 with nothing new.
 """
 from __future__ import annotations
 
-import argparse
 import os
 import shutil
 import socket
@@ -38,52 +32,45 @@ import tomli_w
 from factorgraph_cal.files.io import load_robot, measurements_to_frame, robot_to_dict
 from factorgraph_cal.files.simulate import simulate
 from factorgraph_cal.service.store import Store
+from factorgraph_cal.session.incremental import IncrementalCalibration
 
-from results import write_section
+from results import section, smoke_parser, table
 
 ROOT = Path(__file__).resolve().parents[1]
-BASELINE = "5e25916"  # the service before issue 12
 OPTIONS = {"method": "odr", "self_calibration": False, "robust": "welsch", "estimate": ["anchors", "offsets"]}
+LISTEN = (1.2, 1.5)
+"""Target: restart to listening with the store at most 1.2× the empty store's and under 1.5 s."""
 
 
-def dataset(n, seed):
+def dataset(n, seed=5):
+    """(robot TOML, rows as the service receives them, the Measurements, the nominal robot)."""
     robot = replace(load_robot(ROOT / "data" / "reelax8.toml"), platform_mass=None)
     data = simulate(robot, configs=n, validation=0, outliers=0, seed=seed)
     frame = measurements_to_frame(data.measurements)
     rows = [{k: (f"{v:.15g}" if isinstance(v, float) else str(v)) for k, v in r.items()} for r in frame.to_dict(orient="records")]
-    return tomli_w.dumps(robot_to_dict(data.nominal_robot)), rows
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    return tomli_w.dumps(robot_to_dict(data.nominal_robot)), rows, data.measurements, data.nominal_robot
 
 
 class Service:
-    """A serve process of this checkout, or of ``tree`` (an extracted older version)."""
+    """A `serve` process of this checkout on a free port."""
 
-    def __init__(self, db, tree: Path | None = None):
-        self.db, self.tree, self.port = db, tree, free_port()
-        self.url = f"http://127.0.0.1:{self.port}"
+    def __init__(self, db):
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            self.port = s.getsockname()[1]
+        self.db, self.url = db, f"http://127.0.0.1:{self.port}"
 
     def start(self) -> float:
-        """Start; returns the seconds until the first answer."""
-        env = dict(os.environ)
-        if self.tree is not None:
-            env["PYTHONPATH"] = str(self.tree)
-        t0 = time.perf_counter()
+        """Start; the seconds until the first answer."""
+        self.t0 = time.perf_counter()
         self.proc = subprocess.Popen([sys.executable, "-m", "factorgraph_cal.cli", "serve", "--port", str(self.port), "--db", str(self.db)],
-                                     cwd=self.tree or ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        self.t0 = t0
-        for _ in range(30_000):  # 300 s at most
+                                     cwd=ROOT, env=dict(os.environ, PYTHONPATH=str(ROOT)), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        while self.proc.poll() is None and time.perf_counter() - self.t0 < 300:
             try:
                 if httpx.get(self.url + "/sessions", timeout=0.5).status_code == 200:
-                    return time.perf_counter() - t0
+                    return time.perf_counter() - self.t0
             except httpx.HTTPError:
                 time.sleep(0.01)
-            if self.proc.poll() is not None:
-                raise RuntimeError("the service exited")
         raise RuntimeError("the service did not start")
 
     def stop(self):
@@ -91,187 +78,120 @@ class Service:
         self.proc.wait(30)
 
 
-def restart(db, tree, repeats, estimate=True):
-    """Median (listening, first estimate) over ``repeats`` starts on the same store."""
-    listen, first = [], []
-    for _ in range(repeats):
-        s = Service(db, tree)
-        listen.append(s.start())
-        if not estimate:
-            s.stop()
-            continue
-        sid = httpx.get(s.url + "/sessions", timeout=60).json()[0]["id"]
-        r = httpx.get(f"{s.url}/sessions/{sid}/estimate", timeout=300)
-        assert r.status_code == 200 and r.json()["identifiable"], r.text
-        first.append(time.perf_counter() - s.t0)
-        s.stop()
-    return statistics.median(listen), statistics.median(first) if first else None
-
-
-def post_latency(tree, clients, robot, rows, n=40):
-    with tempfile.TemporaryDirectory() as d:
-        s = Service(Path(d) / "store.sqlite", tree)
-        s.start()
-        latencies, errors = [], []
-
-        def client():
-            with httpx.Client(base_url=s.url, timeout=300) as c:
-                sid = c.post("/sessions", json={"robot": robot, **OPTIONS}).json()["id"]
-                for row in rows[:n]:
-                    t = time.perf_counter()
-                    r = c.post(f"/sessions/{sid}/configurations", json={"configurations": [row]})
-                    latencies.append(time.perf_counter() - t)
-                    if r.status_code != 200:
-                        errors.append(r.status_code)
-
-        threads = [threading.Thread(target=client) for _ in range(clients)]
-        for t in threads:
-            t.start()
-        for t in threads:
-            t.join()
-        s.stop()
-    return np.percentile(latencies, 50), np.percentile(latencies, 95), len(errors)
-
-
-def estimate_times(tree, robot, rows, sizes=(40, 500, 2000)):
-    out = {}
-    with tempfile.TemporaryDirectory() as d:
-        s = Service(Path(d) / "store.sqlite", tree)
-        s.start()
-        with httpx.Client(base_url=s.url, timeout=600) as c:
-            sid = c.post("/sessions", json={"robot": robot, **OPTIONS}).json()["id"]
-            done = 0
-            for n in sizes:
-                while done < n:
-                    step = min(100, n - done)
-                    assert c.post(f"/sessions/{sid}/configurations", json={"configurations": rows[done:done + step]}).status_code == 200
-                    done += step
-                times = []
-                for _ in range(6):
-                    t = time.perf_counter()
-                    assert c.get(f"/sessions/{sid}/estimate").status_code == 200
-                    times.append(time.perf_counter() - t)
-                out[n] = (times[0], statistics.median(times[1:]))
-        s.stop()
-    return out
-
-
-def import_time(repeats=3):
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        subprocess.run([sys.executable, "-c", "import factorgraph_cal"], check=True)
-        times.append(time.perf_counter() - t)
-    return statistics.median(times)
-
-
 def stored(path, robot, rows, sessions=10):
-    """A store of ``rows`` in ``sessions`` sessions, as the service writes it."""
     store = Store(path)
     per = len(rows) // sessions
     for k in range(sessions):
-        sid = f"s{k}"
-        store.add_session(sid, robot, OPTIONS, 1000)
-        store.add_configurations(sid, [{**r, "config": f"{sid}-{r['config']}"} for r in rows[per * k:per * (k + 1)]], 100_000)
+        store.add_session(f"s{k}", robot, OPTIONS, 1000)
+        store.add_configurations(f"s{k}", [{**r, "config": f"s{k}-{r['config']}"} for r in rows[per * k : per * (k + 1)]], 100_000)
     store.db.close()
 
 
-def restart_to_listen(repeats: int, tree: Path | None = None) -> None:
-    """From starting `serve` to its first answer (GET /sessions), on a store of 2,000 configurations
-    in 10 sessions and on an empty store, the two starts alternated in the same run (the machine's
-    load shared alike); the stored sessions' rebuild runs in the background after listening.
-    Target: with the store at most 1.2× the empty store's, and under 1.5 s."""
-    robot, rows = dataset(2000, seed=5)
-    base = Path(tempfile.mkdtemp(prefix="bench-listen-"))
-    try:
-        stored(base / "full.sqlite", robot, rows)
-        full, empty = [], []
-        for k in range(repeats):
-            for db, out in ((base / "full.sqlite", full), (base / f"empty{k}.sqlite", empty)):
-                s = Service(db, tree)
-                out.append(s.start())
-                s.stop()
-            print(f"start {k + 1}: 2,000 stored {full[-1]:.3f} s, empty {empty[-1]:.3f} s", flush=True)
-    finally:
-        shutil.rmtree(base, ignore_errors=True)
-    f, e = statistics.median(full), statistics.median(empty)
-    print(f"restart to listen, median of {repeats}: 2,000 stored {f:.3f} s, empty store {e:.3f} s, ratio {f / e:.2f} "
-          f"(target ≤ 1.2 and < 1.5 s: {'met' if f / e <= 1.2 and f < 1.5 else 'not met'})")
+def restart(robot, rows, repeats, base: Path):
+    stored(base / "full.sqlite", robot, rows)
+    full, empty, first = [], [], []
+    for k in range(repeats):
+        s = Service(base / "full.sqlite")
+        full.append(s.start())
+        sid = httpx.get(s.url + "/sessions", timeout=60).json()[0]["id"]
+        assert httpx.get(f"{s.url}/sessions/{sid}/estimate", timeout=300).status_code == 200
+        first.append(time.perf_counter() - s.t0)
+        s.stop()
+        s = Service(base / f"empty{k}.sqlite")
+        empty.append(s.start())
+        s.stop()
+    return statistics.median(full), statistics.median(empty), statistics.median(first)
 
 
-def main():
-    parser = argparse.ArgumentParser()
-    parser.add_argument("--baseline", default=BASELINE)
-    parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--listen", action="store_true", help="only the restart-to-listen measure (2,000 stored against an empty store, "
-                                                              "alternated in the same run); prints, writes nothing")
-    parser.add_argument("--tree", type=Path, help="with --listen: the checkout to run (default: this one)")
-    args = parser.parse_args()
-    if args.listen:
-        return restart_to_listen(args.repeats, args.tree)
-    robot, rows = dataset(2000, seed=5)
+def post_latency(s: Service, robot, rows, clients, n):
+    latencies = []
+
+    def client():
+        with httpx.Client(base_url=s.url, timeout=300) as c:
+            sid = c.post("/sessions", json={"robot": robot, **OPTIONS}).json()["id"]
+            for row in rows[:n]:
+                t = time.perf_counter()
+                assert c.post(f"/sessions/{sid}/configurations", json={"configurations": [row]}).status_code == 200
+                latencies.append(time.perf_counter() - t)
+
+    threads = [threading.Thread(target=client) for _ in range(clients)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    return np.percentile(latencies, 50), np.percentile(latencies, 95)
+
+
+def in_process(nominal, meas, n):
+    session, times = IncrementalCalibration(nominal, method="odr"), []
+    for k in range(n):
+        t = time.perf_counter()
+        session.add(meas.subset([k]))
+        times.append(time.perf_counter() - t)
+    return np.percentile(times, 50), np.percentile(times, 95)
+
+
+def estimates(s: Service, robot, rows, sizes):
+    out = []
+    with httpx.Client(base_url=s.url, timeout=600) as c:
+        sid, done = c.post("/sessions", json={"robot": robot, **OPTIONS}).json()["id"], 0
+        for n in sizes:
+            while done < n:
+                step = min(100, n - done)
+                assert c.post(f"/sessions/{sid}/configurations", json={"configurations": rows[done : done + step]}).status_code == 200
+                done += step
+            times = []
+            for _ in range(6):
+                t = time.perf_counter()
+                assert c.get(f"/sessions/{sid}/estimate").status_code == 200
+                times.append(time.perf_counter() - t)
+            out.append([n, f"{times[0]:.3f} s", f"{statistics.median(times[1:]) * 1e3:.1f} ms"])
+    return out
+
+
+def main(argv=None) -> str:
+    ap = smoke_parser(__doc__)
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--stored", type=int, default=2000)
+    ap.add_argument("--posts", type=int, default=40, help="POSTs per client")
+    ap.add_argument("--clients", type=int, nargs="+", default=[1, 8])
+    ap.add_argument("--estimate-sizes", type=int, nargs="+", default=[40, 500])
+    args = ap.parse_args(argv)
+    if args.smoke:
+        args.repeats, args.stored, args.posts, args.clients, args.estimate_sizes = 1, 20, 3, [1], [10]
+    robot, rows, meas, nominal = dataset(max(args.stored, *args.estimate_sizes))
     base = Path(tempfile.mkdtemp(prefix="bench-service-"))
     try:
-        tree = base / "baseline"
-        tree.mkdir()
-        archive = subprocess.run(["git", "-C", str(ROOT), "archive", args.baseline], check=True, capture_output=True).stdout
-        subprocess.run(["tar", "-x", "-C", str(tree)], input=archive, check=True)
-
-        db = base / "restart.sqlite"
-        stored(db, robot, rows)
-        imp = import_time()
-        print(f"import factorgraph_cal: {imp:.2f} s", flush=True)
-        new_restart = restart(db, None, args.repeats)
-        print("restart", new_restart, flush=True)
-        empty = restart(base / "empty.sqlite", None, args.repeats, estimate=False)[0]
-        print("empty store", empty, flush=True)
-        old_restart = restart(db, tree, 1)
-        print("baseline restart", old_restart, flush=True)
-
-        latency = {}
-        for n in (1, 8, 32):
-            latency[n] = (post_latency(None, n, robot, rows), post_latency(tree, n, robot, rows))
-            print("POST", n, latency[n], flush=True)
-        estimates = estimate_times(None, robot, rows), estimate_times(tree, robot, rows)
-        print("estimate", estimates, flush=True)
+        full, empty, first = restart(robot, rows[: args.stored], args.repeats, base)
+        i50, i95 = in_process(nominal, meas, args.posts)
+        post = [["in process: `IncrementalCalibration.add` (baseline)", f"{i50 * 1e3:.0f} ms", f"{i95 * 1e3:.0f} ms"]]
+        service = Service(base / "sessions.sqlite")
+        service.start()
+        try:
+            for clients in args.clients:
+                p50, p95 = post_latency(service, robot, rows, clients, args.posts)
+                post.append([f"{clients} client{'s' * (clients > 1)}, each on its own session", f"{p50 * 1e3:.0f} ms", f"{p95 * 1e3:.0f} ms"])
+            gets = estimates(service, robot, rows, args.estimate_sizes)
+        finally:
+            service.stop()
     finally:
         shutil.rmtree(base, ignore_errors=True)
+    met = "met" if full / empty <= LISTEN[0] and full < LISTEN[1] else "NOT met"
+    body = f"""
+Restart to listening, median of {args.repeats} alternated starts: {args.stored} configurations stored (10 sessions) {full:.2f} s, empty
+store {empty:.2f} s: **{full / empty:.2f}×**, {met} (target ≤ {LISTEN[0]:g}× and under {LISTEN[1]:g} s). First estimate of a stored
+session after the restart (its rebuild): {first:.2f} s from the start.
 
-    lines = [
-        "Restart on a store of 2,000 configurations in 10 sessions (simulated ReelAx8, odr), from starting the process:",
-        "",
-        "| | this version | baseline |",
-        "|---|---|---|",
-        f"| listening (first answer) | {new_restart[0]:.2f} s | {old_restart[0]:.2f} s |",
-        f"| first estimate of a session | {new_restart[1]:.2f} s | {old_restart[1]:.2f} s |",
-        f"| listening on an empty store | {empty:.2f} s | |",
-        "",
-        f"Of the listening time, a bare `python -c 'import factorgraph_cal'` takes {imp:.2f} s (its public API is "
-        "imported on first use); the service imports FastAPI at start and the engine only when a session is "
-        "rebuilt, which starts once the socket listens, so the stored configurations add nothing to the listening time. "
-        f"Medians of {args.repeats} starts (baseline: 1). Target: listening under 1 s, "
-        f"{'met' if new_restart[0] < 1 else 'not met as a whole process'}.",
-        "",
-        "POST of one configuration, each client on its own session (40 POSTs per client):",
-        "",
-        "| clients | p50 | p95 | errors | baseline p50 | baseline p95 | baseline errors |",
-        "|---|---|---|---|---|---|---|",
-    ]
-    for n, ((p50, p95, e), (b50, b95, be)) in latency.items():
-        lines.append(f"| {n} | {p50 * 1e3:.0f} ms | {p95 * 1e3:.0f} ms | {e} | {b50 * 1e3:.0f} ms | {b95 * 1e3:.0f} ms | {be} |")
-    lines += [
-        "",
-        "GET estimate of one session (first GET after new data; then the median of 5 GETs with nothing new):",
-        "",
-        "| configurations | first | nothing new | baseline first | baseline nothing new |",
-        "|---|---|---|---|---|",
-    ]
-    for n in estimates[0]:
-        (f, c), (bf, bc) = estimates[0][n], estimates[1][n]
-        lines.append(f"| {n} | {f:.3f} s | {c:.4f} s | {bf:.3f} s | {bc:.3f} s |")
-    lines += ["", f"Baseline: the service at commit {args.baseline}, run from `git archive` in the same run."]
-    write_section("Service: restart, POST latency, GET estimate", "\n".join(lines))
+POST of one configuration, {args.posts} per client:
+
+{table(["", "p50", "p95"], post)}
+
+GET estimate of one session:
+
+{table(["configurations", "first GET after new data", "nothing new (median of 5)"], gets)}
+"""
+    return section("Service: restart, POST, GET estimate", __file__, argv if argv is not None else sys.argv[1:], body)
 
 
 if __name__ == "__main__":
-    main()
+    print(main())
