@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -52,14 +53,14 @@ def main(argv=None) -> str:
         pi, pp, pt = PAPER[jac]
         rows.append([jac, f"{np.median(batch.iterations):.0f} (max {batch.iterations.max()})", pi, f"{np.median(precision):.1e} m",
                      pp, f"{np.median(times) * 1e3:.2f} ms", pt, f"{int(batch.converged.sum())}/{args.poses}"])
-    Pb, Rb = random_poses(robot, args.batch, np.random.default_rng(1))
+    Pb, Rb = random_poses(replace(robot, platform_mass=None), args.batch, np.random.default_rng(1))  # no feasibility LP: not timed
     wall, fk = median_time(lambda: forward_kinematics(robot, unwound_lengths(robot, Pb, Rb)), args.repeats)
     body = f"""
 {args.poses} random poses, one solve at a time (ours) beside the paper's Figure 2 (a C/GSL toolbox).
 
 {table(["Jacobian", "iterations", "paper", "precision", "paper", "time per solve", "paper", "converged"], rows)}
 
-Batched: {args.batch} poses solved together (exact Jacobian) in {wall:.2f} s (median of {args.repeats}; target under
+Batched: {args.batch} poses (not checked for wrench feasibility) solved together (exact Jacobian) in {wall:.2f} s (median of {args.repeats}; target under
 5 s); largest position error {np.abs(fk.positions - Pb).max():.1e} m.
 """
     return section("Forward kinematics (Figure 2)", __file__, argv if argv is not None else sys.argv[1:], body)

@@ -76,29 +76,31 @@ def main(argv=None) -> None:
     args = ap.parse_args(argv)
     chosen = args.only or BENCHMARKS
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-    parts, started = [], time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
-    for name in BENCHMARKS:
-        if name not in chosen:
-            parts.append(f"## bench_{name}.py\n\nNot measured in this run.\n")
-            continue
+    started = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
+    parts = {name: f"## bench_{name}.py\n\nNot measured in this run.\n" for name in BENCHMARKS}
+    for name in chosen:
         before, t0 = load(), time.perf_counter()
         print(f"bench_{name}.py (load {before})", file=sys.stderr, flush=True)
-        run = subprocess.run([sys.executable, str(HERE / f"bench_{name}.py"), *(["--smoke"] if args.smoke else [])], cwd=ROOT, stdout=subprocess.PIPE, text=True,
-                             env=dict(os.environ, PYTHONPATH=str(ROOT)))
+        run = subprocess.run([sys.executable, str(HERE / f"bench_{name}.py"), *(["--smoke"] if args.smoke else [])], cwd=ROOT,
+                             stdout=subprocess.PIPE, text=True, env=dict(os.environ, PYTHONPATH=str(ROOT)))
         if run.returncode != 0:
-            parts.append(f"## bench_{name}.py\n\nNot measured in this run (it failed with exit code {run.returncode}).\n")
-            continue
-        parts.append(run.stdout.strip() + f"\n\nLoad average before: {before}; after: {load()}; "
-                     f"{time.perf_counter() - t0:.0f} s.\n")
-    head = (f"# Benchmark results\n\nWritten by `make bench` (`python benchmarks/results.py`) on {started}: "
-            f"{platform.machine()}, {cores} cores, Python {platform.python_version()}; load average (1, 5, 15 min) at the "
-            f"end {load()}. The machine may be shared: every figure is compared with its baseline measured in the same "
-            "run, so read the ratios. Medians over the repeats stated; earlier figures are in git's history of this file.\n")
-    text = "\n".join([head, *parts])
-    args.out.write_text(text)
-    print(f"{args.out} written: {len(text)} characters (limit {LIMIT})", file=sys.stderr)
+            parts[name] = f"## bench_{name}.py\n\nNot measured in this run (it failed with exit code {run.returncode}).\n"
+        else:
+            parts[name] = (run.stdout.strip() + f"\n\nLoad average (1, 5, 15 min) before: {before}; after: {load()}; "
+                           f"{time.perf_counter() - t0:.0f} s.\n")
+        write(args.out, started, cores, parts)  # after each benchmark: an interrupted run keeps what it measured
+
+
+def write(out: Path, started: str, cores: int, parts: dict) -> None:
+    head = (f"# Benchmark results\n\nWritten by `make bench` (`python benchmarks/results.py`), run started {started}: "
+            f"{platform.machine()}, {cores} cores, Python {platform.python_version()}. The machine may be shared: every "
+            "figure is compared with its baseline measured in the same run, so read the ratios; each section gives the "
+            "load average around it. Medians over the repeats stated; earlier figures are in git's history of this file.\n")
+    text = "\n".join([head, *parts.values()])
+    out.write_text(text)
+    print(f"{out} written: {len(text)} characters (limit {LIMIT})", file=sys.stderr)
     if len(text) > LIMIT:
-        raise SystemExit(f"{args.out.name} is {len(text)} characters, over {LIMIT}: shorten the sections")
+        raise SystemExit(f"{out.name} is {len(text)} characters, over {LIMIT}: shorten the sections")
 
 
 if __name__ == "__main__":

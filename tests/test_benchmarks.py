@@ -29,6 +29,6 @@ def test_the_runner_rewrites_the_results(tmp_path):
     out = tmp_path / "RESULTS.md"
     results.main(["--smoke", "--only", "fk", "--out", str(out)])
     text = out.read_text()
-    assert text.startswith("# Benchmark results") and "## Forward kinematics" in text and "Load average before" in text
+    assert text.startswith("# Benchmark results") and "## Forward kinematics" in text and "Load average (1, 5, 15 min) before" in text
     assert text.count("Not measured in this run.") == len(results.BENCHMARKS) - 1
     assert len(text) <= results.LIMIT

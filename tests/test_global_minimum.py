@@ -1,7 +1,7 @@
 """Self-calibration that finds the global minimum (issue 11 §5): the level start, and the final
 least-squares solve from the screened solution.
 
-Few seeds here (the suite stays fast); benchmarks/bench_global_minimum.py runs 10 per case."""
+Few seeds here (the suite stays fast); benchmarks/bench_calibrate.py runs more."""
 from dataclasses import replace
 
 import numpy as np

@@ -507,7 +507,7 @@ def test_self_calibration_prediction_is_the_mean_over_seeds(reelax8, method, see
     """Self-calibration's gap of one seed (calibrate linearises at its estimate, σ away from the plan's
     robot: up to 5 % with WLS here, 2 % with χ²) is a first-order term in the estimate's error, of mean
     zero: over seeds of data at the plan's poses, the mean reported σ is the plan's to 1 % for every
-    parameter. benchmarks/bench_prediction.py over 800 seeds: within 0.2 % (WLS) and 0.03 % (χ²); WLS
+    parameter. benchmarks/bench_plan.py over 800 seeds: within 0.2 % (WLS) and 0.03 % (χ²); WLS
     needs about 40 seeds for 1 % (its per-seed gap is 2.8 % in the median), χ² 5."""
     from factorgraph_cal.paper.design_study import reported_covariances
 

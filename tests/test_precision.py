@@ -2,8 +2,8 @@
 
 ReelAx8 at 24 designed poses with its cable-length and tracker noise scaled down (test_plan.scaled_noise;
 the attachments, held at nominal with their stated 0.1 mm, are not scaled, so they dominate what is
-reported). Three defects made calibrate wrong or refuse here (benchmarks/RESULTS.md, "Numerical
-conditioning at µm encoders"):
+reported). Three defects made calibrate wrong or refuse here (benchmarks/RESULTS.md, calibration,
+µm sensors):
 
 - the gauge was priors of σ 1e-6 m on the held components, whose 1e-12 m² of rigid-motion variance the
   covariance kept (graph.condition_on_gauge); the consider term S = −P_x Λxc, with Λxc ~ σ_ρ⁻², then

@@ -13,7 +13,7 @@ where the priors allow them, instead of into the rotations. Its solution is only
 screening and the least-squares solve run from it without the rotation priors, so the answer is
 the data's own least-squares solution, and the platform rotates as far as the data say.
 
-Measured (benchmarks/bench_global_minimum.py, figures in benchmarks/RESULTS.md): on an IRMA8-like
+Measured (benchmarks/bench_calibrate.py, figures in benchmarks/RESULTS.md): on an IRMA8-like
 1 m robot without gross errors, WLS and χ² self-calibration reach the global minimum on 10 of 10
 seeds with the restart (20° rotations: still 10 of 10). Also tried, from FK_LS: a homotopy in the
 priors' σ (parameters released in five steps) reached 3 of 10, so the FK_LS rotations are the trap,
@@ -42,7 +42,7 @@ FREE = 1e3
 SCREEN_ROTATION_SIGMA = 0.05
 """σ of the rotation prior that holds each platform near level in the robust screening of a restart
 (rad, ≈ 3°). The least-squares solve after it runs without: the answer is the data's own. Measured
-on the IRMA8-like robot with 4 gross errors (benchmarks/bench_global_minimum.py): screened with the
+on the IRMA8-like robot with 4 gross errors (benchmarks/bench_calibrate.py): screened with the
 rotations free, the gross errors (15–60 mm against a 16 cm platform) drag the poses 30–90° off their
 truth, the robust solve settles there and flags 12–26 of the 34 configurations (χ² self-calibration
 reached the global minimum on 6 of 10 seeds). Held by this prior the poses stay within a few degrees

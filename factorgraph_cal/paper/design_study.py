@@ -54,7 +54,7 @@ def reported_covariances(truth: Robot, plan, seeds, offset_error: float = 0.05) 
     poses on ``truth``, one per seed, shape (len(seeds), p, p): per seed the readings with the
     sensors' noise (measure) and a nominal robot whose offsets are ±offset_error off (anchors at the
     truth), both drawn from default_rng(seed). Their mean against plan.covariance is what the
-    prediction claims (benchmarks/bench_prediction.py)."""
+    prediction claims (benchmarks/bench_plan.py)."""
     from ..calibration.solve import calibrate
 
     out = []

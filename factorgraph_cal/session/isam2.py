@@ -69,7 +69,7 @@ class SessionGraph:
 
     def use_qr(self, exc: BaseException) -> bool:
         """After iSAM2's Cholesky called the system indeterminate, switch the session to QR (slower: 1.5–2.3×
-        per update, bench_incremental), which factorises the ill-conditioned systems of µm sensors beside
+        per update, bench_session), which factorises the ill-conditioned systems of µm sensors beside
         cm priors that Cholesky cannot (χ² self-calibration at σ_ρ = 1 µm, tests/test_precision.py); True
         when it switched."""
         if self.factorization == "QR" or indeterminate_key(exc) is None:  # not GTSAM's indeterminate system

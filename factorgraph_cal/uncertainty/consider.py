@@ -51,7 +51,7 @@ term (½ |a − c| ω² ≈ 16 µm on ReelAx8) lands in directions that µm enco
 The reported covariance adds its second moment (with its mean: the mean squared error about the
 truth, which coverage and NEES test), so that P is the estimate's error in the anchors' coordinates to
 second order in the frame's rotation; per parameter it moves σ by a few 10⁻⁶ relative
-(benchmarks/RESULTS.md, "µm encoders, second round").
+(benchmarks/RESULTS.md, calibration, µm sensors).
 """
 from __future__ import annotations
 

@@ -36,7 +36,7 @@ second-order term, (JᵀJ)⁻¹ dJ[δ₁]ᵀ e with e the residual (the intrinsi
 the bundled WLS self-calibration it added 0.07 to a NEES excess of 4.8.
 
 The figure is the worst group's worst direction; above THRESHOLD the linear ellipsoid cannot be
-trusted (benchmarks/bench_nonlinearity.py: the figure against certify's coverage, pooled over seeds).
+trusted (benchmarks/bench_certify.py: the figure against certify's coverage, pooled over seeds).
 Not modelled: each Monte Carlo trial whitens by the covariance at its own estimate, which moves with
 it along the weak directions; the predicted coverage comes out a point or so optimistic.
 """
@@ -55,7 +55,7 @@ bundled WLS self-calibration the figure is 4.33 with 4, 4.38 with 6 (the widest 
 THRESHOLD = 1.0
 """The expected whitened second-order error² in the worst direction above which the design is
 flagged: the second-order error as large as the linear one there. Against certify's Monte Carlo on
-ReelAx8 (benchmarks/bench_nonlinearity.py, seeds pooled): the anchors' 95 % ellipsoid covered the
+ReelAx8 (benchmarks/bench_certify.py, seeds pooled): the anchors' 95 % ellipsoid covered the
 truth 86.4 % of the time over the WLS self-calibrations above it (44 and 60 configurations), 91.5 %
 below it (60–120 configurations: within certify's tolerance of 100 trials), χ² self-calibration
 and ODR (≤ 0.01) 92–100 %."""
