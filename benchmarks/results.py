@@ -88,10 +88,12 @@ def main(argv=None) -> None:
         else:
             parts[name] = (run.stdout.strip() + f"\n\nLoad average (1, 5, 15 min) before: {before}; after: {load()}; "
                            f"{time.perf_counter() - t0:.0f} s.\n")
-        write(args.out, started, cores, parts)  # after each benchmark: an interrupted run keeps what it measured
+        size = write(args.out, started, cores, parts)  # after each benchmark: an interrupted run keeps what it measured
+    if size > LIMIT:
+        raise SystemExit(f"{args.out.name} is {size} characters, over {LIMIT}: shorten the sections")
 
 
-def write(out: Path, started: str, cores: int, parts: dict) -> None:
+def write(out: Path, started: str, cores: int, parts: dict) -> int:
     head = (f"# Benchmark results\n\nWritten by `make bench` (`python benchmarks/results.py`), run started {started}: "
             f"{platform.machine()}, {cores} cores, Python {platform.python_version()}. The machine may be shared: every "
             "figure is compared with its baseline measured in the same run, so read the ratios; each section gives the "
@@ -99,8 +101,7 @@ def write(out: Path, started: str, cores: int, parts: dict) -> None:
     text = "\n".join([head, *parts.values()])
     out.write_text(text)
     print(f"{out} written: {len(text)} characters (limit {LIMIT})", file=sys.stderr)
-    if len(text) > LIMIT:
-        raise SystemExit(f"{out.name} is {len(text)} characters, over {LIMIT}: shorten the sections")
+    return len(text)
 
 
 if __name__ == "__main__":
