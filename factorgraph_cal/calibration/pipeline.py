@@ -576,11 +576,10 @@ def least_squares_first(problem: Problem, start: gtsam.Values, max_iterations: i
     the data passes the χ² test (after at most LS_FIRST_ITERATIONS, then run to convergence) and
     every configuration it flags (flag_outliers) passes the innovation test against the solution
     without them (the test solve_without applies), that answer is this solution, and the robust
-    solves (Huber warm-up, Welsch: 18–19 of the 24 LM iterations of the default path at 500–2,000
-    clean configurations) would only have confirmed it. Gross errors (15–60 mm, 150–600 σ of a cable)
-    fail the χ² test, and a smaller error that least squares flags but the innovation test rejects
-    sends the data to the screening too: data with outliers are screened exactly as before, after
-    this check (benchmarks/bench_screening.py: the same outliers and estimates on 70 datasets)."""
+    solves (a Huber warm-up, then Welsch) would only have confirmed it. Gross errors (15–60 mm,
+    150–600 σ of a cable) fail the χ² test, and a smaller error that least squares flags but the
+    innovation test rejects sends the data to the screening too: data with outliers are screened
+    exactly as they would be without this check."""
     from scipy.stats import chi2
 
     name = "least squares (outlier check before screening)"
