@@ -26,8 +26,8 @@ demo: install
 
 test: install
 	$(BIN)/lint-imports
-# ruff (pyproject.toml [tool.ruff]): remove the '#' before the next two lines once the tree is formatted
-#	$(BIN)/ruff check
+	$(BIN)/ruff check
+# once the tree is formatted (ruff format; then E501 in pyproject.toml): remove the '#'
 #	$(BIN)/ruff format --check
 	$(BIN)/python -m pytest -n auto
 

@@ -26,7 +26,6 @@ from factorgraph_cal.graph.lm import levenberg_marquardt, pulley_batch
 from factorgraph_cal.model.kinematics import forward_kinematics
 from factorgraph_cal.model.measurements import IDENTIFICATION
 from factorgraph_cal.model.robot import unwound_lengths
-
 from results import median_time, section, smoke_parser, table
 
 DATA = Path(__file__).resolve().parents[1] / "data"

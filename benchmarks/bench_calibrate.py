@@ -31,10 +31,10 @@ from pathlib import Path
 import gtsam
 import numpy as np
 import scipy.sparse as sp
-from scipy.stats import chi2
 from scipy.optimize import least_squares
 from scipy.sparse.linalg import splu
 from scipy.spatial.transform import Rotation
+from scipy.stats import chi2
 
 from factorgraph_cal.calibration.level_start import SCREEN_ROTATION_SIGMA, fit_self_calibration
 from factorgraph_cal.calibration.pipeline import choose_gauges, fit, initial_poses
@@ -47,10 +47,9 @@ from factorgraph_cal.graph.factor_graph import Problem, build_graph, initial_val
 from factorgraph_cal.graph.lm import lm_params
 from factorgraph_cal.model.blas import one_blas_thread
 from factorgraph_cal.model.measurements import IDENTIFICATION
-from factorgraph_cal.uncertainty.identifiability import NotIdentifiable
 from factorgraph_cal.model.robot import left_jacobian_so3, skew
 from factorgraph_cal.paper.design_study import measure
-
+from factorgraph_cal.uncertainty.identifiability import NotIdentifiable
 from results import median_time, section, smoke_parser, table, verdict
 
 ROBOT = Path(__file__).resolve().parents[1] / "data" / "reelax8.toml"

@@ -24,7 +24,6 @@ from factorgraph_cal.calibration.solve import calibrate
 from factorgraph_cal.files.io import load_robot
 from factorgraph_cal.files.simulate import simulate
 from factorgraph_cal.report.certify import certify
-
 from results import median_time, section, smoke_parser, table
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -20,7 +20,6 @@ from factorgraph_cal.files.io import load_robot
 from factorgraph_cal.files.simulate import random_poses
 from factorgraph_cal.model.kinematics import JACOBIANS, forward_kinematics
 from factorgraph_cal.model.robot import cable_lengths, unwound_lengths
-
 from results import median_time, section, smoke_parser, table
 
 ROBOT = Path(__file__).resolve().parents[1] / "data" / "reelax8.toml"

@@ -26,7 +26,6 @@ from factorgraph_cal.files.io import load_robot
 from factorgraph_cal.model.feasibility import sample_poses, wrench_feasible
 from factorgraph_cal.model.robot import is_wrench_feasible
 from factorgraph_cal.paper.design_study import reported_covariances
-
 from results import median_time, section, smoke_parser, table
 
 ROBOT = Path(__file__).resolve().parents[1] / "data" / "reelax8.toml"

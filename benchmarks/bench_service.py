@@ -33,7 +33,6 @@ from factorgraph_cal.files.io import load_robot, measurements_to_frame, robot_to
 from factorgraph_cal.files.simulate import simulate
 from factorgraph_cal.service.store import Store
 from factorgraph_cal.session.incremental import IncrementalCalibration
-
 from results import section, smoke_parser, table
 
 ROOT = Path(__file__).resolve().parents[1]

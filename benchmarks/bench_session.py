@@ -23,7 +23,6 @@ from factorgraph_cal.calibration.solve import calibrate
 from factorgraph_cal.files.io import load_robot
 from factorgraph_cal.files.simulate import simulate
 from factorgraph_cal.session.incremental import IncrementalCalibration
-
 from results import section, smoke_parser, table
 
 ROBOT = Path(__file__).resolve().parents[1] / "data" / "reelax8.toml"

@@ -6,7 +6,15 @@ import sys
 import time
 from pathlib import Path
 
-from .model.units import EXIT_BAD_INPUT, EXIT_BROKEN_PIPE, EXIT_DONE, EXIT_NOT_CERTIFIED, EXIT_NOT_CONVERGED, EXIT_NOT_IDENTIFIABLE, EXIT_REPORT_FAILED
+from .model.units import (
+    EXIT_BAD_INPUT,
+    EXIT_BROKEN_PIPE,
+    EXIT_DONE,
+    EXIT_NOT_CERTIFIED,
+    EXIT_NOT_CONVERGED,
+    EXIT_NOT_IDENTIFIABLE,
+    EXIT_REPORT_FAILED,
+)
 
 STARTED = time.perf_counter()
 """When the command line module was loaded: `plan` says its whole run from here (libraries, design, figures, files)."""
@@ -78,9 +86,9 @@ def _cmd_simulate(args) -> int:
 
 
 def _cmd_calibrate(args) -> int:
-    from .uncertainty.identifiability import NotIdentifiable
-    from .files.io import InputError, load_measurements, load_robot
     from .calibration.solve import ProblemError, calibrate
+    from .files.io import InputError, load_measurements, load_robot
+    from .uncertainty.identifiability import NotIdentifiable
 
     robot = load_robot(args.robot)
     meas = load_measurements(args.measurements, robot)
@@ -166,9 +174,9 @@ def _compare_cable_models(robot, meas, cable, linear_mass=None):
     """check-cables' test of the data: the inextensible, the elastic and (robot file's linear_mass, else
     an explicit --linear-mass) the catenary model calibrated on the same data, compared by AIC
     (cables.compare_cable_models), printed; None (said) where it cannot run."""
+    from .calibration.solve import ProblemError
     from .report.cables import compare_cable_models
     from .uncertainty.identifiability import NotIdentifiable
-    from .calibration.solve import ProblemError
 
     stiffness = None if robot.elastic else cable.axial_stiffness
     try:
@@ -195,9 +203,15 @@ def _cmd_check_cables(args) -> int:
 
     import numpy as np
 
-    from .report.cables import DEFAULT_LINEAR_MASS, CableProperties, cable_verdict, check_cables, figure_cables
     from .files.io import atomic_write, load_measurements, load_robot
     from .model.kinematics import forward_kinematics
+    from .report.cables import (
+        DEFAULT_LINEAR_MASS,
+        CableProperties,
+        cable_verdict,
+        check_cables,
+        figure_cables,
+    )
 
     robot = load_robot(args.robot)
     meas = load_measurements(args.measurements, robot)
@@ -328,11 +342,11 @@ def _cmd_backup(args) -> int:
 def _cmd_stream(args) -> int:
     import json
 
-    from .session.incremental import IncrementalCalibration
-    from .session.json_doc import estimate_json
+    from .calibration.solve import ProblemError
     from .files.io import InputError, load_robot
     from .files.rows import LineReader
-    from .calibration.solve import ProblemError
+    from .session.incremental import IncrementalCalibration
+    from .session.json_doc import estimate_json
 
     robot = load_robot(args.robot)
     estimate = estimate_groups(args.estimate)
@@ -383,8 +397,8 @@ def _next_poses(session, k: int) -> dict:
 
 def _cmd_plan(args) -> int:
     from .design.optimal import DesignError
-    from .files.io import load_measurements, load_robot
     from .design.plan import make_plan, summary_rows, write_plan
+    from .files.io import load_measurements, load_robot
 
     robot = load_robot(args.robot)
     existing = load_measurements(args.existing, robot) if args.existing else None
@@ -498,7 +512,8 @@ def _args_simulate(p):
 
 
 def _args_calibrate(p):
-    from .model.units import SCHEMES, TRACKER_FRAMES as FRAMES  # not solve's and tracker_frame's: parsing imports no GTSAM
+    from .model.units import SCHEMES  # not solve's and tracker_frame's: parsing imports no GTSAM
+    from .model.units import TRACKER_FRAMES as FRAMES
 
     p.add_argument("robot", help=ROBOT_HELP + "; its values are the nominal ones calibration starts from")
     p.add_argument("measurements", help=MEASUREMENTS_HELP)

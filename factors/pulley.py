@@ -46,7 +46,9 @@ def cable_paths(anchors, attachment_points, radii=None, axes=None):
         d = attachment_points - anchors
         L = np.sqrt((d * d).sum(axis=-1))
         return L, d / L[..., None], None
-    from factors.pulley_geometry import pulley_geometry  # the pulley model: imported here to keep `factors` free of a cycle
+    from factors.pulley_geometry import (
+        pulley_geometry,  # the pulley model: imported here to keep `factors` free of a cycle
+    )
 
     g = pulley_geometry(anchors, axes, radii, attachment_points)
     return g.lengths, g.directions, g.radius_derivative

@@ -8,9 +8,9 @@ import pytest
 from scipy.optimize import brentq
 
 from conftest import ROOT, run_cli
-from factorgraph_cal.report.cables import CableProperties, check_cables, elastic_catenary
 from factorgraph_cal.files.io import load_measurements, load_robot
 from factorgraph_cal.model.robot import GRAVITY
+from factorgraph_cal.report.cables import CableProperties, check_cables, elastic_catenary
 
 DATA = ROOT / "data" / "reelax8"
 INEXTENSIBLE = CableProperties(diameter=0.01, youngs_modulus=1e20, linear_mass=1 / GRAVITY)  # w = 1 N/m

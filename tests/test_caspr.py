@@ -47,7 +47,7 @@ def cables_file(tmp_path, anchors, attachments, name="robot_cables.xml", set_id=
 
 def bodies_file(tmp_path, q_initial="0 0 1.5 0 0 0", limits=' q_min="-1 -0.8 0.5 -0.2 -0.2 -0.3" q_max="1 0.8 2.5 0.2 0.2 0.3"',
                 mass="12.5", com="0 0 0", links=1, joint="SPATIAL_EULER_XYZ"):
-    link = "".join([f'<link_rigid num="{{n}}" name="platform">',
+    link = "".join(['<link_rigid num="{n}" name="platform">',
                     f'<joint type="{joint}" q_initial="{q_initial}"{limits}/>',
                     f"<physical><mass>{mass}</mass><com_location>{com}</com_location>",
                     "<end_location>0 0 0</end_location>",

@@ -7,13 +7,13 @@ import gtsam
 import numpy as np
 import pytest
 
-from factors.catenary import CatenaryError, sag_terms, solve_irvine
+from factorgraph_cal.calibration.solve import calibrate
+from factorgraph_cal.files.simulate import random_poses, simulate
 from factorgraph_cal.graph.factor_graph import elastic_sigmas
 from factorgraph_cal.model.kinematics import forward_kinematics
-from factorgraph_cal.model.robot import GRAVITY, calibration_residuals, catenary_sag, unwound_lengths
-from factorgraph_cal.files.simulate import random_poses, simulate
-from factorgraph_cal.calibration.solve import calibrate
+from factorgraph_cal.model.robot import calibration_residuals, catenary_sag, unwound_lengths
 from factors import cable_model_factor
+from factors.catenary import CatenaryError, sag_terms, solve_irvine
 from test_elastic import JUDGED, STEEL, elastic, factor_values, robust_batch
 from test_factors import check_jacobians
 from test_pulleys import assert_batch_is_the_graph, three_cables_with_wrap, with_pulleys
@@ -236,9 +236,8 @@ def test_check_cables_cli_and_the_report_carry_the_catenary(tmp_path):
     import json
 
     from conftest import run_cli
-
-    from factorgraph_cal.files.io import save_robot
     from factorgraph_cal.calibration.results import write_results
+    from factorgraph_cal.files.io import save_robot
 
     truth = catenary(cogiro(home=HOME))
     data = simulate(truth, configs=30, validation=6, outliers=0, seed=7, **SUSPENDED)

@@ -93,9 +93,9 @@ def test_every_argument_is_described_with_its_default():
 
 
 def test_choices_are_the_library_constants():
-    from factorgraph_cal.graph.factor_graph import KERNELS, METHODS
-    from factorgraph_cal.files.simulate import SAMPLINGS
     from factorgraph_cal.calibration.solve import SCHEMES
+    from factorgraph_cal.files.simulate import SAMPLINGS
+    from factorgraph_cal.graph.factor_graph import KERNELS, METHODS
 
     subs = _subparsers(cli.build_parser())
     for command in ("calibrate", "stream"):
@@ -107,8 +107,8 @@ def test_choices_are_the_library_constants():
 
 def test_tracker_frame_and_criterion_choices_are_the_library_constants():
     """They were literal tuples in cli.py (audit item 20)."""
-    from factorgraph_cal.design.optimal import CRITERIA
     from factorgraph_cal.calibration.tracker_frame import FRAMES
+    from factorgraph_cal.design.optimal import CRITERIA
 
     subs = _subparsers(cli.build_parser())
     assert {a.dest: a for a in subs["calibrate"]._actions}["tracker_frame"].choices is FRAMES
@@ -291,8 +291,8 @@ def test_a_broken_cables_json_is_one_line_naming_file_and_key(results_dir, tmp_p
 def test_cables_json_is_read_through_a_validating_loader(tmp_path, doc, message):
     import json
 
-    from factorgraph_cal.report.cables import CheckFile, load_check_file
     from factorgraph_cal.files.io import InputError
+    from factorgraph_cal.report.cables import CheckFile, load_check_file
 
     path = tmp_path / "cables.json"
     path.write_text(doc if isinstance(doc, str) else json.dumps(doc))

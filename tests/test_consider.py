@@ -11,14 +11,19 @@ import numpy as np
 import pytest
 
 from conftest import ROOT
-from factorgraph_cal.uncertainty import consider
-from factorgraph_cal.graph.factor_graph import ParameterGroup, Problem, build_graph, initial_values, parameter_information, robot_from_values
-from factorgraph_cal.files.io import load_measurements, load_robot
-from factorgraph_cal.model.measurements import IDENTIFICATION
 from factorgraph_cal.calibration.pipeline import choose_gauges, covariance
-from factorgraph_cal.graph.lm import levenberg_marquardt
-from factorgraph_cal.files.simulate import simulate
 from factorgraph_cal.calibration.solve import calibrate
+from factorgraph_cal.files.io import load_measurements, load_robot
+from factorgraph_cal.files.simulate import simulate
+from factorgraph_cal.graph.factor_graph import (
+    Problem,
+    build_graph,
+    initial_values,
+    parameter_information,
+    robot_from_values,
+)
+from factorgraph_cal.graph.lm import levenberg_marquardt
+from factorgraph_cal.uncertainty import consider
 from test_pulleys import with_pulleys
 from truth import assert_covers, assert_does_not_cover, coverage
 
@@ -39,9 +44,8 @@ def test_information_equals_gtsam(reelax8, method, self_calibration, model):
     parameter_information; χ² priors and the gauge's held diagonal are GTSAM's alone. Elastic cables
     (steel, 50 kg): each cable's propagated σ and the stretch factor on the offsets, as the factors have them;
     the catenary (a 2 kg/m rope over 5 cm pulleys): the sag term's gradient in the pose, anchor and attachment rows."""
-    from test_elastic import STEEL, elastic
-
     from test_catenary import catenary
+    from test_elastic import STEEL, elastic
 
     robot = {"eq1": reelax8, "pulleys": with_pulleys(reelax8, 0.05), "elastic": elastic(reelax8, STEEL, 50.0),
              "catenary": catenary(with_pulleys(reelax8, 0.05), linear_mass=2.0, mass=50.0)}[model]

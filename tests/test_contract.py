@@ -53,13 +53,12 @@ def test_the_schemas_rules_are_the_services():
     """The characters no configuration id may hold are Unicode's controls, format characters and
     line/paragraph separators of the BMP (as unicodedata lists them), and the groups a session may
     estimate are the calibration's."""
+    import re
     import unicodedata
 
-    from factorgraph_cal.files.limits import CONFIG_ID_FORBIDDEN
     from factorgraph_cal.calibration.pipeline import ESTIMATES
+    from factorgraph_cal.files.limits import CONFIG_ID_FORBIDDEN
     from factorgraph_cal.service.app import ESTIMATES as SERVED
-
-    import re
 
     forbidden = re.compile(f"[{CONFIG_ID_FORBIDDEN}]")
     listed = {c for c in range(0x10000) if not 0xD800 <= c <= 0xDFFF and forbidden.match(chr(c))}

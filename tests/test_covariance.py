@@ -10,12 +10,18 @@ import gtsam
 import numpy as np
 import pytest
 
+from factorgraph_cal.calibration.pipeline import choose_gauges, initial_poses
+from factorgraph_cal.files.simulate import simulate
+from factorgraph_cal.graph.factor_graph import (
+    FRAME_KEY,
+    Problem,
+    build_graph,
+    condition_on_gauge,
+    initial_values,
+)
+from factorgraph_cal.graph.lm import backend_for, levenberg_marquardt
 from factorgraph_cal.uncertainty import information
 from factorgraph_cal.uncertainty.covariance import parameter_covariance
-from factorgraph_cal.graph.factor_graph import FRAME_KEY, Problem, build_graph, condition_on_gauge, initial_values
-from factorgraph_cal.calibration.pipeline import choose_gauges, initial_poses
-from factorgraph_cal.graph.lm import backend_for, levenberg_marquardt
-from factorgraph_cal.files.simulate import simulate
 from test_pulleys import with_pulleys
 
 METHODS = [("odr", False), ("wls", False), ("chi2", False), ("wls", True), ("chi2", True)]
@@ -147,8 +153,8 @@ def test_consider_covariance_is_considers(reelax8, method, self_calibration):
     """With the attachments held at σ = 1 mm (a consider term larger than P_x): the covariance
     calibrate reports (pipeline.covariance, then the consider term) is consider.consider_covariance
     on Marginals' P_x."""
-    from factorgraph_cal.uncertainty import consider
     from factorgraph_cal.calibration.pipeline import covariance
+    from factorgraph_cal.uncertainty import consider
 
     robot = replace(reelax8, uncertainty=replace(reelax8.uncertainty, attachment=1e-3))
     problem, cg, values = solved(robot, method, self_calibration, configs=30)
@@ -270,7 +276,6 @@ def test_eliminated_identifiability_names_what_is_not_identifiable(reelax8):
 def test_bundled_calibration_equals_marginals(monkeypatch, options):
     """The bundled ReelAx8 calibration (data/reelax8), as the CLI runs it: its final covariance is Marginals'."""
     from conftest import ROOT
-
     from factorgraph_cal.files.io import load_measurements, load_robot
 
     robot = load_robot(ROOT / "data" / "reelax8" / "robot.toml")

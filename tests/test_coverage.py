@@ -3,10 +3,10 @@ import numpy as np
 import pytest
 
 from conftest import REELAX8
-from factorgraph_cal.graph.gauge import in_gauge_frame
+from factorgraph_cal.calibration.solve import calibrate
 from factorgraph_cal.files.io import load_robot
 from factorgraph_cal.files.simulate import simulate
-from factorgraph_cal.calibration.solve import calibrate
+from factorgraph_cal.graph.gauge import in_gauge_frame
 
 DATASETS = 20
 Z95 = 1.959964

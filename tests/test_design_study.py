@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from conftest import ROOT
-from factorgraph_cal.paper.design_study import ROWS_FILE, WORKSPACES, design_text, rows_from_json, run_seed
 from factorgraph_cal.files.io import load_truth
+from factorgraph_cal.paper.design_study import ROWS_FILE, WORKSPACES, design_text, rows_from_json, run_seed
 from factorgraph_cal.paper.tables import FOLDERS, PAPER
 
 PAPER_DIR = ROOT / "reports" / "paper"

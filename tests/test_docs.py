@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 import markdown  # Python-Markdown, which mkdocs (a test extra) renders with
+
 from conftest import ROOT
 from doc_pages import PAGES
 

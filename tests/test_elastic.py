@@ -7,16 +7,28 @@ import gtsam
 import numpy as np
 import pytest
 
-from factorgraph_cal.graph.factor_graph import RADII, STIFFNESS, Problem, build_graph, elastic_sigmas, initial_values
-from factorgraph_cal.graph.layout import ParameterLayout
+from factorgraph_cal.calibration.solve import ProblemError, calibrate
 from factorgraph_cal.files.io import InputError, load_measurements, measurements_to_frame, save_measurements
+from factorgraph_cal.files.simulate import random_poses, simulate
+from factorgraph_cal.graph.factor_graph import (
+    RADII,
+    STIFFNESS,
+    Problem,
+    build_graph,
+    elastic_sigmas,
+    initial_values,
+)
+from factorgraph_cal.graph.layout import ParameterLayout
 from factorgraph_cal.model.kinematics import forward_kinematics
 from factorgraph_cal.model.robot import cable_lengths, unwound_lengths
-from factorgraph_cal.files.simulate import random_poses, simulate
-from factorgraph_cal.calibration.solve import ProblemError, calibrate
 from factors import cable_model_factor, offset_value
 from test_factors import check_jacobians
-from test_pulleys import assert_batch_is_the_graph, assert_session_matches_batch, three_cables_with_wrap, with_pulleys
+from test_pulleys import (
+    assert_batch_is_the_graph,
+    assert_session_matches_batch,
+    three_cables_with_wrap,
+    with_pulleys,
+)
 from truth import assert_covers, assert_does_not_cover, coverage
 
 STEEL, DYNEEMA = 9e4, 3e5  # N: EA of the issue's steel and Dyneema cables
@@ -331,8 +343,8 @@ def test_elastic_calibration_is_certified(reelax8, tmp_path):
     """certify's Monte Carlo simulates elastic cables under the same tensions (measured afresh with
     σ_τ) and passes on consistent elastic data. The stiffness is held with its stated 5 % σ: each
     trial draws it from that σ, and the consider covariance carries it (issue 11 §3)."""
-    from factorgraph_cal.report.certify import certify
     from factorgraph_cal.calibration.results import write_results
+    from factorgraph_cal.report.certify import certify
 
     truth = elastic(reelax8, STEEL, 10.0)
     data = simulate(truth, configs=50, validation=10, outliers=0, seed=5)
@@ -346,8 +358,8 @@ def test_check_cables_chooses_the_model_the_data_support(reelax8, tmp_path):
     """check-cables calibrates with each cable model and recommends the lower AIC: the elastic model
     on elastic data, the inextensible one on inextensible data (the same robot, poses and tensions);
     results.json records the model calibrated with."""
-    from factorgraph_cal.report.cables import compare_cable_models
     from factorgraph_cal.calibration.results import load_results, write_results
+    from factorgraph_cal.report.cables import compare_cable_models
 
     truth = elastic(reelax8, STEEL, 10.0)
     stretched = simulate(truth, configs=40, validation=8, outliers=0, seed=6)
@@ -365,7 +377,6 @@ def test_report_verdict_table_carries_the_cable_model(reelax8, tmp_path):
     """check-cables --out prints and writes its recommendation (cables.json); the report's verdict
     table carries it beside the model the calibration used."""
     from conftest import run_cli
-
     from factorgraph_cal.calibration.results import write_results
 
     truth = elastic(reelax8, STEEL, 10.0)

@@ -5,8 +5,8 @@ import subprocess
 import sys
 
 import numpy as np
-from conftest import ROOT, run_cli
 
+from conftest import ROOT, run_cli
 from factorgraph_cal.calibration.results import load_results
 from factorgraph_cal.calibration.solve import Result
 from factorgraph_cal.files.io import load_robot

@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 
 from conftest import ROOT
-from factorgraph_cal.files.io import load_measurements, load_robot
 from factorgraph_cal.calibration.results import load_results, write_results
 from factorgraph_cal.calibration.solve import calibrate
+from factorgraph_cal.files.io import load_measurements, load_robot
 
 DATA = ROOT / "data" / "reelax8"
 

@@ -8,18 +8,27 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
-from factorgraph_cal.graph.factor_graph import Problem, build_graph, initial_values, poses_from_values
-from factorgraph_cal.uncertainty.identifiability import NotIdentifiable
-from factorgraph_cal.files.io import load_robot
-from factorgraph_cal.model.kinematics import physical_position
-from factorgraph_cal.calibration.level_start import fit_self_calibration, level_start
-from factorgraph_cal.model.measurements import IDENTIFICATION
-from factorgraph_cal.calibration.pipeline import choose_gauges, fit, initial_poses, optimise, screen, solve_without, subset_values
-from factorgraph_cal.files.simulate import simulate
-from factorgraph_cal.calibration.solve import calibrate
-
 from conftest import ROOT, ring_robot
-from test_suspended import HOME as SUSPENDED_HOME, TOP as SUSPENDED_TOP, cogiro
+from factorgraph_cal.calibration.level_start import fit_self_calibration, level_start
+from factorgraph_cal.calibration.pipeline import (
+    choose_gauges,
+    fit,
+    initial_poses,
+    optimise,
+    screen,
+    solve_without,
+    subset_values,
+)
+from factorgraph_cal.calibration.solve import calibrate
+from factorgraph_cal.files.io import load_robot
+from factorgraph_cal.files.simulate import simulate
+from factorgraph_cal.graph.factor_graph import Problem, build_graph, initial_values, poses_from_values
+from factorgraph_cal.model.kinematics import physical_position
+from factorgraph_cal.model.measurements import IDENTIFICATION
+from factorgraph_cal.uncertainty.identifiability import NotIdentifiable
+from test_suspended import HOME as SUSPENDED_HOME
+from test_suspended import TOP as SUSPENDED_TOP
+from test_suspended import cogiro
 
 IRMA8 = ROOT / "data" / "irma8like.toml"
 IRMA8_POSES = dict(workspace=(0.2, 0.2, 0.2), rotation_deg=6.5)

@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 
 from conftest import ROOT
-from factorgraph_cal.session.incremental import IncrementalCalibration
-from factorgraph_cal.files.io import load_measurements, load_robot
 from factorgraph_cal.calibration.solve import ProblemError, calibrate
+from factorgraph_cal.files.io import load_measurements, load_robot
+from factorgraph_cal.session.incremental import IncrementalCalibration
 from factorgraph_cal.session.json_doc import estimate_json
 
 DATA = ROOT / "data" / "reelax8"
@@ -86,9 +86,8 @@ def test_a_sessions_steps_run_on_one_blas_thread(data, monkeypatch, capsys):
 
     from threadpoolctl import threadpool_info
 
-    from factorgraph_cal import cli
-
     import factorgraph_cal.session.estimate as session_estimate
+    from factorgraph_cal import cli
 
     seen = []
     check = session_estimate.determined

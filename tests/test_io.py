@@ -5,7 +5,11 @@ import pytest
 
 from conftest import REELAX8, run_cli
 from factorgraph_cal.files.io import (
-    InputError, load_measurements, load_robot, save_robot, save_measurements,
+    InputError,
+    load_measurements,
+    load_robot,
+    save_measurements,
+    save_robot,
 )
 from factorgraph_cal.files.simulate import simulate
 
@@ -168,7 +172,13 @@ def test_known_robot_keys_cover_what_the_tool_writes(tmp_path, reelax8):
 
     import numpy as np
 
-    from factorgraph_cal.files.io import REQUIRED_CABLE_KEYS, ROBOT_KEYS, load_robot, robot_to_dict, save_robot
+    from factorgraph_cal.files.io import (
+        REQUIRED_CABLE_KEYS,
+        ROBOT_KEYS,
+        load_robot,
+        robot_to_dict,
+        save_robot,
+    )
     from factorgraph_cal.model.robot import Uncertainty, Workspace
 
     doc = robot_to_dict(reelax8)

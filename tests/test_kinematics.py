@@ -2,9 +2,9 @@ import numpy as np
 import pytest
 
 from conftest import ring_robot
+from factorgraph_cal.files.simulate import random_poses
 from factorgraph_cal.model.kinematics import JACOBIANS, forward_kinematics, forward_kinematics_nr
 from factorgraph_cal.model.robot import unwound_lengths
-from factorgraph_cal.files.simulate import random_poses
 
 
 @pytest.fixture(scope="module")

@@ -7,17 +7,31 @@ import pytest
 from scipy.stats import chi2
 
 from conftest import ROOT
+from factorgraph_cal.calibration.pipeline import (
+    choose_gauges,
+    initial_poses,
+    raise_if_unidentifiable,
+    screen,
+    solve_without,
+)
+from factorgraph_cal.calibration.solve import calibrate
+from factorgraph_cal.files.io import load_robot
+from factorgraph_cal.files.simulate import simulate
+from factorgraph_cal.graph.factor_graph import (
+    OFFSETS,
+    Problem,
+    anchor_key,
+    attachment_key,
+    build_graph,
+    initial_values,
+    kernel_threshold,
+    offset_key,
+    parameter_group,
+)
 from factorgraph_cal.graph.gauge import choose_gauge
 from factorgraph_cal.graph.layout import ANCHORS, ATTACHMENTS, ParameterLayout
-from factorgraph_cal.graph.factor_graph import OFFSETS, Problem, anchor_key, attachment_key, build_graph, initial_values, kernel_threshold, offset_key, parameter_group
-from factorgraph_cal.uncertainty.identifiability import NotIdentifiable
-from factorgraph_cal.files.io import load_robot
-from factorgraph_cal.calibration.pipeline import (
-    choose_gauges, flag_outliers, initial_poses, raise_if_unidentifiable, screen, solve_without,
-)
-from factorgraph_cal.files.simulate import simulate
-from factorgraph_cal.calibration.solve import calibrate
 from factorgraph_cal.model.blas import one_blas_thread
+from factorgraph_cal.uncertainty.identifiability import NotIdentifiable
 
 ROBOT = ROOT / "data" / "reelax8.toml"
 
@@ -176,9 +190,10 @@ def test_initial_values_and_robot_from_values_are_inverse(data):
 def test_the_gtsam_free_layout_is_the_graph_s():
     """layout.py (read without GTSAM: results.json, the report) holds the factors' sign convention and
     GTSAM's keys, and graph.py re-exports it."""
-    from factors import offset_value
-    from factorgraph_cal.graph import factor_graph as graph, layout
+    from factorgraph_cal.graph import factor_graph as graph
+    from factorgraph_cal.graph import layout
     from factorgraph_cal.model import units
+    from factors import offset_value
 
     assert layout.OFFSETS.sign == offset_value(1.0) == layout.OFFSET_SIGN
     assert graph.ParameterLayout is layout.ParameterLayout and graph.GROUPS is layout.GROUPS and graph.METHODS is units.METHODS

@@ -10,9 +10,9 @@ import pytest
 from scipy.stats import chi2
 
 from conftest import ROOT
+from factorgraph_cal.calibration.solve import calibrate
 from factorgraph_cal.files.io import load_measurements, load_robot
 from factorgraph_cal.files.simulate import simulate
-from factorgraph_cal.calibration.solve import calibrate
 from factorgraph_cal.model.units import EXIT_NOT_CONVERGED
 
 DATA = ROOT / "data" / "reelax8"

@@ -4,12 +4,12 @@ import httpx
 import numpy as np
 import pytest
 
-from factorgraph_cal.session.incremental import IncrementalCalibration
+from factorgraph_cal.design.plan import next_best
 from factorgraph_cal.files.io import load_measurements, load_robot
 from factorgraph_cal.model.robot import is_wrench_feasible, unwound_lengths
+from factorgraph_cal.session.incremental import IncrementalCalibration
 from factorgraph_cal.session.json_doc import estimate_json
 from servers import DATA, ROBOT_TEXT, ROWS, Server
-from factorgraph_cal.design.plan import next_best
 
 CANDIDATES = 800
 

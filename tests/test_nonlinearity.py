@@ -8,19 +8,19 @@ import numpy as np
 import pytest
 
 from conftest import REELAX8, ROOT, run_cli
-from factorgraph_cal.report.certify import Certificate, Check, coverage_cause
-from factorgraph_cal.graph.factor_graph import build_graph, initial_values
-from factorgraph_cal.files.io import load_measurements, load_robot
 from factorgraph_cal.calibration.level_start import fit_self_calibration
-from factorgraph_cal.model.measurements import IDENTIFICATION
-from factorgraph_cal.uncertainty.nonlinearity import THRESHOLD, LinearSystem, measure
 from factorgraph_cal.calibration.pipeline import calibration_problem, covariance
-from factorgraph_cal.graph.lm import lm_params
-from factorgraph_cal.report.report import verdicts
 from factorgraph_cal.calibration.results import load_results
-from factorgraph_cal.files.simulate import simulate
 from factorgraph_cal.calibration.solve import calibrate
 from factorgraph_cal.calibration.tracker_frame import start_poses
+from factorgraph_cal.files.io import load_measurements, load_robot
+from factorgraph_cal.files.simulate import simulate
+from factorgraph_cal.graph.factor_graph import build_graph, initial_values
+from factorgraph_cal.graph.lm import lm_params
+from factorgraph_cal.model.measurements import IDENTIFICATION
+from factorgraph_cal.report.certify import Certificate, Check, coverage_cause
+from factorgraph_cal.report.report import verdicts
+from factorgraph_cal.uncertainty.nonlinearity import THRESHOLD, LinearSystem, measure
 
 DATA = ROOT / "data" / "reelax8"
 WARNING = "the σ reported are linear; this design would not certify"

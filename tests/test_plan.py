@@ -8,20 +8,38 @@ import numpy as np
 import pytest
 
 from conftest import REELAX8, ring_robot, run_cli
-from factorgraph_cal.cli import main
-from factorgraph_cal.design.optimal import DesignError, design_problem, information_factors, predicted_covariance, prior_information
-from factorgraph_cal.paper.design_study import measure, with_validation
-from factorgraph_cal.model.feasibility import cable_clearances, check_poses, inside_frame, sample_poses, segment_distances, wrench_feasible
-from factorgraph_cal.graph.factor_graph import build_graph, initial_values, parameter_information
-from factorgraph_cal.session.incremental import IncrementalCalibration
-from factorgraph_cal.files.io import load_measurements, save_measurements, save_robot
-from factorgraph_cal.model.measurements import IDENTIFICATION, Measurements
-from factorgraph_cal.design.plan import (
-    MEASURED_DISTANCE, make_plan, next_best, platform_radius, pose_distances, visiting_order,
-)
-from factorgraph_cal.model.robot import Robot, Uncertainty, is_wrench_feasible, unwound_lengths
-from factorgraph_cal.files.simulate import perturb, simulate
 from factorgraph_cal.calibration.solve import calibrate
+from factorgraph_cal.cli import main
+from factorgraph_cal.design.optimal import (
+    DesignError,
+    design_problem,
+    information_factors,
+    predicted_covariance,
+    prior_information,
+)
+from factorgraph_cal.design.plan import (
+    MEASURED_DISTANCE,
+    make_plan,
+    next_best,
+    platform_radius,
+    pose_distances,
+    visiting_order,
+)
+from factorgraph_cal.files.io import save_measurements, save_robot
+from factorgraph_cal.files.simulate import simulate
+from factorgraph_cal.graph.factor_graph import build_graph, initial_values, parameter_information
+from factorgraph_cal.model.feasibility import (
+    cable_clearances,
+    check_poses,
+    inside_frame,
+    sample_poses,
+    segment_distances,
+    wrench_feasible,
+)
+from factorgraph_cal.model.measurements import IDENTIFICATION, Measurements
+from factorgraph_cal.model.robot import Robot, Uncertainty, is_wrench_feasible, unwound_lengths
+from factorgraph_cal.paper.design_study import measure
+from factorgraph_cal.session.incremental import IncrementalCalibration
 
 
 def gantry8() -> Robot:
@@ -341,10 +359,9 @@ def test_next_best_for_a_session_that_estimates_more(reelax8, case):
     reports once that pose is measured (exact reading, both polished). Stiffness to 1 %: the session's
     factors weigh the tension noise with the nominal EA (graph.elastic_sigmas), the prediction with the
     current estimate, 25 % off nominal here (0.5 %; 0.15 % with EA 8 % off)."""
+    from factorgraph_cal.model.feasibility import distributed_tensions
     from test_elastic import STEEL, elastic
     from test_pulleys import with_pulleys
-
-    from factorgraph_cal.model.feasibility import distributed_tensions
 
     u = reelax8.uncertainty
     truth = {"attachments": replace(reelax8, uncertainty=replace(u, attachment=1e-3)),
@@ -392,9 +409,8 @@ def test_next_best_for_a_session_that_reads_target_points():
 def test_feasibility_follows_the_cables_off_their_pulleys(reelax8):
     """With pulleys a cable runs from where it leaves its pulley, not from the entry point: the
     clearance is that of the straight parts A_i B_i (pulleys.py), the frame check that of B_i."""
-    from test_pulleys import ideal, with_pulleys
-
     from factorgraph_cal.model.robot import attachment_points
+    from test_pulleys import ideal, with_pulleys
 
     robot = with_pulleys(reelax8, 0.05)
     P, R = sample_poses(robot.home_position(), (0.3, 0.3, 0.3), 5, 300, np.random.default_rng(11))
@@ -622,8 +638,8 @@ def test_a_plan_for_the_bundled_suspended_robot(tmp_path):
     import pandas as pd
 
     from conftest import ROOT
-    from factorgraph_cal.model.feasibility import frame_box
     from factorgraph_cal.files.io import load_robot
+    from factorgraph_cal.model.feasibility import frame_box
     from factorgraph_cal.model.rotations import quaternion_to_matrix
 
     robot = load_robot(ROOT / "data" / "cogirolike.toml")

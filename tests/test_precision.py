@@ -20,13 +20,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+
+from factorgraph_cal.calibration.solve import calibrate
+from factorgraph_cal.design.optimal import design_problem, predicted_covariance
+from factorgraph_cal.files.simulate import simulate
+from factorgraph_cal.uncertainty.identifiability import NotIdentifiable
 from test_plan import make_plan, measure, scaled_noise
 from truth import assert_covers, coverage
-
-from factorgraph_cal.design.optimal import design_problem, predicted_covariance
-from factorgraph_cal.uncertainty.identifiability import NotIdentifiable
-from factorgraph_cal.files.simulate import simulate
-from factorgraph_cal.calibration.solve import calibrate
 
 SCALE = 0.01  # σ_ρ = 1 µm, tracker 0.5 µm and 1.5 µrad
 
@@ -74,10 +74,9 @@ def test_odr_from_um_sensors_is_the_plans(reelax8):
 def test_marginals_is_conditioned_on_the_gauge_as_the_covariance(reelax8, plans):
     """gtsam.Marginals conditioned on the gauge (graph.condition_on_gauge) and covariance.parameter_covariance
     give the same P_x with the held components exactly held, at µm encoders too."""
-    from test_covariance import marginals
-
     from factorgraph_cal.calibration import solve
     from factorgraph_cal.uncertainty.covariance import parameter_covariance
+    from test_covariance import marginals
 
     seen = {}
     original = solve.covariance
@@ -181,8 +180,8 @@ def test_frame_curvature_is_the_second_moment_of_a_rotation_of_the_frame(reelax8
     """consider.frame_curvature against a Monte Carlo of exact rotations: the anchors' covariance of a
     frame whose rotation ω (about the anchors' centroid) has covariance Σ_ω gives E[b bᵀ] of
     b_i = R(ω) r_i − r_i − ω×r_i, the part of a rotation its tangent leaves out (mean included)."""
-    from factorgraph_cal.uncertainty.consider import frame_curvature, frame_tangent
     from factorgraph_cal.model.rotations import rotvec_to_matrix
+    from factorgraph_cal.uncertainty.consider import frame_curvature, frame_tangent
 
     problem = design_problem(reelax8, "chi2", True)
     m, p = reelax8.m, len(problem.parameter_names())
@@ -230,8 +229,8 @@ def test_a_frame_step_moves_the_frame_to_the_priors_and_leaves_the_cable_factors
     tracker (ODR) or a gauge (WLS self-calibration) fixes the frame: no frame step there."""
     import gtsam
 
-    from factorgraph_cal.graph.factor_graph import anchor_key, build_graph, initial_values, pose_key
     from factorgraph_cal.calibration.pipeline import calibration_problem, frame_step
+    from factorgraph_cal.graph.factor_graph import anchor_key, build_graph, initial_values, pose_key
 
     truth, plan = scaled_noise(reelax8, 0.003), plans["chi2"]
     meas = measure(truth, plan.positions, plan.rotations, np.random.default_rng(1), [f"d{k}" for k in range(len(plan.positions))])

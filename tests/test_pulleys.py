@@ -7,16 +7,16 @@ import numpy as np
 import pytest
 
 from conftest import REELAX8
-from factorgraph_cal.graph.factor_graph import Problem, build_graph, initial_values
-from factorgraph_cal.session.incremental import IncrementalCalibration
+from factorgraph_cal.calibration.solve import calibrate
 from factorgraph_cal.files.io import load_robot
+from factorgraph_cal.files.simulate import random_poses, simulate
+from factorgraph_cal.graph.factor_graph import Problem, build_graph, initial_values
 from factorgraph_cal.model.kinematics import forward_kinematics
 from factorgraph_cal.model.measurements import IDENTIFICATION
-from factors.pulley_geometry import pulley_geometry
 from factorgraph_cal.model.robot import cable_lengths, jacobian_pose3, unwound_lengths, wrench_matrix
-from factorgraph_cal.files.simulate import random_poses, simulate
-from factorgraph_cal.calibration.solve import calibrate
+from factorgraph_cal.session.incremental import IncrementalCalibration
 from factors import offset_value, pulley_configuration_factor
+from factors.pulley_geometry import pulley_geometry
 from test_factors import check_jacobians
 from truth import assert_covers, assert_does_not_cover, coverage
 
@@ -342,8 +342,8 @@ def test_target_points_on_a_pulley_robot():
     columns, issue 10 §2) on ReelAx8 with 3 cm pulleys, 60 configurations, 3 seeds, default robust
     path: the pulley model covers the truth (≥ 95 % inside 3σ and joint NEES ≤ 1.5 per dimension on
     average) without a warning; the ideal model on the same points fails both and χ² warns."""
-    from test_targets import robot_text
     from factorgraph_cal.files.io import robot_from_toml
+    from test_targets import robot_text
 
     truth = with_pulleys(robot_from_toml(robot_text(), "r.toml"), 0.03)
     ours, theirs = [], []

@@ -8,11 +8,11 @@ import matplotlib.image
 import pytest
 
 from conftest import ROOT, run_cli
+from factorgraph_cal.calibration.results import write_results
+from factorgraph_cal.calibration.solve import calibrate
 from factorgraph_cal.files.io import load_measurements, load_robot
 from factorgraph_cal.paper.reproduce import reproduce
 from factorgraph_cal.report.report import write_report
-from factorgraph_cal.calibration.results import write_results
-from factorgraph_cal.calibration.solve import calibrate
 
 DATA = ROOT / "data" / "reelax8"
 SECTIONS = ["Summary", "Verdicts", "Warnings", "Errors", "Parameters", "Identifiability", "Figures", "How to read this report"]
@@ -215,9 +215,9 @@ def test_the_3d_figure_draws_the_exit_pulleys_in_their_cable_planes(results_dir,
 
     import numpy as np
 
+    from factorgraph_cal.calibration.results import load_results
     from factorgraph_cal.files.io import save_robot
     from factorgraph_cal.report.report import figure_robot, pulley_outlines
-    from factorgraph_cal.calibration.results import load_results
 
     folder = tmp_path / "pulleys"
     shutil.copytree(results_dir, folder)

@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 
 from conftest import ROOT
-from factorgraph_cal.files.io import load_measurements, load_robot
 from factorgraph_cal.calibration.results import fit_warnings, prior_sigma, summary
 from factorgraph_cal.calibration.solve import calibrate
+from factorgraph_cal.files.io import load_measurements, load_robot
 
 DATA = ROOT / "data" / "reelax8"
 
@@ -68,9 +68,8 @@ def test_summary_columns_hold_four_digit_millimetres(odr):
 def test_every_results_json_key_is_documented_in_the_readme(self_wls):
     import re
 
-    from factorgraph_cal.calibration.results import to_json
-
     from doc_pages import section
+    from factorgraph_cal.calibration.results import to_json
 
     block = section("### Output").split("```", 2)[1]
     words = set(re.findall(r"[a-z_0-9]+", block))
@@ -126,8 +125,8 @@ def _rewrite(directory, change):
 
 
 def test_a_newer_or_missing_schema_version_is_refused_in_one_line(odr, tmp_path):
-    from factorgraph_cal.files.io import InputError
     from factorgraph_cal.calibration.results import load_results, write_results
+    from factorgraph_cal.files.io import InputError
 
     write_results(odr, tmp_path)
     path = _rewrite(tmp_path, lambda d: d.update(schema_version=99))
@@ -141,8 +140,8 @@ def test_a_newer_or_missing_schema_version_is_refused_in_one_line(odr, tmp_path)
 
 
 def test_a_missing_key_is_named(odr, tmp_path):
-    from factorgraph_cal.files.io import InputError
     from factorgraph_cal.calibration.results import load_results, write_results
+    from factorgraph_cal.files.io import InputError
 
     write_results(odr, tmp_path)
     path = _rewrite(tmp_path, lambda d: d["residuals"]["identification"].pop("final_mean"))
@@ -193,8 +192,8 @@ WRONG_VALUES = [  # (change, the key named, the reason given)
 def test_a_value_of_the_wrong_type_or_shape_is_named_in_one_line(odr, tmp_path, change, key, reason):
     """Audit 17 Dec item 2: the typed loader checks what it reads (numbers are numbers, arrays have
     the shape of m cables, names match), so a wrong value is one line naming the file and the key."""
-    from factorgraph_cal.files.io import InputError
     from factorgraph_cal.calibration.results import load_results, write_results
+    from factorgraph_cal.files.io import InputError
 
     write_results(odr, tmp_path)
     assert load_results(tmp_path).chi2.dof == odr.diagnostics.dof  # the file as written loads

@@ -5,8 +5,14 @@ from scipy.spatial.transform import Rotation
 
 from conftest import random_pose, ring_robot
 from factorgraph_cal.model.robot import (
-    NotWrenchFeasible, cable_lengths, jacobian_classical, jacobian_pose3, jacobian_rotation_vector,
-    tension_distribution, weight_wrench, wrench_matrix,
+    NotWrenchFeasible,
+    cable_lengths,
+    jacobian_classical,
+    jacobian_pose3,
+    jacobian_rotation_vector,
+    tension_distribution,
+    weight_wrench,
+    wrench_matrix,
 )
 
 

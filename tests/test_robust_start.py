@@ -10,9 +10,9 @@ import httpx
 import numpy as np
 import pytest
 
-from factorgraph_cal.graph.factor_graph import kernel_threshold
-from factorgraph_cal.files.io import load_measurements, load_robot
 from factorgraph_cal.calibration.solve import calibrate
+from factorgraph_cal.files.io import load_measurements, load_robot
+from factorgraph_cal.graph.factor_graph import kernel_threshold
 from servers import DATA, ROBOT_TEXT, ROWS, Server
 
 GLITCHED = ROWS[10]

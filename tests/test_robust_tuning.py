@@ -8,9 +8,9 @@ import gtsam
 import numpy as np
 import pytest
 
-from factorgraph_cal.graph.factor_graph import OUTLIER_WEIGHT, kernel_threshold, robust_noise, shifted_welsch
-from factorgraph_cal.files.simulate import simulate
 from factorgraph_cal.calibration.solve import calibrate
+from factorgraph_cal.files.simulate import simulate
+from factorgraph_cal.graph.factor_graph import OUTLIER_WEIGHT, kernel_threshold, robust_noise, shifted_welsch
 
 
 def _weights(dim: int, noise, n: int = 4000, seed: int = 0) -> np.ndarray:

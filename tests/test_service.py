@@ -12,8 +12,8 @@ import httpx
 import numpy as np
 import pytest
 
-from factorgraph_cal.files.io import load_measurements, load_robot
 from factorgraph_cal.calibration.solve import calibrate
+from factorgraph_cal.files.io import load_measurements, load_robot
 from servers import DATA, ROBOT_TEXT, ROWS, Server
 
 
@@ -651,7 +651,7 @@ def test_a_csv_file_reads_numbers_as_the_service_does(tmp_path):
         (tmp_path / "m.csv").write_text("\n".join([lines[0], ",".join(cells), *lines[2:]]) + "\n", encoding="utf-8")
         with pytest.raises(InputError) as caught:
             load_measurements(tmp_path / "m.csv", robot)
-        assert f"m.csv: row 1 (line 2), column rho_3: " in str(caught.value) and message in str(caught.value), str(caught.value)
+        assert "m.csv: row 1 (line 2), column rho_3: " in str(caught.value) and message in str(caught.value), str(caught.value)
 
 
 def test_docs_are_served_from_the_package_and_the_version_is_the_package_version(server):

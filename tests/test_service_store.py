@@ -1,13 +1,11 @@
 """The service's store across restarts, as users run it: real server processes on loopback, real
 clients. A restart rebuilds exactly what was served; a damaged, foreign or read-only store is refused
 at start in one line; a session is never seen half-built."""
-import json
 import os
 import sqlite3
 import stat
 import subprocess
 import sys
-import threading
 
 import httpx
 import numpy as np
@@ -318,8 +316,8 @@ def test_a_rebuilt_self_calibration_session_is_the_one_served(tmp_path, method):
     """In process, self-calibration (poses from FK, no tracker): an estimate read at 26 rows, 18 more
     rows, the estimate read again; a rebuild from the store (its checkpoint) gives that estimate and
     the same outliers and warnings, and so does a rebuild whose last rows came after the checkpoint."""
-    from factorgraph_cal.service.app import Session
     from factorgraph_cal.files.rows import measurements_from_rows
+    from factorgraph_cal.service.app import Session
     from factorgraph_cal.service.store import Store
 
     options = {**OPTIONS, "method": method, "self_calibration": True, "target_sigma": None}

@@ -12,19 +12,19 @@ import pytest
 from scipy.stats import chi2
 
 from conftest import run_cli
-from factorgraph_cal.files.caspr import export_caspr, import_caspr
-from factorgraph_cal.uncertainty.covariance import Covariance
-from factorgraph_cal.design.optimal import design_problem, predicted_covariance
-from factorgraph_cal.paper.design_study import measure
-from factorgraph_cal.session.incremental import IncrementalCalibration
-from factorgraph_cal.files.io import InputError, load_robot, robot_from_toml, robot_to_dict
-from factorgraph_cal.model.kinematics import forward_kinematics
-from factorgraph_cal.design.plan import make_plan
-from factorgraph_cal.report.report import parameter_rows
 from factorgraph_cal.calibration.results import load_results, write_results
-from factorgraph_cal.model.robot import is_wrench_feasible, jacobian_classical, unwound_lengths
-from factorgraph_cal.files.simulate import simulate
 from factorgraph_cal.calibration.solve import calibrate
+from factorgraph_cal.design.optimal import design_problem, predicted_covariance
+from factorgraph_cal.design.plan import make_plan
+from factorgraph_cal.files.caspr import export_caspr, import_caspr
+from factorgraph_cal.files.io import InputError, load_robot, robot_from_toml, robot_to_dict
+from factorgraph_cal.files.simulate import simulate
+from factorgraph_cal.model.kinematics import forward_kinematics
+from factorgraph_cal.model.robot import is_wrench_feasible, jacobian_classical, unwound_lengths
+from factorgraph_cal.paper.design_study import measure
+from factorgraph_cal.report.report import parameter_rows
+from factorgraph_cal.session.incremental import IncrementalCalibration
+from factorgraph_cal.uncertainty.covariance import Covariance
 from test_caspr import bodies_file, cables_file
 from test_covariance import assert_equals_marginals, solved
 from truth import coverage

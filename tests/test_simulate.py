@@ -5,8 +5,8 @@ import pytest
 
 from conftest import REELAX8, ring_robot, run_cli
 from factorgraph_cal.files.io import load_measurements, load_robot, load_truth
-from factorgraph_cal.model.robot import is_wrench_feasible, unwound_lengths
 from factorgraph_cal.files.simulate import simulate
+from factorgraph_cal.model.robot import is_wrench_feasible, unwound_lengths
 
 
 def test_simulate_load_round_trip(tmp_path):

@@ -7,13 +7,13 @@ import pytest
 from scipy.stats import chi2
 
 from conftest import ROOT, ring_robot, run_cli
-from factorgraph_cal.graph.gauge import PAPER_CHOICE, choose_gauge, in_gauge_frame
-from factorgraph_cal.uncertainty.identifiability import NotIdentifiable
-from factorgraph_cal.files.io import load_measurements, load_robot, load_truth
-from factorgraph_cal.paper.tables import PAPER, column_of, predicted_orienting, worse_than_paper
 from factorgraph_cal.calibration.results import write_results
-from factorgraph_cal.files.simulate import simulate
 from factorgraph_cal.calibration.solve import ProblemError, calibrate
+from factorgraph_cal.files.io import load_measurements, load_robot, load_truth
+from factorgraph_cal.files.simulate import simulate
+from factorgraph_cal.graph.gauge import PAPER_CHOICE, choose_gauge, in_gauge_frame
+from factorgraph_cal.paper.tables import PAPER, column_of, predicted_orienting, worse_than_paper
+from factorgraph_cal.uncertainty.identifiability import NotIdentifiable
 
 DATA = ROOT / "data" / "reelax8"
 METHODS = [("wls", False), ("odr", False), ("chi2", False), ("wls", True), ("chi2", True)]

@@ -7,8 +7,8 @@ import numpy as np
 import pandas as pd
 
 from conftest import ROOT
-from factorgraph_cal.files.io import load_measurements, load_robot
 from factorgraph_cal.calibration.solve import calibrate
+from factorgraph_cal.files.io import load_measurements, load_robot
 
 DATA = ROOT / "data" / "reelax8"
 

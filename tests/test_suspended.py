@@ -5,11 +5,11 @@ import pandas as pd
 import pytest
 from scipy.spatial.transform import Rotation
 
+from factorgraph_cal.calibration.solve import calibrate
 from factorgraph_cal.files.io import save_poses
+from factorgraph_cal.files.simulate import simulate
 from factorgraph_cal.model.kinematics import consistency_bound, forward_kinematics, physical_position
 from factorgraph_cal.model.robot import Robot, Uncertainty, Workspace, is_wrench_feasible, unwound_lengths
-from factorgraph_cal.files.simulate import simulate
-from factorgraph_cal.calibration.solve import calibrate
 
 UNCERTAINTY = Uncertainty(anchor=0.01, attachment=1e-4, offset=0.05, cable_length=1e-4, tracker_position=5e-5, tracker_rotation=1.5e-4)
 HOME = np.array([0.0, 0.0, 2.0])

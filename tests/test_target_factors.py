@@ -4,7 +4,12 @@ import gtsam
 import numpy as np
 import pytest
 
-from factors.target import estimated_targets_factor, frame_point_prior, reference_point_factor, target_point_factor
+from factors.target import (
+    estimated_targets_factor,
+    frame_point_prior,
+    reference_point_factor,
+    target_point_factor,
+)
 
 X, W, A = gtsam.symbol("x", 1), gtsam.symbol("w", 0), gtsam.symbol("a", 1)
 TARGETS = [gtsam.symbol("t", j) for j in (1, 2, 3)]

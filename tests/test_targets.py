@@ -6,11 +6,17 @@ import numpy as np
 import pytest
 
 from conftest import REELAX8, run_cli
-from test_io import assert_robot_file_refused
 from factorgraph_cal.files.io import (
-    InputError, load_measurements, load_references, load_robot, robot_from_toml, save_measurements, save_robot,
+    InputError,
+    load_measurements,
+    load_references,
+    load_robot,
+    robot_from_toml,
+    save_measurements,
+    save_robot,
 )
 from factorgraph_cal.model.measurements import Measurements
+from test_io import assert_robot_file_refused
 
 TARGETS = "\n[[targets]]\nposition = [0.15, 0.0, 0.22]\n[[targets]]\nposition = [-0.1, 0.15, 0.22]\n[[targets]]\nposition = [-0.1, -0.15, 0.22]\n"
 REFERENCES = ('\n[[references]]\nname = "R1"\nposition = [-2.0, -1.5, 0.0]\n[[references]]\nname = "R2"\nposition = [2.0, -1.5, 0.0]\n'
@@ -135,9 +141,9 @@ def test_references_of_a_robot_without_them(tmp_path):
 
 # ---------------------------------------------------------------- identifiability and requests that cannot be served
 
-from factorgraph_cal.uncertainty.identifiability import NotIdentifiable  # noqa: E402
-from factorgraph_cal.files.simulate import simulate  # noqa: E402
 from factorgraph_cal.calibration.solve import ProblemError, calibrate  # noqa: E402
+from factorgraph_cal.files.simulate import simulate  # noqa: E402
+from factorgraph_cal.uncertainty.identifiability import NotIdentifiable  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -260,8 +266,8 @@ def points_and_poses(seed: int, pose_fraction: float):
 def test_incremental_sessions_use_target_points():
     """Rows with target points only (no pose columns), one at a time through the stream/service row
     parser into an iSAM2 session: refined, it lands on batch calibrate's estimate and σ."""
-    from factorgraph_cal.session.incremental import IncrementalCalibration
     from factorgraph_cal.files.rows import measurements_from_rows
+    from factorgraph_cal.session.incremental import IncrementalCalibration
 
     robot, meas = points_and_poses(seed=1, pose_fraction=0.0)
     rows = rows_of(meas)

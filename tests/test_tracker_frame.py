@@ -7,12 +7,11 @@ from dataclasses import replace
 import gtsam
 import numpy as np
 import pytest
-from scipy.spatial.transform import Rotation
 
 from conftest import REELAX8, run_cli
+from factorgraph_cal.calibration.solve import calibrate
 from factorgraph_cal.files.io import load_robot
 from factorgraph_cal.files.simulate import simulate
-from factorgraph_cal.calibration.solve import calibrate
 
 REFERENCES = {"R1": np.array([-2.0, -1.5, 0.0]), "R2": np.array([2.0, -1.5, 0.0]), "R3": np.array([0.0, 1.5, 0.0])}
 OFFSET = (0.005, 0.002)  # m, rad
@@ -150,10 +149,10 @@ def test_consider_sensitivity_with_the_frame_estimated(robot, tie):
     joint covariance P of [W, parameters] in the tracker's frame, J = ∂(base)/∂[W, tracker-frame])
     against re-solving with the nominal attachments moved by δ, on exact data. S computed in the base
     frame from the base-frame covariance, whose anchors carry W's uncertainty, misses it."""
-    from factorgraph_cal.uncertainty import consider
+    from factorgraph_cal.calibration.tracker_frame import base_frame_jacobian, in_base_frame, to_base_frame
     from factorgraph_cal.graph.factor_graph import Problem, build_graph, initial_values, robot_from_values
     from factorgraph_cal.graph.lm import levenberg_marquardt
-    from factorgraph_cal.calibration.tracker_frame import base_frame_jacobian, in_base_frame, to_base_frame
+    from factorgraph_cal.uncertainty import consider
     from factorgraph_cal.uncertainty.covariance import parameter_covariance
 
     u = robot.uncertainty

@@ -12,9 +12,9 @@ from __future__ import annotations
 import numpy as np
 from scipy.stats import chi2
 
+from factorgraph_cal.graph.layout import ParameterLayout
 from factorgraph_cal.report.certify import estimate_error
 from factorgraph_cal.uncertainty.covariance import Covariance
-from factorgraph_cal.graph.layout import ParameterLayout
 
 ALPHA = 0.01
 """False-fail rate of one pooled check with honest σ (the seeds are fixed, so a given check passes
@@ -32,7 +32,7 @@ class Coverage(tuple):
         self.inside, self.nees, self.dim = float(inside), float(nees), int(dim)
         return self
 
-    def scaled(self, factor: float) -> "Coverage":
+    def scaled(self, factor: float) -> Coverage:
         """The same estimate with its covariance multiplied by ``factor`` (NEES ÷ factor; the share
         inside 3σ is kept, the check below judges σ by the NEES)."""
         return Coverage(self.inside, self.nees / factor, self.dim)

@@ -32,8 +32,8 @@ import gtsam
 import numpy as np
 
 from ..graph.factor_graph import Problem, build_graph, pose_key, poses_from_values
-from ..model.kinematics import forward_kinematics, physical_position
 from ..graph.lm import backend_for, levenberg_marquardt, pulley_batch
+from ..model.kinematics import forward_kinematics, physical_position
 from .pipeline import Fit, fit, frame_step, lm_stage
 
 LEVEL_ROTATION_SIGMA = 0.01

@@ -18,20 +18,37 @@ from dataclasses import dataclass, replace
 import gtsam
 import numpy as np
 
-from ..uncertainty.consider import frame_invariant
-from .diagnostics import Outlier, Stage  # noqa: F401  (re-exported records, read without GTSAM)
+from ..graph.factor_graph import (
+    FRAME_KEY,
+    KERNELS,
+    METHODS,
+    CalibrationGraph,
+    Problem,
+    anchor_key,
+    build_graph,
+    innovation_ratio,
+    kernel_threshold,
+    parameter_factor_information,
+    pose_key,
+    poses_from_values,
+    robot_from_values,
+)
 from ..graph.gauge import PAPER_CHOICE, choose_gauge
 from ..graph.lm import RELATIVE_TOLERANCE, LMResult, backend_for, levenberg_marquardt, pulley_batch
-from ..graph.factor_graph import (
-    FRAME_KEY, KERNELS, METHODS, CalibrationGraph, Problem, build_graph, initial_values, innovation_ratio,
-    kernel_threshold, parameter_factor_information, pose_key, poses_from_values, robot_from_values, anchor_key,
-)
-from ..uncertainty.identifiability import Identifiability, NotIdentifiable, analyse, analyse_eliminated, weakest_as_unobserved
 from ..model.kinematics import forward_kinematics
 from ..model.measurements import Measurements
 from ..model.robot import Robot, rigid_motion_jacobian, skew
 from ..model.units import SCHEMES  # noqa: F401  (re-exported)
+from ..uncertainty.consider import frame_invariant
 from ..uncertainty.covariance import parameter_covariance
+from ..uncertainty.identifiability import (
+    Identifiability,
+    NotIdentifiable,
+    analyse,
+    analyse_eliminated,
+    weakest_as_unobserved,
+)
+from .diagnostics import Outlier, Stage  # noqa: F401  (re-exported records, read without GTSAM)
 
 ESTIMATES = ("anchors", "offsets", "attachments", "pulleys", "stiffness", "targets")
 # The huber solve that warm-starts a redescending kernel only has to bring it into its basin: the

@@ -7,16 +7,35 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Annotated
 
 import numpy as np
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, PlainValidator, Strict, ValidationError, WrapValidator
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    ConfigDict,
+    Field,
+    PlainValidator,
+    Strict,
+    ValidationError,
+    WrapValidator,
+)
 from pydantic_core import PydanticCustomError
 
-from ..uncertainty.covariance import Considered, Covariance
-from .diagnostics import Outlier, Stage
 from ..files.io import InputError, atomic_write, load_robot, save_measurements, save_poses, save_robot
-from ..graph.layout import ANCHORS, ATTACHMENTS, OFFSETS, RADII, STIFFNESS, TARGETS, ParameterLayout, parameter_cable, parameter_group
-from ..uncertainty.nonlinearity import Nonlinearity
+from ..graph.layout import (
+    ANCHORS,
+    ATTACHMENTS,
+    OFFSETS,
+    RADII,
+    STIFFNESS,
+    TARGETS,
+    ParameterLayout,
+    parameter_cable,
+    parameter_group,
+)
 from ..model.robot import Robot, Uncertainty
 from ..model.units import KERNELS, METHODS, MM, MODELS, SCHEMES
+from ..uncertainty.covariance import Considered, Covariance
+from ..uncertainty.nonlinearity import Nonlinearity
+from .diagnostics import Outlier, Stage
 
 if TYPE_CHECKING:  # solve imports this module (fit_warnings): no import of solve at run time
     from .solve import Result

@@ -10,22 +10,40 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ..uncertainty.consider import consider_covariance, distribution_term, solution_poses
-from ..uncertainty.covariance import Covariance, parameter_covariance
 from ..graph.factor_graph import Problem, build_graph, initial_values, poses_from_values, robot_from_values
-from ..uncertainty.identifiability import Identifiability, NotIdentifiable, unseen_targets
 from ..model.kinematics import forward_kinematics
 from ..model.measurements import IDENTIFICATION, VALIDATION, Measurements
-from .level_start import fit_self_calibration
+from ..model.robot import Robot, calibration_residuals
+from ..uncertainty.consider import consider_covariance, distribution_term, solution_poses
+from ..uncertainty.covariance import Covariance, parameter_covariance
+from ..uncertainty.identifiability import Identifiability, NotIdentifiable, unseen_targets
+
 # Nonlinearity: Result's type
-from ..uncertainty.nonlinearity import Nonlinearity, measure as measure_nonlinearity  # noqa: F401
+from ..uncertainty.nonlinearity import Nonlinearity  # noqa: F401
+from ..uncertainty.nonlinearity import measure as measure_nonlinearity
+from .level_start import fit_self_calibration
 from .pipeline import (  # noqa: F401  (re-exported: the public names of a calibration)
-    CHI2_WARNING_TAIL, ESTIMATES, MAX_OUTLIER_FRACTION, REDESCENDING, RELATIVE_TOLERANCE,
-    SCHEMES, Outlier, ProblemError, Stage, calibration_problem, check_options, chi2_statistic, choose_gauges, covariance, degrees_of_freedom,
-    initial_poses, screen, solve_without, subset_poses,
+    CHI2_WARNING_TAIL,
+    ESTIMATES,
+    MAX_OUTLIER_FRACTION,
+    REDESCENDING,
+    RELATIVE_TOLERANCE,
+    SCHEMES,
+    Outlier,
+    ProblemError,
+    Stage,
+    calibration_problem,
+    check_options,
+    chi2_statistic,
+    choose_gauges,
+    covariance,
+    degrees_of_freedom,
+    initial_poses,
+    screen,
+    solve_without,
+    subset_poses,
 )
 from .results import ResultsFile, fit_warnings, load_results, summary, write_results
-from ..model.robot import Robot, calibration_residuals
 from .validation import DisplacementErrors, displacement_errors, equation_residuals, register_frame
 
 if TYPE_CHECKING:
@@ -142,10 +160,10 @@ class Result:
     """Held-out configurations."""
     poses: Poses
     """Every configuration's pose after calibration."""
-    tracker_frame: "TrackerFrame | None" = None
+    tracker_frame: TrackerFrame | None = None
     """The estimated tracker frame (--tracker-frame estimate): the results are then in the base frame;
     None: the results are in the tracker's frame."""
-    nonlinearity: "Nonlinearity | None" = None
+    nonlinearity: Nonlinearity | None = None
     """The second-order error of the estimate along its weakest directions (nonlinearity.py): whether
     the linear σ can be trusted; None where it could not be computed."""
     measurements: Measurements | None = None
@@ -269,8 +287,8 @@ def cable_tensions(robot: Robot, measurements: Measurements, self_calibration: b
     the stiffness unused, said in ``warnings``."""
     from dataclasses import replace
 
-    from ..model.robot import NotWrenchFeasible
     from ..model.feasibility import distributed_tensions
+    from ..model.robot import NotWrenchFeasible
 
     if robot.linear_mass is not None and not robot.elastic:
         warnings.append("the robot file gives the cables' linear_mass but no stiffness: the catenary model needs EA, so the "

@@ -15,13 +15,13 @@ from dataclasses import dataclass, replace
 import gtsam
 import numpy as np
 
-from ..uncertainty import consider
-from ..graph.layout import ANCHORS
 from ..graph.factor_graph import FRAME_KEY, Problem, pose_key
+from ..graph.layout import ANCHORS
 from ..model.kinematics import forward_kinematics
 from ..model.measurements import Measurements
 from ..model.robot import rigid_motion_jacobian, skew
 from ..model.units import TRACKER_FRAMES
+from ..uncertainty import consider
 
 FRAMES = TRACKER_FRAMES
 """--tracker-frame: results in the tracker's frame (default), or the tracker's frame estimated."""

@@ -25,13 +25,13 @@ from dataclasses import dataclass, replace
 import numpy as np
 from tqdm import tqdm
 
-from ..uncertainty.consider import CABLE_PARAMETERS, frame_projection, held_groups, with_frame_curvature
+from ..calibration.pipeline import calibration_problem, check_options
 from ..graph.factor_graph import PRIORED_GROUPS, Problem
+from ..model.measurements import IDENTIFICATION, Measurements
+from ..model.robot import Robot
+from ..uncertainty.consider import CABLE_PARAMETERS, frame_projection, held_groups, with_frame_curvature
 from ..uncertainty.identifiability import determined
 from ..uncertainty.information import square_root_information
-from ..model.measurements import IDENTIFICATION, Measurements
-from ..calibration.pipeline import calibration_problem, check_options
-from ..model.robot import Robot
 
 CRITERIA = ("d", "a", "e")
 REGULARISATION = 1e-6  # of the nominal parameters' prior information: ranks the first poses before the data determine θ
@@ -80,7 +80,7 @@ class DesignMeasurements(Measurements):
     """(P (K, 3), R (K, 3, 3)): the poses the measurements are predicted at, kept also where the tracker
     reads no pose (tracker_positions NaN): how at_poses recognises its own result."""
 
-    def subset(self, mask) -> "DesignMeasurements":
+    def subset(self, mask) -> DesignMeasurements:
         idx = np.arange(len(self))[mask]
         return replace(super().subset(mask), poses=(self.poses[0][idx], self.poses[1][idx]))
 

@@ -10,17 +10,26 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from ..uncertainty.consider import held_groups
-from .optimal import DesignError, Designer, at_poses, design_problem, estimated_parameters, held_factors, information_factors, sigmas_of
-from ..model.feasibility import DEFAULT_CLEARANCE, cable_segments, check_poses, frame_box, sample_poses
-from ..graph.layout import ANCHORS, ParameterLayout
+from ..calibration.trials import run_trials
 from ..graph.factor_graph import OFFSETS
-from ..uncertainty.identifiability import analyse_information
-from ..uncertainty.information import information
+from ..graph.layout import ANCHORS, ParameterLayout
+from ..model.feasibility import DEFAULT_CLEARANCE, cable_segments, check_poses, frame_box, sample_poses
 from ..model.measurements import IDENTIFICATION, Measurements
 from ..model.robot import Robot, unwound_lengths
-from ..calibration.trials import run_trials
 from ..model.units import AXES, MM
+from ..uncertainty.consider import held_groups
+from ..uncertainty.identifiability import analyse_information
+from ..uncertainty.information import information
+from .optimal import (
+    Designer,
+    DesignError,
+    at_poses,
+    design_problem,
+    estimated_parameters,
+    held_factors,
+    information_factors,
+    sigmas_of,
+)
 
 DEFAULT_CANDIDATES = 5000
 DEFAULT_WORKSPACE = (0.3, 0.3, 0.3)

@@ -102,7 +102,7 @@ class CasprModel:
 
 # ---------------------------------------------------------------- reading
 
-def _parse(path) -> "object":
+def _parse(path) -> object:
     """The root element of an XML file, read without entity expansion; InputError when unreadable."""
     import defusedxml.ElementTree as ET
     from defusedxml import DefusedXmlException

@@ -117,7 +117,7 @@ def no_row(row: int) -> str:
     return ""
 
 
-def file_rows(table: "Table"):
+def file_rows(table: Table):
     """A CSV file's row named by its number and its line in the file (the header is line 1)."""
     return lambda row: f"row {row} (line {table.line(row)})"
 
@@ -615,7 +615,7 @@ class Table:
         return row + 1 if self.lines is None else self.lines[row - 1]
 
     @classmethod
-    def of(cls, frame) -> "Table":
+    def of(cls, frame) -> Table:
         """A Table of a pandas DataFrame of text, a mapping column → cells, or a Table."""
         if isinstance(frame, Table):
             return frame

@@ -13,10 +13,18 @@ import re
 
 import pandas as pd
 
-from .io import InputError, cell_place, check_physical, check_target_points, measurements_from_frame, no_row, numbered_row
-from .limits import CONFIG_ID, MAX_CONFIG_ID
 from ..model.measurements import Measurements
 from ..model.robot import Robot
+from .io import (
+    InputError,
+    cell_place,
+    check_physical,
+    check_target_points,
+    measurements_from_frame,
+    no_row,
+    numbered_row,
+)
+from .limits import CONFIG_ID, MAX_CONFIG_ID
 
 
 def _text(value, where: str, place: str) -> str:

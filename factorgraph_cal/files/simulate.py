@@ -7,10 +7,10 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from .io import save_measurements, save_references, save_robot, save_truth
+from ..model.feasibility import distributed_tensions
 from ..model.measurements import IDENTIFICATION, VALIDATION, Measurements
 from ..model.robot import Robot, is_wrench_feasible, left_jacobian_so3, unwound_lengths
-from ..model.feasibility import distributed_tensions
+from .io import save_measurements, save_references, save_robot, save_truth
 
 OUTLIER_RANGE = (0.015, 0.060)  # m: a slipped encoder on one cable
 TENSION_NOISE = 1.0  # N

@@ -11,28 +11,52 @@ import math
 import re
 from collections import deque
 from dataclasses import dataclass, field
-from functools import cached_property, lru_cache
+from functools import cache, cached_property, lru_cache
 from itertools import chain
 
 import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import X
 
-from factors.target import estimated_targets_factor, frame_point_prior, reference_point_factor, target_point_factor
 from factors import (
-    attachment_transform, cable_length_attachment_factor, cable_length_factor_stream, cable_length_factors, cable_length_factors_of,
+    attachment_transform,
+    cable_length_attachment_factor,
+    cable_length_factor_stream,
+    cable_length_factors,
+    cable_length_factors_of,
+    cable_model_factor,
     fixed_pose_configuration_factor,
-    gauge_factor, cable_model_factor, offset_from_value, offset_prior, offset_value, point_prior, tracker_pose_prior, tracker_pose_priors,
+    gauge_factor,
+    offset_prior,
+    point_prior,
+    tracker_pose_prior,
+    tracker_pose_priors,
+)
+from factors.target import (
+    estimated_targets_factor,
+    frame_point_prior,
+    reference_point_factor,
+    target_point_factor,
 )
 
-from .gauge import Gauge
-from .layout import (  # noqa: F401  (re-exported: the parameters' names and layout, read without GTSAM)
-    ANCHORS, ATTACHMENTS, GROUPS, OFFSETS, RADII, STIFFNESS, STIFFNESS_UNIT, TARGETS, ParameterGroup, ParameterLayout, parameter_cable,
-    parameter_group,
-)
 from ..model.measurements import Measurements
 from ..model.robot import Robot, jacobian_pose3, model_sigmas
 from ..model.units import KERNELS, METHODS  # noqa: F401  (re-exported)
+from .gauge import Gauge
+from .layout import (  # noqa: F401  (re-exported: the parameters' names and layout, read without GTSAM)
+    ANCHORS,
+    ATTACHMENTS,
+    GROUPS,
+    OFFSETS,
+    RADII,
+    STIFFNESS,
+    STIFFNESS_UNIT,
+    TARGETS,
+    ParameterGroup,
+    ParameterLayout,
+    parameter_cable,
+    parameter_group,
+)
 
 OUTLIER_WEIGHT = 0.03  # the paper's scaled Gaussian is forced to zero below 3 % (§4.2.2)
 OUTLIER_TAIL = 1e-5  # an inlier's whitened residual exceeds the threshold with this probability
@@ -219,7 +243,7 @@ class Problem:
         return list(self.layout.held)
 
 
-@lru_cache(maxsize=None)
+@cache
 def kernel_threshold(dim: int) -> float:
     """Whitened-residual norm above which a factor of this dimension is an outlier: the
     (1 − OUTLIER_TAIL) quantile of a χ with ``dim`` degrees of freedom. It depends on ``dim`` alone,
@@ -384,7 +408,7 @@ def insert_stored(values: gtsam.Values, key: int, value) -> None:
         values.insert(key, value)
 
 
-@lru_cache(maxsize=None)
+@cache
 def _cable_keys(m: int, attachments: bool, sharing: tuple = ()) -> tuple:
     """(anchor keys, offset keys, attachment keys or None) of m cables, made once; ``sharing``
     (Robot.sharing): a cable that shares a point has its owner's key."""

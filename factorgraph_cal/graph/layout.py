@@ -193,7 +193,7 @@ class ParameterLayout:
         return out[:, 0] if not g.axes else out
 
     @classmethod
-    def from_names(cls, names, held=()) -> "ParameterLayout":
+    def from_names(cls, names, held=()) -> ParameterLayout:
         """The layout a list of parameter names was made by (e.g. results.json's covariance names);
         a group that names a shared point once (a1 for a1 = a2) holds the cables it names (``present``)."""
         names = list(names)

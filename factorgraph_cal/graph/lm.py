@@ -18,8 +18,8 @@ and linearised with the shared parameters stacked into one linear variable (Grou
 """
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import gtsam
 import numpy as np

@@ -20,7 +20,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .robot import Robot, attachment_points, tension_distribution, NotWrenchFeasible, weight_wrench, wrench_matrix, _batch
+from .robot import (
+    NotWrenchFeasible,
+    Robot,
+    _batch,
+    attachment_points,
+    tension_distribution,
+    weight_wrench,
+    wrench_matrix,
+)
 from .rotations import rotvec_to_matrix
 
 DEFAULT_CLEARANCE = 0.005  # m: two cables closer than this may touch
@@ -53,7 +61,7 @@ class Candidates:
     def __len__(self) -> int:
         return len(self.positions)
 
-    def subset(self, mask) -> "Candidates":
+    def subset(self, mask) -> Candidates:
         """The candidates selected by a boolean mask or index array, in order."""
         return Candidates(self.positions[mask], self.rotations[mask], self.wrench[mask], self.clearance[mask], self.inside[mask])
 

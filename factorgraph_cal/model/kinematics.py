@@ -19,11 +19,21 @@ solutions are inconsistent and none of 27 restarts each was consistent either), 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cache
 
 import numpy as np
-from .robot import (ROTATION_VECTOR_JACOBIANS, Robot, attachment_points, cable_directions, cable_lengths, catenary_sag, is_wrench_feasible,
-                    jacobian_rotation_vector, model_sigmas)
+
+from .robot import (
+    ROTATION_VECTOR_JACOBIANS,
+    Robot,
+    attachment_points,
+    cable_directions,
+    cable_lengths,
+    catenary_sag,
+    is_wrench_feasible,
+    jacobian_rotation_vector,
+    model_sigmas,
+)
 from .rotations import matrix_to_quaternion, matrix_to_rotvec, rotvec_to_matrix
 
 JACOBIANS = ("finite-differences",) + ROTATION_VECTOR_JACOBIANS
@@ -33,7 +43,7 @@ RESTART_LEVELS = (0.25, 0.5, 0.75)  # restart grid per axis, as fractions of the
 RESTART_ITERATIONS = 30  # a restart that has not converged by then is not a candidate
 
 
-@lru_cache(maxsize=None)
+@cache
 def consistency_bound(cables: int) -> float:
     """The bound on Σ_i (r_i/σ_cable_length)² at an FK solution from ``cables`` lengths: the
     1 − CONSISTENCY_TAIL quantile of χ² with cables − 6 degrees of freedom (6 pose unknowns)."""

@@ -45,7 +45,7 @@ class Measurements:
             return np.zeros((len(self), 0), bool)
         return ~np.isnan(self.target_points[:, :, 0])
 
-    def subset(self, mask) -> "Measurements":
+    def subset(self, mask) -> Measurements:
         """The configurations selected by a boolean mask or index array, in order."""
         idx = np.arange(len(self))[mask]
         return replace(
@@ -59,11 +59,11 @@ class Measurements:
             target_points=None if self.target_points is None else self.target_points[idx],
         )
 
-    def of_set(self, name: str) -> "Measurements":
+    def of_set(self, name: str) -> Measurements:
         """Only the configurations of one set ('identification' or 'validation')."""
         return self.subset(self.sets == name)
 
-    def without(self, ids) -> "Measurements":
+    def without(self, ids) -> Measurements:
         """All configurations except those whose id is in ``ids``."""
         drop = set(ids)
         return self.subset(np.array([i not in drop for i in self.ids], bool))

@@ -125,7 +125,7 @@ class Robot:
         """Number of cables."""
         return len(self.offsets)
 
-    def with_parameters(self, anchors=None, attachments=None, offsets=None, targets=None, pulley_radius=None, stiffness=None) -> "Robot":
+    def with_parameters(self, anchors=None, attachments=None, offsets=None, targets=None, pulley_radius=None, stiffness=None) -> Robot:
         """A copy with some geometric parameters (and pulley radii, cable stiffness) replaced."""
         return replace(
             self,
@@ -448,7 +448,9 @@ def tension_distribution(robot: Robot, P, R, external_wrench=None, bounds=None) 
 
     ``external_wrench`` defaults to the platform weight. Raises NotWrenchFeasible when no such τ exists.
     """
-    from scipy.optimize import linprog  # here: fk and calibrate need it only for a platform mass (a slow import)
+    from scipy.optimize import (
+        linprog,  # here: fk and calibrate need it only for a platform mass (a slow import)
+    )
 
     W = wrench_matrix(robot, np.asarray(P, float).reshape(3), np.asarray(R, float).reshape(3, 3))
     F = weight_wrench(robot) if external_wrench is None else np.asarray(external_wrench, float)

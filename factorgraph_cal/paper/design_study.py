@@ -8,13 +8,13 @@ from pathlib import Path
 
 import numpy as np
 
-from ..graph.layout import ANCHORS
-from ..graph.factor_graph import parameter_group
-from ..model.measurements import IDENTIFICATION, VALIDATION, Measurements
-from .tables import LABELS, PAPER, column_of
 from ..design.plan import candidate_poses, make_plan
+from ..graph.factor_graph import parameter_group
+from ..graph.layout import ANCHORS
+from ..model.measurements import IDENTIFICATION, VALIDATION, Measurements
 from ..model.robot import Robot, unwound_lengths
 from ..model.units import MM
+from .tables import LABELS, PAPER, column_of
 
 WORKSPACES = (((0.30, 0.30, 0.30), 5.0), ((0.45, 0.45, 0.45), 10.0))
 POSES = 30
@@ -25,8 +25,8 @@ def measure(truth: Robot, P, R, rng, ids) -> Measurements:
     """Identification readings at the poses (P, R) of the true robot: cable lengths and tracker poses
     with the sensors' noise, as simulate makes them; elastic cables (a stiffness and a platform mass)
     are stretched by the tension distribution's tensions, read with their noise (tau columns)."""
-    from ..model.feasibility import least_total_tensions
     from ..files.simulate import tension_readings, tracker_readings
+    from ..model.feasibility import least_total_tensions
 
     u = truth.uncertainty
     true_tensions = least_total_tensions(truth, P, R) if truth.elastic and truth.platform_mass is not None else None
@@ -70,8 +70,8 @@ def run_seed(truth: Robot, seed: int, workspace, rotation_deg: float, candidates
     """One dataset: simulate's nominal robot, random identification poses and validation set (as
     seed_study's datasets, without outliers), and a designed plan per method measured on the truth.
     Returns {method key: {"random": (σ, orienting, positioning), "designed": (…), "predicted": σ}}."""
-    from ..files.simulate import simulate
     from ..calibration.solve import calibrate
+    from ..files.simulate import simulate
 
     data = simulate(truth, configs=POSES + VALIDATION_POSES, validation=VALIDATION_POSES, outliers=0, seed=seed,
                     workspace=workspace, rotation_deg=rotation_deg)
@@ -213,7 +213,7 @@ def design_text(seeds, by_workspace) -> str:
     summary = {}
     for (workspace, deg), rows in zip(WORKSPACES, by_workspace):
         lines += [f"## Workspace ±{workspace[0]:g} m, ±{deg:g}°\n",
-                  f"| method | σ max anchor, random | designed | ratio | predicted (designed) | designed poses for random's σ | "
+                  "| method | σ max anchor, random | designed | ratio | predicted (designed) | designed poses for random's σ | "
                   "orienting, random | designed | paper | positioning, random | designed | designed orienting below the paper |",
                   "|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for key, rs in rows.items():
@@ -248,9 +248,9 @@ def write_design_study(truth: Robot, seeds, out, step=lambda what: None, jobs: i
                        client=None) -> Path:
     """design.md, design.png and the per-seed rows (ROWS_FILE) in ``out`` (``step``, ``jobs``,
     ``scheduler``, ``client``: as design_study's)."""
+    from ..calibration.trials import trial_client
     from ..files.io import atomic_write
     from ..report.report import png_bytes
-    from ..calibration.trials import trial_client
 
     if client is None and (jobs > 1 or scheduler):
         with trial_client(jobs, scheduler) as opened:

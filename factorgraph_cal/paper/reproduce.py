@@ -2,7 +2,16 @@
 from __future__ import annotations
 
 from ..model.measurements import VALIDATION
-from .tables import FOLDERS, LABELS, PAPER, column_of, figure_pairs, markdown_tables, orienting_study, worse_than_paper
+from .tables import (
+    FOLDERS,
+    LABELS,
+    PAPER,
+    column_of,
+    figure_pairs,
+    markdown_tables,
+    orienting_study,
+    worse_than_paper,
+)
 
 
 def reproduce(robot, measurements, out, truth=None, seeds=(), progress: bool = False, jobs: int = 1,
@@ -27,13 +36,13 @@ def reproduce(robot, measurements, out, truth=None, seeds=(), progress: bool = F
 
 def _reproduce(robot, measurements, out, truth, seeds, progress, client) -> str:
     """reproduce's work, with the Dask ``client`` of its seed studies (None: in this process)."""
-    from .design_study import WORKSPACES, write_design_study
-    from ..files.io import atomic_write
-    from ..report.report import png_bytes, write_report
+    from tqdm import tqdm
+
     from ..calibration.results import write_results
     from ..calibration.solve import calibrate
-
-    from tqdm import tqdm
+    from ..files.io import atomic_write
+    from ..report.report import png_bytes, write_report
+    from .design_study import WORKSPACES, write_design_study
 
     bar = tqdm(total=2 * len(PAPER) + (len(PAPER) * (len(seeds) + 1) + len(WORKSPACES) * len(seeds) + 1 if seeds else 0),
                desc="reproduce-paper",

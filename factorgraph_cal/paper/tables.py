@@ -5,7 +5,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..model.measurements import VALIDATION
 from ..calibration.solve import Result
 from ..model.units import MM
 
@@ -126,8 +125,8 @@ def figure_pairs(results: dict, key: str, ylabel: str, title: str):
 def predicted_orienting(result: Result, truth, validation, draws: int = 40, seed: int = 0) -> np.ndarray:
     """Mean orienting error % on ``validation`` of FK with parameters drawn around the truth by the
     result's covariance: what an estimate as uncertain as the covariance says scores on these data."""
-    from ..graph.gauge import in_gauge_frame
     from ..calibration.validation import displacement_errors
+    from ..graph.gauge import in_gauge_frame
 
     m = truth.m
     anchors = in_gauge_frame(truth.anchors, result.estimate.gauge, result.estimate.nominal.anchors)
@@ -145,8 +144,8 @@ def predicted_orienting(result: Result, truth, validation, draws: int = 40, seed
 def seed_columns(truth, seed: int) -> dict:
     """One dataset of seed_study (a trial of run_trials): simulated like the bundled one with
     ``seed``, calibrated by the four methods; {method key: TableColumn}."""
-    from ..files.simulate import simulate
     from ..calibration.solve import calibrate
+    from ..files.simulate import simulate
 
     data = simulate(truth, seed=seed)
     return {key: column_of(calibrate(data.nominal_robot, data.measurements, method=key[0], self_calibration=key[1])) for key in PAPER}

@@ -9,9 +9,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+from ..model.feasibility import distributed_tensions
 from ..model.measurements import Measurements
 from ..model.robot import GRAVITY, Robot, cable_lengths, cable_vectors
-from ..model.feasibility import distributed_tensions
 from ..model.units import MM, MODELS
 
 DEFAULT_DIAMETER = 0.0012  # m: the paper's 1.2 mm 1×19 galvanised steel strand (§4.1.1)
@@ -143,7 +144,7 @@ class CableCheck:
                 f"(the data not compared): {self.prediction()}")
 
 
-def cable_verdict(check: CableCheck, choice: "ModelChoice | None") -> str:
+def cable_verdict(check: CableCheck, choice: ModelChoice | None) -> str:
     """check-cables' one verdict: the data's (the models calibrated and compared, ``choice``) where
     they could be compared, with what the prediction said beside it; else the prediction's."""
     if choice is None:
@@ -292,10 +293,9 @@ def compare_cable_models(robot: Robot, meas: Measurements, stiffness=None, linea
     ProblemError / NotIdentifiable as calibrate does."""
     from dataclasses import replace
 
-    from ..uncertainty.information import cable_sigmas
-    from ..graph.factor_graph import Problem
-    from ..model.measurements import IDENTIFICATION
     from ..calibration.solve import cable_tensions, calibrate
+    from ..graph.factor_graph import Problem
+    from ..uncertainty.information import cable_sigmas
 
     EA = robot.stiffness if robot.stiffness is not None else np.broadcast_to(np.asarray(stiffness, float), (robot.m,)).copy()
     elastic = replace(robot, stiffness=EA, linear_mass=None)

@@ -27,16 +27,23 @@ import numpy as np
 import pandas as pd
 from scipy.stats import binomtest, chi2
 
-from ..graph.gauge import in_gauge_frame
-from ..graph.layout import ParameterLayout
-from ..files.io import InputError, atomic_write, load_measurements
-from ..model.rotations import quaternion_to_matrix
-from ..model.measurements import IDENTIFICATION, Measurements
 from ..calibration.results import MEASUREMENTS, RESULTS, ResultsFile, load_results
-from ..model.robot import unwound_lengths
-from ..files.simulate import in_tracker_frame, perturb, perturb_targets, reference_readings, target_readings, tracker_readings
 from ..calibration.solve import calibrate
 from ..calibration.trials import SCHEDULER_TIMEOUT, run_trials
+from ..files.io import InputError, atomic_write, load_measurements
+from ..files.simulate import (
+    in_tracker_frame,
+    perturb,
+    perturb_targets,
+    reference_readings,
+    target_readings,
+    tracker_readings,
+)
+from ..graph.gauge import in_gauge_frame
+from ..graph.layout import ParameterLayout
+from ..model.measurements import IDENTIFICATION, Measurements
+from ..model.robot import unwound_lengths
+from ..model.rotations import quaternion_to_matrix
 from ..model.units import MM
 
 CONDITION_BOUND = 1e5

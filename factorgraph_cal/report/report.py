@@ -18,11 +18,11 @@ import numpy as np  # noqa: E402
 from matplotlib.figure import Figure as _MplFigure  # noqa: E402
 from matplotlib.ticker import FormatStrFormatter  # noqa: E402
 
-from .cables import load_check_file  # noqa: E402
-from ..files.io import atomic_write  # noqa: E402
 from ..calibration.results import frame_sentence  # noqa: E402
+from ..files.io import atomic_write  # noqa: E402
 from ..graph.layout import ANCHORS, ATTACHMENTS, OFFSETS, TARGETS  # noqa: E402
 from ..model.units import MM  # noqa: E402
+from .cables import load_check_file  # noqa: E402
 
 if TYPE_CHECKING:
     from ..calibration.results import ResultsFile

@@ -48,7 +48,15 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 from starlette.exceptions import HTTPException
 
 from .. import package_version
-from ..files.limits import CONFIG_ID, MAX_BODY, MAX_CABLES, MAX_CONFIG_ID, MAX_CONFIGURATIONS, MAX_NEXT, MAX_SESSIONS
+from ..files.limits import (
+    CONFIG_ID,
+    MAX_BODY,
+    MAX_CABLES,
+    MAX_CONFIG_ID,
+    MAX_CONFIGURATIONS,
+    MAX_NEXT,
+    MAX_SESSIONS,
+)
 from ..model.units import KERNELS, METHODS
 from ..session.json_doc import estimate_json, history_json
 from .store import Store, StoreError
@@ -328,8 +336,8 @@ class Session:
 
     def make_engine(self):
         """(robot, a new IncrementalCalibration) of the session's robot file and options."""
-        from ..session.incremental import IncrementalCalibration
         from ..files.io import InputError, robot_from_toml
+        from ..session.incremental import IncrementalCalibration
 
         robot = robot_from_toml(self.robot_text, "robot")
         if robot.m > MAX_CABLES:
@@ -753,8 +761,8 @@ def create_app(db_path, max_body: int = MAX_BODY, token: str | None = None, rebu
     @app.post("/sessions", status_code=201, response_model=Created, responses=declared(409, 413, 503, 507),
               summary="Create a calibration session")
     def create(body: NewSession):
-        from ..files.io import InputError
         from ..calibration.solve import ProblemError
+        from ..files.io import InputError
 
         options = body.model_dump(exclude={"robot"})
         sid = uuid.uuid4().hex[:12]
@@ -931,9 +939,9 @@ def new_rows(rows: list[dict], stored: dict[str, str], sid: str) -> list[dict]:
 
 def session_report(robot, options: dict, meas, history: dict) -> str:
     """The batch report (calibrate on the session's data) with the σ-history figure."""
-    from ..report.report import figure_sigma_history, write_report
     from ..calibration.results import write_results
     from ..calibration.solve import calibrate
+    from ..report.report import figure_sigma_history, write_report
 
     result = calibrate(robot, meas, method=options["method"], self_calibration=options["self_calibration"],
                        robust=options["robust"], estimate=tuple(options["estimate"]))

@@ -14,9 +14,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..calibration.pipeline import MAX_OUTLIER_FRACTION
 from ..graph.factor_graph import Problem, configuration_factors, innovation_ratio, kernel_threshold
 from ..model.kinematics import forward_kinematics
-from ..calibration.pipeline import MAX_OUTLIER_FRACTION
 from .isam2 import SessionGraph
 
 

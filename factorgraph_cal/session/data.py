@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..model.measurements import IDENTIFICATION, Measurements
 from ..calibration.pipeline import ProblemError
+from ..model.measurements import IDENTIFICATION, Measurements
 from ..model.robot import Robot
 
 

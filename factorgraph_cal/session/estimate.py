@@ -7,11 +7,11 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from ..uncertainty.consider import consider_at, distribution_term, held_groups
 from ..graph.factor_graph import build_graph, condition_on_gauge, initial_values, pose_rows, robot_from_values
-from ..uncertainty.identifiability import Identifiability, analyse, determined
 from ..model.measurements import Measurements
 from ..model.robot import Robot
+from ..uncertainty.consider import consider_at, distribution_term, held_groups
+from ..uncertainty.identifiability import Identifiability, analyse, determined
 from .isam2 import SessionGraph
 from .lifecycle import COLLECTING
 

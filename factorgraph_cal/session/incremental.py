@@ -24,10 +24,10 @@ from __future__ import annotations
 import gtsam
 import numpy as np
 
-from . import estimate as session_estimate
-from ..model.measurements import IDENTIFICATION, Measurements
 from ..calibration.pipeline import ProblemError, calibration_problem, check_options
+from ..model.measurements import IDENTIFICATION, Measurements
 from ..model.robot import Robot
+from . import estimate as session_estimate
 from .admission import Admission
 from .data import SessionData, stack_measurements  # noqa: F401  (stack_measurements: public here before)
 from .estimate import SessionEstimate
@@ -265,7 +265,9 @@ class IncrementalCalibration:
                 return SessionEstimate(len(self), False, lost.undetermined, None, self.names, None, [self.ident.ids[k] for k in sorted(self.admission.outliers)],
                                 self.state, list(self.warnings) + ["the session's data no longer determine every parameter at its estimate: "
                                                                    + lost.explain()])
-            from ..calibration.results import prior_warnings  # σ above the robot file's prior: said as batch says it
+            from ..calibration.results import (
+                prior_warnings,  # σ above the robot file's prior: said as batch says it
+            )
 
             return SessionEstimate(len(self), True, [], now[0], self.names, now[1], [self.ident.ids[k] for k in sorted(self.admission.outliers)],
                             self.state, list(self.warnings) + prior_warnings(self.names, now[1], self.robot))

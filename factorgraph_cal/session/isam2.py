@@ -14,7 +14,13 @@ import gtsam
 import numpy as np
 
 from ..graph.factor_graph import (
-    Problem, configuration_factors, indeterminate_key, joint_parameter_covariance, parameter_factors, pose_key, robot_from_values,
+    Problem,
+    configuration_factors,
+    indeterminate_key,
+    joint_parameter_covariance,
+    parameter_factors,
+    pose_key,
+    robot_from_values,
 )
 from ..model.measurements import Measurements
 from ..model.robot import Robot

@@ -5,8 +5,8 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
-    from .incremental import IncrementalCalibration
     from .estimate import SessionEstimate
+    from .incremental import IncrementalCalibration
 
 
 def estimate_json(session: IncrementalCalibration, covariance: bool = False) -> dict:

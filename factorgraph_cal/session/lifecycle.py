@@ -18,13 +18,19 @@ from dataclasses import replace
 
 import numpy as np
 
+from ..calibration.pipeline import (
+    ProblemError,
+    broke_down,
+    consensus_screen,
+    degrees_of_freedom,
+    solve_without,
+)
+from ..calibration.tracker_frame import start_poses
 from ..graph.factor_graph import TARGETS, build_graph, indeterminate_key, initial_values, poses_from_values
 from ..uncertainty.identifiability import NotIdentifiable, analyse, unseen_targets
-from ..calibration.pipeline import ProblemError, broke_down, consensus_screen, degrees_of_freedom, solve_without
 from .admission import Admission
 from .data import SessionData
 from .isam2 import SessionGraph, one_line
-from ..calibration.tracker_frame import start_poses
 
 COLLECTING, TRACKING, DEGRADED = "collecting", "tracking", "degraded"
 STATES = (COLLECTING, TRACKING, DEGRADED)

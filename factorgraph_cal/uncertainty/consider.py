@@ -54,19 +54,42 @@ second order in the frame's rotation; per parameter it moves σ by a few 10⁻�
 """
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 
-from .covariance import Considered
+from ..graph.factor_graph import (
+    OFFSETS,
+    RADII,
+    STIFFNESS,
+    TARGETS,
+    ParameterGroup,
+    Problem,
+    poses_from_values,
+    robot_from_values,
+)
 from ..graph.layout import ANCHORS, ATTACHMENTS
-from ..graph.factor_graph import OFFSETS, RADII, STIFFNESS, TARGETS, ParameterGroup, Problem, elastic_sigmas, poses_from_values, robot_from_values
-# the pose-eliminated information, here as before (consider.information etc. are these functions)
-from .information import (cable_blocks, cable_jacobian, information, names_index, pose_information, residual_information, target_information,
-                          target_point_information, target_point_jacobian)
 from ..model.feasibility import tension_spread
-from ..model.robot import Robot, attachment_points, catenary_sag, model_directions, rigid_motion_jacobian, tension_derivative
+from ..model.robot import (
+    Robot,
+    attachment_points,
+    catenary_sag,
+    model_directions,
+    rigid_motion_jacobian,
+    tension_derivative,
+)
+from .covariance import Considered
+
+# the pose-eliminated information, here as before (consider.information etc. are these functions)
+from .information import (
+    cable_blocks,
+    cable_jacobian,
+    information,
+    names_index,
+    residual_information,
+    target_information,
+)
 
 CableJacobian = Callable[[Problem, Robot, np.ndarray, np.ndarray], np.ndarray]
 """(problem, robot at the solution, P (K, 3), R (K, 3, 3)) → ∂f_{k,i}/∂(cable i's parameters), (K, m, dim)."""

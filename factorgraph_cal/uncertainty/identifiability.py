@@ -11,8 +11,15 @@ from dataclasses import dataclass, replace
 import gtsam
 import numpy as np
 
+from ..graph.factor_graph import (
+    CalibrationGraph,
+    Problem,
+    indeterminate_key,
+    parameter_factor_information,
+    parameter_group,
+    parameter_information,
+)
 from ..graph.layout import ANCHORS, ParameterLayout
-from ..graph.factor_graph import CalibrationGraph, Problem, indeterminate_key, parameter_factor_information, parameter_group, parameter_information
 
 RANK_RTOL = 1e-5  # a direction 1e5 times less determined than the best one counts as unobserved
 COMBINATION_SHARE = 0.2  # a parameter takes part in a combination above this fraction of its largest coefficient
@@ -23,7 +30,7 @@ SHOWN_TERMS = 6
 class NotIdentifiable(Exception):
     """The data cannot determine some parameters; the message names them and what would help."""
 
-    def __init__(self, report: "Identifiability | None", message: str):
+    def __init__(self, report: Identifiability | None, message: str):
         self.report = report
         super().__init__(message)
 
