@@ -230,7 +230,7 @@ def design_text(seeds, by_workspace) -> str:
     chi2 = summary[(0.45, ("chi2", True))]["orienting"]
     odr = summary[(0.30, ("odr", False))]["ratio"]
     wls = summary[(0.30, ("wls", True))]["ratio"]
-    lines += ["## Targets of issue 9\n",
+    lines += ["## The experiment design's targets\n",
               f"- χ² self-calibration, 30 designed poses in ±0.45 m / ±10°: median orienting error {chi2:.2g} % "
               f"({'below' if chi2 < PAPER[('chi2', True)].orienting[1] else 'NOT below'} the paper's 1.9 %).",
               f"- Largest anchor σ, designed / random, ±0.30 m / ±5°: ODR {odr:.2f} (target ≤ 0.6: {'met' if odr <= 0.6 else 'NOT met'}), "
