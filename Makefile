@@ -27,8 +27,7 @@ demo: install
 test: install
 	$(BIN)/lint-imports
 	$(BIN)/ruff check
-# once the tree is formatted (ruff format; then E501 in pyproject.toml): remove the '#'
-#	$(BIN)/ruff format --check
+	$(BIN)/ruff format --check
 	$(BIN)/python -m pytest -n auto
 
 # the manual (docs/, mkdocs.yml) as a site in site/

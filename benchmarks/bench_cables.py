@@ -10,6 +10,7 @@ tensions measured with σ_τ = 1 N: ideal, swivelling pulleys of 5 cm on every c
 9·10⁴ N. CoGiRo-like suspended robot (data/cogirolike.toml, tension_min 100 N, workspace ±3 × 2 × 1 m):
 ideal, elastic EA 9·10⁴ N, elastic catenary of 0.2 kg/m (Irvine's solve, factors/catenary.py).
 """
+
 from __future__ import annotations
 
 import sys
@@ -42,13 +43,32 @@ def with_pulleys(robot, radius=0.05):
 def robots():
     """(robot name, simulate keywords, [(model, robot)]), the ideal model first."""
     base = load_robot(DATA / "reelax8.toml")
-    reelax = replace(base, platform_mass=10.0, tension_max=3000.0, uncertainty=replace(base.uncertainty, tension=1.0))
+    reelax = replace(
+        base, platform_mass=10.0, tension_max=3000.0, uncertainty=replace(base.uncertainty, tension=1.0)
+    )
     cogiro = load_robot(DATA / "cogirolike.toml")
     cogiro = replace(cogiro, tension_min=100.0, uncertainty=replace(cogiro.uncertainty, tension=1.0))
     elastic = replace(cogiro, stiffness=np.full(cogiro.m, 9e4))
-    return [("ReelAx8", {}, [("ideal", reelax), ("pulleys", with_pulleys(reelax)), ("elastic", replace(reelax, stiffness=np.full(base.m, 9e4)))]),
-            ("CoGiRo-like", dict(workspace=(3.0, 2.0, 1.0), rotation_deg=5.0),
-             [("ideal", cogiro), ("elastic", elastic), ("catenary", replace(elastic, linear_mass=np.full(cogiro.m, 0.2)))])]
+    return [
+        (
+            "ReelAx8",
+            {},
+            [
+                ("ideal", reelax),
+                ("pulleys", with_pulleys(reelax)),
+                ("elastic", replace(reelax, stiffness=np.full(base.m, 9e4))),
+            ],
+        ),
+        (
+            "CoGiRo-like",
+            dict(workspace=(3.0, 2.0, 1.0), rotation_deg=5.0),
+            [
+                ("ideal", cogiro),
+                ("elastic", elastic),
+                ("catenary", replace(elastic, linear_mass=np.full(cogiro.m, 0.2))),
+            ],
+        ),
+    ]
 
 
 def calibration_rows(sizes, repeats):
@@ -58,15 +78,38 @@ def calibration_rows(sizes, repeats):
             ideal = None
             for model, robot in models:
                 d = simulate(robot, configs=n + 10, validation=10, outliers=0, seed=11, **keywords)
-                nominal = replace(d.nominal_robot.with_parameters(stiffness=robot.stiffness), linear_mass=robot.linear_mass)
+                nominal = replace(
+                    d.nominal_robot.with_parameters(stiffness=robot.stiffness), linear_mass=robot.linear_mass
+                )
                 t, res = median_time(lambda: calibrate(nominal, d.measurements), repeats)
                 ideal = ideal or t
-                ratio = f"{t / ideal:.2f}×" + ("" if model == "ideal" else f": {'met' if t / ideal <= TARGET else 'NOT met'}")
-                rows.append([name, model, n, f"{t:.2f} s", ratio, "+".join(str(s.iterations) for s in res.diagnostics.stages),
-                             f"{res.diagnostics.chi2:.0f}/{res.diagnostics.dof}"])
+                ratio = f"{t / ideal:.2f}×" + (
+                    "" if model == "ideal" else f": {'met' if t / ideal <= TARGET else 'NOT met'}"
+                )
+                rows.append(
+                    [
+                        name,
+                        model,
+                        n,
+                        f"{t:.2f} s",
+                        ratio,
+                        "+".join(str(s.iterations) for s in res.diagnostics.stages),
+                        f"{res.diagnostics.chi2:.0f}/{res.diagnostics.dof}",
+                    ]
+                )
                 print(rows[-1], file=sys.stderr, flush=True)
-    return table(["robot", "cable model", "configurations", "calibrate", f"ratio to ideal (target ≤ {TARGET:g}×)",
-                  "LM iterations per stage", "χ²/dof"], rows)
+    return table(
+        [
+            "robot",
+            "cable model",
+            "configurations",
+            "calibrate",
+            f"ratio to ideal (target ≤ {TARGET:g}×)",
+            "LM iterations per stage",
+            "χ²/dof",
+        ],
+        rows,
+    )
 
 
 def backends(n, repeats):
@@ -80,7 +123,9 @@ def backends(n, repeats):
     cg = build_graph(problem, values)
     batch = pulley_batch(problem, cg)
     t_cpp, s_cpp = median_time(lambda: levenberg_marquardt(cg.graph, values, 200, backend="gtsam"), repeats)
-    t_py, s_py = median_time(lambda: levenberg_marquardt(cg.graph, values, 200, backend="python", batch=batch), repeats)
+    t_py, s_py = median_time(
+        lambda: levenberg_marquardt(cg.graph, values, 200, backend="python", batch=batch), repeats
+    )
     return t_cpp, s_cpp.iterations, t_py, s_py.iterations
 
 
@@ -91,7 +136,14 @@ def fk_rows(poses, repeats):
         P, R = random_poses(robot, poses, np.random.default_rng(1))
         rho = unwound_lengths(robot, P, R)
         wall, fk = median_time(lambda: forward_kinematics(robot, rho), repeats)
-        rows.append([name, f"{wall:.2f} s", f"{np.abs(fk.positions - P).max():.1e} m", f"{int(fk.converged.sum())}/{poses}"])
+        rows.append(
+            [
+                name,
+                f"{wall:.2f} s",
+                f"{np.abs(fk.positions - P).max():.1e} m",
+                f"{int(fk.converged.sum())}/{poses}",
+            ]
+        )
     return table(["model", f"FK of {poses} poses", "largest position error", "converged"], rows)
 
 
@@ -117,7 +169,9 @@ Batched FK (median of {args.repeats}; target with pulleys under 5 s):
 
 {fk_rows(args.poses, args.repeats)}
 """
-    return section("Cable models: pulleys, elastic, catenary", __file__, argv if argv is not None else sys.argv[1:], body)
+    return section(
+        "Cable models: pulleys, elastic, catenary", __file__, argv if argv is not None else sys.argv[1:], body
+    )
 
 
 if __name__ == "__main__":

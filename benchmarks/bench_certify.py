@@ -9,6 +9,7 @@ of `result.nonlinearity` (uncertainty/nonlinearity.py) says what certify's 95 % 
 say, and the predicted coverage of the worst group against certify's. Dask: certify of the bundled ODR
 calibration, the trials in process (the baseline) and on a fresh local cluster (its start included).
 """
+
 from __future__ import annotations
 
 import logging
@@ -28,7 +29,11 @@ from results import median_time, section, smoke_parser, table
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT / "data" / "reelax8"
-METHODS = {"WLS self-calibration": ("wls", True), "χ² self-calibration": ("chi2", True), "ODR": ("odr", False)}
+METHODS = {
+    "WLS self-calibration": ("wls", True),
+    "χ² self-calibration": ("chi2", True),
+    "ODR": ("odr", False),
+}
 
 
 def agreement(seeds, trials, methods) -> str:
@@ -38,43 +43,97 @@ def agreement(seeds, trials, methods) -> str:
         data = simulate(truth, configs=44, validation=10, outliers=4, seed=seed)
         for label in methods:
             method, self_calibration = METHODS[label]
-            result = calibrate(data.nominal_robot, data.measurements, method=method, self_calibration=self_calibration)
+            result = calibrate(
+                data.nominal_robot, data.measurements, method=method, self_calibration=self_calibration
+            )
             n = result.nonlinearity
             with tempfile.TemporaryDirectory() as d:
                 write_results(result, d, data.measurements)
                 cert = certify(d, trials=trials, progress=False, seed=seed)
             failed = any(not c.passed for c in cert.checks if c.name.startswith("95 % ellipsoid"))
-            runs[label].append((n.flagged == failed, n.figure, n.worst_group.coverage - cert.nees[n.group]["coverage"], n.flagged))
+            runs[label].append(
+                (
+                    n.flagged == failed,
+                    n.figure,
+                    n.worst_group.coverage - cert.nees[n.group]["coverage"],
+                    n.flagged,
+                )
+            )
             print(label, seed, runs[label][-1], file=sys.stderr, flush=True)
-    rows = [[label, f"{sum(r[0] for r in v)}/{len(v)}", f"{sum(r[3] for r in v)}", f"{min(r[1] for r in v):.3g}–{max(r[1] for r in v):.3g}",
-             f"{100 * np.mean([r[2] for r in v]):+.1f} points"] for label, v in runs.items()]
-    return table(["method", "flag agrees with certify", "runs flagged", "figure", "predicted − certify coverage, worst group"], rows)
+    rows = [
+        [
+            label,
+            f"{sum(r[0] for r in v)}/{len(v)}",
+            f"{sum(r[3] for r in v)}",
+            f"{min(r[1] for r in v):.3g}–{max(r[1] for r in v):.3g}",
+            f"{100 * np.mean([r[2] for r in v]):+.1f} points",
+        ]
+        for label, v in runs.items()
+    ]
+    return table(
+        [
+            "method",
+            "flag agrees with certify",
+            "runs flagged",
+            "figure",
+            "predicted − certify coverage, worst group",
+        ],
+        rows,
+    )
 
 
 def on_cluster(folder, trials, workers):
     from distributed import LocalCluster
 
-    with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None, host="127.0.0.1",
-                      silence_logs=logging.ERROR) as cluster:
+    with LocalCluster(
+        n_workers=workers,
+        threads_per_worker=1,
+        processes=True,
+        dashboard_address=None,
+        host="127.0.0.1",
+        silence_logs=logging.ERROR,
+    ) as cluster:
         return certify(folder, trials=trials, progress=False, scheduler=cluster.scheduler_address)
 
 
 def cluster(trials, workers) -> str:
     with tempfile.TemporaryDirectory() as d:
-        subprocess.run([sys.executable, "-m", "factorgraph_cal.cli", "calibrate", str(DATA / "robot.toml"), str(DATA / "measurements.csv"),
-                        "--no-report", "--out", d], check=True, capture_output=True)
+        subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "factorgraph_cal.cli",
+                "calibrate",
+                str(DATA / "robot.toml"),
+                str(DATA / "measurements.csv"),
+                "--no-report",
+                "--out",
+                d,
+            ],
+            check=True,
+            capture_output=True,
+        )
         t_in, cert = median_time(lambda: certify(d, trials=trials, jobs=1, progress=False))
         rows = [["in process (`--jobs 1`, baseline)", f"{t_in:.1f} s", "1.00×", ""]]
         for w in workers:
             t, c = median_time(lambda: on_cluster(d, trials, w))
             same = all(np.array_equal(cert.nees[g]["values"], c.nees[g]["values"]) for g in cert.nees)
-            rows.append([f"local Dask cluster, {w} worker{'s' * (w > 1)}", f"{t:.1f} s", f"{t_in / t:.2f}×", "yes" if same else "NO"])
+            rows.append(
+                [
+                    f"local Dask cluster, {w} worker{'s' * (w > 1)}",
+                    f"{t:.1f} s",
+                    f"{t_in / t:.2f}×",
+                    "yes" if same else "NO",
+                ]
+            )
     return table(["where the trials run", "wall time", "speed-up", "same NEES as in process"], rows)
 
 
 def main(argv=None) -> str:
     ap = smoke_parser(__doc__)
-    ap.add_argument("--trials", type=int, default=50, help="certify's trials per calibration in the agreement table")
+    ap.add_argument(
+        "--trials", type=int, default=50, help="certify's trials per calibration in the agreement table"
+    )
     ap.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3])
     ap.add_argument("--cluster-trials", type=int, default=100)
     ap.add_argument("--workers", type=int, nargs="+", default=[1, 2])
@@ -92,7 +151,12 @@ certify of the bundled ODR calibration, {args.cluster_trials} trials (one run ea
 
 {cluster(args.cluster_trials, args.workers)}
 """
-    return section("Certification: nonlinearity flag and Monte Carlo on Dask", __file__, argv if argv is not None else sys.argv[1:], body)
+    return section(
+        "Certification: nonlinearity flag and Monte Carlo on Dask",
+        __file__,
+        argv if argv is not None else sys.argv[1:],
+        body,
+    )
 
 
 if __name__ == "__main__":

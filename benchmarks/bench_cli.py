@@ -9,6 +9,7 @@ the checkout. Bytecode is cached as in an installed package (an untimed first ro
 in wall time and, in brackets, in the child's CPU time (user + system); "modules": `len(sys.modules)`
 when the command ends.
 """
+
 from __future__ import annotations
 
 import os
@@ -32,9 +33,12 @@ COUNT = "import atexit, sys; atexit.register(lambda: print(len(sys.modules), fil
 
 def commands(out: Path) -> dict[str, list[str]]:
     robot, meas = str(DATA / "robot.toml"), str(DATA / "measurements.csv")
-    return {"--help": ["--help"], "fk": ["fk", robot, meas, "--out", str(out / "poses.csv")],
-            "calibrate --no-report": ["calibrate", robot, meas, "--no-report", "--out", str(out / "no-report")],
-            "calibrate": ["calibrate", robot, meas, "--out", str(out / "report")]}
+    return {
+        "--help": ["--help"],
+        "fk": ["fk", robot, meas, "--out", str(out / "poses.csv")],
+        "calibrate --no-report": ["calibrate", robot, meas, "--no-report", "--out", str(out / "no-report")],
+        "calibrate": ["calibrate", robot, meas, "--out", str(out / "report")],
+    }
 
 
 def timed(code: str) -> tuple[float, float, int]:
@@ -43,13 +47,23 @@ def timed(code: str) -> tuple[float, float, int]:
     env.pop("PYTHONDONTWRITEBYTECODE", None)
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     start = time.perf_counter()
-    run = subprocess.run([sys.executable, "-c", COUNT + code], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-                         cwd=tempfile.gettempdir())
+    run = subprocess.run(
+        [sys.executable, "-c", COUNT + code],
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=tempfile.gettempdir(),
+    )
     wall = time.perf_counter() - start
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     if run.returncode != 0:
         raise SystemExit(f"{code} failed ({run.returncode}): {run.stderr[-500:]}")
-    return wall, after.ru_utime + after.ru_stime - before.ru_utime - before.ru_stime, int(run.stderr.strip().splitlines()[-1])
+    return (
+        wall,
+        after.ru_utime + after.ru_stime - before.ru_utime - before.ru_stime,
+        int(run.stderr.strip().splitlines()[-1]),
+    )
 
 
 def console_script(argv: list[str]) -> str:
@@ -75,15 +89,32 @@ def main(argv=None) -> str:
     rows = []
     for name in cmds:
         wall, cpu, modules = med[name]
-        ratio = verdict(wall / floor, TARGETS[name], cpu / floor_cpu) if name in TARGETS else f"{wall / floor:.2f}× (CPU {cpu / floor_cpu:.2f}×)"
-        rows.append([f"`factorgraph-cal {name}`", f"{wall:.2f} s", ratio, f"≤ {TARGETS[name]:g}×" if name in TARGETS else "–", modules])
+        ratio = (
+            verdict(wall / floor, TARGETS[name], cpu / floor_cpu)
+            if name in TARGETS
+            else f"{wall / floor:.2f}× (CPU {cpu / floor_cpu:.2f}×)"
+        )
+        rows.append(
+            [
+                f"`factorgraph-cal {name}`",
+                f"{wall:.2f} s",
+                ratio,
+                f"≤ {TARGETS[name]:g}×" if name in TARGETS else "–",
+                modules,
+            ]
+        )
     body = f"""
 {args.repeats if not args.smoke else 1} repeats, round robin with the floor `python -c "{FLOOR}"`: {floor:.2f} s ({floor_cpu:.2f} s CPU,
 {med["floor"][2]} modules).
 
 {table(["command", "wall (median)", "ratio to the floor", "target", "modules"], rows)}
 """
-    return section("Commands: whole process against the import floor", __file__, argv if argv is not None else sys.argv[1:], body)
+    return section(
+        "Commands: whole process against the import floor",
+        __file__,
+        argv if argv is not None else sys.argv[1:],
+        body,
+    )
 
 
 if __name__ == "__main__":

@@ -7,6 +7,7 @@ FK_LS from the home pose to exact cable lengths of random wrench-feasible poses 
 (±0.30 m, ±5°); Levenberg–Marquardt stops when the step is below TOLERANCE. Precision: median over
 poses of the largest |L_i(pose) − L_i|; time: median of single-pose solves (the Python call included).
 """
+
 from __future__ import annotations
 
 import sys
@@ -23,8 +24,12 @@ from factorgraph_cal.model.robot import cable_lengths, unwound_lengths
 from results import median_time, section, smoke_parser, table
 
 ROBOT = Path(__file__).resolve().parents[1] / "data" / "reelax8.toml"
-PAPER = {"finite-differences": ("2", "10e-7", "7 ms"), "first-order": ("8", "10e-5", "5 ms"),
-         "second-order": ("5", "10e-6", "4 ms"), "exact": ("–", "–", "–")}
+PAPER = {
+    "finite-differences": ("2", "10e-7", "7 ms"),
+    "first-order": ("8", "10e-5", "5 ms"),
+    "second-order": ("5", "10e-6", "4 ms"),
+    "exact": ("–", "–", "–"),
+}
 """Figure 2 of the paper (a C/GSL toolbox): iterations, precision, time per solve."""
 TOLERANCE = 1e-10  # stop when the step is below this (m, rad)
 
@@ -43,16 +48,30 @@ def main(argv=None) -> str:
     rows = []
     for jac in JACOBIANS:
         batch = forward_kinematics(robot, rho, jacobian=jac, tolerance=TOLERANCE)
-        precision = np.abs(cable_lengths(robot, batch.positions, batch.rotations) - (rho + robot.offsets)).max(axis=1)
+        precision = np.abs(
+            cable_lengths(robot, batch.positions, batch.rotations) - (rho + robot.offsets)
+        ).max(axis=1)
         times = []
         for k in range(args.poses):  # one solve at a time, as in the paper
             t0 = time.perf_counter()
             forward_kinematics(robot, rho[k : k + 1], jacobian=jac, tolerance=TOLERANCE)
             times.append(time.perf_counter() - t0)
         pi, pp, pt = PAPER[jac]
-        rows.append([jac, f"{np.median(batch.iterations):.0f} (max {batch.iterations.max()})", pi, f"{np.median(precision):.1e} m",
-                     pp, f"{np.median(times) * 1e3:.2f} ms", pt, f"{int(batch.converged.sum())}/{args.poses}"])
-    Pb, Rb = random_poses(replace(robot, platform_mass=None), args.batch, np.random.default_rng(1))  # no feasibility LP: not timed
+        rows.append(
+            [
+                jac,
+                f"{np.median(batch.iterations):.0f} (max {batch.iterations.max()})",
+                pi,
+                f"{np.median(precision):.1e} m",
+                pp,
+                f"{np.median(times) * 1e3:.2f} ms",
+                pt,
+                f"{int(batch.converged.sum())}/{args.poses}",
+            ]
+        )
+    Pb, Rb = random_poses(
+        replace(robot, platform_mass=None), args.batch, np.random.default_rng(1)
+    )  # no feasibility LP: not timed
     wall, fk = median_time(lambda: forward_kinematics(robot, unwound_lengths(robot, Pb, Rb)), args.repeats)
     body = f"""
 {args.poses} random poses, one solve at a time (ours) beside the paper's Figure 2 (a C/GSL toolbox).
@@ -62,7 +81,9 @@ def main(argv=None) -> str:
 Batched: {args.batch} poses (not checked for wrench feasibility) solved together (exact Jacobian) in {wall:.2f} s (median of {args.repeats}; target under
 5 s); largest position error {np.abs(fk.positions - Pb).max():.1e} m.
 """
-    return section("Forward kinematics (Figure 2)", __file__, argv if argv is not None else sys.argv[1:], body)
+    return section(
+        "Forward kinematics (Figure 2)", __file__, argv if argv is not None else sys.argv[1:], body
+    )
 
 
 if __name__ == "__main__":

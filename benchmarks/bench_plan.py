@@ -11,6 +11,7 @@ scored by a full log det(M + H_k) per candidate against the low-rank log det(I +
 Prediction: per method one plan of 24 poses (1,000 candidates, plan seed 4), then per seed data
 measured at its poses and calibrated (robust none) from offsets ±5 cm off (design_study.reported_covariances).
 """
+
 from __future__ import annotations
 
 import subprocess
@@ -29,8 +30,12 @@ from factorgraph_cal.paper.design_study import reported_covariances
 from results import median_time, section, smoke_parser, table
 
 ROBOT = Path(__file__).resolve().parents[1] / "data" / "reelax8.toml"
-CASES = (("odr", False, "ODR (tracker)"), ("wls", False, "WLS (tracker poses)"), ("wls", True, "WLS self-calibration"),
-         ("chi2", True, "χ² self-calibration"))
+CASES = (
+    ("odr", False, "ODR (tracker)"),
+    ("wls", False, "WLS (tracker poses)"),
+    ("wls", True, "WLS self-calibration"),
+    ("chi2", True, "χ² self-calibration"),
+)
 
 
 def feasibility_baseline(robot, n, repeats):
@@ -42,7 +47,9 @@ def feasibility_baseline(robot, n, repeats):
 
 def selection_baseline(robot, candidates, steps, repeats):
     problem, cand = design_problem(robot, "odr", False), candidate_poses(robot, candidates)
-    d = Designer(problem, information_factors(problem, cand.positions[cand.feasible], cand.rotations[cand.feasible]))
+    d = Designer(
+        problem, information_factors(problem, cand.positions[cand.feasible], cand.rotations[cand.feasible])
+    )
 
     def greedy(score):
         M, avail, chosen = d.regular.copy(), np.ones(len(d.G), bool), []
@@ -69,11 +76,31 @@ def prediction(truth, seeds, cases):
         plan = make_plan(truth, 24, method, self_calibration, candidates=1000, seed=4, draws=0)
         C = reported_covariances(truth, plan, range(seeds))
         free = np.diag(plan.covariance) > 0
-        ratio = np.sqrt(np.einsum("kii->ki", C)[:, free] / np.diag(plan.covariance)[free])  # σ reported / σ predicted
-        mean, se = ratio.mean(axis=0), ratio.std(axis=0, ddof=1) / np.sqrt(seeds) if seeds > 1 else np.zeros(free.sum())
-        rows.append([label, f"{np.median(np.abs(ratio - 1).max(axis=1)):.2%}", f"{np.abs(mean - 1).max():.2%}", f"{se.max():.2%}"])
+        ratio = np.sqrt(
+            np.einsum("kii->ki", C)[:, free] / np.diag(plan.covariance)[free]
+        )  # σ reported / σ predicted
+        mean, se = (
+            ratio.mean(axis=0),
+            ratio.std(axis=0, ddof=1) / np.sqrt(seeds) if seeds > 1 else np.zeros(free.sum()),
+        )
+        rows.append(
+            [
+                label,
+                f"{np.median(np.abs(ratio - 1).max(axis=1)):.2%}",
+                f"{np.abs(mean - 1).max():.2%}",
+                f"{se.max():.2%}",
+            ]
+        )
         print(rows[-1], file=sys.stderr, flush=True)
-    return table(["method", "one seed: gap (median over seeds)", f"mean σ over {seeds} seeds: gap", "its largest s.e."], rows)
+    return table(
+        [
+            "method",
+            "one seed: gap (median over seeds)",
+            f"mean σ over {seeds} seeds: gap",
+            "its largest s.e.",
+        ],
+        rows,
+    )
 
 
 def main(argv=None) -> str:
@@ -86,23 +113,53 @@ def main(argv=None) -> str:
     args = ap.parse_args(argv)
     cases = CASES
     if args.smoke:
-        args.candidates, args.poses, args.repeats, args.lp, args.seeds, cases = [200], [8], 1, 10, 2, CASES[:1]
+        args.candidates, args.poses, args.repeats, args.lp, args.seeds, cases = (
+            [200],
+            [8],
+            1,
+            10,
+            2,
+            CASES[:1],
+        )
     robot = load_robot(ROBOT)
     rows = []
     for k in args.candidates:
         t_check, _ = median_time(lambda: candidate_poses(robot, k), args.repeats)
         for n in args.poses:
             t_plan, plan = median_time(lambda: make_plan(robot, n, candidates=k), args.repeats)
-            rows.append([k, n, plan.feasible, f"{t_plan:.2f} s", f"{t_check:.2f} s", f"{plan.max_sigma()[-1] * 1e3:.2f} mm",
-                         f"{plan.max_sigma(random=True)[-1] * 1e3:.2f} mm"])
+            rows.append(
+                [
+                    k,
+                    n,
+                    plan.feasible,
+                    f"{t_plan:.2f} s",
+                    f"{t_check:.2f} s",
+                    f"{plan.max_sigma()[-1] * 1e3:.2f} mm",
+                    f"{plan.max_sigma(random=True)[-1] * 1e3:.2f} mm",
+                ]
+            )
             print(rows[-1], file=sys.stderr, flush=True)
     k, n = args.candidates[-1], args.poses[-1]
     with tempfile.TemporaryDirectory() as tmp:
-        cmd = [sys.executable, "-m", "factorgraph_cal.cli", "plan", str(ROBOT), "--configs", str(n), "--candidates", str(k),
-               "--out", tmp, "--quiet"]
+        cmd = [
+            sys.executable,
+            "-m",
+            "factorgraph_cal.cli",
+            "plan",
+            str(ROBOT),
+            "--configs",
+            str(n),
+            "--candidates",
+            str(k),
+            "--out",
+            tmp,
+            "--quiet",
+        ]
         t_cli, _ = median_time(lambda: subprocess.run(cmd, check=True, capture_output=True), args.repeats)
     t_fast, t_lp, disagree = feasibility_baseline(robot, args.lp, args.repeats)
-    t_step, t_full, same, n_sel = selection_baseline(robot, args.candidates[-1], 10 if not args.smoke else 2, args.repeats)
+    t_step, t_full, same, n_sel = selection_baseline(
+        robot, args.candidates[-1], 10 if not args.smoke else 2, args.repeats
+    )
     body = f"""
 `make_plan` as the command calls it, median of {args.repeats}; "feasibility": sampling and the checks alone.
 

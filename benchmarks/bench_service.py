@@ -11,6 +11,7 @@ starting the process to its first answer (GET /sessions), and to the first estim
 `IncrementalCalibration.add` of the same configurations in this process. GET estimate: the first after
 new data (refine) and the median of 5 with nothing new.
 """
+
 from __future__ import annotations
 
 import os
@@ -46,7 +47,10 @@ def dataset(n, seed=5):
     robot = replace(load_robot(ROOT / "data" / "reelax8.toml"), platform_mass=None)
     data = simulate(robot, configs=n, validation=0, outliers=0, seed=seed)
     frame = measurements_to_frame(data.measurements)
-    rows = [{k: (f"{v:.15g}" if isinstance(v, float) else str(v)) for k, v in r.items()} for r in frame.to_dict(orient="records")]
+    rows = [
+        {k: f"{v:.15g}" if isinstance(v, float) else str(v) for k, v in r.items()}
+        for r in frame.to_dict(orient="records")
+    ]
     return tomli_w.dumps(robot_to_dict(data.nominal_robot)), rows, data.measurements, data.nominal_robot
 
 
@@ -62,8 +66,22 @@ class Service:
     def start(self) -> float:
         """Start; the seconds until the first answer."""
         self.t0 = time.perf_counter()
-        self.proc = subprocess.Popen([sys.executable, "-m", "factorgraph_cal.cli", "serve", "--port", str(self.port), "--db", str(self.db)],
-                                     cwd=ROOT, env=dict(os.environ, PYTHONPATH=str(ROOT)), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        self.proc = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "factorgraph_cal.cli",
+                "serve",
+                "--port",
+                str(self.port),
+                "--db",
+                str(self.db),
+            ],
+            cwd=ROOT,
+            env=dict(os.environ, PYTHONPATH=str(ROOT)),
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
         while self.proc.poll() is None and time.perf_counter() - self.t0 < 300:
             try:
                 if httpx.get(self.url + "/sessions", timeout=0.5).status_code == 200:
@@ -82,7 +100,9 @@ def stored(path, robot, rows, sessions=10):
     per = len(rows) // sessions
     for k in range(sessions):
         store.add_session(f"s{k}", robot, OPTIONS, 1000)
-        store.add_configurations(f"s{k}", [{**r, "config": f"s{k}-{r['config']}"} for r in rows[per * k : per * (k + 1)]], 100_000)
+        store.add_configurations(
+            f"s{k}", [{**r, "config": f"s{k}-{r['config']}"} for r in rows[per * k : per * (k + 1)]], 100_000
+        )
     store.db.close()
 
 
@@ -110,7 +130,10 @@ def post_latency(s: Service, robot, rows, clients, n):
             sid = c.post("/sessions", json={"robot": robot, **OPTIONS}).json()["id"]
             for row in rows[:n]:
                 t = time.perf_counter()
-                assert c.post(f"/sessions/{sid}/configurations", json={"configurations": [row]}).status_code == 200
+                assert (
+                    c.post(f"/sessions/{sid}/configurations", json={"configurations": [row]}).status_code
+                    == 200
+                )
                 latencies.append(time.perf_counter() - t)
 
     threads = [threading.Thread(target=client) for _ in range(clients)]
@@ -137,7 +160,12 @@ def estimates(s: Service, robot, rows, sizes):
         for n in sizes:
             while done < n:
                 step = min(100, n - done)
-                assert c.post(f"/sessions/{sid}/configurations", json={"configurations": rows[done : done + step]}).status_code == 200
+                assert (
+                    c.post(
+                        f"/sessions/{sid}/configurations", json={"configurations": rows[done : done + step]}
+                    ).status_code
+                    == 200
+                )
                 done += step
             times = []
             for _ in range(6):
@@ -163,13 +191,25 @@ def main(argv=None) -> str:
     try:
         full, empty, first = restart(robot, rows[: args.stored], args.repeats, base)
         i50, i95 = in_process(nominal, meas, args.posts)
-        post = [["in process: `IncrementalCalibration.add` (baseline)", f"{i50 * 1e3:.0f} ms", f"{i95 * 1e3:.0f} ms"]]
+        post = [
+            [
+                "in process: `IncrementalCalibration.add` (baseline)",
+                f"{i50 * 1e3:.0f} ms",
+                f"{i95 * 1e3:.0f} ms",
+            ]
+        ]
         service = Service(base / "sessions.sqlite")
         service.start()
         try:
             for clients in args.clients:
                 p50, p95 = post_latency(service, robot, rows, clients, args.posts)
-                post.append([f"{clients} client{'s' * (clients > 1)}, each on its own session", f"{p50 * 1e3:.0f} ms", f"{p95 * 1e3:.0f} ms"])
+                post.append(
+                    [
+                        f"{clients} client{'s' * (clients > 1)}, each on its own session",
+                        f"{p50 * 1e3:.0f} ms",
+                        f"{p95 * 1e3:.0f} ms",
+                    ]
+                )
             gets = estimates(service, robot, rows, args.estimate_sizes)
         finally:
             service.stop()
@@ -189,7 +229,9 @@ GET estimate of one session:
 
 {table(["configurations", "first GET after new data", "nothing new (median of 5)"], gets)}
 """
-    return section("Service: restart, POST, GET estimate", __file__, argv if argv is not None else sys.argv[1:], body)
+    return section(
+        "Service: restart, POST, GET estimate", __file__, argv if argv is not None else sys.argv[1:], body
+    )
 
 
 if __name__ == "__main__":

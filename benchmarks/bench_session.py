@@ -10,6 +10,7 @@ marginal σ of every parameter), median and p95 over the WINDOW updates that end
 the CPU time of `estimate()` (what `stream` prints after every row) after each of those updates. Batch is
 timed at every 10th size and summed over all sizes by linear interpolation.
 """
+
 from __future__ import annotations
 
 import sys
@@ -33,9 +34,20 @@ def models():
     """(name, robot) of the cable models: ReelAx8 ideal, with 3 cm pulleys, elastic."""
     base = load_robot(ROBOT)
     ideal = replace(base, platform_mass=None)
-    pulleys = replace(ideal, pulley_radius=np.full(base.m, 0.03), pulley_axis=np.tile([0.0, 0.0, 1.0], (base.m, 1)))
-    elastic = replace(base, stiffness=np.full(base.m, 9e4), platform_mass=10.0, uncertainty=replace(base.uncertainty, tension=1.0, stiffness=0.05))
-    return [("ideal (built-in factors)", ideal), ("pulleys, r = 3 cm", pulleys), ("elastic, EA 9·10⁴ N, 10 kg", elastic)]
+    pulleys = replace(
+        ideal, pulley_radius=np.full(base.m, 0.03), pulley_axis=np.tile([0.0, 0.0, 1.0], (base.m, 1))
+    )
+    elastic = replace(
+        base,
+        stiffness=np.full(base.m, 9e4),
+        platform_mass=10.0,
+        uncertainty=replace(base.uncertainty, tension=1.0, stiffness=0.05),
+    )
+    return [
+        ("ideal (built-in factors)", ideal),
+        ("pulleys, r = 3 cm", pulleys),
+        ("elastic, EA 9·10⁴ N, 10 kg", elastic),
+    ]
 
 
 def stream(robot, meas, window):
@@ -84,7 +96,9 @@ def against_batch(n):
 def main(argv=None) -> str:
     ap = smoke_parser(__doc__)
     ap.add_argument("--sizes", type=int, nargs="+", default=[100, 1000])
-    ap.add_argument("--models-size", type=int, default=150, help="configurations of the pulley and elastic sessions")
+    ap.add_argument(
+        "--models-size", type=int, default=150, help="configurations of the pulley and elastic sessions"
+    )
     ap.add_argument("--compare", type=int, default=200, help="configurations of the stream against batch")
     args = ap.parse_args(argv)
     window = WINDOW
@@ -102,8 +116,12 @@ Stream of {args.compare} configurations: {total:.2f} s; batch `calibrate` after 
 (the baseline): {batch:.1f} s ({solves} solves timed, interpolated over all sizes). Ratio {batch / total:.0f}× (target:
 at least 20×; p95 at 1,000 configurations under 50 ms).
 """
-    return section("Incremental calibration: update latency, estimate, stream against batch", __file__,
-                   argv if argv is not None else sys.argv[1:], body)
+    return section(
+        "Incremental calibration: update latency, estimate, stream against batch",
+        __file__,
+        argv if argv is not None else sys.argv[1:],
+        body,
+    )
 
 
 if __name__ == "__main__":

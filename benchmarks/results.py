@@ -8,6 +8,7 @@ them). The runner runs every benchmark in its own process and writes RESULTS.md 
 current figures only, history is git's. A benchmark left out (``--only``) or failing is marked "not
 measured in this run"; no figure is carried over from an earlier file.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -42,7 +43,9 @@ def median_time(fn, repeats: int = 1):
 def smoke_parser(description: str) -> argparse.ArgumentParser:
     """The parser every benchmark starts from: ``--smoke`` runs it at tiny sizes with one repeat."""
     parser = argparse.ArgumentParser(description=description.splitlines()[0])
-    parser.add_argument("--smoke", action="store_true", help="tiny sizes, one repeat: checks that the benchmark runs")
+    parser.add_argument(
+        "--smoke", action="store_true", help="tiny sizes, one repeat: checks that the benchmark runs"
+    )
     return parser
 
 
@@ -60,7 +63,10 @@ def table(header: list[str], rows: list[list]) -> str:
 
 def verdict(ratio: float, target: float, cpu: float | None = None) -> str:
     """A ratio against its target (the target's value is in the table's header)."""
-    return f"{ratio:.2f}×{'' if cpu is None else f' (CPU {cpu:.2f}×)'}: {'met' if ratio <= target else 'NOT met'}"
+    return (
+        f"{ratio:.2f}×{'' if cpu is None else f' (CPU {cpu:.2f}×)'}:"
+        f" {'met' if ratio <= target else 'NOT met'}"
+    )
 
 
 def load() -> str:
@@ -70,8 +76,14 @@ def load() -> str:
 
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description="Run the benchmarks and rewrite benchmarks/RESULTS.md.")
-    ap.add_argument("--only", nargs="+", choices=BENCHMARKS, help="run these; the others are marked not measured")
-    ap.add_argument("--smoke", action="store_true", help="every benchmark with --smoke (a check that they run, not figures)")
+    ap.add_argument(
+        "--only", nargs="+", choices=BENCHMARKS, help="run these; the others are marked not measured"
+    )
+    ap.add_argument(
+        "--smoke",
+        action="store_true",
+        help="every benchmark with --smoke (a check that they run, not figures)",
+    )
     ap.add_argument("--out", type=Path, default=RESULTS, help="the file to write")
     args = ap.parse_args(argv)
     chosen = args.only or BENCHMARKS
@@ -81,23 +93,38 @@ def main(argv=None) -> None:
     for name in chosen:
         before, t0 = load(), time.perf_counter()
         print(f"bench_{name}.py (load {before})", file=sys.stderr, flush=True)
-        run = subprocess.run([sys.executable, str(HERE / f"bench_{name}.py"), *(["--smoke"] if args.smoke else [])], cwd=ROOT,
-                             stdout=subprocess.PIPE, text=True, env=dict(os.environ, PYTHONPATH=str(ROOT)))
+        run = subprocess.run(
+            [sys.executable, str(HERE / f"bench_{name}.py"), *(["--smoke"] if args.smoke else [])],
+            cwd=ROOT,
+            stdout=subprocess.PIPE,
+            text=True,
+            env=dict(os.environ, PYTHONPATH=str(ROOT)),
+        )
         if run.returncode != 0:
-            parts[name] = f"## bench_{name}.py\n\nNot measured in this run (it failed with exit code {run.returncode}).\n"
+            parts[name] = (
+                f"## bench_{name}.py\n\nNot measured in this run (it failed with exit code"
+                f" {run.returncode}).\n"
+            )
         else:
-            parts[name] = (run.stdout.strip() + f"\n\nLoad average (1, 5, 15 min) before: {before}; after: {load()}; "
-                           f"{time.perf_counter() - t0:.0f} s.\n")
-        size = write(args.out, started, cores, parts)  # after each benchmark: an interrupted run keeps what it measured
+            parts[name] = run.stdout.strip() + (
+                f"\n\nLoad average (1, 5, 15 min) before: {before}; after: {load()}; "
+                f"{time.perf_counter() - t0:.0f} s.\n"
+            )
+        size = write(
+            args.out, started, cores, parts
+        )  # after each benchmark: an interrupted run keeps what it measured
     if size > LIMIT:
         raise SystemExit(f"{args.out.name} is {size} characters, over {LIMIT}: shorten the sections")
 
 
 def write(out: Path, started: str, cores: int, parts: dict) -> int:
-    head = (f"# Benchmark results\n\nWritten by `make bench` (`python benchmarks/results.py`), run started {started}: "
-            f"{platform.machine()}, {cores} cores, Python {platform.python_version()}. The machine may be shared: every "
-            "figure is compared with its baseline measured in the same run, so read the ratios; each section gives the "
-            "load average around it. Medians over the repeats stated; earlier figures are in git's history of this file.\n")
+    head = (
+        "# Benchmark results\n\nWritten by `make bench` (`python benchmarks/results.py`), run started"
+        f" {started}: {platform.machine()}, {cores} cores, Python {platform.python_version()}. The machine"
+        " may be shared: every figure is compared with its baseline measured in the same run, so read the"
+        " ratios; each section gives the load average around it. Medians over the repeats stated; earlier"
+        " figures are in git's history of this file.\n"
+    )
     text = "\n".join([head, *parts.values()])
     out.write_text(text)
     print(f"{out} written: {len(text)} characters (limit {LIMIT})", file=sys.stderr)

@@ -5,12 +5,20 @@ The names below are what a calibration script needs; everything else is imported
 factorgraph_cal`` costs nothing, so that the command line starts fast; ``fc.calibrate`` loads the
 solver when it is first touched.
 """
+
 from __future__ import annotations
 
 import importlib
 
 _EXPORTS = {
-    "files.io": ("InputError", "load_measurements", "load_references", "load_robot", "save_measurements", "save_robot"),
+    "files.io": (
+        "InputError",
+        "load_measurements",
+        "load_references",
+        "load_robot",
+        "save_measurements",
+        "save_robot",
+    ),
     "files.simulate": ("Dataset", "simulate"),
     "model.robot": ("Robot",),
     "model.measurements": ("Measurements",),

@@ -1,4 +1,5 @@
 """The factorgraph-cal command: parse, call the library, print. Bad input: one line, exit code 2."""
+
 from __future__ import annotations
 
 import argparse
@@ -17,7 +18,8 @@ from .model.units import (
 )
 
 STARTED = time.perf_counter()
-"""When the command line module was loaded: `plan` says its whole run from here (libraries, design, figures, files)."""
+"""When the command line module was loaded: `plan` says its whole
+run from here (libraries, design, figures, files)."""
 
 EXIT_CODES = {
     EXIT_DONE: "done",
@@ -49,12 +51,22 @@ def _cmd_fk(args) -> int:
     out = args.out or Path(args.measurements).with_name("poses.csv")
     save_poses(out, meas.ids, fk.positions, fk.rotations, fk.residual_rms, fk.consistent)
     r = fk.residual_rms * 1e3
-    print(f"FK_LS ({args.jacobian} Jacobian) on {len(meas)} configurations of {robot.name} ({robot.m} cables)")
+    print(
+        f"FK_LS ({args.jacobian} Jacobian) on {len(meas)} configurations of {robot.name} ({robot.m} cables)"
+    )
     if robot.elastic:
-        print(("  elastic catenary (linear_mass): " if robot.catenary else "  elastic cables: ")
-              + ("sagging and stretched by the measured tensions (tau columns)" if meas.tensions is not None and robot.catenary else
-                 "stretched by the measured tensions (tau columns)" if meas.tensions is not None else
-                 "no tau columns, so solved as inextensible (give the measured tensions)"))
+        print(
+            ("  elastic catenary (linear_mass): " if robot.catenary else "  elastic cables: ")
+            + (
+                "sagging and stretched by the measured tensions (tau columns)"
+                if meas.tensions is not None and robot.catenary
+                else (
+                    "stretched by the measured tensions (tau columns)"
+                    if meas.tensions is not None
+                    else "no tau columns, so solved as inextensible (give the measured tensions)"
+                )
+            )
+        )
     print(f"  {fk.summary()}  (consistent: Σ(r/σ_ρ)² within its χ² bound at m − 6 degrees of freedom)")
     print(f"  iterations       median {np.median(fk.iterations):.0f}, max {fk.iterations.max()}")
     print(f"  residual RMS     median {np.median(r):.3f} mm, max {r.max():.3f} mm  (quality index, §2.1.3)")
@@ -72,16 +84,26 @@ def _cmd_simulate(args) -> int:
         raise UsageError(outside)
     try:
         data = simulate(
-            robot, configs=args.configs, validation=args.validation, outliers=args.outliers, seed=args.seed,
-            workspace=tuple(args.workspace), rotation_deg=args.rotation_deg, tracker=not args.no_tracker, sampling=args.sampling,
-            points=args.points, frame_offset=tuple(args.tracker_offset),
+            robot,
+            configs=args.configs,
+            validation=args.validation,
+            outliers=args.outliers,
+            seed=args.seed,
+            workspace=tuple(args.workspace),
+            rotation_deg=args.rotation_deg,
+            tracker=not args.no_tracker,
+            sampling=args.sampling,
+            points=args.points,
+            frame_offset=tuple(args.tracker_offset),
         )
     except ValueError as exc:
         raise UsageError(str(exc)) from None
     data.write(args.out)
-    print(f"simulated {args.configs} configurations of {robot.name} ({args.validation} validation, "
-          f"{len(data.outliers)} outliers, seed {args.seed}) in {args.out}/: robot.toml measurements.csv truth.toml"
-          + (" references.csv" if data.references else ""))
+    print(
+        f"simulated {args.configs} configurations of {robot.name} ({args.validation} validation,"
+        f" {len(data.outliers)} outliers, seed {args.seed}) in {args.out}/: robot.toml measurements.csv"
+        " truth.toml" + (" references.csv" if data.references else "")
+    )
     return EXIT_DONE
 
 
@@ -99,9 +121,18 @@ def _cmd_calibrate(args) -> int:
 
         references = load_references(args.references, robot)
     try:
-        result = calibrate(robot, meas, method=args.method, self_calibration=args.self, robust=args.robust,
-                           estimate=estimate, scheme=args.scheme, max_iterations=args.max_iterations,
-                           tracker_frame=args.tracker_frame, references=references)
+        result = calibrate(
+            robot,
+            meas,
+            method=args.method,
+            self_calibration=args.self,
+            robust=args.robust,
+            estimate=estimate,
+            scheme=args.scheme,
+            max_iterations=args.max_iterations,
+            tracker_frame=args.tracker_frame,
+            references=references,
+        )
     except ProblemError as exc:
         raise UsageError(str(exc)) from None
     except NotIdentifiable as exc:
@@ -109,7 +140,9 @@ def _cmd_calibrate(args) -> int:
         return EXIT_NOT_IDENTIFIABLE
     result.save(args.out)
     print(result.summary())
-    if result.nonlinearity is not None and result.nonlinearity.flagged:  # on stderr too: the σ printed are not to be trusted
+    if (
+        result.nonlinearity is not None and result.nonlinearity.flagged
+    ):  # on stderr too: the σ printed are not to be trusted
         print(f"warning: {result.nonlinearity.warning()}", file=sys.stderr)
     print(f"\nwrote {args.out}/results.json, robot.toml, poses.csv")
     if not args.no_report:
@@ -120,8 +153,11 @@ def _cmd_calibrate(args) -> int:
         except InputError:  # results.json unreadable: bad input, as for any file
             raise
         except Exception as exc:  # noqa: BLE001 (the results are written: one line says how to draw the report again)
-            print(f"error: the report was not written ({type(exc).__name__}: {exc}); the results are written: "
-                  f"`factorgraph-cal report {args.out}` draws it again", file=sys.stderr)
+            print(
+                f"error: the report was not written ({type(exc).__name__}: {exc}); the results are written: "
+                f"`factorgraph-cal report {args.out}` draws it again",
+                file=sys.stderr,
+            )
             return EXIT_REPORT_FAILED
         print(f"wrote the report: {written[0]}")
     if not result.diagnostics.converged:
@@ -129,12 +165,21 @@ def _cmd_calibrate(args) -> int:
 
         local = next((w for w in result.warnings if w.startswith(LOCAL_MINIMUM)), None)
         if local is not None:  # converged where the χ² is impossible: said with what to measure
-            plan = (f"factorgraph-cal plan {args.robot} --existing {args.measurements} --method {args.method}"
-                    + (" --self" if args.self else "") + " --out plan")
-            print(f"error: {local.replace('factorgraph-cal plan ROBOT --existing MEASUREMENTS', plan)} "
-                  "(results written, flagged converged = false)", file=sys.stderr)
+            plan = (
+                f"factorgraph-cal plan {args.robot} --existing {args.measurements} --method {args.method}"
+                + (" --self" if args.self else "")
+                + " --out plan"
+            )
+            print(
+                f"error: {local.replace('factorgraph-cal plan ROBOT --existing MEASUREMENTS', plan)} "
+                "(results written, flagged converged = false)",
+                file=sys.stderr,
+            )
         else:
-            print("error: the final optimisation did not converge (results written, flagged converged = false)", file=sys.stderr)
+            print(
+                "error: the final optimisation did not converge (results written, flagged converged = false)",
+                file=sys.stderr,
+            )
         return EXIT_NOT_CONVERGED
     return EXIT_DONE
 
@@ -143,7 +188,10 @@ def _cmd_report(args) -> int:
     from .report.report import write_report
 
     if not (Path(args.results) / "results.json").exists():
-        raise UsageError(f"{args.results}: no results.json (run `factorgraph-cal calibrate ... --out {args.results}` first)")
+        raise UsageError(
+            f"{args.results}: no results.json (run `factorgraph-cal calibrate ... --out {args.results}`"
+            " first)"
+        )
     html, md = write_report(args.results)
     print(f"wrote {html} and {md}")
     return EXIT_DONE
@@ -161,12 +209,24 @@ def _cmd_reproduce(args) -> int:
     from .calibration.trials import ClusterUnavailable
 
     try:
-        text = reproduce(robot, load_measurements(data / "measurements.csv", robot), args.out, truth, range(1, args.seeds + 1),
-                         progress=True, jobs=args.jobs, scheduler=args.scheduler, scheduler_timeout=args.scheduler_timeout)
+        text = reproduce(
+            robot,
+            load_measurements(data / "measurements.csv", robot),
+            args.out,
+            truth,
+            range(1, args.seeds + 1),
+            progress=True,
+            jobs=args.jobs,
+            scheduler=args.scheduler,
+            scheduler_timeout=args.scheduler_timeout,
+        )
     except ClusterUnavailable as exc:
         raise UsageError(str(exc)) from None
     print(text)
-    print(f"wrote {args.out}/tables.md, figure4.png, figure5.png{', orienting.md, design.md' if args.seeds else ''} and a report per method")
+    print(
+        f"wrote {args.out}/tables.md, figure4.png,"
+        f" figure5.png{', orienting.md, design.md' if args.seeds else ''} and a report per method"
+    )
     return EXIT_DONE
 
 
@@ -184,17 +244,35 @@ def _compare_cable_models(robot, meas, cable, linear_mass=None):
     except (ProblemError, NotIdentifiable) as exc:
         print(f"  model comparison not possible: {str(exc).splitlines()[0]}")
         return None
-    source = "the robot file's stiffness" if robot.elastic else f"EA = {cable.axial_stiffness / 1e3:.1f} kN of the cable options"
-    mass = ("" if len(choice.fits) < 3 else "; catenary: the robot file's linear_mass" if robot.linear_mass is not None
-            else f"; catenary: {linear_mass * 1e3:g} g/m of --linear-mass")
-    print(f"  calibrated with each cable model (least squares on every identification configuration; elastic: {source}{mass}):")
-    print(f"  {'model':14s}{'χ²':>10s}{'dof':>6s}{'−2 log L':>12s}{'AIC':>12s}{'BIC':>12s}"
-          f"{'validation (mm)':>17s}{'positioning (%)':>17s}")
+    source = (
+        "the robot file's stiffness"
+        if robot.elastic
+        else f"EA = {cable.axial_stiffness / 1e3:.1f} kN of the cable options"
+    )
+    mass = (
+        ""
+        if len(choice.fits) < 3
+        else (
+            "; catenary: the robot file's linear_mass"
+            if robot.linear_mass is not None
+            else f"; catenary: {linear_mass * 1e3:g} g/m of --linear-mass"
+        )
+    )
+    print(
+        "  calibrated with each cable model (least squares on every identification configuration; elastic:"
+        f" {source}{mass}):"
+    )
+    print(
+        f"  {'model':14s}{'χ²':>10s}{'dof':>6s}{'−2 log L':>12s}{'AIC':>12s}{'BIC':>12s}"
+        f"{'validation (mm)':>17s}{'positioning (%)':>17s}"
+    )
     for f in choice.fits:
         val = "–" if f.validation_residual is None else f"{f.validation_residual * 1e3:.4f}"
         pos = "–" if f.validation_positioning is None else f"{f.validation_positioning:.4f}"
-        print(f"  {f.name:14s}{f.chi2:10.1f}{f.dof:6d}{f.neg2_log_likelihood:12.1f}{f.aic:12.1f}{f.bic:12.1f}"
-              f"{val:>17s}{pos:>17s}")
+        print(
+            f"  {f.name:14s}{f.chi2:10.1f}{f.dof:6d}{f.neg2_log_likelihood:12.1f}{f.aic:12.1f}{f.bic:12.1f}"
+            f"{val:>17s}{pos:>17s}"
+        )
     return choice
 
 
@@ -215,9 +293,13 @@ def _cmd_check_cables(args) -> int:
 
     robot = load_robot(args.robot)
     meas = load_measurements(args.measurements, robot)
-    explicit_mass = args.linear_mass is not None  # an explicit --linear-mass adds the catenary to the models compared
+    explicit_mass = (
+        args.linear_mass is not None
+    )  # an explicit --linear-mass adds the catenary to the models compared
     if not explicit_mass:
-        args.linear_mass = float(np.mean(robot.linear_mass)) if robot.linear_mass is not None else DEFAULT_LINEAR_MASS
+        args.linear_mass = (
+            float(np.mean(robot.linear_mass)) if robot.linear_mass is not None else DEFAULT_LINEAR_MASS
+        )
     for name in ("diameter", "youngs_modulus", "linear_mass"):
         if not getattr(args, name) > 0:
             raise UsageError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
@@ -231,13 +313,20 @@ def _cmd_check_cables(args) -> int:
         check = check_cables(robot, meas, P, R, cable)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
-    print(f"cable model check of {robot.name}: {len(meas)} configurations at their {where}, tensions {check.tension_source}")
-    print(f"  cable: d = {cable.diameter * 1e3:g} mm, E = {cable.youngs_modulus / 1e9:g} GPa, EA = {cable.axial_stiffness / 1e3:.1f} kN, "
-          f"{cable.linear_mass * 1e3:g} g/m")
+    print(
+        f"cable model check of {robot.name}: {len(meas)} configurations at their {where}, tensions"
+        f" {check.tension_source}"
+    )
+    print(
+        f"  cable: d = {cable.diameter * 1e3:g} mm, E = {cable.youngs_modulus / 1e9:g} GPa, EA ="
+        f" {cable.axial_stiffness / 1e3:.1f} kN, {cable.linear_mass * 1e3:g} g/m"
+    )
     print(f"  {'cable':6s}{'tension (N)':>16s}{'stretch max (mm)':>18s}{'sag max (mm)':>15s}")
     for i in range(robot.m):
-        print(f"  {i + 1:<6d}{check.tensions[:, i].min():7.1f}–{check.tensions[:, i].max():<7.1f}"
-              f"{check.stretch[:, i].max() * 1e3:14.3f}{check.sag[:, i].max() * 1e3:15.4f}")
+        print(
+            f"  {i + 1:<6d}{check.tensions[:, i].min():7.1f}–{check.tensions[:, i].max():<7.1f}"
+            f"{check.stretch[:, i].max() * 1e3:14.3f}{check.sag[:, i].max() * 1e3:15.4f}"
+        )
     print(f"  predicted from the cable options: {check.prediction()}")
     choice = _compare_cable_models(robot, meas, cable, args.linear_mass if explicit_mass else None)
     verdict = cable_verdict(check, choice)
@@ -247,14 +336,34 @@ def _cmd_check_cables(args) -> int:
 
         out = Path(args.out)
         atomic_write(out / "cables.png", png_bytes(figure_cables(check)))
-        atomic_write(out / "cables.json", json.dumps({
-            "verdict": verdict, "prediction": {"holds": check.holds, "text": check.prediction()}, "tension_source": check.tension_source,
-            "cable_model": None if choice is None else choice.to_json(),
-            "sigma_cable_length": check.sigma, "stretch_max": float(check.stretch.max()), "sag_max": float(check.sag.max()),
-            "cable": {"diameter": cable.diameter, "youngs_modulus": cable.youngs_modulus, "linear_mass": cable.linear_mass},
-            "configurations": check.ids, "stretch": check.stretch.tolist(), "sag": check.sag.tolist(), "tensions": check.tensions.tolist(),
-        }, indent=1))
-        print(f"  wrote {out / 'cables.json'} and {out / 'cables.png'} (the report of a results folder shows it)")
+        atomic_write(
+            out / "cables.json",
+            json.dumps(
+                {
+                    "verdict": verdict,
+                    "prediction": {"holds": check.holds, "text": check.prediction()},
+                    "tension_source": check.tension_source,
+                    "cable_model": None if choice is None else choice.to_json(),
+                    "sigma_cable_length": check.sigma,
+                    "stretch_max": float(check.stretch.max()),
+                    "sag_max": float(check.sag.max()),
+                    "cable": {
+                        "diameter": cable.diameter,
+                        "youngs_modulus": cable.youngs_modulus,
+                        "linear_mass": cable.linear_mass,
+                    },
+                    "configurations": check.ids,
+                    "stretch": check.stretch.tolist(),
+                    "sag": check.sag.tolist(),
+                    "tensions": check.tensions.tolist(),
+                },
+                indent=1,
+            ),
+        )
+        print(
+            f"  wrote {out / 'cables.json'} and {out / 'cables.png'} (the report of a results folder"
+            " shows it)"
+        )
     return EXIT_DONE
 
 
@@ -262,7 +371,10 @@ def _cmd_certify(args) -> int:
     from .report.certify import certify, write_certificate
 
     if not (Path(args.results) / "results.json").exists():
-        raise UsageError(f"{args.results}: no results.json (run `factorgraph-cal calibrate ... --out {args.results}` first)")
+        raise UsageError(
+            f"{args.results}: no results.json (run `factorgraph-cal calibrate ... --out {args.results}`"
+            " first)"
+        )
     if args.trials < 10 or args.jobs < 1:
         raise UsageError("--trials must be at least 10 and --jobs at least 1")
     if args.notebook:  # before the Monte Carlo, not after it
@@ -275,8 +387,14 @@ def _cmd_certify(args) -> int:
     from .calibration.trials import ClusterUnavailable
 
     try:
-        cert = certify(args.results, trials=args.trials, jobs=args.jobs, progress=not args.quiet, scheduler=args.scheduler,
-                       scheduler_timeout=args.scheduler_timeout)
+        cert = certify(
+            args.results,
+            trials=args.trials,
+            jobs=args.jobs,
+            progress=not args.quiet,
+            scheduler=args.scheduler,
+            scheduler_timeout=args.scheduler_timeout,
+        )
     except ClusterUnavailable as exc:
         raise UsageError(str(exc)) from None
     print(cert.table())
@@ -284,7 +402,9 @@ def _cmd_certify(args) -> int:
     if args.notebook:  # the notebook shows this certificate: the Monte Carlo runs once
         from .report.notebook import run_certification_notebook
 
-        path = run_certification_notebook(args.results, trials=args.trials, jobs=args.jobs, reuse_certificate=True)
+        path = run_certification_notebook(
+            args.results, trials=args.trials, jobs=args.jobs, reuse_certificate=True
+        )
         print(f"wrote the executed notebook {path}")
     return EXIT_DONE if cert.certified else EXIT_NOT_CERTIFIED
 
@@ -305,20 +425,37 @@ def _cmd_serve(args) -> int:
             token, source = Path(args.token_file).read_text(), args.token_file
         except OSError as exc:
             raise UsageError(f"{args.token_file}: cannot read the token file: {exc.strerror}") from None
-    if token is not None:  # surrounding spaces and newlines are not part of a token; one of spaces alone is none
+    if (
+        token is not None
+    ):  # surrounding spaces and newlines are not part of a token; one of spaces alone is none
         token = token.strip()
         if not token:
-            raise UsageError(f"{source}: the token is empty (or only spaces): give one of at least {MIN_TOKEN} characters, "
-                             "e.g. `openssl rand -hex 32`")
+            raise UsageError(
+                f"{source}: the token is empty (or only spaces): give one of at least {MIN_TOKEN} characters,"
+                " e.g. `openssl rand -hex 32`"
+            )
     if token is not None and len(token) < MIN_TOKEN:
-        raise UsageError(f"the token has {len(token)} characters: use at least {MIN_TOKEN} (e.g. `openssl rand -hex 32`)")
+        raise UsageError(
+            f"the token has {len(token)} characters: use at least {MIN_TOKEN} (e.g. `openssl rand -hex 32`)"
+        )
     if token is None and not is_loopback(args.host):
-        raise UsageError(f"serving on {args.host} (not loopback) needs a token: set {TOKEN_ENV} or pass --token-file PATH; "
-                         "clients then send 'Authorization: Bearer <token>'")
+        raise UsageError(
+            f"serving on {args.host} (not loopback) needs a token: set {TOKEN_ENV} or pass --token-file PATH;"
+            " clients then send 'Authorization: Bearer <token>'"
+        )
     db = Path(args.db) if args.db else default_path()
     try:
-        serve(args.host, args.port, str(db), token, args.allowed_host,
-              banner=lambda port: f"factorgraph-cal service on http://{args.host}:{port} (store {db}{', token required' if token else ''})")
+        serve(
+            args.host,
+            args.port,
+            str(db),
+            token,
+            args.allowed_host,
+            banner=lambda port: (
+                f"factorgraph-cal service on http://{args.host}:{port} (store"
+                f" {db}{', token required' if token else ''})"
+            ),
+        )
     except StoreUnusable as exc:  # a folder, a file SQLite cannot read, a place that cannot be written
         raise UsageError(str(exc)) from None
     except CannotListen as exc:  # the port taken, or the address not this machine's
@@ -330,12 +467,16 @@ def _cmd_backup(args) -> int:
     from .files.io import check_output
     from .service.store import BackupFailed, StoreUnusable, backup
 
-    check_output(args.copy, folder=False)  # a folder, or a place that cannot be written: refused before any work
+    check_output(
+        args.copy, folder=False
+    )  # a folder, or a place that cannot be written: refused before any work
     try:
         sessions, configurations = backup(args.db, args.copy)
     except (StoreUnusable, BackupFailed) as exc:
         raise UsageError(str(exc)) from None
-    print(f"{args.copy}: {sessions} sessions, {configurations} configurations (a consistent copy of {args.db})")
+    print(
+        f"{args.copy}: {sessions} sessions, {configurations} configurations (a consistent copy of {args.db})"
+    )
     return EXIT_DONE
 
 
@@ -351,13 +492,23 @@ def _cmd_stream(args) -> int:
     robot = load_robot(args.robot)
     estimate = estimate_groups(args.estimate)
     try:
-        session = IncrementalCalibration(robot, method=args.method, self_calibration=args.self, robust=args.robust, estimate=estimate,
-                                         target_sigma=args.target_sigma)
+        session = IncrementalCalibration(
+            robot,
+            method=args.method,
+            self_calibration=args.self,
+            robust=args.robust,
+            estimate=estimate,
+            target_sigma=args.target_sigma,
+        )
     except ProblemError as exc:
         raise UsageError(str(exc)) from None
     if args.next_every < 1:
         raise UsageError(f"--next-every must be at least 1, got {args.next_every}")
-    reader, errors, since = LineReader(robot, "stdin"), 0, None  # since: identifiable rows since the next poses were last computed
+    reader, errors, since = (
+        LineReader(robot, "stdin"),
+        0,
+        None,
+    )  # since: identifiable rows since the next poses were last computed
     for n, line in enumerate(sys.stdin, 1):
         try:
             meas = reader.parse(n, line)
@@ -407,18 +558,36 @@ def _cmd_plan(args) -> int:
     from .calibration.trials import ClusterUnavailable, trial_client
 
     try:
-        with trial_client(args.jobs, args.scheduler, args.scheduler_timeout) as client:  # an unreachable scheduler fails before the design
-            plan = make_plan(robot, args.configs, method=args.method, self_calibration=args.self, criterion=args.criterion,
-                             centre=args.center, workspace=tuple(args.workspace), rotation_deg=args.rotation_deg,
-                             candidates=args.candidates, clearance=args.clearance, existing=existing, seed=args.seed,
-                             progress=not args.quiet, client=client, estimate=estimate_groups(args.estimate))
+        with trial_client(
+            args.jobs, args.scheduler, args.scheduler_timeout
+        ) as client:  # an unreachable scheduler fails before the design
+            plan = make_plan(
+                robot,
+                args.configs,
+                method=args.method,
+                self_calibration=args.self,
+                criterion=args.criterion,
+                centre=args.center,
+                workspace=tuple(args.workspace),
+                rotation_deg=args.rotation_deg,
+                candidates=args.candidates,
+                clearance=args.clearance,
+                existing=existing,
+                seed=args.seed,
+                progress=not args.quiet,
+                client=client,
+                estimate=estimate_groups(args.estimate),
+            )
     except (DesignError, ClusterUnavailable) as exc:
         raise UsageError(str(exc)) from None
     written = write_plan(plan, args.out)
     for item, value in summary_rows(plan):
         print(f"  {item:24s}{value}")
-    print(f"planned in {time.perf_counter() - STARTED:.1f} s (the design {plan.seconds:.1f} s of it; the rest loading the libraries, "
-          "drawing the figures and writing the files); wrote " + ", ".join(str(p) for p in written))
+    print(
+        f"planned in {time.perf_counter() - STARTED:.1f} s (the design {plan.seconds:.1f} s of it; the rest"
+        " loading the libraries, drawing the figures and writing the files); wrote "
+        + ", ".join(str(p) for p in written)
+    )
     return EXIT_DONE
 
 
@@ -449,7 +618,10 @@ def _cmd_export_caspr(args) -> int:
 # units.py, so that parsing it imports no GTSAM.
 
 ROBOT_HELP = "robot file (TOML: nominal anchors, attachments, offsets and their uncertainty; docs/robot.md)"
-MEASUREMENTS_HELP = "measurements file (CSV: one row per configuration, cable lengths rho_1..rho_m, optional tracker pose; docs/measurements.md)"
+MEASUREMENTS_HELP = (
+    "measurements file (CSV: one row per configuration, cable lengths rho_1..rho_m, optional tracker pose;"
+    " docs/measurements.md)"
+)
 RESULTS_HELP = "results folder written by `factorgraph-cal calibrate --out` (holds results.json)"
 
 
@@ -457,20 +629,45 @@ def _calibration_options(p) -> None:
     """--method, --self, --robust and --estimate: shared by calibrate and stream."""
     from .model.units import KERNELS, METHODS
 
-    p.add_argument("--method", choices=METHODS, default="odr",
-                   help="wls: poses held at the tracker; odr: poses estimated with tracker priors; chi2: odr with priors on "
-                        "the parameters (§3.1)")
-    p.add_argument("--self", action="store_true",
-                   help="self-calibration from cable lengths alone, tracker poses unused (§3.2.2; needs ≥ 7 cables; wls or chi2)")
-    p.add_argument("--robust", choices=KERNELS, default="welsch", metavar="KERNEL",
-                   help=f"M-estimator that flags outliers before the final least-squares solve: {', '.join(KERNELS)} "
-                        "(welsch: the paper's scaled Gaussian, §4.2.2; none: no screening)")
-    _estimate_option(p, "parameter groups to identify: anchors,offsets, and optionally attachments, pulleys (the radii), "
-                        "stiffness (EA) and targets (the tracker's [[targets]] on the platform), e.g. anchors,offsets,targets")
+    p.add_argument(
+        "--method",
+        choices=METHODS,
+        default="odr",
+        help=(
+            "wls: poses held at the tracker; odr: poses estimated with tracker priors; chi2: odr with priors"
+            " on the parameters (§3.1)"
+        ),
+    )
+    p.add_argument(
+        "--self",
+        action="store_true",
+        help=(
+            "self-calibration from cable lengths alone, tracker poses unused (§3.2.2; needs ≥ 7 cables; wls"
+            " or chi2)"
+        ),
+    )
+    p.add_argument(
+        "--robust",
+        choices=KERNELS,
+        default="welsch",
+        metavar="KERNEL",
+        help=(
+            f"M-estimator that flags outliers before the final least-squares solve: {', '.join(KERNELS)} "
+            "(welsch: the paper's scaled Gaussian, §4.2.2; none: no screening)"
+        ),
+    )
+    _estimate_option(
+        p,
+        "parameter groups to identify: anchors,offsets, and optionally attachments, pulleys (the radii), "
+        "stiffness (EA) and targets (the tracker's [[targets]] on the platform), e.g."
+        " anchors,offsets,targets",
+    )
 
 
 def _estimate_option(p, text: str) -> None:
-    p.add_argument("--estimate", default="anchors,offsets", metavar="GROUPS", help=text + " (default: anchors,offsets)")
+    p.add_argument(
+        "--estimate", default="anchors,offsets", metavar="GROUPS", help=text + " (default: anchors,offsets)"
+    )
 
 
 def estimate_groups(text: str) -> tuple[str, ...]:
@@ -483,32 +680,96 @@ def _args_fk(p):
 
     p.add_argument("robot", help=ROBOT_HELP)
     p.add_argument("measurements", help=MEASUREMENTS_HELP)
-    p.add_argument("--out", metavar="CSV", help="poses file to write (default: poses.csv beside the measurements)")
-    p.add_argument("--jacobian", choices=JACOBIANS, default="exact",
-                   help="Jacobian of the rotation in FK_LS's Levenberg–Marquardt (§2.1.4)")
+    p.add_argument(
+        "--out", metavar="CSV", help="poses file to write (default: poses.csv beside the measurements)"
+    )
+    p.add_argument(
+        "--jacobian",
+        choices=JACOBIANS,
+        default="exact",
+        help="Jacobian of the rotation in FK_LS's Levenberg–Marquardt (§2.1.4)",
+    )
 
 
 def _args_simulate(p):
     from .files.simulate import SAMPLINGS
 
-    p.add_argument("robot", help="robot file (TOML) taken as the truth; the written robot.toml is it perturbed by its uncertainties")
-    p.add_argument("--out", required=True, metavar="DIR", help="folder for robot.toml, measurements.csv and truth.toml (required)")
-    p.add_argument("--configs", type=int, default=44, metavar="N", help="configurations in all, validation ones included")
-    p.add_argument("--validation", type=int, default=10, metavar="K", help="of these, held out for validation (set = validation)")
-    p.add_argument("--outliers", type=int, default=4, metavar="J", help="identification configurations given one gross cable-length error")
-    p.add_argument("--seed", type=int, default=0, metavar="S", help="random seed: the same seed writes the same files")
-    p.add_argument("--workspace", type=float, nargs=3, default=[0.3, 0.3, 0.3], metavar=("DX", "DY", "DZ"),
-                   help="half-widths of the box of platform positions around the home position, m")
-    p.add_argument("--rotation-deg", type=float, default=5.0, metavar="D", help="largest platform rotation, degrees")
-    p.add_argument("--no-tracker", action="store_true", help="no tracker poses in measurements.csv (cable lengths only)")
-    p.add_argument("--sampling", choices=SAMPLINGS, default="uniform",
-                   help="uniform: poses anywhere in the workspace; border: near its borders, as the paper measured (§4.3.1)")
-    p.add_argument("--points", action="store_true",
-                   help="the tracker also measures its targets (t1_x… columns): 1, 2 or 3 of the robot's [[targets]] seen at random per "
-                        "configuration (three default targets on a robot without them)")
-    p.add_argument("--tracker-offset", type=float, nargs=2, default=[0.0, 0.0], metavar=("M", "RAD"),
-                   help="the tracker's frame is this far (m) and this much rotated (rad) from the base frame, in random directions; "
-                        "its poses, points and the robot's [[references]] (references.csv) are measured in it")
+    p.add_argument(
+        "robot",
+        help=(
+            "robot file (TOML) taken as the truth; the written robot.toml is it perturbed by its"
+            " uncertainties"
+        ),
+    )
+    p.add_argument(
+        "--out",
+        required=True,
+        metavar="DIR",
+        help="folder for robot.toml, measurements.csv and truth.toml (required)",
+    )
+    p.add_argument(
+        "--configs", type=int, default=44, metavar="N", help="configurations in all, validation ones included"
+    )
+    p.add_argument(
+        "--validation",
+        type=int,
+        default=10,
+        metavar="K",
+        help="of these, held out for validation (set = validation)",
+    )
+    p.add_argument(
+        "--outliers",
+        type=int,
+        default=4,
+        metavar="J",
+        help="identification configurations given one gross cable-length error",
+    )
+    p.add_argument(
+        "--seed", type=int, default=0, metavar="S", help="random seed: the same seed writes the same files"
+    )
+    p.add_argument(
+        "--workspace",
+        type=float,
+        nargs=3,
+        default=[0.3, 0.3, 0.3],
+        metavar=("DX", "DY", "DZ"),
+        help="half-widths of the box of platform positions around the home position, m",
+    )
+    p.add_argument(
+        "--rotation-deg", type=float, default=5.0, metavar="D", help="largest platform rotation, degrees"
+    )
+    p.add_argument(
+        "--no-tracker", action="store_true", help="no tracker poses in measurements.csv (cable lengths only)"
+    )
+    p.add_argument(
+        "--sampling",
+        choices=SAMPLINGS,
+        default="uniform",
+        help=(
+            "uniform: poses anywhere in the workspace; border: near its borders, as the paper measured"
+            " (§4.3.1)"
+        ),
+    )
+    p.add_argument(
+        "--points",
+        action="store_true",
+        help=(
+            "the tracker also measures its targets (t1_x… columns): 1, 2 or 3 of the robot's [[targets]] seen"
+            " at random per configuration (three default targets on a robot without them)"
+        ),
+    )
+    p.add_argument(
+        "--tracker-offset",
+        type=float,
+        nargs=2,
+        default=[0.0, 0.0],
+        metavar=("M", "RAD"),
+        help=(
+            "the tracker's frame is this far (m) and this much rotated (rad) from the base frame, in random"
+            " directions; its poses, points and the robot's [[references]] (references.csv) are measured"
+            " in it"
+        ),
+    )
 
 
 def _args_calibrate(p):
@@ -517,81 +778,215 @@ def _args_calibrate(p):
 
     p.add_argument("robot", help=ROBOT_HELP + "; its values are the nominal ones calibration starts from")
     p.add_argument("measurements", help=MEASUREMENTS_HELP)
-    p.add_argument("--out", required=True, metavar="DIR",
-                   help="folder for results.json, robot.toml, poses.csv, copies of the inputs and the report (required)")
+    p.add_argument(
+        "--out",
+        required=True,
+        metavar="DIR",
+        help="folder for results.json, robot.toml, poses.csv, copies of the inputs and the report (required)",
+    )
     _calibration_options(p)
-    p.add_argument("--scheme", choices=SCHEMES, default="complete",
-                   help="complete: one solve over poses and parameters (Algorithm 2); alternating: Algorithm 1, with --self")
-    p.add_argument("--max-iterations", type=int, default=200, metavar="N", help="Levenberg–Marquardt iterations per solve")
-    p.add_argument("--tracker-frame", choices=FRAMES, default="tracker",
-                   help="tracker: the results are in the tracker's frame; estimate: the tracker's pose in the robot's base frame is "
-                        "estimated (tied by --references, else by the priors on the nominal anchors) and the results are in the base frame")
-    p.add_argument("--references", metavar="CSV",
-                   help="the robot file's [[references]] measured by the tracker (name,x,y,z, tracker frame, m), with "
-                        "--tracker-frame estimate (default: none)")
-    p.add_argument("--no-report", action="store_true", help="do not write report.html and report.md (`factorgraph-cal report DIR` does it later)")
+    p.add_argument(
+        "--scheme",
+        choices=SCHEMES,
+        default="complete",
+        help=(
+            "complete: one solve over poses and parameters (Algorithm 2); alternating: Algorithm 1, with"
+            " --self"
+        ),
+    )
+    p.add_argument(
+        "--max-iterations",
+        type=int,
+        default=200,
+        metavar="N",
+        help="Levenberg–Marquardt iterations per solve",
+    )
+    p.add_argument(
+        "--tracker-frame",
+        choices=FRAMES,
+        default="tracker",
+        help=(
+            "tracker: the results are in the tracker's frame; estimate: the tracker's pose in the robot's"
+            " base frame is estimated (tied by --references, else by the priors on the nominal anchors) and"
+            " the results are in the base frame"
+        ),
+    )
+    p.add_argument(
+        "--references",
+        metavar="CSV",
+        help=(
+            "the robot file's [[references]] measured by the tracker (name,x,y,z, tracker frame, m), with "
+            "--tracker-frame estimate (default: none)"
+        ),
+    )
+    p.add_argument(
+        "--no-report",
+        action="store_true",
+        help="do not write report.html and report.md (`factorgraph-cal report DIR` does it later)",
+    )
 
 
 def _args_reproduce(p):
-    p.add_argument("--out", default="reports/paper", metavar="DIR",
-                   help="folder for tables.md, figures 4 and 5, a folder per method, and with --seeds orienting.md and design.md")
-    p.add_argument("--seeds", type=int, default=20, metavar="N",
-                   help="also repeat the experiment on this many simulated datasets (orienting.md) and compare designed "
-                        "with random poses on them (design.md); 0 skips both")
-    p.add_argument("--data", default=str(Path(__file__).resolve().parents[1] / "data" / "reelax8"), help=argparse.SUPPRESS)
+    p.add_argument(
+        "--out",
+        default="reports/paper",
+        metavar="DIR",
+        help=(
+            "folder for tables.md, figures 4 and 5, a folder per method, and with --seeds orienting.md and"
+            " design.md"
+        ),
+    )
+    p.add_argument(
+        "--seeds",
+        type=int,
+        default=20,
+        metavar="N",
+        help=(
+            "also repeat the experiment on this many simulated datasets (orienting.md) and compare designed "
+            "with random poses on them (design.md); 0 skips both"
+        ),
+    )
+    p.add_argument(
+        "--data",
+        default=str(Path(__file__).resolve().parents[1] / "data" / "reelax8"),
+        help=argparse.SUPPRESS,
+    )
     from .calibration.trials import cores
 
-    p.add_argument("--jobs", type=int, default=cores(), metavar="J",
-                   help="local Dask workers for the simulated datasets of the seed studies (default: the CPUs this process may use, "
-                        f"{cores()} here; 1: in this process). The seed studies (3 datasets per seed) are most of the work, shared "
-                        "among the workers (docs/paper.md)")
-    p.add_argument("--scheduler", metavar="ADDRESS", help="run the seed studies on the Dask cluster at tcp://HOST:PORT (default: --jobs local workers)")
+    p.add_argument(
+        "--jobs",
+        type=int,
+        default=cores(),
+        metavar="J",
+        help=(
+            "local Dask workers for the simulated datasets of the seed studies (default: the CPUs this"
+            f" process may use, {cores()} here; 1: in this process). The seed studies (3 datasets per seed)"
+            " are most of the work, shared among the workers (docs/paper.md)"
+        ),
+    )
+    p.add_argument(
+        "--scheduler",
+        metavar="ADDRESS",
+        help="run the seed studies on the Dask cluster at tcp://HOST:PORT (default: --jobs local workers)",
+    )
     _scheduler_timeout(p)
 
 
 def _args_check_cables(p):
     from .report.cables import DEFAULT_DIAMETER, DEFAULT_LINEAR_MASS, DEFAULT_YOUNGS_MODULUS
 
-    p.add_argument("robot", help=ROBOT_HELP + "; platform_mass gives the tensions when the measurements have none")
+    p.add_argument(
+        "robot", help=ROBOT_HELP + "; platform_mass gives the tensions when the measurements have none"
+    )
     p.add_argument("measurements", help=MEASUREMENTS_HELP + "; tau_1..tau_m tensions used when present")
-    p.add_argument("--diameter", type=float, default=DEFAULT_DIAMETER, metavar="D", help="cable diameter, m (the paper's 1.2 mm 1×19 steel strand)")
-    p.add_argument("--youngs-modulus", type=float, default=DEFAULT_YOUNGS_MODULUS, metavar="E", help="Young's modulus on the nominal section, Pa")
-    p.add_argument("--linear-mass", type=float, default=None, metavar="MU",
-                   help=f"cable mass per length, kg/m (default: the robot file's linear_mass, else {DEFAULT_LINEAR_MASS:g}); given, "
-                        "the catenary model is compared too")
-    p.add_argument("--out", metavar="DIR", help="folder for cables.json and cables.png; a results folder's report then shows them (default: write nothing)")
+    p.add_argument(
+        "--diameter",
+        type=float,
+        default=DEFAULT_DIAMETER,
+        metavar="D",
+        help="cable diameter, m (the paper's 1.2 mm 1×19 steel strand)",
+    )
+    p.add_argument(
+        "--youngs-modulus",
+        type=float,
+        default=DEFAULT_YOUNGS_MODULUS,
+        metavar="E",
+        help="Young's modulus on the nominal section, Pa",
+    )
+    p.add_argument(
+        "--linear-mass",
+        type=float,
+        default=None,
+        metavar="MU",
+        help=(
+            "cable mass per length, kg/m (default: the robot file's linear_mass, else"
+            f" {DEFAULT_LINEAR_MASS:g}); given, the catenary model is compared too"
+        ),
+    )
+    p.add_argument(
+        "--out",
+        metavar="DIR",
+        help=(
+            "folder for cables.json and cables.png; a results folder's report then shows them (default: write"
+            " nothing)"
+        ),
+    )
 
 
 def _scheduler_timeout(p):
     from .calibration.trials import SCHEDULER_TIMEOUT
 
-    p.add_argument("--scheduler-timeout", type=float, default=SCHEDULER_TIMEOUT, metavar="S",
-                   help=f"seconds to wait for --scheduler before it is said unreachable (default {SCHEDULER_TIMEOUT:g})")
+    p.add_argument(
+        "--scheduler-timeout",
+        type=float,
+        default=SCHEDULER_TIMEOUT,
+        metavar="S",
+        help=f"seconds to wait for --scheduler before it is said unreachable (default {SCHEDULER_TIMEOUT:g})",
+    )
 
 
 def _args_certify(p):
     p.add_argument("results", help=RESULTS_HELP)
-    p.add_argument("--trials", type=int, default=100, metavar="R", help="Monte Carlo recalibrations (at least 10)")
+    p.add_argument(
+        "--trials", type=int, default=100, metavar="R", help="Monte Carlo recalibrations (at least 10)"
+    )
     p.add_argument("--jobs", type=int, default=1, metavar="J", help="processes for the Monte Carlo trials")
-    p.add_argument("--notebook", action="store_true", help="also write the executed certification notebook (certification.ipynb) beside the results")
-    p.add_argument("--scheduler", metavar="ADDRESS", help="run the trials on the Dask cluster at tcp://HOST:PORT (default: --jobs local workers)")
+    p.add_argument(
+        "--notebook",
+        action="store_true",
+        help="also write the executed certification notebook (certification.ipynb) beside the results",
+    )
+    p.add_argument(
+        "--scheduler",
+        metavar="ADDRESS",
+        help="run the trials on the Dask cluster at tcp://HOST:PORT (default: --jobs local workers)",
+    )
     _scheduler_timeout(p)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
 def _args_serve(p):
-    p.add_argument("--host", default="127.0.0.1", help="address to listen on (loopback: this machine only; any other needs a token)")
-    p.add_argument("--port", type=int, default=8750, help="TCP port (0: a free one, printed in the first line)")
-    p.add_argument("--db", metavar="PATH", help="SQLite store of the sessions, created if missing (default: service.sqlite in the per-user data directory)")
-    p.add_argument("--token-file", metavar="PATH", help=f"file holding the bearer token every request must send (or set {TOKEN_ENV}; default: none)")
-    p.add_argument("--allowed-host", action="append", default=[], metavar="NAME",
-                   help="a further name clients may use in the Host header (repeatable; default: only the bound address)")
-
+    p.add_argument(
+        "--host",
+        default="127.0.0.1",
+        help="address to listen on (loopback: this machine only; any other needs a token)",
+    )
+    p.add_argument(
+        "--port", type=int, default=8750, help="TCP port (0: a free one, printed in the first line)"
+    )
+    p.add_argument(
+        "--db",
+        metavar="PATH",
+        help=(
+            "SQLite store of the sessions, created if missing (default: service.sqlite in the per-user data"
+            " directory)"
+        ),
+    )
+    p.add_argument(
+        "--token-file",
+        metavar="PATH",
+        help=f"file holding the bearer token every request must send (or set {TOKEN_ENV}; default: none)",
+    )
+    p.add_argument(
+        "--allowed-host",
+        action="append",
+        default=[],
+        metavar="NAME",
+        help=(
+            "a further name clients may use in the Host header (repeatable; default: only the bound address)"
+        ),
+    )
 
 
 def _args_backup(p):
-    p.add_argument("db", metavar="DB", help="the service's SQLite store (it may be in use by a running service)")
-    p.add_argument("copy", metavar="OUT", help="the copy to write: one self-contained SQLite file, written under a temporary name then renamed")
+    p.add_argument(
+        "db", metavar="DB", help="the service's SQLite store (it may be in use by a running service)"
+    )
+    p.add_argument(
+        "copy",
+        metavar="OUT",
+        help="the copy to write: one self-contained SQLite file, written under a temporary name then renamed",
+    )
 
 
 def _args_plan(p):
@@ -600,48 +995,123 @@ def _args_plan(p):
 
     p.add_argument("robot", help=ROBOT_HELP)
     p.add_argument("--configs", type=int, required=True, metavar="N", help="poses to plan (required)")
-    p.add_argument("--out", required=True, metavar="DIR", help="folder for plan.csv, plan.json, plan.md and plan.html (required)")
+    p.add_argument(
+        "--out",
+        required=True,
+        metavar="DIR",
+        help="folder for plan.csv, plan.json, plan.md and plan.html (required)",
+    )
     p.add_argument("--method", choices=METHODS, default="odr", help="the calibration the plan is for")
-    p.add_argument("--self", action="store_true", help="plan for self-calibration from cable lengths alone (default: with tracker poses)")
-    _estimate_option(p, "parameter groups the calibration will identify: anchors,offsets, and optionally attachments, "
-                        "pulleys (the radii) and stiffness (EA), e.g. anchors,offsets,attachments")
-    p.add_argument("--center", type=float, nargs=3, metavar=("X", "Y", "Z"), help="workspace centre, m (default: the robot's home, else the middle of the anchors' box)")
-    p.add_argument("--workspace", type=float, nargs=3, default=[0.3, 0.3, 0.3], metavar=("DX", "DY", "DZ"), help="half-widths of the box, m")
-    p.add_argument("--rotation-deg", type=float, default=5.0, metavar="D", help="largest platform rotation, degrees")
+    p.add_argument(
+        "--self",
+        action="store_true",
+        help="plan for self-calibration from cable lengths alone (default: with tracker poses)",
+    )
+    _estimate_option(
+        p,
+        "parameter groups the calibration will identify: anchors,offsets, and optionally attachments, "
+        "pulleys (the radii) and stiffness (EA), e.g. anchors,offsets,attachments",
+    )
+    p.add_argument(
+        "--center",
+        type=float,
+        nargs=3,
+        metavar=("X", "Y", "Z"),
+        help="workspace centre, m (default: the robot's home, else the middle of the anchors' box)",
+    )
+    p.add_argument(
+        "--workspace",
+        type=float,
+        nargs=3,
+        default=[0.3, 0.3, 0.3],
+        metavar=("DX", "DY", "DZ"),
+        help="half-widths of the box, m",
+    )
+    p.add_argument(
+        "--rotation-deg", type=float, default=5.0, metavar="D", help="largest platform rotation, degrees"
+    )
     p.add_argument("--candidates", type=int, default=5000, metavar="K", help="candidate poses sampled")
     p.add_argument("--criterion", choices=CRITERIA, default="d", help="D-, A- or E-optimal")
-    p.add_argument("--existing", metavar="CSV", help="measurements already taken: their information is the start, their poses are not proposed (default: none)")
+    p.add_argument(
+        "--existing",
+        metavar="CSV",
+        help=(
+            "measurements already taken: their information is the start, their poses are not proposed"
+            " (default: none)"
+        ),
+    )
     p.add_argument("--seed", type=int, default=0, metavar="S", help="seed of the candidate sampling")
-    p.add_argument("--clearance", type=float, default=0.005, metavar="C", help="smallest distance between two cables, m")
-    p.add_argument("--jobs", type=int, default=1, metavar="J", help="local Dask workers for the random baselines")
-    p.add_argument("--scheduler", metavar="ADDRESS", help="run the random baselines on the Dask cluster at tcp://HOST:PORT (default: --jobs local workers)")
+    p.add_argument(
+        "--clearance", type=float, default=0.005, metavar="C", help="smallest distance between two cables, m"
+    )
+    p.add_argument(
+        "--jobs", type=int, default=1, metavar="J", help="local Dask workers for the random baselines"
+    )
+    p.add_argument(
+        "--scheduler",
+        metavar="ADDRESS",
+        help=(
+            "run the random baselines on the Dask cluster at tcp://HOST:PORT (default: --jobs local workers)"
+        ),
+    )
     _scheduler_timeout(p)
     p.add_argument("--quiet", action="store_true", help="no progress bar (default: shown)")
 
 
 def _args_import_caspr(p):
     p.add_argument("cables", help="CASPR cables file (XML)")
-    p.add_argument("--bodies", metavar="XML", help="CASPR bodies file: platform mass, home (q_initial), workspace (q_min, q_max), "
-                                                   "centre of mass for attachment_reference='com' (default: none)")
-    p.add_argument("--cable-set", metavar="ID", help="the cable_set id to read (default: the file's default_cable_set)")
+    p.add_argument(
+        "--bodies",
+        metavar="XML",
+        help=(
+            "CASPR bodies file: platform mass, home (q_initial), workspace (q_min, q_max), "
+            "centre of mass for attachment_reference='com' (default: none)"
+        ),
+    )
+    p.add_argument(
+        "--cable-set", metavar="ID", help="the cable_set id to read (default: the file's default_cable_set)"
+    )
     p.add_argument("--out", required=True, metavar="TOML", help="robot file to write (required)")
 
 
 def _args_export_caspr(p):
     p.add_argument("robot", help=ROBOT_HELP + " (e.g. an identified robot.toml)")
-    p.add_argument("--out", required=True, metavar="DIR", help="folder for NAME_cables.xml (cable set 'calibrated') and NAME_bodies.xml (required)")
+    p.add_argument(
+        "--out",
+        required=True,
+        metavar="DIR",
+        help="folder for NAME_cables.xml (cable set 'calibrated') and NAME_bodies.xml (required)",
+    )
 
 
 def _args_stream(p):
     p.add_argument("robot", help=ROBOT_HELP)
     _calibration_options(p)
-    p.add_argument("--next", type=int, default=0, metavar="K",
-                   help="also the K feasible poses that most reduce the uncertainty, with the cable lengths to command, on the first "
-                        "identifiable row, every --next-every rows after it and on the final line (0: none). Each is a design over "
-                        "thousands of candidate poses: it costs tens of times a row's update (docs/sessions.md)")
-    p.add_argument("--next-every", type=int, default=10, metavar="N",
-                   help="rows between two computations of the next poses (1: after every row, the slowest)")
-    p.add_argument("--target-sigma", type=float, metavar="S", help="σ (m) every estimated parameter should reach: each line says done (default: none)")
+    p.add_argument(
+        "--next",
+        type=int,
+        default=0,
+        metavar="K",
+        help=(
+            "also the K feasible poses that most reduce the uncertainty, with the cable lengths to command,"
+            " on the first identifiable row, every --next-every rows after it and on the final line (0:"
+            " none). Each is a design over thousands of candidate poses: it costs tens of times a row's"
+            " update (docs/sessions.md)"
+        ),
+    )
+    p.add_argument(
+        "--next-every",
+        type=int,
+        default=10,
+        metavar="N",
+        help="rows between two computations of the next poses (1: after every row, the slowest)",
+    )
+    p.add_argument(
+        "--target-sigma",
+        type=float,
+        metavar="S",
+        help="σ (m) every estimated parameter should reach: each line says done (default: none)",
+    )
 
 
 def _args_report(p):
@@ -649,25 +1119,70 @@ def _args_report(p):
 
 
 COMMANDS = {
-    "fk": ("forward kinematics (FK_LS) of every configuration: a summary, and the poses written to a CSV", _args_fk, _cmd_fk),
-    "simulate": ("a dataset with ground truth, measured on ROBOT (taken as the truth)", _args_simulate, _cmd_simulate),
-    "calibrate": ("identify anchors and offsets (and attachments) with their covariance; writes results and a report", _args_calibrate, _cmd_calibrate),
-    "reproduce-paper": ("Tables 1 and 2 and Figures 4 and 5 of the paper on the bundled data", _args_reproduce, _cmd_reproduce),
-    "check-cables": ("is the massless, inextensible cable model good enough (stretch, sag)?", _args_check_cables, _cmd_check_cables),
-    "certify": ("certify a calibration: checks and Monte Carlo covariance consistency", _args_certify, _cmd_certify),
+    "fk": (
+        "forward kinematics (FK_LS) of every configuration: a summary, and the poses written to a CSV",
+        _args_fk,
+        _cmd_fk,
+    ),
+    "simulate": (
+        "a dataset with ground truth, measured on ROBOT (taken as the truth)",
+        _args_simulate,
+        _cmd_simulate,
+    ),
+    "calibrate": (
+        "identify anchors and offsets (and attachments) with their covariance; writes results and a report",
+        _args_calibrate,
+        _cmd_calibrate,
+    ),
+    "reproduce-paper": (
+        "Tables 1 and 2 and Figures 4 and 5 of the paper on the bundled data",
+        _args_reproduce,
+        _cmd_reproduce,
+    ),
+    "check-cables": (
+        "is the massless, inextensible cable model good enough (stretch, sag)?",
+        _args_check_cables,
+        _cmd_check_cables,
+    ),
+    "certify": (
+        "certify a calibration: checks and Monte Carlo covariance consistency",
+        _args_certify,
+        _cmd_certify,
+    ),
     "serve": ("the HTTP JSON service (incremental sessions, SQLite store)", _args_serve, _cmd_serve),
-    "backup": ("a consistent copy of the service's store, even while it serves (SQLite's online backup)", _args_backup, _cmd_backup),
-    "stream": ("incremental calibration of measurement rows read on stdin (CSV or JSON lines)", _args_stream, _cmd_stream),
-    "plan": ("where to measure: the feasible poses that determine the parameters best (experiment design)", _args_plan, _cmd_plan),
-    "import-caspr": ("a robot file from a CASPR model (cables and bodies XML)", _args_import_caspr, _cmd_import_caspr),
-    "export-caspr": ("a robot file as CASPR cables and bodies XML (cable set 'calibrated')", _args_export_caspr, _cmd_export_caspr),
+    "backup": (
+        "a consistent copy of the service's store, even while it serves (SQLite's online backup)",
+        _args_backup,
+        _cmd_backup,
+    ),
+    "stream": (
+        "incremental calibration of measurement rows read on stdin (CSV or JSON lines)",
+        _args_stream,
+        _cmd_stream,
+    ),
+    "plan": (
+        "where to measure: the feasible poses that determine the parameters best (experiment design)",
+        _args_plan,
+        _cmd_plan,
+    ),
+    "import-caspr": (
+        "a robot file from a CASPR model (cables and bodies XML)",
+        _args_import_caspr,
+        _cmd_import_caspr,
+    ),
+    "export-caspr": (
+        "a robot file as CASPR cables and bodies XML (cable set 'calibrated')",
+        _args_export_caspr,
+        _cmd_export_caspr,
+    ),
     "report": ("the report of a results folder: report.html and report.md", _args_report, _cmd_report),
 }
 """Command → (one-line help, function adding its arguments, function running it)."""
 
 
 class _Version(argparse.Action):
-    """--version: the installed package's version (the service's OpenAPI version too), read only when asked."""
+    """--version: the installed package's version (the service's
+    OpenAPI version too), read only when asked."""
 
     def __call__(self, parser, namespace, values, option_string=None):
         from . import package_version
@@ -682,22 +1197,38 @@ class _HelpFormatter(argparse.RawDescriptionHelpFormatter):
     def _get_help_string(self, action):
         text = action.help or ""
         default = action.default
-        if (not action.option_strings or action.nargs == 0 or default in (None, argparse.SUPPRESS)
-                or "default" in text or "required" in text):
+        if (
+            not action.option_strings
+            or action.nargs == 0
+            or default in (None, argparse.SUPPRESS)
+            or "default" in text
+            or "required" in text
+        ):
             return text
-        shown = " ".join(map(str, default)) if isinstance(default, list) else f"{default:g}" if isinstance(default, float) else str(default)
+        shown = (
+            " ".join(map(str, default))
+            if isinstance(default, list)
+            else f"{default:g}"
+            if isinstance(default, float)
+            else str(default)
+        )
         return f"{text} (default: {shown.replace('%', '%%')})"
 
 
-EPILOG = ("`factorgraph-cal COMMAND --help` describes a command's arguments.\n\nexit codes:\n"
-          + "".join(f"  {code}  {meaning}\n" for code, meaning in EXIT_CODES.items()))
+EPILOG = "`factorgraph-cal COMMAND --help` describes a command's arguments.\n\nexit codes:\n" + "".join(
+    f"  {code}  {meaning}\n" for code, meaning in EXIT_CODES.items()
+)
 
 
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     """The whole command line, or only the arguments of ``command`` ("": of none): the other commands
     keep their one-line help and are not built, so that nothing they need is imported."""
-    parser = argparse.ArgumentParser(prog="factorgraph-cal", description="Calibration of cable-driven parallel robots (GTSAM factor graph).",
-                                     epilog=EPILOG, formatter_class=_HelpFormatter)
+    parser = argparse.ArgumentParser(
+        prog="factorgraph-cal",
+        description="Calibration of cable-driven parallel robots (GTSAM factor graph).",
+        epilog=EPILOG,
+        formatter_class=_HelpFormatter,
+    )
     parser.add_argument("--version", action=_Version, nargs=0, help="print the version and exit")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name, (text, add_arguments, run) in COMMANDS.items():
@@ -740,9 +1271,13 @@ def main(argv=None) -> int:
     except BrokenPipeError:  # stdout closed early (piped into head): stop quietly, as command-line tools do
         import os
 
-        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # nor a second error flushing it at exit
+        os.dup2(
+            os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno()
+        )  # nor a second error flushing it at exit
         return EXIT_BROKEN_PIPE
-    except io("OutputError") as exc:  # an output that became unwritable while the command ran (the disk full, a folder removed)
+    except io(
+        "OutputError"
+    ) as exc:  # an output that became unwritable while the command ran (the disk full, a folder removed)
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
 

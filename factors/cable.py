@@ -3,6 +3,7 @@
 The offset variable stores β = −Δl as a double, so that GTSAM's built-in
 RangeFactorWithTransformBias3D, which computes ||(T ∘ T_b).t − a|| + β − ρ in C++, is exactly eq 1.
 """
+
 from __future__ import annotations
 
 import gtsam
@@ -24,7 +25,9 @@ def attachment_transform(attachment) -> gtsam.Pose3:
     return gtsam.Pose3(gtsam.Rot3(), np.asarray(attachment, float))
 
 
-def cable_length_factor(pose_key, anchor_key, offset_key, rho: float, attachment, noise) -> gtsam.NonlinearFactor:
+def cable_length_factor(
+    pose_key, anchor_key, offset_key, rho: float, attachment, noise
+) -> gtsam.NonlinearFactor:
     """Eq 1 between a configuration's Pose3, an anchor a_i (Point3) and an offset β_i, attachment b_i fixed
     (a 3-vector, or its attachment_transform to share one across configurations)."""
     body_T_b = attachment if isinstance(attachment, gtsam.Pose3) else attachment_transform(attachment)
@@ -53,8 +56,15 @@ def cable_length_factor_stream(pose_keys, anchor_keys, offset_keys, rho, attachm
     m, K = len(anchor_keys), len(pose_keys)
     keys = np.repeat(np.asarray(pose_keys, np.uint64), m).tolist()  # each configuration's pose key, m times
     lengths = np.asarray(rho, float).reshape(K * m).tolist()
-    return map(gtsam.RangeFactorWithTransformBias3D, keys, list(anchor_keys) * K, list(offset_keys) * K, lengths, repeat(noise),
-               list(attachments) * K)
+    return map(
+        gtsam.RangeFactorWithTransformBias3D,
+        keys,
+        list(anchor_keys) * K,
+        list(offset_keys) * K,
+        lengths,
+        repeat(noise),
+        list(attachments) * K,
+    )
 
 
 def _unit(v):
@@ -62,7 +72,9 @@ def _unit(v):
     return v / n, n
 
 
-def cable_length_attachment_factor(pose_key, anchor_key, offset_key, attachment_key, rho: float, noise) -> gtsam.CustomFactor:
+def cable_length_attachment_factor(
+    pose_key, anchor_key, offset_key, attachment_key, rho: float, noise
+) -> gtsam.CustomFactor:
     """Eq 1 with the attachment b_i a variable too. Jacobians (GTSAM's Pose3 tangent [ω, v]):
     ∂e/∂T = [−(uᵀR)[b]×, uᵀR], ∂e/∂a = −uᵀ, ∂e/∂β = 1, ∂e/∂b = uᵀR."""
     rho = float(rho)
@@ -82,10 +94,14 @@ def cable_length_attachment_factor(pose_key, anchor_key, offset_key, attachment_
             H[3] = uR
         return np.array([length + values.atDouble(offset_key) - rho])
 
-    return gtsam.CustomFactor(noise, gtsam.KeyVector([pose_key, anchor_key, offset_key, attachment_key]), error)
+    return gtsam.CustomFactor(
+        noise, gtsam.KeyVector([pose_key, anchor_key, offset_key, attachment_key]), error
+    )
 
 
-def fixed_pose_configuration_factor(anchor_keys, offset_keys, attachment_keys, position, rotation, rho, attachments, noise) -> gtsam.CustomFactor:
+def fixed_pose_configuration_factor(
+    anchor_keys, offset_keys, attachment_keys, position, rotation, rho, attachments, noise
+) -> gtsam.CustomFactor:
     """All m cables of one configuration whose pose is held at a measured value (WLS, §3.1.1).
 
     One m-dimensional residual, so that ``noise`` can carry the full Σ_F = σ_ρ² I + J_M Σ_M J_Mᵀ.
@@ -96,7 +112,9 @@ def fixed_pose_configuration_factor(anchor_keys, offset_keys, attachment_keys, p
     R = np.asarray(rotation, float)
     rho = np.asarray(rho, float)
     fixed_b = np.asarray(attachments, float)
-    keys = list(anchor_keys) + list(offset_keys) + (list(attachment_keys) if attachment_keys is not None else [])
+    keys = (
+        list(anchor_keys) + list(offset_keys) + (list(attachment_keys) if attachment_keys is not None else [])
+    )
 
     def error(this: gtsam.CustomFactor, values: gtsam.Values, H):
         a = np.array([values.atPoint3(k) for k in anchor_keys])

@@ -33,6 +33,7 @@ cable) has no catenary, and Newton's method then does not converge (``IrvineSolu
 (the horizontal span is clamped to 1e-9 of the chord; its derivative in X is 0 there by symmetry).
 Plain numpy: the calibrate path imports no scipy.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -94,7 +95,9 @@ def irvine_ends(fx, fz, L0, w, EA):
     x_sag = L0 * (a + b) / d * np.where(small, 1 - q * q / 6, np.arcsinh(q_safe) / q_safe)
     den = u2 * h1 + u1 * h2 if everywhere else np.where(same, u2 * h1 + u1 * h2, 1.0)
     G = fx * fx * L0 * (u2 + u1) / (den * h1 * h2)  # (u_2/h_2 − u_1/h_1)/w without the cancellation
-    if not everywhere:  # opposite signs (the cable's low point inside the span): the differences do not cancel
+    if (
+        not everywhere
+    ):  # opposite signs (the cable's low point inside the span): the differences do not cancel
         w_safe = np.where(w > 0, w, 1.0)
         x_sag = np.where(same, x_sag, fx / w_safe * (np.arcsinh(a) - np.arcsinh(b)))
         G = np.where(same, G, (u2 / h2 - u1 / h1) / w_safe)
@@ -109,7 +112,9 @@ def solve_irvine(span, rise, tension, weight, stiffness) -> IrvineSolution:
     """The elastic catenary over horizontal spans X ≥ 0 and rises Z (B above A, m) under the tensions τ
     at B (N), cable weights w > 0 (N/m) and stiffness EA (N), elementwise (broadcast), by Newton's
     method from the straight elastic cable (module docstring)."""
-    X, Z, tau, w, EA = np.broadcast_arrays(*(np.asarray(v, float) for v in (span, rise, tension, weight, stiffness)))
+    X, Z, tau, w, EA = np.broadcast_arrays(
+        *(np.asarray(v, float) for v in (span, rise, tension, weight, stiffness))
+    )
     shape = X.shape
     X, Z, tau, w, EA = (v.ravel() for v in (X, Z, tau, w, EA))
     chord = np.hypot(X, Z)
@@ -128,10 +133,14 @@ def solve_irvine(span, rise, tension, weight, stiffness) -> IrvineSolution:
         det = x_t * z_L - x_L * z_t
         if last or iteration == MAX_ITERATIONS:
             break
-        last = bool((np.maximum(np.abs(rx), np.abs(rz)) <= RELATIVE_TOLERANCE * chord).all())  # then one more step
+        last = bool(
+            (np.maximum(np.abs(rx), np.abs(rz)) <= RELATIVE_TOLERANCE * chord).all()
+        )  # then one more step
         ok = np.abs(det) > 0
         det = np.where(ok, det, 1.0)
-        d_theta = np.clip(-(z_L * rx - x_L * rz) / det, -0.3, 0.3)  # a damped step: θ inside (−π/2, π/2), L0 positive
+        d_theta = np.clip(
+            -(z_L * rx - x_L * rz) / det, -0.3, 0.3
+        )  # a damped step: θ inside (−π/2, π/2), L0 positive
         d_L = np.maximum(-(-z_t * rx + x_t * rz) / det, -0.5 * L0)
         theta = np.where(ok, np.clip(theta + d_theta, -limit, limit), theta)
         L0 = np.where(ok, L0 + d_L, L0)
@@ -164,7 +173,8 @@ class Sag:
     unstretched: np.ndarray
     """L0, the catenary's unstretched length over the chord (m), shape (…, m)."""
     converged: np.ndarray
-    """The catenary was found (bool, shape (…, m)); where not (strict=False only), c and its derivatives are 0."""
+    """The catenary was found (bool, shape (…, m)); where not
+    (strict=False only), c and its derivatives are 0."""
 
 
 def sag_terms(chords, tensions, weights, stiffness, strict: bool = True) -> Sag:
@@ -190,8 +200,11 @@ def sag_terms(chords, tensions, weights, stiffness, strict: bool = True) -> Sag:
     if heavy.any():
         bad = heavy & ~(tau > 0)
         if bad.any():
-            raise CatenaryError(_where(bad, shape) + f": a cable tension of {tau[bad][0]:g} N cannot carry the cable's weight "
-                                "(the catenary needs a positive tension)")
+            raise CatenaryError(
+                _where(bad, shape)
+                + f": a cable tension of {tau[bad][0]:g} N cannot carry the cable's weight "
+                "(the catenary needs a positive tension)"
+            )
         sol = solve_irvine(X[heavy], D[..., 2][heavy], tau[heavy], w[heavy], EA[heavy])
         if not strict and not sol.converged.all():
             converged[heavy] = sol.converged
@@ -202,9 +215,11 @@ def sag_terms(chords, tensions, weights, stiffness, strict: bool = True) -> Sag:
             bad = np.zeros(shape, bool)
             bad[heavy] = ~sol.converged
             k = np.argmax(bad.ravel())
-            raise CatenaryError(_where(bad, shape) + f": no elastic catenary spans {chord.ravel()[k]:.4g} m under "
-                                f"{tau.ravel()[k]:.4g} N at the platform with {w.ravel()[k]:.4g} N/m of cable weight "
-                                "(the cable would be slack)")
+            raise CatenaryError(
+                _where(bad, shape) + f": no elastic catenary spans {chord.ravel()[k]:.4g} m under "
+                f"{tau.ravel()[k]:.4g} N at the platform with {w.ravel()[k]:.4g} N/m of cable weight "
+                "(the cable would be slack)"
+            )
         s = 1 + tau[heavy] / EA[heavy]
         L0[heavy] = sol.unstretched
         terms[heavy] = s * sol.unstretched - chord[heavy]
@@ -216,7 +231,9 @@ def sag_terms(chords, tensions, weights, stiffness, strict: bool = True) -> Sag:
         g[:, :2] = (s * sol.d_span)[:, None] * horizontal
         g[:, 2] = s * sol.d_rise
         gradient[heavy] = g - Dh / chord[heavy][:, None]
-    return Sag(terms=terms, gradient=gradient, d_tension=d_tau, d_stiffness=d_ea, unstretched=L0, converged=converged)
+    return Sag(
+        terms=terms, gradient=gradient, d_tension=d_tau, d_stiffness=d_ea, unstretched=L0, converged=converged
+    )
 
 
 def _where(bad: np.ndarray, shape) -> str:

@@ -1,4 +1,5 @@
 """Priors: the laser tracker's pose measurement, nominal parameters (χ², §3.1.3), and the gauge."""
+
 from __future__ import annotations
 
 from functools import lru_cache
@@ -18,13 +19,19 @@ def _tracker_noise(sigma_position: float, sigma_rotation: float):
     return gtsam.noiseModel.Diagonal.Sigmas(np.array([sigma_rotation] * 3 + [sigma_position] * 3))
 
 
-def tracker_pose_prior(pose_key, position, rotation, sigma_position: float, sigma_rotation: float) -> gtsam.PriorFactorPose3:
+def tracker_pose_prior(
+    pose_key, position, rotation, sigma_position: float, sigma_rotation: float
+) -> gtsam.PriorFactorPose3:
     """The tracker's pose of the platform, with its σ in GTSAM's tangent order [ω, v] (ODR, §3.1.2)."""
     pose = gtsam.Pose3(gtsam.Rot3(np.asarray(rotation, float)), np.asarray(position, float))
-    return gtsam.PriorFactorPose3(pose_key, pose, _tracker_noise(float(sigma_position), float(sigma_rotation)))
+    return gtsam.PriorFactorPose3(
+        pose_key, pose, _tracker_noise(float(sigma_position), float(sigma_rotation))
+    )
 
 
-def tracker_pose_priors(pose_keys, positions, rotations, sigma_position: float, sigma_rotation: float, poses=None) -> list:
+def tracker_pose_priors(
+    pose_keys, positions, rotations, sigma_position: float, sigma_rotation: float, poses=None
+) -> list:
     """tracker_pose_prior of many configurations (one shared noise model); ``poses``: the same
     positions and rotations as gtsam.Pose3 already made (the factor copies its pose)."""
     noise = _tracker_noise(float(sigma_position), float(sigma_rotation))
@@ -33,17 +40,24 @@ def tracker_pose_priors(pose_keys, positions, rotations, sigma_position: float, 
         from itertools import repeat
 
         return list(map(prior, pose_keys, poses, repeat(noise)))
-    return [prior(k, Pose3(Rot3(R), P), noise) for k, P, R in zip(pose_keys, np.asarray(positions, float), np.asarray(rotations, float))]
+    return [
+        prior(k, Pose3(Rot3(R), P), noise)
+        for k, P, R in zip(pose_keys, np.asarray(positions, float), np.asarray(rotations, float))
+    ]
 
 
 def point_prior(key, nominal, sigma: float) -> gtsam.PriorFactorPoint3:
     """A nominal anchor or attachment with its σ per coordinate (χ², §3.1.3)."""
-    return gtsam.PriorFactorPoint3(key, np.asarray(nominal, float), gtsam.noiseModel.Isotropic.Sigma(3, sigma))
+    return gtsam.PriorFactorPoint3(
+        key, np.asarray(nominal, float), gtsam.noiseModel.Isotropic.Sigma(3, sigma)
+    )
 
 
 def offset_prior(key, nominal_offset: float, sigma: float) -> gtsam.PriorFactorDouble:
     """A nominal offset Δl with its σ (χ², §3.1.3)."""
-    return gtsam.PriorFactorDouble(key, offset_value(nominal_offset), gtsam.noiseModel.Isotropic.Sigma(1, sigma))
+    return gtsam.PriorFactorDouble(
+        key, offset_value(nominal_offset), gtsam.noiseModel.Isotropic.Sigma(1, sigma)
+    )
 
 
 def gauge_factor(key, nominal, held) -> gtsam.PriorFactorPoint3:

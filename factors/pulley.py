@@ -23,6 +23,7 @@ entry point F_i rather than the leaving point A_i: an approximation of relative 
 millimetre-sized c_i, which keeps c_i independent of the radius and exactly differentiable). Every
 Jacobian above then has g_i = t_i + ∂c_i/∂D_i in place of t_i, and ∂e_i/∂EA_i gains ∂c_i/∂EA_i.
 """
+
 from __future__ import annotations
 
 import gtsam
@@ -54,9 +55,13 @@ def cable_paths(anchors, attachment_points, radii=None, axes=None):
     return g.lengths, g.directions, g.radius_derivative
 
 
-def cable_model_lengths(anchors, attachment_points, radii=None, axes=None, tensions=None, weights=None, stiffness=None):
+def cable_model_lengths(
+    anchors, attachment_points, radii=None, axes=None, tensions=None, weights=None, stiffness=None
+):
     """(L + c, g, ∂L/∂r or None, ∂c/∂EA or None): the modelled cable lengths with the sag term c of
-    the elastic catenary when ``weights`` (N/m) are given (else c = 0), and g = ∂(L + c)/∂B (module docstring)."""
+    the elastic catenary when ``weights`` (N/m) are given (else
+    c = 0), and g = ∂(L + c)/∂B (module docstring).
+    """
     L, t, dL_dr = cable_paths(anchors, attachment_points, radii, axes)
     if weights is None:
         return L, t, dL_dr, None
@@ -73,9 +78,25 @@ def stretch(tensions, stiffness):
     return 1.0 + np.asarray(tensions, float) / np.asarray(stiffness, float)
 
 
-def cable_model_factor(pose_key, anchor_keys, offset_keys, attachment_keys, rho, attachments, noise, *, radii=None, axes=None,
-                       tensions=None, stiffness=None, radius_keys=None, stiffness_keys=None, stiffness_unit: float = 1.0,
-                       fixed_pose=None, weights=None) -> gtsam.CustomFactor:
+def cable_model_factor(
+    pose_key,
+    anchor_keys,
+    offset_keys,
+    attachment_keys,
+    rho,
+    attachments,
+    noise,
+    *,
+    radii=None,
+    axes=None,
+    tensions=None,
+    stiffness=None,
+    radius_keys=None,
+    stiffness_keys=None,
+    stiffness_unit: float = 1.0,
+    fixed_pose=None,
+    weights=None,
+) -> gtsam.CustomFactor:
     """All m cables of one configuration with the cable model, an m-dimensional residual (module docstring).
 
     ``pose_key``: the configuration's Pose3, or None with ``fixed_pose`` = (P, R) held (WLS, §3.1.1).
@@ -128,10 +149,19 @@ def cable_model_factor(pose_key, anchor_keys, offset_keys, attachment_keys, rho,
         beta = np.array([values.atDouble(k) for k in offset_keys])
         b = fixed_b if attachment_keys is None else np.array([values.atPoint3(k) for k in attachment_keys])
         r = fixed_r if radius_keys is None else np.array([values.atDouble(k) for k in radius_keys])
-        ea = fixed_ea if stiffness_keys is None else stiffness_unit * np.array([values.atDouble(k) for k in stiffness_keys])
+        ea = (
+            fixed_ea
+            if stiffness_keys is None
+            else stiffness_unit * np.array([values.atDouble(k) for k in stiffness_keys])
+        )
         B = P + b @ R.T
-        if (last and np.array_equal(last[0], a) and np.array_equal(last[1], B) and (r is None or np.array_equal(last[2], r))
-                and (ea is None or np.array_equal(last[3], ea))):
+        if (
+            last
+            and np.array_equal(last[0], a)
+            and np.array_equal(last[1], B)
+            and (r is None or np.array_equal(last[2], r))
+            and (ea is None or np.array_equal(last[3], ea))
+        ):
             path = last[4]  # LM linearises where it last evaluated the error: the same geometry
         else:
             path = cable_model_lengths(a, B, r, axes, tau, weights, ea)
@@ -168,12 +198,23 @@ def cable_model_factor(pose_key, anchor_keys, offset_keys, attachment_keys, rho,
     return deduplicated_factor(noise, keys, error)
 
 
-def pulley_configuration_factor(pose_key, anchor_keys, offset_keys, attachment_keys, rho, attachments, radii, axes, noise,
-                                fixed_pose=None) -> gtsam.CustomFactor:
+def pulley_configuration_factor(
+    pose_key, anchor_keys, offset_keys, attachment_keys, rho, attachments, radii, axes, noise, fixed_pose=None
+) -> gtsam.CustomFactor:
     """All m cables of one configuration over their pulleys (radius 0: a plain anchor point), inextensible:
     cable_model_factor with constant radii ``radii`` (m,) and axes ``axes`` (m, 3)."""
-    return cable_model_factor(pose_key, anchor_keys, offset_keys, attachment_keys, rho, attachments, noise, radii=radii, axes=axes,
-                              fixed_pose=fixed_pose)
+    return cable_model_factor(
+        pose_key,
+        anchor_keys,
+        offset_keys,
+        attachment_keys,
+        rho,
+        attachments,
+        noise,
+        radii=radii,
+        axes=axes,
+        fixed_pose=fixed_pose,
+    )
 
 
 class PulleyBatch:
@@ -187,11 +228,28 @@ class PulleyBatch:
     model: rows of a configuration × sqrt(w(‖whitened residual‖))). Tested against the factors.
     """
 
-    def __init__(self, factor_indices, pose_keys, anchor_keys, offset_keys, rho, attachments, radii, axes, noise_models,
-                 tensions=None, stiffness=None, weights=None):
+    def __init__(
+        self,
+        factor_indices,
+        pose_keys,
+        anchor_keys,
+        offset_keys,
+        rho,
+        attachments,
+        radii,
+        axes,
+        noise_models,
+        tensions=None,
+        stiffness=None,
+        weights=None,
+    ):
         self.factor_indices = list(factor_indices)
         """Indices of these factors in the graph (to be left out of its own linearisation)."""
-        self.pose_keys, self.anchor_keys, self.offset_keys = list(pose_keys), list(anchor_keys), list(offset_keys)
+        self.pose_keys, self.anchor_keys, self.offset_keys = (
+            list(pose_keys),
+            list(anchor_keys),
+            list(offset_keys),
+        )
         self.rho = np.asarray(rho, float)
         self.b = np.asarray(attachments, float)
         self.bx = _skew_rows(self.b)
@@ -205,7 +263,9 @@ class PulleyBatch:
         self.noise = list(noise_models)
         base = [nm.noise() if isinstance(nm, gtsam.noiseModel.Robust) else nm for nm in self.noise]
         m = len(self.anchor_keys)
-        self.sigma = np.array([np.broadcast_to(np.asarray(nm.sigmas(), float), (m,)) for nm in base]).reshape(-1, m)
+        self.sigma = np.array([np.broadcast_to(np.asarray(nm.sigmas(), float), (m,)) for nm in base]).reshape(
+            -1, m
+        )
         """σ per configuration and cable."""
         self.robust = [isinstance(nm, gtsam.noiseModel.Robust) for nm in self.noise]
         self._sorted = all(a < b for a, b in zip(self.pose_keys, self.pose_keys[1:]))
@@ -225,11 +285,21 @@ class PulleyBatch:
         a = np.array([values.atPoint3(k) for k in self.anchor_keys])
         beta = np.array([values.atDouble(k) for k in self.offset_keys])
         B = P[:, None, :] + np.einsum("nij,mj->nmi", R, self.b)
-        last = getattr(self, "_last", None)  # LM linearises where it last evaluated the error: the same geometry
+        last = getattr(
+            self, "_last", None
+        )  # LM linearises where it last evaluated the error: the same geometry
         if last is not None and np.array_equal(last[0], a) and np.array_equal(last[1], B):
             L, t = last[2]
         else:
-            L, t, _, _ = cable_model_lengths(np.broadcast_to(a, B.shape), B, self.radii, self.axes, self.tensions, self.weights, self.stiffness)
+            L, t, _, _ = cable_model_lengths(
+                np.broadcast_to(a, B.shape),
+                B,
+                self.radii,
+                self.axes,
+                self.tensions,
+                self.weights,
+                self.stiffness,
+            )
             self._last = (a, B, (L, t))
         e = L - (self.rho - beta) * self.s
         return (e, t, R) if jacobians else (e, None, None)
@@ -238,10 +308,13 @@ class PulleyBatch:
         """Σ over these factors of their error (robust loss of the whitened residual)."""
         e, _, _ = self._residuals(values, False)
         d2 = ((e / self.sigma) ** 2).sum(axis=1)
-        return float(sum(nm.loss(float(x)) for nm, x in zip(self.noise, d2)) if any(self.robust) else 0.5 * d2.sum())
+        return float(
+            sum(nm.loss(float(x)) for nm, x in zip(self.noise, d2)) if any(self.robust) else 0.5 * d2.sum()
+        )
 
     def whitened_norms(self, values: gtsam.Values) -> np.ndarray:
-        """‖whitened residual‖ of each configuration's factor (its Gaussian noise model, no robust kernel), shape (n,)."""
+        """‖whitened residual‖ of each configuration's factor (its
+        Gaussian noise model, no robust kernel), shape (n,)."""
         e, _, _ = self._residuals(values, False)
         return np.sqrt(((e / self.sigma) ** 2).sum(axis=1))
 
@@ -252,11 +325,28 @@ class PulleyBatch:
         m = len(self.anchor_keys)
         for n, x in enumerate(self.pose_keys):
             for i in range(m):
-                linear.add(gtsam.JacobianFactor(x, J[n, i][None], self.anchor_keys[i], Ja[n, i][None], self.offset_keys[i],
-                                                np.array([[Jl[n, i]]]), bvec[n, i : i + 1], unit))
+                linear.add(
+                    gtsam.JacobianFactor(
+                        x,
+                        J[n, i][None],
+                        self.anchor_keys[i],
+                        Ja[n, i][None],
+                        self.offset_keys[i],
+                        np.array([[Jl[n, i]]]),
+                        bvec[n, i : i + 1],
+                        unit,
+                    )
+                )
 
-    def add_linear_grouped(self, linear: gtsam.GaussianFactorGraph, values: gtsam.Values, theta_key, anchor_columns, offset_columns,
-                           size: int) -> None:
+    def add_linear_grouped(
+        self,
+        linear: gtsam.GaussianFactorGraph,
+        values: gtsam.Values,
+        theta_key,
+        anchor_columns,
+        offset_columns,
+        size: int,
+    ) -> None:
         """The same linearisation with the anchors and offsets stacked in one linear variable ``theta_key``
         of dimension ``size`` (anchor i at columns anchor_columns[i]…+3, offset i at offset_columns[i]):
         one m-row JacobianFactor on (pose, Θ) per configuration (factorgraph_cal.graph.lm.GroupedSystem)."""
@@ -264,7 +354,7 @@ class PulleyBatch:
         n, m = bvec.shape
         A = np.zeros((n, m, size))
         for i in range(m):
-            A[:, i, anchor_columns[i]:anchor_columns[i] + 3] = Ja[:, i]
+            A[:, i, anchor_columns[i] : anchor_columns[i] + 3] = Ja[:, i]
             A[:, i, offset_columns[i]] = Jl[:, i]
         unit = gtsam.noiseModel.Unit.Create(m)
         for k, x in enumerate(self.pose_keys):
@@ -276,7 +366,12 @@ class PulleyBatch:
         w = e / self.sigma
         scale = 1 / self.sigma
         if any(self.robust):
-            scale = scale * np.sqrt([nm.weight(wk) if r else 1.0 for nm, wk, r in zip(self.noise, w, self.robust)])[:, None]
+            scale = (
+                scale
+                * np.sqrt([nm.weight(wk) if r else 1.0 for nm, wk, r in zip(self.noise, w, self.robust)])[
+                    :, None
+                ]
+            )
         tR = np.einsum("nmi,nij->nmj", t, R)
         J = np.concatenate([-np.einsum("nmj,mjk->nmk", tR, self.bx), tR], axis=2) * scale[..., None]
         return J, -t * scale[..., None], self.s * scale, -e * scale

@@ -15,6 +15,7 @@ wheel: ∂L/∂B = tᵀ (the swivel angle is stationary by symmetry), ∂L/∂F 
 pulley and B leaves L unchanged), ∂L/∂r = β − sin β. With r = 0 everything reduces to eq 1:
 L = |B − F| and t = (B − F)/|B − F|, whatever v.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -42,7 +43,8 @@ class PulleyGeometry:
 
     @cached_property
     def directions(self) -> np.ndarray:
-        """t_i = sin β e_i + cos β v_i, unit vector from the leaving point A_i to B_i, shape (…, m, 3): ∂L_i/∂B_i."""
+        """t_i = sin β e_i + cos β v_i, unit vector from the leaving
+        point A_i to B_i, shape (…, m, 3): ∂L_i/∂B_i."""
         return np.sin(self.wrap)[..., None] * self.radial + np.cos(self.wrap)[..., None] * self.axes
 
     @property
@@ -57,9 +59,12 @@ class PulleyGeometry:
 
     @property
     def leaving_points(self) -> np.ndarray:
-        """A_i = C_i + r_i (−cos β e_i + sin β v_i), where the cable leaves the pulley (m), shape (…, m, 3)."""
+        """A_i = C_i + r_i (−cos β e_i + sin β v_i), where the
+        cable leaves the pulley (m), shape (…, m, 3)."""
         r = self.radii[..., None]
-        return self.centres + r * (-np.cos(self.wrap)[..., None] * self.radial + np.sin(self.wrap)[..., None] * self.axes)
+        return self.centres + r * (
+            -np.cos(self.wrap)[..., None] * self.radial + np.sin(self.wrap)[..., None] * self.axes
+        )
 
 
 def pulley_geometry(entry_points, axes, radii, attachments) -> PulleyGeometry:
@@ -74,7 +79,9 @@ def pulley_geometry(entry_points, axes, radii, attachments) -> PulleyGeometry:
     d_perp = d - q[..., None] * v
     p = np.sqrt((d_perp * d_perp).sum(axis=-1))  # distance of B from the swivel axis
     on_axis = p < 1e-12
-    if on_axis.any():  # B on the axis: the pulley plane is undetermined; any direction perpendicular to v will do
+    if (
+        on_axis.any()
+    ):  # B on the axis: the pulley plane is undetermined; any direction perpendicular to v will do
         other = np.where(np.abs(v[..., :1]) < 0.9, [1.0, 0.0, 0.0], [0.0, 1.0, 0.0])
         fallback = np.broadcast_to(np.cross(v, other), d.shape)
         fallback = fallback / np.maximum(np.linalg.norm(fallback, axis=-1, keepdims=True), 1e-300)

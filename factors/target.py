@@ -6,6 +6,7 @@ tracker's frame W (its pose in the base frame) is estimated, the calibration run
 frame and W is tied to the base frame by the nominal anchors (χ² priors) or by reference points of
 the frame measured by the tracker.
 """
+
 from __future__ import annotations
 
 from functools import lru_cache
@@ -16,7 +17,8 @@ import numpy as np
 
 @lru_cache(maxsize=64)
 def _point_noise(dim: int, sigma: float):
-    """The isotropic noise of ``dim`` tracker point coordinates, one shared model per σ (noise models are immutable)."""
+    """The isotropic noise of ``dim`` tracker point coordinates, one
+    shared model per σ (noise models are immutable)."""
     return gtsam.noiseModel.Isotropic.Sigma(dim, sigma)
 
 
@@ -29,7 +31,9 @@ def target_point_factor(pose_key, measured, position, sigma: float) -> gtsam.Non
 
     GTSAM's built-in C++ factor computes T⁻¹m − p_j, the same residual rotated into the platform
     frame: with the isotropic noise σ of a tracker point its χ² is exactly ‖T p_j − m‖²/σ²."""
-    return gtsam.KnownLandmarkFactorPose3(pose_key, np.asarray(measured, float), np.asarray(position, float), _point_noise(3, float(sigma)))
+    return gtsam.KnownLandmarkFactorPose3(
+        pose_key, np.asarray(measured, float), np.asarray(position, float), _point_noise(3, float(sigma))
+    )
 
 
 def estimated_targets_factor(pose_key, target_keys, measured, sigma: float) -> gtsam.CustomFactor:
@@ -51,7 +55,9 @@ def estimated_targets_factor(pose_key, target_keys, measured, sigma: float) -> g
                 H[1 + j] = Hj
         return (t + p @ R.T - measured).ravel()
 
-    return gtsam.CustomFactor(_point_noise(3 * J, float(sigma)), gtsam.KeyVector([pose_key, *target_keys]), error)
+    return gtsam.CustomFactor(
+        _point_noise(3 * J, float(sigma)), gtsam.KeyVector([pose_key, *target_keys]), error
+    )
 
 
 def frame_point_prior(frame_key, point_key, nominal, sigma: float) -> gtsam.CustomFactor:
@@ -69,11 +75,17 @@ def frame_point_prior(frame_key, point_key, nominal, sigma: float) -> gtsam.Cust
             H[1] = R
         return W.transformFrom(a) - nominal
 
-    return gtsam.CustomFactor(gtsam.noiseModel.Isotropic.Sigma(3, sigma), gtsam.KeyVector([frame_key, point_key]), error)
+    return gtsam.CustomFactor(
+        gtsam.noiseModel.Isotropic.Sigma(3, sigma), gtsam.KeyVector([frame_key, point_key]), error
+    )
 
 
 def reference_point_factor(frame_key, base_point, measured, sigma: float) -> gtsam.NonlinearFactor:
     """A reference point of the frame, known in the base frame (``base_point``), measured by the
     tracker in its own frame: W⁻¹ r = m, W the tracker's pose in the base frame (built-in C++ factor)."""
-    return gtsam.KnownLandmarkFactorPose3(frame_key, np.asarray(base_point, float), np.asarray(measured, float),
-                                          gtsam.noiseModel.Isotropic.Sigma(3, sigma))
+    return gtsam.KnownLandmarkFactorPose3(
+        frame_key,
+        np.asarray(base_point, float),
+        np.asarray(measured, float),
+        gtsam.noiseModel.Isotropic.Sigma(3, sigma),
+    )

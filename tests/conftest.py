@@ -11,7 +11,9 @@ from factorgraph_cal.model.robot import Robot, Uncertainty
 
 ROOT = Path(__file__).resolve().parents[1]
 REELAX8 = ROOT / "data" / "reelax8.toml"
-UNCERTAINTY = Uncertainty(anchor=0.02, attachment=1e-4, offset=0.1, cable_length=5e-4, tracker_position=5e-4, tracker_rotation=1e-3)
+UNCERTAINTY = Uncertainty(
+    anchor=0.02, attachment=1e-4, offset=0.1, cable_length=5e-4, tracker_position=5e-4, tracker_rotation=1e-3
+)
 
 
 def ring_robot(m: int, mass: float | None = 5.0) -> Robot:
@@ -26,8 +28,16 @@ def ring_robot(m: int, mass: float | None = 5.0) -> Robot:
         anchors.append([2.0 * np.cos(phi), 1.8 * np.sin(phi), 3.0 if top else 0.1])
         psi = phi + (0.6 if top else -0.8)
         attachments.append([0.2 * np.cos(psi), 0.2 * np.sin(psi), -0.1 if top else 0.1])
-    return Robot(f"ring{m}", np.array(anchors), np.array(attachments), np.linspace(0.5, 0.8, m), UNCERTAINTY,
-                 platform_mass=mass, tension_min=1.0, tension_max=2000.0)
+    return Robot(
+        f"ring{m}",
+        np.array(anchors),
+        np.array(attachments),
+        np.linspace(0.5, 0.8, m),
+        UNCERTAINTY,
+        platform_mass=mass,
+        tension_min=1.0,
+        tension_max=2000.0,
+    )
 
 
 @pytest.fixture(scope="session")
@@ -43,4 +53,9 @@ def random_pose(rng, home, dx=0.3, deg=10.0):
 
 def run_cli(*args, cwd=None):
     """Run the console entry point in a subprocess, as a user would."""
-    return subprocess.run([sys.executable, "-m", "factorgraph_cal.cli", *map(str, args)], capture_output=True, text=True, cwd=cwd)
+    return subprocess.run(
+        [sys.executable, "-m", "factorgraph_cal.cli", *map(str, args)],
+        capture_output=True,
+        text=True,
+        cwd=cwd,
+    )

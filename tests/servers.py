@@ -1,4 +1,5 @@
 """A service process on 127.0.0.1 for the tests, and the bundled data as rows."""
+
 import os
 import re
 import signal
@@ -35,9 +36,22 @@ class Server:
     def start(self, headers=None):
         offset = self.log.stat().st_size if self.log.exists() else 0  # the log of earlier starts is kept
         with open(self.log, "ab") as log:
-            self.proc = subprocess.Popen([sys.executable, "-m", "factorgraph_cal.cli", "serve", "--port", "0",
-                                          "--db", str(self.db), *self.args], stdout=log, stderr=subprocess.STDOUT,
-                                         env=None if self.env is None else {**os.environ, **self.env})
+            self.proc = subprocess.Popen(
+                [
+                    sys.executable,
+                    "-m",
+                    "factorgraph_cal.cli",
+                    "serve",
+                    "--port",
+                    "0",
+                    "--db",
+                    str(self.db),
+                    *self.args,
+                ],
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                env=None if self.env is None else {**os.environ, **self.env},
+            )
         self.port = self.url = None
         deadline = time.time() + 60
         while time.time() < deadline:
@@ -65,5 +79,3 @@ class Server:
         if self.proc.poll() is None:
             self.proc.terminate()
             self.proc.wait(10)
-
-

@@ -1,6 +1,7 @@
 """The elastic catenary as a calibration model (issue 11 §2): Irvine's equations solved vectorised, the
 sag term c = s L0 − |D| and its derivatives, the cable-model factor and its batch with it, IK/FK,
 and calibration of heavy cables on a 15 m suspended robot where the straight elastic model fails."""
+
 from dataclasses import replace
 
 import gtsam
@@ -28,7 +29,9 @@ def catenary(robot, linear_mass=HEAVY, stiffness=STEEL, mass=None, tension=1.0):
     measured with σ_τ = ``tension`` (N); the platform mass kept unless given. tension_min 100 N: the
     least-total-tension distribution puts cables at tension_min, and 5 N cannot hold 10 m of this rope."""
     out = elastic(robot, stiffness, robot.platform_mass if mass is None else mass, tension)
-    return replace(out, linear_mass=np.full(robot.m, float(linear_mass)), tension_min=100.0, tension_max=5000.0)
+    return replace(
+        out, linear_mass=np.full(robot.m, float(linear_mass)), tension_min=100.0, tension_max=5000.0
+    )
 
 
 # ---------------------------------------------------------------- Irvine's equations and the sag term
@@ -71,7 +74,9 @@ def test_the_solution_satisfies_irvine_and_the_vertical_limit():
     assert np.abs(x - X).max() < 1e-12 * 15 and np.abs(z - Z).max() < 1e-12 * 15
     for rise in (3.0, -3.0):
         L0 = float(solve_irvine(0.0, rise, 100.0, 2.0, STEEL).unstretched)
-        assert abs(rise) == pytest.approx(L0 * (1 + (100.0 - np.sign(rise) * 2.0 * L0 / 2) / STEEL), abs=1e-12)
+        assert abs(rise) == pytest.approx(
+            L0 * (1 + (100.0 - np.sign(rise) * 2.0 * L0 / 2) / STEEL), abs=1e-12
+        )
 
 
 def test_weightless_limit_is_the_elastic_cable():
@@ -85,7 +90,9 @@ def test_weightless_limit_is_the_elastic_cable():
 def test_a_slack_cable_is_an_error_not_nan():
     """5 N cannot hold 10 m of a 2 N/m cable level: no catenary, said with the cable named."""
     D = np.array([[[3.0, 0.0, 1.0], [10.0, 0.0, 0.0]]])
-    with pytest.raises(CatenaryError, match="configuration 1, cable 2: no elastic catenary spans 10 m under 5 N"):
+    with pytest.raises(
+        CatenaryError, match="configuration 1, cable 2: no elastic catenary spans 10 m under 5 N"
+    ):
         sag_terms(D, np.array([[50.0, 5.0]]), [2.0, 2.0], STEEL)
     flagged = sag_terms(D, np.array([[50.0, 5.0]]), [2.0, 2.0], STEEL, strict=False)
     assert flagged.converged.tolist() == [[True, False]] and np.isfinite(flagged.terms).all()
@@ -102,17 +109,34 @@ def test_cable_model_factor_jacobians_with_the_catenary(deg, kind):
     """Pose, anchors, offsets, attachments, radii and stiffness against central differences; the
     residual is L + c − (ρ + Δl)(1 + τ/EA), c over the chord from the anchor (the entry point)."""
     pose, F, v, r, B_base, B_body = three_cables_with_wrap(deg)
-    unit, ea, w = 1e5, np.array([9e4, 1.2e5, 3e5]), np.array([20.0, 30.0, 10.0])  # heavy: c of centimetres over 1 m
+    unit, ea, w = (
+        1e5,
+        np.array([9e4, 1.2e5, 3e5]),
+        np.array([20.0, 30.0, 10.0]),
+    )  # heavy: c of centimetres over 1 m
     tau = np.array([40.0, 120.0, 300.0])
     keys, values = factor_values(F, B_body, pose, r, ea / unit)
     noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([1e-3, 2e-3, 1.5e-3]))
     rho = np.array([1.0, 1.1, 0.9])
     pulleys, fixed, estimated = kind != "straight", kind == "fixed pose", "radii" in kind
     f = cable_model_factor(
-        None if fixed else gtsam.symbol("x", 1), keys["a"], keys["l"], None if fixed else keys["b"], rho, B_body, noise,
-        radii=r if pulleys else None, axes=v if pulleys else None, tensions=tau, stiffness=ea,
-        radius_keys=keys["r"] if estimated else None, stiffness_keys=keys["k"] if estimated else None, stiffness_unit=unit,
-        fixed_pose=(pose.translation(), pose.rotation().matrix()) if fixed else None, weights=w)
+        None if fixed else gtsam.symbol("x", 1),
+        keys["a"],
+        keys["l"],
+        None if fixed else keys["b"],
+        rho,
+        B_body,
+        noise,
+        radii=r if pulleys else None,
+        axes=v if pulleys else None,
+        tensions=tau,
+        stiffness=ea,
+        radius_keys=keys["r"] if estimated else None,
+        stiffness_keys=keys["k"] if estimated else None,
+        stiffness_unit=unit,
+        fixed_pose=(pose.translation(), pose.rotation().matrix()) if fixed else None,
+        weights=w,
+    )
     check_jacobians(f, values)
     from factors import cable_paths
 
@@ -125,7 +149,9 @@ def test_cable_model_factor_jacobians_with_the_catenary(deg, kind):
 
 @pytest.mark.parametrize("pulleys", [False, True])
 def test_catenary_batch_equals_the_factors(reelax8, pulleys):
-    problem, cg, batch, values = robust_batch(catenary(with_pulleys(reelax8, 0.03) if pulleys else reelax8, mass=10.0))
+    problem, cg, batch, values = robust_batch(
+        catenary(with_pulleys(reelax8, 0.03) if pulleys else reelax8, mass=10.0)
+    )
     assert problem.catenary and problem.cable_model
     assert batch is not None and batch.weights is not None
     assert_batch_is_the_graph(cg, batch, values)
@@ -140,9 +166,14 @@ def test_catenary_sigma_propagates_the_tension_noise_through_the_sag():
     sag = catenary_sag(robot, P, R, tau)
     D = P[:, None] + np.einsum("nij,mj->nmi", R, robot.attachments) - robot.anchors
     s = 1 + tau / STEEL
-    expected = np.sqrt((s * robot.uncertainty.cable_length) ** 2 + ((sag.d_tension - (rho + robot.offsets) / STEEL) * 2.0) ** 2)
+    expected = np.sqrt(
+        (s * robot.uncertainty.cable_length) ** 2
+        + ((sag.d_tension - (rho + robot.offsets) / STEEL) * 2.0) ** 2
+    )
     np.testing.assert_allclose(elastic_sigmas(robot, rho, tau, D), expected, rtol=1e-12)
-    assert (np.abs(sag.d_tension) * 2.0 > robot.uncertainty.cable_length).any()  # the sag's share is not negligible here
+    assert (
+        np.abs(sag.d_tension) * 2.0 > robot.uncertainty.cable_length
+    ).any()  # the sag's share is not negligible here
     with pytest.raises(ValueError, match="chords"):
         elastic_sigmas(robot, rho, tau)
 
@@ -167,7 +198,11 @@ def test_ik_and_fk_of_catenary_data_round_trip():
     assert np.abs(fk.positions - P).max() < 1e-9
     straight = forward_kinematics(replace(robot, linear_mass=None), rho, tensions=tau)
     assert np.abs(straight.positions - P).max() > 1e-4
-    mirror = P * [1, 1, -1] + [0, 0, 2 * 5.4]  # started from the mirror pose above the anchors: restarts, then the catenary
+    mirror = P * [1, 1, -1] + [
+        0,
+        0,
+        2 * 5.4,
+    ]  # started from the mirror pose above the anchors: restarts, then the catenary
     fk = forward_kinematics(robot, rho, initial=(mirror, R), tensions=tau)
     assert fk.restarted.all() and fk.consistent.all() and np.abs(fk.positions - P).max() < 1e-9
 
@@ -183,14 +218,18 @@ def held_exactly(data, truth):
     """The nominal robot of ``data`` with the attachments and stiffness held at their true values, no σ
     stated for them (as test_elastic's calibration tests), and the true linear mass."""
     nominal = data.nominal_robot.with_parameters(attachments=truth.attachments, stiffness=truth.stiffness)
-    return replace(nominal, linear_mass=truth.linear_mass, uncertainty=replace(nominal.uncertainty, stiffness=None, attachment=0.0))
+    return replace(
+        nominal,
+        linear_mass=truth.linear_mass,
+        uncertainty=replace(nominal.uncertainty, stiffness=None, attachment=0.0),
+    )
 
 
 def test_catenary_calibration_recovers_the_truth():
-    """A 15 m suspended robot with a heavy rope (0.2 kg/m, sag terms of median 1.6–1.9 mm and up to 35 mm against σ_ρ = 0.1 mm),
-    ODR with a tracker, 60 configurations, 5 seeds, tensions measured with σ_τ = 1 N: the catenary
-    model covers the truth (≥ 95 % inside 3σ, pooled joint NEES inside its two-sided χ² bounds) without a
-    warning; the straight elastic model on the same data does not, and its χ² warning fires."""
+    """A 15 m suspended robot with a heavy rope (0.2 kg/m, sag terms of median 1.6–1.9 mm and up to 35 mm
+    against σ_ρ = 0.1 mm), ODR with a tracker, 60 configurations, 5 seeds, tensions measured with σ_τ = 1 N:
+    the catenary model covers the truth (≥ 95 % inside 3σ, pooled joint NEES inside its two-sided χ² bounds)
+    without a warning; the straight elastic model on the same data does not, and its χ² warning fires."""
 
     truth = catenary(cogiro(home=HOME))
     ours, theirs, warned = [], [], []
@@ -221,7 +260,14 @@ def test_check_cables_recommends_the_catenary_the_data_support():
     assert [f.name for f in choice.fits] == ["inextensible", "elastic", "catenary"]
     assert choice.recommended == "catenary" and "support the catenary" in choice.verdict()
     assert choice.fit("elastic").aic - choice.fit("catenary").aic > 100
-    light = simulate(replace(truth, linear_mass=np.full(truth.m, 1e-3)), configs=40, validation=8, outliers=0, seed=6, **SUSPENDED)
+    light = simulate(
+        replace(truth, linear_mass=np.full(truth.m, 1e-3)),
+        configs=40,
+        validation=8,
+        outliers=0,
+        seed=6,
+        **SUSPENDED,
+    )
     choice = compare_cable_models(held_exactly(light, truth), light.measurements)
     assert choice.recommended == "elastic", choice.verdict()
     assert choice.fit("catenary").aic - choice.fit("elastic").aic > 100
@@ -247,16 +293,33 @@ def test_check_cables_cli_and_the_report_carry_the_catenary(tmp_path):
     assert json.loads((tmp_path / "out" / "results.json").read_text())["cable_model"] == "catenary"
     run = run_cli("check-cables", robot, meas, "--out", tmp_path / "out")
     assert run.returncode == 0 and "the data support the catenary cable model" in run.stdout, run.stdout
-    assert json.loads((tmp_path / "out" / "cables.json").read_text())["cable_model"]["recommended"] == "catenary"
+    assert (
+        json.loads((tmp_path / "out" / "cables.json").read_text())["cable_model"]["recommended"] == "catenary"
+    )
     assert run_cli("report", tmp_path / "out").returncode == 0
     md = (tmp_path / "out" / "report.md").read_text()
-    assert "| cable model | pass | calibrated with the catenary model; check-cables: the data support the catenary cable model" in md
-    assert "**cable model**: pass when the cable model calibrated with" in md.split("## How to read this report")[1]
-    run = run_cli("fk", tmp_path / "out" / "robot.toml", meas, "--out", tmp_path / "poses.csv")  # the identified robot
-    assert run.returncode == 0 and "elastic catenary (linear_mass): sagging and stretched by the measured tensions" in run.stdout, run.stdout
+    assert (
+        "| cable model | pass | calibrated with the catenary model; check-cables: the data support the"
+        " catenary cable model" in md
+    )
+    assert (
+        "**cable model**: pass when the cable model calibrated with"
+        in md.split("## How to read this report")[1]
+    )
+    run = run_cli(
+        "fk", tmp_path / "out" / "robot.toml", meas, "--out", tmp_path / "poses.csv"
+    )  # the identified robot
+    assert (
+        run.returncode == 0
+        and "elastic catenary (linear_mass): sagging and stretched by the measured tensions" in run.stdout
+    ), run.stdout
     bare = save_robot(replace(data.nominal_robot, linear_mass=None), tmp_path / "bare.toml")
     run = run_cli("check-cables", bare, meas, "--linear-mass", str(HEAVY))
-    assert run.returncode == 0 and "catenary: 200 g/m of --linear-mass" in run.stdout and "support the catenary" in run.stdout, run.stdout
+    assert (
+        run.returncode == 0
+        and "catenary: 200 g/m of --linear-mass" in run.stdout
+        and "support the catenary" in run.stdout
+    ), run.stdout
 
 
 def test_linear_mass_without_stiffness_is_said():
@@ -292,8 +355,13 @@ def test_stiffness_estimated_with_the_catenary():
         data = simulate(truth, configs=60, validation=0, outliers=0, seed=seed, **SUSPENDED)
         nominal = data.nominal_robot.with_parameters(attachments=truth.attachments)
         nominal = replace(nominal, uncertainty=replace(nominal.uncertainty, attachment=0.0))
-        result = calibrate(nominal, data.measurements, robust="none", estimate=("anchors", "offsets", "stiffness"))
+        result = calibrate(
+            nominal, data.measurements, robust="none", estimate=("anchors", "offsets", "stiffness")
+        )
         assert result.estimate.cable_model == "catenary" and not result.warnings, result.warnings
         out.append(coverage(result, truth, ("anchors", "offsets", "stiffness")))
-        assert np.abs(result.robot.stiffness / truth.stiffness - 1).max() < 0.5 * np.abs(nominal.stiffness / truth.stiffness - 1).max()
+        assert (
+            np.abs(result.robot.stiffness / truth.stiffness - 1).max()
+            < 0.5 * np.abs(nominal.stiffness / truth.stiffness - 1).max()
+        )
     assert_covers(out)

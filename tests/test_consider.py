@@ -4,6 +4,7 @@ Its information equals GTSAM's for every method (with pulleys too), its sensitiv
 estimate's finite-difference response to the held parameters, σ = 0 gives exactly the covariance
 from the data, and on data whose attachments are off nominal by their stated σ the consider
 covariance covers the truth jointly while the covariance from the data alone does not."""
+
 from dataclasses import replace
 
 import gtsam
@@ -43,26 +44,40 @@ def test_information_equals_gtsam(reelax8, method, self_calibration, model):
     cross terms the consider covariance uses) with the poses eliminated, against GTSAM's
     parameter_information; χ² priors and the gauge's held diagonal are GTSAM's alone. Elastic cables
     (steel, 50 kg): each cable's propagated σ and the stretch factor on the offsets, as the factors have them;
-    the catenary (a 2 kg/m rope over 5 cm pulleys): the sag term's gradient in the pose, anchor and attachment rows."""
+    the catenary (a 2 kg/m rope over 5 cm pulleys): the sag term's
+    gradient in the pose, anchor and attachment rows.
+    """
     from test_catenary import catenary
     from test_elastic import STEEL, elastic
 
-    robot = {"eq1": reelax8, "pulleys": with_pulleys(reelax8, 0.05), "elastic": elastic(reelax8, STEEL, 50.0),
-             "catenary": catenary(with_pulleys(reelax8, 0.05), linear_mass=2.0, mass=50.0)}[model]
+    robot = {
+        "eq1": reelax8,
+        "pulleys": with_pulleys(reelax8, 0.05),
+        "elastic": elastic(reelax8, STEEL, 50.0),
+        "catenary": catenary(with_pulleys(reelax8, 0.05), linear_mass=2.0, mass=50.0),
+    }[model]
     data = simulate(robot, configs=20, validation=0, outliers=0, seed=3, tracker=not self_calibration)
     meas = data.measurements
     gauge, b_gauge, _ = choose_gauges(robot, method, self_calibration, True)
     problem = Problem(data.nominal_robot, meas, method, self_calibration, True, gauge, b_gauge)
     # linearised at the tracker poses (there the tracker prior's Jacobian is exactly I), else the true ones
-    P, R = (data.true_positions, data.true_rotations) if self_calibration else (meas.tracker_positions, meas.tracker_rotations)
+    P, R = (
+        (data.true_positions, data.true_rotations)
+        if self_calibration
+        else (meas.tracker_positions, meas.tracker_rotations)
+    )
     values = initial_values(problem, (P, R))
     order = gtsam.Ordering()
     for key in problem.parameter_keys():
         order.push_back(key)
-    H = problem.layout.to_user(parameter_information(problem, build_graph(problem, values).graph, values).hessian(order)[0])
+    H = problem.layout.to_user(
+        parameter_information(problem, build_graph(problem, values).graph, values).hessian(order)[0]
+    )
     u, m = problem.robot.uncertainty, robot.m
     if method == "chi2":
-        H -= np.diag(np.r_[np.full(3 * m, u.anchor**-2), np.full(m, u.offset**-2), np.full(3 * m, u.attachment**-2)])
+        H -= np.diag(
+            np.r_[np.full(3 * m, u.anchor**-2), np.full(m, u.offset**-2), np.full(3 * m, u.attachment**-2)]
+        )
     groups = [consider.CABLE_PARAMETERS[g.name] for g in problem.layout.groups]
     L = consider.information(problem, problem.robot, P, R, groups)
     held = problem.layout.held_indices
@@ -84,15 +99,26 @@ def test_sensitivity_is_the_estimates_response(reelax8):
     information is the exact Hessian: on noisy data the residuals' curvature, which the covariance
     leaves out too, makes a difference of 2e-3."""
     robot = with_pulleys(reelax8, 0.03)
-    exact = replace(robot, uncertainty=replace(robot.uncertainty, cable_length=1e-12, tracker_position=1e-12, tracker_rotation=1e-12))
+    exact = replace(
+        robot,
+        uncertainty=replace(
+            robot.uncertainty, cable_length=1e-12, tracker_position=1e-12, tracker_rotation=1e-12
+        ),
+    )
     data = simulate(exact, configs=30, validation=0, outliers=0, seed=5)
-    nominal = replace(data.nominal_robot, uncertainty=robot.uncertainty).with_parameters(attachments=robot.attachments)
+    nominal = replace(data.nominal_robot, uncertainty=robot.uncertainty).with_parameters(
+        attachments=robot.attachments
+    )
     problem, values, P_x = _odr_solution(nominal, data.measurements)
     held = consider.held_groups(problem)
     assert [h.group.name for h in held] == ["attachments"]
-    S = consider.sensitivity(problem, robot_from_values(problem, values), *consider.solution_poses(problem, values), P_x, held)
+    S = consider.sensitivity(
+        problem, robot_from_values(problem, values), *consider.solution_poses(problem, values), P_x, held
+    )
     delta = np.random.default_rng(0).normal(0, 1e-5, (robot.m, 3))
-    moved, moved_values, _ = _odr_solution(nominal.with_parameters(attachments=nominal.attachments + delta), data.measurements)
+    moved, moved_values, _ = _odr_solution(
+        nominal.with_parameters(attachments=nominal.attachments + delta), data.measurements
+    )
     response = moved.layout.vector(moved_values) - problem.layout.vector(values)
     predicted = S @ delta.ravel()
     assert np.abs(response - predicted).max() < 1e-4 * np.abs(predicted).max()
@@ -110,7 +136,9 @@ def test_zero_sigma_is_the_covariance_of_the_data(bundled, method, self_calibrat
     the same data covariance (the solve does not change) plus a positive semi-definite consider term;
     gauge components stay exactly 0."""
     robot, meas = bundled
-    exact = calibrate(with_attachment_sigma(robot, 0.0), meas, method=method, self_calibration=self_calibration)
+    exact = calibrate(
+        with_attachment_sigma(robot, 0.0), meas, method=method, self_calibration=self_calibration
+    )
     assert exact.covariance.considered == [] and exact.covariance.matrix is exact.covariance.data_matrix
     held = calibrate(robot, meas, method=method, self_calibration=self_calibration)
     np.testing.assert_array_equal(held.covariance.data_matrix, exact.covariance.matrix)
@@ -134,13 +162,20 @@ def _coverage(result, truth):
 def test_attachments_off_by_their_sigma(reelax8, method, self_calibration):
     """Attachments off nominal by draws of their stated σ = 1 mm, 60 identification configurations, 5
     seeds: with the consider term ≥ 95 % of the parameters lie inside 3σ and the joint NEES pooled over
-    the seeds is inside its two-sided χ² bounds; the covariance of the data alone fails it (the issue: 7–48)."""
+    the seeds is inside its two-sided χ² bounds; the covariance of the data alone fails it (the issue: 7–48).
+    """
     truth = with_attachment_sigma(reelax8, 1e-3)
     ours, data_only = [], []
     for seed in range(5):
         data = simulate(truth, configs=70, validation=10, outliers=0, seed=seed, tracker=not self_calibration)
         assert np.abs(data.nominal_robot.attachments - truth.attachments).max() > 1e-3
-        result = calibrate(data.nominal_robot, data.measurements, method=method, self_calibration=self_calibration, robust="none")
+        result = calibrate(
+            data.nominal_robot,
+            data.measurements,
+            method=method,
+            self_calibration=self_calibration,
+            robust="none",
+        )
         a, b = _coverage(result, truth)
         ours.append(a)
         data_only.append(b)
@@ -157,10 +192,16 @@ def test_results_json_records_what_was_considered(bundled, tmp_path):
     result = calibrate(robot, meas)
     write_results(result, tmp_path, meas)
     doc = json.loads((tmp_path / "results.json").read_text())
-    assert list(doc["considered"]) == ["attachments"] and doc["considered"]["attachments"]["sigma"] == [1e-4] * 24
+    assert (
+        list(doc["considered"]) == ["attachments"]
+        and doc["considered"]["attachments"]["sigma"] == [1e-4] * 24
+    )
     back = load_results(tmp_path).covariance
     [c] = back.considered
-    assert c.names == result.covariance.considered[0].names and back.considered_text() == "includes held attachments ±0.1 mm"
+    assert (
+        c.names == result.covariance.considered[0].names
+        and back.considered_text() == "includes held attachments ±0.1 mm"
+    )
     np.testing.assert_array_equal(back.matrix, result.covariance.matrix)
     assert "σ includes held attachments ±0.1 mm" in summary(result)
     del doc["considered"]
@@ -183,8 +224,12 @@ def test_incremental_session_reports_the_consider_covariance(reelax8):
     scale = np.abs(batch.covariance.matrix).max()
     np.testing.assert_allclose(session.covariance(), batch.covariance.matrix, rtol=0, atol=1e-6 * scale)
     np.testing.assert_allclose(session.estimate().sigmas, batch.sigmas, rtol=1e-5)
-    assert (batch.sigmas > 1.1 * np.sqrt(np.diag(batch.covariance.data_matrix))).any()  # the term matters here
-    np.testing.assert_allclose(session.data_sigmas(), np.sqrt(np.diag(batch.covariance.data_matrix)), rtol=1e-5)
+    assert (
+        batch.sigmas > 1.1 * np.sqrt(np.diag(batch.covariance.data_matrix))
+    ).any()  # the term matters here
+    np.testing.assert_allclose(
+        session.data_sigmas(), np.sqrt(np.diag(batch.covariance.data_matrix)), rtol=1e-5
+    )
 
 
 @pytest.fixture(scope="module")
@@ -210,7 +255,9 @@ def test_certify_passes_with_attachments_off_by_their_sigma(held_off_results, mo
     monkeypatch.setattr(consider, "held_groups", lambda problem: [])
     cert = certify(held_off_results, trials=40, progress=False)
     failed = [c.name for c in cert.checks if not c.passed]
-    assert "95 % ellipsoid covers truth: anchors" in failed and cert.nees["anchors"]["coverage"] < 0.5, cert.table()
+    assert "95 % ellipsoid covers truth: anchors" in failed and cert.nees["anchors"]["coverage"] < 0.5, (
+        cert.table()
+    )
 
 
 def assert_covered_only_with_the_term(ours, data_only):
@@ -225,12 +272,19 @@ def test_a_registered_group_is_considered(reelax8, monkeypatch):
     """The interface for held groups of other models: pulley radii off their nominal 5 cm by draws
     of a stated σ = 1 mm, registered as a CableParameter (consider.RADII: group, Jacobian, σ), are
     carried into the covariance; without them the joint NEES fails. Attachments exact here (σ_b = 0)."""
-    nominal_robot = replace(with_pulleys(reelax8, 0.05), uncertainty=replace(reelax8.uncertainty, attachment=0.0, pulley_radius=1e-3))
+    nominal_robot = replace(
+        with_pulleys(reelax8, 0.05),
+        uncertainty=replace(reelax8.uncertainty, attachment=0.0, pulley_radius=1e-3),
+    )
     ours, data_only = [], []
     for seed in range(3):
-        truth = replace(nominal_robot, pulley_radius=0.05 + np.random.default_rng(100 + seed).normal(0, 1e-3, reelax8.m))
+        truth = replace(
+            nominal_robot, pulley_radius=0.05 + np.random.default_rng(100 + seed).normal(0, 1e-3, reelax8.m)
+        )
         data = simulate(truth, configs=50, validation=0, outliers=0, seed=seed)
-        nominal = replace(data.nominal_robot, pulley_radius=nominal_robot.pulley_radius).with_parameters(attachments=truth.attachments)
+        nominal = replace(data.nominal_robot, pulley_radius=nominal_robot.pulley_radius).with_parameters(
+            attachments=truth.attachments
+        )
         result = calibrate(nominal, data.measurements, robust="none")
         assert [c.group for c in result.covariance.considered] == ["pulleys"]
         a, b = _coverage(result, truth)
@@ -244,14 +298,39 @@ def _with_points(robot, pose_fraction, seed, exact=False):
     them (the others points-only); ``exact``: noise-free data, solved with the file's σ."""
     sigmas = robot.uncertainty
     if exact:
-        robot = replace(robot, uncertainty=replace(sigmas, cable_length=1e-12, tracker_position=1e-12, tracker_rotation=1e-12,
-                                                   tracker_point=1e-12, target=None))
-    data = simulate(robot, configs=30, validation=0, outliers=0, seed=seed, points=True, workspace=(0.5, 0.5, 0.5), rotation_deg=10.0)
+        robot = replace(
+            robot,
+            uncertainty=replace(
+                sigmas,
+                cable_length=1e-12,
+                tracker_position=1e-12,
+                tracker_rotation=1e-12,
+                tracker_point=1e-12,
+                target=None,
+            ),
+        )
+    data = simulate(
+        robot,
+        configs=30,
+        validation=0,
+        outliers=0,
+        seed=seed,
+        points=True,
+        workspace=(0.5, 0.5, 0.5),
+        rotation_deg=10.0,
+    )
     meas = data.measurements
     hide = np.random.default_rng(seed).random(len(meas)) >= pose_fraction
-    meas = replace(meas, tracker_positions=np.where(hide[:, None], np.nan, meas.tracker_positions),
-                   tracker_rotations=np.where(hide[:, None, None], np.nan, meas.tracker_rotations))
-    nominal = replace(data.nominal_robot, uncertainty=replace(sigmas, tracker_point=sigmas.tracker_position)) if exact else data.nominal_robot
+    meas = replace(
+        meas,
+        tracker_positions=np.where(hide[:, None], np.nan, meas.tracker_positions),
+        tracker_rotations=np.where(hide[:, None, None], np.nan, meas.tracker_rotations),
+    )
+    nominal = (
+        replace(data.nominal_robot, uncertainty=replace(sigmas, tracker_point=sigmas.tracker_position))
+        if exact
+        else data.nominal_robot
+    )
     return data, meas, nominal
 
 
@@ -263,18 +342,27 @@ def test_information_with_target_points_equals_gtsam(reelax8, pose_fraction):
     data, meas, _ = _with_points(reelax8, pose_fraction, seed=4)
     problem = Problem(data.nominal_robot, meas, "odr", False, True, estimate_targets=True)
     has = meas.has_tracker
-    P = np.where(has[:, None], meas.tracker_positions, data.true_positions)  # the tracker prior's Jacobian is I at its pose
+    P = np.where(
+        has[:, None], meas.tracker_positions, data.true_positions
+    )  # the tracker prior's Jacobian is I at its pose
     R = np.where(has[:, None, None], meas.tracker_rotations, data.true_rotations)
     values = initial_values(problem, (P, R))
     order = gtsam.Ordering()
     for key in problem.parameter_keys():
         order.push_back(key)
-    H = problem.layout.to_user(parameter_information(problem, build_graph(problem, values).graph, values).hessian(order)[0])
+    H = problem.layout.to_user(
+        parameter_information(problem, build_graph(problem, values).graph, values).hessian(order)[0]
+    )
     groups = [consider.CABLE_PARAMETERS[g.name] for g in problem.layout.groups if g.per_cable]
     index = problem.layout.indices()
     cable = np.concatenate([index[g.group.name] for g in groups])
     scale = np.abs(H[np.ix_(cable, cable)]).max()
-    np.testing.assert_allclose(consider.information(problem, problem.robot, P, R, groups), H[np.ix_(cable, cable)], rtol=0, atol=1e-9 * scale)
+    np.testing.assert_allclose(
+        consider.information(problem, problem.robot, P, R, groups),
+        H[np.ix_(cable, cable)],
+        rtol=0,
+        atol=1e-9 * scale,
+    )
     L = consider.target_information(problem, problem.robot, P, R, groups)
     block = H[np.ix_(index["targets"], cable)]
     assert np.abs(block).max() > 1e-3 * scale  # the poses couple them

@@ -1,5 +1,6 @@
 """The OpenAPI document is the service's contract: Schemathesis, every check, against a real server
 process (bounded examples), with and without a token."""
+
 import os
 import subprocess
 import sys
@@ -31,16 +32,38 @@ def test_schemathesis_finds_no_failure(tmp_path, token):
     try:
         with httpx.Client(base_url=server.url, headers=headers, timeout=60) as c:
             sid = c.post("/sessions", json={"robot": ROBOT_TEXT}).json()["id"]
-            assert c.post(f"/sessions/{sid}/configurations", json={"configurations": ROWS[:3]}).status_code == 200
+            assert (
+                c.post(f"/sessions/{sid}/configurations", json={"configurations": ROWS[:3]}).status_code
+                == 200
+            )
             spec = c.get("/openapi.json").json()
         statuses = {s for path in spec["paths"].values() for op in path.values() for s in op["responses"]}
         assert statuses == {"200", "201", "400", "401", "404", "405", "409", "413", "500", "503", "507"}
         (tmp_path / "schemathesis.toml").write_text(CONFIG.format(sid=sid))
-        cmd = [str(SCHEMATHESIS), "--config-file", str(tmp_path / "schemathesis.toml"), "run", f"{server.url}/openapi.json",
-               "--checks", "all", "--max-examples", "10", "--workers", "1", "--seed", "1", "--request-timeout", "60"]
+        cmd = [
+            str(SCHEMATHESIS),
+            "--config-file",
+            str(tmp_path / "schemathesis.toml"),
+            "run",
+            f"{server.url}/openapi.json",
+            "--checks",
+            "all",
+            "--max-examples",
+            "10",
+            "--workers",
+            "1",
+            "--seed",
+            "1",
+            "--request-timeout",
+            "60",
+        ]
         if token:
             cmd += ["-H", f"Authorization: Bearer {token}"]
-        env = {**os.environ, "SCHEMATHESIS_HOOKS": "contract_hooks", "PYTHONPATH": os.pathsep.join([str(HERE), os.environ.get("PYTHONPATH", "")])}
+        env = {
+            **os.environ,
+            "SCHEMATHESIS_HOOKS": "contract_hooks",
+            "PYTHONPATH": os.pathsep.join([str(HERE), os.environ.get("PYTHONPATH", "")]),
+        }
         run = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=tmp_path, env=env)
         assert run.returncode == 0, run.stdout[-6000:]
         assert " passed" in run.stdout and "failure" not in run.stdout.split("SUMMARY")[-1].lower()

@@ -1,5 +1,6 @@
 """reports/paper/design.md is what the code makes: its text from the committed per-seed rows, and
 those rows recomputed for the first seed in each workspace."""
+
 import json
 
 import numpy as np

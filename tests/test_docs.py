@@ -1,6 +1,7 @@
 """The manual builds as a site (`mkdocs build --strict`: every page in the nav, no broken link between
 pages or anchor) and every link of README.md and docs/*.md resolves: files relative to the page, and
 #anchors as mkdocs slugs the target page's headings."""
+
 import re
 import subprocess
 import sys
@@ -37,8 +38,22 @@ def links(page: Path) -> list[str]:
 
 
 def test_the_manual_builds_strictly(tmp_path):
-    run = subprocess.run([sys.executable, "-m", "mkdocs", "build", "--strict", "--config-file", str(ROOT / "mkdocs.yml"),
-                          "--site-dir", str(tmp_path / "site")], cwd=ROOT, capture_output=True, text=True)
+    run = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "mkdocs",
+            "build",
+            "--strict",
+            "--config-file",
+            str(ROOT / "mkdocs.yml"),
+            "--site-dir",
+            str(tmp_path / "site"),
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+    )
     assert run.returncode == 0, run.stderr
     nav = re.findall(r"^  - [^:]+: (\S+\.md)$", (ROOT / "mkdocs.yml").read_text(), re.M)
     assert sorted(nav) == sorted(p.name for p in PAGES if p.parent == ROOT / "docs")
@@ -66,4 +81,6 @@ def test_the_readme_is_short_and_keeps_the_two_set_up_commands():
     assert len(readme) <= 10_000
     assert "make demo" in readme and "make test" in readme
     image = re.search(r"!\[[^\]]*\]\(([^)]+\.png)\)", readme)
-    assert image and image.group(1).startswith("reports/paper/") and (ROOT / image.group(1)).is_file()  # committed output
+    assert (
+        image and image.group(1).startswith("reports/paper/") and (ROOT / image.group(1)).is_file()
+    )  # committed output

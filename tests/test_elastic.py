@@ -1,6 +1,7 @@
 """Elastic cables, L_i = (ρ_i + Δl_i)(1 + τ_i/EA_i), and estimated pulley radii and stiffness: the
 cable-model factor's Jacobians, the measured-tension columns, FK/IK with tensions, and calibration
 against simulated truth where the ideal (inextensible) model fails on the same data."""
+
 from dataclasses import replace
 
 import gtsam
@@ -38,8 +39,13 @@ SEEDS = range(5)
 def elastic(robot, stiffness, mass, tension=1.0, relative=0.05):
     """The robot with cables of axial stiffness EA = ``stiffness`` (N), a platform of ``mass`` (kg) and
     tensions measured with σ_τ = ``tension`` (N); tension_max raised so that 50 kg stays wrench-feasible."""
-    return replace(robot, stiffness=np.full(robot.m, float(stiffness)), platform_mass=float(mass), tension_max=3000.0,
-                   uncertainty=replace(robot.uncertainty, tension=tension, stiffness=relative))
+    return replace(
+        robot,
+        stiffness=np.full(robot.m, float(stiffness)),
+        platform_mass=float(mass),
+        tension_max=3000.0,
+        uncertainty=replace(robot.uncertainty, tension=tension, stiffness=relative),
+    )
 
 
 def stated_exact(robot):
@@ -54,14 +60,16 @@ def inextensible(robot):
 
 
 JUDGED = ("anchors", "offsets")
-"""The groups judged against the truth (tests/truth.coverage), with the estimated radii or stiffness where they are."""
+"""The groups judged against the truth (tests/truth.coverage), with
+the estimated radii or stiffness where they are."""
 
 
 # ---------------------------------------------------------------- the factor
 
 
 def factor_values(F, B_body, pose, radii, ea_stored):
-    """(keys by letter a, l, r, k, b; Values) of the cable-model factor tests: pose x1, anchors F, offsets, attachments, radii, stiffness."""
+    """(keys by letter a, l, r, k, b; Values) of the cable-model factor tests:
+    pose x1, anchors F, offsets, attachments, radii, stiffness."""
     m = len(F)
     keys = {c: [gtsam.symbol(c, i + 1) for i in range(m)] for c in "alrkb"}
     values = gtsam.Values()
@@ -76,7 +84,9 @@ def factor_values(F, B_body, pose, radii, ea_stored):
 
 
 @pytest.mark.parametrize("deg", [45.0, 90.0, 179.9])
-@pytest.mark.parametrize("kind", ["elastic", "elastic pulleys", "radii", "stiffness", "radii and stiffness, fixed pose"])
+@pytest.mark.parametrize(
+    "kind", ["elastic", "elastic pulleys", "radii", "stiffness", "radii and stiffness, fixed pose"]
+)
 def test_cable_model_factor_jacobians(deg, kind):
     """Pose, anchors, offsets, attachments, radii and stiffness against central differences; the
     residual is L − (ρ + Δl)(1 + τ/EA)."""
@@ -88,13 +98,26 @@ def test_cable_model_factor_jacobians(deg, kind):
     rho = np.array([1.0, 1.1, 0.9])
     pulleys = kind != "elastic"
     f = cable_model_factor(
-        None if "fixed" in kind else gtsam.symbol("x", 1), keys["a"], keys["l"], None if "fixed" in kind else keys["b"], rho, B_body, noise,
-        radii=r if pulleys else None, axes=v if pulleys else None, tensions=tau, stiffness=ea,
-        radius_keys=keys["r"] if "radii" in kind else None, stiffness_keys=keys["k"] if "stiffness" in kind else None,
-        stiffness_unit=unit, fixed_pose=(pose.translation(), pose.rotation().matrix()) if "fixed" in kind else None)
+        None if "fixed" in kind else gtsam.symbol("x", 1),
+        keys["a"],
+        keys["l"],
+        None if "fixed" in kind else keys["b"],
+        rho,
+        B_body,
+        noise,
+        radii=r if pulleys else None,
+        axes=v if pulleys else None,
+        tensions=tau,
+        stiffness=ea,
+        radius_keys=keys["r"] if "radii" in kind else None,
+        stiffness_keys=keys["k"] if "stiffness" in kind else None,
+        stiffness_unit=unit,
+        fixed_pose=(pose.translation(), pose.rotation().matrix()) if "fixed" in kind else None,
+    )
     check_jacobians(f, values)
     if pulleys:
         from factors.pulley_geometry import pulley_geometry
+
         L = pulley_geometry(F, v, r, B_base).lengths
     else:
         L = np.linalg.norm(B_base - F, axis=1)
@@ -117,7 +140,9 @@ def robust_batch(truth):
 
     data = simulate(truth, configs=12, validation=0, outliers=1, seed=3)
     problem = Problem(truth, data.measurements, "odr")
-    values = initial_values(problem, (data.measurements.tracker_positions, data.measurements.tracker_rotations))
+    values = initial_values(
+        problem, (data.measurements.tracker_positions, data.measurements.tracker_rotations)
+    )
     cg = build_graph(problem, values, "welsch")
     return problem, cg, pulley_batch(problem, cg), values
 
@@ -138,7 +163,9 @@ def test_ik_and_fk_with_tensions_round_trip(reelax8):
     P, R = random_poses(robot, 20, np.random.default_rng(1))
     tau = np.random.default_rng(2).uniform(20, 200, (20, robot.m))
     rho = unwound_lengths(robot, P, R, tau)
-    np.testing.assert_allclose((rho + robot.offsets) * (1 + tau / STEEL), cable_lengths(robot, P, R), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(
+        (rho + robot.offsets) * (1 + tau / STEEL), cable_lengths(robot, P, R), rtol=0, atol=1e-12
+    )
     fk = forward_kinematics(robot, rho, tensions=tau)
     assert fk.converged.all() and fk.consistent.all() and np.abs(fk.positions - P).max() < 1e-9
     # without the tensions the same lengths put the platform elsewhere by the stretch (mm)
@@ -151,9 +178,14 @@ def test_tension_columns_round_trip_and_errors(reelax8, tmp_path):
     back = load_measurements(path, reelax8)
     np.testing.assert_allclose(back.tensions, data.measurements.tensions, rtol=1e-14)
     frame = measurements_to_frame(data.measurements).astype(str)
-    for edit, message in [(lambda f: f.drop(columns=["tau_3"]), "column tau_3: missing tension column"),
-                          (lambda f: f.assign(tau_2=["12", "-1", "30", "4"]), "row 2 (line 3), column tau_2: negative value"),
-                          (lambda f: f.assign(tau_5=["12", "13", "x", "4"]), "row 3 (line 4), column tau_5: 'x' is not a number")]:
+    for edit, message in [
+        (lambda f: f.drop(columns=["tau_3"]), "column tau_3: missing tension column"),
+        (lambda f: f.assign(tau_2=["12", "-1", "30", "4"]), "row 2 (line 3), column tau_2: negative value"),
+        (
+            lambda f: f.assign(tau_5=["12", "13", "x", "4"]),
+            "row 3 (line 4), column tau_5: 'x' is not a number",
+        ),
+    ]:
         edit(frame).to_csv(tmp_path / "bad.csv", index=False)
         with pytest.raises(InputError) as err:
             load_measurements(tmp_path / "bad.csv", reelax8)
@@ -175,17 +207,22 @@ def test_cli_refuses_a_bad_tension_cell(reelax8, tmp_path):
 # ---------------------------------------------------------------- calibration against the truth
 
 
-CASES = {"steel 10 kg": (STEEL, 10.0), "steel 50 kg": (STEEL, 50.0), "Dyneema 10 kg": (DYNEEMA, 10.0), "Dyneema 50 kg": (DYNEEMA, 50.0)}
+CASES = {
+    "steel 10 kg": (STEEL, 10.0),
+    "steel 50 kg": (STEEL, 50.0),
+    "Dyneema 10 kg": (DYNEEMA, 10.0),
+    "Dyneema 50 kg": (DYNEEMA, 50.0),
+}
 
 
 @pytest.mark.parametrize("stiffness,mass", CASES.values(), ids=CASES.keys())
 def test_elastic_calibration_recovers_the_truth(reelax8, stiffness, mass):
     """ODR with a tracker, 60 identification configurations, 5 seeds, tensions of the tension
     distribution measured with σ_τ = 1 N: the elastic model covers the truth (≥ 95 % inside 3σ, the
-    joint NEES pooled over seeds inside its two-sided χ² bounds: truth.assert_covers); the ideal model on the same data does not, and says so by its
-    χ² warning. Attachments and stiffness are held exactly at their true values here (no σ stated for
-    the stiffness: a held stiffness with a stated σ enters the consider covariance, consider.py, and
-    test_a_held_stiffness_keeps_its_uncertainty checks that)."""
+    joint NEES pooled over seeds inside its two-sided χ² bounds: truth.assert_covers); the ideal model on the
+    same data does not, and says so by its χ² warning. Attachments and stiffness are held exactly at their
+    true values here (no σ stated for the stiffness: a held stiffness with a stated σ enters the consider
+    covariance, consider.py, and test_a_held_stiffness_keeps_its_uncertainty checks that)."""
     truth = elastic(reelax8, stiffness, mass)
     ours, theirs, warned = [], [], []
     for seed in SEEDS:
@@ -209,7 +246,9 @@ def test_tensions_from_the_distribution_when_none_were_measured(reelax8):
     truth = elastic(reelax8, STEEL, 10.0)
     data = simulate(truth, configs=50, validation=10, outliers=0, seed=1)
     meas = replace(data.measurements, tensions=None)
-    nominal = stated_exact(data.nominal_robot.with_parameters(attachments=truth.attachments, stiffness=truth.stiffness))
+    nominal = stated_exact(
+        data.nominal_robot.with_parameters(attachments=truth.attachments, stiffness=truth.stiffness)
+    )
     result = calibrate(nominal, meas, robust="none")
     assert any("tension distribution" in w for w in result.warnings)
     no_mass = replace(nominal, platform_mass=None)
@@ -225,8 +264,14 @@ def test_tensions_from_the_distribution_cover_the_truth(reelax8):
     out = []
     for seed in range(10):
         data = simulate(truth, configs=50, validation=10, outliers=0, seed=seed)
-        nominal = stated_exact(data.nominal_robot.with_parameters(attachments=truth.attachments, stiffness=truth.stiffness))
-        out.append(coverage(calibrate(nominal, replace(data.measurements, tensions=None), robust="none"), truth, JUDGED))
+        nominal = stated_exact(
+            data.nominal_robot.with_parameters(attachments=truth.attachments, stiffness=truth.stiffness)
+        )
+        out.append(
+            coverage(
+                calibrate(nominal, replace(data.measurements, tensions=None), robust="none"), truth, JUDGED
+            )
+        )
     assert_covers(out)
 
 
@@ -238,16 +283,24 @@ def test_elastic_wls_and_self_calibration(reelax8):
     out = []
     for seed in range(3):
         data = simulate(truth, configs=60, validation=0, outliers=0, seed=seed)
-        nominal = stated_exact(data.nominal_robot.with_parameters(attachments=truth.attachments, stiffness=truth.stiffness))
-        out.append(coverage(calibrate(nominal, data.measurements, method="wls", robust="none"), truth, JUDGED))
+        nominal = stated_exact(
+            data.nominal_robot.with_parameters(attachments=truth.attachments, stiffness=truth.stiffness)
+        )
+        out.append(
+            coverage(calibrate(nominal, data.measurements, method="wls", robust="none"), truth, JUDGED)
+        )
     assert_covers(out)
     close = replace(truth, uncertainty=replace(truth.uncertainty, anchor=0.005, offset=0.01))
     out = []
     for seed in range(10):
         data = simulate(close, configs=60, validation=0, outliers=0, seed=seed, tracker=False)
-        nominal = stated_exact(data.nominal_robot.with_parameters(attachments=truth.attachments, stiffness=truth.stiffness))
+        nominal = stated_exact(
+            data.nominal_robot.with_parameters(attachments=truth.attachments, stiffness=truth.stiffness)
+        )
         result = calibrate(nominal, data.measurements, method="chi2", self_calibration=True, robust="none")
-        assert not any(w.startswith("χ²") for w in result.warnings), result.warnings  # (some seeds: FK_LS start warnings)
+        assert not any(w.startswith("χ²") for w in result.warnings), (
+            result.warnings
+        )  # (some seeds: FK_LS start warnings)
         out.append(coverage(result, close, JUDGED))
     assert_covers(out)
 
@@ -278,18 +331,26 @@ def test_radii_estimation_recovers_the_truth(reelax8, radius):
     jointly consistent over 3 seeds; holding the wrong radii exactly (no σ stated) does not. (Held with
     their σ, they enter the consider covariance: tests/test_consider.py.) The attachments are the
     truth's, held exactly."""
-    truth = with_pulleys(replace(reelax8, uncertainty=replace(reelax8.uncertainty, pulley_radius=0.002)), radius)
+    truth = with_pulleys(
+        replace(reelax8, uncertainty=replace(reelax8.uncertainty, pulley_radius=0.002)), radius
+    )
     ours, held = [], []
     for seed in range(3):
         data = simulate(truth, configs=60, validation=0, outliers=0, seed=seed)
         nominal = data.nominal_robot.with_parameters(attachments=truth.attachments)
         nominal = replace(nominal, uncertainty=replace(nominal.uncertainty, attachment=0.0))
         assert np.abs(nominal.pulley_radius - radius).max() > 1e-3  # the nominal radii are off
-        result = calibrate(nominal, data.measurements, robust="none", estimate=("anchors", "offsets", "pulleys"))
+        result = calibrate(
+            nominal, data.measurements, robust="none", estimate=("anchors", "offsets", "pulleys")
+        )
         assert result.names[-8:] == [f"r{i}" for i in range(1, 9)] and not result.warnings, result.warnings
         ours.append(coverage(result, truth, ("anchors", "offsets", "pulleys")))
         exact = replace(nominal, uncertainty=replace(nominal.uncertainty, pulley_radius=None))
-        held.append(coverage(calibrate(exact, data.measurements, robust="none"), truth, ("anchors", "offsets", "pulleys")))
+        held.append(
+            coverage(
+                calibrate(exact, data.measurements, robust="none"), truth, ("anchors", "offsets", "pulleys")
+            )
+        )
     assert_covers(ours)
     assert_does_not_cover(held)
 
@@ -298,7 +359,9 @@ def test_incremental_session_estimates_the_stiffness(reelax8):
     """stream/serve --estimate anchors,offsets,stiffness estimates EA_i as batch does."""
     truth = elastic(reelax8, STEEL, 50.0, relative=0.10)
     data = simulate(truth, configs=30, validation=0, outliers=0, seed=1)
-    session = assert_session_matches_batch(data.nominal_robot, data.measurements, ("anchors", "offsets", "stiffness"))
+    session = assert_session_matches_batch(
+        data.nominal_robot, data.measurements, ("anchors", "offsets", "stiffness")
+    )
     assert session.estimate().names[-1] == "ea8"
 
 
@@ -309,19 +372,25 @@ def test_stiffness_estimation_recovers_the_truth(reelax8, tmp_path):
     for seed in range(3):
         data = simulate(truth, configs=60, validation=0, outliers=0, seed=seed)
         nominal = data.nominal_robot.with_parameters(attachments=truth.attachments)
-        nominal = replace(nominal, uncertainty=replace(nominal.uncertainty, attachment=1e-9))  # the truth's, held (a robot file needs σ > 0)
+        nominal = replace(
+            nominal, uncertainty=replace(nominal.uncertainty, attachment=1e-9)
+        )  # the truth's, held (a robot file needs σ > 0)
         assert np.abs(nominal.stiffness / STEEL - 1).max() > 0.03
-        result = calibrate(nominal, data.measurements, robust="none", estimate=("anchors", "offsets", "stiffness"))
+        result = calibrate(
+            nominal, data.measurements, robust="none", estimate=("anchors", "offsets", "stiffness")
+        )
         assert result.names[-1] == "ea8" and 1e2 < result.sigma("ea1") < 0.1 * STEEL
         assert not result.warnings, result.warnings  # σ in N against the relative prior × nominal EA
         if seed == 0:
             from factorgraph_cal.calibration.results import load_results, write_results
+
             doc = load_results(write_results(result, tmp_path / "out", data.measurements))
             assert doc.estimate == ["anchors", "offsets", "stiffness"]
             assert doc.cables[0].stiffness == pytest.approx(result.robot.stiffness[0])
             assert doc.cables[0].stiffness_sigma == pytest.approx(result.sigma("ea1"))
             assert doc.robot().stiffness[0] == pytest.approx(result.robot.stiffness[0])
             from factorgraph_cal.calibration.results import summary
+
             assert f"stiffness EA (kN): ea1 {result.robot.stiffness[0] / 1e3:.2f} ± " in summary(result)
         out.append(coverage(result, truth, ("anchors", "offsets", "stiffness")))
     assert_covers(out)
@@ -350,7 +419,9 @@ def test_elastic_calibration_is_certified(reelax8, tmp_path):
     data = simulate(truth, configs=50, validation=10, outliers=0, seed=5)
     nominal = data.nominal_robot.with_parameters(attachments=truth.attachments, stiffness=truth.stiffness)
     result = calibrate(nominal, data.measurements)
-    cert = certify(write_results(result, tmp_path / "out", data.measurements), trials=60, jobs=1, progress=False)
+    cert = certify(
+        write_results(result, tmp_path / "out", data.measurements), trials=60, jobs=1, progress=False
+    )
     assert cert.certified, cert.table()
 
 
@@ -363,7 +434,9 @@ def test_check_cables_chooses_the_model_the_data_support(reelax8, tmp_path):
 
     truth = elastic(reelax8, STEEL, 10.0)
     stretched = simulate(truth, configs=40, validation=8, outliers=0, seed=6)
-    choice = compare_cable_models(stretched.nominal_robot.with_parameters(attachments=truth.attachments), stretched.measurements)
+    choice = compare_cable_models(
+        stretched.nominal_robot.with_parameters(attachments=truth.attachments), stretched.measurements
+    )
     assert choice.recommended == "elastic" and "support the elastic" in choice.verdict()
     assert choice.fit("inextensible").aic - choice.fit("elastic").aic > 100
     rigid = simulate(inextensible(truth), configs=40, validation=8, outliers=0, seed=6)
@@ -385,13 +458,20 @@ def test_report_verdict_table_carries_the_cable_model(reelax8, tmp_path):
     robot, meas = tmp_path / "data" / "robot.toml", tmp_path / "data" / "measurements.csv"
     write_results(calibrate(data.nominal_robot, data.measurements), tmp_path / "out", data.measurements)
     run = run_cli("check-cables", robot, meas, "--out", tmp_path / "out")
-    assert run.returncode == 0 and "verdict (AIC, lowest wins): the data support the elastic cable model" in run.stdout, run.stdout
+    assert (
+        run.returncode == 0
+        and "verdict (AIC, lowest wins): the data support the elastic cable model" in run.stdout
+    ), run.stdout
     import json
+
     doc = json.loads((tmp_path / "out" / "cables.json").read_text())
     assert doc["cable_model"]["recommended"] == "elastic" and "elastic cable model" in doc["verdict"]
     assert run_cli("report", tmp_path / "out").returncode == 0
     md = (tmp_path / "out" / "report.md").read_text()
-    assert "| cable model | pass | calibrated with the elastic model; check-cables: the data support the elastic cable model" in md
+    assert (
+        "| cable model | pass | calibrated with the elastic model; check-cables: the data support the elastic"
+        " cable model" in md
+    )
 
 
 @pytest.mark.parametrize("method", ["odr", "chi2"])
@@ -404,7 +484,9 @@ def test_grouped_linear_system_takes_the_same_steps(reelax8, method):
     truth = elastic(reelax8, STEEL, 10.0)
     data = simulate(truth, configs=20, validation=0, outliers=1, seed=8)
     problem = Problem(data.nominal_robot, data.measurements, method)
-    values = initial_values(problem, (data.measurements.tracker_positions, data.measurements.tracker_rotations))
+    values = initial_values(
+        problem, (data.measurements.tracker_positions, data.measurements.tracker_rotations)
+    )
     cg = build_graph(problem, values, "huber")
     batch = pulley_batch(problem, cg)
     assert GroupedSystem(BatchedGraph(cg.graph, batch), values).applies
@@ -424,7 +506,9 @@ def test_a_held_stiffness_keeps_its_uncertainty(reelax8):
     for seed in range(3):
         data = simulate(truth, configs=60, validation=0, outliers=0, seed=seed)
         nominal = data.nominal_robot.with_parameters(attachments=truth.attachments)
-        nominal = replace(nominal, uncertainty=replace(nominal.uncertainty, attachment=1e-9))  # held exactly: the stiffness alone
+        nominal = replace(
+            nominal, uncertainty=replace(nominal.uncertainty, attachment=1e-9)
+        )  # held exactly: the stiffness alone
         assert np.abs(nominal.stiffness / STEEL - 1).max() > 0.02
         result = calibrate(nominal, data.measurements, robust="none")
         assert "stiffness" in [c.group for c in result.covariance.considered]

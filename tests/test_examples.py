@@ -93,8 +93,16 @@ def test_the_readme_script_writes_what_calibrate_writes(tmp_path):
     (tmp_path / "data").symlink_to(ROOT / "data")
     run = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, cwd=tmp_path)
     assert run.returncode == 0, run.stderr[-2000:]
-    cli = run_cli("calibrate", "data/reelax8/robot.toml", "data/reelax8/measurements.csv", "--method", "odr", "--out", "cli",
-                  cwd=tmp_path)
+    cli = run_cli(
+        "calibrate",
+        "data/reelax8/robot.toml",
+        "data/reelax8/measurements.csv",
+        "--method",
+        "odr",
+        "--out",
+        "cli",
+        cwd=tmp_path,
+    )
     assert cli.returncode == 0, cli.stderr
     assert run.stdout.strip() in cli.stdout
     for name in ("results.json", "robot.toml", "poses.csv", "nominal.toml", "measurements.csv", "report.md"):

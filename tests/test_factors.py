@@ -1,4 +1,5 @@
 """Every factor's analytic Jacobian against numerical derivatives through Values.retract."""
+
 import gtsam
 import numpy as np
 import pytest
@@ -16,8 +17,6 @@ from factors import (
 
 X, A, L, B = gtsam.symbol("x", 1), gtsam.symbol("a", 1), gtsam.symbol("l", 1), gtsam.symbol("b", 1)
 UNIT = gtsam.noiseModel.Unit.Create(1)
-
-
 
 
 DIM = {"x": 6, "a": 3, "b": 3, "l": 1, "r": 1, "k": 1}  # r: pulley radius, k: cable stiffness
@@ -59,7 +58,9 @@ def random_values(rng):
 
 def eq1(values, rho):
     T = values.atPose3(X)
-    return np.linalg.norm(T.transformFrom(values.atPoint3(B)) - values.atPoint3(A)) - (rho - values.atDouble(L))
+    return np.linalg.norm(T.transformFrom(values.atPoint3(B)) - values.atPoint3(A)) - (
+        rho - values.atDouble(L)
+    )
 
 
 @pytest.mark.parametrize("seed", range(5))
@@ -95,7 +96,16 @@ def test_fixed_pose_configuration_factor(with_attachments):
         v.insert(bk[i], b[i])
     T = gtsam.Pose3(gtsam.Rot3.Expmap([0.05, -0.02, 0.1]), np.array([0.1, -0.2, 1.4]))
     rho = rng.uniform(1, 3, m)
-    f = fixed_pose_configuration_factor(ak, lk, bk if with_attachments else None, T.translation(), T.rotation().matrix(), rho, b, gtsam.noiseModel.Unit.Create(m))
+    f = fixed_pose_configuration_factor(
+        ak,
+        lk,
+        bk if with_attachments else None,
+        T.translation(),
+        T.rotation().matrix(),
+        rho,
+        b,
+        gtsam.noiseModel.Unit.Create(m),
+    )
     expected = [np.linalg.norm(T.transformFrom(b[i]) - v.atPoint3(ak[i])) - rho[i] - 0.5 for i in range(m)]
     np.testing.assert_allclose(f.unwhitenedError(v), expected, atol=1e-12)
     check_jacobians(f, v)

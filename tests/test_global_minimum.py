@@ -2,6 +2,7 @@
 least-squares solve from the screened solution.
 
 Few seeds here (the suite stays fast); benchmarks/bench_calibrate.py runs more."""
+
 from dataclasses import replace
 
 import numpy as np
@@ -64,7 +65,9 @@ def test_irma8_like_self_calibration_reaches_the_global_minimum(irma8, method):
             z = (result.robot.anchors - irma8.anchors).ravel() / result.sigmas[:24]
             assert np.abs(z).max() < 5, seed
         trapped += _restarted(result)
-        if _restarted(result):  # the first fit, from FK_LS, was a local minimum: the first least-squares stage says so
+        if _restarted(
+            result
+        ):  # the first fit, from FK_LS, was a local minimum: the first least-squares stage says so
             first = next(s for s in result.diagnostics.stages if s.name.startswith("least squares"))
             assert chi2.sf(2 * first.final_error, result.diagnostics.dof) < TAIL
     assert trapped >= 3  # the case is the hard one: most seeds needed the restart
@@ -102,8 +105,12 @@ def test_ring_robot_local_minimum_is_left():
     """The 7-cable ring robot whose nominal values were too rough (FK_LS fails for some configurations)
     stopped in a local minimum; from the level start it reaches the global minimum."""
     robot = ring_robot(7)
-    data = simulate(robot, configs=40, validation=0, outliers=0, seed=7, rotation_deg=15, workspace=(0.4, 0.4, 0.4))
-    result = calibrate(data.nominal_robot, data.measurements, method="chi2", self_calibration=True, robust="none")
+    data = simulate(
+        robot, configs=40, validation=0, outliers=0, seed=7, rotation_deg=15, workspace=(0.4, 0.4, 0.4)
+    )
+    result = calibrate(
+        data.nominal_robot, data.measurements, method="chi2", self_calibration=True, robust="none"
+    )
     assert _restarted(result) and _p(result) > TAIL
     assert not any(w.startswith("χ² = ") for w in result.warnings)
     assert any("FK_LS with the nominal parameters did not converge" in w for w in result.warnings)
@@ -139,9 +146,13 @@ def test_final_solve_starts_from_the_screened_solution_and_is_the_inliers_own(re
     screened, flagged = screen(problem, values0, "welsch", "complete", 200, stages)
     kept, values, outliers, cg = solve_without(problem, screened, flagged, "complete", 200, stages)
     final = stages[-1]
-    assert final.initial_error == pytest.approx(cg.graph.error(subset_values(problem, kept.measurements, screened)), rel=1e-12)
-    nominal_start = initial_values(replace(problem, measurements=kept.measurements),
-                                   initial_poses(data.nominal_robot, kept.measurements, True, []))
+    assert final.initial_error == pytest.approx(
+        cg.graph.error(subset_values(problem, kept.measurements, screened)), rel=1e-12
+    )
+    nominal_start = initial_values(
+        replace(problem, measurements=kept.measurements),
+        initial_poses(data.nominal_robot, kept.measurements, True, []),
+    )
     assert final.initial_error < 1e-3 * cg.graph.error(nominal_start)
     _, from_nominal, _ = optimise(kept, nominal_start, None, "complete", 200, "from nominal")
     assert final.final_error <= from_nominal.final_error * (1 + 1e-9)
@@ -153,7 +164,9 @@ def _fit(nominal, measurements, method, **keywords):
     gauge, b_gauge, _ = choose_gauges(nominal, method, True, False)
     problem = Problem(nominal, ident, method, True, False, gauge, b_gauge)
     values0 = initial_values(problem, initial_poses(nominal, ident, True, []))
-    return fit_self_calibration(problem, values0, "welsch", "complete", 200, [], [], build_graph(problem, values0), **keywords)
+    return fit_self_calibration(
+        problem, values0, "welsch", "complete", 200, [], [], build_graph(problem, values0), **keywords
+    )
 
 
 @pytest.mark.parametrize("seed", [2])

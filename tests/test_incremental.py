@@ -1,4 +1,5 @@
 """The iSAM2 session agrees with batch at the end of a stream, and says what it cannot estimate yet."""
+
 import gtsam
 import numpy as np
 import pytest
@@ -19,7 +20,9 @@ def data():
     return robot, load_measurements(DATA / "measurements.csv", robot)
 
 
-@pytest.mark.parametrize("method,self_calibration", METHODS, ids=["wls", "odr", "chi2", "wls-self", "chi2-self"])
+@pytest.mark.parametrize(
+    "method,self_calibration", METHODS, ids=["wls", "odr", "chi2", "wls-self", "chi2-self"]
+)
 def test_stream_matches_batch(data, method, self_calibration):
     robot, meas = data
     session = IncrementalCalibration(robot, method=method, self_calibration=self_calibration)
@@ -34,7 +37,9 @@ def test_stream_matches_batch(data, method, self_calibration):
     free = batch.sigmas > 0
     np.testing.assert_allclose(est.sigmas[free], batch.sigmas[free], rtol=0.01)
     assert (est.sigmas[~free] == 0).all()
-    np.testing.assert_allclose(session.covariance(), batch.covariance.matrix, atol=0.01 * np.abs(batch.covariance.matrix).max())
+    np.testing.assert_allclose(
+        session.covariance(), batch.covariance.matrix, atol=0.01 * np.abs(batch.covariance.matrix).max()
+    )
 
 
 @pytest.mark.parametrize("method", ["odr", "wls", "chi2"])
@@ -71,7 +76,10 @@ def test_a_session_whose_data_stop_determining_the_parameters_says_so_as_batch(d
     est = session.estimate()
     assert not est.identifiable and est.robot is None and est.sigmas is None
     assert {"a4.x", "dl4"} <= set(est.free) and {"a4.x", "dl4"} <= set(refused.value.report.undetermined)
-    assert "no longer determine every parameter" in est.warnings[-1] and "cannot be separated" in est.warnings[-1]
+    assert (
+        "no longer determine every parameter" in est.warnings[-1]
+        and "cannot be separated" in est.warnings[-1]
+    )
     assert estimate_json(session)["cables"] is None
     # an identifiable session is untouched by the check: the same data screened (default welsch)
     screened = IncrementalCalibration(robot, method="wls", self_calibration=True)
@@ -81,7 +89,9 @@ def test_a_session_whose_data_stop_determining_the_parameters_says_so_as_batch(d
 
 def test_a_sessions_steps_run_on_one_blas_thread(data, monkeypatch, capsys):
     """The session's linear algebra is small (26 × 26 here): fed by the command line (`stream`) or the
-    service (test_service.py), its steps run with numpy's BLAS on one thread (blas.py), as calibrate's and plan's do."""
+    service (test_service.py), its steps run with numpy's BLAS on
+    one thread (blas.py), as calibrate's and plan's do.
+    """
     import io
 
     from threadpoolctl import threadpool_info
@@ -117,8 +127,16 @@ def test_an_audit_that_would_hold_out_most_configurations_takes_none_out(data, m
     session.refine()
     session.refine()
     est, batch = session.estimate(), calibrate(robot, meas, method="odr")
-    assert est.state == "tracking" and est.outliers == held == sorted(o.config for o in batch.diagnostics.outliers)
-    assert sum("more than a third of the 34 cannot all be outliers, so none was taken out" in w for w in est.warnings) == 1
+    assert est.state == "tracking" and est.outliers == held == sorted(
+        o.config for o in batch.diagnostics.outliers
+    )
+    assert (
+        sum(
+            "more than a third of the 34 cannot all be outliers, so none was taken out" in w
+            for w in est.warnings
+        )
+        == 1
+    )
     assert np.abs(est.robot.anchors - batch.robot.anchors).max() < 1e-6
 
 
@@ -189,7 +207,10 @@ def test_a_singular_first_solve_is_a_state_and_more_data_recover(data, monkeypat
 
     def first_starts_singular(*args):
         if singular[0]:
-            raise RuntimeError(f"Indeterminate linear system detected while working near variable {gtsam.symbol('a', 7)} (Symbol: a7).")
+            raise RuntimeError(
+                f"Indeterminate linear system detected while working near variable {gtsam.symbol('a', 7)}"
+                " (Symbol: a7)."
+            )
         return start(*args)
 
     monkeypatch.setattr(session.graph, "start", first_starts_singular)
@@ -219,14 +240,24 @@ def test_a_failure_while_tracking_rebuilds_from_the_accepted_data(data):
     class Failing:
         def __getattr__(self, name):
             if name == "update":
-                raise RuntimeError(f"Indeterminate linear system detected while working near variable {gtsam.symbol('a', 3)} (Symbol: a3).")
+                raise RuntimeError(
+                    f"Indeterminate linear system detected while working near variable {gtsam.symbol('a', 3)}"
+                    " (Symbol: a3)."
+                )
             return getattr(real, name)
 
     session.isam = Failing()
     k = next(k for k in range(30, 44) if meas.sets[k] == "identification")
     session.add(meas.subset([k]))
-    assert session.state == "tracking" and len(session) == 31 and session.isam is not real and not isinstance(session.isam, Failing)
-    assert session.warnings[-1].startswith("update: singular system (GTSAM: indeterminate linear system near a3); rebuilt from the")
+    assert (
+        session.state == "tracking"
+        and len(session) == 31
+        and session.isam is not real
+        and not isinstance(session.isam, Failing)
+    )
+    assert session.warnings[-1].startswith(
+        "update: singular system (GTSAM: indeterminate linear system near a3); rebuilt from the"
+    )
     session.add(meas.subset([j for j in range(30, 44) if j != k]))
     session.refine()
     batch = calibrate(robot, meas, method="odr")
@@ -235,7 +266,10 @@ def test_a_failure_while_tracking_rebuilds_from_the_accepted_data(data):
 
 def test_load_is_one_batch_solve_that_agrees_with_the_stream(data):
     robot, meas = data
-    streamed, loaded = IncrementalCalibration(robot, method="odr"), IncrementalCalibration(robot, method="odr")
+    streamed, loaded = (
+        IncrementalCalibration(robot, method="odr"),
+        IncrementalCalibration(robot, method="odr"),
+    )
     streamed.add(meas)
     loaded.load(meas)
     assert len(loaded.history) == 1 and len(streamed.history) > 10
@@ -270,8 +304,13 @@ def test_a_session_whose_estimate_rejects_most_rows_rebuilds(monkeypatch):
         session.add(meas.subset([k]))
     session.refine()
     assert any("more than a third cannot all be outliers" in w for w in session.warnings), session.warnings
-    assert session.estimate().outliers == [] and np.abs(session.estimate().robot.anchors - batch.robot.anchors).max() < 1e-6
-    monkeypatch.setattr(Admission, "broke_down", lambda self, n: False)  # without the rule: the wrong estimate stays
+    assert (
+        session.estimate().outliers == []
+        and np.abs(session.estimate().robot.anchors - batch.robot.anchors).max() < 1e-6
+    )
+    monkeypatch.setattr(
+        Admission, "broke_down", lambda self, n: False
+    )  # without the rule: the wrong estimate stays
     stuck = IncrementalCalibration(nominal)
     for k in range(15):
         stuck.add(meas.subset([k]))

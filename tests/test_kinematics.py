@@ -26,7 +26,10 @@ def test_iterations_follow_the_papers_ordering(reelax8, poses):
     """Figure 2: the second-order Jacobian (eq 5) needs fewer iterations than the first-order one."""
     P, R = poses
     rho = unwound_lengths(reelax8, P, R)
-    it = {j: np.median(forward_kinematics(reelax8, rho, jacobian=j, tolerance=1e-10).iterations) for j in JACOBIANS}
+    it = {
+        j: np.median(forward_kinematics(reelax8, rho, jacobian=j, tolerance=1e-10).iterations)
+        for j in JACOBIANS
+    }
     assert it["exact"] <= it["second-order"] < it["first-order"]
 
 

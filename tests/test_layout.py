@@ -1,4 +1,5 @@
 """ParameterLayout (names, keys, signs, held components) and the public calibration pipeline."""
+
 import math
 
 import gtsam
@@ -49,10 +50,16 @@ def test_layout_names_keys_and_signs():
     m = robot.m
     assert layout.names[:4] == ["a1.x", "a1.y", "a1.z", "a2.x"] and layout.names[3 * m] == "dl1"
     assert layout.names[4 * m :][:2] == ["b1.x", "b1.y"] and len(layout.names) == 7 * m
-    assert layout.keys == [anchor_key(i) for i in range(m)] + [offset_key(i) for i in range(m)] + [attachment_key(i) for i in range(m)]
-    assert (layout.signs[3 * m : 4 * m] == -1).all() and (np.delete(layout.signs, np.s_[3 * m : 4 * m]) == 1).all()
+    assert layout.keys == [anchor_key(i) for i in range(m)] + [offset_key(i) for i in range(m)] + [
+        attachment_key(i) for i in range(m)
+    ]
+    assert (layout.signs[3 * m : 4 * m] == -1).all() and (
+        np.delete(layout.signs, np.s_[3 * m : 4 * m]) == 1
+    ).all()
     assert list(layout.held) == gauge.names("a") + problem.attachment_gauge.names("b")
-    assert layout.held_mask.sum() == 12 and [layout.names[j] for j in layout.held_indices] == list(layout.held)
+    assert layout.held_mask.sum() == 12 and [layout.names[j] for j in layout.held_indices] == list(
+        layout.held
+    )
     assert layout.indices()["offsets"] == list(range(3 * m, 4 * m))
     assert layout.parse("a3.z") == (ANCHORS, 2, 2) and layout.parse("dl8") == (OFFSETS, 7, None)
     assert layout.parse("b1.x") == (ATTACHMENTS, 0, 0)
@@ -77,7 +84,9 @@ def test_layout_reads_values_in_user_signs(data):
     """The graph stores β = −Δl: the layout gives back Δl, the robot's own offsets."""
     robot = data.nominal_robot
     problem = Problem(robot, data.measurements, "odr", False, True)
-    values = initial_values(problem, (data.measurements.tracker_positions, data.measurements.tracker_rotations))
+    values = initial_values(
+        problem, (data.measurements.tracker_positions, data.measurements.tracker_rotations)
+    )
     layout = problem.layout
     assert np.array_equal(layout.vector(values), layout.of_robot(robot))
     assert values.atDouble(offset_key(0)) == -robot.offsets[0]
@@ -171,7 +180,9 @@ def test_an_undetermined_pose_is_named():
         for factor, cable in configuration_factors(problem, k, k):
             if k != 7 or cable in (0, 1):  # configuration 8 keeps two cables and no tracker pose
                 graph.add(factor)
-    with pytest.raises(NotIdentifiable, match=f"the pose of configuration {data.measurements.ids[7]} is not determined"):
+    with pytest.raises(
+        NotIdentifiable, match=f"the pose of configuration {data.measurements.ids[7]} is not determined"
+    ):
         analyse(problem, CalibrationGraph(graph, initial_values(problem, (P0, R0))))
 
 
@@ -180,7 +191,9 @@ def test_initial_values_and_robot_from_values_are_inverse(data):
     from factorgraph_cal.graph.factor_graph import robot_from_values
 
     problem = Problem(data.nominal_robot, data.measurements, "odr", False, True)
-    values = initial_values(problem, (data.measurements.tracker_positions, data.measurements.tracker_rotations))
+    values = initial_values(
+        problem, (data.measurements.tracker_positions, data.measurements.tracker_rotations)
+    )
     back = robot_from_values(problem, values)
     for field in ("anchors", "offsets", "attachments"):
         assert np.array_equal(getattr(back, field), getattr(data.nominal_robot, field))
@@ -196,5 +209,9 @@ def test_the_gtsam_free_layout_is_the_graph_s():
     from factors import offset_value
 
     assert layout.OFFSETS.sign == offset_value(1.0) == layout.OFFSET_SIGN
-    assert graph.ParameterLayout is layout.ParameterLayout and graph.GROUPS is layout.GROUPS and graph.METHODS is units.METHODS
+    assert (
+        graph.ParameterLayout is layout.ParameterLayout
+        and graph.GROUPS is layout.GROUPS
+        and graph.METHODS is units.METHODS
+    )
     assert [g.key(4) for g in layout.GROUPS] == [gtsam.symbol(g.symbol, 5) for g in layout.GROUPS]

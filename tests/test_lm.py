@@ -1,5 +1,6 @@
 """Levenberg–Marquardt's two backends (graph/lm.py): on a graph of built-in factors, where either
 applies, GTSAM's optimizer and the Python-driven loop reach the same solution."""
+
 import pytest
 
 from factorgraph_cal.files.simulate import simulate
@@ -14,7 +15,9 @@ def test_the_backends_reach_the_same_solution(reelax8, method, self_calibration)
     built-in factors: the same error to 1e-11 and the same values to 1e-9 (m, rad)."""
     data = simulate(reelax8, configs=30, validation=0, outliers=0, seed=1)
     problem = Problem(data.nominal_robot, data.measurements, method, self_calibration)
-    values = initial_values(problem, (data.measurements.tracker_positions, data.measurements.tracker_rotations))
+    values = initial_values(
+        problem, (data.measurements.tracker_positions, data.measurements.tracker_rotations)
+    )
     graph = build_graph(problem, values).graph
     assert backend_for(problem) == "gtsam"
     cpp = levenberg_marquardt(graph, values, 100, backend="gtsam")

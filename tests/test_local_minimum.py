@@ -1,6 +1,7 @@
 """A solve that converged where its χ² is impossible for the data's stated σ is not called converged
 (solve.local_minimum_warning): results.json says converged false, the CLI exits 4 with "a local
 minimum: …" and the plan command that proposes what to measure."""
+
 import json
 import subprocess
 import sys
@@ -26,14 +27,33 @@ def test_a_chi2_impossible_solution_exits_4_from_the_cli(tmp_path):
     to χ² in the thousands for 208 degrees of freedom. Exit 4, "a local minimum: …" with the plan
     command for these files, converged false in results.json."""
     out = tmp_path / "out"
-    run = subprocess.run([sys.executable, "-m", "factorgraph_cal.cli", "calibrate", str(DATA / "robot.toml"),
-                          str(DATA / "measurements.csv"), "--robust", "none", "--out", str(out), "--no-report"],
-                         capture_output=True, text=True)
+    run = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "factorgraph_cal.cli",
+            "calibrate",
+            str(DATA / "robot.toml"),
+            str(DATA / "measurements.csv"),
+            "--robust",
+            "none",
+            "--out",
+            str(out),
+            "--no-report",
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert run.returncode == EXIT_NOT_CONVERGED, run.stderr
     assert run.stderr.startswith("error: " + LOCAL_MINIMUM)
-    assert f"factorgraph-cal plan {DATA / 'robot.toml'} --existing {DATA / 'measurements.csv'} --method odr --out plan" in run.stderr
+    assert (
+        f"factorgraph-cal plan {DATA / 'robot.toml'} --existing {DATA / 'measurements.csv'} --method odr"
+        " --out plan" in run.stderr
+    )
     doc = json.loads((out / "results.json").read_text())
-    assert doc["converged"] is False and chi2.sf(doc["chi2"]["value"], doc["chi2"]["dof"]) < LOCAL_MINIMUM_TAIL
+    assert (
+        doc["converged"] is False and chi2.sf(doc["chi2"]["value"], doc["chi2"]["dof"]) < LOCAL_MINIMUM_TAIL
+    )
     assert any(w.startswith(LOCAL_MINIMUM) for w in doc["warnings"])
 
 
@@ -48,7 +68,9 @@ def test_a_chi2_impossible_solution_is_not_converged_whatever_the_cause(cause):
     assert clean.diagnostics.converged and not any(w.startswith(LOCAL_MINIMUM) for w in clean.warnings)
     if cause == "σ understated":
         meas = meas.without(o.config for o in clean.diagnostics.outliers)
-        robot = replace(robot, uncertainty=replace(robot.uncertainty, cable_length=robot.uncertainty.cable_length / 3))
+        robot = replace(
+            robot, uncertainty=replace(robot.uncertainty, cable_length=robot.uncertainty.cable_length / 3)
+        )
     result = calibrate(robot, meas, robust="none")
     stage = result.diagnostics.stages[-1]
     assert stage.converged and not result.diagnostics.converged

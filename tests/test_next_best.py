@@ -1,5 +1,6 @@
 """The next best configuration during a session (issue 9 §2): the session's method, its target σ and
 `done`, through the engine and through a real server process."""
+
 import httpx
 import numpy as np
 import pytest
@@ -29,7 +30,9 @@ def test_next_poses_reduce_the_uncertainty_and_are_feasible(session):
     np.testing.assert_allclose(best.rho, unwound_lengths(robot, best.positions, best.rotations), atol=1e-12)
     assert all(is_wrench_feasible(robot, P, R) for P, R in zip(best.positions, best.rotations))
     largest = best.sigma.max(axis=1)
-    assert np.all(np.diff(largest) <= 1e-15) and largest[0] < np.nanmax(best.current_sigma[np.isfinite(best.current_sigma)])
+    assert np.all(np.diff(largest) <= 1e-15) and largest[0] < np.nanmax(
+        best.current_sigma[np.isfinite(best.current_sigma)]
+    )
 
 
 def test_target_sigma_says_done(session):
@@ -51,7 +54,9 @@ def test_service_next_and_done(tmp_path):
         with httpx.Client(base_url=server.url, timeout=120) as c:
             sid = c.post("/sessions", json={"robot": ROBOT_TEXT, "target_sigma": 1e-6}).json()["id"]
             early = c.get(f"/sessions/{sid}/next", params={"count": 2})
-            assert early.status_code == 200 and len(early.json()["poses"]) == 2  # before identifiable: from the rows received (none)
+            assert (
+                early.status_code == 200 and len(early.json()["poses"]) == 2
+            )  # before identifiable: from the rows received (none)
             assert c.post(f"/sessions/{sid}/configurations", json={"configurations": ROWS}).status_code == 200
             estimate = c.get(f"/sessions/{sid}/estimate").json()
             assert estimate["target_sigma"] == 1e-6 and estimate["done"] is False

@@ -1,6 +1,7 @@
 """calibrate says when its linear σ cannot be trusted: the second-order error along the weakest
 directions (nonlinearity.py) flags WLS self-calibration from 44 configurations (whose anchors'
 ellipsoid certify finds short of 95 %), and neither 120 configurations nor ODR on the 44."""
+
 import json
 from dataclasses import replace
 
@@ -29,15 +30,22 @@ WARNING = "the σ reported are linear; this design would not certify"
 @pytest.fixture(scope="module")
 def wls_self(tmp_path_factory):
     out = tmp_path_factory.mktemp("wls-self")
-    run = run_cli("calibrate", DATA / "robot.toml", DATA / "measurements.csv", "--method", "wls", "--self", "--out", out)
+    run = run_cli(
+        "calibrate", DATA / "robot.toml", DATA / "measurements.csv", "--method", "wls", "--self", "--out", out
+    )
     assert run.returncode == 0, run.stderr
     return out, run
 
 
 def test_wls_self_calibration_on_44_configurations_is_flagged(wls_self):
     out, run = wls_self
-    assert f"warning: {WARNING}" in run.stderr and "use χ² (--method chi2), or measure the plan's poses" in run.stderr
-    assert "nonlinearity: second-order error²" in run.stdout and "the linear σ cannot be trusted" in run.stdout
+    assert (
+        f"warning: {WARNING}" in run.stderr
+        and "use χ² (--method chi2), or measure the plan's poses" in run.stderr
+    )
+    assert (
+        "nonlinearity: second-order error²" in run.stdout and "the linear σ cannot be trusted" in run.stdout
+    )
     doc = json.loads((out / "results.json").read_text())
     n = doc["nonlinearity"]
     assert n["flagged"] is True and n["group"] == "anchors" and n["figure"] > THRESHOLD
@@ -51,7 +59,9 @@ def test_wls_self_calibration_on_44_configurations_is_flagged(wls_self):
 
 
 def test_odr_on_the_same_44_configurations_is_not_flagged(tmp_path):
-    run = run_cli("calibrate", DATA / "robot.toml", DATA / "measurements.csv", "--no-report", "--out", tmp_path)
+    run = run_cli(
+        "calibrate", DATA / "robot.toml", DATA / "measurements.csv", "--no-report", "--out", tmp_path
+    )
     assert run.returncode == 0, run.stderr
     assert WARNING not in run.stderr + run.stdout
     n = json.loads((tmp_path / "results.json").read_text())["nonlinearity"]
@@ -61,10 +71,34 @@ def test_odr_on_the_same_44_configurations_is_not_flagged(tmp_path):
 def test_120_configurations_are_not_flagged(tmp_path):
     """The same robot and sensors, 120 configurations (`simulate` as `make data`, seed 8 of the Makefile):
     the weak directions shrink and the second-order error with them."""
-    assert run_cli("simulate", REELAX8, "--out", tmp_path / "d", "--configs", 120, "--validation", 10, "--outliers", 4,
-                   "--seed", 8).returncode == 0
-    run = run_cli("calibrate", tmp_path / "d" / "robot.toml", tmp_path / "d" / "measurements.csv", "--method", "wls", "--self",
-                  "--no-report", "--out", tmp_path / "out")
+    assert (
+        run_cli(
+            "simulate",
+            REELAX8,
+            "--out",
+            tmp_path / "d",
+            "--configs",
+            120,
+            "--validation",
+            10,
+            "--outliers",
+            4,
+            "--seed",
+            8,
+        ).returncode
+        == 0
+    )
+    run = run_cli(
+        "calibrate",
+        tmp_path / "d" / "robot.toml",
+        tmp_path / "d" / "measurements.csv",
+        "--method",
+        "wls",
+        "--self",
+        "--no-report",
+        "--out",
+        tmp_path / "out",
+    )
     assert run.returncode == 0, run.stderr
     assert WARNING not in run.stderr + run.stdout
     n = json.loads((tmp_path / "out" / "results.json").read_text())["nonlinearity"]
@@ -89,11 +123,15 @@ def test_the_figure_shrinks_as_the_noise_squared():
     With the encoders' σ ×0.3 (the same poses and draws) it falls about 11× (pooled over seeds), and
     the design is no longer flagged (certify's coverage recovers as the noise shrinks)."""
     truth = load_robot(REELAX8)
-    quiet = replace(truth, uncertainty=replace(truth.uncertainty, cable_length=0.3 * truth.uncertainty.cable_length))
+    quiet = replace(
+        truth, uncertainty=replace(truth.uncertainty, cable_length=0.3 * truth.uncertainty.cable_length)
+    )
     figures = {}
     for robot in (truth, quiet):
-        runs = [calibrate(d.nominal_robot, d.measurements, method="wls", self_calibration=True).nonlinearity
-                for d in (simulate(robot, configs=44, validation=10, outliers=4, seed=seed) for seed in (1, 2))]
+        runs = [
+            calibrate(d.nominal_robot, d.measurements, method="wls", self_calibration=True).nonlinearity
+            for d in (simulate(robot, configs=44, validation=10, outliers=4, seed=seed) for seed in (1, 2))
+        ]
         figures[robot is quiet] = sum(n.figure for n in runs)
         assert all(n.flagged is (robot is truth) for n in runs)
     assert 0.3**-2 / 2 < figures[False] / figures[True] < 0.3**-2 * 2.5, figures
@@ -105,7 +143,9 @@ def _solved_wls_self():
     problem, _ = calibration_problem(robot, ident, "wls", True)
     _, _, _, P, R = start_poses(problem, [])
     values = initial_values(problem, (P, R))
-    done = fit_self_calibration(problem, values, "welsch", "complete", 200, [], [], build_graph(problem, values))
+    done = fit_self_calibration(
+        problem, values, "welsch", "complete", 200, [], [], build_graph(problem, values)
+    )
     return done.problem, done.graph, done.values
 
 
@@ -133,15 +173,17 @@ def test_the_second_order_term_is_the_nonlinear_solve():
     predicted = -0.5 * Px @ system.gradient(D2)
     meas, m, sigma = problem.measurements, problem.robot.m, problem.robot.uncertainty.cable_length
     K = len(meas)
-    r0 = np.asarray(cg.graph.linearize(values).jacobian()[1])[:K * m].reshape(K, m) * -sigma
+    r0 = np.asarray(cg.graph.linearize(values).jacobian()[1])[: K * m].reshape(K, m) * -sigma
     W = (V / np.sqrt(lam)).T
     ratios = []
     for z in (0.5, 1.0):
-        eps = -system.product(system.J, z * d)[:K * m].reshape(K, m)
+        eps = -system.product(system.J, z * d)[: K * m].reshape(K, m)
         moved = replace(problem, measurements=replace(meas, rho=meas.rho + r0 - sigma * eps))
         graph = build_graph(moved, values)
         out = gtsam.LevenbergMarquardtOptimizer(graph.graph, values, lm_params(values, 200)).optimize()
-        error = (problem.layout.vector(out) - problem.layout.vector(values)) / signs - z * np.sqrt(lam[-1]) * u
+        error = (problem.layout.vector(out) - problem.layout.vector(values)) / signs - z * np.sqrt(
+            lam[-1]
+        ) * u
         actual, model = W @ error[free], W @ (z**2 * predicted)[free]
         assert np.linalg.norm(model) > 1.0  # a second-order error beyond the linear σ
         ratios.append(np.linalg.norm(actual - model) / np.linalg.norm(model))
@@ -164,22 +206,31 @@ def test_a_results_file_before_the_measure_loads(wls_self, tmp_path):
 def test_certify_names_the_cause_when_the_measure_flagged(wls_self):
     out, _ = wls_self
     doc = load_results(out)
-    failed = [Check("converged", "1", "", True), Check("95 % ellipsoid covers truth: anchors", "86.0 % of 100", "95 ± 5.6 %", False)]
+    failed = [
+        Check("converged", "1", "", True),
+        Check("95 % ellipsoid covers truth: anchors", "86.0 % of 100", "95 ± 5.6 %", False),
+    ]
     nees = {"anchors": {"coverage": 0.86}}
     cause = coverage_cause(doc, failed, nees)
-    assert cause.startswith("nonlinearity: the weakest directions") and "anchors" in cause and "use χ²" in cause
+    assert (
+        cause.startswith("nonlinearity: the weakest directions") and "anchors" in cause and "use χ²" in cause
+    )
     table = Certificate(str(out), failed, 100, nees, cause).table()
     assert table.splitlines()[-2].startswith("NOT CERTIFIED") and table.splitlines()[-1] == f"cause: {cause}"
     passed = [replace(c, passed=True) for c in failed]
     assert coverage_cause(doc, passed, nees) is None  # nothing failed: nothing to explain
     other = [Check("χ² of whitened residuals", "1", "", False), passed[1]]
     assert coverage_cause(doc, other, nees) is None  # not a coverage failure
-    assert coverage_cause(doc, failed, {"anchors": {"coverage": 1.0}}) is None  # too wide an ellipsoid is not this
+    assert (
+        coverage_cause(doc, failed, {"anchors": {"coverage": 1.0}}) is None
+    )  # too wide an ellipsoid is not this
     unflagged = doc.model_copy(update={"nonlinearity": replace(doc.nonlinearity, threshold=1e9)})
     assert coverage_cause(unflagged, failed, nees) is None
 
 
-@pytest.mark.parametrize("options", [dict(method="odr"), dict(method="odr", estimate_frame=True), dict(method="wls")])
+@pytest.mark.parametrize(
+    "options", [dict(method="odr"), dict(method="odr", estimate_frame=True), dict(method="wls")]
+)
 def test_the_poses_are_eliminated_as_a_dense_solve_would(options):
     """LinearSystem's J T (poses, and an estimated tracker frame, following the parameters) against the
     dense whitened Jacobian of the same graph: J T = J_θ − J_ξ (J_ξᵀ J_ξ)⁻¹ J_ξᵀ J_θ."""
@@ -187,7 +238,9 @@ def test_the_poses_are_eliminated_as_a_dense_solve_would(options):
 
     robot = load_robot(DATA / "robot.toml")
     ident = load_measurements(DATA / "measurements.csv", robot).of_set(IDENTIFICATION).subset(np.arange(12))
-    problem, _ = calibration_problem(robot, ident, options["method"], False, estimate_frame=options.get("estimate_frame", False))
+    problem, _ = calibration_problem(
+        robot, ident, options["method"], False, estimate_frame=options.get("estimate_frame", False)
+    )
     frame, _, _, P, R = start_poses(problem, [])
     values = initial_values(problem, (P, R), frame)
     cg = build_graph(problem, values)

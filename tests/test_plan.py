@@ -1,5 +1,6 @@
 """Experiment design: feasibility checks, the per-pose information against the graph's, plans
 against random poses and against calibrate's covariance, --existing, next_best, the plan command."""
+
 import json
 from dataclasses import replace
 
@@ -45,23 +46,45 @@ from factorgraph_cal.session.incremental import IncrementalCalibration
 def gantry8() -> Robot:
     """A second geometry: a long 6 m × 2.4 m gantry, posts 3.2 m, a 0.6 m × 0.3 m platform, upper
     cables to the upper platform corners and lower cables to the lower ones on their side (not crossed)."""
-    unc = Uncertainty(anchor=0.01, attachment=1e-4, offset=0.05, cable_length=2e-4, tracker_position=1e-4, tracker_rotation=3e-4)
+    unc = Uncertainty(
+        anchor=0.01,
+        attachment=1e-4,
+        offset=0.05,
+        cable_length=2e-4,
+        tracker_position=1e-4,
+        tracker_rotation=3e-4,
+    )
     anchors, attachments = [], []
     for sx, sy in ((-1, -1), (1, -1), (1, 1), (-1, 1)):
         anchors += [[3.0 * sx, 1.2 * sy, 3.2], [2.9 * sx, 1.25 * sy, 0.2]]
         attachments += [[0.3 * sx, -0.15 * sy, 0.1], [0.3 * sx, 0.15 * sy, -0.1]]
-    return Robot("gantry8", np.array(anchors), np.array(attachments), np.full(8, 0.5), unc, platform_mass=20.0,
-                 tension_min=20.0, tension_max=1500.0)
+    return Robot(
+        "gantry8",
+        np.array(anchors),
+        np.array(attachments),
+        np.full(8, 0.5),
+        unc,
+        platform_mass=20.0,
+        tension_min=20.0,
+        tension_max=1500.0,
+    )
 
 
 def identification(robot, P, R) -> Measurements:
     """Exact readings at (P, R) with tracker poses, all identification."""
     n = len(P)
-    return Measurements(tuple(f"c{k:03d}" for k in range(n)), unwound_lengths(robot, P, R).reshape(n, robot.m), P, R, None,
-                        np.array([IDENTIFICATION] * n))
+    return Measurements(
+        tuple(f"c{k:03d}" for k in range(n)),
+        unwound_lengths(robot, P, R).reshape(n, robot.m),
+        P,
+        R,
+        None,
+        np.array([IDENTIFICATION] * n),
+    )
 
 
 # ---------------------------------------------------------------- feasibility
+
 
 @pytest.mark.parametrize("m", [6, 7, 8, 9])
 def test_vectorised_wrench_feasibility_agrees_with_linprog(reelax8, m):
@@ -80,7 +103,10 @@ def test_segment_distance_against_dense_sampling():
     d1 = q1[:10] - p1[:10]
     normal = np.cross(d1, rng.normal(size=(10, 3)))
     normal *= 0.3 / np.linalg.norm(normal, axis=1, keepdims=True)
-    p2[:10], q2[:10] = p1[:10] + normal + 0.5 * d1, q1[:10] + normal + 0.5 * d1  # parallel, overlapping, 0.3 apart
+    p2[:10], q2[:10] = (
+        p1[:10] + normal + 0.5 * d1,
+        q1[:10] + normal + 0.5 * d1,
+    )  # parallel, overlapping, 0.3 apart
     s = np.linspace(0, 1, 201)
     A = p1[:, None] + s[None, :, None] * (q1 - p1)[:, None]
     B = p2[:, None] + s[None, :, None] * (q2 - p2)[:, None]
@@ -100,11 +126,17 @@ def test_reelax8_crossed_cables_pass_9_mm_apart_at_home(reelax8):
 
 # ---------------------------------------------------------------- information
 
-@pytest.mark.parametrize("method,self_calibration", [("wls", False), ("odr", False), ("chi2", False), ("wls", True), ("chi2", True)])
+
+@pytest.mark.parametrize(
+    "method,self_calibration",
+    [("wls", False), ("odr", False), ("chi2", False), ("wls", True), ("chi2", True)],
+)
 def test_pose_information_equals_the_graphs_schur_complement(reelax8, method, self_calibration):
     rng = np.random.default_rng(1)
     P, R = sample_poses(reelax8.home_position(), (0.3, 0.3, 0.3), 5, 15, rng)
-    problem = replace(design_problem(reelax8, method, self_calibration), measurements=identification(reelax8, P, R))
+    problem = replace(
+        design_problem(reelax8, method, self_calibration), measurements=identification(reelax8, P, R)
+    )
     G = information_factors(problem, P, R)
     H = np.einsum("krp,krq->pq", G, G) + (prior_information(problem) if method == "chi2" else 0)
     cg = build_graph(problem, initial_values(problem, (P, R)))
@@ -114,21 +146,31 @@ def test_pose_information_equals_the_graphs_schur_complement(reelax8, method, se
     Hg = parameter_information(problem, cg.graph, cg.initial).hessian(order)[0]
     s = problem.parameter_signs()
     free = [j for j, n in enumerate(problem.parameter_names()) if n not in problem.held_names()]
-    np.testing.assert_allclose(H[np.ix_(free, free)], (Hg * np.outer(s, s))[np.ix_(free, free)], rtol=1e-9, atol=1e-9 * np.abs(Hg).max())
+    np.testing.assert_allclose(
+        H[np.ix_(free, free)],
+        (Hg * np.outer(s, s))[np.ix_(free, free)],
+        rtol=1e-9,
+        atol=1e-9 * np.abs(Hg).max(),
+    )
 
 
 # ---------------------------------------------------------------- plans
 
+
 @pytest.fixture(scope="module")
 def reelax8_plans(reelax8):
-    return {key: make_plan(reelax8, 20, *key, candidates=1500, seed=2) for key in (("odr", False), ("wls", True))}
+    return {
+        key: make_plan(reelax8, 20, *key, candidates=1500, seed=2) for key in (("odr", False), ("wls", True))
+    }
 
 
 def test_designed_plans_are_feasible(reelax8, reelax8_plans):
     for plan in reelax8_plans.values():
         checks = check_poses(reelax8, plan.positions, plan.rotations)
         assert checks.feasible.all()
-        assert all(is_wrench_feasible(reelax8, p, r) for p, r in zip(plan.positions, plan.rotations))  # linprog agrees
+        assert all(
+            is_wrench_feasible(reelax8, p, r) for p, r in zip(plan.positions, plan.rotations)
+        )  # linprog agrees
         assert (cable_clearances(reelax8, plan.positions, plan.rotations) >= 0.005).all()
         np.testing.assert_allclose(plan.rho, unwound_lengths(reelax8, plan.positions, plan.rotations))
         assert np.all(np.abs(plan.positions - reelax8.home_position()) <= 0.3 + 1e-12)
@@ -137,13 +179,20 @@ def test_designed_plans_are_feasible(reelax8, reelax8_plans):
 @pytest.mark.parametrize("geometry", ["reelax8", "gantry8"])
 def test_a_designed_plan_predicts_a_smaller_max_anchor_sigma_than_random(reelax8, reelax8_plans, geometry):
     for key in (("odr", False), ("wls", True)):
-        plan = reelax8_plans[key] if geometry == "reelax8" else make_plan(gantry8(), 20, *key, candidates=1500, seed=2)
+        plan = (
+            reelax8_plans[key]
+            if geometry == "reelax8"
+            else make_plan(gantry8(), 20, *key, candidates=1500, seed=2)
+        )
         designed, random = plan.max_sigma()[-1], plan.max_sigma(random=True)[-1]
         assert designed < 0.8 * random, (geometry, key, designed, random)
         assert plan.condition_number < plan.condition_random
 
 
-@pytest.mark.parametrize("method,self_calibration,rtol", [("odr", False, 0.01), ("wls", False, 0.01), ("wls", True, 0.03), ("chi2", True, 0.03)])
+@pytest.mark.parametrize(
+    "method,self_calibration,rtol",
+    [("odr", False, 0.01), ("wls", False, 0.01), ("wls", True, 0.03), ("chi2", True, 0.03)],
+)
 def test_predicted_covariance_is_the_one_calibrate_reports(reelax8, method, self_calibration, rtol):
     """The plan is made for the robot the data are then simulated on; calibrate starts from nominal
     offsets 5 cm off (anchors at the truth: the held gauge components are then the truth's, see
@@ -167,8 +216,14 @@ def test_predicted_covariance_is_the_one_calibrate_reports(reelax8, method, self
     assert held.sum() == (6 if (method, self_calibration) == ("wls", True) else 0)
     assert np.all(reported[held] == 0)
     np.testing.assert_allclose(reported[~held], predicted[~held], rtol=rtol)
-    poses = (meas.tracker_positions, meas.tracker_rotations) if method == "wls" and not self_calibration else (result.poses.positions, result.poses.rotations)
-    at_solution = predicted_covariance(replace(design_problem(nominal, method, self_calibration), robot=result.robot), *poses)
+    poses = (
+        (meas.tracker_positions, meas.tracker_rotations)
+        if method == "wls" and not self_calibration
+        else (result.poses.positions, result.poses.rotations)
+    )
+    at_solution = predicted_covariance(
+        replace(design_problem(nominal, method, self_calibration), robot=result.robot), *poses
+    )
     # to 1e-4: at the solution a tracker prior's Jacobian is no longer exactly the identity
     np.testing.assert_allclose(data_sigmas, np.sqrt(np.diag(at_solution)), rtol=1e-4)
 
@@ -189,16 +244,34 @@ def test_a_plan_for_estimated_attachments_predicts_what_calibrate_reports(reelax
     result = calibrate(nominal, meas, method=method, robust="none", estimate=estimate)
     assert plan.names == result.names and len(plan.names) == 56
     np.testing.assert_allclose(result.sigmas, plan.sigma[-1], rtol=0.03)
-    at_solution = predicted_covariance(replace(design_problem(nominal, method, False, estimate), robot=result.robot),
-                                       result.poses.positions, result.poses.rotations)
+    at_solution = predicted_covariance(
+        replace(design_problem(nominal, method, False, estimate), robot=result.robot),
+        result.poses.positions,
+        result.poses.rotations,
+    )
     np.testing.assert_allclose(result.sigmas, np.sqrt(np.diag(at_solution)), rtol=1e-4)
     held = make_plan(truth, 30, method, candidates=1000, seed=4, draws=0)
     assert np.abs(held.sigma[-1][:24] / plan.sigma[-1][:24] - 1).max() > 0.05
     if method == "odr":  # the CLI option
-        run = run_cli("plan", save_robot(truth, tmp_path / "r.toml"), "--configs", "12", "--candidates", "400", "--quiet",
-                      "--estimate", "anchors,offsets,attachments", "--out", tmp_path / "plan")
+        run = run_cli(
+            "plan",
+            save_robot(truth, tmp_path / "r.toml"),
+            "--configs",
+            "12",
+            "--candidates",
+            "400",
+            "--quiet",
+            "--estimate",
+            "anchors,offsets,attachments",
+            "--out",
+            tmp_path / "plan",
+        )
         assert run.returncode == 0, run.stderr
-        assert json.loads((tmp_path / "plan" / "plan.json").read_text())["names"][-3:] == ["b8.x", "b8.y", "b8.z"]
+        assert json.loads((tmp_path / "plan" / "plan.json").read_text())["names"][-3:] == [
+            "b8.x",
+            "b8.y",
+            "b8.z",
+        ]
 
 
 def test_criteria_each_improve_their_own_measure(reelax8):
@@ -211,7 +284,7 @@ def test_criteria_each_improve_their_own_measure(reelax8):
 
 
 def test_visiting_order_is_shorter_than_the_selection_order(reelax8_plans, reelax8):
-    plan = reelax8_plans[("odr", False)]
+    plan = reelax8_plans["odr", False]
     r = platform_radius(reelax8)
     D = pose_distances(plan.positions, plan.rotations, plan.positions, plan.rotations, r)
     visiting = sum(D[k, k + 1] for k in range(len(D) - 1))
@@ -223,15 +296,23 @@ def test_visiting_order_is_shorter_than_the_selection_order(reelax8_plans, reela
 
 # ---------------------------------------------------------------- the command
 
+
 def test_plan_command_writes_every_file(tmp_path, capsys):
-    assert main(["plan", str(REELAX8), "--configs", "8", "--candidates", "600", "--out", str(tmp_path), "--quiet"]) == 0
+    assert (
+        main(
+            ["plan", str(REELAX8), "--configs", "8", "--candidates", "600", "--out", str(tmp_path), "--quiet"]
+        )
+        == 0
+    )
     assert "largest anchor σ" in capsys.readouterr().out
     names = sorted(p.name for p in tmp_path.iterdir())
     assert names == ["plan.csv", "plan.html", "plan.json", "plan.md", "plan_files"]  # no temporary files left
     import pandas as pd
 
     frame = pd.read_csv(tmp_path / "plan.csv")
-    assert list(frame.columns) == ["config", "x", "y", "z", "qw", "qx", "qy", "qz"] + [f"rho_{i}" for i in range(1, 9)]
+    assert list(frame.columns) == ["config", "x", "y", "z", "qw", "qx", "qy", "qz"] + [
+        f"rho_{i}" for i in range(1, 9)
+    ]
     doc = json.loads((tmp_path / "plan.json").read_text())
     assert len(doc["designed"]) == 8 and len(doc["random"]["sigma"]) == 8 and doc["criterion"] == "d"
     assert doc["condition_number"]["designed"] > 0
@@ -252,15 +333,22 @@ def test_existing_measurements_are_never_proposed_again(tmp_path, reelax8):
 
     R = Rotation.from_quat(a[["qw", "qx", "qy", "qz"]].to_numpy(), scalar_first=True).as_matrix()
     meas = identification(reelax8, P, R)
-    meas = replace(meas, tracker_positions=np.full_like(P, np.nan), tracker_rotations=np.full_like(R, np.nan))  # poses from FK_LS
+    meas = replace(
+        meas, tracker_positions=np.full_like(P, np.nan), tracker_rotations=np.full_like(R, np.nan)
+    )  # poses from FK_LS
     save_measurements(meas, tmp_path / "measured.csv")
     assert main(args + ["--out", str(tmp_path / "again")]) == 0
     again = pd.read_csv(tmp_path / "again" / "plan.csv")
-    assert np.allclose(again[["x", "y", "z"]].to_numpy(), P)  # the same seed proposes the same poses without --existing
+    assert np.allclose(
+        again[["x", "y", "z"]].to_numpy(), P
+    )  # the same seed proposes the same poses without --existing
     assert main(args + ["--out", str(tmp_path / "next"), "--existing", str(tmp_path / "measured.csv")]) == 0
     b = pd.read_csv(tmp_path / "next" / "plan.csv")
     Rb = Rotation.from_quat(b[["qw", "qx", "qy", "qz"]].to_numpy(), scalar_first=True).as_matrix()
-    assert pose_distances(b[["x", "y", "z"]].to_numpy(), Rb, P, R, platform_radius(reelax8)).min() >= MEASURED_DISTANCE
+    assert (
+        pose_distances(b[["x", "y", "z"]].to_numpy(), Rb, P, R, platform_radius(reelax8)).min()
+        >= MEASURED_DISTANCE
+    )
     doc = json.loads((tmp_path / "next" / "plan.json").read_text())
     assert doc["existing_configurations"] == 10 and doc["rejected_candidates"]["measured"] >= 10
     # the existing information is the start: one more pose already gives a determined, smaller σ
@@ -268,14 +356,17 @@ def test_existing_measurements_are_never_proposed_again(tmp_path, reelax8):
     assert doc["designed"][0]["max_anchor_sigma"] < first_doc["designed"][-1]["max_anchor_sigma"]
 
 
-@pytest.mark.parametrize("extra,message", [
-    (["--configs", "0"], "--configs must be at least 1"),
-    (["--configs", "5", "--center", "10", "10", "10"], "no feasible pose"),
-    (["--configs", "5", "--self", "--method", "odr"], "odr weighs the tracker poses"),
-    (["--configs", "5", "--candidates", "0"], "--candidates must be at least 1"),
-    (["--configs", "5", "--existing", "nowhere.csv"], "nowhere.csv"),
-    (["--configs", "500", "--candidates", "100"], "feasible candidate poses for 500"),
-])
+@pytest.mark.parametrize(
+    "extra,message",
+    [
+        (["--configs", "0"], "--configs must be at least 1"),
+        (["--configs", "5", "--center", "10", "10", "10"], "no feasible pose"),
+        (["--configs", "5", "--self", "--method", "odr"], "odr weighs the tracker poses"),
+        (["--configs", "5", "--candidates", "0"], "--candidates must be at least 1"),
+        (["--configs", "5", "--existing", "nowhere.csv"], "nowhere.csv"),
+        (["--configs", "500", "--candidates", "100"], "feasible candidate poses for 500"),
+    ],
+)
 def test_plan_bad_input_is_one_line_and_exit_2(tmp_path, capsys, extra, message):
     assert main(["plan", str(REELAX8), "--out", str(tmp_path / "out"), "--quiet", *extra]) == 2
     err = capsys.readouterr().err.strip()
@@ -289,6 +380,7 @@ def test_plan_command_bad_input_in_a_real_process(tmp_path):
 
 
 # ---------------------------------------------------------------- next best during a session
+
 
 @pytest.fixture(scope="module")
 def session_data(reelax8):
@@ -306,8 +398,16 @@ def test_next_best_reduces_the_sessions_uncertainty(session_data):
     assert check_poses(robot, nb.positions, nb.rotations).feasible.all()
     np.testing.assert_allclose(nb.rho, unwound_lengths(robot, nb.positions, nb.rotations))
     received = s.measurements
-    assert pose_distances(nb.positions, nb.rotations, received.tracker_positions, received.tracker_rotations,
-                          platform_radius(robot)).min() >= MEASURED_DISTANCE
+    assert (
+        pose_distances(
+            nb.positions,
+            nb.rotations,
+            received.tracker_positions,
+            received.tracker_rotations,
+            platform_radius(robot),
+        ).min()
+        >= MEASURED_DISTANCE
+    )
     assert not nb.done and nb.reached_after is None
     assert next_best(s, 4, target_sigma=1.01 * nb.sigma[1].max(), candidates=800).reached_after == 2
     assert next_best(s, 1, target_sigma=10 * now, candidates=800).done
@@ -343,7 +443,16 @@ def test_next_best_predicts_the_sigma_the_session_then_reports(reelax8):
     np.testing.assert_allclose(nb.current_sigma, s.estimate().sigmas, rtol=1e-6)
     robot, before = s.current_robot(), s.covariance()
     P, R = nb.positions[:1], nb.rotations[:1]
-    s.add(Measurements(("next",), unwound_lengths(robot, P, R).reshape(1, robot.m), P, R, None, np.array([IDENTIFICATION])))
+    s.add(
+        Measurements(
+            ("next",),
+            unwound_lengths(robot, P, R).reshape(1, robot.m),
+            P,
+            R,
+            None,
+            np.array([IDENTIFICATION]),
+        )
+    )
     s.polish()
     np.testing.assert_allclose(nb.sigma[0], s.estimate().sigmas, rtol=1e-6)
     problem = replace(design_problem(s.robot, "odr"), robot=robot)
@@ -364,9 +473,11 @@ def test_next_best_for_a_session_that_estimates_more(reelax8, case):
     from test_pulleys import with_pulleys
 
     u = reelax8.uncertainty
-    truth = {"attachments": replace(reelax8, uncertainty=replace(u, attachment=1e-3)),
-             "pulleys": with_pulleys(replace(reelax8, uncertainty=replace(u, pulley_radius=0.002)), 0.03),
-             "stiffness": elastic(reelax8, STEEL, 50.0, relative=0.10)}[case]
+    truth = {
+        "attachments": replace(reelax8, uncertainty=replace(u, attachment=1e-3)),
+        "pulleys": with_pulleys(replace(reelax8, uncertainty=replace(u, pulley_radius=0.002)), 0.03),
+        "stiffness": elastic(reelax8, STEEL, 50.0, relative=0.10),
+    }[case]
     data = simulate(truth, configs=24, validation=0, outliers=0, seed=3)
     s = IncrementalCalibration(data.nominal_robot, method="odr", estimate=("anchors", "offsets", case))
     s.add(data.measurements)
@@ -377,7 +488,16 @@ def test_next_best_for_a_session_that_estimates_more(reelax8, case):
     robot = s.current_robot()
     P, R = nb.positions[:1], nb.rotations[:1]
     tau = distributed_tensions(robot, P, R) if case == "stiffness" else None
-    s.add(Measurements(("next",), unwound_lengths(robot, P, R, tau).reshape(1, robot.m), P, R, tau, np.array([IDENTIFICATION])))
+    s.add(
+        Measurements(
+            ("next",),
+            unwound_lengths(robot, P, R, tau).reshape(1, robot.m),
+            P,
+            R,
+            tau,
+            np.array([IDENTIFICATION]),
+        )
+    )
     s.polish()
     np.testing.assert_allclose(nb.sigma[0], s.estimate().sigmas, rtol=1e-2 if case == "stiffness" else 1e-6)
 
@@ -398,13 +518,23 @@ def test_next_best_for_a_session_that_reads_target_points():
     now = s.current_robot()
     P, R = nb.positions[:1], nb.rotations[:1]
     points = P[:, None, :] + np.einsum("kab,jb->kja", R, now.targets)
-    s.add(Measurements(("next",), unwound_lengths(now, P, R).reshape(1, now.m), np.full((1, 3), np.nan), np.full((1, 3, 3), np.nan),
-                       None, np.array([IDENTIFICATION]), target_points=points))
+    s.add(
+        Measurements(
+            ("next",),
+            unwound_lengths(now, P, R).reshape(1, now.m),
+            np.full((1, 3), np.nan),
+            np.full((1, 3, 3), np.nan),
+            None,
+            np.array([IDENTIFICATION]),
+            target_points=points,
+        )
+    )
     s.polish()
     np.testing.assert_allclose(nb.sigma[0], s.estimate().sigmas, rtol=1e-6)
 
 
 # ---------------------------------------------------------------- robots with pulleys
+
 
 def test_feasibility_follows_the_cables_off_their_pulleys(reelax8):
     """With pulleys a cable runs from where it leaves its pulley, not from the entry point: the
@@ -415,7 +545,9 @@ def test_feasibility_follows_the_cables_off_their_pulleys(reelax8):
     robot = with_pulleys(reelax8, 0.05)
     P, R = sample_poses(robot.home_position(), (0.3, 0.3, 0.3), 5, 300, np.random.default_rng(11))
     A, B = robot.pulley_geometry(P, R).leaving_points, attachment_points(robot, P, R)
-    pairs = [(i, j) for i in range(8) for j in range(i + 1, 8)]  # ReelAx8 shares no anchor or attachment point
+    pairs = [
+        (i, j) for i in range(8) for j in range(i + 1, 8)
+    ]  # ReelAx8 shares no anchor or attachment point
     expected = np.min([segment_distances(A[:, i], B[:, i], A[:, j], B[:, j]) for i, j in pairs], axis=0)
     np.testing.assert_allclose(cable_clearances(robot, P, R), expected, rtol=1e-12)
     straight = cable_clearances(ideal(robot), P, R)
@@ -423,7 +555,10 @@ def test_feasibility_follows_the_cables_off_their_pulleys(reelax8):
     verdict = check_poses(robot, P, R).clearance
     assert (verdict != (straight >= 0.005)).sum() >= 3  # so the straight-cable check would decide other poses
     B_far = attachment_points(robot, robot.home_position() + [1.9, 0, 0], np.eye(3))
-    assert not inside_frame(robot, robot.home_position() + [1.9, 0, 0], np.eye(3))[0] and (B_far[0, :, 0] > robot.anchors[:, 0].max()).any()
+    assert (
+        not inside_frame(robot, robot.home_position() + [1.9, 0, 0], np.eye(3))[0]
+        and (B_far[0, :, 0] > robot.anchors[:, 0].max()).any()
+    )
 
 
 def test_plan_for_a_pulley_robot_uses_its_cable_model_and_predicts_calibrates_covariance(reelax8):
@@ -435,20 +570,28 @@ def test_plan_for_a_pulley_robot_uses_its_cable_model_and_predicts_calibrates_co
     truth = with_pulleys(reelax8, 0.05)
     plan = make_plan(truth, 24, "odr", candidates=1000, seed=4, draws=0)
     assert check_poses(truth, plan.positions, plan.rotations).feasible.all()
-    assert not check_poses(ideal(truth), plan.positions, plan.rotations).feasible.all()  # straight cables would refuse some
+    assert not check_poses(
+        ideal(truth), plan.positions, plan.rotations
+    ).feasible.all()  # straight cables would refuse some
     np.testing.assert_allclose(plan.rho, unwound_lengths(truth, plan.positions, plan.rotations))
     assert np.abs(plan.rho - unwound_lengths(ideal(truth), plan.positions, plan.rotations)).min() > 1e-3
     rng = np.random.default_rng(5)
-    nominal = truth.with_parameters(anchors=truth.anchors + rng.normal(0, 0.01, truth.anchors.shape),
-                                    offsets=truth.offsets + rng.choice([-0.05, 0.05], truth.m))
+    nominal = truth.with_parameters(
+        anchors=truth.anchors + rng.normal(0, 0.01, truth.anchors.shape),
+        offsets=truth.offsets + rng.choice([-0.05, 0.05], truth.m),
+    )
     meas = measure(truth, plan.positions, plan.rotations, rng, [f"d{k}" for k in range(24)])
     result = calibrate(nominal, meas, method="odr", robust="none")
     np.testing.assert_allclose(result.sigmas, plan.sigma[-1], rtol=0.01)
     ideal_plan = predicted_covariance(design_problem(ideal(truth), "odr"), plan.positions, plan.rotations)
-    assert np.abs(np.sqrt(np.diag(ideal_plan)) / result.sigmas - 1).max() > 0.01  # the pulleys' Jacobians matter
+    assert (
+        np.abs(np.sqrt(np.diag(ideal_plan)) / result.sigmas - 1).max() > 0.01
+    )  # the pulleys' Jacobians matter
 
 
-# ---------------------------------------------------------------- gauge and linearisation point of self-calibration
+# ----------------------------------------------------------------
+# gauge and linearisation point of self-calibration
+
 
 @pytest.mark.parametrize("geometry", ["reelax8", "gantry8"])
 def test_the_gauge_does_not_move_with_2_cm_anchor_errors(reelax8, geometry):
@@ -473,8 +616,10 @@ def test_plan_and_calibrate_hold_the_same_gauge_after_2_cm_anchor_errors(reelax8
     2 cm (anchors) and 5 cm (offsets) off, hold the same six anchor components."""
     plan = make_plan(reelax8, 20, "wls", True, candidates=600, seed=4, draws=0)
     rng = np.random.default_rng(8)
-    nominal = reelax8.with_parameters(anchors=reelax8.anchors + rng.normal(0, 0.02, reelax8.anchors.shape),
-                                      offsets=reelax8.offsets + rng.choice([-0.05, 0.05], reelax8.m))
+    nominal = reelax8.with_parameters(
+        anchors=reelax8.anchors + rng.normal(0, 0.02, reelax8.anchors.shape),
+        offsets=reelax8.offsets + rng.choice([-0.05, 0.05], reelax8.m),
+    )
     meas = measure(reelax8, plan.positions, plan.rotations, rng, [f"d{k}" for k in range(20)])
     result = calibrate(nominal, meas, method="wls", self_calibration=True, robust="none")
     assert result.estimate.gauge == plan.held and len(plan.held) == 6
@@ -484,8 +629,15 @@ def test_plan_and_calibrate_hold_the_same_gauge_after_2_cm_anchor_errors(reelax8
 def scaled_noise(robot: Robot, scale: float) -> Robot:
     """The robot with its sensor noise (cable length, tracker) scaled."""
     u = robot.uncertainty
-    return replace(robot, uncertainty=replace(u, cable_length=u.cable_length * scale, tracker_position=u.tracker_position * scale,
-                                              tracker_rotation=u.tracker_rotation * scale))
+    return replace(
+        robot,
+        uncertainty=replace(
+            u,
+            cable_length=u.cable_length * scale,
+            tracker_position=u.tracker_position * scale,
+            tracker_rotation=u.tracker_rotation * scale,
+        ),
+    )
 
 
 @pytest.mark.parametrize("method", ["wls", "chi2"])
@@ -507,7 +659,9 @@ def test_self_calibration_prediction_gap_is_the_linearisation_point(reelax8, met
         nominal = truth.with_parameters(offsets=truth.offsets + rng.choice([-0.05, 0.05], truth.m))
         meas = measure(truth, plan.positions, plan.rotations, rng, [f"d{k}" for k in range(24)])
         result = calibrate(nominal, meas, method=method, self_calibration=True, robust="none")
-        predicted = np.sqrt(np.diag(predicted_covariance(design_problem(truth, method, True), plan.positions, plan.rotations)))
+        predicted = np.sqrt(
+            np.diag(predicted_covariance(design_problem(truth, method, True), plan.positions, plan.rotations))
+        )
         if scale == 1.0:
             np.testing.assert_allclose(predicted, plan.sigma[-1], rtol=1e-9)  # the plan's own prediction
         free = plan.sigma[-1] > 0
@@ -531,7 +685,9 @@ def test_self_calibration_prediction_is_the_mean_over_seeds(reelax8, method, see
     free = plan.sigma[-1] > 0
     C = reported_covariances(reelax8, plan, range(seeds))
     ratio = np.sqrt(np.einsum("kii->ki", C)[:, free]) / plan.sigma[-1][free]
-    assert np.abs(ratio - 1).max() > 0.01  # single seeds miss the 1 % (by 1.5–2 % at worst here with χ², 5 % with WLS)
+    assert (
+        np.abs(ratio - 1).max() > 0.01
+    )  # single seeds miss the 1 % (by 1.5–2 % at worst here with χ², 5 % with WLS)
     np.testing.assert_allclose(ratio.mean(axis=0), 1, atol=0.01)
 
 
@@ -544,11 +700,17 @@ def test_a_plan_predicts_the_held_attachments_share_of_the_reported_sigma(reelax
     meas = measure(truth, plan.positions, plan.rotations, rng, [f"d{k}" for k in range(24)])
     result = calibrate(truth, meas, method="odr", robust="none")
     np.testing.assert_allclose(plan.sigma[-1], result.sigmas, rtol=0.01)
-    data_only = predicted_covariance(design_problem(replace(truth, uncertainty=replace(truth.uncertainty, attachment=0.0)), "odr"),
-                                     plan.positions, plan.rotations)
-    assert (np.sqrt(np.diag(data_only)) < 0.8 * result.sigmas).any()  # up to a third of some σ is the attachments'
+    data_only = predicted_covariance(
+        design_problem(replace(truth, uncertainty=replace(truth.uncertainty, attachment=0.0)), "odr"),
+        plan.positions,
+        plan.rotations,
+    )
+    assert (
+        np.sqrt(np.diag(data_only)) < 0.8 * result.sigmas
+    ).any()  # up to a third of some σ is the attachments'
     with_existing = make_plan(truth, 4, "odr", candidates=500, seed=6, draws=0, existing=meas)
-    # the measured 24 poses' held share is carried over (without it the first σ would fall to the data-only ones, up to a third lower)
+    # the measured 24 poses' held share is carried over (without it the
+    # first σ would fall to the data-only ones, up to a third lower)
     np.testing.assert_allclose(with_existing.sigma[0], plan.sigma[-1], rtol=0.1)
 
 
@@ -561,20 +723,33 @@ def test_a_plan_for_elastic_cables_predicts_what_calibrate_reports(reelax8, mass
     from factorgraph_cal.model.feasibility import least_total_tensions
     from factorgraph_cal.model.robot import tension_distribution
 
-    truth = replace(reelax8, stiffness=np.full(reelax8.m, 9e4), platform_mass=mass, tension_max=3000.0,
-                    uncertainty=replace(reelax8.uncertainty, tension=1.0))
+    truth = replace(
+        reelax8,
+        stiffness=np.full(reelax8.m, 9e4),
+        platform_mass=mass,
+        tension_max=3000.0,
+        uncertainty=replace(reelax8.uncertainty, tension=1.0),
+    )
     plan = make_plan(truth, 24, "odr", False, candidates=1000, seed=4, draws=0)
     # the vectorised tension distribution is linprog's
-    np.testing.assert_allclose(least_total_tensions(truth, plan.positions[:5], plan.rotations[:5]),
-                               [tension_distribution(truth, p, r).tensions for p, r in zip(plan.positions[:5], plan.rotations[:5])], atol=1e-8)
+    np.testing.assert_allclose(
+        least_total_tensions(truth, plan.positions[:5], plan.rotations[:5]),
+        [tension_distribution(truth, p, r).tensions for p, r in zip(plan.positions[:5], plan.rotations[:5])],
+        atol=1e-8,
+    )
     rng = np.random.default_rng(5)
     nominal = truth.with_parameters(offsets=truth.offsets + rng.choice([-0.05, 0.05], truth.m))
     meas = measure(truth, plan.positions, plan.rotations, rng, [f"d{k}" for k in range(24)])
     assert meas.tensions is not None
     result = calibrate(nominal, meas, method="odr", robust="none")
     np.testing.assert_allclose(result.sigmas, plan.sigma[-1], rtol=0.01)
-    inextensible = np.sqrt(np.diag(predicted_covariance(design_problem(replace(truth, stiffness=None), "odr", False),
-                                                        plan.positions, plan.rotations)))
+    inextensible = np.sqrt(
+        np.diag(
+            predicted_covariance(
+                design_problem(replace(truth, stiffness=None), "odr", False), plan.positions, plan.rotations
+            )
+        )
+    )
     assert np.abs(inextensible / result.sigmas - 1).max() > 0.02
 
 
@@ -586,8 +761,14 @@ def test_the_tension_distribution_of_a_designs_poses_is_solved_once(reelax8, mon
     from factorgraph_cal.design.optimal import at_poses, held_factors
     from factorgraph_cal.design.plan import plan_centre
 
-    truth = replace(reelax8, stiffness=np.full(reelax8.m, 9e4), platform_mass=10.0, tension_max=3000.0, targets=0.05 * np.eye(3),
-                    uncertainty=replace(reelax8.uncertainty, tension=1.0, attachment=1e-3, tracker_point=1e-5))
+    truth = replace(
+        reelax8,
+        stiffness=np.full(reelax8.m, 9e4),
+        platform_mass=10.0,
+        tension_max=3000.0,
+        targets=0.05 * np.eye(3),
+        uncertainty=replace(reelax8.uncertainty, tension=1.0, attachment=1e-3, tracker_point=1e-5),
+    )
     problem = design_problem(truth, "odr")
     P, R = sample_poses(plan_centre(truth), [0.1, 0.1, 0.1], 5.0, 6, np.random.default_rng(0))
     calls = []
@@ -608,26 +789,42 @@ def test_a_plan_for_a_catenary_robot_predicts_what_calibrate_reports():
     """The 15 m suspended robot with a heavy rope (test_catenary; its platform hangs below the
     anchors, which all lie at one level: feasibility.frame_box): the sag term's gradient and its
     tension noise (∂c/∂τ up to 0.7 mm/N) enter the plan through the same tensions (design.at_poses).
-    calibrate's σ (ODR) are within 3 % of the prediction on each of 6 seeds (2.5 % at worst) and their mean within
-    1 % (the sag's derivatives are taken at the noisy measured tensions, the plan's at the true ones);
+    calibrate's σ (ODR) are within 3 % of the prediction on each of 6 seeds (2.5 % at worst) and their mean
+    within 1 % (the sag's derivatives are taken at the noisy measured tensions, the plan's at the true ones);
     the straight elastic cable's prediction misses by more than half."""
     from test_catenary import SUSPENDED, catenary
     from test_suspended import HOME, cogiro
 
     truth = catenary(cogiro(home=HOME))
     truth = replace(truth, uncertainty=replace(truth.uncertainty, attachment=0.0))
-    plan = make_plan(truth, 30, "odr", False, candidates=1000, seed=4, draws=0, workspace=SUSPENDED["workspace"],
-                     rotation_deg=SUSPENDED["rotation_deg"])
+    plan = make_plan(
+        truth,
+        30,
+        "odr",
+        False,
+        candidates=1000,
+        seed=4,
+        draws=0,
+        workspace=SUSPENDED["workspace"],
+        rotation_deg=SUSPENDED["rotation_deg"],
+    )
     reported = []
     for seed in range(6):
-        meas = measure(truth, plan.positions, plan.rotations, np.random.default_rng(seed), [f"d{k}" for k in range(30)])
+        meas = measure(
+            truth, plan.positions, plan.rotations, np.random.default_rng(seed), [f"d{k}" for k in range(30)]
+        )
         result = calibrate(truth, meas, method="odr", robust="none")
         assert result.estimate.cable_model == "catenary"
         reported.append(result.sigmas)
     ratios = np.array(reported) / plan.sigma[-1]
     assert np.abs(ratios - 1).max() < 0.03 and np.abs(ratios.mean(axis=0) - 1).max() < 0.01
-    straight = np.sqrt(np.diag(predicted_covariance(design_problem(replace(truth, linear_mass=None), "odr", False),
-                                                    plan.positions, plan.rotations)))
+    straight = np.sqrt(
+        np.diag(
+            predicted_covariance(
+                design_problem(replace(truth, linear_mass=None), "odr", False), plan.positions, plan.rotations
+            )
+        )
+    )
     assert np.abs(straight / plan.sigma[-1] - 1).max() > 0.5
 
 
@@ -645,8 +842,21 @@ def test_a_plan_for_the_bundled_suspended_robot(tmp_path):
     robot = load_robot(ROOT / "data" / "cogirolike.toml")
     low, high = frame_box(robot)
     assert high[2] == 5.4 and low[2] == 0.0 and (low[:2] == robot.anchors.min(axis=0)[:2]).all()
-    run = run_cli("plan", ROOT / "data" / "cogirolike.toml", "--configs", "12", "--out", tmp_path / "p", "--candidates", "500",
-                  "--workspace", "3", "2", "1", "--quiet")
+    run = run_cli(
+        "plan",
+        ROOT / "data" / "cogirolike.toml",
+        "--configs",
+        "12",
+        "--out",
+        tmp_path / "p",
+        "--candidates",
+        "500",
+        "--workspace",
+        "3",
+        "2",
+        "1",
+        "--quiet",
+    )
     assert run.returncode == 0, run.stderr
     plan = pd.read_csv(tmp_path / "p" / "plan.csv")
     P = plan[["x", "y", "z"]].to_numpy()
@@ -669,7 +879,9 @@ def test_precise_encoders_are_not_called_unidentifiable(reelax8):
     nominal = truth.with_parameters(offsets=truth.offsets + rng.choice([-0.05, 0.05], truth.m))
     meas = measure(truth, plan.positions, plan.rotations, rng, [f"d{k}" for k in range(24)])
     result = calibrate(nominal, meas, method="chi2", self_calibration=True, robust="none")
-    predicted = np.sqrt(np.diag(predicted_covariance(design_problem(truth, "chi2", True), plan.positions, plan.rotations)))
+    predicted = np.sqrt(
+        np.diag(predicted_covariance(design_problem(truth, "chi2", True), plan.positions, plan.rotations))
+    )
     np.testing.assert_allclose(result.sigmas, predicted, rtol=0.01)
     assert result.diagnostics.identifiability.identifiable
     # the rule on a controlled information: one direction 10¹¹ times weaker than the others
@@ -677,6 +889,8 @@ def test_precise_encoders_are_not_called_unidentifiable(reelax8):
     n = len(problem.layout.names)
     information = np.diag(np.r_[10.0, np.full(n - 1, 1e12)])
     assert not analyse_information(problem, information).identifiable  # below RANK_RTOL
-    assert analyse_information(problem, information, np.diag(np.full(n, 10.0))).identifiable  # its prior determines it
+    assert analyse_information(
+        problem, information, np.diag(np.full(n, 10.0))
+    ).identifiable  # its prior determines it
     hollow = np.diag(np.r_[1e-12, np.full(n - 1, 1e12)])  # neither data nor prior
     assert not analyse_information(problem, hollow, np.diag(np.r_[0.0, np.full(n - 1, 10.0)])).identifiable

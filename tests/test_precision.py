@@ -16,6 +16,7 @@ reported). Three defects made calibrate wrong or refuse here (benchmarks/RESULTS
   inverts the same information Jacobi-scaled);
 - WLS with tracker poses lost Σ_F's correlations in GTSAM's "smart" noise model (σ 32 % off at 0.1×).
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -33,7 +34,10 @@ SCALE = 0.01  # σ_ρ = 1 µm, tracker 0.5 µm and 1.5 µrad
 
 @pytest.fixture(scope="module")
 def plans(reelax8):
-    return {method: make_plan(reelax8, 24, method, True, candidates=1000, seed=4, draws=0) for method in ("wls", "chi2")}
+    return {
+        method: make_plan(reelax8, 24, method, True, candidates=1000, seed=4, draws=0)
+        for method in ("wls", "chi2")
+    }
 
 
 def precise_calibration(robot, plan, method, self_calibration=True, scale=SCALE, robust="none"):
@@ -43,7 +47,13 @@ def precise_calibration(robot, plan, method, self_calibration=True, scale=SCALE,
     nominal = truth.with_parameters(offsets=truth.offsets + rng.choice([-0.05, 0.05], truth.m))
     meas = measure(truth, plan.positions, plan.rotations, rng, [f"d{k}" for k in range(len(plan.positions))])
     result = calibrate(nominal, meas, method=method, self_calibration=self_calibration, robust=robust)
-    predicted = np.sqrt(np.diag(predicted_covariance(design_problem(truth, method, self_calibration), plan.positions, plan.rotations)))
+    predicted = np.sqrt(
+        np.diag(
+            predicted_covariance(
+                design_problem(truth, method, self_calibration), plan.positions, plan.rotations
+            )
+        )
+    )
     return result, predicted
 
 
@@ -104,7 +114,13 @@ def test_unidentifiable_from_um_sensors_is_still_refused(reelax8):
     robot = scaled_noise(reelax8, SCALE)
     flat = simulate(robot, configs=30, validation=0, outliers=0, seed=3, rotation_deg=0.0)
     with pytest.raises(NotIdentifiable, match="cannot be separated by these configurations"):
-        calibrate(flat.nominal_robot, flat.measurements, method="odr", estimate=("anchors", "offsets", "attachments"), robust="none")
+        calibrate(
+            flat.nominal_robot,
+            flat.measurements,
+            method="odr",
+            estimate=("anchors", "offsets", "attachments"),
+            robust="none",
+        )
     untracked = simulate(robot, configs=30, validation=0, outliers=0, seed=3, tracker=False)
     with pytest.raises(NotIdentifiable) as err:
         calibrate(untracked.nominal_robot, untracked.measurements, method="odr", robust="none")
@@ -193,14 +209,18 @@ def test_frame_curvature_is_the_second_moment_of_a_rotation_of_the_frame(reelax8
     B = frame_curvature(problem, C)
     w = np.random.default_rng(0).multivariate_normal(np.zeros(3), sigma_g[:3, :3], 200_000)
     r = reelax8.anchors - reelax8.anchors.mean(axis=0)
-    b = (np.einsum("kab,ib->kia", rotvec_to_matrix(w), r) - r - np.cross(w[:, None, :], r)).reshape(len(w), -1)
+    b = (np.einsum("kab,ib->kia", rotvec_to_matrix(w), r) - r - np.cross(w[:, None, :], r)).reshape(
+        len(w), -1
+    )
     np.testing.assert_allclose(B[: 3 * m, : 3 * m], b.T @ b / len(w), atol=0.02 * np.abs(B).max())
     assert (B[3 * m :] == 0).all() and (B[:, 3 * m :] == 0).all()  # offsets: a rigid motion leaves them
     assert frame_curvature(design_problem(reelax8, "wls", True), C) is None  # the gauge holds the frame
     assert frame_curvature(design_problem(reelax8, "odr", False), C) is None  # the tracker does
 
 
-def test_chi2_self_calibration_from_sub_um_encoders_covers_its_error_in_the_anchors_coordinates(reelax8, plans):
+def test_chi2_self_calibration_from_sub_um_encoders_covers_its_error_in_the_anchors_coordinates(
+    reelax8, plans
+):
     """σ_ρ = 0.3 µm, attachments known exactly (nothing considered): the data fix the anchors' shape to
     ~0.05 µm, the 2 cm priors place it, a rotation of the frame uncertain to ~3 mrad. A first-order
     covariance left out that rotation's second-order term (½ |a − c| ω² ≈ 16 µm), so the error
@@ -209,14 +229,21 @@ def test_chi2_self_calibration_from_sub_um_encoders_covers_its_error_in_the_anch
     draws (priors about the truth, as χ² assumes)."""
     from dataclasses import replace
 
-    truth = replace(scaled_noise(reelax8, 0.003), uncertainty=replace(scaled_noise(reelax8, 0.003).uncertainty, attachment=0.0))
+    truth = replace(
+        scaled_noise(reelax8, 0.003),
+        uncertainty=replace(scaled_noise(reelax8, 0.003).uncertainty, attachment=0.0),
+    )
     plan, u = plans["chi2"], truth.uncertainty
     nees = []
     for seed in range(4):
         rng = np.random.default_rng(seed)
-        nominal = truth.with_parameters(anchors=truth.anchors + rng.normal(0.0, u.anchor, truth.anchors.shape),
-                                        offsets=truth.offsets + rng.normal(0.0, u.offset, truth.m))
-        meas = measure(truth, plan.positions, plan.rotations, rng, [f"d{k}" for k in range(len(plan.positions))])
+        nominal = truth.with_parameters(
+            anchors=truth.anchors + rng.normal(0.0, u.anchor, truth.anchors.shape),
+            offsets=truth.offsets + rng.normal(0.0, u.offset, truth.m),
+        )
+        meas = measure(
+            truth, plan.positions, plan.rotations, rng, [f"d{k}" for k in range(len(plan.positions))]
+        )
         result = calibrate(nominal, meas, method="chi2", self_calibration=True, robust="none")
         nees.append(coverage(result, truth, ("anchors", "offsets")))
     assert_covers(nees)  # pooled χ²(128) two-sided; NEES/dim 4·10⁴ before
@@ -233,7 +260,13 @@ def test_a_frame_step_moves_the_frame_to_the_priors_and_leaves_the_cable_factors
     from factorgraph_cal.graph.factor_graph import anchor_key, build_graph, initial_values, pose_key
 
     truth, plan = scaled_noise(reelax8, 0.003), plans["chi2"]
-    meas = measure(truth, plan.positions, plan.rotations, np.random.default_rng(1), [f"d{k}" for k in range(len(plan.positions))])
+    meas = measure(
+        truth,
+        plan.positions,
+        plan.rotations,
+        np.random.default_rng(1),
+        [f"d{k}" for k in range(len(plan.positions))],
+    )
     problem = calibration_problem(truth, meas, "chi2", True)[0]
     values = initial_values(problem, (plan.positions, plan.rotations))
     cg = build_graph(problem, values)
@@ -252,7 +285,10 @@ def test_a_frame_step_moves_the_frame_to_the_priors_and_leaves_the_cable_factors
     np.testing.assert_allclose(anchors, truth.anchors, atol=1e-9)
     for method, self_calibration in (("odr", False), ("wls", True)):
         other = calibration_problem(truth, meas, method, self_calibration)[0]
-        assert frame_step(other, build_graph(other, initial_values(other, (plan.positions, plan.rotations)))) is None
+        assert (
+            frame_step(other, build_graph(other, initial_values(other, (plan.positions, plan.rotations))))
+            is None
+        )
 
 
 @pytest.fixture(scope="module")
@@ -273,8 +309,11 @@ def test_chi2_consider_term_at_0_1_um_is_the_plans_and_the_exact_one(reelax8, ch
 
     plan, truth = chi2_plan40, scaled_noise(reelax8, 0.001)
     problem = design_problem(truth, "chi2", True)
-    d = design.Designer(problem, design.information_factors(problem, plan.positions, plan.rotations),
-                        held=design.held_factors(problem, plan.positions, plan.rotations))
+    d = design.Designer(
+        problem,
+        design.information_factors(problem, plan.positions, plan.rotations),
+        held=design.held_factors(problem, plan.positions, plan.rotations),
+    )
     M, Mc = d.start + np.einsum("krp,krq->pq", d.G, d.G), np.einsum("krp,krc->pc", d.G, d.Gc)
     C = d.embed(M)
     T = np.zeros((len(M), 6))
@@ -296,10 +335,10 @@ def test_chi2_consider_term_at_0_1_um_is_the_plans_and_the_exact_one(reelax8, ch
 
 def test_python_driven_lm_with_pulleys_from_sub_um_encoders_gets_the_qr_pass(reelax8):
     """Pulleys make the graph per-configuration CustomFactors, which Python's LM loop drives
-    (lm.py, backend "python"). χ² self-calibration at σ_ρ = 0.3 µm, 30 configurations: its Cholesky steps creep
-    (200 iterations, unconverged, 2.7 s) as GTSAM's do; it had no QR pass. With a budget of 30 it stopped
-    unconverged 0.36 above the optimum's error; the QR pass (lm.levenberg_marquardt's QR_FALLBACK) converges there
-    in 8 more."""
+    (lm.py, backend "python"). χ² self-calibration at σ_ρ = 0.3 µm, 30 configurations: its Cholesky steps
+    creep (200 iterations, unconverged, 2.7 s) as GTSAM's do; it had no QR pass. With a budget of 30 it
+    stopped unconverged 0.36 above the optimum's error; the QR pass (lm.levenberg_marquardt's QR_FALLBACK)
+    converges there in 8 more."""
     from dataclasses import replace
 
     from test_pulleys import with_pulleys
@@ -308,7 +347,9 @@ def test_python_driven_lm_with_pulleys_from_sub_um_encoders_gets_the_qr_pass(ree
     truth = scaled_noise(with_pulleys(robot, 0.05), 0.003)
     data = simulate(truth, configs=30, validation=0, outliers=0, seed=2, tracker=False)
     nominal = data.nominal_robot.with_parameters(attachments=truth.attachments)
-    result = calibrate(nominal, data.measurements, method="chi2", self_calibration=True, robust="none", max_iterations=30)
+    result = calibrate(
+        nominal, data.measurements, method="chi2", self_calibration=True, robust="none", max_iterations=30
+    )
     stage = result.diagnostics.stages[-1]
     assert result.diagnostics.converged and stage.iterations > 30  # the QR pass ran, and converged
     assert stage.final_error < 28.89  # the optimum's 28.8885 (the Cholesky pass alone: 29.248)
@@ -320,21 +361,48 @@ def test_estimated_tracker_frame_from_sub_um_sensors(reelax8):
     (design.predicted_covariance at the true poses, which knows no tracker frame) to 1 %. Tied by the
     anchors' priors, W's rotation is uncertain to ~3 mrad and the base-frame anchors W a_i carry its
     second-order term (consider.frame_curvature in tracker_frame.to_base_frame): without it the error
-    was ~40 times its covariance (NEES/dim 39.7 on one seed), now consistent over three (pooled, two-sided). The joint covariance of [W,
-    parameters] is the Jacobi-scaled inverse of their information (covariance.parameter_covariance)."""
+    was ~40 times its covariance (NEES/dim 39.7 on one seed), now consistent over three (pooled, two-sided).
+    The joint covariance of [W, parameters] is the Jacobi-scaled inverse of their information
+    (covariance.parameter_covariance)."""
     from dataclasses import replace
 
-    references = {"R1": np.array([-2.0, -1.5, 0.0]), "R2": np.array([2.0, -1.5, 0.0]), "R3": np.array([0.0, 1.5, 0.0])}
+    references = {
+        "R1": np.array([-2.0, -1.5, 0.0]),
+        "R2": np.array([2.0, -1.5, 0.0]),
+        "R3": np.array([0.0, 1.5, 0.0]),
+    }
     robot = scaled_noise(replace(reelax8, references=references), 0.0003)
-    robot = replace(robot, uncertainty=replace(robot.uncertainty, tracker_point=robot.uncertainty.tracker_position))
+    robot = replace(
+        robot, uncertainty=replace(robot.uncertainty, tracker_point=robot.uncertainty.tracker_position)
+    )
     nees = []
     for seed in range(3):
-        data = simulate(robot, configs=30, validation=0, outliers=0, seed=seed, frame_offset=(0.005, 0.002), workspace=(0.5, 0.5, 0.5),
-                        rotation_deg=10.0)
+        data = simulate(
+            robot,
+            configs=30,
+            validation=0,
+            outliers=0,
+            seed=seed,
+            frame_offset=(0.005, 0.002),
+            workspace=(0.5, 0.5, 0.5),
+            rotation_deg=10.0,
+        )
         truth = data.true_robot
         if seed == 0:
-            tied = calibrate(data.nominal_robot, data.measurements, robust="none", tracker_frame="estimate", references=data.references)
-            predicted = np.sqrt(np.diag(predicted_covariance(design_problem(truth, "odr", False), data.true_positions, data.true_rotations)))
+            tied = calibrate(
+                data.nominal_robot,
+                data.measurements,
+                robust="none",
+                tracker_frame="estimate",
+                references=data.references,
+            )
+            predicted = np.sqrt(
+                np.diag(
+                    predicted_covariance(
+                        design_problem(truth, "odr", False), data.true_positions, data.true_rotations
+                    )
+                )
+            )
             np.testing.assert_allclose(tied.sigmas, predicted, rtol=0.01)
         result = calibrate(data.nominal_robot, data.measurements, robust="none", tracker_frame="estimate")
         nees.append(coverage(result, truth, ("anchors", "offsets")))

@@ -1,5 +1,6 @@
 """Swivelling exit pulleys: the kinematics, its derivatives (β near 90° and 180° too), the factor,
 and calibration against simulated truth, where the ideal model of eq 1 fails on the same data."""
+
 from dataclasses import replace
 
 import gtsam
@@ -61,7 +62,16 @@ def geometry_with_wrap(beta, radius=0.05, azimuth=0.7, tangent=1.3):
     return F[None], v[None], np.array([radius]), B[None]
 
 
-WRAPS = {"45°": 45.0, "89.9°": 89.9, "90°": 90.0, "90.1°": 90.1, "135°": 135.0, "179.9°": 179.9, "180°": 180.0, "180.1°": 180.1}
+WRAPS = {
+    "45°": 45.0,
+    "89.9°": 89.9,
+    "90°": 90.0,
+    "90.1°": 90.1,
+    "135°": 135.0,
+    "179.9°": 179.9,
+    "180°": 180.0,
+    "180.1°": 180.1,
+}
 
 
 @pytest.mark.parametrize("deg", WRAPS.values(), ids=WRAPS.keys())
@@ -116,8 +126,12 @@ def test_pose_jacobian_against_finite_differences(reelax8):
 
 def _pulley_values(F, B_body, pose):
     m = len(F)
-    keys = dict(x=gtsam.symbol("x", 1), a=[gtsam.symbol("a", i + 1) for i in range(m)],
-                l=[gtsam.symbol("l", i + 1) for i in range(m)], b=[gtsam.symbol("b", i + 1) for i in range(m)])
+    keys = dict(
+        x=gtsam.symbol("x", 1),
+        a=[gtsam.symbol("a", i + 1) for i in range(m)],
+        l=[gtsam.symbol("l", i + 1) for i in range(m)],
+        b=[gtsam.symbol("b", i + 1) for i in range(m)],
+    )
     values = gtsam.Values()
     values.insert(keys["x"], pose)
     for i in range(m):
@@ -149,11 +163,30 @@ def test_factor_jacobians(deg, kind):
     noise = gtsam.noiseModel.Isotropic.Sigma(3, 1e-3)
     rho = np.ones(3)
     if kind == "fixed pose":
-        f = pulley_configuration_factor(None, keys["a"], keys["l"], None, rho, B_body, r, v, noise,
-                                        fixed_pose=(pose.translation(), pose.rotation().matrix()))
+        f = pulley_configuration_factor(
+            None,
+            keys["a"],
+            keys["l"],
+            None,
+            rho,
+            B_body,
+            r,
+            v,
+            noise,
+            fixed_pose=(pose.translation(), pose.rotation().matrix()),
+        )
     else:
-        f = pulley_configuration_factor(keys["x"], keys["a"], keys["l"], keys["b"] if kind == "attachments" else None,
-                                        rho, B_body, r, v, noise)
+        f = pulley_configuration_factor(
+            keys["x"],
+            keys["a"],
+            keys["l"],
+            keys["b"] if kind == "attachments" else None,
+            rho,
+            B_body,
+            r,
+            v,
+            noise,
+        )
     check_jacobians(f, values)
     expected = pulley_geometry(F, v, r, B_base).lengths - 0.4 - 0.01 * np.arange(3) - rho
     np.testing.assert_allclose(f.unwhitenedError(values), expected, atol=1e-12)
@@ -172,8 +205,8 @@ SEEDS = range(5)
 
 @pytest.mark.parametrize("radius", [0.02, 0.05], ids=["2 cm", "5 cm"])
 def test_calibration_with_pulleys_recovers_the_truth(reelax8, radius):
-    """ODR (least squares) on 40 identification configurations, 5 seeds: the pulley model covers the truth, the ideal
-    model of eq 1 on the same data does not. Attachments are exact here: their stated σ is the held
+    """ODR (least squares) on 40 identification configurations, 5 seeds: the pulley model covers the truth,
+    the ideal model of eq 1 on the same data does not. Attachments are exact here: their stated σ is the held
     parameters' question (issue 11 §3), not the pulleys'."""
     truth = with_pulleys(reelax8, radius)
     ours, theirs = [], []
@@ -199,7 +232,9 @@ def test_self_calibration_with_pulleys(reelax8):
         result = calibrate(nominal, data.measurements, method="chi2", self_calibration=True, robust="none")
         assert not any(w.startswith("χ²") for w in result.warnings), result.warnings
         ours.append(coverage(result, truth))
-        result = calibrate(ideal(nominal), data.measurements, method="chi2", self_calibration=True, robust="none")
+        result = calibrate(
+            ideal(nominal), data.measurements, method="chi2", self_calibration=True, robust="none"
+        )
         assert any("χ²" in w for w in result.warnings)
         theirs.append(coverage(result, truth))
     assert_covers(ours)
@@ -219,11 +254,15 @@ def test_a_stated_sigma_on_exact_attachments_is_rejected(reelax8):
         nominal = data.nominal_robot.with_parameters(attachments=truth.attachments)
         assert nominal.uncertainty.attachment == pytest.approx(1e-4)
         widened.append(coverage(calibrate(nominal, data.measurements, robust="none"), truth))
-        honest.append(coverage(calibrate(exact_attachments(data, truth), data.measurements, robust="none"), truth))
+        honest.append(
+            coverage(calibrate(exact_attachments(data, truth), data.measurements, robust="none"), truth)
+        )
     assert nees_consistent(honest) and not nees_consistent(widened), (honest, widened)
     assert_does_not_cover(widened)
     assert_does_not_cover(inflated(honest, 9.0))
-    assert np.mean([c.inside for c in widened]) >= 0.95 and np.mean([j for _, j in inflated(honest, 9.0)]) <= 1.5  # the old criterion passed both
+    assert (
+        np.mean([c.inside for c in widened]) >= 0.95 and np.mean([j for _, j in inflated(honest, 9.0)]) <= 1.5
+    )  # the old criterion passed both
 
 
 def test_wls_with_pulleys_holds_the_tracker_poses(reelax8):
@@ -260,38 +299,57 @@ def assert_session_matches_batch(nominal, meas, estimate=("anchors", "offsets"))
     assert now.names == batch.names
     assert np.abs(now.robot.anchors - batch.robot.anchors).max() < 1e-6
     np.testing.assert_allclose(now.sigmas, batch.sigmas, rtol=1e-5)
-    worse = [[w for w in warnings if "determined worse by the data than by the prior" in w] for warnings in (now.warnings, batch.warnings)]
+    worse = [
+        [w for w in warnings if "determined worse by the data than by the prior" in w]
+        for warnings in (now.warnings, batch.warnings)
+    ]
     assert worse[0] == worse[1]  # σ above the robot file's prior: the session says it as batch does
     return session
 
 
 def test_incremental_session_warns_of_parameters_worse_than_their_prior(reelax8):
     """Attachments estimated with a 0.1 mm prior from 30 configurations: the data determine them to
-    millimetres, worse than the file's prior; the session's estimate says so, as batch does (it was silent)."""
+    millimetres, worse than the file's prior; the session's estimate says so, as batch does (it was silent).
+    """
     data = simulate(reelax8, configs=30, validation=0, outliers=0, seed=1)
-    session = assert_session_matches_batch(data.nominal_robot, data.measurements, ("anchors", "offsets", "attachments"))
-    assert any(w.startswith("24 parameters determined worse by the data than by the prior") for w in session.estimate().warnings)
+    session = assert_session_matches_batch(
+        data.nominal_robot, data.measurements, ("anchors", "offsets", "attachments")
+    )
+    assert any(
+        w.startswith("24 parameters determined worse by the data than by the prior")
+        for w in session.estimate().warnings
+    )
 
 
 def test_incremental_session_with_pulleys_matches_batch(reelax8):
     truth = with_pulleys(reelax8, 0.05)
     data = simulate(truth, configs=30, validation=0, outliers=0, seed=4)
-    assert_session_matches_batch(data.nominal_robot.with_parameters(attachments=truth.attachments), data.measurements)
+    assert_session_matches_batch(
+        data.nominal_robot.with_parameters(attachments=truth.attachments), data.measurements
+    )
 
 
 def test_incremental_session_estimates_the_radii(reelax8):
     """stream/serve --estimate anchors,offsets,pulleys estimates the radii as batch does (the session
     once accepted the option and left the radii at nominal without a word)."""
-    truth = with_pulleys(replace(reelax8, uncertainty=replace(reelax8.uncertainty, pulley_radius=0.002)), 0.03)
+    truth = with_pulleys(
+        replace(reelax8, uncertainty=replace(reelax8.uncertainty, pulley_radius=0.002)), 0.03
+    )
     data = simulate(truth, configs=30, validation=0, outliers=0, seed=1)
-    session = assert_session_matches_batch(data.nominal_robot, data.measurements, ("anchors", "offsets", "pulleys"))
+    session = assert_session_matches_batch(
+        data.nominal_robot, data.measurements, ("anchors", "offsets", "pulleys")
+    )
     assert session.estimate().names[-8:] == [f"r{i}" for i in range(1, 9)]
-    assert np.abs(session.estimate().robot.pulley_radius - data.nominal_robot.pulley_radius).max() > 1e-4  # moved off nominal
+    assert (
+        np.abs(session.estimate().robot.pulley_radius - data.nominal_robot.pulley_radius).max() > 1e-4
+    )  # moved off nominal
 
 
 def test_bundled_robot_has_no_pulleys():
     robot = load_robot(REELAX8)
-    assert not robot.has_pulleys and robot.pulley_axis is None and robot.home is None and robot.workspace is None
+    assert (
+        not robot.has_pulleys and robot.pulley_axis is None and robot.home is None and robot.workspace is None
+    )
 
 
 @pytest.mark.parametrize("kernel", [None, "huber", "welsch"])
@@ -304,7 +362,9 @@ def test_batched_pulley_factors_equal_the_factors(reelax8, kernel):
     data = simulate(truth, configs=15, validation=0, outliers=1, seed=7)
     problem = Problem(truth, data.measurements, "odr")
     ident = problem.measurements
-    values = initial_values(problem, (ident.tracker_positions, ident.tracker_rotations))  # near the truth: kernels matter
+    values = initial_values(
+        problem, (ident.tracker_positions, ident.tracker_rotations)
+    )  # near the truth: kernels matter
     cg = build_graph(problem, values, kernel)
     assert_batch_is_the_graph(cg, pulley_batch(problem, cg), values)
 
@@ -332,7 +392,9 @@ def test_check_cables_follows_the_cable_off_its_pulley(reelax8):
     check = check_cables(robot, data.measurements, data.true_positions, data.true_rotations)
     g = robot.pulley_geometry(data.true_positions, data.true_rotations)
     B = data.true_positions[:, None, :] + np.einsum("nij,mj->nmi", data.true_rotations, robot.attachments)
-    np.testing.assert_allclose(check.stretch, check.tensions * g.lengths / CableProperties().axial_stiffness, rtol=1e-12)
+    np.testing.assert_allclose(
+        check.stretch, check.tensions * g.lengths / CableProperties().axial_stiffness, rtol=1e-12
+    )
     c = elastic_catenary(g.leaving_points[1, 2], B[1, 2], check.tensions[1, 2], CableProperties())
     assert check.sag[1, 2] == pytest.approx(c.arc_length - c.chord, rel=1e-9)
 
@@ -349,7 +411,9 @@ def test_target_points_on_a_pulley_robot():
     ours, theirs = [], []
     for seed in range(3):
         data = simulate(truth, configs=60, validation=0, outliers=0, seed=seed, points=True, tracker=False)
-        assert data.measurements.tracker_positions is None or np.isnan(data.measurements.tracker_positions).all()
+        assert (
+            data.measurements.tracker_positions is None or np.isnan(data.measurements.tracker_positions).all()
+        )
         result = calibrate(data.nominal_robot, data.measurements)
         assert not result.warnings, result.warnings
         ours.append(coverage(result, data.true_robot))

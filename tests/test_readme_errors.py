@@ -1,5 +1,6 @@
 """The manual's "Bad input" example (docs/measurements.md) is what the command prints: its two commands are
 run on the files it describes and their output compared line by line with the manual's."""
+
 import csv
 import re
 import shutil

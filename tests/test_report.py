@@ -1,4 +1,5 @@
 """The report renders, holds its tables and figures, and the committed paper reproduction is current."""
+
 import base64
 import re
 from html.parser import HTMLParser
@@ -15,7 +16,16 @@ from factorgraph_cal.paper.reproduce import reproduce
 from factorgraph_cal.report.report import write_report
 
 DATA = ROOT / "data" / "reelax8"
-SECTIONS = ["Summary", "Verdicts", "Warnings", "Errors", "Parameters", "Identifiability", "Figures", "How to read this report"]
+SECTIONS = [
+    "Summary",
+    "Verdicts",
+    "Warnings",
+    "Errors",
+    "Parameters",
+    "Identifiability",
+    "Figures",
+    "How to read this report",
+]
 
 
 class Page(HTMLParser):
@@ -73,8 +83,12 @@ def test_markdown_has_the_same_tables_and_png_figures(results_dir):
     for link in links:
         decoded_png((results_dir / link).read_bytes())
     assert "| a1.x | " in md and "held (gauge)" in md
-    assert "σ includes held attachments ±0.1 mm" in md.split("## Parameters")[1].split("## Identifiability")[0]
-    assert "POORLY IDENTIFIED" in md and "Marked POORLY IDENTIFIED" in md  # self-calibration leaves anchors near their prior σ
+    assert (
+        "σ includes held attachments ±0.1 mm" in md.split("## Parameters")[1].split("## Identifiability")[0]
+    )
+    assert (
+        "POORLY IDENTIFIED" in md and "Marked POORLY IDENTIFIED" in md
+    )  # self-calibration leaves anchors near their prior σ
     assert "correlated at" in md
     assert "held by the gauge: 0)*" in md  # the correlation caption names the gauge
     assert "worse by the data than by the prior" in md.split("## Warnings")[1].split("## Errors")[0]
@@ -104,10 +118,18 @@ def test_figures_4_and_5_show_a_curve_that_coincides_with_another():
         return SimpleNamespace(positioning=np.array(v), pairs=[("c1", "c2"), ("c1", "c3"), ("c2", "c3")])
 
     def result(final):
-        return SimpleNamespace(validation=SimpleNamespace(displacement_initial=errors([3, 4, 5]), displacement_final=errors(final)))
+        return SimpleNamespace(
+            validation=SimpleNamespace(
+                displacement_initial=errors([3, 4, 5]), displacement_final=errors(final)
+            )
+        )
 
     same, other = [0.1, 0.2, 0.05], [0.3, 0.1, 0.2]
-    results = {("wls", False): result(same), ("odr", False): result([x * 1.001 for x in same]), ("wls", True): result(other)}
+    results = {
+        ("wls", False): result(same),
+        ("odr", False): result([x * 1.001 for x in same]),
+        ("wls", True): result(other),
+    }
     fig = figure_pairs(results, "positioning", "positioning error (%)", "Figure 4")
     ax = fig.axes[0]
     assert "WLS calibration coincides with ODR calibration" in ax.get_title()
@@ -119,7 +141,9 @@ def test_figures_4_and_5_show_a_curve_that_coincides_with_another():
 def test_calibrate_writes_the_report_unless_told_not_to(tmp_path):
     run = run_cli("calibrate", DATA / "robot.toml", DATA / "measurements.csv", "--out", tmp_path / "a")
     assert run.returncode == 0 and (tmp_path / "a" / "report.html").exists() and "report.html" in run.stdout
-    run = run_cli("calibrate", DATA / "robot.toml", DATA / "measurements.csv", "--no-report", "--out", tmp_path / "b")
+    run = run_cli(
+        "calibrate", DATA / "robot.toml", DATA / "measurements.csv", "--no-report", "--out", tmp_path / "b"
+    )
     assert run.returncode == 0 and not (tmp_path / "b" / "report.html").exists()
     run = run_cli("report", tmp_path / "b")
     assert run.returncode == 0 and (tmp_path / "b" / "report.md").exists()
@@ -133,11 +157,15 @@ def test_calibrate_s_report_is_the_one_report_draws_and_a_failure_is_one_line(tm
     from factorgraph_cal.report import report
 
     def calibrate_cli(out):
-        return cli.main(["calibrate", str(DATA / "robot.toml"), str(DATA / "measurements.csv"), "--out", str(out)])
+        return cli.main(
+            ["calibrate", str(DATA / "robot.toml"), str(DATA / "measurements.csv"), "--out", str(out)]
+        )
 
     assert calibrate_cli(tmp_path / "a") == 0
     assert f"wrote the report: {tmp_path / 'a' / 'report.html'}" in capsys.readouterr().out
-    names = ["report.md", "report.html"] + [f"report_files/{p.name}" for p in (tmp_path / "a" / "report_files").glob("*.png")]
+    names = ["report.md", "report.html"] + [
+        f"report_files/{p.name}" for p in (tmp_path / "a" / "report_files").glob("*.png")
+    ]
     assert len(names) == 6
     before = {name: (tmp_path / "a" / name).read_bytes() for name in names}
     assert cli.main(["report", str(tmp_path / "a")]) == 0
@@ -154,12 +182,17 @@ def test_calibrate_s_report_is_the_one_report_draws_and_a_failure_is_one_line(tm
     assert (tmp_path / "b" / "results.json").exists() and not (tmp_path / "b" / "report.html").exists()
 
     def bad(directory):
-        raise InputError(str(tmp_path / "c" / "results.json"), "", "not a results file", [("line 3", "no method")])
+        raise InputError(
+            str(tmp_path / "c" / "results.json"), "", "not a results file", [("line 3", "no method")]
+        )
 
     monkeypatch.setattr(report, "write_report", bad)
     assert calibrate_cli(tmp_path / "c") == cli.EXIT_BAD_INPUT
     err = capsys.readouterr().err.splitlines()
-    assert err == [f"error: {tmp_path / 'c' / 'results.json'}: not a results file", f"error: {tmp_path / 'c' / 'results.json'}: line 3: no method"]
+    assert err == [
+        f"error: {tmp_path / 'c' / 'results.json'}: not a results file",
+        f"error: {tmp_path / 'c' / 'results.json'}: line 3: no method",
+    ]
 
 
 def test_report_without_validation_has_three_figures(tmp_path):
@@ -203,7 +236,10 @@ def test_report_and_certify_of_a_newer_results_json_exit_2_in_one_line(tmp_path)
     for command in ("report", "certify"):
         run = run_cli(command, tmp_path)
         assert run.returncode == 2 and "Traceback" not in run.stderr
-        assert run.stderr.strip().splitlines() == [f"error: {path}: key schema_version: 99 is newer than this factorgraph-cal reads (1): upgrade factorgraph-cal"]
+        assert run.stderr.strip().splitlines() == [
+            f"error: {path}: key schema_version: 99 is newer than this factorgraph-cal reads (1): upgrade"
+            " factorgraph-cal"
+        ]
     assert not (tmp_path / "report.html").exists()
 
 
@@ -235,7 +271,10 @@ def test_the_3d_figure_draws_the_exit_pulleys_in_their_cable_planes(results_dir,
         normal = np.cross(axes[i], B[i] - F[i])
         assert np.abs((c - F[i]) @ normal).max() < 1e-12 * np.linalg.norm(normal)  # in the cable's plane
         centre = c[:-1].mean(axis=0)
-        assert np.allclose(np.linalg.norm(c - centre, axis=1), 0.04) and np.linalg.norm(c - F[i], axis=1).min() < 1e-12
+        assert (
+            np.allclose(np.linalg.norm(c - centre, axis=1), 0.04)
+            and np.linalg.norm(c - F[i], axis=1).min() < 1e-12
+        )
         assert abs(np.linalg.norm(leaving[i] - centre) - 0.04) < 1e-12  # the cable leaves from the wheel
     assert np.array_equal(leaving[2], F[2])
     assert "7 exit pulleys drawn" in figure_robot(doc).title
@@ -251,7 +290,10 @@ def test_the_sigma_history_of_a_session_that_estimates_radii_and_stiffness():
 
     names = ["a1.x", "a1.y", "a1.z", "dl1", "r1", "ea1"]
     sigma = np.array([3e-3, 3e-3, 3e-3, 2e-3, 1e-3, 5e3])
-    history = {"names": names, "history": [{"configurations": k, "sigma": list(sigma * (1 + 1 / k))} for k in range(10, 30)]}
+    history = {
+        "names": names,
+        "history": [{"configurations": k, "sigma": list(sigma * (1 + 1 / k))} for k in range(10, 30)],
+    }
     figure = figure_sigma_history(history)
     assert figure.title.endswith("(stiffness in N not drawn)")
     decoded_png(figure.png)

@@ -1,4 +1,5 @@
 """The terminal summary and the warnings a solution gets when the other checks would let it pass."""
+
 from dataclasses import replace
 
 import numpy as np
@@ -41,9 +42,14 @@ def test_self_calibration_with_anchors_less_certain_than_their_prior_is_warned(s
 
 def test_validation_worse_than_nominal_is_warned(self_wls):
     di = self_wls.validation.displacement_initial
-    worse = replace(self_wls, validation=replace(self_wls.validation, displacement_final=replace(di, orienting=di.orienting * 1.5)))
+    worse = replace(
+        self_wls,
+        validation=replace(self_wls.validation, displacement_final=replace(di, orienting=di.orienting * 1.5)),
+    )
     warnings = fit_warnings(worse)
-    assert any(w.startswith("the validation orienting error is") and "makes orienting worse" in w for w in warnings)
+    assert any(
+        w.startswith("the validation orienting error is") and "makes orienting worse" in w for w in warnings
+    )
     assert not any("positioning error is" in w for w in fit_warnings(self_wls))
 
 
@@ -62,7 +68,9 @@ def test_summary_columns_hold_four_digit_millimetres(odr):
     assert rows[1][5] == "1234.56"
     header = next(ln for ln in text.splitlines() if ln.strip().startswith("cable"))
     row = next(ln for ln in text.splitlines() if ln.strip().startswith("2 "))
-    assert row.index("1234.56") + len("1234.56") == header.rindex(" y") + 2  # right-aligned under the σ column's y
+    assert (
+        row.index("1234.56") + len("1234.56") == header.rindex(" y") + 2
+    )  # right-aligned under the σ column's y
 
 
 def test_every_results_json_key_is_documented_in_the_readme(self_wls):
@@ -93,7 +101,12 @@ def test_results_json_round_trips_through_the_typed_loader(self_wls, data, tmp_p
     back = load_results(tmp_path)
     assert isinstance(back, ResultsFile) and back.schema_version == 1 and back.directory == tmp_path
     dg, v = self_wls.diagnostics, self_wls.validation
-    assert (back.method, back.self_calibration, back.converged, back.iterations) == ("wls", True, dg.converged, dg.iterations)
+    assert (back.method, back.self_calibration, back.converged, back.iterations) == (
+        "wls",
+        True,
+        dg.converged,
+        dg.iterations,
+    )
     assert back.gauge == self_wls.estimate.gauge and back.warnings == self_wls.warnings
     assert back.covariance.names == self_wls.names
     np.testing.assert_array_equal(back.covariance.matrix, self_wls.covariance.matrix)
@@ -109,7 +122,10 @@ def test_results_json_round_trips_through_the_typed_loader(self_wls, data, tmp_p
     assert back.uncertainty == self_wls.estimate.nominal.uncertainty
     np.testing.assert_array_equal(back.nominal.anchors, self_wls.estimate.nominal.anchors)
     np.testing.assert_allclose(back.cables[2].anchor, self_wls.robot.anchors[2])
-    assert back.identifiability.rank == dg.identifiability.rank and back.identifiability.size == len(dg.identifiability.names) == 32 - 6
+    assert (
+        back.identifiability.rank == dg.identifiability.rank
+        and back.identifiability.size == len(dg.identifiability.names) == 32 - 6
+    )
     np.testing.assert_allclose(back.robot().anchors, self_wls.robot.anchors)
     assert back.nominal_robot().name == self_wls.estimate.nominal.name
 
@@ -132,11 +148,17 @@ def test_a_newer_or_missing_schema_version_is_refused_in_one_line(odr, tmp_path)
     path = _rewrite(tmp_path, lambda d: d.update(schema_version=99))
     with pytest.raises(InputError) as exc:
         load_results(tmp_path)
-    assert str(exc.value) == f"{path}: key schema_version: 99 is newer than this factorgraph-cal reads (1): upgrade factorgraph-cal"
+    assert (
+        str(exc.value)
+        == f"{path}: key schema_version: 99 is newer than this factorgraph-cal reads (1): upgrade"
+        " factorgraph-cal"
+    )
     _rewrite(tmp_path, lambda d: d.pop("schema_version"))
     with pytest.raises(InputError) as exc:
         load_results(tmp_path)
-    assert len(str(exc.value).splitlines()) == 1 and str(exc.value).startswith(f"{path}: key schema_version: missing")
+    assert len(str(exc.value).splitlines()) == 1 and str(exc.value).startswith(
+        f"{path}: key schema_version: missing"
+    )
 
 
 def test_a_missing_key_is_named(odr, tmp_path):
@@ -157,10 +179,12 @@ def test_a_missing_key_is_named(odr, tmp_path):
 
 def _set(path, value):
     """A change of results.json: the value at ``path`` (keys and list indices) set to ``value``."""
+
     def change(doc):
         for k in path[:-1]:
             doc = doc[k]
         doc[path[-1]] = value(doc[path[-1]]) if callable(value) else value
+
     return change
 
 
@@ -172,19 +196,49 @@ WRONG_VALUES = [  # (change, the key named, the reason given)
     (_set(["gauge_note"], 7), "gauge_note", "expected a string or null, found 7"),
     (_set(["method"], "lsq"), "method", '"lsq" is not one of wls, odr, chi2'),
     (_set(["cables", 2, "anchor"], [1.0, 2.0]), "cables[2].anchor", "expected 3 numbers, found 2"),
-    (_set(["cables", 2, "anchor_sigma"], [0.0, "0", 0.0]), "cables[2].anchor_sigma", 'expected an array of numbers, found [0.0, "0", 0.0]'),
+    (
+        _set(["cables", 2, "anchor_sigma"], [0.0, "0", 0.0]),
+        "cables[2].anchor_sigma",
+        'expected an array of numbers, found [0.0, "0", 0.0]',
+    ),
     (_set(["nominal", "offsets"], lambda v: v[:-1]), "nominal.offsets", "expected 8 numbers, found 7"),
-    (_set(["residual_details", "identification", "final"], lambda t: [r[:-1] for r in t]), "residual_details.identification.final",
-     "expected 30×8 numbers, found 30×7"),
-    (_set(["covariance", "matrix"], lambda c: c[:-1]), "covariance.matrix", "expected 32×32 numbers, found 31×32"),
+    (
+        _set(["residual_details", "identification", "final"], lambda t: [r[:-1] for r in t]),
+        "residual_details.identification.final",
+        "expected 30×8 numbers, found 30×7",
+    ),
+    (
+        _set(["covariance", "matrix"], lambda c: c[:-1]),
+        "covariance.matrix",
+        "expected 32×32 numbers, found 31×32",
+    ),
     (_set(["covariance", "names", 0], "q1.x"), "covariance.names", "not a parameter name: 'q1.x'"),
-    (_set(["cables"], lambda c: c[:-1]), "covariance.names", "parameters of 8 cables, but the file has 7 in cables"),
-    (_set(["estimate"], ["anchors"]), "estimate", '["anchors"] is not the groups of covariance.names (anchors, offsets)'),
-    (_set(["outlier_details", 0, "cables"], ["1"]), "outlier_details[0].cables[0]", 'expected an integer, found "1"'),
-    (_set(["identifiability", "singular_values"], [[1.0, 2.0], [3.0]]), "identifiability.singular_values",
-     "expected an array of numbers, found rows of unequal length: [[1.0, 2.0], [3.0]]"),
+    (
+        _set(["cables"], lambda c: c[:-1]),
+        "covariance.names",
+        "parameters of 8 cables, but the file has 7 in cables",
+    ),
+    (
+        _set(["estimate"], ["anchors"]),
+        "estimate",
+        '["anchors"] is not the groups of covariance.names (anchors, offsets)',
+    ),
+    (
+        _set(["outlier_details", 0, "cables"], ["1"]),
+        "outlier_details[0].cables[0]",
+        'expected an integer, found "1"',
+    ),
+    (
+        _set(["identifiability", "singular_values"], [[1.0, 2.0], [3.0]]),
+        "identifiability.singular_values",
+        "expected an array of numbers, found rows of unequal length: [[1.0, 2.0], [3.0]]",
+    ),
     (_set(["cables", 0, "offset"], True), "cables[0].offset", "expected a number, found true"),
-    (_set(["correlated_pairs", 0], ["a1.x", 0.5]), "correlated_pairs[0]", 'expected a list [string, string, number], found ["a1.x", 0.5]'),
+    (
+        _set(["correlated_pairs", 0], ["a1.x", 0.5]),
+        "correlated_pairs[0]",
+        'expected a list [string, string, number], found ["a1.x", 0.5]',
+    ),
 ]
 
 
@@ -213,7 +267,10 @@ def test_report_and_certify_of_a_wrong_value_exit_2_with_one_line(odr, data, tmp
     write_results(odr, tmp_path, data[1])
     path = _rewrite(tmp_path, _set(["chi2", "value"], "abc"))
     before = sorted(p.name for p in tmp_path.iterdir())
-    assert cli.main([command, str(tmp_path), *(["--trials", "10", "--quiet"] if command == "certify" else [])]) == 2
+    assert (
+        cli.main([command, str(tmp_path), *(["--trials", "10", "--quiet"] if command == "certify" else [])])
+        == 2
+    )
     err = capsys.readouterr().err.strip().splitlines()
     assert err == [f'error: {path}: key chi2.value: expected a number, found "abc"']
     assert sorted(p.name for p in tmp_path.iterdir()) == before
@@ -231,10 +288,14 @@ def test_certify_of_poses_that_do_not_match_exits_2_with_one_line(odr, data, tmp
     gone = lines[2].split(",")[0]
     poses.write_text("".join(lines[:2] + lines[3:]))
     assert cli.main(["certify", str(tmp_path), "--trials", "10", "--quiet"]) == 2
-    assert capsys.readouterr().err.strip().splitlines() == [f"error: {poses}: no pose of {gone}, identification configurations of results.json"]
+    assert capsys.readouterr().err.strip().splitlines() == [
+        f"error: {poses}: no pose of {gone}, identification configurations of results.json"
+    ]
     poses.unlink()
     assert cli.main(["certify", str(tmp_path), "--trials", "10", "--quiet"]) == 2
-    assert capsys.readouterr().err.strip().splitlines() == [f"error: {poses}: no such file (calibrate writes it beside results.json)"]
+    assert capsys.readouterr().err.strip().splitlines() == [
+        f"error: {poses}: no such file (calibrate writes it beside results.json)"
+    ]
 
 
 def test_validation_fk_to_an_inconsistent_residual_is_counted_apart_and_recorded(odr, data, tmp_path):
@@ -269,7 +330,7 @@ def _leaves(doc, at="") -> dict:
     if not isinstance(doc, (dict, list)) or not doc:
         return {at: doc}
     out = {}
-    for k, v in (doc.items() if isinstance(doc, dict) else enumerate(doc)):
+    for k, v in doc.items() if isinstance(doc, dict) else enumerate(doc):
         out.update(_leaves(v, f"{at}/{k}"))
     return out
 
@@ -282,12 +343,27 @@ def test_the_bundled_calibration_writes_the_committed_results_json(tmp_path, cap
 
     from factorgraph_cal import cli
 
-    assert cli.main(["calibrate", str(DATA / "robot.toml"), str(DATA / "measurements.csv"), "--method", "odr",
-                     "--no-report", "--out", str(tmp_path)]) == 0
+    assert (
+        cli.main(
+            [
+                "calibrate",
+                str(DATA / "robot.toml"),
+                str(DATA / "measurements.csv"),
+                "--method",
+                "odr",
+                "--no-report",
+                "--out",
+                str(tmp_path),
+            ]
+        )
+        == 0
+    )
     capsys.readouterr()
     new = _leaves(json.loads((tmp_path / "results.json").read_text()))
     old = _leaves(json.loads((ROOT / "tests" / "golden" / "reelax8-odr-results.json").read_text()))
     assert list(new) == list(old)
     numbers = [k for k, v in old.items() if type(v) in (int, float)]
     assert [new[k] for k in numbers] == pytest.approx([old[k] for k in numbers], rel=1e-6, abs=1e-12)
-    assert {k: v for k, v in new.items() if k not in numbers} == {k: v for k, v in old.items() if k not in numbers}
+    assert {k: v for k, v in new.items() if k not in numbers} == {
+        k: v for k, v in old.items() if k not in numbers
+    }

@@ -54,7 +54,9 @@ def test_classical_jacobian_maps_twist_to_length_rates(reelax8, seed):
     def lengths(twist):  # spatial twist: translate C by v, rotate about C by ω in the base frame
         return cable_lengths(reelax8, P + twist[:3], Rotation.from_rotvec(twist[3:]).as_matrix() @ R)
 
-    np.testing.assert_allclose(jacobian_classical(reelax8, P, R), central_difference(lengths, np.zeros(6)), atol=1e-8)
+    np.testing.assert_allclose(
+        jacobian_classical(reelax8, P, R), central_difference(lengths, np.zeros(6)), atol=1e-8
+    )
 
 
 @pytest.mark.parametrize("seed", range(5))
@@ -66,7 +68,9 @@ def test_pose3_jacobian_matches_gtsam_retract(reelax8, seed):
         Tx = T.retract(xi)
         return cable_lengths(reelax8, Tx.translation(), Tx.rotation().matrix())
 
-    np.testing.assert_allclose(jacobian_pose3(reelax8, P, R), central_difference(lengths, np.zeros(6)), atol=1e-8)
+    np.testing.assert_allclose(
+        jacobian_pose3(reelax8, P, R), central_difference(lengths, np.zeros(6)), atol=1e-8
+    )
 
 
 @pytest.mark.parametrize("seed", range(5))
@@ -77,7 +81,9 @@ def test_exact_rotation_vector_jacobian_matches_central_differences(reelax8, see
     def lengths(x):
         return cable_lengths(reelax8, x[:3], Rotation.from_rotvec(x[3:]).as_matrix())
 
-    np.testing.assert_allclose(jacobian_rotation_vector(reelax8, X[:3], X[3:], "exact"), central_difference(lengths, X), atol=1e-8)
+    np.testing.assert_allclose(
+        jacobian_rotation_vector(reelax8, X[:3], X[3:], "exact"), central_difference(lengths, X), atol=1e-8
+    )
 
 
 def test_first_and_second_order_jacobians_err_as_alpha_and_alpha_squared(reelax8):
@@ -90,7 +96,9 @@ def test_first_and_second_order_jacobians_err_as_alpha_and_alpha_squared(reelax8
     for alpha in (0.2, 0.1, 0.05):
         exact = jacobian_rotation_vector(reelax8, P, alpha * axis, "exact")
         for order in errors:
-            errors[order].append(np.abs(jacobian_rotation_vector(reelax8, P, alpha * axis, order) - exact).max())
+            errors[order].append(
+                np.abs(jacobian_rotation_vector(reelax8, P, alpha * axis, order) - exact).max()
+            )
     first, second = np.array(errors["first-order"]), np.array(errors["second-order"])
     np.testing.assert_allclose(first[:-1] / first[1:], 2.0, rtol=0.05)
     np.testing.assert_allclose(second[:-1] / second[1:], 4.0, rtol=0.05)
@@ -131,7 +139,9 @@ def test_tension_distribution_balances_an_arbitrary_wrench(reelax8):
 
 def test_not_wrench_feasible_is_said_clearly(reelax8):
     with pytest.raises(NotWrenchFeasible, match="not wrench-feasible at this pose"):
-        tension_distribution(reelax8, reelax8.home_position(), np.eye(3), external_wrench=[0, 0, -1e5, 0, 0, 0])
+        tension_distribution(
+            reelax8, reelax8.home_position(), np.eye(3), external_wrench=[0, 0, -1e5, 0, 0, 0]
+        )
     six = ring_robot(6)  # 6 cables: a unique τ, here negative for a sideways push
     with pytest.raises(NotWrenchFeasible):
         tension_distribution(six, six.home_position(), np.eye(3), external_wrench=[300.0, 0, 0, 0, 0, 0])

@@ -1,6 +1,7 @@
 """One gross configuration does not decide what is an outlier (pipeline.consensus_screen): a row whose
 tracker pose is 2 m off (a cable length 0.5 m off in self-calibration), first in a batch file or the
 first row of a session, is named as the outlier and the estimate is the one without it."""
+
 import csv
 import json
 import subprocess
@@ -41,12 +42,29 @@ def test_batch_calibrate_names_a_first_row_2_m_off_as_the_outlier(tmp_path):
     path = tmp_path / "measurements.csv"
     write_rows(path, [tracker_glitch(), *ROWS])
     out = tmp_path / "out"
-    run = subprocess.run([sys.executable, "-m", "factorgraph_cal.cli", "calibrate", str(DATA / "robot.toml"), str(path),
-                          "--out", str(out), "--no-report"], capture_output=True, text=True)
+    run = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "factorgraph_cal.cli",
+            "calibrate",
+            str(DATA / "robot.toml"),
+            str(path),
+            "--out",
+            str(out),
+            "--no-report",
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert run.returncode == 0, run.stderr
     doc = json.loads((out / "results.json").read_text())
     details = {o["config"]: o for o in doc["outlier_details"]}
-    assert "bad" in details and details["bad"]["cables"] and details["bad"]["residual"] > 100 * kernel_threshold(1)
+    assert (
+        "bad" in details
+        and details["bad"]["cables"]
+        and details["bad"]["residual"] > 100 * kernel_threshold(1)
+    )
     robot = load_robot(DATA / "robot.toml")
     clean = calibrate(robot, load_measurements(DATA / "measurements.csv", robot), method="odr")
     assert set(details) == {o.config for o in clean.diagnostics.outliers} | {"bad"}
@@ -72,10 +90,15 @@ def _compare(glitched, clean):
         assert np.abs(a - b).max() < 1e-5, key  # the same inliers' solution (anchor σ are mm and more)
 
 
-@pytest.mark.parametrize("options, glitch", [({"method": "odr"}, tracker_glitch),
-                                             ({"method": "wls", "self_calibration": True}, cable_glitch),
-                                             ({"method": "chi2", "self_calibration": True}, cable_glitch)],
-                         ids=["odr", "wls-self", "chi2-self"])
+@pytest.mark.parametrize(
+    "options, glitch",
+    [
+        ({"method": "odr"}, tracker_glitch),
+        ({"method": "wls", "self_calibration": True}, cable_glitch),
+        ({"method": "chi2", "self_calibration": True}, cable_glitch),
+    ],
+    ids=["odr", "wls-self", "chi2-self"],
+)
 def test_a_session_whose_first_row_is_glitched_tracks_and_holds_it_out(tmp_path, options, glitch):
     """A real server: the glitched row first, then the 44 bundled rows; the session tracks, holds that
     row out, and its estimate is the session's without the glitch; so again after a restart."""

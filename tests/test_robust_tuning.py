@@ -1,6 +1,7 @@
 """The robust screening: the Welsch kernel's tuning for factors of several cables (graph.robust_noise,
 shifted_welsch: an inlier weighs about what it weighs in a one-cable factor, the 3 % weight stays at
 the threshold), and the least-squares check that answers clean data without screening."""
+
 import math
 from dataclasses import replace
 
@@ -24,12 +25,18 @@ def test_an_inlier_weighs_as_in_a_one_cable_factor(dim):
     many = _weights(dim, robust_noise(gtsam.noiseModel.Unit.Create(dim), "welsch", dim)).mean()
     assert one == pytest.approx(0.86, abs=0.01)
     assert abs(many - one) < 0.05, (dim, many, one)
-    # the plain Welsch on the norm, c = t(dim)/√ln(1/0.03) (the tuning before): inliers half-weighted at 8 cables
+    # the plain Welsch on the norm, c = t(dim)/√ln(1/0.03) (the
+    # tuning before): inliers half-weighted at 8 cables
     plain = gtsam.noiseModel.Robust.Create(
-        gtsam.noiseModel.mEstimator.Welsch.Create(kernel_threshold(dim) / math.sqrt(math.log(1 / OUTLIER_WEIGHT))),
-        gtsam.noiseModel.Unit.Create(dim))
+        gtsam.noiseModel.mEstimator.Welsch.Create(
+            kernel_threshold(dim) / math.sqrt(math.log(1 / OUTLIER_WEIGHT))
+        ),
+        gtsam.noiseModel.Unit.Create(dim),
+    )
     if dim == 8:
-        assert _weights(dim, plain).mean() < 0.55 and plain.weight(np.ones(dim)) == pytest.approx(0.47, abs=0.01)
+        assert _weights(dim, plain).mean() < 0.55 and plain.weight(np.ones(dim)) == pytest.approx(
+            0.47, abs=0.01
+        )
 
 
 @pytest.mark.parametrize("dim", [1, 2, 8])
@@ -43,10 +50,14 @@ def test_outliers_are_cut_at_the_threshold_and_the_loss_is_the_weights_integral(
     if dim > 1:
         est, h = shifted_welsch(dim), 1e-6
         for r in (0.3, math.sqrt(dim - 1) + 0.2, 5.0, 9.0):
-            assert (est.loss(r + h) - est.loss(r - h)) / (2 * h) == pytest.approx(r * est.weight(r), rel=1e-6, abs=1e-9)
+            assert (est.loss(r + h) - est.loss(r - h)) / (2 * h) == pytest.approx(
+                r * est.weight(r), rel=1e-6, abs=1e-9
+            )
         # the plain quadratic inside the dead zone, continuous across it
         r0 = math.sqrt(dim - 1)
-        assert est.loss(r0 - 1e-9) == pytest.approx(est.loss(r0 + 1e-9), abs=1e-8) and est.loss(0.5 * r0) == pytest.approx(0.125 * r0 * r0)
+        assert est.loss(r0 - 1e-9) == pytest.approx(est.loss(r0 + 1e-9), abs=1e-8) and est.loss(
+            0.5 * r0
+        ) == pytest.approx(0.125 * r0 * r0)
 
 
 def test_wls_with_tracker_poses_flags_the_gross_errors(reelax8):
@@ -69,7 +80,9 @@ def test_clean_data_are_answered_by_least_squares_without_screening(reelax8, mon
     plain = calibrate(data.nominal_robot, data.measurements, method="odr", robust="none")
     assert [s.name for s in quick.diagnostics.stages] == ["least squares (outlier check before screening)"]
     assert quick.diagnostics.outliers == [] and not quick.warnings
-    assert np.array_equal(quick.robot.anchors, plain.robot.anchors) and np.array_equal(quick.covariance.matrix, plain.covariance.matrix)
+    assert np.array_equal(quick.robot.anchors, plain.robot.anchors) and np.array_equal(
+        quick.covariance.matrix, plain.covariance.matrix
+    )
     monkeypatch.setattr(pipeline, "least_squares_first", lambda *args, **kwargs: None)
     screened = calibrate(data.nominal_robot, data.measurements, method="odr")
     assert any(s.name.startswith("robust (welsch)") for s in screened.diagnostics.stages)
@@ -97,7 +110,10 @@ def test_a_flagged_configuration_that_fails_the_innovation_test_is_screened(reel
     meas = replace(data.measurements, rho=rho)
     result = calibrate(data.nominal_robot, meas, method="odr")
     names = [s.name for s in result.diagnostics.stages]
-    assert names[:2] == ["least squares (outlier check before screening)", "least squares without the flagged configurations (innovation test)"]
+    assert names[:2] == [
+        "least squares (outlier check before screening)",
+        "least squares without the flagged configurations (innovation test)",
+    ]
     assert "robust (welsch)" in names and [o.config for o in result.diagnostics.outliers] == [meas.ids[2]]
     monkeypatch.setattr(pipeline, "least_squares_first", lambda *args, **kwargs: None)
     alone = calibrate(data.nominal_robot, meas, method="odr")

@@ -1,5 +1,6 @@
 """The numpy rotation conversions give scipy's values; fk and calibrate --no-report load neither pandas
 nor matplotlib (nor fk GTSAM)."""
+
 import subprocess
 import sys
 
@@ -38,7 +39,9 @@ def test_align_vectors_is_kabsch_as_scipy(random_rotations):
     a = rng.normal(size=(20, 3))
     for R in random_rotations.as_matrix()[:20]:
         b = a @ R.T + rng.normal(size=a.shape) * 0.01
-        assert np.abs(rotations.align_vectors(b, a) - Rotation.align_vectors(b, a)[0].as_matrix()).max() < 1e-12
+        assert (
+            np.abs(rotations.align_vectors(b, a) - Rotation.align_vectors(b, a)[0].as_matrix()).max() < 1e-12
+        )
 
 
 def test_pivot_order_chooses_as_pivoted_qr():
@@ -60,10 +63,12 @@ def test_fk_and_calibrate_without_report_load_no_heavy_module(command, tmp_path)
     data = ROOT / "data" / "reelax8"
     argv = [command, str(data / "robot.toml"), str(data / "measurements.csv"), "--out"]
     argv += [str(tmp_path / "poses.csv")] if command == "fk" else [str(tmp_path / "out"), "--no-report"]
-    code = ("import sys, runpy; sys.argv = ['factorgraph-cal', *sys.argv[1:]]\n"
-            "try:\n    runpy.run_module('factorgraph_cal.cli', run_name='__main__')\n"
-            "except SystemExit as exc:\n    assert exc.code == 0, exc.code\n"
-            f"print(sorted(m for m in sys.modules if m.split('.')[0] in {HEAVY[command]!r}))")
+    code = (
+        "import sys, runpy; sys.argv = ['factorgraph-cal', *sys.argv[1:]]\n"
+        "try:\n    runpy.run_module('factorgraph_cal.cli', run_name='__main__')\n"
+        "except SystemExit as exc:\n    assert exc.code == 0, exc.code\n"
+        f"print(sorted(m for m in sys.modules if m.split('.')[0] in {HEAVY[command]!r}))"
+    )
     run = subprocess.run([sys.executable, "-c", code, *argv], capture_output=True, text=True, cwd=tmp_path)
     assert run.returncode == 0, run.stderr
     assert run.stdout.strip().splitlines()[-1] == "[]", run.stdout.splitlines()[-1]

@@ -1,4 +1,5 @@
 """The service as a real server process on localhost, with a real HTTP client."""
+
 import json
 import os
 import sqlite3
@@ -42,7 +43,10 @@ def batch_result():
 def assert_matches_batch(estimate, batch):
     anchors = np.array([c["anchor"] for c in estimate["cables"]])
     offsets = np.array([c["offset"] for c in estimate["cables"]])
-    assert np.abs(anchors - batch.robot.anchors).max() < 1e-6 and np.abs(offsets - batch.robot.offsets).max() < 1e-6
+    assert (
+        np.abs(anchors - batch.robot.anchors).max() < 1e-6
+        and np.abs(offsets - batch.robot.offsets).max() < 1e-6
+    )
     sig = np.array([c["anchor_sigma"] for c in estimate["cables"]]).ravel()
     np.testing.assert_allclose(sig, batch.sigmas[:24], rtol=0.01)
     assert sorted(estimate["outliers"]) == sorted(o.config for o in batch.diagnostics.outliers)
@@ -54,20 +58,39 @@ def test_full_stream_matches_batch_and_report(server):
         for row in ROWS[:3]:
             assert post(c, sid, [row]).json()["total"] >= 1
         early = c.get(f"/sessions/{sid}/estimate").json()
-        assert early["identifiable"] is False and early["free"] and early["cables"] is None and early["state"] == "collecting"
-        assert post(c, sid, ROWS[3:]).json() == {"accepted": 41, "already_stored": 0, "total": 44, "state": "tracking"}
+        assert (
+            early["identifiable"] is False
+            and early["free"]
+            and early["cables"] is None
+            and early["state"] == "collecting"
+        )
+        assert post(c, sid, ROWS[3:]).json() == {
+            "accepted": 41,
+            "already_stored": 0,
+            "total": 44,
+            "state": "tracking",
+        }
         estimate = c.get(f"/sessions/{sid}/estimate").json()
-        assert estimate["identifiable"] and estimate["configurations"] == 44 and len(estimate["covariance"]["names"]) == 32
+        assert (
+            estimate["identifiable"]
+            and estimate["configurations"] == 44
+            and len(estimate["covariance"]["names"]) == 32
+        )
         assert_matches_batch(estimate, batch_result())
         listed = c.get("/sessions").json()
         assert [s["id"] for s in listed] == [sid] and listed[0]["configurations"] == 44
         history = c.get(f"/sessions/{sid}/history").json()
         assert history["names"][0] == "a1.x" and len(history["history"]) >= 10
         report = c.get(f"/sessions/{sid}/report")
-        assert report.status_code == 200 and "σ of every parameter against the number of configurations" in report.text
+        assert (
+            report.status_code == 200
+            and "σ of every parameter against the number of configurations" in report.text
+        )
         assert report.text.count("data:image/png;base64,") == 5
         spec = c.get("/openapi.json").json()
-        assert {"/sessions", "/sessions/{sid}/configurations", "/sessions/{sid}/estimate"} <= set(spec["paths"])
+        assert {"/sessions", "/sessions/{sid}/configurations", "/sessions/{sid}/estimate"} <= set(
+            spec["paths"]
+        )
 
 
 def test_sigkill_mid_stream_loses_nothing(server):
@@ -100,7 +123,9 @@ def test_sigkill_mid_stream_loses_nothing(server):
     with httpx.Client(base_url=server.url, timeout=120) as c:
         after = c.get(f"/sessions/{sid}/estimate").json()
         stored = {r for (r,) in sqlite3.connect(server.db).execute("SELECT config FROM configurations")}
-        assert set(acknowledged) <= stored and after["configurations"] == len(stored) >= 25 + len(acknowledged)
+        assert set(acknowledged) <= stored and after["configurations"] == len(stored) >= 25 + len(
+            acknowledged
+        )
         if len(stored) == 25:
             a0 = np.array([x["anchor"] for x in before["cables"]])
             a1 = np.array([x["anchor"] for x in after["cables"]])
@@ -128,7 +153,9 @@ def test_eight_concurrent_clients_store_each_configuration_once(server):
         t.start()
     for t in threads:
         t.join()
-    assert statuses.count(200) == 88, [x for x in statuses if x != 200]  # the second of two identical posts: already stored
+    assert statuses.count(200) == 88, [
+        x for x in statuses if x != 200
+    ]  # the second of two identical posts: already stored
     with httpx.Client(base_url=server.url, timeout=120) as c:
         assert c.get("/sessions").json()[0]["configurations"] == 44
     import sqlite3
@@ -146,18 +173,58 @@ def test_bad_requests_leave_the_store_unchanged(server):
         short_row = {k: v for k, v in ROWS[2].items() if k != "rho_8"}
         extra_row = {**ROWS[2], "rho_9": "1.0"}
         cases = [
-            (c.post("/sessions/nope/configurations", json={"configurations": [ROWS[2]]}), 404, "unknown session 'nope'"),
-            (post(c, sid, [short_row]), 409, "column rho_8: missing cable length column: the robot has 8 cables"),
+            (
+                c.post("/sessions/nope/configurations", json={"configurations": [ROWS[2]]}),
+                404,
+                "unknown session 'nope'",
+            ),
+            (
+                post(c, sid, [short_row]),
+                409,
+                "column rho_8: missing cable length column: the robot has 8 cables",
+            ),
             (post(c, sid, [extra_row]), 409, "column rho_9: extra cable column"),
-            (c.post(f"/sessions/{sid}/configurations", content=json.dumps({"configurations": [nan_row]}), headers=json_header), 400, "is not finite"),
-            (post(c, sid, [{**ROWS[0], "rho_2": "1.5"}]), 409, "conflict: configuration 'c001' is already stored"),
+            (
+                c.post(
+                    f"/sessions/{sid}/configurations",
+                    content=json.dumps({"configurations": [nan_row]}),
+                    headers=json_header,
+                ),
+                400,
+                "is not finite",
+            ),
+            (
+                post(c, sid, [{**ROWS[0], "rho_2": "1.5"}]),
+                409,
+                "conflict: configuration 'c001' is already stored",
+            ),
             (post(c, sid, [ROWS[2], ROWS[2]]), 409, "duplicate configuration id 'c003'"),
-            (post(c, sid, [ROWS[3], short_row]), 409, "request: row 2, column rho_8: empty value"),  # nothing of the batch is stored
-            (c.post(f"/sessions/{sid}/configurations", content=b'{"configurations": [', headers=json_header), 400, "malformed JSON"),
-            (c.post(f"/sessions/{sid}/configurations", content=b"x" * (5 * 1024 * 1024), headers=json_header), 413, "larger than"),
+            (
+                post(c, sid, [ROWS[3], short_row]),
+                409,
+                "request: row 2, column rho_8: empty value",
+            ),  # nothing of the batch is stored
+            (
+                c.post(
+                    f"/sessions/{sid}/configurations", content=b'{"configurations": [', headers=json_header
+                ),
+                400,
+                "malformed JSON",
+            ),
+            (
+                c.post(
+                    f"/sessions/{sid}/configurations", content=b"x" * (5 * 1024 * 1024), headers=json_header
+                ),
+                413,
+                "larger than",
+            ),
             (post(c, sid, []), 400, "configurations: List should have at least 1 item"),
             (c.post("/sessions", json={"robot": "not toml [", "method": "odr"}), 400, "not valid TOML"),
-            (c.post("/sessions", json={"robot": ROBOT_TEXT, "method": "lsq"}), 400, "method: Input should be 'wls', 'odr' or 'chi2'"),
+            (
+                c.post("/sessions", json={"robot": ROBOT_TEXT, "method": "lsq"}),
+                400,
+                "method: Input should be 'wls', 'odr' or 'chi2'",
+            ),
             (c.get("/sessions/nope/estimate"), 404, "unknown session"),
         ]
         for response, status, message in cases:
@@ -186,7 +253,9 @@ def test_rows_the_solver_cannot_take_leave_every_session_healthy_and_replayable(
         r = post(c, sid, ROWS[16:26])
         assert r.status_code == 200 and r.json()["total"] == 10, r.text
         doc = healthy(c, sid)
-        assert doc["identifiable"] and doc["state"] == "tracking" and doc["outliers"] == ["c024"], doc["warnings"]
+        assert doc["identifiable"] and doc["state"] == "tracking" and doc["outliers"] == ["c024"], doc[
+            "warnings"
+        ]
         assert c.get("/sessions").json()[0]["configurations"] == 10
         assert post(c, sid, ROWS[26:]).status_code == 200
         assert healthy(c, sid)["identifiable"]
@@ -211,7 +280,9 @@ def test_rows_the_solver_cannot_take_leave_every_session_healthy_and_replayable(
             if doc["identifiable"]:
                 a0 = np.array([x["anchor"] for x in estimates[start]["cables"]])
                 a1 = np.array([x["anchor"] for x in doc["cables"]])
-                assert np.abs(a0 - a1).max() < 1e-6 and sorted(doc["outliers"]) == sorted(estimates[start]["outliers"])
+                assert np.abs(a0 - a1).max() < 1e-6 and sorted(doc["outliers"]) == sorted(
+                    estimates[start]["outliers"]
+                )
 
 
 def test_impossible_values_and_the_two_500_inputs_answer_4xx(server):
@@ -219,18 +290,46 @@ def test_impossible_values_and_the_two_500_inputs_answer_4xx(server):
         sid = new_session(c)
         padded = {(k.replace("rho_", "rho_0") if k.startswith("rho_") else k): v for k, v in ROWS[0].items()}
         json_header = {"content-type": "application/json"}
-        surrogate = b'{"configurations": [' + json.dumps({**ROWS[0], "config": "X"}).encode().replace(b'"X"', b'"\\ud800"') + b"]}"
+        surrogate = (
+            b'{"configurations": ['
+            + json.dumps({**ROWS[0], "config": "X"}).encode().replace(b'"X"', b'"\\ud800"')
+            + b"]}"
+        )
         cases = [
-            (post(c, sid, [padded]), 400, "column rho_01: cable and target columns are numbered from 1 without leading zeros"),
-            (c.post(f"/sessions/{sid}/configurations", content=surrogate, headers=json_header), 400, "row 1, column config"),
+            (
+                post(c, sid, [padded]),
+                400,
+                "column rho_01: cable and target columns are numbered from 1 without leading zeros",
+            ),
+            (
+                c.post(f"/sessions/{sid}/configurations", content=surrogate, headers=json_header),
+                400,
+                "row 1, column config",
+            ),
             (post(c, sid, [{**ROWS[0], "x": "1e155"}]), 409, "row 1, column x: tracker position"),
-            (post(c, sid, [ROWS[1], {**ROWS[0], "rho_3": "0"}]), 409, "row 2, column rho_3: cable length 0 m must be positive"),
-            (post(c, sid, [{**ROWS[0], "rho_5": "1e3"}]), 409, "row 1, column rho_5: cable length 1000 m is longer than 10×"),
+            (
+                post(c, sid, [ROWS[1], {**ROWS[0], "rho_3": "0"}]),
+                409,
+                "row 2, column rho_3: cable length 0 m must be positive",
+            ),
+            (
+                post(c, sid, [{**ROWS[0], "rho_5": "1e3"}]),
+                409,
+                "row 1, column rho_5: cable length 1000 m is longer than 10×",
+            ),
             (post(c, sid, [{**ROWS[0], "tau_2": "-1"}]), 409, "row 1, column tau_2: negative value"),
-            (post(c, sid, [{**ROWS[0], "config": "c" * 129}]), 400, "configuration id of 129 characters (at most 128)"),
+            (
+                post(c, sid, [{**ROWS[0], "config": "c" * 129}]),
+                400,
+                "configuration id of 129 characters (at most 128)",
+            ),
             (post(c, sid, [{**ROWS[0], "config": "a\tb"}]), 400, "control or format characters"),
             (c.post("/sessions", json={"robot": many_cables(65)}), 400, "65 cables (at most 64)"),
-            (c.post("/sessions", content=b'{"robot": "\\ud800"}', headers=json_header), 400, "robot: Input should be a valid string, unable to parse raw data as a unicode string"),
+            (
+                c.post("/sessions", content=b'{"robot": "\\ud800"}', headers=json_header),
+                400,
+                "robot: Input should be a valid string, unable to parse raw data as a unicode string",
+            ),
         ]
         for response, status, message in cases:
             assert response.status_code == status, (message, response.text)
@@ -241,8 +340,11 @@ def test_impossible_values_and_the_two_500_inputs_answer_4xx(server):
 
 
 def many_cables(m: int) -> str:
-    cables = "".join(f"[[cables]]\nanchor = [{np.cos(k):.6f}, {np.sin(k):.6f}, {k % 2}]\nattachment = [0, 0, 0]\noffset = 0.5\n\n"
-                     for k in range(m))
+    cables = "".join(
+        f"[[cables]]\nanchor = [{np.cos(k):.6f}, {np.sin(k):.6f}, {k % 2}]\nattachment = [0, 0, 0]\noffset ="
+        " 0.5\n\n"
+        for k in range(m)
+    )
     return f'name = "big"\n{cables}[uncertainty]\n' + ROBOT_TEXT.split("[uncertainty]")[1]
 
 
@@ -255,25 +357,56 @@ def test_a_database_written_before_these_checks_is_served(tmp_path):
         CREATE TABLE sessions (id TEXT PRIMARY KEY, created REAL, robot TEXT, options TEXT);
         CREATE TABLE configurations (session TEXT REFERENCES sessions(id), seq INTEGER, config TEXT, row TEXT,
             PRIMARY KEY (session, seq), UNIQUE (session, config));""")
-    options = json.dumps({"method": "odr", "self_calibration": False, "robust": "welsch", "estimate": ["anchors", "offsets"]})
-    for k, (sid, robot, rows) in enumerate([("failed", ROBOT_TEXT, ROWS[16:26]), ("huge", ROBOT_TEXT, [{**ROWS[0], "x": "1e155"}, *ROWS[1:]]),
-                                            ("broken", "not toml [", ROWS[:3]), ("good", ROBOT_TEXT, ROWS),
-                                            ("mixed", ROBOT_TEXT, [{k: v for k, v in r.items() if not k.startswith("tau_")} for r in ROWS[:3]] + ROWS[3:])]):
+    options = json.dumps(
+        {"method": "odr", "self_calibration": False, "robust": "welsch", "estimate": ["anchors", "offsets"]}
+    )
+    for k, (sid, robot, rows) in enumerate(
+        [
+            ("failed", ROBOT_TEXT, ROWS[16:26]),
+            ("huge", ROBOT_TEXT, [{**ROWS[0], "x": "1e155"}, *ROWS[1:]]),
+            ("broken", "not toml [", ROWS[:3]),
+            ("good", ROBOT_TEXT, ROWS),
+            (
+                "mixed",
+                ROBOT_TEXT,
+                [{k: v for k, v in r.items() if not k.startswith("tau_")} for r in ROWS[:3]] + ROWS[3:],
+            ),
+        ]
+    ):
         con.execute("INSERT INTO sessions VALUES (?, ?, ?, ?)", (sid, k, robot, options))
-        con.executemany("INSERT INTO configurations VALUES (?, ?, ?, ?)", [(sid, j, r["config"], json.dumps(r)) for j, r in enumerate(rows)])
+        con.executemany(
+            "INSERT INTO configurations VALUES (?, ?, ?, ?)",
+            [(sid, j, r["config"], json.dumps(r)) for j, r in enumerate(rows)],
+        )
     con.commit()
     con.close()
     server = Server(db).start()
     try:
         with httpx.Client(base_url=server.url, timeout=120) as c:
-            assert [x["id"] for x in c.get("/sessions").json()] == ["failed", "huge", "broken", "good", "mixed"]
+            assert [x["id"] for x in c.get("/sessions").json()] == [
+                "failed",
+                "huge",
+                "broken",
+                "good",
+                "mixed",
+            ]
             failed = healthy(c, "failed")
-            assert failed["configurations"] == 10 and failed["identifiable"]  # c017–c026: the consensus of subsets screens them now
+            assert (
+                failed["configurations"] == 10 and failed["identifiable"]
+            )  # c017–c026: the consensus of subsets screens them now
             assert post(c, "failed", ROWS[26:]).status_code == 200 and healthy(c, "failed")["identifiable"]
             huge = c.get("/sessions/huge/estimate").json()
-            assert huge["state"] == "degraded" and huge["identifiable"] and "'c001' left out" in huge["warnings"][0]
+            assert (
+                huge["state"] == "degraded"
+                and huge["identifiable"]
+                and "'c001' left out" in huge["warnings"][0]
+            )
             broken = c.get("/sessions/broken/estimate")
-            assert broken.status_code == 200 and broken.json()["state"] == "degraded" and "robot" in broken.json()["warnings"][0]
+            assert (
+                broken.status_code == 200
+                and broken.json()["state"] == "degraded"
+                and "robot" in broken.json()["warnings"][0]
+            )
             assert post(c, "broken", ROWS[3:4]).status_code == 409
             assert c.get("/sessions/broken/history").status_code == 200
             assert_matches_batch(healthy(c, "good"), batch_result())
@@ -299,7 +432,10 @@ def test_thirty_two_clients_on_thirty_two_sessions(server):
                 sid = new_session(c)
                 acknowledged[sid] = []
                 for n in range(LOAD_ROWS):
-                    row = {**ROWS[n % len(ROWS)], "config": f"r{n // len(ROWS)}-{ROWS[n % len(ROWS)]['config']}"}
+                    row = {
+                        **ROWS[n % len(ROWS)],
+                        "config": f"r{n // len(ROWS)}-{ROWS[n % len(ROWS)]['config']}",
+                    }
                     r = post(c, sid, [row])
                     if r.status_code != 200:
                         errors.append((r.status_code, r.text))
@@ -321,7 +457,10 @@ def test_thirty_two_clients_on_thirty_two_sessions(server):
     assert errors == [] and len(acknowledged) == 32
     db = sqlite3.connect(server.db)
     for sid, ids in acknowledged.items():
-        stored = [c for (c,) in db.execute("SELECT config FROM configurations WHERE session = ? ORDER BY seq", (sid,))]
+        stored = [
+            c
+            for (c,) in db.execute("SELECT config FROM configurations WHERE session = ? ORDER BY seq", (sid,))
+        ]
         assert stored == ids and len(ids) == LOAD_ROWS
     with httpx.Client(base_url=server.url, timeout=120) as c:
         listed = {x["id"]: x["configurations"] for x in c.get("/sessions").json()}
@@ -336,24 +475,59 @@ def test_serve_binds_port_0_itself_and_says_which(tmp_path):
 
     with socket.create_server(("127.0.0.1", 0)) as taken:
         port = taken.getsockname()[1]
-        run = subprocess.run([sys.executable, "-m", "factorgraph_cal.cli", "serve", "--port", str(port), "--db", str(tmp_path / "x.sqlite")],
-                             capture_output=True, text=True, timeout=60)
+        run = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "factorgraph_cal.cli",
+                "serve",
+                "--port",
+                str(port),
+                "--db",
+                str(tmp_path / "x.sqlite"),
+            ],
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
     assert run.returncode == 2 and run.stdout == "", run.stdout + run.stderr
-    assert run.stderr.strip() == f"error: cannot listen on 127.0.0.1 port {port}: Address already in use", run.stderr
+    assert run.stderr.strip() == f"error: cannot listen on 127.0.0.1 port {port}: Address already in use", (
+        run.stderr
+    )
     server = Server(tmp_path / "store.sqlite").start()
     try:
         first = server.log.read_text().splitlines()[0]
-        assert server.port > 0 and first.startswith(f"factorgraph-cal service on http://127.0.0.1:{server.port} (store "), first
+        assert server.port > 0 and first.startswith(
+            f"factorgraph-cal service on http://127.0.0.1:{server.port} (store "
+        ), first
         assert httpx.get(server.url + "/sessions", timeout=10).json() == []
     finally:
         server.stop()
 
 
 def test_a_non_loopback_address_needs_a_token(tmp_path):
-    run = subprocess.run([sys.executable, "-m", "factorgraph_cal.cli", "serve", "--host", "0.0.0.0", "--db", str(tmp_path / "x.sqlite")],
-                         capture_output=True, text=True, timeout=60, env={k: v for k, v in os.environ.items() if k != "FACTORGRAPH_CAL_TOKEN"})
+    run = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "factorgraph_cal.cli",
+            "serve",
+            "--host",
+            "0.0.0.0",
+            "--db",
+            str(tmp_path / "x.sqlite"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env={k: v for k, v in os.environ.items() if k != "FACTORGRAPH_CAL_TOKEN"},
+    )
     assert run.returncode == 2 and len(run.stderr.strip().splitlines()) == 1
-    assert "FACTORGRAPH_CAL_TOKEN" in run.stderr and "--token-file" in run.stderr and not (tmp_path / "x.sqlite").exists()
+    assert (
+        "FACTORGRAPH_CAL_TOKEN" in run.stderr
+        and "--token-file" in run.stderr
+        and not (tmp_path / "x.sqlite").exists()
+    )
 
 
 def test_an_unusable_store_path_is_one_line_and_exit_2(tmp_path):
@@ -367,10 +541,21 @@ def test_an_unusable_store_path_is_one_line_and_exit_2(tmp_path):
     else:
         (tmp_path / "locked").mkdir(mode=0o555)
         unwritable = str(tmp_path / "locked" / "store.sqlite")
-    cases = {str(tmp_path): "it is a folder", str(tmp_path / "plain" / "store.sqlite"): f"{tmp_path / 'plain'} is a file, not a folder",
-             unwritable: "cannot create the file: Permission denied", str(tmp_path / "notes.sqlite"): "SQLite: file is not a database"}
-    procs = {db: subprocess.Popen([sys.executable, "-m", "factorgraph_cal.cli", "serve", "--port", "0", "--db", db],
-                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for db in cases}
+    cases = {
+        str(tmp_path): "it is a folder",
+        str(tmp_path / "plain" / "store.sqlite"): f"{tmp_path / 'plain'} is a file, not a folder",
+        unwritable: "cannot create the file: Permission denied",
+        str(tmp_path / "notes.sqlite"): "SQLite: file is not a database",
+    }
+    procs = {
+        db: subprocess.Popen(
+            [sys.executable, "-m", "factorgraph_cal.cli", "serve", "--port", "0", "--db", db],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for db in cases
+    }
     for db, problem in cases.items():
         out, err = procs[db].communicate(timeout=60)
         assert procs[db].returncode == 2 and out == "" and len(err.strip().splitlines()) == 1, (db, out, err)
@@ -382,23 +567,41 @@ def test_token_host_check_and_private_store(tmp_path):
     token = "s3cret-" + "x" * 20
     (tmp_path / "token").write_text(token + "\n")
     data = tmp_path / "data"
-    server = Server(tmp_path / "store.sqlite", "--token-file", tmp_path / "token", "--allowed-host", "cal.lab")
+    server = Server(
+        tmp_path / "store.sqlite", "--token-file", tmp_path / "token", "--allowed-host", "cal.lab"
+    )
     auth = {"Authorization": f"Bearer {token}"}
     server.start(headers=auth)
     try:
         assert httpx.get(server.url + "/sessions", timeout=10).status_code == 401
-        wrong = httpx.get(server.url + "/sessions", headers={"Authorization": "Bearer " + "y" * 27}, timeout=10)
-        assert wrong.status_code == 401 and wrong.headers["www-authenticate"] == "Bearer" and "token" in wrong.json()["error"]
+        wrong = httpx.get(
+            server.url + "/sessions", headers={"Authorization": "Bearer " + "y" * 27}, timeout=10
+        )
+        assert (
+            wrong.status_code == 401
+            and wrong.headers["www-authenticate"] == "Bearer"
+            and "token" in wrong.json()["error"]
+        )
         assert httpx.get(server.url + "/sessions", headers=auth, timeout=10).status_code == 200
-        assert httpx.get(server.url + "/sessions", headers={**auth, "Host": f"cal.lab:{server.port}"}, timeout=10).status_code == 200
+        assert (
+            httpx.get(
+                server.url + "/sessions", headers={**auth, "Host": f"cal.lab:{server.port}"}, timeout=10
+            ).status_code
+            == 200
+        )
         rebinding = httpx.get(server.url + "/sessions", headers={**auth, "Host": "evil.example"}, timeout=10)
         assert rebinding.status_code == 400 and "Host header" in rebinding.json()["error"]
         assert stat.S_IMODE(os.stat(server.db).st_mode) == 0o600
     finally:
         server.stop()
     env = {**os.environ, "XDG_DATA_HOME": str(data)}
-    proc = subprocess.Popen([sys.executable, "-m", "factorgraph_cal.cli", "serve", "--port", "0"], env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "factorgraph_cal.cli", "serve", "--port", "0"],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     try:
         first = proc.stdout.readline()
         expected = data / "factorgraph-cal" / "service.sqlite"
@@ -422,8 +625,12 @@ def test_a_session_still_rebuilding_answers_503_with_retry_after(tmp_path, monke
     from factorgraph_cal.service.store import Store
 
     store = Store(tmp_path / "store.sqlite")
-    store.add_session("s1", ROBOT_TEXT, {"method": "odr", "self_calibration": False, "robust": "welsch",
-                                         "estimate": ["anchors", "offsets"]}, 10)
+    store.add_session(
+        "s1",
+        ROBOT_TEXT,
+        {"method": "odr", "self_calibration": False, "robust": "welsch", "estimate": ["anchors", "offsets"]},
+        10,
+    )
     store.add_configurations("s1", ROWS, 100)
     app = service.create_app(tmp_path / "store.sqlite", rebuild=False)
     monkeypatch.setattr(service, "LOCK_WAIT", 0.2)
@@ -432,9 +639,17 @@ def test_a_session_still_rebuilding_answers_503_with_retry_after(tmp_path, monke
         session = app.state.sessions["s1"]
         with session.lock:  # as the background rebuild holds it
             busy = c.get("/sessions/s1/estimate")
-        assert busy.status_code == 503 and busy.headers["retry-after"] == "2" and "being rebuilt" in busy.json()["error"]
+        assert (
+            busy.status_code == 503
+            and busy.headers["retry-after"] == "2"
+            and "being rebuilt" in busy.json()["error"]
+        )
         first = c.get("/sessions/s1/estimate")
-        assert first.status_code == 200 and first.json()["configurations"] == 44 and first.json()["state"] == "tracking"
+        assert (
+            first.status_code == 200
+            and first.json()["configurations"] == 44
+            and first.json()["state"] == "tracking"
+        )
         assert c.get("/sessions").json()[0]["state"] == "tracking"
 
 
@@ -513,7 +728,10 @@ def test_a_robot_the_planner_fails_on_answers_json_and_keeps_the_connection(serv
         conn.close()
     with httpx.Client(base_url=server.url, timeout=120) as c:
         refused = c.post("/sessions", json={"robot": tiny})
-        assert refused.status_code == 400 and "uncertainty.cable_length: 1e-300 is below 1e-09" in refused.json()["error"]
+        assert (
+            refused.status_code == 400
+            and "uncertainty.cable_length: 1e-300 is below 1e-09" in refused.json()["error"]
+        )
 
 
 def test_a_full_disk_answers_507_stores_nothing_and_takes_the_retry_once_space_is_back(tmp_path):
@@ -523,7 +741,9 @@ def test_a_full_disk_answers_507_stores_nothing_and_takes_the_retry_once_space_i
     in-process test below still covers the mapping.)"""
     disk = tmp_path / "disk"
     disk.mkdir()
-    mounted = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=2m", "tmpfs", str(disk)], capture_output=True, text=True)
+    mounted = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", "size=2m", "tmpfs", str(disk)], capture_output=True, text=True
+    )
     if mounted.returncode != 0:
         pytest.skip(f"cannot mount a tmpfs here: {mounted.stderr.strip()}")
     server = None
@@ -537,14 +757,25 @@ def test_a_full_disk_answers_507_stores_nothing_and_takes_the_retry_once_space_i
                 while True:
                     os.write(fd, bytes(512))
             os.close(fd)
-            for request in (lambda: post(c, sid, ROWS[2:]), lambda: c.post("/sessions", json={"robot": ROBOT_TEXT})):
+            for request in (
+                lambda: post(c, sid, ROWS[2:]),
+                lambda: c.post("/sessions", json={"robot": ROBOT_TEXT}),
+            ):
                 r = request()
                 assert r.status_code == 507 and r.headers["content-type"] == "application/json", r.text
-                assert r.json()["error"] == ("the store's disk is full (database or disk is full): nothing of this request was "
-                                             "stored; free space and retry")
+                assert (
+                    r.json()["error"]
+                    == "the store's disk is full (database or disk is full): nothing of this request was "
+                    "stored; free space and retry"
+                )
             assert [x["configurations"] for x in c.get("/sessions").json()] == [2]
             os.remove(disk / "filler")
-            assert post(c, sid, ROWS[2:]).json() == {"accepted": 42, "already_stored": 0, "total": 44, "state": "tracking"}
+            assert post(c, sid, ROWS[2:]).json() == {
+                "accepted": 42,
+                "already_stored": 0,
+                "total": 44,
+                "state": "tracking",
+            }
     finally:
         if server is not None:
             server.stop()
@@ -564,26 +795,47 @@ def test_an_unexpected_exception_is_a_json_500_and_the_store_failures_507_and_50
 
     app = service.create_app(tmp_path / "store.sqlite", rebuild=False)
     store = app.state.store
-    with TestClient(service.application(app), base_url="http://127.0.0.1", raise_server_exceptions=False) as c:
+    with TestClient(
+        service.application(app), base_url="http://127.0.0.1", raise_server_exceptions=False
+    ) as c:
         sid = new_session(c)
         (pages,) = store.db.execute("PRAGMA page_count").fetchone()
         store.db.execute(f"PRAGMA max_page_count = {pages}")
         full = post(c, sid, ROWS)
-        assert full.status_code == 507 and "disk is full" in full.json()["error"] and "nothing of this request was stored" in full.json()["error"]
-        assert c.post("/sessions", json={"robot": ROBOT_TEXT}).status_code in (201, 507)  # a session row may still fit a page
+        assert (
+            full.status_code == 507
+            and "disk is full" in full.json()["error"]
+            and "nothing of this request was stored" in full.json()["error"]
+        )
+        assert c.post("/sessions", json={"robot": ROBOT_TEXT}).status_code in (
+            201,
+            507,
+        )  # a session row may still fit a page
         store.db.execute("PRAGMA max_page_count = 1073741823")
         store.db.execute("PRAGMA query_only = 1")
         read_only = post(c, sid, ROWS[:3])
-        assert read_only.status_code == 503 and "cannot be written" in read_only.json()["error"] and read_only.headers["retry-after"]
+        assert (
+            read_only.status_code == 503
+            and "cannot be written" in read_only.json()["error"]
+            and read_only.headers["retry-after"]
+        )
         store.db.execute("PRAGMA query_only = 0")
-        assert post(c, sid, ROWS[:3]).json() == {"accepted": 3, "already_stored": 0, "total": 3, "state": "collecting"}
+        assert post(c, sid, ROWS[:3]).json() == {
+            "accepted": 3,
+            "already_stored": 0,
+            "total": 3,
+            "state": "collecting",
+        }
         monkeypatch.setattr(service.Session, "estimate", lambda self, *args, **kwargs: 1 / 0)
         broken = c.get(f"/sessions/{sid}/estimate")
-        assert broken.status_code == 500 and broken.json() == {"error": "internal error: ZeroDivisionError: division by zero"}
+        assert broken.status_code == 500 and broken.json() == {
+            "error": "internal error: ZeroDivisionError: division by zero"
+        }
         spec = c.get("/openapi.json").json()
         add = spec["paths"]["/sessions/{sid}/configurations"]["post"]["responses"]
-        assert {"405", "500", "503", "507"} <= set(add) and all({"405", "500"} <= set(op["responses"])
-                                                               for path in spec["paths"].values() for op in path.values())
+        assert {"405", "500", "503", "507"} <= set(add) and all(
+            {"405", "500"} <= set(op["responses"]) for path in spec["paths"].values() for op in path.values()
+        )
 
 
 def test_a_retry_of_stored_values_is_200_and_other_values_under_a_stored_id_a_conflict(server):
@@ -592,18 +844,40 @@ def test_a_retry_of_stored_values_is_200_and_other_values_under_a_stored_id_a_co
     stored id are 409 "conflict: … differs in rho_3", and nothing of that request is stored."""
     with httpx.Client(base_url=server.url, timeout=120) as c:
         sid = new_session(c)
-        assert post(c, sid, ROWS[:2]).json() == {"accepted": 2, "already_stored": 0, "total": 2, "state": "collecting"}
-        assert post(c, sid, ROWS[:1]).json() == {"accepted": 0, "already_stored": 1, "total": 2, "state": "collecting"}
+        assert post(c, sid, ROWS[:2]).json() == {
+            "accepted": 2,
+            "already_stored": 0,
+            "total": 2,
+            "state": "collecting",
+        }
+        assert post(c, sid, ROWS[:1]).json() == {
+            "accepted": 0,
+            "already_stored": 1,
+            "total": 2,
+            "state": "collecting",
+        }
         as_numbers = {**ROWS[0], "config": "  c001 ", "rho_1": float(ROWS[0]["rho_1"])}
         assert post(c, sid, [as_numbers]).json()["already_stored"] == 1
-        assert post(c, sid, [ROWS[1], ROWS[2]]).json() == {"accepted": 1, "already_stored": 1, "total": 3, "state": "collecting"}
+        assert post(c, sid, [ROWS[1], ROWS[2]]).json() == {
+            "accepted": 1,
+            "already_stored": 1,
+            "total": 3,
+            "state": "collecting",
+        }
         moved = {**ROWS[0], "config": " c001", "rho_3": str(float(ROWS[0]["rho_3"]) + 0.001)}
         conflict = post(c, sid, [ROWS[3], moved])
         assert conflict.status_code == 409, conflict.text
-        assert conflict.json()["error"].startswith("conflict: configuration 'c001' is already stored in session")
-        assert "differs in rho_3 (stored" in conflict.json()["error"] and "nothing of this request was stored" in conflict.json()["error"]
+        assert conflict.json()["error"].startswith(
+            "conflict: configuration 'c001' is already stored in session"
+        )
+        assert (
+            "differs in rho_3 (stored" in conflict.json()["error"]
+            and "nothing of this request was stored" in conflict.json()["error"]
+        )
         assert c.get("/sessions").json()[0]["configurations"] == 3
-    stored = [r for (r,) in sqlite3.connect(server.db).execute("SELECT config FROM configurations ORDER BY seq")]
+    stored = [
+        r for (r,) in sqlite3.connect(server.db).execute("SELECT config FROM configurations ORDER BY seq")
+    ]
     assert stored == ["c001", "c002", "c003"]
 
 
@@ -615,17 +889,45 @@ def test_unknown_options_loose_booleans_and_numbers_that_are_not_plain_decimals_
         json_header = {"content-type": "application/json"}
         robot = json.dumps(ROBOT_TEXT)
         cases = [
-            (c.post("/sessions", json={"robot": ROBOT_TEXT, "robus": "none"}), 400, "unknown key 'robus': the body takes robot, method"),
-            (c.post("/sessions", json={"robot": ROBOT_TEXT, "self_calibration": "yes"}), 400, "self_calibration: Input should be a valid boolean"),
-            (c.post("/sessions", content=f'{{"robot": {robot}, "target_sigma": Infinity}}', headers=json_header), 400, "target_sigma"),
-            (c.post("/sessions", json={"robot": ROBOT_TEXT, "estimate": ["anchors"]}), 400, "anchors and offsets are always estimated"),
+            (
+                c.post("/sessions", json={"robot": ROBOT_TEXT, "robus": "none"}),
+                400,
+                "unknown key 'robus': the body takes robot, method",
+            ),
+            (
+                c.post("/sessions", json={"robot": ROBOT_TEXT, "self_calibration": "yes"}),
+                400,
+                "self_calibration: Input should be a valid boolean",
+            ),
+            (
+                c.post(
+                    "/sessions",
+                    content=f'{{"robot": {robot}, "target_sigma": Infinity}}',
+                    headers=json_header,
+                ),
+                400,
+                "target_sigma",
+            ),
+            (
+                c.post("/sessions", json={"robot": ROBOT_TEXT, "estimate": ["anchors"]}),
+                400,
+                "anchors and offsets are always estimated",
+            ),
             (c.post("/sessions", json={"robot": ""}), 400, "robot: String should have at least 1 character"),
         ]
         sid = new_session(c)
         cases += [
             (post(c, sid, [{**ROWS[0], "rho_3": "1_9"}]), 400, "row 1, column rho_3: '1_9' is not a number"),
-            (post(c, sid, [{**ROWS[0], "rho_3": "１９"}]), 400, "row 1, column rho_3: '１９' is not a number"),
-            (post(c, sid, [{**ROWS[0], "rho_3": 5e-324}]), 409, "row 1, column rho_3: cable length 4.94066e-324 m is shorter than 1e-09 m"),
+            (
+                post(c, sid, [{**ROWS[0], "rho_3": "１９"}]),
+                400,
+                "row 1, column rho_3: '１９' is not a number",
+            ),
+            (
+                post(c, sid, [{**ROWS[0], "rho_3": 5e-324}]),
+                409,
+                "row 1, column rho_3: cable length 4.94066e-324 m is shorter than 1e-09 m",
+            ),
             (post(c, sid, [{**ROWS[0], "rho_3": True}]), 400, "row 1, column rho_3: True is not a number"),
             (post(c, sid, [{**ROWS[0], "colour": "red"}]), 400, "row 1, column colour: unknown column"),
             (post(c, sid, [{}]), 400, "row 1, column config: missing"),
@@ -645,13 +947,21 @@ def test_a_csv_file_reads_numbers_as_the_service_does(tmp_path):
     lines = (DATA / "measurements.csv").read_text().splitlines()
     header = lines[0].split(",")
     k = header.index("rho_3")
-    for cell, message in [("1_9", "'1_9' is not a number"), ("１９", "'１９' is not a number"), ("5e-324", "is shorter than 1e-09 m")]:
+    for cell, message in [
+        ("1_9", "'1_9' is not a number"),
+        ("１９", "'１９' is not a number"),
+        ("5e-324", "is shorter than 1e-09 m"),
+    ]:
         cells = lines[1].split(",")
         cells[k] = cell
-        (tmp_path / "m.csv").write_text("\n".join([lines[0], ",".join(cells), *lines[2:]]) + "\n", encoding="utf-8")
+        (tmp_path / "m.csv").write_text(
+            "\n".join([lines[0], ",".join(cells), *lines[2:]]) + "\n", encoding="utf-8"
+        )
         with pytest.raises(InputError) as caught:
             load_measurements(tmp_path / "m.csv", robot)
-        assert "m.csv: row 1 (line 2), column rho_3: " in str(caught.value) and message in str(caught.value), str(caught.value)
+        assert "m.csv: row 1 (line 2), column rho_3: " in str(caught.value) and message in str(
+            caught.value
+        ), str(caught.value)
 
 
 def test_docs_are_served_from_the_package_and_the_version_is_the_package_version(server):
@@ -669,20 +979,37 @@ def test_docs_are_served_from_the_package_and_the_version_is_the_package_version
             served = c.get(asset)
             assert served.status_code == 200 and len(served.content) > 0, asset
         assert c.get("/openapi.json").json()["info"]["version"] == version("factorgraph-cal")
-    run = subprocess.run([sys.executable, "-m", "factorgraph_cal.cli", "--version"], capture_output=True, text=True, timeout=60)
+    run = subprocess.run(
+        [sys.executable, "-m", "factorgraph_cal.cli", "--version"], capture_output=True, text=True, timeout=60
+    )
     assert run.returncode == 0 and run.stdout == f"factorgraph-cal {version('factorgraph-cal')}\n"
 
 
 def test_a_token_of_spaces_is_refused_and_the_host_check_reads_the_port(tmp_path):
-    run = subprocess.run([sys.executable, "-m", "factorgraph_cal.cli", "serve", "--db", str(tmp_path / "x.sqlite")],
-                         capture_output=True, text=True, timeout=60, env={**os.environ, "FACTORGRAPH_CAL_TOKEN": " " * 20})
-    assert run.returncode == 2 and run.stderr == ("error: FACTORGRAPH_CAL_TOKEN: the token is empty (or only spaces): give one "
-                                                  "of at least 16 characters, e.g. `openssl rand -hex 32`\n")
+    run = subprocess.run(
+        [sys.executable, "-m", "factorgraph_cal.cli", "serve", "--db", str(tmp_path / "x.sqlite")],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env={**os.environ, "FACTORGRAPH_CAL_TOKEN": " " * 20},
+    )
+    assert (
+        run.returncode == 2
+        and run.stderr
+        == "error: FACTORGRAPH_CAL_TOKEN: the token is empty (or only spaces): give one "
+        "of at least 16 characters, e.g. `openssl rand -hex 32`\n"
+    )
     server = Server(tmp_path / "store.sqlite").start()
     try:
         ok = httpx.get(server.url + "/sessions", headers={"Host": f"localhost:{server.port}"}, timeout=10)
-        other = httpx.get(server.url + "/sessions", headers={"Host": f"localhost:{server.port + 1}"}, timeout=10)
-        assert ok.status_code == 200 and other.status_code == 400 and f"this service listens on {server.port}" in other.json()["error"]
+        other = httpx.get(
+            server.url + "/sessions", headers={"Host": f"localhost:{server.port + 1}"}, timeout=10
+        )
+        assert (
+            ok.status_code == 200
+            and other.status_code == 400
+            and f"this service listens on {server.port}" in other.json()["error"]
+        )
     finally:
         server.stop()
 
@@ -696,7 +1023,9 @@ def test_a_wildcard_bind_with_a_token_answers_to_this_machines_addresses(tmp_pat
 
     from factorgraph_cal.service.app import allowed_hosts
 
-    lines = open("/proc/net/fib_trie").read().splitlines()  # the kernel's local IPv4 addresses, independent of the service's ioctl
+    lines = (
+        open("/proc/net/fib_trie").read().splitlines()
+    )  # the kernel's local IPv4 addresses, independent of the service's ioctl
     own = {lines[k - 1].split()[-1] for k, line in enumerate(lines) if line.strip() == "/32 host LOCAL"}
     own = {a for a in own if not ipaddress.ip_address(a).is_loopback}
     names = allowed_hosts("0.0.0.0")
@@ -710,10 +1039,15 @@ def test_a_wildcard_bind_with_a_token_answers_to_this_machines_addresses(tmp_pat
     try:
         addresses = sorted(own)
         for address in addresses:
-            r = httpx.get(server.url + "/sessions", headers={**auth, "Host": f"{address}:{server.port}"}, timeout=10)
+            r = httpx.get(
+                server.url + "/sessions", headers={**auth, "Host": f"{address}:{server.port}"}, timeout=10
+            )
             assert r.status_code == 200, (address, r.text)
         for host in ("evil.example", f"{addresses[0]}:{server.port + 1}"):
-            assert httpx.get(server.url + "/sessions", headers={**auth, "Host": host}, timeout=10).status_code == 400
+            assert (
+                httpx.get(server.url + "/sessions", headers={**auth, "Host": host}, timeout=10).status_code
+                == 400
+            )
     finally:
         server.stop()
 

@@ -1,6 +1,7 @@
 """The service's store across restarts, as users run it: real server processes on loopback, real
 clients. A restart rebuilds exactly what was served; a damaged, foreign or read-only store is refused
 at start in one line; a session is never seen half-built."""
+
 import os
 import sqlite3
 import stat
@@ -45,7 +46,12 @@ def assert_same(after, before):
         a = np.array([c[key] for c in after["cables"]])
         b = np.array([c[key] for c in before["cables"]])
         assert np.abs(a - b).max() < 1e-6, (key, np.abs(a - b).max())
-    np.testing.assert_allclose(np.array(after["covariance"]["matrix"]), np.array(before["covariance"]["matrix"]), rtol=1e-6, atol=1e-16)
+    np.testing.assert_allclose(
+        np.array(after["covariance"]["matrix"]),
+        np.array(before["covariance"]["matrix"]),
+        rtol=1e-6,
+        atol=1e-16,
+    )
     assert after["outliers"] == before["outliers"] and after["state"] == before["state"]
     assert after["warnings"] == before["warnings"] and after["configurations"] == before["configurations"]
 
@@ -59,7 +65,11 @@ def test_a_restart_rebuilds_exactly_what_was_served(tmp_path):
     out as they arrive and the bootstrap is retried, so the path matters, which a batch rebuild
     does not retrace. (At EA = 9e4 N the model does not fit at all: the session keeps collecting
     and says why.)"""
-    mixes = {"all": ROWS, "none": [without_tensions(r) for r in ROWS], "half": ROWS[:22] + [without_tensions(r) for r in ROWS[22:]]}
+    mixes = {
+        "all": ROWS,
+        "none": [without_tensions(r) for r in ROWS],
+        "half": ROWS[:22] + [without_tensions(r) for r in ROWS[22:]],
+    }
     server = Server(tmp_path / "store.sqlite").start()
     before, sids = {}, {}
     try:
@@ -68,13 +78,15 @@ def test_a_restart_rebuilds_exactly_what_was_served(tmp_path):
                 sid = sids[name] = new_session(c)
                 size = 1 + len(name) % 4
                 for k in range(0, 30, size):
-                    post(c, sid, rows[k:min(k + size, 30)])
+                    post(c, sid, rows[k : min(k + size, 30)])
                 estimate(c, sid)  # a checkpoint midway
                 for k in range(30, len(rows), size):
-                    post(c, sid, rows[k:k + size])
+                    post(c, sid, rows[k : k + size])
                 if name != "twin":  # the twin's last rows come after its last estimate
                     before[name] = estimate(c, sid)
-            assert all(b["state"] == "tracking" and len(b["outliers"]) > 3 for b in before.values())  # a path a batch rebuild would not retrace
+            assert all(
+                b["state"] == "tracking" and len(b["outliers"]) > 3 for b in before.values()
+            )  # a path a batch rebuild would not retrace
     finally:
         server.stop()
     server.start()
@@ -89,9 +101,19 @@ def test_a_restart_rebuilds_exactly_what_was_served(tmp_path):
 
 def serve_refused(*dbs):
     """`serve` on each store at once (real processes): {db: (exit code, stdout, stderr)}."""
-    procs = {db: subprocess.Popen([sys.executable, "-m", "factorgraph_cal.cli", "serve", "--port", "0", "--db", str(db)],
-                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for db in dbs}
-    return {db: (p.returncode, *p.communicate(timeout=120)) if p.wait(120) is not None else None for db, p in procs.items()}
+    procs = {
+        db: subprocess.Popen(
+            [sys.executable, "-m", "factorgraph_cal.cli", "serve", "--port", "0", "--db", str(db)],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for db in dbs
+    }
+    return {
+        db: (p.returncode, *p.communicate(timeout=120)) if p.wait(120) is not None else None
+        for db, p in procs.items()
+    }
 
 
 def written_store(path, rows=ROWS):
@@ -126,14 +148,22 @@ def test_a_damaged_or_foreign_store_is_refused_at_start_in_one_line(tmp_path):
     con.close()
     renamed = tmp_path / "columns.sqlite"
     con = sqlite3.connect(renamed)
-    con.executescript("CREATE TABLE sessions (id TEXT, robot TEXT); CREATE TABLE configurations (session TEXT, row TEXT);")
+    con.executescript(
+        "CREATE TABLE sessions (id TEXT, robot TEXT); CREATE TABLE configurations (session TEXT, row TEXT);"
+    )
     con.close()
     before = {db: db.read_bytes() for db in (middle, page2, foreign, renamed)}
-    expected = {middle: "the store is damaged", page2: "the store is damaged", foreign: "an SQLite file of another program (its tables: users)",
-                renamed: "its table configurations has the columns session, row, not the service's"}
+    expected = {
+        middle: "the store is damaged",
+        page2: "the store is damaged",
+        foreign: "an SQLite file of another program (its tables: users)",
+        renamed: "its table configurations has the columns session, row, not the service's",
+    }
     for db, (code, out, err) in serve_refused(*expected).items():
         assert code == 2 and out == "" and len(err.strip().splitlines()) == 1, (db, code, out, err)
-        assert err.startswith(f"error: {db}: cannot be used as the service's store: ") and expected[db] in err, err
+        assert (
+            err.startswith(f"error: {db}: cannot be used as the service's store: ") and expected[db] in err
+        ), err
         if "damaged" in expected[db]:
             assert "factorgraph-cal backup" in err and "move it aside" in err, err
         assert db.read_bytes() == before[db] and not db.with_name(db.name + "-wal").exists()
@@ -147,7 +177,10 @@ def read_only(path):
         return lambda: os.chmod(path, 0o700 if path.is_dir() else 0o600)
     if subprocess.run(["chattr", "+i", str(path)], capture_output=True).returncode != 0:
         pytest.skip("root, and no immutable attribute on this file system")
-    return lambda: (subprocess.run(["chattr", "-i", str(path)], check=True), os.chmod(path, 0o700 if path.is_dir() else 0o600))
+    return lambda: (
+        subprocess.run(["chattr", "-i", str(path)], check=True),
+        os.chmod(path, 0o700 if path.is_dir() else 0o600),
+    )
 
 
 def test_a_read_only_store_or_folder_is_refused_at_start(tmp_path):
@@ -159,10 +192,16 @@ def test_a_read_only_store_or_folder_is_refused_at_start(tmp_path):
     locked = written_store(tmp_path / "locked" / "store.sqlite")
     undo = [read_only(ro), read_only(tmp_path / "locked")]
     try:
-        expected = {ro: "the file is read-only", locked: f"its folder {tmp_path / 'locked'} cannot be written"}
+        expected = {
+            ro: "the file is read-only",
+            locked: f"its folder {tmp_path / 'locked'} cannot be written",
+        }
         for db, (code, out, err) in serve_refused(*expected).items():
             assert code == 2 and out == "" and len(err.strip().splitlines()) == 1, (db, code, out, err)
-            assert err.startswith(f"error: {db}: cannot be used as the service's store: ") and expected[db] in err, err
+            assert (
+                err.startswith(f"error: {db}: cannot be used as the service's store: ")
+                and expected[db] in err
+            ), err
     finally:
         for u in undo:
             u()
@@ -215,7 +254,10 @@ def test_a_degraded_session_says_why_in_the_list(tmp_path):
             listed = {s["id"]: s for s in c.get("/sessions").json()}
     finally:
         server.stop()
-    assert listed["broken"]["state"] == "degraded" and "stored robot cannot be used" in listed["broken"]["reason"]
+    assert (
+        listed["broken"]["state"] == "degraded"
+        and "stored robot cannot be used" in listed["broken"]["reason"]
+    )
     assert listed[sid]["state"] == est["state"]
     if est["state"] == "degraded":
         assert listed[sid]["reason"] == est["warnings"][-1] and "outlier" in listed[sid]["reason"]
@@ -241,9 +283,16 @@ def test_rows_that_cannot_be_read_leave_the_session_degraded_and_the_store_unwri
     with TestClient(service.application(app), base_url="http://127.0.0.1") as c:
         est = estimate(c, "s1")
         assert est["state"] == "degraded" and est["configurations"] == 44 and est["cables"] is None
-        assert "its 44 stored configurations cannot be read" in est["warnings"][0] and "malformed" in est["warnings"][0]
+        assert (
+            "its 44 stored configurations cannot be read" in est["warnings"][0]
+            and "malformed" in est["warnings"][0]
+        )
         listed = c.get("/sessions").json()
-        assert listed[0]["state"] == "degraded" and "malformed" in listed[0]["reason"] and listed[0]["configurations"] == 44
+        assert (
+            listed[0]["state"] == "degraded"
+            and "malformed" in listed[0]["reason"]
+            and listed[0]["configurations"] == 44
+        )
         refused = c.post("/sessions/s1/configurations", json={"configurations": ROWS[:1]})
         assert refused.status_code == 409 and "cannot be read" in refused.json()["error"]
         new = c.post("/sessions", json={"robot": ROBOT_TEXT})
@@ -253,7 +302,13 @@ def test_rows_that_cannot_be_read_leave_the_session_degraded_and_the_store_unwri
 
 
 def cli(*args, **kw):
-    return subprocess.run([sys.executable, "-m", "factorgraph_cal.cli", *map(str, args)], capture_output=True, text=True, timeout=120, **kw)
+    return subprocess.run(
+        [sys.executable, "-m", "factorgraph_cal.cli", *map(str, args)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        **kw,
+    )
 
 
 def test_a_backup_of_a_live_wal_store_opens_with_every_session(tmp_path):
@@ -271,11 +326,22 @@ def test_a_backup_of_a_live_wal_store_opens_with_every_session(tmp_path):
             assert (tmp_path / "live.sqlite-wal").stat().st_size > 0
             plain = tmp_path / "plain-copy.sqlite"
             plain.write_bytes(db.read_bytes())
-            tables = sqlite3.connect(plain).execute("SELECT name FROM sqlite_master WHERE type = 'table'").fetchall()
-            in_plain = sqlite3.connect(plain).execute("SELECT COUNT(*) FROM configurations").fetchone()[0] if ("configurations",) in tables else 0
+            tables = (
+                sqlite3.connect(plain)
+                .execute("SELECT name FROM sqlite_master WHERE type = 'table'")
+                .fetchall()
+            )
+            in_plain = (
+                sqlite3.connect(plain).execute("SELECT COUNT(*) FROM configurations").fetchone()[0]
+                if ("configurations",) in tables
+                else 0
+            )
             run = cli("backup", db, tmp_path / "copy.sqlite")
             assert run.returncode == 0 and run.stderr == "", run.stderr
-            assert run.stdout.strip() == f"{tmp_path / 'copy.sqlite'}: 3 sessions, 96 configurations (a consistent copy of {db})"
+            assert (
+                run.stdout.strip()
+                == f"{tmp_path / 'copy.sqlite'}: 3 sessions, 96 configurations (a consistent copy of {db})"
+            )
     finally:
         server.stop()
     copy = tmp_path / "copy.sqlite"
@@ -285,26 +351,45 @@ def test_a_backup_of_a_live_wal_store_opens_with_every_session(tmp_path):
     restored = Server(copy).start()
     try:
         with httpx.Client(base_url=restored.url, timeout=120) as c:
-            assert {s["id"]: s["configurations"] for s in c.get("/sessions").json()} == dict(zip(sids, (20, 32, 44)))
+            assert {s["id"]: s["configurations"] for s in c.get("/sessions").json()} == dict(
+                zip(sids, (20, 32, 44))
+            )
             assert_same(estimate(c, sids[2]), served)
     finally:
         restored.stop()
     missing = cli("backup", tmp_path / "nothing.sqlite", tmp_path / "out.sqlite")
-    assert missing.returncode == 2 and missing.stderr.strip() == f"error: {tmp_path / 'nothing.sqlite'}: cannot be used as the service's store: no such file"
+    assert (
+        missing.returncode == 2
+        and missing.stderr.strip()
+        == f"error: {tmp_path / 'nothing.sqlite'}: cannot be used as the service's store: no such file"
+    )
     folder = cli("backup", copy, tmp_path)
-    assert folder.returncode == 2 and len(folder.stderr.strip().splitlines()) == 1 and "it is a folder" in folder.stderr
+    assert (
+        folder.returncode == 2
+        and len(folder.stderr.strip().splitlines()) == 1
+        and "it is a folder" in folder.stderr
+    )
 
 
 def test_the_data_directory_is_created_owner_only_whatever_the_umask(tmp_path):
     """`serve` with its default store under umask 000: the folders it creates are 0700, the store 0600."""
     data = tmp_path / "xdg"
-    proc = subprocess.Popen([sys.executable, "-m", "factorgraph_cal.cli", "serve", "--port", "0"], env={**os.environ, "XDG_DATA_HOME": str(data)},
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, preexec_fn=lambda: os.umask(0))
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "factorgraph_cal.cli", "serve", "--port", "0"],
+        env={**os.environ, "XDG_DATA_HOME": str(data)},
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        preexec_fn=lambda: os.umask(0),
+    )
     try:
         first = proc.stdout.readline()  # the banner, printed once the store is open
         store = data / "factorgraph-cal" / "service.sqlite"
         assert str(store) in first, first
-        assert stat.S_IMODE(os.stat(data).st_mode) == 0o700 and stat.S_IMODE(os.stat(store.parent).st_mode) == 0o700
+        assert (
+            stat.S_IMODE(os.stat(data).st_mode) == 0o700
+            and stat.S_IMODE(os.stat(store.parent).st_mode) == 0o700
+        )
         assert stat.S_IMODE(os.stat(store).st_mode) == 0o600
     finally:
         proc.terminate()
@@ -352,9 +437,11 @@ def test_a_model_that_does_not_fit_keeps_collecting_and_says_why_once(tmp_path):
     server = Server(tmp_path / "store.sqlite").start()
     try:
         with httpx.Client(base_url=server.url, timeout=300) as c:
-            sid = new_session(c, ROBOT_TEXT.replace("tension_max = 300.0", "tension_max = 300.0\nstiffness = 9.0e4"))
+            sid = new_session(
+                c, ROBOT_TEXT.replace("tension_max = 300.0", "tension_max = 300.0\nstiffness = 9.0e4")
+            )
             for k in range(0, len(ROWS), 4):
-                post(c, sid, ROWS[k:k + 4])
+                post(c, sid, ROWS[k : k + 4])
             e = estimate(c, sid)
     finally:
         server.stop()

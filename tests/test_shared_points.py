@@ -2,6 +2,7 @@
 cables pull on (NIST's RoboCrane, the octahedral crane: 3 anchors and 3 attachments, each shared by
 2 of its 6 cables). A shared point is one variable: declared in the robot file (anchor_of /
 attachment_of) or found on CASPR import, calibrated once with its covariance, and listed once."""
+
 import json
 import time
 from dataclasses import replace
@@ -47,7 +48,14 @@ def _point(radius, degrees, z):
 
 
 def octahedral_toml(shared_keys=True, omit_shared=False) -> str:
-    lines = ['name = "octahedral"', "platform_mass = 20.0", "tension_min = 5.0", "tension_max = 2000.0", "home = [0.0, 0.0, 1.5]", ""]
+    lines = [
+        'name = "octahedral"',
+        "platform_mass = 20.0",
+        "tension_min = 5.0",
+        "tension_max = 2000.0",
+        "home = [0.0, 0.0, 1.5]",
+        "",
+    ]
     for k, (a, b) in enumerate(CABLES, 1):
         lines.append("[[cables]]")
         if not (omit_shared and k in ANCHOR_OF):
@@ -60,8 +68,15 @@ def octahedral_toml(shared_keys=True, omit_shared=False) -> str:
         if shared_keys and k in ATTACHMENT_OF:
             lines.append(f"attachment_of = {ATTACHMENT_OF[k]}")
         lines.append("")
-    lines += ["[uncertainty]", "anchor = 0.02", "attachment = 0.0001", "offset = 0.1", "cable_length = 0.0001",
-              "tracker_position = 0.00005", "tracker_rotation = 0.00015"]
+    lines += [
+        "[uncertainty]",
+        "anchor = 0.02",
+        "attachment = 0.0001",
+        "offset = 0.1",
+        "cable_length = 0.0001",
+        "tracker_position = 0.00005",
+        "tracker_rotation = 0.00015",
+    ]
     return "\n".join(lines) + "\n"
 
 
@@ -94,12 +109,19 @@ def pooled_nees(results_and_truths, scale=1.0) -> tuple[float, float, float]:
 
 # ---------------------------------------------------------------- the robot file
 
+
 def test_the_robot_file_declares_shared_points(octahedral):
     """anchor_of / attachment_of (1-based) make the sharing; a shared point's coordinates may be left
     out (taken from its owner) or stated equal; the file round-trips."""
     r = octahedral
-    assert r.shared_of("anchors").tolist() == [0, 0, 2, 2, 4, 4] and r.distinct("anchors").tolist() == [0, 2, 4]
-    assert r.shared_of("attachments").tolist() == [0, 1, 1, 3, 3, 0] and r.distinct("attachments").tolist() == [0, 1, 3]
+    assert r.shared_of("anchors").tolist() == [0, 0, 2, 2, 4, 4] and r.distinct("anchors").tolist() == [
+        0,
+        2,
+        4,
+    ]
+    assert r.shared_of("attachments").tolist() == [0, 1, 1, 3, 3, 0] and r.distinct(
+        "attachments"
+    ).tolist() == [0, 1, 3]
     np.testing.assert_array_equal(r.anchors[1], r.anchors[0])
     omitted = robot_from_toml(octahedral_toml(omit_shared=True), "omitted.toml")
     np.testing.assert_array_equal(omitted.anchors, r.anchors)
@@ -124,8 +146,16 @@ BAD = {  # cable 2's (or 4's) anchor_of line replaced: the one message, naming i
     "itself": (2, "anchor_of = 2", "cable 2 cannot share its anchor with itself"),
     "out of range": (2, "anchor_of = 9", "9 is not a cable of this robot (1 to 6)"),
     "not a number": (2, 'anchor_of = "1"', "'1' is not a cable number (1 to 6)"),
-    "a chain": (4, "anchor_of = 2", "cable 2 shares its anchor with cable 1: write anchor_of = 1 (the cable that owns the point)"),
-    "an attachment chain": (6, "attachment_of = 3", "cable 3 shares its attachment with cable 2: write attachment_of = 2 (the cable that owns the point)"),
+    "a chain": (
+        4,
+        "anchor_of = 2",
+        "cable 2 shares its anchor with cable 1: write anchor_of = 1 (the cable that owns the point)",
+    ),
+    "an attachment chain": (
+        6,
+        "attachment_of = 3",
+        "cable 3 shares its attachment with cable 2: write attachment_of = 2 (the cable that owns the point)",
+    ),
 }
 
 
@@ -134,7 +164,9 @@ def test_bad_sharing_is_refused_naming_the_line(case):
     cable, line, message = BAD[case]
     key = line.split(" =")[0]
     text = octahedral_toml().split("[[cables]]")
-    text[cable] = text[cable].replace(f"{key} = {(ANCHOR_OF if key == 'anchor_of' else ATTACHMENT_OF)[cable]}", line)
+    text[cable] = text[cable].replace(
+        f"{key} = {(ANCHOR_OF if key == 'anchor_of' else ATTACHMENT_OF)[cable]}", line
+    )
     text = "[[cables]]".join(text)
     with pytest.raises(InputError) as err:
         robot_from_toml(text, "r.toml")
@@ -149,62 +181,105 @@ def test_a_shared_point_stated_otherwise_is_refused():
     with pytest.raises(InputError) as err:
         robot_from_toml(text, "r.toml")
     number = text.splitlines().index("anchor = [0.0, 2.4, 3.0]") + 1
-    assert str(err.value) == (f"r.toml: line {number}, cable 2, anchor: cable 2's anchor [0.0, 2.4, 3.0] is not cable 1's [0.0, 2.5, 3.0], "
-                              "which anchor_of = 1 says it shares: give the same point or leave 'anchor' out")
+    assert (
+        str(err.value)
+        == f"r.toml: line {number}, cable 2, anchor: cable 2's anchor [0.0, 2.4, 3.0] is not cable 1's [0.0,"
+        " 2.5, 3.0], which anchor_of = 1 says it shares: give the same point or leave 'anchor' out"
+    )
 
 
 def test_coinciding_anchors_without_anchor_of_say_how_to_share():
     with pytest.raises(InputError) as err:
         robot_from_toml(octahedral_toml(shared_keys=False), "r.toml")
     first = str(err.value).splitlines()[0]
-    assert first == "r.toml: line 13, cable 2, anchor: cables 1 and 2 have the same anchor: if they leave from one point, write anchor_of = 1 in cable 2"
+    assert (
+        first
+        == "r.toml: line 13, cable 2, anchor: cables 1 and 2 have the same anchor: if they leave from one"
+        " point, write anchor_of = 1 in cable 2"
+    )
 
 
 # ---------------------------------------------------------------- CASPR
+
 
 def test_caspr_import_of_a_robocrane_shares_the_points_and_says_so(octahedral, tmp_path):
     """A RoboCrane-like CASPR model (cables from common anchors to common attachments) is imported,
     not refused: the coinciding points become shared, in the file and in the command's message."""
     cables = cables_file(tmp_path, octahedral.anchors, octahedral.attachments, name="robocrane_cables.xml")
-    bodies = bodies_file(tmp_path, q_initial="0 0 1.5 0 0 0", limits=' q_min="-0.3 -0.3 1.2 -0.1 -0.1 -0.1" q_max="0.3 0.3 1.8 0.1 0.1 0.1"')
+    bodies = bodies_file(
+        tmp_path,
+        q_initial="0 0 1.5 0 0 0",
+        limits=' q_min="-0.3 -0.3 1.2 -0.1 -0.1 -0.1" q_max="0.3 0.3 1.8 0.1 0.1 0.1"',
+    )
     run = run_cli("import-caspr", cables, "--bodies", bodies, "--out", tmp_path / "robot.toml")
     assert run.returncode == 0, run.stderr
-    assert ("cables 1 and 2 share one anchor (the same point in the CASPR model): one variable, anchor_of = 1 in the robot file"
-            in run.stdout.splitlines())
-    assert "cables 1 and 6 share one attachment (the same point in the CASPR model): one variable, attachment_of = 1 in the robot file" in run.stdout
+    assert (
+        "cables 1 and 2 share one anchor (the same point in the CASPR model): one variable, anchor_of = 1 in"
+        " the robot file" in run.stdout.splitlines()
+    )
+    assert (
+        "cables 1 and 6 share one attachment (the same point in the CASPR model): one variable, attachment_of"
+        " = 1 in the robot file" in run.stdout
+    )
     robot = load_robot(tmp_path / "robot.toml")
     assert robot.sharing == octahedral.sharing
     messages = []
     import_caspr(cables, tmp_path / "again.toml", bodies, messages=messages)
     assert len(messages) == 6
-    exported, _ = export_caspr(robot, tmp_path / "out")  # every cable's own point written: read back shared again
+    exported, _ = export_caspr(
+        robot, tmp_path / "out"
+    )  # every cable's own point written: read back shared again
     assert load_robot(import_caspr(exported, tmp_path / "back.toml")).sharing == octahedral.sharing
 
 
 def test_calibrate_on_the_command_line(tmp_path):
     """simulate, calibrate and the summary on a robot file with shared points, as a user runs them."""
     (tmp_path / "octahedral.toml").write_text(octahedral_toml())
-    run = run_cli("simulate", tmp_path / "octahedral.toml", "--out", tmp_path / "sim", "--configs", 30, "--outliers", 0)
+    run = run_cli(
+        "simulate", tmp_path / "octahedral.toml", "--out", tmp_path / "sim", "--configs", 30, "--outliers", 0
+    )
     assert run.returncode == 0, run.stderr
-    run = run_cli("calibrate", tmp_path / "sim" / "robot.toml", tmp_path / "sim" / "measurements.csv", "--out", tmp_path / "out",
-                  "--robust", "none")
+    run = run_cli(
+        "calibrate",
+        tmp_path / "sim" / "robot.toml",
+        tmp_path / "sim" / "measurements.csv",
+        "--out",
+        tmp_path / "out",
+        "--robust",
+        "none",
+    )
     assert run.returncode == 0, run.stderr
     rows = [line.split() for line in run.stdout.splitlines() if line.strip().startswith(("1 ", "2 ", "6 "))]
-    assert [r[0] for r in rows] == ["1", "2", "6"] and rows[1][1:7] == rows[0][1:7]  # cable 2's anchor and σ: cable 1's
+    assert [r[0] for r in rows] == ["1", "2", "6"] and rows[1][1:7] == rows[0][
+        1:7
+    ]  # cable 2's anchor and σ: cable 1's
     assert run.stdout.count("one point)") == 3 and "(= a5: one point)" in run.stdout
-    assert load_robot(tmp_path / "out" / "robot.toml").sharing == robot_from_toml(octahedral_toml(), "o.toml").sharing
+    assert (
+        load_robot(tmp_path / "out" / "robot.toml").sharing
+        == robot_from_toml(octahedral_toml(), "o.toml").sharing
+    )
 
 
 # ---------------------------------------------------------------- FK, calibration
 
+
 def test_fk_on_shared_points(octahedral):
     data = simulate(octahedral, configs=20, validation=0, outliers=0, seed=2)
     truth = data.true_robot
-    assert (truth.anchors[1] == truth.anchors[0]).all() and (truth.attachments[5] == truth.attachments[0]).all()
-    rho = unwound_lengths(truth, data.true_positions, data.true_rotations)  # exact lengths: FK from home recovers the poses
+    assert (truth.anchors[1] == truth.anchors[0]).all() and (
+        truth.attachments[5] == truth.attachments[0]
+    ).all()
+    rho = unwound_lengths(
+        truth, data.true_positions, data.true_rotations
+    )  # exact lengths: FK from home recovers the poses
     fk = forward_kinematics(truth, rho)
-    assert np.abs(fk.positions - data.true_positions).max() < 1e-9 and np.abs(fk.rotations - data.true_rotations).max() < 1e-9
-    noisy = forward_kinematics(truth, data.measurements.rho)  # σ_ρ 0.1 mm, 6 cables: no redundancy, the pose takes the noise
+    assert (
+        np.abs(fk.positions - data.true_positions).max() < 1e-9
+        and np.abs(fk.rotations - data.true_rotations).max() < 1e-9
+    )
+    noisy = forward_kinematics(
+        truth, data.measurements.rho
+    )  # σ_ρ 0.1 mm, 6 cables: no redundancy, the pose takes the noise
     assert np.abs(noisy.positions - data.true_positions).max() < 0.01
 
 
@@ -215,7 +290,12 @@ def odr_runs(octahedral):
     for seed in range(5):
         data = simulate(octahedral, configs=30, validation=5, outliers=0, seed=seed)
         shared = calibrate(data.nominal_robot, data.measurements, method="odr", robust="none")
-        independent = calibrate(replace(data.nominal_robot, anchor_of=None, attachment_of=None), data.measurements, method="odr", robust="none")
+        independent = calibrate(
+            replace(data.nominal_robot, anchor_of=None, attachment_of=None),
+            data.measurements,
+            method="odr",
+            robust="none",
+        )
         out.append((shared, data.true_robot, independent, data))
     return out
 
@@ -240,7 +320,10 @@ def test_two_independent_anchors_are_less_certain(odr_runs):
         for i in (0, 2, 4):
             for c in "xyz":
                 one = shared.sigma(f"a{i + 1}.{c}")
-                assert independent.sigma(f"a{i + 1}.{c}") > 1.2 * one and independent.sigma(f"a{i + 2}.{c}") > 1.2 * one
+                assert (
+                    independent.sigma(f"a{i + 1}.{c}") > 1.2 * one
+                    and independent.sigma(f"a{i + 2}.{c}") > 1.2 * one
+                )
 
 
 def test_results_json_holds_the_shared_anchor_once(odr_runs, tmp_path):
@@ -260,11 +343,16 @@ def test_results_json_holds_the_shared_anchor_once(odr_runs, tmp_path):
     labels = [r[0] for r in rows]
     assert "a1.x = a2.x" in labels and not any(label.startswith("a2.") for label in labels)
     assert "a5.z = a6.z" in labels
-    del doc["cables"][1]["anchor_of"]  # cable 2 then claims its own anchor, which the covariance does not name
+    del doc["cables"][1][
+        "anchor_of"
+    ]  # cable 2 then claims its own anchor, which the covariance does not name
     (tmp_path / "results.json").write_text(json.dumps(doc))
     with pytest.raises(InputError) as err:
         load_results(tmp_path)
-    assert str(err.value).endswith("key covariance.names: anchors of cables 1, 3, 5, but cables has its own anchor at 1, 2, 3, 5 (anchor_of)")
+    assert str(err.value).endswith(
+        "key covariance.names: anchors of cables 1, 3, 5, but cables has its own anchor at 1, 2, 3, 5"
+        " (anchor_of)"
+    )
 
 
 def test_the_report_lists_shared_anchors_once(odr_runs, tmp_path):
@@ -301,6 +389,7 @@ def test_a_session_matches_batch_with_shared_points(odr_runs):
 
 # ---------------------------------------------------------------- self-calibration, plan
 
+
 def test_self_calibration_of_six_cables_is_refused(octahedral):
     data = simulate(octahedral, configs=20, validation=0, outliers=0, seed=0, tracker=False)
     with pytest.raises(Exception, match="self-calibration needs at least 7 cables, this robot has 6"):
@@ -315,8 +404,12 @@ def test_self_calibration_with_shared_anchors(method):
     pairs = []
     for seed in range(3):
         data = simulate(robot, configs=60, validation=0, outliers=0, seed=seed, tracker=False)
-        result = calibrate(data.nominal_robot, data.measurements, method=method, self_calibration=True, robust="none")
-        assert [n for n in result.names if n.startswith("a")] == [f"a{i}.{c}" for i in (1, 3, 5, 7) for c in "xyz"]
+        result = calibrate(
+            data.nominal_robot, data.measurements, method=method, self_calibration=True, robust="none"
+        )
+        assert [n for n in result.names if n.startswith("a")] == [
+            f"a{i}.{c}" for i in (1, 3, 5, 7) for c in "xyz"
+        ]
         assert all(n.split(".")[0] in ("a1", "a3", "a5", "a7") for n in result.estimate.gauge or [])
         pairs.append((result, data.true_robot))
     nees, low, high = pooled_nees(pairs)
@@ -333,8 +426,11 @@ def test_plan_predicts_what_calibrate_reports_with_shared_points(octahedral):
     result = calibrate(nominal, meas, method="odr", robust="none")
     assert plan.names == result.names and len(plan.names) == 15
     np.testing.assert_allclose(result.sigmas, plan.sigma[-1], rtol=0.02)
-    at_solution = predicted_covariance(replace(design_problem(nominal, "odr", False), robot=result.robot),
-                                       result.poses.positions, result.poses.rotations)
+    at_solution = predicted_covariance(
+        replace(design_problem(nominal, "odr", False), robot=result.robot),
+        result.poses.positions,
+        result.poses.rotations,
+    )
     np.testing.assert_allclose(result.sigmas, np.sqrt(np.diag(at_solution)), rtol=1e-4)
 
 
@@ -353,9 +449,16 @@ def test_a_served_session_with_shared_points_matches_batch_across_a_restart(tmp_
     (tmp_path / "sim").mkdir()
     data.write(tmp_path / "sim")
     nominal_text = (tmp_path / "sim" / "robot.toml").read_text()
-    rows = pd.read_csv(tmp_path / "sim" / "measurements.csv", dtype=str, keep_default_na=False).to_dict(orient="records")
+    rows = pd.read_csv(tmp_path / "sim" / "measurements.csv", dtype=str, keep_default_na=False).to_dict(
+        orient="records"
+    )
     nominal = load_robot(tmp_path / "sim" / "robot.toml")
-    batch = calibrate(nominal, load_measurements(tmp_path / "sim" / "measurements.csv", nominal), method="odr", robust="none")
+    batch = calibrate(
+        nominal,
+        load_measurements(tmp_path / "sim" / "measurements.csv", nominal),
+        method="odr",
+        robust="none",
+    )
     server = Server(tmp_path / "store.sqlite").start()
     try:
         with httpx.Client(base_url=server.url, timeout=120) as c:
@@ -378,6 +481,8 @@ def test_a_served_session_with_shared_points_matches_batch_across_a_restart(tmp_
                 if after.get("configurations") == 30 and after.get("state") == "tracking":
                     break
                 time.sleep(0.05)
-            np.testing.assert_allclose(np.array([cable["anchor"] for cable in after["cables"]]), anchors, atol=1e-9)
+            np.testing.assert_allclose(
+                np.array([cable["anchor"] for cable in after["cables"]]), anchors, atol=1e-9
+            )
     finally:
         server.stop()

@@ -10,7 +10,20 @@ from factorgraph_cal.model.robot import is_wrench_feasible, unwound_lengths
 
 
 def test_simulate_load_round_trip(tmp_path):
-    run = run_cli("simulate", REELAX8, "--out", tmp_path, "--configs", 20, "--validation", 5, "--outliers", 2, "--seed", 3)
+    run = run_cli(
+        "simulate",
+        REELAX8,
+        "--out",
+        tmp_path,
+        "--configs",
+        20,
+        "--validation",
+        5,
+        "--outliers",
+        2,
+        "--seed",
+        3,
+    )
     assert run.returncode == 0, run.stderr
     nominal = load_robot(tmp_path / "robot.toml")
     meas = load_measurements(tmp_path / "measurements.csv", nominal)
@@ -35,17 +48,52 @@ def test_simulate_load_round_trip(tmp_path):
 
 def test_same_seed_same_files(tmp_path):
     for d in ("a", "b"):
-        assert run_cli("simulate", REELAX8, "--out", tmp_path / d, "--configs", 8, "--validation", 2, "--outliers", 1, "--seed", 5).returncode == 0
+        assert (
+            run_cli(
+                "simulate",
+                REELAX8,
+                "--out",
+                tmp_path / d,
+                "--configs",
+                8,
+                "--validation",
+                2,
+                "--outliers",
+                1,
+                "--seed",
+                5,
+            ).returncode
+            == 0
+        )
     for f in ("robot.toml", "measurements.csv", "truth.toml"):
         assert filecmp.cmp(tmp_path / "a" / f, tmp_path / "b" / f, shallow=False)
 
 
 def test_no_tracker_option(tmp_path):
-    assert run_cli("simulate", REELAX8, "--out", tmp_path, "--configs", 5, "--validation", 0, "--outliers", 0, "--no-tracker").returncode == 0
-    assert not load_measurements(tmp_path / "measurements.csv", load_robot(tmp_path / "robot.toml")).has_tracker.any()
+    assert (
+        run_cli(
+            "simulate",
+            REELAX8,
+            "--out",
+            tmp_path,
+            "--configs",
+            5,
+            "--validation",
+            0,
+            "--outliers",
+            0,
+            "--no-tracker",
+        ).returncode
+        == 0
+    )
+    assert not load_measurements(
+        tmp_path / "measurements.csv", load_robot(tmp_path / "robot.toml")
+    ).has_tracker.any()
 
 
-@pytest.mark.parametrize("args,message", [(["--validation", "50"], "--validation 50"), (["--outliers", "40"], "--outliers 40")])
+@pytest.mark.parametrize(
+    "args,message", [(["--validation", "50"], "--validation 50"), (["--outliers", "40"], "--outliers 40")]
+)
 def test_bad_simulate_options(tmp_path, args, message):
     run = run_cli("simulate", REELAX8, "--out", tmp_path, *args)
     assert run.returncode == 2 and message in run.stderr and "Traceback" not in run.stderr

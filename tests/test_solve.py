@@ -1,4 +1,5 @@
 """Calibration against simulated ground truth and the paper's Tables 1 and 2."""
+
 import json
 from dataclasses import replace
 
@@ -42,7 +43,7 @@ def test_bundled_outliers_flagged_exactly(bundled, bundled_results, key):
 
 def test_flagged_cable_is_the_slipped_one(bundled, bundled_results):
     _, _, (_, _, outliers) = bundled
-    flagged = {o.config: o.cables for o in bundled_results[("odr", False)].diagnostics.outliers}
+    flagged = {o.config: o.cables for o in bundled_results["odr", False].diagnostics.outliers}
     for o in outliers:
         assert o["cable"] in flagged[o["config"]]
 
@@ -65,7 +66,10 @@ def test_orienting_error_is_what_the_covariance_predicts(bundled, bundled_result
     predicted = predicted_orienting(result, truth, meas.of_set("validation"))
     low, high = np.percentile(predicted, [2.5, 97.5])
     assert low <= result.validation.displacement_final.orienting.mean() <= high
-    if key == ("chi2", True):  # the paper's 1.9 % is below what nine in ten such estimates reach on these data
+    if key == (
+        "chi2",
+        True,
+    ):  # the paper's 1.9 % is below what nine in ten such estimates reach on these data
         assert np.percentile(predicted, 10) > PAPER[key].orienting[1]
 
 
@@ -73,7 +77,9 @@ def test_orienting_error_is_what_the_covariance_predicts(bundled, bundled_result
 def test_estimates_match_the_truth_within_their_sigma(bundled, bundled_results, key):
     robot, _, (truth, _, _) = bundled
     result = bundled_results[key]
-    true_anchors = in_gauge_frame(truth.anchors, result.estimate.gauge, robot.anchors)  # self-calibration: in the estimate's frame
+    true_anchors = in_gauge_frame(
+        truth.anchors, result.estimate.gauge, robot.anchors
+    )  # self-calibration: in the estimate's frame
     truth_vector = np.concatenate([true_anchors.ravel(), truth.offsets])
     estimate = np.concatenate([result.robot.anchors.ravel(), result.robot.offsets])
     sigma = result.sigmas
@@ -87,18 +93,27 @@ def test_estimates_match_the_truth_within_their_sigma(bundled, bundled_results, 
 
 def test_self_calibration_gauge_is_chosen_and_held(bundled, bundled_results):
     robot, _, _ = bundled
-    result = bundled_results[("wls", True)]
-    assert result.estimate.gauge == ["a1.x", "a1.y", "a1.z", "a2.x", "a2.y", "a3.y"]  # gauge.choose_gauge: the first at half the best conditioning
+    result = bundled_results["wls", True]
+    assert result.estimate.gauge == [
+        "a1.x",
+        "a1.y",
+        "a1.z",
+        "a2.x",
+        "a2.y",
+        "a3.y",
+    ]  # gauge.choose_gauge: the first at half the best conditioning
     assert "a2.y" in result.estimate.gauge_note and "instead" in result.estimate.gauge_note
     for name in result.estimate.gauge:
         i, c = int(name[1]) - 1, "xyz".index(name[-1])
         assert result.robot.anchors[i, c] == pytest.approx(robot.anchors[i, c], abs=1e-8)
         assert result.sigma(name) == 0.0
-    assert bundled_results[("chi2", True)].estimate.gauge is None
+    assert bundled_results["chi2", True].estimate.gauge is None
 
 
 def test_paper_gauge_kept_where_it_is_well_conditioned():
-    anchors = np.array([[0, 0, 0], [4, 0, 0], [0, 3, 0], [4, 3, 0], [0, 0, 3], [4, 0, 3], [0, 3, 3], [4, 3, 3.0]])
+    anchors = np.array(
+        [[0, 0, 0], [4, 0, 0], [0, 3, 0], [4, 3, 0], [0, 0, 3], [4, 0, 3], [0, 3, 3], [4, 3, 3.0]]
+    )
     assert choose_gauge(anchors).held == PAPER_CHOICE
     anchors[1] = [0.0, 0.05, 2.0]  # a2 on a1's post: a2.y, a2.z no longer fix two rotations
     g = choose_gauge(anchors)
@@ -107,19 +122,48 @@ def test_paper_gauge_kept_where_it_is_well_conditioned():
 
 def test_results_files(tmp_path, bundled_results, bundled):
     robot, meas, _ = bundled
-    result = bundled_results[("odr", False)]
+    result = bundled_results["odr", False]
     write_results(result, tmp_path)
     doc = json.loads((tmp_path / "results.json").read_text())
-    for key in ("method", "self_calibration", "scheme", "converged", "iterations", "gauge", "cables", "covariance",
-                "condition_number", "correlated_pairs", "outliers", "residuals", "validation"):
+    for key in (
+        "method",
+        "self_calibration",
+        "scheme",
+        "converged",
+        "iterations",
+        "gauge",
+        "cables",
+        "covariance",
+        "condition_number",
+        "correlated_pairs",
+        "outliers",
+        "residuals",
+        "validation",
+    ):
         assert key in doc
-    assert doc["covariance"]["names"][:3] == ["a1.x", "a1.y", "a1.z"] and doc["covariance"]["names"][24] == "dl1"
+    assert (
+        doc["covariance"]["names"][:3] == ["a1.x", "a1.y", "a1.z"] and doc["covariance"]["names"][24] == "dl1"
+    )
     C = np.array(doc["covariance"]["matrix"])
     assert C.shape == (32, 32) and np.allclose(C, C.T) and (np.linalg.eigvalsh(C) > -1e-15).all()
     cable = doc["cables"][2]
-    assert cable["anchor_sigma"][0] == pytest.approx(np.sqrt(C[6, 6])) and cable["attachment_sigma"] == [0, 0, 0]
-    assert set(doc["residuals"]["identification"]) >= {"initial_mean", "initial_std", "final_mean", "final_std"}
-    assert set(doc["validation"]["positioning_error_pct"]) == {"initial_mean", "initial_max", "final_mean", "final_max"}
+    assert cable["anchor_sigma"][0] == pytest.approx(np.sqrt(C[6, 6])) and cable["attachment_sigma"] == [
+        0,
+        0,
+        0,
+    ]
+    assert set(doc["residuals"]["identification"]) >= {
+        "initial_mean",
+        "initial_std",
+        "final_mean",
+        "final_std",
+    }
+    assert set(doc["validation"]["positioning_error_pct"]) == {
+        "initial_mean",
+        "initial_max",
+        "final_mean",
+        "final_max",
+    }
     again = load_robot(tmp_path / "robot.toml")
     np.testing.assert_allclose(again.anchors, result.robot.anchors)
     poses = (tmp_path / "poses.csv").read_text().splitlines()
@@ -127,8 +171,9 @@ def test_results_files(tmp_path, bundled_results, bundled):
 
 
 def test_offsets_sign_in_covariance(bundled_results):
-    """The graph stores β = −Δl; the reported covariance is Δl's: its correlation with the anchors is not flipped."""
-    result = bundled_results[("odr", False)]
+    """The graph stores β = −Δl; the reported covariance is Δl's:
+    its correlation with the anchors is not flipped."""
+    result = bundled_results["odr", False]
     C = result.covariance.matrix
     i, j = result.names.index("a1.z"), result.names.index("dl1")
     # raising a1.z shortens cable 1 (it runs down from a1): Δl1 must rise with it for the same lengths
@@ -140,9 +185,18 @@ def test_alternating_scheme_is_slower_than_complete_identification():
     """§3.2.2: Algorithm 1 (FK, then identification) lowers the cost but crawls; Algorithm 2 converges."""
     robot = load_robot(ROOT / "data" / "reelax8.toml")
     data = simulate(robot, configs=30, validation=0, outliers=0, seed=11)
-    complete = calibrate(data.nominal_robot, data.measurements, method="chi2", self_calibration=True, robust="none")
-    alternating = calibrate(data.nominal_robot, data.measurements, method="chi2", self_calibration=True, robust="none",
-                            scheme="alternating", max_iterations=30)
+    complete = calibrate(
+        data.nominal_robot, data.measurements, method="chi2", self_calibration=True, robust="none"
+    )
+    alternating = calibrate(
+        data.nominal_robot,
+        data.measurements,
+        method="chi2",
+        self_calibration=True,
+        robust="none",
+        scheme="alternating",
+        max_iterations=30,
+    )
     a, c = alternating.diagnostics.stages[-1], complete.diagnostics.stages[-1]
     assert complete.diagnostics.converged and c.iterations < 30
     assert a.initial_error == pytest.approx(c.initial_error)
@@ -154,7 +208,9 @@ def test_alternating_scheme_is_slower_than_complete_identification():
 def _seven_cable_reelax():
     robot = load_robot(ROOT / "data" / "reelax8.toml")
     keep = slice(0, 7)  # without cable 8: still fully constrained, one redundant cable per configuration
-    return replace(robot, anchors=robot.anchors[keep], attachments=robot.attachments[keep], offsets=robot.offsets[keep])
+    return replace(
+        robot, anchors=robot.anchors[keep], attachments=robot.attachments[keep], offsets=robot.offsets[keep]
+    )
 
 
 @pytest.mark.parametrize("m", [7, 12])
@@ -162,12 +218,20 @@ def test_other_cable_counts_self_calibrate(m):
     """χ² self-calibration reaches the global minimum (χ² consistent with its degrees of freedom)
     and brings anchors and offsets closer to the truth than the nominal values."""
     robot, rotation, workspace = (_seven_cable_reelax(), 10, 0.3) if m == 7 else (ring_robot(m), 15, 0.4)
-    data = simulate(robot, configs=40, validation=0, outliers=0, seed=7, rotation_deg=rotation, workspace=(workspace,) * 3)
-    result = calibrate(data.nominal_robot, data.measurements, method="chi2", self_calibration=True, robust="none")
+    data = simulate(
+        robot, configs=40, validation=0, outliers=0, seed=7, rotation_deg=rotation, workspace=(workspace,) * 3
+    )
+    result = calibrate(
+        data.nominal_robot, data.measurements, method="chi2", self_calibration=True, robust="none"
+    )
     assert result.robot.m == m and result.diagnostics.converged
-    assert chi2.sf(result.diagnostics.chi2, result.diagnostics.dof) > 1e-3 and not any("χ²" in w for w in result.warnings)
-    for estimate, nominal, truth in ((result.robot.anchors, data.nominal_robot.anchors, robot.anchors),
-                                     (result.robot.offsets, data.nominal_robot.offsets, robot.offsets)):
+    assert chi2.sf(result.diagnostics.chi2, result.diagnostics.dof) > 1e-3 and not any(
+        "χ²" in w for w in result.warnings
+    )
+    for estimate, nominal, truth in (
+        (result.robot.anchors, data.nominal_robot.anchors, robot.anchors),
+        (result.robot.offsets, data.nominal_robot.offsets, robot.offsets),
+    ):
         assert np.abs(estimate - truth).max() < np.abs(nominal - truth).max()
 
 
@@ -180,7 +244,13 @@ def test_attachments_estimated_with_large_rotations():
     out = []
     for seed in range(3):
         data = simulate(robot, configs=30, validation=0, outliers=0, seed=seed, rotation_deg=30.0)
-        result = calibrate(data.nominal_robot, data.measurements, method="odr", estimate=("anchors", "offsets", "attachments"), robust="none")
+        result = calibrate(
+            data.nominal_robot,
+            data.measurements,
+            method="odr",
+            estimate=("anchors", "offsets", "attachments"),
+            robust="none",
+        )
         assert result.names[-1] == "b8.z" and result.covariance.matrix.shape == (56, 56)
         out.append(coverage(result, robot))
     assert_covers(out)
@@ -190,15 +260,30 @@ def test_unidentifiable_attachments_named(tmp_path):
     robot = load_robot(ROOT / "data" / "reelax8.toml")
     data = simulate(robot, configs=30, validation=0, outliers=0, seed=3, rotation_deg=0.0)
     with pytest.raises(NotIdentifiable) as err:
-        calibrate(data.nominal_robot, data.measurements, method="odr", estimate=("anchors", "offsets", "attachments"), robust="none")
+        calibrate(
+            data.nominal_robot,
+            data.measurements,
+            method="odr",
+            estimate=("anchors", "offsets", "attachments"),
+            robust="none",
+        )
     text = str(err.value)
     assert "cannot be separated by these configurations" in text and "larger platform rotations" in text
     first = err.value.report.combinations[0]
     names = {n[:2] for n, _ in first}  # one cable's anchor and attachment: a4 and b4
     assert len(names) == 2 and {n[0] for n in names} == {"a", "b"} and len({n[1] for n in names}) == 1
     data.write(tmp_path)
-    run = run_cli("calibrate", tmp_path / "robot.toml", tmp_path / "measurements.csv", "--estimate", "anchors,offsets,attachments",
-                  "--robust", "none", "--out", tmp_path / "out")
+    run = run_cli(
+        "calibrate",
+        tmp_path / "robot.toml",
+        tmp_path / "measurements.csv",
+        "--estimate",
+        "anchors,offsets,attachments",
+        "--robust",
+        "none",
+        "--out",
+        tmp_path / "out",
+    )
     assert run.returncode == 3 and "cannot be separated" in run.stderr and "Traceback" not in run.stderr
 
 
@@ -210,16 +295,26 @@ def test_free_frame_is_explained():
     assert err.value.report.free_frame == 6 and "nothing fixes the frame" in str(err.value)
 
 
-@pytest.mark.parametrize("kwargs,message", [
-    (dict(method="wls", self_calibration=True), "self-calibration needs at least 7 cables, this robot has 6"),
-    (dict(method="odr", self_calibration=True), "odr weighs the tracker poses"),
-    (dict(method="odr", scheme="alternating"), "alternating scheme is Algorithm 1"),
-    (dict(method="odr", estimate=("offsets",)), "--estimate takes"),
-    (dict(method="lsq"), "unknown method 'lsq'"),
-    (dict(method="odr", robust="bisquare"), "unknown robust kernel 'bisquare'"),
-])
+@pytest.mark.parametrize(
+    "kwargs,message",
+    [
+        (
+            dict(method="wls", self_calibration=True),
+            "self-calibration needs at least 7 cables, this robot has 6",
+        ),
+        (dict(method="odr", self_calibration=True), "odr weighs the tracker poses"),
+        (dict(method="odr", scheme="alternating"), "alternating scheme is Algorithm 1"),
+        (dict(method="odr", estimate=("offsets",)), "--estimate takes"),
+        (dict(method="lsq"), "unknown method 'lsq'"),
+        (dict(method="odr", robust="bisquare"), "unknown robust kernel 'bisquare'"),
+    ],
+)
 def test_requests_that_cannot_be_served(kwargs, message):
-    robot = ring_robot(6) if kwargs.get("self_calibration") and kwargs["method"] == "wls" else load_robot(ROOT / "data" / "reelax8.toml")
+    robot = (
+        ring_robot(6)
+        if kwargs.get("self_calibration") and kwargs["method"] == "wls"
+        else load_robot(ROOT / "data" / "reelax8.toml")
+    )
     data = simulate(robot, configs=10, validation=0, outliers=0, seed=1)
     with pytest.raises(ProblemError, match=message.replace("(", r"\(")):
         calibrate(data.nominal_robot, data.measurements, **kwargs)
@@ -233,19 +328,45 @@ def test_wls_calibration_needs_every_tracker_pose(tmp_path):
         row[header.index(c)] = ""
     lines[1] = ",".join(row)
     (tmp_path / "m.csv").write_text("\n".join(lines) + "\n")
-    run = run_cli("calibrate", DATA / "robot.toml", tmp_path / "m.csv", "--method", "wls", "--out", tmp_path / "out")
-    assert run.returncode == 2 and "configuration c001 has none" in run.stderr and "Traceback" not in run.stderr
-    run = run_cli("calibrate", DATA / "robot.toml", tmp_path / "m.csv", "--method", "odr", "--out", tmp_path / "out")
+    run = run_cli(
+        "calibrate", DATA / "robot.toml", tmp_path / "m.csv", "--method", "wls", "--out", tmp_path / "out"
+    )
+    assert (
+        run.returncode == 2 and "configuration c001 has none" in run.stderr and "Traceback" not in run.stderr
+    )
+    run = run_cli(
+        "calibrate", DATA / "robot.toml", tmp_path / "m.csv", "--method", "odr", "--out", tmp_path / "out"
+    )
     assert run.returncode == 0, run.stderr  # odr starts that pose from FK_LS instead
 
 
 def test_cli_calibrate_and_not_converged_exit(tmp_path):
-    run = run_cli("calibrate", DATA / "robot.toml", DATA / "measurements.csv", "--method", "chi2", "--out", tmp_path / "a")
+    run = run_cli(
+        "calibrate",
+        DATA / "robot.toml",
+        DATA / "measurements.csv",
+        "--method",
+        "chi2",
+        "--out",
+        tmp_path / "a",
+    )
     assert run.returncode == 0, run.stderr
     planted = ", ".join(sorted(o["config"] for o in load_truth(DATA / "truth.toml")[2]))
     assert f"outliers removed: {planted}" in run.stdout and "validation residual" in run.stdout
-    run = run_cli("calibrate", DATA / "robot.toml", DATA / "measurements.csv", "--self", "--method", "wls", "--robust", "none",
-                  "--max-iterations", "2", "--out", tmp_path / "b")
+    run = run_cli(
+        "calibrate",
+        DATA / "robot.toml",
+        DATA / "measurements.csv",
+        "--self",
+        "--method",
+        "wls",
+        "--robust",
+        "none",
+        "--max-iterations",
+        "2",
+        "--out",
+        tmp_path / "b",
+    )
     assert run.returncode == 4 and "did not converge" in run.stderr
     assert json.loads((tmp_path / "b" / "results.json").read_text())["converged"] is False
 
@@ -281,7 +402,10 @@ def test_screening_breakdown_from_fk_ls_is_left_by_the_level_start():
     robot = replace(robot, uncertainty=replace(robot.uncertainty, anchor=0.005))
     data = simulate(robot, seed=11)
     result = calibrate(data.nominal_robot, data.measurements, method="wls", self_calibration=True)
-    assert any(s.name.startswith("level start") or "consensus of subsets" in s.name for s in result.diagnostics.stages)
+    assert any(
+        s.name.startswith("level start") or "consensus of subsets" in s.name
+        for s in result.diagnostics.stages
+    )
     assert sorted(o.config for o in result.diagnostics.outliers) == sorted(o["config"] for o in data.outliers)
     assert chi2.sf(result.diagnostics.chi2, result.diagnostics.dof) > 1e-3 and result.diagnostics.converged
     assert not any("broke down" in w for w in result.warnings)

@@ -1,5 +1,6 @@
 """The tracker-target factors: residuals against their definitions and Jacobians against central
 differences through Values.retract."""
+
 import gtsam
 import numpy as np
 import pytest
@@ -25,6 +26,7 @@ def check_jacobians(factor, values, h=1e-6):
     cols = []
     for key in factor.keys():
         for j in range(dim(key)):
+
             def moved(s):
                 delta = gtsam.VectorValues()
                 for k in factor.keys():
@@ -33,6 +35,7 @@ def check_jacobians(factor, values, h=1e-6):
                         d[j] = s
                     delta.insert(k, d)
                 return values.retract(delta)
+
             cols.append((factor.whitenedError(moved(h)) - factor.whitenedError(moved(-h))) / (2 * h))
     np.testing.assert_allclose(analytic, np.column_stack(cols), atol=1e-6 * max(1.0, np.abs(analytic).max()))
 
@@ -64,7 +67,9 @@ def test_estimated_targets(seed):
         v.insert(k, pj)
     m = np.array([T.transformFrom(pj) for pj in p]) + rng.normal(0, 1e-3, (3, 3))
     f = estimated_targets_factor(X, TARGETS, m, 5e-4)
-    np.testing.assert_allclose(f.unwhitenedError(v), (np.array([T.transformFrom(pj) for pj in p]) - m).ravel(), atol=1e-12)
+    np.testing.assert_allclose(
+        f.unwhitenedError(v), (np.array([T.transformFrom(pj) for pj in p]) - m).ravel(), atol=1e-12
+    )
     check_jacobians(f, v)
     check_jacobians(estimated_targets_factor(X, TARGETS[:1], m[:1], 5e-4), v)  # one target seen
 

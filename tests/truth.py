@@ -7,6 +7,7 @@ independent, the sum of the seeds' NEES is χ² with the sum of their dimensions
 between that law's ALPHA/2 and 1 − ALPHA/2 quantiles. Too small a σ fails the upper bound, too
 large a σ the lower one; each check also shows it has the power to reject the same estimates with
 their covariance ×4 (INFLATED) or ÷4, so a pass is not for want of data."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -74,8 +75,11 @@ def nees_consistent(coverages) -> bool:
 def describe(coverages) -> str:
     nees, dof, lo, hi = pooled(coverages)
     inside = np.mean([c.inside for c in coverages])
-    return (f"pooled NEES {nees:.1f} for {dof} dof ({nees / dof:.3f} per dim), accepted in [{lo:.1f}, {hi:.1f}] "
-            f"(α = {ALPHA}); {100 * inside:.1f} % inside 3σ; per seed {[round(c.nees / c.dim, 3) for c in coverages]}")
+    return (
+        f"pooled NEES {nees:.1f} for {dof} dof ({nees / dof:.3f} per dim), accepted in [{lo:.1f}, {hi:.1f}]"
+        f" (α = {ALPHA}); {100 * inside:.1f} % inside 3σ; per seed"
+        f" {[round(c.nees / c.dim, 3) for c in coverages]}"
+    )
 
 
 def inflated(coverages, factor: float = INFLATED) -> list[Coverage]:
@@ -96,7 +100,9 @@ def assert_inflated_fails(coverages, factor: float = INFLATED) -> None:
     """The pooled check rejects the estimates with their covariance ×``factor`` and ÷``factor``
     (else the seeds hold too few dof for it to judge σ: pool more seeds)."""
     for f in (factor, 1 / factor):
-        assert not nees_consistent(inflated(coverages, f)), f"covariance ×{f:g} not rejected: {describe(inflated(coverages, f))}"
+        assert not nees_consistent(inflated(coverages, f)), (
+            f"covariance ×{f:g} not rejected: {describe(inflated(coverages, f))}"
+        )
 
 
 def assert_does_not_cover(coverages) -> None:

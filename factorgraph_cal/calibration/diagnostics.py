@@ -2,6 +2,7 @@
 configuration the robust screening rejects (Outlier). pipeline.py makes them (and re-exports them);
 results.json holds them, and its typed loader (results.load_results) reads them back without GTSAM.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass

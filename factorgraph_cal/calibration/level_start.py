@@ -24,6 +24,7 @@ screening left the rotations free, and reach it on 10 and 9 with the platforms h
 during the screening (SCREEN_ROTATION_SIGMA).
 Only a solution that fails the χ² test is restarted: the default path is unchanged otherwise.
 """
+
 from __future__ import annotations
 
 from dataclasses import replace
@@ -66,11 +67,17 @@ def level_priors(values: gtsam.Values, n: int, sigma: float) -> list:
     """One prior per pose pose_key(0 … n−1): its rotation at identity (level in the base frame) with σ
     ``sigma`` (rad), its translation free (σ FREE, at its value in ``values``)."""
     noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([sigma] * 3 + [FREE] * 3))
-    return [gtsam.PriorFactorPose3(pose_key(k), gtsam.Pose3(gtsam.Rot3(), values.atPose3(pose_key(k)).translation()), noise)
-            for k in range(n)]
+    return [
+        gtsam.PriorFactorPose3(
+            pose_key(k), gtsam.Pose3(gtsam.Rot3(), values.atPose3(pose_key(k)).translation()), noise
+        )
+        for k in range(n)
+    ]
 
 
-def level_start(problem: Problem, start: gtsam.Values, max_iterations: int, stages: list, kernel: str = "huber") -> gtsam.Values:
+def level_start(
+    problem: Problem, start: gtsam.Values, max_iterations: int, stages: list, kernel: str = "huber"
+) -> gtsam.Values:
     """The self-calibration of ``problem`` with χ² priors on the parameters (no gauge), every pose's
     rotation held at identity with σ LEVEL_ROTATION_SIGMA and the cable factors in ``kernel``,
     solved by LM from the parameters and positions of ``start`` with level rotations. A position of
@@ -90,14 +97,29 @@ def level_start(problem: Problem, start: gtsam.Values, max_iterations: int, stag
     cg = build_graph(levelled, values, kernel)
     for f in level_priors(values, len(problem.measurements), LEVEL_ROTATION_SIGMA):
         cg.graph.add(f)
-    run = levenberg_marquardt(cg.graph, values, max_iterations, backend=backend_for(levelled),
-                              batch=pulley_batch(levelled, cg), frame=frame_step(levelled, cg))
+    run = levenberg_marquardt(
+        cg.graph,
+        values,
+        max_iterations,
+        backend=backend_for(levelled),
+        batch=pulley_batch(levelled, cg),
+        frame=frame_step(levelled, cg),
+    )
     stages.append(lm_stage(f"level start ({kernel}, χ² priors, platform held level)", run))
     return run.values
 
 
-def fit_self_calibration(problem: Problem, start: gtsam.Values, robust: str, scheme: str, max_iterations: int,
-                         stages: list, warnings: list, graph=None, screen_rotation_sigma: float | None = SCREEN_ROTATION_SIGMA) -> Fit:
+def fit_self_calibration(
+    problem: Problem,
+    start: gtsam.Values,
+    robust: str,
+    scheme: str,
+    max_iterations: int,
+    stages: list,
+    warnings: list,
+    graph=None,
+    screen_rotation_sigma: float | None = SCREEN_ROTATION_SIGMA,
+) -> Fit:
     """pipeline.fit from ``start``; for a self-calibration by complete identification whose solution
     fails the χ² test, fit again from the level start with each of LEVEL_KERNELS in turn (its robust
     screening with the platforms held near level by ``screen_rotation_sigma``; None: rotations free, as
@@ -117,12 +139,17 @@ def fit_self_calibration(problem: Problem, start: gtsam.Values, robust: str, sch
     for kernel in LEVEL_KERNELS:
         retry_warnings: list = []
         restarted = level_start(problem, start, max_iterations, stages, kernel)
-        held = None if screen_rotation_sigma is None else (
-            ", platforms held near level", level_priors(restarted, len(problem.measurements), screen_rotation_sigma))
+        held = (
+            None
+            if screen_rotation_sigma is None
+            else (
+                ", platforms held near level",
+                level_priors(restarted, len(problem.measurements), screen_rotation_sigma),
+            )
+        )
         second = fit(problem, restarted, robust, scheme, max_iterations, stages, retry_warnings, graph, held)
         if second.consistent:
             warnings += retry_warnings
             return second
     warnings += first_warnings
     return first
-

@@ -10,6 +10,7 @@ self-calibration whose fit fails that test is fitted again from the level start 
 Each step is a function of a Problem and GTSAM values; solve.calibrate strings them together and
 assembles the Result, incremental.IncrementalCalibration runs them on its first buffer.
 """
+
 from __future__ import annotations
 
 import math
@@ -77,32 +78,52 @@ def check_options(robot: Robot, method, self_calibration, robust, estimate, sche
         raise ProblemError(f"unknown scheme {scheme!r}; choose one of {', '.join(SCHEMES)}")
     unknown = set(estimate) - set(ESTIMATES)
     if unknown or not {"anchors", "offsets"} <= set(estimate):
-        raise ProblemError(f"--estimate takes anchors,offsets and optionally attachments, pulleys, stiffness, targets "
-                           f"(e.g. anchors,offsets,pulleys), not {','.join(estimate)}")
+        raise ProblemError(
+            "--estimate takes anchors,offsets and optionally attachments, pulleys, stiffness, targets "
+            f"(e.g. anchors,offsets,pulleys), not {','.join(estimate)}"
+        )
     u = robot.uncertainty
     if "pulleys" in estimate:
         if not robot.has_pulleys or (robot.pulley_radius <= 0).any():
-            raise ProblemError("--estimate pulleys estimates the radius of every cable's pulley: give pulley_radius and "
-                               "pulley_axis for every cable in the robot file")
+            raise ProblemError(
+                "--estimate pulleys estimates the radius of every cable's pulley: give pulley_radius and "
+                "pulley_axis for every cable in the robot file"
+            )
         if u.pulley_radius is None:
-            raise ProblemError("--estimate pulleys needs the radii's prior σ: [uncertainty] pulley_radius (m) in the robot file")
+            raise ProblemError(
+                "--estimate pulleys needs the radii's prior σ: [uncertainty] pulley_radius (m) in the robot"
+                " file"
+            )
     if "stiffness" in estimate:
         if not robot.elastic:
-            raise ProblemError("--estimate stiffness needs the nominal cable stiffness: stiffness = EA (N) in the robot file")
+            raise ProblemError(
+                "--estimate stiffness needs the nominal cable stiffness: stiffness = EA (N) in the robot file"
+            )
         if u.stiffness is None:
-            raise ProblemError("--estimate stiffness needs its prior σ: [uncertainty] stiffness (relative, σ_EA / EA) in the robot file")
+            raise ProblemError(
+                "--estimate stiffness needs its prior σ: [uncertainty] stiffness (relative, σ_EA / EA) in the"
+                " robot file"
+            )
     if "targets" in estimate and not robot.n_targets:
         raise ProblemError("--estimate ...,targets: the robot file has no [[targets]] to estimate")
     if "targets" in estimate and robot.uncertainty.target is None:
-        raise ProblemError("--estimate ...,targets needs [uncertainty] target in the robot file: the σ of the nominal target positions (m)")
+        raise ProblemError(
+            "--estimate ...,targets needs [uncertainty] target in the robot file: the σ of the nominal target"
+            " positions (m)"
+        )
     if self_calibration and robot.m <= 6:
         raise ProblemError(
             f"self-calibration needs at least 7 cables, this robot has {robot.m}: with 6 cables the lengths "
-            "fix the pose exactly and leave no redundant equation to identify parameters from (eq 9)")
+            "fix the pose exactly and leave no redundant equation to identify parameters from (eq 9)"
+        )
     if self_calibration and method == "odr":
-        raise ProblemError("odr weighs the tracker poses, which self-calibration does not use: choose wls or chi2")
+        raise ProblemError(
+            "odr weighs the tracker poses, which self-calibration does not use: choose wls or chi2"
+        )
     if scheme == "alternating" and not self_calibration:
-        raise ProblemError("the alternating scheme is Algorithm 1 of self-calibration (§3.2.2): use it with --self")
+        raise ProblemError(
+            "the alternating scheme is Algorithm 1 of self-calibration (§3.2.2): use it with --self"
+        )
 
 
 def degrees_of_freedom(problem: Problem) -> int:
@@ -113,17 +134,27 @@ def degrees_of_freedom(problem: Problem) -> int:
     if not problem.poses_fixed and not problem.self_calibration:
         rows += 6 * int(meas.has_tracker.sum())
     if problem.method == "chi2":
-        rows += 3 * na + m + (3 * len(problem.robot.distinct("attachments")) if problem.estimate_attachments else 0)
+        rows += (
+            3 * na
+            + m
+            + (3 * len(problem.robot.distinct("attachments")) if problem.estimate_attachments else 0)
+        )
     if problem.uses_targets:
         rows += 3 * int(meas.seen_targets.sum())
         if problem.method == "chi2" and problem.estimate_targets:
             rows += 3 * problem.robot.n_targets
     if problem.estimate_frame:  # its ties: the references, or anchor priors (chi2 counted them already)
-        rows += 3 * len(problem.references) if problem.references else (0 if problem.method == "chi2" else 3 * na)
+        rows += (
+            3 * len(problem.references) if problem.references else (0 if problem.method == "chi2" else 3 * na)
+        )
     rows += m * (problem.estimate_pulleys + problem.estimate_stiffness)  # their priors, whatever the method
     layout = problem.layout
-    unknowns = (len(layout.names) - len(layout.held) + (0 if problem.poses_fixed else 6 * len(meas))
-                + (6 if problem.estimate_frame else 0))
+    unknowns = (
+        len(layout.names)
+        - len(layout.held)
+        + (0 if problem.poses_fixed else 6 * len(meas))
+        + (6 if problem.estimate_frame else 0)
+    )
     return rows - unknowns
 
 
@@ -135,20 +166,46 @@ def choose_gauges(robot: Robot, method: str, self_calibration: bool, attachments
     gauge = choose_gauge(robot.anchors, robot.distinct("anchors"))
     note = None
     if gauge.held != PAPER_CHOICE:
-        note = (f"the paper's a1.x a1.y a1.z a2.y a2.z a3.z is {gauge.paper_choice_ratio:.1e} times as well conditioned "
-                f"as the best choice here (a1, a2, a3 nearly aligned or sharing a post): held {' '.join(gauge.names())} instead")
-    return gauge, (choose_gauge(robot.attachments, robot.distinct("attachments")) if attachments else None), note
+        note = (
+            f"the paper's a1.x a1.y a1.z a2.y a2.z a3.z is {gauge.paper_choice_ratio:.1e} times as well"
+            " conditioned as the best choice here (a1, a2, a3 nearly aligned or sharing a post): held"
+            f" {' '.join(gauge.names())} instead"
+        )
+    return (
+        gauge,
+        (choose_gauge(robot.attachments, robot.distinct("attachments")) if attachments else None),
+        note,
+    )
 
 
-def calibration_problem(robot: Robot, measurements: Measurements | None, method: str, self_calibration: bool,
-                        estimate=("anchors", "offsets"), estimate_frame: bool = False, references: tuple = ()) -> tuple[Problem, str | None]:
+def calibration_problem(
+    robot: Robot,
+    measurements: Measurements | None,
+    method: str,
+    self_calibration: bool,
+    estimate=("anchors", "offsets"),
+    estimate_frame: bool = False,
+    references: tuple = (),
+) -> tuple[Problem, str | None]:
     """(the Problem that estimates the groups of ``estimate`` (ESTIMATES) by ``method`` from
     ``measurements``, with its gauge (choose_gauges), the gauge note): the one reading of --estimate
     that batch (solve.calibrate), incremental sessions and designs (design.design_problem) share."""
     attachments = "attachments" in estimate
     gauge, b_gauge, note = choose_gauges(robot, method, self_calibration, attachments)
-    problem = Problem(robot, measurements, method, self_calibration, attachments, gauge, b_gauge, "targets" in estimate,
-                      estimate_frame, references, estimate_pulleys="pulleys" in estimate, estimate_stiffness="stiffness" in estimate)
+    problem = Problem(
+        robot,
+        measurements,
+        method,
+        self_calibration,
+        attachments,
+        gauge,
+        b_gauge,
+        "targets" in estimate,
+        estimate_frame,
+        references,
+        estimate_pulleys="pulleys" in estimate,
+        estimate_stiffness="stiffness" in estimate,
+    )
     return problem, note
 
 
@@ -158,12 +215,18 @@ def initial_poses(robot: Robot, ident: Measurements, self_calibration: bool, war
     P, R = ident.tracker_positions.copy(), ident.tracker_rotations.copy()
     bad = np.zeros(len(ident), bool)
     if (~use_tracker).any():
-        fk = forward_kinematics(robot, ident.rho[~use_tracker], tensions=None if ident.tensions is None else ident.tensions[~use_tracker])
+        fk = forward_kinematics(
+            robot,
+            ident.rho[~use_tracker],
+            tensions=None if ident.tensions is None else ident.tensions[~use_tracker],
+        )
         P[~use_tracker], R[~use_tracker] = fk.positions, fk.rotations
         bad[~use_tracker] = ~fk.converged
     if bad.any():
-        warnings.append(f"FK_LS with the nominal parameters did not converge for {', '.join(np.array(ident.ids)[bad])}: "
-                        "the nominal parameters may be too rough to start from (§4.4.3)")
+        warnings.append(
+            f"FK_LS with the nominal parameters did not converge for {', '.join(np.array(ident.ids)[bad])}: "
+            "the nominal parameters may be too rough to start from (§4.4.3)"
+        )
     return P, R
 
 
@@ -213,7 +276,9 @@ class FrameStep:
                 rows.append(np.zeros((dims[k], 6)))  # offsets, attachments …: a frame motion leaves them
         return np.vstack(rows)
 
-    def __call__(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, steps: int = 3) -> gtsam.Values:
+    def __call__(
+        self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, steps: int = 3
+    ) -> gtsam.Values:
         """``values`` with the frame moved to lower ``graph``'s error (at most ``steps`` Gauss–Newton
         steps on ``priors``, each kept only if the whole graph's error falls); ``values`` if none does."""
         keys = list(self.priors.keyVector())
@@ -238,9 +303,15 @@ def frame_step(problem: Problem, cg: CalibrationGraph) -> FrameStep | None:
     if not (frame_invariant(problem) and problem.method == "chi2"):
         return None
     priors = gtsam.NonlinearFactorGraph()
-    for i in range(cg.parameter_start, cg.graph.size()):  # the parameter factors, then any added since (level priors)
+    for i in range(
+        cg.parameter_start, cg.graph.size()
+    ):  # the parameter factors, then any added since (level priors)
         priors.add(cg.graph.at(i))
-    return FrameStep(priors, [anchor_key(i) for i in range(problem.robot.m)], [pose_key(k) for k in range(len(problem.measurements))])
+    return FrameStep(
+        priors,
+        [anchor_key(i) for i in range(problem.robot.m)],
+        [pose_key(k) for k in range(len(problem.measurements))],
+    )
 
 
 def lm_stage(name: str, run: LMResult) -> Stage:
@@ -256,8 +327,17 @@ def with_poses(params: gtsam.Values, P, R) -> gtsam.Values:
     return out
 
 
-def optimise(problem: Problem, values: gtsam.Values, kernel, scheme: str, max_iterations: int, name: str, graph=None,
-             relative_tolerance: float = RELATIVE_TOLERANCE, extra=()):
+def optimise(
+    problem: Problem,
+    values: gtsam.Values,
+    kernel,
+    scheme: str,
+    max_iterations: int,
+    name: str,
+    graph=None,
+    relative_tolerance: float = RELATIVE_TOLERANCE,
+    extra=(),
+):
     """One solve of ``problem`` from ``values``: complete identification, or Algorithm 1.
     Returns the values, the Stage and the complete graph (``graph`` if given: it is reused).
     ``relative_tolerance``: of the complete solve (Algorithm 1 keeps RELATIVE_TOLERANCE).
@@ -270,8 +350,15 @@ def optimise(problem: Problem, values: gtsam.Values, kernel, scheme: str, max_it
         cg.graph.add(f)
     if scheme == "complete":
         cg.batch = pulley_batch(problem, cg)
-        run = levenberg_marquardt(cg.graph, values, max_iterations, backend=backend_for(problem), relative_tolerance=relative_tolerance,
-                                  batch=cg.batch, frame=frame_step(problem, cg))
+        run = levenberg_marquardt(
+            cg.graph,
+            values,
+            max_iterations,
+            backend=backend_for(problem),
+            relative_tolerance=relative_tolerance,
+            batch=cg.batch,
+            frame=frame_step(problem, cg),
+        )
         return run.values, lm_stage(name, run), cg
     n = len(problem.measurements)
     P, R = poses_from_values(values, n)
@@ -279,8 +366,12 @@ def optimise(problem: Problem, values: gtsam.Values, kernel, scheme: str, max_it
     before = cg.graph.error(values)
     previous = np.inf
     for rounds in range(1, max_iterations + 1):  # noqa: B007  (read after the loop)
-        fk = forward_kinematics(robot_from_values(problem, params), problem.measurements.rho, initial=(P, R),
-                                tensions=problem.measurements.tensions)
+        fk = forward_kinematics(
+            robot_from_values(problem, params),
+            problem.measurements.rho,
+            initial=(P, R),
+            tensions=problem.measurements.tensions,
+        )
         P, R = fk.positions, fk.rotations
         fixed = build_graph(problem, params, kernel, fixed_poses=(P, R)).graph
         run = levenberg_marquardt(fixed, params, max_iterations, backend=backend_for(problem))
@@ -314,8 +405,16 @@ def flag_outliers(problem: Problem, cg: CalibrationGraph, values: gtsam.Values) 
     return [Outlier(ids[k], sorted(c), r) for k, (c, r) in sorted(worst.items())]
 
 
-def screen(problem: Problem, values, robust: str, scheme: str, max_iterations: int, stages: list, graph: CalibrationGraph | None = None,
-           extra: tuple[str, list] | None = None):
+def screen(
+    problem: Problem,
+    values,
+    robust: str,
+    scheme: str,
+    max_iterations: int,
+    stages: list,
+    graph: CalibrationGraph | None = None,
+    extra: tuple[str, list] | None = None,
+):
     """Robust solve(s) from the nominal values, then the flagged configurations. A redescending kernel
     is warm-started by the convex Huber kernel (least squares would be dragged far off by gross errors).
     WLS self-calibration screens with the χ² priors, which keep its weakly observed directions from
@@ -323,14 +422,26 @@ def screen(problem: Problem, values, robust: str, scheme: str, max_iterations: i
     when not given), on whose cable factors the outliers are flagged. ``extra`` (label, factors):
     more factors in the robust solves only, named in their stages (the restart from the level start
     holds the platforms near level with them, level_start.py)."""
-    screened = replace(problem, method="chi2") if problem.self_calibration and problem.method == "wls" else problem
+    screened = (
+        replace(problem, method="chi2") if problem.self_calibration and problem.method == "wls" else problem
+    )
     label = " with χ² priors" if screened is not problem else ""
     label, factors = (label + extra[0], extra[1]) if extra else (label, ())
     if robust in REDESCENDING:
-        values, stage, _ = optimise(screened, values, "huber", scheme, max_iterations, f"robust (huber){label}",
-                                    relative_tolerance=WARM_START_TOLERANCE, extra=factors)
+        values, stage, _ = optimise(
+            screened,
+            values,
+            "huber",
+            scheme,
+            max_iterations,
+            f"robust (huber){label}",
+            relative_tolerance=WARM_START_TOLERANCE,
+            extra=factors,
+        )
         stages.append(stage)
-    values, stage, _ = optimise(screened, values, robust, scheme, max_iterations, f"robust ({robust}){label}", extra=factors)
+    values, stage, _ = optimise(
+        screened, values, robust, scheme, max_iterations, f"robust ({robust}){label}", extra=factors
+    )
     stages.append(stage)
     return values, flag_outliers(screened, graph or build_graph(problem, values), values)
 
@@ -357,8 +468,14 @@ def prior_suspects(problem: Problem, values: gtsam.Values) -> list[int]:
     graph = build_graph(priored, values)
     covariance = np.linalg.inv(parameter_factor_information(priored, graph, values))
     meas = problem.measurements
-    P, R = (meas.tracker_positions, meas.tracker_rotations) if problem.poses_fixed else poses_from_values(values, len(meas))
-    return [k for k in range(len(meas)) if innovation_ratio(priored, k, values, covariance, (P[k], R[k])) > 1.0]
+    P, R = (
+        (meas.tracker_positions, meas.tracker_rotations)
+        if problem.poses_fixed
+        else poses_from_values(values, len(meas))
+    )
+    return [
+        k for k in range(len(meas)) if innovation_ratio(priored, k, values, covariance, (P[k], R[k])) > 1.0
+    ]
 
 
 def consensus_candidates(problem: Problem, values: gtsam.Values) -> list[list[int]]:
@@ -390,7 +507,9 @@ def values_from_subset(problem: Problem, part: Measurements, solved: gtsam.Value
     fk = None
     if left:
         robot = robot_from_values(replace(problem, measurements=part), solved)
-        fk = forward_kinematics(robot, meas.rho[left], tensions=None if meas.tensions is None else meas.tensions[left])
+        fk = forward_kinematics(
+            robot, meas.rho[left], tensions=None if meas.tensions is None else meas.tensions[left]
+        )
     at = {k: j for j, k in enumerate(left)}
     for k, c in enumerate(meas.ids):
         if c in index:
@@ -403,8 +522,16 @@ def values_from_subset(problem: Problem, part: Measurements, solved: gtsam.Value
     return out
 
 
-def consensus_screen(problem: Problem, values, robust: str, scheme: str, max_iterations: int, stages: list,
-                     graph: CalibrationGraph | None = None, extra: tuple[str, list] | None = None):
+def consensus_screen(
+    problem: Problem,
+    values,
+    robust: str,
+    scheme: str,
+    max_iterations: int,
+    stages: list,
+    graph: CalibrationGraph | None = None,
+    extra: tuple[str, list] | None = None,
+):
     """screen, and where it broke down (flagged more than MAX_OUTLIER_FRACTION) the consensus of
     subsets: M-estimators have no breakdown point against a configuration of high leverage (a tracker
     pose 2 m off drew the Huber warm start to anchors 10⁴ m away, and every configuration was
@@ -419,35 +546,55 @@ def consensus_screen(problem: Problem, values, robust: str, scheme: str, max_ite
     n = len(problem.measurements)
     if not broke_down(flagged, n) or scheme != "complete" or n < 2:
         return screened, flagged
-    check = replace(problem, method="chi2") if problem.self_calibration and problem.method == "wls" else problem
+    check = (
+        replace(problem, method="chi2") if problem.self_calibration and problem.method == "wls" else problem
+    )
     ls_graph = graph or build_graph(problem, values)
     best = None
     for leave in consensus_candidates(problem, values):
         part = problem.measurements.without(problem.measurements.ids[k] for k in leave)
         sub = replace(problem, measurements=part)
         try:
-            solved, _ = screen(sub, subset_values(problem, part, values), robust, scheme, max_iterations, stages)
+            solved, _ = screen(
+                sub, subset_values(problem, part, values), robust, scheme, max_iterations, stages
+            )
             start = values_from_subset(problem, part, solved)
             flags = flag_outliers(check, ls_graph, start)
-        except (RuntimeError, ArithmeticError, ValueError, np.linalg.LinAlgError):  # a subset that cannot be solved: the next
+        except (
+            RuntimeError,
+            ArithmeticError,
+            ValueError,
+            np.linalg.LinAlgError,
+        ):  # a subset that cannot be solved: the next
             continue
         if best is None or len(flags) < len(best[1]):
             best = (start, flags)
     if best is None or len(best[1]) >= len(flagged):
         return screened, flagged
     label = (" with χ² priors" if check is not problem else "") + (extra[0] if extra else "")
-    out, stage, _ = optimise(check, best[0], robust, scheme, max_iterations, f"robust ({robust}) from the consensus of subsets{label}",
-                             extra=extra[1] if extra else ())
+    out, stage, _ = optimise(
+        check,
+        best[0],
+        robust,
+        scheme,
+        max_iterations,
+        f"robust ({robust}) from the consensus of subsets{label}",
+        extra=extra[1] if extra else (),
+    )
     stages.append(stage)
     again = flag_outliers(check, ls_graph, out)
     return (out, again) if len(again) <= len(best[1]) else best
 
 
-def consistent_suspects(problem: Problem, solved: Problem, values: gtsam.Values, cg: CalibrationGraph, suspects) -> set:
+def consistent_suspects(
+    problem: Problem, solved: Problem, values: gtsam.Values, cg: CalibrationGraph, suspects
+) -> set:
     """The flagged configurations that pass the innovation test against the solution without them."""
     try:
         covariance = parameter_covariance(solved, cg, values)[0]
-    except RuntimeError:  # the solution without them is not determined: keep them out, identifiability will say why
+    except (
+        RuntimeError
+    ):  # the solution without them is not determined: keep them out, identifiability will say why
         return set()
     robot = robot_from_values(solved, values)
     ident = problem.measurements
@@ -459,7 +606,11 @@ def consistent_suspects(problem: Problem, solved: Problem, values: gtsam.Values,
             if not problem.self_calibration and ident.has_tracker[k]:
                 pose = (ident.tracker_positions[k], ident.tracker_rotations[k])
             else:
-                fk = forward_kinematics(robot, ident.rho[k : k + 1], tensions=None if ident.tensions is None else ident.tensions[k : k + 1])
+                fk = forward_kinematics(
+                    robot,
+                    ident.rho[k : k + 1],
+                    tensions=None if ident.tensions is None else ident.tensions[k : k + 1],
+                )
                 pose = (fk.positions[0], fk.rotations[0])
         if innovation_ratio(problem, k, values, covariance, pose) <= 1.0:
             back.add(c)
@@ -488,7 +639,9 @@ def subset_values(problem: Problem, part: Measurements, values: gtsam.Values) ->
     return out
 
 
-def solve_without(problem: Problem, start: gtsam.Values, flagged: list[Outlier], scheme, max_iterations, stages, graph=None):
+def solve_without(
+    problem: Problem, start: gtsam.Values, flagged: list[Outlier], scheme, max_iterations, stages, graph=None
+):
     """Least squares without the flagged configurations, from ``start``: the screened solution (its
     parameters and the poses of the configurations kept), or the nominal values when nothing was
     screened. A flagged configuration consistent with that solution is put back and the solve repeated
@@ -503,11 +656,15 @@ def solve_without(problem: Problem, start: gtsam.Values, flagged: list[Outlier],
         kept = ident.without(o.config for o in outliers) if outliers else ident
         if len(kept) == 0:
             raise ProblemError("every identification configuration was flagged as an outlier")
-        current = replace(problem, measurements=kept) if outliers else problem  # the same problem keeps its cached layout
+        current = (
+            replace(problem, measurements=kept) if outliers else problem
+        )  # the same problem keeps its cached layout
         reuse = graph is not None and not outliers
         values = start if reuse else subset_values(problem, kept, start)
         name = "least squares" + (" without outliers" if outliers else "")
-        values, stage, cg = optimise(current, values, None, scheme, max_iterations, name, graph if reuse else None)
+        values, stage, cg = optimise(
+            current, values, None, scheme, max_iterations, name, graph if reuse else None
+        )
         stages.append(stage)
         if not outliers or attempt == 1:
             break
@@ -551,25 +708,42 @@ class Fit:
         return self.log_p_value >= math.log(CHI2_WARNING_TAIL)
 
 
-def fit(problem: Problem, start: gtsam.Values, robust: str, scheme: str, max_iterations: int, stages: list, warnings: list,
-        graph: CalibrationGraph | None = None, extra: tuple[str, list] | None = None) -> Fit:
-    """Robust screening from ``start`` (consensus_screen, unless ``robust`` is 'none'), then least squares without the
-    outliers from the screened solution (from ``start`` when the screening broke down: flagged more
-    than MAX_OUTLIER_FRACTION). ``graph``: the least-squares graph of ``problem``; ``extra``: more
+def fit(
+    problem: Problem,
+    start: gtsam.Values,
+    robust: str,
+    scheme: str,
+    max_iterations: int,
+    stages: list,
+    warnings: list,
+    graph: CalibrationGraph | None = None,
+    extra: tuple[str, list] | None = None,
+) -> Fit:
+    """Robust screening from ``start`` (consensus_screen, unless ``robust`` is 'none'), then least squares
+    without the outliers from the screened solution (from ``start`` when the screening broke down: flagged
+    more than MAX_OUTLIER_FRACTION). ``graph``: the least-squares graph of ``problem``; ``extra``: more
     factors for the screening's robust solves (screen), not for the least-squares solve."""
     if robust != "none" and scheme == "complete" and extra is None:
         clean = least_squares_first(problem, start, max_iterations, stages, graph)
         if clean is not None:
             return clean
-    screened, flagged = (consensus_screen(problem, start, robust, scheme, max_iterations, stages, graph, extra) if robust != "none"
-                         else (start, []))
+    screened, flagged = (
+        consensus_screen(problem, start, robust, scheme, max_iterations, stages, graph, extra)
+        if robust != "none"
+        else (start, [])
+    )
     n = len(problem.measurements)
     if broke_down(flagged, n):
-        warnings.append(f"the robust screening ({robust}) flagged {len(flagged)} of the {n} identification configurations: "
-                        "more than a third cannot all be outliers, so it broke down (the nominal parameters are probably too rough "
-                        "for these outliers). None was removed; check the worst configurations by hand")
+        warnings.append(
+            f"the robust screening ({robust}) flagged {len(flagged)} of the {n} identification"
+            " configurations: more than a third cannot all be outliers, so it broke down (the nominal"
+            " parameters are probably too rough for these outliers). None was removed; check the worst"
+            " configurations by hand"
+        )
         screened, flagged = start, []  # a screening that broke down is no start either
-    solved, values, outliers, cg = solve_without(problem, screened, flagged, scheme, max_iterations, stages, graph)
+    solved, values, outliers, cg = solve_without(
+        problem, screened, flagged, scheme, max_iterations, stages, graph
+    )
     stage = stages[-1]
     value, dof = chi2_statistic(solved, cg, values, stage.final_error)
     return Fit(solved, values, outliers, cg, stage, value, dof)
@@ -583,8 +757,13 @@ that does not fit by then started too far off (the self-calibration starts that 
 restarts took 50–200 iterations into a local minimum) and is left for the screening."""
 
 
-def least_squares_first(problem: Problem, start: gtsam.Values, max_iterations: int, stages: list,
-                        graph: CalibrationGraph | None = None) -> Fit | None:
+def least_squares_first(
+    problem: Problem,
+    start: gtsam.Values,
+    max_iterations: int,
+    stages: list,
+    graph: CalibrationGraph | None = None,
+) -> Fit | None:
     """The data's least-squares solution from ``start``, as a Fit without outliers, when the robust
     screening could only confirm it; None when the screening must run (pipeline.fit).
 
@@ -600,14 +779,20 @@ def least_squares_first(problem: Problem, start: gtsam.Values, max_iterations: i
     from scipy.stats import chi2
 
     name = "least squares (outlier check before screening)"
-    values, stage, cg = optimise(problem, start, None, "complete", min(max_iterations, LS_FIRST_ITERATIONS), name, graph)
+    values, stage, cg = optimise(
+        problem, start, None, "complete", min(max_iterations, LS_FIRST_ITERATIONS), name, graph
+    )
     value, dof = chi2_statistic(problem, cg, values, stage.final_error)
     if dof > 0 and chi2.logsf(value, dof) < math.log(CHI2_WARNING_TAIL):
         stages.append(stage)
         return None
     if not stage.converged and max_iterations > LS_FIRST_ITERATIONS:  # it fits already: let it converge
-        values, more, cg = optimise(problem, values, None, "complete", max_iterations - LS_FIRST_ITERATIONS, name, cg)
-        stage = Stage(name, stage.iterations + more.iterations, stage.initial_error, more.final_error, more.converged)
+        values, more, cg = optimise(
+            problem, values, None, "complete", max_iterations - LS_FIRST_ITERATIONS, name, cg
+        )
+        stage = Stage(
+            name, stage.iterations + more.iterations, stage.initial_error, more.final_error, more.converged
+        )
         value, dof = chi2_statistic(problem, cg, values, stage.final_error)
     stages.append(stage)
     if not stage.converged:
@@ -618,8 +803,14 @@ def least_squares_first(problem: Problem, start: gtsam.Values, max_iterations: i
     if flagged:
         kept = problem.measurements.without(o.config for o in flagged)
         current = replace(problem, measurements=kept)
-        without, check, cg_without = optimise(current, subset_values(problem, kept, values), None, "complete", max_iterations,
-                                              "least squares without the flagged configurations (innovation test)")
+        without, check, cg_without = optimise(
+            current,
+            subset_values(problem, kept, values),
+            None,
+            "complete",
+            max_iterations,
+            "least squares without the flagged configurations (innovation test)",
+        )
         stages.append(check)
         suspects = [o.config for o in flagged]
         if consistent_suspects(problem, current, without, cg_without, suspects) != set(suspects):
@@ -627,7 +818,9 @@ def least_squares_first(problem: Problem, start: gtsam.Values, max_iterations: i
     return Fit(problem, values, [], cg, stage, value, dof)
 
 
-def chi2_statistic(problem: Problem, cg: CalibrationGraph, values: gtsam.Values, error: float | None = None) -> tuple[float, int]:
+def chi2_statistic(
+    problem: Problem, cg: CalibrationGraph, values: gtsam.Values, error: float | None = None
+) -> tuple[float, int]:
     """χ² of the whitened residuals at the solution and its degrees of freedom. ``error``: the graph
     error at ``values`` when already known (the final LM stage's)."""
     total = cg.graph.error(values) if error is None else error
@@ -643,8 +836,12 @@ def raise_if_unidentifiable(problem: Problem, graph: CalibrationGraph) -> None:
         raise NotIdentifiable(report, report.explain())
 
 
-def covariance(problem: Problem, cg: CalibrationGraph, values, start: tuple[Problem, CalibrationGraph] | None = None,
-               ) -> tuple[np.ndarray, Identifiability]:
+def covariance(
+    problem: Problem,
+    cg: CalibrationGraph,
+    values,
+    start: tuple[Problem, CalibrationGraph] | None = None,
+) -> tuple[np.ndarray, Identifiability]:
     """Joint marginal covariance of the parameters (covariance.parameter_covariance, user signs, held
     components exactly zero) and the identifiability at the solution, from the information it inverted.
 
@@ -661,10 +858,13 @@ def covariance(problem: Problem, cg: CalibrationGraph, values, start: tuple[Prob
         report = weakest_as_unobserved(analyse(problem, cg, values))
         raise NotIdentifiable(report, report.explain()) from None
     C = layout.to_user(stored)
-    report = analyse_eliminated(problem, information, parameter_factor_information(problem, cg, values, skip=cg.gauge_factors))
+    report = analyse_eliminated(
+        problem, information, parameter_factor_information(problem, cg, values, skip=cg.gauge_factors)
+    )
     if not report.identifiable:
         # the covariance inverted back loses its weakest directions' information once their condition number
-        # nears 1/ε^½ (χ² from µm encoders: priors of 2,500 m⁻² beside data of 10¹³); the information itself decides
+        # nears 1/ε^½ (χ² from µm encoders: priors of 2,500 m⁻² beside
+        # data of 10¹³); the information itself decides
         report = analyse(problem, cg, values)
     if not report.identifiable:
         if start is not None:

@@ -1,4 +1,5 @@
 """results.json, robot.toml and poses.csv of a calibration (the documented output of `calibrate`)."""
+
 from __future__ import annotations
 
 import json
@@ -69,11 +70,16 @@ def fit_warnings(result: Result) -> list[str]:
     out = prior_warnings(result.names, result.sigmas, result.estimate.nominal)
     di, df = result.validation.displacement_initial, result.validation.displacement_final
     if di is not None and df is not None:
-        for label, a, b in (("positioning", di.positioning, df.positioning), ("orienting", di.orienting, df.orienting)):
+        for label, a, b in (
+            ("positioning", di.positioning, df.positioning),
+            ("orienting", di.orienting, df.orienting),
+        ):
             if b.mean() > a.mean():
-                out.append(f"the validation {label} error is {b.mean():.3g} % with the identified parameters against "
-                           f"{a.mean():.3g} % with the nominal ones (mean over {len(b)} pairs, §4.4.4): the calibration "
-                           f"makes {label} worse on held-out configurations")
+                out.append(
+                    f"the validation {label} error is {b.mean():.3g} % with the identified parameters against"
+                    f" {a.mean():.3g} % with the nominal ones (mean over {len(b)} pairs, §4.4.4): the"
+                    f" calibration makes {label} worse on held-out configurations"
+                )
     return out
 
 
@@ -87,23 +93,30 @@ def prior_warnings(names, sigmas, nominal) -> list[str]:
         return []
     worst = sorted(above, key=lambda x: -x[1] / x[2])
     listed = ", ".join(f"{n} σ {_in_unit(n, s)} (prior {_in_unit(n, p)})" for n, s, p in worst[:6])
-    return [f"{len(above)} parameter{'s' if len(above) > 1 else ''} determined worse by the data than by the prior "
-            f"in the robot file: {listed}{' and more' if len(above) > 6 else ''}. There the identified values are less "
-            "certain than the nominal ones: measure poses that separate the parameters better (larger rotations, "
-            "nearer the workspace's borders, §4.3.1), or use chi2, which weighs the priors"]
+    return [
+        f"{len(above)} parameter{'s' if len(above) > 1 else ''} determined worse by the data than by the"
+        f" prior in the robot file: {listed}{' and more' if len(above) > 6 else ''}. There the identified"
+        " values are less certain than the nominal ones: measure poses that separate the parameters better"
+        " (larger rotations, nearer the workspace's borders, §4.3.1), or use chi2, which weighs the priors"
+    ]
 
 
 def _pct(initial, final) -> dict | None:
     if initial is None or final is None:
         return None
-    return {"initial_mean": float(initial.mean()), "initial_max": float(initial.max()),
-            "final_mean": float(final.mean()), "final_max": float(final.max())}
+    return {
+        "initial_mean": float(initial.mean()),
+        "initial_max": float(initial.max()),
+        "final_mean": float(final.mean()),
+        "final_max": float(final.max()),
+    }
 
 
 def cables_table(robot, names: list[str], sigmas) -> list[dict]:
     """Per cable: anchor, offset, attachment and their σ (0 where not estimated or held); with
     pulleys the radius (m), with elastic cables the stiffness EA (N), each with its σ. A cable that
-    shares another's point has ``anchor_of`` / ``attachment_of`` (1-based) and that point's σ: one variable."""
+    shares another's point has ``anchor_of`` / ``attachment_of`` (1-based) and that point's σ: one variable.
+    """
     sig = dict(zip(names, sigmas))
     a_of, b_of = robot.shared_of("anchors"), robot.shared_of("attachments")
     out = []
@@ -120,9 +133,14 @@ def cables_table(robot, names: list[str], sigmas) -> list[dict]:
             if of[i] != i:
                 row[key] = int(of[i]) + 1
         if robot.pulley_radius is not None:
-            row.update(pulley_radius=float(robot.pulley_radius[i]), pulley_radius_sigma=float(sig.get(RADII.name_of(i), 0.0)))
+            row.update(
+                pulley_radius=float(robot.pulley_radius[i]),
+                pulley_radius_sigma=float(sig.get(RADII.name_of(i), 0.0)),
+            )
         if robot.stiffness is not None:
-            row.update(stiffness=float(robot.stiffness[i]), stiffness_sigma=float(sig.get(STIFFNESS.name_of(i), 0.0)))
+            row.update(
+                stiffness=float(robot.stiffness[i]), stiffness_sigma=float(sig.get(STIFFNESS.name_of(i), 0.0))
+            )
         out.append(row)
     return out
 
@@ -146,10 +164,24 @@ def to_json(result: Result) -> dict:
         "gauge_note": result.estimate.gauge_note,
         "cable_model": result.estimate.cable_model,
         "cables": cables_table(result.robot, cov.names, cov.sigmas),
-        "targets": None if result.robot.targets is None else [
-            {"position": p.tolist(), "position_sigma": [float(cov.sigma_of().get(n, 0.0)) for n in TARGETS.names_of(j)]}
-            for j, p in enumerate(result.robot.targets)],
-        "frame": "base" if result.tracker_frame is not None else "nominal" if result.self_calibration else "tracker",
+        "targets": (
+            None
+            if result.robot.targets is None
+            else [
+                {
+                    "position": p.tolist(),
+                    "position_sigma": [float(cov.sigma_of().get(n, 0.0)) for n in TARGETS.names_of(j)],
+                }
+                for j, p in enumerate(result.robot.targets)
+            ]
+        ),
+        "frame": (
+            "base"
+            if result.tracker_frame is not None
+            else "nominal"
+            if result.self_calibration
+            else "tracker"
+        ),
         "tracker_frame": tracker_frame_json(result),
         "covariance": {"names": cov.names, "matrix": cov.matrix.tolist()},
         "considered": {c.group: {"names": c.names, "sigma": c.sigmas.tolist()} for c in cov.considered},
@@ -163,20 +195,33 @@ def to_json(result: Result) -> dict:
         "residuals": {
             "identification": {
                 "configurations": len(dg.identification_ids),
-                "initial_mean": float(dg.initial_residuals.mean()), "initial_std": float(dg.initial_residuals.std()),
-                "final_mean": float(dg.final_residuals.mean()), "final_std": float(dg.final_residuals.std()),
+                "initial_mean": float(dg.initial_residuals.mean()),
+                "initial_std": float(dg.initial_residuals.std()),
+                "final_mean": float(dg.final_residuals.mean()),
+                "final_std": float(dg.final_residuals.std()),
             },
-            "validation": None if v.initial is None else {
-                "configurations": len(v.ids), "initial_mean": float(v.initial.mean()), "final_mean": float(v.final.mean()),
-                "fk_inconsistent_initial": v.fk_inconsistent_initial, "fk_inconsistent_final": v.fk_inconsistent_final,
-            },
+            "validation": (
+                None
+                if v.initial is None
+                else {
+                    "configurations": len(v.ids),
+                    "initial_mean": float(v.initial.mean()),
+                    "final_mean": float(v.final.mean()),
+                    "fk_inconsistent_initial": v.fk_inconsistent_initial,
+                    "fk_inconsistent_final": v.fk_inconsistent_final,
+                }
+            ),
         },
-        "validation": None if dv_f is None else {
-            "pairs": len(dv_f.pairs),
-            "positioning_error_pct": _pct(dv_i.positioning, dv_f.positioning),
-            "orienting_error_pct": _pct(dv_i.orienting, dv_f.orienting),
-            "registration": v.registration,
-        },
+        "validation": (
+            None
+            if dv_f is None
+            else {
+                "pairs": len(dv_f.pairs),
+                "positioning_error_pct": _pct(dv_i.positioning, dv_f.positioning),
+                "orienting_error_pct": _pct(dv_i.orienting, dv_f.orienting),
+                "registration": v.registration,
+            }
+        ),
         "configurations": [
             {"config": c, "initial_cost": float(a), "final_cost": float(b)}
             for c, a, b in zip(dg.identification_ids, dg.initial_costs, dg.final_costs)
@@ -186,28 +231,56 @@ def to_json(result: Result) -> dict:
         "robot_name": result.robot.name,
         "estimate": [g.name for g in ParameterLayout.from_names(cov.names).groups],
         "nominal": _parameters(nominal),
-        "uncertainty": {k: getattr(nominal.uncertainty, k) for k in nominal.uncertainty.FIELDS + nominal.uncertainty.OPTIONAL_FIELDS
-                        if getattr(nominal.uncertainty, k) is not None},
+        "uncertainty": {
+            k: getattr(nominal.uncertainty, k)
+            for k in nominal.uncertainty.FIELDS + nominal.uncertainty.OPTIONAL_FIELDS
+            if getattr(nominal.uncertainty, k) is not None
+        },
         "identifiability": {
-            "rank": idf.rank, "size": len(idf.names), "condition_number": idf.condition_number,
-            "singular_values": idf.singular_values.tolist(), "base_parameters": idf.base_parameters, "held": idf.held,
+            "rank": idf.rank,
+            "size": len(idf.names),
+            "condition_number": idf.condition_number,
+            "singular_values": idf.singular_values.tolist(),
+            "base_parameters": idf.base_parameters,
+            "held": idf.held,
         },
         "residual_details": {
-            "identification": {"ids": dg.identification_ids, "initial": dg.initial_residuals.tolist(),
-                               "final": dg.final_residuals.tolist()},
-            "validation": None if v.initial is None else {
-                "ids": v.ids, "initial": v.initial.tolist(), "final": v.final.tolist()},
+            "identification": {
+                "ids": dg.identification_ids,
+                "initial": dg.initial_residuals.tolist(),
+                "final": dg.final_residuals.tolist(),
+            },
+            "validation": (
+                None
+                if v.initial is None
+                else {"ids": v.ids, "initial": v.initial.tolist(), "final": v.final.tolist()}
+            ),
         },
-        "pair_errors": None if dv_f is None else [
-            {"pair": list(p), "positioning_initial": float(a), "positioning_final": float(b),
-             "orienting_initial": float(c), "orienting_final": float(d)}
-            for p, a, b, c, d in zip(dv_f.pairs, dv_i.positioning, dv_f.positioning, dv_i.orienting, dv_f.orienting)
-        ],
+        "pair_errors": (
+            None
+            if dv_f is None
+            else [
+                {
+                    "pair": list(p),
+                    "positioning_initial": float(a),
+                    "positioning_final": float(b),
+                    "orienting_initial": float(c),
+                    "orienting_final": float(d),
+                }
+                for p, a, b, c, d in zip(
+                    dv_f.pairs, dv_i.positioning, dv_f.positioning, dv_i.orienting, dv_f.orienting
+                )
+            ]
+        ),
     }
 
 
 def _parameters(robot) -> dict:
-    out = {"anchors": robot.anchors.tolist(), "offsets": robot.offsets.tolist(), "attachments": robot.attachments.tolist()}
+    out = {
+        "anchors": robot.anchors.tolist(),
+        "offsets": robot.offsets.tolist(),
+        "attachments": robot.attachments.tolist(),
+    }
     if robot.targets is not None:
         out["targets"] = robot.targets.tolist()
     return out
@@ -221,9 +294,15 @@ def tracker_frame_json(result: Result) -> dict | None:
     from scipy.spatial.transform import Rotation
 
     s = f.sigmas
-    return {"position": f.position.tolist(), "quaternion": Rotation.from_matrix(f.rotation).as_quat(scalar_first=True).tolist(), "covariance": f.covariance.tolist(),
-            "sigma_rotation": s[:3].tolist(), "sigma_position": s[3:].tolist(), "tie": f.tie,
-            "references": list(f.references)}
+    return {
+        "position": f.position.tolist(),
+        "quaternion": Rotation.from_matrix(f.rotation).as_quat(scalar_first=True).tolist(),
+        "covariance": f.covariance.tolist(),
+        "sigma_rotation": s[:3].tolist(),
+        "sigma_position": s[3:].tolist(),
+        "tie": f.tie,
+        "references": list(f.references),
+    }
 
 
 def frame_sentence(self_calibration: bool, frame: TrackerFrameSummary | None) -> str:
@@ -231,14 +310,20 @@ def frame_sentence(self_calibration: bool, frame: TrackerFrameSummary | None) ->
     if self_calibration:
         return "the nominal base frame (self-calibration has no tracker: the gauge or the priors hold it)"
     if frame is None:
-        return ("the tracker's frame (default): the tracker's poses and points define it, wherever the tracker stood; "
-                "--tracker-frame estimate gives the results in the robot's base frame")
+        return (
+            "the tracker's frame (default): the tracker's poses and points define it, wherever the tracker"
+            " stood; --tracker-frame estimate gives the results in the robot's base frame"
+        )
     from scipy.spatial.transform import Rotation
 
     rv = Rotation.from_quat(frame.quaternion, scalar_first=True).as_rotvec()
-    return (f"the robot's base frame: the tracker's frame was estimated, tied by {frame.tie}: origin "
-            f"[{', '.join(f'{v:.4f}' for v in frame.position)}] m (σ {', '.join(f'{v / MM:.3f}' for v in frame.sigma_position)} mm), "
-            f"rotation vector [{', '.join(f'{v * 1e3:.3f}' for v in rv)}] mrad (σ {', '.join(f'{v * 1e3:.3f}' for v in frame.sigma_rotation)} mrad)")
+    return (
+        f"the robot's base frame: the tracker's frame was estimated, tied by {frame.tie}: origin"
+        f" [{', '.join(f'{v:.4f}' for v in frame.position)}] m (σ"
+        f" {', '.join(f'{v / MM:.3f}' for v in frame.sigma_position)} mm), rotation vector"
+        f" [{', '.join(f'{v * 1e3:.3f}' for v in rv)}] mrad (σ"
+        f" {', '.join(f'{v * 1e3:.3f}' for v in frame.sigma_rotation)} mrad)"
+    )
 
 
 NOMINAL = "nominal.toml"
@@ -268,53 +353,95 @@ def summary(result: Result) -> str:
     """A short table for the terminal."""
     kind = "self-calibration" if result.self_calibration else "calibration"
     dg, v = result.diagnostics, result.validation
+    local_minimum = dg.stages and dg.stages[-1].converged  # stopped on its tolerance at an impossible χ²
+    state = (
+        "converged"
+        if dg.converged
+        else "A LOCAL MINIMUM (χ² impossible)"
+        if local_minimum
+        else "DID NOT CONVERGE"
+    )
     lines = [
-        f"{result.method.upper()} {kind} of {result.robot.name} ({result.robot.m} cables, {result.scheme} identification): "
-        f"{'converged' if dg.converged else 'A LOCAL MINIMUM (χ² impossible)' if dg.stages and dg.stages[-1].converged else 'DID NOT CONVERGE'}"
-        f" in {dg.iterations} iterations",
-        f"  identification: {len(dg.identification_ids)} configurations, outliers removed: "
-        f"{', '.join(o.config for o in dg.outliers) or 'none'}",
+        (
+            f"{result.method.upper()} {kind} of {result.robot.name} ({result.robot.m} cables, {result.scheme}"
+            " identification):"
+            f" {state}"
+            f" in {dg.iterations} iterations"
+        ),
+        (
+            f"  identification: {len(dg.identification_ids)} configurations, outliers removed: "
+            f"{', '.join(o.config for o in dg.outliers) or 'none'}"
+        ),
     ]
     if result.estimate.gauge:
         lines.append(f"  gauge held at nominal: {' '.join(result.estimate.gauge)}")
     frame = None if result.tracker_frame is None else TrackerFrameSummary(**tracker_frame_json(result))
     lines.append(f"  results in {frame_sentence(result.self_calibration, frame)}")
     idf = dg.identifiability
-    lines.append(f"  identifiability: rank {idf.rank}/{len(idf.names)}, condition number {idf.condition_number:.3g}")
+    lines.append(
+        f"  identifiability: rank {idf.rank}/{len(idf.names)}, condition number {idf.condition_number:.3g}"
+    )
     if result.nonlinearity is not None:
         lines.append(f"  {result.nonlinearity.text()}")
     lines.append("")
     lines.append(f"  {'':34s}{'initial':>12s}{'final':>12s}")
-    lines.append(f"  {'identification residual mean (std)':34s}{dg.initial_residuals.mean() / MM:9.3f} mm "
-                 f"{dg.final_residuals.mean() / MM:9.3f} mm   (std {dg.initial_residuals.std() / MM:.3f} → {dg.final_residuals.std() / MM:.3f})")
+    lines.append(
+        f"  {'identification residual mean (std)':34s}{dg.initial_residuals.mean() / MM:9.3f} mm"
+        f" {dg.final_residuals.mean() / MM:9.3f} mm   (std {dg.initial_residuals.std() / MM:.3f} →"
+        f" {dg.final_residuals.std() / MM:.3f})"
+    )
     if v.initial is not None:
-        lines.append(f"  {'validation residual mean':34s}{v.initial.mean() / MM:9.3f} mm {v.final.mean() / MM:9.3f} mm")
-        lines.append(f"  {'validation FK inconsistent':34s}{len(v.fk_inconsistent_initial):9d}/{len(v.ids)} "
-                     f"{len(v.fk_inconsistent_final):9d}/{len(v.ids)}   (FK_LS residual beyond σ_cable_length)")
+        lines.append(
+            f"  {'validation residual mean':34s}{v.initial.mean() / MM:9.3f} mm {v.final.mean() / MM:9.3f} mm"
+        )
+        lines.append(
+            f"  {'validation FK inconsistent':34s}{len(v.fk_inconsistent_initial):9d}/{len(v.ids)} "
+            f"{len(v.fk_inconsistent_final):9d}/{len(v.ids)}   (FK_LS residual beyond σ_cable_length)"
+        )
     if v.displacement_final is not None:
         di, df = v.displacement_initial, v.displacement_final
-        lines.append(f"  {'positioning error mean (max)':34s}{di.positioning.mean():10.2f} % {df.positioning.mean():10.2f} %   (max {di.positioning.max():.2f} → {df.positioning.max():.2f})")
-        lines.append(f"  {'orienting error mean (max)':34s}{di.orienting.mean():10.2f} % {df.orienting.mean():10.2f} %   (max {di.orienting.max():.2f} → {df.orienting.max():.2f})")
+        lines.append(
+            f"  {'positioning error mean (max)':34s}{di.positioning.mean():10.2f} %"
+            f" {df.positioning.mean():10.2f} %   (max {di.positioning.max():.2f} →"
+            f" {df.positioning.max():.2f})"
+        )
+        lines.append(
+            f"  {'orienting error mean (max)':34s}{di.orienting.mean():10.2f} % {df.orienting.mean():10.2f} %"
+            f"   (max {di.orienting.max():.2f} → {df.orienting.max():.2f})"
+        )
     lines.append("")
     # fixed widths: coordinates to ±9999.9999 m, σ to 99999.99 mm, each value right-aligned under its header
     lines.append(f"  {'':6s}{'anchor (m)':^30s}  {'anchor σ (mm)':^27s}  {'offset':>10s}{'σ':>9s}")
-    lines.append(f"  {'cable':<6s}{'x':>10s}{'y':>10s}{'z':>10s}  {'x':>9s}{'y':>9s}{'z':>9s}  {'(m)':>10s}{'(mm)':>9s}")
+    lines.append(
+        f"  {'cable':<6s}{'x':>10s}{'y':>10s}{'z':>10s}  {'x':>9s}{'y':>9s}{'z':>9s} "
+        f" {'(m)':>10s}{'(mm)':>9s}"
+    )
     for i, c in enumerate(cables_table(result.robot, result.names, result.sigmas)):
         a, s = c["anchor"], c["anchor_sigma"]
         shared = f"  (= a{c['anchor_of']}: one point)" if "anchor_of" in c else ""
-        lines.append(f"  {i + 1:<6d}{a[0]:10.4f}{a[1]:10.4f}{a[2]:10.4f}  {s[0] / MM:9.2f}{s[1] / MM:9.2f}{s[2] / MM:9.2f}"
-                     f"  {c['offset']:10.4f}{c['offset_sigma'] / MM:9.2f}{shared}")
+        lines.append(
+            f"  {i + 1:<6d}{a[0]:10.4f}{a[1]:10.4f}{a[2]:10.4f} "
+            f" {s[0] / MM:9.2f}{s[1] / MM:9.2f}{s[2] / MM:9.2f} "
+            f" {c['offset']:10.4f}{c['offset_sigma'] / MM:9.2f}{shared}"
+        )
     if result.covariance.considered:
         lines.append(f"  σ {result.covariance.considered_text()} (not estimated; consider covariance)")
     sig, layout = result.covariance.sigma_of(), ParameterLayout.from_names(result.covariance.names)
-    for group, label, values, fmt in ((RADII, "pulley radius (mm)", result.robot.pulley_radius, lambda v: f"{v / MM:.3f}"),
-                                      (STIFFNESS, "stiffness EA (kN)", result.robot.stiffness, lambda v: f"{v / 1e3:.2f}")):
+    for group, label, values, fmt in (
+        (RADII, "pulley radius (mm)", result.robot.pulley_radius, lambda v: f"{v / MM:.3f}"),
+        (STIFFNESS, "stiffness EA (kN)", result.robot.stiffness, lambda v: f"{v / 1e3:.2f}"),
+    ):
         if layout.has(group.name):  # estimated: value ± σ per cable
-            lines.append(f"  {label}: " + ", ".join(f"{group.name_of(i)} {fmt(v)} ± {fmt(sig[group.name_of(i)])}" for i, v in enumerate(values)))
+            lines.append(
+                f"  {label}: "
+                + ", ".join(
+                    f"{group.name_of(i)} {fmt(v)} ± {fmt(sig[group.name_of(i)])}"
+                    for i, v in enumerate(values)
+                )
+            )
     for w in dg.warnings:
         lines.append(f"  warning: {w}")
     return "\n".join(lines)
-
 
 
 # ---------------------------------------------------------------- results.json read back
@@ -335,20 +462,24 @@ def _invalid(reason: str) -> PydanticCustomError:
 
 def _said(hint, words: str):
     """The type ``hint``, a value not of it said whole: 'expected {words}, found {value}'."""
+
     def check(value, handler):
         try:
             return handler(value)
         except ValidationError:
             raise _invalid(f"expected {words}, found {_shown(value)}") from None
+
     return Annotated[hint, WrapValidator(check)]
 
 
 def _one_of(choices: tuple[str, ...]):
     """A string among ``choices``."""
+
     def check(value: str) -> str:
         if value not in choices:
             raise _invalid(f"{_shown(value)} is not one of {', '.join(choices)}")
         return value
+
     return Annotated[str, AfterValidator(check)]
 
 
@@ -365,16 +496,22 @@ def _wrong_shape(a: np.ndarray, shape: tuple) -> str | None:
 
 def _array(*shape):
     """A number or nested lists of numbers, read as a float array (of ``shape`` where given)."""
+
     def read(value) -> np.ndarray:
         try:
             a = np.asarray(value)
         except ValueError:
-            raise _invalid(f"expected an array of numbers, found rows of unequal length: {_shown(value)}") from None
-        if a.dtype.kind not in "iuf" or any(type(v) is bool for v in np.asarray(value, dtype=object).flat):  # true is no number
+            raise _invalid(
+                f"expected an array of numbers, found rows of unequal length: {_shown(value)}"
+            ) from None
+        if a.dtype.kind not in "iuf" or any(
+            type(v) is bool for v in np.asarray(value, dtype=object).flat
+        ):  # true is no number
             raise _invalid(f"expected an array of numbers, found {_shown(value)}")
         if shape and (wrong := _wrong_shape(a, shape)):
             raise _invalid(wrong)
         return a.astype(float)
+
     return Annotated[np.ndarray, PlainValidator(read)]
 
 
@@ -393,10 +530,14 @@ Correlation = _said(Annotated[tuple[str, str, float], Strict(False)], "a list [s
 def _readable(version) -> int:
     """``schema_version``: refused where missing or newer than SCHEMA_VERSION."""
     if type(version) is not int:
-        raise _invalid("missing or not an integer: written by a version of factorgraph-cal before results.json had "
-                       "a schema_version; calibrate again")
+        raise _invalid(
+            "missing or not an integer: written by a version of factorgraph-cal before results.json had "
+            "a schema_version; calibrate again"
+        )
     if version > SCHEMA_VERSION:
-        raise _invalid(f"{version} is newer than this factorgraph-cal reads ({SCHEMA_VERSION}): upgrade factorgraph-cal")
+        raise _invalid(
+            f"{version} is newer than this factorgraph-cal reads ({SCHEMA_VERSION}): upgrade factorgraph-cal"
+        )
     return version
 
 
@@ -445,7 +586,8 @@ class TargetRow(_Schema):
 
 
 class TrackerFrameSummary(_Schema):
-    """results.json ``tracker_frame``: the tracker's frame W estimated in the base frame (--tracker-frame estimate)."""
+    """results.json ``tracker_frame``: the tracker's frame W estimated
+    in the base frame (--tracker-frame estimate)."""
 
     position: Point
     """Origin of the tracker's frame in the base frame (m)."""
@@ -460,7 +602,8 @@ class TrackerFrameSummary(_Schema):
     tie: str
     """What tied it to the base frame."""
     references: list | None = None
-    """Names of the robot's [[references]] measured to tie it ([]: the anchors' priors; None: not recorded, a file before it)."""
+    """Names of the robot's [[references]] measured to tie it ([]: the
+    anchors' priors; None: not recorded, a file before it)."""
 
 
 class NamedMatrix(_Schema):
@@ -506,7 +649,8 @@ class IdentificationResiduals(_Schema):
 
 
 class ValidationResiduals(_Schema):
-    """results.json ``residuals.validation``: absolute cable-length residuals of held-out configurations (m)."""
+    """results.json ``residuals.validation``: absolute cable-length
+    residuals of held-out configurations (m)."""
 
     configurations: int
     """Validation configurations."""
@@ -700,20 +844,27 @@ class ResultsFile(_Schema):
     """Displacement errors per validation pair (None without validation poses)."""
     tracker_frame: TrackerFrameSummary | None = None
     """The estimated tracker frame (None: not estimated, the results are in the tracker's frame)."""
-    frame: _one_of(FRAMES) = Field(default_factory=lambda keys: "nominal" if keys.get("self_calibration") else "tracker")
-    """Which frame the results are in: 'tracker', 'base' (tracker frame estimated) or 'nominal' (self-calibration)."""
+    frame: _one_of(FRAMES) = Field(
+        default_factory=lambda keys: "nominal" if keys.get("self_calibration") else "tracker"
+    )
+    """Which frame the results are in: 'tracker', 'base' (tracker
+    frame estimated) or 'nominal' (self-calibration)."""
     targets: list[TargetRow] | None = None
     """Per tracker target: its position (platform frame) and σ; None without [[targets]]."""
     cable_model: _one_of(MODELS) = "inextensible"
-    """The cable model calibrated with: 'inextensible' (eq 1), 'elastic' or 'catenary' (written since the elastic model)."""
+    """The cable model calibrated with: 'inextensible' (eq 1), 'elastic'
+    or 'catenary' (written since the elastic model)."""
     nonlinearity: Nonlinearity | None = None
-    """The second-order error along the weakest directions (nonlinearity.py); None: a file written before it, or not computed."""
+    """The second-order error along the weakest directions (nonlinearity.py);
+    None: a file written before it, or not computed."""
 
     @cached_property
     def covariance(self) -> Covariance:
         """Joint covariance with names, σ and correlations, the held groups of ``considered`` included."""
         c = self.named_covariance
-        return Covariance(c.names, c.matrix, [Considered(g, s.names, s.sigma) for g, s in self.considered.items()])
+        return Covariance(
+            c.names, c.matrix, [Considered(g, s.names, s.sigma) for g, s in self.considered.items()]
+        )
 
     def robot(self) -> Robot:
         """The identified robot (DIR/robot.toml)."""
@@ -724,20 +875,36 @@ class ResultsFile(_Schema):
         return load_robot(self.directory / NOMINAL)
 
 
-_EXPECTED = {"float_type": "a number", "int_type": "an integer", "bool_type": "true or false", "string_type": "a string",
-             "list_type": "a list", "tuple_type": "a list", "dict_type": "an object", "model_type": "an object",
-             "dataclass_type": "an object"}
+_EXPECTED = {
+    "float_type": "a number",
+    "int_type": "an integer",
+    "bool_type": "true or false",
+    "string_type": "a string",
+    "list_type": "a list",
+    "tuple_type": "a list",
+    "dict_type": "an object",
+    "model_type": "an object",
+    "dataclass_type": "an object",
+}
 """pydantic's type errors in the words of results.json's messages."""
 
 
 def _input_error(path: Path, exc: ValidationError) -> InputError:
-    """The first error pydantic found, as one line naming the key (dotted: residuals.identification.final_mean)."""
+    """The first error pydantic found, as one line naming the key (dotted:
+    residuals.identification.final_mean)."""
     e = exc.errors(include_url=False)[0]
     if e["type"] == "json_invalid":
         return InputError(path, "", f"not a results.json: {e['ctx']['error']}")
     key = "".join(f"[{k}]" if isinstance(k, int) else f".{k}" for k in e["loc"]).lstrip(".")
-    reason = ("missing" if e["type"] == "missing" else
-              f"expected {_EXPECTED[e['type']]}, found {_shown(e['input'])}" if e["type"] in _EXPECTED else e["msg"])
+    reason = (
+        "missing"
+        if e["type"] == "missing"
+        else (
+            f"expected {_EXPECTED[e['type']]}, found {_shown(e['input'])}"
+            if e["type"] in _EXPECTED
+            else e["msg"]
+        )
+    )
     return InputError(path, f"key {key}" if key else "top level", reason)
 
 
@@ -745,6 +912,7 @@ def _check_across_keys(doc: ResultsFile, path: Path) -> None:
     """What no one key's type says: the covariance's names are parameters of the m cables of ``cables`` (a
     shared point named once, by its owner), of its targets and of the groups of ``estimate``; every array
     has the shape of m cables, J targets, those names. Else an InputError naming the key."""
+
     def error(key: str, reason: str) -> InputError:
         return InputError(path, f"key {key}", reason)
 
@@ -758,21 +926,47 @@ def _check_across_keys(doc: ResultsFile, path: Path) -> None:
     for group, key in ((ANCHORS, "anchor_of"), (ATTACHMENTS, "attachment_of")):
         own = [i for i, c in enumerate(doc.cables) if getattr(c, key) is None]
         if layout.has(group.name) and layout.cables(group) != own:
-            raise error("covariance.names", f"{group.name} of cables {', '.join(str(i + 1) for i in layout.cables(group))}, but "
-                        f"cables has its own {group.name[:-1]} at {', '.join(str(i + 1) for i in own)} ({key})")
+            raise error(
+                "covariance.names",
+                f"{group.name} of cables {', '.join(str(i + 1) for i in layout.cables(group))}, but "
+                f"cables has its own {group.name[:-1]} at {', '.join(str(i + 1) for i in own)} ({key})",
+            )
     if layout.targets > len(targets or []):
-        raise error("covariance.names", f"parameters of {layout.targets} targets, but the file has {len(targets or [])} in targets")
+        raise error(
+            "covariance.names",
+            f"parameters of {layout.targets} targets, but the file has {len(targets or [])} in targets",
+        )
     if doc.estimate != [g.name for g in layout.groups]:
-        raise error("estimate", f"{_shown(doc.estimate)} is not the groups of covariance.names ({', '.join(g.name for g in layout.groups)})")
+        raise error(
+            "estimate",
+            f"{_shown(doc.estimate)} is not the groups of covariance.names"
+            f" ({', '.join(g.name for g in layout.groups)})",
+        )
     if any(n not in names for n in doc.gauge or []):
-        raise error("gauge", f"{_shown(next(n for n in doc.gauge if n not in names))} is not one of covariance.names")
-    p, tables = doc.nominal, {"identification": doc.residual_details.identification, "validation": doc.residual_details.validation}
-    arrays = [("covariance.matrix", doc.named_covariance.matrix, (len(names), len(names))),
-              *((f"considered.{g}.sigma", c.sigma, (len(c.names),)) for g, c in doc.considered.items()),
-              ("nominal.anchors", p.anchors, (m, 3)), ("nominal.offsets", p.offsets, (m,)), ("nominal.attachments", p.attachments, (m, 3)),
-              ("nominal.targets", p.targets, (None if targets is None else len(targets), 3)),
-              *((f"residual_details.{k}.{side}", getattr(t, side), (len(t.ids), m))
-                for k, t in tables.items() if t is not None for side in ("initial", "final"))]
+        raise error(
+            "gauge", f"{_shown(next(n for n in doc.gauge if n not in names))} is not one of covariance.names"
+        )
+    p, tables = (
+        doc.nominal,
+        {
+            "identification": doc.residual_details.identification,
+            "validation": doc.residual_details.validation,
+        },
+    )
+    arrays = [
+        ("covariance.matrix", doc.named_covariance.matrix, (len(names), len(names))),
+        *((f"considered.{g}.sigma", c.sigma, (len(c.names),)) for g, c in doc.considered.items()),
+        ("nominal.anchors", p.anchors, (m, 3)),
+        ("nominal.offsets", p.offsets, (m,)),
+        ("nominal.attachments", p.attachments, (m, 3)),
+        ("nominal.targets", p.targets, (None if targets is None else len(targets), 3)),
+        *(
+            (f"residual_details.{k}.{side}", getattr(t, side), (len(t.ids), m))
+            for k, t in tables.items()
+            if t is not None
+            for side in ("initial", "final")
+        ),
+    ]
     for key, a, shape in arrays:
         if a is not None and (wrong := _wrong_shape(a, shape)):
             raise error(key, wrong)
@@ -791,7 +985,9 @@ def load_results(directory) -> ResultsFile:
     try:
         text = path.read_bytes()
     except FileNotFoundError:
-        raise InputError(path, "", "not found (a results folder written by `factorgraph-cal calibrate`)") from None
+        raise InputError(
+            path, "", "not found (a results folder written by `factorgraph-cal calibrate`)"
+        ) from None
     except OSError as exc:
         raise InputError(path, "", f"not a results.json: {exc}") from None
     try:

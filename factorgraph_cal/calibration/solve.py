@@ -1,7 +1,9 @@
 """Calibration (§3, §4.4): complete identification (Algorithm 2) or alternating (Algorithm 1),
-covariances from gtsam.Marginals with the held parameters' stated σ (consider.py), identifiability, outliers, validation → Result.
+covariances from gtsam.Marginals with the held parameters' stated σ
+(consider.py), identifiability, outliers, validation → Result.
 
 The steps are in pipeline.py (shared with incremental sessions); calibrate strings them together."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
@@ -140,7 +142,8 @@ class Poses:
 
 @dataclass(frozen=True)
 class Result:
-    """A calibration: the options it ran with, the estimate, its covariance, diagnostics, validation, poses."""
+    """A calibration: the options it ran with, the estimate, its
+    covariance, diagnostics, validation, poses."""
 
     method: str
     """'wls', 'odr' or 'chi2'."""
@@ -215,7 +218,17 @@ class Result:
         return self.diagnostics.warnings
 
 
-def _check(robot: Robot, meas: Measurements, method, self_calibration, robust, estimate, scheme, tracker_frame="tracker", references=None):
+def _check(
+    robot: Robot,
+    meas: Measurements,
+    method,
+    self_calibration,
+    robust,
+    estimate,
+    scheme,
+    tracker_frame="tracker",
+    references=None,
+):
     check_options(robot, method, self_calibration, robust, estimate, scheme)
     from ..files.io import check_target_points
     from .tracker_frame import FRAMES
@@ -223,22 +236,39 @@ def _check(robot: Robot, meas: Measurements, method, self_calibration, robust, e
     if tracker_frame not in FRAMES:
         raise ProblemError(f"unknown tracker frame {tracker_frame!r}; choose one of {', '.join(FRAMES)}")
     if references and tracker_frame != "estimate":
-        raise ProblemError("the references tie an estimated tracker frame to the base frame: use them with --tracker-frame estimate")
+        raise ProblemError(
+            "the references tie an estimated tracker frame to the base frame: use them with --tracker-frame"
+            " estimate"
+        )
     if tracker_frame == "estimate" and self_calibration:
-        raise ProblemError("self-calibration uses no tracker measurement: there is no tracker frame to estimate (leave out --tracker-frame)")
+        raise ProblemError(
+            "self-calibration uses no tracker measurement: there is no tracker frame to estimate (leave out"
+            " --tracker-frame)"
+        )
     if meas.target_points is not None and robot.n_targets < meas.target_points.shape[1]:
-        raise ProblemError(f"the measurements have target columns up to t{meas.target_points.shape[1]}, the robot file "
-                           f"{robot.n_targets} [[targets]]: give each target's platform position")
+        raise ProblemError(
+            f"the measurements have target columns up to t{meas.target_points.shape[1]}, the robot file "
+            f"{robot.n_targets} [[targets]]: give each target's platform position"
+        )
     if "targets" in estimate and (meas.target_points is None or self_calibration):
-        raise ProblemError("--estimate ...,targets needs target points: " + ("self-calibration uses none" if self_calibration else
-                           "the measurements have no target columns (t1_x, t1_y, t1_z, …)"))
+        raise ProblemError(
+            "--estimate ...,targets needs target points: "
+            + (
+                "self-calibration uses none"
+                if self_calibration
+                else "the measurements have no target columns (t1_x, t1_y, t1_z, …)"
+            )
+        )
     check_target_points(meas, robot)
     ident = meas.of_set(IDENTIFICATION)
     if len(ident) == 0:
         raise ProblemError("no identification configurations (every row is set = validation)")
     if method == "wls" and not self_calibration and not ident.has_tracker.all():
         missing = ident.ids[int(np.flatnonzero(~ident.has_tracker)[0])]
-        raise ProblemError(f"wls calibration holds every pose at its tracker measurement, but configuration {missing} has none (use odr, or --self)")
+        raise ProblemError(
+            f"wls calibration holds every pose at its tracker measurement, but configuration {missing} has"
+            " none (use odr, or --self)"
+        )
     return ident, meas.of_set(VALIDATION)
 
 
@@ -263,23 +293,45 @@ def calibrate(
     Raises ProblemError for a request that cannot be served and NotIdentifiable when the data cannot
     separate some parameters (the message names them).
     """
-    ident, val = _check(robot, measurements, method, self_calibration, robust, estimate, scheme, tracker_frame, references)
+    ident, val = _check(
+        robot, measurements, method, self_calibration, robust, estimate, scheme, tracker_frame, references
+    )
     warnings: list[str] = []
     with_tensions = cable_tensions(robot, measurements, self_calibration, warnings)
     if "stiffness" in estimate and with_tensions.tensions is None:
-        raise ProblemError("--estimate stiffness needs tensions: tau_1..tau_m columns in the measurements, or platform_mass "
-                           "in the robot file for the tension distribution")
+        raise ProblemError(
+            "--estimate stiffness needs tensions: tau_1..tau_m columns in the measurements, or platform_mass "
+            "in the robot file for the tension distribution"
+        )
     given = measurements
-    distributed = with_tensions is not measurements  # the tension distribution's tensions: their model error is considered
+    distributed = (
+        with_tensions is not measurements
+    )  # the tension distribution's tensions: their model error is considered
     if distributed:
         measurements = with_tensions
         ident, val = measurements.of_set(IDENTIFICATION), measurements.of_set(VALIDATION)
-    result = _calibrate(robot, measurements, ident, val, method, self_calibration, robust, estimate, scheme, max_iterations,
-                        warnings, tracker_frame == "estimate", references or {}, distributed)
+    result = _calibrate(
+        robot,
+        measurements,
+        ident,
+        val,
+        method,
+        self_calibration,
+        robust,
+        estimate,
+        scheme,
+        max_iterations,
+        warnings,
+        tracker_frame == "estimate",
+        references or {},
+        distributed,
+    )
     return replace(result, measurements=given)
 
 
-def cable_tensions(robot: Robot, measurements: Measurements, self_calibration: bool, warnings: list) -> Measurements:
+def cable_tensions(
+    robot: Robot, measurements: Measurements, self_calibration: bool, warnings: list
+) -> Measurements:
     """The measurements an elastic model needs: as they are with tau_i columns (or for inextensible
     cables); without them but with platform_mass, with the tension distribution (least total tension
     under the platform weight) at each configuration's tracker pose, or without one (self-calibration)
@@ -291,13 +343,19 @@ def cable_tensions(robot: Robot, measurements: Measurements, self_calibration: b
     from ..model.robot import NotWrenchFeasible
 
     if robot.linear_mass is not None and not robot.elastic:
-        warnings.append("the robot file gives the cables' linear_mass but no stiffness: the catenary model needs EA, so the "
-                        "cables are calibrated as massless (give stiffness = EA, a large one for a practically inextensible cable)")
+        warnings.append(
+            "the robot file gives the cables' linear_mass but no stiffness: the catenary model needs EA, so"
+            " the cables are calibrated as massless (give stiffness = EA, a large one for a practically"
+            " inextensible cable)"
+        )
     if not robot.elastic or measurements.tensions is not None:
         return measurements
     if robot.platform_mass is None:
-        warnings.append("the robot file gives the cable stiffness but the measurements have no tau_1..tau_m columns and the robot "
-                        "file no platform_mass: without tensions the cables are calibrated as inextensible (eq 1)")
+        warnings.append(
+            "the robot file gives the cable stiffness but the measurements have no tau_1..tau_m columns and"
+            " the robot file no platform_mass: without tensions the cables are calibrated as inextensible"
+            " (eq 1)"
+        )
         return measurements
     use = measurements.has_tracker & (not self_calibration)
     P, R = measurements.tracker_positions.copy(), measurements.tracker_rotations.copy()
@@ -307,12 +365,23 @@ def cable_tensions(robot: Robot, measurements: Measurements, self_calibration: b
     try:
         tensions = distributed_tensions(robot, P, R, measurements.ids)
     except NotWrenchFeasible as exc:
-        raise ProblemError(f"the elastic cable model needs tensions, and the tension distribution has none: {exc}. "
-                           "Give measured tensions (tau_1..tau_m columns)") from None
-    where = "tracker poses" if use.all() else "FK poses with the nominal parameters" if not use.any() else "tracker poses (FK poses elsewhere)"
-    warnings.append(f"elastic cables without measured tensions: the tensions are those of the tension distribution for the "
-                    f"platform mass ({robot.platform_mass:g} kg, least total tension in [{robot.tension_min:g}, {robot.tension_max:g}] N) "
-                    f"at the {where}; the robot's real tensions may differ: measure them (tau_1..tau_m columns) where you can")
+        raise ProblemError(
+            f"the elastic cable model needs tensions, and the tension distribution has none: {exc}. "
+            "Give measured tensions (tau_1..tau_m columns)"
+        ) from None
+    where = (
+        "tracker poses"
+        if use.all()
+        else "FK poses with the nominal parameters"
+        if not use.any()
+        else "tracker poses (FK poses elsewhere)"
+    )
+    warnings.append(
+        "elastic cables without measured tensions: the tensions are those of the tension distribution for"
+        f" the platform mass ({robot.platform_mass:g} kg, least total tension in [{robot.tension_min:g},"
+        f" {robot.tension_max:g}] N) at the {where}; the robot's real tensions may differ: measure them"
+        " (tau_1..tau_m columns) where you can"
+    )
     return replace(measurements, tensions=tensions)
 
 
@@ -324,12 +393,31 @@ def with_distribution_term(problem: Problem, values, data, full, considered, lea
     return (full, considered) if group is None else (full + term, [*considered, group])
 
 
-def _calibrate(robot, measurements, ident, val, method, self_calibration, robust, estimate, scheme, max_iterations, warnings,
-               estimate_frame=False, references=None, distributed=False) -> Result:
+def _calibrate(
+    robot,
+    measurements,
+    ident,
+    val,
+    method,
+    self_calibration,
+    robust,
+    estimate,
+    scheme,
+    max_iterations,
+    warnings,
+    estimate_frame=False,
+    references=None,
+    distributed=False,
+) -> Result:
     refs = tuple((n, robot.references[n], np.asarray(m, float)) for n, m in (references or {}).items())
-    problem, gauge_note = calibration_problem(robot, ident, method, self_calibration, estimate, estimate_frame, refs)
+    problem, gauge_note = calibration_problem(
+        robot, ident, method, self_calibration, estimate, estimate_frame, refs
+    )
     if ident.target_points is not None and problem.poses_fixed:
-        warnings.append("wls holds every pose at its tracker pose: the target points (t1_x …) are not used (use odr or chi2 to use them)")
+        warnings.append(
+            "wls holds every pose at its tracker pose: the target points (t1_x …) are not used (use odr or"
+            " chi2 to use them)"
+        )
     why = unseen_targets(problem)
     if why:
         raise NotIdentifiable(None, why)
@@ -341,10 +429,15 @@ def _calibrate(robot, measurements, ident, val, method, self_calibration, robust
             raise NotIdentifiable(None, f"not identifiable: {why}")
     from .tracker_frame import start_poses
 
-    frame0, P0, R0, Pt, Rt = start_poses(problem, warnings)  # P0, R0 in the base frame, Pt, Rt in the tracker's (the same without a frame)
+    frame0, P0, R0, Pt, Rt = start_poses(
+        problem, warnings
+    )  # P0, R0 in the base frame, Pt, Rt in the tracker's (the same without a frame)
     values0 = initial_values(problem, (Pt, Rt), frame0)
     graph0 = build_graph(problem, values0)
-    start = (problem, graph0)  # checked for identifiability only if the solution is not determined (pipeline.covariance)
+    start = (
+        problem,
+        graph0,
+    )  # checked for identifiability only if the solution is not determined (pipeline.covariance)
 
     stages: list[Stage] = []
     done = fit_self_calibration(problem, values0, robust, scheme, max_iterations, stages, warnings, graph0)
@@ -357,12 +450,20 @@ def _calibrate(robot, measurements, ident, val, method, self_calibration, robust
         from .tracker_frame import base_frame_jacobian, in_base_frame, to_base_frame
 
         signs = np.r_[np.ones(6), problem.layout.signs]
-        joint = parameter_covariance(problem, final, values, frame=True)[0] * np.outer(signs, signs)  # [W, parameters], user signs
-        joint_full, considered = consider_covariance(problem, values, joint, lead=6)  # held parameters: in the tracker's frame
+        joint = parameter_covariance(problem, final, values, frame=True)[0] * np.outer(
+            signs, signs
+        )  # [W, parameters], user signs
+        joint_full, considered = consider_covariance(
+            problem, values, joint, lead=6
+        )  # held parameters: in the tracker's frame
         if distributed:
-            joint_full, considered = with_distribution_term(problem, values, joint, joint_full, considered, lead=6)
+            joint_full, considered = with_distribution_term(
+                problem, values, joint, joint_full, considered, lead=6
+            )
         J = base_frame_jacobian(problem, values)
-        values, full, frame = to_base_frame(problem, values, joint_full)  # W's σ include the held parameters' too
+        values, full, frame = to_base_frame(
+            problem, values, joint_full
+        )  # W's σ include the held parameters' too
         cov = J @ joint @ J.T if considered else full
         val = in_base_frame(val, frame)
         problem = replace(problem, measurements=in_base_frame(problem.measurements, frame))
@@ -371,14 +472,24 @@ def _calibrate(robot, measurements, ident, val, method, self_calibration, robust
         if distributed:
             full, considered = with_distribution_term(problem, values, cov, full, considered)
     chi2_value, dof = done.chi2, done.dof
-    impossible = local_minimum_warning(chi2_value, dof, any(s.name.startswith("level start") for s in stages)) if done.stage.converged else []
+    impossible = (
+        local_minimum_warning(chi2_value, dof, any(s.name.startswith("level start") for s in stages))
+        if done.stage.converged
+        else []
+    )
     warnings += impossible or _chi2_warning(chi2_value, dof)
-    nonlinear = measure_nonlinearity(solved[0], final, solved[1], solved[2], full if frame is None else solved[2])  # can the linear σ be trusted
+    nonlinear = measure_nonlinearity(
+        solved[0], final, solved[1], solved[2], full if frame is None else solved[2]
+    )  # can the linear σ be trusted
     if nonlinear is not None and nonlinear.warning():
         warnings.append(nonlinear.warning())
     identified = robot_from_values(problem, values)
     ident = problem.measurements
-    Pf, Rf = (ident.tracker_positions, ident.tracker_rotations) if problem.poses_fixed else poses_from_values(values, len(ident))
+    Pf, Rf = (
+        (ident.tracker_positions, ident.tracker_rotations)
+        if problem.poses_fixed
+        else poses_from_values(values, len(ident))
+    )
     if problem.poses_fixed:
         P0, R0 = Pf, Rf
     sigma = robot.uncertainty.cable_length
@@ -390,51 +501,95 @@ def _calibrate(robot, measurements, ident, val, method, self_calibration, robust
     # displacement errors and the reported poses; from their tracker poses where the tracker frame is
     # the robot's (not self-calibration): a physical solution from there is kept, without the 27
     # restarts that the nominal robot's inconsistent residuals otherwise cost (kinematics.py)
-    val_start = (val.tracker_positions, val.tracker_rotations) if use_tracker and len(val) and val.has_tracker.any() else None
+    val_start = (
+        (val.tracker_positions, val.tracker_rotations)
+        if use_tracker and len(val) and val.has_tracker.any()
+        else None
+    )
     fk0 = forward_kinematics(robot, val.rho, initial=val_start, tensions=val.tensions) if len(val) else None
-    fk1 = forward_kinematics(identified, val.rho, initial=val_start, tensions=val.tensions) if len(val) else None
+    fk1 = (
+        forward_kinematics(identified, val.rho, initial=val_start, tensions=val.tensions)
+        if len(val)
+        else None
+    )
     if fk1 is not None and fk1.inconsistent.any():
-        warnings.append(f"FK_LS of {int(fk1.inconsistent.sum())} of {len(val)} validation configurations with the identified "
-                        f"parameters converged to a residual inconsistent with σ_cable_length ({fk1.summary()}): "
-                        f"the identified model does not fit them ({', '.join(_inconsistent_ids(val, fk1)[:5])})")
+        warnings.append(
+            f"FK_LS of {int(fk1.inconsistent.sum())} of {len(val)} validation configurations with the"
+            " identified parameters converged to a residual inconsistent with σ_cable_length"
+            f" ({fk1.summary()}): the identified model does not fit them"
+            f" ({', '.join(_inconsistent_ids(val, fk1)[:5])})"
+        )
     v_init = equation_residuals(robot, val, use_tracker, fk0) if len(val) else None
     v_final = equation_residuals(identified, val, use_tracker, fk1) if len(val) else None
-    pose_ids, positions, rotations, rms = _all_poses(identified, measurements, ident, Pf, Rf, val, fk1, from_tracker=use_tracker,
-                                                     residuals=final_res)
+    pose_ids, positions, rotations, rms = _all_poses(
+        identified, measurements, ident, Pf, Rf, val, fk1, from_tracker=use_tracker, residuals=final_res
+    )
     frames, registration = (None, None), None
     if self_calibration and len(val) and ident.has_tracker.sum() >= 3:
         has = ident.has_tracker
-        frames = (register_frame(P0[has], ident.tracker_positions[has]), register_frame(Pf[has], ident.tracker_positions[has]))
-        registration = (f"the self-calibrated base frame was rotated onto the tracker's by a rigid fit of the "
-                        f"{int(has.sum())} identification poses to their tracker positions (no validation data used)")
+        frames = (
+            register_frame(P0[has], ident.tracker_positions[has]),
+            register_frame(Pf[has], ident.tracker_positions[has]),
+        )
+        registration = (
+            "the self-calibrated base frame was rotated onto the tracker's by a rigid fit of the "
+            f"{int(has.sum())} identification poses to their tracker positions (no validation data used)"
+        )
     result = Result(
-        method=method, self_calibration=self_calibration, scheme=scheme, robust=robust,
-        estimate=Estimate(nominal=robot, robot=identified, gauge=list(problem.layout.held) if problem.gauge else None, gauge_note=gauge_note,
-                          cable_model="catenary" if problem.catenary else "elastic" if problem.elastic else "inextensible"),
-        covariance=Covariance(names=problem.parameter_names(), matrix=full, considered=considered, data_matrix=cov),
+        method=method,
+        self_calibration=self_calibration,
+        scheme=scheme,
+        robust=robust,
+        estimate=Estimate(
+            nominal=robot,
+            robot=identified,
+            gauge=list(problem.layout.held) if problem.gauge else None,
+            gauge_note=gauge_note,
+            cable_model="catenary" if problem.catenary else "elastic" if problem.elastic else "inextensible",
+        ),
+        covariance=Covariance(
+            names=problem.parameter_names(), matrix=full, considered=considered, data_matrix=cov
+        ),
         diagnostics=Diagnostics(
-            converged=done.stage.converged and not impossible, iterations=done.stage.iterations, stages=stages, chi2=chi2_value, dof=dof,
-            identifiability=report, outliers=outliers, identification_ids=list(ident.ids),
-            initial_residuals=np.abs(initial_res), final_residuals=np.abs(final_res),
-            initial_costs=0.5 * ((initial_res / sigma) ** 2).sum(axis=1), final_costs=0.5 * ((final_res / sigma) ** 2).sum(axis=1),
-            warnings=warnings),
+            converged=done.stage.converged and not impossible,
+            iterations=done.stage.iterations,
+            stages=stages,
+            chi2=chi2_value,
+            dof=dof,
+            identifiability=report,
+            outliers=outliers,
+            identification_ids=list(ident.ids),
+            initial_residuals=np.abs(initial_res),
+            final_residuals=np.abs(final_res),
+            initial_costs=0.5 * ((initial_res / sigma) ** 2).sum(axis=1),
+            final_costs=0.5 * ((final_res / sigma) ** 2).sum(axis=1),
+            warnings=warnings,
+        ),
         validation=Validation(
-            ids=list(val.ids), initial=v_init, final=v_final,
+            ids=list(val.ids),
+            initial=v_init,
+            final=v_final,
             displacement_initial=displacement_errors(robot, val, frames[0], fk0) if len(val) else None,
             displacement_final=displacement_errors(identified, val, frames[1], fk1) if len(val) else None,
             registration=registration,
-            fk_inconsistent_initial=_inconsistent_ids(val, fk0), fk_inconsistent_final=_inconsistent_ids(val, fk1)),
+            fk_inconsistent_initial=_inconsistent_ids(val, fk0),
+            fk_inconsistent_final=_inconsistent_ids(val, fk1),
+        ),
         poses=Poses(ids=pose_ids, positions=positions, rotations=rotations, residual_rms=rms),
         tracker_frame=frame,
         nonlinearity=nonlinear,
     )
-    result.warnings.extend(fit_warnings(result))  # parameters worse than their prior, validation worse than nominal
+    result.warnings.extend(
+        fit_warnings(result)
+    )  # parameters worse than their prior, validation worse than nominal
     return result
 
 
 def _inconsistent_ids(val: Measurements, fk) -> list[str]:
     """Ids of the configurations whose FK_LS converged to an inconsistent residual ([] without FK)."""
-    return [] if fk is None or fk.consistent is None else [val.ids[k] for k in np.flatnonzero(fk.inconsistent)]
+    return (
+        [] if fk is None or fk.consistent is None else [val.ids[k] for k in np.flatnonzero(fk.inconsistent)]
+    )
 
 
 LOCAL_MINIMUM_TAIL = 1e-6
@@ -454,12 +609,15 @@ def local_minimum_warning(value: float, dof: int, restarted: bool) -> list[str]:
     if dof <= 0 or chi2.logsf(value, dof) >= np.log(LOCAL_MINIMUM_TAIL):
         return []
     p = chi2.sf(value, dof)
-    return [f"{LOCAL_MINIMUM}χ² = {value:.1f} for {dof} degrees of freedom (p = {p:.1g}) where the optimisation stopped"
-            + (", after the restarts from the level start" if restarted else "")
-            + ": not a solution of the data to their stated σ, so it is not reported as converged. The poses may not "
-            "separate the weakly observed directions from a start this far off (measure the plan's next poses: "
-            "`factorgraph-cal plan ROBOT --existing MEASUREMENTS`), outliers may remain (--robust), the cable model may not hold "
-            "(check-cables), or the σ in the robot file are too small"]
+    return [
+        f"{LOCAL_MINIMUM}χ² = {value:.1f} for {dof} degrees of freedom (p = {p:.1g}) where the optimisation"
+        " stopped"
+        + (", after the restarts from the level start" if restarted else "")
+        + ": not a solution of the data to their stated σ, so it is not reported as converged. The poses may"
+        " not separate the weakly observed directions from a start this far off (measure the plan's next"
+        " poses: `factorgraph-cal plan ROBOT --existing MEASUREMENTS`), outliers may remain (--robust), the"
+        " cable model may not hold (check-cables), or the σ in the robot file are too small"
+    ]
 
 
 def _chi2_warning(value: float, dof: int) -> list[str]:
@@ -468,13 +626,25 @@ def _chi2_warning(value: float, dof: int) -> list[str]:
 
     if dof <= 0 or chi2.sf(value, dof) >= CHI2_WARNING_TAIL:
         return []
-    return [f"χ² = {value:.1f} for {dof} degrees of freedom (p = {chi2.sf(value, dof):.1g}): the solution does not fit the data "
-            "to its stated σ. The σ in the robot file may be too small, some outliers may remain (--robust), or the solve "
-            "stopped in a local minimum because the nominal parameters are too rough to start from (§4.4.3)"]
+    return [
+        f"χ² = {value:.1f} for {dof} degrees of freedom (p = {chi2.sf(value, dof):.1g}): the solution does"
+        " not fit the data to its stated σ. The σ in the robot file may be too small, some outliers may"
+        " remain (--robust), or the solve stopped in a local minimum because the nominal parameters are too"
+        " rough to start from (§4.4.3)"
+    ]
 
 
-def _all_poses(identified: Robot, measurements: Measurements, ident: Measurements, Pf, Rf, val=None, fk_val=None,
-               from_tracker: bool = False, residuals=None):
+def _all_poses(
+    identified: Robot,
+    measurements: Measurements,
+    ident: Measurements,
+    Pf,
+    Rf,
+    val=None,
+    fk_val=None,
+    from_tracker: bool = False,
+    residuals=None,
+):
     """Every input configuration's pose: estimated where identified, FK_LS with the identified robot elsewhere
     (``fk_val``: FK_LS of the configurations of ``val`` with it, already solved; ``from_tracker``: FK
     starts from the tracker pose where there is one, e.g. of an outlier, whose gross error would
@@ -493,12 +663,24 @@ def _all_poses(identified: Robot, measurements: Measurements, ident: Measurement
     missing[rows] = False
     other = np.flatnonzero(missing)  # not np.setdiff1d: its np.unique imports numpy.ma
     if len(other):
-        start = (measurements.tracker_positions[other], measurements.tracker_rotations[other]) if from_tracker else None
-        fk = forward_kinematics(identified, measurements.rho[other], initial=start,
-                                tensions=None if measurements.tensions is None else measurements.tensions[other])
+        start = (
+            (measurements.tracker_positions[other], measurements.tracker_rotations[other])
+            if from_tracker
+            else None
+        )
+        fk = forward_kinematics(
+            identified,
+            measurements.rho[other],
+            initial=start,
+            tensions=None if measurements.tensions is None else measurements.tensions[other],
+        )
         P[other], R[other] = fk.positions, fk.rotations
     if residuals is None:
-        rms = np.sqrt(np.mean(calibration_residuals(identified, P, R, measurements.rho, measurements.tensions) ** 2, axis=1))
+        rms = np.sqrt(
+            np.mean(
+                calibration_residuals(identified, P, R, measurements.rho, measurements.tensions) ** 2, axis=1
+            )
+        )
         return list(measurements.ids), P, R, rms
     rms = np.empty(len(measurements))
     rms[identified_rows] = np.sqrt(np.mean(np.asarray(residuals) ** 2, axis=1))
@@ -506,5 +688,9 @@ def _all_poses(identified: Robot, measurements: Measurements, ident: Measurement
     left[identified_rows] = False
     if left.any():
         tau = None if measurements.tensions is None else measurements.tensions[left]
-        rms[left] = np.sqrt(np.mean(calibration_residuals(identified, P[left], R[left], measurements.rho[left], tau) ** 2, axis=1))
+        rms[left] = np.sqrt(
+            np.mean(
+                calibration_residuals(identified, P[left], R[left], measurements.rho[left], tau) ** 2, axis=1
+            )
+        )
     return list(measurements.ids), P, R, rms

@@ -8,6 +8,7 @@ the χ² priors on the nominal anchors (W a_i − a_i0, σ_anchor). The anchors 
 base frame, W a_i, with their covariance propagated from the joint covariance of W and the
 parameters:  δ(W a) = R_W (−[a]× δω + δv) + R_W δa  (GTSAM's right perturbation W Exp([δω, δv])).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
@@ -97,7 +98,9 @@ def start_poses(problem: Problem, warnings: list):
             P[k], R[k] = pose_on_points(robot.targets[seen[k]], meas.target_points[k, seen[k]])
             fitted[k] = True
     tracked = meas.has_tracker | fitted  # poses in the tracker's frame
-    P, R = initial_poses(robot, replace(meas, tracker_positions=P, tracker_rotations=R), problem.self_calibration, warnings)
+    P, R = initial_poses(
+        robot, replace(meas, tracker_positions=P, tracker_rotations=R), problem.self_calibration, warnings
+    )
     if problem.self_calibration:
         return None, P, R, P, R
     W = None
@@ -142,10 +145,12 @@ def frame_determined(problem: Problem) -> str | None:
     rank = np.linalg.matrix_rank(J / np.abs(J).max(), tol=1e-8)
     if rank == 6:
         return None
-    return (f"the tracker's frame is not determined: {len(points)} reference point{'s' * (len(points) > 1)} "
-            f"{'on a line ' if len(points) > 1 else ''}leave{'s' * (len(points) == 1)} {6 - rank} of its 6 degrees of freedom free "
-            "(rotations about them). Measure at least 3 references not on a line, or leave out --references to tie the frame "
-            "by the priors on the nominal anchors, or use --method chi2")
+    return (
+        f"the tracker's frame is not determined: {len(points)} reference point{'s' * (len(points) > 1)}"
+        f" {'on a line ' if len(points) > 1 else ''}leave{'s' * (len(points) == 1)} {6 - rank} of its 6"
+        " degrees of freedom free (rotations about them). Measure at least 3 references not on a line, or"
+        " leave out --references to tie the frame by the priors on the nominal anchors, or use --method chi2"
+    )
 
 
 def base_frame_jacobian(problem: Problem, values: gtsam.Values) -> np.ndarray:
@@ -167,7 +172,9 @@ def base_frame_jacobian(problem: Problem, values: gtsam.Values) -> np.ndarray:
     return J
 
 
-def to_base_frame(problem: Problem, values: gtsam.Values, joint: np.ndarray) -> tuple[gtsam.Values, np.ndarray, TrackerFrame]:
+def to_base_frame(
+    problem: Problem, values: gtsam.Values, joint: np.ndarray
+) -> tuple[gtsam.Values, np.ndarray, TrackerFrame]:
     """The solution in the base frame: a copy of ``values`` with every anchor W a_i and every pose
     W T_k, the parameters' covariance propagated to it from ``joint``, the covariance of [W,
     parameters] (tracker frame, parameter_keys order, GTSAM's or the user's signs: the result is in
@@ -181,14 +188,28 @@ def to_base_frame(problem: Problem, values: gtsam.Values, joint: np.ndarray) -> 
         out.update(ANCHORS.key(i), W.transformFrom(values.atPoint3(ANCHORS.key(i))))
     for k in range(0 if problem.poses_fixed else len(problem.measurements)):
         out.update(pose_key(k), W.compose(values.atPose3(pose_key(k))))
-    tie = (f"{len(problem.references)} reference points of the frame measured by the tracker ({', '.join(n for n, _, _ in problem.references)})"
-           if problem.references else f"the χ² priors on the {problem.robot.m} nominal anchors (σ {problem.robot.uncertainty.anchor:g} m)")
-    frame = TrackerFrame(W.translation().copy(), W.rotation().matrix().copy(), joint[:6, :6].copy(), tie,
-                         tuple(n for n, _, _ in problem.references))
+    tie = (
+        f"{len(problem.references)} reference points of the frame measured by the tracker"
+        f" ({', '.join(n for n, _, _ in problem.references)})"
+        if problem.references
+        else (
+            f"the χ² priors on the {problem.robot.m} nominal anchors (σ"
+            f" {problem.robot.uncertainty.anchor:g} m)"
+        )
+    )
+    frame = TrackerFrame(
+        W.translation().copy(),
+        W.rotation().matrix().copy(),
+        joint[:6, :6].copy(),
+        tie,
+        tuple(n for n, _, _ in problem.references),
+    )
     J = base_frame_jacobian(problem, values)
     base = J @ joint @ J.T
     anchors = problem.layout.field_values(out, ANCHORS)
-    curvature = consider.frame_curvature(problem, base, anchors=anchors)  # tied by the anchors' priors: W's rotation, to second order
+    curvature = consider.frame_curvature(
+        problem, base, anchors=anchors
+    )  # tied by the anchors' priors: W's rotation, to second order
     return out, base if curvature is None else base + curvature, frame
 
 
@@ -196,5 +217,9 @@ def in_base_frame(meas: Measurements, frame: TrackerFrame) -> Measurements:
     """``meas`` with its tracker poses and target points moved from the tracker's frame to the base frame."""
     RW, t = frame.rotation, frame.position
     points = None if meas.target_points is None else meas.target_points @ RW.T + t
-    return replace(meas, tracker_positions=meas.tracker_positions @ RW.T + t,
-                   tracker_rotations=np.einsum("ij,njk->nik", RW, meas.tracker_rotations), target_points=points)
+    return replace(
+        meas,
+        tracker_positions=meas.tracker_positions @ RW.T + t,
+        tracker_rotations=np.einsum("ij,njk->nik", RW, meas.tracker_rotations),
+        target_points=points,
+    )

@@ -5,6 +5,7 @@ Every trial carries its own seed, so the results are the same whatever the numbe
 whatever order they finish in; they are returned in the order of the inputs. dask.distributed is
 imported only when workers are asked for.
 """
+
 from __future__ import annotations
 
 import logging
@@ -40,7 +41,10 @@ def dask_client(jobs: int, scheduler: str | None, timeout: float = SCHEDULER_TIM
         try:
             client = Client(scheduler, timeout=f"{timeout}s")
         except (OSError, TimeoutError, ValueError) as exc:
-            raise ClusterUnavailable(f"cannot reach the Dask scheduler {scheduler} within {timeout:g} s: {str(exc).splitlines()[0]}") from None
+            raise ClusterUnavailable(
+                f"cannot reach the Dask scheduler {scheduler} within {timeout:g} s:"
+                f" {str(exc).splitlines()[0]}"
+            ) from None
         try:
             yield client
         finally:
@@ -48,8 +52,16 @@ def dask_client(jobs: int, scheduler: str | None, timeout: float = SCHEDULER_TIM
         return
     # one thread per worker: the trials are numpy/GTSAM bound and hold the GIL in places;
     # no dashboard: it would bind a port and print a warning when bokeh is missing
-    with LocalCluster(n_workers=jobs, threads_per_worker=1, processes=True, dashboard_address=None,
-                      silence_logs=logging.ERROR) as cluster, Client(cluster) as client:
+    with (
+        LocalCluster(
+            n_workers=jobs,
+            threads_per_worker=1,
+            processes=True,
+            dashboard_address=None,
+            silence_logs=logging.ERROR,
+        ) as cluster,
+        Client(cluster) as client,
+    ):
         yield client
 
 
@@ -64,9 +76,20 @@ def trial_client(jobs: int = 1, scheduler: str | None = None, timeout: float = S
         yield client
 
 
-def run_trials(function: Callable, items: Sequence, *, shared=None, jobs: int = 1, scheduler: str | None = None,
-               progress: bool = False, desc: str = "trials", unit: str = "trial", client=None,
-               on_done: Callable[[int], None] | None = None, timeout: float = SCHEDULER_TIMEOUT) -> list:
+def run_trials(
+    function: Callable,
+    items: Sequence,
+    *,
+    shared=None,
+    jobs: int = 1,
+    scheduler: str | None = None,
+    progress: bool = False,
+    desc: str = "trials",
+    unit: str = "trial",
+    client=None,
+    on_done: Callable[[int], None] | None = None,
+    timeout: float = SCHEDULER_TIMEOUT,
+) -> list:
     """``function(shared, item)`` for every item (``function(item)`` when ``shared`` is None), in the
     order of ``items``. ``jobs`` > 1 runs them on a local Dask cluster of that many workers,
     ``scheduler`` on an existing cluster, and ``client`` on an open dask.distributed Client

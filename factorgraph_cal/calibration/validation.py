@@ -1,4 +1,5 @@
 """Validation on held-out configurations (§4.4.4)."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -23,11 +24,17 @@ class DisplacementErrors:
     """The configuration ids of each pair."""
 
 
-def equation_residuals(robot: Robot, meas: Measurements, use_tracker: bool, fk: FKResult | None = None) -> np.ndarray:
+def equation_residuals(
+    robot: Robot, meas: Measurements, use_tracker: bool, fk: FKResult | None = None
+) -> np.ndarray:
     """|f_{k,i}| per configuration and cable: at the tracker poses, or at the FK_LS pose (self-calibration).
     ``fk``: FK_LS of ``meas`` with ``robot`` when already solved."""
     if use_tracker and meas.has_tracker.all():
-        return np.abs(calibration_residuals(robot, meas.tracker_positions, meas.tracker_rotations, meas.rho, meas.tensions))
+        return np.abs(
+            calibration_residuals(
+                robot, meas.tracker_positions, meas.tracker_rotations, meas.rho, meas.tensions
+            )
+        )
     fk = forward_kinematics(robot, meas.rho, tensions=meas.tensions) if fk is None else fk
     return np.abs(calibration_residuals(robot, fk.positions, fk.rotations, meas.rho, meas.tensions))
 
@@ -43,8 +50,9 @@ def register_frame(model_positions: np.ndarray, tracker_positions: np.ndarray) -
     return align_vectors(b, a)
 
 
-def displacement_errors(robot: Robot, meas: Measurements, frame: np.ndarray | None = None,
-                        fk: FKResult | None = None) -> DisplacementErrors | None:
+def displacement_errors(
+    robot: Robot, meas: Measurements, frame: np.ndarray | None = None, fk: FKResult | None = None
+) -> DisplacementErrors | None:
     """§4.4.4's positioning and orienting errors with the parameters of ``robot``; None without
     at least two validation configurations carrying tracker poses. ``frame``: rotation from the
     robot's base frame to the tracker's (register_frame), identity by default. ``fk``: FK_LS of
@@ -69,4 +77,6 @@ def displacement_errors(robot: Robot, meas: Measurements, frame: np.ndarray | No
 
 def _rows(fk: FKResult, mask) -> FKResult:
     """The FK results of the configurations selected by ``mask``."""
-    return FKResult(fk.positions[mask], fk.rotations[mask], fk.residual_rms[mask], fk.iterations[mask], fk.converged[mask])
+    return FKResult(
+        fk.positions[mask], fk.rotations[mask], fk.residual_rms[mask], fk.iterations[mask], fk.converged[mask]
+    )

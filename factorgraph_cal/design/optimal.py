@@ -18,6 +18,7 @@ measure (at_poses): the tensions of the tension distribution at each pose (feasi
 least_total_tensions), which set the stretch factor on ∂e/∂Δl, the sag term and each cable's
 propagated σ, as calibrate takes them.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
@@ -34,7 +35,9 @@ from ..uncertainty.identifiability import determined
 from ..uncertainty.information import square_root_information
 
 CRITERIA = ("d", "a", "e")
-REGULARISATION = 1e-6  # of the nominal parameters' prior information: ranks the first poses before the data determine θ
+REGULARISATION = (
+    1e-6  # of the nominal parameters' prior information: ranks the first poses before the data determine θ
+)
 EXCHANGE_PASSES = 3
 E_SHORTLIST = 64  # E-optimal: exact λ_min for this many candidates of largest first-order gain
 IMPROVEMENT = 1e-9  # relative gain an exchange must bring
@@ -44,12 +47,17 @@ class DesignError(ValueError):
     """A design request that cannot be served (no feasible pose, too few candidates, bad option)."""
 
 
-def design_problem(robot: Robot, method: str = "odr", self_calibration: bool = False, estimate=("anchors", "offsets")) -> Problem:
+def design_problem(
+    robot: Robot, method: str = "odr", self_calibration: bool = False, estimate=("anchors", "offsets")
+) -> Problem:
     """The calibration problem (without data) a design is for: names, gauge, signs as calibrate has them
     for the groups of ``estimate`` (--estimate; per-cable groups only: the tracker targets' information
     comes from target readings, which a design does not predict)."""
     if "targets" in estimate:
-        raise DesignError("a design predicts cable-length and tracker-pose information only: plan without targets in --estimate")
+        raise DesignError(
+            "a design predicts cable-length and tracker-pose information only: plan without targets in"
+            " --estimate"
+        )
     check_options(robot, method, self_calibration, "none", estimate)
     return calibration_problem(robot, None, method, self_calibration, estimate)[0]
 
@@ -57,14 +65,19 @@ def design_problem(robot: Robot, method: str = "odr", self_calibration: bool = F
 def prior_information(problem: Problem) -> np.ndarray:
     """Diagonal information of the nominal parameters' stated uncertainty (parameter_names order):
     each estimated group's [uncertainty] σ (consider.CABLE_PARAMETERS' σ providers, user units)."""
-    sigmas = [np.asarray(CABLE_PARAMETERS[g.name].sigmas(problem.robot))[problem.layout.cables(g)] for g in problem.layout.groups]  # one per variable
+    sigmas = [
+        np.asarray(CABLE_PARAMETERS[g.name].sigmas(problem.robot))[problem.layout.cables(g)]
+        for g in problem.layout.groups
+    ]  # one per variable
     return np.diag(np.concatenate([np.asarray(s, float).ravel() for s in sigmas]) ** -2.0)
 
 
 def always_priored(problem: Problem) -> np.ndarray:
-    """Per parameter (parameter_names order): its prior is in the graph whatever the method (graph.PRIORED_GROUPS:
-    pulley radii, stiffness), not only with χ²."""
-    return np.concatenate([np.full(problem.layout.count(g) * g.dim, g in PRIORED_GROUPS) for g in problem.layout.groups])
+    """Per parameter (parameter_names order): its prior is in the graph whatever the method
+    (graph.PRIORED_GROUPS: pulley radii, stiffness), not only with χ²."""
+    return np.concatenate(
+        [np.full(problem.layout.count(g) * g.dim, g in PRIORED_GROUPS) for g in problem.layout.groups]
+    )
 
 
 def estimated_parameters(problem: Problem) -> list:
@@ -85,7 +98,9 @@ class DesignMeasurements(Measurements):
         return replace(super().subset(mask), poses=(self.poses[0][idx], self.poses[1][idx]))
 
 
-def design_measurements(robot: Robot, P, R, tracker_pose: bool = True, target_points: bool = False) -> DesignMeasurements | None:
+def design_measurements(
+    robot: Robot, P, R, tracker_pose: bool = True, target_points: bool = False
+) -> DesignMeasurements | None:
     """What configurations at the poses (P, R) would measure, where the information needs it: for
     elastic cables (a stiffness and a platform mass) the tensions of the tension distribution
     (feasibility.least_total_tensions, NaN where a pose is not wrench-feasible) and the unstretched
@@ -106,17 +121,29 @@ def design_measurements(robot: Robot, P, R, tracker_pose: bool = True, target_po
         tau = least_total_tensions(robot, P, R)
     rho = unwound_lengths(robot, P, R, tau)
     Pm, Rm = (P, R) if tracker_pose else (np.full(P.shape, np.nan), np.full(R.shape, np.nan))
-    return DesignMeasurements(tuple(f"pose{k + 1}" for k in range(len(P))), rho, Pm, Rm, tau, np.full(len(P), IDENTIFICATION),
-                              target_points=design_target_points(robot, P, R) if target_points else None, poses=(P, R))
+    return DesignMeasurements(
+        tuple(f"pose{k + 1}" for k in range(len(P))),
+        rho,
+        Pm,
+        Rm,
+        tau,
+        np.full(len(P), IDENTIFICATION),
+        target_points=design_target_points(robot, P, R) if target_points else None,
+        poses=(P, R),
+    )
 
 
 def design_target_points(robot: Robot, P, R) -> np.ndarray:
     """p = P + R p_j of every target j of the robot at every pose (K, J, 3): a tracker that sees them all
     (in the base frame: a design has no tracker frame of its own)."""
-    return np.atleast_2d(P)[:, None, :] + np.einsum("kab,jb->kja", np.reshape(R, (-1, 3, 3)), np.asarray(robot.targets, float))
+    return np.atleast_2d(P)[:, None, :] + np.einsum(
+        "kab,jb->kja", np.reshape(R, (-1, 3, 3)), np.asarray(robot.targets, float)
+    )
 
 
-def at_poses(problem: Problem, P, R, tracker_pose: bool | None = None, target_points: bool | None = None) -> Problem:
+def at_poses(
+    problem: Problem, P, R, tracker_pose: bool | None = None, target_points: bool | None = None
+) -> Problem:
     """``problem`` with the measurements its information needs at the poses (design_measurements);
     as it is when it has them at these poses already (at_poses' own result, known by the poses its
     DesignMeasurements keep: the tension distribution is solved once for information_factors and
@@ -125,10 +152,17 @@ def at_poses(problem: Problem, P, R, tracker_pose: bool | None = None, target_po
     without any)."""
     meas = problem.measurements
     designed = isinstance(meas, DesignMeasurements)
-    tracker_pose = (bool(meas.has_tracker.any()) if designed else True) if tracker_pose is None else tracker_pose
+    tracker_pose = (
+        (bool(meas.has_tracker.any()) if designed else True) if tracker_pose is None else tracker_pose
+    )
     target_points = (designed and meas.target_points is not None) if target_points is None else target_points
-    if (designed and tracker_pose == bool(meas.has_tracker.any()) and target_points == (meas.target_points is not None)
-            and np.array_equal(meas.poses[0], np.atleast_2d(P)) and np.array_equal(meas.poses[1], np.reshape(R, (-1, 3, 3)))):
+    if (
+        designed
+        and tracker_pose == bool(meas.has_tracker.any())
+        and target_points == (meas.target_points is not None)
+        and np.array_equal(meas.poses[0], np.atleast_2d(P))
+        and np.array_equal(meas.poses[1], np.reshape(R, (-1, 3, 3)))
+    ):
         return problem
     new = design_measurements(problem.robot, P, R, tracker_pose, target_points)
     return problem if new is None else replace(problem, measurements=new)
@@ -138,7 +172,9 @@ def information_factors(problem: Problem, P, R) -> np.ndarray:
     """G_k with H_k = G_kᵀ G_k the information pose k adds to the parameters once its pose is
     eliminated (information.square_root_information at problem.robot), shape (K, r, p), all p
     estimated parameters (the gauge's held components included)."""
-    return square_root_information(at_poses(problem, P, R), problem.robot, P, R, estimated_parameters(problem))
+    return square_root_information(
+        at_poses(problem, P, R), problem.robot, P, R, estimated_parameters(problem)
+    )
 
 
 def held_factors(problem: Problem, P, R) -> tuple[np.ndarray, np.ndarray] | None:
@@ -173,8 +209,15 @@ class Designer:
     χ² priors or nothing) and ``regular`` (start plus REGULARISATION × the priors, which the
     selection ranks with; reported σ never include it)."""
 
-    def __init__(self, problem: Problem, G: np.ndarray, start: np.ndarray | None = None, criterion: str = "d",
-                 held: tuple[np.ndarray, np.ndarray] | None = None, start_held: np.ndarray | None = None):
+    def __init__(
+        self,
+        problem: Problem,
+        G: np.ndarray,
+        start: np.ndarray | None = None,
+        criterion: str = "d",
+        held: tuple[np.ndarray, np.ndarray] | None = None,
+        start_held: np.ndarray | None = None,
+    ):
         if criterion not in CRITERIA:
             raise DesignError(f"unknown criterion {criterion!r}; choose one of {', '.join(CRITERIA)}")
         self.problem, self.criterion = problem, criterion
@@ -184,17 +227,27 @@ class Designer:
         self.G = np.ascontiguousarray(G[:, :, self.free])
         prior = prior_information(problem)[np.ix_(self.free, self.free)]
         base = np.zeros_like(prior) if start is None else np.asarray(start, float)
-        in_graph = prior if problem.method == "chi2" else prior * always_priored(problem)[self.free]  # all with χ², else radii and stiffness
+        in_graph = (
+            prior if problem.method == "chi2" else prior * always_priored(problem)[self.free]
+        )  # all with χ², else radii and stiffness
         if start is None:
             base = base + in_graph
         self.start = base
         self.priors = in_graph if in_graph.any() else None
-        """The priors' information in ``start`` (free parameters), or None: embed's rank rule counts the directions they determine."""
+        """The priors' information in ``start`` (free parameters), or None:
+        embed's rank rule counts the directions they determine."""
         self.regular = base + REGULARISATION * prior
         # held parameters with a stated σ (held_factors): the consider term of the reported covariances
         self.Gc, self.held_sigmas = (None, None) if held is None else (np.ascontiguousarray(held[0]), held[1])
-        self.start_held = None if held is None else (np.zeros((len(self.free), held[0].shape[-1])) if start_held is None
-                                                        else np.asarray(start_held, float))
+        self.start_held = (
+            None
+            if held is None
+            else (
+                np.zeros((len(self.free), held[0].shape[-1]))
+                if start_held is None
+                else np.asarray(start_held, float)
+            )
+        )
 
     def contribution(self, k) -> np.ndarray:
         return self.G[k].T @ self.G[k]
@@ -227,7 +280,9 @@ class Designer:
             out[idx] = np.einsum("kii->k", np.linalg.solve(S, T))  # trace(C) − trace((M + H_k)⁻¹)
         return out
 
-    def select(self, n: int, available: np.ndarray, progress: bool = False, exchange: bool = True) -> Selection:
+    def select(
+        self, n: int, available: np.ndarray, progress: bool = False, exchange: bool = True
+    ) -> Selection:
         """n poses of the available candidates: greedy, then exchange passes (each chosen pose
         swapped for the best candidate while the criterion improves), then the chosen set put in
         greedy order again so that each prefix is a good design of its own size."""
@@ -236,7 +291,13 @@ class Designer:
             raise DesignError(f"only {int(available.sum())} feasible candidate poses for {n} configurations")
         M = self.regular.copy()
         chosen: list[int] = []
-        bar = tqdm(total=n * (1 + EXCHANGE_PASSES * exchange), desc="plan", unit="step", disable=not progress, leave=False)
+        bar = tqdm(
+            total=n * (1 + EXCHANGE_PASSES * exchange),
+            desc="plan",
+            unit="step",
+            disable=not progress,
+            leave=False,
+        )
         for _ in range(n):
             k = int(np.argmax(self.scores(M, available)))
             chosen.append(k)
@@ -304,7 +365,9 @@ class Designer:
         out = C
         if Mc is not None:
             Cf = C[np.ix_(self.free, self.free)]
-            project = frame_projection(self.problem)  # no gauge where it applies: the free parameters are all of them
+            project = frame_projection(
+                self.problem
+            )  # no gauge where it applies: the free parameters are all of them
             S = -(Cf @ Mc) if project is None else -project(Cf @ project(Mc))
             S = S * self.held_sigmas
             out = C.copy()
@@ -317,9 +380,15 @@ class Designer:
         C = np.zeros((p, p))
         d = np.sqrt(np.clip(np.diag(M), 0, None))
         # calibrate's rank rule (identifiability.determined), on the Jacobi-scaled information: a direction
-        # only the priors determine counts, as χ² from µm encoders has them (2 cm priors beside data of 10¹³ m⁻²)
-        if not (d > 0).all() or not determined(*np.linalg.eigh(M / np.outer(d, d)),
-                                               None if self.priors is None else self.priors / np.outer(d, d)).all():
+        # only the priors determine counts, as χ² from µm encoders
+        # has them (2 cm priors beside data of 10¹³ m⁻²)
+        if (
+            not (d > 0).all()
+            or not determined(
+                *np.linalg.eigh(M / np.outer(d, d)),
+                None if self.priors is None else self.priors / np.outer(d, d),
+            ).all()
+        ):
             C[self.free, self.free] = np.inf
             return C
         C[np.ix_(self.free, self.free)] = np.linalg.inv(M / np.outer(d, d)) / np.outer(d, d)

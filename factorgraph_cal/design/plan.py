@@ -1,5 +1,6 @@
 """Where to measure: a calibration plan (feasible candidate poses, the optimal ones, the order to
 visit them, the σ they predict against random poses) and the next best poses during a session."""
+
 from __future__ import annotations
 
 import json
@@ -35,7 +36,8 @@ DEFAULT_CANDIDATES = 5000
 DEFAULT_WORKSPACE = (0.3, 0.3, 0.3)
 DEFAULT_ROTATION_DEG = 5.0
 RANDOM_DRAWS = 20
-MEASURED_DISTANCE = 0.01  # m (position + platform radius × angle): a candidate this close to a measured pose counts as measured
+# m (position + platform radius × angle): a candidate this close to a measured pose counts as measured
+MEASURED_DISTANCE = 0.01
 TWO_OPT_ROUNDS = 20
 
 
@@ -76,16 +78,17 @@ def visiting_order(P, R, radius: float, start) -> list[int]:
     for _ in range(TWO_OPT_ROUNDS):
         improved = False
         for i in range(1, n - 1):
-            # reverse path[i:j+1]: edges (i−1, i) and (j, j+1) become (i−1, j) and (i, j+1); j = n−1 has no next edge
+            # reverse path[i:j+1]: edges (i−1, i) and (j, j+1) become
+            # (i−1, j) and (i, j+1); j = n−1 has no next edge
             a, b = path[i - 1], path[i]
-            c = path[i + 1:]
-            d = np.append(path[i + 2:], -1)
+            c = path[i + 1 :]
+            d = np.append(path[i + 2 :], -1)
             old = D[a, b] + np.where(d >= 0, D[c, np.maximum(d, 0)], 0.0)
             new = D[a, c] + np.where(d >= 0, D[b, np.maximum(d, 0)], 0.0)
             gain = old - new
             j = int(np.argmax(gain))
             if gain[j] > 1e-12:
-                path[i:i + j + 2] = path[i:i + j + 2][::-1]
+                path[i : i + j + 2] = path[i : i + j + 2][::-1]
                 improved = True
         if not improved:
             break
@@ -107,10 +110,14 @@ def existing_poses(robot: Robot, meas: Measurements):
 def measured_candidates(robot: Robot, cand, meas: Measurements) -> np.ndarray:
     """Per candidate: within MEASURED_DISTANCE of a configuration of ``meas`` (a pose already measured)."""
     Pe, Re = existing_poses(robot, meas)
-    return (pose_distances(cand.positions, cand.rotations, Pe, Re, platform_radius(robot)) < MEASURED_DISTANCE).any(axis=1)
+    return (
+        pose_distances(cand.positions, cand.rotations, Pe, Re, platform_radius(robot)) < MEASURED_DISTANCE
+    ).any(axis=1)
 
 
-def measured_information(problem, robot: Robot, meas: Measurements, criterion: str = "d", readings=(True, False)):
+def measured_information(
+    problem, robot: Robot, meas: Measurements, criterion: str = "d", readings=(True, False)
+):
     """(information on the free parameters, count, their cross information with the parameters held
     with a stated σ or None: design.held_factors) of the identification configurations of ``meas``
     at their poses (existing_poses), the χ² priors included; ``readings``: what the tracker read
@@ -120,7 +127,9 @@ def measured_information(problem, robot: Robot, meas: Measurements, criterion: s
         return None, 0, None
     P, R = existing_poses(robot, ident)
     measured = at_poses(problem, P, R, *readings)
-    d = Designer(problem, information_factors(measured, P, R), None, criterion, held=held_factors(measured, P, R))
+    d = Designer(
+        problem, information_factors(measured, P, R), None, criterion, held=held_factors(measured, P, R)
+    )
     cross = None if d.Gc is None else np.einsum("krp,krc->pc", d.G, d.Gc)
     return d.start + np.einsum("krp,krq->pq", d.G, d.G), len(ident), cross
 
@@ -178,19 +187,42 @@ class Plan:
         return (self.sigma_random if random else self.sigma)[:, cols].max(axis=1)
 
 
-def candidate_poses(robot: Robot, count: int, centre=None, workspace=DEFAULT_WORKSPACE, rotation_deg=DEFAULT_ROTATION_DEG,
-                    clearance=DEFAULT_CLEARANCE, seed: int = 0):
+def candidate_poses(
+    robot: Robot,
+    count: int,
+    centre=None,
+    workspace=DEFAULT_WORKSPACE,
+    rotation_deg=DEFAULT_ROTATION_DEG,
+    clearance=DEFAULT_CLEARANCE,
+    seed: int = 0,
+):
     """``count`` sampled poses and their checks (feasibility.Candidates)."""
     rng = np.random.default_rng(seed)
     P, R = sample_poses(plan_centre(robot) if centre is None else centre, workspace, rotation_deg, count, rng)
     return check_poses(robot, P, R, clearance)
 
 
-def make_plan(robot: Robot, configs: int, method: str = "odr", self_calibration: bool = False, criterion: str = "d",
-              centre=None, workspace=DEFAULT_WORKSPACE, rotation_deg: float = DEFAULT_ROTATION_DEG,
-              candidates: int = DEFAULT_CANDIDATES, clearance: float = DEFAULT_CLEARANCE, existing: Measurements | None = None,
-              seed: int = 0, progress: bool = False, draws: int = RANDOM_DRAWS, checked=None, jobs: int = 1,
-              scheduler: str | None = None, client=None, estimate=("anchors", "offsets")) -> Plan:
+def make_plan(
+    robot: Robot,
+    configs: int,
+    method: str = "odr",
+    self_calibration: bool = False,
+    criterion: str = "d",
+    centre=None,
+    workspace=DEFAULT_WORKSPACE,
+    rotation_deg: float = DEFAULT_ROTATION_DEG,
+    candidates: int = DEFAULT_CANDIDATES,
+    clearance: float = DEFAULT_CLEARANCE,
+    existing: Measurements | None = None,
+    seed: int = 0,
+    progress: bool = False,
+    draws: int = RANDOM_DRAWS,
+    checked=None,
+    jobs: int = 1,
+    scheduler: str | None = None,
+    client=None,
+    estimate=("anchors", "offsets"),
+) -> Plan:
     """The ``configs`` feasible poses that make the parameters' information largest by ``criterion``
     for ``method`` (and its gauge) and the groups of ``estimate`` (as calibrate's --estimate: also
     attachments, pulley radii or stiffness), starting from the ``existing`` measurements' information.
@@ -210,8 +242,16 @@ def make_plan(robot: Robot, configs: int, method: str = "odr", self_calibration:
     except ValueError as exc:
         raise DesignError(str(exc)) from None
     centre = plan_centre(robot) if centre is None else np.asarray(centre, float)
-    checked = checked if checked is not None else candidate_poses(robot, candidates, centre, workspace, rotation_deg, clearance, seed)
-    rejected = {"wrench": int((~checked.wrench).sum()), "clearance": int((~checked.clearance).sum()), "frame": int((~checked.inside).sum())}
+    checked = (
+        checked
+        if checked is not None
+        else candidate_poses(robot, candidates, centre, workspace, rotation_deg, clearance, seed)
+    )
+    rejected = {
+        "wrench": int((~checked.wrench).sum()),
+        "clearance": int((~checked.clearance).sum()),
+        "frame": int((~checked.inside).sum()),
+    }
     cand = checked.subset(checked.feasible)
     available = np.ones(len(cand), bool)
     start, n_existing, start_held = None, 0, None
@@ -222,10 +262,15 @@ def make_plan(robot: Robot, configs: int, method: str = "odr", self_calibration:
         start, n_existing, start_held = measured_information(problem, robot, existing, criterion)
     measured = at_poses(problem, cand.positions, cand.rotations)  # the tensions of elastic cables, once
     G = information_factors(measured, cand.positions, cand.rotations)
-    held = held_factors(measured, cand.positions, cand.rotations)  # the held attachments' σ in every predicted σ
+    held = held_factors(
+        measured, cand.positions, cand.rotations
+    )  # the held attachments' σ in every predicted σ
     if not available.any():
-        raise DesignError(f"no feasible pose among {len(checked)} candidates in ±{list(np.round(workspace, 4))} m, ±{rotation_deg:g}° "
-                          f"around {np.round(centre, 3).tolist()} (failing: {rejected}): move the centre or shrink the workspace")
+        raise DesignError(
+            f"no feasible pose among {len(checked)} candidates in ±{list(np.round(workspace, 4))} m,"
+            f" ±{rotation_deg:g}° around {np.round(centre, 3).tolist()} (failing: {rejected}): move the"
+            " centre or shrink the workspace"
+        )
     designer = Designer(problem, G, start, criterion, held=held, start_held=start_held)
     selection = designer.select(configs, available, progress)
     chosen = selection.chosen
@@ -233,25 +278,53 @@ def make_plan(robot: Robot, configs: int, method: str = "odr", self_calibration:
     rng = np.random.default_rng(seed + 1)
     pool = np.flatnonzero(available)
     random_draws = [rng.choice(pool, size=min(configs, len(pool)), replace=False) for _ in range(draws)]
-    baselines = run_trials(random_baseline, random_draws, shared=designer, jobs=jobs, scheduler=scheduler, client=client,
-                           progress=progress and (jobs > 1 or bool(scheduler) or client is not None), desc="random baselines", unit="draw")
+    baselines = run_trials(
+        random_baseline,
+        random_draws,
+        shared=designer,
+        jobs=jobs,
+        scheduler=scheduler,
+        client=client,
+        progress=progress and (jobs > 1 or bool(scheduler) or client is not None),
+        desc="random baselines",
+        unit="draw",
+    )
     random_sigma = [b[0] for b in baselines]
     random_cond = [b[1] for b in baselines]
     P, R = cand.positions[chosen], cand.rotations[chosen]
     order = visiting_order(P, R, platform_radius(robot), centre)
     rank = {k: v for v, k in enumerate(order)}
     return Plan(
-        robot=robot, method=method, self_calibration=self_calibration, criterion=criterion,
-        names=problem.parameter_names(), held=problem.held_names(),
-        positions=P[order], rotations=R[order], rho=unwound_lengths(robot, P[order], R[order]).reshape(len(order), robot.m),
+        robot=robot,
+        method=method,
+        self_calibration=self_calibration,
+        criterion=criterion,
+        names=problem.parameter_names(),
+        held=problem.held_names(),
+        positions=P[order],
+        rotations=R[order],
+        rho=unwound_lengths(robot, P[order], R[order]).reshape(len(order), robot.m),
         selection_order=[rank[j] for j in range(len(chosen))],
         sigma=sigmas_of(covariances),
-        sigma_random=np.median(np.array(random_sigma), axis=0) if draws else np.full((len(chosen), len(problem.parameter_names())), np.nan),
-        covariance=covariances[-1], condition_number=_condition(problem, designer, selection.information),
-        condition_random=float(np.median(random_cond)) if draws else float("nan"), candidates=len(checked), feasible=int(available.sum()),
-        rejected=rejected, existing=n_existing,
-        settings={"centre": np.asarray(centre).tolist(), "workspace": list(map(float, workspace)), "rotation_deg": float(rotation_deg),
-                  "clearance": float(clearance), "seed": int(seed)},
+        sigma_random=(
+            np.median(np.array(random_sigma), axis=0)
+            if draws
+            else np.full((len(chosen), len(problem.parameter_names())), np.nan)
+        ),
+        covariance=covariances[-1],
+        condition_number=_condition(problem, designer, selection.information),
+        condition_random=float(np.median(random_cond)) if draws else float("nan"),
+        candidates=len(checked),
+        feasible=int(available.sum()),
+        rejected=rejected,
+        existing=n_existing,
+        settings={
+            "centre": np.asarray(centre).tolist(),
+            "workspace": list(map(float, workspace)),
+            "rotation_deg": float(rotation_deg),
+            "clearance": float(clearance),
+            "seed": int(seed),
+        },
         seconds=time.perf_counter() - t0,
     )
 
@@ -259,8 +332,9 @@ def make_plan(robot: Robot, configs: int, method: str = "odr", self_calibration:
 def random_baseline(designer: Designer, draw) -> tuple[np.ndarray, float]:
     """One random baseline: the predicted σ after each pose of the candidate indices ``draw`` (in
     their order), (n, p), and the condition number of the whole draw (a trial of run_trials)."""
-    return sigmas_of(designer.covariances(draw)), _condition(designer.problem, designer,
-                                                                 designer.start + sum(designer.contribution(k) for k in draw))
+    return sigmas_of(designer.covariances(draw)), _condition(
+        designer.problem, designer, designer.start + sum(designer.contribution(k) for k in draw)
+    )
 
 
 def _condition(problem, designer: Designer, M_free: np.ndarray) -> float:
@@ -273,8 +347,11 @@ def _condition(problem, designer: Designer, M_free: np.ndarray) -> float:
 
 # ---------------------------------------------------------------- output
 
-CRITERION_NAMES = {"d": "D-optimal (largest log det of the information)", "a": "A-optimal (smallest sum of variances)",
-                   "e": "E-optimal (largest smallest eigenvalue of the information)"}
+CRITERION_NAMES = {
+    "d": "D-optimal (largest log det of the information)",
+    "a": "A-optimal (smallest sum of variances)",
+    "e": "E-optimal (largest smallest eigenvalue of the information)",
+}
 FIGURE_DIR = "plan_files"
 
 
@@ -311,17 +388,44 @@ def plan_json(plan: Plan) -> dict:
     ids = config_ids(plan)
     anchors = ParameterLayout.from_names(plan.names).indices()[ANCHORS.name]
     return {
-        "robot": plan.robot.name, "method": plan.method, "self_calibration": plan.self_calibration,
-        "criterion": plan.criterion, "criterion_description": CRITERION_NAMES[plan.criterion],
-        "configs": len(ids), "existing_configurations": plan.existing, "candidates": plan.candidates,
-        "feasible_candidates": plan.feasible, "rejected_candidates": plan.rejected, **plan.settings,
-        "names": plan.names, "held": plan.held,
-        "designed": [{"poses": n + 1, "added": ids[plan.selection_order[n]], "sigma": _finite(plan.sigma[n]),
-                      "max_anchor_sigma": _finite(plan.sigma[n, anchors].max())} for n in range(len(ids))],
-        "random": {"draws": RANDOM_DRAWS, "statistic": "median over draws of random feasible candidates",
-                   "sigma": [{"poses": n + 1, "sigma": _finite(plan.sigma_random[n]), "max_anchor_sigma": _finite(plan.sigma_random[n, anchors].max())}
-                             for n in range(len(ids))]},
-        "condition_number": {"designed": _finite(plan.condition_number), "random_median": _finite(plan.condition_random)},
+        "robot": plan.robot.name,
+        "method": plan.method,
+        "self_calibration": plan.self_calibration,
+        "criterion": plan.criterion,
+        "criterion_description": CRITERION_NAMES[plan.criterion],
+        "configs": len(ids),
+        "existing_configurations": plan.existing,
+        "candidates": plan.candidates,
+        "feasible_candidates": plan.feasible,
+        "rejected_candidates": plan.rejected,
+        **plan.settings,
+        "names": plan.names,
+        "held": plan.held,
+        "designed": [
+            {
+                "poses": n + 1,
+                "added": ids[plan.selection_order[n]],
+                "sigma": _finite(plan.sigma[n]),
+                "max_anchor_sigma": _finite(plan.sigma[n, anchors].max()),
+            }
+            for n in range(len(ids))
+        ],
+        "random": {
+            "draws": RANDOM_DRAWS,
+            "statistic": "median over draws of random feasible candidates",
+            "sigma": [
+                {
+                    "poses": n + 1,
+                    "sigma": _finite(plan.sigma_random[n]),
+                    "max_anchor_sigma": _finite(plan.sigma_random[n, anchors].max()),
+                }
+                for n in range(len(ids))
+            ],
+        },
+        "condition_number": {
+            "designed": _finite(plan.condition_number),
+            "random_median": _finite(plan.condition_random),
+        },
         "covariance": {"names": plan.names, "matrix": _finite(plan.covariance)},
         "seconds": plan.seconds,
     }
@@ -336,15 +440,32 @@ def figure_sigma(plan: Plan):
 
     fig, ax = plt.subplots(figsize=(7, 4))
     n = np.arange(1, len(plan.sigma) + 1) + plan.existing
-    for group, label, colour in ((ANCHORS.name, "largest anchor σ", "C0"), (OFFSETS.name, "largest offset σ", "C1")):
+    for group, label, colour in (
+        (ANCHORS.name, "largest anchor σ", "C0"),
+        (OFFSETS.name, "largest offset σ", "C1"),
+    ):
         with np.errstate(invalid="ignore"):
             ax.plot(n, plan.max_sigma(group) / MM, "-", color=colour, lw=2, label=f"{label}, designed")
-            ax.plot(n, plan.max_sigma(group, random=True) / MM, "--", color=colour, lw=1.5, label=f"{label}, random (median of {RANDOM_DRAWS})")
+            ax.plot(
+                n,
+                plan.max_sigma(group, random=True) / MM,
+                "--",
+                color=colour,
+                lw=1.5,
+                label=f"{label}, random (median of {RANDOM_DRAWS})",
+            )
     ax.set_yscale("log")
-    ax.set_xlabel("identification configurations" + (f" (the first {plan.existing} already measured)" if plan.existing else ""))
+    ax.set_xlabel(
+        "identification configurations"
+        + (f" (the first {plan.existing} already measured)" if plan.existing else "")
+    )
     ax.set_ylabel("predicted σ (mm)")
     kind = "self-calibration" if plan.self_calibration else "calibration"
-    ax.set_title(f"{plan.robot.name}: {plan.method.upper()} {kind}, {plan.criterion.upper()}-optimal poses against random ones", fontsize=10)
+    ax.set_title(
+        f"{plan.robot.name}: {plan.method.upper()} {kind}, {plan.criterion.upper()}-optimal poses against"
+        " random ones",
+        fontsize=10,
+    )
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
     return fig
@@ -402,7 +523,9 @@ def figure_poses(plan: Plan):
         ax.set_xlabel("x (m)")
         ax.set_ylabel("y (m)")
         ax.set_zlabel("z (m)")
-    fig.colorbar(order, ax=fig.axes, shrink=0.6, pad=0.08, label="visiting order (pose number)")  # both panels' colours
+    fig.colorbar(
+        order, ax=fig.axes, shrink=0.6, pad=0.08, label="visiting order (pose number)"
+    )  # both panels' colours
     return fig
 
 
@@ -414,18 +537,50 @@ def summary_rows(plan: Plan) -> list[tuple[str, str]]:
     def mm(x):
         return f"{x / MM:.3g} mm" if np.isfinite(x) else "undetermined"
 
-    rows = [("robot", f"{plan.robot.name} ({plan.robot.m} cables)"), ("method", f"{plan.method.upper()} {kind}"),
-            ("criterion", CRITERION_NAMES[plan.criterion]),
-            ("candidates", f"{plan.candidates} sampled, {plan.feasible} feasible and new (failing: "
-                           + ", ".join(f"{k} {v}" for k, v in plan.rejected.items()) + ")"),
-            ("workspace", f"±{plan.settings['workspace']} m, ±{plan.settings['rotation_deg']:g}° around {(np.round(plan.settings['centre'], 3) + 0.0).tolist()}, "
-                          f"cable clearance {plan.settings['clearance'] / MM:g} mm")]
+    rows = [
+        ("robot", f"{plan.robot.name} ({plan.robot.m} cables)"),
+        ("method", f"{plan.method.upper()} {kind}"),
+        ("criterion", CRITERION_NAMES[plan.criterion]),
+        (
+            "candidates",
+            f"{plan.candidates} sampled, {plan.feasible} feasible and new (failing: "
+            + ", ".join(f"{k} {v}" for k, v in plan.rejected.items())
+            + ")",
+        ),
+        (
+            "workspace",
+            (
+                f"±{plan.settings['workspace']} m, ±{plan.settings['rotation_deg']:g}° around"
+                f" {(np.round(plan.settings['centre'], 3) + 0.0).tolist()}, cable clearance"
+                f" {plan.settings['clearance'] / MM:g} mm"
+            ),
+        ),
+    ]
     if plan.existing:
-        rows.append(("already measured", f"{plan.existing} identification configurations (their information is the start)"))
-    rows += [("configurations planned", str(len(plan.sigma))),
-             ("largest anchor σ", f"{mm(plan.max_sigma()[last])} designed, {mm(plan.max_sigma(random=True)[last])} random (median)"),
-             ("largest offset σ", f"{mm(plan.max_sigma(OFFSETS.name)[last])} designed, {mm(plan.max_sigma(OFFSETS.name, random=True)[last])} random (median)"),
-             ("condition number", f"{plan.condition_number:.3g} designed, {plan.condition_random:.3g} random (median)")]
+        rows.append(
+            (
+                "already measured",
+                f"{plan.existing} identification configurations (their information is the start)",
+            )
+        )
+    rows += [
+        ("configurations planned", str(len(plan.sigma))),
+        (
+            "largest anchor σ",
+            f"{mm(plan.max_sigma()[last])} designed, {mm(plan.max_sigma(random=True)[last])} random (median)",
+        ),
+        (
+            "largest offset σ",
+            (
+                f"{mm(plan.max_sigma(OFFSETS.name)[last])} designed,"
+                f" {mm(plan.max_sigma(OFFSETS.name, random=True)[last])} random (median)"
+            ),
+        ),
+        (
+            "condition number",
+            f"{plan.condition_number:.3g} designed, {plan.condition_random:.3g} random (median)",
+        ),
+    ]
     if plan.held:
         rows.append(("gauge (held at nominal)", " ".join(plan.held)))
     return rows
@@ -442,33 +597,65 @@ def write_plan(plan: Plan, out) -> list[Path]:
 
     out = Path(out)
     frame = plan_frame(plan)
-    figures = [("sigma", "Predicted σ against the number of poses: designed and random", png_bytes(figure_sigma(plan))),
-               ("poses", "The poses to measure inside the frame, in visiting order", png_bytes(figure_poses(plan)))]
+    figures = [
+        (
+            "sigma",
+            "Predicted σ against the number of poses: designed and random",
+            png_bytes(figure_sigma(plan)),
+        ),
+        ("poses", "The poses to measure inside the frame, in visiting order", png_bytes(figure_poses(plan))),
+    ]
     title = f"{plan.robot.name}: calibration plan of {len(plan.positions)} poses"
     rows = summary_rows(plan)
-    md = [f"# {title}\n", "Made by `factorgraph-cal plan`. Measure the poses of plan.csv in its order: each row gives the pose to reach "
-          "and the cable lengths ρ to command with the nominal parameters.\n", "| item | value |", "|---|---|"]
+    md = [
+        f"# {title}\n",
+        (
+            "Made by `factorgraph-cal plan`. Measure the poses of plan.csv in its order: each row gives the"
+            " pose to reach and the cable lengths ρ to command with the nominal parameters.\n"
+        ),
+        "| item | value |",
+        "|---|---|",
+    ]
     md += [f"| {k} | {v} |" for k, v in rows]
     md += [""] + [f"![{t}]({FIGURE_DIR}/{n}.png)\n\n*{t}*\n" for n, t, _ in figures]
     md += ["## Poses\n", "| " + " | ".join(frame.columns) + " |", "|" + "---|" * len(frame.columns)]
-    md += ["| " + " | ".join(f"{v:.4f}" if isinstance(v, float) else str(v) for v in row) + " |" for row in frame.itertuples(index=False)]
-    page = (f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title><style>"
-            "body{font-family:sans-serif;max-width:1100px;margin:2em auto;color:#222}"
-            "table{border-collapse:collapse;margin:1em 0}td,th{border:1px solid #ccc;padding:3px 8px;font-size:13px;text-align:left}"
-            "th{background:#eee}img{max-width:100%}figcaption{font-style:italic;font-size:13px}</style></head><body>"
-            f"<h1>{html.escape(title)}</h1><p>{html.escape(md[1].strip())}</p><table>"
-            + "".join(f"<tr><th>{html.escape(k)}</th><td>{html.escape(v)}</td></tr>" for k, v in rows) + "</table>"
-            + "".join(f'<figure><img alt="{html.escape(t)}" src="data:image/png;base64,{base64.b64encode(png).decode()}">'
-                      f"<figcaption>{html.escape(t)}</figcaption></figure>" for _, t, png in figures)
-            + "<h2>Poses</h2>" + frame.to_html(index=False, float_format=lambda v: f"{v:.4f}", border=0) + "</body></html>")
+    md += [
+        "| " + " | ".join(f"{v:.4f}" if isinstance(v, float) else str(v) for v in row) + " |"
+        for row in frame.itertuples(index=False)
+    ]
+    page = (
+        f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title><style>"
+        "body{font-family:sans-serif;max-width:1100px;margin:2em auto;color:#222}"
+        "table{border-collapse:collapse;margin:1em 0}td,th{border:1px solid #ccc;padding:3px"
+        " 8px;font-size:13px;text-align:left}"
+        "th{background:#eee}img{max-width:100%}figcaption{font-style:italic;font-size:13px}</style></head><body>"
+        f"<h1>{html.escape(title)}</h1><p>{html.escape(md[1].strip())}</p><table>"
+        + "".join(f"<tr><th>{html.escape(k)}</th><td>{html.escape(v)}</td></tr>" for k, v in rows)
+        + "</table>"
+        + "".join(
+            f'<figure><img alt="{html.escape(t)}"'
+            f' src="data:image/png;base64,{base64.b64encode(png).decode()}">'
+            f"<figcaption>{html.escape(t)}</figcaption></figure>"
+            for _, t, png in figures
+        )
+        + "<h2>Poses</h2>"
+        + frame.to_html(index=False, float_format=lambda v: f"{v:.4f}", border=0)
+        + "</body></html>"
+    )
     # everything is made before the first file is written: an error leaves no partial plan
-    written = [atomic_write(out / "plan.csv", frame.to_csv(index=False, float_format="%.9g")),
-               atomic_write(out / "plan.json", json.dumps(plan_json(plan), indent=1))]
+    written = [
+        atomic_write(out / "plan.csv", frame.to_csv(index=False, float_format="%.9g")),
+        atomic_write(out / "plan.json", json.dumps(plan_json(plan), indent=1)),
+    ]
     written += [atomic_write(out / FIGURE_DIR / f"{name}.png", png) for name, _, png in figures]
-    return written + [atomic_write(out / "plan.md", "\n".join(md) + "\n"), atomic_write(out / "plan.html", page)]
+    return written + [
+        atomic_write(out / "plan.md", "\n".join(md) + "\n"),
+        atomic_write(out / "plan.html", page),
+    ]
 
 
 # ---------------------------------------------------------------- during a session
+
 
 @dataclass
 class NextBest:
@@ -495,11 +682,28 @@ class NextBest:
 
     def to_json(self) -> dict:
         """Poses (scalar-first quaternions), cable lengths and predicted σ, as the service returns them."""
-        q = Rotation.from_matrix(self.rotations).as_quat(scalar_first=True) if len(self.rotations) else np.zeros((0, 4))
-        return {"names": self.names, "done": self.done, "target_sigma": self.target_sigma, "reached_after": self.reached_after,
-                "current_sigma": _finite(self.current_sigma),
-                "poses": [{"position": p.tolist(), "quaternion": qq.tolist(), "rho": r.tolist(), "sigma": _finite(s),
-                           "max_sigma": _finite(s.max())} for p, qq, r, s in zip(self.positions, q, self.rho, self.sigma)]}
+        q = (
+            Rotation.from_matrix(self.rotations).as_quat(scalar_first=True)
+            if len(self.rotations)
+            else np.zeros((0, 4))
+        )
+        return {
+            "names": self.names,
+            "done": self.done,
+            "target_sigma": self.target_sigma,
+            "reached_after": self.reached_after,
+            "current_sigma": _finite(self.current_sigma),
+            "poses": [
+                {
+                    "position": p.tolist(),
+                    "quaternion": qq.tolist(),
+                    "rho": r.tolist(),
+                    "sigma": _finite(s),
+                    "max_sigma": _finite(s.max()),
+                }
+                for p, qq, r, s in zip(self.positions, q, self.rho, self.sigma)
+            ],
+        }
 
 
 def session_information(session, problem, free, held: bool):
@@ -528,9 +732,18 @@ def tracker_readings(ident: Measurements | None) -> tuple[bool, bool]:
     return bool(ident.has_tracker.any()) or not points, points
 
 
-def next_best(session, k: int = 1, target_sigma: float | None = None, criterion: str = "d", centre=None,
-              workspace=DEFAULT_WORKSPACE, rotation_deg: float = DEFAULT_ROTATION_DEG, candidates: int = DEFAULT_CANDIDATES,
-              clearance: float = DEFAULT_CLEARANCE, seed: int = 0) -> NextBest:
+def next_best(
+    session,
+    k: int = 1,
+    target_sigma: float | None = None,
+    criterion: str = "d",
+    centre=None,
+    workspace=DEFAULT_WORKSPACE,
+    rotation_deg: float = DEFAULT_ROTATION_DEG,
+    candidates: int = DEFAULT_CANDIDATES,
+    clearance: float = DEFAULT_CLEARANCE,
+    seed: int = 0,
+) -> NextBest:
     """The k feasible poses that most reduce the uncertainty of an IncrementalCalibration ``session``,
     best first, with the cable lengths to command and the σ predicted after each.
 
@@ -539,8 +752,8 @@ def next_best(session, k: int = 1, target_sigma: float | None = None, criterion:
     configurations received, at their tracker or FK_LS poses; the parameters held with a stated σ
     enter as in a plan (session_information, Designer.covariances). Each candidate's information is that of
     the tracker readings the session has had (tracker_readings: its pose, or its targets, or both).
-    Candidates are checked with the current estimate of the robot; poses already received are never proposed. ``target_sigma`` (m): ``done``
-    once every free parameter's σ is at or below it."""
+    Candidates are checked with the current estimate of the robot; poses already received are never proposed.
+    ``target_sigma`` (m): ``done`` once every free parameter's σ is at or below it."""
     if k < 1:
         raise DesignError(f"count must be at least 1, got {k}")
     if target_sigma is not None and not target_sigma > 0:
@@ -548,23 +761,39 @@ def next_best(session, k: int = 1, target_sigma: float | None = None, criterion:
     problem = design_problem(session.robot, session.method, session.self_calibration, session.estimated)
     identifiable = session.isam is not None
     robot = session.current_robot() if identifiable else session.robot
-    problem = replace(problem, robot=robot)  # the session's gauge (chosen on the nominal robot), the current parameters
-    cand = candidate_poses(robot, candidates, plan_centre(session.robot) if centre is None else centre, workspace, rotation_deg, clearance, seed)
+    problem = replace(
+        problem, robot=robot
+    )  # the session's gauge (chosen on the nominal robot), the current parameters
+    cand = candidate_poses(
+        robot,
+        candidates,
+        plan_centre(session.robot) if centre is None else centre,
+        workspace,
+        rotation_deg,
+        clearance,
+        seed,
+    )
     sampled, cand = len(cand), cand.subset(cand.feasible)
     available = np.ones(len(cand), bool)
     received = session.measurements
     if received is not None:
         available &= ~measured_candidates(robot, cand, received)
     if not available.any():
-        raise DesignError(f"no feasible pose that has not been measured among {sampled} candidates: widen the workspace")
+        raise DesignError(
+            f"no feasible pose that has not been measured among {sampled} candidates: widen the workspace"
+        )
     # the tensions of elastic cables, once; what the tracker reads as it has read the session's configurations
     readings = tracker_readings(session.ident)
     measured = at_poses(problem, cand.positions, cand.rotations, *readings)
     G = information_factors(measured, cand.positions, cand.rotations)
-    held = held_factors(measured, cand.positions, cand.rotations)  # the held parameters' σ in every predicted σ
+    held = held_factors(
+        measured, cand.positions, cand.rotations
+    )  # the held parameters' σ in every predicted σ
     start, start_held = None, None
     if identifiable:
-        start, start_held = session_information(session, problem, Designer(problem, G[:1], None, criterion).free, held is not None)
+        start, start_held = session_information(
+            session, problem, Designer(problem, G[:1], None, criterion).free, held is not None
+        )
     elif session.ident is not None:
         start, _, start_held = measured_information(problem, robot, session.ident, criterion, readings)
     designer = Designer(problem, G, start, criterion, held=held, start_held=start_held)
@@ -578,5 +807,14 @@ def next_best(session, k: int = 1, target_sigma: float | None = None, criterion:
     if target_sigma is not None and not done and (free_max <= target_sigma).any():
         reached = int(np.argmax(free_max <= target_sigma)) + 1
     P, R = cand.positions[chosen], cand.rotations[chosen]
-    return NextBest(problem.parameter_names(), P, R, unwound_lengths(robot, P, R).reshape(len(P), robot.m), sigma, now,
-                    target_sigma, done, reached)
+    return NextBest(
+        problem.parameter_names(),
+        P,
+        R,
+        unwound_lengths(robot, P, R).reshape(len(P), robot.m),
+        sigma,
+        now,
+        target_sigma,
+        done,
+        reached,
+    )

@@ -1,12 +1,13 @@
 """File formats: robot TOML, measurements CSV, poses CSV, truth TOML. The only reader of user files.
 
-Every problem in a file is reported, the first MAX_PROBLEMS of them in file order: InputError names the file, the
-place of each (row and column, or TOML table and key with its line) and the reason; the CLI prints
+Every problem in a file is reported, the first MAX_PROBLEMS of them in file order: InputError names the file,
+the place of each (row and column, or TOML table and key with its line) and the reason; the CLI prints
 one line per problem and exits with code 2.
 
 Tables are read and written with the standard library's csv module (every cell is validated as text
 here anyway), so that the commands do not wait for pandas to import.
 """
+
 from __future__ import annotations
 
 import csv
@@ -28,11 +29,35 @@ if TYPE_CHECKING:
 
 QUATERNION_TOLERANCE = 1e-3
 POSE_COLUMNS = ("x", "y", "z", "qw", "qx", "qy", "qz")
-MAX_PROBLEMS = 20  # problems of one file reported (the first in file order; the last line says how many in all)
+MAX_PROBLEMS = (
+    20  # problems of one file reported (the first in file order; the last line says how many in all)
+)
 ROBOT_KEYS = {
-    "": ("name", "platform_mass", "tension_min", "tension_max", "home", "stiffness", "linear_mass", "workspace", "cables",
-         "uncertainty", "targets", "references"),
-    "cables": ("anchor", "attachment", "offset", "pulley_radius", "pulley_axis", "stiffness", "linear_mass", "anchor_of", "attachment_of"),
+    "": (
+        "name",
+        "platform_mass",
+        "tension_min",
+        "tension_max",
+        "home",
+        "stiffness",
+        "linear_mass",
+        "workspace",
+        "cables",
+        "uncertainty",
+        "targets",
+        "references",
+    ),
+    "cables": (
+        "anchor",
+        "attachment",
+        "offset",
+        "pulley_radius",
+        "pulley_axis",
+        "stiffness",
+        "linear_mass",
+        "anchor_of",
+        "attachment_of",
+    ),
     "workspace": ("min", "max", "rotation_deg"),
     "targets": ("position",),
     "references": ("name", "position"),
@@ -59,7 +84,9 @@ class InputError(ValueError):
     def __init__(self, path, where: str, reason: str, more: list[tuple[str, str]] = ()):
         self.path, self.where, self.reason = str(path), where, reason
         self.problems = [(where, reason), *more]
-        super().__init__("\n".join(f"{self.path}: {w}: {r}" if w else f"{self.path}: {r}" for w, r in self.problems))
+        super().__init__(
+            "\n".join(f"{self.path}: {w}: {r}" if w else f"{self.path}: {r}" for w, r in self.problems)
+        )
 
 
 class Problems:
@@ -76,20 +103,25 @@ class Problems:
 
     def add(self, where: str, reason: str, at: tuple = ()) -> None:
         """Record a problem at ``at`` (its place in the file's order; (): the file or a column). Only
-        the first ``limit`` in that order are kept, so that a file of bad cells costs no more than a good one."""
+        the first ``limit`` in that order are kept, so that a file of bad cells costs no more than a good one.
+        """
         self.found.append((at, self.count, where, reason))
         self.count += 1
         if len(self.found) > 4 * self.limit:
-            self.found = sorted(self.found)[:self.limit]
+            self.found = sorted(self.found)[: self.limit]
 
     def cell(self, row: int, column: str, reason: str) -> None:
         """Record a problem of the cell at ``row`` (1-based) and ``column``."""
-        self.add(cell_place(self.rows, row, column), reason, (row, self.columns.get(column, len(self.columns))))
+        self.add(
+            cell_place(self.rows, row, column), reason, (row, self.columns.get(column, len(self.columns)))
+        )
 
     def error(self) -> InputError:
-        found = [(where, reason) for *_, where, reason in sorted(self.found)[:self.limit]]
+        found = [(where, reason) for *_, where, reason in sorted(self.found)[: self.limit]]
         if self.count > self.limit:
-            found.append(("", f"stopped after {self.limit} problems ({self.count} in all); fix these and run again"))
+            found.append(
+                ("", f"stopped after {self.limit} problems ({self.count} in all); fix these and run again")
+            )
         return InputError(self.path, *found[0], found[1:])
 
     def check(self) -> None:
@@ -186,20 +218,27 @@ def _quaternions(R) -> np.ndarray:
 
 # ---------------------------------------------------------------- robot TOML
 
+
 def _toml_line(text: str, table: str, index: int | None, key: str) -> int | None:
     """Line (1-based) of ``key`` in the top level (table ""), in [table], or in the index-th (1-based)
     [[table]]; for a table's own name as key at the top level, the line of its header; for key None,
     the line of the index-th [[table]] header."""
     current, seen = "", 0
     for n, line in enumerate(text.splitlines(), 1):
-        header = re.match(r"\s*\[(\[?)\s*([A-Za-z0-9_.-]+)\s*\]\]?\s*(#.*)?$", line)  # [table] or [[table]], not a value
+        header = re.match(
+            r"\s*\[(\[?)\s*([A-Za-z0-9_.-]+)\s*\]\]?\s*(#.*)?$", line
+        )  # [table] or [[table]], not a value
         if header:
             current = header.group(2)
             seen += current == table and bool(header.group(1))
             if table == "" and current == key or key is None and current == table and seen == index:
                 return n
             continue
-        if current == table and (index is None or seen == index) and re.match(rf"\s*{re.escape(key)}\s*=", line):
+        if (
+            current == table
+            and (index is None or seen == index)
+            and re.match(rf"\s*{re.escape(key)}\s*=", line)
+        ):
             return n
     return None
 
@@ -264,7 +303,13 @@ def robot_from_toml(text: str, path="robot.toml", extra_keys=()) -> Robot:
 
     def where(table, index, key):
         line = _toml_line(text, table, index, key)
-        place = (f"{TABLE_ITEMS[table]} {index}" + (f", {key}" if key else "") if table in TABLE_ITEMS else f"{table}.{key}" if table else key)
+        place = (
+            f"{TABLE_ITEMS[table]} {index}" + (f", {key}" if key else "")
+            if table in TABLE_ITEMS
+            else f"{table}.{key}"
+            if table
+            else key
+        )
         return f"line {line}, {place}" if line else place
 
     top = ROBOT_KEYS[""] + tuple(extra_keys)
@@ -277,24 +322,45 @@ def robot_from_toml(text: str, path="robot.toml", extra_keys=()) -> Robot:
         problems.add("cables", f"fewer than 6 cables ({len(cables)}): a 6-DOF platform needs at least 6")
     anchors, attachments, offsets = [], [], []
     for k, cable in enumerate(cables, 1):
-        meant = _unknown_keys(cable, ROBOT_KEYS["cables"], problems, lambda key: where("cables", k, key), "a [[cables]] table")
+        meant = _unknown_keys(
+            cable, ROBOT_KEYS["cables"], problems, lambda key: where("cables", k, key), "a [[cables]] table"
+        )
         for key in REQUIRED_CABLE_KEYS:
-            if key not in cable and f"{key}_of" not in cable and key not in meant:  # a shared point may be stated by its owner alone
+            if (
+                key not in cable and f"{key}_of" not in cable and key not in meant
+            ):  # a shared point may be stated by its owner alone
                 problems.add(where("cables", k, key), f"cable {k} has no '{key}'")
-        anchors.append(_vector3(cable["anchor"], problems, where("cables", k, "anchor")) if "anchor" in cable else None)
-        attachments.append(_vector3(cable["attachment"], problems, where("cables", k, "attachment")) if "attachment" in cable else None)
-        offsets.append(_number(cable["offset"], problems, where("cables", k, "offset")) if "offset" in cable else None)
+        anchors.append(
+            _vector3(cable["anchor"], problems, where("cables", k, "anchor")) if "anchor" in cable else None
+        )
+        attachments.append(
+            _vector3(cable["attachment"], problems, where("cables", k, "attachment"))
+            if "attachment" in cable
+            else None
+        )
+        offsets.append(
+            _number(cable["offset"], problems, where("cables", k, "offset")) if "offset" in cable else None
+        )
     pulley_radius, pulley_axis = _pulleys(cables, problems, where)
     stiffness = _per_cable(doc, cables, "stiffness", problems, where)
     linear_mass = _per_cable(doc, cables, "linear_mass", problems, where)
     anchor_of = _shared_points(cables, "anchor", anchors, problems, where)
     attachment_of = _shared_points(cables, "attachment", attachments, problems, where)
-    own = [i for i, c in enumerate(cables) if "anchor_of" not in c]  # one message per condition: a bad anchor_of was said
+    own = [
+        i for i, c in enumerate(cables) if "anchor_of" not in c
+    ]  # one message per condition: a bad anchor_of was said
     for i in own:
         for j in (j for j in own if j > i):
-            if anchors[i] is not None and anchors[j] is not None and np.linalg.norm(anchors[i] - anchors[j]) < SHARED_TOLERANCE:
-                problems.add(where("cables", j + 1, "anchor"), f"cables {i + 1} and {j + 1} have the same anchor: "
-                             f"if they leave from one point, write anchor_of = {i + 1} in cable {j + 1}")
+            if (
+                anchors[i] is not None
+                and anchors[j] is not None
+                and np.linalg.norm(anchors[i] - anchors[j]) < SHARED_TOLERANCE
+            ):
+                problems.add(
+                    where("cables", j + 1, "anchor"),
+                    f"cables {i + 1} and {j + 1} have the same anchor: "
+                    f"if they leave from one point, write anchor_of = {i + 1} in cable {j + 1}",
+                )
 
     unc = doc.get("uncertainty")
     values = {}
@@ -322,24 +388,43 @@ def robot_from_toml(text: str, path="robot.toml", extra_keys=()) -> Robot:
     t_min = _number(doc.get("tension_min", 10.0), problems, where("", None, "tension_min"), nonnegative=True)
     t_max = _number(doc.get("tension_max", 1000.0), problems, where("", None, "tension_max"), positive=True)
     if t_min is not None and t_max is not None and t_max <= t_min:
-        problems.add(where("", None, "tension_max"), f"tension_max {t_max:g} must exceed tension_min {t_min:g}")
+        problems.add(
+            where("", None, "tension_max"), f"tension_max {t_max:g} must exceed tension_min {t_min:g}"
+        )
     workspace = _workspace(doc.get("workspace"), problems, where)
     home = doc.get("home")
     if home is not None:
         home = _vector3(home, problems, where("", None, "home"))
         if home is not None and workspace is not None and not workspace.contains(home):
-            problems.add(where("", None, "home"), f"{home.tolist()} is outside the [workspace] box "
-                         f"{workspace.min.tolist()} to {workspace.max.tolist()}")
+            problems.add(
+                where("", None, "home"),
+                f"{home.tolist()} is outside the [workspace] box "
+                f"{workspace.min.tolist()} to {workspace.max.tolist()}",
+            )
     targets, references = _targets(doc, problems, where), _references(doc, problems, where)
     if targets is not None and "tracker_point" not in values and isinstance(unc, dict):
-        problems.add(where("", None, "uncertainty"), "[uncertainty] has no 'tracker_point': the [[targets]] need the tracker's σ of a point (m)")
+        problems.add(
+            where("", None, "uncertainty"),
+            "[uncertainty] has no 'tracker_point': the [[targets]] need the tracker's σ of a point (m)",
+        )
     # a σ for parameters the robot does not have: what it was meant for is not there (a key placed after
     # [uncertainty] lands in that table: `pulley_radius = 0.03` there is read as the radii's σ)
-    for key, present, what in (("pulley_radius", pulley_radius is not None, "pulley radii, but no cable has a pulley (pulley_radius and pulley_axis "
-                                "in its [[cables]] entry)"),
-                               ("stiffness", stiffness is not None, "cable stiffness EA (relative), but no cable states a stiffness "
-                                "(stiffness = EA in N, at the top level or in its [[cables]] entry)"),
-                               ("target", targets is not None, "tracker targets' positions, but the file has no [[targets]]")):
+    for key, present, what in (
+        (
+            "pulley_radius",
+            pulley_radius is not None,
+            "pulley radii, but no cable has a pulley (pulley_radius and pulley_axis in its [[cables]] entry)",
+        ),
+        (
+            "stiffness",
+            stiffness is not None,
+            (
+                "cable stiffness EA (relative), but no cable states a stiffness "
+                "(stiffness = EA in N, at the top level or in its [[cables]] entry)"
+            ),
+        ),
+        ("target", targets is not None, "tracker targets' positions, but the file has no [[targets]]"),
+    ):
         if key in values and not present:
             problems.add(where("uncertainty", None, key), f"the σ of the {what}")
     problems.check()
@@ -368,7 +453,8 @@ def robot_from_toml(text: str, path="robot.toml", extra_keys=()) -> Robot:
 
 SHARED_TOLERANCE = 1e-6
 """Two points closer than this (m) are one point: a cable's stated anchor (attachment) beside its
-``anchor_of`` (``attachment_of``) must agree with its owner's to this; two own anchors this close are refused."""
+``anchor_of`` (``attachment_of``) must agree with its owner's
+to this; two own anchors this close are refused."""
 
 
 def _shared_points(cables: list[dict], key: str, points: list, problems, where) -> np.ndarray | None:
@@ -391,8 +477,11 @@ def _shared_points(cables: list[dict], key: str, points: list, problems, where) 
         elif n == k:
             problems.add(at, f"cable {k} cannot share its {key} with itself")
         elif name in cables[n - 1]:
-            problems.add(at, f"cable {n} shares its {key} with cable {cables[n - 1][name]}: "
-                         f"write {name} = {cables[n - 1][name]} (the cable that owns the point)")
+            problems.add(
+                at,
+                f"cable {n} shares its {key} with cable {cables[n - 1][name]}: "
+                f"write {name} = {cables[n - 1][name]} (the cable that owns the point)",
+            )
         else:
             owner[k - 1] = n - 1
     for i, j in enumerate(owner):
@@ -403,8 +492,11 @@ def _shared_points(cables: list[dict], key: str, points: list, problems, where) 
         if points[i] is None:
             points[i] = points[j].copy()
         elif np.linalg.norm(points[i] - points[j]) >= SHARED_TOLERANCE:
-            problems.add(where("cables", i + 1, key), f"cable {i + 1}'s {key} {points[i].tolist()} is not cable {j + 1}'s "
-                         f"{points[j].tolist()}, which {name} = {j + 1} says it shares: give the same point or leave '{key}' out")
+            problems.add(
+                where("cables", i + 1, key),
+                f"cable {i + 1}'s {key} {points[i].tolist()} is not cable {j + 1}'s {points[j].tolist()},"
+                f" which {name} = {j + 1} says it shares: give the same point or leave '{key}' out",
+            )
     return owner
 
 
@@ -414,7 +506,10 @@ def _array_of_tables(doc: dict, table: str, problems, where) -> list[dict] | Non
     if items is None:
         return None
     if not isinstance(items, list) or not all(isinstance(t, dict) for t in items):
-        problems.add(where("", None, table), f"is not an array of tables: write one [[{table}]] table per {TABLE_ITEMS[table]}")
+        problems.add(
+            where("", None, table),
+            f"is not an array of tables: write one [[{table}]] table per {TABLE_ITEMS[table]}",
+        )
         return None
     return items
 
@@ -426,7 +521,9 @@ def _targets(doc: dict, problems, where) -> np.ndarray | None:
         return None
     out = []
     for k, t in enumerate(items, 1):
-        _unknown_keys(t, ROBOT_KEYS["targets"], problems, lambda key: where("targets", k, key), "a [[targets]] table")
+        _unknown_keys(
+            t, ROBOT_KEYS["targets"], problems, lambda key: where("targets", k, key), "a [[targets]] table"
+        )
         if "position" not in t:
             problems.add(where("targets", k, None), f"target {k} has no 'position'")
             out.append(np.zeros(3))
@@ -442,11 +539,19 @@ def _references(doc: dict, problems, where) -> dict:
     items = _array_of_tables(doc, "references", problems, where)
     out: dict = {}
     for k, t in enumerate(items or [], 1):
-        _unknown_keys(t, ROBOT_KEYS["references"], problems, lambda key: where("references", k, key), "a [[references]] table")
+        _unknown_keys(
+            t,
+            ROBOT_KEYS["references"],
+            problems,
+            lambda key: where("references", k, key),
+            "a [[references]] table",
+        )
         name = t.get("name")
         if not isinstance(name, str) or not name.strip():
-            problems.add(where("references", k, "name" if "name" in t else None),
-                         f"reference {k} has no name (name = \"…\", text)")
+            problems.add(
+                where("references", k, "name" if "name" in t else None),
+                f'reference {k} has no name (name = "…", text)',
+            )
             continue
         if name in out:
             problems.add(where("references", k, "name"), f"reference name {name!r} appears twice")
@@ -470,17 +575,25 @@ def _pulleys(cables: list[dict], problems, where):
         has_r, has_v = "pulley_radius" in cable, "pulley_axis" in cable
         if has_r != has_v:
             given, missing = ("pulley_radius", "pulley_axis") if has_r else ("pulley_axis", "pulley_radius")
-            problems.add(where("cables", k, given), f"cable {k} has '{given}' but no '{missing}': a pulley needs both")
+            problems.add(
+                where("cables", k, given), f"cable {k} has '{given}' but no '{missing}': a pulley needs both"
+            )
             continue
         if not has_r:
             continue
-        radius[k - 1] = _number(cable["pulley_radius"], problems, where("cables", k, "pulley_radius"), positive=True) or 0.0
+        radius[k - 1] = (
+            _number(cable["pulley_radius"], problems, where("cables", k, "pulley_radius"), positive=True)
+            or 0.0
+        )
         v = _vector3(cable["pulley_axis"], problems, where("cables", k, "pulley_axis"))
         if v is None:
             continue
         norm = np.linalg.norm(v)
         if norm < 1e-12:
-            problems.add(where("cables", k, "pulley_axis"), f"{cable['pulley_axis']!r} is the zero vector: the swivel axis needs a direction")
+            problems.add(
+                where("cables", k, "pulley_axis"),
+                f"{cable['pulley_axis']!r} is the zero vector: the swivel axis needs a direction",
+            )
             continue
         axis[k - 1] = v / norm
     return radius, axis
@@ -499,7 +612,11 @@ def _per_cable(doc: dict, cables: list[dict], key: str, problems, where) -> np.n
             out[k - 1] = _number(cable[key], problems, where("cables", k, key), positive=True) or 0.0
         elif top is None:
             first = next(j for j, c in enumerate(cables, 1) if key in c)
-            problems.add(f"cable {k}", f"cable {k} has no '{key}' but cable {first} has: give it for every cable, or once at top level")
+            problems.add(
+                f"cable {k}",
+                f"cable {k} has no '{key}' but cable {first} has: give it for every cable, or once at top"
+                " level",
+            )
         else:
             out[k - 1] = top
     return out
@@ -512,8 +629,13 @@ def _workspace(table, problems, where):
     if table is None:
         return None
     if not isinstance(table, dict):
-        return problems.add(where("", None, "workspace"), "is not a table: write [workspace] with min = [x, y, z] and max = [x, y, z]")
-    _unknown_keys(table, ROBOT_KEYS["workspace"], problems, lambda k: where("workspace", None, k), "[workspace]")
+        return problems.add(
+            where("", None, "workspace"),
+            "is not a table: write [workspace] with min = [x, y, z] and max = [x, y, z]",
+        )
+    _unknown_keys(
+        table, ROBOT_KEYS["workspace"], problems, lambda k: where("workspace", None, k), "[workspace]"
+    )
     for key in ("min", "max"):
         if key not in table:
             problems.add(where("", None, "workspace"), f"[workspace] has no '{key}'")
@@ -581,10 +703,17 @@ def robot_to_dict(robot: Robot) -> dict:
     if robot.targets is not None:
         doc["targets"] = [{"position": [float(v) for v in p]} for p in robot.targets]
     if robot.references:
-        doc["references"] = [{"name": n, "position": [float(v) for v in p]} for n, p in robot.references.items()]
+        doc["references"] = [
+            {"name": n, "position": [float(v) for v in p]} for n, p in robot.references.items()
+        ]
     doc["uncertainty"] = {k: float(getattr(robot.uncertainty, k)) for k in Uncertainty.FIELDS}
-    doc["uncertainty"].update({k: float(getattr(robot.uncertainty, k)) for k in Uncertainty.OPTIONAL_FIELDS
-                               if getattr(robot.uncertainty, k) is not None})
+    doc["uncertainty"].update(
+        {
+            k: float(getattr(robot.uncertainty, k))
+            for k in Uncertainty.OPTIONAL_FIELDS
+            if getattr(robot.uncertainty, k) is not None
+        }
+    )
     return doc
 
 
@@ -594,12 +723,17 @@ def save_robot(robot: Robot, path, extra: dict | None = None) -> Path:
 
     doc = robot_to_dict(robot)
     if extra:
-        doc = {**{k: v for k, v in doc.items() if k not in ("cables", "uncertainty")}, **extra,
-               "cables": doc["cables"], "uncertainty": doc["uncertainty"]}
+        doc = {
+            **{k: v for k, v in doc.items() if k not in ("cables", "uncertainty")},
+            **extra,
+            "cables": doc["cables"],
+            "uncertainty": doc["uncertainty"],
+        }
     return atomic_write(path, tomli_w.dumps(doc))
 
 
 # ---------------------------------------------------------------- measurements CSV
+
 
 class Table:
     """Text cells by column, in row order: a measurements file as read, before validation."""
@@ -648,7 +782,9 @@ def parse_number(text: str) -> tuple[float | None, str | None]:
     return value, None
 
 
-def _numeric_column(table: Table, column: str, problems: Problems, *, nonnegative=False, allow_empty=False) -> np.ndarray:
+def _numeric_column(
+    table: Table, column: str, problems: Problems, *, nonnegative=False, allow_empty=False
+) -> np.ndarray:
     """The column's values (NaN where empty or bad; each bad cell recorded): parse_number of each cell."""
     out = np.full(table.rows, np.nan)
     for i, text in enumerate(table[column]):
@@ -668,8 +804,9 @@ def _numeric_column(table: Table, column: str, problems: Problems, *, nonnegativ
 
 
 def _indexed_columns(table: Table, prefix: str) -> list[int]:
-    """The cable numbers of the columns prefix1, prefix2, … (zero-padded names such as rho_01 are not cable columns)."""
-    return sorted(int(c[len(prefix):]) for c in table.columns if re.fullmatch(rf"{prefix}[1-9]\d*", c))
+    """The cable numbers of the columns prefix1, prefix2, … (zero-padded
+    names such as rho_01 are not cable columns)."""
+    return sorted(int(c[len(prefix) :]) for c in table.columns if re.fullmatch(rf"{prefix}[1-9]\d*", c))
 
 
 KNOWN_COLUMN = re.compile(r"config|set|[xyz]|q[wxyz]|(rho|tau)_[1-9]\d*|t[1-9]\d*_[xyz]")
@@ -686,7 +823,9 @@ def _spelt_like(table: Table, name: str) -> str:
         return re.sub(r"[^0-9a-z]", "", c.lower())
 
     unknown = [c for c in table.columns if not KNOWN_COLUMN.fullmatch(c)]
-    like = [c for c in unknown if key(c) == key(name)] or difflib.get_close_matches(name, unknown, n=1, cutoff=0.8)
+    like = [c for c in unknown if key(c) == key(name)] or difflib.get_close_matches(
+        name, unknown, n=1, cutoff=0.8
+    )
     return f"; column {like[0]} is not known (did you mean {name}?)" if like else ""
 
 
@@ -694,11 +833,17 @@ def _cable_columns(table: Table, prefix, m, problems: Problems, what) -> list[st
     """The m columns prefix1..prefixm present (each missing, extra or zero-padded one recorded)."""
     for c in table.columns:
         if re.fullmatch(rf"{prefix}0\d*", c):
-            problems.add(f"column {c}", f"cable columns are numbered from 1 without leading zeros ({prefix}1 … {prefix}{m})")
+            problems.add(
+                f"column {c}",
+                f"cable columns are numbered from 1 without leading zeros ({prefix}1 … {prefix}{m})",
+            )
     found = _indexed_columns(table, prefix)
     for i in range(1, m + 1):
         if i not in found:
-            problems.add(f"column {prefix}{i}", f"missing {what} column: the robot has {m} cables{_spelt_like(table, f'{prefix}{i}')}")
+            problems.add(
+                f"column {prefix}{i}",
+                f"missing {what} column: the robot has {m} cables{_spelt_like(table, f'{prefix}{i}')}",
+            )
     for i in found:
         if i > m or i < 1:
             problems.add(f"column {prefix}{i}", f"extra cable column: the robot has {m} cables")
@@ -719,7 +864,10 @@ def _target_columns(table: Table, targets: int | None, problems: Problems) -> np
         if hit:
             found.setdefault(int(hit.group(1)), []).append(hit.group(2))
         elif re.fullmatch(r"t0\d*_[xyz]", c):
-            problems.add(f"column {c}", "target columns are numbered from 1 without leading zeros (t1_x, t1_y, t1_z, t2_x …)")
+            problems.add(
+                f"column {c}",
+                "target columns are numbered from 1 without leading zeros (t1_x, t1_y, t1_z, t2_x …)",
+            )
     if not found:
         return None
     J = max(found) if targets is None else targets
@@ -741,22 +889,28 @@ def _target_columns(table: Table, targets: int | None, problems: Problems) -> np
             if empty[i].all():
                 continue  # hidden in this configuration
             if empty[i].any():
-                problems.cell(i + 1, columns[int(np.flatnonzero(empty[i])[0])],
-                             f"target {j} partly hidden: give t{j}_x, t{j}_y and t{j}_z, or leave all three empty")
+                problems.cell(
+                    i + 1,
+                    columns[int(np.flatnonzero(empty[i])[0])],
+                    f"target {j} partly hidden: give t{j}_x, t{j}_y and t{j}_z, or leave all three empty",
+                )
                 continue
             out[i, j - 1] = values[i]  # NaN where a cell is bad, already reported
     return out
 
 
-def measurements_from_frame(frame, m: int, path="measurements.csv", lines: bool = True, targets: int | None = None,
-                            rows=None) -> Measurements:
+def measurements_from_frame(
+    frame, m: int, path="measurements.csv", lines: bool = True, targets: int | None = None, rows=None
+) -> Measurements:
     """Validate a table of text cells (docs/measurements.md) against a robot with m cables: a Table, a pandas
     DataFrame or a mapping column → cells. Every problem is reported (up to MAX_PROBLEMS), in file order.
     ``lines``: name the file line of a row too (a CSV file, whose header is line 1). ``targets``:
     the robot's number of tracker targets, which target columns may not exceed (None: not checked).
     ``rows``: how a row is named instead (numbered_row, no_row or a function of the row number)."""
     table = Table.of(frame)
-    problems = Problems(path, rows=rows or (file_rows(table) if lines else numbered_row), columns=table.columns)
+    problems = Problems(
+        path, rows=rows or (file_rows(table) if lines else numbered_row), columns=table.columns
+    )
     if "config" not in table:
         raise InputError(path, "column config", "missing: every row needs a configuration id")
     if table.rows == 0:
@@ -768,13 +922,19 @@ def measurements_from_frame(frame, m: int, path="measurements.csv", lines: bool 
         if not text:
             problems.cell(i, "config", "empty configuration id")
         elif text in first_row:
-            problems.cell(i, "config", f"duplicate configuration id {text!r} (first at row {first_row[text]})")
+            problems.cell(
+                i, "config", f"duplicate configuration id {text!r} (first at row {first_row[text]})"
+            )
         else:
             first_row[text] = i
         ids.append(text)
 
     rho_columns = _cable_columns(table, "rho_", m, problems, "cable length")
-    rho = np.column_stack([_numeric_column(table, c, problems, nonnegative=True) for c in rho_columns]) if rho_columns else None
+    rho = (
+        np.column_stack([_numeric_column(table, c, problems, nonnegative=True) for c in rho_columns])
+        if rho_columns
+        else None
+    )
 
     positions, rotations = np.full((n, 3), np.nan), np.full((n, 3, 3), np.nan)
     present = [c for c in POSE_COLUMNS if c in table]
@@ -784,7 +944,9 @@ def measurements_from_frame(frame, m: int, path="measurements.csv", lines: bool 
             problems.add(f"column {c}", f"missing: a tracker pose needs all of {','.join(POSE_COLUMNS)}")
         if not missing:
             cells = np.array([[text.strip() == "" for text in table[c]] for c in POSE_COLUMNS]).T
-            pose = np.column_stack([_numeric_column(table, c, problems, allow_empty=True) for c in POSE_COLUMNS])
+            pose = np.column_stack(
+                [_numeric_column(table, c, problems, allow_empty=True) for c in POSE_COLUMNS]
+            )
             good = np.zeros(n, bool)
             for i in range(n):
                 if cells[i].all():
@@ -797,7 +959,11 @@ def measurements_from_frame(frame, m: int, path="measurements.csv", lines: bool 
                     continue  # a bad cell, already reported
                 norm = np.linalg.norm(pose[i, 3:])
                 if abs(norm - 1) > QUATERNION_TOLERANCE:
-                    problems.cell(i + 1, "qw", f"quaternion norm {norm:.6f} is not 1 (tolerance {QUATERNION_TOLERANCE:g})")
+                    problems.cell(
+                        i + 1,
+                        "qw",
+                        f"quaternion norm {norm:.6f} is not 1 (tolerance {QUATERNION_TOLERANCE:g})",
+                    )
                     continue
                 good[i] = True
             if good.any():
@@ -808,7 +974,11 @@ def measurements_from_frame(frame, m: int, path="measurements.csv", lines: bool 
     tensions = None
     if _indexed_columns(table, "tau_"):
         tau_columns = _cable_columns(table, "tau_", m, problems, "tension")
-        tensions = np.column_stack([_numeric_column(table, c, problems, nonnegative=True) for c in tau_columns]) if tau_columns else None
+        tensions = (
+            np.column_stack([_numeric_column(table, c, problems, nonnegative=True) for c in tau_columns])
+            if tau_columns
+            else None
+        )
 
     target_points = _target_columns(table, targets, problems)
 
@@ -826,9 +996,13 @@ def measurements_from_frame(frame, m: int, path="measurements.csv", lines: bool 
 def read_table(path) -> Table:
     """A CSV file's cells as text (header on line 1; spaces after a comma ignored)."""
     try:
-        with open(path, newline="", encoding="utf-8-sig") as f:  # -sig: a byte-order mark (spreadsheet exports) is not part of the header
+        with open(
+            path, newline="", encoding="utf-8-sig"
+        ) as f:  # -sig: a byte-order mark (spreadsheet exports) is not part of the header
             reader = csv.reader(f, skipinitialspace=True)
-            rows = [(reader.line_num, r) for r in reader if r]  # (the file line where each row ends, its cells): blank lines skipped
+            rows = [
+                (reader.line_num, r) for r in reader if r
+            ]  # (the file line where each row ends, its cells): blank lines skipped
     except FileNotFoundError:
         raise InputError(path, "", "no such file") from None
     except (OSError, UnicodeDecodeError, csv.Error) as exc:
@@ -841,49 +1015,78 @@ def read_table(path) -> Table:
         problems.add(f"column {c}", "appears twice in the header")
     for k, r in enumerate(body, 1):
         if len(r) != len(header):
-            problems.add(f"row {k} (line {lines[k - 1]})", f"{len(r)} cells for the header's {len(header)} columns")
+            problems.add(
+                f"row {k} (line {lines[k - 1]})", f"{len(r)} cells for the header's {len(header)} columns"
+            )
     problems.check()
     return Table({c: [r[j] for r in body] for j, c in enumerate(header)}, lines)
 
 
 PHYSICAL_SCALE = 10.0
-"""A cable length or a tracker position beyond this many frame diagonals (of the anchors' bounding box) is impossible."""
+"""A cable length or a tracker position beyond this many frame
+diagonals (of the anchors' bounding box) is impossible."""
 MIN_LENGTH = 1e-9
 """m: the shortest unwound cable length ρ a row may give (a nanometre; 5e-324 is a number, not a length)."""
 
 
-def check_physical(meas: Measurements, robot: Robot, path="measurements.csv", lines: bool = True, rows=None) -> None:
+def check_physical(
+    meas: Measurements, robot: Robot, path="measurements.csv", lines: bool = True, rows=None
+) -> None:
     """Refuse physically impossible values, every one named by row and column (InputError): a cable
     length below MIN_LENGTH or longer than PHYSICAL_SCALE frame diagonals, a tracker position farther than
     that from the frame (the anchors' bounding box). Negative tensions are refused by measurements_from_frame.
     ``lines`` and ``rows``: as measurements_from_frame (a file's lines are taken as k + 1 here)."""
-    problems = Problems(path, rows=rows or (file_rows(Table({})) if lines else numbered_row),
-                        columns=[f"rho_{j + 1}" for j in range(meas.rho.shape[1])] + list(POSE_COLUMNS))
+    problems = Problems(
+        path,
+        rows=rows or (file_rows(Table({})) if lines else numbered_row),
+        columns=[f"rho_{j + 1}" for j in range(meas.rho.shape[1])] + list(POSE_COLUMNS),
+    )
     low, high = robot.anchors.min(axis=0), robot.anchors.max(axis=0)
     bound = PHYSICAL_SCALE * float(np.linalg.norm(high - low))
     for i, j in zip(*np.nonzero((meas.rho < MIN_LENGTH) | (meas.rho > bound))):
         rho = meas.rho[i, j]
-        reason = (f"cable length {rho:g} m must be positive" if rho <= 0 else
-                  f"cable length {rho:g} m is shorter than {MIN_LENGTH:g} m: not a cable length" if rho < MIN_LENGTH else
-                  f"cable length {rho:g} m is longer than {PHYSICAL_SCALE:g}× the frame's diagonal ({bound:.3g} m)")
+        reason = (
+            f"cable length {rho:g} m must be positive"
+            if rho <= 0
+            else (
+                f"cable length {rho:g} m is shorter than {MIN_LENGTH:g} m: not a cable length"
+                if rho < MIN_LENGTH
+                else (
+                    f"cable length {rho:g} m is longer than {PHYSICAL_SCALE:g}× the frame's diagonal"
+                    f" ({bound:.3g} m)"
+                )
+            )
+        )
         problems.cell(int(i) + 1, f"rho_{j + 1}", reason)
     outside = np.linalg.norm(np.clip(meas.tracker_positions, low, high) - meas.tracker_positions, axis=1)
     for i in np.flatnonzero(np.nan_to_num(outside) > bound):
-        column = POSE_COLUMNS[int(np.argmax(np.abs(np.clip(meas.tracker_positions[i], low, high) - meas.tracker_positions[i])))]
-        problems.cell(int(i) + 1, column, f"tracker position {outside[i]:.3g} m from the frame, more than "
-                     f"{PHYSICAL_SCALE:g}× its diagonal ({bound:.3g} m)")
+        column = POSE_COLUMNS[
+            int(np.argmax(np.abs(np.clip(meas.tracker_positions[i], low, high) - meas.tracker_positions[i])))
+        ]
+        problems.cell(
+            int(i) + 1,
+            column,
+            f"tracker position {outside[i]:.3g} m from the frame, more than "
+            f"{PHYSICAL_SCALE:g}× its diagonal ({bound:.3g} m)",
+        )
     problems.check()
 
 
-def check_target_points(meas: Measurements, robot: Robot, path="measurements", robot_file: str = "the robot file") -> None:
+def check_target_points(
+    meas: Measurements, robot: Robot, path="measurements", robot_file: str = "the robot file"
+) -> None:
     """Refuse target points a robot without [uncertainty] tracker_point cannot weigh (their factors'
     σ): InputError naming the first target column seen. The one check of calibrate (solve) and of
-    the rows of stream and the service (rows.measurements_from_rows, ``robot_file`` "the session's robot file")."""
+    the rows of stream and the service (rows.measurements_from_rows,
+    ``robot_file`` "the session's robot file").
+    """
     if meas.target_points is None or robot.uncertainty.tracker_point is not None:
         return
     seen = np.flatnonzero(meas.seen_targets.any(axis=0))
     column = f"t{int(seen[0]) + 1 if seen.size else 1}_x"
-    raise InputError(path, f"column {column}", f"target points need [uncertainty] tracker_point (m) in {robot_file}")
+    raise InputError(
+        path, f"column {column}", f"target points need [uncertainty] tracker_point (m) in {robot_file}"
+    )
 
 
 def load_measurements(path, robot: Robot) -> Measurements:
@@ -896,7 +1099,8 @@ def load_measurements(path, robot: Robot) -> Measurements:
 
 
 REFERENCE_COLUMNS = ("name", "x", "y", "z")
-"""The columns of a references file: a reference point of the frame and its position measured by the tracker."""
+"""The columns of a references file: a reference point of the
+frame and its position measured by the tracker."""
 
 
 def load_references(path, robot: Robot) -> dict[str, np.ndarray]:
@@ -907,7 +1111,9 @@ def load_references(path, robot: Robot) -> dict[str, np.ndarray]:
     problems = Problems(path, rows=file_rows(table), columns=table.columns)
     for c in REFERENCE_COLUMNS:
         if c not in table:
-            problems.add(f"column {c}", f"missing: a references file has the columns {','.join(REFERENCE_COLUMNS)}")
+            problems.add(
+                f"column {c}", f"missing: a references file has the columns {','.join(REFERENCE_COLUMNS)}"
+            )
     problems.check()
     if table.rows == 0:
         raise InputError(path, "", "no reference points")
@@ -919,8 +1125,16 @@ def load_references(path, robot: Robot) -> dict[str, np.ndarray]:
         if not name:
             problems.cell(i + 1, "name", "empty reference name")
         elif name not in robot.references:
-            problems.cell(i + 1, "name", f"unknown reference {name!r}: the robot file's [[references]] are "
-                         + (", ".join(known) if known else "none (add [[references]] tables with name and base-frame position)"))
+            problems.cell(
+                i + 1,
+                "name",
+                f"unknown reference {name!r}: the robot file's [[references]] are "
+                + (
+                    ", ".join(known)
+                    if known
+                    else "none (add [[references]] tables with name and base-frame position)"
+                ),
+            )
         elif name in first:
             problems.cell(i + 1, "name", f"reference {name!r} measured twice (first at row {first[name]})")
         elif not np.isnan(xyz[i]).any():
@@ -968,6 +1182,7 @@ def measurements_to_frame(meas: Measurements):
 
 def csv_text(columns: dict[str, list], float_format: str) -> str:
     """A CSV table of ``columns`` (numbers with ``float_format``, NaN as an empty cell)."""
+
     def cell(v):
         if isinstance(v, (float, np.floating)):
             return "" if math.isnan(v) else float_format % v
@@ -1003,7 +1218,10 @@ def save_poses(path, ids, positions, rotations, residual_rms, consistent=None) -
 
 # ---------------------------------------------------------------- truth TOML (simulator output)
 
-def save_truth(path, robot: Robot, ids, positions, rotations, outliers: list[dict], tracker_frame=None) -> Path:
+
+def save_truth(
+    path, robot: Robot, ids, positions, rotations, outliers: list[dict], tracker_frame=None
+) -> Path:
     """The simulator's truth: the true robot (a valid robot file), true poses and the outliers made;
     ``tracker_frame`` (position, rotation): the tracker's pose in the base frame, when simulated."""
     q = _quaternions(rotations)
@@ -1013,8 +1231,10 @@ def save_truth(path, robot: Robot, ids, positions, rotations, outliers: list[dic
     ]
     extra = {"outliers": outliers, "poses": poses}
     if tracker_frame is not None:
-        extra["tracker_frame"] = {"position": [float(v) for v in tracker_frame[0]],
-                                  "quaternion": [float(v) for v in _quaternions(tracker_frame[1])[0]]}
+        extra["tracker_frame"] = {
+            "position": [float(v) for v in tracker_frame[0]],
+            "quaternion": [float(v) for v in _quaternions(tracker_frame[1])[0]],
+        }
     return save_robot(robot, path, extra=extra)
 
 

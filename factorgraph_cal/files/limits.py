@@ -12,8 +12,10 @@ MAX_CONFIG_ID = 128
 """Characters of a configuration id (400 beyond; CONFIG_ID says which characters)."""
 MAX_NEXT = 50
 """Poses one GET /sessions/{id}/next may ask for (400 beyond)."""
-CONFIG_ID_FORBIDDEN = (r"\u0000-\u001f\u007f-\u009f\u00ad\u0600-\u0605\u061c\u06dd\u070f\u0890-\u0891\u08e2\u180e\u200b-\u200f"
-                       r"\u2028-\u202e\u2060-\u2064\u2066-\u206f\ufeff\ufff9-\ufffb")
+CONFIG_ID_FORBIDDEN = (
+    r"\u0000-\u001f\u007f-\u009f\u00ad\u0600-\u0605\u061c\u06dd\u070f\u0890-\u0891\u08e2\u180e\u200b-\u200f"
+    r"\u2028-\u202e\u2060-\u2064\u2066-\u206f\ufeff\ufff9-\ufffb"
+)
 """Characters no configuration id may hold: the controls, format characters and line and paragraph
 separators of the Basic Multilingual Plane (Unicode categories Cc, Cf, Zl, Zp; tests/test_contract.py
 holds it equal to unicodedata's). A lone surrogate is not Unicode text at all and is refused as such."""

@@ -2,9 +2,12 @@
 CSV lines under a header (stdin). The one parser of the `stream` command and the service.
 
 A row is validated as a measurements CSV row (io.measurements_from_frame, docs/measurements.md: target
-columns tj_x… for the robot's [[targets]] only), then at the door: a configuration id of at most MAX_CONFIG_ID characters without control or format characters (limits.CONFIG_ID), physically possible
-values (io.check_physical), target points the robot can weigh (io.check_target_points). Every refusal is an InputError naming the row and the column.
+columns tj_x… for the robot's [[targets]] only), then at the door: a configuration id of at most MAX_CONFIG_ID
+characters without control or format characters (limits.CONFIG_ID), physically possible values
+(io.check_physical), target points the robot can weigh (io.check_target_points). Every refusal is an
+InputError naming the row and the column.
 """
+
 from __future__ import annotations
 
 import csv
@@ -36,7 +39,9 @@ def _text(value, where: str, place: str) -> str:
     return text
 
 
-def measurements_from_rows(rows: list[dict], robot: Robot, where: str = "request", name_row=numbered_row) -> Measurements:
+def measurements_from_rows(
+    rows: list[dict], robot: Robot, where: str = "request", name_row=numbered_row
+) -> Measurements:
     """Validated Measurements of ``rows`` ({column: value}, the measurements CSV's columns) for ``robot``.
     ``name_row``: how a row is named in messages (io.numbered_row: 'row 2'; io.no_row for one row that
     ``where`` names, a stream's 'stdin line 4')."""
@@ -48,13 +53,30 @@ def measurements_from_rows(rows: list[dict], robot: Robot, where: str = "request
         for k in r:
             _text(k, where, cell_place(name_row, i, "name"))
     columns = list(dict.fromkeys(str(k) for r in rows for k in r))
-    cells = [{c: _text(r.get(c), where, cell_place(name_row, i, c)) for c in columns} for i, r in enumerate(rows, 1)]
-    meas = measurements_from_frame(pd.DataFrame(cells, columns=columns, dtype=str), robot.m, where, targets=robot.n_targets, rows=name_row)
+    cells = [
+        {c: _text(r.get(c), where, cell_place(name_row, i, c)) for c in columns}
+        for i, r in enumerate(rows, 1)
+    ]
+    meas = measurements_from_frame(
+        pd.DataFrame(cells, columns=columns, dtype=str),
+        robot.m,
+        where,
+        targets=robot.n_targets,
+        rows=name_row,
+    )
     for i, c in enumerate(meas.ids, 1):
         if len(c) > MAX_CONFIG_ID:
-            raise InputError(where, cell_place(name_row, i, "config"), f"configuration id of {len(c)} characters (at most {MAX_CONFIG_ID})")
+            raise InputError(
+                where,
+                cell_place(name_row, i, "config"),
+                f"configuration id of {len(c)} characters (at most {MAX_CONFIG_ID})",
+            )
         if not re.fullmatch(CONFIG_ID.removeprefix("^").removesuffix("$"), c):
-            raise InputError(where, cell_place(name_row, i, "config"), f"configuration id {c!r} has control or format characters")
+            raise InputError(
+                where,
+                cell_place(name_row, i, "config"),
+                f"configuration id {c!r} has control or format characters",
+            )
     check_physical(meas, robot, where, rows=name_row)
     check_target_points(meas, robot, where, "the session's robot file")
     return meas
@@ -89,8 +111,13 @@ class LineReader:
             header = [c.strip() for c in next(csv.reader([line]))]
             missing = [c for c in self.required_columns() if c not in header]
             if missing:
-                raise InputError(where, "", f"neither a JSON object nor a CSV header: a header names config and rho_1..rho_{self.robot.m} "
-                                 f"(missing {', '.join(missing[:3])}{' …' if len(missing) > 3 else ''})")
+                raise InputError(
+                    where,
+                    "",
+                    "neither a JSON object nor a CSV header: a header names config and"
+                    f" rho_1..rho_{self.robot.m} (missing"
+                    f" {', '.join(missing[:3])}{' …' if len(missing) > 3 else ''})",
+                )
             self.header = header
             return None
         else:

@@ -1,4 +1,5 @@
 """Simulated datasets with ground truth: wrench-feasible poses, noisy sensors, gross outliers."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
@@ -42,8 +43,15 @@ class Dataset:
         d = Path(directory)
         save_robot(self.nominal_robot, d / "robot.toml")
         save_measurements(self.measurements, d / "measurements.csv")
-        save_truth(d / "truth.toml", self.true_robot, self.measurements.ids, self.true_positions, self.true_rotations, self.outliers,
-                   self.tracker_frame)
+        save_truth(
+            d / "truth.toml",
+            self.true_robot,
+            self.measurements.ids,
+            self.true_positions,
+            self.true_rotations,
+            self.outliers,
+            self.tracker_frame,
+        )
         if self.references:
             save_references(d / "references.csv", self.references)
         return d
@@ -56,12 +64,15 @@ def perturb(robot: Robot, rng: np.random.Generator) -> Robot:
     u = robot.uncertainty
     out = robot.with_parameters(  # a point cables share is one point: moved once (its owner's draw)
         anchors=robot.anchors + rng.normal(0, u.anchor, robot.anchors.shape)[robot.shared_of("anchors")],
-        attachments=robot.attachments + rng.normal(0, u.attachment, robot.attachments.shape)[robot.shared_of("attachments")],
+        attachments=robot.attachments
+        + rng.normal(0, u.attachment, robot.attachments.shape)[robot.shared_of("attachments")],
         offsets=robot.offsets + rng.normal(0, u.offset, robot.m),
     )
     if robot.has_pulleys and u.pulley_radius is not None:
         r = robot.pulley_radius
-        out = out.with_parameters(pulley_radius=np.where(r > 0, np.maximum(r + rng.normal(0, u.pulley_radius, robot.m), 0.0), 0.0))
+        out = out.with_parameters(
+            pulley_radius=np.where(r > 0, np.maximum(r + rng.normal(0, u.pulley_radius, robot.m), 0.0), 0.0)
+        )
     if robot.elastic and u.stiffness is not None:
         out = out.with_parameters(stiffness=robot.stiffness * (1 + rng.normal(0, u.stiffness, robot.m)))
     return out
@@ -71,7 +82,15 @@ SAMPLINGS = ("uniform", "border")
 BORDER = 0.8  # border sampling: every coordinate and the rotation angle beyond this fraction of its range
 
 
-def random_poses(robot: Robot, n: int, rng, workspace=(0.3, 0.3, 0.3), rotation_deg=5.0, sampling="uniform", max_tries=10_000):
+def random_poses(
+    robot: Robot,
+    n: int,
+    rng,
+    workspace=(0.3, 0.3, 0.3),
+    rotation_deg=5.0,
+    sampling="uniform",
+    max_tries=10_000,
+):
     """n wrench-feasible poses in a box ±workspace around the home position, rotations up to rotation_deg.
 
     ``uniform``: anywhere in the box and the rotation ball. ``border``: near the box's corners and the
@@ -93,7 +112,10 @@ def random_poses(robot: Robot, n: int, rng, workspace=(0.3, 0.3, 0.3), rotation_
             P.append(p)
             R.append(rot)
     if len(P) < n:
-        raise ValueError(f"only {len(P)} of {n} sampled poses were wrench-feasible: shrink the workspace or check the robot")
+        raise ValueError(
+            f"only {len(P)} of {n} sampled poses were wrench-feasible: shrink the workspace or check the"
+            " robot"
+        )
     return np.array(P), np.array(R)
 
 
@@ -114,11 +136,16 @@ def workspace_outside_frame(robot: Robot, workspace) -> str | None:
         return ", ".join(f"{axis} {a:.3g}…{b:.3g}" for axis, a, b in zip("xyz", lo, hi))
 
     if (fits < 0).any():
-        return (f"the home position ({', '.join(f'{v:.3g}' for v in home)}) is outside the frame (anchors' box {spans(low, high)} m): "
-                "set home in the robot file")
-    return (f"--workspace {' '.join(f'{v:g}' for v in w)} puts the platform outside the frame: around the home position "
-            f"({', '.join(f'{v:.3g}' for v in home)}) its centre would reach {spans(home - w, home + w)} m, the frame (anchors' box) "
-            f"spans {spans(low, high)} m: give at most --workspace {' '.join(f'{np.floor(v * 1000) / 1000:g}' for v in fits)}")
+        return (
+            f"the home position ({', '.join(f'{v:.3g}' for v in home)}) is outside the frame (anchors' box"
+            f" {spans(low, high)} m): set home in the robot file"
+        )
+    return (
+        f"--workspace {' '.join(f'{v:g}' for v in w)} puts the platform outside the frame: around the home"
+        f" position ({', '.join(f'{v:.3g}' for v in home)}) its centre would reach"
+        f" {spans(home - w, home + w)} m, the frame (anchors' box) spans {spans(low, high)} m: give at most"
+        f" --workspace {' '.join(f'{np.floor(v * 1000) / 1000:g}' for v in fits)}"
+    )
 
 
 def tracker_readings(P, R, uncertainty, rng):
@@ -153,7 +180,8 @@ def with_targets(robot: Robot) -> Robot:
 
 
 def random_frame(offset: float, angle: float, rng) -> tuple[np.ndarray, np.ndarray]:
-    """A tracker frame ``offset`` m and ``angle`` rad from the base frame, in random directions: (position, rotation)."""
+    """A tracker frame ``offset`` m and ``angle`` rad from the base
+    frame, in random directions: (position, rotation)."""
     axis, direction = rng.normal(size=3), rng.normal(size=3)
     rotation = Rotation.from_rotvec(axis / np.linalg.norm(axis) * angle).as_matrix()
     return direction / np.linalg.norm(direction) * offset, rotation
@@ -184,7 +212,10 @@ def simulate(
     if not 0 <= validation <= configs:
         raise ValueError(f"--validation {validation} must be between 0 and --configs {configs}")
     if not 0 <= outliers <= configs - validation:
-        raise ValueError(f"--outliers {outliers} must be between 0 and the {configs - validation} identification configurations")
+        raise ValueError(
+            f"--outliers {outliers} must be between 0 and the {configs - validation} identification"
+            " configurations"
+        )
     if points:
         robot = with_targets(robot)
     rng = np.random.default_rng(seed)
@@ -194,7 +225,8 @@ def simulate(
     true_tensions = None
     if robot.platform_mass is not None:
         true_tensions = distributed_tensions(robot, P, R)  # least total tension, all poses at once
-    # elastic cables (stiffness and platform mass): the encoders unwind the unstretched length L/(1 + τ/EA) − Δl
+    # elastic cables (stiffness and platform mass): the encoders
+    # unwind the unstretched length L/(1 + τ/EA) − Δl
     rho = unwound_lengths(robot, P, R, true_tensions) + rng.normal(0, u.cable_length, (configs, robot.m))
     sets = np.array([IDENTIFICATION] * (configs - validation) + [VALIDATION] * validation)
     order = rng.permutation(configs)
@@ -213,7 +245,9 @@ def simulate(
         Pm, Rm = np.full((configs, 3), np.nan), np.full((configs, 3, 3), np.nan)
     tensions = None if true_tensions is None else tension_readings(true_tensions, u, rng)
     frame, seen_points, references = None, None, None
-    if points or any(frame_offset):  # drawn after everything else: the other readings stay those of the same seed without them
+    if points or any(
+        frame_offset
+    ):  # drawn after everything else: the other readings stay those of the same seed without them
         frame = random_frame(*frame_offset, rng) if any(frame_offset) else (np.zeros(3), np.eye(3))
         if tracker:
             Pm, Rm = in_tracker_frame(frame, Pm, Rm)
@@ -243,16 +277,23 @@ def in_tracker_frame(frame, P, R) -> tuple[np.ndarray, np.ndarray]:
 
 
 def perturb_targets(nominal: Robot, truth: Robot, rng) -> Robot:
-    """``nominal`` with the targets of ``truth`` moved by one draw of their stated σ (``target``; exact without one)."""
+    """``nominal`` with the targets of ``truth`` moved by one draw
+    of their stated σ (``target``; exact without one)."""
     u = truth.uncertainty
-    return replace(nominal, targets=truth.targets + (rng.normal(0, u.target, truth.targets.shape) if u.target else 0.0))
+    return replace(
+        nominal, targets=truth.targets + (rng.normal(0, u.target, truth.targets.shape) if u.target else 0.0)
+    )
 
 
 def reference_readings(robot: Robot, frame, names, rng) -> dict:
-    """The tracker's readings of the robot's [[references]] ``names`` in its frame, σ tracker_point: name → position."""
+    """The tracker's readings of the robot's [[references]] ``names``
+    in its frame, σ tracker_point: name → position."""
     Wt, WR = frame
     u = robot.uncertainty
-    return {n: WR.T @ (robot.references[n] - Wt) + rng.normal(0, u.tracker_point or u.tracker_position, 3) for n in names}
+    return {
+        n: WR.T @ (robot.references[n] - Wt) + rng.normal(0, u.tracker_point or u.tracker_position, 3)
+        for n in names
+    }
 
 
 def target_readings(robot: Robot, P, R, frame, rng, seen: np.ndarray | None = None) -> np.ndarray:

@@ -5,6 +5,7 @@ A method is a choice of factor sets:
 - tracker pose priors (ODR, §3.1.2); parameter priors around nominal values (χ², §3.1.3);
 - the gauge (self-calibration with WLS, §4.4.1).
 """
+
 from __future__ import annotations
 
 import math
@@ -181,7 +182,9 @@ class Problem:
             return self.elastic_sigma_rows[k]
         meas = self.measurements
         chords = self.sag_chords_of([k])
-        return elastic_sigmas(self.robot, meas.rho[k], meas.tensions[k], None if chords is None else chords[0])
+        return elastic_sigmas(
+            self.robot, meas.rho[k], meas.tensions[k], None if chords is None else chords[0]
+        )
 
     @property
     def cable_model(self) -> bool:
@@ -197,17 +200,27 @@ class Problem:
     @cached_property
     def layout(self) -> ParameterLayout:
         """The estimated parameters: names, keys, signs, groups and held components."""
-        groups = (ANCHORS, OFFSETS) + ((ATTACHMENTS,) if self.estimate_attachments else ()) + (
-            (RADII,) if self.estimate_pulleys else ()) + ((STIFFNESS,) if self.estimate_stiffness else ()) + ((TARGETS,) if self.estimate_targets else ())
+        groups = (
+            (ANCHORS, OFFSETS)
+            + ((ATTACHMENTS,) if self.estimate_attachments else ())
+            + ((RADII,) if self.estimate_pulleys else ())
+            + ((STIFFNESS,) if self.estimate_stiffness else ())
+            + ((TARGETS,) if self.estimate_targets else ())
+        )
         held = (self.gauge.names(ANCHORS.prefix) if self.gauge else []) + (
-            self.attachment_gauge.names(ATTACHMENTS.prefix) if self.attachment_gauge else [])
+            self.attachment_gauge.names(ATTACHMENTS.prefix) if self.attachment_gauge else []
+        )
         return ParameterLayout(groups, self.robot.m, tuple(held), self.robot.n_targets, self.robot.sharing)
 
     @property
     def uses_targets(self) -> bool:
         """Seen tracker targets enter the graph (poses are variables, tracker data are used)."""
-        return (self.measurements.target_points is not None and self.robot.n_targets > 0 and not self.self_calibration
-                and not self.poses_fixed)
+        return (
+            self.measurements.target_points is not None
+            and self.robot.n_targets > 0
+            and not self.self_calibration
+            and not self.poses_fixed
+        )
 
     def parameter_names(self) -> list[str]:
         """Estimated parameters in results order: a1.x … am.z, dl1 … dlm, then b1.x … bm.z."""
@@ -272,7 +285,9 @@ def robust_noise(base, kernel: str | None, dim: int):
     scale = t / kernel_threshold(1)
     m = gtsam.noiseModel.mEstimator
     est = {
-        "welsch": lambda: m.Welsch.Create(t / np.sqrt(np.log(1 / OUTLIER_WEIGHT))) if dim == 1 else shifted_welsch(dim),
+        "welsch": lambda: (
+            m.Welsch.Create(t / np.sqrt(np.log(1 / OUTLIER_WEIGHT))) if dim == 1 else shifted_welsch(dim)
+        ),
         "huber": lambda: m.Huber.Create(1.345 * scale),
         "cauchy": lambda: m.Cauchy.Create(2.3849 * scale),
         "tukey": lambda: m.Tukey.Create(4.6851 * scale),
@@ -320,7 +335,11 @@ def wls_covariance(robot: Robot, P, R, cable_sigmas=None) -> np.ndarray:
     u = robot.uncertainty
     J = jacobian_pose3(robot, P, R)
     sigma_m = np.diag([u.tracker_rotation**2] * 3 + [u.tracker_position**2] * 3)
-    cables = u.cable_length**2 * np.eye(robot.m) if cable_sigmas is None else np.diag(np.asarray(cable_sigmas, float) ** 2)
+    cables = (
+        u.cable_length**2 * np.eye(robot.m)
+        if cable_sigmas is None
+        else np.diag(np.asarray(cable_sigmas, float) ** 2)
+    )
     return cables + J @ sigma_m @ np.swapaxes(J, -1, -2)
 
 
@@ -361,8 +380,13 @@ class CalibrationGraph:
         the tests read it, a least-squares calibration does not."""
         if isinstance(self._cable_factors, tuple):
             first, m = self._cable_factors
-            self._cable_factors = list(zip((first[:, None] + np.arange(m)).ravel().tolist(), np.repeat(np.arange(len(first)), m).tolist(),
-                                           np.tile(np.arange(m), len(first)).tolist()))
+            self._cable_factors = list(
+                zip(
+                    (first[:, None] + np.arange(m)).ravel().tolist(),
+                    np.repeat(np.arange(len(first)), m).tolist(),
+                    np.tile(np.arange(m), len(first)).tolist(),
+                )
+            )
         return self._cable_factors
 
 
@@ -384,9 +408,13 @@ def initial_values(problem: Problem, poses, frame: gtsam.Pose3 | None = None) ->
     if not problem.poses_fixed:
         P, R = poses
         shared = np.zeros(len(P), bool)
-        if not problem.self_calibration and problem.measurements is not None:  # a start at the tracker pose: its prior's Pose3
+        if (
+            not problem.self_calibration and problem.measurements is not None
+        ):  # a start at the tracker pose: its prior's Pose3
             meas = problem.measurements
-            shared = (P == meas.tracker_positions).all(axis=1) & (R == meas.tracker_rotations).all(axis=(1, 2))
+            shared = (P == meas.tracker_positions).all(axis=1) & (R == meas.tracker_rotations).all(
+                axis=(1, 2)
+            )
         tracker = problem.tracker_poses if shared.any() else None
         Pose3, Rot3, insert = gtsam.Pose3, gtsam.Rot3, v.insert
         for k, (key, same) in enumerate(zip(pose_keys(len(P)), shared.tolist())):
@@ -414,8 +442,11 @@ def _cable_keys(m: int, attachments: bool, sharing: tuple = ()) -> tuple:
     (Robot.sharing): a cable that shares a point has its owner's key."""
     of = {f: np.asarray(o) for f, o in sharing}
     own = np.arange(m)
-    return ([anchor_key(int(i)) for i in of.get("anchors", own)], [offset_key(i) for i in range(m)],
-            [attachment_key(int(i)) for i in of.get("attachments", own)] if attachments else None)
+    return (
+        [anchor_key(int(i)) for i in of.get("anchors", own)],
+        [offset_key(i) for i in range(m)],
+        [attachment_key(int(i)) for i in of.get("attachments", own)] if attachments else None,
+    )
 
 
 @lru_cache(maxsize=64)
@@ -425,7 +456,9 @@ def _cable_noise(sigma: float, kernel: str | None):
     return robust_noise(gtsam.noiseModel.Isotropic.Sigma(1, sigma), kernel, 1)
 
 
-def configuration_factors(problem: Problem, k: int, pose_index: int, kernel: str | None = None, fixed_pose=None) -> list:
+def configuration_factors(
+    problem: Problem, k: int, pose_index: int, kernel: str | None = None, fixed_pose=None
+) -> list:
     """The factors of configuration k of problem.measurements, its pose keyed pose_key(pose_index):
     [(factor, cable index or None for a whole-configuration factor, or 'tracker')].
 
@@ -441,32 +474,75 @@ def configuration_factors(problem: Problem, k: int, pose_index: int, kernel: str
             cov = wls_covariance(robot, P, R, sigmas)
         else:
             cov = u.cable_length**2 * np.eye(m) if sigmas is None else np.diag(sigmas**2)
-        # smart=False: GTSAM's default reads a covariance whose off-diagonal entries are all below 1e-9 (absolute)
-        # as diagonal and drops them: Σ_F's correlations with µm sensors (σ_ρ = 10 µm: entries of 10⁻¹⁰ m²)
+        # smart=False: GTSAM's default reads a covariance whose off-diagonal entries are all below 1e-9
+        # (absolute) as diagonal and drops them: Σ_F's correlations
+        # with µm sensors (σ_ρ = 10 µm: entries of 10⁻¹⁰ m²)
         noise = robust_noise(gtsam.noiseModel.Gaussian.Covariance(cov, False), kernel, m)
         if problem.cable_model:
-            return [(cable_model_configuration_factor(problem, k, None, b_keys, noise, fixed_pose=(P, R)), None)]
-        return [(fixed_pose_configuration_factor(a_keys, l_keys, b_keys, P, R, meas.rho[k], robot.attachments, noise), None)]
+            return [
+                (cable_model_configuration_factor(problem, k, None, b_keys, noise, fixed_pose=(P, R)), None)
+            ]
+        return [
+            (
+                fixed_pose_configuration_factor(
+                    a_keys, l_keys, b_keys, P, R, meas.rho[k], robot.attachments, noise
+                ),
+                None,
+            )
+        ]
     x = pose_key(pose_index)
     if problem.cable_model:  # pulleys or elastic cables: one factor for all the configuration's cables
-        base = gtsam.noiseModel.Isotropic.Sigma(m, u.cable_length) if sigmas is None else gtsam.noiseModel.Diagonal.Sigmas(sigmas)
+        base = (
+            gtsam.noiseModel.Isotropic.Sigma(m, u.cable_length)
+            if sigmas is None
+            else gtsam.noiseModel.Diagonal.Sigmas(sigmas)
+        )
         out = [(cable_model_configuration_factor(problem, k, x, b_keys, robust_noise(base, kernel, m)), None)]
     else:
         noise = _cable_noise(u.cable_length, kernel)
         # eq 1's built-in factors, as build_graph's fast loop makes them (_add_cable_length_configurations)
         if b_keys is None:
-            factors = cable_length_factors(x, a_keys, l_keys, meas.rho[k].tolist(), problem.attachment_transforms, noise)
+            factors = cable_length_factors(
+                x, a_keys, l_keys, meas.rho[k].tolist(), problem.attachment_transforms, noise
+            )
         else:
-            factors = [cable_length_attachment_factor(x, a_keys[i], l_keys[i], b_keys[i], meas.rho[k, i], noise) for i in range(m)]
+            factors = [
+                cable_length_attachment_factor(x, a_keys[i], l_keys[i], b_keys[i], meas.rho[k, i], noise)
+                for i in range(m)
+            ]
         out = list(zip(factors, range(m)))
     if not problem.self_calibration and not np.isnan(meas.tracker_positions[k, 0]):  # has_tracker[k], in O(1)
-        out.append((tracker_pose_prior(x, meas.tracker_positions[k], meas.tracker_rotations[k], u.tracker_position, u.tracker_rotation), "tracker"))
+        out.append(
+            (
+                tracker_pose_prior(
+                    x,
+                    meas.tracker_positions[k],
+                    meas.tracker_rotations[k],
+                    u.tracker_position,
+                    u.tracker_rotation,
+                ),
+                "tracker",
+            )
+        )
     if problem.uses_targets:  # a factor per seen target: T·p_j observed at t_{k,j} (tracker frame)
         seen = np.flatnonzero(~np.isnan(meas.target_points[k, :, 0]))
         if problem.estimate_targets and len(seen):
-            out.append((estimated_targets_factor(x, [TARGETS.key(j) for j in seen], meas.target_points[k, seen], u.tracker_point), "tracker"))
+            out.append(
+                (
+                    estimated_targets_factor(
+                        x, [TARGETS.key(j) for j in seen], meas.target_points[k, seen], u.tracker_point
+                    ),
+                    "tracker",
+                )
+            )
         elif len(seen):
-            out += [(target_point_factor(x, meas.target_points[k, j], robot.targets[j], u.tracker_point), "tracker") for j in seen]
+            out += [
+                (
+                    target_point_factor(x, meas.target_points[k, j], robot.targets[j], u.tracker_point),
+                    "tracker",
+                )
+                for j in seen
+            ]
     return out
 
 
@@ -477,12 +553,23 @@ def cable_model_configuration_factor(problem: Problem, k: int, x, b_keys, noise,
     a_keys, l_keys, _ = _cable_keys(robot.m, False, robot.sharing)
     elastic = problem.elastic
     return cable_model_factor(
-        x, a_keys, l_keys, b_keys, meas.rho[k], robot.attachments, noise,
-        radii=robot.pulley_radius, axes=robot.pulley_axis,
-        tensions=meas.tensions[k] if elastic else None, stiffness=robot.stiffness if elastic else None,
+        x,
+        a_keys,
+        l_keys,
+        b_keys,
+        meas.rho[k],
+        robot.attachments,
+        noise,
+        radii=robot.pulley_radius,
+        axes=robot.pulley_axis,
+        tensions=meas.tensions[k] if elastic else None,
+        stiffness=robot.stiffness if elastic else None,
         radius_keys=[RADII.key(i) for i in range(robot.m)] if problem.estimate_pulleys else None,
         stiffness_keys=[STIFFNESS.key(i) for i in range(robot.m)] if problem.estimate_stiffness else None,
-        stiffness_unit=STIFFNESS.sign, fixed_pose=fixed_pose, weights=robot.cable_weights if problem.catenary else None)
+        stiffness_unit=STIFFNESS.sign,
+        fixed_pose=fixed_pose,
+        weights=robot.cable_weights if problem.catenary else None,
+    )
 
 
 def parameter_factors(problem: Problem) -> tuple[list, list]:
@@ -499,17 +586,30 @@ def parameter_factors(problem: Problem) -> tuple[list, list]:
         for i in range(m):
             priors.append(offset_prior(offset_key(i), robot.offsets[i], u.offset))
         if problem.estimate_attachments:
-            priors += [point_prior(attachment_key(i), robot.attachments[i], u.attachment) for i in robot.distinct("attachments")]
+            priors += [
+                point_prior(attachment_key(i), robot.attachments[i], u.attachment)
+                for i in robot.distinct("attachments")
+            ]
         if problem.estimate_targets:
-            priors += [point_prior(TARGETS.key(j), robot.targets[j], u.target) for j in range(robot.n_targets)]
+            priors += [
+                point_prior(TARGETS.key(j), robot.targets[j], u.target) for j in range(robot.n_targets)
+            ]
     priors += frame_factors(problem)
     for group in problem.layout.groups:
         if group in PRIORED_GROUPS:  # estimated with their prior, whatever the method
             nominal, sigma = getattr(robot, group.robot_field), group.prior_sigmas(robot)
             for i in range(m):
-                priors.append(gtsam.PriorFactorDouble(group.key(i), group.to_stored(nominal[i]),
-                                                      gtsam.noiseModel.Isotropic.Sigma(1, sigma[i] / abs(group.sign))))
-    for gauge, key, points in ((problem.gauge, anchor_key, robot.anchors), (problem.attachment_gauge, attachment_key, robot.attachments)):
+                priors.append(
+                    gtsam.PriorFactorDouble(
+                        group.key(i),
+                        group.to_stored(nominal[i]),
+                        gtsam.noiseModel.Isotropic.Sigma(1, sigma[i] / abs(group.sign)),
+                    )
+                )
+    for gauge, key, points in (
+        (problem.gauge, anchor_key, robot.anchors),
+        (problem.attachment_gauge, attachment_key, robot.attachments),
+    ):
         if gauge is not None:
             mask = gauge.mask(m)
             gauges += [gauge_factor(key(i), points[i], mask[i]) for i in np.flatnonzero(mask.any(axis=1))]
@@ -524,17 +624,26 @@ def frame_factors(problem: Problem) -> list:
         return []
     robot, u = problem.robot, problem.robot.uncertainty
     if problem.references:
-        return [reference_point_factor(FRAME_KEY, r, measured, u.tracker_point) for _, r, measured in problem.references]
+        return [
+            reference_point_factor(FRAME_KEY, r, measured, u.tracker_point)
+            for _, r, measured in problem.references
+        ]
     if problem.method == "chi2":
         return []  # chi2's priors on the anchors are these ties already (parameter_factors)
-    return [frame_point_prior(FRAME_KEY, anchor_key(i), robot.anchors[i], u.anchor) for i in robot.distinct("anchors")]
+    return [
+        frame_point_prior(FRAME_KEY, anchor_key(i), robot.anchors[i], u.anchor)
+        for i in robot.distinct("anchors")
+    ]
 
 
 PRIORED_GROUPS = (RADII, STIFFNESS)
-"""Groups estimated with a prior from their stated σ by every method (the data alone determine them weakly)."""
+"""Groups estimated with a prior from their stated σ by every
+method (the data alone determine them weakly)."""
 
 
-def parameter_factor_information(problem: Problem, cg: CalibrationGraph, values: gtsam.Values, skip=()) -> np.ndarray:
+def parameter_factor_information(
+    problem: Problem, cg: CalibrationGraph, values: gtsam.Values, skip=()
+) -> np.ndarray:
     """The information of the graph's parameter factors (χ² priors, priors of the radii and stiffness,
     the gauge), linearised by GTSAM at ``values``, over the parameter keys (GTSAM's variables);
     ``skip``: graph indices of factors left out (cg.gauge_factors: the priors alone); factors that
@@ -546,7 +655,9 @@ def parameter_factor_information(problem: Problem, cg: CalibrationGraph, values:
     out = np.zeros((sum(dims), sum(dims)))
     skip = set(skip)
     for i in range(cg.parameter_start, cg.graph.size()):
-        if i in skip or any(k not in start for k in cg.graph.at(i).keys()):  # skipped, or it ties in the tracker frame W
+        if i in skip or any(
+            k not in start for k in cg.graph.at(i).keys()
+        ):  # skipped, or it ties in the tracker frame W
             continue
         lf = cg.graph.at(i).linearize(values)
         cols = np.concatenate([start[k] + np.arange(dim[k]) for k in lf.keys()])
@@ -554,14 +665,20 @@ def parameter_factor_information(problem: Problem, cg: CalibrationGraph, values:
     return out
 
 
-def build_graph(problem: Problem, initial: gtsam.Values, kernel: str | None = None, fixed_poses=None) -> CalibrationGraph:
+def build_graph(
+    problem: Problem, initial: gtsam.Values, kernel: str | None = None, fixed_poses=None
+) -> CalibrationGraph:
     """The factor graph of ``problem``: every configuration's factors, then the parameter factors.
     ``fixed_poses`` (P, R): hold these poses (Algorithm 1's identification step)."""
-    g = CalibrationGraph(gtsam.NonlinearFactorGraph(), initial, kernel=None if kernel in (None, "none") else kernel)
+    g = CalibrationGraph(
+        gtsam.NonlinearFactorGraph(), initial, kernel=None if kernel in (None, "none") else kernel
+    )
     add, size = g.graph.add, 0
     if problem.elastic:
         _ = problem.elastic_sigma_rows  # every configuration's σ in one vectorised pass (elastic_sigma_row)
-    plain = fixed_poses is None and not (problem.cable_model or problem.poses_fixed or problem.estimate_attachments or problem.uses_targets)
+    plain = fixed_poses is None and not (
+        problem.cable_model or problem.poses_fixed or problem.estimate_attachments or problem.uses_targets
+    )
     for k in range(0 if plain else len(problem.measurements)):
         fixed = None if fixed_poses is None else (fixed_poses[0][k], fixed_poses[1][k])
         for factor, cable in configuration_factors(problem, k, k, kernel, fixed):
@@ -594,28 +711,52 @@ def _add_cable_length_configurations(problem: Problem, g: CalibrationGraph, kern
     if not problem.self_calibration:
         has = np.flatnonzero(~np.isnan(meas.tracker_positions[:, 0])).tolist()
         poses = problem.tracker_poses  # the Pose3 objects initial_values started from, where it started there
-        for k, f in zip(has, tracker_pose_priors([x_keys[k] for k in has], meas.tracker_positions[has], meas.tracker_rotations[has],
-                                                 u.tracker_position, u.tracker_rotation, poses=[poses[k] for k in has])):
+        for k, f in zip(
+            has,
+            tracker_pose_priors(
+                [x_keys[k] for k in has],
+                meas.tracker_positions[has],
+                meas.tracker_rotations[has],
+                u.tracker_position,
+                u.tracker_rotation,
+                poses=[poses[k] for k in has],
+            ),
+        ):
             priors[k] = f
     with_prior = sum(p is not None for p in priors)
-    if with_prior in (0, len(meas)):  # configuration after configuration: its m cables, then its tracker prior (if every one has one)
-        cables = cable_length_factor_stream(x_keys, a_keys, l_keys, meas.rho, transforms, noise)  # each made as it is added
-        deque(map(g.graph.add, chain.from_iterable(zip(*[cables] * m, priors)) if with_prior else cables), maxlen=0)
+    if with_prior in (
+        0,
+        len(meas),
+    ):  # configuration after configuration: its m cables, then its tracker prior (if every one has one)
+        cables = cable_length_factor_stream(
+            x_keys, a_keys, l_keys, meas.rho, transforms, noise
+        )  # each made as it is added
+        deque(
+            map(g.graph.add, chain.from_iterable(zip(*[cables] * m, priors)) if with_prior else cables),
+            maxlen=0,
+        )
     else:
         cables = cable_length_factors_of(x_keys, a_keys, l_keys, meas.rho, transforms, noise)
         ordered = []  # configuration after configuration: its m cables, then its tracker prior
         for k, prior in enumerate(priors):
-            ordered += cables[k * m:(k + 1) * m]
+            ordered += cables[k * m : (k + 1) * m]
             if prior is not None:
                 ordered.append(prior)
         deque(map(g.graph.add, ordered), maxlen=0)  # add each, without a Python frame per factor
-    sizes = np.full(len(meas), m)  # factors per configuration: m cables, then its tracker prior where it has one
+    sizes = np.full(
+        len(meas), m
+    )  # factors per configuration: m cables, then its tracker prior where it has one
     sizes[[k for k, p in enumerate(priors) if p is not None]] += 1
-    g._cable_factors = (np.cumsum(sizes) - sizes, m)  # the list when asked for (CalibrationGraph.cable_factors)
+    g._cable_factors = (
+        np.cumsum(sizes) - sizes,
+        m,
+    )  # the list when asked for (CalibrationGraph.cable_factors)
     return int(sizes.sum())
 
 
-def innovation_ratio(problem: Problem, k: int, parameters: gtsam.Values, covariance: np.ndarray, pose=None) -> float:
+def innovation_ratio(
+    problem: Problem, k: int, parameters: gtsam.Values, covariance: np.ndarray, pose=None
+) -> float:
     """χ² innovation test of configuration k of ``problem`` against parameter estimates and their
     joint covariance (GTSAM's variables, in parameter_keys order): the ratio of ‖r‖_S to its
     threshold (≤ 1: consistent). Its pose, started at ``pose`` = (P, R), is eliminated; in whitened
@@ -631,7 +772,9 @@ def innovation_ratio(problem: Problem, k: int, parameters: gtsam.Values, covaria
     for factor, _ in configuration_factors(problem, k, k):
         graph.add(factor)
     touched = set(graph.keyVector())  # estimated targets: a configuration touches only those it saw
-    dims = [g.dim for g in problem.layout.groups for _ in range(problem.layout.count(g))]  # per key, in keys order
+    dims = [
+        g.dim for g in problem.layout.groups for _ in range(problem.layout.count(g))
+    ]  # per key, in keys order
     starts = np.cumsum([0] + dims[:-1])
     used = [j for j, key in enumerate(keys) if key in touched]
     for j in used:
@@ -660,10 +803,14 @@ def indeterminate_key(error) -> int | None:
 def elimination_ordering(values: gtsam.Values) -> gtsam.Ordering:
     """Poses first, shared parameters last: eliminating a pose touches only its configuration's
     factors, and what is left is the parameters' reduced system (the Schur complement). No COLAMD."""
-    return gtsam.Ordering(sorted(values.keys(), key=lambda key: not is_pose_key(key)))  # poses first, each in key order
+    return gtsam.Ordering(
+        sorted(values.keys(), key=lambda key: not is_pose_key(key))
+    )  # poses first, each in key order
 
 
-def parameter_information(problem: Problem, graph, values: gtsam.Values, frame: bool = False) -> gtsam.GaussianFactorGraph:
+def parameter_information(
+    problem: Problem, graph, values: gtsam.Values, frame: bool = False
+) -> gtsam.GaussianFactorGraph:
     """The graph linearised at ``values`` with every pose (and an estimated tracker frame, unless
     ``frame``) eliminated: the information on the shared parameters alone. Raises RuntimeError when a
     pose is not determined."""
@@ -694,7 +841,9 @@ def condition_on_gauge(problem: Problem, covariance: np.ndarray) -> np.ndarray:
     h = np.flatnonzero(held)
     Pfh = covariance[np.ix_(free, h)]
     out = np.zeros_like(covariance)
-    out[np.ix_(free, free)] = covariance[np.ix_(free, free)] - Pfh @ np.linalg.solve(covariance[np.ix_(h, h)], Pfh.T)
+    out[np.ix_(free, free)] = covariance[np.ix_(free, free)] - Pfh @ np.linalg.solve(
+        covariance[np.ix_(h, h)], Pfh.T
+    )
     return out
 
 
@@ -705,13 +854,17 @@ def joint_parameter_covariance(joint) -> np.ndarray:
 
 def robot_from_values(problem: Problem, values: gtsam.Values) -> Robot:
     """The nominal robot with the estimated parameters of ``values`` (each group's Robot field)."""
-    return problem.robot.with_parameters(**{g.robot_field: problem.layout.field_values(values, g) for g in problem.layout.groups})
+    return problem.robot.with_parameters(
+        **{g.robot_field: problem.layout.field_values(values, g) for g in problem.layout.groups}
+    )
 
 
 def pose_rows(values: gtsam.Values, configurations) -> tuple[np.ndarray, np.ndarray]:
     """(P, R) of the poses pose_key(k) of the given configurations (sorted, each with a pose in
     ``values``), read in one C++ pass (gtsam.utilities.extractPose3) rather than one call each."""
-    poses = np.array(sorted(filter(is_pose_key, values.keys())), dtype=np.uint64)  # extractPose3's rows, in key order
+    poses = np.array(
+        sorted(filter(is_pose_key, values.keys())), dtype=np.uint64
+    )  # extractPose3's rows, in key order
     wanted = np.array([pose_key(k) for k in configurations], dtype=np.uint64)
     rows = gtsam.utilities.extractPose3(values)[np.searchsorted(poses, wanted)]
     return rows[:, 9:].copy(), rows[:, :9].reshape(-1, 3, 3).copy()
@@ -720,7 +873,9 @@ def pose_rows(values: gtsam.Values, configurations) -> tuple[np.ndarray, np.ndar
 def poses_from_values(values: gtsam.Values, n: int):
     """(P, R) arrays of the n configuration poses."""
     if n and values.exists(pose_key(n - 1)):
-        rows = gtsam.utilities.extractPose3(values)  # every Pose3, in key order: [R row-major, t] per row, in C++
+        rows = gtsam.utilities.extractPose3(
+            values
+        )  # every Pose3, in key order: [R row-major, t] per row, in C++
         if len(rows) == n:  # the poses are pose_key(0 … n−1), nothing else
             return rows[:, 9:].copy(), rows[:, :9].reshape(n, 3, 3).copy()
     poses = [values.atPose3(pose_key(k)) for k in range(n)]

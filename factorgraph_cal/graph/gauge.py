@@ -4,6 +4,7 @@ Without an external measurement the base frame is free: a rigid motion of all an
 leaves every cable length unchanged. Holding six anchor components fixes it, provided the six
 constraints are independent for the robot at hand.
 """
+
 from __future__ import annotations
 
 import itertools
@@ -14,7 +15,9 @@ import numpy as np
 from ..model.units import AXES
 
 PAPER_CHOICE = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))  # a1x a1y a1z a2y a2z a3z (0-based)
-ACCEPT_RATIO = 0.5  # take the first gauge (the paper's first) at least this well conditioned relative to the best
+ACCEPT_RATIO = (
+    0.5  # take the first gauge (the paper's first) at least this well conditioned relative to the best
+)
 
 
 @dataclass(frozen=True)

@@ -3,6 +3,7 @@
 keys or Values), so that results.json and the report are read and drawn without it. graph.py re-exports
 every name here.
 """
+
 from __future__ import annotations
 
 import re
@@ -53,11 +54,16 @@ class ParameterGroup:
         return self.field or self.name
 
     def prior_sigmas(self, robot) -> np.ndarray | None:
-        """σ of each of the m nominal values from the robot's [uncertainty], shape (m,), or None when not stated."""
+        """σ of each of the m nominal values from the robot's
+        [uncertainty], shape (m,), or None when not stated."""
         sigma = getattr(robot.uncertainty, self.prior)
         if sigma is None:
             return None
-        return sigma * np.abs(np.asarray(getattr(robot, self.robot_field), float)) if self.relative_prior else np.full(robot.m, float(sigma))
+        return (
+            sigma * np.abs(np.asarray(getattr(robot, self.robot_field), float))
+            if self.relative_prior
+            else np.full(robot.m, float(sigma))
+        )
 
     @property
     def dim(self) -> int:
@@ -82,7 +88,8 @@ class ParameterGroup:
         return f"{self.prefix}{i + 1}.{axis}" if axis else f"{self.prefix}{i + 1}"
 
     def names_of(self, i: int) -> list[str]:
-        """The parameter names of cable (or target) i's variable, one per component: [a3.x, a3.y, a3.z] or [dl3]."""
+        """The parameter names of cable (or target) i's variable,
+        one per component: [a3.x, a3.y, a3.z] or [dl3]."""
         return [self.name_of(i, c) for c in self.axes] if self.axes else [self.name_of(i)]
 
     def stored(self, values: gtsam.Values, i: int):
@@ -113,8 +120,12 @@ STIFFNESS_UNIT = 1e5
 """N per stored unit of a stiffness variable: EA ~ 10⁵ N is stored ~ 1, so that its whitened
 sensitivity (ρ+Δl)τ/EA² per unit is commensurate with the lengths' in GTSAM's Cholesky and the rank test."""
 RADII = ParameterGroup("pulleys", "r", "", "r", prior="pulley_radius", field="pulley_radius")
-STIFFNESS = ParameterGroup("stiffness", "ea", "", "k", sign=STIFFNESS_UNIT, prior="stiffness", relative_prior=True, unit="N")
-TARGETS = ParameterGroup("targets", "p", AXES, "p", prior="target", per_cable=False)  # p_j, the tracker's targets on the platform
+STIFFNESS = ParameterGroup(
+    "stiffness", "ea", "", "k", sign=STIFFNESS_UNIT, prior="stiffness", relative_prior=True, unit="N"
+)
+TARGETS = ParameterGroup(
+    "targets", "p", AXES, "p", prior="target", per_cable=False
+)  # p_j, the tracker's targets on the platform
 GROUPS = (ANCHORS, OFFSETS, ATTACHMENTS, RADII, STIFFNESS, TARGETS)
 """Every parameter group, in results order."""
 _NAME = re.compile(r"([a-z]+)(\d+)(?:\.([a-z]))?")  # prefix, cable number, component
@@ -176,15 +187,21 @@ class ParameterLayout:
 
     def count(self, g: ParameterGroup) -> int:
         """Variables of group ``g``: m (fewer where cables share points), or the number of targets."""
-        return len(self.cables(g)) if self.owners(g) is not None or g.name in dict(self.present) else self.count_all(g)
+        return (
+            len(self.cables(g))
+            if self.owners(g) is not None or g.name in dict(self.present)
+            else self.count_all(g)
+        )
 
     def group_names(self, g: ParameterGroup) -> list[str]:
-        """The parameter names of ``g``'s variables (group.names, without the cables that share another's point)."""
+        """The parameter names of ``g``'s variables (group.names,
+        without the cables that share another's point)."""
         shared = self.owners(g) is not None or g.name in dict(self.present)
         return [n for i in self.cables(g) for n in g.names_of(i)] if shared else g.names(self.count(g))
 
     def field_values(self, values: gtsam.Values, g: ParameterGroup) -> np.ndarray:
-        """``g``'s Robot field from ``values`` in user sign, every cable's (a shared point repeated), (m,) or (m, 3)."""
+        """``g``'s Robot field from ``values`` in user sign, every
+        cable's (a shared point repeated), (m,) or (m, 3)."""
         of = self.owners(g)
         if of is None:
             return g.of_values(values, self.count_all(g))
@@ -208,8 +225,9 @@ class ParameterLayout:
             else:
                 targets = max(targets, int(_NAME.fullmatch(n).group(2)))
         m = m_seen  # the offsets are never shared: dl1 … dlm
-        present = tuple((g.name, tuple(sorted(seen[g.name]))) for g in groups
-                        if g.per_cable and len(seen[g.name]) < m)  # a shared point named once
+        present = tuple(
+            (g.name, tuple(sorted(seen[g.name]))) for g in groups if g.per_cable and len(seen[g.name]) < m
+        )  # a shared point named once
         layout = cls(tuple(groups), m, tuple(held), targets, (), present)
         if layout.names != names:
             raise ValueError(f"parameter names out of order or incomplete: {' '.join(names[:6])} …")
@@ -228,7 +246,11 @@ class ParameterLayout:
     @cached_property
     def signs(self) -> np.ndarray:
         """Per name: user value = sign × GTSAM value."""
-        return np.concatenate([np.full(g.dim * self.count(g), g.sign) for g in self.groups]) if self.groups else np.zeros(0)
+        return (
+            np.concatenate([np.full(g.dim * self.count(g), g.sign) for g in self.groups])
+            if self.groups
+            else np.zeros(0)
+        )
 
     @cached_property
     def group_of(self) -> list[str]:
@@ -272,7 +294,11 @@ class ParameterLayout:
     def parse(self, name: str) -> tuple[ParameterGroup, int, int | None]:
         """(group, cable index 0-based, axis index or None for a scalar) of a parameter name."""
         g, found = parameter_group(name), _NAME.fullmatch(name)
-        if g not in self.groups or int(found.group(2)) - 1 not in self.cables(g) or (found.group(3) or "") not in (g.axes or [""]):
+        if (
+            g not in self.groups
+            or int(found.group(2)) - 1 not in self.cables(g)
+            or (found.group(3) or "") not in (g.axes or [""])
+        ):
             raise ValueError(f"not a parameter of this layout: {name!r}")
         return g, int(found.group(2)) - 1, (g.axes.index(found.group(3)) if found.group(3) else None)
 
@@ -282,7 +308,9 @@ class ParameterLayout:
 
     def of_robot(self, robot) -> np.ndarray:
         """The same parameters of a Robot (each group's field), names order."""
-        return np.concatenate([np.asarray(getattr(robot, g.robot_field), float)[self.cables(g)].ravel() for g in self.groups])
+        return np.concatenate(
+            [np.asarray(getattr(robot, g.robot_field), float)[self.cables(g)].ravel() for g in self.groups]
+        )
 
     def parameter_values(self, values: gtsam.Values) -> gtsam.Values:
         """A Values holding only the parameter variables of ``values``."""

@@ -16,6 +16,7 @@ tolerances, instead of raising λ to its bound through a dozen rejected steps. W
 ``pulley_batch`` the cable-model factors are evaluated in one vectorised pass (factors.PulleyBatch)
 and linearised with the shared parameters stacked into one linear variable (GroupedSystem).
 """
+
 from __future__ import annotations
 
 from collections.abc import Callable
@@ -77,9 +78,16 @@ def backend_for(problem) -> str:
     return "python" if problem.cable_model or problem.estimate_targets else "gtsam"
 
 
-def levenberg_marquardt(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, max_iterations: int, *,
-                        backend: str = "gtsam", relative_tolerance: float = RELATIVE_TOLERANCE, batch=None,
-                        frame: Callable[[gtsam.NonlinearFactorGraph, gtsam.Values], gtsam.Values] | None = None) -> LMResult:
+def levenberg_marquardt(
+    graph: gtsam.NonlinearFactorGraph,
+    values: gtsam.Values,
+    max_iterations: int,
+    *,
+    backend: str = "gtsam",
+    relative_tolerance: float = RELATIVE_TOLERANCE,
+    batch=None,
+    frame: Callable[[gtsam.NonlinearFactorGraph, gtsam.Values], gtsam.Values] | None = None,
+) -> LMResult:
     """LM on ``graph`` from ``values`` with this project's settings, by ``backend`` (BACKENDS).
     ``batch`` (pulley_batch, "python" only): those factors evaluated in one vectorised pass.
     ``frame`` (pipeline.frame_step): a solve not converged after CREEP_ITERATIONS is given a frame
@@ -106,15 +114,21 @@ def levenberg_marquardt(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
     return LMResult(out.values, iterations, out.converged, out.error, initial_error)
 
 
-def lm_params(values: gtsam.Values, max_iterations: int, relative_tolerance: float = RELATIVE_TOLERANCE,
-              qr: bool = False) -> gtsam.LevenbergMarquardtParams:
+def lm_params(
+    values: gtsam.Values,
+    max_iterations: int,
+    relative_tolerance: float = RELATIVE_TOLERANCE,
+    qr: bool = False,
+) -> gtsam.LevenbergMarquardtParams:
     """GTSAM's LevenbergMarquardtParams with this project's settings for a solve from ``values``."""
     params = gtsam.LevenbergMarquardtParams()
     params.setRelativeErrorTol(relative_tolerance)
     params.setAbsoluteErrorTol(ABSOLUTE_TOLERANCE)
     params.setMaxIterations(max_iterations)
     params.setDiagonalDamping(True)  # Marquardt's scaling: the whitened curvature spans many decades
-    params.setUseFixedLambdaFactor(False)  # Nielsen's adaptive λ: fewest iterations in weakly observed problems
+    params.setUseFixedLambdaFactor(
+        False
+    )  # Nielsen's adaptive λ: fewest iterations in weakly observed problems
     params.setlambdaUpperBound(LAMBDA_MAX)
     params.setlambdaInitial(LAMBDA_INITIAL)
     params.setOrdering(elimination_ordering(values))
@@ -123,19 +137,30 @@ def lm_params(values: gtsam.Values, max_iterations: int, relative_tolerance: flo
     return params
 
 
-def gtsam_optimize(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, max_iterations: int,
-                   relative_tolerance: float = RELATIVE_TOLERANCE, qr: bool = False) -> LMResult:
+def gtsam_optimize(
+    graph: gtsam.NonlinearFactorGraph,
+    values: gtsam.Values,
+    max_iterations: int,
+    relative_tolerance: float = RELATIVE_TOLERANCE,
+    qr: bool = False,
+) -> LMResult:
     """One pass of GTSAM's LevenbergMarquardtOptimizer (the "gtsam" backend)."""
-    opt = gtsam.LevenbergMarquardtOptimizer(graph, values, lm_params(values, max_iterations, relative_tolerance, qr))
+    opt = gtsam.LevenbergMarquardtOptimizer(
+        graph, values, lm_params(values, max_iterations, relative_tolerance, qr)
+    )
     initial_error = opt.error()  # the optimizer evaluated graph.error(values) when it was made
     out = opt.optimize()
     converged = opt.iterations() < max_iterations and opt.lambda_() < LAMBDA_MAX
     # a copy: the Values optimize() returns keeps its optimizer alive (pybind's keep-alive), which is then
     # freed here, with the solve, rather than with the solution
-    return LMResult(gtsam.Values(out), int(opt.iterations()), converged, float(opt.error()), float(initial_error))
+    return LMResult(
+        gtsam.Values(out), int(opt.iterations()), converged, float(opt.error()), float(initial_error)
+    )
 
 
-def _hessian_diagonal(linear: gtsam.GaussianFactorGraph, keys: list[int], dims: dict[int, int]) -> dict[int, np.ndarray]:
+def _hessian_diagonal(
+    linear: gtsam.GaussianFactorGraph, keys: list[int], dims: dict[int, int]
+) -> dict[int, np.ndarray]:
     """diag(JᵀJ) per variable, from the whitened sparse Jacobian (columns in sorted key order)."""
     rows, cols, vals = np.asarray(linear.sparseJacobian_())
     offsets, start = {}, 0
@@ -151,19 +176,34 @@ def pulley_batch(problem, cg):
     of a built calibration graph, or None where it does not apply (eq 1's built-in factors, held
     poses, estimated attachments, radii or stiffness: those stay callbacks)."""
     robot = problem.robot
-    if (not problem.cable_model or problem.poses_fixed or problem.estimate_attachments or problem.estimate_pulleys
-            or problem.estimate_stiffness or robot.sharing):  # shared points: the factors' own (deduplicated) keys
+    if (
+        not problem.cable_model
+        or problem.poses_fixed
+        or problem.estimate_attachments
+        or problem.estimate_pulleys
+        or problem.estimate_stiffness
+        or robot.sharing
+    ):  # shared points: the factors' own (deduplicated) keys
         return None
     rows = [(index, k) for index, k, cable in cg.cable_factors if cable is None]
     if len(rows) != len(problem.measurements):
         return None
     configs = [k for _, k in rows]
     elastic = problem.elastic
-    return PulleyBatch([i for i, _ in rows], [pose_key(k) for k in configs], [anchor_key(i) for i in range(robot.m)],
-                       [offset_key(i) for i in range(robot.m)], problem.measurements.rho[configs],
-                       robot.attachments, robot.pulley_radius, robot.pulley_axis, [cg.graph.at(i).noiseModel() for i, _ in rows],
-                       tensions=problem.measurements.tensions[configs] if elastic else None, stiffness=robot.stiffness if elastic else None,
-                       weights=robot.cable_weights if problem.catenary else None)
+    return PulleyBatch(
+        [i for i, _ in rows],
+        [pose_key(k) for k in configs],
+        [anchor_key(i) for i in range(robot.m)],
+        [offset_key(i) for i in range(robot.m)],
+        problem.measurements.rho[configs],
+        robot.attachments,
+        robot.pulley_radius,
+        robot.pulley_axis,
+        [cg.graph.at(i).noiseModel() for i, _ in rows],
+        tensions=problem.measurements.tensions[configs] if elastic else None,
+        stiffness=robot.stiffness if elastic else None,
+        weights=robot.cable_weights if problem.catenary else None,
+    )
 
 
 class BatchedGraph:
@@ -232,19 +272,27 @@ class GroupedSystem:
         for i in range(rest.size()):
             f = rest.at(i)
             keys = list(f.keys())
-            if keys and keys[0] in self.columns:  # a factor on shared parameters only: its columns placed in Θ
+            if (
+                keys and keys[0] in self.columns
+            ):  # a factor on shared parameters only: its columns placed in Θ
                 A, b = f.jacobian()
                 wide = np.zeros((A.shape[0], self.size))
                 at = 0
                 for k in keys:
                     start, n = self.columns[k]
-                    wide[:, start:start + n] = A[:, at:at + n]
+                    wide[:, start : start + n] = A[:, at : at + n]
                     at += n
                 linear.add(gtsam.JacobianFactor(THETA, wide, b, self._unit(A.shape[0])))
             else:
                 linear.push_back(f)
-        self.batch.add_linear_grouped(linear, values, THETA, [self.columns[k][0] for k in self.batch.anchor_keys],
-                                      [self.columns[k][0] for k in self.batch.offset_keys], self.size)
+        self.batch.add_linear_grouped(
+            linear,
+            values,
+            THETA,
+            [self.columns[k][0] for k in self.batch.anchor_keys],
+            [self.columns[k][0] for k in self.batch.offset_keys],
+            self.size,
+        )
         return linear
 
     def _unit(self, n: int):
@@ -259,12 +307,20 @@ class GroupedSystem:
         for k in self.keys[:-1]:
             out.insert(k, delta.at(k))
         for k, (start, n) in self.columns.items():
-            out.insert(k, theta[start:start + n])
+            out.insert(k, theta[start : start + n])
         return out
 
 
-def python_optimize(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, max_iterations: int,
-                    relative_tolerance: float = RELATIVE_TOLERANCE, *, batch=None, group: bool = True, qr: bool = False) -> LMResult:
+def python_optimize(
+    graph: gtsam.NonlinearFactorGraph,
+    values: gtsam.Values,
+    max_iterations: int,
+    relative_tolerance: float = RELATIVE_TOLERANCE,
+    *,
+    batch=None,
+    group: bool = True,
+    qr: bool = False,
+) -> LMResult:
     """One pass of the Python-driven loop (the "python" backend): ``graph``'s error minimised from
     ``values``, eliminating poses first (elimination_ordering). ``batch`` (pulley_batch): those
     factors evaluated vectorised instead of through their callbacks; ``group``: with the shared
@@ -285,7 +341,9 @@ def python_optimize(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, max
     else:
         grouped = None
         zero = values.zeroVectors()
-    identity = {n: np.eye(n) for n in set(dims.values())}  # the damping factors' pieces, made once per dimension
+    identity = {
+        n: np.eye(n) for n in set(dims.values())
+    }  # the damping factors' pieces, made once per dimension
     zeros = {n: np.zeros(n) for n in identity}
     units = {n: gtsam.noiseModel.Unit.Create(n) for n in identity}
     error = initial_error = float(graph.error(values))
@@ -295,7 +353,9 @@ def python_optimize(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, max
         linear = graph.linearize(values) if grouped is None else grouped.linearize(values)
         iterations += 1
         diagonal = _hessian_diagonal(linear, keys, dims)
-        linear_error = linear.error(zero)  # ½‖b‖²: the graph error, or its reweighted form under a robust kernel
+        linear_error = linear.error(
+            zero
+        )  # ½‖b‖²: the graph error, or its reweighted form under a robust kernel
         accepted = False
         while lam < lambda_max:
             damped = linear.clone()
@@ -313,10 +373,17 @@ def python_optimize(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, max
             candidate = values.retract(delta if grouped is None else grouped.ungroup(delta))
             new_error = graph.error(candidate)
             if model_change <= max(absolute_tolerance, relative_tolerance * error):
-                # even the Gauss–Newton model promises less than the tolerance: converged (no λ climb to the bound)
+                # even the Gauss–Newton model promises less than the
+                # tolerance: converged (no λ climb to the bound)
                 if new_error < error:
                     values, error = candidate, new_error
-                return LMResult(values, iterations, iterations < max_iterations and lam < lambda_max, float(error), initial_error)
+                return LMResult(
+                    values,
+                    iterations,
+                    iterations < max_iterations and lam < lambda_max,
+                    float(error),
+                    initial_error,
+                )
             fidelity = (error - new_error) / model_change if model_change > 1e-20 else -1.0
             if model_change >= 0 and fidelity > MIN_MODEL_FIDELITY:
                 lam *= max(1 / 3, 1 - (2 * fidelity - 1) ** 3)
@@ -331,4 +398,6 @@ def python_optimize(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, max
         values, error = candidate, new_error
         if decrease <= absolute_tolerance or decrease <= relative_tolerance * max(error + decrease, 1e-300):
             break
-    return LMResult(values, iterations, iterations < max_iterations and lam < lambda_max, float(error), initial_error)
+    return LMResult(
+        values, iterations, iterations < max_iterations and lam < lambda_max, float(error), initial_error
+    )

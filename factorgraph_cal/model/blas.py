@@ -3,6 +3,7 @@
 A calibration's matrices are small (parameter blocks of 30–60, pose blocks of 6): BLAS threads cost
 more in hand-over than they save on them (docs/gtsam.md). GTSAM's own linear algebra (Eigen) does not
 use BLAS. The CLI's main and the service's create_app set the limit; Dask's workers start with it."""
+
 from __future__ import annotations
 
 

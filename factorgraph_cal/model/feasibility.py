@@ -13,6 +13,7 @@ z ∈ R^d, and a bounded polytope is non-empty exactly when one of its vertices 
 active) satisfies all of them. For d ≤ MAX_VERTEX_DIMENSION the vertices are enumerated in numpy;
 above, one scipy linprog per pose decides.
 """
+
 from __future__ import annotations
 
 import itertools
@@ -32,7 +33,9 @@ from .robot import (
 from .rotations import rotvec_to_matrix
 
 DEFAULT_CLEARANCE = 0.005  # m: two cables closer than this may touch
-TENSION_MARGIN = 1e-6  # N: the vertex test works on bounds tightened by this, so a pose it accepts passes linprog too
+TENSION_MARGIN = (
+    1e-6  # N: the vertex test works on bounds tightened by this, so a pose it accepts passes linprog too
+)
 MAX_VERTEX_DIMENSION = 3  # nullspace dimension up to which vertices are enumerated (m ≤ 9)
 SINGULAR = 1e-9  # W with σ_min/σ_max below this: a singular pose, rejected
 CHUNK = 2000  # poses per vectorised block (memory: chunk × vertices × 2m)
@@ -63,7 +66,13 @@ class Candidates:
 
     def subset(self, mask) -> Candidates:
         """The candidates selected by a boolean mask or index array, in order."""
-        return Candidates(self.positions[mask], self.rotations[mask], self.wrench[mask], self.clearance[mask], self.inside[mask])
+        return Candidates(
+            self.positions[mask],
+            self.rotations[mask],
+            self.wrench[mask],
+            self.clearance[mask],
+            self.inside[mask],
+        )
 
 
 def sample_poses(centre, workspace, rotation_deg: float, count: int, rng: np.random.Generator):
@@ -87,8 +96,12 @@ def wrench_feasible(robot: Robot, P, R, external_wrench=None) -> np.ndarray:
     out = np.empty(len(P), bool)
     for start in range(0, len(P), CHUNK):
         s = slice(start, start + CHUNK)
-        out[s] = _vertex_feasible(wrench_matrix(robot, P[s], R[s]).reshape(-1, 6, robot.m), F,
-                                  robot.tension_min + TENSION_MARGIN, robot.tension_max - TENSION_MARGIN)
+        out[s] = _vertex_feasible(
+            wrench_matrix(robot, P[s], R[s]).reshape(-1, 6, robot.m),
+            F,
+            robot.tension_min + TENSION_MARGIN,
+            robot.tension_max - TENSION_MARGIN,
+        )
     return out
 
 
@@ -153,11 +166,15 @@ def least_total_tensions(robot: Robot, P, R) -> np.ndarray:
     F = weight_wrench(robot)
     for start in range(0, len(P), CHUNK):
         s = slice(start, start + CHUNK)
-        tau, vertex, regular = _vertices(wrench_matrix(robot, P[s], R[s]).reshape(-1, 6, robot.m), F, robot.tension_min, robot.tension_max)
+        tau, vertex, regular = _vertices(
+            wrench_matrix(robot, P[s], R[s]).reshape(-1, 6, robot.m), F, robot.tension_min, robot.tension_max
+        )
         total = np.where(vertex, tau.sum(axis=2), np.inf)
         best = np.argmin(total, axis=1)
         found = regular & np.isfinite(total[np.arange(len(best)), best])
-        chosen = np.clip(tau[np.arange(len(best)), best], robot.tension_min, robot.tension_max)  # rounding at an active bound
+        chosen = np.clip(
+            tau[np.arange(len(best)), best], robot.tension_min, robot.tension_max
+        )  # rounding at an active bound
         out[s] = np.where(found[:, None], chosen, np.nan)
     return out
 
@@ -185,7 +202,10 @@ def cable_pairs(robot: Robot) -> np.ndarray:
     attachment point (they meet there by design)."""
     pairs = []
     for i, j in itertools.combinations(range(robot.m), 2):
-        if np.linalg.norm(robot.anchors[i] - robot.anchors[j]) > 1e-9 and np.linalg.norm(robot.attachments[i] - robot.attachments[j]) > 1e-9:
+        if (
+            np.linalg.norm(robot.anchors[i] - robot.anchors[j]) > 1e-9
+            and np.linalg.norm(robot.attachments[i] - robot.attachments[j]) > 1e-9
+        ):
             pairs.append((i, j))
     return np.array(pairs, int).reshape(-1, 2)
 
@@ -196,7 +216,11 @@ def cable_segments(robot: Robot, P, R):
     from the point A_i where the cable leaves its pulley (pulleys.py) to B_i."""
     P, R = np.atleast_2d(P), np.reshape(R, (-1, 3, 3))
     B = attachment_points(robot, P, R)
-    A = robot.pulley_geometry(P, R).leaving_points if robot.has_pulleys else np.broadcast_to(robot.anchors, B.shape)
+    A = (
+        robot.pulley_geometry(P, R).leaving_points
+        if robot.has_pulleys
+        else np.broadcast_to(robot.anchors, B.shape)
+    )
     return A, B
 
 
@@ -244,7 +268,13 @@ def inside_frame(robot: Robot, P, R) -> np.ndarray:
 def check_poses(robot: Robot, P, R, clearance: float = DEFAULT_CLEARANCE) -> Candidates:
     """Every feasibility check on the poses (P, R)."""
     P, R = np.atleast_2d(np.asarray(P, float)), np.reshape(np.asarray(R, float), (-1, 3, 3))
-    return Candidates(P, R, wrench_feasible(robot, P, R), cable_clearances(robot, P, R) >= clearance, inside_frame(robot, P, R))
+    return Candidates(
+        P,
+        R,
+        wrench_feasible(robot, P, R),
+        cable_clearances(robot, P, R) >= clearance,
+        inside_frame(robot, P, R),
+    )
 
 
 def distributed_tensions(robot: Robot, P, R, ids=None) -> np.ndarray:
@@ -258,8 +288,10 @@ def distributed_tensions(robot: Robot, P, R, ids=None) -> np.ndarray:
     bad = np.flatnonzero(np.isnan(tau[:, 0]))
     if len(bad):
         where = f"configuration {ids[bad[0]]}" if ids is not None else f"pose {bad[0] + 1} of {len(P)}"
-        raise NotWrenchFeasible(f"not wrench-feasible at {where}: no tensions in "
-                                f"[{robot.tension_min:g}, {robot.tension_max:g}] N balance the platform weight")
+        raise NotWrenchFeasible(
+            f"not wrench-feasible at {where}: no tensions in "
+            f"[{robot.tension_min:g}, {robot.tension_max:g}] N balance the platform weight"
+        )
     return tau
 
 
@@ -272,7 +304,10 @@ def tension_spread(robot: Robot, P, R) -> np.ndarray:
     over ±1σ, so that a vertex the linear programme switches to within 1σ is counted."""
     P, R = np.atleast_2d(P), np.reshape(R, (-1, 3, 3))
     columns = []
-    for field, sigma in (("anchors", robot.uncertainty.anchor), ("attachments", robot.uncertainty.attachment)):
+    for field, sigma in (
+        ("anchors", robot.uncertainty.anchor),
+        ("attachments", robot.uncertainty.attachment),
+    ):
         if not sigma:
             continue
         of, base = robot.shared_of(field), getattr(robot, field)
@@ -282,6 +317,7 @@ def tension_spread(robot: Robot, P, R) -> np.ndarray:
                 step[of == j, a] = sigma
                 plus = least_total_tensions(robot.with_parameters(**{field: base + step}), P, R)
                 minus = least_total_tensions(robot.with_parameters(**{field: base - step}), P, R)
-                columns.append(np.nan_to_num(0.5 * (plus - minus)))  # no tensions one σ away: that pose's column is left out
+                columns.append(
+                    np.nan_to_num(0.5 * (plus - minus))
+                )  # no tensions one σ away: that pose's column is left out
     return np.stack(columns, axis=-1) if columns else np.zeros((len(P), robot.m, 0))
-

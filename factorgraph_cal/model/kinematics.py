@@ -16,6 +16,7 @@ the pose measured, so the branch it reached is the measured one, and an inconsis
 the model's (nominal parameters off by centimetres, as on the bundled data, where all 44 first
 solutions are inconsistent and none of 27 restarts each was consistent either), which no other start mends.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -96,8 +97,10 @@ class FKResult:
         n, converged, bad = len(self.converged), int(self.converged.sum()), self.inconsistent
         text = f"converged {converged}/{n}"
         if bad.any():
-            text += (f": {converged - int(bad.sum())} to a consistent residual, {int(bad.sum())} to an inconsistent one of up to "
-                     f"{self.residual_rms[bad].max() * 1e3:.3f} mm RMS")
+            text += (
+                f": {converged - int(bad.sum())} to a consistent residual, {int(bad.sum())} to an"
+                f" inconsistent one of up to {self.residual_rms[bad].max() * 1e3:.3f} mm RMS"
+            )
         elif converged:
             text += ", all to a consistent residual"
         if converged < n:
@@ -115,15 +118,21 @@ def _lengths_from_x(robot: Robot, X: np.ndarray, cables) -> np.ndarray:
     return cable_lengths(robot, X[:, :3], R).reshape(len(X), -1)[:, cables]
 
 
-def _jacobian(robot: Robot, X: np.ndarray, cables, kind: str, step: float = 1e-6, directions=None) -> np.ndarray:
+def _jacobian(
+    robot: Robot, X: np.ndarray, cables, kind: str, step: float = 1e-6, directions=None
+) -> np.ndarray:
     if kind == "finite-differences":
         J = np.empty((len(X), len(cables), 6))
         for k in range(6):
             dX = np.zeros(6)
             dX[k] = step
-            J[:, :, k] = (_lengths_from_x(robot, X + dX, cables) - _lengths_from_x(robot, X - dX, cables)) / (2 * step)
+            J[:, :, k] = (_lengths_from_x(robot, X + dX, cables) - _lengths_from_x(robot, X - dX, cables)) / (
+                2 * step
+            )
         return J
-    return jacobian_rotation_vector(robot, X[:, :3], X[:, 3:], kind, directions).reshape(len(X), robot.m, 6)[:, cables]
+    return jacobian_rotation_vector(robot, X[:, :3], X[:, 3:], kind, directions).reshape(len(X), robot.m, 6)[
+        :, cables
+    ]
 
 
 def restart_positions(robot: Robot) -> np.ndarray:
@@ -155,7 +164,9 @@ def _initial_x(robot: Robot, n: int, initial) -> tuple[np.ndarray, np.ndarray]:
     P, R = initial
     P = np.atleast_2d(np.asarray(P, float))
     R = np.reshape(np.asarray(R, float), (-1, 3, 3))
-    given = np.isfinite(P).all(axis=1) & np.isfinite(R).all(axis=(1, 2))  # NaN rows: no pose for that configuration
+    given = np.isfinite(P).all(axis=1) & np.isfinite(R).all(
+        axis=(1, 2)
+    )  # NaN rows: no pose for that configuration
     if given.all():
         return np.hstack([P, matrix_to_rotvec(R)]), given
     X[given] = np.hstack([P[given], matrix_to_rotvec(R[given])]) if given.any() else X[given]
@@ -171,7 +182,11 @@ def _model_lengths_from_x(robot: Robot, X: np.ndarray, cables, tensions=None):
     R = rotvec_to_matrix(X[:, 3:])
     sag = catenary_sag(robot, X[:, :3], R, tensions, strict=False)
     L = cable_lengths(robot, X[:, :3], R).reshape(len(X), -1) + sag.terms
-    return L[:, cables], sag.converged[:, cables].all(axis=1), cable_directions(robot, X[:, :3], R) + sag.gradient
+    return (
+        L[:, cables],
+        sag.converged[:, cables].all(axis=1),
+        cable_directions(robot, X[:, :3], R) + sag.gradient,
+    )
 
 
 def _lm(robot, target, X, jacobian, cables, max_iterations, tolerance, tensions=None, weights=None):
@@ -199,12 +214,19 @@ def _lm(robot, target, X, jacobian, cables, max_iterations, tolerance, tensions=
         damped = JtJ + mu[idx, None, None] * np.eye(6) * (1 + np.einsum("nii->ni", JtJ)[:, :, None])
         step = -np.linalg.solve(damped, Jtr[..., None])[..., 0]
         X_new = X[idx] + step
-        L_new, ok_new, g_new = _model_lengths_from_x(robot, X_new, cables, None if tensions is None else tensions[idx])
+        L_new, ok_new, g_new = _model_lengths_from_x(
+            robot, X_new, cables, None if tensions is None else tensions[idx]
+        )
         r_new = (L_new - target[idx]) * (1.0 if weights is None else weights[idx])
         cost_new = np.einsum("ni,ni->n", r_new, r_new)
         better = cost_new <= cost[idx]
         accept = idx[better]
-        X[accept], r[accept], cost[accept], ok[accept] = X_new[better], r_new[better], cost_new[better], ok_new[better]
+        X[accept], r[accept], cost[accept], ok[accept] = (
+            X_new[better],
+            r_new[better],
+            cost_new[better],
+            ok_new[better],
+        )
         if g is not None:
             g[accept] = g_new[better]
         mu[accept] = np.maximum(mu[accept] / 10, 1e-12)
@@ -222,15 +244,33 @@ def weighted(robot: Robot, tensions) -> bool:
 
 def cable_sigmas_at(robot: Robot, rho, tensions, X) -> np.ndarray:
     """σ of each cable's FK residual, shape (N, m): σ_cable_length, or with tensions on elastic cables
-    the encoder and tension noise propagated (robot.model_sigmas; the catenary's over the chords at the poses X)."""
+    the encoder and tension noise propagated (robot.model_sigmas;
+    the catenary's over the chords at the poses X).
+    """
     if tensions is None or not robot.elastic:
         return np.full(np.shape(rho), robot.uncertainty.cable_length)
     P, R = X[:, :3], rotvec_to_matrix(X[:, 3:])
-    return model_sigmas(robot, rho, tensions, attachment_points(robot, P, R) - robot.anchors if robot.catenary else None)
+    return model_sigmas(
+        robot, rho, tensions, attachment_points(robot, P, R) - robot.anchors if robot.catenary else None
+    )
 
 
-def _choose_branches(robot, target, X, cost, iterations, converged, bad, bound, jacobian, cables, max_iterations, tolerance, tensions=None,
-                     weights=None):
+def _choose_branches(
+    robot,
+    target,
+    X,
+    cost,
+    iterations,
+    converged,
+    bad,
+    bound,
+    jacobian,
+    cables,
+    max_iterations,
+    tolerance,
+    tensions=None,
+    weights=None,
+):
     """For the configurations ``bad``, solve again from restart_positions. A first solution that is not
     physical is replaced by the lowest residual among the physical, wrench-feasible, converged restarts
     (wrench-feasible under the platform weight when platform_mass is given); a physical first
@@ -249,9 +289,21 @@ def _choose_branches(robot, target, X, cost, iterations, converged, bad, bound, 
     sagging = tensions is not None and robot.catenary
     frozen = target[idx]
     if sagging:
-        frozen = frozen - _model_lengths_from_x(robot, X[idx], cables, tensions[idx])[0] + _lengths_from_x(robot, X[idx], cables)
-    Xr, cr, itr, cvr = _lm(robot, np.repeat(frozen, k, axis=0), Xs, jacobian, cables, min(max_iterations, RESTART_ITERATIONS), tolerance,
-                           weights=None if weights is None else np.repeat(weights[idx], k, axis=0))
+        frozen = (
+            frozen
+            - _model_lengths_from_x(robot, X[idx], cables, tensions[idx])[0]
+            + _lengths_from_x(robot, X[idx], cables)
+        )
+    Xr, cr, itr, cvr = _lm(
+        robot,
+        np.repeat(frozen, k, axis=0),
+        Xs,
+        jacobian,
+        cables,
+        min(max_iterations, RESTART_ITERATIONS),
+        tolerance,
+        weights=None if weights is None else np.repeat(weights[idx], k, axis=0),
+    )
     found = np.ones(len(X), bool)
     polish = []
     for j, c in enumerate(idx):
@@ -262,17 +314,33 @@ def _choose_branches(robot, target, X, cost, iterations, converged, bad, bound, 
             rows = rows[cr[rows] <= bound] if cost[c] > bound else rows[:0]
         chosen = None
         for q in rows[np.argsort(cr[rows], kind="stable")]:
-            if robot.platform_mass is None or is_wrench_feasible(robot, Xr[q, :3], rotvec_to_matrix(Xr[q, 3:])):
+            if robot.platform_mass is None or is_wrench_feasible(
+                robot, Xr[q, :3], rotvec_to_matrix(Xr[q, 3:])
+            ):
                 chosen = q
                 break
         if chosen is None:
             found[c] = first_physical
             continue
-        X[c], cost[c], iterations[c], converged[c] = Xr[chosen], cr[chosen], iterations[c] + itr[chosen], cvr[chosen]
+        X[c], cost[c], iterations[c], converged[c] = (
+            Xr[chosen],
+            cr[chosen],
+            iterations[c] + itr[chosen],
+            cvr[chosen],
+        )
         polish.append(c)
     if sagging and polish:
-        X[polish], cost[polish], it, converged[polish] = _lm(robot, target[polish], X[polish], jacobian, cables, max_iterations, tolerance,
-                                                             tensions[polish], None if weights is None else weights[polish])
+        X[polish], cost[polish], it, converged[polish] = _lm(
+            robot,
+            target[polish],
+            X[polish],
+            jacobian,
+            cables,
+            max_iterations,
+            tolerance,
+            tensions[polish],
+            None if weights is None else weights[polish],
+        )
         iterations[polish] += it
     return found
 
@@ -285,25 +353,58 @@ def _solve(robot, rho, initial, jacobian, cables, max_iterations, tolerance, ten
     stretch = robot.stretch_factors(tensions)
     target = ((rho + robot.offsets) * stretch)[:, cables]  # elastic cables: the stretched lengths
     X, given = _initial_x(robot, len(rho), initial)
-    X, cost, iterations, converged = _lm(robot, target, X, jacobian, cables, max_iterations, tolerance, tensions)
+    X, cost, iterations, converged = _lm(
+        robot, target, X, jacobian, cables, max_iterations, tolerance, tensions
+    )
     bound = consistency_bound(len(cables)) * robot.uncertainty.cable_length**2
     weights = None
-    if weighted(robot, tensions):  # each cable by its own σ (the tension noise propagated; the catenary's at the chords of this first solution)
+    if weighted(
+        robot,
+        tensions,
+        # each cable by its own σ (the tension noise propagated; the
+        # catenary's at the chords of this first solution)
+    ):
         sigma = cable_sigmas_at(robot, rho, tensions, X)[:, cables]
         weights = robot.uncertainty.cable_length / sigma
-        # Σ r² ≥ Σ r_unweighted² > bound · max σ²/σ_ρ² proves a configuration inconsistent under any weights: it keeps its unweighted
-        # solution (a large residual, where the weighted problem converges slowly) and its verdict
+        # Σ r² ≥ Σ r_unweighted² > bound · max σ²/σ_ρ² proves a configuration inconsistent under any weights:
+        # it keeps its unweighted solution (a large residual, where the
+        # weighted problem converges slowly) and its verdict
         maybe = cost <= consistency_bound(len(cables)) * (sigma**2).max(axis=1)
         weights[~maybe] = 1.0
         if maybe.any():
-            X[maybe], cost[maybe], more, converged[maybe] = _lm(robot, target[maybe], X[maybe], jacobian, cables, max_iterations, tolerance,
-                                                                None if tensions is None else tensions[maybe], weights[maybe])
+            X[maybe], cost[maybe], more, converged[maybe] = _lm(
+                robot,
+                target[maybe],
+                X[maybe],
+                jacobian,
+                cables,
+                max_iterations,
+                tolerance,
+                None if tensions is None else tensions[maybe],
+                weights[maybe],
+            )
             iterations[maybe] += more
     physical = physical_position(robot, X[:, :3])
-    restarted = ~physical | ((cost > bound) & ~given)  # a physical solution from a given pose is kept (module docstring)
+    restarted = ~physical | (
+        (cost > bound) & ~given
+    )  # a physical solution from a given pose is kept (module docstring)
     if restarted.any():
-        feasible = _choose_branches(robot, target, X, cost, iterations, converged, restarted, bound, jacobian, cables, max_iterations, tolerance,
-                                    tensions, weights)
+        feasible = _choose_branches(
+            robot,
+            target,
+            X,
+            cost,
+            iterations,
+            converged,
+            restarted,
+            bound,
+            jacobian,
+            cables,
+            max_iterations,
+            tolerance,
+            tensions,
+            weights,
+        )
         physical = physical_position(robot, X[:, :3]) & feasible
     R = rotvec_to_matrix(X[:, 3:])
     r = _model_lengths_from_x(robot, X, cables, tensions)[0] - target if weights is not None else None
@@ -320,7 +421,13 @@ def _solve(robot, rho, initial, jacobian, cables, max_iterations, tolerance, ten
 
 
 def forward_kinematics(
-    robot: Robot, rho, initial=None, jacobian: str = "exact", max_iterations: int = 100, tolerance: float = 1e-12, tensions=None,
+    robot: Robot,
+    rho,
+    initial=None,
+    jacobian: str = "exact",
+    max_iterations: int = 100,
+    tolerance: float = 1e-12,
+    tensions=None,
 ) -> FKResult:
     """FK_LS (§2.1.3): the pose minimising Σ_i (L_i(pose) − ρ_i − Δl_i)² per configuration (L_i of
     eq 1, or over the pulleys), on the physical branch (module docstring).
@@ -336,7 +443,14 @@ def forward_kinematics(
 
 
 def forward_kinematics_nr(
-    robot: Robot, rho, cables, initial=None, jacobian: str = "exact", max_iterations: int = 100, tolerance: float = 1e-12, tensions=None,
+    robot: Robot,
+    rho,
+    cables,
+    initial=None,
+    jacobian: str = "exact",
+    max_iterations: int = 100,
+    tolerance: float = 1e-12,
+    tensions=None,
 ) -> FKResult:
     """FK_NR (§2.1.3): Newton–Raphson on a chosen subset of exactly 6 cables (0-based indices)."""
     cables = np.asarray(cables, int)

@@ -1,4 +1,5 @@
 """Measured configurations: cable lengths, optional tracker poses, tensions and set labels."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass, replace

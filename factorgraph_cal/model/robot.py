@@ -3,6 +3,7 @@
 Poses are batched: positions ``P`` of shape (N, 3) and rotation matrices ``R`` of shape (N, 3, 3),
 both in the base frame. Every function accepts a single pose too (shapes (3,) and (3, 3)).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
@@ -37,9 +38,11 @@ class Uncertainty:
     tension: float | None = None
     """Noise of a measured cable tension τ_i (N); None: not stated."""
     tracker_point: float | None = None
-    """Noise of each coordinate of a target point (SMR) measured by the laser tracker (m); None: not stated."""
+    """Noise of each coordinate of a target point (SMR) measured
+    by the laser tracker (m); None: not stated."""
     target: float | None = None
-    """σ of each coordinate of a target's platform position p_j around its nominal value (m); None: not stated."""
+    """σ of each coordinate of a target's platform position p_j
+    around its nominal value (m); None: not stated."""
 
     FIELDS = ("anchor", "attachment", "offset", "cable_length", "tracker_position", "tracker_rotation")
     """The required fields, in file order."""
@@ -118,14 +121,17 @@ class Robot:
     (robot file ``anchor_of``): cables from one point of the frame, one variable calibrated once.
     None: every anchor is its own."""
     attachment_of: np.ndarray | None = None
-    """Per cable, the 0-based cable whose platform attachment it shares, as ``anchor_of``. None: every one its own."""
+    """Per cable, the 0-based cable whose platform attachment it
+    shares, as ``anchor_of``. None: every one its own."""
 
     @property
     def m(self) -> int:
         """Number of cables."""
         return len(self.offsets)
 
-    def with_parameters(self, anchors=None, attachments=None, offsets=None, targets=None, pulley_radius=None, stiffness=None) -> Robot:
+    def with_parameters(
+        self, anchors=None, attachments=None, offsets=None, targets=None, pulley_radius=None, stiffness=None
+    ) -> Robot:
         """A copy with some geometric parameters (and pulley radii, cable stiffness) replaced."""
         return replace(
             self,
@@ -151,9 +157,13 @@ class Robot:
 
     @property
     def sharing(self) -> tuple:
-        """((field, owner per cable), …) of the fields with a shared point, hashable (ParameterLayout.shared)."""
-        return tuple((f, tuple(int(i) for i in self.shared_of(f))) for f in ("anchors", "attachments")
-                     if getattr(self, f[:-1] + "_of") is not None and (self.shared_of(f) != np.arange(self.m)).any())
+        """((field, owner per cable), …) of the fields with a shared
+        point, hashable (ParameterLayout.shared)."""
+        return tuple(
+            (f, tuple(int(i) for i in self.shared_of(f)))
+            for f in ("anchors", "attachments")
+            if getattr(self, f[:-1] + "_of") is not None and (self.shared_of(f) != np.arange(self.m)).any()
+        )
 
     @property
     def n_targets(self) -> int:
@@ -181,7 +191,8 @@ class Robot:
 
     @property
     def cable_weights(self) -> np.ndarray | None:
-        """w_i = μ_i g, the cables' weight per unstretched length (N/m), shape (m,); None without linear_mass."""
+        """w_i = μ_i g, the cables' weight per unstretched length
+        (N/m), shape (m,); None without linear_mass."""
         return None if self.linear_mass is None else np.asarray(self.linear_mass, float) * GRAVITY
 
     @property
@@ -192,7 +203,9 @@ class Robot:
     def pulley_geometry(self, P, R) -> PulleyGeometry:
         """The cable paths over the pulleys at the poses (P, R), batched (N, m) (robots with pulleys)."""
         P, R, _ = _batch(P, R)
-        return pulley_geometry(self.anchors, self.pulley_axis, self.pulley_radius, attachment_points(self, P, R))
+        return pulley_geometry(
+            self.anchors, self.pulley_axis, self.pulley_radius, attachment_points(self, P, R)
+        )
 
     def home_position(self) -> np.ndarray:
         """A natural middle of the workspace (m), where FK starts and the simulator samples around:
@@ -237,7 +250,9 @@ def attachment_points(robot: Robot, P, R) -> np.ndarray:
 
 def cable_vectors(robot: Robot, P, R, anchors=None, attachments=None) -> np.ndarray:
     """The straight part of every cable, shape (N, m, 3): A_iB_i = P + R b_i − a_i (eq 1); with
-    pulleys from the leaving point A_i on the pulley to B_i (``anchors``, ``attachments``: instead of the robot's)."""
+    pulleys from the leaving point A_i on the pulley to B_i
+    (``anchors``, ``attachments``: instead of the robot's).
+    """
     if anchors is not None or attachments is not None:
         robot = robot.with_parameters(anchors=anchors, attachments=attachments)
     if robot.has_pulleys:
@@ -260,7 +275,9 @@ def cable_lengths(robot: Robot, P, R) -> np.ndarray:
 def catenary_sag(robot: Robot, P, R, tensions, strict: bool = True):
     """The elastic catenary's sag terms (catenary.Sag, shape (N, m)) at the poses under the tensions
     (N, m) at the platform, over the chords D_i = B_i − a_i from the anchors (with pulleys from the
-    entry points F_i: the approximation of factors/pulley.py). Raises catenary.CatenaryError for a slack cable."""
+    entry points F_i: the approximation of factors/pulley.py).
+    Raises catenary.CatenaryError for a slack cable.
+    """
     from factors.catenary import sag_terms
 
     P_, R_, _ = _batch(P, R)
@@ -283,7 +300,9 @@ def calibration_residuals(robot: Robot, P, R, rho, tensions=None) -> np.ndarray:
     elastic cables with ``tensions`` (N, m): L_{k,i} − (ρ_{k,i} + Δl_i)(1 + τ_{k,i}/EA_i); the catenary
     (linear mass too): L_{k,i} + c_{k,i} − (ρ_{k,i} + Δl_i)(1 + τ_{k,i}/EA_i) (model_lengths)."""
     L = model_lengths(robot, P, R, None if tensions is None else np.reshape(tensions, np.shape(rho)))
-    return np.reshape(L, np.shape(rho)) - (np.asarray(rho, float) + robot.offsets) * robot.stretch_factors(tensions)
+    return np.reshape(L, np.shape(rho)) - (np.asarray(rho, float) + robot.offsets) * robot.stretch_factors(
+        tensions
+    )
 
 
 def model_sigmas(robot: Robot, rho, tensions, chords=None) -> np.ndarray:
@@ -405,11 +424,21 @@ def jacobian_pose3(robot: Robot, P, R, directions=None) -> np.ndarray:
     ∂L/∂B in place of u (model_directions: the catenary's).
     """
     P_, R_, single = _batch(P, R)
-    n = cable_directions(robot, P_, R_) if directions is None else np.reshape(directions, (len(P_), robot.m, 3))
+    n = (
+        cable_directions(robot, P_, R_)
+        if directions is None
+        else np.reshape(directions, (len(P_), robot.m, 3))
+    )
     uR = n @ R_  # (uᵀR) per cable (a batched matmul: einsum is much slower here)
     b = np.asarray(robot.attachments, float)
-    rot = np.stack([b[:, 1] * uR[..., 2] - b[:, 2] * uR[..., 1], b[:, 2] * uR[..., 0] - b[:, 0] * uR[..., 2],
-                    b[:, 0] * uR[..., 1] - b[:, 1] * uR[..., 0]], axis=-1)  # −(uᵀR)[b]× = b × (uᵀR)
+    rot = np.stack(
+        [
+            b[:, 1] * uR[..., 2] - b[:, 2] * uR[..., 1],
+            b[:, 2] * uR[..., 0] - b[:, 0] * uR[..., 2],
+            b[:, 0] * uR[..., 1] - b[:, 1] * uR[..., 0],
+        ],
+        axis=-1,
+    )  # −(uᵀR)[b]× = b × (uᵀR)
     J = np.concatenate([rot, uR], axis=-1)
     return J[0] if single else J
 
@@ -458,7 +487,8 @@ def tension_distribution(robot: Robot, P, R, external_wrench=None, bounds=None) 
     res = linprog(np.ones(robot.m), A_eq=W, b_eq=-F, bounds=[(lo, hi)] * robot.m)
     if res.status != 0:
         raise NotWrenchFeasible(
-            f"not wrench-feasible at this pose: no tensions in [{lo:g}, {hi:g}] N balance the wrench {np.round(F, 3).tolist()}"
+            f"not wrench-feasible at this pose: no tensions in [{lo:g}, {hi:g}] N balance the wrench"
+            f" {np.round(F, 3).tolist()}"
         )
     tau = np.clip(res.x, lo, hi)
     return Tensions(tensions=tau, margin=float(min((tau - lo).min(), (hi - tau).min())))

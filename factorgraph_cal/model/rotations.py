@@ -6,6 +6,7 @@ fresh `factorgraph-cal fk` or `calibrate` more than the command's own work.
 tests/test_rotations.py checks every function against scipy. Shapes: a rotation vector (…, 3), a
 matrix (…, 3, 3), a quaternion (…, 4) as (qw, qx, qy, qz).
 """
+
 from __future__ import annotations
 
 import numpy as np

@@ -12,11 +12,13 @@ AXES = "xyz"
 """Component names of a point, in order (parameter names a3.z, b1.x)."""
 
 METHODS = ("wls", "odr", "chi2")
-"""Calibration methods (§3.1): poses held at the tracker, estimated with tracker priors, and with priors on the parameters."""
+"""Calibration methods (§3.1): poses held at the tracker, estimated
+with tracker priors, and with priors on the parameters."""
 KERNELS = ("welsch", "huber", "cauchy", "tukey", "gemanmcclure", "none")
 """M-estimators of the robust screening ('none': no screening)."""
 SCHEMES = ("complete", "alternating")
-"""Solve schemes: one solve over poses and parameters (Algorithm 2), or FK and identification alternating (Algorithm 1)."""
+"""Solve schemes: one solve over poses and parameters (Algorithm 2),
+or FK and identification alternating (Algorithm 1)."""
 TRACKER_FRAMES = ("tracker", "estimate")
 """--tracker-frame: results in the tracker's frame, or the tracker's pose in the base frame estimated."""
 

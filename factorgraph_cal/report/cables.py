@@ -3,6 +3,7 @@
 Per cable and configuration: the elastic stretch τL/(EA), and the difference between the arc length
 of Irvine's elastic catenary (the cable sagging under its own weight) and the chord ||A_iB_i||.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -83,8 +84,10 @@ def irvine_between(anchors, attachments, tensions, cable: CableProperties, where
     sol = solve_irvine(np.hypot(d[..., 0], d[..., 1]), d[..., 2], tensions, w, cable.axial_stiffness)
     if not np.all(sol.converged):
         index = tuple(np.argwhere(~np.asarray(sol.converged))[0]) if chord.ndim else ()
-        raise CatenaryError(f"{where(index)}no elastic catenary spans {chord[index]:.4g} m under {tensions[index]:.4g} N "
-                            f"with {w:.4g} N/m of cable weight (the cable would be slack)")
+        raise CatenaryError(
+            f"{where(index)}no elastic catenary spans {chord[index]:.4g} m under {tensions[index]:.4g} N "
+            f"with {w:.4g} N/m of cable weight (the cable would be slack)"
+        )
     return sol, chord
 
 
@@ -93,15 +96,36 @@ def elastic_catenary(anchor, attachment, tension: float, cable: CableProperties)
     (catenary.solve_irvine). Raises CatenaryError when there is none (a slack cable)."""
     sol, chord = irvine_between(anchor, attachment, tension, cable, lambda index: "")
     fx, fz, L0 = float(sol.horizontal_force), float(sol.vertical_force), float(sol.unstretched)
-    return Catenary(float(chord), L0, float(arc_length(fx, fz, L0, cable.weight_per_length, cable.axial_stiffness)), fx, fz)
+    return Catenary(
+        float(chord),
+        L0,
+        float(arc_length(fx, fz, L0, cable.weight_per_length, cable.axial_stiffness)),
+        fx,
+        fz,
+    )
 
 
 def catenary_sags(anchors, attachments, tensions, cable: CableProperties, ids) -> np.ndarray:
     """Arc length minus chord of the elastic catenary (elastic_catenary) of every configuration k and
     cable i, anchors and attachments (K, m, 3), tensions (K, m) at B, all at once. Raises CatenaryError
     naming the first configuration (its id in ``ids``) and cable without one."""
-    sol, chord = irvine_between(anchors, attachments, tensions, cable, lambda index: f"configuration {ids[index[0]]}, cable {index[1] + 1}: ")
-    return arc_length(sol.horizontal_force, sol.vertical_force, sol.unstretched, cable.weight_per_length, cable.axial_stiffness) - chord
+    sol, chord = irvine_between(
+        anchors,
+        attachments,
+        tensions,
+        cable,
+        lambda index: f"configuration {ids[index[0]]}, cable {index[1] + 1}: ",
+    )
+    return (
+        arc_length(
+            sol.horizontal_force,
+            sol.vertical_force,
+            sol.unstretched,
+            cable.weight_per_length,
+            cable.axial_stiffness,
+        )
+        - chord
+    )
 
 
 @dataclass(frozen=True)
@@ -133,15 +157,26 @@ class CableCheck:
         st, sg = self.stretch.max(), self.sag.max()
         spread = (self.stretch.max(axis=0) - self.stretch.min(axis=0)).max()
         if self.holds:
-            return (f"stretch ≤ {st / MM:.3f} mm and sag ≤ {sg / MM:.4f} mm, both below σ_cable_length = {self.sigma / MM:.3f} mm")
-        worse = [f"stretch up to {st / MM:.3f} mm" if st >= self.sigma else "", f"sag up to {sg / MM:.4f} mm" if sg >= self.sigma else ""]
-        return (f"{' and '.join(w for w in worse if w)}, above σ_cable_length = {self.sigma / MM:.3f} mm (the stretch varies by up "
-                f"to {spread / MM:.3f} mm per cable across configurations: only its constant part is absorbed by the offsets Δl)")
+            return (
+                f"stretch ≤ {st / MM:.3f} mm and sag ≤ {sg / MM:.4f} mm, both below σ_cable_length ="
+                f" {self.sigma / MM:.3f} mm"
+            )
+        worse = [
+            f"stretch up to {st / MM:.3f} mm" if st >= self.sigma else "",
+            f"sag up to {sg / MM:.4f} mm" if sg >= self.sigma else "",
+        ]
+        return (
+            f"{' and '.join(w for w in worse if w)}, above σ_cable_length = {self.sigma / MM:.3f} mm (the"
+            f" stretch varies by up to {spread / MM:.3f} mm per cable across configurations: only its"
+            " constant part is absorbed by the offsets Δl)"
+        )
 
     def verdict(self) -> str:
         """The verdict of the prediction alone, where the data cannot be compared (cable_verdict)."""
-        return (f"the massless, inextensible cable model {'holds' if self.holds else 'does not hold'} by the prediction "
-                f"(the data not compared): {self.prediction()}")
+        return (
+            f"the massless, inextensible cable model {'holds' if self.holds else 'does not hold'} by the"
+            f" prediction (the data not compared): {self.prediction()}"
+        )
 
 
 def cable_verdict(check: CableCheck, choice: ModelChoice | None) -> str:
@@ -150,18 +185,25 @@ def cable_verdict(check: CableCheck, choice: ModelChoice | None) -> str:
     if choice is None:
         return check.verdict()
     inextensible = choice.recommended == "inextensible"
-    predicted = (f"stretch up to {check.stretch.max() / MM:.3f} mm and sag up to {check.sag.max() / MM:.4f} mm predicted "
-                 f"against σ_cable_length = {check.sigma / MM:.3f} mm")
+    predicted = (
+        f"stretch up to {check.stretch.max() / MM:.3f} mm and sag up to {check.sag.max() / MM:.4f} mm"
+        f" predicted against σ_cable_length = {check.sigma / MM:.3f} mm"
+    )
     if inextensible == check.holds:
         agrees = f"as predicted ({predicted})"
     elif inextensible:
-        agrees = f"the prediction ({predicted}) is not borne out by the data (are the cable options those of this cable?)"
+        agrees = (
+            f"the prediction ({predicted}) is not borne out by the data (are the cable options those of this"
+            " cable?)"
+        )
     else:
         agrees = f"although the prediction has both below σ ({predicted})"
     return f"{choice.verdict()}; {agrees}"
 
 
-def check_cables(robot: Robot, meas: Measurements, positions, rotations, cable: CableProperties = CableProperties()) -> CableCheck:
+def check_cables(
+    robot: Robot, meas: Measurements, positions, rotations, cable: CableProperties = CableProperties()
+) -> CableCheck:
     """Stretch and sag at the given poses, with measured tensions where the file has them, else the
     least-total-tension distribution for the platform mass."""
     if meas.tensions is not None:
@@ -170,10 +212,17 @@ def check_cables(robot: Robot, meas: Measurements, positions, rotations, cable: 
         tau = distributed_tensions(robot, positions, rotations, meas.ids)
         source = f"tension distribution for the platform mass ({robot.platform_mass:g} kg)"
     else:
-        raise ValueError("check-cables needs tensions: tau_i columns in the measurements or platform_mass in the robot file")
+        raise ValueError(
+            "check-cables needs tensions: tau_i columns in the measurements or platform_mass in the robot"
+            " file"
+        )
     v = cable_vectors(robot, positions, rotations)
     # the straight part starts at the anchor, or where the cable leaves its pulley
-    leaving = robot.pulley_geometry(positions, rotations).leaving_points if robot.has_pulleys else robot.anchors[None]
+    leaving = (
+        robot.pulley_geometry(positions, rotations).leaving_points
+        if robot.has_pulleys
+        else robot.anchors[None]
+    )
     leaving = np.broadcast_to(leaving, v.shape)
     attachments = v + leaving
     L = cable_lengths(robot, positions, rotations).reshape(v.shape[:2])
@@ -192,11 +241,20 @@ def figure_cables(check: CableCheck):
     m = check.stretch.shape[1]
     x = np.arange(1, m + 1)
     fig, ax = plt.subplots(figsize=(9, 4))
-    for data, label, dx, color in ((check.stretch, "elastic stretch τL/(EA)", -0.15, "tab:blue"),
-                                   (check.sag, "catenary length − chord (sag)", 0.15, "tab:green")):
+    for data, label, dx, color in (
+        (check.stretch, "elastic stretch τL/(EA)", -0.15, "tab:blue"),
+        (check.sag, "catenary length − chord (sag)", 0.15, "tab:green"),
+    ):
         mm = data / MM
-        ax.errorbar(x + dx, np.median(mm, axis=0), yerr=[np.median(mm, axis=0) - mm.min(axis=0), mm.max(axis=0) - np.median(mm, axis=0)],
-                    fmt="o", capsize=3, color=color, label=label + " (median, min–max)")
+        ax.errorbar(
+            x + dx,
+            np.median(mm, axis=0),
+            yerr=[np.median(mm, axis=0) - mm.min(axis=0), mm.max(axis=0) - np.median(mm, axis=0)],
+            fmt="o",
+            capsize=3,
+            color=color,
+            label=label + " (median, min–max)",
+        )
     ax.axhline(check.sigma / MM, color="tab:red", ls="--", label="σ of the cable length")
     ax.set_yscale("log")
     ax.set_xticks(x)
@@ -215,7 +273,8 @@ class ModelFit:
     """One cable model fitted to the data: its χ², likelihood, information criteria and validation."""
 
     name: str
-    """'inextensible' (eq 1), 'elastic' (L = (ρ + Δl)(1 + τ/EA)) or 'catenary' (L + c = (ρ + Δl)(1 + τ/EA), catenary.py)."""
+    """'inextensible' (eq 1), 'elastic' (L = (ρ + Δl)(1 + τ/EA)) or
+    'catenary' (L + c = (ρ + Δl)(1 + τ/EA), catenary.py)."""
     chi2: float
     """Σ‖whitened residual‖² at the least-squares solution."""
     dof: int
@@ -268,17 +327,46 @@ class ModelChoice:
         best = self.fit(self.recommended)
         other = min((f for f in self.fits if f is not best), key=lambda f: f.aic)
         consistent = best.log_p_value >= np.log(1e-3)
-        return (f"the data support the {best.name} cable model: AIC {best.aic:.1f} against {other.aic:.1f} for the {other.name} model "
-                f"(ΔAIC = {other.aic - best.aic:.1f}; χ²/dof {best.chi2:.1f}/{best.dof} against {other.chi2:.1f}/{other.dof})"
-                + ("" if consistent else f"; but even its χ² fails the test (p = {np.exp(best.log_p_value):.1g}): some effect is still unmodelled"))
+        return (
+            f"the data support the {best.name} cable model: AIC {best.aic:.1f} against {other.aic:.1f} for"
+            f" the {other.name} model (ΔAIC = {other.aic - best.aic:.1f}; χ²/dof {best.chi2:.1f}/{best.dof}"
+            f" against {other.chi2:.1f}/{other.dof})"
+            + (
+                ""
+                if consistent
+                else (
+                    f"; but even its χ² fails the test (p = {np.exp(best.log_p_value):.1g}): some effect is"
+                    " still unmodelled"
+                )
+            )
+        )
 
     def to_json(self) -> dict:
-        return {"criterion": f"{self.criterion}: −2 log L + 2k, lowest wins (−2 log L = χ² + Σ log 2πσ² over the cable residuals)",
-                "recommended": self.recommended, "verdict": self.verdict(),
-                "models": [{"name": f.name, "chi2": f.chi2, "dof": f.dof, "log_p_value": f.log_p_value, "parameters": f.parameters,
-                            "observations": f.observations, "neg2_log_likelihood": f.neg2_log_likelihood, "aic": f.aic, "bic": f.bic,
-                            "validation_residual": f.validation_residual, "validation_positioning_pct": f.validation_positioning,
-                            "warnings": f.warnings} for f in self.fits]}
+        return {
+            "criterion": (
+                f"{self.criterion}: −2 log L + 2k, lowest wins (−2 log L = χ² + Σ log 2πσ² over the cable"
+                " residuals)"
+            ),
+            "recommended": self.recommended,
+            "verdict": self.verdict(),
+            "models": [
+                {
+                    "name": f.name,
+                    "chi2": f.chi2,
+                    "dof": f.dof,
+                    "log_p_value": f.log_p_value,
+                    "parameters": f.parameters,
+                    "observations": f.observations,
+                    "neg2_log_likelihood": f.neg2_log_likelihood,
+                    "aic": f.aic,
+                    "bic": f.bic,
+                    "validation_residual": f.validation_residual,
+                    "validation_positioning_pct": f.validation_positioning,
+                    "warnings": f.warnings,
+                }
+                for f in self.fits
+            ],
+        }
 
 
 def compare_cable_models(robot: Robot, meas: Measurements, stiffness=None, linear_mass=None) -> ModelChoice:
@@ -297,38 +385,68 @@ def compare_cable_models(robot: Robot, meas: Measurements, stiffness=None, linea
     from ..graph.factor_graph import Problem
     from ..uncertainty.information import cable_sigmas
 
-    EA = robot.stiffness if robot.stiffness is not None else np.broadcast_to(np.asarray(stiffness, float), (robot.m,)).copy()
+    EA = (
+        robot.stiffness
+        if robot.stiffness is not None
+        else np.broadcast_to(np.asarray(stiffness, float), (robot.m,)).copy()
+    )
     elastic = replace(robot, stiffness=EA, linear_mass=None)
-    mu = robot.linear_mass if robot.linear_mass is not None else None if linear_mass is None else np.broadcast_to(
-        np.asarray(linear_mass, float), (robot.m,)).copy()
+    mu = (
+        robot.linear_mass
+        if robot.linear_mass is not None
+        else (
+            None
+            if linear_mass is None
+            else np.broadcast_to(np.asarray(linear_mass, float), (robot.m,)).copy()
+        )
+    )
     self_calibration = not meas.has_tracker.all()
     method = "chi2" if self_calibration else "odr"
     notes: list[str] = []
     meas = cable_tensions(elastic, meas, self_calibration, notes)
     models = (("inextensible", replace(robot, stiffness=None, linear_mass=None)), ("elastic", elastic)) + (
-        (("catenary", replace(elastic, linear_mass=mu)),) if mu is not None else ())
+        (("catenary", replace(elastic, linear_mass=mu)),) if mu is not None else ()
+    )
     flagged = set()
     for _, model in models:
-        flagged |= {o.config for o in calibrate(model, meas, method=method, self_calibration=self_calibration).diagnostics.outliers}
+        flagged |= {
+            o.config
+            for o in calibrate(
+                model, meas, method=method, self_calibration=self_calibration
+            ).diagnostics.outliers
+        }
     if flagged:
-        notes.append(f"{len(flagged)} configurations flagged by the robust screening of either model left out of both: "
-                     + ", ".join(sorted(flagged)))
+        notes.append(
+            f"{len(flagged)} configurations flagged by the robust screening of either model left out of"
+            " both: " + ", ".join(sorted(flagged))
+        )
         meas = meas.without(flagged)
     fits = []
     for name, model in models:
         result = calibrate(model, meas, method=method, self_calibration=self_calibration, robust="none")
         dg, v = result.diagnostics, result.validation
         ident = meas.subset(np.isin(meas.ids, dg.identification_ids))
-        sigma = cable_sigmas(Problem(model, ident, method, self_calibration), len(ident))  # each model's own, as its factors weigh
+        sigma = cable_sigmas(
+            Problem(model, ident, method, self_calibration), len(ident)
+        )  # each model's own, as its factors weigh
         from scipy.stats import chi2 as chi2_distribution
 
-        fits.append(ModelFit(
-            name=name, chi2=dg.chi2, dof=dg.dof, log_p_value=float(chi2_distribution.logsf(dg.chi2, dg.dof)) if dg.dof > 0 else 0.0,
-            parameters=len(result.names) - len(result.estimate.gauge or []), observations=int(sigma.size),
-            neg2_log_likelihood=float(dg.chi2 + np.log(2 * np.pi * sigma**2).sum()),
-            validation_residual=None if v.final is None else float(v.final.mean()),
-            validation_positioning=None if v.displacement_final is None else float(v.displacement_final.positioning.mean()),
-            warnings=list(notes) + list(result.warnings)))
+        fits.append(
+            ModelFit(
+                name=name,
+                chi2=dg.chi2,
+                dof=dg.dof,
+                log_p_value=float(chi2_distribution.logsf(dg.chi2, dg.dof)) if dg.dof > 0 else 0.0,
+                parameters=len(result.names) - len(result.estimate.gauge or []),
+                observations=int(sigma.size),
+                neg2_log_likelihood=float(dg.chi2 + np.log(2 * np.pi * sigma**2).sum()),
+                validation_residual=None if v.final is None else float(v.final.mean()),
+                validation_positioning=(
+                    None if v.displacement_final is None else float(v.displacement_final.positioning.mean())
+                ),
+                warnings=list(notes) + list(result.warnings),
+            )
+        )
     return ModelChoice(fits)
 
 
@@ -341,7 +459,8 @@ class CheckFile:
     """What a results folder's report reads of check-cables' cables.json (load_check_file)."""
 
     verdict: str
-    """check-cables' one verdict (cable_verdict): the data's where the models were compared, else the prediction's."""
+    """check-cables' one verdict (cable_verdict): the data's where
+    the models were compared, else the prediction's."""
     recommended: str | None
     """The cable model the data support (cable_model.recommended, one of MODELS); None where the
     comparison could not run (cable_model null)."""
@@ -357,7 +476,9 @@ def load_check_file(path) -> CheckFile:
     from ..files.io import InputError
 
     def fail(where, reason):
-        raise InputError(path, where, f"{reason} (written by `factorgraph-cal check-cables --out`: run it again)")
+        raise InputError(
+            path, where, f"{reason} (written by `factorgraph-cal check-cables --out`: run it again)"
+        )
 
     try:
         doc = json.loads(Path(path).read_text())

@@ -17,6 +17,7 @@ nominal positions drawn by their σ ``target``), and with `--tracker-frame estim
 estimated tracker frame W, with the [[references]] that tied it measured again; W's 6-D error
 against its covariance is one more group ("tracker frame").
 """
+
 from __future__ import annotations
 
 import json
@@ -50,7 +51,9 @@ CONDITION_BOUND = 1e5
 CHI2_TAIL = 0.005  # two-sided: the χ² statistic must not fall in either 0.5 % tail
 COVERAGE = 0.95
 COVERAGE_ALPHA = 0.01  # false-fail rate of the two-sided binomial test of the covering rate
-NEES_ALPHA = 1e-4  # of the two-sided pooled NEES test: small, as the χ² law of the NEES is linear theory (×4 still fails from 10 trials)
+# of the two-sided pooled NEES test: small, as the χ² law of the
+# NEES is linear theory (×4 still fails from 10 trials)
+NEES_ALPHA = 1e-4
 
 
 @dataclass(frozen=True)
@@ -93,7 +96,9 @@ class Certificate:
         w = max(len(c.name) for c in self.checks)
         lines = [f"  {'check':{w}s}  {'value':>24s}  {'threshold':>26s}  verdict"]
         for c in self.checks:
-            lines.append(f"  {c.name:{w}s}  {c.value:>24s}  {c.threshold:>26s}  {'pass' if c.passed else 'FAIL'}")
+            lines.append(
+                f"  {c.name:{w}s}  {c.value:>24s}  {c.threshold:>26s}  {'pass' if c.passed else 'FAIL'}"
+            )
         failed = [c.name for c in self.checks if not c.passed]
         lines.append("CERTIFIED" if not failed else f"NOT CERTIFIED: failed {', '.join(failed)}")
         if failed and self.cause:
@@ -101,8 +106,14 @@ class Certificate:
         return "\n".join(lines)
 
     def to_json(self) -> dict:
-        return {"results_dir": self.results_dir, "certified": self.certified, "checks": [asdict(c) for c in self.checks],
-                "trials": self.trials, "nees": self.nees, "cause": self.cause}
+        return {
+            "results_dir": self.results_dir,
+            "certified": self.certified,
+            "checks": [asdict(c) for c in self.checks],
+            "trials": self.trials,
+            "nees": self.nees,
+            "cause": self.cause,
+        }
 
 
 @dataclass(frozen=True)
@@ -119,7 +130,8 @@ class TrialSetup:
     self_calibration: bool
     estimate: tuple
     tensions: np.ndarray | None = None
-    """The tensions of the identification configurations (measured, or of the tension distribution), elastic cables."""
+    """The tensions of the identification configurations (measured,
+    or of the tension distribution), elastic cables."""
     seen: np.ndarray | None = None
     """Per configuration and target: seen in the user's data (None: no target columns)."""
     frame: tuple | None = None
@@ -139,7 +151,9 @@ def trial(setup: TrialSetup, seed: int) -> dict[str, tuple[float, int]]:
     n = len(setup.ids)
     nominal = perturb(truth, rng)
     tau = setup.tensions  # elastic cables: stretched by these, measured with σ_τ
-    rho = unwound_lengths(truth, setup.positions, setup.rotations, tau) + rng.normal(0, u.cable_length, (n, truth.m))
+    rho = unwound_lengths(truth, setup.positions, setup.rotations, tau) + rng.normal(
+        0, u.cable_length, (n, truth.m)
+    )
     Pm, Rm = tracker_readings(setup.positions, setup.rotations, u, rng)
     frame = setup.frame or (np.zeros(3), np.eye(3))
     if setup.frame is not None:  # what the tracker measures is in its own frame
@@ -154,8 +168,16 @@ def trial(setup: TrialSetup, seed: int) -> dict[str, tuple[float, int]]:
     if setup.references:
         references = reference_readings(truth, frame, setup.references, rng)
     meas = Measurements(setup.ids, rho, Pm, Rm, measured, np.array([IDENTIFICATION] * n), points)
-    result = calibrate(nominal, meas, method=setup.method, self_calibration=setup.self_calibration, robust="none",
-                       estimate=setup.estimate, tracker_frame="tracker" if setup.frame is None else "estimate", references=references)
+    result = calibrate(
+        nominal,
+        meas,
+        method=setup.method,
+        self_calibration=setup.self_calibration,
+        robust="none",
+        estimate=setup.estimate,
+        tracker_frame="tracker" if setup.frame is None else "estimate",
+        references=references,
+    )
     error = estimate_error(result, truth)
     out = {name: result.covariance.nees(error, idx) for name, idx in _groups(result.names).items()}
     if setup.frame is not None:
@@ -186,15 +208,25 @@ def _poses(path: Path, ids) -> tuple[np.ndarray, np.ndarray]:
     """Positions and rotations of the configurations ``ids`` in DIR/poses.csv (written by calibrate);
     an InputError naming the file when it is missing, not a poses table, or lacks one of them."""
     try:
-        table = pd.read_csv(path, dtype={"config": str}).set_index("config")[["x", "y", "z", "qw", "qx", "qy", "qz"]].astype(float)
+        table = (
+            pd.read_csv(path, dtype={"config": str})
+            .set_index("config")[["x", "y", "z", "qw", "qx", "qy", "qz"]]
+            .astype(float)
+        )
     except FileNotFoundError:
         raise InputError(path, "", "no such file (calibrate writes it beside results.json)") from None
     except (KeyError, ValueError, pd.errors.ParserError, pd.errors.EmptyDataError) as exc:
-        raise InputError(path, "", f"not a poses.csv (config, x, y, z, qw, qx, qy, qz): {' '.join(str(exc).split())}") from None
+        raise InputError(
+            path, "", f"not a poses.csv (config, x, y, z, qw, qx, qy, qz): {' '.join(str(exc).split())}"
+        ) from None
     missing = [c for c in ids if c not in table.index]
     if missing:
-        raise InputError(path, "", f"no pose of {', '.join(missing[:5])}{' …' if len(missing) > 5 else ''}, "
-                         "identification configurations of results.json")
+        raise InputError(
+            path,
+            "",
+            f"no pose of {', '.join(missing[:5])}{' …' if len(missing) > 5 else ''}, "
+            "identification configurations of results.json",
+        )
     rows = table.loc[list(ids)].to_numpy()
     return rows[:, :3], quaternion_to_matrix(rows[:, 3:])
 
@@ -214,46 +246,117 @@ def trial_setup(doc: ResultsFile) -> TrialSetup:
     if truth.elastic:
         from ..model.feasibility import distributed_tensions
 
-        tensions = ident.tensions if ident.tensions is not None else distributed_tensions(truth, P, R) if truth.platform_mass is not None else None
+        tensions = (
+            ident.tensions
+            if ident.tensions is not None
+            else distributed_tensions(truth, P, R)
+            if truth.platform_mass is not None
+            else None
+        )
     seen = None if ident.target_points is None or doc.self_calibration else ident.seen_targets
     frame, references = None, ()
-    if doc.tracker_frame is not None:  # the poses and the identified robot are in the base frame; the tracker measured in W
+    if (
+        doc.tracker_frame is not None
+    ):  # the poses and the identified robot are in the base frame; the tracker measured in W
         f = doc.tracker_frame
         frame = (np.asarray(f.position, float), quaternion_to_matrix(np.asarray(f.quaternion, float)))
         if f.references is None:
-            raise InputError(directory / RESULTS, "tracker_frame.references",
-                             "missing: which [[references]] tied the frame is not recorded (calibrate again with this version to certify it)")
+            raise InputError(
+                directory / RESULTS,
+                "tracker_frame.references",
+                "missing: which [[references]] tied the frame is not recorded (calibrate again with this"
+                " version to certify it)",
+            )
         references = tuple(f.references)
-    return TrialSetup(truth, P, R, has, tuple(ident.ids), doc.method, doc.self_calibration, tuple(doc.estimate), tensions, seen, frame, references)
+    return TrialSetup(
+        truth,
+        P,
+        R,
+        has,
+        tuple(ident.ids),
+        doc.method,
+        doc.self_calibration,
+        tuple(doc.estimate),
+        tensions,
+        seen,
+        frame,
+        references,
+    )
 
 
-def certify(directory, trials: int = 100, jobs: int = 1, progress: bool = True, seed: int = 0,
-            condition_bound: float = CONDITION_BOUND, scheduler: str | None = None,
-            scheduler_timeout: float = SCHEDULER_TIMEOUT) -> Certificate:
+def certify(
+    directory,
+    trials: int = 100,
+    jobs: int = 1,
+    progress: bool = True,
+    seed: int = 0,
+    condition_bound: float = CONDITION_BOUND,
+    scheduler: str | None = None,
+    scheduler_timeout: float = SCHEDULER_TIMEOUT,
+) -> Certificate:
     """Run every check on the results folder ``directory`` (written by `calibrate`). The Monte Carlo
     trials run in this process, on a local Dask cluster of ``jobs`` workers, or on the Dask cluster
     at ``scheduler`` (reached within ``scheduler_timeout`` s); each trial has its own seed, so the
     certificate does not depend on which."""
     d = Path(directory)
     doc = load_results(d)
-    checks = [Check("converged", f"{doc.iterations} iterations", "stopped on tolerance, χ² possible", doc.converged)]
+    checks = [
+        Check("converged", f"{doc.iterations} iterations", "stopped on tolerance, χ² possible", doc.converged)
+    ]
     idf = doc.identifiability
-    checks.append(Check("full rank", f"{idf.rank}/{idf.size}", f"{idf.size}/{idf.size}", idf.rank == idf.size))
-    checks.append(Check("condition number", f"{idf.condition_number:.3g}", f"< {condition_bound:.3g}", idf.condition_number < condition_bound))
+    checks.append(
+        Check("full rank", f"{idf.rank}/{idf.size}", f"{idf.size}/{idf.size}", idf.rank == idf.size)
+    )
+    checks.append(
+        Check(
+            "condition number",
+            f"{idf.condition_number:.3g}",
+            f"< {condition_bound:.3g}",
+            idf.condition_number < condition_bound,
+        )
+    )
     c2, dof = doc.chi2.value, doc.chi2.dof
     lo, hi = chi2.ppf(CHI2_TAIL, dof), chi2.ppf(1 - CHI2_TAIL, dof)
-    checks.append(Check("χ² of whitened residuals", f"{c2:.1f} (dof {dof})", f"in [{lo:.1f}, {hi:.1f}]", bool(lo <= c2 <= hi)))
+    checks.append(
+        Check(
+            "χ² of whitened residuals",
+            f"{c2:.1f} (dof {dof})",
+            f"in [{lo:.1f}, {hi:.1f}]",
+            bool(lo <= c2 <= hi),
+        )
+    )
     val = doc.residuals.validation
     if val:
-        checks.append(Check("validation residual", f"{val.final_mean / MM:.4f} mm", f"≤ nominal {val.initial_mean / MM:.4f} mm",
-                            val.final_mean <= val.initial_mean))
+        checks.append(
+            Check(
+                "validation residual",
+                f"{val.final_mean / MM:.4f} mm",
+                f"≤ nominal {val.initial_mean / MM:.4f} mm",
+                val.final_mean <= val.initial_mean,
+            )
+        )
     if doc.validation:
         p = doc.validation.positioning_error_pct
-        checks.append(Check("validation positioning", f"{p.final_mean:.3g} %", f"≤ nominal {p.initial_mean:.3g} %", p.final_mean <= p.initial_mean))
+        checks.append(
+            Check(
+                "validation positioning",
+                f"{p.final_mean:.3g} %",
+                f"≤ nominal {p.initial_mean:.3g} %",
+                p.final_mean <= p.initial_mean,
+            )
+        )
     setup = trial_setup(doc)
     seeds = [seed * 1_000_003 + k for k in range(trials)]
-    outcomes = run_trials(trial, seeds, shared=setup, jobs=jobs, scheduler=scheduler, progress=progress, desc="Monte Carlo",
-                          timeout=scheduler_timeout)
+    outcomes = run_trials(
+        trial,
+        seeds,
+        shared=setup,
+        jobs=jobs,
+        scheduler=scheduler,
+        progress=progress,
+        desc="Monte Carlo",
+        timeout=scheduler_timeout,
+    )
     nees = {}
     lo_k, hi_k = coverage_bounds(trials)
     for group in outcomes[0]:
@@ -262,11 +365,23 @@ def certify(directory, trials: int = 100, jobs: int = 1, progress: bool = True, 
         inside = int(np.sum(values <= chi2.ppf(COVERAGE, dim)))
         rate = inside / trials
         nees[group] = {"dim": dim, "values": values.tolist(), "coverage": rate}
-        checks.append(Check(f"{COVERAGE_CHECK}{group}", f"{100 * rate:.1f} % of {trials}",
-                            f"{lo_k}–{hi_k} of {trials} (binomial)", lo_k <= inside <= hi_k))
+        checks.append(
+            Check(
+                f"{COVERAGE_CHECK}{group}",
+                f"{100 * rate:.1f} % of {trials}",
+                f"{lo_k}–{hi_k} of {trials} (binomial)",
+                lo_k <= inside <= hi_k,
+            )
+        )
         total, lo, hi = pooled_nees_bounds(values, dim)
-        checks.append(Check(f"{POOLED_CHECK}{group}", f"{total / (trials * dim):.3f} per dof",
-                            f"in [{lo / (trials * dim):.3f}, {hi / (trials * dim):.3f}]", lo <= total <= hi))
+        checks.append(
+            Check(
+                f"{POOLED_CHECK}{group}",
+                f"{total / (trials * dim):.3f} per dof",
+                f"in [{lo / (trials * dim):.3f}, {hi / (trials * dim):.3f}]",
+                lo <= total <= hi,
+            )
+        )
     return Certificate(str(d), checks, trials, nees, coverage_cause(doc, checks, nees))
 
 
@@ -279,15 +394,26 @@ def coverage_cause(doc: ResultsFile, checks: list[Check], nees: dict) -> str | N
     NEES too high), when calibrate's nonlinearity measure (nonlinearity.py) flagged the design; None
     otherwise (an ellipsoid covering it too often is not that)."""
     n = doc.nonlinearity
-    short = [c for c in checks if c.name.startswith(COVERAGE_CHECK) and not c.passed
-             and nees.get(c.name[len(COVERAGE_CHECK):], {}).get("coverage", 1.0) < COVERAGE]
-    short += [c for c in checks if c.name.startswith(POOLED_CHECK) and not c.passed
-              and float(c.value.split()[0]) > 1.0]
+    short = [
+        c
+        for c in checks
+        if c.name.startswith(COVERAGE_CHECK)
+        and not c.passed
+        and nees.get(c.name[len(COVERAGE_CHECK) :], {}).get("coverage", 1.0) < COVERAGE
+    ]
+    short += [
+        c
+        for c in checks
+        if c.name.startswith(POOLED_CHECK) and not c.passed and float(c.value.split()[0]) > 1.0
+    ]
     if n is None or not n.flagged or not short:
         return None
-    return (f"nonlinearity: the weakest directions (σ up to {n.sigmas[0] / MM:.3g} mm) put a second-order error of {n.figure:.3g} × the "
-            f"linear error² into the worst direction of the {n.group} (threshold {n.threshold:g}; predicted coverage "
-            f"{100 * n.worst_group.coverage:.0f} %): the linear σ do not hold for this design; use χ², or measure the plan's poses")
+    return (
+        f"nonlinearity: the weakest directions (σ up to {n.sigmas[0] / MM:.3g} mm) put a second-order error"
+        f" of {n.figure:.3g} × the linear error² into the worst direction of the {n.group} (threshold"
+        f" {n.threshold:g}; predicted coverage {100 * n.worst_group.coverage:.0f} %): the linear σ do not"
+        " hold for this design; use χ², or measure the plan's poses"
+    )
 
 
 def coverage_bounds(trials: int, alpha: float = COVERAGE_ALPHA) -> tuple[int, int]:
@@ -319,4 +445,6 @@ def write_certificate(cert: Certificate, directory) -> Path:
 def read_certificate(directory) -> Certificate:
     """The Certificate in DIR/certificate.json (written by write_certificate)."""
     doc = json.loads((Path(directory) / CERTIFICATE).read_text())
-    return Certificate(doc["results_dir"], [Check(**c) for c in doc["checks"]], doc["trials"], doc["nees"], doc.get("cause"))
+    return Certificate(
+        doc["results_dir"], [Check(**c) for c in doc["checks"]], doc["trials"], doc["nees"], doc.get("cause")
+    )

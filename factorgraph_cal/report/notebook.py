@@ -1,4 +1,5 @@
 """Run the certification notebook (reports/certification.ipynb) for a results folder, papermill-style."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -30,7 +31,9 @@ def check_packages() -> None:
         except ImportError:
             missing.append(name)
     if missing:
-        raise NotebookUnavailable(f"the notebook needs {', '.join(PACKAGES)}; not installed: {', '.join(missing)} ({INSTALL})")
+        raise NotebookUnavailable(
+            f"the notebook needs {', '.join(PACKAGES)}; not installed: {', '.join(missing)} ({INSTALL})"
+        )
 
 
 def inject_parameters(nb, **parameters):
@@ -40,15 +43,18 @@ def inject_parameters(nb, **parameters):
     import nbformat
 
     nb = copy.deepcopy(nb)
-    index = next((i for i, c in enumerate(nb.cells) if "parameters" in c.get("metadata", {}).get("tags", [])), -1)
+    index = next(
+        (i for i, c in enumerate(nb.cells) if "parameters" in c.get("metadata", {}).get("tags", [])), -1
+    )
     cell = nbformat.v4.new_code_cell("\n".join(f"{k} = {v!r}" for k, v in parameters.items()))
     cell.metadata["tags"] = ["injected-parameters"]
     nb.cells.insert(index + 1, cell)
     return nb
 
 
-def run_certification_notebook(results_dir, trials: int = 100, jobs: int = 1, template: Path = TEMPLATE,
-                               reuse_certificate: bool = False) -> Path:
+def run_certification_notebook(
+    results_dir, trials: int = 100, jobs: int = 1, template: Path = TEMPLATE, reuse_certificate: bool = False
+) -> Path:
     """Execute the notebook for ``results_dir`` and write it there as certification.ipynb.
     ``reuse_certificate``: the notebook shows the certificate.json already in the folder (written by
     `certify` with the same trials) instead of running the Monte Carlo again."""
@@ -62,14 +68,21 @@ def run_certification_notebook(results_dir, trials: int = 100, jobs: int = 1, te
     from ..files.io import atomic_write
 
     results_dir = Path(results_dir).resolve()
-    nb = inject_parameters(nbformat.read(template, as_version=4), results_dir=str(results_dir), trials=trials, jobs=jobs,
-                           reuse_certificate=reuse_certificate)
+    nb = inject_parameters(
+        nbformat.read(template, as_version=4),
+        results_dir=str(results_dir),
+        trials=trials,
+        jobs=jobs,
+        reuse_certificate=reuse_certificate,
+    )
     # the kernel talks to us over Unix sockets in a private folder: local only, and without the kernel's
     # warning about unencrypted TCP
     with tempfile.TemporaryDirectory(prefix="factorgraph-cal-kernel-") as sockets:
         km = KernelManager(kernel_name="python3", transport="ipc", ip=str(Path(sockets) / "kernel"))
         try:
-            NotebookClient(nb, km=km, timeout=1800, resources={"metadata": {"path": str(results_dir)}}).execute()
+            NotebookClient(
+                nb, km=km, timeout=1800, resources={"metadata": {"path": str(results_dir)}}
+            ).execute()
         finally:  # a kernel manager we pass in is ours to shut down
             if km.has_kernel:
                 km.shutdown_kernel()

@@ -3,6 +3,7 @@
 Everything is read back from a results folder (results.json, written by `calibrate`), so the report
 of a calibration made on another machine, or by the service, is the same.
 """
+
 from __future__ import annotations
 
 import base64
@@ -69,11 +70,14 @@ def png_bytes(fig, tight: bool = True) -> bytes:
 # tight bounding box (a second draw), and log axes label their decades as plain numbers ("0.1")
 # rather than mathtext ("10⁻¹", whose parser cost more than the figure's other text).
 
+
 def _figure(width: float, height: float, left: float, right: float, bottom: float, top: float, **subplots):
     """A figure of width × height inches whose axes leave the given margins (inches); ``subplots``:
     arguments of Figure.subplots (none: no axes)."""
     fig = _MplFigure(figsize=(width, height))
-    fig.subplots_adjust(left=left / width, right=1 - right / width, bottom=bottom / height, top=1 - top / height)
+    fig.subplots_adjust(
+        left=left / width, right=1 - right / width, bottom=bottom / height, top=1 - top / height
+    )
     return fig, (fig.subplots(**subplots) if subplots else None)
 
 
@@ -122,8 +126,10 @@ def pulley_outlines(doc: ResultsFile, anchors: np.ndarray, B: np.ndarray):
 
 # ---------------------------------------------------------------- figures
 
+
 def figure_robot(doc: ResultsFile) -> Figure:
-    """The frame in 3D: nominal and identified anchors, their 3σ ellipsoids magnified, cables to the home pose."""
+    """The frame in 3D: nominal and identified anchors, their 3σ
+    ellipsoids magnified, cables to the home pose."""
     names, C = doc.covariance.names, doc.covariance.matrix
     nominal = doc.nominal.anchors
     anchors = np.array([c.anchor for c in doc.cables])
@@ -147,12 +153,18 @@ def figure_robot(doc: ResultsFile) -> Figure:
         w, V = np.linalg.eigh(B)
         radii = ELLIPSOID_SIGMAS * np.sqrt(np.clip(w, 0, None)) * scale
         pts = sphere @ (V * radii).T + a  # (16, 8, 3)
-        quads.append(np.stack([pts[:-1, :-1], pts[1:, :-1], pts[1:, 1:], pts[:-1, 1:]], axis=2).reshape(-1, 4, 3))
+        quads.append(
+            np.stack([pts[:-1, :-1], pts[1:, :-1], pts[1:, 1:], pts[:-1, 1:]], axis=2).reshape(-1, 4, 3)
+        )
         ax.text(*a, f" {i + 1}", fontsize=8)
     from mpl_toolkits.mplot3d.art3d import Line3DCollection, Poly3DCollection
 
-    ax.add_collection3d(Poly3DCollection(np.concatenate(quads), facecolors="tab:orange", alpha=0.35, linewidths=0))
-    cables = np.stack([leaving, home + b], axis=1)  # (m, 2, 3): one line per cable, from where it leaves the frame
+    ax.add_collection3d(
+        Poly3DCollection(np.concatenate(quads), facecolors="tab:orange", alpha=0.35, linewidths=0)
+    )
+    cables = np.stack(
+        [leaving, home + b], axis=1
+    )  # (m, 2, 3): one line per cable, from where it leaves the frame
     ax.add_collection3d(Line3DCollection(cables, colors="0.6", linewidths=0.8))
     if pulleys is not None:
         for c in np.moveaxis(pulleys[0], 1, 0):
@@ -169,16 +181,31 @@ def figure_robot(doc: ResultsFile) -> Figure:
     from matplotlib.patches import Patch
 
     handles, _ = ax.get_legend_handles_labels()
-    handles.append(Patch(color="tab:orange", alpha=0.35, label=f"{ELLIPSOID_SIGMAS:g}σ ellipsoid of the identified anchor (×{scale:.3g})"))
+    handles.append(
+        Patch(
+            color="tab:orange",
+            alpha=0.35,
+            label=f"{ELLIPSOID_SIGMAS:g}σ ellipsoid of the identified anchor (×{scale:.3g})",
+        )
+    )
     handles.append(Line2D([], [], color="0.6", lw=0.8, label="cable to the platform at the home pose"))
     pulley_note = ""
     if pulleys is not None:
-        handles.append(Line2D([], [], color="tab:green", lw=1.0, label="exit pulley in the cable's plane (true size)"))
-        pulley_note = f"; {int(pulleys[2].sum())} exit pulleys drawn at their radius in the plane of their cable at the home pose"
+        handles.append(
+            Line2D([], [], color="tab:green", lw=1.0, label="exit pulley in the cable's plane (true size)")
+        )
+        pulley_note = (
+            f"; {int(pulleys[2].sum())} exit pulleys drawn at their radius in the plane of their cable at the"
+            " home pose"
+        )
     fig.legend(handles=handles, loc="lower center", ncol=2, fontsize=8, frameon=False)
     title = f"Anchors with their {ELLIPSOID_SIGMAS:g}σ ellipsoids, magnified ×{scale:.3g}"
     fig.suptitle(title, fontsize=10, y=0.98)
-    return Figure("robot", title + f" (a σ of 1 mm is drawn as {scale:.3g} mm)" + pulley_note, png_bytes(fig, tight=False))
+    return Figure(
+        "robot",
+        title + f" (a σ of 1 mm is drawn as {scale:.3g} mm)" + pulley_note,
+        png_bytes(fig, tight=False),
+    )
 
 
 def figure_correlation(doc: ResultsFile) -> Figure:
@@ -192,13 +219,19 @@ def figure_correlation(doc: ResultsFile) -> Figure:
     fig.colorbar(im, ax=ax, shrink=0.8, label="correlation (1)")
     held = f" ({', '.join(doc.gauge)} held by the gauge: 0)" if doc.gauge else ""
     ax.set_title(f"Correlation of the estimated parameters{held}", fontsize=10)
-    return Figure("correlation", f"Correlation matrix of the estimated parameters{held}", png_bytes(fig, tight=False))
+    return Figure(
+        "correlation", f"Correlation matrix of the estimated parameters{held}", png_bytes(fig, tight=False)
+    )
 
 
 def figure_residuals(doc: ResultsFile) -> Figure:
     """Cable-length residuals per cable and per configuration, before and after (residuals_axes)."""
-    return Figure("residuals", "Cable-length residuals |f| before and after calibration, against the stated σ_ρ; removed outliers marked",
-                  png_bytes(residuals_axes(doc), tight=False))
+    return Figure(
+        "residuals",
+        "Cable-length residuals |f| before and after calibration, against the stated σ_ρ; removed outliers"
+        " marked",
+        png_bytes(residuals_axes(doc), tight=False),
+    )
 
 
 def residuals_axes(doc: ResultsFile):
@@ -213,7 +246,17 @@ def residuals_axes(doc: ResultsFile):
     sigma = doc.uncertainty.cable_length / MM
     removed = list(doc.outliers)
     ids = list(det.ids) + (list(val.ids) if val else []) + [o.config for o in removed]
-    fig, (a1, a2) = _figure(13, 4.6, 0.75, 0.15, 1.1, 0.3, nrows=1, ncols=2, gridspec_kw={"width_ratios": [1, max(1.4, len(ids) / 30)]})
+    fig, (a1, a2) = _figure(
+        13,
+        4.6,
+        0.75,
+        0.15,
+        1.1,
+        0.3,
+        nrows=1,
+        ncols=2,
+        gridspec_kw={"width_ratios": [1, max(1.4, len(ids) / 30)]},
+    )
     x = np.arange(1, m + 1)
     a1.bar(x - 0.2, ini.mean(axis=0), 0.4, label="nominal parameters")
     a1.bar(x + 0.2, fin.mean(axis=0), 0.4, label="identified parameters")
@@ -224,27 +267,58 @@ def residuals_axes(doc: ResultsFile):
     a1.set_xlabel("cable")
     a1.set_ylabel("mean |residual| (mm)")
     a1.set_title("Per cable (identification set)", fontsize=10)
-    a1.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=3, frameon=False)  # below: hides no bar
+    a1.legend(
+        fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=3, frameon=False
+    )  # below: hides no bar
     k = np.arange(len(det.ids))
     a2.semilogy(k, np.sqrt((ini**2).mean(axis=1)), "o-", ms=3, label="nominal parameters")
     a2.semilogy(k, np.sqrt((fin**2).mean(axis=1)), "o-", ms=3, label="identified parameters")
     if val:
         kv = len(k) + np.arange(len(val.ids))
-        a2.semilogy(kv, np.sqrt(((val.initial / MM) ** 2).mean(axis=1)), "s", ms=4, color="tab:blue", mfc="none", label="validation, nominal")
-        a2.semilogy(kv, np.sqrt(((val.final / MM) ** 2).mean(axis=1)), "s", ms=4, color="tab:orange", mfc="none", label="validation, identified")
+        a2.semilogy(
+            kv,
+            np.sqrt(((val.initial / MM) ** 2).mean(axis=1)),
+            "s",
+            ms=4,
+            color="tab:blue",
+            mfc="none",
+            label="validation, nominal",
+        )
+        a2.semilogy(
+            kv,
+            np.sqrt(((val.final / MM) ** 2).mean(axis=1)),
+            "s",
+            ms=4,
+            color="tab:orange",
+            mfc="none",
+            label="validation, identified",
+        )
         a2.axvline(len(k) - 0.5, color="0.7", lw=0.8)
     if removed:
         ko = len(ids) - len(removed) + np.arange(len(removed))
-        a2.semilogy(ko, [o.residual * sigma for o in removed], "x", ms=7, mew=1.5, color="tab:red",
-                    label="removed outlier (largest whitened residual × σ_ρ)")
+        a2.semilogy(
+            ko,
+            [o.residual * sigma for o in removed],
+            "x",
+            ms=7,
+            mew=1.5,
+            color="tab:red",
+            label="removed outlier (largest whitened residual × σ_ρ)",
+        )
         a2.axvline(ko[0] - 0.5, color="0.7", lw=0.8)
     every = len(ids) // 80 if len(ids) > 160 else 1  # too many to read: every n-th
     _names_along(a2, "x", np.arange(len(ids))[::every], ids[::every], 6 if len(ids) <= 80 else 4)
     a2.set_xlim(-0.7, len(ids) - 0.3)
-    a2.xaxis.set_label_coords(0.5, -0.035 - max(map(len, ids)) * 0.62 * (6 if len(ids) <= 80 else 4) / 72 / a2.get_position().height / 4.6)
+    a2.xaxis.set_label_coords(
+        0.5,
+        -0.035
+        - max(map(len, ids)) * 0.62 * (6 if len(ids) <= 80 else 4) / 72 / a2.get_position().height / 4.6,
+    )
     for ax in (a1, a2):
         _decades(ax)
-    a2.set_xlabel("configuration (identification, then validation" + (", then removed outliers)" if removed else ")"))
+    a2.set_xlabel(
+        "configuration (identification, then validation" + (", then removed outliers)" if removed else ")")
+    )
     a2.set_ylabel("RMS residual over cables (mm)")
     a2.set_title("Per configuration", fontsize=10)
     a2.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.2), ncol=3, frameon=False)
@@ -259,21 +333,43 @@ def figure_displacements(doc: ResultsFile) -> Figure | None:
         return None
     fig, (a1, a2) = _figure(12, 6.5, 0.75, 0.15, 0.9, 0.35, nrows=2, ncols=1, sharex=True)
     k = np.arange(len(pairs))
-    for ax, key, label in ((a1, "positioning", "positioning error (%)"), (a2, "orienting", "orienting error (%)")):
+    for ax, key, label in (
+        (a1, "positioning", "positioning error (%)"),
+        (a2, "orienting", "orienting error (%)"),
+    ):
         ax.plot(k, [getattr(p, f"{key}_initial") for p in pairs], "o-", ms=3, label="nominal parameters")
         ax.plot(k, [getattr(p, f"{key}_final") for p in pairs], "o-", ms=3, label="identified parameters")
         ax.set_ylabel(label)
         ax.set_yscale("log")
         _decades(ax)
-    a2.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.2), ncol=2, frameon=False)  # below: hides no point
-    a1.set_title("Displacement errors between validation configurations (§4.4.4, as Figures 4 and 5)", fontsize=10)
+    a2.legend(
+        fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.2), ncol=2, frameon=False
+    )  # below: hides no point
+    a1.set_title(
+        "Displacement errors between validation configurations (§4.4.4, as Figures 4 and 5)", fontsize=10
+    )
     a2.set_xlabel("validation pair (results.json pair_errors names its configurations)")
-    return Figure("displacements", "Positioning and orienting errors of every validation pair, nominal against identified", png_bytes(fig, tight=False))
+    return Figure(
+        "displacements",
+        "Positioning and orienting errors of every validation pair, nominal against identified",
+        png_bytes(fig, tight=False),
+    )
 
 
-HISTORY_COLORS = {"anchors": "tab:blue", "offsets": "tab:orange", "attachments": "tab:green", "pulleys": "tab:red", "targets": "tab:purple"}
-HISTORY_LABELS = {"anchors": "anchor coordinates", "offsets": "offsets", "attachments": "attachment coordinates",
-                  "pulleys": "pulley radii", "targets": "target coordinates"}
+HISTORY_COLORS = {
+    "anchors": "tab:blue",
+    "offsets": "tab:orange",
+    "attachments": "tab:green",
+    "pulleys": "tab:red",
+    "targets": "tab:purple",
+}
+HISTORY_LABELS = {
+    "anchors": "anchor coordinates",
+    "offsets": "offsets",
+    "attachments": "attachment coordinates",
+    "pulleys": "pulley radii",
+    "targets": "target coordinates",
+}
 
 
 def figure_sigma_history(history: dict) -> Figure:
@@ -297,36 +393,58 @@ def figure_sigma_history(history: dict) -> Figure:
     _decades(ax)
     if drawn:
         low, high = np.nanmin(sig[:, drawn][sig[:, drawn] > 0]), np.nanmax(sig[:, drawn])
-        if high < 10 * low:  # within a decade the decades alone label one tick or none: five labelled ticks instead
+        if (
+            high < 10 * low
+        ):  # within a decade the decades alone label one tick or none: five labelled ticks instead
             ax.set_yticks(np.geomspace(low, high, 5), [f"{v:.3g}" for v in np.geomspace(low, high, 5)])
-        ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0)  # outside: it hides no curve
+        ax.legend(
+            fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0
+        )  # outside: it hides no curve
     others = sorted({g.name for g in groups if g.unit != "m"})
-    caption = "σ of every parameter against the number of configurations" + (f" ({', '.join(others)} in N not drawn)" if others else "")
+    caption = "σ of every parameter against the number of configurations" + (
+        f" ({', '.join(others)} in N not drawn)" if others else ""
+    )
     return Figure("sigma_history", caption, png_bytes(fig, tight=False))
 
 
 # ---------------------------------------------------------------- tables
+
 
 def _table(header: list[str], rows: list[list[str]]) -> tuple[str, str]:
     """The same table as Markdown and as HTML."""
     md = "| " + " | ".join(header) + " |\n|" + "---|" * len(header) + "\n"
     md += "".join("| " + " | ".join(r) + " |\n" for r in rows)
     h = "<table><thead><tr>" + "".join(f"<th>{html.escape(c)}</th>" for c in header) + "</tr></thead><tbody>"
-    h += "".join("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in r) + "</tr>" for r in rows) + "</tbody></table>"
+    h += (
+        "".join("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in r) + "</tr>" for r in rows)
+        + "</tbody></table>"
+    )
     return md, h
 
 
 def summary_rows(doc: ResultsFile) -> list[list[str]]:
     res = doc.residuals
-    kind = "self-calibration (cable lengths only)" if doc.self_calibration else "calibration with tracker poses"
+    kind = (
+        "self-calibration (cable lengths only)" if doc.self_calibration else "calibration with tracker poses"
+    )
     rows = [
         ["robot", f"{doc.robot_name} ({len(doc.cables)} cables)"],
         ["method", f"{doc.method.upper()} {kind}, {doc.scheme} identification, robust kernel {doc.robust}"],
         ["estimated", ", ".join(doc.estimate)],
-        ["data used", f"{res.identification.configurations} identification configurations"
-         + (f", {res.validation.configurations} validation configurations" if res.validation else "")],
+        [
+            "data used",
+            f"{res.identification.configurations} identification configurations"
+            + (f", {res.validation.configurations} validation configurations" if res.validation else ""),
+        ],
         ["converged", f"{'yes' if doc.converged else 'NO'} ({doc.iterations} iterations of the final solve)"],
-        ["outliers removed", ", ".join(f"{o.config} (cable {', '.join(map(str, o.cables)) or '–'}, {o.residual:.0f}σ)" for o in doc.outliers) or "none"],
+        [
+            "outliers removed",
+            ", ".join(
+                f"{o.config} (cable {', '.join(map(str, o.cables)) or '–'}, {o.residual:.0f}σ)"
+                for o in doc.outliers
+            )
+            or "none",
+        ],
         ["gauge", " ".join(doc.gauge) if doc.gauge else "none needed"],
         ["frame", "results in " + frame_sentence(doc.self_calibration, doc.tracker_frame)],
     ]
@@ -335,23 +453,45 @@ def summary_rows(doc: ResultsFile) -> list[list[str]]:
 
 def verdicts(doc: ResultsFile) -> list[list[str]]:
     ident, idf = doc.residuals.identification, doc.identifiability
-    out = [["converged", "pass" if doc.converged else "FAIL", f"{doc.iterations} iterations"],
-           ["identifiable", "pass" if idf.rank == idf.size else "FAIL",
-            f"rank {idf.rank}/{idf.size}, condition number {idf.condition_number:.3g}"],
-           ["residuals reduced", "pass" if ident.final_mean < ident.initial_mean else "FAIL",
-            f"{ident.initial_mean / MM:.3f} → {ident.final_mean / MM:.3f} mm"]]
+    out = [
+        ["converged", "pass" if doc.converged else "FAIL", f"{doc.iterations} iterations"],
+        [
+            "identifiable",
+            "pass" if idf.rank == idf.size else "FAIL",
+            f"rank {idf.rank}/{idf.size}, condition number {idf.condition_number:.3g}",
+        ],
+        [
+            "residuals reduced",
+            "pass" if ident.final_mean < ident.initial_mean else "FAIL",
+            f"{ident.initial_mean / MM:.3f} → {ident.final_mean / MM:.3f} mm",
+        ],
+    ]
     if doc.residuals.validation:
         v = doc.residuals.validation
-        out.append(["validation improved", "pass" if v.final_mean <= v.initial_mean else "FAIL",
-                    f"{v.initial_mean / MM:.3f} → {v.final_mean / MM:.3f} mm on held-out configurations"])
-    n = doc.nonlinearity  # the second-order error along the weakest directions (nonlinearity.py); None: a file before it
+        out.append(
+            [
+                "validation improved",
+                "pass" if v.final_mean <= v.initial_mean else "FAIL",
+                f"{v.initial_mean / MM:.3f} → {v.final_mean / MM:.3f} mm on held-out configurations",
+            ]
+        )
+    n = (
+        doc.nonlinearity
+    )  # the second-order error along the weakest directions (nonlinearity.py); None: a file before it
     if n is not None:
         out.append(["linear σ", "FAIL" if n.flagged else "pass", n.text().removeprefix("nonlinearity: ")])
-    cables = doc.directory / "cables.json"  # check-cables --out into this folder: the cable model the data support
+    cables = (
+        doc.directory / "cables.json"
+    )  # check-cables --out into this folder: the cable model the data support
     choice = load_check_file(cables) if cables.exists() else None
     if choice is not None and choice.recommended is not None:
-        out.append(["cable model", "pass" if choice.recommended == doc.cable_model else "FAIL",
-                    f"calibrated with the {doc.cable_model} model; check-cables: {choice.verdict}"])
+        out.append(
+            [
+                "cable model",
+                "pass" if choice.recommended == doc.cable_model else "FAIL",
+                f"calibrated with the {doc.cable_model} model; check-cables: {choice.verdict}",
+            ]
+        )
     return out
 
 
@@ -360,8 +500,12 @@ def parameter_rows(doc: ResultsFile) -> list[list[str]]:
     unc = doc.uncertainty
     held = set(doc.gauge or [])
     rows = []
-    of = {ANCHORS: [i if c.anchor_of is None else c.anchor_of - 1 for i, c in enumerate(doc.cables)],
-          ATTACHMENTS: [i if c.attachment_of is None else c.attachment_of - 1 for i, c in enumerate(doc.cables)]}
+    of = {
+        ANCHORS: [i if c.anchor_of is None else c.anchor_of - 1 for i, c in enumerate(doc.cables)],
+        ATTACHMENTS: [
+            i if c.attachment_of is None else c.attachment_of - 1 for i, c in enumerate(doc.cables)
+        ],
+    }
     for i, c in enumerate(doc.cables):
         groups = [(ANCHORS, doc.nominal.anchors[i], c.anchor, unc.anchor)]
         if ATTACHMENTS.name in doc.estimate:
@@ -371,14 +515,20 @@ def parameter_rows(doc: ResultsFile) -> list[list[str]]:
                 continue  # a point shared with an earlier cable: listed once, under its owner
             sharing = [k for k, o in enumerate(of[group]) if o == i]
             for j, name in enumerate(group.names_of(i)):
-                label = " = ".join(group.name_of(k, name.split(".")[1]) for k in sharing)  # 'a5.x = a6.x': one variable
+                label = " = ".join(
+                    group.name_of(k, name.split(".")[1]) for k in sharing
+                )  # 'a5.x = a6.x': one variable
                 rows.append(_param_row(label, nom[j], ide[j], sig.get(name, 0.0), prior, name in held))
         name = OFFSETS.name_of(i)
         rows.append(_param_row(name, doc.nominal.offsets[i], c.offset, sig.get(name, 0.0), unc.offset, False))
     if TARGETS.name in doc.estimate and doc.targets:  # the tracker's targets p_j, platform frame
         for j, t in enumerate(doc.targets):
             for k, name in enumerate(TARGETS.names_of(j)):
-                rows.append(_param_row(name, doc.nominal.targets[j][k], t.position[k], sig.get(name, 0.0), unc.target, False))
+                rows.append(
+                    _param_row(
+                        name, doc.nominal.targets[j][k], t.position[k], sig.get(name, 0.0), unc.target, False
+                    )
+                )
     return rows
 
 
@@ -389,7 +539,14 @@ def _param_row(name, nominal, identified, sigma, prior, held) -> list[str]:
         note = f"POORLY IDENTIFIED (σ is {sigma / prior:.0%} of its prior)"
     else:
         note = ""
-    return [name, f"{nominal:.5f}", f"{identified:.5f}", f"{(identified - nominal) / MM:+.2f}", f"{sigma / MM:.3f}", note]
+    return [
+        name,
+        f"{nominal:.5f}",
+        f"{identified:.5f}",
+        f"{(identified - nominal) / MM:+.2f}",
+        f"{sigma / MM:.3f}",
+        note,
+    ]
 
 
 def correlation_sentences(doc: ResultsFile) -> list[str]:
@@ -398,8 +555,10 @@ def correlation_sentences(doc: ResultsFile) -> list[str]:
         if abs(r) < STRONG:
             continue
         what = "sum" if r < 0 else "difference"
-        out.append(f"{a} and {b} are correlated at {r:+.3f}: the data determine mainly their {what}, "
-                   f"much less each one.")
+        out.append(
+            f"{a} and {b} are correlated at {r:+.3f}: the data determine mainly their {what}, "
+            "much less each one."
+        )
     return out or [f"No pair is correlated beyond ±{STRONG}."]
 
 
@@ -410,43 +569,102 @@ def how_to_read(doc: ResultsFile, checks=()) -> list[tuple[str, str]]:
     """What good looks like, per verdict (``checks``: the verdicts the report shows, by name) and
     section: (item, explanation)."""
     items = [
-        ("converged", "pass when the final Levenberg–Marquardt solve stopped on its tolerance. A FAIL means the numbers are "
-                      "those of an unfinished solve: raise --max-iterations, or start from better nominal values."),
-        ("identifiable", f"pass when the rank equals the number of estimated parameters ({doc.identifiability.size} here). "
-                         "Good beyond that: a moderate condition number (below about 1e5, which `certify` holds it to). A "
-                         "high one means some combination of parameters is barely seen by the data; the Identifiability "
-                         "section names the strongest correlations."),
-        ("residuals reduced", "pass when the identified parameters fit the identification data better than the nominal ones. "
-                              "Good: a final mean residual near the encoder noise σ_ρ of the robot file "
-                              f"({doc.uncertainty.cable_length / MM:g} mm here), not far above it."),
+        (
+            "converged",
+            (
+                "pass when the final Levenberg–Marquardt solve stopped on its tolerance. A FAIL means the"
+                " numbers are those of an unfinished solve: raise --max-iterations, or start from better"
+                " nominal values."
+            ),
+        ),
+        (
+            "identifiable",
+            (
+                f"pass when the rank equals the number of estimated parameters ({doc.identifiability.size}"
+                " here). Good beyond that: a moderate condition number (below about 1e5, which `certify`"
+                " holds it to). A high one means some combination of parameters is barely seen by the data;"
+                " the Identifiability section names the strongest correlations."
+            ),
+        ),
+        (
+            "residuals reduced",
+            (
+                "pass when the identified parameters fit the identification data better than the nominal"
+                " ones. Good: a final mean residual near the encoder noise σ_ρ of the robot file"
+                f" ({doc.uncertainty.cable_length / MM:g} mm here), not far above it."
+            ),
+        ),
     ]
     if doc.residuals.validation:
-        items.append(("validation improved", "pass when held-out configurations (set = validation, never used to identify) "
-                                            "fit better with the identified parameters: the real test of a calibration. Good: "
-                                            "a validation residual close to the identification one; far above it means the "
-                                            "model or the data have a problem that the fit hid."))
+        items.append(
+            (
+                "validation improved",
+                (
+                    "pass when held-out configurations (set = validation, never used to identify) "
+                    "fit better with the identified parameters: the real test of a calibration. Good: "
+                    "a validation residual close to the identification one; far above it means the "
+                    "model or the data have a problem that the fit hid."
+                ),
+            )
+        )
     if "cable model" in checks:
-        items.append(("cable model", "pass when the cable model calibrated with (inextensible, elastic or the "
-                                     "catenary) is the one `check-cables` recommends for these data (cables.json in "
-                                     "this folder: the models compared by AIC on the same configurations). A FAIL "
-                                     "means another model explains the data better, e.g. stretch or sag that the "
-                                     "calibration left out: calibrate again with the recommended one."))
+        items.append(
+            (
+                "cable model",
+                (
+                    "pass when the cable model calibrated with (inextensible, elastic or the "
+                    "catenary) is the one `check-cables` recommends for these data (cables.json in "
+                    "this folder: the models compared by AIC on the same configurations). A FAIL "
+                    "means another model explains the data better, e.g. stretch or sag that the "
+                    "calibration left out: calibrate again with the recommended one."
+                ),
+            )
+        )
     if doc.validation:
-        items.append(("positioning and orienting errors", "errors of the displacement between every pair of validation "
-                                                           "configurations, forward kinematics against the tracker (§4.4.4). Good: "
-                                                           "far below the nominal column; the identified column should never be above it."))
+        items.append(
+            (
+                "positioning and orienting errors",
+                (
+                    "errors of the displacement between every pair of validation "
+                    "configurations, forward kinematics against the tracker (§4.4.4). Good: "
+                    "far below the nominal column; the identified column should never be above it."
+                ),
+            )
+        )
     items += [
-        ("σ and POORLY IDENTIFIED", "σ is the standard deviation of each estimate. A σ above half its prior σ (the "
-                                    "[uncertainty] of the robot file) means the data add little to the nominal value; above "
-                                    "the prior, the estimate is less certain than the nominal value (a warning says so)."),
-        ("correlations", "near ±1: the data determine the sum or difference of the two parameters, much less each one; "
-                         "poses with larger rotations or nearer the workspace's borders separate them."),
-        ("warnings", "things the verdicts let pass, each with its evidence (χ², validation, σ against the prior). A good "
-                     "calibration has none."),
+        (
+            "σ and POORLY IDENTIFIED",
+            (
+                "σ is the standard deviation of each estimate. A σ above half its prior σ (the "
+                "[uncertainty] of the robot file) means the data add little to the nominal value; above "
+                "the prior, the estimate is less certain than the nominal value (a warning says so)."
+            ),
+        ),
+        (
+            "correlations",
+            (
+                "near ±1: the data determine the sum or difference of the two parameters, much less each one;"
+                " poses with larger rotations or nearer the workspace's borders separate them."
+            ),
+        ),
+        (
+            "warnings",
+            (
+                "things the verdicts let pass, each with its evidence (χ², validation, σ against the prior)."
+                " A good calibration has none."
+            ),
+        ),
     ]
     if doc.gauge:
-        items.append(("gauge", "self-calibration cannot see where the frame is: the components listed are held at their "
-                               "nominal values, their σ is 0, and every other value is relative to them."))
+        items.append(
+            (
+                "gauge",
+                (
+                    "self-calibration cannot see where the frame is: the components listed are held at their "
+                    "nominal values, their σ is 0, and every other value is relative to them."
+                ),
+            )
+        )
     return items
 
 
@@ -461,9 +679,17 @@ def build_figures(doc: ResultsFile, directory: Path) -> list[Figure]:
     figs = [globals()[name](doc) for name in FIGURES]
     cables = directory / "cables.png"
     if cables.exists():  # written by check-cables --out into this folder
-        check = load_check_file(directory / "cables.json")  # its verdict is in the verdict table when the data were compared
+        check = load_check_file(
+            directory / "cables.json"
+        )  # its verdict is in the verdict table when the data were compared
         said = "" if check.recommended is not None else f": {check.verdict}"
-        figs.append(Figure("cables_check", f"Cable model check: stretch and sag predicted from the cable options{said}", cables.read_bytes()))
+        figs.append(
+            Figure(
+                "cables_check",
+                f"Cable model check: stretch and sag predicted from the cable options{said}",
+                cables.read_bytes(),
+            )
+        )
     return [f for f in figs if f is not None]
 
 
@@ -488,35 +714,70 @@ def write_report(directory, extra_figures: list[Figure] | None = None) -> tuple[
     md, h = _table(["check", "verdict", "evidence"], checks)
     add("Verdicts", md, h)
     if doc.warnings:  # right after the verdicts: what they let pass
-        add("Warnings", "\n".join(f"- {w}" for w in doc.warnings) + "\n", "<ul>" + "".join(f"<li>{html.escape(w)}</li>" for w in doc.warnings) + "</ul>")
+        add(
+            "Warnings",
+            "\n".join(f"- {w}" for w in doc.warnings) + "\n",
+            "<ul>" + "".join(f"<li>{html.escape(w)}</li>" for w in doc.warnings) + "</ul>",
+        )
     ident, val = doc.residuals.identification, doc.residuals.validation
-    rows = [["identification, mean (std)", f"{ident.initial_mean / MM:.3f} ({ident.initial_std / MM:.3f}) mm",
-             f"{ident.final_mean / MM:.3f} ({ident.final_std / MM:.3f}) mm"]]
+    rows = [
+        [
+            "identification, mean (std)",
+            f"{ident.initial_mean / MM:.3f} ({ident.initial_std / MM:.3f}) mm",
+            f"{ident.final_mean / MM:.3f} ({ident.final_std / MM:.3f}) mm",
+        ]
+    ]
     if val:
-        rows.append(["validation, calibration equation", f"{val.initial_mean / MM:.3f} mm", f"{val.final_mean / MM:.3f} mm"])
+        rows.append(
+            [
+                "validation, calibration equation",
+                f"{val.initial_mean / MM:.3f} mm",
+                f"{val.final_mean / MM:.3f} mm",
+            ]
+        )
     if doc.validation:
-        for v, label in ((doc.validation.positioning_error_pct, "positioning error"), (doc.validation.orienting_error_pct, "orienting error")):
-            rows.append([f"{label}, mean (max)", f"{v.initial_mean:.3g} % ({v.initial_max:.3g} %)", f"{v.final_mean:.3g} % ({v.final_max:.3g} %)"])
+        for v, label in (
+            (doc.validation.positioning_error_pct, "positioning error"),
+            (doc.validation.orienting_error_pct, "orienting error"),
+        ):
+            rows.append(
+                [
+                    f"{label}, mean (max)",
+                    f"{v.initial_mean:.3g} % ({v.initial_max:.3g} %)",
+                    f"{v.final_mean:.3g} % ({v.final_max:.3g} %)",
+                ]
+            )
     md, h = _table(["", "nominal parameters", "identified parameters"], rows)
     note = f"\n\n{doc.validation.registration}.\n" if doc.validation and doc.validation.registration else ""
     add("Errors", md + note, h + (f"<p>{html.escape(note.strip())}.</p>" if note else ""))
     rows = parameter_rows(doc)
     md, h = _table(["parameter", "nominal (m)", "identified (m)", "change (mm)", "σ (mm)", "note"], rows)
     if doc.covariance.considered:
-        held = f"σ {doc.covariance.considered_text()} (not estimated: their stated σ is carried into every σ, a consider covariance)."
+        held = (
+            f"σ {doc.covariance.considered_text()} (not estimated: their stated σ is carried into every σ, a"
+            " consider covariance)."
+        )
         md, h = md + "\n" + held + "\n", h + f"<p>{html.escape(held)}</p>"
     if any(r[-1].startswith("POORLY IDENTIFIED") for r in rows):
         poor = "Marked POORLY IDENTIFIED: σ above half its prior σ, the data add little to the nominal value."
         md, h = md + "\n" + poor + "\n", h + f"<p>{html.escape(poor)}</p>"
     add("Parameters", md, h)
     idf = doc.identifiability
-    text = [f"Rank of the whitened Jacobian (parameters, poses eliminated): {idf.rank} of {idf.size}.",
-            f"Condition number: {idf.condition_number:.3g}."]
+    text = [
+        f"Rank of the whitened Jacobian (parameters, poses eliminated): {idf.rank} of {idf.size}.",
+        f"Condition number: {idf.condition_number:.3g}.",
+    ]
     if doc.gauge:
-        text.append(f"Held at nominal to fix the base frame: {' '.join(doc.gauge)}." + (f" {doc.gauge_note}." if doc.gauge_note else ""))
+        text.append(
+            f"Held at nominal to fix the base frame: {' '.join(doc.gauge)}."
+            + (f" {doc.gauge_note}." if doc.gauge_note else "")
+        )
     text += correlation_sentences(doc)
-    add("Identifiability", "\n".join(f"- {t}" for t in text) + "\n",
-        "<ul>" + "".join(f"<li>{html.escape(t)}</li>" for t in text) + "</ul>")
+    add(
+        "Identifiability",
+        "\n".join(f"- {t}" for t in text) + "\n",
+        "<ul>" + "".join(f"<li>{html.escape(t)}</li>" for t in text) + "</ul>",
+    )
 
     fig_dir = d / FIGURE_DIR
     md_figs, html_figs = [], []
@@ -524,19 +785,33 @@ def write_report(directory, extra_figures: list[Figure] | None = None) -> tuple[
         atomic_write(fig_dir / f"{f.name}.png", f.png)
         md_figs.append(f"![{f.title}]({FIGURE_DIR}/{f.name}.png)\n\n*{f.title}*\n")
         data = base64.b64encode(f.png).decode()
-        html_figs.append(f'<figure><img alt="{html.escape(f.title)}" src="data:image/png;base64,{data}"><figcaption>{html.escape(f.title)}</figcaption></figure>')
+        html_figs.append(
+            f'<figure><img alt="{html.escape(f.title)}"'
+            f' src="data:image/png;base64,{data}"><figcaption>{html.escape(f.title)}</figcaption></figure>'
+        )
     add("Figures", "\n".join(md_figs), "".join(html_figs))
     items = how_to_read(doc, [c[0] for c in checks])
-    add(HOW_TO_READ, "\n".join(f"- **{k}**: {v}" for k, v in items) + "\n",
-        "<ul>" + "".join(f"<li><b>{html.escape(k)}</b>: {html.escape(v)}</li>" for k, v in items) + "</ul>")
+    add(
+        HOW_TO_READ,
+        "\n".join(f"- **{k}**: {v}" for k, v in items) + "\n",
+        "<ul>" + "".join(f"<li><b>{html.escape(k)}</b>: {html.escape(v)}</li>" for k, v in items) + "</ul>",
+    )
 
     markdown = f"# {title}\n\n" + "\n".join(f"## {hd}\n\n{md}\n" for hd, md, _ in sections)
-    page = (f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title><style>"
-            + "".join(["body{font-family:sans-serif;max-width:1100px;margin:2em auto;color:#222}",
-                       "table{border-collapse:collapse;margin:1em 0}",
-                       "td,th{border:1px solid #ccc;padding:3px 8px;font-size:13px;text-align:left}",
-                       "th{background:#eee}figure{margin:1.5em 0}img{max-width:100%}",
-                       "figcaption{font-style:italic;font-size:13px}"])
-            + "</style></head><body>" + f"<h1>{html.escape(title)}</h1>"
-            + "".join(f"<h2>{html.escape(hd)}</h2>{h}" for hd, _, h in sections) + "</body></html>")
+    page = (
+        f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title><style>"
+        + "".join(
+            [
+                "body{font-family:sans-serif;max-width:1100px;margin:2em auto;color:#222}",
+                "table{border-collapse:collapse;margin:1em 0}",
+                "td,th{border:1px solid #ccc;padding:3px 8px;font-size:13px;text-align:left}",
+                "th{background:#eee}figure{margin:1.5em 0}img{max-width:100%}",
+                "figcaption{font-style:italic;font-size:13px}",
+            ]
+        )
+        + "</style></head><body>"
+        + f"<h1>{html.escape(title)}</h1>"
+        + "".join(f"<h2>{html.escape(hd)}</h2>{h}" for hd, _, h in sections)
+        + "</body></html>"
+    )
     return atomic_write(d / "report.html", page), atomic_write(d / "report.md", markdown)

@@ -1,8 +1,8 @@
 """The calibration service: an HTTP JSON API (FastAPI) over incremental sessions, stored in SQLite.
 
 Integrity: a configuration is validated in full at the door (rows.measurements_from_rows: format,
-an id without control characters, physical bounds), then committed to the store, then given to the engine, which never
-fails on it (a numerical failure is the session's ``state`` and ``warnings``). So every stored
+an id without control characters, physical bounds), then committed to the store, then given to the engine,
+which never fails on it (a numerical failure is the session's ``state`` and ``warnings``). So every stored
 configuration is accepted and every accepted one is stored; a refused one is a 4xx saying why: 400
 when the request does not fit the OpenAPI document's schema (the models below state it and check
 it), 409 when it fits but the session cannot take it (its robot's cables or frame, an id stored
@@ -22,6 +22,7 @@ Concurrency: one lock per session (work on one never blocks another); the store'
 only for the SQL. Security: loopback by default; a bearer token (compared in constant time) and a
 Host check in front of every request (Guard).
 """
+
 from __future__ import annotations
 
 import hmac
@@ -77,7 +78,8 @@ log = logging.getLogger("factorgraph_cal.service.app")
 
 
 ESTIMATES = ("anchors", "offsets", "attachments", "pulleys", "stiffness", "targets")
-"""The parameter groups a session may estimate: pipeline.ESTIMATES (which imports GTSAM; tests hold the two equal)."""
+"""The parameter groups a session may estimate: pipeline.ESTIMATES
+(which imports GTSAM; tests hold the two equal)."""
 ROBOT_FORMAT = "factorgraph-cal-robot"
 """The OpenAPI format of a robot file's text (TOML, docs/robot.md)."""
 
@@ -87,16 +89,32 @@ class NewSession(BaseModel):
     default), booleans are JSON booleans, target_sigma a finite positive number."""
 
     model_config = ConfigDict(extra="forbid", strict=True)
-    robot: str = Field(min_length=1, json_schema_extra={"format": ROBOT_FORMAT},
-                       description="The robot file (TOML text, docs/robot.md)")
+    robot: str = Field(
+        min_length=1,
+        json_schema_extra={"format": ROBOT_FORMAT},
+        description="The robot file (TOML text, docs/robot.md)",
+    )
     method: Literal[METHODS] = Field("odr", description="wls, odr or chi2")
     self_calibration: bool = Field(False, description="cable lengths only (§3.2.2)")
-    robust: Literal[KERNELS] = Field("welsch", description="welsch, huber, cauchy, tukey, gemanmcclure or none")
+    robust: Literal[KERNELS] = Field(
+        "welsch", description="welsch, huber, cauchy, tukey, gemanmcclure or none"
+    )
     estimate: list[Literal[ESTIMATES]] = Field(
-        ["anchors", "offsets"], json_schema_extra={"uniqueItems": True, "allOf": [{"contains": {"const": "anchors"}}, {"contains": {"const": "offsets"}}]},
-        description="anchors, offsets and optionally attachments, pulleys (the radii), stiffness (EA), targets")
-    target_sigma: float | None = Field(None, gt=0, allow_inf_nan=False,
-                                       description="m: the estimate says done once every estimated parameter's σ is at or below it")
+        ["anchors", "offsets"],
+        json_schema_extra={
+            "uniqueItems": True,
+            "allOf": [{"contains": {"const": "anchors"}}, {"contains": {"const": "offsets"}}],
+        },
+        description=(
+            "anchors, offsets and optionally attachments, pulleys (the radii), stiffness (EA), targets"
+        ),
+    )
+    target_sigma: float | None = Field(
+        None,
+        gt=0,
+        allow_inf_nan=False,
+        description="m: the estimate says done once every estimated parameter's σ is at or below it",
+    )
 
     @field_validator("estimate")
     @classmethod
@@ -110,7 +128,9 @@ class NewSession(BaseModel):
 
 NUMBER_TEXT = r"^[ \t\n\r\f\v]*[+-]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][+-]?[0-9]+)?[ \t\n\r\f\v]*$"
 """A number written as text in a row: a plain decimal literal (io.DECIMAL), ASCII spaces around it allowed."""
-OPTIONAL_TEXT = r"^[ \t\n\r\f\v]*(?:[+-]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][+-]?[0-9]+)?)?[ \t\n\r\f\v]*$"
+OPTIONAL_TEXT = (
+    r"^[ \t\n\r\f\v]*(?:[+-]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][+-]?[0-9]+)?)?[ \t\n\r\f\v]*$"
+)
 """The same, or blank: a pose or target cell left empty (not measured in this configuration)."""
 CABLE_COLUMN = r"^(?:rho|tau)_[1-9][0-9]*$"
 TARGET_COLUMN = r"^t[1-9][0-9]*_[xyz]$"
@@ -123,16 +143,34 @@ def _cell_schema(pattern: str) -> dict:
 
 
 ROW_SCHEMA = {
-    "type": "object", "required": ["config"], "additionalProperties": False,
-    "properties": {"config": {"type": "string", "minLength": 1, "maxLength": MAX_CONFIG_ID, "pattern": CONFIG_ID,
-                              "description": "the configuration's id (its surrounding spaces are not part of it)"},
-                   "set": {"type": "string", "enum": [*SETS, ""], "description": "identification (the default) or validation"},
-                   **{c: _cell_schema(OPTIONAL_TEXT) for c in POSE_COLUMNS}},
-    "patternProperties": {CABLE_COLUMN: _cell_schema(NUMBER_TEXT), TARGET_COLUMN: _cell_schema(OPTIONAL_TEXT)},
-    "description": "a row of the measurements CSV: config, rho_1..rho_m (m), optionally the tracker pose x, y, z (m), qw, qx, qy, "
-                   "qz, tensions tau_1..tau_m (N), target points tj_x, tj_y, tj_z (m) and set; numbers as JSON numbers or "
-                   "decimal text. Whether the row fits the session's robot (its cables, frame and targets) is the session's "
-                   "to say (409)",
+    "type": "object",
+    "required": ["config"],
+    "additionalProperties": False,
+    "properties": {
+        "config": {
+            "type": "string",
+            "minLength": 1,
+            "maxLength": MAX_CONFIG_ID,
+            "pattern": CONFIG_ID,
+            "description": "the configuration's id (its surrounding spaces are not part of it)",
+        },
+        "set": {
+            "type": "string",
+            "enum": [*SETS, ""],
+            "description": "identification (the default) or validation",
+        },
+        **{c: _cell_schema(OPTIONAL_TEXT) for c in POSE_COLUMNS},
+    },
+    "patternProperties": {
+        CABLE_COLUMN: _cell_schema(NUMBER_TEXT),
+        TARGET_COLUMN: _cell_schema(OPTIONAL_TEXT),
+    },
+    "description": (
+        "a row of the measurements CSV: config, rho_1..rho_m (m), optionally the tracker pose x, y, z (m),"
+        " qw, qx, qy, qz, tensions tau_1..tau_m (N), target points tj_x, tj_y, tj_z (m) and set; numbers as"
+        " JSON numbers or decimal text. Whether the row fits the session's robot (its cables, frame and"
+        " targets) is the session's to say (409)"
+    ),
 }
 """The JSON Schema of a row (the OpenAPI's): the columns, and each cell a number or decimal text."""
 
@@ -167,7 +205,11 @@ def _row_problem(row) -> str | None:
             if len(value) > MAX_CONFIG_ID:
                 return where + f"configuration id of {len(value)} characters (at most {MAX_CONFIG_ID})"
             if not _matches(CONFIG_ID, value):
-                return where + (f"configuration id {value!r} has control or format characters" if value.strip() else "empty configuration id")
+                return where + (
+                    f"configuration id {value!r} has control or format characters"
+                    if value.strip()
+                    else "empty configuration id"
+                )
         elif column == "set":
             if value not in (*SETS, ""):
                 return where + f"{value!r} is not one of {', '.join(SETS)}"
@@ -177,9 +219,16 @@ def _row_problem(row) -> str | None:
             elif _matches(CABLE_COLUMN, column):
                 pattern = NUMBER_TEXT
             elif re.fullmatch(r"(?:rho|tau)_0[0-9]*|t0[0-9]*_[xyz]", column):
-                return where + "cable and target columns are numbered from 1 without leading zeros (rho_1, tau_1, t1_x …)"
+                return (
+                    where
+                    + "cable and target columns are numbered from 1 without leading zeros (rho_1, tau_1,"
+                    " t1_x …)"
+                )
             else:
-                return where + "unknown column: a row has config, rho_i, tau_i, x, y, z, qw, qx, qy, qz, tj_x, tj_y, tj_z and set"
+                return where + (
+                    "unknown column: a row has config, rho_i, tau_i, x, y, z, qw, qx, qy, qz, tj_x, tj_y,"
+                    " tj_z and set"
+                )
             if isinstance(value, bool) or not isinstance(value, (int, float, str)):
                 return where + f"{value!r} is not a number"
             if isinstance(value, float) and value != value or value in (float("inf"), float("-inf")):
@@ -193,9 +242,19 @@ class Configurations(BaseModel):
     """A batch of rows; each row is checked against ROW_SCHEMA here (400 naming row and column),
     then against the session's robot (409)."""
 
-    model_config = ConfigDict(extra="forbid", json_schema_extra={"properties": {"configurations": {
-        "type": "array", "minItems": 1, "items": ROW_SCHEMA,
-        "description": "the rows of the measurements CSV, one object each (column: value)"}}})
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={
+            "properties": {
+                "configurations": {
+                    "type": "array",
+                    "minItems": 1,
+                    "items": ROW_SCHEMA,
+                    "description": "the rows of the measurements CSV, one object each (column: value)",
+                }
+            }
+        },
+    )
     configurations: list[Any] = Field(min_length=1)
 
     @model_validator(mode="after")
@@ -203,7 +262,9 @@ class Configurations(BaseModel):
         for i, row in enumerate(self.configurations, 1):
             problem = _row_problem(row)
             if problem is not None:
-                raise ValueError(f"row {i}, {problem}" if problem.startswith("column") else f"row {i}: {problem}")
+                raise ValueError(
+                    f"row {i}, {problem}" if problem.startswith("column") else f"row {i}: {problem}"
+                )
         return self
 
 
@@ -227,7 +288,12 @@ class SessionInfo(BaseModel):
 
 class Accepted(BaseModel):
     accepted: int = Field(description="configurations of this request, stored and given to the engine")
-    already_stored: int = Field(0, description="configurations of this request already stored with the same values (a retry): not stored again")
+    already_stored: int = Field(
+        0,
+        description=(
+            "configurations of this request already stored with the same values (a retry): not stored again"
+        ),
+    )
     total: int = Field(description="configurations of the session")
     state: str = Field(description="collecting (not identifiable yet), tracking or degraded")
 
@@ -237,11 +303,20 @@ class EstimateDoc(BaseModel):
     configurations: int
     identifiable: bool
     free: list[str] = Field(description="parameters the data do not determine yet")
-    cables: list[dict[str, Any]] | None = Field(description="per cable: anchor, offset, attachment and their σ (as in results.json)")
+    cables: list[dict[str, Any]] | None = Field(
+        description="per cable: anchor, offset, attachment and their σ (as in results.json)"
+    )
     outliers: list[str]
     state: str = Field(description="collecting, tracking or degraded")
-    warnings: list[str] = Field(description="numerical failures met, problems of a replay, and parameters the data determine worse than their prior")
-    covariance: dict[str, Any] | None = Field(description="{names, matrix}: the joint covariance of the parameters")
+    warnings: list[str] = Field(
+        description=(
+            "numerical failures met, problems of a replay, and parameters the data determine worse than their"
+            " prior"
+        )
+    )
+    covariance: dict[str, Any] | None = Field(
+        description="{names, matrix}: the joint covariance of the parameters"
+    )
     target_sigma: float | None = Field(None, description="the session's target σ (m), or None")
     done: bool = Field(False, description="every estimated parameter's σ is at or below target_sigma")
 
@@ -250,7 +325,9 @@ class NextPose(BaseModel):
     position: list[float] = Field(description="x, y, z (m), base frame")
     quaternion: list[float] = Field(description="qw, qx, qy, qz")
     rho: list[float] = Field(description="cable lengths to command with the current estimate (m)")
-    sigma: list[float | None] = Field(description="σ of every parameter predicted after this pose and those before it (None: undetermined)")
+    sigma: list[float | None] = Field(
+        description="σ of every parameter predicted after this pose and those before it (None: undetermined)"
+    )
     max_sigma: float | None = Field(description="the largest of them")
 
 
@@ -258,7 +335,9 @@ class NextDoc(BaseModel):
     names: list[str]
     done: bool = Field(description="the target σ is reached now")
     target_sigma: float | None
-    reached_after: int | None = Field(description="how many of the poses are predicted to reach the target (None: not within them)")
+    reached_after: int | None = Field(
+        description="how many of the poses are predicted to reach the target (None: not within them)"
+    )
     current_sigma: list[float | None]
     poses: list[NextPose] = Field(description="best first")
 
@@ -283,7 +362,10 @@ def store_failure(exc: sqlite3.Error) -> tuple[int, str]:
     read-only (503: e.g. its file removed or replaced under the service, or a read-only mount), else 500."""
     text = str(exc)
     if "database or disk is full" in text:
-        return 507, f"the store's disk is full ({text}): nothing of this request was stored; free space and retry"
+        return (
+            507,
+            f"the store's disk is full ({text}): nothing of this request was stored; free space and retry",
+        )
     if "readonly" in text or "read-only" in text:
         return 503, f"the store cannot be written ({text}): nothing of this request was stored"
     return 500, f"the store failed ({type(exc).__name__}: {text}): nothing of this request was stored"
@@ -326,7 +408,9 @@ class Session:
         self.robot = None
         self.engine = None  # IncrementalCalibration once built
         self.problems: list[str] = []  # why the session is degraded (replay)
-        self.restored: int | None = None  # the data version at which the engine is its checkpoint's refined estimate
+        self.restored: int | None = (
+            None  # the data version at which the engine is its checkpoint's refined estimate
+        )
         self.version = 0  # data changes; the cached estimate is of _cached[0]
         self._cached: tuple[int, dict] | None = None
         try:
@@ -343,8 +427,14 @@ class Session:
         if robot.m > MAX_CABLES:
             raise InputError("robot", "cables", f"{robot.m} cables (at most {MAX_CABLES})")
         o = self.options
-        return robot, IncrementalCalibration(robot, method=o["method"], self_calibration=o["self_calibration"],
-                                             robust=o["robust"], estimate=tuple(o["estimate"]), target_sigma=o.get("target_sigma"))
+        return robot, IncrementalCalibration(
+            robot,
+            method=o["method"],
+            self_calibration=o["self_calibration"],
+            robust=o["robust"],
+            estimate=tuple(o["estimate"]),
+            target_sigma=o.get("target_sigma"),
+        )
 
     def new_engine(self):
         self.robot, self.engine = self.make_engine()
@@ -367,9 +457,13 @@ class Session:
         else:
             try:
                 rows, checkpoint = store.rows(self.id), store.checkpoint(self.id)
-            except sqlite3.DatabaseError as exc:  # a damaged page: degraded and saying so, never empty; no data taken
+            except (
+                sqlite3.DatabaseError
+            ) as exc:  # a damaged page: degraded and saying so, never empty; no data taken
                 log.error("session %s: %s", self.id, exc)
-                problems.append(f"its {self.stored} stored configurations cannot be read: {store.read_failed(exc)}")
+                problems.append(
+                    f"its {self.stored} stored configurations cannot be read: {store.read_failed(exc)}"
+                )
                 engine = None
             else:
                 stored = len(rows)
@@ -385,7 +479,13 @@ class Session:
                         log.exception("replay of session %s", self.id)
                         problems.append(f"replay failed: {type(exc).__name__}: {exc}")
                         robot, engine = self.make_engine()
-        self.robot, self.engine, self.problems, self.stored, self._cached = robot, engine, problems, stored, None
+        self.robot, self.engine, self.problems, self.stored, self._cached = (
+            robot,
+            engine,
+            problems,
+            stored,
+            None,
+        )
         self.restored = self.version if restored else None
         self.built = True
 
@@ -456,7 +556,9 @@ class Session:
     def reason(self) -> str | None:
         """Why the session is degraded: its replay's problems, else the engine's last warning (the
         failure that left it without an estimate); None when it is not degraded."""
-        if not self.built:  # (before any import: the list of a restarted service does not wait for the engine's)
+        if (
+            not self.built
+        ):  # (before any import: the list of a restarted service does not wait for the engine's)
             return None
         from ..session.lifecycle import DEGRADED
 
@@ -479,17 +581,30 @@ class Session:
         if self.fresh():
             return self._cached[1]
         if self.engine is None:
-            doc = {"configurations": self.stored, "identifiable": False, "free": [], "cables": None, "outliers": [],
-                   "state": DEGRADED, "warnings": list(self.problems), "covariance": None}
+            doc = {
+                "configurations": self.stored,
+                "identifiable": False,
+                "free": [],
+                "cables": None,
+                "outliers": [],
+                "state": DEGRADED,
+                "warnings": list(self.problems),
+                "covariance": None,
+            }
         else:
-            if self.restored != self.version:  # restored at a checkpoint and nothing since, it is refined already: a refine could move it
+            if (
+                self.restored != self.version
+            ):  # restored at a checkpoint and nothing since, it is refined already: a refine could move it
                 self.engine.refine()
             self.restored = None
             doc = estimate_json(self.engine, covariance=True)
             if store is not None and not self.problems:
                 try:
                     store.set_checkpoint(self.id, len(self.engine), self.engine.checkpoint())
-                except (StoreError, sqlite3.Error) as exc:  # the estimate stands; a restart then rebuilds from the previous checkpoint
+                except (
+                    StoreError,
+                    sqlite3.Error,
+                ) as exc:  # the estimate stands; a restart then rebuilds from the previous checkpoint
                     log.error("session %s: checkpoint not written: %s", self.id, exc)
             doc["warnings"] = self.problems + doc["warnings"]
             if self.problems and doc["state"] != DEGRADED:
@@ -532,10 +647,12 @@ class Guard:
         self.app = app
         self.allowed = {h.lower() for h in allowed_hosts if _host_port(h) is None}
         self.pairs = {(_host_name(h), _host_port(h)) for h in allowed_hosts if _host_port(h) is not None}
-        """--allowed-host NAME:PORT: that name with that port (a reverse proxy's), whatever port the service listens on."""
+        """--allowed-host NAME:PORT: that name with that port (a reverse
+        proxy's), whatever port the service listens on."""
         self.expected = f"Bearer {token}".encode() if token else None
         self.port = port
-        """The port the service listens on: a Host header naming another port is refused (None: not checked)."""
+        """The port the service listens on: a Host header naming
+        another port is refused (None: not checked)."""
 
     async def __call__(self, scope, receive, send):
         if scope["type"] != "http":
@@ -544,14 +661,28 @@ class Guard:
         header = headers.get(b"host", b"").decode("latin-1")
         host, port = _host_name(header), _host_port(header)
         if host not in self.allowed and (host, port) not in self.pairs:
-            return await _error(400, f"Host header {host!r} is not a name of this service (serve --allowed-host NAME adds one)")(
-                scope, receive, send)
+            return await _error(
+                400,
+                f"Host header {host!r} is not a name of this service (serve --allowed-host NAME adds one)",
+            )(scope, receive, send)
         listening = self.port if self.port is not None else (scope.get("server") or (None, None))[1]
-        if (host, port) not in self.pairs and port is not None and listening is not None and port != listening:
-            return await _error(400, f"Host header {header!r} names port {port}: this service listens on {listening}")(scope, receive, send)
-        if self.expected is not None and not hmac.compare_digest(headers.get(b"authorization", b""), self.expected):
-            return await _error(401, "missing or wrong token: send 'Authorization: Bearer <token>'",
-                                {"WWW-Authenticate": "Bearer"})(scope, receive, send)
+        if (
+            (host, port) not in self.pairs
+            and port is not None
+            and listening is not None
+            and port != listening
+        ):
+            return await _error(
+                400, f"Host header {header!r} names port {port}: this service listens on {listening}"
+            )(scope, receive, send)
+        if self.expected is not None and not hmac.compare_digest(
+            headers.get(b"authorization", b""), self.expected
+        ):
+            return await _error(
+                401,
+                "missing or wrong token: send 'Authorization: Bearer <token>'",
+                {"WWW-Authenticate": "Bearer"},
+            )(scope, receive, send)
         return await self.app(scope, receive, send)
 
 
@@ -566,7 +697,13 @@ def _host_name(host: str) -> str:
 def _host_port(host: str) -> int | None:
     """The port of a Host header ('[::1]:80' → 80), None without one; -1 for a port that is not a number."""
     host = host.strip()
-    tail = host[host.find("]") + 1:] if host.startswith("[") else host[host.find(":"):] if host.count(":") == 1 else ""
+    tail = (
+        host[host.find("]") + 1 :]
+        if host.startswith("[")
+        else host[host.find(":") :]
+        if host.count(":") == 1
+        else ""
+    )
     if not tail.startswith(":"):
         return None
     return int(tail[1:]) if tail[1:].isdigit() and tail[1:].isascii() else -1
@@ -621,7 +758,9 @@ def own_addresses() -> set[str]:
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
             for _, interface in socket.if_nameindex():
                 try:
-                    packed = fcntl.ioctl(probe.fileno(), 0x8915, struct.pack("256s", interface.encode()[:15]))  # SIOCGIFADDR
+                    packed = fcntl.ioctl(
+                        probe.fileno(), 0x8915, struct.pack("256s", interface.encode()[:15])
+                    )  # SIOCGIFADDR
                     found.add(socket.inet_ntoa(packed[20:24]))
                 except OSError:  # an interface without an IPv4 address
                     continue
@@ -629,26 +768,36 @@ def own_addresses() -> set[str]:
         pass
     try:
         with open("/proc/net/if_inet6") as table:
-            found.update(str(ipaddress.IPv6Address(bytes.fromhex(line.split()[0]))) for line in table if line.strip())
+            found.update(
+                str(ipaddress.IPv6Address(bytes.fromhex(line.split()[0]))) for line in table if line.strip()
+            )
     except (OSError, ValueError):
         pass
     return found
 
 
 ERRORS = {
-    400: "the request does not fit this document's schema (the reason names the key, or the row and column of a refused "
-         "configuration; nothing of the request is stored), the robot file is not a valid robot, or the Host header is not "
-         "a name and port of this service",
+    400: (
+        "the request does not fit this document's schema (the reason names the key, or the row and column of"
+        " a refused configuration; nothing of the request is stored), the robot file is not a valid robot, or"
+        " the Host header is not a name and port of this service"
+    ),
     401: "a token is required (the service runs with one): send 'Authorization: Bearer <token>'",
     404: "unknown session",
     405: "the path does not take this method (Allow names those it takes)",
-    409: "the request fits the schema but conflicts with the session: rows that do not fit its robot (cables, frame, "
-         "targets) or are physically impossible; a configuration id already stored with other values (\"conflict: differs "
-         "in …\"; a retry of the same values is 200); options the robot cannot serve; a limit reached; a session that "
-         "cannot take data; no poses can be planned; a report of a session not yet identifiable. Never a success",
+    409: (
+        "the request fits the schema but conflicts with the session: rows that do not fit its robot (cables,"
+        " frame, targets) or are physically impossible; a configuration id already stored with other values"
+        ' ("conflict: differs in …"; a retry of the same values is 200); options the robot cannot serve; a'
+        " limit reached; a session that cannot take data; no poses can be planned; a report of a session not"
+        " yet identifiable. Never a success"
+    ),
     413: f"request body larger than {MAX_BODY} bytes",
     500: "an internal error (a defect): the reason names it",
-    503: "the session is being rebuilt after a restart (or busy), or the store cannot be written: retry after the Retry-After seconds",
+    503: (
+        "the session is being rebuilt after a restart (or busy), or the store cannot be written: retry after"
+        " the Retry-After seconds"
+    ),
     507: "the store's disk is full: nothing of the request was stored",
 }
 
@@ -660,11 +809,17 @@ def create_app(db_path, max_body: int = MAX_BODY, token: str | None = None, rebu
     from ..model.blas import one_blas_thread
 
     one_blas_thread()
-    app = FastAPIOffline(title="factorgraph-cal", version=package_version(),
-                  description="Incremental calibration of cable-driven parallel robots (iSAM2), one session per robot. "
-                              "Limits: " f"{MAX_SESSIONS} sessions per database, {MAX_CONFIGURATIONS} configurations per "
-                              f"session, {MAX_CABLES} cables per robot, config ids of at most {MAX_CONFIG_ID} characters "
-                              f"without control or format characters, bodies of at most {max_body} bytes.")
+    app = FastAPIOffline(
+        title="factorgraph-cal",
+        version=package_version(),
+        description=(
+            "Incremental calibration of cable-driven parallel robots (iSAM2), one session per robot. "
+            "Limits: "
+            f"{MAX_SESSIONS} sessions per database, {MAX_CONFIGURATIONS} configurations per "
+            f"session, {MAX_CABLES} cables per robot, config ids of at most {MAX_CONFIG_ID} characters "
+            f"without control or format characters, bodies of at most {max_body} bytes."
+        ),
+    )
     store = Store(db_path)
     registry_lock = threading.Lock()
     engine_slots = threading.BoundedSemaphore(ENGINE_SLOTS)
@@ -685,11 +840,14 @@ def create_app(db_path, max_body: int = MAX_BODY, token: str | None = None, rebu
                     try:
                         with engine_slots:
                             s.build(store)
-                    except Exception:  # build contains every failure it knows; the others leave it to its first request
+                    except (
+                        Exception
+                    ):  # build contains every failure it knows; the others leave it to its first request
                         log.exception("rebuild of session %s", s.id)
 
     def start_rebuild():
-        """Rebuild every stored session in a background thread (the first request to one rebuilds it at once)."""
+        """Rebuild every stored session in a background thread (the
+        first request to one rebuilds it at once)."""
         if sessions:
             threading.Thread(target=rebuild_all, name="rebuild", daemon=True).start()
 
@@ -708,8 +866,11 @@ def create_app(db_path, max_body: int = MAX_BODY, token: str | None = None, rebu
         if kind == "extra_forbidden":
             unknown = [str(e["loc"][-1]) for e in errors if e.get("type") == "extra_forbidden"]
             model = NewSession if request.url.path == "/sessions" else Configurations
-            return _error(400, f"unknown key{'s' if len(unknown) > 1 else ''} {', '.join(map(repr, unknown))}: "
-                               f"the body takes {', '.join(model.model_fields)}")
+            return _error(
+                400,
+                f"unknown key{'s' if len(unknown) > 1 else ''} {', '.join(map(repr, unknown))}: "
+                f"the body takes {', '.join(model.model_fields)}",
+            )
         if not loc and kind != "value_error":
             return _error(400, "malformed JSON: the body must be a JSON object")
         message = first.get("msg", "").removeprefix("Value error, ")
@@ -727,8 +888,14 @@ def create_app(db_path, max_body: int = MAX_BODY, token: str | None = None, rebu
     async def http_error(request, exc: HTTPException):
         headers = getattr(exc, "headers", None)
         if exc.status_code == 405:  # every method of the path (Starlette names only the first route's)
-            methods = sorted({m for r in app.routes if getattr(r, "methods", None) and r.path_regex.match(request.url.path)
-                              for m in r.methods})
+            methods = sorted(
+                {
+                    m
+                    for r in app.routes
+                    if getattr(r, "methods", None) and r.path_regex.match(request.url.path)
+                    for m in r.methods
+                }
+            )
             headers = {**(headers or {}), "Allow": ", ".join(methods)}
         return _error(exc.status_code, str(exc.detail), headers)
 
@@ -758,8 +925,13 @@ def create_app(db_path, max_body: int = MAX_BODY, token: str | None = None, rebu
     def declared(*codes):
         return {k: responses[k] for k in sorted({400, 401, 405, 500, *codes})}
 
-    @app.post("/sessions", status_code=201, response_model=Created, responses=declared(409, 413, 503, 507),
-              summary="Create a calibration session")
+    @app.post(
+        "/sessions",
+        status_code=201,
+        response_model=Created,
+        responses=declared(409, 413, 503, 507),
+        summary="Create a calibration session",
+    )
     def create(body: NewSession):
         from ..calibration.solve import ProblemError
         from ..files.io import InputError
@@ -789,18 +961,34 @@ def create_app(db_path, max_body: int = MAX_BODY, token: str | None = None, rebu
     def list_sessions():
         with registry_lock:
             listed = list(sessions.values())
-        return [{"id": s.id, "robot": s.name, "method": s.options.get("method"), "self_calibration": s.options.get("self_calibration"),
-                 "configurations": s.stored, "state": s.state, "reason": s.reason} for s in listed]
+        return [
+            {
+                "id": s.id,
+                "robot": s.name,
+                "method": s.options.get("method"),
+                "self_calibration": s.options.get("self_calibration"),
+                "configurations": s.stored,
+                "state": s.state,
+                "reason": s.reason,
+            }
+            for s in listed
+        ]
 
-    @app.post("/sessions/{sid}/configurations", response_model=Accepted, responses=declared(404, 409, 413, 503, 507),
-              summary="Add configurations (validated in full, stored before the reply)")
+    @app.post(
+        "/sessions/{sid}/configurations",
+        response_model=Accepted,
+        responses=declared(404, 409, 413, 503, 507),
+        summary="Add configurations (validated in full, stored before the reply)",
+    )
     def add(sid: str, body: Configurations):
         from ..files.io import InputError
         from ..files.rows import measurements_from_rows
 
         with use(sid) as s:
             if s.engine is None:
-                raise HTTPException(409, f"session {sid} cannot take configurations: " + "; ".join(s.problems))
+                raise HTTPException(
+                    409, f"session {sid} cannot take configurations: " + "; ".join(s.problems)
+                )
             try:
                 meas = measurements_from_rows(body.configurations, s.robot)
             except InputError as exc:  # rows of the schema that this session's robot cannot take
@@ -829,11 +1017,20 @@ def create_app(db_path, max_body: int = MAX_BODY, token: str | None = None, rebu
             except Exception:  # stored, so accepted: the session is rebuilt from the store on next use
                 log.exception("session %s: engine failed on stored configurations", sid)
                 s.built = False
-                return {"accepted": len(rows), "already_stored": already, "total": s.stored, "state": REBUILDING}
+                return {
+                    "accepted": len(rows),
+                    "already_stored": already,
+                    "total": s.stored,
+                    "state": REBUILDING,
+                }
             return {"accepted": len(rows), "already_stored": already, "total": s.stored, "state": s.state}
 
-    @app.get("/sessions/{sid}/estimate", response_model=EstimateDoc, responses=declared(404, 503),
-             summary="Parameters, certainty, outliers and state now (cached until new data arrive)")
+    @app.get(
+        "/sessions/{sid}/estimate",
+        response_model=EstimateDoc,
+        responses=declared(404, 503),
+        summary="Parameters, certainty, outliers and state now (cached until new data arrive)",
+    )
     def estimate(sid: str):
         with use(sid) as s:
             if not s.fresh():
@@ -841,9 +1038,17 @@ def create_app(db_path, max_body: int = MAX_BODY, token: str | None = None, rebu
                     return s.estimate(store)
             return s.estimate(store)
 
-    @app.get("/sessions/{sid}/next", response_model=NextDoc, responses=declared(404, 409, 503),
-             summary="The feasible poses that most reduce the current uncertainty, with the cable lengths to command")
-    def next_poses(sid: str, count: int = Query(1, ge=1, le=MAX_NEXT, description=f"poses to propose (1 to {MAX_NEXT})")):
+    @app.get(
+        "/sessions/{sid}/next",
+        response_model=NextDoc,
+        responses=declared(404, 409, 503),
+        summary=(
+            "The feasible poses that most reduce the current uncertainty, with the cable lengths to command"
+        ),
+    )
+    def next_poses(
+        sid: str, count: int = Query(1, ge=1, le=MAX_NEXT, description=f"poses to propose (1 to {MAX_NEXT})")
+    ):
         from ..design.optimal import DesignError
         from ..design.plan import next_best
 
@@ -857,25 +1062,46 @@ def create_app(db_path, max_body: int = MAX_BODY, token: str | None = None, rebu
                 raise HTTPException(409, str(exc)) from None
             except Exception as exc:  # a numerical failure of the planner on this robot: the session's reason
                 log.exception("session %s: next poses", sid)
-                raise HTTPException(409, f"no poses can be planned for this session's robot: {type(exc).__name__}: {exc}") from None
+                raise HTTPException(
+                    409, f"no poses can be planned for this session's robot: {type(exc).__name__}: {exc}"
+                ) from None
 
-    @app.get("/sessions/{sid}/history", response_model=History, responses=declared(404, 503),
-             summary="σ of every parameter after each configuration (since the last rebuild)")
+    @app.get(
+        "/sessions/{sid}/history",
+        response_model=History,
+        responses=declared(404, 503),
+        summary="σ of every parameter after each configuration (since the last rebuild)",
+    )
     def history(sid: str):
         with use(sid) as s:
             if s.engine is None:
                 return {"names": [], "history": []}
             return history_json(s.engine)
 
-    @app.get("/sessions/{sid}/report", response_class=HTMLResponse, responses=declared(404, 409, 503),
-             summary="The batch report of the session's data")
+    @app.get(
+        "/sessions/{sid}/report",
+        response_class=HTMLResponse,
+        responses=declared(404, 409, 503),
+        summary="The batch report of the session's data",
+    )
     def report(sid: str):
         with use(sid) as s:
             if s.engine is None or not s.engine.estimate().identifiable:
                 free = s.engine.estimate().free if s.engine is not None else []
-                raise HTTPException(409, "not identifiable yet: free " + ", ".join(free) if free else
-                                    f"no estimate yet (state {s.state})")
-            meas, hist, robot, options = s.engine.measurements, history_json(s.engine), s.robot, dict(s.options)
+                raise HTTPException(
+                    409,
+                    (
+                        "not identifiable yet: free " + ", ".join(free)
+                        if free
+                        else f"no estimate yet (state {s.state})"
+                    ),
+                )
+            meas, hist, robot, options = (
+                s.engine.measurements,
+                history_json(s.engine),
+                s.robot,
+                dict(s.options),
+            )
         try:
             with engine_slots:
                 return HTMLResponse(session_report(robot, options, meas, hist))
@@ -885,7 +1111,9 @@ def create_app(db_path, max_body: int = MAX_BODY, token: str | None = None, rebu
 
     def openapi():
         if app.openapi_schema is None:
-            doc = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
+            doc = get_openapi(
+                title=app.title, version=app.version, description=app.description, routes=app.routes
+            )
             error = {"application/json": {"schema": {"$ref": "#/components/schemas/Error"}}}
             for path in doc["paths"].values():
                 for operation in path.values():
@@ -894,13 +1122,17 @@ def create_app(db_path, max_body: int = MAX_BODY, token: str | None = None, rebu
                         if status[0] in "45":
                             response["content"] = error
                             if status == "503":
-                                response["headers"] = {"Retry-After": {"description": "seconds", "schema": {"type": "integer"}}}
+                                response["headers"] = {
+                                    "Retry-After": {"description": "seconds", "schema": {"type": "integer"}}
+                                }
                             if status == "401" and token:
                                 response["headers"] = {"WWW-Authenticate": {"schema": {"type": "string"}}}
             for name in ("HTTPValidationError", "ValidationError"):
                 doc.get("components", {}).get("schemas", {}).pop(name, None)
             if token:
-                doc.setdefault("components", {})["securitySchemes"] = {"bearer": {"type": "http", "scheme": "bearer"}}
+                doc.setdefault("components", {})["securitySchemes"] = {
+                    "bearer": {"type": "http", "scheme": "bearer"}
+                }
                 doc["security"] = [{"bearer": []}]
             app.openapi_schema = doc
         return app.openapi_schema
@@ -910,7 +1142,8 @@ def create_app(db_path, max_body: int = MAX_BODY, token: str | None = None, rebu
 
 
 def _cell(value) -> float | str:
-    """A row's value as compared: the number it reads as (1.5, "1.50" and " 1.5" are one value), else its text."""
+    """A row's value as compared: the number it reads as (1.5,
+    "1.50" and " 1.5" are one value), else its text."""
     from ..files.io import parse_number
 
     text = "" if value is None else str(value).strip()
@@ -929,11 +1162,19 @@ def new_rows(rows: list[dict], stored: dict[str, str], sid: str) -> list[dict]:
             new.append(row)
             continue
         before = json.loads(before)
-        differ = [c for c in dict.fromkeys([*before, *row]) if c != "config" and _cell(before.get(c)) != _cell(row.get(c))]
+        differ = [
+            c
+            for c in dict.fromkeys([*before, *row])
+            if c != "config" and _cell(before.get(c)) != _cell(row.get(c))
+        ]
         if differ:
             shown = ", ".join(f"{c} (stored {before.get(c)!r}, sent {row.get(c)!r})" for c in differ[:3])
-            raise HTTPException(409, f"conflict: configuration {row['config']!r} is already stored in session {sid} with other "
-                                     f"values: differs in {shown}{' …' if len(differ) > 3 else ''}; nothing of this request was stored")
+            raise HTTPException(
+                409,
+                f"conflict: configuration {row['config']!r} is already stored in session {sid} with other"
+                f" values: differs in {shown}{' …' if len(differ) > 3 else ''}; nothing of this request was"
+                " stored",
+            )
     return new
 
 
@@ -943,15 +1184,23 @@ def session_report(robot, options: dict, meas, history: dict) -> str:
     from ..calibration.solve import calibrate
     from ..report.report import figure_sigma_history, write_report
 
-    result = calibrate(robot, meas, method=options["method"], self_calibration=options["self_calibration"],
-                       robust=options["robust"], estimate=tuple(options["estimate"]))
+    result = calibrate(
+        robot,
+        meas,
+        method=options["method"],
+        self_calibration=options["self_calibration"],
+        robust=options["robust"],
+        estimate=tuple(options["estimate"]),
+    )
     with tempfile.TemporaryDirectory() as d:
         write_results(result, d, meas)
         html, _ = write_report(d, extra_figures=[figure_sigma_history(history)])
         return Path(html).read_text()
 
 
-def application(app: FastAPI, host: str = "127.0.0.1", token: str | None = None, extra_hosts=(), max_body: int = MAX_BODY):
+def application(
+    app: FastAPI, host: str = "127.0.0.1", token: str | None = None, extra_hosts=(), max_body: int = MAX_BODY
+):
     """The ASGI application as served: Guard (Host, token) → BodyLimit → ``app``."""
     return Guard(BodyLimit(app, max_body), allowed_hosts(host, extra_hosts), token)
 
@@ -981,7 +1230,9 @@ def serve(host: str, port: int, db: str, token: str | None = None, extra_hosts=(
     try:
         sock = socket.create_server((host, port), family=socket.AF_INET6 if ":" in host else socket.AF_INET)
     except OSError as exc:
-        raise CannotListen(f"cannot listen on {host} port {port}: {os.strerror(exc.errno) if exc.errno else exc}") from None
+        raise CannotListen(
+            f"cannot listen on {host} port {port}: {os.strerror(exc.errno) if exc.errno else exc}"
+        ) from None
     if banner:
         print(banner(sock.getsockname()[1]), flush=True)
     served = application(app, host, token, extra_hosts)
@@ -994,7 +1245,9 @@ def serve(host: str, port: int, db: str, token: str | None = None, extra_hosts=(
             if scope["type"] == "http":
                 answered.set()
 
-    server = uvicorn.Server(uvicorn.Config(first_answer_starts_rebuild, host=host, port=port, log_level="warning"))
+    server = uvicorn.Server(
+        uvicorn.Config(first_answer_starts_rebuild, host=host, port=port, log_level="warning")
+    )
 
     def when_listening():
         while not server.started and not server.should_exit:

@@ -12,6 +12,7 @@ At start the file is checked before anything is written to it: SQLite's quick_ch
 (the service's tables, or none), and that the file and its folder can be written. A store failing
 one is refused in one line (StoreUnusable): a damaged store is never served as empty, nor written.
 """
+
 from __future__ import annotations
 
 import json
@@ -31,7 +32,8 @@ class StoreError(Exception):
 
 
 def default_path() -> Path:
-    """The per-user data directory's store (platformdirs), e.g. ~/.local/share/factorgraph-cal/service.sqlite."""
+    """The per-user data directory's store (platformdirs), e.g.
+    ~/.local/share/factorgraph-cal/service.sqlite."""
     from platformdirs import user_data_path
 
     return user_data_path("factorgraph-cal", appauthor=False) / "service.sqlite"
@@ -49,11 +51,16 @@ class StoreUnusable(Exception):
         super().__init__(f"{path}: cannot be used as the service's store: {why}")
 
 
-SCHEMA = {"sessions": ("id", "created", "robot", "options"), "configurations": ("session", "seq", "config", "row"),
-          "checkpoints": ("session", "configurations", "state")}
+SCHEMA = {
+    "sessions": ("id", "created", "robot", "options"),
+    "configurations": ("session", "seq", "config", "row"),
+    "checkpoints": ("session", "configurations", "state"),
+}
 """The service's tables and their columns."""
-DAMAGED = ("restore it from a copy made with `factorgraph-cal backup DB OUT` while it was healthy, "
-           "or move it aside (the service then starts with an empty store)")
+DAMAGED = (
+    "restore it from a copy made with `factorgraph-cal backup DB OUT` while it was healthy, "
+    "or move it aside (the service then starts with an empty store)"
+)
 """What to do with a store that failed its check."""
 
 
@@ -77,18 +84,29 @@ def make_folders(folder: Path) -> None:
 def check_schema(db: sqlite3.Connection, path) -> bool:
     """The file holds the service's tables (True) or no table at all (False, a new store); anything
     else (another program's tables, a table of ours with other columns) is StoreUnusable."""
-    tables = {name for (name,) in db.execute("SELECT name FROM sqlite_master WHERE type = 'table' AND name NOT LIKE 'sqlite_%'")}
+    tables = {
+        name
+        for (name,) in db.execute(
+            "SELECT name FROM sqlite_master WHERE type = 'table' AND name NOT LIKE 'sqlite_%'"
+        )
+    }
     if not tables:
         return False
     foreign = sorted(tables - set(SCHEMA))
     if foreign or not {"sessions", "configurations"} <= tables:
         listed = ", ".join(sorted(tables)[:5]) + (" …" if len(tables) > 5 else "")
-        raise StoreUnusable(path, f"it is an SQLite file of another program (its tables: {listed}), not a store of the service")
+        raise StoreUnusable(
+            path,
+            f"it is an SQLite file of another program (its tables: {listed}), not a store of the service",
+        )
     for table in sorted(tables):
         columns = tuple(row[1] for row in db.execute(f"PRAGMA table_info({table})"))
         if columns != SCHEMA[table]:
-            raise StoreUnusable(path, f"its table {table} has the columns {', '.join(columns)}, not the service's "
-                                      f"({', '.join(SCHEMA[table])}): it is not a store of the service")
+            raise StoreUnusable(
+                path,
+                f"its table {table} has the columns {', '.join(columns)}, not the service's "
+                f"({', '.join(SCHEMA[table])}): it is not a store of the service",
+            )
     return True
 
 
@@ -106,8 +124,11 @@ def check_permissions(path: Path) -> None:
     if not os.access(path, os.W_OK):
         raise StoreUnusable(path, "the file is read-only: make it writable (chmod u+w), or serve a copy")
     if not os.access(path.parent, os.W_OK | os.X_OK):
-        raise StoreUnusable(path, f"its folder {path.parent} cannot be written (SQLite writes the -wal and -shm files beside the "
-                                  "store): make it writable, or serve a copy elsewhere")
+        raise StoreUnusable(
+            path,
+            f"its folder {path.parent} cannot be written (SQLite writes the -wal and -shm files beside the "
+            "store): make it writable, or serve a copy elsewhere",
+        )
 
 
 def check_writable(db: sqlite3.Connection, path: Path) -> None:
@@ -149,7 +170,10 @@ def open_checked(path: Path) -> sqlite3.Connection:
     except sqlite3.DatabaseError as exc:  # not an SQLite file, a damaged one, or one that cannot be written
         db.close()
         text = " ".join(str(exc).split())
-        raise StoreUnusable(path, f"the store is damaged (SQLite: {text}): {DAMAGED}" if "malformed" in text else f"SQLite: {text}") from None
+        raise StoreUnusable(
+            path,
+            f"the store is damaged (SQLite: {text}): {DAMAGED}" if "malformed" in text else f"SQLite: {text}",
+        ) from None
     return db
 
 
@@ -189,7 +213,9 @@ class Store:
         if self.damaged:
             raise StoreError(503, self.damaged)
 
-    def add_session(self, sid: str, robot: str, options: dict, limit: int, checkpoint: dict | None = None) -> None:
+    def add_session(
+        self, sid: str, robot: str, options: dict, limit: int, checkpoint: dict | None = None
+    ) -> None:
         """Store a new session (and its first checkpoint, in the same transaction), unless the store
         already holds ``limit`` sessions (StoreError 409)."""
         with self.lock:
@@ -198,10 +224,16 @@ class Store:
             try:
                 (n,) = self.db.execute("SELECT COUNT(*) FROM sessions").fetchone()
                 if n >= limit:
-                    raise StoreError(409, f"limit reached: this database holds {n} sessions (at most {limit})")
-                self.db.execute("INSERT INTO sessions VALUES (?, ?, ?, ?)", (sid, time.time(), robot, json.dumps(options)))
+                    raise StoreError(
+                        409, f"limit reached: this database holds {n} sessions (at most {limit})"
+                    )
+                self.db.execute(
+                    "INSERT INTO sessions VALUES (?, ?, ?, ?)", (sid, time.time(), robot, json.dumps(options))
+                )
                 if checkpoint is not None:
-                    self.db.execute("INSERT INTO checkpoints VALUES (?, ?, ?)", (sid, 0, json.dumps(checkpoint)))
+                    self.db.execute(
+                        "INSERT INTO checkpoints VALUES (?, ?, ?)", (sid, 0, json.dumps(checkpoint))
+                    )
                 self.db.execute("COMMIT")
             except BaseException as exc:
                 self._rollback(exc)
@@ -223,17 +255,31 @@ class Store:
             self._writable()
             self.db.execute("BEGIN IMMEDIATE")
             try:
-                stored = {c for (c,) in self.db.execute(
-                    f"SELECT config FROM configurations WHERE session = ? AND config IN ({','.join('?' * len(ids))})", (sid, *ids))}
+                stored = {
+                    c
+                    for (c,) in self.db.execute(
+                        "SELECT config FROM configurations WHERE session = ? AND config IN"
+                        f" ({','.join('?' * len(ids))})",
+                        (sid, *ids),
+                    )
+                }
                 if stored:
                     first = next(c for c in ids if c in stored)
-                    raise StoreError(409, f"duplicate configuration id {first!r}: already stored in session {sid}")
-                n, top = self.db.execute("SELECT COUNT(*), MAX(seq) FROM configurations WHERE session = ?", (sid,)).fetchone()
+                    raise StoreError(
+                        409, f"duplicate configuration id {first!r}: already stored in session {sid}"
+                    )
+                n, top = self.db.execute(
+                    "SELECT COUNT(*), MAX(seq) FROM configurations WHERE session = ?", (sid,)
+                ).fetchone()
                 if n + len(rows) > limit:
-                    raise StoreError(409, f"limit reached: session {sid} holds {n} configurations (at most {limit})")
+                    raise StoreError(
+                        409, f"limit reached: session {sid} holds {n} configurations (at most {limit})"
+                    )
                 start = 0 if top is None else top + 1
-                self.db.executemany("INSERT INTO configurations VALUES (?, ?, ?, ?)",
-                                    [(sid, start + j, c, json.dumps(r)) for j, (c, r) in enumerate(zip(ids, rows))])
+                self.db.executemany(
+                    "INSERT INTO configurations VALUES (?, ?, ?, ?)",
+                    [(sid, start + j, c, json.dumps(r)) for j, (c, r) in enumerate(zip(ids, rows))],
+                )
                 self.db.execute("COMMIT")
             except BaseException as exc:
                 self._rollback(exc)
@@ -244,13 +290,18 @@ class Store:
         """Replace the session's checkpoint: its engine ``state`` after its first ``configurations``."""
         with self.lock:
             self._writable()
-            self.db.execute("INSERT OR REPLACE INTO checkpoints VALUES (?, ?, ?)", (sid, configurations, json.dumps(state)))
+            self.db.execute(
+                "INSERT OR REPLACE INTO checkpoints VALUES (?, ?, ?)",
+                (sid, configurations, json.dumps(state)),
+            )
 
     def checkpoint(self, sid: str) -> tuple[int, dict] | None:
         """(configurations, engine state) of the session's checkpoint, or None (a session stored by an
         older version). sqlite3.DatabaseError when the file cannot be read."""
         with self.lock:
-            row = self.db.execute("SELECT configurations, state FROM checkpoints WHERE session = ?", (sid,)).fetchone()
+            row = self.db.execute(
+                "SELECT configurations, state FROM checkpoints WHERE session = ?", (sid,)
+            ).fetchone()
         return None if row is None else (row[0], json.loads(row[1]))
 
     def sessions(self) -> list[tuple[str, str, str, int]]:
@@ -262,9 +313,12 @@ class Store:
                 FROM sessions s ORDER BY s.created""").fetchall()
 
     def rows(self, sid: str) -> list[tuple[str, str]]:
-        """(config id, row JSON) of a session in arrival order. sqlite3.DatabaseError when the file cannot be read."""
+        """(config id, row JSON) of a session in arrival order.
+        sqlite3.DatabaseError when the file cannot be read."""
         with self.lock:
-            return self.db.execute("SELECT config, row FROM configurations WHERE session = ? ORDER BY seq", (sid,)).fetchall()
+            return self.db.execute(
+                "SELECT config, row FROM configurations WHERE session = ? ORDER BY seq", (sid,)
+            ).fetchall()
 
 
 def backup(source, out) -> tuple[int, int]:

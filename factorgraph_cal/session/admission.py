@@ -10,6 +10,7 @@
   tested against, not they, is wrong; the session's life cycle then rebuilds (session_lifecycle).
 With ``--robust none`` batch keeps every configuration (plain least squares), and so does a session.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -83,9 +84,14 @@ class Admission:
                     out.append(k)
                     break
         n = len(problem.measurements)
-        if len(self.outliers) + len(out) > MAX_OUTLIER_FRACTION * n:  # batch's breakdown rule: none is taken out
-            said = (f"the audit flagged {len(out)} of the {len(self.graph.factors)} configurations in the graph: with the "
-                    f"{len(self.outliers)} held out, more than a third of the {n} cannot all be outliers, so none was taken out")
+        if (
+            len(self.outliers) + len(out) > MAX_OUTLIER_FRACTION * n
+        ):  # batch's breakdown rule: none is taken out
+            said = (
+                f"the audit flagged {len(out)} of the {len(self.graph.factors)} configurations in the graph:"
+                f" with the {len(self.outliers)} held out, more than a third of the {n} cannot all be"
+                " outliers, so none was taken out"
+            )
             if said not in self.graph.warnings:
                 self.graph.warnings.append(said)
             out = []
@@ -99,4 +105,3 @@ class Admission:
         """More than MAX_OUTLIER_FRACTION of the ``n`` identification configurations are held out (batch's
         breakdown rule): the estimate they failed against, not they, is wrong."""
         return len(self.outliers) > MAX_OUTLIER_FRACTION * n
-

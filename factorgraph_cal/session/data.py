@@ -1,6 +1,7 @@
 """The configurations an incremental session has received: every one, in arrival order, and its
 identification configurations stacked (the rows its graph is built from, indexed 0, 1, … as they
 arrived). Validation configurations are kept, never used for identification."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -46,7 +47,8 @@ class SessionData:
         self.ident: Measurements | None = None
         """The identification configurations stacked in arrival order (None before the first)."""
         self.distributed: set[str] = set()
-        """The ids whose tensions the tension distribution gave (no tau columns): their σ carry its model error."""
+        """The ids whose tensions the tension distribution gave (no
+        tau columns): their σ carry its model error."""
 
     @property
     def measurements(self) -> Measurements | None:
@@ -63,7 +65,9 @@ class SessionData:
         configuration of the session has tensions and the elastic model holds for all of them."""
         dup = [c for c in meas.ids if c in self.ids]
         if dup or len(set(meas.ids)) != len(meas.ids):
-            raise ProblemError(f"duplicate configuration id {(dup or [c for c in meas.ids if meas.ids.count(c) > 1])[0]!r}")
+            raise ProblemError(
+                f"duplicate configuration id {(dup or [c for c in meas.ids if meas.ids.count(c) > 1])[0]!r}"
+            )
         if not self.robot.elastic or meas.tensions is not None:
             return meas
         from ..calibration.solve import cable_tensions

@@ -1,6 +1,7 @@
 """What an incremental session reports: its SessionEstimate, and the parameters' covariance read from its
 iSAM2 graph (session_graph) as batch reports it: user signs, the gauge held exactly, the stated σ of
 the parameters held at nominal included (consider.py's consider covariance)."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
@@ -45,7 +46,9 @@ def data_covariance(graph: SessionGraph) -> np.ndarray:
     """P_x: the joint covariance of the parameters from the data in the graph alone (user signs,
     gauge components zero), before the held parameters' term."""
     template = graph.template
-    return template.layout.user_covariance(condition_on_gauge(template, graph.joint_covariance()))  # the gauge held exactly, as batch
+    return template.layout.user_covariance(
+        condition_on_gauge(template, graph.joint_covariance())
+    )  # the gauge held exactly, as batch
 
 
 def linearisation_point(graph: SessionGraph, ident: Measurements):
@@ -86,14 +89,16 @@ def undetermined(graph: SessionGraph, ident: Measurements) -> Identifiability | 
 
     First a screen: the rank rule of batch's (identifiability.determined) on the eigenvalues of the joint
     covariance, whose inverses are the information's (cheap beside the whole analysis and its pivoted
-    QR of the base parameters); only when it finds a direction unobserved, the check on the information itself (analyse on the
-    graph linearised at the session's estimate, O(N)), which also names the parameters: the
+    QR of the base parameters); only when it finds a direction unobserved, the check on the information itself
+    (analyse on the graph linearised at the session's estimate, O(N)), which also names the parameters: the
     covariance's weakest directions lose their information to rounding once their condition number
     nears 1/ε^½, so the screen could call a direction that only a prior determines (χ² from µm
     encoders) unobserved."""
     layout = graph.template.layout
     free = np.flatnonzero(~layout.held_mask)
-    variances = np.linalg.eigvalsh(graph.joint_covariance()[np.ix_(free, free)])  # stored units, as analyse_information's
+    variances = np.linalg.eigvalsh(
+        graph.joint_covariance()[np.ix_(free, free)]
+    )  # stored units, as analyse_information's
     if variances.min() > 0 and determined(1.0 / variances, None).all():
         return None
     problem, robot, P, R = linearisation_point(graph, ident)

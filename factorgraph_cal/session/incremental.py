@@ -19,6 +19,7 @@ IncrementalCalibration is the session's façade over one collaborator per job: w
 (session_admission), its life cycle (session_lifecycle) and its read-outs (session_estimate, and
 session_json for the JSON the service and `stream` give).
 """
+
 from __future__ import annotations
 
 import gtsam
@@ -38,19 +39,28 @@ from .lifecycle import COLLECTING, DEGRADED, STATES, TRACKING, Lifecycle  # noqa
 class IncrementalCalibration:
     """An iSAM2 calibration session."""
 
-    def __init__(self, robot: Robot, method: str = "odr", self_calibration: bool = False, robust: str = "welsch",
-                 estimate=("anchors", "offsets"), target_sigma: float | None = None):
+    def __init__(
+        self,
+        robot: Robot,
+        method: str = "odr",
+        self_calibration: bool = False,
+        robust: str = "welsch",
+        estimate=("anchors", "offsets"),
+        target_sigma: float | None = None,
+    ):
         check_options(robot, method, self_calibration, robust, estimate)
         if target_sigma is not None and not target_sigma > 0:
             raise ProblemError(f"target_sigma must be a positive σ in m, not {target_sigma!r}")
         self.robot, self.method, self.self_calibration, self.robust = robot, method, self_calibration, robust
         self.target_sigma = target_sigma
-        """The σ (m) every estimated parameter should reach: the estimate says ``done`` then. None: no target."""
+        """The σ (m) every estimated parameter should reach: the
+        estimate says ``done`` then. None: no target."""
         self.estimated = tuple(estimate)
         """The estimated groups (pipeline.ESTIMATES), as --estimate gives them."""
         template, self.gauge_note = calibration_problem(robot, None, method, self_calibration, estimate)
         self.warnings: list[str] = []
-        """Numerical failures met and how the session recovered, oldest first (shared by the collaborators)."""
+        """Numerical failures met and how the session recovered,
+        oldest first (shared by the collaborators)."""
         self.data = SessionData(robot, self_calibration, self.warnings)
         """The configurations received."""
         self.graph = SessionGraph(template, self.warnings)
@@ -89,7 +99,8 @@ class IncrementalCalibration:
 
     @property
     def factorization(self) -> str:
-        """iSAM2's factorisation: GTSAM's Cholesky, or QR once Cholesky has failed on this session (SessionGraph.use_qr)."""
+        """iSAM2's factorisation: GTSAM's Cholesky, or QR once Cholesky
+        has failed on this session (SessionGraph.use_qr)."""
         return self.graph.factorization
 
     @property
@@ -140,11 +151,21 @@ class IncrementalCalibration:
         parameters = None
         if graph.isam is not None:
             values, layout = graph.estimate(), graph.template.layout
-            parameters = [np.atleast_1d(g.stored(values, i)).tolist() for g in layout.groups for i in layout.cables(g)]
-        return {"configurations": len(self), "last": self.data.parts[-1].ids[0] if self.data.parts else None, "state": life.state,
-                "outliers": [ident.ids[k] for k in self.admission.outliers] if ident is not None else [],
-                "parameters": parameters, "free": list(life.free), "retry_at": life.retry_at, "rebuild_at": life.rebuild_at,
-                "factorization": graph.factorization, "warnings": list(self.warnings)}
+            parameters = [
+                np.atleast_1d(g.stored(values, i)).tolist() for g in layout.groups for i in layout.cables(g)
+            ]
+        return {
+            "configurations": len(self),
+            "last": self.data.parts[-1].ids[0] if self.data.parts else None,
+            "state": life.state,
+            "outliers": [ident.ids[k] for k in self.admission.outliers] if ident is not None else [],
+            "parameters": parameters,
+            "free": list(life.free),
+            "retry_at": life.retry_at,
+            "rebuild_at": life.rebuild_at,
+            "factorization": graph.factorization,
+            "warnings": list(self.warnings),
+        }
 
     def restore(self, meas: Measurements | list[Measurements], checkpoint: dict) -> None:
         """Rebuild a new session from the configurations it had taken (``meas``, or its parts as
@@ -161,11 +182,18 @@ class IncrementalCalibration:
         self._take(meas)
         last = self.data.parts[-1].ids[0] if self.data.parts else None
         if checkpoint["configurations"] != len(self) or checkpoint["last"] != last:
-            raise ProblemError(f"the checkpoint is of {checkpoint['configurations']} configurations up to {checkpoint['last']!r}, "
-                               f"not of these {len(self)} up to {last!r}")
+            raise ProblemError(
+                f"the checkpoint is of {checkpoint['configurations']} configurations up to"
+                f" {checkpoint['last']!r}, not of these {len(self)} up to {last!r}"
+            )
         life, graph, ident = self.lifecycle, self.graph, self.ident
         position = {c: k for k, c in enumerate(ident.ids)} if ident is not None else {}
-        life.state, life.free, life.retry_at, life.rebuild_at = checkpoint["state"], list(checkpoint["free"]), checkpoint["retry_at"], checkpoint["rebuild_at"]
+        life.state, life.free, life.retry_at, life.rebuild_at = (
+            checkpoint["state"],
+            list(checkpoint["free"]),
+            checkpoint["retry_at"],
+            checkpoint["rebuild_at"],
+        )
         graph.factorization = checkpoint["factorization"]
         self.warnings[:] = checkpoint["warnings"]
         self.admission.outliers = [position[c] for c in checkpoint["outliers"]]
@@ -181,7 +209,9 @@ class IncrementalCalibration:
         held = set(self.admission.outliers)
         kept = [k for k in range(len(ident)) if k not in held]
         poses = None
-        if not problem.poses_fixed:  # each pose starts as admission starts it: its tracker pose, else FK with these parameters
+        if (
+            not problem.poses_fixed
+        ):  # each pose starts as admission starts it: its tracker pose, else FK with these parameters
             P, R = ident.tracker_positions[kept].copy(), ident.tracker_rotations[kept].copy()
             fk = np.array([self.self_calibration or not ident.has_tracker[k] for k in kept], bool)
             if fk.any():
@@ -208,7 +238,8 @@ class IncrementalCalibration:
 
     def audit(self) -> list[str]:
         """Take out of the graph the configurations whose whitened cable residual at the current estimate
-        exceeds the outlier threshold (the batch flag), then re-test every outlier; returns those taken out."""
+        exceeds the outlier threshold (the batch flag), then re-test every outlier; returns those taken out.
+        """
         return [self.ident.ids[k] for k in self.admission.audit(self.graph.problem(self.ident))]
 
     def refine(self) -> int:
@@ -246,7 +277,9 @@ class IncrementalCalibration:
 
     def covariance(self) -> np.ndarray:
         """Joint covariance of the parameters (user signs, gauge components zero), the stated σ of
-        the parameters held at nominal included: the consider covariance of batch (session_estimate.covariance)."""
+        the parameters held at nominal included: the consider
+        covariance of batch (session_estimate.covariance).
+        """
         return session_estimate.covariance(self.graph, self.ident, self.data.distributed)
 
     def estimate(self) -> SessionEstimate:
@@ -254,29 +287,62 @@ class IncrementalCalibration:
         for _ in range(2):  # a failure here re-bootstraps once; the fresh solve is then read
             if self.isam is None:
                 break
-            now = self.lifecycle.guarded(lambda: (self.current_robot(), session_estimate.sigmas(self.graph, self.ident, self.data.distributed)), "marginals")
+            now = self.lifecycle.guarded(
+                lambda: (
+                    self.current_robot(),
+                    session_estimate.sigmas(self.graph, self.ident, self.data.distributed),
+                ),
+                "marginals",
+            )
             if now is None:
                 continue  # the marginals failed: the engine recovered, read it again
-            checked = self.lifecycle.guarded(lambda: (session_estimate.undetermined(self.graph, self.ident),), "identifiability")
+            checked = self.lifecycle.guarded(
+                lambda: (session_estimate.undetermined(self.graph, self.ident),), "identifiability"
+            )
             if checked is None:
                 continue
             lost = checked[0]
-            if lost is not None:  # the data no longer determine every parameter: no estimate, as batch refuses one
-                return SessionEstimate(len(self), False, lost.undetermined, None, self.names, None, [self.ident.ids[k] for k in sorted(self.admission.outliers)],
-                                self.state, list(self.warnings) + ["the session's data no longer determine every parameter at its estimate: "
-                                                                   + lost.explain()])
+            if (
+                lost is not None
+            ):  # the data no longer determine every parameter: no estimate, as batch refuses one
+                return SessionEstimate(
+                    len(self),
+                    False,
+                    lost.undetermined,
+                    None,
+                    self.names,
+                    None,
+                    [self.ident.ids[k] for k in sorted(self.admission.outliers)],
+                    self.state,
+                    list(self.warnings)
+                    + [
+                        "the session's data no longer determine every parameter at its estimate: "
+                        + lost.explain()
+                    ],
+                )
             from ..calibration.results import (
                 prior_warnings,  # σ above the robot file's prior: said as batch says it
             )
 
-            return SessionEstimate(len(self), True, [], now[0], self.names, now[1], [self.ident.ids[k] for k in sorted(self.admission.outliers)],
-                            self.state, list(self.warnings) + prior_warnings(self.names, now[1], self.robot))
-        return SessionEstimate(len(self), False, self.lifecycle.free, None, self.names, None, [], self.state, list(self.warnings))
+            return SessionEstimate(
+                len(self),
+                True,
+                [],
+                now[0],
+                self.names,
+                now[1],
+                [self.ident.ids[k] for k in sorted(self.admission.outliers)],
+                self.state,
+                list(self.warnings) + prior_warnings(self.names, now[1], self.robot),
+            )
+        return SessionEstimate(
+            len(self), False, self.lifecycle.free, None, self.names, None, [], self.state, list(self.warnings)
+        )
 
     def estimate_and_covariance(self) -> tuple[SessionEstimate, np.ndarray | None]:
-        """(SessionEstimate, joint covariance or None): the current state and, once identifiable, covariance().
-        A covariance that fails numerically makes the engine recover; the state after the recovery is
-        returned, with the covariance of the recovered engine (None if that fails too)."""
+        """(SessionEstimate, joint covariance or None): the current state and, once identifiable,
+        covariance(). A covariance that fails numerically makes the engine recover; the state after the
+        recovery is returned, with the covariance of the recovered engine (None if that fails too)."""
         est = self.estimate()
         C = self.lifecycle.guarded(self.covariance, "covariance") if est.identifiable else None
         if est.identifiable and C is None:

@@ -6,6 +6,7 @@ and its pose. SessionGraph keeps which iSAM2 factor indices belong to which conf
 one can be taken out again (an audit) and the whole graph re-solved exactly (polish). iSAM2 factorises
 with GTSAM's Cholesky until that calls a system indeterminate; the session then switches to QR.
 """
+
 from __future__ import annotations
 
 from dataclasses import replace
@@ -51,7 +52,8 @@ class SessionGraph:
         self.warnings = warnings
         """The session's warnings (shared): the switch to QR is said there."""
         self.factorization = "CHOLESKY"
-        """iSAM2's factorisation: GTSAM's Cholesky, or QR once Cholesky has failed on this session (use_qr)."""
+        """iSAM2's factorisation: GTSAM's Cholesky, or QR once
+        Cholesky has failed on this session (use_qr)."""
         self.isam: gtsam.ISAM2 | None = None
         self.factors: dict[int, list[int]] = {}
         """Identification index → the iSAM2 indices of its factors: the configurations in the graph."""
@@ -81,8 +83,11 @@ class SessionGraph:
         if self.factorization == "QR" or indeterminate_key(exc) is None:  # not GTSAM's indeterminate system
             return False
         self.factorization = "QR"
-        self.warnings.append("iSAM2's Cholesky factorisation called the system indeterminate (" + one_line(exc) +
-                             "): the session factorises with QR from now on")
+        self.warnings.append(
+            "iSAM2's Cholesky factorisation called the system indeterminate ("
+            + one_line(exc)
+            + "): the session factorises with QR from now on"
+        )
         return True
 
     def start(self, problem: Problem, values: gtsam.Values, kept: list[tuple[int, tuple | None]]):
@@ -94,7 +99,9 @@ class SessionGraph:
         priors, gauges = parameter_factors(problem)
         for f in priors + gauges:
             graph.add(f)
-        pending = [(k, self._append(problem, graph, theta, k, pose)) for k, pose in kept]  # (configuration, its factor count)
+        pending = [
+            (k, self._append(problem, graph, theta, k, pose)) for k, pose in kept
+        ]  # (configuration, its factor count)
         try:
             result = self.isam.update(graph, theta)
         except RuntimeError as exc:
@@ -117,10 +124,15 @@ class SessionGraph:
 
     def remove(self, configurations: list[int]):
         """One iSAM2 update taking the factors of ``configurations`` out of the graph."""
-        self.isam.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), [j for k in configurations for j in self.factors.pop(k)])
+        self.isam.update(
+            gtsam.NonlinearFactorGraph(),
+            gtsam.Values(),
+            [j for k in configurations for j in self.factors.pop(k)],
+        )
 
     def _append(self, problem: Problem, graph, theta, k: int, pose) -> int:
-        """Add configuration k's factors (and its pose) to ``graph`` and ``theta``; returns the factor count."""
+        """Add configuration k's factors (and its pose) to ``graph``
+        and ``theta``; returns the factor count."""
         factors = configuration_factors(problem, k, k)
         for factor, _ in factors:
             graph.add(factor)
@@ -143,7 +155,9 @@ class SessionGraph:
         if self.isam is None:
             return 0
         graph, estimate = self.isam.getFactorsUnsafe(), self.isam.calculateEstimate()
-        order = [("p", j) for j in self.parameter_factors] + [(k, j) for k, ids in sorted(self.factors.items()) for j in ids]
+        order = [("p", j) for j in self.parameter_factors] + [
+            (k, j) for k, ids in sorted(self.factors.items()) for j in ids
+        ]
         factors = gtsam.NonlinearFactorGraph()
         for _, j in order:
             factors.add(graph.at(j))
@@ -155,7 +169,7 @@ class SessionGraph:
         new = list(self.isam.update(factors, polished).getNewFactorsIndices())
         self.parameter_factors = new[: len(self.parameter_factors)]
         self.factors = {}
-        for (k, _), j in zip(order[len(self.parameter_factors):], new[len(self.parameter_factors):]):
+        for (k, _), j in zip(order[len(self.parameter_factors) :], new[len(self.parameter_factors) :]):
             self.factors.setdefault(k, []).append(j)
         return rounds
 
@@ -163,6 +177,7 @@ class SessionGraph:
         """Extra iSAM2 updates until the parameters settle (the last relinearisations); returns the count."""
         if self.isam is None:
             return 0
+
         def parameters():
             robot = self.robot()
             return np.concatenate([robot.anchors.ravel(), robot.offsets])

@@ -1,5 +1,6 @@
 """The JSON of an incremental session (incremental.IncrementalCalibration): its estimate and its σ
 history, as the service answers them (GET /sessions/{sid}, …/history) and `stream` prints them."""
+
 from __future__ import annotations
 
 from typing import TYPE_CHECKING
@@ -16,17 +17,25 @@ def estimate_json(session: IncrementalCalibration, covariance: bool = False) -> 
     from ..calibration.results import cables_table
 
     est, C = session.estimate_and_covariance() if covariance else (session.estimate(), None)
-    doc = {"configurations": est.configurations, "identifiable": est.identifiable, "free": est.free,
-           "cables": cables_table(est.robot, est.names, est.sigmas) if est.identifiable else None,
-           "outliers": est.outliers, "state": est.state, "warnings": est.warnings,
-           "target_sigma": session.target_sigma, "done": target_reached(est, session.target_sigma)}
+    doc = {
+        "configurations": est.configurations,
+        "identifiable": est.identifiable,
+        "free": est.free,
+        "cables": cables_table(est.robot, est.names, est.sigmas) if est.identifiable else None,
+        "outliers": est.outliers,
+        "state": est.state,
+        "warnings": est.warnings,
+        "target_sigma": session.target_sigma,
+        "done": target_reached(est, session.target_sigma),
+    }
     if covariance:
         doc["covariance"] = {"names": est.names, "matrix": C.tolist()} if C is not None else None
     return doc
 
 
 def target_reached(est: SessionEstimate, target_sigma: float | None) -> bool:
-    """Every estimated parameter's σ is at or below ``target_sigma`` (False without a target or an estimate)."""
+    """Every estimated parameter's σ is at or below ``target_sigma``
+    (False without a target or an estimate)."""
     if target_sigma is None or not est.identifiable:
         return False
     free = est.sigmas[est.sigmas > 0]
@@ -35,5 +44,10 @@ def target_reached(est: SessionEstimate, target_sigma: float | None) -> bool:
 
 def history_json(session: IncrementalCalibration) -> dict:
     """σ of every parameter after each identification configuration that joined the graph, from the
-    data alone (without the held parameters' term that estimate() includes: session_lifecycle.Lifecycle.record)."""
-    return {"names": session.names, "history": [{"configurations": n, "sigma": s.tolist()} for n, s in session.history]}
+    data alone (without the held parameters' term that estimate() includes:
+    session_lifecycle.Lifecycle.record).
+    """
+    return {
+        "names": session.names,
+        "history": [{"configurations": n, "sigma": s.tolist()} for n, s in session.history],
+    }

@@ -12,6 +12,7 @@
   far, at once (a failure while tracking; degraded when that fails too) or once the buffer has grown
   by RETRY_GROWTH (a failed bootstrap).
 """
+
 from __future__ import annotations
 
 from dataclasses import replace
@@ -38,7 +39,9 @@ STATES = (COLLECTING, TRACKING, DEGRADED)
 left no estimate, the engine retries from the accepted data when more arrive."""
 NUMERICAL_FAILURES = (RuntimeError, ArithmeticError, ValueError, np.linalg.LinAlgError, NotIdentifiable)
 """What GTSAM and the batch solver raise on data they cannot take (ProblemError is a ValueError)."""
-RETRY_GROWTH = 0.1  # after a failed bootstrap, try again once the buffer grew by this fraction (at least one row)
+RETRY_GROWTH = (
+    0.1  # after a failed bootstrap, try again once the buffer grew by this fraction (at least one row)
+)
 MAX_WARNINGS = 20  # the most recent are kept
 
 
@@ -47,7 +50,8 @@ RETRIED = "retried when more arrive)"
 
 
 def grown(n: int) -> int:
-    """The buffer size at which to try again after n identification rows: n grown by RETRY_GROWTH (at least one row)."""
+    """The buffer size at which to try again after n identification
+    rows: n grown by RETRY_GROWTH (at least one row)."""
     return n + max(1, int(RETRY_GROWTH * n))
 
 
@@ -63,7 +67,8 @@ class Lifecycle:
         self.free: list[str] = list(self.names)
         """Parameters the buffer does not determine yet (empty once it does)."""
         self.history: list[tuple[int, np.ndarray]] = []
-        """(configurations in the graph, σ of every parameter from the data alone) after each update (record)."""
+        """(configurations in the graph, σ of every parameter from
+        the data alone) after each update (record)."""
         self.retry_at = 0  # identification rows needed before the next bootstrap attempt
         self.rebuild_at = 0  # identification rows needed before the next rebuild for too many outliers
 
@@ -109,7 +114,9 @@ class Lifecycle:
     def failed_start(self, exc):
         """The names a failed bootstrap points at (GTSAM names the variable), else every parameter."""
         key = indeterminate_key(exc)
-        self.free = (self.graph.template.layout.names_of_key(key) if key is not None else []) or list(self.names)
+        self.free = (self.graph.template.layout.names_of_key(key) if key is not None else []) or list(
+            self.names
+        )
 
     # ------------------------------------------------------------ steps
     def identification_added(self):
@@ -128,8 +135,11 @@ class Lifecycle:
         # cannot do better is not redone on every row
         if n >= self.rebuild_at and self.admission.broke_down(n):
             self.rebuild_at = grown(n)
-            self.recover(f"{len(self.admission.outliers)} of the {n} identification configurations failed the innovation test: more than "
-                         "a third cannot all be outliers, so the estimate they were tested against was wrong")
+            self.recover(
+                f"{len(self.admission.outliers)} of the {n} identification configurations failed the"
+                " innovation test: more than a third cannot all be outliers, so the estimate they were"
+                " tested against was wrong"
+            )
             return
         self.record()
 
@@ -137,7 +147,9 @@ class Lifecycle:
         """The σ history, one entry per update, from the data alone: the held parameters' term costs
         O(N) per evaluation (about as much as the update itself), so it is computed
         when σ are asked for (estimate, covariance, session_json), not after every update."""
-        self.history.append((len(self.data.ident) - len(self.admission.outliers), self.graph.marginal_sigmas()))
+        self.history.append(
+            (len(self.data.ident) - len(self.admission.outliers), self.graph.marginal_sigmas())
+        )
 
     def try_start(self):
         """Start iSAM2 once the buffer is identifiable with enough redundancy to screen outliers:
@@ -154,38 +166,62 @@ class Lifecycle:
         ident = self.data.ident
         problem = self.graph.problem(ident)
         warnings: list = []
-        _, P0, R0, _, _ = start_poses(problem, warnings)  # as batch starts (poses on seen targets too); no tracker frame here
+        _, P0, R0, _, _ = start_poses(
+            problem, warnings
+        )  # as batch starts (poses on seen targets too); no tracker frame here
         values0 = initial_values(problem, (P0, R0))
         graph0 = build_graph(problem, values0)
         if not self._identifiable(problem, graph0):
             return
-        redundancy = degrees_of_freedom(replace(problem, method="odr" if problem.method == "chi2" else problem.method))
-        if redundancy < len(self.names):  # every parameter determined, too few equations to screen outliers yet
+        redundancy = degrees_of_freedom(
+            replace(problem, method="odr" if problem.method == "chi2" else problem.method)
+        )
+        if redundancy < len(
+            self.names
+        ):  # every parameter determined, too few equations to screen outliers yet
             self.free = []
             return
         stages: list = []
-        screened, flagged = (consensus_screen(problem, values0, self.robust, "complete", 200, stages, graph0) if self.robust != "none"
-                             else (values0, []))
-        if broke_down(flagged, len(ident)):  # batch's breakdown rule: no start for iSAM2 either; retried when more arrive
-            raise ProblemError(f"the robust screening flagged {len(flagged)} of the {len(ident)} identification configurations, "
-                               "also from the consensus of subsets: more than a third cannot all be outliers")
-        solved, values, outliers, final = solve_without(problem, screened, flagged, "complete", 200, stages, graph0)
+        screened, flagged = (
+            consensus_screen(problem, values0, self.robust, "complete", 200, stages, graph0)
+            if self.robust != "none"
+            else (values0, [])
+        )
+        if broke_down(
+            flagged, len(ident)
+        ):  # batch's breakdown rule: no start for iSAM2 either; retried when more arrive
+            raise ProblemError(
+                f"the robust screening flagged {len(flagged)} of the {len(ident)} identification"
+                " configurations, also from the consensus of subsets: more than a third cannot all be"
+                " outliers"
+            )
+        solved, values, outliers, final = solve_without(
+            problem, screened, flagged, "complete", 200, stages, graph0
+        )
         if not self._identifiable(solved, final):
             return
         out_ids = {o.config for o in outliers}
         self.free = []
         poses = None if problem.poses_fixed else poses_from_values(values, len(solved.measurements))
         row = {c: j for j, c in enumerate(solved.measurements.ids)}  # configuration id → its row in the solve
-        kept = [(k, None if poses is None else (poses[0][row[c]], poses[1][row[c]])) for k, c in enumerate(ident.ids) if c not in out_ids]
+        kept = [
+            (k, None if poses is None else (poses[0][row[c]], poses[1][row[c]]))
+            for k, c in enumerate(ident.ids)
+            if c not in out_ids
+        ]
         self.admission.outliers.extend(k for k, c in enumerate(ident.ids) if c in out_ids)
         self.graph.start(problem, values, kept)  # the solve's poses as the kept configurations' starts
         self.record()
         self.state, self.retry_at = TRACKING, 0
-        self.warnings[:] = [w for w in self.warnings if not w.endswith(RETRIED)]  # started: the failed attempts are past
+        self.warnings[:] = [
+            w for w in self.warnings if not w.endswith(RETRIED)
+        ]  # started: the failed attempts are past
 
     def _identifiable(self, problem, graph) -> bool:
         """The buffer determines every parameter; else ``free`` names those it does not."""
-        if unseen_targets(problem):  # an estimated target no configuration has seen yet: nothing determines it
+        if unseen_targets(
+            problem
+        ):  # an estimated target no configuration has seen yet: nothing determines it
             never = np.flatnonzero(~problem.measurements.seen_targets.any(axis=0))
             self.free = [n for j in never for n in TARGETS.names_of(int(j))]
             return False

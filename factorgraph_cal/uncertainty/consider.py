@@ -52,6 +52,7 @@ The reported covariance adds its second moment (with its mean: the mean squared 
 truth, which coverage and NEES test), so that P is the estimate's error in the anchors' coordinates to
 second order in the frame's rotation; per parameter it moves σ by a few 10⁻⁶ relative.
 """
+
 from __future__ import annotations
 
 from collections.abc import Callable
@@ -98,7 +99,8 @@ StatedSigmas = Callable[[Robot], "np.ndarray | None"]
 
 
 def anchor_jacobian(problem: Problem, robot: Robot, P, R) -> np.ndarray:
-    """∂f_{k,i}/∂a_i = −u_iᵀ (with pulleys −t_iᵀ: ∂L/∂F; the catenary −(t_i + ∂c_i/∂D_i)ᵀ), shape (K, m, 3)."""
+    """∂f_{k,i}/∂a_i = −u_iᵀ (with pulleys −t_iᵀ: ∂L/∂F; the
+    catenary −(t_i + ∂c_i/∂D_i)ᵀ), shape (K, m, 3)."""
     return -model_directions(robot, P, R, problem.sag_tensions)
 
 
@@ -114,15 +116,18 @@ def offset_jacobian(problem: Problem, robot: Robot, P, R) -> np.ndarray:
 
 
 def attachment_jacobian(problem: Problem, robot: Robot, P, R) -> np.ndarray:
-    """∂f_{k,i}/∂b_i = u_iᵀ R (with pulleys t_iᵀ R: ∂L/∂B, B = P + R b; the catenary (t_i + ∂c_i/∂D_i)ᵀ R), shape (K, m, 3)."""
+    """∂f_{k,i}/∂b_i = u_iᵀ R (with pulleys t_iᵀ R: ∂L/∂B, B = P + R b;
+    the catenary (t_i + ∂c_i/∂D_i)ᵀ R), shape (K, m, 3)."""
     return model_directions(robot, P, R, problem.sag_tensions) @ np.reshape(R, (-1, 3, 3))
 
 
 def stated_sigmas(group: ParameterGroup) -> StatedSigmas:
     """The σ provider of a group whose robot-file key (group.prior) holds one σ for every component."""
+
     def sigmas(robot: Robot):
         value = getattr(robot.uncertainty, group.prior, None)
         return None if value is None else np.full((robot.m, group.dim), float(value))
+
     return sigmas
 
 
@@ -139,7 +144,8 @@ class CableParameter:
 
 
 CABLE_PARAMETERS: dict[str, CableParameter] = {}
-"""Every kind of cable parameter, by group name, in registration order (the order held groups are considered in)."""
+"""Every kind of cable parameter, by group name, in registration
+order (the order held groups are considered in)."""
 
 
 def register(parameter: CableParameter) -> None:
@@ -149,10 +155,13 @@ def register(parameter: CableParameter) -> None:
 
 
 def radius_jacobian(problem: Problem, robot: Robot, P, R) -> np.ndarray:
-    """∂f_{k,i}/∂r_i = ∂L_i/∂r_i = β_i − sin β_i over the pulley (pulleys.py), shape (K, m, 1); 0 without pulleys."""
+    """∂f_{k,i}/∂r_i = ∂L_i/∂r_i = β_i − sin β_i over the pulley
+    (pulleys.py), shape (K, m, 1); 0 without pulleys."""
     if not robot.has_pulleys:
         return np.zeros((len(np.atleast_2d(P)), robot.m, 1))
-    return robot.pulley_geometry(np.atleast_2d(P), np.reshape(R, (-1, 3, 3))).radius_derivative.reshape(-1, robot.m, 1)
+    return robot.pulley_geometry(np.atleast_2d(P), np.reshape(R, (-1, 3, 3))).radius_derivative.reshape(
+        -1, robot.m, 1
+    )
 
 
 def radius_sigmas(robot: Robot):
@@ -184,11 +193,13 @@ def stiffness_sigmas(robot: Robot):
     return None if sigma is None else sigma.reshape(-1, 1)
 
 
-for _p in (CableParameter(ANCHORS, anchor_jacobian, stated_sigmas(ANCHORS)),
-           CableParameter(OFFSETS, offset_jacobian, stated_sigmas(OFFSETS)),
-           CableParameter(ATTACHMENTS, attachment_jacobian, stated_sigmas(ATTACHMENTS)),
-           CableParameter(RADII, radius_jacobian, radius_sigmas),
-           CableParameter(STIFFNESS, stiffness_jacobian, stiffness_sigmas)):
+for _p in (
+    CableParameter(ANCHORS, anchor_jacobian, stated_sigmas(ANCHORS)),
+    CableParameter(OFFSETS, offset_jacobian, stated_sigmas(OFFSETS)),
+    CableParameter(ATTACHMENTS, attachment_jacobian, stated_sigmas(ATTACHMENTS)),
+    CableParameter(RADII, radius_jacobian, radius_sigmas),
+    CableParameter(STIFFNESS, stiffness_jacobian, stiffness_sigmas),
+):
     register(_p)
 
 
@@ -215,12 +226,15 @@ def held_groups(problem: Problem) -> list[HeldGroup]:
             continue
         s = p.sigmas(problem.robot)
         if s is not None and np.any(np.asarray(s) > 0):  # one σ per variable: a point shared by cables once
-            out.append(HeldGroup(p, np.asarray(s, float)[problem.robot.distinct(p.group.robot_field)].reshape(-1)))
+            out.append(
+                HeldGroup(p, np.asarray(s, float)[problem.robot.distinct(p.group.robot_field)].reshape(-1))
+            )
     return out
 
 
 def solution_poses(problem: Problem, values):
-    """(P, R) of the identification configurations at a solution: the tracker poses WLS holds, else the estimated ones."""
+    """(P, R) of the identification configurations at a solution: the
+    tracker poses WLS holds, else the estimated ones."""
     if problem.poses_fixed:
         return problem.measurements.tracker_positions, problem.measurements.tracker_rotations
     return poses_from_values(values, len(problem.measurements))
@@ -232,19 +246,26 @@ def cross_information(problem: Problem, robot: Robot, P, R, held: list[HeldGroup
     the estimate ``robot`` at the poses (P, R) of problem.measurements, user signs."""
     missing = [g.name for g in problem.layout.groups if g.per_cable and g.name not in CABLE_PARAMETERS]
     if missing:  # a new estimated cable group needs its Jacobian here too (module docstring)
-        raise NotImplementedError(f"no CableParameter registered for the estimated group(s) {', '.join(missing)} (consider.register)")
+        raise NotImplementedError(
+            f"no CableParameter registered for the estimated group(s) {', '.join(missing)}"
+            " (consider.register)"
+        )
     columns = [h.parameter for h in held]
     index = problem.layout.indices()
     Lxc = np.zeros((len(problem.layout.names), sum(len(h.sigmas) for h in held)))
     estimated = [g for g in problem.layout.groups if g.per_cable]
     rows = np.concatenate([index[g.name] for g in estimated])
     Lxc[rows] = information(problem, robot, P, R, [CABLE_PARAMETERS[g.name] for g in estimated], columns)
-    if problem.layout.has(TARGETS.name) and problem.uses_targets:  # in no cable residual, but they share the poses with them
+    if (
+        problem.layout.has(TARGETS.name) and problem.uses_targets
+    ):  # in no cable residual, but they share the poses with them
         Lxc[index[TARGETS.name]] = target_information(problem, robot, P, R, columns)
     return Lxc
 
 
-def sensitivity(problem: Problem, robot: Robot, P, R, covariance: np.ndarray, held: list[HeldGroup], lead: int = 0) -> np.ndarray:
+def sensitivity(
+    problem: Problem, robot: Robot, P, R, covariance: np.ndarray, held: list[HeldGroup], lead: int = 0
+) -> np.ndarray:
     """S = ∂x̂/∂c = −P_x Λxc (cross_information): how the estimate ``robot`` (at the poses (P, R) of
     problem.measurements) moves with the held parameters of ``held`` (columns: their names, group
     after group); rows those of ``covariance``, user signs. ``covariance``: P_x (user signs, gauge
@@ -270,7 +291,9 @@ def frame_free(problem: Problem) -> bool:
 def frame_tangent(problem: Problem, anchors: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(∂a/∂[ω, t], shape (3m, 6), of a rigid motion of the frame at ``anchors`` (None: the nominal
     ones), ω a rotation about their centroid c and t a translation; r_i = a_i − c, shape (m, 3))."""
-    a = np.asarray(problem.robot.anchors if anchors is None else anchors, float)[problem.robot.distinct("anchors")]  # the anchor variables
+    a = np.asarray(problem.robot.anchors if anchors is None else anchors, float)[
+        problem.robot.distinct("anchors")
+    ]  # the anchor variables
     r = a - a.mean(axis=0)
     return rigid_motion_jacobian(a, a.mean(axis=0)).reshape(-1, 6), r
 
@@ -300,10 +323,13 @@ def frame_projection(problem: Problem, anchors: np.ndarray | None = None):
         out = np.array(X, float)
         out[rows] -= T @ (pinv @ out[rows])
         return out
+
     return project
 
 
-def frame_curvature(problem: Problem, covariance: np.ndarray, lead: int = 0, anchors: np.ndarray | None = None) -> np.ndarray | None:
+def frame_curvature(
+    problem: Problem, covariance: np.ndarray, lead: int = 0, anchors: np.ndarray | None = None
+) -> np.ndarray | None:
     """E[b bᵀ] of the second-order term b of the base frame's rigid motion (module docstring), over the
     rows of ``covariance`` (``lead`` rows first, then the layout's names; only the anchors' are not 0),
     or None where the anchors' priors do not place the frame: frame_free (χ² self-calibration), or an
@@ -330,7 +356,9 @@ def frame_curvature(problem: Problem, covariance: np.ndarray, lead: int = 0, anc
     project = np.linalg.pinv(tangent)
     rotation = (project @ covariance[np.ix_(rows, rows)] @ project.T)[:3, :3]  # Σ_ω
     e = np.eye(3)
-    outer = 0.5 * (e[None, :, :, None] * r[:, None, None, :] + r[:, None, :, None] * e[None, :, None, :])  # (m, α, 3, 3)
+    outer = 0.5 * (
+        e[None, :, :, None] * r[:, None, None, :] + r[:, None, :, None] * e[None, :, None, :]
+    )  # (m, α, 3, 3)
     A = 0.5 * (outer - r[:, :, None, None] * e).reshape(-1, 3, 3)
     AS = A @ rotation
     mean = np.einsum("pii->p", AS)
@@ -339,14 +367,18 @@ def frame_curvature(problem: Problem, covariance: np.ndarray, lead: int = 0, anc
     return out
 
 
-def with_frame_curvature(problem: Problem, covariance: np.ndarray, lead: int = 0, anchors: np.ndarray | None = None) -> np.ndarray:
+def with_frame_curvature(
+    problem: Problem, covariance: np.ndarray, lead: int = 0, anchors: np.ndarray | None = None
+) -> np.ndarray:
     """``covariance`` plus frame_curvature's second moment (at ``anchors``) where frame_free (else the
     same object)."""
     term = frame_curvature(problem, covariance, lead, anchors) if frame_free(problem) else None
     return covariance if term is None else covariance + term
 
 
-def consider_at(problem: Problem, robot: Robot, P, R, covariance: np.ndarray, lead: int = 0) -> tuple[np.ndarray, list[Considered]]:
+def consider_at(
+    problem: Problem, robot: Robot, P, R, covariance: np.ndarray, lead: int = 0
+) -> tuple[np.ndarray, list[Considered]]:
     """(P_x + S Σc Sᵀ, S = −P_x Λxc, the groups considered) for the estimate ``robot`` at the poses (P, R)
     of problem.measurements, with the frame's motion taken out of S (frame_projection) and the frame's
     curvature added (with_frame_curvature) where the priors place the frame. ``covariance``: P_x, the
@@ -371,10 +403,18 @@ def consider_at(problem: Problem, robot: Robot, P, R, covariance: np.ndarray, le
     out[gauge, :] = 0.0  # S's gauge rows are 0 already: keep them exactly so
     out[:, gauge] = 0.0
     return with_frame_curvature(problem, out, lead, anchors), [
-        Considered(h.group.name, [n for i in problem.robot.distinct(h.group.robot_field) for n in h.group.names_of(i)], h.sigmas) for h in held]
+        Considered(
+            h.group.name,
+            [n for i in problem.robot.distinct(h.group.robot_field) for n in h.group.names_of(i)],
+            h.sigmas,
+        )
+        for h in held
+    ]
 
 
-def consider_covariance(problem: Problem, values, covariance: np.ndarray, lead: int = 0) -> tuple[np.ndarray, list[Considered]]:
+def consider_covariance(
+    problem: Problem, values, covariance: np.ndarray, lead: int = 0
+) -> tuple[np.ndarray, list[Considered]]:
     """consider_at at the solution ``values`` of ``problem`` (its parameters and poses). With an
     estimated tracker frame: in the tracker's frame, where the graph was solved, on the joint
     covariance of [W, parameters] (``lead`` = 6), before it is taken to the base frame
@@ -385,11 +425,19 @@ def consider_covariance(problem: Problem, values, covariance: np.ndarray, lead: 
 
 
 TENSION_DISTRIBUTION = "nominal geometry of the tension distribution"
-"""The Considered group of distribution_term: the nominal geometry the distributed tensions were computed from."""
+"""The Considered group of distribution_term: the nominal geometry
+the distributed tensions were computed from."""
 
 
-def distribution_term(problem: Problem, robot: Robot, P, R, covariance: np.ndarray, lead: int = 0,
-                      rows: np.ndarray | None = None) -> tuple[np.ndarray, Considered | None]:
+def distribution_term(
+    problem: Problem,
+    robot: Robot,
+    P,
+    R,
+    covariance: np.ndarray,
+    lead: int = 0,
+    rows: np.ndarray | None = None,
+) -> tuple[np.ndarray, Considered | None]:
     """(the covariance the tension distribution's tensions add, its Considered) for elastic cables
     calibrated without tau columns (solve.cable_tensions): those tensions were computed from the
     nominal anchors and attachments, whose error δθ (stated σ) moves them by G δθ (G = ∂τ/∂θ), and
@@ -402,7 +450,9 @@ def distribution_term(problem: Problem, robot: Robot, P, R, covariance: np.ndarr
     tensions the distribution gave (default: all; a session may mix them with measured ones). Not
     included: the correlation with the consider term of held attachments whose σ > 0, estimated
     targets' rows, and in self-calibration the move of the FK poses the tensions were computed at."""
-    spread = tension_spread(problem.robot, P, R)  # (K, m, q) at the nominal geometry, as the tensions were computed
+    spread = tension_spread(
+        problem.robot, P, R
+    )  # (K, m, q) at the nominal geometry, as the tensions were computed
     if rows is not None:
         spread[~np.asarray(rows, bool)] = 0.0
     q = spread.shape[-1]
@@ -416,13 +466,22 @@ def distribution_term(problem: Problem, robot: Robot, P, R, covariance: np.ndarr
     index = problem.layout.indices()
     L = np.zeros((len(problem.layout.names), q))
     W, Jx = residual_information(problem, robot, P, R), cable_jacobian(problem, robot, P, R, parameters)
-    L[np.concatenate([index[g.name] for g in estimated])] = cable_blocks(  # Λxτ G Σ_θ^½, the q columns summed over the cables
-        W, Jx, Jt[..., None] * spread, names_index(parameters, robot.m, robot).ravel(), np.tile(np.arange(q), robot.m))
+    L[np.concatenate([index[g.name] for g in estimated])] = (
+        cable_blocks(  # Λxτ G Σ_θ^½, the q columns summed over the cables
+            W,
+            Jx,
+            Jt[..., None] * spread,
+            names_index(parameters, robot.m, robot).ravel(),
+            np.tile(np.arange(q), robot.m),
+        )
+    )
     B = -covariance[:, lead:] @ L
     u = problem.robot.uncertainty
     groups = [(g, s) for g, s in ((ANCHORS, u.anchor), (ATTACHMENTS, u.attachment)) if s]
     names = [n for g, _ in groups for i in problem.robot.distinct(g.robot_field) for n in g.names_of(i)]
-    sigmas = np.concatenate([np.full(3 * len(problem.robot.distinct(g.robot_field)), float(s)) for g, s in groups])
+    sigmas = np.concatenate(
+        [np.full(3 * len(problem.robot.distinct(g.robot_field)), float(s)) for g, s in groups]
+    )
     term = B @ B.T
     if problem.method == "chi2":
         layout_names = problem.layout.names

@@ -2,6 +2,7 @@
 problem class) and a joint covariance with named parameters: σ by name, correlations, the most
 correlated pairs (the covariance object of ROS-Industrial industrial_calibration), shared by a
 calibration's Result and results.json read back (results.load_results)."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -39,7 +40,11 @@ class Considered:
         """'attachments ±0.1 mm' (a range where the σ differ)."""
         unit, factor = SIGMA_DISPLAY.get(self.group, ("mm", 1 / MM))
         lo, hi = factor * float(np.min(self.sigmas)), factor * float(np.max(self.sigmas))
-        return f"{self.group} ±{lo:.3g} {unit}" if np.isclose(lo, hi) else f"{self.group} ±{lo:.3g}–{hi:.3g} {unit}"
+        return (
+            f"{self.group} ±{lo:.3g} {unit}"
+            if np.isclose(lo, hi)
+            else f"{self.group} ±{lo:.3g}–{hi:.3g} {unit}"
+        )
 
 
 @dataclass(frozen=True)
@@ -129,8 +134,9 @@ def scaled_inverse(information: np.ndarray) -> np.ndarray | None:
     return (inv.T @ inv) / np.outer(d, d)
 
 
-def parameter_covariance(problem: Problem, cg: CalibrationGraph, values: gtsam.Values, frame: bool = False
-                         ) -> tuple[np.ndarray, np.ndarray]:
+def parameter_covariance(
+    problem: Problem, cg: CalibrationGraph, values: gtsam.Values, frame: bool = False
+) -> tuple[np.ndarray, np.ndarray]:
     """(P_x, Λ) at the solution ``values`` of ``cg``, over the parameter keys (GTSAM's variables;
     ``frame``: the estimated tracker frame W first, [ω, v]): what gtsam.Marginals gives on the solved
     graph, for every problem class (robust kernels, targets, tracker frame, cable models, shared
@@ -157,7 +163,9 @@ def parameter_covariance(problem: Problem, cg: CalibrationGraph, values: gtsam.V
     free = np.flatnonzero(~held)
     inverse = scaled_inverse(information[np.ix_(free, free)])
     if inverse is None:
-        raise RuntimeError("Indeterminate linear system: the parameters' information is not positive definite")
+        raise RuntimeError(
+            "Indeterminate linear system: the parameters' information is not positive definite"
+        )
     out = np.zeros_like(information)
     out[np.ix_(free, free)] = inverse
     return out, information

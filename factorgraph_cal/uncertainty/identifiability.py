@@ -4,6 +4,7 @@ The poses are eliminated first (a Schur complement, computed by GTSAM's partial 
 the analysis is on the parameters' information matrix H = J̃ᵀJ̃ of the whitened Jacobian, whatever
 the number of configurations. Held gauge components are constants and are left out.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
@@ -22,7 +23,9 @@ from ..graph.factor_graph import (
 from ..graph.layout import ANCHORS, ParameterLayout
 
 RANK_RTOL = 1e-5  # a direction 1e5 times less determined than the best one counts as unobserved
-COMBINATION_SHARE = 0.2  # a parameter takes part in a combination above this fraction of its largest coefficient
+COMBINATION_SHARE = (
+    0.2  # a parameter takes part in a combination above this fraction of its largest coefficient
+)
 SHOWN_COMBINATIONS = 5
 SHOWN_TERMS = 6
 
@@ -50,7 +53,8 @@ class Identifiability:
     condition_number: float
     """Largest over smallest singular value (inf when rank-deficient)."""
     base_parameters: list[str]
-    """Parameters of an independent set found by pivoted QR, best determined first (figaroh's base parameters)."""
+    """Parameters of an independent set found by pivoted QR, best
+    determined first (figaroh's base parameters)."""
     combinations: list[list[tuple[str, float]]]
     """Per null direction: (parameter, coefficient) pairs the data cannot separate."""
     weakest: list[tuple[str, float]]
@@ -71,21 +75,32 @@ class Identifiability:
     def explain(self) -> str:
         """Unidentifiable combinations in words, with what would help."""
         if self.identifiable:
-            return f"all {len(self.names)} parameters are identifiable (condition number {self.condition_number:.3g})"
+            return (
+                f"all {len(self.names)} parameters are identifiable (condition number"
+                f" {self.condition_number:.3g})"
+            )
         missing = len(self.names) - self.rank
-        lines = [f"not identifiable: the whitened Jacobian has rank {self.rank} for {len(self.names)} parameters "
-                 f"({missing} combination{'s' * (missing > 1)} unobserved)"]
+        lines = [
+            f"not identifiable: the whitened Jacobian has rank {self.rank} for {len(self.names)} parameters "
+            f"({missing} combination{'s' * (missing > 1)} unobserved)"
+        ]
         for combo in self.combinations[:SHOWN_COMBINATIONS]:
-            names = [n for n, _ in combo[:SHOWN_TERMS]] + ([f"{len(combo) - SHOWN_TERMS} more"] if len(combo) > SHOWN_TERMS else [])
+            names = [n for n, _ in combo[:SHOWN_TERMS]] + (
+                [f"{len(combo) - SHOWN_TERMS} more"] if len(combo) > SHOWN_TERMS else []
+            )
             joined = ", ".join(names[:-1]) + f" and {names[-1]}" if len(names) > 1 else f"{names[0]} alone"
             terms = " ".join(f"{c:+.2f}·{n}" for n, c in combo[:SHOWN_TERMS])
             lines.append(f"  {joined} cannot be separated by these configurations (unobserved: {terms})")
         if self.free_frame:
-            lines.append(f"  {self.free_frame} of them move the whole base frame rigidly: nothing fixes the frame "
-                         "(give tracker poses, or target points seen in at least 3 configurations, not on a line, "
-                         "or self-calibrate with --self, whose wls holds six anchor components)")
+            lines.append(
+                f"  {self.free_frame} of them move the whole base frame rigidly: nothing fixes the frame "
+                "(give tracker poses, or target points seen in at least 3 configurations, not on a line, "
+                "or self-calibrate with --self, whose wls holds six anchor components)"
+            )
         if len(self.combinations) > SHOWN_COMBINATIONS:
-            lines.append(f"  … and {len(self.combinations) - SHOWN_COMBINATIONS} more unobserved combinations")
+            lines.append(
+                f"  … and {len(self.combinations) - SHOWN_COMBINATIONS} more unobserved combinations"
+            )
         lines.append("  what would help: " + "; ".join(_suggestions(self.combinations)))
         return "\n".join(lines)
 
@@ -94,10 +109,16 @@ def _suggestions(combinations) -> list[str]:
     kinds = {parameter_group(n).name for combo in combinations for n, _ in combo}
     out = []
     if {"attachments", "targets"} <= kinds:
-        out.append("tracker poses (x,y,z,qw,qx,qy,qz): with both attachments and targets estimated, only they fix the "
-                   "platform frame (a rigid motion of the platform frame moves every b_i and p_j alike); or hold one of the two")
+        out.append(
+            "tracker poses (x,y,z,qw,qx,qy,qz): with both attachments and targets estimated, only they fix"
+            " the platform frame (a rigid motion of the platform frame moves every b_i and p_j alike); or"
+            " hold one of the two"
+        )
     elif "targets" in kinds:
-        out.append("each target seen in more configurations, or the targets held at their file positions (--estimate without targets)")
+        out.append(
+            "each target seen in more configurations, or the targets held at their file positions (--estimate"
+            " without targets)"
+        )
     if "attachments" in kinds:
         out.append("larger platform rotations, or fixed attachments (--estimate anchors,offsets)")
     if kinds & {"anchors", "offsets"}:
@@ -115,7 +136,9 @@ def _parameter_hessian(problem: Problem, cg: CalibrationGraph, values: gtsam.Val
         H, _ = parameter_information(problem, cg.graph, values).hessian(order)
     except RuntimeError as exc:
         which = _undetermined_configuration(problem, str(exc))
-        raise NotIdentifiable(None, f"not identifiable: the pose of configuration {which} is not determined by its measurements") from None
+        raise NotIdentifiable(
+            None, f"not identifiable: the pose of configuration {which} is not determined by its measurements"
+        ) from None
     return problem.layout.information_to_user(H)
 
 
@@ -142,9 +165,12 @@ def unseen_targets(problem: Problem) -> str | None:
     if not len(never):
         return None
     names = ", ".join(f"p{j + 1} (target {j + 1})" for j in never)
-    return (f"not identifiable: {names} {'is' if len(never) == 1 else 'are'} seen in no identification configuration, so nothing "
-            "determines its position; what would help: measure it, hold the targets at their file positions "
-            "(--estimate without targets), or priors on the nominal parameters (--method chi2)")
+    return (
+        f"not identifiable: {names} {'is' if len(never) == 1 else 'are'} seen in no identification"
+        " configuration, so nothing determines its position; what would help: measure it, hold the targets"
+        " at their file positions (--estimate without targets), or priors on the nominal parameters"
+        " (--method chi2)"
+    )
 
 
 def analyse(problem: Problem, cg: CalibrationGraph, values: gtsam.Values | None = None) -> Identifiability:
@@ -152,8 +178,11 @@ def analyse(problem: Problem, cg: CalibrationGraph, values: gtsam.Values | None 
     (default: the graph's initial values); directions only the priors determine count as determined
     (analyse_information's ``prior``)."""
     values = cg.initial if values is None else values
-    return analyse_information(problem, _parameter_hessian(problem, cg, values),
-                               parameter_factor_information(problem, cg, values, skip=cg.gauge_factors))
+    return analyse_information(
+        problem,
+        _parameter_hessian(problem, cg, values),
+        parameter_factor_information(problem, cg, values, skip=cg.gauge_factors),
+    )
 
 
 PRIOR_SHARE = 0.5
@@ -161,9 +190,11 @@ PRIOR_SHARE = 0.5
 share of its information (analyse_information's ``prior``)."""
 
 
-def analyse_information(problem: Problem, information: np.ndarray, prior: np.ndarray | None = None) -> Identifiability:
-    """The same from the parameters' information matrix (parameter_names order, user signs and units), e.g. the
-    inverse of their joint covariance; held gauge components are left out.
+def analyse_information(
+    problem: Problem, information: np.ndarray, prior: np.ndarray | None = None
+) -> Identifiability:
+    """The same from the parameters' information matrix (parameter_names order, user signs and units), e.g.
+    the inverse of their joint covariance; held gauge components are left out.
 
     ``prior``: the information of the parameter factors alone (the χ² priors, the priors of estimated
     radii and stiffness, the gauge), in GTSAM's variables (graph.parameter_factor_information). The
@@ -175,7 +206,9 @@ def analyse_information(problem: Problem, information: np.ndarray, prior: np.nda
     layout = problem.layout
     names, held = layout.names, set(layout.held)
     free = list(np.flatnonzero(~layout.held_mask))
-    H = layout.information_to_stored(information)[np.ix_(free, free)]  # stiffness in its stored unit, commensurate with lengths
+    H = layout.information_to_stored(information)[
+        np.ix_(free, free)
+    ]  # stiffness in its stored unit, commensurate with lengths
     free_names = [names[j] for j in free]
     lam, V = np.linalg.eigh(H)
     lam, V = lam[::-1], V[:, ::-1]
@@ -193,16 +226,20 @@ def analyse_information(problem: Problem, information: np.ndarray, prior: np.nda
     combos = [_combination(free_names, v) for v in _sparse_null_basis(V[:, rank:]).T]
     weakest = _combination(free_names, V[:, -1])
     frame = _rigid_motions_in(V[:, rank:], layout, free, problem.robot.anchors)
-    return Identifiability(free_names, sorted(held, key=names.index), s, rank, cond, base, combos, weakest, frame)
+    return Identifiability(
+        free_names, sorted(held, key=names.index), s, rank, cond, base, combos, weakest, frame
+    )
 
 
-def analyse_eliminated(problem: Problem, information: np.ndarray, prior: np.ndarray | None = None) -> Identifiability:
+def analyse_eliminated(
+    problem: Problem, information: np.ndarray, prior: np.ndarray | None = None
+) -> Identifiability:
     """analyse_information from the parameters' information with every pose eliminated in GTSAM's
     variables (parameter keys, stored units and signs), the matrix whose free block the covariance
     inverts (covariance.parameter_covariance): the same verdict, rank, condition number and base
-    parameters as from the inverse of that covariance (tests/test_covariance.py), without inverting it back, and without losing the weakest
-    directions' information to that round trip. Held gauge components are left out; ``prior`` as in
-    analyse_information."""
+    parameters as from the inverse of that covariance (tests/test_covariance.py), without inverting it back,
+    and without losing the weakest directions' information to that round trip. Held gauge components are left
+    out; ``prior`` as in analyse_information."""
     layout = problem.layout
     free = np.flatnonzero(~layout.held_mask)
     H = np.zeros_like(information)
@@ -237,7 +274,7 @@ def pivot_order(gram: np.ndarray) -> np.ndarray:
     for k in range(n):
         j = k + int(np.argmax(d[piv[k:]]))
         piv[k], piv[j] = piv[j], piv[k]
-        p, rest = piv[k], piv[k + 1:]
+        p, rest = piv[k], piv[k + 1 :]
         if d[p] <= 0:
             break
         L[p, k] = np.sqrt(d[p])
@@ -282,5 +319,9 @@ def _combination(names, v) -> list[tuple[str, float]]:
 
 def weakest_as_unobserved(report: Identifiability) -> Identifiability:
     """The report with its least determined direction counted as unobserved (GTSAM found it singular)."""
-    return replace(report, rank=min(report.rank, len(report.names) - 1), condition_number=float("inf"),
-                   combinations=report.combinations or [report.weakest])
+    return replace(
+        report,
+        rank=min(report.rank, len(report.names) - 1),
+        condition_number=float("inf"),
+        combinations=report.combinations or [report.weakest],
+    )

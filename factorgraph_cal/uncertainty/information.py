@@ -28,6 +28,7 @@ parameter_information (1e-9) for every method, with pulleys, elastic cables and 
 test_plan holds the design's factors to it too. Users: consider.py (Λxx and Λxc of the consider
 covariance) and design.py (the per-pose factors G_k, G_kᵀ G_k = J_kᵀ W̃_k J_k, of the greedy selection).
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -65,7 +66,9 @@ def pose_information(problem: Problem, robot: Robot, P, R) -> tuple[np.ndarray, 
     shape (K, 6, 6). WLS with tracker poses: J_M of the nominal robot and Λ_k = Σ_M⁻¹ (Woodbury)."""
     u = problem.robot.uncertainty
     P, R = np.atleast_2d(P), np.reshape(R, (-1, 3, 3))
-    if problem.poses_fixed:  # Σ_F's J_M: the nominal robot's straight cables, as the factors' noise model (graph.wls_covariance)
+    if (
+        problem.poses_fixed
+    ):  # Σ_F's J_M: the nominal robot's straight cables, as the factors' noise model (graph.wls_covariance)
         Jp = jacobian_pose3(problem.robot, P, R)
     else:  # the catenary's sag gradient on top of the cable direction (robot.model_directions)
         Jp = jacobian_pose3(robot, P, R, model_directions(robot, P, R, problem.sag_tensions))
@@ -73,8 +76,14 @@ def pose_information(problem: Problem, robot: Robot, P, R) -> tuple[np.ndarray, 
     # Σ_i J_p[i]ᵀ J_p[i] per configuration. einsum, not the batched matmul: the other rounding tips
     # test_plan's µm-encoder χ² self-calibration (cond ~1e13) into 'rank 31 for 32'
     A = np.einsum("kmi,kmj->kij", Jp, Jp)
-    if not problem.self_calibration:  # a tracker pose prior where there is a tracker pose (every pose of a design: no measurements)
-        has = slice(None) if problem.measurements is None else ~np.isnan(problem.measurements.tracker_positions[:, 0])
+    if (
+        not problem.self_calibration
+    ):  # a tracker pose prior where there is a tracker pose (every pose of a design: no measurements)
+        has = (
+            slice(None)
+            if problem.measurements is None
+            else ~np.isnan(problem.measurements.tracker_positions[:, 0])
+        )
         A[has] += np.diag([u.tracker_rotation**-2] * 3 + [u.tracker_position**-2] * 3)
     if problem.measurements is not None and problem.uses_targets:
         A += target_point_information(robot, problem.measurements.seen_targets, R)
@@ -101,7 +110,7 @@ def projected_inverse(A, B) -> np.ndarray:
         d = np.sqrt(a[j, j] - (L[j, :j] ** 2).sum(0))
         L[j, j] = d
         if j + 1 < n:
-            L[j + 1:, j] = (a[j + 1:, j] - (L[j + 1:, :j] * L[j, :j]).sum(1)) / d
+            L[j + 1 :, j] = (a[j + 1 :, j] - (L[j + 1 :, :j] * L[j, :j]).sum(1)) / d
         y[j] = (y[j] - (L[j, :j, None] * y[:j]).sum(0)) / d
     Y = np.transpose(y, (2, 0, 1))  # (K, n, p)
     return np.swapaxes(Y, 1, 2) @ Y
@@ -192,7 +201,9 @@ def information(problem: Problem, robot: Robot, P, R, rows, columns=None) -> np.
     W = residual_information(problem, robot, P, R)  # (K, m, m)
     Jr = cable_jacobian(problem, robot, P, R, rows)  # (K, m, dr)
     Jc = Jr if columns is rows else cable_jacobian(problem, robot, P, R, columns)  # (K, m, dc)
-    return cable_blocks(W, Jr, Jc, names_index(rows, robot.m, robot).ravel(), names_index(columns, robot.m, robot).ravel())
+    return cable_blocks(
+        W, Jr, Jc, names_index(rows, robot.m, robot).ravel(), names_index(columns, robot.m, robot).ravel()
+    )
 
 
 def cable_blocks(W: np.ndarray, Jr: np.ndarray, Jc: np.ndarray, r: np.ndarray, c: np.ndarray) -> np.ndarray:
@@ -205,8 +216,13 @@ def cable_blocks(W: np.ndarray, Jr: np.ndarray, Jc: np.ndarray, r: np.ndarray, c
         return np.empty((int(r.max()) + 1 if len(r) else 0, 0))
     # [i, (j, b), k] = W̃_k[i, j] J_c[k, j, b], configurations last: the product's inner loop runs over K
     # (with the 1–4 components last it took twice as long), the same numbers as [i, k, (j, b)]
-    X = np.ascontiguousarray(W.transpose(1, 2, 0))[:, :, None, :] * np.ascontiguousarray(Jc.transpose(1, 2, 0))[None]
-    full = (Jr.transpose(1, 2, 0) @ X.reshape(m, m * dc, K).transpose(0, 2, 1)).reshape(m * dr, m * dc)  # [(i, a), (j, b)]
+    X = (
+        np.ascontiguousarray(W.transpose(1, 2, 0))[:, :, None, :]
+        * np.ascontiguousarray(Jc.transpose(1, 2, 0))[None]
+    )
+    full = (Jr.transpose(1, 2, 0) @ X.reshape(m, m * dc, K).transpose(0, 2, 1)).reshape(
+        m * dr, m * dc
+    )  # [(i, a), (j, b)]
     return _placed(full, r, c)  # at the names indices; a shared point's cables summed
 
 
@@ -220,9 +236,13 @@ def target_information(problem: Problem, robot: Robot, P, R, columns) -> np.ndar
     u, m = problem.robot.uncertainty, robot.m
     P, R = np.atleast_2d(P), np.reshape(R, (-1, 3, 3))
     Jp, A = pose_information(problem, robot, P, R)
-    Jc = cable_jacobian(problem, robot, P, R, columns) / residual_sigmas(problem, len(P))[..., None]  # (K, m, d), whitened
+    Jc = (
+        cable_jacobian(problem, robot, P, R, columns) / residual_sigmas(problem, len(P))[..., None]
+    )  # (K, m, d), whitened
     K, d = Jc.shape[0], Jc.shape[-1]
-    X = np.linalg.solve(A, np.einsum("kmi,kmb->kmib", Jp, Jc).reshape(K, m, 6, d).transpose(0, 2, 1, 3).reshape(K, 6, m * d))  # A⁻¹ J_pᵀ J_c per cable's columns
+    X = np.linalg.solve(
+        A, np.einsum("kmi,kmb->kmib", Jp, Jc).reshape(K, m, 6, d).transpose(0, 2, 1, 3).reshape(K, 6, m * d)
+    )  # A⁻¹ J_pᵀ J_c per cable's columns
     G = target_point_jacobian(robot, R) * problem.measurements.seen_targets[:, :, None, None]  # (K, J, 3, 6)
     RtG = np.einsum("kba,kjbi->kjai", R, G)  # R_kᵀ G_kj
     blocks = -np.einsum("kjai,kic->jac", RtG, X) / u.tracker_point**2  # [(j, a), (i, b)]
@@ -235,5 +255,7 @@ def cable_sigmas(problem: Problem, K: int) -> np.ndarray:
     elastic cables graph.elastic_sigmas (the tension noise propagated, nominal Δl and EA)."""
     robot = problem.robot
     if problem.measurements is not None and problem.elastic:
-        return elastic_sigmas(robot, problem.measurements.rho, problem.measurements.tensions, problem.sag_chords)
+        return elastic_sigmas(
+            robot, problem.measurements.rho, problem.measurements.tensions, problem.sag_chords
+        )
     return np.full((K, robot.m), robot.uncertainty.cable_length)

@@ -40,6 +40,7 @@ trusted (benchmarks/bench_certify.py: the figure against certify's coverage, poo
 Not modelled: each Monte Carlo trial whitens by the covariance at its own estimate, which moves with
 it along the weak directions; the predicted coverage comes out a point or so optimistic.
 """
+
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
@@ -109,28 +110,47 @@ class Nonlinearity:
         """One line: the figure, what it means and the verdict."""
         g = self.worst_group
         verdict = "the linear σ cannot be trusted" if self.flagged else "the linear σ hold"
-        return (f"nonlinearity: second-order error² {self.figure:.3g} × the linear one in the worst direction of the {g.group} "
-                f"(threshold {self.threshold:g}; predicted 95 % ellipsoid coverage {100 * g.coverage:.0f} %, "
-                f"the weakest direction's σ {self.sigmas[0] / MM:.3g} mm): {verdict}" if self.sigmas else
-                f"nonlinearity: none measured: {verdict}")
+        return (
+            f"nonlinearity: second-order error² {self.figure:.3g} × the linear one in the worst direction of"
+            f" the {g.group} (threshold {self.threshold:g}; predicted 95 % ellipsoid coverage"
+            f" {100 * g.coverage:.0f} %, the weakest direction's σ {self.sigmas[0] / MM:.3g} mm): {verdict}"
+            if self.sigmas
+            else f"nonlinearity: none measured: {verdict}"
+        )
 
     def warning(self) -> str | None:
         """The warning a flagged design gets (None: not flagged)."""
         if not self.flagged:
             return None
         g = self.worst_group
-        return (f"the σ reported are linear; this design would not certify: the weakest directions (σ up to {self.sigmas[0] / MM:.3g} mm) "
-                f"are curved enough that their second-order error in the {g.group} is {self.figure:.3g} × the linear error² in the "
-                f"worst direction (threshold {self.threshold:g}), so their 95 % ellipsoid would cover the truth about "
-                f"{100 * g.coverage:.0f} % of the time: use χ² (--method chi2), or measure the plan's poses (`factorgraph-cal plan`)")
+        return (
+            "the σ reported are linear; this design would not certify: the weakest directions (σ up to"
+            f" {self.sigmas[0] / MM:.3g} mm) are curved enough that their second-order error in the {g.group}"
+            f" is {self.figure:.3g} × the linear error² in the worst direction (threshold"
+            f" {self.threshold:g}), so their 95 % ellipsoid would cover the truth about"
+            f" {100 * g.coverage:.0f} % of the time: use χ² (--method chi2), or measure the plan's poses"
+            " (`factorgraph-cal plan`)"
+        )
 
     def to_json(self) -> dict:
-        return {"figure": self.figure, "group": self.group, "threshold": self.threshold, "flagged": self.flagged,
-                "groups": [asdict(g) for g in self.groups], "sigmas": list(self.sigmas)}
+        return {
+            "figure": self.figure,
+            "group": self.group,
+            "threshold": self.threshold,
+            "flagged": self.flagged,
+            "groups": [asdict(g) for g in self.groups],
+            "sigmas": list(self.sigmas),
+        }
 
 
-def measure(problem, cg, values, data_covariance: np.ndarray, covariance: np.ndarray | None = None,
-            directions: int = WEAK_DIRECTIONS) -> Nonlinearity | None:
+def measure(
+    problem,
+    cg,
+    values,
+    data_covariance: np.ndarray,
+    covariance: np.ndarray | None = None,
+    directions: int = WEAK_DIRECTIONS,
+) -> Nonlinearity | None:
     """The Nonlinearity of the least-squares solution ``values`` of ``problem`` on the graph ``cg``
     (module docstring). ``data_covariance``: P_x, the data's covariance of the parameters (user signs,
     layout order, held components 0); ``covariance``: the reported one δ₁ is drawn from (with the
@@ -160,7 +180,11 @@ def measure(problem, cg, values, data_covariance: np.ndarray, covariance: np.nda
     for a in range(k):
         try:
             moved.append(system.jacobian(system.retract(d[a])))
-        except (RuntimeError, ValueError, FloatingPointError):  # a model not defined 1σ away (a cable model's callback refusing it)
+        except (
+            RuntimeError,
+            ValueError,
+            FloatingPointError,
+        ):  # a model not defined 1σ away (a cable model's callback refusing it)
             return None
         for b in range(a + 1):  # D²f[d_b, d_a] = dJ[d_b] d_a, dJ[d_b] = J(x̂ ⊕ d_b) − J(x̂)
             D2 = system.product(moved[b], d[a]) - system.product(system.J, d[a])
@@ -170,7 +194,8 @@ def measure(problem, cg, values, data_covariance: np.ndarray, covariance: np.nda
 
 def _summary(layout, Cu, Q, sig, U) -> Nonlinearity:
     """The Nonlinearity of the quadratic model δ = Σ_a σ_a z_a u_a + Σ_ab z_a z_b Q_ab, z ~ N(0, I)
-    (user signs; ``sig``, ``U``: every direction of the covariance ``Cu``, the weak ones, those of Q, first)."""
+    (user signs; ``sig``, ``U``: every direction of the covariance ``Cu``, the weak ones, those of Q, first).
+    """
     from scipy.stats import chi2
 
     k = len(Q)
@@ -188,8 +213,16 @@ def _summary(layout, Cu, Q, sig, U) -> Nonlinearity:
         mean = np.einsum("aai->i", Qg)
         M2 = np.outer(mean, mean) + 2 * np.einsum("abi,abj->ij", Qg, Qg)
         nees = ((e[:, idx] @ W.T) ** 2).sum(axis=1)
-        groups.append(GroupNonlinearity(name, len(idx), float(np.linalg.eigvalsh(M2).max()), float(np.trace(M2)),
-                                        float(np.abs(mean).max()), float(np.mean(nees <= chi2.isf(1 - COVERAGE, len(idx))))))
+        groups.append(
+            GroupNonlinearity(
+                name,
+                len(idx),
+                float(np.linalg.eigvalsh(M2).max()),
+                float(np.trace(M2)),
+                float(np.abs(mean).max()),
+                float(np.mean(nees <= chi2.isf(1 - COVERAGE, len(idx)))),
+            )
+        )
     worst = max(groups, key=lambda g: g.worst)
     return Nonlinearity(worst.worst, worst.group, THRESHOLD, groups, [float(s) for s in sig[:k]])
 
@@ -214,7 +247,10 @@ class LinearSystem:
         dim = dict(zip(keys, self.dims))
         parameters = set(problem.layout.keys)
         self.theta = np.concatenate([self.start[key] + np.arange(dim[key]) for key in problem.layout.keys])
-        self.nuisance = np.concatenate([self.start[key] + np.arange(dim[key]) for key in keys if key not in parameters] or [np.zeros(0, int)])
+        self.nuisance = np.concatenate(
+            [self.start[key] + np.arange(dim[key]) for key in keys if key not in parameters]
+            or [np.zeros(0, int)]
+        )
         self.rows = None
         self.J = self.jacobian(values)
 
@@ -242,7 +278,11 @@ class LinearSystem:
         self.Jt = np.bincount(r[on] * n + where[c[on]], v[on], minlength=rows * n).reshape(rows, n)
         column = np.full(self.width, -1)
         column[self.nuisance] = np.arange(len(self.nuisance))
-        self.Jx = (r[~on], column[c[~on]], v[~on])  # the nuisance columns' triplets, columns 0 … len(nuisance) − 1
+        self.Jx = (
+            r[~on],
+            column[c[~on]],
+            v[~on],
+        )  # the nuisance columns' triplets, columns 0 … len(nuisance) − 1
         self.Tx = np.zeros((len(self.nuisance), n))
         if not len(self.nuisance):
             return True
@@ -251,7 +291,9 @@ class LinearSystem:
         row_block = np.full(rows, -1)
         row_block[nr] = block
         try:
-            if (row_block[nr] == block).all() and len(self.nuisance) % 6 == 0:  # each row one pose: 6×6 blocks
+            if (row_block[nr] == block).all() and len(
+                self.nuisance
+            ) % 6 == 0:  # each row one pose: 6×6 blocks
                 Rx = np.bincount(nr * 6 + nc % 6, nv, minlength=rows * 6).reshape(rows, 6)
                 touched = np.flatnonzero(row_block >= 0)
                 order = touched[np.argsort(row_block[touched], kind="stable")]
@@ -262,7 +304,9 @@ class LinearSystem:
                 Hxt[blocks] = np.add.reduceat(Rx[order, :, None] * self.Jt[order, None, :], first)
                 self.Tx = -np.linalg.solve(H, Hxt).reshape(-1, n)
             elif len(self.nuisance) <= DENSE_NUISANCE:
-                Jx = np.bincount(nr * len(self.nuisance) + nc, nv, minlength=rows * len(self.nuisance)).reshape(rows, -1)
+                Jx = np.bincount(
+                    nr * len(self.nuisance) + nc, nv, minlength=rows * len(self.nuisance)
+                ).reshape(rows, -1)
                 self.Tx = -np.linalg.solve(Jx.T @ Jx, Jx.T @ self.Jt)
             else:
                 return False
@@ -278,7 +322,8 @@ class LinearSystem:
 
     @property
     def JT(self) -> np.ndarray:
-        """J T = J_θ + J_ξ T_ξ, dense (rows × parameters): the parameters' Jacobian with the nuisance following."""
+        """J T = J_θ + J_ξ T_ξ, dense (rows × parameters): the
+        parameters' Jacobian with the nuisance following."""
         nr, nc, nv = self.Jx
         out = self.Jt.copy()
         np.add.at(out, nr, nv[:, None] * self.Tx[nc])
@@ -297,5 +342,5 @@ class LinearSystem:
 
         delta = gtsam.VectorValues()
         for key, dim in zip(self.keys, self.dims):
-            delta.insert(key, d[self.start[key]:self.start[key] + dim])
+            delta.insert(key, d[self.start[key] : self.start[key] + dim])
         return self.values.retract(delta)
